@@ -1,0 +1,262 @@
+"""Coarse-to-fine, gradient-based registration of a frame to the reference.
+
+Inverse-compositional Lucas-Kanade (Baker & Matthews 2004) on a small grey copy:
+the reference is fixed (the first frame, never the previous one, so no error
+accumulates), so its gradients, Jacobian and Hessian are computed once and every
+new frame costs one small warp and one small matrix product per iteration.
+
+Coordinates are taken about the image centre, which makes the translation scale
+exactly with an INTER_AREA downsampling by an integer factor, and keeps the
+rotation and translation parameters well conditioned.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+EUCLIDEAN = "euclidean"
+AFFINE = "affine"
+
+
+@dataclass
+class AlignResult:
+    """Where a frame sits relative to the reference.
+
+    ``matrix`` (2x3, full resolution) maps reference pixel coordinates to frame
+    pixel coordinates; ``warpAffine(frame, matrix, WARP_INVERSE_MAP)`` brings the
+    frame into the reference view.
+    """
+
+    matrix: np.ndarray
+    correlation: float
+    iterations: int
+    converged: bool
+    shift_px: float
+    rotation_deg: float
+    seed: np.ndarray  # centred working-scale 3x3, to start the next frame's search from
+
+
+def downscale(img: np.ndarray, factor: int) -> np.ndarray:
+    """Grey float32 copy, area-averaged by an integer factor (cropped to a multiple)."""
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.dtype != np.float32 or img.shape[2] == 3 else img[..., 0]
+    h, w = img.shape[0] // factor * factor, img.shape[1] // factor * factor
+    if factor > 1:
+        img = cv2.resize(img[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    return img.astype(np.float32, copy=False)
+
+
+def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
+    """The cheap way for full-size frames: shrink first (in the integer domain), then go grey."""
+    h, w = pixels.shape[0] // factor * factor, pixels.shape[1] // factor * factor
+    small = pixels[:h, :w]
+    if factor > 1:
+        small = cv2.resize(small, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    if small.ndim == 3:
+        small = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+    return small.astype(np.float32)
+
+
+class _Level:
+    """Precomputed inverse-compositional data for one pyramid level of the reference."""
+
+    def __init__(self, ref: np.ndarray, model: str, border: int):
+        self.shape = ref.shape
+        h, w = ref.shape
+        self.center = np.array([(w - 1) / 2, (h - 1) / 2])
+        gx = cv2.Sobel(ref, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+        gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        xx -= self.center[0]
+        yy -= self.center[1]
+        # A border band is left out so that small shifts never read outside the frame.
+        self.crop = (slice(border, h - border), slice(border, w - border))
+        self.crop_corners = np.array([[border, border, 1], [w - 1 - border, border, 1],
+                                      [border, h - 1 - border, 1], [w - 1 - border, h - 1 - border, 1]], float).T
+        gx, gy, xx, yy = (np.ascontiguousarray(a[self.crop]).ravel() for a in (gx, gy, xx, yy))
+        if model == EUCLIDEAN:
+            sd = np.stack([gx, gy, -yy * gx + xx * gy], axis=1)
+        else:
+            sd = np.stack([gx, gy, xx * gx, yy * gx, xx * gy, yy * gy], axis=1)
+        self.sd = np.ascontiguousarray(sd, dtype=np.float32)
+        self.sd_t = np.ascontiguousarray(self.sd.T)
+        self.ref = np.ascontiguousarray(ref[self.crop]).ravel().astype(np.float32)
+        self.ref_mean = float(self.ref.mean())
+        self.ref_std = float(self.ref.std()) + 1e-12
+        self.hessian = (self.sd.T @ self.sd).astype(np.float64)
+        self.n = self.ref.size
+        # Per-iteration scratch, so the hot loop allocates nothing large.
+        self.warp_buf = np.empty(ref.shape, np.float32)
+        self.crop_buf = np.empty((h - 2 * border, w - 2 * border), np.float32)
+        self.err_buf = np.empty(self.n, np.float32)
+        self.texture = float(np.sqrt(np.mean(gx * gx + gy * gy)))
+
+
+def _delta_matrix(dp: np.ndarray, model: str) -> np.ndarray:
+    m = np.eye(3)
+    if model == EUCLIDEAN:
+        c, s = math.cos(dp[2]), math.sin(dp[2])
+        m[:2, :2] = [[c, -s], [s, c]]
+        m[:2, 2] = dp[:2]
+    else:
+        m[0, :] = [1 + dp[2], dp[3], dp[0]]
+        m[1, :] = [dp[4], 1 + dp[5], dp[1]]
+    return m
+
+
+def _centered_to_pixels(m: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """Centred-coordinate 3x3 map to a pixel-coordinate 3x3 map (same centre both sides)."""
+    t = np.eye(3)
+    t[:2, 2] = center
+    ti = np.eye(3)
+    ti[:2, 2] = -center
+    return t @ m @ ti
+
+
+class Aligner:
+    """Registers frames to one fixed reference.
+
+    Parameters
+    ----------
+    reference_small : ndarray
+        Grey float32 copy of the reference frame at the working scale.
+    factor : int
+        Full-resolution pixels per working pixel.
+    full_shape : (h, w)
+        Full-resolution size of the frames.
+    model : {"euclidean", "affine"}
+    levels : int
+        Pyramid levels above the working scale (each halves the size).
+    max_shift_px : float
+        Search range at full resolution; beyond it the frame is rejected.
+    """
+
+    def __init__(self, reference_small: np.ndarray, factor: int, full_shape: tuple[int, int],
+                 model: str = EUCLIDEAN, levels: int | None = None, max_shift_px: float | None = None,
+                 iterations: tuple[int, int] = (30, 10), eps: float = 5e-3, eps_coarse: float = 0.05):
+        if model not in (EUCLIDEAN, AFFINE):
+            raise ValueError(f"alignment model {model!r} unknown; use 'euclidean' or 'affine'")
+        self.model = model
+        self.factor = factor
+        self.full_shape = full_shape
+        h, w = reference_small.shape
+        if levels is None:
+            levels = max(0, int(math.floor(math.log2(min(h, w) / 40))))
+        self.max_shift_px = max_shift_px if max_shift_px is not None else 0.25 * min(full_shape)
+        self.iterations = iterations
+        self.eps = eps
+        self.eps_coarse = eps_coarse
+        pyr = [reference_small.astype(np.float32)]
+        for _ in range(levels):
+            ph, pw = pyr[-1].shape[0] // 2 * 2, pyr[-1].shape[1] // 2 * 2
+            pyr.append(cv2.resize(pyr[-1][:ph, :pw], (pw // 2, ph // 2), interpolation=cv2.INTER_AREA))
+        self.pyramid_refs = pyr
+        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40)) for r in pyr]
+        self.full_center = np.array([(full_shape[1] // factor * factor - 1) / 2, (full_shape[0] // factor * factor - 1) / 2])
+
+    @property
+    def texture(self) -> float:
+        return self.levels[0].texture
+
+    def align(self, img_small: np.ndarray, init: np.ndarray | None = None) -> AlignResult:
+        """Estimate the map from reference to ``img_small`` (same scale as the reference).
+
+        ``init`` (3x3, centred working-scale coordinates) seeds the search, e.g. with
+        the previous frame's answer; the estimate is still made against the reference.
+        """
+        pyr = [img_small]
+        for lvl in self.levels[1:]:
+            prev = pyr[-1]
+            ph, pw = prev.shape[0] // 2 * 2, prev.shape[1] // 2 * 2
+            pyr.append(cv2.resize(prev[:ph, :pw], (pw // 2, ph // 2), interpolation=cv2.INTER_AREA))
+        n = len(self.levels)
+        m = np.eye(3) if init is None else init.copy()
+        scale = 2.0 ** (n - 1)
+        m[:2, 2] /= scale
+        if init is None:
+            # Coarsest level: phase correlation gives the translation to start from.
+            (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
+            m[:2, 2] = [dx, dy]
+        total_it = 0
+        converged = False
+        corr = 0.0
+        for li in range(n - 1, -1, -1):
+            lvl = self.levels[li]
+            img = pyr[li]
+            max_it = self.iterations[0] if li == n - 1 else self.iterations[1]
+            converged = False
+            for _ in range(max_it):
+                total_it += 1
+                mp = _centered_to_pixels(m, lvl.center)
+                inside = mp[:2] @ lvl.crop_corners
+                fully_inside = (inside.min() >= 0 and inside[0].max() <= lvl.shape[1] - 1
+                                and inside[1].max() <= lvl.shape[0] - 1)
+                warped = cv2.warpAffine(img, mp[:2].astype(np.float32), (lvl.shape[1], lvl.shape[0]),
+                                        dst=lvl.warp_buf, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+                np.copyto(lvl.crop_buf, warped[lvl.crop])
+                v = lvl.crop_buf.reshape(-1)
+                if fully_inside:
+                    vv, sd_t, ref, hess, err = v, lvl.sd_t, lvl.ref, lvl.hessian, lvl.err_buf
+                    rmu, rsig = lvl.ref_mean, lvl.ref_std
+                else:
+                    valid = np.isfinite(v)
+                    if valid.mean() < 0.3:
+                        raise AlignmentError("divergence", "the estimate left the frame (less than 30% overlap)")
+                    vv, sd, ref = v[valid], lvl.sd[valid], lvl.ref[valid]
+                    sd_t = np.ascontiguousarray(sd.T)
+                    hess = (sd_t @ sd).astype(np.float64)
+                    rmu, rsig = float(ref.mean()), float(ref.std()) + 1e-12
+                    err = np.empty_like(vv)
+                # Photometric normalisation: gain and offset changes must not look like motion.
+                nv = vv.size
+                mu = float(vv.sum(dtype=np.float64)) / nv
+                sig = math.sqrt(max(float(np.dot(vv, vv)) / nv - mu * mu, 0.0)) + 1e-12
+                gain = rsig / sig
+                np.multiply(vv, gain, out=err)
+                err += rmu - mu * gain
+                err -= ref
+                corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
+                dp = np.linalg.solve(hess + 1e-9 * np.eye(hess.shape[0]), (sd_t @ err).astype(np.float64))
+                m = m @ np.linalg.inv(_delta_matrix(dp, self.model))
+                if not np.all(np.isfinite(m)):
+                    raise AlignmentError("divergence", "the estimate did not converge (non-finite)")
+                step = abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
+                                                  np.abs(dp[2:]).sum() * min(lvl.shape))
+                if step < (self.eps if li == 0 else self.eps_coarse):
+                    converged = True
+                    break
+            if li > 0:
+                m[:2, 2] *= 2.0
+        full = self.to_full(m)
+        shift = float(math.hypot(*(full[:2, 2] - (np.eye(2) - full[:2, :2]) @ self.full_center)))
+        rot = math.degrees(math.atan2(full[1, 0], full[0, 0]))
+        return AlignResult(matrix=full[:2].copy(), correlation=corr, iterations=total_it, converged=converged,
+                           shift_px=shift, rotation_deg=rot, seed=m)
+
+    def to_full(self, m_centered_small: np.ndarray) -> np.ndarray:
+        """Working-scale centred map to full-resolution pixel map (3x3)."""
+        mf = m_centered_small.copy()
+        mf[:2, 2] *= self.factor
+        return _centered_to_pixels(mf, self.full_center)
+
+
+class AlignmentError(Exception):
+    """Registration failed; ``reason`` is a short machine-readable cause."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def corner_rms_error(est: np.ndarray, true: np.ndarray, shape: tuple[int, int]) -> float:
+    """RMS displacement (px) between where two maps send the image corners."""
+    h, w = shape
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
+    a = np.asarray(est, float)[:2] @ corners
+    b = np.asarray(true, float)[:2] @ corners
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=0))))

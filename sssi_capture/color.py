@@ -1,0 +1,119 @@
+"""Decoding camera values to linear light (and back, for previews).
+
+Everything downstream of the driver works in linear light, float32, scaled so that
+the pixel format's full scale is 1.0.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from .frames import Encoding, Frame, Layout
+
+_BAYER_TO_RGB = {
+    Layout.BAYER_RGGB: cv2.COLOR_BayerRG2RGB,
+    Layout.BAYER_BGGR: cv2.COLOR_BayerBG2RGB,
+    Layout.BAYER_GRBG: cv2.COLOR_BayerGR2RGB,
+    Layout.BAYER_GBRG: cv2.COLOR_BayerGB2RGB,
+}
+
+
+def srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    """Inverse sRGB transfer function on values in [0, 1]."""
+    v = np.asarray(v, dtype=np.float32)
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(v: np.ndarray) -> np.ndarray:
+    """sRGB transfer function on linear values in [0, 1] (clipped)."""
+    v = np.clip(np.asarray(v, dtype=np.float32), 0.0, 1.0)
+    return np.where(v <= 0.0031308, v * 12.92, 1.055 * np.power(v, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+@lru_cache(maxsize=16)
+def decode_lut(bit_depth: int, encoding: Encoding) -> np.ndarray:
+    """Table from integer code value to linear float32 in [0, 1]."""
+    n = 2**bit_depth
+    # A 16-bit container may hold fewer significant bits; clamp codes above full scale.
+    codes = np.minimum(np.arange(2 ** (8 if bit_depth <= 8 else 16)), n - 1)
+    v = (codes / (n - 1)).astype(np.float32)
+    return srgb_to_linear(v) if encoding == Encoding.SRGB else v
+
+
+@lru_cache(maxsize=16)
+def decode_lut_u16(bit_depth: int, encoding: Encoding) -> np.ndarray:
+    """Table from code value to linear light as uint16 (65535 = full scale).
+
+    16 linear bits keep sRGB's darkest steps apart (code 1 -> 20) at half the
+    memory and bandwidth of float32, which matters for 24 MP frames.
+    """
+    return np.round(decode_lut(bit_depth, encoding) * 65535.0).astype(np.uint16)
+
+
+def linearize_u16(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: np.ndarray | None = None) -> np.ndarray:
+    """Code values to linear uint16 (65535 = full scale); a no-op for 16-bit linear data."""
+    if pixels.dtype == np.uint16 and bit_depth == 16 and encoding == Encoding.LINEAR:
+        return pixels
+    lut = decode_lut_u16(bit_depth, encoding)
+    if pixels.dtype == np.uint8:
+        return cv2.LUT(pixels, lut, dst=out) if out is not None else cv2.LUT(pixels, lut)
+    if pixels.dtype == np.uint16:
+        if out is None:
+            return lut[pixels]
+        np.take(lut, pixels, out=out)
+        return out
+    raise TypeError(f"pixel dtype {pixels.dtype} has no integer linear form; use linearize()")
+
+
+def demosaic(frame: Frame) -> np.ndarray:
+    """Bayer mosaic to RGB, in the integer domain (cheap bilinear, OpenCV)."""
+    return cv2.cvtColor(frame.pixels, _BAYER_TO_RGB[frame.pixel_format.layout])
+
+
+def to_display_ready(frame: Frame) -> np.ndarray:
+    """Integer (or float) pixels in RGB or mono, Bayer demosaicked; encoding unchanged."""
+    return demosaic(frame) if frame.pixel_format.layout.is_bayer else frame.pixels
+
+
+def linearize(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: np.ndarray | None = None) -> np.ndarray:
+    """Code values to linear float32 in [0, 1], through a lookup table.
+
+    Parameters
+    ----------
+    pixels : ndarray
+        uint8, uint16 or float32 values.
+    bit_depth : int
+        Significant bits (32 for float input already in [0, 1]).
+    encoding : Encoding
+        ``SRGB`` values are decoded with the sRGB curve; ``LINEAR`` are only scaled.
+    out : ndarray, optional
+        Preallocated float32 destination of the same shape (saves an allocation per frame).
+    """
+    if pixels.dtype == np.float32:
+        res = srgb_to_linear(pixels) if encoding == Encoding.SRGB else pixels
+        if out is not None:
+            np.copyto(out, res)
+            return out
+        return res
+    lut = decode_lut(bit_depth, encoding)
+    if pixels.dtype == np.uint8:
+        return cv2.LUT(pixels, lut, dst=out) if out is not None else cv2.LUT(pixels, lut)
+    if pixels.dtype == np.uint16:
+        if out is None:
+            return lut[pixels]
+        np.take(lut, pixels, out=out)
+        return out
+    raise TypeError(f"pixel dtype {pixels.dtype} unsupported; drivers must deliver uint8, uint16 or float32")
+
+
+def frame_to_linear(frame: Frame) -> np.ndarray:
+    """Full-resolution linear float32 image of a frame (demosaicked if Bayer)."""
+    return linearize(to_display_ready(frame), frame.pixel_format.bit_depth, frame.encoding)
+
+
+def to_grey(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 2:
+        return img
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)

@@ -1,0 +1,131 @@
+"""Turning files and camera downloads into pixel arrays (JPEG/PNG/TIFF via OpenCV, RAW via rawpy).
+
+Decoders return code values plus how to linearise them; ``color.linearize`` does the rest.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .frames import Encoding, Layout, PixelFormat
+
+RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
+IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES
+VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
+
+
+class DecodeError(ValueError):
+    """A file or download could not be read as an image."""
+
+
+@dataclass
+class Decoded:
+    pixels: np.ndarray
+    pixel_format: PixelFormat
+    encoding: Encoding
+    metadata: dict[str, Any]
+
+
+def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None) -> Decoded:
+    if img is None:
+        raise DecodeError(f"{what}: not a readable PNG/TIFF/JPEG image")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.dtype == np.uint8:
+        bits = 8
+    elif img.dtype == np.uint16:
+        bits = 16
+    elif img.dtype == np.float32:
+        bits = 32
+    else:
+        raise DecodeError(f"{what}: sample type {img.dtype} unsupported (use 8/16-bit integer or float32)")
+    # 8-bit files are display-encoded (sRGB); 16-bit and float are taken as linear unless told.
+    enc = encoding or (Encoding.SRGB if bits == 8 else Encoding.LINEAR)
+    layout = Layout.MONO if img.ndim == 2 else Layout.RGB
+    return Decoded(np.ascontiguousarray(img), PixelFormat(layout, bits), enc, {})
+
+
+def decode_raw(data: bytes | str | Path, half_size: bool = True) -> Decoded:
+    """RAW (DNG, CR2, NEF, ...) to linear 16-bit RGB with rawpy.
+
+    Black and white levels are applied by LibRaw; no gamma, no auto-brightening, so
+    the values are linear in scene light. ``half_size`` demosaics by 2x2 binning,
+    which is fast and avoids interpolation.
+    """
+    import rawpy
+
+    try:
+        raw = rawpy.imread(io.BytesIO(data)) if isinstance(data, (bytes, bytearray, memoryview)) else rawpy.imread(str(data))
+    except Exception as e:  # rawpy raises several LibRaw error types
+        raise DecodeError(f"not a readable RAW file ({e})") from e
+    with raw:
+        rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
+                              half_size=half_size, user_flip=0)
+        meta = {"black_level": [int(v) for v in raw.black_level_per_channel], "white_level": int(raw.white_level)}
+    return Decoded(np.ascontiguousarray(rgb), PixelFormat(Layout.RGB, 16), Encoding.LINEAR, meta)
+
+
+def decode_bytes(data: bytes, name: str, encoding: Encoding | None = None, raw_half_size: bool = True) -> Decoded:
+    """Decode a downloaded file by its name's suffix."""
+    suffix = Path(name).suffix.lower()
+    if suffix in RAW_SUFFIXES:
+        return decode_raw(data, raw_half_size)
+    arr = np.frombuffer(data, np.uint8)
+    return _from_cv(cv2.imdecode(arr, cv2.IMREAD_UNCHANGED), name, encoding)
+
+
+def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size: bool = True) -> Decoded:
+    p = Path(path)
+    if p.suffix.lower() in RAW_SUFFIXES:
+        return decode_raw(p, raw_half_size)
+    return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
+
+
+def exif_exposure_s(data: bytes) -> float | None:
+    """ExposureTime from a JPEG's EXIF, if present (tag 0x829A), without extra dependencies."""
+    i = data.find(b"Exif\x00\x00")
+    if i < 0:
+        return None
+    tiff = data[i + 6:i + 6 + 65536]
+    if len(tiff) < 8:
+        return None
+    le = tiff[:2] == b"II"
+    order = "little" if le else "big"
+
+    def u16(o):
+        return int.from_bytes(tiff[o:o + 2], order)
+
+    def u32(o):
+        return int.from_bytes(tiff[o:o + 4], order)
+
+    def find(ifd, tag):
+        if ifd + 2 > len(tiff):
+            return None
+        for k in range(u16(ifd)):
+            e = ifd + 2 + 12 * k
+            if e + 12 > len(tiff):
+                return None
+            if u16(e) == tag:
+                return e
+        return None
+
+    try:
+        ifd0 = u32(4)
+        sub = find(ifd0, 0x8769)
+        if sub is None:
+            return None
+        e = find(u32(sub + 8), 0x829A)
+        if e is None:
+            return None
+        off = u32(e + 8)
+        num, den = u32(off), u32(off + 4)
+        return num / den if den else None
+    except (IndexError, ValueError):
+        return None

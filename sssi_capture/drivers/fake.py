@@ -1,0 +1,291 @@
+"""The simulated camera (synthetic bursts with truth) and a replay camera (folders, videos).
+
+Both behave like real drivers: settings with ranges, bursts as iterators of
+frames, dropped-frame counters, and (for the synthetic one) injectable faults so
+the daemon's error paths can be tested through the real pipeline.
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..decode import IMAGE_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
+from ..frames import Encoding, Frame, Layout, PixelFormat
+from ..scene import Scene, SimConfig
+from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo
+
+
+class FaultPlan(BaseModel):
+    """Faults the simulated camera injects, by frame index within a burst."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    disconnect_at: int | None = Field(None, ge=0, description="raise CameraDisconnected before this frame")
+    reconnect_after_s: float = Field(0.0, ge=0, description="camera is unavailable this long after a disconnect")
+    corrupt_at: list[int] = Field(default_factory=list, description="frames delivered truncated/garbled")
+    blank_at: list[int] = Field(default_factory=list, description="frames delivered black (lens cap)")
+    stall_at: int | None = Field(None, ge=0, description="hang before this frame")
+    stall_s: float = Field(0.0, ge=0)
+    misalign_at: list[int] = Field(default_factory=list, description="frames replaced by an unrelated scene")
+
+
+_FORMATS = {"mono8": (False, 8), "mono12": (False, 12), "mono16": (False, 16), "rgb8": (True, 8), "rgb16": (True, 16)}
+
+
+class SyntheticCamera(DriverBase):
+    """A hand-held camera looking at a simulated scene.
+
+    Parameters
+    ----------
+    sim : SimConfig or dict, optional
+        Scene, shake, noise and timing.
+    realtime : bool
+        Deliver frames at the camera's pace (sleep to each frame's end) rather than as fast as rendered.
+    prerender : int
+        Render this many distinct frames up front and cycle through them; lets the fake
+        camera run at hundreds of fps for throughput tests.
+    faults : FaultPlan or dict, optional
+    """
+
+    name = "fake"
+
+    def __init__(self, sim: SimConfig | dict | None = None, realtime: bool = False, prerender: int = 0,
+                 faults: FaultPlan | dict | None = None):
+        super().__init__()
+        self.sim = sim if isinstance(sim, SimConfig) else SimConfig(**(sim or {}))
+        self.realtime = realtime
+        self.prerender = prerender
+        self.faults = faults if isinstance(faults, FaultPlan) else FaultPlan(**(faults or {}))
+        self._unavailable_until = 0.0
+        self.scene: Scene | None = None
+
+    def open(self) -> None:
+        if time.monotonic() < self._unavailable_until:
+            raise CameraDisconnected("fake camera is disconnected; it comes back shortly, then open it again")
+        super().open()
+
+    def settings(self) -> dict[str, SettingInfo]:
+        s = self.sim
+        fmt = ("rgb" if s.color else "mono") + str(s.bit_depth)
+        return {
+            "exposure_s": SettingInfo("exposure_s", "float", s.exposure_s, 1e-5, 10.0),
+            "interval_s": SettingInfo("interval_s", "float", s.interval_s, 1e-4, 60.0),
+            "gain_db": SettingInfo("gain_db", "float", 0.0, 0.0, 24.0),
+            "iso": SettingInfo("iso", "choice", 100, choices=[100, 200, 400, 800, 1600, 3200, 6400]),
+            "pixel_format": SettingInfo("pixel_format", "choice", fmt, choices=list(_FORMATS)),
+            "width": SettingInfo("width", "int", s.width, 64, 8192),
+            "height": SettingInfo("height", "int", s.height, 64, 8192),
+        }
+
+    def configure(self, **values: Any) -> None:
+        self.check_settings(values)
+        upd: dict[str, Any] = {}
+        for k, v in values.items():
+            if k == "pixel_format":
+                upd["color"], upd["bit_depth"] = _FORMATS[v]
+            elif k in ("gain_db", "iso"):
+                gain = 10 ** (values.get("gain_db", 0.0) / 20) * values.get("iso", 100) / 100
+                upd["photons_full"] = 4000.0 / gain  # more gain: fewer photons fill the scale
+            else:
+                upd[k] = v
+        if "exposure_s" in upd and "interval_s" not in upd and upd["exposure_s"] > self.sim.interval_s:
+            upd["interval_s"] = upd["exposure_s"]
+        self.sim = SimConfig(**{**self.sim.model_dump(), **upd})
+
+    def frames(self, n_frames: int | None = None, total_s: float | None = None,
+               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+        self._require_open()
+        upd: dict[str, Any] = {}
+        if exposure_s is not None:
+            upd["exposure_s"] = exposure_s
+        if interval_s is not None:
+            upd["interval_s"] = interval_s
+        elif exposure_s is not None and exposure_s > self.sim.interval_s:
+            upd["interval_s"] = exposure_s
+        cfg = SimConfig(**{**self.sim.model_dump(), **upd})
+        n = self.burst_length(n_frames, total_s, cfg.interval_s)
+        cfg = SimConfig(**{**cfg.model_dump(), "n_frames": n})
+        self.scene = scene = Scene(cfg)
+        pool = [scene.frame(k) for k in range(min(self.prerender, n))] if self.prerender else None
+        f = self.faults
+        t0 = time.monotonic()
+        for k in range(n):
+            if f.disconnect_at is not None and k == f.disconnect_at:
+                self._unavailable_until = time.monotonic() + f.reconnect_after_s
+                self._is_open = False
+                raise CameraDisconnected(f"fake camera disconnected before frame {k} (injected fault)")
+            if f.stall_at is not None and k == f.stall_at:
+                time.sleep(f.stall_s)
+            if pool:
+                src = pool[k % len(pool)]
+                fr = src.replace(seq=k, t_start_s=k * cfg.interval_s)
+            else:
+                fr = scene.frame(k)
+            if k in f.misalign_at:
+                other = Scene(cfg.model_copy(update={"seed": cfg.seed + 1000 + k, "shake_px": 0}))
+                fr = fr.replace(pixels=other.encode(other.expose(0)))
+            if k in f.blank_at:
+                fr = fr.replace(pixels=np.zeros_like(fr.pixels))
+            if k in f.corrupt_at:
+                # A truncated transfer: the bottom part of the frame never arrived.
+                pix = fr.pixels.copy()
+                pix[pix.shape[0] // 3:] = 0
+                fr = fr.replace(pixels=pix, metadata={**fr.metadata, "corrupt": "truncated"})
+            if self.realtime:
+                due = t0 + k * cfg.interval_s + cfg.exposure_s
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            self.stats.captured += 1
+            yield fr
+
+
+def _natural_key(p: Path) -> list:
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
+
+
+def list_burst_files(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+                   and not p.name.startswith(("truth", "."))), key=_natural_key)
+
+
+class ReplayCamera(DriverBase):
+    """Replays a folder of images or a video file as a burst, in order.
+
+    Timing comes from ``burst.json`` in the folder (written by ``sssi simulate`` and by
+    kept raw bursts) when present, else from ``fps`` and ``exposure_s``.
+
+    Parameters
+    ----------
+    path : str
+        Folder of PNG/TIFF/JPEG/RAW frames, or a video file.
+    fps : float, optional
+        Source frame rate (default: the video's, or 30).
+    exposure_s : float, optional
+        Exposure of each frame (default: 1/fps, i.e. no gap).
+    step : int
+        Take every step-th frame (so the burst has real gaps).
+    encoding : Encoding, optional
+        Override: 8-bit files and video are sRGB by default, 16-bit are linear.
+    realtime : bool
+        Deliver at the source pace.
+    """
+
+    name = "replay"
+
+    def __init__(self, path: str, fps: float | None = None, exposure_s: float | None = None, step: int = 1,
+                 encoding: Encoding | str | None = None, realtime: bool = False, start: int = 0,
+                 max_frames: int | None = None):
+        super().__init__()
+        self.path = Path(path)
+        self.step = max(1, int(step))
+        self.start = start
+        self.max_frames = max_frames
+        self.encoding = Encoding(encoding) if encoding else None
+        self.realtime = realtime
+        self.files: list[Path] = []
+        self.meta: dict[str, Any] = {}
+        self._fps = fps
+        self._exposure_s = exposure_s
+
+    def open(self) -> None:
+        p = self.path
+        if not p.exists():
+            raise CameraError(f"input {p} does not exist; give a folder of frames or a video file")
+        if p.is_dir():
+            self.files = list_burst_files(p)
+            if not self.files:
+                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))})")
+            if (p / "burst.json").exists():
+                self.meta = json.loads((p / "burst.json").read_text())
+        elif p.suffix.lower() in VIDEO_SUFFIXES:
+            cap = cv2.VideoCapture(str(p))
+            if not cap.isOpened():
+                raise CameraError(f"cannot open video {p}; is it a valid {p.suffix} file?")
+            self._fps = self._fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
+            cap.release()
+        else:
+            raise CameraError(f"input {p} is neither a folder nor a video ({', '.join(sorted(VIDEO_SUFFIXES))})")
+        super().open()
+
+    @property
+    def fps(self) -> float:
+        return float(self._fps or self.meta.get("fps") or (1.0 / self.meta["interval_s"] if "interval_s" in self.meta else 30.0))
+
+    def settings(self) -> dict[str, SettingInfo]:
+        return {"exposure_s": SettingInfo("exposure_s", "float", self._exposure_s, readonly=True)}
+
+    def configure(self, **values: Any) -> None:
+        self.check_settings(values)
+
+    def _timing(self, i: int) -> tuple[float, float]:
+        if "t_start_s" in self.meta and i < len(self.meta["t_start_s"]):
+            t = float(self.meta["t_start_s"][i])
+        else:
+            t = i / self.fps
+        exp = self._exposure_s or self.meta.get("exposure_s") or 1.0 / self.fps
+        return t, float(exp)
+
+    def frames(self, n_frames: int | None = None, total_s: float | None = None,
+               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+        self._require_open()
+        src = self._video_frames() if self.path.is_file() else self._file_frames()
+        limit = n_frames if n_frames is not None else self.max_frames
+        t0 = time.monotonic()
+        shape = None
+        for seq, (i, dec) in enumerate(src):
+            if limit is not None and seq >= limit:
+                break
+            if shape is None:
+                shape = dec.pixels.shape
+            elif dec.pixels.shape != shape:
+                raise CameraError(f"frame {i} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
+                                  f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
+            t, exp = self._timing(i)
+            if total_s is not None and t - self._timing(self.start)[0] >= total_s:
+                break
+            if self.realtime:
+                delay = t0 + (t - self._timing(self.start)[0]) + exp - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            self.stats.captured += 1
+            fmt, enc = dec.pixel_format, self.encoding or dec.encoding
+            if "layout" in self.meta and dec.pixels.ndim == 2:  # kept raw bursts record Bayer mosaics
+                fmt = PixelFormat(Layout(self.meta["layout"]), int(self.meta.get("bit_depth", fmt.bit_depth)))
+            if self.encoding is None and "encoding" in self.meta:
+                enc = Encoding(self.meta["encoding"])
+            yield Frame(pixels=dec.pixels, seq=seq, t_start_s=t, exposure_s=exp, pixel_format=fmt,
+                        encoding=enc, metadata={"source_index": i, **dec.metadata})
+
+    def _file_frames(self):
+        for i in range(self.start, len(self.files), self.step):
+            try:
+                dec = read_image(self.files[i], self.encoding)
+            except DecodeError as e:
+                raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
+            yield i, dec
+
+    def _video_frames(self):
+        from ..decode import Decoded
+
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            i = -1
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    return
+                i += 1
+                if i < self.start or (i - self.start) % self.step:
+                    continue
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                yield i, Decoded(rgb, PixelFormat(Layout.RGB, 8), Encoding.SRGB, {})
+        finally:
+            cap.release()

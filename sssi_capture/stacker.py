@@ -1,0 +1,284 @@
+"""Incremental align-and-accumulate: each frame is registered to the first good
+frame and added, in linear light, into a float32 accumulator as it arrives.
+
+Where a frame goes next: :class:`IncrementalStacker.add` hands every accepted,
+aligned frame to an optional ``observer`` (the blur fill, see ``blurfill.py``),
+and :meth:`IncrementalStacker.finish` gives the plain aligned mean that the fill
+then improves on.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .align import AFFINE, EUCLIDEAN, Aligner, AlignmentError, small_grey
+from .blurfill import AlignedFrame
+from .color import demosaic, linearize, linearize_u16
+from .frames import Frame
+
+
+class StackConfig(BaseModel):
+    """How frames are registered, judged and summed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    model: str = Field(EUCLIDEAN, pattern=f"^({EUCLIDEAN}|{AFFINE})$")
+    align_factor: int | None = Field(None, ge=1, le=64, description="full-res px per alignment px; default keeps ~270 px on the short side")
+    min_correlation: float = Field(0.6, ge=-1, le=1, description="reject frames whose aligned match is worse")
+    max_shift_px: float | None = Field(None, gt=0, description="search range; default a quarter of the short side")
+    blank_contrast: float = Field(2e-3, ge=0, description="reject frames whose grey std (fraction of full scale) is below")
+    saturated_fraction: float = Field(0.5, gt=0, le=1, description="reject frames with more than this fraction clipped")
+    gain: float = Field(1.0, gt=0, description="output = gain x mean of accepted frames (one frame's scale)")
+
+
+@dataclass
+class FrameReport:
+    """What happened to one frame; goes to the sidecar and the event stream."""
+
+    seq: int
+    t_start_s: float
+    exposure_s: float
+    accepted: bool
+    reason: str | None = None
+    detail: str | None = None
+    matrix: list[list[float]] | None = None
+    shift_px: float | None = None
+    rotation_deg: float | None = None
+    correlation: float | None = None
+    iterations: int | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+
+class AlignedObserver(Protocol):
+    """Receives every accepted frame once it is in the reference view (the blur fill)."""
+
+    def observe(self, frame: AlignedFrame) -> None: ...
+
+
+@dataclass
+class StackResult:
+    image: np.ndarray  # linear float32, gain x mean, in the reference view
+    count: np.ndarray  # frames contributing per pixel (uint16)
+    accepted: int
+    rejected: int
+    reports: list[FrameReport]
+    reference_seq: int | None
+    exposure_s_total: float
+    span_s: float
+    gain: float = 1.0
+
+
+class IncrementalStacker:
+    """Align each frame to the reference (the first good frame) and add it.
+
+    Parameters
+    ----------
+    config : StackConfig
+    observer : AlignedObserver, optional
+        Told about each accepted aligned frame (used by the blur fill).
+    """
+
+    def __init__(self, config: StackConfig | None = None, observer: AlignedObserver | None = None):
+        self.config = config or StackConfig()
+        self.observer = observer
+        self.reports: list[FrameReport] = []
+        self._aligner: Aligner | None = None
+        self._acc: np.ndarray | None = None
+        self._lin: np.ndarray | None = None
+        self._warped: np.ndarray | None = None
+        self._matrices: list[np.ndarray] = []
+        self._seeds: list[np.ndarray] = []
+        self._shape: tuple[int, ...] | None = None
+        self._ref_seq: int | None = None
+        self._first_t: float | None = None
+        self._last_end_t: float = 0.0
+        self._exposure_total = 0.0
+        self.factor = 1
+        self._unit = 65535.0  # value of full scale in the aligned frames and accumulator
+        self._ref_zero_fraction = 0.0
+
+    # --- per frame ---------------------------------------------------------
+    def add(self, frame: Frame) -> FrameReport:
+        """Align and accumulate one frame; returns its report (accepted or why not)."""
+        t0 = time.perf_counter()
+        rep = FrameReport(seq=frame.seq, t_start_s=frame.t_start_s, exposure_s=frame.exposure_s, accepted=False)
+        if frame.metadata.get("corrupt"):
+            return self.reject(rep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
+        pixels = demosaic(frame) if frame.pixel_format.layout.is_bayer else frame.pixels
+        if self._shape is not None and pixels.shape != self._shape:
+            return self.reject(rep, "size_mismatch", f"frame is {pixels.shape}, the burst is {self._shape}")
+        if self._aligner is None:
+            self.factor = self.config.align_factor or max(1, int(round(min(pixels.shape[:2]) / 270)))
+        small = small_grey(pixels, self.factor)
+        full = frame.pixel_format.full_scale
+        why = self._blank_or_saturated(small, full)
+        if why:
+            return self.reject(rep, *why)
+        t1 = time.perf_counter()
+        if self._aligner is None:
+            self._start(pixels, small, frame)
+            m = np.eye(3)
+            rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
+            matrix = m[:2]
+        else:
+            seed = None
+            if self._seeds:
+                seed = self._seeds[-1]
+                if len(self._seeds) >= 2:  # constant-velocity guess; the estimate is still against the reference
+                    seed = self._seeds[-1] @ np.linalg.inv(self._seeds[-2]) @ self._seeds[-1]
+            try:
+                res = self._aligner.align(small, seed)
+            except AlignmentError as e:
+                return self.reject(rep, e.reason, e.detail)
+            except (cv2.error, np.linalg.LinAlgError) as e:
+                return self.reject(rep, "divergence", str(e).strip().splitlines()[-1])
+            rep.correlation, rep.iterations = res.correlation, res.iterations
+            rep.shift_px, rep.rotation_deg = res.shift_px, res.rotation_deg
+            rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
+            if res.shift_px > self._aligner.max_shift_px:
+                return self.reject(rep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
+                                    f"{self._aligner.max_shift_px:.0f} px")
+            if res.correlation < self.config.min_correlation:
+                return self.reject(rep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
+                                    f"{self.config.min_correlation}")
+            matrix = res.matrix
+            self._seeds.append(res.seed)
+        t2 = time.perf_counter()
+        aligned = self._align_full(pixels, frame, matrix, rep.seq == self._ref_seq)
+        cv2.accumulate(aligned, self._acc)
+        self._matrices.append(np.asarray(matrix, np.float64))
+        rep.timings_ms["accumulate"] = (time.perf_counter() - t2) * 1e3
+        rep.accepted = True
+        rep.matrix = np.asarray(matrix).round(6).tolist()
+        self._exposure_total += frame.exposure_s
+        self._last_end_t = frame.t_start_s + frame.exposure_s
+        if self.observer is not None:
+            t3 = time.perf_counter()
+            g = small if rep.seq == self._ref_seq else self._warp_small(small, matrix)
+            self.observer.observe(AlignedFrame(len(self._matrices) - 1,
+                                               frame.t_start_s + frame.exposure_s / 2 - self._first_t,
+                                               frame.exposure_s, aligned, self._unit, g, self.factor))
+            rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
+        rep.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+        self.reports.append(rep)
+        return rep
+
+    def _align_full(self, pixels: np.ndarray, frame: Frame, matrix: np.ndarray, is_ref: bool) -> np.ndarray:
+        """Linearise (to uint16, or float32 for float input) and warp into the reference view."""
+        if self._unit == 1.0:
+            lin = linearize(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
+        else:
+            lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
+        if is_ref:
+            return lin
+        return cv2.warpAffine(lin, matrix.astype(np.float32), (self._shape[1], self._shape[0]), dst=self._warped,
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+
+    def _start(self, pixels: np.ndarray, small: np.ndarray, frame: Frame) -> None:
+        self._shape = pixels.shape
+        self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=self.config.model,
+                                max_shift_px=self.config.max_shift_px)
+        self._acc = np.zeros(pixels.shape, np.float32)
+        # Aligned frames are linear uint16 (65535 = full scale) unless the input is float.
+        dtype = np.float32 if pixels.dtype == np.float32 else np.uint16
+        self._unit = 1.0 if dtype == np.float32 else 65535.0
+        self._lin = np.empty(pixels.shape, dtype)
+        self._warped = np.empty(pixels.shape, dtype)
+        self._ref_seq = frame.seq
+        self._first_t = frame.t_start_s
+        self._ref_zero_fraction = float(np.mean(small == 0))
+
+    def _warp_small(self, small: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+        m = self._small_matrix(matrix)
+        return cv2.warpAffine(small, m, (small.shape[1], small.shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+
+    def _small_matrix(self, matrix: np.ndarray) -> np.ndarray:
+        """The full-resolution map expressed on the working-scale grid."""
+        f = self.factor
+        s = np.array([[f, 0, (f - 1) / 2], [0, f, (f - 1) / 2], [0, 0, 1]])
+        m3 = np.vstack([matrix, [0, 0, 1]])
+        return (np.linalg.inv(s) @ m3 @ s)[:2].astype(np.float32)
+
+    def _blank_or_saturated(self, small: np.ndarray, full: float) -> tuple[str, str] | None:
+        std = float(small.std()) / full
+        if std < self.config.blank_contrast:
+            return "blank", f"no contrast (grey std {std:.2e} of full scale); lens cap on, or no light?"
+        zero = float(np.mean(small == 0))
+        if self._aligner is not None and zero > self._ref_zero_fraction + 0.2:
+            return "corrupt", f"{zero:.0%} of the frame is exactly black (truncated transfer?)"
+        sat = float(np.mean(small >= 0.98 * full))
+        if sat > self.config.saturated_fraction:
+            return "saturated", f"{sat:.0%} of the frame is clipped; shorten exposure_s or lower the gain"
+        return None
+
+    def reject(self, rep: FrameReport, reason: str, detail: str) -> FrameReport:
+        """Record a frame as rejected with a machine-readable reason and a human detail."""
+        rep.accepted, rep.reason, rep.detail = False, reason, detail
+        self.reports.append(rep)
+        return rep
+
+    # --- results -----------------------------------------------------------
+    @property
+    def accepted(self) -> int:
+        return len(self._matrices)
+
+    @property
+    def shape(self) -> tuple[int, ...] | None:
+        return self._shape
+
+    @property
+    def matrices(self) -> list[np.ndarray]:
+        return list(self._matrices)
+
+    @property
+    def unit(self) -> float:
+        """Full scale in the aligned frames handed to the observer (65535 for uint16, 1.0 for float)."""
+        return self._unit
+
+    def running_mean(self) -> np.ndarray:
+        """Cheap in-progress image for previews (borders not corrected)."""
+        if self._acc is None:
+            raise RuntimeError("no frame accepted yet")
+        return self._acc * (self.config.gain / (self._unit * max(1, self.accepted)))
+
+    def count_map(self) -> np.ndarray:
+        """How many accepted frames cover each output pixel (exact for the affine warps used)."""
+        h, w = self._shape[:2]
+        count = np.zeros((h, w), np.uint16)
+        mask = np.zeros((h, w), np.uint8)
+        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+        for m in self._matrices:
+            m3 = np.vstack([m, [0, 0, 1]])
+            q = (np.linalg.inv(m3) @ corners)[:2].T
+            mask[:] = 0
+            cv2.fillConvexPoly(mask, np.round(q * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
+            cv2.add(count, mask, dst=count, dtype=cv2.CV_16U)
+        return count
+
+    def mean(self) -> tuple[np.ndarray, np.ndarray]:
+        """Plain aligned mean in one frame's scale (times gain), and the count map."""
+        if self._acc is None:
+            raise RuntimeError("no frame was accepted: nothing to stack")
+        count = self.count_map()
+        c = count.astype(np.float32)
+        inv = np.divide(self.config.gain / self._unit, c, out=np.zeros_like(c), where=c > 0)
+        img = self._acc * (inv[..., None] if self._acc.ndim == 3 else inv)
+        return img, count
+
+    def finish(self) -> StackResult:
+        img, count = self.mean()
+        rejected = sum(1 for r in self.reports if not r.accepted)
+        return StackResult(image=img, count=count, accepted=self.accepted, rejected=rejected, reports=self.reports,
+                           reference_seq=self._ref_seq, exposure_s_total=self._exposure_total,
+                           span_s=self._last_end_t - (self._first_t or 0.0), gain=self.config.gain)
