@@ -1,4 +1,4 @@
-"""sssi-capture: Synthetic Shutter Speed Imaging beside a camera.
+r"""sssi-capture: Synthetic Shutter Speed Imaging beside a camera.
 
 Pipeline, one module per step::
 

@@ -211,15 +211,15 @@ class IncrementalStacker:
         return (np.linalg.inv(s) @ m3 @ s)[:2].astype(np.float32)
 
     def _blank_or_saturated(self, small: np.ndarray, full: float) -> tuple[str, str] | None:
+        sat = float(np.mean(small >= 0.98 * full))
+        if sat > self.config.saturated_fraction:
+            return "saturated", f"{sat:.0%} of the frame is clipped; shorten exposure_s or lower the gain"
         std = float(small.std()) / full
         if std < self.config.blank_contrast:
             return "blank", f"no contrast (grey std {std:.2e} of full scale); lens cap on, or no light?"
         zero = float(np.mean(small == 0))
         if self._aligner is not None and zero > self._ref_zero_fraction + 0.2:
             return "corrupt", f"{zero:.0%} of the frame is exactly black (truncated transfer?)"
-        sat = float(np.mean(small >= 0.98 * full))
-        if sat > self.config.saturated_fraction:
-            return "saturated", f"{sat:.0%} of the frame is clipped; shorten exposure_s or lower the gain"
         return None
 
     def reject(self, rep: FrameReport, reason: str, detail: str) -> FrameReport:

@@ -1,0 +1,145 @@
+"""Daemon settings: a TOML file, then ``SSSI_*`` environment variables, then flags (later wins).
+
+Unknown keys are errors that name the key. Network exposure is refused unless CURVE
+keys are configured (see ``CurveSettings``).
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
+
+from sssi_capture.blurfill import BlurConfig
+from sssi_capture.drivers.fake import FaultPlan
+from sssi_capture.ringbuffer import OverflowPolicy
+from sssi_capture.scene import SimConfig
+from sssi_capture.stacker import StackConfig
+
+
+def _default_sim() -> SimConfig:
+    return SimConfig(width=960, height=540, color=True, sprite=True, rotator=True, sprite_speed_px_s=300,
+                     exposure_s=0.01, interval_s=0.04)
+
+
+class FakeCameraSettings(BaseModel):
+    """The simulated camera used by ``--camera fake`` (test mode)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sim: SimConfig = Field(default_factory=_default_sim)
+    realtime: bool = True
+    prerender: int = Field(0, ge=0, le=2000)
+    faults: FaultPlan = Field(default_factory=FaultPlan)
+
+
+class CurveSettings(BaseModel):
+    """ZeroMQ CURVE: the server's secret certificate and a folder of allowed clients' public ones
+    (``zmq.auth.create_certificates`` makes both)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    server_secret_file: Path
+    clients_dir: Path
+
+
+def default_runtime_dir() -> Path:
+    base = os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
+    return Path(base) / f"sssi-capture-{os.getuid()}"
+
+
+def _is_loopback_endpoint(ep: str) -> bool:
+    if not ep.startswith("tcp://"):
+        return ep.startswith(("ipc://", "inproc://"))
+    host = ep[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # an interface name or '*': network-facing
+
+
+_TOML: dict[str, Path | None] = {"path": None}
+
+
+class DaemonSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SSSI_", env_nested_delimiter="__", extra="forbid")
+
+    camera: str = "fake"
+    bind: str | None = None
+    events: str | None = None
+    output_dir: Path = Path("sssi-output")
+    runtime_dir: Path = Field(default_factory=default_runtime_dir)
+    pid_file: Path | None = None
+    log_level: str = Field("info", pattern="^(debug|info|warning|error)$")
+    frame_timeout_s: float = Field(10.0, gt=0, le=3600)
+    ring_capacity: int = Field(32, ge=1, le=4096)
+    ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
+    preview_interval_s: float = Field(1.0, ge=0, description="0 disables live previews")
+    heartbeat_s: float = Field(1.0, gt=0)
+    shutdown_grace_s: float = Field(30.0, gt=0)
+    fake: FakeCameraSettings = Field(default_factory=FakeCameraSettings)
+    curve: CurveSettings | None = None
+    stack: StackConfig = Field(default_factory=StackConfig)
+    blur: BlurConfig = Field(default_factory=BlurConfig)
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
+                                   file_secret_settings: PydanticBaseSettingsSource):
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if _TOML["path"] is not None:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=_TOML["path"]))
+        return tuple(sources)
+
+    @model_validator(mode="after")
+    def _endpoints(self) -> "DaemonSettings":
+        if self.bind is None:
+            self.bind = f"ipc://{self.runtime_dir}/cmd.sock"
+        if self.events is None:
+            self.events = f"ipc://{self.runtime_dir}/events.sock"
+        for ep in (self.bind, self.events):
+            if not ep.startswith(("tcp://", "ipc://")):
+                raise ValueError(f"endpoint {ep!r} must start with tcp:// or ipc://")
+            if not _is_loopback_endpoint(ep) and self.curve is None:
+                raise ValueError(f"refusing to bind {ep} beyond this machine without CURVE keys: set [curve] "
+                                 "server_secret_file and clients_dir, or bind to ipc:// or 127.0.0.1")
+        return self
+
+    @property
+    def network_facing(self) -> bool:
+        return not (_is_loopback_endpoint(self.bind) and _is_loopback_endpoint(self.events))
+
+
+class SettingsError(ValueError):
+    pass
+
+
+def load_settings(config_file: str | Path | None = None, **flags: Any) -> DaemonSettings:
+    """Settings from ``config_file`` (TOML), ``SSSI_*`` variables and ``flags``; errors name the key."""
+    if config_file is not None:
+        p = Path(config_file)
+        if not p.is_file():
+            raise SettingsError(f"config file {p} not found")
+        import tomllib
+
+        try:
+            tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise SettingsError(f"config file {p} is not valid TOML: {e}") from None
+    _TOML["path"] = Path(config_file) if config_file else None
+    try:
+        return DaemonSettings(**{k: v for k, v in flags.items() if v is not None})
+    except ValidationError as e:
+        msgs = []
+        for err in e.errors():
+            loc = ".".join(str(x) for x in err["loc"])
+            msgs.append(f"unknown setting {loc!r}" if err["type"] == "extra_forbidden" else f"{loc}: {err['msg']}")
+        raise SettingsError("; ".join(msgs)) from None
+    finally:
+        _TOML["path"] = None

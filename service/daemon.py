@@ -1,0 +1,441 @@
+"""``sssi serve``: the daemon beside the camera.
+
+One thread owns the sockets and answers every command at once; a worker thread runs
+the exposure (``sssi_capture.capture.run_exposure``) and sends its events through an
+inproc PUSH socket, which this thread forwards to the PUB socket. So ``abort`` and
+``status`` are answered within a poll tick even while frames are being stacked.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zmq
+
+from sssi_capture import __version__
+from sssi_capture.capture import ExposureFailed, ExposureOutcome, ExposureRequest, run_exposure
+from sssi_capture.drivers import CameraError, open_driver
+from sssi_capture.drivers.base import CameraDisconnected, UnsupportedSetting
+from sssi_capture.output import OutputError, safe_output_base
+
+from .config import DaemonSettings, SettingsError, load_settings
+from .protocol import EVENT_TYPES, MAX_MESSAGE_BYTES, ProtocolError, event_message, parse_request, reply_error, reply_ok
+
+log = logging.getLogger("sssi.daemon")
+_EVENTS_INPROC = "inproc://sssi-events"
+_POLL_MS = 20
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        d = {"ts": round(record.created, 3), "level": record.levelname.lower(), "msg": record.getMessage()}
+        d.update(getattr(record, "fields", {}))
+        return json.dumps(d, default=str)
+
+
+def _setup_logging(level: str) -> None:
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(JsonFormatter())
+    root = logging.getLogger("sssi")
+    root.handlers[:] = [h]
+    root.setLevel(level.upper())
+    root.propagate = False
+
+
+def make_driver(settings: DaemonSettings):
+    if settings.camera == "fake":
+        f = settings.fake
+        return open_driver("fake", sim=f.sim, realtime=f.realtime, prerender=f.prerender, faults=f.faults)
+    return open_driver(settings.camera)
+
+
+def list_cameras(settings: DaemonSettings) -> list[dict[str, Any]]:
+    found = [{"id": "fake", "model": "sssi simulated camera", "available": True}]
+    for kind, mod in (("gphoto", "gphoto"), ("aravis", "aravis"), ("v4l2", "v4l2")):
+        try:
+            m = __import__(f"sssi_capture.drivers.{mod}", fromlist=["list_cameras"])
+            for c in m.list_cameras():
+                found.append({"id": f"{kind}:{c['id']}", **{k: v for k, v in c.items() if k != "id"}})
+        except Exception as e:  # a missing optional dependency just means none of that kind
+            found.append({"id": kind, "available": False, "why": str(e)[:200]})
+    return found
+
+
+class Daemon:
+    def __init__(self, settings: DaemonSettings):
+        self.s = settings
+        self.ctx = zmq.Context()
+        self.state = "idle"
+        self.started = time.time()
+        self.last_error: dict[str, Any] | None = None
+        self.progress: dict[str, Any] = {}
+        self.current_id: str | None = None
+        self.current_name: str | None = None
+        self.results: dict[str, ExposureOutcome] = {}
+        self.last_result: str | None = None
+        self.driver = None
+        self.camera_settings: dict[str, Any] = {}
+        self.worker: threading.Thread | None = None
+        self.abort_evt = threading.Event()
+        self.stopping = False
+        self.event_seq = 0
+        self.counters = {"requests": 0, "errors": 0, "events": 0}
+        self._signalled = False
+
+    # ------------------------------------------------------------------ camera
+    def _ensure_camera(self) -> None:
+        if self.driver is not None and getattr(self.driver, "_is_open", True):
+            return
+        if self.driver is not None:
+            try:
+                self.driver.close()
+            except Exception:
+                pass
+        drv = make_driver(self.s)
+        drv.open()
+        self.driver = drv
+        self.camera_settings = {k: v.to_dict() for k, v in drv.settings().items()}
+
+    # ------------------------------------------------------------------ sockets
+    def _bind(self) -> None:
+        s = self.s
+        for ep in (s.bind, s.events):
+            if ep.startswith("ipc://"):
+                Path(ep[len("ipc://"):]).parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self.cmd = self.ctx.socket(zmq.ROUTER)
+        self.pub = self.ctx.socket(zmq.PUB)
+        for sock in (self.cmd, self.pub):
+            sock.setsockopt(zmq.LINGER, 0)
+        # Bounded memory whatever a client sends: oversized messages drop the connection.
+        self.cmd.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES + 1024)
+        self.cmd.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        self.pub.setsockopt(zmq.SNDHWM, 10000)
+        if s.curve is not None:
+            self._setup_curve()
+        self.cmd.bind(s.bind)
+        self.pub.bind(s.events)
+        self.pull = self.ctx.socket(zmq.PULL)
+        self.pull.bind(_EVENTS_INPROC)
+
+    def _setup_curve(self) -> None:
+        import zmq.auth
+        from zmq.auth.thread import ThreadAuthenticator
+
+        c = self.s.curve
+        if not c.server_secret_file.is_file() or not c.clients_dir.is_dir():
+            raise SettingsError(f"CURVE: need {c.server_secret_file} (server secret certificate) and {c.clients_dir} "
+                                "(folder of allowed client public certificates); zmq.auth.create_certificates makes them")
+        self.auth = ThreadAuthenticator(self.ctx)
+        self.auth.start()
+        self.auth.configure_curve(domain="*", location=str(c.clients_dir))
+        pub, sec = zmq.auth.load_certificate(str(c.server_secret_file))
+        if sec is None:
+            raise SettingsError(f"CURVE: {c.server_secret_file} holds no secret key")
+        for sock in (self.cmd, self.pub):
+            sock.curve_secretkey = sec
+            sock.curve_publickey = pub
+            sock.curve_server = True
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> int:
+        self._bind()
+        try:
+            self._ensure_camera()
+        except Exception as e:
+            self.last_error = {"code": "camera_unavailable", "message": str(e)}
+            log.warning("camera not available at start", extra={"fields": {"error": str(e)}})
+        if self.s.pid_file:
+            Path(self.s.pid_file).write_text(f"{os.getpid()}\n")
+        ready = {"event": "ready", "pid": os.getpid(), "command": self.s.bind, "events": self.s.events,
+                 "camera": self.s.camera, "version": __version__, "output_dir": str(self.s.output_dir.resolve())}
+        self.s.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        (self.s.runtime_dir / "endpoints.json").write_text(json.dumps(ready))
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+        print(json.dumps(ready), flush=True)
+        log.info("ready", extra={"fields": ready})
+        poller = zmq.Poller()
+        poller.register(self.cmd, zmq.POLLIN)
+        poller.register(self.pull, zmq.POLLIN)
+        next_beat = time.monotonic()
+        stop_deadline = None
+        try:
+            while True:
+                socks = dict(poller.poll(_POLL_MS))
+                if self.pull in socks:
+                    self._forward_events()
+                if self.cmd in socks:
+                    self._serve_commands()
+                now = time.monotonic()
+                if now >= next_beat:
+                    next_beat = now + self.s.heartbeat_s
+                    self._publish("heartbeat", None, {"state": self.state, "uptime_s": round(time.time() - self.started, 1)})
+                if self._signalled and not self.stopping:
+                    log.info("signal received: stopping, saving any partial result")
+                    self.stopping = True
+                if self.stopping:
+                    if stop_deadline is None:
+                        stop_deadline = now + self.s.shutdown_grace_s
+                        self.abort_evt.set()
+                    if self.worker is None or not self.worker.is_alive() or now > stop_deadline:
+                        if self.worker is not None:
+                            self.worker.join(timeout=0.1)
+                        self._forward_events()
+                        break
+        finally:
+            self._close()
+        return 0
+
+    def _on_signal(self, signum, frame) -> None:  # only sets a flag: the loop does the work
+        self._signalled = True
+
+    def _close(self) -> None:
+        if self.driver is not None:
+            try:
+                self.driver.close()
+            except Exception:
+                pass
+        try:
+            (self.s.runtime_dir / "endpoints.json").unlink(missing_ok=True)
+            if self.s.pid_file:
+                Path(self.s.pid_file).unlink(missing_ok=True)
+        except OSError:
+            pass
+        if getattr(self, "auth", None) is not None:
+            self.auth.stop()
+        for sock in (self.cmd, self.pub, self.pull):
+            sock.close(0)
+        self.ctx.term()
+        log.info("stopped")
+
+    # ------------------------------------------------------------------ events
+    def _publish(self, kind: str, msg_id: str | None, data: dict[str, Any], extra: bytes | None = None) -> None:
+        self.event_seq += 1
+        self.counters["events"] += 1
+        frames = [kind.encode(), event_message(kind, msg_id, self.event_seq, time.time(), data)]
+        if extra is not None:
+            frames.append(extra)
+        try:
+            self.pub.send_multipart(frames, flags=zmq.NOBLOCK)
+        except zmq.Again:
+            pass  # a slow subscriber misses events; PUB never blocks the daemon
+
+    def _forward_events(self) -> None:
+        while True:
+            try:
+                frames = self.pull.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            kind = frames[0].decode()
+            body = json.loads(frames[1])
+            data = body["data"]
+            if kind == "_done":  # the worker finished; only this thread changes the state
+                self.state = "idle"
+                continue
+            if kind == "progress":
+                self.progress = data
+            elif kind == "closing":
+                self.state = "closing"
+            elif kind == "error":
+                self.last_error = data
+            self._publish(kind, body["id"], data, frames[2] if len(frames) > 2 else None)
+
+    # ------------------------------------------------------------------ commands
+    def _serve_commands(self) -> None:
+        for _ in range(100):  # bounded, so events keep flowing under a flood
+            try:
+                frames = self.cmd.recv_multipart(flags=zmq.NOBLOCK, copy=True)
+            except zmq.Again:
+                return
+            self.counters["requests"] += 1
+            ident, rest = frames[0], frames[1:]
+            envelope = [ident]
+            if rest and rest[0] == b"":  # REQ clients add an empty delimiter
+                envelope.append(b"")
+                rest = rest[1:]
+            try:
+                req, args = parse_request(rest)
+                payload, extra = self._dispatch(req.cmd, req.id, args)
+                out = [reply_ok(req.id, payload)] + ([extra] if extra is not None else [])
+            except ProtocolError as e:
+                self.counters["errors"] += 1
+                out = [reply_error(e.msg_id, e.code, e.message)]
+            except Exception as e:  # never let one request take the daemon down
+                self.counters["errors"] += 1
+                log.exception("internal error serving a request")
+                out = [reply_error(None, "internal", f"{type(e).__name__}: {e}")]
+            try:
+                self.cmd.send_multipart(envelope + out, flags=zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
+
+    def _dispatch(self, cmd: str, msg_id: str, args) -> tuple[dict[str, Any], bytes | None]:
+        if cmd == "ping":
+            return {"pong": True, "version": __version__}, None
+        if cmd == "status":
+            return self._status(), None
+        if cmd == "list_cameras":
+            return {"cameras": list_cameras(self.s)}, None
+        if cmd == "get_config":
+            if self.state == "idle":
+                try:
+                    self._ensure_camera()
+                except CameraError as e:
+                    raise ProtocolError("camera_unavailable", str(e), msg_id) from None
+            return {"camera": self.s.camera, "settings": self.camera_settings}, None
+        if cmd == "set_config":
+            if self.state != "idle":
+                raise ProtocolError("busy", "settings can't change during an exposure; abort it or wait", msg_id)
+            values = args.values.given()
+            if not values:
+                raise ProtocolError("bad_args", "set_config: give at least one setting in values", msg_id)
+            try:
+                self._ensure_camera()
+                self.driver.configure(**values)
+            except UnsupportedSetting as e:
+                raise ProtocolError("unsupported", str(e), msg_id) from None
+            except CameraError as e:
+                raise ProtocolError("camera_error", str(e), msg_id) from None
+            self.camera_settings = {k: v.to_dict() for k, v in self.driver.settings().items()}
+            return {"settings": self.camera_settings}, None
+        if cmd == "expose":
+            return self._start_exposure(msg_id, args), None
+        if cmd == "abort":
+            if self.state == "idle":
+                return {"aborting": False, "state": "idle"}, None
+            self.abort_evt.set()
+            return {"aborting": True, "name": self.current_name}, None
+        if cmd == "result":
+            return self._result(msg_id, args)
+        if cmd == "shutdown":
+            self.stopping = True
+            return {"stopping": True}, None
+        raise ProtocolError("unknown_command", f"unknown command {cmd!r}", msg_id)
+
+    def _status(self) -> dict[str, Any]:
+        return {"state": self.state, "camera": self.s.camera, "camera_open": self.driver is not None and
+                getattr(self.driver, "_is_open", True), "exposure": {"id": self.current_id, "name": self.current_name,
+                **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
+                "last_result": self.last_result, "uptime_s": round(time.time() - self.started, 3),
+                "version": __version__, "pid": os.getpid(), "counters": dict(self.counters)}
+
+    def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
+        if self.stopping:
+            raise ProtocolError("stopping", "the daemon is shutting down", msg_id)
+        if self.state != "idle" or (self.worker is not None and self.worker.is_alive()):
+            raise ProtocolError("busy", f"an exposure ({self.current_name}) is running; wait for result_ready or abort it",
+                                msg_id)
+        name = req.name or f"sssi_{time.strftime('%Y%m%d_%H%M%S')}_{msg_id[:8]}"
+        name = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in name) if req.name is None else name
+        try:
+            self.s.output_dir.mkdir(parents=True, exist_ok=True)
+            safe_output_base(self.s.output_dir, name, req.overwrite)
+        except OutputError as e:
+            raise ProtocolError("bad_name", str(e), msg_id) from None
+        except OSError as e:
+            raise ProtocolError("output_unavailable", f"output folder {self.s.output_dir}: {e}", msg_id) from None
+        req = req.model_copy(update={"name": name})
+        self.state = "exposing"
+        self.current_id, self.current_name = msg_id, name
+        self.progress = {}
+        self.abort_evt = threading.Event()
+        self.worker = threading.Thread(target=self._expose_worker, args=(msg_id, req, self.abort_evt),
+                                       name="sssi-exposure", daemon=True)
+        self.worker.start()
+        return {"name": name, "accepted": True}
+
+    def _expose_worker(self, msg_id: str, req: ExposureRequest, abort: threading.Event) -> None:
+        push = self.ctx.socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 2000)
+        push.connect(_EVENTS_INPROC)
+
+        def emit(kind: str, data: dict[str, Any]) -> None:
+            extra = data.pop("jpeg", None) if kind == "preview" else None
+            frames = [kind.encode(), json.dumps({"id": msg_id, "data": data}, default=str).encode()]
+            if extra is not None:
+                frames.append(extra)
+            push.send_multipart(frames)
+
+        try:
+            try:
+                self._ensure_camera()
+            except CameraError as e:
+                emit("error", {"code": "camera_unavailable", "message": str(e), "name": req.name})
+                return
+            try:
+                outcome = run_exposure(self.driver, req, self.s.output_dir, stack_config=self.s.stack,
+                                       blur_config=self.s.blur, emit=emit, abort=abort,
+                                       ring_capacity=self.s.ring_capacity, policy=self.s.ring_policy,
+                                       frame_timeout_s=self.s.frame_timeout_s,
+                                       preview_every_s=self.s.preview_interval_s)
+                self.results[outcome.name] = outcome
+                while len(self.results) > 100:
+                    self.results.pop(next(iter(self.results)))
+                self.last_result = outcome.name
+                if outcome.stop_reason in ("disconnected", "camera_error", "stall"):
+                    self._drop_camera()
+            except ExposureFailed as e:
+                emit("error", {"code": e.reason, "message": str(e), "name": req.name})
+                if e.summary.get("stop_reason") in ("disconnected", "camera_error", "stall"):
+                    self._drop_camera()
+            except OutputError as e:
+                emit("error", {"code": "bad_name", "message": str(e), "name": req.name})
+            except Exception as e:  # report, and keep serving
+                log.exception("exposure failed")
+                emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name})
+        finally:
+            emit("_done", {})
+            push.close()
+
+    def _drop_camera(self) -> None:
+        """After a disconnect the driver is closed; the next command re-opens it."""
+        drv, self.driver = self.driver, None
+        if drv is not None:
+            try:
+                drv.close()
+            except Exception:
+                pass
+
+    def _result(self, msg_id: str, args) -> tuple[dict[str, Any], bytes | None]:
+        name = args.name or self.last_result
+        if name is None or name not in self.results:
+            raise ProtocolError("no_result", f"no result named {name!r}" if name else "no exposure has finished yet",
+                                msg_id)
+        o = self.results[name]
+        res = {"name": o.name, "paths": o.paths, "partial": o.partial, "stop_reason": o.stop_reason,
+               "summary": o.summary}
+        extra = None
+        if args.preview and "preview" in o.paths:
+            try:
+                extra = Path(o.paths["preview"]).read_bytes()
+            except OSError:
+                extra = None
+        res["preview_attached"] = extra is not None
+        return res, extra
+
+
+def main(args) -> int:
+    """Entry point for ``sssi serve`` (args from the CLI parser)."""
+    try:
+        settings = load_settings(args.config, camera=args.camera, bind=args.bind, events=args.events,
+                                 output_dir=args.output_dir, pid_file=args.pid_file)
+    except SettingsError as e:
+        print(f"sssi serve: error: {e}", file=sys.stderr)
+        return 2
+    _setup_logging(settings.log_level)
+    try:
+        return Daemon(settings).run()
+    except zmq.ZMQError as e:
+        print(f"sssi serve: error: cannot bind {settings.bind} / {settings.events}: {e}; is another daemon running?",
+              file=sys.stderr)
+        return 1
+    except SettingsError as e:
+        print(f"sssi serve: error: {e}", file=sys.stderr)
+        return 2

@@ -1,0 +1,47 @@
+"""``sssi demo``: the whole product once, on the simulated camera.
+
+Starts a real daemon process, waits for its ready line, takes one exposure through the
+client (with a progress bar), prints where the result went, and shuts the daemon down.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from .client import Client, DaemonError
+
+
+def run_demo(a) -> int:
+    out = Path(a.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    rt = Path(tempfile.mkdtemp(prefix="sssi-demo-"))
+    cmd_ep, ev_ep = f"ipc://{rt}/cmd.sock", f"ipc://{rt}/events.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--camera", "fake", "--bind", cmd_ep,
+                             "--events", ev_ep, "--output-dir", str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        if not line:
+            print("sssi demo: error: the daemon did not start (see its log above)", file=sys.stderr)
+            return 1
+        ready = json.loads(line)
+        print(f"sssi demo: daemon pid {ready['pid']} ready on {ready['command']}", file=sys.stderr)
+        from argparse import Namespace
+
+        from .client import _expose
+
+        with Client(cmd_ep, ev_ep, timeout_s=10) as c:
+            rc = _expose(c, Namespace(seconds=a.seconds, frames=None, exposure_s=None, interval_s=None, blur_fill="auto",
+                                      name=None, keep_raw=False, overwrite=False, bits=32))
+            c.call("shutdown")
+        proc.wait(timeout=30)
+        return rc
+    except DaemonError as e:
+        print(f"sssi demo: error: {e.message}", file=sys.stderr)
+        return 1
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=30)

@@ -1,0 +1,207 @@
+"""The ``sssi`` command line: simulate, stack, serve, expose, status, abort, config, demo."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+
+def _die(msg: str, code: int = 2) -> None:
+    print(f"sssi: error: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def _bar(done: int, total: int | None, extra: str = "") -> None:
+    if not sys.stderr.isatty():
+        return
+    if total:
+        n = int(30 * done / total)
+        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {done}/{total} {extra}   ")
+    else:
+        sys.stderr.write(f"\r{done} frames {extra}   ")
+    sys.stderr.flush()
+
+
+# --------------------------------------------------------------------------- simulate
+def cmd_simulate(a: argparse.Namespace) -> int:
+    from .scene import SimConfig
+    from .simulate import write_burst
+
+    try:
+        cfg = SimConfig(width=a.width, height=a.height, color=a.color, bit_depth=a.bit_depth, encoding=a.encoding,
+                        n_frames=a.frames, exposure_s=a.exposure_s, interval_s=a.interval_s, shake_px=a.shake_px,
+                        shake_deg=a.shake_deg, photons_full=a.photons, read_noise_e=a.read_noise, sprite=a.sprite,
+                        sprite_speed_px_s=a.sprite_speed, rotator=a.rotator, rotator_dps=a.rotator_dps, water=a.water,
+                        seed=a.seed)
+    except ValidationError as e:
+        _die("bad simulation settings: " + "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors()))
+    try:
+        write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: _bar(d, t, "rendered"))
+    except FileExistsError as e:
+        _die(str(e))
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
+    print(Path(a.out_dir).resolve())
+    return 0
+
+
+# --------------------------------------------------------------------------- stack
+def cmd_stack(a: argparse.Namespace) -> int:
+    from .capture import ExposureFailed, ExposureRequest, run_exposure
+    from .drivers.base import CameraError
+    from .drivers.fake import ReplayCamera
+    from .output import OutputError, safe_output_base
+    from .stacker import StackConfig
+
+    out = Path(a.output)
+    if out.suffix.lower() not in (".tif", ".tiff"):
+        _die(f"output {out} must end in .tiff (a linear TIFF is written, plus .jpg preview and .json sidecar)")
+    if not out.parent.exists():
+        _die(f"output folder {out.parent} does not exist; create it first")
+    name = out.stem
+    mode = "off" if a.no_blur else a.blur_fill
+    try:
+        safe_output_base(out.parent, name, a.overwrite)
+        req = ExposureRequest(n_frames=a.max_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
+                              bits=a.bits)
+        stack_cfg = StackConfig(model=a.model)
+    except (OutputError, ValidationError) as e:
+        _die(str(e))
+    cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
+                       start=a.start, max_frames=a.max_frames)
+    try:
+        cam.open()
+        # Read everything once before writing anything: a bad file must leave no partial output.
+        n_total = len(cam.files) if cam.files else None
+    except CameraError as e:
+        _die(str(e))
+
+    def emit(kind: str, p: dict) -> None:
+        if kind == "frame_aligned" and not p["accepted"]:
+            print(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}", file=sys.stderr)
+        elif kind == "progress":
+            _bar(p["frames"], (n_total + a.step - 1) // a.step if n_total else None, f"accepted {p['accepted']}")
+
+    try:
+        with cam:
+            outcome = run_exposure(cam, req, out.parent, stack_config=stack_cfg, emit=emit)
+    except ExposureFailed as e:
+        _die(str(e), 1)
+    except CameraError as e:
+        _die(str(e))
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
+    if outcome.stop_reason not in ("complete",):
+        errs = outcome.summary.get("errors") or []
+        if errs and errs[0]["code"] == "camera_error":
+            # Replay errors (unreadable file, mixed sizes) must not leave a result behind.
+            for p in outcome.paths.values():
+                Path(p).unlink(missing_ok=True)
+            _die(errs[0]["message"])
+    s = outcome.summary
+    print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
+          + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")
+          + f"; blur fill {s['blur_fill'].get('mode')}" + (" (applied)" if s["blur_fill"].get("applied") else ""),
+          file=sys.stderr)
+    print(outcome.paths["tiff"])
+    return 0
+
+
+# --------------------------------------------------------------------------- service verbs
+def cmd_serve(a: argparse.Namespace) -> int:
+    from service.daemon import main as serve_main
+
+    return serve_main(a)
+
+
+def cmd_client(a: argparse.Namespace) -> int:
+    from service.client import cli_main
+
+    return cli_main(a)
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from service.demo import run_demo
+
+    return run_demo(a)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sssi", description="Synthetic Shutter Speed Imaging: hand-held long exposures.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("simulate", help="write a simulated hand-held burst plus truth images")
+    s.add_argument("out_dir")
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--frames", type=int, default=12)
+    s.add_argument("--exposure-s", type=float, default=0.01)
+    s.add_argument("--interval-s", type=float, default=0.04)
+    s.add_argument("--shake-px", type=float, default=6.0)
+    s.add_argument("--shake-deg", type=float, default=0.3)
+    s.add_argument("--photons", type=float, default=4000.0, help="electrons at full scale (light level)")
+    s.add_argument("--read-noise", type=float, default=3.0, help="read noise, electrons")
+    s.add_argument("--sprite", action="store_true", help="a sprite moving in a line")
+    s.add_argument("--sprite-speed", type=float, default=400.0, help="px/s")
+    s.add_argument("--rotator", action="store_true", help="a rotating disc (the paper's rotation stage)")
+    s.add_argument("--rotator-dps", type=float, default=90.0)
+    s.add_argument("--water", action="store_true", help="a patch of fast non-rigid motion")
+    s.add_argument("--color", action="store_true")
+    s.add_argument("--bit-depth", type=int, default=8, choices=[8, 12, 16])
+    s.add_argument("--encoding", choices=["srgb", "linear"], default=None)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-truth", action="store_true", help="skip rendering the truth images")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("stack", help="stack a folder of frames or a video into a synthetic long exposure")
+    s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW frames, or a video file")
+    s.add_argument("-o", "--output", required=True, help="OUT.tiff (also writes OUT.jpg and OUT.json)")
+    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
+    s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
+    s.add_argument("--model", choices=["euclidean", "affine"], default="euclidean")
+    s.add_argument("--fps", type=float, default=None, help="source frame rate (default: burst.json, the video, or 30)")
+    s.add_argument("--exposure-s", type=float, default=None, help="exposure of each frame (default: 1/fps)")
+    s.add_argument("--step", type=int, default=1, help="use every step-th frame")
+    s.add_argument("--start", type=int, default=0, help="first frame index to use")
+    s.add_argument("--max-frames", type=int, default=None)
+    s.add_argument("--encoding", choices=["srgb", "linear"], default=None,
+                   help="override: 8-bit files and video are sRGB, 16-bit are linear by default")
+    s.add_argument("--bits", type=int, choices=[16, 32], default=32, help="TIFF sample format")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_stack)
+
+    s = sub.add_parser("serve", help="run the daemon beside a camera")
+    s.add_argument("--camera", default=None, help="fake | gphoto[:MODEL] | aravis[:ID] | v4l2[:/dev/videoN]")
+    s.add_argument("--config", default=None, help="TOML settings file")
+    s.add_argument("--bind", default=None, help="command endpoint (default ipc:// in the runtime folder)")
+    s.add_argument("--events", default=None, help="event endpoint")
+    s.add_argument("--output-dir", default=None)
+    s.add_argument("--pid-file", default=None)
+    s.set_defaults(func=cmd_serve)
+
+    from service.client import add_client_parsers
+
+    add_client_parsers(sub, cmd_client)
+
+    s = sub.add_parser("demo", help="start the daemon on the simulated camera, take one exposure, stop")
+    s.add_argument("--out", default="out/demo", help="where the result goes")
+    s.add_argument("--seconds", type=float, default=0.48)
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2
+    if mask is not None:
+        d = d[mask]
+    return float(10 * np.log10(1.0 / max(d.mean(), 1e-20)))
+
+
+def interior(shape, margin=24) -> np.ndarray:
+    m = np.zeros(shape[:2], bool)
+    m[margin:-margin, margin:-margin] = True
+    return m
+
+
+def require_or_skip(reason: str):
+    """Skip, unless CI asked for the optional components to be present (then fail loudly)."""
+    if os.environ.get("SSSI_REQUIRE_HARDWARE_FAKES"):
+        pytest.fail(f"required in CI but missing: {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture
+def tmp_out(tmp_path):
+    d = tmp_path / "out"
+    d.mkdir()
+    return d

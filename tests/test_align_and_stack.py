@@ -1,0 +1,100 @@
+import numpy as np
+import pytest
+
+from sssi_capture.align import corner_rms_error
+from sssi_capture.color import frame_to_linear
+from sssi_capture.scene import Scene, SimConfig
+from sssi_capture.stacker import IncrementalStacker
+
+from conftest import interior, psnr
+
+
+@pytest.fixture(scope="module")
+def burst_1080p():
+    cfg = SimConfig(width=1920, height=1080, n_frames=8, shake_px=8, shake_deg=0.4, photons_full=2000, seed=3)
+    sc = Scene(cfg)
+    return sc, [sc.frame(k) for k in range(cfg.n_frames)]
+
+
+def test_alignment_error_against_true_shake_1080p(burst_1080p):
+    sc, frames = burst_1080p
+    st = IncrementalStacker()
+    errs = []
+    for k, f in enumerate(frames):
+        rep = st.add(f)
+        assert rep.accepted, rep.detail
+        errs.append(corner_rms_error(np.array(rep.matrix), sc.true_transform(k), f.shape))
+    rms = float(np.sqrt(np.mean(np.square(errs[1:]))))
+    assert rms <= 0.1, f"alignment RMS corner error {rms:.3f} px"
+    # The shake was real: frames moved by several pixels.
+    assert max(r.shift_px for r in st.reports) > 4
+
+
+@pytest.fixture(scope="module")
+def static_burst():
+    cfg = SimConfig(width=640, height=480, n_frames=12, shake_px=7, shake_deg=0.5, photons_full=800, seed=5)
+    sc = Scene(cfg)
+    return sc, [sc.frame(k) for k in range(cfg.n_frames)], sc.tripod_truth()
+
+
+def test_aligned_stack_beats_unaligned_sum_and_single_frame(static_burst):
+    sc, frames, truth = static_burst
+    st = IncrementalStacker()
+    for f in frames:
+        st.add(f)
+    res = st.finish()
+    m = interior(truth.shape)
+    aligned = psnr(res.image, truth, m)
+    unaligned = psnr(np.mean([frame_to_linear(f) for f in frames], axis=0), truth, m)
+    single = psnr(frame_to_linear(frames[0]), truth, m)
+    assert aligned >= unaligned + 8, (aligned, unaligned)
+    assert aligned >= single + 6, (aligned, single)  # 12 frames: noise down by ~sqrt(12)
+    assert res.accepted == 12 and res.rejected == 0
+    assert res.count.max() == 12
+
+
+def test_blank_saturated_misaligned_and_truncated_frames_are_rejected(static_burst):
+    sc, frames, _ = static_burst
+    st = IncrementalStacker()
+    st.add(frames[0])
+    blank = frames[1].replace(pixels=np.zeros_like(frames[1].pixels))
+    sat = frames[2].replace(pixels=np.full_like(frames[2].pixels, 255))
+    other = Scene(sc.cfg.model_copy(update={"seed": 99}))
+    unrelated = frames[3].replace(pixels=other.encode(other.expose(0)))
+    trunc = frames[4].pixels.copy()
+    trunc[200:] = 0
+    truncated = frames[4].replace(pixels=trunc)
+    wrong_size = frames[5].replace(pixels=frames[5].pixels[:100, :100])
+    reasons = [st.add(f).reason for f in (blank, sat, unrelated, truncated, wrong_size)]
+    assert reasons[:2] == ["blank", "saturated"] and reasons[3:] == ["corrupt", "size_mismatch"]
+    assert reasons[2] in ("low_correlation", "out_of_range", "divergence")  # an unrelated view never blends
+    assert st.add(frames[6]).accepted
+    res = st.finish()
+    assert res.accepted == 2 and res.rejected == 5
+    assert all(r.detail for r in res.reports if not r.accepted)
+
+
+def test_first_frame_blank_makes_next_good_frame_the_reference(static_burst):
+    _, frames, _ = static_burst
+    st = IncrementalStacker()
+    assert st.add(frames[0].replace(pixels=np.zeros_like(frames[0].pixels))).reason == "blank"
+    assert st.add(frames[1]).accepted
+    assert st.finish().reference_seq == 1
+
+
+def test_affine_model_and_rgb_16bit():
+    cfg = SimConfig(width=320, height=240, n_frames=5, color=True, bit_depth=16, shake_px=4, seed=8)
+    sc = Scene(cfg)
+    st = IncrementalStacker(config=None)
+    from sssi_capture.stacker import StackConfig
+
+    st = IncrementalStacker(StackConfig(model="affine"))
+    errs = []
+    for k in range(cfg.n_frames):
+        f = sc.frame(k)
+        rep = st.add(f)
+        assert rep.accepted
+        errs.append(corner_rms_error(np.array(rep.matrix), sc.true_transform(k), f.shape))
+    assert max(errs) < 0.3
+    img = st.finish().image
+    assert img.shape == (240, 320, 3) and img.dtype == np.float32
