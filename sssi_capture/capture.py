@@ -177,8 +177,32 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
     th.start()
     stop_reason = "complete"
     n_seen = 0
-    last_preview = time.monotonic()
+    integrated = 0.0
+    last_preview = float("-inf")  # the first accepted frame gives a preview at once
     stack_ms: list[float] = []
+
+    def handle(fr: Frame) -> None:
+        nonlocal n_seen, integrated, last_preview
+        n_seen += 1
+        emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
+                                "dropped": ring.stats.dropped + driver.stats.dropped})
+        if keeper:
+            keeper.keep(fr)
+        rep = stacker.add(fr)
+        if "total" in rep.timings_ms:
+            stack_ms.append(rep.timings_ms["total"])
+        if rep.accepted:
+            integrated += rep.exposure_s
+        emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
+                               "detail": rep.detail, "shift_px": rep.shift_px, "rotation_deg": rep.rotation_deg,
+                               "correlation": rep.correlation})
+        eta = max(0.0, (expected - n_seen) * interval) if expected and interval else None
+        emit("progress", {"frames": n_seen, "accepted": stacker.accepted, "expected": expected,
+                          "integrated_s": round(integrated, 6), "eta_s": eta})
+        if preview_every_s and stacker.accepted and time.monotonic() - last_preview >= preview_every_s:
+            last_preview = time.monotonic()
+            emit("preview", {"seq": fr.seq, "jpeg": stacker_preview(stacker)})
+
     try:
         while True:
             try:
@@ -190,42 +214,23 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
                 capture_error.append(("stall", f"no frame for {frame_timeout_s:.1f} s; the camera stopped delivering"))
                 abort.set()
                 break
-            n_seen += 1
-            drv_dropped = driver.stats.dropped
-            emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
-                                    "dropped": ring.stats.dropped + drv_dropped})
-            if keeper:
-                keeper.keep(fr)
-            rep = stacker.add(fr)
-            if "total" in rep.timings_ms:
-                stack_ms.append(rep.timings_ms["total"])
-            emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
-                                   "detail": rep.detail, "shift_px": rep.shift_px, "rotation_deg": rep.rotation_deg,
-                                   "correlation": rep.correlation})
-            integrated = sum(r.exposure_s for r in stacker.reports if r.accepted)
-            eta = None
-            if expected and interval:
-                eta = max(0.0, (expected - n_seen) * interval)
-            emit("progress", {"frames": n_seen, "accepted": stacker.accepted, "expected": expected,
-                              "integrated_s": round(integrated, 6), "eta_s": eta})
-            if preview_every_s and stacker.accepted and time.monotonic() - last_preview >= preview_every_s:
-                last_preview = time.monotonic()
-                emit("preview", {"seq": fr.seq, "jpeg": stacker_preview(stacker)})
-            if abort.is_set() and stop_reason == "complete":
-                stop_reason = "aborted"
+            handle(fr)
+            if abort.is_set():
+                break
+        if abort.is_set() and stop_reason == "complete":
+            stop_reason = "aborted"
     finally:
         abort.set()  # ends the capture thread if we left early
         th.join(timeout=5.0)
-        if keeper:
-            keeper.close()
-    # Frames still waiting in the ring when an abort came are stacked, not lost.
+    # Frames already captured when an abort came are stacked and reported, not lost.
     while True:
         try:
             fr = ring.get(timeout_s=0)
         except (Closed, TimeoutError):
             break
-        n_seen += 1
-        stacker.add(fr)
+        handle(fr)
+    if keeper:
+        keeper.close()
     if capture_error and stop_reason in ("complete", "aborted"):
         stop_reason = capture_error[0][0]
     partial = stop_reason != "complete"

@@ -1,0 +1,90 @@
+"""Start a real ``sssi serve`` process on private ipc:// endpoints, for tests and benchmarks."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from service.client import Client
+
+
+def _toml(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return json.dumps(str(value))
+
+
+def write_toml(path: Path, cfg: dict) -> None:
+    lines = []
+
+    def emit(table: str, d: dict) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if table:
+            lines.append(f"[{table}]")
+        lines.extend(f"{k} = {_toml(v)}" for k, v in scalars.items())
+        for k, v in d.items():
+            if isinstance(v, dict):
+                emit(f"{table}.{k}" if table else k, v)
+
+    emit("", cfg)
+    path.write_text("\n".join(lines) + "\n")
+
+
+SMALL_FAKE = {"sim": {"width": 320, "height": 240, "sprite": True, "exposure_s": 0.01, "interval_s": 0.02},
+              "realtime": True}
+
+
+@contextmanager
+def running_daemon(tmp: Path, config: dict | None = None, camera: str = "fake", extra_args=()):
+    tmp = Path(tmp)
+    rt = Path(tempfile.mkdtemp(prefix="sssi-t-", dir="/tmp"))  # ipc paths must be short
+    cfg = {"output_dir": str(tmp / "out"), "runtime_dir": str(rt), "heartbeat_s": 0.2, "preview_interval_s": 0.2,
+           "fake": SMALL_FAKE, **(config or {})}
+    conf = tmp / "sssi.toml"
+    write_toml(conf, cfg)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--config", str(conf), "--camera",
+                             camera, *extra_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        if not line:
+            raise RuntimeError("daemon did not start: " + proc.stderr.read())
+        ready = json.loads(line)
+        client = Client(ready["command"], ready["events"], timeout_s=5)
+        try:
+            yield proc, ready, client
+        finally:
+            client.close()
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def collect_until(client: Client, msg_id_or_name, kinds_end=("result_ready", "error"), timeout_s=30.0):
+    """All events of one exposure until it ends (result_ready, or a fatal error)."""
+    events = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for ev, blob in client.events(timeout_s=0.3):
+            if ev.get("id") != msg_id_or_name:
+                continue
+            events.append((ev, blob))
+            if ev["type"] in kinds_end and not (ev["type"] == "error" and ev["data"].get("code") in
+                                                 ("frame_dropped", "disk_full", "raw_write_failed")):
+                return events
+    raise TimeoutError(f"exposure did not finish; got {[e['type'] for e, _ in events]}")

@@ -1,0 +1,124 @@
+"""The blur fill against truth from the simulated camera (tripod long exposure over the whole span)."""
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from sssi_capture.blurfill import BlurConfig, make_blur_fill
+from sssi_capture.scene import Scene, SimConfig
+from sssi_capture.stacker import IncrementalStacker
+
+from conftest import interior, psnr
+
+BASE = dict(width=480, height=360, n_frames=10, shake_px=4, photons_full=3000, exposure_s=0.01, interval_s=0.04)
+
+
+def stack(frames, mode, cfg=None):
+    bf = make_blur_fill(mode, cfg)
+    st = IncrementalStacker(observer=bf)
+    for f in frames:
+        assert st.add(f).accepted
+    plain = st.finish()
+    return (plain.image, {"mode": "off"}) if bf is None else bf.finish(plain)
+
+
+@pytest.fixture(scope="module")
+def sprite_scene():
+    cfg = SimConfig(**BASE, sprite=True, sprite_speed_px_s=300, seed=11)  # 12 px per gap: ghosts
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    return sc, frames, sc.tripod_truth(), sc.moving_mask() & interior((cfg.height, cfg.width))
+
+
+def test_ghosting_scene_auto_beats_plain_by_2db_and_beats_paper(sprite_scene):
+    sc, frames, truth, moving = sprite_scene
+    off, _ = stack(frames, "off")
+    paper, pstats = stack(frames, "paper")
+    auto, astats = stack(frames, "auto")
+    p_off, p_paper, p_auto = (psnr(x, truth, moving) for x in (off, paper, auto))
+    assert p_auto >= p_off + 2.0, (p_off, p_auto)
+    assert p_auto > p_paper, (p_paper, p_auto)
+    assert astats["applied"] and astats["max_motion_px"] > 2 and astats["S_max"] >= 2
+    assert pstats["S"] == math.ceil(pstats["max_motion_px"])  # the paper's S = largest motion
+    # The sidecar's flow statistics per gap, including where the fallback was used.
+    regions = [r for g in astats["gaps"] for r in g.get("regions", [])]
+    assert regions and all("fallback_fraction" in r for r in regions)
+
+
+def test_static_scene_fill_does_no_harm():
+    cfg = SimConfig(**BASE, seed=12)
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    truth = sc.tripod_truth()
+    m = interior(truth.shape)
+    off, _ = stack(frames, "off")
+    auto, stats = stack(frames, "auto")
+    assert abs(psnr(auto, truth, m) - psnr(off, truth, m)) <= 0.2
+    assert stats["applied"] is False  # nothing moved, so nothing was touched
+
+
+def test_fast_non_rigid_motion_is_never_made_worse():
+    cfg = SimConfig(**BASE, water=True, seed=13)
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    truth = sc.tripod_truth()
+    moving = sc.moving_mask() & interior(truth.shape)
+    off, _ = stack(frames, "off")
+    auto, _ = stack(frames, "auto")
+    assert psnr(auto, truth, moving) >= psnr(off, truth, moving) - 0.3
+
+
+def arc_step_energy(img: np.ndarray, center: np.ndarray, radius: float) -> float:
+    """Energy of the angular derivative along a circle: steps (separate copies of the spokes)
+    make it large, a smooth motion blur makes it small."""
+    th = np.linspace(0, 2 * np.pi, 2048, endpoint=False, dtype=np.float32)
+    xs = (center[0] + radius * np.cos(th)).astype(np.float32)[None, :]
+    ys = (center[1] + radius * np.sin(th)).astype(np.float32)[None, :]
+    prof = cv2.remap(img.astype(np.float32), xs, ys, cv2.INTER_LINEAR)[0]
+    return float(np.mean(np.diff(np.r_[prof, prof[:1]]) ** 2))
+
+
+def test_rotating_region_is_a_smooth_arc():
+    cfg = SimConfig(**BASE, rotator=True, rotator_dps=120, seed=14)
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    truth = sc.tripod_truth()
+    inv = np.linalg.inv(sc.camera_matrix(sc.reference_pose()))
+    c = (inv @ np.r_[sc.rot_center, 1.0])[:2]
+    r = 0.7 * sc.rot_r
+    off, _ = stack(frames, "off")
+    auto, _ = stack(frames, "auto")
+    e_off, e_auto, e_truth = (arc_step_energy(x, c, r) for x in (off, auto, truth))
+    assert e_auto < 0.5 * e_off, (e_off, e_auto, e_truth)
+    assert abs(e_auto - e_truth) < abs(e_off - e_truth)
+
+
+def test_no_gap_means_no_fill():
+    cfg = SimConfig(**{**BASE, "interval_s": 0.01}, sprite=True, seed=15)  # exposure == interval
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(4)]
+    _, stats = stack(frames, "auto")
+    assert stats["applied"] is False
+    assert all(g.get("skipped") for g in stats["gaps"])
+
+
+def test_fill_failure_falls_back_to_plain_sum(sprite_scene, monkeypatch):
+    _, frames, _, _ = sprite_scene
+    from sssi_capture import blurfill
+
+    def boom(*a, **k):
+        raise RuntimeError("flow exploded")
+
+    monkeypatch.setattr(blurfill.AutoBlurFill, "_render_region", boom)
+    off, _ = stack(frames[:4], "off")
+    img, stats = stack(frames[:4], "auto")
+    assert stats["applied"] is False and "flow exploded" in stats["error"]
+    assert np.array_equal(img, off)
+
+
+def test_unknown_mode_is_a_clear_error():
+    with pytest.raises(ValueError, match="off, paper or auto"):
+        make_blur_fill("fancy")
+    with pytest.raises(Exception):
+        BlurConfig(nonsense=1)
