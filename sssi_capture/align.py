@@ -61,38 +61,79 @@ def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
 
 
 class _Level:
-    """Precomputed inverse-compositional data for one pyramid level of the reference."""
+    """Precomputed inverse-compositional data for one pyramid level of the reference.
 
-    def __init__(self, ref: np.ndarray, model: str, border: int):
+    Each iteration samples the new frame at the reference's points only (``cv2.remap``
+    on a point list). With ``max_points`` a large level keeps only its strongest-gradient
+    pixels (the top quarter of each block): faster, but measured noisier (RMS 0.073 vs
+    0.054 px at 1080p), so by default every pixel is used.
+    """
+
+    def __init__(self, ref: np.ndarray, model: str, border: int, max_points: int | None = None):
         self.shape = ref.shape
         h, w = ref.shape
         self.center = np.array([(w - 1) / 2, (h - 1) / 2])
         gx = cv2.Sobel(ref, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
         gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        xx -= self.center[0]
-        yy -= self.center[1]
         # A border band is left out so that small shifts never read outside the frame.
-        self.crop = (slice(border, h - border), slice(border, w - border))
-        self.crop_corners = np.array([[border, border, 1], [w - 1 - border, border, 1],
-                                      [border, h - 1 - border, 1], [w - 1 - border, h - 1 - border, 1]], float).T
-        gx, gy, xx, yy = (np.ascontiguousarray(a[self.crop]).ravel() for a in (gx, gy, xx, yy))
-        if model == EUCLIDEAN:
-            sd = np.stack([gx, gy, -yy * gx + xx * gy], axis=1)
+        inner = np.zeros((h, w), bool)
+        inner[border:h - border, border:w - border] = True
+        mag = np.where(inner, gx * gx + gy * gy, -1.0)
+        n_inner = int(inner.sum())
+        if max_points is not None and n_inner > max_points:
+            block = max(2, int(math.sqrt(n_inner / max_points * 4)))  # keep the top quarter of each block
+            hb, wb = h // block * block, w // block * block
+            blocks = mag[:hb, :wb].reshape(hb // block, block, wb // block, block).transpose(0, 2, 1, 3)
+            blocks = blocks.reshape(hb // block, wb // block, block * block)
+            k = max(1, block * block // 4)
+            top = np.argpartition(blocks, -k, axis=2)[..., -k:]
+            by, bx = np.mgrid[0:hb // block, 0:wb // block]
+            ys = (by[..., None] * block + top // block).ravel()
+            xs = (bx[..., None] * block + top % block).ravel()
+            keep = mag[ys, xs] > 0
+            ys, xs = ys[keep], xs[keep]
         else:
-            sd = np.stack([gx, gy, xx * gx, yy * gx, xx * gy, yy * gy], axis=1)
+            ys, xs = np.nonzero(inner)
+        self.px = xs.astype(np.float32)
+        self.py = ys.astype(np.float32)
+        self.bbox = np.array([[xs.min(), ys.min(), 1], [xs.max(), ys.min(), 1], [xs.min(), ys.max(), 1],
+                              [xs.max(), ys.max(), 1]], float).T
+        gxs, gys = gx[ys, xs], gy[ys, xs]
+        xx, yy = self.px - self.center[0], self.py - self.center[1]
+        if model == EUCLIDEAN:
+            sd = np.stack([gxs, gys, -yy * gxs + xx * gys], axis=1)
+        else:
+            sd = np.stack([gxs, gys, xx * gxs, yy * gxs, xx * gys, yy * gys], axis=1)
         self.sd = np.ascontiguousarray(sd, dtype=np.float32)
         self.sd_t = np.ascontiguousarray(self.sd.T)
-        self.ref = np.ascontiguousarray(ref[self.crop]).ravel().astype(np.float32)
+        self.ref = ref[ys, xs].astype(np.float32)
         self.ref_mean = float(self.ref.mean())
         self.ref_std = float(self.ref.std()) + 1e-12
         self.hessian = (self.sd.T @ self.sd).astype(np.float64)
         self.n = self.ref.size
-        # Per-iteration scratch, so the hot loop allocates nothing large.
-        self.warp_buf = np.empty(ref.shape, np.float32)
-        self.crop_buf = np.empty((h - 2 * border, w - 2 * border), np.float32)
+        # Per-iteration scratch, so the hot loop allocates nothing.
+        # remap's maps are at most 32767 wide, so the point list is laid out in rows of 1024.
+        self._rows = -(-self.n // 1024)
+        pad = self._rows * 1024 - self.n
+        self._px = np.concatenate([self.px, np.full(pad, self.px[0], np.float32)])
+        self._py = np.concatenate([self.py, np.full(pad, self.py[0], np.float32)])
+        self.map_x = np.empty(self._rows * 1024, np.float32)
+        self.map_y = np.empty(self._rows * 1024, np.float32)
         self.err_buf = np.empty(self.n, np.float32)
-        self.texture = float(np.sqrt(np.mean(gx * gx + gy * gy)))
+        self.texture = float(np.sqrt(np.mean(gx[inner] ** 2 + gy[inner] ** 2)))
+
+    def sample(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
+        """``img`` at the reference points mapped through the 2x3 pixel map ``mp`` (NaN outside)."""
+        mx, my = self.map_x, self.map_y
+        np.multiply(self._px, np.float32(mp[0, 0]), out=mx)
+        mx += self._py * np.float32(mp[0, 1])
+        mx += np.float32(mp[0, 2])
+        np.multiply(self._px, np.float32(mp[1, 0]), out=my)
+        my += self._py * np.float32(mp[1, 1])
+        my += np.float32(mp[1, 2])
+        out = cv2.remap(img, mx.reshape(self._rows, 1024), my.reshape(self._rows, 1024), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+        return out.reshape(-1)[:self.n]
 
 
 def _delta_matrix(dp: np.ndarray, model: str) -> np.ndarray:
@@ -136,7 +177,8 @@ class Aligner:
 
     def __init__(self, reference_small: np.ndarray, factor: int, full_shape: tuple[int, int],
                  model: str = EUCLIDEAN, levels: int | None = None, max_shift_px: float | None = None,
-                 iterations: tuple[int, int] = (30, 10), eps: float = 5e-3, eps_coarse: float = 0.05):
+                 iterations: tuple[int, int] = (30, 10), eps: float = 1e-2, eps_coarse: float = 0.1,
+                 max_points: int | None = None):
         if model not in (EUCLIDEAN, AFFINE):
             raise ValueError(f"alignment model {model!r} unknown; use 'euclidean' or 'affine'")
         self.model = model
@@ -154,7 +196,7 @@ class Aligner:
             ph, pw = pyr[-1].shape[0] // 2 * 2, pyr[-1].shape[1] // 2 * 2
             pyr.append(cv2.resize(pyr[-1][:ph, :pw], (pw // 2, ph // 2), interpolation=cv2.INTER_AREA))
         self.pyramid_refs = pyr
-        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40)) for r in pyr]
+        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points) for r in pyr]
         self.full_center = np.array([(full_shape[1] // factor * factor - 1) / 2, (full_shape[0] // factor * factor - 1) / 2])
 
     @property
@@ -191,14 +233,10 @@ class Aligner:
             for _ in range(max_it):
                 total_it += 1
                 mp = _centered_to_pixels(m, lvl.center)
-                inside = mp[:2] @ lvl.crop_corners
+                inside = mp[:2] @ lvl.bbox
                 fully_inside = (inside.min() >= 0 and inside[0].max() <= lvl.shape[1] - 1
                                 and inside[1].max() <= lvl.shape[0] - 1)
-                warped = cv2.warpAffine(img, mp[:2].astype(np.float32), (lvl.shape[1], lvl.shape[0]),
-                                        dst=lvl.warp_buf, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                        borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-                np.copyto(lvl.crop_buf, warped[lvl.crop])
-                v = lvl.crop_buf.reshape(-1)
+                v = lvl.sample(img, mp)
                 if fully_inside:
                     vv, sd_t, ref, hess, err = v, lvl.sd_t, lvl.ref, lvl.hessian, lvl.err_buf
                     rmu, rsig = lvl.ref_mean, lvl.ref_std

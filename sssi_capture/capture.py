@@ -25,7 +25,7 @@ from .drivers.base import CameraDisconnected, CameraError, Driver
 from .frames import Frame
 from .output import OutputError, atomic_write_bytes, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
-from .stacker import IncrementalStacker, StackConfig
+from .stacker import IncrementalStacker, StackConfig, TwoStage
 
 Emit = Callable[[str, dict[str, Any]], None]
 
@@ -181,14 +181,17 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
     last_preview = float("-inf")  # the first accepted frame gives a preview at once
     stack_ms: list[float] = []
 
-    def handle(fr: Frame) -> None:
-        nonlocal n_seen, integrated, last_preview
+    def captured(fr: Frame) -> None:
+        nonlocal n_seen
         n_seen += 1
         emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                 "dropped": ring.stats.dropped + driver.stats.dropped})
         if keeper:
             keeper.keep(fr)
-        rep = stacker.add(fr)
+        stages.submit(fr)
+
+    def committed(rep) -> None:
+        nonlocal integrated, last_preview
         if "total" in rep.timings_ms:
             stack_ms.append(rep.timings_ms["total"])
         if rep.accepted:
@@ -196,25 +199,37 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
         emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
                                "detail": rep.detail, "shift_px": rep.shift_px, "rotation_deg": rep.rotation_deg,
                                "correlation": rep.correlation})
-        eta = max(0.0, (expected - n_seen) * interval) if expected and interval else None
-        emit("progress", {"frames": n_seen, "accepted": stacker.accepted, "expected": expected,
+        done = len(stacker.reports)
+        eta = max(0.0, (expected - done) * interval) if expected and interval else None
+        emit("progress", {"frames": done, "accepted": stacker.accepted, "expected": expected,
                           "integrated_s": round(integrated, 6), "eta_s": eta})
         if preview_every_s and stacker.accepted and time.monotonic() - last_preview >= preview_every_s:
             last_preview = time.monotonic()
-            emit("preview", {"seq": fr.seq, "jpeg": stacker_preview(stacker)})
+            emit("preview", {"seq": rep.seq, "jpeg": stacker_preview(stacker)})
 
+    # Registration of frame k+1 overlaps the warp and sum of frame k; events stay on this thread.
+    stages = TwoStage(stacker)
+    pending = 0
     try:
         while True:
             try:
-                fr = ring.get(timeout_s=frame_timeout_s)
+                fr = ring.get(timeout_s=0 if pending else frame_timeout_s)
             except Closed:
                 break
             except TimeoutError:
+                if pending:
+                    committed(stages.next_result())
+                    pending -= 1
+                    continue
                 stop_reason = "stall"
                 capture_error.append(("stall", f"no frame for {frame_timeout_s:.1f} s; the camera stopped delivering"))
                 abort.set()
                 break
-            handle(fr)
+            captured(fr)
+            pending += 1
+            if pending >= 2:
+                committed(stages.next_result())
+                pending -= 1
             if abort.is_set():
                 break
         if abort.is_set() and stop_reason == "complete":
@@ -222,13 +237,18 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
     finally:
         abort.set()  # ends the capture thread if we left early
         th.join(timeout=5.0)
-    # Frames already captured when an abort came are stacked and reported, not lost.
-    while True:
-        try:
-            fr = ring.get(timeout_s=0)
-        except (Closed, TimeoutError):
-            break
-        handle(fr)
+        # Frames already captured when an abort came are stacked and reported, not lost.
+        while True:
+            try:
+                fr = ring.get(timeout_s=0)
+            except (Closed, TimeoutError):
+                break
+            captured(fr)
+            pending += 1
+        stages.close()
+        while pending:
+            committed(stages.next_result())
+            pending -= 1
     if keeper:
         keeper.close()
     if capture_error and stop_reason in ("complete", "aborted"):

@@ -65,6 +65,18 @@ class AlignedObserver(Protocol):
 
 
 @dataclass
+class Prepared:
+    """A frame after stage 1 (judged and registered), waiting for stage 2 (warp and sum)."""
+
+    frame: Frame
+    report: FrameReport
+    pixels: np.ndarray | None
+    small: np.ndarray | None
+    matrix: np.ndarray | None  # None: rejected, see report.reason
+    t0: float
+
+
+@dataclass
 class StackResult:
     image: np.ndarray  # linear float32, gain x mean, in the reference view
     count: np.ndarray  # frames contributing per pixel (uint16)
@@ -109,51 +121,70 @@ class IncrementalStacker:
     # --- per frame ---------------------------------------------------------
     def add(self, frame: Frame) -> FrameReport:
         """Align and accumulate one frame; returns its report (accepted or why not)."""
+        return self.commit(self.prepare(frame))
+
+    def prepare(self, frame: Frame) -> Prepared:
+        """Stage 1: judge the frame and register it to the reference (no full-size work).
+
+        Call in frame order from one thread; :meth:`commit` may run on another, so that
+        registration of frame k+1 overlaps the warp and sum of frame k (see ``TwoStage``).
+        """
         t0 = time.perf_counter()
         rep = FrameReport(seq=frame.seq, t_start_s=frame.t_start_s, exposure_s=frame.exposure_s, accepted=False)
+        prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
-            return self.reject(rep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
+            return self._refuse(prep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
         pixels = demosaic(frame) if frame.pixel_format.layout.is_bayer else frame.pixels
+        prep.pixels = pixels
         if self._shape is not None and pixels.shape != self._shape:
-            return self.reject(rep, "size_mismatch", f"frame is {pixels.shape}, the burst is {self._shape}")
+            return self._refuse(prep, "size_mismatch", f"frame is {pixels.shape}, the burst is {self._shape}")
         if self._aligner is None:
             self.factor = self.config.align_factor or max(1, int(round(min(pixels.shape[:2]) / 270)))
         small = small_grey(pixels, self.factor)
-        full = frame.pixel_format.full_scale
-        why = self._blank_or_saturated(small, full)
+        prep.small = small
+        why = self._blank_or_saturated(small, frame.pixel_format.full_scale)
         if why:
-            return self.reject(rep, *why)
+            return self._refuse(prep, *why)
         t1 = time.perf_counter()
         if self._aligner is None:
             self._start(pixels, small, frame)
-            m = np.eye(3)
             rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
-            matrix = m[:2]
-        else:
-            seed = None
-            if self._seeds:
-                seed = self._seeds[-1]
-                if len(self._seeds) >= 2:  # constant-velocity guess; the estimate is still against the reference
-                    seed = self._seeds[-1] @ np.linalg.inv(self._seeds[-2]) @ self._seeds[-1]
-            try:
-                res = self._aligner.align(small, seed)
-            except AlignmentError as e:
-                return self.reject(rep, e.reason, e.detail)
-            except (cv2.error, np.linalg.LinAlgError) as e:
-                return self.reject(rep, "divergence", str(e).strip().splitlines()[-1])
-            rep.correlation, rep.iterations = res.correlation, res.iterations
-            rep.shift_px, rep.rotation_deg = res.shift_px, res.rotation_deg
-            rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
-            if res.shift_px > self._aligner.max_shift_px:
-                return self.reject(rep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
-                                    f"{self._aligner.max_shift_px:.0f} px")
-            if res.correlation < self.config.min_correlation:
-                return self.reject(rep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
-                                    f"{self.config.min_correlation}")
-            matrix = res.matrix
-            self._seeds.append(res.seed)
+            prep.matrix = np.eye(3)[:2]
+            return prep
+        seed = None
+        if self._seeds:
+            seed = self._seeds[-1]
+            if len(self._seeds) >= 2:  # constant-velocity guess; the estimate is still against the reference
+                seed = self._seeds[-1] @ np.linalg.inv(self._seeds[-2]) @ self._seeds[-1]
+        try:
+            res = self._aligner.align(small, seed)
+        except AlignmentError as e:
+            return self._refuse(prep, e.reason, e.detail)
+        except (cv2.error, np.linalg.LinAlgError) as e:
+            return self._refuse(prep, "divergence", str(e).strip().splitlines()[-1])
+        rep.correlation, rep.iterations = res.correlation, res.iterations
+        rep.shift_px, rep.rotation_deg = res.shift_px, res.rotation_deg
+        rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
+        if res.shift_px > self._aligner.max_shift_px:
+            return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
+                                f"{self._aligner.max_shift_px:.0f} px")
+        if res.correlation < self.config.min_correlation:
+            return self._refuse(prep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
+                                f"{self.config.min_correlation}")
+        self._seeds.append(res.seed)
+        prep.matrix = res.matrix
+        return prep
+
+    def commit(self, prep: Prepared) -> FrameReport:
+        """Stage 2: warp an accepted frame into the reference view and add it (or record the rejection)."""
+        rep, frame = prep.report, prep.frame
+        if prep.matrix is None:
+            self.reports.append(rep)
+            return rep
         t2 = time.perf_counter()
-        aligned = self._align_full(pixels, frame, matrix, rep.seq == self._ref_seq)
+        matrix = prep.matrix
+        is_ref = rep.seq == self._ref_seq
+        aligned = self._align_full(prep.pixels, frame, matrix, is_ref)
         cv2.accumulate(aligned, self._acc)
         self._matrices.append(np.asarray(matrix, np.float64))
         rep.timings_ms["accumulate"] = (time.perf_counter() - t2) * 1e3
@@ -163,14 +194,19 @@ class IncrementalStacker:
         self._last_end_t = frame.t_start_s + frame.exposure_s
         if self.observer is not None:
             t3 = time.perf_counter()
-            g = small if rep.seq == self._ref_seq else self._warp_small(small, matrix)
+            g = prep.small if is_ref else self._warp_small(prep.small, matrix)
             self.observer.observe(AlignedFrame(len(self._matrices) - 1,
                                                frame.t_start_s + frame.exposure_s / 2 - self._first_t,
                                                frame.exposure_s, aligned, self._unit, g, self.factor))
             rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
-        rep.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+        rep.timings_ms["total"] = (time.perf_counter() - prep.t0) * 1e3
         self.reports.append(rep)
         return rep
+
+    def _refuse(self, prep: Prepared, reason: str, detail: str) -> Prepared:
+        prep.report.reason, prep.report.detail = reason, detail
+        prep.matrix = None
+        return prep
 
     def _align_full(self, pixels: np.ndarray, frame: Frame, matrix: np.ndarray, is_ref: bool) -> np.ndarray:
         """Linearise (to uint16, or float32 for float input) and warp into the reference view."""
@@ -282,3 +318,48 @@ class IncrementalStacker:
         return StackResult(image=img, count=count, accepted=self.accepted, rejected=rejected, reports=self.reports,
                            reference_seq=self._ref_seq, exposure_s_total=self._exposure_total,
                            span_s=self._last_end_t - (self._first_t or 0.0), gain=self.config.gain)
+
+
+class TwoStage:
+    """Runs :meth:`IncrementalStacker.prepare` on a helper thread, so registration of the
+    next frame overlaps the warp and accumulation of this one (2 cores, and OpenCV and
+    numpy release the GIL). Results come back in frame order.
+
+    Use ``submit(frame)`` then ``results()``; or ``run(frames)``.
+    """
+
+    def __init__(self, stacker: IncrementalStacker, depth: int = 2):
+        import queue as _queue
+        import threading as _threading
+
+        self.stacker = stacker
+        self._in: _queue.Queue = _queue.Queue(maxsize=depth)
+        self._out: _queue.Queue = _queue.Queue(maxsize=depth)
+        self._thread = _threading.Thread(target=self._work, name="sssi-align", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            fr = self._in.get()
+            if fr is None:
+                self._out.put(None)
+                return
+            try:
+                self._out.put(self.stacker.prepare(fr))
+            except BaseException as e:  # hand the error to the committing thread
+                self._out.put(e)
+
+    def submit(self, frame: Frame) -> None:
+        self._in.put(frame)
+
+    def close(self) -> None:
+        self._in.put(None)
+
+    def next_result(self) -> FrameReport | None:
+        """Commit the next prepared frame; None once closed and drained."""
+        item = self._out.get()
+        if item is None:
+            return None
+        if isinstance(item, BaseException):
+            raise item
+        return self.stacker.commit(item)
