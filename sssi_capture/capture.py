@@ -87,7 +87,7 @@ class _RawKeeper:
         folder.mkdir(parents=True, exist_ok=False)
 
     def keep(self, fr: Frame) -> None:
-        if self.failed:
+        if self.failed or fr.metadata.get("corrupt"):
             return
         m = self.meta
         m.setdefault("exposure_s", fr.exposure_s)

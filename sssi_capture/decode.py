@@ -73,10 +73,14 @@ def decode_raw(data: bytes | str | Path, half_size: bool = True) -> Decoded:
 
 
 def decode_bytes(data: bytes, name: str, encoding: Encoding | None = None, raw_half_size: bool = True) -> Decoded:
-    """Decode a downloaded file by its name's suffix."""
+    """Decode a downloaded file by its content (JPEG, TIFF-based RAW/DNG), else by its name's suffix."""
     suffix = Path(name).suffix.lower()
-    if suffix in RAW_SUFFIXES:
-        return decode_raw(data, raw_half_size)
+    if data[:2] != b"\xff\xd8" and (suffix in RAW_SUFFIXES or data[:4] in (b"II*\x00", b"MM\x00*")):
+        try:
+            return decode_raw(data, raw_half_size)
+        except DecodeError:
+            if suffix in RAW_SUFFIXES:
+                raise  # a plain TIFF falls through to OpenCV
     arr = np.frombuffer(data, np.uint8)
     return _from_cv(cv2.imdecode(arr, cv2.IMREAD_UNCHANGED), name, encoding)
 

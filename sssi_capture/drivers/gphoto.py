@@ -1,0 +1,420 @@
+"""DSLR and mirrorless cameras over USB, through libgphoto2 (python-gphoto2).
+
+- Settings in our words (``exposure_s``, ``iso``, ``aperture``, ``image_format``,
+  ``capture_target``); the per-brand widget names live in ``WIDGETS``, one place.
+- Bursts pipeline the camera and the host: frame k+1 is triggered before frame k is
+  downloaded, and decoding runs on a small thread pool, so the camera never waits.
+- ``VCAMERADIR`` set in the environment switches libgphoto2 to its virtual PTP camera
+  (the ``vusb`` iolib shipped in the gphoto2 wheel): a real PTP stack, no hardware.
+"""
+from __future__ import annotations
+
+import collections
+import os
+import re
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator
+
+try:
+    import gphoto2 as gp
+except ImportError as e:  # pragma: no cover - exercised only without the extra
+    raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
+
+from ..decode import DecodeError, decode_bytes, exif_exposure_s
+import numpy as np
+
+from ..frames import MONO8, Frame
+from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+
+if os.environ.get("VCAMERADIR") and "IOLIBS" in os.environ and "vusb" not in os.environ["IOLIBS"]:
+    # Must happen before libgphoto2 loads its port drivers (on first camera use).
+    os.environ["IOLIBS"] = os.environ["IOLIBS"].replace("iolibs", "vusb")
+
+# Our setting -> widget names used by Canon / Nikon / Sony / others, tried in order.
+WIDGETS: dict[str, tuple[str, ...]] = {
+    "exposure_s": ("shutterspeed", "shutterspeed2", "exposuretime", "eos-shutterspeed"),
+    "iso": ("iso", "isospeed", "eos-iso"),
+    "aperture": ("f-number", "aperture", "fnumber"),
+    "image_format": ("imageformat", "imagequality", "eos-imageformat"),
+    "capture_target": ("capturetarget",),
+    "burst_number": ("burstnumber",),
+}
+_DISCONNECT = {getattr(gp, n) for n in ("GP_ERROR_IO", "GP_ERROR_IO_USB_FIND", "GP_ERROR_MODEL_NOT_FOUND",
+                                        "GP_ERROR_IO_READ", "GP_ERROR_IO_WRITE", "GP_ERROR_TIMEOUT") if hasattr(gp, n)}
+_BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
+_CLAIM = getattr(gp, "GP_ERROR_IO_USB_CLAIM", -53)
+_NO_MEMORY = getattr(gp, "GP_ERROR_NO_MEMORY", -3)
+
+
+def parse_shutter(text: str) -> float | None:
+    """'1/250', '0.0100s', '30', '2.5"' -> seconds; 'bulb' and the like -> None."""
+    t = text.strip().lower().rstrip("s").rstrip('"').strip()
+    try:
+        if "/" in t:
+            num, den = t.split("/", 1)
+            return float(num) / float(den)
+        return float(t)
+    except ValueError:
+        return None
+
+
+def parse_fnumber(text: str) -> float | None:
+    m = re.search(r"(\d+(?:\.\d+)?)", text)
+    return float(m.group(1)) if m else None
+
+
+def parse_iso(text: str) -> int | str | None:
+    t = text.strip()
+    return int(t) if t.isdigit() else (t if t.lower().startswith("auto") else None)
+
+
+_RAM = ("internal ram", "sdram", "ram")
+_CARD = ("memory card", "card", "sd")
+
+
+def list_cameras() -> list[dict[str, Any]]:
+    cams = gp.Camera.autodetect()
+    return [{"id": cams.get_name(i), "model": cams.get_name(i), "port": cams.get_value(i)} for i in range(cams.count())]
+
+
+class StoreFull(CameraError):
+    """The camera's object store (RAM or card) is full."""
+
+
+def _explain(e: "gp.GPhoto2Error", action: str) -> CameraError:
+    code = e.code
+    if code == _NO_MEMORY:
+        return StoreFull(f"camera storage is full while trying to {action}; capture to RAM, or empty the card")
+    if code == _CLAIM:
+        return CameraError(f"could not claim the USB device while trying to {action}: another process holds the "
+                           "camera, usually the desktop's auto-mounter (gvfs-gphoto2-volume-monitor, or a photo "
+                           "app). Stop it (e.g. `pkill -f gvfs-gphoto2`) and try again.")
+    if code in _DISCONNECT or code == getattr(gp, "GP_ERROR_MODEL_NOT_FOUND", -105):
+        return CameraDisconnected(f"camera went away while trying to {action} ({e}); check the cable and that "
+                                  "the camera is on and in PTP mode")
+    return CameraError(f"camera refused to {action}: {e}")
+
+
+class GPhotoCamera(DriverBase):
+    """A camera found by libgphoto2.
+
+    Parameters
+    ----------
+    ident : str, optional
+        Model name (as ``gphoto2 --auto-detect`` prints it) or port (``usb:001,004``);
+        default: the first camera found.
+    raw_half_size : bool
+        Decode RAW by 2x2 binning of the Bayer quad (fast, no interpolation): measured
+        faster than a full demosaic (bench/bench_gphoto.py).
+    busy_retries : int
+        How often to retry when the camera says it is busy (-110).
+    before_trigger, before_download : callable, optional
+        Called with the frame index just before each trigger / each download. Tests use
+        ``before_download`` to set what libgphoto2's virtual camera serves for frame k
+        (it reads its one file at download time, not at capture time).
+    """
+
+    name = "gphoto"
+
+    def __init__(self, ident: str | None = None, raw_half_size: bool = True, busy_retries: int = 20,
+                 decode_workers: int = 2, before_trigger: Callable[[int], None] | None = None,
+                 before_download: Callable[[int], None] | None = None,
+                 download_timeout_s: float = 10.0, max_session_captures: int | None = None):
+        super().__init__()
+        self.ident = ident
+        self.raw_half_size = raw_half_size
+        self.busy_retries = busy_retries
+        self.decode_workers = decode_workers
+        self.before_trigger = before_trigger
+        self.before_download = before_download
+        self.download_timeout_s = download_timeout_s
+        self.max_session_captures = max_session_captures
+        self.camera: "gp.Camera | None" = None
+        self.model = None
+        self._captures_since_init = 0
+
+    # ------------------------------------------------------------------ open/close
+    def _connect(self) -> "gp.Camera":
+        cam = gp.Camera()
+        if self.ident:
+            found = list_cameras()
+            match = [c for c in found if self.ident in (c["model"], c["port"])]
+            if not match:
+                names = ", ".join(f"{c['model']} on {c['port']}" for c in found) or "none"
+                raise CameraError(f"no camera {self.ident!r} found; cameras seen: {names}")
+            ports = gp.PortInfoList()
+            ports.load()
+            cam.set_port_info(ports[ports.lookup_path(match[0]["port"])])
+            abil = gp.CameraAbilitiesList()
+            abil.load()
+            cam.set_abilities(abil[abil.lookup_model(match[0]["model"])])
+        self._retry(cam.init, "open the camera")
+        self._captures_since_init = 0
+        return cam
+
+    def open(self) -> None:
+        try:
+            cam = self._connect()
+        except CameraDisconnected as e:
+            raise CameraError(f"no camera found ({e}); connect it, switch it on and set USB mode to PTP") from None
+        self.camera = cam
+        try:
+            summary = cam.get_summary().text
+        except gp.GPhoto2Error:
+            summary = ""
+        if self.max_session_captures is None and "Manufacturer: GP" in summary and "Model: VC" in summary:
+            # libgphoto2's virtual camera holds 26 objects per session, deleted or not.
+            self.max_session_captures = 25
+        try:
+            self.model = cam.get_abilities().model
+        except gp.GPhoto2Error:
+            self.model = "?"
+        super().open()
+
+    def close(self) -> None:
+        if self.camera is not None:
+            try:
+                self.camera.exit()
+            except gp.GPhoto2Error:
+                pass
+        self.camera = None
+        super().close()
+
+    def _reinit(self) -> None:
+        """A fresh session empties the camera's object store. It must be a new Camera
+        object: libgphoto2 double-frees when one object is exited and initialised again."""
+        old, self.camera = self.camera, None
+        try:
+            old.exit()
+        except gp.GPhoto2Error:
+            pass
+        del old  # the old object must be gone before the new session starts (its teardown touches the port)
+        self.camera = self._connect()
+
+    def _retry(self, fn, action: str, *args):
+        delay = 0.02
+        for attempt in range(self.busy_retries + 1):
+            try:
+                return fn(*args)
+            except gp.GPhoto2Error as e:
+                if e.code == _BUSY and attempt < self.busy_retries:
+                    time.sleep(delay)  # "I/O in progress": the camera is still writing
+                    delay = min(delay * 2, 0.5)
+                    continue
+                raise _explain(e, action) from None
+
+    # ------------------------------------------------------------------ settings
+    def _widgets(self) -> dict[str, Any]:
+        cfg = self._retry(self.camera.get_config, "read settings")
+        found = {}
+        for ours, names in WIDGETS.items():
+            for n in names:
+                try:
+                    found[ours] = cfg.get_child_by_name(n)
+                    break
+                except gp.GPhoto2Error:
+                    continue
+        return found
+
+    @staticmethod
+    def _choices(w) -> list[str]:
+        try:
+            return [w.get_choice(i) for i in range(w.count_choices())]
+        except gp.GPhoto2Error:
+            return []
+
+    def settings(self) -> dict[str, SettingInfo]:
+        self._require_open()
+        out: dict[str, SettingInfo] = {}
+        for ours, w in self._widgets().items():
+            if ours == "burst_number":
+                continue
+            value = w.get_value()
+            choices = self._choices(w)
+            ro = bool(w.get_readonly())
+            if ours == "exposure_s":
+                secs = sorted({s for s in map(parse_shutter, choices) if s})
+                out[ours] = SettingInfo(ours, "float", parse_shutter(value), min(secs, default=None),
+                                        max(secs, default=None), choices=secs or None, readonly=ro)
+            elif ours == "aperture":
+                fs = [f for f in map(parse_fnumber, choices) if f]
+                out[ours] = SettingInfo(ours, "choice", parse_fnumber(value), choices=fs or None, readonly=ro)
+            elif ours == "iso":
+                isos = [i for i in map(parse_iso, choices) if i is not None]
+                out[ours] = SettingInfo(ours, "choice", parse_iso(value), choices=isos or None, readonly=ro)
+            elif ours == "capture_target":
+                out[ours] = SettingInfo(ours, "choice", self._target_name(value), choices=["ram", "card"], readonly=ro)
+            else:
+                out[ours] = SettingInfo(ours, "choice", value, choices=choices or None, readonly=ro)
+        return out
+
+    @staticmethod
+    def _target_name(v: str) -> str:
+        return "ram" if v.lower() in _RAM else "card" if v.lower().startswith(_CARD) else v
+
+    def check_settings(self, values: dict[str, Any]) -> None:
+        offered = self.settings()
+        for k in values:
+            if k not in offered:
+                raise UnsupportedSetting(f"this camera ({self.model}) does not offer {k!r}; it offers: "
+                                         f"{', '.join(sorted(offered)) or 'nothing we know'}")
+
+    def configure(self, **values: Any) -> None:
+        """Set settings in our words; exposure_s snaps to the nearest shutter speed offered."""
+        self._require_open()
+        self.check_settings(values)
+        ws = self._widgets()
+        for k, v in values.items():
+            w = ws[k]
+            choices = self._choices(w)
+            if k == "exposure_s":
+                cands = [(abs(parse_shutter(c) - float(v)) / float(v), c) for c in choices if parse_shutter(c)]
+                if not cands:
+                    raise UnsupportedSetting("camera offers no numeric shutter speeds")
+                err, text = min(cands)
+                if err > 0.25:
+                    raise UnsupportedSetting(f"exposure_s={v} is not near any shutter speed offered "
+                                             f"({', '.join(c for _, c in sorted(cands)[:5])} ...)")
+            elif k == "aperture":
+                text = next((c for c in choices if parse_fnumber(c) == float(v)), None)
+            elif k == "iso":
+                text = next((c for c in choices if str(parse_iso(c)).lower() == str(v).lower()), None)
+            elif k == "capture_target":
+                want = _RAM if v == "ram" else _CARD if v == "card" else (str(v).lower(),)
+                text = next((c for c in choices if c.lower() in want or c.lower().startswith(want)), None)
+            else:
+                text = v if v in choices else None
+            if text is None:
+                raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {self.settings()[k].choices}")
+            w.set_value(text)
+            self._retry(self.camera.set_single_config, f"set {k}", w.get_name(), w)
+
+    @contextmanager
+    def settings_restored(self):
+        """Whatever a burst changes, put the camera back as it was (like python-gphoto2's examples)."""
+        saved = {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
+        try:
+            yield self
+        finally:
+            if self.camera is not None:
+                try:
+                    ws = self._widgets()
+                    for k, v in saved.items():
+                        if ws[k].get_value() != v:
+                            ws[k].set_value(v)
+                            self.camera.set_single_config(ws[k].get_name(), ws[k])
+                except (gp.GPhoto2Error, CameraError):
+                    pass  # the camera is gone; nothing to restore
+
+    # ------------------------------------------------------------------ capture
+    def _trigger(self, k: int) -> float:
+        if self.before_trigger:
+            self.before_trigger(k)
+        t = time.monotonic()
+        self._retry(self.camera.trigger_capture, "trigger a capture")
+        self._captures_since_init += 1
+        return t
+
+    def _session_full(self) -> bool:
+        return self.max_session_captures is not None and self._captures_since_init >= self.max_session_captures
+
+    def _wait_file(self) -> "gp.CameraFilePath":
+        deadline = time.monotonic() + self.download_timeout_s
+        while time.monotonic() < deadline:
+            try:
+                kind, data = self.camera.wait_for_event(200)
+            except gp.GPhoto2Error as e:
+                raise _explain(e, "wait for the picture") from None
+            if kind == gp.GP_EVENT_FILE_ADDED:
+                return data
+        raise CameraDisconnected(f"no picture arrived within {self.download_timeout_s:.0f} s of the trigger")
+
+    def _download(self, path) -> bytes:
+        f = self._retry(self.camera.file_get, "download the picture", path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
+        data = bytes(memoryview(f.get_data_and_size()))
+        try:
+            self._retry(self.camera.file_delete, "delete the picture from the camera", path.folder, path.name)
+        except CameraError:
+            pass  # on a card that refuses deletion the picture just stays there
+        return data
+
+    def _decode(self, data: bytes, name: str):
+        dec = decode_bytes(data, name, raw_half_size=self.raw_half_size)
+        exp = exif_exposure_s(data) if data[:2] == b"\xff\xd8" else None
+        return dec, exp
+
+    def frames(self, n_frames: int | None = None, total_s: float | None = None,
+               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+        self._require_open()
+        with self.settings_restored():
+            if exposure_s is not None:
+                self.configure(exposure_s=exposure_s)
+            info = self.settings().get("exposure_s")
+            exp_setting = info.value if info else None
+            est_period = interval_s or max(exp_setting or 0.0, 0.2)
+            n = self.burst_length(n_frames, total_s, est_period)
+            t0 = time.monotonic()
+            pool = ThreadPoolExecutor(max_workers=self.decode_workers, thread_name_prefix="sssi-decode")
+            waiting: collections.deque[tuple[int, float, str, Future]] = collections.deque()
+            try:
+                if self._session_full():
+                    self._reinit()
+                t_trig = self._trigger(0)
+                for k in range(n):
+                    path = self._wait_file()
+                    stamp = t_trig - t0
+                    stop_after = total_s is not None and time.monotonic() - t0 >= total_s
+                    more = k + 1 < n and not stop_after
+                    # Pipelined: the camera exposes k+1 while we fetch k. Only when the session's
+                    # object store is full do we fetch first and start a fresh session.
+                    later = more and self._session_full()
+                    if more and not later:
+                        self._wait_interval(t0, k + 1, interval_s)
+                        try:
+                            t_trig = self._trigger(k + 1)
+                        except StoreFull:
+                            later = True
+                    if self.before_download:
+                        self.before_download(k)
+                    data = self._download(path)
+                    if later:
+                        self._reinit()
+                        self._wait_interval(t0, k + 1, interval_s)
+                        t_trig = self._trigger(k + 1)
+                    waiting.append((k, stamp, path.name, pool.submit(self._decode, data, path.name)))
+                    while waiting and (waiting[0][3].done() or len(waiting) > self.decode_workers):
+                        yield self._finish(waiting.popleft(), exp_setting)
+                    if stop_after:
+                        break
+                while waiting:
+                    yield self._finish(waiting.popleft(), exp_setting)
+            except CameraError:
+                # The camera went away: what was already downloaded is still delivered.
+                while waiting:
+                    yield self._finish(waiting.popleft(), exp_setting)
+                raise
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
+
+    @staticmethod
+    def _wait_interval(t0: float, k: int, interval_s: float | None) -> None:
+        if interval_s:
+            delay = t0 + k * interval_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def _finish(self, item, exp_setting) -> Frame:
+        k, stamp, name, fut = item
+        try:
+            dec, exp = fut.result()
+        except DecodeError as e:
+            # Reported and rejected downstream, never blended; the burst goes on.
+            self.stats.captured += 1
+            return Frame(pixels=np.zeros((1, 1), np.uint8), seq=k, t_start_s=stamp, exposure_s=exp_setting or 0.0,
+                         pixel_format=MONO8, metadata={"corrupt": f"{name}: {e}"})
+        self.stats.captured += 1
+        return Frame(pixels=dec.pixels, seq=k, t_start_s=stamp, exposure_s=exp or exp_setting or 0.0,
+                     pixel_format=dec.pixel_format, encoding=dec.encoding,
+                     metadata={"file": name, "camera": self.model, **dec.metadata})

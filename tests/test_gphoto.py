@@ -1,0 +1,165 @@
+"""The gphoto2 driver against libgphoto2's real PTP stack, on its virtual camera (no mock)."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+gp = pytest.importorskip("gphoto2", reason="python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
+
+from sssi_capture.capture import ExposureRequest, run_exposure  # noqa: E402
+from sssi_capture.scene import Scene, SimConfig  # noqa: E402
+
+import vcam  # noqa: E402
+from dng import dng_bytes, mosaic_rggb  # noqa: E402
+
+pytestmark = pytest.mark.gphoto
+
+
+@pytest.fixture(scope="module")
+def vcam_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("vcamera")
+    (d / vcam.SLOT).write_bytes(b"\0" * 1024)
+    vcam.enable(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cfg = SimConfig(width=480, height=320, color=True, n_frames=40, shake_px=5, seed=31, photons_full=3000)
+    sc = Scene(cfg)
+    return sc, [sc.frame(k) for k in range(cfg.n_frames)]
+
+
+def open_cam(vcam_dir, payloads, slot=None, **kw):
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    feeder = vcam.VirtualCamFeeder(vcam_dir, payloads, slot)  # before init: the slot size is fixed there
+    cam = GPhotoCamera(before_download=feeder.before_download, **kw)
+    cam.open()
+    return cam, feeder
+
+
+def test_finds_the_virtual_camera(vcam_dir):
+    from sssi_capture.drivers.gphoto import list_cameras
+
+    cams = list_cameras()
+    assert cams and "usb:" in cams[0]["port"]
+
+
+def test_jpeg_burst_is_decoded_linear_and_stacked_in_order(vcam_dir, scene, tmp_path):
+    sc, frames = scene
+    payloads = [vcam.jpeg_bytes(f.pixels) for f in frames[:10]]
+    cam, feeder = open_cam(vcam_dir, payloads)
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=10, name="dslr", blur_fill="off"), tmp_path)
+    finally:
+        cam.close()
+    assert feeder.served == list(range(10))
+    s = out.summary
+    assert s["frames_accepted"] == 10 and not out.partial
+    side = json.loads(open(out.paths["sidecar"]).read())
+    # Each frame's estimated shift matches the simulated shake: the right file arrived for each capture.
+    from sssi_capture.align import corner_rms_error
+
+    errs = [corner_rms_error(np.array(f["matrix"]), sc.true_transform(f["seq"]), (320, 480)) for f in side["frames"]]
+    assert max(errs) < 0.5, errs
+
+
+def test_config_get_set_and_restore(vcam_dir, scene):
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    sc, frames = scene
+    cam, _ = open_cam(vcam_dir, [vcam.jpeg_bytes(frames[0].pixels)])
+    try:
+        st = cam.settings()
+        assert {"exposure_s", "aperture", "capture_target"} <= set(st)
+        assert 0.01 in st["exposure_s"].choices
+        cam.configure(exposure_s=0.02, aperture=4.0)
+        st = cam.settings()
+        assert st["exposure_s"].value == pytest.approx(0.02) and st["aperture"].value == 4.0
+        with cam.settings_restored():
+            cam.configure(exposure_s=0.1)
+            assert cam.settings()["exposure_s"].value == pytest.approx(0.1)
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.02)
+        cam.configure(capture_target="ram")
+        assert cam.settings()["capture_target"].value == "ram"
+        with pytest.raises(UnsupportedSetting, match="does not offer 'iso'"):
+            cam.configure(iso=800)  # the virtual Nikon has no ISO widget: said, not ignored
+        with pytest.raises(UnsupportedSetting, match="not near any shutter speed"):
+            cam.configure(exposure_s=7.3)
+    finally:
+        cam.close()
+
+
+def test_burst_longer_than_the_virtual_store_reinitialises(vcam_dir, scene, tmp_path):
+    sc, frames = scene
+    payloads = [vcam.jpeg_bytes(f.pixels) for f in frames[:30]]
+    cam, feeder = open_cam(vcam_dir, payloads)
+    try:
+        got = list(cam.frames(n_frames=30))
+    finally:
+        cam.close()
+    assert [f.seq for f in got] == list(range(30))
+    assert feeder.served == list(range(30))
+    # The content is right after the re-init too: frame 29 is frame 29.
+    assert abs(float(got[29].pixels.mean()) - float(frames[29].pixels.mean())) < 2.0
+
+
+def test_dng_burst_through_the_virtual_camera(vcam_dir, scene, tmp_path):
+    from sssi_capture.color import frame_to_linear
+
+    sc, frames = scene
+    lin = [frame_to_linear(f) for f in frames[:6]]
+    payloads = [dng_bytes(mosaic_rggb(x)) for x in lin]
+    cam, _ = open_cam(vcam_dir, payloads)
+    try:
+        got = list(cam.frames(n_frames=6))
+        out = run_exposure(cam, ExposureRequest(n_frames=6, name="raw", blur_fill="off"), tmp_path)
+    finally:
+        cam.close()
+    f0 = got[0]
+    assert f0.pixels.dtype == np.uint16 and str(f0.pixel_format) == "rgb16" and f0.encoding.value == "linear"
+    assert f0.pixels.shape == (160, 240, 3)  # half-size: one RGB pixel per Bayer quad
+    # Linear: black and white levels applied, values match the scene's light.
+    want = lin[0][::2, ::2].mean()
+    assert abs(f0.pixels.mean() / 65535 - want) < 0.02
+    assert out.summary["frames_accepted"] == 6
+
+
+def test_corrupt_download_is_rejected_and_burst_goes_on(vcam_dir, scene, tmp_path):
+    sc, frames = scene
+    payloads = [vcam.jpeg_bytes(f.pixels) for f in frames[:6]]
+    payloads[3] = b"\xff\xd8 truncated garbage" + b"\x00" * 50
+    cam, _ = open_cam(vcam_dir, payloads)
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=6, name="bad", blur_fill="off"), tmp_path)
+    finally:
+        cam.close()
+    assert out.summary["frames_accepted"] == 5
+    assert out.summary["rejected_by_reason"] == {"corrupt": 1}
+
+
+def test_camera_gone_mid_burst_gives_partial_result(vcam_dir, scene, tmp_path):
+    """The virtual camera's file vanishing makes libgphoto2 fail the download with an I/O
+    error, as a pulled cable does; the frames before it are kept and marked partial."""
+    sc, frames = scene
+    payloads = [vcam.jpeg_bytes(f.pixels) for f in frames[:8]]
+    cam, feeder = open_cam(vcam_dir, payloads, download_timeout_s=1.0)
+
+    def pull_the_cable(k):
+        if k == 5:
+            (vcam_dir / vcam.SLOT).unlink()
+        else:
+            feeder.before_download(k)
+
+    cam.before_download = pull_the_cable
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=8, name="unplugged", blur_fill="off"), tmp_path)
+    finally:
+        cam.close()
+        feeder.write(payloads[0])
+    assert out.partial and out.stop_reason in ("disconnected", "camera_error")
+    assert out.summary["frames_accepted"] == 5
+    side = json.loads(open(out.paths["sidecar"]).read())
+    assert side["partial"] is True and side["errors"][0]["message"]
