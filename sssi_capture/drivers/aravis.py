@@ -1,0 +1,274 @@
+"""Machine-vision cameras through Aravis 0.8 (GenICam: GigE Vision and USB3 Vision).
+
+Frames stream from a pool of pre-allocated buffers; a buffer is returned to the pool
+as soon as its pixels are copied out. Anything but a complete buffer (missing packets,
+timeouts, size mismatches) is counted as dropped, with its status, and never passed on;
+a gap in frame ids counts too.
+
+Set-up: ``apt-get install gir1.2-aravis-0.8 aravis-tools libgirepository1.0-dev
+libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-2.0).
+``aravis:Fake_1`` is Aravis's in-process fake camera; ``arv-fake-gv-camera-0.8 -i
+127.0.0.1`` gives a GigE Vision one on loopback.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Iterator
+
+import numpy as np
+
+try:
+    import gi
+
+    gi.require_version("Aravis", "0.8")
+    from gi.repository import Aravis
+except (ImportError, ValueError) as e:
+    raise ImportError(
+        "the aravis driver needs Aravis 0.8 through PyGObject: apt-get install gir1.2-aravis-0.8 "
+        "libgirepository1.0-dev libcairo2-dev, then pip install 'pygobject<3.51' (or pip install aravis-python)"
+    ) from e
+
+from ..frames import Encoding, Frame, Layout, PixelFormat
+from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+
+# GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
+PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
+    "Mono8": (Layout.MONO, 8, np.uint8, 1),
+    "Mono10": (Layout.MONO, 10, np.uint16, 1),
+    "Mono12": (Layout.MONO, 12, np.uint16, 1),
+    "Mono16": (Layout.MONO, 16, np.uint16, 1),
+    "RGB8": (Layout.RGB, 8, np.uint8, 3),
+    "RGB8Packed": (Layout.RGB, 8, np.uint8, 3),
+    "BayerRG8": (Layout.BAYER_RGGB, 8, np.uint8, 1),
+    "BayerBG8": (Layout.BAYER_BGGR, 8, np.uint8, 1),
+    "BayerGR8": (Layout.BAYER_GRBG, 8, np.uint8, 1),
+    "BayerGB8": (Layout.BAYER_GBRG, 8, np.uint8, 1),
+    "BayerRG12": (Layout.BAYER_RGGB, 12, np.uint16, 1),
+    "BayerBG12": (Layout.BAYER_BGGR, 12, np.uint16, 1),
+    "BayerGR12": (Layout.BAYER_GRBG, 12, np.uint16, 1),
+    "BayerGB12": (Layout.BAYER_GBRG, 12, np.uint16, 1),
+    "BayerRG16": (Layout.BAYER_RGGB, 16, np.uint16, 1),
+    "BayerBG16": (Layout.BAYER_BGGR, 16, np.uint16, 1),
+    "BayerGR16": (Layout.BAYER_GRBG, 16, np.uint16, 1),
+    "BayerGB16": (Layout.BAYER_GBRG, 16, np.uint16, 1),
+}
+
+
+def list_cameras() -> list[dict[str, Any]]:
+    Aravis.update_device_list()
+    return [{"id": Aravis.get_device_id(i), "model": Aravis.get_device_model(i),
+             "vendor": Aravis.get_device_vendor(i), "protocol": Aravis.get_device_protocol(i),
+             "address": Aravis.get_device_address(i)} for i in range(Aravis.get_n_devices())]
+
+
+def frame_id_gap(last: int, cur: int) -> int:
+    """Frames missing between two frame ids. GigE Vision block ids are 16-bit and skip 0."""
+    if cur > last:
+        return cur - last - 1
+    if last <= 0xFFFF:
+        return (cur + 0xFFFF - last) % 0xFFFF - 1 if cur != last else 0
+    return 0  # a 64-bit id going backwards: the camera restarted its counter
+
+
+class AravisCamera(DriverBase):
+    """A GenICam camera by Aravis device id (``aravis-tools``: ``arv-tool-0.8`` lists them).
+
+    Parameters
+    ----------
+    ident : str, optional
+        Device id, e.g. ``Fake_1`` (in-process fake) or ``Aravis-Fake-GV01``; default: first found.
+    n_buffers : int
+        Buffers in the pool (more absorbs host hiccups at high frame rates).
+    packet_size : int, optional
+        GigE packet size; default: negotiate (1400 on loopback, where jumbo frames don't exist).
+    pop_timeout_s : float
+        A buffer wait longer than this counts as a stall; ``stall_limit_s`` without any
+        frame ends the burst as a disconnect.
+    """
+
+    name = "aravis"
+
+    def __init__(self, ident: str | None = None, n_buffers: int = 64, packet_size: int | None = None,
+                 pop_timeout_s: float = 0.5, stall_limit_s: float = 5.0):
+        super().__init__()
+        self.ident = ident
+        self.n_buffers = n_buffers
+        self.packet_size = packet_size
+        self.pop_timeout_s = pop_timeout_s
+        self.stall_limit_s = stall_limit_s
+        self.cam = None
+        self.last_stream_stats: dict[str, int] = {}
+
+    def open(self) -> None:
+        if self.ident is None or self.ident.startswith("Fake"):
+            Aravis.enable_interface("Fake")
+        try:
+            self.cam = Aravis.Camera.new(self.ident)
+        except Exception as e:  # GLib.Error
+            seen = ", ".join(c["id"] for c in list_cameras()) or "none"
+            raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}") from None
+        if self.cam.is_gv_device():
+            if self.packet_size or self._is_loopback():
+                self.cam.gv_set_packet_size(self.packet_size or 1400)
+            else:
+                try:
+                    self.cam.gv_auto_packet_size()
+                except Exception:
+                    pass
+            # The packet socket needs CAP_NET_RAW and a real interface; plain sockets work everywhere.
+            self.cam.gv_set_stream_options(Aravis.GvStreamOption.PACKET_SOCKET_DISABLED)
+        super().open()
+
+    def _is_loopback(self) -> bool:
+        try:
+            return self.cam.get_device().get_device_address().to_string().startswith("127.")
+        except Exception:
+            return False
+
+    def close(self) -> None:
+        self.cam = None  # GObject refcounting closes the device
+        super().close()
+
+    # ------------------------------------------------------------------ settings
+    def settings(self) -> dict[str, SettingInfo]:
+        self._require_open()
+        c = self.cam
+        out: dict[str, SettingInfo] = {}
+        try:
+            lo, hi = c.get_exposure_time_bounds()
+            out["exposure_s"] = SettingInfo("exposure_s", "float", c.get_exposure_time() / 1e6, lo / 1e6, hi / 1e6)
+        except Exception:
+            pass
+        try:
+            lo, hi = c.get_gain_bounds()
+            out["gain_db"] = SettingInfo("gain_db", "float", c.get_gain(), lo, hi)
+        except Exception:
+            pass
+        try:
+            lo, hi = c.get_frame_rate_bounds()
+            fr = c.get_frame_rate()
+            out["interval_s"] = SettingInfo("interval_s", "float", 1.0 / fr if fr else None, 1.0 / hi, 1.0 / lo)
+        except Exception:
+            pass
+        fmts = [f for f in c.dup_available_pixel_formats_as_strings() if f in PIXEL_FORMATS]
+        out["pixel_format"] = SettingInfo("pixel_format", "choice", c.get_pixel_format_as_string(), choices=fmts)
+        x, y, w, h = c.get_region()
+        wmin, wmax = c.get_width_bounds()
+        hmin, hmax = c.get_height_bounds()
+        out["width"] = SettingInfo("width", "int", w, wmin, wmax)
+        out["height"] = SettingInfo("height", "int", h, hmin, hmax)
+        out["offset_x"] = SettingInfo("offset_x", "int", x, 0, wmax - 1)
+        out["offset_y"] = SettingInfo("offset_y", "int", y, 0, hmax - 1)
+        return out
+
+    def configure(self, **values: Any) -> None:
+        self._require_open()
+        self.check_settings(values)
+        c = self.cam
+        try:
+            if "pixel_format" in values:
+                c.set_pixel_format_from_string(values["pixel_format"])
+            if {"width", "height", "offset_x", "offset_y"} & set(values):
+                x, y, w, h = c.get_region()
+                c.set_region(values.get("offset_x", x), values.get("offset_y", y), values.get("width", w),
+                             values.get("height", h))
+            if "exposure_s" in values:
+                c.set_exposure_time(values["exposure_s"] * 1e6)  # GenICam ExposureTime is in microseconds
+            if "gain_db" in values:
+                c.set_gain(values["gain_db"])
+            if "interval_s" in values:
+                c.set_frame_rate(1.0 / values["interval_s"])
+        except Exception as e:  # GLib.Error from the GenICam node
+            raise UnsupportedSetting(f"camera refused {values}: {e}") from None
+
+    def _count_drops(self, gap: int, failed: list[str]) -> None:
+        """``gap`` frames never arrived whole; name the ones whose buffer said why."""
+        gap = max(gap, len(failed))
+        for reason in failed:
+            self.stats.drop(reason)
+        if gap > len(failed):
+            self.stats.drop("frame_id_gap", gap - len(failed))
+
+    # ------------------------------------------------------------------ streaming
+    def frames(self, n_frames: int | None = None, total_s: float | None = None,
+               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+        self._require_open()
+        c = self.cam
+        if exposure_s is not None:
+            self.configure(exposure_s=exposure_s)
+        if interval_s is not None:
+            self.configure(interval_s=interval_s)
+        fmt_name = c.get_pixel_format_as_string()
+        if fmt_name not in PIXEL_FORMATS:
+            raise UnsupportedSetting(f"pixel format {fmt_name} is not handled; use one of {sorted(PIXEL_FORMATS)}")
+        layout, bits, dtype, ch = PIXEL_FORMATS[fmt_name]
+        fmt = PixelFormat(layout, bits)
+        exp = c.get_exposure_time() / 1e6
+        period = 1.0 / c.get_frame_rate()
+        n = self.burst_length(n_frames, total_s, period)
+        stream = c.create_stream(None, None)
+        if stream is None:
+            raise CameraError("could not create a stream; is another program streaming from this camera?")
+        if c.is_gv_device():
+            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.AUTO)
+        payload = c.get_payload()
+        for _ in range(self.n_buffers):
+            stream.push_buffer(Aravis.Buffer.new_allocate(payload))
+        t0_cam = None
+        last_id = None
+        failed: list[str] = []
+        delivered = 0
+        last_frame_at = time.monotonic()
+        c.start_acquisition()
+        try:
+            while delivered < n:
+                buf = stream.timeout_pop_buffer(int(self.pop_timeout_s * 1e6))
+                if buf is None:
+                    if time.monotonic() - last_frame_at > self.stall_limit_s:
+                        raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
+                                                 f"{self.stall_limit_s:.1f} s; cable or network down?")
+                    continue
+                try:
+                    status = buf.get_status()
+                    if status != Aravis.BufferStatus.SUCCESS:
+                        # Its frame id may be garbage; the gap at the next good frame counts it.
+                        failed.append(getattr(status, "value_nick", str(status)))
+                        continue
+                    fid = buf.get_frame_id()
+                    w, h = buf.get_image_width(), buf.get_image_height()
+                    data = buf.get_data()  # a copy: the buffer can go straight back to the pool
+                finally:
+                    stream.push_buffer(buf)
+                if last_id is not None:
+                    self._count_drops(frame_id_gap(last_id, fid), failed)
+                failed = []
+                last_id = fid
+                expect = w * h * ch * np.dtype(dtype).itemsize
+                if len(data) < expect:
+                    self.stats.drop("size_mismatch")
+                    continue
+                arr = np.frombuffer(data, dtype, count=w * h * ch)
+                arr = arr.reshape((h, w, ch) if ch > 1 else (h, w))
+                ts = buf.get_timestamp()
+                if t0_cam is None:
+                    t0_cam = ts
+                last_frame_at = time.monotonic()
+                self.stats.captured += 1
+                yield Frame(pixels=arr, seq=delivered, t_start_s=(ts - t0_cam) / 1e9, exposure_s=exp,
+                            pixel_format=fmt, encoding=Encoding.LINEAR,
+                            metadata={"frame_id": fid, "camera_timestamp_ns": ts,
+                                      "system_timestamp_ns": buf.get_system_timestamp()})
+                delivered += 1
+                if total_s is not None and (ts - t0_cam) / 1e9 + period > total_s:
+                    break
+        finally:
+            self._count_drops(len(failed), failed)  # failures after the last good frame
+            try:
+                c.stop_acquisition()
+            except Exception:
+                pass
+            try:
+                self.last_stream_stats = {stream.get_info_name(i): int(stream.get_info_uint64(i))
+                                          for i in range(stream.get_n_infos())}
+            except Exception:
+                self.last_stream_stats = {}

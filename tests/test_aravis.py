@@ -1,0 +1,141 @@
+"""The Aravis driver on Aravis's own fakes: the in-process Fake interface, and a GigE Vision
+fake camera process over loopback (arv-fake-gv-camera-0.8). Real GenICam stacks, no mocks."""
+import math
+import shutil
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import require_or_skip
+
+pytestmark = pytest.mark.aravis
+
+
+@pytest.fixture(scope="module")
+def aravis():
+    try:
+        from sssi_capture.drivers import aravis as mod
+    except ImportError as e:
+        require_or_skip(str(e))
+    return mod
+
+
+def test_missing_dependency_message_names_the_install(monkeypatch):
+    import builtins
+    import importlib
+    import sys
+
+    real_import = builtins.__import__
+
+    def fake_import(name, *a, **k):
+        if name == "gi" or name.startswith("gi."):
+            raise ImportError("No module named 'gi'")
+        return real_import(name, *a, **k)
+
+    monkeypatch.delitem(sys.modules, "sssi_capture.drivers.aravis", raising=False)
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+    with pytest.raises(ImportError, match=r"pygobject<3.51"):
+        importlib.import_module("sssi_capture.drivers.aravis")
+    monkeypatch.undo()
+    sys.modules.pop("sssi_capture.drivers.aravis", None)
+
+
+def test_fake_settings_round_trip(aravis):
+    cam = aravis.AravisCamera("Fake_1")
+    with cam:
+        st = cam.settings()
+        assert {"exposure_s", "gain_db", "pixel_format", "width", "height", "interval_s"} <= set(st)
+        assert st["exposure_s"].min > 0 and "Mono16" in st["pixel_format"].choices
+        cam.configure(exposure_s=0.0025, gain_db=3.0, pixel_format="Mono16", width=320, height=240, interval_s=0.01)
+        st = cam.settings()
+        assert st["exposure_s"].value == pytest.approx(0.0025)  # 2500 us on the wire
+        assert st["gain_db"].value == pytest.approx(3.0)
+        assert st["pixel_format"].value == "Mono16" and (st["width"].value, st["height"].value) == (320, 240)
+        assert st["interval_s"].value == pytest.approx(0.01, rel=1e-3)
+        fr = next(iter(cam.frames(n_frames=1)))
+        assert fr.pixels.shape == (240, 320) and fr.pixels.dtype == np.uint16
+        from sssi_capture.drivers.base import UnsupportedSetting
+
+        with pytest.raises(UnsupportedSetting):
+            cam.configure(exposure_s=1e4)  # beyond the camera's range: refused before it reaches the camera
+
+
+def test_fake_burst_stacked_end_to_end(aravis, tmp_path):
+    from sssi_capture.capture import ExposureRequest, run_exposure
+
+    cam = aravis.AravisCamera("Fake_1")
+    with cam:
+        cam.configure(width=640, height=480, pixel_format="Mono8", interval_s=1 / 200)
+        out = run_exposure(cam, ExposureRequest(n_frames=24, name="mv", blur_fill="off"), tmp_path)
+    s = out.summary
+    assert s["frames_accepted"] == 24 and s["dropped"]["camera"] == 0
+    import json
+
+    side = json.loads(open(out.paths["sidecar"]).read())
+    # The fake's diagonal ramp (value = x + y + frame) moves one grey level per frame. Along the
+    # ramp only tx + ty is observable (the aperture problem), and registration gets it exactly.
+    for f in side["frames"]:
+        m = np.array(f["matrix"])
+        assert m[0, 2] + m[1, 2] == pytest.approx(-f["seq"], abs=0.1), f
+    assert side["frames"][5]["t_start_s"] == pytest.approx(5 / 200, rel=0.05)
+
+
+@pytest.fixture(scope="module")
+def gv_camera(aravis):
+    exe = shutil.which("arv-fake-gv-camera-0.8")
+    if exe is None:
+        require_or_skip("arv-fake-gv-camera-0.8 not found (apt-get install aravis-tools)")
+    proc = subprocess.Popen([exe, "-i", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            ids = [c["id"] for c in aravis.list_cameras() if c["protocol"] == "GigEVision"]
+            if ids:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("the GigE fake camera did not show up on loopback")
+        yield ids[0]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+@pytest.mark.slow
+def test_gige_fake_over_loopback_settings_and_burst(aravis, gv_camera, tmp_path):
+    from sssi_capture.capture import ExposureRequest, run_exposure
+
+    cam = aravis.AravisCamera(gv_camera)
+    with cam:
+        assert cam.cam.gv_get_packet_size() == 1400  # loopback: no jumbo frames
+        cam.configure(width=640, height=480, pixel_format="Mono8", interval_s=1 / 60, exposure_s=0.004)
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.004)
+        out = run_exposure(cam, ExposureRequest(n_frames=20, name="gige", blur_fill="off"), tmp_path)
+    assert out.summary["frames_accepted"] == 20
+
+
+@pytest.mark.slow
+def test_gige_dropped_frames_are_counted_exactly(aravis, gv_camera):
+    """Two buffers and a slow consumer: the camera keeps sending, frames are lost, and every
+    lost frame is counted (frame-id gaps), none passed on."""
+    cam = aravis.AravisCamera(gv_camera, n_buffers=2)
+    with cam:
+        cam.configure(width=1280, height=720, pixel_format="Mono8", interval_s=1 / 30)
+        ids = []
+        for fr in cam.frames(n_frames=12):
+            ids.append(fr.metadata["frame_id"])
+            time.sleep(0.1)
+    assert [f for f in ids] == sorted(ids)
+    missing = (ids[-1] - ids[0] + 1) - len(ids)
+    assert missing > 0
+    assert cam.stats.dropped == missing
+    assert cam.stats.captured == 12
+
+
+def test_frame_id_gap_wraps_like_gige_block_ids(aravis):
+    g = aravis.frame_id_gap
+    assert g(10, 11) == 0 and g(10, 14) == 3
+    assert g(0xFFFF, 1) == 0  # 65535 -> 1: block id 0 is never used
+    assert g(0xFFFE, 2) == 2
