@@ -1,0 +1,288 @@
+"""UVC and other V4L2 cameras, through linuxpy.
+
+Two layers, as in linuxpy itself: linuxpy's function layer (``set_format``,
+``request_and_query_buffers``, ``dequeue_buffer`` ...) sends every request through one
+function, ``linuxpy.video.device.ioctl``; this module adds the device layer on top
+(settings in our words, mmap streaming, decoding, drop counting). The tests replace
+that one function with a fake device (``tests/fake_v4l2.py``), because these machines
+have no /dev/video and cannot load vivid or v4l2loopback.
+"""
+from __future__ import annotations
+
+import errno
+import mmap
+import os
+import select
+import time
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+
+try:
+    import linuxpy.video.device as lvd
+    from linuxpy.video import raw
+except ImportError as e:  # pragma: no cover
+    raise ImportError("the v4l2 driver needs linuxpy: pip install 'sssi-capture[v4l2]'") from e
+
+from ..frames import Encoding, Frame, Layout, PixelFormat
+from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+
+CAPTURE = raw.BufType.VIDEO_CAPTURE
+MMAP = raw.Memory.MMAP
+
+# fourcc -> (our layout, bits, encoding); decoding is in _decode.
+FORMATS: dict[str, tuple[Layout, int, Encoding]] = {
+    "GREY": (Layout.MONO, 8, Encoding.LINEAR),
+    "Y16 ": (Layout.MONO, 16, Encoding.LINEAR),
+    "YUYV": (Layout.RGB, 8, Encoding.SRGB),  # webcams deliver display-encoded YUV
+    "MJPG": (Layout.RGB, 8, Encoding.SRGB),
+    "BGR3": (Layout.RGB, 8, Encoding.SRGB),
+    "RGB3": (Layout.RGB, 8, Encoding.SRGB),
+    "BA81": (Layout.BAYER_BGGR, 8, Encoding.LINEAR),
+    "GBRG": (Layout.BAYER_GBRG, 8, Encoding.LINEAR),
+    "GRBG": (Layout.BAYER_GRBG, 8, Encoding.LINEAR),
+    "RGGB": (Layout.BAYER_RGGB, 8, Encoding.LINEAR),
+}
+CID_EXPOSURE_AUTO = raw.ControlID.EXPOSURE_AUTO
+CID_EXPOSURE_ABSOLUTE = raw.ControlID.EXPOSURE_ABSOLUTE  # units of 100 us
+CID_GAIN = raw.ControlID.GAIN
+EXPOSURE_MANUAL = 1
+
+
+def fourcc_str(code: int) -> str:
+    return "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4))
+
+
+def fourcc(s: str) -> int:
+    return raw.v4l2_fourcc(*s)
+
+
+def list_cameras() -> list[dict[str, Any]]:
+    out = []
+    for p in sorted(os.listdir("/dev")) if os.path.isdir("/dev") else []:
+        if p.startswith("video"):
+            out.append({"id": f"/dev/{p}", "model": "V4L2 device"})
+    return out
+
+
+class V4L2Camera(DriverBase):
+    """A V4L2 capture device (``/dev/videoN``), streamed with mmap buffers.
+
+    Parameters
+    ----------
+    path : str
+        Device node.
+    n_buffers : int
+        Driver buffers to request.
+    pixel_format : str
+        fourcc to ask for (GREY, Y16, YUYV, MJPG, BGR3, RGB3, BA81/GBRG/GRBG/RGGB).
+    """
+
+    name = "v4l2"
+
+    def __init__(self, path: str = "/dev/video0", n_buffers: int = 8, pixel_format: str = "GREY",
+                 width: int = 640, height: int = 480, timeout_s: float = 2.0):
+        super().__init__()
+        self.path = path
+        self.n_buffers = n_buffers
+        self.want = {"pixel_format": pixel_format, "width": width, "height": height}
+        self.timeout_s = timeout_s
+        self.fd: int | None = None
+        self.fmt: raw.v4l2_format | None = None
+        self.controls: dict[int, raw.v4l2_query_ext_ctrl] = {}
+
+    # ------------------------------------------------------------------ open/close
+    def open(self) -> None:
+        try:
+            self.fd = os.open(self.path, os.O_RDWR | os.O_NONBLOCK)
+        except FileNotFoundError:
+            raise CameraError(f"{self.path} does not exist; is the camera plugged in (ls /dev/video*)?") from None
+        except PermissionError:
+            raise CameraError(f"no permission to open {self.path}; add the user to the 'video' group") from None
+        try:
+            caps = lvd.read_capabilities(self.fd)
+            dev_caps = caps.device_caps or caps.capabilities
+            if not dev_caps & raw.Capability.VIDEO_CAPTURE or not dev_caps & raw.Capability.STREAMING:
+                raise CameraError(f"{self.path} ({caps.card.decode(errors='replace')}) is not a streaming capture "
+                                  "device; try another /dev/videoN (UVC cameras expose a metadata node too)")
+            self.card = caps.card.decode(errors="replace")
+            self.controls = {cid: q for cid in (CID_EXPOSURE_AUTO, CID_EXPOSURE_ABSOLUTE, CID_GAIN)
+                             if (q := self._query_control(cid)) is not None}
+            self._set_format(**self.want)
+        except BaseException:
+            os.close(self.fd)
+            self.fd = None
+            raise
+        super().open()
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        super().close()
+
+    def _query_control(self, cid: int):
+        q = raw.v4l2_query_ext_ctrl()
+        q.id = cid
+        try:
+            lvd.ioctl(self.fd, raw.IOC.QUERY_EXT_CTRL, q)
+        except OSError as e:
+            if e.errno == errno.EINVAL:
+                return None
+            raise
+        return q
+
+    def formats(self) -> list[str]:
+        out = []
+        for i in range(64):
+            d = raw.v4l2_fmtdesc()
+            d.index, d.type = i, CAPTURE
+            try:
+                lvd.ioctl(self.fd, raw.IOC.ENUM_FMT, d)
+            except OSError:
+                break
+            out.append(fourcc_str(d.pixelformat))
+        return out
+
+    def _set_format(self, pixel_format: str, width: int, height: int) -> None:
+        pf = pixel_format.ljust(4)
+        if pf not in FORMATS:
+            raise UnsupportedSetting(f"pixel format {pixel_format!r} not handled; use one of {sorted(FORMATS)}")
+        offered = self.formats()
+        if offered and pf not in offered:
+            raise UnsupportedSetting(f"{self.path} does not offer {pixel_format!r}; it offers {offered}")
+        self.fmt = lvd.set_format(self.fd, CAPTURE, width, height, pf)
+        got = fourcc_str(self.fmt.fmt.pix.pixelformat)
+        if got != pf:
+            raise UnsupportedSetting(f"{self.path} gave {got!r} instead of {pixel_format!r}")
+
+    # ------------------------------------------------------------------ settings
+    def settings(self) -> dict[str, SettingInfo]:
+        self._require_open()
+        pix = self.fmt.fmt.pix
+        out = {"pixel_format": SettingInfo("pixel_format", "choice", fourcc_str(pix.pixelformat).strip(),
+                                           choices=[f.strip() for f in self.formats() if f in FORMATS]),
+               "width": SettingInfo("width", "int", pix.width, 16, 16384),
+               "height": SettingInfo("height", "int", pix.height, 16, 16384)}
+        if CID_EXPOSURE_ABSOLUTE in self.controls:
+            q = self.controls[CID_EXPOSURE_ABSOLUTE]
+            cur = lvd.get_control(self.fd, CID_EXPOSURE_ABSOLUTE)
+            out["exposure_s"] = SettingInfo("exposure_s", "float", cur * 1e-4, q.minimum * 1e-4, q.maximum * 1e-4)
+        if CID_GAIN in self.controls:
+            q = self.controls[CID_GAIN]
+            # V4L2 gain has no unit; we report the driver's raw value under gain_db only if asked to.
+            out["gain"] = SettingInfo("gain", "int", lvd.get_control(self.fd, CID_GAIN), q.minimum, q.maximum)
+        try:
+            fps = lvd.get_fps(self.fd, CAPTURE)
+            out["interval_s"] = SettingInfo("interval_s", "float", float(1 / fps) if fps else None, 1e-4, 10.0)
+        except OSError:
+            pass
+        return out
+
+    def configure(self, **values: Any) -> None:
+        self._require_open()
+        self.check_settings(values)
+        if {"pixel_format", "width", "height"} & set(values):
+            pix = self.fmt.fmt.pix
+            self._set_format(values.get("pixel_format", fourcc_str(pix.pixelformat)),
+                             values.get("width", pix.width), values.get("height", pix.height))
+        if "exposure_s" in values:
+            if CID_EXPOSURE_AUTO in self.controls:
+                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, EXPOSURE_MANUAL)
+            lvd.set_control(self.fd, CID_EXPOSURE_ABSOLUTE, int(round(values["exposure_s"] * 1e4)))
+        if "gain" in values:
+            lvd.set_control(self.fd, CID_GAIN, int(values["gain"]))
+        if "interval_s" in values:
+            lvd.set_fps(self.fd, CAPTURE, 1.0 / values["interval_s"])
+
+    # ------------------------------------------------------------------ streaming
+    def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
+        pix = self.fmt.fmt.pix
+        w, h, bpl = pix.width, pix.height, pix.bytesperline or pix.width
+        f = fourcc_str(pix.pixelformat)
+        buf = np.frombuffer(data, np.uint8, count=nbytes)
+        if f == "MJPG":
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if nbytes < bpl * h:
+            return None  # short frame: never passed on
+        rows = buf[:bpl * h].reshape(h, bpl)
+        if f in ("GREY", "BA81", "GBRG", "GRBG", "RGGB"):
+            return rows[:, :w].copy()
+        if f == "Y16 ":
+            return rows[:, :2 * w].copy().view("<u2").reshape(h, w)
+        if f == "YUYV":
+            return cv2.cvtColor(rows[:, :2 * w].reshape(h, w, 2), cv2.COLOR_YUV2RGB_YUYV)
+        if f == "BGR3":
+            return cv2.cvtColor(rows[:, :3 * w].reshape(h, w, 3), cv2.COLOR_BGR2RGB)
+        if f == "RGB3":
+            return rows[:, :3 * w].reshape(h, w, 3).copy()
+        return None
+
+    def frames(self, n_frames: int | None = None, total_s: float | None = None,
+               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+        self._require_open()
+        if exposure_s is not None:
+            self.configure(exposure_s=exposure_s)
+        if interval_s is not None:
+            self.configure(interval_s=interval_s)
+        info = self.settings()
+        exp = info["exposure_s"].value if "exposure_s" in info else 0.0
+        period = info.get("interval_s").value if info.get("interval_s") and info["interval_s"].value else 1 / 30
+        n = self.burst_length(n_frames, total_s, period)
+        layout, bits, enc = FORMATS[fourcc_str(self.fmt.fmt.pix.pixelformat)]
+        fmt = PixelFormat(layout, bits)
+        bufs = lvd.request_and_query_buffers(self.fd, CAPTURE, MMAP, self.n_buffers)
+        maps = [lvd.mmap_from_buffer(self.fd, b) for b in bufs]
+        try:
+            for b in bufs:
+                lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
+            lvd.stream_on(self.fd, CAPTURE)
+            last_seq = None
+            t0 = None
+            delivered = 0
+            while delivered < n:
+                r, _, _ = select.select([self.fd], [], [], self.timeout_s)
+                if not r:
+                    raise CameraDisconnected(f"no frame from {self.path} for {self.timeout_s:.1f} s")
+                try:
+                    b = lvd.dequeue_buffer(self.fd, CAPTURE, MMAP)
+                except OSError as e:
+                    if e.errno == errno.EAGAIN:
+                        continue
+                    if e.errno in (errno.ENODEV, errno.EIO):
+                        raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
+                    raise
+                try:
+                    if last_seq is not None and b.sequence > last_seq + 1:
+                        self.stats.drop("sequence_gap", b.sequence - last_seq - 1)
+                    last_seq = b.sequence
+                    if b.flags & raw.BufferFlag.ERROR:
+                        self.stats.drop("buffer_error")
+                        continue
+                    pixels = self._decode(memoryview(maps[b.index]), b.bytesused)
+                finally:
+                    lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
+                if pixels is None:
+                    self.stats.drop("undecodable")
+                    continue
+                ts = b.timestamp.secs + b.timestamp.usecs * 1e-6
+                t0 = ts if t0 is None else t0
+                self.stats.captured += 1
+                yield Frame(pixels=pixels, seq=delivered, t_start_s=ts - t0, exposure_s=exp, pixel_format=fmt,
+                            encoding=enc, metadata={"sequence": b.sequence, "card": self.card})
+                delivered += 1
+                if total_s is not None and ts - t0 + period > total_s:
+                    break
+        finally:
+            try:
+                lvd.stream_off(self.fd, CAPTURE)
+            except OSError:
+                pass
+            for m in maps:
+                m.close()
+            try:
+                lvd.free_buffers(self.fd, CAPTURE, MMAP)
+            except OSError:
+                pass

@@ -1,0 +1,108 @@
+"""The V4L2 driver against a fake device at the ioctl boundary (see fake_v4l2.py: no /dev/video here)."""
+import numpy as np
+import pytest
+
+pytest.importorskip("linuxpy", reason="linuxpy not installed (pip install 'sssi-capture[test]')")
+
+from fake_v4l2 import FakeV4L2Device  # noqa: E402
+
+from sssi_capture.drivers.base import CameraDisconnected, UnsupportedSetting  # noqa: E402
+from sssi_capture.drivers.v4l2 import V4L2Camera  # noqa: E402
+
+
+@pytest.fixture
+def node(tmp_path):
+    return tmp_path / "video0"
+
+
+@pytest.mark.parametrize("fmt,shape,dtype", [("GREY", (48, 64), np.uint8), ("Y16", (48, 64), np.uint16),
+                                             ("YUYV", (48, 64, 3), np.uint8), ("BGR3", (48, 64, 3), np.uint8),
+                                             ("RGGB", (48, 64), np.uint8)])
+def test_streams_each_format_with_mmap(node, fmt, shape, dtype):
+    with FakeV4L2Device(node) as dev:
+        cam = V4L2Camera(str(node), pixel_format=fmt, width=64, height=48, n_buffers=4)
+        with cam:
+            frames = list(cam.frames(n_frames=10))
+        assert [f.seq for f in frames] == list(range(10))
+        f = frames[3]
+        assert f.pixels.shape == shape and f.pixels.dtype == dtype
+        want = FakeV4L2Device._pattern(3, fmt.ljust(4), 64, 48)
+        if fmt == "GREY":
+            assert f.pixels.tobytes() == want  # frame 3's bytes, from buffer (3 % 4) through mmap
+        if fmt == "Y16":
+            assert f.pixels.tobytes() == want
+        assert f.t_start_s == pytest.approx(3 / 60, abs=1e-5)
+        for req in ("REQBUFS", "QUERYBUF", "QBUF", "DQBUF", "STREAMON", "STREAMOFF"):
+            assert req in dev.log
+        assert cam.stats.dropped == 0
+
+
+def test_mjpeg_is_decoded(node):
+    import cv2
+
+    def render(k, fmt, w, h):
+        ok, buf = cv2.imencode(".jpg", np.full((h, w, 3), 40 + k, np.uint8))
+        return buf.tobytes()
+
+    with FakeV4L2Device(node, render=render, formats=("MJPG",)):
+        with V4L2Camera(str(node), pixel_format="MJPG", width=64, height=48) as cam:
+            fr = list(cam.frames(n_frames=3))
+    assert fr[2].pixels.shape == (48, 64, 3) and abs(int(fr[2].pixels.mean()) - 42) <= 1
+    assert fr[2].encoding.value == "srgb"
+
+
+def test_sequence_gaps_count_as_dropped(node):
+    with FakeV4L2Device(node, skip_sequences={3, 4, 9}):
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            frames = list(cam.frames(n_frames=10))
+    assert len(frames) == 10
+    assert cam.stats.dropped == 3 and cam.stats.dropped_reasons == {"sequence_gap": 3}
+    assert [f.metadata["sequence"] for f in frames][:4] == [0, 1, 2, 5]
+
+
+def test_exposure_and_gain_through_controls(node):
+    from linuxpy.video import raw
+
+    with FakeV4L2Device(node) as dev:
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            st = cam.settings()
+            assert st["exposure_s"].max == pytest.approx(1.0)
+            cam.configure(exposure_s=0.02, gain=40, interval_s=1 / 120)
+            assert dev.controls[raw.ControlID.EXPOSURE_ABSOLUTE][2] == 200  # 100 us units
+            assert dev.controls[raw.ControlID.EXPOSURE_AUTO][2] == 1  # manual
+            st = cam.settings()
+            assert st["exposure_s"].value == pytest.approx(0.02) and st["gain"].value == 40
+            assert st["interval_s"].value == pytest.approx(1 / 120)
+            with pytest.raises(UnsupportedSetting):
+                cam.configure(exposure_s=5.0)
+            with pytest.raises(UnsupportedSetting, match="not offered"):
+                cam.configure(pixel_format="RGB3")
+
+
+def test_device_gone_mid_stream_keeps_frames_and_raises(node):
+    with FakeV4L2Device(node, vanish_after=4):
+        cam = V4L2Camera(str(node), width=64, height=48)
+        got = []
+        with cam, pytest.raises(CameraDisconnected):
+            for f in cam.frames(n_frames=10):
+                got.append(f)
+    assert len(got) == 4
+
+
+def test_burst_through_the_pipeline(node, tmp_path):
+    from sssi_capture.capture import ExposureRequest, run_exposure
+    from sssi_capture.scene import Scene, SimConfig
+
+    sc = Scene(SimConfig(width=160, height=120, n_frames=8, bit_depth=8, encoding="linear", seed=4))
+    frames = [sc.frame(k).pixels for k in range(8)]
+    with FakeV4L2Device(node, render=lambda k, f, w, h: frames[k % 8].tobytes()):
+        with V4L2Camera(str(node), width=160, height=120) as cam:
+            out = run_exposure(cam, ExposureRequest(n_frames=8, name="uvc", blur_fill="off"), tmp_path)
+    assert out.summary["frames_accepted"] == 8
+
+
+def test_missing_node_names_the_fix(tmp_path):
+    from sssi_capture.drivers.base import CameraError
+
+    with pytest.raises(CameraError, match="plugged in"):
+        V4L2Camera(str(tmp_path / "video9")).open()
