@@ -379,6 +379,8 @@ class Daemon:
                 while len(self.results) > 100:
                     self.results.pop(next(iter(self.results)))
                 self.last_result = outcome.name
+                emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
+                                      "stop_reason": outcome.stop_reason})
                 if outcome.stop_reason in ("disconnected", "camera_error", "stall"):
                     self._drop_camera()
             except ExposureFailed as e:

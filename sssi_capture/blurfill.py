@@ -78,6 +78,30 @@ def make_blur_fill(mode: str, config: BlurConfig | None = None) -> BlurFill | No
     raise ValueError(f"blur fill mode {mode!r} unknown; use off, paper or auto")
 
 
+def _sq(d: np.ndarray) -> np.ndarray:
+    """Squared length of a 2-vector field (faster than summing over the last axis)."""
+    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+
+
+def _merge_boxes(boxes: list[list[int]]) -> list[list[int]]:
+    """Merge overlapping [x0, y0, x1, y1] boxes until none overlap."""
+    boxes = [list(b) for b in boxes]
+    merged = True
+    while merged:
+        merged = False
+        out: list[list[int]] = []
+        for b in boxes:
+            for o in out:
+                if b[0] < o[2] and o[0] < b[2] and b[1] < o[3] and o[1] < b[3]:
+                    o[0], o[1], o[2], o[3] = min(o[0], b[0]), min(o[1], b[1]), max(o[2], b[2]), max(o[3], b[3])
+                    merged = True
+                    break
+            else:
+                out.append(b)
+        boxes = out
+    return boxes
+
+
 def _grey_u8(img: np.ndarray, unit: float) -> np.ndarray:
     """Perceptual (square-root) 8-bit grey of a linear image, for flow estimation."""
     g = img if img.ndim == 2 else cv2.cvtColor(img.astype(np.float32, copy=False), cv2.COLOR_RGB2GRAY)
@@ -183,7 +207,7 @@ class AutoBlurFill:
         self._mask_small: np.ndarray | None = None  # where any gap moved, working scale
         self._grey_scale: float | None = None
         self._dis_detect = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
-        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -240,30 +264,43 @@ class AutoBlurFill:
         ga, gb = self._small_u8(a.grey_small), self._small_u8(b.grey_small)
         flow = self._dis_detect.calc(ga, gb, None)
         mag = np.hypot(flow[..., 0], flow[..., 1]) * f
-        moving = (mag >= cfg.background_px).astype(np.uint8)
+        # Moving means: the flow says so AND the pixels really changed. Flow alone invents
+        # motion in flat or noisy areas; the change test (against the noise floor, from the
+        # median difference) throws that out.
+        diff = cv2.GaussianBlur(cv2.absdiff(ga, gb), (5, 5), 0)
+        thr = max(3.0, 3.0 * float(np.median(diff)))
+        moving = ((mag >= cfg.background_px) & (diff > thr)).astype(np.uint8)
         moving = cv2.morphologyEx(moving, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         info["moving_fraction"] = round(float(moving.mean()), 5)
         if not moving.any():
             info["max_motion_px"] = round(float(mag.max()), 3)
             return
-        reach = int(math.ceil(float(mag[moving > 0].max()) / f)) + 2
-        grown = cv2.dilate(moving, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1)))
-        np.maximum(self._mask_small, grown.astype(np.float32), out=self._mask_small)
-        n_lab, _, boxes, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+        # Each moving blob grows by its own largest motion (the trail it sweeps), not the global one.
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(moving, connectivity=8)
+        blob_max = np.zeros(n_lab)
+        on = moving > 0
+        np.maximum.at(blob_max, labels[on], mag[on])
+        boxes = []
+        for i in range(1, n_lab):
+            x, y, w, h, _area = stats[i]
+            r = int(math.ceil(blob_max[i] / f)) + 1
+            boxes.append([max(0, x - r), max(0, y - r), min(ga.shape[1], x + w + r), min(ga.shape[0], y + h + r)])
+        boxes = _merge_boxes(boxes)
+        for x0, y0, x1, y1 in boxes:
+            cv2.rectangle(self._mask_small, (x0, y0), (x1 - 1, y1 - 1), 1.0, -1)
         H, W = a.image.shape[:2]
         regions = []
-        for x, y, w, h, area in boxes[1:]:
-            x0, y0 = max(0, x * f - 8), max(0, y * f - 8)
-            x1, y1 = min(W, (x + w) * f + 8), min(H, (y + h) * f + 8)
-            regions.append(self._render_region(a, b, (y0, y1, x0, x1), dt, e, gap_time, info))
+        for x0, y0, x1, y1 in boxes:
+            box = (max(0, y0 * f - 8), min(H, y1 * f + 8), max(0, x0 * f - 8), min(W, x1 * f + 8))
+            regions.append(self._render_region(a, b, box, dt, e, gap_time, info))
         info["regions"] = regions
 
     def _render_region(self, a: AlignedFrame, b: AlignedFrame, box, dt, e, gap_time, info) -> dict[str, Any]:
         cfg = self.cfg
         y0, y1, x0, x1 = box
         H, W = a.image.shape[:2]
-        ia = a.image[y0:y1, x0:x1].astype(np.float32) * (1.0 / a.unit)
-        ib = b.image[y0:y1, x0:x1].astype(np.float32) * (1.0 / b.unit)
+        ia = a.image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / a.unit)
+        ib = b.image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / b.unit)
         h, w = ia.shape[:2]
         ff = max(1, int(round(min(H, W) / cfg.flow_short_side)))
         hs, ws = max(8, h // ff), max(8, w // ff)
@@ -271,70 +308,87 @@ class AutoBlurFill:
         sb = cv2.resize(_grey_u8(ib, 1.0), (ws, hs), interpolation=cv2.INTER_AREA)
         fa = self._dis.calc(sa, sb, None)  # A -> B, flow-scale pixels
         fb = self._dis.calc(sb, sa, None)  # B -> A
-        yy, xx = np.mgrid[0:hs, 0:ws].astype(np.float32)
+        grid_s = np.dstack(np.meshgrid(np.arange(ws, dtype=np.float32), np.arange(hs, dtype=np.float32)))
         # Forward-backward consistency: a point's trip A -> B -> A should come home.
-        back_at_a = cv2.remap(fb, xx + fa[..., 0], yy + fa[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        back_at_b = cv2.remap(fa, xx + fb[..., 0], yy + fb[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        tol = cfg.fb_tolerance_px / ff
-        ca = np.exp(-np.sum((fa + back_at_a) ** 2, axis=2) / (tol * tol)).astype(np.float32)
-        cb = np.exp(-np.sum((fb + back_at_b) ** 2, axis=2) / (tol * tol)).astype(np.float32)
+        back_at_a = cv2.remap(fb, grid_s + fa, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        back_at_b = cv2.remap(fa, grid_s + fb, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        tol2 = (cfg.fb_tolerance_px / ff) ** 2
+        ca = np.exp(-_sq(fa + back_at_a) / tol2).astype(np.float32)
+        cb = np.exp(-_sq(fb + back_at_b) / tol2).astype(np.float32)
         mag_a = np.hypot(fa[..., 0], fa[..., 1])
         mag_b = np.hypot(fb[..., 0], fb[..., 1])
         max_motion = float(max(mag_a.max(), mag_b.max())) * ff
         # Candidates for the motion field at time tau: every pixel of A (moving +tau*v) and of B.
-        px = np.concatenate([xx.ravel(), xx.ravel()])
-        py = np.concatenate([yy.ravel(), yy.ravel()])
+        xx, yy = grid_s[..., 0].ravel(), grid_s[..., 1].ravel()
+        px, py = np.concatenate([xx, xx]), np.concatenate([yy, yy])
         vx = np.concatenate([fa[..., 0].ravel(), -fb[..., 0].ravel()])
         vy = np.concatenate([fa[..., 1].ravel(), -fb[..., 1].ravel()])
         along = np.concatenate([np.ones(hs * ws, np.float32), -np.ones(hs * ws, np.float32)])
-        prio = np.concatenate([(mag_a * (0.25 + ca)).ravel(), (mag_b * (0.25 + cb)).ravel()])
+        # Priority buckets (static < moving < moving and trusted), radix-sorted: where several
+        # candidates land on one pixel, the last written wins, i.e. the trusted foreground.
+        still = cfg.background_px / ff
+        prio = np.concatenate([((mag_a >= still).astype(np.uint8) * (1 + (ca > 0.5))).ravel(),
+                               ((mag_b >= still).astype(np.uint8) * (1 + (cb > 0.5))).ravel()])
         order = np.argsort(prio, kind="stable")
         px, py, vx, vy, along = (v[order] for v in (px, py, vx, vy, along))
+        # In-betweens: each one is made from motion-blurred keyframes, so it already smears over
+        # the blur length v*e; spaced by that length (or step_px if longer) they tile the gap
+        # like one continuous exposure. Each weighs gap_time / S.
         span_frac = gap_time / dt
-        s = int(min(cfg.max_inbetweens, max(1, math.ceil(max_motion * span_frac / cfg.step_px))))
+        spacing = max(cfg.step_px, max_motion * e / dt)
+        s = int(min(cfg.max_inbetweens, max(1, math.ceil(max_motion * span_frac / spacing))))
         lo = 0.5 * e / dt
         taus = lo + (np.arange(s) + 0.5) / s * (1 - 2 * lo)
-        wt = gap_time / s
+        wt = np.float32(gap_time / s)
         acc = np.zeros_like(ia)
+        cross_a = np.zeros((hs, ws), np.float32)  # sum of weights of the cross-fade fallback, applied once
+        cross_b = np.zeros((hs, ws), np.float32)
         fallback = 0.0
-        gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+        grid_f = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
         ch = ia.ndim == 3
         for tau in map(float, taus):
-            v = self._motion_at(px, py, vx, vy, along, float(tau), hs, ws)
+            v = self._motion_at(px, py, vx, vy, along, tau, hs, ws)
             # Trust: does each frame's own flow agree with the projected motion where we sample it?
-            va = cv2.remap(fa, xx - tau * v[..., 0], yy - tau * v[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            vb = cv2.remap(-fb, xx + (1 - tau) * v[..., 0], yy + (1 - tau) * v[..., 1], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-            ka = cv2.remap(ca, xx - tau * v[..., 0], yy - tau * v[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            kb = cv2.remap(cb, xx + (1 - tau) * v[..., 0], yy + (1 - tau) * v[..., 1], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-            oa = np.exp(-np.sum((va - v) ** 2, axis=2) / (tol * tol)) * ka
-            ob = np.exp(-np.sum((vb - v) ** 2, axis=2) / (tol * tol)) * kb
-            wa = ((1 - tau) * oa).astype(np.float32)
-            wb = (tau * ob).astype(np.float32)
-            rel = np.clip(np.maximum(oa, ob), 0, 1).astype(np.float32)
-            # Up to full resolution, inside the region only.
-            vf = cv2.resize(v, (w, h), interpolation=cv2.INTER_LINEAR) * ff
-            wa_f = cv2.resize(wa, (w, h), interpolation=cv2.INTER_LINEAR)
-            wb_f = cv2.resize(wb, (w, h), interpolation=cv2.INTER_LINEAR)
-            rel_f = cv2.resize(rel, (w, h), interpolation=cv2.INTER_LINEAR)
-            sa_img = cv2.remap(ia, gx - tau * vf[..., 0], gy - tau * vf[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            sb_img = cv2.remap(ib, gx + (1 - tau) * vf[..., 0], gy + (1 - tau) * vf[..., 1], cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)
-            den = wa_f + wb_f + 1e-6
-            if ch:
-                wa_f, wb_f, den, rel_c = wa_f[..., None], wb_f[..., None], den[..., None], rel_f[..., None]
-            else:
-                rel_c = rel_f
-            interp = (wa_f * sa_img + wb_f * sb_img) / den
-            cross = (1 - tau) * ia + tau * ib
-            acc += wt * (rel_c * interp + (1 - rel_c) * cross)
+            pa = grid_s - tau * v
+            pb = grid_s + (1 - tau) * v
+            va = cv2.remap(fa, pa, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            vb = cv2.remap(fb, pb, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            ka = cv2.remap(ca, pa, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            kb = cv2.remap(cb, pb, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            oa = np.exp(-_sq(va - v) / tol2) * ka
+            ob = np.exp(-_sq(vb + v) / tol2) * kb
+            wa, wb = (1 - tau) * oa, tau * ob
+            rel = np.clip(np.maximum(oa, ob), 0, 1)
+            den = wa + wb + 1e-6
+            # Per-pixel weights of: A sampled back along the motion, B forward, and the plain
+            # cross-fade where the flow can't be trusted (soft, so there are no seams).
+            weights = np.dstack([rel * wa / den, rel * wb / den]).astype(np.float32)
+            cross_a += wt * (1 - rel) * (1 - tau)
+            cross_b += wt * (1 - rel) * tau
             fallback += float(np.mean(rel < 0.5))
+            # Up to full resolution, inside the region only.
+            vf = cv2.resize(v, (w, h), interpolation=cv2.INTER_LINEAR)
+            vf *= ff
+            wf = cv2.resize(weights, (w, h), interpolation=cv2.INTER_LINEAR)
+            wf *= wt
+            sa_img = cv2.remap(ia, cv2.scaleAdd(vf, -tau, grid_f), None, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+            sb_img = cv2.remap(ib, cv2.scaleAdd(vf, 1 - tau, grid_f), None, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+            w_a, w_b = (wf[..., 0:1], wf[..., 1:2]) if ch else (wf[..., 0], wf[..., 1])
+            acc += np.multiply(sa_img, w_a, out=sa_img)
+            acc += np.multiply(sb_img, w_b, out=sb_img)
+        cwa = cv2.resize(cross_a, (w, h), interpolation=cv2.INTER_LINEAR)
+        cwb = cv2.resize(cross_b, (w, h), interpolation=cv2.INTER_LINEAR)
         # Store only the difference from what the plain sum already says about this gap.
-        corr = acc - gap_time * 0.5 * (ia + ib)
+        half = np.float32(0.5 * gap_time)
+        if ch:
+            acc += ia * (cwa - half)[..., None] + ib * (cwb - half)[..., None]
+        else:
+            acc += ia * (cwa - half) + ib * (cwb - half)
         if self._correction is None:
             self._correction = np.zeros(a.image.shape, np.float32)
-        self._correction[y0:y1, x0:x1] += corr
+        self._correction[y0:y1, x0:x1] += acc
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),

@@ -125,7 +125,9 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
     """Take (or replay) one burst through ``driver`` and write the synthetic long exposure.
 
     ``emit(event_type, payload)`` receives: exposure_started, frame_captured, frame_aligned,
-    progress, preview (payload has ``jpeg`` bytes), closing, result_ready, error.
+    progress, preview (payload has ``jpeg`` bytes), closing, error. ``result_ready`` is the
+    caller's to send once it has the returned outcome (the daemon stores it first, so that a
+    client reacting to the event finds the result).
     The driver must already be open.
     """
     emit = emit or (lambda _t, _p: None)
@@ -291,7 +293,6 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
         raise ExposureFailed(f"could not write the result to {out_dir}: {e.strerror or e}; free space or choose "
                              "another output folder", code, summary) from e
     summary["timings_s"]["total"] = round(time.monotonic() - t_wall0, 4)
-    emit("result_ready", {"name": name, "paths": paths, "partial": partial, "stop_reason": stop_reason})
     return ExposureOutcome(name=name, paths=paths, partial=partial, stop_reason=stop_reason, summary=summary)
 
 
