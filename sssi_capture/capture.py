@@ -331,6 +331,6 @@ def _summary(stacker, ring, driver, n_seen, stop_reason, partial, capture_error,
                     "camera_reasons": dict(driver.stats.dropped_reasons)},
         "ring_high_water": ring.stats.high_water,
         "integrated_exposure_s": round(sum(r.exposure_s for r in stacker.reports if r.accepted), 6),
-        "stack_ms_per_frame_median": round(float(np.median(stack_ms)), 3) if stack_ms else None,
+        "frame_latency_ms_median": round(float(np.median(stack_ms)), 3) if stack_ms else None,
         "camera": getattr(driver, "name", "?"),
     }

@@ -46,6 +46,7 @@ SMALL_FAKE = {"sim": {"width": 320, "height": 240, "sprite": True, "exposure_s":
 @contextmanager
 def running_daemon(tmp: Path, config: dict | None = None, camera: str = "fake", extra_args=()):
     tmp = Path(tmp)
+    tmp.mkdir(parents=True, exist_ok=True)
     rt = Path(tempfile.mkdtemp(prefix="sssi-t-", dir="/tmp"))  # ipc paths must be short
     cfg = {"output_dir": str(tmp / "out"), "runtime_dir": str(rt), "heartbeat_s": 0.2, "preview_interval_s": 0.2,
            "fake": SMALL_FAKE, **(config or {})}

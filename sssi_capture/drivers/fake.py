@@ -99,6 +99,15 @@ class SyntheticCamera(DriverBase):
             upd["interval_s"] = upd["exposure_s"]
         self.sim = SimConfig(**{**self.sim.model_dump(), **upd})
 
+    def _pool(self, cfg: SimConfig, n: int) -> list[Frame]:
+        """Pre-rendered frames, kept while the settings stay the same (a warm camera)."""
+        key = cfg.model_copy(update={"n_frames": 0}).model_dump_json()
+        if getattr(self, "_pool_key", None) != key or len(self._pool_frames) < min(self.prerender, n):
+            self._scene = Scene(cfg.model_copy(update={"n_frames": max(n, self.prerender)}))
+            self._pool_frames = [self._scene.frame(k) for k in range(self.prerender)]
+            self._pool_key = key
+        return self._pool_frames
+
     def frames(self, n_frames: int | None = None, total_s: float | None = None,
                exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
         self._require_open()
@@ -112,8 +121,8 @@ class SyntheticCamera(DriverBase):
         cfg = SimConfig(**{**self.sim.model_dump(), **upd})
         n = self.burst_length(n_frames, total_s, cfg.interval_s)
         cfg = SimConfig(**{**cfg.model_dump(), "n_frames": n})
-        self.scene = scene = Scene(cfg)
-        pool = [scene.frame(k) for k in range(min(self.prerender, n))] if self.prerender else None
+        pool = self._pool(cfg, n) if self.prerender else None
+        self.scene = scene = self._scene if pool else Scene(cfg)
         f = self.faults
         t0 = time.monotonic()
         for k in range(n):
