@@ -56,7 +56,7 @@ def main():
             out["camera_1080p_mono_200fps"] = {
                 "frames": 1000, "frames_accepted": s["frames_accepted"], "dropped_ring": s["dropped"]["ring"],
                 "dropped_camera": s["dropped"]["camera"], "ring_high_water": s["ring_high_water"],
-                "ring_capacity": 64, "frame_latency_ms_median": s["stack_ms_per_frame_median"],
+                "ring_capacity": 64, "frame_latency_ms_median": s["frame_latency_ms_median"],
                 "capture_and_stack_s": s["timings_s"]["capture_and_stack"], "camera_time_s": 1000 * 0.005,
                 "wall_s_incl_client": round(wall, 3),
                 "kept_up": s["ring_high_water"] < 64 and s["dropped"]["ring"] == 0,

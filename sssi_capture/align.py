@@ -258,7 +258,10 @@ class Aligner:
                 err += rmu - mu * gain
                 err -= ref
                 corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
-                dp = np.linalg.solve(hess + 1e-9 * np.eye(hess.shape[0]), (sd_t @ err).astype(np.float64))
+                # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
+                # Hessian; this picks the smallest update instead of failing.
+                ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
+                dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (sd_t @ err).astype(np.float64))
                 m = m @ np.linalg.inv(_delta_matrix(dp, self.model))
                 if not np.all(np.isfinite(m)):
                     raise AlignmentError("divergence", "the estimate did not converge (non-finite)")

@@ -272,3 +272,9 @@ class AravisCamera(DriverBase):
                                           for i in range(stream.get_n_infos())}
             except Exception:
                 self.last_stream_stats = {}
+            # Frames the camera had but no free buffer could take (we were too slow): these are
+            # ours to count too, even when the camera's frame ids don't show the gap.
+            # (GigE counts underruns per packet, and its block ids already show the gap.)
+            under = 0 if c.is_gv_device() else self.last_stream_stats.get("n_underruns", 0)
+            if under:
+                self.stats.drop("stream_underrun", under)
