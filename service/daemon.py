@@ -91,17 +91,12 @@ class Daemon:
 
     # ------------------------------------------------------------------ camera
     def _ensure_camera(self) -> None:
-        if self.driver is not None and getattr(self.driver, "_is_open", True):
-            return
-        if self.driver is not None:
-            try:
-                self.driver.close()
-            except Exception:
-                pass
-        drv = make_driver(self.s)
-        drv.open()
-        self.driver = drv
-        self.camera_settings = {k: v.to_dict() for k, v in drv.settings().items()}
+        """Open the camera, or re-open the same driver after a disconnect (it keeps its state)."""
+        if self.driver is None:
+            self.driver = make_driver(self.s)
+        if not self.driver.is_open:
+            self.driver.open()
+            self.camera_settings = {k: v.to_dict() for k, v in self.driver.settings().items()}
 
     # ------------------------------------------------------------------ sockets
     def _bind(self) -> None:
@@ -114,7 +109,7 @@ class Daemon:
         for sock in (self.cmd, self.pub):
             sock.setsockopt(zmq.LINGER, 0)
         # Bounded memory whatever a client sends: oversized messages drop the connection.
-        self.cmd.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES + 1024)
+        self.cmd.setsockopt(zmq.MAXMSGSIZE, 1024 * 1024)  # bigger: the peer is dropped; up to it: "too_large"
         self.cmd.setsockopt(zmq.ROUTER_MANDATORY, 0)
         self.pub.setsockopt(zmq.SNDHWM, 10000)
         if s.curve is not None:
@@ -257,7 +252,7 @@ class Daemon:
             self.counters["requests"] += 1
             ident, rest = frames[0], frames[1:]
             envelope = [ident]
-            if rest and rest[0] == b"":  # REQ clients add an empty delimiter
+            if len(rest) >= 2 and rest[0] == b"":  # REQ clients add an empty delimiter
                 envelope.append(b"")
                 rest = rest[1:]
             try:
@@ -321,7 +316,7 @@ class Daemon:
 
     def _status(self) -> dict[str, Any]:
         return {"state": self.state, "camera": self.s.camera, "camera_open": self.driver is not None and
-                getattr(self.driver, "_is_open", True), "exposure": {"id": self.current_id, "name": self.current_name,
+                bool(self.driver.is_open), "exposure": {"id": self.current_id, "name": self.current_name,
                 **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
                 "last_result": self.last_result, "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters)}
@@ -398,10 +393,9 @@ class Daemon:
 
     def _drop_camera(self) -> None:
         """After a disconnect the driver is closed; the next command re-opens it."""
-        drv, self.driver = self.driver, None
-        if drv is not None:
+        if self.driver is not None:
             try:
-                drv.close()
+                self.driver.close()
             except Exception:
                 pass
 

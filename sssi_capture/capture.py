@@ -153,10 +153,7 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
                                     interval_s=req.interval_s):
                 while not abort.is_set():
                     try:
-                        dropped = ring.put(fr, timeout_s=0.2)
-                        if dropped is not None:
-                            emit("error", {"code": "frame_dropped", "seq": dropped.seq,
-                                           "message": "stacker fell behind; the oldest waiting frame was dropped"})
+                        ring.put(fr, timeout_s=0.2)  # drops (drop_oldest) are reported by the stacking thread
                         break
                     except TimeoutError:
                         continue
@@ -183,8 +180,20 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
     last_preview = float("-inf")  # the first accepted frame gives a preview at once
     stack_ms: list[float] = []
 
+    reported_drops = 0
+
+    def report_drops() -> None:
+        # Events leave from this thread only (a ZeroMQ socket is not thread-safe).
+        nonlocal reported_drops
+        seqs = ring.stats.dropped_seqs
+        while reported_drops < len(seqs):
+            emit("error", {"code": "frame_dropped", "seq": seqs[reported_drops],
+                           "message": "the stacker fell behind; the oldest waiting frame was dropped"})
+            reported_drops += 1
+
     def captured(fr: Frame) -> None:
         nonlocal n_seen
+        report_drops()
         n_seen += 1
         emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                 "dropped": ring.stats.dropped + driver.stats.dropped})
@@ -251,6 +260,7 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
         while pending:
             committed(stages.next_result())
             pending -= 1
+    report_drops()
     if keeper:
         keeper.close()
     if capture_error and stop_reason in ("complete", "aborted"):

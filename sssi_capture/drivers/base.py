@@ -57,6 +57,9 @@ class Driver(Protocol):
     name: str
     stats: DriverStats
 
+    @property
+    def is_open(self) -> bool: ...
+
     def open(self) -> None: ...
 
     def close(self) -> None: ...
@@ -94,6 +97,10 @@ class DriverBase:
 
     def close(self) -> None:
         self._is_open = False
+
+    @property
+    def is_open(self) -> bool:
+        return self._is_open
 
     def _require_open(self) -> None:
         if not self._is_open:

@@ -34,6 +34,7 @@ class FaultPlan(BaseModel):
     stall_at: int | None = Field(None, ge=0, description="hang before this frame")
     stall_s: float = Field(0.0, ge=0)
     misalign_at: list[int] = Field(default_factory=list, description="frames replaced by an unrelated scene")
+    bursts: int = Field(1, ge=0, description="faults apply to this many bursts after start, then the camera is healthy")
 
 
 _FORMATS = {"mono8": (False, 8), "mono12": (False, 12), "mono16": (False, 16), "rgb8": (True, 8), "rgb16": (True, 16)}
@@ -64,6 +65,7 @@ class SyntheticCamera(DriverBase):
         self.prerender = prerender
         self.faults = faults if isinstance(faults, FaultPlan) else FaultPlan(**(faults or {}))
         self._unavailable_until = 0.0
+        self._bursts_started = 0
         self.scene: Scene | None = None
 
     def open(self) -> None:
@@ -123,7 +125,8 @@ class SyntheticCamera(DriverBase):
         cfg = SimConfig(**{**cfg.model_dump(), "n_frames": n})
         pool = self._pool(cfg, n) if self.prerender else None
         self.scene = scene = self._scene if pool else Scene(cfg)
-        f = self.faults
+        self._bursts_started += 1
+        f = self.faults if self._bursts_started <= self.faults.bursts else FaultPlan()
         t0 = time.monotonic()
         for k in range(n):
             if f.disconnect_at is not None and k == f.disconnect_at:
