@@ -171,8 +171,7 @@ class Client:
                     on_event(ev)
                 if ev["type"] == "result_ready":
                     return self.result(name)[0]
-                if ev["type"] == "error" and ev["data"].get("code") not in ("frame_dropped", "disk_full",
-                                                                             "raw_write_failed"):
+                if ev["type"] == "error" and ev["data"].get("code") not in ("frame_dropped", "raw_not_kept"):
                     raise DaemonError(ev["data"].get("code", "error"), ev["data"].get("message", "?"))
             if time.monotonic() - last_status > 2.0:  # missed events: status still tells the truth
                 last_status = time.monotonic()

@@ -106,7 +106,7 @@ class _RawKeeper:
             m["files"].append(name)
         except OSError as e:
             self.failed = "disk full" if e.errno == errno.ENOSPC else str(e)
-            self.emit("error", {"code": "disk_full" if e.errno == errno.ENOSPC else "raw_write_failed",
+            self.emit("error", {"code": "raw_not_kept", "disk_full": e.errno == errno.ENOSPC,
                                 "message": f"keeping raw frames stopped: {self.failed}; stacking goes on"})
 
     def close(self) -> None:

@@ -86,6 +86,6 @@ def collect_until(client: Client, msg_id_or_name, kinds_end=("result_ready", "er
                 continue
             events.append((ev, blob))
             if ev["type"] in kinds_end and not (ev["type"] == "error" and ev["data"].get("code") in
-                                                 ("frame_dropped", "disk_full", "raw_write_failed")):
+                                                 ("frame_dropped", "raw_not_kept")):
                 return events
     raise TimeoutError(f"exposure did not finish; got {[e['type'] for e, _ in events]}")
