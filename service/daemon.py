@@ -390,6 +390,7 @@ class Daemon:
         finally:
             emit("_done", {})
             push.close()
+            _release_freed_memory()
 
     def _drop_camera(self) -> None:
         """After a disconnect the driver is closed; the next command re-opens it."""
@@ -415,6 +416,17 @@ class Daemon:
                 extra = None
         res["preview_attached"] = extra is not None
         return res, extra
+
+
+def _release_freed_memory() -> None:
+    """Hand freed heap back to the OS after an exposure: each one allocates and frees several
+    full-size images on worker threads, and glibc keeps per-thread arenas otherwise."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass  # not glibc
 
 
 def main(args) -> int:
