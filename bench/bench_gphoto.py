@@ -103,17 +103,8 @@ def main():
         ts = TwoStage(st)
         t0 = time.perf_counter()
         futs = [pool.submit(decode_bytes, payloads[k % 4], name) for k in range(a.frames)]
-        pending = 0
-        for k, fu in enumerate(futs):
-            dec = fu.result()
-            ts.submit(Frame(dec.pixels, k, k * 0.2, 0.01, dec.pixel_format, dec.encoding))
-            pending += 1
-            if pending >= 2:
-                ts.next_result()
-                pending -= 1
-        ts.close()
-        while ts.next_result() is not None:
-            pass
+        ts.run(Frame(d.pixels, k, k * 0.2, 0.01, d.pixel_format, d.encoding)
+               for k, d in enumerate(fu.result() for fu in futs))
         out[label]["host_only_fps"] = round(a.frames / (time.perf_counter() - t0), 2)
         pool.shutdown()
     emit(out)

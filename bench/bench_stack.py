@@ -51,16 +51,7 @@ def run_case(width, height, color, n_frames, repeats, seed=1):
         st.add(frames[0])
         ts = TwoStage(st)
         t0 = time.perf_counter()
-        pending = 0
-        for f in frames[1:]:
-            ts.submit(f)
-            pending += 1
-            if pending >= 2:
-                ts.next_result()
-                pending -= 1
-        ts.close()
-        while ts.next_result() is not None:
-            pass
+        ts.run(frames[1:])
         rates.append((time.perf_counter() - t0) * 1e3 / (len(frames) - 1))
     return {"pipelined_ms_per_frame": round(float(np.median(rates)), 3),"size": f"{width}x{height}", "format": "rgb8" if color else "mono8", "frames_timed": len(times),
             "ms_per_frame_median": round(float(np.median(times)), 3),

@@ -56,15 +56,19 @@ def linearize_u16(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: n
     """Code values to linear uint16 (65535 = full scale); a no-op for 16-bit linear data."""
     if pixels.dtype == np.uint16 and bit_depth == 16 and encoding == Encoding.LINEAR:
         return pixels
-    lut = decode_lut_u16(bit_depth, encoding)
+    if pixels.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"pixel dtype {pixels.dtype} has no integer linear form; use linearize()")
+    return _apply_lut(pixels, decode_lut_u16(bit_depth, encoding), out)
+
+
+def _apply_lut(pixels: np.ndarray, lut: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """``lut[pixels]``: OpenCV's LUT for 8-bit codes, numpy's take for 16-bit ones."""
     if pixels.dtype == np.uint8:
         return cv2.LUT(pixels, lut, dst=out) if out is not None else cv2.LUT(pixels, lut)
-    if pixels.dtype == np.uint16:
-        if out is None:
-            return lut[pixels]
-        np.take(lut, pixels, out=out)
-        return out
-    raise TypeError(f"pixel dtype {pixels.dtype} has no integer linear form; use linearize()")
+    if out is None:
+        return lut[pixels]
+    np.take(lut, pixels, out=out)
+    return out
 
 
 def demosaic(frame: Frame) -> np.ndarray:
@@ -97,15 +101,9 @@ def linearize(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: np.nd
             np.copyto(out, res)
             return out
         return res
-    lut = decode_lut(bit_depth, encoding)
-    if pixels.dtype == np.uint8:
-        return cv2.LUT(pixels, lut, dst=out) if out is not None else cv2.LUT(pixels, lut)
-    if pixels.dtype == np.uint16:
-        if out is None:
-            return lut[pixels]
-        np.take(lut, pixels, out=out)
-        return out
-    raise TypeError(f"pixel dtype {pixels.dtype} unsupported; drivers must deliver uint8, uint16 or float32")
+    if pixels.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"pixel dtype {pixels.dtype} unsupported; drivers must deliver uint8, uint16 or float32")
+    return _apply_lut(pixels, decode_lut(bit_depth, encoding), out)
 
 
 def frame_to_linear(frame: Frame) -> np.ndarray:

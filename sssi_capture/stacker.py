@@ -325,7 +325,7 @@ class TwoStage:
     next frame overlaps the warp and accumulation of this one (2 cores, and OpenCV and
     numpy release the GIL). Results come back in frame order.
 
-    Use ``submit(frame)`` then ``results()``; or ``run(frames)``.
+    Use ``submit(frame)`` then ``next_result()`` (keeping one frame in flight), or ``run(frames)``.
     """
 
     def __init__(self, stacker: IncrementalStacker, depth: int = 2):
@@ -354,6 +354,21 @@ class TwoStage:
 
     def close(self) -> None:
         self._in.put(None)
+
+    def run(self, frames) -> list[FrameReport]:
+        """Stack an iterable of frames with one always in flight; closes the pipeline."""
+        reports = []
+        pending = 0
+        for f in frames:
+            self.submit(f)
+            pending += 1
+            if pending >= 2:
+                reports.append(self.next_result())
+                pending -= 1
+        self.close()
+        while (rep := self.next_result()) is not None:
+            reports.append(rep)
+        return reports
 
     def next_result(self) -> FrameReport | None:
         """Commit the next prepared frame; None once closed and drained."""

@@ -98,3 +98,16 @@ def test_affine_model_and_rgb_16bit():
     assert max(errs) < 0.3
     img = st.finish().image
     assert img.shape == (240, 320, 3) and img.dtype == np.float32
+
+
+def test_two_stage_pipeline_matches_sequential_stacking(static_burst):
+    from sssi_capture.stacker import TwoStage
+
+    _, frames, _ = static_burst
+    seq = IncrementalStacker()
+    for f in frames:
+        seq.add(f)
+    par = IncrementalStacker()
+    reps = TwoStage(par).run(frames)
+    assert [r.seq for r in reps] == [f.seq for f in frames]
+    assert np.array_equal(seq.finish().image, par.finish().image)
