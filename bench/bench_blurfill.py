@@ -42,9 +42,9 @@ def run(frames, mode, interval_s=0.0):
     return img, stats, time.perf_counter() - t0
 
 
-def latency_case(w, h, n, interval_s, sprite_r):
+def latency_case(w, h, n, interval_s, sprite_r, px_per_gap=40.0):
     cfg = SimConfig(width=w, height=h, n_frames=n, color=True, sprite=True, rotator=True, shake_px=6,
-                    sprite_speed_px_s=w * 0.6, sprite_radius_px=sprite_r, rotator_dps=60,
+                    sprite_speed_px_s=px_per_gap / interval_s, sprite_radius_px=sprite_r, rotator_dps=30 / (interval_s * 10),
                     exposure_s=interval_s / 4, interval_s=interval_s, subsamples=1 if w * h > 4e6 else 3, seed=7)
     sc = Scene(cfg)
     frames = [sc.frame(k) for k in range(n)]
@@ -61,7 +61,7 @@ def latency_case(w, h, n, interval_s, sprite_r):
 def memory_case(n=48):
     """48 frames of 24 MP RGB through the whole exposure, fill included; frames come from a small
     pool of distinct renders (kept as the camera would deliver them, uint8)."""
-    cfg = SimConfig(width=6000, height=4000, n_frames=6, color=True, sprite=True, sprite_speed_px_s=2000,
+    cfg = SimConfig(width=6000, height=4000, n_frames=6, color=True, sprite=True, sprite_speed_px_s=300,
                     shake_px=8, subsamples=1, exposure_s=0.02, interval_s=0.2, seed=9)
     sc = Scene(cfg)
     pool = [sc.frame(k) for k in range(6)]

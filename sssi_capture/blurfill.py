@@ -45,6 +45,7 @@ class BlurConfig(BaseModel):
     min_gap_fraction: float = Field(0.05, ge=0, lt=1, description="skip the fill when gaps are shorter than this")
     fb_tolerance_px: float = Field(1.5, gt=0, description="auto: forward-backward disagreement still trusted")
     flow_short_side: int = Field(540, ge=64, description="auto: flow resolution (short side of the image)")
+    max_tile_px: int = Field(1536, ge=32, description="auto: moving regions larger than this are done in tiles")
 
 
 @dataclass
@@ -76,6 +77,34 @@ def make_blur_fill(mode: str, config: BlurConfig | None = None) -> BlurFill | No
     if mode == "auto":
         return AutoBlurFill(cfg)
     raise ValueError(f"blur fill mode {mode!r} unknown; use off, paper or auto")
+
+
+def _tiles(box, tile: int, halo: int, shape) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]]:
+    """Split a (y0, y1, x0, x1) box into cores of at most ``tile`` px, each with the box it must
+    read (core grown by ``halo``, clipped to the image)."""
+    y0, y1, x0, x1 = box
+    H, W = shape
+    out = []
+    for ty in range(y0, y1, tile):
+        for tx in range(x0, x1, tile):
+            core = (ty, min(y1, ty + tile), tx, min(x1, tx + tile))
+            read = (max(0, core[0] - halo), min(H, core[1] + halo), max(0, core[2] - halo), min(W, core[3] + halo))
+            out.append((core, read))
+    return out
+
+
+def _sample_region(field: np.ndarray, box, core, ff: int) -> np.ndarray:
+    """A flow-scale field of region ``box`` sampled at the full-resolution pixels of ``core``."""
+    y0, y1, x0, x1 = box
+    c0, c1, c2, c3 = core
+    hs, ws = field.shape[:2]
+    sy = hs / (y1 - y0)
+    sx = ws / (x1 - x0)
+    mx = ((np.arange(c2, c3) - x0 + 0.5) * sx - 0.5).astype(np.float32)[None, :].repeat(c1 - c0, 0)
+    my = ((np.arange(c0, c1) - y0 + 0.5) * sy - 0.5).astype(np.float32)[:, None].repeat(c3 - c2, 1)
+    if field.shape[2] <= 4:
+        return cv2.remap(field, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    raise ValueError("at most 4 channels")
 
 
 def _sq(d: np.ndarray) -> np.ndarray:
@@ -197,7 +226,7 @@ class AutoBlurFill:
 
     def __init__(self, cfg: BlurConfig):
         self.cfg = cfg
-        self._q: queue.Queue = queue.Queue(maxsize=2)
+        self._q: queue.Queue = queue.Queue(maxsize=1)  # each waiting frame is a full-size copy
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self._prev: AlignedFrame | None = None
@@ -296,16 +325,18 @@ class AutoBlurFill:
         info["regions"] = regions
 
     def _render_region(self, a: AlignedFrame, b: AlignedFrame, box, dt, e, gap_time, info) -> dict[str, Any]:
+        """Fill one moving region's gap. Flow, trust and the motion at each in-between time are
+        worked out once for the region at flow resolution; the full-resolution rendering is done
+        in tiles (read with a halo as wide as the motion), so memory stays bounded whatever the
+        region's size, and written straight into the correction image."""
         cfg = self.cfg
         y0, y1, x0, x1 = box
         H, W = a.image.shape[:2]
-        ia = a.image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / a.unit)
-        ib = b.image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / b.unit)
-        h, w = ia.shape[:2]
+        h, w = y1 - y0, x1 - x0
         ff = max(1, int(round(min(H, W) / cfg.flow_short_side)))
         hs, ws = max(8, h // ff), max(8, w // ff)
-        sa = cv2.resize(_grey_u8(ia, 1.0), (ws, hs), interpolation=cv2.INTER_AREA)
-        sb = cv2.resize(_grey_u8(ib, 1.0), (ws, hs), interpolation=cv2.INTER_AREA)
+        sa = cv2.resize(_grey_u8(a.image[y0:y1, x0:x1], a.unit), (ws, hs), interpolation=cv2.INTER_AREA)
+        sb = cv2.resize(_grey_u8(b.image[y0:y1, x0:x1], b.unit), (ws, hs), interpolation=cv2.INTER_AREA)
         fa = self._dis.calc(sa, sb, None)  # A -> B, flow-scale pixels
         fb = self._dis.calc(sb, sa, None)  # B -> A
         grid_s = np.dstack(np.meshgrid(np.arange(ws, dtype=np.float32), np.arange(hs, dtype=np.float32)))
@@ -340,12 +371,11 @@ class AutoBlurFill:
         lo = 0.5 * e / dt
         taus = lo + (np.arange(s) + 0.5) / s * (1 - 2 * lo)
         wt = np.float32(gap_time / s)
-        acc = np.zeros_like(ia)
-        cross_a = np.zeros((hs, ws), np.float32)  # sum of weights of the cross-fade fallback, applied once
-        cross_b = np.zeros((hs, ws), np.float32)
+        if self._correction is None:
+            self._correction = np.zeros(a.image.shape, np.float32)
+        tiles = _tiles(box, cfg.max_tile_px, int(min(cfg.max_tile_px // 2, math.ceil(max_motion) + 8)), (H, W))
+        cross = np.zeros((hs, ws, 2), np.float32)  # weights of the cross-fade fallback, applied once
         fallback = 0.0
-        grid_f = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
-        ch = ia.ndim == 3
         for tau in map(float, taus):
             v = self._motion_at(px, py, vx, vy, along, tau, hs, ws)
             # Trust: does each frame's own flow agree with the projected motion where we sample it?
@@ -360,39 +390,46 @@ class AutoBlurFill:
             wa, wb = (1 - tau) * oa, tau * ob
             rel = np.clip(np.maximum(oa, ob), 0, 1)
             den = wa + wb + 1e-6
-            # Per-pixel weights of: A sampled back along the motion, B forward, and the plain
-            # cross-fade where the flow can't be trusted (soft, so there are no seams).
-            weights = np.dstack([rel * wa / den, rel * wb / den]).astype(np.float32)
-            cross_a += wt * (1 - rel) * (1 - tau)
-            cross_b += wt * (1 - rel) * tau
+            # Per pixel: A sampled back along the motion, B forward, and (where the flow can't be
+            # trusted) the plain cross-fade, blended softly so there are no seams.
+            fields = np.dstack([v[..., 0] * ff, v[..., 1] * ff, wt * rel * wa / den, wt * rel * wb / den]).astype(np.float32)
+            cross[..., 0] += wt * (1 - rel) * (1 - tau)
+            cross[..., 1] += wt * (1 - rel) * tau
             fallback += float(np.mean(rel < 0.5))
-            # Up to full resolution, inside the region only.
-            vf = cv2.resize(v, (w, h), interpolation=cv2.INTER_LINEAR)
-            vf *= ff
-            wf = cv2.resize(weights, (w, h), interpolation=cv2.INTER_LINEAR)
-            wf *= wt
-            sa_img = cv2.remap(ia, cv2.scaleAdd(vf, -tau, grid_f), None, cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)
-            sb_img = cv2.remap(ib, cv2.scaleAdd(vf, 1 - tau, grid_f), None, cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)
-            w_a, w_b = (wf[..., 0:1], wf[..., 1:2]) if ch else (wf[..., 0], wf[..., 1])
-            acc += np.multiply(sa_img, w_a, out=sa_img)
-            acc += np.multiply(sb_img, w_b, out=sb_img)
-        cwa = cv2.resize(cross_a, (w, h), interpolation=cv2.INTER_LINEAR)
-        cwb = cv2.resize(cross_b, (w, h), interpolation=cv2.INTER_LINEAR)
-        # Store only the difference from what the plain sum already says about this gap.
+            for core, read in tiles:
+                self._render_tile(a, b, box, core, read, ff, fields, tau)
         half = np.float32(0.5 * gap_time)
-        if ch:
-            acc += ia * (cwa - half)[..., None] + ib * (cwb - half)[..., None]
-        else:
-            acc += ia * (cwa - half) + ib * (cwb - half)
-        if self._correction is None:
-            self._correction = np.zeros(a.image.shape, np.float32)
-        self._correction[y0:y1, x0:x1] += acc
+        for core, _read in tiles:
+            c0, c1, c2, c3 = core
+            cw = _sample_region(cross, box, core, ff)
+            ia = a.image[c0:c1, c2:c3].astype(np.float32) * np.float32(1.0 / a.unit)
+            ib = b.image[c0:c1, c2:c3].astype(np.float32) * np.float32(1.0 / b.unit)
+            # Store only the difference from what the plain sum already says about this gap.
+            ka, kb = cw[..., 0] - half, cw[..., 1] - half
+            if ia.ndim == 3:
+                ka, kb = ka[..., None], kb[..., None]
+            self._correction[c0:c1, c2:c3] += ia * ka + ib * kb
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
-                "fallback_fraction": round(fallback / len(taus), 4)}
+                "tiles": len(tiles), "fallback_fraction": round(fallback / len(taus), 4)}
+
+    def _render_tile(self, a, b, box, core, read, ff, fields, tau) -> None:
+        """One in-between's contribution inside one tile, at full resolution."""
+        c0, c1, c2, c3 = core
+        r0, r1, r2, r3 = read
+        f = _sample_region(fields, box, core, ff)  # vx, vy (full-res px), weight of A, weight of B
+        ia = a.image[r0:r1, r2:r3].astype(np.float32) * np.float32(1.0 / a.unit)
+        ib = b.image[r0:r1, r2:r3].astype(np.float32) * np.float32(1.0 / b.unit)
+        gx, gy = np.meshgrid(np.arange(c2 - r2, c3 - r2, dtype=np.float32), np.arange(c0 - r0, c1 - r0, dtype=np.float32))
+        grid = np.dstack([gx, gy])
+        vf = np.ascontiguousarray(f[..., :2])
+        sa_img = cv2.remap(ia, cv2.scaleAdd(vf, -tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        sb_img = cv2.remap(ib, cv2.scaleAdd(vf, 1 - tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        w_a, w_b = (f[..., 2:3], f[..., 3:4]) if ia.ndim == 3 else (f[..., 2], f[..., 3])
+        out = self._correction[c0:c1, c2:c3]
+        out += np.multiply(sa_img, w_a, out=sa_img)
+        out += np.multiply(sb_img, w_b, out=sb_img)
 
     @staticmethod
     def _motion_at(px, py, vx, vy, along, tau, hs, ws) -> np.ndarray:

@@ -122,3 +122,17 @@ def test_unknown_mode_is_a_clear_error():
         make_blur_fill("fancy")
     with pytest.raises(Exception):
         BlurConfig(nonsense=1)
+
+
+def test_tiled_regions_match_untiled(sprite_scene):
+    """Big moving regions are rendered in tiles with a motion-wide halo (bounded memory);
+    the picture must not change beyond noise."""
+    sc, frames, truth, moving = sprite_scene
+    whole, s1 = stack(frames, "auto")
+    tiled, s2 = stack(frames, "auto", BlurConfig(max_tile_px=48))
+    def tiles(stats):
+        return sum(r["tiles"] for g in stats["gaps"] for r in g.get("regions", []))
+
+    assert tiles(s2) > tiles(s1)  # it really tiled
+    # Same flow for the whole region, halos as wide as the motion: the tiles join seamlessly.
+    assert np.abs(tiled - whole).max() < 1e-4
