@@ -73,7 +73,9 @@ def memory_case(n=48):
         st = IncrementalStacker(observer=bf)
         for f in frames:
             st.add(f)
-        img, stats = bf.finish(st.finish())
+        plain = st.finish()
+        st.release()  # as capture.run_exposure does
+        img, stats = bf.finish(plain)
     pool_bytes = sum(f.pixels.nbytes for f in pool)
     return {"frames": n, "size": "6000x4000 rgb8", "rss_before_mb": round(rss.start / 2**20, 1),
             "rss_peak_mb": round(rss.peak / 2**20, 1), "of_which_input_pool_mb": round(pool_bytes / 2**20, 1),
@@ -136,7 +138,11 @@ def real_footage(step=3, n=10):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="skip the 24 MP cases")
+    ap.add_argument("--memory-only", action="store_true")
     a = ap.parse_args()
+    if a.memory_only:
+        emit({"benchmark": "blurfill", "memory_48x24mp": memory_case()})
+        return
     out = {"benchmark": "blurfill", "cpus": os.cpu_count()}
     out["latency_1080p"] = latency_case(1920, 1080, 10, 0.04, 130)
     out["latency_1080p"]["target_s"] = 0.3

@@ -476,7 +476,7 @@ class AutoBlurFill:
         alpha = cv2.resize(cv2.GaussianBlur(self._mask_small, (0, 0), 1.0), (w, h), interpolation=cv2.INTER_LINEAR)
         alpha *= full_cov
         ys, xs = np.nonzero(alpha > 1e-3)
-        out = plain.image.copy()
+        out = plain.image  # ours to change: the plain image is not used after this
         if ys.size:
             y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
             sl = (slice(y0, y1), slice(x0, x1))

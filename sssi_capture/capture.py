@@ -280,6 +280,7 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
                              + _rejection_hint(stacker, capture_error), "no_frames", summary)
     t_close = time.monotonic()
     plain = stacker.finish()
+    stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
     image, blur_stats = (plain.image, {"mode": "off"}) if blur is None else blur.finish(plain)
     summary["blur_fill"] = blur_stats
     summary["timings_s"] = {"capture_and_stack": round(t_close - t_wall0, 4),

@@ -307,10 +307,14 @@ class IncrementalStacker:
         if self._acc is None:
             raise RuntimeError("no frame was accepted: nothing to stack")
         count = self.count_map()
-        c = count.astype(np.float32)
-        inv = np.divide(self.config.gain / self._unit, c, out=np.zeros_like(c), where=c > 0)
+        inv = count.astype(np.float32)
+        np.divide(self.config.gain / self._unit, inv, out=inv, where=inv > 0)
         img = self._acc * (inv[..., None] if self._acc.ndim == 3 else inv)
         return img, count
+
+    def release(self) -> None:
+        """Drop the working buffers (the result returned by finish() stays valid)."""
+        self._acc = self._lin = self._warped = None
 
     def finish(self) -> StackResult:
         img, count = self.mean()
