@@ -74,10 +74,8 @@ def main():
         cam._wait_file = timed("wait", cam._wait_file)
         cam._download = timed("download", cam._download)
         # The real pipeline: camera thread -> ring buffer -> two-stage stacker (as the daemon runs it).
-        t0 = time.perf_counter()
         res = run_exposure(cam, ExposureRequest(n_frames=a.frames, blur_fill="off", name=f"{label}_{time.time_ns()}"),
                            Path(tempfile.mkdtemp()))
-        wall = time.perf_counter() - t0
         cam.close()
         side = json.loads(Path(res.paths["sidecar"]).read_text())
         acc = [r for r in side["frames"] if r["accepted"]]

@@ -22,11 +22,11 @@ import zmq
 from sssi_capture import __version__
 from sssi_capture.capture import ExposureFailed, ExposureOutcome, ExposureRequest, run_exposure
 from sssi_capture.drivers import CameraError, open_driver
-from sssi_capture.drivers.base import CameraDisconnected, UnsupportedSetting
+from sssi_capture.drivers.base import UnsupportedSetting
 from sssi_capture.output import OutputError, safe_output_base
 
 from .config import DaemonSettings, SettingsError, load_settings
-from .protocol import EVENT_TYPES, MAX_MESSAGE_BYTES, ProtocolError, event_message, parse_request, reply_error, reply_ok
+from .protocol import ProtocolError, event_message, parse_request, reply_error, reply_ok
 
 log = logging.getLogger("sssi.daemon")
 _EVENTS_INPROC = "inproc://sssi-events"

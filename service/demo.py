@@ -6,6 +6,7 @@ client (with a progress bar), prints where the result went, and shuts the daemon
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -19,8 +20,9 @@ def run_demo(a) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rt = Path(tempfile.mkdtemp(prefix="sssi-demo-"))
     cmd_ep, ev_ep = f"ipc://{rt}/cmd.sock", f"ipc://{rt}/events.sock"
+    env = {**os.environ, "SSSI_LOG_LEVEL": os.environ.get("SSSI_LOG_LEVEL", "warning")}  # keep the demo's screen calm
     proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--camera", "fake", "--bind", cmd_ep,
-                             "--events", ev_ep, "--output-dir", str(out)], stdout=subprocess.PIPE, text=True)
+                             "--events", ev_ep, "--output-dir", str(out)], stdout=subprocess.PIPE, text=True, env=env)
     try:
         line = proc.stdout.readline()
         if not line:

@@ -180,7 +180,6 @@ class PaperBlurFill:
         n = len(self.frames)
         if n < 2:
             return plain.image, {"mode": "paper", "applied": False, "why": "fewer than two frames"}
-        gain = plain.image.dtype.type(1.0)
         greys = [_grey_u8(f, 1.0) for f in self.frames]
         flows = [cv2.calcOpticalFlowFarneback(greys[k], greys[k + 1], None, 0.5, 5, 15, 3, 5, 1.2, 0)
                  for k in range(n - 1)]
@@ -217,7 +216,7 @@ class PaperBlurFill:
         # The paper assumes full overlap; at borders not covered by every frame keep the plain mean.
         img = np.where((plain.count >= n)[..., None] if img.ndim == 3 else plain.count >= n, img, plain.image)
         stats.update(applied=True, hole_pixels=holes, time_s=round(time.perf_counter() - t0, 4))
-        return (img * gain).astype(np.float32), stats
+        return img.astype(np.float32, copy=False), stats
 
 
 # --------------------------------------------------------------------------- auto
@@ -463,7 +462,6 @@ class AutoBlurFill:
         t_first, e_first = self.times[0]
         t_last, e_last = self.times[-1]
         span = (t_last + e_last / 2) - (t_first - e_first / 2)
-        gain = plain.image.dtype.type(1.0)
         # Time weights differ from the plain mean's equal weights only at the two ends
         # (each end frame owns half a gap less); correct for that where things move.
         dt_mean = (t_last - t_first) / (n - 1)
@@ -480,17 +478,22 @@ class AutoBlurFill:
         if ys.size:
             y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
             sl = (slice(y0, y1), slice(x0, x1))
-            p = plain.image[sl]
-            ends = (self._first.image[sl].astype(np.float32) + self._last.image[sl].astype(np.float32)) / unit
+            p = out[sl]
             scale = plain_scale(plain)
-            fill = p + scale * (self._correction[sl] / span + (r_end - r_mid) * (ends - 2 * p / scale))
-            a = alpha[sl][..., None] if p.ndim == 3 else alpha[sl]
-            out[sl] = p + a * (fill - p)
+            k = r_end - r_mid
+            # out += alpha * (fill - plain), with fill - plain = scale/span * correction
+            #   + scale*k * (first + last) - 2k * plain; done in place, one region, few passes.
+            d = cv2.add(self._first.image[sl], self._last.image[sl], dtype=cv2.CV_32F)
+            d *= np.float32(scale * k / unit)
+            d = cv2.scaleAdd(self._correction[sl], scale / span, d)
+            d = cv2.scaleAdd(p, -2.0 * k, d)
+            d *= alpha[sl][..., None] if p.ndim == 3 else alpha[sl]
+            p += d
         stats.update(applied=True, span_s=round(span, 6), moving_fraction=round(float(np.mean(alpha > 0.5)), 5),
                      max_motion_px=max((g.get("max_motion_px", 0.0) for g in self.gaps), default=0.0),
                      S_max=max((g.get("S", 0) for g in self.gaps), default=0),
                      wait_for_worker_s=round(wait_s, 4), time_s=round(time.perf_counter() - t0, 4))
-        return (out * gain).astype(np.float32), stats
+        return out, stats
 
 
 def plain_scale(plain) -> float:

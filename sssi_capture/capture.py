@@ -23,7 +23,7 @@ from . import __version__
 from .blurfill import BlurConfig, make_blur_fill
 from .drivers.base import CameraDisconnected, CameraError, Driver
 from .frames import Frame
-from .output import OutputError, atomic_write_bytes, safe_output_base, write_json, write_result
+from .output import atomic_write_bytes, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 

@@ -11,7 +11,6 @@ All images here are linear light, float32, 1.0 = full scale.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np

@@ -1,6 +1,5 @@
 """The Aravis driver on Aravis's own fakes: the in-process Fake interface, and a GigE Vision
 fake camera process over loopback (arv-fake-gv-camera-0.8). Real GenICam stacks, no mocks."""
-import math
 import shutil
 import subprocess
 import time

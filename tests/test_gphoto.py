@@ -1,6 +1,5 @@
 """The gphoto2 driver against libgphoto2's real PTP stack, on its virtual camera (no mock)."""
 import json
-import time
 
 import numpy as np
 import pytest

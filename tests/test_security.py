@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zmq
 
 from daemon_util import collect_until, running_daemon, write_toml
 

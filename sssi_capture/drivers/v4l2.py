@@ -10,10 +10,8 @@ have no /dev/video and cannot load vivid or v4l2loopback.
 from __future__ import annotations
 
 import errno
-import mmap
 import os
 import select
-import time
 from typing import Any, Iterator
 
 import cv2
