@@ -138,10 +138,13 @@ def real_footage(step=3, n=10):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="skip the 24 MP cases")
-    ap.add_argument("--memory-only", action="store_true")
+    ap.add_argument("--only", choices=["latency_24mp", "memory_48x24mp"], help="run just one 24 MP case")
     a = ap.parse_args()
-    if a.memory_only:
+    if a.only == "memory_48x24mp":
         emit({"benchmark": "blurfill", "memory_48x24mp": memory_case()})
+        return
+    if a.only == "latency_24mp":
+        emit({"benchmark": "blurfill", "latency_24mp": {**latency_case(6000, 4000, 10, 0.2, 400), "target_s": 3.0}})
         return
     out = {"benchmark": "blurfill", "cpus": os.cpu_count()}
     out["latency_1080p"] = latency_case(1920, 1080, 10, 0.04, 130)

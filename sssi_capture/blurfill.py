@@ -373,6 +373,9 @@ class AutoBlurFill:
         if self._correction is None:
             self._correction = np.zeros(a.image.shape, np.float32)
         tiles = _tiles(box, cfg.max_tile_px, int(min(cfg.max_tile_px // 2, math.ceil(max_motion) + 8)), (H, W))
+        grids = [np.dstack(np.meshgrid(np.arange(c2 - r2, c3 - r2, dtype=np.float32),
+                                       np.arange(c0 - r0, c1 - r0, dtype=np.float32)))
+                 for (c0, c1, c2, c3), (r0, r1, r2, r3) in tiles]  # output pixel -> position in the read box
         cross = np.zeros((hs, ws, 2), np.float32)  # weights of the cross-fade fallback, applied once
         fallback = 0.0
         for tau in map(float, taus):
@@ -395,8 +398,8 @@ class AutoBlurFill:
             cross[..., 0] += wt * (1 - rel) * (1 - tau)
             cross[..., 1] += wt * (1 - rel) * tau
             fallback += float(np.mean(rel < 0.5))
-            for core, read in tiles:
-                self._render_tile(a, b, box, core, read, ff, fields, tau)
+            for (core, read), grid in zip(tiles, grids):
+                self._render_tile(a, b, box, core, read, grid, ff, fields, tau)
         half = np.float32(0.5 * gap_time)
         for core, _read in tiles:
             c0, c1, c2, c3 = core
@@ -413,22 +416,23 @@ class AutoBlurFill:
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
                 "tiles": len(tiles), "fallback_fraction": round(fallback / len(taus), 4)}
 
-    def _render_tile(self, a, b, box, core, read, ff, fields, tau) -> None:
-        """One in-between's contribution inside one tile, at full resolution."""
+    def _render_tile(self, a, b, box, core, read, grid, ff, fields, tau) -> None:
+        """One in-between's contribution inside one tile, at full resolution. The frames are
+        sampled in their stored form (uint16 linear) and the 1/unit scale rides on the weights."""
         c0, c1, c2, c3 = core
         r0, r1, r2, r3 = read
         f = _sample_region(fields, box, core, ff)  # vx, vy (full-res px), weight of A, weight of B
-        ia = a.image[r0:r1, r2:r3].astype(np.float32) * np.float32(1.0 / a.unit)
-        ib = b.image[r0:r1, r2:r3].astype(np.float32) * np.float32(1.0 / b.unit)
-        gx, gy = np.meshgrid(np.arange(c2 - r2, c3 - r2, dtype=np.float32), np.arange(c0 - r0, c1 - r0, dtype=np.float32))
-        grid = np.dstack([gx, gy])
+        ia = a.image[r0:r1, r2:r3]
+        ib = b.image[r0:r1, r2:r3]
         vf = np.ascontiguousarray(f[..., :2])
         sa_img = cv2.remap(ia, cv2.scaleAdd(vf, -tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         sb_img = cv2.remap(ib, cv2.scaleAdd(vf, 1 - tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        f[..., 2] *= np.float32(1.0 / a.unit)
+        f[..., 3] *= np.float32(1.0 / b.unit)
         w_a, w_b = (f[..., 2:3], f[..., 3:4]) if ia.ndim == 3 else (f[..., 2], f[..., 3])
         out = self._correction[c0:c1, c2:c3]
-        out += np.multiply(sa_img, w_a, out=sa_img)
-        out += np.multiply(sb_img, w_b, out=sb_img)
+        out += sa_img * w_a
+        out += sb_img * w_b
 
     @staticmethod
     def _motion_at(px, py, vx, vy, along, tau, hs, ws) -> np.ndarray:
