@@ -246,6 +246,7 @@ class IncrementalStacker:
         return (np.linalg.inv(s) @ m3 @ s)[:2].astype(np.float32)
 
     def _blank_or_saturated(self, small: np.ndarray, full: float) -> tuple[str, str] | None:
+        small = small[::2, ::2]  # a quarter of the working copy is plenty to judge the frame
         sat = float(np.mean(small >= 0.98 * full))
         if sat > self.config.saturated_fraction:
             return "saturated", f"{sat:.0%} of the frame is clipped; shorten exposure_s or lower the gain"
