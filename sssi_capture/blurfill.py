@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
+from concurrent.futures import ThreadPoolExecutor
 import time
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -236,6 +237,7 @@ class AutoBlurFill:
         self._grey_scale: float | None = None
         self._dis_detect = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sssi-blurtile")
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -398,8 +400,11 @@ class AutoBlurFill:
             cross[..., 0] += wt * (1 - rel) * (1 - tau)
             cross[..., 1] += wt * (1 - rel) * tau
             fallback += float(np.mean(rel < 0.5))
-            for (core, read), grid in zip(tiles, grids):
-                self._render_tile(a, b, box, core, read, grid, ff, fields, tau)
+            if len(tiles) > 1:  # tiles write disjoint parts of the correction: safe in parallel
+                list(self._pool.map(lambda t: self._render_tile(a, b, box, t[0][0], t[0][1], t[1], ff, fields, tau),
+                                    zip(tiles, grids)))
+            else:
+                self._render_tile(a, b, box, tiles[0][0], tiles[0][1], grids[0], ff, fields, tau)
         half = np.float32(0.5 * gap_time)
         for core, _read in tiles:
             c0, c1, c2, c3 = core
@@ -452,6 +457,7 @@ class AutoBlurFill:
         if self._thread is not None:
             self._q.put(None)
             self._thread.join()
+        self._pool.shutdown(wait=True)
         wait_s = time.perf_counter() - t0
         stats: dict[str, Any] = {"mode": "auto", "gaps": self.gaps, "worker_s": round(self.work_s, 4)}
         if self._error is not None:
@@ -473,14 +479,20 @@ class AutoBlurFill:
         r_end = (e_mean + (dt_mean - e_mean) / 2) / span - 1.0 / n
         r_mid = dt_mean / span - 1.0 / n
         unit = self._first.unit
-        full_cov = plain.count >= n
         h, w = plain.image.shape[:2]
-        alpha = cv2.resize(cv2.GaussianBlur(self._mask_small, (0, 0), 1.0), (w, h), interpolation=cv2.INTER_LINEAR)
-        alpha *= full_cov
-        ys, xs = np.nonzero(alpha > 1e-3)
+        f = self._first.factor
+        # Where to blend: the moving boxes (small mask, softened), scaled to full size on their
+        # bounding box only, and only where every frame covered the pixel.
+        soft = cv2.GaussianBlur(self._mask_small, (0, 0), 1.0)
+        sy, sx = np.nonzero(soft > 1e-3)
         out = plain.image  # ours to change: the plain image is not used after this
-        if ys.size:
-            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        alpha = None
+        if sy.size:
+            sy0, sy1, sx0, sx1 = sy.min(), sy.max() + 1, sx.min(), sx.max() + 1
+            y0, y1, x0, x1 = sy0 * f, min(h, sy1 * f), sx0 * f, min(w, sx1 * f)
+            alpha = cv2.resize(soft[sy0:sy1, sx0:sx1], ((sx1 - sx0) * f, (sy1 - sy0) * f),
+                               interpolation=cv2.INTER_LINEAR)[:y1 - y0, :x1 - x0]
+            alpha *= plain.count[y0:y1, x0:x1] >= n
             sl = (slice(y0, y1), slice(x0, x1))
             p = out[sl]
             scale = plain_scale(plain)
@@ -491,9 +503,10 @@ class AutoBlurFill:
             d *= np.float32(scale * k / unit)
             d = cv2.scaleAdd(self._correction[sl], scale / span, d)
             d = cv2.scaleAdd(p, -2.0 * k, d)
-            d *= alpha[sl][..., None] if p.ndim == 3 else alpha[sl]
+            d *= alpha[..., None] if p.ndim == 3 else alpha
             p += d
-        stats.update(applied=True, span_s=round(span, 6), moving_fraction=round(float(np.mean(alpha > 0.5)), 5),
+        moving = 0.0 if alpha is None else float(np.count_nonzero(alpha > 0.5)) / (h * w)
+        stats.update(applied=True, span_s=round(span, 6), moving_fraction=round(moving, 5),
                      max_motion_px=max((g.get("max_motion_px", 0.0) for g in self.gaps), default=0.0),
                      S_max=max((g.get("S", 0) for g in self.gaps), default=0),
                      wait_for_worker_s=round(wait_s, 4), time_s=round(time.perf_counter() - t0, 4))

@@ -289,17 +289,27 @@ class IncrementalStacker:
         return self._acc * (self.config.gain / (self._unit * max(1, self.accepted)))
 
     def count_map(self) -> np.ndarray:
-        """How many accepted frames cover each output pixel (exact for the affine warps used)."""
+        """How many accepted frames cover each output pixel (exact for the affine warps used).
+
+        Every frame covers the interior, so only the border band as wide as the largest corner
+        displacement is rasterised, frame by frame; the rest is simply the frame count."""
         h, w = self._shape[:2]
-        count = np.zeros((h, w), np.uint16)
-        mask = np.zeros((h, w), np.uint8)
         corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
-        for m in self._matrices:
-            m3 = np.vstack([m, [0, 0, 1]])
-            q = (np.linalg.inv(m3) @ corners)[:2].T
-            mask[:] = 0
-            cv2.fillConvexPoly(mask, np.round(q * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
-            cv2.add(count, mask, dst=count, dtype=cv2.CV_16U)
+        quads = [(np.linalg.inv(np.vstack([m, [0, 0, 1]])) @ corners)[:2].T for m in self._matrices]
+        band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2
+        count = np.full((h, w), len(quads), np.uint16)
+        if 2 * band >= min(h, w):
+            strips = [(0, h, 0, w)]
+        else:
+            strips = [(0, band, 0, w), (h - band, h, 0, w), (band, h - band, 0, band), (band, h - band, w - band, w)]
+        for y0, y1, x0, x1 in strips:
+            sub = np.zeros((y1 - y0, x1 - x0), np.uint16)
+            mask = np.zeros_like(sub, dtype=np.uint8)
+            for q in quads:
+                mask[:] = 0
+                cv2.fillConvexPoly(mask, np.round((q - [x0, y0]) * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
+                cv2.add(sub, mask, dst=sub, dtype=cv2.CV_16U)
+            count[y0:y1, x0:x1] = sub
         return count
 
     def mean(self) -> tuple[np.ndarray, np.ndarray]:

@@ -111,3 +111,23 @@ def test_two_stage_pipeline_matches_sequential_stacking(static_burst):
     reps = TwoStage(par).run(frames)
     assert [r.seq for r in reps] == [f.seq for f in frames]
     assert np.array_equal(seq.finish().image, par.finish().image)
+
+
+def test_count_map_equals_full_rasterisation():
+    import cv2
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=8, shake_px=8, shake_deg=1.0, seed=3))
+    st = IncrementalStacker()
+    for k in range(8):
+        st.add(sc.frame(k))
+    h, w = 240, 320
+    ref = np.zeros((h, w), np.uint16)
+    mask = np.zeros((h, w), np.uint8)
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+    for m in st.matrices:
+        q = (np.linalg.inv(np.vstack([m, [0, 0, 1]])) @ corners)[:2].T
+        mask[:] = 0
+        cv2.fillConvexPoly(mask, np.round(q * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
+        cv2.add(ref, mask, dst=ref, dtype=cv2.CV_16U)
+    got = st.count_map()
+    assert got.min() < 8 and np.array_equal(got, ref)  # borders really vary, and match exactly
