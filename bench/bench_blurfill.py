@@ -57,7 +57,8 @@ def latency_case(w, h, n, interval_s, sprite_r, px_per_gap=40.0):
             "moving_fraction_detected": stats.get("moving_fraction"), "latency_s": round(lat, 4),
             "of_which_waiting_for_fill_worker_s": stats.get("wait_for_worker_s"),
             "of_which_fill_close_s": round(stats.get("time_s", 0.0) - stats.get("wait_for_worker_s", 0.0), 4),
-            "fill_worker_s_total": stats.get("worker_s"), "S_max": stats.get("S_max")}
+            "fill_worker_s_total": stats.get("worker_s"), "S_max": stats.get("S_max"),
+            "fill_applied": stats.get("applied"), "fill_error": stats.get("error")}
 
 
 def memory_case(n=48):

@@ -322,7 +322,10 @@ class AutoBlurFill:
         regions = []
         for x0, y0, x1, y1 in boxes:
             box = (max(0, y0 * f - 8), min(H, y1 * f + 8), max(0, x0 * f - 8), min(W, x1 * f + 8))
-            regions.append(self._render_region(a, b, box, dt, e, gap_time, info))
+            try:
+                regions.append(self._render_region(a, b, box, dt, e, gap_time, info))
+            except (cv2.error, ValueError) as err:  # one bad region: the plain sum stands there
+                info.setdefault("region_errors", []).append(f"{box}: {str(err).strip().splitlines()[-1][:160]}")
         info["regions"] = regions
 
     def _render_region(self, a: AlignedFrame, b: AlignedFrame, box, dt, e, gap_time, info) -> dict[str, Any]:
@@ -335,7 +338,7 @@ class AutoBlurFill:
         H, W = a.image.shape[:2]
         h, w = y1 - y0, x1 - x0
         ff = max(1, int(round(min(H, W) / cfg.flow_short_side)))
-        hs, ws = max(8, h // ff), max(8, w // ff)
+        hs, ws = max(16, h // ff), max(16, w // ff)  # DIS needs at least 12 px
         sa = cv2.resize(_grey_u8(a.image[y0:y1, x0:x1], a.unit), (ws, hs), interpolation=cv2.INTER_AREA)
         sb = cv2.resize(_grey_u8(b.image[y0:y1, x0:x1], b.unit), (ws, hs), interpolation=cv2.INTER_AREA)
         fa = self._dis.calc(sa, sb, None)  # A -> B, flow-scale pixels

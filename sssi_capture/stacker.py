@@ -28,12 +28,19 @@ class StackConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     model: str = Field(EUCLIDEAN, pattern=f"^({EUCLIDEAN}|{AFFINE})$")
-    align_factor: int | None = Field(None, ge=1, le=64, description="full-res px per alignment px; default keeps ~270 px on the short side")
+    align_factor: int | None = Field(None, ge=1, le=64, description="full-res px per alignment px; default: see default_align_factor")
     min_correlation: float = Field(0.6, ge=-1, le=1, description="reject frames whose aligned match is worse")
     max_shift_px: float | None = Field(None, gt=0, description="search range; default a quarter of the short side")
     blank_contrast: float = Field(2e-3, ge=0, description="reject frames whose grey std (fraction of full scale) is below")
     saturated_fraction: float = Field(0.5, gt=0, le=1, description="reject frames with more than this fraction clipped")
     gain: float = Field(1.0, gt=0, description="output = gain x mean of accepted frames (one frame's scale)")
+
+
+def default_align_factor(shape: tuple[int, int]) -> int:
+    """Working scale for registration: ~270 px on the short side up to ~1500 px frames (1080p:
+    4, 0.054 px RMS), ~570 px above (24 MP: 7, 0.10 px RMS instead of 0.25 px at 1/15)."""
+    short = min(shape)
+    return max(1, int(round(short / (270 if short <= 1500 else 570))))
 
 
 @dataclass
@@ -138,7 +145,7 @@ class IncrementalStacker:
         if self._shape is not None and pixels.shape != self._shape:
             return self._refuse(prep, "size_mismatch", f"frame is {pixels.shape}, the burst is {self._shape}")
         if self._aligner is None:
-            self.factor = self.config.align_factor or max(1, int(round(min(pixels.shape[:2]) / 270)))
+            self.factor = self.config.align_factor or default_align_factor(pixels.shape[:2])
         small = small_grey(pixels, self.factor)
         prep.small = small
         why = self._blank_or_saturated(small, frame.pixel_format.full_scale)
