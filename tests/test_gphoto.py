@@ -162,3 +162,24 @@ def test_camera_gone_mid_burst_gives_partial_result(vcam_dir, scene, tmp_path):
     assert out.summary["frames_accepted"] == 5
     side = json.loads(open(out.paths["sidecar"]).read())
     assert side["partial"] is True and side["errors"][0]["message"]
+
+
+@pytest.mark.slow
+def test_daemon_on_the_virtual_camera(tmp_path, scene, monkeypatch):
+    """`sssi serve --camera gphoto` with VCAMERADIR set: the daemon process drives libgphoto2's
+    virtual camera (settings in our words, an exposure end to end)."""
+    from daemon_util import running_daemon
+
+    sc, frames = scene
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(frames[0].pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))  # the daemon process inherits it; its driver switches to vusb
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        got = c.call("get_config")["settings"]
+        assert "exposure_s" in got and "iso" not in got
+        c.call("set_config", values={"exposure_s": 0.02})
+        assert c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.02)
+        res = c.expose(n_frames=3, name="dslr", blur_fill="off")
+        assert res["summary"]["frames_accepted"] == 3 and res["summary"]["camera"] == "gphoto"
+        with pytest.raises(Exception):
+            c.call("set_config", values={"iso": 800})

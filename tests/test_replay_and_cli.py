@@ -143,3 +143,25 @@ def test_real_footage_bedroom_stacks(tmp_path):
     assert cli_main(["stack", str(video), "-o", str(out), "--step", "3", "--max-frames", "8"]) == 0
     side = json.loads((tmp_path / "bed.json").read_text())
     assert side["frames_accepted"] >= 7
+
+
+def test_stack_a_folder_of_raw_files(tmp_path):
+    pytest.importorskip("pidng")
+    from dng import dng_bytes, mosaic_rggb
+
+    from sssi_capture.color import frame_to_linear
+    from sssi_capture.scene import Scene
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=4, color=True, shake_px=3, seed=8))
+    src = tmp_path / "raw"
+    src.mkdir()
+    for k in range(4):
+        (src / f"IMG_{k:04d}.dng").write_bytes(dng_bytes(mosaic_rggb(frame_to_linear(sc.frame(k)))))
+    out = tmp_path / "raw.tiff"
+    assert cli_main(["stack", str(src), "-o", str(out), "--no-blur"]) == 0
+    img = tifffile.imread(out)
+    assert img.shape == (120, 160, 3)  # half-size RAW decode: one RGB pixel per Bayer quad
+    side = json.loads((tmp_path / "raw.json").read_text())
+    assert side["frames_accepted"] == 4
+    # Linear in, linear out: the stack's mean light matches the scene's.
+    assert abs(float(img.mean()) - float(frame_to_linear(sc.frame(0)).mean())) < 0.02
