@@ -39,16 +39,6 @@ class AlignResult:
     seed: np.ndarray  # centred working-scale 3x3, to start the next frame's search from
 
 
-def downscale(img: np.ndarray, factor: int) -> np.ndarray:
-    """Grey float32 copy, area-averaged by an integer factor (cropped to a multiple)."""
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.dtype != np.float32 or img.shape[2] == 3 else img[..., 0]
-    h, w = img.shape[0] // factor * factor, img.shape[1] // factor * factor
-    if factor > 1:
-        img = cv2.resize(img[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-    return img.astype(np.float32, copy=False)
-
-
 def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
     """The cheap way for full-size frames: shrink first (in the integer domain), then go grey."""
     h, w = pixels.shape[0] // factor * factor, pixels.shape[1] // factor * factor

@@ -143,7 +143,12 @@ def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_c
     keeper = _RawKeeper(Path(f"{base}.burst"), emit) if req.keep_raw else None
     capture_error: list[tuple[str, str]] = []
     expected = req.n_frames
-    interval = req.interval_s or getattr(getattr(driver, "sim", None), "interval_s", None)
+    interval = req.interval_s
+    if interval is None:  # for the progress ETA: the camera's frame period, if it says
+        try:
+            interval = getattr(driver.settings().get("interval_s"), "value", None)
+        except Exception:
+            interval = None
     if expected is None and interval:
         expected = max(1, int(round(req.total_s / interval)))
 

@@ -109,9 +109,3 @@ def linearize(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: np.nd
 def frame_to_linear(frame: Frame) -> np.ndarray:
     """Full-resolution linear float32 image of a frame (demosaicked if Bayer)."""
     return linearize(to_display_ready(frame), frame.pixel_format.bit_depth, frame.encoding)
-
-
-def to_grey(img: np.ndarray) -> np.ndarray:
-    if img.ndim == 2:
-        return img
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)

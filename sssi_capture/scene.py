@@ -211,12 +211,6 @@ class Scene:
             img = self._over(img, self._warp(self.sprite_tex, local, cv2.BORDER_REPLICATE), self._disc_mask(local, self.sprite_r, side))
         return img
 
-    def sprite_center_img(self, t: float) -> np.ndarray:
-        """Sprite centre in reference-image pixels at time t."""
-        c = self.sprite_start + self.sprite_dir * self.cfg.sprite_speed_px_s * t
-        inv = np.linalg.inv(self.camera_matrix(self.reference_pose()))
-        return (inv @ np.array([c[0], c[1], 1.0]))[:2]
-
     @staticmethod
     def _over(img: np.ndarray, fg: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         if img.ndim == 3:
