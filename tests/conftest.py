@@ -24,8 +24,8 @@ def interior(shape, margin=24) -> np.ndarray:
 def require_or_skip(reason: str):
     """Skip, unless CI asked for the optional components to be present (then fail loudly)."""
     if os.environ.get("SSSI_REQUIRE_HARDWARE_FAKES"):
-        pytest.fail(f"required in CI but missing: {reason}")
-    pytest.skip(reason)
+        pytest.fail(f"required in CI but missing: {reason}", pytrace=False)
+    pytest.skip(reason, allow_module_level=True)
 
 
 @pytest.fixture

@@ -4,7 +4,12 @@ import json
 import numpy as np
 import pytest
 
-gp = pytest.importorskip("gphoto2", reason="python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
+from conftest import require_or_skip  # noqa: E402
+
+try:
+    import gphoto2 as gp  # noqa: F401
+except ImportError:
+    require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
 
 from sssi_capture.capture import ExposureRequest, run_exposure  # noqa: E402
 from sssi_capture.scene import Scene, SimConfig  # noqa: E402

@@ -2,7 +2,12 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("linuxpy", reason="linuxpy not installed (pip install 'sssi-capture[test]')")
+from conftest import require_or_skip  # noqa: E402
+
+try:
+    import linuxpy  # noqa: F401
+except ImportError:
+    require_or_skip("linuxpy not installed (pip install 'sssi-capture[test]')")
 
 from fake_v4l2 import FakeV4L2Device  # noqa: E402
 
