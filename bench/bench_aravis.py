@@ -18,9 +18,10 @@ from _util import emit
 
 from sssi_capture.capture import ExposureRequest, run_exposure
 from sssi_capture.drivers.aravis import AravisCamera, list_cameras
+from sssi_capture.stacker import StackConfig
 
 
-def fake_case(fmt, w, h, fps, n):
+def fake_case(fmt, w, h, fps, n, bayer="demosaic"):
     cam = AravisCamera("Fake_1", n_buffers=64)
     with cam:
         cam.configure(width=w, height=h, pixel_format=fmt, interval_s=1 / fps, exposure_s=0.5 / fps)
@@ -32,10 +33,10 @@ def fake_case(fmt, w, h, fps, n):
         cam.stats.dropped = 0
         cam.stats.dropped_reasons.clear()
         res = run_exposure(cam, ExposureRequest(n_frames=n, blur_fill="off", name=f"{fmt}_{time.time_ns()}"),
-                           Path(tempfile.mkdtemp()), ring_capacity=64)
+                           Path(tempfile.mkdtemp()), ring_capacity=64, stack_config=StackConfig(bayer=bayer))
     s = res.summary
     cs = s["timings_s"]["capture_and_stack"]
-    return {"format": fmt, "size": f"{w}x{h}", "requested_fps": fps, "camera_alone_fps": round(raw_fps, 1),
+    return {"format": fmt, "bayer": bayer if fmt.startswith("Bayer") else None, "size": f"{w}x{h}", "requested_fps": fps, "camera_alone_fps": round(raw_fps, 1),
             "stacked_live_fps": round(n / cs, 1), "frames": n, "accepted": s["frames_accepted"],
             "dropped_by_us_ring": s["dropped"]["ring"], "dropped_camera_or_stream": s["dropped"]["camera"],
             "ring_high_water": s["ring_high_water"], "camera_stream_stats": {k: v for k, v in cam.last_stream_stats.items()
@@ -71,10 +72,14 @@ def gige_case(seconds=10.0):
 
 def main():
     out = {"benchmark": "aravis", "cpus": os.cpu_count()}
+    if "--bayer-only" in __import__("sys").argv:
+        emit({k: fake_case("BayerRG8", 1920, 1080, 100, 300, bayer=k) for k in ("demosaic", "half")})
+        return
     out["fake_1080p_mono8"] = fake_case("Mono8", 1920, 1080, 240, 1000)
     out["fake_1080p_mono8"]["target_fps"] = 200
     out["fake_1280x1024_mono16"] = fake_case("Mono16", 1280, 1024, 240, 600)
     out["fake_1080p_bayerrg8_demosaic"] = fake_case("BayerRG8", 1920, 1080, 100, 300)
+    out["fake_1080p_bayerrg8_half"] = fake_case("BayerRG8", 1920, 1080, 100, 300, bayer="half")
     out["gige_loopback_1080p_30fps"] = gige_case()
     emit(out)
 

@@ -76,6 +76,23 @@ def demosaic(frame: Frame) -> np.ndarray:
     return cv2.cvtColor(frame.pixels, _BAYER_TO_RGB[frame.pixel_format.layout])
 
 
+# Where R and B sit in each 2x2 Bayer quad, (row, col); the greens are the other two.
+_BAYER_RB = {Layout.BAYER_RGGB: ((0, 0), (1, 1)), Layout.BAYER_BGGR: ((1, 1), (0, 0)),
+             Layout.BAYER_GRBG: ((0, 1), (1, 0)), Layout.BAYER_GBRG: ((1, 0), (0, 1))}
+
+
+def bayer_half(frame: Frame) -> np.ndarray:
+    """Bayer mosaic to half-size RGB by binning each 2x2 quad (no interpolation): stacking in
+    the Bayer domain, at a quarter of the samples, for cameras too fast to demosaic every frame."""
+    p = frame.pixels
+    h, w = p.shape[0] // 2 * 2, p.shape[1] // 2 * 2
+    (ry, rx), (by, bx) = _BAYER_RB[frame.pixel_format.layout]
+    g = [(y, x) for y in (0, 1) for x in (0, 1) if (y, x) not in ((ry, rx), (by, bx))]
+    wide = np.uint32 if p.dtype == np.uint16 else np.uint16
+    green = ((p[g[0][0]:h:2, g[0][1]:w:2].astype(wide) + p[g[1][0]:h:2, g[1][1]:w:2] + 1) >> 1).astype(p.dtype)
+    return np.dstack([p[ry:h:2, rx:w:2], green, p[by:h:2, bx:w:2]])
+
+
 def to_display_ready(frame: Frame) -> np.ndarray:
     """Integer (or float) pixels in RGB or mono, Bayer demosaicked; encoding unchanged."""
     return demosaic(frame) if frame.pixel_format.layout.is_bayer else frame.pixels

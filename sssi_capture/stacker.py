@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .align import AFFINE, EUCLIDEAN, Aligner, AlignmentError, small_grey
 from .blurfill import AlignedFrame
-from .color import demosaic, linearize, linearize_u16
+from .color import bayer_half, demosaic, linearize, linearize_u16
 from .frames import Frame
 
 
@@ -34,6 +34,8 @@ class StackConfig(BaseModel):
     blank_contrast: float = Field(2e-3, ge=0, description="reject frames whose grey std (fraction of full scale) is below")
     saturated_fraction: float = Field(0.5, gt=0, le=1, description="reject frames with more than this fraction clipped")
     gain: float = Field(1.0, gt=0, description="output = gain x mean of accepted frames (one frame's scale)")
+    bayer: str = Field("demosaic", pattern="^(demosaic|half)$",
+                       description="Bayer frames: demosaic to full size, or bin each quad (half size, 4x less work)")
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:
@@ -140,7 +142,10 @@ class IncrementalStacker:
         prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
             return self._refuse(prep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
-        pixels = demosaic(frame) if frame.pixel_format.layout.is_bayer else frame.pixels
+        if frame.pixel_format.layout.is_bayer:
+            pixels = bayer_half(frame) if self.config.bayer == "half" else demosaic(frame)
+        else:
+            pixels = frame.pixels
         prep.pixels = pixels
         if self._shape is not None and pixels.shape != self._shape:
             return self._refuse(prep, "size_mismatch", f"frame is {pixels.shape}, the burst is {self._shape}")

@@ -99,3 +99,21 @@ def test_ring_get_times_out_when_nothing_arrives():
     assert time.monotonic() - t0 >= 0.04
     with pytest.raises(ValueError):
         RingBuffer(0)
+
+
+@pytest.mark.parametrize("layout", ["bayer_rggb", "bayer_bggr", "bayer_grbg", "bayer_gbrg"])
+def test_bayer_half_bins_each_quad(layout):
+    from sssi_capture.color import bayer_half
+    from sssi_capture.frames import Layout, PixelFormat
+
+    rgb = np.zeros((4, 6, 3), np.uint16)
+    rgb[..., 0], rgb[..., 1], rgb[..., 2] = 1000, 2000, 3000
+    pos = {"bayer_rggb": "RGGB", "bayer_bggr": "BGGR", "bayer_grbg": "GRBG", "bayer_gbrg": "GBRG"}[layout]
+    mosaic = np.empty((4, 6), np.uint16)
+    for i, ch in enumerate(pos):
+        y, x = divmod(i, 2)
+        mosaic[y::2, x::2] = rgb[y::2, x::2, "RGB".index(ch)]
+    fr = Frame(pixels=mosaic, seq=0, t_start_s=0, exposure_s=0.01, pixel_format=PixelFormat(Layout(layout), 12))
+    out = bayer_half(fr)
+    assert out.shape == (2, 3, 3) and out.dtype == np.uint16
+    assert (out[..., 0] == 1000).all() and (out[..., 1] == 2000).all() and (out[..., 2] == 3000).all()
