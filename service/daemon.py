@@ -192,11 +192,7 @@ class Daemon:
         self._signalled = True
 
     def _close(self) -> None:
-        if self.driver is not None:
-            try:
-                self.driver.close()
-            except Exception:
-                pass
+        self._drop_camera()
         try:
             (self.s.runtime_dir / "endpoints.json").unlink(missing_ok=True)
             if self.s.pid_file:

@@ -231,7 +231,6 @@ class AutoBlurFill:
         self._error: BaseException | None = None
         self._prev: AlignedFrame | None = None
         self._first: AlignedFrame | None = None
-        self._last: AlignedFrame | None = None
         self._correction: np.ndarray | None = None  # sum over gaps of (in-betweens - cross-fade), time units
         self._mask_small: np.ndarray | None = None  # where any gap moved, working scale
         self._grey_scale: float | None = None
@@ -274,8 +273,7 @@ class AutoBlurFill:
             self._mask_small = np.zeros(g.shape, np.float32)
         if self._prev is not None:
             self._gap(self._prev, fr)
-        self._prev = fr
-        self._last = fr
+        self._prev = fr  # after the last frame: the last frame
 
     def _small_u8(self, g: np.ndarray) -> np.ndarray:
         return np.clip(g * self._grey_scale, 0, 255).astype(np.uint8)
@@ -498,11 +496,11 @@ class AutoBlurFill:
             alpha *= plain.count[y0:y1, x0:x1] >= n
             sl = (slice(y0, y1), slice(x0, x1))
             p = out[sl]
-            scale = plain_scale(plain)
+            scale = plain.gain
             k = r_end - r_mid
             # out += alpha * (fill - plain), with fill - plain = scale/span * correction
             #   + scale*k * (first + last) - 2k * plain; done in place, one region, few passes.
-            d = cv2.add(self._first.image[sl], self._last.image[sl], dtype=cv2.CV_32F)
+            d = cv2.add(self._first.image[sl], self._prev.image[sl], dtype=cv2.CV_32F)
             d *= np.float32(scale * k / unit)
             d = cv2.scaleAdd(self._correction[sl], scale / span, d)
             d = cv2.scaleAdd(p, -2.0 * k, d)
@@ -515,7 +513,3 @@ class AutoBlurFill:
                      wait_for_worker_s=round(wait_s, 4), time_s=round(time.perf_counter() - t0, 4))
         return out, stats
 
-
-def plain_scale(plain) -> float:
-    """Output gain relative to a plain mean in full-scale units (the stacker's ``gain``)."""
-    return float(getattr(plain, "gain", 1.0))

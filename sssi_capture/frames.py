@@ -71,9 +71,5 @@ class Frame:
     def shape(self) -> tuple[int, int]:
         return self.pixels.shape[0], self.pixels.shape[1]
 
-    @property
-    def channels(self) -> int:
-        return 1 if self.pixels.ndim == 2 or self.pixel_format.layout.is_bayer else self.pixels.shape[2]
-
     def replace(self, **changes: Any) -> "Frame":
         return dataclasses.replace(self, **changes)

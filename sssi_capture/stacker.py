@@ -270,12 +270,6 @@ class IncrementalStacker:
             return "corrupt", f"{zero:.0%} of the frame is exactly black (truncated transfer?)"
         return None
 
-    def reject(self, rep: FrameReport, reason: str, detail: str) -> FrameReport:
-        """Record a frame as rejected with a machine-readable reason and a human detail."""
-        rep.accepted, rep.reason, rep.detail = False, reason, detail
-        self.reports.append(rep)
-        return rep
-
     # --- results -----------------------------------------------------------
     @property
     def accepted(self) -> int:

@@ -9,7 +9,6 @@ next frame of a simulated burst (JPEG or DNG bytes alike). The driver calls
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -20,10 +19,9 @@ SLOT = "frame.jpg"
 
 def enable(vcam_dir: Path) -> None:
     """Switch libgphoto2 to the virtual camera; call before the first camera is opened."""
-    import gphoto2  # noqa: F401  - sets IOLIBS to the wheel's iolibs
+    from sssi_capture.drivers.gphoto import use_virtual_camera
 
-    os.environ["VCAMERADIR"] = str(vcam_dir)
-    os.environ["IOLIBS"] = os.environ["IOLIBS"].replace("iolibs", "vusb")
+    use_virtual_camera(vcam_dir)
 
 
 def jpeg_bytes(rgb: np.ndarray, quality: int = 92) -> bytes:

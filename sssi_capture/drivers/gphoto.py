@@ -28,9 +28,17 @@ import numpy as np
 from ..frames import MONO8, Frame
 from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
 
-if os.environ.get("VCAMERADIR") and "IOLIBS" in os.environ and "vusb" not in os.environ["IOLIBS"]:
-    # Must happen before libgphoto2 loads its port drivers (on first camera use).
-    os.environ["IOLIBS"] = os.environ["IOLIBS"].replace("iolibs", "vusb")
+def use_virtual_camera(vcam_dir: str | None = None) -> None:
+    """Switch libgphoto2 to its virtual PTP camera serving ``vcam_dir`` (default: $VCAMERADIR).
+    Must happen before libgphoto2 loads its port drivers, i.e. before the first camera is used."""
+    if vcam_dir is not None:
+        os.environ["VCAMERADIR"] = str(vcam_dir)
+    if "IOLIBS" in os.environ and "vusb" not in os.environ["IOLIBS"]:
+        os.environ["IOLIBS"] = os.environ["IOLIBS"].replace("iolibs", "vusb")
+
+
+if os.environ.get("VCAMERADIR"):
+    use_virtual_camera()
 
 # Our setting -> widget names used by Canon / Nikon / Sony / others, tried in order.
 WIDGETS: dict[str, tuple[str, ...]] = {
