@@ -227,8 +227,11 @@ class Daemon:
             kind = frames[0].decode()
             body = json.loads(frames[1])
             data = body["data"]
-            if kind == "_done":  # the worker finished; only this thread changes the state
+            if body.get("final") and body["id"] == self.current_id:
+                # The exposure's last word: idle *before* it is published, so a client that
+                # starts the next exposure on seeing it is never told "busy".
                 self.state = "idle"
+            if kind == "_done":  # the worker ended (its last word may have been a crash); only this thread changes the state
                 continue
             if kind == "progress":
                 self.progress = data
@@ -320,6 +323,8 @@ class Daemon:
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:
             raise ProtocolError("stopping", "the daemon is shutting down", msg_id)
+        if self.state == "idle" and self.worker is not None:
+            self.worker.join(timeout=5.0)  # past its last event: only closing a socket is left
         if self.state != "idle" or (self.worker is not None and self.worker.is_alive()):
             raise ProtocolError("busy", f"an exposure ({self.current_name}) is running; wait for result_ready or abort it",
                                 msg_id)
@@ -347,9 +352,9 @@ class Daemon:
         push.setsockopt(zmq.LINGER, 2000)
         push.connect(_EVENTS_INPROC)
 
-        def emit(kind: str, data: dict[str, Any]) -> None:
+        def emit(kind: str, data: dict[str, Any], final: bool = False) -> None:
             extra = data.pop("jpeg", None) if kind == "preview" else None
-            frames = [kind.encode(), json.dumps({"id": msg_id, "data": data}, default=str).encode()]
+            frames = [kind.encode(), json.dumps({"id": msg_id, "data": data, "final": final}, default=str).encode()]
             if extra is not None:
                 frames.append(extra)
             push.send_multipart(frames)
@@ -358,7 +363,7 @@ class Daemon:
             try:
                 self._ensure_camera()
             except CameraError as e:
-                emit("error", {"code": "camera_unavailable", "message": str(e), "name": req.name})
+                emit("error", {"code": "camera_unavailable", "message": str(e), "name": req.name}, final=True)
                 return
             try:
                 outcome = run_exposure(self.driver, req, self.s.output_dir, stack_config=self.s.stack,
@@ -370,21 +375,22 @@ class Daemon:
                 while len(self.results) > 100:
                     self.results.pop(next(iter(self.results)))
                 self.last_result = outcome.name
-                emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
-                                      "stop_reason": outcome.stop_reason})
                 if outcome.stop_reason in ("disconnected", "camera_error", "stall"):
                     self._drop_camera()
+                emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
+                                      "stop_reason": outcome.stop_reason}, final=True)
             except ExposureFailed as e:
-                emit("error", {"code": e.reason, "message": str(e), "name": req.name})
                 if e.summary.get("stop_reason") in ("disconnected", "camera_error", "stall"):
                     self._drop_camera()
+                emit("error", {"code": e.reason, "message": str(e), "name": req.name}, final=True)
             except OutputError as e:
-                emit("error", {"code": "bad_name", "message": str(e), "name": req.name})
+                emit("error", {"code": "bad_name", "message": str(e), "name": req.name}, final=True)
             except Exception as e:  # report, and keep serving
                 log.exception("exposure failed")
-                emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name})
+                emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name},
+                     final=True)
         finally:
-            emit("_done", {})
+            emit("_done", {}, final=True)
             push.close()
             _release_freed_memory()
 

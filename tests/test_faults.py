@@ -48,6 +48,16 @@ def test_disconnect_then_reconnect(tmp_path):
         assert res["summary"]["frames_accepted"] == 5 and not res["partial"]
 
 
+def test_exposure_accepted_the_moment_a_disconnect_result_arrives(tmp_path):
+    # The daemon closes a vanished camera before it reports the result, so a client that starts
+    # again on result_ready is not told "busy" while a slow close runs.
+    with running_daemon(tmp_path, faulty(disconnect_at=2, close_s=0.5)) as (proc, ready, c):
+        mid = start(c, n_frames=6, name="cut")
+        evs = collect_until(c, mid)
+        assert evs[-1][0]["type"] == "result_ready" and evs[-1][0]["data"]["stop_reason"] == "disconnected"
+        assert c.expose(n_frames=3, name="again")["summary"]["frames_accepted"] == 3
+
+
 def test_corrupt_frame_is_rejected_and_reported(tmp_path):
     with running_daemon(tmp_path, faulty(corrupt_at=[2, 5])) as (proc, ready, c):
         mid = start(c, n_frames=8, name="corrupt")

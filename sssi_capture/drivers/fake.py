@@ -35,6 +35,7 @@ class FaultPlan(BaseModel):
     stall_s: float = Field(0.0, ge=0)
     misalign_at: list[int] = Field(default_factory=list, description="frames replaced by an unrelated scene")
     bursts: int = Field(1, ge=0, description="faults apply to this many bursts after start, then the camera is healthy")
+    close_s: float = Field(0.0, ge=0, description="closing the camera takes this long, as a USB camera's does")
 
 
 _FORMATS = {"mono8": (False, 8), "mono12": (False, 12), "mono16": (False, 16), "rgb8": (True, 8), "rgb16": (True, 16)}
@@ -72,6 +73,11 @@ class SyntheticCamera(DriverBase):
         if time.monotonic() < self._unavailable_until:
             raise CameraDisconnected("fake camera is disconnected; it comes back shortly, then open it again")
         super().open()
+
+    def close(self) -> None:
+        if self.faults.close_s:  # even after a disconnect: releasing a vanished USB device is slow too
+            time.sleep(self.faults.close_s)
+        super().close()
 
     def settings(self) -> dict[str, SettingInfo]:
         s = self.sim
