@@ -88,23 +88,6 @@ def main():
                       "accumulate_ms_median": round(float(np.median([r["timings_ms"]["accumulate"] for r in acc])), 1),
                       "target_fps": 5.0 if label.startswith("jpeg") else 3.0,
                       "output_shape": side["output"]["shape"]}
-    # Host side alone (no camera latency): decode on the driver's 2-worker pool, then the
-    # two-stage stacker, on the same bytes.
-    from concurrent.futures import ThreadPoolExecutor
-
-    from sssi_capture.frames import Frame
-    from sssi_capture.stacker import IncrementalStacker, TwoStage
-
-    for label, payloads, name in (("jpeg_24mp", jpegs, "x.jpg"), ("dng_24mp", dngs, "x.dng")):
-        pool = ThreadPoolExecutor(max_workers=2)
-        st = IncrementalStacker()
-        ts = TwoStage(st)
-        t0 = time.perf_counter()
-        futs = [pool.submit(decode_bytes, payloads[k % 4], name) for k in range(a.frames)]
-        ts.run(Frame(d.pixels, k, k * 0.2, 0.01, d.pixel_format, d.encoding)
-               for k, d in enumerate(fu.result() for fu in futs))
-        out[label]["host_only_fps"] = round(a.frames / (time.perf_counter() - t0), 2)
-        pool.shutdown()
     emit(out)
 
 

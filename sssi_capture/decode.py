@@ -4,6 +4,7 @@ Decoders return code values plus how to linearise them; ``color.linearize`` does
 """
 from __future__ import annotations
 
+import datetime
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,16 +93,28 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
     return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
 
 
-def exif_exposure_s(data: bytes) -> float | None:
-    """ExposureTime from a JPEG's EXIF, if present (tag 0x829A), without extra dependencies."""
-    i = data.find(b"Exif\x00\x00")
-    if i < 0:
-        return None
-    tiff = data[i + 6:i + 6 + 65536]
+@dataclass
+class ExifInfo:
+    """What a camera file's EXIF says about its exposure; ``None`` where it says nothing."""
+
+    exposure_s: float | None = None
+    time_s: float | None = None  # DateTimeOriginal + SubSecTimeOriginal, seconds on the camera's clock
+    subsec: bool = False  # time_s has sub-second digits (a burst needs them)
+
+
+def read_exif(data: bytes) -> ExifInfo:
+    """ExposureTime, DateTimeOriginal and SubSecTimeOriginal from a JPEG's EXIF block or a
+    TIFF/DNG header, with no extra dependency. Anything malformed reads as absent."""
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        tiff = memoryview(data)
+    else:
+        i = data.find(b"Exif\x00\x00", 0, 65536)
+        if i < 0:
+            return ExifInfo()
+        tiff = memoryview(data)[i + 6:i + 6 + 65536]
     if len(tiff) < 8:
-        return None
-    le = tiff[:2] == b"II"
-    order = "little" if le else "big"
+        return ExifInfo()
+    order = "little" if bytes(tiff[:2]) == b"II" else "big"
 
     def u16(o):
         return int.from_bytes(tiff[o:o + 2], order)
@@ -109,10 +122,9 @@ def exif_exposure_s(data: bytes) -> float | None:
     def u32(o):
         return int.from_bytes(tiff[o:o + 4], order)
 
-    def find(ifd, tag):
-        if ifd + 2 > len(tiff):
-            return None
-        for k in range(u16(ifd)):
+    def entry(ifd, tag):
+        n = u16(ifd) if ifd + 2 <= len(tiff) else 0
+        for k in range(min(n, 512)):
             e = ifd + 2 + 12 * k
             if e + 12 > len(tiff):
                 return None
@@ -120,16 +132,32 @@ def exif_exposure_s(data: bytes) -> float | None:
                 return e
         return None
 
+    def ascii_(e):
+        n = u32(e + 4)
+        raw = bytes(tiff[e + 8:e + 8 + n]) if n <= 4 else bytes(tiff[u32(e + 8):u32(e + 8) + n])
+        return raw.split(b"\x00")[0].decode("ascii", "replace").strip()
+
+    out = ExifInfo()
     try:
-        ifd0 = u32(4)
-        sub = find(ifd0, 0x8769)
+        sub = entry(u32(4), 0x8769)
         if sub is None:
-            return None
-        e = find(u32(sub + 8), 0x829A)
-        if e is None:
-            return None
-        off = u32(e + 8)
-        num, den = u32(off), u32(off + 4)
-        return num / den if den else None
-    except (IndexError, ValueError):
-        return None
+            return out
+        exif_ifd = u32(sub + 8)
+        e = entry(exif_ifd, 0x829A)
+        if e is not None:
+            off = u32(e + 8)
+            num, den = u32(off), u32(off + 4)
+            out.exposure_s = num / den if den else None
+        e = entry(exif_ifd, 0x9003)
+        if e is not None:
+            stamp = datetime.datetime.strptime(ascii_(e), "%Y:%m:%d %H:%M:%S")
+            # Naive camera-clock time: only differences between frames of one burst are used.
+            out.time_s = (stamp - datetime.datetime(1970, 1, 1)).total_seconds()
+            e = entry(exif_ifd, 0x9291)
+            digits = ascii_(e) if e is not None else ""
+            if digits.isdigit():
+                out.time_s += int(digits) / 10 ** len(digits)
+                out.subsec = True
+    except (IndexError, ValueError, OverflowError):
+        pass
+    return out

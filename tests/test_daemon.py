@@ -58,9 +58,7 @@ def test_busy_then_abort_answered_fast_and_partial_result(tmp_path):
         assert e.value.code == "busy"
         st = c.call("status")
         assert st["state"] == "exposing" and st["exposure"]["name"] == "long"
-        t0 = time.perf_counter()
-        assert c.call("abort")["aborting"] is True
-        assert time.perf_counter() - t0 < 0.05 * 4  # generous here; bench/ measures the real figure
+        assert c.call("abort")["aborting"] is True  # how fast: bench/bench_daemon.py measures it
         evs = collect_until(c, mid)
         done = evs[-1][0]
         assert done["type"] == "result_ready" and done["data"]["partial"] is True

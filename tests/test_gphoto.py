@@ -70,6 +70,25 @@ def test_jpeg_burst_is_decoded_linear_and_stacked_in_order(vcam_dir, scene, tmp_
     assert max(errs) < 0.5, errs
 
 
+def test_exif_gives_the_frame_times_and_exposure(vcam_dir, scene):
+    # The camera's own clock, to the sub-second, beats the host's trigger time; seconds-only
+    # EXIF (the last frame) is too coarse for a burst and falls back to the host clock.
+    sc, frames = scene
+    stamps = [("2026:12:12 10:00:00", "900"), ("2026:12:12 10:00:01", "150"), ("2026:12:12 10:00:01", "400"),
+              ("2026:12:12 10:00:01", None)]
+    payloads = [vcam.with_exif(vcam.jpeg_bytes(f.pixels), 1 / 250, w, ss) for f, (w, ss) in zip(frames, stamps)]
+    cam, _ = open_cam(vcam_dir, payloads)
+    try:
+        got = list(cam.frames(n_frames=4))
+    finally:
+        cam.close()
+    assert [f.metadata["time_source"] for f in got] == ["exif", "exif", "exif", "host"]
+    assert got[1].t_start_s - got[0].t_start_s == pytest.approx(0.25, abs=1e-6)
+    assert got[2].t_start_s - got[0].t_start_s == pytest.approx(0.5, abs=1e-6)
+    assert all(f.exposure_s == pytest.approx(1 / 250) for f in got)
+    assert got[0].metadata["exposure_source"] == "exif"
+
+
 def test_config_get_set_and_restore(vcam_dir, scene):
     from sssi_capture.drivers.base import UnsupportedSetting
 

@@ -31,6 +31,23 @@ def jpeg_bytes(rgb: np.ndarray, quality: int = 92) -> bytes:
     return buf.tobytes()
 
 
+def with_exif(jpeg: bytes, exposure_s: float, when: str, subsec: str | None) -> bytes:
+    """``jpeg`` with an EXIF block as a camera writes it: ExposureTime, DateTimeOriginal
+    ("YYYY:MM:DD HH:MM:SS") and, if given, SubSecTimeOriginal (up to 3 digits)."""
+    import struct
+
+    den = round(1 / exposure_s)
+    tags = [(0x829A, 5, 1, 68), (0x9003, 2, 20, 76)]
+    if subsec is not None:
+        tags.append((0x9291, 2, len(subsec) + 1, int.from_bytes(subsec.encode().ljust(4, b"\0"), "little")))
+    ifd0 = struct.pack("<H", 1) + struct.pack("<HHII", 0x8769, 4, 1, 26) + struct.pack("<I", 0)
+    exif = struct.pack("<H", len(tags)) + b"".join(struct.pack("<HHII", *t) for t in tags) + struct.pack("<I", 0)
+    exif = exif.ljust(68 - 26, b"\0")
+    tiff = b"II*\0" + struct.pack("<I", 8) + ifd0 + exif + struct.pack("<II", 1, den) + when.encode() + b"\0"
+    body = b"Exif\0\0" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(body) + 2) + body + jpeg[2:]
+
+
 class VirtualCamFeeder:
     """Serves ``payloads[k]`` for capture k through the virtual camera's one file."""
 

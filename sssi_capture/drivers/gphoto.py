@@ -22,7 +22,7 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
 
-from ..decode import DecodeError, decode_bytes, exif_exposure_s
+from ..decode import DecodeError, decode_bytes, read_exif
 import numpy as np
 
 from ..frames import MONO8, Frame
@@ -138,6 +138,7 @@ class GPhotoCamera(DriverBase):
         self.before_trigger = before_trigger
         self.before_download = before_download
         self.download_timeout_s = download_timeout_s
+        self.event_wait_ms = 1000
         self.max_session_captures = max_session_captures
         self.camera: "gp.Camera | None" = None
         self.model = None
@@ -332,7 +333,10 @@ class GPhotoCamera(DriverBase):
         deadline = time.monotonic() + self.download_timeout_s
         while time.monotonic() < deadline:
             try:
-                kind, data = self.camera.wait_for_event(200)
+                # A long timeout costs nothing: the call returns as soon as an event arrives. A short
+                # one does cost on libgphoto2's virtual camera, which sleeps the whole timeout when
+                # its next event is due after it (200 ms here cost 335 ms per frame, measured).
+                kind, data = self.camera.wait_for_event(self.event_wait_ms)
             except gp.GPhoto2Error as e:
                 raise _explain(e, "wait for the picture") from None
             if kind == gp.GP_EVENT_FILE_ADDED:
@@ -349,9 +353,7 @@ class GPhotoCamera(DriverBase):
         return data
 
     def _decode(self, data: bytes, name: str):
-        dec = decode_bytes(data, name, raw_half_size=self.raw_half_size)
-        exp = exif_exposure_s(data) if data[:2] == b"\xff\xd8" else None
-        return dec, exp
+        return decode_bytes(data, name, raw_half_size=self.raw_half_size), read_exif(data)
 
     def frames(self, n_frames: int | None = None, total_s: float | None = None,
                exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
@@ -364,6 +366,8 @@ class GPhotoCamera(DriverBase):
             est_period = interval_s or max(exp_setting or 0.0, 0.2)
             n = self.burst_length(n_frames, total_s, est_period)
             t0 = time.monotonic()
+            self._exif_anchor_s: float | None = None  # camera clock at host time 0, from the first frame
+            self._last_t_s = -1.0
             pool = ThreadPoolExecutor(max_workers=self.decode_workers, thread_name_prefix="sssi-decode")
             waiting: collections.deque[tuple[int, float, str, Future]] = collections.deque()
             try:
@@ -416,13 +420,29 @@ class GPhotoCamera(DriverBase):
     def _finish(self, item, exp_setting) -> Frame:
         k, stamp, name, fut = item
         try:
-            dec, exp = fut.result()
+            dec, exif = fut.result()
         except DecodeError as e:
             # Reported and rejected downstream, never blended; the burst goes on.
             self.stats.captured += 1
             return Frame(pixels=np.zeros((1, 1), np.uint8), seq=k, t_start_s=stamp, exposure_s=exp_setting or 0.0,
                          pixel_format=MONO8, metadata={"corrupt": f"{name}: {e}"})
         self.stats.captured += 1
-        return Frame(pixels=dec.pixels, seq=k, t_start_s=stamp, exposure_s=exp or exp_setting or 0.0,
+        t, source = self._frame_time(stamp, exif)
+        return Frame(pixels=dec.pixels, seq=k, t_start_s=t, exposure_s=exif.exposure_s or exp_setting or 0.0,
                      pixel_format=dec.pixel_format, encoding=dec.encoding,
-                     metadata={"file": name, "camera": self.model, **dec.metadata})
+                     metadata={"file": name, "camera": self.model, "time_source": source,
+                               "exposure_source": "exif" if exif.exposure_s else "setting", **dec.metadata})
+
+    def _frame_time(self, host_s: float, exif) -> tuple[float, str]:
+        """The camera's own clock (EXIF time with sub-seconds) where it has one, anchored to the
+        first frame's host time; otherwise the host's trigger time. Seconds-only EXIF times are
+        too coarse for a burst, and a time that runs backwards means the clocks can't be mixed."""
+        t, source = host_s, "host"
+        if exif.subsec and exif.time_s is not None:
+            if self._exif_anchor_s is None:
+                self._exif_anchor_s = exif.time_s - host_s
+            cam_t = exif.time_s - self._exif_anchor_s
+            if cam_t > self._last_t_s and abs(cam_t - host_s) < 5.0:
+                t, source = cam_t, "exif"
+        self._last_t_s = max(self._last_t_s, t)
+        return t, source
