@@ -6,4 +6,11 @@ Pipeline, one module per step::
                          \________ capture.run_exposure wires them ________/
     service/ wraps run_exposure in a ZeroMQ daemon.
 """
+from threadpoolctl import threadpool_limits
+
 __version__ = "0.1.0"
+
+# The pipeline runs its own threads (registration beside warp+sum, decode pools, fill tiles).
+# BLAS threads on registration's small products only spin against them: measured 4.5 ms/frame
+# with one BLAS thread, 5.8 with OpenBLAS's default, pipelined at 1080p on 2 cores.
+threadpool_limits(1, user_api="blas")

@@ -99,6 +99,8 @@ class _Level:
         self.ref = ref[ys, xs].astype(np.float32)
         self.ref_mean = float(self.ref.mean())
         self.ref_std = float(self.ref.std()) + 1e-12
+        self.ref_sum = float(self.ref.sum(dtype=np.float64))
+        self.ref_sq = float(np.dot(self.ref.astype(np.float64), self.ref))
         self.hessian = (self.sd.T @ self.sd).astype(np.float64)
         self.n = self.ref.size
         # Per-iteration scratch, so the hot loop allocates nothing.
@@ -223,35 +225,37 @@ class Aligner:
             for _ in range(max_it):
                 total_it += 1
                 mp = _centered_to_pixels(m, lvl.center)
+                v = lvl.sample(img, mp)
+                hess, rmu, rsig, nv, err = lvl.hessian, lvl.ref_mean, lvl.ref_std, lvl.n, lvl.err_buf
                 inside = mp[:2] @ lvl.bbox
                 fully_inside = (inside.min() >= 0 and inside[0].max() <= lvl.shape[1] - 1
                                 and inside[1].max() <= lvl.shape[0] - 1)
-                v = lvl.sample(img, mp)
-                if fully_inside:
-                    vv, sd_t, ref, hess, err = v, lvl.sd_t, lvl.ref, lvl.hessian, lvl.err_buf
-                    rmu, rsig = lvl.ref_mean, lvl.ref_std
-                else:
-                    valid = np.isfinite(v)
-                    if valid.mean() < 0.3:
+                bad = None if fully_inside else np.flatnonzero(np.isnan(v))
+                if bad is not None and bad.size:
+                    # Points mapped outside the frame drop out. Their share is taken off the
+                    # precomputed sums rather than compacting every array: cheap when few are out.
+                    nv = lvl.n - bad.size
+                    if nv < 0.3 * lvl.n:
                         raise AlignmentError("divergence", "the estimate left the frame (less than 30% overlap)")
-                    vv, sd, ref = v[valid], lvl.sd[valid], lvl.ref[valid]
-                    sd_t = np.ascontiguousarray(sd.T)
-                    hess = (sd_t @ sd).astype(np.float64)
-                    rmu, rsig = float(ref.mean()), float(ref.std()) + 1e-12
-                    err = np.empty_like(vv)
+                    v[bad] = 0.0
+                    sdb, refb = lvl.sd[bad], lvl.ref[bad].astype(np.float64)
+                    hess = hess - (sdb.T @ sdb).astype(np.float64)
+                    rmu = (lvl.ref_sum - refb.sum()) / nv
+                    rsig = math.sqrt(max((lvl.ref_sq - float(refb @ refb)) / nv - rmu * rmu, 0.0)) + 1e-12
                 # Photometric normalisation: gain and offset changes must not look like motion.
-                nv = vv.size
-                mu = float(vv.sum(dtype=np.float64)) / nv
-                sig = math.sqrt(max(float(np.dot(vv, vv)) / nv - mu * mu, 0.0)) + 1e-12
+                mu = float(v.sum(dtype=np.float64)) / nv
+                sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
                 gain = rsig / sig
-                np.multiply(vv, gain, out=err)
+                np.multiply(v, gain, out=err)
                 err += rmu - mu * gain
-                err -= ref
+                err -= lvl.ref
+                if bad is not None and bad.size:
+                    err[bad] = 0.0
                 corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
                 # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
                 # Hessian; this picks the smallest update instead of failing.
                 ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
-                dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (sd_t @ err).astype(np.float64))
+                dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (lvl.sd_t @ err).astype(np.float64))
                 m = m @ np.linalg.inv(_delta_matrix(dp, self.model))
                 if not np.all(np.isfinite(m)):
                     raise AlignmentError("divergence", "the estimate did not converge (non-finite)")
