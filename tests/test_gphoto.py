@@ -89,6 +89,92 @@ def test_exif_gives_the_frame_times_and_exposure(vcam_dir, scene):
     assert got[0].metadata["exposure_source"] == "exif"
 
 
+class _BurstWidget:
+    """A ``burstnumber`` range widget, 1..max (the virtual camera has no continuous drive)."""
+
+    def __init__(self, hi):
+        self.hi, self.value = hi, 1.0
+
+    def get_name(self):
+        return "burstnumber"
+
+    def get_value(self):
+        return self.value
+
+    def set_value(self, v):
+        assert 1 <= v <= self.hi, v
+        self.value = float(v)
+
+    def get_range(self):
+        return 1.0, float(self.hi), 1.0
+
+    def get_readonly(self):
+        return 0
+
+
+class ContinuousDrive:
+    """libgphoto2's virtual camera given a continuous drive: one trigger takes ``burstnumber``
+    frames, each a real PTP capture. Only the setting itself is emulated; every capture,
+    event and download goes through the real PTP stack."""
+
+    def __init__(self, real, widget, log):
+        self.real, self.widget, self.log = real, widget, log
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+    def get_config(self):
+        cfg, widget = self.real.get_config(), self.widget
+
+        class Cfg:
+            def get_child_by_name(self, n):
+                return widget if n == "burstnumber" else cfg.get_child_by_name(n)
+        return Cfg()
+
+    def set_single_config(self, name, w):
+        if name == "burstnumber":
+            self.log.append(("burstnumber", int(w.get_value())))
+            return
+        return self.real.set_single_config(name, w)
+
+    def trigger_capture(self):
+        self.log.append(("trigger", int(self.widget.value)))
+        for _ in range(int(self.widget.value)):
+            self.real.trigger_capture()
+
+
+@pytest.mark.parametrize("interval_s", [None, 0.01])
+def test_continuous_drive_takes_several_frames_per_trigger(vcam_dir, scene, tmp_path, interval_s):
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    payloads = [vcam.jpeg_bytes(f.pixels) for f in frames[:30]]
+    feeder = vcam.VirtualCamFeeder(vcam_dir, payloads)
+    widget, log = _BurstWidget(9), []
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return ContinuousDrive(super()._connect(), widget, log)
+
+    cam = Cam(before_download=feeder.before_download)
+    cam.open()
+    try:
+        got = list(cam.frames(n_frames=30, interval_s=interval_s))
+    finally:
+        cam.close()
+    assert [f.seq for f in got] == list(range(30)) and feeder.served == list(range(30))
+    triggers = [c for what, c in log if what == "trigger"]
+    if interval_s is None:
+        # 9 + 9 + 7 fill the virtual camera's 25-object session, then a fresh session takes 5.
+        assert triggers == [9, 9, 7, 5]
+        assert log[-1] == ("burstnumber", 1)  # the camera's setting is put back afterwards
+        assert all(b.t_start_s > a.t_start_s for a, b in zip(got, got[1:]))
+    else:  # a paced burst is one trigger per frame; burstnumber is left alone
+        assert triggers == [1] * 30 and not [x for x in log if x[0] == "burstnumber"]
+    side_ok = [f for f in got if "corrupt" not in f.metadata]
+    assert len(side_ok) == 30
+
+
 def test_config_get_set_and_restore(vcam_dir, scene):
     from sssi_capture.drivers.base import UnsupportedSetting
 

@@ -118,6 +118,10 @@ class GPhotoCamera(DriverBase):
         faster than a full demosaic (bench/bench_gphoto.py).
     busy_retries : int
         How often to retry when the camera says it is busy (-110).
+    continuous : bool
+        Where the camera has a continuous drive (a ``burstnumber`` setting) and the burst is
+        not paced by ``interval_s``, one trigger takes several frames at the camera's own
+        rate; otherwise each frame is its own trigger.
     before_trigger, before_download : callable, optional
         Called with the frame index just before each trigger / each download. Tests use
         ``before_download`` to set what libgphoto2's virtual camera serves for frame k
@@ -129,8 +133,10 @@ class GPhotoCamera(DriverBase):
     def __init__(self, ident: str | None = None, raw_half_size: bool = True, busy_retries: int = 20,
                  decode_workers: int = 2, before_trigger: Callable[[int], None] | None = None,
                  before_download: Callable[[int], None] | None = None,
-                 download_timeout_s: float = 10.0, max_session_captures: int | None = None):
+                 download_timeout_s: float = 10.0, max_session_captures: int | None = None,
+                 continuous: bool = True):
         super().__init__()
+        self.continuous = continuous
         self.ident = ident
         self.raw_half_size = raw_half_size
         self.busy_retries = busy_retries
@@ -318,13 +324,36 @@ class GPhotoCamera(DriverBase):
                     pass  # the camera is gone; nothing to restore
 
     # ------------------------------------------------------------------ capture
-    def _trigger(self, k: int) -> float:
+    def _trigger(self, k: int, count: int = 1) -> float:
+        """Start capture of frames k .. k+count-1 (count > 1 only in continuous drive)."""
+        if count != self._burst_set:
+            w = self._widgets()["burst_number"]
+            w.set_value(type(w.get_value())(count))
+            self._retry(self.camera.set_single_config, "set the burst length", w.get_name(), w)
+            self._burst_set = count
         if self.before_trigger:
             self.before_trigger(k)
         t = time.monotonic()
         self._retry(self.camera.trigger_capture, "trigger a capture")
-        self._captures_since_init += 1
+        self._captures_since_init += count
         return t
+
+    def _burst_limit(self, interval_s: float | None) -> int:
+        """Frames one trigger may take: the camera's burstnumber range, in continuous drive."""
+        if not self.continuous or interval_s:
+            return 1
+        w = self._widgets().get("burst_number")
+        if w is None or w.get_readonly():
+            return 1
+        try:
+            lo, hi, _step = w.get_range()
+        except gp.GPhoto2Error:
+            return 1
+        return max(1, int(hi))
+
+    def _next_count(self, k: int, n: int, limit: int) -> int:
+        room = (self.max_session_captures - self._captures_since_init) if self.max_session_captures else n
+        return max(1, min(limit, n - k, room))
 
     def _session_full(self) -> bool:
         return self.max_session_captures is not None and self._captures_since_init >= self.max_session_captures
@@ -373,19 +402,34 @@ class GPhotoCamera(DriverBase):
             try:
                 if self._session_full():
                     self._reinit()
-                t_trig = self._trigger(0)
+                limit = self._burst_limit(interval_s)
+                self._burst_set = None if limit > 1 else 1  # only touch burstnumber when it is used
+                count = self._next_count(0, n, limit)
+                t_trig = self._trigger(0, count)
+                expected, first_of_trigger, latency = count, 0, 0.0  # files the triggers so far will deliver
                 for k in range(n):
                     path = self._wait_file()
-                    stamp = t_trig - t0
+                    arrived = time.monotonic()
+                    # Host time of the exposure start: the trigger time, and in continuous drive, for
+                    # the later frames of one trigger, their arrival less the first one's latency.
+                    # EXIF sub-second times replace these where the camera writes them (_frame_time).
+                    if k == first_of_trigger:
+                        latency = arrived - t_trig
+                        stamp = t_trig - t0
+                    else:
+                        stamp = arrived - latency - t0
                     stop_after = total_s is not None and time.monotonic() - t0 >= total_s
                     more = k + 1 < n and not stop_after
+                    due = more and k + 1 == expected  # the camera has no more coming: trigger again
                     # Pipelined: the camera exposes k+1 while we fetch k. Only when the session's
                     # object store is full do we fetch first and start a fresh session.
-                    later = more and self._session_full()
-                    if more and not later:
+                    later = due and self._session_full()
+                    if due and not later:
                         self._wait_interval(t0, k + 1, interval_s)
                         try:
-                            t_trig = self._trigger(k + 1)
+                            count = self._next_count(k + 1, n, limit)
+                            t_trig = self._trigger(k + 1, count)
+                            expected, first_of_trigger = expected + count, k + 1
                         except StoreFull:
                             later = True
                     if self.before_download:
@@ -393,8 +437,11 @@ class GPhotoCamera(DriverBase):
                     data = self._download(path)
                     if later:
                         self._reinit()
+                        self._burst_set = None if limit > 1 else 1
                         self._wait_interval(t0, k + 1, interval_s)
-                        t_trig = self._trigger(k + 1)
+                        count = self._next_count(k + 1, n, limit)
+                        t_trig = self._trigger(k + 1, count)
+                        expected, first_of_trigger = k + 1 + count, k + 1
                     waiting.append((k, stamp, path.name, pool.submit(self._decode, data, path.name)))
                     while waiting and (waiting[0][3].done() or len(waiting) > self.decode_workers):
                         yield self._finish(waiting.popleft(), exp_setting)
