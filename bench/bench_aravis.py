@@ -2,7 +2,7 @@
 stacker (1920x1080 Mono8, 1280x1024 Mono16, BayerRG8 demosaicked), and the GigE fake over
 loopback at 1080p 30 fps for 10 s.
 
-    python bench/bench_aravis.py
+    python bench/bench_aravis.py [--sweep-only | --bayer-only]
 """
 from __future__ import annotations
 
@@ -43,6 +43,20 @@ def fake_case(fmt, w, h, fps, n, bayer="demosaic"):
                                                                             if k in ("n_underruns", "n_failures", "n_missing_frames")}}
 
 
+def rate_sweep(rates=(100, 125, 150, 175, 200, 240), n=600):
+    """The highest camera rate stacked live with nothing dropped: the fake's frame generator and
+    our stacker share this machine's cores, so this is the figure a user here would see."""
+    rows = []
+    for fps in rates:
+        r = fake_case("Mono8", 1920, 1080, fps, n)
+        rows.append({"requested_fps": fps, "camera_alone_fps": r["camera_alone_fps"],
+                     "stacked_live_fps": r["stacked_live_fps"],
+                     "dropped": r["dropped_by_us_ring"] + r["dropped_camera_or_stream"]})
+    clean = [x["stacked_live_fps"] for x in rows if x["dropped"] == 0]
+    return {"size": "1920x1080 Mono8", "frames_each": n, "rows": rows,
+            "max_stacked_live_fps_with_0_dropped": max(clean) if clean else None}
+
+
 def gige_case(seconds=10.0):
     exe = shutil.which("arv-fake-gv-camera-0.8")
     if exe is None:
@@ -72,11 +86,15 @@ def gige_case(seconds=10.0):
 
 def main():
     out = {"benchmark": "aravis", "cpus": os.cpu_count()}
+    if "--sweep-only" in __import__("sys").argv:
+        emit(rate_sweep())
+        return
     if "--bayer-only" in __import__("sys").argv:
         emit({k: fake_case("BayerRG8", 1920, 1080, 100, 300, bayer=k) for k in ("demosaic", "half")})
         return
     out["fake_1080p_mono8"] = fake_case("Mono8", 1920, 1080, 240, 1000)
     out["fake_1080p_mono8"]["target_fps"] = 200
+    out["fake_1080p_mono8_rate_sweep"] = rate_sweep()
     out["fake_1280x1024_mono16"] = fake_case("Mono16", 1280, 1024, 240, 600)
     out["fake_1080p_bayerrg8_demosaic"] = fake_case("BayerRG8", 1920, 1080, 100, 300)
     out["fake_1080p_bayerrg8_half"] = fake_case("BayerRG8", 1920, 1080, 100, 300, bayer="half")
