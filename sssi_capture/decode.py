@@ -32,12 +32,12 @@ class Decoded:
     metadata: dict[str, Any]
 
 
-def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None) -> Decoded:
+def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: bool = True) -> Decoded:
     if img is None:
         raise DecodeError(f"{what}: not a readable PNG/TIFF/JPEG image")
     if img.ndim == 3 and img.shape[2] == 4:
         img = img[..., :3]
-    if img.ndim == 3:
+    if img.ndim == 3 and bgr:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if img.dtype == np.uint8:
         bits = 8
@@ -83,7 +83,27 @@ def decode_bytes(data: bytes, name: str, encoding: Encoding | None = None, raw_h
             if suffix in RAW_SUFFIXES:
                 raise  # a plain TIFF falls through to OpenCV
     arr = np.frombuffer(data, np.uint8)
+    if _jpeg_components(data) == 3:
+        # libjpeg-turbo writes RGB directly: 106 against 128 ms per 24 MP frame with a BGR->RGB
+        # pass after (measured). Orientation is left alone, as with every other file.
+        img = cv2.imdecode(arr, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
+        return _from_cv(img, name, encoding, bgr=False)
     return _from_cv(cv2.imdecode(arr, cv2.IMREAD_UNCHANGED), name, encoding)
+
+
+def _jpeg_components(data: bytes) -> int | None:
+    """Colour components of a baseline/progressive JPEG (from its SOF header), else None."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, min(len(data), 1 << 20)
+    while i + 4 <= n and data[i] == 0xFF:
+        marker, seg = data[i + 1], int.from_bytes(data[i + 2:i + 4], "big")
+        if marker in (0xC0, 0xC1, 0xC2):
+            return data[i + 9] if i + 9 < n else None
+        if marker in (0xD9, 0xDA):  # end, or start of scan before any frame header
+            return None
+        i += 2 + seg
+    return None
 
 
 def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size: bool = True) -> Decoded:

@@ -117,3 +117,20 @@ def test_bayer_half_bins_each_quad(layout):
     out = bayer_half(fr)
     assert out.shape == (2, 3, 3) and out.dtype == np.uint16
     assert (out[..., 0] == 1000).all() and (out[..., 1] == 2000).all() and (out[..., 2] == 3000).all()
+
+
+def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono():
+    import cv2
+
+    from sssi_capture.decode import decode_bytes, read_exif
+
+    rgb = np.zeros((32, 48, 3), np.uint8)
+    rgb[..., 0], rgb[..., 2] = 220, 20  # red, not blue
+    data = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    d = decode_bytes(data, "frame.jpg")
+    assert d.pixel_format.layout.name == "RGB" and d.encoding == Encoding.SRGB
+    assert abs(int(d.pixels[8, 8, 0]) - 220) <= 3 and abs(int(d.pixels[8, 8, 2]) - 20) <= 3
+    grey = cv2.imencode(".jpg", np.full((32, 48), 90, np.uint8))[1].tobytes()
+    g = decode_bytes(grey, "grey.jpg")
+    assert g.pixels.ndim == 2 and g.pixel_format.layout.name == "MONO"
+    assert read_exif(data).exposure_s is None and read_exif(b"garbage").time_s is None
