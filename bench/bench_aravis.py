@@ -3,9 +3,13 @@ stacker (1920x1080 Mono8, 1280x1024 Mono16, BayerRG8 demosaicked), and the GigE 
 loopback at 1080p 30 fps for 10 s.
 
     python bench/bench_aravis.py [--sweep-only | --bayer-only]
+
+``stage_ms_median``: registration (align), warp + sum (accumulate), and total = from the start
+of registration to the frame being summed, waits between the two stages included.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -13,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+
+import numpy as np
 
 from _util import emit
 
@@ -36,7 +42,11 @@ def fake_case(fmt, w, h, fps, n, bayer="demosaic"):
                            Path(tempfile.mkdtemp()), ring_capacity=64, stack_config=StackConfig(bayer=bayer))
     s = res.summary
     cs = s["timings_s"]["capture_and_stack"]
-    return {"format": fmt, "bayer": bayer if fmt.startswith("Bayer") else None, "size": f"{w}x{h}", "requested_fps": fps, "camera_alone_fps": round(raw_fps, 1),
+    side = json.loads(Path(res.paths["sidecar"]).read_text())
+    acc = [r for r in side["frames"] if r["accepted"]]
+    stages = {k: round(float(np.median([r["timings_ms"].get(k, 0.0) for r in acc])), 2)
+              for k in ("align", "accumulate", "total")} if acc else {}
+    return {"stage_ms_median": stages, "format": fmt, "bayer": bayer if fmt.startswith("Bayer") else None, "size": f"{w}x{h}", "requested_fps": fps, "camera_alone_fps": round(raw_fps, 1),
             "stacked_live_fps": round(n / cs, 1), "frames": n, "accepted": s["frames_accepted"],
             "dropped_by_us_ring": s["dropped"]["ring"], "dropped_camera_or_stream": s["dropped"]["camera"],
             "ring_high_water": s["ring_high_water"], "camera_stream_stats": {k: v for k, v in cam.last_stream_stats.items()
