@@ -323,9 +323,9 @@ class Daemon:
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:
             raise ProtocolError("stopping", "the daemon is shutting down", msg_id)
-        if self.state == "idle" and self.worker is not None:
-            self.worker.join(timeout=5.0)  # past its last event: only closing a socket is left
-        if self.state != "idle" or (self.worker is not None and self.worker.is_alive()):
+        # Idle is set by this thread on the worker's last event; an old worker may still be
+        # returning freed memory to the OS, which does not touch the next exposure.
+        if self.state != "idle":
             raise ProtocolError("busy", f"an exposure ({self.current_name}) is running; wait for result_ready or abort it",
                                 msg_id)
         name = req.name or f"sssi_{time.strftime('%Y%m%d_%H%M%S')}_{msg_id[:8]}"
