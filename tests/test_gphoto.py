@@ -175,6 +175,36 @@ def test_continuous_drive_takes_several_frames_per_trigger(vcam_dir, scene, tmp_
     assert len(side_ok) == 30
 
 
+def test_continuous_burst_cut_by_total_s_still_takes_what_was_exposed(vcam_dir, scene):
+    # total_s runs out mid-trigger (slow downloads): no new trigger, but the frames the camera
+    # already took are fetched, not left on it to answer the next burst's first wait.
+    import time
+
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:8]])
+    widget, log = _BurstWidget(9), []
+
+    def slow(k):
+        feeder.before_download(k)
+        time.sleep(0.35)
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return ContinuousDrive(super()._connect(), widget, log)
+
+    cam = Cam(before_download=slow)
+    cam.open()
+    try:
+        got = list(cam.frames(total_s=1.0))  # 1.0 s at the 0.2 s default period: one trigger of 5
+        again = list(cam.frames(n_frames=2))
+    finally:
+        cam.close()
+    assert [c for what, c in log if what == "trigger"] == [5, 2]
+    assert len(got) == 5 and len(again) == 2
+
+
 def test_config_get_set_and_restore(vcam_dir, scene):
     from sssi_capture.drivers.base import UnsupportedSetting
 

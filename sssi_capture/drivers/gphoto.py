@@ -407,6 +407,7 @@ class GPhotoCamera(DriverBase):
                 count = self._next_count(0, n, limit)
                 t_trig = self._trigger(0, count)
                 expected, first_of_trigger, latency = count, 0, 0.0  # files the triggers so far will deliver
+                stopping = False
                 for k in range(n):
                     path = self._wait_file()
                     arrived = time.monotonic()
@@ -418,8 +419,11 @@ class GPhotoCamera(DriverBase):
                         stamp = t_trig - t0
                     else:
                         stamp = arrived - latency - t0
-                    stop_after = total_s is not None and time.monotonic() - t0 >= total_s
-                    more = k + 1 < n and not stop_after
+                    # Past total_s no trigger follows, but frames a continuous trigger still has
+                    # coming are taken: the camera exposed them, and left there they would answer
+                    # the next burst's first wait.
+                    stopping = stopping or (total_s is not None and time.monotonic() - t0 >= total_s)
+                    more = k + 1 < n and not stopping
                     due = more and k + 1 == expected  # the camera has no more coming: trigger again
                     # Pipelined: the camera exposes k+1 while we fetch k. Only when the session's
                     # object store is full do we fetch first and start a fresh session.
@@ -445,7 +449,7 @@ class GPhotoCamera(DriverBase):
                     waiting.append((k, stamp, path.name, pool.submit(self._decode, data, path.name)))
                     while waiting and (waiting[0][3].done() or len(waiting) > self.decode_workers):
                         yield self._finish(waiting.popleft(), exp_setting)
-                    if stop_after:
+                    if stopping and k + 1 >= expected:
                         break
                 while waiting:
                     yield self._finish(waiting.popleft(), exp_setting)
