@@ -6,6 +6,8 @@ Pipeline, one module per step::
                          \________ capture.run_exposure wires them ________/
     service/ wraps run_exposure in a ZeroMQ daemon.
 """
+import cv2 as _cv2  # noqa: F401  (numpy and OpenCV each bring an OpenBLAS; load both so the limit finds them)
+import numpy as _np  # noqa: F401
 from threadpoolctl import threadpool_limits
 
 __version__ = "0.1.0"

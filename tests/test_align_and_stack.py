@@ -1,3 +1,4 @@
+import json
 import numpy as np
 import pytest
 
@@ -131,3 +132,15 @@ def test_count_map_equals_full_rasterisation():
         cv2.add(ref, mask, dst=ref, dtype=cv2.CV_16U)
     got = st.count_map()
     assert got.min() < 8 and np.array_equal(got, ref)  # borders really vary, and match exactly
+
+
+def test_importing_the_package_limits_blas_to_one_thread():
+    # BLAS threads spin against the pipeline's own (measured slower); fresh process, package first.
+    import subprocess
+    import sys
+
+    code = ("import sssi_capture, sssi_capture.stacker; from threadpoolctl import threadpool_info; "
+            "print([i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    threads = json.loads(out)
+    assert threads and all(n == 1 for n in threads), threads
