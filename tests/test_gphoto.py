@@ -112,23 +112,39 @@ class _BurstWidget:
         return 0
 
 
+class _DriveWidget:
+    def __init__(self, value):
+        self.value = value
+
+    def get_name(self):
+        return "capturemode"
+
+    def get_value(self):
+        return self.value
+
+    def get_readonly(self):
+        return 1  # left alone by the driver and by settings_restored()
+
+
 class ContinuousDrive:
     """libgphoto2's virtual camera given a continuous drive: one trigger takes ``burstnumber``
-    frames, each a real PTP capture. Only the setting itself is emulated; every capture,
-    event and download goes through the real PTP stack."""
+    frames, each a real PTP capture. Only the settings themselves are emulated; every capture,
+    event and download goes through the real PTP stack. ``honours=False`` is a camera that
+    offers burstnumber but takes one frame per trigger anyway."""
 
-    def __init__(self, real, widget, log):
+    def __init__(self, real, widget, log, drive="Burst", honours=True):
         self.real, self.widget, self.log = real, widget, log
+        self.drive, self.honours = _DriveWidget(drive), honours
 
     def __getattr__(self, name):
         return getattr(self.real, name)
 
     def get_config(self):
-        cfg, widget = self.real.get_config(), self.widget
+        cfg, widgets = self.real.get_config(), {"burstnumber": self.widget, "capturemode": self.drive}
 
         class Cfg:
             def get_child_by_name(self, n):
-                return widget if n == "burstnumber" else cfg.get_child_by_name(n)
+                return widgets[n] if n in widgets else cfg.get_child_by_name(n)
         return Cfg()
 
     def set_single_config(self, name, w):
@@ -139,7 +155,7 @@ class ContinuousDrive:
 
     def trigger_capture(self):
         self.log.append(("trigger", int(self.widget.value)))
-        for _ in range(int(self.widget.value)):
+        for _ in range(int(self.widget.value) if self.honours else 1):
             self.real.trigger_capture()
 
 
@@ -173,6 +189,31 @@ def test_continuous_drive_takes_several_frames_per_trigger(vcam_dir, scene, tmp_
         assert triggers == [1] * 30 and not [x for x in log if x[0] == "burstnumber"]
     side_ok = [f for f in got if "corrupt" not in f.metadata]
     assert len(side_ok) == 30
+
+
+@pytest.mark.parametrize("drive, honours", [("Single Shot", True), ("Burst", False)])
+def test_no_continuous_drive_means_one_trigger_per_frame(vcam_dir, scene, drive, honours):
+    # burstnumber alone is not a burst: in single-frame drive it is not used, and a camera that
+    # takes fewer frames than asked is driven one trigger per frame from then on.
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:6]])
+    widget, log = _BurstWidget(9), []
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return ContinuousDrive(super()._connect(), widget, log, drive=drive, honours=honours)
+
+    cam = Cam(before_download=feeder.before_download)
+    cam.open()
+    try:
+        got = list(cam.frames(n_frames=6))
+    finally:
+        cam.close()
+    assert [f.seq for f in got] == list(range(6)) and feeder.served == list(range(6))
+    triggers = [c for what, c in log if what == "trigger"]
+    assert triggers == ([1] * 6 if drive == "Single Shot" else [6, 1, 1, 1, 1, 1])
 
 
 def test_continuous_burst_cut_by_total_s_still_takes_what_was_exposed(vcam_dir, scene):

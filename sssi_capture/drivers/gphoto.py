@@ -48,7 +48,9 @@ WIDGETS: dict[str, tuple[str, ...]] = {
     "image_format": ("imageformat", "imagequality", "eos-imageformat"),
     "capture_target": ("capturetarget",),
     "burst_number": ("burstnumber",),
+    "drive_mode": ("capturemode", "drivemode", "stillcapturemode"),
 }
+_CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
 _DISCONNECT = {getattr(gp, n) for n in ("GP_ERROR_IO", "GP_ERROR_IO_USB_FIND", "GP_ERROR_MODEL_NOT_FOUND",
                                         "GP_ERROR_IO_READ", "GP_ERROR_IO_WRITE", "GP_ERROR_TIMEOUT") if hasattr(gp, n)}
 _BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
@@ -89,6 +91,10 @@ def list_cameras() -> list[dict[str, Any]]:
 
 class StoreFull(CameraError):
     """The camera's object store (RAM or card) is full."""
+
+
+class NoPicture(CameraDisconnected):
+    """A trigger brought no picture in time."""
 
 
 def _explain(e: "gp.GPhoto2Error", action: str) -> CameraError:
@@ -244,7 +250,7 @@ class GPhotoCamera(DriverBase):
         self._require_open()
         out: dict[str, SettingInfo] = {}
         for ours, w in self._widgets().items():
-            if ours == "burst_number":
+            if ours in ("burst_number", "drive_mode"):
                 continue
             value = w.get_value()
             choices = self._choices(w)
@@ -339,11 +345,13 @@ class GPhotoCamera(DriverBase):
         return t
 
     def _burst_limit(self, interval_s: float | None) -> int:
-        """Frames one trigger may take: the camera's burstnumber range, in continuous drive."""
+        """Frames one trigger may take: the camera's burstnumber range, when its drive mode is
+        continuous (in single-frame drive a camera ignores burstnumber)."""
         if not self.continuous or interval_s:
             return 1
-        w = self._widgets().get("burst_number")
-        if w is None or w.get_readonly():
+        ws = self._widgets()
+        w, drive = ws.get("burst_number"), ws.get("drive_mode")
+        if w is None or w.get_readonly() or drive is None or not _CONTINUOUS.search(str(drive.get_value())):
             return 1
         try:
             lo, hi, _step = w.get_range()
@@ -358,19 +366,20 @@ class GPhotoCamera(DriverBase):
     def _session_full(self) -> bool:
         return self.max_session_captures is not None and self._captures_since_init >= self.max_session_captures
 
-    def _wait_file(self) -> "gp.CameraFilePath":
-        deadline = time.monotonic() + self.download_timeout_s
+    def _wait_file(self, timeout_s: float | None = None) -> "gp.CameraFilePath":
+        timeout_s = timeout_s or self.download_timeout_s
+        deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
                 # A long timeout costs nothing: the call returns as soon as an event arrives. A short
                 # one does cost on libgphoto2's virtual camera, which sleeps the whole timeout when
                 # its next event is due after it (200 ms here cost 335 ms per frame, measured).
-                kind, data = self.camera.wait_for_event(self.event_wait_ms)
+                kind, data = self.camera.wait_for_event(min(self.event_wait_ms, int(timeout_s * 1000) + 1))
             except gp.GPhoto2Error as e:
                 raise _explain(e, "wait for the picture") from None
             if kind == gp.GP_EVENT_FILE_ADDED:
                 return data
-        raise CameraDisconnected(f"no picture arrived within {self.download_timeout_s:.0f} s of the trigger")
+        raise NoPicture(f"no picture arrived within {timeout_s:.0f} s of the trigger")
 
     def _download(self, path) -> bytes:
         f = self._retry(self.camera.file_get, "download the picture", path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
@@ -409,7 +418,18 @@ class GPhotoCamera(DriverBase):
                 expected, first_of_trigger, latency = count, 0, 0.0  # files the triggers so far will deliver
                 stopping = False
                 for k in range(n):
-                    path = self._wait_file()
+                    if k == first_of_trigger:
+                        path = self._wait_file()
+                    else:
+                        try:  # the next frame of a continuous trigger comes a frame time after the last
+                            path = self._wait_file(max(2.0, 4 * latency))
+                        except NoPicture:
+                            # Fewer frames than asked: the camera does not burst after all. Go on one
+                            # trigger per frame rather than failing the exposure.
+                            limit = 1
+                            t_trig = self._trigger(k, 1)
+                            expected, first_of_trigger = k + 1, k
+                            path = self._wait_file()
                     arrived = time.monotonic()
                     # Host time of the exposure start: the trigger time, and in continuous drive, for
                     # the later frames of one trigger, their arrival less the first one's latency.
