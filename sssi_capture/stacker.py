@@ -354,6 +354,7 @@ class IncrementalStacker:
     def release(self) -> None:
         """Drop the working buffers (the result returned by finish() stays valid)."""
         self._acc = self._lin = self._warped = None
+        self._lin_pool.clear()
 
     def finish(self) -> StackResult:
         img, count = self.mean()
