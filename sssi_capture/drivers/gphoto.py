@@ -333,7 +333,7 @@ class GPhotoCamera(DriverBase):
     def _trigger(self, k: int, count: int = 1) -> float:
         """Start capture of frames k .. k+count-1 (count > 1 only in continuous drive)."""
         if count != self._burst_set:
-            w = self._widgets()["burst_number"]
+            w = self._burst_widget  # found by _burst_limit; reading the whole config again is slow on a real camera
             w.set_value(type(w.get_value())(count))
             self._retry(self.camera.set_single_config, "set the burst length", w.get_name(), w)
             self._burst_set = count
@@ -357,6 +357,7 @@ class GPhotoCamera(DriverBase):
             lo, hi, _step = w.get_range()
         except gp.GPhoto2Error:
             return 1
+        self._burst_widget = w
         return max(1, int(hi))
 
     def _next_count(self, k: int, n: int, limit: int) -> int:
