@@ -53,6 +53,30 @@ def fake_case(fmt, w, h, fps, n, bayer="demosaic"):
                                                                             if k in ("n_underruns", "n_failures", "n_missing_frames")}}
 
 
+def fake_pop_push_fps(w=1920, h=1080, fps=240.0, n=600):
+    """The fake's own ceiling: buffers popped and pushed straight back, no copy, no stacking."""
+    from gi.repository import Aravis
+
+    Aravis.enable_interface("Fake")
+    cam = Aravis.Camera.new("Fake_1")
+    cam.set_region(0, 0, w, h)
+    cam.set_pixel_format_from_string("Mono8")
+    cam.set_frame_rate(fps)
+    stream = cam.create_stream(None, None)
+    for _ in range(64):
+        stream.push_buffer(Aravis.Buffer.new_allocate(cam.get_payload()))
+    cam.start_acquisition()
+    got, t0 = 0, time.perf_counter()
+    while got < n:
+        buf = stream.timeout_pop_buffer(1_000_000)
+        if buf is not None:
+            got += 1
+            stream.push_buffer(buf)
+    rate = got / (time.perf_counter() - t0)
+    cam.stop_acquisition()
+    return round(rate, 1)
+
+
 def rate_sweep(rates=(100, 125, 150, 175, 200, 240), n=600):
     """The highest camera rate stacked live with nothing dropped: the fake's frame generator and
     our stacker share this machine's cores, so this is the figure a user here would see."""
@@ -97,13 +121,14 @@ def gige_case(seconds=10.0):
 def main():
     out = {"benchmark": "aravis", "cpus": os.cpu_count()}
     if "--sweep-only" in __import__("sys").argv:
-        emit(rate_sweep())
+        emit({"fake_alone_pop_push_only_fps": fake_pop_push_fps(), **rate_sweep()})
         return
     if "--bayer-only" in __import__("sys").argv:
         emit({k: fake_case("BayerRG8", 1920, 1080, 100, 300, bayer=k) for k in ("demosaic", "half")})
         return
     out["fake_1080p_mono8"] = fake_case("Mono8", 1920, 1080, 240, 1000)
     out["fake_1080p_mono8"]["target_fps"] = 200
+    out["fake_1080p_mono8"]["fake_alone_pop_push_only_fps"] = fake_pop_push_fps()
     out["fake_1080p_mono8_rate_sweep"] = rate_sweep()
     out["fake_1280x1024_mono16"] = fake_case("Mono16", 1280, 1024, 240, 600)
     out["fake_1080p_bayerrg8_demosaic"] = fake_case("BayerRG8", 1920, 1080, 100, 300)
