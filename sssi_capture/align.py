@@ -84,6 +84,8 @@ class _Level:
             ys, xs = ys[keep], xs[keep]
         else:
             ys, xs = np.nonzero(inner)
+            # Every inner pixel, in row order: sampling is then one affine warp of that rectangle.
+            self.rect = (border, border, w - 2 * border, h - 2 * border)
         self.px = xs.astype(np.float32)
         self.py = ys.astype(np.float32)
         self.bbox = np.array([[xs.min(), ys.min(), 1], [xs.max(), ys.min(), 1], [xs.min(), ys.max(), 1],
@@ -114,8 +116,17 @@ class _Level:
         self.err_buf = np.empty(self.n, np.float32)
         self.texture = float(np.sqrt(np.mean(gx[inner] ** 2 + gy[inner] ** 2)))
 
+    rect: tuple[int, int, int, int] | None = None  # (x0, y0, w, h) when the points are a full rectangle
+
     def sample(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
         """``img`` at the reference points mapped through the 2x3 pixel map ``mp`` (NaN outside)."""
+        if self.rect is not None:
+            x0, y0, w, h = self.rect
+            m = np.array([[mp[0, 0], mp[0, 1], mp[0, 0] * x0 + mp[0, 1] * y0 + mp[0, 2]],
+                          [mp[1, 0], mp[1, 1], mp[1, 0] * x0 + mp[1, 1] * y0 + mp[1, 2]]])
+            # One pass instead of building coordinate maps: same bilinear sampling as remap.
+            return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).reshape(-1)
         mx, my = self.map_x, self.map_y
         np.multiply(self._px, np.float32(mp[0, 0]), out=mx)
         mx += self._py * np.float32(mp[0, 1])
