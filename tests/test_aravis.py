@@ -66,7 +66,10 @@ def test_fake_burst_stacked_end_to_end(aravis, tmp_path):
 
     cam = aravis.AravisCamera("Fake_1")
     with cam:
-        cam.configure(width=640, height=480, pixel_format="Mono8", interval_s=1 / 200)
+        # 50 fps: this checks the path end to end; how fast it can go is bench/bench_aravis.py's job
+        # (at 200 fps a busy CI machine may drop a frame, correctly counted, but then the ramp
+        # check below is off by one).
+        cam.configure(width=640, height=480, pixel_format="Mono8", interval_s=1 / 50)
         out = run_exposure(cam, ExposureRequest(n_frames=24, name="mv", blur_fill="off"), tmp_path)
     s = out.summary
     assert s["frames_accepted"] == 24 and s["dropped"]["camera"] == 0
@@ -78,7 +81,7 @@ def test_fake_burst_stacked_end_to_end(aravis, tmp_path):
     for f in side["frames"]:
         m = np.array(f["matrix"])
         assert m[0, 2] + m[1, 2] == pytest.approx(-f["seq"], abs=0.1), f
-    assert side["frames"][5]["t_start_s"] == pytest.approx(5 / 200, rel=0.05)
+    assert side["frames"][5]["t_start_s"] == pytest.approx(5 / 50, rel=0.05)
 
 
 @pytest.fixture(scope="module")
