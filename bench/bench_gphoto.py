@@ -44,7 +44,10 @@ def main():
     del sc
     jpegs = [vcam.jpeg_bytes(f.pixels, 90) for f in frames]
     dngs = [dng_bytes(mosaic_rggb(frame_to_linear(f))) for f in frames]
+    from sssi_capture import decode as _decode
+
     out = {"benchmark": "gphoto_virtual_camera", "frames": a.frames, "cpus": os.cpu_count(),
+           "jpeg_decoder": "pyturbojpeg" if _decode._turbo() else "opencv",
            "jpeg_bytes": len(jpegs[0]), "dng_bytes": len(dngs[0])}
     for label, payloads in (("jpeg_24mp", jpegs), ("dng_24mp", dngs)):
         # Decode cost alone, per frame (and full demosaic for comparison with half-size RAW).

@@ -119,10 +119,15 @@ def test_bayer_half_bins_each_quad(layout):
     assert (out[..., 0] == 1000).all() and (out[..., 1] == 2000).all() and (out[..., 2] == 3000).all()
 
 
-def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono():
+@pytest.mark.parametrize("decoder", ["default", "opencv"])
+def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono(decoder, monkeypatch):
     import cv2
 
+    from sssi_capture import decode
     from sssi_capture.decode import decode_bytes, read_exif
+
+    if decoder == "opencv":  # as on a machine without PyTurboJPEG
+        monkeypatch.setattr(decode, "_TURBO", False)
 
     rgb = np.zeros((32, 48, 3), np.uint8)
     rgb[..., 0], rgb[..., 2] = 220, 20  # red, not blue
@@ -134,3 +139,22 @@ def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono():
     g = decode_bytes(grey, "grey.jpg")
     assert g.pixels.ndim == 2 and g.pixel_format.layout.name == "MONO"
     assert read_exif(data).exposure_s is None and read_exif(b"garbage").time_s is None
+
+
+def test_pyturbojpeg_decodes_exactly_like_opencv():
+    import cv2
+
+    from sssi_capture import decode
+
+    if decode._turbo() is None:
+        from conftest import require_or_skip
+
+        require_or_skip("PyTurboJPEG or the system's libturbojpeg is missing (apt-get install libturbojpeg0)")
+    rng = np.random.default_rng(3)
+    rgb = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+    data = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    ref = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    got = decode.decode_bytes(data, "f.jpg").pixels
+    assert got.shape == ref.shape and np.array_equal(got, ref)
+    with pytest.raises(decode.DecodeError):
+        decode.decode_bytes(data[:300], "cut.jpg")
