@@ -106,14 +106,15 @@ class _Level:
         self.hessian = (self.sd.T @ self.sd).astype(np.float64)
         self.n = self.ref.size
         # Per-iteration scratch, so the hot loop allocates nothing.
-        # remap's maps are at most 32767 wide, so the point list is laid out in rows of 1024.
-        self._rows = -(-self.n // 1024)
-        pad = self._rows * 1024 - self.n
-        self._px = np.concatenate([self.px, np.full(pad, self.px[0], np.float32)])
-        self._py = np.concatenate([self.py, np.full(pad, self.py[0], np.float32)])
-        self.map_x = np.empty(self._rows * 1024, np.float32)
-        self.map_y = np.empty(self._rows * 1024, np.float32)
         self.err_buf = np.empty(self.n, np.float32)
+        if self.rect is None:  # a point subset is sampled through coordinate maps (remap)
+            # remap's maps are at most 32767 wide, so the point list is laid out in rows of 1024.
+            self._rows = -(-self.n // 1024)
+            pad = self._rows * 1024 - self.n
+            self._px = np.concatenate([self.px, np.full(pad, self.px[0], np.float32)])
+            self._py = np.concatenate([self.py, np.full(pad, self.py[0], np.float32)])
+            self.map_x = np.empty(self._rows * 1024, np.float32)
+            self.map_y = np.empty(self._rows * 1024, np.float32)
         self.texture = float(np.sqrt(np.mean(gx[inner] ** 2 + gy[inner] ** 2)))
 
     rect: tuple[int, int, int, int] | None = None  # (x0, y0, w, h) when the points are a full rectangle

@@ -144,3 +144,19 @@ def test_importing_the_package_limits_blas_to_one_thread():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     threads = json.loads(out)
     assert threads and all(n == 1 for n in threads), threads
+
+
+def test_registration_on_a_point_subset_still_recovers_the_shake():
+    # max_points keeps the strongest-gradient pixels and samples them through coordinate maps
+    # (the dense default samples a rectangle with one warp); both must find the same motion.
+    from sssi_capture.align import Aligner, small_grey
+    from sssi_capture.scene import Scene, SimConfig
+
+    sc = Scene(SimConfig(width=960, height=540, color=False, n_frames=6, shake_px=6, seed=2))
+    frames = [sc.frame(k) for k in range(6)]
+    dense = Aligner(small_grey(frames[0].pixels, 2), 2, (540, 960))
+    subset = Aligner(small_grey(frames[0].pixels, 2), 2, (540, 960), max_points=20000)
+    assert subset.levels[0].n < dense.levels[0].n and subset.levels[0].rect is None
+    for k, f in enumerate(frames):
+        for a in (dense, subset):
+            assert corner_rms_error(a.align(small_grey(f.pixels, 2)).matrix, sc.true_transform(k), (540, 960)) < 0.1
