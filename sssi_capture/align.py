@@ -53,11 +53,14 @@ def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
 class _Level:
     """Precomputed inverse-compositional data for one pyramid level of the reference.
 
-    Each iteration samples the new frame at the reference's points only (``cv2.remap``
-    on a point list). With ``max_points`` a large level keeps only its strongest-gradient
-    pixels (the top quarter of each block): faster, but measured noisier (RMS 0.073 vs
-    0.054 px at 1080p), so by default every pixel is used.
+    Each iteration samples the new frame at the reference's points only: by default every
+    inner pixel, a rectangle sampled with one affine warp. With ``max_points`` a large level
+    keeps only its strongest-gradient pixels (the top quarter of each block), sampled through
+    coordinate maps (``cv2.remap``): fewer points, but measured noisier (RMS 0.073 vs
+    0.054 px at 1080p), so it is not the default.
     """
+
+    rect: tuple[int, int, int, int] | None = None  # (x0, y0, w, h) when the points are a full rectangle
 
     def __init__(self, ref: np.ndarray, model: str, border: int, max_points: int | None = None):
         self.shape = ref.shape
@@ -116,8 +119,6 @@ class _Level:
             self.map_x = np.empty(self._rows * 1024, np.float32)
             self.map_y = np.empty(self._rows * 1024, np.float32)
         self.texture = float(np.sqrt(np.mean(gx[inner] ** 2 + gy[inner] ** 2)))
-
-    rect: tuple[int, int, int, int] | None = None  # (x0, y0, w, h) when the points are a full rectangle
 
     def sample(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
         """``img`` at the reference points mapped through the 2x3 pixel map ``mp`` (NaN outside)."""

@@ -155,6 +155,7 @@ class GPhotoCamera(DriverBase):
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
+        self._burst_widget = self._burst_set = None  # set per burst by _burst_limit
 
     # ------------------------------------------------------------------ open/close
     def _connect(self) -> "gp.Camera":
@@ -332,8 +333,8 @@ class GPhotoCamera(DriverBase):
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
         """Start capture of frames k .. k+count-1 (count > 1 only in continuous drive)."""
-        if count != self._burst_set:
-            w = self._burst_widget  # found by _burst_limit; reading the whole config again is slow on a real camera
+        w = self._burst_widget  # found by _burst_limit; reading the whole config again is slow on a real camera
+        if w is not None and count != self._burst_set:
             w.set_value(type(w.get_value())(count))
             self._retry(self.camera.set_single_config, "set the burst length", w.get_name(), w)
             self._burst_set = count
@@ -347,6 +348,7 @@ class GPhotoCamera(DriverBase):
     def _burst_limit(self, interval_s: float | None) -> int:
         """Frames one trigger may take: the camera's burstnumber range, when its drive mode is
         continuous (in single-frame drive a camera ignores burstnumber)."""
+        self._burst_widget, self._burst_set = None, None  # burstnumber is touched only in continuous drive
         if not self.continuous or interval_s:
             return 1
         ws = self._widgets()
@@ -413,11 +415,17 @@ class GPhotoCamera(DriverBase):
                 if self._session_full():
                     self._reinit()
                 limit = self._burst_limit(interval_s)
-                self._burst_set = None if limit > 1 else 1  # only touch burstnumber when it is used
-                count = self._next_count(0, n, limit)
-                t_trig = self._trigger(0, count)
-                expected, first_of_trigger, latency = count, 0, 0.0  # files the triggers so far will deliver
-                stopping = False
+                t_trig, expected, first_of_trigger = 0.0, 0, 0  # expected: files the triggers so far deliver
+
+                def start(k: int) -> None:
+                    """Trigger for frames k onwards: one, or a continuous run of several."""
+                    nonlocal t_trig, expected, first_of_trigger
+                    count = self._next_count(k, n, limit)
+                    t_trig = self._trigger(k, count)
+                    expected, first_of_trigger = k + count, k
+
+                start(0)
+                latency, stopping = 0.0, False
                 for k in range(n):
                     if k == first_of_trigger:
                         path = self._wait_file()
@@ -428,8 +436,7 @@ class GPhotoCamera(DriverBase):
                             # Fewer frames than asked: the camera does not burst after all. Go on one
                             # trigger per frame rather than failing the exposure.
                             limit = 1
-                            t_trig = self._trigger(k, 1)
-                            expected, first_of_trigger = k + 1, k
+                            start(k)
                             path = self._wait_file()
                     arrived = time.monotonic()
                     # Host time of the exposure start: the trigger time, and in continuous drive, for
@@ -452,21 +459,16 @@ class GPhotoCamera(DriverBase):
                     if due and not later:
                         self._wait_interval(t0, k + 1, interval_s)
                         try:
-                            count = self._next_count(k + 1, n, limit)
-                            t_trig = self._trigger(k + 1, count)
-                            expected, first_of_trigger = expected + count, k + 1
+                            start(k + 1)
                         except StoreFull:
                             later = True
                     if self.before_download:
                         self.before_download(k)
                     data = self._download(path)
                     if later:
-                        self._reinit()
-                        self._burst_set = None if limit > 1 else 1
+                        self._reinit()  # burstnumber is the camera's setting: it outlives the session
                         self._wait_interval(t0, k + 1, interval_s)
-                        count = self._next_count(k + 1, n, limit)
-                        t_trig = self._trigger(k + 1, count)
-                        expected, first_of_trigger = k + 1 + count, k + 1
+                        start(k + 1)
                     waiting.append((k, stamp, path.name, pool.submit(self._decode, data, path.name)))
                     while waiting and (waiting[0][3].done() or len(waiting) > self.decode_workers):
                         yield self._finish(waiting.popleft(), exp_setting)
