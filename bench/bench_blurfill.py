@@ -19,7 +19,7 @@ import numpy as np
 from _util import PeakRSS, emit
 
 from sssi_capture.blurfill import make_blur_fill
-from sssi_capture.scene import Scene, SimConfig
+from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker
 
 

@@ -35,7 +35,7 @@ def main():
     from sssi_capture.color import frame_to_linear
     from sssi_capture.decode import decode_bytes
     from sssi_capture.drivers import gphoto as gdrv
-    from sssi_capture.scene import Scene, SimConfig
+    from sssi_capture.sim.scene import Scene, SimConfig
     from sssi_capture.capture import ExposureRequest, run_exposure
 
     cfg = SimConfig(width=6000, height=4000, color=True, n_frames=4, shake_px=10, subsamples=1, seed=5)

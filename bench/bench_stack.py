@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from sssi_capture.align import corner_rms_error  # noqa: E402
-from sssi_capture.scene import Scene, SimConfig  # noqa: E402
+from sssi_capture.sim.scene import Scene, SimConfig  # noqa: E402
 from sssi_capture.stacker import IncrementalStacker, TwoStage  # noqa: E402
 
 

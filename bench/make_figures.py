@@ -14,7 +14,7 @@ from _util import emit
 
 from sssi_capture.blurfill import make_blur_fill
 from sssi_capture.color import linear_to_srgb
-from sssi_capture.scene import Scene, SimConfig
+from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker
 
 

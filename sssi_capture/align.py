@@ -33,7 +33,6 @@ class AlignResult:
     matrix: np.ndarray
     correlation: float
     iterations: int
-    converged: bool
     shift_px: float
     rotation_deg: float
     seed: np.ndarray  # centred working-scale 3x3, to start the next frame's search from
@@ -118,7 +117,6 @@ class _Level:
             self._py = np.concatenate([self.py, np.full(pad, self.py[0], np.float32)])
             self.map_x = np.empty(self._rows * 1024, np.float32)
             self.map_y = np.empty(self._rows * 1024, np.float32)
-        self.texture = float(np.sqrt(np.mean(gx[inner] ** 2 + gy[inner] ** 2)))
 
     def sample(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
         """``img`` at the reference points mapped through the 2x3 pixel map ``mp`` (NaN outside)."""
@@ -204,10 +202,6 @@ class Aligner:
         self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points) for r in pyr]
         self.full_center = np.array([(full_shape[1] // factor * factor - 1) / 2, (full_shape[0] // factor * factor - 1) / 2])
 
-    @property
-    def texture(self) -> float:
-        return self.levels[0].texture
-
     def align(self, img_small: np.ndarray, init: np.ndarray | None = None) -> AlignResult:
         """Estimate the map from reference to ``img_small`` (same scale as the reference).
 
@@ -228,13 +222,11 @@ class Aligner:
             (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
             m[:2, 2] = [dx, dy]
         total_it = 0
-        converged = False
         corr = 0.0
         for li in range(n - 1, -1, -1):
             lvl = self.levels[li]
             img = pyr[li]
             max_it = self.iterations[0] if li == n - 1 else self.iterations[1]
-            converged = False
             for _ in range(max_it):
                 total_it += 1
                 mp = _centered_to_pixels(m, lvl.center)
@@ -275,14 +267,13 @@ class Aligner:
                 step = abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
                                                   np.abs(dp[2:]).sum() * min(lvl.shape))
                 if step < (self.eps if li == 0 else self.eps_coarse):
-                    converged = True
                     break
             if li > 0:
                 m[:2, 2] *= 2.0
         full = self.to_full(m)
         shift = float(math.hypot(*(full[:2, 2] - (np.eye(2) - full[:2, :2]) @ self.full_center)))
         rot = math.degrees(math.atan2(full[1, 0], full[0, 0]))
-        return AlignResult(matrix=full[:2].copy(), correlation=corr, iterations=total_it, converged=converged,
+        return AlignResult(matrix=full[:2].copy(), correlation=corr, iterations=total_it,
                            shift_px=shift, rotation_deg=rot, seed=m)
 
     def to_full(self, m_centered_small: np.ndarray) -> np.ndarray:

@@ -27,8 +27,8 @@ def _bar(done: int, total: int | None, extra: str = "") -> None:
 
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(a: argparse.Namespace) -> int:
-    from .scene import SimConfig
-    from .simulate import write_burst
+    from .sim.scene import SimConfig
+    from .sim.burst import write_burst
 
     try:
         cfg = SimConfig(width=a.width, height=a.height, color=a.color, bit_depth=a.bit_depth, encoding=a.encoding,
@@ -112,19 +112,19 @@ def cmd_stack(a: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- service verbs
 def cmd_serve(a: argparse.Namespace) -> int:
-    from service.daemon import main as serve_main
+    from sssi_capture.service.daemon import main as serve_main
 
     return serve_main(a)
 
 
 def cmd_client(a: argparse.Namespace) -> int:
-    from service.client import cli_main
+    from sssi_capture.service.client import cli_main
 
     return cli_main(a)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    from service.demo import run_demo
+    from sssi_capture.service.demo import run_demo
 
     return run_demo(a)
 
@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pid-file", default=None)
     s.set_defaults(func=cmd_serve)
 
-    from service.client import add_client_parsers
+    from sssi_capture.service.client import add_client_parsers
 
     add_client_parsers(sub, cmd_client)
 

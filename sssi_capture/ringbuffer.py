@@ -27,8 +27,6 @@ class Closed(Exception):
 
 @dataclass
 class RingStats:
-    put: int = 0
-    got: int = 0
     dropped: int = 0
     high_water: int = 0
     dropped_seqs: list[int] = field(default_factory=list)
@@ -85,7 +83,6 @@ class RingBuffer(Generic[T]):
                     if self._closed:
                         raise Closed("put on a closed ring buffer")
             self._q.append(item)
-            self.stats.put += 1
             self.stats.high_water = max(self.stats.high_water, len(self._q))
             self._cv.notify_all()
         return dropped
@@ -102,7 +99,6 @@ class RingBuffer(Generic[T]):
                     raise TimeoutError("no frame arrived in time")
                 self._cv.wait(left)
             item = self._q.popleft()
-            self.stats.got += 1
             self._cv.notify_all()
             return item
 

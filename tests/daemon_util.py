@@ -10,7 +10,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.client import Client
+from sssi_capture.service.client import Client
 
 
 def _toml(value) -> str:

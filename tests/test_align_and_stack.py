@@ -4,7 +4,7 @@ import pytest
 
 from sssi_capture.align import corner_rms_error
 from sssi_capture.color import frame_to_linear
-from sssi_capture.scene import Scene, SimConfig
+from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker
 
 from conftest import interior, psnr
@@ -150,7 +150,7 @@ def test_registration_on_a_point_subset_still_recovers_the_shake():
     # max_points keeps the strongest-gradient pixels and samples them through coordinate maps
     # (the dense default samples a rectangle with one warp); both must find the same motion.
     from sssi_capture.align import Aligner, small_grey
-    from sssi_capture.scene import Scene, SimConfig
+    from sssi_capture.sim.scene import Scene, SimConfig
 
     sc = Scene(SimConfig(width=960, height=540, color=False, n_frames=6, shake_px=6, seed=2))
     frames = [sc.frame(k) for k in range(6)]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sssi_capture.blurfill import BlurConfig, make_blur_fill
-from sssi_capture.scene import Scene, SimConfig
+from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker
 
 from conftest import interior, psnr

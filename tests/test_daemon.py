@@ -6,7 +6,7 @@ import time
 import pytest
 import zmq
 
-from service.client import Client, DaemonError
+from sssi_capture.service.client import Client, DaemonError
 
 from daemon_util import collect_until, running_daemon
 

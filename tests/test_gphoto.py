@@ -12,7 +12,7 @@ except ImportError:
     require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
 
 from sssi_capture.capture import ExposureRequest, run_exposure  # noqa: E402
-from sssi_capture.scene import Scene, SimConfig  # noqa: E402
+from sssi_capture.sim.scene import Scene, SimConfig  # noqa: E402
 
 import vcam  # noqa: E402
 from dng import dng_bytes, mosaic_rggb  # noqa: E402

@@ -10,8 +10,8 @@ from sssi_capture.cli import main as cli_main
 from sssi_capture.drivers.base import CameraError
 from sssi_capture.drivers.fake import ReplayCamera
 from sssi_capture.frames import Encoding
-from sssi_capture.scene import SimConfig
-from sssi_capture.simulate import write_burst
+from sssi_capture.sim.scene import SimConfig
+from sssi_capture.sim.burst import write_burst
 
 from conftest import SHARED, interior, psnr
 
@@ -150,7 +150,7 @@ def test_stack_a_folder_of_raw_files(tmp_path):
     from dng import dng_bytes, mosaic_rggb
 
     from sssi_capture.color import frame_to_linear
-    from sssi_capture.scene import Scene
+    from sssi_capture.sim.scene import Scene
 
     sc = Scene(SimConfig(width=320, height=240, n_frames=4, color=True, shake_px=3, seed=8))
     src = tmp_path / "raw"

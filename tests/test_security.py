@@ -47,7 +47,7 @@ def test_curve_client_without_the_key_gets_nothing(tmp_path):
     cfg = {"bind": f"tcp://127.0.0.1:{port}", "events": f"tcp://127.0.0.1:{port + 1}",
            "curve": {"server_secret_file": str(server_sec), "clients_dir": str(clients)}}
     with running_daemon(tmp_path, cfg) as (proc, ready, _c):
-        from service.client import Client, DaemonError
+        from sssi_capture.service.client import Client, DaemonError
 
         spub, _ = zmq.auth.load_certificate(str(server_sec))
         cpub, csec = zmq.auth.load_certificate(str(client_sec))
@@ -80,7 +80,7 @@ def test_names_are_confined_and_results_not_overwritten(tmp_path):
             safe_output_base(tmp_path, bad)
     with running_daemon(tmp_path) as (proc, ready, c):
         c.expose(n_frames=2, name="once")
-        from service.client import DaemonError
+        from sssi_capture.service.client import DaemonError
 
         with pytest.raises(DaemonError) as e:
             c.call("expose", n_frames=2, name="once")

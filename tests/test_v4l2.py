@@ -96,7 +96,7 @@ def test_device_gone_mid_stream_keeps_frames_and_raises(node):
 
 def test_burst_through_the_pipeline(node, tmp_path):
     from sssi_capture.capture import ExposureRequest, run_exposure
-    from sssi_capture.scene import Scene, SimConfig
+    from sssi_capture.sim.scene import Scene, SimConfig
 
     sc = Scene(SimConfig(width=160, height=120, n_frames=8, bit_depth=8, encoding="linear", seed=4))
     frames = [sc.frame(k).pixels for k in range(8)]

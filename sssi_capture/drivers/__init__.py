@@ -13,7 +13,7 @@ def open_driver(spec: str, **options) -> Driver:
     """Make a driver from a ``kind[:id]`` spec; the caller opens it (``with drv:``)."""
     kind, _, ident = spec.partition(":")
     if kind == "fake":
-        from .fake import SyntheticCamera
+        from ..sim.camera import SyntheticCamera
 
         return SyntheticCamera(**options)
     if kind == "replay":

@@ -1,8 +1,7 @@
-"""The simulated camera (synthetic bursts with truth) and a replay camera (folders, videos).
+"""The replay camera: a folder of frames or a video, delivered as a burst like a real driver's.
 
-Both behave like real drivers: settings with ranges, bursts as iterators of
-frames, dropped-frame counters, and (for the synthetic one) injectable faults so
-the daemon's error paths can be tested through the real pipeline.
+The simulated camera (synthetic bursts with truth and injectable faults) is in
+``sssi_capture.sim.camera``; ``open_driver("fake")`` gives it.
 """
 from __future__ import annotations
 
@@ -13,156 +12,10 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import cv2
-import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from ..decode import IMAGE_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from ..scene import Scene, SimConfig
-from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo
-
-
-class FaultPlan(BaseModel):
-    """Faults the simulated camera injects, by frame index within a burst."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    disconnect_at: int | None = Field(None, ge=0, description="raise CameraDisconnected before this frame")
-    reconnect_after_s: float = Field(0.0, ge=0, description="camera is unavailable this long after a disconnect")
-    corrupt_at: list[int] = Field(default_factory=list, description="frames delivered truncated/garbled")
-    blank_at: list[int] = Field(default_factory=list, description="frames delivered black (lens cap)")
-    stall_at: int | None = Field(None, ge=0, description="hang before this frame")
-    stall_s: float = Field(0.0, ge=0)
-    misalign_at: list[int] = Field(default_factory=list, description="frames replaced by an unrelated scene")
-    bursts: int = Field(1, ge=0, description="faults apply to this many bursts after start, then the camera is healthy")
-    close_s: float = Field(0.0, ge=0, description="closing the camera takes this long, as a USB camera's does")
-
-
-_FORMATS = {"mono8": (False, 8), "mono12": (False, 12), "mono16": (False, 16), "rgb8": (True, 8), "rgb16": (True, 16)}
-
-
-class SyntheticCamera(DriverBase):
-    """A hand-held camera looking at a simulated scene.
-
-    Parameters
-    ----------
-    sim : SimConfig or dict, optional
-        Scene, shake, noise and timing.
-    realtime : bool
-        Deliver frames at the camera's pace (sleep to each frame's end) rather than as fast as rendered.
-    prerender : int
-        Render this many distinct frames up front and cycle through them; lets the fake
-        camera run at hundreds of fps for throughput tests.
-    faults : FaultPlan or dict, optional
-    """
-
-    name = "fake"
-
-    def __init__(self, sim: SimConfig | dict | None = None, realtime: bool = False, prerender: int = 0,
-                 faults: FaultPlan | dict | None = None):
-        super().__init__()
-        self.sim = sim if isinstance(sim, SimConfig) else SimConfig(**(sim or {}))
-        self.realtime = realtime
-        self.prerender = prerender
-        self.faults = faults if isinstance(faults, FaultPlan) else FaultPlan(**(faults or {}))
-        self._unavailable_until = 0.0
-        self._bursts_started = 0
-        self.scene: Scene | None = None
-
-    def open(self) -> None:
-        if time.monotonic() < self._unavailable_until:
-            raise CameraDisconnected("fake camera is disconnected; it comes back shortly, then open it again")
-        super().open()
-
-    def close(self) -> None:
-        if self.faults.close_s:  # even after a disconnect: releasing a vanished USB device is slow too
-            time.sleep(self.faults.close_s)
-        super().close()
-
-    def settings(self) -> dict[str, SettingInfo]:
-        s = self.sim
-        fmt = ("rgb" if s.color else "mono") + str(s.bit_depth)
-        return {
-            "exposure_s": SettingInfo("exposure_s", "float", s.exposure_s, 1e-5, 10.0),
-            "interval_s": SettingInfo("interval_s", "float", s.interval_s, 1e-4, 60.0),
-            "gain_db": SettingInfo("gain_db", "float", 0.0, 0.0, 24.0),
-            "iso": SettingInfo("iso", "choice", 100, choices=[100, 200, 400, 800, 1600, 3200, 6400]),
-            "pixel_format": SettingInfo("pixel_format", "choice", fmt, choices=list(_FORMATS)),
-            "width": SettingInfo("width", "int", s.width, 64, 8192),
-            "height": SettingInfo("height", "int", s.height, 64, 8192),
-        }
-
-    def configure(self, **values: Any) -> None:
-        self.check_settings(values)
-        upd: dict[str, Any] = {}
-        for k, v in values.items():
-            if k == "pixel_format":
-                upd["color"], upd["bit_depth"] = _FORMATS[v]
-            elif k in ("gain_db", "iso"):
-                gain = 10 ** (values.get("gain_db", 0.0) / 20) * values.get("iso", 100) / 100
-                upd["photons_full"] = 4000.0 / gain  # more gain: fewer photons fill the scale
-            else:
-                upd[k] = v
-        if "exposure_s" in upd and "interval_s" not in upd and upd["exposure_s"] > self.sim.interval_s:
-            upd["interval_s"] = upd["exposure_s"]
-        self.sim = SimConfig(**{**self.sim.model_dump(), **upd})
-
-    def _pool(self, cfg: SimConfig, n: int) -> list[Frame]:
-        """Pre-rendered frames, kept while the settings stay the same (a warm camera)."""
-        key = cfg.model_copy(update={"n_frames": 0}).model_dump_json()
-        if getattr(self, "_pool_key", None) != key or len(self._pool_frames) < min(self.prerender, n):
-            self._scene = Scene(cfg.model_copy(update={"n_frames": max(n, self.prerender)}))
-            self._pool_frames = [self._scene.frame(k) for k in range(self.prerender)]
-            self._pool_key = key
-        return self._pool_frames
-
-    def frames(self, n_frames: int | None = None, total_s: float | None = None,
-               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
-        self._require_open()
-        upd: dict[str, Any] = {}
-        if exposure_s is not None:
-            upd["exposure_s"] = exposure_s
-        if interval_s is not None:
-            upd["interval_s"] = interval_s
-        elif exposure_s is not None and exposure_s > self.sim.interval_s:
-            upd["interval_s"] = exposure_s
-        cfg = SimConfig(**{**self.sim.model_dump(), **upd})
-        n = self.burst_length(n_frames, total_s, cfg.interval_s)
-        cfg = SimConfig(**{**cfg.model_dump(), "n_frames": n})
-        pool = self._pool(cfg, n) if self.prerender else None
-        self.scene = scene = self._scene if pool else Scene(cfg)
-        self._bursts_started += 1
-        f = self.faults if self._bursts_started <= self.faults.bursts else FaultPlan()
-        t0 = time.monotonic()
-        for k in range(n):
-            if f.disconnect_at is not None and k == f.disconnect_at:
-                self._unavailable_until = time.monotonic() + f.reconnect_after_s
-                self._is_open = False
-                raise CameraDisconnected(f"fake camera disconnected before frame {k} (injected fault)")
-            if f.stall_at is not None and k == f.stall_at:
-                time.sleep(f.stall_s)
-            if pool:
-                src = pool[k % len(pool)]
-                fr = src.replace(seq=k, t_start_s=k * cfg.interval_s)
-            else:
-                fr = scene.frame(k)
-            if k in f.misalign_at:
-                other = Scene(cfg.model_copy(update={"seed": cfg.seed + 1000 + k, "shake_px": 0}))
-                fr = fr.replace(pixels=other.encode(other.expose(0)))
-            if k in f.blank_at:
-                fr = fr.replace(pixels=np.zeros_like(fr.pixels))
-            if k in f.corrupt_at:
-                # A truncated transfer: the bottom part of the frame never arrived.
-                pix = fr.pixels.copy()
-                pix[pix.shape[0] // 3:] = 0
-                fr = fr.replace(pixels=pix, metadata={**fr.metadata, "corrupt": "truncated"})
-            if self.realtime:
-                due = t0 + k * cfg.interval_s + cfg.exposure_s
-                delay = due - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            self.stats.captured += 1
-            yield fr
+from .base import CameraError, DriverBase, SettingInfo
 
 
 def _natural_key(p: Path) -> list:

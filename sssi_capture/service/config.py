@@ -14,11 +14,11 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
-from sssi_capture.blurfill import BlurConfig
-from sssi_capture.drivers.fake import FaultPlan
-from sssi_capture.ringbuffer import OverflowPolicy
-from sssi_capture.scene import SimConfig
-from sssi_capture.stacker import StackConfig
+from ..blurfill import BlurConfig
+from ..sim.camera import FaultPlan
+from ..ringbuffer import OverflowPolicy
+from ..sim.scene import SimConfig
+from ..stacker import StackConfig
 
 
 def _default_sim() -> SimConfig:
@@ -110,10 +110,6 @@ class DaemonSettings(BaseSettings):
                 raise ValueError(f"refusing to bind {ep} beyond this machine without CURVE keys: set [curve] "
                                  "server_secret_file and clients_dir, or bind to ipc:// or 127.0.0.1")
         return self
-
-    @property
-    def network_facing(self) -> bool:
-        return not (_is_loopback_endpoint(self.bind) and _is_loopback_endpoint(self.events))
 
 
 class SettingsError(ValueError):

@@ -19,11 +19,11 @@ from typing import Any
 
 import zmq
 
-from sssi_capture import __version__
-from sssi_capture.capture import ExposureFailed, ExposureOutcome, ExposureRequest, run_exposure
-from sssi_capture.drivers import CameraError, open_driver
-from sssi_capture.drivers.base import UnsupportedSetting
-from sssi_capture.output import OutputError, safe_output_base
+from .. import __version__
+from ..capture import ExposureFailed, ExposureOutcome, ExposureRequest, run_exposure
+from ..drivers import CameraError, open_driver
+from ..drivers.base import UnsupportedSetting
+from ..output import OutputError, safe_output_base
 
 from .config import DaemonSettings, SettingsError, load_settings
 from .protocol import ProtocolError, event_message, parse_request, reply_error, reply_ok

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from sssi_capture.capture import ExposureRequest
+from ..capture import ExposureRequest
 
 PROTOCOL_VERSION = 1
 MAX_JSON_DEPTH = 16
@@ -27,8 +27,6 @@ MAX_MESSAGE_BYTES = 64 * 1024
 
 Command = Literal["ping", "status", "list_cameras", "get_config", "set_config", "expose", "abort", "result",
                   "shutdown"]
-EVENT_TYPES = ("exposure_started", "frame_captured", "frame_aligned", "progress", "preview", "closing",
-               "result_ready", "error", "heartbeat")
 
 
 class Strict(BaseModel):

@@ -6,7 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .output import atomic_write_bytes, write_json, write_tiff
+from ..output import atomic_write_bytes, write_json, write_tiff
 from .scene import Scene, SimConfig
 
 
@@ -22,9 +22,7 @@ def write_burst(cfg: SimConfig, out_dir: Path, truths: bool = True, progress=Non
     for k in range(cfg.n_frames):
         fr = scene.frame(k)
         pix = fr.pixels if fr.pixels.ndim == 2 else cv2.cvtColor(fr.pixels, cv2.COLOR_RGB2BGR)
-        ext = ".png" if cfg.bit_depth == 8 else ".tiff"
-        if cfg.bit_depth not in (8, 16):
-            pix = pix  # 12-bit codes in a 16-bit container; burst.json says bit_depth
+        ext = ".png" if cfg.bit_depth == 8 else ".tiff"  # 12-bit codes go in a 16-bit TIFF; burst.json says bit_depth
         ok, buf = cv2.imencode(ext, pix)
         if not ok:
             raise OSError(f"could not encode frame {k}")

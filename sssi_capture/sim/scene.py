@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .frames import Encoding, Frame, Layout, PixelFormat
+from ..frames import Encoding, Frame, Layout, PixelFormat
 
 
 class SimConfig(BaseModel):
@@ -246,7 +246,7 @@ class Scene:
         return np.clip(e / cfg.photons_full, 0, 1)
 
     def encode(self, linear: np.ndarray) -> np.ndarray:
-        from .color import linear_to_srgb
+        from ..color import linear_to_srgb
 
         cfg = self.cfg
         v = linear_to_srgb(linear) if cfg.resolved_encoding == Encoding.SRGB else linear
