@@ -27,12 +27,14 @@ import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 import time
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from . import faults
+from .frames import AlignedFrame, StackResult
 
 
 class BlurConfig(BaseModel):
@@ -49,34 +51,31 @@ class BlurConfig(BaseModel):
     max_tile_px: int = Field(1536, ge=32, description="auto: moving regions larger than this are done in tiles")
 
 
-@dataclass
-class AlignedFrame:
-    """What the stacker hands on for each accepted frame, already in the reference view."""
-
-    index: int
-    t_mid_s: float
-    exposure_s: float
-    image: np.ndarray  # full resolution, linear; may be a buffer the stacker reuses: copy what you keep
-    unit: float  # value of full scale in ``image``
-    grey_small: np.ndarray  # aligned grey copy at the stacker's working scale (code values)
-    factor: int  # full-resolution pixels per working pixel
-
-
 class BlurFill(Protocol):
+    """``observe`` each aligned frame as it is stacked, then ``finish`` at shutter close with the
+    plain aligned mean; ``close`` always (after finish, or instead of it on an error path)."""
+
     def observe(self, frame: AlignedFrame) -> None: ...
 
-    def finish(self, plain) -> tuple[np.ndarray, dict[str, Any]]: ...
+    def finish(self, plain: StackResult) -> tuple[np.ndarray, dict[str, Any]]: ...
+
+    def close(self) -> None: ...
 
 
-def make_blur_fill(mode: str, config: BlurConfig | None = None) -> BlurFill | None:
-    """``off`` gives None (plain aligned sum); ``paper`` and ``auto`` as described above."""
+def make_blur_fill(mode: str, config: BlurConfig | None = None,
+                   stop: threading.Event | None = None) -> BlurFill | None:
+    """``off`` gives None (plain aligned sum); ``paper`` and ``auto`` as described above.
+
+    ``stop`` (the exposure's abort event) keeps ``observe`` from waiting on a worker that is
+    not taking frames once the exposure is being stopped.
+    """
     cfg = config or BlurConfig()
     if mode == "off":
         return None
     if mode == "paper":
         return PaperBlurFill(cfg)
     if mode == "auto":
-        return AutoBlurFill(cfg)
+        return AutoBlurFill(cfg, stop)
     raise ValueError(f"blur fill mode {mode!r} unknown; use off, paper or auto")
 
 
@@ -176,6 +175,9 @@ class PaperBlurFill:
     def observe(self, frame: AlignedFrame) -> None:
         self.frames.append(frame.image.astype(np.float32) / frame.unit)
 
+    def close(self) -> None:
+        self.frames = []
+
     def finish(self, plain) -> tuple[np.ndarray, dict[str, Any]]:
         t0 = time.perf_counter()
         n = len(self.frames)
@@ -224,10 +226,13 @@ class PaperBlurFill:
 class AutoBlurFill:
     """Incremental, region-limited, occlusion-aware blur fill (see module docstring)."""
 
-    def __init__(self, cfg: BlurConfig):
+    def __init__(self, cfg: BlurConfig, stop: threading.Event | None = None):
         self.cfg = cfg
         self._q: queue.Queue = queue.Queue(maxsize=1)  # each waiting frame is a full-size copy
         self._thread: threading.Thread | None = None
+        self._stop = stop or threading.Event()
+        self._closing = threading.Event()
+        self._missed = 0  # frames given up on while stopping: the fill is then not applied
         self._error: BaseException | None = None
         self._prev: AlignedFrame | None = None
         self._first: AlignedFrame | None = None
@@ -248,17 +253,25 @@ class AutoBlurFill:
             self._thread.start()
         own = AlignedFrame(frame.index, frame.t_mid_s, frame.exposure_s, frame.image.copy(), frame.unit,
                            frame.grey_small.copy(), frame.factor)
-        self._q.put(own)
+        while True:  # back-pressure on the stacker, but never past a stop
+            try:
+                self._q.put(own, timeout=0.1)
+                return
+            except queue.Full:
+                if self._stop.is_set() or self._closing.is_set():
+                    self._missed += 1
+                    return
 
     def _run(self) -> None:
         while True:
             fr = self._q.get()
-            if fr is None:
+            if fr is None or self._closing.is_set():
                 return
             if self._error is not None:
                 continue
             try:
                 t0 = time.perf_counter()
+                faults.check("blurfill_worker")
                 self._take(fr)
                 self.work_s += time.perf_counter() - t0
             except BaseException as e:  # the plain sum is still good; report, don't crash the exposure
@@ -453,7 +466,26 @@ class AutoBlurFill:
         out[idx, 1] = vy[ok]
         return out.reshape(hs, ws, 2)
 
-    def finish(self, plain) -> tuple[np.ndarray, dict[str, Any]]:
+    def close(self, timeout_s: float = 2.0) -> bool:
+        """Stop the worker and the tile pool (frames not yet taken are dropped); True once ended."""
+        self._closing.set()
+        while True:  # make room for the end marker: waiting frames are dropped
+            try:
+                self._q.get_nowait()
+            except queue.Empty:
+                break
+        try:
+            self._q.put_nowait(None)
+        except queue.Full:
+            pass  # the worker took a frame in between; it sees _closing after that frame
+        ended = True
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            ended = not self._thread.is_alive()
+        self._pool.shutdown(wait=ended)
+        return ended
+
+    def finish(self, plain: StackResult) -> tuple[np.ndarray, dict[str, Any]]:
         t0 = time.perf_counter()
         if self._thread is not None:
             self._q.put(None)
@@ -461,6 +493,8 @@ class AutoBlurFill:
         self._pool.shutdown(wait=True)
         wait_s = time.perf_counter() - t0
         stats: dict[str, Any] = {"mode": "auto", "gaps": self.gaps, "worker_s": round(self.work_s, 4)}
+        if self._missed:
+            self._error = self._error or RuntimeError(f"{self._missed} frame(s) not taken while the exposure stopped")
         if self._error is not None:
             stats.update(applied=False, error=f"{type(self._error).__name__}: {self._error}",
                          why="blur fill failed; the plain aligned sum was written")

@@ -1,33 +1,40 @@
 """One synthetic long exposure, end to end: driver -> ring buffer -> stacker -> blur fill -> output.
 
-The driver runs in its own thread and only ever talks to the ring buffer, so a
-slow stacker never stalls the camera (with ``block`` policy the producer waits,
-with ``drop_oldest`` frames are dropped and counted). The calling thread stacks.
-Whatever happens (abort, disconnect, stall, a full disk) the frames already
-stacked are written out, marked partial, and nothing is dropped silently.
+Threads: the driver runs on a capture thread that only talks to the ring buffer, so a
+slow stacker never stalls the camera (``block`` policy: the producer waits; ``drop_oldest``:
+frames are dropped and counted). Registration runs on the stacker's helper thread
+(``TwoStage``), the blur fill on its own worker. The calling thread takes frames off the
+ring, commits them, and sends every event (a ZeroMQ socket is not thread-safe).
+
+One way to stop: the exposure's ``abort`` event. An abort, a stall, a failing stage, a
+broken event channel or Ctrl-C all set it; every thread then ends within a bound, frames
+already captured are stacked for at most ``drain_budget_s`` (the rest are reported as
+dropped), and the frames stacked so far are written out, marked partial.
 """
 from __future__ import annotations
 
 import errno
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Iterator, Literal
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from . import __version__
+from . import __version__, faults
 from .blurfill import BlurConfig, make_blur_fill
 from .drivers.base import CameraDisconnected, CameraError, Driver
-from .frames import Frame
-from .output import atomic_write_bytes, safe_output_base, write_json, write_result
+from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
+from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 
 Emit = Callable[[str, dict[str, Any]], None]
+log = logging.getLogger("sssi.exposure")
 
 
 class ExposureRequest(BaseModel):
@@ -54,12 +61,27 @@ class ExposureRequest(BaseModel):
         return self
 
 
+class PipelineConfig(BaseModel):
+    """How the pipeline runs an exposure (what is asked for is the ``ExposureRequest``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    stack: StackConfig = Field(default_factory=StackConfig)
+    blur: BlurConfig = Field(default_factory=BlurConfig)
+    ring_capacity: int = Field(32, ge=1, le=4096, description="frames the ring buffer holds")
+    ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
+    frame_timeout_s: float = Field(10.0, gt=0, le=3600, description="no frame for this long: the camera stalled")
+    preview_every_s: float = Field(0.0, ge=0, description="live preview events at most this often; 0: none")
+    drain_budget_s: float = Field(0.5, ge=0, le=60, description="after an abort, frames already captured are "
+                                  "stacked for at most this long; the rest are reported as dropped")
+
+
 @dataclass
 class ExposureOutcome:
     name: str
     paths: dict[str, str]
     partial: bool
-    stop_reason: str  # "complete", "aborted", "disconnected", "stall", "camera_error", ...
+    stop_reason: StopReason
     summary: dict[str, Any] = field(default_factory=dict)
 
 
@@ -117,236 +139,361 @@ class _RawKeeper:
                 pass
 
 
-def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, *, stack_config: StackConfig | None = None,
-                 blur_config: BlurConfig | None = None, emit: Emit | None = None,
-                 abort: threading.Event | None = None, ring_capacity: int = 32,
-                 policy: OverflowPolicy = OverflowPolicy.BLOCK, frame_timeout_s: float = 10.0,
-                 preview_every_s: float = 0.0) -> ExposureOutcome:
-    """Take (or replay) one burst through ``driver`` and write the synthetic long exposure.
+class _Capture:
+    """The capture thread: driver -> ring buffer. Ends on the burst's end, a driver error or the abort."""
 
-    ``emit(event_type, payload)`` receives: exposure_started, frame_captured, frame_aligned,
-    progress, preview (payload has ``jpeg`` bytes), closing, error. ``result_ready`` is the
-    caller's to send once it has the returned outcome (the daemon stores it first, so that a
-    client reacting to the event finds the result).
-    The driver must already be open.
-    """
-    emit = emit or (lambda _t, _p: None)
-    abort = abort or threading.Event()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    name = req.name or default_name()
-    base = safe_output_base(out_dir, name, req.overwrite)
-    t_wall0 = time.monotonic()
-    ring: RingBuffer[Frame] = RingBuffer(ring_capacity, policy)
-    blur = make_blur_fill(req.blur_fill, blur_config)
-    stacker = IncrementalStacker(stack_config, observer=blur)
-    keeper = _RawKeeper(Path(f"{base}.burst"), emit) if req.keep_raw else None
-    capture_error: list[tuple[str, str]] = []
-    expected = req.n_frames
-    interval = req.interval_s
-    if interval is None:  # for the progress ETA: the camera's frame period, if it says
-        try:
-            interval = getattr(driver.settings().get("interval_s"), "value", None)
-        except Exception:
-            interval = None
-    if expected is None and interval:
-        expected = max(1, int(round(req.total_s / interval)))
+    def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
+        self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
+        self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
+        self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
-    def capture() -> None:
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        r = self.req
         try:
-            for fr in driver.frames(n_frames=req.n_frames, total_s=req.total_s, exposure_s=req.exposure_s,
-                                    interval_s=req.interval_s):
-                while not abort.is_set():
-                    try:
-                        ring.put(fr, timeout_s=0.2)  # drops (drop_oldest) are reported by the stacking thread
+            frames = self.driver.frames(n_frames=r.n_frames, total_s=r.total_s, exposure_s=r.exposure_s,
+                                        interval_s=r.interval_s)
+            try:
+                for fr in frames:
+                    faults.check("driver_frames")
+                    if not self._put(fr):
                         break
-                    except TimeoutError:
-                        continue
-                if abort.is_set():
-                    break
+            finally:
+                frames.close()  # the driver re-queues its buffers and restores its settings
         except CameraDisconnected as e:
-            capture_error.append(("disconnected", str(e)))
+            self.error = (StopReason.DISCONNECTED, str(e), None)
         except CameraError as e:
-            capture_error.append(("camera_error", str(e)))
+            self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
             pass
-        except Exception as e:  # a driver bug must still end the burst cleanly
-            capture_error.append(("camera_error", f"{type(e).__name__}: {e}"))
+        except Exception as e:  # a driver bug (or an injected fault) must still end the burst cleanly
+            self.error = (StopReason.CAMERA_ERROR, str(StageFailed("driver_frames", e)), "driver_frames")
         finally:
-            ring.close()
+            self.ring.close()
 
-    emit("exposure_started", {"name": name, "n_frames": req.n_frames, "total_s": req.total_s,
-                              "exposure_s": req.exposure_s, "interval_s": req.interval_s, "blur_fill": req.blur_fill})
-    th = threading.Thread(target=capture, name="sssi-capture", daemon=True)
-    th.start()
-    stop_reason = "complete"
-    n_seen = 0
-    integrated = 0.0
-    last_preview = float("-inf")  # the first accepted frame gives a preview at once
-    stack_ms: list[float] = []
-
-    reported_drops = 0
-
-    def report_drops() -> None:
-        # Events leave from this thread only (a ZeroMQ socket is not thread-safe).
-        nonlocal reported_drops
-        seqs = ring.stats.dropped_seqs
-        while reported_drops < len(seqs):
-            emit("error", {"code": "frame_dropped", "seq": seqs[reported_drops],
-                           "message": "the stacker fell behind; the oldest waiting frame was dropped"})
-            reported_drops += 1
-
-    def captured(fr: Frame) -> None:
-        nonlocal n_seen
-        report_drops()
-        n_seen += 1
-        emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
-                                "dropped": ring.stats.dropped + driver.stats.dropped})
-        if keeper:
-            keeper.keep(fr)
-        stages.submit(fr)
-
-    def committed(rep) -> None:
-        nonlocal integrated, last_preview
-        if "total" in rep.timings_ms:
-            stack_ms.append(rep.timings_ms["total"])
-        if rep.accepted:
-            integrated += rep.exposure_s
-        emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
-                               "detail": rep.detail, "shift_px": rep.shift_px, "rotation_deg": rep.rotation_deg,
-                               "correlation": rep.correlation})
-        done = len(stacker.reports)
-        eta = max(0.0, (expected - done) * interval) if expected and interval else None
-        emit("progress", {"frames": done, "accepted": stacker.accepted, "expected": expected,
-                          "integrated_s": round(integrated, 6), "eta_s": eta})
-        if preview_every_s and stacker.accepted and time.monotonic() - last_preview >= preview_every_s:
-            last_preview = time.monotonic()
-            emit("preview", {"seq": rep.seq, "jpeg": stacker_preview(stacker)})
-
-    # Registration of frame k+1 overlaps the warp and sum of frame k; events stay on this thread.
-    stages = TwoStage(stacker)
-    pending = 0
-    try:
-        while True:
+    def _put(self, fr: Frame) -> bool:
+        """Into the ring; False once the exposure is stopping. Drops (drop_oldest) are reported by the stacking thread."""
+        while not self.abort.is_set():
             try:
-                fr = ring.get(timeout_s=0 if pending else frame_timeout_s)
-            except Closed:
-                break
+                faults.check("ring_put")
+            except Exception as e:
+                self.error = (StopReason.FAILED, str(StageFailed("ring_put", e)), "ring_put")
+                return False
+            try:
+                self.ring.put(fr, timeout_s=0.1)
+                return True
             except TimeoutError:
-                if pending:
-                    committed(stages.next_result())
-                    pending -= 1
+                continue
+        return False
+
+    def stop(self, timeout_s: float = 2.0) -> bool:
+        """End the thread: abort, interrupt a driver waiting on its camera, close the ring. True once ended."""
+        self.abort.set()
+        interrupt = getattr(self.driver, "interrupt", None)
+        if interrupt is not None:
+            interrupt()
+        self.ring.close()
+        if self._thread.ident is not None:
+            self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+
+class Exposure:
+    """One burst taken (or replayed) through ``driver`` and written as a synthetic long exposure.
+
+    ``emit(event_type, payload)`` receives, on the thread that calls :meth:`run`:
+    exposure_started, frame_captured, frame_aligned, progress, preview (payload has ``jpeg``
+    bytes), closing, error. ``result_ready`` is the caller's to send once it has the outcome
+    (the daemon stores it first, so that a client reacting to the event finds the result).
+    The driver must already be open.
+    """
+
+    def __init__(self, driver: Driver, request: ExposureRequest, out_dir: Path, config: PipelineConfig | None = None,
+                 emit: Emit | None = None, abort: threading.Event | None = None):
+        self.driver, self.req = driver, request
+        self.cfg = config or PipelineConfig()
+        self.abort = abort or threading.Event()
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.name = request.name or default_name()
+        self.base = safe_output_base(self.out_dir, self.name, request.overwrite)
+        self._emit_fn = emit or (lambda _t, _p: None)
+        self._emit_broken = False
+        self.stop_reason = StopReason.COMPLETE
+        self.errors: list[dict[str, Any]] = []
+        self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
+        self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
+        self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
+        self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit) if request.keep_raw else None
+        self.capture = _Capture(driver, request, self.ring, self.abort)
+        self.frames_seen = 0
+        self.not_stacked: list[int] = []  # seqs captured but given up on while stopping
+        self._reported_drops = 0
+        self._last_preview = float("-inf")  # the first accepted frame gives a preview at once
+        self._stack_ms: list[float] = []
+        self._t0 = time.monotonic()
+        self.expected, self.interval_s = self._expected_frames()
+        self.threads_left: list[str] = []
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> ExposureOutcome:
+        """Capture, stack, finish and write; returns the outcome or raises :class:`ExposureFailed`."""
+        faults.watch(self.abort)
+        try:
+            r = self.req
+            self.emit("exposure_started", {"name": self.name, "n_frames": r.n_frames, "total_s": r.total_s,
+                                           "exposure_s": r.exposure_s, "interval_s": r.interval_s,
+                                           "blur_fill": r.blur_fill})
+            self.capture.start()
+            try:
+                for rep in TwoStage(self.stacker).stream(self._frames()):
+                    self._report(rep)
+            except StageFailed as e:
+                self._stop(StopReason.FAILED, str(e), e.stage)
+            except KeyboardInterrupt:
+                self._stop(StopReason.INTERRUPTED, "interrupted (Ctrl-C)")
+            finally:
+                self._end_threads()
+            return self._finish()
+        finally:
+            if self.blur is not None:
+                self.blur.close()
+            faults.unwatch(self.abort)
+
+    def _stop(self, reason: StopReason, message: str | None = None, stage: str | None = None) -> None:
+        """The one way to stop: the first reason given wins; every thread sees the abort event."""
+        if self.stop_reason == StopReason.COMPLETE:
+            self.stop_reason = reason
+        if message is not None:
+            err = {"code": "stage_failed" if stage else reason.value, "message": message}
+            if stage:
+                err["stage"] = stage
+            self.errors.append(err)
+            if stage:
+                self.emit("error", dict(err))
+        self.abort.set()
+
+    def _frames(self) -> Iterator[Frame | None]:
+        """Frames off the ring for the stacker; None when none is waiting (see ``TwoStage.stream``).
+        After an abort, what is already in the ring is stacked for at most ``drain_budget_s``."""
+        last = time.monotonic()
+        drain_until = None
+        while True:
+            if self.abort.is_set() and drain_until is None:
+                if self.stop_reason == StopReason.COMPLETE:
+                    self.stop_reason = StopReason.ABORTED
+                if self.stop_reason in (StopReason.FAILED, StopReason.STALL):
+                    return  # a broken stage or camera: stack nothing more
+                drain_until = time.monotonic() + self.cfg.drain_budget_s
+            if drain_until is not None and time.monotonic() > drain_until:
+                return
+            try:
+                faults.check("ring_get")
+            except Exception as e:
+                self._stop(StopReason.FAILED, str(StageFailed("ring_get", e)), "ring_get")
+                return
+            try:
+                fr = self.ring.get(timeout_s=0)
+            except Closed:
+                return
+            except TimeoutError:
+                if drain_until is not None and self.ring.closed:
+                    return
+                yield None  # let the frame in flight through before waiting
+                try:
+                    fr = self.ring.get(timeout_s=0.1)
+                except Closed:
+                    return
+                except TimeoutError:
+                    if drain_until is None and time.monotonic() - last > self.cfg.frame_timeout_s:
+                        self._stop(StopReason.STALL, f"no frame for {self.cfg.frame_timeout_s:.1f} s; "
+                                   "the camera stopped delivering")
                     continue
-                stop_reason = "stall"
-                capture_error.append(("stall", f"no frame for {frame_timeout_s:.1f} s; the camera stopped delivering"))
-                abort.set()
-                break
-            captured(fr)
-            pending += 1
-            if pending >= 2:
-                committed(stages.next_result())
-                pending -= 1
-            if abort.is_set():
-                break
-        if abort.is_set() and stop_reason == "complete":
-            stop_reason = "aborted"
-    finally:
-        abort.set()  # ends the capture thread if we left early
-        th.join(timeout=5.0)
-        # Frames already captured when an abort came are stacked and reported, not lost.
+            last = time.monotonic()
+            self._captured(fr)
+            if self.abort.is_set() and self.stop_reason in (StopReason.FAILED, StopReason.STALL):
+                self.not_stacked.append(fr.seq)
+                return
+            yield fr
+
+    def _end_threads(self) -> None:
+        """Abort, end the capture thread, and count what was captured but never stacked."""
+        if not self.capture.stop():
+            self.threads_left.append("sssi-capture")
         while True:
             try:
-                fr = ring.get(timeout_s=0)
+                fr = self.ring.get(timeout_s=0)
             except (Closed, TimeoutError):
                 break
-            captured(fr)
-            pending += 1
-        stages.close()
-        while pending:
-            committed(stages.next_result())
-            pending -= 1
-    report_drops()
-    if keeper:
-        keeper.close()
-    if capture_error and stop_reason in ("complete", "aborted"):
-        stop_reason = capture_error[0][0]
-    partial = stop_reason != "complete"
-    if expected and n_seen < expected and stop_reason == "complete":
-        partial = True
-    emit("closing", {"frames": n_seen, "accepted": stacker.accepted, "blur_fill": req.blur_fill})
-    summary = _summary(stacker, ring, driver, n_seen, stop_reason, partial, capture_error, stack_ms)
-    if stacker.accepted == 0:
-        sidecar = {**summary, "error": "no frame was accepted", "frames": [r.to_dict() for r in stacker.reports]}
+            self.frames_seen += 1
+            self.not_stacked.append(fr.seq)
+        if self.capture.error is not None:
+            reason, message, stage = self.capture.error
+            if self.stop_reason in (StopReason.COMPLETE, StopReason.ABORTED):
+                self.stop_reason = reason
+            err = {"code": "stage_failed" if stage else reason.value, "message": message}
+            if stage:
+                err["stage"] = stage
+            self.errors.insert(0, err)
+            if stage:
+                self.emit("error", dict(err))
+        if self.not_stacked:
+            self.emit("error", {"code": "frames_not_stacked", "seqs": self.not_stacked,
+                                "message": f"{len(self.not_stacked)} captured frame(s) were not stacked because "
+                                           f"the exposure stopped ({self.stop_reason.value})"})
+        self._report_drops()
+
+    # ------------------------------------------------------------------ per frame
+    def emit(self, kind: str, payload: dict[str, Any]) -> None:
+        """Send an event; a failing event channel stops the exposure (once) instead of crashing it."""
+        if self._emit_broken:
+            return
         try:
-            write_json(Path(f"{base}.json"), sidecar)
-        except OSError:
-            pass
-        raise ExposureFailed("no frame was accepted, so there is nothing to write: "
-                             + _rejection_hint(stacker, capture_error), "no_frames", summary)
-    t_close = time.monotonic()
-    plain = stacker.finish()
-    stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
-    image, blur_stats = (plain.image, {"mode": "off"}) if blur is None else blur.finish(plain)
-    summary["blur_fill"] = blur_stats
-    summary["timings_s"] = {"capture_and_stack": round(t_close - t_wall0, 4),
-                            "close": round(time.monotonic() - t_close, 4)}
-    sidecar = {
-        **summary,
-        "version": __version__,
-        "request": req.model_dump(),
-        "stack_config": stacker.config.model_dump(),
-        "output": {"scale": "gain x mean of accepted frames, in one input frame's linear scale (1.0 = full scale)",
-                   "viewpoint": f"reference frame seq {plain.reference_seq}", "bits": req.bits,
-                   "shape": list(image.shape)},
-        "frames": [r.to_dict() for r in stacker.reports],
-    }
-    if keeper:
-        sidecar["raw_burst"] = str(keeper.folder) if keeper.meta["files"] else None
-    try:
-        paths = write_result(base, image, sidecar, bits=req.bits)
-    except OSError as e:
-        code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"
-        raise ExposureFailed(f"could not write the result to {out_dir}: {e.strerror or e}; free space or choose "
-                             "another output folder", code, summary) from e
-    summary["timings_s"]["total"] = round(time.monotonic() - t_wall0, 4)
-    return ExposureOutcome(name=name, paths=paths, partial=partial, stop_reason=stop_reason, summary=summary)
+            faults.check("event_emit")
+            self._emit_fn(kind, payload)
+        except Exception as e:
+            self._emit_broken = True
+            log.error("event channel failed: %s", e)
+            self._stop(StopReason.FAILED, str(StageFailed("event_emit", e)), "event_emit")
+
+    def _report_drops(self) -> None:
+        seqs = self.ring.stats.dropped_seqs
+        while self._reported_drops < len(seqs):
+            self.emit("error", {"code": "frame_dropped", "seq": seqs[self._reported_drops],
+                                "message": "the stacker fell behind; the oldest waiting frame was dropped"})
+            self._reported_drops += 1
+
+    def _captured(self, fr: Frame) -> None:
+        self._report_drops()
+        self.frames_seen += 1
+        self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
+                                     "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
+        if self.keeper:
+            self.keeper.keep(fr)
+
+    def _report(self, rep: FrameReport) -> None:
+        st = self.stacker
+        if "total" in rep.timings_ms:
+            self._stack_ms.append(rep.timings_ms["total"])
+        self.emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
+                                    "detail": rep.detail, "shift_px": rep.shift_px, "rotation_deg": rep.rotation_deg,
+                                    "correlation": rep.correlation})
+        done = len(st.reports)
+        eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
+        self.emit("progress", {"frames": done, "accepted": st.accepted, "expected": self.expected,
+                               "integrated_s": round(st.integrated_exposure_s, 6), "eta_s": eta})
+        every = self.cfg.preview_every_s
+        if every and st.accepted and time.monotonic() - self._last_preview >= every:
+            self._last_preview = time.monotonic()
+            self.emit("preview", {"seq": rep.seq, "jpeg": encode_preview(st.running_mean(), ".jpg", 480)})
+
+    def _expected_frames(self) -> tuple[int | None, float | None]:
+        """Frames expected and the frame period, for the progress ETA (the camera's period if it says)."""
+        interval = self.req.interval_s
+        if interval is None:
+            try:
+                interval = getattr(self.driver.settings().get("interval_s"), "value", None)
+            except Exception:
+                interval = None
+        expected = self.req.n_frames
+        if expected is None and interval:
+            expected = max(1, int(round(self.req.total_s / interval)))
+        return expected, interval
+
+    # ------------------------------------------------------------------ shutter close
+    def _finish(self) -> ExposureOutcome:
+        if self.keeper:
+            self.keeper.close()
+        partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
+                                                                     and self.frames_seen < self.expected)
+        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
+                              "blur_fill": self.req.blur_fill})
+        result = self.stacker.finish()
+        summary = self._summary(result, partial)
+        if result.accepted == 0:
+            try:
+                write_json(Path(f"{self.base}.json"), {**summary, "error": "no frame was accepted",
+                                                       "frames": [r.to_dict() for r in result.reports]})
+            except OSError:
+                pass
+            raise ExposureFailed("no frame was accepted, so there is nothing to write: " + self._rejection_hint(result),
+                                 "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary)
+        self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
+        t_close = time.monotonic()
+        image, summary["blur_fill"] = self._blur_fill(result)
+        summary["timings_s"] = {"capture_and_stack": round(t_close - self._t0, 4),
+                                "close": round(time.monotonic() - t_close, 4)}
+        sidecar = {
+            **summary,
+            "version": __version__,
+            "request": self.req.model_dump(),
+            "stack_config": self.stacker.config.model_dump(),
+            "output": {"scale": "gain x mean of accepted frames, in one input frame's linear scale (1.0 = full scale)",
+                       "viewpoint": f"reference frame seq {result.reference_seq}", "bits": self.req.bits,
+                       "shape": list(image.shape)},
+            "frames": [r.to_dict() for r in result.reports],
+        }
+        if self.keeper:
+            sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
+        try:
+            faults.check("output_write")
+            paths = write_result(self.base, image, sidecar, bits=self.req.bits)
+        except OSError as e:
+            code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"
+            raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; free space or "
+                                 "choose another output folder", code, summary) from e
+        except Exception as e:
+            raise ExposureFailed(str(StageFailed("output_write", e)), "write_failed", summary) from e
+        summary["timings_s"]["total"] = round(time.monotonic() - self._t0, 4)
+        return ExposureOutcome(name=self.name, paths=paths, partial=summary["partial"], stop_reason=self.stop_reason,
+                               summary=summary)
+
+    def _blur_fill(self, result: StackResult) -> tuple[np.ndarray, dict[str, Any]]:
+        """The gap fill on the plain mean; on any failure (or Ctrl-C) the plain mean, said so."""
+        if self.blur is None:
+            return result.image, {"mode": "off"}
+        if self.stop_reason == StopReason.INTERRUPTED:
+            return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
+        try:
+            faults.check("blurfill_finish")
+            return self.blur.finish(result)
+        except (Exception, KeyboardInterrupt) as e:
+            msg = str(StageFailed("blurfill_finish", e))
+            self.errors.append({"code": "stage_failed", "stage": "blurfill_finish", "message": msg})
+            self.emit("error", {"code": "stage_failed", "stage": "blurfill_finish",
+                                "message": msg + "; the plain aligned sum is written"})
+            return result.image, {"mode": self.req.blur_fill, "applied": False, "error": msg,
+                                  "why": "blur fill failed; the plain aligned sum was written"}
+
+    def _rejection_hint(self, result: StackResult) -> str:
+        if self.errors:
+            return self.errors[0]["message"]
+        by_reason = result.summary()["rejected_by_reason"]
+        if not by_reason:
+            return "the camera delivered no frames"
+        return "all frames were rejected (" + ", ".join(f"{k}: {v}" for k, v in by_reason.items()) + ")"
+
+    def _summary(self, result: StackResult, partial: bool) -> dict[str, Any]:
+        d = self.driver.stats
+        return {
+            "partial": partial,
+            "stop_reason": self.stop_reason.value,
+            "errors": list(self.errors),
+            "frames_seen": self.frames_seen,
+            **result.summary(),
+            "dropped": {"ring": self.ring.stats.dropped, "ring_seqs": self.ring.stats.dropped_seqs,
+                        "camera": d.dropped, "camera_reasons": dict(d.dropped_reasons),
+                        "not_stacked": len(self.not_stacked), "not_stacked_seqs": self.not_stacked},
+            "ring_high_water": self.ring.stats.high_water,
+            "frame_latency_ms_median": round(float(np.median(self._stack_ms)), 3) if self._stack_ms else None,
+            "camera": getattr(self.driver, "name", "?"),
+            "threads_left": self.threads_left,
+        }
 
 
-def stacker_preview(stacker: IncrementalStacker, max_side: int = 480) -> bytes:
-    from .output import encode_preview
-
-    img = stacker.running_mean()
-    return encode_preview(img, ".jpg", max_side)
-
-
-def _rejection_hint(stacker: IncrementalStacker, capture_error: list[tuple[str, str]]) -> str:
-    if capture_error:
-        return capture_error[0][1]
-    reasons: dict[str, int] = {}
-    for r in stacker.reports:
-        reasons[r.reason or "?"] = reasons.get(r.reason or "?", 0) + 1
-    if not reasons:
-        return "the camera delivered no frames"
-    return "all frames were rejected (" + ", ".join(f"{k}: {v}" for k, v in reasons.items()) + ")"
-
-
-def _summary(stacker, ring, driver, n_seen, stop_reason, partial, capture_error, stack_ms) -> dict[str, Any]:
-    rejected: dict[str, int] = {}
-    for r in stacker.reports:
-        if not r.accepted:
-            rejected[r.reason] = rejected.get(r.reason, 0) + 1
-    return {
-        "partial": partial,
-        "stop_reason": stop_reason,
-        "errors": [{"code": c, "message": m} for c, m in capture_error],
-        "frames_seen": n_seen,
-        "frames_accepted": stacker.accepted,
-        "frames_rejected": sum(rejected.values()),
-        "rejected_by_reason": rejected,
-        "dropped": {"ring": ring.stats.dropped, "ring_seqs": ring.stats.dropped_seqs, "camera": driver.stats.dropped,
-                    "camera_reasons": dict(driver.stats.dropped_reasons)},
-        "ring_high_water": ring.stats.high_water,
-        "integrated_exposure_s": round(sum(r.exposure_s for r in stacker.reports if r.accepted), 6),
-        "frame_latency_ms_median": round(float(np.median(stack_ms)), 3) if stack_ms else None,
-        "camera": getattr(driver, "name", "?"),
-    }
+def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, config: PipelineConfig | None = None,
+                 emit: Emit | None = None, abort: threading.Event | None = None) -> ExposureOutcome:
+    """``Exposure(...).run()`` in one call."""
+    return Exposure(driver, req, out_dir, config, emit, abort).run()

@@ -14,6 +14,40 @@ def _die(msg: str, code: int = 2) -> None:
     raise SystemExit(code)
 
 
+def _number(kind, low: float, inclusive: bool):
+    """An argparse type: a number above ``low`` (or at least it), so a bad flag is named by argparse."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}") from None
+        if v < low or (v == low and not inclusive) or v != v:
+            raise argparse.ArgumentTypeError(f"must be {'at least' if inclusive else 'more than'} {low:g}, got {text}")
+        return v
+    return parse
+
+
+positive_int = _number(int, 1, True)
+positive_float = _number(float, 0, False)
+non_negative_int = _number(int, 0, True)
+
+#: Request fields as the user typed them, for error messages.
+FLAG_NAMES = {"n_frames": "--frames", "total_s": "--seconds", "exposure_s": "--exposure-s",
+              "interval_s": "--interval-s", "name": "--name", "bits": "--bits", "blur_fill": "--blur-fill"}
+
+
+def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
+    """A pydantic error in the user's words: flag names, no "Value error," prefix."""
+    parts = []
+    for err in e.errors():
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
+        for field, flag in flags.items():
+            msg = msg.replace(field, flag)
+        parts.append(f"{flags.get(loc, loc)}: {msg}" if loc else msg)
+    return "; ".join(parts)
+
+
 def _bar(done: int, total: int | None, extra: str = "") -> None:
     if not sys.stderr.isatty():
         return
@@ -37,7 +71,7 @@ def cmd_simulate(a: argparse.Namespace) -> int:
                         sprite_speed_px_s=a.sprite_speed, rotator=a.rotator, rotator_dps=a.rotator_dps, water=a.water,
                         seed=a.seed)
     except ValidationError as e:
-        _die("bad simulation settings: " + "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors()))
+        _die("bad simulation settings: " + explain(e, {}))
     try:
         write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: _bar(d, t, "rendered"))
     except FileExistsError as e:
@@ -49,10 +83,27 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- stack
+def _replay_count(cam, a: argparse.Namespace) -> int | None:
+    """Frames the replay will deliver (a folder's files, a video's frame count), capped by --max-frames."""
+    if cam.files:
+        n = len(range(a.start, len(cam.files), a.step))
+    else:
+        import cv2
+
+        cap = cv2.VideoCapture(str(cam.path))
+        total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        cap.release()
+        n = len(range(a.start, total, a.step)) if total > 0 else None
+    if a.max_frames is not None:
+        n = a.max_frames if n is None else min(n, a.max_frames)
+    return n
+
+
 def cmd_stack(a: argparse.Namespace) -> int:
-    from .capture import ExposureFailed, ExposureRequest, run_exposure
+    from .capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
     from .drivers.base import CameraError
     from .drivers.fake import ReplayCamera
+    from .frames import StopReason
     from .output import OutputError, safe_output_base
     from .stacker import StackConfig
 
@@ -63,19 +114,21 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(f"output folder {out.parent} does not exist; create it first")
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
-    try:
-        safe_output_base(out.parent, name, a.overwrite)
-        req = ExposureRequest(n_frames=a.max_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
-                              bits=a.bits)
-        stack_cfg = StackConfig(model=a.model)
-    except (OutputError, ValidationError) as e:
-        _die(str(e))
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
                        start=a.start, max_frames=a.max_frames)
     try:
+        safe_output_base(out.parent, name, a.overwrite)
         cam.open()
-        # Read everything once before writing anything: a bad file must leave no partial output.
-        n_total = len(cam.files) if cam.files else None
+        n_frames = _replay_count(cam, a)
+        if n_frames == 0:
+            _die(f"--start {a.start} is past the last frame of {a.input}")
+        req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
+                              bits=a.bits)
+        config = PipelineConfig(stack=StackConfig(model=a.model))
+    except OutputError as e:
+        _die(str(e))
+    except ValidationError as e:
+        _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames"}))
     except CameraError as e:
         _die(str(e))
 
@@ -83,29 +136,49 @@ def cmd_stack(a: argparse.Namespace) -> int:
         if kind == "frame_aligned" and not p["accepted"]:
             print(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}", file=sys.stderr)
         elif kind == "progress":
-            _bar(p["frames"], (n_total + a.step - 1) // a.step if n_total else None, f"accepted {p['accepted']}")
+            _bar(p["frames"], n_frames, f"accepted {p['accepted']}")
+        elif kind == "error" and p.get("code") in ("stage_failed", "frames_not_stacked", "frame_dropped"):
+            print(f"sssi: {p['message']}", file=sys.stderr)
 
     try:
         with cam:
-            outcome = run_exposure(cam, req, out.parent, stack_config=stack_cfg, emit=emit)
+            outcome = Exposure(cam, req, out.parent, config, emit).run()
     except ExposureFailed as e:
-        _die(str(e), 1)
+        if sys.stderr.isatty():
+            sys.stderr.write("\n")
+        interrupted = e.summary.get("stop_reason") == StopReason.INTERRUPTED.value
+        _die(("interrupted before any frame was stacked; nothing written" if interrupted else str(e)),
+             130 if interrupted else 1)
+    except KeyboardInterrupt:  # a second Ctrl-C while finishing
+        print("\nsssi: interrupted while writing; nothing written", file=sys.stderr)
+        return 130
     except CameraError as e:
         _die(str(e))
     if sys.stderr.isatty():
         sys.stderr.write("\n")
-    if outcome.stop_reason not in ("complete",):
-        errs = outcome.summary.get("errors") or []
-        if errs and errs[0]["code"] == "camera_error":
-            # Replay errors (unreadable file, mixed sizes) must not leave a result behind.
-            for p in outcome.paths.values():
-                Path(p).unlink(missing_ok=True)
-            _die(errs[0]["message"])
     s = outcome.summary
+    errs = s.get("errors") or []
+    if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0]:
+        # Replay errors (unreadable file, mixed sizes) must not leave a result behind.
+        for p in outcome.paths.values():
+            Path(p).unlink(missing_ok=True)
+        _die(errs[0]["message"])
+    fill = s["blur_fill"]
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")
-          + f"; blur fill {s['blur_fill'].get('mode')}" + (" (applied)" if s["blur_fill"].get("applied") else ""),
+          + f"; blur fill {fill.get('mode')}" + (" (applied)" if fill.get("applied") else
+                                                 " (not applied: " + fill["why"] + ")" if fill.get("why") else ""),
           file=sys.stderr)
+    if outcome.stop_reason == StopReason.INTERRUPTED:
+        print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
+              file=sys.stderr)
+        print(outcome.paths["tiff"])
+        return 130
+    if outcome.stop_reason == StopReason.FAILED:
+        print(f"sssi: error: {errs[0]['message'] if errs else 'a stage failed'}; wrote the partial result of the "
+              f"{s['frames_accepted']} frames stacked before it", file=sys.stderr)
+        print(outcome.paths["tiff"])
+        return 1
     print(outcome.paths["tiff"])
     return 0
 
@@ -130,7 +203,10 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="sssi", description="Synthetic Shutter Speed Imaging: hand-held long exposures.")
+    p.add_argument("--version", action="version", version=f"sssi-capture {__version__}")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="write a simulated hand-held burst plus truth images")
@@ -162,11 +238,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--model", choices=["euclidean", "affine"], default="euclidean")
-    s.add_argument("--fps", type=float, default=None, help="source frame rate (default: burst.json, the video, or 30)")
-    s.add_argument("--exposure-s", type=float, default=None, help="exposure of each frame (default: 1/fps)")
-    s.add_argument("--step", type=int, default=1, help="use every step-th frame")
-    s.add_argument("--start", type=int, default=0, help="first frame index to use")
-    s.add_argument("--max-frames", type=int, default=None)
+    s.add_argument("--fps", type=positive_float, default=None,
+                   help="source frame rate (default: burst.json, the video, or 30)")
+    s.add_argument("--exposure-s", type=positive_float, default=None, help="exposure of each frame (default: 1/fps)")
+    s.add_argument("--step", type=positive_int, default=1, help="use every step-th frame")
+    s.add_argument("--start", type=non_negative_int, default=0, help="first frame index to use")
+    s.add_argument("--max-frames", type=positive_int, default=None)
     s.add_argument("--encoding", choices=["srgb", "linear"], default=None,
                    help="override: 8-bit files and video are sRGB, 16-bit are linear by default")
     s.add_argument("--bits", type=int, choices=[16, 32], default=32, help="TIFF sample format")

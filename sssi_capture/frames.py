@@ -1,4 +1,6 @@
-"""The frame dataclass that every driver produces and the stacker consumes."""
+"""The types passed between the pipeline's stages: the ``Frame`` every driver produces, the
+stacker's ``FrameReport`` and ``AlignedFrame`` (to the blur fill), its ``StackResult`` at
+shutter close, and the ``StopReason`` of an exposure."""
 from __future__ import annotations
 
 import dataclasses
@@ -73,3 +75,98 @@ class Frame:
 
     def replace(self, **changes: Any) -> "Frame":
         return dataclasses.replace(self, **changes)
+
+
+# --- what the stages hand each other after the driver ------------------------------------
+@dataclass
+class FrameReport:
+    """What happened to one frame in the stacker; goes to the sidecar and the event stream."""
+
+    seq: int
+    t_start_s: float
+    exposure_s: float
+    accepted: bool
+    reason: str | None = None
+    detail: str | None = None
+    matrix: list[list[float]] | None = None
+    shift_px: float | None = None
+    rotation_deg: float | None = None
+    correlation: float | None = None
+    iterations: int | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+
+@dataclass
+class AlignedFrame:
+    """What the stacker hands the blur fill for each accepted frame, already in the reference view."""
+
+    index: int
+    t_mid_s: float
+    exposure_s: float
+    image: np.ndarray  # full resolution, linear; may be a buffer the stacker reuses: copy what you keep
+    unit: float  # value of full scale in ``image``
+    grey_small: np.ndarray  # aligned grey copy at the stacker's working scale (code values)
+    factor: int  # full-resolution pixels per working pixel
+
+
+@dataclass
+class StackResult:
+    """The stacker's answer at shutter close: the plain aligned mean and what went into it.
+
+    ``image`` and ``count`` are None when no frame was accepted.
+    """
+
+    image: np.ndarray | None  # linear float32, gain x mean, in the reference view
+    count: np.ndarray | None  # frames contributing per pixel (uint16)
+    reports: list[FrameReport]
+    reference_seq: int | None
+    integrated_exposure_s: float  # sum of the accepted frames' exposures
+    gain: float = 1.0
+
+    @property
+    def accepted(self) -> int:
+        return sum(1 for r in self.reports if r.accepted)
+
+    @property
+    def rejected(self) -> int:
+        return len(self.reports) - self.accepted
+
+    def summary(self) -> dict[str, Any]:
+        """The stacking part of an exposure's summary (sidecar, ``result``)."""
+        by_reason: dict[str, int] = {}
+        for r in self.reports:
+            if not r.accepted:
+                by_reason[r.reason or "?"] = by_reason.get(r.reason or "?", 0) + 1
+        return {"frames_accepted": self.accepted, "frames_rejected": self.rejected,
+                "rejected_by_reason": by_reason, "integrated_exposure_s": round(self.integrated_exposure_s, 6)}
+
+
+class StopReason(str, Enum):
+    """Why an exposure ended; shared by the pipeline, the daemon and the wire protocol."""
+
+    COMPLETE = "complete"
+    ABORTED = "aborted"  # asked to stop (abort command, SIGTERM)
+    INTERRUPTED = "interrupted"  # Ctrl-C at the command line
+    DISCONNECTED = "disconnected"  # the camera went away
+    CAMERA_ERROR = "camera_error"  # the driver failed
+    STALL = "stall"  # the camera stopped delivering frames
+    FAILED = "failed"  # a pipeline stage failed; the error names it
+
+    @property
+    def camera_lost(self) -> bool:
+        """The camera must be closed and opened again before the next exposure."""
+        return self in (StopReason.DISCONNECTED, StopReason.CAMERA_ERROR, StopReason.STALL)
+
+
+class StageFailed(RuntimeError):
+    """A pipeline stage raised; ``stage`` names it (one of ``sssi_capture.faults.POINTS``)."""
+
+    def __init__(self, stage: str, cause: BaseException):
+        from .faults import STAGE_NAMES
+
+        self.stage = stage
+        self.cause = cause
+        super().__init__(f"{STAGE_NAMES.get(stage, stage)} failed: {type(cause).__name__}: {cause}")

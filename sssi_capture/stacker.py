@@ -4,22 +4,25 @@ frame and added, in linear light, into a float32 accumulator as it arrives.
 Where a frame goes next: :class:`IncrementalStacker.add` hands every accepted,
 aligned frame to an optional ``observer`` (the blur fill, see ``blurfill.py``),
 and :meth:`IncrementalStacker.finish` gives the plain aligned mean that the fill
-then improves on.
+then improves on. :class:`TwoStage` runs registration and warp-and-sum as a
+two-thread pipeline over a stream of frames.
 """
 from __future__ import annotations
 
+import queue
+import threading
 import time
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Iterable, Iterator, Protocol
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from . import faults
 from .align import AFFINE, EUCLIDEAN, Aligner, AlignmentError, small_grey
-from .blurfill import AlignedFrame
 from .color import bayer_half, demosaic, linearize, linearize_u16
-from .frames import Frame
+from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
 
 
 class StackConfig(BaseModel):
@@ -45,27 +48,6 @@ def default_align_factor(shape: tuple[int, int]) -> int:
     return max(1, int(round(short / (270 if short <= 1500 else 570))))
 
 
-@dataclass
-class FrameReport:
-    """What happened to one frame; goes to the sidecar and the event stream."""
-
-    seq: int
-    t_start_s: float
-    exposure_s: float
-    accepted: bool
-    reason: str | None = None
-    detail: str | None = None
-    matrix: list[list[float]] | None = None
-    shift_px: float | None = None
-    rotation_deg: float | None = None
-    correlation: float | None = None
-    iterations: int | None = None
-    timings_ms: dict[str, float] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if v is not None}
-
-
 class AlignedObserver(Protocol):
     """Receives every accepted frame once it is in the reference view (the blur fill)."""
 
@@ -83,19 +65,6 @@ class Prepared:
     matrix: np.ndarray | None  # None: rejected, see report.reason
     t0: float
     linear: np.ndarray | None = None  # linearised on the registration thread (small frames)
-
-
-@dataclass
-class StackResult:
-    image: np.ndarray  # linear float32, gain x mean, in the reference view
-    count: np.ndarray  # frames contributing per pixel (uint16)
-    accepted: int
-    rejected: int
-    reports: list[FrameReport]
-    reference_seq: int | None
-    exposure_s_total: float
-    span_s: float
-    gain: float = 1.0
 
 
 class IncrementalStacker:
@@ -122,7 +91,6 @@ class IncrementalStacker:
         self._shape: tuple[int, ...] | None = None
         self._ref_seq: int | None = None
         self._first_t: float | None = None
-        self._last_end_t: float = 0.0
         self._exposure_total = 0.0
         self.factor = 1
         self._unit = 65535.0  # value of full scale in the aligned frames and accumulator
@@ -219,7 +187,6 @@ class IncrementalStacker:
         rep.accepted = True
         rep.matrix = np.asarray(matrix).round(6).tolist()
         self._exposure_total += frame.exposure_s
-        self._last_end_t = frame.t_start_s + frame.exposure_s
         if self.observer is not None:
             t3 = time.perf_counter()
             g = prep.small if is_ref else self._warp_small(prep.small, matrix)
@@ -307,6 +274,11 @@ class IncrementalStacker:
         return list(self._matrices)
 
     @property
+    def integrated_exposure_s(self) -> float:
+        """Sum of the accepted frames' exposures so far."""
+        return self._exposure_total
+
+    @property
     def unit(self) -> float:
         """Full scale in the aligned frames handed to the observer (65535 for uint16, 1.0 for float)."""
         return self._unit
@@ -357,68 +329,93 @@ class IncrementalStacker:
         self._lin_pool.clear()
 
     def finish(self) -> StackResult:
-        img, count = self.mean()
-        rejected = sum(1 for r in self.reports if not r.accepted)
-        return StackResult(image=img, count=count, accepted=self.accepted, rejected=rejected, reports=self.reports,
-                           reference_seq=self._ref_seq, exposure_s_total=self._exposure_total,
-                           span_s=self._last_end_t - (self._first_t or 0.0), gain=self.config.gain)
+        """The plain aligned mean and the reports (image None if no frame was accepted)."""
+        img, count = self.mean() if self.accepted else (None, None)
+        return StackResult(image=img, count=count, reports=self.reports, reference_seq=self._ref_seq,
+                           integrated_exposure_s=self._exposure_total, gain=self.config.gain)
 
 
 class TwoStage:
-    """Runs :meth:`IncrementalStacker.prepare` on a helper thread, so registration of the
-    next frame overlaps the warp and accumulation of this one (2 cores, and OpenCV and
-    numpy release the GIL). Results come back in frame order.
+    """Runs :meth:`IncrementalStacker.prepare` (registration) on a helper thread, so that
+    registration of the next frame overlaps the warp and sum of this one (2 cores; OpenCV and
+    numpy release the GIL). Reports come back in frame order, on the caller's thread.
 
-    Use ``submit(frame)`` then ``next_result()`` (keeping one frame in flight), or ``run(frames)``.
+    :meth:`stream` is the one way in: it keeps one frame in flight, and whatever ends the
+    stream (its end, an error in either stage, the caller stopping early) commits or drops
+    what is in flight and stops the helper thread. A failing stage surfaces as
+    :class:`~sssi_capture.frames.StageFailed` naming it.
     """
 
-    def __init__(self, stacker: IncrementalStacker, depth: int = 2):
-        import queue as _queue
-        import threading as _threading
-
+    def __init__(self, stacker: IncrementalStacker):
         self.stacker = stacker
-        self._in: _queue.Queue = _queue.Queue(maxsize=depth)
-        self._out: _queue.Queue = _queue.Queue(maxsize=depth)
-        self._thread = _threading.Thread(target=self._work, name="sssi-align", daemon=True)
+        # Unbounded, but never holding more than the two frames in flight: stream() keeps count,
+        # so neither thread can block the other on a full queue.
+        self._in: queue.SimpleQueue = queue.SimpleQueue()
+        self._out: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="sssi-align", daemon=True)
         self._thread.start()
 
     def _work(self) -> None:
         while True:
             fr = self._in.get()
-            if fr is None:
-                self._out.put(None)
+            if fr is None or self._stop.is_set():
                 return
             try:
-                self._out.put(self.stacker.prepare(fr))
-            except BaseException as e:  # hand the error to the committing thread
-                self._out.put(e)
+                faults.check("registration")
+                item = self.stacker.prepare(fr)
+            except BaseException as e:  # handed to the committing thread, which raises it
+                item = StageFailed("registration", e)
+            self._out.put(item)
 
-    def submit(self, frame: Frame) -> None:
-        self._in.put(frame)
+    def stream(self, frames: Iterable[Frame | None]) -> Iterator[FrameReport]:
+        """Stack ``frames``, yielding each frame's report in order.
 
-    def close(self) -> None:
-        self._in.put(None)
+        ``None`` from ``frames`` means "nothing is waiting right now": the frame in flight is
+        committed rather than held until the next one arrives (latency of the live view).
+        """
+        in_flight = 0
+        try:
+            for fr in frames:
+                if fr is None:
+                    if in_flight:
+                        in_flight -= 1
+                        yield self._commit_next()
+                    continue
+                self._in.put(fr)
+                in_flight += 1
+                if in_flight >= 2:
+                    in_flight -= 1
+                    yield self._commit_next()
+            while in_flight:
+                in_flight -= 1
+                yield self._commit_next()
+        finally:
+            self.close()
 
-    def run(self, frames) -> list[FrameReport]:
-        """Stack an iterable of frames with one always in flight; closes the pipeline."""
-        reports = []
-        pending = 0
-        for f in frames:
-            self.submit(f)
-            pending += 1
-            if pending >= 2:
-                reports.append(self.next_result())
-                pending -= 1
-        self.close()
-        while (rep := self.next_result()) is not None:
-            reports.append(rep)
-        return reports
+    def run(self, frames: Iterable[Frame]) -> list[FrameReport]:
+        """Stack an iterable of frames; all reports, in order."""
+        return list(self.stream(frames))
 
-    def next_result(self) -> FrameReport | None:
-        """Commit the next prepared frame; None once closed and drained."""
-        item = self._out.get()
-        if item is None:
-            return None
-        if isinstance(item, BaseException):
+    def _commit_next(self) -> FrameReport:
+        while True:
+            try:
+                item = self._out.get(timeout=0.1)  # a timeout, so Ctrl-C is seen on the main thread
+                break
+            except queue.Empty:
+                if not self._thread.is_alive():
+                    raise StageFailed("registration", RuntimeError("the registration thread ended")) from None
+        if isinstance(item, StageFailed):
             raise item
-        return self.stacker.commit(item)
+        try:
+            faults.check("warp_sum")
+            return self.stacker.commit(item)
+        except Exception as e:
+            raise StageFailed("warp_sum", e) from e
+
+    def close(self, timeout_s: float = 2.0) -> bool:
+        """Stop the helper thread (frames not yet registered are dropped); True once it has ended."""
+        self._stop.set()
+        self._in.put(None)
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()

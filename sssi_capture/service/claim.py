@@ -1,0 +1,51 @@
+"""One daemon per endpoint: a second ``sssi serve`` on the same ipc socket is refused.
+
+ZeroMQ binds an ``ipc://`` path over a live socket without complaint (the first daemon
+keeps running, unreachable, holding the camera). So before binding, the daemon takes an
+exclusive ``flock`` on ``<socket>.lock`` beside each ipc socket and writes its pid there;
+the kernel drops the lock when the process ends, however it ends, so a crash leaves
+nothing stale. ``tcp://`` endpoints already refuse a second bind (EADDRINUSE).
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+from pathlib import Path
+
+
+class EndpointBusy(RuntimeError):
+    """Another daemon serves this endpoint."""
+
+
+class EndpointClaim:
+    """Holds the locks for a daemon's ipc endpoints until :meth:`release` (or process exit)."""
+
+    def __init__(self, endpoints: list[str]):
+        self._fds: list[int] = []
+        try:
+            for ep in endpoints:
+                if ep.startswith("ipc://"):
+                    self._claim(Path(ep[len("ipc://"):]), ep)
+        except BaseException:
+            self.release()
+            raise
+
+    def _claim(self, sock: Path, ep: str) -> None:
+        sock.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        lock = sock.with_name(sock.name + ".lock")
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise EndpointBusy(f"another sssi daemon (pid {pid}) is serving {ep}; stop it first "
+                               f"(`sssi shutdown`, or `kill {pid}`), or give this one another --bind/--events") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fds.append(fd)
+
+    def release(self) -> None:
+        for fd in self._fds:
+            os.close(fd)  # closing drops the flock; the file stays (removing it would race a new daemon)
+        self._fds.clear()
