@@ -4,6 +4,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from sssi_capture.blurfill import BlurConfig, make_blur_fill
 from sssi_capture.sim.scene import Scene, SimConfig
@@ -100,7 +101,7 @@ def test_no_gap_means_no_fill():
     frames = [sc.frame(k) for k in range(4)]
     _, stats = stack(frames, "auto")
     assert stats["applied"] is False
-    assert all(g.get("skipped") for g in stats["gaps"])
+    assert len(stats["gaps"]) == 3 and all(g.get("skipped") for g in stats["gaps"])  # each gap seen, each skipped
 
 
 def test_fill_failure_falls_back_to_plain_sum(sprite_scene, monkeypatch):
@@ -120,7 +121,7 @@ def test_fill_failure_falls_back_to_plain_sum(sprite_scene, monkeypatch):
 def test_unknown_mode_is_a_clear_error():
     with pytest.raises(ValueError, match="off, paper or auto"):
         make_blur_fill("fancy")
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="nonsense"):
         BlurConfig(nonsense=1)
 
 

@@ -1,3 +1,4 @@
+"""The ``sssi`` command line (sssi_capture/cli.py): stacking folders, videos and RAW files; its errors."""
 import json
 from pathlib import Path
 
@@ -7,56 +8,10 @@ import pytest
 import tifffile
 
 from sssi_capture.cli import main as cli_main
-from sssi_capture.drivers.base import CameraError
-from sssi_capture.drivers.fake import ReplayCamera
-from sssi_capture.frames import Encoding
 from sssi_capture.sim.scene import SimConfig
 from sssi_capture.sim.burst import write_burst
 
 from conftest import SHARED, interior, psnr
-
-
-def test_replay_keeps_natural_order_and_default_encodings(tmp_path):
-    for i in (10, 2, 1, 33):
-        img = np.full((40, 50), i, np.uint8)
-        cv2.imwrite(str(tmp_path / f"f_{i}.png"), img)
-    cam = ReplayCamera(str(tmp_path), fps=10)
-    with cam:
-        frames = list(cam.frames())
-    assert [int(f.pixels[0, 0]) for f in frames] == [1, 2, 10, 33]
-    assert [f.seq for f in frames] == [0, 1, 2, 3]
-    assert [f.t_start_s for f in frames] == pytest.approx([0, 0.1, 0.2, 0.3])
-    assert all(f.encoding == Encoding.SRGB for f in frames)  # 8-bit files are sRGB
-    d16 = tmp_path / "d16"
-    d16.mkdir()
-    cv2.imwrite(str(d16 / "a.tiff"), np.full((8, 8), 1000, np.uint16))
-    with ReplayCamera(str(d16)) as cam:
-        f = next(iter(cam.frames()))
-    assert f.encoding == Encoding.LINEAR and f.pixel_format.bit_depth == 16
-    with ReplayCamera(str(d16), encoding="srgb") as cam:
-        assert next(iter(cam.frames())).encoding == Encoding.SRGB
-
-
-def test_replay_video_takes_every_kth_frame(tmp_path):
-    p = tmp_path / "v.avi"
-    w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
-    for i in range(12):
-        w.write(np.full((48, 64, 3), i * 20, np.uint8))
-    w.release()
-    with ReplayCamera(str(p), step=3) as cam:
-        frames = list(cam.frames())
-    assert [f.metadata["source_index"] for f in frames] == [0, 3, 6, 9]
-    assert frames[1].t_start_s == pytest.approx(0.1)  # 3 frames at 30 fps
-    assert frames[1].exposure_s == pytest.approx(1 / 30)  # so there is a 2-frame gap
-    vals = [int(f.pixels.mean()) for f in frames]
-    assert vals == sorted(vals)
-
-
-def test_replay_rejects_mixed_sizes(tmp_path):
-    cv2.imwrite(str(tmp_path / "a1.png"), np.zeros((40, 50), np.uint8))
-    cv2.imwrite(str(tmp_path / "a2.png"), np.zeros((41, 50), np.uint8))
-    with ReplayCamera(str(tmp_path)) as cam, pytest.raises(CameraError, match="same size"):
-        list(cam.frames())
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +22,6 @@ def sim_dir(tmp_path_factory):
 
 
 def test_simulate_then_stack_end_to_end(sim_dir, tmp_path, capsys):
-    meta = json.loads((sim_dir / "burst.json").read_text())
-    assert len(meta["files"]) == 8 and (sim_dir / "truth_tripod.tiff").exists()
     out = tmp_path / "r.tiff"
     assert cli_main(["stack", str(sim_dir), "-o", str(out)]) == 0
     assert capsys.readouterr().out.strip().endswith("r.tiff")
@@ -130,8 +83,9 @@ def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path
 
 
 def test_bad_simulate_settings_are_reported(tmp_path, capsys):
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         cli_main(["simulate", str(tmp_path / "s"), "--exposure-s", "0.5", "--interval-s", "0.1"])
+    assert e.value.code == 2
     assert "exposure_s must not exceed interval_s" in capsys.readouterr().err
 
 

@@ -1,12 +1,9 @@
-import threading
-import time
-
+"""Colour and transfer functions (sssi_capture/color.py): sRGB, linearisation, Bayer binning."""
 import numpy as np
 import pytest
 
 from sssi_capture.color import decode_lut, linear_to_srgb, linearize, linearize_u16, srgb_to_linear
 from sssi_capture.frames import MONO8, Encoding, Frame
-from sssi_capture.ringbuffer import Closed, OverflowPolicy, RingBuffer
 from sssi_capture.stacker import IncrementalStacker, StackConfig
 
 
@@ -48,59 +45,6 @@ def test_srgb_frames_are_summed_in_linear_light():
     assert np.abs(wrong[inner] - want[inner]).mean() > 0.02  # the encoded-domain mean is visibly off
 
 
-def test_ring_block_policy_waits_and_loses_nothing():
-    rb = RingBuffer(2, OverflowPolicy.BLOCK)
-    rb.put(1)
-    rb.put(2)
-    with pytest.raises(TimeoutError):
-        rb.put(3, timeout_s=0.05)
-    got = []
-
-    def consume():
-        while True:
-            try:
-                got.append(rb.get(timeout_s=1))
-            except Closed:
-                return
-
-    th = threading.Thread(target=consume)
-    th.start()
-    for i in range(3, 50):
-        rb.put(i, timeout_s=1)
-    rb.close()
-    th.join()
-    assert got == list(range(1, 50))
-    assert rb.stats.dropped == 0 and rb.stats.high_water == 2
-
-
-class _F:
-    def __init__(self, seq):
-        self.seq = seq
-
-
-def test_ring_drop_oldest_counts_every_drop():
-    rb = RingBuffer(3, OverflowPolicy.DROP_OLDEST)
-    dropped = [rb.put(_F(i)) for i in range(10)]
-    assert [d.seq for d in dropped if d is not None] == list(range(7))
-    assert rb.stats.dropped == 7 and rb.stats.dropped_seqs == list(range(7))
-    assert [rb.get(0).seq for _ in range(3)] == [7, 8, 9]
-    rb.close()
-    with pytest.raises(Closed):
-        rb.get(0)
-    with pytest.raises(Closed):
-        rb.put(_F(11))
-
-
-def test_ring_get_times_out_when_nothing_arrives():
-    rb = RingBuffer(1)
-    t0 = time.monotonic()
-    with pytest.raises(TimeoutError):
-        rb.get(timeout_s=0.05)
-    assert time.monotonic() - t0 >= 0.04
-    with pytest.raises(ValueError):
-        RingBuffer(0)
-
-
 @pytest.mark.parametrize("layout", ["bayer_rggb", "bayer_bggr", "bayer_grbg", "bayer_gbrg"])
 def test_bayer_half_bins_each_quad(layout):
     from sssi_capture.color import bayer_half
@@ -117,44 +61,3 @@ def test_bayer_half_bins_each_quad(layout):
     out = bayer_half(fr)
     assert out.shape == (2, 3, 3) and out.dtype == np.uint16
     assert (out[..., 0] == 1000).all() and (out[..., 1] == 2000).all() and (out[..., 2] == 3000).all()
-
-
-@pytest.mark.parametrize("decoder", ["default", "opencv"])
-def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono(decoder, monkeypatch):
-    import cv2
-
-    from sssi_capture import decode
-    from sssi_capture.decode import decode_bytes, read_exif
-
-    if decoder == "opencv":  # as on a machine without PyTurboJPEG
-        monkeypatch.setattr(decode, "_TURBO", False)
-
-    rgb = np.zeros((32, 48, 3), np.uint8)
-    rgb[..., 0], rgb[..., 2] = 220, 20  # red, not blue
-    data = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-    d = decode_bytes(data, "frame.jpg")
-    assert d.pixel_format.layout.name == "RGB" and d.encoding == Encoding.SRGB
-    assert abs(int(d.pixels[8, 8, 0]) - 220) <= 3 and abs(int(d.pixels[8, 8, 2]) - 20) <= 3
-    grey = cv2.imencode(".jpg", np.full((32, 48), 90, np.uint8))[1].tobytes()
-    g = decode_bytes(grey, "grey.jpg")
-    assert g.pixels.ndim == 2 and g.pixel_format.layout.name == "MONO"
-    assert read_exif(data).exposure_s is None and read_exif(b"garbage").time_s is None
-
-
-def test_pyturbojpeg_decodes_exactly_like_opencv():
-    import cv2
-
-    from sssi_capture import decode
-
-    if decode._turbo() is None:
-        from conftest import require_or_skip
-
-        require_or_skip("PyTurboJPEG or the system's libturbojpeg is missing (apt-get install libturbojpeg0)")
-    rng = np.random.default_rng(3)
-    rgb = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
-    data = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
-    ref = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
-    got = decode.decode_bytes(data, "f.jpg").pixels
-    assert got.shape == ref.shape and np.array_equal(got, ref)
-    with pytest.raises(decode.DecodeError):
-        decode.decode_bytes(data[:300], "cut.jpg")

@@ -1,6 +1,7 @@
 """Fuzzing the command socket of a real daemon: every reply is a structured error (or a
 valid answer), the daemon stays alive, and its memory stays bounded."""
 import json
+from types import SimpleNamespace
 
 import pytest
 import zmq
@@ -11,7 +12,6 @@ from daemon_util import running_daemon
 
 pytestmark = pytest.mark.slow
 
-SENT = {"n": 0}
 COMMANDS = ["ping", "status", "list_cameras", "get_config", "set_config", "expose", "abort", "result", "frobnicate"]
 FIELDS = ["n_frames", "total_s", "exposure_s", "interval_s", "blur_fill", "name", "keep_raw", "values", "preview"]
 
@@ -60,7 +60,6 @@ def rss_kb(pid):
 
 def roundtrip(sock, frames):
     sock.send_multipart(frames)
-    SENT["n"] += 1
     assert sock.poll(5000), "no reply: the daemon stopped answering"
     parts = sock.recv_multipart()
     if len(parts) > 1 and parts[0] == b"":  # [b"", x, ...] was taken as a REQ envelope, and mirrored
@@ -72,13 +71,31 @@ def roundtrip(sock, frames):
     return rep
 
 
-@settings(max_examples=5000, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
-@given(msg=messages, extra=st.lists(st.binary(max_size=50), max_size=2))
-def test_fuzzed_messages_get_structured_replies(daemon, msg, extra):
+@pytest.fixture(scope="module")
+def fuzz_run(daemon):
+    """The fuzz, run once for this module whichever of its tests asks first: how many messages
+    were sent and answered, and the failure (with Hypothesis's falsifying example), if any."""
     proc, ready, c, sock = daemon
-    rep = roundtrip(sock, [msg] + extra)
-    if extra and msg != b"":
-        assert rep["ok"] is False and rep["error"]["code"] == "bad_frames"
+    run = SimpleNamespace(sent=0, error=None)
+
+    @settings(max_examples=5000, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+    @given(msg=messages, extra=st.lists(st.binary(max_size=50), max_size=2))
+    def fuzz(msg, extra):
+        rep = roundtrip(sock, [msg] + extra)
+        run.sent += 1  # sent and answered
+        if extra and msg != b"":
+            assert rep["ok"] is False and rep["error"]["code"] == "bad_frames"
+
+    try:
+        fuzz()
+    except Exception as e:  # re-raised by the test that checks the replies
+        run.error = e
+    return run
+
+
+def test_fuzzed_messages_get_structured_replies(fuzz_run):
+    if fuzz_run.error is not None:
+        raise fuzz_run.error
 
 
 def test_hand_made_nasties_and_bounded_memory(daemon):
@@ -114,8 +131,6 @@ def test_hand_made_nasties_and_bounded_memory(daemon):
     assert rss_kb(proc.pid) - before < 30_000, "daemon memory grew by more than 30 MB"
 
 
-def test_fuzz_volume():
-    """The fuzz above sends at least 5,000 malformed or random messages (this runs after it)."""
-    if SENT["n"] == 0:
-        pytest.skip("run with the fuzz tests")
-    assert SENT["n"] >= 5000
+def test_fuzz_volume(fuzz_run):
+    """The fuzz sends at least 5,000 malformed or random messages (runs it if no test has yet)."""
+    assert fuzz_run.sent >= 5000, f"only {fuzz_run.sent} fuzzed messages were sent and answered"

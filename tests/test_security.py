@@ -112,7 +112,7 @@ def test_nothing_unpickles():
 
 
 @pytest.mark.slow
-def test_kept_raw_burst_replays_and_full_disk_is_reported(tmp_path):
+def test_kept_raw_burst_replays_to_the_same_picture(tmp_path):
     with running_daemon(tmp_path) as (proc, ready, c):
         res = c.expose(n_frames=6, name="keep", keep_raw=True, blur_fill="off")
         burst = tmp_path / "out" / "keep.burst"
@@ -127,7 +127,89 @@ def test_kept_raw_burst_replays_and_full_disk_is_reported(tmp_path):
     b = tifffile.imread(tmp_path / "again.tiff")
     assert np.abs(a - b).max() < 1e-6
 
-    # A full disk: the daemon says so and keeps serving.
+
+def test_a_full_disk_stops_keeping_raw_frames_but_not_the_exposure(tmp_path, monkeypatch):
+    """Every file the raw keeper tries to create in NAME.burst/ meets ENOSPC. It says so once
+    (raw_not_kept, disk_full, not fatal), stacking goes on, and the result is written.
+
+    The full disk is made where Python meets the file system (os.open, open/io.open for writing,
+    os.replace/os.rename into the burst folder), so it does not matter how the keeper's write is
+    imported or spelled."""
+    import builtins
+    import errno
+    import io
+
+    import tifffile
+
+    from sssi_capture.capture import ExposureRequest, run_exposure
+    from sssi_capture.sim.camera import SyntheticCamera
+
+    out = tmp_path / "out"
+    burst = (out / "full.burst").resolve()
+    refused = []
+
+    def in_burst(path) -> bool:
+        if isinstance(path, int):  # a file descriptor
+            return False
+        return burst in Path(os.fsdecode(path)).resolve().parents
+
+    def no_space(path):
+        refused.append(os.path.basename(os.fsdecode(path)))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), os.fsdecode(path))
+
+    real_os_open, real_replace, real_rename, real_open = os.open, os.replace, os.rename, builtins.open
+
+    def os_open(path, flags, *a, **k):
+        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and in_burst(path):
+            no_space(path)
+        return real_os_open(path, flags, *a, **k)
+
+    def replace(src, dst, *a, **k):
+        if in_burst(dst):
+            no_space(dst)
+        return real_replace(src, dst, *a, **k)
+
+    def rename(src, dst, *a, **k):
+        if in_burst(dst):
+            no_space(dst)
+        return real_rename(src, dst, *a, **k)
+
+    def open_(file, mode="r", *a, **k):
+        if any(c in mode for c in "wax+") and in_burst(file):
+            no_space(file)
+        return real_open(file, mode, *a, **k)
+
+    monkeypatch.setattr(os, "open", os_open)
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(os, "rename", rename)
+    monkeypatch.setattr(builtins, "open", open_)
+    monkeypatch.setattr(io, "open", open_)  # pathlib's write_bytes and friends
+
+    events = []
+    with SyntheticCamera({"width": 320, "height": 240, "seed": 4}) as cam:
+        outcome = run_exposure(cam, ExposureRequest(n_frames=6, name="full", keep_raw=True, blur_fill="off"), out,
+                               emit=lambda kind, data: events.append((kind, data)))
+    monkeypatch.undo()
+
+    assert refused, "the raw keeper never tried to write into full.burst/"
+    raw = [(i, d) for i, (kind, d) in enumerate(events) if kind == "error" and d.get("code") == "raw_not_kept"]
+    assert len(raw) == 1, [e for e in events if e[0] == "error"]  # said once; the keeper then stops trying
+    at, err = raw[0]
+    assert err["disk_full"] is True and err["message"]
+    # Not fatal: no other error, and frames were still aligned and stacked after it.
+    assert [d for kind, d in events if kind == "error" and d.get("code") != "raw_not_kept"] == []
+    assert len([d for kind, d in events[at:] if kind == "frame_aligned" and d["accepted"]]) >= 5
+    assert outcome.partial is False and outcome.summary["frames_accepted"] == 6
+    # The result is written (outside the burst folder) and the burst folder holds no half-written frames.
+    img = tifffile.imread(outcome.paths["tiff"])
+    assert img.shape[:2] == (240, 320) and np.isfinite(img).all() and img.max() > 0
+    side = json.loads(Path(outcome.paths["sidecar"]).read_text())
+    assert side["frames_accepted"] == 6 and side["raw_burst"] is None
+    assert not burst.exists() or list(burst.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_a_full_disk_for_the_result_is_reported_and_the_daemon_keeps_serving(tmp_path):
     mnt = tmp_path / "small"
     mnt.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)], capture_output=True).returncode:
@@ -138,9 +220,8 @@ def test_kept_raw_burst_replays_and_full_disk_is_reported(tmp_path):
             rep, _ = c.call_raw("expose", {"n_frames": 4, "name": "big", "keep_raw": True})
             evs = collect_until(c, rep["id"])
             errs = [e["data"] for e, _ in evs if e["type"] == "error"]
-            # The kept frames stop first (said, not fatal), then the result itself cannot be written.
-            assert any(x["code"] == "raw_not_kept" and x["disk_full"] for x in errs) or errs[-1]["code"] == "disk_full"
-            assert errs[-1]["code"] == "disk_full" and "free space" in errs[-1]["message"]
+            # The result (0.9 MB of float32 TIFF alone) cannot be written to 256 kB: said, with what to do.
+            assert errs and errs[-1]["code"] == "disk_full" and "free space" in errs[-1]["message"]
             assert c.call("ping")["pong"] and c.call("status")["state"] == "idle"
     finally:
         subprocess.run(["umount", str(mnt)])

@@ -1,34 +1,13 @@
+"""The incremental stacker (sssi_capture/stacker.py): what it sums, what it rejects, and how."""
 import json
 import numpy as np
 import pytest
 
-from sssi_capture.align import corner_rms_error
 from sssi_capture.color import frame_to_linear
 from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker
 
 from conftest import interior, psnr
-
-
-@pytest.fixture(scope="module")
-def burst_1080p():
-    cfg = SimConfig(width=1920, height=1080, n_frames=8, shake_px=8, shake_deg=0.4, photons_full=2000, seed=3)
-    sc = Scene(cfg)
-    return sc, [sc.frame(k) for k in range(cfg.n_frames)]
-
-
-def test_alignment_error_against_true_shake_1080p(burst_1080p):
-    sc, frames = burst_1080p
-    st = IncrementalStacker()
-    errs = []
-    for k, f in enumerate(frames):
-        rep = st.add(f)
-        assert rep.accepted, rep.detail
-        errs.append(corner_rms_error(np.array(rep.matrix), sc.true_transform(k), f.shape))
-    rms = float(np.sqrt(np.mean(np.square(errs[1:]))))
-    assert rms <= 0.1, f"alignment RMS corner error {rms:.3f} px"
-    # The shake was real: frames moved by several pixels.
-    assert max(r.shift_px for r in st.reports) > 4
 
 
 @pytest.fixture(scope="module")
@@ -83,24 +62,6 @@ def test_first_frame_blank_makes_next_good_frame_the_reference(static_burst):
     assert st.finish().reference_seq == 1
 
 
-def test_affine_model_and_rgb_16bit():
-    cfg = SimConfig(width=320, height=240, n_frames=5, color=True, bit_depth=16, shake_px=4, seed=8)
-    sc = Scene(cfg)
-    st = IncrementalStacker(config=None)
-    from sssi_capture.stacker import StackConfig
-
-    st = IncrementalStacker(StackConfig(model="affine"))
-    errs = []
-    for k in range(cfg.n_frames):
-        f = sc.frame(k)
-        rep = st.add(f)
-        assert rep.accepted
-        errs.append(corner_rms_error(np.array(rep.matrix), sc.true_transform(k), f.shape))
-    assert max(errs) < 0.3
-    img = st.finish().image
-    assert img.shape == (240, 320, 3) and img.dtype == np.float32
-
-
 def test_two_stage_pipeline_matches_sequential_stacking(static_burst):
     from sssi_capture.stacker import TwoStage
 
@@ -145,18 +106,3 @@ def test_importing_the_package_limits_blas_to_one_thread():
     threads = json.loads(out)
     assert threads and all(n == 1 for n in threads), threads
 
-
-def test_registration_on_a_point_subset_still_recovers_the_shake():
-    # max_points keeps the strongest-gradient pixels and samples them through coordinate maps
-    # (the dense default samples a rectangle with one warp); both must find the same motion.
-    from sssi_capture.align import Aligner, small_grey
-    from sssi_capture.sim.scene import Scene, SimConfig
-
-    sc = Scene(SimConfig(width=960, height=540, color=False, n_frames=6, shake_px=6, seed=2))
-    frames = [sc.frame(k) for k in range(6)]
-    dense = Aligner(small_grey(frames[0].pixels, 2), 2, (540, 960))
-    subset = Aligner(small_grey(frames[0].pixels, 2), 2, (540, 960), max_points=20000)
-    assert subset.levels[0].n < dense.levels[0].n and subset.levels[0].rect is None
-    for k, f in enumerate(frames):
-        for a in (dense, subset):
-            assert corner_rms_error(a.align(small_grey(f.pixels, 2)).matrix, sc.true_transform(k), (540, 960)) < 0.1

@@ -1,0 +1,57 @@
+"""Decoding camera files (sssi_capture/decode.py): JPEG through PyTurboJPEG or OpenCV, EXIF."""
+import numpy as np
+import pytest
+
+from sssi_capture.frames import Encoding
+
+
+@pytest.mark.parametrize("decoder", ["default", "opencv"])
+def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono(decoder, monkeypatch):
+    import cv2
+
+    from sssi_capture import decode
+    from sssi_capture.decode import decode_bytes, read_exif
+
+    if decoder == "opencv":  # as on a machine without PyTurboJPEG
+        monkeypatch.setattr(decode, "_TURBO", False)
+
+    rgb = np.zeros((32, 48, 3), np.uint8)
+    rgb[..., 0], rgb[..., 2] = 220, 20  # red, not blue
+    data = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    d = decode_bytes(data, "frame.jpg")
+    assert d.pixel_format.layout.name == "RGB" and d.encoding == Encoding.SRGB
+    assert abs(int(d.pixels[8, 8, 0]) - 220) <= 3 and abs(int(d.pixels[8, 8, 2]) - 20) <= 3
+    grey = cv2.imencode(".jpg", np.full((32, 48), 90, np.uint8))[1].tobytes()
+    g = decode_bytes(grey, "grey.jpg")
+    assert g.pixels.ndim == 2 and g.pixel_format.layout.name == "MONO"
+    assert read_exif(data).exposure_s is None and read_exif(b"garbage").time_s is None
+
+
+def test_pyturbojpeg_decodes_exactly_like_opencv(monkeypatch):
+    import cv2
+
+    from sssi_capture import decode
+
+    if decode._turbo() is None:
+        from conftest import require_or_skip
+
+        require_or_skip("PyTurboJPEG or the system's libturbojpeg is missing (apt-get install libturbojpeg0)")
+    rng = np.random.default_rng(3)
+    rgb = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+    data = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    ref = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    import turbojpeg
+
+    calls = []
+    real = turbojpeg.TurboJPEG.decode
+
+    def spy(self, *a, **k):
+        calls.append(1)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(turbojpeg.TurboJPEG, "decode", spy)
+    got = decode.decode_bytes(data, "f.jpg").pixels
+    assert calls, "decode_bytes did not go through PyTurboJPEG although it is available"
+    assert got.shape == ref.shape and np.array_equal(got, ref)
+    with pytest.raises(decode.DecodeError):
+        decode.decode_bytes(data[:300], "cut.jpg")

@@ -1,0 +1,51 @@
+"""Replaying a folder of files or a video as a camera (ReplayCamera, sssi_capture/drivers/fake.py)."""
+import cv2
+import numpy as np
+import pytest
+
+from sssi_capture.drivers.base import CameraError
+from sssi_capture.drivers.fake import ReplayCamera
+from sssi_capture.frames import Encoding
+
+
+def test_replay_keeps_natural_order_and_default_encodings(tmp_path):
+    for i in (10, 2, 1, 33):
+        img = np.full((40, 50), i, np.uint8)
+        cv2.imwrite(str(tmp_path / f"f_{i}.png"), img)
+    cam = ReplayCamera(str(tmp_path), fps=10)
+    with cam:
+        frames = list(cam.frames())
+    assert [int(f.pixels[0, 0]) for f in frames] == [1, 2, 10, 33]
+    assert [f.seq for f in frames] == [0, 1, 2, 3]
+    assert [f.t_start_s for f in frames] == pytest.approx([0, 0.1, 0.2, 0.3])
+    assert all(f.encoding == Encoding.SRGB for f in frames)  # 8-bit files are sRGB
+    d16 = tmp_path / "d16"
+    d16.mkdir()
+    cv2.imwrite(str(d16 / "a.tiff"), np.full((8, 8), 1000, np.uint16))
+    with ReplayCamera(str(d16)) as cam:
+        f = next(iter(cam.frames()))
+    assert f.encoding == Encoding.LINEAR and f.pixel_format.bit_depth == 16
+    with ReplayCamera(str(d16), encoding="srgb") as cam:
+        assert next(iter(cam.frames())).encoding == Encoding.SRGB
+
+
+def test_replay_video_takes_every_kth_frame(tmp_path):
+    p = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
+    for i in range(12):
+        w.write(np.full((48, 64, 3), i * 20, np.uint8))
+    w.release()
+    with ReplayCamera(str(p), step=3) as cam:
+        frames = list(cam.frames())
+    assert [f.metadata["source_index"] for f in frames] == [0, 3, 6, 9]
+    assert frames[1].t_start_s == pytest.approx(0.1)  # 3 frames at 30 fps
+    assert frames[1].exposure_s == pytest.approx(1 / 30)  # so there is a 2-frame gap
+    vals = [int(f.pixels.mean()) for f in frames]
+    assert vals == sorted(vals)
+
+
+def test_replay_rejects_mixed_sizes(tmp_path):
+    cv2.imwrite(str(tmp_path / "a1.png"), np.zeros((40, 50), np.uint8))
+    cv2.imwrite(str(tmp_path / "a2.png"), np.zeros((41, 50), np.uint8))
+    with ReplayCamera(str(tmp_path)) as cam, pytest.raises(CameraError, match="same size"):
+        list(cam.frames())
