@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from . import __version__, faults
+from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
 from .drivers.base import CameraDisconnected, CameraError, Driver
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
@@ -145,6 +146,7 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
+        self._halt = threading.Event()  # ends this thread without aborting the exposure
         self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
     def start(self) -> None:
@@ -175,7 +177,7 @@ class _Capture:
 
     def _put(self, fr: Frame) -> bool:
         """Into the ring; False once the exposure is stopping. Drops (drop_oldest) are reported by the stacking thread."""
-        while not self.abort.is_set():
+        while not (self.abort.is_set() or self._halt.is_set()):
             try:
                 faults.check("ring_put")
             except Exception as e:
@@ -189,8 +191,8 @@ class _Capture:
         return False
 
     def stop(self, timeout_s: float = 2.0) -> bool:
-        """End the thread: abort, interrupt a driver waiting on its camera, close the ring. True once ended."""
-        self.abort.set()
+        """End the thread: interrupt a driver waiting on its camera, close the ring. True once ended."""
+        self._halt.set()
         interrupt = getattr(self.driver, "interrupt", None)
         if interrupt is not None:
             interrupt()
@@ -228,6 +230,7 @@ class Exposure:
         self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
         self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit) if request.keep_raw else None
         self.capture = _Capture(driver, request, self.ring, self.abort)
+        self.stages = TwoStage(self.stacker)
         self.frames_seen = 0
         self.not_stacked: list[int] = []  # seqs captured but given up on while stopping
         self._reported_drops = 0
@@ -248,7 +251,7 @@ class Exposure:
                                            "blur_fill": r.blur_fill})
             self.capture.start()
             try:
-                for rep in TwoStage(self.stacker).stream(self._frames()):
+                for rep in self.stages.stream(self._frames()):
                     self._report(rep)
             except StageFailed as e:
                 self._stop(StopReason.FAILED, str(e), e.stage)
@@ -258,8 +261,8 @@ class Exposure:
                 self._end_threads()
             return self._finish()
         finally:
-            if self.blur is not None:
-                self.blur.close()
+            if self.blur is not None and self.blur.close() is False:
+                self.threads_left.append("sssi-blurfill")
             faults.unwatch(self.abort)
 
     def _stop(self, reason: StopReason, message: str | None = None, stage: str | None = None) -> None:
@@ -319,9 +322,11 @@ class Exposure:
             yield fr
 
     def _end_threads(self) -> None:
-        """Abort, end the capture thread, and count what was captured but never stacked."""
+        """End the capture and registration threads, and count what was captured but never stacked."""
         if not self.capture.stop():
             self.threads_left.append("sssi-capture")
+        if not self.stages.close():
+            self.threads_left.append("sssi-align")
         while True:
             try:
                 fr = self.ring.get(timeout_s=0)
@@ -423,6 +428,7 @@ class Exposure:
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
+        summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
         summary["timings_s"] = {"capture_and_stack": round(t_close - self._t0, 4),
                                 "close": round(time.monotonic() - t_close, 4)}
         sidecar = {
@@ -458,14 +464,22 @@ class Exposure:
             return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
         try:
             faults.check("blurfill_finish")
-            return self.blur.finish(result)
-        except (Exception, KeyboardInterrupt) as e:
+            image, stats = self.blur.finish(result)
+        except KeyboardInterrupt:
+            self.stop_reason = StopReason.INTERRUPTED
+            return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
+        except Exception as e:
             msg = str(StageFailed("blurfill_finish", e))
             self.errors.append({"code": "stage_failed", "stage": "blurfill_finish", "message": msg})
             self.emit("error", {"code": "stage_failed", "stage": "blurfill_finish",
                                 "message": msg + "; the plain aligned sum is written"})
             return result.image, {"mode": self.req.blur_fill, "applied": False, "error": msg,
                                   "why": "blur fill failed; the plain aligned sum was written"}
+        if stats.get("error"):  # the worker failed on a gap; the fill said so and gave the plain sum
+            msg = f"{STAGE_NAMES['blurfill_worker']} failed: {stats['error']}; the plain aligned sum is written"
+            self.errors.append({"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
+            self.emit("error", {"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
+        return image, stats
 
     def _rejection_hint(self, result: StackResult) -> str:
         if self.errors:

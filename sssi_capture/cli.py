@@ -103,7 +103,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
     from .drivers.base import CameraError
     from .drivers.fake import ReplayCamera
-    from .frames import StopReason
+    from . import faults
+    from .frames import StageFailed, StopReason
     from .output import OutputError, safe_output_base
     from .stacker import StackConfig
 
@@ -118,6 +119,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
                        start=a.start, max_frames=a.max_frames)
     try:
         safe_output_base(out.parent, name, a.overwrite)
+        faults.check("driver_open")
         cam.open()
         n_frames = _replay_count(cam, a)
         if n_frames == 0:
@@ -131,6 +133,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames"}))
     except CameraError as e:
         _die(str(e))
+    except Exception as e:  # a bug while opening the input: one line naming the stage
+        _die(str(StageFailed("driver_open", e)), 1)
 
     def emit(kind: str, p: dict) -> None:
         if kind == "frame_aligned" and not p["accepted"]:
@@ -158,7 +162,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
         sys.stderr.write("\n")
     s = outcome.summary
     errs = s.get("errors") or []
-    if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0]:
+    if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0] \
+            and errs[0]["code"] == "camera_error":
         # Replay errors (unreadable file, mixed sizes) must not leave a result behind.
         for p in outcome.paths.values():
             Path(p).unlink(missing_ok=True)
@@ -174,9 +179,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
               file=sys.stderr)
         print(outcome.paths["tiff"])
         return 130
-    if outcome.stop_reason == StopReason.FAILED:
-        print(f"sssi: error: {errs[0]['message'] if errs else 'a stage failed'}; wrote the partial result of the "
-              f"{s['frames_accepted']} frames stacked before it", file=sys.stderr)
+    if outcome.stop_reason != StopReason.COMPLETE:
+        print(f"sssi: error: {errs[0]['message'] if errs else outcome.stop_reason.value}; wrote the partial result "
+              f"of the {s['frames_accepted']} frames stacked before it", file=sys.stderr)
         print(outcome.paths["tiff"])
         return 1
     print(outcome.paths["tiff"])
@@ -276,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
+        print("\nsssi: interrupted", file=sys.stderr)
         return 130
 
 

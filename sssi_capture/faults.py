@@ -10,6 +10,7 @@ then returns. When no fault is set, :func:`check` is one dict lookup.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 
 #: The stage boundaries, in pipeline order.
@@ -81,5 +82,7 @@ def check(point: str) -> None:
     if kind == "raise":
         raise InjectedFault(f"injected fault at {point}")
     hung.set()
+    sys.stderr.write(f"sssi-fault: hanging at {point}\n")  # tests outside the process wait for this line
+    sys.stderr.flush()
     while not any(e.is_set() for e in list(_watched)):
         threading.Event().wait(0.02)  # interruptible by Ctrl-C on the main thread

@@ -391,11 +391,15 @@ class TwoStage:
                 in_flight -= 1
                 yield self._commit_next()
         finally:
-            self.close()
+            self._stop.set()  # no join here: a stage that hangs must not hold up the caller's stop
+            self._in.put(None)
 
     def run(self, frames: Iterable[Frame]) -> list[FrameReport]:
         """Stack an iterable of frames; all reports, in order."""
-        return list(self.stream(frames))
+        try:
+            return list(self.stream(frames))
+        finally:
+            self.close()
 
     def _commit_next(self) -> FrameReport:
         while True:
@@ -414,7 +418,8 @@ class TwoStage:
             raise StageFailed("warp_sum", e) from e
 
     def close(self, timeout_s: float = 2.0) -> bool:
-        """Stop the helper thread (frames not yet registered are dropped); True once it has ended."""
+        """Stop the helper thread and wait for it (frames not yet registered are dropped); True once
+        it has ended. :meth:`stream` only asks it to stop, so call this once the exposure is stopping."""
         self._stop.set()
         self._in.put(None)
         self._thread.join(timeout_s)

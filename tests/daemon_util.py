@@ -85,7 +85,6 @@ def collect_until(client: Client, msg_id_or_name, kinds_end=("result_ready", "er
             if ev.get("id") != msg_id_or_name:
                 continue
             events.append((ev, blob))
-            if ev["type"] in kinds_end and not (ev["type"] == "error" and ev["data"].get("code") in
-                                                 ("frame_dropped", "raw_not_kept")):
+            if ev["type"] in kinds_end and (ev["type"] != "error" or ev.get("final")):
                 return events
     raise TimeoutError(f"exposure did not finish; got {[e['type'] for e, _ in events]}")

@@ -176,6 +176,7 @@ def reply_error(msg_id: str | None, code: str, message: str) -> bytes:
                        "error": {"code": code, "message": message}}).encode()
 
 
-def event_message(kind: str, msg_id: str | None, seq: int, t: float, data: dict[str, Any]) -> bytes:
-    return json.dumps({"v": PROTOCOL_VERSION, "type": kind, "id": msg_id, "seq": seq, "t": round(t, 6),
+def event_message(kind: str, msg_id: str | None, seq: int, t: float, data: dict[str, Any], final: bool = False) -> bytes:
+    """``final`` marks an exposure's last event (result_ready, or the error that ended it)."""
+    return json.dumps({"v": PROTOCOL_VERSION, "type": kind, "id": msg_id, "seq": seq, "t": round(t, 6), "final": final,
                        "data": data}, default=str).encode()

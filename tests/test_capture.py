@@ -1,0 +1,263 @@
+"""The exposure pipeline's failure paths (sssi_capture/capture.py), in-process: every way an
+exposure can stop ends it, with the frames stacked so far written, the failing stage named,
+and no thread left behind."""
+import _thread
+import faulthandler
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sssi_capture import cli, faults
+from sssi_capture.capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
+from sssi_capture.frames import StopReason
+from sssi_capture.sim.burst import write_burst
+from sssi_capture.sim.camera import SyntheticCamera
+from sssi_capture.sim.scene import SimConfig
+
+
+@pytest.fixture(autouse=True)
+def hang_guard():
+    """A test that hangs is killed with every thread's traceback instead of blocking CI."""
+    faulthandler.dump_traceback_later(120, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+    faults.configure("")
+
+
+def pipeline_threads() -> set[str]:
+    return {t.name for t in threading.enumerate() if t.name.startswith("sssi")}
+
+
+def fast_camera(**sim) -> SyntheticCamera:
+    """A camera far faster than the stacker: pre-rendered frames, not paced."""
+    cfg = dict(width=960, height=540, color=True, sprite=True, exposure_s=0.01, interval_s=0.02, **sim)
+    return SyntheticCamera(SimConfig(**cfg), realtime=False, prerender=6)
+
+
+def run_in_thread(exp: Exposure):
+    box = {}
+
+    def target():
+        try:
+            box["outcome"] = exp.run()
+        except BaseException as e:  # noqa: BLE001 - the test looks at it
+            box["error"] = e
+
+    th = threading.Thread(target=target, name="test-exposure")
+    th.start()
+    return th, box
+
+
+def test_abort_with_frames_waiting_ends_and_writes_partial(tmp_path):
+    """On main before this fix, both depth-2 queues filled and the exposure never ended."""
+    before = pipeline_threads()
+    with fast_camera() as cam:
+        abort = threading.Event()
+        exp = Exposure(cam, ExposureRequest(n_frames=3000, name="ab", blur_fill="auto"), tmp_path,
+                       PipelineConfig(ring_capacity=32), abort=abort)
+        th, box = run_in_thread(exp)
+        deadline = time.monotonic() + 30
+        while exp.ring.stats.high_water < 32 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert exp.ring.stats.high_water == 32, "the ring never filled: the test did not test the waiting case"
+        abort.set()
+        th.join(timeout=20)
+        assert not th.is_alive(), "the exposure did not end after the abort"
+    out = box["outcome"]
+    assert out.stop_reason == StopReason.ABORTED and out.partial
+    s = out.summary
+    # Everything captured is accounted for: stacked, or reported as not stacked.
+    assert s["frames_accepted"] + s["frames_rejected"] + s["dropped"]["not_stacked"] == s["frames_seen"]
+    assert 1 <= s["frames_accepted"] < 3000
+    assert json.loads((tmp_path / "ab.json").read_text())["stop_reason"] == "aborted"
+    assert pipeline_threads() <= before
+
+
+def test_an_error_in_warp_and_sum_is_named_not_masked(tmp_path):
+    """On main before this fix the real error was replaced by AttributeError on None.timings_ms."""
+    faults.configure("warp_sum:raise@3")
+    events = []
+    with fast_camera() as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=20, name="ws"), tmp_path,
+                       emit=lambda k, p: events.append((k, p))).run()
+    assert out.stop_reason == StopReason.FAILED and out.partial
+    assert out.summary["frames_accepted"] == 3
+    errs = [p for k, p in events if k == "error" and p.get("code") == "stage_failed"]
+    assert len(errs) == 1 and errs[0]["stage"] == "warp_sum" and "warp and sum failed" in errs[0]["message"]
+    assert "InjectedFault" in errs[0]["message"]
+
+
+def test_a_failing_event_channel_stops_the_exposure_once(tmp_path):
+    calls = []
+
+    def emit(kind, payload):
+        calls.append(kind)
+        if kind == "progress" and calls.count("progress") == 4:
+            raise ConnectionError("client went away")
+
+    with fast_camera() as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=50, name="em"), tmp_path, emit=emit).run()
+    assert out.stop_reason == StopReason.FAILED
+    assert out.summary["errors"][0]["stage"] == "event_emit"
+    assert "ConnectionError: client went away" in out.summary["errors"][0]["message"]
+    assert 4 <= out.summary["frames_accepted"] < 50
+    assert calls.count("progress") == 4, "events went on being sent through a broken channel"
+
+
+def test_no_blur_fill_thread_is_left_after_a_failed_exposure(tmp_path):
+    """On main before this fix every failed exposure leaked its sssi-blurfill thread."""
+    before = pipeline_threads()
+    for i in range(3):
+        faults.configure("registration:raise@4")
+        with fast_camera() as cam:
+            out = Exposure(cam, ExposureRequest(n_frames=30, name=f"lk{i}", blur_fill="auto"), tmp_path).run()
+        assert out.stop_reason == StopReason.FAILED and out.summary["errors"][0]["stage"] == "registration"
+    assert pipeline_threads() <= before
+
+
+def test_no_frame_stacked_is_a_failure_naming_the_stage(tmp_path):
+    faults.configure("registration:raise@0")
+    with fast_camera() as cam, pytest.raises(ExposureFailed) as ei:
+        Exposure(cam, ExposureRequest(n_frames=10, name="none"), tmp_path).run()
+    assert ei.value.reason == "stage_failed" and "registration failed" in str(ei.value)
+    assert not (tmp_path / "none.tiff").exists()
+
+
+def test_blur_fill_failure_writes_the_plain_sum_and_says_so(tmp_path):
+    faults.configure("blurfill_worker:raise@2")
+    events = []
+    with SyntheticCamera(SimConfig(width=320, height=240, sprite=True, n_frames=8)) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=8, name="bf", blur_fill="auto"), tmp_path,
+                       emit=lambda k, p: events.append((k, p))).run()
+    assert out.stop_reason == StopReason.COMPLETE and not out.partial
+    fill = out.summary["blur_fill"]
+    assert fill["applied"] is False and "InjectedFault" in fill["error"]
+    assert any(p.get("stage") == "blurfill_worker" for k, p in events if k == "error")
+
+
+# --------------------------------------------------------------------------- sssi stack
+@pytest.fixture(scope="module")
+def burst(tmp_path_factory):
+    d = tmp_path_factory.mktemp("burst")
+    write_burst(SimConfig(width=320, height=240, n_frames=16, sprite=True, exposure_s=0.01, interval_s=0.04), d,
+                truths=False)
+    return d
+
+
+def stack(burst, out, *extra):
+    """``sssi stack`` in-process; its exit code (errors exit through SystemExit)."""
+    try:
+        return cli.main(["stack", str(burst), "-o", str(out / "r.tiff"), *extra])
+    except SystemExit as e:
+        return e.code
+
+
+def interrupt_when_hung():
+    """Ctrl-C (KeyboardInterrupt in the main thread) once an injected hang holds a thread."""
+    def run():
+        if faults.hung.wait(30):
+            time.sleep(0.05)
+            _thread.interrupt_main()
+
+    threading.Thread(target=run, name="test-ctrl-c", daemon=True).start()
+
+
+def test_ctrl_c_during_stack_writes_the_partial_result_and_exits_130(burst, tmp_path, capsys):
+    """On main before this fix: a three-exception traceback, exit 1, nothing written."""
+    faults.configure("registration:hang@6")
+    interrupt_when_hung()
+    rc = stack(burst, tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 130
+    assert "interrupted: wrote the partial result of the" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["partial"] is True and side["stop_reason"] == "interrupted"
+    assert 1 <= side["frames_accepted"] <= 6
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--step", "0"], "argument --step: must be at least 1, got 0"),
+    (["--max-frames", "0"], "argument --max-frames: must be at least 1, got 0"),
+    (["--fps", "-3"], "argument --fps: must be more than 0, got -3"),
+    (["--exposure-s", "0"], "argument --exposure-s: must be more than 0, got 0"),
+    (["--start", "-1"], "argument --start: must be at least 0, got -1"),
+])
+def test_bad_numbers_are_refused_naming_the_flag(burst, tmp_path, capsys, flags, message):
+    """On main before this fix --step 0 hung forever, and --max-frames 0 and --fps -3 were accepted."""
+    assert stack(burst, tmp_path, *flags) == 2
+    assert message in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+# The fault matrix through `sssi stack`: every stage boundary, an exception and a hang (ended
+# by Ctrl-C). Each must end, say which stage, write what was stacked, leave no thread behind.
+RAISE_EXPECT = {  # point: (exit code, partial result written, text in stderr)
+    "driver_open": (1, False, "opening the camera failed"),
+    "driver_frames": (1, True, "the camera's frames failed"),
+    "ring_put": (1, True, "handing a frame to the stacker failed"),
+    "ring_get": (1, True, "taking a frame from the ring buffer failed"),
+    "registration": (1, True, "registration failed"),
+    "warp_sum": (1, True, "warp and sum failed"),
+    "blurfill_worker": (0, False, "the blur fill failed"),  # complete, written without the fill
+    "blurfill_finish": (0, False, "finishing the blur fill failed"),
+    "output_write": (1, False, "writing the result failed"),
+    "event_emit": (1, True, "sending an event failed"),
+}
+
+
+@pytest.mark.parametrize("point", faults.POINTS)
+def test_fault_matrix_stack_raise(point, burst, tmp_path, capsys):
+    at = 0 if point in ("driver_open", "blurfill_finish", "output_write") else 3
+    faults.configure(f"{point}:raise@{at}")
+    before = pipeline_threads()
+    rc = stack(burst, tmp_path)
+    err = capsys.readouterr().err
+    code, partial, text = RAISE_EXPECT[point]
+    assert rc == code, err
+    assert text in err and "InjectedFault" in err
+    assert "Traceback" not in err
+    tiff = tmp_path / "r.tiff"
+    if point in ("driver_open", "output_write"):
+        assert not tiff.exists()
+    else:
+        side = json.loads((tmp_path / "r.json").read_text())
+        assert tiff.exists() and side["partial"] is partial
+        if point == "event_emit":  # the 4th event, before frame 3 is stacked
+            assert 1 <= side["frames_accepted"] < 3
+        else:
+            assert side["frames_accepted"] == (16 if not partial else 3)
+    assert pipeline_threads() <= before
+
+
+@pytest.mark.parametrize("point", faults.POINTS)
+def test_fault_matrix_stack_hang_then_ctrl_c(point, burst, tmp_path, capsys):
+    at = 0 if point in ("driver_open", "blurfill_finish", "output_write") else 3
+    faults.configure(f"{point}:hang@{at}")
+    before = pipeline_threads()
+    interrupt_when_hung()
+    rc = stack(burst, tmp_path)
+    err = capsys.readouterr().err
+    assert faults.hung.is_set(), "the hang was never reached"
+    assert rc == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    tiff = tmp_path / "r.tiff"
+    if point in ("driver_open", "output_write"):
+        assert not tiff.exists()  # nothing stacked yet, or interrupted while writing
+    else:
+        side = json.loads((tmp_path / "r.json").read_text())
+        assert tiff.exists() and side["stop_reason"] == "interrupted"
+        assert side["frames_accepted"] >= 1
+    assert pipeline_threads() <= before
+
+
+def test_the_fake_fault_points_are_off_by_default(burst, tmp_path):
+    faults.configure("")
+    assert stack(burst, tmp_path) == 0
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["frames_accepted"] == 16 and side["partial"] is False and side["stop_reason"] == "complete"
+    img = np.asarray(__import__("tifffile").imread(tmp_path / "r.tiff"))
+    assert np.isfinite(img).all() and img.mean() > 0.05
