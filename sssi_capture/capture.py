@@ -89,10 +89,11 @@ class ExposureOutcome:
 class ExposureFailed(RuntimeError):
     """Nothing usable came out (no frame accepted, or the result could not be written)."""
 
-    def __init__(self, message: str, reason: str, summary: dict[str, Any] | None = None):
+    def __init__(self, message: str, reason: str, summary: dict[str, Any] | None = None, stage: str | None = None):
         super().__init__(message)
         self.reason = reason
         self.summary = summary or {}
+        self.stage = stage  # the pipeline stage that failed, when one did
 
 
 def default_name() -> str:
@@ -423,12 +424,15 @@ class Exposure:
                                                        "frames": [r.to_dict() for r in result.reports]})
             except OSError:
                 pass
+            stage = next((e["stage"] for e in self.errors if "stage" in e), None)
             raise ExposureFailed("no frame was accepted, so there is nothing to write: " + self._rejection_hint(result),
-                                 "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary)
+                                 "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
+                                 stage)
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
         summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
+        summary["errors"] = list(self.errors)  # and what the fill reported
         summary["timings_s"] = {"capture_and_stack": round(t_close - self._t0, 4),
                                 "close": round(time.monotonic() - t_close, 4)}
         sidecar = {
@@ -449,9 +453,9 @@ class Exposure:
         except OSError as e:
             code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"
             raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; free space or "
-                                 "choose another output folder", code, summary) from e
+                                 "choose another output folder", code, summary, "output_write") from e
         except Exception as e:
-            raise ExposureFailed(str(StageFailed("output_write", e)), "write_failed", summary) from e
+            raise ExposureFailed(str(StageFailed("output_write", e)), "write_failed", summary, "output_write") from e
         summary["timings_s"]["total"] = round(time.monotonic() - self._t0, 4)
         return ExposureOutcome(name=self.name, paths=paths, partial=summary["partial"], stop_reason=self.stop_reason,
                                summary=summary)

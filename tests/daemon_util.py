@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -55,10 +56,21 @@ def running_daemon(tmp: Path, config: dict | None = None, camera: str = "fake", 
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--config", str(conf), "--camera",
                              camera, *extra_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    # The daemon's log is read as it comes (a full pipe would block the daemon) and kept for tests.
+    proc.log = []
+
+    def read_log():
+        for ln in proc.stderr:
+            proc.log.append(ln)
+
+    reader = threading.Thread(target=read_log, name="test-daemon-log", daemon=True)
+    reader.start()
     try:
         line = proc.stdout.readline()
         if not line:
-            raise RuntimeError("daemon did not start: " + proc.stderr.read())
+            proc.wait(timeout=30)
+            reader.join(timeout=5)
+            raise RuntimeError("daemon did not start: " + "".join(proc.log))
         ready = json.loads(line)
         client = Client(ready["command"], ready["events"], timeout_s=5)
         try:
@@ -72,8 +84,17 @@ def running_daemon(tmp: Path, config: dict | None = None, camera: str = "fake", 
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
+        reader.join(timeout=5)
         proc.stdout.close()
         proc.stderr.close()
+
+
+def wait_for_log(proc, text: str, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not any(text in ln for ln in proc.log):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"daemon never logged {text!r}; log: {''.join(proc.log)[-2000:]}")
+        time.sleep(0.02)
 
 
 def collect_until(client: Client, msg_id_or_name, kinds_end=("result_ready", "error"), timeout_s=30.0):
