@@ -3,8 +3,9 @@ r"""sssi-capture: Synthetic Shutter Speed Imaging beside a camera.
 Pipeline, one module per step::
 
     drivers/*  ->  ringbuffer  ->  stacker (align, accumulate)  ->  blurfill (at close)  ->  output
-                         \________ capture.run_exposure wires them ________/
-    service/ wraps run_exposure in a ZeroMQ daemon.
+                         \________ capture.Exposure wires them ________/
+    frames: the types passed between the steps; sim/: the simulated camera and its scenes;
+    service/ wraps an Exposure in a ZeroMQ daemon; cli is on top.
 """
 import cv2 as _cv2  # noqa: F401  (numpy and OpenCV each bring an OpenBLAS; load both so the limit finds them)
 import numpy as _np  # noqa: F401
