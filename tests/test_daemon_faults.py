@@ -2,6 +2,7 @@
 and a hang at every stage boundary. Each exposure ends (a hang once it is aborted), names the
 stage, writes what was stacked, leaves no thread behind, and the daemon goes on serving."""
 import time
+from contextlib import contextmanager
 
 import pytest
 
@@ -65,13 +66,22 @@ def still_serving(c, name):
     assert end["type"] == "result_ready" and end["data"]["stop_reason"] == "complete", end
 
 
-@pytest.mark.parametrize("point", faults.POINTS)
-def test_fault_matrix_daemon_raise(point, tmp_path, monkeypatch):
-    monkeypatch.setenv("SSSI_INJECT_FAULT", f"{point}:raise@{AT.get(point, 3)}")
+@contextmanager
+def exposure_with_fault(point, kind, tmp_path, monkeypatch):
+    """A daemon with the fault armed, its threads at rest, and the exposure that meets the fault."""
+    monkeypatch.setenv("SSSI_INJECT_FAULT", f"{point}:{kind}@{AT.get(point, 3)}")
     with running_daemon(tmp_path, config(point)) as (proc, ready, c):
         threads_before = set(c.call("status")["threads"])
         first_exposure_if_needed(c, point)
-        mid = expose(c, name="hit")
+        yield proc, c, threads_before, expose(c, name="hit")
+        wait_idle_and_threads(c, threads_before)
+        still_serving(c, "after")
+        assert proc.poll() is None
+
+
+@pytest.mark.parametrize("point", faults.POINTS)
+def test_fault_matrix_daemon_raise(point, tmp_path, monkeypatch):
+    with exposure_with_fault(point, "raise", tmp_path, monkeypatch) as (proc, c, threads_before, mid):
         evs = collect_until(c, mid)
         end = evs[-1][0]
         kind, what, partial = RAISE_END[point]
@@ -88,26 +98,16 @@ def test_fault_matrix_daemon_raise(point, tmp_path, monkeypatch):
         if point != "event_emit":  # with a broken event channel the error is in the result only
             named = [e for e, _ in evs if e["type"] == "error" and e["data"].get("stage") == point]
             assert named, [e["data"] for e, _ in evs if e["type"] == "error"]
-        wait_idle_and_threads(c, threads_before)
-        still_serving(c, "after")
-        assert proc.poll() is None
 
 
 @pytest.mark.parametrize("point", faults.POINTS)
 def test_fault_matrix_daemon_hang_then_abort(point, tmp_path, monkeypatch):
-    monkeypatch.setenv("SSSI_INJECT_FAULT", f"{point}:hang@{AT.get(point, 3)}")
-    with running_daemon(tmp_path, config(point)) as (proc, ready, c):
-        threads_before = set(c.call("status")["threads"])
-        first_exposure_if_needed(c, point)
-        mid = expose(c, name="hit")
+    with exposure_with_fault(point, "hang", tmp_path, monkeypatch) as (proc, c, threads_before, mid):
         wait_for_log(proc, f"sssi-fault: hanging at {point}")
         assert c.call("status")["state"] != "idle"
         assert c.call("abort")["aborting"] is True
         end = collect_until(c, mid)[-1][0]
         assert end["final"] and end["type"] in ("result_ready", "error"), end
-        wait_idle_and_threads(c, threads_before)
-        still_serving(c, "after")
-        assert proc.poll() is None
 
 
 def test_sigterm_while_a_stage_hangs_stops_the_daemon(tmp_path, monkeypatch):
