@@ -30,14 +30,38 @@ class DaemonTimeout(DaemonError):
     pass
 
 
+#: Where the system service (sssi-capture.service, RuntimeDirectory=sssi-capture) keeps its sockets.
+SYSTEM_RUNTIME_DIR = Path("/run/sssi-capture")
+
+
 def discover(connect: str | None = None, events: str | None = None) -> tuple[str, str]:
-    """Endpoints: explicit, then SSSI_BIND/SSSI_EVENTS, then the running daemon's endpoints.json, then defaults."""
-    rt = Path(os.environ.get("SSSI_RUNTIME_DIR") or default_runtime_dir())
-    info = {}
-    try:
-        info = json.loads((rt / "endpoints.json").read_text())
-    except (OSError, ValueError):
-        pass
+    """Endpoints: explicit, then SSSI_BIND/SSSI_EVENTS, then a running daemon's endpoints.json, then defaults.
+
+    The endpoints.json looked at: the one in $SSSI_RUNTIME_DIR when that is set (and no other);
+    else this user's (``default_runtime_dir()``, what ``sssi serve`` run by hand writes), skipped
+    when the daemon that wrote it is gone, then the system service's in ``SYSTEM_RUNTIME_DIR``
+    (readable by members of the service's group).
+    """
+    explicit = os.environ.get("SSSI_RUNTIME_DIR")
+    rt = Path(explicit or default_runtime_dir())
+    info: dict[str, Any] = {}
+    for d in (rt,) if explicit else (rt, SYSTEM_RUNTIME_DIR):
+        try:
+            found = json.loads((d / "endpoints.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if not isinstance(found, dict):
+            continue
+        pid = found.get("pid")
+        if d == rt and isinstance(pid, int) and pid > 0:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                continue  # left behind by a daemon that was killed
+            except OSError:
+                pass  # alive, another user's
+        info = found
+        break
     cmd = connect or os.environ.get("SSSI_BIND") or info.get("command") or f"ipc://{rt}/cmd.sock"
     ev = events or os.environ.get("SSSI_EVENTS") or info.get("events") or f"ipc://{rt}/events.sock"
     return cmd, ev

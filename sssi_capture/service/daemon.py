@@ -100,10 +100,15 @@ class Daemon:
 
     # ------------------------------------------------------------------ sockets
     def _bind(self) -> None:
+        from . import systemd
+
         s = self.s
+        # As the system service (systemd made RuntimeDirectory=, owned by the service's group) members
+        # of that group may connect: folders 0750, ipc sockets 0660. Run by hand: this user only.
+        self.shared = systemd.runtime_directory() is not None
         for ep in (s.bind, s.events):
             if ep.startswith("ipc://"):
-                Path(ep[len("ipc://"):]).parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+                Path(ep[len("ipc://"):]).parent.mkdir(parents=True, exist_ok=True, mode=0o750 if self.shared else 0o700)
         self.cmd = self.ctx.socket(zmq.ROUTER)
         self.pub = self.ctx.socket(zmq.PUB)
         for sock in (self.cmd, self.pub):
@@ -114,8 +119,13 @@ class Daemon:
         self.pub.setsockopt(zmq.SNDHWM, 10000)
         if s.curve is not None:
             self._setup_curve()
-        self.cmd.bind(s.bind)
-        self.pub.bind(s.events)
+        # libzmq creates the ipc socket file in bind(2), on this thread, with the process umask.
+        old_umask = os.umask(0o117 if self.shared else 0o177)  # sockets 0660 / 0600
+        try:
+            self.cmd.bind(s.bind)
+            self.pub.bind(s.events)
+        finally:
+            os.umask(old_umask)
         self.pull = self.ctx.socket(zmq.PULL)
         self.pull.bind(_EVENTS_INPROC)
 
@@ -150,12 +160,19 @@ class Daemon:
             Path(self.s.pid_file).write_text(f"{os.getpid()}\n")
         ready = {"event": "ready", "pid": os.getpid(), "command": self.s.bind, "events": self.s.events,
                  "camera": self.s.camera, "version": __version__, "output_dir": str(self.s.output_dir.resolve())}
-        self.s.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
-        (self.s.runtime_dir / "endpoints.json").write_text(json.dumps(ready))
+        self.s.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o750 if self.shared else 0o700)
+        endpoints = self.s.runtime_dir / "endpoints.json"
+        endpoints.write_text(json.dumps(ready))
+        endpoints.chmod(0o640 if self.shared else 0o600)  # the service's group reads it to find the sockets
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
         print(json.dumps(ready), flush=True)
         log.info("ready", extra={"fields": ready})
+        from . import systemd
+
+        camera = (f"camera {self.s.camera} open" if self.driver is not None and self.driver.is_open
+                  else f"camera {self.s.camera} unavailable: {(self.last_error or {}).get('message', '?')}")
+        systemd.ready(f"{camera}; commands on {self.s.bind}")  # Type=notify: started once this arrives
         poller = zmq.Poller()
         poller.register(self.cmd, zmq.POLLIN)
         poller.register(self.pull, zmq.POLLIN)
@@ -192,6 +209,9 @@ class Daemon:
         self._signalled = True
 
     def _close(self) -> None:
+        from . import systemd
+
+        systemd.stopping("stopping")
         self._drop_camera()
         try:
             (self.s.runtime_dir / "endpoints.json").unlink(missing_ok=True)
