@@ -324,6 +324,8 @@ class Exposure:
 
     def _end_threads(self) -> None:
         """End the capture and registration threads, and count what was captured but never stacked."""
+        if self.abort.is_set() and self.stop_reason == StopReason.COMPLETE:
+            self.stop_reason = StopReason.ABORTED  # the ring may have closed before the loop saw the abort
         if not self.capture.stop():
             self.threads_left.append("sssi-capture")
         if not self.stages.close():

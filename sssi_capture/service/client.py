@@ -195,7 +195,7 @@ class Client:
                     on_event(ev)
                 if ev["type"] == "result_ready":
                     return self.result(name)[0]
-                if ev["type"] == "error" and ev["data"].get("code") not in ("frame_dropped", "raw_not_kept"):
+                if ev["type"] == "error" and ev.get("final"):  # other errors are reports; the exposure goes on
                     raise DaemonError(ev["data"].get("code", "error"), ev["data"].get("message", "?"))
             if time.monotonic() - last_status > 2.0:  # missed events: status still tells the truth
                 last_status = time.monotonic()
@@ -211,17 +211,19 @@ class Client:
 
 # ---------------------------------------------------------------------- CLI verbs
 def add_client_parsers(sub, func) -> None:
+    from ..cli import positive_float, positive_int
+
     def common(p):
         p.add_argument("--connect", default=None, help="command endpoint (default: the local daemon)")
         p.add_argument("--events", default=None, help="event endpoint")
-        p.add_argument("--timeout-s", type=float, default=5.0)
+        p.add_argument("--timeout-s", type=positive_float, default=5.0)
         p.set_defaults(func=func)
 
     p = sub.add_parser("expose", help="ask the daemon for one synthetic long exposure")
-    p.add_argument("--seconds", type=float, default=None, help="total exposure time (total_s)")
-    p.add_argument("--frames", type=int, default=None, help="number of frames (instead of --seconds)")
-    p.add_argument("--exposure-s", type=float, default=None)
-    p.add_argument("--interval-s", type=float, default=None)
+    p.add_argument("--seconds", type=positive_float, default=None, help="total exposure time")
+    p.add_argument("--frames", type=positive_int, default=None, help="number of frames (instead of --seconds)")
+    p.add_argument("--exposure-s", type=positive_float, default=None)
+    p.add_argument("--interval-s", type=positive_float, default=None)
     p.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     p.add_argument("--name", default=None)
     p.add_argument("--keep-raw", action="store_true")
@@ -229,7 +231,8 @@ def add_client_parsers(sub, func) -> None:
     p.add_argument("--bits", type=int, choices=[16, 32], default=32)
     common(p)
     p.set_defaults(client_cmd="expose")
-    for verb, helptext in (("status", "daemon state and exposure progress"), ("abort", "stop the running exposure")):
+    for verb, helptext in (("status", "daemon state and exposure progress"), ("abort", "stop the running exposure"),
+                           ("shutdown", "stop the daemon (a running exposure is saved as a partial result)")):
         q = sub.add_parser(verb, help=helptext)
         common(q)
         q.set_defaults(client_cmd=verb)
@@ -252,8 +255,8 @@ def cli_main(a) -> int:
         with Client(a.connect, a.events, timeout_s=a.timeout_s) as c:
             if a.client_cmd == "status":
                 print(json.dumps(c.call("status"), indent=2))
-            elif a.client_cmd == "abort":
-                print(json.dumps(c.call("abort")))
+            elif a.client_cmd in ("abort", "shutdown"):
+                print(json.dumps(c.call(a.client_cmd)))
             elif a.client_cmd == "config":
                 if a.action == "get":
                     print(json.dumps(c.call("get_config"), indent=2))
@@ -281,6 +284,16 @@ def _expose(c: Client, a) -> int:
             if v is not None}
     if "total_s" not in args and "n_frames" not in args:
         args["total_s"] = 1.0
+    from pydantic import ValidationError
+
+    from ..capture import ExposureRequest
+    from ..cli import explain
+
+    try:  # checked here too, so that errors name the flags, not the protocol's fields
+        ExposureRequest(**args)
+    except ValidationError as e:
+        print(f"sssi expose: error: {explain(e)}", file=sys.stderr)
+        return 2
     tty = sys.stderr.isatty()
 
     def show(ev):

@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
+from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
 from ..blurfill import BlurConfig
+from ..capture import PipelineConfig
 from ..sim.camera import FaultPlan
 from ..ringbuffer import OverflowPolicy
 from ..sim.scene import SimConfig
@@ -71,7 +72,9 @@ def _is_loopback_endpoint(ep: str) -> bool:
         return False  # an interface name or '*': network-facing
 
 
-_TOML: dict[str, Path | None] = {"path": None}
+# The parsed config file while load_settings() builds the settings (pydantic-settings asks for
+# sources through a classmethod, so the file cannot be passed in any other way).
+_FILE_VALUES: dict[str, Any] | None = None
 
 
 class DaemonSettings(BaseSettings):
@@ -90,6 +93,8 @@ class DaemonSettings(BaseSettings):
     preview_interval_s: float = Field(1.0, ge=0, description="0 disables live previews")
     heartbeat_s: float = Field(1.0, gt=0)
     shutdown_grace_s: float = Field(30.0, gt=0)
+    drain_budget_s: float = Field(0.5, ge=0, le=60, description="after an abort, frames already captured are "
+                                  "stacked for at most this long; the rest are reported as not stacked")
     fake: FakeCameraSettings = Field(default_factory=FakeCameraSettings)
     curve: CurveSettings | None = None
     stack: StackConfig = Field(default_factory=StackConfig)
@@ -100,9 +105,15 @@ class DaemonSettings(BaseSettings):
                                    env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
                                    file_secret_settings: PydanticBaseSettingsSource):
         sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
-        if _TOML["path"] is not None:
-            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=_TOML["path"]))
+        if _FILE_VALUES is not None:
+            sources.append(InitSettingsSource(settings_cls, init_kwargs=_FILE_VALUES))
         return tuple(sources)
+
+    @property
+    def pipeline(self) -> PipelineConfig:
+        return PipelineConfig(stack=self.stack, blur=self.blur, ring_capacity=self.ring_capacity,
+                              ring_policy=self.ring_policy, frame_timeout_s=self.frame_timeout_s,
+                              preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "DaemonSettings":
@@ -125,24 +136,30 @@ class SettingsError(ValueError):
 
 def load_settings(config_file: str | Path | None = None, **flags: Any) -> DaemonSettings:
     """Settings from ``config_file`` (TOML), ``SSSI_*`` variables and ``flags``; errors name the key."""
+    global _FILE_VALUES
+    values = None
     if config_file is not None:
         p = Path(config_file)
         if not p.is_file():
             raise SettingsError(f"config file {p} not found")
-        import tomllib
-
         try:
-            tomllib.loads(p.read_text())
+            import tomllib
+        except ImportError:  # Python 3.10: the same parser, as the tomli package
+            import tomli as tomllib
+        try:
+            values = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise SettingsError(f"config file {p} is not valid TOML: {e}") from None
-    _TOML["path"] = Path(config_file) if config_file else None
+    _FILE_VALUES = values
     try:
         return DaemonSettings(**{k: v for k, v in flags.items() if v is not None})
     except ValidationError as e:
         msgs = []
         for err in e.errors():
             loc = ".".join(str(x) for x in err["loc"])
-            msgs.append(f"unknown setting {loc!r}" if err["type"] == "extra_forbidden" else f"{loc}: {err['msg']}")
+            msg = err["msg"].removeprefix("Value error, ")
+            msgs.append(f"unknown setting {loc!r}" if err["type"] == "extra_forbidden" else
+                        f"{loc}: {msg}" if loc else msg)
         raise SettingsError("; ".join(msgs)) from None
     finally:
-        _TOML["path"] = None
+        _FILE_VALUES = None

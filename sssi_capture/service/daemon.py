@@ -1,7 +1,7 @@
 """``sssi serve``: the daemon beside the camera.
 
 One thread owns the sockets and answers every command at once; a worker thread runs
-the exposure (``sssi_capture.capture.run_exposure``) and sends its events through an
+the exposure (``sssi_capture.capture.Exposure``) and sends its events through an
 inproc PUSH socket, which this thread forwards to the PUB socket. So ``abort`` and
 ``status`` are answered within a poll tick even while frames are being stacked.
 """
@@ -19,12 +19,14 @@ from typing import Any
 
 import zmq
 
-from .. import __version__
-from ..capture import ExposureFailed, ExposureOutcome, ExposureRequest, run_exposure
+from .. import __version__, faults
+from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..drivers import CameraError, open_driver
 from ..drivers.base import UnsupportedSetting
+from ..frames import StageFailed, StopReason
 from ..output import OutputError, safe_output_base
 
+from .claim import EndpointBusy, EndpointClaim
 from .config import DaemonSettings, SettingsError, load_settings
 from .protocol import ProtocolError, event_message, parse_request, reply_error, reply_ok
 
@@ -69,7 +71,7 @@ def list_cameras(settings: DaemonSettings) -> list[dict[str, Any]]:
 
 
 class Daemon:
-    def __init__(self, settings: DaemonSettings):
+    def __init__(self, settings: DaemonSettings, driver=None):
         self.s = settings
         self.ctx = zmq.Context()
         self.state = "idle"
@@ -80,7 +82,7 @@ class Daemon:
         self.current_name: str | None = None
         self.results: dict[str, ExposureOutcome] = {}
         self.last_result: str | None = None
-        self.driver = None
+        self.driver = driver  # made (and its camera kind checked) before the daemon starts
         self.camera_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
         self.abort_evt = threading.Event()
@@ -95,6 +97,7 @@ class Daemon:
         if self.driver is None:
             self.driver = make_driver(self.s)
         if not self.driver.is_open:
+            faults.check("driver_open")
             self.driver.open()
             self.camera_settings = {k: v.to_dict() for k, v in self.driver.settings().items()}
 
@@ -227,10 +230,11 @@ class Daemon:
         log.info("stopped")
 
     # ------------------------------------------------------------------ events
-    def _publish(self, kind: str, msg_id: str | None, data: dict[str, Any], extra: bytes | None = None) -> None:
+    def _publish(self, kind: str, msg_id: str | None, data: dict[str, Any], extra: bytes | None = None,
+                 final: bool = False) -> None:
         self.event_seq += 1
         self.counters["events"] += 1
-        frames = [kind.encode(), event_message(kind, msg_id, self.event_seq, time.time(), data)]
+        frames = [kind.encode(), event_message(kind, msg_id, self.event_seq, time.time(), data, final)]
         if extra is not None:
             frames.append(extra)
         try:
@@ -259,7 +263,7 @@ class Daemon:
                 self.state = "closing"
             elif kind == "error":
                 self.last_error = data
-            self._publish(kind, body["id"], data, frames[2] if len(frames) > 2 else None)
+            self._publish(kind, body["id"], data, frames[2] if len(frames) > 2 else None, bool(body.get("final")))
 
     # ------------------------------------------------------------------ commands
     def _serve_commands(self) -> None:
@@ -338,7 +342,8 @@ class Daemon:
                 bool(self.driver.is_open), "exposure": {"id": self.current_id, "name": self.current_name,
                 **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
                 "last_result": self.last_result, "uptime_s": round(time.time() - self.started, 3),
-                "version": __version__, "pid": os.getpid(), "counters": dict(self.counters)}
+                "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
+                "threads": sorted(t.name for t in threading.enumerate())}
 
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:
@@ -379,30 +384,33 @@ class Daemon:
                 frames.append(extra)
             push.send_multipart(frames)
 
+        faults.watch(abort)
         try:
             try:
                 self._ensure_camera()
             except CameraError as e:
                 emit("error", {"code": "camera_unavailable", "message": str(e), "name": req.name}, final=True)
                 return
+            except Exception as e:  # a driver bug while opening: said, and the daemon goes on
+                self._drop_camera()
+                emit("error", {"code": "camera_unavailable", "message": str(StageFailed("driver_open", e)),
+                               "stage": "driver_open", "name": req.name}, final=True)
+                return
             try:
-                outcome = run_exposure(self.driver, req, self.s.output_dir, stack_config=self.s.stack,
-                                       blur_config=self.s.blur, emit=emit, abort=abort,
-                                       ring_capacity=self.s.ring_capacity, policy=self.s.ring_policy,
-                                       frame_timeout_s=self.s.frame_timeout_s,
-                                       preview_every_s=self.s.preview_interval_s)
+                outcome = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort).run()
                 self.results[outcome.name] = outcome
                 while len(self.results) > 100:
                     self.results.pop(next(iter(self.results)))
                 self.last_result = outcome.name
-                if outcome.stop_reason in ("disconnected", "camera_error", "stall"):
+                if outcome.stop_reason.camera_lost:
                     self._drop_camera()
                 emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
-                                      "stop_reason": outcome.stop_reason}, final=True)
+                                      "stop_reason": outcome.stop_reason.value}, final=True)
             except ExposureFailed as e:
-                if e.summary.get("stop_reason") in ("disconnected", "camera_error", "stall"):
+                if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
                     self._drop_camera()
-                emit("error", {"code": e.reason, "message": str(e), "name": req.name}, final=True)
+                emit("error", {"code": e.reason, "message": str(e), "name": req.name,
+                               **({"stage": e.stage} if e.stage else {})}, final=True)
             except OutputError as e:
                 emit("error", {"code": "bad_name", "message": str(e), "name": req.name}, final=True)
             except Exception as e:  # report, and keep serving
@@ -410,6 +418,7 @@ class Daemon:
                 emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name},
                      final=True)
         finally:
+            faults.unwatch(abort)
             emit("_done", {}, final=True)
             push.close()
             _release_freed_memory()
@@ -460,8 +469,18 @@ def main(args) -> int:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
     _setup_logging(settings.log_level)
+    try:  # an unknown camera kind or a missing optional package fails now, not at the first expose
+        driver = make_driver(settings)
+    except (CameraError, ImportError) as e:
+        print(f"sssi serve: error: --camera {settings.camera}: {e}", file=sys.stderr)
+        return 2
     try:
-        return Daemon(settings).run()
+        claim = EndpointClaim([settings.bind, settings.events])
+    except EndpointBusy as e:
+        print(f"sssi serve: error: {e}", file=sys.stderr)
+        return 1
+    try:
+        return Daemon(settings, driver).run()
     except zmq.ZMQError as e:
         print(f"sssi serve: error: cannot bind {settings.bind} / {settings.events}: {e}; is another daemon running?",
               file=sys.stderr)
@@ -469,3 +488,5 @@ def main(args) -> int:
     except SettingsError as e:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        claim.release()
