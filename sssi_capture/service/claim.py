@@ -31,7 +31,8 @@ class EndpointClaim:
             raise
 
     def _claim(self, sock: Path, ep: str) -> None:
-        sock.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        # As the daemon makes it: group-readable for the system service, private when run by hand.
+        sock.parent.mkdir(parents=True, exist_ok=True, mode=0o750 if os.environ.get("RUNTIME_DIRECTORY") else 0o700)
         lock = sock.with_name(sock.name + ".lock")
         fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
         try:
