@@ -36,6 +36,7 @@ class AlignResult:
     shift_px: float
     rotation_deg: float
     seed: np.ndarray  # centred working-scale 3x3, to start the next frame's search from
+    shift_xy_px: tuple[float, float] = (0.0, 0.0)  # where the reference's centre lands in the frame, minus it
 
 
 def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
@@ -271,10 +272,10 @@ class Aligner:
             if li > 0:
                 m[:2, 2] *= 2.0
         full = self.to_full(m)
-        shift = float(math.hypot(*(full[:2, 2] - (np.eye(2) - full[:2, :2]) @ self.full_center)))
+        dx, dy = (float(v) for v in full[:2, 2] - (np.eye(2) - full[:2, :2]) @ self.full_center)
         rot = math.degrees(math.atan2(full[1, 0], full[0, 0]))
         return AlignResult(matrix=full[:2].copy(), correlation=corr, iterations=total_it,
-                           shift_px=shift, rotation_deg=rot, seed=m)
+                           shift_px=math.hypot(dx, dy), rotation_deg=rot, seed=m, shift_xy_px=(dx, dy))
 
     def to_full(self, m_centered_small: np.ndarray) -> np.ndarray:
         """Working-scale centred map to full-resolution pixel map (3x3)."""

@@ -386,7 +386,8 @@ class Exposure:
         if "total" in rep.timings_ms:
             self._stack_ms.append(rep.timings_ms["total"])
         self.emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
-                                    "detail": rep.detail, "shift_px": rep.shift_px, "rotation_deg": rep.rotation_deg,
+                                    "detail": rep.detail, "shift_px": rep.shift_px, "shift_xy_px": rep.shift_xy_px,
+                                    "rotation_deg": rep.rotation_deg,
                                     "correlation": rep.correlation})
         done = len(st.reports)
         eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
@@ -449,6 +450,7 @@ class Exposure:
         }
         if self.keeper:
             sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
+        self.emit("writing", {"name": self.name})
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, bits=self.req.bits)

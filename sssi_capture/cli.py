@@ -262,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--events", default=None, help="event endpoint")
     s.add_argument("--output-dir", default=None)
     s.add_argument("--pid-file", default=None)
+    s.add_argument("--http", default=None, metavar="HOST:PORT",
+                   help="serve the live-view page (e.g. 127.0.0.1:8080; beyond loopback needs http_token)")
     s.set_defaults(func=cmd_serve)
 
     from sssi_capture.service.client import add_client_parsers

@@ -90,6 +90,7 @@ class FrameReport:
     detail: str | None = None
     matrix: list[list[float]] | None = None
     shift_px: float | None = None
+    shift_xy_px: list[float] | None = None  # the shift as x, y (its length is shift_px)
     rotation_deg: float | None = None
     correlation: float | None = None
     iterations: int | None = None

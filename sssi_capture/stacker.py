@@ -130,6 +130,7 @@ class IncrementalStacker:
         if self._aligner is None:
             self._start(pixels, small, frame)
             rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
+            rep.shift_xy_px = [0.0, 0.0]
             prep.matrix = np.eye(3)[:2]
             return prep
         seed = None
@@ -145,6 +146,7 @@ class IncrementalStacker:
             return self._refuse(prep, "divergence", str(e).strip().splitlines()[-1])
         rep.correlation, rep.iterations = res.correlation, res.iterations
         rep.shift_px, rep.rotation_deg = res.shift_px, res.rotation_deg
+        rep.shift_xy_px = [round(res.shift_xy_px[0], 4), round(res.shift_xy_px[1], 4)]
         rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
         if res.shift_px > self._aligner.max_shift_px:
             return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "

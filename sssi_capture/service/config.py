@@ -11,7 +11,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
 from ..blurfill import BlurConfig
@@ -72,6 +72,29 @@ def _is_loopback_endpoint(ep: str) -> bool:
         return False  # an interface name or '*': network-facing
 
 
+def parse_http_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6, or ``PORT`` alone for 127.0.0.1) for the live-view page."""
+    host, sep, port = text.strip().rpartition(":")
+    if not sep:
+        host, port = "127.0.0.1", text.strip()
+    host = host.strip("[]") or "127.0.0.1"
+    if host == "localhost":
+        host = "127.0.0.1"
+    try:
+        ipaddress.ip_address(host)
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"http {text!r}: give HOST:PORT with an IP address, e.g. 127.0.0.1:8080 (this machine only), "
+                         "0.0.0.0:8080 (every network, needs http_token) or this machine's LAN address") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"http {text!r}: port must be 0-65535 (0: any free port)")
+    return host, p
+
+
+def http_is_loopback(host: str) -> bool:
+    return ipaddress.ip_address(host).is_loopback
+
+
 # The parsed config file while load_settings() builds the settings (pydantic-settings asks for
 # sources through a classmethod, so the file cannot be passed in any other way).
 _FILE_VALUES: dict[str, Any] | None = None
@@ -97,6 +120,10 @@ class DaemonSettings(BaseSettings):
                                   "stacked for at most this long; the rest are reported as not stacked")
     fake: FakeCameraSettings = Field(default_factory=FakeCameraSettings)
     curve: CurveSettings | None = None
+    http: str | None = Field(None, description="HOST:PORT of the live-view page (off by default); beyond "
+                             "loopback only with http_token")
+    http_token: SecretStr | None = Field(None, description="access token for the page; without one a new token is "
+                                         "made at each start (loopback only)")
     stack: StackConfig = Field(default_factory=StackConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
 
@@ -108,6 +135,15 @@ class DaemonSettings(BaseSettings):
         if _FILE_VALUES is not None:
             sources.append(InitSettingsSource(settings_cls, init_kwargs=_FILE_VALUES))
         return tuple(sources)
+
+    @field_validator("http_token")
+    @classmethod
+    def _token_shape(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is not None and not (len(v.get_secret_value()) >= 16 and
+                                  all(ch.isascii() and (ch.isalnum() or ch in "-_.~") for ch in v.get_secret_value())):
+            raise ValueError("use at least 16 letters, digits, '-', '_', '.' or '~', for example the output of "
+                             "python3 -c 'import secrets; print(secrets.token_urlsafe(24))'")
+        return v
 
     @property
     def pipeline(self) -> PipelineConfig:
@@ -127,6 +163,16 @@ class DaemonSettings(BaseSettings):
             if not _is_loopback_endpoint(ep) and self.curve is None:
                 raise ValueError(f"refusing to bind {ep} beyond this machine without CURVE keys: set [curve] "
                                  "server_secret_file and clients_dir, or bind to ipc:// or 127.0.0.1")
+        if self.http is not None:
+            host, _port = parse_http_address(self.http)
+            if not http_is_loopback(host) and self.http_token is None:
+                raise ValueError(f"refusing to serve the live-view page on {self.http} beyond this machine without an "
+                                 "access token: set http_token (or SSSI_HTTP_TOKEN), or use 127.0.0.1:PORT")
+            if self.curve is not None:
+                raise ValueError("http: the live-view page talks to the daemon's own sockets, which CURVE closes to it; "
+                                 "leave [curve] out (bind commands to ipc://, the default) to use http")
+            if "preview_interval_s" not in self.model_fields_set:
+                self.preview_interval_s = 0.5  # the page refreshes at least twice a second
         return self
 
 

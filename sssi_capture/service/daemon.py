@@ -29,6 +29,7 @@ from ..output import OutputError, safe_output_base
 from .claim import EndpointBusy, EndpointClaim
 from .config import DaemonSettings, SettingsError, load_settings
 from .protocol import ProtocolError, event_message, parse_request, reply_error, reply_ok
+from .web.launch import WebUnavailable
 
 log = logging.getLogger("sssi.daemon")
 _EVENTS_INPROC = "inproc://sssi-events"
@@ -90,6 +91,7 @@ class Daemon:
         self.event_seq = 0
         self.counters = {"requests": 0, "errors": 0, "events": 0}
         self._signalled = False
+        self.web = None  # the live-view page's process (service/web), with --http
 
     # ------------------------------------------------------------------ camera
     def _ensure_camera(self) -> None:
@@ -154,6 +156,15 @@ class Daemon:
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
         self._bind()
+        if self.s.http:  # its own process, a client of the sockets just bound; fails here on a busy port
+            from .web import WebSide
+
+            try:
+                self.web = WebSide(self.s)
+                self.web.start()
+            except BaseException:
+                self._close()
+                raise
         try:
             self._ensure_camera()
         except Exception as e:
@@ -163,6 +174,8 @@ class Daemon:
             Path(self.s.pid_file).write_text(f"{os.getpid()}\n")
         ready = {"event": "ready", "pid": os.getpid(), "command": self.s.bind, "events": self.s.events,
                  "camera": self.s.camera, "version": __version__, "output_dir": str(self.s.output_dir.resolve())}
+        if self.web is not None:
+            ready["http"] = self.web.url  # with its ?token=; the log below gets it without
         self.s.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o750 if self.shared else 0o700)
         endpoints = self.s.runtime_dir / "endpoints.json"
         endpoints.write_text(json.dumps(ready))
@@ -170,7 +183,9 @@ class Daemon:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
         print(json.dumps(ready), flush=True)
-        log.info("ready", extra={"fields": ready})
+        log.info("ready", extra={"fields": {**ready, **({"http": self.web.page_url} if self.web else {})}})
+        if self.web is not None:
+            self.web.announce()
         from . import systemd
 
         camera = (f"camera {self.s.camera} open" if self.driver is not None and self.driver.is_open
@@ -192,6 +207,8 @@ class Daemon:
                 if now >= next_beat:
                     next_beat = now + self.s.heartbeat_s
                     self._publish("heartbeat", None, {"state": self.state, "uptime_s": round(time.time() - self.started, 1)})
+                    if self.web is not None:
+                        self.web.check()
                 if self._signalled and not self.stopping:
                     log.info("signal received: stopping, saving any partial result")
                     self.stopping = True
@@ -215,6 +232,8 @@ class Daemon:
         from . import systemd
 
         systemd.stopping("stopping")
+        if self.web is not None:
+            self.web.stop()  # while the event socket is still open: pages get the last events
         self._drop_camera()
         try:
             (self.s.runtime_dir / "endpoints.json").unlink(missing_ok=True)
@@ -259,8 +278,8 @@ class Daemon:
                 continue
             if kind == "progress":
                 self.progress = data
-            elif kind == "closing":
-                self.state = "closing"
+            elif kind in ("closing", "writing"):
+                self.state = kind
             elif kind == "error":
                 self.last_error = data
             self._publish(kind, body["id"], data, frames[2] if len(frames) > 2 else None, bool(body.get("final")))
@@ -464,7 +483,7 @@ def main(args) -> int:
     """Entry point for ``sssi serve`` (args from the CLI parser)."""
     try:
         settings = load_settings(args.config, camera=args.camera, bind=args.bind, events=args.events,
-                                 output_dir=args.output_dir, pid_file=args.pid_file)
+                                 output_dir=args.output_dir, pid_file=args.pid_file, http=getattr(args, "http", None))
     except SettingsError as e:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
@@ -485,7 +504,7 @@ def main(args) -> int:
         print(f"sssi serve: error: cannot bind {settings.bind} / {settings.events}: {e}; is another daemon running?",
               file=sys.stderr)
         return 1
-    except SettingsError as e:
+    except (SettingsError, WebUnavailable) as e:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
     finally:

@@ -1,0 +1,359 @@
+// sssi live view: one WebSocket for what the daemon says (JSON batches, then a JPEG after each
+// "preview"), POSTs for what the page asks. Nothing is loaded from anywhere else.
+"use strict";
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const MAX_FRAMES = 20000;
+  // What the page shows, also read by the tests and the benchmark.
+  const view = window.sssiView = {
+    state: "unknown", wsOpen: false, hello: 0, previews: [], shownSeq: -1, frames: [], progress: null,
+    exposure: null, result: null, errors: [], refused: null,
+  };
+  let ws = null, backoff = 500, pendingPreview = null, liveUrl = null, renderQueued = false, lastPlot = 0;
+
+  // ------------------------------------------------------------------ messages
+  function message(text, kind) {
+    const m = $("message");
+    m.textContent = text;
+    m.className = kind || "";
+    m.hidden = !text;
+  }
+
+  async function api(path, body) {
+    const opts = body === undefined ? {credentials: "same-origin"} :
+      {method: "POST", credentials: "same-origin", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)};
+    const r = await fetch(path, opts);
+    let j = null;
+    try { j = await r.json(); } catch (e) { /* not JSON */ }
+    if (!r.ok) throw new Error((j && j.error && j.error.message) || `${r.status} ${r.statusText}`);
+    return j;
+  }
+
+  // ------------------------------------------------------------------ the socket
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    ws = new WebSocket(`${proto}//${location.host}/ws`);
+    ws.binaryType = "blob";
+    ws.onopen = () => { backoff = 500; view.wsOpen = true; $("link").textContent = "live"; };
+    ws.onmessage = (ev) => {
+      if (typeof ev.data === "string") onBatch(JSON.parse(ev.data));
+      else onPreview(ev.data);
+    };
+    ws.onclose = async () => {
+      view.wsOpen = false;
+      $("link").textContent = "reconnecting…";
+      try {
+        await api("/api/state");
+      } catch (e) {  // refused (token) or the daemon is gone
+        view.refused = e.message;
+        message(e.message);
+      }
+      setTimeout(connect, backoff);
+      backoff = Math.min(backoff * 2, 10000);
+    };
+  }
+
+  function onBatch(items) {
+    for (const m of items) {
+      switch (m.type) {
+        case "hello":
+          view.hello += 1;
+          view.state = m.state;
+          view.exposure = m.exposure;
+          view.progress = m.progress;
+          view.frames = m.frames;
+          view.errors = m.errors;
+          if (m.result) showResult(m.result);
+          if (!m.daemon_reachable) message("the daemon is not answering yet", "info");
+          break;
+        case "state": view.state = m.state; break;
+        case "exposure_started":
+          view.exposure = m; view.frames = []; view.progress = null; view.errors = []; view.shownSeq = -1;
+          message(`exposing ${m.name}`, "info");
+          break;
+        case "frame":
+          view.frames.push(m);
+          if (view.frames.length > MAX_FRAMES) view.frames.splice(0, view.frames.length - MAX_FRAMES);
+          break;
+        case "progress": view.progress = m; break;
+        case "preview": pendingPreview = m; break;
+        case "closing": view.state = "closing"; break;
+        case "writing": view.state = "writing"; break;
+        case "error":
+          view.errors.push(m);
+          if (m.final || m.code === "stage_failed") message(m.message);
+          break;
+        case "result":
+          showResult(m);
+          loadResults();
+          message(`${m.name}: ${m.partial ? "partial result (" + m.stop_reason + ")" : "done"}`, "info");
+          break;
+      }
+    }
+    queueRender();
+  }
+
+  function onPreview(blob) {
+    const meta = pendingPreview || {seq: -1, t_unix_s: null, bytes: blob.size};
+    pendingPreview = null;
+    const url = URL.createObjectURL(blob);
+    const img = new Image();
+    img.src = url;
+    img.decode().then(() => {
+      if (meta.seq !== -1 && meta.seq < view.shownSeq) { URL.revokeObjectURL(url); return; }  // decoded late
+      const live = $("live");
+      live.src = url;
+      live.hidden = false;
+      $("nopicture").hidden = true;
+      if (liveUrl) URL.revokeObjectURL(liveUrl);
+      liveUrl = url;
+      const mean = histogram(img);
+      requestAnimationFrame(() => {
+        view.shownSeq = meta.seq;
+        live.dataset.seq = String(meta.seq);
+        view.previews.push({seq: meta.seq, shown_unix_ms: performance.timeOrigin + performance.now(),
+                            published_unix_s: meta.t_unix_s, bytes: blob.size, mean: mean, state: view.state});
+        if (view.previews.length > 2000) view.previews.shift();
+      });
+    }).catch(() => URL.revokeObjectURL(url));
+  }
+
+  // ------------------------------------------------------------------ drawing
+  function queueRender() {
+    if (!renderQueued) { renderQueued = true; requestAnimationFrame(render); }
+  }
+
+  const fmt = (v, d) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+
+  function render() {
+    renderQueued = false;
+    const st = $("state");
+    st.textContent = view.state;
+    st.dataset.state = view.state;
+    const busy = view.state !== "idle";
+    $("start").disabled = busy;
+    $("abort").disabled = !busy || view.state === "writing";
+    const p = view.progress;
+    $("frames").textContent = p ? (p.expected ? `${p.frames} / ${p.expected}` : `${p.frames}`) : "–";
+    $("accepted").textContent = p ? `${p.accepted}` : "–";
+    $("integrated").textContent = p ? `${fmt(p.integrated_s, 3)} s` : "–";
+    $("eta").textContent = p && p.eta_s !== null && busy ? `${fmt(p.eta_s, 1)} s` : "–";
+    $("bar").style.width = p && p.expected ? `${Math.min(100, 100 * p.frames / p.expected)}%` : (busy ? "0" : "100%");
+    const now = performance.now();
+    if (now - lastPlot > 200) { lastPlot = now; plots(); table(); } else setTimeout(queueRender, 220);
+  }
+
+  function table() {
+    const body = $("reports").tBodies[0];
+    const rows = view.frames.slice(-40).reverse();
+    const t0 = view.frames.length && view.frames[0].t_start_s !== null ? view.frames[0].t_start_s : 0;
+    body.replaceChildren(...rows.map((f) => {
+      const tr = document.createElement("tr");
+      const cells = [f.seq, f.t_start_s === null ? "–" : fmt(f.t_start_s - t0, 3),
+        f.accepted ? "accepted" : `rejected: ${f.reason}${f.detail ? " (" + f.detail + ")" : ""}`,
+        fmt(f.shift_px, 2), fmt(f.rotation_deg, 3), fmt(f.correlation, 3)];
+      cells.forEach((c, i) => {
+        const td = document.createElement("td");
+        td.textContent = c;
+        if (i === 2) td.className = f.accepted ? "ok" : "bad";
+        tr.appendChild(td);
+      });
+      return tr;
+    }));
+  }
+
+  function sized(canvas) {
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.max(50, Math.round(canvas.clientWidth * dpr)), h = Math.max(30, Math.round(canvas.clientHeight * dpr));
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+    const g = canvas.getContext("2d");
+    g.setTransform(1, 0, 0, 1, 0, 0);
+    g.clearRect(0, 0, w, h);
+    return [g, w, h, dpr];
+  }
+
+  function plot(canvas, series, fixedY) {
+    const [g, w, h, dpr] = sized(canvas);
+    const pts = series.flatMap((s) => s.points);
+    if (!pts.length) return;
+    let [x0, x1] = [Math.min(...pts.map((p) => p[0])), Math.max(...pts.map((p) => p[0]))];
+    let [y0, y1] = fixedY || [Math.min(...pts.map((p) => p[1])), Math.max(...pts.map((p) => p[1]))];
+    if (x1 - x0 < 1e-9) x1 = x0 + 1;
+    if (y1 - y0 < 1e-9) { y0 -= 0.5; y1 += 0.5; }
+    const pad = 4 * dpr, left = 34 * dpr;
+    const X = (x) => left + (x - x0) / (x1 - x0) * (w - left - pad);
+    const Y = (y) => h - pad - (y - y0) / (y1 - y0) * (h - 2 * pad);
+    g.font = `${10 * dpr}px system-ui, sans-serif`;
+    g.fillStyle = "#9aa3ad";
+    g.fillText(y1.toFixed(2), 2, pad + 8 * dpr);
+    g.fillText(y0.toFixed(2), 2, h - pad);
+    g.strokeStyle = "#2c333b";
+    g.beginPath(); g.moveTo(left, Y(Math.max(y0, Math.min(y1, 0)))); g.lineTo(w - pad, Y(Math.max(y0, Math.min(y1, 0)))); g.stroke();
+    for (const s of series) {
+      g.strokeStyle = s.color; g.lineWidth = 1.5 * dpr;
+      g.beginPath();
+      s.points.forEach((p, i) => (i ? g.lineTo(X(p[0]), Y(p[1])) : g.moveTo(X(p[0]), Y(p[1]))));
+      g.stroke();
+    }
+    g.fillStyle = "#ff6b6b";
+    for (const p of series[0].rejected || []) g.fillRect(X(p) - 2 * dpr, h - pad - 4 * dpr, 4 * dpr, 4 * dpr);
+  }
+
+  function plots() {
+    const fr = view.frames;
+    const t = (f, i) => (f.t_start_s === null ? i : f.t_start_s - (fr[0].t_start_s || 0));
+    const ok = fr.map((f, i) => [f, i]).filter(([f]) => f.accepted && f.shift_xy_px);
+    plot($("trajectory"), [
+      {color: "#4ea1ff", points: ok.map(([f, i]) => [t(f, i), f.shift_xy_px[0]]),
+       rejected: fr.map((f, i) => [f, i]).filter(([f]) => !f.accepted).map(([f, i]) => t(f, i))},
+      {color: "#ffb347", points: ok.map(([f, i]) => [t(f, i), f.shift_xy_px[1]])},
+    ]);
+    plot($("correlation"), [{color: "#54c47a", points: fr.map((f, i) => [f, i]).filter(([f]) => f.correlation !== null)
+      .map(([f, i]) => [t(f, i), f.correlation])}], [Math.min(0.5, ...fr.map((f) => f.correlation ?? 1)), 1]);
+  }
+
+  // A histogram of the picture (the sRGB preview, as a camera's screen shows it); returns its mean level.
+  const scratch = document.createElement("canvas");
+  function histogram(img) {
+    const sw = 160, sh = Math.max(1, Math.round(160 * img.naturalHeight / Math.max(1, img.naturalWidth)));
+    scratch.width = sw; scratch.height = sh;
+    const sg = scratch.getContext("2d", {willReadFrequently: true});
+    sg.drawImage(img, 0, 0, sw, sh);
+    const px = sg.getImageData(0, 0, sw, sh).data;
+    const bins = [new Uint32Array(64), new Uint32Array(64), new Uint32Array(64)];
+    let sum = 0;
+    for (let i = 0; i < px.length; i += 4) {
+      bins[0][px[i] >> 2]++; bins[1][px[i + 1] >> 2]++; bins[2][px[i + 2] >> 2]++;
+      sum += px[i] + px[i + 1] + px[i + 2];
+    }
+    const [g, w, h] = sized($("histogram"));
+    const peak = Math.max(1, ...bins.flatMap((b) => Array.from(b.slice(1, 63))));
+    g.globalCompositeOperation = "lighter";
+    ["#d04040", "#40b040", "#4060e0"].forEach((c, k) => {
+      g.fillStyle = c;
+      bins[k].forEach((n, i) => {
+        const bh = Math.min(h, h * n / peak);
+        g.fillRect(i * w / 64, h - bh, w / 64 + 0.5, bh);
+      });
+    });
+    g.globalCompositeOperation = "source-over";
+    return sum / (px.length / 4 * 3);
+  }
+
+  // ------------------------------------------------------------------ results
+  function fileLinks(files) {
+    const out = [];
+    for (const [key, label] of [["tiff", "TIFF"], ["fits", "FITS"], ["preview", "JPEG"], ["sidecar", "sidecar"]]) {
+      if (!files[key]) continue;
+      const a = document.createElement("a");
+      a.href = `/files/${encodeURIComponent(files[key])}`;
+      a.textContent = label;
+      a.dataset.file = key;
+      a.download = files[key];
+      out.push(a);
+    }
+    return out;
+  }
+
+  function showResult(r) {
+    view.result = r;
+    $("result").hidden = false;
+    $("noresult").hidden = true;
+    const s = r.summary || {};
+    $("result-title").textContent = `${r.name}: ${r.partial ? "partial (" + r.stop_reason + ")" : "complete"}` +
+      (s.frames_accepted !== undefined ? `, ${s.frames_accepted} of ${s.frames_seen} frames stacked` : "");
+    $("result").dataset.name = r.name;
+    if (r.files.preview) $("result-preview").src = `/files/${encodeURIComponent(r.files.preview)}?v=${Date.now()}`;
+    $("result-links").replaceChildren(...fileLinks(r.files));
+  }
+
+  async function loadResults() {
+    let j;
+    try { j = await api("/api/results"); } catch (e) { message(e.message); return; }
+    $("results").replaceChildren(...j.results.map((r) => {
+      const li = document.createElement("li");
+      li.dataset.name = r.name;
+      const b = document.createElement("button");
+      b.type = "button"; b.className = "linklike"; b.textContent = r.name;
+      b.onclick = () => showResult({name: r.name, partial: !!r.partial, stop_reason: r.partial ? "partial" : "complete",
+                                    files: r.files, summary: {}});
+      li.appendChild(b);
+      if (r.partial) { const t = document.createElement("span"); t.className = "tag"; t.textContent = "partial"; li.appendChild(t); }
+      const when = document.createElement("div");
+      when.className = "when";
+      when.textContent = `${new Date(r.modified_unix_s * 1000).toLocaleString()} · ${(r.size_bytes / 1e6).toFixed(1)} MB `;
+      when.append(...fileLinks(r.files));
+      li.appendChild(when);
+      return li;
+    }));
+  }
+
+  // ------------------------------------------------------------------ controls
+  $("expose-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const unit = $("length-unit").value, n = Number($("length").value);
+    const body = {blur_fill: $("blur_fill").value};
+    body[unit] = unit === "n_frames" ? Math.round(n) : n;
+    for (const k of ["exposure_s", "interval_s"]) if ($(k).value !== "") body[k] = Number($(k).value);
+    if ($("name").value.trim()) body.name = $("name").value.trim();
+    try {
+      const j = await api("/api/expose", body);
+      message(`started ${j.result.name}`, "info");
+    } catch (e) { message(e.message); }
+  });
+
+  $("abort").addEventListener("click", async () => {
+    try {
+      const j = await api("/api/abort", {});
+      message(j.result.aborting ? `aborting ${j.result.name}: the frames so far are being saved` : "nothing to abort", "info");
+    } catch (e) { message(e.message); }
+  });
+
+  let cameraSettings = {};
+  async function loadCamera() {
+    let j;
+    try { j = await api("/api/config"); } catch (e) { $("camera-fields").textContent = e.message; return; }
+    cameraSettings = j.result.settings || {};
+    const rows = Object.entries(cameraSettings).map(([name, s]) => {
+      const label = document.createElement("label");
+      label.textContent = name.replace(/_/g, " ").replace(/ s$/, ", s").replace(/ db$/, ", dB") + " ";
+      let input;
+      if (s.choices && s.choices.length) {
+        input = document.createElement("select");
+        for (const c of s.choices) { const o = document.createElement("option"); o.value = o.textContent = c; input.appendChild(o); }
+      } else {
+        input = document.createElement("input");
+        input.type = (s.kind === "float" || s.kind === "int") ? "number" : "text";
+        if (input.type === "number") { input.step = s.kind === "int" ? "1" : "any"; if (s.min !== null && s.min !== undefined) input.min = s.min; if (s.max !== null && s.max !== undefined) input.max = s.max; }
+      }
+      input.value = s.value === null || s.value === undefined ? "" : s.value;
+      input.name = name;
+      input.dataset.kind = s.kind || "";
+      input.disabled = !!s.readonly;
+      label.appendChild(input);
+      return label;
+    });
+    $("camera-fields").replaceChildren(...rows);
+  }
+  $("camera").addEventListener("toggle", () => { if ($("camera").open) loadCamera(); });
+  $("camera-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const values = {};
+    for (const input of $("camera-fields").querySelectorAll("input, select")) {
+      if (input.disabled) continue;
+      const old = cameraSettings[input.name] ? cameraSettings[input.name].value : undefined;
+      if (String(old ?? "") === input.value) continue;
+      values[input.name] = input.type === "number" ? Number(input.value) : input.value;
+    }
+    if (!Object.keys(values).length) { message("no setting changed", "info"); return; }
+    try {
+      await api("/api/config", {values});
+      message(`camera set: ${Object.entries(values).map(([k, v]) => k + "=" + v).join(", ")}`, "info");
+      loadCamera();
+    } catch (e) { message(e.message); }
+  });
+
+  window.addEventListener("resize", () => { lastPlot = 0; queueRender(); });
+  connect();
+  loadResults();
+})();
