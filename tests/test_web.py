@@ -1,0 +1,605 @@
+"""The live-view page (sssi_capture/service/web/): a real daemon with --http, its real web
+process, and a real browser (Debian's chromium and chromedriver, driven by selenium)."""
+from __future__ import annotations
+
+import http.client
+import http.server
+import json
+import os
+import pty
+import re
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import pytest
+
+from conftest import require_or_skip
+from daemon_util import running_daemon, wait_for_log, write_toml
+
+try:
+    import starlette  # noqa: F401
+    import uvicorn  # noqa: F401
+    import websockets.sync.client as ws_client
+    from websockets.exceptions import InvalidStatus
+except ImportError as e:
+    require_or_skip(f"the web extra is not installed ({e}): pip install -e '.[test]'")
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+CHROME_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                "--window-size=1280,1000"]
+
+
+# ---------------------------------------------------------------------- helpers
+class Web:
+    """A running daemon with the page: its link (with token), base address, token and cookie name."""
+
+    def __init__(self, proc, ready, client):
+        self.proc, self.ready, self.c = proc, ready, client
+        self.url = ready["http"]
+        parts = urlsplit(self.url)
+        self.host, self.port = parts.hostname, parts.port
+        self.base = f"http://{parts.netloc}"
+        self.token = parts.query.removeprefix("token=")
+        self.cookie = f"sssi_token_{self.port}={self.token}"
+        self.out = Path(ready["output_dir"])
+
+    def request(self, method: str, path: str, headers: dict | None = None, body: bytes | str | None = None):
+        """A raw request (the path is sent exactly as given, nothing normalised)."""
+        conn = http.client.HTTPConnection(self.host, self.port, timeout=10)
+        try:
+            conn.request(method, path, body=body, headers=headers or {})
+            r = conn.getresponse()
+            return r.status, {k.lower(): v for k, v in r.getheaders()}, r.read()
+        finally:
+            conn.close()
+
+    def api(self, method: str, path: str, body=None, origin: str | None = "self", cookie: bool = True,
+            bearer: str | None = None, ctype: str = "application/json"):
+        h = {}
+        if cookie:
+            h["Cookie"] = self.cookie
+        if bearer is not None:
+            h["Authorization"] = f"Bearer {bearer}"
+        if origin is not None:
+            h["Origin"] = self.base if origin == "self" else origin
+        if body is not None:
+            h["Content-Type"] = ctype
+            body = body if isinstance(body, (bytes, str)) else json.dumps(body)
+        status, headers, raw = self.request(method, path, h, body)
+        try:
+            return status, json.loads(raw)
+        except ValueError:
+            return status, raw
+
+    def state(self) -> dict:
+        status, st = self.api("GET", "/api/state")
+        assert status == 200, st
+        return st
+
+
+@contextmanager
+def web_daemon(tmp_path, config: dict | None = None, **kw):
+    cfg = {"http": "127.0.0.1:0", **(config or {})}
+    with running_daemon(tmp_path, config=cfg, **kw) as (proc, ready, c):
+        yield Web(proc, ready, c)
+
+
+@pytest.fixture
+def browsers(tmp_path):
+    """``make()`` opens a fresh headless chromium (its own profile under tmp_path); all are closed after."""
+    if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
+        require_or_skip("Debian's chromium and chromium-driver are not installed: apt-get install chromium chromium-driver")
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        require_or_skip("selenium is not installed: pip install -e '.[test]'")
+    made = []
+
+    def make():
+        o = webdriver.ChromeOptions()
+        o.binary_location = CHROMIUM
+        for f in CHROME_FLAGS:
+            o.add_argument(f)
+        o.add_argument(f"--user-data-dir={tmp_path / f'chrome-profile-{len(made)}'}")
+        d = webdriver.Chrome(service=Service(CHROMEDRIVER), options=o)
+        d.set_script_timeout(20)
+        made.append(d)
+        return d
+
+    yield make
+    for d in made:
+        try:
+            d.quit()
+        except Exception:
+            pass
+
+
+def wait_js(d, expr: str, timeout_s: float = 30.0, what: str | None = None):
+    """Polls ``return (expr)`` in the page until it is truthy; returns its value."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        last = d.execute_script(f"return ({expr});")
+        if last:
+            return last
+        time.sleep(0.05)
+    view = d.execute_script("return JSON.stringify({state: window.sssiView && sssiView.state, "
+                            "previews: window.sssiView && sssiView.previews.length, "
+                            "message: document.getElementById('message').textContent})")
+    raise AssertionError(f"page never showed {what or expr} within {timeout_s} s (last {last!r}; {view})")
+
+
+def open_page(d, web: Web) -> None:
+    d.get(web.url)
+    assert urlsplit(d.current_url).path == "/" and "token=" not in d.current_url  # the token left the address bar
+    wait_js(d, "window.sssiView && sssiView.wsOpen && sssiView.hello >= 1 && sssiView.state === 'idle'",
+            what="an idle daemon")
+
+
+def click(d, element_id: str) -> None:
+    d.find_element("id", element_id).click()
+
+
+def fill(d, element_id: str, value) -> None:
+    el = d.find_element("id", element_id)
+    if el.tag_name == "select":
+        from selenium.webdriver.support.ui import Select
+
+        Select(el).select_by_value(str(value))
+    else:
+        el.clear()
+        el.send_keys(str(value))
+
+
+def previews_while_exposing(d) -> list[dict]:
+    return d.execute_script("return sssiView.previews.filter(p => p.state === 'exposing');")
+
+
+def fetch_in_page(d, path: str) -> dict:
+    """The page's own fetch (its cookie, its origin): status, length and the first bytes."""
+    return d.execute_async_script("""
+        const done = arguments[arguments.length - 1];
+        fetch(arguments[0]).then(async r => {
+            const b = new Uint8Array(await r.arrayBuffer());
+            done({status: r.status, length: b.length, head: Array.from(b.slice(0, 4))});
+        }).catch(e => done({error: String(e)}));""", path)
+
+
+# ---------------------------------------------------------------------- the page drives the camera
+def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_another(tmp_path, browsers):
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)
+        fill(d, "length", 3)  # seconds: 150 frames of the simulated camera at 50 fps
+        fill(d, "length-unit", "total_s")
+        fill(d, "name", "from_page")
+        click(d, "start")
+        wait_js(d, "sssiView.state === 'exposing'", what="the exposure started from the page")
+        # The picture changes while the frames come in: several previews, different pictures.
+        wait_js(d, "new Set(sssiView.previews.filter(p => p.state === 'exposing').map(p => p.mean.toFixed(3))).size >= 3",
+                what="three different pictures during the exposure")
+        shown = previews_while_exposing(d)
+        assert len({p["seq"] for p in shown}) >= 3
+        assert d.execute_script("return document.getElementById('live').naturalWidth") > 0
+        # The frame reports and their plot.
+        wait_js(d, "document.querySelectorAll('#reports tbody tr').length >= 5", what="frame reports")
+        assert "accepted" in d.find_element("css selector", "#reports tbody tr td:nth-child(3)").text
+        # Then the result, with its links; the TIFF comes down through the page's own session.
+        href = wait_js(d, "(document.querySelector('#result[data-name=\"from_page\"] a[data-file=\"tiff\"]') || {}).href",
+                       timeout_s=60, what="the result's TIFF link")
+        assert urlsplit(href).path == "/files/from_page.tiff"
+        got = fetch_in_page(d, "/files/from_page.tiff")
+        assert got["status"] == 200 and got["head"] == [0x49, 0x49, 0x2A, 0x00]  # little-endian TIFF
+        assert got["length"] == (web.out / "from_page.tiff").stat().st_size
+        assert fetch_in_page(d, "/files/from_page.json")["status"] == 200
+        res, _ = web.c.result("from_page")
+        assert res["partial"] is False
+        title = d.find_element("id", "result-title").text
+        assert f"{res['summary']['frames_accepted']} of {res['summary']['frames_seen']} frames" in title
+        assert d.execute_script("return sssiView.frames.length") == res["summary"]["frames_seen"]
+        wait_js(d, "document.querySelector('#results li[data-name=\"from_page\"]')", what="the earlier-results list")
+
+        # A second, long exposure, aborted from the page: its partial result appears.
+        fill(d, "length-unit", "n_frames")
+        fill(d, "length", 5000)
+        fill(d, "name", "aborted_from_page")
+        click(d, "start")
+        wait_js(d, "sssiView.state === 'exposing' && sssiView.exposure.name === 'aborted_from_page' "
+                   "&& sssiView.frames.length >= 3", what="the second exposure running")
+        click(d, "abort")
+        wait_js(d, "document.querySelector('#result[data-name=\"aborted_from_page\"]')", timeout_s=60,
+                what="the aborted exposure's result")
+        assert "partial (aborted)" in d.find_element("id", "result-title").text
+        res2, _ = web.c.result("aborted_from_page")
+        assert res2["stop_reason"] == "aborted" and 0 < res2["summary"]["frames_accepted"] < 5000
+        wait_js(d, "sssiView.state === 'idle'")
+        shot = tmp_path / "live_view.png"
+        assert d.save_screenshot(str(shot))
+        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+
+
+def test_camera_settings_from_the_page(tmp_path, browsers):
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)
+        d.find_element("css selector", "#camera summary").click()
+        wait_js(d, "document.querySelector('#camera-fields input[name=\"exposure_s\"]')", what="the camera's settings")
+        d.execute_script("document.querySelector('#camera-fields input[name=\"exposure_s\"]').value = '0.005'")
+        click(d, "camera-apply")
+        wait_js(d, "document.getElementById('message').textContent.includes('exposure_s=0.005')",
+                what="the setting confirmed")
+        assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
+        # The daemon's refusal is shown as it said it.
+        d.execute_script("document.querySelector('#camera-fields input[name=\"exposure_s\"]').value = '99'")
+        click(d, "camera-apply")
+        msg = wait_js(d, "document.getElementById('message').textContent.includes('exposure_s') && "
+                         "!document.getElementById('message').textContent.includes('camera set') && "
+                         "document.getElementById('message').textContent", what="the daemon's refusal")
+        assert "99" in msg or "max" in msg.lower() or "range" in msg.lower(), msg
+        assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
+
+
+# ---------------------------------------------------------------------- several browsers
+def test_two_browsers_see_the_same_live_state(tmp_path, browsers):
+    with web_daemon(tmp_path) as web:
+        a, b = browsers(), browsers()
+        open_page(a, web)
+        open_page(b, web)
+        assert web.state()["browsers"] == 2
+        web.c.expose(n_frames=120, name="watched_twice", wait=False)  # started by someone else entirely
+        for d in (a, b):
+            wait_js(d, "sssiView.exposure && sssiView.exposure.name === 'watched_twice' && "
+                       "sssiView.previews.filter(p => p.state === 'exposing').length >= 2", what="the exposure live")
+        for d in (a, b):
+            wait_js(d, "document.querySelector('#result[data-name=\"watched_twice\"]')", timeout_s=60)
+        seen = [d.execute_script("return [sssiView.frames.map(f => f.seq), sssiView.progress.frames, "
+                                 "document.getElementById('result-title').textContent]") for d in (a, b)]
+        assert seen[0] == seen[1] and seen[0][0] == list(range(120)) and seen[0][1] == 120
+
+
+def test_a_browser_closing_mid_exposure_is_dropped_and_the_others_go_on(tmp_path, browsers):
+    with web_daemon(tmp_path) as web:
+        a, b = browsers(), browsers()
+        open_page(a, web)
+        open_page(b, web)
+        web.c.expose(total_s=4.0, name="one_left", wait=False)
+        for d in (a, b):
+            wait_js(d, "sssiView.previews.filter(p => p.state === 'exposing').length >= 2", what="previews")
+        b.quit()  # the whole browser goes, mid-exposure
+        wait_for_log(web.proc, '"msg": "browser closed"', timeout_s=10)
+        at_close = len(previews_while_exposing(a))
+        wait_js(a, f"sssiView.previews.filter(p => p.state === 'exposing').length >= {at_close + 3}",
+                what="previews going on after the other browser closed")
+        wait_js(a, "document.querySelector('#result[data-name=\"one_left\"]')", timeout_s=60)
+        res, _ = web.c.result("one_left")
+        assert res["partial"] is False and res["stop_reason"] == "complete"
+        assert web.state()["browsers"] == 1
+
+
+def _stalled_socket(web: Web) -> socket.socket:
+    """A WebSocket that is opened (with the token) and then never read: its window closes at once."""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect((web.host, web.port))
+    s.sendall((f"GET /ws HTTP/1.1\r\nHost: {web.host}:{web.port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+               f"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+               f"Origin: {web.base}\r\nCookie: {web.cookie}\r\n\r\n").encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return s
+
+
+def test_a_stalled_browser_is_dropped_without_slowing_the_others_or_the_stack(tmp_path, browsers):
+    with web_daemon(tmp_path) as web:
+        a = browsers()
+        open_page(a, web)
+        stalled = _stalled_socket(web)
+        try:
+            assert web.state()["browsers"] == 2
+            web.c.expose(total_s=12.0, name="stall", wait=False)
+            wait_for_log(web.proc, "(stalled)", timeout_s=30)
+            assert web.state()["browsers"] == 1
+            n = len(previews_while_exposing(a))
+            wait_js(a, f"sssiView.previews.filter(p => p.state === 'exposing').length >= {n + 3}",
+                    what="previews after the stalled one was dropped")
+            wait_js(a, "document.querySelector('#result[data-name=\"stall\"]')", timeout_s=60)
+        finally:
+            stalled.close()
+        res, _ = web.c.result("stall")
+        assert res["partial"] is False
+        s = res["summary"]
+        assert s["dropped"]["ring"] == 0 and s["frames_accepted"] == s["frames_seen"]
+
+
+# ---------------------------------------------------------------------- who may do what
+def test_the_token_is_needed_everywhere_and_commands_only_come_from_the_page(tmp_path):
+    with web_daemon(tmp_path) as web:
+        # Page loads: none without the token; the link sets an HttpOnly cookie and drops the token from the address.
+        status, _, body = web.request("GET", "/")
+        assert status == 401 and b"open the link" in body
+        status, _, body = web.request("GET", "/?token=not-the-token-at-all")
+        assert status == 403 and b"not the daemon" in body
+        status, headers, _ = web.request("GET", f"/?token={web.token}")
+        assert status == 303 and headers["location"] == "/"
+        cookie = headers["set-cookie"]
+        assert cookie.startswith(web.cookie + ";") and "HttpOnly" in cookie and "samesite=lax" in cookie.lower()
+        status, headers, body = web.request("GET", "/", {"Cookie": web.cookie})
+        assert status == 200 and b"sssi live view" in body
+        assert "script-src 'self'" in headers["content-security-policy"]
+        for path in ("/static/app.js", "/api/state", "/api/results", "/api/config", "/files/x.tiff"):
+            assert web.request("GET", path)[0] == 401, path
+            assert web.request("GET", path, {"Cookie": f"sssi_token_{web.port}=wrong-token-0123456789"})[0] == 403
+            assert web.request("GET", path, {"Authorization": "Bearer wrong-token-0123456789"})[0] == 403
+        status, err = web.api("GET", "/api/state", cookie=False)
+        assert err["error"]["code"] == "token_required" and "?token=" in err["error"]["message"]
+
+        # Commands: the token, and from the page itself (or a script with the token in a header).
+        start = {"n_frames": 400, "name": "refused"}
+        assert web.api("POST", "/api/expose", start, cookie=False)[0] == 401
+        status, err = web.api("POST", "/api/expose", start, origin="http://evil.example")
+        assert status == 403 and err["error"]["code"] == "cross_origin"
+        status, err = web.api("POST", "/api/expose", start, origin=f"http://127.0.0.1:{web.port + 1}")
+        assert status == 403 and err["error"]["code"] == "cross_origin"  # another local server: same site, not us
+        status, err = web.api("POST", "/api/expose", start, origin=None)
+        assert status == 403 and err["error"]["code"] == "origin_required"
+        status, err = web.api("POST", "/api/expose", json.dumps(start), ctype="text/plain")
+        assert status == 415 and "application/json" in err["error"]["message"]
+        status, err = web.api("GET", "/api/expose?n_frames=400")
+        assert status == 405 and "GET never changes anything" in err["error"]["message"]
+        status, err = web.api("POST", "/api/expose", {**start, "shutter": 1})
+        assert status == 400 and "shutter: unknown field" in err["error"]["message"]
+        status, err = web.api("POST", "/api/expose", {"n_frames": 3, "total_s": 1.0})
+        assert status == 400 and "exactly one of n_frames or total_s" in err["error"]["message"]
+        st = web.c.call("status")
+        assert st["state"] == "idle" and st["last_result"] is None and not (web.out / "refused.tiff").exists()
+
+        # What is allowed: the page's own origin with the cookie, or the header without an Origin.
+        status, ok = web.api("POST", "/api/expose", {"n_frames": 400, "name": "allowed"})
+        assert status == 200 and ok["result"]["name"] == "allowed"
+        status, err = web.api("POST", "/api/expose", {"n_frames": 4})
+        assert status == 409 and err["error"]["code"] == "busy"
+        deadline = time.monotonic() + 30
+        while ((web.c.call("status").get("exposure") or {}).get("accepted") or 0) < 2:  # something to save
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        status, ok = web.api("POST", "/api/abort", {}, origin=None, cookie=False, bearer=web.token)
+        assert status == 200 and ok["result"]["aborting"] is True
+        deadline = time.monotonic() + 30
+        while web.c.call("status")["state"] != "idle":
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+
+        # The socket: the token and the page's origin too.
+        wsurl = f"ws://{web.host}:{web.port}/ws"
+        with pytest.raises(InvalidStatus) as e:
+            ws_client.connect(wsurl, origin=web.base, open_timeout=5)
+        assert e.value.response.status_code == 401
+        with pytest.raises(InvalidStatus) as e:
+            ws_client.connect(wsurl, origin="http://evil.example", additional_headers={"Cookie": web.cookie},
+                              open_timeout=5)
+        assert e.value.response.status_code == 403 and b"cross_origin" in e.value.response.body
+        with ws_client.connect(wsurl, origin=web.base, additional_headers={"Cookie": web.cookie}, open_timeout=5) as ws:
+            got = json.loads(ws.recv(timeout=5))
+            assert got[0]["type"] == "hello"
+            deadline = time.monotonic() + 10
+            while not any((m.get("result") or {}).get("name") == "allowed" or m.get("name") == "allowed" and
+                          m["type"] == "result" for m in got):  # in the hello, or just after it
+                assert time.monotonic() < deadline, "the page never heard of the result"
+                got = json.loads(ws.recv(timeout=5))
+            ws.send(json.dumps({"type": "expose", "n_frames": 3}))  # the socket takes no commands: closed
+            with pytest.raises(Exception):
+                for _ in range(100):
+                    ws.recv(timeout=5)
+        assert web.c.call("status")["state"] == "idle"
+
+
+class _AttackSite(http.server.BaseHTTPRequestHandler):
+    """Another web site on this machine, in the same browser: it tries the camera."""
+
+    target = ""
+
+    def do_GET(self):
+        page = f"""<!doctype html><title>attack</title><body>
+<form id=f method=POST action="{self.target}/api/expose" enctype="text/plain">
+<input name='{{"n_frames": 400, "name": "csrf_form", "x": "' value='"}}'></form>
+<script>
+window.tried = [];
+fetch("{self.target}/api/expose", {{method: "POST", mode: "no-cors", credentials: "include",
+  headers: {{"Content-Type": "text/plain"}}, body: JSON.stringify({{n_frames: 400, name: "csrf_fetch"}})}})
+  .then(() => tried.push("fetch sent"), e => tried.push("fetch failed"));
+const ws = new WebSocket("{self.target.replace('http', 'ws')}/ws");
+ws.onopen = () => tried.push("ws open");
+ws.onerror = () => tried.push("ws refused");
+setTimeout(() => document.getElementById("f").submit(), 500);
+</script>"""
+        body = page.encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "text/html")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *a):
+        pass
+
+
+def test_another_site_in_the_same_browser_cannot_trigger_the_camera(tmp_path, browsers):
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)  # logged in: the browser holds the cookie, sent to any port of 127.0.0.1
+        _AttackSite.target = web.base
+        srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _AttackSite)
+        threading.Thread(target=srv.serve_forever, daemon=True).start()
+        try:
+            d.get(f"http://127.0.0.1:{srv.server_address[1]}/")
+            wait_js(d, "window.tried && window.tried.includes('ws refused') && window.tried.includes('fetch sent')",
+                    what="the attack page's tries")
+            time.sleep(1.5)  # the form posts after 0.5 s
+        finally:
+            srv.shutdown()
+        refused = [ln for ln in web.proc.log if "request refused" in ln]
+        assert any("cross_origin" in ln and "/api/expose" in ln for ln in refused), refused
+        assert any("cross_origin" in ln and "/ws" in ln for ln in refused), refused
+        st = web.c.call("status")
+        assert st["state"] == "idle" and st["last_result"] is None
+        assert not list(web.out.glob("csrf_*")) if web.out.exists() else True
+
+
+def test_downloads_are_names_in_the_output_folder_never_paths(tmp_path):
+    with web_daemon(tmp_path) as web:
+        web.c.expose(n_frames=3, name="real")
+        secret = b"SECRET-outside-the-output-folder"
+        (tmp_path / "secret.json").write_bytes(secret)
+        (tmp_path / "secret.tiff").write_bytes(secret)
+        (web.out / "link.json").symlink_to(tmp_path / "secret.json")
+        h = {"Cookie": web.cookie}
+        for path in ("/files/../secret.json", "/files/..%2Fsecret.json", "/files/%2e%2e%2fsecret.json",
+                     "/files/%2E%2E/secret.tiff", "/files/..%5Csecret.json", "/files/%2F" + str(tmp_path)[1:] +
+                     "%2Fsecret.json", "/files//" + str(tmp_path)[1:] + "/secret.json", "/files/link.json",
+                     "/files/..", "/files/.", "/files/real.tiff%00.json", "/files/sssi.toml", "/files/..%2Fsssi.toml",
+                     "/files/real.json/../../secret.json", "/files/%252e%252e%252fsecret.json"):
+            status, _, body = web.request("GET", path, h)
+            assert status in (400, 403, 404), (path, status)
+            assert secret not in body and b"runtime_dir" not in body, path
+        status, err = web.api("GET", "/files/..%2Fsecret.json")
+        assert status == 400 and "never paths" in err["error"]["message"]
+        status, err = web.api("GET", "/files/link.json")
+        assert status == 403 and "out of the output folder" in err["error"]["message"]
+        status, headers, body = web.request("GET", "/files/real.tiff", h)
+        assert status == 200 and body[:4] == b"II*\x00" and headers["content-type"] == "image/tiff"
+        assert "attachment" in headers["content-disposition"]
+        status, lst = web.api("GET", "/api/results")
+        assert [r["name"] for r in lst["results"]] == ["real"]
+        assert lst["results"][0]["files"] == {"tiff": "real.tiff", "fits": None, "preview": "real.jpg",
+                                              "sidecar": "real.json"}
+
+
+def test_the_first_load_is_small(tmp_path):
+    with web_daemon(tmp_path) as web:
+        h = {"Cookie": web.cookie}
+        total = 0
+        status, _, page = web.request("GET", "/", h)
+        total += len(page)
+        for ref in re.findall(rb'(?:src|href)="(/static/[^"]+)"', page):
+            status, _, body = web.request("GET", ref.decode(), h)
+            assert status == 200, ref
+            total += len(body)
+        assert 10_000 < total <= 200_000  # the issue's ceiling for the page's first load
+
+
+# ---------------------------------------------------------------------- settings and the process
+def test_beyond_loopback_only_with_a_token(tmp_path):
+    from sssi_capture.service.config import SettingsError, load_settings
+
+    rt = tmp_path / "rt"
+    out = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "serve", "--camera", "fake", "--http", "0.0.0.0:0",
+                          "--bind", f"ipc://{rt}/c.sock", "--events", f"ipc://{rt}/e.sock"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stdout == ""
+    assert "without an access token: set http_token (or SSSI_HTTP_TOKEN)" in out.stderr
+    s = load_settings(None, http="0.0.0.0:8080", http_token="a-good-long-token-1234")
+    assert s.http_token.get_secret_value() == "a-good-long-token-1234" and "1234" not in repr(s)
+    assert s.preview_interval_s == 0.5  # the page's twice a second, unless set
+    assert load_settings(None).http is None  # off by default
+    with pytest.raises(SettingsError, match="http_token: use at least 16"):
+        load_settings(None, http="127.0.0.1:8080", http_token="short")
+    with pytest.raises(SettingsError, match="give HOST:PORT with an IP address"):
+        load_settings(None, http="camera.local:8080")
+
+
+def test_a_busy_port_is_said_before_the_ready_line(tmp_path):
+    taken = socket.create_server(("127.0.0.1", 0))
+    try:
+        port = taken.getsockname()[1]
+        rt = tmp_path / "rt"
+        out = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "serve", "--camera", "fake", "--http",
+                              f"127.0.0.1:{port}", "--bind", f"ipc://{rt}/c.sock", "--events", f"ipc://{rt}/e.sock"],
+                             capture_output=True, text=True, timeout=60)
+    finally:
+        taken.close()
+    assert out.returncode == 2 and out.stdout == ""
+    assert f"http 127.0.0.1:{port}: cannot listen there" in out.stderr and "choose another port" in out.stderr
+
+
+def _web_pid(proc) -> int:
+    pids = [json.loads(ln)["pid"] for ln in proc.log if '"live view started"' in ln]
+    assert pids
+    return pids[-1]
+
+
+def _gone(pid: int, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        try:  # our grandchild: reaped by nobody once its parent died, so a zombie counts as gone
+            if Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z":
+                return True
+        except OSError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_the_web_process_is_restarted_if_it_dies_and_never_outlives_the_daemon(tmp_path):
+    with web_daemon(tmp_path) as web:
+        first = _web_pid(web.proc)
+        os.kill(first, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while _web_pid(web.proc) == first:
+            assert time.monotonic() < deadline, "the web process was not started again"
+            time.sleep(0.1)
+        assert web.state()["daemon_reachable"] in (True, False)  # serving again, on the same port and token
+        second = _web_pid(web.proc)
+        web.proc.send_signal(signal.SIGTERM)
+        assert web.proc.wait(timeout=30) == 0
+        assert _gone(second)
+    # A daemon killed outright: its web process sees stdin end and goes too.
+    with web_daemon(tmp_path / "b") as web:
+        pid = _web_pid(web.proc)
+        web.proc.kill()
+        web.proc.wait(timeout=10)
+        assert _gone(pid), "the web process outlived a killed daemon"
+
+
+def test_a_terminal_gets_the_link_as_a_qr_code(tmp_path):
+    rt = tmp_path / "rt"
+    conf = tmp_path / "sssi.toml"
+    write_toml(conf, {"http": "127.0.0.1:0", "output_dir": str(tmp_path / "out"), "runtime_dir": str(rt)})
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--camera", "fake", "--config", str(conf),
+                             "--bind", f"ipc://{rt}/c.sock", "--events", f"ipc://{rt}/e.sock"],
+                            stdout=subprocess.PIPE, stderr=slave, text=True)
+    os.close(slave)
+    try:
+        ready = json.loads(proc.stdout.readline())
+        seen = b""
+        deadline = time.monotonic() + 30
+        while not re.search(rb"live view: [^\r\n]*[\r\n]", seen):
+            assert time.monotonic() < deadline, seen[-500:]
+            if select.select([master], [], [], 0.2)[0]:
+                seen += os.read(master, 65536)
+        text = seen.decode("utf-8", "replace")
+        assert f"live view: {ready['http']}" in text
+        assert sum(text.count(ch) for ch in "█▀▄") > 100  # the QR code's blocks
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        proc.stdout.close()
+        os.close(master)
