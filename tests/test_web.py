@@ -230,7 +230,7 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
 
 
-def test_camera_settings_from_the_page(tmp_path, browsers):
+def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
     with web_daemon(tmp_path) as web:
         d = browsers()
         open_page(d, web)
@@ -241,14 +241,20 @@ def test_camera_settings_from_the_page(tmp_path, browsers):
         wait_js(d, "document.getElementById('message').textContent.includes('exposure_s=0.005')",
                 what="the setting confirmed")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
-        # The daemon's refusal is shown as it said it.
+        # The browser keeps a value out of the camera's range; nothing is sent.
         d.execute_script("document.querySelector('#camera-fields input[name=\"exposure_s\"]').value = '99'")
         click(d, "camera-apply")
-        msg = wait_js(d, "document.getElementById('message').textContent.includes('exposure_s') && "
-                         "!document.getElementById('message').textContent.includes('camera set') && "
-                         "document.getElementById('message').textContent", what="the daemon's refusal")
-        assert "99" in msg or "max" in msg.lower() or "range" in msg.lower(), msg
+        assert d.execute_script("return document.querySelector('#camera-fields input[name=\"exposure_s\"]')"
+                                ".validity.rangeOverflow") is True
+        time.sleep(0.5)
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
+        # A refusal is shown as it was said, naming what to change.
+        fill(d, "exposure_s", 0.05)
+        fill(d, "interval_s", 0.02)
+        click(d, "start")
+        wait_js(d, "document.getElementById('message').textContent.includes('exposure_s must not exceed interval_s')",
+                what="the refusal")
+        assert web.c.call("status")["state"] == "idle"
 
 
 # ---------------------------------------------------------------------- several browsers
