@@ -316,7 +316,7 @@ def test_a_stalled_browser_is_dropped_without_slowing_the_others_or_the_stack(tm
         stalled = _stalled_socket(web)
         try:
             assert web.state()["browsers"] == 2
-            web.c.expose(total_s=12.0, name="stall", wait=False)
+            web.c.expose(total_s=15.0, name="stall", wait=False)
             wait_for_log(web.proc, "(stalled)", timeout_s=30)
             assert web.state()["browsers"] == 1
             n = len(previews_while_exposing(a))
@@ -542,6 +542,7 @@ def test_a_busy_port_is_said_before_the_ready_line(tmp_path):
 
 
 def _web_pid(proc) -> int:
+    wait_for_log(proc, '"live view started"')
     pids = [json.loads(ln)["pid"] for ln in proc.log if '"live view started"' in ln]
     assert pids
     return pids[-1]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import time
 import uuid
@@ -28,6 +29,8 @@ log = logging.getLogger("sssi.web")
 
 _FRAMES_KEPT = 20000  # per exposure, for the trajectory plot of a page opened late
 _FRAMES_IN_HELLO = 3000
+_INTAKE_S = 0.02  # the daemon's events are read in batches at most this often (a 1080p frame takes ~5 ms)
+_BATCH_S = 0.1  # a page gets at most ten batches of reports a second (and each preview as it comes)
 
 
 class DaemonCallError(Exception):
@@ -48,6 +51,7 @@ class DaemonLink:
         self.sub.setsockopt(zmq.RCVHWM, 100000)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")
         self.sub.connect(cfg.events)
+        self._sub_now = zmq.Socket.shadow(self.sub.underlying)  # the same socket, for reads that never wait
         self._pending: dict[str, asyncio.Future] = {}
         self._reader: asyncio.Task | None = None
 
@@ -87,14 +91,20 @@ class DaemonLink:
             raise DaemonCallError(err.code if err else "error", err.message if err else "?")
         return rep.result or {}, extra
 
-    async def next_event(self) -> tuple[DaemonEvent, bytes | None] | None:
-        frames = await self.sub.recv_multipart()
-        try:
-            ev = DaemonEvent.model_validate_json(frames[1])
-        except (ValidationError, IndexError) as e:
-            log.warning("unreadable event from the daemon", extra={"fields": {"error": str(e)[:300]}})
-            return None
-        return ev, (frames[2] if len(frames) > 2 else None)
+    async def next_events(self) -> list[tuple[DaemonEvent, bytes | None]]:
+        """The events waiting (at least one): woken once, then read without the event loop's round trips."""
+        await self.sub.poll(flags=zmq.POLLIN)
+        got = []
+        for _ in range(1000):
+            try:
+                frames = self._sub_now.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            try:
+                got.append((DaemonEvent.model_validate_json(frames[1]), frames[2] if len(frames) > 2 else None))
+            except (ValidationError, IndexError) as e:
+                log.warning("unreadable event from the daemon", extra={"fields": {"error": str(e)[:300]}})
+        return got
 
     def close(self) -> None:
         if self._reader is not None:
@@ -113,6 +123,7 @@ class Browser:
         self.items: list[str] = []
         self.preview: tuple[str, bytes] | None = None
         self.wake = asyncio.Event()
+        self._got_preview = asyncio.Event()
         self.dropped: str | None = None
         self.task: asyncio.Task | None = None
 
@@ -129,13 +140,27 @@ class Browser:
         if not self.dropped:
             self.preview = (meta, jpeg)  # a slow page skips previews, never piles them up
             self.wake.set()
+            self._got_preview.set()
+
+    async def _preview_arrives(self) -> None:
+        self._got_preview.clear()
+        if self.preview is None:
+            await self._got_preview.wait()
 
     async def run(self) -> None:
         timeout = self.hub.cfg.stall_timeout_s
+        loop = asyncio.get_running_loop()
+        last = 0.0
         try:
             while True:
                 await self.wake.wait()
+                # Reports are sent at most every _BATCH_S, together; a preview goes at once (with them).
+                hold = last + _BATCH_S - loop.time()
+                if hold > 0 and self.preview is None:
+                    with contextlib.suppress(asyncio.TimeoutError):
+                        await asyncio.wait_for(self._preview_arrives(), hold)
                 self.wake.clear()
+                last = loop.time()
                 items, self.items = self.items, []
                 preview, self.preview = self.preview, None
                 if preview is not None:
@@ -268,13 +293,12 @@ class Hub:
     # ------------------------------------------------------------------ daemon events -> pages
     async def _events(self) -> None:
         while True:
-            got = await self.link.next_event()
-            if got is None:
-                continue
-            try:
-                self._on_event(*got)
-            except (ValidationError, KeyError, TypeError, ValueError) as e:  # a new field or a bug: said, not fatal
-                log.warning("event not shown", extra={"fields": {"type": got[0].type, "error": str(e)[:300]}})
+            for ev, blob in await self.link.next_events():
+                try:
+                    self._on_event(ev, blob)
+                except (ValidationError, KeyError, TypeError, ValueError) as e:  # a new field or a bug: said, not fatal
+                    log.warning("event not shown", extra={"fields": {"type": ev.type, "error": str(e)[:300]}})
+            await asyncio.sleep(_INTAKE_S)  # let the next events gather: one wake-up for many
 
     def _on_event(self, ev: DaemonEvent, blob: bytes | None) -> None:
         self.counters["events"] += 1

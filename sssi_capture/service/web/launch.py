@@ -25,6 +25,7 @@ log = logging.getLogger("sssi.web")
 _NEEDS = ("starlette", "uvicorn", "websockets")
 _START_TIMEOUT_S = 30.0
 _RESTART_EVERY_S = 5.0
+_SNDBUF_BYTES = 128 * 1024
 
 
 class WebUnavailable(ValueError):
@@ -90,6 +91,9 @@ class WebSide:
             raise WebUnavailable(f"http {settings.http}: cannot listen there: {e.strerror or e}; choose another port "
                                  "(e.g. --http 127.0.0.1:8081) or stop what uses it") from None
         self.sock.set_inheritable(True)
+        # Connections inherit this: a few previews' worth in the kernel, so a page that stops reading
+        # is noticed (its sends block, then it is dropped) within seconds, not after megabytes.
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SNDBUF_BYTES)
         self.port = self.sock.getsockname()[1]
         self.page_url = f"http://{_url_host(host)}:{self.port}/"
         self.url = f"{self.page_url}?token={self.token}"

@@ -119,28 +119,45 @@
   }
 
   // ------------------------------------------------------------------ drawing
+  // Text, table and plots at most RENDER_MS apart (the picture itself is shown as soon as it is
+  // decoded): a page drawing at the screen's rate would take CPU from the stacking on a small machine.
+  const RENDER_MS = 400;
   function queueRender() {
-    if (!renderQueued) { renderQueued = true; requestAnimationFrame(render); }
+    if (renderQueued) return;
+    renderQueued = true;
+    const wait = Math.max(0, lastPlot + RENDER_MS - performance.now());
+    setTimeout(() => requestAnimationFrame(render), wait);
   }
 
   const fmt = (v, d) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+  // The DOM is touched only where something changed: each change costs a repaint.
+  function setText(id, text) { const el = $(id); if (el.textContent !== text) el.textContent = text; }
+  function setAttr(el, key, value) { if (el[key] !== value) el[key] = value; }
+  let drawnFrames = -1, drawnFirst = null;
 
   function render() {
     renderQueued = false;
     const st = $("state");
-    st.textContent = view.state;
-    st.dataset.state = view.state;
+    setText("state", view.state);
+    if (st.dataset.state !== view.state) st.dataset.state = view.state;
     const busy = view.state !== "idle";
-    $("start").disabled = busy;
-    $("abort").disabled = !busy || view.state === "writing";
+    setAttr($("start"), "disabled", busy);
+    setAttr($("abort"), "disabled", !busy || view.state === "writing");
     const p = view.progress;
-    $("frames").textContent = p ? (p.expected ? `${p.frames} / ${p.expected}` : `${p.frames}`) : "–";
-    $("accepted").textContent = p ? `${p.accepted}` : "–";
-    $("integrated").textContent = p ? `${fmt(p.integrated_s, 3)} s` : "–";
-    $("eta").textContent = p && p.eta_s !== null && busy ? `${fmt(p.eta_s, 1)} s` : "–";
-    $("bar").style.width = p && p.expected ? `${Math.min(100, 100 * p.frames / p.expected)}%` : (busy ? "0" : "100%");
-    const now = performance.now();
-    if (now - lastPlot > 200) { lastPlot = now; plots(); table(); } else setTimeout(queueRender, 220);
+    setText("frames", p ? (p.expected ? `${p.frames} / ${p.expected}` : `${p.frames}`) : "–");
+    setText("accepted", p ? `${p.accepted}` : "–");
+    setText("integrated", p ? `${fmt(p.integrated_s, 3)} s` : "–");
+    setText("eta", p && p.eta_s !== null && busy ? `${fmt(p.eta_s, 1)} s` : "–");
+    const width = p && p.expected ? `${Math.min(100, Math.floor(100 * p.frames / p.expected))}%` : (busy ? "0%" : "100%");
+    if ($("bar").style.width !== width) $("bar").style.width = width;
+    lastPlot = performance.now();
+    const first = view.frames.length ? view.frames[0] : null;
+    if (view.frames.length !== drawnFrames || first !== drawnFirst) {
+      drawnFrames = view.frames.length;
+      drawnFirst = first;
+      plots();
+      table();
+    }
   }
 
   function table() {
@@ -200,7 +217,8 @@
   }
 
   function plots() {
-    const fr = view.frames;
+    const all = view.frames, step = Math.max(1, Math.ceil(all.length / 600));
+    const fr = step === 1 ? all : all.filter((f, i) => i % step === 0 || !f.accepted || i === all.length - 1);
     const t = (f, i) => (f.t_start_s === null ? i : f.t_start_s - (fr[0].t_start_s || 0));
     const ok = fr.map((f, i) => [f, i]).filter(([f]) => f.accepted && f.shift_xy_px);
     plot($("trajectory"), [
@@ -353,7 +371,7 @@
     } catch (e) { message(e.message); }
   });
 
-  window.addEventListener("resize", () => { lastPlot = 0; queueRender(); });
+  window.addEventListener("resize", queueRender);
   connect();
   loadResults();
 })();
