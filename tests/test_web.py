@@ -144,8 +144,8 @@ def wait_js(d, expr: str, timeout_s: float = 30.0, what: str | None = None):
 def open_page(d, web: Web) -> None:
     d.get(web.url)
     assert urlsplit(d.current_url).path == "/" and "token=" not in d.current_url  # the token left the address bar
-    wait_js(d, "window.sssiView && sssiView.wsOpen && sssiView.hello >= 1 && sssiView.state === 'idle'",
-            what="an idle daemon")
+    wait_js(d, "window.sssiView && sssiView.wsOpen && sssiView.hello >= 1 && "
+               "document.getElementById('state').textContent === 'idle'", what="an idle daemon")
 
 
 def click(d, element_id: str) -> None:
@@ -186,7 +186,8 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         fill(d, "length-unit", "total_s")
         fill(d, "name", "from_page")
         click(d, "start")
-        wait_js(d, "sssiView.state === 'exposing'", what="the exposure started from the page")
+        wait_js(d, "document.getElementById('state').textContent === 'exposing' && "
+                   "document.getElementById('start').disabled", what="the exposure started from the page")
         # The picture changes while the frames come in: several previews, different pictures.
         wait_js(d, "new Set(sssiView.previews.filter(p => p.state === 'exposing').map(p => p.mean.toFixed(3))).size >= 3",
                 what="three different pictures during the exposure")
@@ -209,6 +210,10 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         title = d.find_element("id", "result-title").text
         assert f"{res['summary']['frames_accepted']} of {res['summary']['frames_seen']} frames" in title
         assert d.execute_script("return sssiView.frames.length") == res["summary"]["frames_seen"]
+        n = res["summary"]["frames_seen"]
+        wait_js(d, f"document.getElementById('frames').textContent.startsWith('{n} ') && "
+                   f"document.querySelectorAll('#reports tbody tr')[0].firstChild.textContent === '{n - 1}'",
+                what="the progress and the last frame's report")
         wait_js(d, "document.querySelector('#results li[data-name=\"from_page\"]')", what="the earlier-results list")
 
         # A second, long exposure, aborted from the page: its partial result appears.
@@ -224,7 +229,8 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         assert "partial (aborted)" in d.find_element("id", "result-title").text
         res2, _ = web.c.result("aborted_from_page")
         assert res2["stop_reason"] == "aborted" and 0 < res2["summary"]["frames_accepted"] < 5000
-        wait_js(d, "sssiView.state === 'idle'")
+        wait_js(d, "document.getElementById('state').textContent === 'idle' && "
+                   "!document.getElementById('start').disabled", what="idle on the page, Start offered again")
         shot = tmp_path / "live_view.png"
         assert d.save_screenshot(str(shot))
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
