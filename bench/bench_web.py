@@ -51,7 +51,8 @@ def open_page(d, url: str, timeout_s: float = 30) -> None:
 
 
 def cpu_s(pid: int) -> float:
-    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    with open(f"/proc/{pid}/stat") as fh:
+        f = fh.read().rsplit(")", 1)[1].split()
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
@@ -62,7 +63,9 @@ def browser_cpu_s(profile: Path) -> float:
         if not pid.isdigit():
             continue
         try:
-            if str(profile).encode() in open(f"/proc/{pid}/cmdline", "rb").read():
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                mine = str(profile).encode() in fh.read()
+            if mine:
                 total += cpu_s(int(pid))
         except OSError:
             pass
@@ -91,7 +94,7 @@ def first_load(d, url: str) -> dict:
 def latency(tmp: Path, seconds: float) -> dict:
     cfg = {"http": "127.0.0.1:0", "preview_interval_s": 0.5,
            "fake": {"sim": MONO_1080P, "realtime": True, "prerender": 24}, "ring_capacity": 64}
-    with running_daemon(tmp, config=cfg) as (proc, ready, c):
+    with running_daemon(tmp, config=cfg) as (_proc, ready, c):
         fresh = browser(tmp / "chrome-fresh")  # a first load is one with nothing cached
         try:
             load = first_load(fresh, ready["http"])

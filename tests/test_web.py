@@ -24,13 +24,13 @@ import pytest
 from conftest import require_or_skip
 from daemon_util import running_daemon, wait_for_log, write_toml
 
-try:
-    import starlette  # noqa: F401
-    import uvicorn  # noqa: F401
-    import websockets.sync.client as ws_client
-    from websockets.exceptions import InvalidStatus
-except ImportError as e:
-    require_or_skip(f"the web extra is not installed ({e}): pip install -e '.[test]'")
+import importlib.util
+
+_missing = [m for m in ("starlette", "uvicorn", "websockets") if importlib.util.find_spec(m) is None]
+if _missing:
+    require_or_skip(f"the web extra is not installed ({', '.join(_missing)}): pip install -e '.[test]'")
+import websockets.sync.client as ws_client  # noqa: E402
+from websockets.exceptions import ConnectionClosed, InvalidStatus  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -76,7 +76,7 @@ class Web:
         if body is not None:
             h["Content-Type"] = ctype
             body = body if isinstance(body, (bytes, str)) else json.dumps(body)
-        status, headers, raw = self.request(method, path, h, body)
+        status, _headers, raw = self.request(method, path, h, body)
         try:
             return status, json.loads(raw)
         except ValueError:
@@ -413,7 +413,7 @@ def test_the_token_is_needed_everywhere_and_commands_only_come_from_the_page(tmp
                 assert time.monotonic() < deadline, "the page never heard of the result"
                 got = json.loads(ws.recv(timeout=5))
             ws.send(json.dumps({"type": "expose", "n_frames": 3}))  # the socket takes no commands: closed
-            with pytest.raises(Exception):
+            with pytest.raises(ConnectionClosed):
                 for _ in range(100):
                     ws.recv(timeout=5)
         assert web.c.call("status")["state"] == "idle"
@@ -616,3 +616,21 @@ def test_a_terminal_gets_the_link_as_a_qr_code(tmp_path):
         proc.wait(timeout=30)
         proc.stdout.close()
         os.close(master)
+
+
+def test_the_page_ships_in_the_package():
+    """Every file of the page is package data (a wheel without them serves 404s)."""
+    import fnmatch
+
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    from conftest import ROOT
+
+    globs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"][
+        "sssi_capture.service.web"]
+    static = ROOT / "sssi_capture" / "service" / "web" / "static"
+    files = [p.relative_to(static.parent).as_posix() for p in static.iterdir()]
+    assert {"static/index.html", "static/app.js", "static/app.css"} <= set(files)
+    assert all(any(fnmatch.fnmatch(f, g) for g in globs) for f in files), (files, globs)

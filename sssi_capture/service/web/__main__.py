@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import signal
 import socket
 import sys
@@ -56,6 +57,7 @@ def main() -> int:
     def ready() -> None:
         sys.stdout.write(json.dumps({"event": "web_ready"}) + "\n")
         sys.stdout.flush()
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # the daemon reads one line, then closes its end
 
     app = create_app(cfg, on_ready=ready)
     config = uvicorn.Config(app, log_config=None, access_log=False, ws="websockets-sansio", lifespan="on",

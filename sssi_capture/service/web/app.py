@@ -44,8 +44,8 @@ _CONTENT_TYPES = {".tiff": "image/tiff", ".tif": "image/tiff", ".fits": "applica
                   ".json": "application/json"}
 _RESULT_KEYS = {".tiff": "tiff", ".tif": "tiff", ".fits": "fits", ".jpg": "preview", ".json": "sidecar"}
 _SECURITY_HEADERS = [
-    (b"content-security-policy", b"default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
-                                 b"connect-src 'self'; form-action 'self'; base-uri 'none'; frame-ancestors 'none'"),
+    (b"content-security-policy", (b"default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+                                  b"connect-src 'self'; form-action 'self'; base-uri 'none'; frame-ancestors 'none'")),
     (b"x-content-type-options", b"nosniff"),
     (b"referrer-policy", b"no-referrer"),
     (b"x-frame-options", b"DENY"),
