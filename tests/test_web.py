@@ -5,6 +5,7 @@ from __future__ import annotations
 import http.client
 import http.server
 import json
+import math
 import os
 import pty
 import re
@@ -194,6 +195,10 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         shown = previews_while_exposing(d)
         assert len({p["seq"] for p in shown}) >= 3
         assert d.execute_script("return document.getElementById('live').naturalWidth") > 0
+        lit = d.execute_script("const c = document.getElementById('histogram');"
+                               "return c.getContext('2d').getImageData(0, 0, c.width, c.height).data"
+                               ".filter((v, i) => i % 4 === 3 && v > 0).length / (c.width * c.height);")
+        assert 0.05 < lit < 0.95  # the histogram is drawn, and is not a solid block
         # The frame reports and their plot.
         wait_js(d, "document.querySelectorAll('#reports tbody tr').length >= 5", what="frame reports")
         assert "accepted" in d.find_element("css selector", "#reports tbody tr td:nth-child(3)").text
@@ -211,6 +216,10 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         assert f"{res['summary']['frames_accepted']} of {res['summary']['frames_seen']} frames" in title
         assert d.execute_script("return sssiView.frames.length") == res["summary"]["frames_seen"]
         n = res["summary"]["frames_seen"]
+        # Each report has the shift as x and y (the plot's trajectory), its length the shift.
+        xy = d.execute_script("return sssiView.frames.map(f => [f.shift_xy_px, f.shift_px]);")
+        assert all(abs(math.hypot(*v) - s) < 1e-3 for v, s in xy) and max(s for _v, s in xy) > 1.0
+        assert {"exposing", "closing", "writing", "idle"} <= set(d.execute_script("return sssiView.statesSeen;"))
         wait_js(d, f"document.getElementById('frames').textContent.startsWith('{n} ') && "
                    f"document.querySelectorAll('#reports tbody tr')[0].firstChild.textContent === '{n - 1}'",
                 what="the progress and the last frame's report")
@@ -222,7 +231,8 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         fill(d, "name", "aborted_from_page")
         click(d, "start")
         wait_js(d, "sssiView.state === 'exposing' && sssiView.exposure.name === 'aborted_from_page' "
-                   "&& sssiView.frames.length >= 3", what="the second exposure running")
+                   "&& sssiView.frames.length >= 3 && !document.getElementById('abort').disabled",
+                what="the second exposure running, Abort offered")
         click(d, "abort")
         wait_js(d, "document.querySelector('#result[data-name=\"aborted_from_page\"]')", timeout_s=60,
                 what="the aborted exposure's result")

@@ -6,7 +6,7 @@
   const MAX_FRAMES = 20000;
   // What the page shows, also read by the tests and the benchmark.
   const view = window.sssiView = {
-    state: "unknown", wsOpen: false, hello: 0, previews: [], shownSeq: -1, frames: [], progress: null,
+    state: "unknown", statesSeen: [], wsOpen: false, hello: 0, previews: [], shownSeq: -1, frames: [], progress: null,
     exposure: null, result: null, errors: [], refused: null,
   };
   let ws = null, backoff = 500, pendingPreview = null, liveUrl = null, renderQueued = false, lastPlot = 0;
@@ -66,7 +66,10 @@
           if (m.result) showResult(m.result);
           if (!m.daemon_reachable) message("the daemon is not answering yet", "info");
           break;
-        case "state": view.state = m.state; break;
+        case "state":
+          view.state = m.state;
+          if (!view.statesSeen.includes(m.state)) view.statesSeen.push(m.state);
+          break;
         case "exposure_started":
           view.exposure = m; view.frames = []; view.progress = null; view.errors = []; view.shownSeq = -1;
           message(`exposing ${m.name}`, "info");
