@@ -136,9 +136,9 @@ def wait_js(d, expr: str, timeout_s: float = 30.0, what: str | None = None):
         if last:
             return last
         time.sleep(0.05)
-    view = d.execute_script("return JSON.stringify({state: window.sssiView && sssiView.state, "
+    view = d.execute_script("return JSON.stringify({url: location.href, state: window.sssiView && sssiView.state, "
                             "previews: window.sssiView && sssiView.previews.length, "
-                            "message: document.getElementById('message').textContent})")
+                            "message: (document.getElementById('message') || {}).textContent})")
     raise AssertionError(f"page never showed {what or expr} within {timeout_s} s (last {last!r}; {view})")
 
 
@@ -436,7 +436,8 @@ class _AttackSite(http.server.BaseHTTPRequestHandler):
 
     def do_GET(self):
         page = f"""<!doctype html><title>attack</title><body>
-<form id=f method=POST action="{self.target}/api/expose" enctype="text/plain">
+<iframe name=sink></iframe>
+<form id=f method=POST action="{self.target}/api/expose" enctype="text/plain" target=sink>
 <input name='{{"n_frames": 400, "name": "csrf_form", "x": "' value='"}}'></form>
 <script>
 window.tried = [];
@@ -468,9 +469,11 @@ def test_another_site_in_the_same_browser_cannot_trigger_the_camera(tmp_path, br
         threading.Thread(target=srv.serve_forever, daemon=True).start()
         try:
             d.get(f"http://127.0.0.1:{srv.server_address[1]}/")
-            wait_js(d, "window.tried && window.tried.includes('ws refused') && window.tried.includes('fetch sent')",
-                    what="the attack page's tries")
+            tried = wait_js(d, "window.tried && window.tried.includes('fetch sent') && "
+                               "(tried.includes('ws refused') || tried.includes('ws open')) && tried",
+                            what="the attack page's tries")
             time.sleep(1.5)  # the form posts after 0.5 s
+            assert "ws open" not in tried, "another site opened the page's socket"
         finally:
             srv.shutdown()
         refused = [ln for ln in web.proc.log if "request refused" in ln]
