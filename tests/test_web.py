@@ -194,7 +194,7 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
                 what="three different pictures during the exposure")
         shown = previews_while_exposing(d)
         assert len({p["seq"] for p in shown}) >= 3
-        assert d.execute_script("return document.getElementById('live').naturalWidth") > 0
+        assert d.execute_script("return document.getElementById('live').width") > 0
         lit = d.execute_script("const c = document.getElementById('histogram');"
                                "return c.getContext('2d').getImageData(0, 0, c.width, c.height).data"
                                ".filter((v, i) => i % 4 === 3 && v > 0).length / (c.width * c.height);")

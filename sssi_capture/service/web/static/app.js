@@ -9,7 +9,7 @@
     state: "unknown", statesSeen: [], wsOpen: false, hello: 0, previews: [], shownSeq: -1, frames: [], progress: null,
     exposure: null, result: null, errors: [], refused: null,
   };
-  let ws = null, backoff = 500, pendingPreview = null, liveUrl = null, renderQueued = false, lastPlot = 0;
+  let ws = null, backoff = 500, pendingPreview = null, renderQueued = false, lastPlot = 0, lastCharts = 0;
 
   // ------------------------------------------------------------------ messages
   function message(text, kind) {
@@ -96,21 +96,19 @@
     queueRender();
   }
 
+  // The JPEG is decoded once (off the page's thread) and drawn on the picture's canvas.
   function onPreview(blob) {
     const meta = pendingPreview || {seq: -1, t_unix_s: null, bytes: blob.size};
     pendingPreview = null;
-    const url = URL.createObjectURL(blob);
-    const img = new Image();
-    img.src = url;
-    img.decode().then(() => {
-      if (meta.seq !== -1 && meta.seq < view.shownSeq) { URL.revokeObjectURL(url); return; }  // decoded late
+    createImageBitmap(blob).then((bmp) => {
+      if (meta.seq !== -1 && meta.seq < view.shownSeq) { bmp.close(); return; }  // decoded late
       const live = $("live");
-      live.src = url;
+      if (live.width !== bmp.width || live.height !== bmp.height) { live.width = bmp.width; live.height = bmp.height; }
+      live.getContext("2d").drawImage(bmp, 0, 0);
       live.hidden = false;
       $("nopicture").hidden = true;
-      if (liveUrl) URL.revokeObjectURL(liveUrl);
-      liveUrl = url;
-      const mean = histogram(img);
+      const mean = histogram(bmp);
+      bmp.close();
       requestAnimationFrame(() => {
         view.shownSeq = meta.seq;
         live.dataset.seq = String(meta.seq);
@@ -118,13 +116,13 @@
                             published_unix_s: meta.t_unix_s, bytes: blob.size, mean: mean, state: view.state});
         if (view.previews.length > 2000) view.previews.shift();
       });
-    }).catch(() => URL.revokeObjectURL(url));
+    }).catch(() => {});
   }
 
   // ------------------------------------------------------------------ drawing
   // Text, table and plots at most RENDER_MS apart (the picture itself is shown as soon as it is
   // decoded): a page drawing at the screen's rate would take CPU from the stacking on a small machine.
-  const RENDER_MS = 400;
+  const RENDER_MS = 400, CHARTS_MS = 1000, TABLE_ROWS = 40;
   function queueRender() {
     if (renderQueued) return;
     renderQueued = true;
@@ -136,7 +134,7 @@
   // The DOM is touched only where something changed: each change costs a repaint.
   function setText(id, text) { const el = $(id); if (el.textContent !== text) el.textContent = text; }
   function setAttr(el, key, value) { if (el[key] !== value) el[key] = value; }
-  let drawnFrames = -1, drawnFirst = null;
+  let drawnFrames = -1, drawnFirst = null, tableFirst;
 
   function render() {
     renderQueued = false;
@@ -155,19 +153,33 @@
     if ($("bar").style.width !== width) $("bar").style.width = width;
     lastPlot = performance.now();
     const first = view.frames.length ? view.frames[0] : null;
+    table(first !== tableFirst);
+    tableFirst = first;
     if (view.frames.length !== drawnFrames || first !== drawnFirst) {
-      drawnFrames = view.frames.length;
-      drawnFirst = first;
-      plots();
-      table();
+      if (lastPlot - lastCharts >= CHARTS_MS || !busy) {
+        lastCharts = lastPlot;
+        drawnFrames = view.frames.length;
+        drawnFirst = first;
+        plots();
+      } else {
+        queueRender();  // the plots' turn comes
+      }
     }
   }
 
-  function table() {
+  // New reports go on top; the table is rebuilt only for a new exposure.
+  let tabled = null;
+  function table(rebuild) {
     const body = $("reports").tBodies[0];
-    const rows = view.frames.slice(-40).reverse();
-    const t0 = view.frames.length && view.frames[0].t_start_s !== null ? view.frames[0].t_start_s : 0;
-    body.replaceChildren(...rows.map((f) => {
+    const fr = view.frames;
+    if (rebuild || tabled === null) { body.replaceChildren(); tabled = null; }
+    const lastSeq = tabled === null ? -Infinity : tabled;
+    const fresh = [];
+    for (let i = fr.length - 1; i >= 0 && fresh.length < TABLE_ROWS && fr[i].seq > lastSeq; i--) fresh.push(fr[i]);
+    if (!fresh.length) return;
+    tabled = fresh[0].seq;
+    const t0 = fr.length && fr[0].t_start_s !== null ? fr[0].t_start_s : 0;
+    body.prepend(...fresh.map((f) => {
       const tr = document.createElement("tr");
       const cells = [f.seq, f.t_start_s === null ? "–" : fmt(f.t_start_s - t0, 3),
         f.accepted ? "accepted" : `rejected: ${f.reason}${f.detail ? " (" + f.detail + ")" : ""}`,
@@ -180,6 +192,7 @@
       });
       return tr;
     }));
+    while (body.rows.length > TABLE_ROWS) body.deleteRow(-1);
   }
 
   function sized(canvas) {
@@ -236,7 +249,7 @@
   // A histogram of the picture (the sRGB preview, as a camera's screen shows it); returns its mean level.
   const scratch = document.createElement("canvas");
   function histogram(img) {
-    const sw = 160, sh = Math.max(1, Math.round(160 * img.naturalHeight / Math.max(1, img.naturalWidth)));
+    const sw = 160, sh = Math.max(1, Math.round(160 * img.height / Math.max(1, img.width)));
     scratch.width = sw; scratch.height = sh;
     const sg = scratch.getContext("2d", {willReadFrequently: true});
     sg.drawImage(img, 0, 0, sw, sh);
