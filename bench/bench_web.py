@@ -2,7 +2,7 @@
 (median at 1080p), stacking throughput with and without one browser watching (1080p mono,
 simulated camera, the same daemon), and the page's first load in bytes.
 
-    python bench/bench_web.py            # the figures (a few minutes)
+    python bench/bench_web.py            # the figures (a few minutes; take them on a quiet machine)
     python bench/bench_web.py --quick    # one short pass of each, to see that it runs
 
 Needs Debian's chromium and chromium-driver, and the test extra (selenium).
@@ -153,8 +153,8 @@ def throughput(tmp: Path, pairs: int, n_frames: int) -> dict:
         c.expose(n_frames=24, name="warmup", blur_fill="off", timeout_s=300)
         d = None
         try:
-            for i in range(pairs):
-                for mode in ("without_browser", "with_browser"):
+            for i in range(pairs):  # ABBA: a drift in the machine's load falls on both sides alike
+                for mode in ("without_browser", "with_browser")[::1 if i % 2 == 0 else -1]:
                     if mode == "with_browser":
                         d = browser(tmp / f"chrome-{i}")
                         open_page(d, ready["http"])
@@ -194,7 +194,7 @@ def main() -> None:
     out = {"benchmark": "web", "cpus": os.cpu_count()}
     with tempfile.TemporaryDirectory() as tmp:
         out.update(latency(Path(tmp) / "lat", 5.0 if a.quick else 20.0))
-        out["stacking_throughput"] = throughput(Path(tmp) / "tp", 1 if a.quick else 3, 150 if a.quick else 400)
+        out["stacking_throughput"] = throughput(Path(tmp) / "tp", 1 if a.quick else 4, 150 if a.quick else 400)
     emit(out)
 
 
