@@ -42,10 +42,11 @@ def abort_with_frames_waiting(tmp: Path, runs: int = 5) -> dict:
            "ring_capacity": 32, "preview_interval_s": 1.0}
     times, waiting, stacked = [], [], []
     with running_daemon(tmp, config=cfg) as (proc, ready, c):
+        c.expose(n_frames=8, name="warmup", blur_fill="off", timeout_s=120)  # renders the camera's frame pool
         for i in range(runs):
             c.wait_subscribed()
             rep, _ = c.call_raw("expose", {"n_frames": 3000, "name": f"ab{i}"})
-            time.sleep(2.0)  # the camera outruns the stacker: the ring fills
+            time.sleep(1.5)  # the camera outruns the stacker: the ring fills at once
             t0 = time.perf_counter()
             c.call("abort")
             t1 = wait_idle(c)

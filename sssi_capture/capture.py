@@ -73,7 +73,7 @@ class PipelineConfig(BaseModel):
     ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
     frame_timeout_s: float = Field(10.0, gt=0, le=3600, description="no frame for this long: the camera stalled")
     preview_every_s: float = Field(0.0, ge=0, description="live preview events at most this often; 0: none")
-    drain_budget_s: float = Field(0.5, ge=0, le=60, description="after an abort, frames already captured are "
+    drain_budget_s: float = Field(0.25, ge=0, le=60, description="after an abort, frames already captured are "
                                   "stacked for at most this long; the rest are reported as dropped")
 
 

@@ -93,7 +93,7 @@ class DaemonSettings(BaseSettings):
     preview_interval_s: float = Field(1.0, ge=0, description="0 disables live previews")
     heartbeat_s: float = Field(1.0, gt=0)
     shutdown_grace_s: float = Field(30.0, gt=0)
-    drain_budget_s: float = Field(0.5, ge=0, le=60, description="after an abort, frames already captured are "
+    drain_budget_s: float = Field(0.25, ge=0, le=60, description="after an abort, frames already captured are "
                                   "stacked for at most this long; the rest are reported as not stacked")
     fake: FakeCameraSettings = Field(default_factory=FakeCameraSettings)
     curve: CurveSettings | None = None
