@@ -4,7 +4,9 @@ linuxpy sends every request through ``linuxpy.video.device.ioctl``; this fake re
 that one function for one "device node" (a regular file, so that mmap works) and
 answers like a driver would: capabilities, formats, controls, REQBUFS/QUERYBUF/QBUF/
 DQBUF/STREAMON/STREAMOFF, frames written into the mmapped buffers with sequence
-numbers and timestamps. Faults: skipped sequence numbers, a device that goes away.
+numbers and timestamps. ``select`` on the node is answered like a driver's poll too: readable
+only when a frame is ready (a regular file would always be). Faults: skipped sequence
+numbers, a device that goes away, a camera that stops delivering.
 This stands in for vivid/v4l2loopback, which need kernel modules these machines lack.
 """
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 import errno
 import mmap
 import os
+import select
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -35,7 +39,7 @@ class FakeV4L2Device:
     def __init__(self, path: Path, formats=("GREY", "Y16 ", "YUYV", "MJPG", "BGR3", "RGGB"),
                  render: Callable[[int, str, int, int], bytes] | None = None, period_s: float = 1 / 60,
                  skip_sequences: set[int] | None = None, vanish_after: int | None = None,
-                 exposure_range=(1, 10000)):
+                 stall_after: int | None = None, exposure_range=(1, 10000)):
         self.path = Path(path)
         self.path.write_bytes(b"")
         self.ino = os.stat(self.path).st_ino
@@ -44,6 +48,7 @@ class FakeV4L2Device:
         self.period_s = period_s
         self.skip = skip_sequences or set()
         self.vanish_after = vanish_after
+        self.stall_after = stall_after  # after this many frames no more come (the device stays)
         self.width, self.height, self.pixfmt = 640, 480, self.formats[0]
         self.controls = {raw.ControlID.EXPOSURE_AUTO: [0, 3, 3], raw.ControlID.EXPOSURE_ABSOLUTE:
                          [exposure_range[0], exposure_range[1], 100], raw.ControlID.GAIN: [0, 255, 16]}
@@ -53,16 +58,21 @@ class FakeV4L2Device:
         self.frame_no = 0
         self.sequence = 0
         self.log: list[str] = []
+        self.dequeued = 0  # buffers handed out by DQBUF
+        self.requeued = 0  # buffers given back by QBUF after the first queueing of each
         self._fd = os.open(self.path, os.O_RDWR)
         self._real = lvd.ioctl
+        self._real_select = select.select
 
     # -------------------------------------------------------------- install
     def __enter__(self):
         lvd.ioctl = self.ioctl
+        select.select = self.select
         return self
 
     def __exit__(self, *exc):
         lvd.ioctl = self._real
+        select.select = self._real_select
         os.close(self._fd)
 
     def _mine(self, fd) -> bool:
@@ -103,7 +113,24 @@ class FakeV4L2Device:
     def _einval():
         return OSError(errno.EINVAL, os.strerror(errno.EINVAL))
 
-    # -------------------------------------------------------------- the ioctl
+    @property
+    def frame_ready(self) -> bool:
+        if self.vanish_after is not None and self.frame_no >= self.vanish_after:
+            return True  # a vanished device polls readable; DQBUF then says ENODEV
+        stalled = self.stall_after is not None and self.frame_no >= self.stall_after
+        return self.streaming and bool(self.queued) and not stalled
+
+    # -------------------------------------------------------------- select and the ioctl
+    def select(self, rlist, wlist, xlist, timeout=None):
+        if not any(self._mine(f) for f in rlist):
+            return self._real_select(rlist, wlist, xlist, timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self.frame_ready:
+            if deadline is not None and time.monotonic() >= deadline:
+                return [], [], []
+            time.sleep(0.005)
+        return [f for f in rlist if self._mine(f)], [], []
+
     def ioctl(self, fd, request, *args):
         if not self._mine(fd):
             return self._real(fd, request, *args)
@@ -185,6 +212,8 @@ class FakeV4L2Device:
     def _do_QBUF(self, b):
         if b.index >= self.n_bufs or b.index in self.queued:
             raise self._einval()
+        if self.streaming:
+            self.requeued += 1
         self.queued.append(b.index)
 
     def _do_STREAMON(self, _):
@@ -199,7 +228,7 @@ class FakeV4L2Device:
             raise self._einval()
         if self.vanish_after is not None and self.frame_no >= self.vanish_after:
             raise OSError(errno.ENODEV, os.strerror(errno.ENODEV))
-        if not self.queued:
+        if not self.queued or self.stall_after is not None and self.frame_no >= self.stall_after:
             raise OSError(errno.EAGAIN, os.strerror(errno.EAGAIN))
         while self.sequence in self.skip:  # the sensor produced it, nobody got it
             self.sequence += 1
@@ -210,5 +239,6 @@ class FakeV4L2Device:
         b.index, b.bytesused, b.sequence = idx, len(data), self.sequence
         b.flags = int(raw.BufferFlag.DONE | raw.BufferFlag.MAPPED)
         b.timestamp.secs, b.timestamp.usecs = int(t), int(round((t % 1) * 1e6))
+        self.dequeued += 1
         self.frame_no += 1
         self.sequence += 1

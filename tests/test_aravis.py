@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import require_or_skip
+from test_drivers import BurstThread, interrupt_and_join
 
 pytestmark = pytest.mark.aravis
 
@@ -134,6 +135,52 @@ def test_gige_dropped_frames_are_counted_exactly(aravis, gv_camera):
     assert missing > 0
     assert cam.stats.dropped == missing
     assert cam.stats.captured == 12
+
+
+def fake_at(aravis, interval_s, **kw):
+    cam = aravis.AravisCamera("Fake_1", **kw)
+    cam.open()
+    cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=interval_s)
+    return cam
+
+
+def test_interrupt_ends_a_burst_waiting_for_a_frame(aravis):
+    # No buffer in the pool: the fake's frames have nowhere to land, so the driver waits for a
+    # buffer that never comes, as for a camera gone quiet. (A slow frame rate would make it wait
+    # too, but the fake's stream thread sleeps whole frame times and releasing the stream
+    # waits for it to wake, so the test would be as slow as the wait.)
+    cam = fake_at(aravis, 0.02, n_buffers=0, stall_limit_s=60)
+    try:
+        th = BurstThread(cam.frames(n_frames=3))
+        time.sleep(0.3)  # into the wait (an earlier interrupt would end the burst too)
+        interrupt_and_join(cam, th)
+    finally:
+        cam.close()
+    assert th.frames == []
+
+
+@pytest.mark.parametrize("ending", ["closed early", "error mid-frame"])
+def test_buffers_go_back_to_the_stream_however_the_burst_ends(aravis, monkeypatch, ending):
+    cam = fake_at(aravis, 1.0, n_buffers=4)  # one frame at once, the next a second later
+    streams = []
+    make = cam._create_stream
+    monkeypatch.setattr(cam, "_create_stream", lambda: streams.append(make()) or streams[-1])
+    try:
+        if ending == "closed early":
+            burst = cam.frames(n_frames=3)
+            next(burst)  # the consumer has the frame; its buffer is still out
+            burst.close()
+        else:
+            def broken(buf):
+                raise RuntimeError("decoder bug")
+
+            monkeypatch.setattr(cam, "_to_frame", broken)
+            with pytest.raises(RuntimeError, match="decoder bug"):
+                list(cam.frames(n_frames=3))
+        n_input, n_output = streams[0].get_n_buffers()
+    finally:
+        cam.close()
+    assert (n_input, n_output) == (4, 0)  # the one frame came and its buffer was pushed back
 
 
 def test_frame_id_gap_wraps_like_gige_block_ids(aravis):

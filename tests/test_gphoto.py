@@ -7,7 +7,7 @@ import pytest
 from conftest import require_or_skip  # noqa: E402
 
 try:
-    import gphoto2 as gp  # noqa: F401
+    import gphoto2 as gp
 except ImportError:
     require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
 
@@ -15,6 +15,7 @@ from sssi_capture.capture import ExposureRequest, run_exposure  # noqa: E402
 from sssi_capture.sim.scene import Scene, SimConfig  # noqa: E402
 
 import vcam  # noqa: E402
+from test_drivers import BurstThread, interrupt_and_join  # noqa: E402
 from dng import dng_bytes, mosaic_rggb  # noqa: E402
 
 pytestmark = pytest.mark.gphoto
@@ -244,6 +245,77 @@ def test_continuous_burst_cut_by_total_s_still_takes_what_was_exposed(vcam_dir, 
         cam.close()
     assert [c for what, c in log if what == "trigger"] == [5, 2]
     assert len(got) == 5 and len(again) == 2
+
+
+class EventLog:
+    """libgphoto2's virtual camera, noting the triggers and the files its events report, in order.
+    ``shutter=False`` is a camera whose trigger brings no picture."""
+
+    def __init__(self, real, log, shutter=True):
+        self.real, self.log, self.shutter = real, log, shutter
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+    def trigger_capture(self):
+        self.log.append(("trigger", None))
+        if self.shutter:
+            self.real.trigger_capture()
+
+    def wait_for_event(self, timeout_ms):
+        kind, data = self.real.wait_for_event(timeout_ms)
+        if kind == gp.GP_EVENT_FILE_ADDED:
+            self.log.append(("file", data.name))
+        return kind, data
+
+
+def logged_cam(log, shutter=True, **kw):
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return EventLog(super()._connect(), log, shutter)
+
+    cam = Cam(**kw)
+    cam.open()
+    return cam
+
+
+def test_a_stale_picture_event_does_not_answer_the_next_burst(vcam_dir, scene):
+    import time
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:3]])
+    log = []
+    cam = logged_cam(log, before_download=feeder.before_download)
+    try:
+        cam.camera.trigger_capture()  # a picture nobody fetched (taken by hand, or left by an interrupt)
+        time.sleep(0.3)  # the virtual camera reports it 100 ms later: its FILE_ADDED is waiting
+        got = list(cam.frames(n_frames=2))
+    finally:
+        cam.close()
+    files = [name for what, name in log if what == "file"]
+    names = [f.metadata["file"] for f in got]
+    assert [f.seq for f in got] == [0, 1]
+    assert files[0] not in names  # drained before the first trigger, not taken as frame 0
+    assert names == files[-2:]  # each frame is its own trigger's picture
+
+
+def test_interrupt_ends_a_burst_waiting_for_the_picture(vcam_dir):
+    import time
+
+    log = []
+    cam = logged_cam(log, shutter=False, download_timeout_s=60)
+    try:
+        th = BurstThread(cam.frames(n_frames=3))
+        deadline = time.monotonic() + 20
+        while not log and time.monotonic() < deadline:  # triggered: now it waits for the picture
+            time.sleep(0.01)
+        time.sleep(0.2)
+        interrupt_and_join(cam, th)
+    finally:
+        cam.close()
+    assert log and th.frames == []
 
 
 def test_config_get_set_and_restore(vcam_dir, scene):

@@ -10,6 +10,7 @@ except ImportError:
     require_or_skip("linuxpy not installed (pip install 'sssi-capture[test]')")
 
 from fake_v4l2 import FakeV4L2Device  # noqa: E402
+from test_drivers import BurstThread, interrupt_and_join  # noqa: E402
 
 from sssi_capture.drivers.base import CameraDisconnected, UnsupportedSetting  # noqa: E402
 from sssi_capture.drivers.v4l2 import V4L2Camera  # noqa: E402
@@ -82,6 +83,10 @@ def test_exposure_and_gain_through_controls(node):
                 cam.configure(exposure_s=5.0)
             with pytest.raises(UnsupportedSetting, match="not offered"):
                 cam.configure(pixel_format="RGB3")
+            # V4L2 gain has no unit: offered as gain, and gain_db is refused naming it.
+            assert "gain_db" not in st
+            with pytest.raises(UnsupportedSetting, match=r"no gain_db; set gain instead .*0\.\.255"):
+                cam.configure(gain_db=6.0)
 
 
 def test_device_gone_mid_stream_keeps_frames_and_raises(node):
@@ -111,3 +116,38 @@ def test_missing_node_names_the_fix(tmp_path):
 
     with pytest.raises(CameraError, match="plugged in"):
         V4L2Camera(str(tmp_path / "video9")).open()
+
+
+def test_interrupt_ends_a_burst_waiting_for_a_frame(node):
+    with FakeV4L2Device(node, stall_after=3):
+        with V4L2Camera(str(node), width=64, height=48, timeout_s=60) as cam:
+            th = BurstThread(cam.frames(n_frames=10))
+            th.wait_frames(3)  # then the camera delivers no more, and the driver waits in select
+            interrupt_and_join(cam, th)
+    assert len(th.frames) == 3
+
+
+def test_a_buffer_goes_back_when_the_burst_is_closed_early(node):
+    with FakeV4L2Device(node) as dev:
+        with V4L2Camera(str(node), width=64, height=48, n_buffers=4) as cam:
+            burst = cam.frames(n_frames=10)
+            next(burst), next(burst)
+            burst.close()  # as the capture thread does on abort
+    assert dev.dequeued == 2 and dev.requeued == 2
+
+
+def test_a_buffer_goes_back_when_decoding_fails_mid_frame(node, monkeypatch):
+    with FakeV4L2Device(node) as dev:
+        with V4L2Camera(str(node), width=64, height=48, n_buffers=4) as cam:
+            real, calls = cam._decode, []
+
+            def decode(data, nbytes):
+                calls.append(nbytes)
+                if len(calls) == 3:
+                    raise RuntimeError("decoder bug")
+                return real(data, nbytes)
+
+            monkeypatch.setattr(cam, "_decode", decode)
+            with pytest.raises(RuntimeError, match="decoder bug") as err:
+                list(cam.frames(n_frames=10))
+            assert dev.dequeued == 3 and dev.requeued == 3, err  # before STREAMOFF, while err holds the burst

@@ -1,9 +1,9 @@
 """Machine-vision cameras through Aravis 0.8 (GenICam: GigE Vision and USB3 Vision).
 
-Frames stream from a pool of pre-allocated buffers; a buffer is returned to the pool
-as soon as its pixels are copied out. Anything but a complete buffer (missing packets,
-timeouts, size mismatches) is counted as dropped, with its status, and never passed on;
-a gap in frame ids counts too.
+Frames stream from a pool of pre-allocated buffers; each buffer is popped and pushed back
+in one ``with`` block (its pixels copied out in between), so it returns to the pool however
+the burst ends. Anything but a complete buffer (missing packets, timeouts, size mismatches)
+is counted as dropped, with its status, and never passed on; a gap in frame ids counts too.
 
 Set-up: ``apt-get install gir1.2-aravis-0.8 aravis-tools libgirepository1.0-dev
 libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-2.0).
@@ -13,6 +13,7 @@ libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from typing import Any, Iterator
 
 import numpy as np
@@ -29,7 +30,7 @@ except (ImportError, ValueError) as e:
     ) from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
 
 # GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
@@ -81,20 +82,18 @@ class AravisCamera(DriverBase):
         Buffers in the pool (more absorbs host hiccups at high frame rates).
     packet_size : int, optional
         GigE packet size; default: negotiate (1400 on loopback, where jumbo frames don't exist).
-    pop_timeout_s : float
-        A buffer wait longer than this counts as a stall; ``stall_limit_s`` without any
-        frame ends the burst as a disconnect.
+    stall_limit_s : float
+        This long without a good frame ends the burst as a disconnect.
     """
 
     name = "aravis"
 
     def __init__(self, ident: str | None = None, n_buffers: int = 64, packet_size: int | None = None,
-                 pop_timeout_s: float = 0.5, stall_limit_s: float = 5.0):
+                 stall_limit_s: float = 5.0):
         super().__init__()
         self.ident = ident
         self.n_buffers = n_buffers
         self.packet_size = packet_size
-        self.pop_timeout_s = pop_timeout_s
         self.stall_limit_s = stall_limit_s
         self.cam = None
         self.last_stream_stats: dict[str, int] = {}
@@ -189,23 +188,22 @@ class AravisCamera(DriverBase):
         if gap > len(failed):
             self.stats.drop("frame_id_gap", gap - len(failed))
 
-    # ------------------------------------------------------------------ streaming
-    def frames(self, n_frames: int | None = None, total_s: float | None = None,
-               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
-        self._require_open()
+    # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
+    def _begin_burst(self) -> float:
         c = self.cam
-        if exposure_s is not None:
-            self.configure(exposure_s=exposure_s)
-        if interval_s is not None:
-            self.configure(interval_s=interval_s)
         fmt_name = c.get_pixel_format_as_string()
         if fmt_name not in PIXEL_FORMATS:
             raise UnsupportedSetting(f"pixel format {fmt_name} is not handled; use one of {sorted(PIXEL_FORMATS)}")
-        layout, bits, dtype, ch = PIXEL_FORMATS[fmt_name]
-        fmt = PixelFormat(layout, bits)
-        exp = c.get_exposure_time() / 1e6
-        period = 1.0 / c.get_frame_rate()
-        n = self.burst_length(n_frames, total_s, period)
+        self._layout = PIXEL_FORMATS[fmt_name]
+        self._pixel_format = PixelFormat(*self._layout[:2])
+        self._exposure_s = c.get_exposure_time() / 1e6
+        self._last_id: int | None = None
+        self._failed: list[str] = []  # buffers that came incomplete since the last good one
+        return 1.0 / c.get_frame_rate()
+
+    def _create_stream(self):
+        """A stream with the pool of buffers pushed to it."""
+        c = self.cam
         stream = c.create_stream(None, None)
         if stream is None:
             raise CameraError("could not create a stream; is another program streaming from this camera?")
@@ -214,55 +212,34 @@ class AravisCamera(DriverBase):
         payload = c.get_payload()
         for _ in range(self.n_buffers):
             stream.push_buffer(Aravis.Buffer.new_allocate(payload))
-        t0_cam = None
-        last_id = None
-        failed: list[str] = []
-        delivered = 0
-        last_frame_at = time.monotonic()
+        return stream
+
+    @contextmanager
+    def _popped(self, stream) -> Iterator[Any]:
+        """The next filled buffer (None if none came within one wait slice), pushed back to the
+        stream on exit however the block ends."""
+        buf = stream.timeout_pop_buffer(int(self.wait_slice_s * 1e6))
+        try:
+            yield buf
+        finally:
+            if buf is not None:
+                stream.push_buffer(buf)
+
+    def _raw_frames(self, burst: Burst) -> Iterator[Any]:
+        c = self.cam
+        stream = self._create_stream()
+        self._last_frame_at = time.monotonic()
         c.start_acquisition()
         try:
-            while delivered < n:
-                buf = stream.timeout_pop_buffer(int(self.pop_timeout_s * 1e6))
-                if buf is None:
-                    if time.monotonic() - last_frame_at > self.stall_limit_s:
+            while not self.interrupted:
+                with self._popped(stream) as buf:
+                    if buf is not None:
+                        yield buf
+                    elif time.monotonic() - self._last_frame_at > self.stall_limit_s:
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
                                                  f"{self.stall_limit_s:.1f} s; cable or network down?")
-                    continue
-                try:
-                    status = buf.get_status()
-                    if status != Aravis.BufferStatus.SUCCESS:
-                        # Its frame id may be garbage; the gap at the next good frame counts it.
-                        failed.append(getattr(status, "value_nick", str(status)))
-                        continue
-                    fid = buf.get_frame_id()
-                    w, h = buf.get_image_width(), buf.get_image_height()
-                    data = buf.get_data()  # a copy: the buffer can go straight back to the pool
-                finally:
-                    stream.push_buffer(buf)
-                if last_id is not None:
-                    self._count_drops(frame_id_gap(last_id, fid), failed)
-                failed = []
-                last_id = fid
-                expect = w * h * ch * np.dtype(dtype).itemsize
-                if len(data) < expect:
-                    self.stats.drop("size_mismatch")
-                    continue
-                arr = np.frombuffer(data, dtype, count=w * h * ch)
-                arr = arr.reshape((h, w, ch) if ch > 1 else (h, w))
-                ts = buf.get_timestamp()
-                if t0_cam is None:
-                    t0_cam = ts
-                last_frame_at = time.monotonic()
-                self.stats.captured += 1
-                yield Frame(pixels=arr, seq=delivered, t_start_s=(ts - t0_cam) / 1e9, exposure_s=exp,
-                            pixel_format=fmt, encoding=Encoding.LINEAR,
-                            metadata={"frame_id": fid, "camera_timestamp_ns": ts,
-                                      "system_timestamp_ns": buf.get_system_timestamp()})
-                delivered += 1
-                if total_s is not None and (ts - t0_cam) / 1e9 + period > total_s:
-                    break
         finally:
-            self._count_drops(len(failed), failed)  # failures after the last good frame
+            self._count_drops(len(self._failed), self._failed)  # failures after the last good frame
             try:
                 c.stop_acquisition()
             except Exception:
@@ -278,3 +255,28 @@ class AravisCamera(DriverBase):
             under = 0 if c.is_gv_device() else self.last_stream_stats.get("n_underruns", 0)
             if under:
                 self.stats.drop("stream_underrun", under)
+
+    def _to_frame(self, buf) -> Frame | None:
+        status = buf.get_status()
+        if status != Aravis.BufferStatus.SUCCESS:
+            # Its frame id may be garbage; the gap at the next good frame counts it.
+            self._failed.append(getattr(status, "value_nick", str(status)))
+            return None
+        fid = buf.get_frame_id()
+        if self._last_id is not None:
+            self._count_drops(frame_id_gap(self._last_id, fid), self._failed)
+        self._failed = []
+        self._last_id = fid
+        _, _, dtype, ch = self._layout
+        w, h = buf.get_image_width(), buf.get_image_height()
+        data = buf.get_data()  # a copy: the buffer can go back to the pool
+        if len(data) < w * h * ch * np.dtype(dtype).itemsize:
+            self.stats.drop("size_mismatch")
+            return None
+        arr = np.frombuffer(data, dtype, count=w * h * ch)
+        ts = buf.get_timestamp()
+        self._last_frame_at = time.monotonic()
+        return Frame(pixels=arr.reshape((h, w, ch) if ch > 1 else (h, w)), seq=0, t_start_s=ts / 1e9,
+                     exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=Encoding.LINEAR,
+                     metadata={"frame_id": fid, "camera_timestamp_ns": ts,
+                               "system_timestamp_ns": buf.get_system_timestamp()})

@@ -1,6 +1,7 @@
-"""The driver Protocol and what all drivers share."""
+"""The driver Protocol and what all drivers share: the burst loop (``DriverBase.frames``)."""
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Protocol, runtime_checkable
 
@@ -46,12 +47,24 @@ class DriverStats:
         self.dropped_reasons[reason] = self.dropped_reasons.get(reason, 0) + n
 
 
+@dataclass(frozen=True)
+class Burst:
+    """One burst as the base loop runs it, for a driver's :meth:`DriverBase._raw_frames`."""
+
+    n_frames: int | None  # at most this many frames; None: until the source ends (a recording)
+    total_s: float | None  # no frame is waited for that could not start within this, from the first
+    period_s: float  # the shortest time from one frame's start to the next's
+
+
 @runtime_checkable
 class Driver(Protocol):
     """A camera that can take a burst.
 
-    ``frames`` yields frames in capture order with ``t_start_s`` on the camera's
-    clock (seconds); it raises :class:`CameraDisconnected` if the camera goes away.
+    ``frames`` yields frames in capture order, numbered ``seq`` 0, 1, 2 ... as delivered, with
+    ``t_start_s`` on the camera's clock, in seconds from the first frame; it raises
+    :class:`CameraDisconnected` if the camera goes away. ``interrupt`` may be called from any
+    thread: a running ``frames`` iterator then ends (returns, no exception) within 0.5 s, even
+    while it is waiting for the camera.
     """
 
     name: str
@@ -75,15 +88,38 @@ class Driver(Protocol):
     def frames(self, n_frames: int | None = None, total_s: float | None = None,
                exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]: ...
 
+    def interrupt(self) -> None: ...
+
 
 class DriverBase:
-    """Context-manager plumbing and settings checks shared by the drivers."""
+    """Context-manager plumbing, settings checks and the burst loop shared by the drivers.
+
+    :meth:`frames` is a template method: it configures the camera for the burst, works out how
+    many frames it takes, numbers the frames it delivers (``seq``) and puts their times relative
+    to the first, and stops at ``n_frames``, at ``total_s`` or on :meth:`interrupt`. A driver
+    supplies only the camera's parts:
+
+    - :meth:`_begin_burst`: note what decoding this burst needs; return the frame period;
+    - :meth:`_raw_frames`: a generator of the camera's buffers in capture order. Each buffer is
+      yielded inside the ``with`` block that gives it back to the camera, so closing the
+      generator (the burst ending, however it ends) always returns it. Every wait for the camera
+      lasts at most :attr:`wait_slice_s`, and the generator ends once :attr:`interrupted`;
+    - :meth:`_to_frame`: one buffer's pixels, as a :class:`Frame` with ``t_start_s`` on the
+      camera's clock (its ``seq`` is replaced), or None for an unusable buffer (the driver
+      counts the drop). By default the buffers are finished frames already.
+
+    Where the defaults don't fit: :meth:`_configure_burst` (the simulated camera keeps a burst's
+    exposure to that burst), :meth:`_burst_length` (a recording ends by itself), or the whole
+    of :meth:`_frames` (gphoto, whose frames come from triggers).
+    """
 
     name = "driver"
+    wait_slice_s = 0.2  # the longest a driver waits for its camera without looking at interrupt()
 
     def __init__(self) -> None:
         self.stats = DriverStats()
         self._is_open = False
+        self._interrupt = threading.Event()
 
     def __enter__(self):
         self.open()
@@ -131,3 +167,79 @@ class DriverBase:
         if total_s is not None:
             return max(1, int(round(total_s / interval_s)))
         raise CameraError("give n_frames or total_s for a burst")
+
+    # ------------------------------------------------------------------ interrupt
+    def interrupt(self) -> None:
+        """End the running burst from any thread: ``frames()`` returns within 0.5 s, no exception."""
+        self._interrupt.set()
+
+    @property
+    def interrupted(self) -> bool:
+        return self._interrupt.is_set()
+
+    def _sleep(self, seconds: float) -> bool:
+        """Sleep, waking at once on :meth:`interrupt`; False if it was interrupted."""
+        return not self._interrupt.wait(seconds) if seconds > 0 else not self._interrupt.is_set()
+
+    # ------------------------------------------------------------------ the burst loop
+    def frames(self, n_frames: int | None = None, total_s: float | None = None,
+               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+        """A burst: ``n_frames`` frames, or as many as fit in ``total_s`` seconds.
+
+        ``exposure_s`` and ``interval_s`` set the burst's exposure and frame interval first.
+        """
+        self._interrupt.clear()  # a new burst: an interrupt() of the one before is spent
+        return self._frames(n_frames, total_s, exposure_s, interval_s)
+
+    def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:
+        self._require_open()
+        self._configure_burst(exposure_s, interval_s)
+        period_s = self._begin_burst()
+        n = self._burst_length(n_frames, total_s, period_s)
+        if n is not None and n <= 0:
+            return
+        raw = self._raw_frames(Burst(n, total_s, period_s))
+        t0_s = None
+        seq = 0
+        try:
+            for item in raw:
+                if self.interrupted:
+                    return
+                fr = self._to_frame(item)
+                if fr is None:
+                    continue
+                t_s = fr.t_start_s
+                t0_s = t_s if t0_s is None else t0_s
+                self.stats.captured += 1
+                yield fr.replace(seq=seq, t_start_s=t_s - t0_s)
+                seq += 1
+                if seq == n or self.interrupted:
+                    return
+                if total_s is not None and t_s - t0_s + period_s > total_s:
+                    return  # the next frame could not start in time: don't wait for it
+        finally:
+            raw.close()  # the driver's with blocks give its buffers back, its finally stops the stream
+
+    # ------------------------------------------------------------------ the camera's parts
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
+        """Set the burst's exposure and interval; through :meth:`configure`, so they stay set."""
+        if exposure_s is not None:
+            self.configure(exposure_s=exposure_s)
+        if interval_s is not None:
+            self.configure(interval_s=interval_s)
+
+    def _begin_burst(self) -> float:
+        """Note what decoding this burst needs; return the frame period in seconds."""
+        raise NotImplementedError
+
+    def _burst_length(self, n_frames: int | None, total_s: float | None, period_s: float) -> int | None:
+        """Frames to take; None: until the source ends."""
+        return self.burst_length(n_frames, total_s, period_s)
+
+    def _raw_frames(self, burst: Burst) -> Iterator[Any]:
+        """The camera's buffers in capture order, each held until the loop asks for the next."""
+        raise NotImplementedError
+
+    def _to_frame(self, raw: Any) -> Frame | None:
+        """One buffer as a frame on the camera's clock; None if it is unusable."""
+        return raw

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import re
 import time
+from contextlib import closing
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -15,7 +16,7 @@ import cv2
 
 from ..decode import IMAGE_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import CameraError, DriverBase, SettingInfo
+from .base import Burst, CameraError, DriverBase, SettingInfo
 
 
 def _natural_key(p: Path) -> list:
@@ -104,36 +105,46 @@ class ReplayCamera(DriverBase):
         exp = self._exposure_s or self.meta.get("exposure_s") or 1.0 / self.fps
         return t, float(exp)
 
-    def frames(self, n_frames: int | None = None, total_s: float | None = None,
-               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
-        self._require_open()
-        src = self._video_frames() if self.path.is_file() else self._file_frames()
-        limit = n_frames if n_frames is not None else self.max_frames
+    # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
+        pass  # a recording's timing is what it is: a burst's exposure and interval are ignored
+
+    def _begin_burst(self) -> float:
+        # The shortest gap between the frames taken, so the base loop never stops a total_s
+        # burst before a frame that would still start in time (kept bursts' times are uneven).
+        period = self.step / self.fps
+        if self.files and "t_start_s" in self.meta:
+            ts = [self._timing(i)[0] for i in range(self.start, len(self.files), self.step)]
+            period = min((b - a for a, b in zip(ts, ts[1:]) if b > a), default=period)
+        return period
+
+    def _burst_length(self, n_frames: int | None, total_s: float | None, period_s: float) -> int | None:
+        # A recording ends by itself, and total_s applies to its frames' own times (in _raw_frames).
+        return n_frames if n_frames is not None else self.max_frames
+
+    def _raw_frames(self, burst: Burst) -> Iterator[Frame]:
+        t_first = self._timing(self.start)[0]
         t0 = time.monotonic()
         shape = None
-        for seq, (i, dec) in enumerate(src):
-            if limit is not None and seq >= limit:
-                break
-            if shape is None:
-                shape = dec.pixels.shape
-            elif dec.pixels.shape != shape:
-                raise CameraError(f"frame {i} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
-                                  f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
-            t, exp = self._timing(i)
-            if total_s is not None and t - self._timing(self.start)[0] >= total_s:
-                break
-            if self.realtime:
-                delay = t0 + (t - self._timing(self.start)[0]) + exp - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            self.stats.captured += 1
-            fmt, enc = dec.pixel_format, self.encoding or dec.encoding
-            if "layout" in self.meta and dec.pixels.ndim == 2:  # kept raw bursts record Bayer mosaics
-                fmt = PixelFormat(Layout(self.meta["layout"]), int(self.meta.get("bit_depth", fmt.bit_depth)))
-            if self.encoding is None and "encoding" in self.meta:
-                enc = Encoding(self.meta["encoding"])
-            yield Frame(pixels=dec.pixels, seq=seq, t_start_s=t, exposure_s=exp, pixel_format=fmt,
-                        encoding=enc, metadata={"source_index": i, **dec.metadata})
+        with closing(self._video_frames() if self.path.is_file() else self._file_frames()) as src:
+            for i, dec in src:
+                t, exp = self._timing(i)
+                if burst.total_s is not None and t - t_first >= burst.total_s:
+                    return
+                if shape is None:
+                    shape = dec.pixels.shape
+                elif dec.pixels.shape != shape:
+                    raise CameraError(f"frame {i} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
+                                      f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
+                if self.realtime and not self._sleep(t0 + (t - t_first) + exp - time.monotonic()):
+                    return  # interrupted while pacing
+                fmt, enc = dec.pixel_format, self.encoding or dec.encoding
+                if "layout" in self.meta and dec.pixels.ndim == 2:  # kept raw bursts record Bayer mosaics
+                    fmt = PixelFormat(Layout(self.meta["layout"]), int(self.meta.get("bit_depth", fmt.bit_depth)))
+                if self.encoding is None and "encoding" in self.meta:
+                    enc = Encoding(self.meta["encoding"])
+                yield Frame(pixels=dec.pixels, seq=i, t_start_s=t, exposure_s=exp, pixel_format=fmt,
+                            encoding=enc, metadata={"source_index": i, **dec.metadata})
 
     def _file_frames(self):
         for i in range(self.start, len(self.files), self.step):

@@ -3,7 +3,9 @@
 - Settings in our words (``exposure_s``, ``iso``, ``aperture``, ``image_format``,
   ``capture_target``); the per-brand widget names live in ``WIDGETS``, one place.
 - Bursts pipeline the camera and the host: frame k+1 is triggered before frame k is
-  downloaded, and decoding runs on a small thread pool, so the camera never waits.
+  downloaded, and decoding runs on a small thread pool, so the camera never waits. A burst's
+  bookkeeping is a ``_Burst`` of its own; the camera's event queue is drained before it, so a
+  stale FILE_ADDED never answers its first wait.
 - ``VCAMERADIR`` set in the environment switches libgphoto2 to its virtual PTP camera
   (the ``vusb`` iolib shipped in the gphoto2 wheel): a real PTP stack, no hardware.
 """
@@ -150,12 +152,16 @@ class GPhotoCamera(DriverBase):
         self.before_trigger = before_trigger
         self.before_download = before_download
         self.download_timeout_s = download_timeout_s
-        self.event_wait_ms = 1000
+        # A wait for the camera's events lasts at most this, so that interrupt() is seen. (On
+        # libgphoto2's virtual camera, waits under 1 s play its capture delay, ~100 ms, in real
+        # time, where 1 s and more returned events early; and there a wait over ~50 ms can take
+        # twice as long: 200 ms took 400, measured.)
+        self.event_wait_ms = 50
+        self.drain_wait_ms = 10  # whatever is already waiting comes at once
         self.max_session_captures = max_session_captures
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
-        self._burst_widget = self._burst_set = None  # set per burst by _burst_limit
 
     # ------------------------------------------------------------------ open/close
     def _connect(self) -> "gp.Camera":
@@ -332,12 +338,7 @@ class GPhotoCamera(DriverBase):
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
-        """Start capture of frames k .. k+count-1 (count > 1 only in continuous drive)."""
-        w = self._burst_widget  # found by _burst_limit; reading the whole config again is slow on a real camera
-        if w is not None and count != self._burst_set:
-            w.set_value(type(w.get_value())(count))
-            self._retry(self.camera.set_single_config, "set the burst length", w.get_name(), w)
-            self._burst_set = count
+        """Start capture of frames k .. k+count-1 (count > 1 only in continuous drive); return the host time."""
         if self.before_trigger:
             self.before_trigger(k)
         t = time.monotonic()
@@ -345,44 +346,37 @@ class GPhotoCamera(DriverBase):
         self._captures_since_init += count
         return t
 
-    def _burst_limit(self, interval_s: float | None) -> int:
-        """Frames one trigger may take: the camera's burstnumber range, when its drive mode is
-        continuous (in single-frame drive a camera ignores burstnumber)."""
-        self._burst_widget, self._burst_set = None, None  # burstnumber is touched only in continuous drive
-        if not self.continuous or interval_s:
-            return 1
-        ws = self._widgets()
-        w, drive = ws.get("burst_number"), ws.get("drive_mode")
-        if w is None or w.get_readonly() or drive is None or not _CONTINUOUS.search(str(drive.get_value())):
-            return 1
-        try:
-            lo, hi, _step = w.get_range()
-        except gp.GPhoto2Error:
-            return 1
-        self._burst_widget = w
-        return max(1, int(hi))
-
-    def _next_count(self, k: int, n: int, limit: int) -> int:
-        room = (self.max_session_captures - self._captures_since_init) if self.max_session_captures else n
-        return max(1, min(limit, n - k, room))
-
     def _session_full(self) -> bool:
         return self.max_session_captures is not None and self._captures_since_init >= self.max_session_captures
 
-    def _wait_file(self, timeout_s: float | None = None) -> "gp.CameraFilePath":
+    def _drain_events(self, max_events: int = 200) -> int:
+        """Discard the events already waiting, as python-gphoto2's examples do before capturing:
+        a FILE_ADDED left from before (a picture an interrupted burst never fetched, or one taken
+        by hand) must not answer this burst's first wait. Its file stays on the camera."""
+        for n in range(max_events):
+            try:
+                kind, _ = self.camera.wait_for_event(self.drain_wait_ms)
+            except gp.GPhoto2Error as e:
+                raise _explain(e, "read the camera's events") from None
+            if kind == gp.GP_EVENT_TIMEOUT:
+                return n
+        return max_events  # a camera that never goes quiet (live view, say): start anyway
+
+    def _wait_file(self, timeout_s: float | None = None) -> "gp.CameraFilePath | None":
+        """The next picture the camera reports; None if interrupt() came first."""
         timeout_s = timeout_s or self.download_timeout_s
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while not self.interrupted:
+            left_s = deadline - time.monotonic()
+            if left_s <= 0:
+                raise NoPicture(f"no picture arrived within {timeout_s:.0f} s of the trigger")
             try:
-                # A long timeout costs nothing: the call returns as soon as an event arrives. A short
-                # one does cost on libgphoto2's virtual camera, which sleeps the whole timeout when
-                # its next event is due after it (200 ms here cost 335 ms per frame, measured).
-                kind, data = self.camera.wait_for_event(min(self.event_wait_ms, int(timeout_s * 1000) + 1))
+                kind, data = self.camera.wait_for_event(min(self.event_wait_ms, int(left_s * 1000) + 1))
             except gp.GPhoto2Error as e:
                 raise _explain(e, "wait for the picture") from None
             if kind == gp.GP_EVENT_FILE_ADDED:
                 return data
-        raise NoPicture(f"no picture arrived within {timeout_s:.0f} s of the trigger")
+        return None
 
     def _download(self, path) -> bytes:
         f = self._retry(self.camera.file_get, "download the picture", path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
@@ -396,115 +390,181 @@ class GPhotoCamera(DriverBase):
     def _decode(self, data: bytes, name: str):
         return decode_bytes(data, name, raw_half_size=self.raw_half_size), read_exif(data)
 
-    def frames(self, n_frames: int | None = None, total_s: float | None = None,
-               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
+    def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:
+        """Not the base loop: frames come from triggers, several a trigger in continuous drive, and
+        total_s stops the triggers, not the frames a trigger has already exposed (:class:`_Burst`)."""
         self._require_open()
         with self.settings_restored():
             if exposure_s is not None:
                 self.configure(exposure_s=exposure_s)
             info = self.settings().get("exposure_s")
             exp_setting = info.value if info else None
-            est_period = interval_s or max(exp_setting or 0.0, 0.2)
-            n = self.burst_length(n_frames, total_s, est_period)
-            t0 = time.monotonic()
-            self._exif_anchor_s: float | None = None  # camera clock at host time 0, from the first frame
-            self._last_t_s = -1.0
-            pool = ThreadPoolExecutor(max_workers=self.decode_workers, thread_name_prefix="sssi-decode")
-            waiting: collections.deque[tuple[int, float, str, Future]] = collections.deque()
-            try:
-                if self._session_full():
-                    self._reinit()
-                limit = self._burst_limit(interval_s)
-                t_trig, expected, first_of_trigger = 0.0, 0, 0  # expected: files the triggers so far deliver
+            n = self.burst_length(n_frames, total_s, interval_s or max(exp_setting or 0.0, 0.2))
+            yield from _Burst(self, n, total_s, interval_s, exp_setting).frames()
 
-                def start(k: int) -> None:
-                    """Trigger for frames k onwards: one, or a continuous run of several."""
-                    nonlocal t_trig, expected, first_of_trigger
-                    count = self._next_count(k, n, limit)
-                    t_trig = self._trigger(k, count)
-                    expected, first_of_trigger = k + count, k
 
-                start(0)
-                latency, stopping = 0.0, False
-                for k in range(n):
-                    if k == first_of_trigger:
-                        path = self._wait_file()
-                    else:
-                        try:  # the next frame of a continuous trigger comes a frame time after the last
-                            path = self._wait_file(max(2.0, 4 * latency))
-                        except NoPicture:
-                            # Fewer frames than asked: the camera does not burst after all. Go on one
-                            # trigger per frame rather than failing the exposure.
-                            limit = 1
-                            start(k)
-                            path = self._wait_file()
-                    arrived = time.monotonic()
-                    # Host time of the exposure start: the trigger time, and in continuous drive, for
-                    # the later frames of one trigger, their arrival less the first one's latency.
-                    # EXIF sub-second times replace these where the camera writes them (_frame_time).
-                    if k == first_of_trigger:
-                        latency = arrived - t_trig
-                        stamp = t_trig - t0
-                    else:
-                        stamp = arrived - latency - t0
-                    # Past total_s no trigger follows, but frames a continuous trigger still has
-                    # coming are taken: the camera exposed them, and left there they would answer
-                    # the next burst's first wait.
-                    stopping = stopping or (total_s is not None and time.monotonic() - t0 >= total_s)
-                    more = k + 1 < n and not stopping
-                    due = more and k + 1 == expected  # the camera has no more coming: trigger again
-                    # Pipelined: the camera exposes k+1 while we fetch k. Only when the session's
-                    # object store is full do we fetch first and start a fresh session.
-                    later = due and self._session_full()
-                    if due and not later:
-                        self._wait_interval(t0, k + 1, interval_s)
-                        try:
-                            start(k + 1)
-                        except StoreFull:
-                            later = True
-                    if self.before_download:
-                        self.before_download(k)
-                    data = self._download(path)
-                    if later:
-                        self._reinit()  # burstnumber is the camera's setting: it outlives the session
-                        self._wait_interval(t0, k + 1, interval_s)
-                        start(k + 1)
-                    waiting.append((k, stamp, path.name, pool.submit(self._decode, data, path.name)))
-                    while waiting and (waiting[0][3].done() or len(waiting) > self.decode_workers):
-                        yield self._finish(waiting.popleft(), exp_setting)
-                    if stopping and k + 1 >= expected:
-                        break
-                while waiting:
-                    yield self._finish(waiting.popleft(), exp_setting)
-            except CameraError:
-                # The camera went away: what was already downloaded is still delivered.
-                while waiting:
-                    yield self._finish(waiting.popleft(), exp_setting)
-                raise
-            finally:
-                pool.shutdown(wait=True, cancel_futures=True)
+class _Burst:
+    """One gphoto burst's bookkeeping: the triggers, the files they are expected to bring, how many
+    frames one trigger takes (continuous drive), a fresh session when the camera's object store is
+    full, and the decoding. Pipelined: the camera exposes frame k+1 while frame k is downloaded.
 
-    @staticmethod
-    def _wait_interval(t0: float, k: int, interval_s: float | None) -> None:
-        if interval_s:
-            delay = t0 + k * interval_s - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+    Parameters
+    ----------
+    cam : GPhotoCamera
+    n : int
+        Frames to take.
+    total_s : float, optional
+        No trigger after this long; frames a trigger has already exposed are still taken.
+    interval_s : float, optional
+        Pace: frame k is triggered k intervals after the burst's start (one trigger per frame).
+    exp_setting : float, optional
+        The camera's exposure setting, for frames whose EXIF says none.
+    """
 
-    def _finish(self, item, exp_setting) -> Frame:
+    def __init__(self, cam: GPhotoCamera, n: int, total_s: float | None, interval_s: float | None,
+                 exp_setting: float | None):
+        self.cam, self.n, self.total_s, self.interval_s = cam, n, total_s, interval_s
+        self.exp_setting = exp_setting
+        self.t0 = time.monotonic()
+        self.limit = 1  # frames one trigger may take
+        self.widget = None  # burstnumber, found once when the camera is in continuous drive
+        self.burst_set: int | None = None  # what burstnumber was last set to
+        self.t_trig = 0.0  # host time of the latest trigger
+        self.expected = 0  # files the triggers so far deliver
+        self.first_of_trigger = 0  # the latest trigger's first frame
+        self.latency_s = 0.0  # from that trigger to its first file
+        self.exif_anchor_s: float | None = None  # camera clock at host time 0, from the first frame
+        self.last_t_s = -1.0
+
+    def frames(self) -> Iterator[Frame]:
+        cam = self.cam
+        pool = ThreadPoolExecutor(max_workers=cam.decode_workers, thread_name_prefix="sssi-decode")
+        waiting: collections.deque[tuple[int, float, str, Future]] = collections.deque()
+        try:
+            if cam._session_full():
+                cam._reinit()
+            self.limit = self._continuous_limit()
+            cam._drain_events()
+            self._start(0)
+            stopping = False
+            for k in range(self.n):
+                path = self._file_for(k)
+                if path is None:
+                    return  # interrupted
+                arrived = time.monotonic()
+                # Host time of the exposure start: the trigger time, and in continuous drive, for
+                # the later frames of one trigger, their arrival less the first one's latency.
+                # EXIF sub-second times replace these where the camera writes them (_frame_time).
+                if k == self.first_of_trigger:
+                    self.latency_s = arrived - self.t_trig
+                    stamp = self.t_trig - self.t0
+                else:
+                    stamp = arrived - self.latency_s - self.t0
+                # Past total_s no trigger follows, but frames a continuous trigger still has
+                # coming are taken: the camera exposed them, and left there they would only
+                # fill its store.
+                stopping = stopping or (self.total_s is not None and time.monotonic() - self.t0 >= self.total_s)
+                more = k + 1 < self.n and not stopping
+                due = more and k + 1 == self.expected  # the camera has no more coming: trigger again
+                # Pipelined: the camera exposes k+1 while we fetch k. Only when the session's
+                # object store is full do we fetch first and start a fresh session.
+                later = due and cam._session_full()
+                if due and not later:
+                    if not self._wait_interval(k + 1):
+                        return
+                    try:
+                        self._start(k + 1)
+                    except StoreFull:
+                        later = True
+                if cam.before_download:
+                    cam.before_download(k)
+                data = cam._download(path)
+                if later:
+                    cam._reinit()  # burstnumber is the camera's setting: it outlives the session
+                    if not self._wait_interval(k + 1):
+                        return
+                    self._start(k + 1)
+                waiting.append((k, stamp, path.name, pool.submit(cam._decode, data, path.name)))
+                while waiting and (waiting[0][3].done() or len(waiting) > cam.decode_workers):
+                    yield self._finish(waiting.popleft())
+                if cam.interrupted:
+                    return
+                if stopping and k + 1 >= self.expected:
+                    break
+            while waiting:
+                yield self._finish(waiting.popleft())
+        except CameraError:
+            # The camera went away: what was already downloaded is still delivered.
+            while waiting:
+                yield self._finish(waiting.popleft())
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _continuous_limit(self) -> int:
+        """Frames one trigger may take: the camera's burstnumber range, when its drive mode is
+        continuous (in single-frame drive a camera ignores burstnumber) and interval_s does not
+        pace the burst."""
+        cam = self.cam
+        if not cam.continuous or self.interval_s:
+            return 1
+        ws = cam._widgets()
+        w, drive = ws.get("burst_number"), ws.get("drive_mode")
+        if w is None or w.get_readonly() or drive is None or not _CONTINUOUS.search(str(drive.get_value())):
+            return 1
+        try:
+            lo, hi, _step = w.get_range()
+        except gp.GPhoto2Error:
+            return 1
+        self.widget = w  # burstnumber is touched only in continuous drive
+        return max(1, int(hi))
+
+    def _start(self, k: int) -> None:
+        """Trigger for frames k onwards: one, or a continuous run of several."""
+        cam = self.cam
+        room = (cam.max_session_captures - cam._captures_since_init) if cam.max_session_captures else self.n
+        count = max(1, min(self.limit, self.n - k, room))
+        w = self.widget  # reading the whole config again for it is slow on a real camera
+        if w is not None and count != self.burst_set:
+            w.set_value(type(w.get_value())(count))
+            cam._retry(cam.camera.set_single_config, "set the burst length", w.get_name(), w)
+            self.burst_set = count
+        self.t_trig = cam._trigger(k, count)
+        self.expected, self.first_of_trigger = k + count, k
+
+    def _file_for(self, k: int) -> "gp.CameraFilePath | None":
+        """Frame k's file, as the camera reports it; None if interrupted."""
+        cam = self.cam
+        if k == self.first_of_trigger:
+            return cam._wait_file()
+        try:  # the next frame of a continuous trigger comes a frame time after the last
+            return cam._wait_file(max(2.0, 4 * self.latency_s))
+        except NoPicture:
+            # Fewer frames than asked: the camera does not burst after all. Go on one trigger
+            # per frame rather than failing the exposure.
+            self.limit = 1
+            self._start(k)
+            return cam._wait_file()
+
+    def _wait_interval(self, k: int) -> bool:
+        """With interval_s, wait until frame k is due; False if interrupted."""
+        return not self.interval_s or self.cam._sleep(self.t0 + k * self.interval_s - time.monotonic())
+
+    def _finish(self, item) -> Frame:
         k, stamp, name, fut = item
+        cam, exp_setting = self.cam, self.exp_setting
         try:
             dec, exif = fut.result()
         except DecodeError as e:
             # Reported and rejected downstream, never blended; the burst goes on.
-            self.stats.captured += 1
+            cam.stats.captured += 1
             return Frame(pixels=np.zeros((1, 1), np.uint8), seq=k, t_start_s=stamp, exposure_s=exp_setting or 0.0,
                          pixel_format=MONO8, metadata={"corrupt": f"{name}: {e}"})
-        self.stats.captured += 1
+        cam.stats.captured += 1
         t, source = self._frame_time(stamp, exif)
         return Frame(pixels=dec.pixels, seq=k, t_start_s=t, exposure_s=exif.exposure_s or exp_setting or 0.0,
                      pixel_format=dec.pixel_format, encoding=dec.encoding,
-                     metadata={"file": name, "camera": self.model, "time_source": source,
+                     metadata={"file": name, "camera": cam.model, "time_source": source,
                                "exposure_source": "exif" if exif.exposure_s else "setting", **dec.metadata})
 
     def _frame_time(self, host_s: float, exif) -> tuple[float, str]:
@@ -513,10 +573,10 @@ class GPhotoCamera(DriverBase):
         too coarse for a burst, and a time that runs backwards means the clocks can't be mixed."""
         t, source = host_s, "host"
         if exif.subsec and exif.time_s is not None:
-            if self._exif_anchor_s is None:
-                self._exif_anchor_s = exif.time_s - host_s
-            cam_t = exif.time_s - self._exif_anchor_s
-            if cam_t > self._last_t_s and abs(cam_t - host_s) < 5.0:
+            if self.exif_anchor_s is None:
+                self.exif_anchor_s = exif.time_s - host_s
+            cam_t = exif.time_s - self.exif_anchor_s
+            if cam_t > self.last_t_s and abs(cam_t - host_s) < 5.0:
                 t, source = cam_t, "exif"
-        self._last_t_s = max(self._last_t_s, t)
+        self.last_t_s = max(self.last_t_s, t)
         return t, source

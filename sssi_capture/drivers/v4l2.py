@@ -3,15 +3,18 @@
 Two layers, as in linuxpy itself: linuxpy's function layer (``set_format``,
 ``request_and_query_buffers``, ``dequeue_buffer`` ...) sends every request through one
 function, ``linuxpy.video.device.ioctl``; this module adds the device layer on top
-(settings in our words, mmap streaming, decoding, drop counting). The tests replace
-that one function with a fake device (``tests/fake_v4l2.py``), because these machines
-have no /dev/video and cannot load vivid or v4l2loopback.
+(settings in our words, mmap streaming with each buffer queued back in a ``with`` block,
+decoding, drop counting). The tests replace that one function (and ``select`` for the
+device) with a fake device (``tests/fake_v4l2.py``), because these machines have no
+/dev/video and cannot load vivid or v4l2loopback.
 """
 from __future__ import annotations
 
 import errno
 import os
 import select
+import time
+from contextlib import contextmanager
 from typing import Any, Iterator
 
 import cv2
@@ -24,7 +27,7 @@ except ImportError as e:  # pragma: no cover
     raise ImportError("the v4l2 driver needs linuxpy: pip install 'sssi-capture[v4l2]'") from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
 
 CAPTURE = raw.BufType.VIDEO_CAPTURE
 MMAP = raw.Memory.MMAP
@@ -75,6 +78,8 @@ class V4L2Camera(DriverBase):
         Driver buffers to request.
     pixel_format : str
         fourcc to ask for (GREY, Y16, YUYV, MJPG, BGR3, RGB3, BA81/GBRG/GRBG/RGGB).
+    timeout_s : float
+        No frame for this long ends the burst as a disconnect.
     """
 
     name = "v4l2"
@@ -89,6 +94,7 @@ class V4L2Camera(DriverBase):
         self.fd: int | None = None
         self.fmt: raw.v4l2_format | None = None
         self.controls: dict[int, raw.v4l2_query_ext_ctrl] = {}
+        self._maps: list = []  # the burst's mmapped buffers, by index
 
     # ------------------------------------------------------------------ open/close
     def open(self) -> None:
@@ -169,7 +175,7 @@ class V4L2Camera(DriverBase):
             out["exposure_s"] = SettingInfo("exposure_s", "float", cur * 1e-4, q.minimum * 1e-4, q.maximum * 1e-4)
         if CID_GAIN in self.controls:
             q = self.controls[CID_GAIN]
-            # V4L2 gain has no unit; we report the driver's raw value under gain_db only if asked to.
+            # V4L2 gain has no unit: the driver's raw value is offered as gain, never as gain_db.
             out["gain"] = SettingInfo("gain", "int", lvd.get_control(self.fd, CID_GAIN), q.minimum, q.maximum)
         try:
             fps = lvd.get_fps(self.fd, CAPTURE)
@@ -180,6 +186,10 @@ class V4L2Camera(DriverBase):
 
     def configure(self, **values: Any) -> None:
         self._require_open()
+        if "gain_db" in values and CID_GAIN in self.controls:
+            q = self.controls[CID_GAIN]
+            raise UnsupportedSetting(f"V4L2 gain has no unit, so {self.path} has no gain_db; set gain instead "
+                                     f"(the driver's raw value, {q.minimum}..{q.maximum})")
         self.check_settings(values)
         if {"pixel_format", "width", "height"} & set(values):
             pix = self.fmt.fmt.pix
@@ -218,69 +228,87 @@ class V4L2Camera(DriverBase):
             return rows[:, :3 * w].reshape(h, w, 3).copy()
         return None
 
-    def frames(self, n_frames: int | None = None, total_s: float | None = None,
-               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
-        self._require_open()
-        if exposure_s is not None:
-            self.configure(exposure_s=exposure_s)
-        if interval_s is not None:
-            self.configure(interval_s=interval_s)
+    # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
+    def _begin_burst(self) -> float:
         info = self.settings()
-        exp = info["exposure_s"].value if "exposure_s" in info else 0.0
-        period = info.get("interval_s").value if info.get("interval_s") and info["interval_s"].value else 1 / 30
-        n = self.burst_length(n_frames, total_s, period)
-        layout, bits, enc = FORMATS[fourcc_str(self.fmt.fmt.pix.pixelformat)]
-        fmt = PixelFormat(layout, bits)
+        self._exposure_s = info["exposure_s"].value if "exposure_s" in info else 0.0
+        layout, bits, self._encoding = FORMATS[fourcc_str(self.fmt.fmt.pix.pixelformat)]
+        self._pixel_format = PixelFormat(layout, bits)
+        self._last_seq: int | None = None
+        period = info.get("interval_s")
+        return period.value if period and period.value else 1 / 30
+
+    @contextmanager
+    def _dequeued(self) -> Iterator[raw.v4l2_buffer | None]:
+        """The next filled buffer (None if the driver had none after all), queued back on exit
+        however the block ends, as linuxpy's BufferQueue does."""
+        try:
+            b = lvd.dequeue_buffer(self.fd, CAPTURE, MMAP)
+        except OSError as e:
+            if e.errno in (errno.ENODEV, errno.EIO):
+                raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
+            if e.errno != errno.EAGAIN:
+                raise
+            b = None
+        if b is None:
+            yield None
+            return
+        try:
+            yield b
+        finally:
+            try:
+                lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
+            except OSError as e:
+                # Gone with the buffer out: nothing to give it back to, and the next wait says so.
+                if e.errno not in (errno.ENODEV, errno.EIO):
+                    raise
+
+    def _raw_frames(self, burst: Burst) -> Iterator[raw.v4l2_buffer]:
         bufs = lvd.request_and_query_buffers(self.fd, CAPTURE, MMAP, self.n_buffers)
-        maps = [lvd.mmap_from_buffer(self.fd, b) for b in bufs]
+        self._maps = [lvd.mmap_from_buffer(self.fd, b) for b in bufs]
         try:
             for b in bufs:
                 lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
             lvd.stream_on(self.fd, CAPTURE)
-            last_seq = None
-            t0 = None
-            delivered = 0
-            while delivered < n:
-                r, _, _ = select.select([self.fd], [], [], self.timeout_s)
-                if not r:
-                    raise CameraDisconnected(f"no frame from {self.path} for {self.timeout_s:.1f} s")
-                try:
-                    b = lvd.dequeue_buffer(self.fd, CAPTURE, MMAP)
-                except OSError as e:
-                    if e.errno == errno.EAGAIN:
-                        continue
-                    if e.errno in (errno.ENODEV, errno.EIO):
-                        raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
-                    raise
-                try:
-                    if last_seq is not None and b.sequence > last_seq + 1:
-                        self.stats.drop("sequence_gap", b.sequence - last_seq - 1)
-                    last_seq = b.sequence
-                    if b.flags & raw.BufferFlag.ERROR:
-                        self.stats.drop("buffer_error")
-                        continue
-                    pixels = self._decode(memoryview(maps[b.index]), b.bytesused)
-                finally:
-                    lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
-                if pixels is None:
-                    self.stats.drop("undecodable")
+            last_frame_at = time.monotonic()
+            while not self.interrupted:
+                # Short waits, so that interrupt() is seen; timeout_s without a frame is a disconnect.
+                ready, _, _ = select.select([self.fd], [], [], self.wait_slice_s)
+                if not ready:
+                    if time.monotonic() - last_frame_at > self.timeout_s:
+                        raise CameraDisconnected(f"no frame from {self.path} for {self.timeout_s:.1f} s")
                     continue
-                ts = b.timestamp.secs + b.timestamp.usecs * 1e-6
-                t0 = ts if t0 is None else t0
-                self.stats.captured += 1
-                yield Frame(pixels=pixels, seq=delivered, t_start_s=ts - t0, exposure_s=exp, pixel_format=fmt,
-                            encoding=enc, metadata={"sequence": b.sequence, "card": self.card})
-                delivered += 1
-                if total_s is not None and ts - t0 + period > total_s:
-                    break
+                with self._dequeued() as b:
+                    if b is not None:
+                        last_frame_at = time.monotonic()
+                        yield b
         finally:
             try:
                 lvd.stream_off(self.fd, CAPTURE)
             except OSError:
                 pass
-            for m in maps:
-                m.close()
+            for m in self._maps:
+                try:
+                    m.close()
+                except BufferError:
+                    pass  # an error's traceback still holds a view of it: unmapped when that goes
+            self._maps = []
             try:
                 lvd.free_buffers(self.fd, CAPTURE, MMAP)
             except OSError:
                 pass
+
+    def _to_frame(self, b: raw.v4l2_buffer) -> Frame | None:
+        if self._last_seq is not None and b.sequence > self._last_seq + 1:
+            self.stats.drop("sequence_gap", b.sequence - self._last_seq - 1)
+        self._last_seq = b.sequence
+        if b.flags & raw.BufferFlag.ERROR:
+            self.stats.drop("buffer_error")
+            return None
+        pixels = self._decode(memoryview(self._maps[b.index]), b.bytesused)
+        if pixels is None:
+            self.stats.drop("undecodable")
+            return None
+        return Frame(pixels=pixels, seq=0, t_start_s=b.timestamp.secs + b.timestamp.usecs * 1e-6,
+                     exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=self._encoding,
+                     metadata={"sequence": b.sequence, "card": self.card})

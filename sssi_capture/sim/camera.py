@@ -1,7 +1,8 @@
 """The simulated camera: a hand-held camera looking at a simulated scene, with injectable faults.
 
-It behaves like a real driver (settings with ranges, bursts as iterators of frames,
-dropped-frame counters), so the daemon's error paths are tested through the real pipeline.
+It behaves like a real driver (settings with ranges, bursts as iterators of frames through
+the drivers' shared burst loop, dropped-frame counters, ``interrupt()``), so the daemon's
+error paths are tested through the real pipeline.
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Any, Iterator
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..drivers.base import CameraDisconnected, DriverBase, SettingInfo
+from ..drivers.base import Burst, CameraDisconnected, DriverBase, SettingInfo
 from ..frames import Frame
 from .scene import Scene, SimConfig
 
@@ -25,7 +26,7 @@ class FaultPlan(BaseModel):
     reconnect_after_s: float = Field(0.0, ge=0, description="camera is unavailable this long after a disconnect")
     corrupt_at: list[int] = Field(default_factory=list, description="frames delivered truncated/garbled")
     blank_at: list[int] = Field(default_factory=list, description="frames delivered black (lens cap)")
-    stall_at: int | None = Field(None, ge=0, description="hang before this frame")
+    stall_at: int | None = Field(None, ge=0, description="hang before this frame (interrupt() ends it)")
     stall_s: float = Field(0.0, ge=0)
     misalign_at: list[int] = Field(default_factory=list, description="frames replaced by an unrelated scene")
     bursts: int = Field(1, ge=0, description="faults apply to this many bursts after start, then the camera is healthy")
@@ -110,9 +111,9 @@ class SyntheticCamera(DriverBase):
             self._pool_key = key
         return self._pool_frames
 
-    def frames(self, n_frames: int | None = None, total_s: float | None = None,
-               exposure_s: float | None = None, interval_s: float | None = None) -> Iterator[Frame]:
-        self._require_open()
+    # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
+        """A burst's exposure and interval are for that burst only; the camera's settings stay."""
         upd: dict[str, Any] = {}
         if exposure_s is not None:
             upd["exposure_s"] = exposure_s
@@ -120,9 +121,14 @@ class SyntheticCamera(DriverBase):
             upd["interval_s"] = interval_s
         elif exposure_s is not None and exposure_s > self.sim.interval_s:
             upd["interval_s"] = exposure_s
-        cfg = SimConfig(**{**self.sim.model_dump(), **upd})
-        n = self.burst_length(n_frames, total_s, cfg.interval_s)
-        cfg = SimConfig(**{**cfg.model_dump(), "n_frames": n})
+        self._burst_cfg = SimConfig(**{**self.sim.model_dump(), **upd})
+
+    def _begin_burst(self) -> float:
+        return self._burst_cfg.interval_s
+
+    def _raw_frames(self, burst: Burst) -> Iterator[Frame]:
+        n = burst.n_frames
+        cfg = SimConfig(**{**self._burst_cfg.model_dump(), "n_frames": n})
         pool = self._pool(cfg, n) if self.prerender else None
         self.scene = scene = self._scene if pool else Scene(cfg)
         self._bursts_started += 1
@@ -133,11 +139,10 @@ class SyntheticCamera(DriverBase):
                 self._unavailable_until = time.monotonic() + f.reconnect_after_s
                 self._is_open = False
                 raise CameraDisconnected(f"fake camera disconnected before frame {k} (injected fault)")
-            if f.stall_at is not None and k == f.stall_at:
-                time.sleep(f.stall_s)
+            if f.stall_at is not None and k == f.stall_at and not self._sleep(f.stall_s):
+                return  # interrupted while hanging
             if pool:
-                src = pool[k % len(pool)]
-                fr = src.replace(seq=k, t_start_s=k * cfg.interval_s)
+                fr = pool[k % len(pool)].replace(t_start_s=k * cfg.interval_s)  # the base numbers it
             else:
                 fr = scene.frame(k)
             if k in f.misalign_at:
@@ -150,10 +155,6 @@ class SyntheticCamera(DriverBase):
                 pix = fr.pixels.copy()
                 pix[pix.shape[0] // 3:] = 0
                 fr = fr.replace(pixels=pix, metadata={**fr.metadata, "corrupt": "truncated"})
-            if self.realtime:
-                due = t0 + k * cfg.interval_s + cfg.exposure_s
-                delay = due - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            self.stats.captured += 1
+            if self.realtime and not self._sleep(t0 + k * cfg.interval_s + cfg.exposure_s - time.monotonic()):
+                return  # interrupted while the frame was exposing
             yield fr
