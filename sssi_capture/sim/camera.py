@@ -103,13 +103,20 @@ class SyntheticCamera(DriverBase):
         self.sim = SimConfig(**{**self.sim.model_dump(), **upd})
 
     def _pool(self, cfg: SimConfig, n: int) -> list[Frame]:
-        """Pre-rendered frames, kept while the settings stay the same (a warm camera)."""
+        """Pre-rendered frames, kept while the settings stay the same (a warm camera). Filled as
+        the first burst asks for them (see ``_pooled``), so that rendering never holds up an
+        interrupt for more than one frame."""
         key = cfg.model_copy(update={"n_frames": 0}).model_dump_json()
-        if getattr(self, "_pool_key", None) != key or len(self._pool_frames) < min(self.prerender, n):
+        if getattr(self, "_pool_key", None) != key:
             self._scene = Scene(cfg.model_copy(update={"n_frames": max(n, self.prerender)}))
-            self._pool_frames = [self._scene.frame(k) for k in range(self.prerender)]
+            self._pool_frames = []
             self._pool_key = key
         return self._pool_frames
+
+    def _pooled(self, pool: list[Frame], k: int) -> Frame:
+        if k < self.prerender and k >= len(pool):
+            pool.append(self._scene.frame(k))
+        return pool[k % self.prerender] if k >= self.prerender else pool[k]
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
     def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
@@ -130,7 +137,7 @@ class SyntheticCamera(DriverBase):
         n = burst.n_frames
         cfg = SimConfig(**{**self._burst_cfg.model_dump(), "n_frames": n})
         pool = self._pool(cfg, n) if self.prerender else None
-        self.scene = scene = self._scene if pool else Scene(cfg)
+        self.scene = scene = self._scene if pool is not None else Scene(cfg)
         self._bursts_started += 1
         f = self.faults if self._bursts_started <= self.faults.bursts else FaultPlan()
         t0 = time.monotonic()
@@ -141,8 +148,8 @@ class SyntheticCamera(DriverBase):
                 raise CameraDisconnected(f"fake camera disconnected before frame {k} (injected fault)")
             if f.stall_at is not None and k == f.stall_at and not self._sleep(f.stall_s):
                 return  # interrupted while hanging
-            if pool:
-                fr = pool[k % len(pool)].replace(t_start_s=k * cfg.interval_s)  # the base numbers it
+            if pool is not None:
+                fr = self._pooled(pool, k).replace(t_start_s=k * cfg.interval_s)  # the base numbers it
             else:
                 fr = scene.frame(k)
             if k in f.misalign_at:
