@@ -79,6 +79,7 @@ def fault_matrix(tmp: Path) -> dict:
                         r0, _ = c.call_raw("expose", {"n_frames": 20, "name": "drop"})
                         collect_until(c, r0["id"])
                     c.wait_subscribed()
+                    t_sent = time.perf_counter()
                     rep, _ = c.call_raw("expose", {"n_frames": 20, "name": "hit"})
                     if kind == "hang":
                         wait_for_log(proc, f"sssi-fault: hanging at {point}")
@@ -92,7 +93,10 @@ def fault_matrix(tmp: Path) -> dict:
                     else:  # on the daemon's clock: from the event naming the fault (or, when the event
                         # channel is what failed, the last event before it) to the exposure's last event
                         named = [e for e in evs[:-1] if e["type"] == "error" and e["data"].get("stage")]
-                        ended = end["t"] - (named[0]["t"] if named else evs[-2]["t"])
+                        if named or len(evs) > 1:
+                            ended = end["t"] - (named[0]["t"] if named else evs[-2]["t"])
+                        else:  # the exposure's only event: at most the time since it was asked for
+                            ended = t1 - t_sent
                     rows[f"{point}:{kind}"] = {"ended_s": round(ended, 3), "last_event": end["type"],
                                                "stop_or_code": end["data"].get("stop_reason") or end["data"].get("code")}
             finally:
