@@ -6,6 +6,11 @@ error paths are tested through the real pipeline.
 """
 from __future__ import annotations
 
+import copy
+import logging
+import math
+import queue
+import threading
 import time
 from typing import Any, Iterator
 
@@ -15,6 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from ..drivers.base import Burst, CameraDisconnected, DriverBase, SettingInfo
 from ..frames import Frame
 from .scene import Scene, SimConfig
+
+log = logging.getLogger("sssi.sim")
 
 
 class FaultPlan(BaseModel):
@@ -44,7 +51,10 @@ class SyntheticCamera(DriverBase):
     sim : SimConfig or dict, optional
         Scene, shake, noise and timing.
     realtime : bool
-        Deliver frames at the camera's pace (sleep to each frame's end) rather than as fast as rendered.
+        Deliver frames at the camera's pace (each at its exposure's end) rather than as fast as
+        rendered. Frames are then rendered ahead on a worker thread by the fast renderer
+        (:meth:`Scene.fast_frame`, ~10-20 ms at 1080p colour); one not ready by its read-out is
+        dropped and counted as ``render_behind``, never delivered late.
     prerender : int
         Render this many distinct frames up front and cycle through them; lets the fake
         camera run at hundreds of fps for throughput tests.
@@ -137,31 +147,148 @@ class SyntheticCamera(DriverBase):
         n = burst.n_frames
         cfg = SimConfig(**{**self._burst_cfg.model_dump(), "n_frames": n})
         pool = self._pool(cfg, n) if self.prerender else None
-        self.scene = scene = self._scene if pool is not None else Scene(cfg)
+        self.scene = scene = self._scene if pool is not None else self._realtime_scene(cfg) if self.realtime \
+            else Scene(cfg)
         self._bursts_started += 1
         f = self.faults if self._bursts_started <= self.faults.bursts else FaultPlan()
-        t0 = time.monotonic()
-        for k in range(n):
-            if f.disconnect_at is not None and k == f.disconnect_at:
-                self._unavailable_until = time.monotonic() + f.reconnect_after_s
-                self._is_open = False
-                raise CameraDisconnected(f"fake camera disconnected before frame {k} (injected fault)")
-            if f.stall_at is not None and k == f.stall_at and not self._sleep(f.stall_s):
-                return  # interrupted while hanging
-            if pool is not None:
-                fr = self._pooled(pool, k).replace(t_start_s=k * cfg.interval_s)  # the base numbers it
-            else:
-                fr = scene.frame(k)
-            if k in f.misalign_at:
-                other = Scene(cfg.model_copy(update={"seed": cfg.seed + 1000 + k, "shake_px": 0}))
-                fr = fr.replace(pixels=other.encode(other.expose(0)))
-            if k in f.blank_at:
-                fr = fr.replace(pixels=np.zeros_like(fr.pixels))
-            if k in f.corrupt_at:
-                # A truncated transfer: the bottom part of the frame never arrived.
-                pix = fr.pixels.copy()
-                pix[pix.shape[0] // 3:] = 0
-                fr = fr.replace(pixels=pix, metadata={**fr.metadata, "corrupt": "truncated"})
-            if self.realtime and not self._sleep(t0 + k * cfg.interval_s + cfg.exposure_s - time.monotonic()):
-                return  # interrupted while the frame was exposing
-            yield fr
+        if pool is not None:
+            def render(k: int) -> Frame:
+                return self._pooled(pool, k).replace(t_start_s=k * cfg.interval_s)  # the base numbers it
+        else:
+            render = scene.fast_frame if self.realtime else scene.frame
+        if not self.realtime:
+            for k in range(n):
+                if not self._fault_before(f, k):
+                    return
+                yield self._faulted(f, k, render(k), cfg)
+            return
+        yield from self._paced(f, n, cfg, render)
+
+    def _realtime_scene(self, cfg: SimConfig) -> Scene:
+        """The burst's scene, sharing the world and the fast renderer's layers with the burst
+        before while the settings stay the same (building them takes ~0.8 s at 1080p colour)."""
+        key = cfg.model_copy(update={"n_frames": 1}).model_dump_json()
+        if getattr(self, "_rt_key", None) != key:
+            self._rt_scene = Scene(cfg)
+            self._rt_scene._fast_layers()
+            self._rt_key = key
+        sc = copy.copy(self._rt_scene)
+        sc.cfg = cfg  # this burst's length, for its truths
+        return sc
+
+    def _fault_before(self, f: FaultPlan, k: int) -> bool:
+        """The faults that come before frame k (a disconnect raises); False if interrupted in a stall."""
+        if f.disconnect_at is not None and k == f.disconnect_at:
+            self._unavailable_until = time.monotonic() + f.reconnect_after_s
+            self._is_open = False
+            raise CameraDisconnected(f"fake camera disconnected before frame {k} (injected fault)")
+        if f.stall_at is not None and k == f.stall_at and not self._sleep(f.stall_s):
+            return False  # interrupted while hanging
+        return True
+
+    def _faulted(self, f: FaultPlan, k: int, fr: Frame, cfg: SimConfig) -> Frame:
+        if k in f.misalign_at:
+            other = Scene(cfg.model_copy(update={"seed": cfg.seed + 1000 + k, "shake_px": 0}))
+            fr = fr.replace(pixels=other.encode(other.expose(0)))
+        if k in f.blank_at:
+            fr = fr.replace(pixels=np.zeros_like(fr.pixels))
+        if k in f.corrupt_at:
+            # A truncated transfer: the bottom part of the frame never arrived.
+            pix = fr.pixels.copy()
+            pix[pix.shape[0] // 3:] = 0
+            fr = fr.replace(pixels=pix, metadata={**fr.metadata, "corrupt": "truncated"})
+        return fr
+
+    def _paced(self, f: FaultPlan, n: int, cfg: SimConfig, render) -> Iterator[Frame]:
+        """Frames at the camera's pace: frame k is read out at ``t0 + k * interval_s + exposure_s``.
+
+        A worker thread renders ahead into a small bounded queue, so rendering overlaps the wait
+        for the next read-out. A frame that could not be rendered before its read-out is lost, as
+        a real camera's would be: it is counted (``stats.dropped_reasons["render_behind"]``),
+        logged, and its time slot stays empty (the frames after it keep their own times), so a
+        slow host shows as dropped frames, never as a camera that silently runs slower.
+        """
+        ahead: queue.Queue = queue.Queue(maxsize=3)
+        stop = threading.Event()
+        clock: dict[str, float] = {}  # t0: the burst's start on the host clock, set by the first frame
+        behind = [0]
+
+        def work() -> None:
+            try:
+                k = 0
+                while k < n and not stop.is_set():
+                    if "t0" in clock:
+                        # The first frame that can still be read out on time (plus a render's worth).
+                        late = time.monotonic() - clock["t0"] - cfg.exposure_s
+                        first_on_time = math.ceil(late / cfg.interval_s) if late > 0 else 0
+                        if first_on_time > k:
+                            skip = min(first_on_time, n) - k
+                            behind[0] += skip
+                            k += skip
+                            if k >= n:
+                                break
+                    fr = render(k)
+                    if "t0" not in clock:
+                        clock["t0"] = time.monotonic() - cfg.exposure_s  # frame 0 is read out now
+                    if not _put(ahead, (k, fr), stop):
+                        return
+                    k += 1
+                _put(ahead, None, stop)
+            except BaseException as e:  # noqa: BLE001 - handed to the burst, which raises it
+                _put(ahead, e, stop)
+
+        worker = threading.Thread(target=work, name="sssi-sim-render", daemon=True)
+        worker.start()
+        reported = 0
+        try:
+            done = 0
+            while True:
+                try:
+                    item = ahead.get(timeout=self.wait_slice_s)
+                except queue.Empty:
+                    if self.interrupted:
+                        return
+                    continue
+                if item is None:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                k, fr = item
+                for j in range(done, k + 1):  # faults of frames skipped too: a disconnect still comes
+                    hung_from = time.monotonic()
+                    if not self._fault_before(f, j):
+                        return
+                    if j == f.stall_at:
+                        clock["t0"] += time.monotonic() - hung_from  # the camera's clock restarts after a hang
+                done = k + 1
+                if not self._sleep(clock["t0"] + k * cfg.interval_s + cfg.exposure_s - time.monotonic()):
+                    return  # interrupted while the frame was exposing
+                if behind[0] > reported:
+                    self.stats.drop("render_behind", behind[0] - reported)
+                    if not reported:
+                        log.warning("simulated camera: rendering fell behind %.0f fps at %dx%d; %d frame(s) dropped "
+                                    "(counted as render_behind); ask for a lower rate or a smaller frame",
+                                    1 / cfg.interval_s, cfg.width, cfg.height, behind[0])
+                    reported = behind[0]
+                yield self._faulted(f, k, fr, cfg)
+        finally:
+            stop.set()
+            while True:  # unblock a worker waiting to put
+                try:
+                    ahead.get_nowait()
+                except queue.Empty:
+                    break
+            worker.join()
+            if behind[0] > reported:
+                self.stats.drop("render_behind", behind[0] - reported)
+
+
+def _put(q: queue.Queue, item, stop: threading.Event) -> bool:
+    """Put into a bounded queue, giving up (False) once ``stop`` is set."""
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.05)
+            return True
+        except queue.Full:
+            continue
+    return False

@@ -217,7 +217,7 @@ class Scene:
             alpha = alpha[..., None]
         return img * (1 - alpha) + fg * alpha
 
-    def _composite_water(self, img: np.ndarray, cam: np.ndarray, t: float) -> np.ndarray:
+    def _composite_water(self, img: np.ndarray, cam: np.ndarray, t: float, tex: np.ndarray | None = None) -> np.ndarray:
         """Fast non-rigid motion: the patch's texture churns under a time-varying displacement."""
         x0, y0, w, h = self.water_box
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -227,7 +227,7 @@ class Scene:
             arg = k[0] * xx + k[1] * yy + om * 2 * math.pi * t + ph
             dx += amp * np.sin(arg)
             dy += amp * np.cos(1.3 * arg)
-        patch = cv2.remap(self.water_tex, xx + 20 + dx, yy + 20 + dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        patch = cv2.remap(self.water_tex if tex is None else tex, xx + 20 + dx, yy + 20 + dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         local = _affine(np.eye(2), np.array([-x0, -y0], float)) @ cam
         warped = self._warp(patch, local, cv2.BORDER_CONSTANT)
         box = np.zeros((h, w), np.float32)
@@ -260,6 +260,129 @@ class Scene:
         return Frame(pixels=pix, seq=k, t_start_s=k * cfg.interval_s, exposure_s=cfg.exposure_s,
                      pixel_format=cfg.pixel_format, encoding=cfg.resolved_encoding,
                      metadata={"camera": "sssi-fake", "shake_true": self.true_transform(k)[:2].tolist()})
+
+    # --- the real-time camera's renderer ----------------------------------
+    def fast_frame(self, k: int) -> Frame:
+        """Frame k as the real-time simulated camera renders it: ~10 ms at 1080p colour, where
+        :meth:`frame` takes ~0.9 s. The static layers are encoded once (the world, the disc's and
+        the sprite's textures and masks); per frame the world is warped once, at the exposure's
+        mean pose (the pose :meth:`true_transform` reports), the moving things are averaged over
+        the exposure's time samples inside their own bounding boxes only, and the noise is a crop
+        at a random offset of one pre-drawn Gaussian field with the sensor's noise at mid-grey.
+        Blending and noise happen in the encoded values (sRGB or linear), not in linear light:
+        frames for a camera's timing, not for comparing against the truths (use :meth:`frame`)."""
+        cfg = self.cfg
+        L = self._fast_layers()
+        cam = self.camera_matrix(self.mean_pose(k))
+        img = cv2.warpAffine(L["world"], cam[:2].astype(np.float32), (cfg.width, cfg.height),
+                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
+        ts = self._sample_times(k)
+        if cfg.water:
+            wet = self._composite_water(img.astype(np.float32), cam, float(ts.mean()), L["water"])
+            img = np.clip(np.round(wet), 0, 2**cfg.bit_depth - 1).astype(img.dtype)
+        inv = np.linalg.inv(cam)
+        if cfg.rotator:
+            side = self.rot_tex.shape[0]
+            locals_ = []
+            for t in ts:
+                ang = math.radians(cfg.rotator_dps) * t
+                locals_.append(_affine(_rot(-ang), np.array([side / 2, side / 2]) - _rot(-ang) @ self.rot_center) @ cam)
+            self._fast_object(img, L["rot"], locals_, [self.rot_center] * len(ts), self.rot_r, inv)
+        if cfg.sprite:
+            side = self.sprite_tex.shape[0]
+            centers = [self.sprite_start + self.sprite_dir * cfg.sprite_speed_px_s * t for t in ts]
+            locals_ = [_affine(np.eye(2), np.array([side / 2, side / 2]) - c) @ cam for c in centers]
+            self._fast_object(img, L["sprite"], locals_, centers, self.sprite_r, inv)
+        dy, dx = (int(v) for v in self._rng.integers(0, L["pad"], 2))
+        cv2.add(img, L["noise_up"][dy:dy + cfg.height, dx:dx + cfg.width], dst=img)
+        dy, dx = (int(v) for v in self._rng.integers(0, L["pad"], 2))
+        cv2.subtract(img, L["noise_down"][dy:dy + cfg.height, dx:dx + cfg.width], dst=img)
+        full = 2**cfg.bit_depth - 1
+        if cfg.bit_depth not in (8, 16):
+            np.minimum(img, full, out=img)
+        return Frame(pixels=img, seq=k, t_start_s=k * cfg.interval_s, exposure_s=cfg.exposure_s,
+                     pixel_format=cfg.pixel_format, encoding=cfg.resolved_encoding,
+                     metadata={"camera": "sssi-fake", "render": "fast",
+                               "shake_true": self.true_transform(k)[:2].tolist()})
+
+    def _encoded(self, linear: np.ndarray) -> np.ndarray:
+        """Noise-free encoding, rounded and clipped to the sensor's range."""
+        return self.encode(np.clip(linear, 0, 1))
+
+    def _fast_layers(self) -> dict:
+        L = getattr(self, "_fast", None)
+        if L is not None:
+            return L
+        from ..color import linear_to_srgb
+
+        cfg = self.cfg
+        L = {"world": self._encoded(self.world), "pad": 32}
+
+        def disc(side: int, radius: float) -> np.ndarray:
+            yy, xx = np.mgrid[0:side, 0:side].astype(np.float32)
+            c = (side - 1) / 2 if side % 2 else side / 2 - 0.5
+            return np.clip(radius - np.hypot(xx - c, yy - c) + 0.5, 0, 1).astype(np.float32)
+
+        def premultiplied(tex: np.ndarray, radius: float) -> np.ndarray:
+            """Texture times its disc mask, with the mask as the last channel: one warp moves both."""
+            side = tex.shape[0]
+            alpha = disc(side, radius)
+            enc = self._encoded(tex).astype(np.float32)
+            enc = enc if enc.ndim == 3 else enc[..., None]
+            return np.ascontiguousarray(np.concatenate([enc * alpha[..., None], alpha[..., None]], axis=2))
+
+        if cfg.rotator:
+            L["rot"] = premultiplied(self.rot_tex, self.rot_r)
+        if cfg.sprite:
+            L["sprite"] = premultiplied(self.sprite_tex, self.sprite_r)
+        if cfg.water:
+            L["water"] = self._encoded(self.water_tex).astype(np.float32)
+        # The sensor's noise at mid-grey (photon and read noise), in code values.
+        mid = 0.5 * cfg.brightness
+        sigma = math.sqrt(mid / cfg.photons_full + (cfg.read_noise_e / cfg.photons_full) ** 2)
+        full = 2**cfg.bit_depth - 1
+        if cfg.resolved_encoding == Encoding.SRGB:
+            hi, lo = linear_to_srgb(np.array([mid + sigma, max(mid - sigma, 0.0)], np.float32))
+            sigma_code = float(hi - lo) / 2 * full
+        else:
+            sigma_code = sigma * full
+        shape = (cfg.height + L["pad"], cfg.width + L["pad"]) + ((3,) if cfg.color else ())
+        rng = np.random.default_rng(cfg.seed + 2)
+        noise = np.round(rng.standard_normal(shape, dtype=np.float32) * sigma_code)
+        dtype = np.uint8 if cfg.bit_depth == 8 else np.uint16
+        top = np.iinfo(dtype).max
+        L["noise_up"] = np.clip(noise, 0, top).astype(dtype)  # added, then the other half taken away,
+        L["noise_down"] = np.clip(-noise, 0, top).astype(dtype)  # both saturating: two fast passes
+        self._fast = L
+        return L
+
+    def _fast_object(self, img: np.ndarray, layer: np.ndarray, locals_: list, centers: list, radius: float,
+                     inv_cam: np.ndarray) -> None:
+        """Composite a moving textured disc over ``img`` in place, averaged over the exposure's
+        time samples (``locals_``: image -> texture maps), inside its bounding box only.
+        ``layer`` is the premultiplied texture with its mask as the last channel."""
+        cfg = self.cfg
+        pts = np.array([(inv_cam @ np.array([c[0], c[1], 1.0]))[:2] for c in centers])
+        pad = radius + 3
+        x0, y0 = (int(max(0, math.floor(v))) for v in pts.min(axis=0) - pad)
+        x1 = int(min(cfg.width, math.ceil(pts[:, 0].max() + pad)))
+        y1 = int(min(cfg.height, math.ceil(pts[:, 1].max() + pad)))
+        if x1 <= x0 or y1 <= y0:
+            return
+        size = (x1 - x0, y1 - y0)
+        shift = _affine(np.eye(2), np.array([x0, y0], float))
+        acc = None
+        for loc in locals_:
+            w = cv2.warpAffine(layer, (loc @ shift)[:2].astype(np.float32), size,
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+            acc = w if acc is None else cv2.add(acc, w, dst=acc)
+        acc = acc.reshape(size[1], size[0], -1) / len(locals_)
+        fg, a = acc[..., :-1], acc[..., -1:]
+        roi = img[y0:y1, x0:x1]
+        if roi.ndim == 2:
+            fg, a = fg[..., 0], a[..., 0]
+        out = roi.astype(np.float32) * (1 - a) + fg
+        roi[...] = np.clip(np.round(out), 0, 2**cfg.bit_depth - 1).astype(img.dtype)
 
     def _truth(self, fixed_pose: bool, samples_per_s: float | None) -> np.ndarray:
         cfg = self.cfg

@@ -1,0 +1,82 @@
+"""The simulated camera in real-time mode: rendered ahead on a worker thread, frames at the
+camera's pace, a frame that can't be rendered in time dropped and counted, no thread left."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sssi_capture.sim.camera import SyntheticCamera
+from sssi_capture.sim.scene import Scene, SimConfig
+
+from test_drivers import BurstThread, interrupt_and_join
+
+SMALL = {"width": 160, "height": 120, "color": True, "sprite": True, "rotator": True, "exposure_s": 0.005,
+         "interval_s": 0.01}
+
+
+def _threads():
+    return {t for t in threading.enumerate()}
+
+
+def test_realtime_frames_are_the_fast_renderers_at_the_cameras_times_and_no_thread_is_left():
+    cam = SyntheticCamera(sim=SMALL, realtime=True)
+    before = _threads()
+    with cam:
+        got = list(cam.frames(n_frames=20))
+    assert _threads() == before
+    assert [f.seq for f in got] == list(range(20))
+    assert np.allclose([f.t_start_s for f in got], [k * 0.01 for k in range(20)])
+    assert all(f.metadata["render"] == "fast" for f in got)
+    assert cam.stats.dropped == 0
+    # Frames differ (fresh noise, moving things), and look like the exact renderer's on average.
+    assert not np.array_equal(got[0].pixels, got[1].pixels)
+    exact = Scene(SimConfig(**SMALL, n_frames=20)).frame(3).pixels.astype(np.float64)
+    assert abs(got[3].pixels.mean() - exact.mean()) < 2.0
+    assert np.abs(got[3].pixels.astype(np.float64) - exact).mean() < 6.0  # same pose: only noise differs
+
+
+def test_a_renderer_too_slow_for_the_rate_drops_counted_frames_instead_of_slowing_down(monkeypatch, caplog):
+    real = Scene.fast_frame
+
+    def slow(self, k):
+        time.sleep(0.035)  # 3.5 frame intervals
+        return real(self, k)
+
+    monkeypatch.setattr(Scene, "fast_frame", slow)
+    cam = SyntheticCamera(sim=SMALL, realtime=True)
+    before = _threads()
+    with cam, caplog.at_level("WARNING", logger="sssi.sim"):
+        got = list(cam.frames(n_frames=40))
+    assert _threads() == before
+    dropped = cam.stats.dropped_reasons.get("render_behind", 0)
+    assert dropped > 0 and len(got) + dropped == 40  # every slot is a frame or a counted drop
+    times = [f.t_start_s for f in got]
+    assert times[-1] > 0.3  # the slots keep the camera's times: gaps where frames were dropped
+    assert any("render_behind" in r.getMessage() for r in caplog.records)
+
+
+def test_interrupt_ends_a_realtime_burst_and_its_worker_at_once():
+    # 20 s exposures: without the interrupt the first frame alone would take 20 s.
+    cam = SyntheticCamera(sim={**SMALL, "exposure_s": 20.0, "interval_s": 30.0}, realtime=True)
+    before = _threads()
+    with cam:
+        th = BurstThread(cam.frames(n_frames=100))
+        time.sleep(0.2)  # the worker has rendered ahead and is waiting to hand frames over
+        interrupt_and_join(cam, th)
+    assert _threads() - before <= {th} and not th.is_alive()
+    assert th.frames == []
+
+
+def test_a_render_error_reaches_the_burst_and_leaves_no_thread(monkeypatch):
+    def broken(self, k):
+        if k == 2:
+            raise RuntimeError("renderer bug")
+        return Scene.__dict__["frame"](self, k)
+
+    monkeypatch.setattr(Scene, "fast_frame", broken)
+    cam = SyntheticCamera(sim=SMALL, realtime=True)
+    before = _threads()
+    with cam, pytest.raises(RuntimeError, match="renderer bug"):
+        list(cam.frames(n_frames=5))
+    assert _threads() == before
