@@ -229,7 +229,7 @@ class SyntheticCamera(DriverBase):
                                 break
                     fr = render(k)
                     if "t0" not in clock:
-                        clock["t0"] = time.monotonic() - cfg.exposure_s  # frame 0 is read out now
+                        clock["t0"] = time.monotonic()  # the camera is ready: frame 0 starts exposing now
                     if not _put(ahead, (k, fr), stop):
                         return
                     k += 1
