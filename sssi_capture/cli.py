@@ -5,8 +5,10 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from pydantic import ValidationError
+if TYPE_CHECKING:  # pydantic is imported by the commands that need it: the client verbs start faster
+    from pydantic import ValidationError
 
 
 def _die(msg: str, code: int = 2) -> None:
@@ -61,6 +63,8 @@ def _bar(done: int, total: int | None, extra: str = "") -> None:
 
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(a: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from .sim.scene import SimConfig
     from .sim.burst import write_burst
 
@@ -100,6 +104,8 @@ def _replay_count(cam, a: argparse.Namespace) -> int | None:
 
 
 def cmd_stack(a: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from .capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
     from .drivers.base import CameraError
     from .drivers.fake import ReplayCamera

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
 from . import faults
 from .align import AFFINE, EUCLIDEAN, Aligner, AlignmentError, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16

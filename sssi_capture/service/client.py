@@ -15,8 +15,8 @@ from typing import Any, Callable, Iterator
 
 import zmq
 
-from .config import default_runtime_dir
-from .protocol import PROTOCOL_VERSION
+from . import PROTOCOL_VERSION
+from .paths import default_runtime_dir
 
 
 class DaemonError(RuntimeError):

@@ -20,6 +20,7 @@ from ..sim.camera import FaultPlan
 from ..ringbuffer import OverflowPolicy
 from ..sim.scene import SimConfig
 from ..stacker import StackConfig
+from .paths import default_runtime_dir  # noqa: F401  (where it used to live)
 
 
 def _default_sim() -> SimConfig:
@@ -46,18 +47,6 @@ class CurveSettings(BaseModel):
 
     server_secret_file: Path
     clients_dir: Path
-
-
-def default_runtime_dir() -> Path:
-    """Where the sockets and endpoints.json go: the directory systemd made for the service
-    (``RuntimeDirectory=`` sets ``$RUNTIME_DIRECTORY``), else ``$XDG_RUNTIME_DIR/sssi-capture-UID``."""
-    from .systemd import runtime_directory
-
-    service = runtime_directory()
-    if service is not None:
-        return service
-    base = os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
-    return Path(base) / f"sssi-capture-{os.getuid()}"
 
 
 def _is_loopback_endpoint(ep: str) -> bool:

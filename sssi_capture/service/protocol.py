@@ -20,8 +20,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..capture import ExposureRequest
-
-PROTOCOL_VERSION = 1
+from . import PROTOCOL_VERSION
 MAX_JSON_DEPTH = 16
 MAX_MESSAGE_BYTES = 64 * 1024
 
