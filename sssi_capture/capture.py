@@ -208,7 +208,7 @@ class Exposure:
 
     ``emit(event_type, payload)`` receives, on the thread that calls :meth:`run`:
     exposure_started, frame_captured, frame_aligned, progress, preview (payload has ``jpeg``
-    bytes), closing, error. ``result_ready`` is the caller's to send once it has the outcome
+    bytes), closing (the blur fill starts), writing (the result is being written), error. ``result_ready`` is the caller's to send once it has the outcome
     (the daemon stores it first, so that a client reacting to the event finds the result).
     The driver must already be open.
     """
@@ -449,6 +449,7 @@ class Exposure:
         }
         if self.keeper:
             sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
+        self.emit("writing", {"name": self.name, "bits": self.req.bits})
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, bits=self.req.bits)

@@ -50,17 +50,6 @@ def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
     return "; ".join(parts)
 
 
-def _bar(done: int, total: int | None, extra: str = "") -> None:
-    if not sys.stderr.isatty():
-        return
-    if total:
-        n = int(30 * done / total)
-        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {done}/{total} {extra}   ")
-    else:
-        sys.stderr.write(f"\r{done} frames {extra}   ")
-    sys.stderr.flush()
-
-
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(a: argparse.Namespace) -> int:
     from pydantic import ValidationError
@@ -76,12 +65,13 @@ def cmd_simulate(a: argparse.Namespace) -> int:
                         seed=a.seed)
     except ValidationError as e:
         _die("bad simulation settings: " + explain(e, {}))
+    from .progress import Progress
+
     try:
-        write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: _bar(d, t, "rendered"))
+        with Progress(cfg.n_frames, quiet=a.quiet, stage="rendering") as prog:
+            write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: prog.update(d, t))
     except FileExistsError as e:
         _die(str(e))
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
     print(Path(a.out_dir).resolve())
     return 0
 
@@ -142,20 +132,26 @@ def cmd_stack(a: argparse.Namespace) -> int:
     except Exception as e:  # a bug while opening the input: one line naming the stage
         _die(str(StageFailed("driver_open", e)), 1)
 
+    from .progress import BLUR_FILL, WRITING, Progress
+
+    prog = Progress(n_frames, quiet=a.quiet)
+
     def emit(kind: str, p: dict) -> None:
         if kind == "frame_aligned" and not p["accepted"]:
-            print(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}", file=sys.stderr)
+            prog.note(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}")
         elif kind == "progress":
-            _bar(p["frames"], n_frames, f"accepted {p['accepted']}")
+            prog.update(p["frames"], extra=f"{p['accepted']} accepted")
+        elif kind == "closing":
+            prog.stage(BLUR_FILL if p.get("blur_fill") != "off" else WRITING)
+        elif kind == "writing":
+            prog.stage(WRITING)
         elif kind == "error" and p.get("code") in ("stage_failed", "frames_not_stacked", "frame_dropped"):
-            print(f"sssi: {p['message']}", file=sys.stderr)
+            prog.note(f"sssi: {p['message']}", always=True)
 
     try:
-        with cam:
+        with cam, prog:
             outcome = Exposure(cam, req, out.parent, config, emit).run()
     except ExposureFailed as e:
-        if sys.stderr.isatty():
-            sys.stderr.write("\n")
         interrupted = e.summary.get("stop_reason") == StopReason.INTERRUPTED.value
         _die(("interrupted before any frame was stacked; nothing written" if interrupted else str(e)),
              130 if interrupted else 1)
@@ -164,8 +160,6 @@ def cmd_stack(a: argparse.Namespace) -> int:
         return 130
     except CameraError as e:
         _die(str(e))
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
     s = outcome.summary
     errs = s.get("errors") or []
     if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0] \
@@ -213,12 +207,49 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(a)
 
 
+EXIT_CODES = """exit codes:
+  0    done (the result's path is the last line on stdout)
+  1    failed: the camera, the daemon or a stage failed (a partial result's path is still printed)
+  2    bad usage: a wrong flag, value or setting (the message names it)
+  130  interrupted (Ctrl-C); a partial result's path is printed if one was written"""
+
+
+def _output_flags(p: argparse.ArgumentParser, default) -> None:
+    p.add_argument("-q", "--quiet", action="store_true", default=default, help="no progress output")
+    p.add_argument("-v", "--verbose", action="count", default=default,
+                   help="more log output (-v info, -vv debug); `serve -v` logs at debug")
+
+
+def _setup_logging(verbose: int) -> None:
+    if not verbose:
+        return
+    import logging
+
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("sssi")
+    root.handlers[:] = [h]
+    root.setLevel(logging.INFO if verbose == 1 else logging.DEBUG)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    p = argparse.ArgumentParser(prog="sssi", description="Synthetic Shutter Speed Imaging: hand-held long exposures.")
+    p = argparse.ArgumentParser(prog="sssi", description="Synthetic Shutter Speed Imaging: hand-held long exposures.",
+                                epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"sssi-capture {__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    _output_flags(p, argparse.SUPPRESS)
+    # The same flags after the command (`sssi stack DIR -o r.tiff -q`); SUPPRESS keeps a value given before it.
+    common = argparse.ArgumentParser(add_help=False)
+    _output_flags(common, argparse.SUPPRESS)
+    _sub = p.add_subparsers(dest="cmd", required=True)
+
+    class _Sub:  # every command gets -q and -v
+        @staticmethod
+        def add_parser(name, **kw):
+            return _sub.add_parser(name, parents=[common, *kw.pop("parents", [])], **kw)
+
+    sub = _Sub()
 
     s = sub.add_parser("simulate", help="write a simulated hand-held burst plus truth images")
     s.add_argument("out_dir")
@@ -284,6 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     args = build_parser().parse_args(argv)
+    args.quiet = bool(getattr(args, "quiet", False))
+    args.verbose = int(getattr(args, "verbose", 0) or 0)
+    if args.cmd != "serve":  # the daemon logs JSON lines of its own
+        _setup_logging(args.verbose)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -180,6 +180,84 @@ class AravisCamera(DriverBase):
         except Exception as e:  # GLib.Error from the GenICam node
             raise UnsupportedSetting(f"camera refused {values}: {e}") from None
 
+    # ------------------------------------------------------------------ the camera's own features
+    native_kind = "GenICam feature"
+
+    def _features(self) -> dict[str, Any]:
+        """Every feature node under the GenICam tree's Root category, by name (``arv-tool-0.8 features``)."""
+        g = self.cam.get_device().get_genicam()
+        found: dict[str, Any] = {}
+        stack = ["Root"]
+        while stack:
+            node = g.get_node(stack.pop())
+            if node is None:
+                continue
+            if isinstance(node, Aravis.GcCategory):
+                stack.extend(reversed(node.get_features()))
+            elif not isinstance(node, Aravis.GcCommand):
+                found.setdefault(node.get_name(), node)
+        return found
+
+    @staticmethod
+    def _feature_info(name: str, node) -> SettingInfo | None:
+        try:
+            if not node.is_available():
+                return None
+            ro = node.get_actual_access_mode() != Aravis.GcAccessMode.RW
+            if isinstance(node, Aravis.GcEnumeration):
+                return SettingInfo(name, "choice", node.get_string_value(), choices=list(node.dup_available_string_values()),
+                                   readonly=ro)
+            if isinstance(node, Aravis.GcBoolean):
+                return SettingInfo(name, "bool", bool(node.get_value()), readonly=ro)
+            if isinstance(node, Aravis.GcFloat):
+                return SettingInfo(name, "float", node.get_value(), node.get_min(), node.get_max(), readonly=ro)
+            if isinstance(node, Aravis.GcInteger):
+                return SettingInfo(name, "int", node.get_value(), node.get_min(), node.get_max(), readonly=ro)
+            return SettingInfo(name, "str", node.get_value_as_string(), readonly=ro)
+        except Exception:  # GLib.Error: a node that can't be read now
+            return None
+
+    def native_settings(self) -> dict[str, SettingInfo]:
+        self._require_open()
+        out = {}
+        for name, node in self._features().items():
+            info = self._feature_info(name, node)
+            if info is not None:
+                out[name] = info
+        return out
+
+    def configure_native(self, values: dict[str, Any]) -> None:
+        """Set GenICam features by name, values as ``arv-tool-0.8 control Name=Value`` takes them
+        (``ExposureTime=10000`` in microseconds; ``ExposureTime`` falls back to ``ExposureTimeAbs``
+        on cameras of the older naming, as Aravis itself does)."""
+        self._require_open()
+        feats = self._features()
+        for name, v in values.items():
+            node = feats.get(name) or feats.get(name + "Abs")
+            if node is None:
+                raise UnsupportedSetting(f"camera {self.ident or ''} has no GenICam feature {name!r}; its features "
+                                         f"are: {', '.join(sorted(feats))}")
+            info = self._feature_info(node.get_name(), node)
+            if info is None:
+                raise UnsupportedSetting(f"{name} is not available on this camera now")
+            if info.readonly:
+                raise UnsupportedSetting(f"{name} is read-only on this camera")
+            text = str(v).strip()
+            if info.kind == "choice" and text not in info.choices:
+                raise UnsupportedSetting(f"{name}={text!r} is not offered; choose one of: {', '.join(info.choices)}")
+            if info.kind in ("int", "float"):
+                try:
+                    x = float(text)
+                except ValueError:
+                    raise UnsupportedSetting(f"{name} takes a number from {info.min:g} to {info.max:g}, "
+                                             f"got {text!r}") from None
+                if not info.min <= x <= info.max:
+                    raise UnsupportedSetting(f"{name}={text} is out of range: {info.min:g} to {info.max:g}")
+            try:
+                node.set_value_from_string(text)
+            except Exception as e:  # GLib.Error
+                raise UnsupportedSetting(f"camera refused {name}={text}: {e}") from None
+
     def _count_drops(self, gap: int, failed: list[str]) -> None:
         """``gap`` frames never arrived whole; name the ones whose buffer said why."""
         gap = max(gap, len(failed))

@@ -36,6 +36,17 @@ class SettingInfo:
         return {k: v for k, v in self.__dict__.items() if v is not None}
 
 
+def names_hint(name: str, names) -> str:
+    """The valid names for an error message: all of them when few, else the closest and where to see all."""
+    import difflib
+
+    names = sorted(names)
+    if len(names) <= 30:
+        return ", ".join(names) or "none"
+    close = difflib.get_close_matches(name, names, n=5, cutoff=0.5)
+    return (f"closest: {', '.join(close)}; " if close else "") + f"all {len(names)}: `sssi config list`"
+
+
 @dataclass
 class DriverStats:
     captured: int = 0
@@ -144,6 +155,19 @@ class DriverBase:
 
     def settings(self) -> dict[str, SettingInfo]:
         return {}
+
+    #: What the camera's own setting names are called ("gphoto2 widget", "GenICam feature"); None: no own names.
+    native_kind: str | None = None
+
+    def native_settings(self) -> dict[str, SettingInfo]:
+        """Every setting in the camera's own names (gphoto2 widgets, GenICam features), read from it."""
+        return {}
+
+    def configure_native(self, values: dict[str, Any]) -> None:
+        """Set settings by the camera's own names, values as the user wrote them (text)."""
+        if values:
+            raise UnsupportedSetting(f"the {self.name} camera has no settings of its own beyond ours; "
+                                     f"it offers: {', '.join(sorted(self.settings())) or 'none'}")
 
     def check_settings(self, values: dict[str, Any]) -> None:
         """Reject unknown names and out-of-range values before touching the camera."""

@@ -28,7 +28,7 @@ from ..decode import DecodeError, decode_bytes, read_exif
 import numpy as np
 
 from ..frames import MONO8, Frame
-from .base import CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import names_hint, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
 
 def use_virtual_camera(vcam_dir: str | None = None) -> None:
     """Switch libgphoto2 to its virtual PTP camera serving ``vcam_dir`` (default: $VCAMERADIR).
@@ -318,6 +318,93 @@ class GPhotoCamera(DriverBase):
                 raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {self.settings()[k].choices}")
             w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {k}", w.get_name(), w)
+
+    # ------------------------------------------------------------------ the camera's own widgets
+    native_kind = "gphoto2 widget"
+    _CONTAINERS = (gp.GP_WIDGET_WINDOW, gp.GP_WIDGET_SECTION)
+    _KINDS = {gp.GP_WIDGET_RADIO: "choice", gp.GP_WIDGET_MENU: "choice", gp.GP_WIDGET_RANGE: "float",
+              gp.GP_WIDGET_TOGGLE: "bool", gp.GP_WIDGET_TEXT: "str", gp.GP_WIDGET_DATE: "int"}
+
+    def _native_widgets(self, cfg=None) -> dict[str, Any]:
+        """Every leaf widget of the camera's configuration tree, by name (``gphoto2 --list-config``)."""
+        cfg = cfg or self._retry(self.camera.get_config, "read settings")
+        found: dict[str, Any] = {}
+        stack = [cfg]
+        while stack:
+            w = stack.pop()
+            for i in range(w.count_children()):
+                ch = w.get_child(i)
+                if ch.get_type() in self._CONTAINERS:
+                    stack.append(ch)
+                elif ch.get_type() in self._KINDS:  # not buttons
+                    found.setdefault(ch.get_name(), ch)
+        return found
+
+    def native_settings(self) -> dict[str, SettingInfo]:
+        self._require_open()
+        out = {}
+        for name, w in sorted(self._native_widgets().items()):
+            t = w.get_type()
+            info = SettingInfo(name, self._KINDS[t], w.get_value(), readonly=bool(w.get_readonly()))
+            if t in (gp.GP_WIDGET_RADIO, gp.GP_WIDGET_MENU):
+                info.choices = self._choices(w)
+            elif t == gp.GP_WIDGET_RANGE:
+                info.min, info.max, _step = w.get_range()
+            out[name] = info
+        return out
+
+    @staticmethod
+    def _as_number(text: str) -> float | None:
+        t = str(text).strip().lower()
+        return parse_fnumber(t) if t.startswith("f") else parse_shutter(t)
+
+    def configure_native(self, values: dict[str, Any]) -> None:
+        """Set widgets by their gphoto2 names (``shutterspeed=1/100``, ``f-number=8``,
+        ``capturetarget="Internal RAM"``). A choice matches exactly, else ignoring case, else by
+        its number (``1/100`` is ``0.0100s``; ``8`` is ``f/8``)."""
+        self._require_open()
+        ws = self._native_widgets()
+        for name, v in values.items():
+            w = ws.get(name)
+            if w is None:
+                raise UnsupportedSetting(f"this camera ({self.model}) has no setting {name!r}; its gphoto2 widgets "
+                                         f"are: {names_hint(name, ws)}")
+            if w.get_readonly():
+                raise UnsupportedSetting(f"{name} is read-only on this camera ({self.model})")
+            t, text = w.get_type(), str(v).strip()
+            if t in (gp.GP_WIDGET_RADIO, gp.GP_WIDGET_MENU):
+                choices = self._choices(w)
+                want = self._as_number(text)
+                pick = next((c for c in choices if c == text), None) \
+                    or next((c for c in choices if c.lower() == text.lower()), None) \
+                    or next((c for c in choices if want is not None and (self._as_number(c) or 0) > 0
+                             and abs(self._as_number(c) - want) <= 1e-3 * want), None)
+                if pick is None:
+                    raise UnsupportedSetting(f"{name}={text!r} is not offered by this camera ({self.model}); "
+                                             f"choose one of: {', '.join(choices)}")
+                w.set_value(pick)
+            elif t == gp.GP_WIDGET_RANGE:
+                lo, hi, _step = w.get_range()
+                try:
+                    x = float(text)
+                except ValueError:
+                    raise UnsupportedSetting(f"{name} takes a number from {lo:g} to {hi:g}, got {text!r}") from None
+                if not lo <= x <= hi:
+                    raise UnsupportedSetting(f"{name}={text} is out of range: {lo:g} to {hi:g}")
+                w.set_value(x)
+            elif t == gp.GP_WIDGET_TOGGLE:
+                on = {"1": 1, "on": 1, "true": 1, "yes": 1, "0": 0, "off": 0, "false": 0, "no": 0}.get(text.lower())
+                if on is None:
+                    raise UnsupportedSetting(f"{name} is on or off (1/0), got {text!r}")
+                w.set_value(on)
+            elif t == gp.GP_WIDGET_DATE:
+                try:
+                    w.set_value(int(text))
+                except ValueError:
+                    raise UnsupportedSetting(f"{name} takes seconds since 1970, got {text!r}") from None
+            else:
+                w.set_value(text)
+            self._retry(self.camera.set_single_config, f"set {name}", name, w)
 
     @contextmanager
     def settings_restored(self):
