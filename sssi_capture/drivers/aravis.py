@@ -30,7 +30,7 @@ except (ImportError, ValueError) as e:
     ) from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import names_hint, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
 
 # GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
@@ -236,7 +236,7 @@ class AravisCamera(DriverBase):
             node = feats.get(name) or feats.get(name + "Abs")
             if node is None:
                 raise UnsupportedSetting(f"camera {self.ident or ''} has no GenICam feature {name!r}; its features "
-                                         f"are: {', '.join(sorted(feats))}")
+                                         f"are: {names_hint(name, feats)}")
             info = self._feature_info(node.get_name(), node)
             if info is None:
                 raise UnsupportedSetting(f"{name} is not available on this camera now")
