@@ -127,7 +127,7 @@ def test_config_get_set_round_trip_and_cli(tmp_path):
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr
         assert out.stdout.strip().splitlines()[-1].endswith("cli.tiff")
-        st = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "status", "--connect", ready["command"]],
+        st = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "status", "--json", "--connect", ready["command"]],
                             capture_output=True, text=True, timeout=60)
         assert json.loads(st.stdout)["last_result"] == "cli"
 

@@ -6,6 +6,8 @@ missing optional dependency only matters when that camera is asked for.
 """
 from __future__ import annotations
 
+from typing import Any
+
 from .base import CameraDisconnected, CameraError, Driver, DriverStats, SettingInfo, UnsupportedSetting
 
 
@@ -35,6 +37,28 @@ def open_driver(spec: str, **options) -> Driver:
     raise CameraError(f"unknown camera kind {kind!r}; use fake, replay:DIR, gphoto[:MODEL], aravis[:ID] or v4l2[:/dev/videoN]")
 
 
+def list_cameras() -> list[dict[str, Any]]:
+    """Every camera the drivers find: ``id`` (what ``--camera`` takes), ``driver``, ``model``, and
+    ``port`` (gphoto2), ``address`` (Aravis) or the device node (V4L2). A driver whose optional
+    package is missing appears once, ``available: false``, with why."""
+    found: list[dict[str, Any]] = [{"id": "fake", "driver": "fake", "model": "sssi simulated camera",
+                                    "available": True}]
+    for kind in ("gphoto", "aravis", "v4l2"):
+        try:
+            import importlib
+
+            m = importlib.import_module(f"sssi_capture.drivers.{kind}")
+            for c in m.list_cameras():
+                ident = c["id"]
+                extra = {k: v for k, v in c.items() if k != "id"}
+                if kind == "v4l2":
+                    extra.setdefault("port", ident)
+                found.append({"id": f"{kind}:{ident}", "driver": kind, "available": True, **extra})
+        except Exception as e:  # a missing optional dependency just means none of that kind
+            found.append({"id": kind, "driver": kind, "available": False, "why": str(e)[:200]})
+    return found
+
+
 __all__ = [
     "CameraDisconnected",
     "CameraError",
@@ -42,5 +66,6 @@ __all__ = [
     "DriverStats",
     "SettingInfo",
     "UnsupportedSetting",
+    "list_cameras",
     "open_driver",
 ]

@@ -157,7 +157,11 @@ class Client:
         self.subscribe()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for ev in self.events(timeout_s=0.2):
+            try:  # each ping makes the daemon publish a heartbeat: the first one seen means we are subscribed
+                self.call("ping", timeout_s=max(0.05, min(1.0, deadline - time.monotonic())))
+            except DaemonTimeout:
+                continue
+            for ev in self.events(timeout_s=0.05):
                 return True
         return False
 
@@ -213,10 +217,12 @@ class Client:
 def add_client_parsers(sub, func) -> None:
     from ..cli import positive_float, positive_int
 
-    def common(p):
+    def common(p, json_flag: bool = False):
         p.add_argument("--connect", default=None, help="command endpoint (default: the local daemon)")
         p.add_argument("--events", default=None, help="event endpoint")
         p.add_argument("--timeout-s", type=positive_float, default=5.0)
+        if json_flag:
+            p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
         p.set_defaults(func=func)
 
     p = sub.add_parser("expose", help="ask the daemon for one synthetic long exposure")
@@ -229,90 +235,222 @@ def add_client_parsers(sub, func) -> None:
     p.add_argument("--keep-raw", action="store_true")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--bits", type=int, choices=[16, 32], default=32)
-    common(p)
+    common(p, json_flag=True)
     p.set_defaults(client_cmd="expose")
-    for verb, helptext in (("status", "daemon state and exposure progress"), ("abort", "stop the running exposure"),
+    q = sub.add_parser("status", help="daemon state and exposure progress")
+    common(q, json_flag=True)
+    q.set_defaults(client_cmd="status")
+    for verb, helptext in (("abort", "stop the running exposure"),
                            ("shutdown", "stop the daemon (a running exposure is saved as a partial result)")):
         q = sub.add_parser(verb, help=helptext)
         common(q)
         q.set_defaults(client_cmd=verb)
-    q = sub.add_parser("config", help="camera settings: get, or set KEY=VALUE ...")
-    q.add_argument("action", choices=["get", "set"])
-    q.add_argument("pairs", nargs="*", help="KEY=VALUE, e.g. exposure_s=0.02 iso=800")
-    common(q)
+    q = sub.add_parser("cameras", help="the cameras the drivers find (model, port or device id, driver)")
+    q.add_argument("--local", action="store_true",
+                   help="look from this process instead of asking the daemon (also when no daemon answers)")
+    common(q, json_flag=True)
+    q.set_defaults(client_cmd="cameras")
+    q = sub.add_parser("config", help="camera settings: list, get, or set KEY=VALUE ...",
+                       description="list: every setting with its value, type and choices, ours and the camera's "
+                                   "own; set KEY=VALUE ...: ours in photographers' notation (exposure_s=1/100, "
+                                   "iso=800 or iso=Auto, aperture=f/8), the camera's own names passed through "
+                                   "(gphoto2: shutterspeed=1/100, f-number=f/8; GenICam: ExposureTime=10000, "
+                                   "PixelFormat=Mono16)")
+    q.add_argument("action", choices=["list", "get", "set"])
+    q.add_argument("pairs", nargs="*", help="KEY=VALUE, e.g. exposure_s=1/100 iso=800 shutterspeed=1/250")
+    common(q, json_flag=True)
     q.set_defaults(client_cmd="config")
 
 
-def _parse_value(v: str) -> Any:
-    try:
-        return json.loads(v)
-    except ValueError:
-        return v
+#: Error codes that mean the request was wrong (exit 2), not that something failed (exit 1).
+USAGE_ERRORS = {"bad_args", "bad_name", "unsupported", "bad_request"}
 
 
 def cli_main(a) -> int:
     try:
+        if a.client_cmd == "cameras" and a.local:
+            return _cameras(None, a)
         with Client(a.connect, a.events, timeout_s=a.timeout_s) as c:
             if a.client_cmd == "status":
-                print(json.dumps(c.call("status"), indent=2))
+                st = c.call("status")
+                print(json.dumps(st, indent=2) if a.json else _status_text(st))
             elif a.client_cmd in ("abort", "shutdown"):
                 print(json.dumps(c.call(a.client_cmd)))
+            elif a.client_cmd == "cameras":
+                return _cameras(c, a)
             elif a.client_cmd == "config":
-                if a.action == "get":
-                    print(json.dumps(c.call("get_config"), indent=2))
-                else:
-                    vals = {}
-                    for pair in a.pairs:
-                        k, sep, v = pair.partition("=")
-                        if not sep:
-                            print(f"sssi config set: {pair!r} is not KEY=VALUE", file=sys.stderr)
-                            return 2
-                        vals[k] = _parse_value(v)
-                    print(json.dumps(c.call("set_config", values=vals), indent=2))
+                return _config(c, a)
             else:
                 return _expose(c, a)
     except DaemonError as e:
         print(f"sssi {a.client_cmd}: error: {e.message} ({e.code})", file=sys.stderr)
-        return 1
+        return 2 if e.code in USAGE_ERRORS else 1
+    return 0
+
+
+def _status_text(st: dict[str, Any]) -> str:
+    lines = [f"{st['state']}; camera {st['camera']} ({'open' if st.get('camera_open') else 'not open'}); "
+             f"up {st.get('uptime_s', 0):.0f} s; pid {st.get('pid')}"]
+    ex = st.get("exposure")
+    if ex:
+        exp = ex.get("expected")
+        lines.append(f"exposure {ex.get('name')}: {ex.get('frames', 0)}/{exp or '?'} frames, "
+                     f"{ex.get('integrated_s', 0):.3f} s integrated" +
+                     (f", eta {ex['eta_s']:.1f} s" if ex.get("eta_s") is not None else ""))
+    if st.get("last_result"):
+        lines.append(f"last result: {st['last_result']}")
+    if st.get("last_error"):
+        err = st["last_error"]
+        lines.append(f"last error: {err.get('code')}: {err.get('message')}")
+    return "\n".join(lines)
+
+
+def _cameras(c: "Client | None", a) -> int:
+    cams = None
+    if c is not None:
+        try:
+            cams = c.call("list_cameras", timeout_s=min(a.timeout_s, 10.0))["cameras"]
+        except DaemonTimeout:
+            print("sssi cameras: no daemon answered; looking from this process", file=sys.stderr)
+    if cams is None:
+        from ..drivers import list_cameras
+
+        cams = list_cameras()
+    if a.json:
+        print(json.dumps({"cameras": cams}, indent=2))
+        return 0
+    rows = [(cam["id"], cam.get("model") or cam.get("vendor") or "", cam.get("port") or cam.get("address") or "",
+             cam["driver"]) for cam in cams if cam.get("available", True)]
+    w = [max([len(h)] + [len(str(r[i])) for r in rows]) for i, h in enumerate(("CAMERA", "MODEL", "PORT", "DRIVER"))]
+    print("  ".join(h.ljust(w[i]) for i, h in enumerate(("CAMERA", "MODEL", "PORT", "DRIVER"))).rstrip())
+    for r in rows:
+        print("  ".join(str(v).ljust(w[i]) for i, v in enumerate(r)).rstrip())
+    for cam in cams:
+        if not cam.get("available", True):
+            print(f"({cam['driver']}: not available: {cam.get('why', '?')})", file=sys.stderr)
+    return 0
+
+
+def _show_value(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _setting_rows(settings: dict[str, dict[str, Any]]) -> list[tuple[str, str, str, str]]:
+    rows = []
+    for name, info in settings.items():
+        if info.get("choices") is not None:
+            allowed = ", ".join(_show_value(c) for c in info["choices"])
+        elif info.get("min") is not None or info.get("max") is not None:
+            allowed = f"{_show_value(info.get('min', '?'))} .. {_show_value(info.get('max', '?'))}"
+        else:
+            allowed = ""
+        rows.append((name, _show_value(info.get("value", "")), info.get("kind", "") +
+                     (" (read-only)" if info.get("readonly") else ""), allowed))
+    return rows
+
+
+def _config(c: Client, a) -> int:
+    from .. import notation
+
+    if a.action in ("get", "list"):
+        if a.pairs:
+            print(f"sssi config {a.action}: takes no KEY=VALUE (that is `sssi config set`)", file=sys.stderr)
+            return 2
+        got = c.call("get_config")
+        if a.action == "get" or a.json:
+            print(json.dumps(got, indent=2))
+            return 0
+        sections = [(f"our settings ({got['camera']} camera)", got["settings"])]
+        if got.get("native"):
+            sections.append((f"the camera's own ({got.get('native_kind') or 'native'}s)", got["native"]))
+        for title, settings in sections:
+            rows = _setting_rows(settings)
+            w = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(("NAME", "VALUE", "TYPE"))]
+            print(title + ":")
+            print("  " + "  ".join(h.ljust(w[i]) for i, h in enumerate(("NAME", "VALUE", "TYPE"))) + "  CHOICES/RANGE")
+            for r in rows:
+                print("  " + "  ".join(v.ljust(w[i]) for i, v in enumerate(r[:3])) + "  " + r[3])
+        return 0
+    if not a.pairs:
+        print("sssi config set: give KEY=VALUE ..., e.g. exposure_s=1/100 iso=800", file=sys.stderr)
+        return 2
+    try:
+        ours, other = notation.split_pairs(a.pairs)
+    except notation.NotationError as e:
+        print(f"sssi config set: error: {e}", file=sys.stderr)
+        return 2
+    res = c.call("set_config", values=ours, native=other)
+    if a.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    for pair in a.pairs:
+        key = pair.partition("=")[0].strip()
+        info = res["settings"].get(key) or res.get("native", {}).get(key) or res.get("native", {}).get(key + "Abs") \
+            or res["settings"].get(notation.ALIASES.get(key.lower(), ""))
+        print(f"{info['name'] if info else key} = {_show_value(info['value']) if info else '(set)'}")
     return 0
 
 
 def _expose(c: Client, a) -> int:
+    from ..cli import FLAG_NAMES
+    from ..progress import BLUR_FILL, WRITING, Progress
+
     args = {k: v for k, v in {"total_s": a.seconds, "n_frames": a.frames, "exposure_s": a.exposure_s,
                               "interval_s": a.interval_s, "blur_fill": a.blur_fill, "name": a.name,
                               "keep_raw": a.keep_raw, "overwrite": a.overwrite, "bits": a.bits}.items()
             if v is not None}
     if "total_s" not in args and "n_frames" not in args:
         args["total_s"] = 1.0
-    from pydantic import ValidationError
-
-    from ..capture import ExposureRequest
-    from ..cli import explain
-
-    try:  # checked here too, so that errors name the flags, not the protocol's fields
-        ExposureRequest(**args)
-    except ValidationError as e:
-        print(f"sssi expose: error: {explain(e)}", file=sys.stderr)
-        return 2
-    tty = sys.stderr.isatty()
+    quiet = getattr(a, "quiet", False)
+    prog = Progress(a.frames, quiet=quiet)
+    started: dict[str, Any] = {}
 
     def show(ev):
-        d = ev["data"]
-        if ev["type"] == "progress":
-            exp = d.get("expected") or 0
-            done = d["frames"]
-            bar = f"[{'#' * int(30 * done / exp)}{'.' * (30 - int(30 * done / exp))}] " if exp else ""
-            line = f"{bar}{done}/{exp or '?'} frames, {d['integrated_s']:.3f} s integrated, eta {d.get('eta_s') or 0:.1f} s"
-            sys.stderr.write(("\r" + line) if tty else line + "\n")
-        elif ev["type"] == "frame_aligned" and not d["accepted"]:
-            sys.stderr.write(f"\nframe {d['seq']} rejected: {d['reason']}: {d['detail']}\n")
-        elif ev["type"] == "closing":
-            sys.stderr.write("\nclosing: blur fill and writing\n")
-        sys.stderr.flush()
+        d, kind = ev["data"], ev["type"]
+        if kind == "exposure_started":
+            started["name"] = d.get("name")
+        elif kind == "progress":
+            prog.update(d["frames"], total=d.get("expected"), extra=f"{d['integrated_s']:.3f} s integrated")
+        elif kind == "frame_aligned" and not d["accepted"]:
+            prog.note(f"sssi: frame {d['seq']} rejected: {d['reason']}: {d['detail']}")
+        elif kind == "closing":
+            prog.stage(BLUR_FILL if d.get("blur_fill") != "off" else WRITING)
+        elif kind == "writing":
+            prog.stage(WRITING)
+        elif kind == "error" and not ev.get("final"):
+            prog.note(f"sssi: {d.get('message', d.get('code'))}", always=True)
 
-    res = c.expose(on_event=show, **args)
+    try:
+        with prog:
+            res = c.expose(on_event=show, **args)
+    except DaemonError as e:
+        msg = e.message
+        if e.code == "bad_args":  # the daemon checks the request; say it in the flags' words
+            msg = msg.removeprefix("expose: ").replace("message: ", "").replace("Value error, ", "")
+            for field, flag in FLAG_NAMES.items():
+                msg = msg.replace(field, flag)
+        print(f"sssi expose: error: {msg}" + ("" if e.code == "bad_args" else f" ({e.code})"), file=sys.stderr)
+        return 2 if e.code in USAGE_ERRORS else 1
+    except KeyboardInterrupt:
+        return _interrupted(c, started.get("name"))
     s = res["summary"]
-    print(f"{s['frames_accepted']} of {s['frames_seen']} frames stacked"
-          + (" (partial: " + res["stop_reason"] + ")" if res["partial"] else ""), file=sys.stderr)
-    print(res["paths"]["tiff"])
-    return 0
+    print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
+          + (" (partial: " + str(res["stop_reason"]) + ")" if res["partial"] else ""), file=sys.stderr)
+    print(json.dumps(res) if a.json else res["paths"]["tiff"])
+    return 0 if res["stop_reason"] == "complete" else 1
+
+
+def _interrupted(c: Client, name: str | None) -> int:
+    """Ctrl-C during ``sssi expose``: the exposure is aborted, and its partial result (if any) named."""
+    print("\nsssi expose: interrupted: aborting the exposure; the daemon saves what it has stacked", file=sys.stderr)
+    try:
+        c.call("abort", timeout_s=2.0)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and c.call("status", timeout_s=2.0)["state"] != "idle":
+            time.sleep(0.1)
+        if name:
+            res, _ = c.result(name)
+            print(res["paths"]["tiff"])
+    except (DaemonError, KeyboardInterrupt):
+        pass
+    return 130

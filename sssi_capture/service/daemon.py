@@ -19,16 +19,17 @@ from typing import Any
 
 import zmq
 
-from .. import __version__, faults
+from .. import __version__, faults, notation
 from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..drivers import CameraError, open_driver
-from ..drivers.base import UnsupportedSetting
+from ..drivers.base import UnsupportedSetting, names_hint
+from pydantic import ValidationError
 from ..frames import StageFailed, StopReason
 from ..output import OutputError, safe_output_base
 
 from .claim import EndpointBusy, EndpointClaim
 from .config import DaemonSettings, SettingsError, load_settings
-from .protocol import ProtocolError, event_message, parse_request, reply_error, reply_ok
+from .protocol import CameraSettings, ProtocolError, _explain, event_message, parse_request, reply_error, reply_ok
 
 log = logging.getLogger("sssi.daemon")
 _EVENTS_INPROC = "inproc://sssi-events"
@@ -58,16 +59,10 @@ def make_driver(settings: DaemonSettings):
     return open_driver(settings.camera)
 
 
-def list_cameras(settings: DaemonSettings) -> list[dict[str, Any]]:
-    found = [{"id": "fake", "model": "sssi simulated camera", "available": True}]
-    for kind, mod in (("gphoto", "gphoto"), ("aravis", "aravis"), ("v4l2", "v4l2")):
-        try:
-            m = __import__(f"sssi_capture.drivers.{mod}", fromlist=["list_cameras"])
-            for c in m.list_cameras():
-                found.append({"id": f"{kind}:{c['id']}", **{k: v for k, v in c.items() if k != "id"}})
-        except Exception as e:  # a missing optional dependency just means none of that kind
-            found.append({"id": kind, "available": False, "why": str(e)[:200]})
-    return found
+def list_cameras(settings: DaemonSettings | None = None) -> list[dict[str, Any]]:
+    from ..drivers import list_cameras as found
+
+    return found()
 
 
 class Daemon:
@@ -84,6 +79,7 @@ class Daemon:
         self.last_result: str | None = None
         self.driver = driver  # made (and its camera kind checked) before the daemon starts
         self.camera_settings: dict[str, Any] = {}
+        self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
         self.abort_evt = threading.Event()
         self.stopping = False
@@ -100,6 +96,14 @@ class Daemon:
             faults.check("driver_open")
             self.driver.open()
             self.camera_settings = {k: v.to_dict() for k, v in self.driver.settings().items()}
+
+    def _read_settings(self) -> None:
+        """Ours and the camera's own, read from the camera (only while idle: a burst owns it)."""
+        self.camera_settings = {k: v.to_dict() for k, v in self.driver.settings().items()}
+        try:
+            self.native_settings = {k: v.to_dict() for k, v in self.driver.native_settings().items()}
+        except CameraError:
+            self.native_settings = {}
 
     # ------------------------------------------------------------------ sockets
     def _bind(self) -> None:
@@ -296,6 +300,9 @@ class Daemon:
 
     def _dispatch(self, cmd: str, msg_id: str, args) -> tuple[dict[str, Any], bytes | None]:
         if cmd == "ping":
+            # A heartbeat at once too: a client that has just subscribed learns its subscription is
+            # live without waiting for the next periodic one (Client.wait_subscribed).
+            self._publish("heartbeat", None, {"state": self.state, "uptime_s": round(time.time() - self.started, 1)})
             return {"pong": True, "version": __version__}, None
         if cmd == "status":
             return self._status(), None
@@ -305,24 +312,44 @@ class Daemon:
             if self.state == "idle":
                 try:
                     self._ensure_camera()
+                    self._read_settings()
                 except CameraError as e:
                     raise ProtocolError("camera_unavailable", str(e), msg_id) from None
-            return {"camera": self.s.camera, "settings": self.camera_settings}, None
+            return {"camera": self.s.camera, "settings": self.camera_settings, "native": self.native_settings,
+                    "native_kind": getattr(self.driver, "native_kind", None)}, None
         if cmd == "set_config":
             if self.state != "idle":
                 raise ProtocolError("busy", "settings can't change during an exposure; abort it or wait", msg_id)
             values = args.values.given()
-            if not values:
-                raise ProtocolError("bad_args", "set_config: give at least one setting in values", msg_id)
+            if not values and not args.native:
+                raise ProtocolError("bad_args", "set_config: give at least one setting in values or native", msg_id)
             try:
                 self._ensure_camera()
-                self.driver.configure(**values)
+                native = {}
+                if args.native:
+                    offered = self.driver.native_settings()
+                    try:
+                        more, native, unknown = notation.resolve(args.native, offered)
+                    except notation.NotationError as e:
+                        raise ProtocolError("bad_args", str(e), msg_id) from None
+                    if unknown:
+                        kind = getattr(self.driver, "native_kind", None)
+                        own = f"; the camera's own ({kind}s): {names_hint(unknown[0], offered)}" if kind else ""
+                        raise ProtocolError("unsupported", f"no setting {unknown[0]!r} on the {self.s.camera} camera: "
+                                            f"ours are {', '.join(sorted(self.camera_settings))}{own}", msg_id)
+                    values = {**more, **values}
+                if values:
+                    self.driver.configure(**CameraSettings(**values).given())
+                if native:
+                    self.driver.configure_native(native)
             except UnsupportedSetting as e:
                 raise ProtocolError("unsupported", str(e), msg_id) from None
+            except ValidationError as e:
+                raise ProtocolError("bad_args", f"set_config: {_explain(e)}", msg_id) from None
             except CameraError as e:
                 raise ProtocolError("camera_error", str(e), msg_id) from None
-            self.camera_settings = {k: v.to_dict() for k, v in self.driver.settings().items()}
-            return {"settings": self.camera_settings}, None
+            self._read_settings()
+            return {"settings": self.camera_settings, "native": self.native_settings}, None
         if cmd == "expose":
             return self._start_exposure(msg_id, args), None
         if cmd == "abort":
@@ -464,7 +491,8 @@ def main(args) -> int:
     """Entry point for ``sssi serve`` (args from the CLI parser)."""
     try:
         settings = load_settings(args.config, camera=args.camera, bind=args.bind, events=args.events,
-                                 output_dir=args.output_dir, pid_file=args.pid_file)
+                                 output_dir=args.output_dir, pid_file=args.pid_file,
+                                 log_level="debug" if getattr(args, "verbose", 0) else None)
     except SettingsError as e:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2

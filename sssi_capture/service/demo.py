@@ -36,7 +36,8 @@ def run_demo(a) -> int:
 
         with Client(cmd_ep, ev_ep, timeout_s=10) as c:
             rc = _expose(c, Namespace(seconds=a.seconds, frames=None, exposure_s=None, interval_s=None, blur_fill="auto",
-                                      name=None, keep_raw=False, overwrite=False, bits=32))
+                                      name=None, keep_raw=False, overwrite=False, bits=32, json=False,
+                                      quiet=getattr(a, "quiet", False)))
             c.call("shutdown")
         proc.wait(timeout=30)
         return rc

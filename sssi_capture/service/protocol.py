@@ -15,7 +15,7 @@ previews), topic = the event type, and carry the ``id`` of the ``expose`` that c
 from __future__ import annotations
 
 import json
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -48,7 +48,8 @@ class CameraSettings(Strict):
 
     exposure_s: float | None = Field(None, gt=0, le=3600)
     interval_s: float | None = Field(None, gt=0, le=3600)
-    iso: int | None = Field(None, ge=25, le=409600)
+    iso: Annotated[int, Field(ge=25, le=409600)] | Annotated[str, Field(min_length=1, max_length=32)] | None = Field(
+        None, description="a number, or one of the camera's choices (Auto)")
     aperture: float | None = Field(None, gt=0, le=128)
     gain_db: float | None = Field(None, ge=-20, le=60)
     pixel_format: str | None = Field(None, min_length=1, max_length=32)
@@ -62,7 +63,11 @@ class CameraSettings(Strict):
 
 
 class SetConfigArgs(Strict):
-    values: CameraSettings
+    values: CameraSettings = Field(default_factory=CameraSettings)
+    native: dict[Annotated[str, Field(min_length=1, max_length=64)], Annotated[str, Field(max_length=256)]] = Field(
+        default_factory=dict, max_length=64,
+        description="settings by names that are not ours, values as text: the camera's own (a gphoto2 widget, a "
+                    "GenICam feature), passed through; else an everyday name for one of ours (shutterspeed, ISO)")
 
 
 class ResultArgs(Strict):

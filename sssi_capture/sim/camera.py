@@ -72,12 +72,15 @@ class SyntheticCamera(DriverBase):
         self.faults = faults if isinstance(faults, FaultPlan) else FaultPlan(**(faults or {}))
         self._unavailable_until = 0.0
         self._bursts_started = 0
+        self._gain_db, self._iso = 0.0, 100
         self.scene: Scene | None = None
 
     def open(self) -> None:
         if time.monotonic() < self._unavailable_until:
             raise CameraDisconnected("fake camera is disconnected; it comes back shortly, then open it again")
         super().open()
+        if self.realtime and not self.prerender:
+            self._realtime_scene(self.sim)  # a warm camera: the first burst starts at once
 
     def close(self) -> None:
         if self.faults.close_s:  # even after a disconnect: releasing a vanished USB device is slow too
@@ -90,8 +93,8 @@ class SyntheticCamera(DriverBase):
         return {
             "exposure_s": SettingInfo("exposure_s", "float", s.exposure_s, 1e-5, 10.0),
             "interval_s": SettingInfo("interval_s", "float", s.interval_s, 1e-4, 60.0),
-            "gain_db": SettingInfo("gain_db", "float", 0.0, 0.0, 24.0),
-            "iso": SettingInfo("iso", "choice", 100, choices=[100, 200, 400, 800, 1600, 3200, 6400]),
+            "gain_db": SettingInfo("gain_db", "float", self._gain_db, 0.0, 24.0),
+            "iso": SettingInfo("iso", "choice", self._iso, choices=[100, 200, 400, 800, 1600, 3200, 6400]),
             "pixel_format": SettingInfo("pixel_format", "choice", fmt, choices=list(_FORMATS)),
             "width": SettingInfo("width", "int", s.width, 64, 8192),
             "height": SettingInfo("height", "int", s.height, 64, 8192),
@@ -104,7 +107,9 @@ class SyntheticCamera(DriverBase):
             if k == "pixel_format":
                 upd["color"], upd["bit_depth"] = _FORMATS[v]
             elif k in ("gain_db", "iso"):
-                gain = 10 ** (values.get("gain_db", 0.0) / 20) * values.get("iso", 100) / 100
+                self._gain_db = float(values.get("gain_db", self._gain_db))
+                self._iso = int(values.get("iso", self._iso))
+                gain = 10 ** (self._gain_db / 20) * self._iso / 100
                 upd["photons_full"] = 4000.0 / gain  # more gain: fewer photons fill the scale
             else:
                 upd[k] = v
@@ -166,8 +171,9 @@ class SyntheticCamera(DriverBase):
 
     def _realtime_scene(self, cfg: SimConfig) -> Scene:
         """The burst's scene, sharing the world and the fast renderer's layers with the burst
-        before while the settings stay the same (building them takes ~0.8 s at 1080p colour)."""
-        key = cfg.model_copy(update={"n_frames": 1}).model_dump_json()
+        before while the settings stay the same (building them takes ~0.8 s at 1080p colour).
+        Times (n_frames, exposure_s, interval_s) don't change what is built."""
+        key = cfg.model_copy(update={"n_frames": 1, "exposure_s": 1.0, "interval_s": 1.0}).model_dump_json()
         if getattr(self, "_rt_key", None) != key:
             self._rt_scene = Scene(cfg)
             self._rt_scene._fast_layers()

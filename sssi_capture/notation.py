@@ -1,0 +1,105 @@
+"""Camera settings as photographers and lab users write them, turned into ours.
+
+``exposure_s=1/100`` (also ``1/100s``, ``0.01``, ``10ms``, ``2"``), ``iso=800`` or a camera's
+choice (``iso=Auto``), ``aperture=f/8``. A name that is not one of ours is passed to the camera
+under its own name (a gphoto2 widget, a GenICam feature) when the camera has it, and otherwise,
+if it is a common name for one of ours (``shutterspeed``, ``ISO``, ``f-number``, ``gain``),
+read as ours. No imports beyond the standard library: the client uses it.
+"""
+from __future__ import annotations
+
+import re
+from typing import Any
+
+#: Our settings and what their values are.
+OURS: dict[str, str] = {"exposure_s": "seconds", "interval_s": "seconds", "iso": "iso", "aperture": "fnumber",
+                        "gain_db": "float", "pixel_format": "str", "capture_target": "str", "image_format": "str",
+                        "width": "int", "height": "int"}
+
+#: Everyday names for ours, used when the camera has no setting of that name itself (lower case).
+ALIASES: dict[str, str] = {"shutterspeed": "exposure_s", "shutter": "exposure_s", "shutter_speed": "exposure_s",
+                           "exposure": "exposure_s", "exposuretime_s": "exposure_s", "iso": "iso",
+                           "isospeed": "iso", "f-number": "aperture", "fnumber": "aperture", "f": "aperture",
+                           "gain": "gain_db", "pixelformat": "pixel_format", "capturetarget": "capture_target",
+                           "imageformat": "image_format", "interval": "interval_s", "fps": "interval_s"}
+
+_SECONDS = re.compile(r"^\s*(?:(\d+(?:\.\d*)?|\.\d+)\s*/\s*(\d+(?:\.\d*)?)|(\d+(?:\.\d*)?(?:e-?\d+)?|\.\d+))\s*"
+                      r"(s|sec|ms|us|µs|\"|'')?\s*$", re.I)
+
+
+class NotationError(ValueError):
+    """A value that can't be read; the message says how to write it."""
+
+
+def parse_seconds(text: str, name: str = "exposure_s") -> float:
+    """``1/100``, ``1/100s``, ``0.01``, ``10ms``, ``2"`` -> seconds."""
+    m = _SECONDS.match(str(text))
+    if not m:
+        raise NotationError(f"{name}={text!r}: write seconds as 1/100, 0.01, 10ms or 2\"")
+    v = float(m.group(1)) / float(m.group(2)) if m.group(1) else float(m.group(3))
+    unit = (m.group(4) or "s").lower()
+    v *= {"ms": 1e-3, "us": 1e-6, "µs": 1e-6}.get(unit, 1.0)
+    if not v > 0:
+        raise NotationError(f"{name}={text!r}: must be more than 0 s")
+    return v
+
+
+def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
+    """The value of our setting ``name`` from what the user wrote (``alias``: the name they used)."""
+    said = alias or name
+    kind = OURS[name]
+    t = str(text).strip()
+    try:
+        if kind == "seconds":
+            if alias is not None and alias.lower() == "fps":
+                return 1.0 / float(t)
+            return parse_seconds(t, said)
+        if kind == "iso":
+            return int(t) if re.fullmatch(r"\d+", t) else t  # a number, or the camera's choice (Auto)
+        if kind == "fnumber":
+            m = re.fullmatch(r"(?:f\s*/?\s*)?(\d+(?:\.\d+)?)", t, re.I)
+            if not m:
+                raise NotationError(f"{said}={t!r}: write the f-number as 8, f/8 or f8")
+            return float(m.group(1))
+        if kind == "float":
+            return float(t)
+        if kind == "int":
+            return int(t)
+    except ValueError as e:
+        if isinstance(e, NotationError):
+            raise
+        raise NotationError(f"{said}={t!r}: not a{'n integer' if kind == 'int' else ' number'}") from None
+    return t
+
+
+def split_pairs(pairs: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
+    """``KEY=VALUE`` arguments -> (ours, parsed; everything else, as text for the daemon to resolve)."""
+    ours: dict[str, Any] = {}
+    other: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise NotationError(f"{pair!r} is not KEY=VALUE (e.g. exposure_s=1/100 iso=800)")
+        if key in OURS:
+            ours[key] = parse_ours(key, value)
+        else:
+            other[key] = value.strip()
+    return ours, other
+
+
+def resolve(other: dict[str, str], native_names) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+    """Names that are not ours: the camera's own (passed through), everyday names for ours
+    (parsed), and the unknown ones."""
+    native_names = set(native_names)
+    ours: dict[str, Any] = {}
+    native: dict[str, str] = {}
+    unknown: list[str] = []
+    for key, value in other.items():
+        if key in native_names or key + "Abs" in native_names:
+            native[key] = value
+        elif key.lower() in ALIASES:
+            ours[ALIASES[key.lower()]] = parse_ours(ALIASES[key.lower()], value, alias=key)
+        else:
+            unknown.append(key)
+    return ours, native, unknown
