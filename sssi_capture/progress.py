@@ -50,6 +50,7 @@ class Progress:
         self.extra = ""
         self._t0 = time.monotonic()
         self._last_line = self._t0
+        self._printed = 0  # frames the last plain line showed
         self._next_fraction = step
         self._bar = None
         if not quiet and self.tty:
@@ -89,6 +90,7 @@ class Progress:
 
     def _line(self) -> None:
         self._last_line = time.monotonic()
+        self._printed = self.done
         pct = f" ({100 * self.done / self.total:.0f} %)" if self.total else ""
         of = f"/{self.total}" if self.total else ""
         extra = f", {self.extra}" if self.extra else ""
@@ -107,6 +109,8 @@ class Progress:
         if self._bar is not None:
             self._bar.set_description_str(name, refresh=True)
             return
+        if self.done > self._printed:  # where the frames ended (fewer than expected, say), before the next stage
+            self._line()
         self._last_line = time.monotonic()
         self.stream.write(f"sssi: {name} ({self._last_line - self._t0:.1f} s)\n")
         self.stream.flush()

@@ -401,6 +401,15 @@ def _expose(c: Client, a) -> int:
             if v is not None}
     if "total_s" not in args and "n_frames" not in args:
         args["total_s"] = 1.0
+    # The two checks across flags, here so they need no daemon (ExposureRequest, which the daemon
+    # checks every request against, is the rule; importing it would cost this command 0.4 s of
+    # numpy and OpenCV). Anything else the daemon refuses comes back as bad_args, in flags' words below.
+    if a.seconds is not None and a.frames is not None:
+        print("sssi expose: error: give exactly one of --frames or --seconds", file=sys.stderr)
+        return 2
+    if a.exposure_s and a.interval_s and a.exposure_s > a.interval_s:
+        print("sssi expose: error: --exposure-s must not exceed --interval-s", file=sys.stderr)
+        return 2
     quiet = getattr(a, "quiet", False)
     prog = Progress(a.frames, quiet=quiet)
     started: dict[str, Any] = {}
@@ -434,8 +443,9 @@ def _expose(c: Client, a) -> int:
     except KeyboardInterrupt:
         return _interrupted(c, started.get("name"))
     s = res["summary"]
+    why = res["stop_reason"] if res["stop_reason"] != "complete" else "fewer frames came than were asked for"
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
-          + (" (partial: " + str(res["stop_reason"]) + ")" if res["partial"] else ""), file=sys.stderr)
+          + (f" (partial: {why})" if res["partial"] else ""), file=sys.stderr)
     print(json.dumps(res) if a.json else res["paths"]["tiff"])
     return 0 if res["stop_reason"] == "complete" else 1
 

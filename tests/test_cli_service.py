@@ -1,0 +1,166 @@
+"""The command line as users meet it: progress without a terminal, -q, --json, config in
+photographers' notation on the simulated camera, exit codes, and what the client commands import."""
+import io
+import json
+import subprocess
+import sys
+
+import pytest
+
+from sssi_capture import progress as progress_mod
+from sssi_capture.cli import main as cli_main
+from sssi_capture.progress import Progress
+
+from daemon_util import running_daemon
+
+
+def endpoints(ready):
+    return ["--connect", ready["command"], "--events", ready["events"]]
+
+
+# --------------------------------------------------------------------------- progress
+def test_without_a_terminal_a_long_burst_gives_a_line_per_10_percent_not_per_frame():
+    out = io.StringIO()
+    with Progress(3000, stream=out, tty=False) as p:
+        for k in range(1, 3001):
+            p.update(k, extra=f"{k} accepted")
+        p.stage(progress_mod.BLUR_FILL)
+        p.stage(progress_mod.WRITING)
+    lines = out.getvalue().splitlines()
+    frames = [ln for ln in lines if ln.startswith("sssi: capturing and stacking:")]
+    assert len(frames) == 10, lines
+    assert frames[0].startswith("sssi: capturing and stacking: 300/3000 frames (10 %)")
+    assert frames[-1].startswith("sssi: capturing and stacking: 3000/3000 frames (100 %), 3000 accepted")
+    assert [ln.split(" (")[0] for ln in lines[-2:]] == ["sssi: blur fill", "sssi: writing"]
+
+
+def test_without_a_terminal_and_without_a_total_a_line_every_5_s(monkeypatch):
+    now = [0.0]
+    monkeypatch.setattr(progress_mod.time, "monotonic", lambda: now[0])
+    out = io.StringIO()
+    p = Progress(None, stream=out, tty=False)
+    for k in range(1, 241):  # 240 frames over 30 s
+        now[0] += 0.125
+        p.update(k)
+    assert len(out.getvalue().splitlines()) == 6  # at 5, 10, ... 30 s
+
+
+def test_quiet_shows_nothing_and_a_terminal_gets_a_bar():
+    out = io.StringIO()
+    with Progress(100, stream=out, tty=False, quiet=True) as p:
+        for k in range(1, 101):
+            p.update(k)
+        p.stage(progress_mod.WRITING)
+        p.note("a rejected frame")
+    assert out.getvalue() == ""
+    out = io.StringIO()
+    with Progress(100, stream=out, tty=True) as p:  # tqdm's bar, redrawn in place
+        for k in range(1, 101):
+            p.update(k)
+        p.stage(progress_mod.BLUR_FILL)
+    text = out.getvalue()
+    assert "\r" in text and "100/100" in text and "blur fill" in text
+
+
+def test_stack_progress_without_a_terminal_and_quiet(tmp_path, capsys):
+    from sssi_capture.sim.burst import write_burst
+    from sssi_capture.sim.scene import SimConfig
+
+    src = tmp_path / "burst"
+    write_burst(SimConfig(width=160, height=120, n_frames=40, seed=3), src, truths=False)
+    assert cli_main(["stack", str(src), "-o", str(tmp_path / "r.tiff")]) == 0
+    err = capsys.readouterr().err.splitlines()
+    frames = [ln for ln in err if ln.startswith("sssi: capturing and stacking:")]
+    assert len(frames) == 10 and frames[-1].startswith("sssi: capturing and stacking: 40/40 frames")
+    assert any(ln.startswith("sssi: blur fill (") for ln in err) and any(ln.startswith("sssi: writing (") for ln in err)
+    assert cli_main(["stack", str(src), "-o", str(tmp_path / "q.tiff"), "-q"]) == 0
+    assert not [ln for ln in capsys.readouterr().err.splitlines() if "capturing" in ln or "writing" in ln]
+
+
+# --------------------------------------------------------------------------- start-up
+def test_client_commands_import_neither_numpy_nor_opencv_nor_pydantic(tmp_path):
+    code = ("import sys\nfrom sssi_capture.cli import main\n"
+            f"rc = main(['status', '--connect', 'ipc://{tmp_path}/none', '--timeout-s', '0.05'])\n"
+            "print(rc, sorted(m for m in ('numpy', 'cv2', 'pydantic', 'tqdm') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.split(maxsplit=1) == ["1", "[]\n"], out  # exit 1: no daemon answered
+    assert "no reply to 'status'" in out.stderr
+
+
+# --------------------------------------------------------------------------- against the daemon
+@pytest.mark.slow
+def test_config_on_the_simulated_camera_in_photographers_notation(tmp_path, capsys):
+    with running_daemon(tmp_path) as (proc, ready, c):
+        ep = endpoints(ready)
+        assert cli_main(["config", "set", "exposure_s=1/100", "iso=800", *ep]) == 0
+        got = c.call("get_config")["settings"]
+        assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["iso"]["value"] == 800
+        # Everyday names for ours (the simulated camera has no names of its own).
+        assert cli_main(["config", "set", "shutterspeed=1/200", "ISO=1600", "gain=3", *ep]) == 0
+        got = c.call("get_config")["settings"]
+        assert got["exposure_s"]["value"] == pytest.approx(0.005) and got["iso"]["value"] == 1600
+        assert got["gain_db"]["value"] == 3.0
+        capsys.readouterr()
+        # A value the camera does not offer: bad usage, and the valid choices named.
+        assert cli_main(["config", "set", "iso=500", *ep]) == 2
+        assert "iso=500 not offered; choose one of [100, 200, 400, 800, 1600, 3200, 6400]" in capsys.readouterr().err
+        assert cli_main(["config", "set", "exposure_s=fast", *ep]) == 2
+        assert "write seconds as 1/100" in capsys.readouterr().err
+        assert cli_main(["config", "set", "shutter_angle=180", *ep]) == 2
+        err = capsys.readouterr().err
+        assert "no setting 'shutter_angle'" in err and "exposure_s, gain_db" in err
+        assert c.call("get_config")["settings"]["iso"]["value"] == 1600  # nothing changed
+        # config list: every setting with value, type and choices; --json the same, machine-readable.
+        assert cli_main(["config", "list", *ep]) == 0
+        text = capsys.readouterr().out
+        assert "iso           1600   choice  100, 200, 400, 800, 1600, 3200, 6400" in text
+        assert "exposure_s    0.005  float   1e-05 .. 10" in text
+        assert cli_main(["config", "list", "--json", *ep]) == 0
+        js = json.loads(capsys.readouterr().out)
+        assert js["settings"]["pixel_format"]["choices"] == ["mono8", "mono12", "mono16", "rgb8", "rgb16"]
+        assert js["native"] == {}
+        # cameras, from the daemon
+        assert cli_main(["cameras", "--json", *ep]) == 0
+        cams = json.loads(capsys.readouterr().out)["cameras"]
+        assert cams[0] == {"id": "fake", "driver": "fake", "model": "sssi simulated camera", "available": True}
+
+
+@pytest.mark.slow
+def test_expose_json_status_json_exit_codes_and_a_long_burst_without_a_terminal(tmp_path):
+    cfg = {"fake": {"sim": {"width": 160, "height": 120, "exposure_s": 0.005, "interval_s": 0.01},
+                    "realtime": True}}
+    with running_daemon(tmp_path, cfg) as (proc, ready, c):
+        run = [sys.executable, "-m", "sssi_capture.cli"]
+        out = subprocess.run(run + ["expose", "--frames", "200", "--name", "long", *endpoints(ready)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        lines = out.stderr.splitlines()
+        frames = [ln for ln in lines if ln.startswith("sssi: capturing and stacking:")]
+        assert 10 <= len(frames) <= 12, out.stderr  # a line per 10 % (and per 5 s), not 200
+        assert any(ln.startswith("sssi: blur fill") for ln in lines)
+        assert any(ln.startswith("sssi: writing") for ln in lines)
+        assert out.stdout.strip().endswith("long.tiff")
+        out = subprocess.run(run + ["expose", "--frames", "5", "--name", "js", "--json", "-q", *endpoints(ready)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0
+        res = json.loads(out.stdout)
+        assert res["name"] == "js" and res["summary"]["frames_accepted"] == 5 and res["stop_reason"] == "complete"
+        assert "capturing" not in out.stderr
+        st = subprocess.run(run + ["status", "--json", *endpoints(ready)], capture_output=True, text=True, timeout=60)
+        assert json.loads(st.stdout)["last_result"] == "js"
+        st = subprocess.run(run + ["status", *endpoints(ready)], capture_output=True, text=True, timeout=60)
+        assert st.stdout.startswith("idle; camera fake (open)") and "last result: js" in st.stdout
+        # exit codes: 2 bad usage (a name the daemon refuses), 1 failed (an exposure that ends partial)
+        out = subprocess.run(run + ["expose", "--frames", "2", "--name", "../up", *endpoints(ready)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2, out.stderr
+        out = subprocess.run(run + ["expose", "--frames", "2", "--name", "js", *endpoints(ready)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and "exists" in out.stderr  # no --overwrite
+
+
+def test_expose_without_a_daemon_fails_with_1(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--frames", "2", "--timeout-s", "0.2",
+                          "--connect", f"ipc://{tmp_path}/none", "--events", f"ipc://{tmp_path}/none-ev"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "is `sssi serve` running?" in out.stderr
