@@ -130,7 +130,7 @@ class SyntheticCamera(DriverBase):
 
     def _pooled(self, pool: list[Frame], k: int) -> Frame:
         if k < self.prerender and k >= len(pool):
-            pool.append(self._scene.frame(k))
+            pool.append(self._scene.fast_frame(k) if self.realtime else self._scene.frame(k))
         return pool[k % self.prerender] if k >= self.prerender else pool[k]
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
