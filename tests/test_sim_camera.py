@@ -80,3 +80,22 @@ def test_a_render_error_reaches_the_burst_and_leaves_no_thread(monkeypatch):
     with cam, pytest.raises(RuntimeError, match="renderer bug"):
         list(cam.frames(n_frames=5))
     assert _threads() == before
+
+
+def test_a_realtime_pool_that_falls_behind_still_fills_in_order(monkeypatch):
+    real = Scene.fast_frame
+
+    def slow(self, k):
+        time.sleep(0.03)
+        return real(self, k)
+
+    monkeypatch.setattr(Scene, "fast_frame", slow)
+    cam = SyntheticCamera(sim=SMALL, realtime=True, prerender=8)
+    with cam:
+        got = list(cam.frames(n_frames=12))
+        assert cam.stats.dropped_reasons.get("render_behind", 0) > 0
+        assert len(cam._pool_frames) == 8 and [f.seq for f in cam._pool_frames] == list(range(8))
+        monkeypatch.setattr(Scene, "fast_frame", real)
+        cam.stats.dropped_reasons.clear()
+        got = list(cam.frames(n_frames=30))  # warm: the pool cycles, on time
+    assert len(got) == 30 and cam.stats.dropped_reasons == {}

@@ -129,8 +129,9 @@ class SyntheticCamera(DriverBase):
         return self._pool_frames
 
     def _pooled(self, pool: list[Frame], k: int) -> Frame:
-        if k < self.prerender and k >= len(pool):
-            pool.append(self._scene.fast_frame(k) if self.realtime else self._scene.frame(k))
+        while len(pool) <= min(k, self.prerender - 1):  # in order, also past frames a real-time burst skipped
+            j = len(pool)
+            pool.append(self._scene.fast_frame(j) if self.realtime else self._scene.frame(j))
         return pool[k % self.prerender] if k >= self.prerender else pool[k]
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
