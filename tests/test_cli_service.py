@@ -159,8 +159,40 @@ def test_expose_json_status_json_exit_codes_and_a_long_burst_without_a_terminal(
         assert out.returncode == 2 and "exists" in out.stderr  # no --overwrite
 
 
+def test_verbose_raises_the_log_level(tmp_path):
+    base = [sys.executable, "-m", "sssi_capture.cli"]
+    where = ["--connect", f"ipc://{tmp_path}/none", "--timeout-s", "0.05"]
+    quiet = subprocess.run(base + ["status", *where], capture_output=True, text=True, timeout=60)
+    info = subprocess.run(base + ["status", "-v", *where], capture_output=True, text=True, timeout=60)
+    debug = subprocess.run(base + ["-vv", "status", *where], capture_output=True, text=True, timeout=60)
+    assert "daemon at" not in quiet.stderr
+    assert f"INFO sssi.client: daemon at ipc://{tmp_path}/none" in info.stderr and "-> status" not in info.stderr
+    assert "DEBUG sssi.client: -> status {}" in debug.stderr
+
+
 def test_expose_without_a_daemon_fails_with_1(tmp_path):
     out = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--frames", "2", "--timeout-s", "0.2",
                           "--connect", f"ipc://{tmp_path}/none", "--events", f"ipc://{tmp_path}/none-ev"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "is `sssi serve` running?" in out.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_expose_aborts_it_names_the_partial_result_and_exits_130(tmp_path):
+    import signal
+    import time
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        p = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "expose", "--frames", "400", "--name", "cc",
+                              *endpoints(ready)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (c.call("status").get("exposure") or {}).get("frames", 0) < 5:
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 130, err
+        assert "interrupted: aborting the exposure" in err
+        assert out.strip().splitlines()[-1].endswith("cc.tiff")
+        res, _ = c.result("cc")
+        assert res["partial"] and res["stop_reason"] == "aborted" and 0 < res["summary"]["frames_accepted"] < 400
+        assert c.call("status")["state"] == "idle"

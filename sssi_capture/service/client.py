@@ -6,6 +6,7 @@ recognised and dropped instead of being taken for the next answer (no REQ lockst
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -17,6 +18,9 @@ import zmq
 
 from . import PROTOCOL_VERSION
 from .paths import default_runtime_dir
+
+
+log = logging.getLogger("sssi.client")
 
 
 class DaemonError(RuntimeError):
@@ -114,6 +118,7 @@ class Client:
                  ) -> tuple[dict[str, Any], list[bytes]]:
         """Send one command; returns (reply, extra frames). Raises DaemonTimeout."""
         msg_id = uuid.uuid4().hex[:16]
+        log.debug("-> %s %s (id %s)", cmd, json.dumps(args or {}), msg_id)
         self.sock.send(json.dumps({"v": PROTOCOL_VERSION, "id": msg_id, "cmd": cmd, "args": args or {}}).encode())
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         while True:
@@ -195,6 +200,7 @@ class Client:
             for ev, _blob in self.events(timeout_s=0.5):
                 if ev.get("id") != my_id:
                     continue
+                log.debug("event %s %s", ev["type"], json.dumps(ev.get("data"))[:200])
                 if on_event:
                     on_event(ev)
                 if ev["type"] == "result_ready":
@@ -271,6 +277,7 @@ def cli_main(a) -> int:
         if a.client_cmd == "cameras" and a.local:
             return _cameras(None, a)
         with Client(a.connect, a.events, timeout_s=a.timeout_s) as c:
+            log.info("daemon at %s (events %s)", c.endpoint, c.events_endpoint)
             if a.client_cmd == "status":
                 st = c.call("status")
                 print(json.dumps(st, indent=2) if a.json else _status_text(st))
