@@ -70,10 +70,9 @@ class Progress:
         if self.quiet:
             return
         if self._bar is not None:
-            self._bar.n = done
             if extra:
                 self._bar.set_postfix_str(extra, refresh=False)
-            self._bar.refresh()
+            self._bar.update(done - self._bar.n)  # redrawn at most every mininterval
             return
         now = time.monotonic()
         due = now - self._last_line >= self.every_s

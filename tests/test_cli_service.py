@@ -109,7 +109,10 @@ def test_config_on_the_simulated_camera_in_photographers_notation(tmp_path, caps
         assert cli_main(["config", "set", "shutter_angle=180", *ep]) == 2
         err = capsys.readouterr().err
         assert "no setting 'shutter_angle'" in err and "exposure_s, gain_db" in err
+        assert cli_main(["config", "set", "shutterspeed=1/100", "exposure_s=1/50", *ep]) == 2
+        assert "exposure_s is given twice" in capsys.readouterr().err
         assert c.call("get_config")["settings"]["iso"]["value"] == 1600  # nothing changed
+        assert c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.005)
         # config list: every setting with value, type and choices; --json the same, machine-readable.
         assert cli_main(["config", "list", *ep]) == 0
         text = capsys.readouterr().out

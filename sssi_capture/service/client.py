@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 import time
 import uuid
@@ -444,7 +445,7 @@ def _expose(c: Client, a) -> int:
         if e.code == "bad_args":  # the daemon checks the request; say it in the flags' words
             msg = msg.removeprefix("expose: ").replace("message: ", "").replace("Value error, ", "")
             for field, flag in FLAG_NAMES.items():
-                msg = msg.replace(field, flag)
+                msg = re.sub(rf"\b{field}\b", flag, msg)
         print(f"sssi expose: error: {msg}" + ("" if e.code == "bad_args" else f" ({e.code})"), file=sys.stderr)
         return 2 if e.code in USAGE_ERRORS else 1
     except KeyboardInterrupt:

@@ -337,6 +337,10 @@ class Daemon:
                         own = f"; the camera's own ({kind}s): {names_hint(unknown[0], offered)}" if kind else ""
                         raise ProtocolError("unsupported", f"no setting {unknown[0]!r} on the {self.s.camera} camera: "
                                             f"ours are {', '.join(sorted(self.camera_settings))}{own}", msg_id)
+                    both = sorted(set(more) & set(values))
+                    if both:
+                        raise ProtocolError("bad_args", f"{both[0]} is given twice (once by an everyday name such as "
+                                            "shutterspeed or ISO); give it once", msg_id)
                     values = {**more, **values}
                 if values:
                     self.driver.configure(**CameraSettings(**values).given())
