@@ -6,8 +6,6 @@ keys are configured (see ``CurveSettings``).
 from __future__ import annotations
 
 import ipaddress
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
