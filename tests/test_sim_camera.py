@@ -54,6 +54,20 @@ def test_a_renderer_too_slow_for_the_rate_drops_counted_frames_instead_of_slowin
     times = [f.t_start_s for f in got]
     assert times[-1] > 0.3  # the slots keep the camera's times: gaps where frames were dropped
     assert any("render_behind" in r.getMessage() for r in caplog.records)
+    assert "host_behind" not in cam.stats.dropped_reasons
+
+
+def test_frames_not_taken_in_time_are_dropped_and_counted_as_host_behind():
+    cam = SyntheticCamera(sim=SMALL, realtime=True)
+    with cam:
+        got = []
+        for fr in cam.frames(n_frames=40):
+            got.append(fr)
+            if len(got) == 5:
+                time.sleep(0.15)  # the taker stalls for 15 frame intervals
+    d = cam.stats.dropped_reasons
+    assert d.get("host_behind", 0) >= 8 and len(got) + d["host_behind"] + d.get("render_behind", 0) == 40, d
+    assert got[-1].t_start_s > 0.35  # the camera kept its time
 
 
 def test_interrupt_ends_a_realtime_burst_and_its_worker_at_once():

@@ -54,7 +54,8 @@ class SyntheticCamera(DriverBase):
         Deliver frames at the camera's pace (each at its exposure's end) rather than as fast as
         rendered. Frames are then rendered ahead on a worker thread by the fast renderer
         (:meth:`Scene.fast_frame`, ~10-20 ms at 1080p colour); one not ready by its read-out is
-        dropped and counted as ``render_behind``, never delivered late.
+        dropped and counted (``render_behind``, or ``host_behind`` when the frames before it
+        were not taken in time), never delivered late.
     prerender : int
         Render this many distinct frames up front and cycle through them; lets the fake
         camera run at hundreds of fps for throughput tests.
@@ -210,15 +211,18 @@ class SyntheticCamera(DriverBase):
         """Frames at the camera's pace: frame k is read out at ``t0 + k * interval_s + exposure_s``.
 
         A worker thread renders ahead into a small bounded queue, so rendering overlaps the wait
-        for the next read-out. A frame that could not be rendered before its read-out is lost, as
-        a real camera's would be: it is counted (``stats.dropped_reasons["render_behind"]``),
-        logged, and its time slot stays empty (the frames after it keep their own times), so a
-        slow host shows as dropped frames, never as a camera that silently runs slower.
+        for the next read-out. A frame whose read-out passed before it could be made is lost, as a
+        real camera's would be, counted in ``stats.dropped_reasons`` and logged once per burst:
+        ``render_behind`` when rendering was too slow for the rate, ``host_behind`` when the queue
+        was full because nobody had taken the frames before (a real camera with all its buffers in
+        use). Its time slot stays empty (the frames after it keep their own times), so a slow host
+        shows as dropped frames, never as a camera that silently runs slower.
         """
         ahead: queue.Queue = queue.Queue(maxsize=3)
         stop = threading.Event()
         clock: dict[str, float] = {}  # t0: the burst's start on the host clock, set by the first frame
-        behind = [0]
+        behind = {"render_behind": 0, "host_behind": 0}
+        full = [False]  # the worker's last hand-over found the queue full: the taker is behind
 
         def work() -> None:
             try:
@@ -230,13 +234,14 @@ class SyntheticCamera(DriverBase):
                         first_on_time = math.ceil(late / cfg.interval_s) if late > 0 else 0
                         if first_on_time > k:
                             skip = min(first_on_time, n) - k
-                            behind[0] += skip
+                            behind["host_behind" if full[0] else "render_behind"] += skip
                             k += skip
                             if k >= n:
                                 break
                     fr = render(k)
                     if "t0" not in clock:
                         clock["t0"] = time.monotonic()  # the camera is ready: frame 0 starts exposing now
+                    full[0] = ahead.full()
                     if not _put(ahead, (k, fr), stop):
                         return
                     k += 1
@@ -246,7 +251,20 @@ class SyntheticCamera(DriverBase):
 
         worker = threading.Thread(target=work, name="sssi-sim-render", daemon=True)
         worker.start()
-        reported = 0
+        reported = {"render_behind": 0, "host_behind": 0}
+        why = {"render_behind": "rendering is too slow for this rate and frame size; ask for a lower rate or "
+                                "a smaller frame",
+               "host_behind": "frames were not taken in time (the pipeline fell behind)"}
+
+        def count() -> None:
+            for reason, n_dropped in behind.items():
+                if n_dropped > reported[reason]:
+                    self.stats.drop(reason, n_dropped - reported[reason])
+                    if not reported[reason]:
+                        log.warning("simulated camera at %.0f fps, %dx%d: %d frame(s) dropped so far (%s): %s",
+                                    1 / cfg.interval_s, cfg.width, cfg.height, n_dropped, reason, why[reason])
+                    reported[reason] = n_dropped
+
         try:
             done = 0
             while True:
@@ -270,13 +288,7 @@ class SyntheticCamera(DriverBase):
                 done = k + 1
                 if not self._sleep(clock["t0"] + k * cfg.interval_s + cfg.exposure_s - time.monotonic()):
                     return  # interrupted while the frame was exposing
-                if behind[0] > reported:
-                    self.stats.drop("render_behind", behind[0] - reported)
-                    if not reported:
-                        log.warning("simulated camera: rendering fell behind %.0f fps at %dx%d; %d frame(s) dropped "
-                                    "(counted as render_behind); ask for a lower rate or a smaller frame",
-                                    1 / cfg.interval_s, cfg.width, cfg.height, behind[0])
-                    reported = behind[0]
+                count()
                 yield self._faulted(f, k, fr, cfg)
         finally:
             stop.set()
@@ -286,8 +298,7 @@ class SyntheticCamera(DriverBase):
                 except queue.Empty:
                     break
             worker.join()
-            if behind[0] > reported:
-                self.stats.drop("render_behind", behind[0] - reported)
+            count()
 
 
 def _put(q: queue.Queue, item, stop: threading.Event) -> bool:
