@@ -38,7 +38,7 @@ def camera_rate(width: int, height: int, fps: float, seconds: float) -> dict:
     delivered = (len(arrived) - 1) / span if span > 0 else 0.0
     return {"size": f"{width}x{height} rgb8", "requested_fps": fps, "delivered_fps": round(delivered, 2),
             "frames_asked": n, "frames_delivered": len(arrived),
-            "dropped_render_behind": cam.stats.dropped_reasons.get("render_behind", 0),
+            "dropped": dict(cam.stats.dropped_reasons),  # render_behind, host_behind
             "delivered_vs_requested": round(len(arrived) / n * delivered / fps, 4), "target": 0.98}
 
 
