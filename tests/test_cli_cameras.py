@@ -34,6 +34,7 @@ def vcam_daemon(tmp_path, monkeypatch):
         yield ready, c
 
 
+@pytest.mark.gphoto
 def test_cameras_and_config_on_libgphoto2s_virtual_camera(vcam_daemon, capsys):
     ready, c = vcam_daemon
     ep = endpoints(ready)
@@ -84,6 +85,7 @@ def aravis_daemon(tmp_path):
         yield ready, c
 
 
+@pytest.mark.aravis
 def test_cameras_and_config_on_aravis_fake(aravis_daemon, capsys):
     ready, c = aravis_daemon
     ep = endpoints(ready)
