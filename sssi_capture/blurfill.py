@@ -223,6 +223,9 @@ class PaperBlurFill:
 
 
 # --------------------------------------------------------------------------- auto
+NO_GAPS = "frames have no gaps (exposure = frame period); give --exposure-s if they were shorter"
+
+
 class AutoBlurFill:
     """Incremental, region-limited, occlusion-aware blur fill (see module docstring)."""
 
@@ -500,8 +503,13 @@ class AutoBlurFill:
                          why="blur fill failed; the plain aligned sum was written")
             return plain.image, stats
         if self._correction is None or len(self.times) < 2:
-            stats.update(applied=False, why="nothing moved more than the background threshold" if len(self.times) > 1
-                         else "fewer than two frames", time_s=round(time.perf_counter() - t0, 4))
+            if len(self.times) < 2:
+                why = "fewer than two frames"
+            elif all(g.get("skipped") for g in self.gaps):
+                why = NO_GAPS
+            else:
+                why = "nothing moved more than the background threshold in the gaps"
+            stats.update(applied=False, why=why, time_s=round(time.perf_counter() - t0, 4))
             return plain.image, stats
         n = len(self.times)
         t_first, e_first = self.times[0]

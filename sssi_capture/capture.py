@@ -13,6 +13,7 @@ dropped), and the frames stacked so far are written out, marked partial.
 """
 from __future__ import annotations
 
+import datetime
 import errno
 import logging
 import threading
@@ -75,6 +76,8 @@ class PipelineConfig(BaseModel):
     preview_every_s: float = Field(0.0, ge=0, description="live preview events at most this often; 0: none")
     drain_budget_s: float = Field(0.25, ge=0, le=60, description="after an abort, frames already captured are "
                                   "stacked for at most this long; the rest are reported as dropped")
+    output_format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC + EXIF) "
+                                                   "or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
 
 
 @dataclass
@@ -240,6 +243,9 @@ class Exposure:
         self._t0 = time.monotonic()
         self.expected, self.interval_s = self._expected_frames()
         self.threads_left: list[str] = []
+        self._started_at = datetime.datetime.now(datetime.timezone.utc)
+        self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
+        self._first_frame_meta: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ the run
     def run(self) -> ExposureOutcome:
@@ -376,6 +382,9 @@ class Exposure:
     def _captured(self, fr: Frame) -> None:
         self._report_drops()
         self.frames_seen += 1
+        if self._camera_meta is None and not fr.metadata.get("corrupt"):
+            self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
+            self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
         if self.keeper:
@@ -421,11 +430,7 @@ class Exposure:
         result = self.stacker.finish()
         summary = self._summary(result, partial)
         if result.accepted == 0:
-            try:
-                write_json(Path(f"{self.base}.json"), {**summary, "error": "no frame was accepted",
-                                                       "frames": [r.to_dict() for r in result.reports]})
-            except OSError:
-                pass
+            # Nothing is written: a result file would make a rerun under the same name refuse.
             stage = next((e["stage"] for e in self.errors if "stage" in e), None)
             raise ExposureFailed("no frame was accepted, so there is nothing to write: " + self._rejection_hint(result),
                                  "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
@@ -433,6 +438,7 @@ class Exposure:
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
+        self._explain_fill(summary["blur_fill"])
         summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
         summary["errors"] = list(self.errors)  # and what the fill reported
         summary["timings_s"] = {"capture_and_stack": round(t_close - self._t0, 4),
@@ -447,11 +453,16 @@ class Exposure:
                        "shape": list(image.shape)},
             "frames": [r.to_dict() for r in result.reports],
         }
+        source = getattr(self.driver, "source_info", None)
+        if callable(source):
+            sidecar["input"] = source()
         if self.keeper:
             sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
         try:
             faults.check("output_write")
-            paths = write_result(self.base, image, sidecar, bits=self.req.bits)
+            paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
+                                 camera=self._camera_meta or {}, start=self._started_at,
+                                 row_order=self._first_frame_meta.get("fits_row_order"))
         except OSError as e:
             code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"
             raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; free space or "
@@ -486,6 +497,22 @@ class Exposure:
             self.errors.append({"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
             self.emit("error", {"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
         return image, stats
+
+    def _explain_fill(self, fill: dict[str, Any]) -> None:
+        """Make the fill's "not applied" precise: no gaps because the timing was unknown (the
+        replay fell back to its default), or because the frames really had none."""
+        from .blurfill import NO_GAPS
+
+        if fill.get("why") != NO_GAPS:
+            return
+        source = getattr(self.driver, "source_info", None)
+        timing = source().get("timing", {}) if callable(source) else {}
+        if timing.get("times") == "default" and timing.get("exposure") == "default":
+            fill["why"] = ("timing unknown (no --fps/--exposure-s, burst.json or capture times in the files): "
+                           "30 fps assumed with exposure = frame period, so no gaps; give --fps and --exposure-s")
+        elif timing.get("exposure") == "default":
+            fill["why"] = ("frames have no gaps (exposure = frame period: the files say no exposure time); "
+                           "give --exposure-s if they were shorter")
 
     def _rejection_hint(self, result: StackResult) -> str:
         if self.errors:

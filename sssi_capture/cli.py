@@ -83,6 +83,10 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- stack
+#: The result's format, by the -o suffix.
+OUTPUT_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".fits": "fits", ".fit": "fits", ".fts": "fits"}
+
+
 def _replay_count(cam, a: argparse.Namespace) -> int | None:
     """Frames the replay will deliver (a folder's files, a video's frame count), capped by --max-frames."""
     if cam.files:
@@ -109,14 +113,16 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .stacker import StackConfig
 
     out = Path(a.output)
-    if out.suffix.lower() not in (".tif", ".tiff"):
-        _die(f"output {out} must end in .tiff (a linear TIFF is written, plus .jpg preview and .json sidecar)")
+    fmt = OUTPUT_SUFFIXES.get(out.suffix.lower())
+    if fmt is None:
+        _die(f"output {out} must end in .tiff (linear TIFF) or .fits (FITS); a .jpg preview and a .json sidecar "
+             "are written beside it")
     if not out.parent.exists():
         _die(f"output folder {out.parent} does not exist; create it first")
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
-                       start=a.start, max_frames=a.max_frames)
+                       start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
         safe_output_base(out.parent, name, a.overwrite)
         faults.check("driver_open")
@@ -126,7 +132,12 @@ def cmd_stack(a: argparse.Namespace) -> int:
             _die(f"--start {a.start} is past the last frame of {a.input}")
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
-        config = PipelineConfig(stack=StackConfig(model=a.model))
+        config = PipelineConfig(stack=StackConfig(model=a.model), output_format=fmt)
+        for w in cam.warnings:
+            print(f"sssi: warning: {w}", file=sys.stderr)
+        t = cam.timing
+        if t:
+            print(f"sssi: timing from {t['times']}, exposure from {t['exposure']} ({t['fps']:g} fps)", file=sys.stderr)
     except OutputError as e:
         _die(str(e))
     except ValidationError as e:
@@ -177,14 +188,14 @@ def cmd_stack(a: argparse.Namespace) -> int:
     if outcome.stop_reason == StopReason.INTERRUPTED:
         print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
               file=sys.stderr)
-        print(outcome.paths["tiff"])
+        print(outcome.paths[fmt])
         return 130
     if outcome.stop_reason != StopReason.COMPLETE:
         print(f"sssi: error: {errs[0]['message'] if errs else outcome.stop_reason.value}; wrote the partial result "
               f"of the {s['frames_accepted']} frames stacked before it", file=sys.stderr)
-        print(outcome.paths["tiff"])
+        print(outcome.paths[fmt])
         return 1
-    print(outcome.paths["tiff"])
+    print(outcome.paths[fmt])
     return 0
 
 
@@ -239,13 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("stack", help="stack a folder of frames or a video into a synthetic long exposure")
     s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW frames, or a video file")
-    s.add_argument("-o", "--output", required=True, help="OUT.tiff (also writes OUT.jpg and OUT.json)")
+    s.add_argument("-o", "--output", required=True,
+                   help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--model", choices=["euclidean", "affine"], default="euclidean")
     s.add_argument("--fps", type=positive_float, default=None,
-                   help="source frame rate (default: burst.json, the video, or 30)")
-    s.add_argument("--exposure-s", type=positive_float, default=None, help="exposure of each frame (default: 1/fps)")
+                   help="source frame rate (default: burst.json, the files' capture times, the video, or 30)")
+    s.add_argument("--exposure-s", type=positive_float, default=None,
+                   help="exposure of each frame (default: burst.json, the files' ExposureTime/EXPTIME, or 1/fps)")
+    s.add_argument("--raw", choices=["half", "full"], default="half",
+                   help="RAW decode: half-size (fast, default) or LibRaw's full demosaic")
     s.add_argument("--step", type=positive_int, default=1, help="use every step-th frame")
     s.add_argument("--start", type=non_negative_int, default=0, help="first frame index to use")
     s.add_argument("--max-frames", type=positive_int, default=None)

@@ -16,7 +16,8 @@ import numpy as np
 from .frames import Encoding, Layout, PixelFormat
 
 RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
-IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES
+FITS_SUFFIXES = {".fits", ".fit", ".fts"}
+IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES | FITS_SUFFIXES
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
 
 
@@ -137,7 +138,61 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
     p = Path(path)
     if p.suffix.lower() in RAW_SUFFIXES:
         return decode_raw(p, raw_half_size)
+    if p.suffix.lower() in FITS_SUFFIXES:
+        return read_fits(p)
     return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
+
+
+_BAYER = {"RGGB": Layout.BAYER_RGGB, "BGGR": Layout.BAYER_BGGR, "GRBG": Layout.BAYER_GRBG, "GBRG": Layout.BAYER_GBRG}
+
+
+def read_fits(path: str | Path) -> Decoded:
+    """A FITS frame as INDI/Ekos, ALS and Siril write them: the primary HDU (or the first image
+    extension), BZERO/BSCALE applied by astropy, a Bayer mosaic where BAYERPAT says so
+    (XBAYROFF/YBAYROFF shift the pattern), rows as stored. Integer data is linear at its bit
+    depth; float data in [0, 1] is kept, float data above 1 is taken as 16-bit counts."""
+    from astropy.io import fits
+
+    from .metadata import read_fits_meta
+
+    p = Path(path)
+    try:
+        with fits.open(str(p), memmap=False) as hdul:
+            hdu = next((h for h in hdul if getattr(h, "is_image", False) and h.data is not None), None)
+            if hdu is None:
+                raise DecodeError(f"{p.name}: no image in this FITS file (every HDU is empty or a table)")
+            header, data = hdu.header, np.asarray(hdu.data)
+    except DecodeError:
+        raise
+    except Exception as e:  # astropy raises OSError, ValueError, VerifyError... for a broken header
+        raise DecodeError(f"{p.name}: not a readable FITS image (NAXIS/BITPIX or data unreadable: {e})") from e
+    meta = read_fits_meta(p, header)
+    if data.ndim == 3 and data.shape[0] == 3:
+        data = np.moveaxis(data, 0, -1)  # FITS colour cubes are planes (NAXIS3 = 3)
+    elif data.ndim != 2:
+        raise DecodeError(f"{p.name}: FITS image of shape {data.shape} unsupported (use 2-D frames or 3-plane colour)")
+    if data.dtype.kind == "f":
+        data = data.astype(np.float32)
+        top = float(np.nanmax(data)) if data.size else 0.0
+        if top > 1.0:
+            data = data / np.float32(65535.0)
+        data = np.nan_to_num(data, nan=0.0)
+        bits = 32
+    elif data.dtype == np.uint8:
+        bits = 8
+    elif data.dtype.kind in "ui":
+        data = np.clip(data, 0, 65535).astype(np.uint16)
+        bits = 16
+    else:
+        raise DecodeError(f"{p.name}: FITS sample type {data.dtype} unsupported")
+    if data.ndim == 3:
+        layout = Layout.RGB
+    elif meta.bayer_pattern:
+        layout = _BAYER[meta.bayer_pattern]
+    else:
+        layout = Layout.MONO
+    md = {"fits_row_order": meta.row_order or "TOP-DOWN"}
+    return Decoded(np.ascontiguousarray(data), PixelFormat(layout, bits), Encoding.LINEAR, md)
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""Writing results: linear TIFF, sRGB preview, JSON sidecar. Every write is atomic."""
+"""Writing results: linear TIFF (ICC profile, EXIF, XMP) or FITS, sRGB preview, JSON sidecar.
+Every write is atomic, and a result that fails to write leaves none of its files behind."""
 from __future__ import annotations
 
 import json
@@ -57,16 +58,23 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     base = (out_dir / name).resolve()
     if base.parent != out_dir:
         raise OutputError(f"output name {name!r} leaves the output folder {out_dir}")
-    if not overwrite and any((out_dir / f"{name}{s}").exists() for s in (".tiff", ".json")):
-        raise OutputError(f"a result named {name!r} exists in {out_dir}; choose another name or ask to overwrite")
+    if not overwrite and any((out_dir / f"{name}{s}").exists() for s in (".tiff", ".fits", ".json")):
+        raise OutputError(f"a result named {name!r} exists in {out_dir}; choose another name or ask to overwrite "
+                          "(--overwrite, or overwrite=true)")
     return base
 
 
-def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None) -> bytes:
-    """Linear image to TIFF bytes: float32 (bits=32) or uint16 scaled so 1.0 = 65535 (bits=16)."""
+def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
+                exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> bytes:
+    """Linear image to TIFF bytes: float32 (bits=32) or uint16 scaled so 1.0 = 65535 (bits=16).
+
+    tifffile writes the pixels, the linear ICC profile (:func:`metadata.linear_icc`), the
+    ImageDescription (JSON) and Software; exiv2 then adds ``exif`` and ``xmp`` (exiv2 keys)."""
     import io
 
     import tifffile
+
+    from .metadata import embed, linear_icc
 
     if bits == 32:
         data = np.ascontiguousarray(img, dtype=np.float32)
@@ -78,13 +86,63 @@ def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | N
     photometric = "rgb" if data.ndim == 3 else "minisblack"
     tifffile.imwrite(buf, data, photometric=photometric, metadata=None,
                      description=json.dumps(description or {}, separators=(",", ":")),
-                     software="sssi-capture")
-    return buf.getvalue()
+                     software="sssi-capture", iccprofile=linear_icc(mono=data.ndim == 2))
+    if not exif and not xmp:
+        return buf.getvalue()
+    return embed(buf.getbuffer(), exif or {}, xmp)
 
 
-def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None) -> Path:
-    atomic_write_bytes(Path(path), encode_tiff(img, bits, description))
+def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
+               exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> Path:
+    atomic_write_bytes(Path(path), encode_tiff(img, bits, description, exif, xmp))
     return Path(path)
+
+
+def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
+                row_order: str | None = None) -> bytes:
+    """The result as FITS (astropy): a float32 primary HDU (colour as 3 planes, NAXIS3 = 3) with
+    EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME, and
+    the per-frame table as a binary-table extension. Rows are written in the input's order:
+    FITS input keeps its orientation (and ROWORDER); other input is marked TOP-DOWN."""
+    import io
+
+    from astropy.io import fits
+
+    data = np.ascontiguousarray(img, dtype=np.float32)
+    if data.ndim == 3:
+        data = np.ascontiguousarray(np.moveaxis(data, -1, 0))
+    hdu = fits.PrimaryHDU(data)
+    h = hdu.header
+    exp = float(sidecar.get("integrated_exposure_s") or 0.0)
+    h["EXPTIME"] = (exp, "[s] integrated exposure of the stacked frames")
+    h["LIVETIME"] = (exp, "[s] integrated exposure of the stacked frames")
+    if start_utc:
+        h["DATE-OBS"] = (start_utc, "UTC start of the first frame")
+    h["STACKCNT"] = (int(sidecar.get("frames_accepted") or 0), "frames stacked")
+    instrument = " ".join(p for p in (camera.get("make"), camera.get("model")) if p)
+    if instrument:
+        h["INSTRUME"] = (instrument, "camera of the first frame")
+    if camera.get("lens_model"):
+        h["TELESCOP"] = str(camera["lens_model"])
+    if camera.get("iso"):
+        h["ISOSPEED"] = int(camera["iso"])
+    h["ROWORDER"] = (row_order or "TOP-DOWN", "row order of the input frames, kept")
+    h["BUNIT"] = ("", "linear, 1.0 = one input frame's full scale")
+    h["PARTIAL"] = (bool(sidecar.get("partial")), "the burst ended early or frames are missing")
+    h["CREATOR"] = "sssi-capture"
+    rows = sidecar.get("frames") or []
+    cols = [fits.Column(name="SEQ", format="J", array=np.array([r["seq"] for r in rows], np.int32)),
+            fits.Column(name="T_START", format="D", unit="s", array=np.array([r["t_start_s"] for r in rows], float)),
+            fits.Column(name="EXPOSURE", format="D", unit="s", array=np.array([r["exposure_s"] for r in rows], float)),
+            fits.Column(name="ACCEPTED", format="L", array=np.array([bool(r["accepted"]) for r in rows])),
+            fits.Column(name="REASON", format="16A", array=np.array([r.get("reason") or "" for r in rows])),
+            fits.Column(name="SHIFT_PX", format="E", array=np.array([r.get("shift_px") or np.nan for r in rows])),
+            fits.Column(name="ROT_DEG", format="E", array=np.array([r.get("rotation_deg") or np.nan for r in rows])),
+            fits.Column(name="CORR", format="E", array=np.array([r.get("correlation") or np.nan for r in rows]))]
+    table = fits.BinTableHDU.from_columns(cols, name="FRAMES")
+    buf = io.BytesIO()
+    fits.HDUList([hdu, table]).writeto(buf)
+    return buf.getvalue()
 
 
 def preview_image(img: np.ndarray, max_side: int = 1600, auto_exposure: bool = True) -> np.ndarray:
@@ -112,9 +170,16 @@ def encode_preview(img: np.ndarray, fmt: str = ".jpg", max_side: int = 1600) -> 
     return buf.tobytes()
 
 
-def write_preview(path: Path, img: np.ndarray, max_side: int = 1600) -> Path:
+def write_preview(path: Path, img: np.ndarray, max_side: int = 1600, orientation: int | None = None) -> Path:
+    """The sRGB preview; ``orientation`` (EXIF 1..8, the camera's) is written into it, so viewers
+    turn it the way the camera was held, as they do the camera's own JPEGs."""
     path = Path(path)
-    atomic_write_bytes(path, encode_preview(img, path.suffix.lower() or ".jpg", max_side))
+    data = encode_preview(img, path.suffix.lower() or ".jpg", max_side)
+    if orientation and orientation != 1 and path.suffix.lower() in (".jpg", ".jpeg"):
+        from .metadata import embed
+
+        data = embed(data, {"Exif.Image.Orientation": str(int(orientation))})
+    atomic_write_bytes(path, data)
     return path
 
 
@@ -135,16 +200,72 @@ def write_json(path: Path, obj: Any) -> Path:
     return Path(path)
 
 
+def _summary_text(sidecar: dict[str, Any]) -> str:
+    fill = sidecar.get("blur_fill") or {}
+    fill_text = f"blur fill {fill.get('mode', 'off')}" + (" applied" if fill.get("applied") else
+                                                         f" not applied ({fill['why']})" if fill.get("why") else "")
+    return (f"sssi-capture synthetic long exposure: {sidecar.get('frames_accepted')} frames stacked, "
+            f"{sidecar.get('integrated_exposure_s')} s integrated; {fill_text}"
+            + ("; partial" if sidecar.get("partial") else ""))
+
+
 def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: int = 32,
-                 preview: bool = True) -> dict[str, str]:
-    """Write ``base.tiff``, ``base.jpg`` and ``base.json``; the sidecar goes last, so its presence
-    means the result is complete."""
+                 preview: bool = True, fmt: str = "tiff", camera: dict[str, Any] | None = None,
+                 start: "datetime.datetime | None" = None, row_order: str | None = None) -> dict[str, str]:
+    """Write ``base.tiff`` (or ``base.fits``), ``base.jpg`` and ``base.json``; the sidecar goes last,
+    so its presence means the result is complete. On any failure the files already written are
+    removed, so a failed result leaves nothing behind.
+
+    ``camera``: the first frame's camera, lens and capture time (``metadata.FileMeta.for_output``);
+    ``start``: when the exposure started (UTC), where the first frame has no time of its own."""
+    import datetime
+
+    from . import __version__
+    from .metadata import exif_fields
+
     base = Path(base)
-    paths = {"tiff": f"{base}.tiff"}
-    desc = {"sssi": "sssi-capture", "partial": sidecar.get("partial", False), "frames": sidecar.get("frames_accepted")}
-    write_tiff(Path(paths["tiff"]), image, bits, desc)
-    if preview:
-        paths["preview"] = str(write_preview(Path(f"{base}.jpg"), image))
-    paths["sidecar"] = f"{base}.json"
-    write_json(Path(paths["sidecar"]), {**sidecar, "paths": paths})
+    camera = camera or {}
+    written: list[Path] = []
+    if fmt not in ("tiff", "fits"):
+        raise OutputError(f"output format {fmt!r}: use 'tiff' or 'fits'")
+    paths = {fmt: f"{base}.{fmt}"}
+    try:
+        exposure = sidecar.get("integrated_exposure_s")
+        if fmt == "tiff":
+            desc = {"sssi": "sssi-capture", "partial": sidecar.get("partial", False),
+                    "frames": sidecar.get("frames_accepted")}
+            exif = exif_fields(camera, exposure, start, f"sssi-capture {__version__}")
+            xmp = {"Xmp.dc.description": _summary_text(sidecar), "Xmp.xmp.CreatorTool": f"sssi-capture {__version__}"}
+            written.append(Path(paths["tiff"]))
+            write_tiff(Path(paths["tiff"]), image, bits, desc, exif, xmp)
+        else:
+            start_utc = None
+            if camera.get("datetime_original"):
+                # The camera's clock; without OffsetTimeOriginal it is taken as this machine's zone.
+                t = datetime.datetime.strptime(camera["datetime_original"], "%Y:%m:%d %H:%M:%S")
+                off = camera.get("offset_original")
+                t = t.replace(tzinfo=datetime.datetime.strptime(off.replace(":", ""), "%z").tzinfo) if off \
+                    else t.astimezone()
+                ss = camera.get("subsec_original") or ""
+                if ss.isdigit():
+                    t += datetime.timedelta(seconds=int(ss) / 10 ** len(ss))
+                start_utc = t.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
+            elif start is not None:
+                start_utc = start.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
+            written.append(Path(paths["fits"]))
+            atomic_write_bytes(Path(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order))
+        if preview:
+            written.append(Path(f"{base}.jpg"))
+            paths["preview"] = str(write_preview(Path(f"{base}.jpg"), image,
+                                                 orientation=camera.get("orientation") if fmt == "tiff" else None))
+        paths["sidecar"] = f"{base}.json"
+        written.append(Path(paths["sidecar"]))
+        write_json(Path(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt})
+    except BaseException:
+        for p in written:
+            try:
+                p.unlink()
+            except OSError:
+                pass
+        raise
     return paths

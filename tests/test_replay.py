@@ -47,5 +47,8 @@ def test_replay_video_takes_every_kth_frame(tmp_path):
 def test_replay_rejects_mixed_sizes(tmp_path):
     cv2.imwrite(str(tmp_path / "a1.png"), np.zeros((40, 50), np.uint8))
     cv2.imwrite(str(tmp_path / "a2.png"), np.zeros((41, 50), np.uint8))
-    with ReplayCamera(str(tmp_path)) as cam, pytest.raises(CameraError, match="same size"):
-        list(cam.frames())
+    # Found from the files' headers when the folder is opened, before any frame is stacked.
+    with pytest.raises(CameraError, match="a2.png is 50x41 but a1.png is 50x40: all frames of a burst must have "
+                                          "the same size; move a2.png"):
+        with ReplayCamera(str(tmp_path)) as cam:
+            list(cam.frames())

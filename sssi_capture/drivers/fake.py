@@ -14,7 +14,7 @@ from typing import Any, Iterator
 
 import cv2
 
-from ..decode import IMAGE_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
+from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
 
@@ -31,8 +31,12 @@ def list_burst_files(folder: Path) -> list[Path]:
 class ReplayCamera(DriverBase):
     """Replays a folder of images or a video file as a burst, in order.
 
-    Timing comes from ``burst.json`` in the folder (written by ``sssi simulate`` and by
-    kept raw bursts) when present, else from ``fps`` and ``exposure_s``.
+    Timing, first found first: ``fps`` / ``exposure_s`` as given (flags), ``burst.json`` in the
+    folder (written by ``sssi simulate`` and kept raw bursts), the files' own metadata (EXIF
+    DateTimeOriginal + SubSecTimeOriginal and ExposureTime; FITS DATE-OBS and EXPTIME), the
+    video container's rate, else 30 fps with no gaps. :attr:`timing` says which gave what;
+    :attr:`warnings` what was odd (a file whose metadata is damaged, names that disagree with
+    capture times, whole-second times). Frames with metadata times are taken in capture order.
 
     Parameters
     ----------
@@ -54,8 +58,16 @@ class ReplayCamera(DriverBase):
 
     def __init__(self, path: str, fps: float | None = None, exposure_s: float | None = None, step: int = 1,
                  encoding: Encoding | str | None = None, realtime: bool = False, start: int = 0,
-                 max_frames: int | None = None):
+                 max_frames: int | None = None, raw: str = "half"):
         super().__init__()
+        if raw not in ("half", "full"):
+            raise ValueError(f"raw={raw!r}: use 'half' or 'full'")
+        self.raw = raw
+        self.timing: dict[str, Any] = {}
+        self.warnings: list[str] = []
+        self.file_meta: list[Any] = []
+        self._times: list[float] | None = None
+        self._exposures: list[float | None] | None = None
         self.path = Path(path)
         self.step = max(1, int(step))
         self.start = start
@@ -76,20 +88,121 @@ class ReplayCamera(DriverBase):
             if not self.files:
                 raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))})")
             if (p / "burst.json").exists():
-                self.meta = json.loads((p / "burst.json").read_text())
+                try:
+                    self.meta = json.loads((p / "burst.json").read_text())
+                except (ValueError, OSError) as e:
+                    raise CameraError(f"{p / 'burst.json'} is not readable JSON ({e}); fix or remove it") from None
+            self._file_timing()
         elif p.suffix.lower() in VIDEO_SUFFIXES:
             cap = cv2.VideoCapture(str(p))
             if not cap.isOpened():
                 raise CameraError(f"cannot open video {p}; is it a valid {p.suffix} file?")
-            self._fps = self._fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
+            container = cap.get(cv2.CAP_PROP_FPS) or None
             cap.release()
+            src = "flags" if self._fps else "video" if container else "default"
+            self._fps = self._fps or container or 30.0
+            self.timing = {"times": src, "exposure": "flags" if self._exposure_s else src, "fps": self._fps}
         else:
             raise CameraError(f"input {p} is neither a folder nor a video ({', '.join(sorted(VIDEO_SUFFIXES))})")
         super().open()
 
+    def _file_timing(self) -> None:
+        """Decide where a folder's timing comes from (flags > burst.json > files > default), check
+        that the files are one camera's, and order them by capture time where they have one."""
+        from ..metadata import read_meta
+
+        self.file_meta = [read_meta(f) for f in self.files]
+        warn = self.warnings
+        for f, m in zip(self.files, self.file_meta):
+            if m.error:
+                warn.append(f"{m.error}; its timing falls back to the frame rate")
+        self._check_one_camera()
+        have = [m for m in self.file_meta if m.time_s is not None]
+        sub = [m for m in have if m.subsec]
+        times_src = "flags" if self._fps else "burst.json" if any(
+            k in self.meta for k in ("t_start_s", "fps", "interval_s")) else None
+        if times_src is None and self.file_meta and len(sub) == len(self.file_meta):
+            times_src = "metadata"
+            order = sorted(range(len(self.files)), key=lambda i: self.file_meta[i].time_s)  # stable: name order on ties
+            if order != list(range(len(self.files))):
+                first_bad = next(k for k, i in enumerate(order) if i != k)
+                a, b = self.files[order[first_bad]].name, self.files[first_bad].name
+                warn.append(f"file names disagree with capture times ({a} was taken before {b}); "
+                            "frames are stacked in capture order")
+                self.files = [self.files[i] for i in order]
+                self.file_meta = [self.file_meta[i] for i in order]
+            t0 = self.file_meta[0].time_s
+            self._times = [m.time_s - t0 for m in self.file_meta]
+            gaps = sorted(b - a for a, b in zip(self._times, self._times[1:]) if b > a)
+            self._fps = None
+            self._meta_fps = 1.0 / gaps[len(gaps) // 2] if gaps else 30.0
+        elif times_src is None:
+            times_src = "default"
+            if have and len(sub) < len(have) and sub:
+                odd = next(f.name for f, m in zip(self.files, self.file_meta) if m.time_s is not None and not m.subsec)
+                warn.append(f"{odd} has a capture time without sub-seconds while other frames have them; "
+                            "capture times are not used: frame times use 30 fps (give --fps)")
+            elif have and len(have) < len(self.file_meta):
+                odd = next(f.name for f, m in zip(self.files, self.file_meta) if m.time_s is None)
+                warn.append(f"{odd} has no capture time while other frames have one; capture times are not used: "
+                            "frame times use 30 fps (give --fps)")
+            elif have and not sub:
+                warn.append("the files' capture times have whole seconds only (no SubSecTimeOriginal): too coarse "
+                            "for a burst; frame times use 30 fps (the default; give --fps)")
+        elif times_src == "flags" and have and not sub:
+            warn.append(f"the files' capture times have whole seconds only; frame times use --fps {self._fps:g}")
+        if times_src == "burst.json" and "t_start_s" in self.meta:
+            self._times = [float(t) for t in self.meta["t_start_s"]]
+        exps = [m.exposure_s for m in self.file_meta]
+        if self._exposure_s:
+            exp_src = "flags"
+        elif self.meta.get("exposure_s"):
+            exp_src = "burst.json"
+        elif exps and all(e for e in exps):
+            exp_src, self._exposures = "metadata", exps
+        else:
+            exp_src = "default"
+            if any(exps):
+                odd = next(f.name for f, e in zip(self.files, exps) if not e)
+                warn.append(f"{odd} says no exposure time while other frames do; every frame is taken as "
+                            "exposed for its whole frame period (give --exposure-s)")
+        self.timing = {"times": times_src, "exposure": exp_src, "fps": round(self.fps, 6)}
+        if times_src == "default":
+            self.timing["note"] = "timing unknown: 30 fps assumed, exposure = frame period (no gaps)"
+
+    def _check_one_camera(self) -> None:
+        """One camera, one size: else one error naming the first file that differs."""
+        ref = None
+        for f, m in zip(self.files, self.file_meta):
+            if m.camera is None and m.width_px is None:
+                continue
+            if ref is None:
+                ref = (f, m)
+                continue
+            rf, rm = ref
+            if m.camera and rm.camera and m.camera != rm.camera:
+                raise CameraError(f"{f.name} was taken with {m.camera} but {rf.name} with {rm.camera}: a burst "
+                                  f"must come from one camera; move {f.name} out of the folder")
+            same_kind = (f.suffix.lower() in RAW_SUFFIXES) == (rf.suffix.lower() in RAW_SUFFIXES)
+            if same_kind and m.width_px and rm.width_px and (m.width_px, m.height_px) != (rm.width_px, rm.height_px):
+                raise CameraError(f"{f.name} is {m.width_px}x{m.height_px} but {rf.name} is {rm.width_px}x"
+                                  f"{rm.height_px}: all frames of a burst must have the same size; move {f.name} "
+                                  "out of the folder")
+
+    def source_info(self) -> dict[str, Any]:
+        """For the sidecar: where the timing came from, what was odd, how RAW was decoded."""
+        info: dict[str, Any] = {"input": str(self.path), "timing": dict(self.timing), "warnings": list(self.warnings)}
+        if any(f.suffix.lower() in RAW_SUFFIXES for f in self.files):
+            info["raw"] = self.raw
+        return info
+
+    def camera_meta(self, i: int) -> dict[str, Any]:
+        return self.file_meta[i].for_output() if i < len(self.file_meta) else {}
+
     @property
     def fps(self) -> float:
-        return float(self._fps or self.meta.get("fps") or (1.0 / self.meta["interval_s"] if "interval_s" in self.meta else 30.0))
+        return float(self._fps or self.meta.get("fps") or (1.0 / self.meta["interval_s"] if "interval_s" in self.meta
+                                                           else getattr(self, "_meta_fps", None) or 30.0))
 
     def settings(self) -> dict[str, SettingInfo]:
         return {"exposure_s": SettingInfo("exposure_s", "float", self._exposure_s, readonly=True)}
@@ -98,11 +211,12 @@ class ReplayCamera(DriverBase):
         self.check_settings(values)
 
     def _timing(self, i: int) -> tuple[float, float]:
-        if "t_start_s" in self.meta and i < len(self.meta["t_start_s"]):
-            t = float(self.meta["t_start_s"][i])
+        if self._times is not None and i < len(self._times):
+            t = self._times[i]
         else:
             t = i / self.fps
-        exp = self._exposure_s or self.meta.get("exposure_s") or 1.0 / self.fps
+        exp = self._exposure_s or self.meta.get("exposure_s") or (self._exposures[i] if self._exposures else None) \
+            or 1.0 / self.fps
         return t, float(exp)
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
@@ -113,7 +227,7 @@ class ReplayCamera(DriverBase):
         # The shortest gap between the frames taken, so the base loop never stops a total_s
         # burst before a frame that would still start in time (kept bursts' times are uneven).
         period = self.step / self.fps
-        if self.files and "t_start_s" in self.meta:
+        if self.files and self._times is not None:
             ts = [self._timing(i)[0] for i in range(self.start, len(self.files), self.step)]
             period = min((b - a for a, b in zip(ts, ts[1:]) if b > a), default=period)
         return period
@@ -134,7 +248,8 @@ class ReplayCamera(DriverBase):
                 if shape is None:
                     shape = dec.pixels.shape
                 elif dec.pixels.shape != shape:
-                    raise CameraError(f"frame {i} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
+                    what = self.files[i].name if self.files else f"frame {i}"
+                    raise CameraError(f"{what} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
                                       f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
                 if self.realtime and not self._sleep(t0 + (t - t_first) + exp - time.monotonic()):
                     return  # interrupted while pacing
@@ -143,13 +258,17 @@ class ReplayCamera(DriverBase):
                     fmt = PixelFormat(Layout(self.meta["layout"]), int(self.meta.get("bit_depth", fmt.bit_depth)))
                 if self.encoding is None and "encoding" in self.meta:
                     enc = Encoding(self.meta["encoding"])
+                md = {"source_index": i, **dec.metadata}
+                if self.files:
+                    md["file"] = self.files[i].name
+                    md["camera_meta"] = self.camera_meta(i)
                 yield Frame(pixels=dec.pixels, seq=i, t_start_s=t, exposure_s=exp, pixel_format=fmt,
-                            encoding=enc, metadata={"source_index": i, **dec.metadata})
+                            encoding=enc, metadata=md)
 
     def _file_frames(self):
         for i in range(self.start, len(self.files), self.step):
             try:
-                dec = read_image(self.files[i], self.encoding)
+                dec = read_image(self.files[i], self.encoding, raw_half_size=self.raw == "half")
             except DecodeError as e:
                 raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
             yield i, dec

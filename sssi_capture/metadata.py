@@ -1,0 +1,298 @@
+"""What camera files say about themselves, and what our results say about themselves.
+
+Reading: EXIF capture time (DateTimeOriginal + SubSecTimeOriginal + OffsetTimeOriginal),
+ExposureTime and the camera's identity, through python-exiv2 (libexiv2 reads JPEG, TIFF, DNG,
+PNG and the RAW formats, CR3 included); FITS headers (DATE-OBS, EXPTIME, INSTRUME, BAYERPAT)
+through astropy. Writing: the EXIF and XMP of a result TIFF and preview (exiv2), and a linear
+ICC profile (``linear_icc``) so that other programs do not take linear values as sRGB.
+"""
+from __future__ import annotations
+
+import datetime
+import struct
+import threading
+from dataclasses import asdict, dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+FITS_SUFFIXES = {".fits", ".fit", ".fts"}
+
+_EPOCH = datetime.datetime(1970, 1, 1)
+_LOCK = threading.Lock()
+_exiv2 = None
+
+
+def _lib():
+    """python-exiv2, quietened (its warnings about odd files go to our warnings instead)."""
+    global _exiv2
+    if _exiv2 is None:
+        with _LOCK:
+            import exiv2
+
+            exiv2.LogMsg.setLevel(exiv2.LogMsg.Level.mute)  # CR3 (BMFF) support is built into libexiv2 0.28
+            _exiv2 = exiv2
+    return _exiv2
+
+
+@dataclass
+class FileMeta:
+    """One file's own account of its capture; ``None`` where it says nothing."""
+
+    time_s: float | None = None  # capture start on the camera's clock (naive local time, seconds)
+    subsec: bool = False  # time_s has sub-second digits (a burst needs them)
+    datetime_original: str | None = None  # "YYYY:MM:DD HH:MM:SS", as written
+    subsec_original: str | None = None  # the digits, as written
+    offset_original: str | None = None  # "+01:00", as written
+    exposure_s: float | None = None
+    make: str | None = None
+    model: str | None = None
+    lens_model: str | None = None
+    iso: int | None = None
+    f_number: float | None = None
+    focal_length_mm: float | None = None
+    orientation: int | None = None  # EXIF 1..8
+    width_px: int | None = None
+    height_px: int | None = None
+    bayer_pattern: str | None = None  # FITS BAYERPAT (with XBAYROFF/YBAYROFF applied)
+    row_order: str | None = None  # FITS ROWORDER, as written
+    error: str | None = None  # the metadata could not be read: why
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def camera(self) -> str | None:
+        name = " ".join(p for p in (self.make, self.model) if p)
+        return name or None
+
+    def for_output(self) -> dict[str, Any]:
+        """The fields a result's EXIF takes from its first frame."""
+        keep = ("make", "model", "lens_model", "iso", "f_number", "focal_length_mm", "orientation",
+                "datetime_original", "subsec_original", "offset_original")
+        return {k: v for k, v in asdict(self).items() if k in keep and v is not None}
+
+
+def _stamp_seconds(text: str) -> float:
+    stamp = datetime.datetime.strptime(text.strip(), "%Y:%m:%d %H:%M:%S")
+    return (stamp - _EPOCH).total_seconds()
+
+
+def _ascii(ed, key: str) -> str | None:
+    if key not in ed:
+        return None
+    s = ed[key].toString().split("\x00")[0].strip()
+    return s or None
+
+
+def _rational(ed, key: str) -> float | None:
+    if key not in ed:
+        return None
+    num, den = ed[key].toRational()
+    return num / den if den else None
+
+
+def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
+    """A camera file's metadata (path or downloaded bytes). Never raises: what cannot be read
+    is absent, and a damaged block says why in ``error``."""
+    what = name or (Path(source).name if not isinstance(source, (bytes, bytearray, memoryview)) else "data")
+    if not isinstance(source, (bytes, bytearray, memoryview)) and Path(source).suffix.lower() in FITS_SUFFIXES:
+        return read_fits_meta(source)
+    exiv2 = _lib()
+    out = FileMeta()
+    try:
+        img = exiv2.ImageFactory.open(bytes(source) if isinstance(source, memoryview) else
+                                      source if isinstance(source, (bytes, bytearray)) else str(source))
+        img.readMetadata()
+        ed = img.exifData()
+        try:
+            out.width_px, out.height_px = int(img.pixelWidth()) or None, int(img.pixelHeight()) or None
+        except Exception:
+            pass
+    except Exception as e:  # exiv2 raises Exiv2Error for damaged files
+        out.error = f"{what}: metadata unreadable ({e})"
+        return out
+    try:
+        out.make = _ascii(ed, "Exif.Image.Make")
+        out.model = _ascii(ed, "Exif.Image.Model")
+        out.lens_model = _ascii(ed, "Exif.Photo.LensModel")
+        if "Exif.Photo.ISOSpeedRatings" in ed:
+            out.iso = int(ed["Exif.Photo.ISOSpeedRatings"].toInt64())
+        out.f_number = _rational(ed, "Exif.Photo.FNumber")
+        out.focal_length_mm = _rational(ed, "Exif.Photo.FocalLength")
+        if "Exif.Image.Orientation" in ed:
+            out.orientation = int(ed["Exif.Image.Orientation"].toInt64())
+        out.exposure_s = _rational(ed, "Exif.Photo.ExposureTime") or _rational(ed, "Exif.Image.ExposureTime")
+        # TIFF/EP files (some RAWs, DNGs) keep the capture time in IFD0 rather than the Exif IFD.
+        for grp in ("Exif.Photo", "Exif.Image"):
+            when = _ascii(ed, f"{grp}.DateTimeOriginal")
+            if when:
+                out.datetime_original = when
+                out.subsec_original = _ascii(ed, f"{grp}.SubSecTimeOriginal")
+                out.offset_original = _ascii(ed, "Exif.Photo.OffsetTimeOriginal")
+                break
+        if out.datetime_original:
+            out.time_s = _stamp_seconds(out.datetime_original)
+            digits = out.subsec_original or ""
+            if digits.isdigit():
+                out.time_s += int(digits) / 10 ** len(digits)
+                out.subsec = True
+    except (ValueError, OverflowError, TypeError) as e:
+        out.error = f"{what}: damaged EXIF ({e})"
+        out.time_s, out.subsec = None, False
+    return out
+
+
+def read_fits_meta(path: str | Path, header=None) -> FileMeta:
+    """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER."""
+    out = FileMeta()
+    try:
+        if header is None:
+            from astropy.io import fits
+
+            header = fits.getheader(str(path), 0)
+    except Exception as e:
+        out.error = f"{Path(path).name}: FITS header unreadable ({e})"
+        return out
+    try:
+        exp = header.get("EXPTIME", header.get("EXPOSURE"))
+        out.exposure_s = float(exp) if exp is not None else None
+        out.model = str(header["INSTRUME"]).strip() if "INSTRUME" in header else None
+        out.lens_model = str(header["TELESCOP"]).strip() if "TELESCOP" in header else None
+        if "GAIN" in header:
+            out.extra["gain"] = header["GAIN"]
+        out.width_px, out.height_px = int(header.get("NAXIS1", 0)) or None, int(header.get("NAXIS2", 0)) or None
+        out.row_order = str(header["ROWORDER"]).strip().upper() if "ROWORDER" in header else None
+        pat = str(header.get("BAYERPAT", "")).strip().upper()
+        if pat and pat not in ("NONE", "MONO"):
+            if len(pat) != 4 or set(pat) - set("RGB"):
+                raise ValueError(f"BAYERPAT {pat!r} is not a 2x2 pattern such as RGGB")
+            dx, dy = int(header.get("XBAYROFF", 0)) % 2, int(header.get("YBAYROFF", 0)) % 2
+            rows = [pat[:2], pat[2:]]
+            rows = rows[dy:] + rows[:dy]
+            rows = [r[dx:] + r[:dx] for r in rows]
+            out.bayer_pattern = "".join(rows)
+        when = header.get("DATE-OBS")
+        if when:
+            t = datetime.datetime.fromisoformat(str(when).strip().replace("Z", ""))
+            if t.tzinfo is not None:
+                t = t.astimezone(datetime.timezone.utc).replace(tzinfo=None)
+            out.time_s = (t - _EPOCH).total_seconds()
+            out.subsec = "." in str(when)
+            out.datetime_original = t.strftime("%Y:%m:%d %H:%M:%S")
+            out.subsec_original = f"{t.microsecond // 1000:03d}" if out.subsec else None
+            out.offset_original = "+00:00"  # FITS DATE-OBS is UTC
+    except (ValueError, TypeError, KeyError) as e:
+        out.error = f"{Path(path).name}: damaged FITS header ({e})"
+        out.time_s, out.subsec = None, False
+    return out
+
+
+# --------------------------------------------------------------------------- writing
+def _s15f16(v: float) -> bytes:
+    return struct.pack(">i", int(round(v * 65536)))
+
+
+def _xyz(x: float, y: float, z: float) -> bytes:
+    return b"XYZ \0\0\0\0" + _s15f16(x) + _s15f16(y) + _s15f16(z)
+
+
+_D50 = (0.9642, 1.0, 0.8249)
+# sRGB / Rec.709 primaries adapted to D50 (Bradford), as in every ICC sRGB profile.
+_SRGB_D50 = ((0.4360747, 0.2225045, 0.0139322), (0.3850649, 0.7168786, 0.0971045),
+             (0.1430804, 0.0606169, 0.7141733))
+
+
+def linear_icc(mono: bool = False, when: datetime.datetime | None = None) -> bytes:
+    """An ICC v2 display profile that declares linear light: sRGB/Rec.709 primaries (or grey)
+    with a tone curve of gamma 1.0, so a reader maps our values to the screen correctly."""
+    desc_text = "Linear Grey (gamma 1.0)" if mono else "Linear sRGB (Rec.709 primaries, gamma 1.0)"
+    a = desc_text.encode("ascii") + b"\0"
+    desc = b"desc\0\0\0\0" + struct.pack(">I", len(a)) + a + struct.pack(">II", 0, 0) + struct.pack(">HB", 0, 0) + b"\0" * 67
+    cprt = b"text\0\0\0\0" + b"No copyright, use freely (sssi-capture)\0"
+    curve = b"curv\0\0\0\0" + struct.pack(">IH", 1, 0x0100) + b"\0\0"  # one entry: gamma 1.0 (u8Fixed8)
+    tags: list[tuple[bytes, bytes]] = [(b"desc", desc), (b"cprt", cprt), (b"wtpt", _xyz(*_D50))]
+    if mono:
+        tags.append((b"kTRC", curve))
+    else:
+        tags += [(b"rXYZ", _xyz(*_SRGB_D50[0])), (b"gXYZ", _xyz(*_SRGB_D50[1])), (b"bXYZ", _xyz(*_SRGB_D50[2])),
+                 (b"rTRC", curve), (b"gTRC", curve), (b"bTRC", curve)]
+    table_len = 4 + 12 * len(tags)
+    offset = 128 + table_len
+    entries, body, seen = [], b"", {}
+    for sig, data in tags:
+        if data in seen:  # the three TRCs share one curve
+            entries.append((sig, *seen[data]))
+            continue
+        pad = (-len(data)) % 4
+        seen[data] = (offset + len(body), len(data))
+        entries.append((sig, offset + len(body), len(data)))
+        body += data + b"\0" * pad
+    table = struct.pack(">I", len(tags)) + b"".join(struct.pack(">4sII", s, o, n) for s, o, n in entries)
+    size = 128 + len(table) + len(body)
+    t = when or datetime.datetime(2026, 1, 1)
+    header = (struct.pack(">I", size) + b"\0\0\0\0" + struct.pack(">I", 0x02100000) + b"mntr"
+              + (b"GRAY" if mono else b"RGB ") + b"XYZ " + struct.pack(">6H", t.year, t.month, t.day, t.hour,
+                                                                         t.minute, t.second)
+              + b"acsp" + b"\0" * 4 + b"\0" * 4 + b"\0" * 4 + b"\0" * 4 + b"\0" * 8 + struct.pack(">I", 0)
+              + _s15f16(_D50[0]) + _s15f16(_D50[1]) + _s15f16(_D50[2]) + b"\0" * 4 + b"\0" * 16 + b"\0" * 28)
+    assert len(header) == 128
+    return header + table + body
+
+
+def _ratio(v: float, max_den: int = 1_000_000) -> str:
+    f = Fraction(float(v)).limit_denominator(max_den)
+    return f"{f.numerator}/{f.denominator}"
+
+
+def exif_fields(camera: dict[str, Any], exposure_s: float | None, start: datetime.datetime | None,
+                software: str) -> dict[str, str]:
+    """Our result's EXIF, in exiv2 keys: the first frame's camera, lens and settings, the
+    integrated exposure, and the first frame's start (its own EXIF time when it has one)."""
+    out: dict[str, str] = {"Exif.Image.Software": software}
+    for key, name in (("Exif.Image.Make", "make"), ("Exif.Image.Model", "model"), ("Exif.Photo.LensModel", "lens_model")):
+        if camera.get(name):
+            out[key] = str(camera[name])
+    if camera.get("iso"):
+        out["Exif.Photo.ISOSpeedRatings"] = str(int(camera["iso"]))
+    if camera.get("f_number"):
+        out["Exif.Photo.FNumber"] = _ratio(camera["f_number"], 1000)
+    if camera.get("focal_length_mm"):
+        out["Exif.Photo.FocalLength"] = _ratio(camera["focal_length_mm"], 1000)
+    if camera.get("orientation"):
+        out["Exif.Image.Orientation"] = str(int(camera["orientation"]))
+    if exposure_s:
+        out["Exif.Photo.ExposureTime"] = _ratio(exposure_s)
+    if camera.get("datetime_original"):
+        out["Exif.Photo.DateTimeOriginal"] = camera["datetime_original"]
+        if camera.get("subsec_original"):
+            out["Exif.Photo.SubSecTimeOriginal"] = camera["subsec_original"]
+        if camera.get("offset_original"):
+            out["Exif.Photo.OffsetTimeOriginal"] = camera["offset_original"]
+    elif start is not None:
+        local = start.astimezone()
+        out["Exif.Photo.DateTimeOriginal"] = local.strftime("%Y:%m:%d %H:%M:%S")
+        out["Exif.Photo.SubSecTimeOriginal"] = f"{local.microsecond // 1000:03d}"
+        off = local.utcoffset() or datetime.timedelta(0)
+        mins = int(off.total_seconds() // 60)
+        out["Exif.Photo.OffsetTimeOriginal"] = f"{'+' if mins >= 0 else '-'}{abs(mins) // 60:02d}:{abs(mins) % 60:02d}"
+    return out
+
+
+def embed(data: bytes | memoryview, exif: dict[str, str], xmp: dict[str, str] | None = None) -> bytes:
+    """``data`` (a TIFF or JPEG) with these EXIF and XMP fields written by exiv2."""
+    exiv2 = _lib()
+    img = exiv2.ImageFactory.open(data)
+    img.readMetadata()
+    ed = img.exifData()
+    for k, v in exif.items():
+        ed[k] = v
+    if xmp:
+        xd = img.xmpData()
+        for k, v in xmp.items():
+            xd[k] = v
+    img.writeMetadata()
+    io = img.io()
+    view = io.mmap()
+    try:
+        return bytes(view)
+    finally:
+        io.munmap()
