@@ -76,15 +76,33 @@ def _stamp_seconds(text: str) -> float:
     return (stamp - _EPOCH).total_seconds()
 
 
+_KEYS: dict[str, str | None] = {}
+
+
+def _key(name: str) -> str | None:
+    """The exiv2 key for ``name`` (checked once: an unknown key name aborts libexiv2 on lookup)."""
+    if name not in _KEYS:
+        try:
+            _KEYS[name] = _lib().ExifKey(name).key()
+        except Exception:
+            _KEYS[name] = None
+    return _KEYS[name]
+
+
+def _has(ed, name: str) -> bool:
+    key = _key(name)
+    return key is not None and key in ed
+
+
 def _ascii(ed, key: str) -> str | None:
-    if key not in ed:
+    if not _has(ed, key):
         return None
     s = ed[key].toString().split("\x00")[0].strip()
     return s or None
 
 
 def _rational(ed, key: str) -> float | None:
-    if key not in ed:
+    if not _has(ed, key):
         return None
     num, den = ed[key].toRational()
     return num / den if den else None
@@ -114,19 +132,20 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
         out.make = _ascii(ed, "Exif.Image.Make")
         out.model = _ascii(ed, "Exif.Image.Model")
         out.lens_model = _ascii(ed, "Exif.Photo.LensModel")
-        if "Exif.Photo.ISOSpeedRatings" in ed:
+        if _has(ed, "Exif.Photo.ISOSpeedRatings"):
             out.iso = int(ed["Exif.Photo.ISOSpeedRatings"].toInt64())
         out.f_number = _rational(ed, "Exif.Photo.FNumber")
         out.focal_length_mm = _rational(ed, "Exif.Photo.FocalLength")
-        if "Exif.Image.Orientation" in ed:
+        if _has(ed, "Exif.Image.Orientation"):
             out.orientation = int(ed["Exif.Image.Orientation"].toInt64())
         out.exposure_s = _rational(ed, "Exif.Photo.ExposureTime") or _rational(ed, "Exif.Image.ExposureTime")
-        # TIFF/EP files (some RAWs, DNGs) keep the capture time in IFD0 rather than the Exif IFD.
-        for grp in ("Exif.Photo", "Exif.Image"):
+        # TIFF/EP files (some RAWs, DNGs) keep the capture time in IFD0 rather than the Exif IFD;
+        # exiv2 has no name for SubSecTimeOriginal there, only its number.
+        for grp, subsec in (("Exif.Photo", "Exif.Photo.SubSecTimeOriginal"), ("Exif.Image", "Exif.Image.0x9291")):
             when = _ascii(ed, f"{grp}.DateTimeOriginal")
             if when:
                 out.datetime_original = when
-                out.subsec_original = _ascii(ed, f"{grp}.SubSecTimeOriginal")
+                out.subsec_original = _ascii(ed, subsec)
                 out.offset_original = _ascii(ed, "Exif.Photo.OffsetTimeOriginal")
                 break
         if out.datetime_original:

@@ -18,8 +18,9 @@ def mosaic_rggb(rgb_linear: np.ndarray, bits: int = 12) -> np.ndarray:
     return np.round(BLACK + np.clip(m, 0, 1) * (WHITE - BLACK)).astype(np.uint16)
 
 
-def dng_bytes(bayer: np.ndarray, bits: int = 12) -> bytes:
-    from pidng.core import RAW2DNG, DNGTags, Tag
+def dng_tags(bayer: np.ndarray, bits: int = 12):
+    """pidng's tags for a 12-bit RGGB mosaic (add capture time and exposure to taste)."""
+    from pidng.core import DNGTags, Tag
     from pidng.defs import CFAPattern, DNGVersion, PhotometricInterpretation
 
     h, w = bayer.shape
@@ -47,6 +48,13 @@ def dng_bytes(bayer: np.ndarray, bits: int = 12) -> bytes:
     t.set(Tag.DNGVersion, DNGVersion.V1_4)
     t.set(Tag.DNGBackwardVersion, DNGVersion.V1_2)
     t.set(Tag.PreviewColorSpace, 1)
+    return t
+
+
+def dng_bytes(bayer: np.ndarray, bits: int = 12) -> bytes:
+    from pidng.core import RAW2DNG
+
+    t = dng_tags(bayer, bits)
     r = RAW2DNG()
     r.options(t, path="", compress=False)
     return bytes(r.convert(bayer))

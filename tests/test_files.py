@@ -1,0 +1,314 @@
+"""Real camera files in and out (issue 11): timing and exposure from the files' own metadata,
+capture order, bad input, and results that exiftool, tifffile and astropy read back."""
+import datetime
+import json
+import shutil
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from sssi_capture.cli import main as cli_main
+from sssi_capture.sim.burst import write_burst
+from sssi_capture.sim.scene import Scene, SimConfig
+
+import camera_files as cf
+from conftest import psnr, require_or_skip
+
+T0 = datetime.datetime(2026, 12, 12, 21, 30, 5, 120000)
+INTERVAL_S, EXPOSURE_S, N = 0.05, 0.01, 8
+
+
+def exiftool(path, *args) -> dict:
+    if shutil.which("exiftool") is None:
+        require_or_skip("exiftool is missing (apt-get install libimage-exiftool-perl; ./run-tests installs it)")
+    out = subprocess.run(["exiftool", "-j", "-a", "-G1", *args, str(path)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)[0]
+
+
+@pytest.fixture(scope="module")
+def burst(tmp_path_factory):
+    """A simulated hand-held burst with a moving sprite (frames 50 ms apart, 10 ms each) and its truths."""
+    d = tmp_path_factory.mktemp("sim")
+    cfg = SimConfig(width=320, height=240, n_frames=N, sprite=True, color=True, seed=21, exposure_s=EXPOSURE_S,
+                    interval_s=INTERVAL_S, sprite_speed_px_s=300)
+    write_burst(cfg, d)
+    return d, Scene(cfg)
+
+
+def jpeg_folder(burst, dest, names=None, fields=None):
+    """The burst as a camera writes it: one JPEG per frame with EXIF, no burst.json."""
+    src, _ = burst
+    dest.mkdir()
+    for k in range(N):
+        rgb = cv2.cvtColor(cv2.imread(str(src / f"frame_{k:04d}.png")), cv2.COLOR_BGR2RGB)
+        t = T0 + datetime.timedelta(seconds=k * INTERVAL_S)
+        f = cf.camera_fields(t) if fields is None else fields(k, t)
+        name = names(k) if names else f"DSC_{k:04d}.jpg"
+        (dest / name).write_bytes(cf.exif_jpeg(rgb, f))
+    return dest
+
+
+def moving_psnr(img, burst):
+    src, _ = burst
+    truth = tifffile.imread(src / "truth_tripod.tiff")
+    mask = cv2.imread(str(src / "truth_moving.png"), cv2.IMREAD_GRAYSCALE) > 0
+    return psnr(img, truth, mask)
+
+
+def test_jpeg_exif_gives_timing_order_and_a_result_other_tools_read(burst, tmp_path, capsys):
+    # File names run backwards against the capture times: the frames must go in capture order.
+    d = jpeg_folder(burst, tmp_path / "in", names=lambda k: f"DSC_{N - 1 - k:04d}.jpg")
+    out = tmp_path / "r.tiff"
+    assert cli_main(["stack", str(d), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "file names disagree with capture times" in err and "timing from metadata, exposure from metadata" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["times"] == "metadata" and side["input"]["timing"]["exposure"] == "metadata"
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
+    assert all(f["exposure_s"] == pytest.approx(EXPOSURE_S) for f in side["frames"])
+    assert side["blur_fill"]["applied"] is True and "(applied)" in err
+    assert side["partial"] is False  # a whole folder stacked is complete
+    # The fill ran on the real gaps: the moving region is closer to the tripod truth than the plain sum.
+    filled = moving_psnr(tifffile.imread(out), burst)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "plain.tiff"), "--blur-fill", "off"]) == 0
+    plain = moving_psnr(tifffile.imread(tmp_path / "plain.tiff"), burst)
+    assert filled > plain + 1.0, (filled, plain)
+
+    # What darktable, GIMP and exiftool see: a linear ICC profile, the camera, the total exposure.
+    from sssi_capture.metadata import linear_icc
+
+    with tifffile.TiffFile(out) as tf:
+        page = tf.pages[0]
+        assert page.tags["InterColorProfile"].value == linear_icc()
+        assert json.loads(page.tags["ImageDescription"].value)["frames"] == N
+        assert page.dtype == np.float32
+    tags = exiftool(out, "-n")
+    assert tags["IFD0:Make"] == "NIKON CORPORATION" and tags["IFD0:Model"] == "D750"
+    assert tags["ExifIFD:LensModel"] == "24-70mm f/2.8" and tags["ExifIFD:ISO"] == 400
+    assert tags["ExifIFD:FNumber"] == pytest.approx(5.6) and tags["ExifIFD:FocalLength"] == pytest.approx(50)
+    assert tags["ExifIFD:ExposureTime"] == pytest.approx(N * EXPOSURE_S)  # the integrated exposure
+    assert tags["ExifIFD:DateTimeOriginal"] == "2026:12:12 21:30:05"
+    assert str(tags["ExifIFD:SubSecTimeOriginal"]) == "120" and tags["ExifIFD:OffsetTimeOriginal"] == "+01:00"
+    assert tags["IFD0:Software"].startswith("sssi-capture")
+    assert f"{N} frames stacked" in tags["XMP-dc:Description"]
+    icc = exiftool(out)
+    assert icc["ICC_Profile:ProfileDescription"].startswith("Linear sRGB")
+    assert icc["ICC-header:ColorSpaceData"].strip() == "RGB" and icc["ICC-header:ProfileClass"].startswith("Display")
+    assert icc["ICC_Profile:RedMatrixColumn"].startswith("0.436")
+    assert "Warning" not in icc, icc.get("Warning")
+
+
+def test_the_icc_profile_says_gamma_one(tmp_path):
+    """Every tone curve of the profile is gamma 1.0 (u8Fixed8 0x0100), so readers take the values as linear."""
+    import struct
+
+    from sssi_capture.metadata import linear_icc
+
+    for mono in (False, True):
+        icc = linear_icc(mono)
+        assert struct.unpack(">I", icc[:4])[0] == len(icc) and icc[36:40] == b"acsp"
+        n = struct.unpack(">I", icc[128:132])[0]
+        tags = {icc[132 + 12 * i:136 + 12 * i]: struct.unpack(">II", icc[136 + 12 * i:144 + 12 * i]) for i in range(n)}
+        trcs = [b"kTRC"] if mono else [b"rTRC", b"gTRC", b"bTRC"]
+        for sig in trcs:
+            off, size = tags[sig]
+            assert icc[off:off + 4] == b"curv" and struct.unpack(">IH", icc[off + 8:off + 14]) == (1, 0x0100)
+    p = tmp_path / "m.tiff"
+    from sssi_capture.output import write_tiff
+
+    write_tiff(p, np.full((8, 8), 0.5, np.float32))
+    assert exiftool(p)["ICC_Profile:ProfileDescription"].startswith("Linear Grey")
+
+
+def test_whole_second_times_are_said_and_the_rate_given_is_used(burst, tmp_path, capsys):
+    d = jpeg_folder(burst, tmp_path / "in", fields=lambda k, t: cf.camera_fields(t, subsec=False))
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--fps", "20"]) == 0
+    err = capsys.readouterr().err
+    assert "whole seconds only" in err and "--fps 20" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["times"] == "flags" and side["input"]["timing"]["exposure"] == "metadata"
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * 0.05 for k in range(N)])
+    assert side["input"]["warnings"] and "whole seconds" in side["input"]["warnings"][0]
+
+
+def test_flags_beat_the_files(burst, tmp_path):
+    d = jpeg_folder(burst, tmp_path / "in")
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--exposure-s", "0.02", "--no-blur"]) == 0
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["exposure"] == "flags" and side["input"]["timing"]["times"] == "metadata"
+    assert all(f["exposure_s"] == pytest.approx(0.02) for f in side["frames"])
+    assert side["integrated_exposure_s"] == pytest.approx(N * 0.02)
+
+
+def test_no_timing_at_all_says_why_the_fill_did_not_run(burst, tmp_path, capsys):
+    src, _ = burst
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):  # plain PNGs, no burst.json, no EXIF
+        shutil.copy(src / f"frame_{k:04d}.png", d / f"f{k}.png")
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff")]) == 0
+    err = capsys.readouterr().err
+    assert "blur fill auto (not applied: timing unknown" in err and "give --fps and --exposure-s" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["blur_fill"]["applied"] is False and side["blur_fill"]["why"].startswith("timing unknown")
+    assert side["input"]["timing"]["times"] == "default" and side["partial"] is False
+    # Known rate, no exposure: the frames have no gaps, and the line says what to give.
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r2.tiff"), "--fps", "20"]) == 0
+    err = capsys.readouterr().err
+    assert "not applied: frames have no gaps (exposure = frame period" in err and "give --exposure-s" in err
+
+
+def test_a_capped_folder_is_complete_and_a_damaged_file_is_named(burst, tmp_path, capsys):
+    def fields(k, t):
+        f = cf.camera_fields(t)
+        if k == 3:
+            f["Exif.Photo.DateTimeOriginal"] = "2026:13:45 99:00:00"  # no such time: damaged
+        return f
+
+    d = jpeg_folder(burst, tmp_path / "in", fields=fields)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--max-frames", "5", "--no-blur"]) == 0
+    err = capsys.readouterr().err
+    assert "DSC_0003.jpg: damaged EXIF" in err and "falls back" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["times"] == "default"  # one clock cannot be mixed with a guess
+    assert side["frames_seen"] == 5 and side["partial"] is False
+
+
+def test_mixed_cameras_are_one_clear_error_naming_the_odd_file(burst, tmp_path, capsys):
+    d = jpeg_folder(burst, tmp_path / "in", fields=lambda k, t: cf.camera_fields(t, model="Z 6" if k == 5 else "D750"))
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(out_dir / "r.tiff")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "DSC_0005.jpg was taken with NIKON CORPORATION Z 6 but DSC_0000.jpg with NIKON CORPORATION D750" in err
+    assert list(out_dir.iterdir()) == []
+
+
+def test_a_failed_stack_leaves_nothing_and_the_rerun_is_not_refused(tmp_path, capsys):
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(d / f"f{k}.png"), np.zeros((60, 80), np.uint8))  # blank: every frame is rejected
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    for _ in range(2):
+        with pytest.raises(SystemExit) as e:
+            cli_main(["stack", str(d), "-o", str(out_dir / "r.tiff")])
+        assert e.value.code == 1
+        err = capsys.readouterr().err
+        assert "no frame was accepted" in err and "exists" not in err
+        assert list(out_dir.iterdir()) == []
+
+
+def test_dng_exif_timing_and_full_raw_decode(tmp_path):
+    pytest.importorskip("pidng")
+    from dng import mosaic_rggb
+
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=4, color=True, shake_px=3, seed=8))
+    d = tmp_path / "raw"
+    d.mkdir()
+    for k in range(4):
+        t = T0 + datetime.timedelta(seconds=k * 0.25)
+        (d / f"IMG_{k:04d}.dng").write_bytes(cf.dng_with_exif(mosaic_rggb(frame_to_linear(sc.frame(k))), t, 1 / 50))
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "h.tiff"), "--no-blur"]) == 0
+    side = json.loads((tmp_path / "h.json").read_text())
+    assert side["input"]["timing"] == {"times": "metadata", "exposure": "metadata", "fps": pytest.approx(4.0)}
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([0, 0.25, 0.5, 0.75], abs=1e-6)
+    assert side["input"]["raw"] == "half" and tifffile.imread(tmp_path / "h.tiff").shape == (120, 160, 3)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "f.tiff"), "--no-blur", "--raw", "full"]) == 0
+    assert json.loads((tmp_path / "f.json").read_text())["input"]["raw"] == "full"
+    full = tifffile.imread(tmp_path / "f.tiff")
+    assert full.shape == (240, 320, 3)
+    assert abs(float(full.mean()) - float(frame_to_linear(sc.frame(0)).mean())) < 0.03  # linear, full size
+
+
+def _fits_burst(tmp_path, bayer: bool, declared="RGGB", xoff=0):
+    from dng import mosaic_rggb
+
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=5, color=bayer, shake_px=3, seed=5))
+    d = tmp_path / ("bayer" if bayer else "mono")
+    d.mkdir()
+    lin = []
+    for k in range(5):
+        x = frame_to_linear(sc.frame(k))
+        x[:20, :40] = 1.0  # a bright corner at row 0: where it ends up tells the orientation
+        lin.append(x)
+        data = ((mosaic_rggb(x).astype(np.float64) - 256) / (4095 - 256) * 65535).clip(0, 65535).astype(np.uint16) \
+            if bayer else np.round(x.clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                     bayer=declared if bayer else None, xoff=xoff)
+    return d, lin
+
+
+@pytest.mark.parametrize("bayer", [True, False])
+def test_fits_in_and_out(tmp_path, bayer):
+    from astropy.io import fits
+
+    d, lin = _fits_burst(tmp_path, bayer)
+    with fits.open(d / "Light_000.fits") as h:  # as INDI has it: unsigned data stored with BZERO
+        assert h[0].header["BITPIX"] == 16 and h[0].header["BZERO"] == 32768
+    out = tmp_path / "r.fits"
+    assert cli_main(["stack", str(d), "-o", str(out), "--no-blur"]) == 0
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["times"] == "metadata" and side["input"]["timing"]["exposure"] == "metadata"
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([0, 2.5, 5, 7.5, 10], abs=1e-3)
+    with fits.open(out) as h:
+        hd, data = h[0].header, h[0].data
+        assert data.dtype.newbyteorder("=") == np.float32 and hd["BITPIX"] == -32 and data.shape == ((3, 240, 320) if bayer else (240, 320))
+        assert hd["EXPTIME"] == pytest.approx(10.0) and hd["LIVETIME"] == pytest.approx(10.0)
+        assert hd["DATE-OBS"] == "2026-12-12T21:30:05.120" and hd["STACKCNT"] == 5
+        assert hd["INSTRUME"] == "ZWO CCD ASI294MC Pro" and "BAYERPAT" not in hd  # debayered: no mosaic left
+        table = h["FRAMES"].data
+        assert list(table["SEQ"]) == [0, 1, 2, 3, 4] and table["EXPOSURE"] == pytest.approx([2.0] * 5)
+        assert all(table["ACCEPTED"])
+    img = np.moveaxis(data, 0, -1) if bayer else data
+    # The rows keep the input's order: the bright corner is still at the first rows.
+    assert img[2:18, 2:38].mean() > 0.9 and img[-20:, :40].mean() < 0.9
+    # Linear in, linear out.
+    assert abs(float(img[40:-40, 60:-60].mean()) - float(lin[0][40:-40, 60:-60].mean())) < 0.03
+
+
+def test_fits_bayer_offsets_shift_the_pattern(tmp_path):
+    from sssi_capture.decode import read_fits
+    from sssi_capture.frames import Layout
+
+    d, lin = _fits_burst(tmp_path, True, declared="GRBG", xoff=1)  # GRBG one column on is RGGB
+    dec = read_fits(d / "Light_000.fits")
+    assert dec.pixel_format.layout == Layout.BAYER_RGGB and dec.pixels.dtype == np.uint16
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--no-blur"]) == 0
+    img = tifffile.imread(tmp_path / "r.tiff")
+    want = lin[0][40:-40, 60:-60].reshape(-1, 3).mean(0)
+    got = img[40:-40, 60:-60].reshape(-1, 3).mean(0)
+    assert np.abs(got - want).max() < 0.03, (got, want)  # red is red: the offset was applied
+
+
+def test_unreadable_fits_is_a_clear_error_naming_it(tmp_path, capsys):
+    d, _ = _fits_burst(tmp_path, False)
+    (d / "Light_002.fits").write_bytes(b"SIMPLE  =                    T" + b" " * 50 + b"BITPIX  = banana" + b" " * 2800)
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "Light_002.fits" in err and "not a readable FITS image" in err
+    assert not list(tmp_path.glob("r.*"))
+
+
+def test_read_meta_of_a_camera_jpeg_and_of_garbage():
+    from sssi_capture.metadata import read_meta
+
+    t = T0 + datetime.timedelta(seconds=1.5)
+    m = read_meta(cf.exif_jpeg(np.zeros((16, 16, 3), np.uint8), cf.camera_fields(t, exposure="1/250")), "a.jpg")
+    assert m.error is None and m.subsec and m.exposure_s == pytest.approx(1 / 250)
+    assert m.time_s == pytest.approx((t - datetime.datetime(1970, 1, 1)).total_seconds(), abs=1e-6)
+    assert (m.make, m.model, m.iso, m.f_number, m.offset_original) == ("NIKON CORPORATION", "D750", 400, 5.6, "+01:00")
+    bad = read_meta(b"garbage", "b.jpg")
+    assert bad.error and bad.error.startswith("b.jpg") and bad.time_s is None
