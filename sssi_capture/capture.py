@@ -104,24 +104,40 @@ def default_name() -> str:
 
 
 class _RawKeeper:
-    """Writes each captured frame to ``NAME.burst/`` so the burst can be replayed with ``sssi stack``."""
+    """Keeps a burst in ``NAME.burst/`` with ``burst.json`` so that ``sssi stack NAME.burst`` replays it.
 
-    def __init__(self, folder: Path, emit: Emit):
+    A camera that makes files (gphoto) writes its own bytes there, fsynced before it deletes them
+    from the camera (``Driver.keep_originals``); the keeper then only records them. Frames that
+    are buffers (machine vision, the simulated camera) are written losslessly as 16-bit or 8-bit TIFF.
+    """
+
+    def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None):
         self.folder = folder
         self.emit = emit
         self.failed: str | None = None
-        self.meta: dict[str, Any] = {"t_start_s": [], "files": []}
+        self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         folder.mkdir(parents=True, exist_ok=False)
+        self.originals = callable(getattr(driver, "keep_originals", None))
+        if self.originals:
+            driver.keep_originals(folder)
+        if driver is not None:
+            try:
+                self.meta["camera"] = getattr(driver, "name", "?")
+                self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
+            except Exception:
+                pass
 
     def keep(self, fr: Frame) -> None:
-        if self.failed or fr.metadata.get("corrupt"):
+        md = fr.metadata
+        if md.get("kept_error") and not self.failed:
+            self.failed = md["kept_error"]
+            self.emit("error", {"code": "raw_not_kept", "disk_full": "disk is full" in md["kept_error"],
+                                "message": md["kept_error"] + "; stacking goes on"})
+        if self.originals and md.get("kept_file"):
+            self._record(fr, md["kept_file"])  # the camera's own file, already on disk
             return
-        m = self.meta
-        m.setdefault("exposure_s", fr.exposure_s)
-        m.setdefault("encoding", fr.encoding.value)
-        m.setdefault("bit_depth", fr.pixel_format.bit_depth)
-        if fr.pixel_format.layout.is_bayer:
-            m.setdefault("layout", fr.pixel_format.layout.value)
+        if self.failed or md.get("corrupt") or self.originals:
+            return
         pix = fr.pixels if fr.pixels.ndim == 2 else cv2.cvtColor(fr.pixels, cv2.COLOR_RGB2BGR)
         name = f"frame_{fr.seq:05d}.tiff"
         ok, buf = cv2.imencode(".tiff", pix)
@@ -129,14 +145,30 @@ class _RawKeeper:
             if not ok:
                 raise OSError("TIFF encoding failed")
             atomic_write_bytes(self.folder / name, buf.tobytes())
-            m["t_start_s"].append(fr.t_start_s)
-            m["files"].append(name)
+            self._record(fr, name)
         except OSError as e:
             self.failed = "disk full" if e.errno == errno.ENOSPC else str(e)
             self.emit("error", {"code": "raw_not_kept", "disk_full": e.errno == errno.ENOSPC,
                                 "message": f"keeping raw frames stopped: {self.failed}; stacking goes on"})
 
-    def close(self) -> None:
+    def _record(self, fr: Frame, name: str) -> None:
+        m = self.meta
+        m.setdefault("exposure_s", fr.exposure_s)
+        if not self.originals:  # decoded buffers: how to read them back
+            m.setdefault("encoding", fr.encoding.value)
+            m.setdefault("bit_depth", fr.pixel_format.bit_depth)
+            if fr.pixel_format.layout.is_bayer:
+                m.setdefault("layout", fr.pixel_format.layout.value)
+        m["t_start_s"].append(fr.t_start_s)
+        m["exposures_s"].append(fr.exposure_s)
+        m["files"].append(name)
+
+    def close(self, driver: Driver | None = None) -> None:
+        if self.originals and driver is not None:
+            driver.keep_originals(None)
+            left = getattr(driver, "kept_on_camera", 0)
+            if left:
+                self.meta["left_on_camera"] = left
         if self.meta["files"]:
             try:
                 write_json(self.folder / "burst.json", self.meta)
@@ -232,7 +264,9 @@ class Exposure:
         self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
         self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
-        self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit) if request.keep_raw else None
+        if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
+            driver.raw_half_size = self.cfg.stack.raw == "half"
+        self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit, driver) if request.keep_raw else None
         self.capture = _Capture(driver, request, self.ring, self.abort)
         self.stages = TwoStage(self.stacker)
         self.frames_seen = 0
@@ -268,6 +302,8 @@ class Exposure:
                 self._end_threads()
             return self._finish()
         finally:
+            if self.keeper is not None and self.keeper.originals:
+                self.driver.keep_originals(None)  # however the exposure ended, the next one keeps nothing unasked
             if self.blur is not None and self.blur.close() is False:
                 self.threads_left.append("sssi-blurfill")
             faults.unwatch(self.abort)
@@ -422,7 +458,7 @@ class Exposure:
     # ------------------------------------------------------------------ shutter close
     def _finish(self) -> ExposureOutcome:
         if self.keeper:
-            self.keeper.close()
+            self.keeper.close(self.driver)
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected)
         self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,

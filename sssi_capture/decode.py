@@ -4,7 +4,6 @@ Decoders return code values plus how to linearise them; ``color.linearize`` does
 """
 from __future__ import annotations
 
-import datetime
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,73 +192,3 @@ def read_fits(path: str | Path) -> Decoded:
         layout = Layout.MONO
     md = {"fits_row_order": meta.row_order or "TOP-DOWN"}
     return Decoded(np.ascontiguousarray(data), PixelFormat(layout, bits), Encoding.LINEAR, md)
-
-
-@dataclass
-class ExifInfo:
-    """What a camera file's EXIF says about its exposure; ``None`` where it says nothing."""
-
-    exposure_s: float | None = None
-    time_s: float | None = None  # DateTimeOriginal + SubSecTimeOriginal, seconds on the camera's clock
-    subsec: bool = False  # time_s has sub-second digits (a burst needs them)
-
-
-def read_exif(data: bytes) -> ExifInfo:
-    """ExposureTime, DateTimeOriginal and SubSecTimeOriginal from a JPEG's EXIF block or a
-    TIFF/DNG header, with no extra dependency. Anything malformed reads as absent."""
-    if data[:4] in (b"II*\x00", b"MM\x00*"):
-        tiff = memoryview(data)
-    else:
-        i = data.find(b"Exif\x00\x00", 0, 65536)
-        if i < 0:
-            return ExifInfo()
-        tiff = memoryview(data)[i + 6:i + 6 + 65536]
-    if len(tiff) < 8:
-        return ExifInfo()
-    order = "little" if bytes(tiff[:2]) == b"II" else "big"
-
-    def u16(o):
-        return int.from_bytes(tiff[o:o + 2], order)
-
-    def u32(o):
-        return int.from_bytes(tiff[o:o + 4], order)
-
-    def entry(ifd, tag):
-        n = u16(ifd) if ifd + 2 <= len(tiff) else 0
-        for k in range(min(n, 512)):
-            e = ifd + 2 + 12 * k
-            if e + 12 > len(tiff):
-                return None
-            if u16(e) == tag:
-                return e
-        return None
-
-    def ascii_(e):
-        n = u32(e + 4)
-        raw = bytes(tiff[e + 8:e + 8 + n]) if n <= 4 else bytes(tiff[u32(e + 8):u32(e + 8) + n])
-        return raw.split(b"\x00")[0].decode("ascii", "replace").strip()
-
-    out = ExifInfo()
-    try:
-        sub = entry(u32(4), 0x8769)
-        if sub is None:
-            return out
-        exif_ifd = u32(sub + 8)
-        e = entry(exif_ifd, 0x829A)
-        if e is not None:
-            off = u32(e + 8)
-            num, den = u32(off), u32(off + 4)
-            out.exposure_s = num / den if den else None
-        e = entry(exif_ifd, 0x9003)
-        if e is not None:
-            stamp = datetime.datetime.strptime(ascii_(e), "%Y:%m:%d %H:%M:%S")
-            # Naive camera-clock time: only differences between frames of one burst are used.
-            out.time_s = (stamp - datetime.datetime(1970, 1, 1)).total_seconds()
-            e = entry(exif_ifd, 0x9291)
-            digits = ascii_(e) if e is not None else ""
-            if digits.isdigit():
-                out.time_s += int(digits) / 10 ** len(digits)
-                out.subsec = True
-    except (IndexError, ValueError, OverflowError):
-        pass
-    return out

@@ -39,6 +39,9 @@ class StackConfig(BaseModel):
     gain: float = Field(1.0, gt=0, description="output = gain x mean of accepted frames (one frame's scale)")
     bayer: str = Field("demosaic", pattern="^(demosaic|half)$",
                        description="Bayer frames: demosaic to full size, or bin each quad (half size, 4x less work)")
+    raw: str = Field("half", pattern="^(half|full)$",
+                     description="RAW files (NEF, CR2, DNG...): half-size decode (one RGB pixel per Bayer quad, fast) "
+                                 "or LibRaw's full-resolution demosaic (linear, camera white balance)")
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:

@@ -10,7 +10,8 @@ def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono(decoder, monkeypatch):
     import cv2
 
     from sssi_capture import decode
-    from sssi_capture.decode import decode_bytes, read_exif
+    from sssi_capture.decode import decode_bytes
+    from sssi_capture.metadata import read_meta
 
     if decoder == "opencv":  # as on a machine without PyTurboJPEG
         monkeypatch.setattr(decode, "_TURBO", False)
@@ -24,7 +25,7 @@ def test_jpeg_decodes_in_rgb_order_and_grey_stays_mono(decoder, monkeypatch):
     grey = cv2.imencode(".jpg", np.full((32, 48), 90, np.uint8))[1].tobytes()
     g = decode_bytes(grey, "grey.jpg")
     assert g.pixels.ndim == 2 and g.pixel_format.layout.name == "MONO"
-    assert read_exif(data).exposure_s is None and read_exif(b"garbage").time_s is None
+    assert read_meta(data).exposure_s is None and read_meta(b"garbage").time_s is None
 
 
 def test_pyturbojpeg_decodes_exactly_like_opencv(monkeypatch):

@@ -92,6 +92,9 @@ class ReplayCamera(DriverBase):
                     self.meta = json.loads((p / "burst.json").read_text())
                 except (ValueError, OSError) as e:
                     raise CameraError(f"{p / 'burst.json'} is not readable JSON ({e}); fix or remove it") from None
+            listed = self.meta.get("files")
+            if isinstance(listed, list) and listed and all((p / str(f)).is_file() for f in listed):
+                self.files = [p / str(f) for f in listed]  # a kept burst: its own order
             self._file_timing()
         elif p.suffix.lower() in VIDEO_SUFFIXES:
             cap = cv2.VideoCapture(str(p))
@@ -156,6 +159,8 @@ class ReplayCamera(DriverBase):
         exps = [m.exposure_s for m in self.file_meta]
         if self._exposure_s:
             exp_src = "flags"
+        elif isinstance(self.meta.get("exposures_s"), list) and len(self.meta["exposures_s"]) == len(self.files):
+            exp_src, self._exposures = "burst.json", [float(e) for e in self.meta["exposures_s"]]
         elif self.meta.get("exposure_s"):
             exp_src = "burst.json"
         elif exps and all(e for e in exps):
@@ -196,6 +201,14 @@ class ReplayCamera(DriverBase):
             info["raw"] = self.raw
         return info
 
+    @property
+    def raw_half_size(self) -> bool:
+        return self.raw == "half"
+
+    @raw_half_size.setter
+    def raw_half_size(self, half: bool) -> None:
+        self.raw = "half" if half else "full"
+
     def camera_meta(self, i: int) -> dict[str, Any]:
         return self.file_meta[i].for_output() if i < len(self.file_meta) else {}
 
@@ -215,7 +228,7 @@ class ReplayCamera(DriverBase):
             t = self._times[i]
         else:
             t = i / self.fps
-        exp = self._exposure_s or self.meta.get("exposure_s") or (self._exposures[i] if self._exposures else None) \
+        exp = self._exposure_s or (self._exposures[i] if self._exposures else None) or self.meta.get("exposure_s") \
             or 1.0 / self.fps
         return t, float(exp)
 

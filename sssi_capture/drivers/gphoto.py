@@ -12,9 +12,11 @@
 from __future__ import annotations
 
 import collections
+import errno
 import os
 import re
 import time
+from pathlib import Path
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator
@@ -24,7 +26,8 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
 
-from ..decode import DecodeError, decode_bytes, read_exif
+from ..decode import DecodeError, decode_bytes
+from ..metadata import read_meta
 import numpy as np
 
 from ..frames import MONO8, Frame
@@ -89,6 +92,33 @@ _CARD = ("memory card", "card", "sd")
 def list_cameras() -> list[dict[str, Any]]:
     cams = gp.Camera.autodetect()
     return [{"id": cams.get_name(i), "model": cams.get_name(i), "port": cams.get_value(i)} for i in range(cams.count())]
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` and fsync it (and its folder) before returning; a failed write
+    leaves no partial file."""
+    tmp = path.with_name(f".{path.name}.part")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
 class StoreFull(CameraError):
@@ -162,6 +192,17 @@ class GPhotoCamera(DriverBase):
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
+        self._keep_dir: Path | None = None  # keep-raw: the camera's own files go here before deletion
+        self._keep_failed: str | None = None
+        self.kept_on_camera = 0  # files left on the camera because they could not be kept
+
+    def keep_originals(self, folder: Path | None) -> None:
+        """With a folder, each downloaded file's bytes are written there as the camera made them
+        (never re-encoded) and fsynced before the file is deleted from the camera; once a write
+        fails (the disk is full), files are no longer deleted: they stay on the camera. None: off."""
+        self._keep_dir = Path(folder) if folder is not None else None
+        self._keep_failed = None
+        self.kept_on_camera = 0
 
     # ------------------------------------------------------------------ open/close
     def _connect(self) -> "gp.Camera":
@@ -378,17 +419,33 @@ class GPhotoCamera(DriverBase):
                 return data
         return None
 
-    def _download(self, path) -> bytes:
+    def _download(self, path, k: int = 0) -> tuple[bytes, dict[str, Any]]:
+        """The picture's bytes, and what became of the original (kept where, or why not)."""
         f = self._retry(self.camera.file_get, "download the picture", path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
         data = bytes(memoryview(f.get_data_and_size()))
+        kept: dict[str, Any] = {}
+        if self._keep_dir is not None:
+            if self._keep_failed is None:
+                name = f"{k:05d}_{os.path.basename(path.name)}"
+                try:
+                    _write_synced(self._keep_dir / name, data)
+                    kept["kept_file"] = name
+                except OSError as e:
+                    self._keep_failed = "the disk is full" if e.errno == errno.ENOSPC else str(e)
+                    kept["kept_error"] = (f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; "
+                                          "from here on they are not deleted from the camera (nothing is lost)")
+            if "kept_file" not in kept:
+                self.kept_on_camera += 1
+                kept["on_camera"] = f"{path.folder}/{path.name}"
+                return data, kept  # not on our disk: the camera's copy stays
         try:
             self._retry(self.camera.file_delete, "delete the picture from the camera", path.folder, path.name)
         except CameraError:
             pass  # on a card that refuses deletion the picture just stays there
-        return data
+        return data, kept
 
     def _decode(self, data: bytes, name: str):
-        return decode_bytes(data, name, raw_half_size=self.raw_half_size), read_exif(data)
+        return decode_bytes(data, name, raw_half_size=self.raw_half_size), read_meta(data, name)
 
     def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:
         """Not the base loop: frames come from triggers, several a trigger in continuous drive, and
@@ -478,14 +535,14 @@ class _Burst:
                         later = True
                 if cam.before_download:
                     cam.before_download(k)
-                data = cam._download(path)
+                data, kept = cam._download(path, k)
                 if later:
                     cam._reinit()  # burstnumber is the camera's setting: it outlives the session
                     if not self._wait_interval(k + 1):
                         return
                     self._start(k + 1)
-                waiting.append((k, stamp, path.name, pool.submit(cam._decode, data, path.name)))
-                while waiting and (waiting[0][3].done() or len(waiting) > cam.decode_workers):
+                waiting.append((k, stamp, path.name, kept, pool.submit(cam._decode, data, path.name)))
+                while waiting and (waiting[0][4].done() or len(waiting) > cam.decode_workers):
                     yield self._finish(waiting.popleft())
                 if cam.interrupted:
                     return
@@ -551,7 +608,7 @@ class _Burst:
         return not self.interval_s or self.cam._sleep(self.t0 + k * self.interval_s - time.monotonic())
 
     def _finish(self, item) -> Frame:
-        k, stamp, name, fut = item
+        k, stamp, name, kept, fut = item
         cam, exp_setting = self.cam, self.exp_setting
         try:
             dec, exif = fut.result()
@@ -559,13 +616,15 @@ class _Burst:
             # Reported and rejected downstream, never blended; the burst goes on.
             cam.stats.captured += 1
             return Frame(pixels=np.zeros((1, 1), np.uint8), seq=k, t_start_s=stamp, exposure_s=exp_setting or 0.0,
-                         pixel_format=MONO8, metadata={"corrupt": f"{name}: {e}"})
+                         pixel_format=MONO8, metadata={"corrupt": f"{name}: {e}", **kept})
         cam.stats.captured += 1
         t, source = self._frame_time(stamp, exif)
+        camera_meta = exif.for_output()
+        camera_meta.setdefault("model", cam.model)
         return Frame(pixels=dec.pixels, seq=k, t_start_s=t, exposure_s=exif.exposure_s or exp_setting or 0.0,
                      pixel_format=dec.pixel_format, encoding=dec.encoding,
-                     metadata={"file": name, "camera": cam.model, "time_source": source,
-                               "exposure_source": "exif" if exif.exposure_s else "setting", **dec.metadata})
+                     metadata={"file": name, "camera": cam.model, "time_source": source, "camera_meta": camera_meta,
+                               "exposure_source": "exif" if exif.exposure_s else "setting", **kept, **dec.metadata})
 
     def _frame_time(self, host_s: float, exif) -> tuple[float, str]:
         """The camera's own clock (EXIF time with sub-seconds) where it has one, anchored to the

@@ -9,7 +9,7 @@ import ipaddress
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
@@ -99,6 +99,8 @@ class DaemonSettings(BaseSettings):
     curve: CurveSettings | None = None
     stack: StackConfig = Field(default_factory=StackConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
+    format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC profile, "
+                                            "EXIF) or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
 
     @classmethod
     def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
@@ -113,7 +115,8 @@ class DaemonSettings(BaseSettings):
     def pipeline(self) -> PipelineConfig:
         return PipelineConfig(stack=self.stack, blur=self.blur, ring_capacity=self.ring_capacity,
                               ring_policy=self.ring_policy, frame_timeout_s=self.frame_timeout_s,
-                              preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s)
+                              preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s,
+                              output_format=self.format)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "DaemonSettings":
