@@ -436,3 +436,140 @@ def test_daemon_on_the_virtual_camera(tmp_path, scene, monkeypatch):
         assert res["summary"]["frames_accepted"] == 3 and res["summary"]["camera"] == "gphoto"
         with pytest.raises(Exception):
             c.call("set_config", values={"iso": 800})
+
+
+def _exif_payloads(frames, n):
+    import datetime
+
+    import camera_files as cf
+
+    t0 = datetime.datetime(2026, 12, 12, 10, 0, 0, 100000)
+    return [cf.exif_jpeg(frames[k].pixels, cf.camera_fields(t0 + datetime.timedelta(seconds=0.2 * k)))
+            for k in range(n)]
+
+
+def _spy_keep_and_delete(monkeypatch, cam, log, full_from=None):
+    """Log every synced write of a kept file and every deletion from the camera, in order;
+    from frame ``full_from`` on, the disk is full."""
+    import errno
+
+    from sssi_capture.drivers import gphoto
+
+    real_write, real_retry = gphoto._write_synced, cam._retry
+
+    def write(path, data):
+        if full_from is not None and int(path.name[:5]) >= full_from:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real_write(path, data)
+        log.append(("synced", path.name.split("_", 1)[1], len(data)))
+
+    def retry(fn, action, *args):
+        if action.startswith("delete"):
+            log.append(("deleted", args[1], f"{args[0]}/{args[1]}"))
+        return real_retry(fn, action, *args)
+
+    monkeypatch.setattr(gphoto, "_write_synced", write)
+    monkeypatch.setattr(cam, "_retry", retry)
+
+
+def _on_camera(cam, folder_name):
+    folder, name = folder_name.rsplit("/", 1)
+    try:
+        cam.camera.file_get_info(folder, name)
+        return True
+    except gp.GPhoto2Error:
+        return False
+
+
+def test_keep_raw_keeps_the_camera_bytes_deletes_after_fsync_and_replays_exactly(vcam_dir, scene, tmp_path,
+                                                                                   monkeypatch):
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 6)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log = []
+    _spy_keep_and_delete(monkeypatch, cam, log)
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=6, name="keep", keep_raw=True, blur_fill="off"), tmp_path)
+    finally:
+        cam.close()
+    burst = tmp_path / "keep.burst"
+    meta = json.loads((burst / "burst.json").read_text())
+    assert len(meta["files"]) == 6 and meta["camera"] == "gphoto" and "exposure_s" in meta["camera_settings"]
+    for k, name in enumerate(meta["files"]):
+        kept = (burst / name).read_bytes()  # the camera's own JPEG, byte for byte (the slot pads with zeros)
+        assert kept[:len(payloads[k])] == payloads[k] and not kept[len(payloads[k]):].strip(b"\0")
+    # Each file was deleted from the camera only after its bytes were synced to disk.
+    for i, entry in enumerate(log):
+        if entry[0] == "deleted":
+            assert ("synced", entry[1]) in [(e[0], e[1]) for e in log[:i]], log
+    assert sum(e[0] == "deleted" for e in log) == 6
+    # `sssi stack NAME.burst` replays it to the same picture, with the same timing.
+    from sssi_capture.cli import main as cli_main
+    import tifffile
+
+    assert cli_main(["stack", str(burst), "-o", str(tmp_path / "again.tiff"), "--no-blur"]) == 0
+    assert np.abs(tifffile.imread(out.paths["tiff"]) - tifffile.imread(tmp_path / "again.tiff")).max() < 1e-6
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["input"]["timing"]["times"] == "burst.json"
+    first = json.loads(open(out.paths["sidecar"]).read())["frames"]
+    assert [f["t_start_s"] for f in again["frames"]] == pytest.approx([f["t_start_s"] - first[0]["t_start_s"]
+                                                                       for f in first], abs=1e-6)
+    assert [f["exposure_s"] for f in again["frames"]] == pytest.approx([f["exposure_s"] for f in first])
+
+
+def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, scene, tmp_path, monkeypatch):
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 6)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log, left = [], []
+    _spy_keep_and_delete(monkeypatch, cam, log, full_from=3)
+    try:
+        got = []
+        cam.keep_originals(tmp_path)
+        for f in cam.frames(n_frames=6):
+            got.append(f)
+            if "on_camera" in f.metadata:
+                left.append(f.metadata["on_camera"])
+        still = [p for p in left if _on_camera(cam, p)]
+        gone = [e[2] for e in log if e[0] == "deleted"]
+        gone_still_there = [p for p in gone if _on_camera(cam, p)]
+        cam.keep_originals(None)
+    finally:
+        cam.close()
+    assert len([e for e in log if e[0] == "synced"]) == 3
+    assert len(gone) == 3 and gone_still_there == []  # frames 0-2: kept, then deleted
+    assert "disk is full" in got[3].metadata["kept_error"] and "not deleted from the camera" in got[3].metadata["kept_error"]
+    assert len(left) == 3 and still == left  # frames 3-5 are still on the camera
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"0000{k}_{got[k].metadata['file']}" for k in range(3)]
+
+
+def test_keep_raw_interrupted_mid_burst_loses_no_frame(vcam_dir, scene, tmp_path, monkeypatch):
+    """Stopped mid-burst (as a killed daemon is): every frame the camera took is either synced in
+    NAME.burst/ or still on the camera."""
+    import threading
+
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 10)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log = []
+    _spy_keep_and_delete(monkeypatch, cam, log)
+    abort = threading.Event()
+    seen = []
+
+    def emit(kind, data):
+        if kind == "frame_captured":
+            seen.append(data["seq"])
+            if data["seq"] == 3:
+                abort.set()
+
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=10, name="cut", keep_raw=True, blur_fill="off"), tmp_path,
+                           emit=emit, abort=abort)
+        synced = {e[1] for e in log if e[0] == "synced"}
+        deleted = {e[1] for e in log if e[0] == "deleted"}
+        assert deleted <= synced  # nothing left the camera without being on disk first
+        files = sorted((tmp_path / "cut.burst").glob("0*_*"))
+        assert len(files) == len(synced) >= 4 and out.partial
+        assert not list((tmp_path / "cut.burst").glob(".*.part"))  # no half-written original
+    finally:
+        cam.close()

@@ -67,6 +67,7 @@ class ReplayCamera(DriverBase):
         self.warnings: list[str] = []
         self.file_meta: list[Any] = []
         self._times: list[float] | None = None
+        self._meta_fps: float | None = None
         self._exposures: list[float | None] | None = None
         self.path = Path(path)
         self.step = max(1, int(step))
@@ -136,9 +137,6 @@ class ReplayCamera(DriverBase):
                 self.file_meta = [self.file_meta[i] for i in order]
             t0 = self.file_meta[0].time_s
             self._times = [m.time_s - t0 for m in self.file_meta]
-            gaps = sorted(b - a for a, b in zip(self._times, self._times[1:]) if b > a)
-            self._fps = None
-            self._meta_fps = 1.0 / gaps[len(gaps) // 2] if gaps else 30.0
         elif times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
@@ -156,6 +154,9 @@ class ReplayCamera(DriverBase):
             warn.append(f"the files' capture times have whole seconds only; frame times use --fps {self._fps:g}")
         if times_src == "burst.json" and "t_start_s" in self.meta:
             self._times = [float(t) for t in self.meta["t_start_s"]]
+        if self._times is not None and not self._fps:  # the rate the times say: the median frame period
+            gaps = sorted(b - a for a, b in zip(self._times, self._times[1:]) if b > a)
+            self._meta_fps = 1.0 / gaps[len(gaps) // 2] if gaps else None
         exps = [m.exposure_s for m in self.file_meta]
         if self._exposure_s:
             exp_src = "flags"
@@ -215,7 +216,7 @@ class ReplayCamera(DriverBase):
     @property
     def fps(self) -> float:
         return float(self._fps or self.meta.get("fps") or (1.0 / self.meta["interval_s"] if "interval_s" in self.meta
-                                                           else getattr(self, "_meta_fps", None) or 30.0))
+                                                           else self._meta_fps or 30.0))
 
     def settings(self) -> dict[str, SettingInfo]:
         return {"exposure_s": SettingInfo("exposure_s", "float", self._exposure_s, readonly=True)}
