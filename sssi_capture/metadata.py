@@ -296,8 +296,9 @@ def exif_fields(camera: dict[str, Any], exposure_s: float | None, start: datetim
     return out
 
 
-def embed(data: bytes | memoryview, exif: dict[str, str], xmp: dict[str, str] | None = None) -> bytes:
-    """``data`` (a TIFF or JPEG) with these EXIF and XMP fields written by exiv2."""
+def embed_to(data, exif: dict[str, str], xmp: dict[str, str] | None, out) -> None:
+    """``data`` (a TIFF or JPEG in a writable buffer) with these EXIF and XMP fields (exiv2 keys),
+    written by exiv2, into the binary file ``out``."""
     exiv2 = _lib()
     img = exiv2.ImageFactory.open(data)
     img.readMetadata()
@@ -312,6 +313,16 @@ def embed(data: bytes | memoryview, exif: dict[str, str], xmp: dict[str, str] | 
     io = img.io()
     view = io.mmap()
     try:
-        return bytes(view)
+        out.write(view)
     finally:
         io.munmap()
+        del view, io, img
+
+
+def embed(data: bytes, exif: dict[str, str], xmp: dict[str, str] | None = None) -> bytes:
+    """``data`` (a TIFF or JPEG) with these EXIF and XMP fields written by exiv2."""
+    import io
+
+    buf = io.BytesIO()
+    embed_to(bytearray(data), exif, xmp, buf)
+    return buf.getvalue()

@@ -7,7 +7,7 @@ import os
 import re
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Callable
 
 import cv2
 import numpy as np
@@ -23,8 +23,8 @@ class OutputError(ValueError):
     """An output path or name that must not be used."""
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, fsync, then rename over ``path``.
+def atomic_write_with(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    """``write(file)`` into a temporary file in the same folder, fsync, then rename over ``path``.
 
     A crash leaves either the old file or the new one, never half of one.
     """
@@ -32,8 +32,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; results should be as readable as any file
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        os.close(fd)
+        with open(tmp, "wb") as f:  # by name: tifffile wants a file object with a path
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -43,6 +44,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """``data`` to ``path`` atomically (:func:`atomic_write_with`)."""
+    atomic_write_with(path, lambda f: f.write(data))
 
 
 def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
@@ -64,17 +70,8 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     return base
 
 
-def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
-                exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> bytes:
-    """Linear image to TIFF bytes: float32 (bits=32) or uint16 scaled so 1.0 = 65535 (bits=16).
-
-    tifffile writes the pixels, the linear ICC profile (:func:`metadata.linear_icc`), the
-    ImageDescription (JSON) and Software; exiv2 then adds ``exif`` and ``xmp`` (exiv2 keys)."""
-    import io
-
-    import tifffile
-
-    from .metadata import embed, linear_icc
+def _tiff_args(img: np.ndarray, bits: int, description: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
+    from .metadata import linear_icc
 
     if bits == 32:
         data = np.ascontiguousarray(img, dtype=np.float32)
@@ -82,19 +79,61 @@ def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | N
         data = np.round(np.clip(img, 0, 1) * 65535).astype(np.uint16)
     else:
         raise OutputError("TIFF bit depth must be 16 or 32")
+    return data, {"photometric": "rgb" if data.ndim == 3 else "minisblack", "metadata": None,
+                  "description": json.dumps(description or {}, separators=(",", ":")), "software": "sssi-capture",
+                  "iccprofile": linear_icc(mono=data.ndim == 2)}
+
+
+def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
+                exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> bytes:
+    """Linear image to TIFF bytes (see :func:`write_tiff`)."""
+    import io
+
     buf = io.BytesIO()
-    photometric = "rgb" if data.ndim == 3 else "minisblack"
-    tifffile.imwrite(buf, data, photometric=photometric, metadata=None,
-                     description=json.dumps(description or {}, separators=(",", ":")),
-                     software="sssi-capture", iccprofile=linear_icc(mono=data.ndim == 2))
+    _write_tiff_to(buf, img, bits, description, exif, xmp)
+    return buf.getvalue()
+
+
+def _write_tiff_to(f: BinaryIO, img: np.ndarray, bits: int, description: dict[str, Any] | None,
+                   exif: dict[str, str] | None, xmp: dict[str, str] | None) -> None:
+    import mmap
+
+    import tifffile
+
+    from .metadata import embed_to
+
+    data, kw = _tiff_args(img, bits, description)
     if not exif and not xmp:
-        return buf.getvalue()
-    return embed(buf.getbuffer(), exif or {}, xmp)
+        tifffile.imwrite(f, data, **kw)
+        return
+    # tifffile writes the pixels and the ICC profile into memory (a memfd), exiv2 adds the EXIF
+    # and XMP, and its result is written out once.
+    try:
+        fd = os.memfd_create("sssi-tiff", os.MFD_CLOEXEC)
+        try:
+            mem = open(f"/proc/self/fd/{fd}", "w+b")  # by name: tifffile wants a file object with a path
+        finally:
+            os.close(fd)
+    except (AttributeError, OSError):
+        mem = tempfile.NamedTemporaryFile()
+    with mem:
+        tifffile.imwrite(mem, data, **kw)
+        mem.flush()
+        # A private (copy-on-write) map: exiv2 may write into its input buffer (a read-only map crashes it).
+        mm = mmap.mmap(mem.fileno(), 0, access=mmap.ACCESS_COPY)
+        try:
+            embed_to(mm, exif or {}, xmp, f)
+        finally:
+            mm.close()
 
 
 def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
                exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> Path:
-    atomic_write_bytes(Path(path), encode_tiff(img, bits, description, exif, xmp))
+    """Linear image to a TIFF: float32 (bits=32) or uint16 scaled so 1.0 = 65535 (bits=16).
+
+    tifffile writes the pixels, the linear ICC profile (:func:`metadata.linear_icc`), the
+    ImageDescription (JSON) and Software; exiv2 then adds ``exif`` and ``xmp`` (exiv2 keys)."""
+    atomic_write_with(Path(path), lambda f: _write_tiff_to(f, img, bits, description, exif, xmp))
     return Path(path)
 
 

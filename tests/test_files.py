@@ -312,3 +312,18 @@ def test_read_meta_of_a_camera_jpeg_and_of_garbage():
     assert (m.make, m.model, m.iso, m.f_number, m.offset_original) == ("NIKON CORPORATION", "D750", 400, 5.6, "+01:00")
     bad = read_meta(b"garbage", "b.jpg")
     assert bad.error and bad.error.startswith("b.jpg") and bad.time_s is None
+
+
+def test_the_daemon_writes_fits_when_its_format_says_so(tmp_path):
+    from astropy.io import fits
+
+    from daemon_util import running_daemon
+
+    with running_daemon(tmp_path, {"format": "fits"}) as (proc, ready, c):
+        res = c.expose(n_frames=3, name="astro", blur_fill="off")
+    assert set(res["paths"]) == {"fits", "preview", "sidecar"} and res["paths"]["fits"].endswith("astro.fits")
+    with fits.open(res["paths"]["fits"]) as h:
+        assert h[0].header["STACKCNT"] == 3 and h[0].header["EXPTIME"] == pytest.approx(
+            res["summary"]["integrated_exposure_s"], rel=1e-5)
+        assert h[0].header["DATE-OBS"].startswith(str(datetime.datetime.now(datetime.timezone.utc).year))
+        assert len(h["FRAMES"].data) == 3

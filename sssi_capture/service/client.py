@@ -314,5 +314,5 @@ def _expose(c: Client, a) -> int:
     s = res["summary"]
     print(f"{s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (" (partial: " + res["stop_reason"] + ")" if res["partial"] else ""), file=sys.stderr)
-    print(res["paths"]["tiff"])
+    print(res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
     return 0
