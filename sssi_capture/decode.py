@@ -190,5 +190,5 @@ def read_fits(path: str | Path) -> Decoded:
         layout = _BAYER[meta.bayer_pattern]
     else:
         layout = Layout.MONO
-    md = {"fits_row_order": meta.row_order or "TOP-DOWN"}
+    md = {"fits_row_order": meta.row_order or ""}  # "": a FITS frame that does not say
     return Decoded(np.ascontiguousarray(data), PixelFormat(layout, bits), Encoding.LINEAR, md)

@@ -141,15 +141,23 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
                 row_order: str | None = None) -> bytes:
     """The result as FITS (astropy): a float32 primary HDU (colour as 3 planes, NAXIS3 = 3) with
     EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME, and
-    the per-frame table as a binary-table extension. Rows are written in the input's order:
-    FITS input keeps its orientation (and ROWORDER); other input is marked TOP-DOWN."""
+    the per-frame table as a binary-table extension.
+
+    ``row_order`` is the input's FITS ROWORDER ("" for FITS input that does not say, None for
+    camera files). FITS input keeps its rows as stored (and its ROWORDER), so Siril, KStars and
+    DS9 show the result the same way up as its frames. Camera files have their top row first;
+    FITS readers put the first row at the bottom, so those rows are written bottom-up
+    (ROWORDER = BOTTOM-UP) and the picture shows upright (checked with Siril 1.0.6)."""
     import io
 
     from astropy.io import fits
 
-    data = np.ascontiguousarray(img, dtype=np.float32)
+    data = np.asarray(img, dtype=np.float32)
+    if row_order is None:
+        data = data[::-1]
     if data.ndim == 3:
-        data = np.ascontiguousarray(np.moveaxis(data, -1, 0))
+        data = np.moveaxis(data, -1, 0)
+    data = np.ascontiguousarray(data)
     hdu = fits.PrimaryHDU(data)
     h = hdu.header
     exp = float(sidecar.get("integrated_exposure_s") or 0.0)
@@ -165,7 +173,10 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
         h["TELESCOP"] = str(camera["lens_model"])
     if camera.get("iso"):
         h["ISOSPEED"] = int(camera["iso"])
-    h["ROWORDER"] = (row_order or "TOP-DOWN", "row order of the input frames, kept")
+    if row_order is None:
+        h["ROWORDER"] = ("BOTTOM-UP", "first row is the bottom of the picture")
+    elif row_order:
+        h["ROWORDER"] = (row_order, "the input frames' row order, kept")
     h["BUNIT"] = ("", "linear, 1.0 = one input frame's full scale")
     h["PARTIAL"] = (bool(sidecar.get("partial")), "the burst ended early or frames are missing")
     h["CREATOR"] = "sssi-capture"

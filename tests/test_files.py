@@ -267,6 +267,7 @@ def test_fits_in_and_out(tmp_path, bayer):
         assert hd["EXPTIME"] == pytest.approx(10.0) and hd["LIVETIME"] == pytest.approx(10.0)
         assert hd["DATE-OBS"] == "2026-12-12T21:30:05.120" and hd["STACKCNT"] == 5
         assert hd["INSTRUME"] == "ZWO CCD ASI294MC Pro" and "BAYERPAT" not in hd  # debayered: no mosaic left
+        assert hd["ROWORDER"] == "TOP-DOWN"  # the input's, kept with its rows
         table = h["FRAMES"].data
         assert list(table["SEQ"]) == [0, 1, 2, 3, 4] and table["EXPOSURE"] == pytest.approx([2.0] * 5)
         assert all(table["ACCEPTED"])
@@ -327,3 +328,31 @@ def test_the_daemon_writes_fits_when_its_format_says_so(tmp_path):
             res["summary"]["integrated_exposure_s"], rel=1e-5)
         assert h[0].header["DATE-OBS"].startswith(str(datetime.datetime.now(datetime.timezone.utc).year))
         assert len(h["FRAMES"].data) == 3
+
+
+def test_the_preview_keeps_the_cameras_orientation(burst, tmp_path):
+    from sssi_capture.metadata import read_meta
+
+    def fields(k, t):
+        return {**cf.camera_fields(t), "Exif.Image.Orientation": "6"}  # held upright: rotate 90 degrees to view
+
+    d = jpeg_folder(burst, tmp_path / "in", fields=fields)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--no-blur"]) == 0
+    assert read_meta(tmp_path / "r.jpg").orientation == 6 and read_meta(tmp_path / "r.tiff").orientation == 6
+    # Pixels stay as the sensor saw them (as in the camera's own files): the tag does the turning.
+    assert tifffile.imread(tmp_path / "r.tiff").shape[:2] == (240, 320)
+
+
+def test_camera_files_to_fits_are_written_bottom_up_so_they_show_upright(burst, tmp_path):
+    """FITS readers (DS9, Siril) put the first row at the bottom: a JPEG burst's FITS result has
+    its rows reversed and says ROWORDER = BOTTOM-UP; the pixels are the TIFF's."""
+    from astropy.io import fits
+
+    d = jpeg_folder(burst, tmp_path / "in")
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur"]) == 0
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "t.tiff"), "--no-blur"]) == 0
+    with fits.open(tmp_path / "r.fits") as h:
+        assert h[0].header["ROWORDER"] == "BOTTOM-UP" and h[0].header["INSTRUME"] == "NIKON CORPORATION D750"
+        assert h[0].header["DATE-OBS"] == "2026-12-12T20:30:05.120"  # 21:30:05.120 at +01:00, in UTC
+        img = np.moveaxis(h[0].data, 0, -1)
+    assert np.abs(img[::-1] - tifffile.imread(tmp_path / "t.tiff")).max() < 1e-6

@@ -503,6 +503,12 @@ def test_keep_raw_keeps_the_camera_bytes_deletes_after_fsync_and_replays_exactly
         if entry[0] == "deleted":
             assert ("synced", entry[1]) in [(e[0], e[1]) for e in log[:i]], log
     assert sum(e[0] == "deleted" for e in log) == 6
+    # The result says which camera made it: the first frame's EXIF, read through exiv2 on download.
+    from sssi_capture.metadata import read_meta
+
+    made = read_meta(out.paths["tiff"])
+    assert (made.make, made.model, made.iso, made.datetime_original) == ("NIKON CORPORATION", "D750", 400,
+                                                                          "2026:12:12 10:00:00")
     # `sssi stack NAME.burst` replays it to the same picture, with the same timing.
     from sssi_capture.cli import main as cli_main
     import tifffile
