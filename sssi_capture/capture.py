@@ -78,6 +78,8 @@ class PipelineConfig(BaseModel):
                                   "stacked for at most this long; the rest are reported as dropped")
     output_format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC + EXIF) "
                                                    "or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
+    output_suffix: Literal[".tiff", ".tif", ".fits", ".fit", ".fts"] | None = Field(
+        None, description="the result file's suffix as asked (default .tiff / .fits)")
 
 
 @dataclass
@@ -498,6 +500,7 @@ class Exposure:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
                                  camera=self._camera_meta or {}, start=self._started_at,
+                                 suffix=self.cfg.output_suffix,
                                  row_order=self._first_frame_meta.get("fits_row_order"))
         except OSError as e:
             code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"

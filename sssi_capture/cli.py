@@ -132,7 +132,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
             _die(f"--start {a.start} is past the last frame of {a.input}")
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
-        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt)
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
+                                output_suffix=out.suffix.lower())
         for w in cam.warnings:
             print(f"sssi: warning: {w}", file=sys.stderr)
         t = cam.timing

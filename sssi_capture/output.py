@@ -64,7 +64,8 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     base = (out_dir / name).resolve()
     if base.parent != out_dir:
         raise OutputError(f"output name {name!r} leaves the output folder {out_dir}")
-    if not overwrite and any((out_dir / f"{name}{s}").exists() for s in (".tiff", ".fits", ".json")):
+    if not overwrite and any((out_dir / f"{name}{s}").exists() for s in (".tiff", ".tif", ".fits", ".fit", ".fts",
+                                                                          ".json")):
         raise OutputError(f"a result named {name!r} exists in {out_dir}; choose another name or ask to overwrite "
                           "(--overwrite, or overwrite=true)")
     return base
@@ -261,7 +262,8 @@ def _summary_text(sidecar: dict[str, Any]) -> str:
 
 def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: int = 32,
                  preview: bool = True, fmt: str = "tiff", camera: dict[str, Any] | None = None,
-                 start: "datetime.datetime | None" = None, row_order: str | None = None) -> dict[str, str]:
+                 start: "datetime.datetime | None" = None, row_order: str | None = None,
+                 suffix: str | None = None) -> dict[str, str]:
     """Write ``base.tiff`` (or ``base.fits``), ``base.jpg`` and ``base.json``; the sidecar goes last,
     so its presence means the result is complete. On any failure the files already written are
     removed, so a failed result leaves nothing behind.
@@ -278,7 +280,7 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
     written: list[Path] = []
     if fmt not in ("tiff", "fits"):
         raise OutputError(f"output format {fmt!r}: use 'tiff' or 'fits'")
-    paths = {fmt: f"{base}.{fmt}"}
+    paths = {fmt: f"{base}{suffix or '.' + fmt}"}  # keyed by format: .tif is a "tiff", .fit a "fits"
     try:
         exposure = sidecar.get("integrated_exposure_s")
         if fmt == "tiff":

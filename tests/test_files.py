@@ -278,6 +278,16 @@ def test_fits_in_and_out(tmp_path, bayer):
     assert abs(float(img[40:-40, 60:-60].mean()) - float(lin[0][40:-40, 60:-60].mean())) < 0.03
 
 
+def test_the_output_suffix_asked_for_is_the_one_written(burst, tmp_path, capsys):
+    from astropy.io import fits
+
+    d = jpeg_folder(burst, tmp_path / "in")
+    for out in ("a.fit", "b.fts", "c.tif"):
+        assert cli_main(["stack", str(d), "-o", str(tmp_path / out), "--no-blur"]) == 0
+        assert capsys.readouterr().out.strip() == str(tmp_path / out)
+    assert fits.getheader(tmp_path / "a.fit")["STACKCNT"] == N and tifffile.imread(tmp_path / "c.tif").ndim == 3
+
+
 def test_fits_bayer_offsets_shift_the_pattern(tmp_path):
     from sssi_capture.decode import read_fits
     from sssi_capture.frames import Layout
