@@ -31,6 +31,7 @@ def _lib():
             import exiv2
 
             exiv2.LogMsg.setLevel(exiv2.LogMsg.Level.mute)  # CR3 (BMFF) support is built into libexiv2 0.28
+            exiv2.XmpParser.initialize()  # once, before any thread (gphoto decodes on a pool) reads XMP
             _exiv2 = exiv2
     return _exiv2
 
