@@ -579,3 +579,38 @@ def test_keep_raw_interrupted_mid_burst_loses_no_frame(vcam_dir, scene, tmp_path
         assert not list((tmp_path / "cut.burst").glob(".*.part"))  # no half-written original
     finally:
         cam.close()
+
+
+@pytest.mark.slow
+def test_daemon_killed_mid_burst_with_keep_raw_keeps_every_captured_frame(tmp_path, scene, monkeypatch):
+    """SIGKILL while the daemon drives the virtual camera with keep_raw: every frame it reported
+    captured is on disk, whole (fsynced before it was deleted from the camera). The rest were never
+    deleted from the camera (the virtual camera's store dies with the process, so that part is
+    checked in-process: test_keep_raw_interrupted_mid_burst_loses_no_frame)."""
+    import time
+
+    from daemon_util import running_daemon
+
+    sc, frames = scene
+    payload = _exif_payloads(frames, 1)[0]
+    d = tmp_path / "vcam"
+    feeder = vcam.VirtualCamFeeder(d, [payload])
+    served = (d / vcam.SLOT).read_bytes()  # what every capture downloads: the payload, padded
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        c.wait_subscribed()
+        rep, _ = c.call_raw("expose", {"n_frames": 20, "name": "cut", "keep_raw": True, "blur_fill": "off"})
+        assert rep["ok"], rep
+        captured = []
+        deadline = time.monotonic() + 30
+        while len(captured) < 4 and time.monotonic() < deadline:
+            captured += [ev["data"]["seq"] for ev, _ in c.events(timeout_s=0.2) if ev["type"] == "frame_captured"]
+        proc.kill()
+        proc.wait(timeout=10)
+    assert len(captured) >= 4
+    burst = tmp_path / "out" / "cut.burst"
+    kept = sorted(p for p in burst.iterdir() if not p.name.startswith("."))
+    assert len(kept) >= len(captured)
+    for p in kept:
+        assert p.read_bytes() == served, p.name  # whole, as downloaded
+    del feeder
