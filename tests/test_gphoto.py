@@ -614,3 +614,22 @@ def test_daemon_killed_mid_burst_with_keep_raw_keeps_every_captured_frame(tmp_pa
     for p in kept:
         assert p.read_bytes() == served, p.name  # whole, as downloaded
     del feeder
+
+
+def test_stack_raw_full_decodes_the_cameras_raw_files_at_full_size(vcam_dir, scene, tmp_path):
+    """[stack] raw = "full": LibRaw's full demosaic for the camera's RAW files; the sidecar says so."""
+    from sssi_capture.capture import PipelineConfig
+    from sssi_capture.color import frame_to_linear
+    from sssi_capture.stacker import StackConfig
+
+    sc, frames = scene
+    payloads = [dng_bytes(mosaic_rggb(frame_to_linear(f))) for f in frames[:3]]
+    cam, _ = open_cam(vcam_dir, payloads)
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=3, name="full", blur_fill="off"), tmp_path,
+                           PipelineConfig(stack=StackConfig(raw="full")))
+    finally:
+        cam.close()
+    side = json.loads(open(out.paths["sidecar"]).read())
+    assert side["output"]["shape"] == [320, 480, 3] and side["stack_config"]["raw"] == "full"
+    assert cam.raw_half_size is False
