@@ -2,6 +2,7 @@
 Every write is atomic, and a result that fails to write leaves none of its files behind."""
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import re
@@ -262,7 +263,7 @@ def _summary_text(sidecar: dict[str, Any]) -> str:
 
 def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: int = 32,
                  preview: bool = True, fmt: str = "tiff", camera: dict[str, Any] | None = None,
-                 start: "datetime.datetime | None" = None, row_order: str | None = None,
+                 start: datetime.datetime | None = None, row_order: str | None = None,
                  suffix: str | None = None) -> dict[str, str]:
     """Write ``base.tiff`` (or ``base.fits``), ``base.jpg`` and ``base.json``; the sidecar goes last,
     so its presence means the result is complete. On any failure the files already written are
@@ -270,8 +271,6 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
 
     ``camera``: the first frame's camera, lens and capture time (``metadata.FileMeta.for_output``);
     ``start``: when the exposure started (UTC), where the first frame has no time of its own."""
-    import datetime
-
     from . import __version__
     from .metadata import exif_fields
 
