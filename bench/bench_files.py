@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import shutil
 import statistics
 import tempfile
 import time
@@ -79,6 +80,13 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-files-"))
+    try:
+        run(tmp, a.reps)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # ~1 GB of 24 MP results
+
+
+def run(tmp: Path, reps: int) -> None:
     src = tmp / "in"
     src.mkdir()
     burst(src)
@@ -97,7 +105,7 @@ def main() -> None:
     img = np.random.default_rng(2).random((H, W, 3), dtype=np.float32)
     side = {"frames_accepted": 4, "integrated_exposure_s": 0.04, "frames": []}
     cam = {"make": "NIKON CORPORATION", "model": "D750", "iso": 400, "datetime_original": "2026:12:12 21:00:00"}
-    for rep in range(a.reps):
+    for rep in range(reps):
         for mode in ("with_exif", "without_exif"):
             metadata.embed = real_embed if mode == "with_exif" else (lambda data, exif, xmp=None: bytes(data))
             try:
