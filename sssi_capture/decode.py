@@ -4,7 +4,6 @@ Decoders return code values plus how to linearise them; ``color.linearize`` does
 """
 from __future__ import annotations
 
-import datetime
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,8 @@ import numpy as np
 from .frames import Encoding, Layout, PixelFormat
 
 RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
-IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES
+FITS_SUFFIXES = {".fits", ".fit", ".fts"}
+IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES | FITS_SUFFIXES
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
 
 
@@ -137,74 +137,58 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
     p = Path(path)
     if p.suffix.lower() in RAW_SUFFIXES:
         return decode_raw(p, raw_half_size)
+    if p.suffix.lower() in FITS_SUFFIXES:
+        return read_fits(p)
     return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
 
 
-@dataclass
-class ExifInfo:
-    """What a camera file's EXIF says about its exposure; ``None`` where it says nothing."""
-
-    exposure_s: float | None = None
-    time_s: float | None = None  # DateTimeOriginal + SubSecTimeOriginal, seconds on the camera's clock
-    subsec: bool = False  # time_s has sub-second digits (a burst needs them)
+_BAYER = {"RGGB": Layout.BAYER_RGGB, "BGGR": Layout.BAYER_BGGR, "GRBG": Layout.BAYER_GRBG, "GBRG": Layout.BAYER_GBRG}
 
 
-def read_exif(data: bytes) -> ExifInfo:
-    """ExposureTime, DateTimeOriginal and SubSecTimeOriginal from a JPEG's EXIF block or a
-    TIFF/DNG header, with no extra dependency. Anything malformed reads as absent."""
-    if data[:4] in (b"II*\x00", b"MM\x00*"):
-        tiff = memoryview(data)
-    else:
-        i = data.find(b"Exif\x00\x00", 0, 65536)
-        if i < 0:
-            return ExifInfo()
-        tiff = memoryview(data)[i + 6:i + 6 + 65536]
-    if len(tiff) < 8:
-        return ExifInfo()
-    order = "little" if bytes(tiff[:2]) == b"II" else "big"
+def read_fits(path: str | Path) -> Decoded:
+    """A FITS frame as INDI/Ekos, ALS and Siril write them: the primary HDU (or the first image
+    extension), BZERO/BSCALE applied by astropy, a Bayer mosaic where BAYERPAT says so
+    (XBAYROFF/YBAYROFF shift the pattern), rows as stored. Integer data is linear at its bit
+    depth; float data in [0, 1] is kept, float data above 1 is taken as 16-bit counts."""
+    from astropy.io import fits
 
-    def u16(o):
-        return int.from_bytes(tiff[o:o + 2], order)
+    from .metadata import read_fits_meta
 
-    def u32(o):
-        return int.from_bytes(tiff[o:o + 4], order)
-
-    def entry(ifd, tag):
-        n = u16(ifd) if ifd + 2 <= len(tiff) else 0
-        for k in range(min(n, 512)):
-            e = ifd + 2 + 12 * k
-            if e + 12 > len(tiff):
-                return None
-            if u16(e) == tag:
-                return e
-        return None
-
-    def ascii_(e):
-        n = u32(e + 4)
-        raw = bytes(tiff[e + 8:e + 8 + n]) if n <= 4 else bytes(tiff[u32(e + 8):u32(e + 8) + n])
-        return raw.split(b"\x00")[0].decode("ascii", "replace").strip()
-
-    out = ExifInfo()
+    p = Path(path)
     try:
-        sub = entry(u32(4), 0x8769)
-        if sub is None:
-            return out
-        exif_ifd = u32(sub + 8)
-        e = entry(exif_ifd, 0x829A)
-        if e is not None:
-            off = u32(e + 8)
-            num, den = u32(off), u32(off + 4)
-            out.exposure_s = num / den if den else None
-        e = entry(exif_ifd, 0x9003)
-        if e is not None:
-            stamp = datetime.datetime.strptime(ascii_(e), "%Y:%m:%d %H:%M:%S")
-            # Naive camera-clock time: only differences between frames of one burst are used.
-            out.time_s = (stamp - datetime.datetime(1970, 1, 1)).total_seconds()
-            e = entry(exif_ifd, 0x9291)
-            digits = ascii_(e) if e is not None else ""
-            if digits.isdigit():
-                out.time_s += int(digits) / 10 ** len(digits)
-                out.subsec = True
-    except (IndexError, ValueError, OverflowError):
-        pass
-    return out
+        with fits.open(str(p), memmap=False) as hdul:
+            hdu = next((h for h in hdul if getattr(h, "is_image", False) and h.data is not None), None)
+            if hdu is None:
+                raise DecodeError(f"{p.name}: no image in this FITS file (every HDU is empty or a table)")
+            header, data = hdu.header, np.asarray(hdu.data)
+    except DecodeError:
+        raise
+    except Exception as e:  # astropy raises OSError, ValueError, VerifyError... for a broken header
+        raise DecodeError(f"{p.name}: not a readable FITS image (NAXIS/BITPIX or data unreadable: {e})") from e
+    meta = read_fits_meta(p, header)
+    if data.ndim == 3 and data.shape[0] == 3:
+        data = np.moveaxis(data, 0, -1)  # FITS colour cubes are planes (NAXIS3 = 3)
+    elif data.ndim != 2:
+        raise DecodeError(f"{p.name}: FITS image of shape {data.shape} unsupported (use 2-D frames or 3-plane colour)")
+    if data.dtype.kind == "f":
+        data = data.astype(np.float32)
+        top = float(np.nanmax(data)) if data.size else 0.0
+        if top > 1.0:
+            data = data / np.float32(65535.0)
+        data = np.nan_to_num(data, nan=0.0)
+        bits = 32
+    elif data.dtype == np.uint8:
+        bits = 8
+    elif data.dtype.kind in "ui":
+        data = np.clip(data, 0, 65535).astype(np.uint16)
+        bits = 16
+    else:
+        raise DecodeError(f"{p.name}: FITS sample type {data.dtype} unsupported")
+    if data.ndim == 3:
+        layout = Layout.RGB
+    elif meta.bayer_pattern:
+        layout = _BAYER[meta.bayer_pattern]
+    else:
+        layout = Layout.MONO
+    md = {"fits_row_order": meta.row_order or ""}  # "": a FITS frame that does not say
+    return Decoded(np.ascontiguousarray(data), PixelFormat(layout, bits), Encoding.LINEAR, md)

@@ -454,7 +454,7 @@ def _expose(c: Client, a) -> int:
     why = res["stop_reason"] if res["stop_reason"] != "complete" else "fewer frames came than were asked for"
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f" (partial: {why})" if res["partial"] else ""), file=sys.stderr)
-    print(json.dumps(res) if a.json else res["paths"]["tiff"])
+    print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
     return 0 if res["stop_reason"] == "complete" else 1
 
 
@@ -468,7 +468,7 @@ def _interrupted(c: Client, name: str | None) -> int:
             time.sleep(0.1)
         if name:
             res, _ = c.result(name)
-            print(res["paths"]["tiff"])
+            print(res["paths"].get("tiff") or res["paths"].get("fits"))
     except (DaemonError, KeyboardInterrupt):
         pass
     return 130
