@@ -42,10 +42,11 @@ def abort_with_frames_waiting(tmp: Path, runs: int = 5) -> dict:
            "ring_capacity": 32, "preview_interval_s": 1.0}
     times, waiting, stacked = [], [], []
     with running_daemon(tmp, config=cfg) as (proc, ready, c):
+        c.expose(n_frames=8, name="warmup", blur_fill="off", timeout_s=120)  # renders the camera's frame pool
         for i in range(runs):
             c.wait_subscribed()
             rep, _ = c.call_raw("expose", {"n_frames": 3000, "name": f"ab{i}"})
-            time.sleep(2.0)  # the camera outruns the stacker: the ring fills
+            time.sleep(1.5)  # the camera outruns the stacker: the ring fills at once
             t0 = time.perf_counter()
             c.call("abort")
             t1 = wait_idle(c)
@@ -78,6 +79,7 @@ def fault_matrix(tmp: Path) -> dict:
                         r0, _ = c.call_raw("expose", {"n_frames": 20, "name": "drop"})
                         collect_until(c, r0["id"])
                     c.wait_subscribed()
+                    t_sent = time.perf_counter()
                     rep, _ = c.call_raw("expose", {"n_frames": 20, "name": "hit"})
                     if kind == "hang":
                         wait_for_log(proc, f"sssi-fault: hanging at {point}")
@@ -91,7 +93,10 @@ def fault_matrix(tmp: Path) -> dict:
                     else:  # on the daemon's clock: from the event naming the fault (or, when the event
                         # channel is what failed, the last event before it) to the exposure's last event
                         named = [e for e in evs[:-1] if e["type"] == "error" and e["data"].get("stage")]
-                        ended = end["t"] - (named[0]["t"] if named else evs[-2]["t"])
+                        if named or len(evs) > 1:
+                            ended = end["t"] - (named[0]["t"] if named else evs[-2]["t"])
+                        else:  # the exposure's only event: at most the time since it was asked for
+                            ended = t1 - t_sent
                     rows[f"{point}:{kind}"] = {"ended_s": round(ended, 3), "last_event": end["type"],
                                                "stop_or_code": end["data"].get("stop_reason") or end["data"].get("code")}
             finally:

@@ -13,6 +13,7 @@ dropped), and the frames stacked so far are written out, marked partial.
 """
 from __future__ import annotations
 
+import datetime
 import errno
 import logging
 import threading
@@ -73,8 +74,12 @@ class PipelineConfig(BaseModel):
     ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
     frame_timeout_s: float = Field(10.0, gt=0, le=3600, description="no frame for this long: the camera stalled")
     preview_every_s: float = Field(0.0, ge=0, description="live preview events at most this often; 0: none")
-    drain_budget_s: float = Field(0.5, ge=0, le=60, description="after an abort, frames already captured are "
+    drain_budget_s: float = Field(0.25, ge=0, le=60, description="after an abort, frames already captured are "
                                   "stacked for at most this long; the rest are reported as dropped")
+    output_format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC + EXIF) "
+                                                   "or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
+    output_suffix: Literal[".tiff", ".tif", ".fits", ".fit", ".fts"] | None = Field(
+        None, description="the result file's suffix as asked (default .tiff / .fits)")
 
 
 @dataclass
@@ -101,24 +106,40 @@ def default_name() -> str:
 
 
 class _RawKeeper:
-    """Writes each captured frame to ``NAME.burst/`` so the burst can be replayed with ``sssi stack``."""
+    """Keeps a burst in ``NAME.burst/`` with ``burst.json`` so that ``sssi stack NAME.burst`` replays it.
 
-    def __init__(self, folder: Path, emit: Emit):
+    A camera that makes files (gphoto) writes its own bytes there, fsynced before it deletes them
+    from the camera (``Driver.keep_originals``); the keeper then only records them. Frames that
+    are buffers (machine vision, the simulated camera) are written losslessly as 16-bit or 8-bit TIFF.
+    """
+
+    def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None):
         self.folder = folder
         self.emit = emit
         self.failed: str | None = None
-        self.meta: dict[str, Any] = {"t_start_s": [], "files": []}
+        self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         folder.mkdir(parents=True, exist_ok=False)
+        self.originals = callable(getattr(driver, "keep_originals", None))
+        if self.originals:
+            driver.keep_originals(folder)
+        if driver is not None:
+            try:
+                self.meta["camera"] = getattr(driver, "name", "?")
+                self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
+            except Exception:
+                pass
 
     def keep(self, fr: Frame) -> None:
-        if self.failed or fr.metadata.get("corrupt"):
+        md = fr.metadata
+        if md.get("kept_error") and not self.failed:
+            self.failed = md["kept_error"]
+            self.emit("error", {"code": "raw_not_kept", "disk_full": "disk is full" in md["kept_error"],
+                                "message": md["kept_error"] + "; stacking goes on"})
+        if self.originals and md.get("kept_file"):
+            self._record(fr, md["kept_file"])  # the camera's own file, already on disk
             return
-        m = self.meta
-        m.setdefault("exposure_s", fr.exposure_s)
-        m.setdefault("encoding", fr.encoding.value)
-        m.setdefault("bit_depth", fr.pixel_format.bit_depth)
-        if fr.pixel_format.layout.is_bayer:
-            m.setdefault("layout", fr.pixel_format.layout.value)
+        if self.failed or md.get("corrupt") or self.originals:
+            return
         pix = fr.pixels if fr.pixels.ndim == 2 else cv2.cvtColor(fr.pixels, cv2.COLOR_RGB2BGR)
         name = f"frame_{fr.seq:05d}.tiff"
         ok, buf = cv2.imencode(".tiff", pix)
@@ -126,14 +147,30 @@ class _RawKeeper:
             if not ok:
                 raise OSError("TIFF encoding failed")
             atomic_write_bytes(self.folder / name, buf.tobytes())
-            m["t_start_s"].append(fr.t_start_s)
-            m["files"].append(name)
+            self._record(fr, name)
         except OSError as e:
             self.failed = "disk full" if e.errno == errno.ENOSPC else str(e)
             self.emit("error", {"code": "raw_not_kept", "disk_full": e.errno == errno.ENOSPC,
                                 "message": f"keeping raw frames stopped: {self.failed}; stacking goes on"})
 
-    def close(self) -> None:
+    def _record(self, fr: Frame, name: str) -> None:
+        m = self.meta
+        m.setdefault("exposure_s", fr.exposure_s)
+        if not self.originals:  # decoded buffers: how to read them back
+            m.setdefault("encoding", fr.encoding.value)
+            m.setdefault("bit_depth", fr.pixel_format.bit_depth)
+            if fr.pixel_format.layout.is_bayer:
+                m.setdefault("layout", fr.pixel_format.layout.value)
+        m["t_start_s"].append(fr.t_start_s)
+        m["exposures_s"].append(fr.exposure_s)
+        m["files"].append(name)
+
+    def close(self, driver: Driver | None = None) -> None:
+        if self.originals and driver is not None:
+            driver.keep_originals(None)
+            left = getattr(driver, "kept_on_camera", 0)
+            if left:
+                self.meta["left_on_camera"] = left
         if self.meta["files"]:
             try:
                 write_json(self.folder / "burst.json", self.meta)
@@ -208,7 +245,7 @@ class Exposure:
 
     ``emit(event_type, payload)`` receives, on the thread that calls :meth:`run`:
     exposure_started, frame_captured, frame_aligned, progress, preview (payload has ``jpeg``
-    bytes), closing, error. ``result_ready`` is the caller's to send once it has the outcome
+    bytes), closing (the blur fill starts), writing (the result is being written), error. ``result_ready`` is the caller's to send once it has the outcome
     (the daemon stores it first, so that a client reacting to the event finds the result).
     The driver must already be open.
     """
@@ -229,7 +266,9 @@ class Exposure:
         self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
         self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
-        self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit) if request.keep_raw else None
+        if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
+            driver.raw_half_size = self.cfg.stack.raw == "half"
+        self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit, driver) if request.keep_raw else None
         self.capture = _Capture(driver, request, self.ring, self.abort)
         self.stages = TwoStage(self.stacker)
         self.frames_seen = 0
@@ -240,6 +279,9 @@ class Exposure:
         self._t0 = time.monotonic()
         self.expected, self.interval_s = self._expected_frames()
         self.threads_left: list[str] = []
+        self._started_at = datetime.datetime.now(datetime.timezone.utc)
+        self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
+        self._first_frame_meta: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ the run
     def run(self) -> ExposureOutcome:
@@ -262,6 +304,8 @@ class Exposure:
                 self._end_threads()
             return self._finish()
         finally:
+            if self.keeper is not None and self.keeper.originals:
+                self.driver.keep_originals(None)  # however the exposure ended, the next one keeps nothing unasked
             if self.blur is not None and self.blur.close() is False:
                 self.threads_left.append("sssi-blurfill")
             faults.unwatch(self.abort)
@@ -376,6 +420,9 @@ class Exposure:
     def _captured(self, fr: Frame) -> None:
         self._report_drops()
         self.frames_seen += 1
+        if self._camera_meta is None and not fr.metadata.get("corrupt"):
+            self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
+            self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
         if self.keeper:
@@ -414,7 +461,7 @@ class Exposure:
     # ------------------------------------------------------------------ shutter close
     def _finish(self) -> ExposureOutcome:
         if self.keeper:
-            self.keeper.close()
+            self.keeper.close(self.driver)
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected)
         self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
@@ -422,11 +469,7 @@ class Exposure:
         result = self.stacker.finish()
         summary = self._summary(result, partial)
         if result.accepted == 0:
-            try:
-                write_json(Path(f"{self.base}.json"), {**summary, "error": "no frame was accepted",
-                                                       "frames": [r.to_dict() for r in result.reports]})
-            except OSError:
-                pass
+            # Nothing is written: a result file would make a rerun under the same name refuse.
             stage = next((e["stage"] for e in self.errors if "stage" in e), None)
             raise ExposureFailed("no frame was accepted, so there is nothing to write: " + self._rejection_hint(result),
                                  "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
@@ -434,6 +477,7 @@ class Exposure:
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
+        self._explain_fill(summary["blur_fill"])
         summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
         summary["errors"] = list(self.errors)  # and what the fill reported
         summary["timings_s"] = {"capture_and_stack": round(t_close - self._t0, 4),
@@ -448,12 +492,18 @@ class Exposure:
                        "shape": list(image.shape)},
             "frames": [r.to_dict() for r in result.reports],
         }
+        source = getattr(self.driver, "source_info", None)
+        if callable(source):
+            sidecar["input"] = source()
         if self.keeper:
             sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
-        self.emit("writing", {"name": self.name})
+        self.emit("writing", {"name": self.name, "bits": self.req.bits})
         try:
             faults.check("output_write")
-            paths = write_result(self.base, image, sidecar, bits=self.req.bits)
+            paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
+                                 camera=self._camera_meta or {}, start=self._started_at,
+                                 suffix=self.cfg.output_suffix,
+                                 row_order=self._first_frame_meta.get("fits_row_order"))
         except OSError as e:
             code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"
             raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; free space or "
@@ -488,6 +538,22 @@ class Exposure:
             self.errors.append({"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
             self.emit("error", {"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
         return image, stats
+
+    def _explain_fill(self, fill: dict[str, Any]) -> None:
+        """Make the fill's "not applied" precise: no gaps because the timing was unknown (the
+        replay fell back to its default), or because the frames really had none."""
+        from .blurfill import NO_GAPS
+
+        if fill.get("why") != NO_GAPS:
+            return
+        source = getattr(self.driver, "source_info", None)
+        timing = source().get("timing", {}) if callable(source) else {}
+        if timing.get("times") == "default" and timing.get("exposure") == "default":
+            fill["why"] = ("timing unknown (no --fps/--exposure-s, burst.json or capture times in the files): "
+                           "30 fps assumed with exposure = frame period, so no gaps; give --fps and --exposure-s")
+        elif timing.get("exposure") == "default":
+            fill["why"] = ("frames have no gaps (exposure = frame period: the files say no exposure time); "
+                           "give --exposure-s if they were shorter")
 
     def _rejection_hint(self, result: StackResult) -> str:
         if self.errors:

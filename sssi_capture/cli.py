@@ -5,8 +5,10 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from pydantic import ValidationError
+if TYPE_CHECKING:  # pydantic is imported by the commands that need it: the client verbs start faster
+    from pydantic import ValidationError
 
 
 def _die(msg: str, code: int = 2) -> None:
@@ -48,19 +50,10 @@ def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
     return "; ".join(parts)
 
 
-def _bar(done: int, total: int | None, extra: str = "") -> None:
-    if not sys.stderr.isatty():
-        return
-    if total:
-        n = int(30 * done / total)
-        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {done}/{total} {extra}   ")
-    else:
-        sys.stderr.write(f"\r{done} frames {extra}   ")
-    sys.stderr.flush()
-
-
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(a: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from .sim.scene import SimConfig
     from .sim.burst import write_burst
 
@@ -72,17 +65,22 @@ def cmd_simulate(a: argparse.Namespace) -> int:
                         seed=a.seed)
     except ValidationError as e:
         _die("bad simulation settings: " + explain(e, {}))
+    from .progress import Progress
+
     try:
-        write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: _bar(d, t, "rendered"))
+        with Progress(cfg.n_frames, quiet=a.quiet, stage="rendering") as prog:
+            write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: prog.update(d, t))
     except FileExistsError as e:
         _die(str(e))
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
     print(Path(a.out_dir).resolve())
     return 0
 
 
 # --------------------------------------------------------------------------- stack
+#: The result's format, by the -o suffix.
+OUTPUT_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".fits": "fits", ".fit": "fits", ".fts": "fits"}
+
+
 def _replay_count(cam, a: argparse.Namespace) -> int | None:
     """Frames the replay will deliver (a folder's files, a video's frame count), capped by --max-frames."""
     if cam.files:
@@ -100,6 +98,8 @@ def _replay_count(cam, a: argparse.Namespace) -> int | None:
 
 
 def cmd_stack(a: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from .capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
     from .drivers.base import CameraError
     from .drivers.fake import ReplayCamera
@@ -109,14 +109,16 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .stacker import StackConfig
 
     out = Path(a.output)
-    if out.suffix.lower() not in (".tif", ".tiff"):
-        _die(f"output {out} must end in .tiff (a linear TIFF is written, plus .jpg preview and .json sidecar)")
+    fmt = OUTPUT_SUFFIXES.get(out.suffix.lower())
+    if fmt is None:
+        _die(f"output {out} must end in .tiff (linear TIFF) or .fits (FITS); a .jpg preview and a .json sidecar "
+             "are written beside it")
     if not out.parent.exists():
         _die(f"output folder {out.parent} does not exist; create it first")
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
-                       start=a.start, max_frames=a.max_frames)
+                       start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
         safe_output_base(out.parent, name, a.overwrite)
         faults.check("driver_open")
@@ -126,7 +128,13 @@ def cmd_stack(a: argparse.Namespace) -> int:
             _die(f"--start {a.start} is past the last frame of {a.input}")
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
-        config = PipelineConfig(stack=StackConfig(model=a.model))
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
+                                output_suffix=out.suffix.lower())
+        for w in cam.warnings:
+            print(f"sssi: warning: {w}", file=sys.stderr)
+        t = cam.timing
+        if t:
+            print(f"sssi: timing from {t['times']}, exposure from {t['exposure']} ({t['fps']:g} fps)", file=sys.stderr)
     except OutputError as e:
         _die(str(e))
     except ValidationError as e:
@@ -136,20 +144,26 @@ def cmd_stack(a: argparse.Namespace) -> int:
     except Exception as e:  # a bug while opening the input: one line naming the stage
         _die(str(StageFailed("driver_open", e)), 1)
 
+    from .progress import BLUR_FILL, WRITING, Progress
+
+    prog = Progress(n_frames, quiet=a.quiet)
+
     def emit(kind: str, p: dict) -> None:
         if kind == "frame_aligned" and not p["accepted"]:
-            print(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}", file=sys.stderr)
+            prog.note(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}")
         elif kind == "progress":
-            _bar(p["frames"], n_frames, f"accepted {p['accepted']}")
+            prog.update(p["frames"], extra=f"{p['accepted']} accepted")
+        elif kind == "closing":
+            prog.stage(BLUR_FILL if p.get("blur_fill") != "off" else WRITING)
+        elif kind == "writing":
+            prog.stage(WRITING)
         elif kind == "error" and p.get("code") in ("stage_failed", "frames_not_stacked", "frame_dropped"):
-            print(f"sssi: {p['message']}", file=sys.stderr)
+            prog.note(f"sssi: {p['message']}", always=True)
 
     try:
-        with cam:
+        with cam, prog:
             outcome = Exposure(cam, req, out.parent, config, emit).run()
     except ExposureFailed as e:
-        if sys.stderr.isatty():
-            sys.stderr.write("\n")
         interrupted = e.summary.get("stop_reason") == StopReason.INTERRUPTED.value
         _die(("interrupted before any frame was stacked; nothing written" if interrupted else str(e)),
              130 if interrupted else 1)
@@ -158,8 +172,6 @@ def cmd_stack(a: argparse.Namespace) -> int:
         return 130
     except CameraError as e:
         _die(str(e))
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
     s = outcome.summary
     errs = s.get("errors") or []
     if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0] \
@@ -177,14 +189,14 @@ def cmd_stack(a: argparse.Namespace) -> int:
     if outcome.stop_reason == StopReason.INTERRUPTED:
         print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
               file=sys.stderr)
-        print(outcome.paths["tiff"])
+        print(outcome.paths[fmt])
         return 130
     if outcome.stop_reason != StopReason.COMPLETE:
         print(f"sssi: error: {errs[0]['message'] if errs else outcome.stop_reason.value}; wrote the partial result "
               f"of the {s['frames_accepted']} frames stacked before it", file=sys.stderr)
-        print(outcome.paths["tiff"])
+        print(outcome.paths[fmt])
         return 1
-    print(outcome.paths["tiff"])
+    print(outcome.paths[fmt])
     return 0
 
 
@@ -207,12 +219,49 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(a)
 
 
+EXIT_CODES = """exit codes:
+  0    done (the result's path is the last line on stdout)
+  1    failed: the camera, the daemon or a stage failed (a partial result's path is still printed)
+  2    bad usage: a wrong flag, value or setting (the message names it)
+  130  interrupted (Ctrl-C); a partial result's path is printed if one was written"""
+
+
+def _output_flags(p: argparse.ArgumentParser, default) -> None:
+    p.add_argument("-q", "--quiet", action="store_true", default=default, help="no progress output")
+    p.add_argument("-v", "--verbose", action="count", default=default,
+                   help="more log output (-v info, -vv debug); `serve -v` logs at debug")
+
+
+def _setup_logging(verbose: int) -> None:
+    if not verbose:
+        return
+    import logging
+
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("sssi")
+    root.handlers[:] = [h]
+    root.setLevel(logging.INFO if verbose == 1 else logging.DEBUG)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    p = argparse.ArgumentParser(prog="sssi", description="Synthetic Shutter Speed Imaging: hand-held long exposures.")
+    p = argparse.ArgumentParser(prog="sssi", description="Synthetic Shutter Speed Imaging: hand-held long exposures.",
+                                epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"sssi-capture {__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    _output_flags(p, argparse.SUPPRESS)
+    # The same flags after the command (`sssi stack DIR -o r.tiff -q`); SUPPRESS keeps a value given before it.
+    common = argparse.ArgumentParser(add_help=False)
+    _output_flags(common, argparse.SUPPRESS)
+    _sub = p.add_subparsers(dest="cmd", required=True)
+
+    class _Sub:  # every command gets -q and -v
+        @staticmethod
+        def add_parser(name, **kw):
+            return _sub.add_parser(name, parents=[common, *kw.pop("parents", [])], **kw)
+
+    sub = _Sub()
 
     s = sub.add_parser("simulate", help="write a simulated hand-held burst plus truth images")
     s.add_argument("out_dir")
@@ -239,13 +288,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("stack", help="stack a folder of frames or a video into a synthetic long exposure")
     s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW frames, or a video file")
-    s.add_argument("-o", "--output", required=True, help="OUT.tiff (also writes OUT.jpg and OUT.json)")
+    s.add_argument("-o", "--output", required=True,
+                   help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--model", choices=["euclidean", "affine"], default="euclidean")
     s.add_argument("--fps", type=positive_float, default=None,
-                   help="source frame rate (default: burst.json, the video, or 30)")
-    s.add_argument("--exposure-s", type=positive_float, default=None, help="exposure of each frame (default: 1/fps)")
+                   help="source frame rate (default: burst.json, the files' capture times, the video, or 30)")
+    s.add_argument("--exposure-s", type=positive_float, default=None,
+                   help="exposure of each frame (default: burst.json, the files' ExposureTime/EXPTIME, or 1/fps)")
+    s.add_argument("--raw", choices=["half", "full"], default="half",
+                   help="RAW decode: half-size (fast, default) or LibRaw's full demosaic")
     s.add_argument("--step", type=positive_int, default=1, help="use every step-th frame")
     s.add_argument("--start", type=non_negative_int, default=0, help="first frame index to use")
     s.add_argument("--max-frames", type=positive_int, default=None)
@@ -280,6 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     args = build_parser().parse_args(argv)
+    args.quiet = bool(getattr(args, "quiet", False))
+    args.verbose = int(getattr(args, "verbose", 0) or 0)
+    if args.cmd != "serve":  # the daemon logs JSON lines of its own
+        _setup_logging(args.verbose)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

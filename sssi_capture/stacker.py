@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
 from . import faults
 from .align import AFFINE, EUCLIDEAN, Aligner, AlignmentError, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16
@@ -39,6 +40,9 @@ class StackConfig(BaseModel):
     gain: float = Field(1.0, gt=0, description="output = gain x mean of accepted frames (one frame's scale)")
     bayer: str = Field("demosaic", pattern="^(demosaic|half)$",
                        description="Bayer frames: demosaic to full size, or bin each quad (half size, 4x less work)")
+    raw: str = Field("half", pattern="^(half|full)$",
+                     description="RAW files (NEF, CR2, DNG...): half-size decode (one RGB pixel per Bayer quad, fast) "
+                                 "or LibRaw's full-resolution demosaic (linear, camera white balance)")
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:

@@ -6,10 +6,8 @@ keys are configured (see ``CurveSettings``).
 from __future__ import annotations
 
 import ipaddress
-import os
-import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
@@ -20,6 +18,7 @@ from ..sim.camera import FaultPlan
 from ..ringbuffer import OverflowPolicy
 from ..sim.scene import SimConfig
 from ..stacker import StackConfig
+from .paths import default_runtime_dir  # noqa: F401  (where it used to live)
 
 
 def _default_sim() -> SimConfig:
@@ -46,18 +45,6 @@ class CurveSettings(BaseModel):
 
     server_secret_file: Path
     clients_dir: Path
-
-
-def default_runtime_dir() -> Path:
-    """Where the sockets and endpoints.json go: the directory systemd made for the service
-    (``RuntimeDirectory=`` sets ``$RUNTIME_DIRECTORY``), else ``$XDG_RUNTIME_DIR/sssi-capture-UID``."""
-    from .systemd import runtime_directory
-
-    service = runtime_directory()
-    if service is not None:
-        return service
-    base = os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
-    return Path(base) / f"sssi-capture-{os.getuid()}"
 
 
 def _is_loopback_endpoint(ep: str) -> bool:
@@ -116,7 +103,7 @@ class DaemonSettings(BaseSettings):
     preview_interval_s: float = Field(1.0, ge=0, description="0 disables live previews")
     heartbeat_s: float = Field(1.0, gt=0)
     shutdown_grace_s: float = Field(30.0, gt=0)
-    drain_budget_s: float = Field(0.5, ge=0, le=60, description="after an abort, frames already captured are "
+    drain_budget_s: float = Field(0.25, ge=0, le=60, description="after an abort, frames already captured are "
                                   "stacked for at most this long; the rest are reported as not stacked")
     fake: FakeCameraSettings = Field(default_factory=FakeCameraSettings)
     curve: CurveSettings | None = None
@@ -126,6 +113,8 @@ class DaemonSettings(BaseSettings):
                                          "made at each start (loopback only)")
     stack: StackConfig = Field(default_factory=StackConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
+    format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC profile, "
+                                            "EXIF) or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
 
     @classmethod
     def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
@@ -149,7 +138,8 @@ class DaemonSettings(BaseSettings):
     def pipeline(self) -> PipelineConfig:
         return PipelineConfig(stack=self.stack, blur=self.blur, ring_capacity=self.ring_capacity,
                               ring_policy=self.ring_policy, frame_timeout_s=self.frame_timeout_s,
-                              preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s)
+                              preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s,
+                              output_format=self.format)
 
     @model_validator(mode="after")
     def _endpoints(self) -> "DaemonSettings":

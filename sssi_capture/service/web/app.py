@@ -40,9 +40,10 @@ log = logging.getLogger("sssi.web")
 STATIC = Path(__file__).parent / "static"
 MAX_BODY_BYTES = 64 * 1024
 _FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,200}$")
-_CONTENT_TYPES = {".tiff": "image/tiff", ".tif": "image/tiff", ".fits": "application/fits", ".jpg": "image/jpeg",
-                  ".json": "application/json"}
-_RESULT_KEYS = {".tiff": "tiff", ".tif": "tiff", ".fits": "fits", ".jpg": "preview", ".json": "sidecar"}
+_CONTENT_TYPES = {".tiff": "image/tiff", ".tif": "image/tiff", ".fits": "application/fits", ".fit": "application/fits",
+                  ".fts": "application/fits", ".jpg": "image/jpeg", ".json": "application/json"}
+_RESULT_KEYS = {".tiff": "tiff", ".tif": "tiff", ".fits": "fits", ".fit": "fits", ".fts": "fits", ".jpg": "preview",
+                ".json": "sidecar"}
 _SECURITY_HEADERS = [
     (b"content-security-policy", (b"default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
                                   b"connect-src 'self'; form-action 'self'; base-uri 'none'; frame-ancestors 'none'")),
