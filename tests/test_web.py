@@ -139,6 +139,8 @@ def wait_js(d, expr: str, timeout_s: float = 30.0, what: str | None = None):
     view = d.execute_script("return JSON.stringify({url: location.href, state: window.sssiView && sssiView.state, "
                             "previews: window.sssiView && sssiView.previews.length, "
                             "message: (document.getElementById('message') || {}).textContent})")
+    view += " frames " + str(d.execute_script("return window.sssiView && [sssiView.frames.length, "
+                                             "sssiView.frames.slice(-3).map(f => f.seq), sssiView.jsErrors]"))
     raise AssertionError(f"page never showed {what or expr} within {timeout_s} s (last {last!r}; {view})")
 
 
@@ -286,9 +288,16 @@ def test_two_browsers_see_the_same_live_state(tmp_path, browsers):
                        "sssiView.previews.filter(p => p.state === 'exposing').length >= 2", what="the exposure live")
         for d in (a, b):
             wait_js(d, "document.querySelector('#result[data-name=\"watched_twice\"]')", timeout_s=60)
-        seen = [d.execute_script("return [sssiView.frames.map(f => f.seq), sssiView.progress.frames, "
-                                 "document.getElementById('result-title').textContent]") for d in (a, b)]
-        assert seen[0] == seen[1] and seen[0][0] == list(range(120)) and seen[0][1] == 120
+        res, _ = web.c.result("watched_twice")
+        n = res["summary"]["frames_accepted"] + res["summary"]["frames_rejected"]  # reported (a busy camera may drop)
+        assert n > 60
+        for d in (a, b):  # the last reports may still be on their way (they are sent every 0.1 s)
+            wait_js(d, f"sssiView.frames.length === {n} && sssiView.progress.frames === {n}", timeout_s=10,
+                    what=f"all {n} frame reports")
+        seen = [d.execute_script("return [sssiView.frames.map(f => f.seq), sssiView.progress, "
+                                 "document.getElementById('result-title').textContent, sssiView.jsErrors]")
+                for d in (a, b)]
+        assert seen[0] == seen[1] and len(seen[0][0]) == n and seen[0][3] == []
 
 
 def test_a_browser_closing_mid_exposure_is_dropped_and_the_others_go_on(tmp_path, browsers):

@@ -385,5 +385,5 @@ class Hub:
 
 def _brief_summary(s: dict[str, Any]) -> dict[str, Any]:
     keep = ("frames_seen", "frames_accepted", "frames_rejected", "rejected_by_reason", "integrated_exposure_s",
-            "blur_fill", "timings_s", "stop_reason", "partial", "errors")
+            "blur_fill", "timings_s", "stop_reason", "partial", "errors", "dropped")
     return {k: s[k] for k in keep if k in s}

@@ -7,7 +7,7 @@
   // What the page shows, also read by the tests and the benchmark.
   const view = window.sssiView = {
     state: "unknown", statesSeen: [], wsOpen: false, hello: 0, previews: [], shownSeq: -1, frames: [], progress: null,
-    exposure: null, result: null, errors: [], refused: null,
+    exposure: null, result: null, errors: [], refused: null, jsErrors: [],
   };
   let ws = null, backoff = 500, pendingPreview = null, renderQueued = false, lastPlot = 0, lastCharts = 0;
 
@@ -55,6 +55,16 @@
 
   function onBatch(items) {
     for (const m of items) {
+      try { onMessage(m); } catch (e) {  // one message the page cannot show does not lose the others
+        view.jsErrors.push(`${m.type}: ${e}`);
+        console.error(e);
+      }
+    }
+    queueRender();
+  }
+
+  function onMessage(m) {
+    {
       switch (m.type) {
         case "hello":
           view.hello += 1;
@@ -89,11 +99,10 @@
         case "result":
           showResult(m);
           loadResults();
-          message(`${m.name}: ${m.partial ? "partial result (" + m.stop_reason + ")" : "done"}`, "info");
+          message(`${m.name}: ${m.partial ? "partial result (" + why(m) + ")" : "done"}`, "info");
           break;
       }
     }
-    queueRender();
   }
 
   // The JPEG is decoded once (off the page's thread) and drawn on the picture's canvas.
@@ -289,12 +298,20 @@
     return out;
   }
 
+  // Why a result is partial: how it stopped, or (stopped as planned) the frames the camera dropped.
+  function why(r) {
+    if (r.stop_reason !== "complete") return r.stop_reason;
+    const d = (r.summary || {}).dropped || {};
+    const n = (d.ring || 0) + (d.camera || 0);
+    return n ? `${n} frame${n === 1 ? "" : "s"} dropped` : "fewer frames than asked";
+  }
+
   function showResult(r) {
     view.result = r;
     $("result").hidden = false;
     $("noresult").hidden = true;
     const s = r.summary || {};
-    $("result-title").textContent = `${r.name}: ${r.partial ? "partial (" + r.stop_reason + ")" : "complete"}` +
+    $("result-title").textContent = `${r.name}: ${r.partial ? "partial (" + why(r) + ")" : "complete"}` +
       (s.frames_accepted !== undefined ? `, ${s.frames_accepted} of ${s.frames_seen} frames stacked` : "");
     $("result").dataset.name = r.name;
     if (r.files.preview) $("result-preview").src = `/files/${encodeURIComponent(r.files.preview)}?v=${Date.now()}`;
