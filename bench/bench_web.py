@@ -166,9 +166,11 @@ def throughput(tmp: Path, pairs: int, n_frames: int) -> dict:
                         browser_cpu.append(browser_cpu_s(tmp / f"chrome-{i}") - bcpu0)
                     s = res["summary"]
                     fps[mode].append(s["frames_accepted"] / s["timings_s"]["capture_and_stack"])
-                    if d is not None:
-                        seen = d.execute_script("return sssiView.frames.length")
-                        assert seen == n_frames, f"the page saw {seen} of {n_frames} frames"
+                    if d is not None:  # it watched: the last reports come within a batch interval
+                        deadline = time.monotonic() + 5
+                        while (seen := d.execute_script("return sssiView.frames.length")) != n_frames:
+                            assert time.monotonic() < deadline, f"the page saw {seen} of {n_frames} frames"
+                            time.sleep(0.05)
                         d.quit()
                         d = None
         finally:
