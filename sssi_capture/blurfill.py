@@ -491,16 +491,28 @@ class AutoBlurFill:
     def finish(self, plain: StackResult) -> tuple[np.ndarray, dict[str, Any]]:
         t0 = time.perf_counter()
         if self._thread is not None:
-            self._q.put(None)
-            self._thread.join()
-        self._pool.shutdown(wait=True)
+            while True:  # the worker takes its end marker; once stopping, it gets a bounded wait
+                try:
+                    self._q.put(None, timeout=0.1)
+                    break
+                except queue.Full:
+                    if self._stop.is_set() and time.perf_counter() - t0 > 2.0:
+                        break
+            while self._thread.is_alive():
+                self._thread.join(0.1)
+                if self._stop.is_set() and time.perf_counter() - t0 > 2.0:
+                    self._error = self._error or TimeoutError("the blur-fill worker did not finish within 2 s of the stop")
+                    break
+        self._pool.shutdown(wait=not self._thread or not self._thread.is_alive())
         wait_s = time.perf_counter() - t0
         stats: dict[str, Any] = {"mode": "auto", "gaps": self.gaps, "worker_s": round(self.work_s, 4)}
-        if self._missed:
-            self._error = self._error or RuntimeError(f"{self._missed} frame(s) not taken while the exposure stopped")
         if self._error is not None:
             stats.update(applied=False, error=f"{type(self._error).__name__}: {self._error}",
                          why="blur fill failed; the plain aligned sum was written")
+            return plain.image, stats
+        if self._missed and self._error is None:
+            stats.update(applied=False, why=f"the exposure stopped before the fill took {self._missed} frame(s); "
+                                            "the plain aligned sum was written")
             return plain.image, stats
         if self._correction is None or len(self.times) < 2:
             if len(self.times) < 2:

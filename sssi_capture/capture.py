@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
-from .drivers.base import CameraDisconnected, CameraError, Driver
+from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
@@ -113,12 +113,12 @@ class _RawKeeper:
     are buffers (machine vision, the simulated camera) are written losslessly as 16-bit or 8-bit TIFF.
     """
 
-    def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None):
+    def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None, overwrite: bool = False):
         self.folder = folder
         self.emit = emit
         self.failed: str | None = None
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
-        folder.mkdir(parents=True, exist_ok=False)
+        folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
         self.originals = callable(getattr(driver, "keep_originals", None))
         if self.originals:
             driver.keep_originals(folder)
@@ -204,6 +204,8 @@ class _Capture:
                 frames.close()  # the driver re-queues its buffers and restores its settings
         except CameraDisconnected as e:
             self.error = (StopReason.DISCONNECTED, str(e), None)
+        except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
+            self.error = (StopReason.FAILED, str(e), None)
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -268,9 +270,10 @@ class Exposure:
         self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
-        self.keeper = _RawKeeper(Path(f"{self.base}.burst"), self.emit, driver) if request.keep_raw else None
+        self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)
+                       if request.keep_raw else None)
         self.capture = _Capture(driver, request, self.ring, self.abort)
-        self.stages = TwoStage(self.stacker)
+        self.stages = TwoStage(self.stacker, self.abort)
         self.frames_seen = 0
         self.not_stacked: list[int] = []  # seqs captured but given up on while stopping
         self._reported_drops = 0
@@ -381,6 +384,8 @@ class Exposure:
                 break
             self.frames_seen += 1
             self.not_stacked.append(fr.seq)
+            if self.keeper:
+                self.keeper.keep(fr)  # not stacked, but not lost: the kept burst has it
         if self.capture.error is not None:
             reason, message, stage = self.capture.error
             if self.stop_reason in (StopReason.COMPLETE, StopReason.ABORTED):
@@ -478,6 +483,7 @@ class Exposure:
         image, summary["blur_fill"] = self._blur_fill(result)
         self._explain_fill(summary["blur_fill"])
         summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
+        summary["partial"] = summary["partial"] or self.stop_reason != StopReason.COMPLETE
         summary["errors"] = list(self.errors)  # and what the fill reported
         summary["timings_s"] = {"capture_and_stack": round(t_close - self._t0, 4),
                                 "close": round(time.monotonic() - t_close, 4)}
@@ -524,6 +530,7 @@ class Exposure:
             image, stats = self.blur.finish(result)
         except KeyboardInterrupt:
             self.stop_reason = StopReason.INTERRUPTED
+            self.abort.set()  # the worker, if it is what holds things up, is let go
             return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
         except Exception as e:
             msg = str(StageFailed("blurfill_finish", e))

@@ -36,6 +36,8 @@ def parse_seconds(text: str, name: str = "exposure_s") -> float:
     m = _SECONDS.match(str(text))
     if not m:
         raise NotationError(f"{name}={text!r}: write seconds as 1/100, 0.01, 10ms or 2\"")
+    if m.group(1) and float(m.group(2)) == 0:
+        raise NotationError(f"{name}={text!r}: a fraction of seconds needs a denominator above 0, e.g. 1/100")
     v = float(m.group(1)) / float(m.group(2)) if m.group(1) else float(m.group(3))
     unit = (m.group(4) or "s").lower()
     v *= {"ms": 1e-3, "us": 1e-6, "µs": 1e-6}.get(unit, 1.0)
@@ -52,6 +54,8 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
     try:
         if kind == "seconds":
             if alias is not None and alias.lower() == "fps":
+                if not float(t) > 0:
+                    raise NotationError(f"fps={text!r}: must be more than 0")
                 return 1.0 / float(t)
             return parse_seconds(t, said)
         if kind == "iso":

@@ -66,7 +66,7 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     if base.parent != out_dir:
         raise OutputError(f"output name {name!r} leaves the output folder {out_dir}")
     if not overwrite and any((out_dir / f"{name}{s}").exists() for s in (".tiff", ".tif", ".fits", ".fit", ".fts",
-                                                                          ".json")):
+                                                                          ".json", ".jpg", ".burst")):
         raise OutputError(f"a result named {name!r} exists in {out_dir}; choose another name or ask to overwrite "
                           "(--overwrite, or overwrite=true)")
     return base
@@ -287,8 +287,8 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
                     "frames": sidecar.get("frames_accepted")}
             exif = exif_fields(camera, exposure, start, f"sssi-capture {__version__}")
             xmp = {"Xmp.dc.description": _summary_text(sidecar), "Xmp.xmp.CreatorTool": f"sssi-capture {__version__}"}
-            written.append(Path(paths["tiff"]))
             write_tiff(Path(paths["tiff"]), image, bits, desc, exif, xmp)
+            written.append(Path(paths["tiff"]))  # after the (atomic) write: a failed one leaves an old result
         else:
             start_utc = None
             if camera.get("datetime_original"):
@@ -303,15 +303,15 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
                 start_utc = t.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
             elif start is not None:
                 start_utc = start.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
-            written.append(Path(paths["fits"]))
             atomic_write_bytes(Path(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order))
+            written.append(Path(paths["fits"]))
         if preview:
-            written.append(Path(f"{base}.jpg"))
             paths["preview"] = str(write_preview(Path(f"{base}.jpg"), image,
                                                  orientation=camera.get("orientation") if fmt == "tiff" else None))
+            written.append(Path(f"{base}.jpg"))
         paths["sidecar"] = f"{base}.json"
-        written.append(Path(paths["sidecar"]))
         write_json(Path(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt})
+        written.append(Path(paths["sidecar"]))
     except BaseException:
         for p in written:
             try:

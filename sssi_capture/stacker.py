@@ -350,8 +350,12 @@ class TwoStage:
     :class:`~sssi_capture.frames.StageFailed` naming it.
     """
 
-    def __init__(self, stacker: IncrementalStacker):
+    def __init__(self, stacker: IncrementalStacker, abort: threading.Event | None = None, stop_grace_s: float = 2.0):
         self.stacker = stacker
+        # Once the exposure is stopping, a registration that has not returned within the grace is
+        # given up on (its thread is left, and reported), so the stop is bounded whatever hangs.
+        self._abort = abort or threading.Event()
+        self._grace_s = stop_grace_s
         # Unbounded, but never holding more than the two frames in flight: stream() keeps count,
         # so neither thread can block the other on a full queue.
         self._in: queue.SimpleQueue = queue.SimpleQueue()
@@ -406,6 +410,7 @@ class TwoStage:
             self.close()
 
     def _commit_next(self) -> FrameReport:
+        stopping_since = None
         while True:
             try:
                 item = self._out.get(timeout=0.1)  # a timeout, so Ctrl-C is seen on the main thread
@@ -413,6 +418,11 @@ class TwoStage:
             except queue.Empty:
                 if not self._thread.is_alive():
                     raise StageFailed("registration", RuntimeError("the registration thread ended")) from None
+                if self._abort.is_set():
+                    stopping_since = stopping_since or time.monotonic()
+                    if time.monotonic() - stopping_since > self._grace_s:
+                        raise StageFailed("registration", TimeoutError(
+                            f"no answer {self._grace_s:g} s after the stop; the frame is given up")) from None
         if isinstance(item, StageFailed):
             raise item
         try:

@@ -27,8 +27,9 @@ def hang_guard():
     faults.configure("")
 
 
-def pipeline_threads() -> set[str]:
-    return {t.name for t in threading.enumerate() if t.name.startswith("sssi")}
+def pipeline_threads() -> set[threading.Thread]:
+    """The pipeline's threads (objects, not names: a leaked one is never hidden by a namesake)."""
+    return {t for t in threading.enumerate() if t.name.startswith("sssi")}
 
 
 def fast_camera(**sim) -> SyntheticCamera:

@@ -13,6 +13,9 @@ from test_drivers import BurstThread, interrupt_and_join
 
 SMALL = {"width": 160, "height": 120, "color": True, "sprite": True, "rotator": True, "exposure_s": 0.005,
          "interval_s": 0.01}
+# Where a test asserts that nothing was dropped, a pace a loaded CI machine keeps with room to spare
+# (the rate the camera reaches is bench_cli.py's to measure, not a test's).
+GENTLE = {**SMALL, "exposure_s": 0.02, "interval_s": 0.04}
 
 
 def _threads():
@@ -20,18 +23,18 @@ def _threads():
 
 
 def test_realtime_frames_are_the_fast_renderers_at_the_cameras_times_and_no_thread_is_left():
-    cam = SyntheticCamera(sim=SMALL, realtime=True)
+    cam = SyntheticCamera(sim=GENTLE, realtime=True)
     before = _threads()
     with cam:
         got = list(cam.frames(n_frames=20))
     assert _threads() == before
     assert [f.seq for f in got] == list(range(20))
-    assert np.allclose([f.t_start_s for f in got], [k * 0.01 for k in range(20)])
+    assert np.allclose([f.t_start_s for f in got], [k * 0.04 for k in range(20)])
     assert all(f.metadata["render"] == "fast" for f in got)
     assert cam.stats.dropped == 0
     # Frames differ (fresh noise, moving things), and look like the exact renderer's on average.
     assert not np.array_equal(got[0].pixels, got[1].pixels)
-    exact = Scene(SimConfig(**SMALL, n_frames=20)).frame(3).pixels.astype(np.float64)
+    exact = Scene(SimConfig(**GENTLE, n_frames=20)).frame(3).pixels.astype(np.float64)
     assert abs(got[3].pixels.mean() - exact.mean()) < 2.0
     assert np.abs(got[3].pixels.astype(np.float64) - exact).mean() < 6.0  # same pose: only noise differs
 
@@ -100,11 +103,11 @@ def test_a_realtime_pool_that_falls_behind_still_fills_in_order(monkeypatch):
     real = Scene.fast_frame
 
     def slow(self, k):
-        time.sleep(0.03)
+        time.sleep(0.12)  # 3 frame intervals
         return real(self, k)
 
     monkeypatch.setattr(Scene, "fast_frame", slow)
-    cam = SyntheticCamera(sim=SMALL, realtime=True, prerender=8)
+    cam = SyntheticCamera(sim=GENTLE, realtime=True, prerender=8)
     with cam:
         got = list(cam.frames(n_frames=12))
         assert cam.stats.dropped_reasons.get("render_behind", 0) > 0

@@ -213,6 +213,7 @@ class DriverBase:
         ``exposure_s`` and ``interval_s`` set the burst's exposure and frame interval first.
         """
         self._interrupt.clear()  # a new burst: an interrupt() of the one before is spent
+        self.stats = DriverStats()  # drops are counted per burst (the sidecar reports this burst's)
         return self._frames(n_frames, total_s, exposure_s, interval_s)
 
     def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:

@@ -219,7 +219,11 @@ class Daemon:
         from . import systemd
 
         systemd.stopping("stopping")
-        self._drop_camera()
+        stuck = self.worker is not None and self.worker.is_alive()
+        if stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
+            log.error("exposure still running at shutdown; leaving it", extra={"fields": {"name": self.current_name}})
+        else:
+            self._drop_camera()
         try:
             (self.s.runtime_dir / "endpoints.json").unlink(missing_ok=True)
             if self.s.pid_file:
@@ -230,7 +234,10 @@ class Daemon:
             self.auth.stop()
         for sock in (self.cmd, self.pub, self.pull):
             sock.close(0)
-        self.ctx.term()
+        if stuck:
+            self.ctx.destroy(linger=0)  # term() would wait for the stuck worker's socket forever
+        else:
+            self.ctx.term()
         log.info("stopped")
 
     # ------------------------------------------------------------------ events

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -48,3 +49,4 @@ def run_demo(a) -> int:
         if proc.poll() is None:
             proc.terminate()
             proc.wait(timeout=30)
+        shutil.rmtree(rt, ignore_errors=True)  # the demo daemon's sockets
