@@ -8,6 +8,17 @@ new frame costs one small warp and one small matrix product per iteration.
 Coordinates are taken about the image centre, which makes the translation scale
 exactly with an INTER_AREA downsampling by an integer factor, and keeps the
 rotation and translation parameters well conditioned.
+
+Models: euclidean (shift and roll), affine, and homography (a hand-held wide-angle
+camera also pitches and yaws; the two perspective parameters are taken on coordinates
+scaled by the level's half width, so that all eight are of one size).
+
+Moving content: where the converged fit leaves more outliers than noise explains, the
+level is refitted by iteratively reweighted least squares (Tukey's biweight on the
+residual, scale from its lower quartile, which survives 75 % contamination; weights
+recomputed at the start of each finer level and once more at its convergence), so
+the background decides and moving things do not. A burst without moving content never
+takes that path: its result is the plain least-squares one, bit for bit.
 """
 from __future__ import annotations
 
@@ -19,15 +30,45 @@ import numpy as np
 
 EUCLIDEAN = "euclidean"
 AFFINE = "affine"
+HOMOGRAPHY = "homography"
+MODELS = (EUCLIDEAN, AFFINE, HOMOGRAPHY)  # simplest first
+N_PARAMS = {EUCLIDEAN: 3, AFFINE: 6, HOMOGRAPHY: 8}
+
+#: Tukey's biweight constant (95 % efficiency on Gaussian noise), in robust standard deviations.
+TUKEY_C = 4.685
+#: Moving things come in blobs, and inside a blob many residuals are small (flat parts, slow
+#: parts, smooth non-rigid flow: measured, two thirds of a water patch kept weight > 0.5 from
+#: Tukey alone, and pulled the fit 1.5 px). So a point also loses weight by the share of its
+#: neighbourhood whose residual is beyond CLUSTER_SIGMAS: full weight up to CLUSTER_LOW, none
+#: from CLUSTER_HIGH. Noise outliers are isolated and stay well below CLUSTER_LOW.
+CLUSTER_SIGMAS = 2.5
+CLUSTER_LOW = 0.05
+CLUSTER_HIGH = 0.2
+#: The gate: a plain fit, at the coarsest level or converged at the finest, with more than
+#: OUTLIER_GATE of its points inside blobs of residuals beyond GATE_SIGMAS (neighbourhood
+#: share above CLUSTER_HIGH) is refitted with weights. Measured at 1080p: static bursts
+#: 0.03-0.8 % (bright, noisier texture), half the frame moving 24-33 %. The middle levels,
+#: left at a coarser tolerance, show their residual misregistration as blobs (up to 2.8 %
+#: on static bursts), so they are not asked.
+GATE_SIGMAS = 3.0
+OUTLIER_GATE = 0.02
+ROUNDS = (2, 0, 1)
+_Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
+# The same, on the residual quantised to 255 steps of TUKEY_C sigmas (see Aligner._weights).
+_CLUSTER_Q = int(255 * CLUSTER_SIGMAS / TUKEY_C)
+_GATE_Q = int(255 * GATE_SIGMAS / TUKEY_C)
+_HIGH_Q = int(255 * CLUSTER_HIGH)
+_TUKEY_LUT = np.square(np.clip(1.0 - np.square(np.arange(256) / 255.0), 0, 1)).astype(np.float32)
+_BLOB_LUT = np.clip((CLUSTER_HIGH - np.arange(256) / 255.0) / (CLUSTER_HIGH - CLUSTER_LOW), 0, 1).astype(np.float32)
 
 
 @dataclass
 class AlignResult:
     """Where a frame sits relative to the reference.
 
-    ``matrix`` (2x3, full resolution) maps reference pixel coordinates to frame
-    pixel coordinates; ``warpAffine(frame, matrix, WARP_INVERSE_MAP)`` brings the
-    frame into the reference view.
+    ``matrix`` (full resolution; 2x3 for euclidean and affine, 3x3 for a homography) maps
+    reference pixel coordinates to frame pixel coordinates; ``warpAffine`` (or
+    ``warpPerspective``) of the frame with ``WARP_INVERSE_MAP`` brings it into the reference view.
     """
 
     matrix: np.ndarray
@@ -36,6 +77,8 @@ class AlignResult:
     shift_px: float
     rotation_deg: float
     seed: np.ndarray  # centred working-scale 3x3, to start the next frame's search from
+    downweighted_fraction: float = 0.0  # finest level's points given weight < 0.5 (0: plain least squares)
+    model: str = EUCLIDEAN
 
 
 def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
@@ -65,6 +108,8 @@ class _Level:
         self.shape = ref.shape
         h, w = ref.shape
         self.center = np.array([(w - 1) / 2, (h - 1) / 2])
+        self.projective = model == HOMOGRAPHY
+        self.persp_scale = float(max(self.center))  # perspective parameters are per this many px
         gx = cv2.Sobel(ref, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
         gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
         # A border band is left out so that small shifts never read outside the frame.
@@ -96,8 +141,13 @@ class _Level:
         xx, yy = self.px - self.center[0], self.py - self.center[1]
         if model == EUCLIDEAN:
             sd = np.stack([gxs, gys, -yy * gxs + xx * gys], axis=1)
-        else:
+        elif model == AFFINE:
             sd = np.stack([gxs, gys, xx * gxs, yy * gxs, xx * gys, yy * gys], axis=1)
+        else:
+            radial = xx * gxs + yy * gys
+            s = np.float32(1.0 / self.persp_scale)
+            sd = np.stack([gxs, gys, xx * gxs, yy * gxs, xx * gys, yy * gys,
+                           -(xx * s) * radial, -(yy * s) * radial], axis=1)
         self.sd = np.ascontiguousarray(sd, dtype=np.float32)
         self.sd_t = np.ascontiguousarray(self.sd.T)
         self.ref = ref[ys, xs].astype(np.float32)
@@ -109,6 +159,21 @@ class _Level:
         self.n = self.ref.size
         # Per-iteration scratch, so the hot loop allocates nothing.
         self.err_buf = np.empty(self.n, np.float32)
+        self.tmp_buf = np.empty(self.n, np.float32)
+        self.sub = max(1, self.n // 16384)  # every sub-th point is enough for the residual's scale
+        # The weighted Hessian only sets the step size (the answer is where the weighted gradient,
+        # over every point, vanishes), so ~30k points of it are enough: 4-5x cheaper at 1080p.
+        self.hsub = max(1, self.n // 30000)
+        self.sd_t_h = np.ascontiguousarray(self.sd_t[:, ::self.hsub])
+        k = max(5, min(h, w) // 30) | 1  # neighbourhood for the outlier share: ~1/30 of the short side
+        self.ksize = (k, k)
+        self.q_buf = np.empty((self.n, 1), np.uint8)
+        if self.rect is None:
+            self._ys, self._xs = ys, xs
+            self._canvas = np.zeros((h, w), np.uint8)
+            cover = np.zeros((h, w), np.float32)
+            cover[ys, xs] = 1.0
+            self._cover = np.maximum(cv2.blur(cover, self.ksize)[ys, xs], 1e-6)
         if self.rect is None:  # a point subset is sampled through coordinate maps (remap)
             # remap's maps are at most 32767 wide, so the point list is laid out in rows of 1024.
             self._rows = -(-self.n // 1024)
@@ -119,7 +184,9 @@ class _Level:
             self.map_y = np.empty(self._rows * 1024, np.float32)
 
     def sample(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
-        """``img`` at the reference points mapped through the 2x3 pixel map ``mp`` (NaN outside)."""
+        """``img`` at the reference points mapped through the pixel map ``mp`` (NaN outside)."""
+        if self.projective:
+            return self._sample_projective(img, mp)
         if self.rect is not None:
             x0, y0, w, h = self.rect
             m = np.array([[mp[0, 0], mp[0, 1], mp[0, 0] * x0 + mp[0, 1] * y0 + mp[0, 2]],
@@ -138,8 +205,41 @@ class _Level:
                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
         return out.reshape(-1)[:self.n]
 
+    def _sample_projective(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
+        if self.rect is not None:
+            x0, y0, w, h = self.rect
+            t = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+            return cv2.warpPerspective(img, mp @ t, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).reshape(-1)
+        den = self._px * np.float32(mp[2, 0]) + self._py * np.float32(mp[2, 1]) + np.float32(mp[2, 2])
+        mx = (self._px * np.float32(mp[0, 0]) + self._py * np.float32(mp[0, 1]) + np.float32(mp[0, 2])) / den
+        my = (self._px * np.float32(mp[1, 0]) + self._py * np.float32(mp[1, 1]) + np.float32(mp[1, 2])) / den
+        out = cv2.remap(img, mx.reshape(self._rows, 1024), my.reshape(self._rows, 1024), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+        return out.reshape(-1)[:self.n]
 
-def _delta_matrix(dp: np.ndarray, model: str) -> np.ndarray:
+    def neighbourhood_share(self, flags: np.ndarray) -> np.ndarray:
+        """For each point, the share (0-255, uint8) of its neighbourhood's points whose ``flags``
+        (uint8, 0 or 255) are set."""
+        if self.rect is not None:
+            _, _, w, h = self.rect
+            return cv2.blur(flags.reshape(h, w), self.ksize, borderType=cv2.BORDER_REFLECT).reshape(-1, 1)
+        self._canvas[self._ys, self._xs] = flags.reshape(-1)
+        share = cv2.blur(self._canvas.astype(np.float32), self.ksize)[self._ys, self._xs] / self._cover
+        return np.clip(share + 0.5, 0, 255).astype(np.uint8).reshape(-1, 1)
+
+    def corners_inside(self, mp: np.ndarray) -> bool:
+        """The points' bounding box, mapped through ``mp``, lies inside the level's image."""
+        inside = mp[:2] @ self.bbox
+        if self.projective:
+            wz = mp[2] @ self.bbox
+            if wz.min() <= 0:
+                return False
+            inside = inside / wz
+        return bool(inside.min() >= 0 and inside[0].max() <= self.shape[1] - 1 and inside[1].max() <= self.shape[0] - 1)
+
+
+def _delta_matrix(dp: np.ndarray, model: str, persp_scale: float = 1.0) -> np.ndarray:
     m = np.eye(3)
     if model == EUCLIDEAN:
         c, s = math.cos(dp[2]), math.sin(dp[2])
@@ -148,7 +248,33 @@ def _delta_matrix(dp: np.ndarray, model: str) -> np.ndarray:
     else:
         m[0, :] = [1 + dp[2], dp[3], dp[0]]
         m[1, :] = [dp[4], 1 + dp[5], dp[1]]
+        if model == HOMOGRAPHY:
+            m[2, :2] = dp[6] / persp_scale, dp[7] / persp_scale
     return m
+
+
+def _rescale(m: np.ndarray, k: float, projective: bool) -> np.ndarray:
+    """A centred map on a grid ``k`` times finer (in place): translation times k, perspective row over k."""
+    m[:2, 2] *= k
+    if projective:
+        m[2, :2] /= k
+    return m
+
+
+def _robust_sigma(err: np.ndarray, step: int) -> float:
+    """Noise level of the residual from its lower quartile (a subsample is enough)."""
+    a = np.abs(err[::step])
+    k = a.size // 4
+    return float(np.partition(a, k)[k]) * _Q25_TO_SIGMA + 1e-12
+
+
+def project(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Where the 2x3 or 3x3 map ``m`` sends the points ``pts`` (3xN homogeneous); 2xN."""
+    m = np.asarray(m, float)
+    out = m[:2] @ pts
+    if m.shape[0] == 3 and (m[2, 0] or m[2, 1] or m[2, 2] != 1):
+        out = out / (m[2] @ pts)
+    return out
 
 
 def _centered_to_pixels(m: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -171,20 +297,24 @@ class Aligner:
         Full-resolution pixels per working pixel.
     full_shape : (h, w)
         Full-resolution size of the frames.
-    model : {"euclidean", "affine"}
+    model : {"euclidean", "affine", "homography"}
     levels : int
         Pyramid levels above the working scale (each halves the size).
     max_shift_px : float
         Search range at full resolution; beyond it the frame is rejected.
+    robust : bool
+        Refit with robust weights where the plain fit leaves outliers (moving content).
     """
 
     def __init__(self, reference_small: np.ndarray, factor: int, full_shape: tuple[int, int],
                  model: str = EUCLIDEAN, levels: int | None = None, max_shift_px: float | None = None,
                  iterations: tuple[int, int] = (30, 10), eps: float = 1e-2, eps_coarse: float = 0.1,
-                 max_points: int | None = None):
-        if model not in (EUCLIDEAN, AFFINE):
-            raise ValueError(f"alignment model {model!r} unknown; use 'euclidean' or 'affine'")
+                 max_points: int | None = None, robust: bool = True):
+        if model not in MODELS:
+            raise ValueError(f"alignment model {model!r} unknown; use 'euclidean', 'affine' or 'homography'")
         self.model = model
+        self.projective = model == HOMOGRAPHY
+        self.robust = robust
         self.factor = factor
         self.full_shape = full_shape
         h, w = reference_small.shape
@@ -217,70 +347,222 @@ class Aligner:
         m = np.eye(3) if init is None else init.copy()
         scale = 2.0 ** (n - 1)
         m[:2, 2] /= scale
+        if self.projective:
+            m[2, :2] *= scale
         if init is None:
             # Coarsest level: phase correlation gives the translation to start from.
             (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
             m[:2, 2] = [dx, dy]
         total_it = 0
         corr = 0.0
+        weighted = False  # once moving content was found, finer levels start weighted
+        down = 0.0
         for li in range(n - 1, -1, -1):
             lvl = self.levels[li]
             img = pyr[li]
             max_it = self.iterations[0] if li == n - 1 else self.iterations[1]
-            for _ in range(max_it):
-                total_it += 1
-                mp = _centered_to_pixels(m, lvl.center)
-                v = lvl.sample(img, mp)
-                hess, rmu, rsig, nv, err = lvl.hessian, lvl.ref_mean, lvl.ref_std, lvl.n, lvl.err_buf
-                inside = mp[:2] @ lvl.bbox
-                fully_inside = (inside.min() >= 0 and inside[0].max() <= lvl.shape[1] - 1
-                                and inside[1].max() <= lvl.shape[0] - 1)
-                bad = None if fully_inside else np.flatnonzero(np.isnan(v))
-                if bad is not None and bad.size:
-                    # Points mapped outside the frame drop out. Their share is taken off the
-                    # precomputed sums rather than compacting every array: cheap when few are out.
-                    nv = lvl.n - bad.size
-                    if nv < 0.3 * lvl.n:
-                        raise AlignmentError("divergence", "the estimate left the frame (less than 30% overlap)")
-                    v[bad] = 0.0
-                    sdb, refb = lvl.sd[bad], lvl.ref[bad].astype(np.float64)
-                    hess = hess - (sdb.T @ sdb).astype(np.float64)
-                    rmu = (lvl.ref_sum - refb.sum()) / nv
-                    rsig = math.sqrt(max((lvl.ref_sq - float(refb @ refb)) / nv - rmu * rmu, 0.0)) + 1e-12
-                # Photometric normalisation: gain and offset changes must not look like motion.
+            eps = self.eps if li == 0 else self.eps_coarse
+            # Reweighting rounds after the first weighted fit: more where the level is small.
+            rounds = ROUNDS[0] if li == n - 1 else (ROUNDS[2] if li == 0 else ROUNDS[1])
+            if not weighted:
+                m, it, corr = self._plain(lvl, img, m, max_it, eps)
+                total_it += it
+                asked = self.robust and li in (0, n - 1)
+                if not asked or self._outlier_fraction(lvl) <= OUTLIER_GATE:
+                    if li > 0:
+                        _rescale(m, 2.0, self.projective)
+                    continue
+                weighted = True
+                w = self._weights(lvl, lvl.err_buf, self._last_bad)
+            else:
+                w = None  # from the first residual at this level
+            for r in range(rounds + 1):
+                m, it, corr, w = self._weighted(lvl, img, m, max_it, eps, w)
+                total_it += it
+                if r < rounds:
+                    w = self._weights(lvl, lvl.err_buf, self._last_bad)
+            if li == 0:
+                down = w.down
+            if li > 0:
+                _rescale(m, 2.0, self.projective)
+        full = self.to_full(m)
+        if self.projective:
+            c = np.array([*self.full_center, 1.0])
+            shift = float(np.hypot(*(project(full, c[:, None])[:, 0] - self.full_center)))
+        else:
+            shift = float(math.hypot(*(full[:2, 2] - (np.eye(2) - full[:2, :2]) @ self.full_center)))
+        rot = math.degrees(math.atan2(full[1, 0], full[0, 0]))
+        return AlignResult(matrix=(full if self.projective else full[:2]).copy(), correlation=corr,
+                           iterations=total_it, shift_px=shift, rotation_deg=rot, seed=m,
+                           downweighted_fraction=down, model=self.model)
+
+    # --- one level's fit ------------------------------------------------------------------
+    def _plain(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float):
+        """Least squares with the precomputed Hessian; leaves the last residual in ``lvl.err_buf``."""
+        corr = 0.0
+        it = 0
+        self._last_bad = None
+        for _ in range(max_it):
+            it += 1
+            mp = _centered_to_pixels(m, lvl.center)
+            v = lvl.sample(img, mp)
+            hess, rmu, rsig, nv, err = lvl.hessian, lvl.ref_mean, lvl.ref_std, lvl.n, lvl.err_buf
+            bad = None if lvl.corners_inside(mp) else np.flatnonzero(np.isnan(v))
+            if bad is not None and bad.size:
+                # Points mapped outside the frame drop out. Their share is taken off the
+                # precomputed sums rather than compacting every array: cheap when few are out.
+                nv = lvl.n - bad.size
+                if nv < 0.3 * lvl.n:
+                    raise AlignmentError("divergence", "the estimate left the frame (less than 30% overlap)")
+                v[bad] = 0.0
+                sdb, refb = lvl.sd[bad], lvl.ref[bad].astype(np.float64)
+                hess = hess - (sdb.T @ sdb).astype(np.float64)
+                rmu = (lvl.ref_sum - refb.sum()) / nv
+                rsig = math.sqrt(max((lvl.ref_sq - float(refb @ refb)) / nv - rmu * rmu, 0.0)) + 1e-12
+            # Photometric normalisation: gain and offset changes must not look like motion.
+            mu = float(v.sum(dtype=np.float64)) / nv
+            sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
+            gain = rsig / sig
+            np.multiply(v, gain, out=err)
+            err += rmu - mu * gain
+            err -= lvl.ref
+            if bad is not None and bad.size:
+                err[bad] = 0.0
+            self._last_bad = bad if bad is not None and bad.size else None
+            corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
+            # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
+            # Hessian; this picks the smallest update instead of failing.
+            ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
+            dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (lvl.sd_t @ err).astype(np.float64))
+            m = self._update(m, dp, lvl)
+            if self._step(dp, lvl) < eps:
+                break
+        return m, it, corr
+
+    def _weighted(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
+                  w: "_Weights | None"):
+        """Weighted least squares (weights fixed for the round); ``w`` None: from the first residual."""
+        corr = 0.0
+        it = 0
+        ref, tmp, err = lvl.ref, lvl.tmp_buf, lvl.err_buf
+        ref2, err2 = ref.reshape(-1, 1), err.reshape(-1, 1)
+        for _ in range(max_it):
+            it += 1
+            mp = _centered_to_pixels(m, lvl.center)
+            v = lvl.sample(img, mp)
+            bad = None if lvl.corners_inside(mp) else np.flatnonzero(np.isnan(v))
+            if bad is not None and bad.size:
+                if lvl.n - bad.size < 0.3 * lvl.n:
+                    raise AlignmentError("divergence", "the estimate left the frame (less than 30% overlap)")
+                v[bad] = 0.0
+            else:
+                bad = None
+            self._last_bad = bad
+            v2 = v.reshape(-1, 1)
+            if w is None:
+                # The first residual at this level, normalised without weights, picks them.
+                nv = lvl.n - (0 if bad is None else bad.size)
+                refs = lvl.ref_sum - (0.0 if bad is None else float(ref[bad].sum(dtype=np.float64)))
+                refq = lvl.ref_sq - (0.0 if bad is None else float(np.dot(ref[bad], ref[bad])))
+                rmu = refs / nv
+                rsig = math.sqrt(max(refq / nv - rmu * rmu, 0.0)) + 1e-12
                 mu = float(v.sum(dtype=np.float64)) / nv
                 sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
-                gain = rsig / sig
-                np.multiply(v, gain, out=err)
-                err += rmu - mu * gain
-                err -= lvl.ref
-                if bad is not None and bad.size:
+                cv2.addWeighted(v2, rsig / sig, ref2, -1.0, rmu - mu * rsig / sig, dst=err2)
+                if bad is not None:
                     err[bad] = 0.0
-                corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
-                # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
-                # Hessian; this picks the smallest update instead of failing.
-                ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
-                dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (lvl.sd_t @ err).astype(np.float64))
-                m = m @ np.linalg.inv(_delta_matrix(dp, self.model))
-                if not np.all(np.isfinite(m)):
-                    raise AlignmentError("divergence", "the estimate did not converge (non-finite)")
-                step = abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
-                                                  np.abs(dp[2:]).sum() * min(lvl.shape))
-                if step < (self.eps if li == 0 else self.eps_coarse):
-                    break
-            if li > 0:
-                m[:2, 2] *= 2.0
-        full = self.to_full(m)
-        shift = float(math.hypot(*(full[:2, 2] - (np.eye(2) - full[:2, :2]) @ self.full_center)))
-        rot = math.degrees(math.atan2(full[1, 0], full[0, 0]))
-        return AlignResult(matrix=full[:2].copy(), correlation=corr, iterations=total_it,
-                           shift_px=shift, rotation_deg=rot, seed=m)
+                w = self._weights(lvl, err, bad)
+            hess, wsum, rs, rq = w.hess, w.wsum, w.rsum, w.rsq
+            if bad is not None:
+                # Points that left the frame since the weights were set drop out of the sums.
+                wb = w.w[bad]
+                sdb, refb = lvl.sd[bad], ref[bad]
+                hess = hess - ((sdb * wb[:, None]).T @ sdb).astype(np.float64)
+                wsum -= float(wb.sum(dtype=np.float64))
+                rs -= float(np.dot(wb, refb))
+                rq -= float(np.dot(wb * refb, refb))
+                if wsum <= 1e-6 * w.wsum:
+                    raise AlignmentError("divergence", "the estimate left the frame (no weighted overlap)")
+            rmu = rs / wsum
+            rsig = math.sqrt(max(rq / wsum - rmu * rmu, 0.0)) + 1e-12
+            np.multiply(w.w, v, out=tmp)
+            mu = float(np.dot(w.w, v)) / wsum
+            sig = math.sqrt(max(float(np.dot(tmp, v)) / wsum - mu * mu, 0.0)) + 1e-12
+            gain = rsig / sig
+            cv2.addWeighted(v2, gain, ref2, -1.0, rmu - mu * gain, dst=err2)  # err = gain v + offset - ref
+            if bad is not None:
+                err[bad] = 0.0
+            np.multiply(w.w, err, out=tmp)
+            corr = 1.0 - float(np.dot(tmp, err)) / wsum / (2 * rsig * rsig)
+            ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
+            dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (lvl.sd_t @ tmp).astype(np.float64))
+            m = self._update(m, dp, lvl)
+            if self._step(dp, lvl) < eps:
+                break
+        return m, it, corr, w
+
+    def _quantised(self, lvl: _Level, err: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
+        """|residual| / (TUKEY_C x robust sigma) in 255 steps (uint8, 255 at and beyond)."""
+        valid = err if bad is None else np.delete(err, bad)
+        sigma = _robust_sigma(valid, lvl.sub)
+        return cv2.convertScaleAbs(err.reshape(-1, 1), dst=lvl.q_buf, alpha=255.0 / (TUKEY_C * sigma))
+
+    def _weights(self, lvl: _Level, err: np.ndarray, bad: np.ndarray | None) -> "_Weights":
+        """Robust weights of a residual (Tukey's, times the blob term), and the weighted Hessian
+        and reference sums they give. Done on the residual quantised to 8 bits, through lookup
+        tables: a few fast passes instead of a dozen float ones."""
+        q = self._quantised(lvl, err, bad)
+        _, flags = cv2.threshold(q, _CLUSTER_Q, 255, cv2.THRESH_BINARY)
+        share = lvl.neighbourhood_share(flags)
+        w = cv2.multiply(cv2.LUT(q, _TUKEY_LUT), cv2.LUT(share, _BLOB_LUT)).reshape(-1)
+        if bad is not None:
+            w[bad] = 0.0
+        s = lvl.hsub
+        hess = ((lvl.sd_t_h * w[::s]) @ lvl.sd_t_h.T).astype(np.float64) * s
+        wr = np.multiply(w, lvl.ref, out=lvl.tmp_buf)
+        nvalid = lvl.n - (0 if bad is None else bad.size)
+        down = (np.count_nonzero(w < 0.5) - (0 if bad is None else bad.size)) / max(1, nvalid)
+        return _Weights(w, float(np.sum(w, dtype=np.float64)), hess, float(np.sum(wr, dtype=np.float64)),
+                        float(np.dot(wr, lvl.ref)), float(down))
+
+    def _outlier_fraction(self, lvl: _Level) -> float:
+        """Share of the last residual's points that sit in outlier blobs."""
+        q = self._quantised(lvl, lvl.err_buf, self._last_bad)
+        _, flags = cv2.threshold(q, _GATE_Q, 255, cv2.THRESH_BINARY)
+        share = lvl.neighbourhood_share(flags)
+        return float(np.count_nonzero(share > _HIGH_Q)) / lvl.n
+
+    def _update(self, m: np.ndarray, dp: np.ndarray, lvl: _Level) -> np.ndarray:
+        m = m @ np.linalg.inv(_delta_matrix(dp, self.model, lvl.persp_scale))
+        if self.projective:
+            m /= m[2, 2]
+        if not np.all(np.isfinite(m)):
+            raise AlignmentError("divergence", "the estimate did not converge (non-finite)")
+        return m
+
+    def _step(self, dp: np.ndarray, lvl: _Level) -> float:
+        return abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
+                                          np.abs(dp[2:]).sum() * min(lvl.shape))
 
     def to_full(self, m_centered_small: np.ndarray) -> np.ndarray:
         """Working-scale centred map to full-resolution pixel map (3x3)."""
         mf = m_centered_small.copy()
         mf[:2, 2] *= self.factor
+        if self.projective:
+            mf[2, :2] /= self.factor
         return _centered_to_pixels(mf, self.full_center)
+
+
+@dataclass
+class _Weights:
+    """One round's robust weights and the weighted sums that stay fixed while they do."""
+
+    w: np.ndarray
+    wsum: float
+    hess: np.ndarray
+    rsum: float
+    rsq: float
+    down: float  # share of valid points with weight < 0.5
 
 
 class AlignmentError(Exception):
@@ -293,9 +575,9 @@ class AlignmentError(Exception):
 
 
 def corner_rms_error(est: np.ndarray, true: np.ndarray, shape: tuple[int, int]) -> float:
-    """RMS displacement (px) between where two maps send the image corners."""
+    """RMS displacement (px) between where two maps (2x3 or 3x3) send the image corners."""
     h, w = shape
     corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
-    a = np.asarray(est, float)[:2] @ corners
-    b = np.asarray(true, float)[:2] @ corners
+    a = project(est, corners)
+    b = project(true, corners)
     return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=0))))

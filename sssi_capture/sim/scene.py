@@ -1,9 +1,12 @@
 """A simulated hand-held burst with known truth.
 
 Renders a textured world seen through a shaking camera, with optional moving
-things (a sprite on a line, a rotating disc like the paper's rotation stage, a
-patch of fast non-rigid "water"), photon and read noise, and real gaps between
-exposures. It also renders the truths a test compares against: the tripod long
+things (sprites on lines, a rotating disc like the paper's rotation stage, a
+patch of fast non-rigid "water"; each can be made large, so that a test can cover
+half the frame with motion), photon and read noise, and real gaps between
+exposures. The camera shakes in translation and roll and, with ``shake_tilt_deg``,
+also pitches and yaws about its centre of projection (a pinhole of focal length
+``focal_length_px``): a wide-angle hand-held burst, whose true motion is a homography. It also renders the truths a test compares against: the tripod long
 exposure over the whole span (first frame's viewpoint) and the hand-held one.
 
 All images here are linear light, float32, 1.0 = full scale.
@@ -41,9 +44,16 @@ class SimConfig(BaseModel):
     sprite: bool = False
     sprite_speed_px_s: float = 400.0
     sprite_radius_px: float = 0.0  # 0: size from the frame
+    sprites: int = Field(1, ge=1, le=8, description="how many sprites, when sprite is on")
     rotator: bool = False
     rotator_dps: float = 90.0
+    rotator_radius_px: float = Field(0.0, ge=0, description="0: a sixth of the short side")
     water: bool = False
+    water_box: tuple[float, float, float, float] = Field(
+        (0.05, 0.6, 0.3, 0.3), description="water patch (x, y, width, height) as fractions of the frame")
+    shake_tilt_deg: float = Field(0.0, ge=0, le=10, description="peak pitch and yaw tremor (each axis)")
+    focal_length_px: float | None = Field(None, gt=0, description="pinhole focal length for pitch/yaw; "
+                                          "default the frame width (53 degrees across)")
     texture: str = Field("rich", pattern="^(rich|flat)$")
     seed: int = 0
     subsamples: int = Field(3, ge=1, le=64, description="time samples inside one exposure")
@@ -54,7 +64,15 @@ class SimConfig(BaseModel):
             raise ValueError("bit_depth must be 8, 12 or 16")
         if self.exposure_s > self.interval_s:
             raise ValueError("exposure_s must not exceed interval_s (the frame period)")
+        x, y, w, h = self.water_box
+        if not (0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= 1 and y + h <= 1):
+            raise ValueError(f"water_box {self.water_box} must lie inside the frame: fractions with x + width <= 1 "
+                             "and y + height <= 1")
         return self
+
+    @property
+    def focal_px(self) -> float:
+        return float(self.focal_length_px or self.width)
 
     @property
     def resolved_encoding(self) -> Encoding:
@@ -119,6 +137,10 @@ class Scene:
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
         self.margin = int(cfg.shake_px * 1.5 + max(cfg.width, cfg.height) * math.radians(cfg.shake_deg) + 8)
+        if cfg.shake_tilt_deg:
+            # A point at radius r moves by about tilt * (f + r^2 / f) when the camera pitches or yaws.
+            f, r = cfg.focal_px, math.hypot(cfg.width, cfg.height) / 2
+            self.margin += int(1.5 * math.sqrt(2) * math.radians(cfg.shake_tilt_deg) * (f + r * r / f)) + 8
         H, W = cfg.height + 2 * self.margin, cfg.width + 2 * self.margin
         self.world = make_texture(rng, H, W, cfg.color, cfg.texture) * cfg.brightness
         self.center = np.array([(cfg.width - 1) / 2, (cfg.height - 1) / 2])
@@ -132,7 +154,7 @@ class Scene:
         self.sprite_tex = make_texture(rng, int(2 * r + 2), int(2 * r + 2), cfg.color) * 0.3 + 0.65 * cfg.brightness
         self.sprite_start = np.array([self.margin + cfg.width * 0.15, self.margin + cfg.height * 0.35])
         self.sprite_dir = np.array([1.0, 0.15]) / math.hypot(1.0, 0.15)
-        self.rot_r = min(cfg.width, cfg.height) / 6
+        self.rot_r = cfg.rotator_radius_px or min(cfg.width, cfg.height) / 6
         self.rot_center = np.array([self.margin + cfg.width * 0.7, self.margin + cfg.height * 0.65])
         side = int(2 * self.rot_r + 2)
         tex = make_texture(rng, side, side, cfg.color)
@@ -141,48 +163,86 @@ class Scene:
             p2 = (int(side / 2 + self.rot_r * math.cos(math.radians(a))), int(side / 2 + self.rot_r * math.sin(math.radians(a))))
             cv2.line(tex, (side // 2, side // 2), p2, (1.0, 1.0, 1.0) if cfg.color else 1.0, max(2, side // 30))
         self.rot_tex = tex * cfg.brightness
-        self.water_box = (int(self.margin + cfg.width * 0.05), int(self.margin + cfg.height * 0.6),
-                          int(cfg.width * 0.3), int(cfg.height * 0.3))  # x, y, w, h in world
+        bx, by, bw, bh = cfg.water_box
+        self.water_box = (int(self.margin + cfg.width * bx), int(self.margin + cfg.height * by),
+                          int(cfg.width * bw), int(cfg.height * bh))  # x, y, w, h in world
         self.water_tex = make_texture(rng, self.water_box[3] + 40, self.water_box[2] + 40, cfg.color) * cfg.brightness
         self._water_waves = [(rng.uniform(0.05, 0.25, 2), rng.uniform(8, 20), rng.uniform(0, 6.28), rng.uniform(1.5, 4))
                              for _ in range(6)]
+        # Drawn after everything above, so that scenes without them render as they always did.
+        self._tilt_waves = [(rng.uniform(lo, hi, 3), rng.uniform(0, 2 * math.pi, 3), rng.dirichlet(np.ones(3)))
+                            for _ in range(2)]
+        self.sprite_paths = [(self.sprite_start, self.sprite_dir, self.sprite_tex)]
+        for i in range(1, cfg.sprites):
+            # Further sprites: spread down the frame, alternating direction, each its own texture.
+            start = np.array([self.margin + cfg.width * (0.2 + 0.6 * (i % 2)),
+                              self.margin + cfg.height * ((0.35 + 0.29 * i) % 0.9 + 0.05)])
+            d = np.array([1.0 if i % 2 == 0 else -1.0, 0.25 * (-1) ** (i // 2)])
+            tex = make_texture(rng, int(2 * r + 2), int(2 * r + 2), cfg.color) * 0.3 + 0.65 * cfg.brightness
+            self.sprite_paths.append((start, d / np.linalg.norm(d), tex))
         self._rng = np.random.default_rng(cfg.seed + 1)
 
     # --- camera pose -------------------------------------------------------
-    def pose(self, t: float) -> tuple[float, float, float]:
-        """Tremor (tx, ty, theta) at time t."""
+    def pose(self, t: float) -> tuple[float, ...]:
+        """Tremor (tx, ty, theta) at time t, and (pitch, yaw) in radians after them when the camera tilts."""
         out = []
         for (freqs, phases, weights), amp in zip(self._waves, (self.cfg.shake_px, self.cfg.shake_px, math.radians(self.cfg.shake_deg))):
             out.append(float(amp * np.sum(weights * np.sin(2 * math.pi * freqs * t + phases))))
-        return out[0], out[1], out[2]
+        if self.cfg.shake_tilt_deg:
+            amp = math.radians(self.cfg.shake_tilt_deg)
+            out += [float(amp * np.sum(w * np.sin(2 * math.pi * f * t + p))) for f, p, w in self._tilt_waves]
+        return tuple(out)
 
-    def camera_matrix(self, pose: tuple[float, float, float]) -> np.ndarray:
-        """3x3 map from image pixel coordinates to world coordinates."""
-        tx, ty, th = pose
+    def camera_matrix(self, pose: tuple[float, ...]) -> np.ndarray:
+        """3x3 map from image pixel coordinates to world coordinates.
+
+        Translation and roll move the image in its plane (an affine map); pitch and yaw turn the
+        pinhole camera about its centre, which maps the image plane to the world's (the view at
+        rest) by the homography K R K^-1."""
+        tx, ty, th = pose[:3]
         rot = _rot(th)
         t = self.center + np.array([tx, ty]) + self.margin - rot @ self.center
-        return _affine(rot, t)
+        m = _affine(rot, t)
+        if len(pose) > 3 and (pose[3] or pose[4]):
+            pitch, yaw = pose[3], pose[4]
+            cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+            r = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+            f = self.cfg.focal_px
+            k = np.array([[f, 0, self.center[0]], [0, f, self.center[1]], [0, 0, 1.0]])
+            h = k @ r @ np.linalg.inv(k)
+            m = m @ (h / h[2, 2])
+        return m
 
     def _sample_times(self, k: int) -> np.ndarray:
         cfg = self.cfg
         return k * cfg.interval_s + (np.arange(cfg.subsamples) + 0.5) / cfg.subsamples * cfg.exposure_s
 
-    def mean_pose(self, k: int) -> tuple[float, float, float]:
+    def mean_pose(self, k: int) -> tuple[float, ...]:
         """Pose averaged over frame k's exposure: where its (slightly blurred) image sits."""
         p = np.mean([self.pose(t) for t in self._sample_times(k)], axis=0)
-        return float(p[0]), float(p[1]), float(p[2])
+        return tuple(float(v) for v in p)
 
-    def reference_pose(self) -> tuple[float, float, float]:
+    def reference_pose(self) -> tuple[float, ...]:
         return self.mean_pose(0)
 
     def true_transform(self, k: int) -> np.ndarray:
-        """3x3 map from reference-frame pixels to frame k pixels (what the stacker estimates)."""
+        """3x3 map from reference-frame pixels to frame k pixels (what the stacker estimates);
+        a homography (last row not 0, 0, 1) when the camera pitches or yaws."""
         p0 = self.camera_matrix(self.reference_pose())
         pk = self.camera_matrix(self.mean_pose(k))
-        return np.linalg.inv(pk) @ p0
+        m = np.linalg.inv(pk) @ p0
+        return m / m[2, 2] if self.cfg.shake_tilt_deg else m
+
+    @property
+    def projective(self) -> bool:
+        """The true transforms are homographies (the camera pitches or yaws)."""
+        return bool(self.cfg.shake_tilt_deg)
 
     # --- rendering ---------------------------------------------------------
     def _warp(self, src: np.ndarray, img_to_src: np.ndarray, border=cv2.BORDER_REFLECT) -> np.ndarray:
+        if img_to_src[2, 0] or img_to_src[2, 1]:
+            return cv2.warpPerspective(src, img_to_src, (self.cfg.width, self.cfg.height),
+                                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border)
         return cv2.warpAffine(src, img_to_src[:2].astype(np.float32), (self.cfg.width, self.cfg.height),
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border)
 
@@ -205,10 +265,11 @@ class Scene:
             local = _affine(_rot(-ang), np.array([side / 2, side / 2]) - _rot(-ang) @ self.rot_center) @ cam
             img = self._over(img, self._warp(self.rot_tex, local, cv2.BORDER_REPLICATE), self._disc_mask(local, self.rot_r, side))
         if cfg.sprite:
-            side = self.sprite_tex.shape[0]
-            c = self.sprite_start + self.sprite_dir * cfg.sprite_speed_px_s * t
-            local = _affine(np.eye(2), np.array([side / 2, side / 2]) - c) @ cam
-            img = self._over(img, self._warp(self.sprite_tex, local, cv2.BORDER_REPLICATE), self._disc_mask(local, self.sprite_r, side))
+            for start, direction, tex in self.sprite_paths:
+                side = tex.shape[0]
+                c = start + direction * cfg.sprite_speed_px_s * t
+                local = _affine(np.eye(2), np.array([side / 2, side / 2]) - c) @ cam
+                img = self._over(img, self._warp(tex, local, cv2.BORDER_REPLICATE), self._disc_mask(local, self.sprite_r, side))
         return img
 
     @staticmethod
@@ -259,7 +320,8 @@ class Scene:
         pix = self.encode(self.add_noise(self.expose(k)))
         return Frame(pixels=pix, seq=k, t_start_s=k * cfg.interval_s, exposure_s=cfg.exposure_s,
                      pixel_format=cfg.pixel_format, encoding=cfg.resolved_encoding,
-                     metadata={"camera": "sssi-fake", "shake_true": self.true_transform(k)[:2].tolist()})
+                     metadata={"camera": "sssi-fake",
+                               "shake_true": self.true_transform(k)[:3 if self.projective else 2].tolist()})
 
     def _truth(self, fixed_pose: bool, samples_per_s: float | None) -> np.ndarray:
         cfg = self.cfg
