@@ -41,9 +41,9 @@ TUKEY_C = 4.685
 #: Tukey alone, and pulled the fit 1.5 px). So a point also loses weight by the share of its
 #: neighbourhood whose residual is beyond CLUSTER_SIGMAS: full weight up to CLUSTER_LOW, none
 #: from CLUSTER_HIGH. Noise outliers are isolated and stay well below CLUSTER_LOW.
-CLUSTER_SIGMAS = 2.5
-CLUSTER_LOW = 0.05
-CLUSTER_HIGH = 0.2
+CLUSTER_SIGMAS = 1.25
+CLUSTER_LOW = 0.15
+CLUSTER_HIGH = 0.35
 #: The gate: a plain fit, at the coarsest level or converged at the finest, with more than
 #: OUTLIER_GATE of its points inside blobs of residuals beyond GATE_SIGMAS (neighbourhood
 #: share above CLUSTER_HIGH) is refitted with weights. Measured at 1080p: static bursts
@@ -51,13 +51,22 @@ CLUSTER_HIGH = 0.2
 #: left at a coarser tolerance, show their residual misregistration as blobs (up to 2.8 %
 #: on static bursts), so they are not asked.
 GATE_SIGMAS = 3.0
+GATE_SHARE = 0.2
 OUTLIER_GATE = 0.02
-ROUNDS = (2, 0, 1)
+COARSE_GATE_HOMOGRAPHY = 0.15
+ROUNDS = (2, 0, 3)
+ROUND_TOL_PX = 0.03
+FILL_HOLES = True
+KDIV = 30
+ISLAND_KDIV = 8
+ISLAND_VOTE = 0.6
+PERSPECTIVE_LEVELS = 4
 _Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
 # The same, on the residual quantised to 255 steps of TUKEY_C sigmas (see Aligner._weights).
 _CLUSTER_Q = int(255 * CLUSTER_SIGMAS / TUKEY_C)
 _GATE_Q = int(255 * GATE_SIGMAS / TUKEY_C)
 _HIGH_Q = int(255 * CLUSTER_HIGH)
+_GATE_SHARE_Q = int(255 * GATE_SHARE)
 _TUKEY_LUT = np.square(np.clip(1.0 - np.square(np.arange(256) / 255.0), 0, 1)).astype(np.float32)
 _BLOB_LUT = np.clip((CLUSTER_HIGH - np.arange(256) / 255.0) / (CLUSTER_HIGH - CLUSTER_LOW), 0, 1).astype(np.float32)
 
@@ -165,7 +174,7 @@ class _Level:
         # over every point, vanishes), so ~30k points of it are enough: 4-5x cheaper at 1080p.
         self.hsub = max(1, self.n // 30000)
         self.sd_t_h = np.ascontiguousarray(self.sd_t[:, ::self.hsub])
-        k = max(5, min(h, w) // 30) | 1  # neighbourhood for the outlier share: ~1/30 of the short side
+        k = max(5, min(h, w) // KDIV) | 1  # neighbourhood for the outlier share: ~1/30 of the short side
         self.ksize = (k, k)
         self.q_buf = np.empty((self.n, 1), np.uint8)
         if self.rect is None:
@@ -227,6 +236,31 @@ class _Level:
         self._canvas[self._ys, self._xs] = flags.reshape(-1)
         share = cv2.blur(self._canvas.astype(np.float32), self.ksize)[self._ys, self._xs] / self._cover
         return np.clip(share + 0.5, 0, 255).astype(np.uint8).reshape(-1, 1)
+
+    def fill_holes(self, share: np.ndarray) -> np.ndarray:
+        """``share`` with the places mostly surrounded by outlier blobs made blobs too (in place).
+
+        A moving thing's flat or slowly moving parts leave small residuals, yet move with it
+        (measured: islands inside a churning water patch, 7 % of its points, pulled a homography
+        0.8 px at 1080p). So a second, wide neighbourhood votes: where more than ISLAND_VOTE
+        of it is blob, the point is blob. Along a blob's straight edge the background sees half
+        of it, and stays."""
+        if self.rect is not None:
+            _, _, w, h = self.rect
+            grid = share.reshape(h, w)
+        else:
+            h, w = self.shape
+            self._canvas[self._ys, self._xs] = share.reshape(-1)
+            grid = self._canvas
+        blob = cv2.threshold(grid, _HIGH_Q, 255, cv2.THRESH_BINARY)[1]
+        k = max(self.ksize[0], min(h, w) // ISLAND_KDIV) | 1
+        vote = cv2.blur(blob, (k, k), borderType=cv2.BORDER_REFLECT)
+        holes = vote > int(255 * ISLAND_VOTE)
+        if self.rect is not None:
+            grid[holes] = 255
+        else:
+            share[holes[self._ys, self._xs].reshape(-1, 1)] = 255
+        return share
 
     def corners_inside(self, mp: np.ndarray) -> bool:
         """The points' bounding box, mapped through ``mp``, lies inside the level's image."""
@@ -364,6 +398,18 @@ class Aligner:
             eps = self.eps if li == 0 else self.eps_coarse
             # Reweighting rounds after the first weighted fit: more where the level is small.
             rounds = ROUNDS[0] if li == n - 1 else (ROUNDS[2] if li == 0 else ROUNDS[1])
+            if self.robust and self.projective and li == n - 1:
+                # A plain homography on the small coarsest image wanders off with moving content
+                # (measured: corners 30 -> 110 px away in 30 iterations at 1080p, half the frame
+                # moving), and weights picked there are picked at a wrong place; so a homography's
+                # coarsest level is always weighted. Its misfit there reads as blobs on up to 7 %
+                # of the points of static bursts, so only well above that (COARSE_GATE_HOMOGRAPHY)
+                # do the finer levels start weighted; else the finest level's gate decides.
+                m, it, corr, _ = self._rounds(lvl, img, m, max_it, eps, None, rounds)
+                total_it += it
+                weighted = self._outlier_fraction(lvl) > COARSE_GATE_HOMOGRAPHY
+                _rescale(m, 2.0, self.projective)
+                continue
             if not weighted:
                 m, it, corr = self._plain(lvl, img, m, max_it, eps)
                 total_it += it
@@ -376,11 +422,8 @@ class Aligner:
                 w = self._weights(lvl, lvl.err_buf, self._last_bad)
             else:
                 w = None  # from the first residual at this level
-            for r in range(rounds + 1):
-                m, it, corr, w = self._weighted(lvl, img, m, max_it, eps, w)
-                total_it += it
-                if r < rounds:
-                    w = self._weights(lvl, lvl.err_buf, self._last_bad)
+            m, it, corr, w = self._rounds(lvl, img, m, max_it, eps, w, rounds)
+            total_it += it
             if li == 0:
                 down = w.down
             if li > 0:
@@ -397,6 +440,23 @@ class Aligner:
                            downweighted_fraction=down, model=self.model)
 
     # --- one level's fit ------------------------------------------------------------------
+    def _rounds(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
+                w: "_Weights | None", rounds: int):
+        """Weighted fits, reweighting after each, up to ``rounds`` times; stops early once a
+        round moved the estimate by less than ROUND_TOL_PX at the points' corners."""
+        total = 0
+        for r in range(rounds + 1):
+            before = _centered_to_pixels(m, lvl.center)
+            m, it, corr, w = self._weighted(lvl, img, m, max_it, eps, w)
+            total += it
+            if r == rounds:
+                break
+            moved = np.abs(project(_centered_to_pixels(m, lvl.center), lvl.bbox) - project(before, lvl.bbox)).max()
+            if r > 0 and moved < ROUND_TOL_PX:
+                break
+            w = self._weights(lvl, lvl.err_buf, self._last_bad)
+        return m, total, corr, w
+
     def _plain(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float):
         """Least squares with the precomputed Hessian; leaves the last residual in ``lvl.err_buf``."""
         corr = 0.0
@@ -430,10 +490,7 @@ class Aligner:
                 err[bad] = 0.0
             self._last_bad = bad if bad is not None and bad.size else None
             corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
-            # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
-            # Hessian; this picks the smallest update instead of failing.
-            ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
-            dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (lvl.sd_t @ err).astype(np.float64))
+            dp = self._solve(hess, (lvl.sd_t @ err).astype(np.float64), lvl)
             m = self._update(m, dp, lvl)
             if self._step(dp, lvl) < eps:
                 break
@@ -494,8 +551,7 @@ class Aligner:
                 err[bad] = 0.0
             np.multiply(w.w, err, out=tmp)
             corr = 1.0 - float(np.dot(tmp, err)) / wsum / (2 * rsig * rsig)
-            ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
-            dp = np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), (lvl.sd_t @ tmp).astype(np.float64))
+            dp = self._solve(hess, (lvl.sd_t @ tmp).astype(np.float64), lvl)
             m = self._update(m, dp, lvl)
             if self._step(dp, lvl) < eps:
                 break
@@ -513,7 +569,7 @@ class Aligner:
         tables: a few fast passes instead of a dozen float ones."""
         q = self._quantised(lvl, err, bad)
         _, flags = cv2.threshold(q, _CLUSTER_Q, 255, cv2.THRESH_BINARY)
-        share = lvl.neighbourhood_share(flags)
+        share = lvl.fill_holes(lvl.neighbourhood_share(flags)) if FILL_HOLES else lvl.neighbourhood_share(flags)
         w = cv2.multiply(cv2.LUT(q, _TUKEY_LUT), cv2.LUT(share, _BLOB_LUT)).reshape(-1)
         if bad is not None:
             w[bad] = 0.0
@@ -530,7 +586,15 @@ class Aligner:
         q = self._quantised(lvl, lvl.err_buf, self._last_bad)
         _, flags = cv2.threshold(q, _GATE_Q, 255, cv2.THRESH_BINARY)
         share = lvl.neighbourhood_share(flags)
-        return float(np.count_nonzero(share > _HIGH_Q)) / lvl.n
+        return float(np.count_nonzero(share > _GATE_SHARE_Q)) / lvl.n
+
+    @staticmethod
+    def _solve(hess: np.ndarray, g: np.ndarray, lvl: _Level) -> np.ndarray:
+        """The Gauss-Newton step."""
+        # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
+        # Hessian; this picks the smallest update instead of failing.
+        ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
+        return np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), g)
 
     def _update(self, m: np.ndarray, dp: np.ndarray, lvl: _Level) -> np.ndarray:
         m = m @ np.linalg.inv(_delta_matrix(dp, self.model, lvl.persp_scale))
