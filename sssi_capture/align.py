@@ -391,6 +391,7 @@ class Aligner:
         corr = 0.0
         weighted = False  # once moving content was found, finer levels start weighted
         down = 0.0
+        self.last_weights = None  # the finest level's final weights (None: plain least squares)
         for li in range(n - 1, -1, -1):
             lvl = self.levels[li]
             img = pyr[li]
@@ -426,6 +427,7 @@ class Aligner:
             total_it += it
             if li == 0:
                 down = w.down
+                self.last_weights = w.w
             if li > 0:
                 _rescale(m, 2.0, self.projective)
         full = self.to_full(m)
@@ -607,6 +609,24 @@ class Aligner:
     def _step(self, dp: np.ndarray, lvl: _Level) -> float:
         return abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
                                           np.abs(dp[2:]).sum() * min(lvl.shape))
+
+    def residual_ss(self, img_small: np.ndarray, m_centered_small: np.ndarray,
+                    weights: np.ndarray | None = None) -> tuple[float, float]:
+        """Weighted sum of squared, photometrically normalised residuals at the finest level for
+        the map ``m_centered_small`` (any model), and the sum of the weights it used."""
+        lvl = self.levels[0]
+        v = lvl.sample(img_small, _centered_to_pixels(m_centered_small, lvl.center)).copy()
+        w = np.ones(lvl.n, np.float32) if weights is None else weights.astype(np.float32, copy=True)
+        out = np.isnan(v)
+        v[out] = 0.0
+        w[out] = 0.0
+        wsum = float(w.sum(dtype=np.float64))
+        rmu = float(np.dot(w, lvl.ref)) / wsum
+        rsig = math.sqrt(max(float(np.dot(w * lvl.ref, lvl.ref)) / wsum - rmu * rmu, 0.0)) + 1e-12
+        mu = float(np.dot(w, v)) / wsum
+        sig = math.sqrt(max(float(np.dot(w * v, v)) / wsum - mu * mu, 0.0)) + 1e-12
+        err = (v - mu) * np.float32(rsig / sig) + np.float32(rmu) - lvl.ref
+        return float(np.dot(w * err, err)), wsum
 
     def to_full(self, m_centered_small: np.ndarray) -> np.ndarray:
         """Working-scale centred map to full-resolution pixel map (3x3)."""

@@ -242,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True, help="OUT.tiff (also writes OUT.jpg and OUT.json)")
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
-    s.add_argument("--model", choices=["euclidean", "affine"], default="euclidean")
+    s.add_argument("--model", choices=["euclidean", "affine", "homography", "auto"], default="euclidean",
+                   help="motion model; homography for wide-angle hand-held bursts (pitch and yaw); auto picks "
+                        "the simplest that fits as well")
     s.add_argument("--fps", type=positive_float, default=None,
                    help="source frame rate (default: burst.json, the video, or 30)")
     s.add_argument("--exposure-s", type=positive_float, default=None, help="exposure of each frame (default: 1/fps)")

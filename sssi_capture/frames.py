@@ -93,6 +93,8 @@ class FrameReport:
     rotation_deg: float | None = None
     correlation: float | None = None
     iterations: int | None = None
+    model: str | None = None  # motion model of ``matrix`` (2x3 euclidean/affine, 3x3 homography)
+    downweighted_fraction: float | None = None  # registration points given robust weight < 0.5
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -125,6 +127,7 @@ class StackResult:
     reference_seq: int | None
     integrated_exposure_s: float  # sum of the accepted frames' exposures
     gain: float = 1.0
+    registration: dict[str, Any] = field(default_factory=dict)  # model asked and used, auto's trial
 
     @property
     def accepted(self) -> int:
@@ -140,8 +143,14 @@ class StackResult:
         for r in self.reports:
             if not r.accepted:
                 by_reason[r.reason or "?"] = by_reason.get(r.reason or "?", 0) + 1
+        down = [r.downweighted_fraction for r in self.reports if r.accepted and r.downweighted_fraction is not None]
+        reg = {**self.registration,
+               "downweighted_fraction_mean": round(float(np.mean(down)), 4) if down else None,
+               "downweighted_fraction_max": round(float(np.max(down)), 4) if down else None,
+               "frames_reweighted": sum(1 for d in down if d > 0)}
         return {"frames_accepted": self.accepted, "frames_rejected": self.rejected,
-                "rejected_by_reason": by_reason, "integrated_exposure_s": round(self.integrated_exposure_s, 6)}
+                "rejected_by_reason": by_reason, "integrated_exposure_s": round(self.integrated_exposure_s, 6),
+                "registration": reg}
 
 
 class StopReason(str, Enum):

@@ -20,7 +20,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import faults
-from .align import AFFINE, EUCLIDEAN, Aligner, AlignmentError, small_grey
+from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, AlignmentError, AlignResult, \
+    corner_rms_error, project, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
 
@@ -30,7 +31,15 @@ class StackConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    model: str = Field(EUCLIDEAN, pattern=f"^({EUCLIDEAN}|{AFFINE})$")
+    model: str = Field(EUCLIDEAN, pattern=f"^({EUCLIDEAN}|{AFFINE}|{HOMOGRAPHY}|auto)$",
+                       description="motion model; auto: the simplest whose residual is not significantly worse "
+                       "than a homography's, decided on the first auto_trial_frames frames")
+    robust: bool = Field(True, description="refit with robust weights where moving content leaves outlier blobs")
+    auto_trial_frames: int = Field(3, ge=1, le=100, description="auto: frames registered with every model")
+    auto_f_max: float = Field(20.0, gt=0, description="auto: a simpler model passes while its F statistic "
+                              "against the homography (common weights) is at most this")
+    auto_tolerance_px: float = Field(0.1, ge=0, description="auto: ... or while its map puts the corners "
+                                     "within this RMS of the homography's")
     align_factor: int | None = Field(None, ge=1, le=64, description="full-res px per alignment px; default: see default_align_factor")
     min_correlation: float = Field(0.6, ge=-1, le=1, description="reject frames whose aligned match is worse")
     max_shift_px: float | None = Field(None, gt=0, description="search range; default a quarter of the short side")
@@ -46,6 +55,42 @@ def default_align_factor(shape: tuple[int, int]) -> int:
     4, 0.054 px RMS), ~570 px above (24 MP: 7, 0.10 px RMS instead of 0.25 px at 1/15)."""
     short = min(shape)
     return max(1, int(round(short / (270 if short <= 1500 else 570))))
+
+
+def choose_model(results: dict[str, AlignResult], small: np.ndarray, homography: Aligner,
+                 full_shape: tuple[int, int], f_max: float, tolerance_px: float) -> tuple[str, dict]:
+    """The simplest model whose fit is not significantly worse than the homography's.
+
+    All models' residuals are taken at the same points with the homography's final robust
+    weights (so moving content counts for none of them); a simpler model passes if the F
+    statistic of its extra residual, per parameter it lacks, is at most ``f_max``, or if its map
+    puts the corners within ``tolerance_px`` (RMS) of the homography's: a difference no
+    registration here could resolve. Measured at 1080p: static bursts F <= 4 (often below 0,
+    the homography's estimate being no closer to the least-squares optimum), pitch/yaw of 1.5
+    degrees at f = 1200 px F >= 3e4.
+    """
+    w = homography.last_weights
+    rss_h, wsum = homography.residual_ss(small, results[HOMOGRAPHY].seed, w)
+    k_h = N_PARAMS[HOMOGRAPHY]
+    stats: dict = {}
+    for m in MODELS[:-1]:
+        rss, _ = homography.residual_ss(small, results[m].seed, w)
+        f = ((rss - rss_h) / (k_h - N_PARAMS[m])) / max(rss_h / max(wsum - k_h, 1.0), 1e-20)
+        corner = corner_rms_error(results[m].matrix, results[HOMOGRAPHY].matrix, full_shape)
+        stats[m] = {"F": round(float(f), 2), "corner_px": round(corner, 4)}
+        if f <= f_max or corner <= tolerance_px:
+            return m, stats
+    return HOMOGRAPHY, stats
+
+
+def _rounded(matrix: np.ndarray) -> list[list[float]]:
+    """A map for the sidecar: 6 decimals, but 9 significant digits for a homography's perspective
+    row (its entries are ~1e-5 per px: 6 decimals would move a 1080p corner by ~0.1 px)."""
+    m = np.asarray(matrix, float)
+    out = m.round(6).tolist()
+    if m.shape[0] == 3:
+        out[2] = [float(f"{v:.9g}") for v in m[2]]
+    return out
 
 
 class AlignedObserver(Protocol):
@@ -82,6 +127,10 @@ class IncrementalStacker:
         self.observer = observer
         self.reports: list[FrameReport] = []
         self._aligner: Aligner | None = None
+        self._aligners: dict[str, Aligner] = {}  # auto: one per model while the trial lasts
+        self._seeds_by_model: dict[str, list[np.ndarray]] = {}
+        self.model_used: str | None = None  # auto: the model chosen once the trial is over
+        self.auto_trials: list[dict] = []
         self._acc: np.ndarray | None = None
         self._lin: np.ndarray | None = None
         self._lin_pool: list[np.ndarray] = []
@@ -132,19 +181,18 @@ class IncrementalStacker:
             rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
             prep.matrix = np.eye(3)[:2]
             return prep
-        seed = None
-        if self._seeds:
-            seed = self._seeds[-1]
-            if len(self._seeds) >= 2:  # constant-velocity guess; the estimate is still against the reference
-                seed = self._seeds[-1] @ np.linalg.inv(self._seeds[-2]) @ self._seeds[-1]
         try:
-            res = self._aligner.align(small, seed)
+            if self._aligners:
+                res = self._align_auto(small, rep)
+            else:
+                res = self._aligner.align(small, self._seed(self._seeds))
         except AlignmentError as e:
             return self._refuse(prep, e.reason, e.detail)
         except (cv2.error, np.linalg.LinAlgError) as e:
             return self._refuse(prep, "divergence", str(e).strip().splitlines()[-1])
         rep.correlation, rep.iterations = res.correlation, res.iterations
         rep.shift_px, rep.rotation_deg = res.shift_px, res.rotation_deg
+        rep.model, rep.downweighted_fraction = res.model, round(res.downweighted_fraction, 4)
         rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
         if res.shift_px > self._aligner.max_shift_px:
             return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
@@ -152,10 +200,42 @@ class IncrementalStacker:
         if res.correlation < self.config.min_correlation:
             return self._refuse(prep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
                                 f"{self.config.min_correlation}")
-        self._seeds.append(res.seed)
+        if self._aligners:
+            self._end_trial_frame(rep)
+        else:
+            self._seeds.append(res.seed)
         prep.matrix = res.matrix
         self._linearize_early(prep)
         return prep
+
+    @staticmethod
+    def _seed(seeds: list[np.ndarray]) -> np.ndarray | None:
+        if not seeds:
+            return None
+        if len(seeds) >= 2:  # constant-velocity guess; the estimate is still against the reference
+            return seeds[-1] @ np.linalg.inv(seeds[-2]) @ seeds[-1]
+        return seeds[-1]
+
+    def _align_auto(self, small: np.ndarray, rep: FrameReport) -> AlignResult:
+        """``auto`` while the trial lasts: every model, and this frame gets the simplest good enough."""
+        cfg = self.config
+        self._trial = {m: a.align(small, self._seed(self._seeds_by_model[m])) for m, a in self._aligners.items()}
+        choice, stats = choose_model(self._trial, small, self._aligners[HOMOGRAPHY], self._shape[:2],
+                                     cfg.auto_f_max, cfg.auto_tolerance_px)
+        self._trial_record = {"seq": rep.seq, "chosen": choice, **stats}
+        return self._trial[choice]
+
+    def _end_trial_frame(self, rep: FrameReport) -> None:
+        """An accepted trial frame: every model's chain goes on; after the last trial frame the most
+        general model any of them needed is kept for the rest of the burst."""
+        for m, seeds in self._seeds_by_model.items():
+            seeds.append(self._trial[m].seed)
+        self.auto_trials.append(self._trial_record)
+        if len(self.auto_trials) >= self.config.auto_trial_frames:
+            keep = max((t["chosen"] for t in self.auto_trials), key=MODELS.index)
+            self._aligner, self._seeds, self.model_used = self._aligners[keep], self._seeds_by_model[keep], keep
+            self._aligners, self._seeds_by_model = {}, {}
+        self._trial = {}
 
     def _linearize_early(self, prep: Prepared) -> None:
         """For RGB frames up to ~2.7 MP, linearise on the registration thread: there the warp and
@@ -185,7 +265,7 @@ class IncrementalStacker:
         self._matrices.append(np.asarray(matrix, np.float64))
         rep.timings_ms["accumulate"] = (time.perf_counter() - t2) * 1e3
         rep.accepted = True
-        rep.matrix = np.asarray(matrix).round(6).tolist()
+        rep.matrix = _rounded(matrix)
         self._exposure_total += frame.exposure_s
         if self.observer is not None:
             t3 = time.perf_counter()
@@ -217,14 +297,26 @@ class IncrementalStacker:
             lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
         if is_ref:
             return lin
+        if matrix.shape[0] == 3:  # a homography
+            return cv2.warpPerspective(lin, matrix, (self._shape[1], self._shape[0]), dst=self._warped,
+                                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                       borderValue=0)
         return cv2.warpAffine(lin, matrix.astype(np.float32), (self._shape[1], self._shape[0]), dst=self._warped,
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
                               borderValue=0)
 
     def _start(self, pixels: np.ndarray, small: np.ndarray, frame: Frame) -> None:
         self._shape = pixels.shape
-        self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=self.config.model,
-                                max_shift_px=self.config.max_shift_px)
+        cfg = self.config
+        if cfg.model == "auto":
+            self._aligners = {m: Aligner(small, self.factor, pixels.shape[:2], model=m, max_shift_px=cfg.max_shift_px,
+                                         robust=cfg.robust) for m in MODELS}
+            self._seeds_by_model = {m: [] for m in MODELS}
+            self._aligner = self._aligners[HOMOGRAPHY]  # for its search range until the trial ends
+        else:
+            self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=cfg.model,
+                                    max_shift_px=cfg.max_shift_px, robust=cfg.robust)
+            self.model_used = cfg.model
         self._acc = np.zeros(pixels.shape, np.float32)
         # Aligned frames are linear uint16 (65535 = full scale) unless the input is float.
         dtype = np.float32 if pixels.dtype == np.float32 else np.uint16
@@ -237,13 +329,19 @@ class IncrementalStacker:
 
     def _warp_small(self, small: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         m = self._small_matrix(matrix)
+        if m.shape[0] == 3:
+            return cv2.warpPerspective(small, m, (small.shape[1], small.shape[0]),
+                                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
         return cv2.warpAffine(small, m, (small.shape[1], small.shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
     def _small_matrix(self, matrix: np.ndarray) -> np.ndarray:
-        """The full-resolution map expressed on the working-scale grid."""
+        """The full-resolution map expressed on the working-scale grid (2x3, or 3x3 for a homography)."""
         f = self.factor
         s = np.array([[f, 0, (f - 1) / 2], [0, f, (f - 1) / 2], [0, 0, 1]])
+        if matrix.shape[0] == 3:
+            m = np.linalg.inv(s) @ matrix @ s
+            return m / m[2, 2]
         m3 = np.vstack([matrix, [0, 0, 1]])
         return (np.linalg.inv(s) @ m3 @ s)[:2].astype(np.float32)
 
@@ -290,13 +388,16 @@ class IncrementalStacker:
         return self._acc * (self.config.gain / (self._unit * max(1, self.accepted)))
 
     def count_map(self) -> np.ndarray:
-        """How many accepted frames cover each output pixel (exact for the affine warps used).
+        """How many accepted frames cover each output pixel (exact for the affine and projective
+        warps used: either maps the frame's rectangle to a convex quadrilateral in the output).
 
         Every frame covers the interior, so only the border band as wide as the largest corner
-        displacement is rasterised, frame by frame; the rest is simply the frame count."""
+        displacement is rasterised, frame by frame; the rest is simply the frame count. (A quad's
+        edges are straight, so their furthest point from the frame's edges is a corner.)"""
         h, w = self._shape[:2]
         corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
-        quads = [(np.linalg.inv(np.vstack([m, [0, 0, 1]])) @ corners)[:2].T for m in self._matrices]
+        quads = [project(np.linalg.inv(m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])), corners).T
+                 for m in self._matrices]
         band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2
         count = np.full((h, w), len(quads), np.uint16)
         if 2 * band >= min(h, w):
@@ -331,8 +432,11 @@ class IncrementalStacker:
     def finish(self) -> StackResult:
         """The plain aligned mean and the reports (image None if no frame was accepted)."""
         img, count = self.mean() if self.accepted else (None, None)
+        reg = {"model": self.config.model, "model_used": self.model_used, "robust": self.config.robust}
+        if self.auto_trials:
+            reg["auto_trials"] = self.auto_trials
         return StackResult(image=img, count=count, reports=self.reports, reference_seq=self._ref_seq,
-                           integrated_exposure_s=self._exposure_total, gain=self.config.gain)
+                           integrated_exposure_s=self._exposure_total, gain=self.config.gain, registration=reg)
 
 
 class TwoStage:
