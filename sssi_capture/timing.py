@@ -1,0 +1,493 @@
+"""How long each exposure was, when nobody wrote it down: estimated from the burst itself.
+
+A thing moving at v px per frame period is smeared by the exposure over v x exposure / period
+px, so the exposure's share of the frame period (the duty cycle) is the blur length of moving
+edges over their displacement between frames. For each of a few patches on moving content:
+
+- the displacement comes from frames k-1 and k+1 (a central difference, so that the hand's
+  varying shake cancels to first order): the patch is found by optical flow on the stacker's
+  small grey copies (minus the camera's own median motion), then refined by phase correlation
+  at full resolution;
+- the blur length comes from frame k, sampled at full resolution along the motion: a box blur
+  of length b turns every edge into a ramp whose two kinks are b apart, so the second derivative
+  along the motion, correlated with itself, has its deepest negative lobe at a lag of b (a
+  location, not a width: the lens and pixel blur leave it alone). The lobe is located to a
+  fraction of a pixel by a parabola through its three lowest lags.
+
+The median over the patches is the estimate; its confidence says how many patches there were
+and how well they agreed. No moving content, nothing to estimate (and the blur fill has
+nothing to fill either).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .align import Aligner, AlignmentError, small_grey
+from .color import decode_lut
+from .frames import Frame, Layout
+
+
+EDGE_SIGMAS = 3.0
+
+
+class TimingConfig(BaseModel):
+    """Tuning of the duty-cycle estimate."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    short_side_px: int = Field(270, ge=64, description="motion is found on grey copies this size")
+    patch_px: int = Field(96, ge=16, le=512, description="measured outline points are at least half this apart "
+                          "(full-resolution px)")
+    max_patches: int = Field(8, ge=1, le=64, description="patches measured per frame triple")
+    min_motion_px: float = Field(6.0, gt=0, description="a patch must move at least this far per frame period")
+    max_motion_px: float = Field(60.0, gt=0, description="... and at most this far (tracking range)")
+    moving_px: float = Field(1.5, gt=0, description="flow beyond the camera's own by this much (small-copy px "
+                             "per period) is moving content")
+    max_triples: int = Field(2, ge=1, le=16, description="frame triples measured (the middle ones)")
+    min_fit: float = Field(0.9, ge=0, le=1, description="share of an outline's signal the blurred-step fit "
+                           "must explain (less: texture, rotation, non-rigid motion)")
+    min_confidence: float = Field(0.3, ge=0, le=1, description="below this an estimate is not used")
+
+
+@dataclass
+class TimingEstimate:
+    """The exposure's share of the frame period as measured from the burst (None: not measurable)."""
+
+    duty: float | None
+    confidence: float
+    patches: int
+    why: str | None = None  # when duty is None, or the confidence is low
+    spread: float | None = None  # median absolute deviation of the patches' duties
+    time_ms: float = 0.0
+    source: str = "estimated from motion blur against displacement between frames"
+    per_patch: list[dict[str, float]] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)  # patches given up on, by reason
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["per_patch"] = d["per_patch"][:16]
+        return d
+
+
+def _grey_linear(pixels: np.ndarray, frame: Frame) -> np.ndarray:
+    """A full-resolution crop to grey, linear light, float32 (1.0 = full scale)."""
+    fmt = frame.pixel_format
+    if pixels.dtype == np.float32:
+        g = pixels if pixels.ndim == 2 else cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
+        return np.ascontiguousarray(g, np.float32)
+    lut = decode_lut(fmt.bit_depth if fmt.bit_depth <= 16 else 16, frame.encoding)
+    lin = lut[pixels]
+    return lin if lin.ndim == 2 else cv2.cvtColor(lin, cv2.COLOR_RGB2GRAY)
+
+
+def _u8(g: np.ndarray, scale: float) -> np.ndarray:
+    return np.clip(g * scale, 0, 255).astype(np.uint8)
+
+
+def _edge_widths(patch: np.ndarray, moving: np.ndarray, max_width: float) -> list[float]:
+    """Widths (px) of the moving edges crossed by the rows of ``patch`` (rows along the motion).
+
+    A box blur of length b turns a step edge into a straight ramp b long. Each row's strongest
+    edge on moving content is fitted, over a window twice the longest plausible ramp, by a level
+    plus a ramp of each candidate length and position (least squares; texture on either side is
+    what is left over), and the best length is that edge's width. All rows are fitted at once:
+    the candidate ramps are the same for every row, so it is one matrix product."""
+    p = cv2.GaussianBlur(patch, (1, 5), 0, sigmaY=1.2)  # across the motion only: the ramps stay
+    d = np.zeros_like(p)
+    d[:, 1:-1] = 0.5 * (p[:, 2:] - p[:, :-2])
+    ad = np.abs(d) * moving
+    # An edge must stand out of the derivative's own spread (noise and texture) on the patch.
+    noise = EDGE_SIGMAS * 1.4826 * float(np.median(np.abs(d[:, 1:-1]))) + 1e-9
+    n = p.shape[1]
+    half = int(math.ceil(1.5 * max_width)) + 3
+    ks = np.argmax(ad, axis=1)
+    peaks = ad[np.arange(len(ks)), ks]
+    rows = np.flatnonzero((peaks >= noise) & (ks >= half) & (ks < n - half))
+    if rows.size == 0:
+        return []
+    idx = ks[rows, None] + np.arange(-half, half + 1)[None, :]
+    seg = p[rows[:, None], idx].astype(np.float64)  # rows x L, centred on each row's edge
+    u = np.arange(-half, half + 1, dtype=np.float64)
+    # The steepest point need not be the ramp's middle (texture on the ramp): centres within
+    # half the longest ramp of it are tried.
+    lengths = np.arange(1.0, max_width + 0.01, 0.5)
+    shifts = np.arange(-0.5 * max_width, 0.5 * max_width + 0.01, 1.0)
+    bl, sh = np.meshgrid(lengths, shifts, indexing="ij")
+    ramps = np.clip((u[None, :] - sh.reshape(-1, 1)) / bl.reshape(-1, 1) + 0.5, 0.0, 1.0)  # K x L
+    rc = ramps - ramps.mean(axis=1, keepdims=True)
+    yc = seg - seg.mean(axis=1, keepdims=True)
+    gain = (yc @ rc.T) ** 2 / np.maximum((rc * rc).sum(axis=1), 1e-12)[None, :]  # explained variance
+    best = np.argmax(gain, axis=1)
+    return list(bl.reshape(-1)[best])
+
+
+def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -> TimingEstimate:
+    """Estimate the exposure's share of the frame period from consecutive frames of a burst.
+
+    Parameters
+    ----------
+    frames : sequence of Frame
+        At least three consecutive frames, evenly spaced (the period is whatever separates them).
+    config : TimingConfig, optional
+
+    Returns
+    -------
+    TimingEstimate
+        ``duty`` None when there is no moving content to measure (or too little).
+    """
+    cfg = config or TimingConfig()
+    t0 = time.perf_counter()
+    if len(frames) < 3:
+        return TimingEstimate(None, 0.0, 0, why="fewer than three frames")
+    pix = [f.pixels for f in frames]
+    if frames[0].pixel_format.layout.is_bayer:
+        return TimingEstimate(None, 0.0, 0, why="Bayer frames: give the exposure (--exposure-s)")
+    h, w = pix[0].shape[:2]
+    factor = max(1, int(round(min(h, w) / cfg.short_side_px)))
+    smalls = [small_grey(p, factor) for p in pix]
+    scale = 255.0 / max(float(np.percentile(smalls[0], 99.5)), 1e-6)
+    small_u8 = [_u8(s, scale) for s in smalls]
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+    duties: list[float] = []
+    per_patch: list[dict[str, float]] = []
+    saw_motion = False
+    rejected: dict[str, int] = {}
+
+    def reject(why: str) -> None:
+        rejected[why] = rejected.get(why, 0) + 1
+    mid = len(frames) // 2
+    triples = sorted(range(1, len(frames) - 1), key=lambda j: abs(j - mid))[:cfg.max_triples]
+    for k in triples:
+        fb = small_u8[k]
+        # The camera's own motion B -> A and B -> C, registered as the stacker does (robust, so the
+        # moving things do not pull it): the background's displacement anywhere, rotation included.
+        try:
+            reg = Aligner(smalls[k], factor, (h, w), robust=True)
+            to_bg = {j: np.vstack([reg.align(smalls[j]).matrix, [0, 0, 1]]) for j in (k - 1, k + 1)}
+        except (AlignmentError, cv2.error, np.linalg.LinAlgError):
+            reject("camera motion not registered")
+            continue
+        # Moving: where the flow, less the camera's, says so (differences alone would miss a
+        # thing's inside wherever it overlaps itself from frame to frame).
+        fwd = dis.calc(fb, small_u8[k + 1], None)  # B -> C, at B's pixels (small-copy px)
+        back = dis.calc(fb, small_u8[k - 1], None)  # B -> A
+        vel = 0.5 * (fwd - back)  # per period, at B's time
+        rel = vel - np.median(vel.reshape(-1, 2), axis=0)
+        moving = (np.hypot(rel[..., 0], rel[..., 1]) > cfg.moving_px).astype(np.uint8)
+        moving = cv2.morphologyEx(moving, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        if moving.mean() < 0.002:
+            continue
+        saw_motion = True
+        # Each moving blob is found again in A and C (template matching on the small copies, then
+        # at full resolution, on the blob's own pixels), which gives its motion per period.
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(moving, connectivity=8)
+        soft = cv2.GaussianBlur(moving.astype(np.float32), (0, 0), 1.5)
+        gx = cv2.Sobel(soft, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
+        gm = np.hypot(gx, gy)
+        reach = int(math.ceil(cfg.max_motion_px / factor)) + 2
+        cands = []
+        for i in range(1, n_lab):
+            x, y, bw, bh, area = stats[i]
+            if area < 64:
+                continue
+            sub = (labels[y:y + bh, x:x + bw] == i)
+            core = cv2.erode(sub.astype(np.uint8), np.ones((3, 3), np.uint8))
+            if core.sum() < 32:
+                continue
+            va = _find(fb[y:y + bh, x:x + bw], small_u8[k - 1], x, y, reach, core)
+            vc = _find(fb[y:y + bh, x:x + bw], small_u8[k + 1], x, y, reach, core)
+            if va is None or vc is None:
+                reject("blob not found again")
+                continue
+            # To the full-resolution pixel, on the blob's own pixels there.
+            va = _refine(pix, frames, k, k - 1, x, y, bw, bh, core, np.asarray(va) * factor, factor)
+            vc = _refine(pix, frames, k, k + 1, x, y, bw, bh, core, np.asarray(vc) * factor, factor)
+            if va is None or vc is None:
+                reject("blob not found again")
+                continue
+            va, vc = va / factor, vc / factor
+            vx, vy = 0.5 * (vc[0] - va[0]), 0.5 * (vc[1] - va[1])  # small px per period
+            vv = math.hypot(vx, vy)
+            if not (cfg.min_motion_px <= vv * factor <= cfg.max_motion_px):
+                reject("motion out of range")
+                continue
+            # Its outline where it crosses its own motion (leading and trailing edges).
+            ring = cv2.dilate(sub.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            ys, xs = np.nonzero(ring & (gm[y:y + bh, x:x + bw] > 0.2 * float(gm.max())))
+            for yy, xx in zip(ys + y, xs + x):
+                align = abs(gx[yy, xx] * vx + gy[yy, xx] * vy) / (gm[yy, xx] * vv)
+                if align >= 0.9:
+                    # Leading edge (the mask falls along the motion) or trailing edge (it rises).
+                    lead = gx[yy, xx] * vx + gy[yy, xx] * vy < 0
+                    cands.append((float(gm[yy, xx]) * align, int(xx), int(yy), vx, vy, lead, va, vc))
+        cands.sort(key=lambda c: -c[0])
+        taken: list[tuple[float, float]] = []
+        spacing = max(4, cfg.patch_px // (2 * factor))
+        for _, x, y, vx, vy, lead, va, vc in cands:
+            if len(taken) >= cfg.max_patches:
+                break
+            if any(abs(x - tx) < spacing and abs(y - ty) < spacing for tx, ty in taken):
+                continue
+            taken.append((x, y))
+            xf, yf = x * factor + (factor - 1) / 2, y * factor + (factor - 1) / 2
+            cam_a = (to_bg[k - 1] @ [xf, yf, 1.0])[:2] - (xf, yf)
+            cam_c = (to_bg[k + 1] @ [xf, yf, 1.0])[:2] - (xf, yf)
+            m = _measure(pix, frames, k, xf, yf, np.asarray(va) * factor, np.asarray(vc) * factor, lead,
+                         cam_a, cam_c, cfg, reject)
+            if m is None:
+                continue
+            duties.append(m["duty"])
+            per_patch.append(m)
+    ms = (time.perf_counter() - t0) * 1e3
+    if not duties:
+        why = ("nothing moves: no blur to measure (and no gap to fill)" if not saw_motion else
+               "moving content, but no patch moved steadily enough to measure")
+        return TimingEstimate(None, 0.0, 0, why=why, time_ms=round(ms, 2), per_patch=per_patch, rejected=rejected)
+    arr = np.clip(np.array(duties), 0.0, 1.0)
+    duty = float(np.median(arr))
+    mad = float(np.median(np.abs(arr - duty)))
+    # Confidence: that the median is within 0.1 of the truth, from its standard error (1.25 x the
+    # robust sigma over sqrt(n)), and that there were enough outlines to trust the spread.
+    se = 1.25 * 1.4826 * max(mad, 0.01) / math.sqrt(len(arr))
+    conf = max(0.0, 1.0 - se / 0.1) * min(1.0, len(arr) / 6)
+    est = TimingEstimate(round(duty, 4), round(conf, 3), len(arr), spread=round(mad, 4), time_ms=round(ms, 2),
+                         per_patch=per_patch, rejected=rejected)
+    if conf < cfg.min_confidence:
+        est.why = f"low confidence ({conf:.2f} < {cfg.min_confidence}): {len(arr)} patch(es), spread {mad:.3f}"
+    return est
+
+
+def _find(tmpl: np.ndarray, img: np.ndarray, x: int, y: int, reach: int,
+          mask: np.ndarray | None = None) -> tuple[float, float] | None:
+    """Where the small-copy template cut at (x, y) sits in ``img`` within ``reach`` px: its
+    displacement (dx, dy), to a fraction of a pixel, or None if it is not clearly there. Only
+    the ``mask``ed part of the template counts (the thing, not the background around it)."""
+    h, w = img.shape
+    th, tw = tmpl.shape
+    x0, y0 = max(0, x - reach), max(0, y - reach)
+    x1, y1 = min(w, x + tw + reach), min(h, y + th + reach)
+    if x1 - x0 < tw + 2 or y1 - y0 < th + 2 or float(tmpl.std()) < 1.0:
+        return None
+    r = cv2.matchTemplate(img[y0:y1, x0:x1], tmpl, cv2.TM_CCOEFF_NORMED, mask=mask)
+    r = np.nan_to_num(r, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    _, best, _, (bx, by) = cv2.minMaxLoc(r)
+    if best < 0.6:
+        return None
+
+    def sub(c0, cm, c1):
+        den = c0 - 2 * cm + c1
+        return 0.5 * (c0 - c1) / den if den < 0 else 0.0
+
+    fx = sub(r[by, bx - 1], r[by, bx], r[by, bx + 1]) if 0 < bx < r.shape[1] - 1 else 0.0
+    fy = sub(r[by - 1, bx], r[by, bx], r[by + 1, bx]) if 0 < by < r.shape[0] - 1 else 0.0
+    return x0 + bx + fx - x, y0 + by + fy - y
+
+
+def _refine(pix, frames, k: int, j: int, x: int, y: int, bw: int, bh: int, core: np.ndarray,
+            guess: np.ndarray, factor: int, reach: int = 4, cap: int = 160) -> np.ndarray | None:
+    """The blob's displacement from frame k to frame j at full resolution (to a fraction of a
+    pixel), searched within ``reach`` px of ``guess``; only the blob's pixels count."""
+    H, W = pix[k].shape[:2]
+    x0, y0, x1, y1 = x * factor, y * factor, (x + bw) * factor, (y + bh) * factor
+    if x1 - x0 > cap:  # a big blob: its middle is enough, and cheaper
+        c = (x0 + x1) // 2
+        x0, x1 = c - cap // 2, c + cap // 2
+    if y1 - y0 > cap:
+        c = (y0 + y1) // 2
+        y0, y1 = c - cap // 2, c + cap // 2
+    gx, gy = int(round(guess[0])), int(round(guess[1]))
+    sx0, sy0, sx1, sy1 = x0 + gx - reach, y0 + gy - reach, x1 + gx + reach, y1 + gy + reach
+    if min(x0, y0, sx0, sy0) < 0 or max(x1, sx1) > W or max(y1, sy1) > H:
+        return None
+    mask = cv2.resize(core, (bw * factor, bh * factor), interpolation=cv2.INTER_NEAREST)
+    mask = mask[y0 - y * factor:y1 - y * factor, x0 - x * factor:x1 - x * factor]
+    if mask.sum() < 64:
+        return None
+    tmpl = _grey_linear(pix[k][y0:y1, x0:x1], frames[k])
+    area = _grey_linear(pix[j][sy0:sy1, sx0:sx1], frames[j])
+    r = cv2.matchTemplate(area, tmpl, cv2.TM_CCOEFF_NORMED, mask=mask.astype(np.float32))
+    r = np.nan_to_num(r, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    _, best, _, (bx, by) = cv2.minMaxLoc(r)
+    if best < 0.5 or not (0 < bx < r.shape[1] - 1 and 0 < by < r.shape[0] - 1):
+        return None
+
+    def sub(c0, cm, c1):
+        den = c0 - 2 * cm + c1
+        return 0.5 * (c0 - c1) / den if den < 0 else 0.0
+
+    fx = sub(r[by, bx - 1], r[by, bx], r[by, bx + 1])
+    fy = sub(r[by - 1, bx], r[by, bx], r[by + 1, bx])
+    return np.array([gx - reach + bx + fx, gy - reach + by + fy])
+
+
+def _measure(pix, frames, k: int, xb: float, yb: float, to_a: np.ndarray, to_c: np.ndarray, lead: bool,
+             cam_a: np.ndarray, cam_c: np.ndarray, cfg: "TimingConfig", reject) -> dict[str, float] | None:
+    """Blur length and motion at one outline point (xb, yb) of frame k (full-resolution px).
+
+    ``to_a``, ``to_c``: where the thing moved from B to A and to C; ``cam_a``, ``cam_c``: where the
+    background did. Three frames are sampled along the motion around the point, B (this frame),
+    A (one period earlier) and C (one later). At a leading edge, with alpha the share of the
+    thing in B (a ramp b long: the blurred outline) and bg the background, at each point x:
+        B(x) - C(x + to_c) = (1 - alpha(x)) * (bg(x) - bg(x + to_c - cam_c))
+    C where the thing went has the thing's own texture, which cancels; bg is A where the
+    background went (A shows background on both sides, the thing being behind), so the
+    background's texture drives the fit. A trailing edge is the same with A and C swapped
+    and the rows reversed. The shifts are each frame's own (the hand's shake varies the speed
+    from period to period; a common one leaves residue of the size of the blur's own signal)."""
+    v_img = 0.5 * (to_c - to_a)  # the thing's image motion per period at B's time: what blurs it
+    v = float(np.hypot(*v_img))
+    if not (cfg.min_motion_px <= v <= cfg.max_motion_px):
+        reject("motion out of range")
+        return None
+    ux, uy = v_img / v
+    bmax = 1.05 * v + 2  # a blur longer than the motion per period would be an exposure past the period
+    length = int(2 * (2.0 * bmax + 40))  # the outline is only known to ~10 px (flow on small copies)
+    rows = 24
+    (fo, to_o, cam_o), (fb, cam_b) = ((k + 1, to_c, cam_c), (k - 1, cam_a)) if lead else \
+        ((k - 1, to_a, cam_a), (k + 1, cam_c))
+    rel = to_o - cam_o  # the thing's motion over the background
+    at = (xb, yb)
+    pb = _along(pix[k], frames[k], *at, ux, uy, length, rows)
+    po = _along(pix[fo], frames[fo], xb + to_o[0], yb + to_o[1], ux, uy, length, rows)
+    g0 = _along(pix[fb], frames[fb], xb + cam_b[0], yb + cam_b[1], ux, uy, length, rows)
+    g1 = _along(pix[fb], frames[fb], xb + cam_b[0] + rel[0], yb + cam_b[1] + rel[1], ux, uy, length, rows)
+    if pb is None or po is None or g0 is None or g1 is None:
+        reject("edge of frame")
+        return None
+    y, g = pb - po, g0 - g1
+    if not lead:
+        y, g = y[:, ::-1], g[:, ::-1]
+    step = float(abs(rel[0] * ux + rel[1] * uy))  # how far the fit's other side reaches
+    # Where is the outline in each row? As a sharp step: y ~ 0 on the thing, y ~ g beyond it;
+    # the cumulative sums give every position's misfit at once. Each row is then rolled so that
+    # its outline is in the middle, and the blurred fit only searches near it.
+    ahead = np.cumsum((y - g)[:, ::-1] ** 2, axis=1)[:, ::-1]  # sum over x >= e
+    behind = np.cumsum(y ** 2, axis=1)  # sum over x <= e
+    n = y.shape[1]
+    margin = int(step) + 4
+    cost = behind[:, :-1] + ahead[:, 1:]
+    cost[:, :margin] = np.inf
+    cost[:, n - margin - 1:] = np.inf
+    e = np.argmin(cost, axis=1)
+    shift = (n // 2 - e).astype(int)
+    y = np.stack([np.roll(r, s_) for r, s_ in zip(y, shift)])
+    g = np.stack([np.roll(r, s_) for r, s_ in zip(g, shift)])
+    half = int(step + 0.5 * bmax) + 6  # all the fit looks at
+    y, g = y[:, n // 2 - half:n // 2 + half + 1], g[:, n // 2 - half:n // 2 + half + 1]
+    res = _matte_fit(y, g, step, bmax, 0.5 * bmax + 4)
+    if res is None or res[1] < cfg.min_fit:
+        reject("no clean edge")
+        return None
+    b, quality = res
+    return {"frame": k, "x": round(float(xb), 1), "y": round(float(yb), 1), "motion_px": round(v, 2),
+            "blur_px": round(b, 2), "duty": round(b / v, 4), "fit": round(quality, 3), "leading": bool(lead)}
+
+
+def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_px: float):
+    """The ramp length b (and how much of y the best fit explains) for y = (1 - ramp) * g.
+
+    Every candidate (length, position) is tried on every row at once: the residual's three
+    terms are matrix products of the rows with the candidates' masks and ramps. Each row has
+    its own position (an oblique outline crosses the rows at different places), the length is
+    common. Only where A shows background on both sides does the relation hold: beyond
+    v - b/2 behind the outline."""
+    n = y.shape[1]
+    u = np.arange(n, dtype=np.float64) - (n - 1) / 2
+    lengths = np.arange(1.0, max_width + 0.01, 0.5)
+    shifts = np.arange(-centre_px, centre_px + 0.01, 1.0)
+    bl, sh = np.meshgrid(lengths, shifts, indexing="ij")
+    bl, sh = bl.reshape(-1, 1), sh.reshape(-1, 1)
+    one_minus = np.clip((u[None, :] - sh) / bl + 0.5, 0.0, 1.0)  # 1 - alpha: 0 on the thing (left), 1 beyond
+    # One window for every candidate, so that their misfits compare: from where A shows
+    # background whatever the length (v - b/2 behind the outline, for the longest b) to v ahead.
+    lo = min(-2.0, -(v - 0.5 * max_width) + centre_px * 0.0 + 2.0)
+    valid = np.broadcast_to((u > lo) & (u < v), one_minus.shape)
+    m = valid.astype(np.float64)
+    y = y.astype(np.float64)
+    g = g.astype(np.float64)
+    cnt = m.sum(axis=1)
+    ss = (y * y) @ m.T - 2.0 * (g * y) @ (m * one_minus).T + (g * g) @ (m * one_minus ** 2).T  # rows x K
+    tot = (y * y) @ m.T
+    sig = (g * g) @ (m * one_minus ** 2).T  # the model's own energy: a flat background says nothing
+    mean_ss = ss / np.maximum(cnt, 1)[None, :]
+    nl, ns = lengths.size, shifts.size
+    per_len = mean_ss.reshape(-1, nl, ns)
+    pos = np.argmin(per_len, axis=2)  # each row's best position for each length
+    r_idx = np.arange(y.shape[0])[:, None]
+    l_idx = np.arange(nl)[None, :]
+    best_ss = per_len[r_idx, l_idx, pos]
+    sig_at = sig.reshape(-1, nl, ns)[r_idx, l_idx, pos]
+    tot_at = tot.reshape(-1, nl, ns)[r_idx, l_idx, pos] / np.maximum(cnt.reshape(nl, ns)[l_idx, pos], 1)
+    rows_ok = sig_at.mean(axis=1) > 1e-12
+    if rows_ok.sum() < 3:
+        return None
+    score = best_ss[rows_ok].sum(axis=0)
+    li = int(np.argmin(score))
+    explained = 1.0 - float(score[li]) / max(float(tot_at[rows_ok, li].sum()), 1e-20)
+    return float(lengths[li]), explained
+
+
+def _row_shift(ref: np.ndarray, other: np.ndarray, reach: int) -> tuple[float, float]:
+    """The shift d (px, along the rows) with other(x) ~ ref(x + d), to a fraction of a pixel, and
+    the normalised correlation there. On the rows' derivatives, so that levels do not matter."""
+    a = np.diff(cv2.GaussianBlur(ref, (1, 5), 0, sigmaY=1.2), axis=1)
+    b = np.diff(cv2.GaussianBlur(other, (1, 5), 0, sigmaY=1.2), axis=1)
+    n = a.shape[1]
+    lags = np.arange(-reach, reach + 1)
+    core = slice(reach, n - reach)
+    bb = b[:, core]
+    nb = float(np.sqrt((bb * bb).sum())) + 1e-12
+    c = np.empty(lags.size)
+    for i, d in enumerate(lags):
+        aa = a[:, reach + d:n - reach + d]
+        c[i] = float((aa * bb).sum()) / (float(np.sqrt((aa * aa).sum())) * nb + 1e-12)
+    i = int(np.argmax(c))
+    frac = 0.0
+    if 0 < i < lags.size - 1:
+        den = c[i - 1] - 2 * c[i] + c[i + 1]
+        frac = 0.5 * (c[i - 1] - c[i + 1]) / den if den < 0 else 0.0
+    return float(lags[i] + np.clip(frac, -0.5, 0.5)), float(c[i])
+
+
+def _shift_rows(img: np.ndarray, d: float) -> np.ndarray:
+    """img(x - d) along the rows (so that _shift_rows(other, d) lines up with ref)."""
+    m = np.array([[1.0, 0.0, d], [0.0, 1.0, 0.0]])
+    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def _hanning(shape: tuple[int, int]) -> np.ndarray:
+    return cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_64F)
+
+
+def _crop(pixels: np.ndarray, frame: Frame, x: float, y: float, half: int) -> np.ndarray | None:
+    h, w = pixels.shape[:2]
+    x0, y0 = int(round(x)) - half, int(round(y)) - half
+    if x0 < 0 or y0 < 0 or x0 + 2 * half > w or y0 + 2 * half > h:
+        return None
+    return _grey_linear(pixels[y0:y0 + 2 * half, x0:x0 + 2 * half], frame)
+
+
+def _along(pixels: np.ndarray, frame: Frame, x: float, y: float, ux: float, uy: float, length: int,
+           width: int) -> np.ndarray | None:
+    """A ``width`` x ``length`` patch of a frame centred on (x, y), resampled so that the motion
+    (ux, uy) runs along its rows."""
+    h, w = pixels.shape[:2]
+    r = int(math.ceil(math.hypot(length, width) / 2)) + 2
+    x0, y0 = int(x) - r, int(y) - r
+    if x0 < 0 or y0 < 0 or x0 + 2 * r > w or y0 + 2 * r > h:
+        return None
+    g = _grey_linear(pixels[y0:y0 + 2 * r, x0:x0 + 2 * r], frame)
+    cx, cy = x - x0, y - y0
+    # Output column u, row v -> input: centre + (u - length/2) * motion + (v - width/2) * normal.
+    m = np.array([[ux, -uy, cx - ux * length / 2 + uy * width / 2],
+                  [uy, ux, cy - uy * length / 2 - ux * width / 2]], np.float64)
+    return cv2.warpAffine(g, m, (length, width), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
