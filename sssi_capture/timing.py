@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .align import Aligner, AlignmentError, small_grey
+from .align import small_grey
 from .color import decode_lut
 from .frames import Frame, Layout
 
@@ -45,7 +45,7 @@ class TimingConfig(BaseModel):
     short_side_px: int = Field(270, ge=64, description="motion is found on grey copies this size")
     patch_px: int = Field(96, ge=16, le=512, description="measured outline points are at least half this apart "
                           "(full-resolution px)")
-    max_patches: int = Field(8, ge=1, le=64, description="patches measured per frame triple")
+    max_patches: int = Field(6, ge=1, le=64, description="outline points measured per frame triple")
     min_motion_px: float = Field(6.0, gt=0, description="a patch must move at least this far per frame period")
     max_motion_px: float = Field(60.0, gt=0, description="... and at most this far (tracking range)")
     moving_px: float = Field(1.5, gt=0, description="flow beyond the camera's own by this much (small-copy px "
@@ -151,10 +151,14 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         return TimingEstimate(None, 0.0, 0, why="Bayer frames: give the exposure (--exposure-s)")
     h, w = pix[0].shape[:2]
     factor = max(1, int(round(min(h, w) / cfg.short_side_px)))
-    smalls = [small_grey(p, factor) for p in pix]
-    scale = 255.0 / max(float(np.percentile(smalls[0], 99.5)), 1e-6)
-    small_u8 = [_u8(s, scale) for s in smalls]
+    mid = len(frames) // 2
+    triples = sorted(range(1, len(frames) - 1), key=lambda j: abs(j - mid))[:cfg.max_triples]
+    used = sorted({j for k in triples for j in range(k - 2, k + 3) if 0 <= j < len(frames)})
+    smalls = {j: small_grey(pix[j], factor) for j in used}
+    scale = 255.0 / max(float(np.percentile(smalls[used[0]][::2, ::2], 99.5)), 1e-6)
+    small_u8 = {j: _u8(g, scale) for j, g in smalls.items()}
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+    dis_fast = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
     duties: list[float] = []
     per_patch: list[dict[str, float]] = []
     saw_motion = False
@@ -162,18 +166,8 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
 
     def reject(why: str) -> None:
         rejected[why] = rejected.get(why, 0) + 1
-    mid = len(frames) // 2
-    triples = sorted(range(1, len(frames) - 1), key=lambda j: abs(j - mid))[:cfg.max_triples]
     for k in triples:
         fb = small_u8[k]
-        # The camera's own motion B -> A and B -> C, registered as the stacker does (robust, so the
-        # moving things do not pull it): the background's displacement anywhere, rotation included.
-        try:
-            reg = Aligner(smalls[k], factor, (h, w), robust=True)
-            to_bg = {j: np.vstack([reg.align(smalls[j]).matrix, [0, 0, 1]]) for j in (k - 1, k + 1)}
-        except (AlignmentError, cv2.error, np.linalg.LinAlgError):
-            reject("camera motion not registered")
-            continue
         # Moving: where the flow, less the camera's, says so (differences alone would miss a
         # thing's inside wherever it overlaps itself from frame to frame).
         fwd = dis.calc(fb, small_u8[k + 1], None)  # B -> C, at B's pixels (small-copy px)
@@ -184,6 +178,17 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         moving = cv2.morphologyEx(moving, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         if moving.mean() < 0.002:
             continue
+        # The camera's own motion B -> A and B -> C: an affine map fitted to the flow where nothing
+        # moves (rotation included: the background's displacement anywhere).
+        flows = {k - 1: back, k + 1: fwd}
+        for j in (k - 2, k + 2):  # two periods away, where a thing has cleared its own outline
+            if j in small_u8:  # only the camera's motion is wanted from these: the fastest flow will do
+                flows[j] = dis_fast.calc(fb, small_u8[j], None)
+        to_bg = {j: _camera_map(flow, moving, factor) for j, flow in flows.items()}
+        if to_bg[k - 1] is None or to_bg[k + 1] is None:
+            reject("camera motion not found")
+            continue
+        to_bg = {j: m for j, m in to_bg.items() if m is not None}
         saw_motion = True
         # Each moving blob is found again in A and C (template matching on the small copies, then
         # at full resolution, on the blob's own pixels), which gives its motion per period.
@@ -229,6 +234,7 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
                     lead = gx[yy, xx] * vx + gy[yy, xx] * vy < 0
                     cands.append((float(gm[yy, xx]) * align, int(xx), int(yy), vx, vy, lead, va, vc))
         cands.sort(key=lambda c: -c[0])
+        cands = cands[:400]
         taken: list[tuple[float, float]] = []
         spacing = max(4, cfg.patch_px // (2 * factor))
         for _, x, y, vx, vy, lead, va, vc in cands:
@@ -238,10 +244,9 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
                 continue
             taken.append((x, y))
             xf, yf = x * factor + (factor - 1) / 2, y * factor + (factor - 1) / 2
-            cam_a = (to_bg[k - 1] @ [xf, yf, 1.0])[:2] - (xf, yf)
-            cam_c = (to_bg[k + 1] @ [xf, yf, 1.0])[:2] - (xf, yf)
+            cams = {j: (mj @ [xf, yf, 1.0])[:2] - (xf, yf) for j, mj in to_bg.items()}
             m = _measure(pix, frames, k, xf, yf, np.asarray(va) * factor, np.asarray(vc) * factor, lead,
-                         cam_a, cam_c, cfg, reject)
+                         cams, cfg, reject)
             if m is None:
                 continue
             duties.append(m["duty"])
@@ -263,6 +268,29 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
     if conf < cfg.min_confidence:
         est.why = f"low confidence ({conf:.2f} < {cfg.min_confidence}): {len(arr)} patch(es), spread {mad:.3f}"
     return est
+
+
+def _camera_map(flow: np.ndarray, moving: np.ndarray, factor: int) -> np.ndarray | None:
+    """The 3x3 full-resolution map B -> other frame that the flow (small-copy px, at B's pixels)
+    shows where nothing moves: least squares on every 6th pixel each way, refitted once without the
+    worst-fitting tenth (flow errors, missed movers)."""
+    hs, ws = moving.shape
+    yy, xx = np.mgrid[0:hs:6, 0:ws:6]
+    keep = moving[::6, ::6] == 0
+    x, y = xx[keep].astype(np.float64), yy[keep].astype(np.float64)
+    f = flow[::6, ::6][keep].astype(np.float64)
+    if x.size < 50:
+        return None
+    a = np.stack([x, y, np.ones_like(x)], axis=1)
+    sel = np.ones(x.size, bool)
+    for _ in range(2):
+        coef, *_ = np.linalg.lstsq(a[sel], f[sel], rcond=None)
+        res = np.hypot(*(a @ coef - f).T)
+        sel = res <= np.quantile(res, 0.9)
+    m_small = np.eye(3)
+    m_small[:2, :] += coef.T  # x' = x + flow(x)
+    sc = np.array([[factor, 0, (factor - 1) / 2], [0, factor, (factor - 1) / 2], [0, 0, 1.0]])
+    return sc @ m_small @ np.linalg.inv(sc)
 
 
 def _find(tmpl: np.ndarray, img: np.ndarray, x: int, y: int, reach: int,
@@ -292,7 +320,7 @@ def _find(tmpl: np.ndarray, img: np.ndarray, x: int, y: int, reach: int,
 
 
 def _refine(pix, frames, k: int, j: int, x: int, y: int, bw: int, bh: int, core: np.ndarray,
-            guess: np.ndarray, factor: int, reach: int = 4, cap: int = 160) -> np.ndarray | None:
+            guess: np.ndarray, factor: int, reach: int = 4, cap: int = 96) -> np.ndarray | None:
     """The blob's displacement from frame k to frame j at full resolution (to a fraction of a
     pixel), searched within ``reach`` px of ``guess``; only the blob's pixels count."""
     H, W = pix[k].shape[:2]
@@ -329,19 +357,19 @@ def _refine(pix, frames, k: int, j: int, x: int, y: int, bw: int, bh: int, core:
 
 
 def _measure(pix, frames, k: int, xb: float, yb: float, to_a: np.ndarray, to_c: np.ndarray, lead: bool,
-             cam_a: np.ndarray, cam_c: np.ndarray, cfg: "TimingConfig", reject) -> dict[str, float] | None:
+             cams: dict[int, np.ndarray], cfg: "TimingConfig", reject) -> dict[str, float] | None:
     """Blur length and motion at one outline point (xb, yb) of frame k (full-resolution px).
 
-    ``to_a``, ``to_c``: where the thing moved from B to A and to C; ``cam_a``, ``cam_c``: where the
-    background did. Three frames are sampled along the motion around the point, B (this frame),
-    A (one period earlier) and C (one later). At a leading edge, with alpha the share of the
-    thing in B (a ramp b long: the blurred outline) and bg the background, at each point x:
-        B(x) - C(x + to_c) = (1 - alpha(x)) * (bg(x) - bg(x + to_c - cam_c))
-    C where the thing went has the thing's own texture, which cancels; bg is A where the
-    background went (A shows background on both sides, the thing being behind), so the
-    background's texture drives the fit. A trailing edge is the same with A and C swapped
-    and the rows reversed. The shifts are each frame's own (the hand's shake varies the speed
-    from period to period; a common one leaves residue of the size of the blur's own signal)."""
+    ``to_a``, ``to_c``: where the thing moved from B (frame k) to A (k-1) and to C (k+1);
+    ``cams[j]``: where the background moved from B to frame j. Along the motion, at a leading
+    edge, with alpha the share of the thing in B (a ramp b long: the blurred outline) and bg
+    the background, at each point x:
+        B(x) - C(x + to_c) = (1 - alpha(x)) * (bg(x) - bg(x + to_c - cams[k+1]))
+    C where the thing went has the thing's own texture, which cancels; bg comes from a frame
+    behind the thing (k-2 when there is one, else A), where the camera put it, so the
+    background's texture drives the fit. A trailing edge is the same with the frames' roles
+    mirrored and the rows reversed. The shifts are each frame's own: the hand's shake varies the
+    speed from period to period, and a common one leaves residue as large as the blur's signal."""
     v_img = 0.5 * (to_c - to_a)  # the thing's image motion per period at B's time: what blurs it
     v = float(np.hypot(*v_img))
     if not (cfg.min_motion_px <= v <= cfg.max_motion_px):
@@ -351,11 +379,13 @@ def _measure(pix, frames, k: int, xb: float, yb: float, to_a: np.ndarray, to_c: 
     bmax = 1.05 * v + 2  # a blur longer than the motion per period would be an exposure past the period
     length = int(2 * (2.0 * bmax + 40))  # the outline is only known to ~10 px (flow on small copies)
     rows = 24
-    (fo, to_o, cam_o), (fb, cam_b) = ((k + 1, to_c, cam_c), (k - 1, cam_a)) if lead else \
-        ((k - 1, to_a, cam_a), (k + 1, cam_c))
-    rel = to_o - cam_o  # the thing's motion over the background
-    at = (xb, yb)
-    pb = _along(pix[k], frames[k], *at, ux, uy, length, rows)
+    side = -1 if lead else 1  # the background is behind a leading edge's thing in earlier frames
+    fo, to_o = (k + 1, to_c) if lead else (k - 1, to_a)
+    fb = k + 2 * side if k + 2 * side in cams else k + side
+    gap = abs(fb - k)
+    rel = to_o - cams[fo]  # the thing's motion over the background
+    cam_b = cams[fb]
+    pb = _along(pix[k], frames[k], xb, yb, ux, uy, length, rows)
     po = _along(pix[fo], frames[fo], xb + to_o[0], yb + to_o[1], ux, uy, length, rows)
     g0 = _along(pix[fb], frames[fb], xb + cam_b[0], yb + cam_b[1], ux, uy, length, rows)
     g1 = _along(pix[fb], frames[fb], xb + cam_b[0] + rel[0], yb + cam_b[1] + rel[1], ux, uy, length, rows)
@@ -377,12 +407,11 @@ def _measure(pix, frames, k: int, xb: float, yb: float, to_a: np.ndarray, to_c: 
     cost[:, :margin] = np.inf
     cost[:, n - margin - 1:] = np.inf
     e = np.argmin(cost, axis=1)
-    shift = (n // 2 - e).astype(int)
-    y = np.stack([np.roll(r, s_) for r, s_ in zip(y, shift)])
-    g = np.stack([np.roll(r, s_) for r, s_ in zip(g, shift)])
     half = int(step + 0.5 * bmax) + 6  # all the fit looks at
-    y, g = y[:, n // 2 - half:n // 2 + half + 1], g[:, n // 2 - half:n // 2 + half + 1]
-    res = _matte_fit(y, g, step, bmax, 0.5 * bmax + 4)
+    cols = np.clip(e[:, None] + np.arange(-half, half + 1)[None, :], 0, n - 1)
+    r_idx = np.arange(y.shape[0])[:, None]
+    y, g = y[r_idx, cols], g[r_idx, cols]
+    res = _matte_fit(y, g, step, bmax, 0.5 * bmax + 4, gap)
     if res is None or res[1] < cfg.min_fit:
         reject("no clean edge")
         return None
@@ -391,24 +420,24 @@ def _measure(pix, frames, k: int, xb: float, yb: float, to_a: np.ndarray, to_c: 
             "blur_px": round(b, 2), "duty": round(b / v, 4), "fit": round(quality, 3), "leading": bool(lead)}
 
 
-def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_px: float):
+def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_px: float, gap: int = 1):
     """The ramp length b (and how much of y the best fit explains) for y = (1 - ramp) * g.
 
     Every candidate (length, position) is tried on every row at once: the residual's three
     terms are matrix products of the rows with the candidates' masks and ramps. Each row has
     its own position (an oblique outline crosses the rows at different places), the length is
-    common. Only where A shows background on both sides does the relation hold: beyond
-    v - b/2 behind the outline."""
+    common. Only where the background frame shows background on both sides does the relation
+    hold: beyond gap x v - b/2 behind the outline (``gap`` periods between B and that frame)."""
     n = y.shape[1]
     u = np.arange(n, dtype=np.float64) - (n - 1) / 2
-    lengths = np.arange(1.0, max_width + 0.01, 0.5)
+    lengths = np.arange(1.0, max_width + 0.01, 1.0)
     shifts = np.arange(-centre_px, centre_px + 0.01, 1.0)
     bl, sh = np.meshgrid(lengths, shifts, indexing="ij")
     bl, sh = bl.reshape(-1, 1), sh.reshape(-1, 1)
     one_minus = np.clip((u[None, :] - sh) / bl + 0.5, 0.0, 1.0)  # 1 - alpha: 0 on the thing (left), 1 beyond
     # One window for every candidate, so that their misfits compare: from where A shows
     # background whatever the length (v - b/2 behind the outline, for the longest b) to v ahead.
-    lo = min(-2.0, -(v - 0.5 * max_width) + centre_px * 0.0 + 2.0)
+    lo = min(-2.0, -(gap * v - 0.5 * max_width) + 2.0)
     valid = np.broadcast_to((u > lo) & (u < v), one_minus.shape)
     m = valid.astype(np.float64)
     y = y.astype(np.float64)
@@ -432,7 +461,13 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     score = best_ss[rows_ok].sum(axis=0)
     li = int(np.argmin(score))
     explained = 1.0 - float(score[li]) / max(float(tot_at[rows_ok, li].sum()), 1e-20)
-    return float(lengths[li]), explained
+    b = float(lengths[li])
+    if 0 < li < nl - 1:  # between the 1 px steps: a parabola through the three best
+        a, c0, c = score[li - 1], score[li], score[li + 1]
+        den = a - 2 * c0 + c
+        if den > 0:
+            b += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+    return b, explained
 
 
 def _row_shift(ref: np.ndarray, other: np.ndarray, reach: int) -> tuple[float, float]:
