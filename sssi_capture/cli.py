@@ -99,6 +99,56 @@ def _replay_count(cam, a: argparse.Namespace) -> int | None:
     return n
 
 
+def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
+    """Each frame's exposure: from the flag, burst.json or EXIF when any says (they always win),
+    else estimated from the burst's own motion blur (only worth it when there is a fill to use it).
+    Tells the replay camera, and returns what the sidecar records."""
+    from .drivers.fake import ReplayCamera
+    from .timing import TimingConfig, estimate_duty
+
+    exposure, source = cam.known_exposure()
+    period = cam.period_s()
+    info: dict = {"source": source, "exposure_s": exposure, "frame_period_s": round(period, 9)}
+    if exposure is not None:
+        cam.use_exposure(exposure)
+        return info
+    info["exposure_s"] = period  # the replay's default: back to back, no gap to fill
+    if mode == "off":
+        info["why"] = "not stated; not estimated (no blur fill to use it)"
+        return info
+    probe = ReplayCamera(a.input, fps=a.fps, encoding=a.encoding, start=a.start)
+    with probe:
+        frames = list(probe.frames(n_frames=5))  # consecutive source frames: one period apart
+    cfg = TimingConfig()
+    est = estimate_duty(frames, cfg)
+    info["estimate"] = est.to_dict()
+    if est.duty is not None and est.confidence >= cfg.min_confidence:
+        exposure = min(1.0, max(est.duty, 0.01)) * period
+        cam.use_exposure(exposure)
+        info.update(source="estimated", exposure_s=exposure, duty=est.duty, confidence=est.confidence)
+        print(f"sssi: exposure not stated (no --exposure-s, burst.json or EXIF): estimated from the burst's "
+              f"motion blur as {est.duty:.2f} of the frame period ({exposure * 1e3:.1f} ms at {1 / period:.3g} fps; "
+              f"confidence {est.confidence:.2f}, {est.patches} outlines); give --exposure-s to override",
+              file=sys.stderr)
+    else:
+        info["why"] = est.why
+        print(f"sssi: exposure not stated and not estimated ({est.why}): frames taken as back to back; "
+              "give --exposure-s if they were not", file=sys.stderr)
+    return info
+
+
+def _record_timing(sidecar: str, timing: dict) -> None:
+    """Add the timing's origin to a written sidecar (atomically, like every write)."""
+    import json
+
+    from .output import write_json
+
+    path = Path(sidecar)
+    side = json.loads(path.read_text())
+    side["timing"] = timing
+    write_json(path, side)
+
+
 def cmd_stack(a: argparse.Namespace) -> int:
     from .capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
     from .drivers.base import CameraError
@@ -124,6 +174,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         n_frames = _replay_count(cam, a)
         if n_frames == 0:
             _die(f"--start {a.start} is past the last frame of {a.input}")
+        timing = _resolve_timing(cam, a, mode)
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
         config = PipelineConfig(stack=StackConfig(model=a.model))
@@ -168,6 +219,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
         for p in outcome.paths.values():
             Path(p).unlink(missing_ok=True)
         _die(errs[0]["message"])
+    if "sidecar" in outcome.paths:
+        _record_timing(outcome.paths["sidecar"], timing)
     fill = s["blur_fill"]
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")
@@ -247,7 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the simplest that fits as well")
     s.add_argument("--fps", type=positive_float, default=None,
                    help="source frame rate (default: burst.json, the video, or 30)")
-    s.add_argument("--exposure-s", type=positive_float, default=None, help="exposure of each frame (default: 1/fps)")
+    s.add_argument("--exposure-s", type=positive_float, default=None,
+                   help="exposure of each frame (default: burst.json or EXIF; else estimated from the burst's "
+                        "motion blur; else 1/fps)")
     s.add_argument("--step", type=positive_int, default=1, help="use every step-th frame")
     s.add_argument("--start", type=non_negative_int, default=0, help="first frame index to use")
     s.add_argument("--max-frames", type=positive_int, default=None)

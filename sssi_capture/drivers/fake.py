@@ -13,7 +13,7 @@ from typing import Any, Iterator
 
 import cv2
 
-from ..decode import IMAGE_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
+from ..decode import IMAGE_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_exif, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import CameraError, DriverBase, SettingInfo
 
@@ -89,6 +89,31 @@ class ReplayCamera(DriverBase):
     @property
     def fps(self) -> float:
         return float(self._fps or self.meta.get("fps") or (1.0 / self.meta["interval_s"] if "interval_s" in self.meta else 30.0))
+
+    def known_exposure(self) -> tuple[float | None, str]:
+        """The exposure as the input states it, and who said so: ``flag`` (``exposure_s``),
+        ``burst.json``, or ``exif`` (the first file's ExposureTime); ``(None, "unknown")`` when
+        nothing does, and then the frames are taken as back to back unless ``use_exposure`` is
+        given an estimate. Call after ``open``."""
+        if self._exposure_s:
+            return float(self._exposure_s), "flag"
+        if self.meta.get("exposure_s"):
+            return float(self.meta["exposure_s"]), "burst.json"
+        if self.files and self.start < len(self.files):
+            with open(self.files[self.start], "rb") as f:
+                head = f.read(1 << 20)  # EXIF sits at a JPEG's start, and near a TIFF/DNG's
+            exp = read_exif(head).exposure_s
+            if exp and exp > 0:
+                return float(exp), "exif"
+        return None, "unknown"
+
+    def period_s(self) -> float:
+        """Time between consecutive source frames (before ``step``)."""
+        return self._timing(self.start + 1)[0] - self._timing(self.start)[0]
+
+    def use_exposure(self, exposure_s: float) -> None:
+        """Deliver frames with this exposure (what ``known_exposure`` or an estimate gave)."""
+        self._exposure_s = float(exposure_s)
 
     def settings(self) -> dict[str, SettingInfo]:
         return {"exposure_s": SettingInfo("exposure_s", "float", self._exposure_s, readonly=True)}
