@@ -13,12 +13,16 @@ Models: euclidean (shift and roll), affine, and homography (a hand-held wide-ang
 camera also pitches and yaws; the two perspective parameters are taken on coordinates
 scaled by the level's half width, so that all eight are of one size).
 
-Moving content: where the converged fit leaves more outliers than noise explains, the
-level is refitted by iteratively reweighted least squares (Tukey's biweight on the
-residual, scale from its lower quartile, which survives 75 % contamination; weights
-recomputed at the start of each finer level and once more at its convergence), so
-the background decides and moving things do not. A burst without moving content never
-takes that path: its result is the plain least-squares one, bit for bit.
+Moving content ("the background decides"): a plain fit, converged, whose residual still holds
+blobs of outliers (more than noise explains) is refitted by iteratively reweighted least
+squares. Each point's weight is Tukey's biweight of its residual times a blob term (the share
+of its neighbourhood beyond a low threshold; moving things are blobs, and inside one many
+residuals are small), with islands mostly surrounded by blobs made blobs too; the scale is the
+residual's lower quartile (it survives 75 % contamination). Weights are recomputed at the
+start of each finer level and after each weighted fit until the estimate stops moving. The
+weighted Hessian is taken from a subsample: it only sets the step, the answer is where the
+weighted gradient over every point vanishes. A burst without moving content never takes that
+path: its result is the plain least-squares one, bit for bit.
 """
 from __future__ import annotations
 
@@ -36,31 +40,36 @@ N_PARAMS = {EUCLIDEAN: 3, AFFINE: 6, HOMOGRAPHY: 8}
 
 #: Tukey's biweight constant (95 % efficiency on Gaussian noise), in robust standard deviations.
 TUKEY_C = 4.685
-#: Moving things come in blobs, and inside a blob many residuals are small (flat parts, slow
-#: parts, smooth non-rigid flow: measured, two thirds of a water patch kept weight > 0.5 from
-#: Tukey alone, and pulled the fit 1.5 px). So a point also loses weight by the share of its
-#: neighbourhood whose residual is beyond CLUSTER_SIGMAS: full weight up to CLUSTER_LOW, none
-#: from CLUSTER_HIGH. Noise outliers are isolated and stay well below CLUSTER_LOW.
+#: The blob term: a point keeps full weight while at most CLUSTER_LOW of its neighbourhood (1/30
+#: of the short side) is beyond CLUSTER_SIGMAS, none from CLUSTER_HIGH. Low, because inside a
+#: moving thing many residuals are small (flat parts, slow parts, smooth non-rigid flow):
+#: measured at 1080p with half the frame moving, a 2.5-sigma term left a homography 0.56 px RMS
+#: off at the corners, 1.25 sigma 0.11 px. The price: once weighted, a static textured frame
+#: loses about 60 % of its points too (bright parts are noisier), at no cost in accuracy
+#: (0.037 against 0.038 px RMS), and only a frame with moving content is ever weighted.
 CLUSTER_SIGMAS = 1.25
 CLUSTER_LOW = 0.15
 CLUSTER_HIGH = 0.35
+#: Islands: a point whose wider neighbourhood (1/ISLAND_DIV of the short side) is more than
+#: ISLAND_VOTE blob is blob (a water patch's locally still spots pulled a homography 0.8 px).
+ISLAND_DIV = 8
+ISLAND_VOTE = 0.6
 #: The gate: a plain fit, at the coarsest level or converged at the finest, with more than
-#: OUTLIER_GATE of its points inside blobs of residuals beyond GATE_SIGMAS (neighbourhood
-#: share above CLUSTER_HIGH) is refitted with weights. Measured at 1080p: static bursts
-#: 0.03-0.8 % (bright, noisier texture), half the frame moving 24-33 %. The middle levels,
-#: left at a coarser tolerance, show their residual misregistration as blobs (up to 2.8 %
-#: on static bursts), so they are not asked.
+#: OUTLIER_GATE of its points where more than GATE_SHARE of the neighbourhood is beyond
+#: GATE_SIGMAS is refitted with weights. Measured at 1080p: static bursts 0.03-0.8 % (bright,
+#: noisier texture), half the frame moving 24-33 %. The middle levels, left at a coarser
+#: tolerance, show their residual misregistration as blobs (up to 2.8 % on static bursts), so
+#: they are not asked. A homography's coarsest level (always weighted, see align) shows its
+#: misfit as blobs on up to 7 % of static bursts' points: its gate is COARSE_GATE_HOMOGRAPHY.
 GATE_SIGMAS = 3.0
 GATE_SHARE = 0.2
 OUTLIER_GATE = 0.02
 COARSE_GATE_HOMOGRAPHY = 0.15
+#: Reweighting rounds after the first weighted fit (coarsest, middle, finest level); a round
+#: that moved the estimate by less than ROUND_TOL_PX (level px, at the corners) is the last.
+#: Measured: one round at the finest level left an affine fit 0.22 px off, three 0.085 px.
 ROUNDS = (2, 0, 3)
 ROUND_TOL_PX = 0.03
-FILL_HOLES = True
-KDIV = 30
-ISLAND_KDIV = 8
-ISLAND_VOTE = 0.6
-PERSPECTIVE_LEVELS = 4
 _Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
 # The same, on the residual quantised to 255 steps of TUKEY_C sigmas (see Aligner._weights).
 _CLUSTER_Q = int(255 * CLUSTER_SIGMAS / TUKEY_C)
@@ -87,6 +96,7 @@ class AlignResult:
     rotation_deg: float
     seed: np.ndarray  # centred working-scale 3x3, to start the next frame's search from
     downweighted_fraction: float = 0.0  # finest level's points given weight < 0.5 (0: plain least squares)
+    outlier_fraction: float = 0.0  # finest level's points inside blobs of outliers (the gate's measure)
     model: str = EUCLIDEAN
 
 
@@ -174,7 +184,7 @@ class _Level:
         # over every point, vanishes), so ~30k points of it are enough: 4-5x cheaper at 1080p.
         self.hsub = max(1, self.n // 30000)
         self.sd_t_h = np.ascontiguousarray(self.sd_t[:, ::self.hsub])
-        k = max(5, min(h, w) // KDIV) | 1  # neighbourhood for the outlier share: ~1/30 of the short side
+        k = max(5, min(h, w) // 30) | 1  # neighbourhood for the outlier share: ~1/30 of the short side
         self.ksize = (k, k)
         self.q_buf = np.empty((self.n, 1), np.uint8)
         if self.rect is None:
@@ -237,7 +247,7 @@ class _Level:
         share = cv2.blur(self._canvas.astype(np.float32), self.ksize)[self._ys, self._xs] / self._cover
         return np.clip(share + 0.5, 0, 255).astype(np.uint8).reshape(-1, 1)
 
-    def fill_holes(self, share: np.ndarray) -> np.ndarray:
+    def fill_islands(self, share: np.ndarray) -> np.ndarray:
         """``share`` with the places mostly surrounded by outlier blobs made blobs too (in place).
 
         A moving thing's flat or slowly moving parts leave small residuals, yet move with it
@@ -253,7 +263,7 @@ class _Level:
             self._canvas[self._ys, self._xs] = share.reshape(-1)
             grid = self._canvas
         blob = cv2.threshold(grid, _HIGH_Q, 255, cv2.THRESH_BINARY)[1]
-        k = max(self.ksize[0], min(h, w) // ISLAND_KDIV) | 1
+        k = max(self.ksize[0], min(h, w) // ISLAND_DIV) | 1
         vote = cv2.blur(blob, (k, k), borderType=cv2.BORDER_REFLECT)
         holes = vote > int(255 * ISLAND_VOTE)
         if self.rect is not None:
@@ -390,7 +400,7 @@ class Aligner:
         total_it = 0
         corr = 0.0
         weighted = False  # once moving content was found, finer levels start weighted
-        down = 0.0
+        down = outliers = 0.0
         self.last_weights = None  # the finest level's final weights (None: plain least squares)
         for li in range(n - 1, -1, -1):
             lvl = self.levels[li]
@@ -415,7 +425,10 @@ class Aligner:
                 m, it, corr = self._plain(lvl, img, m, max_it, eps)
                 total_it += it
                 asked = self.robust and li in (0, n - 1)
-                if not asked or self._outlier_fraction(lvl) <= OUTLIER_GATE:
+                gate = self._outlier_fraction(lvl) if asked else 0.0
+                if li == 0:
+                    outliers = gate
+                if not asked or gate <= OUTLIER_GATE:
                     if li > 0:
                         _rescale(m, 2.0, self.projective)
                     continue
@@ -428,6 +441,7 @@ class Aligner:
             if li == 0:
                 down = w.down
                 self.last_weights = w.w
+                outliers = self._outlier_fraction(lvl)
             if li > 0:
                 _rescale(m, 2.0, self.projective)
         full = self.to_full(m)
@@ -439,7 +453,7 @@ class Aligner:
         rot = math.degrees(math.atan2(full[1, 0], full[0, 0]))
         return AlignResult(matrix=(full if self.projective else full[:2]).copy(), correlation=corr,
                            iterations=total_it, shift_px=shift, rotation_deg=rot, seed=m,
-                           downweighted_fraction=down, model=self.model)
+                           downweighted_fraction=down, outlier_fraction=outliers, model=self.model)
 
     # --- one level's fit ------------------------------------------------------------------
     def _rounds(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
@@ -571,7 +585,7 @@ class Aligner:
         tables: a few fast passes instead of a dozen float ones."""
         q = self._quantised(lvl, err, bad)
         _, flags = cv2.threshold(q, _CLUSTER_Q, 255, cv2.THRESH_BINARY)
-        share = lvl.fill_holes(lvl.neighbourhood_share(flags)) if FILL_HOLES else lvl.neighbourhood_share(flags)
+        share = lvl.fill_islands(lvl.neighbourhood_share(flags))
         w = cv2.multiply(cv2.LUT(q, _TUKEY_LUT), cv2.LUT(share, _BLOB_LUT)).reshape(-1)
         if bad is not None:
             w[bad] = 0.0

@@ -128,7 +128,7 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
         info.update(source="estimated", exposure_s=exposure, duty=est.duty, confidence=est.confidence)
         print(f"sssi: exposure not stated (no --exposure-s, burst.json or EXIF): estimated from the burst's "
               f"motion blur as {est.duty:.2f} of the frame period ({exposure * 1e3:.1f} ms at {1 / period:.3g} fps; "
-              f"confidence {est.confidence:.2f}, {est.patches} outlines); give --exposure-s to override",
+              f"confidence {est.confidence:.2f}, {est.outlines} outlines); give --exposure-s to override",
               file=sys.stderr)
     else:
         info["why"] = est.why

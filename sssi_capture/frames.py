@@ -95,6 +95,7 @@ class FrameReport:
     iterations: int | None = None
     model: str | None = None  # motion model of ``matrix`` (2x3 euclidean/affine, 3x3 homography)
     downweighted_fraction: float | None = None  # registration points given robust weight < 0.5
+    outlier_fraction: float | None = None  # registration points inside blobs of outliers (moving content)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,9 +145,11 @@ class StackResult:
             if not r.accepted:
                 by_reason[r.reason or "?"] = by_reason.get(r.reason or "?", 0) + 1
         down = [r.downweighted_fraction for r in self.reports if r.accepted and r.downweighted_fraction is not None]
+        blobs = [r.outlier_fraction for r in self.reports if r.accepted and r.outlier_fraction is not None]
         reg = {**self.registration,
                "downweighted_fraction_mean": round(float(np.mean(down)), 4) if down else None,
                "downweighted_fraction_max": round(float(np.max(down)), 4) if down else None,
+               "outlier_fraction_mean": round(float(np.mean(blobs)), 4) if blobs else None,
                "frames_reweighted": sum(1 for d in down if d > 0)}
         return {"frames_accepted": self.accepted, "frames_rejected": self.rejected,
                 "rejected_by_reason": by_reason, "integrated_exposure_s": round(self.integrated_exposure_s, 6),

@@ -193,6 +193,7 @@ class IncrementalStacker:
         rep.correlation, rep.iterations = res.correlation, res.iterations
         rep.shift_px, rep.rotation_deg = res.shift_px, res.rotation_deg
         rep.model, rep.downweighted_fraction = res.model, round(res.downweighted_fraction, 4)
+        rep.outlier_fraction = round(res.outlier_fraction, 4)
         rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
         if res.shift_px > self._aligner.max_shift_px:
             return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "

@@ -1,29 +1,33 @@
 """How long each exposure was, when nobody wrote it down: estimated from the burst itself.
 
-A thing moving at v px per frame period is smeared by the exposure over v x exposure / period
-px, so the exposure's share of the frame period (the duty cycle) is the blur length of moving
-edges over their displacement between frames. For each of a few patches on moving content:
+A thing moving v px per frame period is smeared by the exposure over v x exposure / period
+px, so the exposure's share of the period (the duty cycle) is the blur length of a moving
+outline over the thing's displacement between frames. From up to two triples of consecutive
+frames A, B, C (and the frames beside them):
 
-- the displacement comes from frames k-1 and k+1 (a central difference, so that the hand's
-  varying shake cancels to first order): the patch is found by optical flow on the stacker's
-  small grey copies (minus the camera's own median motion), then refined by phase correlation
-  at full resolution;
-- the blur length comes from frame k, sampled at full resolution along the motion: a box blur
-  of length b turns every edge into a ramp whose two kinks are b apart, so the second derivative
-  along the motion, correlated with itself, has its deepest negative lobe at a lag of b (a
-  location, not a width: the lens and pixel blur leave it alone). The lobe is located to a
-  fraction of a pixel by a parabola through its three lowest lags.
+- what moves: dense flow on the stacker's small grey copies, less the camera's own motion
+  (an affine map fitted to the flow where nothing moves; rotation included);
+- how each moving blob moves: found again in A and in C by template matching on its own
+  pixels, on the small copies and then at full resolution (flow inside a flat-textured thing
+  is unreliable); the central difference gives its image motion at B's time;
+- the blur: at points of the blob's outline that cross its own motion (leading and trailing
+  edges), along the motion, B minus C where the thing went equals (1 - alpha) times the
+  background's own difference, where alpha, the thing's share in B, is a ramp as long as the
+  blur (see ``_measure``): the thing's texture cancels, the background's drives a least-squares
+  fit of the ramp's length; fits that explain little (texture, rotation, non-rigid motion)
+  are dropped.
 
-The median over the patches is the estimate; its confidence says how many patches there were
-and how well they agreed. No moving content, nothing to estimate (and the blur fill has
-nothing to fill either).
+The median over the outlines is the estimate; its confidence says how sure that is to be
+within 0.1, from the outlines' spread and number. No moving content, nothing to estimate (and
+the blur fill has nothing to fill either).
 """
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,10 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .align import small_grey
 from .color import decode_lut
-from .frames import Frame, Layout
-
-
-EDGE_SIGMAS = 3.0
+from .frames import Frame
 
 
 class TimingConfig(BaseModel):
@@ -43,14 +44,17 @@ class TimingConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     short_side_px: int = Field(270, ge=64, description="motion is found on grey copies this size")
-    patch_px: int = Field(96, ge=16, le=512, description="measured outline points are at least half this apart "
-                          "(full-resolution px)")
-    max_patches: int = Field(6, ge=1, le=64, description="outline points measured per frame triple")
-    min_motion_px: float = Field(6.0, gt=0, description="a patch must move at least this far per frame period")
+    spacing_px: int = Field(48, ge=8, le=512, description="measured outline points are at least this far apart "
+                            "(full-resolution px)")
+    max_outlines: int = Field(10, ge=1, le=64, description="outline points measured per frame triple")
+    min_motion_px: float = Field(6.0, gt=0, description="a thing must move at least this far per frame period "
+                                 "(full-resolution px): below, a short exposure's blur is too short to measure")
     max_motion_px: float = Field(60.0, gt=0, description="... and at most this far (tracking range)")
     moving_px: float = Field(1.5, gt=0, description="flow beyond the camera's own by this much (small-copy px "
                              "per period) is moving content")
-    max_triples: int = Field(2, ge=1, le=16, description="frame triples measured (the middle ones)")
+    max_triples: int = Field(3, ge=1, le=16, description="at most this many frame triples (the middle ones first; "
+                             "each costs ~25 ms at 1080p) ...")
+    enough_confidence: float = Field(0.6, ge=0, le=1, description="... stopping once the estimate is this sure")
     min_fit: float = Field(0.9, ge=0, le=1, description="share of an outline's signal the blurred-step fit "
                            "must explain (less: texture, rotation, non-rigid motion)")
     min_confidence: float = Field(0.3, ge=0, le=1, description="below this an estimate is not used")
@@ -62,17 +66,17 @@ class TimingEstimate:
 
     duty: float | None
     confidence: float
-    patches: int
+    outlines: int  # outline points measured
     why: str | None = None  # when duty is None, or the confidence is low
-    spread: float | None = None  # median absolute deviation of the patches' duties
+    spread: float | None = None  # median absolute deviation of the outlines' duties
     time_ms: float = 0.0
     source: str = "estimated from motion blur against displacement between frames"
-    per_patch: list[dict[str, float]] = field(default_factory=list)
-    rejected: dict[str, int] = field(default_factory=dict)  # patches given up on, by reason
+    per_outline: list[dict[str, float]] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)  # outline points and blobs given up on, by reason
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["per_patch"] = d["per_patch"][:16]
+        d["per_outline"] = d["per_outline"][:16]
         return d
 
 
@@ -82,50 +86,13 @@ def _grey_linear(pixels: np.ndarray, frame: Frame) -> np.ndarray:
     if pixels.dtype == np.float32:
         g = pixels if pixels.ndim == 2 else cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
         return np.ascontiguousarray(g, np.float32)
-    lut = decode_lut(fmt.bit_depth if fmt.bit_depth <= 16 else 16, frame.encoding)
+    lut = decode_lut(min(fmt.bit_depth, 16), frame.encoding)
     lin = lut[pixels]
     return lin if lin.ndim == 2 else cv2.cvtColor(lin, cv2.COLOR_RGB2GRAY)
 
 
 def _u8(g: np.ndarray, scale: float) -> np.ndarray:
     return np.clip(g * scale, 0, 255).astype(np.uint8)
-
-
-def _edge_widths(patch: np.ndarray, moving: np.ndarray, max_width: float) -> list[float]:
-    """Widths (px) of the moving edges crossed by the rows of ``patch`` (rows along the motion).
-
-    A box blur of length b turns a step edge into a straight ramp b long. Each row's strongest
-    edge on moving content is fitted, over a window twice the longest plausible ramp, by a level
-    plus a ramp of each candidate length and position (least squares; texture on either side is
-    what is left over), and the best length is that edge's width. All rows are fitted at once:
-    the candidate ramps are the same for every row, so it is one matrix product."""
-    p = cv2.GaussianBlur(patch, (1, 5), 0, sigmaY=1.2)  # across the motion only: the ramps stay
-    d = np.zeros_like(p)
-    d[:, 1:-1] = 0.5 * (p[:, 2:] - p[:, :-2])
-    ad = np.abs(d) * moving
-    # An edge must stand out of the derivative's own spread (noise and texture) on the patch.
-    noise = EDGE_SIGMAS * 1.4826 * float(np.median(np.abs(d[:, 1:-1]))) + 1e-9
-    n = p.shape[1]
-    half = int(math.ceil(1.5 * max_width)) + 3
-    ks = np.argmax(ad, axis=1)
-    peaks = ad[np.arange(len(ks)), ks]
-    rows = np.flatnonzero((peaks >= noise) & (ks >= half) & (ks < n - half))
-    if rows.size == 0:
-        return []
-    idx = ks[rows, None] + np.arange(-half, half + 1)[None, :]
-    seg = p[rows[:, None], idx].astype(np.float64)  # rows x L, centred on each row's edge
-    u = np.arange(-half, half + 1, dtype=np.float64)
-    # The steepest point need not be the ramp's middle (texture on the ramp): centres within
-    # half the longest ramp of it are tried.
-    lengths = np.arange(1.0, max_width + 0.01, 0.5)
-    shifts = np.arange(-0.5 * max_width, 0.5 * max_width + 0.01, 1.0)
-    bl, sh = np.meshgrid(lengths, shifts, indexing="ij")
-    ramps = np.clip((u[None, :] - sh.reshape(-1, 1)) / bl.reshape(-1, 1) + 0.5, 0.0, 1.0)  # K x L
-    rc = ramps - ramps.mean(axis=1, keepdims=True)
-    yc = seg - seg.mean(axis=1, keepdims=True)
-    gain = (yc @ rc.T) ** 2 / np.maximum((rc * rc).sum(axis=1), 1e-12)[None, :]  # explained variance
-    best = np.argmax(gain, axis=1)
-    return list(bl.reshape(-1)[best])
 
 
 def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -> TimingEstimate:
@@ -153,14 +120,12 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
     factor = max(1, int(round(min(h, w) / cfg.short_side_px)))
     mid = len(frames) // 2
     triples = sorted(range(1, len(frames) - 1), key=lambda j: abs(j - mid))[:cfg.max_triples]
-    used = sorted({j for k in triples for j in range(k - 2, k + 3) if 0 <= j < len(frames)})
-    smalls = {j: small_grey(pix[j], factor) for j in used}
-    scale = 255.0 / max(float(np.percentile(smalls[used[0]][::2, ::2], 99.5)), 1e-6)
-    small_u8 = {j: _u8(g, scale) for j, g in smalls.items()}
+    smalls: dict[int, np.ndarray] = {}
+    small_u8 = _LazySmall(pix, factor, smalls)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
     dis_fast = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
     duties: list[float] = []
-    per_patch: list[dict[str, float]] = []
+    per_outline: list[dict[str, float]] = []
     saw_motion = False
     rejected: dict[str, int] = {}
 
@@ -168,12 +133,11 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         rejected[why] = rejected.get(why, 0) + 1
     for k in triples:
         fb = small_u8[k]
-        # Moving: where the flow, less the camera's, says so (differences alone would miss a
-        # thing's inside wherever it overlaps itself from frame to frame).
+        # Moving: where the flow, less the camera's (its affine part), says so; differences alone
+        # would miss a thing's inside wherever it overlaps itself from frame to frame.
         fwd = dis.calc(fb, small_u8[k + 1], None)  # B -> C, at B's pixels (small-copy px)
         back = dis.calc(fb, small_u8[k - 1], None)  # B -> A
-        vel = 0.5 * (fwd - back)  # per period, at B's time
-        rel = vel - np.median(vel.reshape(-1, 2), axis=0)
+        rel = 0.5 * ((fwd - _affine_field(fwd, None)) - (back - _affine_field(back, None)))  # per period
         moving = (np.hypot(rel[..., 0], rel[..., 1]) > cfg.moving_px).astype(np.uint8)
         moving = cv2.morphologyEx(moving, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         if moving.mean() < 0.002:
@@ -236,9 +200,9 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         cands.sort(key=lambda c: -c[0])
         cands = cands[:400]
         taken: list[tuple[float, float]] = []
-        spacing = max(4, cfg.patch_px // (2 * factor))
+        spacing = max(2, cfg.spacing_px // factor)
         for _, x, y, vx, vy, lead, va, vc in cands:
-            if len(taken) >= cfg.max_patches:
+            if len(taken) >= cfg.max_outlines:
                 break
             if any(abs(x - tx) < spacing and abs(y - ty) < spacing for tx, ty in taken):
                 continue
@@ -250,33 +214,59 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
             if m is None:
                 continue
             duties.append(m["duty"])
-            per_patch.append(m)
+            per_outline.append(m)
+        if duties and _confidence(np.clip(np.array(duties), 0.0, 1.0))[0] >= cfg.enough_confidence:
+            break
     ms = (time.perf_counter() - t0) * 1e3
     if not duties:
         why = ("nothing moves: no blur to measure (and no gap to fill)" if not saw_motion else
-               "moving content, but no patch moved steadily enough to measure")
-        return TimingEstimate(None, 0.0, 0, why=why, time_ms=round(ms, 2), per_patch=per_patch, rejected=rejected)
+               "moving content, but no outline could be measured (too slow, rotating, non-rigid, or at the edge)")
+        return TimingEstimate(None, 0.0, 0, why=why, time_ms=round(ms, 2), per_outline=per_outline, rejected=rejected)
     arr = np.clip(np.array(duties), 0.0, 1.0)
-    duty = float(np.median(arr))
-    mad = float(np.median(np.abs(arr - duty)))
-    # Confidence: that the median is within 0.1 of the truth, from its standard error (1.25 x the
-    # robust sigma over sqrt(n)), and that there were enough outlines to trust the spread.
-    se = 1.25 * 1.4826 * max(mad, 0.01) / math.sqrt(len(arr))
-    conf = max(0.0, 1.0 - se / 0.1) * min(1.0, len(arr) / 6)
+    conf, duty, mad = _confidence(arr)
     est = TimingEstimate(round(duty, 4), round(conf, 3), len(arr), spread=round(mad, 4), time_ms=round(ms, 2),
-                         per_patch=per_patch, rejected=rejected)
+                         per_outline=per_outline, rejected=rejected)
     if conf < cfg.min_confidence:
-        est.why = f"low confidence ({conf:.2f} < {cfg.min_confidence}): {len(arr)} patch(es), spread {mad:.3f}"
+        est.why = f"low confidence ({conf:.2f} < {cfg.min_confidence}): {len(arr)} outline(s), spread {mad:.3f}"
     return est
 
 
-def _camera_map(flow: np.ndarray, moving: np.ndarray, factor: int) -> np.ndarray | None:
-    """The 3x3 full-resolution map B -> other frame that the flow (small-copy px, at B's pixels)
-    shows where nothing moves: least squares on every 6th pixel each way, refitted once without the
-    worst-fitting tenth (flow errors, missed movers)."""
-    hs, ws = moving.shape
+def _confidence(duties: np.ndarray) -> tuple[float, float, float]:
+    """(confidence, median, median absolute deviation) of the outlines' duties. Confidence: that
+    the median is within 0.1 of the truth, from its standard error (1.25 x the robust sigma over
+    sqrt(n)), and that there were enough outlines (6) to trust their spread."""
+    duty = float(np.median(duties))
+    mad = float(np.median(np.abs(duties - duty)))
+    se = 1.25 * 1.4826 * max(mad, 0.01) / math.sqrt(len(duties))
+    return max(0.0, 1.0 - se / 0.1) * min(1.0, len(duties) / 6), duty, mad
+
+
+class _LazySmall(dict):
+    """Small grey 8-bit copies, made when first asked for (a later triple may never be needed)."""
+
+    def __init__(self, pix, factor: int, smalls: dict[int, np.ndarray]):
+        super().__init__()
+        self.pix, self.factor, self.smalls, self.scale = pix, factor, smalls, None
+
+    def __contains__(self, j) -> bool:
+        return 0 <= j < len(self.pix)
+
+    def __missing__(self, j: int) -> np.ndarray:
+        g = small_grey(self.pix[j], self.factor)
+        if self.scale is None:
+            self.scale = 255.0 / max(float(np.percentile(g[::2, ::2], 99.5)), 1e-6)
+        self.smalls[j] = g
+        self[j] = out = _u8(g, self.scale)
+        return out
+
+
+def _affine_coef(flow: np.ndarray, moving: np.ndarray | None) -> np.ndarray | None:
+    """The affine map (3x2: x, y, 1 -> flow) that the flow shows where nothing moves: least
+    squares on every 6th pixel each way, refitted once without the worst-fitting tenth (flow
+    errors, movers not yet masked)."""
+    hs, ws = flow.shape[:2]
     yy, xx = np.mgrid[0:hs:6, 0:ws:6]
-    keep = moving[::6, ::6] == 0
+    keep = np.ones(yy.shape, bool) if moving is None else moving[::6, ::6] == 0
     x, y = xx[keep].astype(np.float64), yy[keep].astype(np.float64)
     f = flow[::6, ::6][keep].astype(np.float64)
     if x.size < 50:
@@ -287,6 +277,26 @@ def _camera_map(flow: np.ndarray, moving: np.ndarray, factor: int) -> np.ndarray
         coef, *_ = np.linalg.lstsq(a[sel], f[sel], rcond=None)
         res = np.hypot(*(a @ coef - f).T)
         sel = res <= np.quantile(res, 0.9)
+    return coef
+
+
+def _affine_field(flow: np.ndarray, moving: np.ndarray | None) -> np.ndarray:
+    """The camera's part of a flow field (the affine fit, evaluated everywhere)."""
+    coef = _affine_coef(flow, moving)
+    if coef is None:
+        return np.zeros_like(flow)
+    hs, ws = flow.shape[:2]
+    yy, xx = np.mgrid[0:hs, 0:ws].astype(np.float32)
+    c = coef.astype(np.float32)
+    return np.dstack([xx * c[0, 0] + yy * c[1, 0] + c[2, 0], xx * c[0, 1] + yy * c[1, 1] + c[2, 1]])
+
+
+def _camera_map(flow: np.ndarray, moving: np.ndarray, factor: int) -> np.ndarray | None:
+    """The 3x3 full-resolution map B -> other frame of the camera's motion, from the flow (small-copy
+    px, at B's pixels) where nothing moves."""
+    coef = _affine_coef(flow, moving)
+    if coef is None:
+        return None
     m_small = np.eye(3)
     m_small[:2, :] += coef.T  # x' = x + flow(x)
     sc = np.array([[factor, 0, (factor - 1) / 2], [0, factor, (factor - 1) / 2], [0, 0, 1.0]])
@@ -357,7 +367,7 @@ def _refine(pix, frames, k: int, j: int, x: int, y: int, bw: int, bh: int, core:
 
 
 def _measure(pix, frames, k: int, xb: float, yb: float, to_a: np.ndarray, to_c: np.ndarray, lead: bool,
-             cams: dict[int, np.ndarray], cfg: "TimingConfig", reject) -> dict[str, float] | None:
+             cams: dict[int, np.ndarray], cfg: TimingConfig, reject) -> dict[str, float] | None:
     """Blur length and motion at one outline point (xb, yb) of frame k (full-resolution px).
 
     ``to_a``, ``to_c``: where the thing moved from B (frame k) to A (k-1) and to C (k+1);
@@ -468,46 +478,6 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
         if den > 0:
             b += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
     return b, explained
-
-
-def _row_shift(ref: np.ndarray, other: np.ndarray, reach: int) -> tuple[float, float]:
-    """The shift d (px, along the rows) with other(x) ~ ref(x + d), to a fraction of a pixel, and
-    the normalised correlation there. On the rows' derivatives, so that levels do not matter."""
-    a = np.diff(cv2.GaussianBlur(ref, (1, 5), 0, sigmaY=1.2), axis=1)
-    b = np.diff(cv2.GaussianBlur(other, (1, 5), 0, sigmaY=1.2), axis=1)
-    n = a.shape[1]
-    lags = np.arange(-reach, reach + 1)
-    core = slice(reach, n - reach)
-    bb = b[:, core]
-    nb = float(np.sqrt((bb * bb).sum())) + 1e-12
-    c = np.empty(lags.size)
-    for i, d in enumerate(lags):
-        aa = a[:, reach + d:n - reach + d]
-        c[i] = float((aa * bb).sum()) / (float(np.sqrt((aa * aa).sum())) * nb + 1e-12)
-    i = int(np.argmax(c))
-    frac = 0.0
-    if 0 < i < lags.size - 1:
-        den = c[i - 1] - 2 * c[i] + c[i + 1]
-        frac = 0.5 * (c[i - 1] - c[i + 1]) / den if den < 0 else 0.0
-    return float(lags[i] + np.clip(frac, -0.5, 0.5)), float(c[i])
-
-
-def _shift_rows(img: np.ndarray, d: float) -> np.ndarray:
-    """img(x - d) along the rows (so that _shift_rows(other, d) lines up with ref)."""
-    m = np.array([[1.0, 0.0, d], [0.0, 1.0, 0.0]])
-    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-
-
-def _hanning(shape: tuple[int, int]) -> np.ndarray:
-    return cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_64F)
-
-
-def _crop(pixels: np.ndarray, frame: Frame, x: float, y: float, half: int) -> np.ndarray | None:
-    h, w = pixels.shape[:2]
-    x0, y0 = int(round(x)) - half, int(round(y)) - half
-    if x0 < 0 or y0 < 0 or x0 + 2 * half > w or y0 + 2 * half > h:
-        return None
-    return _grey_linear(pixels[y0:y0 + 2 * half, x0:x0 + 2 * half], frame)
 
 
 def _along(pixels: np.ndarray, frame: Frame, x: float, y: float, ux: float, uy: float, length: int,
