@@ -68,6 +68,7 @@ COARSE_GATE_HOMOGRAPHY = 0.15
 #: Reweighting rounds after the first weighted fit (coarsest, middle, finest level); a round
 #: that moved the estimate by less than ROUND_TOL_PX (level px, at the corners) is the last.
 #: Measured: one round at the finest level left an affine fit 0.22 px off, three 0.085 px.
+GRAD_PX = 0.2
 ROUNDS = (2, 0, 3)
 ROUND_TOL_PX = 0.03
 _Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
@@ -157,6 +158,7 @@ class _Level:
         self.bbox = np.array([[xs.min(), ys.min(), 1], [xs.max(), ys.min(), 1], [xs.min(), ys.max(), 1],
                               [xs.max(), ys.max(), 1]], float).T
         gxs, gys = gx[ys, xs], gy[ys, xs]
+        self.grad2 = np.ascontiguousarray(gxs * gxs + gys * gys, dtype=np.float32)  # for the residual's scale
         xx, yy = self.px - self.center[0], self.py - self.center[1]
         if model == EUCLIDEAN:
             sd = np.stack([gxs, gys, -yy * gxs + xx * gys], axis=1)
@@ -577,7 +579,18 @@ class Aligner:
         """|residual| / (TUKEY_C x robust sigma) in 255 steps (uint8, 255 at and beyond)."""
         valid = err if bad is None else np.delete(err, bad)
         sigma = _robust_sigma(valid, lvl.sub)
-        return cv2.convertScaleAbs(err.reshape(-1, 1), dst=lvl.q_buf, alpha=255.0 / (TUKEY_C * sigma))
+        if not GRAD_PX:
+            return cv2.convertScaleAbs(err.reshape(-1, 1), dst=lvl.q_buf, alpha=255.0 / (TUKEY_C * sigma))
+        # A residual is judged against what a correct fit would still leave there: the noise, plus
+        # a fraction of a pixel's misfit (interpolation, blur, the fit's own error) times the
+        # local gradient. Else a frame with flat parts (a white table) calls all its texture
+        # moving (measured: 86 % of a real kitchen clip, and the fit then stood still).
+        den = np.multiply(lvl.grad2, np.float32(GRAD_PX * GRAD_PX), out=lvl.tmp_buf)
+        den += np.float32(sigma * sigma)
+        np.sqrt(den, out=den)
+        z = np.abs(err)
+        z /= den
+        return cv2.convertScaleAbs(z.reshape(-1, 1), dst=lvl.q_buf, alpha=255.0 / TUKEY_C)
 
     def _weights(self, lvl: _Level, err: np.ndarray, bad: np.ndarray | None) -> "_Weights":
         """Robust weights of a residual (Tukey's, times the blob term), and the weighted Hessian
@@ -598,11 +611,25 @@ class Aligner:
                         float(np.dot(wr, lvl.ref)), float(down))
 
     def _outlier_fraction(self, lvl: _Level) -> float:
-        """Share of the last residual's points that sit in outlier blobs."""
-        q = self._quantised(lvl, lvl.err_buf, self._last_bad)
+        """Share of the last residual's points that sit in outlier blobs. A large level is judged
+        on every other point each way (a quarter of the work on the path every static frame takes;
+        blobs worth a refit are far larger than that grid)."""
+        err, bad = lvl.err_buf, self._last_bad
+        if lvl.rect is None or lvl.n < 20000:
+            q = self._quantised(lvl, err, bad)
+            _, flags = cv2.threshold(q, _GATE_Q, 255, cv2.THRESH_BINARY)
+            share = lvl.neighbourhood_share(flags)
+            return float(np.count_nonzero(share > _GATE_SHARE_Q)) / lvl.n
+        _, _, w, h = lvl.rect
+        e = err.reshape(h, w)[::2, ::2]
+        g2 = lvl.grad2.reshape(h, w)[::2, ::2]
+        sigma = _robust_sigma(err if bad is None else np.delete(err, bad), lvl.sub)
+        den = np.sqrt(g2 * np.float32(GRAD_PX * GRAD_PX) + np.float32(sigma * sigma))
+        q = cv2.convertScaleAbs(np.abs(e) / den, alpha=255.0 / TUKEY_C)
         _, flags = cv2.threshold(q, _GATE_Q, 255, cv2.THRESH_BINARY)
-        share = lvl.neighbourhood_share(flags)
-        return float(np.count_nonzero(share > _GATE_SHARE_Q)) / lvl.n
+        k = max(3, lvl.ksize[0] // 2) | 1
+        share = cv2.blur(flags, (k, k), borderType=cv2.BORDER_REFLECT)
+        return float(np.count_nonzero(share > _GATE_SHARE_Q)) / share.size
 
     @staticmethod
     def _solve(hess: np.ndarray, g: np.ndarray, lvl: _Level) -> np.ndarray:

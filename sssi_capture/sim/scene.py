@@ -358,3 +358,24 @@ class Scene:
             d = d.max(axis=2)
         m = d > 1e-3
         return cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+
+
+def half_moving(width: int = 1920, height: int = 1080, **overrides) -> SimConfig:
+    """A burst with about half of every frame covered by moving content (measured 50-51 % at
+    960x540): three large sprites, a large rotating disc and a wide patch of water, seen through
+    the usual hand-held shake. For registration that must let the background decide."""
+    s = min(width, height)
+    cfg = dict(width=width, height=height, n_frames=8, shake_px=8 * width / 1920, shake_deg=0.4, photons_full=2000,
+               seed=3, sprite=True, sprites=3, sprite_radius_px=0.15 * s, rotator=True, rotator_radius_px=0.34 * s,
+               water=True, water_box=(0.02, 0.45, 0.46, 0.53))
+    return SimConfig(**{**cfg, **overrides})
+
+
+def moving_share(scene: Scene, k: int) -> float:
+    """Share of frame k's pixels (reference view, noise-free) that moving content covers."""
+    cfg = scene.cfg
+    still = Scene(cfg.model_copy(update={"sprite": False, "rotator": False, "water": False}))
+    a = scene.render(k * cfg.interval_s, scene.reference_pose())
+    b = still.render(k * cfg.interval_s, still.reference_pose())
+    d = np.abs(a - b)
+    return float(np.mean((d.max(axis=2) if d.ndim == 3 else d) > 1e-3))
