@@ -45,8 +45,8 @@ TUKEY_C = 4.685
 #: moving thing many residuals are small (flat parts, slow parts, smooth non-rigid flow):
 #: measured at 1080p with half the frame moving, a 2.5-sigma term left a homography 0.56 px RMS
 #: off at the corners, 1.25 sigma 0.11 px. The price: once weighted, a static textured frame
-#: loses about 60 % of its points too (bright parts are noisier), at no cost in accuracy
-#: (0.037 against 0.038 px RMS), and only a frame with moving content is ever weighted.
+#: loses some of its points too (see GRAD_PX), at no cost in accuracy (0.040 against 0.038 px
+#: RMS), and only a frame with moving content is ever weighted.
 CLUSTER_SIGMAS = 1.25
 CLUSTER_LOW = 0.15
 CLUSTER_HIGH = 0.35
@@ -56,19 +56,22 @@ ISLAND_DIV = 8
 ISLAND_VOTE = 0.6
 #: The gate: a plain fit, at the coarsest level or converged at the finest, with more than
 #: OUTLIER_GATE of its points where more than GATE_SHARE of the neighbourhood is beyond
-#: GATE_SIGMAS is refitted with weights. Measured at 1080p: static bursts 0.03-0.8 % (bright,
-#: noisier texture), half the frame moving 24-33 %. The middle levels, left at a coarser
-#: tolerance, show their residual misregistration as blobs (up to 2.8 % on static bursts), so
-#: they are not asked. A homography's coarsest level (always weighted, see align) shows its
-#: misfit as blobs on up to 7 % of static bursts' points: its gate is COARSE_GATE_HOMOGRAPHY.
+#: GATE_SIGMAS is refitted with weights. Measured at 1080p: static bursts at most 0.04 %, a
+#: homography's coarsest level on a pitching burst 0.3 %, half the frame moving 11-23 %. The
+#: middle levels, left at a coarser tolerance, show their residual misregistration as blobs,
+#: so they are not asked.
 GATE_SIGMAS = 3.0
 GATE_SHARE = 0.2
 OUTLIER_GATE = 0.02
-COARSE_GATE_HOMOGRAPHY = 0.15
+#: A residual is judged against the noise plus GRAD_PX (level px) of misfit times the local
+#: gradient. Measured: without it, a real kitchen clip (a white table, a textured rest) read
+#: 86 % moving and its fit stood still; at 0.2, 1080p with half the frame moving stays 0.043 px
+#: RMS (euclidean) and 0.13 px (homography, pitching), and a static frame, once weighted,
+#: loses 29 % of its points (not 61 %).
+GRAD_PX = 0.2
 #: Reweighting rounds after the first weighted fit (coarsest, middle, finest level); a round
 #: that moved the estimate by less than ROUND_TOL_PX (level px, at the corners) is the last.
 #: Measured: one round at the finest level left an affine fit 0.22 px off, three 0.085 px.
-GRAD_PX = 0.2
 ROUNDS = (2, 0, 3)
 ROUND_TOL_PX = 0.03
 _Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
@@ -415,12 +418,11 @@ class Aligner:
                 # A plain homography on the small coarsest image wanders off with moving content
                 # (measured: corners 30 -> 110 px away in 30 iterations at 1080p, half the frame
                 # moving), and weights picked there are picked at a wrong place; so a homography's
-                # coarsest level is always weighted. Its misfit there reads as blobs on up to 7 %
-                # of the points of static bursts, so only well above that (COARSE_GATE_HOMOGRAPHY)
-                # do the finer levels start weighted; else the finest level's gate decides.
+                # coarsest level is always weighted, and the finer levels start weighted only if
+                # that fit still shows outlier blobs (else the finest level's gate decides).
                 m, it, corr, _ = self._rounds(lvl, img, m, max_it, eps, None, rounds)
                 total_it += it
-                weighted = self._outlier_fraction(lvl) > COARSE_GATE_HOMOGRAPHY
+                weighted = self._outlier_fraction(lvl) > OUTLIER_GATE
                 _rescale(m, 2.0, self.projective)
                 continue
             if not weighted:
