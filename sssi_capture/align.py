@@ -422,6 +422,9 @@ class Aligner:
                 # that fit still shows outlier blobs (else the finest level's gate decides).
                 m, it, corr, _ = self._rounds(lvl, img, m, max_it, eps, None, rounds)
                 total_it += it
+                if init is not None:
+                    m, corr, it = self._or_from_scratch(lvl, img, pyr, m, corr, max_it, eps, rounds)
+                    total_it += it
                 weighted = self._outlier_fraction(lvl) > OUTLIER_GATE
                 _rescale(m, 2.0, self.projective)
                 continue
@@ -442,6 +445,9 @@ class Aligner:
                 w = None  # from the first residual at this level
             m, it, corr, w = self._rounds(lvl, img, m, max_it, eps, w, rounds)
             total_it += it
+            if li == n - 1 and init is not None:
+                m, corr, it = self._or_from_scratch(lvl, img, pyr, m, corr, max_it, eps, rounds)
+                total_it += it
             if li == 0:
                 down = w.down
                 self.last_weights = w.w
@@ -460,6 +466,19 @@ class Aligner:
                            downweighted_fraction=down, outlier_fraction=outliers, model=self.model)
 
     # --- one level's fit ------------------------------------------------------------------
+    def _or_from_scratch(self, lvl: _Level, img: np.ndarray, pyr: list[np.ndarray], m: np.ndarray, corr: float,
+                         max_it: int, eps: float, rounds: int) -> tuple[np.ndarray, float, int]:
+        """With moving content, a seed (the previous frames' motion carried on) can start the
+        coarsest fit in a wrong valley; the coarsest level is also fitted from phase correlation
+        alone, and the better match kept. Measured: a pitching 540p burst, half of it moving,
+        went 8.7 px off at frame 2 from its seed (and the seeds after it further), 0.03 px from
+        phase correlation. The coarsest level is small: the second fit costs ~1 ms."""
+        (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
+        alt = np.eye(3)
+        alt[:2, 2] = [dx, dy]
+        alt, it, alt_corr, _ = self._rounds(lvl, img, alt, max_it, eps, None, rounds)
+        return (alt, alt_corr, it) if alt_corr > corr else (m, corr, it)
+
     def _rounds(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
                 w: "_Weights | None", rounds: int):
         """Weighted fits, reweighting after each, up to ``rounds`` times; stops early once a
