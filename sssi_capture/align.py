@@ -364,6 +364,7 @@ class Aligner:
         self.model = model
         self.projective = model == HOMOGRAPHY
         self.robust = robust
+        self._moving_seen = False  # the last frame had moving content (see align)
         self.factor = factor
         self.full_shape = full_shape
         h, w = reference_small.shape
@@ -414,18 +415,21 @@ class Aligner:
             eps = self.eps if li == 0 else self.eps_coarse
             # Reweighting rounds after the first weighted fit: more where the level is small.
             rounds = ROUNDS[0] if li == n - 1 else (ROUNDS[2] if li == 0 else ROUNDS[1])
-            if self.robust and self.projective and li == n - 1:
+            if self.robust and (self.projective or self._moving_seen) and li == n - 1:
                 # A plain homography on the small coarsest image wanders off with moving content
                 # (measured: corners 30 -> 110 px away in 30 iterations at 1080p, half the frame
                 # moving), and weights picked there are picked at a wrong place; so a homography's
                 # coarsest level is always weighted, and the finer levels start weighted only if
-                # that fit still shows outlier blobs (else the finest level's gate decides).
+                # that fit still shows outlier blobs (else the finest level's gate decides). So is
+                # every model's once the previous frame had moving content: its plain fit would
+                # only wander (up to 30 iterations) before the gate sent it to the weighted one.
                 m, it, corr, _ = self._rounds(lvl, img, m, max_it, eps, None, rounds)
                 total_it += it
                 if init is not None:
                     m, corr, it = self._or_from_scratch(lvl, img, pyr, m, corr, max_it, eps, rounds)
                     total_it += it
                 weighted = self._outlier_fraction(lvl) > OUTLIER_GATE
+                self._moving_seen = weighted
                 _rescale(m, 2.0, self.projective)
                 continue
             if not weighted:
@@ -440,6 +444,7 @@ class Aligner:
                         _rescale(m, 2.0, self.projective)
                     continue
                 weighted = True
+                self._moving_seen = True
                 w = self._weights(lvl, lvl.err_buf, self._last_bad)
             else:
                 w = None  # from the first residual at this level
@@ -472,7 +477,7 @@ class Aligner:
         coarsest fit in a wrong valley; the coarsest level is also fitted from phase correlation
         alone, and the better match kept. Measured: a pitching 540p burst, half of it moving,
         went 8.7 px off at frame 2 from its seed (and the seeds after it further), 0.03 px from
-        phase correlation. The coarsest level is small: the second fit costs ~1 ms."""
+        phase correlation. The coarsest level is small: the second fit costs ~1 ms at 1080p."""
         (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
         alt = np.eye(3)
         alt[:2, 2] = [dx, dy]
