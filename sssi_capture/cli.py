@@ -118,7 +118,7 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
         return info
     probe = ReplayCamera(a.input, fps=a.fps, encoding=a.encoding, start=a.start)
     with probe:
-        frames = list(probe.frames(n_frames=5))  # consecutive source frames: one period apart
+        frames = list(probe.frames(n_frames=7))  # consecutive source frames, one period apart: three triples
     cfg = TimingConfig()
     est = estimate_duty(frames, cfg)
     info["estimate"] = est.to_dict()

@@ -38,6 +38,9 @@ from .color import decode_lut
 from .frames import Frame
 
 
+MIN_MATCH = 0.5
+
+
 class TimingConfig(BaseModel):
     """Tuning of the duty-cycle estimate."""
 
@@ -354,7 +357,7 @@ def _refine(pix, frames, k: int, j: int, x: int, y: int, bw: int, bh: int, core:
     r = cv2.matchTemplate(area, tmpl, cv2.TM_CCOEFF_NORMED, mask=mask.astype(np.float32))
     r = np.nan_to_num(r, nan=-1.0, posinf=-1.0, neginf=-1.0)
     _, best, _, (bx, by) = cv2.minMaxLoc(r)
-    if best < 0.5 or not (0 < bx < r.shape[1] - 1 and 0 < by < r.shape[0] - 1):
+    if best < MIN_MATCH or not (0 < bx < r.shape[1] - 1 and 0 < by < r.shape[0] - 1):
         return None
 
     def sub(c0, cm, c1):
@@ -472,6 +475,11 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     li = int(np.argmin(score))
     explained = 1.0 - float(score[li]) / max(float(tot_at[rows_ok, li].sum()), 1e-20)
     b = float(lengths[li])
+    if b / 2 > -lo + 1:
+        # The ramp runs back past where the background frame still shows background: only its
+        # front half was seen, and a half ramp fits shorter ones as well (measured: 0.9 read
+        # as 0.6). A background frame two periods away (gap 2) sees the whole of it.
+        return None
     if 0 < li < nl - 1:  # between the 1 px steps: a parabola through the three best
         a, c0, c = score[li - 1], score[li], score[li + 1]
         den = a - 2 * c0 + c

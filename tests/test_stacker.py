@@ -106,3 +106,87 @@ def test_importing_the_package_limits_blas_to_one_thread():
     threads = json.loads(out)
     assert threads and all(n == 1 for n in threads), threads
 
+
+
+# --- homographies (issue 12) -------------------------------------------------------------------
+from sssi_capture.stacker import StackConfig  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def pitching_burst():
+    # Wide angle (f = 400 px across 640), pitching and yawing 2 degrees: warps far from affine.
+    cfg = SimConfig(width=640, height=480, n_frames=8, shake_px=5, shake_deg=0.5, shake_tilt_deg=2.0,
+                    focal_length_px=400, photons_full=800, seed=5)
+    sc = Scene(cfg)
+    return sc, [sc.frame(k) for k in range(cfg.n_frames)], sc.tripod_truth()
+
+
+def test_homography_stack_is_warped_in_perspective(pitching_burst):
+    sc, frames, truth = pitching_burst
+    m = interior(truth.shape, 48)
+    images = {}
+    for model in ("homography", "affine"):
+        st = IncrementalStacker(StackConfig(model=model))
+        assert all(st.add(f).accepted for f in frames)
+        images[model] = st.finish().image
+    # Perspective warps (cv2.warpPerspective) line the frames up; affine ones leave them smeared.
+    assert psnr(images["homography"], truth, m) >= psnr(images["affine"], truth, m) + 3
+
+
+def test_count_map_under_a_homography_matches_the_warps(pitching_burst):
+    import cv2
+
+    sc, frames, _ = pitching_burst
+    st = IncrementalStacker(StackConfig(model="homography"))
+    for f in frames:
+        st.add(f)
+    h, w = frames[0].shape
+    ones = np.ones((h, w), np.float32)
+    ref = np.zeros((h, w), np.int32)
+    for m in st.matrices:
+        m3 = m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])
+        # Where each warp reads inside its frame: the pixels that frame covers in the output.
+        ref += cv2.warpPerspective(ones, m3, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    got = st.count_map().astype(np.int32)
+    assert got.min() < len(frames) - 1  # the borders really vary (perspective quads, not strips)
+    agree = got == ref
+    # Pixel centres exactly on a quad's edge may round either way; nothing else may differ.
+    assert agree.mean() > 0.995 and np.abs(got - ref).max() <= 1
+    # Under the affine part alone the borders would be wrong by far more than that.
+    aff = np.zeros((h, w), np.int32)
+    for m in st.matrices:
+        a = (m[:2] / m[2, 2]) if m.shape[0] == 3 else m
+        aff += cv2.warpAffine(ones, a.astype(np.float32), (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    assert (aff != ref).mean() > 0.02
+
+
+def test_blur_fill_under_a_homography():
+    from sssi_capture.blurfill import make_blur_fill
+
+    cfg = SimConfig(width=480, height=360, n_frames=10, shake_px=4, shake_tilt_deg=1.5, focal_length_px=360,
+                    photons_full=3000, exposure_s=0.01, interval_s=0.04, sprite=True, sprite_speed_px_s=300, seed=11)
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    truth = sc.tripod_truth()
+    moving = sc.moving_mask() & interior(truth.shape, 32)
+    out = {}
+    for mode in ("off", "auto"):
+        bf = make_blur_fill(mode)
+        st = IncrementalStacker(StackConfig(model="homography"), observer=bf)
+        assert all(st.add(f).accepted for f in frames)
+        plain = st.finish()
+        out[mode] = plain.image if bf is None else bf.finish(plain)[0]
+    # The fill works on the aligned frames, so it must gain as it does on affine bursts (>= 2 dB).
+    assert psnr(out["auto"], truth, moving) >= psnr(out["off"], truth, moving) + 2.0
+
+
+def test_reports_say_model_and_down_weighting(pitching_burst):
+    _, frames, _ = pitching_burst
+    st = IncrementalStacker(StackConfig(model="homography"))
+    reps = [st.add(f) for f in frames]
+    d = reps[1].to_dict()
+    assert d["model"] == "homography" and "downweighted_fraction" in d and "outlier_fraction" in d
+    reg = st.finish().summary()["registration"]
+    assert reg["model"] == reg["model_used"] == "homography" and reg["robust"] is True
