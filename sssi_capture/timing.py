@@ -57,7 +57,7 @@ class TimingConfig(BaseModel):
                              "per period) is moving content")
     max_triples: int = Field(3, ge=1, le=16, description="at most this many frame triples (the middle ones first; "
                              "each costs ~25 ms at 1080p) ...")
-    enough_confidence: float = Field(0.6, ge=0, le=1, description="... stopping once the estimate is this sure")
+    enough_confidence: float = Field(0.75, ge=0, le=1, description="... stopping once the estimate is this sure")
     min_fit: float = Field(0.9, ge=0, le=1, description="share of an outline's signal the blurred-step fit "
                            "must explain (less: texture, rotation, non-rigid motion)")
     min_confidence: float = Field(0.3, ge=0, le=1, description="below this an estimate is not used")
