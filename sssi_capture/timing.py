@@ -57,7 +57,7 @@ class TimingConfig(BaseModel):
                              "per period) is moving content")
     max_triples: int = Field(3, ge=1, le=16, description="at most this many frame triples (the middle ones first; "
                              "each costs ~25 ms at 1080p) ...")
-    enough_confidence: float = Field(0.75, ge=0, le=1, description="... stopping once the estimate is this sure")
+    enough_confidence: float = Field(0.6, ge=0, le=1, description="... stopping once the estimate is this sure")
     min_fit: float = Field(0.9, ge=0, le=1, description="share of an outline's signal the blurred-step fit "
                            "must explain (less: texture, rotation, non-rigid motion)")
     min_confidence: float = Field(0.3, ge=0, le=1, description="below this an estimate is not used")
@@ -194,12 +194,13 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
             # Its outline where it crosses its own motion (leading and trailing edges).
             ring = cv2.dilate(sub.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
             ys, xs = np.nonzero(ring & (gm[y:y + bh, x:x + bw] > 0.2 * float(gm.max())))
-            for yy, xx in zip(ys + y, xs + x):
-                align = abs(gx[yy, xx] * vx + gy[yy, xx] * vy) / (gm[yy, xx] * vv)
-                if align >= 0.9:
-                    # Leading edge (the mask falls along the motion) or trailing edge (it rises).
-                    lead = gx[yy, xx] * vx + gy[yy, xx] * vy < 0
-                    cands.append((float(gm[yy, xx]) * align, int(xx), int(yy), vx, vy, lead, va, vc))
+            ys, xs = ys + y, xs + x
+            dot = gx[ys, xs] * vx + gy[ys, xs] * vy
+            align = np.abs(dot) / (gm[ys, xs] * vv)
+            keep = align >= 0.9
+            # Leading edge (the mask falls along the motion) or trailing edge (it rises).
+            for strength, xx, yy, lead in zip(gm[ys, xs][keep] * align[keep], xs[keep], ys[keep], dot[keep] < 0):
+                cands.append((float(strength), int(xx), int(yy), vx, vy, bool(lead), va, vc))
         cands.sort(key=lambda c: -c[0])
         cands = cands[:400]
         taken: list[tuple[float, float]] = []
@@ -265,21 +266,20 @@ class _LazySmall(dict):
 
 def _affine_coef(flow: np.ndarray, moving: np.ndarray | None) -> np.ndarray | None:
     """The affine map (3x2: x, y, 1 -> flow) that the flow shows where nothing moves: least
-    squares on every 6th pixel each way, refitted once without the worst-fitting tenth (flow
+    squares on every 8th pixel each way, refitted once without the worst-fitting tenth (flow
     errors, movers not yet masked)."""
     hs, ws = flow.shape[:2]
-    yy, xx = np.mgrid[0:hs:6, 0:ws:6]
-    keep = np.ones(yy.shape, bool) if moving is None else moving[::6, ::6] == 0
+    yy, xx = np.mgrid[0:hs:8, 0:ws:8]
+    keep = np.ones(yy.shape, bool) if moving is None else moving[::8, ::8] == 0
     x, y = xx[keep].astype(np.float64), yy[keep].astype(np.float64)
-    f = flow[::6, ::6][keep].astype(np.float64)
+    f = flow[::8, ::8][keep].astype(np.float64)
     if x.size < 50:
         return None
     a = np.stack([x, y, np.ones_like(x)], axis=1)
-    sel = np.ones(x.size, bool)
-    for _ in range(2):
-        coef, *_ = np.linalg.lstsq(a[sel], f[sel], rcond=None)
-        res = np.hypot(*(a @ coef - f).T)
-        sel = res <= np.quantile(res, 0.9)
+    coef, *_ = np.linalg.lstsq(a, f, rcond=None)
+    res = np.hypot(*(a @ coef - f).T)
+    sel = res <= np.partition(res, int(0.9 * (res.size - 1)))[int(0.9 * (res.size - 1))]
+    coef, *_ = np.linalg.lstsq(a[sel], f[sel], rcond=None)
     return coef
 
 
