@@ -485,7 +485,7 @@ class Aligner:
         return (alt, alt_corr, it) if alt_corr > corr else (m, corr, it)
 
     def _rounds(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
-                w: "_Weights | None", rounds: int):
+                w: _Weights | None, rounds: int):
         """Weighted fits, reweighting after each, up to ``rounds`` times; stops early once a
         round moved the estimate by less than ROUND_TOL_PX at the points' corners."""
         total = 0
@@ -541,7 +541,7 @@ class Aligner:
         return m, it, corr
 
     def _weighted(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
-                  w: "_Weights | None"):
+                  w: _Weights | None):
         """Weighted least squares (weights fixed for the round); ``w`` None: from the first residual."""
         corr = 0.0
         it = 0
@@ -618,7 +618,7 @@ class Aligner:
         z /= den
         return cv2.convertScaleAbs(z.reshape(-1, 1), dst=lvl.q_buf, alpha=255.0 / TUKEY_C)
 
-    def _weights(self, lvl: _Level, err: np.ndarray, bad: np.ndarray | None) -> "_Weights":
+    def _weights(self, lvl: _Level, err: np.ndarray, bad: np.ndarray | None) -> _Weights:
         """Robust weights of a residual (Tukey's, times the blob term), and the weighted Hessian
         and reference sums they give. Done on the residual quantised to 8 bits, through lookup
         tables: a few fast passes instead of a dozen float ones."""

@@ -2,9 +2,11 @@
 import numpy as np
 import pytest
 
-from sssi_capture.align import Aligner, corner_rms_error, small_grey
-from sssi_capture.sim.scene import Scene, SimConfig
+from sssi_capture.align import HOMOGRAPHY, Aligner, corner_rms_error, small_grey
+from sssi_capture.sim.scene import Scene, SimConfig, half_moving, moving_share
 from sssi_capture.stacker import IncrementalStacker, StackConfig
+
+from conftest import SHARED
 
 
 @pytest.fixture(scope="module")
@@ -61,10 +63,6 @@ def test_registration_on_a_point_subset_still_recovers_the_shake():
 
 
 # --- moving content, perspective, the model chosen for you (issue 12) ---------------------------
-from sssi_capture.align import HOMOGRAPHY  # noqa: E402
-from sssi_capture.sim.scene import half_moving, moving_share  # noqa: E402
-
-from conftest import SHARED  # noqa: E402
 
 
 def stack_errors(frames, truths, **config):
@@ -224,7 +222,7 @@ def test_real_footage_follows_added_shake(name, start, limit_px):
         assert all(r.accepted for r in reps), [r.detail for r in reps if not r.accepted]
         return [np.vstack([np.array(r.matrix), [0, 0, 1]]) for r in reps], reps
 
-    own, reps = register(imgs)
+    own, _ = register(imgs)
     added, _ = register(shaken)
     errs = [corner_rms_error((shakes[k] @ own[k])[:2], added[k][:2], (h, w)) for k in range(1, len(imgs))]
     assert rms(errs) <= limit_px, np.round(errs, 3)

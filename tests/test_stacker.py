@@ -5,7 +5,7 @@ import pytest
 
 from sssi_capture.color import frame_to_linear
 from sssi_capture.sim.scene import Scene, SimConfig
-from sssi_capture.stacker import IncrementalStacker
+from sssi_capture.stacker import IncrementalStacker, StackConfig
 
 from conftest import interior, psnr
 
@@ -109,7 +109,6 @@ def test_importing_the_package_limits_blas_to_one_thread():
 
 
 # --- homographies (issue 12) -------------------------------------------------------------------
-from sssi_capture.stacker import StackConfig  # noqa: E402
 
 
 @pytest.fixture(scope="module")
