@@ -99,15 +99,18 @@ def run(tmp: Path, reps: int) -> None:
         metadata.read_meta(f0)
         reads.append((time.perf_counter() - t) * 1000)
 
-    real_embed = metadata.embed
+    real_write = output._write_tiff_to  # "without": the same write, with no EXIF and no XMP to add
+
+    def plain_write(f, img, bits, description, exif, xmp):
+        return real_write(f, img, bits, description, None, None)
     closes = {"with_exif": [], "without_exif": []}
     writes = {"with_exif": [], "without_exif": []}
     img = np.random.default_rng(2).random((H, W, 3), dtype=np.float32)
     side = {"frames_accepted": 4, "integrated_exposure_s": 0.04, "frames": []}
     cam = {"make": "NIKON CORPORATION", "model": "D750", "iso": 400, "datetime_original": "2026:12:12 21:00:00"}
     for rep in range(reps):
-        for mode in ("with_exif", "without_exif"):
-            metadata.embed = real_embed if mode == "with_exif" else (lambda data, exif, xmp=None: bytes(data))
+        for mode in (("with_exif", "without_exif") if rep % 2 == 0 else ("without_exif", "with_exif")):
+            output._write_tiff_to = real_write if mode == "with_exif" else plain_write
             try:
                 c, fill = close_time(src, tmp / "out", f"r{rep}_{mode}")
                 closes[mode].append(c)
@@ -116,7 +119,7 @@ def run(tmp: Path, reps: int) -> None:
                                     start=datetime.datetime.now(datetime.timezone.utc))
                 writes[mode].append(time.perf_counter() - t)
             finally:
-                metadata.embed = real_embed
+                output._write_tiff_to = real_write
     cw, co = statistics.median(closes["with_exif"]), statistics.median(closes["without_exif"])
     ww, wo = statistics.median(writes["with_exif"]), statistics.median(writes["without_exif"])
     emit({
