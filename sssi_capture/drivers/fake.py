@@ -218,6 +218,27 @@ class ReplayCamera(DriverBase):
         return float(self._fps or self.meta.get("fps") or (1.0 / self.meta["interval_s"] if "interval_s" in self.meta
                                                            else self._meta_fps or 30.0))
 
+    def known_exposure(self) -> tuple[float | None, str]:
+        """The exposure as the input states it, and who said so (``flags``, ``burst.json`` or
+        ``metadata``: the files' ExposureTime/EXPTIME, see :attr:`timing`); ``(None, "unknown")``
+        when nothing does, and then the frames are taken as back to back unless ``use_exposure``
+        is given an estimate. Call after ``open``."""
+        src = self.timing.get("exposure")
+        if src == "flags" and self._exposure_s:
+            return float(self._exposure_s), src
+        if src in ("burst.json", "metadata"):
+            exps = getattr(self, "_exposures", None)
+            return float(exps[self.start] if exps else self.meta["exposure_s"]), src
+        return None, "unknown"
+
+    def period_s(self) -> float:
+        """Time between consecutive source frames (before ``step``)."""
+        return self._timing(self.start + 1)[0] - self._timing(self.start)[0]
+
+    def use_exposure(self, exposure_s: float) -> None:
+        """Deliver frames with this exposure (what ``known_exposure`` or an estimate gave)."""
+        self._exposure_s = float(exposure_s)
+
     def settings(self) -> dict[str, SettingInfo]:
         return {"exposure_s": SettingInfo("exposure_s", "float", self._exposure_s, readonly=True)}
 
