@@ -14,9 +14,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import datetime
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,32 +28,14 @@ import numpy as np
 
 from _util import emit
 
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+from camera_files import camera_fields, exif_jpeg  # noqa: E402  (the tests' camera JPEGs: EXIF by libexiv2)
+
 from sssi_capture import metadata, output
 from sssi_capture.capture import Exposure, ExposureRequest, PipelineConfig
 from sssi_capture.drivers.fake import ReplayCamera
 
 W, H = 6000, 4000
-
-
-def camera_jpeg(rgb: np.ndarray, t: datetime.datetime) -> bytes:
-    import exiv2
-
-    data = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
-    img = exiv2.ImageFactory.open(data)
-    img.readMetadata()
-    ed = img.exifData()
-    for k, v in {"Exif.Image.Make": "NIKON CORPORATION", "Exif.Image.Model": "D750",
-                 "Exif.Photo.ExposureTime": "1/100", "Exif.Photo.ISOSpeedRatings": "400",
-                 "Exif.Photo.FNumber": "56/10", "Exif.Photo.DateTimeOriginal": t.strftime("%Y:%m:%d %H:%M:%S"),
-                 "Exif.Photo.SubSecTimeOriginal": f"{t.microsecond // 1000:03d}",
-                 "Exif.Photo.OffsetTimeOriginal": "+01:00"}.items():
-        ed[k] = v
-    img.writeMetadata()
-    io = img.io()
-    try:
-        return bytes(io.mmap())
-    finally:
-        io.munmap()
 
 
 def burst(folder: Path, n: int = 4) -> None:
@@ -63,7 +47,8 @@ def burst(folder: Path, n: int = 4) -> None:
         img = np.ascontiguousarray(base[8 + k * 3:8 + k * 3 + H, 8 + k * 2:8 + k * 2 + W])
         x = 1000 + 150 * k
         img[1500:2100, x:x + 600] = (230, 40, 40)  # something that moves between frames
-        (folder / f"DSC_{k:04d}.jpg").write_bytes(camera_jpeg(img, t0 + datetime.timedelta(seconds=0.05 * k)))
+        (folder / f"DSC_{k:04d}.jpg").write_bytes(
+            exif_jpeg(img, camera_fields(t0 + datetime.timedelta(seconds=0.05 * k)), quality=92))
 
 
 def close_time(folder: Path, out: Path, name: str) -> tuple[float, dict]:

@@ -194,21 +194,15 @@ def cmd_stack(a: argparse.Namespace) -> int:
     except Exception as e:  # a bug while opening the input: one line naming the stage
         _die(str(StageFailed("driver_open", e)), 1)
 
-    from .progress import BLUR_FILL, WRITING, Progress
+    from .progress import Progress
 
     prog = Progress(n_frames, quiet=a.quiet)
 
     def emit(kind: str, p: dict) -> None:
-        if kind == "frame_aligned" and not p["accepted"]:
-            prog.note(f"sssi: frame {p['seq']} rejected: {p['reason']}: {p['detail']}")
-        elif kind == "progress":
+        if kind == "progress":
             prog.update(p["frames"], extra=f"{p['accepted']} accepted")
-        elif kind == "closing":
-            prog.stage(BLUR_FILL if p.get("blur_fill") != "off" else WRITING)
-        elif kind == "writing":
-            prog.stage(WRITING)
-        elif kind == "error" and p.get("code") in ("stage_failed", "frames_not_stacked", "frame_dropped"):
-            prog.note(f"sssi: {p['message']}", always=True)
+        else:
+            prog.on_event(kind, p)
 
     try:
         with cam, prog:

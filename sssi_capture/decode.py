@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 
 from .frames import Encoding, Layout, PixelFormat
+from .metadata import FITS_SUFFIXES  # one list of FITS suffixes, kept with the FITS header reader
 
 RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
-FITS_SUFFIXES = {".fits", ".fit", ".fts"}
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES | FITS_SUFFIXES
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
 

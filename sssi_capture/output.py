@@ -86,16 +86,6 @@ def _tiff_args(img: np.ndarray, bits: int, description: dict[str, Any] | None) -
                   "iccprofile": linear_icc(mono=data.ndim == 2)}
 
 
-def encode_tiff(img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
-                exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> bytes:
-    """Linear image to TIFF bytes (see :func:`write_tiff`)."""
-    import io
-
-    buf = io.BytesIO()
-    _write_tiff_to(buf, img, bits, description, exif, xmp)
-    return buf.getvalue()
-
-
 def _write_tiff_to(f: BinaryIO, img: np.ndarray, bits: int, description: dict[str, Any] | None,
                    exif: dict[str, str] | None, xmp: dict[str, str] | None) -> None:
     import mmap

@@ -124,6 +124,18 @@ class Progress:
             self.stream.write(message + "\n")
             self.stream.flush()
 
+    def on_event(self, kind: str, data: dict, final: bool = False) -> None:
+        """What an exposure's events (in-process or from the daemon) show, but for ``progress``,
+        whose line each command words itself: rejections, stages, and error reports."""
+        if kind == "frame_aligned" and not data["accepted"]:
+            self.note(f"sssi: frame {data['seq']} rejected: {data['reason']}: {data['detail']}")
+        elif kind == "closing":
+            self.stage(BLUR_FILL if data.get("blur_fill") != "off" else WRITING)
+        elif kind == "writing":
+            self.stage(WRITING)
+        elif kind == "error" and not final:  # a report; the exposure goes on or ends with a result
+            self.note(f"sssi: {data.get('message', data.get('code'))}", always=True)
+
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()

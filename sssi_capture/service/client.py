@@ -401,7 +401,7 @@ def _config(c: Client, a) -> int:
 
 def _expose(c: Client, a) -> int:
     from ..cli import FLAG_NAMES
-    from ..progress import BLUR_FILL, WRITING, Progress
+    from ..progress import Progress
 
     args = {k: v for k, v in {"total_s": a.seconds, "n_frames": a.frames, "exposure_s": a.exposure_s,
                               "interval_s": a.interval_s, "blur_fill": a.blur_fill, "name": a.name,
@@ -428,14 +428,8 @@ def _expose(c: Client, a) -> int:
             started["name"] = d.get("name")
         elif kind == "progress":
             prog.update(d["frames"], total=d.get("expected"), extra=f"{d['integrated_s']:.3f} s integrated")
-        elif kind == "frame_aligned" and not d["accepted"]:
-            prog.note(f"sssi: frame {d['seq']} rejected: {d['reason']}: {d['detail']}")
-        elif kind == "closing":
-            prog.stage(BLUR_FILL if d.get("blur_fill") != "off" else WRITING)
-        elif kind == "writing":
-            prog.stage(WRITING)
-        elif kind == "error" and not ev.get("final"):
-            prog.note(f"sssi: {d.get('message', d.get('code'))}", always=True)
+        else:
+            prog.on_event(kind, d, bool(ev.get("final")))
 
     try:
         with prog:

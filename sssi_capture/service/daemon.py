@@ -21,7 +21,7 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
-from ..drivers import CameraError, open_driver
+from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
 from ..frames import StageFailed, StopReason
@@ -58,12 +58,6 @@ def make_driver(settings: DaemonSettings):
         f = settings.fake
         return open_driver("fake", sim=f.sim, realtime=f.realtime, prerender=f.prerender, faults=f.faults)
     return open_driver(settings.camera)
-
-
-def list_cameras(settings: DaemonSettings | None = None) -> list[dict[str, Any]]:
-    from ..drivers import list_cameras as found
-
-    return found()
 
 
 class Daemon:
@@ -333,7 +327,7 @@ class Daemon:
         if cmd == "status":
             return self._status(), None
         if cmd == "list_cameras":
-            return {"cameras": list_cameras(self.s)}, None
+            return {"cameras": list_cameras()}, None
         if cmd == "get_config":
             if self.state == "idle":
                 try:
