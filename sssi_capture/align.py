@@ -128,7 +128,8 @@ class _Level:
 
     rect: tuple[int, int, int, int] | None = None  # (x0, y0, w, h) when the points are a full rectangle
 
-    def __init__(self, ref: np.ndarray, model: str, border: int, max_points: int | None = None):
+    def __init__(self, ref: np.ndarray, model: str, border: int, max_points: int | None = None,
+                 roi: tuple[int, int, int, int] | None = None, mask: np.ndarray | None = None):
         self.shape = ref.shape
         h, w = ref.shape
         self.center = np.array([(w - 1) / 2, (h - 1) / 2])
@@ -138,7 +139,16 @@ class _Level:
         gy = cv2.Sobel(ref, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
         # A border band is left out so that small shifts never read outside the frame.
         inner = np.zeros((h, w), bool)
-        inner[border:h - border, border:w - border] = True
+        # roi (x0, y0, x1, y1, level px): only the points inside it register (a tracked subject).
+        bx0, by0, bx1, by1 = (border, border, w - border, h - border) if roi is None else \
+            (max(border, roi[0]), max(border, roi[1]), min(w - border, roi[2]), min(h - border, roi[3]))
+        if bx1 - bx0 < 2 or by1 - by0 < 2:
+            raise ValueError(f"registration box {roi} leaves no points inside the {w}x{h} level")
+        inner[by0:by1, bx0:bx1] = True
+        if mask is not None:  # a subject's shape: its points only (sampled as a point set)
+            inner &= mask
+            if np.count_nonzero(inner) < 16:
+                raise ValueError(f"the registration mask leaves {np.count_nonzero(inner)} points in the {w}x{h} level")
         mag = np.where(inner, gx * gx + gy * gy, -1.0)
         n_inner = int(inner.sum())
         if max_points is not None and n_inner > max_points:
@@ -153,10 +163,12 @@ class _Level:
             xs = (bx[..., None] * block + top % block).ravel()
             keep = mag[ys, xs] > 0
             ys, xs = ys[keep], xs[keep]
+        elif mask is not None:
+            ys, xs = np.nonzero(inner)
         else:
             ys, xs = np.nonzero(inner)
             # Every inner pixel, in row order: sampling is then one affine warp of that rectangle.
-            self.rect = (border, border, w - 2 * border, h - 2 * border)
+            self.rect = (bx0, by0, bx1 - bx0, by1 - by0)
         self.px = xs.astype(np.float32)
         self.py = ys.astype(np.float32)
         self.bbox = np.array([[xs.min(), ys.min(), 1], [xs.max(), ys.min(), 1], [xs.min(), ys.max(), 1],
@@ -327,6 +339,15 @@ def project(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return out
 
 
+def _level_box(roi_px: tuple[float, float, float, float], scale: int, shape: tuple[int, int]) -> tuple[int, ...]:
+    """A full-resolution box (x, y, w, h) on a level ``scale`` times coarser: (x0, y0, x1, y1),
+    inside the level, rounded inwards (no point of the level reaches outside the box)."""
+    x, y, w, h = roi_px
+    x0, y0 = int(math.ceil(x / scale)), int(math.ceil(y / scale))
+    x1, y1 = int(math.floor((x + w) / scale)), int(math.floor((y + h) / scale))
+    return max(0, x0), max(0, y0), min(shape[1], x1), min(shape[0], y1)
+
+
 def _centered_to_pixels(m: np.ndarray, center: np.ndarray) -> np.ndarray:
     """Centred-coordinate 3x3 map to a pixel-coordinate 3x3 map (same centre both sides)."""
     t = np.eye(3)
@@ -359,7 +380,8 @@ class Aligner:
     def __init__(self, reference_small: np.ndarray, factor: int, full_shape: tuple[int, int],
                  model: str = EUCLIDEAN, levels: int | None = None, max_shift_px: float | None = None,
                  iterations: tuple[int, int] = (30, 10), eps: float = 1e-2, eps_coarse: float = 0.1,
-                 max_points: int | None = None, robust: bool = True):
+                 max_points: int | None = None, robust: bool = True,
+                 roi_px: tuple[float, float, float, float] | None = None, roi_mask: np.ndarray | None = None):
         if model not in MODELS:
             raise ValueError(f"alignment model {model!r} unknown; use 'euclidean', 'affine' or 'homography'")
         self.model = model
@@ -371,6 +393,10 @@ class Aligner:
         h, w = reference_small.shape
         if levels is None:
             levels = max(0, int(math.floor(math.log2(min(h, w) / 40))))
+            if roi_px is not None or roi_mask is not None:  # the subject keeps ~16 px a side at the coarsest level
+                side = min(roi_px[2:]) / factor if roi_mask is None else \
+                    2 * math.sqrt(np.count_nonzero(roi_mask) / math.pi)
+                levels = min(levels, max(0, int(math.floor(math.log2(side / 16)))))
         self.max_shift_px = max_shift_px if max_shift_px is not None else 0.25 * min(full_shape)
         self.iterations = iterations
         self.eps = eps
@@ -380,7 +406,22 @@ class Aligner:
             ph, pw = pyr[-1].shape[0] // 2 * 2, pyr[-1].shape[1] // 2 * 2
             pyr.append(cv2.resize(pyr[-1][:ph, :pw], (pw // 2, ph // 2), interpolation=cv2.INTER_AREA))
         self.pyramid_refs = pyr
-        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points) for r in pyr]
+        # A subject: only the points in a box (roi_px, full-resolution x, y, w, h) or in a mask
+        # (roi_mask, bool at the working scale) register.
+        self.roi_px = roi_px
+        masks = [None] * len(pyr)
+        if roi_mask is not None:
+            ys, xs = np.nonzero(roi_mask)
+            roi_px = (xs.min() * factor, ys.min() * factor, (np.ptp(xs) + 1) * factor, (np.ptp(ys) + 1) * factor)
+            m = roi_mask.astype(np.float32)
+            for i, r in enumerate(pyr):
+                if i:  # a coarser level keeps the pixels wholly inside the subject
+                    m = cv2.resize(m[:m.shape[0] // 2 * 2, :m.shape[1] // 2 * 2], (r.shape[1], r.shape[0]),
+                                   interpolation=cv2.INTER_AREA)
+                masks[i] = m > 0.99
+        self._rois = [None if roi_px is None else _level_box(roi_px, factor * 2 ** i, r.shape) for i, r in enumerate(pyr)]
+        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points, roi=b, mask=mk)
+                       for r, b, mk in zip(pyr, self._rois, masks)]
         self.full_center = np.array([(full_shape[1] // factor * factor - 1) / 2, (full_shape[0] // factor * factor - 1) / 2])
 
     def align(self, img_small: np.ndarray, init: np.ndarray | None = None) -> AlignResult:
@@ -402,8 +443,7 @@ class Aligner:
             m[2, :2] *= scale
         if init is None:
             # Coarsest level: phase correlation gives the translation to start from.
-            (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
-            m[:2, 2] = [dx, dy]
+            m[:2, 2] = self._phase_shift(pyr[-1])
         total_it = 0
         corr = 0.0
         weighted = False  # once moving content was found, finer levels start weighted
@@ -481,11 +521,23 @@ class Aligner:
         alone, and the better match kept. Measured: a pitching 540p burst, half of it moving,
         went 8.7 px off at frame 2 from its seed (and the seeds after it further), 0.03 px from
         phase correlation. The coarsest level is small: the second fit costs ~1 ms at 1080p."""
-        (dx, dy), _ = cv2.phaseCorrelate(self.pyramid_refs[-1].astype(np.float64), pyr[-1].astype(np.float64))
         alt = np.eye(3)
-        alt[:2, 2] = [dx, dy]
+        alt[:2, 2] = self._phase_shift(pyr[-1])
         alt, it, alt_corr, _ = self._rounds(lvl, img, alt, max_it, eps, None, rounds)
         return (alt, alt_corr, it) if alt_corr > corr else (m, corr, it)
+
+    def _phase_shift(self, img: np.ndarray) -> tuple[float, float]:
+        """Translation of the coarsest level by phase correlation; with a box, of the box and a
+        margin half its size around it only (else the background's motion would answer)."""
+        ref = self.pyramid_refs[-1]
+        box = self._rois[-1]
+        if box is not None:
+            h, w = ref.shape
+            mx, my = (box[2] - box[0]) // 2 + 2, (box[3] - box[1]) // 2 + 2
+            x0, y0, x1, y1 = max(0, box[0] - mx), max(0, box[1] - my), min(w, box[2] + mx), min(h, box[3] + my)
+            ref, img = ref[y0:y1, x0:x1], img[y0:y1, x0:x1]
+        (dx, dy), _ = cv2.phaseCorrelate(ref.astype(np.float64), img.astype(np.float64))
+        return dx, dy
 
     def _rounds(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
                 w: _Weights | None, rounds: int):

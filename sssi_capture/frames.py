@@ -97,6 +97,7 @@ class FrameReport:
     model: str | None = None  # motion model of ``matrix`` (2x3 euclidean/affine, 3x3 homography)
     downweighted_fraction: float | None = None  # registration points given robust weight < 0.5
     outlier_fraction: float | None = None  # registration points inside blobs of outliers (moving content)
+    subject: dict[str, Any] | None = None  # align_to subject: the tracked box in this frame, its match
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:

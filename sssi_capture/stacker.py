@@ -17,7 +17,7 @@ from typing import Iterable, Iterator, Protocol
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
 from . import faults
@@ -25,6 +25,7 @@ from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, Ali
     corner_rms_error, project, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
+from .subject import BACKGROUND, SubjectTracker, parse_align_to
 
 
 class StackConfig(BaseModel):
@@ -52,6 +53,16 @@ class StackConfig(BaseModel):
     raw: str = Field("half", pattern="^(half|full)$",
                      description="RAW files (NEF, CR2, DNG...): half-size decode (one RGB pixel per Bayer quad, fast) "
                                  "or LibRaw's full-resolution demosaic (linear, camera white balance)")
+    align_to: str = Field(BACKGROUND, max_length=80,
+                          description="register to the background (moving things blur), or to a moving subject "
+                                      "(it stays sharp, the background streaks): 'subject' (the largest moving "
+                                      "region) or 'subject:X,Y,W,H' (a box in the first frame, px); see subject.py")
+
+    @field_validator("align_to")
+    @classmethod
+    def _align_to(cls, v: str) -> str:
+        parse_align_to(v)  # raises naming what is allowed
+        return v.strip()
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:
@@ -148,6 +159,7 @@ class IncrementalStacker:
         self.factor = 1
         self._unit = 65535.0  # value of full scale in the aligned frames and accumulator
         self._ref_zero_fraction = 0.0
+        self._subject: SubjectTracker | None = None  # align_to subject (None: the background)
 
     # --- per frame ---------------------------------------------------------
     def add(self, frame: Frame) -> FrameReport:
@@ -184,11 +196,15 @@ class IncrementalStacker:
             self._start(pixels, small, frame)
             rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
             rep.shift_xy_px = [0.0, 0.0]
+            if self._subject is not None and self._subject.aligner is not None:
+                rep.subject = {"box_px": self._subject.info["box_px"], "inside": 1.0, "correlation": 1.0}
             prep.matrix = np.eye(3)[:2]
             return prep
         try:
             if self._aligners:
                 res = self._align_auto(small, rep)
+            elif self._subject is not None:
+                res = self._subject.align(small, self._aligner, self._seed(self._seeds), rep, self._warp_small)
             else:
                 res = self._aligner.align(small, self._seed(self._seeds))
         except AlignmentError as e:
@@ -201,7 +217,9 @@ class IncrementalStacker:
         rep.model, rep.downweighted_fraction = res.model, round(res.downweighted_fraction, 4)
         rep.outlier_fraction = round(res.outlier_fraction, 4)
         rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
-        if res.shift_px > self._aligner.max_shift_px:
+        # A tracked subject may travel far: losing it (its box leaving the frame) is its limit.
+        tracked = self._subject is not None and self._subject.aligner is not None
+        if not tracked and res.shift_px > self._aligner.max_shift_px:
             return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
                                 f"{self._aligner.max_shift_px:.0f} px")
         if res.correlation < self.config.min_correlation:
@@ -315,7 +333,10 @@ class IncrementalStacker:
     def _start(self, pixels: np.ndarray, small: np.ndarray, frame: Frame) -> None:
         self._shape = pixels.shape
         cfg = self.config
-        if cfg.model == "auto":
+        mode, box = parse_align_to(cfg.align_to)
+        if mode != BACKGROUND:
+            self._start_subject(box, pixels, small)
+        elif cfg.model == "auto":
             self._aligners = {m: Aligner(small, self.factor, pixels.shape[:2], model=m, max_shift_px=cfg.max_shift_px,
                                          robust=cfg.robust) for m in MODELS}
             self._seeds_by_model = {m: [] for m in MODELS}
@@ -333,6 +354,19 @@ class IncrementalStacker:
         self._ref_seq = frame.seq
         self._first_t = frame.t_start_s
         self._ref_zero_fraction = float(np.mean(small == 0))
+
+    def _start_subject(self, box: tuple | None, pixels: np.ndarray, small: np.ndarray) -> None:
+        """Register to a subject: a background aligner (to find the subject), and the tracker. A
+        small box fits euclidean or affine motion; auto and homography become euclidean there."""
+        cfg = self.config
+        model = cfg.model if cfg.model in (EUCLIDEAN, AFFINE) else EUCLIDEAN
+        self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=model, max_shift_px=cfg.max_shift_px,
+                                robust=cfg.robust)
+        self.model_used = model
+        self._subject = SubjectTracker(
+            box, small, self.factor, pixels.shape[:2], min_correlation=cfg.min_correlation,
+            make_aligner=lambda **roi: Aligner(small, self.factor, pixels.shape[:2], model=model,
+                                               max_shift_px=cfg.max_shift_px, robust=cfg.robust, **roi))
 
     def _warp_small(self, small: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         m = self._small_matrix(matrix)
@@ -442,6 +476,8 @@ class IncrementalStacker:
         reg = {"model": self.config.model, "model_used": self.model_used, "robust": self.config.robust}
         if self.auto_trials:
             reg["auto_trials"] = self.auto_trials
+        if self._subject is not None:
+            reg["align_to"], reg["subject"] = self.config.align_to, self._subject.summary()
         return StackResult(image=img, count=count, reports=self.reports, reference_seq=self._ref_seq,
                            integrated_exposure_s=self._exposure_total, gain=self.config.gain, registration=reg)
 

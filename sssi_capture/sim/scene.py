@@ -55,6 +55,8 @@ class SimConfig(BaseModel):
     focal_length_px: float | None = Field(None, gt=0, description="pinhole focal length for pitch/yaw; "
                                           "default the frame width (53 degrees across)")
     texture: str = Field("rich", pattern="^(rich|flat)$")
+    pan: bool = Field(False, description="the camera follows the (first) sprite, plus the shake: a panning shot; "
+                      "its truth is tracking_truth (subject sharp, background streaked)")
     seed: int = 0
     subsamples: int = Field(3, ge=1, le=64, description="time samples inside one exposure")
 
@@ -64,6 +66,8 @@ class SimConfig(BaseModel):
             raise ValueError("bit_depth must be 8, 12 or 16")
         if self.exposure_s > self.interval_s:
             raise ValueError("exposure_s must not exceed interval_s (the frame period)")
+        if self.pan and not self.sprite:
+            raise ValueError("pan follows the sprite: set sprite = true too")
         x, y, w, h = self.water_box
         if not (0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= 1 and y + h <= 1):
             raise ValueError(f"water_box {self.water_box} must lie inside the frame: fractions with x + width <= 1 "
@@ -141,6 +145,8 @@ class Scene:
             # A point at radius r moves by about tilt * (f + r^2 / f) when the camera pitches or yaws.
             f, r = cfg.focal_px, math.hypot(cfg.width, cfg.height) / 2
             self.margin += int(1.5 * math.sqrt(2) * math.radians(cfg.shake_tilt_deg) * (f + r * r / f)) + 8
+        if cfg.pan:  # the camera travels with the sprite over the whole span
+            self.margin += int(math.ceil(cfg.sprite_speed_px_s * cfg.span_s)) + 8
         H, W = cfg.height + 2 * self.margin, cfg.width + 2 * self.margin
         self.world = make_texture(rng, H, W, cfg.color, cfg.texture) * cfg.brightness
         self.center = np.array([(cfg.width - 1) / 2, (cfg.height - 1) / 2])
@@ -152,7 +158,9 @@ class Scene:
         r = cfg.sprite_radius_px or max(6.0, min(cfg.width, cfg.height) / 14)
         self.sprite_r = r
         self.sprite_tex = make_texture(rng, int(2 * r + 2), int(2 * r + 2), cfg.color) * 0.3 + 0.65 * cfg.brightness
-        self.sprite_start = np.array([self.margin + cfg.width * 0.15, self.margin + cfg.height * 0.35])
+        # Panning keeps the sprite where it starts in the image: near the middle, not near the left.
+        self.sprite_start = np.array([self.margin + cfg.width * (0.45 if cfg.pan else 0.15),
+                                      self.margin + cfg.height * (0.4 if cfg.pan else 0.35)])
         self.sprite_dir = np.array([1.0, 0.15]) / math.hypot(1.0, 0.15)
         self.rot_r = cfg.rotator_radius_px or min(cfg.width, cfg.height) / 6
         self.rot_center = np.array([self.margin + cfg.width * 0.7, self.margin + cfg.height * 0.65])
@@ -188,10 +196,40 @@ class Scene:
         out = []
         for (freqs, phases, weights), amp in zip(self._waves, (self.cfg.shake_px, self.cfg.shake_px, math.radians(self.cfg.shake_deg))):
             out.append(float(amp * np.sum(weights * np.sin(2 * math.pi * freqs * t + phases))))
+        if self.cfg.pan:
+            d = self.pan_offset(t)
+            out[0] += float(d[0])
+            out[1] += float(d[1])
         if self.cfg.shake_tilt_deg:
             amp = math.radians(self.cfg.shake_tilt_deg)
             out += [float(amp * np.sum(w * np.sin(2 * math.pi * f * t + p))) for f, p, w in self._tilt_waves]
         return tuple(out)
+
+    def pan_offset(self, t: float) -> np.ndarray:
+        """The panning camera's travel at time t (world px): the first sprite's; zero without pan."""
+        if not self.cfg.pan:
+            return np.zeros(2)
+        return self.sprite_dir * self.cfg.sprite_speed_px_s * t
+
+    def sprite_center(self, t: float) -> np.ndarray:
+        """The first sprite's centre at time t, in world px."""
+        return self.sprite_start + self.sprite_dir * self.cfg.sprite_speed_px_s * t
+
+    def subject_transform(self, k: int) -> np.ndarray:
+        """3x3 map from reference-frame pixels to frame k pixels that follows the first sprite
+        (what registration to the subject estimates): the camera's map with the sprite's travel."""
+        t0, tk = float(self._sample_times(0).mean()), float(self._sample_times(k).mean())
+        move = np.eye(3)
+        move[:2, 2] = self.sprite_center(tk) - self.sprite_center(t0)
+        m = np.linalg.inv(self.camera_matrix(self.mean_pose(k))) @ move @ self.camera_matrix(self.reference_pose())
+        return m / m[2, 2]
+
+    def sprite_box(self, pad_px: float = 2.0) -> tuple[float, float, float, float]:
+        """The first sprite's box (x, y, w, h) in the reference frame's pixels, ``pad_px`` around its disc."""
+        c = np.linalg.inv(self.camera_matrix(self.reference_pose())) @ np.array(
+            [*self.sprite_center(float(self._sample_times(0).mean())), 1.0])
+        r = self.sprite_r + pad_px
+        return (float(c[0] / c[2] - r), float(c[1] / c[2] - r), 2 * r, 2 * r)
 
     def camera_matrix(self, pose: tuple[float, ...]) -> np.ndarray:
         """3x3 map from image pixel coordinates to world coordinates.
@@ -446,7 +484,7 @@ class Scene:
         out = roi.astype(np.float32) * (1 - a) + fg
         roi[...] = np.clip(np.round(out), 0, 2**cfg.bit_depth - 1).astype(img.dtype)
 
-    def _truth(self, fixed_pose: bool, samples_per_s: float | None) -> np.ndarray:
+    def _truth(self, fixed_pose: bool, samples_per_s: float | None, pose_at=None) -> np.ndarray:
         cfg = self.cfg
         span = cfg.span_s
         speed = max(cfg.sprite_speed_px_s if cfg.sprite else 0.0,
@@ -459,13 +497,27 @@ class Scene:
         ref = self.reference_pose()
         acc = None
         for t in ts:
-            im = self.render(t, ref if fixed_pose else self.pose(t))
+            im = self.render(t, pose_at(t) if pose_at else ref if fixed_pose else self.pose(t))
             acc = im if acc is None else acc + im
         return (acc / n).astype(np.float32)
 
     def tripod_truth(self, samples_per_s: float | None = None) -> np.ndarray:
         """The long exposure a tripod at the first frame's viewpoint would have given."""
         return self._truth(True, samples_per_s)
+
+    def tracking_truth(self, samples_per_s: float | None = None) -> np.ndarray:
+        """The long exposure a camera tracking the first sprite would have given: held at the first
+        frame's viewpoint, without shake, but travelling with the sprite the whole span (the sprite
+        sharp where it was in the first frame, everything else streaked along the pan)."""
+        ref = np.array(self.reference_pose())
+        t0 = float(self._sample_times(0).mean())
+
+        def tracking(t: float) -> tuple[float, ...]:
+            p = ref.copy()
+            p[:2] += self.sprite_center(t) - self.sprite_center(t0)
+            return tuple(float(v) for v in p)
+
+        return self._truth(False, samples_per_s, tracking)
 
     def handheld_truth(self, samples_per_s: float | None = None) -> np.ndarray:
         """The same long exposure taken hand-held: shake blur everywhere."""

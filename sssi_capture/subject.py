@@ -1,0 +1,244 @@
+"""Subject-tracking pan (``align_to = "subject"``): register every frame to a moving subject
+instead of the background, so that the subject stays sharp and the background streaks.
+
+The subject is the given box in the reference frame (``subject:X,Y,W,H``, full-resolution
+pixels), or the largest coherent moving region found on the first registered frame: that frame is
+registered to the background as usual, the optical flow from the reference to it (both on the
+small grey copies) marks what moves, and the largest connected region of it is the subject.
+From then on the registration uses only the points inside the subject's box in the reference;
+each frame's search starts from the previous frames' estimate (constant velocity), so the box
+is tracked through the burst. A frame whose match in the box is poor, or whose box has left the
+frame, is rejected as ``subject_lost``. The blur fill then sees the background as the moving
+content and fills its gaps, which is what streaks it.
+"""
+from __future__ import annotations
+
+import re
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .align import Aligner, AlignmentError, AlignResult, project
+from .frames import FrameReport
+
+BACKGROUND = "background"
+SUBJECT = "subject"
+#: The moving region: flow above this many working-scale px (1080p: 4 full px between frames).
+MOTION_PX = 0.75
+#: ... covering at least this share of the frame (smaller regions are noise or specks).
+MIN_AREA = 0.002
+#: A frame whose mapped subject box has less than this share inside the frame has lost it.
+MIN_INSIDE = 0.9
+#: The smallest box side, in working-scale px: fewer points cannot hold a registration.
+MIN_BOX_SMALL_PX = 8
+
+_BOX_RE = re.compile(r"^subject:\s*(-?\d+(?:\.\d*)?)\s*,\s*(-?\d+(?:\.\d*)?)\s*,\s*(\d+(?:\.\d*)?)\s*,"
+                     r"\s*(\d+(?:\.\d*)?)\s*$")
+
+
+def parse_align_to(text: str) -> tuple[str, tuple[float, float, float, float] | None]:
+    """``background``, ``subject`` or ``subject:X,Y,W,H`` as (mode, box or None).
+
+    Raises
+    ------
+    ValueError
+        Naming what is allowed, for anything else (a box with a zero side, a negative corner).
+    """
+    t = text.strip()
+    if t in (BACKGROUND, SUBJECT):
+        return t, None
+    m = _BOX_RE.match(t)
+    if m is None:
+        raise ValueError(f"align_to {text!r} is not understood; use 'background', 'subject' (the largest moving "
+                         "region) or 'subject:X,Y,W,H' (a box in the first frame, pixels, e.g. subject:800,400,240,200)")
+    x, y, w, h = (float(v) for v in m.groups())
+    if x < 0 or y < 0 or w <= 0 or h <= 0:
+        raise ValueError(f"align_to {text!r}: the box needs X, Y >= 0 and W, H > 0 (pixels of the first frame)")
+    return SUBJECT, (x, y, w, h)
+
+
+def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict | None:
+    """The largest coherent moving region between two registered grey copies (working scale).
+
+    The optical flow finds what moves and its median motion; the flow is smooth across the
+    subject's outline, so the subject itself is then the pixels that the subject's motion explains
+    better than the background's (residuals compared over 5x5 blocks), filled to their convex hull.
+
+    Returns
+    -------
+    dict or None
+        ``mask`` (bool, reference view), ``box`` (x, y, w, h, working px), ``area`` (share of the
+        frame), ``flow`` (dx, dy: where the subject went, working px) and ``coherence`` (share of
+        the moving region that moves with the subject); None if nothing moves.
+    """
+    hi = float(max(ref_small.max(), 1e-6))
+    a = cv2.convertScaleAbs(ref_small, alpha=255.0 / hi)
+    b = cv2.convertScaleAbs(aligned_small, alpha=255.0 / hi)
+    flow = cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, 15, 3, 5, 1.2, 0)
+    mag = cv2.magnitude(flow[..., 0], flow[..., 1])
+    moving = _clean((mag > MOTION_PX).astype(np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(moving, connectivity=8)
+    if n < 2:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[k, cv2.CC_STAT_AREA] < MIN_AREA * moving.size:
+        return None
+    region = labels == k
+    d = np.median(flow[region], axis=0)
+    # Which motion explains each pixel better: the background's (none, after registration) or the subject's.
+    shift = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
+    moved = cv2.warpAffine(aligned_small, shift, (ref_small.shape[1], ref_small.shape[0]),
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    r_bg = cv2.blur(cv2.absdiff(ref_small, aligned_small), (5, 5))
+    r_subject = cv2.blur(cv2.absdiff(ref_small, moved), (5, 5))
+    noise = float(np.median(r_bg))
+    near = cv2.dilate(region.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    subject = _clean(((r_bg > 2 * r_subject) & (r_bg > 3 * noise) & near).astype(np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(subject, connectivity=8)
+    mask = region
+    if n >= 2:
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        if stats[k, cv2.CC_STAT_AREA] >= max(64, 0.1 * np.count_nonzero(region)):
+            ys, xs = np.nonzero(labels == k)
+            hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+            filled = np.zeros(ref_small.shape, np.uint8)
+            cv2.fillConvexPoly(filled, hull, 1)
+            mask = cv2.erode(filled, np.ones((3, 3), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(mask)
+    box = (int(xs.min()), int(ys.min()), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1)
+    return {"mask": mask, "box": box, "area": float(np.count_nonzero(mask)) / mask.size,
+            "flow": (float(d[0]), float(d[1])),
+            "coherence": float(np.count_nonzero(mask & region) / max(1, np.count_nonzero(region)))}
+
+
+def _clean(mask_u8: np.ndarray) -> np.ndarray:
+    """Specks off, small gaps closed."""
+    m = cv2.morphologyEx(mask_u8, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+
+
+class SubjectTracker:
+    """Registers frames to the subject; owned by the stacker when ``align_to`` is not background.
+
+    Parameters
+    ----------
+    box_px : (x, y, w, h) or None
+        The subject's box in the reference frame (full-resolution px); None: find it.
+    ref_small : ndarray
+        The reference's grey working-scale copy.
+    factor : int
+        Full-resolution px per working px.
+    full_shape : (h, w)
+    make_aligner : callable
+        ``make_aligner(roi_px=box)`` or ``make_aligner(roi_mask=mask)``: an
+        :class:`~sssi_capture.align.Aligner` on the reference restricted to the subject (the
+        stacker's model and settings).
+    min_correlation : float
+        A match in the box below it: the subject is lost.
+    """
+
+    def __init__(self, box_px: tuple[float, float, float, float] | None, ref_small: np.ndarray, factor: int,
+                 full_shape: tuple[int, int], make_aligner: Callable[[tuple], Aligner], min_correlation: float):
+        self.ref_small = ref_small
+        self.factor = factor
+        self.full_shape = full_shape
+        self._make = make_aligner
+        self.min_correlation = min_correlation
+        self.aligner: Aligner | None = None
+        self.background_only = False  # nothing moved: the burst stays registered to the background
+        self.info: dict = {"source": "given" if box_px is not None else "detected"}
+        if box_px is not None:
+            self._use_box(self._check_box(box_px))
+
+    def _check_box(self, box: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        h, w = self.full_shape
+        x, y, bw, bh = box
+        if x + bw > w or y + bh > h:
+            raise ValueError(f"the subject box {_fmt(box)} reaches outside the first frame ({w}x{h}); give "
+                             f"--align-to subject:X,Y,W,H with X + W <= {w} and Y + H <= {h}")
+        if min(bw, bh) < MIN_BOX_SMALL_PX * self.factor:
+            raise ValueError(f"the subject box {_fmt(box)} is too small to register; give one at least "
+                             f"{MIN_BOX_SMALL_PX * self.factor} px a side")
+        return box
+
+    def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> None:
+        self.box_px = box
+        self.info["box_px"] = [round(v, 1) for v in box]
+        self.aligner = self._make(roi_px=box) if mask is None else self._make(roi_mask=mask)
+
+    @property
+    def active(self) -> bool:
+        """Frames are (or will be) registered to the subject."""
+        return not self.background_only
+
+    def align(self, small: np.ndarray, background: Aligner, seed: np.ndarray | None, rep: FrameReport,
+              warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> AlignResult:
+        """Register ``small`` to the subject (finding it first if not yet known).
+
+        Raises
+        ------
+        AlignmentError
+            ``subject_lost`` when the match in the box is poor or the box has left the frame.
+        """
+        if self.background_only:
+            return background.align(small, seed)
+        if self.aligner is None:
+            bg = background.align(small, seed)
+            seed = self._detect(small, bg, rep.seq, warp_small)
+            if seed is None:
+                return bg
+        res = self.aligner.align(small, seed)
+        inside, bbox = self._box_in_frame(res.matrix)
+        rep.subject = {"box_px": bbox, "inside": round(inside, 3), "correlation": round(res.correlation, 4)}
+        if inside < MIN_INSIDE:
+            raise AlignmentError("subject_lost", f"the subject's box has left the frame ({inside:.0%} of it inside)")
+        if res.correlation < self.min_correlation:
+            raise AlignmentError("subject_lost", f"the subject's match in its box is {res.correlation:.3f}, below "
+                                 f"min_correlation {self.min_correlation} (occluded, turned, or out of focus?)")
+        return res
+
+    def _detect(self, small: np.ndarray, bg: AlignResult, seq: int,
+                warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray | None:
+        """Find the subject from this frame, registered to the background; the seed for its subject
+        registration (background map then the subject's flow), or None: nothing moves."""
+        found = find_moving_region(self.ref_small, warp_small(small, bg.matrix))
+        self.info["detected_on_seq"] = seq
+        if found is None:
+            self.background_only = True
+            self.info["fallback"] = "nothing moves between the first two frames: registered to the background"
+            return None
+        f = self.factor
+        x, y, w, h = found["box"]
+        if min(w, h) < MIN_BOX_SMALL_PX:
+            self.background_only = True
+            self.info["fallback"] = (f"the moving region found ({w * f}x{h * f} px) is too small to register: "
+                                     "registered to the background; give --align-to subject:X,Y,W,H")
+            return None
+        self.info.update(area=round(found["area"], 4), coherence=round(found["coherence"], 3),
+                         flow_px=[round(found["flow"][0] * f, 2), round(found["flow"][1] * f, 2)])
+        self._use_box((x * f, y * f, w * f, h * f), found["mask"])
+        t = np.eye(3)
+        t[:2, 2] = found["flow"]
+        return bg.seed @ t  # reference -> background's view of the frame, after the subject's own motion
+
+    def _box_in_frame(self, matrix: np.ndarray) -> tuple[float, list[float]]:
+        """Share of the subject's box, mapped into the frame, that lies inside it; and its bounding box."""
+        x, y, w, h = self.box_px
+        pts = np.array([[x, y, 1], [x + w, y, 1], [x + w, y + h, 1], [x, y + h, 1]], float).T
+        q = project(matrix, pts).T
+        hf, wf = self.full_shape
+        area = abs(cv2.contourArea(q.astype(np.float32)))
+        clipped, _ = cv2.intersectConvexConvex(q.astype(np.float32),
+                                               np.array([[0, 0], [wf, 0], [wf, hf], [0, hf]], np.float32))
+        x0, y0 = q.min(axis=0)
+        x1, y1 = q.max(axis=0)
+        return (float(clipped) / area if area > 0 else 0.0), [round(float(v), 1) for v in (x0, y0, x1 - x0, y1 - y0)]
+
+    def summary(self) -> dict:
+        """What the sidecar records about the subject."""
+        return dict(self.info)
+
+
+def _fmt(box: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in box)
