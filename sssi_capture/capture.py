@@ -24,13 +24,14 @@ from typing import Any, Callable, Iterator, Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
 from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
+from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
@@ -53,6 +54,15 @@ class ExposureRequest(BaseModel):
     keep_raw: bool = False
     overwrite: bool = False
     bits: Literal[16, 32] = 32
+    align_to: str | None = Field(None, max_length=80, description="this exposure registers to: background, subject "
+                                 "or subject:X,Y,W,H (default: the daemon's [stack] align_to)")
+
+    @field_validator("align_to")
+    @classmethod
+    def _align_to(cls, v: str | None) -> str | None:
+        if v is not None:
+            parse_align_to(v)  # raises naming what is allowed
+        return v
 
     @model_validator(mode="after")
     def _one_length(self) -> "ExposureRequest":
@@ -267,7 +277,9 @@ class Exposure:
         self.errors: list[dict[str, Any]] = []
         self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
-        self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
+        stack_cfg = self.cfg.stack if request.align_to is None else \
+            self.cfg.stack.model_copy(update={"align_to": request.align_to.strip()})
+        self.stacker = IncrementalStacker(stack_cfg, observer=self.blur)
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
         self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)

@@ -29,13 +29,25 @@ def _number(kind, low: float, inclusive: bool):
     return parse
 
 
+def align_to_arg(text: str) -> str:
+    """``--align-to``: background, subject or subject:X,Y,W,H (a bad box is a usage error naming the form)."""
+    from .notation import parse_align_to
+
+    try:
+        parse_align_to(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text.strip()
+
+
 positive_int = _number(int, 1, True)
 positive_float = _number(float, 0, False)
 non_negative_int = _number(int, 0, True)
 
 #: Request fields as the user typed them, for error messages.
 FLAG_NAMES = {"n_frames": "--frames", "total_s": "--seconds", "exposure_s": "--exposure-s",
-              "interval_s": "--interval-s", "name": "--name", "bits": "--bits", "blur_fill": "--blur-fill"}
+              "interval_s": "--interval-s", "name": "--name", "bits": "--bits", "blur_fill": "--blur-fill",
+              "align_to": "--align-to"}
 
 
 def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
@@ -60,7 +72,8 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     try:
         cfg = SimConfig(width=a.width, height=a.height, color=a.color, bit_depth=a.bit_depth, encoding=a.encoding,
                         n_frames=a.frames, exposure_s=a.exposure_s, interval_s=a.interval_s, shake_px=a.shake_px,
-                        shake_deg=a.shake_deg, photons_full=a.photons, read_noise_e=a.read_noise, sprite=a.sprite,
+                        shake_deg=a.shake_deg, photons_full=a.photons, read_noise_e=a.read_noise,
+                        sprite=a.sprite or a.pan, pan=a.pan,
                         sprite_speed_px_s=a.sprite_speed, rotator=a.rotator, rotator_dps=a.rotator_dps, water=a.water,
                         seed=a.seed)
     except ValidationError as e:
@@ -178,7 +191,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         timing = _resolve_timing(cam, a, mode)
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
-        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, align_to=a.align_to), output_format=fmt,
                                 output_suffix=out.suffix.lower())
         for w in cam.warnings:
             print(f"sssi: warning: {w}", file=sys.stderr)
@@ -322,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--read-noise", type=float, default=3.0, help="read noise, electrons")
     s.add_argument("--sprite", action="store_true", help="a sprite moving in a line")
     s.add_argument("--sprite-speed", type=float, default=400.0, help="px/s")
+    s.add_argument("--pan", action="store_true", help="the camera follows the sprite (a panning shot; implies --sprite); "
+                   "the truth is then also truth_tracking.tiff")
     s.add_argument("--rotator", action="store_true", help="a rotating disc (the paper's rotation stage)")
     s.add_argument("--rotator-dps", type=float, default=90.0)
     s.add_argument("--water", action="store_true", help="a patch of fast non-rigid motion")
@@ -341,6 +356,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", choices=["euclidean", "affine", "homography", "auto"], default="euclidean",
                    help="motion model; homography for wide-angle hand-held bursts (pitch and yaw); auto picks "
                         "the simplest that fits as well")
+    s.add_argument("--align-to", type=align_to_arg, default="background", metavar="background|subject|subject:X,Y,W,H",
+                   help="register to the background (moving things blur; default), or to a moving subject, which "
+                        "stays sharp while the background streaks (a pan): 'subject' finds the largest moving "
+                        "region, 'subject:X,Y,W,H' takes that box of the first frame (pixels)")
     s.add_argument("--fps", type=positive_float, default=None,
                    help="source frame rate (default: burst.json, the files' capture times, the video, or 30)")
     s.add_argument("--exposure-s", type=positive_float, default=None,

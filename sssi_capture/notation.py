@@ -107,3 +107,31 @@ def resolve(other: dict[str, str], native_names) -> tuple[dict[str, Any], dict[s
         else:
             unknown.append(key)
     return ours, native, unknown
+
+
+# --- what the stack registers to (--align-to, [stack] align_to, the expose request) ---------------
+BACKGROUND = "background"
+SUBJECT = "subject"
+_BOX_RE = re.compile(r"^subject:\s*(-?\d+(?:\.\d*)?)\s*,\s*(-?\d+(?:\.\d*)?)\s*,\s*(\d+(?:\.\d*)?)\s*,"
+                     r"\s*(\d+(?:\.\d*)?)\s*$")
+
+
+def parse_align_to(text: str) -> tuple[str, tuple[float, float, float, float] | None]:
+    """``background``, ``subject`` or ``subject:X,Y,W,H`` as (mode, box or None).
+
+    Raises
+    ------
+    ValueError
+        Naming what is allowed, for anything else (a box with a zero side, a negative corner).
+    """
+    t = text.strip()
+    if t in (BACKGROUND, SUBJECT):
+        return t, None
+    m = _BOX_RE.match(t)
+    if m is None:
+        raise ValueError(f"align_to {text!r} is not understood; use 'background', 'subject' (the largest moving "
+                         "region) or 'subject:X,Y,W,H' (a box in the first frame, pixels, e.g. subject:800,400,240,200)")
+    x, y, w, h = (float(v) for v in m.groups())
+    if x < 0 or y < 0 or w <= 0 or h <= 0:
+        raise ValueError(f"align_to {text!r}: the box needs X, Y >= 0 and W, H > 0 (pixels of the first frame)")
+    return SUBJECT, (x, y, w, h)

@@ -25,7 +25,8 @@ from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, Ali
     corner_rms_error, project, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
-from .subject import BACKGROUND, SubjectTracker, parse_align_to
+from .notation import BACKGROUND, parse_align_to
+from .subject import SubjectTracker
 
 
 class StackConfig(BaseModel):

@@ -13,7 +13,6 @@ content and fills its gaps, which is what streaks it.
 """
 from __future__ import annotations
 
-import re
 from typing import Callable
 
 import cv2
@@ -21,9 +20,8 @@ import numpy as np
 
 from .align import Aligner, AlignmentError, AlignResult, project
 from .frames import FrameReport
+from .notation import BACKGROUND, SUBJECT, parse_align_to  # noqa: F401  (re-exported)
 
-BACKGROUND = "background"
-SUBJECT = "subject"
 #: The moving region: flow above this many working-scale px (1080p: 4 full px between frames).
 MOTION_PX = 0.75
 #: ... covering at least this share of the frame (smaller regions are noise or specks).
@@ -32,31 +30,6 @@ MIN_AREA = 0.002
 MIN_INSIDE = 0.9
 #: The smallest box side, in working-scale px: fewer points cannot hold a registration.
 MIN_BOX_SMALL_PX = 8
-
-_BOX_RE = re.compile(r"^subject:\s*(-?\d+(?:\.\d*)?)\s*,\s*(-?\d+(?:\.\d*)?)\s*,\s*(\d+(?:\.\d*)?)\s*,"
-                     r"\s*(\d+(?:\.\d*)?)\s*$")
-
-
-def parse_align_to(text: str) -> tuple[str, tuple[float, float, float, float] | None]:
-    """``background``, ``subject`` or ``subject:X,Y,W,H`` as (mode, box or None).
-
-    Raises
-    ------
-    ValueError
-        Naming what is allowed, for anything else (a box with a zero side, a negative corner).
-    """
-    t = text.strip()
-    if t in (BACKGROUND, SUBJECT):
-        return t, None
-    m = _BOX_RE.match(t)
-    if m is None:
-        raise ValueError(f"align_to {text!r} is not understood; use 'background', 'subject' (the largest moving "
-                         "region) or 'subject:X,Y,W,H' (a box in the first frame, pixels, e.g. subject:800,400,240,200)")
-    x, y, w, h = (float(v) for v in m.groups())
-    if x < 0 or y < 0 or w <= 0 or h <= 0:
-        raise ValueError(f"align_to {text!r}: the box needs X, Y >= 0 and W, H > 0 (pixels of the first frame)")
-    return SUBJECT, (x, y, w, h)
-
 
 def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict | None:
     """The largest coherent moving region between two registered grey copies (working scale).

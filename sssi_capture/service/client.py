@@ -242,6 +242,8 @@ def add_client_parsers(sub, func) -> None:
     p.add_argument("--keep-raw", action="store_true")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--bits", type=int, choices=[16, 32], default=32)
+    p.add_argument("--align-to", default=None, metavar="background|subject|subject:X,Y,W,H",
+                   help="register to the background or to a moving subject (default: the daemon's [stack] align_to)")
     common(p, json_flag=True)
     p.set_defaults(client_cmd="expose")
     q = sub.add_parser("status", help="daemon state and exposure progress")
@@ -405,7 +407,8 @@ def _expose(c: Client, a) -> int:
 
     args = {k: v for k, v in {"total_s": a.seconds, "n_frames": a.frames, "exposure_s": a.exposure_s,
                               "interval_s": a.interval_s, "blur_fill": a.blur_fill, "name": a.name,
-                              "keep_raw": a.keep_raw, "overwrite": a.overwrite, "bits": a.bits}.items()
+                              "keep_raw": a.keep_raw, "overwrite": a.overwrite, "bits": a.bits,
+                              "align_to": a.align_to}.items()
             if v is not None}
     if "total_s" not in args and "n_frames" not in args:
         args["total_s"] = 1.0
@@ -418,6 +421,14 @@ def _expose(c: Client, a) -> int:
     if a.exposure_s and a.interval_s and a.exposure_s > a.interval_s:
         print("sssi expose: error: --exposure-s must not exceed --interval-s", file=sys.stderr)
         return 2
+    if a.align_to is not None:
+        from ..notation import parse_align_to  # the standard library only
+
+        try:
+            parse_align_to(a.align_to)
+        except ValueError as e:
+            print(f"sssi expose: error: --align-to: {e}", file=sys.stderr)
+            return 2
     quiet = getattr(a, "quiet", False)
     prog = Progress(a.frames, quiet=quiet)
     started: dict[str, Any] = {}

@@ -12,7 +12,8 @@ from .scene import Scene, SimConfig
 
 def write_burst(cfg: SimConfig, out_dir: Path, truths: bool = True, progress=None) -> dict:
     """Render ``cfg`` into ``out_dir``: frame_NNNN.png (8-bit) or .tiff (12/16-bit), burst.json,
-    truth_tripod.tiff, truth_handheld.tiff (linear float32) and truth_moving.png."""
+    truth_tripod.tiff, truth_handheld.tiff (linear float32) and truth_moving.png; a panning burst
+    also truth_tracking.tiff (the camera that follows the sprite) and its box in the first frame."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if any(out_dir.glob("frame_*")):
@@ -42,10 +43,15 @@ def write_burst(cfg: SimConfig, out_dir: Path, truths: bool = True, progress=Non
         "files": files,
         "true_transforms": [scene.true_transform(k)[:2].round(6).tolist() for k in range(cfg.n_frames)],
     }
+    if cfg.pan:
+        meta["subject_box_px"] = [round(v, 1) for v in scene.sprite_box()]
+        meta["subject_transforms"] = [scene.subject_transform(k)[:2].round(6).tolist() for k in range(cfg.n_frames)]
     if truths:
         write_tiff(out_dir / "truth_tripod.tiff", scene.tripod_truth())
         write_tiff(out_dir / "truth_handheld.tiff", scene.handheld_truth())
         ok, buf = cv2.imencode(".png", scene.moving_mask().astype(np.uint8) * 255)
         atomic_write_bytes(out_dir / "truth_moving.png", buf.tobytes())
+        if cfg.pan:
+            write_tiff(out_dir / "truth_tracking.tiff", scene.tracking_truth())
     write_json(out_dir / "burst.json", meta)
     return meta
