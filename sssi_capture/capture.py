@@ -35,6 +35,7 @@ from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
+from .subject import KeepSubject
 
 Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
@@ -540,7 +541,12 @@ class Exposure:
             return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
         try:
             faults.check("blurfill_finish")
+            region = self.stacker.subject_region()  # align_to subject: the fill leaves the subject alone
+            keep = KeepSubject(result.image, region) if region is not None else None
             image, stats = self.blur.finish(result)
+            if keep is not None and stats.get("applied"):
+                image = keep.apply(image)
+                stats["subject_kept_px"] = int(np.count_nonzero(keep.alpha > 0.5))
         except KeyboardInterrupt:
             self.stop_reason = StopReason.INTERRUPTED
             self.abort.set()  # the worker, if it is what holds things up, is let go

@@ -187,6 +187,10 @@ class IncrementalStacker:
             return self._refuse(prep, "size_mismatch", f"frame is {pixels.shape}, the burst is {self._shape}")
         if self._aligner is None:
             self.factor = self.config.align_factor or default_align_factor(pixels.shape[:2])
+            if self.config.align_to != BACKGROUND and not self.config.align_factor:
+                # A subject is a small part of the frame: twice the working resolution keeps its rotation
+                # (measured, 1080p pan: 0.1-0.3 px at the box's corners, against 0.2-0.7 px at 1/4).
+                self.factor = max(1, self.factor // 2)
         small = small_grey(pixels, self.factor)
         prep.small = small
         why = self._blank_or_saturated(small, frame.pixel_format.full_scale)
@@ -230,6 +234,8 @@ class IncrementalStacker:
             self._end_trial_frame(rep)
         else:
             self._seeds.append(res.seed)
+        if self._subject is not None:
+            self._subject.observe(small, self._small_matrix(res.matrix))
         prep.matrix = res.matrix
         self._linearize_early(prep)
         return prep
@@ -366,8 +372,14 @@ class IncrementalStacker:
         self.model_used = model
         self._subject = SubjectTracker(
             box, small, self.factor, pixels.shape[:2], min_correlation=cfg.min_correlation,
+            detect_scale=max(1, round(default_align_factor(pixels.shape[:2]) / self.factor)),
             make_aligner=lambda **roi: Aligner(small, self.factor, pixels.shape[:2], model=model,
                                                max_shift_px=cfg.max_shift_px, robust=cfg.robust, **roi))
+
+    def subject_region(self) -> tuple | None:
+        """align_to subject: where the subject is in the result (full-resolution (x0, y0, x1, y1) and
+        a soft mask), for the gap fill to leave alone; None otherwise (see subject.KeepSubject)."""
+        return None if self._subject is None else self._subject.still_mask()
 
     def _warp_small(self, small: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         m = self._small_matrix(matrix)

@@ -13,6 +13,7 @@ content and fills its gaps, which is what streaks it.
 """
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import cv2
@@ -109,18 +110,27 @@ class SubjectTracker:
         stacker's model and settings).
     min_correlation : float
         A match in the box below it: the subject is lost.
+    detect_scale : int
+        Find the subject on a copy this many times coarser than ``ref_small``.
     """
 
     def __init__(self, box_px: tuple[float, float, float, float] | None, ref_small: np.ndarray, factor: int,
-                 full_shape: tuple[int, int], make_aligner: Callable[[tuple], Aligner], min_correlation: float):
+                 full_shape: tuple[int, int], make_aligner: Callable[..., Aligner], min_correlation: float,
+                 detect_scale: int = 1):
         self.ref_small = ref_small
         self.factor = factor
         self.full_shape = full_shape
         self._make = make_aligner
         self.min_correlation = min_correlation
+        self.detect_scale = detect_scale  # the subject is found on a copy this much coarser
         self.aligner: Aligner | None = None
         self.background_only = False  # nothing moved: the burst stays registered to the background
         self.info: dict = {"source": "given" if box_px is not None else "detected"}
+        # Running sums of the subject's neighbourhood in the subject's view (working scale), to tell
+        # at close which of its pixels stayed still (the subject) and which moved (the background).
+        self._crop: tuple[int, int, int, int] | None = None
+        self._sum = self._sq = None
+        self._n = 0
         if box_px is not None:
             self._use_box(self._check_box(box_px))
 
@@ -137,6 +147,15 @@ class SubjectTracker:
 
     def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> None:
         self.box_px = box
+        f, (hf, wf) = self.factor, self.full_shape
+        x, y, w, h = (v / f for v in box)
+        hs, ws = self.ref_small.shape
+        # The neighbourhood: the box and half its size around it (a detected box may hold part of the subject).
+        self._crop = (max(0, int(x - w / 2)), max(0, int(y - h / 2)), min(ws, int(math.ceil(x + 1.5 * w))),
+                      min(hs, int(math.ceil(y + 1.5 * h))))
+        x0, y0, x1, y1 = self._crop
+        ref = self.ref_small[y0:y1, x0:x1].astype(np.float32)
+        self._sum, self._sq, self._n = ref.copy(), ref * ref, 1
         self.info["box_px"] = [round(v, 1) for v in box]
         self.aligner = self._make(roi_px=box) if mask is None else self._make(roi_mask=mask)
 
@@ -175,7 +194,18 @@ class SubjectTracker:
                 warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray | None:
         """Find the subject from this frame, registered to the background; the seed for its subject
         registration (background map then the subject's flow), or None: nothing moves."""
-        found = find_moving_region(self.ref_small, warp_small(small, bg.matrix))
+        ref, other = self.ref_small, warp_small(small, bg.matrix)
+        k = self.detect_scale
+        if k > 1:  # the flow's window fits the usual working scale: detect there
+            size = (ref.shape[1] // k, ref.shape[0] // k)
+            ref = cv2.resize(ref[:size[1] * k, :size[0] * k], size, interpolation=cv2.INTER_AREA)
+            other = cv2.resize(other[:size[1] * k, :size[0] * k], size, interpolation=cv2.INTER_AREA)
+        found = find_moving_region(ref, other)
+        if found is not None and k > 1:
+            mask = np.zeros(self.ref_small.shape, bool)
+            up = cv2.resize(found["mask"].astype(np.uint8), (size[0] * k, size[1] * k), interpolation=cv2.INTER_NEAREST)
+            mask[:up.shape[0], :up.shape[1]] = up.astype(bool)
+            found.update(mask=mask, box=tuple(v * k for v in found["box"]), flow=tuple(v * k for v in found["flow"]))
         self.info["detected_on_seq"] = seq
         if found is None:
             self.background_only = True
@@ -194,6 +224,59 @@ class SubjectTracker:
         t = np.eye(3)
         t[:2, 2] = found["flow"]
         return bg.seed @ t  # reference -> background's view of the frame, after the subject's own motion
+
+    def observe(self, small: np.ndarray, small_matrix: np.ndarray) -> None:
+        """Add an accepted frame's subject neighbourhood, in the subject's view (its working-scale grey
+        copy and the working-scale map), to the running sums. Costs one warp of the neighbourhood."""
+        if self._crop is None:
+            return
+        x0, y0, x1, y1 = self._crop
+        shift = np.eye(3)
+        shift[:2, 2] = [x0, y0]
+        m = (np.vstack([small_matrix, [0, 0, 1]]) if small_matrix.shape[0] == 2 else small_matrix) @ shift
+        g = cv2.warpAffine(small, m[:2].astype(np.float32), (x1 - x0, y1 - y0),
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        cv2.accumulate(g, self._sum)
+        cv2.accumulateSquare(g, self._sq)
+        self._n += 1
+
+    def still_mask(self) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+        """Where the subject is, at full resolution: (x0, y0, x1, y1) and a soft mask (float32, 1 = the
+        subject) over it: the still part of its neighbourhood (temporal spread below the Otsu split
+        of the spreads), the part holding the box's centre, filled to its convex hull. None with
+        fewer than three frames, or when nothing in the neighbourhood moved (nothing to protect)."""
+        if self._crop is None or self._n < 3:
+            return None
+        mean = self._sum / self._n
+        std = np.sqrt(np.maximum(self._sq / self._n - mean * mean, 0))
+        hi = float(np.percentile(std, 99)) + 1e-6
+        u8 = cv2.convertScaleAbs(std, alpha=255.0 / hi)
+        split, still = cv2.threshold(u8, 0, 1, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+        if np.count_nonzero(still) > 0.95 * still.size:
+            return None
+        still = _clean(still)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(still, connectivity=8)
+        x0, y0, x1, y1 = self._crop
+        f = self.factor
+        bx, by, bw, bh = (v / f for v in self.box_px)
+        c = labels[min(labels.shape[0] - 1, max(0, int(by + bh / 2 - y0))), min(labels.shape[1] - 1, max(0, int(bx + bw / 2 - x0)))]
+        if c == 0:  # the centre fell on a moving pixel: the largest still part inside the box instead
+            inside = labels[int(by - y0):int(by + bh - y0) + 1, int(bx - x0):int(bx + bw - x0) + 1]
+            counts = np.bincount(inside.ravel(), minlength=n)
+            counts[0] = 0
+            c = int(np.argmax(counts))
+            if c == 0:
+                return None
+        ys, xs = np.nonzero(labels == c)
+        filled = np.zeros(still.shape, np.uint8)
+        cv2.fillConvexPoly(filled, cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)), 1)
+        filled = cv2.erode(filled, np.ones((3, 3), np.uint8))
+        hf, wf = self.full_shape
+        full = (x0 * f, y0 * f, min(wf, x1 * f), min(hf, y1 * f))
+        soft = cv2.resize(filled.astype(np.float32), ((x1 - x0) * f, (y1 - y0) * f),
+                          interpolation=cv2.INTER_LINEAR)[:full[3] - full[1], :full[2] - full[0]]
+        soft = cv2.GaussianBlur(soft, (0, 0), max(1.0, f / 2))  # a soft seam between the kept and the filled
+        return full, soft
 
     def _box_in_frame(self, matrix: np.ndarray) -> tuple[float, list[float]]:
         """Share of the subject's box, mapped into the frame, that lies inside it; and its bounding box."""
@@ -215,3 +298,24 @@ class SubjectTracker:
 
 def _fmt(box: tuple[float, ...]) -> str:
     return ",".join(f"{v:g}" for v in box)
+
+
+class KeepSubject:
+    """The plain aligned sum inside the subject, kept through the gap fill: the subject is what the
+    frames were registered to, so it has no gaps to fill, and the fill's flow (smooth across its
+    outline, where the background streams past) would only soften it.
+
+    Take it before the fill (which may change the plain image in place); :meth:`apply` after.
+    """
+
+    def __init__(self, plain: np.ndarray, region: tuple[tuple[int, int, int, int], np.ndarray]):
+        (self.x0, self.y0, self.x1, self.y1), self.alpha = region
+        self.plain = plain[self.y0:self.y1, self.x0:self.x1].copy()
+        if self.plain.ndim == 3:
+            self.alpha = self.alpha[..., None]
+
+    def apply(self, image: np.ndarray) -> np.ndarray:
+        """``image`` with the subject's plain sum blended back in (in place)."""
+        roi = image[self.y0:self.y1, self.x0:self.x1]
+        roi += self.alpha * (self.plain - roi)
+        return image
