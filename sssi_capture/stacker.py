@@ -209,7 +209,10 @@ class IncrementalStacker:
             if self._aligners:
                 res = self._align_auto(small, rep)
             elif self._subject is not None:
-                res = self._subject.align(small, self._aligner, self._seed(self._seeds), rep, self._warp_small)
+                # The reference counts as the first seed: a subject moves from frame 1 on, so the second
+                # frame's search already starts from the first's velocity.
+                seeds = [np.eye(3)] + self._seeds if self._subject.aligner is not None else self._seeds
+                res = self._subject.align(small, self._aligner, self._seed(seeds), rep, self._warp_small)
             else:
                 res = self._aligner.align(small, self._seed(self._seeds))
         except AlignmentError as e:

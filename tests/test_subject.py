@@ -1,0 +1,208 @@
+"""Subject-tracking pan (``--align-to subject``) against the panning simulator's truth."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+from pydantic import ValidationError
+
+from sssi_capture.capture import ExposureRequest
+from sssi_capture.cli import main as cli_main
+from sssi_capture.color import linearize
+from sssi_capture.notation import parse_align_to
+from sssi_capture.align import project
+from sssi_capture.sim.burst import write_burst
+from sssi_capture.sim.scene import Scene, SimConfig
+from sssi_capture.stacker import IncrementalStacker, StackConfig
+
+from conftest import psnr
+
+PAN = SimConfig(width=640, height=480, n_frames=10, sprite=True, pan=True, shake_px=4, seed=1)
+
+
+@pytest.fixture(scope="module")
+def pan(tmp_path_factory):
+    """A panning burst on disk, its scene, the tracking camera's truth and the oracle: the same
+    frames registered with the true subject motion (the best any registration could do)."""
+    d = tmp_path_factory.mktemp("pan")
+    write_burst(PAN, d, truths=False)
+    scene = Scene(PAN)
+    truth = scene.tracking_truth()
+    acc = np.zeros(truth.shape, np.float32)
+    for k in range(PAN.n_frames):
+        lin = linearize(cv2.imread(str(d / f"frame_{k:04d}.png"), cv2.IMREAD_UNCHANGED), 8, PAN.resolved_encoding)
+        acc += cv2.warpAffine(lin, scene.subject_transform(k)[:2].astype(np.float32), truth.shape[::-1],
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    x, y, w, h = scene.sprite_box()
+    yy, xx = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    r = np.hypot(xx - (x + w / 2), yy - (y + h / 2))
+    return {"dir": d, "scene": scene, "truth": truth, "oracle": acc / PAN.n_frames,
+            "disc": r < scene.sprite_r - 2, "around": r < scene.sprite_r + 8}
+
+
+def _stack(pan, tmp_path, name, *flags):
+    out = tmp_path / f"{name}.tiff"
+    assert cli_main(["stack", str(pan["dir"]), "-o", str(out), *flags]) == 0
+    return tifffile.imread(out), json.loads((tmp_path / f"{name}.json").read_text())
+
+
+def _along_pan_energy(img, mask):
+    """Mean squared difference between neighbours along the pan (x), after a slight blur (sigma 1 px,
+    which takes most of the noise and keeps the copies): separate copies of the background, one per
+    frame, 16 px apart, put back the edges that a smooth streak has lost."""
+    d = np.diff(cv2.GaussianBlur(img, (0, 0), 1.0), axis=1)
+    return float(np.mean(d[mask[:, 1:] & mask[:, :-1]] ** 2))
+
+
+def test_pan_subject_sharp_and_background_streaked(pan, tmp_path):
+    """Found automatically: the subject within 1 dB of the best registration could give against the
+    tracking camera's truth, where aligning to the background smears it; the background one
+    smooth streak (as smooth along the pan as the truth's), where the plain sum shows copies."""
+    img, side = _stack(pan, tmp_path, "subject", "--align-to", "subject")
+    plain, _ = _stack(pan, tmp_path, "plain", "--align-to", "subject", "--blur-fill", "off")
+    bg_img, _ = _stack(pan, tmp_path, "background")
+    truth, disc = pan["truth"], pan["disc"]
+    best = psnr(pan["oracle"], truth, disc)
+    assert psnr(img, truth, disc) >= best - 1.0
+    assert psnr(bg_img, truth, disc) < best - 10  # the usual alignment: the subject is smeared
+    # The background: the fill streaks it (frames cover it all: away from the subject and the borders).
+    back = np.zeros(truth.shape, bool)
+    back[40:-40, 60:-60] = True
+    back &= ~pan["around"]
+    assert psnr(img, truth, back) > psnr(plain, truth, back) + 6
+    e_truth = _along_pan_energy(truth, back)
+    assert _along_pan_energy(img, back) < 1.3 * e_truth  # measured 1.07
+    assert _along_pan_energy(plain, back) > 3 * e_truth  # the copies the fill removed (measured 8.6)
+    # The sidecar: the mode, the box found, every frame tracked, the subject left out of the fill.
+    assert side["stack_config"]["align_to"] == "subject"
+    subj = side["registration"]["subject"]
+    assert subj["source"] == "detected" and subj["detected_on_seq"] == 1
+    x, y, w, h = pan["scene"].sprite_box()
+    bx, by, bw, bh = subj["box_px"]
+    assert x - 8 <= bx + bw / 2 <= x + w + 8 and y - 8 <= by + bh / 2 <= y + h + 8  # its centre is on the sprite
+    assert side["frames_accepted"] == PAN.n_frames
+    assert all(f["subject"]["inside"] == 1.0 for f in side["frames"][1:])
+    assert side["blur_fill"]["applied"] and side["blur_fill"]["subject_kept_px"] > 0.5 * disc.sum()
+
+
+def test_given_box_tracks_the_subject(pan):
+    """``subject:X,Y,W,H``: the box is registered and tracked through the burst: each frame's map
+    puts the box's corners within 0.5 px of where the subject truly went (the background moved
+    16 px a frame), and the sidecar records the box and where it was in every frame."""
+    scene = pan["scene"]
+    box = scene.sprite_box()
+    st = IncrementalStacker(StackConfig(align_to="subject:" + ",".join(f"{v:.0f}" for v in box)))
+    x, y, w, h = (round(v) for v in box)
+    corners = np.array([[x, y, 1], [x + w, y, 1], [x, y + h, 1], [x + w, y + h, 1]], float).T
+    for k in range(PAN.n_frames):
+        rep = st.add(scene.frame(k))
+        assert rep.accepted, rep.detail
+        truth = project(scene.subject_transform(k), corners)
+        assert np.sqrt(np.mean(np.sum((project(np.array(rep.matrix), corners) - truth) ** 2, axis=0))) < 0.5
+        assert rep.subject["box_px"][:2] == pytest.approx(truth.min(axis=1), abs=1.0)
+        if k:
+            assert np.hypot(*(project(scene.true_transform(k), corners) - truth).mean(axis=1)) > 10 * k
+    reg = st.finish().registration
+    assert reg["align_to"].startswith("subject:") and reg["subject"] == {"source": "given", "box_px": [x, y, w, h]}
+
+
+def test_lost_subject_is_rejected_with_a_reason(pan):
+    """A frame in which the subject is hidden, and frames in which its box has left the frame, are
+    rejected as subject_lost (never blended); the frames around them are kept."""
+    scene = pan["scene"]
+    x, y, w, h = (round(v) for v in scene.sprite_box())
+    st = IncrementalStacker(StackConfig(align_to=f"subject:{x},{y},{w},{h}"))
+    reps = []
+    for k in range(6):
+        f = scene.frame(k)
+        if k == 3:  # something passes in front of the subject
+            px = f.pixels.copy()
+            px[y - 10:y + h + 10, x - 10:x + w + 10] = np.random.default_rng(0).integers(0, 255, (h + 20, w + 20))
+            f = f.replace(pixels=px)
+        reps.append(st.add(f))
+    assert [r.accepted for r in reps] == [True, True, True, False, True, True]
+    assert reps[3].reason == "subject_lost" and "below min_correlation" in reps[3].detail
+    # Tracking a piece of the background while the camera pans past it: it runs out of the frame.
+    st = IncrementalStacker(StackConfig(align_to="subject:110,200,64,64"))
+    reps = [st.add(scene.frame(k)) for k in range(PAN.n_frames)]
+    assert all(r.accepted for r in reps[:5])
+    lost = [r for r in reps if not r.accepted]
+    assert lost and all(r.reason in ("subject_lost", "divergence") for r in lost)
+    assert any(r.reason == "subject_lost" and "left the frame" in r.detail for r in lost)
+
+
+def test_nothing_moving_falls_back_to_the_background_and_says_so():
+    cfg = SimConfig(width=320, height=240, n_frames=4, seed=2)
+    sc = Scene(cfg)
+    st = IncrementalStacker(StackConfig(align_to="subject"))
+    reps = [st.add(sc.frame(k)) for k in range(cfg.n_frames)]
+    assert all(r.accepted for r in reps)
+    subj = st.finish().registration["subject"]
+    assert "nothing moves" in subj["fallback"] and "box_px" not in subj
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("background", ("background", None)), ("subject", ("subject", None)),
+    ("subject:800,400,240,200", ("subject", (800.0, 400.0, 240.0, 200.0))),
+    (" subject: 1.5, 2 ,30,40 ", ("subject", (1.5, 2.0, 30.0, 40.0)))])
+def test_align_to_forms(text, expect):
+    assert parse_align_to(text) == expect
+
+
+@pytest.mark.parametrize("bad", ["subjects", "subject:1,2,3", "subject:1,2,0,4", "subject:-1,2,3,4", "box:1,2,3,4", ""])
+def test_bad_align_to_is_a_clear_error(bad, tmp_path, capsys, pan):
+    with pytest.raises(ValueError, match="subject:X,Y,W,H|X, Y >= 0"):
+        parse_align_to(bad)
+    with pytest.raises(ValidationError, match="align_to"):
+        StackConfig(align_to=bad)
+    with pytest.raises(ValidationError, match="align_to"):
+        ExposureRequest(n_frames=3, align_to=bad)
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(pan["dir"]), "-o", str(tmp_path / "r.tiff"), "--align-to", bad])
+    assert e.value.code == 2 and "--align-to" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_box_outside_the_frame_is_refused_naming_the_fix(pan, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(pan["dir"]), "-o", str(tmp_path / "r.tiff"), "--align-to", "subject:600,400,100,100"])
+    assert e.value.code == 1
+    err = capsys.readouterr().err
+    assert "reaches outside the first frame (640x480)" in err and "X + W <= 640" in err
+    assert not [p for p in tmp_path.iterdir() if p.suffix in (".tiff", ".json", ".jpg")]
+
+
+def test_daemon_config_and_request_carry_align_to(tmp_path):
+    from sssi_capture.service.config import SettingsError, load_settings
+
+    toml = tmp_path / "sssi.toml"
+    toml.write_text('[stack]\nalign_to = "subject:10,20,64,48"\n')
+    s = load_settings(toml)
+    assert s.stack.align_to == "subject:10,20,64,48" and s.pipeline.stack.align_to == s.stack.align_to
+    toml.write_text('[stack]\nalign_to = "subjekt"\n')
+    with pytest.raises(SettingsError, match="align_to"):
+        load_settings(toml)
+    from sssi_capture.service.protocol import ARGS_MODELS
+
+    assert ARGS_MODELS["expose"].model_validate({"n_frames": 4, "align_to": "subject"}).align_to == "subject"
+
+
+def test_panning_simulator_truths():
+    """The panning camera: the background moves by the sprite's travel each frame (the shake
+    aside), the sprite stays put; the tracking truth holds the sprite sharp, as in the first frame."""
+    sc = Scene(PAN)
+    step = PAN.sprite_speed_px_s * PAN.interval_s
+    for k in (3, 6):
+        bg_shift = sc.true_transform(k)[:2, 2] - sc.true_transform(0)[:2, 2]
+        assert np.hypot(*bg_shift) == pytest.approx(step * k, abs=3 * PAN.shake_px)
+        assert np.hypot(*sc.subject_transform(k)[:2, 2]) < 3 * PAN.shake_px
+    truth = sc.tracking_truth(samples_per_s=200)
+    first = sc.render(float(sc._sample_times(0).mean()), sc.reference_pose())
+    x, y, w, h = sc.sprite_box()
+    yy, xx = np.mgrid[0:PAN.height, 0:PAN.width]
+    disc = np.hypot(xx - (x + w / 2), yy - (y + h / 2)) < sc.sprite_r - 3
+    assert psnr(truth, first, disc) > 40  # sharp where it was
+    assert psnr(truth[:, :100], first[:, :100]) < 30  # the background streaked
+    with pytest.raises(ValidationError, match="sprite"):
+        SimConfig(pan=True)
