@@ -129,7 +129,7 @@ class _Level:
     rect: tuple[int, int, int, int] | None = None  # (x0, y0, w, h) when the points are a full rectangle
 
     def __init__(self, ref: np.ndarray, model: str, border: int, max_points: int | None = None,
-                 roi: tuple[int, int, int, int] | None = None, mask: np.ndarray | None = None):
+                 roi: tuple[int, int, int, int] | None = None):
         self.shape = ref.shape
         h, w = ref.shape
         self.center = np.array([(w - 1) / 2, (h - 1) / 2])
@@ -145,10 +145,6 @@ class _Level:
         if bx1 - bx0 < 2 or by1 - by0 < 2:
             raise ValueError(f"registration box {roi} leaves no points inside the {w}x{h} level")
         inner[by0:by1, bx0:bx1] = True
-        if mask is not None:  # a subject's shape: its points only (sampled as a point set)
-            inner &= mask
-            if np.count_nonzero(inner) < 16:
-                raise ValueError(f"the registration mask leaves {np.count_nonzero(inner)} points in the {w}x{h} level")
         mag = np.where(inner, gx * gx + gy * gy, -1.0)
         n_inner = int(inner.sum())
         if max_points is not None and n_inner > max_points:
@@ -163,8 +159,6 @@ class _Level:
             xs = (bx[..., None] * block + top % block).ravel()
             keep = mag[ys, xs] > 0
             ys, xs = ys[keep], xs[keep]
-        elif mask is not None:
-            ys, xs = np.nonzero(inner)
         else:
             ys, xs = np.nonzero(inner)
             # Every inner pixel, in row order: sampling is then one affine warp of that rectangle.
@@ -375,13 +369,16 @@ class Aligner:
         Search range at full resolution; beyond it the frame is rejected.
     robust : bool
         Refit with robust weights where the plain fit leaves outliers (moving content).
+    roi_px : (x, y, w, h), optional
+        Only the reference's points inside this box (full-resolution px) register: a tracked
+        subject (see ``subject.py``). Fewer pyramid levels then, so the box keeps ~16 px a side.
     """
 
     def __init__(self, reference_small: np.ndarray, factor: int, full_shape: tuple[int, int],
                  model: str = EUCLIDEAN, levels: int | None = None, max_shift_px: float | None = None,
                  iterations: tuple[int, int] = (30, 10), eps: float = 1e-2, eps_coarse: float = 0.1,
                  max_points: int | None = None, robust: bool = True,
-                 roi_px: tuple[float, float, float, float] | None = None, roi_mask: np.ndarray | None = None):
+                 roi_px: tuple[float, float, float, float] | None = None):
         if model not in MODELS:
             raise ValueError(f"alignment model {model!r} unknown; use 'euclidean', 'affine' or 'homography'")
         self.model = model
@@ -393,10 +390,8 @@ class Aligner:
         h, w = reference_small.shape
         if levels is None:
             levels = max(0, int(math.floor(math.log2(min(h, w) / 40))))
-            if roi_px is not None or roi_mask is not None:  # the subject keeps ~16 px a side at the coarsest level
-                side = min(roi_px[2:]) / factor if roi_mask is None else \
-                    2 * math.sqrt(np.count_nonzero(roi_mask) / math.pi)
-                levels = min(levels, max(0, int(math.floor(math.log2(side / 16)))))
+            if roi_px is not None:  # the box keeps ~16 px a side at the coarsest level
+                levels = min(levels, max(0, int(math.floor(math.log2(min(roi_px[2:]) / factor / 16)))))
         self.max_shift_px = max_shift_px if max_shift_px is not None else 0.25 * min(full_shape)
         self.iterations = iterations
         self.eps = eps
@@ -406,22 +401,11 @@ class Aligner:
             ph, pw = pyr[-1].shape[0] // 2 * 2, pyr[-1].shape[1] // 2 * 2
             pyr.append(cv2.resize(pyr[-1][:ph, :pw], (pw // 2, ph // 2), interpolation=cv2.INTER_AREA))
         self.pyramid_refs = pyr
-        # A subject: only the points in a box (roi_px, full-resolution x, y, w, h) or in a mask
-        # (roi_mask, bool at the working scale) register.
+        # A subject: only the points in the box roi_px (full-resolution x, y, w, h) register.
         self.roi_px = roi_px
-        masks = [None] * len(pyr)
-        if roi_mask is not None:
-            ys, xs = np.nonzero(roi_mask)
-            roi_px = (xs.min() * factor, ys.min() * factor, (np.ptp(xs) + 1) * factor, (np.ptp(ys) + 1) * factor)
-            m = roi_mask.astype(np.float32)
-            for i, r in enumerate(pyr):
-                if i:  # a coarser level keeps the pixels wholly inside the subject
-                    m = cv2.resize(m[:m.shape[0] // 2 * 2, :m.shape[1] // 2 * 2], (r.shape[1], r.shape[0]),
-                                   interpolation=cv2.INTER_AREA)
-                masks[i] = m > 0.99
         self._rois = [None if roi_px is None else _level_box(roi_px, factor * 2 ** i, r.shape) for i, r in enumerate(pyr)]
-        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points, roi=b, mask=mk)
-                       for r, b, mk in zip(pyr, self._rois, masks)]
+        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points, roi=b)
+                       for r, b in zip(pyr, self._rois)]
         self.full_center = np.array([(full_shape[1] // factor * factor - 1) / 2, (full_shape[0] // factor * factor - 1) / 2])
 
     def align(self, img_small: np.ndarray, init: np.ndarray | None = None) -> AlignResult:

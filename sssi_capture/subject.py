@@ -86,6 +86,25 @@ def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict
             "coherence": float(np.count_nonzero(mask & region) / max(1, np.count_nonzero(region)))}
 
 
+def _inner_box(mask: np.ndarray, fill: float = 0.8) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the mask's bounding box shrunk about its centroid, 5 % at a time, until at
+    least ``fill`` of it is mask (a disc keeps a square a little larger than its inscribed one: the
+    outline holds the fit of a weakly textured subject; measured, the inscribed square let a 1080p
+    sprite's fit turn away by 20 degrees)."""
+    ys, xs = np.nonzero(mask)
+    cx, cy = float(xs.mean()), float(ys.mean())
+    x0, y0, x1, y1 = float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+    for _ in range(40):
+        b = (int(round(x0)), int(round(y0)), int(round(x1)), int(round(y1)))
+        if b[2] - b[0] < MIN_BOX_SMALL_PX or b[3] - b[1] < MIN_BOX_SMALL_PX:
+            break
+        if np.mean(mask[b[1]:b[3], b[0]:b[2]]) >= fill:
+            return b
+        x0, x1 = cx + 0.95 * (x0 - cx), cx + 0.95 * (x1 - cx)
+        y0, y1 = cy + 0.95 * (y0 - cy), cy + 0.95 * (y1 - cy)
+    return b
+
+
 def _clean(mask_u8: np.ndarray) -> np.ndarray:
     """Specks off, small gaps closed."""
     m = cv2.morphologyEx(mask_u8, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
@@ -105,7 +124,7 @@ class SubjectTracker:
         Full-resolution px per working px.
     full_shape : (h, w)
     make_aligner : callable
-        ``make_aligner(roi_px=box)`` or ``make_aligner(roi_mask=mask)``: an
+        ``make_aligner(roi_px=box)``: an
         :class:`~sssi_capture.align.Aligner` on the reference restricted to the subject (the
         stacker's model and settings).
     min_correlation : float
@@ -146,6 +165,7 @@ class SubjectTracker:
         return box
 
     def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> None:
+        """Track ``box`` (reference px); a found subject's ``mask`` (working scale) picks the points."""
         self.box_px = box
         f, (hf, wf) = self.factor, self.full_shape
         x, y, w, h = (v / f for v in box)
@@ -157,7 +177,12 @@ class SubjectTracker:
         ref = self.ref_small[y0:y1, x0:x1].astype(np.float32)
         self._sum, self._sq, self._n = ref.copy(), ref * ref, 1
         self.info["box_px"] = [round(v, 1) for v in box]
-        self.aligner = self._make(roi_px=box) if mask is None else self._make(roi_mask=mask)
+        if mask is not None:  # a found subject registers on the box inside its outline: no background in it
+            x0, y0, x1, y1 = _inner_box(mask)
+            self.info["registered_px"] = [x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f]
+            self.aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
+        else:
+            self.aligner = self._make(roi_px=box)
 
     @property
     def active(self) -> bool:
