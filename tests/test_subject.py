@@ -206,3 +206,28 @@ def test_panning_simulator_truths():
     assert psnr(truth[:, :100], first[:, :100]) < 30  # the background streaked
     with pytest.raises(ValidationError, match="sprite"):
         SimConfig(pan=True)
+
+
+def test_expose_request_align_to_overrides_the_daemon_config(tmp_path):
+    """The expose request's align_to wins over [stack] align_to for that exposure only: the simulated
+    camera pans, and the exposure tracks the subject it found, said so in the sidecar."""
+    from sssi_capture.capture import Exposure, PipelineConfig
+    from sssi_capture.sim.camera import SyntheticCamera
+
+    sim = SimConfig(width=320, height=240, n_frames=6, sprite=True, pan=True, shake_px=2, seed=3)
+    config = PipelineConfig(stack=StackConfig(align_to="background"))
+    with SyntheticCamera(sim, realtime=False) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=6, name="pan", align_to="subject"), tmp_path, config=config).run()
+        plain = Exposure(cam, ExposureRequest(n_frames=6, name="bg"), tmp_path, config=config).run()
+    side = json.loads((tmp_path / "pan.json").read_text())
+    assert side["stack_config"]["align_to"] == "subject" and out.summary["frames_accepted"] == 6
+    assert side["registration"]["subject"]["source"] == "detected"
+    assert all("subject" in f for f in side["frames"][1:])
+    assert json.loads((tmp_path / "bg.json").read_text())["stack_config"]["align_to"] == "background"
+    assert "subject" not in plain.summary["registration"]
+
+
+def test_expose_client_refuses_a_bad_align_to_without_a_daemon(capsys):
+    assert cli_main(["expose", "--frames", "3", "--align-to", "subject:1,2,3", "--connect",
+                     "ipc:///nonexistent/sssi"]) == 2
+    assert "--align-to" in capsys.readouterr().err
