@@ -30,8 +30,8 @@ from sssi_capture.sim.scene import Scene, SimConfig  # noqa: E402
 from sssi_capture.stacker import IncrementalStacker, StackConfig, TwoStage  # noqa: E402
 
 
-def frames_for(width: int, height: int, color: bool, n: int):
-    cfg = SimConfig(width=width, height=height, color=color, n_frames=n, sprite=True, pan=True,
+def frames_for(width: int, height: int, color: bool, n: int, pan: bool = True):
+    cfg = SimConfig(width=width, height=height, color=color, n_frames=n, sprite=True, pan=pan,
                     shake_px=8 * width / 1920, seed=5)
     sc = Scene(cfg)
     return sc, [sc.fast_frame(k) for k in range(n)]
@@ -56,8 +56,8 @@ def pipelined_ms(frames, config: StackConfig, fill: bool) -> tuple[float, float,
         sum(r.accepted for r in reps) + 1 + first.accepted
 
 
-def run_case(width, height, color, n, repeats, fill=False):
-    sc, frames = frames_for(width, height, color, n)
+def run_case(width, height, color, n, repeats, fill=False, pan=True):
+    sc, frames = frames_for(width, height, color, n, pan)
     box = ",".join(f"{v:.0f}" for v in sc.sprite_box())
     modes = {"background": StackConfig(), "subject_box": StackConfig(align_to=f"subject:{box}"),
              "subject_detected": StackConfig(align_to="subject")}
@@ -73,6 +73,7 @@ def run_case(width, height, color, n, repeats, fill=False):
     med = {m: float(np.median(v)) for m, v in times.items()}
     return {"size": f"{width}x{height}", "format": "rgb8" if color else "mono8", "frames": n, "repeats": repeats,
             "blur_fill": "auto (observing; its close not timed)" if fill else "off",
+            "burst": "panning (the camera follows the sprite)" if pan else "hand-held, the sprite crossing",
             "pipelined_ms_per_frame": {m: round(v, 3) for m, v in med.items()},
             "pipelined_ms_all": {m: [round(x, 2) for x in v] for m, v in times.items()},
             "second_frame_ms": {m: round(float(np.median(v)), 2) for m, v in second.items()},
@@ -85,14 +86,19 @@ def run_case(width, height, color, n, repeats, fill=False):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="mono only, fewer repeats")
+    ap.add_argument("--no-fill", action="store_true", help="skip the cases with the blur fill observing (slow)")
     ap.add_argument("--repeats", type=int, default=None)
     a = ap.parse_args()
     import cv2
 
     reps = a.repeats or (2 if a.quick else 7)
-    cases = [run_case(1920, 1080, False, 14, reps), run_case(1920, 1080, False, 14, reps, fill=True)]
+    cases = [run_case(1920, 1080, False, 14, reps), run_case(1920, 1080, False, 14, reps, pan=False)]
+    if not a.no_fill:
+        cases.append(run_case(1920, 1080, False, 14, reps, fill=True))
     if not a.quick:
-        cases += [run_case(1920, 1080, True, 14, reps), run_case(1920, 1080, True, 14, reps, fill=True)]
+        cases += [run_case(1920, 1080, True, 14, reps), run_case(1920, 1080, True, 14, reps, pan=False)]
+        if not a.no_fill:
+            cases.append(run_case(1920, 1080, True, 14, reps, fill=True))
     emit({"benchmark": "align_to_subject", "target_ratio": 1.2,
           "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "opencv": cv2.__version__,
                       "numpy": np.__version__, "load_1min": os.getloadavg()[0]},
