@@ -4,12 +4,14 @@ instead of the background, so that the subject stays sharp and the background st
 The subject is the given box in the reference frame (``subject:X,Y,W,H``, full-resolution
 pixels), or the largest coherent moving region found on the first registered frame: that frame is
 registered to the background as usual, the optical flow from the reference to it (both on the
-small grey copies) marks what moves, and the largest connected region of it is the subject.
-From then on the registration uses only the points inside the subject's box in the reference;
-each frame's search starts from the previous frames' estimate (constant velocity), so the box
-is tracked through the burst. A frame whose match in the box is poor, or whose box has left the
-frame, is rejected as ``subject_lost``. The blur fill then sees the background as the moving
-content and fills its gaps, which is what streaks it.
+small grey copies) marks what moves, and the pixels of the largest moving region that its median
+motion explains better than the background's are the subject. From then on the registration uses
+only the points inside the subject's box in the reference (``Aligner(roi_px=...)``); each frame's
+search starts from the previous frames' estimate (constant velocity), so the box is tracked
+through the burst. A frame whose match in the box is poor, or whose box has left the frame, is
+rejected as ``subject_lost``. The blur fill then sees the background as the moving content and
+fills its gaps, which is what streaks it; the subject itself (the still part of its
+neighbourhood) keeps the plain aligned sum (:class:`KeepSubject`).
 """
 from __future__ import annotations
 
@@ -21,7 +23,6 @@ import numpy as np
 
 from .align import Aligner, AlignmentError, AlignResult, project
 from .frames import FrameReport
-from .notation import BACKGROUND, SUBJECT, parse_align_to  # noqa: F401  (re-exported)
 
 #: The moving region: flow above this many working-scale px (1080p: 4 full px between frames).
 MOTION_PX = 0.75
@@ -31,6 +32,7 @@ MIN_AREA = 0.002
 MIN_INSIDE = 0.9
 #: The smallest box side, in working-scale px: fewer points cannot hold a registration.
 MIN_BOX_SMALL_PX = 8
+
 
 def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict | None:
     """The largest coherent moving region between two registered grey copies (working scale).
@@ -124,9 +126,8 @@ class SubjectTracker:
         Full-resolution px per working px.
     full_shape : (h, w)
     make_aligner : callable
-        ``make_aligner(roi_px=box)``: an
-        :class:`~sssi_capture.align.Aligner` on the reference restricted to the subject (the
-        stacker's model and settings).
+        ``make_aligner(roi_px=box)``: an :class:`~sssi_capture.align.Aligner` on the reference
+        restricted to the box (the stacker's model and settings).
     min_correlation : float
         A match in the box below it: the subject is lost.
     detect_scale : int
@@ -167,7 +168,7 @@ class SubjectTracker:
     def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> None:
         """Track ``box`` (reference px); a found subject's ``mask`` (working scale) picks the points."""
         self.box_px = box
-        f, (hf, wf) = self.factor, self.full_shape
+        f = self.factor
         x, y, w, h = (v / f for v in box)
         hs, ws = self.ref_small.shape
         # The neighbourhood: the box and half its size around it (a detected box may hold part of the subject).
@@ -183,11 +184,6 @@ class SubjectTracker:
             self.aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
         else:
             self.aligner = self._make(roi_px=box)
-
-    @property
-    def active(self) -> bool:
-        """Frames are (or will be) registered to the subject."""
-        return not self.background_only
 
     def align(self, small: np.ndarray, background: Aligner, seed: np.ndarray | None, rep: FrameReport,
               warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> AlignResult:
@@ -276,7 +272,7 @@ class SubjectTracker:
         std = np.sqrt(np.maximum(self._sq / self._n - mean * mean, 0))
         hi = float(np.percentile(std, 99)) + 1e-6
         u8 = cv2.convertScaleAbs(std, alpha=255.0 / hi)
-        split, still = cv2.threshold(u8, 0, 1, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+        _, still = cv2.threshold(u8, 0, 1, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
         if np.count_nonzero(still) > 0.95 * still.size:
             return None
         still = _clean(still)
@@ -284,7 +280,9 @@ class SubjectTracker:
         x0, y0, x1, y1 = self._crop
         f = self.factor
         bx, by, bw, bh = (v / f for v in self.box_px)
-        c = labels[min(labels.shape[0] - 1, max(0, int(by + bh / 2 - y0))), min(labels.shape[1] - 1, max(0, int(bx + bw / 2 - x0)))]
+        cy = min(labels.shape[0] - 1, max(0, int(by + bh / 2 - y0)))
+        cx = min(labels.shape[1] - 1, max(0, int(bx + bw / 2 - x0)))
+        c = labels[cy, cx]
         if c == 0:  # the centre fell on a moving pixel: the largest still part inside the box instead
             inside = labels[int(by - y0):int(by + bh - y0) + 1, int(bx - x0):int(bx + bw - x0) + 1]
             counts = np.bincount(inside.ravel(), minlength=n)
