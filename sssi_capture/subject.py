@@ -34,12 +34,14 @@ MIN_INSIDE = 0.9
 MIN_BOX_SMALL_PX = 8
 
 
-def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict | None:
+def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray,
+                       valid: np.ndarray | None = None) -> dict | None:
     """The largest coherent moving region between two registered grey copies (working scale).
 
     The optical flow finds what moves and its median motion; the flow is smooth across the
     subject's outline, so the subject itself is then the pixels that the subject's motion explains
     better than the background's (residuals compared over 5x5 blocks), filled to their convex hull.
+    ``valid`` (bool) marks where ``aligned_small`` holds the frame (not the border the warp made up).
 
     Returns
     -------
@@ -53,7 +55,10 @@ def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict
     b = cv2.convertScaleAbs(aligned_small, alpha=255.0 / hi)
     flow = cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, 15, 3, 5, 1.2, 0)
     mag = cv2.magnitude(flow[..., 0], flow[..., 1])
-    moving = _clean((mag > MOTION_PX).astype(np.uint8))
+    moving = (mag > MOTION_PX).astype(np.uint8)
+    if valid is not None:  # the band the registration shifted in from outside the frame is no motion
+        moving &= cv2.erode(valid.astype(np.uint8), np.ones((15, 15), np.uint8))
+    moving = _clean(moving)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(moving, connectivity=8)
     if n < 2:
         return None
@@ -71,16 +76,14 @@ def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray) -> dict
     noise = float(np.median(r_bg))
     near = cv2.dilate(region.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     subject = _clean(((r_bg > 2 * r_subject) & (r_bg > 3 * noise) & near).astype(np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(subject, connectivity=8)
+    # Every part of it (a weakly textured subject shows as pieces: its flat inside fits both motions).
     mask = region
-    if n >= 2:
-        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        if stats[k, cv2.CC_STAT_AREA] >= max(64, 0.1 * np.count_nonzero(region)):
-            ys, xs = np.nonzero(labels == k)
-            hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
-            filled = np.zeros(ref_small.shape, np.uint8)
-            cv2.fillConvexPoly(filled, hull, 1)
-            mask = cv2.erode(filled, np.ones((3, 3), np.uint8)).astype(bool)
+    if np.count_nonzero(subject) >= max(64, 0.1 * np.count_nonzero(region)):
+        ys, xs = np.nonzero(subject)
+        hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+        filled = np.zeros(ref_small.shape, np.uint8)
+        cv2.fillConvexPoly(filled, hull, 1)
+        mask = cv2.erode(filled, np.ones((3, 3), np.uint8)).astype(bool)
     ys, xs = np.nonzero(mask)
     box = (int(xs.min()), int(ys.min()), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1)
     return {"mask": mask, "box": box, "area": float(np.count_nonzero(mask)) / mask.size,
@@ -216,12 +219,17 @@ class SubjectTracker:
         """Find the subject from this frame, registered to the background; the seed for its subject
         registration (background map then the subject's flow), or None: nothing moves."""
         ref, other = self.ref_small, warp_small(small, bg.matrix)
+        marker = np.ones(small.shape, np.float32)  # a zero rim, so that the warp's made-up border reads 0
+        marker[0, :] = marker[-1, :] = marker[:, 0] = marker[:, -1] = 0
+        valid = warp_small(marker, bg.matrix) > 0.99
         k = self.detect_scale
         if k > 1:  # the flow's window fits the usual working scale: detect there
             size = (ref.shape[1] // k, ref.shape[0] // k)
             ref = cv2.resize(ref[:size[1] * k, :size[0] * k], size, interpolation=cv2.INTER_AREA)
             other = cv2.resize(other[:size[1] * k, :size[0] * k], size, interpolation=cv2.INTER_AREA)
-        found = find_moving_region(ref, other)
+            valid = cv2.resize(valid[:size[1] * k, :size[0] * k].astype(np.uint8), size,
+                               interpolation=cv2.INTER_NEAREST).astype(bool)
+        found = find_moving_region(ref, other, valid)
         if found is not None and k > 1:
             mask = np.zeros(self.ref_small.shape, bool)
             up = cv2.resize(found["mask"].astype(np.uint8), (size[0] * k, size[1] * k), interpolation=cv2.INTER_NEAREST)

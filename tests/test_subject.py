@@ -231,3 +231,18 @@ def test_expose_client_refuses_a_bad_align_to_without_a_daemon(capsys):
     assert cli_main(["expose", "--frames", "3", "--align-to", "subject:1,2,3", "--connect",
                      "ipc:///nonexistent/sssi"]) == 2
     assert "--align-to" in capsys.readouterr().err
+
+
+def test_found_subject_is_the_sprite_not_the_border_the_pan_shifted_in():
+    """Colour, panning: registered to the background, the second frame's edge is a band the warp
+    made up (the pan moved the view 16 px); the subject found is the sprite, whole, all frames
+    kept, not that band."""
+    cfg = SimConfig(width=480, height=320, n_frames=8, color=True, sprite=True, pan=True, seed=0)
+    sc = Scene(cfg)
+    st = IncrementalStacker(StackConfig(align_to="subject"))
+    reps = [st.add(sc.frame(k)) for k in range(cfg.n_frames)]
+    assert all(r.accepted for r in reps)
+    bx, by, bw, bh = st.finish().registration["subject"]["box_px"]
+    x, y, w, h = sc.sprite_box()
+    overlap = max(0, min(bx + bw, x + w) - max(bx, x)) * max(0, min(by + bh, y + h) - max(by, y))
+    assert overlap > 0.6 * w * h
