@@ -246,3 +246,36 @@ def test_found_subject_is_the_sprite_not_the_border_the_pan_shifted_in():
     x, y, w, h = sc.sprite_box()
     overlap = max(0, min(bx + bw, x + w) - max(bx, x)) * max(0, min(by + bh, y + h) - max(by, y))
     assert overlap > 0.6 * w * h
+
+
+@pytest.mark.slow
+def test_pan_at_1080p_through_an_exposure(tmp_path):
+    """The same at 1080p, through an exposure on the simulated camera (exact renderer): the subject
+    within 1 dB of the oracle, the background streaked (measured: 0.25 dB below it; background
+    53.5 dB filled against 41.4 dB plain)."""
+    from sssi_capture.capture import Exposure, PipelineConfig
+    from sssi_capture.sim.camera import SyntheticCamera
+
+    sim = SimConfig(width=1920, height=1080, n_frames=8, sprite=True, pan=True, shake_px=12, seed=2)
+    scene = Scene(sim)
+    truth = scene.tracking_truth()
+    with SyntheticCamera(sim, realtime=False) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=8, name="hd", align_to="subject"), tmp_path,
+                       config=PipelineConfig()).run()
+    assert out.summary["frames_accepted"] == 8
+    img = tifffile.imread(tmp_path / "hd.tiff")
+    frames = [Scene(sim).frame(k) for k in range(sim.n_frames)]  # the same pixels (seeded)
+    acc = np.zeros(truth.shape, np.float32)
+    for k, f in enumerate(frames):
+        lin = linearize(f.pixels, 8, f.encoding)
+        acc += cv2.warpAffine(lin, scene.subject_transform(k)[:2].astype(np.float32), truth.shape[::-1],
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    x, y, w, h = scene.sprite_box()
+    yy, xx = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    r = np.hypot(xx - (x + w / 2), yy - (y + h / 2))
+    disc = r < scene.sprite_r - 2
+    assert psnr(img, truth, disc) >= psnr(acc / len(frames), truth, disc) - 1.0
+    back = np.zeros(truth.shape, bool)
+    back[120:-120, 200:-200] = True
+    back &= r > scene.sprite_r + 16
+    assert psnr(img, truth, back) > 48
