@@ -370,14 +370,15 @@ class IncrementalStacker:
         small box fits euclidean or affine motion; auto and homography become euclidean there."""
         cfg = self.config
         model = cfg.model if cfg.model in (EUCLIDEAN, AFFINE) else EUCLIDEAN
-        self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=model, max_shift_px=cfg.max_shift_px,
-                                robust=cfg.robust)
-        self.model_used = model
+        # The tracker first: it checks a given box, and a bad one must leave the stacker unstarted.
         self._subject = SubjectTracker(
             box, small, self.factor, pixels.shape[:2], min_correlation=cfg.min_correlation,
             detect_scale=max(1, round(default_align_factor(pixels.shape[:2]) / self.factor)),
             make_aligner=lambda **roi: Aligner(small, self.factor, pixels.shape[:2], model=model,
                                                max_shift_px=cfg.max_shift_px, robust=cfg.robust, **roi))
+        self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=model, max_shift_px=cfg.max_shift_px,
+                                robust=cfg.robust)
+        self.model_used = model
 
     def subject_region(self) -> tuple | None:
         """align_to subject: where the subject is in the result (full-resolution (x0, y0, x1, y1) and
