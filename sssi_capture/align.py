@@ -145,8 +145,6 @@ class _Level:
         if bx1 - bx0 < 2 or by1 - by0 < 2:
             raise ValueError(f"registration box {roi} leaves no points inside the {w}x{h} level")
         inner[by0:by1, bx0:bx1] = True
-        # How far a rotation or scale step moves the points: judged over their extent, not the level's.
-        self.extent = min(h, w) if roi is None else min(bx1 - bx0, by1 - by0)
         mag = np.where(inner, gx * gx + gy * gy, -1.0)
         n_inner = int(inner.sum())
         if max_points is not None and n_inner > max_points:
@@ -715,8 +713,8 @@ class Aligner:
         return m
 
     def _step(self, dp: np.ndarray, lvl: _Level) -> float:
-        return abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * lvl.extent if self.model == EUCLIDEAN else
-                                          np.abs(dp[2:]).sum() * lvl.extent)
+        return abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
+                                          np.abs(dp[2:]).sum() * min(lvl.shape))
 
     def residual_ss(self, img_small: np.ndarray, m_centered_small: np.ndarray,
                     weights: np.ndarray | None = None) -> tuple[float, float]:
