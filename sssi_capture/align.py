@@ -106,13 +106,21 @@ class AlignResult:
 
 
 def small_grey(pixels: np.ndarray, factor: int) -> np.ndarray:
-    """The cheap way for full-size frames: shrink first (in the integer domain), then go grey."""
+    """The working copy: grey, box-averaged ``factor`` x ``factor``, float32.
+
+    Both steps are linear, so their order only moves integer rounding; grey first shrinks one
+    channel instead of three, and an even factor is taken as 2x2 steps, which OpenCV has a fast
+    path for. Measured: 1080p mono8 0.70 -> 0.18 ms, 1080p RGB 1.04 -> 0.52 ms, 24 MP RGB 41 ->
+    13 ms; the copy moves by at most one code value (the extra rounding step)."""
     h, w = pixels.shape[0] // factor * factor, pixels.shape[1] // factor * factor
     small = pixels[:h, :w]
-    if factor > 1:
-        small = cv2.resize(small, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
     if small.ndim == 3:
         small = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+    while factor > 1 and factor % 2 == 0:
+        small = cv2.resize(small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        factor //= 2
+    if factor > 1:
+        small = cv2.resize(small, (small.shape[1] // factor, small.shape[0] // factor), interpolation=cv2.INTER_AREA)
     return small.astype(np.float32)
 
 
@@ -527,12 +535,13 @@ class Aligner:
                 rmu = (lvl.ref_sum - refb.sum()) / nv
                 rsig = math.sqrt(max((lvl.ref_sq - float(refb @ refb)) / nv - rmu * rmu, 0.0)) + 1e-12
             # Photometric normalisation: gain and offset changes must not look like motion.
-            mu = float(v.sum(dtype=np.float64)) / nv
+            # (cv2's sum accumulates in double, as sum(dtype=float64) did, at a fifth of the cost;
+            # addWeighted makes the residual in one pass instead of three.)
+            mu = cv2.sumElems(v)[0] / nv
             sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
             gain = rsig / sig
-            np.multiply(v, gain, out=err)
-            err += rmu - mu * gain
-            err -= lvl.ref
+            cv2.addWeighted(v.reshape(-1, 1), gain, lvl.ref.reshape(-1, 1), -1.0, rmu - mu * gain,
+                            dst=err.reshape(-1, 1))
             if bad is not None and bad.size:
                 err[bad] = 0.0
             self._last_bad = bad if bad is not None and bad.size else None

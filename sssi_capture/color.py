@@ -52,9 +52,14 @@ def decode_lut_u16(bit_depth: int, encoding: Encoding) -> np.ndarray:
     return np.round(decode_lut(bit_depth, encoding) * 65535.0).astype(np.uint16)
 
 
+def is_linear_u16(pixels: np.ndarray, bit_depth: int, encoding: Encoding) -> bool:
+    """The pixels are already linear uint16 at full scale 65535: linearize_u16 returns them as they are."""
+    return pixels.dtype == np.uint16 and bit_depth == 16 and encoding == Encoding.LINEAR
+
+
 def linearize_u16(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: np.ndarray | None = None) -> np.ndarray:
     """Code values to linear uint16 (65535 = full scale); a no-op for 16-bit linear data."""
-    if pixels.dtype == np.uint16 and bit_depth == 16 and encoding == Encoding.LINEAR:
+    if is_linear_u16(pixels, bit_depth, encoding):
         return pixels
     if pixels.dtype not in (np.uint8, np.uint16):
         raise TypeError(f"pixel dtype {pixels.dtype} has no integer linear form; use linearize()")

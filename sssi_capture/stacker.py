@@ -23,7 +23,7 @@ from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
 from . import faults
 from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, AlignmentError, AlignResult, \
     corner_rms_error, project, small_grey
-from .color import bayer_half, demosaic, linearize, linearize_u16
+from .color import bayer_half, demosaic, is_linear_u16, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
 
 
@@ -138,6 +138,10 @@ class IncrementalStacker:
         self._acc: np.ndarray | None = None
         self._lin: np.ndarray | None = None
         self._lin_pool: list[np.ndarray] = []
+        # Registration and warp+sum times per frame, linearisation left out, smoothed: the
+        # linearisation goes to whichever stage is lighter (see _linearize_early).
+        self._stage_ms = [0.0, 0.0]
+        self._lut_ms = 0.0
         self._warped: np.ndarray | None = None
         self._matrices: list[np.ndarray] = []
         self._seeds: list[np.ndarray] = []
@@ -212,8 +216,13 @@ class IncrementalStacker:
         else:
             self._seeds.append(res.seed)
         prep.matrix = res.matrix
+        self._smooth(0, (time.perf_counter() - t0) * 1e3)
         self._linearize_early(prep)
         return prep
+
+    def _smooth(self, stage: int, ms: float) -> None:
+        old = self._stage_ms[stage]
+        self._stage_ms[stage] = ms if old == 0.0 else 0.8 * old + 0.2 * ms
 
     @staticmethod
     def _seed(seeds: list[np.ndarray]) -> np.ndarray | None:
@@ -245,18 +254,22 @@ class IncrementalStacker:
         self._trial = {}
 
     def _linearize_early(self, prep: Prepared) -> None:
-        """For RGB frames up to ~2.7 MP, linearise on the registration thread: there the warp and
-        sum outweigh registration, and moving the lookup over balances the two stages (1080p RGB
-        pipelined: median 10.3 against 10.6 ms/frame, measured; mono gained nothing). Larger
-        frames keep one linear buffer, for memory."""
-        if self._unit == 1.0 or prep.pixels.ndim != 3 or prep.pixels.size > 8_000_000:
+        """Linearise on the registration thread when that is the lighter stage, so that the two
+        threads of ``TwoStage`` stay balanced: at 1080p mono8 the warp and sum outweigh
+        registration, at 1280x1024 mono16 registration is the heavier. The choice follows the
+        stages' own smoothed times (linearisation left out), so it holds on any machine and
+        size. Frames over 8 M values keep one linear buffer, for memory."""
+        f = prep.frame
+        if (self._unit == 1.0 or prep.pixels.size > 8_000_000 or self._stage_ms[0] >= self._stage_ms[1]
+                or is_linear_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding)):
             return
         try:
             buf = self._lin_pool.pop()
         except IndexError:
             buf = np.empty(prep.pixels.shape, np.uint16)
-        f = prep.frame
+        t = time.perf_counter()
         prep.linear = linearize_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding, out=buf)
+        self._lut_ms = (time.perf_counter() - t) * 1e3
 
     def commit(self, prep: Prepared) -> FrameReport:
         """Stage 2: warp an accepted frame into the reference view and add it (or record the rejection)."""
@@ -267,6 +280,7 @@ class IncrementalStacker:
         t2 = time.perf_counter()
         matrix = prep.matrix
         is_ref = rep.seq == self._ref_seq
+        late = prep.linear is None
         aligned = self._align_full(prep.pixels, frame, matrix, is_ref, prep.linear)
         cv2.accumulate(aligned, self._acc)
         self._matrices.append(np.asarray(matrix, np.float64))
@@ -281,6 +295,8 @@ class IncrementalStacker:
                                                frame.t_start_s + frame.exposure_s / 2 - self._first_t,
                                                frame.exposure_s, aligned, self._unit, g, self.factor))
             rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
+        if not is_ref:
+            self._smooth(1, (time.perf_counter() - t2) * 1e3 - (self._lut_ms if late else 0.0))
         rep.timings_ms["total"] = (time.perf_counter() - prep.t0) * 1e3
         if prep.linear is not None:  # back to the pool for a later frame
             self._lin_pool.append(prep.linear)
@@ -296,12 +312,14 @@ class IncrementalStacker:
     def _align_full(self, pixels: np.ndarray, frame: Frame, matrix: np.ndarray, is_ref: bool,
                     linear: np.ndarray | None = None) -> np.ndarray:
         """Linearise (to uint16, or float32 for float input) and warp into the reference view."""
+        t = time.perf_counter()
         if linear is not None:
             lin = linear
         elif self._unit == 1.0:
             lin = linearize(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
         else:
             lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
+            self._lut_ms = (time.perf_counter() - t) * 1e3
         if is_ref:
             return lin
         if matrix.shape[0] == 3:  # a homography
@@ -353,14 +371,15 @@ class IncrementalStacker:
         return (np.linalg.inv(s) @ m3 @ s)[:2].astype(np.float32)
 
     def _blank_or_saturated(self, small: np.ndarray, full: float) -> tuple[str, str] | None:
-        small = small[::2, ::2]  # a quarter of the working copy is plenty to judge the frame
-        sat = float(np.mean(small >= 0.98 * full))
+        # OpenCV's reductions: one pass each over the working copy (numpy's took 0.25 ms at 1080p).
+        n = small.size
+        sat = cv2.countNonZero(cv2.compare(small, 0.98 * full, cv2.CMP_GE)) / n
         if sat > self.config.saturated_fraction:
             return "saturated", f"{sat:.0%} of the frame is clipped; shorten exposure_s or lower the gain"
-        std = float(small.std()) / full
+        std = float(cv2.meanStdDev(small)[1][0, 0]) / full
         if std < self.config.blank_contrast:
             return "blank", f"no contrast (grey std {std:.2e} of full scale); lens cap on, or no light?"
-        zero = float(np.mean(small == 0))
+        zero = (n - cv2.countNonZero(small)) / n
         if self._aligner is not None and zero > self._ref_zero_fraction + 0.2:
             return "corrupt", f"{zero:.0%} of the frame is exactly black (truncated transfer?)"
         return None
