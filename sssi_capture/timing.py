@@ -90,7 +90,8 @@ def _grey_linear(pixels: np.ndarray, frame: Frame) -> np.ndarray:
         g = pixels if pixels.ndim == 2 else cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
         return np.ascontiguousarray(g, np.float32)
     lut = decode_lut(min(fmt.bit_depth, 16), frame.encoding)
-    lin = lut[pixels]
+    # OpenCV's lookup for 8-bit codes: the same table, several times faster than numpy's indexing.
+    lin = cv2.LUT(pixels, lut) if pixels.dtype == np.uint8 else np.take(lut, pixels)
     return lin if lin.ndim == 2 else cv2.cvtColor(lin, cv2.COLOR_RGB2GRAY)
 
 
@@ -456,9 +457,10 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     y = y.astype(np.float64)
     g = g.astype(np.float64)
     cnt = m.sum(axis=1)
-    ss = (y * y) @ m.T - 2.0 * (g * y) @ (m * one_minus).T + (g * g) @ (m * one_minus ** 2).T  # rows x K
+    mo = m * one_minus
     tot = (y * y) @ m.T
-    sig = (g * g) @ (m * one_minus ** 2).T  # the model's own energy: a flat background says nothing
+    sig = (g * g) @ (mo * one_minus).T  # the model's own energy: a flat background says nothing
+    ss = tot - 2.0 * (g * y) @ mo.T + sig  # rows x K
     mean_ss = ss / np.maximum(cnt, 1)[None, :]
     nl, ns = lengths.size, shifts.size
     per_len = mean_ss.reshape(-1, nl, ns)
