@@ -45,7 +45,10 @@ class BlurConfig(BaseModel):
     background_px: float = Field(2.0, gt=0, description="motion below this is background (paper: 2 px)")
     max_inbetweens: int = Field(48, ge=1, le=512, description="cap on in-betweens per gap")
     step_px: float = Field(1.0, gt=0, description="auto: most motion between consecutive in-betweens")
-    min_gap_fraction: float = Field(0.05, ge=0, lt=1, description="skip the fill when gaps are shorter than this")
+    min_gap_fraction: float = Field(0.01, ge=0, lt=1, description="skip the fill when gaps are shorter than this "
+                                    "(timestamp jitter); shorter gaps with motion across them are filled")
+    min_gap_motion_px: float = Field(0.5, ge=0, description="... and where moving things cross less than this "
+                                     "during the gap (full-resolution px), there is nothing to fill")
     fb_tolerance_px: float = Field(1.5, gt=0, description="auto: forward-backward disagreement still trusted")
     flow_short_side: int = Field(540, ge=64, description="auto: flow resolution (short side of the image)")
     max_tile_px: int = Field(1536, ge=32, description="auto: moving regions larger than this are done in tiles")
@@ -318,6 +321,14 @@ class AutoBlurFill:
         info["moving_fraction"] = round(float(moving.mean()), 5)
         if not moving.any():
             info["max_motion_px"] = round(float(mag.max()), 3)
+            return
+        # A short gap is worth filling as long as things move across it: a 5 % gap at 21 px per
+        # period is a 1 px hole in every trail (measured: duty 0.95 unfilled was 0.66 dB below
+        # the fill at 0.9, the truth).
+        in_gap = float(mag[moving > 0].max()) * gap_time / dt
+        if in_gap < cfg.min_gap_motion_px:
+            info["max_motion_px"] = round(float(mag[moving > 0].max()), 3)
+            info["skipped"] = f"things move {in_gap:.2f} px during the gap: nothing to fill"
             return
         # Each moving blob grows by its own largest motion (the trail it sweeps), not the global one.
         n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(moving, connectivity=8)

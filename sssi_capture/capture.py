@@ -468,7 +468,8 @@ class Exposure:
         if self.keeper:
             self.keeper.close(self.driver)
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
-                                                                     and self.frames_seen < self.expected)
+                                                                     and self.frames_seen < self.expected
+                                                                     and not self.driver.stats.source_ended)
         self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
                               "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()

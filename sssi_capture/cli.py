@@ -82,7 +82,8 @@ OUTPUT_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".fits": "fits", ".fit": "fi
 
 
 def _replay_count(cam, a: argparse.Namespace) -> int | None:
-    """Frames the replay will deliver (a folder's files, a video's frame count), capped by --max-frames."""
+    """Frames the replay will deliver (a folder's files, a video's frame count), capped by
+    --max-frames. A video's count is its container's estimate: for the progress bar only."""
     if cam.files:
         n = len(range(a.start, len(cam.files), a.step))
     else:
@@ -176,7 +177,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
         if n_frames == 0:
             _die(f"--start {a.start} is past the last frame of {a.input}")
         timing = _resolve_timing(cam, a, mode)
-        req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
+        # A video runs until it ends (or --max-frames): its container's count may be short.
+        limit = n_frames if cam.files else (a.max_frames or 100_000)
+        req = ExposureRequest(n_frames=limit or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
         config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
                                 output_suffix=out.suffix.lower())

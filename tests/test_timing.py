@@ -58,14 +58,8 @@ def fill(frames, exposure_s: float, mode: str = "auto") -> np.ndarray:
 
 
 @pytest.mark.slow
-def test_fill_with_the_estimate_is_as_good_as_with_the_true_timing(burst, request):
+def test_fill_with_the_estimate_is_as_good_as_with_the_true_timing(burst):
     duty, sc, frames = burst
-    if duty == 0.9:
-        # Measured: the estimate reads 0.95 (within its 0.1), which leaves a gap of 4.8 % of the
-        # period, under the fill's min_gap_fraction (5 %): the fill is skipped and the result is
-        # the plain stack, 0.66 dB below the fill told 0.9 (48.33 against 48.99 dB).
-        request.applymarker(pytest.mark.xfail(reason="an estimate within 0.1 of 0.9 can land past the fill's "
-                                              "5 % gap threshold", strict=False))
     truth = sc.tripod_truth(samples_per_s=600)
     still = Scene(sc.cfg.model_copy(update={"sprite": False, "rotator": False}))
     diff = np.abs(truth - still.render(0, still.reference_pose()))

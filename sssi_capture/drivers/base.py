@@ -52,6 +52,9 @@ class DriverStats:
     captured: int = 0
     dropped: int = 0  # frames the camera or transport lost, as far as the driver can tell
     dropped_reasons: dict[str, int] = field(default_factory=dict)
+    # A recording (a folder, a video) ran out: the burst is whole, however many frames its
+    # count promised (a video's frame count is the container's estimate).
+    source_ended: bool = False
 
     def drop(self, reason: str, n: int = 1) -> None:
         self.dropped += n
