@@ -5,49 +5,15 @@ import argparse
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:  # pydantic is imported by the commands that need it: the client verbs start faster
-    from pydantic import ValidationError
+from .flags import FLAG_NAMES, explain, non_negative_int, positive_float, positive_int
+
+# pydantic is imported by the commands that need it: the client verbs start faster.
 
 
 def _die(msg: str, code: int = 2) -> None:
     print(f"sssi: error: {msg}", file=sys.stderr)
     raise SystemExit(code)
-
-
-def _number(kind, low: float, inclusive: bool):
-    """An argparse type: a number above ``low`` (or at least it), so a bad flag is named by argparse."""
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}") from None
-        if v < low or (v == low and not inclusive) or v != v:
-            raise argparse.ArgumentTypeError(f"must be {'at least' if inclusive else 'more than'} {low:g}, got {text}")
-        return v
-    return parse
-
-
-positive_int = _number(int, 1, True)
-positive_float = _number(float, 0, False)
-non_negative_int = _number(int, 0, True)
-
-#: Request fields as the user typed them, for error messages.
-FLAG_NAMES = {"n_frames": "--frames", "total_s": "--seconds", "exposure_s": "--exposure-s",
-              "interval_s": "--interval-s", "name": "--name", "bits": "--bits", "blur_fill": "--blur-fill"}
-
-
-def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
-    """A pydantic error in the user's words: flag names, no "Value error," prefix."""
-    parts = []
-    for err in e.errors():
-        loc = ".".join(str(x) for x in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        for field, flag in flags.items():
-            msg = msg.replace(field, flag)
-        parts.append(f"{flags.get(loc, loc)}: {msg}" if loc else msg)
-    return "; ".join(parts)
 
 
 # --------------------------------------------------------------------------- simulate

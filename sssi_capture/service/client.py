@@ -222,7 +222,7 @@ class Client:
 
 # ---------------------------------------------------------------------- CLI verbs
 def add_client_parsers(sub, func) -> None:
-    from ..cli import positive_float, positive_int
+    from ..flags import positive_float, positive_int
 
     def common(p, json_flag: bool = False):
         p.add_argument("--connect", default=None, help="command endpoint (default: the local daemon)")
@@ -400,7 +400,7 @@ def _config(c: Client, a) -> int:
 
 
 def _expose(c: Client, a) -> int:
-    from ..cli import FLAG_NAMES
+    from ..flags import FLAG_NAMES
     from ..progress import Progress
 
     args = {k: v for k, v in {"total_s": a.seconds, "n_frames": a.frames, "exposure_s": a.exposure_s,
