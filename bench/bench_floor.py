@@ -13,6 +13,11 @@ the machine's load, the ratio much less (both are timed alternately, in the same
 it as a Frame, push it back), as CPU time of the thread that runs the driver, so that the fake
 camera's generator (another thread) and the waits for it are not counted. ``stacker_plus_driver_ms``
 = pipelined stacker + driver, for "keeps up with a 200 fps camera" (5 ms per frame).
+
+``ratio`` is the median over the reps of each rep's stacker / floor (the two timed back to back);
+``ratio_of_fastest`` is the fastest stacker run over the fastest floor run. ``align_rms_px`` is
+on these frames (the real-time camera's renderer); ``bench_stack.py`` gives the figure on frames
+rendered in linear light, the one the issue quotes.
 """
 from __future__ import annotations
 
@@ -32,11 +37,11 @@ from sssi_capture.sim.scene import Scene, SimConfig  # noqa: E402
 from sssi_capture.stacker import IncrementalStacker, TwoStage  # noqa: E402
 
 CASES = {  # name: (width, height, colour, bit depth, frames)
-    "1080p mono8": (1920, 1080, False, 8, 16),
-    "1080p mono16": (1920, 1080, False, 16, 16),
-    "1280x1024 mono16": (1280, 1024, False, 16, 16),
-    "1080p rgb8": (1920, 1080, True, 8, 16),
-    "24MP rgb8": (6000, 4000, True, 8, 5),
+    "1080p mono8": (1920, 1080, False, 8, 40),
+    "1080p mono16": (1920, 1080, False, 16, 40),
+    "1280x1024 mono16": (1280, 1024, False, 16, 40),
+    "1080p rgb8": (1920, 1080, True, 8, 40),
+    "24MP rgb8": (6000, 4000, True, 8, 6),
 }
 TARGET_RATIO = {"1080p mono8": 1.5, "1080p mono16": 1.5, "1280x1024 mono16": 1.5, "1080p rgb8": 2.0, "24MP rgb8": 2.0}
 
@@ -99,7 +104,10 @@ def run_case(name: str, reps: int, aravis: bool) -> dict:
     cfg = SimConfig(width=w, height=h, color=color, bit_depth=bits, n_frames=n, shake_px=8, shake_deg=0.4,
                     photons_full=2000, subsamples=1 if w * h > 4e6 else 3, seed=1)
     sc = Scene(cfg)
-    frames = [sc.frame(k) for k in range(n)]
+    # The real-time camera's renderer: the same sizes and motion as the camera frames, fast
+    # enough that each timed run is long (bench_stack.py measures the alignment error on
+    # frames rendered in linear light).
+    frames = [sc.fast_frame(k) for k in range(n)]
     stack, matrices, stages = stacker_ms(frames, 1)  # warm-up, and the matrices for the floor
     floors, stacks = [], []
     for _ in range(reps):  # alternate, so that load changes hit both alike
@@ -108,10 +116,13 @@ def run_case(name: str, reps: int, aravis: bool) -> dict:
         stacks.append(s)
     errs = [corner_rms_error(m, sc.true_transform(k), frames[k].shape) for k, m in enumerate(matrices) if k]
     floor, stack = float(np.median(floors)), float(np.median(stacks))
+    ratios = [s / f for s, f in zip(stacks, floors)]
+    ratio = float(np.median(ratios))  # each rep's pair was timed back to back
     out = {"case": name, "size": f"{w}x{h}", "format": f"{'rgb' if color else 'mono'}{bits}",
-           "floor_ms": round(floor, 3), "stacker_pipelined_ms": round(stack, 3), "ratio": round(stack / floor, 3),
-           "target_ratio": TARGET_RATIO[name], "meets_target": stack / floor <= TARGET_RATIO[name],
-           "ratios_each_rep": [round(s / f, 3) for s, f in zip(stacks, floors)],
+           "floor_ms": round(floor, 3), "stacker_pipelined_ms": round(stack, 3), "ratio": round(ratio, 3),
+           "ratio_of_fastest": round(min(stacks) / min(floors), 3),
+           "target_ratio": TARGET_RATIO[name], "meets_target": ratio <= TARGET_RATIO[name],
+           "ratios_each_rep": [round(r, 3) for r in ratios],
            "stage_ms_median": stages, "align_rms_px": round(float(np.sqrt(np.mean(np.square(errs)))), 4)}
     if aravis and name in ("1080p mono8", "1280x1024 mono16"):
         drv = aravis_driver_ms(w, h, "Mono8" if bits == 8 else "Mono16")
