@@ -168,9 +168,7 @@ class IncrementalStacker:
         rep = FrameReport(seq=frame.seq, t_start_s=frame.t_start_s, exposure_s=frame.exposure_s, accepted=False)
         prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
-            why = frame.metadata["corrupt"]
-            return self._refuse(prep, "corrupt", why if "file" in frame.metadata else
-                                f"the camera delivered a damaged frame ({why})")
+            return self._refuse(prep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
         if frame.pixel_format.layout.is_bayer:
             pixels = bayer_half(frame) if self.config.bayer == "half" else demosaic(frame)
         else:

@@ -46,7 +46,7 @@ def _no_outputs(d: Path) -> bool:
     return not [p for p in d.iterdir() if p.suffix in (".tiff", ".jpg", ".json")]
 
 
-@pytest.mark.parametrize("case", ["missing", "empty", "mixed", "suffix", "exists"])
+@pytest.mark.parametrize("case", ["missing", "empty", "unreadable", "mixed", "suffix", "exists"])
 def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path, capsys):
     src = tmp_path / "in"
     src.mkdir()
@@ -55,6 +55,10 @@ def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path
     out = out_dir / "x.tiff"
     if case == "missing":
         src = tmp_path / "nope"
+    elif case == "unreadable":
+        for i in range(3):
+            (src / f"f{i}.png").write_bytes((sim_dir / f"frame_000{i}.png").read_bytes())
+        (src / "f3.png").write_bytes(b"not a png at all")
     elif case == "mixed":
         for i in range(3):
             (src / f"f{i}.png").write_bytes((sim_dir / f"frame_000{i}.png").read_bytes())
@@ -69,30 +73,13 @@ def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "sssi: error:" in err
-    expect = {"missing": "does not exist", "empty": "no frames",
+    expect = {"missing": "does not exist", "empty": "no frames", "unreadable": "cannot read f3.png",
               "mixed": "same size", "suffix": "must end in .tiff", "exists": "exists"}[case]
     assert expect in err
     if case == "exists":
         assert (out_dir / "x.tiff").read_bytes() == b"precious"
     else:
         assert _no_outputs(out_dir)
-
-
-def test_an_unreadable_file_is_rejected_and_named_the_rest_stacked(sim_dir, tmp_path, capsys):
-    """A damaged file in a folder (a card error, a kept burst cut short) is one rejected frame,
-    named, as a damaged transfer from a camera is; it does not end the stack."""
-    src = tmp_path / "in"
-    src.mkdir()
-    for i in range(4):
-        (src / f"f{i}.png").write_bytes((sim_dir / f"frame_000{i}.png").read_bytes())
-    (src / "f2.png").write_bytes(b"not a png at all")
-    out = tmp_path / "x.tiff"
-    assert cli_main(["stack", str(src), "-o", str(out), "--no-blur"]) == 0
-    side = json.loads((tmp_path / "x.json").read_text())
-    assert side["frames_accepted"] == 3
-    bad = [f for f in side["frames"] if not f["accepted"]]
-    assert len(bad) == 1 and bad[0]["reason"] == "corrupt" and "cannot read f2.png" in bad[0]["detail"]
-    assert "f2.png" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("container_count", [None, 3, 12])

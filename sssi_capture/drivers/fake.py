@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import cv2
-import numpy as np
 
 from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
@@ -281,12 +280,6 @@ class ReplayCamera(DriverBase):
                 t, exp = self._timing(i)
                 if burst.total_s is not None and t - t_first >= burst.total_s:
                     return
-                if isinstance(dec, DecodeError):  # reported and rejected downstream, like a damaged transfer
-                    name = self.files[i].name
-                    yield Frame(pixels=np.zeros((1, 1), np.uint8), seq=i, t_start_s=t, exposure_s=exp,
-                                pixel_format=PixelFormat(Layout.MONO, 8),
-                                metadata={"source_index": i, "file": name, "corrupt": f"cannot read {name}: {dec}"})
-                    continue
                 if shape is None:
                     shape = dec.pixels.shape
                 elif dec.pixels.shape != shape:
@@ -312,8 +305,8 @@ class ReplayCamera(DriverBase):
         for i in range(self.start, len(self.files), self.step):
             try:
                 dec = read_image(self.files[i], self.encoding, raw_half_size=self.raw == "half")
-            except DecodeError as e:  # one bad file must not end the burst: the frame is rejected
-                dec = e
+            except DecodeError as e:
+                raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
             yield i, dec
 
     def _video_frames(self):
