@@ -20,6 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
+from .sensor import SensorConfig
 
 
 class SimConfig(BaseModel):
@@ -57,6 +58,8 @@ class SimConfig(BaseModel):
     texture: str = Field("rich", pattern="^(rich|flat)$")
     seed: int = 0
     subsamples: int = Field(3, ge=1, le=64, description="time samples inside one exposure")
+    sensor: SensorConfig | None = Field(None, description="sensor effects (sim/sensor.py): dark current, hot "
+                                        "pixels, bias, vignetting, trails, cosmic rays, Bayer mosaic; none by default")
 
     @model_validator(mode="after")
     def _check(self) -> "SimConfig":
@@ -64,6 +67,10 @@ class SimConfig(BaseModel):
             raise ValueError("bit_depth must be 8, 12 or 16")
         if self.exposure_s > self.interval_s:
             raise ValueError("exposure_s must not exceed interval_s (the frame period)")
+        if self.sensor is not None and self.resolved_encoding != Encoding.LINEAR:
+            raise ValueError("sensor effects need linear frames: use bit_depth 12 or 16, or encoding linear")
+        if self.sensor is not None and self.sensor.bayer and not self.color:
+            raise ValueError("sensor.bayer needs a colour scene: set color=True")
         x, y, w, h = self.water_box
         if not (0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= 1 and y + h <= 1):
             raise ValueError(f"water_box {self.water_box} must lie inside the frame: fractions with x + width <= 1 "
@@ -82,6 +89,8 @@ class SimConfig(BaseModel):
 
     @property
     def pixel_format(self) -> PixelFormat:
+        if self.sensor is not None and self.sensor.bayer:
+            return PixelFormat(self.sensor.layout, self.bit_depth)
         return PixelFormat(Layout.RGB if self.color else Layout.MONO, self.bit_depth)
 
     @property
@@ -317,11 +326,24 @@ class Scene:
 
     def frame(self, k: int) -> Frame:
         cfg = self.cfg
-        pix = self.encode(self.add_noise(self.expose(k)))
+        if cfg.sensor is not None:  # dark current, hot pixels, bias, vignetting, trails (sim/sensor.py)
+            pix = self.sensor.frame_pixels(self.expose(k), k, cfg.exposure_s, self._rng, cfg.bit_depth)
+        else:
+            pix = self.encode(self.add_noise(self.expose(k)))
         return Frame(pixels=pix, seq=k, t_start_s=k * cfg.interval_s, exposure_s=cfg.exposure_s,
                      pixel_format=cfg.pixel_format, encoding=cfg.resolved_encoding,
                      metadata={"camera": "sssi-fake",
                                "shake_true": self.true_transform(k)[:3 if self.projective else 2].tolist()})
+
+    @property
+    def sensor(self):
+        """The :class:`~sssi_capture.sim.sensor.Sensor` of ``cfg.sensor`` (made once)."""
+        if getattr(self, "_sensor", None) is None:
+            from .sensor import Sensor
+
+            self._sensor = Sensor(self.cfg.sensor or SensorConfig(), self.cfg.width, self.cfg.height,
+                                  self.cfg.photons_full, self.cfg.read_noise_e)
+        return self._sensor
 
     # --- the real-time camera's renderer ----------------------------------
     def fast_frame(self, k: int) -> Frame:
@@ -334,6 +356,8 @@ class Scene:
         Blending and noise happen in the encoded values (sRGB or linear), not in linear light:
         frames for a camera's timing, not for comparing against the truths (use :meth:`frame`)."""
         cfg = self.cfg
+        if cfg.sensor is not None:  # sensor effects are rendered by the exact renderer only
+            return self.frame(k)
         L = self._fast_layers()
         cam = self.camera_matrix(self.mean_pose(k))
         img = cv2.warpAffine(L["world"], cam[:2].astype(np.float32), (cfg.width, cfg.height),
