@@ -130,6 +130,8 @@ class StackResult:
     integrated_exposure_s: float  # sum of the accepted frames' exposures
     gain: float = 1.0
     registration: dict[str, Any] = field(default_factory=dict)  # model asked and used, auto's trial
+    merge: dict[str, Any] = field(default_factory=lambda: {"rule": "mean"})  # rule, samples rejected
+    calibration: dict[str, Any] | None = None  # masters applied, dark scale, hot pixels corrected
 
     @property
     def accepted(self) -> int:
@@ -154,7 +156,8 @@ class StackResult:
                "frames_reweighted": sum(1 for d in down if d > 0)}
         return {"frames_accepted": self.accepted, "frames_rejected": self.rejected,
                 "rejected_by_reason": by_reason, "integrated_exposure_s": round(self.integrated_exposure_s, 6),
-                "registration": reg}
+                "registration": reg, "merge": self.merge,
+                **({"calibration": self.calibration} if self.calibration is not None else {})}
 
 
 class StopReason(str, Enum):

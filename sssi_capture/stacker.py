@@ -25,6 +25,7 @@ from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, Ali
     corner_rms_error, project, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
+from .merge import make_merge
 
 
 class StackConfig(BaseModel):
@@ -52,6 +53,11 @@ class StackConfig(BaseModel):
     raw: str = Field("half", pattern="^(half|full)$",
                      description="RAW files (NEF, CR2, DNG...): half-size decode (one RGB pixel per Bayer quad, fast) "
                                  "or LibRaw's full-resolution demosaic (linear, camera white balance)")
+    merge: str = Field("mean", pattern="^(mean|kappa-sigma|winsorized)$",
+                       description="mean (default: moving things are signal), or per-pixel outlier rejection "
+                                   "(trails, cosmic rays, wandering hot pixels) dropping or winsorizing them")
+    merge_kappa: float = Field(3.0, ge=1.0, le=10.0, description="kappa-sigma/winsorized: outliers lie beyond "
+                               "this many sigma of a pixel's other samples")
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:
@@ -126,9 +132,13 @@ class IncrementalStacker:
         Told about each accepted aligned frame (used by the blur fill).
     """
 
-    def __init__(self, config: StackConfig | None = None, observer: AlignedObserver | None = None):
+    def __init__(self, config: StackConfig | None = None, observer: AlignedObserver | None = None,
+                 calibration=None):
         self.config = config or StackConfig()
         self.observer = observer
+        self.calibration = calibration  # calibrate.Calibration: applied to each raw frame first
+        self._merge = None  # merge.RejectingMerge unless the merge is the plain mean
+        self.merge_stats: dict = {"rule": "mean"}
         self.reports: list[FrameReport] = []
         self._aligner: Aligner | None = None
         self._aligners: dict[str, Aligner] = {}  # auto: one per model while the trial lasts
@@ -165,6 +175,10 @@ class IncrementalStacker:
         prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
             return self._refuse(prep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
+        if self.calibration is not None:  # in the camera's own domain: before any demosaic
+            frame = prep.frame = self.calibration.apply(frame)
+            if frame.metadata.get("calibration_error"):
+                return self._refuse(prep, "calibration", frame.metadata["calibration_error"])
         if frame.pixel_format.layout.is_bayer:
             pixels = bayer_half(frame) if self.config.bayer == "half" else demosaic(frame)
         else:
@@ -269,6 +283,8 @@ class IncrementalStacker:
         is_ref = rep.seq == self._ref_seq
         aligned = self._align_full(prep.pixels, frame, matrix, is_ref, prep.linear)
         cv2.accumulate(aligned, self._acc)
+        if self._merge is not None:
+            self._merge.add(aligned)
         self._matrices.append(np.asarray(matrix, np.float64))
         rep.timings_ms["accumulate"] = (time.perf_counter() - t2) * 1e3
         rep.accepted = True
@@ -330,6 +346,7 @@ class IncrementalStacker:
         self._unit = 1.0 if dtype == np.float32 else 65535.0
         self._lin = np.empty(pixels.shape, dtype)
         self._warped = np.empty(pixels.shape, dtype)
+        self._merge = make_merge(cfg.merge, pixels.shape, dtype, cfg.merge_kappa)
         self._ref_seq = frame.seq
         self._first_t = frame.t_start_s
         self._ref_zero_fraction = float(np.mean(small == 0))
@@ -426,6 +443,9 @@ class IncrementalStacker:
         if self._acc is None:
             raise RuntimeError("no frame was accepted: nothing to stack")
         count = self.count_map()
+        if self._merge is not None:
+            img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit)
+            return img, count
         inv = count.astype(np.float32)
         np.divide(self.config.gain / self._unit, inv, out=inv, where=inv > 0)
         img = self._acc * (inv[..., None] if self._acc.ndim == 3 else inv)
@@ -433,7 +453,7 @@ class IncrementalStacker:
 
     def release(self) -> None:
         """Drop the working buffers (the result returned by finish() stays valid)."""
-        self._acc = self._lin = self._warped = None
+        self._acc = self._lin = self._warped = self._merge = None
         self._lin_pool.clear()
 
     def finish(self) -> StackResult:
@@ -443,7 +463,9 @@ class IncrementalStacker:
         if self.auto_trials:
             reg["auto_trials"] = self.auto_trials
         return StackResult(image=img, count=count, reports=self.reports, reference_seq=self._ref_seq,
-                           integrated_exposure_s=self._exposure_total, gain=self.config.gain, registration=reg)
+                           integrated_exposure_s=self._exposure_total, gain=self.config.gain, registration=reg,
+                           merge=dict(self.merge_stats),
+                           calibration=self.calibration.record() if self.calibration is not None else None)
 
 
 class TwoStage:

@@ -1,0 +1,156 @@
+"""How the aligned frames are merged into one image: the plain mean (the default: in SSSI moving
+things are signal), or a per-pixel kappa-sigma rejection of outliers (satellite and plane trails,
+cosmic rays, hot pixels that wander with the shake), clipped out or winsorized.
+
+The rejection is incremental and bounded: no frame is kept. Per pixel and channel it holds the
+sum (the stacker's own accumulator), the sum of squares, the ``HIGH`` largest samples and the
+smallest one; per frame that is one squared accumulate and four min/max passes. At the end, the
+mean and spread of each pixel's other samples (all but those extremes) are taken, corrected for
+the trimming so that they estimate a Gaussian's mean and sigma without bias, and each extreme
+that lies more than ``kappa`` sigma from that mean is dropped (``kappa-sigma``) or replaced by
+the bound (``winsorized``). So at most ``HIGH`` high and one low outlier per pixel are removed,
+the reference frame's outliers as well as any other's (the test does not depend on frame order),
+and a pixel with fewer than ``MIN_FRAMES`` samples keeps its plain mean.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+RULES = ("mean", "kappa-sigma", "winsorized")
+HIGH = 2  # largest samples kept per pixel: a trail and a wandering hot pixel on the same pixel
+MIN_FRAMES = 8  # fewer samples: too few to judge, the plain mean is kept
+
+
+@lru_cache(maxsize=4096)
+def _trim_bias(n: int, k_high: int, k_low: int) -> tuple[float, float]:
+    """For n standard normal samples with the k_high largest and k_low smallest left out: the
+    expected mean of the rest (d) and the expected ratio of its sample sigma to the true one (c).
+    Monte Carlo, seeded, so the same n always gives the same figures."""
+    rng = np.random.default_rng(n * 31 + k_high * 7 + k_low)
+    trials = max(400, 100_000 // n)
+    x = np.sort(rng.standard_normal((trials, n)), axis=1)[:, k_low:n - k_high]
+    return float(x.mean(axis=1).mean()), float(x.std(axis=1, ddof=1).mean())
+
+
+def _tables(n_max: int, k_low: int) -> tuple[np.ndarray, np.ndarray]:
+    """``_trim_bias`` for every n up to n_max (exact to 64, interpolated on a log grid above)."""
+    grid = [n for n in range(MIN_FRAMES, min(n_max, 64) + 1)]
+    if n_max > 64:
+        grid += sorted({int(round(v)) for v in np.geomspace(64, n_max, 24)} - {64})
+    d = np.zeros(n_max + 1, np.float32)
+    c = np.ones(n_max + 1, np.float32)
+    if grid:
+        vals = np.array([_trim_bias(n, HIGH, k_low) for n in grid])
+        ns = np.arange(n_max + 1)
+        d[:] = np.interp(ns, grid, vals[:, 0])
+        c[:] = np.interp(ns, grid, vals[:, 1])
+    return d, c
+
+
+class RejectingMerge:
+    """Kappa-sigma (``winsorize=False``) or winsorized sigma clipping, incrementally.
+
+    Parameters
+    ----------
+    shape : tuple
+        The aligned frames' shape (HxW or HxWx3).
+    dtype : numpy dtype
+        The aligned frames' sample type (uint16, or float32).
+    kappa : float
+        Outliers lie more than ``kappa`` sigma from the mean of a pixel's other samples.
+    winsorize : bool
+        Replace an outlier by the bound instead of dropping it.
+    """
+
+    def __init__(self, shape: tuple[int, ...], dtype, kappa: float = 3.0, winsorize: bool = False):
+        self.kappa, self.winsorize = float(kappa), winsorize
+        self.rule = "winsorized" if winsorize else "kappa-sigma"
+        self.squares = np.zeros(shape, np.float32)
+        self.high = [np.zeros(shape, dtype) for _ in range(HIGH)]  # largest first
+        top = np.iinfo(dtype).max if np.dtype(dtype).kind in "ui" else np.finfo(np.float32).max
+        self.low = np.full(shape, top, dtype)
+        self._scratch = np.empty(shape, dtype)
+        self.frames = 0
+
+    def add(self, aligned: np.ndarray) -> None:
+        """One accepted frame, in the reference view (samples outside the frame are 0)."""
+        cv2.accumulateSquare(aligned, self.squares)
+        x = aligned
+        for i, hi in enumerate(self.high):
+            if i < HIGH - 1:  # what this level gives up moves down to the next
+                displaced = cv2.min(hi, x, dst=self._scratch if x is aligned else None)
+                cv2.max(hi, x, dst=hi)
+                x = displaced
+            else:
+                cv2.max(hi, x, dst=hi)
+        cv2.min(self.low, aligned, dst=self.low)
+        self.frames += 1
+
+    def result(self, total: np.ndarray, count: np.ndarray, scale: float, unit: float) -> tuple[np.ndarray, dict]:
+        """The merged image (``scale`` x the kept mean) and what was rejected.
+
+        ``total`` is the plain sum of the frames (the stacker's accumulator), ``count`` how many
+        frames cover each pixel; where a frame does not reach, its sample is 0 and the smallest
+        sample is not a real one, so low outliers are judged only where every frame reaches.
+        ``unit`` is full scale in the samples (sets the smallest sigma: one 16-bit step)."""
+        n = count.astype(np.float32)
+        full = count == self.frames
+        if total.ndim == 3:
+            n, full = n[..., None], full[..., None]
+        lo = self.low.astype(np.float32)
+        lo_w = full.astype(np.float32)  # 1 where the smallest sample is a real one
+        his = [h.astype(np.float32) for h in self.high]
+        rest_n = n - HIGH - lo_w
+        s_r = total - sum(his) - lo * lo_w
+        q_r = self.squares - sum(h * h for h in his) - lo * lo * lo_w
+        safe_n = np.maximum(rest_n, 2)
+        m_r = s_r / safe_n
+        var = np.maximum(q_r / safe_n - m_r * m_r, 0) * (safe_n / (safe_n - 1))
+        d_full, c_full = _tables(max(self.frames, 1), 1)
+        d_part, c_part = _tables(max(self.frames, 1), 0)
+        idx = np.minimum(count, self.frames).astype(np.intp)
+        d = np.where(full, d_full[idx][..., None] if total.ndim == 3 else d_full[idx],
+                     d_part[idx][..., None] if total.ndim == 3 else d_part[idx])
+        c = np.where(full, c_full[idx][..., None] if total.ndim == 3 else c_full[idx],
+                     c_part[idx][..., None] if total.ndim == 3 else c_part[idx])
+        sigma = np.maximum(np.sqrt(var) / c, np.float32(unit / 65535.0))
+        mu = m_r - d * sigma
+        judged = n >= MIN_FRAMES
+        upper, lower = mu + self.kappa * sigma, mu - self.kappa * sigma
+        kept_sum, kept_n = total.astype(np.float32, copy=True), np.broadcast_to(n, total.shape).copy()
+        rejected_high = np.zeros(total.shape, np.float32)
+        for h in his:
+            r = judged & (h > upper)
+            kept_sum -= h * r
+            rejected_high += r
+        r_lo = judged & full & (lo < lower)
+        kept_sum -= lo * r_lo
+        rejected = rejected_high + r_lo
+        kept_n -= rejected
+        if self.winsorize:
+            kept_sum += rejected_high * upper + r_lo * lower
+            kept_n = np.broadcast_to(n, total.shape)
+        img = np.zeros(total.shape, np.float32)
+        np.divide(kept_sum, kept_n, out=img, where=kept_n > 0)
+        img *= np.float32(scale)
+        samples = float(n.sum()) if total.ndim == 2 else float(count.sum()) * total.shape[2]
+        stats = {"rule": self.rule, "kappa": self.kappa, "max_high_rejected_per_pixel": HIGH,
+                 "max_low_rejected_per_pixel": 1, "min_frames": MIN_FRAMES,
+                 "samples_rejected": int(rejected.sum()), "samples_rejected_high": int(rejected_high.sum()),
+                 "samples_rejected_low": int(r_lo.sum()),
+                 "rejected_fraction": round(float(rejected.sum()) / max(samples, 1.0), 6),
+                 "pixels_with_rejection": int(np.count_nonzero(rejected.reshape(count.shape + (-1,)).any(axis=-1))),
+                 "pixels_not_judged": int(np.count_nonzero(count < MIN_FRAMES))}
+        return img, stats
+
+
+def make_merge(rule: str, shape: tuple[int, ...], dtype, kappa: float = 3.0) -> RejectingMerge | None:
+    """The merge for ``rule``; None for the plain mean (the stacker's own accumulator is it)."""
+    if rule == "mean":
+        return None
+    if rule not in RULES:
+        raise ValueError(f"merge {rule!r}: use one of {', '.join(RULES)}")
+    return RejectingMerge(shape, dtype, kappa, winsorize=rule == "winsorized")
