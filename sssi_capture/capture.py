@@ -34,6 +34,7 @@ from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
+from .calibrate import CalibrationConfig, calibration_for
 
 Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
@@ -69,6 +70,7 @@ class PipelineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     stack: StackConfig = Field(default_factory=StackConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
     ring_capacity: int = Field(32, ge=1, le=4096, description="frames the ring buffer holds")
     ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
@@ -267,7 +269,8 @@ class Exposure:
         self.errors: list[dict[str, Any]] = []
         self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
-        self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
+        self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur,
+                                          calibration=calibration_for(self.cfg.calibration))
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
         self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)
@@ -493,6 +496,7 @@ class Exposure:
             "version": __version__,
             "request": self.req.model_dump(),
             "stack_config": self.stacker.config.model_dump(),
+            "calibration_config": self.cfg.calibration.model_dump(mode="json"),
             "output": {"scale": "gain x mean of accepted frames, in one input frame's linear scale (1.0 = full scale)",
                        "viewpoint": f"reference frame seq {result.reference_seq}", "bits": self.req.bits,
                        "shape": list(image.shape)},

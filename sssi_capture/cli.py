@@ -156,6 +156,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .frames import StageFailed, StopReason
     from .output import OutputError, safe_output_base
     from .stacker import StackConfig
+    from .calibrate import Calibration, CalibrationConfig, CalibrationError
 
     out = Path(a.output)
     fmt = OUTPUT_SUFFIXES.get(out.suffix.lower())
@@ -178,17 +179,23 @@ def cmd_stack(a: argparse.Namespace) -> int:
         timing = _resolve_timing(cam, a, mode)
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits)
-        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
-                                output_suffix=out.suffix.lower())
+        calib = CalibrationConfig(dark=a.dark, bias=a.bias, flat=a.flat, hot_pixels=not a.no_hot_pixels)
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=a.kappa),
+                                calibration=calib, output_format=fmt, output_suffix=out.suffix.lower())
+        if calib.any:  # the masters against each other and against the first frame, before any work
+            cal = Calibration.load(calib)
+            if cam.files:
+                cal.check_file(cam.files[a.start] if a.start < len(cam.files) else cam.files[0], a.raw == "half")
         for w in cam.warnings:
             print(f"sssi: warning: {w}", file=sys.stderr)
         t = cam.timing
         if t:
             print(f"sssi: timing from {t['times']}, exposure from {t['exposure']} ({t['fps']:g} fps)", file=sys.stderr)
-    except OutputError as e:
+    except (OutputError, CalibrationError) as e:
         _die(str(e))
     except ValidationError as e:
-        _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames"}))
+        _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames", "calibration.dark": "--dark",
+                         "calibration.bias": "--bias", "calibration.flat": "--flat"}))
     except CameraError as e:
         _die(str(e))
     except Exception as e:  # a bug while opening the input: one line naming the stage
@@ -243,6 +250,37 @@ def cmd_stack(a: argparse.Namespace) -> int:
         print(outcome.paths[fmt])
         return 1
     print(outcome.paths[fmt])
+    return 0
+
+
+# --------------------------------------------------------------------------- master
+def cmd_master(a: argparse.Namespace) -> int:
+    from .calibrate import CalibrationError, build_master, write_master
+    from .decode import IMAGE_SUFFIXES
+
+    src = Path(a.input)
+    if not src.is_dir():
+        _die(f"{src} is not a folder of {a.kind} frames")
+    files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    out = Path(a.output)
+    if out.suffix.lower() not in (".fits", ".fit", ".fts"):
+        _die(f"output {out} must end in .fits (masters are FITS float32)")
+    if not out.parent.exists():
+        _die(f"output folder {out.parent} does not exist; create it first")
+    try:
+        if out.exists() and not a.overwrite:
+            raise CalibrationError(f"{out} exists; give --overwrite to replace it")
+        master, info = build_master(files, a.kind, a.rule, a.kappa, bias=a.bias, dark=a.dark,
+                                    raw_half_size=a.raw == "half")
+        write_master(out, master, info, overwrite=a.overwrite)
+    except CalibrationError as e:
+        _die(str(e))
+    if not a.quiet:
+        exp = f", {info['exposure_s']:g} s" if info.get("exposure_s") else ""
+        print(f"sssi: master {a.kind} from {info['frames']} frames ({info['rule']}{exp}, {info['layout']}"
+              f"{', ' + str(info['samples_rejected']) + ' samples rejected' if a.rule == 'kappa-sigma' else ''})",
+              file=sys.stderr)
+    print(out.resolve())
     return 0
 
 
@@ -355,7 +393,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override: 8-bit files and video are sRGB, 16-bit are linear by default")
     s.add_argument("--bits", type=int, choices=[16, 32], default=32, help="TIFF sample format")
     s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--merge", choices=["mean", "kappa-sigma", "winsorized"], default="mean",
+                   help="mean (default; moving things are signal) or per-pixel outlier rejection (satellite "
+                        "trails, cosmic rays, hot pixels that wander with the shake)")
+    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma/winsorized: clip at this many sigma")
+    s.add_argument("--dark", default=None, help="master dark (sssi master dark), subtracted before registration")
+    s.add_argument("--bias", default=None, help="master bias (needed to scale a dark of another exposure)")
+    s.add_argument("--flat", default=None, help="master flat, normalised per colour and divided")
+    s.add_argument("--no-hot-pixels", action="store_true", help="no cosmetic correction of the dark's hot pixels")
     s.set_defaults(func=cmd_stack)
+
+    s = sub.add_parser("master", help="build a master bias, dark or flat from a folder of calibration frames")
+    s.add_argument("kind", choices=["dark", "bias", "flat"])
+    s.add_argument("input", help="folder of FITS, RAW or 16-bit PNG/TIFF calibration frames")
+    s.add_argument("-o", "--output", required=True, help="MASTER.fits")
+    s.add_argument("--rule", choices=["median", "kappa-sigma"], default="median", help="per-pixel combination")
+    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma: clip at this many sigma")
+    s.add_argument("--bias", default=None, help="flats: master bias subtracted from each flat")
+    s.add_argument("--dark", default=None, help="flats: master dark at the flats' exposure (instead of the bias)")
+    s.add_argument("--raw", choices=["half", "full"], default="half", help="RAW decode, as for stack")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_master)
 
     s = sub.add_parser("serve", help="run the daemon beside a camera")
     s.add_argument("--camera", default=None, help="fake | gphoto[:MODEL] | aravis[:ID] | v4l2[:/dev/videoN]")

@@ -18,6 +18,7 @@ from ..sim.camera import FaultPlan
 from ..ringbuffer import OverflowPolicy
 from ..sim.scene import SimConfig
 from ..stacker import StackConfig
+from ..calibrate import CalibrationConfig
 from .paths import default_runtime_dir  # noqa: F401  (where it used to live)
 
 
@@ -112,6 +113,7 @@ class DaemonSettings(BaseSettings):
     http_token: SecretStr | None = Field(None, description="access token for the page; without one a new token is "
                                          "made at each start (loopback only)")
     stack: StackConfig = Field(default_factory=StackConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
     format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC profile, "
                                             "EXIF) or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
@@ -136,7 +138,7 @@ class DaemonSettings(BaseSettings):
 
     @property
     def pipeline(self) -> PipelineConfig:
-        return PipelineConfig(stack=self.stack, blur=self.blur, ring_capacity=self.ring_capacity,
+        return PipelineConfig(stack=self.stack, calibration=self.calibration, blur=self.blur, ring_capacity=self.ring_capacity,
                               ring_policy=self.ring_policy, frame_timeout_s=self.frame_timeout_s,
                               preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s,
                               output_format=self.format)

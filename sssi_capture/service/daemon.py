@@ -20,6 +20,7 @@ from typing import Any
 import zmq
 
 from .. import __version__, faults, notation
+from ..calibrate import CalibrationError
 from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
@@ -464,6 +465,8 @@ class Daemon:
                                **({"stage": e.stage} if e.stage else {})}, final=True)
             except OutputError as e:
                 emit("error", {"code": "bad_name", "message": str(e), "name": req.name}, final=True)
+            except CalibrationError as e:  # masters that do not fit each other: said, and the daemon goes on
+                emit("error", {"code": "bad_calibration", "message": str(e), "name": req.name}, final=True)
             except Exception as e:  # report, and keep serving
                 log.exception("exposure failed")
                 emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name},

@@ -1,0 +1,455 @@
+"""Calibration frames: building master bias, dark and flat frames from a folder, and applying
+them to every raw frame before registration, in the camera's own domain (a Bayer mosaic before
+demosaicking).
+
+A light frame L (fraction of full scale) becomes ``(L - D) / F``: D is the master bias, or the
+master dark (scaled to the frame's exposure when the two differ: ``bias + (dark - bias) *
+t_frame / t_dark``, which needs the bias), F the master flat normalised to 1 per colour (per
+Bayer site, so that the flat does not tint the image). Pixels the dark shows as hot are
+replaced by the median of their nearest neighbours of the same colour (cosmetic correction).
+The calibrated frame is linear 16-bit (65535 = full scale); what falls below the dark is
+clipped at 0. Masters are FITS float32 in fractions of full scale, with IMAGETYP, EXPTIME,
+NCOMBINE, BAYERPAT and XBINNING/YBINNING as the frames had them.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .frames import Encoding, Frame, Layout, PixelFormat
+
+KINDS = ("bias", "dark", "flat")
+RULES = ("median", "kappa-sigma")
+
+
+class CalibrationError(ValueError):
+    """Masters that cannot be used together, or with these frames; the message names the files."""
+
+
+class CalibrationConfig(BaseModel):
+    """Master frames applied to every frame before registration (``[calibration]``, ``--dark`` ...)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    bias: Path | None = Field(None, description="master bias (FITS/TIFF/PNG), subtracted when there is no dark")
+    dark: Path | None = Field(None, description="master dark; scaled by exposure when the frames' differs (needs bias)")
+    flat: Path | None = Field(None, description="master flat (bias- or dark-subtracted); normalised per colour, divided")
+    hot_pixels: bool = Field(True, description="replace the dark's hot pixels by their same-colour neighbours")
+    hot_sigma: float = Field(8.0, ge=3, le=1000, description="hot: dark current this many robust sigma above the median")
+
+    @model_validator(mode="after")
+    def _files_exist(self) -> "CalibrationConfig":
+        for kind in KINDS:
+            p = getattr(self, kind)
+            if p is not None and not Path(p).is_file():
+                raise ValueError(f"{kind} {p} does not exist; make one with `sssi master {kind} FOLDER -o {p}`")
+        return self
+
+    @property
+    def any(self) -> bool:
+        return any(getattr(self, k) is not None for k in KINDS)
+
+
+@dataclass
+class Master:
+    """One master frame, in fractions of full scale (HxW, or HxWx3)."""
+
+    kind: str
+    path: Path
+    data: np.ndarray
+    layout: Layout
+    exposure_s: float | None
+    binning: tuple[int, int] | None = None
+    header: dict[str, Any] = field(default_factory=dict)
+
+
+def _fits_extras(path: Path) -> dict[str, Any]:
+    """Binning and our own keys from a FITS header ({} for other files)."""
+    from .metadata import FITS_SUFFIXES
+
+    if path.suffix.lower() not in FITS_SUFFIXES:
+        return {}
+    from astropy.io import fits
+
+    try:
+        h = fits.getheader(str(path), 0)
+    except Exception:
+        return {}
+    out: dict[str, Any] = {k: h[k] for k in ("IMAGETYP", "NCOMBINE", "SSSIRULE", "ROWORDER") if k in h}
+    if "XBINNING" in h or "YBINNING" in h:
+        out["binning"] = (int(h.get("XBINNING", 1)), int(h.get("YBINNING", 1)))
+    return out
+
+
+def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:
+    """A calibration (or light) file as linear fractions of full scale, its layout, exposure and
+    FITS extras. 8-bit display-encoded files are refused: calibration is done in linear light."""
+    from .decode import DecodeError, read_image
+    from .metadata import read_meta
+
+    p = Path(path)
+    try:
+        dec = read_image(p, raw_half_size=raw_half_size)
+    except DecodeError as e:
+        raise CalibrationError(f"{p}: {e}") from None
+    if dec.encoding != Encoding.LINEAR:
+        raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); calibration frames must be linear: "
+                               "16-bit TIFF/PNG, FITS or RAW")
+    data = dec.pixels.astype(np.float32) / np.float32(dec.pixel_format.full_scale)
+    meta = read_meta(p)
+    return data, dec.pixel_format.layout, meta.exposure_s, _fits_extras(p)
+
+
+def _compatible(a_shape, a_layout: Layout, a_bin, a_name, b_shape, b_layout: Layout, b_bin, b_name) -> None:
+    """Same size, same Bayer pattern (a file that cannot say, e.g. a TIFF, is taken as matching),
+    same binning (where both say); else one error naming both files."""
+    if tuple(a_shape) != tuple(b_shape):
+        def size(s):
+            return f"{s[1]}x{s[0]}" + (f"x{s[2]}" if len(s) == 3 else "")
+        raise CalibrationError(f"{b_name} is {size(b_shape)} but {a_name} is {size(a_shape)}: calibration frames "
+                               "must match the frames in size (same camera, same ROI and binning)")
+    if a_layout != b_layout and a_layout.is_bayer and b_layout.is_bayer:
+        raise CalibrationError(f"{b_name} has Bayer pattern {b_layout.value[6:].upper()} but {a_name} has "
+                               f"{a_layout.value[6:].upper()}: use masters taken with the same camera and flip")
+    if a_bin and b_bin and tuple(a_bin) != tuple(b_bin):
+        raise CalibrationError(f"{b_name} is binned {b_bin[0]}x{b_bin[1]} but {a_name} {a_bin[0]}x{a_bin[1]}: "
+                               "take the masters at the frames' binning")
+
+
+def load_master(path: str | Path, kind: str) -> Master:
+    """A master file (ours, or another program's FITS/TIFF/PNG), in fractions of full scale."""
+    p = Path(path)
+    data, layout, exposure, extras = read_frame_file(p)
+    return Master(kind, p, data, layout, exposure, extras.get("binning"), extras)
+
+
+# --------------------------------------------------------------------------- building masters
+def _combine(stack: np.ndarray, rule: str, kappa: float, rows: int = 64) -> tuple[np.ndarray, int]:
+    """Per-pixel median, or kappa-sigma clipped mean (iterated to convergence, at most 5
+    passes), of ``stack`` (N x ...), in strips of rows to bound the temporaries. Returns the
+    master and the number of samples rejected."""
+    out = np.empty(stack.shape[1:], np.float32)
+    rejected = 0
+    for y in range(0, stack.shape[1], rows):
+        x = stack[:, y:y + rows]
+        if rule == "median":
+            out[y:y + rows] = np.median(x, axis=0)
+            continue
+        keep = np.ones(x.shape, bool)
+        for _ in range(5):
+            n = keep.sum(axis=0)
+            m = np.where(keep, x, 0).sum(axis=0) / np.maximum(n, 1)
+            s = np.sqrt(np.where(keep, (x - m) ** 2, 0).sum(axis=0) / np.maximum(n - 1, 1))
+            new = np.abs(x - m) <= kappa * np.maximum(s, 1e-7)
+            if np.array_equal(new, keep):
+                break
+            keep = new
+        n = keep.sum(axis=0)
+        out[y:y + rows] = np.where(n > 0, np.where(keep, x, 0).sum(axis=0) / np.maximum(n, 1), np.median(x, axis=0))
+        rejected += int(keep.size - keep.sum())
+    return out, rejected
+
+
+def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", kappa: float = 3.0,
+                 bias: str | Path | None = None, dark: str | Path | None = None,
+                 raw_half_size: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
+    """Combine calibration frames into a master.
+
+    Parameters
+    ----------
+    files : sequence of paths
+        The frames (FITS, RAW, 16-bit TIFF/PNG), all of one size, pattern and binning.
+    kind : {"bias", "dark", "flat"}
+    rule : {"median", "kappa-sigma"}
+        Per-pixel combination; kappa-sigma clips samples beyond ``kappa`` sigma and averages the rest.
+    bias, dark : path, optional
+        Flats only: the master subtracted from each flat before it is normalised (a dark taken at
+        the flats' exposure, else the bias).
+
+    Returns
+    -------
+    master : ndarray
+        float32, fractions of full scale (a flat keeps its frames' median level).
+    info : dict
+        What the FITS header and the caller need (layout, exposure, binning, count, rule...).
+    """
+    if kind not in KINDS:
+        raise CalibrationError(f"kind {kind!r}: use one of {', '.join(KINDS)}")
+    if rule not in RULES:
+        raise CalibrationError(f"rule {rule!r}: use median or kappa-sigma")
+    files = [Path(f) for f in files]
+    if len(files) < 3:
+        raise CalibrationError(f"{len(files)} {kind} frame(s): a master needs at least 3 (10-50 is usual)")
+    if kind != "flat" and (bias or dark):
+        raise CalibrationError("--bias/--dark are for flats only (darks keep their bias: the light's dark is "
+                               "subtracted whole)")
+    first = None
+    stack = None
+    exposures = []
+    for i, f in enumerate(files):
+        data, layout, exp, extras = read_frame_file(f, raw_half_size)
+        if first is None:
+            first = (data.shape, layout, extras.get("binning"), f, extras)
+            stack = np.empty((len(files),) + data.shape, np.float32)  # N frames in memory: the median needs them
+        else:
+            _compatible(first[0], first[1], first[2], first[3].name, data.shape, layout, extras.get("binning"), f.name)
+            if layout != first[1]:
+                raise CalibrationError(f"{f.name} is {layout.value} but {first[3].name} is {first[1].value}: "
+                                       "one kind of frame per master")
+        stack[i] = data
+        exposures.append(exp)
+    shape, layout, binning, first_file, extras = first
+    known = [e for e in exposures if e is not None]
+    exposure = float(np.median(known)) if known else None
+    if kind == "dark" and known and (max(known) - min(known)) > 0.01 * max(known):
+        odd = files[int(np.argmax(np.abs(np.array([e if e is not None else exposure for e in exposures]) - exposure)))]
+        raise CalibrationError(f"{odd.name} has exposure {exposures[files.index(odd)]:g} s but the darks' median is "
+                               f"{exposure:g} s: a master dark needs one exposure")
+    info: dict[str, Any] = {"kind": kind, "rule": rule, "kappa": kappa if rule == "kappa-sigma" else None,
+                            "frames": len(files), "layout": layout.value, "exposure_s": exposure,
+                            "binning": binning, "row_order": extras.get("ROWORDER")}
+    level = None
+    if kind == "flat":
+        sub = bias if dark is None else dark
+        if sub is not None:
+            m = load_master(sub, "dark" if dark is not None else "bias")
+            _compatible(shape, layout, binning, first_file.name, m.data.shape, m.layout, m.binning, m.path.name)
+            stack -= m.data
+            info["subtracted"] = str(m.path)
+        levels = np.array([np.median(s) for s in stack], np.float32)
+        if np.any(levels <= 0):
+            bad = files[int(np.argmin(levels))]
+            raise CalibrationError(f"{bad.name}: no light in this flat (median {levels.min():.4g} after subtraction)")
+        stack /= levels.reshape((-1,) + (1,) * (stack.ndim - 1))  # frames of different brightness combine
+        level = float(np.median(levels))
+        info["level"] = round(level, 6)
+    master, rejected = _combine(stack, rule, kappa)
+    if level is not None:
+        master *= np.float32(level)
+    info["samples_rejected"] = rejected
+    return master, info
+
+
+def write_master(path: str | Path, master: np.ndarray, info: dict[str, Any], overwrite: bool = False) -> Path:
+    """The master as FITS float32 (colour as 3 planes), written atomically."""
+    from astropy.io import fits
+
+    p = Path(path)
+    if p.exists() and not overwrite:
+        raise CalibrationError(f"{p} exists; give --overwrite to replace it")
+    data = np.moveaxis(master, -1, 0) if master.ndim == 3 else master
+    hdu = fits.PrimaryHDU(np.ascontiguousarray(data, dtype=np.float32))
+    h = hdu.header
+    h["IMAGETYP"] = f"Master {info['kind'].capitalize()}"
+    if info.get("exposure_s") is not None:
+        h["EXPTIME"] = (info["exposure_s"], "exposure of the frames, s")
+    h["NCOMBINE"] = (info["frames"], "frames combined")
+    h["SSSIRULE"] = (info["rule"], "per-pixel combination")
+    if info.get("kappa") is not None:
+        h["SSSIKAPP"] = (info["kappa"], "kappa-sigma clip")
+    if info["layout"].startswith("bayer"):
+        h["BAYERPAT"] = info["layout"][6:].upper()
+    if info.get("binning"):
+        h["XBINNING"], h["YBINNING"] = info["binning"]
+    if info.get("row_order"):
+        h["ROWORDER"] = info["row_order"]  # rows as the frames stored them: lights read the same way match
+    h["BUNIT"] = ("fraction of full scale", "data units")
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=str(p.parent))
+    os.close(fd)
+    try:
+        hdu.writeto(tmp, overwrite=True)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return p
+
+
+# --------------------------------------------------------------------------- applying masters
+def _sites(layout: Layout, shape: tuple[int, ...]) -> list[tuple[slice, ...]]:
+    """The pixel sets normalised separately: each Bayer site, each colour plane, or all."""
+    if layout.is_bayer:
+        return [(slice(y, None, 2), slice(x, None, 2)) for y in (0, 1) for x in (0, 1)]
+    if len(shape) == 3:
+        return [(slice(None), slice(None), c) for c in range(shape[2])]
+    return [(slice(None), slice(None))]
+
+
+def _neighbours(index: np.ndarray, shape: tuple[int, ...], step: int) -> np.ndarray:
+    """Flat indices of the 8 same-colour neighbours (``step`` apart, mirrored at the edges) of
+    flat ``index`` into ``shape``."""
+    coords = np.unravel_index(index, shape)
+    y, x = coords[0], coords[1]
+    out = []
+    for dy in (-step, 0, step):
+        for dx in (-step, 0, step):
+            if dy or dx:
+                # across an edge, the mirrored neighbour: it stays on the same colour site
+                yy, xx = y + dy, x + dx
+                yy = np.clip(np.where((yy < 0) | (yy >= shape[0]), y - dy, yy), 0, shape[0] - 1)
+                xx = np.clip(np.where((xx < 0) | (xx >= shape[1]), x - dx, xx), 0, shape[1] - 1)
+                out.append(np.ravel_multi_index((yy, xx) + tuple(coords[2:]), shape))
+    return np.stack(out, axis=1)
+
+
+class Calibration:
+    """Masters checked against each other and applied to raw frames.
+
+    Use :meth:`load` with a :class:`CalibrationConfig`; :meth:`apply` calibrates one frame (the
+    stacker calls it first thing, on its registration thread) and :meth:`record` says what was
+    done, for the sidecar.
+    """
+
+    def __init__(self, bias: Master | None = None, dark: Master | None = None, flat: Master | None = None,
+                 hot_pixels: bool = True, hot_sigma: float = 8.0):
+        masters = [m for m in (bias, dark, flat) if m is not None]
+        if not masters:
+            raise CalibrationError("no master given: set bias, dark or flat")
+        ref = masters[0]
+        for m in masters[1:]:
+            _compatible(ref.data.shape, ref.layout, ref.binning, str(ref.path), m.data.shape, m.layout, m.binning,
+                        str(m.path))
+        self.bias, self.dark, self.flat = bias, dark, flat
+        self.shape = ref.data.shape
+        self.layout = next((m.layout for m in masters if m.layout.is_bayer or m.layout == Layout.RGB), ref.layout)
+        self.binning = next((m.binning for m in masters if m.binning), None)
+        self._inv_flat = None
+        self.flat_levels: list[float] = []
+        if flat is not None:
+            f = flat.data.astype(np.float32, copy=True)
+            for site in _sites(self.layout, f.shape):
+                med = float(np.median(f[site]))
+                if med <= 0:
+                    raise CalibrationError(f"{flat.path}: the flat has no light at one colour site (median {med:.3g})")
+                f[site] /= med
+                self.flat_levels.append(round(med, 6))
+            self.flat_floor_pixels = int(np.count_nonzero(f < 0.05))
+            self._inv_flat = 1.0 / np.maximum(f, 0.05)  # dust-dead pixels: bounded gain, not infinity
+        self.hot_index = np.zeros(0, np.intp)
+        self._hot_neighbours = None
+        if dark is not None and hot_pixels:
+            current = dark.data - (bias.data if bias is not None else 0)
+            hot = np.zeros(current.shape, bool)
+            for site in _sites(self.layout, current.shape):
+                v = current[site]
+                med = float(np.median(v))
+                mad = float(np.median(np.abs(v - med))) * 1.4826
+                hot[site] = v > med + hot_sigma * max(mad, 1.0 / 65535)
+            self.hot_index = np.flatnonzero(hot)
+            self._hot_neighbours = _neighbours(self.hot_index, current.shape, 2 if self.layout.is_bayer else 1)
+        self._coeffs: dict[tuple[float, float], tuple[np.ndarray, np.ndarray, float | None]] = {}
+        self.frames_calibrated = 0
+        self.frames_refused = 0
+        self.dark_scales: dict[str, float] = {}
+
+    @classmethod
+    def load(cls, cfg: CalibrationConfig) -> "Calibration":
+        """The masters named in ``cfg``, read and checked against each other."""
+        m = {k: load_master(getattr(cfg, k), k) if getattr(cfg, k) is not None else None for k in KINDS}
+        return cls(m["bias"], m["dark"], m["flat"], cfg.hot_pixels, cfg.hot_sigma)
+
+    # --- checks -------------------------------------------------------------
+    def _master_name(self) -> str:
+        return str(next(m.path for m in (self.bias, self.dark, self.flat) if m is not None))
+
+    def mismatch(self, shape: tuple[int, ...], layout: Layout, what: str, binning=None) -> str | None:
+        """Why frames of this shape and layout cannot be calibrated with these masters (None: they can)."""
+        try:
+            _compatible(self.shape, self.layout, self.binning, self._master_name(), shape, layout, binning, what)
+        except CalibrationError as e:
+            return str(e)
+        if layout == Layout.RGB and self.layout.is_bayer:
+            return f"{what} is RGB but {self._master_name()} is a Bayer mosaic: take masters the way the frames are read"
+        return None
+
+    def check_file(self, path: str | Path, raw_half_size: bool = True) -> None:
+        """Raise :class:`CalibrationError` (naming both files) if this light file does not match."""
+        data, layout, _exp, extras = read_frame_file(path, raw_half_size)
+        why = self.mismatch(data.shape, layout, str(path), extras.get("binning"))
+        if why:
+            raise CalibrationError(why)
+
+    # --- per frame ----------------------------------------------------------
+    def _dark_for(self, exposure_s: float) -> tuple[np.ndarray | float, float | None]:
+        """The signal to subtract at ``exposure_s``, and the dark's scale (None: not scaled)."""
+        if self.dark is None:
+            return (self.bias.data if self.bias is not None else 0.0), None
+        t_dark = self.dark.exposure_s
+        if t_dark is None or abs(exposure_s - t_dark) <= 0.01 * t_dark:
+            return self.dark.data, (None if t_dark is None else 1.0)
+        if self.bias is None:
+            raise CalibrationError(f"{self.dark.path} is a {t_dark:g} s dark but the frames are {exposure_s:g} s: "
+                                   "scaling the dark needs a master bias (--bias / [calibration] bias), or take "
+                                   "darks at the frames' exposure")
+        scale = exposure_s / t_dark
+        return self.bias.data + (self.dark.data - self.bias.data) * np.float32(scale), scale
+
+    def _coefficients(self, exposure_s: float, full_scale: float) -> tuple[np.ndarray, np.ndarray]:
+        """``out = pixels * a - b`` gives the calibrated frame in 16-bit units, rounded (b holds the 0.5)."""
+        key = (round(exposure_s, 9), full_scale)
+        hit = self._coeffs.get(key)
+        if hit is None:
+            sub, scale = self._dark_for(exposure_s)
+            inv = self._inv_flat if self._inv_flat is not None else np.float32(1.0)
+            a = (np.float32(65535.0 / full_scale) * inv) * np.ones(self.shape, np.float32)
+            b = (np.float32(65535.0) * np.asarray(sub, np.float32) * inv - np.float32(0.5)) * np.ones(self.shape, np.float32)
+            hit = self._coeffs[key] = (a, b, scale)
+            if scale is not None:
+                self.dark_scales[f"{exposure_s:g}"] = round(scale, 6)
+        return hit[0], hit[1]
+
+    def apply(self, frame: Frame) -> Frame:
+        """The calibrated frame (linear 16-bit, 65535 = full scale), or the frame unchanged with
+        ``metadata["calibration_error"]`` saying why it cannot be (the stacker refuses it)."""
+        what = str(frame.metadata.get("file") or f"frame {frame.seq}")
+        why = self.mismatch(frame.pixels.shape, frame.pixel_format.layout, what)
+        if why is None and frame.encoding != Encoding.LINEAR:
+            why = f"{what} is display-encoded (sRGB): calibration needs linear frames (RAW, FITS, 16-bit, Mono16/Bayer16)"
+        if why is None:
+            try:
+                a, b = self._coefficients(frame.exposure_s, frame.pixel_format.full_scale)
+            except CalibrationError as e:
+                why = str(e)
+        if why is not None:
+            self.frames_refused += 1
+            return frame.replace(metadata={**frame.metadata, "calibration_error": why})
+        v = np.multiply(frame.pixels, a, dtype=np.float32)
+        np.subtract(v, b, out=v)
+        np.clip(v, 0, 65535, out=v)
+        out = v.astype(np.uint16)
+        if self.hot_index.size:
+            flat = out.reshape(-1)
+            flat[self.hot_index] = np.median(flat[self._hot_neighbours], axis=1).astype(np.uint16)
+        self.frames_calibrated += 1
+        layout = frame.pixel_format.layout
+        return frame.replace(pixels=out, pixel_format=PixelFormat(layout, 16), encoding=Encoding.LINEAR,
+                             metadata={**frame.metadata, "calibrated": True})
+
+    def record(self) -> dict[str, Any]:
+        """What was applied, for the sidecar."""
+        rec: dict[str, Any] = {k: (str(getattr(self, k).path) if getattr(self, k) is not None else None) for k in KINDS}
+        if self.dark is not None:
+            rec["dark_exposure_s"] = self.dark.exposure_s
+            rec["dark_scale"] = dict(self.dark_scales)  # frame exposure -> scale applied to (dark - bias)
+        if self.flat is not None:
+            rec["flat_levels"] = self.flat_levels
+            rec["flat_pixels_floored"] = self.flat_floor_pixels
+        rec["hot_pixels"] = int(self.hot_index.size)
+        rec["hot_pixels_corrected"] = int(self.hot_index.size) * self.frames_calibrated
+        rec["frames_calibrated"] = self.frames_calibrated
+        rec["frames_refused"] = self.frames_refused
+        rec["domain"] = "bayer mosaic" if self.layout.is_bayer else self.layout.value
+        return rec
+
+
+def calibration_for(cfg: CalibrationConfig | None) -> Calibration | None:
+    """``Calibration.load(cfg)`` when it names any master, else None."""
+    return Calibration.load(cfg) if cfg is not None and cfg.any else None
