@@ -3,14 +3,14 @@ things are signal), or a per-pixel kappa-sigma rejection of outliers (satellite 
 cosmic rays, hot pixels that wander with the shake), clipped out or winsorized.
 
 The rejection is incremental and bounded: no frame is kept. Per pixel and channel it holds the
-sum (the stacker's own accumulator), the sum of squares, the ``HIGH`` largest samples and the
-smallest one; per frame that is one squared accumulate and four min/max passes. At the end, the
+sum (the stacker's own accumulator), the sum of squares, the ``high`` largest samples (4 by default)
+and the smallest one; per frame that is one squared accumulate and four min/max passes. At the end, the
 mean and spread of each pixel's other samples (all but those extremes) are taken, corrected for
 the trimming so that they estimate a Gaussian's mean and sigma without bias, and each extreme
 that lies more than ``kappa`` sigma from that mean is dropped (``kappa-sigma``) or replaced by
-the bound (``winsorized``). So at most ``HIGH`` high and one low outlier per pixel are removed,
+the bound (``winsorized``). So at most ``high`` high and one low outlier per pixel are removed,
 the reference frame's outliers as well as any other's (the test does not depend on frame order),
-and a pixel with fewer than ``MIN_FRAMES`` samples keeps its plain mean.
+and a pixel with fewer than ``MIN_FRAMES`` samples (or ``high`` + 4) keeps its plain mean.
 """
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ import cv2
 import numpy as np
 
 RULES = ("mean", "kappa-sigma", "winsorized")
-HIGH = 2  # largest samples kept per pixel: a trail and a wandering hot pixel on the same pixel
-MIN_FRAMES = 8  # fewer samples: too few to judge, the plain mean is kept
+HIGH = 4  # default of the largest samples kept per pixel: a hot pixel that wanders with the shake
+# comes back to the same place in several frames (3-4 of 16 at 5 px of tremor, measured), plus a trail
+MIN_FRAMES = 10  # fewer samples: too few to judge, the plain mean is kept
 
 
 @lru_cache(maxsize=4096)
@@ -35,15 +36,15 @@ def _trim_bias(n: int, k_high: int, k_low: int) -> tuple[float, float]:
     return float(x.mean(axis=1).mean()), float(x.std(axis=1, ddof=1).mean())
 
 
-def _tables(n_max: int, k_low: int) -> tuple[np.ndarray, np.ndarray]:
+def _tables(n_max: int, k_high: int, k_low: int) -> tuple[np.ndarray, np.ndarray]:
     """``_trim_bias`` for every n up to n_max (exact to 64, interpolated on a log grid above)."""
-    grid = [n for n in range(MIN_FRAMES, min(n_max, 64) + 1)]
+    grid = [n for n in range(max(MIN_FRAMES, k_high + 4), min(n_max, 64) + 1)]
     if n_max > 64:
         grid += sorted({int(round(v)) for v in np.geomspace(64, n_max, 24)} - {64})
     d = np.zeros(n_max + 1, np.float32)
     c = np.ones(n_max + 1, np.float32)
     if grid:
-        vals = np.array([_trim_bias(n, HIGH, k_low) for n in grid])
+        vals = np.array([_trim_bias(n, k_high, k_low) for n in grid])
         ns = np.arange(n_max + 1)
         d[:] = np.interp(ns, grid, vals[:, 0])
         c[:] = np.interp(ns, grid, vals[:, 1])
@@ -65,11 +66,12 @@ class RejectingMerge:
         Replace an outlier by the bound instead of dropping it.
     """
 
-    def __init__(self, shape: tuple[int, ...], dtype, kappa: float = 3.0, winsorize: bool = False):
-        self.kappa, self.winsorize = float(kappa), winsorize
+    def __init__(self, shape: tuple[int, ...], dtype, kappa: float = 3.0, winsorize: bool = False,
+                 high: int = HIGH):
+        self.kappa, self.winsorize, self.k_high = float(kappa), winsorize, int(high)
         self.rule = "winsorized" if winsorize else "kappa-sigma"
         self.squares = np.zeros(shape, np.float32)
-        self.high = [np.zeros(shape, dtype) for _ in range(HIGH)]  # largest first
+        self.high = [np.zeros(shape, dtype) for _ in range(self.k_high)]  # largest first
         top = np.iinfo(dtype).max if np.dtype(dtype).kind in "ui" else np.finfo(np.float32).max
         self.low = np.full(shape, top, dtype)
         self._scratch = np.empty(shape, dtype)
@@ -80,7 +82,7 @@ class RejectingMerge:
         cv2.accumulateSquare(aligned, self.squares)
         x = aligned
         for i, hi in enumerate(self.high):
-            if i < HIGH - 1:  # what this level gives up moves down to the next
+            if i < self.k_high - 1:  # what this level gives up moves down to the next
                 displaced = cv2.min(hi, x, dst=self._scratch if x is aligned else None)
                 cv2.max(hi, x, dst=hi)
                 x = displaced
@@ -103,14 +105,14 @@ class RejectingMerge:
         lo = self.low.astype(np.float32)
         lo_w = full.astype(np.float32)  # 1 where the smallest sample is a real one
         his = [h.astype(np.float32) for h in self.high]
-        rest_n = n - HIGH - lo_w
+        rest_n = n - self.k_high - lo_w
         s_r = total - sum(his) - lo * lo_w
         q_r = self.squares - sum(h * h for h in his) - lo * lo * lo_w
         safe_n = np.maximum(rest_n, 2)
         m_r = s_r / safe_n
         var = np.maximum(q_r / safe_n - m_r * m_r, 0) * (safe_n / (safe_n - 1))
-        d_full, c_full = _tables(max(self.frames, 1), 1)
-        d_part, c_part = _tables(max(self.frames, 1), 0)
+        d_full, c_full = _tables(max(self.frames, 1), self.k_high, 1)
+        d_part, c_part = _tables(max(self.frames, 1), self.k_high, 0)
         idx = np.minimum(count, self.frames).astype(np.intp)
         d = np.where(full, d_full[idx][..., None] if total.ndim == 3 else d_full[idx],
                      d_part[idx][..., None] if total.ndim == 3 else d_part[idx])
@@ -118,7 +120,8 @@ class RejectingMerge:
                      c_part[idx][..., None] if total.ndim == 3 else c_part[idx])
         sigma = np.maximum(np.sqrt(var) / c, np.float32(unit / 65535.0))
         mu = m_r - d * sigma
-        judged = n >= MIN_FRAMES
+        least = max(MIN_FRAMES, self.k_high + 4)
+        judged = n >= least
         upper, lower = mu + self.kappa * sigma, mu - self.kappa * sigma
         kept_sum, kept_n = total.astype(np.float32, copy=True), np.broadcast_to(n, total.shape).copy()
         rejected_high = np.zeros(total.shape, np.float32)
@@ -137,20 +140,20 @@ class RejectingMerge:
         np.divide(kept_sum, kept_n, out=img, where=kept_n > 0)
         img *= np.float32(scale)
         samples = float(n.sum()) if total.ndim == 2 else float(count.sum()) * total.shape[2]
-        stats = {"rule": self.rule, "kappa": self.kappa, "max_high_rejected_per_pixel": HIGH,
-                 "max_low_rejected_per_pixel": 1, "min_frames": MIN_FRAMES,
+        stats = {"rule": self.rule, "kappa": self.kappa, "max_high_rejected_per_pixel": self.k_high,
+                 "max_low_rejected_per_pixel": 1, "min_frames": least,
                  "samples_rejected": int(rejected.sum()), "samples_rejected_high": int(rejected_high.sum()),
                  "samples_rejected_low": int(r_lo.sum()),
                  "rejected_fraction": round(float(rejected.sum()) / max(samples, 1.0), 6),
                  "pixels_with_rejection": int(np.count_nonzero(rejected.reshape(count.shape + (-1,)).any(axis=-1))),
-                 "pixels_not_judged": int(np.count_nonzero(count < MIN_FRAMES))}
+                 "pixels_not_judged": int(np.count_nonzero(count < least))}
         return img, stats
 
 
-def make_merge(rule: str, shape: tuple[int, ...], dtype, kappa: float = 3.0) -> RejectingMerge | None:
+def make_merge(rule: str, shape: tuple[int, ...], dtype, kappa: float = 3.0, high: int = HIGH) -> RejectingMerge | None:
     """The merge for ``rule``; None for the plain mean (the stacker's own accumulator is it)."""
     if rule == "mean":
         return None
     if rule not in RULES:
         raise ValueError(f"merge {rule!r}: use one of {', '.join(RULES)}")
-    return RejectingMerge(shape, dtype, kappa, winsorize=rule == "winsorized")
+    return RejectingMerge(shape, dtype, kappa, winsorize=rule == "winsorized", high=high)

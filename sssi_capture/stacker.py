@@ -58,6 +58,8 @@ class StackConfig(BaseModel):
                                    "(trails, cosmic rays, wandering hot pixels) dropping or winsorizing them")
     merge_kappa: float = Field(3.0, ge=1.0, le=10.0, description="kappa-sigma/winsorized: outliers lie beyond "
                                "this many sigma of a pixel's other samples")
+    merge_high: int = Field(4, ge=1, le=8, description="kappa-sigma/winsorized: at most this many high outliers "
+                            "per pixel (each costs two min/max passes per frame and one frame-sized buffer)")
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:
@@ -346,7 +348,7 @@ class IncrementalStacker:
         self._unit = 1.0 if dtype == np.float32 else 65535.0
         self._lin = np.empty(pixels.shape, dtype)
         self._warped = np.empty(pixels.shape, dtype)
-        self._merge = make_merge(cfg.merge, pixels.shape, dtype, cfg.merge_kappa)
+        self._merge = make_merge(cfg.merge, pixels.shape, dtype, cfg.merge_kappa, cfg.merge_high)
         self._ref_seq = frame.seq
         self._first_t = frame.t_start_s
         self._ref_zero_fraction = float(np.mean(small == 0))
