@@ -256,12 +256,12 @@ def cmd_stack(a: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- master
 def cmd_master(a: argparse.Namespace) -> int:
     from .calibrate import CalibrationError, build_master, write_master
-    from .decode import IMAGE_SUFFIXES
+    from .drivers.fake import list_burst_files
 
     src = Path(a.input)
     if not src.is_dir():
         _die(f"{src} is not a folder of {a.kind} frames")
-    files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    files = list_burst_files(src)
     out = Path(a.output)
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
         _die(f"output {out} must end in .fits (masters are FITS float32)")

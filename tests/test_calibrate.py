@@ -1,0 +1,235 @@
+"""Calibration frames (sssi_capture/calibrate.py) against the simulated sensor's truths
+(sssi_capture/sim/sensor.py): masters built by `sssi master`, applied in the Bayer domain before
+registration, at a dim and a bright light level; dark scaling, hot pixels, flats; mismatches;
+the sidecar and the daemon's [calibration] settings."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from sssi_capture.calibrate import Calibration, CalibrationConfig, load_master
+from sssi_capture.cli import main as cli_main
+from sssi_capture.frames import Frame
+from sssi_capture.sim.scene import Scene, SimConfig
+from sssi_capture.sim.sensor import SensorConfig, calibration_frame
+
+LEVELS = {"dim": dict(brightness=0.1, photons_full=1500.0), "bright": dict(brightness=0.6, photons_full=4000.0)}
+SENSOR = dict(bias=0.02, dark_e_per_s=3000.0, hot_pixels=40, bayer="RGGB")
+
+
+def _scene(level="bright", w=320, h=240, exposure_s=0.02, **sensor) -> Scene:
+    return Scene(SimConfig(width=w, height=h, color=True, bit_depth=16, n_frames=16, exposure_s=exposure_s,
+                           interval_s=0.04, seed=4, sensor=SensorConfig(**{**SENSOR, **sensor}), **LEVELS[level]))
+
+
+def write_fits(path: Path, frame: Frame, pattern: str | None = "RGGB", binning: int | None = 1) -> None:
+    h = fits.Header()
+    h["EXPTIME"] = frame.exposure_s
+    if pattern:
+        h["BAYERPAT"] = pattern
+    if binning:
+        h["XBINNING"] = h["YBINNING"] = binning
+    fits.PrimaryHDU(frame.pixels, header=h).writeto(path)
+
+
+def _folder(d: Path, frames, **kw) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frames):
+        write_fits(d / f"f{i:03d}.fits", f, **kw)
+    return d
+
+
+def _masters(tmp: Path, scene: Scene, dark_exposure_s=None, rule="median", n=16) -> dict[str, Path]:
+    """bias, dark and flat masters through `sssi master`, from the scene's sensor."""
+    out = {}
+    _folder(tmp / "bias", [calibration_frame(scene, "bias", i) for i in range(n)])
+    _folder(tmp / "dark", [calibration_frame(scene, "dark", i, exposure_s=dark_exposure_s) for i in range(n)])
+    _folder(tmp / "flat", [calibration_frame(scene, "flat", i, exposure_s=0.001) for i in range(n)])
+    for kind, extra in (("bias", []), ("dark", ["--rule", rule]), ("flat", ["--bias", str(tmp / "bias.fits")])):
+        out[kind] = tmp / f"{kind}.fits"
+        assert cli_main(["master", kind, str(tmp / kind), "-o", str(out[kind]), "-q", *extra]) == 0
+    return out
+
+
+def test_sensor_with_nothing_on_renders_the_plain_frame():
+    plain = SimConfig(width=160, height=120, bit_depth=16, n_frames=2, seed=3)
+    a = Scene(plain).frame(1)
+    b = Scene(plain.model_copy(update={"sensor": SensorConfig()})).frame(1)
+    np.testing.assert_array_equal(a.pixels, b.pixels)  # same noise stream: bursts compare pixel for pixel
+
+
+def test_hot_pixels_are_fixed_to_the_sensor_and_wander_in_the_scene():
+    sc = _scene(hot_pixels=40, dark_e_per_s=0.0)
+    idx = sc.sensor.hot_index
+    a, b = sc.frame(0).pixels.ravel(), sc.frame(7).pixels.ravel()
+    assert idx.size == 40 and a[idx].min() > 0.4 * 65535 and b[idx].min() > 0.4 * 65535
+    assert np.median(a) < 0.3 * 65535
+    assert not np.allclose(sc.true_transform(7), sc.true_transform(0), atol=0.5)  # the scene moved under them
+
+
+@pytest.mark.parametrize("level", ["dim", "bright"])
+def test_masters_calibrate_frames_to_the_truth(level, tmp_path):
+    scene = _scene(level, cosmic_rays=20)  # hits in the darks too: the kappa-sigma master drops them
+    m = _masters(tmp_path, scene, rule="kappa-sigma")
+    dark = load_master(m["dark"], "dark")
+    assert dark.layout.value == "bayer_rggb" and dark.exposure_s == pytest.approx(0.02)
+    true_dark = scene.sensor.true_dark(0.02)
+    one_dark_noise = np.std(calibration_frame(scene, "dark", 99).pixels / 65535 - true_dark)
+    not_hot = np.ones(true_dark.size, bool)
+    not_hot[scene.sensor.hot_index] = False
+    err = (dark.data - true_dark).ravel()[not_hot]
+    assert abs(err.mean()) < 0.05 * one_dark_noise and err.std() < 0.5 * one_dark_noise  # residual dark < noise
+    assert np.abs(err).max() < 8 * one_dark_noise  # no cosmic ray left in the master
+    cal = Calibration.load(CalibrationConfig(bias=m["bias"], dark=m["dark"]))
+    assert set(scene.sensor.hot_index) <= set(cal.hot_index) and cal.hot_index.size < 60
+    # A light frame against the same frame from a sensor without dark, bias or hot pixels (same photon noise).
+    clean = Scene(scene.cfg.model_copy(update={"sensor": SensorConfig(bayer="RGGB")})).frame(3)
+    light = scene.frame(3)
+    out = cal.apply(light)
+    assert out.pixel_format.layout.is_bayer and out.metadata["calibrated"]
+    resid = (out.pixels.astype(np.float64) - clean.pixels) / 65535
+    shot = np.sqrt(np.mean(clean.pixels) / 65535 / scene.cfg.photons_full)
+    dark_shot = np.sqrt(np.mean(true_dark - 0.02) / scene.cfg.photons_full)  # the light's own dark-current noise
+    assert abs(resid.mean()) < 0.05 * shot, (resid.mean(), shot)
+    robust = 1.4826 * np.median(np.abs(resid - np.median(resid)))  # the light's cosmic rays are not calibration's
+    assert robust < 1.2 * dark_shot, (robust, dark_shot)  # what is left is the light's own dark noise
+    pattern = true_dark.ravel()[not_hot] - true_dark.ravel()[not_hot].mean()
+
+    def slope(r):  # how much of the dark's pixel pattern is left in a frame
+        r = r.ravel()[not_hot]
+        return float(np.dot(r - r.mean(), pattern) / np.dot(pattern, pattern))
+
+    raw_resid = (light.pixels.astype(np.float64) - clean.pixels) / 65535
+    assert abs(slope(resid)) < 0.05 and slope(raw_resid) > 0.9  # residual dark << noise; uncalibrated: all there
+    assert raw_resid.mean() > 0.02
+    hot = np.abs(resid.ravel()[scene.sensor.hot_index])
+    assert np.median(hot) < 3 * np.hypot(shot, dark_shot)  # cosmetic correction: the hot pixels are gone
+
+
+def test_flat_field_is_flat_within_one_percent(tmp_path):
+    scene = _scene(vignetting=0.3, hot_pixels=0)
+    m = _masters(tmp_path, scene)
+    cal = Calibration.load(CalibrationConfig(bias=m["bias"], flat=m["flat"]))
+    lit = calibration_frame(scene, "flat", 500, exposure_s=0.001, level=0.4)  # a uniformly lit frame
+    for frame, flat_ok in ((cal.apply(lit), True), (lit, False)):
+        v = frame.pixels.astype(np.float64) / 65535 - (0 if flat_ok else 0.02)
+        for y in (0, 1):
+            for x in (0, 1):
+                site = v[y::2, x::2]
+                blocks = site[:112, :160].reshape(7, 16, 10, 16).mean(axis=(1, 3))
+                spread = blocks.max() / blocks.min() - 1
+                assert (spread < 0.01) == flat_ok, (flat_ok, spread)
+    rec = cal.record()
+    assert rec["flat"] == str(m["flat"]) and len(rec["flat_levels"]) == 4
+
+
+def test_a_dark_of_another_exposure_is_scaled_with_the_bias(tmp_path):
+    scene = _scene(exposure_s=0.01, hot_pixels=0)
+    m = _masters(tmp_path, scene, dark_exposure_s=0.04)
+    cal = Calibration.load(CalibrationConfig(bias=m["bias"], dark=m["dark"]))
+    clean = Scene(scene.cfg.model_copy(update={"sensor": SensorConfig(bayer="RGGB")})).frame(2)
+    out = cal.apply(scene.frame(2))
+    resid = (out.pixels.astype(np.float64) - clean.pixels) / 65535
+    shot = np.sqrt(np.mean(clean.pixels) / 65535 / scene.cfg.photons_full)
+    assert abs(resid.mean()) < 0.05 * shot
+    assert cal.record()["dark_scale"] == {"0.01": 0.25}
+    # Without a bias the dark cannot be scaled: the frame is refused, saying how to fix it.
+    no_bias = Calibration.load(CalibrationConfig(dark=m["dark"]))
+    refused = no_bias.apply(scene.frame(2))
+    assert "needs a master bias (--bias" in refused.metadata["calibration_error"]
+    assert no_bias.record()["frames_refused"] == 1
+
+
+def _lights(tmp: Path, scene: Scene, n: int, **kw) -> Path:
+    return _folder(tmp / "lights", [scene.frame(k) for k in range(n)], **kw)
+
+
+@pytest.mark.parametrize("case", ["size", "pattern", "binning"])
+def test_mismatched_masters_are_an_error_naming_both_files(case, tmp_path, capsys):
+    scene = _scene()
+    dark = _folder(tmp_path / "dark", [calibration_frame(scene, "dark", i) for i in range(3)],
+                   pattern="BGGR" if case == "pattern" else "RGGB", binning=2 if case == "binning" else 1)
+    assert cli_main(["master", "dark", str(dark), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    if case == "size":
+        other = _scene(w=352)
+        lights = _lights(tmp_path, other, 3)
+    else:
+        lights = _lights(tmp_path, scene, 3)
+    out = tmp_path / "o"
+    out.mkdir()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(lights), "-o", str(out / "r.fits"), "--dark", str(tmp_path / "dark.fits"), "-q"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "dark.fits" in err and "f000.fits" in err
+    assert {"size": "352x240", "pattern": "Bayer pattern", "binning": "binned 1x1"}[case] in err
+    assert not list(out.iterdir())  # nothing written
+    # Two masters that disagree: named both, at load.
+    bias = _folder(tmp_path / "bias", [calibration_frame(_scene(w=352), "bias", i) for i in range(3)])
+    assert cli_main(["master", "bias", str(bias), "-o", str(tmp_path / "bias.fits"), "-q"]) == 0
+    with pytest.raises(SystemExit):
+        cli_main(["stack", str(lights), "-o", str(out / "r.fits"), "--dark", str(tmp_path / "dark.fits"),
+                  "--bias", str(tmp_path / "bias.fits"), "-q"])
+    err = capsys.readouterr().err
+    assert "bias.fits" in err and "dark.fits" in err
+
+
+def test_a_master_from_mixed_frames_names_the_odd_file(tmp_path, capsys):
+    scene = _scene()
+    d = _folder(tmp_path / "dark", [calibration_frame(scene, "dark", i) for i in range(3)])
+    write_fits(d / "odd.fits", calibration_frame(_scene(w=352), "dark", 0))
+    with pytest.raises(SystemExit) as e:
+        cli_main(["master", "dark", str(d), "-o", str(tmp_path / "m.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "odd.fits" in err and "f000.fits" in err
+    assert not (tmp_path / "m.fits").exists()
+
+
+def test_stack_with_calibration_and_kappa_sigma_end_to_end(tmp_path, capsys):
+    scene = _scene(vignetting=0.25, trail_frames=(5,), w=480, h=360)
+    m = _masters(tmp_path, scene)
+    lights = _lights(tmp_path, scene, 16)
+    clean = Scene(scene.cfg.model_copy(update={"sensor": SensorConfig(bayer="RGGB")}))
+    clean_lights = _folder(tmp_path / "clean", [clean.frame(k) for k in range(16)])
+    truth = scene.tripod_truth()
+    r = {}
+    runs = (("plain", lights, []), ("clean", clean_lights, []),
+            ("cal", lights, ["--dark", str(m["dark"]), "--bias", str(m["bias"]), "--flat", str(m["flat"]),
+                             "--merge", "kappa-sigma"]))
+    for name, src, extra in runs:
+        out = tmp_path / f"{name}.fits"
+        assert cli_main(["stack", str(src), "-o", str(out), "--no-blur", "-q", *extra]) == 0
+        img = np.moveaxis(fits.getdata(out), 0, -1)
+        if name == "cal":  # the flat is normalised to 1 at its median: the result is that much darker
+            img = img / np.median(scene.sensor.true_flat())
+        d = (img - truth)[30:-30, 30:-30]
+        r[name] = 10 * np.log10(1 / np.mean(d * d))
+    # Bias, dark, hot pixels, vignetting and the trail gone: as good as the burst of a perfect sensor.
+    assert r["cal"] > r["clean"] - 0.3 and r["plain"] < r["clean"] - 2, r  # (the demosaic limits all three)
+    side = json.loads((tmp_path / "cal.json").read_text())
+    c = side["calibration"]
+    assert c["dark"] == str(m["dark"]) and c["flat"] == str(m["flat"]) and c["bias"] == str(m["bias"])
+    assert c["frames_calibrated"] == 16 and c["hot_pixels"] >= 40 and c["hot_pixels_corrected"] == 16 * c["hot_pixels"]
+    assert c["dark_scale"] == {"0.02": 1.0} and c["domain"] == "bayer mosaic"
+    assert side["merge"]["rule"] == "kappa-sigma" and side["merge"]["samples_rejected"] > 0
+    assert side["calibration_config"]["dark"] == str(m["dark"])
+    plain = json.loads((tmp_path / "plain.json").read_text())
+    assert plain["merge"] == {"rule": "mean"} and "calibration" not in plain
+
+
+def test_daemon_settings_take_a_calibration_section(tmp_path):
+    from sssi_capture.service.config import SettingsError, load_settings
+
+    scene = _scene()
+    m = _masters(tmp_path, scene, n=3)
+    cfg = tmp_path / "sssi.toml"
+    cfg.write_text(f'[stack]\nmerge = "winsorized"\n[calibration]\ndark = "{m["dark"]}"\nflat = "{m["flat"]}"\n')
+    p = load_settings(cfg).pipeline
+    assert p.calibration.dark == m["dark"] and p.calibration.flat == m["flat"] and p.stack.merge == "winsorized"
+    cfg.write_text(f'[calibration]\ndark = "{tmp_path / "none.fits"}"\n')
+    with pytest.raises(SettingsError, match="sssi master dark"):
+        load_settings(cfg)
+    cfg.write_text('[calibration]\ndarks = "x.fits"\n')
+    with pytest.raises(SettingsError, match="unknown setting 'calibration.darks'"):
+        load_settings(cfg)
