@@ -8,7 +8,8 @@ Prints one JSON object with two parts:
   sensor (bias, dark current, 40 hot pixels, vignetting, a trail), calibrated (bias, dark, flat,
   hot-pixel correction), registered and stacked, pipelined through ``TwoStage`` as the capture
   pipeline runs it; ms per frame for the mean and for kappa-sigma, demosaicked and Bayer-half.
-  Calibration alone (``Calibration.apply``) is timed too. Target: <= 50 ms per frame.
+  Calibration alone (``Calibration.apply``) is timed too, and the same frames uncalibrated with
+  the mean (what calibration adds). Target: <= 50 ms per frame, calibrated.
 * ``quality``: a 16-frame burst with a trail in one frame and 40 hot pixels against the same burst
   without them (same photon noise), PSNR against the noise-free tripod truth. Targets: kappa-sigma
   on the dirty burst within 0.3 dB of the clean burst's mean; kappa-sigma on the clean burst at
@@ -70,10 +71,12 @@ def speed(n_frames: int, repeats: int) -> dict:
             ts.append((time.perf_counter() - t0) * 1e3)
         out["calibrate_only_ms_median"] = round(float(np.median(ts)), 3)
         for bayer in ("demosaic", "half"):
-            for merge in ("mean", "kappa-sigma"):
+            for merge in ("uncalibrated", "mean", "kappa-sigma"):
                 rates = []
                 for _ in range(repeats):
-                    st = IncrementalStacker(StackConfig(bayer=bayer, merge=merge), calibration=Calibration.load(cal_cfg))
+                    # "uncalibrated": the same frames, mean, no calibration: what calibration adds
+                    st = IncrementalStacker(StackConfig(bayer=bayer, merge="mean" if merge == "uncalibrated" else merge),
+                                            calibration=None if merge == "uncalibrated" else Calibration.load(cal_cfg))
                     assert st.add(frames[0]).accepted
                     two = TwoStage(st)
                     t0 = time.perf_counter()
@@ -86,7 +89,8 @@ def speed(n_frames: int, repeats: int) -> dict:
                 out[f"pipelined_ms_per_frame_{bayer}_{merge}"] = round(float(np.median(rates)), 3)
                 out[f"finish_ms_{bayer}_{merge}"] = round(close_ms, 1)
     out["target_ms"] = 50.0
-    out["meets_target"] = all(v <= 50.0 for k, v in out.items() if k.startswith("pipelined_ms_per_frame"))
+    out["meets_target"] = all(v <= 50.0 for k, v in out.items()
+                              if k.startswith("pipelined_ms_per_frame") and "uncalibrated" not in k)
     return out
 
 

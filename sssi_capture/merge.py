@@ -106,32 +106,47 @@ class RejectingMerge:
         frames cover each pixel; where a frame does not reach, its sample is 0 and the smallest
         sample is not a real one, so low outliers are judged only where every frame reaches.
         ``unit`` is full scale in the samples (sets the smallest sigma: one 16-bit step)."""
+        tables = (_tables(max(self.frames, 1), self.k_high, 1), _tables(max(self.frames, 1), self.k_high, 0))
+        img = np.empty(total.shape, np.float32)
+        tally = np.zeros(4, np.int64)  # high, low, pixels with any, samples
+        rows = max(8, (1 << 18) // max(1, total[0].nbytes))  # strips: the temporaries stay in the cache
+        for y in range(0, total.shape[0], rows):
+            sl = slice(y, y + rows)
+            img[sl], t = self._strip(sl, total[sl], count[sl], np.float32(scale), np.float32(unit / 65535.0), tables)
+            tally += t
+        least = max(MIN_FRAMES, self.k_high + 4)
+        stats = {"rule": self.rule, "kappa": self.kappa, "max_high_rejected_per_pixel": self.k_high,
+                 "max_low_rejected_per_pixel": 1, "min_frames": least,
+                 "samples_rejected": int(tally[0] + tally[1]), "samples_rejected_high": int(tally[0]),
+                 "samples_rejected_low": int(tally[1]),
+                 "rejected_fraction": round(float(tally[0] + tally[1]) / max(float(tally[3]), 1.0), 6),
+                 "pixels_with_rejection": int(tally[2]),
+                 "pixels_not_judged": int(np.count_nonzero(count < least))}
+        return img, stats
+
+    def _strip(self, sl: slice, total: np.ndarray, count: np.ndarray, scale, floor, tables) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`result` on rows ``sl``: the merged rows and (high, low, pixels, samples) counts."""
+        colour = total.ndim == 3
         n = count.astype(np.float32)
         full = count == self.frames
-        if total.ndim == 3:
-            n, full = n[..., None], full[..., None]
-        lo = self.low.astype(np.float32)
-        lo_w = full.astype(np.float32)  # 1 where the smallest sample is a real one
-        his = [h.astype(np.float32) for h in self.high]
-        rest_n = n - self.k_high - lo_w
-        s_r = total - sum(his) - lo * lo_w
-        q_r = self.squares - sum(h * h for h in his) - lo * lo * lo_w
-        safe_n = np.maximum(rest_n, 2)
-        m_r = s_r / safe_n
-        var = np.maximum(q_r / safe_n - m_r * m_r, 0) * (safe_n / (safe_n - 1))
-        d_full, c_full = _tables(max(self.frames, 1), self.k_high, 1)
-        d_part, c_part = _tables(max(self.frames, 1), self.k_high, 0)
+        (d_full, c_full), (d_part, c_part) = tables
         idx = np.minimum(count, self.frames).astype(np.intp)
-        d = np.where(full, d_full[idx][..., None] if total.ndim == 3 else d_full[idx],
-                     d_part[idx][..., None] if total.ndim == 3 else d_part[idx])
-        c = np.where(full, c_full[idx][..., None] if total.ndim == 3 else c_full[idx],
-                     c_part[idx][..., None] if total.ndim == 3 else c_part[idx])
-        sigma = np.maximum(np.sqrt(var) / c, np.float32(unit / 65535.0))
+        d = np.where(full, d_full[idx], d_part[idx])
+        c = np.where(full, c_full[idx], c_part[idx])
+        if colour:
+            n, full, d, c = n[..., None], full[..., None], d[..., None], c[..., None]
+        lo = self.low[sl].astype(np.float32)
+        lo_w = full.astype(np.float32)  # 1 where the smallest sample is a real one
+        his = [h[sl].astype(np.float32) for h in self.high]
+        safe_n = np.maximum(n - self.k_high - lo_w, 2)
+        m_r = (total - sum(his) - lo * lo_w) / safe_n
+        q_r = self.squares[sl] - sum(h * h for h in his) - lo * lo * lo_w
+        var = np.maximum(q_r / safe_n - m_r * m_r, 0) * (safe_n / (safe_n - 1))
+        sigma = np.maximum(np.sqrt(var) / c, floor)
         mu = m_r - d * sigma
-        least = max(MIN_FRAMES, self.k_high + 4)
-        judged = n >= least
+        judged = n >= max(MIN_FRAMES, self.k_high + 4)
         upper, lower = mu + self.kappa * sigma, mu - self.kappa * sigma
-        kept_sum, kept_n = total.astype(np.float32, copy=True), np.broadcast_to(n, total.shape).copy()
+        kept_sum = total.astype(np.float32, copy=True)
         rejected_high = np.zeros(total.shape, np.float32)
         for h in his:
             r = judged & (h > upper)
@@ -139,23 +154,18 @@ class RejectingMerge:
             rejected_high += r
         r_lo = judged & full & (lo < lower)
         kept_sum -= lo * r_lo
-        rejected = rejected_high + r_lo
-        kept_n -= rejected
         if self.winsorize:
             kept_sum += rejected_high * upper + r_lo * lower
             kept_n = np.broadcast_to(n, total.shape)
-        img = np.zeros(total.shape, np.float32)
-        np.divide(kept_sum, kept_n, out=img, where=kept_n > 0)
-        img *= np.float32(scale)
-        samples = float(n.sum()) if total.ndim == 2 else float(count.sum()) * total.shape[2]
-        stats = {"rule": self.rule, "kappa": self.kappa, "max_high_rejected_per_pixel": self.k_high,
-                 "max_low_rejected_per_pixel": 1, "min_frames": least,
-                 "samples_rejected": int(rejected.sum()), "samples_rejected_high": int(rejected_high.sum()),
-                 "samples_rejected_low": int(r_lo.sum()),
-                 "rejected_fraction": round(float(rejected.sum()) / max(samples, 1.0), 6),
-                 "pixels_with_rejection": int(np.count_nonzero(rejected.reshape(count.shape + (-1,)).any(axis=-1))),
-                 "pixels_not_judged": int(np.count_nonzero(count < least))}
-        return img, stats
+        else:
+            kept_n = n - rejected_high - r_lo
+        out = np.zeros(total.shape, np.float32)
+        np.divide(kept_sum, kept_n, out=out, where=kept_n > 0)
+        out *= scale
+        rejected = rejected_high + r_lo
+        any_px = rejected.reshape(count.shape + (-1,)).any(axis=-1)
+        samples = int(count.sum()) * (total.shape[2] if colour else 1)
+        return out, np.array([int(rejected_high.sum()), int(r_lo.sum()), int(np.count_nonzero(any_px)), samples])
 
 
 def make_merge(rule: str, shape: tuple[int, ...], dtype, kappa: float = 3.0, high: int = HIGH) -> RejectingMerge | None:
