@@ -42,6 +42,7 @@ def _folder(d: Path, frames, **kw) -> Path:
 
 
 def _masters(tmp: Path, scene: Scene, dark_exposure_s=None, rule="median", n=16) -> dict[str, Path]:
+    tmp.mkdir(parents=True, exist_ok=True)
     """bias, dark and flat masters through `sssi master`, from the scene's sensor."""
     out = {}
     _folder(tmp / "bias", [calibration_frame(scene, "bias", i) for i in range(n)])
@@ -233,3 +234,31 @@ def test_daemon_settings_take_a_calibration_section(tmp_path):
     cfg.write_text('[calibration]\ndarks = "x.fits"\n')
     with pytest.raises(SettingsError, match="unknown setting 'calibration.darks'"):
         load_settings(cfg)
+
+
+@pytest.mark.slow
+def test_a_real_daemon_calibrates_and_rejects_from_its_toml(tmp_path):
+    from daemon_util import running_daemon
+
+    from sssi_capture.service.client import DaemonError
+
+    sim = dict(width=320, height=240, color=True, bit_depth=16, exposure_s=0.02, interval_s=0.04, seed=4,
+               sensor={**SENSOR, "trail_frames": [3]})
+    scene = Scene(SimConfig(**sim))
+    m = _masters(tmp_path, scene, n=5)
+    cfg = {"fake": {"sim": sim, "realtime": False}, "stack": {"merge": "kappa-sigma"},
+           "calibration": {"dark": str(m["dark"]), "bias": str(m["bias"]), "flat": str(m["flat"])}}
+    with running_daemon(tmp_path / "d", cfg) as (proc, ready, c):
+        res = c.expose(n_frames=12, name="cal", blur_fill="off")
+        s = res["summary"]
+        assert s["frames_accepted"] == 12 and s["calibration"]["frames_calibrated"] == 12
+        assert s["calibration"]["dark"] == str(m["dark"]) and s["calibration"]["hot_pixels"] >= 40
+        assert s["merge"]["rule"] == "kappa-sigma" and s["merge"]["samples_rejected_high"] > 0
+    # Masters that do not fit each other: the exposure is refused naming both, the daemon goes on.
+    other = _masters(tmp_path / "small", _scene(w=160, h=120), n=3)
+    cfg["calibration"]["bias"] = str(other["bias"])
+    with running_daemon(tmp_path / "e", cfg) as (proc, ready, c):
+        with pytest.raises(DaemonError) as e:
+            c.expose(n_frames=3, name="bad", blur_fill="off")
+        assert e.value.code == "bad_calibration" and "bias.fits" in e.value.message and "dark.fits" in e.value.message
+        assert c.call("ping")["pong"]
