@@ -401,6 +401,8 @@ class Calibration:
             inv = self._inv_flat if self._inv_flat is not None else np.float32(1.0)
             a = (np.float32(65535.0 / full_scale) * inv) * np.ones(self.shape, np.float32)
             b = (np.float32(65535.0) * np.asarray(sub, np.float32) * inv - np.float32(0.5)) * np.ones(self.shape, np.float32)
+            if len(self._coeffs) >= 4:  # frames of many exposures: two frame-sized arrays each, so bounded
+                self._coeffs.pop(next(iter(self._coeffs)))
             hit = self._coeffs[key] = (a, b, scale)
             if scale is not None:
                 self.dark_scales[f"{exposure_s:g}"] = round(scale, 6)
