@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -393,14 +394,14 @@ class Calibration:
         return self.bias.data + (self.dark.data - self.bias.data) * np.float32(scale), scale
 
     def _coefficients(self, exposure_s: float, full_scale: float) -> tuple[np.ndarray, np.ndarray]:
-        """``out = pixels * a - b`` gives the calibrated frame in 16-bit units, rounded (b holds the 0.5)."""
+        """``out = pixels * a - b``, rounded and saturated, is the calibrated frame in 16-bit units."""
         key = (round(exposure_s, 9), full_scale)
         hit = self._coeffs.get(key)
         if hit is None:
             sub, scale = self._dark_for(exposure_s)
             inv = self._inv_flat if self._inv_flat is not None else np.float32(1.0)
             a = (np.float32(65535.0 / full_scale) * inv) * np.ones(self.shape, np.float32)
-            b = (np.float32(65535.0) * np.asarray(sub, np.float32) * inv - np.float32(0.5)) * np.ones(self.shape, np.float32)
+            b = (np.float32(65535.0) * np.asarray(sub, np.float32) * inv) * np.ones(self.shape, np.float32)
             if len(self._coeffs) >= 4:  # frames of many exposures: two frame-sized arrays each, so bounded
                 self._coeffs.pop(next(iter(self._coeffs)))
             hit = self._coeffs[key] = (a, b, scale)
@@ -423,10 +424,8 @@ class Calibration:
         if why is not None:
             self.frames_refused += 1
             return frame.replace(metadata={**frame.metadata, "calibration_error": why})
-        v = np.multiply(frame.pixels, a, dtype=np.float32)
-        np.subtract(v, b, out=v)
-        np.clip(v, 0, 65535, out=v)
-        out = v.astype(np.uint16)
+        # Two OpenCV passes, the second rounding and saturating to 0..65535 (half the time of numpy's four)
+        out = cv2.subtract(cv2.multiply(frame.pixels, a, dtype=cv2.CV_32F), b, dtype=cv2.CV_16U)
         if self.hot_index.size:
             flat = out.reshape(-1)
             flat[self.hot_index] = np.median(flat[self._hot_neighbours], axis=1).astype(np.uint16)
