@@ -262,3 +262,29 @@ def test_a_real_daemon_calibrates_and_rejects_from_its_toml(tmp_path):
             c.expose(n_frames=3, name="bad", blur_fill="off")
         assert e.value.code == "bad_calibration" and "bias.fits" in e.value.message and "dark.fits" in e.value.message
         assert c.call("ping")["pong"]
+
+
+def test_rgb_frames_from_16_bit_pngs_are_calibrated_per_colour_plane(tmp_path):
+    import cv2
+
+    scene = _scene(bayer=None, vignetting=0.2, hot_pixels=20)
+    for kind, n in (("bias", 5), ("dark", 8), ("flat", 8)):
+        d = tmp_path / kind
+        d.mkdir()
+        for i in range(n):
+            f = calibration_frame(scene, kind, i, exposure_s=0.001 if kind == "flat" else None)
+            cv2.imwrite(str(d / f"{i:02d}.png"), cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR))
+        extra = ["--bias", str(tmp_path / "bias.fits")] if kind == "flat" else []
+        assert cli_main(["master", kind, str(d), "-o", str(tmp_path / f"{kind}.fits"), "-q", *extra]) == 0
+    cal = Calibration.load(CalibrationConfig(bias=tmp_path / "bias.fits", dark=tmp_path / "dark.fits",
+                                             flat=tmp_path / "flat.fits"))
+    assert cal.record()["domain"] == "rgb" and len(cal.flat_levels) == 3
+    # PNG carries no exposure: the dark is applied as it is, and said so (no scale)
+    lit = calibration_frame(scene, "flat", 77, exposure_s=0.02, level=0.4)
+    out = cal.apply(lit.replace(pixels=lit.pixels.copy()))
+    v = out.pixels.astype(np.float64) / 65535
+    blocks = v[:224, :320].reshape(7, 32, 10, 32, 3).mean(axis=(1, 3))
+    assert (blocks.max(axis=(0, 1)) / blocks.min(axis=(0, 1)) - 1).max() < 0.01  # flat per colour within 1 %
+    assert cal.record()["dark_exposure_s"] is None and cal.record()["dark_scale"] == {}
+    hot = np.unravel_index(scene.sensor.hot_index, v.shape[:2])
+    assert np.abs(v[hot] - np.median(v, axis=(0, 1))).max() < 0.05  # hot pixels corrected in every plane
