@@ -322,11 +322,23 @@ class Calibration:
         self.shape = ref.data.shape
         self.layout = next((m.layout for m in masters if m.layout.is_bayer or m.layout == Layout.RGB), ref.layout)
         self.binning = next((m.binning for m in masters if m.binning), None)
+        self.hot_pixels, self.hot_sigma = hot_pixels, hot_sigma
+        self._derive(self.layout)
+        self._coeffs: dict[tuple[float, float], tuple[np.ndarray, np.ndarray, float | None]] = {}
+        self.frames_calibrated = 0
+        self.frames_refused = 0
+        self.dark_scales: dict[str, float] = {}
+
+    def _derive(self, layout: Layout) -> None:
+        """The normalised flat and the hot-pixel map, for frames of ``layout`` (per Bayer site when
+        it is a mosaic: a master from a TIFF cannot say it is one, so the first Bayer frame says)."""
+        flat, dark, bias = self.flat, self.dark, self.bias
+        self.layout = layout
         self._inv_flat = None
         self.flat_levels: list[float] = []
         if flat is not None:
             f = flat.data.astype(np.float32, copy=True)
-            for site in _sites(self.layout, f.shape):
+            for site in _sites(layout, f.shape):
                 med = float(np.median(f[site]))
                 if med <= 0:
                     raise CalibrationError(f"{flat.path}: the flat has no light at one colour site (median {med:.3g})")
@@ -336,20 +348,17 @@ class Calibration:
             self._inv_flat = 1.0 / np.maximum(f, 0.05)  # dust-dead pixels: bounded gain, not infinity
         self.hot_index = np.zeros(0, np.intp)
         self._hot_neighbours = None
-        if dark is not None and hot_pixels:
+        if dark is not None and self.hot_pixels:
             current = dark.data - (bias.data if bias is not None else 0)
             hot = np.zeros(current.shape, bool)
-            for site in _sites(self.layout, current.shape):
+            for site in _sites(layout, current.shape):
                 v = current[site]
                 med = float(np.median(v))
                 mad = float(np.median(np.abs(v - med))) * 1.4826
-                hot[site] = v > med + hot_sigma * max(mad, 1.0 / 65535)
+                hot[site] = v > med + self.hot_sigma * max(mad, 1.0 / 65535)
             self.hot_index = np.flatnonzero(hot)
-            self._hot_neighbours = _neighbours(self.hot_index, current.shape, 2 if self.layout.is_bayer else 1)
-        self._coeffs: dict[tuple[float, float], tuple[np.ndarray, np.ndarray, float | None]] = {}
-        self.frames_calibrated = 0
-        self.frames_refused = 0
-        self.dark_scales: dict[str, float] = {}
+            self._hot_neighbours = _neighbours(self.hot_index, current.shape, 2 if layout.is_bayer else 1)
+        self._coeffs = {}
 
     @classmethod
     def load(cls, cfg: CalibrationConfig) -> "Calibration":
@@ -414,6 +423,8 @@ class Calibration:
         ``metadata["calibration_error"]`` saying why it cannot be (the stacker refuses it)."""
         what = str(frame.metadata.get("file") or f"frame {frame.seq}")
         why = self.mismatch(frame.pixels.shape, frame.pixel_format.layout, what)
+        if why is None and frame.pixel_format.layout.is_bayer and not self.layout.is_bayer:
+            self._derive(frame.pixel_format.layout)  # masters that could not say they are a mosaic
         if why is None and frame.encoding != Encoding.LINEAR:
             why = f"{what} is display-encoded (sRGB): calibration needs linear frames (RAW, FITS, 16-bit, Mono16/Bayer16)"
         if why is None:

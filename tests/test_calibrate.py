@@ -288,3 +288,23 @@ def test_rgb_frames_from_16_bit_pngs_are_calibrated_per_colour_plane(tmp_path):
     assert cal.record()["dark_exposure_s"] is None and cal.record()["dark_scale"] == {}
     hot = np.unravel_index(scene.sensor.hot_index, v.shape[:2])
     assert np.abs(v[hot] - np.median(v, axis=(0, 1))).max() < 0.05  # hot pixels corrected in every plane
+
+
+def test_masters_that_cannot_say_they_are_a_mosaic_take_the_frames_pattern(tmp_path):
+    import cv2
+
+    scene = _scene(vignetting=0.2)
+    for kind in ("bias", "dark", "flat"):
+        d = tmp_path / kind
+        d.mkdir()
+        for i in range(5):  # 16-bit PNGs: no BAYERPAT
+            cv2.imwrite(str(d / f"{i:02d}.png"), calibration_frame(scene, kind, i, exposure_s=0.001 if kind == "flat" else None).pixels)
+        extra = ["--bias", str(tmp_path / "bias.fits")] if kind == "flat" else []
+        assert cli_main(["master", kind, str(d), "-o", str(tmp_path / f"{kind}.fits"), "-q", *extra]) == 0
+    cal = Calibration.load(CalibrationConfig(**{k: tmp_path / f"{k}.fits" for k in ("bias", "dark", "flat")}))
+    assert cal.record()["domain"] == "mono" and len(cal.flat_levels) == 1
+    out = cal.apply(scene.frame(1))
+    assert out.metadata["calibrated"] and out.pixel_format.layout.value == "bayer_rggb"
+    rec = cal.record()
+    assert rec["domain"] == "bayer mosaic" and len(rec["flat_levels"]) == 4  # per Bayer site, from the frame
+    assert set(scene.sensor.hot_index) <= set(cal.hot_index)
