@@ -195,7 +195,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(str(e))
     except ValidationError as e:
         _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames", "calibration.dark": "--dark",
-                         "calibration.bias": "--bias", "calibration.flat": "--flat"}))
+                         "calibration.bias": "--bias", "calibration.flat": "--flat",
+                         "merge_kappa": "--kappa"}))
     except CameraError as e:
         _die(str(e))
     except Exception as e:  # a bug while opening the input: one line naming the stage
