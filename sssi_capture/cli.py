@@ -240,6 +240,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
           + f"; blur fill {fill.get('mode')}" + (" (applied)" if fill.get("applied") else
                                                  " (not applied: " + fill["why"] + ")" if fill.get("why") else ""),
           file=sys.stderr)
+    _say_calibration_and_merge(s)
     if outcome.stop_reason == StopReason.INTERRUPTED:
         print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
               file=sys.stderr)
@@ -252,6 +253,22 @@ def cmd_stack(a: argparse.Namespace) -> int:
         return 1
     print(outcome.paths[fmt])
     return 0
+
+
+def _say_calibration_and_merge(s: dict) -> None:
+    """One line each on stderr for calibration and outlier rejection, when they ran."""
+    c = s.get("calibration")
+    if c:
+        scale = ", dark scaled " + ", ".join(f"{v:g}" for v in c["dark_scale"].values()) if c.get("dark_scale") and \
+            any(v != 1.0 for v in c["dark_scale"].values()) else ""
+        print(f"sssi: calibrated {c['frames_calibrated']} frames ({', '.join(k for k in ('bias', 'dark', 'flat') if c[k])}"
+              f"{scale}; {c['hot_pixels']} hot pixels corrected)"
+              + (f"; {c['frames_refused']} refused" if c["frames_refused"] else ""), file=sys.stderr)
+    m = s.get("merge") or {}
+    if m.get("rule", "mean") != "mean":
+        print(f"sssi: {m['rule']}: {m['samples_rejected']} samples rejected ({m['rejected_fraction']:.2%})"
+              + (f"; {m['pixels_not_judged']} pixels seen by fewer than {m['min_frames']} frames keep the mean"
+                 if m["pixels_not_judged"] else ""), file=sys.stderr)
 
 
 # --------------------------------------------------------------------------- master

@@ -208,6 +208,8 @@ def test_stack_with_calibration_and_kappa_sigma_end_to_end(tmp_path, capsys):
         r[name] = 10 * np.log10(1 / np.mean(d * d))
     # Bias, dark, hot pixels, vignetting and the trail gone: as good as the burst of a perfect sensor.
     assert r["cal"] > r["clean"] - 0.3 and r["plain"] < r["clean"] - 2, r  # (the demosaic limits all three)
+    err = capsys.readouterr().err
+    assert "sssi: calibrated 16 frames (bias, dark, flat;" in err and "sssi: kappa-sigma: " in err
     side = json.loads((tmp_path / "cal.json").read_text())
     c = side["calibration"]
     assert c["dark"] == str(m["dark"]) and c["flat"] == str(m["flat"]) and c["bias"] == str(m["bias"])
