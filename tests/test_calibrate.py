@@ -310,3 +310,23 @@ def test_masters_that_cannot_say_they_are_a_mosaic_take_the_frames_pattern(tmp_p
     rec = cal.record()
     assert rec["domain"] == "bayer mosaic" and len(rec["flat_levels"]) == 4  # per Bayer site, from the frame
     assert set(scene.sensor.hot_index) <= set(cal.hot_index)
+
+
+def test_masters_from_raw_files_in_the_domain_libraw_gives(tmp_path):
+    pytest.importorskip("pidng")
+    from dng import dng_bytes, mosaic_rggb
+
+    rng = np.random.default_rng(1)
+    d = tmp_path / "dark"
+    d.mkdir()
+    for i in range(4):
+        rgb = np.clip(0.05 + 0.01 * rng.standard_normal((64, 96, 3)), 0, 1)
+        (d / f"d{i}.dng").write_bytes(dng_bytes(mosaic_rggb(rgb)))
+    assert cli_main(["master", "dark", str(d), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    m = load_master(tmp_path / "dark.fits", "dark")
+    assert m.data.shape == (32, 48, 3) and m.layout.value == "rgb"  # half-size RGB, as `stack` decodes RAW
+    cal = Calibration.load(CalibrationConfig(dark=tmp_path / "dark.fits"))
+    cal.check_file(d / "d0.dng")  # a light of the same camera fits
+    (tmp_path / "big.dng").write_bytes(dng_bytes(mosaic_rggb(np.full((80, 96, 3), 0.3))))
+    with pytest.raises(ValueError, match=r"big\.dng is 48x40x3 but .*dark\.fits is 48x32x3"):
+        cal.check_file(tmp_path / "big.dng")
