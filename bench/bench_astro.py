@@ -75,8 +75,9 @@ def speed(n_frames: int, repeats: int) -> dict:
                 rates = []
                 for _ in range(repeats):
                     # "uncalibrated": the same frames, mean, no calibration: what calibration adds
-                    st = IncrementalStacker(StackConfig(bayer=bayer, merge="mean" if merge == "uncalibrated" else merge),
-                                            calibration=None if merge == "uncalibrated" else Calibration.load(cal_cfg))
+                    plain = merge == "uncalibrated"
+                    st = IncrementalStacker(StackConfig(bayer=bayer, merge="mean" if plain else merge),
+                                            calibration=None if plain else Calibration.load(cal_cfg))
                     assert st.add(frames[0]).accepted
                     two = TwoStage(st)
                     t0 = time.perf_counter()

@@ -40,9 +40,11 @@ class CalibrationConfig(BaseModel):
 
     bias: Path | None = Field(None, description="master bias (FITS/TIFF/PNG), subtracted when there is no dark")
     dark: Path | None = Field(None, description="master dark; scaled by exposure when the frames' differs (needs bias)")
-    flat: Path | None = Field(None, description="master flat (bias- or dark-subtracted); normalised per colour, divided")
+    flat: Path | None = Field(None, description="master flat (bias- or dark-subtracted); normalised per colour, "
+                              "divided")
     hot_pixels: bool = Field(True, description="replace the dark's hot pixels by their same-colour neighbours")
-    hot_sigma: float = Field(8.0, ge=3, le=1000, description="hot: dark current this many robust sigma above the median")
+    hot_sigma: float = Field(8.0, ge=3, le=1000, description="hot: dark current this many robust sigma above the "
+                             "median")
 
     @model_validator(mode="after")
     def _files_exist(self) -> "CalibrationConfig":
@@ -377,7 +379,8 @@ class Calibration:
         except CalibrationError as e:
             return str(e)
         if layout == Layout.RGB and self.layout.is_bayer:
-            return f"{what} is RGB but {self._master_name()} is a Bayer mosaic: take masters the way the frames are read"
+            return (f"{what} is RGB but {self._master_name()} is a Bayer mosaic: take masters the way the frames "
+                    "are read")
         return None
 
     def check_file(self, path: str | Path, raw_half_size: bool = True) -> None:
@@ -426,7 +429,8 @@ class Calibration:
         if why is None and frame.pixel_format.layout.is_bayer and not self.layout.is_bayer:
             self._derive(frame.pixel_format.layout)  # masters that could not say they are a mosaic
         if why is None and frame.encoding != Encoding.LINEAR:
-            why = f"{what} is display-encoded (sRGB): calibration needs linear frames (RAW, FITS, 16-bit, Mono16/Bayer16)"
+            why = (f"{what} is display-encoded (sRGB): calibration needs linear frames (RAW, FITS, 16-bit, "
+                   "Mono16/Bayer16)")
         if why is None:
             try:
                 a, b = self._coefficients(frame.exposure_s, frame.pixel_format.full_scale)

@@ -259,9 +259,10 @@ def _say_calibration_and_merge(s: dict) -> None:
     """One line each on stderr for calibration and outlier rejection, when they ran."""
     c = s.get("calibration")
     if c:
-        scale = ", dark scaled " + ", ".join(f"{v:g}" for v in c["dark_scale"].values()) if c.get("dark_scale") and \
-            any(v != 1.0 for v in c["dark_scale"].values()) else ""
-        print(f"sssi: calibrated {c['frames_calibrated']} frames ({', '.join(k for k in ('bias', 'dark', 'flat') if c[k])}"
+        scales = [v for v in (c.get("dark_scale") or {}).values() if v != 1.0]
+        scale = ", dark scaled x" + ", ".join(f"{v:g}" for v in scales) if scales else ""
+        used = ", ".join(k for k in ("bias", "dark", "flat") if c[k])
+        print(f"sssi: calibrated {c['frames_calibrated']} frames ({used}"
               f"{scale}; {c['hot_pixels']} hot pixels corrected)"
               + (f"; {c['frames_refused']} refused" if c["frames_refused"] else ""), file=sys.stderr)
     m = s.get("merge") or {}

@@ -124,7 +124,8 @@ class RejectingMerge:
                  "pixels_not_judged": int(np.count_nonzero(count < least))}
         return img, stats
 
-    def _strip(self, sl: slice, total: np.ndarray, count: np.ndarray, scale, floor, tables) -> tuple[np.ndarray, np.ndarray]:
+    def _strip(self, sl: slice, total: np.ndarray, count: np.ndarray, scale, floor,
+               tables) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`result` on rows ``sl``: the merged rows and (high, low, pixels, samples) counts."""
         colour = total.ndim == 3
         n = count.astype(np.float32)

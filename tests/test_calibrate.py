@@ -300,7 +300,8 @@ def test_masters_that_cannot_say_they_are_a_mosaic_take_the_frames_pattern(tmp_p
         d = tmp_path / kind
         d.mkdir()
         for i in range(5):  # 16-bit PNGs: no BAYERPAT
-            cv2.imwrite(str(d / f"{i:02d}.png"), calibration_frame(scene, kind, i, exposure_s=0.001 if kind == "flat" else None).pixels)
+            f = calibration_frame(scene, kind, i, exposure_s=0.001 if kind == "flat" else None)
+            cv2.imwrite(str(d / f"{i:02d}.png"), f.pixels)
         extra = ["--bias", str(tmp_path / "bias.fits")] if kind == "flat" else []
         assert cli_main(["master", kind, str(d), "-o", str(tmp_path / f"{kind}.fits"), "-q", *extra]) == 0
     cal = Calibration.load(CalibrationConfig(**{k: tmp_path / f"{k}.fits" for k in ("bias", "dark", "flat")}))

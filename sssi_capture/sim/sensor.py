@@ -55,7 +55,8 @@ class Sensor:
         self.photons_full, self.read_noise_e = photons_full, read_noise_e
         rng = np.random.default_rng(cfg.seed + 1000)
         # Pixel-to-pixel dark non-uniformity (fixed pattern), mean 1.
-        self._dark_pattern = np.clip(1 + cfg.dark_spread * rng.standard_normal((height, width)), 0, None).astype(np.float32)
+        spread = cfg.dark_spread * rng.standard_normal((height, width))
+        self._dark_pattern = np.clip(1 + spread, 0, None).astype(np.float32)
         idx = rng.choice(width * height, size=min(cfg.hot_pixels, width * height), replace=False)
         self.hot_index = np.sort(idx)
         self._hot_rate = rng.uniform(0.5, 1.0, idx.size).astype(np.float32) * cfg.hot_e_per_s
