@@ -36,6 +36,7 @@ from .output import atomic_write_bytes, encode_preview, safe_output_base, write_
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 from .subject import KeepSubject
+from .calibrate import CalibrationConfig, calibration_for
 
 Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
@@ -80,6 +81,7 @@ class PipelineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     stack: StackConfig = Field(default_factory=StackConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
     ring_capacity: int = Field(32, ge=1, le=4096, description="frames the ring buffer holds")
     ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
@@ -280,7 +282,8 @@ class Exposure:
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
         stack_cfg = self.cfg.stack if request.align_to is None else \
             self.cfg.stack.model_copy(update={"align_to": request.align_to.strip()})
-        self.stacker = IncrementalStacker(stack_cfg, observer=self.blur)
+        self.stacker = IncrementalStacker(stack_cfg, observer=self.blur,
+                                          calibration=calibration_for(self.cfg.calibration))
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
         self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)
@@ -481,7 +484,8 @@ class Exposure:
         if self.keeper:
             self.keeper.close(self.driver)
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
-                                                                     and self.frames_seen < self.expected)
+                                                                     and self.frames_seen < self.expected
+                                                                     and not self.driver.stats.source_ended)
         self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
                               "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()
@@ -506,6 +510,7 @@ class Exposure:
             "version": __version__,
             "request": self.req.model_dump(),
             "stack_config": self.stacker.config.model_dump(),
+            "calibration_config": self.cfg.calibration.model_dump(mode="json"),
             "output": {"scale": "gain x mean of accepted frames, in one input frame's linear scale (1.0 = full scale)",
                        "viewpoint": f"reference frame seq {result.reference_seq}", "bits": self.req.bits,
                        "shape": list(image.shape)},
