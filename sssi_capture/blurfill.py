@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import faults
+from . import faults, trajectory
 from .frames import AlignedFrame, StackResult
 
 
@@ -49,6 +49,11 @@ class BlurConfig(BaseModel):
     fb_tolerance_px: float = Field(1.5, gt=0, description="auto: forward-backward disagreement still trusted")
     flow_short_side: int = Field(540, ge=64, description="auto: flow resolution (short side of the image)")
     max_tile_px: int = Field(1536, ge=32, description="auto: moving regions larger than this are done in tiles")
+    trajectory: str = Field("auto", pattern="^(linear|auto)$",
+                            description="auto: in-betweens along arcs where a region turns (a fitted rotation, "
+                            "see trajectory.py), straight lines elsewhere; linear: straight lines everywhere")
+    min_turn_deg: float = Field(5.0, gt=0, description="auto trajectory: a smaller turn per gap stays straight "
+                                "(the chord is then within cos(turn/2) of the arc)")
 
 
 class BlurFill(Protocol):
@@ -245,6 +250,8 @@ class AutoBlurFill:
         self._dis_detect = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sssi-blurtile")
+        self._turns: list[tuple[np.ndarray, float]] = []  # this gap's fitted turns: centre (full px), extent
+        self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -334,6 +341,7 @@ class AutoBlurFill:
             cv2.rectangle(self._mask_small, (x0, y0), (x1 - 1, y1 - 1), 1.0, -1)
         H, W = a.image.shape[:2]
         regions = []
+        self._turns, self._last_turns = [], self._turns
         for x0, y0, x1, y1 in boxes:
             box = (max(0, y0 * f - 8), min(H, y1 * f + 8), max(0, x0 * f - 8), min(W, x1 * f + 8))
             try:
@@ -367,6 +375,9 @@ class AutoBlurFill:
         mag_a = np.hypot(fa[..., 0], fa[..., 1])
         mag_b = np.hypot(fb[..., 0], fb[..., 1])
         max_motion = float(max(mag_a.max(), mag_b.max())) * ff
+        turn = None
+        if cfg.trajectory == "auto":
+            turn = self._fit_turn(sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2)
         # Candidates for the motion field at time tau: every pixel of A (moving +tau*v) and of B.
         xx, yy = grid_s[..., 0].ravel(), grid_s[..., 1].ravel()
         px, py = np.concatenate([xx, xx]), np.concatenate([yy, yy])
@@ -397,6 +408,8 @@ class AutoBlurFill:
                  for (c0, c1, c2, c3), (r0, r1, r2, r3) in tiles]  # output pixel -> position in the read box
         cross = np.zeros((hs, ws, 2), np.float32)  # weights of the cross-fade fallback, applied once
         fallback = 0.0
+        if turn is not None:
+            rot, mem_a, mem_b = turn
         for tau in map(float, taus):
             v = self._motion_at(px, py, vx, vy, along, tau, hs, ws)
             # Trust: does each frame's own flow agree with the projected motion where we sample it?
@@ -413,10 +426,26 @@ class AutoBlurFill:
             den = wa + wb + 1e-6
             # Per pixel: A sampled back along the motion, B forward, and (where the flow can't be
             # trusted) the plain cross-fade, blended softly so there are no seams.
-            fields = np.dstack([v[..., 0] * ff, v[..., 1] * ff, wt * rel * wa / den, wt * rel * wb / den]).astype(np.float32)
-            cross[..., 0] += wt * (1 - rel) * (1 - tau)
-            cross[..., 1] += wt * (1 - rel) * tau
-            fallback += float(np.mean(rel < 0.5))
+            if turn is None:
+                fields = np.dstack([v[..., 0] * ff, v[..., 1] * ff, wt * rel * wa / den, wt * rel * wb / den]).astype(np.float32)
+                cross[..., 0] += wt * (1 - rel) * (1 - tau)
+                cross[..., 1] += wt * (1 - rel) * tau
+                fallback += float(np.mean(rel < 0.5))
+            else:
+                # On the turning body the point at x came from A along the arc and goes on to B
+                # along it; elsewhere the straight-line motion as above, blended by membership.
+                ra, rb = rot.points_at(grid_s, -tau), rot.points_at(grid_s, 1 - tau)
+                m = np.maximum(cv2.remap(mem_a, ra, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                               cv2.remap(mem_b, rb, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+                m3, k = m[..., None], 1 - m
+                d_a = (grid_s - (m3 * ra + (1 - m3) * pa)) * ff
+                d_b = ((m3 * rb + (1 - m3) * pb) - grid_s) * ff
+                fields = (np.ascontiguousarray(np.dstack([d_a, d_b]), np.float32),
+                          np.dstack([wt * (m * (1 - tau) + k * rel * wa / den),
+                                     wt * (m * tau + k * rel * wb / den)]).astype(np.float32))
+                cross[..., 0] += wt * k * (1 - rel) * (1 - tau)
+                cross[..., 1] += wt * k * (1 - rel) * tau
+                fallback += float(np.mean(k * (rel < 0.5) > 0.5))
             if len(tiles) > 1:  # tiles write disjoint parts of the correction: safe in parallel
                 list(self._pool.map(lambda t: self._render_tile(a, b, box, t[0][0], t[0][1], t[1], ff, fields, tau),
                                     zip(tiles, grids)))
@@ -435,23 +464,57 @@ class AutoBlurFill:
             self._correction[c0:c1, c2:c3] += ia * ka + ib * kb
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
-        return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
-                "tiles": len(tiles), "fallback_fraction": round(fallback / len(taus), 4)}
+        out = {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
+               "tiles": len(tiles), "fallback_fraction": round(fallback / len(taus), 4),
+               "trajectory": "linear" if turn is None else "rotation"}
+        if turn is not None:
+            c = trajectory.to_full(rot, box, (hs, ws))
+            out["rotation"] = {"centre_xy_px": [round(float(c[0]), 2), round(float(c[1]), 2)],
+                               "turn_deg": round(math.degrees(rot.angle_rad), 3), "frames_fitted": rot.frames,
+                               "inlier_share": round(rot.inlier_share, 3), "rms_px": round(rot.rms_px * ff, 3)}
+        return out
+
+    def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):
+        """A rotation fitted to the region's flow, with the masks of the pixels that follow it, or
+        None (straight lines then). A centre that the previous gap also found (three frames on one
+        axis) is averaged with it, and marks the fit as three-frame."""
+        cfg = self.cfg
+        hs, ws = sa.shape
+        rot = trajectory.fit_rotation(fa, fb, ca, cb, cfg.background_px / ff, math.sqrt(tol2), cfg.min_turn_deg)
+        if rot is None:
+            return None
+        c_full = trajectory.to_full(rot, box, (hs, ws))
+        extent = min(box[1] - box[0], box[3] - box[2])
+        for c_prev, _ in self._last_turns:
+            if np.hypot(*(c_prev - c_full)) <= max(4.0, 0.05 * extent):
+                c_full = 0.5 * (c_full + c_prev)
+                rot.centre, rot.frames = trajectory.from_full(c_full, box, (hs, ws)), 3
+                break
+        self._turns.append((c_full, extent))
+        mem_a, mem_b = trajectory.membership(sa, sb, fa, fb, rot, grid_s)
+        return rot, mem_a, mem_b
 
     def _render_tile(self, a, b, box, core, read, grid, ff, fields, tau) -> None:
         """One in-between's contribution inside one tile, at full resolution. The frames are
         sampled in their stored form (uint16 linear) and the 1/unit scale rides on the weights."""
         c0, c1, c2, c3 = core
         r0, r1, r2, r3 = read
-        f = _sample_region(fields, box, core, ff)  # vx, vy (full-res px), weight of A, weight of B
         ia = a.image[r0:r1, r2:r3]
         ib = b.image[r0:r1, r2:r3]
-        vf = np.ascontiguousarray(f[..., :2])
-        sa_img = cv2.remap(ia, cv2.scaleAdd(vf, -tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        sb_img = cv2.remap(ib, cv2.scaleAdd(vf, 1 - tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        f[..., 2] *= np.float32(1.0 / a.unit)
-        f[..., 3] *= np.float32(1.0 / b.unit)
-        w_a, w_b = (f[..., 2:3], f[..., 3:4]) if ia.ndim == 3 else (f[..., 2], f[..., 3])
+        if isinstance(fields, tuple):  # a turn: displacements back to A and on to B, then the weights
+            d = _sample_region(fields[0], box, core, ff)
+            wts = _sample_region(fields[1], box, core, ff)
+            sa_img = cv2.remap(ia, grid - d[..., :2], None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            sb_img = cv2.remap(ib, grid + d[..., 2:], None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        else:
+            f = _sample_region(fields, box, core, ff)  # vx, vy (full-res px), weight of A, weight of B
+            vf = np.ascontiguousarray(f[..., :2])
+            sa_img = cv2.remap(ia, cv2.scaleAdd(vf, -tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            sb_img = cv2.remap(ib, cv2.scaleAdd(vf, 1 - tau, grid), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            wts = f[..., 2:]
+        wts[..., 0] *= np.float32(1.0 / a.unit)
+        wts[..., 1] *= np.float32(1.0 / b.unit)
+        w_a, w_b = (wts[..., 0:1], wts[..., 1:2]) if ia.ndim == 3 else (wts[..., 0], wts[..., 1])
         out = self._correction[c0:c1, c2:c3]
         out += sa_img * w_a
         out += sb_img * w_b
