@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
+from .denoise import DenoiseConfig, Denoiser
 from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
@@ -37,6 +38,17 @@ from .stacker import IncrementalStacker, StackConfig, TwoStage
 
 Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
+
+
+class _Observers:
+    """Hands each aligned frame to several observers (the blur fill, the denoiser's noise meter)."""
+
+    def __init__(self, *observers):
+        self.observers = [o for o in observers if o is not None]
+
+    def observe(self, frame) -> None:
+        for o in self.observers:
+            o.observe(frame)
 
 
 class ExposureRequest(BaseModel):
@@ -49,6 +61,7 @@ class ExposureRequest(BaseModel):
     exposure_s: float | None = Field(None, gt=0, le=60)
     interval_s: float | None = Field(None, gt=0, le=600)
     blur_fill: Literal["off", "paper", "auto"] = "auto"
+    denoise: Literal["off", "auto"] = "off"
     name: str | None = Field(None, min_length=1, max_length=128)
     keep_raw: bool = False
     overwrite: bool = False
@@ -70,6 +83,7 @@ class PipelineConfig(BaseModel):
 
     stack: StackConfig = Field(default_factory=StackConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
+    denoise: DenoiseConfig = Field(default_factory=DenoiseConfig)
     ring_capacity: int = Field(32, ge=1, le=4096, description="frames the ring buffer holds")
     ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
     frame_timeout_s: float = Field(10.0, gt=0, le=3600, description="no frame for this long: the camera stalled")
@@ -267,7 +281,9 @@ class Exposure:
         self.errors: list[dict[str, Any]] = []
         self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
-        self.stacker = IncrementalStacker(self.cfg.stack, observer=self.blur)
+        self.denoiser = Denoiser(self.cfg.denoise) if request.denoise == "auto" else None
+        observer = self.blur if self.denoiser is None else _Observers(self.blur, self.denoiser.meter)
+        self.stacker = IncrementalStacker(self.cfg.stack, observer=observer)
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
         self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)
@@ -483,6 +499,7 @@ class Exposure:
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
         self._explain_fill(summary["blur_fill"])
+        image, summary["denoise"] = self._denoise(image, result)
         summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
         summary["partial"] = summary["partial"] or self.stop_reason != StopReason.COMPLETE
         summary["errors"] = list(self.errors)  # and what the fill reported
@@ -545,6 +562,20 @@ class Exposure:
             self.errors.append({"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
             self.emit("error", {"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
         return image, stats
+
+    def _denoise(self, image: np.ndarray, result: StackResult) -> tuple[np.ndarray, dict[str, Any]]:
+        """The final noise-aware filter (``denoise = auto``); on failure the image as it was, said so."""
+        if self.denoiser is None:
+            return image, {"mode": "off"}
+        if self.stop_reason == StopReason.INTERRUPTED:
+            return image, {"mode": "auto", "applied": False, "why": "interrupted; not filtered"}
+        try:
+            return self.denoiser.apply(image, result.count, result.gain)
+        except Exception as e:
+            msg = f"denoise failed: {type(e).__name__}: {e}; the unfiltered image is written"
+            self.errors.append({"code": "stage_failed", "stage": "denoise", "message": msg})
+            self.emit("error", {"code": "stage_failed", "stage": "denoise", "message": msg})
+            return image, {"mode": "auto", "applied": False, "error": msg, "why": "denoise failed"}
 
     def _explain_fill(self, fill: dict[str, Any]) -> None:
         """Make the fill's "not applied" precise: no gaps because the timing was unknown (the

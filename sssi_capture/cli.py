@@ -177,7 +177,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
             _die(f"--start {a.start} is past the last frame of {a.input}")
         timing = _resolve_timing(cam, a, mode)
         req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
-                              bits=a.bits)
+                              bits=a.bits, denoise=a.denoise)
         config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
                                 output_suffix=out.suffix.lower())
         for w in cam.warnings:
@@ -338,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
+    s.add_argument("--denoise", choices=["off", "auto"], default="off",
+                   help="auto: a final filter set by the noise the burst measured (low light); off by default")
     s.add_argument("--model", choices=["euclidean", "affine", "homography", "auto"], default="euclidean",
                    help="motion model; homography for wide-angle hand-held bursts (pitch and yaw); auto picks "
                         "the simplest that fits as well")

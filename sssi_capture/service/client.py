@@ -238,6 +238,8 @@ def add_client_parsers(sub, func) -> None:
     p.add_argument("--exposure-s", type=positive_float, default=None)
     p.add_argument("--interval-s", type=positive_float, default=None)
     p.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
+    p.add_argument("--denoise", choices=["off", "auto"], default="off",
+                   help="auto: a final filter set by the noise the burst measured (low light)")
     p.add_argument("--name", default=None)
     p.add_argument("--keep-raw", action="store_true")
     p.add_argument("--overwrite", action="store_true")
@@ -404,7 +406,8 @@ def _expose(c: Client, a) -> int:
     from ..progress import Progress
 
     args = {k: v for k, v in {"total_s": a.seconds, "n_frames": a.frames, "exposure_s": a.exposure_s,
-                              "interval_s": a.interval_s, "blur_fill": a.blur_fill, "name": a.name,
+                              "interval_s": a.interval_s, "blur_fill": a.blur_fill,
+                              "denoise": getattr(a, "denoise", "off"), "name": a.name,
                               "keep_raw": a.keep_raw, "overwrite": a.overwrite, "bits": a.bits}.items()
             if v is not None}
     if "total_s" not in args and "n_frames" not in args:

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, f
 from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
 from ..blurfill import BlurConfig
+from ..denoise import DenoiseConfig
 from ..capture import PipelineConfig
 from ..sim.camera import FaultPlan
 from ..ringbuffer import OverflowPolicy
@@ -113,6 +114,7 @@ class DaemonSettings(BaseSettings):
                                          "made at each start (loopback only)")
     stack: StackConfig = Field(default_factory=StackConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
+    denoise: DenoiseConfig = Field(default_factory=DenoiseConfig)
     format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC profile, "
                                             "EXIF) or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
 
@@ -136,7 +138,7 @@ class DaemonSettings(BaseSettings):
 
     @property
     def pipeline(self) -> PipelineConfig:
-        return PipelineConfig(stack=self.stack, blur=self.blur, ring_capacity=self.ring_capacity,
+        return PipelineConfig(stack=self.stack, blur=self.blur, denoise=self.denoise, ring_capacity=self.ring_capacity,
                               ring_policy=self.ring_policy, frame_timeout_s=self.frame_timeout_s,
                               preview_every_s=self.preview_interval_s, drain_budget_s=self.drain_budget_s,
                               output_format=self.format)

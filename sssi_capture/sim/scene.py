@@ -54,7 +54,8 @@ class SimConfig(BaseModel):
     shake_tilt_deg: float = Field(0.0, ge=0, le=10, description="peak pitch and yaw tremor (each axis)")
     focal_length_px: float | None = Field(None, gt=0, description="pinhole focal length for pitch/yaw; "
                                           "default the frame width (53 degrees across)")
-    texture: str = Field("rich", pattern="^(rich|flat)$")
+    texture: str = Field("rich", pattern="^(rich|flat|text)$", description="text: a printed page (dark lines of "
+                         "letters on paper)")
     seed: int = 0
     subsamples: int = Field(3, ge=1, le=64, description="time samples inside one exposure")
 
@@ -98,6 +99,13 @@ def make_texture(rng: np.random.Generator, h: int, w: int, color: bool, kind: st
     """Multi-scale noise plus hard-edged shapes: plenty of gradient for registration."""
     if kind == "flat":
         base = np.full((h, w), 0.5, np.float32)
+    elif kind == "text":  # a page: lines of random letters, dark ink on light paper
+        page = np.full((h, w), 230, np.uint8)
+        letters = "abcdefghijklmnopqrstuvwxyz     "
+        for y in range(20, h, 24):
+            line = "".join(letters[i] for i in rng.integers(0, len(letters), w // 8))
+            cv2.putText(page, line, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 20, 1, cv2.LINE_AA)
+        base = page.astype(np.float32) / 255
     else:
         base = np.zeros((h, w), np.float32)
         for cell, wgt in ((3, 0.25), (12, 0.35), (48, 0.4)):

@@ -1,0 +1,252 @@
+"""Low light past the plain sum: a final filter set by the noise the burst itself measured.
+
+For a static scene the plain mean of aligned frames is already the best temporal merge (every
+frame is an equally good look at the same pixel), so what is left is spatial: the mean still
+carries noise of variance sigma^2(mu) / n, and in low light that is large against the
+scene's fine detail. Here:
+
+1. :class:`NoiseMeter` watches the aligned frames as they are stacked (an observer beside the
+   blur fill) and keeps the sum and sum of squares of a fixed sparse sample of pixels (about
+   65 k, whatever the frame size: one strided view per frame, a fraction of a millisecond).
+2. At shutter close :func:`fit_noise_model` fits the sensor's noise model, per channel,
+   sigma^2(mu) = gain_e * mu + read_var (photon plus read noise, in the output's linear scale),
+   from those pixels' temporal means and variances: binned medians, so pixels that moved (huge
+   variance) do not count.
+3. :func:`wiener_dct` filters the final image: overlapping 8x8 DCT tiles (two grids), each
+   coefficient kept by the empirical Wiener gain max(c^2 - s^2, 0) / c^2, where s^2 is the
+   tile's noise variance from the model at the tile's mean, divided by how many frames
+   covered it. The strength ramps with the tile's signal-to-noise ratio: full below
+   ``snr_full``, nothing above ``snr_none``, so a well-lit scene is left as it was.
+
+``off`` (the default) builds nothing: no observer, no filter, no cost.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .frames import AlignedFrame
+
+MODES = ("off", "auto")
+
+
+class DenoiseConfig(BaseModel):
+    """Tuning of the final noise-aware filter (``--denoise auto``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    snr_full: float = Field(20.0, gt=0, description="tile SNR of the mean (mean / noise std) at or below which "
+                            "the filter works at full strength")
+    snr_none: float = Field(60.0, gt=0, description="tile SNR at or above which the tile is left unchanged")
+    sample_px: int = Field(65536, ge=1024, le=4_000_000, description="pixels sampled per frame to measure the noise")
+    min_frames: int = Field(3, ge=2, description="fewer frames measured: not applied (no noise estimate)")
+    over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
+                                 "in units of the measured noise")
+
+    @model_validator(mode="after")
+    def _check(self) -> "DenoiseConfig":
+        if self.snr_none <= self.snr_full:
+            raise ValueError(f"snr_none ({self.snr_none}) must be above snr_full ({self.snr_full})")
+        return self
+
+
+class NoiseMeter:
+    """Observer of the aligned frames: sum and sum of squares over a sparse pixel sample.
+
+    Parameters
+    ----------
+    sample_px : int
+        About how many pixels to sample per frame (a regular strided grid).
+    """
+
+    def __init__(self, sample_px: int = 65536):
+        self.sample_px = sample_px
+        self.n = 0
+        self._stride: int | None = None
+        self._s1: np.ndarray | None = None
+        self._s2: np.ndarray | None = None
+        self._covered: np.ndarray | None = None
+        self.unit = 1.0
+
+    def observe(self, frame: AlignedFrame) -> None:
+        img = frame.image
+        if self._stride is None:
+            h, w = img.shape[:2]
+            self._stride = max(1, int(math.sqrt(h * w / self.sample_px)))
+            self.unit = frame.unit
+        s = self._stride
+        x = img[s // 2::s, s // 2::s].astype(np.float64)  # a strided view: only the sample is touched
+        if self._s1 is None:
+            self._s1, self._s2 = x.copy(), x * x
+            self._covered = np.ones(x.shape, bool)
+        else:
+            self._s1 += x
+            self._s2 += x * x
+        self._covered &= x > 0  # warped-in border (no data) is exactly 0
+        self.n += 1
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mean, unbiased variance) per sampled pixel and channel, in units of full scale (1.0),
+        each (N, C); None with fewer than two frames."""
+        if self.n < 2:
+            return None
+        n = self.n
+        ok = self._covered if self._covered.ndim == 2 else self._covered.all(axis=2)
+        s1 = self._s1[ok].reshape(-1, 1 if self._s1.ndim == 2 else self._s1.shape[2]) / self.unit
+        s2 = self._s2[ok].reshape(s1.shape) / self.unit ** 2
+        mean = s1 / n
+        var = np.maximum(s2 / n - mean * mean, 0.0) * (n / (n - 1))
+        return mean, var
+
+
+def fit_noise_model(mean: np.ndarray, var: np.ndarray, n_frames: int, bins: int = 24) -> list[tuple[float, float]]:
+    """Per channel, (gain, read_var) of var(mu) = gain * mu + read_var for one frame.
+
+    Binned by mean (quantiles), each bin's median variance (divided by the median of a
+    chi-square with n - 1 degrees of freedom over its mean, so that the median estimates the
+    mean), then a least-squares line through the bins, both terms kept non-negative. Medians
+    make moving pixels (a large share of some bins at most) count for nothing."""
+    k = max(n_frames - 1, 1)
+    med_over_mean = (1 - 2 / (9 * k)) ** 3
+    out = []
+    for c in range(mean.shape[1]):
+        m, v = mean[:, c], var[:, c]
+        keep = m < 0.98  # clipped highlights have no noise
+        m, v = m[keep], v[keep]
+        if m.size < 4 * bins:
+            out.append((0.0, float(np.median(v)) / med_over_mean if v.size else 0.0))
+            continue
+        order = np.argsort(m, kind="stable")
+        chunks = np.array_split(order, bins)  # equal-count bins along the mean
+        mu_b = np.array([np.median(m[ch]) for ch in chunks])
+        var_b = np.array([np.median(v[ch]) for ch in chunks]) / med_over_mean
+        if mu_b.size >= 2 and np.ptp(mu_b) > 0:
+            a, b0 = np.polyfit(mu_b, var_b, 1)
+            if a < 0:
+                a, b0 = 0.0, float(np.median(var_b))
+            elif b0 < 0:
+                a, b0 = float(np.sum(mu_b * var_b) / np.sum(mu_b * mu_b)), 0.0
+        else:
+            a, b0 = 0.0, float(np.median(var_b)) if var_b.size else 0.0
+        out.append((float(a), float(b0)))
+    return out
+
+
+def _block_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """2-D DCT (orthonormal) of every 8x8 block of ``x`` (h, w multiples of 8), coefficients in
+    place of the pixels: OpenCV's 1-D DCT of every run of 8 along the rows, then the same on the
+    transpose (about 10x faster than a (N, 8) x (8, 8) product in numpy)."""
+    flags = cv2.DCT_ROWS | (cv2.DCT_INVERSE if inverse else 0)
+    h, w = x.shape
+    y = cv2.dct(np.ascontiguousarray(x).reshape(-1, 8), flags=flags).reshape(h, w)
+    y = cv2.transpose(y)
+    y = cv2.dct(y.reshape(-1, 8), flags=flags).reshape(w, h)
+    return cv2.transpose(y)
+
+
+def wiener_dct(channel: np.ndarray, noise_var: np.ndarray, strength: np.ndarray, over_subtract: float = 1.0,
+               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4)), pilot: np.ndarray | None = None) -> np.ndarray:
+    """Empirical Wiener shrinkage of one channel in overlapping 8x8 DCT tiles.
+
+    Parameters
+    ----------
+    channel : (h, w) float32 linear image.
+    noise_var : (h, w) float32 noise variance of each pixel of ``channel``.
+    strength : (h, w) float32 in [0, 1]: the share of the noise to take off (0 leaves it).
+    over_subtract : noise power taken off each coefficient, in units of the noise.
+    grids : (y, x) offsets of the tile grids; the result is their average.
+
+    Returns
+    -------
+    (h, w) float32.
+    """
+    h, w = channel.shape
+    pad = 8
+    hp, wp = h + 2 * pad, w + 2 * pad
+    src = cv2.copyMakeBorder(channel, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    nv = cv2.copyMakeBorder(noise_var * strength, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    ref = None if pilot is None else cv2.copyMakeBorder(pilot, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    acc = np.zeros((hp, wp), np.float32)
+    for oy, ox in grids:
+        y1, x1 = oy + (hp - oy) // 8 * 8, ox + (wp - ox) // 8 * 8
+        hb, wb = (y1 - oy) // 8, (x1 - ox) // 8
+        # One noise variance per tile, the mean over its pixels (the DCT is orthonormal), spread
+        # back over the tile's coefficients.
+        s2 = cv2.resize(nv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA) * np.float32(over_subtract)
+        s2 = cv2.resize(s2, (x1 - ox, y1 - oy), interpolation=cv2.INTER_NEAREST)
+        c = _block_dct(src[oy:y1, ox:x1])
+        if ref is None:  # empirical Wiener from the noisy coefficients themselves
+            p = cv2.multiply(c, c)
+            g = cv2.max(cv2.subtract(p, s2), 0)
+            g = cv2.divide(g, cv2.max(p, 1e-30))
+        else:  # Wiener with the signal power of a first estimate
+            q = _block_dct(ref[oy:y1, ox:x1])
+            p = cv2.multiply(q, q)
+            g = cv2.divide(p, cv2.max(cv2.add(p, s2), 1e-30))
+        g[::8, ::8] = 1.0  # the tile's mean is the merge's job, not the filter's
+        acc[oy:y1, ox:x1] += _block_dct(cv2.multiply(c, g), inverse=True)
+    acc *= np.float32(1.0 / len(grids))
+    return acc[pad:pad + h, pad:pad + w]
+
+
+class Denoiser:
+    """``--denoise auto``: measures while frames are stacked, filters at close.
+
+    Use :attr:`meter` as an observer of the stacker, then :meth:`apply` on the final image.
+    """
+
+    def __init__(self, config: DenoiseConfig | None = None):
+        self.cfg = config or DenoiseConfig()
+        self.meter = NoiseMeter(self.cfg.sample_px)
+
+    def apply(self, image: np.ndarray, count: np.ndarray, gain: float = 1.0) -> tuple[np.ndarray, dict[str, Any]]:
+        """Filter ``image`` (linear float32, gain x mean of ``count`` frames per pixel); returns the
+        image (a new array, or ``image`` itself when not applied) and what was done, for the sidecar."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        n = self.meter.n
+        stats: dict[str, Any] = {"mode": "auto", "frames_measured": n}
+        samples = self.meter.samples() if n >= cfg.min_frames else None
+        if samples is None:
+            stats.update(applied=False, why=f"too few frames to measure the noise ({n}; needs {cfg.min_frames})")
+            return image, stats
+        model = fit_noise_model(*samples, n_frames=n)
+        stats["noise_model"] = {"var_per_frame": "gain * mean + read_var, 1.0 = full scale",
+                                "per_channel": [{"gain": float(f"{a:.4g}"), "read_var": float(f"{b:.4g}")} for a, b in model],
+                                "pixels_sampled": int(samples[0].shape[0])}
+        chans = [image] if image.ndim == 2 else [image[..., c] for c in range(image.shape[2])]
+        inv_count = 1.0 / np.maximum(count, 1).astype(np.float32)
+        g2 = np.float32(gain * gain)
+        out = np.empty_like(image)
+        strengths, snrs = [], []
+        for c, (ch, (a, b)) in enumerate(zip(chans, model)):
+            ch = np.ascontiguousarray(ch, np.float32)
+            mu = cv2.blur(ch, (8, 8))  # the signal the model is read at: the tile's scale
+            # Noise of the mean: the model at the signal (in one frame's scale), over the frames.
+            var = (np.float32(a) * np.maximum(mu, 0) / np.float32(gain) + np.float32(b)) * g2 * inv_count
+            snr = np.maximum(mu, 0) / np.sqrt(np.maximum(var, 1e-20))
+            strength = np.clip((cfg.snr_none - snr) / (cfg.snr_none - cfg.snr_full), 0, 1).astype(np.float32)
+            strengths.append(float(strength.mean()))
+            snrs.append(float(np.median(snr)))
+            if not strength.any():
+                res = ch
+            else:
+                res = wiener_dct(ch, var.astype(np.float32), strength, cfg.over_subtract)
+            if image.ndim == 2:
+                out[...] = res
+            else:
+                out[..., c] = res
+        stats["median_snr_of_mean"] = [round(s, 2) for s in snrs]
+        stats["mean_strength"] = [round(s, 4) for s in strengths]
+        if max(strengths) == 0.0:
+            stats.update(applied=False, why=f"the light is good: signal-to-noise of the mean is at least "
+                         f"{cfg.snr_none:g} everywhere, nothing to gain", time_s=round(time.perf_counter() - t0, 4))
+            return image, stats
+        out[count == 0] = 0  # no frame covered these: they stay empty
+        stats.update(applied=True, time_s=round(time.perf_counter() - t0, 4))
+        return out, stats
