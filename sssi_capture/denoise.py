@@ -107,24 +107,26 @@ class NoiseMeter:
 def fit_noise_model(mean: np.ndarray, var: np.ndarray, n_frames: int, bins: int = 24) -> list[tuple[float, float]]:
     """Per channel, (gain, read_var) of var(mu) = gain * mu + read_var for one frame.
 
-    Binned by mean (quantiles), each bin's median variance (divided by the median of a
-    chi-square with n - 1 degrees of freedom over its mean, so that the median estimates the
-    mean), then a least-squares line through the bins, both terms kept non-negative. Medians
-    make moving pixels (a large share of some bins at most) count for nothing."""
+    Binned by mean (equal-count bins), each bin's lower quartile of the variance, divided by the
+    lower quartile of a chi-square with n - 1 degrees of freedom over its mean (Wilson-Hilferty),
+    so that it estimates the mean; then a least-squares line through the bins, both terms kept
+    non-negative. Pixels that moved only ever add variance, so a low quantile lets them count for
+    almost nothing (15 % of them move it by ~2 %, where the median moves by ~10 %)."""
     k = max(n_frames - 1, 1)
-    med_over_mean = (1 - 2 / (9 * k)) ** 3
+    q = 0.25
+    med_over_mean = (1 - 2 / (9 * k) - 0.6745 * math.sqrt(2 / (9 * k))) ** 3  # chi2_k(q) / k
     out = []
     for c in range(mean.shape[1]):
         m, v = mean[:, c], var[:, c]
         keep = m < 0.98  # clipped highlights have no noise
         m, v = m[keep], v[keep]
         if m.size < 4 * bins:
-            out.append((0.0, float(np.median(v)) / med_over_mean if v.size else 0.0))
+            out.append((0.0, float(np.quantile(v, q)) / med_over_mean if v.size else 0.0))
             continue
         order = np.argsort(m, kind="stable")
         chunks = np.array_split(order, bins)  # equal-count bins along the mean
         mu_b = np.array([np.median(m[ch]) for ch in chunks])
-        var_b = np.array([np.median(v[ch]) for ch in chunks]) / med_over_mean
+        var_b = np.array([np.quantile(v[ch], q) for ch in chunks]) / med_over_mean
         if mu_b.size >= 2 and np.ptp(mu_b) > 0:
             a, b0 = np.polyfit(mu_b, var_b, 1)
             if a < 0:

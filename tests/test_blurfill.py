@@ -137,3 +137,32 @@ def test_tiled_regions_match_untiled(sprite_scene):
     assert tiles(s2) > tiles(s1)  # it really tiled
     # Same flow for the whole region, halos as wide as the motion: the tiles join seamlessly.
     assert np.abs(tiled - whole).max() < 1e-4
+
+
+@pytest.fixture(scope="module")
+def fast_disc():
+    cfg = SimConfig(**BASE, rotator=True, rotator_dps=300, seed=14)  # 12 degrees per gap
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    truth = sc.tripod_truth()
+    return frames, truth, sc.moving_mask() & interior(truth.shape)
+
+
+def test_turning_disc_follows_arcs_1db_over_straight_lines(fast_disc):
+    frames, truth, moving = fast_disc
+    straight, _ = stack(frames, "auto", BlurConfig(trajectory="linear"))  # today's auto
+    arcs, stats = stack(frames, "auto")
+    assert psnr(arcs, truth, moving) >= psnr(straight, truth, moving) + 1.0
+    regions = [r for g in stats["gaps"] for r in g.get("regions", [])]
+    turned = [r for r in regions if r["trajectory"] == "rotation"]
+    assert len(turned) >= len(regions) // 2
+    assert any(r["rotation"]["frames_fitted"] == 3 for r in turned)  # the centre confirmed by the gap before
+    assert all(8 <= abs(r["rotation"]["turn_deg"]) <= 14 for r in turned)  # 12 degrees per gap, as simulated
+
+
+def test_straight_motion_keeps_the_straight_path(sprite_scene):
+    _, frames, _, _ = sprite_scene
+    straight, _ = stack(frames, "auto", BlurConfig(trajectory="linear"))
+    auto, stats = stack(frames, "auto")
+    assert np.array_equal(straight, auto)  # a translating sprite is no turn: bit for bit the old fill
+    assert all(r["trajectory"] == "linear" for g in stats["gaps"] for r in g.get("regions", []))
