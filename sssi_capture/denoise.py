@@ -77,7 +77,7 @@ class NoiseMeter:
         img = frame.image
         if self._stride is None:
             h, w = img.shape[:2]
-            self._stride = max(1, int(math.sqrt(h * w / self.sample_px)))
+            self._stride = max(1, math.ceil(math.sqrt(h * w / self.sample_px)))
             self.unit = frame.unit
         s = self._stride
         x = img[s // 2::s, s // 2::s].astype(np.float64)  # a strided view: only the sample is touched
@@ -123,10 +123,10 @@ def fit_noise_model(mean: np.ndarray, var: np.ndarray, n_frames: int, bins: int 
         if m.size < 4 * bins:
             out.append((0.0, float(np.quantile(v, q)) / med_over_mean if v.size else 0.0))
             continue
-        order = np.argsort(m, kind="stable")
-        chunks = np.array_split(order, bins)  # equal-count bins along the mean
-        mu_b = np.array([np.median(m[ch]) for ch in chunks])
-        var_b = np.array([np.quantile(v[ch], q) for ch in chunks]) / med_over_mean
+        per = m.size // bins
+        order = np.argsort(m)[:per * bins].reshape(bins, per)  # equal-count bins along the mean
+        mu_b = m[order].mean(axis=1)
+        var_b = np.quantile(v[order], q, axis=1) / med_over_mean
         if mu_b.size >= 2 and np.ptp(mu_b) > 0:
             a, b0 = np.polyfit(mu_b, var_b, 1)
             if a < 0:
@@ -171,7 +171,7 @@ def wiener_dct(channel: np.ndarray, noise_var: np.ndarray, strength: np.ndarray,
     pad = 8
     hp, wp = h + 2 * pad, w + 2 * pad
     src = cv2.copyMakeBorder(channel, pad, pad, pad, pad, cv2.BORDER_REFLECT)
-    nv = cv2.copyMakeBorder(noise_var * strength, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    nv = cv2.copyMakeBorder(cv2.multiply(noise_var, strength), pad, pad, pad, pad, cv2.BORDER_REFLECT)
     ref = None if pilot is None else cv2.copyMakeBorder(pilot, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     acc = np.zeros((hp, wp), np.float32)
     for oy, ox in grids:
@@ -223,22 +223,23 @@ class Denoiser:
                                 "pixels_sampled": int(samples[0].shape[0])}
         chans = [image] if image.ndim == 2 else [image[..., c] for c in range(image.shape[2])]
         inv_count = 1.0 / np.maximum(count, 1).astype(np.float32)
-        g2 = np.float32(gain * gain)
         out = np.empty_like(image)
         strengths, snrs = [], []
         for c, (ch, (a, b)) in enumerate(zip(chans, model)):
             ch = np.ascontiguousarray(ch, np.float32)
-            mu = cv2.blur(ch, (8, 8))  # the signal the model is read at: the tile's scale
+            mu = cv2.max(cv2.blur(ch, (8, 8)), 0)  # the signal the model is read at: the tile's scale
             # Noise of the mean: the model at the signal (in one frame's scale), over the frames.
-            var = (np.float32(a) * np.maximum(mu, 0) / np.float32(gain) + np.float32(b)) * g2 * inv_count
-            snr = np.maximum(mu, 0) / np.sqrt(np.maximum(var, 1e-20))
-            strength = np.clip((cfg.snr_none - snr) / (cfg.snr_none - cfg.snr_full), 0, 1).astype(np.float32)
-            strengths.append(float(strength.mean()))
-            snrs.append(float(np.median(snr)))
-            if not strength.any():
+            var = cv2.multiply(cv2.add(mu * np.float32(a * gain), float(b * gain * gain)), inv_count)
+            snr = cv2.divide(mu, cv2.sqrt(cv2.max(var, 1e-20)))
+            # Full strength at snr_full, none at snr_none, linear between.
+            strength = cv2.min(cv2.max(cv2.addWeighted(snr, -1.0 / (cfg.snr_none - cfg.snr_full), snr, 0.0,
+                                                       cfg.snr_none / (cfg.snr_none - cfg.snr_full)), 0.0), 1.0)
+            strengths.append(float(cv2.mean(strength)[0]))
+            snrs.append(float(np.median(snr[::4, ::4])))
+            if strengths[-1] == 0.0:
                 res = ch
             else:
-                res = wiener_dct(ch, var.astype(np.float32), strength, cfg.over_subtract)
+                res = wiener_dct(ch, var, strength, cfg.over_subtract)
             if image.ndim == 2:
                 out[...] = res
             else:
