@@ -47,6 +47,14 @@ class DenoiseConfig(BaseModel):
     min_frames: int = Field(3, ge=2, description="fewer frames measured: not applied (no noise estimate)")
     over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
                                  "in units of the measured noise")
+    band_rows: int = Field(1024, ge=64, description="rows filtered at a time (bounds the temporaries at 24 MP); "
+                           "a multiple of 8")
+
+    @model_validator(mode="after")
+    def _band(self) -> "DenoiseConfig":
+        if self.band_rows % 8:
+            raise ValueError(f"band_rows ({self.band_rows}) must be a multiple of 8 (the tile grid)")
+        return self
 
     @model_validator(mode="after")
     def _check(self) -> "DenoiseConfig":
@@ -139,16 +147,11 @@ def fit_noise_model(mean: np.ndarray, var: np.ndarray, n_frames: int, bins: int 
     return out
 
 
-def _block_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
-    """2-D DCT (orthonormal) of every 8x8 block of ``x`` (h, w multiples of 8), coefficients in
-    place of the pixels: OpenCV's 1-D DCT of every run of 8 along the rows, then the same on the
-    transpose (about 10x faster than a (N, 8) x (8, 8) product in numpy)."""
+def _rows_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """1-D DCT (orthonormal) of every run of 8 along the rows of ``x`` (width a multiple of 8):
+    OpenCV's, about 10x faster than a (N, 8) x (8, 8) product in numpy."""
     flags = cv2.DCT_ROWS | (cv2.DCT_INVERSE if inverse else 0)
-    h, w = x.shape
-    y = cv2.dct(np.ascontiguousarray(x).reshape(-1, 8), flags=flags).reshape(h, w)
-    y = cv2.transpose(y)
-    y = cv2.dct(y.reshape(-1, 8), flags=flags).reshape(w, h)
-    return cv2.transpose(y)
+    return cv2.dct(np.ascontiguousarray(x).reshape(-1, 8), flags=flags).reshape(x.shape)
 
 
 def wiener_dct(channel: np.ndarray, noise_var: np.ndarray, strength: np.ndarray, over_subtract: float = 1.0,
@@ -180,18 +183,20 @@ def wiener_dct(channel: np.ndarray, noise_var: np.ndarray, strength: np.ndarray,
         # One noise variance per tile, the mean over its pixels (the DCT is orthonormal), spread
         # back over the tile's coefficients.
         s2 = cv2.resize(nv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA) * np.float32(over_subtract)
-        s2 = cv2.resize(s2, (x1 - ox, y1 - oy), interpolation=cv2.INTER_NEAREST)
-        c = _block_dct(src[oy:y1, ox:x1])
+        # The coefficients are worked on transposed (rows pass, transpose, rows pass), which
+        # saves the two transposes of a round trip; the tile map is transposed to match.
+        s2 = cv2.resize(cv2.transpose(s2), (y1 - oy, x1 - ox), interpolation=cv2.INTER_NEAREST)
+        c = _rows_dct(cv2.transpose(_rows_dct(src[oy:y1, ox:x1])))
         if ref is None:  # empirical Wiener from the noisy coefficients themselves
             p = cv2.multiply(c, c)
             g = cv2.max(cv2.subtract(p, s2), 0)
             g = cv2.divide(g, cv2.max(p, 1e-30))
         else:  # Wiener with the signal power of a first estimate
-            q = _block_dct(ref[oy:y1, ox:x1])
+            q = _rows_dct(cv2.transpose(_rows_dct(ref[oy:y1, ox:x1])))
             p = cv2.multiply(q, q)
             g = cv2.divide(p, cv2.max(cv2.add(p, s2), 1e-30))
         g[::8, ::8] = 1.0  # the tile's mean is the merge's job, not the filter's
-        acc[oy:y1, ox:x1] += _block_dct(cv2.multiply(c, g), inverse=True)
+        acc[oy:y1, ox:x1] += _rows_dct(cv2.transpose(_rows_dct(cv2.multiply(c, g), True)), True)
     acc *= np.float32(1.0 / len(grids))
     return acc[pad:pad + h, pad:pad + w]
 
@@ -221,29 +226,28 @@ class Denoiser:
         stats["noise_model"] = {"var_per_frame": "gain * mean + read_var, 1.0 = full scale",
                                 "per_channel": [{"gain": float(f"{a:.4g}"), "read_var": float(f"{b:.4g}")} for a, b in model],
                                 "pixels_sampled": int(samples[0].shape[0])}
-        chans = [image] if image.ndim == 2 else [image[..., c] for c in range(image.shape[2])]
-        inv_count = 1.0 / np.maximum(count, 1).astype(np.float32)
         out = np.empty_like(image)
-        strengths, snrs = [], []
-        for c, (ch, (a, b)) in enumerate(zip(chans, model)):
-            ch = np.ascontiguousarray(ch, np.float32)
-            mu = cv2.max(cv2.blur(ch, (8, 8)), 0)  # the signal the model is read at: the tile's scale
-            # Noise of the mean: the model at the signal (in one frame's scale), over the frames.
-            var = cv2.multiply(cv2.add(mu * np.float32(a * gain), float(b * gain * gain)), inv_count)
-            snr = cv2.divide(mu, cv2.sqrt(cv2.max(var, 1e-20)))
-            # Full strength at snr_full, none at snr_none, linear between.
-            strength = cv2.min(cv2.max(cv2.addWeighted(snr, -1.0 / (cfg.snr_none - cfg.snr_full), snr, 0.0,
-                                                       cfg.snr_none / (cfg.snr_none - cfg.snr_full)), 0.0), 1.0)
-            strengths.append(float(cv2.mean(strength)[0]))
-            snrs.append(float(np.median(snr[::4, ::4])))
-            if strengths[-1] == 0.0:
-                res = ch
-            else:
-                res = wiener_dct(ch, var, strength, cfg.over_subtract)
-            if image.ndim == 2:
-                out[...] = res
-            else:
-                out[..., c] = res
+        h = image.shape[0]
+        ch_n = 1 if image.ndim == 2 else image.shape[2]
+        strength_sum, snr_samples = np.zeros(ch_n), [[] for _ in range(ch_n)]
+        # Bands of rows, each read with an 8-row halo: the tile grids stay aligned to the image's,
+        # so the result is the same as in one piece, with temporaries a band's size (24 MP).
+        band = cfg.band_rows
+        for r0 in range(0, h, band):
+            r1 = min(h, r0 + band)
+            h0, h1 = max(0, r0 - 8), min(h, r1 + 8)
+            inv_count = 1.0 / np.maximum(count[h0:h1], 1).astype(np.float32)
+            for c, (a, b) in enumerate(model):
+                ch = np.ascontiguousarray(image[h0:h1] if image.ndim == 2 else image[h0:h1, :, c], np.float32)
+                res, s_sum, snr = self._band(ch, inv_count, a, b, gain)
+                strength_sum[c] += s_sum * (r1 - r0) / (h1 - h0)
+                snr_samples[c].append(snr[r0 - h0:r1 - h0:4, ::4].ravel())
+                if image.ndim == 2:
+                    out[r0:r1] = res[r0 - h0:r1 - h0]
+                else:
+                    out[r0:r1, :, c] = res[r0 - h0:r1 - h0]
+        strengths = [float(x) / (h * image.shape[1]) for x in strength_sum]
+        snrs = [float(np.median(np.concatenate(x))) for x in snr_samples]
         stats["median_snr_of_mean"] = [round(s, 2) for s in snrs]
         stats["mean_strength"] = [round(s, 4) for s in strengths]
         if max(strengths) == 0.0:
@@ -253,3 +257,19 @@ class Denoiser:
         out[count == 0] = 0  # no frame covered these: they stay empty
         stats.update(applied=True, time_s=round(time.perf_counter() - t0, 4))
         return out, stats
+
+    def _band(self, ch: np.ndarray, inv_count: np.ndarray, a: float, b: float,
+              gain: float) -> tuple[np.ndarray, float, np.ndarray]:
+        """One channel of one band: the filtered band, the sum of its strengths, its SNR map."""
+        cfg = self.cfg
+        mu = cv2.max(cv2.blur(ch, (8, 8)), 0)  # the signal the model is read at: the tile's scale
+        # Noise of the mean: the model at the signal (in one frame's scale), over the frames.
+        var = cv2.multiply(cv2.add(mu * np.float32(a * gain), float(b * gain * gain)), inv_count)
+        snr = cv2.divide(mu, cv2.sqrt(cv2.max(var, 1e-20)))
+        # Full strength at snr_full, none at snr_none, linear between.
+        span = cfg.snr_none - cfg.snr_full
+        strength = cv2.min(cv2.max(cv2.addWeighted(snr, -1.0 / span, snr, 0.0, cfg.snr_none / span), 0.0), 1.0)
+        s_sum = float(cv2.sumElems(strength)[0])
+        if s_sum == 0.0:
+            return ch, 0.0, snr
+        return wiener_dct(ch, var, strength, cfg.over_subtract), s_sum, snr

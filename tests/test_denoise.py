@@ -3,12 +3,15 @@ of a static scene's temporal merge, so the gain is the spatial filter's), a well
 left as it was, and the noise it uses is the burst's own."""
 import json
 
+import cv2
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from sssi_capture import cli
 from sssi_capture.denoise import DenoiseConfig, Denoiser, fit_noise_model
+from sssi_capture.frames import AlignedFrame
 from sssi_capture.sim.burst import write_burst
 from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker, StackConfig
@@ -102,3 +105,21 @@ def test_stack_denoise_flag_reaches_the_sidecar(tmp_path, capsys):
     assert side["request"]["denoise"] == "auto"
     assert cli.main(["stack", str(d), "-o", str(out / "p.tiff"), "-q"]) in (0, None)
     assert json.loads((out / "p.json").read_text())["denoise"] == {"mode": "off"}  # off by default
+
+
+def test_bands_give_the_same_image_as_one_piece():
+    """Filtering in bands of rows (bounded memory at 24 MP) must not leave seams."""
+    rng = np.random.default_rng(3)
+    truth = cv2.resize(rng.random((30, 40), np.float32), (320, 240), interpolation=cv2.INTER_CUBIC) * 0.2 + 0.05
+    frames = [np.clip(truth + rng.normal(0, 0.03, truth.shape).astype(np.float32), 0, 1) for _ in range(6)]
+    count = np.full(truth.shape, 6, np.uint16)
+    outs = []
+    for band in (64, 1024):
+        d = Denoiser(DenoiseConfig(band_rows=band))
+        for k, f in enumerate(frames):
+            d.meter.observe(AlignedFrame(k, 0.0, 0.01, (f * 65535).astype(np.uint16), 65535.0, None, 1))
+        mean = np.mean([np.round(f * 65535) / 65535 for f in frames], axis=0).astype(np.float32)
+        img, stats = d.apply(mean, count)
+        assert stats["applied"]
+        outs.append(img)
+    assert np.abs(outs[0] - outs[1]).max() < 1e-6
