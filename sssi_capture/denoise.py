@@ -5,9 +5,9 @@ frame is an equally good look at the same pixel), so what is left is spatial: th
 carries noise of variance sigma^2(mu) / n, and in low light that is large against the
 scene's fine detail. Here:
 
-1. :class:`NoiseMeter` watches the aligned frames as they are stacked (an observer beside the
-   blur fill) and keeps the sum and sum of squares of a fixed sparse sample of pixels (about
-   65 k, whatever the frame size: one strided view per frame, a fraction of a millisecond).
+1. :class:`NoiseMeter` watches the first 16 aligned frames as they are stacked (an observer
+   beside the blur fill) and keeps the sum and sum of squares of a fixed sparse sample of pixels
+   (at most 65 k, whatever the frame size: one strided view per frame, ~1-2 ms at 1080p RGB).
 2. At shutter close :func:`fit_noise_model` fits the sensor's noise model, per channel,
    sigma^2(mu) = gain_e * mu + read_var (photon plus read noise, in the output's linear scale),
    from those pixels' temporal means and variances: binned medians, so pixels that moved (huge
@@ -44,6 +44,8 @@ class DenoiseConfig(BaseModel):
                             "the filter works at full strength")
     snr_none: float = Field(60.0, gt=0, description="tile SNR at or above which the tile is left unchanged")
     sample_px: int = Field(65536, ge=1024, le=4_000_000, description="pixels sampled per frame to measure the noise")
+    meter_frames: int = Field(16, ge=2, le=100_000, description="frames measured (the first ones); after them the "
+                              "meter costs nothing per frame")
     min_frames: int = Field(3, ge=2, description="fewer frames measured: not applied (no noise estimate)")
     over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
                                  "in units of the measured noise")
@@ -69,11 +71,14 @@ class NoiseMeter:
     Parameters
     ----------
     sample_px : int
-        About how many pixels to sample per frame (a regular strided grid).
+        At most this many pixels sampled per frame (a regular strided grid).
+    max_frames : int
+        Frames measured; later ones are not looked at.
     """
 
-    def __init__(self, sample_px: int = 65536):
+    def __init__(self, sample_px: int = 65536, max_frames: int = 16):
         self.sample_px = sample_px
+        self.max_frames = max_frames
         self.n = 0
         self._stride: int | None = None
         self._s1: np.ndarray | None = None
@@ -82,6 +87,8 @@ class NoiseMeter:
         self.unit = 1.0
 
     def observe(self, frame: AlignedFrame) -> None:
+        if self.n >= self.max_frames:
+            return
         img = frame.image
         if self._stride is None:
             h, w = img.shape[:2]
@@ -209,7 +216,7 @@ class Denoiser:
 
     def __init__(self, config: DenoiseConfig | None = None):
         self.cfg = config or DenoiseConfig()
-        self.meter = NoiseMeter(self.cfg.sample_px)
+        self.meter = NoiseMeter(self.cfg.sample_px, self.cfg.meter_frames)
 
     def apply(self, image: np.ndarray, count: np.ndarray, gain: float = 1.0) -> tuple[np.ndarray, dict[str, Any]]:
         """Filter ``image`` (linear float32, gain x mean of ``count`` frames per pixel); returns the
