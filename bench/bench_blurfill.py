@@ -18,7 +18,7 @@ import numpy as np
 
 from _util import PeakRSS, emit
 
-from sssi_capture.blurfill import make_blur_fill
+from sssi_capture.blurfill import BlurConfig, make_blur_fill
 from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker
 
@@ -27,8 +27,8 @@ def psnr(a, b, m):
     return float(10 * np.log10(1.0 / max(float(np.mean((a[m] - b[m]) ** 2)), 1e-20)))
 
 
-def run(frames, mode, interval_s=0.0):
-    bf = make_blur_fill(mode)
+def run(frames, mode, interval_s=0.0, cfg=None):
+    bf = make_blur_fill(mode, cfg)
     st = IncrementalStacker(observer=bf)
     for f in frames:
         t = time.perf_counter()
@@ -105,6 +105,34 @@ def paper_vs_auto():
     return out
 
 
+def turning_disc(w=480, h=360, dps_list=(220, 300, 350)):
+    """Curved motion: a disc turning 9-14 degrees per gap, in-betweens along straight lines
+    (``trajectory = linear``, the fill before arcs) against arcs (``auto``), moving-region PSNR
+    against the tripod truth, and the fill's work (worker + close) for each."""
+    out = []
+    for dps in dps_list:
+        cfg = SimConfig(width=w, height=h, n_frames=10, shake_px=4, photons_full=3000, exposure_s=0.01,
+                        interval_s=0.04, rotator=True, rotator_dps=dps, seed=14)
+        sc = Scene(cfg)
+        frames = [sc.frame(k) for k in range(cfg.n_frames)]
+        truth = sc.tripod_truth()
+        m = sc.moving_mask()
+        m[:24] = m[-24:] = False
+        m[:, :24] = m[:, -24:] = False
+        row = {"size": f"{w}x{h}", "turn_deg_per_gap": round(dps * cfg.interval_s, 1)}
+        for name, bc in (("off", None), ("linear", BlurConfig(trajectory="linear")), ("arcs", BlurConfig())):
+            img, stats, t = run(frames, "off" if bc is None else "auto", cfg=bc)
+            row[f"psnr_moving_{name}_db"] = round(psnr(img, truth, m), 2)
+            if bc is not None:
+                row[f"fill_work_{name}_s"] = round(t + stats.get("worker_s", 0.0), 3)
+            if name == "arcs":
+                regions = [r for g in stats.get("gaps", []) for r in g.get("regions", [])]
+                row["regions_on_arcs"] = f"{sum(r.get('trajectory') == 'rotation' for r in regions)}/{len(regions)}"
+        row["gain_arcs_over_linear_db"] = round(row["psnr_moving_arcs_db"] - row["psnr_moving_linear_db"], 2)
+        out.append(row)
+    return {"cases": out, "target_gain_db": 1.0}
+
+
 def real_footage(step=3, n=10):
     path = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "real", "bedroom.mp4")
     if not os.path.exists(path):
@@ -141,8 +169,11 @@ def real_footage(step=3, n=10):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="skip the 24 MP cases")
-    ap.add_argument("--only", choices=["latency_24mp", "memory_48x24mp"], help="run just one 24 MP case")
+    ap.add_argument("--only", choices=["latency_24mp", "memory_48x24mp", "turning_disc"], help="run just one case")
     a = ap.parse_args()
+    if a.only == "turning_disc":
+        emit({"benchmark": "blurfill", "turning_disc": turning_disc()})
+        return
     if a.only == "memory_48x24mp":
         emit({"benchmark": "blurfill", "memory_48x24mp": memory_case()})
         return
@@ -153,6 +184,7 @@ def main():
     out["latency_1080p"] = latency_case(1920, 1080, 10, 0.04, 130)
     out["latency_1080p"]["target_s"] = 0.3
     out["paper_vs_auto_640x480"] = paper_vs_auto()
+    out["turning_disc"] = turning_disc()
     out["real_footage"] = real_footage()
     if not a.quick:
         out["latency_24mp"] = latency_case(6000, 4000, 10, 0.2, 400)

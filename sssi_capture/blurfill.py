@@ -250,8 +250,9 @@ class AutoBlurFill:
         self._dis_detect = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sssi-blurtile")
-        self._turns: list[tuple[np.ndarray, float]] = []  # this gap's fitted turns: centre (full px), extent
+        self._turns: list[tuple[np.ndarray, float]] = []  # this gap's fitted turns: centre (full px), rad/s
         self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
+        self._gap_dt = 0.0
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -307,6 +308,7 @@ class AutoBlurFill:
         e = 0.5 * (a.exposure_s + b.exposure_s)
         gap_time = dt - e
         info: dict[str, Any] = {"between": [a.index, b.index], "gap_s": round(gap_time, 6)}
+        self._gap_dt = dt
         self.gaps.append(info)
         if dt <= 0 or gap_time / dt < cfg.min_gap_fraction:
             info["skipped"] = "no gap worth filling"
@@ -480,17 +482,24 @@ class AutoBlurFill:
         axis) is averaged with it, and marks the fit as three-frame."""
         cfg = self.cfg
         hs, ws = sa.shape
-        rot = trajectory.fit_rotation(fa, fb, ca, cb, cfg.background_px / ff, math.sqrt(tol2), cfg.min_turn_deg)
+        rot = trajectory.fit_rotation(fa, fb, ca, cb, cfg.background_px / ff, math.sqrt(tol2), cfg.min_turn_deg,
+                                      min_share=0.3)
         if rot is None:
             return None
+        moving = np.hypot(fa[..., 0], fa[..., 1]) >= cfg.background_px / ff
+        trajectory.refine_angle(sa, sb, rot, grid_s, moving)
         c_full = trajectory.to_full(rot, box, (hs, ws))
         extent = min(box[1] - box[0], box[3] - box[2])
-        for c_prev, _ in self._last_turns:
-            if np.hypot(*(c_prev - c_full)) <= max(4.0, 0.05 * extent):
+        self._turns.append((c_full, rot.angle_rad / max(self._gap_dt, 1e-9)))  # a candidate for the next gap
+        for c_prev, w_prev in self._last_turns:
+            # The same axis, turning at about the same rate over the gap before: three frames agree.
+            if (np.hypot(*(c_prev - c_full)) <= max(4.0, 0.05 * extent)
+                    and abs(w_prev * self._gap_dt - rot.angle_rad) <= 0.3 * abs(rot.angle_rad)):
                 c_full = 0.5 * (c_full + c_prev)
                 rot.centre, rot.frames = trajectory.from_full(c_full, box, (hs, ws)), 3
                 break
-        self._turns.append((c_full, extent))
+        if rot.frames < 3 and rot.inlier_share < 0.5:
+            return None  # a weak fit that no earlier gap confirms: straight lines
         mem_a, mem_b = trajectory.membership(sa, sb, fa, fb, rot, grid_s)
         return rot, mem_a, mem_b
 

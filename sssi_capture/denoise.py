@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -49,7 +50,8 @@ class DenoiseConfig(BaseModel):
     min_frames: int = Field(3, ge=2, description="fewer frames measured: not applied (no noise estimate)")
     over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
                                  "in units of the measured noise")
-    band_rows: int = Field(1024, ge=64, description="rows filtered at a time (bounds the temporaries at 24 MP); "
+    threads: int = Field(2, ge=1, le=64, description="threads filtering bands at close")
+    band_rows: int = Field(512, ge=64, description="rows filtered at a time (bounds the temporaries at 24 MP); "
                            "a multiple of 8")
 
     @model_validator(mode="after")
@@ -161,16 +163,16 @@ def _rows_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
     return cv2.dct(np.ascontiguousarray(x).reshape(-1, 8), flags=flags).reshape(x.shape)
 
 
-def wiener_dct(channel: np.ndarray, noise_var: np.ndarray, strength: np.ndarray, over_subtract: float = 1.0,
-               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4)), pilot: np.ndarray | None = None) -> np.ndarray:
+def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[[np.ndarray, np.ndarray], np.ndarray],
+               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4))) -> np.ndarray:
     """Empirical Wiener shrinkage of one channel in overlapping 8x8 DCT tiles.
 
     Parameters
     ----------
     channel : (h, w) float32 linear image.
-    noise_var : (h, w) float32 noise variance of each pixel of ``channel``.
-    strength : (h, w) float32 in [0, 1]: the share of the noise to take off (0 leaves it).
-    over_subtract : noise power taken off each coefficient, in units of the noise.
+    inv_count : (h, w) float32, 1 / the frames that went into each pixel.
+    tile_noise : ``tile_noise(mean, inv_count)`` -> the noise power to take off each coefficient
+        of a tile, given per tile its mean and 1 / its frame count (float32 maps of tiles).
     grids : (y, x) offsets of the tile grids; the result is their average.
 
     Returns
@@ -181,27 +183,20 @@ def wiener_dct(channel: np.ndarray, noise_var: np.ndarray, strength: np.ndarray,
     pad = 8
     hp, wp = h + 2 * pad, w + 2 * pad
     src = cv2.copyMakeBorder(channel, pad, pad, pad, pad, cv2.BORDER_REFLECT)
-    nv = cv2.copyMakeBorder(cv2.multiply(noise_var, strength), pad, pad, pad, pad, cv2.BORDER_REFLECT)
-    ref = None if pilot is None else cv2.copyMakeBorder(pilot, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    inv = cv2.copyMakeBorder(inv_count, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     acc = np.zeros((hp, wp), np.float32)
     for oy, ox in grids:
         y1, x1 = oy + (hp - oy) // 8 * 8, ox + (wp - ox) // 8 * 8
         hb, wb = (y1 - oy) // 8, (x1 - ox) // 8
-        # One noise variance per tile, the mean over its pixels (the DCT is orthonormal), spread
-        # back over the tile's coefficients.
-        s2 = cv2.resize(nv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA) * np.float32(over_subtract)
-        # The coefficients are worked on transposed (rows pass, transpose, rows pass), which
-        # saves the two transposes of a round trip; the tile map is transposed to match.
-        s2 = cv2.resize(cv2.transpose(s2), (y1 - oy, x1 - ox), interpolation=cv2.INTER_NEAREST)
+        # Coefficients are worked on transposed (rows pass, transpose, rows pass), which saves
+        # the two transposes of a round trip; tile maps are (wb, hb) to match.
         c = _rows_dct(cv2.transpose(_rows_dct(src[oy:y1, ox:x1])))
-        if ref is None:  # empirical Wiener from the noisy coefficients themselves
-            p = cv2.multiply(c, c)
-            g = cv2.max(cv2.subtract(p, s2), 0)
-            g = cv2.divide(g, cv2.max(p, 1e-30))
-        else:  # Wiener with the signal power of a first estimate
-            q = _rows_dct(cv2.transpose(_rows_dct(ref[oy:y1, ox:x1])))
-            p = cv2.multiply(q, q)
-            g = cv2.divide(p, cv2.max(cv2.add(p, s2), 1e-30))
+        mean = c[::8, ::8] * np.float32(1 / 8)  # the orthonormal DC is 8 x the tile's mean
+        inv_t = cv2.transpose(cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA))
+        s2 = cv2.resize(tile_noise(mean, inv_t), (y1 - oy, x1 - ox), interpolation=cv2.INTER_NEAREST)
+        p = cv2.multiply(c, c)
+        g = cv2.max(cv2.subtract(p, s2), 0)
+        g = cv2.divide(g, cv2.max(p, 1e-30))
         g[::8, ::8] = 1.0  # the tile's mean is the merge's job, not the filter's
         acc[oy:y1, ox:x1] += _rows_dct(cv2.transpose(_rows_dct(cv2.multiply(c, g), True)), True)
     acc *= np.float32(1.0 / len(grids))
@@ -239,20 +234,24 @@ class Denoiser:
         strength_sum, snr_samples = np.zeros(ch_n), [[] for _ in range(ch_n)]
         # Bands of rows, each read with an 8-row halo: the tile grids stay aligned to the image's,
         # so the result is the same as in one piece, with temporaries a band's size (24 MP).
-        band = cfg.band_rows
-        for r0 in range(0, h, band):
-            r1 = min(h, r0 + band)
+        def job(r0: int, c: int) -> tuple[int, float, np.ndarray]:
+            r1 = min(h, r0 + cfg.band_rows)
             h0, h1 = max(0, r0 - 8), min(h, r1 + 8)
             inv_count = 1.0 / np.maximum(count[h0:h1], 1).astype(np.float32)
-            for c, (a, b) in enumerate(model):
-                ch = np.ascontiguousarray(image[h0:h1] if image.ndim == 2 else image[h0:h1, :, c], np.float32)
-                res, s_sum, snr = self._band(ch, inv_count, a, b, gain)
-                strength_sum[c] += s_sum * (r1 - r0) / (h1 - h0)
-                snr_samples[c].append(snr[r0 - h0:r1 - h0:4, ::4].ravel())
-                if image.ndim == 2:
-                    out[r0:r1] = res[r0 - h0:r1 - h0]
-                else:
-                    out[r0:r1, :, c] = res[r0 - h0:r1 - h0]
+            ch = np.ascontiguousarray(image[h0:h1] if image.ndim == 2 else image[h0:h1, :, c], np.float32)
+            res, s_sum, snr = self._band(ch, inv_count, *model[c], gain)
+            if image.ndim == 2:
+                out[r0:r1] = res[r0 - h0:r1 - h0]
+            else:
+                out[r0:r1, :, c] = res[r0 - h0:r1 - h0]
+            return c, s_sum * (r1 - r0) / (h1 - h0), snr.ravel()
+
+        # Jobs write disjoint parts of ``out``; OpenCV releases the GIL, so two threads use both cores.
+        jobs = [(r0, c) for r0 in range(0, h, cfg.band_rows) for c in range(ch_n)]
+        with ThreadPoolExecutor(max_workers=min(cfg.threads, len(jobs)), thread_name_prefix="sssi-denoise") as pool:
+            for c, s_sum, snr in pool.map(lambda j: job(*j), jobs):
+                strength_sum[c] += s_sum
+                snr_samples[c].append(snr)
         strengths = [float(x) / (h * image.shape[1]) for x in strength_sum]
         snrs = [float(np.median(np.concatenate(x))) for x in snr_samples]
         stats["median_snr_of_mean"] = [round(s, 2) for s in snrs]
@@ -265,18 +264,38 @@ class Denoiser:
         stats.update(applied=True, time_s=round(time.perf_counter() - t0, 4))
         return out, stats
 
+    def _tile_noise(self, a: float, b: float, gain: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """Per tile: the model's noise of the mean at the tile's mean, times the strength its SNR asks for."""
+        cfg = self.cfg
+
+        def noise(mean: np.ndarray, inv: np.ndarray) -> np.ndarray:
+            var, strength = self._var_strength(mean, inv, a, b, gain)
+            return cv2.multiply(var, strength) * np.float32(cfg.over_subtract)
+
+        return noise
+
+    def _var_strength(self, mean: np.ndarray, inv: np.ndarray, a: float, b: float,
+                      gain: float) -> tuple[np.ndarray, np.ndarray]:
+        """Noise variance of the mean (the model at the signal, in one frame's scale, over the
+        frames) and the filter's strength: full at ``snr_full``, none at ``snr_none``, linear between."""
+        cfg = self.cfg
+        span = cfg.snr_none - cfg.snr_full
+        mu = cv2.max(mean, 0)
+        var = cv2.multiply(cv2.add(mu * np.float32(a * gain), float(b * gain * gain)), inv)
+        snr = cv2.divide(mu, cv2.sqrt(cv2.max(var, 1e-20)))
+        strength = cv2.min(cv2.max(snr * np.float32(-1.0 / span) + np.float32(cfg.snr_none / span), 0.0), 1.0)
+        return var, strength
+
     def _band(self, ch: np.ndarray, inv_count: np.ndarray, a: float, b: float,
               gain: float) -> tuple[np.ndarray, float, np.ndarray]:
-        """One channel of one band: the filtered band, the sum of its strengths, its SNR map."""
-        cfg = self.cfg
-        mu = cv2.max(cv2.blur(ch, (8, 8)), 0)  # the signal the model is read at: the tile's scale
-        # Noise of the mean: the model at the signal (in one frame's scale), over the frames.
-        var = cv2.multiply(cv2.add(mu * np.float32(a * gain), float(b * gain * gain)), inv_count)
-        snr = cv2.divide(mu, cv2.sqrt(cv2.max(var, 1e-20)))
-        # Full strength at snr_full, none at snr_none, linear between.
-        span = cfg.snr_none - cfg.snr_full
-        strength = cv2.min(cv2.max(cv2.addWeighted(snr, -1.0 / span, snr, 0.0, cfg.snr_none / span), 0.0), 1.0)
-        s_sum = float(cv2.sumElems(strength)[0])
+        """One channel of one band: the filtered band (or the band itself where every tile's SNR
+        is at least ``snr_none``), the sum of its strengths (per pixel) and the tiles' SNR."""
+        hb, wb = max(1, ch.shape[0] // 8), max(1, ch.shape[1] // 8)
+        mean = cv2.resize(ch, (wb, hb), interpolation=cv2.INTER_AREA)
+        inv = cv2.resize(inv_count, (wb, hb), interpolation=cv2.INTER_AREA)
+        var, strength = self._var_strength(mean, inv, a, b, gain)
+        snr = cv2.divide(cv2.max(mean, 0), cv2.sqrt(cv2.max(var, 1e-20)))
+        s_sum = float(cv2.sumElems(strength)[0]) * ch.size / strength.size
         if s_sum == 0.0:
             return ch, 0.0, snr
-        return wiener_dct(ch, var, strength, cfg.over_subtract), s_sum, snr
+        return wiener_dct(ch, inv_count, self._tile_noise(a, b, gain)), s_sum, snr

@@ -91,6 +91,27 @@ def fit_rotation(fa: np.ndarray, fb: np.ndarray, trust_a: np.ndarray, trust_b: n
                     float(np.sqrt(np.mean(np.sum(res * res, axis=1)))))
 
 
+def refine_angle(sa: np.ndarray, sb: np.ndarray, rot: Rotation, grid: np.ndarray, where: np.ndarray,
+                 factors: np.ndarray = np.linspace(0.8, 1.4, 13)) -> float:
+    """The turn that best maps A onto B photometrically over ``where`` (the moving pixels), tried
+    at ``factors`` times the fitted one, centre fixed; sets and returns it. Dense flow on a
+    turning body underestimates the turn (its patches are matched as if they translated): here
+    by 10-20 % at 9-14 degrees per gap."""
+    if not where.any():
+        return rot.angle_rad
+    base = rot.angle_rad
+    best, best_err = base, math.inf
+    a32 = sa.astype(np.float32)
+    for f in factors:
+        rot.angle_rad = float(base * f)
+        warped = cv2.remap(sb, rot.points_at(grid, 1.0), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        err = float(np.mean(np.abs(warped[where].astype(np.float32) - a32[where])))
+        if err < best_err:
+            best, best_err = rot.angle_rad, err
+    rot.angle_rad = best
+    return best
+
+
 def membership(sa: np.ndarray, sb: np.ndarray, fa: np.ndarray, fb: np.ndarray, rot: Rotation,
                grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Soft masks (float32, [0, 1]) of the pixels of A and of B that move with ``rot``: where the
