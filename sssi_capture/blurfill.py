@@ -633,6 +633,9 @@ class AutoBlurFill:
             d *= alpha[..., None] if p.ndim == 3 else alpha
             p += d
         moving = 0.0 if alpha is None else float(np.count_nonzero(alpha > 0.5)) / (h * w)
+        regions = [r for g in self.gaps for r in g.get("regions", [])]
+        stats["trajectory"] = {"mode": self.cfg.trajectory, "regions": len(regions),
+                               "on_arcs": sum(r.get("trajectory") == "rotation" for r in regions)}
         stats.update(applied=True, span_s=round(span, 6), moving_fraction=round(moving, 5),
                      max_motion_px=max((g.get("max_motion_px", 0.0) for g in self.gaps), default=0.0),
                      S_max=max((g.get("S", 0) for g in self.gaps), default=0),
