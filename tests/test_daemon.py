@@ -149,3 +149,14 @@ def test_client_times_out_cleanly_without_daemon(tmp_path):
         c.call("ping")
     assert e.value.code == "timeout" and "sssi serve" in e.value.message
     c.close()
+
+
+def test_expose_with_denoise_says_what_it_did_and_refuses_a_bad_mode(tmp_path):
+    with running_daemon(tmp_path) as (proc, ready, c):
+        res = c.expose(n_frames=4, name="dn", denoise="auto")
+        side = json.loads(open(res["paths"]["sidecar"]).read())
+        assert side["request"]["denoise"] == "auto" and side["denoise"]["mode"] == "auto"
+        assert "applied" in side["denoise"] and side["denoise"]["frames_measured"] == 4
+        rep, _ = c.call_raw("expose", {"n_frames": 2, "denoise": "strong"})
+        assert rep["ok"] is False and rep["error"]["code"] == "bad_args" and "denoise" in rep["error"]["message"]
+        assert c.call("status")["state"] == "idle"
