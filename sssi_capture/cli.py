@@ -146,6 +146,15 @@ def _record_timing(sidecar: str, timing: dict) -> None:
     write_json(path, side)
 
 
+def _denoise_note(dn: dict) -> str:
+    """The summary line's word on --denoise (nothing when it was off)."""
+    if dn.get("mode", "off") == "off":
+        return ""
+    if dn.get("applied"):
+        return f"; denoise auto (applied, mean strength {max(dn.get('mean_strength') or [0]):.2f})"
+    return f"; denoise auto (not applied: {dn.get('why')})"
+
+
 def cmd_stack(a: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
@@ -230,8 +239,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")
           + f"; blur fill {fill.get('mode')}" + (" (applied)" if fill.get("applied") else
-                                                 " (not applied: " + fill["why"] + ")" if fill.get("why") else ""),
-          file=sys.stderr)
+                                                 " (not applied: " + fill["why"] + ")" if fill.get("why") else "")
+          + _denoise_note(s.get("denoise") or {}), file=sys.stderr)
     if outcome.stop_reason == StopReason.INTERRUPTED:
         print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
               file=sys.stderr)

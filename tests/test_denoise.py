@@ -100,6 +100,7 @@ def test_stack_denoise_flag_reaches_the_sidecar(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     assert cli.main(["stack", str(d), "-o", str(out / "r.tiff"), "--denoise", "auto", "-q"]) in (0, None)
+    assert "; denoise auto (applied, mean strength" in capsys.readouterr().err
     side = json.loads((out / "r.json").read_text())
     assert side["denoise"]["applied"] is True and side["denoise"]["noise_model"]["per_channel"]
     assert side["request"]["denoise"] == "auto"
