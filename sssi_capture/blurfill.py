@@ -380,6 +380,11 @@ class AutoBlurFill:
         turn = None
         if cfg.trajectory == "auto":
             turn = self._fit_turn(sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2)
+            if turn is not None:  # the refined turn may move the body further than its flow said
+                on = turn[1] > 0.5
+                if on.any():
+                    d = turn[0].points_at(grid_s, 1.0)[on] - grid_s[on]
+                    max_motion = max(max_motion, float(np.sqrt(_sq(d).max())) * ff)
         # Candidates for the motion field at time tau: every pixel of A (moving +tau*v) and of B.
         xx, yy = grid_s[..., 0].ravel(), grid_s[..., 1].ravel()
         px, py = np.concatenate([xx, xx]), np.concatenate([yy, yy])

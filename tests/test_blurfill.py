@@ -167,3 +167,14 @@ def test_straight_motion_keeps_the_straight_path(sprite_scene):
     auto, stats = stack(frames, "auto")
     assert np.array_equal(straight, auto)  # a translating sprite is no turn: bit for bit the old fill
     assert all(r["trajectory"] == "linear" for g in stats["gaps"] for r in g.get("regions", []))
+
+
+def test_tiled_arcs_match_untiled(fast_disc):
+    """Tiles read a halo as wide as the arc's reach (the refined turn can reach further than the
+    flow): tiled and whole renderings of a turning region agree."""
+    frames, _, _ = fast_disc
+    whole, s1 = stack(frames, "auto")
+    tiled, s2 = stack(frames, "auto", BlurConfig(max_tile_px=40))
+    regions = [r for g in s2["gaps"] for r in g.get("regions", [])]
+    assert any(r["tiles"] > 1 and r["trajectory"] == "rotation" for r in regions)
+    assert np.abs(tiled - whole).max() < 1e-4
