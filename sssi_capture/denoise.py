@@ -9,9 +9,9 @@ scene's fine detail. Here:
    beside the blur fill) and keeps the sum and sum of squares of a fixed sparse sample of pixels
    (at most 65 k, whatever the frame size: one strided view per frame, ~1-2 ms at 1080p RGB).
 2. At shutter close :func:`fit_noise_model` fits the sensor's noise model, per channel,
-   sigma^2(mu) = gain_e * mu + read_var (photon plus read noise, in the output's linear scale),
-   from those pixels' temporal means and variances: binned medians, so pixels that moved (huge
-   variance) do not count.
+   var(mu) = gain * mu + read_var (photon plus read noise, 1.0 = full scale), from those
+   pixels' temporal means and variances: binned lower quartiles, so pixels that moved (huge
+   variance) count for almost nothing.
 3. :func:`wiener_dct` filters the final image: overlapping 8x8 DCT tiles (two grids), each
    coefficient kept by the empirical Wiener gain max(c^2 - s^2, 0) / c^2, where s^2 is the
    tile's noise variance from the model at the tile's mean, divided by how many frames
@@ -32,9 +32,6 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .frames import AlignedFrame
-
-MODES = ("off", "auto")
-
 
 class DenoiseConfig(BaseModel):
     """Tuning of the final noise-aware filter (``--denoise auto``)."""
@@ -85,7 +82,6 @@ class NoiseMeter:
         self._stride: int | None = None
         self._s1: np.ndarray | None = None
         self._s2: np.ndarray | None = None
-        self._covered: np.ndarray | None = None
         self.unit = 1.0
 
     def observe(self, frame: AlignedFrame) -> None:
@@ -100,20 +96,22 @@ class NoiseMeter:
         x = img[s // 2::s, s // 2::s].astype(np.float64)  # a strided view: only the sample is touched
         if self._s1 is None:
             self._s1, self._s2 = x.copy(), x * x
-            self._covered = np.ones(x.shape, bool)
         else:
             self._s1 += x
             self._s2 += x * x
-        self._covered &= x > 0  # warped-in border (no data) is exactly 0
         self.n += 1
 
-    def samples(self) -> tuple[np.ndarray, np.ndarray] | None:
+    def samples(self, count: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """(mean, unbiased variance) per sampled pixel and channel, in units of full scale (1.0),
-        each (N, C); None with fewer than two frames."""
+        each (N, C); None with fewer than two frames. With the stack's ``count`` map, only the
+        pixels every frame covered (the warped-in border holds no data)."""
         if self.n < 2:
             return None
         n = self.n
-        ok = self._covered if self._covered.ndim == 2 else self._covered.all(axis=2)
+        ok = np.ones(self._s1.shape[:2], bool)
+        if count is not None:
+            s = self._stride
+            ok = count[s // 2::s, s // 2::s] >= count.max()
         s1 = self._s1[ok].reshape(-1, 1 if self._s1.ndim == 2 else self._s1.shape[2]) / self.unit
         s2 = self._s2[ok].reshape(s1.shape) / self.unit ** 2
         mean = s1 / n
@@ -131,19 +129,19 @@ def fit_noise_model(mean: np.ndarray, var: np.ndarray, n_frames: int, bins: int 
     almost nothing (15 % of them move it by ~2 %, where the median moves by ~10 %)."""
     k = max(n_frames - 1, 1)
     q = 0.25
-    med_over_mean = (1 - 2 / (9 * k) - 0.6745 * math.sqrt(2 / (9 * k))) ** 3  # chi2_k(q) / k
+    q_over_mean = (1 - 2 / (9 * k) - 0.6745 * math.sqrt(2 / (9 * k))) ** 3  # chi2_k(q) / k
     out = []
     for c in range(mean.shape[1]):
         m, v = mean[:, c], var[:, c]
         keep = m < 0.98  # clipped highlights have no noise
         m, v = m[keep], v[keep]
         if m.size < 4 * bins:
-            out.append((0.0, float(np.quantile(v, q)) / med_over_mean if v.size else 0.0))
+            out.append((0.0, float(np.quantile(v, q)) / q_over_mean if v.size else 0.0))
             continue
         per = m.size // bins
         order = np.argsort(m)[:per * bins].reshape(bins, per)  # equal-count bins along the mean
         mu_b = m[order].mean(axis=1)
-        var_b = np.quantile(v[order], q, axis=1) / med_over_mean
+        var_b = np.quantile(v[order], q, axis=1) / q_over_mean
         if mu_b.size >= 2 and np.ptp(mu_b) > 0:
             a, b0 = np.polyfit(mu_b, var_b, 1)
             if a < 0:
@@ -220,7 +218,7 @@ class Denoiser:
         cfg = self.cfg
         n = self.meter.n
         stats: dict[str, Any] = {"mode": "auto", "frames_measured": n}
-        samples = self.meter.samples() if n >= cfg.min_frames else None
+        samples = self.meter.samples(count) if n >= cfg.min_frames else None
         if samples is None:
             stats.update(applied=False, why=f"too few frames to measure the noise ({n}; needs {cfg.min_frames})")
             return image, stats
