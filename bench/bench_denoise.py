@@ -54,13 +54,18 @@ def timing_case(w, h, n=10, reps=3):
     for k in range(n):
         meter.observe(AlignedFrame(k, 0.0, 0.01, img16, 65535.0, None, 1))
     meter_ms = (time.perf_counter() - t) / n * 1e3
-    times, stats = [], None
+    times, cpu, stats = [], [], None
     for _ in range(reps):
-        t = time.perf_counter()
-        _, stats = d.apply(plain.image.copy(), plain.count, plain.gain)
+        image = plain.image.copy()
+        t, c = time.perf_counter(), time.process_time()
+        _, stats = d.apply(image, plain.count, plain.gain)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    # CPU seconds (all threads) do not depend on what else runs: on an idle machine the wall time
+    # lies between half of them (both threads busy throughout) and all of them.
     return {"size": f"{w}x{h} rgb", "frames": n, "added_close_s_median": round(float(np.median(times)), 4),
-            "added_close_s_all": [round(x, 4) for x in times], "meter_ms_per_frame": round(meter_ms, 3),
+            "added_close_s_all": [round(x, 4) for x in times], "cpu_s_median": round(float(np.median(cpu)), 4),
+            "meter_ms_per_frame": round(meter_ms, 3),
             "applied": stats.get("applied"), "mean_strength": stats.get("mean_strength")}
 
 

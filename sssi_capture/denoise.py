@@ -48,14 +48,8 @@ class DenoiseConfig(BaseModel):
     over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
                                  "in units of the measured noise")
     threads: int = Field(2, ge=1, le=64, description="threads filtering bands at close")
-    band_rows: int = Field(512, ge=64, description="rows filtered at a time (bounds the temporaries at 24 MP); "
-                           "a multiple of 8")
-
-    @model_validator(mode="after")
-    def _band(self) -> "DenoiseConfig":
-        if self.band_rows % 8:
-            raise ValueError(f"band_rows ({self.band_rows}) must be a multiple of 8 (the tile grid)")
-        return self
+    band_px: int = Field(1_000_000, ge=4096, description="pixels filtered at a time, in bands of whole rows (a "
+                         "band's temporaries stay in cache; 24 MP in one piece is ~1.6x slower)")
 
     @model_validator(mode="after")
     def _check(self) -> "DenoiseConfig":
@@ -191,10 +185,13 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
         c = _rows_dct(cv2.transpose(_rows_dct(src[oy:y1, ox:x1])))
         mean = c[::8, ::8] * np.float32(1 / 8)  # the orthonormal DC is 8 x the tile's mean
         inv_t = cv2.transpose(cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA))
-        s2 = cv2.resize(tile_noise(mean, inv_t), (y1 - oy, x1 - ox), interpolation=cv2.INTER_NEAREST)
-        p = cv2.multiply(c, c)
-        g = cv2.max(cv2.subtract(p, s2), 0)
-        g = cv2.divide(g, cv2.max(p, 1e-30))
+        # (+1e-30: never 0, so a zero coefficient gives s2 / 0 = inf, not 0 / 0.)
+        s2 = cv2.resize(tile_noise(mean, inv_t) + np.float32(1e-30), (y1 - oy, x1 - ox),
+                        interpolation=cv2.INTER_NEAREST)
+        # Gain max(1 - s2 / c^2, 0): a coefficient below the noise goes, one above keeps its excess.
+        with np.errstate(divide="ignore"):
+            g = cv2.divide(s2, cv2.multiply(c, c))
+        g = cv2.max(cv2.subtract(1.0, g), 0.0)
         g[::8, ::8] = 1.0  # the tile's mean is the merge's job, not the filter's
         acc[oy:y1, ox:x1] += _rows_dct(cv2.transpose(_rows_dct(cv2.multiply(c, g), True)), True)
     acc *= np.float32(1.0 / len(grids))
@@ -232,8 +229,10 @@ class Denoiser:
         strength_sum, snr_samples = np.zeros(ch_n), [[] for _ in range(ch_n)]
         # Bands of rows, each read with an 8-row halo: the tile grids stay aligned to the image's,
         # so the result is the same as in one piece, with temporaries a band's size (24 MP).
+        band_rows = max(16, cfg.band_px // image.shape[1] // 8 * 8)  # a multiple of 8: the tile grid
+
         def job(r0: int, c: int) -> tuple[int, float, np.ndarray]:
-            r1 = min(h, r0 + cfg.band_rows)
+            r1 = min(h, r0 + band_rows)
             h0, h1 = max(0, r0 - 8), min(h, r1 + 8)
             inv_count = 1.0 / np.maximum(count[h0:h1], 1).astype(np.float32)
             ch = np.ascontiguousarray(image[h0:h1] if image.ndim == 2 else image[h0:h1, :, c], np.float32)
@@ -245,7 +244,7 @@ class Denoiser:
             return c, s_sum * (r1 - r0) / (h1 - h0), snr.ravel()
 
         # Jobs write disjoint parts of ``out``; OpenCV releases the GIL, so two threads use both cores.
-        jobs = [(r0, c) for r0 in range(0, h, cfg.band_rows) for c in range(ch_n)]
+        jobs = [(r0, c) for r0 in range(0, h, band_rows) for c in range(ch_n)]
         with ThreadPoolExecutor(max_workers=min(cfg.threads, len(jobs)), thread_name_prefix="sssi-denoise") as pool:
             for c, s_sum, snr in pool.map(lambda j: job(*j), jobs):
                 strength_sum[c] += s_sum

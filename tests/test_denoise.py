@@ -115,8 +115,8 @@ def test_bands_give_the_same_image_as_one_piece():
     frames = [np.clip(truth + rng.normal(0, 0.03, truth.shape).astype(np.float32), 0, 1) for _ in range(6)]
     count = np.full(truth.shape, 6, np.uint16)
     outs = []
-    for band in (64, 1024):
-        d = Denoiser(DenoiseConfig(band_rows=band))
+    for band_px in (64 * 320, 10**6):  # 64-row bands, one piece
+        d = Denoiser(DenoiseConfig(band_px=band_px))
         for k, f in enumerate(frames):
             d.meter.observe(AlignedFrame(k, 0.0, 0.01, (f * 65535).astype(np.uint16), 65535.0, None, 1))
         mean = np.mean([np.round(f * 65535) / 65535 for f in frames], axis=0).astype(np.float32)
