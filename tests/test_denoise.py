@@ -124,3 +124,22 @@ def test_bands_give_the_same_image_as_one_piece():
         assert stats["applied"]
         outs.append(img)
     assert np.abs(outs[0] - outs[1]).max() < 1e-6
+
+
+def test_a_failing_denoise_writes_the_unfiltered_image_and_says_so(tmp_path, monkeypatch):
+    from sssi_capture import denoise
+    from sssi_capture.capture import Exposure, ExposureRequest
+    from sssi_capture.sim.camera import SyntheticCamera
+
+    def boom(self, image, count, gain=1.0):
+        raise RuntimeError("filter exploded")
+
+    monkeypatch.setattr(denoise.Denoiser, "apply", boom)
+    events = []
+    with SyntheticCamera(SimConfig(width=320, height=240, n_frames=4, photons_full=150, brightness=0.3)) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=4, name="dn", denoise="auto"), tmp_path,
+                       emit=lambda k, p: events.append((k, p))).run()
+    dn = out.summary["denoise"]
+    assert dn["applied"] is False and "filter exploded" in dn["error"]
+    assert any(p.get("stage") == "denoise" for k, p in events if k == "error")
+    assert (tmp_path / "dn.tiff").exists()
