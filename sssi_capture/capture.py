@@ -35,6 +35,7 @@ from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
+from .calibrate import CalibrationConfig, calibration_for
 
 Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
@@ -82,6 +83,7 @@ class PipelineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     stack: StackConfig = Field(default_factory=StackConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
     denoise: DenoiseConfig = Field(default_factory=DenoiseConfig)
     ring_capacity: int = Field(32, ge=1, le=4096, description="frames the ring buffer holds")
@@ -283,7 +285,8 @@ class Exposure:
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
         self.denoiser = Denoiser(self.cfg.denoise) if request.denoise == "auto" else None
         observer = self.blur if self.denoiser is None else _Observers(self.blur, self.denoiser.meter)
-        self.stacker = IncrementalStacker(self.cfg.stack, observer=observer)
+        self.stacker = IncrementalStacker(self.cfg.stack, observer=observer,
+                                          calibration=calibration_for(self.cfg.calibration))
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
         self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)
@@ -484,7 +487,8 @@ class Exposure:
         if self.keeper:
             self.keeper.close(self.driver)
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
-                                                                     and self.frames_seen < self.expected)
+                                                                     and self.frames_seen < self.expected
+                                                                     and not self.driver.stats.source_ended)
         self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
                               "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()
@@ -510,6 +514,7 @@ class Exposure:
             "version": __version__,
             "request": self.req.model_dump(),
             "stack_config": self.stacker.config.model_dump(),
+            "calibration_config": self.cfg.calibration.model_dump(mode="json"),
             "output": {"scale": "gain x mean of accepted frames, in one input frame's linear scale (1.0 = full scale)",
                        "viewpoint": f"reference frame seq {result.reference_seq}", "bits": self.req.bits,
                        "shape": list(image.shape)},

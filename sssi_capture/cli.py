@@ -5,49 +5,15 @@ import argparse
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:  # pydantic is imported by the commands that need it: the client verbs start faster
-    from pydantic import ValidationError
+from .flags import FLAG_NAMES, explain, non_negative_int, positive_float, positive_int
+
+# pydantic is imported by the commands that need it: the client verbs start faster.
 
 
 def _die(msg: str, code: int = 2) -> None:
     print(f"sssi: error: {msg}", file=sys.stderr)
     raise SystemExit(code)
-
-
-def _number(kind, low: float, inclusive: bool):
-    """An argparse type: a number above ``low`` (or at least it), so a bad flag is named by argparse."""
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}") from None
-        if v < low or (v == low and not inclusive) or v != v:
-            raise argparse.ArgumentTypeError(f"must be {'at least' if inclusive else 'more than'} {low:g}, got {text}")
-        return v
-    return parse
-
-
-positive_int = _number(int, 1, True)
-positive_float = _number(float, 0, False)
-non_negative_int = _number(int, 0, True)
-
-#: Request fields as the user typed them, for error messages.
-FLAG_NAMES = {"n_frames": "--frames", "total_s": "--seconds", "exposure_s": "--exposure-s",
-              "interval_s": "--interval-s", "name": "--name", "bits": "--bits", "blur_fill": "--blur-fill"}
-
-
-def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
-    """A pydantic error in the user's words: flag names, no "Value error," prefix."""
-    parts = []
-    for err in e.errors():
-        loc = ".".join(str(x) for x in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        for field, flag in flags.items():
-            msg = msg.replace(field, flag)
-        parts.append(f"{flags.get(loc, loc)}: {msg}" if loc else msg)
-    return "; ".join(parts)
 
 
 # --------------------------------------------------------------------------- simulate
@@ -82,7 +48,8 @@ OUTPUT_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".fits": "fits", ".fit": "fi
 
 
 def _replay_count(cam, a: argparse.Namespace) -> int | None:
-    """Frames the replay will deliver (a folder's files, a video's frame count), capped by --max-frames."""
+    """Frames the replay will deliver (a folder's files, a video's frame count), capped by
+    --max-frames. A video's count is its container's estimate: for the progress bar only."""
     if cam.files:
         n = len(range(a.start, len(cam.files), a.step))
     else:
@@ -165,6 +132,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .frames import StageFailed, StopReason
     from .output import OutputError, safe_output_base
     from .stacker import StackConfig
+    from .calibrate import Calibration, CalibrationConfig, CalibrationError
 
     out = Path(a.output)
     fmt = OUTPUT_SUFFIXES.get(out.suffix.lower())
@@ -185,19 +153,28 @@ def cmd_stack(a: argparse.Namespace) -> int:
         if n_frames == 0:
             _die(f"--start {a.start} is past the last frame of {a.input}")
         timing = _resolve_timing(cam, a, mode)
-        req = ExposureRequest(n_frames=n_frames or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
+        # A video runs until it ends (or --max-frames): its container's count may be short.
+        limit = n_frames if cam.files else (a.max_frames or 100_000)
+        req = ExposureRequest(n_frames=limit or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits, denoise=a.denoise)
-        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw), output_format=fmt,
-                                output_suffix=out.suffix.lower())
+        calib = CalibrationConfig(dark=a.dark, bias=a.bias, flat=a.flat, hot_pixels=not a.no_hot_pixels)
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=a.kappa),
+                                calibration=calib, output_format=fmt, output_suffix=out.suffix.lower())
+        if calib.any:  # the masters against each other and against the first frame, before any work
+            cal = Calibration.load(calib)
+            if cam.files:
+                cal.check_file(cam.files[a.start] if a.start < len(cam.files) else cam.files[0], a.raw == "half")
         for w in cam.warnings:
             print(f"sssi: warning: {w}", file=sys.stderr)
         t = cam.timing
         if t:
             print(f"sssi: timing from {t['times']}, exposure from {t['exposure']} ({t['fps']:g} fps)", file=sys.stderr)
-    except OutputError as e:
+    except (OutputError, CalibrationError) as e:
         _die(str(e))
     except ValidationError as e:
-        _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames"}))
+        _die(explain(e, {**FLAG_NAMES, "n_frames": "--max-frames", "calibration.dark": "--dark",
+                         "calibration.bias": "--bias", "calibration.flat": "--flat",
+                         "merge_kappa": "--kappa"}))
     except CameraError as e:
         _die(str(e))
     except Exception as e:  # a bug while opening the input: one line naming the stage
@@ -241,6 +218,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
           + f"; blur fill {fill.get('mode')}" + (" (applied)" if fill.get("applied") else
                                                  " (not applied: " + fill["why"] + ")" if fill.get("why") else "")
           + _denoise_note(s.get("denoise") or {}), file=sys.stderr)
+    _say_calibration_and_merge(s)
     if outcome.stop_reason == StopReason.INTERRUPTED:
         print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
               file=sys.stderr)
@@ -252,6 +230,54 @@ def cmd_stack(a: argparse.Namespace) -> int:
         print(outcome.paths[fmt])
         return 1
     print(outcome.paths[fmt])
+    return 0
+
+
+def _say_calibration_and_merge(s: dict) -> None:
+    """One line each on stderr for calibration and outlier rejection, when they ran."""
+    c = s.get("calibration")
+    if c:
+        scales = [v for v in (c.get("dark_scale") or {}).values() if v != 1.0]
+        scale = ", dark scaled x" + ", ".join(f"{v:g}" for v in scales) if scales else ""
+        used = ", ".join(k for k in ("bias", "dark", "flat") if c[k])
+        print(f"sssi: calibrated {c['frames_calibrated']} frames ({used}"
+              f"{scale}; {c['hot_pixels']} hot pixels corrected)"
+              + (f"; {c['frames_refused']} refused" if c["frames_refused"] else ""), file=sys.stderr)
+    m = s.get("merge") or {}
+    if m.get("rule", "mean") != "mean":
+        print(f"sssi: {m['rule']}: {m['samples_rejected']} samples rejected ({m['rejected_fraction']:.2%})"
+              + (f"; {m['pixels_not_judged']} pixels seen by fewer than {m['min_frames']} frames keep the mean"
+                 if m["pixels_not_judged"] else ""), file=sys.stderr)
+
+
+# --------------------------------------------------------------------------- master
+def cmd_master(a: argparse.Namespace) -> int:
+    from .calibrate import CalibrationError, build_master, write_master
+    from .drivers.fake import list_burst_files
+
+    src = Path(a.input)
+    if not src.is_dir():
+        _die(f"{src} is not a folder of {a.kind} frames")
+    files = list_burst_files(src)
+    out = Path(a.output)
+    if out.suffix.lower() not in (".fits", ".fit", ".fts"):
+        _die(f"output {out} must end in .fits (masters are FITS float32)")
+    if not out.parent.exists():
+        _die(f"output folder {out.parent} does not exist; create it first")
+    try:
+        if out.exists() and not a.overwrite:
+            raise CalibrationError(f"{out} exists; give --overwrite to replace it")
+        master, info = build_master(files, a.kind, a.rule, a.kappa, bias=a.bias, dark=a.dark,
+                                    raw_half_size=a.raw == "half")
+        write_master(out, master, info, overwrite=a.overwrite)
+    except CalibrationError as e:
+        _die(str(e))
+    if not a.quiet:
+        exp = f", {info['exposure_s']:g} s" if info.get("exposure_s") else ""
+        print(f"sssi: master {a.kind} from {info['frames']} frames ({info['rule']}{exp}, {info['layout']}"
+              f"{', ' + str(info['samples_rejected']) + ' samples rejected' if a.rule == 'kappa-sigma' else ''})",
+              file=sys.stderr)
+    print(out.resolve())
     return 0
 
 
@@ -366,7 +392,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override: 8-bit files and video are sRGB, 16-bit are linear by default")
     s.add_argument("--bits", type=int, choices=[16, 32], default=32, help="TIFF sample format")
     s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--merge", choices=["mean", "kappa-sigma", "winsorized"], default="mean",
+                   help="mean (default; moving things are signal) or per-pixel outlier rejection (satellite "
+                        "trails, cosmic rays, hot pixels that wander with the shake)")
+    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma/winsorized: clip at this many sigma")
+    s.add_argument("--dark", default=None, help="master dark (sssi master dark), subtracted before registration")
+    s.add_argument("--bias", default=None, help="master bias (needed to scale a dark of another exposure)")
+    s.add_argument("--flat", default=None, help="master flat, normalised per colour and divided")
+    s.add_argument("--no-hot-pixels", action="store_true", help="no cosmetic correction of the dark's hot pixels")
     s.set_defaults(func=cmd_stack)
+
+    s = sub.add_parser("master", help="build a master bias, dark or flat from a folder of calibration frames")
+    s.add_argument("kind", choices=["dark", "bias", "flat"])
+    s.add_argument("input", help="folder of FITS, RAW or 16-bit PNG/TIFF calibration frames")
+    s.add_argument("-o", "--output", required=True, help="MASTER.fits")
+    s.add_argument("--rule", choices=["median", "kappa-sigma"], default="median", help="per-pixel combination")
+    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma: clip at this many sigma")
+    s.add_argument("--bias", default=None, help="flats: master bias subtracted from each flat")
+    s.add_argument("--dark", default=None, help="flats: master dark at the flats' exposure (instead of the bias)")
+    s.add_argument("--raw", choices=["half", "full"], default="half", help="RAW decode, as for stack")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_master)
 
     s = sub.add_parser("serve", help="run the daemon beside a camera")
     s.add_argument("--camera", default=None, help="fake | gphoto[:MODEL] | aravis[:ID] | v4l2[:/dev/videoN]")

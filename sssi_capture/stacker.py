@@ -23,8 +23,9 @@ from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
 from . import faults
 from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, AlignmentError, AlignResult, \
     corner_rms_error, project, small_grey
-from .color import bayer_half, demosaic, linearize, linearize_u16
+from .color import bayer_half, demosaic, is_linear_u16, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
+from .merge import make_merge
 
 
 class StackConfig(BaseModel):
@@ -52,6 +53,13 @@ class StackConfig(BaseModel):
     raw: str = Field("half", pattern="^(half|full)$",
                      description="RAW files (NEF, CR2, DNG...): half-size decode (one RGB pixel per Bayer quad, fast) "
                                  "or LibRaw's full-resolution demosaic (linear, camera white balance)")
+    merge: str = Field("mean", pattern="^(mean|kappa-sigma|winsorized)$",
+                       description="mean (default: moving things are signal), or per-pixel outlier rejection "
+                                   "(trails, cosmic rays, wandering hot pixels) dropping or winsorizing them")
+    merge_kappa: float = Field(3.0, ge=1.0, le=10.0, description="kappa-sigma/winsorized: outliers lie beyond "
+                               "this many sigma of a pixel's other samples")
+    merge_high: int = Field(4, ge=1, le=8, description="kappa-sigma/winsorized: at most this many high outliers "
+                            "per pixel (each costs two min/max passes per frame and one frame-sized buffer)")
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:
@@ -126,9 +134,13 @@ class IncrementalStacker:
         Told about each accepted aligned frame (used by the blur fill).
     """
 
-    def __init__(self, config: StackConfig | None = None, observer: AlignedObserver | None = None):
+    def __init__(self, config: StackConfig | None = None, observer: AlignedObserver | None = None,
+                 calibration=None):
         self.config = config or StackConfig()
         self.observer = observer
+        self.calibration = calibration  # calibrate.Calibration: applied to each raw frame first
+        self._merge = None  # merge.RejectingMerge unless the merge is the plain mean
+        self.merge_stats: dict = {"rule": "mean"}
         self.reports: list[FrameReport] = []
         self._aligner: Aligner | None = None
         self._aligners: dict[str, Aligner] = {}  # auto: one per model while the trial lasts
@@ -138,6 +150,10 @@ class IncrementalStacker:
         self._acc: np.ndarray | None = None
         self._lin: np.ndarray | None = None
         self._lin_pool: list[np.ndarray] = []
+        # Registration and warp+sum times per frame, linearisation left out, smoothed: the
+        # linearisation goes to whichever stage is lighter (see _linearize_early).
+        self._stage_ms = [0.0, 0.0]
+        self._lut_ms = 0.0
         self._warped: np.ndarray | None = None
         self._matrices: list[np.ndarray] = []
         self._seeds: list[np.ndarray] = []
@@ -165,6 +181,10 @@ class IncrementalStacker:
         prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
             return self._refuse(prep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
+        if self.calibration is not None:  # in the camera's own domain: before any demosaic
+            frame = prep.frame = self.calibration.apply(frame)
+            if frame.metadata.get("calibration_error"):
+                return self._refuse(prep, "calibration", frame.metadata["calibration_error"])
         if frame.pixel_format.layout.is_bayer:
             pixels = bayer_half(frame) if self.config.bayer == "half" else demosaic(frame)
         else:
@@ -212,8 +232,13 @@ class IncrementalStacker:
         else:
             self._seeds.append(res.seed)
         prep.matrix = res.matrix
+        self._smooth(0, (time.perf_counter() - t0) * 1e3)
         self._linearize_early(prep)
         return prep
+
+    def _smooth(self, stage: int, ms: float) -> None:
+        old = self._stage_ms[stage]
+        self._stage_ms[stage] = ms if old == 0.0 else 0.8 * old + 0.2 * ms
 
     @staticmethod
     def _seed(seeds: list[np.ndarray]) -> np.ndarray | None:
@@ -245,18 +270,22 @@ class IncrementalStacker:
         self._trial = {}
 
     def _linearize_early(self, prep: Prepared) -> None:
-        """For RGB frames up to ~2.7 MP, linearise on the registration thread: there the warp and
-        sum outweigh registration, and moving the lookup over balances the two stages (1080p RGB
-        pipelined: median 10.3 against 10.6 ms/frame, measured; mono gained nothing). Larger
-        frames keep one linear buffer, for memory."""
-        if self._unit == 1.0 or prep.pixels.ndim != 3 or prep.pixels.size > 8_000_000:
+        """Linearise on the registration thread when that is the lighter stage, so that the two
+        threads of ``TwoStage`` stay balanced: at 1080p mono8 the warp and sum outweigh
+        registration, at 1280x1024 mono16 registration is the heavier. The choice follows the
+        stages' own smoothed times (linearisation left out), so it holds on any machine and
+        size. Frames over 8 M values keep one linear buffer, for memory."""
+        f = prep.frame
+        if (self._unit == 1.0 or prep.pixels.size > 8_000_000 or self._stage_ms[0] >= self._stage_ms[1]
+                or is_linear_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding)):
             return
         try:
             buf = self._lin_pool.pop()
         except IndexError:
             buf = np.empty(prep.pixels.shape, np.uint16)
-        f = prep.frame
+        t = time.perf_counter()
         prep.linear = linearize_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding, out=buf)
+        self._lut_ms = (time.perf_counter() - t) * 1e3
 
     def commit(self, prep: Prepared) -> FrameReport:
         """Stage 2: warp an accepted frame into the reference view and add it (or record the rejection)."""
@@ -267,8 +296,11 @@ class IncrementalStacker:
         t2 = time.perf_counter()
         matrix = prep.matrix
         is_ref = rep.seq == self._ref_seq
+        late = prep.linear is None
         aligned = self._align_full(prep.pixels, frame, matrix, is_ref, prep.linear)
         cv2.accumulate(aligned, self._acc)
+        if self._merge is not None:
+            self._merge.add(aligned)
         self._matrices.append(np.asarray(matrix, np.float64))
         rep.timings_ms["accumulate"] = (time.perf_counter() - t2) * 1e3
         rep.accepted = True
@@ -281,6 +313,8 @@ class IncrementalStacker:
                                                frame.t_start_s + frame.exposure_s / 2 - self._first_t,
                                                frame.exposure_s, aligned, self._unit, g, self.factor))
             rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
+        if not is_ref:
+            self._smooth(1, (time.perf_counter() - t2) * 1e3 - (self._lut_ms if late else 0.0))
         rep.timings_ms["total"] = (time.perf_counter() - prep.t0) * 1e3
         if prep.linear is not None:  # back to the pool for a later frame
             self._lin_pool.append(prep.linear)
@@ -296,12 +330,14 @@ class IncrementalStacker:
     def _align_full(self, pixels: np.ndarray, frame: Frame, matrix: np.ndarray, is_ref: bool,
                     linear: np.ndarray | None = None) -> np.ndarray:
         """Linearise (to uint16, or float32 for float input) and warp into the reference view."""
+        t = time.perf_counter()
         if linear is not None:
             lin = linear
         elif self._unit == 1.0:
             lin = linearize(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
         else:
             lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
+            self._lut_ms = (time.perf_counter() - t) * 1e3
         if is_ref:
             return lin
         if matrix.shape[0] == 3:  # a homography
@@ -330,6 +366,7 @@ class IncrementalStacker:
         self._unit = 1.0 if dtype == np.float32 else 65535.0
         self._lin = np.empty(pixels.shape, dtype)
         self._warped = np.empty(pixels.shape, dtype)
+        self._merge = make_merge(cfg.merge, pixels.shape, dtype, cfg.merge_kappa, cfg.merge_high)
         self._ref_seq = frame.seq
         self._first_t = frame.t_start_s
         self._ref_zero_fraction = float(np.mean(small == 0))
@@ -353,14 +390,15 @@ class IncrementalStacker:
         return (np.linalg.inv(s) @ m3 @ s)[:2].astype(np.float32)
 
     def _blank_or_saturated(self, small: np.ndarray, full: float) -> tuple[str, str] | None:
-        small = small[::2, ::2]  # a quarter of the working copy is plenty to judge the frame
-        sat = float(np.mean(small >= 0.98 * full))
+        # OpenCV's reductions: one pass each over the working copy (numpy's took 0.25 ms at 1080p).
+        n = small.size
+        sat = cv2.countNonZero(cv2.compare(small, 0.98 * full, cv2.CMP_GE)) / n
         if sat > self.config.saturated_fraction:
             return "saturated", f"{sat:.0%} of the frame is clipped; shorten exposure_s or lower the gain"
-        std = float(small.std()) / full
+        std = float(cv2.meanStdDev(small)[1][0, 0]) / full
         if std < self.config.blank_contrast:
             return "blank", f"no contrast (grey std {std:.2e} of full scale); lens cap on, or no light?"
-        zero = float(np.mean(small == 0))
+        zero = (n - cv2.countNonZero(small)) / n
         if self._aligner is not None and zero > self._ref_zero_fraction + 0.2:
             return "corrupt", f"{zero:.0%} of the frame is exactly black (truncated transfer?)"
         return None
@@ -426,6 +464,9 @@ class IncrementalStacker:
         if self._acc is None:
             raise RuntimeError("no frame was accepted: nothing to stack")
         count = self.count_map()
+        if self._merge is not None:
+            img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit)
+            return img, count
         inv = count.astype(np.float32)
         np.divide(self.config.gain / self._unit, inv, out=inv, where=inv > 0)
         img = self._acc * (inv[..., None] if self._acc.ndim == 3 else inv)
@@ -433,7 +474,7 @@ class IncrementalStacker:
 
     def release(self) -> None:
         """Drop the working buffers (the result returned by finish() stays valid)."""
-        self._acc = self._lin = self._warped = None
+        self._acc = self._lin = self._warped = self._merge = None
         self._lin_pool.clear()
 
     def finish(self) -> StackResult:
@@ -443,7 +484,9 @@ class IncrementalStacker:
         if self.auto_trials:
             reg["auto_trials"] = self.auto_trials
         return StackResult(image=img, count=count, reports=self.reports, reference_seq=self._ref_seq,
-                           integrated_exposure_s=self._exposure_total, gain=self.config.gain, registration=reg)
+                           integrated_exposure_s=self._exposure_total, gain=self.config.gain, registration=reg,
+                           merge=dict(self.merge_stats),
+                           calibration=self.calibration.record() if self.calibration is not None else None)
 
 
 class TwoStage:

@@ -82,6 +82,28 @@ def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path
         assert _no_outputs(out_dir)
 
 
+@pytest.mark.parametrize("container_count", [None, 3, 12])
+def test_a_whole_video_is_stacked_and_complete_whatever_its_container_count(container_count, sim_dir, tmp_path,
+                                                                            monkeypatch):
+    """A video's frame count is the container's estimate: short or long, every frame is stacked
+    and a video stacked to its end is not partial."""
+    video = tmp_path / "clip.avi"
+    frames = [cv2.imread(str(sim_dir / f"frame_{i:04d}.png")) for i in range(6)]
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25, frames[0].shape[1::-1])
+    for f in frames:
+        wr.write(f)
+    wr.release()
+    if container_count is not None:
+        real = cv2.VideoCapture.get
+
+        def get(self, prop):
+            return float(container_count) if prop == cv2.CAP_PROP_FRAME_COUNT else real(self, prop)
+        monkeypatch.setattr(cv2.VideoCapture, "get", get)
+    assert cli_main(["stack", str(video), "-o", str(tmp_path / "v.tiff"), "--no-blur"]) == 0
+    side = json.loads((tmp_path / "v.json").read_text())
+    assert side["frames_seen"] == 6 and side["partial"] is False
+
+
 def test_bad_simulate_settings_are_reported(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli_main(["simulate", str(tmp_path / "s"), "--exposure-s", "0.5", "--interval-s", "0.1"])

@@ -299,6 +299,7 @@ class ReplayCamera(DriverBase):
                     md["camera_meta"] = self.camera_meta(i)
                 yield Frame(pixels=dec.pixels, seq=i, t_start_s=t, exposure_s=exp, pixel_format=fmt,
                             encoding=enc, metadata=md)
+            self.stats.source_ended = not self.interrupted
 
     def _file_frames(self):
         for i in range(self.start, len(self.files), self.step):
