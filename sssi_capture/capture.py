@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
+from .denoise import DenoiseConfig, Denoiser
 from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
@@ -42,6 +43,17 @@ Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
 
 
+class _Observers:
+    """Hands each aligned frame to several observers (the blur fill, the denoiser's noise meter)."""
+
+    def __init__(self, *observers):
+        self.observers = [o for o in observers if o is not None]
+
+    def observe(self, frame) -> None:
+        for o in self.observers:
+            o.observe(frame)
+
+
 class ExposureRequest(BaseModel):
     """What a caller asks for: a burst by frame count or by total time."""
 
@@ -52,6 +64,7 @@ class ExposureRequest(BaseModel):
     exposure_s: float | None = Field(None, gt=0, le=60)
     interval_s: float | None = Field(None, gt=0, le=600)
     blur_fill: Literal["off", "paper", "auto"] = "auto"
+    denoise: Literal["off", "auto"] = "off"
     name: str | None = Field(None, min_length=1, max_length=128)
     keep_raw: bool = False
     overwrite: bool = False
@@ -83,6 +96,7 @@ class PipelineConfig(BaseModel):
     stack: StackConfig = Field(default_factory=StackConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     blur: BlurConfig = Field(default_factory=BlurConfig)
+    denoise: DenoiseConfig = Field(default_factory=DenoiseConfig)
     ring_capacity: int = Field(32, ge=1, le=4096, description="frames the ring buffer holds")
     ring_policy: OverflowPolicy = OverflowPolicy.BLOCK
     frame_timeout_s: float = Field(10.0, gt=0, le=3600, description="no frame for this long: the camera stalled")
@@ -282,7 +296,9 @@ class Exposure:
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
         stack_cfg = self.cfg.stack if request.align_to is None else \
             self.cfg.stack.model_copy(update={"align_to": request.align_to.strip()})
-        self.stacker = IncrementalStacker(stack_cfg, observer=self.blur,
+        self.denoiser = Denoiser(self.cfg.denoise) if request.denoise == "auto" else None
+        observer = self.blur if self.denoiser is None else _Observers(self.blur, self.denoiser.meter)
+        self.stacker = IncrementalStacker(stack_cfg, observer=observer,
                                           calibration=calibration_for(self.cfg.calibration))
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
@@ -500,6 +516,7 @@ class Exposure:
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
         self._explain_fill(summary["blur_fill"])
+        image, summary["denoise"] = self._denoise(image, result)
         summary["stop_reason"] = self.stop_reason.value  # Ctrl-C during the fill
         summary["partial"] = summary["partial"] or self.stop_reason != StopReason.COMPLETE
         summary["errors"] = list(self.errors)  # and what the fill reported
@@ -568,6 +585,20 @@ class Exposure:
             self.errors.append({"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
             self.emit("error", {"code": "stage_failed", "stage": "blurfill_worker", "message": msg})
         return image, stats
+
+    def _denoise(self, image: np.ndarray, result: StackResult) -> tuple[np.ndarray, dict[str, Any]]:
+        """The final noise-aware filter (``denoise = auto``); on failure the image as it was, said so."""
+        if self.denoiser is None:
+            return image, {"mode": "off"}
+        if self.stop_reason == StopReason.INTERRUPTED:
+            return image, {"mode": "auto", "applied": False, "why": "interrupted; not filtered"}
+        try:
+            return self.denoiser.apply(image, result.count, result.gain)
+        except Exception as e:
+            msg = f"denoise failed: {type(e).__name__}: {e}; the unfiltered image is written"
+            self.errors.append({"code": "stage_failed", "stage": "denoise", "message": msg})
+            self.emit("error", {"code": "stage_failed", "stage": "denoise", "message": msg})
+            return image, {"mode": "auto", "applied": False, "error": msg, "why": "denoise failed"}
 
     def _explain_fill(self, fill: dict[str, Any]) -> None:
         """Make the fill's "not applied" precise: no gaps because the timing was unknown (the

@@ -114,6 +114,15 @@ def _record_timing(sidecar: str, timing: dict) -> None:
     write_json(path, side)
 
 
+def _denoise_note(dn: dict) -> str:
+    """The summary line's word on --denoise (nothing when it was off)."""
+    if dn.get("mode", "off") == "off":
+        return ""
+    if dn.get("applied"):
+        return f"; denoise auto (applied, mean strength {max(dn.get('mean_strength') or [0]):.2f})"
+    return f"; denoise auto (not applied: {dn.get('why')})"
+
+
 def cmd_stack(a: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
@@ -148,7 +157,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         # A video runs until it ends (or --max-frames): its container's count may be short.
         limit = n_frames if cam.files else (a.max_frames or 100_000)
         req = ExposureRequest(n_frames=limit or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
-                              bits=a.bits)
+                              bits=a.bits, denoise=a.denoise)
         calib = CalibrationConfig(dark=a.dark, bias=a.bias, flat=a.flat, hot_pixels=not a.no_hot_pixels)
         config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=a.kappa,
                                                   align_to=a.align_to),
@@ -209,8 +218,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")
           + f"; blur fill {fill.get('mode')}" + (" (applied)" if fill.get("applied") else
-                                                 " (not applied: " + fill["why"] + ")" if fill.get("why") else ""),
-          file=sys.stderr)
+                                                 " (not applied: " + fill["why"] + ")" if fill.get("why") else "")
+          + _denoise_note(s.get("denoise") or {}), file=sys.stderr)
     _say_calibration_and_merge(s)
     if outcome.stop_reason == StopReason.INTERRUPTED:
         print(f"sssi: interrupted: wrote the partial result of the {s['frames_accepted']} frames stacked so far",
@@ -368,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
+    s.add_argument("--denoise", choices=["off", "auto"], default="off",
+                   help="auto: a final filter set by the noise the burst measured (low light); off by default")
     s.add_argument("--model", choices=["euclidean", "affine", "homography", "auto"], default="euclidean",
                    help="motion model; homography for wide-angle hand-held bursts (pitch and yaw); auto picks "
                         "the simplest that fits as well")
