@@ -97,6 +97,13 @@ class FrameReport:
     model: str | None = None  # motion model of ``matrix`` (2x3 euclidean/affine, 3x3 homography)
     downweighted_fraction: float | None = None  # registration points given robust weight < 0.5
     outlier_fraction: float | None = None  # registration points inside blobs of outliers (moving content)
+    # Star fields (stars.py): the frame's quality and how it was registered.
+    stars: int | None = None  # stars detected above the threshold
+    fwhm_px: float | None = None  # their median FWHM
+    background: float | None = None  # sky level, fraction of full scale
+    star_matches: int | None = None  # stars paired with the reference's
+    star_rms_px: float | None = None  # their RMS misfit
+    registered_by: str | None = None  # "gradient", "stars" or "stars+gradient" (star seed, gradient refined)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:

@@ -9,6 +9,7 @@ two-thread pipeline over a stream of frames.
 """
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -25,6 +26,7 @@ from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, Ali
     corner_rms_error, project, small_grey
 from .color import bayer_half, demosaic, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
+from .starreg import StarRegistrar, looks_like_stars, shift_and_rotation
 
 
 class StackConfig(BaseModel):
@@ -49,6 +51,15 @@ class StackConfig(BaseModel):
     gain: float = Field(1.0, gt=0, description="output = gain x mean of accepted frames (one frame's scale)")
     bayer: str = Field("demosaic", pattern="^(demosaic|half)$",
                        description="Bayer frames: demosaic to full size, or bin each quad (half size, 4x less work)")
+    stars: str = Field("auto", pattern="^(auto|on|off)$",
+                       description="star fields (starreg.py): register by star-pattern match, refined by the "
+                       "gradient; auto: when the first good frame is a star field")
+    star_sigma: float = Field(5.0, gt=0, le=100, description="star detection threshold, noise sigmas")
+    min_stars: int | None = Field(None, ge=1, le=100_000, description="star fields: reject frames with fewer stars")
+    max_fwhm_px: float | None = Field(None, gt=0, le=100, description="star fields: reject frames whose median "
+                                      "star FWHM is larger (seeing, focus, wind)")
+    slew_frames: int = Field(3, ge=0, le=1000, description="star fields: this many star-rich frames in a row that "
+                             "share no stars with the reference start a new stack (a slew); 0: never")
     raw: str = Field("half", pattern="^(half|full)$",
                      description="RAW files (NEF, CR2, DNG...): half-size decode (one RGB pixel per Bayer quad, fast) "
                                  "or LibRaw's full-resolution demosaic (linear, camera white balance)")
@@ -114,6 +125,7 @@ class Prepared:
     matrix: np.ndarray | None  # None: rejected, see report.reason
     t0: float
     linear: np.ndarray | None = None  # linearised on the registration thread (small frames)
+    restart: bool = False  # a slew: this frame is the reference of a new stack (see commit)
 
 
 class IncrementalStacker:
@@ -148,6 +160,9 @@ class IncrementalStacker:
         self.factor = 1
         self._unit = 65535.0  # value of full scale in the aligned frames and accumulator
         self._ref_zero_fraction = 0.0
+        self._star_mode: bool | None = None  # undecided until the first good frame
+        self._starreg: StarRegistrar | None = None
+        self.segments: list[StackResult] = []  # stacks ended by a slew, oldest first
 
     # --- per frame ---------------------------------------------------------
     def add(self, frame: Frame) -> FrameReport:
@@ -176,16 +191,20 @@ class IncrementalStacker:
             self.factor = self.config.align_factor or default_align_factor(pixels.shape[:2])
         small = small_grey(pixels, self.factor)
         prep.small = small
-        why = self._blank_or_saturated(small, frame.pixel_format.full_scale)
+        t1 = time.perf_counter()
+        stars = self._stars(pixels, small, frame, rep)
+        # A star field is mostly dark sky, "blank" by the contrast test: its stars judge it instead.
+        why = self._blank_or_saturated(small, frame.pixel_format.full_scale) if stars is None else \
+            self._starreg.judge(stars)
         if why:
             return self._refuse(prep, *why)
-        t1 = time.perf_counter()
         if self._aligner is None:
             self._start(pixels, small, frame)
-            rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
-            rep.shift_xy_px = [0.0, 0.0]
-            prep.matrix = np.eye(3)[:2]
-            return prep
+            if stars is not None:
+                self._starreg.reference = stars
+            return self._as_reference(prep)
+        if stars is not None:
+            return self._register_stars(prep, stars, small, t1)
         try:
             if self._aligners:
                 res = self._align_auto(small, rep)
@@ -214,6 +233,77 @@ class IncrementalStacker:
         prep.matrix = res.matrix
         self._linearize_early(prep)
         return prep
+
+    @staticmethod
+    def _as_reference(prep: Prepared) -> Prepared:
+        rep = prep.report
+        rep.correlation, rep.iterations, rep.shift_px, rep.rotation_deg = 1.0, 0, 0.0, 0.0
+        rep.shift_xy_px = [0.0, 0.0]
+        prep.matrix = np.eye(3)[:2]
+        return prep
+
+    # --- star fields (starreg.py) -------------------------------------------------------
+    def _stars(self, pixels: np.ndarray, small: np.ndarray, frame: Frame, rep: FrameReport):
+        """The frame's stars and quality figures on a star field (None: not a star field)."""
+        cfg = self.config
+        if self._star_mode is None:
+            self._star_mode = cfg.stars == "on" or (cfg.stars == "auto" and looks_like_stars(small, cfg.star_sigma))
+            if self._star_mode:
+                self._starreg = StarRegistrar(cfg.star_sigma, cfg.min_correlation, cfg.slew_frames, cfg.min_stars,
+                                              cfg.max_fwhm_px)
+        if not self._star_mode:
+            return None
+        t = time.perf_counter()
+        stars = self._starreg.measure(pixels, frame, rep)
+        rep.timings_ms["stars"] = (time.perf_counter() - t) * 1e3
+        return stars
+
+    def _register_stars(self, prep: Prepared, stars, small: np.ndarray, t1: float) -> Prepared:
+        rep = prep.report
+        out = self._starreg.register(stars, small, self._aligner, self._seed(self._seeds), self._aligner.max_shift_px)
+        rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
+        if out.match is not None:
+            rep.star_matches, rep.star_rms_px = out.match.matched, round(out.match.rms_px, 4)
+        if out.result is not None:
+            rep.correlation, rep.iterations = out.result.correlation, out.result.iterations
+        if out.slew:
+            # A new field: its reference is this frame. Only registration's state changes here;
+            # the accumulator changes hands in commit, after the frames before this one are in.
+            self._restart_registration(small, stars)
+            prep.restart = True
+            return self._as_reference(prep)
+        if out.matrix is None:
+            return self._refuse(prep, out.reason, out.detail)
+        dx, dy, rot = shift_and_rotation(out.matrix, self._aligner.full_center)
+        rep.shift_xy_px, rep.shift_px, rep.rotation_deg = [round(dx, 4), round(dy, 4)], math.hypot(dx, dy), rot
+        rep.model, rep.registered_by = self._aligner.model, out.registered_by
+        self._seeds.append(out.seed)
+        prep.matrix = out.matrix
+        self._linearize_early(prep)
+        return prep
+
+    def _restart_registration(self, small: np.ndarray, stars) -> None:
+        cfg = self.config
+        self._aligner = Aligner(small, self.factor, self._shape[:2], model=self._aligner.model,
+                                max_shift_px=cfg.max_shift_px, robust=cfg.robust)
+        self._seeds = []
+        self._starreg.reference = stars
+        self._ref_zero_fraction = float(np.mean(small == 0))
+
+    def _close_segment(self, prep: Prepared) -> None:
+        """Commit side of a slew: the stack so far becomes a finished segment, and a new one
+        starts with this frame as its reference (the blur fill follows the first stack only)."""
+        self.segments.append(self.finish())
+        self.segments[-1].registration["ended_by"] = "slew"
+        self._acc = np.zeros(self._shape, np.float32)
+        self._matrices = []
+        self._exposure_total = 0.0
+        self.reports = []
+        self._ref_seq = prep.frame.seq
+        self._first_t = prep.frame.t_start_s
+        self.observer = None
+        prep.report.detail = (f"the field changed completely (a slew): a new stack starts here; the one before "
+                              f"({self.segments[-1].accepted} frames) is segment {len(self.segments)}")
 
     @staticmethod
     def _seed(seeds: list[np.ndarray]) -> np.ndarray | None:
@@ -264,6 +354,8 @@ class IncrementalStacker:
         if prep.matrix is None:
             self.reports.append(rep)
             return rep
+        if prep.restart:
+            self._close_segment(prep)
         t2 = time.perf_counter()
         matrix = prep.matrix
         is_ref = rep.seq == self._ref_seq
@@ -333,6 +425,11 @@ class IncrementalStacker:
         self._ref_seq = frame.seq
         self._first_t = frame.t_start_s
         self._ref_zero_fraction = float(np.mean(small == 0))
+        if self._star_mode and cfg.model == "auto":  # a camera on a mount: the field moves rigidly
+            self._aligners, self._seeds_by_model = {}, {}
+            self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=EUCLIDEAN,
+                                    max_shift_px=cfg.max_shift_px, robust=cfg.robust)
+            self.model_used = EUCLIDEAN
 
     def _warp_small(self, small: np.ndarray, matrix: np.ndarray) -> np.ndarray:
         m = self._small_matrix(matrix)
@@ -440,6 +537,12 @@ class IncrementalStacker:
         """The plain aligned mean and the reports (image None if no frame was accepted)."""
         img, count = self.mean() if self.accepted else (None, None)
         reg = {"model": self.config.model, "model_used": self.model_used, "robust": self.config.robust}
+        if self._star_mode:
+            reg["stars"] = {"star_field": True, "reference_stars": len(self._starreg.reference or ()),
+                            "by": {k: sum(1 for r in self.reports if r.registered_by == k)
+                                   for k in ("stars", "stars+gradient", "gradient")}}
+            if self.segments:
+                reg["stars"]["segment"] = len(self.segments) + 1
         if self.auto_trials:
             reg["auto_trials"] = self.auto_trials
         return StackResult(image=img, count=count, reports=self.reports, reference_seq=self._ref_seq,

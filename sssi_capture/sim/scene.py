@@ -14,6 +14,7 @@ All images here are linear light, float32, 1.0 = full scale.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -57,6 +58,17 @@ class SimConfig(BaseModel):
     texture: str = Field("rich", pattern="^(rich|flat)$")
     seed: int = 0
     subsamples: int = Field(3, ge=1, le=64, description="time samples inside one exposure")
+    # A star field instead of the textured world (sim/stars.py); the mount's motion replaces the tremor.
+    stars: Literal["dim", "bright"] | None = Field(None, description="render a star field at this light level")
+    star_fwhm_px: float = Field(3.0, ge=1.0, le=30, description="star PSF (Gaussian) FWHM")
+    star_drift_px_s: tuple[float, float] = Field((0.0, 0.0), description="field drift (x, y), as a "
+                                                 "polar-misaligned mount gives")
+    star_rotation_dps: float = Field(0.0, ge=-10, le=10, description="field rotation (alt-az mount)")
+    star_rotation_center: tuple[float, float] = Field((0.5, 0.5), description="rotation centre, fractions "
+                                                      "of the frame (x, y)")
+    star_slew_frame: int | None = Field(None, ge=1, description="from this frame on, a different field")
+    star_cloud_frames: tuple[int, ...] = Field((), description="frames with clouds: no stars, brighter sky")
+    star_blur_frames: tuple[int, ...] = Field((), description="frames with bad seeing: FWHM x 2.5")
 
     @model_validator(mode="after")
     def _check(self) -> "SimConfig":
@@ -181,6 +193,11 @@ class Scene:
             tex = make_texture(rng, int(2 * r + 2), int(2 * r + 2), cfg.color) * 0.3 + 0.65 * cfg.brightness
             self.sprite_paths.append((start, d / np.linalg.norm(d), tex))
         self._rng = np.random.default_rng(cfg.seed + 1)
+        self.starfield = None
+        if cfg.stars:
+            from .stars import StarField
+
+            self.starfield = StarField(cfg)
 
     # --- camera pose -------------------------------------------------------
     def pose(self, t: float) -> tuple[float, ...]:
@@ -228,6 +245,8 @@ class Scene:
     def true_transform(self, k: int) -> np.ndarray:
         """3x3 map from reference-frame pixels to frame k pixels (what the stacker estimates);
         a homography (last row not 0, 0, 1) when the camera pitches or yaws."""
+        if self.starfield is not None:
+            return self.starfield.true_transform(k)
         p0 = self.camera_matrix(self.reference_pose())
         pk = self.camera_matrix(self.mean_pose(k))
         m = np.linalg.inv(pk) @ p0
@@ -297,6 +316,8 @@ class Scene:
 
     def expose(self, k: int) -> np.ndarray:
         """Noise-free linear image integrated over frame k's exposure (hand-held)."""
+        if self.starfield is not None:
+            return self.starfield.expose(k)
         return np.mean([self.render(t, self.pose(t)) for t in self._sample_times(k)], axis=0).astype(np.float32)
 
     def add_noise(self, linear: np.ndarray) -> np.ndarray:
@@ -333,6 +354,8 @@ class Scene:
         at a random offset of one pre-drawn Gaussian field with the sensor's noise at mid-grey.
         Blending and noise happen in the encoded values (sRGB or linear), not in linear light:
         frames for a camera's timing, not for comparing against the truths (use :meth:`frame`)."""
+        if self.starfield is not None:  # stars render fast enough exactly
+            return self.frame(k)
         cfg = self.cfg
         L = self._fast_layers()
         cam = self.camera_matrix(self.mean_pose(k))

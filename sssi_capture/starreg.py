@@ -1,0 +1,175 @@
+"""Registration of star fields: the stacker's star path (the stars themselves are in ``stars.py``).
+
+A star field, once recognised (``StackConfig.stars``: ``auto`` decides on the first good frame,
+``on`` always, ``off`` never), is registered by its stars: each frame's stars are detected
+(their count, median FWHM and the sky are its quality figures, and ``min_stars`` /
+``max_fwhm_px`` reject it), matched to the reference's by triangles (so drift far beyond the
+gradient search range, and any field rotation, are found), and the star map then seeds the
+gradient registration, whose answer is kept where it agrees with the stars (a bright field:
+finer) and the star map otherwise (a dim field is noise to the gradient). Where no star pattern
+is shared, the gradient alone is tried from the previous frames' motion. A frame neither
+registers is rejected with its reason, never raised. Several star-rich frames in a row that
+share nothing with the reference are a slew: the stacker starts a new stack at the last of them.
+
+Why stars first on a star field rather than the gradient first: the stars are detected anyway
+(the quality figures), their match costs ~5 ms, and it does not depend on the previous frames'
+motion or on the search range.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .align import Aligner, AlignmentError, AlignResult, corner_rms_error
+from .color import decode_lut
+from .frames import Frame, FrameReport
+from .stars import MIN_MATCHED, StarMatch, Stars, detect_stars, grey, is_star_field, match_stars
+
+#: The gradient's refinement of a star map is kept when it lands within this of it (corner RMS, px).
+REFINE_AGREE_PX = 1.5
+#: A frame with at least this many stars that matches nothing counts towards a slew.
+SLEW_MIN_STARS = 2 * MIN_MATCHED
+
+
+@dataclass
+class StarOutcome:
+    """What the star path decided for one frame."""
+
+    matrix: np.ndarray | None = None  # reference -> frame pixels (None: rejected)
+    seed: np.ndarray | None = None  # centred working-scale 3x3, for the next frame's gradient seed
+    result: AlignResult | None = None  # the gradient's answer, when it was used or tried
+    match: StarMatch | None = None
+    registered_by: str | None = None
+    reason: str | None = None
+    detail: str | None = None
+    slew: bool = False  # this frame starts a new stack
+
+
+def linear_grey(pixels: np.ndarray, frame: Frame) -> np.ndarray:
+    """Grey, linear, 1.0 = full scale (float32): what star fluxes and FWHM are measured on."""
+    g = grey(pixels) if pixels.dtype == np.float32 else (
+        cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY) if pixels.ndim == 3 else pixels)
+    if g.dtype == np.float32:
+        return g
+    return decode_lut(frame.pixel_format.bit_depth, frame.encoding)[g]
+
+
+def looks_like_stars(small: np.ndarray, sigma: float) -> bool:
+    """``auto``: is the first good frame a star field? Judged on the working copy (cheap: a
+    textured scene pays ~1 ms once); binning keeps the stars' signal, so a dim field still shows."""
+    return is_star_field(detect_stars(small, sigma, min_fwhm_px=0.0), small.shape)
+
+
+def centred_small(matrix: np.ndarray, aligner: Aligner) -> np.ndarray:
+    """A full-resolution pixel map (2x3 or 3x3) as the aligner's centred working-scale seed."""
+    m = np.vstack([matrix, [0, 0, 1]]) if matrix.shape[0] == 2 else np.asarray(matrix, float).copy()
+    c = np.eye(3)
+    c[:2, 2] = aligner.full_center
+    ci = np.eye(3)
+    ci[:2, 2] = -aligner.full_center
+    mc = ci @ m @ c
+    mc[:2, 2] /= aligner.factor
+    if aligner.projective:
+        mc[2, :2] *= aligner.factor
+    return mc
+
+
+class StarRegistrar:
+    """The star path of one stack: the reference's stars and the run of unmatched frames.
+
+    Parameters
+    ----------
+    sigma : float
+        Detection threshold (noise sigmas).
+    min_correlation : float
+        The gradient's refinement must reach this to be kept.
+    slew_frames : int
+        Star-rich frames in a row that match nothing before a new stack starts (0: never).
+    """
+
+    def __init__(self, sigma: float = 5.0, min_correlation: float = 0.6, slew_frames: int = 3,
+                 min_stars: int | None = None, max_fwhm_px: float | None = None):
+        self.sigma = sigma
+        self.min_correlation = min_correlation
+        self.slew_frames = slew_frames
+        self.min_stars = min_stars
+        self.max_fwhm_px = max_fwhm_px
+        self.reference: Stars | None = None
+        self.unmatched_run = 0
+
+    def measure(self, pixels: np.ndarray, frame: Frame, rep: FrameReport) -> Stars:
+        """Detect the frame's stars and put its quality figures in ``rep``."""
+        stars = detect_stars(linear_grey(pixels, frame), self.sigma)
+        rep.stars = len(stars)
+        f = stars.median_fwhm_px
+        rep.fwhm_px = None if f is None else round(f, 3)
+        rep.background = round(stars.background, 6)
+        return stars
+
+    def judge(self, stars: Stars) -> tuple[str, str] | None:
+        """``min_stars`` / ``max_fwhm_px``, and a frame too starless to register (clouds)."""
+        n = len(stars)
+        need = max(self.min_stars or 0, 3)
+        if n < need:
+            hint = "clouds, dew or a closed cover?" if n < 3 else f"lower min_stars ({self.min_stars}) to keep such frames"
+            return "few_stars", f"{n} stars above {self.sigma:g} sigma, fewer than {need}; {hint}"
+        f = stars.median_fwhm_px
+        if self.max_fwhm_px is not None and f is not None and f > self.max_fwhm_px:
+            return "poor_fwhm", (f"median star FWHM {f:.2f} px is above max_fwhm_px {self.max_fwhm_px:g} "
+                                 "(seeing, focus or wind); raise max_fwhm_px to keep such frames")
+        return None
+
+    def register(self, stars: Stars, small: np.ndarray, aligner: Aligner, prev_seed: np.ndarray | None,
+                 max_shift_px: float) -> StarOutcome:
+        """Register one frame: star match, refined by the gradient; else the gradient alone; else
+        rejected (and counted towards a slew)."""
+        out = StarOutcome()
+        match = match_stars(self.reference, stars)
+        out.match = match
+        if match is not None:
+            self.unmatched_run = 0
+            seed = centred_small(match.matrix, aligner)
+            res = self._gradient(aligner, small, seed)
+            out.result = res
+            star_m = match.matrix if not aligner.projective else np.vstack([match.matrix, [0, 0, 1]])
+            if (res is not None and res.correlation >= self.min_correlation
+                    and corner_rms_error(res.matrix, star_m, aligner.full_shape) <= REFINE_AGREE_PX):
+                out.matrix, out.seed, out.registered_by = res.matrix, res.seed, "stars+gradient"
+            else:
+                out.matrix, out.seed, out.registered_by = star_m, seed, "stars"
+            return out
+        res = self._gradient(aligner, small, prev_seed)
+        if res is not None and res.correlation >= self.min_correlation and res.shift_px <= max_shift_px:
+            self.unmatched_run = 0
+            out.result, out.matrix, out.seed, out.registered_by = res, res.matrix, res.seed, "gradient"
+            return out
+        if len(stars) >= SLEW_MIN_STARS:
+            self.unmatched_run += 1
+        out.reason = "no_star_match"
+        out.detail = (f"no star pattern shared with the reference ({len(stars)} stars here, {len(self.reference)} "
+                      "in the reference) and the gradient registration failed too; a slew, or clouds")
+        if self.slew_frames and self.unmatched_run >= self.slew_frames:
+            out.slew = True
+            self.unmatched_run = 0
+        return out
+
+    @staticmethod
+    def _gradient(aligner: Aligner, small: np.ndarray, seed: np.ndarray | None) -> AlignResult | None:
+        try:
+            return aligner.align(small, seed)
+        except (AlignmentError, cv2.error, np.linalg.LinAlgError, FloatingPointError):
+            return None
+
+
+def shift_and_rotation(matrix: np.ndarray, center: np.ndarray) -> tuple[float, float, float]:
+    """Where the reference's centre lands in the frame, minus it (x, y), and the rotation (degrees)."""
+    m = np.asarray(matrix, float)
+    c = np.array([center[0], center[1], 1.0])
+    p = m[:2] @ c
+    if m.shape[0] == 3:
+        p = p / (m[2] @ c)
+    return float(p[0] - center[0]), float(p[1] - center[1]), math.degrees(math.atan2(m[1, 0], m[0, 0]))
+

@@ -1,0 +1,314 @@
+"""Stars: detection, per-frame quality and a coarse star-pattern match.
+
+For star fields, where the gradient registration (``align.py``) cannot start: a dim field is
+mostly noise at the working scale, hours of drift put the field beyond its search range, and
+an alt-az mount turns it. Here:
+
+- :func:`detect_stars`: a background map (a median of a 1/32 copy, so vignetting and
+  gradients do not count), the noise from the residual's median absolute deviation, a
+  PSF-sized smoothing, local maxima above ``sigma`` noise sigmas (one per blob), then each
+  star's centroid, flux and FWHM (from its area above half maximum). Single hot pixels
+  (FWHM < ``MIN_FWHM_PX``) are not stars. Vectorised: OpenCV filters and one gather of
+  small windows.
+- :func:`quality`: the frame's star count, median FWHM and background.
+- :func:`match_stars`: triangles of the brightest stars, compared by their side ratios
+  (invariant to shift, rotation and scale); every pair of similar triangles proposes a
+  similarity map, the one that brings the most stars onto stars wins, and the map is refitted
+  on all stars it pairs. No KD-tree: a few dozen stars make the brute-force distances cheap.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import combinations
+
+import cv2
+import numpy as np
+
+#: A detection narrower than this (FWHM, px) is a hot pixel or a cosmic ray, not a star.
+MIN_FWHM_PX = 1.5
+#: Half-width of the window that measures each star.
+WINDOW_R = 6
+#: Brightest stars taken for triangles (C(20, 3) = 1140 triangles per frame).
+N_TRIANGLE_STARS = 20
+#: Triangles whose side ratios differ by less than this are taken as similar.
+TRIANGLE_TOL = 0.01
+#: A pair of stars is a match when the map puts them this close (px).
+MATCH_TOL_PX = 2.5
+#: A star match needs this many stars paired (a random pattern pairs 3 at best) ...
+MIN_MATCHED = 5
+#: ... and this share of the smaller star list: in a dense field (hundreds of stars) a few pairs
+#: fall within the tolerance by chance (measured: 5 of 260 after a slew).
+MIN_MATCHED_SHARE = 0.1
+
+
+@dataclass
+class Stars:
+    """Stars detected in one frame, brightest first (pixel coordinates of the frame)."""
+
+    xy: np.ndarray  # (N, 2) centroids, x and y
+    flux: np.ndarray  # (N,) sum above the background inside the window (input units)
+    peak: np.ndarray  # (N,) highest pixel above the background
+    fwhm_px: np.ndarray  # (N,)
+    background: float  # median of the background map (input units)
+    noise: float  # one pixel's noise (input units)
+    covered: float = 0.0  # share of the pixels above the detection threshold
+
+    def __len__(self) -> int:
+        return len(self.flux)
+
+    @property
+    def median_fwhm_px(self) -> float | None:
+        return float(np.median(self.fwhm_px)) if len(self) else None
+
+
+@dataclass
+class StarMatch:
+    """A star-pattern match: ``matrix`` (2x3) maps reference pixels to frame pixels."""
+
+    matrix: np.ndarray
+    matched: int  # stars paired
+    rms_px: float  # their RMS distance after the fit
+    rotation_deg: float
+    scale: float
+
+
+def grey(pixels: np.ndarray) -> np.ndarray:
+    """A float32 grey copy of a frame (mono or RGB), in its code values."""
+    g = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY) if pixels.ndim == 3 else pixels
+    return g.astype(np.float32)
+
+
+def background_map(img: np.ndarray, cell: int = 32) -> np.ndarray:
+    """The sky under the stars: a median-filtered 1/``cell`` copy, interpolated back to full size."""
+    h, w = img.shape
+    sw, sh = max(3, w // cell), max(3, h // cell)
+    small = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
+    small = cv2.medianBlur(small, 5)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min_fwhm_px: float = MIN_FWHM_PX) -> Stars:
+    """Stars in a grey float32 image: the local maxima of a PSF-smoothed copy above ``sigma`` noise
+    sigmas, one per connected blob, measured on the unsmoothed image.
+
+    Parameters
+    ----------
+    img : ndarray
+        HxW float32, linear or encoded code values.
+    sigma : float
+        Detection threshold in noise sigmas of the smoothed image.
+    max_stars : int
+        Keep at most this many (the brightest).
+    min_fwhm_px : float
+        Narrower detections are hot pixels, not stars (0 on a binned copy, where stars are that small).
+
+    Returns
+    -------
+    Stars
+    """
+    if img.ndim != 2:
+        raise ValueError(f"detect_stars takes a grey HxW image, not shape {img.shape}; use stars.grey()")
+    h, w = img.shape
+    bg = background_map(img)
+    res = img - bg
+    sub = res[::3, ::3]
+    noise = 1.4826 * float(np.median(np.abs(sub - np.median(sub)))) + 1e-12
+    det = cv2.GaussianBlur(res, (0, 0), 1.0)
+    sdet = det[::3, ::3]
+    snoise = 1.4826 * float(np.median(np.abs(sdet - np.median(sdet)))) + 1e-12
+    above = det > sigma * snoise
+    peaks = above & (det >= cv2.dilate(det, np.ones((5, 5), np.uint8)))
+    r = WINDOW_R
+    peaks[:r] = peaks[-r:] = False
+    peaks[:, :r] = peaks[:, -r:] = False
+    ys, xs = np.nonzero(peaks)
+    covered = float(np.count_nonzero(above[::2, ::2])) / above[::2, ::2].size
+    empty = Stars(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), float(np.median(bg)), noise, covered)
+    if len(xs) == 0:
+        return empty
+    # One star per blob above the threshold: its highest maximum.
+    _, labels = cv2.connectedComponents(above.astype(np.uint8), connectivity=8)
+    val = det[ys, xs]
+    order = np.argsort(-val)
+    _, first = np.unique(labels[ys[order], xs[order]], return_index=True)
+    keep = np.sort(order[first])
+    keep = keep[np.argsort(-val[keep])][: 4 * max_stars]
+    ys, xs = ys[keep], xs[keep]
+    off = np.arange(-r, r + 1)
+    win = res[ys[:, None, None] + off[None, :, None], xs[:, None, None] + off[None, None, :]]  # (N, S, S)
+    peak = win.reshape(len(xs), -1).max(axis=1)
+    # Centroid on the smoothed copy (the noise averaged down), twice: the second window is
+    # centred on the first answer, so the aperture's own offset does not pull it.
+    dy, dx = np.meshgrid(off, off, indexing="ij")
+    inner = (dx * dx + dy * dy) <= 9
+    cx, cy = xs.astype(float), ys.astype(float)
+    lim_y, lim_x = h - 1 - r, w - 1 - r
+    for _ in range(2):
+        iy = np.clip(np.round(cy).astype(int), r, lim_y)
+        ix = np.clip(np.round(cx).astype(int), r, lim_x)
+        dwin = det[iy[:, None, None] + off[None, :, None], ix[:, None, None] + off[None, None, :]]
+        wpos = np.where(inner, np.clip(dwin - 0.5 * sigma * snoise, 0, None), 0.0)
+        tot = wpos.sum(axis=(1, 2)) + 1e-12
+        cx = ix + (wpos * dx).sum(axis=(1, 2)) / tot
+        cy = iy + (wpos * dy).sum(axis=(1, 2)) / tot
+    flux = np.where(inner, win, 0.0).sum(axis=(1, 2))
+    # FWHM from the area above half maximum (a Gaussian's: pi FWHM^2 / 4).
+    area = (win > 0.5 * peak[:, None, None]).sum(axis=(1, 2))
+    fwhm = 2.0 * np.sqrt(area / math.pi)
+    real = (fwhm >= min_fwhm_px) & (peak > 0)
+    idx = np.nonzero(real)[0]
+    idx = idx[np.argsort(-flux[idx])][:max_stars]
+    return Stars(np.column_stack([cx[idx], cy[idx]]), flux[idx], peak[idx], fwhm[idx],
+                 float(np.median(bg)), noise, covered)
+
+
+def quality(stars: Stars, full_scale: float) -> dict[str, float | int | None]:
+    """One frame's quality figures: star count, median FWHM (px), background and noise (fractions
+    of full scale)."""
+    f = stars.median_fwhm_px
+    return {"stars": len(stars), "fwhm_px": None if f is None else round(f, 3),
+            "background": round(stars.background / full_scale, 6), "noise": round(stars.noise / full_scale, 6)}
+
+
+def is_star_field(stars: Stars, img_shape: tuple[int, int], min_stars: int = 8) -> bool:
+    """Does this look like a star field (compact sources on a sky) rather than a textured scene?
+
+    A textured scene's "stars" are the corners of its shapes and its bright blobs: wide, and
+    its sky (the part near the background) is a small share. Here: at least ``min_stars``
+    stars, their median FWHM under 12 px, and at most a tenth of the frame above the threshold."""
+    del img_shape
+    return len(stars) >= min_stars and (stars.median_fwhm_px or 99) < 12 and stars.covered < 0.1
+
+
+def _triangles(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every triangle of the points: vertex indices (T, 3), ordered by the side opposite each
+    (shortest first), and its invariants (T, 2): shortest/longest and middle/longest side."""
+    n = len(xy)
+    if n < 3:
+        return np.zeros((0, 3), int), np.zeros((0, 2))
+    tri = np.array(list(combinations(range(n), 3)), int)
+    p = xy[tri]  # (T, 3, 2)
+    # side opposite vertex i joins the other two
+    opp = np.stack([np.linalg.norm(p[:, 1] - p[:, 2], axis=1), np.linalg.norm(p[:, 0] - p[:, 2], axis=1),
+                    np.linalg.norm(p[:, 0] - p[:, 1], axis=1)], axis=1)
+    order = np.argsort(opp, axis=1)
+    tri = np.take_along_axis(tri, order, axis=1)
+    s = np.take_along_axis(opp, order, axis=1)
+    inv = np.column_stack([s[:, 0] / (s[:, 2] + 1e-12), s[:, 1] / (s[:, 2] + 1e-12)])
+    # Nearly isosceles or tiny triangles order their vertices by noise: leave them out.
+    ok = (s[:, 2] > 12.0) & (inv[:, 0] > 0.15) & (np.diff(s, axis=1).min(axis=1) > 0.03 * s[:, 2])
+    return tri[ok], inv[ok]
+
+
+def _similar_triangles(cinv: np.ndarray, rinv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (frame triangle, reference triangle) whose invariants differ by less than
+    TRIANGLE_TOL in both: a sorted search on the first, then a check of the second."""
+    order = np.argsort(rinv[:, 0])
+    r0 = rinv[order, 0]
+    lo = np.searchsorted(r0, cinv[:, 0] - TRIANGLE_TOL)
+    hi = np.searchsorted(r0, cinv[:, 0] + TRIANGLE_TOL)
+    n = hi - lo
+    ci = np.repeat(np.arange(len(cinv)), n)
+    # positions lo[c] .. hi[c] - 1 for each c, flattened
+    start = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+    ri = order[start + np.arange(n.sum())]
+    ok = np.abs(cinv[ci, 1] - rinv[ri, 1]) < TRIANGLE_TOL
+    return ci[ok], ri[ok]
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray, rigid: bool = False,
+                weights: np.ndarray | None = None) -> tuple[complex, complex]:
+    """Least-squares z' = a z + b over point pairs (complex numbers: a is scale and rotation;
+    ``rigid``: |a| = 1, the least-squares rotation and shift), optionally weighted."""
+    zs = src[..., 0] + 1j * src[..., 1]
+    zd = dst[..., 0] + 1j * dst[..., 1]
+    w = np.ones(zs.shape[-1]) if weights is None else weights / weights.sum()
+    w = w / w.sum()
+    ms, md = (zs * w).sum(axis=-1, keepdims=True), (zd * w).sum(axis=-1, keepdims=True)
+    cross = (w * (zd - md) * np.conj(zs - ms)).sum(axis=-1)
+    a = cross / np.abs(cross) if rigid else cross / (w * np.abs(zs - ms) ** 2).sum(axis=-1)
+    b = md[..., 0] - a * ms[..., 0]
+    return a, b
+
+
+def _pairs(ref_xy: np.ndarray, cur_xy: np.ndarray, a: complex, b: complex, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mutually nearest pairs within ``tol`` once ``ref_xy`` is mapped by z' = a z + b."""
+    z = a * (ref_xy[:, 0] + 1j * ref_xy[:, 1]) + b
+    d = np.abs(z[:, None] - (cur_xy[:, 0] + 1j * cur_xy[:, 1])[None, :])
+    j = d.argmin(axis=1)
+    i_back = d.argmin(axis=0)
+    i = np.arange(len(ref_xy))
+    ok = (d[i, j] < tol) & (i_back[j] == i)
+    return i[ok], j[ok]
+
+
+def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matched: int = MIN_MATCHED,
+                n_stars: int = N_TRIANGLE_STARS, rigid: bool = True) -> StarMatch | None:
+    """The map from the reference's stars to this frame's, by triangle similarity; None when no
+    pattern is shared (a slew, clouds, too few stars).
+
+    Parameters
+    ----------
+    ref, cur : Stars
+        Detections in the reference and in this frame, brightest first.
+    max_scale_change : float
+        Maps that change the scale by more than this share are not considered (a camera on a
+        telescope does not zoom).
+    min_matched : int
+        Stars the winning map must pair.
+    n_stars : int
+        Brightest stars of each frame that form triangles.
+    rigid : bool
+        Fit rotation and shift only (the final fit; the proposals are similarities).
+
+    Returns
+    -------
+    StarMatch or None
+    """
+    if len(ref) < 3 or len(cur) < 3:
+        return None
+    rt, rinv = _triangles(ref.xy[:n_stars])
+    ct, cinv = _triangles(cur.xy[:n_stars])
+    if len(rt) == 0 or len(ct) == 0:
+        return None
+    ci, ri = _similar_triangles(cinv, rinv)
+    if len(ci) == 0:
+        return None
+    a, b = _similarity(ref.xy[rt[ri]], cur.xy[ct[ci]])  # one map per proposal
+    ok = np.abs(np.abs(a) - 1.0) <= max_scale_change
+    if not ok.any():
+        return None
+    a, b = a[ok], b[ok]
+    # The true map is proposed by every shared triangle: vote in (rotation, shift) bins, then
+    # score the busiest bins' maps by the stars they bring within MATCH_TOL_PX of a star.
+    key = np.column_stack([np.round(np.degrees(np.angle(a)) / 2.0), np.round(b.real / 8.0), np.round(b.imag / 8.0)])
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    top = np.argsort(-counts)[:8]
+    cand = np.array([np.nonzero(inverse == t)[0][0] for t in top])
+    rs = ref.xy[: 2 * n_stars]
+    cs = cur.xy[: 2 * n_stars]
+    z = a[cand, None] * (rs[:, 0] + 1j * rs[:, 1])[None, :] + b[cand, None]  # (P, Nr)
+    dist = np.abs(z[:, :, None] - (cs[:, 0] + 1j * cs[:, 1])[None, None, :]).min(axis=2)
+    score = (dist < MATCH_TOL_PX).sum(axis=1)
+    k = int(cand[int(score.argmax())])
+    if score.max() < min(min_matched, 3):
+        return None
+    aa, bb = complex(a[k]), complex(b[k])
+    # Refit on every star the map pairs, twice (the pairs improve with the map), weighting each
+    # pair by its fainter star's flux squared (a centroid's variance on a sky goes as 1/flux^2),
+    # capped so that a few bright stars do not decide alone.
+    need = max(min_matched, int(math.ceil(MIN_MATCHED_SHARE * min(len(ref), len(cur)))))
+    for tol in (MATCH_TOL_PX, MATCH_TOL_PX * 0.6, MATCH_TOL_PX * 0.6):
+        i, j = _pairs(ref.xy, cur.xy, aa, bb, tol)
+        if len(i) < need:
+            return None
+        f = np.minimum(ref.flux[i], cur.flux[j]).clip(1e-12, None) ** 2
+        f = np.minimum(f, 20 * np.median(f))
+        aa, bb = (complex(v) for v in _similarity(ref.xy[i], cur.xy[j], rigid, f))
+    z = aa * (ref.xy[i, 0] + 1j * ref.xy[i, 1]) + bb
+    rms = float(np.sqrt(np.mean(np.abs(z - (cur.xy[j, 0] + 1j * cur.xy[j, 1])) ** 2)))
+    m = np.array([[aa.real, -aa.imag, bb.real], [aa.imag, aa.real, bb.imag]])
+    return StarMatch(matrix=m, matched=int(len(i)), rms_px=rms, rotation_deg=math.degrees(math.atan2(aa.imag, aa.real)),
+                     scale=abs(aa))
