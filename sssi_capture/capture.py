@@ -39,8 +39,13 @@ Emit = Callable[[str, dict[str, Any]], None]
 log = logging.getLogger("sssi.exposure")
 
 
+#: A live session's frame budget: the driver is asked for this many and the session ends on ``stop``.
+LIVE_MAX_FRAMES = 100_000
+
+
 class ExposureRequest(BaseModel):
-    """What a caller asks for: a burst by frame count or by total time."""
+    """What a caller asks for: a burst by frame count or by total time, or a live session
+    (``until_stopped``) that runs until it is stopped."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -53,11 +58,16 @@ class ExposureRequest(BaseModel):
     keep_raw: bool = False
     overwrite: bool = False
     bits: Literal[16, 32] = 32
+    until_stopped: bool = Field(False, description="a live session: frames until stopped (stop ends it as "
+                                "complete), a preview after every frame")
 
     @model_validator(mode="after")
     def _one_length(self) -> "ExposureRequest":
-        if (self.n_frames is None) == (self.total_s is None):
-            raise ValueError("give exactly one of n_frames or total_s")
+        if self.until_stopped:
+            if self.n_frames is not None or self.total_s is not None:
+                raise ValueError("until_stopped runs until stopped: give no n_frames or total_s with it")
+        elif (self.n_frames is None) == (self.total_s is None):
+            raise ValueError("give exactly one of n_frames or total_s (or until_stopped for a live session)")
         if self.exposure_s and self.interval_s and self.exposure_s > self.interval_s:
             raise ValueError("exposure_s must not exceed interval_s")
         return self
@@ -193,8 +203,8 @@ class _Capture:
     def _run(self) -> None:
         r = self.req
         try:
-            frames = self.driver.frames(n_frames=r.n_frames, total_s=r.total_s, exposure_s=r.exposure_s,
-                                        interval_s=r.interval_s)
+            frames = self.driver.frames(n_frames=LIVE_MAX_FRAMES if r.until_stopped else r.n_frames,
+                                        total_s=r.total_s, exposure_s=r.exposure_s, interval_s=r.interval_s)
             try:
                 for fr in frames:
                     faults.check("driver_frames")
@@ -253,8 +263,13 @@ class Exposure:
     """
 
     def __init__(self, driver: Driver, request: ExposureRequest, out_dir: Path, config: PipelineConfig | None = None,
-                 emit: Emit | None = None, abort: threading.Event | None = None):
+                 emit: Emit | None = None, abort: threading.Event | None = None, stop: threading.Event | None = None):
         self.driver, self.req = driver, request
+        # ``stop`` ends the capture but not the exposure: what was captured is stacked and the
+        # result is complete (a live session's normal end; an abort saves a partial result).
+        self.stop = stop or threading.Event()
+        self._stopped_live = False
+        self.segments_written: list[dict[str, Any]] = []  # stacks ended by a slew (star fields)
         self.cfg = config or PipelineConfig()
         self.abort = abort or threading.Event()
         self.out_dir = Path(out_dir)
@@ -332,6 +347,9 @@ class Exposure:
         last = time.monotonic()
         drain_until = None
         while True:
+            if self.stop.is_set() and not self._stopped_live:
+                self._stopped_live = True
+                self.capture.stop()  # the camera stops; the frames already in the ring are still stacked
             if self.abort.is_set() and drain_until is None:
                 if self.stop_reason == StopReason.COMPLETE:
                     self.stop_reason = StopReason.ABORTED
@@ -437,18 +455,45 @@ class Exposure:
         st = self.stacker
         if "total" in rep.timings_ms:
             self._stack_ms.append(rep.timings_ms["total"])
+        quality = {k: getattr(rep, k) for k in ("stars", "fwhm_px", "background", "star_matches", "registered_by")
+                   if getattr(rep, k) is not None}  # star fields only
         self.emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
                                     "detail": rep.detail, "shift_px": rep.shift_px, "shift_xy_px": rep.shift_xy_px,
                                     "rotation_deg": rep.rotation_deg,
-                                    "correlation": rep.correlation})
+                                    "correlation": rep.correlation, **quality})
+        if len(st.segments) > len(self.segments_written):
+            self._write_segment(st.segments[-1], rep.seq)
         done = len(st.reports)
         eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
         self.emit("progress", {"frames": done, "accepted": st.accepted, "expected": self.expected,
                                "integrated_s": round(st.integrated_exposure_s, 6), "eta_s": eta})
         every = self.cfg.preview_every_s
-        if every and st.accepted and time.monotonic() - self._last_preview >= every:
+        live = self.req.until_stopped and rep.accepted  # a live session: a preview after every stacked frame
+        if st.accepted and (live or (every and time.monotonic() - self._last_preview >= every)):
             self._last_preview = time.monotonic()
             self.emit("preview", {"seq": rep.seq, "jpeg": encode_preview(st.running_mean(), ".jpg", 480)})
+
+    def _write_segment(self, seg: StackResult, seq: int) -> None:
+        """A slew ended the stack: write it now (plain aligned mean, its own sidecar) as
+        ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised."""
+        n = len(self.segments_written) + 1
+        base = self.base.with_name(f"{self.base.name}_part{n}")
+        sidecar = {**seg.summary(), "version": __version__, "segment": n, "ended_by": "slew",
+                   "request": self.req.model_dump(), "stack_config": self.stacker.config.model_dump(),
+                   "output": {"viewpoint": f"reference frame seq {seg.reference_seq}", "bits": self.req.bits},
+                   "frames": [r.to_dict() for r in seg.reports]}
+        entry: dict[str, Any] = {"segment": n, "frames_accepted": seg.accepted, "ended_at_seq": seq}
+        try:
+            entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
+                                          camera=self._camera_meta or {}, start=self._started_at,
+                                          suffix=self.cfg.output_suffix)
+        except Exception as e:
+            entry["error"] = f"could not write segment {n}: {e}"
+            self.errors.append({"code": "write_failed", "message": entry["error"]})
+        self.segments_written.append(entry)
+        self.emit("stack_restarted", {"reason": "slew", "seq": seq, **entry,
+                                      "message": f"the field changed completely at frame {seq} (a slew): stack "
+                                                 f"{n} ({seg.accepted} frames) written, a new stack started"})
 
     def _expected_frames(self) -> tuple[int | None, float | None]:
         """Frames expected and the frame period, for the progress ETA (the camera's period if it says)."""
@@ -459,6 +504,8 @@ class Exposure:
             except Exception:
                 interval = None
         expected = self.req.n_frames
+        if self.req.until_stopped:
+            return None, interval
         if expected is None and interval:
             expected = max(1, int(round(self.req.total_s / interval)))
         return expected, interval
@@ -498,6 +545,9 @@ class Exposure:
                        "shape": list(image.shape)},
             "frames": [r.to_dict() for r in result.reports],
         }
+        if self.segments_written:
+            sidecar["segments"] = self.segments_written  # the stacks before this one, ended by slews
+            sidecar["segment"] = len(self.segments_written) + 1
         source = getattr(self.driver, "source_info", None)
         if callable(source):
             sidecar["input"] = source()
@@ -524,6 +574,9 @@ class Exposure:
         """The gap fill on the plain mean; on any failure (or Ctrl-C) the plain mean, said so."""
         if self.blur is None:
             return result.image, {"mode": "off"}
+        if self.stacker.segments:
+            return result.image, {"mode": self.req.blur_fill, "applied": False,
+                                  "why": "the field changed (a slew): the fill followed the first stack only"}
         if self.stop_reason == StopReason.INTERRUPTED:
             return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
         try:
@@ -589,6 +642,7 @@ class Exposure:
 
 
 def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, config: PipelineConfig | None = None,
-                 emit: Emit | None = None, abort: threading.Event | None = None) -> ExposureOutcome:
+                 emit: Emit | None = None, abort: threading.Event | None = None,
+                 stop: threading.Event | None = None) -> ExposureOutcome:
     """``Exposure(...).run()`` in one call."""
-    return Exposure(driver, req, out_dir, config, emit, abort).run()
+    return Exposure(driver, req, out_dir, config, emit, abort, stop).run()

@@ -40,6 +40,9 @@ FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 COUNT_SLOPE = 0.35
 #: Seeing/focus of the ``star_blur_frames``: FWHM times this.
 BLUR_FACTOR = 2.5
+#: The catalogue covers at most this much sky (px^2); a session whose field moves further (a
+#: live session asks for 100,000 frames) sees the sky its first frames reach, then its edge.
+MAX_SKY_PX = 64e6
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,9 @@ class StarField:
         self._cats = []
         for start, end in segments:
             box = self._sky_box(start, end)
+            while (box[2] - box[0]) * (box[3] - box[1]) > MAX_SKY_PX and end - start > 1:
+                end = start + (end - start) // 2  # a live session's budget of frames: the sky it reaches first
+                box = self._sky_box(start, end)
             self._cats.append(_catalogue(rng, box, self.level))
 
     # --- the mount ----------------------------------------------------------------------
