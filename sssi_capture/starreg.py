@@ -28,7 +28,7 @@ from .color import decode_lut
 from .frames import Frame, FrameReport
 from .stars import MIN_MATCHED, StarMatch, Stars, detect_stars, grey, is_star_field, match_stars
 
-#: The gradient's refinement of a star map is kept when it lands within this of it (corner RMS, px).
+#: The gradient's refinement of a star map is kept at most this far from it (corner RMS, px).
 REFINE_AGREE_PX = 1.5
 #: A frame with at least this many stars that matches nothing counts towards a slew.
 SLEW_MIN_STARS = 2 * MIN_MATCHED
@@ -135,8 +135,12 @@ class StarRegistrar:
             res = self._gradient(aligner, small, seed)
             out.result = res
             star_m = match.matrix if not aligner.projective else np.vstack([match.matrix, [0, 0, 1]])
+            # The gradient's answer is kept only within the star fit's own uncertainty: with the
+            # field far off (little overlap, much border) it can settle 0.75 px away while the
+            # 110 stars it is checked against put the map within 0.05 px (measured, 300 px drift).
+            agree = min(REFINE_AGREE_PX, max(0.1, 3.0 * match.rms_px / math.sqrt(match.matched)))
             if (res is not None and res.correlation >= self.min_correlation
-                    and corner_rms_error(res.matrix, star_m, aligner.full_shape) <= REFINE_AGREE_PX):
+                    and corner_rms_error(res.matrix, star_m, aligner.full_shape) <= agree):
                 out.matrix, out.seed, out.registered_by = res.matrix, res.seed, "stars+gradient"
             else:
                 out.matrix, out.seed, out.registered_by = star_m, seed, "stars"

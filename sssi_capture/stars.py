@@ -25,8 +25,9 @@ from itertools import combinations
 import cv2
 import numpy as np
 
-#: A detection narrower than this (FWHM, px) is a hot pixel or a cosmic ray, not a star.
-MIN_FWHM_PX = 1.5
+#: A detection narrower than this (FWHM, px; 1.8 is 3 pixels above half maximum) is a hot pixel, a pair
+#: of them, or a cosmic ray, not a star.
+MIN_FWHM_PX = 1.8
 #: Half-width of the window that measures each star.
 WINDOW_R = 6
 #: Brightest stars taken for triangles (C(20, 3) = 1140 triangles per frame).

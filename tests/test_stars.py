@@ -1,0 +1,164 @@
+"""Star fields: the simulated star field's truths, star detection and matching, and the stacker's
+star registration (dim fields, long drift, field rotation, slews, clouds, quality rejection)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from sssi_capture.align import corner_rms_error
+from sssi_capture.sim.scene import Scene, SimConfig
+from sssi_capture.stacker import IncrementalStacker, StackConfig, TwoStage
+from sssi_capture.stars import Stars, detect_stars, grey, match_stars
+
+W, H = 640, 480
+
+
+def star_scene(**kw) -> Scene:
+    base = dict(width=W, height=H, n_frames=40, exposure_s=5.0, interval_s=45.0, bit_depth=16)
+    return Scene(SimConfig(**{**base, **kw}))
+
+
+def stack(scene: Scene, **cfg) -> tuple[IncrementalStacker, list]:
+    st = IncrementalStacker(StackConfig(**cfg))
+    reps = TwoStage(st).run(scene.frame(k) for k in range(scene.cfg.n_frames))
+    return st, reps
+
+
+def error_px(scene: Scene, rep, ref_seq: int = 0) -> float:
+    """Corner RMS error of a frame's map against the truth, relative to the stack's reference."""
+    true = scene.true_transform(rep.seq) @ np.linalg.inv(scene.true_transform(ref_seq))
+    return corner_rms_error(np.array(rep.matrix), true[:2], (scene.cfg.height, scene.cfg.width))
+
+
+# --- the simulated star field -----------------------------------------------------------------
+def test_star_field_off_by_default_and_levels_differ():
+    assert SimConfig().stars is None and Scene(SimConfig(width=64, height=64)).starfield is None
+    dim, bright = star_scene(stars="dim"), star_scene(stars="bright")
+    n_dim = [dim.starfield.n_above(k) for k in range(0, 40, 8)]
+    n_bright = [bright.starfield.n_above(k) for k in range(0, 40, 8)]
+    assert all(5 <= n <= 25 for n in n_dim), n_dim  # a dim field: a dozen stars above 5 sigma
+    assert all(n >= 100 for n in n_bright), n_bright
+    with pytest.raises(ValidationError):
+        SimConfig(stars="medium")
+
+
+def test_detected_stars_sit_where_the_truth_puts_them():
+    sc = star_scene(stars="bright", star_drift_px_s=(0.3, -0.1), star_fwhm_px=3.0)
+    k = 7
+    found = detect_stars(grey(sc.frame(k).pixels).astype(np.float32) / 65535)
+    xy, peak = sc.starfield.positions(k)
+    strong = xy[peak > 20 * sc.starfield.noise_sigma(k)]
+    strong = strong[(strong[:, 0] > 8) & (strong[:, 0] < W - 8) & (strong[:, 1] > 8) & (strong[:, 1] < H - 8)]
+    d = np.linalg.norm(strong[:, None, :] - found.xy[None, :, :], axis=2).min(axis=1)
+    assert np.median(d) < 0.15 and np.mean(d < 1.0) > 0.9, (np.median(d), np.mean(d < 1.0))
+    assert 2.6 < found.median_fwhm_px < 3.6
+    assert abs(found.background - 0.01) < 0.001
+
+
+def test_hot_pixels_are_not_stars():
+    rng = np.random.default_rng(1)
+    img = rng.normal(0.02, 0.002, (300, 400)).astype(np.float32)
+    ys, xs = rng.integers(10, 290, 40), rng.integers(10, 390, 40)
+    img[ys, xs] = 0.5  # single hot pixels
+    assert len(detect_stars(img)) == 0
+
+
+def _stars(xy: np.ndarray, flux: np.ndarray) -> Stars:
+    order = np.argsort(-flux)
+    return Stars(xy[order], flux[order], flux[order], np.full(len(xy), 3.0), 0.0, 1.0)
+
+
+def test_matcher_finds_a_large_rotation_and_shift_and_refuses_unrelated_fields():
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0, 1000, (60, 2))
+    flux = rng.pareto(1.5, 60) + 1
+    th = math.radians(97.0)
+    r = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    moved = xy @ r.T + [650.0, -420.0]
+    keep = rng.random(60) > 0.3  # a third lost off the edge
+    extra = rng.uniform(0, 1000, (10, 2))  # and stars the reference never saw
+    cur = _stars(np.vstack([moved[keep], extra]), np.concatenate([flux[keep], rng.pareto(1.5, 10) + 1]))
+    m = match_stars(_stars(xy, flux), cur)
+    assert m is not None and m.matched >= 0.9 * keep.sum()
+    np.testing.assert_allclose(m.matrix[:, :2], r, atol=1e-9)
+    np.testing.assert_allclose(m.matrix[:, 2], [650.0, -420.0], atol=1e-6)
+    other = _stars(rng.uniform(0, 1000, (60, 2)), rng.pareto(1.5, 60) + 1)
+    assert match_stars(_stars(xy, flux), other) is None
+
+
+# --- registration ----------------------------------------------------------------------------
+def test_dim_field_registers_every_frame_with_8_stars_above_5_sigma():
+    """The target: on a dim field (a dozen stars above 5 sigma, Siril's "not enough stars"
+    territory) with 300 px of drift, every frame with at least 8 such stars is registered."""
+    sc = star_scene(stars="dim", star_drift_px_s=(0.16, 0.06))  # ~300 px over 30 minutes
+    st, reps = stack(sc)
+    eligible = [r for r in reps if sc.starfield.n_above(r.seq) >= 8]
+    assert len(eligible) >= 20
+    assert all(r.accepted for r in eligible), [(r.seq, r.reason, r.detail) for r in eligible if not r.accepted]
+    errs = [error_px(sc, r) for r in reps if r.accepted]
+    assert max(errs) < 1.0 and np.mean(errs) < 0.35, (max(errs), np.mean(errs))
+    assert reps[-1].shift_px > 280
+    assert all(r.stars and r.fwhm_px and r.background for r in reps)  # quality figures on every frame
+    assert st.finish().registration["stars"]["star_field"] is True
+
+
+def test_bright_field_drift_far_beyond_the_gradient_search_range():
+    sc = star_scene(stars="bright", star_drift_px_s=(0.16, 0.06))
+    st, reps = stack(sc)
+    assert all(r.accepted for r in reps), [(r.seq, r.reason) for r in reps if not r.accepted]
+    assert reps[-1].shift_px > 2 * st._aligner.max_shift_px  # 300 px against a 120 px search range
+    errs = [error_px(sc, r) for r in reps]
+    assert max(errs) < 0.2, max(errs)
+    assert sum(r.registered_by == "stars+gradient" for r in reps) >= 20  # the gradient refines most bright frames
+
+
+@pytest.mark.parametrize("level,tol_px", [("dim", 1.0), ("bright", 0.2)])
+def test_field_rotation_of_20_degrees_about_an_off_centre_point(level, tol_px):
+    sc = star_scene(stars=level, star_rotation_dps=20.0 / (39 * 45.0), star_rotation_center=(0.3, 0.6))
+    _, reps = stack(sc)
+    ok = [r for r in reps if sc.starfield.n_above(r.seq) >= 8]
+    assert all(r.accepted for r in ok), [(r.seq, r.reason) for r in ok if not r.accepted]
+    assert abs(reps[-1].rotation_deg - 20.0) < 0.1
+    assert max(error_px(sc, r) for r in reps if r.accepted) < tol_px
+
+
+def test_a_slew_ends_the_stack_and_starts_a_new_one_on_the_new_field():
+    sc = star_scene(stars="bright", n_frames=24, star_slew_frame=12, star_drift_px_s=(0.1, 0.0))
+    st, reps = stack(sc, slew_frames=3)
+    assert len(st.segments) == 1
+    first = st.segments[0]
+    assert first.accepted == 12 and first.registration["ended_by"] == "slew"
+    assert [r.reason for r in first.reports[12:]] == ["no_star_match"] * 2  # 12 and 13 counted, 14 restarts
+    res = st.finish()
+    assert res.reference_seq == 14 and res.accepted == 10
+    assert "slew" in reps[14].detail
+    assert max(error_px(sc, r, ref_seq=14) for r in res.reports if r.accepted) < 0.2
+
+
+def test_clouds_and_bad_seeing_are_rejected_with_a_reason_not_a_crash():
+    # (on a dim field, bad seeing spreads the few stars below the threshold: few_stars too)
+    sc = star_scene(stars="bright", n_frames=12, star_cloud_frames=(3, 4), star_blur_frames=(7,))
+    st, reps = stack(sc, max_fwhm_px=5.0)
+    by = {r.seq: r for r in reps}
+    assert by[3].reason == by[4].reason == "few_stars" and "clouds" in by[3].detail
+    assert by[7].reason == "poor_fwhm" and "max_fwhm_px" in by[7].detail and by[7].fwhm_px > 5
+    assert all(r.accepted for r in reps if r.seq not in (3, 4, 7))
+    assert len(st.segments) == 0  # clouds are not a slew
+
+
+def test_min_stars_rejects_frames_with_fewer_stars():
+    sc = star_scene(stars="dim", n_frames=4)
+    _, reps = stack(sc, min_stars=500)
+    assert all(r.reason == "few_stars" and "min_stars" in r.detail for r in reps)
+
+
+def test_a_textured_scene_keeps_the_gradient_path_and_stars_off_keeps_it_on_star_fields():
+    sc = Scene(SimConfig(width=320, height=240, n_frames=4))
+    _, reps = stack(sc)
+    assert all(r.accepted and r.stars is None and r.registered_by is None for r in reps)
+    sc = star_scene(stars="bright", n_frames=3)
+    _, reps = stack(sc, stars="off")
+    assert all(r.stars is None for r in reps)
