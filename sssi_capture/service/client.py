@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -194,7 +195,8 @@ class Client:
             return rep["result"]
         my_id = rep["id"]
         name = rep["result"]["name"]
-        limit = timeout_s or (args.get("total_s") or 0) + 600.0
+        # A live session runs until stopped: no time limit of its own.
+        limit = timeout_s or (math.inf if args.get("until_stopped") else (args.get("total_s") or 0) + 600.0)
         deadline = time.monotonic() + limit
         last_status = time.monotonic()
         while time.monotonic() < deadline:
@@ -235,6 +237,8 @@ def add_client_parsers(sub, func) -> None:
     p = sub.add_parser("expose", help="ask the daemon for one synthetic long exposure")
     p.add_argument("--seconds", type=positive_float, default=None, help="total exposure time")
     p.add_argument("--frames", type=positive_int, default=None, help="number of frames (instead of --seconds)")
+    p.add_argument("--live", action="store_true", help="a live session: frames until Ctrl-C or `sssi stop` "
+                   "(the result is complete), a preview after every frame")
     p.add_argument("--exposure-s", type=positive_float, default=None)
     p.add_argument("--interval-s", type=positive_float, default=None)
     p.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
@@ -248,6 +252,7 @@ def add_client_parsers(sub, func) -> None:
     common(q, json_flag=True)
     q.set_defaults(client_cmd="status")
     for verb, helptext in (("abort", "stop the running exposure"),
+                           ("stop", "end a live session (or any exposure) now: what was stacked is the complete result"),
                            ("shutdown", "stop the daemon (a running exposure is saved as a partial result)")):
         q = sub.add_parser(verb, help=helptext)
         common(q)
@@ -282,7 +287,7 @@ def cli_main(a) -> int:
             if a.client_cmd == "status":
                 st = c.call("status")
                 print(json.dumps(st, indent=2) if a.json else _status_text(st))
-            elif a.client_cmd in ("abort", "shutdown"):
+            elif a.client_cmd in ("abort", "shutdown", "stop"):
                 print(json.dumps(c.call(a.client_cmd)))
             elif a.client_cmd == "cameras":
                 return _cameras(c, a)
@@ -407,7 +412,13 @@ def _expose(c: Client, a) -> int:
                               "interval_s": a.interval_s, "blur_fill": a.blur_fill, "name": a.name,
                               "keep_raw": a.keep_raw, "overwrite": a.overwrite, "bits": a.bits}.items()
             if v is not None}
-    if "total_s" not in args and "n_frames" not in args:
+    live = getattr(a, "live", False)
+    if live and (a.seconds is not None or a.frames is not None):
+        print("sssi expose: error: --live runs until stopped: give no --frames or --seconds with it", file=sys.stderr)
+        return 2
+    if live:
+        args["until_stopped"] = True
+    elif "total_s" not in args and "n_frames" not in args:
         args["total_s"] = 1.0
     # The two checks across flags, here so they need no daemon (ExposureRequest, which the daemon
     # checks every request against, is the rule; importing it would cost this command 0.4 s of
@@ -443,12 +454,31 @@ def _expose(c: Client, a) -> int:
         print(f"sssi expose: error: {msg}" + ("" if e.code == "bad_args" else f" ({e.code})"), file=sys.stderr)
         return 2 if e.code in USAGE_ERRORS else 1
     except KeyboardInterrupt:
+        if live:
+            return _live_stopped(c, started.get("name"), a)
         return _interrupted(c, started.get("name"))
     s = res["summary"]
     why = res["stop_reason"] if res["stop_reason"] != "complete" else "fewer frames came than were asked for"
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f" (partial: {why})" if res["partial"] else ""), file=sys.stderr)
     print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
+    return 0 if res["stop_reason"] == "complete" else 1
+
+
+def _live_stopped(c: Client, name: str | None, a) -> int:
+    """Ctrl-C ends a live session as it should end: ``stop``, and the complete result is named (exit 0)."""
+    print("\nsssi expose: stopping the live session; the daemon writes what it has stacked", file=sys.stderr)
+    try:
+        c.call("stop", timeout_s=2.0)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and c.call("status", timeout_s=2.0)["state"] != "idle":
+            time.sleep(0.1)
+        res, _ = c.result(name) if name else (None, None)
+    except (DaemonError, KeyboardInterrupt):
+        return 130
+    if not res:
+        return 1
+    print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))
     return 0 if res["stop_reason"] == "complete" else 1
 
 

@@ -77,6 +77,7 @@ class Daemon:
         self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
         self.abort_evt = threading.Event()
+        self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
         self.stopping = False
         self.event_seq = 0
         self.counters = {"requests": 0, "errors": 0, "events": 0}
@@ -381,6 +382,11 @@ class Daemon:
                 return {"aborting": False, "state": "idle"}, None
             self.abort_evt.set()
             return {"aborting": True, "name": self.current_name}, None
+        if cmd == "stop":
+            if self.state == "idle":
+                return {"ending": False, "state": "idle"}, None
+            self.stop_evt.set()
+            return {"ending": True, "name": self.current_name}, None
         if cmd == "result":
             return self._result(msg_id, args)
         if cmd == "shutdown":
@@ -418,6 +424,7 @@ class Daemon:
         self.current_id, self.current_name = msg_id, name
         self.progress = {}
         self.abort_evt = threading.Event()
+        self.stop_evt = threading.Event()
         self.worker = threading.Thread(target=self._expose_worker, args=(msg_id, req, self.abort_evt),
                                        name="sssi-exposure", daemon=True)
         self.worker.start()
@@ -448,7 +455,8 @@ class Daemon:
                                "stage": "driver_open", "name": req.name}, final=True)
                 return
             try:
-                outcome = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort).run()
+                outcome = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
+                                   self.stop_evt).run()
                 self.results[outcome.name] = outcome
                 while len(self.results) > 100:
                     self.results.pop(next(iter(self.results)))

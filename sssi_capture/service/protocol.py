@@ -25,7 +25,7 @@ MAX_JSON_DEPTH = 16
 MAX_MESSAGE_BYTES = 64 * 1024
 
 Command = Literal["ping", "status", "list_cameras", "get_config", "set_config", "expose", "abort", "result",
-                  "shutdown"]
+                  "shutdown", "stop"]
 
 
 class Strict(BaseModel):
@@ -78,6 +78,7 @@ class ResultArgs(Strict):
 ARGS_MODELS: dict[str, type[BaseModel]] = {
     "ping": NoArgs, "status": NoArgs, "list_cameras": NoArgs, "get_config": NoArgs, "set_config": SetConfigArgs,
     "expose": ExposureRequest, "abort": NoArgs, "result": ResultArgs, "shutdown": NoArgs,
+    "stop": NoArgs,  # end the capture; what was stacked is the complete result (a live session's end)
 }
 
 
