@@ -102,3 +102,36 @@ def test_a_live_session_through_the_daemon_ends_complete_on_stop(tmp_path):
         assert len(previews) == sum(a["accepted"] for a in aligned) >= 6
         assert all(a["stars"] > 20 and a["fwhm_px"] > 2 for a in aligned)
         assert c.call("stop") == {"ending": False, "state": "idle"}
+
+
+def test_expose_live_on_the_command_line_ends_complete_on_ctrl_c_or_sssi_stop(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from daemon_util import running_daemon
+
+    with running_daemon(tmp_path) as (_proc, ready, c):
+        ends = ["--connect", ready["command"], "--events", ready["events"]]
+        for name, how in (("cc", "ctrl-c"), ("st", "stop")):
+            p = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "expose", "--live", "--name", name,
+                                  "--blur-fill", "off", *ends], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and (c.call("status").get("exposure") or {}).get("frames", 0) < 5:
+                time.sleep(0.05)
+            if how == "ctrl-c":
+                p.send_signal(signal.SIGINT)
+            else:
+                stop = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "stop", *ends], capture_output=True,
+                                      text=True, timeout=30)
+                assert stop.returncode == 0 and json.loads(stop.stdout)["ending"] is True
+            out, err = p.communicate(timeout=60)
+            assert p.returncode == 0, err
+            assert out.strip().splitlines()[-1].endswith(f"{name}.tiff")
+            res, _ = c.result(name)
+            assert res["stop_reason"] == "complete" and not res["partial"] and res["summary"]["frames_accepted"] >= 5
+        bad = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--live", "--frames", "3", *ends],
+                             capture_output=True, text=True, timeout=30)
+        assert bad.returncode == 2 and "--live runs until stopped" in bad.stderr
