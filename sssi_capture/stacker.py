@@ -204,7 +204,7 @@ class IncrementalStacker:
                 self._starreg.reference = stars
             return self._as_reference(prep)
         if stars is not None:
-            return self._register_stars(prep, stars, small, t1)
+            return self._register_stars(prep, stars, small, time.perf_counter())
         try:
             if self._aligners:
                 res = self._align_auto(small, rep)

@@ -32,6 +32,8 @@ MIN_FWHM_PX = 1.8
 WINDOW_R = 6
 #: Brightest stars taken for triangles (C(20, 3) = 1140 triangles per frame).
 N_TRIANGLE_STARS = 20
+#: The final fit pairs at most this many of the brightest stars of each frame (plenty for the map).
+N_FIT_STARS = 300
 #: Triangles whose side ratios differ by less than this are taken as similar.
 TRIANGLE_TOL = 0.01
 #: A pair of stars is a match when the map puts them this close (px).
@@ -80,13 +82,20 @@ def grey(pixels: np.ndarray) -> np.ndarray:
     return g.astype(np.float32)
 
 
-def background_map(img: np.ndarray, cell: int = 32) -> np.ndarray:
-    """The sky under the stars: a median-filtered 1/``cell`` copy, interpolated back to full size."""
+def background_map(img: np.ndarray, cell: int = 32) -> tuple[np.ndarray, float]:
+    """The sky under the stars: a median-filtered 1/``cell`` copy, interpolated back to full
+    size; and its median (the frame's background level)."""
     h, w = img.shape
     sw, sh = max(3, w // cell), max(3, h // cell)
     small = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
     small = cv2.medianBlur(small, 5)
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR), float(np.median(small))
+
+
+def _mad_sigma(a: np.ndarray) -> float:
+    """Gaussian sigma from the median absolute deviation (robust to the stars)."""
+    a = a.ravel()
+    return 1.4826 * float(np.median(np.abs(a - np.median(a)))) + 1e-12
 
 
 def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min_fwhm_px: float = MIN_FWHM_PX) -> Stars:
@@ -111,13 +120,12 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
     if img.ndim != 2:
         raise ValueError(f"detect_stars takes a grey HxW image, not shape {img.shape}; use stars.grey()")
     h, w = img.shape
-    bg = background_map(img)
-    res = img - bg
-    sub = res[::3, ::3]
-    noise = 1.4826 * float(np.median(np.abs(sub - np.median(sub)))) + 1e-12
+    bg, level = background_map(img)
+    res = cv2.subtract(img, bg)
+    step = max(3, int(math.sqrt(h * w / 40000)))  # ~40,000 samples are plenty for the noise
+    noise = _mad_sigma(res[::step, ::step])
     det = cv2.GaussianBlur(res, (0, 0), 1.0)
-    sdet = det[::3, ::3]
-    snoise = 1.4826 * float(np.median(np.abs(sdet - np.median(sdet)))) + 1e-12
+    snoise = _mad_sigma(det[::step, ::step])
     above = det > sigma * snoise
     peaks = above & (det >= cv2.dilate(det, np.ones((5, 5), np.uint8)))
     r = WINDOW_R
@@ -125,15 +133,16 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
     peaks[:, :r] = peaks[:, -r:] = False
     ys, xs = np.nonzero(peaks)
     covered = float(np.count_nonzero(above[::2, ::2])) / above[::2, ::2].size
-    empty = Stars(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), float(np.median(bg)), noise, covered)
+    empty = Stars(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), level, noise, covered)
     if len(xs) == 0:
         return empty
-    # One star per blob above the threshold: its highest maximum.
-    _, labels = cv2.connectedComponents(above.astype(np.uint8), connectivity=8)
+    # One star per maximum: a flat (clipped) top has several equal ones; keep the highest in each
+    # 4x4 cell (cheaper than labelling the whole frame; stars that close are one blob anyway).
     val = det[ys, xs]
     order = np.argsort(-val)
-    _, first = np.unique(labels[ys[order], xs[order]], return_index=True)
-    keep = np.sort(order[first])
+    cell = (ys[order] // 4).astype(np.int64) * (w // 4 + 1) + xs[order] // 4
+    _, first = np.unique(cell, return_index=True)
+    keep = order[first]
     keep = keep[np.argsort(-val[keep])][: 4 * max_stars]
     ys, xs = ys[keep], xs[keep]
     off = np.arange(-r, r + 1)
@@ -161,7 +170,7 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
     idx = np.nonzero(real)[0]
     idx = idx[np.argsort(-flux[idx])][:max_stars]
     return Stars(np.column_stack([cx[idx], cy[idx]]), flux[idx], peak[idx], fwhm[idx],
-                 float(np.median(bg)), noise, covered)
+                 level, noise, covered)
 
 
 def quality(stars: Stars, full_scale: float) -> dict[str, float | int | None]:
@@ -300,16 +309,17 @@ def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matc
     # Refit on every star the map pairs, twice (the pairs improve with the map), weighting each
     # pair by its fainter star's flux squared (a centroid's variance on a sky goes as 1/flux^2),
     # capped so that a few bright stars do not decide alone.
-    need = max(min_matched, int(math.ceil(MIN_MATCHED_SHARE * min(len(ref), len(cur)))))
+    rxy, rflux, cxy, cflux = ref.xy[:N_FIT_STARS], ref.flux[:N_FIT_STARS], cur.xy[:N_FIT_STARS], cur.flux[:N_FIT_STARS]
+    need = max(min_matched, int(math.ceil(MIN_MATCHED_SHARE * min(len(rxy), len(cxy)))))
     for tol in (MATCH_TOL_PX, MATCH_TOL_PX * 0.6, MATCH_TOL_PX * 0.6):
-        i, j = _pairs(ref.xy, cur.xy, aa, bb, tol)
+        i, j = _pairs(rxy, cxy, aa, bb, tol)
         if len(i) < need:
             return None
-        f = np.minimum(ref.flux[i], cur.flux[j]).clip(1e-12, None) ** 2
+        f = np.minimum(rflux[i], cflux[j]).clip(1e-12, None) ** 2
         f = np.minimum(f, 20 * np.median(f))
-        aa, bb = (complex(v) for v in _similarity(ref.xy[i], cur.xy[j], rigid, f))
-    z = aa * (ref.xy[i, 0] + 1j * ref.xy[i, 1]) + bb
-    rms = float(np.sqrt(np.mean(np.abs(z - (cur.xy[j, 0] + 1j * cur.xy[j, 1])) ** 2)))
+        aa, bb = (complex(v) for v in _similarity(rxy[i], cxy[j], rigid, f))
+    z = aa * (rxy[i, 0] + 1j * rxy[i, 1]) + bb
+    rms = float(np.sqrt(np.mean(np.abs(z - (cxy[j, 0] + 1j * cxy[j, 1])) ** 2)))
     m = np.array([[aa.real, -aa.imag, bb.real], [aa.imag, aa.real, bb.imag]])
     return StarMatch(matrix=m, matched=int(len(i)), rms_px=rms, rotation_deg=math.degrees(math.atan2(aa.imag, aa.real)),
                      scale=abs(aa))
