@@ -62,7 +62,8 @@ def cmd_simulate(a: argparse.Namespace) -> int:
                         n_frames=a.frames, exposure_s=a.exposure_s, interval_s=a.interval_s, shake_px=a.shake_px,
                         shake_deg=a.shake_deg, photons_full=a.photons, read_noise_e=a.read_noise, sprite=a.sprite,
                         sprite_speed_px_s=a.sprite_speed, rotator=a.rotator, rotator_dps=a.rotator_dps, water=a.water,
-                        seed=a.seed)
+                        seed=a.seed, stars=a.stars, star_drift_px_s=tuple(a.star_drift), star_rotation_dps=a.field_rotation_dps,
+                        star_slew_frame=a.slew_frame)
     except ValidationError as e:
         _die("bad simulation settings: " + explain(e, {}))
     from .progress import Progress
@@ -330,6 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--encoding", choices=["srgb", "linear"], default=None)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-truth", action="store_true", help="skip rendering the truth images")
+    s.add_argument("--stars", choices=["dim", "bright"], default=None,
+                   help="a star field on a mount instead of a hand-held scene (truth: burst.json's true_transforms)")
+    s.add_argument("--star-drift", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"),
+                   help="star field drift, px/s (a polar-misaligned mount)")
+    s.add_argument("--field-rotation-dps", type=float, default=0.0, help="star field rotation, degrees/s (alt-az)")
+    s.add_argument("--slew-frame", type=int, default=None, help="star field: a different field from this frame on")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("stack", help="stack a folder of frames or a video into a synthetic long exposure")

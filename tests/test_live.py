@@ -135,3 +135,32 @@ def test_expose_live_on_the_command_line_ends_complete_on_ctrl_c_or_sssi_stop(tm
         bad = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--live", "--frames", "3", *ends],
                              capture_output=True, text=True, timeout=30)
         assert bad.returncode == 2 and "--live runs until stopped" in bad.stderr
+
+
+def test_sssi_stack_registers_a_simulated_star_field_with_long_drift(tmp_path):
+    """`sssi simulate --stars` then `sssi stack`: the offline path takes the star route too, and
+    the sidecar has every frame's quality figures."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from sssi_capture.align import corner_rms_error
+
+    burst, out = tmp_path / "b", tmp_path / "r.tiff"
+    sim = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "simulate", str(burst), "--stars", "dim",
+                          "--frames", "10", "--bit-depth", "16", "--exposure-s", "5", "--interval-s", "60",
+                          "--star-drift", "0.5", "0.2", "--field-rotation-dps", "0.01", "-q"],
+                         capture_output=True, text=True, timeout=120)
+    assert sim.returncode == 0, sim.stderr
+    assert not (burst / "truth_tripod.tiff").exists()
+    st = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "stack", str(burst), "-o", str(out), "-q",
+                         "--blur-fill", "off"], capture_output=True, text=True, timeout=120)
+    assert st.returncode == 0, st.stderr
+    side = json.loads(out.with_suffix(".json").read_text())
+    truth = json.loads((burst / "burst.json").read_text())["true_transforms"]
+    assert side["frames_accepted"] == 10 and side["registration"]["stars"]["star_field"] is True
+    for f in side["frames"]:
+        assert f["stars"] >= 8 and f["fwhm_px"] > 2 and f["background"] > 0
+        assert corner_rms_error(np.array(f["matrix"]), np.array(truth[f["seq"]]), (480, 640)) < 1.0
+    assert side["frames"][-1]["shift_px"] > 250  # beyond the 120 px search range of the gradient alone

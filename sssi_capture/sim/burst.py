@@ -42,7 +42,7 @@ def write_burst(cfg: SimConfig, out_dir: Path, truths: bool = True, progress=Non
         "files": files,
         "true_transforms": [scene.true_transform(k)[:2].round(6).tolist() for k in range(cfg.n_frames)],
     }
-    if truths:
+    if truths and cfg.stars is None:  # a star field's truth is its transforms (and stars), not an image
         write_tiff(out_dir / "truth_tripod.tiff", scene.tripod_truth())
         write_tiff(out_dir / "truth_handheld.tiff", scene.handheld_truth())
         ok, buf = cv2.imencode(".png", scene.moving_mask().astype(np.uint8) * 255)
