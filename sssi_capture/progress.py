@@ -133,6 +133,9 @@ class Progress:
             self.stage(BLUR_FILL if data.get("blur_fill") != "off" else WRITING)
         elif kind == "writing":
             self.stage(WRITING)
+        elif kind == "stack_restarted":  # a slew on a star field: the stack so far is written
+            path = (data.get("paths") or {}).get("tiff") or (data.get("paths") or {}).get("fits")
+            self.note(f"sssi: {data.get('message')}" + (f": {path}" if path else ""), always=True)
         elif kind == "error" and not final:  # a report; the exposure goes on or ends with a result
             self.note(f"sssi: {data.get('message', data.get('code'))}", always=True)
 
