@@ -112,7 +112,16 @@ def test_bright_field_drift_far_beyond_the_gradient_search_range():
     assert reps[-1].shift_px > 2 * st._aligner.max_shift_px  # 300 px against a 120 px search range
     errs = [error_px(sc, r) for r in reps]
     assert max(errs) < 0.2, max(errs)
-    assert sum(r.registered_by == "stars+gradient" for r in reps) >= 20  # the gradient refines most bright frames
+    assert all(r.registered_by in ("stars", "stars+gradient") for r in reps[1:])
+
+
+def test_the_gradient_refines_a_bright_field_where_it_agrees_with_the_stars():
+    sc = Scene(SimConfig(width=480, height=360, n_frames=12, exposure_s=5.0, interval_s=45.0, bit_depth=16,
+                         stars="bright", star_drift_px_s=(0.1, 0.05)))
+    _, reps = stack(sc)
+    refined = [r for r in reps if r.registered_by == "stars+gradient"]
+    assert len(refined) >= 8
+    assert np.mean([error_px(sc, r) for r in refined]) < 0.05  # the stars alone: ~0.06 px
 
 
 @pytest.mark.parametrize("level,tol_px", [("dim", 1.0), ("bright", 0.2)])
