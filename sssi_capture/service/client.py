@@ -252,7 +252,8 @@ def add_client_parsers(sub, func) -> None:
     common(q, json_flag=True)
     q.set_defaults(client_cmd="status")
     for verb, helptext in (("abort", "stop the running exposure"),
-                           ("stop", "end a live session (or any exposure) now: what was stacked is the complete result"),
+                           ("stop", "end a live session now: what was stacked is the complete result (a burst "
+                                    "stopped early is marked partial: fewer frames than asked)"),
                            ("shutdown", "stop the daemon (a running exposure is saved as a partial result)")):
         q = sub.add_parser(verb, help=helptext)
         common(q)
