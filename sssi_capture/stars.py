@@ -28,6 +28,8 @@ import numpy as np
 #: A detection narrower than this (FWHM, px; 1.8 is 3 pixels above half maximum) is a hot pixel, a pair
 #: of them, or a cosmic ray, not a star.
 MIN_FWHM_PX = 1.8
+#: FWHM of the detection kernel (a Gaussian of sigma 1 px).
+KERNEL_FWHM_PX = 2.0 * math.sqrt(2.0 * math.log(2.0))
 #: Half-width of the window that measures each star.
 WINDOW_R = 6
 #: Brightest stars taken for triangles (C(20, 3) = 1140 triangles per frame).
@@ -163,10 +165,19 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
         cx = ix + (wpos * dx).sum(axis=(1, 2)) / tot
         cy = iy + (wpos * dy).sum(axis=(1, 2)) / tot
     flux = np.where(inner, win, 0.0).sum(axis=(1, 2))
-    # FWHM from the area above half maximum (a Gaussian's: pi FWHM^2 / 4).
-    area = (win > 0.5 * peak[:, None, None]).sum(axis=(1, 2))
-    fwhm = 2.0 * np.sqrt(area / math.pi)
-    real = (fwhm >= min_fwhm_px) & (peak > 0)
+    # FWHM from the area above half maximum (a Gaussian's: pi FWHM^2 / 4), each pixel counted
+    # by how far it is above (a soft step 0.2 of the peak wide), so the figure is not quantised.
+    # Measured on the smoothed copy (a noisy top pixel would raise the half maximum), whose
+    # kernel (sigma 1 px, FWHM 2.355 px) is then taken out in quadrature.
+    dwin = det[iy[:, None, None] + off[None, :, None], ix[:, None, None] + off[None, None, :]]
+    dpeak = dwin.reshape(len(ix), -1).max(axis=1)
+    rel = dwin / np.maximum(dpeak, 1e-12)[:, None, None]
+    area = np.clip((rel - 0.5) / 0.2 + 0.5, 0.0, 1.0).sum(axis=(1, 2))
+    fwhm = np.sqrt(np.clip(4.0 * area / math.pi - KERNEL_FWHM_PX ** 2, 0.0, None))
+    # Hot pixels (one, or two side by side) are judged on the unsmoothed image: fewer than 3
+    # pixels above half their peak.
+    raw_fwhm = 2.0 * np.sqrt((win > 0.5 * peak[:, None, None]).sum(axis=(1, 2)) / math.pi)
+    real = (raw_fwhm >= min_fwhm_px) & (peak > 0)
     idx = np.nonzero(real)[0]
     idx = idx[np.argsort(-flux[idx])][:max_stars]
     return Stars(np.column_stack([cx[idx], cy[idx]]), flux[idx], peak[idx], fwhm[idx],

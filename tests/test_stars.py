@@ -54,7 +54,7 @@ def test_detected_stars_sit_where_the_truth_puts_them():
     strong = strong[(strong[:, 0] > 8) & (strong[:, 0] < W - 8) & (strong[:, 1] > 8) & (strong[:, 1] < H - 8)]
     d = np.linalg.norm(strong[:, None, :] - found.xy[None, :, :], axis=2).min(axis=1)
     assert np.median(d) < 0.15 and np.mean(d < 1.0) > 0.9, (np.median(d), np.mean(d < 1.0))
-    assert 2.6 < found.median_fwhm_px < 3.6
+    assert abs(found.median_fwhm_px - 3.0) < 0.3
     assert abs(found.background - 0.01) < 0.001
 
 
@@ -153,7 +153,8 @@ def test_clouds_and_bad_seeing_are_rejected_with_a_reason_not_a_crash():
     st, reps = stack(sc, max_fwhm_px=5.0)
     by = {r.seq: r for r in reps}
     assert by[3].reason == by[4].reason == "few_stars" and "clouds" in by[3].detail
-    assert by[7].reason == "poor_fwhm" and "max_fwhm_px" in by[7].detail and by[7].fwhm_px > 5
+    assert by[7].reason == "poor_fwhm" and "max_fwhm_px" in by[7].detail
+    assert by[7].fwhm_px == pytest.approx(7.5, rel=0.15) and by[2].fwhm_px == pytest.approx(3.0, rel=0.1)
     assert all(r.accepted for r in reps if r.seq not in (3, 4, 7))
     assert len(st.segments) == 0  # clouds are not a slew
 
