@@ -193,9 +193,9 @@ class IncrementalStacker:
         prep.small = small
         t1 = time.perf_counter()
         stars = self._stars(pixels, small, frame, rep)
-        # A star field is mostly dark sky, "blank" by the contrast test: its stars judge it instead.
-        why = self._blank_or_saturated(small, frame.pixel_format.full_scale) if stars is None else \
-            self._starreg.judge(stars)
+        why = self._blank_or_saturated(small, frame.pixel_format.full_scale)
+        if stars is not None:  # a star field is mostly dark sky, "blank" by the contrast test: its stars judge it
+            why = (why if why and why[0] != "blank" else None) or self._starreg.judge(stars)
         if why:
             return self._refuse(prep, *why)
         if self._aligner is None:

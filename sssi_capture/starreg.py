@@ -60,7 +60,10 @@ def linear_grey(pixels: np.ndarray, frame: Frame) -> np.ndarray:
 def looks_like_stars(small: np.ndarray, sigma: float) -> bool:
     """``auto``: is the first good frame a star field? Judged on the working copy (cheap: a
     textured scene pays ~1 ms once); binning keeps the stars' signal, so a dim field still shows."""
-    return is_star_field(detect_stars(small, sigma, min_fwhm_px=0.0), small.shape)
+    try:
+        return is_star_field(detect_stars(small, sigma, min_fwhm_px=0.0), small.shape)
+    except (cv2.error, ValueError, FloatingPointError):  # a frame too small or odd to judge: not a star field
+        return False
 
 
 def centred_small(matrix: np.ndarray, aligner: Aligner) -> np.ndarray:
@@ -102,7 +105,10 @@ class StarRegistrar:
 
     def measure(self, pixels: np.ndarray, frame: Frame, rep: FrameReport) -> Stars:
         """Detect the frame's stars and put its quality figures in ``rep``."""
-        stars = detect_stars(linear_grey(pixels, frame), self.sigma)
+        try:
+            stars = detect_stars(linear_grey(pixels, frame), self.sigma)
+        except (cv2.error, ValueError, FloatingPointError):  # judged as starless (few_stars), never raised
+            stars = Stars(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
         rep.stars = len(stars)
         f = stars.median_fwhm_px
         rep.fwhm_px = None if f is None else round(f, 3)
@@ -127,7 +133,10 @@ class StarRegistrar:
         """Register one frame: star match, refined by the gradient; else the gradient alone; else
         rejected (and counted towards a slew)."""
         out = StarOutcome()
-        match = match_stars(self.reference, stars)
+        try:
+            match = match_stars(self.reference, stars)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            match = None
         out.match = match
         if match is not None:
             self.unmatched_run = 0

@@ -172,3 +172,14 @@ def test_a_textured_scene_keeps_the_gradient_path_and_stars_off_keeps_it_on_star
     sc = star_scene(stars="bright", n_frames=3)
     _, reps = stack(sc, stars="off")
     assert all(r.stars is None for r in reps)
+
+
+def test_a_truncated_star_frame_is_still_judged_corrupt():
+    sc = star_scene(stars="bright", n_frames=3)
+    st = IncrementalStacker(StackConfig())
+    st.add(sc.frame(0))
+    fr = sc.frame(1)
+    fr.pixels[fr.pixels.shape[0] // 3:] = 0  # the bottom of the transfer never arrived
+    rep = st.add(fr)
+    assert rep.reason == "corrupt"
+    assert st.add(sc.frame(2)).accepted
