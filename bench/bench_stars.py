@@ -7,7 +7,8 @@ Sizes: 1304x976 (a common astronomy camera, e.g. an ASI 120/290 class sensor bin
 dim and bright fields, 16-bit mono. "detect" is ``stars.detect_stars`` on the frame's linear
 grey copy, "match" ``stars.match_stars`` against the reference; "stack" is the whole per-frame
 path of the stacker (``IncrementalStacker.add``: detection, match, gradient refinement, warp and
-sum). Success: the frames with at least 8 stars above 5 sigma (the simulator's truth) that were
+sum). Also: what ``stars = "auto"`` costs a burst that is not a star field (once, on its first frame).
+Success: the frames with at least 8 stars above 5 sigma (the simulator's truth) that were
 registered, and their corner RMS error against the true transform.
 """
 from __future__ import annotations
@@ -23,7 +24,9 @@ from sssi_capture.align import corner_rms_error
 from sssi_capture.frames import Encoding
 from sssi_capture.sim.scene import Scene, SimConfig
 from sssi_capture.stacker import IncrementalStacker, StackConfig
-from sssi_capture.starreg import linear_grey
+from sssi_capture.align import small_grey
+from sssi_capture.stacker import default_align_factor
+from sssi_capture.starreg import linear_grey, looks_like_stars
 from sssi_capture.stars import detect_stars, match_stars
 
 
@@ -69,12 +72,28 @@ def case(w: int, h: int, level: str, n: int, reps: int) -> dict:
             "final_rotation_deg": round(float(reps_out[-1].rotation_deg or 0), 3)}
 
 
+def first_frame_overhead(reps: int) -> dict:
+    """What a burst that is not a star field pays, once, for ``stars = "auto"``: the star-field
+    test on its first frame's working copy (1080p hand-held scene)."""
+    sc = Scene(SimConfig(width=1920, height=1080, n_frames=1))
+    fr = sc.frame(0)
+    small = small_grey(fr.pixels, default_align_factor(fr.pixels.shape[:2]))
+    ms = []
+    for _ in range(max(5, reps * 5)):
+        t = time.perf_counter()
+        verdict = looks_like_stars(small, 5.0)
+        ms.append((time.perf_counter() - t) * 1e3)
+    return {"scene": "1920x1080 textured, working copy " + "x".join(map(str, small.shape)), "star_field": verdict,
+            "ms_median": round(float(np.median(ms)), 3)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames, one repetition (checks that it runs)")
     a = ap.parse_args()
     n, reps = (8, 1) if a.quick else (40, 3)
-    out = {"bench": "stars", "quick": a.quick, "cases": []}
+    out = {"bench": "stars", "quick": a.quick, "auto_test_on_a_textured_first_frame": first_frame_overhead(reps),
+           "cases": []}
     for w, h in ((1304, 976), (1920, 1080)):
         for level in ("dim", "bright"):
             out["cases"].append(case(w, h, level, n, reps))
