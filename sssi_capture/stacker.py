@@ -192,8 +192,8 @@ class IncrementalStacker:
         small = small_grey(pixels, self.factor)
         prep.small = small
         t1 = time.perf_counter()
-        stars = self._stars(pixels, small, frame, rep)
         why = self._blank_or_saturated(small, frame.pixel_format.full_scale)
+        stars = self._stars(pixels, small, frame, rep, why is not None)
         if stars is not None:  # a star field is mostly dark sky, "blank" by the contrast test: its stars judge it
             why = (why if why and why[0] != "blank" else None) or self._starreg.judge(stars)
         if why:
@@ -243,14 +243,18 @@ class IncrementalStacker:
         return prep
 
     # --- star fields (starreg.py) -------------------------------------------------------
-    def _stars(self, pixels: np.ndarray, small: np.ndarray, frame: Frame, rep: FrameReport):
-        """The frame's stars and quality figures on a star field (None: not a star field)."""
+    def _stars(self, pixels: np.ndarray, small: np.ndarray, frame: Frame, rep: FrameReport, judged_bad: bool):
+        """The frame's stars and quality figures on a star field (None: not a star field, or not
+        decided yet: ``auto`` decides on the first frame that is a star field or passes the
+        blank/saturated/corrupt checks, so a dark first frame, cap still on, decides nothing)."""
         cfg = self.config
         if self._star_mode is None:
-            self._star_mode = cfg.stars == "on" or (cfg.stars == "auto" and looks_like_stars(small, cfg.star_sigma))
-            if self._star_mode:
+            if cfg.stars == "on" or (cfg.stars == "auto" and looks_like_stars(small, cfg.star_sigma)):
+                self._star_mode = True
                 self._starreg = StarRegistrar(cfg.star_sigma, cfg.min_correlation, cfg.slew_frames, cfg.min_stars,
                                               cfg.max_fwhm_px)
+            elif not judged_bad:
+                self._star_mode = False
         if not self._star_mode:
             return None
         t = time.perf_counter()

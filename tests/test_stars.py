@@ -183,3 +183,13 @@ def test_a_truncated_star_frame_is_still_judged_corrupt():
     rep = st.add(fr)
     assert rep.reason == "corrupt"
     assert st.add(sc.frame(2)).accepted
+
+
+def test_a_dark_first_frame_does_not_decide_that_the_session_is_not_a_star_field():
+    sc = star_scene(stars="dim", n_frames=4)
+    st = IncrementalStacker(StackConfig())
+    dark = sc.frame(0)
+    dark.pixels[:] = 0  # the cover still on
+    assert st.add(dark).reason == "blank"
+    reps = [st.add(sc.frame(k)) for k in range(1, 4)]
+    assert all(r.accepted for r in reps) and reps[-1].registered_by == "stars"
