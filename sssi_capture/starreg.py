@@ -30,6 +30,8 @@ from .stars import MIN_MATCHED, StarMatch, Stars, detect_stars, grey, is_star_fi
 
 #: The gradient's refinement of a star map is kept at most this far from it (corner RMS, px).
 REFINE_AGREE_PX = 1.5
+#: A star map at least this precise (3 x its pairs' RMS misfit / sqrt(pairs), px) is not refined.
+STARS_PRECISE_PX = 0.1
 #: A frame with at least this many stars that matches nothing counts towards a slew.
 SLEW_MIN_STARS = 2 * MIN_MATCHED
 
@@ -146,8 +148,15 @@ class StarRegistrar:
             # field far off (little overlap, much border) it can settle 0.75 px away while the
             # 110 stars it is checked against put the map within 0.05 px (measured, 300 px drift).
             # Where it is kept, it halves the error on bright fields (measured, mean corner RMS:
-            # 0.070 against 0.117 px at 320x240, 0.025 against 0.061 px at 480x360).
-            agree = min(REFINE_AGREE_PX, max(0.1, 3.0 * match.rms_px / math.sqrt(match.matched)))
+            # 0.070 against 0.117 px at 320x240, 0.025 against 0.061 px at 480x360). Where the
+            # stars alone are that precise (hundreds paired) it is not tried: it would have to land
+            # within 0.1 px of them, rarely did (3 of 39 frames at 1080p), and costs more than
+            # detection and match together.
+            uncertainty = 3.0 * match.rms_px / math.sqrt(match.matched)
+            if uncertainty <= STARS_PRECISE_PX:
+                out.matrix, out.seed, out.registered_by = star_m, seed, "stars"
+                return out
+            agree = min(REFINE_AGREE_PX, uncertainty)
             res = self._gradient(aligner, small, seed)
             out.result = res
             if (res is not None and res.correlation >= self.min_correlation
