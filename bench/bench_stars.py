@@ -17,15 +17,12 @@ import argparse
 import time
 
 import numpy as np
-
 from _util import emit
 
-from sssi_capture.align import corner_rms_error
+from sssi_capture.align import corner_rms_error, small_grey
 from sssi_capture.frames import Encoding
 from sssi_capture.sim.scene import Scene, SimConfig
-from sssi_capture.stacker import IncrementalStacker, StackConfig
-from sssi_capture.align import small_grey
-from sssi_capture.stacker import default_align_factor
+from sssi_capture.stacker import IncrementalStacker, StackConfig, default_align_factor
 from sssi_capture.starreg import linear_grey, looks_like_stars
 from sssi_capture.stars import detect_stars, match_stars
 

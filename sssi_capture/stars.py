@@ -332,5 +332,5 @@ def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matc
     z = aa * (rxy[i, 0] + 1j * rxy[i, 1]) + bb
     rms = float(np.sqrt(np.mean(np.abs(z - (cxy[j, 0] + 1j * cxy[j, 1])) ** 2)))
     m = np.array([[aa.real, -aa.imag, bb.real], [aa.imag, aa.real, bb.imag]])
-    return StarMatch(matrix=m, matched=int(len(i)), rms_px=rms, rotation_deg=math.degrees(math.atan2(aa.imag, aa.real)),
+    return StarMatch(matrix=m, matched=len(i), rms_px=rms, rotation_deg=math.degrees(math.atan2(aa.imag, aa.real)),
                      scale=abs(aa))
