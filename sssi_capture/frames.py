@@ -98,6 +98,13 @@ class FrameReport:
     downweighted_fraction: float | None = None  # registration points given robust weight < 0.5
     outlier_fraction: float | None = None  # registration points inside blobs of outliers (moving content)
     subject: dict[str, Any] | None = None  # align_to subject: the tracked box in this frame, its match
+    # Star fields (stars.py): the frame's quality and how it was registered.
+    stars: int | None = None  # stars detected above the threshold
+    fwhm_px: float | None = None  # their median FWHM
+    background: float | None = None  # sky level, fraction of full scale
+    star_matches: int | None = None  # stars paired with the reference's
+    star_rms_px: float | None = None  # their RMS misfit
+    registered_by: str | None = None  # "gradient", "stars" or "stars+gradient" (star seed, gradient refined)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
