@@ -199,7 +199,20 @@ def is_star_field(stars: Stars, img_shape: tuple[int, int], min_stars: int = 8) 
     its sky (the part near the background) is a small share. Here: at least ``min_stars``
     stars, their median FWHM under 12 px, and at most a tenth of the frame above the threshold."""
     del img_shape
-    return len(stars) >= min_stars and (stars.median_fwhm_px or 99) < 12 and stars.covered < 0.1
+    return (len(stars) >= min_stars and (stars.median_fwhm_px or 99) < 12 and stars.covered < 0.1
+            and len(stars) - _on_a_line(stars.xy) >= min_stars)
+
+
+def _on_a_line(xy: np.ndarray, tol_px: float = 2.0) -> int:
+    """How many of the points lie along one line, when most of them do: the pieces of a
+    satellite or plane trail, which a detector finds as a row of "stars" (measured: a trail in
+    the first frame of a dim textured burst gave 47, all on it, and switched it to the star path)."""
+    if len(xy) < 3:
+        return 0
+    pts = np.asarray(xy, np.float32)
+    vx, vy, x0, y0 = cv2.fitLine(pts, cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+    on = np.abs((pts[:, 0] - x0) * vy - (pts[:, 1] - y0) * vx) < tol_px
+    return int(on.sum()) if on.sum() >= 0.5 * len(pts) else 0
 
 
 def _triangles(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

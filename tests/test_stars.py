@@ -174,6 +174,20 @@ def test_a_textured_scene_keeps_the_gradient_path_and_stars_off_keeps_it_on_star
     assert all(r.stars is None for r in reps)
 
 
+def test_a_trail_is_not_a_star_field_but_a_star_field_with_a_trail_is():
+    """A satellite trail across a dim textured first frame is a row of compact "stars": it must
+    not switch the burst to star registration (which then finds no stars in the next frames)."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    dim = Scene(SimConfig(width=W, height=H, n_frames=3, bit_depth=16, brightness=0.12, photons_full=1000.0,
+                          seed=11, sensor=SensorConfig(trail_frames=(0,))))
+    _, reps = stack(dim)
+    assert all(r.accepted and r.stars is None for r in reps), [(r.reason, r.detail) for r in reps]
+    sc = star_scene(stars="dim", n_frames=3, sensor=SensorConfig(trail_frames=(0,)))
+    _, reps = stack(sc)
+    assert all(r.stars is not None for r in reps)
+
+
 def test_a_truncated_star_frame_is_still_judged_corrupt():
     sc = star_scene(stars="bright", n_frames=3)
     st = IncrementalStacker(StackConfig())
