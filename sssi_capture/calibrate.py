@@ -396,6 +396,8 @@ class Calibration:
         if self.dark is None:
             return (self.bias.data if self.bias is not None else 0.0), None
         t_dark = self.dark.exposure_s
+        if t_dark is not None and t_dark <= 0:  # EXPTIME 0 (a bias given as the dark): nothing to scale by
+            t_dark = None
         if t_dark is None or abs(exposure_s - t_dark) <= 0.01 * t_dark:
             return self.dark.data, (None if t_dark is None else 1.0)
         if self.bias is None:

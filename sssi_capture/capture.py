@@ -507,19 +507,20 @@ class Exposure:
         """A slew ended the stack: write it now (plain aligned mean, its own sidecar) as
         ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised."""
         n = len(self.segments_written) + 1
-        base = self.base.with_name(f"{self.base.name}_part{n}")
         sidecar = {**seg.summary(), "version": __version__, "segment": n, "ended_by": "slew",
                    "request": self.req.model_dump(), "stack_config": self.stacker.config.model_dump(),
                    "output": {"viewpoint": f"reference frame seq {seg.reference_seq}", "bits": self.req.bits},
                    "frames": [r.to_dict() for r in seg.reports]}
         entry: dict[str, Any] = {"segment": n, "frames_accepted": seg.accepted, "ended_at_seq": seq}
-        try:
+        try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
+            base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
             entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
                                           camera=self._camera_meta or {}, start=self._started_at,
                                           suffix=self.cfg.output_suffix)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
             self.errors.append({"code": "write_failed", "message": entry["error"]})
+        seg.image = seg.count = None  # written: a long live session must not hold every segment's pixels
         self.segments_written.append(entry)
         self.emit("stack_restarted", {"reason": "slew", "seq": seq, **entry,
                                       "message": f"the field changed completely at frame {seq} (a slew): stack "

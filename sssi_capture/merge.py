@@ -70,7 +70,9 @@ class RejectingMerge:
                  high: int = HIGH):
         self.kappa, self.winsorize, self.k_high = float(kappa), winsorize, int(high)
         self.rule = "winsorized" if winsorize else "kappa-sigma"
-        self.squares = np.zeros(shape, np.float32)
+        # float64: a float32 sum of squares of bright samples (50,000 squared, summed) rounds by more
+        # than a low-noise pixel's variance, which the mean-of-squares formula then loses.
+        self.squares = np.zeros(shape, np.float64)
         self.high = [np.zeros(shape, dtype) for _ in range(self.k_high)]  # largest first
         top = np.iinfo(dtype).max if np.dtype(dtype).kind in "ui" else np.finfo(np.float32).max
         self.low = np.full(shape, top, dtype)
@@ -140,10 +142,14 @@ class RejectingMerge:
         lo_w = full.astype(np.float32)  # 1 where the smallest sample is a real one
         his = [h[sl].astype(np.float32) for h in self.high]
         safe_n = np.maximum(n - self.k_high - lo_w, 2)
-        m_r = (total - sum(his) - lo * lo_w) / safe_n
-        q_r = self.squares[sl] - sum(h * h for h in his) - lo * lo * lo_w
-        var = np.maximum(q_r / safe_n - m_r * m_r, 0) * (safe_n / (safe_n - 1))
-        sigma = np.maximum(np.sqrt(var) / c, floor)
+        # The variance in float64: mean of squares minus square of the mean cancels most digits.
+        lo64, n64 = lo.astype(np.float64), safe_n.astype(np.float64)
+        his64 = [h.astype(np.float64) for h in his]
+        m_r = (total.astype(np.float64) - sum(his64) - lo64 * lo_w) / n64
+        q_r = self.squares[sl] - sum(h * h for h in his64) - lo64 * lo64 * lo_w
+        var = np.maximum(q_r / n64 - m_r * m_r, 0) * (n64 / (n64 - 1))
+        m_r = m_r.astype(np.float32)
+        sigma = np.maximum(np.sqrt(var).astype(np.float32) / c, floor)
         mu = m_r - d * sigma
         judged = n >= max(MIN_FRAMES, self.k_high + 4)
         upper, lower = mu + self.kappa * sigma, mu - self.kappa * sigma

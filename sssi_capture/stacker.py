@@ -18,7 +18,7 @@ from typing import Iterable, Iterator, Protocol
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
 from . import faults
@@ -29,7 +29,7 @@ from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
 from .merge import make_merge
 from .notation import BACKGROUND, parse_align_to
 from .subject import SubjectTracker
-from .starreg import StarRegistrar, looks_like_stars, shift_and_rotation
+from .starreg import MIN_FIELD_STARS, StarRegistrar, looks_like_stars, shift_and_rotation
 
 
 class StackConfig(BaseModel):
@@ -83,6 +83,13 @@ class StackConfig(BaseModel):
     def _align_to(cls, v: str) -> str:
         parse_align_to(v)  # raises naming what is allowed
         return v.strip()
+
+    @model_validator(mode="after")
+    def _one_registration(self) -> "StackConfig":
+        if self.stars == "on" and self.align_to != BACKGROUND:
+            raise ValueError("stars = 'on' registers star patterns, align_to a subject: give one of them "
+                             "(a star field has no subject to track)")
+        return self
 
 
 def default_align_factor(shape: tuple[int, int]) -> int:
@@ -177,7 +184,7 @@ class IncrementalStacker:
         # Registration and warp+sum times per frame, linearisation left out, smoothed: the
         # linearisation goes to whichever stage is lighter (see _linearize_early).
         self._stage_ms = [0.0, 0.0]
-        self._lut_ms = 0.0
+        self._late_lut_ms = 0.0  # the last linearisation done in commit (commit's thread only)
         self._warped: np.ndarray | None = None
         self._matrices: list[np.ndarray] = []
         self._seeds: list[np.ndarray] = []
@@ -303,10 +310,18 @@ class IncrementalStacker:
         blank/saturated/corrupt checks, so a dark first frame, cap still on, decides nothing)."""
         cfg = self.config
         if self._star_mode is None:
-            if cfg.stars == "on" or (cfg.stars == "auto" and looks_like_stars(small, cfg.star_sigma)):
+            auto = cfg.stars == "auto" and cfg.align_to == BACKGROUND  # a tracked subject is no star field
+            if cfg.stars == "on" or (auto and looks_like_stars(small, cfg.star_sigma)):
+                reg = StarRegistrar(cfg.star_sigma, cfg.min_correlation, cfg.slew_frames, cfg.min_stars,
+                                    cfg.max_fwhm_px)
+                if cfg.stars == "auto" and len(reg.measure(pixels, frame, rep)) < MIN_FIELD_STARS:
+                    # "Stars" on the small copy that do not hold at full resolution (a dark frame's hot
+                    # pixels, the cap still on) decide nothing: else a daytime burst after it would be
+                    # taken for stars and every frame refused.
+                    rep.stars = rep.fwhm_px = rep.background = None
+                    return None
                 self._star_mode = True
-                self._starreg = StarRegistrar(cfg.star_sigma, cfg.min_correlation, cfg.slew_frames, cfg.min_stars,
-                                              cfg.max_fwhm_px)
+                self._starreg = reg
             elif not judged_bad:
                 self._star_mode = False
         if not self._star_mode:
@@ -337,6 +352,7 @@ class IncrementalStacker:
         rep.model, rep.registered_by = self._aligner.model, out.registered_by
         self._seeds.append(out.seed)
         prep.matrix = out.matrix
+        self._smooth(0, (time.perf_counter() - prep.t0) * 1e3)
         self._linearize_early(prep)
         return prep
 
@@ -354,6 +370,9 @@ class IncrementalStacker:
         self.segments.append(self.finish())
         self.segments[-1].registration["ended_by"] = "slew"
         self._acc = np.zeros(self._shape, np.float32)
+        if self._merge is not None:  # the rejection's extremes and sums start again with the new field
+            cfg = self.config
+            self._merge = make_merge(cfg.merge, self._shape, self._lin.dtype, cfg.merge_kappa, cfg.merge_high)
         self._matrices = []
         self._exposure_total = 0.0
         self.reports = []
@@ -406,9 +425,7 @@ class IncrementalStacker:
             buf = self._lin_pool.pop()
         except IndexError:
             buf = np.empty(prep.pixels.shape, np.uint16)
-        t = time.perf_counter()
         prep.linear = linearize_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding, out=buf)
-        self._lut_ms = (time.perf_counter() - t) * 1e3
 
     def commit(self, prep: Prepared) -> FrameReport:
         """Stage 2: warp an accepted frame into the reference view and add it (or record the rejection)."""
@@ -439,7 +456,7 @@ class IncrementalStacker:
                                                frame.exposure_s, aligned, self._unit, g, self.factor))
             rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
         if not is_ref:
-            self._smooth(1, (time.perf_counter() - t2) * 1e3 - (self._lut_ms if late else 0.0))
+            self._smooth(1, (time.perf_counter() - t2) * 1e3 - (self._late_lut_ms if late else 0.0))
         rep.timings_ms["total"] = (time.perf_counter() - prep.t0) * 1e3
         if prep.linear is not None:  # back to the pool for a later frame
             self._lin_pool.append(prep.linear)
@@ -462,7 +479,7 @@ class IncrementalStacker:
             lin = linearize(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
         else:
             lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
-            self._lut_ms = (time.perf_counter() - t) * 1e3
+            self._late_lut_ms = (time.perf_counter() - t) * 1e3
         if is_ref:
             return lin
         if matrix.shape[0] == 3:  # a homography

@@ -59,11 +59,16 @@ def linear_grey(pixels: np.ndarray, frame: Frame) -> np.ndarray:
     return decode_lut(frame.pixel_format.bit_depth, frame.encoding)[g]
 
 
+#: A first frame decides "star field" with at least this many stars, on its small copy and again
+#: at full resolution (where single hot pixels are not stars).
+MIN_FIELD_STARS = 8
+
+
 def looks_like_stars(small: np.ndarray, sigma: float) -> bool:
     """``auto``: is the first good frame a star field? Judged on the working copy (cheap: a
     textured scene pays ~1 ms once); binning keeps the stars' signal, so a dim field still shows."""
     try:
-        return is_star_field(detect_stars(small, sigma, min_fwhm_px=0.0), small.shape)
+        return is_star_field(detect_stars(small, sigma, min_fwhm_px=0.0), small.shape, MIN_FIELD_STARS)
     except (cv2.error, ValueError, FloatingPointError):  # a frame too small or odd to judge: not a star field
         return False
 

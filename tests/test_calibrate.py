@@ -126,6 +126,19 @@ def test_flat_field_is_flat_within_one_percent(tmp_path):
     assert rec["flat"] == str(m["flat"]) and len(rec["flat_levels"]) == 4
 
 
+def test_a_dark_whose_exposure_reads_0_is_subtracted_unscaled(tmp_path):
+    """EXPTIME = 0 (a bias given as --dark, or a writer that put 0) must not divide by zero."""
+    from astropy.io import fits
+
+    scene = _scene(exposure_s=0.01, hot_pixels=0)
+    m = _masters(tmp_path, scene, dark_exposure_s=0.04)
+    with fits.open(m["dark"], mode="update") as h:
+        h[0].header["EXPTIME"] = 0.0
+    cal = Calibration.load(CalibrationConfig(dark=m["dark"]))
+    out = cal.apply(scene.frame(2))
+    assert "calibration_error" not in out.metadata and cal.record()["frames_refused"] == 0
+
+
 def test_a_dark_of_another_exposure_is_scaled_with_the_bias(tmp_path):
     scene = _scene(exposure_s=0.01, hot_pixels=0)
     m = _masters(tmp_path, scene, dark_exposure_s=0.04)

@@ -147,6 +147,26 @@ def test_a_slew_ends_the_stack_and_starts_a_new_one_on_the_new_field():
     assert max(error_px(sc, r, ref_seq=14) for r in res.reports if r.accepted) < 0.2
 
 
+def test_after_a_slew_the_rejecting_merge_starts_again():
+    """The new field's stack rejects its outliers about as a stack of those frames alone does (their
+    registrations differ a little): the merge's extremes and sums are not carried over from the
+    field before the slew (which left it rejecting 30x fewer)."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = star_scene(stars="bright", n_frames=30, star_slew_frame=12, star_drift_px_s=(0.1, 0.0),
+                    sensor=SensorConfig(trail_frames=(20,)))
+    st, _ = stack(sc, slew_frames=3, merge="kappa-sigma")
+    res = st.finish()
+    assert res.reference_seq == 14 and len(st.segments) == 1
+    alone = IncrementalStacker(StackConfig(merge="kappa-sigma"))
+    for k in range(14, 30):
+        alone.add(sc.frame(k))
+    want = alone.finish().merge
+    assert want["samples_rejected_high"] > 300  # the trail, at least
+    assert res.merge["samples_rejected_high"] == pytest.approx(want["samples_rejected_high"], rel=0.15)
+    assert res.merge["samples_rejected_low"] == pytest.approx(want["samples_rejected_low"], rel=0.15, abs=200)
+
+
 def test_clouds_and_bad_seeing_are_rejected_with_a_reason_not_a_crash():
     # (on a dim field, bad seeing spreads the few stars below the threshold: few_stars too)
     sc = star_scene(stars="bright", n_frames=12, star_cloud_frames=(3, 4), star_blur_frames=(7,))
@@ -207,3 +227,27 @@ def test_a_dark_first_frame_does_not_decide_that_the_session_is_not_a_star_field
     assert st.add(dark).reason == "blank"
     reps = [st.add(sc.frame(k)) for k in range(1, 4)]
     assert all(r.accepted for r in reps) and reps[-1].registered_by == "stars"
+
+
+def test_a_noisy_dark_frame_with_hot_pixels_first_does_not_make_a_daytime_burst_a_star_field():
+    """The cap still on: read noise and hot pixels, which the small copy shows as compact sources.
+    They do not hold up as stars at full resolution, so they decide nothing; the textured frames
+    after them stack on the gradient path (the star path refused every one as few_stars)."""
+    sc = Scene(SimConfig(width=W, height=H, n_frames=5, bit_depth=16, seed=3))
+    first = sc.frame(0)
+    rng = np.random.default_rng(0)
+    dark = np.clip(rng.normal(300, 40, first.pixels.shape), 0, 65535).astype(np.uint16)
+    ys, xs = rng.integers(0, H, 40), rng.integers(0, W, 40)
+    dark[ys, xs] = 8000
+    st = IncrementalStacker(StackConfig())
+    assert st.add(first.replace(pixels=dark)).reason == "blank"
+    reps = [st.add(sc.frame(k)) for k in range(1, 5)]
+    assert all(r.accepted and r.stars is None for r in reps), [(r.reason, r.detail) for r in reps]
+
+
+def test_a_subject_to_track_and_star_registration_do_not_mix():
+    with pytest.raises(ValidationError, match="give one of them"):
+        StackConfig(stars="on", align_to="subject")
+    sc = star_scene(stars="bright", n_frames=3)
+    _, reps = stack(sc, align_to="subject:100,100,200,200")  # auto: a tracked box, not star patterns
+    assert all(r.stars is None for r in reps)
