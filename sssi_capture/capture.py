@@ -608,6 +608,9 @@ class Exposure:
         """The gap fill on the plain mean; on any failure (or Ctrl-C) the plain mean, said so."""
         if self.blur is None:
             return result.image, {"mode": "off"}
+        if self.stacker.star_field:  # a trail would be taken for motion and stars smeared along the drift
+            return result.image, {"mode": self.req.blur_fill, "applied": False,
+                                  "why": "a star field: the stars move only with the mount, registered away"}
         if self.stacker.segments:
             return result.image, {"mode": self.req.blur_fill, "applied": False,
                                   "why": "the field changed (a slew): the fill followed the first stack only"}

@@ -575,6 +575,11 @@ class IncrementalStacker:
 
     # --- results -----------------------------------------------------------
     @property
+    def star_field(self) -> bool:
+        """Registered as a star field (see ``StackConfig.stars``)."""
+        return bool(self._star_mode)
+
+    @property
     def accepted(self) -> int:
         return len(self._matrices)
 

@@ -154,8 +154,8 @@ def test_sssi_stack_registers_a_simulated_star_field_with_long_drift(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert sim.returncode == 0, sim.stderr
     assert not (burst / "truth_tripod.tiff").exists()
-    st = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "stack", str(burst), "-o", str(out), "-q",
-                         "--blur-fill", "off"], capture_output=True, text=True, timeout=120)
+    st = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "stack", str(burst), "-o", str(out), "-q"],
+                        capture_output=True, text=True, timeout=120)
     assert st.returncode == 0, st.stderr
     side = json.loads(out.with_suffix(".json").read_text())
     truth = json.loads((burst / "burst.json").read_text())["true_transforms"]
@@ -164,3 +164,5 @@ def test_sssi_stack_registers_a_simulated_star_field_with_long_drift(tmp_path):
         assert f["stars"] >= 8 and f["fwhm_px"] > 2 and f["background"] > 0
         assert corner_rms_error(np.array(f["matrix"]), np.array(truth[f["seq"]]), (480, 640)) < 1.0
     assert side["frames"][-1]["shift_px"] > 250  # beyond the 120 px search range of the gradient alone
+    # The fill (on by default) would smear the stars along the drift: skipped, and said so.
+    assert side["blur_fill"]["applied"] is False and "star field" in side["blur_fill"]["why"]
