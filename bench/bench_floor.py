@@ -53,6 +53,11 @@ def floor_ms(frames: list[Frame], matrices: list[np.ndarray], reps: int) -> floa
            for f in frames]
     acc = np.zeros(shape, np.float32)
     warped = np.empty(shape, np.uint16)
+    # One untimed pass, so that first-touch page faults of the two buffers (hundreds of MB at
+    # 24 MP) are not counted: the stacker's are paid on its untimed reference frame too.
+    cv2.warpAffine(lin[1], matrices[1].astype(np.float32), (shape[1], shape[0]), dst=warped,
+                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    cv2.accumulate(warped, acc)
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()

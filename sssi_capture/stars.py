@@ -169,7 +169,7 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
     # by how far it is above (a soft step 0.2 of the peak wide), so the figure is not quantised.
     # Measured on the smoothed copy (a noisy top pixel would raise the half maximum), whose
     # kernel (sigma 1 px, FWHM 2.355 px) is then taken out in quadrature.
-    dwin = det[iy[:, None, None] + off[None, :, None], ix[:, None, None] + off[None, None, :]]
+    # (dwin: the last centroid pass's window, around the same pixel.)
     dpeak = dwin.reshape(len(ix), -1).max(axis=1)
     rel = dwin / np.maximum(dpeak, 1e-12)[:, None, None]
     area = np.clip((rel - 0.5) / 0.2 + 0.5, 0.0, 1.0).sum(axis=(1, 2))
