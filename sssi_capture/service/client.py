@@ -480,15 +480,21 @@ def _expose(c: Client, a) -> int:
     return 0 if res["stop_reason"] == "complete" else 1
 
 
+def _end_and_fetch(c: Client, verb: str, name: str | None, wait_s: float) -> dict | None:
+    """Send ``stop`` or ``abort``, wait (at most ``wait_s``) for the daemon to go idle, and fetch the
+    exposure's result (None if there is none). Raises DaemonError, or KeyboardInterrupt on a second Ctrl-C."""
+    c.call(verb, timeout_s=2.0)
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline and c.call("status", timeout_s=2.0)["state"] != "idle":
+        time.sleep(0.1)
+    return c.result(name)[0] if name else None
+
+
 def _live_stopped(c: Client, name: str | None, a) -> int:
     """Ctrl-C ends a live session as it should end: ``stop``, and the complete result is named (exit 0)."""
     print("\nsssi expose: stopping the live session; the daemon writes what it has stacked", file=sys.stderr)
     try:
-        c.call("stop", timeout_s=2.0)
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and c.call("status", timeout_s=2.0)["state"] != "idle":
-            time.sleep(0.1)
-        res, _ = c.result(name) if name else (None, None)
+        res = _end_and_fetch(c, "stop", name, 60.0)
     except (DaemonError, KeyboardInterrupt):
         return 130
     if not res:
@@ -501,12 +507,8 @@ def _interrupted(c: Client, name: str | None) -> int:
     """Ctrl-C during ``sssi expose``: the exposure is aborted, and its partial result (if any) named."""
     print("\nsssi expose: interrupted: aborting the exposure; the daemon saves what it has stacked", file=sys.stderr)
     try:
-        c.call("abort", timeout_s=2.0)
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and c.call("status", timeout_s=2.0)["state"] != "idle":
-            time.sleep(0.1)
-        if name:
-            res, _ = c.result(name)
+        res = _end_and_fetch(c, "abort", name, 30.0)
+        if res:
             print(res["paths"].get("tiff") or res["paths"].get("fits"))
     except (DaemonError, KeyboardInterrupt):
         pass
