@@ -296,9 +296,12 @@ def _affine_field(flow: np.ndarray, moving: np.ndarray | None) -> np.ndarray:
     if coef is None:
         return np.zeros_like(flow)
     hs, ws = flow.shape[:2]
-    yy, xx = np.mgrid[0:hs, 0:ws].astype(np.float32)
+    x, y = np.arange(ws, dtype=np.float32)[None, :], np.arange(hs, dtype=np.float32)[:, None]
     c = coef.astype(np.float32)
-    return np.dstack([xx * c[0, 0] + yy * c[1, 0] + c[2, 0], xx * c[0, 1] + yy * c[1, 1] + c[2, 1]])
+    out = np.empty((hs, ws, 2), np.float32)  # a row and a column broadcast: no coordinate grids
+    for k in (0, 1):
+        out[..., k] = x * c[0, k] + y * c[1, k] + c[2, k]
+    return out
 
 
 def _camera_map(flow: np.ndarray, moving: np.ndarray, factor: int) -> np.ndarray | None:
@@ -454,20 +457,19 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     shifts = np.arange(-centre_px, centre_px + 0.01, 1.0)
     bl, sh = np.meshgrid(lengths, shifts, indexing="ij")
     bl, sh = bl.reshape(-1, 1), sh.reshape(-1, 1)
-    one_minus = np.clip((u[None, :] - sh) / bl + 0.5, 0.0, 1.0)  # 1 - alpha: 0 on the thing (left), 1 beyond
     # One window for every candidate, so that their misfits compare: from where A shows
     # background whatever the length (v - b/2 behind the outline, for the longest b) to v ahead.
+    # (The window is the same for all, so the columns outside it are simply left out.)
     lo = min(-2.0, -(gap * v - 0.5 * max_width) + 2.0)
-    valid = np.broadcast_to((u > lo) & (u < v), one_minus.shape)
-    m = valid.astype(np.float64)
-    y = y.astype(np.float64)
-    g = g.astype(np.float64)
-    cnt = m.sum(axis=1)
-    mo = m * one_minus
-    tot = (y * y) @ m.T
-    sig = (g * g) @ (mo * one_minus).T  # the model's own energy: a flat background says nothing
-    ss = tot - 2.0 * (g * y) @ mo.T + sig  # rows x K
-    mean_ss = ss / np.maximum(cnt, 1)[None, :]
+    valid = (u > lo) & (u < v)
+    one_minus = np.clip((u[valid][None, :] - sh) / bl + 0.5, 0.0, 1.0)  # 1 - alpha: 0 on the thing, 1 beyond
+    y = y.astype(np.float64)[:, valid]
+    g = g.astype(np.float64)[:, valid]
+    cnt = max(int(valid.sum()), 1)
+    tot = (y * y).sum(axis=1)[:, None]  # rows x 1: every candidate sees the same window
+    sig = (g * g) @ (one_minus * one_minus).T  # the model's own energy: a flat background says nothing
+    ss = tot - 2.0 * (g * y) @ one_minus.T + sig  # rows x K
+    mean_ss = ss / cnt
     nl, ns = lengths.size, shifts.size
     per_len = mean_ss.reshape(-1, nl, ns)
     pos = np.argmin(per_len, axis=2)  # each row's best position for each length
@@ -475,7 +477,7 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     l_idx = np.arange(nl)[None, :]
     best_ss = per_len[r_idx, l_idx, pos]
     sig_at = sig.reshape(-1, nl, ns)[r_idx, l_idx, pos]
-    tot_at = tot.reshape(-1, nl, ns)[r_idx, l_idx, pos] / np.maximum(cnt.reshape(nl, ns)[l_idx, pos], 1)
+    tot_at = np.broadcast_to(tot / cnt, best_ss.shape)
     rows_ok = sig_at.mean(axis=1) > 1e-12
     if rows_ok.sum() < 3:
         return None
