@@ -172,7 +172,9 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         gy = cv2.Sobel(soft, cv2.CV_32F, 0, 1, ksize=3)
         gm = np.hypot(gx, gy)
         reach = int(math.ceil(cfg.max_motion_px / factor)) + 2
-        cands = []
+        # Outline points, as arrays per blob: strength, x, y, leading edge, and which blob (its motion).
+        cands: list[tuple[np.ndarray, ...]] = []
+        blobs: list[tuple] = []
         for i in range(1, n_lab):
             x, y, bw, bh, area = stats[i]
             if area < 64:
@@ -206,13 +208,15 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
             align = np.abs(dot) / (gm[ys, xs] * vv)
             keep = align >= 0.9
             # Leading edge (the mask falls along the motion) or trailing edge (it rises).
-            for strength, xx, yy, lead in zip(gm[ys, xs][keep] * align[keep], xs[keep], ys[keep], dot[keep] < 0):
-                cands.append((float(strength), int(xx), int(yy), vx, vy, bool(lead), va, vc))
-        cands.sort(key=lambda c: -c[0])
-        cands = cands[:400]
+            cands.append((gm[ys, xs][keep] * align[keep], xs[keep], ys[keep], dot[keep] < 0,
+                          np.full(int(keep.sum()), len(blobs))))
+            blobs.append((va, vc))
+        strength, cx, cy, clead, cblob = (np.concatenate(c) for c in zip(*cands)) if cands else [np.zeros(0)] * 5
+        top = np.argsort(-strength, kind="stable")[:400]  # strongest first; ties keep their order
         taken: list[tuple[float, float]] = []
         spacing = max(2, cfg.spacing_px // factor)
-        for _, x, y, vx, vy, lead, va, vc in cands:
+        for x, y, lead, b in zip(cx[top].tolist(), cy[top].tolist(), clead[top].tolist(), cblob[top].tolist()):
+            va, vc = blobs[b]
             if len(taken) >= cfg.max_outlines:
                 break
             if any(abs(x - tx) < spacing and abs(y - ty) < spacing for tx, ty in taken):
