@@ -86,16 +86,21 @@ def memory_case(n=48):
             "float32_all_frames_would_be_mb": round(n * 6000 * 4000 * 3 * 4 / 2**20, 1), "target_mb": 2048}
 
 
+def burst_truth_and_moving(cfg: SimConfig):
+    """The burst's frames, its tripod truth, and the moving region less a 24 px border."""
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    m = sc.moving_mask()
+    m[:24] = m[-24:] = False
+    m[:, :24] = m[:, -24:] = False
+    return frames, sc.tripod_truth(), m
+
+
 def paper_vs_auto():
     out = {}
     cfg = SimConfig(width=640, height=480, n_frames=10, sprite=True, rotator=True, shake_px=4, photons_full=3000,
                     sprite_speed_px_s=300, seed=11)
-    sc = Scene(cfg)
-    frames = [sc.frame(k) for k in range(cfg.n_frames)]
-    truth = sc.tripod_truth()
-    m = sc.moving_mask()
-    m[:24] = m[-24:] = False
-    m[:, :24] = m[:, -24:] = False
+    frames, truth, m = burst_truth_and_moving(cfg)
     for mode in ("off", "paper", "auto"):
         img, stats, t = run(frames, mode)
         # For "auto" the fill works while frames arrive; count that work too, to compare like with like.
@@ -113,12 +118,7 @@ def turning_disc(w=480, h=360, dps_list=(220, 300, 350)):
     for dps in dps_list:
         cfg = SimConfig(width=w, height=h, n_frames=10, shake_px=4, photons_full=3000, exposure_s=0.01,
                         interval_s=0.04, rotator=True, rotator_dps=dps, seed=14)
-        sc = Scene(cfg)
-        frames = [sc.frame(k) for k in range(cfg.n_frames)]
-        truth = sc.tripod_truth()
-        m = sc.moving_mask()
-        m[:24] = m[-24:] = False
-        m[:, :24] = m[:, -24:] = False
+        frames, truth, m = burst_truth_and_moving(cfg)
         row = {"size": f"{w}x{h}", "turn_deg_per_gap": round(dps * cfg.interval_s, 1)}
         for name, bc in (("off", None), ("linear", BlurConfig(trajectory="linear")), ("arcs", BlurConfig())):
             img, stats, t = run(frames, "off" if bc is None else "auto", cfg=bc)
