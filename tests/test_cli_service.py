@@ -199,3 +199,16 @@ def test_ctrl_c_during_expose_aborts_it_names_the_partial_result_and_exits_130(t
         res, _ = c.result("cc")
         assert res["partial"] and res["stop_reason"] == "aborted" and 0 < res["summary"]["frames_accepted"] < 400
         assert c.call("status")["state"] == "idle"
+
+
+def test_sssi_demo_takes_one_exposure_and_prints_its_path(tmp_path):
+    """README's first command: a real daemon on the simulated camera, one exposure through the
+    client, the TIFF's path as the last line, exit 0, and the daemon gone."""
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "demo", "--out", str(out), "--seconds", "0.3"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    tiff = r.stdout.strip().splitlines()[-1]
+    assert tiff.endswith(".tiff") and (out / tiff.rsplit("/", 1)[-1]).exists()
+    side = json.loads((out / tiff.rsplit("/", 1)[-1]).with_suffix(".json").read_text())
+    assert side["frames_accepted"] >= 1 and side["partial"] is False

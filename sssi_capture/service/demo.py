@@ -31,14 +31,18 @@ def run_demo(a) -> int:
             return 1
         ready = json.loads(line)
         print(f"sssi demo: daemon pid {ready['pid']} ready on {ready['command']}", file=sys.stderr)
-        from argparse import Namespace
+        import argparse
 
-        from .client import _expose
+        from .client import _expose, add_client_parsers
 
+        # The request as `sssi expose --seconds N` would make it: through the client's own parser,
+        # so that every flag it has (and any added later) takes its default here too.
+        parser = argparse.ArgumentParser(prog="sssi")
+        add_client_parsers(parser.add_subparsers(), func=None)
+        args = parser.parse_args(["expose", "--seconds", str(a.seconds)])
+        args.quiet = getattr(a, "quiet", False)
         with Client(cmd_ep, ev_ep, timeout_s=10) as c:
-            rc = _expose(c, Namespace(seconds=a.seconds, frames=None, exposure_s=None, interval_s=None, blur_fill="auto",
-                                      name=None, keep_raw=False, overwrite=False, bits=32, json=False,
-                                      quiet=getattr(a, "quiet", False)))
+            rc = _expose(c, args)
             c.call("shutdown")
         proc.wait(timeout=30)
         return rc
