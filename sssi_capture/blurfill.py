@@ -334,9 +334,10 @@ class AutoBlurFill:
         # A short gap is worth filling as long as things move across it: a 5 % gap at 21 px per
         # period is a 1 px hole in every trail (measured: duty 0.95 unfilled was 0.66 dB below
         # the fill at 0.9, the truth).
-        in_gap = float(mag[moving > 0].max()) * gap_time / dt
+        fastest = float(mag[moving > 0].max())
+        in_gap = fastest * gap_time / dt
         if in_gap < cfg.min_gap_motion_px:
-            info["max_motion_px"] = round(float(mag[moving > 0].max()), 3)
+            info["max_motion_px"] = round(fastest, 3)
             info["skipped"] = f"things move {in_gap:.2f} px during the gap: nothing to fill"
             return
         # Each moving blob grows by its own largest motion (the trail it sweeps), not the global one.

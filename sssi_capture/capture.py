@@ -52,6 +52,8 @@ class _Observers:
     def observe(self, frame) -> None:
         for o in self.observers:
             o.observe(frame)
+
+
 #: A live session's frame budget: the driver is asked for this many and the session ends on ``stop``.
 LIVE_MAX_FRAMES = 100_000
 

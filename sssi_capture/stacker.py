@@ -309,12 +309,15 @@ class IncrementalStacker:
         decided yet: ``auto`` decides on the first frame that is a star field or passes the
         blank/saturated/corrupt checks, so a dark first frame, cap still on, decides nothing)."""
         cfg = self.config
+        t = time.perf_counter()
+        stars = None
         if self._star_mode is None:
             auto = cfg.stars == "auto" and cfg.align_to == BACKGROUND  # a tracked subject is no star field
             if cfg.stars == "on" or (auto and looks_like_stars(small, cfg.star_sigma)):
                 reg = StarRegistrar(cfg.star_sigma, cfg.min_correlation, cfg.slew_frames, cfg.min_stars,
                                     cfg.max_fwhm_px)
-                if cfg.stars == "auto" and len(reg.measure(pixels, frame, rep)) < MIN_FIELD_STARS:
+                stars = reg.measure(pixels, frame, rep)
+                if auto and len(stars) < MIN_FIELD_STARS:
                     # "Stars" on the small copy that do not hold at full resolution (a dark frame's hot
                     # pixels, the cap still on) decide nothing: else a daytime burst after it would be
                     # taken for stars and every frame refused.
@@ -326,8 +329,8 @@ class IncrementalStacker:
                 self._star_mode = False
         if not self._star_mode:
             return None
-        t = time.perf_counter()
-        stars = self._starreg.measure(pixels, frame, rep)
+        if stars is None:  # the deciding frame's were measured above
+            stars = self._starreg.measure(pixels, frame, rep)
         rep.timings_ms["stars"] = (time.perf_counter() - t) * 1e3
         return stars
 

@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 
 from .align import Aligner, AlignmentError, AlignResult, corner_rms_error
-from .color import decode_lut
-from .frames import Encoding, Frame, FrameReport
+from .color import decode_lut, is_linear_u16
+from .frames import Frame, FrameReport
 from .stars import MIN_MATCHED, StarMatch, Stars, detect_stars, grey, is_star_field, match_stars
 
 #: The gradient's refinement of a star map is kept at most this far from it (corner RMS, px).
@@ -56,7 +56,7 @@ def linear_grey(pixels: np.ndarray, frame: Frame) -> np.ndarray:
         cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY) if pixels.ndim == 3 else pixels)
     if g.dtype == np.float32:
         return g
-    if g.dtype == np.uint16 and frame.pixel_format.bit_depth == 16 and frame.encoding == Encoding.LINEAR:
+    if is_linear_u16(g, frame.pixel_format.bit_depth, frame.encoding):
         # The table would be this scaling (65536 entries, no clamping): one pass, a fifth of the time.
         return np.multiply(g, np.float32(1.0 / 65535.0), dtype=np.float32)
     return decode_lut(frame.pixel_format.bit_depth, frame.encoding)[g]

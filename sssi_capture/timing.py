@@ -117,19 +117,13 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
     t0 = time.perf_counter()
     if len(frames) < 3:
         return TimingEstimate(None, 0.0, 0, why="fewer than three frames")
-    # A damaged frame (an unreadable file in a folder) takes part in no triple.
-    bad = {i for i, f in enumerate(frames) if f.metadata.get("corrupt")}
-    good = [f for f in frames if not f.metadata.get("corrupt")]
-    if len(good) < 3:
-        return TimingEstimate(None, 0.0, 0, why="fewer than three readable frames")
-    pix = [None if i in bad else f.pixels for i, f in enumerate(frames)]
-    if good[0].pixel_format.layout.is_bayer:
+    pix = [f.pixels for f in frames]
+    if frames[0].pixel_format.layout.is_bayer:
         return TimingEstimate(None, 0.0, 0, why="Bayer frames: give the exposure (--exposure-s)")
-    h, w = good[0].pixels.shape[:2]
+    h, w = pix[0].shape[:2]
     factor = max(1, int(round(min(h, w) / cfg.short_side_px)))
     mid = len(frames) // 2
-    triples = sorted((j for j in range(1, len(frames) - 1) if not bad & {j - 1, j, j + 1}),
-                     key=lambda j: abs(j - mid))[:cfg.max_triples]
+    triples = sorted(range(1, len(frames) - 1), key=lambda j: abs(j - mid))[:cfg.max_triples]
     smalls: dict[int, np.ndarray] = {}
     small_u8 = _LazySmall(pix, factor, smalls)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
@@ -264,7 +258,7 @@ class _LazySmall(dict):
         self.pix, self.factor, self.smalls, self.scale = pix, factor, smalls, None
 
     def __contains__(self, j) -> bool:
-        return 0 <= j < len(self.pix) and self.pix[j] is not None
+        return 0 <= j < len(self.pix)
 
     def __missing__(self, j: int) -> np.ndarray:
         g = small_grey(self.pix[j], self.factor)
