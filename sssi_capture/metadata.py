@@ -297,6 +297,18 @@ def exif_fields(camera: dict[str, Any], exposure_s: float | None, start: datetim
     return out
 
 
+def xmp_packet(xmp: dict[str, str]) -> bytes:
+    """These XMP fields (exiv2 keys) as the XMP packet exiv2 would write into a file (UTF-8)."""
+    exiv2 = _lib()
+    xd = exiv2.XmpData()
+    for k, v in xmp.items():
+        xd[k] = v
+    rc, packet = exiv2.XmpParser.encode(xd)
+    if rc != 0:
+        raise RuntimeError(f"exiv2 could not encode the XMP packet (XmpParser.encode returned {rc})")
+    return packet.encode()
+
+
 def embed_to(data, exif: dict[str, str], xmp: dict[str, str] | None, out) -> None:
     """``data`` (a TIFF or JPEG in a writable buffer) with these EXIF and XMP fields (exiv2 keys),
     written by exiv2, into the binary file ``out``."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import os
 import re
 import tempfile
@@ -18,14 +19,16 @@ from .color import linear_to_srgb
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+log = logging.getLogger("sssi.output")
+_SAID_FALLBACK: list[str] = []
 
 
 class OutputError(ValueError):
     """An output path or name that must not be used."""
 
 
-def atomic_write_with(path: Path, write: Callable[[BinaryIO], None]) -> None:
-    """``write(file)`` into a temporary file in the same folder, fsync, then rename over ``path``.
+def atomic_write_path(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(tmp)`` makes a temporary file in the same folder (by name), fsync, then rename over ``path``.
 
     A crash leaves either the old file or the new one, never half of one.
     """
@@ -34,10 +37,12 @@ def atomic_write_with(path: Path, write: Callable[[BinaryIO], None]) -> None:
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; results should be as readable as any file
         os.close(fd)
-        with open(tmp, "wb") as f:  # by name: tifffile wants a file object with a path
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
+        write(Path(tmp))
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -45,6 +50,16 @@ def atomic_write_with(path: Path, write: Callable[[BinaryIO], None]) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_with(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    """``write(file)`` into a temporary file in the same folder, fsync, then rename over ``path``
+    (:func:`atomic_write_path`)."""
+    def by_file(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # by name: tifffile wants a file object with a path
+            write(f)
+
+    atomic_write_path(path, by_file)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -119,14 +134,42 @@ def _write_tiff_to(f: BinaryIO, img: np.ndarray, bits: int, description: dict[st
             mm.close()
 
 
+def tiff_writer() -> str:
+    """What writes our TIFFs here: ``"libtiff"`` (one pass, ``tiffwrite.py``), or where libtiff
+    cannot be loaded ``"tifffile+exiv2"`` (said once in the log: exiv2 rewrites the whole file)."""
+    from .tiffwrite import unavailable
+
+    why = unavailable()
+    if why is None:
+        return "libtiff"
+    if not _SAID_FALLBACK:
+        _SAID_FALLBACK.append(why)
+        log.warning("%s: TIFFs are written by tifffile and their EXIF/XMP added by exiv2, which rewrites the "
+                    "whole file (slow for large images)", why)
+    return "tifffile+exiv2"
+
+
 def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[str, Any] | None = None,
                exif: dict[str, str] | None = None, xmp: dict[str, str] | None = None) -> Path:
     """Linear image to a TIFF: float32 (bits=32) or uint16 scaled so 1.0 = 65535 (bits=16).
 
-    tifffile writes the pixels, the linear ICC profile (:func:`metadata.linear_icc`), the
-    ImageDescription (JSON) and Software; exiv2 then adds ``exif`` and ``xmp`` (exiv2 keys)."""
-    atomic_write_with(Path(path), lambda f: _write_tiff_to(f, img, bits, description, exif, xmp))
-    return Path(path)
+    With the linear ICC profile (:func:`metadata.linear_icc`), the ImageDescription (JSON),
+    Software, and ``exif`` and ``xmp`` (exiv2 keys). libtiff writes it all in one pass
+    (:mod:`tiffwrite`); without libtiff (:func:`tiff_writer`), tifffile writes the file and exiv2
+    adds the EXIF and XMP."""
+    path = Path(path)
+    if tiff_writer() == "tifffile+exiv2":
+        atomic_write_with(path, lambda f: _write_tiff_to(f, img, bits, description, exif, xmp))
+        return path
+    from . import tiffwrite
+    from .metadata import xmp_packet
+
+    data, kw = _tiff_args(img, bits, description)
+    packet = xmp_packet(xmp) if xmp else None
+    atomic_write_path(path, lambda tmp: tiffwrite.write(tmp, data, description=kw["description"],
+                                                        software=kw["software"], icc=kw["iccprofile"], xmp=packet,
+                                                        tags=exif, label=str(path)))
+    return path
 
 
 def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
@@ -300,7 +343,8 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
                                                  orientation=camera.get("orientation") if fmt == "tiff" else None))
             written.append(Path(f"{base}.jpg"))
         paths["sidecar"] = f"{base}.json"
-        write_json(Path(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt})
+        writer = {"tiff_writer": tiff_writer()} if fmt == "tiff" else {}
+        write_json(Path(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt, **writer})
         written.append(Path(paths["sidecar"]))
     except BaseException:
         for p in written:
