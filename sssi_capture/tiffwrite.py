@@ -45,7 +45,14 @@ _STATE: list = []  # [(lib, None)] once loaded, [(None, why not)] once that fail
 
 
 class TiffWriteError(OSError):
-    """libtiff refused or failed to write the TIFF (its own messages included)."""
+    """libtiff failed to write the TIFF (its own messages included; ``errno`` when a write to disk failed)."""
+
+    def __init__(self, message: str, err: int | None = None):
+        super().__init__(*((err, message) if err else (message,)))
+
+
+class TiffValueError(ValueError):
+    """A tag value or an image the TIFF writer cannot take: nothing was written."""
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -136,7 +143,7 @@ class _Tiff:
     def failure(self, what: str) -> TiffWriteError:
         err = ctypes.get_errno()  # of the failed write(2), if that was it (zeroed before each call)
         said = "; ".join(self.errors[-3:]) or "no message"
-        return TiffWriteError(err or None, f"libtiff could not write {self.label}: {what} failed ({said})")
+        return TiffWriteError(f"libtiff could not write {self.label}: {what} failed ({said})", err)
 
     def call(self, what: str, fn, *args, ok=lambda r: r == 1):
         ctypes.set_errno(0)
@@ -149,7 +156,7 @@ class _Tiff:
         fip = self.lib.TIFFFieldWithName(self.tif, name.encode())
         if not fip:
             self.errors.clear()  # libtiff's "unknown tag" message: ours says it better
-            raise TiffWriteError(None, f"libtiff has no tag named {name!r} for {self.label}; leave it out or use "
+            raise TiffValueError(f"libtiff has no tag named {name!r} for {self.label}; leave it out or use "
                                  "one libtiff 4.5 knows (tif_dirinfo.c)")
         return fip
 
@@ -183,7 +190,7 @@ class _Tiff:
             else:
                 raise ValueError(f"libtiff type {kind} with count {lib.TIFFFieldWriteCount(fip)} is not handled")
         except (ValueError, OverflowError, ZeroDivisionError) as e:
-            raise TiffWriteError(None, f"cannot write {name} = {value!r} into {self.label}: {e}") from None
+            raise TiffValueError(f"cannot write {name} = {value!r} into {self.label}: {e}") from None
 
     def close(self) -> None:
         self.lib.TIFFClose(self.tif)
@@ -216,16 +223,19 @@ def write(path: Path, data: np.ndarray, *, description: str = "", software: str 
 
     Raises
     ------
+    TiffValueError
+        A value or an image it cannot take (raised before or while writing; the caller's temporary
+        file is then removed, see ``output.atomic_write_path``).
     TiffWriteError
-        libtiff is missing, refused a value or failed to write (with its messages; ``errno`` when
-        a write to disk failed, e.g. ENOSPC).
+        libtiff is missing or failed to write (with its messages; ``errno`` when a write to disk
+        failed, e.g. ENOSPC).
     """
     lib, why = _load()
     label = label or str(path)
     if lib is None:
-        raise TiffWriteError(None, f"cannot write {label} with libtiff: {why}")
+        raise TiffWriteError(f"cannot write {label} with libtiff: {why}")
     if data.dtype not in (np.float32, np.uint16) or not (data.ndim == 2 or (data.ndim == 3 and data.shape[2] == 3)):
-        raise TiffWriteError(None, f"cannot write {label}: a {data.dtype} array of shape {data.shape}; the TIFF "
+        raise TiffValueError(f"cannot write {label}: a {data.dtype} array of shape {data.shape}; the TIFF "
                              "writer takes float32 or uint16, (H, W) or (H, W, 3)")
     data = np.ascontiguousarray(data, data.dtype.newbyteorder("<"))  # no copy for a C-ordered array here
     tags = tags or {}
@@ -233,7 +243,7 @@ def write(path: Path, data: np.ndarray, *, description: str = "", software: str 
     exif = {k.split(".", 2)[2]: v for k, v in tags.items() if k.startswith("Exif.Photo.")}
     odd = sorted(set(tags) - {f"Exif.Image.{k}" for k in ifd0} - {f"Exif.Photo.{k}" for k in exif})
     if odd:
-        raise TiffWriteError(None, f"cannot write {odd} into {label}: only Exif.Image.* and Exif.Photo.* keys go in")
+        raise TiffValueError(f"cannot write {odd} into {label}: only Exif.Image.* and Exif.Photo.* keys go in")
     h, w = data.shape[:2]
     spp = 1 if data.ndim == 2 else 3
     row_bytes = w * spp * data.itemsize
