@@ -1,15 +1,18 @@
-"""Camera files in and out: metadata read per file, and what the result's ICC + EXIF cost at close.
+"""Camera files in and out: metadata read per file, and what the result's EXIF/XMP cost at close.
 
-    python bench/bench_files.py [--reps 3]
+    python bench/bench_files.py [--reps 5]     # 24 MP; --quick: 6 MP, 2 reps (checks it runs)
 
 - ``meta_read_ms``: ``metadata.read_meta`` on a 24 MP camera JPEG with EXIF (written by exiv2),
   from disk, median of 50 (target <= 5 ms, so offline stacking stays decode-bound).
 - ``close``: a 4-frame 24 MP JPEG burst stacked through ``sssi stack``'s pipeline (replay, blur
   fill auto), timed from shutter close to the written result (``timings_s.total`` less
-  ``capture_and_stack``: finish, fill, TIFF, preview, sidecar),
-  with the EXIF/XMP written by exiv2 and without (``metadata.embed`` replaced by a no-op); the
-  ICC profile is written by tifffile in both. Target: the metadata adds <= 5 % to close.
-- ``write``: ``output.write_result`` alone at 24 MP, with and without the EXIF/XMP step.
+  ``capture_and_stack``: finish, fill, TIFF, preview, sidecar), for three TIFF writers, the
+  same burst, in rotating order within each repetition, median of ``--reps``:
+  ``plain``: tifffile with the ICC profile and no EXIF/XMP (the floor);
+  ``libtiff``: the one-pass libtiff write with everything (``tiffwrite.py``, what runs now);
+  ``tifffile_exiv2``: the old path, tifffile then exiv2 adding EXIF/XMP (the fallback without libtiff).
+  Target: the metadata (``libtiff`` against ``plain``) adds <= 5 % to close.
+- ``write``: ``output.write_result`` alone at 24 MP for the same three writers.
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ from sssi_capture.capture import Exposure, ExposureRequest, PipelineConfig
 from sssi_capture.drivers.fake import ReplayCamera
 
 W, H = 6000, 4000
+WRITERS = ("plain", "libtiff", "tifffile_exiv2")
 
 
 def burst(folder: Path, n: int = 4) -> None:
@@ -61,14 +65,43 @@ def close_time(folder: Path, out: Path, name: str) -> tuple[float, dict]:
 
 
 def main() -> None:
+    global W, H
     ap = argparse.ArgumentParser()
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="6 MP, 2 repetitions: checks the bench runs")
     a = ap.parse_args()
+    if a.quick:
+        W, H = 3000, 2000
+    if output.tiff_writer() != "libtiff":
+        sys.exit(f"bench_files: libtiff cannot be used here ({output.tiff_writer()}); apt-get install libtiff6")
     tmp = Path(tempfile.mkdtemp(prefix="bench-files-"))
     try:
-        run(tmp, a.reps)
+        run(tmp, 2 if a.quick else a.reps)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # ~1 GB of 24 MP results
+
+
+class writer:
+    """``output`` made to write its TIFFs with one of WRITERS, for the ``with`` block."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __enter__(self):
+        self.saved = output.tiff_writer, output._write_tiff_to
+        real_write = self.saved[1]
+        if self.name != "libtiff":
+            output.tiff_writer = lambda: "tifffile+exiv2"
+        if self.name == "plain":  # the same write, with no EXIF and no XMP to add
+            output._write_tiff_to = lambda f, img, bits, desc, exif, xmp: real_write(f, img, bits, desc, None, None)
+
+    def __exit__(self, *exc):
+        output.tiff_writer, output._write_tiff_to = self.saved
+
+
+def remove(base: Path) -> None:
+    for suffix in (".tiff", ".jpg", ".json"):
+        Path(f"{base}{suffix}").unlink(missing_ok=True)
 
 
 def run(tmp: Path, reps: int) -> None:
@@ -84,40 +117,42 @@ def run(tmp: Path, reps: int) -> None:
         metadata.read_meta(f0)
         reads.append((time.perf_counter() - t) * 1000)
 
-    real_write = output._write_tiff_to  # "without": the same write, with no EXIF and no XMP to add
-
-    def plain_write(f, img, bits, description, exif, xmp):
-        return real_write(f, img, bits, description, None, None)
-    closes = {"with_exif": [], "without_exif": []}
-    writes = {"with_exif": [], "without_exif": []}
+    closes = {k: [] for k in WRITERS}
+    writes = {k: [] for k in WRITERS}
     img = np.random.default_rng(2).random((H, W, 3), dtype=np.float32)
     side = {"frames_accepted": 4, "integrated_exposure_s": 0.04, "frames": []}
     cam = {"make": "NIKON CORPORATION", "model": "D750", "iso": 400, "datetime_original": "2026:12:12 21:00:00"}
+    out = tmp / "out"
     for rep in range(reps):
-        for mode in (("with_exif", "without_exif") if rep % 2 == 0 else ("without_exif", "with_exif")):
-            output._write_tiff_to = real_write if mode == "with_exif" else plain_write
-            try:
-                c, fill = close_time(src, tmp / "out", f"r{rep}_{mode}")
+        order = WRITERS[rep % 3:] + WRITERS[:rep % 3]  # each writer first, middle and last in turn
+        for mode in (order if rep % 2 == 0 else order[::-1]):
+            with writer(mode):
+                c, fill = close_time(src, out, f"r{rep}_{mode}")
                 closes[mode].append(c)
+                remove(out / f"r{rep}_{mode}")
                 t = time.perf_counter()
                 output.write_result(tmp / f"w{rep}_{mode}", img, side, camera=cam,
                                     start=datetime.datetime.now(datetime.timezone.utc))
                 writes[mode].append(time.perf_counter() - t)
-            finally:
-                output._write_tiff_to = real_write
-    cw, co = statistics.median(closes["with_exif"]), statistics.median(closes["without_exif"])
-    ww, wo = statistics.median(writes["with_exif"]), statistics.median(writes["without_exif"])
+                remove(tmp / f"w{rep}_{mode}")
+    close = {k: statistics.median(v) for k, v in closes.items()}
+    write = {k: statistics.median(v) for k, v in writes.items()}
     emit({
         "machine": "2 cores, shared with other work while measured",
-        "meta_read_ms_24mp_jpeg": {"median": round(statistics.median(reads), 3), "max": round(max(reads), 3),
+        "image": f"{W}x{H} RGB float32 ({W * H * 12 / 1e6:.0f} MB)", "reps": reps,
+        "meta_read_ms_camera_jpeg": {"median": round(statistics.median(reads), 3), "max": round(max(reads), 3),
                                    "target_ms": 5},
         "blur_fill": {k: fill.get(k) for k in ("applied", "why", "moving_fraction")},
-        "close_s_24mp": {"with_exif": [round(x, 3) for x in closes["with_exif"]],
-                         "without_exif": [round(x, 3) for x in closes["without_exif"]],
-                         "added_fraction_of_close": round((cw - co) / co, 4), "target_fraction": 0.05},
-        "write_result_s_24mp": {"with_exif": [round(x, 3) for x in writes["with_exif"]],
-                                "without_exif": [round(x, 3) for x in writes["without_exif"]],
-                                "added_s": round(ww - wo, 3)},
+        "close_s": {**{k: [round(x, 3) for x in v] for k, v in closes.items()},
+                    "median": {k: round(v, 3) for k, v in close.items()},
+                    "added_fraction_of_close": {"libtiff": round((close["libtiff"] - close["plain"]) / close["plain"], 4),
+                                                "tifffile_exiv2": round((close["tifffile_exiv2"] - close["plain"])
+                                                                        / close["plain"], 4)},
+                    "target_fraction": 0.05},
+        "write_result_s": {**{k: [round(x, 3) for x in v] for k, v in writes.items()},
+                           "median": {k: round(v, 3) for k, v in write.items()},
+                           "added_s": {"libtiff": round(write["libtiff"] - write["plain"], 3),
+                                       "tifffile_exiv2": round(write["tifffile_exiv2"] - write["plain"], 3)}},
     })
 
 
