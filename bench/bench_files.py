@@ -145,14 +145,12 @@ def run(tmp: Path, reps: int) -> None:
         "blur_fill": {k: fill.get(k) for k in ("applied", "why", "moving_fraction")},
         "close_s": {**{k: [round(x, 3) for x in v] for k, v in closes.items()},
                     "median": {k: round(v, 3) for k, v in close.items()},
-                    "added_fraction_of_close": {"libtiff": round((close["libtiff"] - close["plain"]) / close["plain"], 4),
-                                                "tifffile_exiv2": round((close["tifffile_exiv2"] - close["plain"])
-                                                                        / close["plain"], 4)},
+                    "added_fraction_of_close": {k: round((close[k] - close["plain"]) / close["plain"], 4)
+                                                for k in ("libtiff", "tifffile_exiv2")},
                     "target_fraction": 0.05},
         "write_result_s": {**{k: [round(x, 3) for x in v] for k, v in writes.items()},
                            "median": {k: round(v, 3) for k, v in write.items()},
-                           "added_s": {"libtiff": round(write["libtiff"] - write["plain"], 3),
-                                       "tifffile_exiv2": round(write["tifffile_exiv2"] - write["plain"], 3)}},
+                           "added_s": {k: round(write[k] - write["plain"], 3) for k in ("libtiff", "tifffile_exiv2")}},
     })
 
 

@@ -272,7 +272,8 @@ def write(path: Path, data: np.ndarray, *, description: str = "", software: str 
         base = data.ctypes.data
         for k, y in enumerate(range(0, h, rows)):
             n = min(rows, h - y) * row_bytes
-            t.call(f"writing strip {k}", lib.TIFFWriteRawStrip, t.tif, k, base + y * row_bytes, n, ok=lambda r, n=n: r == n)
+            t.call(f"writing strip {k}", lib.TIFFWriteRawStrip, t.tif, k, base + y * row_bytes, n,
+                   ok=lambda r, n=n: r == n)
         t.call("writing the image's directory", lib.TIFFWriteDirectory, t.tif)
         if exif:
             # libtiff 4.5's order (TIFFCustomDirectory(3tiff), test/custom_dir_EXIF_231.c): the Exif IFD

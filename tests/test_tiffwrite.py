@@ -1,8 +1,6 @@
 """The result TIFF written in one pass by libtiff (issue 11): pixels, ICC profile, XMP and an Exif
 IFD read back by tifffile and exiftool; libtiff's errors as exceptions naming the file; and the
 tifffile + exiv2 path where libtiff cannot be loaded."""
-import ctypes
-import ctypes.util
 import datetime
 import errno
 import json
@@ -68,7 +66,8 @@ def test_libtiff_writes_the_pixels_icc_xmp_and_exif_that_other_tools_read(tmp_pa
         assert ex["DateTimeOriginal"] == "2026:12:12 21:30:05" and ex["OffsetTimeOriginal"] == "+01:00"
     tags = exiftool(paths["tiff"], "-n")
     assert tags["IFD0:Make"] == "NIKON CORPORATION" and tags["IFD0:Model"] == "D750" and tags["IFD0:Orientation"] == 6
-    assert tags["IFD0:SamplesPerPixel"] == (1 if mono else 3) and tags["IFD0:BitsPerSample"] in (bits, f"{bits} " * 2 + f"{bits}")
+    assert tags["IFD0:SamplesPerPixel"] == (1 if mono else 3)
+    assert tags["IFD0:BitsPerSample"] == (bits if mono else f"{bits} {bits} {bits}")
     assert tags["ExifIFD:LensModel"] == "24-70mm f/2.8" and tags["ExifIFD:ISO"] == 400
     assert tags["ExifIFD:FNumber"] == pytest.approx(5.6) and tags["ExifIFD:FocalLength"] == pytest.approx(50)
     assert tags["ExifIFD:ExposureTime"] == pytest.approx(0.08)  # the integrated exposure
@@ -90,7 +89,8 @@ def test_the_same_tags_as_the_tifffile_exiv2_path(tmp_path, monkeypatch):
     skip = {"SourceFile", "System:FileName", "System:FileModifyDate", "System:FileAccessDate",
             "System:FileInodeChangeDate", "System:FileSize", "IFD0:StripOffsets"}
     assert lt.pop("IFD0:ModifyDate") and "IFD0:ModifyDate" not in ex
-    assert {k: v for k, v in lt.items() if k not in skip} == pytest.approx({k: v for k, v in ex.items() if k not in skip})
+    lt, ex = ({k: v for k, v in d.items() if k not in skip} for d in (lt, ex))
+    assert lt == pytest.approx(ex)  # ExposureTime, FNumber: libtiff's float32 rationals, within 1e-6
     assert tifffile.imread(tmp_path / "lt.tiff").tobytes() == tifffile.imread(tmp_path / "ex.tiff").tobytes()
 
 
@@ -118,7 +118,8 @@ def test_without_libtiff_tifffile_and_exiv2_write_it_and_the_sidecar_says_so(tmp
     assert "rewrites the whole file" in caplog.text and "libtiff" in caplog.text
     assert tifffile.imread(paths["tiff"]).tobytes() == img.tobytes()
     tags = exiftool(paths["tiff"], "-n")
-    assert tags["ExifIFD:ISO"] == 400 and tags["IFD0:Model"] == "D750" and "8 frames stacked" in tags["XMP-dc:Description"]
+    assert tags["ExifIFD:ISO"] == 400 and tags["IFD0:Model"] == "D750"
+    assert "8 frames stacked" in tags["XMP-dc:Description"]
 
 
 def test_a_value_libtiff_cannot_take_is_an_error_naming_the_file_and_leaves_nothing(tmp_path):
@@ -128,6 +129,7 @@ def test_a_value_libtiff_cannot_take_is_an_error_naming_the_file_and_leaves_noth
     old = p.read_bytes()
     for bad, said in (({"Exif.Photo.NoSuchTag": "1"}, "NoSuchTag"), ({"Exif.Photo.ISOSpeedRatings": "70000"}, "70000"),
                       ({"Exif.Photo.FNumber": "28/0"}, "FNumber"), ({"Exif.Image.Make": "a\0b"}, "NUL"),
+                      ({"Exif.Image.Orientation": "-1"}, "Orientation"),
                       ({"Iptc.Application2.Caption": "x"}, "Exif.Photo")):
         with pytest.raises(tiffwrite.TiffValueError) as e:
             output.write_tiff(p, np.zeros((4, 4), np.float32), exif=bad)
@@ -147,8 +149,9 @@ def test_libtiffs_own_errors_are_an_exception_not_stderr(tmp_path, capfd):
             t.call("writing strip 0", lib.TIFFWriteRawStrip, t.tif, 0, None, 0, ok=lambda r: r >= 0)
     finally:
         t.close()
-    assert str(e.value) == ('libtiff could not write the result x.tiff: writing strip 0 failed '
-                            '(TIFFWriteRawStrip: Must set "ImageWidth" before writing data)')  # libtiff's words, formatted
+    said = str(e.value)  # ours, then libtiff's own words, formatted (4.5: Must set "ImageWidth" before writing data)
+    assert said.startswith("libtiff could not write the result x.tiff: writing strip 0 failed (TIFFWriteRawStrip: ")
+    assert '"ImageWidth"' in said and "%" not in said
     assert e.value.errno is None  # not a disk error
     assert capfd.readouterr().err == ""
 
