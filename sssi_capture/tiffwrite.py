@@ -68,8 +68,7 @@ def _declare(lib: ctypes.CDLL) -> None:
             ("TIFFCreateEXIFDirectory", i, [p]), ("TIFFWriteCustomDirectory", i, [p, ctypes.POINTER(ctypes.c_uint64)]),
             ("TIFFSetDirectory", i, [p, u32]), ("TIFFFieldWithName", p, [p, ctypes.c_char_p]),
             ("TIFFFieldTag", u32, [p]), ("TIFFFieldDataType", i, [p]), ("TIFFFieldPassCount", i, [p]),
-            ("TIFFFieldWriteCount", i, [p]), ("TIFFFieldSetGetSize", i, [p]), ("TIFFFieldSetGetCountSize", i, [p]),
-            ("TIFFGetVersion", ctypes.c_char_p, [])):
+            ("TIFFFieldWriteCount", i, [p]), ("TIFFFieldSetGetSize", i, [p])):
         f = getattr(lib, name)
         f.restype, f.argtypes = res, args
     lib.TIFFSetField.restype = i
