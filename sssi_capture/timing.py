@@ -141,7 +141,12 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         # would miss a thing's inside wherever it overlaps itself from frame to frame.
         fwd = dis.calc(fb, small_u8[k + 1], None)  # B -> C, at B's pixels (small-copy px)
         back = dis.calc(fb, small_u8[k - 1], None)  # B -> A
-        rel = 0.5 * ((fwd - _affine_field(fwd, None)) - (back - _affine_field(back, None)))  # per period
+        # Per period, less the camera's motion (the two affine fits' difference: one field to evaluate).
+        rel = fwd - back
+        cf, cb = _affine_coef(fwd, None), _affine_coef(back, None)
+        if cf is not None and cb is not None:  # None: too few pixels to fit (a tiny frame)
+            rel -= _affine_field(fwd.shape, cf - cb)
+        rel *= 0.5
         moving = (np.hypot(rel[..., 0], rel[..., 1]) > cfg.moving_px).astype(np.uint8)
         moving = cv2.morphologyEx(moving, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         if moving.mean() < 0.002:
@@ -288,12 +293,9 @@ def _affine_coef(flow: np.ndarray, moving: np.ndarray | None) -> np.ndarray | No
     return coef
 
 
-def _affine_field(flow: np.ndarray, moving: np.ndarray | None) -> np.ndarray:
-    """The camera's part of a flow field (the affine fit, evaluated everywhere)."""
-    coef = _affine_coef(flow, moving)
-    if coef is None:
-        return np.zeros_like(flow)
-    hs, ws = flow.shape[:2]
+def _affine_field(shape: tuple[int, ...], coef: np.ndarray) -> np.ndarray:
+    """An affine map's flow (3x2 ``coef``: x, y, 1 -> flow) evaluated at every pixel of ``shape``."""
+    hs, ws = shape[:2]
     x, y = np.arange(ws, dtype=np.float32)[None, :], np.arange(hs, dtype=np.float32)[:, None]
     c = coef.astype(np.float32)
     out = np.empty((hs, ws, 2), np.float32)  # a row and a column broadcast: no coordinate grids
@@ -445,7 +447,7 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     """The ramp length b (and how much of y the best fit explains) for y = (1 - ramp) * g.
 
     Every candidate (length, position) is tried on every row at once: the residual's three
-    terms are matrix products of the rows with the candidates' masks and ramps. Each row has
+    terms are sums of the rows against the candidates' ramps, from prefix sums. Each row has
     its own position (an oblique outline crosses the rows at different places), the length is
     common. Only where the background frame shows background on both sides does the relation
     hold: beyond gap x v - b/2 behind the outline (``gap`` periods between B and that frame)."""
@@ -460,13 +462,35 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     # (The window is the same for all, so the columns outside it are simply left out.)
     lo = min(-2.0, -(gap * v - 0.5 * max_width) + 2.0)
     valid = (u > lo) & (u < v)
-    one_minus = np.clip((u[valid][None, :] - sh) / bl + 0.5, 0.0, 1.0)  # 1 - alpha: 0 on the thing, 1 beyond
+    # The model is 1 - alpha = clip((u - sh) / bl + 0.5, 0, 1): 0 on the thing, 1 beyond, a ramp
+    # from lo = sh - bl/2 to hi = sh + bl/2 between. Its sums against the data, sum(g y (1 - alpha))
+    # and sum(g^2 (1 - alpha)^2), are a tail sum plus polynomial moments over the ramp: prefix sums
+    # give every candidate's in O(1) (the same sums as the dense products, 10x cheaper).
     y = y.astype(np.float64)[:, valid]
     g = g.astype(np.float64)[:, valid]
+    uv = u[valid]
     cnt = max(int(valid.sum()), 1)
     tot = (y * y).sum(axis=1)[:, None]  # rows x 1: every candidate sees the same window
-    sig = (g * g) @ (one_minus * one_minus).T  # the model's own energy: a flat background says nothing
-    ss = tot - 2.0 * (g * y) @ one_minus.T + sig  # rows x K
+    bl, sh = bl[:, 0], sh[:, 0]
+    r_lo, r_hi = sh - 0.5 * bl, sh + 0.5 * bl
+    i_lo = np.searchsorted(uv, r_lo, side="right")  # first column inside the ramp (u > r_lo)
+    i_hi = np.searchsorted(uv, r_hi, side="left")  # first column at or past its end (u >= r_hi)
+
+    def prefix(a):
+        return np.concatenate([np.zeros((a.shape[0], 1)), np.cumsum(a, axis=1)], axis=1)
+
+    gy, gg = g * y, g * g
+    p0, p1 = prefix(gy), prefix(gy * uv)
+    q0, q1, q2 = prefix(gg), prefix(gg * uv), prefix(gg * uv * uv)
+
+    def over_ramp(p):
+        return p[:, i_hi] - p[:, i_lo]
+
+    tail = slice(-1, None)
+    fit = (p0[:, tail] - p0[:, i_hi]) + (over_ramp(p1) - r_lo * over_ramp(p0)) / bl
+    sig = (q0[:, tail] - q0[:, i_hi]) + (over_ramp(q2) - 2 * r_lo * over_ramp(q1)
+                                         + r_lo * r_lo * over_ramp(q0)) / (bl * bl)
+    ss = tot - 2.0 * fit + sig  # rows x K; sig: the model's own energy (a flat background says nothing)
     mean_ss = ss / cnt
     nl, ns = lengths.size, shifts.size
     per_len = mean_ss.reshape(-1, nl, ns)

@@ -174,3 +174,21 @@ def test_real_video_gets_an_answer_with_its_reason(name, start, tmp_path, capsys
     timing = json.loads((tmp_path / "v.json").read_text())["timing"]
     assert timing["source"] in ("estimated", "unknown") and ("duty" in timing or timing["why"])
     assert timing["frame_period_s"] == pytest.approx(1 / 30, rel=0.01)
+
+
+def test_ramp_fit_finds_a_known_blur_length():
+    """The blurred-step fit (prefix sums over every candidate ramp) on rows made exactly as it
+    models them: y = (1 - ramp) * g, a ramp 9 px long at a different place in each row."""
+    from sssi_capture.timing import _matte_fit
+
+    rng = np.random.default_rng(3)
+    n, rows, b_true = 121, 24, 9.0
+    u = np.arange(n) - (n - 1) / 2
+    g = rng.normal(0, 1, (rows, n))  # the background's own difference: texture drives the fit
+    centres = rng.uniform(-5, 5, rows)[:, None]
+    y = (np.clip((u[None, :] - centres) / b_true + 0.5, 0, 1) * g + rng.normal(0, 0.02, (rows, n)))
+    b, explained = _matte_fit(y, g, v=30.0, max_width=20.0, centre_px=10.0, gap=2)
+    assert abs(b - b_true) < 0.3 and explained > 0.99, (b, explained)
+    b2, _ = _matte_fit(np.clip((u[None, :] - centres) / 4.0 + 0.5, 0, 1) * g, g, v=30.0, max_width=20.0,
+                       centre_px=10.0, gap=2)
+    assert abs(b2 - 4.0) < 0.3, b2
