@@ -380,18 +380,23 @@ class Aligner:
     roi_px : (x, y, w, h), optional
         Only the reference's points inside this box (full-resolution px) register: a tracked
         subject (see ``subject.py``). Fewer pyramid levels then, so the box keeps ~16 px a side.
+    retry_below : float
+        With moving content and a seed, also fit the coarsest level from phase correlation alone,
+        keeping the better (see ``_or_from_scratch``), when the seeded fit's correlation is below
+        this (default: always).
     """
 
     def __init__(self, reference_small: np.ndarray, factor: int, full_shape: tuple[int, int],
                  model: str = EUCLIDEAN, levels: int | None = None, max_shift_px: float | None = None,
                  iterations: tuple[int, int] = (30, 10), eps: float = 1e-2, eps_coarse: float = 0.1,
                  max_points: int | None = None, robust: bool = True,
-                 roi_px: tuple[float, float, float, float] | None = None):
+                 roi_px: tuple[float, float, float, float] | None = None, retry_below: float = math.inf):
         if model not in MODELS:
             raise ValueError(f"alignment model {model!r} unknown; use 'euclidean', 'affine' or 'homography'")
         self.model = model
         self.projective = model == HOMOGRAPHY
         self.robust = robust
+        self.retry_below = retry_below
         self._moving_seen = False  # the last frame had moving content (see align)
         self.factor = factor
         self.full_shape = full_shape
@@ -458,7 +463,7 @@ class Aligner:
                 # only wander (up to 30 iterations) before the gate sent it to the weighted one.
                 m, it, corr, _ = self._rounds(lvl, img, m, max_it, eps, None, rounds)
                 total_it += it
-                if init is not None:
+                if init is not None and corr < self.retry_below:
                     m, corr, it = self._or_from_scratch(lvl, img, pyr, m, corr, max_it, eps, rounds)
                     total_it += it
                 weighted = self._outlier_fraction(lvl) > OUTLIER_GATE
@@ -483,7 +488,7 @@ class Aligner:
                 w = None  # from the first residual at this level
             m, it, corr, w = self._rounds(lvl, img, m, max_it, eps, w, rounds)
             total_it += it
-            if li == n - 1 and init is not None:
+            if li == n - 1 and init is not None and corr < self.retry_below:
                 m, corr, it = self._or_from_scratch(lvl, img, pyr, m, corr, max_it, eps, rounds)
                 total_it += it
             if li == 0:

@@ -28,7 +28,7 @@ from .color import bayer_half, demosaic, is_linear_u16, linearize, linearize_u16
 from .frames import AlignedFrame, Frame, FrameReport, StackResult, StageFailed
 from .merge import make_merge
 from .notation import BACKGROUND, parse_align_to
-from .subject import SubjectTracker
+from .subject import SUBJECT_RETRY_BELOW, SubjectTracker
 from .starreg import MIN_FIELD_STARS, StarRegistrar, looks_like_stars, shift_and_rotation
 
 
@@ -534,7 +534,8 @@ class IncrementalStacker:
             box, small, self.factor, pixels.shape[:2], min_correlation=cfg.min_correlation,
             detect_scale=max(1, round(default_align_factor(pixels.shape[:2]) / self.factor)),
             make_aligner=lambda **roi: Aligner(small, self.factor, pixels.shape[:2], model=model,
-                                               max_shift_px=cfg.max_shift_px, robust=cfg.robust, **roi))
+                                               max_shift_px=cfg.max_shift_px, robust=cfg.robust,
+                                               retry_below=SUBJECT_RETRY_BELOW, **roi))
         self._aligner = Aligner(small, self.factor, pixels.shape[:2], model=model, max_shift_px=cfg.max_shift_px,
                                 robust=cfg.robust)
         self.model_used = model

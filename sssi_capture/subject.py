@@ -32,6 +32,12 @@ MIN_AREA = 0.002
 MIN_INSIDE = 0.9
 #: The smallest box side, in working-scale px: fewer points cannot hold a registration.
 MIN_BOX_SMALL_PX = 8
+#: The subject's seeded coarsest fit is tried again from phase correlation (``Aligner(retry_below=)``)
+#: only when its correlation is below this: the seed is the subject's own tracked motion, usually
+#: right. Measured on 1080p pan and crossing bursts: the same corner errors to 1/1000 px as always
+#: retrying, at half the registration's iterations (156 -> 78 per frame crossing); a 480x320 pan,
+#: where a seed went astray (0.50), still recovers.
+SUBJECT_RETRY_BELOW = 0.95
 
 
 def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray,
