@@ -86,7 +86,7 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
     with probe:
         frames = list(probe.frames(n_frames=7))  # consecutive source frames, one period apart: three triples
     cfg = TimingConfig()
-    est = estimate_duty(frames, cfg)
+    est = estimate_duty(_longest_undamaged_run(frames), cfg)
     info["estimate"] = est.to_dict()
     if est.duty is not None and est.confidence >= cfg.min_confidence:
         exposure = min(1.0, max(est.duty, 0.01)) * period
@@ -101,6 +101,17 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
         print(f"sssi: exposure not stated and not estimated ({est.why}): frames taken as back to back; "
               "give --exposure-s if they were not", file=sys.stderr)
     return info
+
+
+def _longest_undamaged_run(frames: list) -> list:
+    """The longest run of consecutive frames none of which is damaged (the estimate needs frames one
+    period apart; a damaged file is a placeholder the stacker rejects)."""
+    best: list = []
+    run: list = []
+    for f in frames:
+        run = [] if f.metadata.get("corrupt") else run + [f]
+        best = run if len(run) > len(best) else best
+    return best
 
 
 def _record_timing(sidecar: str, timing: dict) -> None:

@@ -215,7 +215,7 @@ class IncrementalStacker:
         rep = FrameReport(seq=frame.seq, t_start_s=frame.t_start_s, exposure_s=frame.exposure_s, accepted=False)
         prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
-            return self._refuse(prep, "corrupt", f"the camera delivered a damaged frame ({frame.metadata['corrupt']})")
+            return self._refuse(prep, "corrupt", f"damaged frame, not stacked ({frame.metadata['corrupt']})")
         if self.calibration is not None:  # in the camera's own domain: before any demosaic
             frame = prep.frame = self.calibration.apply(frame)
             if frame.metadata.get("calibration_error"):

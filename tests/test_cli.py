@@ -46,7 +46,7 @@ def _no_outputs(d: Path) -> bool:
     return not [p for p in d.iterdir() if p.suffix in (".tiff", ".jpg", ".json")]
 
 
-@pytest.mark.parametrize("case", ["missing", "empty", "unreadable", "mixed", "suffix", "exists"])
+@pytest.mark.parametrize("case", ["missing", "empty", "mixed", "suffix", "exists"])
 def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path, capsys):
     src = tmp_path / "in"
     src.mkdir()
@@ -55,10 +55,6 @@ def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path
     out = out_dir / "x.tiff"
     if case == "missing":
         src = tmp_path / "nope"
-    elif case == "unreadable":
-        for i in range(3):
-            (src / f"f{i}.png").write_bytes((sim_dir / f"frame_000{i}.png").read_bytes())
-        (src / "f3.png").write_bytes(b"not a png at all")
     elif case == "mixed":
         for i in range(3):
             (src / f"f{i}.png").write_bytes((sim_dir / f"frame_000{i}.png").read_bytes())
@@ -73,13 +69,45 @@ def test_bad_stack_input_is_a_clear_error_with_no_output(case, sim_dir, tmp_path
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "sssi: error:" in err
-    expect = {"missing": "does not exist", "empty": "no frames", "unreadable": "cannot read f3.png",
+    expect = {"missing": "does not exist", "empty": "no frames",
               "mixed": "same size", "suffix": "must end in .tiff", "exists": "exists"}[case]
     assert expect in err
     if case == "exists":
         assert (out_dir / "x.tiff").read_bytes() == b"precious"
     else:
         assert _no_outputs(out_dir)
+
+
+@pytest.mark.parametrize("bad", [0, 3])
+def test_a_damaged_file_is_one_rejected_frame_named_and_the_rest_stacked(bad, sim_dir, tmp_path, capsys):
+    """One unreadable file in a folder (first or in the middle) is reported by name and rejected
+    as corrupt; the other frames are stacked and written, and the stack is complete, not partial."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(5):
+        (src / f"f{i}.png").write_bytes((sim_dir / f"frame_000{i}.png").read_bytes())
+    (src / f"f{bad}.png").write_bytes((sim_dir / f"frame_000{bad}.png").read_bytes()[:300])  # cut off mid-transfer
+    out = tmp_path / "r.tiff"
+    assert cli_main(["stack", str(src), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"f{bad}.png" in err and "rejected: corrupt" in err and "4 of 5 frames stacked, 1 rejected" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["frames_accepted"] == 4 and side["partial"] is False
+    rejected = [f for f in side["frames"] if not f["accepted"]]
+    assert [f["reason"] for f in rejected] == ["corrupt"] and f"f{bad}.png" in rejected[0]["detail"]
+    assert tifffile.imread(out).shape[:2] == cv2.imread(str(sim_dir / "frame_0001.png")).shape[:2]
+
+
+def test_a_folder_of_only_damaged_files_is_an_error_with_no_output(sim_dir, tmp_path, capsys):
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(3):
+        (src / f"f{i}.png").write_bytes(b"not a png at all")
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(src), "-o", str(tmp_path / "r.tiff")])
+    assert e.value.code != 0
+    assert "sssi: error:" in capsys.readouterr().err
+    assert not list(tmp_path.glob("r.*"))
 
 
 @pytest.mark.parametrize("container_count", [None, 3, 12])

@@ -302,15 +302,17 @@ def test_fits_bayer_offsets_shift_the_pattern(tmp_path):
     assert np.abs(got - want).max() < 0.03, (got, want)  # red is red: the offset was applied
 
 
-def test_unreadable_fits_is_a_clear_error_naming_it(tmp_path, capsys):
+def test_unreadable_fits_is_named_and_rejected_the_rest_stacked(tmp_path, capsys):
+    """A FITS whose BITPIX cannot be read is named with why, and rejected as corrupt: one bad
+    light does not cost the night's other frames."""
     d, _ = _fits_burst(tmp_path, False)
     (d / "Light_002.fits").write_bytes(b"SIMPLE  =                    T" + b" " * 50 + b"BITPIX  = banana" + b" " * 2800)
-    with pytest.raises(SystemExit) as e:
-        cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits")])
-    assert e.value.code == 2
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits")]) == 0
     err = capsys.readouterr().err
-    assert "Light_002.fits" in err and "not a readable FITS image" in err
-    assert not list(tmp_path.glob("r.*"))
+    assert "Light_002.fits" in err and "not a readable FITS image" in err and "rejected: corrupt" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["frames_accepted"] == 4
+    assert [f["reason"] for f in side["frames"] if not f["accepted"]] == ["corrupt"]
 
 
 def test_read_meta_of_a_camera_jpeg_and_of_garbage():

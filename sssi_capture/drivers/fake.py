@@ -13,9 +13,10 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import cv2
+import numpy as np
 
 from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
-from ..frames import Encoding, Frame, Layout, PixelFormat
+from ..frames import MONO8, Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
 
 
@@ -280,6 +281,11 @@ class ReplayCamera(DriverBase):
                 t, exp = self._timing(i)
                 if burst.total_s is not None and t - t_first >= burst.total_s:
                     return
+                if isinstance(dec, DecodeError):  # rejected and reported downstream, never blended; the burst goes on
+                    name = self.files[i].name
+                    yield Frame(pixels=np.zeros((1, 1), np.uint8), seq=i, t_start_s=t, exposure_s=exp,
+                                pixel_format=MONO8, metadata={"source_index": i, "file": name, "corrupt": str(dec)})
+                    continue
                 if shape is None:
                     shape = dec.pixels.shape
                 elif dec.pixels.shape != shape:
@@ -305,8 +311,8 @@ class ReplayCamera(DriverBase):
         for i in range(self.start, len(self.files), self.step):
             try:
                 dec = read_image(self.files[i], self.encoding, raw_half_size=self.raw == "half")
-            except DecodeError as e:
-                raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
+            except DecodeError as e:  # a damaged file is one rejected frame, not the end of the stack
+                dec = e
             yield i, dec
 
     def _video_frames(self):
