@@ -339,8 +339,8 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
             atomic_write_bytes(Path(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order))
             written.append(Path(paths["fits"]))
         if preview:
-            paths["preview"] = str(write_preview(Path(f"{base}.jpg"), image,
-                                                 orientation=camera.get("orientation") if fmt == "tiff" else None))
+            # The preview is the same image whatever the result's format: it keeps the camera's orientation.
+            paths["preview"] = str(write_preview(Path(f"{base}.jpg"), image, orientation=camera.get("orientation")))
             written.append(Path(f"{base}.jpg"))
         paths["sidecar"] = f"{base}.json"
         writer = {"tiff_writer": tiff_writer()} if fmt == "tiff" else {}

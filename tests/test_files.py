@@ -353,6 +353,9 @@ def test_the_preview_keeps_the_cameras_orientation(burst, tmp_path):
     assert read_meta(tmp_path / "r.jpg").orientation == 6 and read_meta(tmp_path / "r.tiff").orientation == 6
     # Pixels stay as the sensor saw them (as in the camera's own files): the tag does the turning.
     assert tifffile.imread(tmp_path / "r.tiff").shape[:2] == (240, 320)
+    # A FITS result's preview is upright too (FITS has no orientation of its own to carry it).
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "f.fits"), "--no-blur"]) == 0
+    assert read_meta(tmp_path / "f.jpg").orientation == 6
 
 
 def test_camera_files_to_fits_are_written_bottom_up_so_they_show_upright(burst, tmp_path):
