@@ -232,6 +232,10 @@ class _Capture:
         try:
             frames = self.driver.frames(n_frames=LIVE_MAX_FRAMES if r.until_stopped else r.n_frames,
                                         total_s=r.total_s, exposure_s=r.exposure_s, interval_s=r.interval_s)
+            if self._halt.is_set():
+                # stop() came before frames(), which clears a previous burst's interrupt: say it again,
+                # or the burst would run until its first frame (a long exposure's whole length).
+                self._interrupt_driver()
             try:
                 for fr in frames:
                     faults.check("driver_frames")
@@ -267,12 +271,15 @@ class _Capture:
                 continue
         return False
 
-    def stop(self, timeout_s: float = 2.0) -> bool:
-        """End the thread: interrupt a driver waiting on its camera, close the ring. True once ended."""
-        self._halt.set()
+    def _interrupt_driver(self) -> None:
         interrupt = getattr(self.driver, "interrupt", None)
         if interrupt is not None:
             interrupt()
+
+    def stop(self, timeout_s: float = 2.0) -> bool:
+        """End the thread: interrupt a driver waiting on its camera, close the ring. True once ended."""
+        self._halt.set()
+        self._interrupt_driver()
         self.ring.close()
         if self._thread.ident is not None:
             self._thread.join(timeout_s)

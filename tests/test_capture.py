@@ -262,3 +262,22 @@ def test_the_fake_fault_points_are_off_by_default(burst, tmp_path):
     assert side["frames_accepted"] == 16 and side["partial"] is False and side["stop_reason"] == "complete"
     img = np.asarray(__import__("tifffile").imread(tmp_path / "r.tiff"))
     assert np.isfinite(img).all() and img.mean() > 0.05
+
+
+def test_a_stop_before_the_burst_starts_is_not_lost():
+    """stop() that comes before the capture thread has asked the driver for frames (frames()
+    clears the last burst's interrupt) still ends the burst at once: here the first frame is a
+    30 s exposure, paced in real time, which the thread must not wait for."""
+    from sssi_capture.capture import _Capture
+    from sssi_capture.ringbuffer import RingBuffer
+
+    cam = SyntheticCamera(SimConfig(width=64, height=64, n_frames=2, exposure_s=30.0, interval_s=30.0), realtime=True)
+    cam.open()
+    try:
+        cap = _Capture(cam, ExposureRequest(n_frames=2), RingBuffer(4), threading.Event())
+        cap.stop()  # before the thread has even started
+        cap.start()
+        cap._thread.join(10.0)  # generous: the point is not waiting 30 s, not speed
+        assert not cap._thread.is_alive() and cap.error is None
+    finally:
+        cam.close()
