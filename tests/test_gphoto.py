@@ -318,6 +318,40 @@ def test_interrupt_ends_a_burst_waiting_for_the_picture(vcam_dir):
     assert log and th.frames == []
 
 
+def test_interrupt_ends_the_back_off_of_a_busy_camera(vcam_dir, scene):
+    """A camera that answers every trigger with "busy" (-110) is retried with a back-off; an
+    interrupt ends that back-off at once instead of after its retries (here 1000 of up to 0.5 s)."""
+    import time
+
+    cam, _ = open_cam(vcam_dir, [vcam.jpeg_bytes(scene[1][0].pixels)], busy_retries=1000)
+    tries = []
+
+    class Busy:  # the real camera, except that its trigger always says busy
+        def __init__(self, real):
+            self._real = real
+
+        def __getattr__(self, name):
+            return getattr(self._real, name)
+
+        def trigger_capture(self, *a):
+            tries.append(time.monotonic())
+            raise gp.GPhoto2Error(-110)
+
+    real = cam.camera
+    cam.camera = Busy(real)
+    try:
+        th = BurstThread(cam.frames(n_frames=3))
+        deadline = time.monotonic() + 20
+        while len(tries) < 4 and time.monotonic() < deadline:  # backing off: 0.02, 0.04, 0.08 s ...
+            time.sleep(0.01)
+        assert len(tries) >= 4
+        interrupt_and_join(cam, th)
+    finally:
+        cam.camera = real
+        cam.close()
+    assert th.frames == []
+
+
 def test_config_get_set_and_restore(vcam_dir, scene):
     from sssi_capture.drivers.base import UnsupportedSetting
 
@@ -463,10 +497,10 @@ def _spy_keep_and_delete(monkeypatch, cam, log, full_from=None):
         real_write(path, data)
         log.append(("synced", path.name.split("_", 1)[1], len(data)))
 
-    def retry(fn, action, *args):
+    def retry(fn, action, *args, **kw):
         if action.startswith("delete"):
             log.append(("deleted", args[1], f"{args[0]}/{args[1]}"))
-        return real_retry(fn, action, *args)
+        return real_retry(fn, action, *args, **kw)
 
     monkeypatch.setattr(gphoto, "_write_synced", write)
     monkeypatch.setattr(cam, "_retry", retry)

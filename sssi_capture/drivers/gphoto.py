@@ -262,14 +262,22 @@ class GPhotoCamera(DriverBase):
         del old  # the old object must be gone before the new session starts (its teardown touches the port)
         self.camera = self._connect()
 
-    def _retry(self, fn, action: str, *args):
+    def _retry(self, fn, action: str, *args, interruptible: bool = False):
+        """``fn(*args)``, again after a back-off while the camera says it is busy. ``interruptible``:
+        :meth:`interrupt` ends the back-off and the call returns None (what starts a capture; restoring
+        settings and deleting downloaded files must finish even when the burst is ending)."""
         delay = 0.02
         for attempt in range(self.busy_retries + 1):
             try:
                 return fn(*args)
             except gp.GPhoto2Error as e:
                 if e.code == _BUSY and attempt < self.busy_retries:
-                    time.sleep(delay)  # "I/O in progress": the camera is still writing
+                    # "I/O in progress": the camera is still writing
+                    if interruptible:
+                        if not self._sleep(delay):
+                            return None
+                    else:
+                        time.sleep(delay)
                     delay = min(delay * 2, 0.5)
                     continue
                 raise _explain(e, action) from None
@@ -470,7 +478,7 @@ class GPhotoCamera(DriverBase):
         if self.before_trigger:
             self.before_trigger(k)
         t = time.monotonic()
-        self._retry(self.camera.trigger_capture, "trigger a capture")
+        self._retry(self.camera.trigger_capture, "trigger a capture", interruptible=True)  # no frame: the wait sees the interrupt
         self._captures_since_init += count
         return t
 
