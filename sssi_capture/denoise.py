@@ -47,6 +47,12 @@ class DenoiseConfig(BaseModel):
     min_frames: int = Field(3, ge=2, description="fewer frames measured: not applied (no noise estimate)")
     over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
                                  "in units of the measured noise")
+    gate_flat: float = Field(1.3, ge=0, description="a tile whose AC energy is at most this many times what "
+                             "noise alone gives is flat: all its AC goes")
+    gate_open: float = Field(2.5, gt=0, description="a tile with at least this many times the noise's AC energy "
+                             "is filtered coefficient by coefficient only; between the two, a ramp")
+    weighted: bool = Field(True, description="aggregate the two tile grids with weights 1 / (sum of the tile's "
+                           "squared gains), as BM3D; false: their plain average")
     threads: int = Field(2, ge=1, le=64, description="threads filtering bands at close")
     band_px: int = Field(1_000_000, ge=4096, description="pixels filtered at a time, in bands of whole rows (a "
                          "band's temporaries stay in cache; 24 MP in one piece is ~1.6x slower)")
@@ -55,6 +61,8 @@ class DenoiseConfig(BaseModel):
     def _check(self) -> "DenoiseConfig":
         if self.snr_none <= self.snr_full:
             raise ValueError(f"snr_none ({self.snr_none}) must be above snr_full ({self.snr_full})")
+        if self.gate_open <= self.gate_flat:
+            raise ValueError(f"gate_open ({self.gate_open}) must be above gate_flat ({self.gate_flat})")
         return self
 
 
@@ -156,7 +164,8 @@ def _rows_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
 
 
 def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[[np.ndarray, np.ndarray], np.ndarray],
-               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4))) -> np.ndarray:
+               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4)), gate: tuple[float, float] | None = None,
+               weighted: bool = False) -> np.ndarray:
     """Empirical Wiener shrinkage of one channel in overlapping 8x8 DCT tiles.
 
     Parameters
@@ -165,7 +174,13 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
     inv_count : (h, w) float32, 1 / the frames that went into each pixel.
     tile_noise : ``tile_noise(mean, inv_count)`` -> the noise power to take off each coefficient
         of a tile, given per tile its mean and 1 / its frame count (float32 maps of tiles).
-    grids : (y, x) offsets of the tile grids; the result is their average.
+    grids : (y, x) offsets of the tile grids.
+    gate : (flat, open) or None. A tile's AC energy over the noise's (63 x its noise power; about
+        1.0 for noise alone): at or below ``flat`` every AC coefficient of the tile goes, at or
+        above ``open`` the tile is filtered as it is, between them the noise taken off is divided
+        by the ramp (0 to 1).
+    weighted : aggregate the grids' tiles with weights 1 / (sum of the tile's squared gains)
+        (BM3D's), so a pixel takes most from the tile that kept least noise; else their average.
 
     Returns
     -------
@@ -177,6 +192,7 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
     src = cv2.copyMakeBorder(channel, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     inv = cv2.copyMakeBorder(inv_count, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     acc = np.zeros((hp, wp), np.float32)
+    wsum = np.zeros((hp, wp), np.float32) if weighted else None
     for oy, ox in grids:
         y1, x1 = oy + (hp - oy) // 8 * 8, ox + (wp - ox) // 8 * 8
         hb, wb = (y1 - oy) // 8, (x1 - ox) // 8
@@ -186,14 +202,29 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
         mean = c[::8, ::8] * np.float32(1 / 8)  # the orthonormal DC is 8 x the tile's mean
         inv_t = cv2.transpose(cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA))
         # (+1e-30: never 0, so a zero coefficient gives s2 / 0 = inf, not 0 / 0.)
-        s2 = cv2.resize(tile_noise(mean, inv_t) + np.float32(1e-30), (y1 - oy, x1 - ox),
-                        interpolation=cv2.INTER_NEAREST)
+        s2_t = tile_noise(mean, inv_t) + np.float32(1e-30)
+        c2 = cv2.multiply(c, c)
+        if gate is not None:
+            # A coefficient-wise Wiener keeps a third of pure noise's coefficients (those that
+            # happen to exceed s2); a tile whose AC energy as a whole is what noise alone gives
+            # is flat, and all of its AC goes. Tile-level work: one pass over c2.
+            ac = cv2.resize(c2, (hb, wb), interpolation=cv2.INTER_AREA) * np.float32(64) - c2[::8, ::8]
+            ramp = np.clip((ac / (np.float32(63) * s2_t) - gate[0]) * np.float32(1 / (gate[1] - gate[0])), 0, 1)
+            s2_t = s2_t / np.maximum(ramp, np.float32(1e-30))  # 0 -> s2 ~ inf: every AC gain 0
+        s2 = cv2.resize(s2_t, (y1 - oy, x1 - ox), interpolation=cv2.INTER_NEAREST)
         # Gain max(1 - s2 / c^2, 0): a coefficient below the noise goes, one above keeps its excess.
         with np.errstate(divide="ignore"):
-            g = cv2.divide(s2, cv2.multiply(c, c))
+            g = cv2.divide(s2, c2)
         g = cv2.max(cv2.subtract(1.0, g), 0.0)
         g[::8, ::8] = 1.0  # the tile's mean is the merge's job, not the filter's
+        if weighted:
+            # Mean squared gain per tile (>= 1/64: the DC's 1); the weight is its inverse.
+            wt = cv2.divide(1.0, cv2.resize(cv2.multiply(g, g), (hb, wb), interpolation=cv2.INTER_AREA))
+            g = cv2.multiply(g, cv2.resize(wt, (y1 - oy, x1 - ox), interpolation=cv2.INTER_NEAREST))
+            wsum[oy:y1, ox:x1] += cv2.resize(cv2.transpose(wt), (x1 - ox, y1 - oy), interpolation=cv2.INTER_NEAREST)
         acc[oy:y1, ox:x1] += _rows_dct(cv2.transpose(_rows_dct(cv2.multiply(c, g), True)), True)
+    if weighted:
+        return cv2.divide(acc[pad:pad + h, pad:pad + w], wsum[pad:pad + h, pad:pad + w])
     acc *= np.float32(1.0 / len(grids))
     return acc[pad:pad + h, pad:pad + w]
 
@@ -295,4 +326,5 @@ class Denoiser:
         s_sum = float(cv2.sumElems(strength)[0]) * ch.size / strength.size
         if s_sum == 0.0:
             return ch, 0.0, snr
-        return wiener_dct(ch, inv_count, self._tile_noise(a, b, gain)), s_sum, snr
+        return wiener_dct(ch, inv_count, self._tile_noise(a, b, gain), gate=(self.cfg.gate_flat, self.cfg.gate_open),
+                          weighted=self.cfg.weighted), s_sum, snr
