@@ -17,6 +17,27 @@ scene's fine detail. Here:
    tile's noise variance from the model at the tile's mean, divided by how many frames
    covered it. The strength ramps with the tile's signal-to-noise ratio: full below
    ``snr_full``, nothing above ``snr_none``, so a well-lit scene is left as it was.
+   Two things on top of the coefficient-wise gain, both worked out per tile before it:
+
+   - a *flat-tile gate*: a coefficient-wise Wiener keeps about a third of pure noise's
+     coefficients (those that happen to exceed s^2), which is what is left in a page's blank
+     paper. A tile whose AC energy is at most ``gate_flat`` (1.3) times what noise alone gives
+     loses all its AC; from there to ``gate_open`` (2.5) times, the noise taken off is divided
+     by a 0-1 ramp; above it the tile is filtered as before.
+   - *weighted aggregation* of the two grids (BM3D's weights, 1 / the tile's sum of squared
+     gains), so a pixel next to a stroke takes most from the tile that kept least noise. The sum
+     is estimated from the tile's energy (all its AC coefficients at their mean energy), which
+     lets the weight go into the gains at no extra pass.
+
+   Against the plain mean (``bench/bench_denoise.py --quick``, 480x360, 10 frames): dim text page
+   (40 e- full scale) +0.98 -> +1.87 dB, dim static rich texture (150 e-) +2.56 -> +2.58 dB, bright
+   textured scene 0.00 dB (untouched). Tried and not kept (same bench, on top of the gate and
+   weights unless said): a second Wiener pass from a pilot estimate (BM3D's step 2) +0.35 dB on
+   the static scene but -0.1 dB on the text page, ~1.5x the time; 4 grid shifts +0.1-0.15 dB
+   for 2x the time; a Kaiser window on aggregation +0.1 dB static, 0 text; a per-frequency noise
+   spectrum (the warp's interpolation colours the noise), without the gate: -0.3 dB static, 0 text.
+   The columns' DCT is one batched 8 x 8 product per row of tiles (no transposes), which pays for
+   the additions: the close time is about what it was before them (``bench_denoise.py``).
 
 ``off`` (the default) builds nothing: no observer, no filter, no cost.
 """
@@ -51,8 +72,8 @@ class DenoiseConfig(BaseModel):
                              "noise alone gives is flat: all its AC goes")
     gate_open: float = Field(2.5, gt=0, description="a tile with at least this many times the noise's AC energy "
                              "is filtered coefficient by coefficient only; between the two, a ramp")
-    weighted: bool = Field(True, description="aggregate the two tile grids with weights 1 / (sum of the tile's "
-                           "squared gains), as BM3D; false: their plain average")
+    weighted: bool = Field(True, description="aggregate the tile grids with weights 1 / (the tile's sum of "
+                           "squared gains), as BM3D does; false: their plain average")
     threads: int = Field(2, ge=1, le=64, description="threads filtering bands at close")
     band_px: int = Field(1_000_000, ge=4096, description="pixels filtered at a time, in bands of whole rows (a "
                          "band's temporaries stay in cache; 24 MP in one piece is ~1.6x slower)")
@@ -286,6 +307,7 @@ class Denoiser:
         # Bands of rows, each read with an 8-row halo: the tile grids stay aligned to the image's,
         # so the result is the same as in one piece, with temporaries a band's size (24 MP).
         band_rows = max(16, cfg.band_px // image.shape[1] // 8 * 8)  # a multiple of 8: the tile grid
+        band_rows = min(band_rows, -(-h // (8 * cfg.threads)) * 8)  # at least a band per thread
 
         def job(r0: int) -> list[tuple[float, np.ndarray]]:
             """One band of rows, every channel (the band's 1 / count is made once for them)."""

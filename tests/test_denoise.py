@@ -10,7 +10,7 @@ import pytest
 from pydantic import ValidationError
 
 from sssi_capture import cli
-from sssi_capture.denoise import DenoiseConfig, Denoiser, fit_noise_model
+from sssi_capture.denoise import DenoiseConfig, Denoiser, _cols_dct, _rows_dct, fit_noise_model, wiener_dct
 from sssi_capture.frames import AlignedFrame
 from sssi_capture.sim.burst import write_burst
 from sssi_capture.sim.scene import Scene, SimConfig
@@ -21,10 +21,10 @@ from conftest import interior, psnr
 BASE = dict(width=480, height=360, n_frames=10, shake_px=4, exposure_s=0.01, interval_s=0.04, seed=21)
 
 
-def stacked(cfg: SimConfig):
+def stacked(cfg: SimConfig, config: DenoiseConfig | None = None):
     """Plain mean and the denoised image of one burst, and the truth."""
     sc = Scene(cfg)
-    d = Denoiser()
+    d = Denoiser(config)
     st = IncrementalStacker(StackConfig(min_correlation=0.2), observer=d.meter)  # dim frames correlate less
     for k in range(cfg.n_frames):
         assert st.add(sc.frame(k)).accepted
@@ -33,23 +33,78 @@ def stacked(cfg: SimConfig):
     return plain.image, img, stats, sc.tripod_truth()
 
 
+@pytest.fixture(scope="module")
+def text_page():
+    """The dim text page stacked once: its noise meter, the plain mean and the truth."""
+    sc = Scene(SimConfig(**BASE, photons_full=40, brightness=0.3, texture="text"))
+    d = Denoiser()
+    st = IncrementalStacker(StackConfig(min_correlation=0.2), observer=d.meter)
+    for k in range(sc.cfg.n_frames):
+        assert st.add(sc.frame(k)).accepted
+    return d.meter, st.finish(), sc.tripod_truth()
+
+
+def text_gain_db(text_page, config: DenoiseConfig | None = None) -> tuple[float, dict]:
+    meter, plain, truth = text_page
+    d = Denoiser(config)
+    d.meter = meter  # the meter is only read at close
+    img, stats = d.apply(plain.image.copy(), plain.count, plain.gain)
+    m = interior(truth.shape)
+    return psnr(img, truth, m) - psnr(plain.image, truth, m), stats
+
+
 def test_dim_static_scene_gains_over_the_plain_mean():
     off, auto, stats, truth = stacked(SimConfig(**BASE, photons_full=150, brightness=0.3))
     m = interior(truth.shape)
     gain_db = psnr(auto, truth, m) - psnr(off, truth, m)
-    assert gain_db >= 1.5, gain_db
+    assert gain_db >= 2.5, gain_db  # measured +2.58 dB (+2.56 before the flat-tile gate and weights)
     assert stats["applied"] is True and stats["frames_measured"] == 10
     assert stats["mean_strength"][0] > 0.5 and "noise_model" in stats
 
 
-def test_dim_text_page_gains_over_the_plain_mean():
-    # The issue's target is +1.5 dB; measured here +0.97 dB (the page's dense strokes keep
-    # their noise in a DCT-tile Wiener filter). This asserts what is reached.
-    off, auto, stats, truth = stacked(SimConfig(**BASE, photons_full=40, brightness=0.3, texture="text"))
-    m = interior(truth.shape)
-    gain_db = psnr(auto, truth, m) - psnr(off, truth, m)
-    assert gain_db >= 0.8, gain_db
+def test_dim_text_page_gains_over_the_plain_mean(text_page):
+    # The issue's target, +1.5 dB; measured +1.87 dB (+0.98 dB with the coefficient-wise Wiener
+    # alone: the blank paper between strokes kept a third of its noise's coefficients).
+    gain_db, stats = text_gain_db(text_page)
+    assert gain_db >= 1.5, gain_db
     assert stats["applied"] is True
+
+
+def test_weighted_aggregation_beats_the_plain_average_on_the_text_page(text_page):
+    weighted, _ = text_gain_db(text_page)
+    plain_average, _ = text_gain_db(text_page, DenoiseConfig(weighted=False))
+    assert weighted - plain_average >= 0.05, (weighted, plain_average)  # measured +0.10 dB
+
+
+def test_a_flat_tile_loses_all_its_noise():
+    """Pure noise on a flat field: the gate takes every AC coefficient; a coefficient-wise
+    Wiener alone leaves a good part of the noise (the coefficients that exceed it by chance)."""
+    rng = np.random.default_rng(7)
+    sigma = 0.02
+    img = (0.3 + rng.normal(0, sigma, (256, 256))).astype(np.float32)
+    inv = np.full(img.shape, 1.0, np.float32)
+
+    def noise(mean, inv_t):
+        return np.full(mean.shape, sigma ** 2, np.float32)
+
+    gated = wiener_dct(img, inv, noise, gate=(1.3, 2.5), weighted=True)
+    alone = wiener_dct(img, inv, noise)
+    tile_means = cv2.resize(img, (32, 32), interpolation=cv2.INTER_AREA)  # what the gate keeps: the DC
+    assert np.var(alone - 0.3) > 0.1 * sigma ** 2
+    assert np.var(gated - 0.3) < 0.05 * sigma ** 2
+    assert np.var(gated - 0.3) <= 2 * np.var(tile_means - 0.3)
+
+
+def test_tile_transform_is_the_2d_dct_and_round_trips():
+    rng = np.random.default_rng(1)
+    x = rng.random((48, 64), np.float32)
+    c = _rows_dct(_cols_dct(x))
+    assert np.allclose(c[8:16, 24:32], cv2.dct(x[8:16, 24:32]), atol=1e-5)  # one tile: OpenCV's 2-D DCT
+    assert np.allclose(_cols_dct(_rows_dct(c, True), True), x, atol=1e-5)
+    # No noise to take off: every gain is 1 and the filter, gate and weights included, changes nothing.
+    for kw in ({}, {"gate": (1.3, 2.5), "weighted": True}):
+        out = wiener_dct(x, np.ones_like(x), lambda mean, inv: np.zeros(mean.shape, np.float32), **kw)
+        assert np.abs(out - x).max() < 1e-5, kw
 
 
 def test_bright_textured_scene_is_left_as_it_was():
@@ -89,6 +144,8 @@ def test_few_frames_or_bad_config_change_nothing_and_say_why():
     assert out is img and stats["applied"] is False and "too few frames" in stats["why"]
     with pytest.raises(ValidationError, match="snr_none"):
         DenoiseConfig(snr_full=50, snr_none=10)
+    with pytest.raises(ValidationError, match="gate_open"):
+        DenoiseConfig(gate_flat=2.0, gate_open=1.5)
     with pytest.raises(ValidationError, match="nonsense"):
         DenoiseConfig(nonsense=1)
 
@@ -115,8 +172,8 @@ def test_bands_give_the_same_image_as_one_piece():
     frames = [np.clip(truth + rng.normal(0, 0.03, truth.shape).astype(np.float32), 0, 1) for _ in range(6)]
     count = np.full(truth.shape, 6, np.uint16)
     outs = []
-    for band_px in (64 * 320, 10**6):  # 64-row bands, one piece
-        d = Denoiser(DenoiseConfig(band_px=band_px))
+    for band_px, threads in ((64 * 320, 2), (10**6, 1)):  # 64-row bands on two threads, one piece
+        d = Denoiser(DenoiseConfig(band_px=band_px, threads=threads))
         for k, f in enumerate(frames):
             d.meter.observe(AlignedFrame(k, 0.0, 0.01, (f * 65535).astype(np.uint16), 65535.0, None, 1))
         mean = np.mean([np.round(f * 65535) / 65535 for f in frames], axis=0).astype(np.float32)
