@@ -165,20 +165,28 @@ def test_stack_denoise_flag_reaches_the_sidecar(tmp_path, capsys):
     assert json.loads((out / "p.json").read_text())["denoise"] == {"mode": "off"}  # off by default
 
 
-def test_bands_give_the_same_image_as_one_piece():
-    """Filtering in bands of rows (bounded memory at 24 MP) must not leave seams."""
+@pytest.mark.parametrize("color", [False, True])
+def test_bands_give_the_same_image_as_one_piece(color):
+    """Filtering in bands of rows (bounded memory at 24 MP) must not leave seams; a colour band's
+    channels go back where they came from, and pixels no frame covered stay empty."""
     rng = np.random.default_rng(3)
-    truth = cv2.resize(rng.random((30, 40), np.float32), (320, 240), interpolation=cv2.INTER_CUBIC) * 0.2 + 0.05
+    shape = (240, 320, 3) if color else (240, 320)
+    truth = cv2.resize(rng.random((30, 40) + shape[2:], np.float32), (320, 240), interpolation=cv2.INTER_CUBIC) * 0.2 + 0.05
     frames = [np.clip(truth + rng.normal(0, 0.03, truth.shape).astype(np.float32), 0, 1) for _ in range(6)]
-    count = np.full(truth.shape, 6, np.uint16)
+    count = np.full(truth.shape[:2], 6, np.uint16)
+    count[:, :5] = 0  # the warped-in border: no data
     outs = []
     for band_px, threads in ((64 * 320, 2), (10**6, 1)):  # 64-row bands on two threads, one piece
         d = Denoiser(DenoiseConfig(band_px=band_px, threads=threads))
         for k, f in enumerate(frames):
             d.meter.observe(AlignedFrame(k, 0.0, 0.01, (f * 65535).astype(np.uint16), 65535.0, None, 1))
         mean = np.mean([np.round(f * 65535) / 65535 for f in frames], axis=0).astype(np.float32)
+        mean[count == 0] = 0
         img, stats = d.apply(mean, count)
         assert stats["applied"]
+        assert np.all(img[count == 0] == 0)
+        inside = count > 0
+        assert np.abs(img - truth)[inside].mean() < 0.8 * np.abs(mean - truth)[inside].mean()  # it did filter
         outs.append(img)
     assert np.abs(outs[0] - outs[1]).max() < 1e-6
 
