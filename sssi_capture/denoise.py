@@ -300,7 +300,7 @@ class Denoiser:
         stats["noise_model"] = {"var_per_frame": "gain * mean + read_var, 1.0 = full scale",
                                 "per_channel": [{"gain": float(f"{a:.4g}"), "read_var": float(f"{b:.4g}")} for a, b in model],
                                 "pixels_sampled": int(samples[0].shape[0])}
-        out = np.empty_like(image)
+        out = np.empty(image.shape, image.dtype)  # C order: a band of rows is one contiguous block
         h = image.shape[0]
         ch_n = 1 if image.ndim == 2 else image.shape[2]
         strength_sum, snr_samples = np.zeros(ch_n), [[] for _ in range(ch_n)]
@@ -317,7 +317,7 @@ class Denoiser:
             band = image[h0:h1]
             if image.ndim == 2:
                 chans = [np.ascontiguousarray(band, np.float32)]
-            elif band.dtype == np.float32:
+            elif band.dtype == np.float32 and band.flags.c_contiguous:
                 chans = list(cv2.split(band))
             else:
                 chans = [np.ascontiguousarray(band[:, :, c], np.float32) for c in range(ch_n)]
