@@ -239,7 +239,7 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
         c = _rows_dct(_cols_dct(src[oy:y1, ox:x1]))
         mean = c[::8, ::8] * np.float32(1 / 8)  # the orthonormal DC is 8 x the tile's mean
         inv_t = cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA)
-        s2_t = tile_noise(mean, inv_t) + np.float32(1e-30)
+        s2_t = tile_noise(mean, inv_t) + np.float32(1e-30)  # never 0: the energy ratio below stays finite
         c2 = cv2.multiply(c, c)
         if gate is not None or weighted:
             # The tile's AC energy over its noise's: ~1 for noise alone. One pass over c2.
