@@ -307,7 +307,9 @@ class Denoiser:
         # Bands of rows, each read with an 8-row halo: the tile grids stay aligned to the image's,
         # so the result is the same as in one piece, with temporaries a band's size (24 MP).
         band_rows = max(16, cfg.band_px // image.shape[1] // 8 * 8)  # a multiple of 8: the tile grid
-        band_rows = min(band_rows, -(-h // (8 * cfg.threads)) * 8)  # at least a band per thread
+        n_bands = -(-h // band_rows)
+        n_bands = -(-n_bands // cfg.threads) * cfg.threads  # a whole number of bands per thread, even sizes
+        band_rows = -(-h // (8 * n_bands)) * 8
 
         def job(r0: int) -> list[tuple[float, np.ndarray]]:
             """One band of rows, every channel (the band's 1 / count is made once for them)."""
