@@ -17,6 +17,27 @@ scene's fine detail. Here:
    tile's noise variance from the model at the tile's mean, divided by how many frames
    covered it. The strength ramps with the tile's signal-to-noise ratio: full below
    ``snr_full``, nothing above ``snr_none``, so a well-lit scene is left as it was.
+   Two things on top of the coefficient-wise gain, both worked out per tile before it:
+
+   - a *flat-tile gate*: a coefficient-wise Wiener keeps about a third of pure noise's
+     coefficients (those that happen to exceed s^2), which is what is left in a page's blank
+     paper. A tile whose AC energy is at most ``gate_flat`` (1.3) times what noise alone gives
+     loses all its AC; from there to ``gate_open`` (2.5) times, the noise taken off is divided
+     by a 0-1 ramp; above it the tile is filtered as before.
+   - *weighted aggregation* of the two grids (BM3D's weights, 1 / the tile's sum of squared
+     gains), so a pixel next to a stroke takes most from the tile that kept least noise. The sum
+     is estimated from the tile's energy (all its AC coefficients at their mean energy), which
+     lets the weight go into the gains at no extra pass.
+
+   Against the plain mean (``bench/bench_denoise.py --quick``, 480x360, 10 frames): dim text page
+   (40 e- full scale) +0.98 -> +1.87 dB, dim static rich texture (150 e-) +2.56 -> +2.58 dB, bright
+   textured scene 0.00 dB (untouched). Tried and not kept (same bench, on top of the gate and
+   weights unless said): a second Wiener pass from a pilot estimate (BM3D's step 2) +0.35 dB on
+   the static scene but -0.1 dB on the text page, ~1.5x the time; 4 grid shifts +0.1-0.15 dB
+   for 2x the time; a Kaiser window on aggregation +0.1 dB static, 0 text; a per-frequency noise
+   spectrum (the warp's interpolation colours the noise), without the gate: -0.3 dB static, 0 text.
+   The columns' DCT is one batched 8 x 8 product per row of tiles (no transposes), which pays for
+   the additions: the close time is about what it was before them (``bench_denoise.py``).
 
 ``off`` (the default) builds nothing: no observer, no filter, no cost.
 """
@@ -47,6 +68,12 @@ class DenoiseConfig(BaseModel):
     min_frames: int = Field(3, ge=2, description="fewer frames measured: not applied (no noise estimate)")
     over_subtract: float = Field(1.0, gt=0, le=4, description="noise power taken off each DCT coefficient, "
                                  "in units of the measured noise")
+    gate_flat: float = Field(1.3, ge=0, description="a tile whose AC energy is at most this many times what "
+                             "noise alone gives is flat: all its AC goes")
+    gate_open: float = Field(2.5, gt=0, description="a tile with at least this many times the noise's AC energy "
+                             "is filtered coefficient by coefficient only; between the two, a ramp")
+    weighted: bool = Field(True, description="aggregate the tile grids with weights 1 / (the tile's sum of "
+                           "squared gains), as BM3D does; false: their plain average")
     threads: int = Field(2, ge=1, le=64, description="threads filtering bands at close")
     band_px: int = Field(1_000_000, ge=4096, description="pixels filtered at a time, in bands of whole rows (a "
                          "band's temporaries stay in cache; 24 MP in one piece is ~1.6x slower)")
@@ -55,6 +82,8 @@ class DenoiseConfig(BaseModel):
     def _check(self) -> "DenoiseConfig":
         if self.snr_none <= self.snr_full:
             raise ValueError(f"snr_none ({self.snr_none}) must be above snr_full ({self.snr_full})")
+        if self.gate_open <= self.gate_flat:
+            raise ValueError(f"gate_open ({self.gate_open}) must be above gate_flat ({self.gate_flat})")
         return self
 
 
@@ -155,8 +184,22 @@ def _rows_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
     return cv2.dct(np.ascontiguousarray(x).reshape(-1, 8), flags=flags).reshape(x.shape)
 
 
+# The orthonormal 8-point DCT-II as a matrix: column j is the transform of the unit vector e_j.
+_DCT8 = np.stack([cv2.dct(np.eye(8, dtype=np.float32)[:, j:j + 1]).ravel() for j in range(8)], axis=1)
+_IDCT8 = np.ascontiguousarray(_DCT8.T)
+
+
+def _cols_dct(x: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """1-D DCT of every run of 8 down the columns of ``x`` (height a multiple of 8; a strided view
+    is fine): one batched 8 x 8 by 8 x w product per row of tiles, ~5x faster than transposing for
+    :func:`_rows_dct` (a small product down columns is what BLAS does well, one along rows is not)."""
+    h, w = x.shape
+    return np.matmul(_IDCT8 if inverse else _DCT8, x.reshape(h // 8, 8, w)).reshape(h, w)
+
+
 def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[[np.ndarray, np.ndarray], np.ndarray],
-               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4))) -> np.ndarray:
+               grids: tuple[tuple[int, int], ...] = ((0, 0), (4, 4)), gate: tuple[float, float] | None = None,
+               weighted: bool = False) -> np.ndarray:
     """Empirical Wiener shrinkage of one channel in overlapping 8x8 DCT tiles.
 
     Parameters
@@ -165,7 +208,17 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
     inv_count : (h, w) float32, 1 / the frames that went into each pixel.
     tile_noise : ``tile_noise(mean, inv_count)`` -> the noise power to take off each coefficient
         of a tile, given per tile its mean and 1 / its frame count (float32 maps of tiles).
-    grids : (y, x) offsets of the tile grids; the result is their average.
+    grids : (y, x) offsets of the tile grids.
+    gate : (flat, open) or None. A tile's AC energy over the noise's (63 x its noise power; about
+        1.0 for noise alone): at or below ``flat`` every AC coefficient of the tile goes, at or
+        above ``open`` the tile is filtered as it is, between them the noise taken off is divided
+        by the ramp (0 to 1).
+    weighted : aggregate the grids' tiles with weights 1 / (sum of the tile's squared gains), as
+        BM3D does, so a pixel takes most from the tile that kept least noise; else their average.
+        The sum is the one a tile would have if all its AC coefficients held its mean energy,
+        1 + 63 (1 - 1/e)^2 for e = AC energy / noise energy (after the gate): known before the
+        gains, so the weight goes into them at no cost (a coefficient-exact sum is ~30 % slower
+        and measured within 0.05 dB of it).
 
     Returns
     -------
@@ -176,26 +229,50 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
     hp, wp = h + 2 * pad, w + 2 * pad
     src = cv2.copyMakeBorder(channel, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     inv = cv2.copyMakeBorder(inv_count, pad, pad, pad, pad, cv2.BORDER_REFLECT)
-    acc = np.zeros((hp, wp), np.float32)
-    for oy, ox in grids:
+    # Every grid (offsets 0-8) covers the whole of the image's part, so the first one assigns.
+    acc = np.empty((hp, wp), np.float32)
+    wsum = np.empty((hp, wp), np.float32) if weighted else None
+    for k, (oy, ox) in enumerate(grids):
         y1, x1 = oy + (hp - oy) // 8 * 8, ox + (wp - ox) // 8 * 8
         hb, wb = (y1 - oy) // 8, (x1 - ox) // 8
-        # Coefficients are worked on transposed (rows pass, transpose, rows pass), which saves
-        # the two transposes of a round trip; tile maps are (wb, hb) to match.
-        c = _rows_dct(cv2.transpose(_rows_dct(src[oy:y1, ox:x1])))
+        full = (x1 - ox, y1 - oy)  # cv2's (width, height) of the grid's area
+        c = _rows_dct(_cols_dct(src[oy:y1, ox:x1]))
         mean = c[::8, ::8] * np.float32(1 / 8)  # the orthonormal DC is 8 x the tile's mean
-        inv_t = cv2.transpose(cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA))
-        # (+1e-30: never 0, so a zero coefficient gives s2 / 0 = inf, not 0 / 0.)
-        s2 = cv2.resize(tile_noise(mean, inv_t) + np.float32(1e-30), (y1 - oy, x1 - ox),
-                        interpolation=cv2.INTER_NEAREST)
-        # Gain max(1 - s2 / c^2, 0): a coefficient below the noise goes, one above keeps its excess.
-        with np.errstate(divide="ignore"):
-            g = cv2.divide(s2, cv2.multiply(c, c))
-        g = cv2.max(cv2.subtract(1.0, g), 0.0)
-        g[::8, ::8] = 1.0  # the tile's mean is the merge's job, not the filter's
-        acc[oy:y1, ox:x1] += _rows_dct(cv2.transpose(_rows_dct(cv2.multiply(c, g), True)), True)
-    acc *= np.float32(1.0 / len(grids))
-    return acc[pad:pad + h, pad:pad + w]
+        inv_t = cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA)
+        s2_t = tile_noise(mean, inv_t) + np.float32(1e-30)  # never 0: the energy ratio below stays finite
+        c2 = cv2.multiply(c, c)
+        if gate is not None or weighted:
+            # The tile's AC energy over its noise's: ~1 for noise alone. One pass over c2.
+            e = cv2.resize(c2, (wb, hb), interpolation=cv2.INTER_AREA) * np.float32(64) - c2[::8, ::8]
+            e /= np.float32(63) * s2_t
+        if gate is not None:
+            # A coefficient-wise Wiener keeps a third of pure noise's coefficients (those that
+            # happen to exceed s2): a tile with no more energy than noise is flat, all its AC goes.
+            ramp = np.clip((e - np.float32(gate[0])) * np.float32(1 / (gate[1] - gate[0])), 0, 1)
+            s2_t = s2_t / np.maximum(ramp, np.float32(1e-30))  # ramp 0 -> s2 ~ inf: every AC gain 0
+            e *= ramp
+        if weighted:
+            w_t = 1 / (1 + 63 * np.square(np.maximum(1 - 1 / np.maximum(e, np.float32(1e-30)), 0)))
+            w_t = w_t.astype(np.float32)
+            wt = cv2.resize(w_t, full, interpolation=cv2.INTER_NEAREST)
+            s2_t = s2_t * w_t
+        s2 = cv2.resize(s2_t, full, interpolation=cv2.INTER_NEAREST)
+        # Gain max(1 - s2 / c^2, 0), times the tile's weight: a coefficient below the noise goes,
+        # one above keeps its excess. (cv2.divide gives 0 where c = 0: gain 1 on nothing.)
+        g = cv2.max(cv2.subtract(wt if weighted else 1.0, cv2.divide(s2, c2)), 0.0)
+        g[::8, ::8] = w_t if weighted else 1.0  # the tile's mean is the merge's job, not the filter's
+        out = _cols_dct(_rows_dct(cv2.multiply(c, g), True), True)
+        if k == 0:
+            acc[oy:y1, ox:x1] = out
+            if weighted:
+                wsum[oy:y1, ox:x1] = wt
+        else:
+            acc[oy:y1, ox:x1] += out
+            if weighted:
+                wsum[oy:y1, ox:x1] += wt
+    if weighted:
+        return cv2.divide(acc[pad:pad + h, pad:pad + w], wsum[pad:pad + h, pad:pad + w])
+    return acc[pad:pad + h, pad:pad + w] * np.float32(1.0 / len(grids))
 
 
 class Denoiser:
@@ -223,32 +300,53 @@ class Denoiser:
         stats["noise_model"] = {"var_per_frame": "gain * mean + read_var, 1.0 = full scale",
                                 "per_channel": [{"gain": float(f"{a:.4g}"), "read_var": float(f"{b:.4g}")} for a, b in model],
                                 "pixels_sampled": int(samples[0].shape[0])}
-        out = np.empty_like(image)
+        out = np.empty(image.shape, image.dtype)  # C order: a band of rows is one contiguous block
         h = image.shape[0]
         ch_n = 1 if image.ndim == 2 else image.shape[2]
         strength_sum, snr_samples = np.zeros(ch_n), [[] for _ in range(ch_n)]
         # Bands of rows, each read with an 8-row halo: the tile grids stay aligned to the image's,
         # so the result is the same as in one piece, with temporaries a band's size (24 MP).
         band_rows = max(16, cfg.band_px // image.shape[1] // 8 * 8)  # a multiple of 8: the tile grid
+        n_bands = -(-h // band_rows)
+        n_bands = -(-n_bands // cfg.threads) * cfg.threads  # a whole number of bands per thread, even sizes
+        band_rows = -(-h // (8 * n_bands)) * 8
 
-        def job(r0: int, c: int) -> tuple[int, float, np.ndarray]:
+        def job(r0: int) -> list[tuple[float, np.ndarray]]:
+            """One band of rows, every channel (the band's 1 / count is made once for them)."""
             r1 = min(h, r0 + band_rows)
             h0, h1 = max(0, r0 - 8), min(h, r1 + 8)
             inv_count = 1.0 / np.maximum(count[h0:h1], 1).astype(np.float32)
-            ch = np.ascontiguousarray(image[h0:h1] if image.ndim == 2 else image[h0:h1, :, c], np.float32)
-            res, s_sum, snr = self._band(ch, inv_count, *model[c], gain)
+            band = image[h0:h1]
             if image.ndim == 2:
-                out[r0:r1] = res[r0 - h0:r1 - h0]
+                chans = [np.ascontiguousarray(band, np.float32)]
+            elif band.dtype == np.float32 and band.flags.c_contiguous:
+                chans = list(cv2.split(band))
             else:
-                out[r0:r1, :, c] = res[r0 - h0:r1 - h0]
-            return c, s_sum * (r1 - r0) / (h1 - h0), snr.ravel()
+                chans = [np.ascontiguousarray(band[:, :, c], np.float32) for c in range(ch_n)]
+            done, per_channel = [], []
+            for c, ch in enumerate(chans):
+                res, s_sum, snr = self._band(ch, inv_count, *model[c], gain)
+                done.append(res[r0 - h0:r1 - h0])
+                per_channel.append((s_sum * (r1 - r0) / (h1 - h0), snr.ravel()))
+            if image.ndim == 2:
+                out[r0:r1] = done[0]
+            elif out.dtype == np.float32:
+                cv2.merge(done, dst=out[r0:r1])  # the band's rows are contiguous: written in place
+            else:
+                for c in range(ch_n):
+                    out[r0:r1, :, c] = done[c]
+            empty = count[r0:r1] == 0
+            if empty.any():
+                out[r0:r1][empty] = 0  # no frame covered these: they stay empty
+            return per_channel
 
-        # Jobs write disjoint parts of ``out``; OpenCV releases the GIL, so two threads use both cores.
-        jobs = [(r0, c) for r0 in range(0, h, band_rows) for c in range(ch_n)]
-        with ThreadPoolExecutor(max_workers=min(cfg.threads, len(jobs)), thread_name_prefix="sssi-denoise") as pool:
-            for c, s_sum, snr in pool.map(lambda j: job(*j), jobs):
-                strength_sum[c] += s_sum
-                snr_samples[c].append(snr)
+        # Jobs write disjoint bands of ``out``; OpenCV releases the GIL, so two threads use both cores.
+        bands = list(range(0, h, band_rows))
+        with ThreadPoolExecutor(max_workers=min(cfg.threads, len(bands)), thread_name_prefix="sssi-denoise") as pool:
+            for per_channel in pool.map(job, bands):
+                for c, (s_sum, snr) in enumerate(per_channel):
+                    strength_sum[c] += s_sum
+                    snr_samples[c].append(snr)
         strengths = [float(x) / (h * image.shape[1]) for x in strength_sum]
         snrs = [float(np.median(np.concatenate(x))) for x in snr_samples]
         stats["median_snr_of_mean"] = [round(s, 2) for s in snrs]
@@ -257,7 +355,6 @@ class Denoiser:
             stats.update(applied=False, why=f"the light is good: signal-to-noise of the mean is at least "
                          f"{cfg.snr_none:g} everywhere, nothing to gain", time_s=round(time.perf_counter() - t0, 4))
             return image, stats
-        out[count == 0] = 0  # no frame covered these: they stay empty
         stats.update(applied=True, time_s=round(time.perf_counter() - t0, 4))
         return out, stats
 
@@ -295,4 +392,5 @@ class Denoiser:
         s_sum = float(cv2.sumElems(strength)[0]) * ch.size / strength.size
         if s_sum == 0.0:
             return ch, 0.0, snr
-        return wiener_dct(ch, inv_count, self._tile_noise(a, b, gain)), s_sum, snr
+        return wiener_dct(ch, inv_count, self._tile_noise(a, b, gain), gate=(self.cfg.gate_flat, self.cfg.gate_open),
+                          weighted=self.cfg.weighted), s_sum, snr
