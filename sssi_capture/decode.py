@@ -24,6 +24,11 @@ class DecodeError(ValueError):
     """A file or download could not be read as an image."""
 
 
+class UnsupportedImage(DecodeError):
+    """An intact image of a kind we do not stack (its sample type or shape): the user's to convert,
+    not a damaged frame to reject."""
+
+
 @dataclass
 class Decoded:
     pixels: np.ndarray
@@ -46,7 +51,7 @@ def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: 
     elif img.dtype == np.float32:
         bits = 32
     else:
-        raise DecodeError(f"{what}: sample type {img.dtype} unsupported (use 8/16-bit integer or float32)")
+        raise UnsupportedImage(f"{what}: sample type {img.dtype} unsupported (use 8/16-bit integer or float32)")
     # 8-bit files are display-encoded (sRGB); 16-bit and float are taken as linear unless told.
     enc = encoding or (Encoding.SRGB if bits == 8 else Encoding.LINEAR)
     layout = Layout.MONO if img.ndim == 2 else Layout.RGB
@@ -159,7 +164,7 @@ def read_fits(path: str | Path) -> Decoded:
         with fits.open(str(p), memmap=False) as hdul:
             hdu = next((h for h in hdul if getattr(h, "is_image", False) and h.data is not None), None)
             if hdu is None:
-                raise DecodeError(f"{p.name}: no image in this FITS file (every HDU is empty or a table)")
+                raise UnsupportedImage(f"{p.name}: no image in this FITS file (every HDU is empty or a table)")
             header, data = hdu.header, np.asarray(hdu.data)
     except DecodeError:
         raise
@@ -169,7 +174,7 @@ def read_fits(path: str | Path) -> Decoded:
     if data.ndim == 3 and data.shape[0] == 3:
         data = np.moveaxis(data, 0, -1)  # FITS colour cubes are planes (NAXIS3 = 3)
     elif data.ndim != 2:
-        raise DecodeError(f"{p.name}: FITS image of shape {data.shape} unsupported (use 2-D frames or 3-plane colour)")
+        raise UnsupportedImage(f"{p.name}: FITS image of shape {data.shape} unsupported (use 2-D frames or 3-plane colour)")
     if data.dtype.kind == "f":
         data = data.astype(np.float32)
         top = float(np.nanmax(data)) if data.size else 0.0
@@ -183,7 +188,7 @@ def read_fits(path: str | Path) -> Decoded:
         data = np.clip(data, 0, 65535).astype(np.uint16)
         bits = 16
     else:
-        raise DecodeError(f"{p.name}: FITS sample type {data.dtype} unsupported")
+        raise UnsupportedImage(f"{p.name}: FITS sample type {data.dtype} unsupported")
     if data.ndim == 3:
         layout = Layout.RGB
     elif meta.bayer_pattern:

@@ -58,6 +58,7 @@ class FileMeta:
     bayer_pattern: str | None = None  # FITS BAYERPAT (with XBAYROFF/YBAYROFF applied)
     row_order: str | None = None  # FITS ROWORDER, as written
     error: str | None = None  # the metadata could not be read: why
+    unreadable: bool = False  # not even opened: a damaged file (its frame will be rejected when read)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -127,7 +128,7 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
         except Exception:
             pass
     except Exception as e:  # exiv2 raises Exiv2Error for damaged files
-        out.error = f"{what}: metadata unreadable ({e})"
+        out.error, out.unreadable = f"{what}: metadata unreadable ({e})", True
         return out
     try:
         out.make = _ascii(ed, "Exif.Image.Make")
@@ -170,7 +171,7 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
 
             header = fits.getheader(str(path), 0)
     except Exception as e:
-        out.error = f"{Path(path).name}: FITS header unreadable ({e})"
+        out.error, out.unreadable = f"{Path(path).name}: FITS header unreadable ({e})", True
         return out
     try:
         exp = header.get("EXPTIME", header.get("EXPOSURE"))

@@ -177,6 +177,36 @@ def test_a_capped_folder_is_complete_and_a_damaged_file_is_named(burst, tmp_path
     assert side["frames_seen"] == 5 and side["partial"] is False
 
 
+def test_a_damaged_file_costs_its_frame_not_the_folders_exif_timing(burst, tmp_path, capsys):
+    """One camera JPEG emptied (a card error): that frame is rejected, and the others keep their
+    EXIF times and exposures (one clock, the damaged frame's place between its neighbours)."""
+    d = jpeg_folder(burst, tmp_path / "in")
+    (d / "DSC_0003.jpg").write_bytes(b"")
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--no-blur"]) == 0
+    err = capsys.readouterr().err
+    assert "DSC_0003.jpg" in err and "rejected: corrupt" in err
+    side = json.loads((tmp_path / "r.json").read_text())
+    timing = side["input"]["timing"]
+    assert timing["times"] == "metadata" and timing["exposure"] == "metadata", timing
+    assert timing["fps"] == pytest.approx(1 / INTERVAL_S, rel=1e-3)
+    assert side["frames_accepted"] == N - 1 and side["partial"] is False
+    assert [f["reason"] for f in side["frames"] if not f["accepted"]] == ["corrupt"]
+
+
+def test_an_intact_image_of_an_unsupported_kind_is_an_error_not_a_damaged_frame(tmp_path, capsys):
+    import tifffile as tf
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for i in range(3):
+        tf.imwrite(d / f"f{i}.tiff", np.full((64, 64), 0.5, np.float64))
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "cannot read f0.tiff" in err and "float64 unsupported" in err and "corrupt" not in err
+
+
 def test_mixed_cameras_are_one_clear_error_naming_the_odd_file(burst, tmp_path, capsys):
     d = jpeg_folder(burst, tmp_path / "in", fields=lambda k, t: cf.camera_fields(t, model="Z 6" if k == 5 else "D750"))
     out_dir = tmp_path / "o"

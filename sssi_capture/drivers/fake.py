@@ -15,9 +15,31 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, read_image
+from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
 from ..frames import MONO8, Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
+
+
+def _between_known(times: list[float | None]) -> list[float]:
+    """Times with the unknown ones (damaged files) put between their known neighbours in file order,
+    or a median period beyond the first or last known one."""
+    known = [(i, t) for i, t in enumerate(times) if t is not None]
+    steps = sorted((tb - ta) / (ib - ia) for (ia, ta), (ib, tb) in zip(known, known[1:]))
+    step = steps[len(steps) // 2] if steps else 0.0
+    out = []
+    for i, t in enumerate(times):
+        if t is None:
+            before = [(j, u) for j, u in known if j < i]
+            after = [(j, u) for j, u in known if j > i]
+            if before and after:
+                (ja, ua), (jb, ub) = before[-1], after[0]
+                t = ua + (ub - ua) * (i - ja) / (jb - ja)
+            elif before:
+                t = before[-1][1] + step * (i - before[-1][0])
+            else:
+                t = after[0][1] - step * (after[0][0] - i)
+        out.append(t)
+    return out
 
 
 def _natural_key(p: Path) -> list:
@@ -119,16 +141,22 @@ class ReplayCamera(DriverBase):
         self.file_meta = [read_meta(f) for f in self.files]
         warn = self.warnings
         for f, m in zip(self.files, self.file_meta):
-            if m.error:
+            if m.unreadable:
+                warn.append(f"{m.error}; timing from the other files (the frame is rejected if it cannot be read)")
+            elif m.error:
                 warn.append(f"{m.error}; its timing falls back to the frame rate")
         self._check_one_camera()
-        have = [m for m in self.file_meta if m.time_s is not None]
+        # A file that cannot be opened at all is a damaged frame, rejected when read: its timing is
+        # the other files' (its place between them), so it costs the burst no more than that frame.
+        ok = [m for m in self.file_meta if not m.unreadable]
+        have = [m for m in ok if m.time_s is not None]
         sub = [m for m in have if m.subsec]
         times_src = "flags" if self._fps else "burst.json" if any(
             k in self.meta for k in ("t_start_s", "fps", "interval_s")) else None
-        if times_src is None and self.file_meta and len(sub) == len(self.file_meta):
+        if times_src is None and sub and len(sub) == len(ok):
             times_src = "metadata"
-            order = sorted(range(len(self.files)), key=lambda i: self.file_meta[i].time_s)  # stable: name order on ties
+            times = _between_known([m.time_s for m in self.file_meta])
+            order = sorted(range(len(self.files)), key=lambda i: times[i])  # stable: name order on ties
             if order != list(range(len(self.files))):
                 first_bad = next(k for k, i in enumerate(order) if i != k)
                 a, b = self.files[order[first_bad]].name, self.files[first_bad].name
@@ -136,16 +164,16 @@ class ReplayCamera(DriverBase):
                             "frames are stacked in capture order")
                 self.files = [self.files[i] for i in order]
                 self.file_meta = [self.file_meta[i] for i in order]
-            t0 = self.file_meta[0].time_s
-            self._times = [m.time_s - t0 for m in self.file_meta]
+                times = [times[i] for i in order]
+            self._times = [t - times[0] for t in times]
         elif times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
                 odd = next(f.name for f, m in zip(self.files, self.file_meta) if m.time_s is not None and not m.subsec)
                 warn.append(f"{odd} has a capture time without sub-seconds while other frames have them; "
                             "capture times are not used: frame times use 30 fps (give --fps)")
-            elif have and len(have) < len(self.file_meta):
-                odd = next(f.name for f, m in zip(self.files, self.file_meta) if m.time_s is None)
+            elif have and len(have) < len(ok):
+                odd = next(f.name for f, m in zip(self.files, self.file_meta) if m.time_s is None and not m.unreadable)
                 warn.append(f"{odd} has no capture time while other frames have one; capture times are not used: "
                             "frame times use 30 fps (give --fps)")
             elif have and not sub:
@@ -158,7 +186,7 @@ class ReplayCamera(DriverBase):
         if self._times is not None and not self._fps:  # the rate the times say: the median frame period
             gaps = sorted(b - a for a, b in zip(self._times, self._times[1:]) if b > a)
             self._meta_fps = 1.0 / gaps[len(gaps) // 2] if gaps else None
-        exps = [m.exposure_s for m in self.file_meta]
+        exps = [m.exposure_s for m in self.file_meta if not m.unreadable]
         if self._exposure_s:
             exp_src = "flags"
         elif isinstance(self.meta.get("exposures_s"), list) and len(self.meta["exposures_s"]) == len(self.files):
@@ -166,11 +194,12 @@ class ReplayCamera(DriverBase):
         elif self.meta.get("exposure_s"):
             exp_src = "burst.json"
         elif exps and all(e for e in exps):
-            exp_src, self._exposures = "metadata", exps
+            typical = sorted(exps)[len(exps) // 2]  # an unreadable file's frame is rejected: any value will do
+            exp_src, self._exposures = "metadata", [m.exposure_s or typical for m in self.file_meta]
         else:
             exp_src = "default"
             if any(exps):
-                odd = next(f.name for f, e in zip(self.files, exps) if not e)
+                odd = next(f.name for f, m in zip(self.files, self.file_meta) if not m.exposure_s and not m.unreadable)
                 warn.append(f"{odd} says no exposure time while other frames do; every frame is taken as "
                             "exposed for its whole frame period (give --exposure-s)")
         self.timing = {"times": times_src, "exposure": exp_src, "fps": round(self.fps, 6)}
@@ -311,6 +340,8 @@ class ReplayCamera(DriverBase):
         for i in range(self.start, len(self.files), self.step):
             try:
                 dec = read_image(self.files[i], self.encoding, raw_half_size=self.raw == "half")
+            except UnsupportedImage as e:  # intact, but not a kind we stack: the user's to convert
+                raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
             except DecodeError as e:  # a damaged file is one rejected frame, not the end of the stack
                 dec = e
             yield i, dec
