@@ -352,6 +352,37 @@ def test_interrupt_ends_the_back_off_of_a_busy_camera(vcam_dir, scene):
     assert th.frames == []
 
 
+def test_an_interrupt_before_the_first_frame_fires_no_shutter(vcam_dir, scene):
+    """interrupt() between frames() and the first frame (an abort that came first): the burst ends
+    without setting anything or triggering the camera."""
+    cam, _ = open_cam(vcam_dir, [vcam.jpeg_bytes(scene[1][0].pixels)])
+    calls = []
+
+    class Spy:
+        def __init__(self, real):
+            self._real = real
+
+        def __getattr__(self, name):
+            attr = getattr(self._real, name)
+            if name in ("trigger_capture", "set_single_config", "set_config", "capture"):
+                def spied(*a):
+                    calls.append(name)
+                    return attr(*a)
+                return spied
+            return attr
+
+    real = cam.camera
+    cam.camera = Spy(real)
+    try:
+        it = cam.frames(n_frames=3, exposure_s=1 / 100)
+        cam.interrupt()
+        assert list(it) == []
+    finally:
+        cam.camera = real
+        cam.close()
+    assert calls == []
+
+
 def test_config_get_set_and_restore(vcam_dir, scene):
     from sssi_capture.drivers.base import UnsupportedSetting
 

@@ -217,7 +217,15 @@ class DriverBase:
         """
         self._interrupt.clear()  # a new burst: an interrupt() of the one before is spent
         self.stats = DriverStats()  # drops are counted per burst (the sidecar reports this burst's)
-        return self._frames(n_frames, total_s, exposure_s, interval_s)
+        return self._unless_interrupted(self._frames(n_frames, total_s, exposure_s, interval_s))
+
+    def _unless_interrupted(self, burst: Iterator[Frame]) -> Iterator[Frame]:
+        # Interrupted before the first frame was asked for (an abort that came first): the burst
+        # never starts, so no setting is written and no shutter fires, whatever the driver's loop.
+        if self.interrupted:
+            burst.close()
+            return
+        yield from burst
 
     def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:
         self._require_open()
