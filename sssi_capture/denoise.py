@@ -249,6 +249,9 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
             # A coefficient-wise Wiener keeps a third of pure noise's coefficients (those that
             # happen to exceed s2): a tile with no more energy than noise is flat, all its AC goes.
             ramp = np.clip((e - np.float32(gate[0])) * np.float32(1 / (gate[1] - gate[0])), 0, 1)
+            # A tile with no noise to take off (above snr_none) is left as it is, whatever its energy
+            # (on a smooth bright tile the float32 AC energy can cancel to 0 and read as "flat").
+            ramp[s2_t <= np.float32(2e-30)] = 1
             s2_t = s2_t / np.maximum(ramp, np.float32(1e-30))  # ramp 0 -> s2 ~ inf: every AC gain 0
             e *= ramp
         if weighted:

@@ -107,6 +107,16 @@ def test_tile_transform_is_the_2d_dct_and_round_trips():
         assert np.abs(out - x).max() < 1e-5, kw
 
 
+def test_a_smooth_bright_tile_with_no_noise_to_take_off_keeps_its_detail():
+    """Near full scale with faint detail (its float32 AC energy can cancel to nothing) and no noise
+    to take off, the flat-tile gate must not flatten it: above snr_none nothing is filtered."""
+    rng = np.random.default_rng(2)
+    x = (0.95 + rng.normal(0, 1e-4, (64, 64))).astype(np.float32)
+    out = wiener_dct(x, np.ones_like(x), lambda mean, inv: np.zeros(mean.shape, np.float32),
+                     gate=(1.3, 2.5), weighted=True)
+    assert np.abs(out - x).max() < 2e-6
+
+
 def test_bright_textured_scene_is_left_as_it_was():
     off, auto, stats, truth = stacked(SimConfig(**BASE, photons_full=4000, brightness=0.6, color=True))
     m = interior(truth.shape)
