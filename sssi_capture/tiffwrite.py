@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import datetime
 import logging
 import threading
@@ -48,7 +49,9 @@ class TiffWriteError(OSError):
     """libtiff failed to write the TIFF (its own messages included; ``errno`` when a write to disk failed)."""
 
     def __init__(self, message: str, err: int | None = None):
-        super().__init__(*((err, message) if err else (message,)))
+        # With the system's words for errno (e.g. "No space left on device"): libtiff's own say only
+        # that a write failed, and this text is what a user reads.
+        super().__init__(*((err, f"{message}: {os.strerror(err)}") if err else (message,)))
 
 
 class TiffValueError(ValueError):

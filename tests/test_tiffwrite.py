@@ -5,6 +5,7 @@ import datetime
 import errno
 import json
 import logging
+import os
 
 import numpy as np
 import pytest
@@ -162,6 +163,7 @@ def test_a_full_disk_is_enospc(tmp_path):
     with pytest.raises(OSError) as e:
         tiffwrite.write(tiffwrite.Path("/dev/full"), np.zeros((64, 64, 3), np.float32), label="r.tiff")
     assert e.value.errno == errno.ENOSPC and "r.tiff" in str(e.value) and "Error writing TIFF header" in str(e.value)
+    assert os.strerror(errno.ENOSPC) in str(e.value)  # what the user reads: the disk is full
 
 
 def test_past_4_gb_it_is_bigtiff(tmp_path, monkeypatch):

@@ -479,7 +479,8 @@ class GPhotoCamera(DriverBase):
             self.before_trigger(k)
         t = time.monotonic()
         self._retry(self.camera.trigger_capture, "trigger a capture", interruptible=True)  # no frame: the wait sees the interrupt
-        self._captures_since_init += count
+        if not self.interrupted:  # a back-off ended by interrupt() triggered nothing
+            self._captures_since_init += count
         return t
 
     def _session_full(self) -> bool:
