@@ -83,10 +83,14 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
         info["why"] = "not stated; not estimated (no blur fill to use it)"
         return info
     probe = ReplayCamera(a.input, fps=a.fps, encoding=a.encoding, start=a.start)
-    with probe:
-        frames = list(probe.frames(n_frames=7))  # consecutive source frames, one period apart: three triples
+    with probe:  # seven consecutive source frames, one period apart (three triples), past damaged files
+        burst = probe.frames(n_frames=21)
+        try:
+            frames = _undamaged_run(burst, 7)
+        finally:
+            burst.close()
     cfg = TimingConfig()
-    est = estimate_duty(_longest_undamaged_run(frames), cfg)
+    est = estimate_duty(frames, cfg)
     info["estimate"] = est.to_dict()
     if est.duty is not None and est.confidence >= cfg.min_confidence:
         exposure = min(1.0, max(est.duty, 0.01)) * period
@@ -103,14 +107,17 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
     return info
 
 
-def _longest_undamaged_run(frames: list) -> list:
-    """The longest run of consecutive frames none of which is damaged (the estimate needs frames one
-    period apart; a damaged file is a placeholder the stacker rejects)."""
+def _undamaged_run(frames, want: int) -> list:
+    """The first ``want`` consecutive frames none of which is damaged (a damaged file is a
+    placeholder the stacker rejects; the estimate needs frames one period apart), else the
+    longest such run the frames hold."""
     best: list = []
     run: list = []
     for f in frames:
         run = [] if f.metadata.get("corrupt") else run + [f]
         best = run if len(run) > len(best) else best
+        if len(best) == want:
+            break
     return best
 
 

@@ -192,3 +192,18 @@ def test_ramp_fit_finds_a_known_blur_length():
     b2, _ = _matte_fit(np.clip((u[None, :] - centres) / 4.0 + 0.5, 0, 1) * g, g, v=30.0, max_width=20.0,
                        centre_px=10.0, gap=2)
     assert abs(b2 - 4.0) < 0.3, b2
+
+
+def test_the_estimate_reads_past_damaged_files_for_seven_frames_in_a_row():
+    """A damaged file among the first frames is skipped over: the estimate still gets seven
+    consecutive undamaged frames when the burst has them, else the longest run it has."""
+    from types import SimpleNamespace
+
+    from sssi_capture.cli import _undamaged_run
+
+    def burst(damaged, n=21):
+        return (SimpleNamespace(seq=i, metadata={"corrupt": "x"} if i in damaged else {}) for i in range(n))
+
+    assert [f.seq for f in _undamaged_run(burst({2}), 7)] == list(range(3, 10))
+    assert [f.seq for f in _undamaged_run(burst(set()), 7)] == list(range(7))
+    assert [f.seq for f in _undamaged_run(burst({3, 7, 11, 15, 19}), 7)] == [0, 1, 2]  # the first longest
