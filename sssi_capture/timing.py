@@ -50,6 +50,11 @@ class TimingConfig(BaseModel):
     spacing_px: int = Field(48, ge=8, le=512, description="measured outline points are at least this far apart "
                             "(full-resolution px)")
     max_outlines: int = Field(10, ge=1, le=64, description="outline points measured per frame triple")
+    min_edge_alignment: float = Field(0.8, ge=0.5, le=1.0, description="outline points measured are where the "
+                                      "outline's normal is within acos(this) of the motion (0.8: 37 degrees). "
+                                      "Along the motion a blurred edge's ramp is the blur's length at any angle; "
+                                      "measured on 8 bursts: 0.9 left the first triple too few points (a second "
+                                      "one then doubles the cost), 0.7-0.8 the same errors")
     min_motion_px: float = Field(6.0, gt=0, description="a thing must move at least this far per frame period "
                                  "(full-resolution px): below, a short exposure's blur is too short to measure")
     max_motion_px: float = Field(60.0, gt=0, description="... and at most this far (tracking range)")
@@ -205,7 +210,7 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
             ys, xs = ys + y, xs + x
             dot = gx[ys, xs] * vx + gy[ys, xs] * vy
             align = np.abs(dot) / (gm[ys, xs] * vv)
-            keep = align >= 0.9
+            keep = align >= cfg.min_edge_alignment
             # Leading edge (the mask falls along the motion) or trailing edge (it rises).
             cands.append((gm[ys, xs][keep] * align[keep], xs[keep], ys[keep], dot[keep] < 0,
                           np.full(int(keep.sum()), len(blobs))))
