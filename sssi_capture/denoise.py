@@ -239,7 +239,8 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
         c = _rows_dct(_cols_dct(src[oy:y1, ox:x1]))
         mean = c[::8, ::8] * np.float32(1 / 8)  # the orthonormal DC is 8 x the tile's mean
         inv_t = cv2.resize(inv[oy:y1, ox:x1], (wb, hb), interpolation=cv2.INTER_AREA)
-        s2_t = tile_noise(mean, inv_t) + np.float32(1e-30)  # never 0: the energy ratio below stays finite
+        noise_t = tile_noise(mean, inv_t)
+        s2_t = noise_t + np.float32(1e-30)  # never 0: the energy ratio below stays finite
         c2 = cv2.multiply(c, c)
         if gate is not None or weighted:
             # The tile's AC energy over its noise's: ~1 for noise alone. One pass over c2.
@@ -251,7 +252,7 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
             ramp = np.clip((e - np.float32(gate[0])) * np.float32(1 / (gate[1] - gate[0])), 0, 1)
             # A tile with no noise to take off (above snr_none) is left as it is, whatever its energy
             # (on a smooth bright tile the float32 AC energy can cancel to 0 and read as "flat").
-            ramp[s2_t <= np.float32(2e-30)] = 1
+            ramp[noise_t <= 0] = 1
             s2_t = s2_t / np.maximum(ramp, np.float32(1e-30))  # ramp 0 -> s2 ~ inf: every AC gain 0
             e *= ramp
         if weighted:

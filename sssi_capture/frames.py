@@ -76,6 +76,13 @@ class Frame:
     def replace(self, **changes: Any) -> "Frame":
         return dataclasses.replace(self, **changes)
 
+    @classmethod
+    def damaged(cls, seq: int, t_start_s: float, exposure_s: float, why: str, **metadata: Any) -> "Frame":
+        """A placeholder for a frame that could not be decoded: the stacker rejects it as ``corrupt``
+        (reported, never blended) and the burst goes on."""
+        return cls(pixels=np.zeros((1, 1), np.uint8), seq=seq, t_start_s=t_start_s, exposure_s=exposure_s,
+                   pixel_format=MONO8, metadata={**metadata, "corrupt": why})
+
 
 # --- what the stages hand each other after the driver ------------------------------------
 @dataclass

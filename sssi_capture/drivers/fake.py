@@ -16,30 +16,22 @@ import cv2
 import numpy as np
 
 from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
-from ..frames import MONO8, Encoding, Frame, Layout, PixelFormat
+from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
 
 
 def _between_known(times: list[float | None]) -> list[float]:
     """Times with the unknown ones (damaged files) put between their known neighbours in file order,
     or a median period beyond the first or last known one."""
-    known = [(i, t) for i, t in enumerate(times) if t is not None]
-    steps = sorted((tb - ta) / (ib - ia) for (ia, ta), (ib, tb) in zip(known, known[1:]))
-    step = steps[len(steps) // 2] if steps else 0.0
-    out = []
-    for i, t in enumerate(times):
-        if t is None:
-            before = [(j, u) for j, u in known if j < i]
-            after = [(j, u) for j, u in known if j > i]
-            if before and after:
-                (ja, ua), (jb, ub) = before[-1], after[0]
-                t = ua + (ub - ua) * (i - ja) / (jb - ja)
-            elif before:
-                t = before[-1][1] + step * (i - before[-1][0])
-            else:
-                t = after[0][1] - step * (after[0][0] - i)
-        out.append(t)
-    return out
+    idx = np.array([i for i, t in enumerate(times) if t is not None])
+    val = np.array([t for t in times if t is not None], np.float64)
+    steps = np.sort(np.diff(val) / np.diff(idx))
+    step = float(steps[steps.size // 2]) if steps.size else 0.0
+    at = np.arange(len(times))
+    out = np.interp(at, idx, val)  # between known ones; np.interp holds the end values beyond them
+    out[at < idx[0]] = val[0] - step * (idx[0] - at[at < idx[0]])
+    out[at > idx[-1]] = val[-1] + step * (at[at > idx[-1]] - idx[-1])
+    return out.tolist()
 
 
 def _natural_key(p: Path) -> list:
@@ -310,10 +302,8 @@ class ReplayCamera(DriverBase):
                 t, exp = self._timing(i)
                 if burst.total_s is not None and t - t_first >= burst.total_s:
                     return
-                if isinstance(dec, DecodeError):  # rejected and reported downstream, never blended; the burst goes on
-                    name = self.files[i].name
-                    yield Frame(pixels=np.zeros((1, 1), np.uint8), seq=i, t_start_s=t, exposure_s=exp,
-                                pixel_format=MONO8, metadata={"source_index": i, "file": name, "corrupt": str(dec)})
+                if isinstance(dec, DecodeError):
+                    yield Frame.damaged(i, t, exp, str(dec), source_index=i, file=self.files[i].name)
                     continue
                 if shape is None:
                     shape = dec.pixels.shape

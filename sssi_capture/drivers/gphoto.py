@@ -28,9 +28,8 @@ except ImportError as e:  # pragma: no cover - exercised only without the extra
 
 from ..decode import DecodeError, decode_bytes
 from ..metadata import read_meta
-import numpy as np
 
-from ..frames import MONO8, Frame
+from ..frames import Frame
 from .base import names_hint, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
 
 def use_virtual_camera(vcam_dir: str | None = None) -> None:
@@ -711,8 +710,7 @@ class _Burst:
         except DecodeError as e:
             # Reported and rejected downstream, never blended; the burst goes on.
             cam.stats.captured += 1
-            return Frame(pixels=np.zeros((1, 1), np.uint8), seq=k, t_start_s=stamp, exposure_s=exp_setting or 0.0,
-                         pixel_format=MONO8, metadata={"corrupt": f"{name}: {e}", **kept})
+            return Frame.damaged(k, stamp, exp_setting or 0.0, f"{name}: {e}", **kept)
         cam.stats.captured += 1
         t, source = self._frame_time(stamp, exif)
         camera_meta = exif.for_output()
