@@ -461,14 +461,14 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     lengths = np.arange(1.0, max_width + 0.01, 1.0)
     shifts = np.arange(-centre_px, centre_px + 0.01, 1.0)
     bl, sh = np.meshgrid(lengths, shifts, indexing="ij")
-    bl, sh = bl.reshape(-1, 1), sh.reshape(-1, 1)
+    bl, sh = bl.ravel(), sh.ravel()  # every candidate (length-major, as the scores are reshaped below)
     # One window for every candidate, so that their misfits compare: from where A shows
     # background whatever the length (v - b/2 behind the outline, for the longest b) to v ahead.
     # (The window is the same for all, so the columns outside it are simply left out.)
     lo = min(-2.0, -(gap * v - 0.5 * max_width) + 2.0)
     valid = (u > lo) & (u < v)
     # The model is 1 - alpha = clip((u - sh) / bl + 0.5, 0, 1): 0 on the thing, 1 beyond, a ramp
-    # from lo = sh - bl/2 to hi = sh + bl/2 between. Its sums against the data, sum(g y (1 - alpha))
+    # from sh - bl/2 to sh + bl/2 between. Its sums against the data, sum(g y (1 - alpha))
     # and sum(g^2 (1 - alpha)^2), are a tail sum plus polynomial moments over the ramp: prefix sums
     # give every candidate's in O(1) (the same sums as the dense products, 10x cheaper).
     y = y.astype(np.float64)[:, valid]
@@ -476,7 +476,6 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     uv = u[valid]
     cnt = max(int(valid.sum()), 1)
     tot = (y * y).sum(axis=1)[:, None]  # rows x 1: every candidate sees the same window
-    bl, sh = bl[:, 0], sh[:, 0]
     r_lo, r_hi = sh - 0.5 * bl, sh + 0.5 * bl
     i_lo = np.searchsorted(uv, r_lo, side="right")  # first column inside the ramp (u > r_lo)
     i_hi = np.searchsorted(uv, r_hi, side="left")  # first column at or past its end (u >= r_hi)
