@@ -104,7 +104,41 @@ def test_given_box_tracks_the_subject(pan):
         if k:
             assert np.hypot(*(project(scene.true_transform(k), corners) - truth).mean(axis=1)) > 10 * k
     reg = st.finish().registration
-    assert reg["align_to"].startswith("subject:") and reg["subject"] == {"source": "given", "box_px": [x, y, w, h]}
+    assert reg["align_to"].startswith("subject:")
+    assert {k: reg["subject"][k] for k in ("source", "box_px")} == {"source": "given", "box_px": [x, y, w, h]}
+    # The box was narrowed to the sprite's outline on the first frame after the reference, inside it.
+    assert reg["subject"]["outline_found_on_seq"] == 1
+    rx, ry, rw, rh = reg["subject"]["registered_px"]
+    assert x <= rx and y <= ry and rx + rw <= x + w and ry + rh <= y + h and rw * rh < 0.9 * w * h
+    assert st._subject.aligner.roi_px == (rx, ry, rw, rh)
+
+
+def test_given_box_on_a_crossing_registers_inside_the_subjects_outline():
+    """A hand-held burst, the sprite crossing a still background, ``subject:`` its box padded by a
+    quarter: the box's corners are background, moving against the subject. Only the box inside the
+    sprite's outline registers from the second frame on (so the fit no longer weighs the corners
+    down frame after frame), and the subject is tracked within 0.5 px at the box's corners."""
+    cfg = SimConfig(width=640, height=480, n_frames=8, sprite=True, pan=False, shake_px=4, seed=5)
+    scene = Scene(cfg)
+    x, y, w, h = scene.sprite_box()
+    pad = w / 4
+    box = (round(x - pad), round(y - pad), round(w + 2 * pad), round(h + 2 * pad))
+    st = IncrementalStacker(StackConfig(align_to="subject:" + ",".join(str(v) for v in box)))
+    bx, by, bw, bh = box
+    corners = np.array([[bx, by, 1], [bx + bw, by, 1], [bx, by + bh, 1], [bx + bw, by + bh, 1]], float).T
+    for k in range(cfg.n_frames):
+        rep = st.add(scene.frame(k))
+        assert rep.accepted, rep.detail
+        truth = project(scene.subject_transform(k), corners)
+        assert np.sqrt(np.mean(np.sum((project(np.array(rep.matrix), corners) - truth) ** 2, axis=0))) < 0.5
+    subj = st.finish().registration["subject"]
+    assert subj["source"] == "given" and subj["box_px"] == list(box) and subj["outline_found_on_seq"] == 1
+    rx, ry, rw, rh = subj["registered_px"]
+    # Inside the padded box, about the sprite, and no larger than the sprite's own box (2 px around
+    # its disc): the padded box is 2.25 times that.
+    assert bx <= rx and by <= ry and rx + rw <= bx + bw and ry + rh <= by + bh
+    assert rx <= x + w / 2 <= rx + rw and ry <= y + h / 2 <= ry + rh and rw * rh <= w * h
+    assert st._subject.aligner.roi_px == (rx, ry, rw, rh)
 
 
 def test_lost_subject_is_rejected_with_a_reason(pan):
@@ -124,8 +158,11 @@ def test_lost_subject_is_rejected_with_a_reason(pan):
     assert [r.accepted for r in reps] == [True, True, True, False, True, True]
     assert reps[3].reason == "subject_lost" and "below min_correlation" in reps[3].detail
     # Tracking a piece of the background while the camera pans past it: it runs out of the frame.
+    # Nothing in that box moves against the background, so the whole box registers.
     st = IncrementalStacker(StackConfig(align_to="subject:110,200,64,64"))
     reps = [st.add(scene.frame(k)) for k in range(PAN.n_frames)]
+    assert "whole box registers" in st._subject.info["outline"] and "registered_px" not in st._subject.info
+    assert st._subject.aligner.roi_px == (110, 200, 64, 64)
     assert all(r.accepted for r in reps[:5])
     lost = [r for r in reps if not r.accepted]
     assert lost and all(r.reason in ("subject_lost", "divergence") for r in lost)
@@ -279,3 +316,21 @@ def test_pan_at_1080p_through_an_exposure(tmp_path):
     back[120:-120, 200:-200] = True
     back &= r > scene.sprite_r + 16
     assert psnr(img, truth, back) > 48
+
+
+def test_given_box_picks_the_mover_in_it_not_the_largest_one():
+    """Two sprites cross the frame; detection (``subject``) takes the second one here. A box given
+    on the first is narrowed to the first's outline, not the other's, and tracks it."""
+    cfg = SimConfig(width=640, height=480, n_frames=4, sprite=True, sprites=2, pan=False, shake_px=4, seed=5)
+    scene = Scene(cfg)
+    found = IncrementalStacker(StackConfig(align_to="subject"))
+    for k in range(2):
+        found.add(scene.frame(k))
+    fx, fy, fw, fh = found._subject.info["box_px"]
+    x, y, w, h = (round(v) for v in scene.sprite_box())
+    assert fx > x + w  # the detected subject is the other sprite
+    st = IncrementalStacker(StackConfig(align_to=f"subject:{x},{y},{w},{h}"))
+    for k in range(cfg.n_frames):
+        assert st.add(scene.frame(k)).accepted
+    rx, ry, rw, rh = st._subject.info["registered_px"]
+    assert x <= rx and y <= ry and rx + rw <= x + w and ry + rh <= y + h and rw * rh < w * h
