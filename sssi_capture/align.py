@@ -175,6 +175,13 @@ class _Level:
         self.py = ys.astype(np.float32)
         self.bbox = np.array([[xs.min(), ys.min(), 1], [xs.max(), ys.min(), 1], [xs.min(), ys.max(), 1],
                               [xs.max(), ys.max(), 1]], float).T
+        # The same corners and centre shifts as Python floats and fixed matrices: the per-iteration
+        # 3x3 work is a few microseconds of call overhead per numpy op, so it avoids them.
+        self._corners = [(float(x), float(y)) for x, y in self.bbox[:2].T]
+        self._t = np.eye(3)
+        self._t[:2, 2] = self.center
+        self._ti = np.eye(3)
+        self._ti[:2, 2] = -self.center
         gxs, gys = gx[ys, xs], gy[ys, xs]
         self.grad2 = np.ascontiguousarray(gxs * gxs + gys * gys, dtype=np.float32)  # for the residual's scale
         xx, yy = self.px - self.center[0], self.py - self.center[1]
@@ -195,6 +202,7 @@ class _Level:
         self.ref_sum = float(self.ref.sum(dtype=np.float64))
         self.ref_sq = float(np.dot(self.ref.astype(np.float64), self.ref))
         self.hessian = (self.sd.T @ self.sd).astype(np.float64)
+        self.hessian_ridged = _ridged(self.hessian)  # the plain fit's, while no point is out
         self.n = self.ref.size
         # Per-iteration scratch, so the hot loop allocates nothing.
         self.err_buf = np.empty(self.n, np.float32)
@@ -222,14 +230,18 @@ class _Level:
             self.map_x = np.empty(self._rows * 1024, np.float32)
             self.map_y = np.empty(self._rows * 1024, np.float32)
 
+    def to_pixels(self, m: np.ndarray) -> np.ndarray:
+        """``_centered_to_pixels(m, self.center)``, with the two shifts made once."""
+        return self._t @ m @ self._ti
+
     def sample(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
         """``img`` at the reference points mapped through the pixel map ``mp`` (NaN outside)."""
         if self.projective:
             return self._sample_projective(img, mp)
         if self.rect is not None:
             x0, y0, w, h = self.rect
-            m = np.array([[mp[0, 0], mp[0, 1], mp[0, 0] * x0 + mp[0, 1] * y0 + mp[0, 2]],
-                          [mp[1, 0], mp[1, 1], mp[1, 0] * x0 + mp[1, 1] * y0 + mp[1, 2]]])
+            (a, b, c), (d, e, f) = mp[:2].tolist()  # Python floats: numpy scalar indexing is slower
+            m = np.array([[a, b, a * x0 + b * y0 + c], [d, e, d * x0 + e * y0 + f]])
             # One pass instead of building coordinate maps: same bilinear sampling as remap.
             return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                   borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).reshape(-1)
@@ -294,13 +306,16 @@ class _Level:
 
     def corners_inside(self, mp: np.ndarray) -> bool:
         """The points' bounding box, mapped through ``mp``, lies inside the level's image."""
-        inside = mp[:2] @ self.bbox
-        if self.projective:
-            wz = mp[2] @ self.bbox
-            if wz.min() <= 0:
+        (a, b, c), (d, e, f), (g, h, i) = mp.tolist() if self.projective else (*mp[:2].tolist(), (0.0, 0.0, 1.0))
+        xmax, ymax = self.shape[1] - 1, self.shape[0] - 1
+        for x, y in self._corners:  # four corners in plain floats: cheaper than four numpy ops
+            wz = g * x + h * y + i
+            if wz <= 0:
                 return False
-            inside = inside / wz
-        return bool(inside.min() >= 0 and inside[0].max() <= self.shape[1] - 1 and inside[1].max() <= self.shape[0] - 1)
+            u, v = (a * x + b * y + c) / wz, (d * x + e * y + f) / wz
+            if not (0 <= u <= xmax and 0 <= v <= ymax):
+                return False
+        return True
 
 
 def _delta_matrix(dp: np.ndarray, model: str, persp_scale: float = 1.0) -> np.ndarray:
@@ -315,6 +330,31 @@ def _delta_matrix(dp: np.ndarray, model: str, persp_scale: float = 1.0) -> np.nd
         if model == HOMOGRAPHY:
             m[2, :2] = dp[6] / persp_scale, dp[7] / persp_scale
     return m
+
+
+def _delta_inverse(dp: list[float], model: str, persp_scale: float) -> np.ndarray:
+    """``inv(_delta_matrix(dp, model, persp_scale))``; euclidean and affine in closed form (a
+    rotation's inverse is its transpose, a 2x2's its adjugate over the determinant), which is
+    several times cheaper than LAPACK on a 3x3 and equal to rounding."""
+    if model == EUCLIDEAN:
+        tx, ty, th = dp
+        c, s = math.cos(th), math.sin(th)
+        return np.array([[c, s, -(c * tx + s * ty)], [-s, c, s * tx - c * ty], [0.0, 0.0, 1.0]])
+    if model == AFFINE:
+        tx, ty, a, b, d, e = dp
+        a, e = 1.0 + a, 1.0 + e
+        det = a * e - b * d
+        ia, ib, id_, ie = e / det, -b / det, -d / det, a / det
+        return np.array([[ia, ib, -(ia * tx + ib * ty)], [id_, ie, -(id_ * tx + ie * ty)], [0.0, 0.0, 1.0]])
+    return np.linalg.inv(_delta_matrix(np.asarray(dp), model, persp_scale))
+
+
+def _ridged(hess: np.ndarray) -> np.ndarray:
+    """The Hessian the Gauss-Newton step solves with. Relative Tikhonov term: an aperture-problem
+    scene (a ramp, stripes) has a singular Hessian; this picks the smallest update instead of
+    failing. Made once per fixed Hessian (a level's, a round of weights'), not per iteration."""
+    ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
+    return hess + ridge * np.eye(hess.shape[0])
 
 
 def _rescale(m: np.ndarray, k: float, projective: bool) -> np.ndarray:
@@ -542,12 +582,12 @@ class Aligner:
         round moved the estimate by less than ROUND_TOL_PX at the points' corners."""
         total = 0
         for r in range(rounds + 1):
-            before = _centered_to_pixels(m, lvl.center)
+            before = lvl.to_pixels(m)
             m, it, corr, w = self._weighted(lvl, img, m, max_it, eps, w)
             total += it
             if r == rounds:
                 break
-            moved = np.abs(project(_centered_to_pixels(m, lvl.center), lvl.bbox) - project(before, lvl.bbox)).max()
+            moved = np.abs(project(lvl.to_pixels(m), lvl.bbox) - project(before, lvl.bbox)).max()
             if r > 0 and moved < ROUND_TOL_PX:
                 break
             w = self._weights(lvl, lvl.err_buf, self._last_bad)
@@ -555,14 +595,14 @@ class Aligner:
 
     def _plain(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float):
         """Least squares with the precomputed Hessian; leaves the last residual in ``lvl.err_buf``."""
-        corr = 0.0
         it = 0
         self._last_bad = None
+        err = lvl.err_buf
         for _ in range(max_it):
             it += 1
-            mp = _centered_to_pixels(m, lvl.center)
+            mp = lvl.to_pixels(m)
             v = lvl.sample(img, mp)
-            hess, rmu, rsig, nv, err = lvl.hessian, lvl.ref_mean, lvl.ref_std, lvl.n, lvl.err_buf
+            hess, rmu, rsig, nv = lvl.hessian_ridged, lvl.ref_mean, lvl.ref_std, lvl.n
             bad = None if lvl.corners_inside(mp) else np.flatnonzero(np.isnan(v))
             if bad is not None and bad.size:
                 # Points mapped outside the frame drop out. Their share is taken off the
@@ -572,7 +612,7 @@ class Aligner:
                     raise AlignmentError("divergence", "the estimate left the frame (less than 30% overlap)")
                 v[bad] = 0.0
                 sdb, refb = lvl.sd[bad], lvl.ref[bad].astype(np.float64)
-                hess = hess - (sdb.T @ sdb).astype(np.float64)
+                hess = _ridged(lvl.hessian - (sdb.T @ sdb).astype(np.float64))
                 rmu = (lvl.ref_sum - refb.sum()) / nv
                 rsig = math.sqrt(max((lvl.ref_sq - float(refb @ refb)) / nv - rmu * rmu, 0.0)) + 1e-12
             # Photometric normalisation: gain and offset changes must not look like motion.
@@ -586,23 +626,23 @@ class Aligner:
             if bad is not None and bad.size:
                 err[bad] = 0.0
             self._last_bad = bad if bad is not None and bad.size else None
-            corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig)
-            dp = self._solve(hess, (lvl.sd_t @ err).astype(np.float64), lvl)
+            dp = self._solve(hess, (lvl.sd_t @ err).astype(np.float64))
             m = self._update(m, dp, lvl)
             if self._step(dp, lvl) < eps:
                 break
+        # Only the last residual's match is returned, so it is taken once (err is still that one).
+        corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig) if it else 0.0
         return m, it, corr
 
     def _weighted(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
                   w: _Weights | None):
         """Weighted least squares (weights fixed for the round); ``w`` None: from the first residual."""
-        corr = 0.0
         it = 0
         ref, tmp, err = lvl.ref, lvl.tmp_buf, lvl.err_buf
         ref2, err2 = ref.reshape(-1, 1), err.reshape(-1, 1)
         for _ in range(max_it):
             it += 1
-            mp = _centered_to_pixels(m, lvl.center)
+            mp = lvl.to_pixels(m)
             v = lvl.sample(img, mp)
             bad = None if lvl.corners_inside(mp) else np.flatnonzero(np.isnan(v))
             if bad is not None and bad.size:
@@ -626,12 +666,12 @@ class Aligner:
                 if bad is not None:
                     err[bad] = 0.0
                 w = self._weights(lvl, err, bad)
-            hess, wsum, rs, rq = w.hess, w.wsum, w.rsum, w.rsq
+            hess, wsum, rs, rq = w.hess_ridged, w.wsum, w.rsum, w.rsq
             if bad is not None:
                 # Points that left the frame since the weights were set drop out of the sums.
                 wb = w.w[bad]
                 sdb, refb = lvl.sd[bad], ref[bad]
-                hess = hess - ((sdb * wb[:, None]).T @ sdb).astype(np.float64)
+                hess = _ridged(w.hess - ((sdb * wb[:, None]).T @ sdb).astype(np.float64))
                 wsum -= float(wb.sum(dtype=np.float64))
                 rs -= float(np.dot(wb, refb))
                 rq -= float(np.dot(wb * refb, refb))
@@ -647,11 +687,12 @@ class Aligner:
             if bad is not None:
                 err[bad] = 0.0
             np.multiply(w.w, err, out=tmp)
-            corr = 1.0 - float(np.dot(tmp, err)) / wsum / (2 * rsig * rsig)
-            dp = self._solve(hess, (lvl.sd_t @ tmp).astype(np.float64), lvl)
+            dp = self._solve(hess, (lvl.sd_t @ tmp).astype(np.float64))
             m = self._update(m, dp, lvl)
             if self._step(dp, lvl) < eps:
                 break
+        # The last residual's weighted match, taken once (tmp still holds w * err of it).
+        corr = 1.0 - float(np.dot(tmp, err)) / wsum / (2 * rsig * rsig) if it else 0.0
         return m, it, corr, w
 
     def _quantised(self, lvl: _Level, err: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
@@ -687,7 +728,7 @@ class Aligner:
         nvalid = lvl.n - (0 if bad is None else bad.size)
         down = (np.count_nonzero(w < 0.5) - (0 if bad is None else bad.size)) / max(1, nvalid)
         return _Weights(w, float(np.sum(w, dtype=np.float64)), hess, float(np.sum(wr, dtype=np.float64)),
-                        float(np.dot(wr, lvl.ref)), float(down))
+                        float(np.dot(wr, lvl.ref)), float(down), _ridged(hess))
 
     def _outlier_fraction(self, lvl: _Level) -> float:
         """Share of the last residual's points that sit in outlier blobs. A large level is judged
@@ -711,31 +752,28 @@ class Aligner:
         return float(np.count_nonzero(share > _GATE_SHARE_Q)) / share.size
 
     @staticmethod
-    def _solve(hess: np.ndarray, g: np.ndarray, lvl: _Level) -> np.ndarray:
-        """The Gauss-Newton step."""
-        # Relative Tikhonov term: an aperture-problem scene (a ramp, stripes) has a singular
-        # Hessian; this picks the smallest update instead of failing.
-        ridge = 1e-6 * float(np.trace(hess)) / hess.shape[0] + 1e-12
-        return np.linalg.solve(hess + ridge * np.eye(hess.shape[0]), g)
+    def _solve(hess_ridged: np.ndarray, g: np.ndarray) -> list[float]:
+        """The Gauss-Newton step (``hess_ridged`` from ``_ridged``), as Python floats."""
+        return np.linalg.solve(hess_ridged, g).tolist()
 
-    def _update(self, m: np.ndarray, dp: np.ndarray, lvl: _Level) -> np.ndarray:
-        m = m @ np.linalg.inv(_delta_matrix(dp, self.model, lvl.persp_scale))
+    def _update(self, m: np.ndarray, dp: list[float], lvl: _Level) -> np.ndarray:
+        m = m @ _delta_inverse(dp, self.model, lvl.persp_scale)
         if self.projective:
             m /= m[2, 2]
-        if not np.all(np.isfinite(m)):
+        if not math.isfinite(sum(m.ravel().tolist())):  # a NaN or inf anywhere makes the sum so
             raise AlignmentError("divergence", "the estimate did not converge (non-finite)")
         return m
 
-    def _step(self, dp: np.ndarray, lvl: _Level) -> float:
+    def _step(self, dp: list[float], lvl: _Level) -> float:
         return abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else
-                                          np.abs(dp[2:]).sum() * min(lvl.shape))
+                                          sum(abs(x) for x in dp[2:]) * min(lvl.shape))
 
     def residual_ss(self, img_small: np.ndarray, m_centered_small: np.ndarray,
                     weights: np.ndarray | None = None) -> tuple[float, float]:
         """Weighted sum of squared, photometrically normalised residuals at the finest level for
         the map ``m_centered_small`` (any model), and the sum of the weights it used."""
         lvl = self.levels[0]
-        v = lvl.sample(img_small, _centered_to_pixels(m_centered_small, lvl.center)).copy()
+        v = lvl.sample(img_small, lvl.to_pixels(m_centered_small)).copy()
         w = np.ones(lvl.n, np.float32) if weights is None else weights.astype(np.float32, copy=True)
         out = np.isnan(v)
         v[out] = 0.0
@@ -767,6 +805,7 @@ class _Weights:
     rsum: float
     rsq: float
     down: float  # share of valid points with weight < 0.5
+    hess_ridged: np.ndarray  # _ridged(hess), the one solved with while no point is out
 
 
 class AlignmentError(Exception):
