@@ -318,35 +318,13 @@ class _Level:
         return True
 
 
-def _delta_matrix(dp: np.ndarray, model: str, persp_scale: float = 1.0) -> np.ndarray:
-    m = np.eye(3)
+def _delta_matrix(dp: list[float], model: str, persp_scale: float = 1.0) -> np.ndarray:
+    # Built from one list (no np.eye and slice assignments: this runs every iteration).
     if model == EUCLIDEAN:
         c, s = math.cos(dp[2]), math.sin(dp[2])
-        m[:2, :2] = [[c, -s], [s, c]]
-        m[:2, 2] = dp[:2]
-    else:
-        m[0, :] = [1 + dp[2], dp[3], dp[0]]
-        m[1, :] = [dp[4], 1 + dp[5], dp[1]]
-        if model == HOMOGRAPHY:
-            m[2, :2] = dp[6] / persp_scale, dp[7] / persp_scale
-    return m
-
-
-def _delta_inverse(dp: list[float], model: str, persp_scale: float) -> np.ndarray:
-    """``inv(_delta_matrix(dp, model, persp_scale))``; euclidean and affine in closed form (a
-    rotation's inverse is its transpose, a 2x2's its adjugate over the determinant), which is
-    several times cheaper than LAPACK on a 3x3 and equal to rounding."""
-    if model == EUCLIDEAN:
-        tx, ty, th = dp
-        c, s = math.cos(th), math.sin(th)
-        return np.array([[c, s, -(c * tx + s * ty)], [-s, c, s * tx - c * ty], [0.0, 0.0, 1.0]])
-    if model == AFFINE:
-        tx, ty, a, b, d, e = dp
-        a, e = 1.0 + a, 1.0 + e
-        det = a * e - b * d
-        ia, ib, id_, ie = e / det, -b / det, -d / det, a / det
-        return np.array([[ia, ib, -(ia * tx + ib * ty)], [id_, ie, -(id_ * tx + ie * ty)], [0.0, 0.0, 1.0]])
-    return np.linalg.inv(_delta_matrix(np.asarray(dp), model, persp_scale))
+        return np.array([[c, -s, dp[0]], [s, c, dp[1]], [0.0, 0.0, 1.0]])
+    last = [dp[6] / persp_scale, dp[7] / persp_scale, 1.0] if model == HOMOGRAPHY else [0.0, 0.0, 1.0]
+    return np.array([[1 + dp[2], dp[3], dp[0]], [dp[4], 1 + dp[5], dp[1]], last])
 
 
 def _ridged(hess: np.ndarray) -> np.ndarray:
@@ -757,7 +735,9 @@ class Aligner:
         return np.linalg.solve(hess_ridged, g).tolist()
 
     def _update(self, m: np.ndarray, dp: list[float], lvl: _Level) -> np.ndarray:
-        m = m @ _delta_inverse(dp, self.model, lvl.persp_scale)
+        # LAPACK's inverse, not a closed form: equal to rounding, but the robust path's 8-bit
+        # weights turn a last-bit change into a visibly different fit (measured on a pan: 0.02 px).
+        m = m @ np.linalg.inv(_delta_matrix(dp, self.model, lvl.persp_scale))
         if self.projective:
             m /= m[2, 2]
         if not math.isfinite(sum(m.ravel().tolist())):  # a NaN or inf anywhere makes the sum so
