@@ -215,6 +215,13 @@ class _Level:
         k = max(5, min(h, w) // 30) | 1  # neighbourhood for the outlier share: ~1/30 of the short side
         self.ksize = (k, k)
         self.q_buf = np.empty((self.n, 1), np.uint8)
+        # The misfit part of the residual's scale (see Aligner._quantised), made once; and on the
+        # gate's every-other-point grid of a large level, with buffers for that grid.
+        self.grad2_px = self.grad2 * np.float32(GRAD_PX * GRAD_PX)
+        if self.rect is not None:
+            gh, gw = -(-self.rect[3] // 2), -(-self.rect[2] // 2)
+            self.grad2_px_grid = np.ascontiguousarray(self.grad2_px.reshape(self.rect[3], self.rect[2])[::2, ::2])
+            self.grid_bufs = (np.empty((gh, gw), np.float32), np.empty((gh, gw), np.float32))
         if self.rect is None:
             self._ys, self._xs = ys, xs
             self._canvas = np.zeros((h, w), np.uint8)
@@ -683,8 +690,7 @@ class Aligner:
         # a fraction of a pixel's misfit (interpolation, blur, the fit's own error) times the
         # local gradient. Else a frame with flat parts (a white table) calls all its texture
         # moving (measured: 86 % of a real kitchen clip, and the fit then stood still).
-        den = np.multiply(lvl.grad2, np.float32(GRAD_PX * GRAD_PX), out=lvl.tmp_buf)
-        den += np.float32(sigma * sigma)
+        den = np.add(lvl.grad2_px, np.float32(sigma * sigma), out=lvl.tmp_buf)
         np.sqrt(den, out=den)
         z = np.abs(err)
         z /= den
@@ -719,11 +725,13 @@ class Aligner:
             share = lvl.neighbourhood_share(flags)
             return float(np.count_nonzero(share > _GATE_SHARE_Q)) / lvl.n
         _, _, w, h = lvl.rect
-        e = err.reshape(h, w)[::2, ::2]
-        g2 = lvl.grad2.reshape(h, w)[::2, ::2]
         sigma = _robust_sigma(err if bad is None else np.delete(err, bad), lvl.sub)
-        den = np.sqrt(g2 * np.float32(GRAD_PX * GRAD_PX) + np.float32(sigma * sigma))
-        q = cv2.convertScaleAbs(np.abs(e) / den, alpha=255.0 / TUKEY_C)
+        z, den = lvl.grid_bufs  # the same float32 operations as _quantised, in place
+        np.add(lvl.grad2_px_grid, np.float32(sigma * sigma), out=den)
+        np.sqrt(den, out=den)
+        np.abs(err.reshape(h, w)[::2, ::2], out=z)
+        z /= den
+        q = cv2.convertScaleAbs(z, alpha=255.0 / TUKEY_C)
         _, flags = cv2.threshold(q, _GATE_Q, 255, cv2.THRESH_BINARY)
         k = max(3, lvl.ksize[0] // 2) | 1
         share = cv2.blur(flags, (k, k), borderType=cv2.BORDER_REFLECT)
