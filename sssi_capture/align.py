@@ -611,7 +611,7 @@ class Aligner:
             if bad is not None and bad.size:
                 err[bad] = 0.0
             self._last_bad = bad if bad is not None and bad.size else None
-            dp = self._solve(hess, (lvl.sd_t @ err).astype(np.float64))
+            dp = self._solve(hess, lvl.sd_t @ err)
             m = self._update(m, dp, lvl)
             if self._step(dp, lvl) < eps:
                 break
@@ -672,7 +672,7 @@ class Aligner:
             if bad is not None:
                 err[bad] = 0.0
             np.multiply(w.w, err, out=tmp)
-            dp = self._solve(hess, (lvl.sd_t @ tmp).astype(np.float64))
+            dp = self._solve(hess, lvl.sd_t @ tmp)
             m = self._update(m, dp, lvl)
             if self._step(dp, lvl) < eps:
                 break
@@ -739,7 +739,8 @@ class Aligner:
 
     @staticmethod
     def _solve(hess_ridged: np.ndarray, g: np.ndarray) -> list[float]:
-        """The Gauss-Newton step (``hess_ridged`` from ``_ridged``), as Python floats."""
+        """The Gauss-Newton step (``hess_ridged`` from ``_ridged``), as Python floats. A float32
+        ``g`` is widened to float64 by the solve itself (exactly, as an astype would)."""
         return np.linalg.solve(hess_ridged, g).tolist()
 
     def _update(self, m: np.ndarray, dp: list[float], lvl: _Level) -> np.ndarray:
