@@ -23,6 +23,12 @@ start of each finer level and after each weighted fit until the estimate stops m
 weighted Hessian is taken from a subsample: it only sets the step, the answer is where the
 weighted gradient over every point vanishes. A burst without moving content never takes that
 path: its result is the plain least-squares one, bit for bit.
+
+Per iteration (~7 a frame) the work beside the sampling warp is a few passes over the points;
+the small algebra around them (centre shifts, the corners test, the ridged Hessian, the update)
+uses fixed per-level matrices and Python floats instead of fresh numpy 3x3s, and the match is
+taken once per fit, not per iteration. LAPACK still inverts and solves: a closed form is equal
+only to rounding, and the robust path's 8-bit weights make a last-bit change a visible one.
 """
 from __future__ import annotations
 
