@@ -177,6 +177,7 @@ class _Level:
             ys, xs = np.nonzero(inner)
             # Every inner pixel, in row order: sampling is then one affine warp of that rectangle.
             self.rect = (bx0, by0, bx1 - bx0, by1 - by0)
+            self._rect_t = np.array([[1.0, 0, bx0], [0, 1, by0], [0, 0, 1]])  # the rectangle's origin
         self.px = xs.astype(np.float32)
         self.py = ys.astype(np.float32)
         self.bbox = np.array([[xs.min(), ys.min(), 1], [xs.max(), ys.min(), 1], [xs.min(), ys.max(), 1],
@@ -272,8 +273,7 @@ class _Level:
     def _sample_projective(self, img: np.ndarray, mp: np.ndarray) -> np.ndarray:
         if self.rect is not None:
             x0, y0, w, h = self.rect
-            t = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
-            return cv2.warpPerspective(img, mp @ t, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            return cv2.warpPerspective(img, mp @ self._rect_t, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                        borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).reshape(-1)
         den = self._px * np.float32(mp[2, 0]) + self._py * np.float32(mp[2, 1]) + np.float32(mp[2, 2])
         mx = (self._px * np.float32(mp[0, 0]) + self._py * np.float32(mp[0, 1]) + np.float32(mp[0, 2])) / den
