@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import faults, trajectory
+from . import faults, rigid, trajectory
 from .frames import AlignedFrame, StackResult
 
 
@@ -57,6 +57,13 @@ class BlurConfig(BaseModel):
                             "see trajectory.py), straight lines elsewhere; linear: straight lines everywhere")
     min_turn_deg: float = Field(5.0, gt=0, description="auto trajectory: a smaller turn per gap stays straight "
                                 "(the chord is then within cos(turn/2) of the arc)")
+    rigid: bool = Field(True, description="auto: large regions that move as one by whole-region affine warps "
+                        "(rigid.py); false: every region by the general renderer")
+    rigid_min_fraction: float = Field(0.25, gt=0, le=1, description="auto: a moving region covering at least this "
+                                      "share of the frame that moves as one (the background of a subject-tracked "
+                                      "pan) is rendered by whole-region affine warps (see rigid.py)")
+    rigid_min_share: float = Field(0.8, gt=0, le=1, description="... when one affine map explains at least this "
+                                   "share of its trusted moving flow")
 
 
 class BlurFill(Protocol):
@@ -256,6 +263,7 @@ class AutoBlurFill:
         self._turns: list[tuple[np.ndarray, float]] = []  # this gap's fitted turns: centre (full px), rad/s
         self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
         self._gap_dt = 0.0
+        self._grey_cache: dict[tuple, np.ndarray] = {}  # (frame index, box, size) -> flow-resolution grey
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -375,8 +383,7 @@ class AutoBlurFill:
         h, w = y1 - y0, x1 - x0
         ff = max(1, int(round(min(H, W) / cfg.flow_short_side)))
         hs, ws = max(16, h // ff), max(16, w // ff)  # DIS needs at least 12 px
-        sa = cv2.resize(_grey_u8(a.image[y0:y1, x0:x1], a.unit), (ws, hs), interpolation=cv2.INTER_AREA)
-        sb = cv2.resize(_grey_u8(b.image[y0:y1, x0:x1], b.unit), (ws, hs), interpolation=cv2.INTER_AREA)
+        sa, sb = self._flow_grey(a, box, (ws, hs)), self._flow_grey(b, box, (ws, hs))
         fa = self._dis.calc(sa, sb, None)  # A -> B, flow-scale pixels
         fb = self._dis.calc(sb, sa, None)  # B -> A
         grid_s = np.dstack(np.meshgrid(np.arange(ws, dtype=np.float32), np.arange(hs, dtype=np.float32)))
@@ -389,6 +396,15 @@ class AutoBlurFill:
         mag_a = np.hypot(fa[..., 0], fa[..., 1])
         mag_b = np.hypot(fb[..., 0], fb[..., 1])
         max_motion = float(max(mag_a.max(), mag_b.max())) * ff
+        if cfg.rigid and h * w >= cfg.rigid_min_fraction * H * W:
+            motion = rigid.fit_rigid(fa, fb, ca, cb, box, cfg.background_px / ff, math.sqrt(tol2),
+                                     cfg.rigid_min_share, cfg.min_turn_deg)
+            if motion is not None:
+                # The motion is the map's: its largest displacement over the region (the flow's
+                # largest is an outlier's as often as not).
+                corners = np.array([[0, 0, 1], [ws, 0, 1], [0, hs, 1], [ws, hs, 1]], float).T
+                reach = float(np.sqrt(_sq((motion.matrix @ corners - corners)[:2].T[:, None, :])).max())
+                return self._render_rigid(a, b, box, motion, reach * ff, dt, e, gap_time, info, hs, ws)
         turn = None
         if cfg.trajectory == "auto":
             turn = self._fit_turn(sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2)
@@ -410,15 +426,7 @@ class AutoBlurFill:
                                ((mag_b >= still).astype(np.uint8) * (1 + (cb > 0.5))).ravel()])
         order = np.argsort(prio, kind="stable")
         px, py, vx, vy, along = (v[order] for v in (px, py, vx, vy, along))
-        # In-betweens: each one is made from motion-blurred keyframes, so it already smears over
-        # the blur length v*e; spaced by that length (or step_px if longer) they tile the gap
-        # like one continuous exposure. Each weighs gap_time / S.
-        span_frac = gap_time / dt
-        spacing = max(cfg.step_px, max_motion * e / dt)
-        s = int(min(cfg.max_inbetweens, max(1, math.ceil(max_motion * span_frac / spacing))))
-        lo = 0.5 * e / dt
-        taus = lo + (np.arange(s) + 0.5) / s * (1 - 2 * lo)
-        wt = np.float32(gap_time / s)
+        s, taus, wt = self._inbetween_times(max_motion, dt, e, gap_time)
         if self._correction is None:
             self._correction = np.zeros(a.image.shape, np.float32)
         tiles = _tiles(box, cfg.max_tile_px, int(min(cfg.max_tile_px // 2, math.ceil(max_motion) + 8)), (H, W))
@@ -492,6 +500,106 @@ class AutoBlurFill:
                                "turn_deg": round(math.degrees(rot.angle_rad), 3), "frames_fitted": rot.frames,
                                "inlier_share": round(rot.inlier_share, 3), "rms_px": round(rot.rms_px * ff, 3)}
         return out
+
+    def _flow_grey(self, fr: AlignedFrame, box, size: tuple[int, int]) -> np.ndarray:
+        """The region's grey copy at flow resolution. A frame is B of one gap and A of the next, and a
+        large region (a pan's whole background) keeps its box: the copy is made once for both."""
+        key = (fr.index, tuple(box), size)
+        got = self._grey_cache.get(key)
+        if got is None:
+            y0, y1, x0, x1 = box
+            got = cv2.resize(_grey_u8(fr.image[y0:y1, x0:x1], fr.unit), size, interpolation=cv2.INTER_AREA)
+            # only the newest frame's copies can be asked for again (by the next gap)
+            self._grey_cache = {k: v for k, v in self._grey_cache.items() if k[0] >= fr.index}
+            self._grey_cache[key] = got
+        return got
+
+    def _inbetween_times(self, max_motion: float, dt: float, e: float, gap_time: float):
+        """How many in-betweens, at which fractions of the gap, each weighing what.
+
+        Each in-between is made from motion-blurred keyframes, so it already smears over the blur
+        length v*e; spaced by that length (or step_px if longer) they tile the gap like one
+        continuous exposure. Each weighs gap_time / S."""
+        cfg = self.cfg
+        spacing = max(cfg.step_px, max_motion * e / dt)
+        s = int(min(cfg.max_inbetweens, max(1, math.ceil(max_motion * (gap_time / dt) / spacing))))
+        lo = 0.5 * e / dt
+        return s, lo + (np.arange(s) + 0.5) / s * (1 - 2 * lo), np.float32(gap_time / s)
+
+    def _render_rigid(self, a: AlignedFrame, b: AlignedFrame, box, motion: rigid.RigidMotion, max_motion: float,
+                      dt: float, e: float, gap_time: float, info: dict, hs: int, ws: int) -> dict[str, Any]:
+        """A large region that moves as one: each in-between by two affine warps (see rigid.py),
+        in tiles (bounded memory, and both cores), written into the correction image as the
+        general renderer writes it: the reads, minus the plain cross-fade they replace. Where
+        every read follows the motion, their weights are the plain (1 - tau, tau) shares, one
+        scalar pass; only the boxes around what does not follow (the subject, other movers, the
+        edge the pan uncovers) are weighted pixel by pixel."""
+        cfg = self.cfg
+        H, W = a.image.shape[:2]
+        s, taus, wt = self._inbetween_times(max_motion, dt, e, gap_time)
+        if self._correction is None:
+            self._correction = np.zeros(a.image.shape, np.float32)
+        tiles = [core for core, _read in _tiles(box, cfg.max_tile_px, 0, (H, W))]
+        ff = (box[1] - box[0]) / hs  # full px per flow px
+        dboxes = rigid.deviation_boxes(motion, max_motion / ff)
+        replaced = [np.zeros((y1 - y0, x1 - x0, 2), np.float32) for x0, y0, x1, y1 in dboxes]
+        units = np.float32([1.0 / a.unit, 1.0 / b.unit])
+        for tau in map(float, taus):
+            devs = []
+            for k, db in enumerate(dboxes):
+                dev, plain = rigid.inbetween_weights(motion, tau, float(wt), db)
+                replaced[k] += plain
+                devs.append(dev * units)  # 1/unit of each frame, on the small field rather than per pixel
+            shares = (float(wt) * (1 - tau), float(wt) * tau)
+            jobs = [(a, b, box, hs, ws, motion.matrix_full, tau, core, shares, dboxes, devs) for core in tiles]
+            if len(tiles) > 1:  # tiles write disjoint parts of the correction: safe in parallel
+                list(self._pool.map(lambda job: self._rigid_tile(*job), jobs))
+            else:
+                self._rigid_tile(*jobs[0])
+        half = 0.5 * gap_time  # what the plain sum holds for the gap, per frame: the reads replace it
+        devs = [(np.float32(half) - r) * units for r in replaced]
+        for c0, c1, c2, c3 in tiles:
+            self._add_weighted((c0, c1, c2, c3), a.image[c0:c1, c2:c3], b.image[c0:c1, c2:c3], (-half, -half),
+                               box, hs, ws, dboxes, devs, a.unit, b.unit)
+        y0, y1, x0, x1 = box
+        info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
+        info["S"] = max(info.get("S", 0), s)
+        return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
+                "tiles": len(tiles), "fallback_fraction": round(1.0 - float(motion.member_a.mean()), 4),
+                "trajectory": "affine", "affine": {"inlier_share": round(motion.inlier_share, 3),
+                                                   "turn_deg": round(motion.turn_deg, 3),
+                                                   "weighted_boxes": len(dboxes)}}
+
+    def _rigid_tile(self, a: AlignedFrame, b: AlignedFrame, box, hs: int, ws: int, matrix_full: np.ndarray,
+                    tau: float, core, shares: tuple[float, float], dboxes: list, devs: list) -> None:
+        """One affine in-between's reads inside one tile, weighted, added to the correction."""
+        sa, sb = rigid.warp_reads(a.image, b.image, core, matrix_full, tau)
+        self._add_weighted(core, sa, sb, shares, box, hs, ws, dboxes, devs, a.unit, b.unit)
+
+    def _add_weighted(self, core, ia: np.ndarray, ib: np.ndarray, shares: tuple[float, float], box, hs: int, ws: int,
+                      dboxes: list, devs: list, unit_a: float, unit_b: float) -> None:
+        """correction[core] += (shares + dev) . (ia, ib) / unit: the scalar ``shares`` in one pass
+        over the tile, and the weight fields ``devs`` (flow scale) in their boxes ``dboxes``
+        (x0, y0, x1, y1, of the region's ``hs`` x ``ws`` flow grid), outside which they are 0."""
+        c0, c1, c2, c3 = core
+        out = self._correction[c0:c1, c2:c3]
+        out += cv2.addWeighted(ia, shares[0] / unit_a, ib, shares[1] / unit_b, 0.0, dtype=cv2.CV_32F)
+        y0, y1, x0, x1 = box
+        sy, sx = (y1 - y0) / hs, (x1 - x0) / ws
+        for (bx0, by0, bx1, by1), dev in zip(dboxes, devs):
+            # the flow-scale box in image px (its field covers exactly that), inside this tile
+            fb = (y0 + by0 * sy, y0 + by1 * sy, x0 + bx0 * sx, x0 + bx1 * sx)
+            r0, r1 = max(c0, int(fb[0])), min(c1, int(math.ceil(fb[1])))
+            r2, r3 = max(c2, int(fb[2])), min(c3, int(math.ceil(fb[3])))
+            if r0 >= r1 or r2 >= r3:
+                continue
+            w = _sample_region(dev, fb, (r0, r1, r2, r3), 1)
+            w_a, w_b = w[..., 0], w[..., 1]
+            if ia.ndim == 3:
+                w_a, w_b = w_a[..., None], w_b[..., None]
+            sub = out[r0 - c0:r1 - c0, r2 - c2:r3 - c2]
+            sub += ia[r0 - c0:r1 - c0, r2 - c2:r3 - c2] * w_a
+            sub += ib[r0 - c0:r1 - c0, r2 - c2:r3 - c2] * w_b
 
     def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):
         """A rotation fitted to the region's flow, with the masks of the pixels that follow it, or
@@ -652,7 +760,8 @@ class AutoBlurFill:
         moving = 0.0 if alpha is None else float(np.count_nonzero(alpha > 0.5)) / (h * w)
         regions = [r for g in self.gaps for r in g.get("regions", [])]
         stats["trajectory"] = {"mode": self.cfg.trajectory, "regions": len(regions),
-                               "on_arcs": sum(r.get("trajectory") == "rotation" for r in regions)}
+                               "on_arcs": sum(r.get("trajectory") == "rotation" for r in regions),
+                               "affine": sum(r.get("trajectory") == "affine" for r in regions)}
         stats.update(applied=True, span_s=round(span, 6), moving_fraction=round(moving, 5),
                      max_motion_px=max((g.get("max_motion_px", 0.0) for g in self.gaps), default=0.0),
                      S_max=max((g.get("S", 0) for g in self.gaps), default=0),

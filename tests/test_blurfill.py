@@ -158,7 +158,8 @@ def test_turning_disc_follows_arcs_1db_over_straight_lines(fast_disc):
     assert len(turned) >= len(regions) // 2
     assert any(r["rotation"]["frames_fitted"] == 3 for r in turned)  # the centre confirmed by the gap before
     assert all(9 <= abs(r["rotation"]["turn_deg"]) <= 14 for r in turned)  # 12 degrees per gap, as simulated
-    assert stats["trajectory"] == {"mode": "auto", "regions": len(regions), "on_arcs": len(turned)}
+    # A turning body is no rigid region for the affine warps (rigid.py): it turns too far a gap.
+    assert stats["trajectory"] == {"mode": "auto", "regions": len(regions), "on_arcs": len(turned), "affine": 0}
 
 
 def test_straight_motion_keeps_the_straight_path(sprite_scene):

@@ -1,0 +1,155 @@
+"""Large regions that move as one, for the blur fill: the background of a subject-tracked pan.
+
+Once the frames are registered to a subject, the whole background moves between frames, nearly
+rigidly (the pan, the shake's roll). The general renderer (``AutoBlurFill._render_region``)
+works pixel by pixel: a motion field splatted per in-between, and full-resolution coordinate
+maps, which over the whole frame costs ~15x a background-aligned burst's gap (measured, 1080p
+pan). Where one affine map explains the region's trusted moving flow, each in-between is
+instead two whole-region affine warps, A back along the motion and B on along it.
+
+A point p of A is at W(tau) p = ((1 - tau) I + tau M) p at fraction tau of the gap (M: A -> B),
+so the in-between at q reads A at W(tau)^-1 q and B at M W(tau)^-1 q: straight lines, as the
+general renderer draws them. As there, each read counts by whether the pixel it lands on
+follows the motion (visibility: where A shows the subject in front of the background, B is
+read; the reverse on the other side), and where neither does (the subject itself, other
+movers) the in-between is the plain cross-fade. A region that turns by more than
+``max_turn_deg`` a gap is left to the arcs of ``trajectory.py``.
+
+Coordinates are flow-scale region pixels unless a name says ``_full``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class RigidMotion:
+    """One affine map A -> B for a region, and which pixels of A and of B follow it."""
+
+    matrix: np.ndarray  # 3x3, flow scale, A -> B
+    matrix_full: np.ndarray  # 3x3, full-resolution image px, A -> B
+    member_a: np.ndarray  # (hs, ws) float32 in [0, 1]: A's pixel follows the map (soft)
+    member_b: np.ndarray  # (hs, ws) float32: B's pixel came by it
+    inlier_share: float  # of the trusted moving flow vectors fitted
+    turn_deg: float
+
+
+def _members(flow: np.ndarray, trust: np.ndarray, m: np.ndarray, grid: np.ndarray, tol_px: float) -> np.ndarray:
+    d = flow - (cv2.transform(grid.reshape(-1, 1, 2), m[:2]).reshape(grid.shape) - grid)
+    hard = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] < tol_px * tol_px) & (trust > 0.5)).astype(np.float32)
+    return cv2.GaussianBlur(hard, (0, 0), 1.0)  # a soft seam to the cross-fade
+
+
+def fit_rigid(fa: np.ndarray, fb: np.ndarray, trust_a: np.ndarray, trust_b: np.ndarray,
+              box: tuple[int, int, int, int], still_px: float, tol_px: float, min_share: float,
+              max_turn_deg: float, max_points: int = 4000, seed: int = 0) -> RigidMotion | None:
+    """An affine map fitted (RANSAC) to a region's trusted moving flow A -> B, or None unless it
+    explains at least ``min_share`` of those vectors within ``tol_px`` and turns less than
+    ``max_turn_deg``.
+
+    Parameters
+    ----------
+    fa, fb : (hs, ws, 2) float32 flows A -> B and B -> A of the region, at flow scale.
+    trust_a, trust_b : (hs, ws) forward-backward consistency in [0, 1].
+    box : (y0, y1, x0, x1) the region in full-resolution image px (the flow is its resized copy).
+    still_px, tol_px : flow-scale px; motion below ``still_px`` is not fitted.
+    """
+    hs, ws = fa.shape[:2]
+    step = max(1, int(math.sqrt(hs * ws / (4 * max_points))))  # a grid of candidates, then a sample
+    sub, tsub = fa[::step, ::step], trust_a[::step, ::step]
+    yy, xx = np.mgrid[0:hs:step, 0:ws:step].astype(np.float32)
+    sel = (sub[..., 0] * sub[..., 0] + sub[..., 1] * sub[..., 1] >= still_px * still_px) & (tsub > 0.5)
+    n = int(np.count_nonzero(sel))
+    if n < 30 or n < 0.25 * sel.size:  # a rigid region is mostly moving, trusted flow
+        return None
+    src = np.stack([xx[sel], yy[sel]], axis=1)
+    dst = src + sub[sel]
+    if n > max_points:
+        keep = np.random.default_rng(seed).choice(n, max_points, replace=False)
+        src, dst = src[keep], dst[keep]
+    m, inl = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=tol_px, maxIters=500,
+                                  confidence=0.99)
+    if m is None or inl is None:
+        return None
+    share = float(inl.mean())
+    turn = math.degrees(math.atan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))
+    if share < min_share or abs(turn) >= max_turn_deg:
+        return None
+    m3 = np.vstack([m, [0, 0, 1]])
+    grid = np.dstack(np.meshgrid(np.arange(ws, dtype=np.float32), np.arange(hs, dtype=np.float32)))
+    member_a = _members(fa, trust_a, m3, grid, tol_px)
+    member_b = _members(fb, trust_b, np.linalg.inv(m3), grid, tol_px)
+    # Flow scale -> image px: the region of w x h px was resized to ws x hs.
+    y0, y1, x0, x1 = box
+    sx, sy = (x1 - x0) / ws, (y1 - y0) / hs
+    t = np.array([[sx, 0, x0 + 0.5 * sx - 0.5], [0, sy, y0 + 0.5 * sy - 0.5], [0, 0, 1]])
+    return RigidMotion(m3, t @ m3 @ np.linalg.inv(t), member_a, member_b, share, turn)
+
+
+def deviation_boxes(motion: RigidMotion, reach_px: float, cell: int = 32) -> list[tuple[int, int, int, int]]:
+    """Disjoint flow-scale boxes (x0, y0, x1, y1) outside which every in-between's reads follow
+    the motion (both members 1): the pixels of A or B that do not, grown by ``reach_px`` (how far
+    the motion carries them within the gap), covered by runs of ``cell``-px cells along each row
+    of cells (a bounding box would join the edge the pan uncovers with everything else)."""
+    hs, ws = motion.member_a.shape
+    off = cv2.compare(cv2.min(motion.member_a, motion.member_b), 1.0 - 1e-6, cv2.CMP_LT)
+    r = int(math.ceil(reach_px)) + 2
+    off = cv2.dilate(off, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    ny, nx = -(-hs // cell), -(-ws // cell)
+    padded = np.zeros((ny * cell, nx * cell), np.uint8)
+    padded[:hs, :ws] = off
+    cells = padded.reshape(ny, cell, nx, cell).max(axis=(1, 3)) > 0
+    boxes: list[list[int]] = []  # [x0, y0, x1, y1] in cells
+    open_runs: dict[tuple[int, int], list[int]] = {}  # the previous row's runs, by (start, end)
+    for cy in range(ny):
+        row = np.concatenate([[False], cells[cy], [False]])
+        edges = np.flatnonzero(row[1:] != row[:-1])  # run starts and ends, alternately
+        runs = {}
+        for c0, c1 in zip(edges[::2].tolist(), edges[1::2].tolist()):
+            b = open_runs.get((c0, c1))
+            if b is not None:  # the same run as the row above: that box grows down
+                b[3] = cy + 1
+            else:
+                b = [c0, cy, c1, cy + 1]
+                boxes.append(b)
+            runs[(c0, c1)] = b
+        open_runs = runs
+    return [(x0 * cell, y0 * cell, min(ws, x1 * cell), min(hs, y1 * cell)) for x0, y0, x1, y1 in boxes]
+
+
+def inbetween_weights(motion: RigidMotion, tau: float, weight: float,
+                      box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Inside the flow-scale ``box`` (x0, y0, x1, y1), for the in-between at ``tau``: how far the
+    weights of A's and B's reads differ from the plain shares ``weight`` x (1 - tau, tau)
+    (h, w, 2), and the weights of the plain cross-fade that the reads replace (h, w, 2)."""
+    x0, y0, x1, y1 = box
+    to_box = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+    back = np.linalg.inv((1 - tau) * np.eye(3) + tau * motion.matrix) @ to_box  # in-between -> A
+    flags, size = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, (x1 - x0, y1 - y0)
+    oa = cv2.warpAffine(motion.member_a, back[:2], size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    ob = cv2.warpAffine(motion.member_b, (motion.matrix @ back)[:2], size, flags=flags,
+                        borderMode=cv2.BORDER_REPLICATE)
+    wa, wb = (1 - tau) * oa, tau * ob
+    rel = np.clip(np.maximum(oa, ob), 0, 1) * np.float32(weight)
+    den = wa + wb + 1e-6
+    dev = np.dstack([rel * wa / den - np.float32(weight * (1 - tau)), rel * wb / den - np.float32(weight * tau)])
+    plain = np.dstack([rel * (1 - tau), rel * tau])
+    return dev.astype(np.float32), plain.astype(np.float32)
+
+
+def warp_reads(a_img: np.ndarray, b_img: np.ndarray, core: tuple[int, int, int, int], matrix_full: np.ndarray,
+               tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """A read back along the motion and B on along it, over the tile ``core`` ((y0, y1, x0, x1),
+    image px), in their stored form, straight from the whole images (the motion reads from
+    outside the tile), edges replicated as the general renderer does."""
+    y0, y1, x0, x1 = core
+    to_tile = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])  # tile px -> image px
+    back = np.linalg.inv((1 - tau) * np.eye(3) + tau * matrix_full) @ to_tile
+    size, flags = (x1 - x0, y1 - y0), cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    return (cv2.warpAffine(a_img, back[:2], size, flags=flags, borderMode=cv2.BORDER_REPLICATE),
+            cv2.warpAffine(b_img, (matrix_full @ back)[:2], size, flags=flags, borderMode=cv2.BORDER_REPLICATE))
+

@@ -1,0 +1,139 @@
+"""Large regions that move as one (rigid.py): the background of a subject-tracked pan, filled by
+whole-region affine warps instead of the general per-pixel renderer."""
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from sssi_capture import rigid
+from sssi_capture.blurfill import BlurConfig, make_blur_fill
+from sssi_capture.sim.scene import Scene, SimConfig
+from sssi_capture.stacker import IncrementalStacker, StackConfig
+from sssi_capture.subject import KeepSubject
+
+from conftest import psnr
+
+HS, WS = 120, 160
+
+
+def _affine_flow(m: np.ndarray) -> np.ndarray:
+    yy, xx = np.mgrid[0:HS, 0:WS].astype(np.float32)
+    grid = np.dstack([xx, yy])
+    return (cv2.transform(grid.reshape(-1, 1, 2), m[:2]).reshape(HS, WS, 2) - grid).astype(np.float32)
+
+
+def _fit(fa, fb, **kw):
+    ones = np.ones((HS, WS), np.float32)
+    args = dict(box=(0, 2 * HS, 0, 2 * WS), still_px=0.5, tol_px=0.75, min_share=0.8, max_turn_deg=5.0)
+    args.update(kw)
+    return rigid.fit_rigid(fa, fb, ones, ones, **args)
+
+
+def _pan_matrix(turn_deg=0.5, dx=6.0, dy=1.5):
+    t = math.radians(turn_deg)
+    c = np.array([WS / 2, HS / 2])
+    m = np.eye(3)
+    m[:2, :2] = [[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]
+    m[:2, 2] = c - m[:2, :2] @ c + [dx, dy]
+    return m
+
+
+def test_fit_finds_the_affine_map_and_leaves_the_blob_that_moves_otherwise_out():
+    m = _pan_matrix()
+    fa, fb = _affine_flow(m), _affine_flow(np.linalg.inv(m))
+    fa[40:70, 60:100] = 0.0  # a subject that stays put while the background pans past
+    fb[40:70, 60:100] = 0.0
+    got = _fit(fa, fb)
+    assert got is not None and got.inlier_share > 0.9
+    assert np.abs(got.matrix - m).max() < 1e-3
+    assert got.turn_deg == pytest.approx(0.5, abs=1e-3)
+    # Members: 0 on the blob, 1 away from it (the soft seam is 1 flow px wide).
+    assert got.member_a[45:65, 65:95].max() < 1e-3 and got.member_b[45:65, 65:95].max() < 1e-3
+    assert got.member_a[:30].min() > 0.999 and got.member_a[80:].min() > 0.999
+    # Flow scale -> image px (the region was resized by 2): the same motion at twice the scale.
+    p = np.array([10.0, 20.0, 1.0])
+    q_flow = got.matrix @ (p / [2, 2, 1] - [0.25, 0.25, 0])  # image px -> flow px (pixel centres)
+    assert got.matrix_full @ p == pytest.approx(np.r_[(q_flow[:2] + 0.25) * 2, 1.0], abs=1e-6)
+
+
+def test_fit_refuses_a_turn_and_two_motions():
+    m = _pan_matrix(turn_deg=8.0)
+    assert _fit(_affine_flow(m), _affine_flow(np.linalg.inv(m))) is None  # the arcs' business
+    m1, m2 = _pan_matrix(dx=6.0), _pan_matrix(dx=-6.0)
+    fa, fb = _affine_flow(m1), _affine_flow(np.linalg.inv(m1))
+    fa[:, WS // 2:], fb[:, WS // 2:] = _affine_flow(m2)[:, WS // 2:], _affine_flow(np.linalg.inv(m2))[:, WS // 2:]
+    assert _fit(fa, fb) is None  # half one way, half the other: no one map for the region
+
+
+def test_deviation_boxes_hold_every_weight_that_is_not_the_plain_share():
+    """Outside the boxes the renderer uses the plain (1 - tau, tau) shares in one scalar pass: so
+    there the exact per-pixel weights must be those shares, at every in-between time."""
+    m = _pan_matrix(dx=9.0)
+    fa, fb = _affine_flow(m), _affine_flow(np.linalg.inv(m))
+    for y, x in ((10, 20), (50, 120), (95, 40)):  # three movers of their own
+        fa[y:y + 12, x:x + 15] = 0.0
+        fb[y:y + 12, x:x + 15] = 0.0
+    motion = _fit(fa, fb)
+    reach = float(np.abs(_affine_flow(m)).max()) + 1
+    boxes = rigid.deviation_boxes(motion, reach, cell=16)
+    inside = np.zeros((HS, WS), bool)
+    for x0, y0, x1, y1 in boxes:
+        assert not inside[y0:y1, x0:x1].any()  # disjoint: no weight is added twice
+        inside[y0:y1, x0:x1] = True
+    assert 0 < inside.mean() < 0.6
+    for tau in (0.1, 0.5, 0.9):
+        dev, _ = rigid.inbetween_weights(motion, tau, 0.01, (0, 0, WS, HS))
+        assert np.abs(dev[~inside]).max() < 1e-7  # float32 rounding of 0.01 x (1 - tau)
+        assert np.abs(dev[inside]).max() > 1e-3  # and the boxes do hold weights that differ
+        # a box's own field is the whole frame's, cut out
+        x0, y0, x1, y1 = boxes[0]
+        part, _ = rigid.inbetween_weights(motion, tau, 0.01, boxes[0])
+        assert np.abs(part - dev[y0:y1, x0:x1]).max() < 1e-6
+
+
+@pytest.fixture(scope="module")
+def pan_frames():
+    cfg = SimConfig(width=640, height=480, n_frames=8, sprite=True, pan=True, shake_px=4, seed=1)
+    scene = Scene(cfg)
+    return scene, [scene.frame(k) for k in range(cfg.n_frames)]
+
+
+def _subject_stack(frames, cfg):
+    fill = make_blur_fill("auto", cfg)
+    st = IncrementalStacker(StackConfig(align_to="subject"), observer=fill)
+    for f in frames:
+        assert st.add(f).accepted
+    plain = st.finish()
+    keep = KeepSubject(plain.image, st.subject_region())
+    img, stats = fill.finish(plain)
+    return keep.apply(img), stats
+
+
+def test_pan_background_by_affine_warps_as_good_as_the_general_renderer(pan_frames):
+    """Aligned to the subject, the whole background pans: every gap's region is rendered by the
+    affine warps, and the result against the tracking camera's truth is within 0.5 dB of the
+    general renderer's on the background (measured: 57.6 against 57.95 dB), the subject unchanged,
+    and the streak as smooth along the pan."""
+    scene, frames = pan_frames
+    truth = scene.tracking_truth()
+    fast, stats = _subject_stack(frames, BlurConfig())
+    general, stats_g = _subject_stack(frames, BlurConfig(rigid=False))
+    regions = [r for g in stats["gaps"] for r in g.get("regions", [])]
+    assert regions and all(r["trajectory"] == "affine" for r in regions)
+    assert stats["trajectory"]["affine"] == len(regions) == len(frames) - 1
+    assert not any(r["trajectory"] == "affine" for g in stats_g["gaps"] for r in g.get("regions", []))
+    x, y, w, h = scene.sprite_box()
+    yy, xx = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    r = np.hypot(xx - (x + w / 2), yy - (y + h / 2))
+    back = np.zeros(truth.shape, bool)
+    back[40:-40, 60:-60] = True
+    back &= r > scene.sprite_r + 8
+    disc = r < scene.sprite_r - 2
+    assert psnr(fast, truth, back) >= psnr(general, truth, back) - 0.5
+    assert psnr(fast, truth, disc) >= psnr(general, truth, disc) - 0.05
+
+    def along(img):
+        d = np.diff(cv2.GaussianBlur(img, (0, 0), 1.0), axis=1)
+        return float(np.mean(d[back[:, 1:] & back[:, :-1]] ** 2))
+    assert along(fast) < 1.1 * along(general) and along(fast) < 1.3 * along(truth)
