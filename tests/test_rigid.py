@@ -137,3 +137,89 @@ def test_pan_background_by_affine_warps_as_good_as_the_general_renderer(pan_fram
         d = np.diff(cv2.GaussianBlur(img, (0, 0), 1.0), axis=1)
         return float(np.mean(d[back[:, 1:] & back[:, :-1]] ** 2))
     assert along(fast) < 1.1 * along(general) and along(fast) < 1.3 * along(truth)
+
+
+def _pan_pair(H, W, ff, color, dtype):
+    """A textured frame A and B = A moved by a pan (a slight turn too), both at full resolution;
+    the map at flow scale (region = the whole frame, resized by ``ff``) and at image scale."""
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.random((H, W, 3) if color else (H, W)).astype(np.float32), (0, 0), 2.0)
+    tex = (tex - tex.min()) / np.ptp(tex)
+    unit = 1.0 if dtype == np.float32 else 65535.0
+    a_img = (tex * 0.8 * unit).astype(dtype)
+    hs, ws = H // ff, W // ff
+    t, c = math.radians(0.6), np.array([ws / 2, hs / 2])
+    m = np.eye(3)
+    m[:2, :2] = [[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]
+    m[:2, 2] = c - m[:2, :2] @ c + [5.0, 1.5]
+    sx, sy = W / ws, H / hs  # pixel centres: flow px u is image px (u + 0.5) * s - 0.5
+    to_full = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    m_full = to_full @ m @ np.linalg.inv(to_full)
+    b_img = cv2.warpAffine(a_img, np.linalg.inv(m_full)[:2], (W, H), borderMode=cv2.BORDER_REPLICATE)
+    return a_img, b_img, unit, m, m_full, hs, ws
+
+
+@pytest.mark.parametrize("H, W, color, dtype, tile", [
+    (240, 320, False, np.uint16, 1536),  # flow scale 2 exactly, one tile
+    (241, 321, False, np.uint16, 1536),  # not a multiple of the flow scale: 241 / 120 px a flow px
+    (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), tiles cutting the boxes
+])
+def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile):
+    """The correction the affine warps write is, pixel for pixel, what the general renderer's
+    formulas give for that motion: per in-between the reads weighted ``rel * wa / den`` (the weights
+    made at flow scale and upsampled bilinearly over the whole region), the cross-fade ``(1 - rel)``
+    shares, stored as the difference from the plain sum ``half * (A + B)``. A subject (a disc that
+    does not follow the map) spans several rows of weighted boxes, so boxes meet along its inside."""
+    from sssi_capture.blurfill import AutoBlurFill, _sample_region
+    from sssi_capture.frames import AlignedFrame
+
+    cfg = BlurConfig(flow_short_side=120, max_tile_px=tile)
+    ff = 2
+    a_img, b_img, unit, m, m_full, hs, ws = _pan_pair(H, W, ff, color, dtype)
+    yy, xx = np.mgrid[0:hs, 0:ws]
+    disc = (np.hypot(xx - 0.45 * ws, yy - 0.5 * hs) < 0.3 * min(hs, ws)).astype(np.float32)
+    member = cv2.GaussianBlur(1 - disc, (0, 0), 1.0)
+    motion = rigid.RigidMotion(m, m_full, member.copy(), member.copy(), 0.9, 0.6)
+    assert len(rigid.deviation_boxes(motion, 7.0)) >= 2  # boxes that meet inside the disc
+    dt, e = 0.04, 0.01
+    gap = dt - e
+    corners = np.array([[0, 0, 1], [ws, 0, 1], [0, hs, 1], [ws, hs, 1]], float).T
+    reach = float(np.sqrt(((m @ corners - corners)[:2] ** 2).sum(axis=0)).max()) * ff
+    fill = AutoBlurFill(cfg)
+    try:
+        box = (0, H, 0, W)
+        fill._render_rigid(AlignedFrame(0, 0.0, e, a_img, unit, None, 1), AlignedFrame(1, dt, e, b_img, unit, None, 1),
+                           box, motion, reach, dt, e, gap, {}, hs, ws)
+        got = fill._correction
+        _s, taus, wt = fill._inbetween_times(reach, dt, e, gap)
+    finally:
+        fill.close()
+    # The general renderer's formulas for this motion, over the whole region at once.
+    want = np.zeros(a_img.shape, np.float64)
+    cross = np.zeros((hs, ws, 2), np.float32)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+
+    def per_channel(f):
+        return (f[..., 0:1], f[..., 1:2]) if color else (f[..., 0], f[..., 1])
+    for tau in map(float, taus):
+        back = np.linalg.inv((1 - tau) * np.eye(3) + tau * m)  # in-between -> A, flow scale
+        oa = cv2.warpAffine(member, back[:2], (ws, hs), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        ob = cv2.warpAffine(member, (m @ back)[:2], (ws, hs), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        wa, wb = (1 - tau) * oa, tau * ob
+        rel = np.clip(np.maximum(oa, ob), 0, 1)
+        den = wa + wb + 1e-6
+        weights = np.dstack([wt * rel * wa / den, wt * rel * wb / den]).astype(np.float32)
+        cross[..., 0] += wt * (1 - rel) * (1 - tau)
+        cross[..., 1] += wt * (1 - rel) * tau
+        w_a, w_b = per_channel(_sample_region(weights, box, box, ff))
+        back_full = np.linalg.inv((1 - tau) * np.eye(3) + tau * m_full)
+        read_a = cv2.warpAffine(a_img, back_full[:2], (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        read_b = cv2.warpAffine(b_img, (m_full @ back_full)[:2], (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        want += (read_a * w_a + read_b * w_b) / unit
+    c_a, c_b = per_channel(_sample_region(cross, box, box, ff))
+    half = 0.5 * gap
+    want += (a_img * (c_a - half) + b_img * (c_b - half)) / unit
+    scale = float(np.abs(want).max())
+    assert scale > 1e-3
+    err = float(np.abs(got - want).max()) / scale
+    assert err < 2e-3, f"the affine render is {err:.2%} of the correction's range off the general formulas"
