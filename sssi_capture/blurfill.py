@@ -542,11 +542,16 @@ class AutoBlurFill:
         tiles = [core for core, _read in _tiles(box, cfg.max_tile_px, 0, (H, W))]
         ff = (box[1] - box[0]) / hs  # full px per flow px
         dboxes = rigid.deviation_boxes(motion, max_motion / ff)
-        replaced = [np.zeros((y1 - y0, x1 - x0, 2), np.float32) for x0, y0, x1, y1 in dboxes]
+        # Each box's fields one flow px wider than the box (within the grid): the bilinear upsampling
+        # at a box's edge then reads the neighbouring field values, as over the whole region, and
+        # boxes that meet (inside the subject) leave no seam.
+        fboxes = [(max(0, x0 - 1), max(0, y0 - 1), min(ws, x1 + 1), min(hs, y1 + 1)) for x0, y0, x1, y1 in dboxes]
+        dboxes = list(zip(dboxes, fboxes))
+        replaced = [np.zeros((y1 - y0, x1 - x0, 2), np.float32) for x0, y0, x1, y1 in fboxes]
         units = np.float32([1.0 / a.unit, 1.0 / b.unit])
         for tau in map(float, taus):
             devs = []
-            for k, db in enumerate(dboxes):
+            for k, db in enumerate(fboxes):
                 dev, plain = rigid.inbetween_weights(motion, tau, float(wt), db)
                 replaced[k] += plain
                 devs.append(dev * units)  # 1/unit of each frame, on the small field rather than per pixel
@@ -579,21 +584,24 @@ class AutoBlurFill:
     def _add_weighted(self, core, ia: np.ndarray, ib: np.ndarray, shares: tuple[float, float], box, hs: int, ws: int,
                       dboxes: list, devs: list, unit_a: float, unit_b: float) -> None:
         """correction[core] += (shares + dev) . (ia, ib) / unit: the scalar ``shares`` in one pass
-        over the tile, and the weight fields ``devs`` (flow scale) in their boxes ``dboxes``
-        (x0, y0, x1, y1, of the region's ``hs`` x ``ws`` flow grid), outside which they are 0."""
+        over the tile, and the weight fields ``devs`` (flow scale) in their boxes: ``dboxes`` holds
+        (box, field box) pairs (x0, y0, x1, y1, of the region's ``hs`` x ``ws`` flow grid), the field
+        made over the field box, outside the boxes 0."""
         c0, c1, c2, c3 = core
         out = self._correction[c0:c1, c2:c3]
         out += cv2.addWeighted(ia, shares[0] / unit_a, ib, shares[1] / unit_b, 0.0, dtype=cv2.CV_32F)
         y0, y1, x0, x1 = box
         sy, sx = (y1 - y0) / hs, (x1 - x0) / ws
-        for (bx0, by0, bx1, by1), dev in zip(dboxes, devs):
-            # the flow-scale box in image px (its field covers exactly that), inside this tile
-            fb = (y0 + by0 * sy, y0 + by1 * sy, x0 + bx0 * sx, x0 + bx1 * sx)
-            r0, r1 = max(c0, int(fb[0])), min(c1, int(math.ceil(fb[1])))
-            r2, r3 = max(c2, int(fb[2])), min(c3, int(math.ceil(fb[3])))
+        for ((bx0, by0, bx1, by1), (fx0, fy0, fx1, fy1)), dev in zip(dboxes, devs):
+            # A box's image px: those whose centre falls in its flow px (flow px u spans image px
+            # [u * s, (u + 1) * s) from the region's edge), so boxes that meet share none and leave
+            # none out, whatever the scale; inside this tile.
+            r0, r1 = max(c0, math.ceil(y0 + by0 * sy - 0.5)), min(c1, math.ceil(y0 + by1 * sy - 0.5))
+            r2, r3 = max(c2, math.ceil(x0 + bx0 * sx - 0.5)), min(c3, math.ceil(x0 + bx1 * sx - 0.5))
             if r0 >= r1 or r2 >= r3:
                 continue
-            w = _sample_region(dev, fb, (r0, r1, r2, r3), 1)
+            # the field box in image px (its field covers exactly that)
+            w = _sample_region(dev, (y0 + fy0 * sy, y0 + fy1 * sy, x0 + fx0 * sx, x0 + fx1 * sx), (r0, r1, r2, r3), 1)
             w_a, w_b = w[..., 0], w[..., 1]
             if ia.ndim == 3:
                 w_a, w_b = w_a[..., None], w_b[..., None]

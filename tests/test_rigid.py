@@ -162,7 +162,7 @@ def _pan_pair(H, W, ff, color, dtype):
 @pytest.mark.parametrize("H, W, color, dtype, tile", [
     (240, 320, False, np.uint16, 1536),  # flow scale 2 exactly, one tile
     (241, 321, False, np.uint16, 1536),  # not a multiple of the flow scale: 241 / 120 px a flow px
-    (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), tiles cutting the boxes
+    (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), tiles cutting the boxes (in parallel)
 ])
 def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
@@ -222,4 +222,4 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
     scale = float(np.abs(want).max())
     assert scale > 1e-3
     err = float(np.abs(got - want).max()) / scale
-    assert err < 2e-3, f"the affine render is {err:.2%} of the correction's range off the general formulas"
+    assert err < 1e-4, f"the affine render is {err:.2%} of the correction's range off the general formulas"
