@@ -336,26 +336,35 @@ def test_given_box_picks_the_mover_in_it_not_the_largest_one():
     assert x <= rx and y <= ry and rx + rw <= x + w and ry + rh <= y + h and rw * rh < w * h
 
 
-def test_given_box_outline_not_taken_from_a_rejected_frame():
-    """The first frame after the reference is a stray one (another scene: the camera bumped, a
-    frame of something else): it is rejected, and the subject's outline is looked for again on the
-    next frame, which gives the same narrowed box as the burst without the stray frame."""
+@pytest.mark.parametrize("stray", ["another scene", "the subject covered"])
+def test_given_box_outline_not_taken_from_a_rejected_frame(stray):
+    """The first frame after the reference is a stray one: a frame of another scene (its background
+    does not register), or the subject covered by a patch (the background registers, the patch is
+    found moving in the box, and the frame is then rejected). It is rejected, and the subject's
+    outline is looked for again on the next frame, which gives the same narrowed box as the burst
+    without the stray frame."""
     import dataclasses
 
     cfg = SimConfig(width=640, height=480, n_frames=6, sprite=True, pan=False, shake_px=4, seed=5)
     scene = Scene(cfg)
     x, y, w, h = scene.sprite_box()
     pad = w / 4
-    spec = "subject:" + ",".join(str(round(v)) for v in (x - pad, y - pad, w + 2 * pad, h + 2 * pad))
+    bx, by, bw, bh = (round(v) for v in (x - pad, y - pad, w + 2 * pad, h + 2 * pad))
+    spec = f"subject:{bx},{by},{bw},{bh}"
     frames = [scene.frame(k) for k in range(cfg.n_frames)]
     clean = IncrementalStacker(StackConfig(align_to=spec))
     assert all(clean.add(f).accepted for f in frames)
-    stray = Scene(SimConfig(width=640, height=480, n_frames=4, sprite=True, pan=False, shake_px=4, seed=11)).frame(3)
+    if stray == "another scene":
+        bad = Scene(SimConfig(width=640, height=480, n_frames=4, sprite=False, pan=False, shake_px=4, seed=11)).frame(3)
+    else:
+        px = frames[1].pixels.copy()
+        px[by - 10:by + bh + 10, bx - 10:bx + bw + 10] = np.median(px)
+        bad = dataclasses.replace(frames[1], pixels=px)
     st = IncrementalStacker(StackConfig(align_to=spec))
-    burst = [frames[0], stray] + frames[1:]
+    burst = [frames[0], bad] + frames[1:]
     reps = [st.add(dataclasses.replace(f, seq=k)) for k, f in enumerate(burst)]
     assert [r.accepted for r in reps] == [True, False] + [True] * (len(frames) - 1)
     info = st._subject.info
     assert info["outline_found_on_seq"] == 2  # the first accepted frame after the reference
     assert info["registered_px"] == clean._subject.info["registered_px"]
-    assert st._subject.aligner.roi_px == tuple(info["registered_px"])
+    assert st._subject.aligner.roi_px == tuple(info["registered_px"]) and "outline" not in info
