@@ -40,6 +40,9 @@ MIN_BOX_SMALL_PX = 8
 #: retrying, at half the registration's iterations (156 -> 78 per frame crossing); a 480x320 pan,
 #: where a seed went astray (0.50), still recovers.
 SUBJECT_RETRY_BELOW = 0.95
+#: A given box's outline is looked for on the first frames after the reference until one is
+#: accepted with it, or the answer is that nothing in the box moves; at most this many frames.
+OUTLINE_TRIES = 3
 
 
 def find_moving_region(ref_small: np.ndarray, aligned_small: np.ndarray,
@@ -170,8 +173,11 @@ class SubjectTracker:
         self._crop: tuple[int, int, int, int] | None = None
         self._sum = self._sq = None
         self._n = 0
-        # A given box looks for the subject's outline in it once, on the first frame after the reference.
+        # A given box looks for the subject's outline in it on the first frame after the reference
+        # (again on the next, up to OUTLINE_TRIES, when that frame is rejected or its background
+        # does not register).
         self._outline_pending = box_px is not None
+        self._outline_tries = 0
         if box_px is not None:
             self._use_box(self._check_box(box_px))
 
@@ -225,8 +231,34 @@ class SubjectTracker:
             if seed is None:
                 return bg
         elif self._outline_pending:
-            self._outline_pending = False
-            seed = self._outline_in_box(small, background, rep.seq, warp_small, seed)
+            return self._align_first_outline(small, background, seed, rep, warp_small)
+        return self._track(small, seed, rep)
+
+    def _align_first_outline(self, small: np.ndarray, background: Aligner, seed: np.ndarray | None,
+                             rep: FrameReport, warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> AlignResult:
+        """A given box's frame that looks for the outline. The outline is kept only if this frame
+        registers to it: found on a frame that is then rejected (a stray frame, the subject
+        occluded), it is dropped, the frame is registered on the whole box as before, and the next
+        frame looks again; so does one whose background did not register."""
+        self._outline_tries += 1
+        whole = (self.aligner, dict(self.info))
+        narrowed = self._outline_in_box(small, background, rep.seq, warp_small, seed)
+        retry = self.info.get("outline", "").startswith("not looked for")
+        if self.aligner is not whole[0]:
+            try:
+                res = self._track(small, narrowed, rep)
+                self._outline_pending = False
+                return res
+            except AlignmentError as e:
+                self.aligner, self.info = whole[0], whole[1]
+                self.info["outline"] = (f"the outline found on frame {rep.seq} was dropped: the frame was rejected "
+                                        f"({e.reason}); the whole box registers")
+                retry = True
+        self._outline_pending = retry and self._outline_tries < OUTLINE_TRIES
+        return self._track(small, seed, rep)
+
+    def _track(self, small: np.ndarray, seed: np.ndarray | None, rep: FrameReport) -> AlignResult:
+        """Register ``small`` on the subject's box from ``seed``; ``subject_lost`` when poor."""
         res = self.aligner.align(small, seed)
         inside, bbox = self._box_in_frame(res.matrix)
         rep.subject = {"box_px": bbox, "inside": round(inside, 3), "correlation": round(res.correlation, 4)}
@@ -308,6 +340,10 @@ class SubjectTracker:
         except AlignmentError as e:  # the background did not register: the box as given
             self.info["outline"] = f"not looked for: the background did not register ({e.reason})"
             return seed
+        if bg.correlation < self.min_correlation:  # nor does a poor match tell what moves against it
+            self.info["outline"] = (f"not looked for: the background did not register (match {bg.correlation:.3f} "
+                                    f"below min_correlation {self.min_correlation})")
+            return seed
         found = self._moving_region(small, bg, warp_small, near_box=box)
         if found is None:
             self.info["outline"] = "nothing in the box moves against the background: the whole box registers"
@@ -321,7 +357,10 @@ class SubjectTracker:
             self.info["outline"] = "the moving part of the box is too small to register alone: the whole box registers"
             return seed
         self.info["outline_found_on_seq"] = seq
+        self.info.pop("outline", None)  # an earlier frame's "not looked for"
+        sums = self._sum, self._sq, self._n
         self._use_box(self.box_px, registered=(x0, y0, x1, y1))
+        self._sum, self._sq, self._n = sums  # the same box, so the same neighbourhood: its frames stand
         return self._subject_seed(bg, found)
 
     @staticmethod
