@@ -368,3 +368,34 @@ def test_given_box_outline_not_taken_from_a_rejected_frame(stray):
     assert info["outline_found_on_seq"] == 2  # the first accepted frame after the reference
     assert info["registered_px"] == clean._subject.info["registered_px"]
     assert st._subject.aligner.roi_px == tuple(info["registered_px"]) and "outline" not in info
+
+
+@pytest.mark.parametrize("error", ["cv2", "linalg"])
+def test_given_box_background_registration_error_falls_back_to_the_whole_box(error):
+    """The background registration that looks for a given box's outline fails with an OpenCV or
+    LAPACK error on the second frame: that frame is still registered on the whole box (as it was
+    before the outline was looked for, when no background registration ran), and the outline is
+    looked for on the next frame."""
+    import cv2 as _cv2
+
+    cfg = SimConfig(width=640, height=480, n_frames=5, sprite=True, pan=False, shake_px=4, seed=5)
+    scene = Scene(cfg)
+    x, y, w, h = scene.sprite_box()
+    pad = w / 4
+    spec = "subject:" + ",".join(str(round(v)) for v in (x - pad, y - pad, w + 2 * pad, h + 2 * pad))
+    st = IncrementalStacker(StackConfig(align_to=spec))
+    assert st.add(scene.frame(0)).accepted
+    background = st._aligner
+    real, calls = background.align, []
+
+    def failing_once(small, seed):
+        calls.append(seed)
+        if len(calls) == 1:
+            raise _cv2.error("injected") if error == "cv2" else np.linalg.LinAlgError("Singular matrix")
+        return real(small, seed)
+    background.align = failing_once
+    reps = [st.add(scene.frame(k)) for k in range(1, cfg.n_frames)]
+    assert all(r.accepted for r in reps), [r.detail for r in reps]
+    info = st._subject.info
+    assert len(calls) == 2 and info["outline_found_on_seq"] == 2
+    assert st._subject.aligner.roi_px == tuple(info["registered_px"])
