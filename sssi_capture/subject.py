@@ -249,10 +249,11 @@ class SubjectTracker:
                 res = self._track(small, narrowed, rep)
                 self._outline_pending = False
                 return res
-            except AlignmentError as e:
+            except (AlignmentError, cv2.error, np.linalg.LinAlgError) as e:
                 self.aligner, self.info = whole[0], whole[1]
+                why = e.reason if isinstance(e, AlignmentError) else "divergence"
                 self.info["outline"] = (f"the outline found on frame {rep.seq} was dropped: the frame was rejected "
-                                        f"({e.reason}); the whole box registers")
+                                        f"({why}); the whole box registers")
                 retry = True
         self._outline_pending = retry and self._outline_tries < OUTLINE_TRIES
         return self._track(small, seed, rep)
@@ -337,8 +338,10 @@ class SubjectTracker:
         box[int(math.ceil(y / f)):int((y + h) // f), int(math.ceil(x / f)):int((x + w) // f)] = True
         try:
             bg = background.align(small, None)
-        except AlignmentError as e:  # the background did not register: the box as given
-            self.info["outline"] = f"not looked for: the background did not register ({e.reason})"
+        except (AlignmentError, cv2.error, np.linalg.LinAlgError) as e:  # the background did not register:
+            # the box as given (this registration is only for the outline; the frame needs it not)
+            why = e.reason if isinstance(e, AlignmentError) else f"{type(e).__name__}: {str(e).strip()[-80:]}"
+            self.info["outline"] = f"not looked for: the background did not register ({why})"
             return seed
         if bg.correlation < self.min_correlation:  # nor does a poor match tell what moves against it
             self.info["outline"] = (f"not looked for: the background did not register (match {bg.correlation:.3f} "
