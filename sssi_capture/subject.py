@@ -8,7 +8,8 @@ small grey copies) marks what moves, and the pixels of the largest moving region
 motion explains better than the background's are the subject. From then on the registration uses
 only the points inside the subject's box in the reference (``Aligner(roi_px=...)``). A given box is
 narrowed the same way on that first frame: the moving region that covers most of it is the
-subject, and the box inside its outline (within the given one) registers. Each frame's
+subject, and the box inside its outline (within the given one) registers (kept only if that frame
+registers to it; else the next frame looks again, up to ``OUTLINE_TRIES``). Each frame's
 search starts from the previous frames' estimate (constant velocity), so the box is tracked
 through the burst. A frame whose match in the box is poor, or whose box has left the frame, is
 rejected as ``subject_lost``. The blur fill then sees the background as the moving content and
