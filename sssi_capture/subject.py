@@ -242,14 +242,13 @@ class SubjectTracker:
         occluded), it is dropped, the frame is registered on the whole box as before, and the next
         frame looks again; so does one whose background did not register."""
         self._outline_tries += 1
+        self._outline_pending = False  # an unexpected error below ends the lookup (the frame is refused once)
         whole = (self.aligner, dict(self.info))
         narrowed = self._outline_in_box(small, background, rep.seq, warp_small, seed)
         retry = self.info.get("outline", "").startswith("not looked for")
         if self.aligner is not whole[0]:
             try:
-                res = self._track(small, narrowed, rep)
-                self._outline_pending = False
-                return res
+                return self._track(small, narrowed, rep)
             except (AlignmentError, cv2.error, np.linalg.LinAlgError) as e:
                 self.aligner, self.info = whole[0], whole[1]
                 why = e.reason if isinstance(e, AlignmentError) else "divergence"
