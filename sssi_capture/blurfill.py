@@ -570,7 +570,7 @@ class AutoBlurFill:
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
-                "tiles": len(tiles), "fallback_fraction": round(1.0 - float(motion.member_a.mean()), 4),
+                "tiles": len(tiles), "off_map_fraction": round(1.0 - float(motion.member_a.mean()), 4),
                 "trajectory": "affine", "affine": {"inlier_share": round(motion.inlier_share, 3),
                                                    "turn_deg": round(motion.turn_deg, 3),
                                                    "weighted_boxes": len(dboxes)}}

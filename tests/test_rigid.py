@@ -113,14 +113,14 @@ def _subject_stack(frames, cfg):
 def test_pan_background_by_affine_warps_as_good_as_the_general_renderer(pan_frames):
     """Aligned to the subject, the whole background pans: every gap's region is rendered by the
     affine warps, and the result against the tracking camera's truth is within 0.5 dB of the
-    general renderer's on the background (measured: 57.6 against 57.95 dB), the subject unchanged,
+    general renderer's on the background (measured: 54.6 against 54.7 dB), the subject unchanged,
     and the streak as smooth along the pan."""
     scene, frames = pan_frames
     truth = scene.tracking_truth()
     fast, stats = _subject_stack(frames, BlurConfig())
     general, stats_g = _subject_stack(frames, BlurConfig(rigid=False))
     regions = [r for g in stats["gaps"] for r in g.get("regions", [])]
-    assert regions and all(r["trajectory"] == "affine" for r in regions)
+    assert regions and all(r["trajectory"] == "affine" and 0 <= r["off_map_fraction"] < 0.5 for r in regions)
     assert stats["trajectory"]["affine"] == len(regions) == len(frames) - 1
     assert not any(r["trajectory"] == "affine" for g in stats_g["gaps"] for r in g.get("regions", []))
     x, y, w, h = scene.sprite_box()
