@@ -228,6 +228,10 @@ class SubjectTracker:
             return background.align(small, seed)
         if self.aligner is None:
             bg = background.align(small, seed)
+            if bg.correlation < self.min_correlation:
+                # A stray frame (another scene, the view blocked): its "motion" is everything, so
+                # nothing is detected from it; the stacker refuses it, and the next frame looks.
+                return bg
             seed = self._detect(small, bg, rep.seq, warp_small)
             if seed is None:
                 return bg

@@ -399,3 +399,23 @@ def test_given_box_background_registration_error_falls_back_to_the_whole_box(err
     info = st._subject.info
     assert len(calls) == 2 and info["outline_found_on_seq"] == 2
     assert st._subject.aligner.roi_px == tuple(info["registered_px"])
+
+
+def test_found_subject_not_detected_on_a_stray_frame():
+    """``subject`` (found): the first frame after the reference is of another scene. Its background
+    registration is no match, so nothing is detected from it (its "motion" would be everything): it
+    is rejected, and the subject is found on the next frame, the same as without the stray frame."""
+    import dataclasses
+
+    cfg = SimConfig(width=640, height=480, n_frames=6, sprite=True, pan=True, shake_px=4, seed=1)
+    scene = Scene(cfg)
+    frames = [scene.frame(k) for k in range(cfg.n_frames)]
+    clean = IncrementalStacker(StackConfig(align_to="subject"))
+    assert all(clean.add(f).accepted for f in frames)
+    bad = Scene(SimConfig(width=640, height=480, n_frames=4, sprite=False, pan=False, shake_px=4, seed=11)).frame(3)
+    st = IncrementalStacker(StackConfig(align_to="subject"))
+    reps = [st.add(dataclasses.replace(f, seq=k)) for k, f in enumerate([frames[0], bad] + frames[1:])]
+    assert [r.accepted for r in reps] == [True, False] + [True] * (len(frames) - 1)
+    info = st._subject.info
+    assert info["detected_on_seq"] == 2 and "fallback" not in info
+    assert info["box_px"] == clean._subject.info["box_px"]
