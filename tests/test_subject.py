@@ -47,6 +47,17 @@ def _stack(pan, tmp_path, name, *flags):
     return tifffile.imread(out), json.loads((tmp_path / f"{name}.json").read_text())
 
 
+def _corners(box):
+    """A box's (x, y, w, h) corners, 3x4 homogeneous."""
+    x, y, w, h = box
+    return np.array([[x, y, 1], [x + w, y, 1], [x, y + h, 1], [x + w, y + h, 1]], float).T
+
+
+def _corner_rms(matrix, truth_xy, corners):
+    """RMS distance (px) between where ``matrix`` puts the corners and where they truly went."""
+    return float(np.sqrt(np.mean(np.sum((project(np.array(matrix), corners) - truth_xy) ** 2, axis=0))))
+
+
 def _along_pan_energy(img, mask):
     """Mean squared difference between neighbours along the pan (x), after a slight blur (sigma 1 px,
     which takes most of the noise and keeps the copies): separate copies of the background, one per
@@ -94,12 +105,12 @@ def test_given_box_tracks_the_subject(pan):
     box = scene.sprite_box()
     st = IncrementalStacker(StackConfig(align_to="subject:" + ",".join(f"{v:.0f}" for v in box)))
     x, y, w, h = (round(v) for v in box)
-    corners = np.array([[x, y, 1], [x + w, y, 1], [x, y + h, 1], [x + w, y + h, 1]], float).T
+    corners = _corners((x, y, w, h))
     for k in range(PAN.n_frames):
         rep = st.add(scene.frame(k))
         assert rep.accepted, rep.detail
         truth = project(scene.subject_transform(k), corners)
-        assert np.sqrt(np.mean(np.sum((project(np.array(rep.matrix), corners) - truth) ** 2, axis=0))) < 0.5
+        assert _corner_rms(rep.matrix, truth, corners) < 0.5
         assert rep.subject["box_px"][:2] == pytest.approx(truth.min(axis=1), abs=1.0)
         if k:
             assert np.hypot(*(project(scene.true_transform(k), corners) - truth).mean(axis=1)) > 10 * k
@@ -125,12 +136,11 @@ def test_given_box_on_a_crossing_registers_inside_the_subjects_outline():
     box = (round(x - pad), round(y - pad), round(w + 2 * pad), round(h + 2 * pad))
     st = IncrementalStacker(StackConfig(align_to="subject:" + ",".join(str(v) for v in box)))
     bx, by, bw, bh = box
-    corners = np.array([[bx, by, 1], [bx + bw, by, 1], [bx, by + bh, 1], [bx + bw, by + bh, 1]], float).T
+    corners = _corners(box)
     for k in range(cfg.n_frames):
         rep = st.add(scene.frame(k))
         assert rep.accepted, rep.detail
-        truth = project(scene.subject_transform(k), corners)
-        assert np.sqrt(np.mean(np.sum((project(np.array(rep.matrix), corners) - truth) ** 2, axis=0))) < 0.5
+        assert _corner_rms(rep.matrix, project(scene.subject_transform(k), corners), corners) < 0.5
     subj = st.finish().registration["subject"]
     assert subj["source"] == "given" and subj["box_px"] == list(box) and subj["outline_found_on_seq"] == 1
     rx, ry, rw, rh = subj["registered_px"]
