@@ -204,6 +204,9 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         # The frame reports and their plot.
         wait_js(d, "document.querySelectorAll('#reports tbody tr').length >= 5", what="frame reports")
         assert "accepted" in d.find_element("css selector", "#reports tbody tr td:nth-child(3)").text
+        # No star field: no star-quality columns.
+        assert d.execute_script("return Array.from(document.querySelectorAll('#reports .star'))"
+                                ".every(el => getComputedStyle(el).display === 'none')")
         # Then the result, with its links; the TIFF comes down through the page's own session.
         href = wait_js(d, "(document.querySelector('#result[data-name=\"from_page\"] a[data-file=\"tiff\"]') || {}).href",
                        timeout_s=60, what="the result's TIFF link")
@@ -246,6 +249,37 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         shot = tmp_path / "live_view.png"
         assert d.save_screenshot(str(shot))
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+
+
+def test_the_page_runs_a_live_session_until_stopped_and_shows_star_quality(tmp_path, browsers):
+    """"until stopped (live)" starts an exposure with no length; on a star field the frame table
+    shows each frame's stars and FWHM; Stop (not Abort) ends it, and the result is complete."""
+    fake = {"sim": {"width": 320, "height": 240, "stars": "bright", "bit_depth": 16, "exposure_s": 0.05,
+                    "interval_s": 0.1, "star_drift_px_s": (5.0, 2.0)}, "realtime": True}
+    with web_daemon(tmp_path, {"fake": fake}) as web:
+        d = browsers()
+        open_page(d, web)
+        assert d.find_element("id", "stop").get_property("disabled")  # nothing to stop yet
+        fill(d, "length-unit", "until_stopped")
+        assert d.find_element("id", "length").get_property("disabled")
+        fill(d, "blur_fill", "off")
+        fill(d, "name", "night_from_page")
+        click(d, "start")
+        wait_js(d, "sssiView.state === 'exposing' && sssiView.frames.length >= 6 && "
+                   "!document.getElementById('stop').disabled", what="a live session running, Stop offered")
+        cells = wait_js(d, "document.getElementById('reports').classList.contains('stars') && "
+                           "Array.from(document.querySelectorAll('#reports tbody tr')[0].querySelectorAll('td.star'))"
+                           ".map(td => [td.textContent, getComputedStyle(td).display])", what="star quality")
+        assert int(cells[0][0]) > 20 and float(cells[1][0]) > 2 and all(disp != "none" for _, disp in cells)
+        assert web.c.call("status")["state"] == "exposing"  # no frame count, no time: still going
+        click(d, "stop")
+        wait_js(d, "document.querySelector('#result[data-name=\"night_from_page\"]')", timeout_s=60,
+                what="the live session's result")
+        res, _ = web.c.result("night_from_page")
+        assert res["partial"] is False and res["stop_reason"] == "complete"
+        assert res["summary"]["frames_accepted"] >= 6
+        assert "partial" not in d.find_element("id", "result-title").text
+        wait_js(d, "sssiView.state === 'idle' && document.getElementById('stop').disabled", what="idle, Stop off")
 
 
 def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
@@ -395,6 +429,13 @@ def test_the_token_is_needed_everywhere_and_commands_only_come_from_the_page(tmp
         assert status == 400 and "shutter: unknown field" in err["error"]["message"]
         status, err = web.api("POST", "/api/expose", {"n_frames": 3, "total_s": 1.0})
         assert status == 400 and "exactly one of n_frames or total_s" in err["error"]["message"]
+        # Stop, like Abort, is a command: the same gate, and an empty object only.
+        assert web.api("POST", "/api/stop", {}, cookie=False)[0] == 401
+        assert web.api("POST", "/api/stop", {}, origin="http://evil.example")[0] == 403
+        status, err = web.api("POST", "/api/stop", {"now": True})
+        assert status == 400 and "now: unknown field" in err["error"]["message"]
+        status, ok = web.api("POST", "/api/stop", {})
+        assert status == 200 and ok["result"] == {"ending": False, "state": "idle"}
         st = web.c.call("status")
         assert st["state"] == "idle" and st["last_result"] is None and not (web.out / "refused.tiff").exists()
 

@@ -33,7 +33,8 @@ from starlette.websockets import WebSocket
 from ...capture import ExposureRequest
 from ..protocol import SetConfigArgs
 from .hub import Browser, DaemonCallError, Hub
-from .models import AbortBody, ApiError, ApiErrorBody, ApiOk, PageRequest, ResultFiles, ResultItem, ResultsList, WebConfig
+from .models import (AbortBody, ApiError, ApiErrorBody, ApiOk, PageRequest, ResultFiles, ResultItem, ResultsList,
+                     StopBody, WebConfig)
 
 log = logging.getLogger("sssi.web")
 
@@ -202,6 +203,10 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         await body(request, AbortBody)
         return await command("abort")
 
+    async def stop(request: Request) -> Response:
+        await body(request, StopBody)
+        return await command("stop")
+
     async def results(request: Request) -> Response:
         items = await run_in_threadpool(list_results, out_dir)
         return JSONResponse(ResultsList(output_dir=str(out_dir), results=items).model_dump())
@@ -263,6 +268,7 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         Route("/api/config", set_config, methods=["POST"]),
         Route("/api/expose", expose, methods=["POST"]),
         Route("/api/abort", abort, methods=["POST"]),
+        Route("/api/stop", stop, methods=["POST"]),
         Route("/api/results", results, methods=["GET"]),
         Route("/files/{name:path}", files, methods=["GET", "HEAD"]),
         WebSocketRoute("/ws", ws_endpoint),

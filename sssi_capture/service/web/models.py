@@ -74,6 +74,10 @@ class AbortBody(Strict):
     """``POST /api/abort`` takes an empty JSON object."""
 
 
+class StopBody(Strict):
+    """``POST /api/stop`` takes an empty JSON object (a live session's end: the result is complete)."""
+
+
 class PageRequest(Strict):
     """The only message a page may send on its WebSocket (it needs none; anything else closes it)."""
 
@@ -147,6 +151,10 @@ class PageFrame(Strict):
     rotation_deg: float | None = None
     correlation: float | None = None
     dropped: int | None = None
+    # A star field's quality (see FrameReport): None elsewhere.
+    stars: int | None = None
+    fwhm_px: float | None = None
+    star_matches: int | None = None
 
 
 class PageProgress(Strict):

@@ -153,6 +153,7 @@
     const busy = view.state !== "idle";
     setAttr($("start"), "disabled", busy);
     setAttr($("abort"), "disabled", !busy || view.state === "writing");
+    setAttr($("stop"), "disabled", view.state !== "exposing");
     const p = view.progress;
     setText("frames", p ? (p.expected ? `${p.frames} / ${p.expected}` : `${p.frames}`) : "–");
     setText("accepted", p ? `${p.accepted}` : "–");
@@ -182,6 +183,8 @@
     const body = $("reports").tBodies[0];
     const fr = view.frames;
     if (rebuild || tabled === null) { body.replaceChildren(); tabled = null; }
+    const stars = fr.some((f) => f.stars !== undefined && f.stars !== null);
+    if ($("reports").classList.contains("stars") !== stars) $("reports").classList.toggle("stars", stars);
     const lastSeq = tabled === null ? -Infinity : tabled;
     const fresh = [];
     for (let i = fr.length - 1; i >= 0 && fresh.length < TABLE_ROWS && fr[i].seq > lastSeq; i--) fresh.push(fr[i]);
@@ -192,11 +195,13 @@
       const tr = document.createElement("tr");
       const cells = [f.seq, f.t_start_s === null ? "–" : fmt(f.t_start_s - t0, 3),
         f.accepted ? "accepted" : `rejected: ${f.reason}${f.detail ? " (" + f.detail + ")" : ""}`,
-        fmt(f.shift_px, 2), fmt(f.rotation_deg, 3), fmt(f.correlation, 3)];
+        fmt(f.shift_px, 2), fmt(f.rotation_deg, 3), fmt(f.correlation, 3),
+        f.stars === undefined || f.stars === null ? "–" : `${f.stars}`, fmt(f.fwhm_px, 2)];
       cells.forEach((c, i) => {
         const td = document.createElement("td");
         td.textContent = c;
         if (i === 2) td.className = f.accepted ? "ok" : "bad";
+        if (i >= 6) td.className = "star";
         tr.appendChild(td);
       });
       return tr;
@@ -344,12 +349,27 @@
     ev.preventDefault();
     const unit = $("length-unit").value, n = Number($("length").value);
     const body = {blur_fill: $("blur_fill").value};
-    body[unit] = unit === "n_frames" ? Math.round(n) : n;
+    if (unit === "until_stopped") body.until_stopped = true;  // a live session: no length, Stop ends it
+    else body[unit] = unit === "n_frames" ? Math.round(n) : n;
     for (const k of ["exposure_s", "interval_s"]) if ($(k).value !== "") body[k] = Number($(k).value);
     if ($("name").value.trim()) body.name = $("name").value.trim();
     try {
       const j = await api("/api/expose", body);
       message(`started ${j.result.name}`, "info");
+    } catch (e) { message(e.message); }
+  });
+
+  // A live session needs no length.
+  $("length-unit").addEventListener("change", () => {
+    const live = $("length-unit").value === "until_stopped";
+    $("length").disabled = live;
+    $("length").required = !live;
+  });
+
+  $("stop").addEventListener("click", async () => {
+    try {
+      const j = await api("/api/stop", {});
+      message(j.result.ending ? "stopping: what is stacked is the complete result" : "nothing to stop", "info");
     } catch (e) { message(e.message); }
   });
 
