@@ -238,6 +238,9 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         wait_js(d, "sssiView.state === 'exposing' && sssiView.exposure.name === 'aborted_from_page' "
                    "&& sssiView.frames.length >= 3 && !document.getElementById('abort').disabled",
                 what="the second exposure running, Abort offered")
+        # Stop is a live session's end ("the complete result"): a fixed length stopped early is short
+        # of what was asked (n_frames: partial), so it is not offered here; Abort says what it does.
+        assert d.find_element("id", "stop").get_property("disabled")
         click(d, "abort")
         wait_js(d, "document.querySelector('#result[data-name=\"aborted_from_page\"]')", timeout_s=60,
                 what="the aborted exposure's result")
@@ -280,6 +283,9 @@ def test_the_page_runs_a_live_session_until_stopped_and_shows_star_quality(tmp_p
         assert res["summary"]["frames_accepted"] >= 6
         assert "partial" not in d.find_element("id", "result-title").text
         wait_js(d, "sssiView.state === 'idle' && document.getElementById('stop').disabled", what="idle, Stop off")
+        # Back to a length: the field is offered, and needed, again.
+        fill(d, "length-unit", "n_frames")
+        assert d.execute_script("const l = document.getElementById('length'); return !l.disabled && l.required")
 
 
 def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
