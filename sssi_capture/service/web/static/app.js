@@ -153,7 +153,10 @@
     const busy = view.state !== "idle";
     setAttr($("start"), "disabled", busy);
     setAttr($("abort"), "disabled", !busy || view.state === "writing");
-    setAttr($("stop"), "disabled", view.state !== "exposing");
+    // Stop ends a live session (no length: what is stacked is the complete result); a fixed length
+    // stopped early is short of what was asked (n_frames: partial), which Abort says plainly.
+    const live = !!view.exposure && view.exposure.n_frames == null && view.exposure.total_s == null;
+    setAttr($("stop"), "disabled", view.state !== "exposing" || !live);
     const p = view.progress;
     setText("frames", p ? (p.expected ? `${p.frames} / ${p.expected}` : `${p.frames}`) : "–");
     setText("accepted", p ? `${p.accepted}` : "–");
