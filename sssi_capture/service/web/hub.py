@@ -328,7 +328,7 @@ class Hub:
             fr = PageFrame(seq=d["seq"], t_start_s=t_start, accepted=d["accepted"], reason=d.get("reason"),
                            detail=d.get("detail"), shift_px=d.get("shift_px"), shift_xy_px=d.get("shift_xy_px"),
                            rotation_deg=d.get("rotation_deg"), correlation=d.get("correlation"), dropped=dropped,
-                           stars=d.get("stars"), fwhm_px=d.get("fwhm_px"), star_matches=d.get("star_matches"))
+                           stars=d.get("stars"), fwhm_px=d.get("fwhm_px"))
             self.frames.append(fr)
             self.frames_total += 1
             self._broadcast(fr)

@@ -154,7 +154,6 @@ class PageFrame(Strict):
     # A star field's quality (see FrameReport): None elsewhere.
     stars: int | None = None
     fwhm_px: float | None = None
-    star_matches: int | None = None
 
 
 class PageProgress(Strict):

@@ -185,14 +185,17 @@
   function table(rebuild) {
     const body = $("reports").tBodies[0];
     const fr = view.frames;
-    if (rebuild || tabled === null) { body.replaceChildren(); tabled = null; }
-    const stars = fr.some((f) => f.stars !== undefined && f.stars !== null);
-    if ($("reports").classList.contains("stars") !== stars) $("reports").classList.toggle("stars", stars);
+    if (rebuild || tabled === null) {
+      body.replaceChildren(); tabled = null;
+      // star-quality columns: for a star field, known from its frames
+      $("reports").classList.toggle("stars", fr.some((f) => f.stars !== undefined && f.stars !== null));
+    }
     const lastSeq = tabled === null ? -Infinity : tabled;
     const fresh = [];
     for (let i = fr.length - 1; i >= 0 && fresh.length < TABLE_ROWS && fr[i].seq > lastSeq; i--) fresh.push(fr[i]);
     if (!fresh.length) return;
     tabled = fresh[0].seq;
+    if (fresh.some((f) => f.stars !== undefined && f.stars !== null)) $("reports").classList.add("stars");
     const t0 = fr.length && fr[0].t_start_s !== null ? fr[0].t_start_s : 0;
     body.prepend(...fresh.map((f) => {
       const tr = document.createElement("tr");
