@@ -207,6 +207,7 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         # No star field: no star-quality columns.
         assert d.execute_script("return Array.from(document.querySelectorAll('#reports .star'))"
                                 ".every(el => getComputedStyle(el).display === 'none')")
+        assert not d.execute_script("return document.getElementById('bar').classList.contains('live')")
         # Then the result, with its links; the TIFF comes down through the page's own session.
         href = wait_js(d, "(document.querySelector('#result[data-name=\"from_page\"] a[data-file=\"tiff\"]') || {}).href",
                        timeout_s=60, what="the result's TIFF link")
@@ -274,6 +275,10 @@ def test_the_page_runs_a_live_session_until_stopped_and_shows_star_quality(tmp_p
                            "Array.from(document.querySelectorAll('#reports tbody tr')[0].querySelectorAll('td.star'))"
                            ".map(td => [td.textContent, getComputedStyle(td).display])", what="star quality")
         assert int(cells[0][0]) > 20 and float(cells[1][0]) > 2 and all(disp != "none" for _, disp in cells)
+        # No end to count down to: the bar runs full and striped, the ETA says live.
+        assert d.execute_script("const b = document.getElementById('bar'); "
+                                "return b.classList.contains('live') && b.style.width === '100%'")
+        assert d.find_element("id", "eta").text == "live"
         assert web.c.call("status")["state"] == "exposing"  # no frame count, no time: still going
         click(d, "stop")
         wait_js(d, "document.querySelector('#result[data-name=\"night_from_page\"]')", timeout_s=60,

@@ -161,9 +161,12 @@
     setText("frames", p ? (p.expected ? `${p.frames} / ${p.expected}` : `${p.frames}`) : "–");
     setText("accepted", p ? `${p.accepted}` : "–");
     setText("integrated", p ? `${fmt(p.integrated_s, 3)} s` : "–");
-    setText("eta", p && p.eta_s !== null && busy ? `${fmt(p.eta_s, 1)} s` : "–");
-    const width = p && p.expected ? `${Math.min(100, Math.floor(100 * p.frames / p.expected))}%` : (busy ? "0%" : "100%");
+    setText("eta", live && busy ? "live" : (p && p.eta_s !== null && busy ? `${fmt(p.eta_s, 1)} s` : "–"));
+    // A live session has no end to measure against: the bar runs full, striped, while it lasts.
+    const width = p && p.expected ? `${Math.min(100, Math.floor(100 * p.frames / p.expected))}%` :
+      (busy && !live ? "0%" : "100%");
     if ($("bar").style.width !== width) $("bar").style.width = width;
+    if ($("bar").classList.contains("live") !== (live && busy)) $("bar").classList.toggle("live", live && busy);
     lastPlot = performance.now();
     const first = view.frames.length ? view.frames[0] : null;
     table(first !== tableFirst);
