@@ -393,18 +393,15 @@ class AutoBlurFill:
         tol2 = (cfg.fb_tolerance_px / ff) ** 2
         ca = np.exp(-_sq(fa + back_at_a) / tol2).astype(np.float32)
         cb = np.exp(-_sq(fb + back_at_b) / tol2).astype(np.float32)
-        mag_a = np.hypot(fa[..., 0], fa[..., 1])
-        mag_b = np.hypot(fb[..., 0], fb[..., 1])
-        max_motion = float(max(mag_a.max(), mag_b.max())) * ff
         if cfg.rigid and h * w >= cfg.rigid_min_fraction * H * W:
             motion = rigid.fit_rigid(fa, fb, ca, cb, box, cfg.background_px / ff, math.sqrt(tol2),
                                      cfg.rigid_min_share, cfg.min_turn_deg)
             if motion is not None:
-                # The motion is the map's: its largest displacement over the region (the flow's
-                # largest is an outlier's as often as not).
-                corners = np.array([[0, 0, 1], [ws, 0, 1], [0, hs, 1], [ws, hs, 1]], float).T
-                reach = float(np.sqrt(_sq((motion.matrix @ corners - corners)[:2].T[:, None, :])).max())
-                return self._render_rigid(a, b, box, motion, reach * ff, dt, e, gap_time, info, hs, ws)
+                reach = rigid.largest_displacement(motion, hs, ws) * ff
+                return self._render_rigid(a, b, box, motion, reach, dt, e, gap_time, info, hs, ws)
+        mag_a = np.hypot(fa[..., 0], fa[..., 1])
+        mag_b = np.hypot(fb[..., 0], fb[..., 1])
+        max_motion = float(max(mag_a.max(), mag_b.max())) * ff
         turn = None
         if cfg.trajectory == "auto":
             turn = self._fit_turn(sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2)
@@ -473,11 +470,8 @@ class AutoBlurFill:
                 cross[..., 0] += wt * k * (1 - rel) * (1 - tau)
                 cross[..., 1] += wt * k * (1 - rel) * tau
                 fallback += float(np.mean(k * (rel < 0.5) > 0.5))
-            if len(tiles) > 1:  # tiles write disjoint parts of the correction: safe in parallel
-                list(self._pool.map(lambda t: self._render_tile(a, b, box, t[0][0], t[0][1], t[1], ff, fields, tau),
-                                    zip(tiles, grids)))
-            else:
-                self._render_tile(a, b, box, tiles[0][0], tiles[0][1], grids[0], ff, fields, tau)
+            self._each_tile(lambda t: self._render_tile(a, b, box, t[0][0], t[0][1], t[1], ff, fields, tau),
+                            list(zip(tiles, grids)))
         half = np.float32(0.5 * gap_time)
         for core, _read in tiles:
             c0, c1, c2, c3 = core
@@ -500,6 +494,14 @@ class AutoBlurFill:
                                "turn_deg": round(math.degrees(rot.angle_rad), 3), "frames_fitted": rot.frames,
                                "inlier_share": round(rot.inlier_share, 3), "rms_px": round(rot.rms_px * ff, 3)}
         return out
+
+    def _each_tile(self, render, tiles: list) -> None:
+        """``render(tile)`` for each tile: on the pool when there are several (tiles write disjoint
+        parts of the correction, so they are safe in parallel)."""
+        if len(tiles) > 1:
+            list(self._pool.map(render, tiles))
+        else:
+            render(tiles[0])
 
     def _flow_grey(self, fr: AlignedFrame, box, size: tuple[int, int]) -> np.ndarray:
         """The region's grey copy at flow resolution. A frame is B of one gap and A of the next, and a
@@ -556,11 +558,8 @@ class AutoBlurFill:
                 replaced[k] += plain
                 devs.append(dev * units)  # 1/unit of each frame, on the small field rather than per pixel
             shares = (float(wt) * (1 - tau), float(wt) * tau)
-            jobs = [(a, b, box, hs, ws, motion.matrix_full, tau, core, shares, dboxes, devs) for core in tiles]
-            if len(tiles) > 1:  # tiles write disjoint parts of the correction: safe in parallel
-                list(self._pool.map(lambda job: self._rigid_tile(*job), jobs))
-            else:
-                self._rigid_tile(*jobs[0])
+            self._each_tile(lambda core: self._rigid_tile(a, b, box, hs, ws, motion.matrix_full, tau, core, shares,
+                                                          dboxes, devs), tiles)
         half = 0.5 * gap_time  # what the plain sum holds for the gap, per frame: the reads replace it
         devs = [(np.float32(half) - r) * units for r in replaced]
         for c0, c1, c2, c3 in tiles:

@@ -121,18 +121,31 @@ def deviation_boxes(motion: RigidMotion, reach_px: float, cell: int = 32) -> lis
     return [(x0 * cell, y0 * cell, min(ws, x1 * cell), min(hs, y1 * cell)) for x0, y0, x1, y1 in boxes]
 
 
+def _read_maps(matrix: np.ndarray, tau: float, x0: float, y0: float) -> tuple[np.ndarray, np.ndarray]:
+    """The 2x3 maps (for ``WARP_INVERSE_MAP``) from an in-between's pixels, counted from (x0, y0),
+    to where they are read in A (W(tau)^-1 q) and in B (M W(tau)^-1 q)."""
+    back = np.linalg.inv((1 - tau) * np.eye(3) + tau * matrix) @ np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+    return back[:2], (matrix @ back)[:2]
+
+
+def largest_displacement(motion: RigidMotion, hs: int, ws: int) -> float:
+    """How far the map moves the region's corners, flow-scale px: the motion of a gap (the flow's
+    own largest vector is an outlier's as often as not)."""
+    corners = np.array([[0, 0, 1], [ws, 0, 1], [0, hs, 1], [ws, hs, 1]], float).T
+    d = (motion.matrix @ corners - corners)[:2]
+    return float(np.sqrt((d * d).sum(axis=0)).max())
+
+
 def inbetween_weights(motion: RigidMotion, tau: float, weight: float,
                       box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Inside the flow-scale ``box`` (x0, y0, x1, y1), for the in-between at ``tau``: how far the
     weights of A's and B's reads differ from the plain shares ``weight`` x (1 - tau, tau)
     (h, w, 2), and the weights of the plain cross-fade that the reads replace (h, w, 2)."""
     x0, y0, x1, y1 = box
-    to_box = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
-    back = np.linalg.inv((1 - tau) * np.eye(3) + tau * motion.matrix) @ to_box  # in-between -> A
+    to_a, to_b = _read_maps(motion.matrix, tau, x0, y0)
     flags, size = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, (x1 - x0, y1 - y0)
-    oa = cv2.warpAffine(motion.member_a, back[:2], size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
-    ob = cv2.warpAffine(motion.member_b, (motion.matrix @ back)[:2], size, flags=flags,
-                        borderMode=cv2.BORDER_REPLICATE)
+    oa = cv2.warpAffine(motion.member_a, to_a, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    ob = cv2.warpAffine(motion.member_b, to_b, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
     wa, wb = (1 - tau) * oa, tau * ob
     rel = np.clip(np.maximum(oa, ob), 0, 1) * np.float32(weight)
     den = wa + wb + 1e-6
@@ -147,9 +160,8 @@ def warp_reads(a_img: np.ndarray, b_img: np.ndarray, core: tuple[int, int, int, 
     image px), in their stored form, straight from the whole images (the motion reads from
     outside the tile), edges replicated as the general renderer does."""
     y0, y1, x0, x1 = core
-    to_tile = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])  # tile px -> image px
-    back = np.linalg.inv((1 - tau) * np.eye(3) + tau * matrix_full) @ to_tile
+    to_a, to_b = _read_maps(matrix_full, tau, x0, y0)
     size, flags = (x1 - x0, y1 - y0), cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    return (cv2.warpAffine(a_img, back[:2], size, flags=flags, borderMode=cv2.BORDER_REPLICATE),
-            cv2.warpAffine(b_img, (matrix_full @ back)[:2], size, flags=flags, borderMode=cv2.BORDER_REPLICATE))
+    return (cv2.warpAffine(a_img, to_a, size, flags=flags, borderMode=cv2.BORDER_REPLICATE),
+            cv2.warpAffine(b_img, to_b, size, flags=flags, borderMode=cv2.BORDER_REPLICATE))
 
