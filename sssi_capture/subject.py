@@ -193,8 +193,7 @@ class SubjectTracker:
                              f"{MIN_BOX_SMALL_PX * self.factor} px a side")
         return box
 
-    def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None,
-                 registered: tuple[int, int, int, int] | None = None) -> None:
+    def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> None:
         """Track ``box`` (reference px); a found subject's ``mask`` (working scale) picks the points."""
         self.box_px = box
         f = self.factor
@@ -207,13 +206,17 @@ class SubjectTracker:
         ref = self.ref_small[y0:y1, x0:x1].astype(np.float32)
         self._sum, self._sq, self._n = ref.copy(), ref * ref, 1
         self.info["box_px"] = [round(v, 1) for v in box]
-        if mask is not None or registered is not None:
-            # A found subject registers on the box inside its outline (working px), with no background in it.
-            x0, y0, x1, y1 = registered if registered is not None else _inner_box(mask)
-            self.info["registered_px"] = [x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f]
-            self.aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
+        if mask is not None:  # a found subject registers on the box inside its outline: no background in it
+            self._register_on(_inner_box(mask))
         else:
             self.aligner = self._make(roi_px=box)
+
+    def _register_on(self, small_box: tuple[int, int, int, int]) -> None:
+        """Registration on the working-scale box (x0, y0, x1, y1) only; the neighbourhood stays."""
+        f = self.factor
+        x0, y0, x1, y1 = small_box
+        self.info["registered_px"] = [x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f]
+        self.aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
 
     def align(self, small: np.ndarray, background: Aligner, seed: np.ndarray | None, rep: FrameReport,
               warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> AlignResult:
@@ -248,8 +251,7 @@ class SubjectTracker:
         self._outline_tries += 1
         self._outline_pending = False  # an unexpected error below ends the lookup (the frame is refused once)
         whole = (self.aligner, dict(self.info))
-        narrowed = self._outline_in_box(small, background, rep.seq, warp_small, seed)
-        retry = self.info.get("outline", "").startswith("not looked for")
+        narrowed, retry = self._outline_in_box(small, background, rep.seq, warp_small, seed)
         if self.aligner is not whole[0]:
             try:
                 return self._track(small, narrowed, rep)
@@ -326,7 +328,7 @@ class SubjectTracker:
 
     def _outline_in_box(self, small: np.ndarray, background: Aligner, seq: int,
                         warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                        seed: np.ndarray | None) -> np.ndarray | None:
+                        seed: np.ndarray | None) -> tuple[np.ndarray | None, bool]:
         """A given box, on the first frame after the reference: what in it moves against the background
         is the subject, and only the box inside its outline registers from then on, as for a found
         subject. The box's corners are mostly background, which a robust fit must weigh down again
@@ -335,40 +337,41 @@ class SubjectTracker:
         error 0.43 -> 0.34 px (and one burst the whole box lost), panning 38 -> 32.5 and 0.26 ->
         0.17 px; 960x540 crossing 74 -> 71 and 0.28 -> 0.18 px, panning 30 -> 29 and 0.14 -> 0.12 px.
         If nothing in the box moves against the background (a still subject, a piece of the
-        background) or too little of it, the whole box stays, with the seed given."""
+        background) or too little of it, the whole box stays, with the seed given.
+
+        Returns the seed and whether a later frame should look again (this one's background did
+        not register, so it could not tell)."""
         f = self.factor
         x, y, w, h = self.box_px
+        bx0, by0, bx1, by1 = int(math.ceil(x / f)), int(math.ceil(y / f)), int((x + w) // f), int((y + h) // f)
         box = np.zeros(self.ref_small.shape, bool)
-        box[int(math.ceil(y / f)):int((y + h) // f), int(math.ceil(x / f)):int((x + w) // f)] = True
+        box[by0:by1, bx0:bx1] = True
         try:
             bg = background.align(small, None)
         except (AlignmentError, cv2.error, np.linalg.LinAlgError) as e:  # the background did not register:
             # the box as given (this registration is only for the outline; the frame needs it not)
             why = e.reason if isinstance(e, AlignmentError) else f"{type(e).__name__}: {str(e).strip()[-80:]}"
             self.info["outline"] = f"not looked for: the background did not register ({why})"
-            return seed
+            return seed, True
         if bg.correlation < self.min_correlation:  # nor does a poor match tell what moves against it
             self.info["outline"] = (f"not looked for: the background did not register (match {bg.correlation:.3f} "
                                     f"below min_correlation {self.min_correlation})")
-            return seed
+            return seed, True
         found = self._moving_region(small, bg, warp_small, near_box=box)
         if found is None:
             self.info["outline"] = "nothing in the box moves against the background: the whole box registers"
-            return seed
+            return seed, False
         # The outline's inner box, kept inside the given box: a larger moving thing (the person whose
         # face was boxed) is not what was asked for.
         x0, y0, x1, y1 = _inner_box(found["mask"])
-        ys, xs = np.nonzero(box)
-        x0, y0, x1, y1 = max(x0, int(xs.min())), max(y0, int(ys.min())), min(x1, int(xs.max()) + 1), min(y1, int(ys.max()) + 1)
+        x0, y0, x1, y1 = max(x0, bx0), max(y0, by0), min(x1, bx1), min(y1, by1)
         if min(x1 - x0, y1 - y0) < MIN_BOX_SMALL_PX:
             self.info["outline"] = "the moving part of the box is too small to register alone: the whole box registers"
-            return seed
+            return seed, False
         self.info["outline_found_on_seq"] = seq
         self.info.pop("outline", None)  # an earlier frame's "not looked for"
-        sums = self._sum, self._sq, self._n
-        self._use_box(self.box_px, registered=(x0, y0, x1, y1))
-        self._sum, self._sq, self._n = sums  # the same box, so the same neighbourhood: its frames stand
-        return self._subject_seed(bg, found)
+        self._register_on((x0, y0, x1, y1))  # the same box, so the same neighbourhood: its frames stand
+        return self._subject_seed(bg, found), False
 
     @staticmethod
     def _subject_seed(bg: AlignResult, found: dict) -> np.ndarray:
