@@ -352,6 +352,35 @@ def test_interrupt_ends_the_back_off_of_a_busy_camera(vcam_dir, scene):
     assert th.frames == []
 
 
+def test_a_trigger_interrupted_while_it_runs_still_counts_as_a_capture(vcam_dir, scene):
+    """interrupt() arriving while the trigger call itself is under way (a slow USB round trip): the
+    shutter fired, so the capture counts against the session's limit; only a back-off ended by the
+    interrupt triggers nothing."""
+    cam, _ = open_cam(vcam_dir, [vcam.jpeg_bytes(scene[1][0].pixels)])
+
+    class Slow:  # the real camera, except that an interrupt comes in during its trigger
+        def __init__(self, real):
+            self._real = real
+
+        def __getattr__(self, name):
+            return getattr(self._real, name)
+
+        def trigger_capture(self, *a):
+            out = self._real.trigger_capture(*a)
+            cam.interrupt()
+            return out
+
+    real = cam.camera
+    cam.camera = Slow(real)
+    try:
+        before = cam._captures_since_init
+        cam._trigger(0)
+        assert cam.interrupted and cam._captures_since_init == before + 1
+    finally:
+        cam.camera = real
+        cam.close()
+
+
 def test_an_interrupt_before_the_first_frame_fires_no_shutter(vcam_dir, scene):
     """interrupt() between frames() and the first frame (an abort that came first): the burst ends
     without setting anything or triggering the camera."""

@@ -58,6 +58,7 @@ _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
 _DISCONNECT = {getattr(gp, n) for n in ("GP_ERROR_IO", "GP_ERROR_IO_USB_FIND", "GP_ERROR_MODEL_NOT_FOUND",
                                         "GP_ERROR_IO_READ", "GP_ERROR_IO_WRITE", "GP_ERROR_TIMEOUT") if hasattr(gp, n)}
 _BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
+_INTERRUPTED = object()  # _retry's answer when interrupt() ended its back-off (a call may return None)
 _CLAIM = getattr(gp, "GP_ERROR_IO_USB_CLAIM", -53)
 _NO_MEMORY = getattr(gp, "GP_ERROR_NO_MEMORY", -3)
 
@@ -263,8 +264,9 @@ class GPhotoCamera(DriverBase):
 
     def _retry(self, fn, action: str, *args, interruptible: bool = False):
         """``fn(*args)``, again after a back-off while the camera says it is busy. ``interruptible``:
-        :meth:`interrupt` ends the back-off and the call returns None (what starts a capture; restoring
-        settings and deleting downloaded files must finish even when the burst is ending)."""
+        :meth:`interrupt` ends the back-off and the call returns ``_INTERRUPTED``, never having
+        succeeded (what starts a capture; restoring settings and deleting downloaded files must
+        finish even when the burst is ending)."""
         delay = 0.02
         for attempt in range(self.busy_retries + 1):
             try:
@@ -274,7 +276,7 @@ class GPhotoCamera(DriverBase):
                     # "I/O in progress": the camera is still writing
                     if interruptible:
                         if not self._sleep(delay):
-                            return None
+                            return _INTERRUPTED
                     else:
                         time.sleep(delay)
                     delay = min(delay * 2, 0.5)
@@ -477,8 +479,9 @@ class GPhotoCamera(DriverBase):
         if self.before_trigger:
             self.before_trigger(k)
         t = time.monotonic()
-        self._retry(self.camera.trigger_capture, "trigger a capture", interruptible=True)  # no frame: the wait sees the interrupt
-        if not self.interrupted:  # a back-off ended by interrupt() triggered nothing
+        # A back-off ended by interrupt() triggered nothing (the wait for the picture then sees the
+        # interrupt); a trigger that went through counts, even if interrupt() came during the call.
+        if self._retry(self.camera.trigger_capture, "trigger a capture", interruptible=True) is not _INTERRUPTED:
             self._captures_since_init += count
         return t
 
