@@ -490,9 +490,8 @@ def _matte_fit(y: np.ndarray, g: np.ndarray, v: float, max_width: float, centre_
     def over_ramp(p):
         return p[:, i_hi] - p[:, i_lo]
 
-    tail = slice(-1, None)
-    fit = (p0[:, tail] - p0[:, i_hi]) + (over_ramp(p1) - r_lo * over_ramp(p0)) / bl
-    sig = (q0[:, tail] - q0[:, i_hi]) + (over_ramp(q2) - 2 * r_lo * over_ramp(q1)
+    fit = (p0[:, -1:] - p0[:, i_hi]) + (over_ramp(p1) - r_lo * over_ramp(p0)) / bl  # -1: the whole row
+    sig = (q0[:, -1:] - q0[:, i_hi]) + (over_ramp(q2) - 2 * r_lo * over_ramp(q1)
                                          + r_lo * r_lo * over_ramp(q0)) / (bl * bl)
     ss = tot - 2.0 * fit + sig  # rows x K; sig: the model's own energy (a flat background says nothing)
     mean_ss = ss / cnt

@@ -178,7 +178,7 @@ class ReplayCamera(DriverBase):
         if self._times is not None and not self._fps:  # the rate the times say: the median frame period
             gaps = sorted(b - a for a, b in zip(self._times, self._times[1:]) if b > a)
             self._meta_fps = 1.0 / gaps[len(gaps) // 2] if gaps else None
-        exps = [m.exposure_s for m in self.file_meta if not m.unreadable]
+        exps = [m.exposure_s for m in ok]  # the same files whatever their order
         if self._exposure_s:
             exp_src = "flags"
         elif isinstance(self.meta.get("exposures_s"), list) and len(self.meta["exposures_s"]) == len(self.files):
