@@ -122,6 +122,30 @@ def _sample_region(field: np.ndarray, box, core, ff: int) -> np.ndarray:
     raise ValueError("at most 4 channels")
 
 
+def _per_channel(field: np.ndarray, channels: int) -> np.ndarray:
+    """A one-channel weight field as the image's channels (0: a mono image), for OpenCV's
+    per-element products, which want both operands alike."""
+    return field if not channels else cv2.merge([field] * channels)
+
+
+def _field_rows(field: np.ndarray, box, r0: int, r1: int) -> np.ndarray:
+    """A region's flow-scale field at the full-resolution pixels of its rows [r0, r1) (its whole
+    width), bilinear with pixel centres as ``_sample_region`` takes them: one resize for the whole
+    region, else the rows interpolated first and then one resize along them."""
+    y0, y1, x0, x1 = box
+    size = (x1 - x0, r1 - r0)
+    if (r0, r1) == (y0, y1):
+        return cv2.resize(field, size, interpolation=cv2.INTER_LINEAR)
+    hs = field.shape[0]
+    pos = np.clip((np.arange(r0, r1) - y0 + 0.5) * (hs / (y1 - y0)) - 0.5, 0, hs - 1)
+    i0 = pos.astype(np.intp)
+    i1 = np.minimum(i0 + 1, hs - 1)
+    frac = (pos - i0).astype(np.float32).reshape(-1, *([1] * (field.ndim - 1)))
+    lo = field[i0]
+    # the same number of rows: cv2.resize then interpolates along each row only
+    return cv2.resize(lo + (field[i1] - lo) * frac, size, interpolation=cv2.INTER_LINEAR)
+
+
 def _sq(d: np.ndarray) -> np.ndarray:
     """Squared length of a 2-vector field (faster than summing over the last axis)."""
     return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
@@ -531,82 +555,66 @@ class AutoBlurFill:
     def _render_rigid(self, a: AlignedFrame, b: AlignedFrame, box, motion: rigid.RigidMotion, max_motion: float,
                       dt: float, e: float, gap_time: float, info: dict, hs: int, ws: int) -> dict[str, Any]:
         """A large region that moves as one: each in-between by two affine warps (see rigid.py),
-        in tiles (bounded memory, and both cores), written into the correction image as the
-        general renderer writes it: the reads, minus the plain cross-fade they replace. Where
-        every read follows the motion, their weights are the plain (1 - tau, tau) shares, one
-        scalar pass; only the boxes around what does not follow (the subject, other movers, the
-        edge the pan uncovers) are weighted pixel by pixel."""
+        written into the correction image as the general renderer writes it: the reads, minus
+        the plain cross-fade they replace. Each in-between's weights are the plain (1 - tau, tau)
+        shares except in the boxes around what does not follow the motion (the subject, other
+        movers, the edge the pan uncovers): they are worked out only there, at flow scale, into a
+        region-wide field of the shares, which is upsampled once and applied with the read in one
+        multiply-add pass (measured, 1080p pan: 101 -> 40 ms a gap, against weighting each box
+        at full resolution). Bands of the region's full width, each no larger than a tile, bound
+        the memory and share the cores."""
         cfg = self.cfg
-        H, W = a.image.shape[:2]
         s, taus, wt = self._inbetween_times(max_motion, dt, e, gap_time)
         if self._correction is None:
             self._correction = np.zeros(a.image.shape, np.float32)
-        tiles = [core for core, _read in _tiles(box, cfg.max_tile_px, 0, (H, W))]
-        ff = (box[1] - box[0]) / hs  # full px per flow px
-        dboxes = rigid.deviation_boxes(motion, max_motion / ff)
-        # Each box's fields one flow px wider than the box (within the grid): the bilinear upsampling
-        # at a box's edge then reads the neighbouring field values, as over the whole region, and
-        # boxes that meet (inside the subject) leave no seam.
-        fboxes = [(max(0, x0 - 1), max(0, y0 - 1), min(ws, x1 + 1), min(hs, y1 + 1)) for x0, y0, x1, y1 in dboxes]
-        dboxes = list(zip(dboxes, fboxes))
-        replaced = [np.zeros((y1 - y0, x1 - x0, 2), np.float32) for x0, y0, x1, y1 in fboxes]
-        units = np.float32([1.0 / a.unit, 1.0 / b.unit])
-        for tau in map(float, taus):
-            devs = []
-            for k, db in enumerate(fboxes):
-                dev, plain = rigid.inbetween_weights(motion, tau, float(wt), db)
-                replaced[k] += plain
-                devs.append(dev * units)  # 1/unit of each frame, on the small field rather than per pixel
-            shares = (float(wt) * (1 - tau), float(wt) * tau)
-            self._each_tile(lambda core: self._rigid_tile(a, b, box, hs, ws, motion.matrix_full, tau, core, shares,
-                                                          dboxes, devs), tiles)
-        half = 0.5 * gap_time  # what the plain sum holds for the gap, per frame: the reads replace it
-        devs = [(np.float32(half) - r) * units for r in replaced]
-        for c0, c1, c2, c3 in tiles:
-            self._add_weighted((c0, c1, c2, c3), a.image[c0:c1, c2:c3], b.image[c0:c1, c2:c3], (-half, -half),
-                               box, hs, ws, dboxes, devs, a.unit, b.unit)
         y0, y1, x0, x1 = box
+        dboxes = rigid.deviation_boxes(motion, max_motion * hs / (y1 - y0))
+        rows = max(1, cfg.max_tile_px * cfg.max_tile_px // (x1 - x0))
+        bands = [(r, min(y1, r + rows)) for r in range(y0, y1, rows)]
+        channels = a.image.shape[2] if a.image.ndim == 3 else 0
+        unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
+        wt = float(wt)
+        rel_sums = [np.zeros((by1 - by0, bx1 - bx0, 2), np.float32) for bx0, by0, bx1, by1 in dboxes]
+        for tau in map(float, taus):
+            fields = [np.full((hs, ws), wt * (1 - tau), np.float32), np.full((hs, ws), wt * tau, np.float32)]
+            for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
+                fields[0][by0:by1, bx0:bx1], fields[1][by0:by1, bx0:bx1], rel = \
+                    rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
+                r[..., 0] += rel * np.float32(wt * (1 - tau))  # the cross-fade weights the reads replace
+                r[..., 1] += rel * np.float32(wt * tau)
+            fields = [_per_channel(f * np.float32(u), channels) for f, u in zip(fields, (unit_a, unit_b))]
+            self._each_tile(lambda band: self._rigid_band(a, b, box, band, fields, motion.matrix_full, tau), bands)
+        # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
+        # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
+        half = np.float32(0.5 * gap_time)
+        fields = [np.full((hs, ws), -half, np.float32), np.full((hs, ws), -half, np.float32)]
+        for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
+            fields[0][by0:by1, bx0:bx1] = -r[..., 0]
+            fields[1][by0:by1, bx0:bx1] = -r[..., 1]
+        fields = [_per_channel(f * np.float32(u), channels) for f, u in zip(fields, (unit_a, unit_b))]
+        self._each_tile(lambda band: self._rigid_band(a, b, box, band, fields), bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
-                "tiles": len(tiles), "off_map_fraction": round(1.0 - float(motion.member_a.mean()), 4),
+                "tiles": len(bands), "off_map_fraction": round(1.0 - float(motion.member_a.mean()), 4),
                 "trajectory": "affine", "affine": {"inlier_share": round(motion.inlier_share, 3),
                                                    "turn_deg": round(motion.turn_deg, 3),
                                                    "weighted_boxes": len(dboxes)}}
 
-    def _rigid_tile(self, a: AlignedFrame, b: AlignedFrame, box, hs: int, ws: int, matrix_full: np.ndarray,
-                    tau: float, core, shares: tuple[float, float], dboxes: list, devs: list) -> None:
-        """One affine in-between's reads inside one tile, weighted, added to the correction."""
-        sa, sb = rigid.warp_reads(a.image, b.image, core, matrix_full, tau)
-        self._add_weighted(core, sa, sb, shares, box, hs, ws, dboxes, devs, a.unit, b.unit)
-
-    def _add_weighted(self, core, ia: np.ndarray, ib: np.ndarray, shares: tuple[float, float], box, hs: int, ws: int,
-                      dboxes: list, devs: list, unit_a: float, unit_b: float) -> None:
-        """correction[core] += (shares + dev) . (ia, ib) / unit: the scalar ``shares`` in one pass
-        over the tile, and the weight fields ``devs`` (flow scale) in their boxes: ``dboxes`` holds
-        (box, field box) pairs (x0, y0, x1, y1, of the region's ``hs`` x ``ws`` flow grid), the field
-        made over the field box, outside the boxes 0."""
-        c0, c1, c2, c3 = core
-        out = self._correction[c0:c1, c2:c3]
-        out += cv2.addWeighted(ia, shares[0] / unit_a, ib, shares[1] / unit_b, 0.0, dtype=cv2.CV_32F)
+    def _rigid_band(self, a: AlignedFrame, b: AlignedFrame, box, band: tuple[int, int], fields: list[np.ndarray],
+                    matrix_full: np.ndarray | None = None, tau: float = 0.0) -> None:
+        """correction += field_a . read_a + field_b . read_b over rows ``band`` of the region: the
+        reads of the in-between at ``tau`` (the frames themselves without ``matrix_full``), the
+        region's flow-scale weight fields upsampled to the band's pixels."""
+        r0, r1 = band
         y0, y1, x0, x1 = box
-        sy, sx = (y1 - y0) / hs, (x1 - x0) / ws
-        for ((bx0, by0, bx1, by1), (fx0, fy0, fx1, fy1)), dev in zip(dboxes, devs):
-            # A box's image px: those whose centre falls in its flow px (flow px u spans image px
-            # [u * s, (u + 1) * s) from the region's edge), so boxes that meet share none and leave
-            # none out, whatever the scale; inside this tile.
-            r0, r1 = max(c0, math.ceil(y0 + by0 * sy - 0.5)), min(c1, math.ceil(y0 + by1 * sy - 0.5))
-            r2, r3 = max(c2, math.ceil(x0 + bx0 * sx - 0.5)), min(c3, math.ceil(x0 + bx1 * sx - 0.5))
-            if r0 >= r1 or r2 >= r3:
-                continue
-            # the field box in image px (its field covers exactly that)
-            w = _sample_region(dev, (y0 + fy0 * sy, y0 + fy1 * sy, x0 + fx0 * sx, x0 + fx1 * sx), (r0, r1, r2, r3), 1)
-            w_a, w_b = w[..., 0], w[..., 1]
-            if ia.ndim == 3:
-                w_a, w_b = w_a[..., None], w_b[..., None]
-            sub = out[r0 - c0:r1 - c0, r2 - c2:r3 - c2]
-            sub += ia[r0 - c0:r1 - c0, r2 - c2:r3 - c2] * w_a
-            sub += ib[r0 - c0:r1 - c0, r2 - c2:r3 - c2] * w_b
+        if matrix_full is None:
+            reads = (a.image[r0:r1, x0:x1], b.image[r0:r1, x0:x1])
+        else:
+            reads = rigid.warp_reads(a.image, b.image, (r0, r1, x0, x1), matrix_full, tau)
+        out = self._correction[r0:r1, x0:x1]
+        for read, field in zip(reads, fields):
+            cv2.accumulateProduct(read.astype(np.float32, copy=False), _field_rows(field, box, r0, r1), out)
 
     def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):
         """A rotation fitted to the region's flow, with the masks of the pixels that follow it, or

@@ -137,21 +137,22 @@ def largest_displacement(motion: RigidMotion, hs: int, ws: int) -> float:
 
 
 def inbetween_weights(motion: RigidMotion, tau: float, weight: float,
-                      box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Inside the flow-scale ``box`` (x0, y0, x1, y1), for the in-between at ``tau``: how far the
-    weights of A's and B's reads differ from the plain shares ``weight`` x (1 - tau, tau)
-    (h, w, 2), and the weights of the plain cross-fade that the reads replace (h, w, 2)."""
+                      box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inside the flow-scale ``box`` (x0, y0, x1, y1), for the in-between at ``tau`` weighing
+    ``weight``: the weights of A's and B's reads, (h, w) each, and the share ``rel`` of the
+    in-between that the reads make (the plain cross-fade makes the rest). Where both frames'
+    pixels follow the motion the weights are the plain shares ``weight`` x (1 - tau, tau)."""
     x0, y0, x1, y1 = box
     to_a, to_b = _read_maps(motion.matrix, tau, x0, y0)
     flags, size = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, (x1 - x0, y1 - y0)
     oa = cv2.warpAffine(motion.member_a, to_a, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
     ob = cv2.warpAffine(motion.member_b, to_b, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
-    wa, wb = (1 - tau) * oa, tau * ob
-    rel = np.clip(np.maximum(oa, ob), 0, 1) * np.float32(weight)
-    den = wa + wb + 1e-6
-    dev = np.dstack([rel * wa / den - np.float32(weight * (1 - tau)), rel * wb / den - np.float32(weight * tau)])
-    plain = np.dstack([rel * (1 - tau), rel * tau])
-    return dev.astype(np.float32), plain.astype(np.float32)
+    rel = np.minimum(np.maximum(oa, ob), np.float32(1.0))  # members are in [0, 1]
+    oa *= np.float32(1 - tau)  # in place: the reads' visibility-weighted shares
+    ob *= np.float32(tau)
+    k = rel * np.float32(weight)
+    k /= oa + ob + np.float32(1e-6)
+    return oa * k, ob * k, rel
 
 
 def warp_reads(a_img: np.ndarray, b_img: np.ndarray, core: tuple[int, int, int, int], matrix_full: np.ndarray,

@@ -83,13 +83,14 @@ def test_deviation_boxes_hold_every_weight_that_is_not_the_plain_share():
         inside[y0:y1, x0:x1] = True
     assert 0 < inside.mean() < 0.6
     for tau in (0.1, 0.5, 0.9):
-        dev, _ = rigid.inbetween_weights(motion, tau, 0.01, (0, 0, WS, HS))
+        w_a, w_b, _ = rigid.inbetween_weights(motion, tau, 0.01, (0, 0, WS, HS))
+        dev = np.dstack([w_a - 0.01 * (1 - tau), w_b - 0.01 * tau])
         assert np.abs(dev[~inside]).max() < 1e-7  # float32 rounding of 0.01 x (1 - tau)
         assert np.abs(dev[inside]).max() > 1e-3  # and the boxes do hold weights that differ
         # a box's own field is the whole frame's, cut out
         x0, y0, x1, y1 = boxes[0]
-        part, _ = rigid.inbetween_weights(motion, tau, 0.01, boxes[0])
-        assert np.abs(part - dev[y0:y1, x0:x1]).max() < 1e-6
+        part = rigid.inbetween_weights(motion, tau, 0.01, boxes[0])[:2]
+        assert np.abs(np.dstack(part) - np.dstack([w_a, w_b])[y0:y1, x0:x1]).max() < 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -139,6 +140,21 @@ def test_pan_background_by_affine_warps_as_good_as_the_general_renderer(pan_fram
     assert along(fast) < 1.1 * along(general) and along(fast) < 1.3 * along(truth)
 
 
+def _bilinear_up(field, H, W):
+    """A flow-scale field at every image pixel: exact bilinear weights, pixel centres matched (flow px
+    u is image px (u + 0.5) * s - 0.5), edges held."""
+    hs, ws = field.shape[:2]
+    py = np.clip((np.arange(H) + 0.5) * hs / H - 0.5, 0, hs - 1)
+    px = np.clip((np.arange(W) + 0.5) * ws / W - 0.5, 0, ws - 1)
+    y0, x0 = np.floor(py).astype(int), np.floor(px).astype(int)
+    y1, x1 = np.minimum(y0 + 1, hs - 1), np.minimum(x0 + 1, ws - 1)
+    fy, fx = (py - y0)[:, None, None], (px - x0)[None, :, None]
+    f = field.astype(np.float64)
+    top = f[y0][:, x0] * (1 - fx) + f[y0][:, x1] * fx
+    bottom = f[y1][:, x0] * (1 - fx) + f[y1][:, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
 def _pan_pair(H, W, ff, color, dtype):
     """A textured frame A and B = A moved by a pan (a slight turn too), both at full resolution;
     the map at flow scale (region = the whole frame, resized by ``ff``) and at image scale."""
@@ -162,7 +178,7 @@ def _pan_pair(H, W, ff, color, dtype):
 @pytest.mark.parametrize("H, W, color, dtype, tile", [
     (240, 320, False, np.uint16, 1536),  # flow scale 2 exactly, one tile
     (241, 321, False, np.uint16, 1536),  # not a multiple of the flow scale: 241 / 120 px a flow px
-    (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), tiles cutting the boxes (in parallel)
+    (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), bands of 31 rows (in parallel)
 ])
 def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
@@ -170,7 +186,7 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
     made at flow scale and upsampled bilinearly over the whole region), the cross-fade ``(1 - rel)``
     shares, stored as the difference from the plain sum ``half * (A + B)``. A subject (a disc that
     does not follow the map) spans several rows of weighted boxes, so boxes meet along its inside."""
-    from sssi_capture.blurfill import AutoBlurFill, _sample_region
+    from sssi_capture.blurfill import AutoBlurFill
     from sssi_capture.frames import AlignedFrame
 
     cfg = BlurConfig(flow_short_side=120, max_tile_px=tile)
@@ -211,12 +227,12 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
         weights = np.dstack([wt * rel * wa / den, wt * rel * wb / den]).astype(np.float32)
         cross[..., 0] += wt * (1 - rel) * (1 - tau)
         cross[..., 1] += wt * (1 - rel) * tau
-        w_a, w_b = per_channel(_sample_region(weights, box, box, ff))
+        w_a, w_b = per_channel(_bilinear_up(weights, H, W))
         back_full = np.linalg.inv((1 - tau) * np.eye(3) + tau * m_full)
         read_a = cv2.warpAffine(a_img, back_full[:2], (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
         read_b = cv2.warpAffine(b_img, (m_full @ back_full)[:2], (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
         want += (read_a * w_a + read_b * w_b) / unit
-    c_a, c_b = per_channel(_sample_region(cross, box, box, ff))
+    c_a, c_b = per_channel(_bilinear_up(cross, H, W))
     half = 0.5 * gap
     want += (a_img * (c_a - half) + b_img * (c_b - half)) / unit
     scale = float(np.abs(want).max())
