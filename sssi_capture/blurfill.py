@@ -22,6 +22,7 @@ Two implementations behind one small interface (``observe`` each aligned frame,
 """
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import threading
@@ -172,8 +173,19 @@ def _merge_boxes(boxes: list[list[int]]) -> list[list[int]]:
 
 def _grey_u8(img: np.ndarray, unit: float) -> np.ndarray:
     """Perceptual (square-root) 8-bit grey of a linear image, for flow estimation."""
+    if img.dtype == np.uint16 and img.ndim == 2:  # the same values through a table: 3x faster at 1080p
+        return np.take(_grey_table(float(unit)), img)
     g = img if img.ndim == 2 else cv2.cvtColor(img.astype(np.float32, copy=False), cv2.COLOR_RGB2GRAY)
-    return np.clip(np.sqrt(np.maximum(g.astype(np.float32) / unit, 0)) * 255.0, 0, 255).astype(np.uint8)
+    return _grey_curve(g.astype(np.float32), unit)
+
+
+def _grey_curve(g: np.ndarray, unit: float) -> np.ndarray:
+    return np.clip(np.sqrt(np.maximum(g / unit, 0)) * 255.0, 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=4)
+def _grey_table(unit: float) -> np.ndarray:
+    return _grey_curve(np.arange(65536, dtype=np.float32), unit)
 
 
 # --------------------------------------------------------------------------- paper
@@ -288,6 +300,7 @@ class AutoBlurFill:
         self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
         self._gap_dt = 0.0
         self._grey_cache: dict[tuple, np.ndarray] = {}  # (frame index, box, size) -> flow-resolution grey
+        self._float_cache: dict[int, np.ndarray] = {}  # frame index -> its image as float32 (affine fill)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -573,6 +586,9 @@ class AutoBlurFill:
         bands = [(r, min(y1, r + rows)) for r in range(y0, y1, rows)]
         channels = a.image.shape[2] if a.image.ndim == 3 else 0
         unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
+        # One band: the frames as float32, once each (a frame is B of one gap and A of the next),
+        # rather than each read converted; larger regions convert their reads, for memory.
+        srcs = (self._float_image(a), self._float_image(b)) if len(bands) == 1 else (a.image, b.image)
         wt = float(wt)
         rel_sums = [np.zeros((by1 - by0, bx1 - bx0, 2), np.float32) for bx0, by0, bx1, by1 in dboxes]
         for tau in map(float, taus):
@@ -583,7 +599,7 @@ class AutoBlurFill:
                 r[..., 0] += rel * np.float32(wt * (1 - tau))  # the cross-fade weights the reads replace
                 r[..., 1] += rel * np.float32(wt * tau)
             fields = [_per_channel(f * np.float32(u), channels) for f, u in zip(fields, (unit_a, unit_b))]
-            self._each_tile(lambda band: self._rigid_band(a, b, box, band, fields, motion.matrix_full, tau), bands)
+            self._each_tile(lambda band: self._rigid_band(srcs, box, band, fields, motion.matrix_full, tau), bands)
         # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
         # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
         half = np.float32(0.5 * gap_time)
@@ -592,7 +608,7 @@ class AutoBlurFill:
             fields[0][by0:by1, bx0:bx1] = -r[..., 0]
             fields[1][by0:by1, bx0:bx1] = -r[..., 1]
         fields = [_per_channel(f * np.float32(u), channels) for f, u in zip(fields, (unit_a, unit_b))]
-        self._each_tile(lambda band: self._rigid_band(a, b, box, band, fields), bands)
+        self._each_tile(lambda band: self._rigid_band(srcs, box, band, fields), bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
@@ -601,20 +617,29 @@ class AutoBlurFill:
                                                    "turn_deg": round(motion.turn_deg, 3),
                                                    "weighted_boxes": len(dboxes)}}
 
-    def _rigid_band(self, a: AlignedFrame, b: AlignedFrame, box, band: tuple[int, int], fields: list[np.ndarray],
+    def _rigid_band(self, srcs: tuple[np.ndarray, np.ndarray], box, band: tuple[int, int], fields: list[np.ndarray],
                     matrix_full: np.ndarray | None = None, tau: float = 0.0) -> None:
         """correction += field_a . read_a + field_b . read_b over rows ``band`` of the region: the
-        reads of the in-between at ``tau`` (the frames themselves without ``matrix_full``), the
-        region's flow-scale weight fields upsampled to the band's pixels."""
+        reads of frames ``srcs`` (A, B) for the in-between at ``tau`` (the frames themselves without
+        ``matrix_full``), the region's flow-scale weight fields upsampled to the band's pixels."""
         r0, r1 = band
         y0, y1, x0, x1 = box
         if matrix_full is None:
-            reads = (a.image[r0:r1, x0:x1], b.image[r0:r1, x0:x1])
+            reads = (srcs[0][r0:r1, x0:x1], srcs[1][r0:r1, x0:x1])
         else:
-            reads = rigid.warp_reads(a.image, b.image, (r0, r1, x0, x1), matrix_full, tau)
+            reads = rigid.warp_reads(srcs[0], srcs[1], (r0, r1, x0, x1), matrix_full, tau)
         out = self._correction[r0:r1, x0:x1]
         for read, field in zip(reads, fields):
             cv2.accumulateProduct(read.astype(np.float32, copy=False), _field_rows(field, box, r0, r1), out)
+
+    def _float_image(self, fr: AlignedFrame) -> np.ndarray:
+        """The frame's image as float32 (its own units), made once: only the newest two are kept."""
+        got = self._float_cache.get(fr.index)
+        if got is None:
+            got = fr.image.astype(np.float32, copy=False)
+            self._float_cache = {k: v for k, v in self._float_cache.items() if k >= fr.index - 1}
+            self._float_cache[fr.index] = got
+        return got
 
     def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):
         """A rotation fitted to the region's flow, with the masks of the pixels that follow it, or

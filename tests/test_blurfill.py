@@ -179,3 +179,16 @@ def test_tiled_arcs_match_untiled(fast_disc):
     regions = [r for g in s2["gaps"] for r in g.get("regions", [])]
     assert any(r["tiles"] > 1 and r["trajectory"] == "rotation" for r in regions)
     assert np.abs(tiled - whole).max() < 1e-4
+
+
+@pytest.mark.parametrize("unit", [65535.0, 4095.0])
+def test_flow_grey_of_integer_frames_by_table_is_the_curve(unit):
+    """The flow's 8-bit grey of a uint16 frame comes from a table; it must be the square-root
+    curve's values exactly (the flow, hence every fill, would move otherwise)."""
+    from sssi_capture.blurfill import _grey_u8
+    img = np.random.default_rng(1).integers(0, 65536, (60, 70), dtype=np.uint16)
+    img[0, :3] = (0, int(unit), 65535)
+    want = np.clip(np.sqrt(np.maximum(img.astype(np.float32) / np.float32(unit), 0)) * 255.0, 0, 255).astype(np.uint8)
+    assert np.array_equal(_grey_u8(img, unit), want)
+    rgb = np.dstack([img] * 3)  # colour goes through its own path, to the same values for a grey image
+    assert np.abs(_grey_u8(rgb, unit).astype(int) - want).max() <= 1
