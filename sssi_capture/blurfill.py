@@ -147,6 +147,14 @@ def _field_rows(field: np.ndarray, box, r0: int, r1: int) -> np.ndarray:
     return cv2.resize(lo + (field[i1] - lo) * frac, size, interpolation=cv2.INTER_LINEAR)
 
 
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(h: int, w: int) -> np.ndarray:
+    """(h, w, 2) float32 x, y of every pixel; shared, so read-only (a pan's region keeps its size)."""
+    grid = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
+    grid.setflags(write=False)
+    return grid
+
+
 def _sq(d: np.ndarray) -> np.ndarray:
     """Squared length of a 2-vector field (faster than summing over the last axis)."""
     return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
@@ -423,7 +431,7 @@ class AutoBlurFill:
         sa, sb = self._flow_grey(a, box, (ws, hs)), self._flow_grey(b, box, (ws, hs))
         fa = self._dis.calc(sa, sb, None)  # A -> B, flow-scale pixels
         fb = self._dis.calc(sb, sa, None)  # B -> A
-        grid_s = np.dstack(np.meshgrid(np.arange(ws, dtype=np.float32), np.arange(hs, dtype=np.float32)))
+        grid_s = _pixel_grid(hs, ws)
         # Forward-backward consistency: a point's trip A -> B -> A should come home.
         back_at_a = cv2.remap(fb, grid_s + fa, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         back_at_b = cv2.remap(fa, grid_s + fb, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -38,9 +38,13 @@ class RigidMotion:
     turn_deg: float
 
 
-def _members(flow: np.ndarray, trust: np.ndarray, m: np.ndarray, grid: np.ndarray, tol_px: float) -> np.ndarray:
-    d = flow - (cv2.transform(grid.reshape(-1, 1, 2), m[:2]).reshape(grid.shape) - grid)
-    hard = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] < tol_px * tol_px) & (trust > 0.5)).astype(np.float32)
+def _members(flow: np.ndarray, trust: np.ndarray, m: np.ndarray, tol_px: float) -> np.ndarray:
+    hs, ws = flow.shape[:2]
+    x, y = np.arange(ws, dtype=np.float32)[None, :], np.arange(hs, dtype=np.float32)[:, None]
+    # the flow less the map's own displacement (m - I) p, by broadcasting: no grid of points
+    dx = flow[..., 0] - ((np.float32(m[0, 0] - 1) * x + np.float32(m[0, 2])) + np.float32(m[0, 1]) * y)
+    dy = flow[..., 1] - ((np.float32(m[1, 0]) * x + np.float32(m[1, 2])) + np.float32(m[1, 1] - 1) * y)
+    hard = ((dx * dx + dy * dy < tol_px * tol_px) & (trust > 0.5)).astype(np.float32)
     return cv2.GaussianBlur(hard, (0, 0), 1.0)  # a soft seam to the cross-fade
 
 
@@ -80,9 +84,8 @@ def fit_rigid(fa: np.ndarray, fb: np.ndarray, trust_a: np.ndarray, trust_b: np.n
     if share < min_share or abs(turn) >= max_turn_deg:
         return None
     m3 = np.vstack([m, [0, 0, 1]])
-    grid = np.dstack(np.meshgrid(np.arange(ws, dtype=np.float32), np.arange(hs, dtype=np.float32)))
-    member_a = _members(fa, trust_a, m3, grid, tol_px)
-    member_b = _members(fb, trust_b, np.linalg.inv(m3), grid, tol_px)
+    member_a = _members(fa, trust_a, m3, tol_px)
+    member_b = _members(fb, trust_b, np.linalg.inv(m3), tol_px)
     # Flow scale -> image px: the region of w x h px was resized to ws x hs.
     y0, y1, x0, x1 = box
     sx, sy = (x1 - x0) / ws, (y1 - y0) / hs
