@@ -308,6 +308,7 @@ class AutoBlurFill:
         self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
         self._gap_dt = 0.0
         self._grey_cache: dict[tuple, np.ndarray] = {}  # (frame index, box, size) -> flow-resolution grey
+        self._pan_box: tuple[int, int, int, int] | None = None  # the last gap's one affine region
         self._float_cache: dict[int, np.ndarray] = {}  # frame index -> its image as float32 (affine fill)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
@@ -369,6 +370,8 @@ class AutoBlurFill:
         if dt <= 0 or gap_time / dt < cfg.min_gap_fraction:
             info["skipped"] = "no gap worth filling"
             return
+        if self._pan_box is not None and self._pan_goes_on(a, b, dt, e, gap_time, info):
+            return
         f = a.factor
         ga, gb = self._small_u8(a.grey_small), self._small_u8(b.grey_small)
         flow = self._dis_detect.calc(ga, gb, None)
@@ -416,12 +419,35 @@ class AutoBlurFill:
             except (cv2.error, ValueError) as err:  # one bad region: the plain sum stands there
                 info.setdefault("region_errors", []).append(f"{box}: {str(err).strip().splitlines()[-1][:160]}")
         info["regions"] = regions
+        # A single region that moved as one (a subject-tracked pan's background) is tried first next gap.
+        self._pan_box = tuple(box) if len(regions) == 1 and regions[0]["trajectory"] == "affine" else None
 
-    def _render_region(self, a: AlignedFrame, b: AlignedFrame, box, dt, e, gap_time, info) -> dict[str, Any]:
+    def _pan_goes_on(self, a: AlignedFrame, b: AlignedFrame, dt: float, e: float, gap_time: float,
+                     info: dict) -> bool:
+        """The last gap's one region moved as one: fill this gap's same region with affine warps
+        if it still does, without looking for movers again (their flow, at the working scale, is
+        ~15 % of a 1080p pan's gap); False (nothing done) if it no longer does."""
+        box, self._pan_box = self._pan_box, None
+        try:
+            region = self._render_region(a, b, box, dt, e, gap_time, info, rigid_only=True)
+        except (cv2.error, ValueError):
+            return False  # detection looks again, and says what fails
+        if region is None:
+            return False
+        region["found_by"] = "the previous gap's region"
+        self._turns, self._last_turns = [], self._turns
+        info["regions"] = [region]
+        self._pan_box = box
+        return True
+
+    def _render_region(self, a: AlignedFrame, b: AlignedFrame, box, dt, e, gap_time, info,
+                       rigid_only: bool = False) -> dict[str, Any] | None:
         """Fill one moving region's gap. Flow, trust and the motion at each in-between time are
         worked out once for the region at flow resolution; the full-resolution rendering is done
         in tiles (read with a halo as wide as the motion), so memory stays bounded whatever the
-        region's size, and written straight into the correction image."""
+        region's size, and written straight into the correction image. ``rigid_only``: only if
+        the region moves as one, by more than ``min_gap_motion_px`` in the gap (else None, and
+        nothing is written)."""
         cfg = self.cfg
         y0, y1, x0, x1 = box
         H, W = a.image.shape[:2]
@@ -443,7 +469,10 @@ class AutoBlurFill:
                                      cfg.rigid_min_share, cfg.min_turn_deg)
             if motion is not None:
                 reach = rigid.largest_displacement(motion, hs, ws) * ff
-                return self._render_rigid(a, b, box, motion, reach, dt, e, gap_time, info, hs, ws)
+                if not (rigid_only and reach * gap_time / dt < cfg.min_gap_motion_px):
+                    return self._render_rigid(a, b, box, motion, reach, dt, e, gap_time, info, hs, ws)
+        if rigid_only:
+            return None
         mag_a = np.hypot(fa[..., 0], fa[..., 1])
         mag_b = np.hypot(fb[..., 0], fb[..., 1])
         max_motion = float(max(mag_a.max(), mag_b.max())) * ff

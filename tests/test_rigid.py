@@ -239,3 +239,64 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
     assert scale > 1e-3
     err = float(np.abs(got - want).max()) / scale
     assert err < 1e-4, f"the affine render is {err:.2%} of the correction's range off the general formulas"
+
+
+class _Keep:
+    """An observer that keeps copies of the aligned frames, to feed a fill by hand."""
+
+    def __init__(self):
+        self.frames = []
+
+    def observe(self, f):
+        from sssi_capture.frames import AlignedFrame
+        self.frames.append(AlignedFrame(f.index, f.t_mid_s, f.exposure_s, f.image.copy(), f.unit,
+                                        f.grey_small.copy(), f.factor))
+
+
+def _fill_by_hand(frames, pan_goes_on=True):
+    from sssi_capture.blurfill import AutoBlurFill
+    fill = AutoBlurFill(BlurConfig())
+    if not pan_goes_on:
+        fill._pan_goes_on = lambda *args: False
+    try:
+        for f in frames:
+            fill._take(f)
+    finally:
+        fill.close()
+    return fill
+
+
+@pytest.fixture(scope="module")
+def pan_aligned(pan_frames):
+    keep = _Keep()
+    st = IncrementalStacker(StackConfig(align_to="subject"), observer=keep)
+    for f in pan_frames[1]:
+        assert st.add(f).accepted
+    return keep.frames
+
+
+def test_a_pan_that_goes_on_keeps_its_region_without_looking_for_movers_again(pan_aligned):
+    """From the second gap of a subject-tracked pan on, the last gap's one affine region is filled
+    again straight away: the same correction as looking for the movers first gives (the region
+    found is the same), without that search."""
+    fast = _fill_by_hand(pan_aligned)
+    slow = _fill_by_hand(pan_aligned, pan_goes_on=False)
+    said = [[r.get("found_by") for r in g["regions"]] for g in fast.gaps]
+    assert said[0] == [None] and all(s == ["the previous gap's region"] for s in said[1:]), said
+    assert all("moving_fraction" not in g for g in fast.gaps[1:])  # the movers were not looked for
+    assert all(r.get("found_by") is None and r["trajectory"] == "affine" for g in slow.gaps for r in g["regions"])
+    assert [g["regions"][0]["box_yx"] for g in fast.gaps] == [g["regions"][0]["box_yx"] for g in slow.gaps]
+    assert np.abs(fast._correction - slow._correction).max() <= 1e-6 * np.abs(slow._correction).max()
+
+
+def test_a_pan_that_stops_is_looked_for_again(pan_aligned):
+    """When the region no longer moves (the camera held still), nothing is filled on the last gap's
+    say-so: the movers are looked for again, and the pan's region is forgotten."""
+    from dataclasses import replace
+    a, b = pan_aligned[0], pan_aligned[1]
+    still = replace(b, index=2, t_mid_s=2 * b.t_mid_s - a.t_mid_s)  # B again, one period later
+    fill = _fill_by_hand([a, b, still])
+    assert fill.gaps[0]["regions"][0]["trajectory"] == "affine"
+    last = fill.gaps[1]
+    assert "moving_fraction" in last and not last.get("regions")  # looked again; nothing moves
+    assert fill._pan_box is None
