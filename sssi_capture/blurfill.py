@@ -123,12 +123,6 @@ def _sample_region(field: np.ndarray, box, core, ff: int) -> np.ndarray:
     raise ValueError("at most 4 channels")
 
 
-def _per_channel(field: np.ndarray, channels: int) -> np.ndarray:
-    """A one-channel weight field as the image's channels (0: a mono image), for OpenCV's
-    per-element products, which want both operands alike."""
-    return field if not channels else cv2.merge([field] * channels)
-
-
 def _field_rows(field: np.ndarray, box, r0: int, r1: int) -> np.ndarray:
     """A region's flow-scale field at the full-resolution pixels of its rows [r0, r1) (its whole
     width), bilinear with pixel centres as ``_sample_region`` takes them: one resize for the whole
@@ -309,7 +303,7 @@ class AutoBlurFill:
         self._gap_dt = 0.0
         self._grey_cache: dict[tuple, np.ndarray] = {}  # (frame index, box, size) -> flow-resolution grey
         self._pan_box: tuple[int, int, int, int] | None = None  # the last gap's one affine region
-        self._float_cache: dict[int, np.ndarray] = {}  # frame index -> its image as float32 (affine fill)
+        self._src_cache: dict[tuple, list] = {}  # (frame index, as float) -> its planes (affine fill)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -611,8 +605,10 @@ class AutoBlurFill:
         movers, the edge the pan uncovers): they are worked out only there, at flow scale, into a
         region-wide field of the shares, which is upsampled once and applied with the read in one
         multiply-add pass (measured, 1080p pan: 101 -> 40 ms a gap, against weighting each box
-        at full resolution). Bands of the region's full width, each no larger than a tile, bound
-        the memory and share the cores."""
+        at full resolution). Colour is read and weighed plane by plane, so that one field serves
+        the three (a three-channel field costs 3x to upsample and apply; measured 1080p RGB pan:
+        per in-between 17.6 -> 9.9 ms a frame). Bands of the region's full width, each no larger
+        than a tile, bound the memory and share the cores."""
         cfg = self.cfg
         s, taus, wt = self._inbetween_times(max_motion, dt, e, gap_time)
         if self._correction is None:
@@ -621,11 +617,13 @@ class AutoBlurFill:
         dboxes = rigid.deviation_boxes(motion, max_motion * hs / (y1 - y0))
         rows = max(1, cfg.max_tile_px * cfg.max_tile_px // (x1 - x0))
         bands = [(r, min(y1, r + rows)) for r in range(y0, y1, rows)]
-        channels = a.image.shape[2] if a.image.ndim == 3 else 0
+        # The frames once each (a frame is B of one gap and A of the next) as the reads want them.
+        srcs = (self._sources(a, len(bands) == 1), self._sources(b, len(bands) == 1))
+        # colour: each band's correction as planes, merged into the image's layout after the gap
+        outs = [None] * len(bands) if a.image.ndim == 2 else \
+            [np.zeros((a.image.shape[2], r1 - r0, x1 - x0), np.float32) for r0, r1 in bands]
+        jobs = list(zip(bands, outs))
         unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
-        # One band: the frames as float32, once each (a frame is B of one gap and A of the next),
-        # rather than each read converted; larger regions convert their reads, for memory.
-        srcs = (self._float_image(a), self._float_image(b)) if len(bands) == 1 else (a.image, b.image)
         wt = float(wt)
         rel_sums = [np.zeros((by1 - by0, bx1 - bx0, 2), np.float32) for bx0, by0, bx1, by1 in dboxes]
         for tau in map(float, taus):
@@ -635,8 +633,8 @@ class AutoBlurFill:
                     rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
                 r[..., 0] += rel * np.float32(wt * (1 - tau))  # the cross-fade weights the reads replace
                 r[..., 1] += rel * np.float32(wt * tau)
-            fields = [_per_channel(f * np.float32(u), channels) for f, u in zip(fields, (unit_a, unit_b))]
-            self._each_tile(lambda band: self._rigid_band(srcs, box, band, fields, motion.matrix_full, tau), bands)
+            fields = [fields[0] * np.float32(unit_a), fields[1] * np.float32(unit_b)]
+            self._each_tile(lambda job: self._rigid_band(srcs, box, *job, fields, motion.matrix_full, tau), jobs)
         # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
         # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
         half = np.float32(0.5 * gap_time)
@@ -644,8 +642,8 @@ class AutoBlurFill:
         for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
             fields[0][by0:by1, bx0:bx1] = -r[..., 0]
             fields[1][by0:by1, bx0:bx1] = -r[..., 1]
-        fields = [_per_channel(f * np.float32(u), channels) for f, u in zip(fields, (unit_a, unit_b))]
-        self._each_tile(lambda band: self._rigid_band(srcs, box, band, fields), bands)
+        fields = [fields[0] * np.float32(unit_a), fields[1] * np.float32(unit_b)]
+        self._each_tile(lambda job: self._rigid_band(srcs, box, *job, fields), jobs)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
@@ -654,28 +652,38 @@ class AutoBlurFill:
                                                    "turn_deg": round(motion.turn_deg, 3),
                                                    "weighted_boxes": len(dboxes)}}
 
-    def _rigid_band(self, srcs: tuple[np.ndarray, np.ndarray], box, band: tuple[int, int], fields: list[np.ndarray],
-                    matrix_full: np.ndarray | None = None, tau: float = 0.0) -> None:
-        """correction += field_a . read_a + field_b . read_b over rows ``band`` of the region: the
-        reads of frames ``srcs`` (A, B) for the in-between at ``tau`` (the frames themselves without
-        ``matrix_full``), the region's flow-scale weight fields upsampled to the band's pixels."""
+    def _rigid_band(self, srcs: tuple[list[np.ndarray], list[np.ndarray]], box, band: tuple[int, int],
+                    planes: np.ndarray | None, fields: list[np.ndarray], matrix_full: np.ndarray | None = None,
+                    tau: float = 0.0) -> None:
+        """out += field_a . read_a + field_b . read_b over rows ``band`` of the region: the reads of
+        frames ``srcs`` (A's and B's planes) for the in-between at ``tau`` (the frames themselves
+        without ``matrix_full``), the region's flow-scale weight fields upsampled to the band's pixels.
+        ``out`` is the correction, or for colour the band's ``planes``, added to it on the last pass."""
         r0, r1 = band
         y0, y1, x0, x1 = box
-        if matrix_full is None:
-            reads = (srcs[0][r0:r1, x0:x1], srcs[1][r0:r1, x0:x1])
-        else:
-            reads = rigid.warp_reads(srcs[0], srcs[1], (r0, r1, x0, x1), matrix_full, tau)
-        out = self._correction[r0:r1, x0:x1]
-        for read, field in zip(reads, fields):
-            cv2.accumulateProduct(read.astype(np.float32, copy=False), _field_rows(field, box, r0, r1), out)
+        core = (r0, r1, x0, x1)
+        outs = [self._correction[r0:r1, x0:x1]] if planes is None else list(planes)
+        to = (None, None) if matrix_full is None else rigid.read_maps(matrix_full, tau, core)
+        for src, field, m in zip(srcs, fields, to):
+            w = _field_rows(field, box, r0, r1)
+            for plane, out in zip(src, outs):
+                read = plane[r0:r1, x0:x1] if m is None else rigid.warp_read(plane, m, core)
+                cv2.accumulateProduct(read.astype(np.float32, copy=False), w, out)
+        if planes is not None and matrix_full is None:
+            dst = self._correction[r0:r1, x0:x1]
+            dst += cv2.merge(outs)
 
-    def _float_image(self, fr: AlignedFrame) -> np.ndarray:
-        """The frame's image as float32 (its own units), made once: only the newest two are kept."""
-        got = self._float_cache.get(fr.index)
+    def _sources(self, fr: AlignedFrame, as_float: bool) -> list[np.ndarray]:
+        """The frame's image as the affine fill reads it, made once (only the newest two frames' are
+        kept): its planes (one for mono), contiguous; as float32 (its own units) when ``as_float``
+        (a region of one band; larger ones convert each read instead, for memory)."""
+        key = (fr.index, as_float)
+        got = self._src_cache.get(key)
         if got is None:
-            got = fr.image.astype(np.float32, copy=False)
-            self._float_cache = {k: v for k, v in self._float_cache.items() if k >= fr.index - 1}
-            self._float_cache[fr.index] = got
+            img = fr.image.astype(np.float32, copy=False) if as_float else fr.image
+            got = [img] if img.ndim == 2 else list(cv2.split(img))
+            self._src_cache = {k: v for k, v in self._src_cache.items() if k[0] >= fr.index - 1}
+            self._src_cache[key] = got
         return got
 
     def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):

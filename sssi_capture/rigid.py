@@ -124,6 +124,12 @@ def deviation_boxes(motion: RigidMotion, reach_px: float, cell: int = 32) -> lis
     return [(x0 * cell, y0 * cell, min(ws, x1 * cell), min(hs, y1 * cell)) for x0, y0, x1, y1 in boxes]
 
 
+def read_maps(matrix_full: np.ndarray, tau: float, core: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """For the tile ``core`` ((y0, y1, x0, x1), image px) of the in-between at ``tau``: the 2x3 maps
+    (``WARP_INVERSE_MAP``) from its pixels to where they are read in A and in B."""
+    return _read_maps(matrix_full, tau, core[2], core[0])
+
+
 def _read_maps(matrix: np.ndarray, tau: float, x0: float, y0: float) -> tuple[np.ndarray, np.ndarray]:
     """The 2x3 maps (for ``WARP_INVERSE_MAP``) from an in-between's pixels, counted from (x0, y0),
     to where they are read in A (W(tau)^-1 q) and in B (M W(tau)^-1 q)."""
@@ -158,14 +164,10 @@ def inbetween_weights(motion: RigidMotion, tau: float, weight: float,
     return oa * k, ob * k, rel
 
 
-def warp_reads(a_img: np.ndarray, b_img: np.ndarray, core: tuple[int, int, int, int], matrix_full: np.ndarray,
-               tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """A read back along the motion and B on along it, over the tile ``core`` ((y0, y1, x0, x1),
-    image px), in their stored form, straight from the whole images (the motion reads from
-    outside the tile), edges replicated as the general renderer does."""
+def warp_read(img: np.ndarray, to: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
+    """``img`` read through the map ``to`` (from ``read_maps``) over the tile ``core``, in its stored
+    form, straight from the whole image (the motion reads from outside the tile), edges replicated
+    as the general renderer does."""
     y0, y1, x0, x1 = core
-    to_a, to_b = _read_maps(matrix_full, tau, x0, y0)
-    size, flags = (x1 - x0, y1 - y0), cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    return (cv2.warpAffine(a_img, to_a, size, flags=flags, borderMode=cv2.BORDER_REPLICATE),
-            cv2.warpAffine(b_img, to_b, size, flags=flags, borderMode=cv2.BORDER_REPLICATE))
-
+    return cv2.warpAffine(img, to, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)

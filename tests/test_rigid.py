@@ -179,6 +179,7 @@ def _pan_pair(H, W, ff, color, dtype):
     (240, 320, False, np.uint16, 1536),  # flow scale 2 exactly, one tile
     (241, 321, False, np.uint16, 1536),  # not a multiple of the flow scale: 241 / 120 px a flow px
     (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), bands of 31 rows (in parallel)
+    (240, 320, True, np.uint16, 1536),  # colour in one band: the frames' float planes, made once
 ])
 def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
