@@ -625,24 +625,27 @@ class AutoBlurFill:
         jobs = list(zip(bands, outs))
         unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
         wt = float(wt)
-        rel_sums = [np.zeros((by1 - by0, bx1 - bx0, 2), np.float32) for bx0, by0, bx1, by1 in dboxes]
+        # per box, the cross-fade weights of A and of B that the reads replace, summed over the gap
+        rel_sums = [(np.zeros((by1 - by0, bx1 - bx0), np.float32), np.zeros((by1 - by0, bx1 - bx0), np.float32))
+                    for bx0, by0, bx1, by1 in dboxes]
+        fields = [np.empty((hs, ws), np.float32), np.empty((hs, ws), np.float32)]
         for tau in map(float, taus):
-            fields = [np.full((hs, ws), wt * (1 - tau), np.float32), np.full((hs, ws), wt * tau, np.float32)]
-            for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
-                fields[0][by0:by1, bx0:bx1], fields[1][by0:by1, bx0:bx1], rel = \
-                    rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
-                r[..., 0] += rel * np.float32(wt * (1 - tau))  # the cross-fade weights the reads replace
-                r[..., 1] += rel * np.float32(wt * tau)
-            fields = [fields[0] * np.float32(unit_a), fields[1] * np.float32(unit_b)]
+            shares = (wt * (1 - tau), wt * tau)
+            for f, share, unit in zip(fields, shares, (unit_a, unit_b)):
+                f.fill(share * unit)
+            for (bx0, by0, bx1, by1), (ra, rb) in zip(dboxes, rel_sums):
+                w_a, w_b, rel = rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
+                cv2.multiply(w_a, unit_a, dst=fields[0][by0:by1, bx0:bx1])
+                cv2.multiply(w_b, unit_b, dst=fields[1][by0:by1, bx0:bx1])
+                cv2.scaleAdd(rel, shares[0], ra, dst=ra)
+                cv2.scaleAdd(rel, shares[1], rb, dst=rb)
             self._each_tile(lambda job: self._rigid_band(srcs, box, *job, fields, motion.matrix_full, tau), jobs)
         # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
         # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
-        half = np.float32(0.5 * gap_time)
-        fields = [np.full((hs, ws), -half, np.float32), np.full((hs, ws), -half, np.float32)]
-        for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
-            fields[0][by0:by1, bx0:bx1] = -r[..., 0]
-            fields[1][by0:by1, bx0:bx1] = -r[..., 1]
-        fields = [fields[0] * np.float32(unit_a), fields[1] * np.float32(unit_b)]
+        for f, unit, k in zip(fields, (unit_a, unit_b), (0, 1)):
+            f.fill(-0.5 * gap_time * unit)
+            for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
+                cv2.multiply(r[k], -unit, dst=f[by0:by1, bx0:bx1])
         self._each_tile(lambda job: self._rigid_band(srcs, box, *job, fields), jobs)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
