@@ -301,3 +301,39 @@ def test_a_pan_that_stops_is_looked_for_again(pan_aligned):
     last = fill.gaps[1]
     assert "moving_fraction" in last and not last.get("regions")  # looked again; nothing moves
     assert fill._pan_box is None
+
+
+def _block_frames(n=5, step_px=14):
+    """A large textured block (35 % of the frame) moving right over a still textured background:
+    one region that moves as one, but not the whole frame, so its box moves with it."""
+    from sssi_capture.frames import AlignedFrame
+    H, W = 480, 640
+    rng = np.random.default_rng(3)
+
+    def texture(h, w, sigma):
+        t = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), sigma)
+        return (t - t.min()) / np.ptp(t)
+    bg, blk = 0.2 + 0.3 * texture(H, W, 3.0), 0.4 + 0.5 * texture(300, 360, 2.0)
+    frames = []
+    for k in range(n):
+        img = bg.copy()
+        img[90:390, 40 + step_px * k:400 + step_px * k] = blk
+        u16 = (img * 60000).astype(np.uint16)
+        frames.append(AlignedFrame(k, 0.005 + 0.04 * k, 0.01, u16, 65535.0, u16.astype(np.float32) / 256, 1))
+    return frames
+
+
+def test_a_large_mover_that_moves_on_is_looked_for_again():
+    """The shortcut is for a region that cannot move out of its box (a pan's background, the whole
+    frame): a large block that moves as one across a still background leaves its last box, and
+    filling that box again would leave the block's leading part unfilled. Its box is found again
+    each gap, so the correction is the one the search gives."""
+    frames = _block_frames()
+    fast = _fill_by_hand(frames)
+    slow = _fill_by_hand(frames, pan_goes_on=False)
+    boxes = [g["regions"][0]["box_yx"] for g in slow.gaps]
+    assert all(g["regions"][0]["trajectory"] == "affine" for g in slow.gaps)
+    assert boxes[-1][1] > boxes[0][1] + 28  # the block's box moves on with it
+    assert [g["regions"][0]["box_yx"] for g in fast.gaps] == boxes
+    assert all(r.get("found_by") is None for g in fast.gaps for r in g["regions"])
+    assert np.abs(fast._correction - slow._correction).max() <= 1e-6 * np.abs(slow._correction).max()
