@@ -302,7 +302,7 @@ class AutoBlurFill:
         self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
         self._gap_dt = 0.0
         self._grey_cache: dict[tuple, np.ndarray] = {}  # (frame index, box, size) -> flow-resolution grey
-        self._pan_box: tuple[int, int, int, int] | None = None  # the last gap's one affine region
+        self._pan_box: tuple[int, int, int, int] | None = None  # the last gap's one affine region (whole frame)
         self._src_cache: dict[tuple, list] = {}  # (frame index, as float) -> its planes (affine fill)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
@@ -413,12 +413,15 @@ class AutoBlurFill:
             except (cv2.error, ValueError) as err:  # one bad region: the plain sum stands there
                 info.setdefault("region_errors", []).append(f"{box}: {str(err).strip().splitlines()[-1][:160]}")
         info["regions"] = regions
-        # A single region that moved as one (a subject-tracked pan's background) is tried first next gap.
-        self._pan_box = tuple(box) if len(regions) == 1 and regions[0]["trajectory"] == "affine" else None
+        # One region, the whole frame, that moved as one (a subject-tracked pan's background) is tried
+        # first next gap: nothing can move out of that box. A smaller one's box moves on with it.
+        whole = (0, H, 0, W)
+        one = len(boxes) == 1 and len(regions) == 1 and regions[0]["trajectory"] == "affine"
+        self._pan_box = whole if one and tuple(regions[0]["box_yx"]) == (0, 0, H, W) else None
 
     def _pan_goes_on(self, a: AlignedFrame, b: AlignedFrame, dt: float, e: float, gap_time: float,
                      info: dict) -> bool:
-        """The last gap's one region moved as one: fill this gap's same region with affine warps
+        """The last gap's one region, the whole frame, moved as one: fill it again with affine warps
         if it still does, without looking for movers again (their flow, at the working scale, is
         ~15 % of a 1080p pan's gap); False (nothing done) if it no longer does."""
         box, self._pan_box = self._pan_box, None
