@@ -288,6 +288,8 @@ def test_a_pan_that_goes_on_keeps_its_region_without_looking_for_movers_again(pa
     assert all(r.get("found_by") is None and r["trajectory"] == "affine" for g in slow.gaps for r in g["regions"])
     assert [g["regions"][0]["box_yx"] for g in fast.gaps] == [g["regions"][0]["box_yx"] for g in slow.gaps]
     assert np.abs(fast._correction - slow._correction).max() <= 1e-6 * np.abs(slow._correction).max()
+    # the frames as the affine fill reads them (its float32 copies here): only the last gap's two kept
+    assert sorted(k[0] for k in fast._src_cache) == [f.index for f in pan_aligned[-2:]]
 
 
 def test_a_pan_that_stops_is_looked_for_again(pan_aligned):
@@ -337,3 +339,18 @@ def test_a_large_mover_that_moves_on_is_looked_for_again():
     assert [g["regions"][0]["box_yx"] for g in fast.gaps] == boxes
     assert all(r.get("found_by") is None for g in fast.gaps for r in g["regions"])
     assert np.abs(fast._correction - slow._correction).max() <= 1e-6 * np.abs(slow._correction).max()
+
+
+def test_a_pan_across_a_gap_too_short_for_its_motion_is_not_filled(pan_aligned):
+    """The shortcut keeps the search's ``min_gap_motion_px``: a gap of 2 % of the period, across
+    which the pan (~16 px a period) moves ~0.3 px, is left to the plain sum, as the search leaves it."""
+    from dataclasses import replace
+    a, b, c = pan_aligned[:3]
+    period = b.t_mid_s - a.t_mid_s
+    b = replace(b, exposure_s=0.975 * period)  # gap (b, c): period - (0.975 + 0.985) / 2 period
+    c = replace(c, exposure_s=0.985 * period)
+    assert 0.01 < 1 - 0.5 * (b.exposure_s + c.exposure_s) / period < 0.03
+    fill = _fill_by_hand([a, b, c])
+    assert fill.gaps[0]["regions"][0]["trajectory"] == "affine"  # the pan's region, kept for the next gap
+    short = fill.gaps[1]
+    assert "nothing to fill" in short.get("skipped", "") and not short.get("regions"), short
