@@ -155,44 +155,53 @@ def _bilinear_up(field, H, W):
     return top * (1 - fy) + bottom * fy
 
 
-def _pan_pair(H, W, ff, color, dtype):
+def _pan_pair(H, W, ff, color, dtype, box=None):
     """A textured frame A and B = A moved by a pan (a slight turn too), both at full resolution;
-    the map at flow scale (region = the whole frame, resized by ``ff``) and at image scale."""
+    the map at flow scale (of the region ``box``, default the whole frame, resized by ``ff``) and at
+    image scale."""
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur(rng.random((H, W, 3) if color else (H, W)).astype(np.float32), (0, 0), 2.0)
     tex = (tex - tex.min()) / np.ptp(tex)
     unit = 1.0 if dtype == np.float32 else 65535.0
     a_img = (tex * 0.8 * unit).astype(dtype)
-    hs, ws = H // ff, W // ff
+    y0, y1, x0, x1 = box or (0, H, 0, W)
+    hs, ws = (y1 - y0) // ff, (x1 - x0) // ff
     t, c = math.radians(0.6), np.array([ws / 2, hs / 2])
     m = np.eye(3)
     m[:2, :2] = [[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]
     m[:2, 2] = c - m[:2, :2] @ c + [5.0, 1.5]
-    sx, sy = W / ws, H / hs  # pixel centres: flow px u is image px (u + 0.5) * s - 0.5
-    to_full = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    sx, sy = (x1 - x0) / ws, (y1 - y0) / hs  # pixel centres: flow px u is image px x0 + (u + 0.5) * s - 0.5
+    to_full = np.array([[sx, 0, x0 + 0.5 * sx - 0.5], [0, sy, y0 + 0.5 * sy - 0.5], [0, 0, 1]])
     m_full = to_full @ m @ np.linalg.inv(to_full)
     b_img = cv2.warpAffine(a_img, np.linalg.inv(m_full)[:2], (W, H), borderMode=cv2.BORDER_REPLICATE)
     return a_img, b_img, unit, m, m_full, hs, ws
 
 
-@pytest.mark.parametrize("H, W, color, dtype, tile", [
-    (240, 320, False, np.uint16, 1536),  # flow scale 2 exactly, one tile
-    (241, 321, False, np.uint16, 1536),  # not a multiple of the flow scale: 241 / 120 px a flow px
-    (241, 321, True, np.float32, 100),  # colour, float frames (unit 1), bands of 31 rows (in parallel)
-    (240, 320, True, np.uint16, 1536),  # colour in one band: the frames' float planes, made once
+@pytest.mark.parametrize("H, W, color, dtype, tile, box", [
+    (240, 320, False, np.uint16, 1536, None),  # flow scale 2 exactly, one tile
+    (241, 321, False, np.uint16, 1536, None),  # not a multiple of the flow scale: 241 / 120 px a flow px
+    (241, 321, True, np.float32, 100, None),  # colour, float frames (unit 1), bands of 31 rows (in parallel)
+    (240, 320, True, np.uint16, 1536, None),  # colour in one band: the frames' float planes, made once
+    (300, 400, False, np.uint16, 1536, (20, 261, 30, 351)),  # a region inside the frame, one band
+    (300, 400, True, np.uint16, 1536, (20, 261, 30, 351)),  # ... colour
+    (300, 400, True, np.uint16, 100, (21, 262, 33, 353)),  # ... in bands, colour
 ])
-def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile):
+def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile, box):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
     formulas give for that motion: per in-between the reads weighted ``rel * wa / den`` (the weights
     made at flow scale and upsampled bilinearly over the whole region), the cross-fade ``(1 - rel)``
     shares, stored as the difference from the plain sum ``half * (A + B)``. A subject (a disc that
-    does not follow the map) spans several rows of weighted boxes, so boxes meet along its inside."""
+    does not follow the map) spans several rows of weighted boxes, so boxes meet along its inside.
+    A region inside the frame is written there only, read from the whole frames."""
     from sssi_capture.blurfill import AutoBlurFill
     from sssi_capture.frames import AlignedFrame
 
     cfg = BlurConfig(flow_short_side=120, max_tile_px=tile)
     ff = 2
-    a_img, b_img, unit, m, m_full, hs, ws = _pan_pair(H, W, ff, color, dtype)
+    a_img, b_img, unit, m, m_full, hs, ws = _pan_pair(H, W, ff, color, dtype, box)
+    box = box or (0, H, 0, W)
+    y0, y1, x0, x1 = box
+    sl = (slice(y0, y1), slice(x0, x1))
     yy, xx = np.mgrid[0:hs, 0:ws]
     disc = (np.hypot(xx - 0.45 * ws, yy - 0.5 * hs) < 0.3 * min(hs, ws)).astype(np.float32)
     member = cv2.GaussianBlur(1 - disc, (0, 0), 1.0)
@@ -204,7 +213,6 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
     reach = float(np.sqrt(((m @ corners - corners)[:2] ** 2).sum(axis=0)).max()) * ff
     fill = AutoBlurFill(cfg)
     try:
-        box = (0, H, 0, W)
         fill._render_rigid(AlignedFrame(0, 0.0, e, a_img, unit, None, 1), AlignedFrame(1, dt, e, b_img, unit, None, 1),
                            box, motion, reach, dt, e, gap, {}, hs, ws)
         got = fill._correction
@@ -228,14 +236,14 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
         weights = np.dstack([wt * rel * wa / den, wt * rel * wb / den]).astype(np.float32)
         cross[..., 0] += wt * (1 - rel) * (1 - tau)
         cross[..., 1] += wt * (1 - rel) * tau
-        w_a, w_b = per_channel(_bilinear_up(weights, H, W))
+        w_a, w_b = per_channel(_bilinear_up(weights, y1 - y0, x1 - x0))
         back_full = np.linalg.inv((1 - tau) * np.eye(3) + tau * m_full)
         read_a = cv2.warpAffine(a_img, back_full[:2], (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
         read_b = cv2.warpAffine(b_img, (m_full @ back_full)[:2], (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
-        want += (read_a * w_a + read_b * w_b) / unit
-    c_a, c_b = per_channel(_bilinear_up(cross, H, W))
+        want[sl] += (read_a[sl] * w_a + read_b[sl] * w_b) / unit
+    c_a, c_b = per_channel(_bilinear_up(cross, y1 - y0, x1 - x0))
     half = 0.5 * gap
-    want += (a_img * (c_a - half) + b_img * (c_b - half)) / unit
+    want[sl] += (a_img[sl] * (c_a - half) + b_img[sl] * (c_b - half)) / unit
     scale = float(np.abs(want).max())
     assert scale > 1e-3
     err = float(np.abs(got - want).max()) / scale
