@@ -185,6 +185,7 @@ def _pan_pair(H, W, ff, color, dtype, box=None):
     (300, 400, False, np.uint16, 1536, (20, 261, 30, 351)),  # a region inside the frame, one band
     (300, 400, True, np.uint16, 1536, (20, 261, 30, 351)),  # ... colour
     (300, 400, True, np.uint16, 100, (21, 262, 33, 353)),  # ... in bands, colour
+    (300, 400, False, np.uint16, 300, (20, 261, 30, 351)),  # one band, but the frame is more than a tile
 ])
 def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile, box):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
@@ -217,6 +218,8 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
                            box, motion, reach, dt, e, gap, {}, hs, ws)
         got = fill._correction
         _s, taus, wt = fill._inbetween_times(reach, dt, e, gap)
+        # float32 copies of the whole frames only when a frame is within one tile (memory)
+        assert any(as_float for _i, as_float in fill._src_cache) == (H * W <= tile * tile)
     finally:
         fill.close()
     # The general renderer's formulas for this motion, over the whole region at once.
