@@ -17,8 +17,10 @@ Two implementations behind one small interface (``observe`` each aligned frame,
            forward-backward consistency check that falls back, softly, to the
            plain sum where the flow cannot be trusted (water, fast non-rigid
            motion). In-betweens are spaced by at most ``step_px`` of motion per
-           gap and weighted by the true gap time. Memory: two full frames and
-           one correction image, whatever the burst length.
+           gap and weighted by the true gap time. Memory: two full frames (the
+           affine fill keeps copies of their colour planes, and as float32 for
+           a frame within one tile) and one correction image, whatever the
+           burst length.
 """
 from __future__ import annotations
 
@@ -620,8 +622,11 @@ class AutoBlurFill:
         dboxes = rigid.deviation_boxes(motion, max_motion * hs / (y1 - y0))
         rows = max(1, cfg.max_tile_px * cfg.max_tile_px // (x1 - x0))
         bands = [(r, min(y1, r + rows)) for r in range(y0, y1, rows)]
-        # The frames once each (a frame is B of one gap and A of the next) as the reads want them.
-        srcs = (self._sources(a, len(bands) == 1), self._sources(b, len(bands) == 1))
+        # The frames once each (a frame is B of one gap and A of the next) as the reads want them: as
+        # float32 when a frame is within one tile (the copies are of the whole frames, which the warps
+        # read, not of the region); larger ones convert each read instead, for memory.
+        small = a.image.shape[0] * a.image.shape[1] <= cfg.max_tile_px * cfg.max_tile_px
+        srcs = (self._sources(a, small), self._sources(b, small))
         # colour: each band's correction as planes, merged into the image's layout after the gap
         outs = [None] * len(bands) if a.image.ndim == 2 else \
             [np.zeros((a.image.shape[2], r1 - r0, x1 - x0), np.float32) for r0, r1 in bands]
@@ -682,7 +687,7 @@ class AutoBlurFill:
     def _sources(self, fr: AlignedFrame, as_float: bool) -> list[np.ndarray]:
         """The frame's image as the affine fill reads it, made once (only the newest two frames' are
         kept): its planes (one for mono), contiguous; as float32 (its own units) when ``as_float``
-        (a region of one band; larger ones convert each read instead, for memory)."""
+        (a frame within one tile; larger ones convert each read instead, for memory)."""
         key = (fr.index, as_float)
         got = self._src_cache.get(key)
         if got is None:
