@@ -627,34 +627,32 @@ class AutoBlurFill:
         # read, not of the region); larger ones convert each read instead, for memory.
         small = a.image.shape[0] * a.image.shape[1] <= cfg.max_tile_px * cfg.max_tile_px
         srcs = (self._sources(a, small), self._sources(b, small))
-        # colour: each band's correction as planes, merged into the image's layout after the gap
-        outs = [None] * len(bands) if a.image.ndim == 2 else \
-            [np.zeros((a.image.shape[2], r1 - r0, x1 - x0), np.float32) for r0, r1 in bands]
-        jobs = list(zip(bands, outs))
         unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
         wt = float(wt)
-        # per box, the cross-fade weights of A and of B that the reads replace, summed over the gap
+        # Every in-between's two weight fields first (flow scale, small), so that each band then does
+        # all its in-betweens at once: for colour only one band's planes need be held at a time.
+        # Per box, the cross-fade weights of A and of B that the reads replace, summed over the gap.
         rel_sums = [(np.zeros((by1 - by0, bx1 - bx0), np.float32), np.zeros((by1 - by0, bx1 - bx0), np.float32))
                     for bx0, by0, bx1, by1 in dboxes]
-        fields = [np.empty((hs, ws), np.float32), np.empty((hs, ws), np.float32)]
+        passes = []  # (tau, [field A, field B]) of each in-between, then (None, ...) of the frames
         for tau in map(float, taus):
             shares = (wt * (1 - tau), wt * tau)
-            for f, share, unit in zip(fields, shares, (unit_a, unit_b)):
-                f.fill(share * unit)
+            fields = [np.full((hs, ws), share * unit, np.float32) for share, unit in zip(shares, (unit_a, unit_b))]
             for (bx0, by0, bx1, by1), (ra, rb) in zip(dboxes, rel_sums):
                 w_a, w_b, rel = rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
                 cv2.multiply(w_a, unit_a, dst=fields[0][by0:by1, bx0:bx1])
                 cv2.multiply(w_b, unit_b, dst=fields[1][by0:by1, bx0:bx1])
                 cv2.scaleAdd(rel, shares[0], ra, dst=ra)
                 cv2.scaleAdd(rel, shares[1], rb, dst=rb)
-            self._each_tile(lambda job: self._rigid_band(srcs, box, *job, fields, motion.matrix_full, tau), jobs)
+            passes.append((tau, fields))
         # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
         # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
+        fields = [np.full((hs, ws), -0.5 * gap_time * unit, np.float32) for unit in (unit_a, unit_b)]
         for f, unit, k in zip(fields, (unit_a, unit_b), (0, 1)):
-            f.fill(-0.5 * gap_time * unit)
             for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
                 cv2.multiply(r[k], -unit, dst=f[by0:by1, bx0:bx1])
-        self._each_tile(lambda job: self._rigid_band(srcs, box, *job, fields), jobs)
+        passes.append((None, fields))
+        self._each_tile(lambda band: self._rigid_band(srcs, box, band, passes, motion.matrix_full), bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
@@ -664,23 +662,25 @@ class AutoBlurFill:
                                                    "weighted_boxes": len(dboxes)}}
 
     def _rigid_band(self, srcs: tuple[list[np.ndarray], list[np.ndarray]], box, band: tuple[int, int],
-                    planes: np.ndarray | None, fields: list[np.ndarray], matrix_full: np.ndarray | None = None,
-                    tau: float = 0.0) -> None:
-        """out += field_a . read_a + field_b . read_b over rows ``band`` of the region: the reads of
-        frames ``srcs`` (A's and B's planes) for the in-between at ``tau`` (the frames themselves
-        without ``matrix_full``), the region's flow-scale weight fields upsampled to the band's pixels.
-        ``out`` is the correction, or for colour the band's ``planes``, added to it on the last pass."""
+                    passes: list, matrix_full: np.ndarray) -> None:
+        """correction += sum over ``passes`` of field_a . read_a + field_b . read_b, over rows ``band``
+        of the region: the reads of frames ``srcs`` (A's and B's planes) for the in-between at each
+        pass's tau (the frames themselves for tau None), the region's flow-scale weight fields
+        upsampled to the band's pixels. Colour is summed as planes and merged at the end."""
         r0, r1 = band
         y0, y1, x0, x1 = box
         core = (r0, r1, x0, x1)
-        outs = [self._correction[r0:r1, x0:x1]] if planes is None else list(planes)
-        to = (None, None) if matrix_full is None else rigid.read_maps(matrix_full, tau, core)
-        for src, field, m in zip(srcs, fields, to):
-            w = _field_rows(field, box, r0, r1)
-            for plane, out in zip(src, outs):
-                read = plane[r0:r1, x0:x1] if m is None else rigid.warp_read(plane, m, core)
-                cv2.accumulateProduct(read.astype(np.float32, copy=False), w, out)
-        if planes is not None and matrix_full is None:
+        mono = len(srcs[0]) == 1
+        outs = [self._correction[r0:r1, x0:x1]] if mono else \
+            list(np.zeros((len(srcs[0]), r1 - r0, x1 - x0), np.float32))
+        for tau, fields in passes:
+            to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, core)
+            for src, field, m in zip(srcs, fields, to):
+                w = _field_rows(field, box, r0, r1)
+                for plane, out in zip(src, outs):
+                    read = plane[r0:r1, x0:x1] if m is None else rigid.warp_read(plane, m, core)
+                    cv2.accumulateProduct(read.astype(np.float32, copy=False), w, out)
+        if not mono:
             dst = self._correction[r0:r1, x0:x1]
             dst += cv2.merge(outs)
 
