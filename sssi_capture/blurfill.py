@@ -609,8 +609,8 @@ class AutoBlurFill:
         shares except in the boxes around what does not follow the motion (the subject, other
         movers, the edge the pan uncovers): they are worked out only there, at flow scale, into a
         region-wide field of the shares, which is upsampled once and applied with the read in one
-        multiply-add pass (measured, 1080p pan: 101 -> 40 ms a gap, against weighting each box
-        at full resolution). Colour is read and weighed plane by plane, so that one field serves
+        multiply-add pass (profiled, 1080p mono pan: this renderer's share of a gap about 100 -> 60 ms,
+        against weighting each box at full resolution). Colour is read and weighed plane by plane, so that one field serves
         the three (a three-channel field costs 3x to upsample and apply; measured 1080p RGB pan:
         per in-between 17.6 -> 9.9 ms a frame). Bands of the region's full width, each no larger
         than a tile, bound the memory and share the cores."""
@@ -625,8 +625,8 @@ class AutoBlurFill:
         # The frames once each (a frame is B of one gap and A of the next) as the reads want them: as
         # float32 when a frame is within one tile (the copies are of the whole frames, which the warps
         # read, not of the region); larger ones convert each read instead, for memory.
-        small = a.image.shape[0] * a.image.shape[1] <= cfg.max_tile_px * cfg.max_tile_px
-        srcs = (self._sources(a, small), self._sources(b, small))
+        within_tile = a.image.shape[0] * a.image.shape[1] <= cfg.max_tile_px * cfg.max_tile_px
+        srcs = (self._sources(a, within_tile), self._sources(b, within_tile))
         unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
         wt = float(wt)
         # Every in-between's two weight fields first (flow scale, small), so that each band then does
