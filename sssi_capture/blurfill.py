@@ -278,6 +278,7 @@ class PaperBlurFill:
 
 
 # --------------------------------------------------------------------------- auto
+RIGID_PASSES = 8  # in-betweens whose weight fields the affine fill holds at once (1080p: 2 MB each)
 NO_GAPS = "frames have no gaps (exposure = frame period); give --exposure-s if they were shorter"
 
 
@@ -627,32 +628,26 @@ class AutoBlurFill:
         # read, not of the region); larger ones convert each read instead, for memory.
         within_tile = a.image.shape[0] * a.image.shape[1] <= cfg.max_tile_px * cfg.max_tile_px
         srcs = (self._sources(a, within_tile), self._sources(b, within_tile))
-        unit_a, unit_b = 1.0 / a.unit, 1.0 / b.unit
-        wt = float(wt)
-        # Every in-between's two weight fields first (flow scale, small), so that each band then does
-        # all its in-betweens at once: for colour only one band's planes need be held at a time.
+        units = (1.0 / a.unit, 1.0 / b.unit)
         # Per box, the cross-fade weights of A and of B that the reads replace, summed over the gap.
         rel_sums = [(np.zeros((by1 - by0, bx1 - bx0), np.float32), np.zeros((by1 - by0, bx1 - bx0), np.float32))
                     for bx0, by0, bx1, by1 in dboxes]
-        passes = []  # (tau, [field A, field B]) of each in-between, then (None, ...) of the frames
-        for tau in map(float, taus):
-            shares = (wt * (1 - tau), wt * tau)
-            fields = [np.full((hs, ws), share * unit, np.float32) for share, unit in zip(shares, (unit_a, unit_b))]
-            for (bx0, by0, bx1, by1), (ra, rb) in zip(dboxes, rel_sums):
-                w_a, w_b, rel = rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
-                cv2.multiply(w_a, unit_a, dst=fields[0][by0:by1, bx0:bx1])
-                cv2.multiply(w_b, unit_b, dst=fields[1][by0:by1, bx0:bx1])
-                cv2.scaleAdd(rel, shares[0], ra, dst=ra)
-                cv2.scaleAdd(rel, shares[1], rb, dst=rb)
-            passes.append((tau, fields))
-        # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
-        # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
-        fields = [np.full((hs, ws), -0.5 * gap_time * unit, np.float32) for unit in (unit_a, unit_b)]
-        for f, unit, k in zip(fields, (unit_a, unit_b), (0, 1)):
-            for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
-                cv2.multiply(r[k], -unit, dst=f[by0:by1, bx0:bx1])
-        passes.append((None, fields))
-        self._each_tile(lambda band: self._rigid_band(srcs, box, band, passes, motion.matrix_full), bands)
+        # A few in-betweens' weight fields at a time (flow scale), each band then doing them all at
+        # once: a colour band's planes are held only while that band is done, and the fields held
+        # stay a few whatever S.
+        taus = [float(t) for t in taus]
+        for k in range(0, len(taus), RIGID_PASSES):
+            passes = [(tau, self._rigid_fields(motion, tau, float(wt), dboxes, rel_sums, units)) for tau in
+                      taus[k:k + RIGID_PASSES]]
+            if k + RIGID_PASSES >= len(taus):
+                # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
+                # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
+                fields = [np.full((hs, ws), -0.5 * gap_time * u, np.float32) for u in units]
+                for f, unit, i in zip(fields, units, (0, 1)):
+                    for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
+                        cv2.multiply(r[i], -unit, dst=f[by0:by1, bx0:bx1])
+                passes.append((None, fields))
+            self._each_tile(lambda band: self._rigid_band(srcs, box, band, passes, motion.matrix_full), bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
@@ -660,6 +655,22 @@ class AutoBlurFill:
                 "trajectory": "affine", "affine": {"inlier_share": round(motion.inlier_share, 3),
                                                    "turn_deg": round(motion.turn_deg, 3),
                                                    "weighted_boxes": len(dboxes)}}
+
+    @staticmethod
+    def _rigid_fields(motion: rigid.RigidMotion, tau: float, wt: float, dboxes: list, rel_sums: list,
+                      units: tuple[float, float]) -> list[np.ndarray]:
+        """The in-between at ``tau``'s weight fields for A's and B's reads (flow scale, 1/unit of each
+        frame): the plain shares ``wt`` x (1 - tau, tau), and in the boxes ``dboxes`` the weights
+        worked out there, whose replaced cross-fade is added to ``rel_sums``."""
+        shares = (wt * (1 - tau), wt * tau)
+        fields = [np.full(motion.member_a.shape, share * unit, np.float32) for share, unit in zip(shares, units)]
+        for (bx0, by0, bx1, by1), (ra, rb) in zip(dboxes, rel_sums):
+            w_a, w_b, rel = rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
+            cv2.multiply(w_a, units[0], dst=fields[0][by0:by1, bx0:bx1])
+            cv2.multiply(w_b, units[1], dst=fields[1][by0:by1, bx0:bx1])
+            cv2.scaleAdd(rel, shares[0], ra, dst=ra)
+            cv2.scaleAdd(rel, shares[1], rb, dst=rb)
+        return fields
 
     def _rigid_band(self, srcs: tuple[list[np.ndarray], list[np.ndarray]], box, band: tuple[int, int],
                     passes: list, matrix_full: np.ndarray) -> None:

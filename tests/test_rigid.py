@@ -187,7 +187,9 @@ def _pan_pair(H, W, ff, color, dtype, box=None):
     (300, 400, True, np.uint16, 100, (21, 262, 33, 353)),  # ... in bands, colour
     (300, 400, False, np.uint16, 300, (20, 261, 30, 351)),  # one band, but the frame is more than a tile
 ])
-def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile, box):
+@pytest.mark.parametrize("at_once", [8, 2])  # 2: the in-betweens (3) in two lots, each lot's planes merged
+def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile, box, at_once,
+                                                                     monkeypatch):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
     formulas give for that motion: per in-between the reads weighted ``rel * wa / den`` (the weights
     made at flow scale and upsampled bilinearly over the whole region), the cross-fade ``(1 - rel)``
@@ -197,6 +199,7 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
     from sssi_capture.blurfill import AutoBlurFill
     from sssi_capture.frames import AlignedFrame
 
+    monkeypatch.setattr("sssi_capture.blurfill.RIGID_PASSES", at_once)
     cfg = BlurConfig(flow_short_side=120, max_tile_px=tile)
     ff = 2
     a_img, b_img, unit, m, m_full, hs, ws = _pan_pair(H, W, ff, color, dtype, box)
@@ -218,6 +221,7 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
                            box, motion, reach, dt, e, gap, {}, hs, ws)
         got = fill._correction
         _s, taus, wt = fill._inbetween_times(reach, dt, e, gap)
+        assert len(taus) > at_once or at_once == 8  # lots of 2: more than one lot
         # float32 copies of the whole frames only when a frame is within one tile (memory)
         assert any(as_float for _i, as_float in fill._src_cache) == (H * W <= tile * tile)
     finally:
