@@ -702,8 +702,9 @@ class AutoBlurFill:
         key = (fr.index, as_float)
         got = self._src_cache.get(key)
         if got is None:
-            img = fr.image.astype(np.float32, copy=False) if as_float else fr.image
-            got = [img] if img.ndim == 2 else list(cv2.split(img))
+            got = [fr.image] if fr.image.ndim == 2 else list(cv2.split(fr.image))  # split first: fewer bytes
+            if as_float:
+                got = [p.astype(np.float32, copy=False) for p in got]
             self._src_cache = {k: v for k, v in self._src_cache.items() if k[0] >= fr.index - 1}
             self._src_cache[key] = got
         return got
