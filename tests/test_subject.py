@@ -429,3 +429,31 @@ def test_found_subject_not_detected_on_a_stray_frame():
     info = st._subject.info
     assert info["detected_on_seq"] == 2 and "fallback" not in info
     assert info["box_px"] == clean._subject.info["box_px"]
+
+
+def test_kept_subject_leaves_out_what_moved_inside_its_outline():
+    """The plain sum is kept only where the subject stayed still: a mover inside the convex hull of
+    the still part (here a square crossing a still scene, seen on 04_coffee.mp4 as the kettle's
+    copies kept unfilled) is left to the fill. The hull used to swallow it whole."""
+    from sssi_capture.subject import SubjectTracker
+
+    rng = np.random.default_rng(0)
+    h, w = 120, 160
+    scene = cv2.GaussianBlur(rng.uniform(0.2, 0.8, (h, w)).astype(np.float32), (0, 0), 1.5)
+    frames = []
+    for k in range(6):
+        img = scene.copy()
+        x = 50 + 6 * k
+        img[45:75, x:x + 30] = 1.0 if k % 2 else 0.05  # a mover, high temporal spread along its trail
+        frames.append(img)
+    tracker = SubjectTracker((0, 0, w, h), frames[0], 1, (h, w), lambda **kw: None, 0.5)
+    ident = np.eye(2, 3, dtype=np.float32)
+    for img in frames[1:]:
+        tracker.observe(img, ident)
+    region = tracker.still_mask()
+    assert region is not None
+    (x0, y0, x1, y1), alpha = region
+    full = np.zeros((h, w), np.float32)
+    full[y0:y1, x0:x1] = alpha
+    assert full[:, :40].mean() > 0.9  # the still scene is kept
+    assert full[50:70, 60:100].max() < 0.5  # the mover's trail is not
