@@ -427,6 +427,13 @@ class SubjectTracker:
         ys, xs = np.nonzero(labels == c)
         filled = np.zeros(still.shape, np.uint8)
         cv2.fillConvexPoly(filled, cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)), 1)
+        # The hull closes the subject's own specks (highlights, edges a little off), not a mover inside
+        # it: moving blobs in the hull as large as a moving region (MIN_AREA of the frame) go to the fill.
+        inside = filled & (labels != c).astype(np.uint8)
+        n_in, lab_in, st_in, _ = cv2.connectedComponentsWithStats(inside, connectivity=8)
+        big = np.flatnonzero(st_in[1:, cv2.CC_STAT_AREA] >= MIN_AREA * self.ref_small.size) + 1
+        if big.size:
+            filled[np.isin(lab_in, big)] = 0
         filled = cv2.erode(filled, np.ones((3, 3), np.uint8))
         hf, wf = self.full_shape
         full = (x0 * f, y0 * f, min(wf, x1 * f), min(hf, y1 * f))
