@@ -226,3 +226,31 @@ def test_real_footage_follows_added_shake(name, start, limit_px):
     added, _ = register(shaken)
     errs = [corner_rms_error((shakes[k] @ own[k])[:2], added[k][:2], (h, w)) for k in range(1, len(imgs))]
     assert rms(errs) <= limit_px, np.round(errs, 3)
+
+
+def test_every_point_weighed_out_rejects_the_frame_not_a_crash(monkeypatch):
+    """Robust weights that leave no point (seen on bedroom.mp4 with --align-to subject:10,10,17,17:
+    a flat, quantised corner of a blown-out window, whose residuals are almost all exactly 0, so
+    their robust sigma is 0 and every other point is an outlier) are a rejected frame with a
+    reason, not a ZeroDivisionError that stops the exposure."""
+    import dataclasses
+
+    from sssi_capture.align import AlignmentError
+
+    rng = np.random.default_rng(0)
+    import cv2
+    ref = cv2.GaussianBlur(rng.uniform(0, 1, (120, 160)).astype(np.float32), (0, 0), 2)
+    img = np.roll(ref, 1, axis=1)
+    orig = Aligner._weights
+
+    def none_left(self, lvl, err, bad):
+        w = orig(self, lvl, err, bad)
+        w.w[:] = 0.0
+        return dataclasses.replace(w, wsum=0.0, rsum=0.0, rsq=0.0)
+
+    monkeypatch.setattr(Aligner, "_weights", none_left)
+    al = Aligner(ref, 1, ref.shape, model=HOMOGRAPHY)  # a homography's coarsest level is always weighted
+    with pytest.raises(AlignmentError) as e:
+        al.align(img)
+    assert e.value.reason == "low_correlation"
+    assert "texture" in e.value.detail
