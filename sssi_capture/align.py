@@ -657,6 +657,12 @@ class Aligner:
                 if bad is not None:
                     err[bad] = 0.0
                 w = self._weights(lvl, err, bad)
+            if w.wsum <= 0.0:
+                # A flat, quantised patch (a blown-out window): its residuals are nearly all exactly 0,
+                # so their robust sigma is 0 and every other point is an outlier; nothing is left to fit.
+                raise AlignmentError("low_correlation", "every registration point was weighed out as moving "
+                                     "content (a flat or clipped area?); register on a part with texture "
+                                     "(a larger --align-to subject box)")
             hess, wsum, rs, rq = w.hess_ridged, w.wsum, w.rsum, w.rsq
             if bad is not None:
                 # Points that left the frame since the weights were set drop out of the sums.
