@@ -235,10 +235,11 @@ def test_every_point_weighed_out_rejects_the_frame_not_a_crash(monkeypatch):
     reason, not a ZeroDivisionError that stops the exposure."""
     import dataclasses
 
+    import cv2
+
     from sssi_capture.align import AlignmentError
 
     rng = np.random.default_rng(0)
-    import cv2
     ref = cv2.GaussianBlur(rng.uniform(0, 1, (120, 160)).astype(np.float32), (0, 0), 2)
     img = np.roll(ref, 1, axis=1)
     orig = Aligner._weights
