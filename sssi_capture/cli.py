@@ -102,8 +102,11 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
               file=sys.stderr)
     else:
         info["why"] = est.why
-        print(f"sssi: exposure not stated and not estimated ({est.why}): frames taken as back to back; "
-              "give --exposure-s if they were not", file=sys.stderr)
+        gaps = (f"; with --step {a.step} the frames stacked are {a.step} periods apart, so the fill has "
+                f"{a.step - 1} of them to fill") if a.step > 1 else ""
+        print(f"sssi: exposure not stated and not estimated ({est.why}): each frame taken as exposed for the "
+              f"source's whole frame period (back to back){gaps}; give --exposure-s if they were not",
+              file=sys.stderr)
     return info
 
 

@@ -207,3 +207,17 @@ def test_the_estimate_reads_past_damaged_files_for_seven_frames_in_a_row():
     assert [f.seq for f in _undamaged_run(burst({2}), 7)] == list(range(3, 10))
     assert [f.seq for f in _undamaged_run(burst(set()), 7)] == list(range(7))
     assert [f.seq for f in _undamaged_run(burst({3, 7, 11, 15, 19}), 7)] == [0, 1, 2]  # the first longest
+
+
+def test_unestimated_exposure_with_a_step_says_the_frames_stacked_have_gaps(tmp_path, capsys):
+    """Without a stated or estimated exposure each source frame counts as exposed for its whole period;
+    with --step 2 the frames stacked are two periods apart, and the message says so rather than
+    calling the stacked frames back to back."""
+    sc = Scene(SimConfig(width=640, height=360, n_frames=6, shake_px=3, seed=6))
+    src = _folder_of_pngs([sc.frame(k) for k in range(6)], tmp_path / "still")
+    assert cli_main(["stack", str(src), "-o", str(tmp_path / "s.tiff"), "--step", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "whole frame period (back to back); with --step 2 the frames stacked are 2 periods apart" in err
+    assert cli_main(["stack", str(src), "-o", str(tmp_path / "t.tiff")]) == 0
+    err = capsys.readouterr().err
+    assert "whole frame period (back to back); give --exposure-s" in err and "--step" not in err
