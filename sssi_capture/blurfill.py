@@ -425,8 +425,8 @@ class AutoBlurFill:
     def _pan_goes_on(self, a: AlignedFrame, b: AlignedFrame, dt: float, e: float, gap_time: float,
                      info: dict) -> bool:
         """The last gap's one region, the whole frame, moved as one: fill it again with affine warps
-        if it still does, without looking for movers again (their flow, at the working scale, is
-        ~15 % of a 1080p pan's gap); False (nothing done) if it no longer does."""
+        if it still does, without looking for movers again (profiled: about an eighth of a 1080p
+        pan's gap); False (nothing written) if it no longer does."""
         box, self._pan_box = self._pan_box, None
         try:
             region = self._render_region(a, b, box, dt, e, gap_time, info, rigid_only=True)
@@ -605,16 +605,17 @@ class AutoBlurFill:
     def _render_rigid(self, a: AlignedFrame, b: AlignedFrame, box, motion: rigid.RigidMotion, max_motion: float,
                       dt: float, e: float, gap_time: float, info: dict, hs: int, ws: int) -> dict[str, Any]:
         """A large region that moves as one: each in-between by two affine warps (see rigid.py),
-        written into the correction image as the general renderer writes it: the reads, minus
-        the plain cross-fade they replace. Each in-between's weights are the plain (1 - tau, tau)
+        written into the correction image as the general renderer writes it: the reads, minus the
+        plain cross-fade they replace. Each in-between's weights are the plain (1 - tau, tau)
         shares except in the boxes around what does not follow the motion (the subject, other
         movers, the edge the pan uncovers): they are worked out only there, at flow scale, into a
-        region-wide field of the shares, which is upsampled once and applied with the read in one
-        multiply-add pass (profiled, 1080p mono pan: this renderer's share of a gap about 100 -> 60 ms,
-        against weighting each box at full resolution). Colour is read and weighed plane by plane, so that one field serves
-        the three (a three-channel field costs 3x to upsample and apply; measured 1080p RGB pan:
-        per in-between 17.6 -> 9.9 ms a frame). Bands of the region's full width, each no larger
-        than a tile, bound the memory and share the cores."""
+        region-wide field of the shares, upsampled once and applied with the read in one
+        multiply-add (profiled, 1080p mono pan: this renderer's part of a gap about 100 -> 60 ms,
+        against weighting each box at full resolution). Colour is read and weighed plane by plane,
+        so that one field serves the three (a three-channel field costs 3x to upsample and apply:
+        1080p, per in-between and frame, 17.6 -> 9.9 ms). Bands of the region's full width, each
+        no larger than a tile, bound the memory and share the cores; each does a lot of up to
+        RIGID_PASSES in-betweens at once."""
         cfg = self.cfg
         s, taus, wt = self._inbetween_times(max_motion, dt, e, gap_time)
         if self._correction is None:
@@ -639,14 +640,8 @@ class AutoBlurFill:
         for k in range(0, len(taus), RIGID_PASSES):
             passes = [(tau, self._rigid_fields(motion, tau, float(wt), dboxes, rel_sums, units)) for tau in
                       taus[k:k + RIGID_PASSES]]
-            if k + RIGID_PASSES >= len(taus):
-                # What the plain sum holds for the gap, per frame, is half of it: the reads replace that,
-                # and the cross-fade they fall back on stays. Outside the boxes the reads replaced all of it.
-                fields = [np.full((hs, ws), -0.5 * gap_time * u, np.float32) for u in units]
-                for f, unit, i in zip(fields, units, (0, 1)):
-                    for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
-                        cv2.multiply(r[i], -unit, dst=f[by0:by1, bx0:bx1])
-                passes.append((None, fields))
+            if k + RIGID_PASSES >= len(taus):  # the last lot: the frames' own pass too
+                passes.append((None, self._replaced_fields(dboxes, rel_sums, (hs, ws), gap_time, units)))
             self._each_tile(lambda band: self._rigid_band(srcs, box, band, passes, motion.matrix_full), bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
@@ -672,6 +667,19 @@ class AutoBlurFill:
             cv2.scaleAdd(rel, shares[1], rb, dst=rb)
         return fields
 
+    @staticmethod
+    def _replaced_fields(dboxes: list, rel_sums: list, shape: tuple[int, int], gap_time: float,
+                         units: tuple[float, float]) -> list[np.ndarray]:
+        """The weight fields of the frames themselves (flow scale, 1/unit of each): what the plain sum
+        holds for the gap, per frame, is half of it, which the reads replace, so -gap/2 outside the
+        boxes (the reads replaced all of it there); in them, minus the cross-fade the reads replaced
+        (``rel_sums``), since the cross-fade they fall back on stays."""
+        fields = [np.full(shape, -0.5 * gap_time * u, np.float32) for u in units]
+        for f, unit, i in zip(fields, units, (0, 1)):
+            for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
+                cv2.multiply(r[i], -unit, dst=f[by0:by1, bx0:bx1])
+        return fields
+
     def _rigid_band(self, srcs: tuple[list[np.ndarray], list[np.ndarray]], box, band: tuple[int, int],
                     passes: list, matrix_full: np.ndarray) -> None:
         """correction += sum over ``passes`` of field_a . read_a + field_b . read_b, over rows ``band``
@@ -685,7 +693,7 @@ class AutoBlurFill:
         outs = [self._correction[r0:r1, x0:x1]] if mono else \
             list(np.zeros((len(srcs[0]), r1 - r0, x1 - x0), np.float32))
         for tau, fields in passes:
-            to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, core)
+            to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, x0, r0)
             for src, field, m in zip(srcs, fields, to):
                 w = _field_rows(field, box, r0, r1)
                 for plane, out in zip(src, outs):

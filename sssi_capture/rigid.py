@@ -124,15 +124,10 @@ def deviation_boxes(motion: RigidMotion, reach_px: float, cell: int = 32) -> lis
     return [(x0 * cell, y0 * cell, min(ws, x1 * cell), min(hs, y1 * cell)) for x0, y0, x1, y1 in boxes]
 
 
-def read_maps(matrix_full: np.ndarray, tau: float, core: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """For the tile ``core`` ((y0, y1, x0, x1), image px) of the in-between at ``tau``: the 2x3 maps
-    (``WARP_INVERSE_MAP``) from its pixels to where they are read in A and in B."""
-    return _read_maps(matrix_full, tau, core[2], core[0])
-
-
-def _read_maps(matrix: np.ndarray, tau: float, x0: float, y0: float) -> tuple[np.ndarray, np.ndarray]:
+def read_maps(matrix: np.ndarray, tau: float, x0: float, y0: float) -> tuple[np.ndarray, np.ndarray]:
     """The 2x3 maps (for ``WARP_INVERSE_MAP``) from an in-between's pixels, counted from (x0, y0),
-    to where they are read in A (W(tau)^-1 q) and in B (M W(tau)^-1 q)."""
+    to where they are read in A (W(tau)^-1 q) and in B (M W(tau)^-1 q); ``matrix`` M at the scale
+    of those pixels (flow scale for the weights, ``matrix_full`` for the reads)."""
     back = np.linalg.inv((1 - tau) * np.eye(3) + tau * matrix) @ np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
     return back[:2], (matrix @ back)[:2]
 
@@ -152,7 +147,7 @@ def inbetween_weights(motion: RigidMotion, tau: float, weight: float,
     in-between that the reads make (the plain cross-fade makes the rest). Where both frames'
     pixels follow the motion the weights are the plain shares ``weight`` x (1 - tau, tau)."""
     x0, y0, x1, y1 = box
-    to_a, to_b = _read_maps(motion.matrix, tau, x0, y0)
+    to_a, to_b = read_maps(motion.matrix, tau, x0, y0)
     flags, size = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, (x1 - x0, y1 - y0)
     oa = cv2.warpAffine(motion.member_a, to_a, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
     ob = cv2.warpAffine(motion.member_b, to_b, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
