@@ -125,24 +125,6 @@ def _sample_region(field: np.ndarray, box, core, ff: int) -> np.ndarray:
     raise ValueError("at most 4 channels")
 
 
-def _field_rows(field: np.ndarray, box, r0: int, r1: int) -> np.ndarray:
-    """A region's flow-scale field at the full-resolution pixels of its rows [r0, r1) (its whole
-    width), bilinear with pixel centres as ``_sample_region`` takes them: one resize for the whole
-    region, else the rows interpolated first and then one resize along them."""
-    y0, y1, x0, x1 = box
-    size = (x1 - x0, r1 - r0)
-    if (r0, r1) == (y0, y1):
-        return cv2.resize(field, size, interpolation=cv2.INTER_LINEAR)
-    hs = field.shape[0]
-    pos = np.clip((np.arange(r0, r1) - y0 + 0.5) * (hs / (y1 - y0)) - 0.5, 0, hs - 1)
-    i0 = pos.astype(np.intp)
-    i1 = np.minimum(i0 + 1, hs - 1)
-    frac = (pos - i0).astype(np.float32).reshape(-1, *([1] * (field.ndim - 1)))
-    lo = field[i0]
-    # the same number of rows: cv2.resize then interpolates along each row only
-    return cv2.resize(lo + (field[i1] - lo) * frac, size, interpolation=cv2.INTER_LINEAR)
-
-
 @functools.lru_cache(maxsize=4)
 def _pixel_grid(h: int, w: int) -> np.ndarray:
     """(h, w, 2) float32 x, y of every pixel; shared, so read-only (a pan's region keeps its size)."""
@@ -306,7 +288,6 @@ class AutoBlurFill:
         self._gap_dt = 0.0
         self._grey_cache: dict[tuple, np.ndarray] = {}  # (frame index, box, size) -> flow-resolution grey
         self._pan_box: tuple[int, int, int, int] | None = None  # the last gap's one affine region (whole frame)
-        self._src_cache: dict[tuple, list] = {}  # (frame index, as float) -> its planes (affine fill)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
         self.work_s = 0.0
@@ -624,11 +605,7 @@ class AutoBlurFill:
         dboxes = rigid.deviation_boxes(motion, max_motion * hs / (y1 - y0))
         rows = max(1, cfg.max_tile_px * cfg.max_tile_px // (x1 - x0))
         bands = [(r, min(y1, r + rows)) for r in range(y0, y1, rows)]
-        # The frames once each (a frame is B of one gap and A of the next) as the reads want them: as
-        # float32 when a frame is within one tile (the copies are of the whole frames, which the warps
-        # read, not of the region); larger ones convert each read instead, for memory.
-        within_tile = a.image.shape[0] * a.image.shape[1] <= cfg.max_tile_px * cfg.max_tile_px
-        srcs = (self._sources(a, within_tile), self._sources(b, within_tile))
+        frames = (a.image, b.image)  # read in their stored form (uint16 linear, or float32)
         units = (1.0 / a.unit, 1.0 / b.unit)
         # Per box, the cross-fade weights of A and of B that the reads replace, summed over the gap.
         rel_sums = [(np.zeros((by1 - by0, bx1 - bx0), np.float32), np.zeros((by1 - by0, bx1 - bx0), np.float32))
@@ -638,11 +615,13 @@ class AutoBlurFill:
         # stay a few whatever S.
         taus = [float(t) for t in taus]
         for k in range(0, len(taus), RIGID_PASSES):
-            passes = [(tau, self._rigid_fields(motion, tau, float(wt), dboxes, rel_sums, units)) for tau in
+            passes = [(tau, *self._rigid_fields(motion, tau, float(wt), dboxes, rel_sums, units)) for tau in
                       taus[k:k + RIGID_PASSES]]
             if k + RIGID_PASSES >= len(taus):  # the last lot: the frames' own pass too
-                passes.append((None, self._replaced_fields(dboxes, rel_sums, (hs, ws), gap_time, units)))
-            self._each_tile(lambda band: self._rigid_band(srcs, box, band, passes, motion.matrix_full), bands)
+                passes.append((None, *self._replaced_fields(dboxes, rel_sums, (hs, ws), gap_time, units)))
+            self._each_tile(lambda band: self._rigid_band(frames, box, band, passes, motion.matrix_full,
+                                                          rigid.deviation_patches(dboxes, box, (hs, ws), band)),
+                            bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
@@ -653,69 +632,64 @@ class AutoBlurFill:
 
     @staticmethod
     def _rigid_fields(motion: rigid.RigidMotion, tau: float, wt: float, dboxes: list, rel_sums: list,
-                      units: tuple[float, float]) -> list[np.ndarray]:
+                      units: tuple[float, float]) -> tuple[list[np.ndarray], tuple[float, float]]:
         """The in-between at ``tau``'s weight fields for A's and B's reads (flow scale, 1/unit of each
         frame): the plain shares ``wt`` x (1 - tau, tau), and in the boxes ``dboxes`` the weights
-        worked out there, whose replaced cross-fade is added to ``rel_sums``."""
+        worked out there, whose replaced cross-fade is added to ``rel_sums``; and the two plain
+        shares, as the fields hold them outside the boxes."""
         shares = (wt * (1 - tau), wt * tau)
-        fields = [np.full(motion.member_a.shape, share * unit, np.float32) for share, unit in zip(shares, units)]
+        plain = tuple(float(np.float32(share * unit)) for share, unit in zip(shares, units))
+        fields = [np.full(motion.member_a.shape, p, np.float32) for p in plain]
         for (bx0, by0, bx1, by1), (ra, rb) in zip(dboxes, rel_sums):
             w_a, w_b, rel = rigid.inbetween_weights(motion, tau, wt, (bx0, by0, bx1, by1))
             cv2.multiply(w_a, units[0], dst=fields[0][by0:by1, bx0:bx1])
             cv2.multiply(w_b, units[1], dst=fields[1][by0:by1, bx0:bx1])
             cv2.scaleAdd(rel, shares[0], ra, dst=ra)
             cv2.scaleAdd(rel, shares[1], rb, dst=rb)
-        return fields
+        return fields, plain
 
     @staticmethod
     def _replaced_fields(dboxes: list, rel_sums: list, shape: tuple[int, int], gap_time: float,
-                         units: tuple[float, float]) -> list[np.ndarray]:
-        """The weight fields of the frames themselves (flow scale, 1/unit of each): what the plain sum
-        holds for the gap, per frame, is half of it, which the reads replace, so -gap/2 outside the
-        boxes (the reads replaced all of it there); in them, minus the cross-fade the reads replaced
-        (``rel_sums``), since the cross-fade they fall back on stays."""
-        fields = [np.full(shape, -0.5 * gap_time * u, np.float32) for u in units]
+                         units: tuple[float, float]) -> tuple[list[np.ndarray], tuple[float, float]]:
+        """The weight fields of the frames themselves (flow scale, 1/unit of each), and their value
+        outside the boxes: what the plain sum holds for the gap, per frame, is half of it, which the
+        reads replace, so -gap/2 outside the boxes (the reads replaced all of it there); in them,
+        minus the cross-fade the reads replaced (``rel_sums``), since the cross-fade they fall back
+        on stays."""
+        plain = tuple(float(np.float32(-0.5 * gap_time * u)) for u in units)
+        fields = [np.full(shape, p, np.float32) for p in plain]
         for f, unit, i in zip(fields, units, (0, 1)):
             for (bx0, by0, bx1, by1), r in zip(dboxes, rel_sums):
                 cv2.multiply(r[i], -unit, dst=f[by0:by1, bx0:bx1])
-        return fields
+        return fields, plain
 
-    def _rigid_band(self, srcs: tuple[list[np.ndarray], list[np.ndarray]], box, band: tuple[int, int],
-                    passes: list, matrix_full: np.ndarray) -> None:
+    def _rigid_band(self, frames: tuple[np.ndarray, np.ndarray], box, band: tuple[int, int], passes: list,
+                    matrix_full: np.ndarray, patches: list) -> None:
         """correction += sum over ``passes`` of field_a . read_a + field_b . read_b, over rows ``band``
-        of the region: the reads of frames ``srcs`` (A's and B's planes) for the in-between at each
-        pass's tau (the frames themselves for tau None), the region's flow-scale weight fields
-        upsampled to the band's pixels. Colour is summed as planes and merged at the end."""
+        of the region: the reads of ``frames`` (A, B) for the in-between at each pass's tau (the frames
+        themselves for tau None), weighed by the region's flow-scale fields upsampled bilinearly.
+        A field is its plain share outside the rectangles ``patches``: the read is added at that
+        share in one pass (all channels at once, straight from the stored uint16), and only in the
+        patches is the field upsampled, to add its difference from the share (profiled, 1080p RGB
+        pan: 9.9 -> 4.6 ms per in-between and frame, against upsampling and applying a full field
+        plane by plane)."""
         r0, r1 = band
         y0, y1, x0, x1 = box
         core = (r0, r1, x0, x1)
-        mono = len(srcs[0]) == 1
-        outs = [self._correction[r0:r1, x0:x1]] if mono else \
-            list(np.zeros((len(srcs[0]), r1 - r0, x1 - x0), np.float32))
-        for tau, fields in passes:
+        out = self._correction[r0:r1, x0:x1]
+        taps = [rigid.patch_taps(box, passes[0][1][0].shape, rect) for rect in patches]
+        for tau, fields, shares in passes:
             to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, x0, r0)
-            for src, field, m in zip(srcs, fields, to):
-                w = _field_rows(field, box, r0, r1)
-                for plane, out in zip(src, outs):
-                    read = plane[r0:r1, x0:x1] if m is None else rigid.warp_read(plane, m, core)
-                    cv2.accumulateProduct(read.astype(np.float32, copy=False), w, out)
-        if not mono:
-            dst = self._correction[r0:r1, x0:x1]
-            dst += cv2.merge(outs)
-
-    def _sources(self, fr: AlignedFrame, as_float: bool) -> list[np.ndarray]:
-        """The frame's image as the affine fill reads it, made once (only the newest two frames' are
-        kept): its planes (one for mono), contiguous; as float32 (its own units) when ``as_float``
-        (a frame within one tile; larger ones convert each read instead, for memory)."""
-        key = (fr.index, as_float)
-        got = self._src_cache.get(key)
-        if got is None:
-            got = [fr.image] if fr.image.ndim == 2 else list(cv2.split(fr.image))  # split first: fewer bytes
-            if as_float:
-                got = [p.astype(np.float32, copy=False) for p in got]
-            self._src_cache = {k: v for k, v in self._src_cache.items() if k[0] >= fr.index - 1}
-            self._src_cache[key] = got
-        return got
+            for img, field, share, m in zip(frames, fields, shares, to):
+                read = img[r0:r1, x0:x1] if m is None else rigid.warp_read(img, m, core)
+                cv2.addWeighted(out, 1.0, read, share, 0.0, dst=out, dtype=cv2.CV_32F)
+                for tp in taps:
+                    d = rigid.field_patch(field, tp)
+                    d -= np.float32(share)
+                    (p0, p1, q0, q1) = tp.rect
+                    sl = (slice(p0 - r0, p1 - r0), slice(q0 - x0, q1 - x0))
+                    cv2.accumulateProduct(read[sl].astype(np.float32), d if read.ndim == 2 else cv2.merge([d] * read.shape[2]),
+                                          out[sl])
 
     def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):
         """A rotation fitted to the region's flow, with the masks of the pixels that follow it, or

@@ -166,3 +166,99 @@ def warp_read(img: np.ndarray, to: np.ndarray, core: tuple[int, int, int, int]) 
     y0, y1, x0, x1 = core
     return cv2.warpAffine(img, to, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
+
+
+def deviation_patches(dboxes: list, box, flow_shape: tuple[int, int], rows: tuple[int, int]) -> list[tuple]:
+    """Disjoint full-resolution rectangles (r0, r1, c0, c1), within ``rows`` of the region ``box``
+    (y0, y1, x0, x1), outside which the region's weight fields, upsampled bilinearly, hold their
+    plain share: each flow-scale box of ``dboxes`` grown by the one flow pixel that bilinear reaches.
+    Where grown boxes overlap, their union is cut into strips of rows (a joined bounding box could
+    be most of the frame), so that no pixel is counted twice."""
+    y0, y1, x0, x1 = box
+    hs, ws = flow_shape
+    sy, sx = (y1 - y0) / hs, (x1 - x0) / ws  # a full-res pixel reads the flow pixels within one of it
+    grown = []
+    for bx0, by0, bx1, by1 in dboxes:
+        r0 = max(rows[0], y0 + math.floor((by0 - 1) * sy))
+        r1 = min(rows[1], y0 + math.ceil((by1 + 1) * sy))
+        if r0 < r1:
+            grown.append((r0, r1, max(x0, x0 + math.floor((bx0 - 1) * sx)), min(x1, x0 + math.ceil((bx1 + 1) * sx))))
+    edges = sorted({g[0] for g in grown} | {g[1] for g in grown})
+    out: list[list[int]] = []
+    open_spans: dict[tuple[int, int], list[int]] = {}  # the strip above's rectangles, by columns
+    for a, b in zip(edges[:-1], edges[1:]):
+        spans: list[list[int]] = []
+        for c0, c1 in sorted((g[2], g[3]) for g in grown if g[0] <= a and b <= g[1]):
+            if spans and c0 <= spans[-1][1]:
+                spans[-1][1] = max(spans[-1][1], c1)
+            else:
+                spans.append([c0, c1])
+        now = {}
+        for c0, c1 in spans:
+            r = open_spans.get((c0, c1))
+            if r is not None and r[1] == a:  # the same columns as the strip above: it grows down
+                r[1] = b
+            else:
+                r = [a, b, c0, c1]
+                out.append(r)
+            now[(c0, c1)] = r
+        open_spans = now
+    return [tuple(r) for r in out]
+
+
+def _taps(lo: int, hi: int, origin: int, n_full: int, n_flow: int):
+    # pixel centres: flow px u is full px origin + (u + 0.5) * n_full / n_flow - 0.5, edges held
+    pos = np.clip((np.arange(lo, hi) - origin + 0.5) * (n_flow / n_full) - 0.5, 0, n_flow - 1)
+    i0 = pos.astype(np.intp)
+    return i0, np.minimum(i0 + 1, n_flow - 1), (pos - i0).astype(np.float32)
+
+
+PATCH_COLUMNS = 256  # pixel columns per product in field_patch: its cost grows with their square
+
+
+@dataclass
+class PatchTaps:
+    """Where a rectangle's full-resolution pixels read a flow-scale field (see ``field_patch``):
+    made once per rectangle and used for every in-between's fields."""
+
+    rect: tuple[int, int, int, int]  # r0, r1, c0, c1 (full-res px)
+    iy0: np.ndarray  # flow rows above and below each pixel row, and the weight of the lower one
+    iy1: np.ndarray
+    fy: np.ndarray
+    u0: int  # the flow columns read
+    u1: int
+    chunks: list  # (first and end pixel column, first and end flow column read, (flow cols, px cols) weights)
+
+
+def patch_taps(box, flow_shape: tuple[int, int], rect: tuple[int, int, int, int]) -> PatchTaps:
+    """The bilinear taps of ``rect``'s pixels in a flow-scale field of the region ``box``, with pixel
+    centres as the region-wide upsampling takes them."""
+    y0, y1, x0, x1 = box
+    hs, ws = flow_shape
+    iy0, iy1, fy = _taps(rect[0], rect[1], y0, y1 - y0, hs)
+    ix0, ix1, fx = _taps(rect[2], rect[3], x0, x1 - x0, ws)
+    chunks = []
+    for c0 in range(0, ix0.size, PATCH_COLUMNS):
+        c1 = min(ix0.size, c0 + PATCH_COLUMNS)
+        u0, u1 = int(ix0[c0]), int(ix1[c1 - 1]) + 1
+        cols = np.arange(c1 - c0)
+        wx = np.zeros((u1 - u0, c1 - c0), np.float32)
+        wx[ix0[c0:c1] - u0, cols] = 1 - fx[c0:c1]
+        wx[ix1[c0:c1] - u0, cols] += fx[c0:c1]  # at the edge both taps are one pixel
+        chunks.append((c0, c1, u0, u1, wx))
+    return PatchTaps(rect, iy0, iy1, fy[:, None], int(ix0[0]), int(ix1[-1]) + 1, chunks)
+
+
+def field_patch(field: np.ndarray, taps: PatchTaps) -> np.ndarray:
+    """The flow-scale ``field`` at the pixels of ``taps.rect``, bilinear: the rows by gathering whole
+    rows, the columns by small products with their weights (a gather along the rows is several
+    times slower)."""
+    sub = field[:, taps.u0:taps.u1]
+    top = sub[taps.iy0]
+    rows = top + (sub[taps.iy1] - top) * taps.fy
+    if len(taps.chunks) == 1:
+        return rows @ taps.chunks[0][4]
+    out = np.empty((rows.shape[0], taps.rect[3] - taps.rect[2]), np.float32)
+    for c0, c1, u0, u1, wx in taps.chunks:
+        np.matmul(rows[:, u0 - taps.u0:u1 - taps.u0], wx, out=out[:, c0:c1])
+    return out

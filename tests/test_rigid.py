@@ -93,6 +93,41 @@ def test_deviation_boxes_hold_every_weight_that_is_not_the_plain_share():
         assert np.abs(np.dstack(part) - np.dstack([w_a, w_b])[y0:y1, x0:x1]).max() < 1e-6
 
 
+@pytest.mark.parametrize("box, rows, cols", [
+    ((0, 240, 0, 320), (0, 240), 256),  # flow scale 2, the whole region in one band
+    ((17, 258, 23, 344), (60, 191), 256),  # a region inside the frame, one band of it: 241 px / 120 flow px
+    ((17, 258, 23, 344), (17, 258), 40),  # the columns' weights in several products
+])
+def test_deviation_patches_hold_every_pixel_whose_upsampled_weight_is_not_the_plain_share(box, rows, cols,
+                                                                                          monkeypatch):
+    """The renderer adds each read at its plain share over the whole band, then only in the patches
+    the upsampled field's difference from it: so the patches must be disjoint (nothing added twice)
+    and hold every pixel that bilinear upsampling lets a box's weights reach, the box's edges
+    included (here the weights differ right up to them), and ``field_patch`` must give the
+    region-wide upsampling's values there."""
+    monkeypatch.setattr(rigid, "PATCH_COLUMNS", cols)
+    y0, y1, x0, x1 = box
+    hs, ws = 120, 160
+    rng = np.random.default_rng(3)
+    share = 0.25
+    field = np.full((hs, ws), share, np.float32)
+    dboxes = [(0, 0, 32, 32), (32, 32, 96, 64), (64, 64, 96, 96), (128, 96, 160, 120), (96, 0, 128, 16)]
+    for bx0, by0, bx1, by1 in dboxes:  # touching at corners and edges, and at the region's edges
+        field[by0:by1, bx0:bx1] = rng.random((by1 - by0, bx1 - bx0), dtype=np.float32)
+    patches = rigid.deviation_patches(dboxes, box, (hs, ws), rows)
+    got = np.full((rows[1] - rows[0], x1 - x0), share, np.float64)
+    seen = np.zeros(got.shape, bool)
+    for r0, r1, c0, c1 in patches:
+        assert rows[0] <= r0 < r1 <= rows[1] and x0 <= c0 < c1 <= x1
+        sl = (slice(r0 - rows[0], r1 - rows[0]), slice(c0 - x0, c1 - x0))
+        assert not seen[sl].any()  # disjoint
+        seen[sl] = True
+        got[sl] += rigid.field_patch(field, rigid.patch_taps(box, (hs, ws), (r0, r1, c0, c1))) - share
+    want = _bilinear_up(field[..., None], y1 - y0, x1 - x0)[rows[0] - y0:rows[1] - y0, :, 0]
+    assert np.abs(got - want).max() < 1e-6
+    assert seen.mean() < 0.75  # the patches are the boxes' neighbourhoods, not one bounding box
+
+
 @pytest.fixture(scope="module")
 def pan_frames():
     cfg = SimConfig(width=640, height=480, n_frames=8, sprite=True, pan=True, shake_px=4, seed=1)
@@ -222,8 +257,6 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
         got = fill._correction
         _s, taus, wt = fill._inbetween_times(reach, dt, e, gap)
         assert len(taus) > at_once or at_once == 8  # lots of 2: more than one lot
-        # float32 copies of the whole frames only when a frame is within one tile (memory)
-        assert any(as_float for _i, as_float in fill._src_cache) == (H * W <= tile * tile)
     finally:
         fill.close()
     # The general renderer's formulas for this motion, over the whole region at once.
@@ -303,8 +336,6 @@ def test_a_pan_that_goes_on_keeps_its_region_without_looking_for_movers_again(pa
     assert all(r.get("found_by") is None and r["trajectory"] == "affine" for g in slow.gaps for r in g["regions"])
     assert [g["regions"][0]["box_yx"] for g in fast.gaps] == [g["regions"][0]["box_yx"] for g in slow.gaps]
     assert np.abs(fast._correction - slow._correction).max() <= 1e-6 * np.abs(slow._correction).max()
-    # the frames as the affine fill reads them (its float32 copies here): only the last gap's two kept
-    assert sorted(k[0] for k in fast._src_cache) == [f.index for f in pan_aligned[-2:]]
 
 
 def test_a_pan_that_stops_is_looked_for_again(pan_aligned):
