@@ -125,6 +125,24 @@ def _sample_region(field: np.ndarray, box, core, ff: int) -> np.ndarray:
     raise ValueError("at most 4 channels")
 
 
+def _field_rows(field: np.ndarray, box, r0: int, r1: int) -> np.ndarray:
+    """A region's flow-scale field at the full-resolution pixels of its rows [r0, r1) (its whole
+    width), bilinear with pixel centres as ``_sample_region`` takes them: one resize for the whole
+    region, else the rows interpolated first and then one resize along them."""
+    y0, y1, x0, x1 = box
+    size = (x1 - x0, r1 - r0)
+    if (r0, r1) == (y0, y1):
+        return cv2.resize(field, size, interpolation=cv2.INTER_LINEAR)
+    hs = field.shape[0]
+    pos = np.clip((np.arange(r0, r1) - y0 + 0.5) * (hs / (y1 - y0)) - 0.5, 0, hs - 1)
+    i0 = pos.astype(np.intp)
+    i1 = np.minimum(i0 + 1, hs - 1)
+    frac = (pos - i0).astype(np.float32).reshape(-1, *([1] * (field.ndim - 1)))
+    lo = field[i0]
+    # the same number of rows: cv2.resize then interpolates along each row only
+    return cv2.resize(lo + (field[i1] - lo) * frac, size, interpolation=cv2.INTER_LINEAR)
+
+
 @functools.lru_cache(maxsize=4)
 def _pixel_grid(h: int, w: int) -> np.ndarray:
     """(h, w, 2) float32 x, y of every pixel; shared, so read-only (a pan's region keeps its size)."""
@@ -677,11 +695,15 @@ class AutoBlurFill:
         y0, y1, x0, x1 = box
         core = (r0, r1, x0, x1)
         out = self._correction[r0:r1, x0:x1]
-        taps = [rigid.patch_taps(box, passes[0][1][0].shape, rect) for rect in patches]
+        mono = frames[0].ndim == 2
+        taps = [] if mono else [rigid.patch_taps(box, passes[0][1][0].shape, rect) for rect in patches]
         for tau, fields, shares in passes:
             to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, x0, r0)
             for img, field, share, m in zip(frames, fields, shares, to):
                 read = img[r0:r1, x0:x1] if m is None else rigid.warp_read(img, m, core)
+                if mono:
+                    cv2.accumulateProduct(read.astype(np.float32, copy=False), _field_rows(field, box, r0, r1), out)
+                    continue
                 cv2.addWeighted(out, 1.0, read, share, 0.0, dst=out, dtype=cv2.CV_32F)
                 for tp in taps:
                     d = rigid.field_patch(field, tp)
