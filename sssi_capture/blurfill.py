@@ -608,13 +608,10 @@ class AutoBlurFill:
         plain cross-fade they replace. Each in-between's weights are the plain (1 - tau, tau)
         shares except in the boxes around what does not follow the motion (the subject, other
         movers, the edge the pan uncovers): they are worked out only there, at flow scale, into a
-        region-wide field of the shares, upsampled once and applied with the read in one
-        multiply-add (profiled, 1080p mono pan: this renderer's part of a gap about 100 -> 60 ms,
-        against weighting each box at full resolution). Colour is read and weighed plane by plane,
-        so that one field serves the three (a three-channel field costs 3x to upsample and apply:
-        1080p, per in-between and frame, 17.6 -> 9.9 ms). Bands of the region's full width, each
-        no larger than a tile, bound the memory and share the cores; each does a lot of up to
-        RIGID_PASSES in-betweens at once."""
+        region-wide field of the shares (profiled, 1080p mono pan: this renderer's part of a gap
+        about 100 -> 60 ms, against weighting each box at full resolution), which ``_rigid_band``
+        applies. Bands of the region's full width, each no larger than a tile, bound the memory
+        and share the cores; each does a lot of up to RIGID_PASSES in-betweens at once."""
         cfg = self.cfg
         s, taus, wt = self._inbetween_times(max_motion, dt, e, gap_time)
         if self._correction is None:
@@ -637,8 +634,7 @@ class AutoBlurFill:
                       taus[k:k + RIGID_PASSES]]
             if k + RIGID_PASSES >= len(taus):  # the last lot: the frames' own pass too
                 passes.append((None, *self._replaced_fields(dboxes, rel_sums, (hs, ws), gap_time, units)))
-            self._each_tile(lambda band: self._rigid_band(frames, box, band, passes, motion.matrix_full,
-                                                          rigid.deviation_patches(dboxes, box, (hs, ws), band)),
+            self._each_tile(lambda band: self._rigid_band(frames, box, band, passes, motion.matrix_full, dboxes),
                             bands)
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
@@ -682,21 +678,28 @@ class AutoBlurFill:
         return fields, plain
 
     def _rigid_band(self, frames: tuple[np.ndarray, np.ndarray], box, band: tuple[int, int], passes: list,
-                    matrix_full: np.ndarray, patches: list) -> None:
+                    matrix_full: np.ndarray, dboxes: list) -> None:
         """correction += sum over ``passes`` of field_a . read_a + field_b . read_b, over rows ``band``
-        of the region: the reads of ``frames`` (A, B) for the in-between at each pass's tau (the frames
-        themselves for tau None), weighed by the region's flow-scale fields upsampled bilinearly.
-        A field is its plain share outside the rectangles ``patches``: the read is added at that
-        share in one pass (all channels at once, straight from the stored uint16), and only in the
-        patches is the field upsampled, to add its difference from the share (profiled, 1080p RGB
-        pan: 9.9 -> 4.6 ms per in-between and frame, against upsampling and applying a full field
-        plane by plane)."""
+        of the region: the reads of ``frames`` (A, B, as stored) for the in-between at each pass's
+        tau (the frames themselves for tau None), weighed by the region's flow-scale fields
+        upsampled bilinearly.
+
+        Colour: a field holds its plain share outside the deviation boxes ``dboxes`` (flow scale) and
+        the pixel bilinear reaches beyond them (``rigid.deviation_patches``), so each read is
+        added at that share in one pass over all three channels, and only in the patches is the
+        field upsampled, to add its difference from the share. Mono: the field is upsampled once
+        over the band and applied with the read in one multiply-add (there the patches' small
+        calls cost more than they save). Measured, 1080p pan, pipelined with the fill on: RGB
+        subject 220-254 -> 154-177 ms a frame, against each plane read and weighed by the whole
+        field (``bench_pan.py``: 1.56-1.97 -> 1.24-1.28x background)."""
         r0, r1 = band
         y0, y1, x0, x1 = box
         core = (r0, r1, x0, x1)
         out = self._correction[r0:r1, x0:x1]
         mono = frames[0].ndim == 2
-        taps = [] if mono else [rigid.patch_taps(box, passes[0][1][0].shape, rect) for rect in patches]
+        flow_shape = passes[0][1][0].shape
+        taps = [] if mono else [rigid.patch_taps(box, flow_shape, rect)
+                                for rect in rigid.deviation_patches(dboxes, box, flow_shape, band)]
         for tau, fields, shares in passes:
             to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, x0, r0)
             for img, field, share, m in zip(frames, fields, shares, to):
@@ -710,8 +713,7 @@ class AutoBlurFill:
                     d -= np.float32(share)
                     (p0, p1, q0, q1) = tp.rect
                     sl = (slice(p0 - r0, p1 - r0), slice(q0 - x0, q1 - x0))
-                    cv2.accumulateProduct(read[sl].astype(np.float32), d if read.ndim == 2 else cv2.merge([d] * read.shape[2]),
-                                          out[sl])
+                    cv2.accumulateProduct(read[sl].astype(np.float32), cv2.merge([d] * read.shape[2]), out[sl])
 
     def _fit_turn(self, sa, sb, fa, fb, ca, cb, grid_s, box, ff, tol2):
         """A rotation fitted to the region's flow, with the masks of the pixels that follow it, or

@@ -216,13 +216,13 @@ def _pan_pair(H, W, ff, color, dtype, box=None):
     (240, 320, False, np.uint16, 1536, None),  # flow scale 2 exactly, one tile
     (241, 321, False, np.uint16, 1536, None),  # not a multiple of the flow scale: 241 / 120 px a flow px
     (241, 321, True, np.float32, 100, None),  # colour, float frames (unit 1), bands of 31 rows (in parallel)
-    (240, 320, True, np.uint16, 1536, None),  # colour in one band: the frames' float planes, made once
+    (240, 320, True, np.uint16, 1536, None),  # colour in one band: the shares, and the patches' differences
     (300, 400, False, np.uint16, 1536, (20, 261, 30, 351)),  # a region inside the frame, one band
     (300, 400, True, np.uint16, 1536, (20, 261, 30, 351)),  # ... colour
     (300, 400, True, np.uint16, 100, (21, 262, 33, 353)),  # ... in bands, colour
     (300, 400, False, np.uint16, 300, (20, 261, 30, 351)),  # one band, but the frame is more than a tile
 ])
-@pytest.mark.parametrize("at_once", [8, 2])  # 2: the in-betweens (3) in two lots, each lot's planes merged
+@pytest.mark.parametrize("at_once", [8, 2])  # 2: the in-betweens (3) in two lots
 def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color, dtype, tile, box, at_once,
                                                                      monkeypatch):
     """The correction the affine warps write is, pixel for pixel, what the general renderer's
