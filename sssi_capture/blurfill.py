@@ -177,8 +177,10 @@ def _merge_boxes(boxes: list[list[int]]) -> list[list[int]]:
 
 def _grey_u8(img: np.ndarray, unit: float) -> np.ndarray:
     """Perceptual (square-root) 8-bit grey of a linear image, for flow estimation."""
-    if img.dtype == np.uint16 and img.ndim == 2:  # the same values through a table: 3x faster at 1080p
-        return np.take(_grey_table(float(unit)), img)
+    if img.dtype == np.uint16:  # the same values through a table: 3x faster at 1080p
+        # colour: OpenCV's integer grey rounds to the uint16 step, which moves 0.1 % of the 8-bit
+        # codes by one; 2x faster at 1080p than the float grey (7.9 -> 3.9 ms)
+        return np.take(_grey_table(float(unit)), img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
     g = img if img.ndim == 2 else cv2.cvtColor(img.astype(np.float32, copy=False), cv2.COLOR_RGB2GRAY)
     return _grey_curve(g.astype(np.float32), unit)
 
@@ -700,10 +702,11 @@ class AutoBlurFill:
         flow_shape = passes[0][1][0].shape
         taps = [] if mono else [rigid.patch_taps(box, flow_shape, rect)
                                 for rect in rigid.deviation_patches(dboxes, box, flow_shape, band)]
+        buf = np.empty(out.shape, frames[0].dtype)  # every warped read of the band, in turn
         for tau, fields, shares in passes:
             to = (None, None) if tau is None else rigid.read_maps(matrix_full, tau, x0, r0)
             for img, field, share, m in zip(frames, fields, shares, to):
-                read = img[r0:r1, x0:x1] if m is None else rigid.warp_read(img, m, core)
+                read = img[r0:r1, x0:x1] if m is None else rigid.warp_read(img, m, core, out=buf)
                 if mono:
                     cv2.accumulateProduct(read.astype(np.float32, copy=False), _field_rows(field, box, r0, r1), out)
                     continue

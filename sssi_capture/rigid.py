@@ -159,12 +159,14 @@ def inbetween_weights(motion: RigidMotion, tau: float, weight: float,
     return oa * k, ob * k, rel
 
 
-def warp_read(img: np.ndarray, to: np.ndarray, core: tuple[int, int, int, int]) -> np.ndarray:
+def warp_read(img: np.ndarray, to: np.ndarray, core: tuple[int, int, int, int],
+              out: np.ndarray | None = None) -> np.ndarray:
     """``img`` read through the map ``to`` (from ``read_maps``) over the tile ``core``, in its stored
     form, straight from the whole image (the motion reads from outside the tile), edges replicated
-    as the general renderer does."""
+    as the general renderer does; into ``out`` when given (a buffer used again: a new 1080p RGB
+    read's first touch of its pages costs as much as the warp itself, measured)."""
     y0, y1, x0, x1 = core
-    return cv2.warpAffine(img, to, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    return cv2.warpAffine(img, to, (x1 - x0, y1 - y0), dst=out, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
 
 

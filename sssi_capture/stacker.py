@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from . import _blas  # noqa: F401  (one BLAS thread, before the pipeline runs)
+from . import _blas, _malloc  # noqa: F401  (one BLAS thread, freed blocks kept: before the pipeline runs)
 from . import faults
 from .align import AFFINE, EUCLIDEAN, HOMOGRAPHY, MODELS, N_PARAMS, Aligner, AlignmentError, AlignResult, \
     corner_rms_error, project, small_grey

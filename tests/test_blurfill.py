@@ -190,5 +190,10 @@ def test_flow_grey_of_integer_frames_by_table_is_the_curve(unit):
     img[0, :3] = (0, int(unit), 65535)
     want = np.clip(np.sqrt(np.maximum(img.astype(np.float32) / np.float32(unit), 0)) * 255.0, 0, 255).astype(np.uint8)
     assert np.array_equal(_grey_u8(img, unit), want)
-    rgb = np.dstack([img] * 3)  # colour goes through its own path, to the same values for a grey image
-    assert np.abs(_grey_u8(rgb, unit).astype(int) - want).max() <= 1
+    rgb = np.dstack([img] * 3)  # colour: OpenCV's integer grey, exact for a grey image
+    assert np.array_equal(_grey_u8(rgb, unit), want)
+    rgb = np.random.default_rng(2).integers(0, 65536, (60, 70, 3), dtype=np.uint16)
+    g = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    want = np.clip(np.sqrt(np.maximum(g / np.float32(unit), 0)) * 255.0, 0, 255).astype(np.uint8)
+    off = np.abs(_grey_u8(rgb, unit).astype(int) - want)
+    assert off.max() <= 1 and off.mean() < 0.01  # grey rounded to the uint16 step moves a few codes by one
