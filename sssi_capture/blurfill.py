@@ -691,9 +691,10 @@ class AutoBlurFill:
         added at that share in one pass over all three channels, and only in the patches is the
         field upsampled, to add its difference from the share. Mono: the field is upsampled once
         over the band and applied with the read in one multiply-add (there the patches' small
-        calls cost more than they save). Measured, 1080p pan, pipelined with the fill on: RGB
-        subject 220-254 -> 154-177 ms a frame, against each plane read and weighed by the whole
-        field (``bench_pan.py``: 1.56-1.97 -> 1.24-1.28x background)."""
+        calls cost more than they save). Measured, 1080p RGB pan, pipelined with the fill on
+        (with the warped reads into one buffer and ``_malloc``): the subject 201-254 -> 140-146 ms
+        a frame, against each plane read and weighed by the whole field (``bench_pan.py``: 1.56-1.97
+        -> 1.13-1.41x background)."""
         r0, r1 = band
         y0, y1, x0, x1 = box
         core = (r0, r1, x0, x1)
