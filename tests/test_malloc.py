@@ -17,8 +17,9 @@ libc.mallinfo2.restype = Info
 import numpy as np
 if sys.argv[1] == "pipeline":
     import sssi_capture.stacker  # noqa: F401
-    from sssi_capture import _malloc
-    applied = _malloc.APPLIED
+    # the stacker's own import, not this probe's (importing _malloc here would apply it anyway)
+    _malloc = sys.modules.get("sssi_capture._malloc")
+    applied = None if _malloc is None else _malloc.APPLIED
 else:
     applied = None
 before = libc.mallinfo2().hblkhd
@@ -28,8 +29,10 @@ print(json.dumps({"applied": applied, "mmapped_bytes": libc.mallinfo2().hblkhd -
 
 
 def _probe(mode, **env):
+    # the probe's own settings only: none inherited from the shell that runs the tests
+    base = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
     out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONPATH": os.getcwd(), **env})
+                         env={**base, "PYTHONPATH": os.getcwd(), **env})
     return json.loads(out.stdout)
 
 
