@@ -48,3 +48,14 @@ def test_a_frame_sized_block_comes_from_the_kept_heap_once_the_pipeline_is_impor
     assert piped["applied"] is True and piped["mmapped_bytes"] == 0
     theirs = _probe("pipeline", MALLOC_MMAP_THRESHOLD_="131072")
     assert theirs["applied"] is False and theirs["mmapped_bytes"] >= 12_000_000
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c"),
+                    reason="glibc's mallopt")
+@pytest.mark.parametrize("tunable", ["glibc.malloc.mmap_threshold=131072",
+                                     "glibc.malloc.check=0:glibc.malloc.trim_threshold=131072"])
+def test_the_environment_s_glibc_tunables_win_too(tunable):
+    """GLIBC_TUNABLES is glibc's own way to set these (MALLOC_*_ are its older aliases): a threshold
+    set there is the user's, and mallopt would silently override it."""
+    theirs = _probe("pipeline", GLIBC_TUNABLES=tunable)
+    assert theirs["applied"] is False and theirs["mmapped_bytes"] >= 12_000_000
