@@ -17,8 +17,9 @@ libc.mallinfo2.restype = Info
 import numpy as np
 if sys.argv[1] == "pipeline":
     import sssi_capture.stacker  # noqa: F401
-    from sssi_capture import _malloc
-    applied = _malloc.APPLIED
+    # the stacker's own import, not this probe's (importing _malloc here would apply it anyway)
+    _malloc = sys.modules.get("sssi_capture._malloc")
+    applied = None if _malloc is None else _malloc.APPLIED
 else:
     applied = None
 before = libc.mallinfo2().hblkhd
@@ -28,8 +29,10 @@ print(json.dumps({"applied": applied, "mmapped_bytes": libc.mallinfo2().hblkhd -
 
 
 def _probe(mode, **env):
+    # the probe's own settings only: none inherited from the shell that runs the tests
+    base = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
     out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONPATH": os.getcwd(), **env})
+                         env={**base, "PYTHONPATH": os.getcwd(), **env})
     return json.loads(out.stdout)
 
 
@@ -44,4 +47,15 @@ def test_a_frame_sized_block_comes_from_the_kept_heap_once_the_pipeline_is_impor
     piped = _probe("pipeline")
     assert piped["applied"] is True and piped["mmapped_bytes"] == 0
     theirs = _probe("pipeline", MALLOC_MMAP_THRESHOLD_="131072")
+    assert theirs["applied"] is False and theirs["mmapped_bytes"] >= 12_000_000
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c"),
+                    reason="glibc's mallopt")
+@pytest.mark.parametrize("tunable", ["glibc.malloc.mmap_threshold=131072",
+                                     "glibc.malloc.check=0:glibc.malloc.trim_threshold=131072"])
+def test_the_environment_s_glibc_tunables_win_too(tunable):
+    """GLIBC_TUNABLES is glibc's own way to set these (MALLOC_*_ are its older aliases): a threshold
+    set there is the user's, and mallopt would silently override it."""
+    theirs = _probe("pipeline", GLIBC_TUNABLES=tunable)
     assert theirs["applied"] is False and theirs["mmapped_bytes"] >= 12_000_000
