@@ -1,12 +1,16 @@
 """Keep freed frame-sized blocks in the process for the next frame, set when the stacker is
 imported (beside ``_blas.py``).
 
-glibc hands each large block (a frame, a warped read, a weight field) its own fresh pages and
-gives them back when it is freed, so every new 1080p-sized array pays for first-touching its
-pages again; on these machines that costs as much as the work done in it (a 1080p RGB warp
-plus one multiply-add: 7.8-9.1 ms a read with fresh arrays, 3.6-4.0 ms with the block kept).
-Blocks up to 32 MB (glibc's largest threshold) now come from the heap, and up to
-``TRIM_BYTES`` of freed heap stays with the process. A larger frame (24 MP) still gets its own
+By default glibc gives a large block (a frame, a warped read, a weight field) fresh pages of
+its own until its adaptive threshold has grown past that size, and hands back freed heap beyond
+twice the threshold. The fill's blocks come in many sizes (12 MB reads, 8 MB fields, 24 MB
+temporaries at 1080p RGB), so new arrays kept first-touching fresh pages, which on these
+machines costs as much as the work done in them: a 1080p RGB warp plus one multiply-add, its
+arrays made anew each time, 7.8-9.1 ms a read; into one kept buffer 3.6-4.0 ms; made anew with
+these settings 3.6-4.0 ms (measured). Blocks up to 32 MB (glibc's largest threshold on 64-bit)
+now come from the heap from the first frame on, and up to ``TRIM_BYTES`` of freed heap stays in
+each of glibc's arenas (one per busy thread; the daemon hands it back after each exposure,
+``service/daemon.py``). A larger frame (24 MP) still gets its own
 pages. MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ in the environment, or either threshold
 in GLIBC_TUNABLES (glibc.malloc.mmap_threshold, glibc.malloc.trim_threshold), win: nothing is
 changed then. Not glibc (macOS, musl): nothing is changed.
@@ -16,7 +20,8 @@ import ctypes.util
 import os
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt's parameter numbers (malloc.h)
-MMAP_BYTES = 32 * 1024 * 1024  # glibc's ceiling for M_MMAP_THRESHOLD on 64-bit
+# glibc's ceiling for M_MMAP_THRESHOLD: 4 MB x sizeof(long) on 64-bit, 512 kB on 32-bit
+MMAP_BYTES = 32 * 1024 * 1024 if ctypes.sizeof(ctypes.c_void_p) == 8 else 512 * 1024
 TRIM_BYTES = 512 * 1024 * 1024
 _TUNABLES = ("glibc.malloc.mmap_threshold", "glibc.malloc.trim_threshold")
 

@@ -36,7 +36,7 @@ def _probe(mode, **env):
     return json.loads(out.stdout)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c"),
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c") or sys.maxsize < 2**32,
                     reason="glibc's mallopt")
 def test_a_frame_sized_block_comes_from_the_kept_heap_once_the_pipeline_is_imported():
     """Without the setting glibc maps a 12 MB block on its own pages (given back when freed, so the
@@ -50,7 +50,7 @@ def test_a_frame_sized_block_comes_from_the_kept_heap_once_the_pipeline_is_impor
     assert theirs["applied"] is False and theirs["mmapped_bytes"] >= 12_000_000
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c"),
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c") or sys.maxsize < 2**32,
                     reason="glibc's mallopt")
 @pytest.mark.parametrize("tunable", ["glibc.malloc.mmap_threshold=131072",
                                      "glibc.malloc.check=0:glibc.malloc.trim_threshold=131072"])
