@@ -18,9 +18,8 @@ Two implementations behind one small interface (``observe`` each aligned frame,
            plain sum where the flow cannot be trusted (water, fast non-rigid
            motion). In-betweens are spaced by at most ``step_px`` of motion per
            gap and weighted by the true gap time. Memory: two full frames (the
-           affine fill keeps copies of their colour planes, and as float32 for
-           a frame within one tile) and one correction image, whatever the
-           burst length.
+           affine fill reads them as stored, into one buffer per band) and one
+           correction image, whatever the burst length.
 """
 from __future__ import annotations
 
