@@ -176,9 +176,10 @@ def _merge_boxes(boxes: list[list[int]]) -> list[list[int]]:
 
 def _grey_u8(img: np.ndarray, unit: float) -> np.ndarray:
     """Perceptual (square-root) 8-bit grey of a linear image, for flow estimation."""
-    if img.dtype == np.uint16:  # the same values through a table: 3x faster at 1080p
-        # colour: OpenCV's integer grey rounds to the uint16 step, which moves 0.1 % of the 8-bit
-        # codes by one; 2x faster at 1080p than the float grey (7.9 -> 3.9 ms)
+    if img.dtype == np.uint16:
+        # Through a table: for mono the curve's values, 3x faster at 1080p. Colour first takes
+        # OpenCV's integer grey, rounded to the uint16 step, which moves 0.1 % of the 8-bit codes
+        # by one: 2x faster at 1080p than the float grey (7.9 -> 3.9 ms).
         return np.take(_grey_table(float(unit)), img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
     g = img if img.ndim == 2 else cv2.cvtColor(img.astype(np.float32, copy=False), cv2.COLOR_RGB2GRAY)
     return _grey_curve(g.astype(np.float32), unit)
@@ -714,7 +715,7 @@ class AutoBlurFill:
                 for tp in taps:
                     d = rigid.field_patch(field, tp)
                     d -= np.float32(share)
-                    (p0, p1, q0, q1) = tp.rect
+                    p0, p1, q0, q1 = tp.rect
                     sl = (slice(p0 - r0, p1 - r0), slice(q0 - x0, q1 - x0))
                     cv2.accumulateProduct(read[sl].astype(np.float32), cv2.merge([d] * read.shape[2]), out[sl])
 
