@@ -132,11 +132,8 @@ def _field_rows(field: np.ndarray, box, r0: int, r1: int) -> np.ndarray:
     size = (x1 - x0, r1 - r0)
     if (r0, r1) == (y0, y1):
         return cv2.resize(field, size, interpolation=cv2.INTER_LINEAR)
-    hs = field.shape[0]
-    pos = np.clip((np.arange(r0, r1) - y0 + 0.5) * (hs / (y1 - y0)) - 0.5, 0, hs - 1)
-    i0 = pos.astype(np.intp)
-    i1 = np.minimum(i0 + 1, hs - 1)
-    frac = (pos - i0).astype(np.float32).reshape(-1, *([1] * (field.ndim - 1)))
+    i0, i1, frac = rigid.bilinear_taps(r0, r1, y0, y1 - y0, field.shape[0])
+    frac = frac.reshape(-1, *([1] * (field.ndim - 1)))
     lo = field[i0]
     # the same number of rows: cv2.resize then interpolates along each row only
     return cv2.resize(lo + (field[i1] - lo) * frac, size, interpolation=cv2.INTER_LINEAR)

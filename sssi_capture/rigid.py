@@ -208,8 +208,11 @@ def deviation_patches(dboxes: list, box, flow_shape: tuple[int, int], rows: tupl
     return [tuple(r) for r in out]
 
 
-def _taps(lo: int, hi: int, origin: int, n_full: int, n_flow: int):
-    # pixel centres: flow px u is full px origin + (u + 0.5) * n_full / n_flow - 0.5, edges held
+def bilinear_taps(lo: int, hi: int, origin: int, n_full: int, n_flow: int):
+    """For full-resolution pixels lo..hi-1 along one axis of a region starting at ``origin`` and
+    ``n_full`` px long, resized to ``n_flow`` px: the flow pixels before and after each, and the
+    weight of the one after (float32). Pixel centres: flow px u is full px origin + (u + 0.5) *
+    n_full / n_flow - 0.5; the edges are held."""
     pos = np.clip((np.arange(lo, hi) - origin + 0.5) * (n_flow / n_full) - 0.5, 0, n_flow - 1)
     i0 = pos.astype(np.intp)
     return i0, np.minimum(i0 + 1, n_flow - 1), (pos - i0).astype(np.float32)
@@ -237,8 +240,8 @@ def patch_taps(box, flow_shape: tuple[int, int], rect: tuple[int, int, int, int]
     centres as the region-wide upsampling takes them."""
     y0, y1, x0, x1 = box
     hs, ws = flow_shape
-    iy0, iy1, fy = _taps(rect[0], rect[1], y0, y1 - y0, hs)
-    ix0, ix1, fx = _taps(rect[2], rect[3], x0, x1 - x0, ws)
+    iy0, iy1, fy = bilinear_taps(rect[0], rect[1], y0, y1 - y0, hs)
+    ix0, ix1, fx = bilinear_taps(rect[2], rect[3], x0, x1 - x0, ws)
     chunks = []
     for c0 in range(0, ix0.size, PATCH_COLUMNS):
         c1 = min(ix0.size, c0 + PATCH_COLUMNS)
