@@ -616,7 +616,7 @@ class AutoBlurFill:
         if self._correction is None:
             self._correction = np.zeros(a.image.shape, np.float32)
         y0, y1, x0, x1 = box
-        dboxes = rigid.deviation_boxes(motion, max_motion * hs / (y1 - y0))
+        dboxes = rigid.deviation_boxes(motion)
         rows = max(1, cfg.max_tile_px * cfg.max_tile_px // (x1 - x0))
         bands = [(r, min(y1, r + rows)) for r in range(y0, y1, rows)]
         frames = (a.image, b.image)  # read in their stored form (uint16 linear, or float32)

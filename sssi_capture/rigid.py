@@ -93,15 +93,35 @@ def fit_rigid(fa: np.ndarray, fb: np.ndarray, trust_a: np.ndarray, trust_b: np.n
     return RigidMotion(m3, t @ m3 @ np.linalg.inv(t), member_a, member_b, share, turn)
 
 
-def deviation_boxes(motion: RigidMotion, reach_px: float, cell: int = 32) -> list[tuple[int, int, int, int]]:
+def _sweep_kernel(d: np.ndarray, margin: int) -> np.ndarray:
+    """A dilation kernel: the segment from 0 to -``d`` (flow px, OpenCV's dilate takes the max over
+    q + offset), thickened by ``margin`` on every side."""
+    r = int(math.ceil(max(abs(d[0]), abs(d[1])))) + margin
+    k = np.zeros((2 * r + 1, 2 * r + 1), np.uint8)
+    cv2.line(k, (r, r), (int(round(r - d[0])), int(round(r - d[1]))), 1, thickness=2 * margin + 1)
+    return k
+
+
+def deviation_boxes(motion: RigidMotion, cell: int = 32) -> list[tuple[int, int, int, int]]:
     """Disjoint flow-scale boxes (x0, y0, x1, y1) outside which every in-between's reads follow
-    the motion (both members 1): the pixels of A or B that do not, grown by ``reach_px`` (how far
-    the motion carries them within the gap), covered by runs of ``cell``-px cells along each row
-    of cells (a bounding box would join the edge the pan uncovers with everything else)."""
+    the motion (both members 1): the pixels of A or B that do not, swept along the path the motion
+    carries them within the gap (an in-between at tau reads A's pixel p at p + tau d, B's p' at
+    p' - (1 - tau) d, d the map's displacement) and grown by how far d strays over the region
+    plus the reads' bilinear reach; covered by runs of ``cell``-px cells along each row of cells
+    (a bounding box would join the edge the pan uncovers with everything else). Sweeping along
+    the motion, not a square of its length, keeps a compact subject's boxes to its trail."""
     hs, ws = motion.member_a.shape
-    off = cv2.compare(cv2.min(motion.member_a, motion.member_b), 1.0 - 1e-6, cv2.CMP_LT)
-    r = int(math.ceil(reach_px)) + 2
-    off = cv2.dilate(off, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    m = motion.matrix
+    centre = np.array([(ws - 1) / 2, (hs - 1) / 2, 1.0])
+    d = (m @ centre - centre)[:2]
+    corners = np.array([[0, 0, 1], [ws - 1, 0, 1], [0, hs - 1, 1], [ws - 1, hs - 1, 1]], float).T
+    stray = float(np.abs((m @ corners - corners)[:2] - d[:, None]).max())
+    # the reads' bilinear reach (1 px); the members' seam is already in ``off`` (below 1 there)
+    margin = int(math.ceil(stray)) + 1
+    off = np.zeros((hs, ws), np.uint8)
+    for member, sweep in ((motion.member_a, d), (motion.member_b, -d)):
+        out = cv2.compare(member, 1.0 - 1e-6, cv2.CMP_LT)
+        cv2.bitwise_or(off, cv2.dilate(out, _sweep_kernel(sweep, margin)), dst=off)
     ny, nx = -(-hs // cell), -(-ws // cell)
     padded = np.zeros((ny * cell, nx * cell), np.uint8)
     padded[:hs, :ws] = off

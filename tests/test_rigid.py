@@ -66,25 +66,39 @@ def test_fit_refuses_a_turn_and_two_motions():
     assert _fit(fa, fb) is None  # half one way, half the other: no one map for the region
 
 
-def test_deviation_boxes_hold_every_weight_that_is_not_the_plain_share():
+@pytest.mark.parametrize("turn_deg, dx, dy, cell, trail", [
+    (0.5, 9.0, 1.5, 16, False), (0.5, 9.0, 1.5, 1, True), (0.0, -12.0, 1.5, 1, True), (0.0, 10.5, -6.5, 1, True),
+    (4.0, 7.0, 1.5, 1, False),  # a turn: the displacement strays by 5 px over the region, the margin with it
+])
+def test_deviation_boxes_hold_every_weight_that_is_not_the_plain_share(turn_deg, dx, dy, cell, trail):
     """Outside the boxes the renderer uses the plain (1 - tau, tau) shares in one scalar pass: so
-    there the exact per-pixel weights must be those shares, at every in-between time."""
-    m = _pan_matrix(dx=9.0)
+    there the exact per-pixel weights must be those shares, at every in-between time. With cells
+    of one pixel the boxes are the swept mask itself, so the sweep's direction, length and margin
+    are checked without the cells' slack; and a mover's boxes follow its trail, well inside the
+    square of the motion's length around it."""
+    m = _pan_matrix(turn_deg=turn_deg, dx=dx, dy=dy)
     fa, fb = _affine_flow(m), _affine_flow(np.linalg.inv(m))
-    for y, x in ((10, 20), (50, 120), (95, 40)):  # three movers of their own
-        fa[y:y + 12, x:x + 15] = 0.0
-        fb[y:y + 12, x:x + 15] = 0.0
+    # movers of their own: one in A only, one in B only (A's pixels sweep along the motion, B's
+    # against it), one in both, a little apart
+    fa[10:22, 20:35] = 0.0
+    fb[50:62, 110:125] = 0.0
+    fa[90:102, 60:75] = 0.0
+    fb[92:104, 64:79] = 0.0
     motion = _fit(fa, fb)
-    reach = float(np.abs(_affine_flow(m)).max()) + 1
-    boxes = rigid.deviation_boxes(motion, reach, cell=16)
+    boxes = rigid.deviation_boxes(motion, cell=cell)
     inside = np.zeros((HS, WS), bool)
     for x0, y0, x1, y1 in boxes:
         assert not inside[y0:y1, x0:x1].any()  # disjoint: no weight is added twice
         inside[y0:y1, x0:x1] = True
     assert 0 < inside.mean() < 0.6
-    for tau in (0.1, 0.5, 0.9):
+    if trail:  # against the square of the motion's length around every pixel that does not follow
+        off = cv2.compare(np.minimum(motion.member_a, motion.member_b), 1.0 - 1e-6, cv2.CMP_LT)
+        r = int(math.ceil(rigid.largest_displacement(motion, HS, WS))) + 2
+        square = cv2.dilate(off, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+        assert inside.sum() < 0.8 * square.sum()
+    for tau in np.linspace(0.02, 0.98, 25):
         w_a, w_b, _ = rigid.inbetween_weights(motion, tau, 0.01, (0, 0, WS, HS))
-        dev = np.dstack([w_a - 0.01 * (1 - tau), w_b - 0.01 * tau])
+        dev = np.dstack([w_a - np.float32(0.01 * (1 - tau)), w_b - np.float32(0.01 * tau)])
         assert np.abs(dev[~inside]).max() < 1e-7  # float32 rounding of 0.01 x (1 - tau)
         assert np.abs(dev[inside]).max() > 1e-3  # and the boxes do hold weights that differ
         # a box's own field is the whole frame's, cut out
@@ -245,7 +259,7 @@ def test_affine_render_gives_the_general_formulas_for_a_rigid_motion(H, W, color
     disc = (np.hypot(xx - 0.45 * ws, yy - 0.5 * hs) < 0.3 * min(hs, ws)).astype(np.float32)
     member = cv2.GaussianBlur(1 - disc, (0, 0), 1.0)
     motion = rigid.RigidMotion(m, m_full, member.copy(), member.copy(), 0.9, 0.6)
-    assert len(rigid.deviation_boxes(motion, 7.0)) >= 2  # boxes that meet inside the disc
+    assert len(rigid.deviation_boxes(motion)) >= 2  # boxes that meet inside the disc
     dt, e = 0.04, 0.01
     gap = dt - e
     corners = np.array([[0, 0, 1], [ws, 0, 1], [0, hs, 1], [ws, hs, 1]], float).T
