@@ -197,3 +197,27 @@ def test_flow_grey_of_integer_frames_by_table_is_the_curve(unit):
     want = np.clip(np.sqrt(np.maximum(g / np.float32(unit), 0)) * 255.0, 0, 255).astype(np.uint8)
     off = np.abs(_grey_u8(rgb, unit).astype(int) - want)
     assert off.max() <= 1 and off.mean() < 0.01  # grey rounded to the uint16 step moves a few codes by one
+
+
+def test_a_burst_without_gaps_says_its_gap_is_zero_not_minus_zero():
+    """Frames exposed for their whole period leave no gap; the float difference of their times can
+    come out a hair below zero, which the sidecar must not print as -0.0 (a real overlap still
+    shows as negative)."""
+    import json
+
+    from sssi_capture.blurfill import AutoBlurFill
+    from sssi_capture.frames import AlignedFrame
+
+    img = np.zeros((8, 8), np.uint16)
+    fill = AutoBlurFill(BlurConfig())
+    try:
+        a = AlignedFrame(0, 0.1, 0.2, img, 65535.0, img.astype(np.float32), 1)
+        b = AlignedFrame(1, 0.3, 0.2, img, 65535.0, img.astype(np.float32), 1)
+        assert (0.3 - 0.1) - 0.2 < 0  # the float difference itself is below zero
+        fill._gap(a, b)
+        c = AlignedFrame(2, 0.45, 0.2, img, 65535.0, img.astype(np.float32), 1)  # overlaps b by 0.05 s
+        fill._gap(b, c)
+    finally:
+        fill.close()
+    assert json.dumps([g["gap_s"] for g in fill.gaps]) == "[0.0, -0.05]"
+    assert all(g["skipped"] == "no gap worth filling" for g in fill.gaps)
