@@ -359,7 +359,8 @@ class AutoBlurFill:
         dt = b.t_mid_s - a.t_mid_s
         e = 0.5 * (a.exposure_s + b.exposure_s)
         gap_time = dt - e
-        info: dict[str, Any] = {"between": [a.index, b.index], "gap_s": round(gap_time, 6)}
+        # + 0.0: a float hair below zero (no gap) is printed 0.0, not -0.0; a real overlap stays negative
+        info: dict[str, Any] = {"between": [a.index, b.index], "gap_s": round(gap_time, 6) + 0.0}
         self._gap_dt = dt
         self.gaps.append(info)
         if dt <= 0 or gap_time / dt < cfg.min_gap_fraction:
