@@ -125,6 +125,14 @@ def choose_model(results: dict[str, AlignResult], small: np.ndarray, homography:
     return HOMOGRAPHY, stats
 
 
+def _pop(pool: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """A buffer from ``pool`` (one thread pops, the other gives back), or a new uint16 one."""
+    try:
+        return pool.pop()
+    except IndexError:
+        return np.empty(shape, np.uint16)
+
+
 def _rounded(matrix: np.ndarray) -> list[list[float]]:
     """A map for the sidecar: 6 decimals, but 9 significant digits for a homography's perspective
     row (its entries are ~1e-5 per px: 6 decimals would move a 1080p corner by ~0.1 px)."""
@@ -153,6 +161,74 @@ class Prepared:
     t0: float
     linear: np.ndarray | None = None  # linearised on the registration thread (small frames)
     restart: bool = False  # a slew: this frame is the reference of a new stack (see commit)
+    warped: np.ndarray | None = None  # rows warped_from.. already warped on the registration thread
+    warped_from: int = 0
+
+
+def warp_rows(src: np.ndarray, matrix: np.ndarray, dst: np.ndarray, y0: int = 0, y1: int | None = None) -> np.ndarray:
+    """Rows ``y0:y1`` of ``src`` brought into the reference view, written to ``dst[y0:y1]``.
+
+    ``matrix`` (2x3, or 3x3 for a homography) maps reference pixels to frame pixels. A band of
+    rows is the whole-frame warp with the map moved down by ``y0``, so the bands add up to the
+    whole frame's warp (bit for bit in 60 random maps, affine and perspective, one and three
+    channels: the map's translation moves only in its last bits, in double)."""
+    h, w = dst.shape[:2]
+    y1 = h if y1 is None else y1
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    if matrix.shape[0] == 3:
+        m = matrix.astype(np.float64)
+        if y0:
+            m = m.copy()
+            m[:, 2] += m[:, 1] * y0
+        return cv2.warpPerspective(src, m, (w, y1 - y0), dst=dst[y0:y1], flags=flags,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    m = matrix.astype(np.float32)  # the whole-frame warp has always taken the map in float32
+    if y0:
+        m = m.astype(np.float64)
+        m[:, 2] += m[:, 1] * y0
+    return cv2.warpAffine(src, m, (w, y1 - y0), dst=dst[y0:y1], flags=flags, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0)
+
+
+@dataclass
+class StageBalance:
+    """Keeps ``TwoStage``'s two threads about equally busy.
+
+    A frame's work: registration (its own thread), the sum (accumulate, merge, observer: the
+    committing thread), and between them the linearisation and the warp, which either thread
+    can do. The registration thread takes the linearisation when it is the lighter stage, and
+    then the bottom rows of the warp, as many as even the two out. Measured in the pipeline,
+    1080p linear mono16: registration 2.9-3.1 ms, warp 3.4-3.7, sum 0.6 a frame, so the
+    registration thread warps 10-25 % of the rows; at 1080p mono8 the linearisation alone
+    evens them out (no rows move), at 1280x1024 mono16 registration is the heavier (none).
+    Times are per frame, smoothed; each is written by one thread only."""
+
+    register_ms: float = 0.0  # judging and registering (registration thread)
+    sum_ms: float = 0.0  # accumulate, merge, observer (committing thread)
+    lut_ms: float = 0.0  # linearisation, wherever it ran
+    warp_ms: float = 0.0  # the whole frame's warp, from the committing thread's rows
+    #: The committing thread keeps at least this share of the rows, so that it goes on measuring
+    #: the warp's cost; a band under MIN_BAND of the rows is not worth a second call.
+    MAX_EARLY = 0.9
+    MIN_BAND = 1 / 16
+
+    @staticmethod
+    def _smooth(old: float, ms: float) -> float:
+        return ms if old == 0.0 else 0.8 * old + 0.2 * ms
+
+    def lut_early(self) -> bool:
+        """Linearise on the registration thread: it is the lighter stage without it."""
+        return 0.0 < self.register_ms < self.sum_ms + self.warp_ms
+
+    def early_rows(self, rows: int) -> int:
+        """How many bottom rows of the warp the registration thread takes (a multiple of 16)."""
+        if not self.warp_ms or not self.lut_early():
+            return 0
+        share = (self.sum_ms + self.warp_ms - self.register_ms - self.lut_ms) / (2.0 * self.warp_ms)
+        share = min(share, self.MAX_EARLY)
+        if share < self.MIN_BAND:
+            return 0
+        return int(share * rows) // 16 * 16
 
 
 class IncrementalStacker:
@@ -181,11 +257,10 @@ class IncrementalStacker:
         self._acc: np.ndarray | None = None
         self._lin: np.ndarray | None = None
         self._lin_pool: list[np.ndarray] = []
-        # Registration and warp+sum times per frame, linearisation left out, smoothed: the
-        # linearisation goes to whichever stage is lighter (see _linearize_early).
-        self._stage_ms = [0.0, 0.0]
-        self._late_lut_ms = 0.0  # the last linearisation done in commit (commit's thread only)
+        # Who linearises and warps how much (see StageBalance, _early_work).
+        self.balance = StageBalance()
         self._warped: np.ndarray | None = None
+        self._warped_pool: list[np.ndarray] = []
         self._matrices: list[np.ndarray] = []
         self._seeds: list[np.ndarray] = []
         self._shape: tuple[int, ...] | None = None
@@ -287,13 +362,8 @@ class IncrementalStacker:
         if self._subject is not None:
             self._subject.observe(small, self._small_matrix(res.matrix))
         prep.matrix = res.matrix
-        self._smooth(0, (time.perf_counter() - t0) * 1e3)
-        self._linearize_early(prep)
+        self._early_work(prep)
         return prep
-
-    def _smooth(self, stage: int, ms: float) -> None:
-        old = self._stage_ms[stage]
-        self._stage_ms[stage] = ms if old == 0.0 else 0.8 * old + 0.2 * ms
 
     @staticmethod
     def _as_reference(prep: Prepared) -> Prepared:
@@ -355,8 +425,7 @@ class IncrementalStacker:
         rep.model, rep.registered_by = self._aligner.model, out.registered_by
         self._seeds.append(out.seed)
         prep.matrix = out.matrix
-        self._smooth(0, (time.perf_counter() - prep.t0) * 1e3)
-        self._linearize_early(prep)
+        self._early_work(prep)
         return prep
 
     def _restart_registration(self, small: np.ndarray, stars) -> None:
@@ -414,21 +483,32 @@ class IncrementalStacker:
             self._aligners, self._seeds_by_model = {}, {}
         self._trial = {}
 
-    def _linearize_early(self, prep: Prepared) -> None:
-        """Linearise on the registration thread when that is the lighter stage, so that the two
-        threads of ``TwoStage`` stay balanced: at 1080p mono8 the warp and sum outweigh
-        registration, at 1280x1024 mono16 registration is the heavier. The choice follows the
-        stages' own smoothed times (linearisation left out), so it holds on any machine and
-        size. Frames over 8 M values keep one linear buffer, for memory."""
+    def _early_work(self, prep: Prepared) -> None:
+        """The registration thread's share of the shared work (see ``StageBalance``): when it is
+        the lighter stage, linearise, then warp the frame's bottom rows into a buffer of its own,
+        so that ``commit`` warps only the rest. The choice follows the stages' own smoothed
+        times, so it holds on any machine and size. Frames over 8 M values keep one linear
+        buffer and one warped buffer, for memory; a float frame is linearised in commit."""
+        t = time.perf_counter()
+        bal = self.balance
+        bal.register_ms = bal._smooth(bal.register_ms, (t - prep.t0) * 1e3)
         f = prep.frame
-        if (self._unit == 1.0 or prep.pixels.size > 8_000_000 or self._stage_ms[0] >= self._stage_ms[1]
-                or is_linear_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding)):
+        if self._unit == 1.0 or prep.pixels.size > 8_000_000 or not bal.lut_early():
             return
-        try:
-            buf = self._lin_pool.pop()
-        except IndexError:
-            buf = np.empty(prep.pixels.shape, np.uint16)
-        prep.linear = linearize_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding, out=buf)
+        if is_linear_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding):
+            lin = prep.pixels  # nothing to linearise; commit reads the frame as it is
+        else:
+            lin = prep.linear = linearize_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding,
+                                              out=_pop(self._lin_pool, prep.pixels.shape))
+            t2 = time.perf_counter()
+            bal.lut_ms = bal._smooth(bal.lut_ms, (t2 - t) * 1e3)
+            t = t2
+        rows = bal.early_rows(self._shape[0])
+        if rows:
+            prep.warped_from = self._shape[0] - rows
+            prep.warped = _pop(self._warped_pool, self._shape)
+            warp_rows(lin, prep.matrix, prep.warped, prep.warped_from)
+            prep.report.timings_ms["early_warp"] = (time.perf_counter() - t) * 1e3
 
     def commit(self, prep: Prepared) -> FrameReport:
         """Stage 2: warp an accepted frame into the reference view and add it (or record the rejection)."""
@@ -441,8 +521,7 @@ class IncrementalStacker:
         t2 = time.perf_counter()
         matrix = prep.matrix
         is_ref = rep.seq == self._ref_seq
-        late = prep.linear is None
-        aligned = self._align_full(prep.pixels, frame, matrix, is_ref, prep.linear)
+        aligned, shared_ms = self._align_full(prep, is_ref)
         cv2.accumulate(aligned, self._acc)
         if self._merge is not None:
             self._merge.add(aligned)
@@ -459,11 +538,16 @@ class IncrementalStacker:
                                                frame.exposure_s, aligned, self._unit, g, self.factor))
             rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
         if not is_ref:
-            self._smooth(1, (time.perf_counter() - t2) * 1e3 - (self._late_lut_ms if late else 0.0))
+            bal = self.balance
+            bal.sum_ms = bal._smooth(bal.sum_ms, (time.perf_counter() - t2) * 1e3 - shared_ms)
         rep.timings_ms["total"] = (time.perf_counter() - prep.t0) * 1e3
-        if prep.linear is not None:  # back to the pool for a later frame
+        # Back to the pools for a later frame (observers copy what they keep).
+        if prep.linear is not None:
             self._lin_pool.append(prep.linear)
             prep.linear = None
+        if prep.warped is not None:
+            self._warped_pool.append(prep.warped)
+            prep.warped = None
         self.reports.append(rep)
         return rep
 
@@ -472,26 +556,29 @@ class IncrementalStacker:
         prep.matrix = None
         return prep
 
-    def _align_full(self, pixels: np.ndarray, frame: Frame, matrix: np.ndarray, is_ref: bool,
-                    linear: np.ndarray | None = None) -> np.ndarray:
-        """Linearise (to uint16, or float32 for float input) and warp into the reference view."""
+    def _align_full(self, prep: Prepared, is_ref: bool) -> tuple[np.ndarray, float]:
+        """Linearise (to uint16, or float32 for float input) and warp into the reference view
+        what the registration thread has not; and the ms this thread spent on that shared work."""
         t = time.perf_counter()
-        if linear is not None:
-            lin = linear
+        frame, pixels, bal = prep.frame, prep.pixels, self.balance
+        if prep.linear is not None:
+            lin = prep.linear
+        elif prep.warped is not None:  # a linear 16-bit frame, warped in part already
+            lin = pixels
         elif self._unit == 1.0:
             lin = linearize(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
         else:
             lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
-            self._late_lut_ms = (time.perf_counter() - t) * 1e3
+            bal.lut_ms = bal._smooth(bal.lut_ms, (time.perf_counter() - t) * 1e3)
         if is_ref:
-            return lin
-        if matrix.shape[0] == 3:  # a homography
-            return cv2.warpPerspective(lin, matrix, (self._shape[1], self._shape[0]), dst=self._warped,
-                                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                       borderValue=0)
-        return cv2.warpAffine(lin, matrix.astype(np.float32), (self._shape[1], self._shape[0]), dst=self._warped,
-                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=0)
+            return lin, (time.perf_counter() - t) * 1e3
+        t_warp = time.perf_counter()
+        rows = prep.warped_from if prep.warped is not None else self._shape[0]
+        out = prep.warped if prep.warped is not None else self._warped
+        warp_rows(lin, prep.matrix, out, 0, rows)
+        t_end = time.perf_counter()
+        bal.warp_ms = bal._smooth(bal.warp_ms, (t_end - t_warp) * 1e3 * self._shape[0] / rows)
+        return out, (t_end - t) * 1e3
 
     def _start(self, pixels: np.ndarray, small: np.ndarray, frame: Frame) -> None:
         self._shape = pixels.shape
@@ -655,6 +742,7 @@ class IncrementalStacker:
         """Drop the working buffers (the result returned by finish() stays valid)."""
         self._acc = self._lin = self._warped = self._merge = None
         self._lin_pool.clear()
+        self._warped_pool.clear()
 
     def finish(self) -> StackResult:
         """The plain aligned mean and the reports (image None if no frame was accepted)."""

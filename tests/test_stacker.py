@@ -189,3 +189,69 @@ def test_reports_say_model_and_down_weighting(pitching_burst):
     assert d["model"] == "homography" and "downweighted_fraction" in d and "outlier_fraction" in d
     reg = st.finish().summary()["registration"]
     assert reg["model"] == reg["model_used"] == "homography" and reg["robust"] is True
+
+
+# --- the warp shared between the two threads (issue 17) ----------------------------------------
+
+
+def test_the_balance_gives_the_registration_thread_rows_only_when_it_is_the_lighter_stage():
+    from sssi_capture.stacker import StageBalance
+
+    b = StageBalance(register_ms=2.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0)
+    # Both threads end up at 2.0 + 0.5 + 3.0 s = 0.5 + 3.0 (1 - s): s = 1/6 of the rows.
+    assert b.lut_early() and b.early_rows(1080) == 176
+    assert StageBalance(register_ms=4.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).early_rows(1080) == 0
+    assert not StageBalance(register_ms=4.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).lut_early()
+    assert StageBalance(register_ms=3.2, sum_ms=0.5, lut_ms=0.2, warp_ms=3.0).early_rows(1080) == 0  # < 1/16
+    assert StageBalance(register_ms=0.1, sum_ms=5.0, lut_ms=0.0, warp_ms=3.0).early_rows(1000) == 896  # 0.9
+    assert StageBalance().early_rows(1080) == 0  # nothing measured yet: commit does it all
+
+
+def _split(rows):
+    """A StageBalance that always hands the registration thread the bottom ``rows`` rows."""
+    from sssi_capture.stacker import StageBalance
+
+    class Split(StageBalance):
+        def lut_early(self):
+            return True
+
+        def early_rows(self, n):
+            return rows
+
+    return Split()
+
+
+@pytest.mark.parametrize("kind", ["srgb8", "linear16", "homography"])
+def test_a_warp_split_between_the_threads_gives_the_whole_frame_s_warp(kind, static_burst, pitching_burst,
+                                                                       monkeypatch):
+    import sssi_capture.stacker as stacker_mod
+    from sssi_capture.stacker import TwoStage
+
+    if kind == "linear16":
+        sc = Scene(SimConfig(width=640, height=480, n_frames=8, bit_depth=16, shake_px=7, shake_deg=0.5, seed=5))
+        frames = [sc.frame(k) for k in range(8)]
+    else:
+        frames = (static_burst if kind == "srgb8" else pitching_burst)[1][:8]
+    cfg = StackConfig(model="homography" if kind == "homography" else "euclidean")
+    whole = IncrementalStacker(cfg)
+    whole.balance = _split(0)  # every row in commit
+    for f in frames:
+        whole.add(f)
+    calls = []
+    real = stacker_mod.warp_rows
+
+    def counted(src, matrix, dst, y0=0, y1=None):
+        calls.append((y0, dst.shape[0] if y1 is None else y1))
+        return real(src, matrix, dst, y0, y1)
+
+    monkeypatch.setattr(stacker_mod, "warp_rows", counted)
+    split = IncrementalStacker(cfg)
+    split.balance = _split(160)
+    reps = TwoStage(split).run(frames)
+    h = frames[0].pixels.shape[0]
+    assert all(r.accepted for r in reps)
+    # Each frame after the reference: the bottom 160 rows on the registration thread, the rest in commit.
+    assert sorted(calls) == sorted([(h - 160, h), (0, h - 160)] * 7)
+    assert all("early_warp" in r.timings_ms for r in reps[1:])
+    assert np.array_equal(whole.finish().image, split.finish().image)
+    assert 1 <= len(split._warped_pool) <= 2  # the buffers go back and are used again
