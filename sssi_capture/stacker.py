@@ -169,9 +169,12 @@ def warp_rows(src: np.ndarray, matrix: np.ndarray, dst: np.ndarray, y0: int = 0,
     """Rows ``y0:y1`` of ``src`` brought into the reference view, written to ``dst[y0:y1]``.
 
     ``matrix`` (2x3, or 3x3 for a homography) maps reference pixels to frame pixels. A band of
-    rows is the whole-frame warp with the map moved down by ``y0``, so the bands add up to the
-    whole frame's warp (bit for bit in 60 random maps, affine and perspective, one and three
-    channels: the map's translation moves only in its last bits, in double)."""
+    rows is the whole-frame warp with the map moved down by ``y0``. For an affine map the bands
+    add up to the whole frame's warp bit for bit (none off in 720 random maps and split points up
+    to 1080p, one and three channels). For a homography they do not quite (12 of 120 off, each by
+    1 LSB in one pixel), but no more than OpenCV's whole-frame warpPerspective varies with how its
+    thread pool splits the rows (busy with the other stage or not): TwoStage and ``add`` differed
+    by 0-2 such pixels in a 1080p homography stack before the split as well."""
     h, w = dst.shape[:2]
     y1 = h if y1 is None else y1
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
