@@ -255,3 +255,25 @@ def test_a_warp_split_between_the_threads_gives_the_whole_frame_s_warp(kind, sta
     assert all("early_warp" in r.timings_ms for r in reps[1:])
     assert np.array_equal(whole.finish().image, split.finish().image)
     assert 1 <= len(split._warped_pool) <= 2  # the buffers go back and are used again
+
+
+@pytest.mark.parametrize("shape", [(241, 333), (480, 640), (240, 320, 3)])
+def test_warp_rows_bands_of_an_affine_map_add_up_to_its_whole_warp_bit_for_bit(shape):
+    # What the split rests on: the registration thread's bottom band and commit's top band are
+    # the one whole-frame warpAffine, whatever the map and the split row.
+    from sssi_capture.stacker import warp_rows
+
+    rng = np.random.default_rng(17)
+    h = shape[0]
+    src = rng.integers(0, 65536, shape, dtype=np.uint16)
+    for _ in range(8):
+        a, s = np.deg2rad(rng.uniform(-5, 5)), rng.uniform(0.97, 1.03)
+        m = np.array([[s * np.cos(a), -s * np.sin(a), rng.uniform(-60, 60)],
+                      [s * np.sin(a), s * np.cos(a), rng.uniform(-60, 60)]])
+        m[:, :2] += rng.uniform(-0.01, 0.01, (2, 2))  # a little shear: affine, not only euclidean
+        whole = warp_rows(src, m, np.empty(shape, np.uint16))
+        for rows in (16, 48, int(0.9 * h) // 16 * 16):
+            split = np.zeros(shape, np.uint16)
+            warp_rows(src, m, split, h - rows)
+            warp_rows(src, m, split, 0, h - rows)
+            assert np.array_equal(split, whole), (m, rows)
