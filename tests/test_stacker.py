@@ -277,3 +277,32 @@ def test_warp_rows_bands_of_an_affine_map_add_up_to_its_whole_warp_bit_for_bit(s
             warp_rows(src, m, split, h - rows)
             warp_rows(src, m, split, 0, h - rows)
             assert np.array_equal(split, whole), (m, rows)
+
+
+def test_the_observer_sees_the_whole_split_frame_and_its_buffers_stay_out_of_the_pools(static_burst):
+    # The blur fill and the denoiser read the aligned frame in observe(): it must be both threads'
+    # bands together, and no pooled buffer it lives in may be free for the next frame meanwhile.
+    from sssi_capture.stacker import TwoStage
+
+    frames = static_burst[1][:8]
+
+    class Seen:
+        def __init__(self):
+            self.images, self.pooled = [], 0
+            self.st = None
+
+        def observe(self, fr):
+            self.images.append(fr.image.copy())
+            pools = self.st._warped_pool + self.st._lin_pool
+            self.pooled += sum(np.shares_memory(b, fr.image) for b in pools)
+
+    runs = []
+    for rows in (0, 160):
+        seen = Seen()
+        st = seen.st = IncrementalStacker(observer=seen)
+        st.balance = _split(rows)
+        reps = TwoStage(st).run(frames)
+        assert all(r.accepted for r in reps) and len(seen.images) == 8
+        runs.append(seen)
+    assert runs[0].pooled == runs[1].pooled == 0
+    assert all(np.array_equal(a, b) for a, b in zip(runs[0].images, runs[1].images))
