@@ -204,7 +204,9 @@ class StageBalance:
     1080p linear mono16: registration 2.9-3.1 ms, warp 3.4-3.7, sum 0.6 a frame, so the
     registration thread warps 10-25 % of the rows; at 1080p mono8 the linearisation alone
     evens them out (no rows move), at 1280x1024 mono16 registration is the heavier (none).
-    Times are per frame, smoothed; each is written by one thread only."""
+    Times are per frame, smoothed; each is written by one thread only, but ``lut_ms`` by
+    whichever linearised (both, for a frame or two, when the choice changes: a lost update then
+    only delays the smoothing)."""
 
     register_ms: float = 0.0  # judging and registering (registration thread)
     sum_ms: float = 0.0  # accumulate, merge, observer (committing thread)
