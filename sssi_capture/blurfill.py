@@ -36,6 +36,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import faults, rigid, trajectory
+from .flow import dis_flow
 from .frames import AlignedFrame, StackResult
 
 
@@ -370,7 +371,7 @@ class AutoBlurFill:
             return
         f = a.factor
         ga, gb = self._small_u8(a.grey_small), self._small_u8(b.grey_small)
-        flow = self._dis_detect.calc(ga, gb, None)
+        flow = dis_flow(self._dis_detect, ga, gb)
         mag = np.hypot(flow[..., 0], flow[..., 1]) * f
         # Moving means: the flow says so AND the pixels really changed. Flow alone invents
         # motion in flat or noisy areas; the change test (against the noise floor, from the
@@ -452,10 +453,10 @@ class AutoBlurFill:
         H, W = a.image.shape[:2]
         h, w = y1 - y0, x1 - x0
         ff = max(1, int(round(min(H, W) / cfg.flow_short_side)))
-        hs, ws = max(16, h // ff), max(16, w // ff)  # DIS needs at least 12 px
+        hs, ws = max(16, h // ff), max(16, w // ff)
         sa, sb = self._flow_grey(a, box, (ws, hs)), self._flow_grey(b, box, (ws, hs))
-        fa = self._dis.calc(sa, sb, None)  # A -> B, flow-scale pixels
-        fb = self._dis.calc(sb, sa, None)  # B -> A
+        fa = dis_flow(self._dis, sa, sb)  # A -> B, flow-scale pixels
+        fb = dis_flow(self._dis, sb, sa)  # B -> A
         grid_s = _pixel_grid(hs, ws)
         # Forward-backward consistency: a point's trip A -> B -> A should come home.
         back_at_a = cv2.remap(fb, grid_s + fa, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

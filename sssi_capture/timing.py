@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .align import small_grey
 from .color import decode_lut
+from .flow import dis_flow
 from .frames import Frame
 
 
@@ -144,8 +145,8 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         fb = small_u8[k]
         # Moving: where the flow, less the camera's (its affine part), says so; differences alone
         # would miss a thing's inside wherever it overlaps itself from frame to frame.
-        fwd = dis.calc(fb, small_u8[k + 1], None)  # B -> C, at B's pixels (small-copy px)
-        back = dis.calc(fb, small_u8[k - 1], None)  # B -> A
+        fwd = dis_flow(dis, fb, small_u8[k + 1])  # B -> C, at B's pixels (small-copy px)
+        back = dis_flow(dis, fb, small_u8[k - 1])  # B -> A
         # Per period, less the camera's motion (the two affine fits' difference: one field to evaluate).
         rel = fwd - back
         cf, cb = _affine_coef(fwd, None), _affine_coef(back, None)
@@ -161,7 +162,7 @@ def estimate_duty(frames: Sequence[Frame], config: TimingConfig | None = None) -
         flows = {k - 1: back, k + 1: fwd}
         for j in (k - 2, k + 2):  # two periods away, where a thing has cleared its own outline
             if j in small_u8:  # only the camera's motion is wanted from these: the fastest flow will do
-                flows[j] = dis_fast.calc(fb, small_u8[j], None)
+                flows[j] = dis_flow(dis_fast, fb, small_u8[j])
         to_bg = {j: _camera_map(flow, moving, factor) for j, flow in flows.items()}
         if to_bg[k - 1] is None or to_bg[k + 1] is None:
             reject("camera motion not found")

@@ -1,0 +1,30 @@
+"""Dense optical flow for the gap fill and the timing estimate: OpenCV's DIS, on images of any size.
+
+OpenCV's DIS (5.1, presets FAST and ULTRAFAST) kills the process with a segfault on images
+under 32 px tall and 40 px or more wide (measured: every height from 12 to 31 px at widths
+40-1024; none from 32 px up, at widths 32-4096, nor on tall narrow images). A moving region's
+box at flow scale can be that shape (a car seen side on, 56 x 332 px at 1080p), and so can a
+machine-vision camera's strip of rows, so every DIS call goes through :func:`dis_flow`.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+#: Images are padded to at least this many rows and columns before DIS sees them.
+MIN_SIDE_PX = 32
+
+
+def dis_flow(dis: cv2.DISOpticalFlow, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Flow from ``a`` to ``b`` (8-bit grey, same size), HxWx2 float32, as ``dis.calc(a, b, None)``.
+
+    An image under ``MIN_SIDE_PX`` in either direction is padded to it by reflection (on its
+    bottom and right), and the flow of the padding dropped: the flow of the image itself is
+    what DIS gives with that much more context, instead of a crash."""
+    h, w = a.shape[:2]
+    if h >= MIN_SIDE_PX and w >= MIN_SIDE_PX:
+        return dis.calc(a, b, None)
+    pad_y, pad_x = max(0, MIN_SIDE_PX - h), max(0, MIN_SIDE_PX - w)
+    pa = cv2.copyMakeBorder(a, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT)
+    pb = cv2.copyMakeBorder(b, 0, pad_y, 0, pad_x, cv2.BORDER_REFLECT)
+    return np.ascontiguousarray(dis.calc(pa, pb, None)[:h, :w])
