@@ -14,6 +14,9 @@ it as a Frame, push it back), as CPU time of the thread that runs the driver, so
 camera's generator (another thread) and the waits for it are not counted. ``stacker_plus_driver_ms``
 = pipelined stacker + driver, for "keeps up with a 200 fps camera" (5 ms per frame).
 
+``stage_ms_median``: per-frame stage times; ``early_warp`` is the registration thread's part of the
+warp (``StageBalance``), and ``early_warp_share`` the share of frames it had one.
+
 ``ratio`` is the median over the reps of each rep's stacker / floor (the two timed back to back);
 ``ratio_of_fastest`` is the fastest stacker run over the fastest floor run. ``align_rms_px`` is
 on these frames (the real-time camera's renderer); ``bench_stack.py`` gives the figure on frames
@@ -81,9 +84,11 @@ def stacker_ms(frames: list[Frame], reps: int) -> tuple[float, list[np.ndarray],
         times.append((time.perf_counter() - t0) * 1e3 / (len(frames) - 1))
         assert all(r.accepted for r in reps_), [r.detail for r in reps_ if not r.accepted]
         matrices = [np.eye(3)[:2]] + [np.array(r.matrix) for r in reps_]
-        for k in ("align", "accumulate", "observe", "total"):
+        for k in ("align", "accumulate", "observe", "total", "early_warp"):
             stages.setdefault(k, []).extend(r.timings_ms.get(k, 0.0) for r in reps_)
-    return float(np.median(times)), matrices, {k: round(float(np.median(v)), 3) for k, v in stages.items()}
+        stages.setdefault("early_warp_share", []).extend(float("early_warp" in r.timings_ms) for r in reps_)
+    return float(np.median(times)), matrices, {k: round(float(np.mean(v) if k.endswith("_share") else np.median(v)), 3)
+                                                for k, v in stages.items()}
 
 
 def aravis_driver_ms(width: int, height: int, fmt: str, n: int = 300) -> float | None:
