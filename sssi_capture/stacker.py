@@ -212,6 +212,7 @@ class StageBalance:
     sum_ms: float = 0.0  # accumulate, merge, observer (committing thread)
     lut_ms: float = 0.0  # linearisation, wherever it ran
     warp_ms: float = 0.0  # the whole frame's warp, from the committing thread's rows
+    two_threads: bool = False  # set by TwoStage: in add(), one thread does it all and rows stay put
     #: The committing thread keeps at least this share of the rows, so that it goes on measuring
     #: the warp's cost; a band under MIN_BAND of the rows is not worth a second call.
     MAX_EARLY = 0.9
@@ -227,7 +228,7 @@ class StageBalance:
 
     def early_rows(self, rows: int) -> int:
         """How many bottom rows of the warp the registration thread takes (a multiple of 16)."""
-        if not self.warp_ms or not self.lut_early():
+        if not self.two_threads or not self.warp_ms or not self.lut_early():
             return 0
         share = (self.sum_ms + self.warp_ms - self.register_ms - self.lut_ms) / (2.0 * self.warp_ms)
         share = min(share, self.MAX_EARLY)
@@ -782,6 +783,7 @@ class TwoStage:
 
     def __init__(self, stacker: IncrementalStacker, abort: threading.Event | None = None, stop_grace_s: float = 2.0):
         self.stacker = stacker
+        stacker.balance.two_threads = True
         # Once the exposure is stopping, a registration that has not returned within the grace is
         # given up on (its thread is left, and reported), so the stop is bounded whatever hangs.
         self._abort = abort or threading.Event()

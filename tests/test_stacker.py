@@ -197,14 +197,35 @@ def test_reports_say_model_and_down_weighting(pitching_burst):
 def test_the_balance_gives_the_registration_thread_rows_only_when_it_is_the_lighter_stage():
     from sssi_capture.stacker import StageBalance
 
-    b = StageBalance(register_ms=2.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0)
+    def two(**ms):
+        return StageBalance(**ms, two_threads=True)
+
+    b = two(register_ms=2.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0)
     # Both threads end up at 2.0 + 0.5 + 3.0 s = 0.5 + 3.0 (1 - s): s = 1/6 of the rows.
     assert b.lut_early() and b.early_rows(1080) == 176
-    assert StageBalance(register_ms=4.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).early_rows(1080) == 0
-    assert not StageBalance(register_ms=4.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).lut_early()
-    assert StageBalance(register_ms=3.2, sum_ms=0.5, lut_ms=0.2, warp_ms=3.0).early_rows(1080) == 0  # < 1/16
-    assert StageBalance(register_ms=0.1, sum_ms=5.0, lut_ms=0.0, warp_ms=3.0).early_rows(1000) == 896  # 0.9
-    assert StageBalance().early_rows(1080) == 0  # nothing measured yet: commit does it all
+    assert two(register_ms=4.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).early_rows(1080) == 0
+    assert not two(register_ms=4.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).lut_early()
+    assert two(register_ms=3.2, sum_ms=0.5, lut_ms=0.2, warp_ms=3.0).early_rows(1080) == 0  # < 1/16
+    assert two(register_ms=0.1, sum_ms=5.0, lut_ms=0.0, warp_ms=3.0).early_rows(1000) == 896  # 0.9
+    assert two().early_rows(1080) == 0  # nothing measured yet: commit does it all
+    # One thread (add()): moving rows would only cost a second call.
+    assert StageBalance(register_ms=2.0, sum_ms=0.5, lut_ms=0.5, warp_ms=3.0).early_rows(1080) == 0
+
+
+def test_only_the_two_thread_pipeline_splits_the_warp(static_burst):
+    from sssi_capture.stacker import TwoStage
+
+    _, frames, _ = static_burst
+    st = IncrementalStacker()
+    for f in frames[:6]:
+        st.add(f)
+    # add(): registration here is lighter than warp + sum, yet one thread does it all.
+    st.balance.register_ms, st.balance.sum_ms, st.balance.warp_ms = 0.5, 0.5, 3.0
+    assert not any("early_warp" in st.add(f).timings_ms for f in frames[6:])
+    par = IncrementalStacker()
+    stage = TwoStage(par)
+    assert par.balance.two_threads
+    stage.close()
 
 
 def _split(rows):
