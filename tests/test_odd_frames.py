@@ -1,0 +1,98 @@
+"""Odd frame shapes and odd content through the stacker and `sssi stack` (found by driving the CLI
+as a user with unusual cameras): line-scan strips, tiny frames, bright discs on 24 MP frames,
+frame borders. A crash inside OpenCV/numpy would kill the daemon, so the CLI runs are child
+processes (as in tests/test_flow.py)."""
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from sssi_capture.frames import Encoding, Frame, Layout, PixelFormat
+from sssi_capture.stacker import IncrementalStacker, StackConfig
+
+
+def _run(code: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout_s)
+
+
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Smooth noise at a few scales, in [0, 1] (float32)."""
+    img = np.zeros((h, w), np.float32)
+    for cell, amp in ((max(2, min(h, w) // 8), 0.5), (4, 0.3), (1, 0.1)):
+        n = rng.random((h // cell + 3, w // cell + 3), dtype=np.float32)
+        img += amp * cv2.resize(n, (w + 3 * cell, h + 3 * cell), interpolation=cv2.INTER_CUBIC)[:h, :w]
+    return (img - img.min()) / max(1e-6, float(img.max() - img.min()))
+
+
+def _shaken(w: int, h: int, n: int, seed: int, shake_px: float = 1.5):
+    """``n`` frames (8-bit sRGB codes) of one texture, each shifted by up to ``shake_px``; with the shifts."""
+    rng = np.random.default_rng(seed)
+    big = _texture(rng, h + 16, w + 16)
+    out = []
+    for k in range(n):
+        dx, dy = (rng.uniform(-shake_px, shake_px), rng.uniform(-shake_px, shake_px)) if k else (0.0, 0.0)
+        m = np.float32([[1, 0, dx], [0, 1, dy]])
+        img = cv2.warpAffine(big, m, (w + 16, h + 16), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out.append(((dx, dy), np.clip(img[8:8 + h, 8:8 + w] * 255 + 0.5, 0, 255).astype(np.uint8)))
+    return out
+
+
+def _frame(k: int, px: np.ndarray) -> Frame:
+    return Frame(pixels=px, seq=k, t_start_s=k * 0.04, exposure_s=0.01,
+                 pixel_format=PixelFormat(Layout.MONO if px.ndim == 2 else Layout.RGB, 8), encoding=Encoding.SRGB)
+
+
+def _write_folder(d: Path, frames) -> Path:
+    d.mkdir()
+    for k, (_, px) in enumerate(frames):
+        assert cv2.imwrite(str(d / f"f_{k:04d}.png"), px)
+    return d
+
+
+@pytest.mark.parametrize("w, h", [(1, 640), (640, 1), (2048, 4), (5, 5)])
+def test_frames_too_small_to_register_are_rejected_saying_so_not_a_registration_crash(tmp_path, w, h):
+    # Found: `sssi stack` on 640x1 (or 1x640, 2048x4) frames failed with "registration failed:
+    # ValueError: registration box None leaves no points inside the 640x1 level".
+    src = _write_folder(tmp_path / "in", _shaken(w, h, 4, seed=1))
+    out = tmp_path / "o"
+    out.mkdir()
+    r = _run(f"""
+        import sys
+        from sssi_capture.cli import main
+        sys.exit(main(["stack", {str(src)!r}, "-o", {str(out / "r.tiff")!r}, "-q"]))
+        """)
+    assert r.returncode == 1, (r.returncode, r.stderr[-2000:])
+    assert "ValueError" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert "too_small" in r.stderr and "too small to register" in r.stderr, r.stderr[-2000:]
+    assert f"{w}x{h}" in r.stderr and "at least 8 px" in r.stderr, r.stderr[-2000:]
+    assert not list(out.iterdir())  # a run that fails writes nothing
+
+
+def test_a_strip_of_eight_rows_still_registers(tmp_path):
+    st = IncrementalStacker()
+    frames = _shaken(2048, 8, 4, seed=2)
+    reps = [st.add(_frame(k, px)) for k, (_, px) in enumerate(frames)]
+    assert all(r.accepted for r in reps), [(r.reason, r.detail) for r in reps]
+
+
+@pytest.mark.parametrize("w, h", [(8, 8), (9, 9), (10, 10), (11, 11), (14, 14), (24, 8), (32, 8), (8, 16)])
+def test_tiny_frames_are_never_blended_turned_or_far_off(w, h):
+    # Found: on 8x8 frames shaken by at most 1.5 px, frames registered as turned by 177 degrees
+    # (their corners 10.5 px off) were accepted and blended: the search range judged the centre only.
+    bound = 0.25 * min(w, h) + 1.5 * 2 ** 0.5  # the search range, plus the true shift
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
+    worst = 0.0
+    for seed in range(12):
+        st = IncrementalStacker()
+        for k, ((dx, dy), px) in enumerate(_shaken(w, h, 8, seed)):
+            rep = st.add(_frame(k, px))
+            if rep.accepted and k:
+                err = np.sqrt((((np.array(rep.matrix) @ corners) - (corners[:2] + [[dx], [dy]])) ** 2).sum(0)).max()
+                worst = max(worst, float(err))
+                assert err <= bound, (seed, k, err, rep.rotation_deg, rep.correlation)
+    assert worst > 0.0
