@@ -686,7 +686,11 @@ class Exposure:
         by_reason = result.summary()["rejected_by_reason"]
         if not by_reason:
             return "the camera delivered no frames"
-        return "all frames were rejected (" + ", ".join(f"{k}: {v}" for k, v in by_reason.items()) + ")"
+        # The commonest reason's own words name the fix (a lens cap, frames too small to register).
+        top = max(by_reason, key=by_reason.get)
+        detail = next((r.detail for r in result.reports if r.reason == top and r.detail), None)
+        return ("all frames were rejected (" + ", ".join(f"{k}: {v}" for k, v in by_reason.items()) + ")"
+                + (f"; {top}: {detail}" if detail else ""))
 
     def _summary(self, result: StackResult, partial: bool) -> dict[str, Any]:
         d = self.driver.stats

@@ -92,6 +92,12 @@ class StackConfig(BaseModel):
         return self
 
 
+#: Frames under this many rows or columns at the working scale are refused (``too_small``): the
+#: registration's border band leaves no points inside (under 6), or too few to hold it (measured:
+#: 6x6 and 7x7 frames fitted to a 4x4 point grid turned by 14-115 degrees at a match of 1.00).
+MIN_SIDE_SMALL_PX = 8
+
+
 def default_align_factor(shape: tuple[int, int]) -> int:
     """Working scale for registration: ~270 px on the short side up to ~1500 px frames (1080p:
     4, 0.054 px RMS), ~570 px above (24 MP: 7, 0.10 px RMS instead of 0.25 px at 1/15)."""
@@ -313,6 +319,13 @@ class IncrementalStacker:
                 # A subject is a small part of the frame: twice the working resolution keeps its rotation
                 # (measured, 1080p pan: 0.1-0.3 px at the box's corners, against 0.2-0.7 px at 1/4).
                 self.factor = max(1, self.factor // 2)
+        h, w = pixels.shape[:2]
+        if min(h // self.factor, w // self.factor) < MIN_SIDE_SMALL_PX:
+            # Fewer rows or columns leave the gradient registration no points inside its border band.
+            need = MIN_SIDE_SMALL_PX * self.factor
+            return self._refuse(prep, "too_small", f"frames of {w}x{h} px are too small to register: at least "
+                                f"{need} px a side are needed" + (" (or a smaller align_factor)" if self.factor > 1
+                                                                  else ""))
         small = small_grey(pixels, self.factor)
         prep.small = small
         t1 = time.perf_counter()
