@@ -367,8 +367,12 @@ class IncrementalStacker:
         rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
         # A tracked subject may travel far: losing it (its box leaving the frame) is its limit.
         tracked = self._subject is not None and self._subject.aligner is not None
-        if not tracked and res.shift_px > self._aligner.max_shift_px:
-            return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
+        # Judged at the corners too: a turn about the centre hardly moves it (measured: 8x8 frames shaken
+        # 1.5 px were fitted turned by 177 degrees, the centre within the range, the corners 10.5 px off).
+        reach = max(res.shift_px, self._corner_reach(res.matrix)) if not tracked else 0.0
+        if reach > self._aligner.max_shift_px:
+            return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px (corners up to {reach:.1f} px, "
+                                f"rotation {res.rotation_deg:.1f} deg) is beyond the search range "
                                 f"{self._aligner.max_shift_px:.0f} px")
         if res.correlation < self.config.min_correlation:
             return self._refuse(prep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
@@ -382,6 +386,12 @@ class IncrementalStacker:
         prep.matrix = res.matrix
         self._early_work(prep)
         return prep
+
+    def _corner_reach(self, matrix: np.ndarray) -> float:
+        """How far the map moves the frame's farthest-moved corner (full-resolution px)."""
+        h, w = self._shape[:2]
+        corners = np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0], [1.0, 1.0, 1.0, 1.0]])
+        return float(np.sqrt(((project(matrix, corners) - corners[:2]) ** 2).sum(axis=0)).max())
 
     @staticmethod
     def _as_reference(prep: Prepared) -> Prepared:
