@@ -96,3 +96,32 @@ def test_tiny_frames_are_never_blended_turned_or_far_off(w, h):
                 worst = max(worst, float(err))
                 assert err <= bound, (seed, k, err, rep.rotation_deg, rep.correlation)
     assert worst > 0.0
+
+
+def test_a_24mp_scene_with_a_bright_disc_is_not_taken_for_a_star_field():
+    # Found: `sssi stack` on a 24 MP hand-held burst (texture, a white disc) took it for a star field:
+    # the disc's outline gave 16 "stars" on the working copy, each wider than the measuring window
+    # (median FWHM 11.9 px, the window's ceiling, under the 12 px limit); the star matcher then
+    # blended frames turned by 20 and 90 degrees, and the blur fill was skipped as for stars.
+    from sssi_capture.align import small_grey
+    from sssi_capture.stacker import default_align_factor
+    from sssi_capture.starreg import looks_like_stars
+
+    w, h = 6000, 4000
+    t = _texture(np.random.default_rng(0), h + 16, w + 16)[8:8 + h, 8:8 + w].copy()
+    cv2.circle(t, (int(w * 0.2), h // 2), min(h, w) // 6, 1.0, -1)
+    px = np.clip(t * 255 + 0.5, 0, 255).astype(np.uint8)
+    assert not looks_like_stars(small_grey(px, default_align_factor(px.shape)), 5.0)
+
+
+@pytest.mark.parametrize("fwhm_px, w, h", [(3.0, 1920, 1080), (20.0, 640, 480), (8.0, 1304, 976)])
+def test_star_fields_of_wide_stars_are_still_star_fields(fwhm_px, w, h):
+    from sssi_capture.align import small_grey
+    from sssi_capture.sim.scene import Scene, SimConfig
+    from sssi_capture.stacker import default_align_factor
+    from sssi_capture.starreg import looks_like_stars
+
+    for kind in ("dim", "bright"):
+        px = Scene(SimConfig(width=w, height=h, n_frames=1, stars=kind, star_fwhm_px=fwhm_px, bit_depth=16,
+                             seed=1)).frame(0).pixels
+        assert looks_like_stars(small_grey(px, default_align_factor(px.shape)), 5.0), (kind, fwhm_px)
