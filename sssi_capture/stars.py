@@ -32,6 +32,11 @@ MIN_FWHM_PX = 1.8
 KERNEL_FWHM_PX = 2.0 * math.sqrt(2.0 * math.log(2.0))
 #: Half-width of the window that measures each star.
 WINDOW_R = 6
+#: A star field's median FWHM is under this (px of the image judged). The window (2 WINDOW_R + 1 px)
+#: measures at most ~14.5 px, and anything wider than it reads 11.5-12.5 (measured: the outline of
+#: a white disc on a 24 MP frame's working copy, 11.9, passed a limit of 12); simulated fields of
+#: 20 px stars read 9.6-9.8 on a 640x480 frame's working copy, of 3-8 px 1.3-4.2.
+MAX_FIELD_FWHM_PX = 10.5
 #: Brightest stars taken for triangles (C(20, 3) = 1140 triangles per frame).
 N_TRIANGLE_STARS = 20
 #: The final fit pairs at most this many of the brightest stars of each frame (plenty for the map).
@@ -197,9 +202,10 @@ def is_star_field(stars: Stars, img_shape: tuple[int, int], min_stars: int = 8) 
 
     A textured scene's "stars" are the corners of its shapes and its bright blobs: wide, and
     its sky (the part near the background) is a small share. Here: at least ``min_stars``
-    stars, their median FWHM under 12 px, and at most a tenth of the frame above the threshold."""
+    stars, their median FWHM under MAX_FIELD_FWHM_PX, and at most a tenth of the frame above the
+    threshold."""
     del img_shape
-    return (len(stars) >= min_stars and (stars.median_fwhm_px or 99) < 12 and stars.covered < 0.1
+    return (len(stars) >= min_stars and (stars.median_fwhm_px or 99) < MAX_FIELD_FWHM_PX and stars.covered < 0.1
             and len(stars) - _on_a_line(stars.xy) >= min_stars)
 
 
