@@ -125,3 +125,33 @@ def test_star_fields_of_wide_stars_are_still_star_fields(fwhm_px, w, h):
         px = Scene(SimConfig(width=w, height=h, n_frames=1, stars=kind, star_fwhm_px=fwhm_px, bit_depth=16,
                              seed=1)).frame(0).pixels
         assert looks_like_stars(small_grey(px, default_align_factor(px.shape)), 5.0), (kind, fwhm_px)
+
+
+@pytest.mark.parametrize("w, h, model, turn_deg", [(2048, 16, "euclidean", 0.05), (320, 240, "euclidean", 0.6),
+                                                   (320, 240, "homography", 0.6)])
+def test_the_mean_never_leaves_the_range_of_its_samples_at_the_frame_borders(w, h, model, turn_deg):
+    # Found: a 2048x16 strip's result was 1.04-1.10 at its top row and a 320x240 subject-tracked one
+    # 2.95 in a corner, from 8-bit frames (full scale 1.0): at the border a frame's warped sample is
+    # partly outside it (bilinear with 0), so it adds a share of its value, while the count map counted
+    # only frames covering the pixel whole; the mean then divided too little.
+    rng = np.random.default_rng(3)
+    big = _texture(rng, h + 40, w + 40) * 0.4 + 0.3  # linear 0.3-0.7 of full scale
+    st = IncrementalStacker(StackConfig(model=model))
+    lo, hi = [], []
+    for k in range(6):
+        a, (dx, dy) = (0.0, (0.0, 0.0)) if k == 0 else (rng.uniform(-turn_deg, turn_deg), rng.uniform(-1, 1, 2) * min(3.5, 0.1 * h))
+        m = cv2.getRotationMatrix2D(((w + 39) / 2, (h + 39) / 2), a, 1.0)
+        m[:, 2] += (dx, dy)
+        img = cv2.warpAffine(big, m, (w + 40, h + 40), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)[20:20 + h,
+                                                                                                            20:20 + w]
+        px = np.round(img * 65535).astype(np.uint16)
+        lo.append(px.min() / 65535)
+        hi.append(px.max() / 65535)
+        rep = st.add(Frame(pixels=px, seq=k, t_start_s=k * 0.04, exposure_s=0.01,
+                           pixel_format=PixelFormat(Layout.MONO, 16), encoding=Encoding.LINEAR))
+        assert rep.accepted, (rep.reason, rep.detail)
+    res = st.finish()
+    covered = res.count > 0
+    assert res.image[covered].max() <= max(hi) + 1e-4, (res.image.max(), max(hi), np.argwhere(res.image > max(hi))[:5])
+    assert res.image[covered].min() >= min(lo) - 1e-4
+    assert (res.image[~covered] == 0).all()
