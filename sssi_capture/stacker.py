@@ -734,15 +734,8 @@ class IncrementalStacker:
         displacement is rasterised, frame by frame; the rest is simply the frame count. (A quad's
         edges are straight, so their furthest point from the frame's edges is a corner.)"""
         h, w = self._shape[:2]
-        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
-        quads = [project(np.linalg.inv(m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])), corners).T
-                 for m in self._matrices]
-        band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2
+        quads, strips = self._border_strips()
         count = np.full((h, w), len(quads), np.uint16)
-        if 2 * band >= min(h, w):
-            strips = [(0, h, 0, w)]
-        else:
-            strips = [(0, band, 0, w), (h - band, h, 0, w), (band, h - band, 0, band), (band, h - band, w - band, w)]
         for y0, y1, x0, x1 in strips:
             sub = np.zeros((y1 - y0, x1 - x0), np.uint16)
             mask = np.zeros_like(sub, dtype=np.uint8)
@@ -753,6 +746,46 @@ class IncrementalStacker:
             count[y0:y1, x0:x1] = sub
         return count
 
+    def _border_strips(self) -> tuple[list[np.ndarray], list[tuple[int, int, int, int]]]:
+        """Each accepted frame's outline in the output (4x2 corners), and the border strips
+        (y0, y1, x0, x1) outside which every frame covers every pixel whole."""
+        h, w = self._shape[:2]
+        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+        quads = [project(np.linalg.inv(m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])), corners).T
+                 for m in self._matrices]
+        band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2
+        if 2 * band >= min(h, w):
+            return quads, [(0, h, 0, w)]
+        return quads, [(0, band, 0, w), (h - band, h, 0, w), (band, h - band, 0, band), (band, h - band, w - band, w)]
+
+    def coverage_map(self, count: np.ndarray) -> np.ndarray:
+        """The frames' summed weight at each output pixel (float32): ``count`` inside, and in the
+        border strips what the warp gave each pixel of each frame (a sample reaching past a frame's
+        edge is bilinear with 0 there, so it holds only that share of the frame's value; ``count``
+        counts whole frames only, and the mean divided by it came out too bright at the borders:
+        measured up to 2.95x full scale in a corner). The warp of a full-scale frame, strip by
+        strip, at close: the per-frame path is unchanged."""
+        h, w = self._shape[:2]
+        _, strips = self._border_strips()
+        cover = count.astype(np.float32)
+        ones = np.full((h, w), 65535, np.uint16)
+        for y0, y1, x0, x1 in strips:
+            acc = np.zeros((y1 - y0, x1 - x0), np.float32)
+            shift = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+            for m in self._matrices:
+                m3 = (m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])) @ shift  # strip pixel -> frame pixel
+                # The same sampling as the frames' own warp (warp_rows), so the same weights.
+                if m.shape[0] == 3:
+                    got = cv2.warpPerspective(ones, m3, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                else:
+                    got = cv2.warpAffine(ones, m3[:2].astype(np.float32), (x1 - x0, y1 - y0),
+                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                         borderValue=0)
+                cv2.accumulate(got, acc)
+            cover[y0:y1, x0:x1] = acc / np.float32(65535.0)  # whole frames give exactly their count
+        return cover
+
     def mean(self) -> tuple[np.ndarray, np.ndarray]:
         """Plain aligned mean in one frame's scale (times gain), and the count map."""
         if self._acc is None:
@@ -761,8 +794,10 @@ class IncrementalStacker:
         if self._merge is not None:
             img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit)
             return img, count
-        inv = count.astype(np.float32)
-        np.divide(self.config.gain / self._unit, inv, out=inv, where=inv > 0)
+        inv = self.coverage_map(count)
+        # Pixels no frame covers whole stay 0, as the count map says (the gap fill and merge go by it).
+        np.divide(self.config.gain / self._unit, inv, out=inv, where=count > 0)
+        inv[count == 0] = 0.0
         img = self._acc * (inv[..., None] if self._acc.ndim == 3 else inv)
         return img, count
 
