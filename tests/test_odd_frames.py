@@ -155,3 +155,22 @@ def test_the_mean_never_leaves_the_range_of_its_samples_at_the_frame_borders(w, 
     assert res.image[covered].max() <= max(hi) + 1e-4, (res.image.max(), max(hi), np.argwhere(res.image > max(hi))[:5])
     assert res.image[covered].min() >= min(lo) - 1e-4
     assert (res.image[~covered] == 0).all()
+
+
+@pytest.mark.parametrize("box", ["0,0,16,16", "1900,1060,20,20"])
+def test_a_subject_box_at_the_frame_edge_is_refused_naming_the_fix(tmp_path, box):
+    # Found: `--align-to subject:0,0,16,16` on 1920x1080 frames failed with "registration failed:
+    # ValueError: registration box (0, 0, 8, 8) leaves no points inside the 960x540 level": the box lay in
+    # the band along the edge that registration leaves out.
+    src = _write_folder(tmp_path / "in", _shaken(1920, 1080, 3, seed=4))
+    out = tmp_path / "o"
+    out.mkdir()
+    r = _run(f"""
+        import sys
+        from sssi_capture.cli import main
+        sys.exit(main(["stack", {str(src)!r}, "-o", {str(out / "r.tiff")!r}, "-q", "--align-to", "subject:{box}"]))
+        """)
+    assert r.returncode in (1, 2), (r.returncode, r.stderr[-2000:])
+    assert "leaves no points" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert "too close to the frame's edge" in r.stderr and "--align-to subject:X,Y,W,H" in r.stderr, r.stderr[-2000:]
+    assert not list(out.iterdir())
