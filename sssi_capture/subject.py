@@ -193,8 +193,9 @@ class SubjectTracker:
                              f"{MIN_BOX_SMALL_PX * self.factor} px a side")
         return box
 
-    def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> None:
-        """Track ``box`` (reference px); a found subject's ``mask`` (working scale) picks the points."""
+    def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> bool:
+        """Track ``box`` (reference px); a found subject's ``mask`` (working scale) picks the points.
+        False when that outline's box lies at the edge, where registration has no points."""
         self.box_px = box
         f = self.factor
         x, y, w, h = (v / f for v in box)
@@ -207,16 +208,30 @@ class SubjectTracker:
         self._sum, self._sq, self._n = ref.copy(), ref * ref, 1
         self.info["box_px"] = [round(v, 1) for v in box]
         if mask is not None:  # a found subject registers on the box inside its outline: no background in it
-            self._register_on(_inner_box(mask))
+            return self._register_on(_inner_box(mask))
         else:
-            self.aligner = self._make(roi_px=box)
+            try:
+                self.aligner = self._make(roi_px=box)
+            except ValueError:  # the box lies in the band along the edge that registration leaves out
+                band = max(2, min(hs, ws) // 40) * f
+                raise ValueError(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
+                                 f"(registration leaves out the outer {band} px of the first frame); give "
+                                 f"--align-to subject:X,Y,W,H reaching at least {band + 2 * f} px inside the "
+                                 "frame") from None
+            return True
 
-    def _register_on(self, small_box: tuple[int, int, int, int]) -> None:
-        """Registration on the working-scale box (x0, y0, x1, y1) only; the neighbourhood stays."""
+    def _register_on(self, small_box: tuple[int, int, int, int]) -> bool:
+        """Registration on the working-scale box (x0, y0, x1, y1) only; the neighbourhood stays.
+        False (nothing changed) when that box is in the band along the edge with no points."""
         f = self.factor
         x0, y0, x1, y1 = small_box
+        try:
+            aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
+        except ValueError:  # no points in it: the band along the frame's edge that registration leaves out
+            return False
         self.info["registered_px"] = [x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f]
-        self.aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
+        self.aligner = aligner
+        return True
 
     def align(self, small: np.ndarray, background: Aligner, seed: np.ndarray | None, rep: FrameReport,
               warp_small: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> AlignResult:
@@ -323,7 +338,12 @@ class SubjectTracker:
             return None
         self.info.update(area=round(found["area"], 4), coherence=round(found["coherence"], 3),
                          flow_px=[round(found["flow"][0] * f, 2), round(found["flow"][1] * f, 2)])
-        self._use_box((x * f, y * f, w * f, h * f), found["mask"])
+        if not self._use_box((x * f, y * f, w * f, h * f), found["mask"]):  # its outline lies in the band along the edge that registration leaves out
+            self._crop = None
+            self.background_only = True
+            self.info["fallback"] = ("the moving region found lies at the frame's edge, where registration has no "
+                                     "points: registered to the background; give --align-to subject:X,Y,W,H")
+            return None
         return self._subject_seed(bg, found)
 
     def _outline_in_box(self, small: np.ndarray, background: Aligner, seq: int,
@@ -368,9 +388,12 @@ class SubjectTracker:
         if min(x1 - x0, y1 - y0) < MIN_BOX_SMALL_PX:
             self.info["outline"] = "the moving part of the box is too small to register alone: the whole box registers"
             return seed, False
+        if not self._register_on((x0, y0, x1, y1)):  # the same box, so the same neighbourhood: its frames stand
+            self.info["outline"] = ("the moving part of the box lies at the frame's edge, where registration has no "
+                                    "points: the whole box registers")
+            return seed, False
         self.info["outline_found_on_seq"] = seq
         self.info.pop("outline", None)  # an earlier frame's "not looked for"
-        self._register_on((x0, y0, x1, y1))  # the same box, so the same neighbourhood: its frames stand
         return self._subject_seed(bg, found), False
 
     @staticmethod
