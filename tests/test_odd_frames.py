@@ -174,3 +174,27 @@ def test_a_subject_box_at_the_frame_edge_is_refused_naming_the_fix(tmp_path, box
     assert "leaves no points" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert "too close to the frame's edge" in r.stderr and "--align-to subject:X,Y,W,H" in r.stderr, r.stderr[-2000:]
     assert not list(out.iterdir())
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_float_fits_frames_with_non_finite_pixels_are_stacked_as_dead_pixels(tmp_path, bad):
+    # Found: float FITS frames with four +inf (or -inf) pixels: every frame but the first was rejected
+    # as `divergence`, and the result held 3.4e38 (inf turned into float32's largest) at those pixels.
+    import tifffile
+    from astropy.io import fits
+
+    from sssi_capture.cli import main as cli_main
+
+    src = tmp_path / "in"
+    src.mkdir()
+    for k, (_, px) in enumerate(_shaken(320, 240, 5, seed=5)):
+        img = px.astype(np.float32) / 255
+        img[50:52, 50:52] = bad
+        fits.writeto(src / f"f_{k:04d}.fits", img)
+    out = tmp_path / "r.tiff"
+    assert cli_main(["stack", str(src), "-o", str(out), "-q", "--fps", "25", "--exposure-s", "0.01"]) == 0
+    img = tifffile.imread(out)
+    assert np.isfinite(img).all() and img.max() <= 1.0 + 1e-4, img.max()
+    import json
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["frames_accepted"] == 5, [(f["seq"], f.get("reason")) for f in side["frames"]]
