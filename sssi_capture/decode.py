@@ -176,11 +176,12 @@ def read_fits(path: str | Path) -> Decoded:
     elif data.ndim != 2:
         raise UnsupportedImage(f"{p.name}: FITS image of shape {data.shape} unsupported (use 2-D frames or 3-plane colour)")
     if data.dtype.kind == "f":
-        data = data.astype(np.float32)
-        top = float(np.nanmax(data)) if data.size else 0.0
+        # Non-finite samples (bad pixels some pipelines mark NaN or inf) are dead pixels: 0. An inf left
+        # in (as float32's largest) ruined every frame's registration and the result.
+        data = np.nan_to_num(data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        top = float(data.max()) if data.size else 0.0
         if top > 1.0:
             data = data / np.float32(65535.0)
-        data = np.nan_to_num(data, nan=0.0)
         bits = 32
     elif data.dtype == np.uint8:
         bits = 8
