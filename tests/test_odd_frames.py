@@ -127,16 +127,19 @@ def test_star_fields_of_wide_stars_are_still_star_fields(fwhm_px, w, h):
         assert looks_like_stars(small_grey(px, default_align_factor(px.shape)), 5.0), (kind, fwhm_px)
 
 
-@pytest.mark.parametrize("w, h, model, turn_deg", [(2048, 16, "euclidean", 0.05), (320, 240, "euclidean", 0.6),
-                                                   (320, 240, "homography", 0.6)])
-def test_the_mean_never_leaves_the_range_of_its_samples_at_the_frame_borders(w, h, model, turn_deg):
+@pytest.mark.parametrize("w, h, model, turn_deg, merge", [(2048, 16, "euclidean", 0.05, "mean"),
+                                                          (320, 240, "euclidean", 0.6, "mean"),
+                                                          (320, 240, "homography", 0.6, "mean"),
+                                                          (2048, 16, "euclidean", 0.05, "kappa-sigma"),
+                                                          (2048, 16, "euclidean", 0.05, "winsorized")])
+def test_the_mean_never_leaves_the_range_of_its_samples_at_the_frame_borders(w, h, model, turn_deg, merge):
     # Found: a 2048x16 strip's result was 1.04-1.10 at its top row and a 320x240 subject-tracked one
     # 2.95 in a corner, from 8-bit frames (full scale 1.0): at the border a frame's warped sample is
     # partly outside it (bilinear with 0), so it adds a share of its value, while the count map counted
     # only frames covering the pixel whole; the mean then divided too little.
     rng = np.random.default_rng(3)
     big = _texture(rng, h + 40, w + 40) * 0.4 + 0.3  # linear 0.3-0.7 of full scale
-    st = IncrementalStacker(StackConfig(model=model))
+    st = IncrementalStacker(StackConfig(model=model, merge=merge))
     lo, hi = [], []
     for k in range(6):
         a, (dx, dy) = (0.0, (0.0, 0.0)) if k == 0 else (rng.uniform(-turn_deg, turn_deg), rng.uniform(-1, 1, 2) * min(3.5, 0.1 * h))
