@@ -101,20 +101,25 @@ class RejectingMerge:
             cv2.min(lo, a, dst=lo)
         self.frames += 1
 
-    def result(self, total: np.ndarray, count: np.ndarray, scale: float, unit: float) -> tuple[np.ndarray, dict]:
+    def result(self, total: np.ndarray, count: np.ndarray, scale: float, unit: float,
+               weight: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
         """The merged image (``scale`` x the kept mean) and what was rejected.
 
         ``total`` is the plain sum of the frames (the stacker's accumulator), ``count`` how many
         frames cover each pixel; where a frame does not reach, its sample is 0 and the smallest
         sample is not a real one, so low outliers are judged only where every frame reaches.
-        ``unit`` is full scale in the samples (sets the smallest sigma: one 16-bit step)."""
+        ``unit`` is full scale in the samples (sets the smallest sigma: one 16-bit step). ``weight``
+        (float32, as ``count``), if given, is what the kept mean divides by instead of ``count``: the
+        frames' summed warp weight, which at the borders also counts the share of a sample reaching
+        past its frame's edge (see ``IncrementalStacker.coverage_map``)."""
         tables = (_tables(max(self.frames, 1), self.k_high, 1), _tables(max(self.frames, 1), self.k_high, 0))
         img = np.empty(total.shape, np.float32)
         tally = np.zeros(4, np.int64)  # high, low, pixels with any, samples
         rows = max(8, (1 << 18) // max(1, total[0].nbytes))  # strips: the temporaries stay in the cache
         for y in range(0, total.shape[0], rows):
             sl = slice(y, y + rows)
-            img[sl], t = self._strip(sl, total[sl], count[sl], np.float32(scale), np.float32(unit / 65535.0), tables)
+            img[sl], t = self._strip(sl, total[sl], count[sl], np.float32(scale), np.float32(unit / 65535.0), tables,
+                                     None if weight is None else weight[sl])
             tally += t
         least = max(MIN_FRAMES, self.k_high + 4)
         stats = {"rule": self.rule, "kappa": self.kappa, "max_high_rejected_per_pixel": self.k_high,
@@ -127,7 +132,7 @@ class RejectingMerge:
         return img, stats
 
     def _strip(self, sl: slice, total: np.ndarray, count: np.ndarray, scale, floor,
-               tables) -> tuple[np.ndarray, np.ndarray]:
+               tables, weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`result` on rows ``sl``: the merged rows and (high, low, pixels, samples) counts."""
         colour = total.ndim == 3
         n = count.astype(np.float32)
@@ -136,8 +141,9 @@ class RejectingMerge:
         idx = np.minimum(count, self.frames).astype(np.intp)
         d = np.where(full, d_full[idx], d_part[idx])
         c = np.where(full, c_full[idx], c_part[idx])
+        wn = n if weight is None else weight  # what the kept mean divides by
         if colour:
-            n, full, d, c = n[..., None], full[..., None], d[..., None], c[..., None]
+            n, full, d, c, wn = n[..., None], full[..., None], d[..., None], c[..., None], wn[..., None]
         lo = self.low[sl].astype(np.float32)
         lo_w = full.astype(np.float32)  # 1 where the smallest sample is a real one
         his = [h[sl].astype(np.float32) for h in self.high]
@@ -163,11 +169,11 @@ class RejectingMerge:
         kept_sum -= lo * r_lo
         if self.winsorize:
             kept_sum += rejected_high * upper + r_lo * lower
-            kept_n = np.broadcast_to(n, total.shape)
+            kept_n = np.broadcast_to(wn, total.shape)
         else:
-            kept_n = n - rejected_high - r_lo
+            kept_n = wn - rejected_high - r_lo
         out = np.zeros(total.shape, np.float32)
-        np.divide(kept_sum, kept_n, out=out, where=kept_n > 0)
+        np.divide(kept_sum, kept_n, out=out, where=(kept_n > 0) & (n > 0))
         out *= scale
         rejected = rejected_high + r_lo
         any_px = rejected.reshape(count.shape + (-1,)).any(axis=-1)

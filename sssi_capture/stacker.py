@@ -791,10 +791,12 @@ class IncrementalStacker:
         if self._acc is None:
             raise RuntimeError("no frame was accepted: nothing to stack")
         count = self.count_map()
+        cover = self.coverage_map(count)
         if self._merge is not None:
-            img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit)
+            img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit,
+                                                       cover)
             return img, count
-        inv = self.coverage_map(count)
+        inv = cover
         # Pixels no frame covers whole stay 0, as the count map says (the gap fill and merge go by it).
         np.divide(self.config.gain / self._unit, inv, out=inv, where=count > 0)
         inv[count == 0] = 0.0
