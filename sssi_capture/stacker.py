@@ -764,11 +764,13 @@ class IncrementalStacker:
         edge is bilinear with 0 there, so it holds only that share of the frame's value; ``count``
         counts whole frames only, and the mean divided by it came out too bright at the borders:
         measured up to 2.95x full scale in a corner). The warp of a full-scale frame, strip by
-        strip, at close: the per-frame path is unchanged."""
+        strip, at close (``bench/bench_coverage.py``): the per-frame path is unchanged."""
         h, w = self._shape[:2]
         _, strips = self._border_strips()
         cover = count.astype(np.float32)
-        ones = np.full((h, w), 65535, np.uint16)
+        # 8-bit: the share to 1/255 (a border pixel's brightness to 0.4 % of one frame's), at half the memory
+        # of 16-bit and less time; a whole frame gives exactly 255.
+        ones = np.full((h, w), 255, np.uint8)
         for y0, y1, x0, x1 in strips:
             acc = np.zeros((y1 - y0, x1 - x0), np.float32)
             shift = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
@@ -783,7 +785,7 @@ class IncrementalStacker:
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
                                          borderValue=0)
                 cv2.accumulate(got, acc)
-            cover[y0:y1, x0:x1] = acc / np.float32(65535.0)  # whole frames give exactly their count
+            cover[y0:y1, x0:x1] = acc / np.float32(255.0)  # whole frames give exactly their count
         return cover
 
     def mean(self) -> tuple[np.ndarray, np.ndarray]:
