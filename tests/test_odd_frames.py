@@ -201,3 +201,23 @@ def test_float_fits_frames_with_non_finite_pixels_are_stacked_as_dead_pixels(tmp
     import json
     side = json.loads((tmp_path / "r.json").read_text())
     assert side["frames_accepted"] == 5, [(f["seq"], f.get("reason")) for f in side["frames"]]
+
+
+def test_a_detected_subject_in_the_band_along_the_edge_falls_back_instead_of_ending_the_exposure():
+    # The same band as above, for a subject found by detection (or a given box's outline): its box
+    # there raised "registration box ... leaves no points" from the registration thread, ending the
+    # exposure; now the tracker says it cannot use it (the burst registers to the background).
+    from sssi_capture.align import Aligner
+    from sssi_capture.subject import SubjectTracker
+
+    rng = np.random.default_rng(6)
+    ref = _texture(rng, 540, 960) * 255
+    tracker = SubjectTracker(None, ref, 2, (1080, 1920),
+                             lambda **roi: Aligner(ref, 2, (1080, 1920), **roi), min_correlation=0.6)
+    mask = np.zeros(ref.shape, bool)
+    mask[0:10, 0:10] = True  # a moving region in the top-left corner, inside the 13 px band
+    assert tracker._use_box((0, 0, 20, 20), mask) is False
+    assert tracker.aligner is None
+    mask[:] = False
+    mask[100:160, 100:160] = True  # one well inside is taken
+    assert tracker._use_box((200, 200, 120, 120), mask) is True and tracker.aligner is not None
