@@ -221,3 +221,28 @@ def test_a_detected_subject_in_the_band_along_the_edge_falls_back_instead_of_end
     mask[:] = False
     mask[100:160, 100:160] = True  # one well inside is taken
     assert tracker._use_box((200, 200, 120, 120), mask) is True and tracker.aligner is not None
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_stripes_register_across_them_and_are_stacked_not_rejected(axis):
+    # Found: a burst of vertical stripes (the aperture problem: the content does not change along
+    # them) had every frame but the first rejected as out_of_range, "shift 116.0 px": phase correlation
+    # gave an arbitrary shift along the stripes, where nothing pins it, and the fit started from it.
+    rng = np.random.default_rng(7)
+    h, w = 240, 320
+    x = np.arange(w + 40, dtype=np.float32)
+    row = 0.5 + 0.3 * np.sign(np.sin(x / 3.0)) + 0.1 * np.sin(x / 17.0)
+    base = np.tile(row, (h + 40, 1))
+    if axis:  # horizontal stripes
+        base = np.tile(row[:h + 40, None], (1, w + 40))
+    st = IncrementalStacker()
+    for k in range(5):
+        d = (0.0, 0.0) if k == 0 else tuple(rng.uniform(-2, 2, 2))
+        m = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
+        img = cv2.warpAffine(base, m, (w + 40, h + 40), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        px = np.clip(img[20:20 + h, 20:20 + w] * 255 + 0.5, 0, 255).astype(np.uint8)
+        rep = st.add(_frame(k, px))
+        assert rep.accepted, (k, rep.reason, rep.detail)
+        across = rep.shift_xy_px[axis]  # the shift across the stripes is found; along them nothing moves
+        assert abs(across + d[axis]) < 0.25 or abs(across - d[axis]) < 0.25, (k, rep.shift_xy_px, d)
+        assert abs(rep.shift_xy_px[1 - axis]) < 3.0, (k, rep.shift_xy_px)
