@@ -80,6 +80,9 @@ GRAD_PX = 0.2
 #: Measured: one round at the finest level left an affine fit 0.22 px off, three 0.085 px.
 ROUNDS = (2, 0, 3)
 ROUND_TOL_PX = 0.03
+#: An axis whose squared gradients sum to less than this share of the other's has no texture across
+#: it (stripes): the coarse shift from phase correlation is not taken along it.
+APERTURE_RATIO = 1e-3
 _Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
 # The same, on the residual quantised to 255 steps of TUKEY_C sigmas (see Aligner._weights).
 _CLUSTER_Q = int(255 * CLUSTER_SIGMAS / TUKEY_C)
@@ -565,6 +568,14 @@ class Aligner:
             x0, y0, x1, y1 = max(0, box[0] - mx), max(0, box[1] - my), min(w, box[2] + mx), min(h, box[3] + my)
             ref, img = ref[y0:y1, x0:x1], img[y0:y1, x0:x1]
         (dx, dy), _ = cv2.phaseCorrelate(ref.astype(np.float64), img.astype(np.float64))
+        # Along stripes (the aperture problem) nothing pins the shift, and phase correlation's answer
+        # there is arbitrary (measured: 116 px on 240 rows): start from none along an axis whose
+        # points have almost no gradient across it; the fit's ridge then keeps it (see _ridged).
+        gxx, gyy = self.levels[-1].hessian[0, 0], self.levels[-1].hessian[1, 1]
+        if gyy < APERTURE_RATIO * gxx:
+            dy = 0.0
+        if gxx < APERTURE_RATIO * gyy:
+            dx = 0.0
         return dx, dy
 
     def _rounds(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float,
