@@ -160,8 +160,10 @@ def test_the_mean_never_leaves_the_range_of_its_samples_at_the_frame_borders(w, 
     assert (res.image[~covered] == 0).all()
 
 
-@pytest.mark.parametrize("box", ["0,0,16,16", "1900,1060,20,20"])
+@pytest.mark.parametrize("box", ["0,0,16,16", "1900,1060,20,20", "1880,1050,30,30"])
 def test_a_subject_box_at_the_frame_edge_is_refused_naming_the_fix(tmp_path, box):
+    # 1880,1050,30,30: 7x2 working px of it lie inside the band registration uses; the same on a
+    # 320x240 burst (subject:310,230,10,10, 4x4 px inside) was tracked drifting 8 px off and blended.
     # Found: `--align-to subject:0,0,16,16` on 1920x1080 frames failed with "registration failed:
     # ValueError: registration box (0, 0, 8, 8) leaves no points inside the 960x540 level": the box lay in
     # the band along the edge that registration leaves out.
