@@ -191,6 +191,19 @@ class SubjectTracker:
         if min(bw, bh) < MIN_BOX_SMALL_PX * self.factor:
             raise ValueError(f"the subject box {_fmt(box)} is too small to register; give one at least "
                              f"{MIN_BOX_SMALL_PX * self.factor} px a side")
+        # Registration leaves out a band along the frame's edge (align._Level's border): what of the box
+        # lies inside it must hold a registration too (measured: 4x4 points of a 10x10 px corner box
+        # drifted 8 px off over five frames, each accepted).
+        f = self.factor
+        hs, ws = self.ref_small.shape
+        band = max(2, min(hs, ws) // 40)
+        ix = min(ws - band, int((x + bw) // f)) - max(band, int(math.ceil(x / f)))
+        iy = min(hs - band, int((y + bh) // f)) - max(band, int(math.ceil(y / f)))
+        if min(ix, iy) < MIN_BOX_SMALL_PX:
+            raise ValueError(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
+                             f"(registration leaves out the outer {band * f} px of the first frame); give "
+                             f"--align-to subject:X,Y,W,H reaching at least {(band + MIN_BOX_SMALL_PX) * f} px "
+                             "inside the frame")
         return box
 
     def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> bool:
