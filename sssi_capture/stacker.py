@@ -92,6 +92,12 @@ class StackConfig(BaseModel):
         return self
 
 
+#: Frames under this many rows or columns at the working scale are refused (``too_small``): the
+#: registration's border band leaves no points inside (under 6), or too few to hold it (measured:
+#: 6x6 and 7x7 frames fitted to a 4x4 point grid turned by 14-115 degrees at a match of 1.00).
+MIN_SIDE_SMALL_PX = 8
+
+
 def default_align_factor(shape: tuple[int, int]) -> int:
     """Working scale for registration: ~270 px on the short side up to ~1500 px frames (1080p:
     4, 0.054 px RMS), ~570 px above (24 MP: 7, 0.10 px RMS instead of 0.25 px at 1/15)."""
@@ -314,6 +320,13 @@ class IncrementalStacker:
                 # A subject is a small part of the frame: twice the working resolution keeps its rotation
                 # (measured, 1080p pan: 0.1-0.3 px at the box's corners, against 0.2-0.7 px at 1/4).
                 self.factor = max(1, self.factor // 2)
+        h, w = pixels.shape[:2]
+        if min(h // self.factor, w // self.factor) < MIN_SIDE_SMALL_PX:
+            # Fewer rows or columns leave the gradient registration no points inside its border band.
+            need = MIN_SIDE_SMALL_PX * self.factor
+            return self._refuse(prep, "too_small", f"frames of {w}x{h} px are too small to register: at least "
+                                f"{need} px a side are needed" + (" (or a smaller align_factor)" if self.factor > 1
+                                                                  else ""))
         small = small_grey(pixels, self.factor)
         prep.small = small
         t1 = time.perf_counter()
@@ -355,8 +368,12 @@ class IncrementalStacker:
         rep.timings_ms["align"] = (time.perf_counter() - t1) * 1e3
         # A tracked subject may travel far: losing it (its box leaving the frame) is its limit.
         tracked = self._subject is not None and self._subject.aligner is not None
-        if not tracked and res.shift_px > self._aligner.max_shift_px:
-            return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px is beyond the search range "
+        # Judged at the corners too: a turn about the centre hardly moves it (measured: 8x8 frames shaken
+        # 1.5 px were fitted turned by 177 degrees, the centre within the range, the corners 10.5 px off).
+        reach = max(res.shift_px, self._corner_reach(res.matrix)) if not tracked else 0.0
+        if reach > self._aligner.max_shift_px:
+            return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px (corners up to {reach:.1f} px, "
+                                f"rotation {res.rotation_deg:.1f} deg) is beyond the search range "
                                 f"{self._aligner.max_shift_px:.0f} px")
         if res.correlation < self.config.min_correlation:
             return self._refuse(prep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
@@ -370,6 +387,12 @@ class IncrementalStacker:
         prep.matrix = res.matrix
         self._early_work(prep)
         return prep
+
+    def _corner_reach(self, matrix: np.ndarray) -> float:
+        """How far the map moves the frame's farthest-moved corner (full-resolution px)."""
+        h, w = self._shape[:2]
+        corners = np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0], [1.0, 1.0, 1.0, 1.0]])
+        return float(np.sqrt(((project(matrix, corners) - corners[:2]) ** 2).sum(axis=0)).max())
 
     @staticmethod
     def _as_reference(prep: Prepared) -> Prepared:
@@ -712,15 +735,8 @@ class IncrementalStacker:
         displacement is rasterised, frame by frame; the rest is simply the frame count. (A quad's
         edges are straight, so their furthest point from the frame's edges is a corner.)"""
         h, w = self._shape[:2]
-        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
-        quads = [project(np.linalg.inv(m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])), corners).T
-                 for m in self._matrices]
-        band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2
+        quads, strips = self._border_strips()
         count = np.full((h, w), len(quads), np.uint16)
-        if 2 * band >= min(h, w):
-            strips = [(0, h, 0, w)]
-        else:
-            strips = [(0, band, 0, w), (h - band, h, 0, w), (band, h - band, 0, band), (band, h - band, w - band, w)]
         for y0, y1, x0, x1 in strips:
             sub = np.zeros((y1 - y0, x1 - x0), np.uint16)
             mask = np.zeros_like(sub, dtype=np.uint8)
@@ -731,16 +747,62 @@ class IncrementalStacker:
             count[y0:y1, x0:x1] = sub
         return count
 
+    def _border_strips(self) -> tuple[list[np.ndarray], list[tuple[int, int, int, int]]]:
+        """Each accepted frame's outline in the output (4x2 corners), and the border strips
+        (y0, y1, x0, x1) outside which every frame covers every pixel whole."""
+        h, w = self._shape[:2]
+        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+        quads = [project(np.linalg.inv(m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])), corners).T
+                 for m in self._matrices]
+        band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2
+        if 2 * band >= min(h, w):
+            return quads, [(0, h, 0, w)]
+        return quads, [(0, band, 0, w), (h - band, h, 0, w), (band, h - band, 0, band), (band, h - band, w - band, w)]
+
+    def coverage_map(self, count: np.ndarray) -> np.ndarray:
+        """The frames' summed weight at each output pixel (float32): ``count`` inside, and in the
+        border strips what the warp gave each pixel of each frame (a sample reaching past a frame's
+        edge is bilinear with 0 there, so it holds only that share of the frame's value; ``count``
+        counts whole frames only, and the mean divided by it came out too bright at the borders:
+        measured up to 2.95x full scale in a corner). The warp of a full-scale frame, strip by
+        strip, at close (``bench/bench_coverage.py``): the per-frame path is unchanged."""
+        h, w = self._shape[:2]
+        _, strips = self._border_strips()
+        cover = count.astype(np.float32)
+        # 8-bit: the share to 1/255 (a border pixel's brightness to 0.4 % of one frame's), at half the memory
+        # of 16-bit and less time; a whole frame gives exactly 255.
+        ones = np.full((h, w), 255, np.uint8)
+        for y0, y1, x0, x1 in strips:
+            acc = np.zeros((y1 - y0, x1 - x0), np.float32)
+            shift = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+            for m in self._matrices:
+                m3 = (m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])) @ shift  # strip pixel -> frame pixel
+                # The same sampling as the frames' own warp (warp_rows), so the same weights.
+                if m.shape[0] == 3:
+                    got = cv2.warpPerspective(ones, m3, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                else:
+                    got = cv2.warpAffine(ones, m3[:2].astype(np.float32), (x1 - x0, y1 - y0),
+                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                         borderValue=0)
+                cv2.accumulate(got, acc)
+            cover[y0:y1, x0:x1] = acc / np.float32(255.0)  # whole frames give exactly their count
+        return cover
+
     def mean(self) -> tuple[np.ndarray, np.ndarray]:
         """Plain aligned mean in one frame's scale (times gain), and the count map."""
         if self._acc is None:
             raise RuntimeError("no frame was accepted: nothing to stack")
         count = self.count_map()
+        cover = self.coverage_map(count)
         if self._merge is not None:
-            img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit)
+            img, self.merge_stats = self._merge.result(self._acc, count, self.config.gain / self._unit, self._unit,
+                                                       cover)
             return img, count
-        inv = count.astype(np.float32)
-        np.divide(self.config.gain / self._unit, inv, out=inv, where=inv > 0)
+        inv = cover
+        # Pixels no frame covers whole stay 0, as the count map says (the gap fill and merge go by it).
+        np.divide(self.config.gain / self._unit, inv, out=inv, where=count > 0)
+        inv[count == 0] = 0.0
         img = self._acc * (inv[..., None] if self._acc.ndim == 3 else inv)
         return img, count
 
