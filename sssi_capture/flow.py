@@ -1,8 +1,8 @@
 """Dense optical flow for the gap fill and the timing estimate: OpenCV's DIS, on images of any size.
 
-OpenCV's DIS (5.1, presets FAST and ULTRAFAST) kills the process with a segfault on images
-under 32 px tall and 40 px or more wide (measured: every height from 12 to 31 px at widths
-40-1024; none from 32 px up, at widths 32-4096, nor on tall narrow images). A moving region's
+OpenCV's DIS (5.1) kills the process with a segfault on short, wide images (measured, presets
+FAST and ULTRAFAST: heights 12-14 px at widths 40-1024, heights 16-31 px at widths 128-1024;
+none from 32 px up, at widths 32-4096 and with MEDIUM too, nor on tall narrow images). A moving region's
 box at flow scale can be that shape (a car seen side on, 56 x 332 px at 1080p), and so can a
 machine-vision camera's strip of rows, so every DIS call goes through :func:`dis_flow`.
 """
