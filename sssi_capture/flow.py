@@ -4,7 +4,8 @@ OpenCV's DIS (5.1) kills the process with a segfault on short, wide images (meas
 FAST and ULTRAFAST: heights 12-14 px at widths 40-1024, heights 16-31 px at most widths from 128
 (16 x 512 did not); none from 32 px up, at widths 32-4096 and with MEDIUM too, nor on tall narrow
 images). A moving region's box at flow scale can be that shape (56 x 332 px at 1080p, 28 x 166 at
-flow scale, crashed `sssi stack`), and so can a machine-vision camera's strip of rows, so every DIS call goes through :func:`dis_flow`.
+flow scale, crashed `sssi stack`), and so can a machine-vision camera's strip of rows, so every
+DIS call goes through :func:`dis_flow`.
 """
 from __future__ import annotations
 
