@@ -343,6 +343,12 @@ def _delta_matrix(dp: list[float], model: str, persp_scale: float = 1.0) -> np.n
     return np.array([[1 + dp[2], dp[3], dp[0]], [dp[4], 1 + dp[5], dp[1]], last])
 
 
+def border_px(shape: tuple[int, ...]) -> int:
+    """The band along a level's edges (px) whose points registration leaves out, so that small
+    shifts never read outside the frame."""
+    return max(2, min(shape[:2]) // 40)
+
+
 def _ridged(hess: np.ndarray) -> np.ndarray:
     """The Hessian the Gauss-Newton step solves with. Relative Tikhonov term: an aperture-problem
     scene (a ramp, stripes) has a singular Hessian; this picks the smallest update instead of
@@ -451,7 +457,7 @@ class Aligner:
         # A subject: only the points in the box roi_px (full-resolution x, y, w, h) register.
         self.roi_px = roi_px
         self._rois = [None if roi_px is None else _level_box(roi_px, factor * 2 ** i, r.shape) for i, r in enumerate(pyr)]
-        self.levels = [_Level(r, model, border=max(2, min(r.shape) // 40), max_points=max_points, roi=b)
+        self.levels = [_Level(r, model, border=border_px(r.shape), max_points=max_points, roi=b)
                        for r, b in zip(pyr, self._rois)]
         self.full_center = np.array([(full_shape[1] // factor * factor - 1) / 2, (full_shape[0] // factor * factor - 1) / 2])
 

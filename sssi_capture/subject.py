@@ -24,7 +24,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .align import Aligner, AlignmentError, AlignResult, project
+from .align import Aligner, AlignmentError, AlignResult, border_px, project
 from .frames import FrameReport
 
 #: The moving region: flow above this many working-scale px (1080p: 4 full px between frames).
@@ -196,14 +196,11 @@ class SubjectTracker:
         # drifted 8 px off over five frames, each accepted).
         f = self.factor
         hs, ws = self.ref_small.shape
-        band = max(2, min(hs, ws) // 40)
+        band = border_px(self.ref_small.shape)
         ix = min(ws - band, int((x + bw) // f)) - max(band, int(math.ceil(x / f)))
         iy = min(hs - band, int((y + bh) // f)) - max(band, int(math.ceil(y / f)))
         if min(ix, iy) < MIN_BOX_SMALL_PX:
-            raise ValueError(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
-                             f"(registration leaves out the outer {band * f} px of the first frame); give "
-                             f"--align-to subject:X,Y,W,H reaching at least {(band + MIN_BOX_SMALL_PX) * f} px "
-                             "inside the frame")
+            raise _at_the_edge(box, band * f, (band + MIN_BOX_SMALL_PX) * f)
         return box
 
     def _use_box(self, box: tuple[float, float, float, float], mask: np.ndarray | None = None) -> bool:
@@ -226,11 +223,8 @@ class SubjectTracker:
             try:
                 self.aligner = self._make(roi_px=box)
             except ValueError:  # the box lies in the band along the edge that registration leaves out
-                band = max(2, min(hs, ws) // 40) * f
-                raise ValueError(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
-                                 f"(registration leaves out the outer {band} px of the first frame); give "
-                                 f"--align-to subject:X,Y,W,H reaching at least {band + 2 * f} px inside the "
-                                 "frame") from None
+                band = border_px(self.ref_small.shape) * f
+                raise _at_the_edge(box, band, band + 2 * f) from None
             return True
 
     def _register_on(self, small_box: tuple[int, int, int, int]) -> bool:
@@ -494,6 +488,13 @@ class SubjectTracker:
     def summary(self) -> dict:
         """What the sidecar records about the subject."""
         return dict(self.info)
+
+
+def _at_the_edge(box, band_px: int, reach_px: int) -> ValueError:
+    """The refusal of a subject box in the band along the frame's edge that registration leaves out."""
+    return ValueError(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
+                      f"(registration leaves out the outer {band_px} px of the first frame); give "
+                      f"--align-to subject:X,Y,W,H reaching at least {reach_px} px inside the frame")
 
 
 def _fmt(box: tuple[float, ...]) -> str:
