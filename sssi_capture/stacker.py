@@ -175,28 +175,29 @@ def warp_rows(src: np.ndarray, matrix: np.ndarray, dst: np.ndarray, y0: int = 0,
     """Rows ``y0:y1`` of ``src`` brought into the reference view, written to ``dst[y0:y1]``.
 
     ``matrix`` (2x3, or 3x3 for a homography) maps reference pixels to frame pixels. A band of
-    rows is the whole-frame warp with the map moved down by ``y0``. For an affine map the bands
-    add up to the whole frame's warp bit for bit (none off in 720 random maps and split points up
-    to 1080p, one and three channels). For a homography they do not quite (12 of 120 off, each by
-    1 LSB in one pixel), but no more than OpenCV's whole-frame warpPerspective varies with how its
-    thread pool splits the rows (busy with the other stage or not): TwoStage and ``add`` differed
-    by 0-2 such pixels in a 1080p homography stack before the split as well."""
-    h, w = dst.shape[:2]
-    y1 = h if y1 is None else y1
+    rows is the whole-frame warp with the map moved down by ``y0``, so the bands add up to the
+    whole frame's warp: bit for bit for affine maps (720 of 720 random maps and split points,
+    one and three channels), to 1 LSB in a pixel here and there for a homography (12 of 120),
+    as OpenCV's own whole-frame warpPerspective already varies with its thread pool's row split."""
+    return warp_region(src, matrix, dst[y0:(dst.shape[0] if y1 is None else y1)], 0, y0)
+
+
+def warp_region(src: np.ndarray, matrix: np.ndarray, out: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray:
+    """The part of the reference view whose top left is (``x0``, ``y0``), as large as ``out``:
+    ``src`` warped through ``matrix`` (as in :func:`warp_rows`), bilinear, 0 outside the frame."""
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    size = (out.shape[1], out.shape[0])
     if matrix.shape[0] == 3:
         m = matrix.astype(np.float64)
-        if y0:
+        if x0 or y0:
             m = m.copy()
-            m[:, 2] += m[:, 1] * y0
-        return cv2.warpPerspective(src, m, (w, y1 - y0), dst=dst[y0:y1], flags=flags,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            m[:, 2] += m[:, 0] * x0 + m[:, 1] * y0
+        return cv2.warpPerspective(src, m, size, dst=out, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     m = matrix.astype(np.float32)  # the whole-frame warp has always taken the map in float32
-    if y0:
+    if x0 or y0:
         m = m.astype(np.float64)
-        m[:, 2] += m[:, 1] * y0
-    return cv2.warpAffine(src, m, (w, y1 - y0), dst=dst[y0:y1], flags=flags, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=0)
+        m[:, 2] += m[:, 0] * x0 + m[:, 1] * y0
+    return cv2.warpAffine(src, m, size, dst=out, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 @dataclass
@@ -774,18 +775,10 @@ class IncrementalStacker:
         ones = np.full((h, w), 255, np.uint8)
         for y0, y1, x0, x1 in strips:
             acc = np.zeros((y1 - y0, x1 - x0), np.float32)
-            shift = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+            got = np.empty((y1 - y0, x1 - x0), np.uint8)
             for m in self._matrices:
-                m3 = (m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])) @ shift  # strip pixel -> frame pixel
-                # The same sampling as the frames' own warp (warp_rows), so the same weights.
-                if m.shape[0] == 3:
-                    got = cv2.warpPerspective(ones, m3, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                else:
-                    got = cv2.warpAffine(ones, m3[:2].astype(np.float32), (x1 - x0, y1 - y0),
-                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                         borderValue=0)
-                cv2.accumulate(got, acc)
+                # The same sampling as the frames' own warp, so the same weights.
+                cv2.accumulate(warp_region(ones, m, got, x0, y0), acc)
             cover[y0:y1, x0:x1] = acc / np.float32(255.0)  # whole frames give exactly their count
         return cover
 
