@@ -160,7 +160,7 @@ class _Level:
         bx0, by0, bx1, by1 = (border, border, w - border, h - border) if roi is None else \
             (max(border, roi[0]), max(border, roi[1]), min(w - border, roi[2]), min(h - border, roi[3]))
         if bx1 - bx0 < 2 or by1 - by0 < 2:
-            raise ValueError(f"registration box {roi} leaves no points inside the {w}x{h} level")
+            raise NoRegistrationPoints(f"registration box {roi} leaves no points inside the {w}x{h} level")
         inner[by0:by1, bx0:bx1] = True
         mag = np.where(inner, gx * gx + gy * gy, -1.0)
         n_inner = int(inner.sum())
@@ -833,6 +833,10 @@ class AlignmentError(Exception):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+
+
+class NoRegistrationPoints(ValueError):
+    """A registration box lies wholly in the band along the edge that registration leaves out."""
 
 
 def corner_rms_error(est: np.ndarray, true: np.ndarray, shape: tuple[int, int]) -> float:

@@ -139,6 +139,12 @@ def _pop(pool: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
         return np.empty(shape, np.uint16)
 
 
+def _frame_corners(shape: tuple[int, ...]) -> np.ndarray:
+    """A frame's corners, homogeneous (3x4), in outline order (for fillConvexPoly)."""
+    h, w = shape[:2]
+    return np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+
+
 def _rounded(matrix: np.ndarray) -> list[list[float]]:
     """A map for the sidecar: 6 decimals, but 9 significant digits for a homography's perspective
     row (its entries are ~1e-5 per px: 6 decimals would move a 1080p corner by ~0.1 px)."""
@@ -225,9 +231,10 @@ class StageBalance:
     MAX_EARLY = 0.9
     MIN_BAND = 1 / 16
 
-    @staticmethod
-    def _smooth(old: float, ms: float) -> float:
-        return ms if old == 0.0 else 0.8 * old + 0.2 * ms
+    def record(self, name: str, ms: float) -> None:
+        """Smooth this frame's time ``ms`` into the field ``name`` (the first one taken as it is)."""
+        old = getattr(self, name)
+        setattr(self, name, ms if old == 0.0 else 0.8 * old + 0.2 * ms)
 
     def lut_early(self) -> bool:
         """Linearise on the registration thread: it is the lighter stage without it."""
@@ -391,8 +398,7 @@ class IncrementalStacker:
 
     def _corner_reach(self, matrix: np.ndarray) -> float:
         """How far the map moves the frame's farthest-moved corner (full-resolution px)."""
-        h, w = self._shape[:2]
-        corners = np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0], [1.0, 1.0, 1.0, 1.0]])
+        corners = _frame_corners(self._shape)
         return float(np.sqrt(((project(matrix, corners) - corners[:2]) ** 2).sum(axis=0)).max())
 
     @staticmethod
@@ -521,7 +527,7 @@ class IncrementalStacker:
         buffer and one warped buffer, for memory; a float frame is linearised in commit."""
         t = time.perf_counter()
         bal = self.balance
-        bal.register_ms = bal._smooth(bal.register_ms, (t - prep.t0) * 1e3)
+        bal.record("register_ms", (t - prep.t0) * 1e3)
         f = prep.frame
         if self._unit == 1.0 or prep.pixels.size > 8_000_000 or not bal.lut_early():
             return
@@ -531,7 +537,7 @@ class IncrementalStacker:
             lin = prep.linear = linearize_u16(prep.pixels, f.pixel_format.bit_depth, f.encoding,
                                               out=_pop(self._lin_pool, prep.pixels.shape))
             t2 = time.perf_counter()
-            bal.lut_ms = bal._smooth(bal.lut_ms, (t2 - t) * 1e3)
+            bal.record("lut_ms", (t2 - t) * 1e3)
             t = t2
         rows = bal.early_rows(self._shape[0])
         if rows:
@@ -569,7 +575,7 @@ class IncrementalStacker:
             rep.timings_ms["observe"] = (time.perf_counter() - t3) * 1e3
         if not is_ref:
             bal = self.balance
-            bal.sum_ms = bal._smooth(bal.sum_ms, (time.perf_counter() - t2) * 1e3 - shared_ms)
+            bal.record("sum_ms", (time.perf_counter() - t2) * 1e3 - shared_ms)
         rep.timings_ms["total"] = (time.perf_counter() - prep.t0) * 1e3
         # Back to the pools for a later frame (observers copy what they keep).
         if prep.linear is not None:
@@ -599,7 +605,7 @@ class IncrementalStacker:
             lin = linearize(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
         else:
             lin = linearize_u16(pixels, frame.pixel_format.bit_depth, frame.encoding, out=self._lin)
-            bal.lut_ms = bal._smooth(bal.lut_ms, (time.perf_counter() - t) * 1e3)
+            bal.record("lut_ms", (time.perf_counter() - t) * 1e3)
         if is_ref:
             return lin, (time.perf_counter() - t) * 1e3
         t_warp = time.perf_counter()
@@ -607,7 +613,7 @@ class IncrementalStacker:
         out = prep.warped if prep.warped is not None else self._warped
         warp_rows(lin, prep.matrix, out, 0, rows)
         t_end = time.perf_counter()
-        bal.warp_ms = bal._smooth(bal.warp_ms, (t_end - t_warp) * 1e3 * self._shape[0] / rows)
+        bal.record("warp_ms", (t_end - t_warp) * 1e3 * self._shape[0] / rows)
         return out, (t_end - t) * 1e3
 
     def _start(self, pixels: np.ndarray, small: np.ndarray, frame: Frame) -> None:
@@ -752,7 +758,7 @@ class IncrementalStacker:
         """Each accepted frame's outline in the output (4x2 corners), and the border strips
         (y0, y1, x0, x1) outside which every frame covers every pixel whole."""
         h, w = self._shape[:2]
-        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+        corners = _frame_corners(self._shape)
         quads = [project(np.linalg.inv(m if m.shape[0] == 3 else np.vstack([m, [0, 0, 1]])), corners).T
                  for m in self._matrices]
         band = int(np.ceil(max((np.abs(q - corners[:2].T).max() for q in quads), default=0.0))) + 2

@@ -24,7 +24,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .align import Aligner, AlignmentError, AlignResult, border_px, project
+from .align import Aligner, AlignmentError, AlignResult, NoRegistrationPoints, border_px, project
 from .frames import FrameReport
 
 #: The moving region: flow above this many working-scale px (1080p: 4 full px between frames).
@@ -222,7 +222,7 @@ class SubjectTracker:
         else:
             try:
                 self.aligner = self._make(roi_px=box)
-            except ValueError:  # the box lies in the band along the edge that registration leaves out
+            except NoRegistrationPoints:  # the box lies in the band along the edge
                 band = border_px(self.ref_small.shape) * f
                 raise _at_the_edge(box, band, band + 2 * f) from None
             return True
@@ -234,7 +234,7 @@ class SubjectTracker:
         x0, y0, x1, y1 = small_box
         try:
             aligner = self._make(roi_px=(x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f))
-        except ValueError:  # no points in it: the band along the frame's edge that registration leaves out
+        except NoRegistrationPoints:  # the box lies in the band along the frame's edge
             return False
         self.info["registered_px"] = [x0 * f, y0 * f, (x1 - x0) * f, (y1 - y0) * f]
         self.aligner = aligner
@@ -345,7 +345,8 @@ class SubjectTracker:
             return None
         self.info.update(area=round(found["area"], 4), coherence=round(found["coherence"], 3),
                          flow_px=[round(found["flow"][0] * f, 2), round(found["flow"][1] * f, 2)])
-        if not self._use_box((x * f, y * f, w * f, h * f), found["mask"]):  # its outline lies in the band along the edge that registration leaves out
+        # False: the outline's box lies in the band along the edge that registration leaves out.
+        if not self._use_box((x * f, y * f, w * f, h * f), found["mask"]):
             self._crop = None
             self.background_only = True
             self.info["fallback"] = ("the moving region found lies at the frame's edge, where registration has no "
