@@ -246,5 +246,5 @@ def test_stripes_register_across_them_and_are_stacked_not_rejected(axis):
         rep = st.add(_frame(k, px))
         assert rep.accepted, (k, rep.reason, rep.detail)
         across = rep.shift_xy_px[axis]  # the shift across the stripes is found; along them nothing moves
-        assert abs(across + d[axis]) < 0.25 or abs(across - d[axis]) < 0.25, (k, rep.shift_xy_px, d)
+        assert abs(across - d[axis]) < 0.25, (k, rep.shift_xy_px, d)  # the content moved by +d
         assert abs(rep.shift_xy_px[1 - axis]) < 3.0, (k, rep.shift_xy_px)
