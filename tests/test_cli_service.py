@@ -2,6 +2,7 @@
 photographers' notation on the simulated camera, exit codes, and what the client commands import."""
 import io
 import json
+import re
 import subprocess
 import sys
 
@@ -138,8 +139,12 @@ def test_expose_json_status_json_exit_codes_and_a_long_burst_without_a_terminal(
                              capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
         lines = out.stderr.splitlines()
-        frames = [ln for ln in lines if ln.startswith("sssi: capturing and stacking:")]
-        assert 10 <= len(frames) <= 12, out.stderr  # a line per 10 % (and per 5 s), not 200
+        # A line per 10 % (and per 5 s), not 200. The progress line of the last frames may carry the next
+        # stage's name: a real-time simulated camera that falls behind on a loaded machine drops a frame
+        # (counted), and the 100 % line then comes with the fill (seen once in CI: 199 of 200 frames).
+        frames = [ln for ln in lines if re.match(r"sssi: (capturing and stacking|blur fill): \d+/200 frames", ln)]
+        assert 10 <= len(frames) <= 12, out.stderr
+        assert sum(ln.startswith("sssi: capturing and stacking:") for ln in lines) >= 9, out.stderr
         assert any(ln.startswith("sssi: blur fill") for ln in lines)
         assert any(ln.startswith("sssi: writing") for ln in lines)
         assert out.stdout.strip().endswith("long.tiff")
