@@ -67,6 +67,9 @@ class BlurConfig(BaseModel):
                                       "pan) is rendered by whole-region affine warps (see rigid.py)")
     rigid_min_share: float = Field(0.8, gt=0, le=1, description="... when one affine map explains at least this "
                                    "share of its trusted moving flow")
+    rigid_flow_short_side: int = Field(270, ge=64, description="auto: grey copies' resolution at which a region "
+                                       "that moved as one in the last gap is checked and fitted again (its flow "
+                                       "at the usual flow's detail, see AutoBlurFill._pan_goes_on)")
 
 
 class BlurFill(Protocol):
@@ -300,6 +303,7 @@ class AutoBlurFill:
         self._grey_scale: float | None = None
         self._dis_detect = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        self._dis_finer: dict[int, cv2.DISOpticalFlow] = {}  # levels finer -> DIS (see _pan_goes_on)
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sssi-blurtile")
         self._turns: list[tuple[np.ndarray, float]] = []  # this gap's fitted turns: centre (full px), rad/s
         self._last_turns: list[tuple[np.ndarray, float]] = []  # the previous gap's
@@ -426,7 +430,15 @@ class AutoBlurFill:
                      info: dict) -> bool:
         """The last gap's one region, the whole frame, moved as one: fill it again with affine warps
         if it still does, without looking for movers again (profiled: about an eighth of a 1080p
-        pan's gap); False (nothing written) if it no longer does."""
+        pan's gap), and on grey copies at ``rigid_flow_short_side`` (half the usual, at 1080p): one
+        affine map and where it holds need no per-pixel motion, so the trust, the members and the
+        fit are worked out on a quarter of the pixels. DIS then runs one level finer, so its patches
+        cover what they cover at the usual scale: with its usual levels the band it gets wrong at the
+        edges the pan uncovers doubled (measured, 640x480 pan: the frame 0.6 dB below the usual
+        scale's). Measured, 1080p pan, 8 frames, against the tracking camera's truth: background
+        56.14 -> 56.35 dB (mono), 56.47 -> 56.67 (RGB), the whole frame 46.87 -> 46.94 and
+        49.07 -> 49.20; a gap 112-142 -> 81-89 ms (mono, the fill alone, three alternations with the
+        code before). False (nothing written) if the region no longer moves as one."""
         box, self._pan_box = self._pan_box, None
         try:
             region = self._render_region(a, b, box, dt, e, gap_time, info, rigid_only=True)
@@ -452,16 +464,21 @@ class AutoBlurFill:
         y0, y1, x0, x1 = box
         H, W = a.image.shape[:2]
         h, w = y1 - y0, x1 - x0
-        ff = max(1, int(round(min(H, W) / cfg.flow_short_side)))
+        usual = max(1, int(round(min(H, W) / cfg.flow_short_side)))
+        ff = max(1, int(round(min(H, W) / cfg.rigid_flow_short_side))) if rigid_only else usual
         hs, ws = max(16, h // ff), max(16, w // ff)
         sa, sb = self._flow_grey(a, box, (ws, hs)), self._flow_grey(b, box, (ws, hs))
-        fa = dis_flow(self._dis, sa, sb)  # A -> B, flow-scale pixels
-        fb = dis_flow(self._dis, sb, sa)  # B -> A
+        dis = self._finer_dis(ff / usual)
+        fa = dis_flow(dis, sa, sb)  # A -> B, flow-scale pixels
+        fb = dis_flow(dis, sb, sa)  # B -> A
         grid_s = _pixel_grid(hs, ws)
         # Forward-backward consistency: a point's trip A -> B -> A should come home.
         back_at_a = cv2.remap(fb, grid_s + fa, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         back_at_b = cv2.remap(fa, grid_s + fb, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        tol2 = (cfg.fb_tolerance_px / ff) ** 2
+        # In the usual scale's flow px at any scale: DIS's errors are about constant in flow px (measured,
+        # 1080p pan, copies of 270 rows: a tolerance scaled with them put 10 % of the background off the
+        # map, against 7 %, and cost it 0.6 dB).
+        tol2 = (cfg.fb_tolerance_px / usual) ** 2
         ca = np.exp(-_sq(fa + back_at_a) / tol2).astype(np.float32)
         cb = np.exp(-_sq(fb + back_at_b) / tol2).astype(np.float32)
         if cfg.rigid and h * w >= cfg.rigid_min_fraction * H * W:
@@ -577,6 +594,18 @@ class AutoBlurFill:
         else:
             render(tiles[0])
 
+    def _finer_dis(self, coarser: float) -> cv2.DISOpticalFlow:
+        """The region flow's DIS for grey copies ``coarser`` times coarser than the usual: as many
+        pyramid levels finer inside it, so that its patches cover what they cover at the usual scale."""
+        finer = min(self._dis.getFinestScale(), max(0, int(round(math.log2(max(coarser, 1.0))))))
+        if not finer:
+            return self._dis
+        if finer not in self._dis_finer:
+            dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+            dis.setFinestScale(self._dis.getFinestScale() - finer)
+            self._dis_finer[finer] = dis
+        return self._dis_finer[finer]
+
     def _flow_grey(self, fr: AlignedFrame, box, size: tuple[int, int]) -> np.ndarray:
         """The region's grey copy at flow resolution. A frame is B of one gap and A of the next, and a
         large region (a pan's whole background) keeps its box: the copy is made once for both."""
@@ -584,7 +613,11 @@ class AutoBlurFill:
         got = self._grey_cache.get(key)
         if got is None:
             y0, y1, x0, x1 = box
-            got = cv2.resize(_grey_u8(fr.image[y0:y1, x0:x1], fr.unit), size, interpolation=cv2.INTER_AREA)
+            img = fr.image[y0:y1, x0:x1]
+            if img.ndim == 3:  # linear, so grey and averaging commute
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            # Averaged in linear light, then the curve, on the small copy (full resolution: 5-7 ms at 1080p)
+            got = _grey_u8(cv2.resize(img, size, interpolation=cv2.INTER_AREA), fr.unit)
             # only the newest frame's copies can be asked for again (by the next gap)
             self._grey_cache = {k: v for k, v in self._grey_cache.items() if k[0] >= fr.index}
             self._grey_cache[key] = got
@@ -640,7 +673,7 @@ class AutoBlurFill:
         info["max_motion_px"] = round(max(info.get("max_motion_px", 0.0), max_motion), 3)
         info["S"] = max(info.get("S", 0), s)
         return {"box_yx": [int(y0), int(x0), int(y1), int(x1)], "S": s, "max_motion_px": round(max_motion, 3),
-                "tiles": len(bands), "off_map_fraction": round(1.0 - float(motion.member_a.mean()), 4),
+                "tiles": len(bands), "flow_size": [ws, hs], "off_map_fraction": round(1.0 - float(motion.member_a.mean()), 4),
                 "trajectory": "affine", "affine": {"inlier_share": round(motion.inlier_share, 3),
                                                    "turn_deg": round(motion.turn_deg, 3),
                                                    "weighted_boxes": len(dboxes)}}

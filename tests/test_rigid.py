@@ -316,9 +316,9 @@ class _Keep:
                                         f.grey_small.copy(), f.factor))
 
 
-def _fill_by_hand(frames, pan_goes_on=True):
+def _fill_by_hand(frames, pan_goes_on=True, **config):
     from sssi_capture.blurfill import AutoBlurFill
-    fill = AutoBlurFill(BlurConfig())
+    fill = AutoBlurFill(BlurConfig(**config))
     if not pan_goes_on:
         fill._pan_goes_on = lambda *args: False
     try:
@@ -341,8 +341,8 @@ def pan_aligned(pan_frames):
 def test_a_pan_that_goes_on_keeps_its_region_without_looking_for_movers_again(pan_aligned):
     """From the second gap of a subject-tracked pan on, the last gap's one affine region is filled
     again straight away: the same correction as looking for the movers first gives (the region
-    found is the same), without that search."""
-    fast = _fill_by_hand(pan_aligned)
+    found is the same), without that search (at the same flow scale: see the next test)."""
+    fast = _fill_by_hand(pan_aligned, rigid_flow_short_side=540)
     slow = _fill_by_hand(pan_aligned, pan_goes_on=False)
     said = [[r.get("found_by") for r in g["regions"]] for g in fast.gaps]
     assert said[0] == [None] and all(s == ["the previous gap's region"] for s in said[1:]), said
@@ -350,6 +350,29 @@ def test_a_pan_that_goes_on_keeps_its_region_without_looking_for_movers_again(pa
     assert all(r.get("found_by") is None and r["trajectory"] == "affine" for g in slow.gaps for r in g["regions"])
     assert [g["regions"][0]["box_yx"] for g in fast.gaps] == [g["regions"][0]["box_yx"] for g in slow.gaps]
     assert np.abs(fast._correction - slow._correction).max() <= 1e-6 * np.abs(slow._correction).max()
+
+
+def test_a_pan_that_goes_on_is_fitted_on_coarser_flow_about_as_well(pan_frames):
+    """The gaps after the first check and fit the pan's region on flow at half the usual resolution
+    (``rigid_flow_short_side``); against the tracking camera's truth the result stays within 0.3 dB
+    of the usual scale's, on the background and over the whole frame (measured: 0.01 and 0.07 dB)."""
+    scene, frames = pan_frames
+    truth = scene.tracking_truth()
+    coarse, stats = _subject_stack(frames, BlurConfig())
+    usual, stats_u = _subject_stack(frames, BlurConfig(rigid_flow_short_side=540))
+    sizes = [g["regions"][0]["flow_size"] for g in stats["gaps"]]
+    assert sizes[0] == [640, 480] and all(s == [320, 240] for s in sizes[1:]), sizes
+    assert all(g["regions"][0]["flow_size"] == [640, 480] for g in stats_u["gaps"])
+    x, y, w, h = scene.sprite_box()
+    yy, xx = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    back = np.zeros(truth.shape, bool)
+    back[40:-40, 60:-60] = True
+    back &= np.hypot(xx - (x + w / 2), yy - (y + h / 2)) > scene.sprite_r + 8
+    every = np.ones(truth.shape, bool)
+    print("dB coarse, usual: back", psnr(coarse, truth, back), psnr(usual, truth, back),
+          "all", psnr(coarse, truth, every), psnr(usual, truth, every))
+    assert psnr(coarse, truth, back) >= psnr(usual, truth, back) - 0.3
+    assert psnr(coarse, truth, every) >= psnr(usual, truth, every) - 0.3
 
 
 def test_a_pan_that_stops_is_looked_for_again(pan_aligned):
