@@ -1,0 +1,72 @@
+"""Folders straight off a camera's card, stacked with `sssi stack` as a photographer would: RAW+JPEG
+pairs, damaged files, odd JPEG kinds, and capture times that do not run with the file names."""
+import datetime
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from sssi_capture.cli import main as cli_main
+from sssi_capture.sim.burst import write_burst
+from sssi_capture.sim.scene import SimConfig
+
+import camera_files as cf
+
+T0 = datetime.datetime(2026, 12, 12, 21, 30, 5, 120000)
+INTERVAL_S, N = 0.05, 6
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    """A small simulated hand-held burst (sRGB uint8 RGB frames), 50 ms apart."""
+    d = tmp_path_factory.mktemp("sim")
+    write_burst(SimConfig(width=320, height=240, n_frames=N, sprite=True, color=True, seed=21, exposure_s=0.01,
+                          interval_s=INTERVAL_S, sprite_speed_px_s=300), d)
+    return [cv2.cvtColor(cv2.imread(str(d / f"frame_{k:04d}.png")), cv2.COLOR_BGR2RGB) for k in range(N)]
+
+
+def shot(k: int, dt_s: float = INTERVAL_S) -> datetime.datetime:
+    return T0 + datetime.timedelta(seconds=k * dt_s)
+
+
+def write_jpegs(frames, d, fields=lambda k: cf.camera_fields(shot(k)), name=lambda k: f"DSC_{k:04d}.jpg"):
+    d.mkdir(exist_ok=True)
+    for k in range(N):
+        (d / name(k)).write_bytes(cf.exif_jpeg(frames[k], fields(k)))
+    return d
+
+
+def stack(d, out, *args):
+    """`sssi stack` in this process: its exit code (0 when it returns normally)."""
+    try:
+        return cli_main(["stack", str(d), "-o", str(out), *args])
+    except SystemExit as e:
+        return e.code
+
+
+def sidecar(out):
+    return json.loads(out.with_suffix(".json").read_text())
+
+
+def test_raw_plus_jpeg_pairs_stack_each_shot_once(frames, tmp_path, capsys):
+    """A camera set to RAW+JPEG writes IMG_0001.JPG and IMG_0001.DNG of the same shot: each shot is
+    one frame (the RAW, said on stderr), not two copies of it blended at the same instant."""
+    pytest.importorskip("pidng")
+    import dng
+
+    d = tmp_path / "DCIM"
+    d.mkdir()
+    for k in range(N):
+        f = {**cf.camera_fields(shot(k)), "Exif.Image.Make": "sssi", "Exif.Image.Model": "test"}  # as pidng's DNG
+        (d / f"IMG_{k + 1:04d}.JPG").write_bytes(cf.exif_jpeg(frames[k], f))
+        (d / f"IMG_{k + 1:04d}.DNG").write_bytes(cf.dng_with_exif(dng.mosaic_rggb((frames[k] / 255.0) ** 2.2),
+                                                                  shot(k), 0.01))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur", "--raw", "full") == 0
+    err = capsys.readouterr().err
+    side = sidecar(out)
+    assert side["frames_seen"] == N and side["frames_accepted"] == N, side["frames_seen"]
+    starts = [f["t_start_s"] for f in side["frames"]]
+    assert starts == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
+    assert "IMG_0001.JPG" in err and "RAW" in err
