@@ -43,6 +43,17 @@ def list_burst_files(folder: Path) -> list[Path]:
                    and not p.name.startswith(("truth", "."))), key=_natural_key)
 
 
+def raw_twins(files: list[Path]) -> tuple[list[Path], list[Path]]:
+    """A RAW+JPEG card folder: the files to stack (a shot's RAW where it has one, so each shot is one
+    frame) and the other copies of those shots (same name but for the suffix, any case)."""
+    raws = {p.stem.lower() for p in files if p.suffix.lower() in RAW_SUFFIXES}
+    twins = [p for p in files if p.suffix.lower() not in RAW_SUFFIXES and p.stem.lower() in raws]
+    if not twins:
+        return files, []
+    dropped = set(twins)
+    return [p for p in files if p not in dropped], twins
+
+
 class ReplayCamera(DriverBase):
     """Replays a folder of images or a video file as a burst, in order.
 
@@ -111,6 +122,13 @@ class ReplayCamera(DriverBase):
             listed = self.meta.get("files")
             if isinstance(listed, list) and listed and all((p / str(f)).is_file() for f in listed):
                 self.files = [p / str(f) for f in listed]  # a kept burst: its own order
+            else:
+                self.files, twins = raw_twins(self.files)
+                if twins:
+                    more = f" and {len(twins) - 1} more" if len(twins) > 1 else ""
+                    self.warnings.append(f"{twins[0].name}{more} are the camera's copies of RAW files beside them "
+                                         f"(RAW+JPEG): each shot is stacked once, from its RAW file; to stack the "
+                                         f"JPEGs instead, move the RAW files out of the folder")
             self._file_timing()
         elif p.suffix.lower() in VIDEO_SUFFIXES:
             cap = cv2.VideoCapture(str(p))
