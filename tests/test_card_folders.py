@@ -70,3 +70,62 @@ def test_raw_plus_jpeg_pairs_stack_each_shot_once(frames, tmp_path, capsys):
     starts = [f["t_start_s"] for f in side["frames"]]
     assert starts == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
     assert "IMG_0001.JPG" in err and "RAW" in err
+
+
+def test_a_jpeg_cut_short_on_the_card_is_rejected_not_blended(frames, tmp_path, capsys):
+    """A JPEG cut off mid-file (card pulled while writing, an interrupted copy): libjpeg decodes the
+    part it has and greys the rest, so the frame must be rejected as corrupt, the others stacked."""
+    d = write_jpegs(frames, tmp_path / "in")
+    data = (d / "DSC_0003.jpg").read_bytes()
+    (d / "DSC_0003.jpg").write_bytes(data[: len(data) * 2 // 3])
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    side = sidecar(out)
+    assert side["frames_accepted"] == N - 1
+    assert [f["reason"] for f in side["frames"] if not f["accepted"]] == ["corrupt"]
+    assert "DSC_0003.jpg" in err and "truncated" in err
+
+
+def test_a_dng_cut_short_is_one_rejected_frame_not_the_end_of_the_stack(frames, tmp_path, capsys):
+    """LibRaw opens a truncated DNG and fails only while unpacking it: that is one damaged frame."""
+    pytest.importorskip("pidng")
+    import dng
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):
+        (d / f"IMG_{k:04d}.DNG").write_bytes(cf.dng_with_exif(dng.mosaic_rggb((frames[k] / 255.0) ** 2.2),
+                                                              shot(k), 0.01))
+    data = (d / "IMG_0002.DNG").read_bytes()
+    (d / "IMG_0002.DNG").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    side = sidecar(out)
+    assert side["partial"] is False and side["frames_seen"] == N and side["frames_accepted"] == N - 1
+    assert [f["reason"] for f in side["frames"] if not f["accepted"]] == ["corrupt"]
+    assert "IMG_0002.DNG" in err
+
+
+def test_a_cmyk_jpeg_is_a_clear_error_not_a_black_result(tmp_path, capsys):
+    """A CMYK JPEG (a print separation) decoded as if it were RGB came out nearly black: refuse it,
+    saying how to convert it, and write nothing."""
+    turbojpeg = pytest.importorskip("turbojpeg")
+    try:
+        tj = turbojpeg.TurboJPEG()
+    except (RuntimeError, OSError):
+        pytest.skip("libturbojpeg is missing")
+    d = tmp_path / "in"
+    d.mkdir()
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        cmyk = rng.integers(0, 120, (96, 128, 4), dtype=np.uint8)
+        (d / f"f{k}.jpg").write_bytes(tj.encode(cmyk, pixel_format=turbojpeg.TJPF_CMYK,
+                                                jpeg_subsample=turbojpeg.TJSAMP_444))
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    assert stack(d, out_dir / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert "f0.jpg" in err and "CMYK" in err and "convert" in err
+    assert list(out_dir.iterdir()) == []
