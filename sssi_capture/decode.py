@@ -58,7 +58,7 @@ def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: 
     return Decoded(np.ascontiguousarray(img), PixelFormat(layout, bits), enc, {})
 
 
-def decode_raw(data: bytes | str | Path, half_size: bool = True) -> Decoded:
+def decode_raw(data: bytes | str | Path, half_size: bool = True, name: str | None = None) -> Decoded:
     """RAW (DNG, CR2, NEF, ...) to linear 16-bit RGB with rawpy.
 
     Black and white levels are applied by LibRaw; no gamma, no auto-brightening, so
@@ -67,13 +67,18 @@ def decode_raw(data: bytes | str | Path, half_size: bool = True) -> Decoded:
     """
     import rawpy
 
+    what = name or (Path(data).name if isinstance(data, (str, Path)) else "RAW data")
     try:
         raw = rawpy.imread(io.BytesIO(data)) if isinstance(data, (bytes, bytearray, memoryview)) else rawpy.imread(str(data))
     except Exception as e:  # rawpy raises several LibRaw error types
-        raise DecodeError(f"not a readable RAW file ({e})") from e
+        raise DecodeError(f"{what}: not a readable RAW file ({e})") from e
     with raw:
-        rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
-                              half_size=half_size, user_flip=0)
+        try:  # LibRaw reads a truncated file's header and fails only here, unpacking its pixels
+            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
+                                  half_size=half_size, user_flip=0)
+        except Exception as e:
+            raise DecodeError(f"{what}: not a readable RAW file: its image data is damaged or cut short "
+                              f"({e}); copy it from the card again") from e
         meta = {"black_level": [int(v) for v in raw.black_level_per_channel], "white_level": int(raw.white_level)}
     return Decoded(np.ascontiguousarray(rgb), PixelFormat(Layout.RGB, 16), Encoding.LINEAR, meta)
 
@@ -83,12 +88,13 @@ def decode_bytes(data: bytes, name: str, encoding: Encoding | None = None, raw_h
     suffix = Path(name).suffix.lower()
     if data[:2] != b"\xff\xd8" and (suffix in RAW_SUFFIXES or data[:4] in (b"II*\x00", b"MM\x00*")):
         try:
-            return decode_raw(data, raw_half_size)
+            return decode_raw(data, raw_half_size, Path(name).name)
         except DecodeError:
             if suffix in RAW_SUFFIXES:
                 raise  # a plain TIFF falls through to OpenCV
     arr = np.frombuffer(data, np.uint8)
     comps = _jpeg_components(data)
+    _check_jpeg(data, comps, name)
     turbo = _turbo() if comps in (1, 3) else None
     if turbo is not None:
         # The system's libjpeg-turbo through PyTurboJPEG: 69 against 104 ms per 24 MP frame for
@@ -138,12 +144,35 @@ def _jpeg_components(data: bytes) -> int | None:
     return None
 
 
+def _check_jpeg(data: bytes, comps: int | None, name: str) -> None:
+    """Refuse what libjpeg would decode without complaint but wrongly: a JPEG cut short (it greys
+    the missing rows and only warns) and a CMYK one (its inks taken for RGB)."""
+    if data[:2] != b"\xff\xd8":
+        return
+    if comps == 4:
+        raise UnsupportedImage(f"{Path(name).name}: a CMYK JPEG (a print separation): convert it to RGB (sRGB) "
+                               "first, e.g. with GIMP, darktable or `convert IN.jpg -colorspace sRGB OUT.jpg`")
+    # The end-of-image marker after the last scan (entropy-coded data never holds 0xFFD9); trailing
+    # bytes after it (padding, a phone's appended video) are allowed.
+    if not data.rstrip(b"\0").endswith(b"\xff\xd9") and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+        raise DecodeError(f"{Path(name).name}: JPEG truncated (no end-of-image marker after its last scan: cut "
+                          "short on the card or in the copy); copy it from the card again")
+
+
 def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size: bool = True) -> Decoded:
     p = Path(path)
     if p.suffix.lower() in RAW_SUFFIXES:
         return decode_raw(p, raw_half_size)
     if p.suffix.lower() in FITS_SUFFIXES:
         return read_fits(p)
+    if p.suffix.lower() in (".jpg", ".jpeg"):
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise DecodeError(f"{p}: not readable ({e.strerror})") from e
+        _check_jpeg(data, _jpeg_components(data), str(p))
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None  # empty: raises
+        return _from_cv(img, str(p), encoding)
     return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
 
 
