@@ -129,3 +129,78 @@ def test_a_cmyk_jpeg_is_a_clear_error_not_a_black_result(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "f0.jpg" in err and "CMYK" in err and "convert" in err
     assert list(out_dir.iterdir()) == []
+
+
+def test_offset_time_puts_a_burst_across_a_dst_change_in_order(frames, tmp_path, capsys):
+    """A phone's clock falls back an hour mid-burst (02:59:59.95 +02:00, then 02:00:00.00 +01:00):
+    OffsetTimeOriginal says so, and the frames stay 50 ms apart in order, not an hour back."""
+    start = datetime.datetime(2026, 10, 25, 2, 59, 59, 900000)
+
+    def fields(k):
+        t, off = start + datetime.timedelta(seconds=k * INTERVAL_S), "+02:00"
+        if t.hour == 3:
+            t, off = t - datetime.timedelta(hours=1), "+01:00"
+        return cf.camera_fields(t, offset=off)
+
+    d = write_jpegs(frames, tmp_path / "in", fields=fields)
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "disagree" not in err
+    assert [f["t_start_s"] for f in sidecar(out)["frames"]] == pytest.approx(
+        [k * INTERVAL_S for k in range(N)], abs=1e-6)
+
+
+def test_identical_capture_times_are_not_taken_as_simultaneous_frames(frames, tmp_path, capsys):
+    """A camera that writes the same time (sub-seconds and all) on every frame of a burst: the frames
+    were all put at t = 0; the times cannot be used, that is said, and the frames are spaced."""
+    def fields(k):
+        f = cf.camera_fields(T0)
+        f["Exif.Photo.SubSecTimeOriginal"] = "12"
+        return f
+
+    d = write_jpegs(frames, tmp_path / "in", fields=fields)
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    starts = [f["t_start_s"] for f in sidecar(out)["frames"]]
+    assert len(set(starts)) == N, starts
+    assert "same capture time" in err and "--fps" in err
+
+
+def test_whole_second_times_still_order_a_burst_that_rolled_over(frames, tmp_path, capsys):
+    """Whole-second capture times are too coarse to time a burst, but they still say which file came
+    first: IMG_9998, IMG_9999, IMG_0001, ... 1 s apart must stack in that order, not by name."""
+    names = ["IMG_9998.JPG", "IMG_9999.JPG", "IMG_0001.JPG", "IMG_0002.JPG", "IMG_0003.JPG", "IMG_0004.JPG"]
+    d = write_jpegs(frames, tmp_path / "in", fields=lambda k: cf.camera_fields(shot(k, 1.0), subsec=False),
+                    name=lambda k: names[k])
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "capture order" in err
+    from sssi_capture.drivers.fake import ReplayCamera
+
+    cam = ReplayCamera(str(d))
+    cam.open()  # the order the frames are delivered in (the sidecar's seq numbers index it)
+    assert [f.name for f in cam.files] == names
+
+
+def test_a_frame_from_hours_later_is_a_clear_error_not_a_gap_to_fill(frames, tmp_path, capsys):
+    """One file of the folder was shot three hours after the burst (the card's next subject): it
+    was stacked as the burst's last frame, its 3 h gap filled with motion blur. Refuse, naming it."""
+    d = write_jpegs(frames, tmp_path / "in", fields=lambda k: cf.camera_fields(
+        shot(k) + datetime.timedelta(hours=3 if k == N - 1 else 0)))
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    assert stack(d, out_dir / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert f"DSC_{N - 1:04d}.jpg" in err and "move" in err
+    assert list(out_dir.iterdir()) == []
+
+
+def test_the_sidecar_lists_each_warning_once(frames, tmp_path, capsys):
+    d = write_jpegs(frames, tmp_path / "in", name=lambda k: f"DSC_{N - 1 - k:04d}.jpg")
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    warnings = sidecar(out)["input"]["warnings"]
+    assert len(warnings) == 1 and "capture order" in warnings[0], warnings
