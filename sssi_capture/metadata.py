@@ -66,6 +66,16 @@ class FileMeta:
         name = " ".join(p for p in (self.make, self.model) if p)
         return name or None
 
+    @property
+    def time_utc_s(self) -> float | None:
+        """``time_s`` put in UTC by OffsetTimeOriginal where the file gives it (else as ``time_s``):
+        a clock that changes zone or daylight saving mid-burst (phones do) jumps an hour otherwise."""
+        off = self.offset_original or ""
+        if self.time_s is None or not (len(off) == 6 and off[0] in "+-" and off[3] == ":"
+                                       and (off[1:3] + off[4:]).isdigit()):
+            return self.time_s
+        return self.time_s - (1 if off[0] == "+" else -1) * (int(off[1:3]) * 3600 + int(off[4:]) * 60)
+
     def for_output(self) -> dict[str, Any]:
         """The fields a result's EXIF takes from its first frame."""
         keep = ("make", "model", "lens_model", "iso", "f_number", "focal_length_mm", "orientation",

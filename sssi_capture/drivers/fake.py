@@ -165,7 +165,7 @@ class ReplayCamera(DriverBase):
             k in self.meta for k in ("t_start_s", "fps", "interval_s")) else None
         if times_src is None and sub and len(sub) == len(ok):
             times_src = "metadata"
-            times = _between_known([m.time_s for m in self.file_meta])
+            times = _between_known([m.time_utc_s for m in self.file_meta])
             order = sorted(range(len(self.files)), key=lambda i: times[i])  # stable: name order on ties
             if order != list(range(len(self.files))):
                 first_bad = next(k for k, i in enumerate(order) if i != k)
