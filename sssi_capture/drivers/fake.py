@@ -108,6 +108,7 @@ class ReplayCamera(DriverBase):
 
     def open(self) -> None:
         p = self.path
+        self.warnings = []  # opened again to run the burst (the CLI opens it first to check): said once
         if not p.exists():
             raise CameraError(f"input {p} does not exist; give a folder of frames or a video file")
         if p.is_dir():
