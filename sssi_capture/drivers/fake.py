@@ -166,18 +166,17 @@ class ReplayCamera(DriverBase):
             k in self.meta for k in ("t_start_s", "fps", "interval_s")) else None
         if times_src is None and sub and len(sub) == len(ok):
             times_src = "metadata"
-            times = _between_known([m.time_utc_s for m in self.file_meta])
-            order = sorted(range(len(self.files)), key=lambda i: times[i])  # stable: name order on ties
-            if order != list(range(len(self.files))):
-                first_bad = next(k for k, i in enumerate(order) if i != k)
-                a, b = self.files[order[first_bad]].name, self.files[first_bad].name
-                warn.append(f"file names disagree with capture times ({a} was taken before {b}); "
-                            "frames are stacked in capture order")
-                self.files = [self.files[i] for i in order]
-                self.file_meta = [self.file_meta[i] for i in order]
-                times = [times[i] for i in order]
-            self._times = [t - times[0] for t in times]
-        elif times_src is None:
+            times = self._capture_order(_between_known([m.time_utc_s for m in self.file_meta]))
+            tie = next((k for k in range(1, len(times)) if times[k] == times[k - 1]), None)
+            if tie is not None:  # a clock that does not tell the frames apart cannot time them
+                times_src = "default"
+                a, b = self.files[tie - 1].name, self.files[tie].name
+                warn.append(f"{a} and {b} have the same capture time, sub-seconds and all: the camera's clock does "
+                            "not tell the frames apart, so capture times are not used: frame times use 30 fps "
+                            "(give --fps)")
+            else:
+                self._times = [t - times[0] for t in times]
+        if times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
                 odd = next(f.name for f, m in zip(self.files, self.file_meta) if m.time_s is not None and not m.subsec)
@@ -216,6 +215,20 @@ class ReplayCamera(DriverBase):
         self.timing = {"times": times_src, "exposure": exp_src, "fps": round(self.fps, 6)}
         if times_src == "default":
             self.timing["note"] = "timing unknown: 30 fps assumed, exposure = frame period (no gaps)"
+
+    def _capture_order(self, times: list[float]) -> list[float]:
+        """Put the files in capture order (stable: name order on ties), saying so when the names
+        disagree. The times, reordered."""
+        order = sorted(range(len(self.files)), key=lambda i: times[i])
+        if order != list(range(len(self.files))):
+            first_bad = next(k for k, i in enumerate(order) if i != k)
+            a, b = self.files[order[first_bad]].name, self.files[first_bad].name
+            self.warnings.append(f"file names disagree with capture times ({a} was taken before {b}); "
+                                 "frames are stacked in capture order")
+            self.files = [self.files[i] for i in order]
+            self.file_meta = [self.file_meta[i] for i in order]
+            times = [times[i] for i in order]
+        return times
 
     def _check_one_camera(self) -> None:
         """One camera, one size: else one error naming the first file that differs."""
