@@ -176,6 +176,10 @@ class ReplayCamera(DriverBase):
                             "(give --fps)")
             else:
                 self._times = [t - times[0] for t in times]
+        elif times_src != "burst.json" and have and len(have) == len(ok):
+            # Whole seconds are too coarse to time a burst but still say which file came first (names
+            # roll over at IMG_9999).
+            self._capture_order(_between_known([m.time_utc_s for m in self.file_meta]))
         if times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
