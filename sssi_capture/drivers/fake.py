@@ -34,6 +34,15 @@ def _between_known(times: list[float | None]) -> list[float]:
     return out.tolist()
 
 
+# A file this far from its neighbours in capture time is not of the burst: more than 2 minutes and
+# 100 frame periods (an astro session's pauses of tens of minutes between 30 s frames pass).
+MAX_GAP_S, MAX_GAP_PERIODS = 120.0, 100.0
+
+
+def _duration(s: float) -> str:
+    return f"{s / 3600:.1f} h" if s >= 5400 else f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
+
+
 def _natural_key(p: Path) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
 
@@ -179,7 +188,7 @@ class ReplayCamera(DriverBase):
         elif times_src != "burst.json" and have and len(have) == len(ok):
             # Whole seconds are too coarse to time a burst but still say which file came first (names
             # roll over at IMG_9999).
-            self._capture_order(_between_known([m.time_utc_s for m in self.file_meta]))
+            self._capture_order(_between_known([m.time_utc_s for m in self.file_meta]), far_ok=times_src == "flags")
         if times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
@@ -220,9 +229,10 @@ class ReplayCamera(DriverBase):
         if times_src == "default":
             self.timing["note"] = "timing unknown: 30 fps assumed, exposure = frame period (no gaps)"
 
-    def _capture_order(self, times: list[float]) -> list[float]:
+    def _capture_order(self, times: list[float], far_ok: bool = False) -> list[float]:
         """Put the files in capture order (stable: name order on ties), saying so when the names
-        disagree. The times, reordered."""
+        disagree; refuse a file shot far from the rest (another subject on the card) unless
+        ``far_ok`` (--fps: the user's word that the files are one burst). The times, reordered."""
         order = sorted(range(len(self.files)), key=lambda i: times[i])
         if order != list(range(len(self.files))):
             first_bad = next(k for k, i in enumerate(order) if i != k)
@@ -232,6 +242,19 @@ class ReplayCamera(DriverBase):
             self.files = [self.files[i] for i in order]
             self.file_meta = [self.file_meta[i] for i in order]
             times = [times[i] for i in order]
+        gaps = np.diff(np.asarray(times, np.float64))
+        if gaps.size and not far_ok:
+            k = int(np.argmax(gaps))
+            limit = max(MAX_GAP_S, MAX_GAP_PERIODS * float(np.median(gaps)))
+            if gaps[k] > limit:
+                later = len(times) - 1 - k <= k + 1  # name the smaller side of the gap
+                odd, near = (self.files[k + 1], self.files[k]) if later else (self.files[k], self.files[k + 1])
+                rest = len(times) - 1 - k if later else k + 1
+                others = f" (and the {rest - 1} files {'after' if later else 'before'} it)" if rest > 1 else ""
+                raise CameraError(
+                    f"{odd.name} was taken {_duration(gaps[k])} {'after' if later else 'before'} {near.name}, but the "
+                    f"burst's frames are {float(np.median(gaps)):.3g} s apart: it is not part of this burst; move "
+                    f"{odd.name}{others} out of the folder, or give --fps to stack every file as one burst")
         return times
 
     def _check_one_camera(self) -> None:
