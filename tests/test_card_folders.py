@@ -31,7 +31,7 @@ def shot(k: int, dt_s: float = INTERVAL_S) -> datetime.datetime:
 
 
 def write_jpegs(frames, d, fields=lambda k: cf.camera_fields(shot(k)), name=lambda k: f"DSC_{k:04d}.jpg"):
-    d.mkdir(exist_ok=True)
+    d.mkdir(parents=True, exist_ok=True)
     for k in range(N):
         (d / name(k)).write_bytes(cf.exif_jpeg(frames[k], fields(k)))
     return d
@@ -204,3 +204,12 @@ def test_the_sidecar_lists_each_warning_once(frames, tmp_path, capsys):
     assert stack(d, out, "--no-blur") == 0
     warnings = sidecar(out)["input"]["warnings"]
     assert len(warnings) == 1 and "capture order" in warnings[0], warnings
+
+
+def test_the_card_s_dcim_folder_says_which_subfolder_holds_the_frames(frames, tmp_path, capsys):
+    """`sssi stack /media/card/DCIM`: the frames are in DCIM/100CANON; the error must say so."""
+    write_jpegs(frames, tmp_path / "DCIM" / "100CANON", name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    (tmp_path / "DCIM" / "101CANON").mkdir()
+    assert stack(tmp_path / "DCIM", tmp_path / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert "100CANON" in err and f"{N} frames" in err and "101CANON" not in err
