@@ -123,7 +123,18 @@ class ReplayCamera(DriverBase):
         if p.is_dir():
             self.files = list_burst_files(p)
             if not self.files:
-                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))})")
+                # A card's DCIM folder holds its frames one level down (100CANON, 101NIKON...): name them.
+                subs = [(q, len(list_burst_files(q))) for q in sorted(p.iterdir(), key=_natural_key)
+                        if q.is_dir() and not q.name.startswith(".")]
+                subs = [(q, n) for q, n in subs if n]
+                if len(subs) == 1:
+                    hint = f"; its subfolder {subs[0][0].name} holds {subs[0][1]} frames: give that folder ({subs[0][0]})"
+                elif subs:
+                    hint = ("; its subfolders " + ", ".join(f"{q.name} ({n} frames)" for q, n in subs[:4])
+                            + f" hold frames: give one of them (e.g. {subs[0][0]})")
+                else:
+                    hint = ""
+                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))}){hint}")
             if (p / "burst.json").exists():
                 try:
                     self.meta = json.loads((p / "burst.json").read_text())
