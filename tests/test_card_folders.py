@@ -213,3 +213,71 @@ def test_the_card_s_dcim_folder_says_which_subfolder_holds_the_frames(frames, tm
     assert stack(tmp_path / "DCIM", tmp_path / "r.tiff") == 2
     err = capsys.readouterr().err
     assert "100CANON" in err and f"{N} frames" in err and "101CANON" not in err
+
+
+def _icc(desc_text: str, primaries, curve: bytes) -> bytes:
+    """A minimal ICC v2 RGB display profile: description, D50 white, colorants, one tone curve."""
+    import struct
+
+    def s15(v):
+        return struct.pack(">i", int(round(v * 65536)))
+
+    def xyz(x, y, z):
+        return b"XYZ \0\0\0\0" + s15(x) + s15(y) + s15(z)
+
+    a = desc_text.encode() + b"\0"
+    desc = b"desc\0\0\0\0" + struct.pack(">I", len(a)) + a + b"\0" * 8 + b"\0" * 3 + b"\0" * 67
+    tags = [(b"desc", desc), (b"wtpt", xyz(0.9642, 1.0, 0.8249))] + [
+        (sig, xyz(*p)) for sig, p in zip((b"rXYZ", b"gXYZ", b"bXYZ"), primaries)] + [
+        (b"rTRC", curve), (b"gTRC", curve), (b"bTRC", curve)]
+    off, entries, body = 128 + 4 + 12 * len(tags), [], b""
+    for sig, d in tags:
+        entries.append(struct.pack(">4sII", sig, off + len(body), len(d)))
+        body += d + b"\0" * ((-len(d)) % 4)
+    table = struct.pack(">I", len(tags)) + b"".join(entries)
+    head = (struct.pack(">I", 128 + len(table) + len(body)) + b"\0" * 4 + struct.pack(">I", 0x02100000) + b"mntrRGB XYZ "
+            + b"\0" * 12 + b"acsp" + b"\0" * 28 + s15(0.9642) + s15(1.0) + s15(0.8249) + b"\0" * 48)
+    return head + table + body
+
+
+_SRGB_CURVE = b"para\0\0\0\0\0\x03\0\0" + b"".join(
+    int(round(v * 65536)).to_bytes(4, "big") for v in (2.4, 1 / 1.055, 0.055 / 1.055, 1 / 12.92, 0.04045))
+ADOBE_RGB = _icc("Adobe RGB (1998)", ((0.6097559, 0.3111242, 0.0194811), (0.2052401, 0.6256560, 0.0608902),
+                                      (0.1492240, 0.0632197, 0.7448387)), b"curv\0\0\0\0\0\0\0\x01\x02\x33\0\0")
+DISPLAY_P3 = _icc("Display P3", ((0.5151, 0.2412, -0.0011), (0.2920, 0.6922, 0.0419), (0.1571, 0.0666, 0.7841)),
+                  _SRGB_CURVE)
+SRGB = _icc("sRGB IEC61966-2.1", ((0.4360747, 0.2225045, 0.0139322), (0.3850649, 0.7168786, 0.0971045),
+                                  (0.1430804, 0.0606169, 0.7141733)), _SRGB_CURVE)
+
+
+def with_icc(jpeg: bytes, profile: bytes) -> bytes:
+    import exiv2
+
+    img = exiv2.ImageFactory.open(jpeg)
+    img.readMetadata()
+    img.setIccProfile(exiv2.DataBuf(profile))
+    img.writeMetadata()
+    io = img.io()
+    try:
+        return bytes(io.mmap())
+    finally:
+        io.munmap()
+
+
+@pytest.mark.parametrize("profile, name", [(ADOBE_RGB, "Adobe RGB (1998)"), (DISPLAY_P3, "Display P3"), (SRGB, None)])
+def test_a_jpeg_in_another_colour_space_than_srgb_is_said(frames, tmp_path, capsys, profile, name):
+    """A camera set to Adobe RGB (or a phone's Display P3) embeds that profile: the files are decoded
+    as sRGB and the result is labelled linear sRGB, so its colours are off. At least say so."""
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):
+        (d / f"DSC_{k:04d}.jpg").write_bytes(with_icc(cf.exif_jpeg(frames[k], cf.camera_fields(shot(k))), profile))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    warnings = sidecar(out)["input"]["warnings"]
+    if name is None:
+        assert "ICC" not in err and not warnings
+    else:
+        assert f"'{name}'" in err and "DSC_0000.jpg" in err and "sRGB" in err
+        assert any(name in w for w in warnings)
