@@ -57,6 +57,8 @@ class FileMeta:
     height_px: int | None = None
     bayer_pattern: str | None = None  # FITS BAYERPAT (with XBAYROFF/YBAYROFF applied)
     row_order: str | None = None  # FITS ROWORDER, as written
+    icc_profile: str | None = None  # the embedded ICC profile's description
+    icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
     error: str | None = None  # the metadata could not be read: why
     unreadable: bool = False  # not even opened: a damaged file (its frame will be rejected when read)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -141,6 +143,17 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
         out.error, out.unreadable = f"{what}: metadata unreadable ({e})", True
         return out
     try:
+        if img.iccProfileDefined():
+            out.icc_profile, out.icc_not_srgb = icc_summary(bytes(img.iccProfile().data()))
+    except Exception:  # a profile we cannot read says nothing about the frames' timing
+        pass
+    try:  # a camera set to Adobe RGB often embeds no profile, only says so in EXIF (DCF: R03)
+        if out.icc_profile is None and _has(ed, "Exif.Photo.ColorSpace") \
+                and ed["Exif.Photo.ColorSpace"].toInt64() == 65535 and _ascii(ed, "Exif.Iop.InteroperabilityIndex") == "R03":
+            out.icc_profile, out.icc_not_srgb = "Adobe RGB (EXIF ColorSpace uncalibrated, DCF R03)", "other primaries than sRGB's"
+    except Exception:
+        pass
+    try:
         out.make = _ascii(ed, "Exif.Image.Make")
         out.model = _ascii(ed, "Exif.Image.Model")
         out.lens_model = _ascii(ed, "Exif.Photo.LensModel")
@@ -170,6 +183,82 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
         out.error = f"{what}: damaged EXIF ({e})"
         out.time_s, out.subsec = None, False
     return out
+
+
+def _srgb_decode(x: float) -> float:
+    return x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4
+
+
+def _trc(tag: bytes):
+    """An ICC tone curve ('curv' or 'para') as a function on [0, 1], or None if unknown."""
+    kind = tag[:4]
+    if kind == b"curv":
+        n = struct.unpack(">I", tag[8:12])[0]
+        if n == 0:
+            return lambda x: x
+        if n == 1:
+            g = struct.unpack(">H", tag[12:14])[0] / 256.0
+            return lambda x: x ** g
+        table = struct.unpack(f">{n}H", tag[12:12 + 2 * n])
+
+        def lookup(x: float) -> float:
+            i = x * (n - 1)
+            lo = min(int(i), n - 2)
+            return (table[lo] + (table[lo + 1] - table[lo]) * (i - lo)) / 65535.0
+        return lookup
+    if kind == b"para":
+        ftype = struct.unpack(">H", tag[8:10])[0]
+        count = {0: 1, 1: 3, 2: 4, 3: 5, 4: 7}.get(ftype)
+        if count is None:
+            return None
+        v = [x / 65536.0 for x in struct.unpack(f">{count}i", tag[12:12 + 4 * count])] + [0.0] * 7
+        g, a, b, c, d, e, f = v[:7]
+        if ftype == 0:
+            return lambda x: x ** g
+        if ftype == 1:
+            return lambda x: (a * x + b) ** g if x >= -b / a else 0.0
+        if ftype == 2:
+            return lambda x: (a * x + b) ** g + c if x >= -b / a else c
+        if ftype == 3:
+            return lambda x: (a * x + b) ** g if x >= d else c * x
+        return lambda x: (a * x + b) ** g + e if x >= d else c * x + f
+    return None
+
+
+def icc_summary(profile: bytes) -> tuple[str | None, str | None]:
+    """An embedded ICC profile's description and, when it is not sRGB, how it differs (other
+    primaries, another tone curve, not RGB); ``(description, None)`` for sRGB or what cannot be told."""
+    n = struct.unpack(">I", profile[128:132])[0]
+    tags = {}
+    for k in range(min(n, 64)):
+        sig, off, size = struct.unpack(">4sII", profile[132 + 12 * k:144 + 12 * k])
+        tags[sig] = profile[off:off + size]
+    desc = None
+    d = tags.get(b"desc", b"")
+    if d[:4] == b"desc":
+        desc = d[12:12 + struct.unpack(">I", d[8:12])[0]].split(b"\0")[0].decode("latin-1").strip() or None
+    elif d[:4] == b"mluc" and struct.unpack(">I", d[8:12])[0]:
+        length, offset = struct.unpack(">II", d[20:28])
+        desc = d[offset:offset + length].decode("utf-16-be", "replace").strip("\0 ") or None
+    space = profile[16:20]
+    curve_sig = b"kTRC" if space == b"GRAY" else b"rTRC"
+    if space not in (b"RGB ", b"GRAY"):
+        return desc, f"a {space.decode('latin-1').strip()} profile, not RGB"
+    why = []
+    if space == b"RGB ":
+        srgb = [c for col in _SRGB_D50 for c in col]
+        got = []
+        for sig in (b"rXYZ", b"gXYZ", b"bXYZ"):
+            t = tags.get(sig, b"")
+            if t[:4] != b"XYZ ":
+                return desc, None  # a LUT-based profile: nothing we can tell cheaply
+            got += [v / 65536.0 for v in struct.unpack(">3i", t[8:20])]
+        if max(abs(a - b) for a, b in zip(got, srgb)) > 0.02:
+            why.append("other primaries than sRGB's")
+    trc = _trc(tags.get(curve_sig, b""))
+    if trc is not None and max(abs(trc(x) - _srgb_decode(x)) for x in (0.1, 0.3, 0.5, 0.8)) > 0.02:
+        why.append("another tone curve than sRGB's")
+    return desc, " and ".join(why) or None
 
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:

@@ -281,3 +281,15 @@ def test_a_jpeg_in_another_colour_space_than_srgb_is_said(frames, tmp_path, caps
     else:
         assert f"'{name}'" in err and "DSC_0000.jpg" in err and "sRGB" in err
         assert any(name in w for w in warnings)
+
+
+def test_a_camera_set_to_adobe_rgb_without_a_profile_is_said(frames, tmp_path, capsys):
+    """Cameras in Adobe RGB mode often embed no ICC profile: EXIF ColorSpace is 'uncalibrated' and
+    the DCF interoperability index R03 says Adobe RGB."""
+    fields = lambda k: {**cf.camera_fields(shot(k)), "Exif.Photo.ColorSpace": "65535",
+                        "Exif.Iop.InteroperabilityIndex": "R03"}
+    d = write_jpegs(frames, tmp_path / "in", fields=fields, name=lambda k: f"_DSC{k:04d}.JPG")
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "_DSC0000.JPG is in the colour space 'Adobe RGB" in err

@@ -176,6 +176,13 @@ class ReplayCamera(DriverBase):
                 warn.append(f"{m.error}; timing from the other files (the frame is rejected if it cannot be read)")
             elif m.error:
                 warn.append(f"{m.error}; its timing falls back to the frame rate")
+        odd_icc = next(((f, m) for f, m in zip(self.files, self.file_meta)
+                        if m.icc_not_srgb and f.suffix.lower() not in RAW_SUFFIXES), None)
+        if odd_icc:
+            f, m = odd_icc
+            warn.append(f"{f.name} is in the colour space '{m.icc_profile or 'unnamed ICC profile'}' ({m.icc_not_srgb}): "
+                        "files are decoded as sRGB and the result is labelled linear sRGB, so its colours are off; "
+                        "set the camera's colour space to sRGB, or convert the files to sRGB before stacking")
         self._check_one_camera()
         # A file that cannot be opened at all is a damaged frame, rejected when read: its timing is
         # the other files' (its place between them), so it costs the burst no more than that frame.
