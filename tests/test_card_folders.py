@@ -293,3 +293,23 @@ def test_a_camera_set_to_adobe_rgb_without_a_profile_is_said(frames, tmp_path, c
     assert stack(d, out, "--no-blur") == 0
     err = capsys.readouterr().err
     assert "_DSC0000.JPG is in the colour space 'Adobe RGB" in err
+
+
+def test_a_camera_turned_to_portrait_mid_burst_is_a_clear_error(tmp_path, capsys):
+    """Frames 0-2 landscape (Orientation 1), 3-5 with the camera turned (Orientation 6: the sensor
+    saw the scene turned a quarter): they cannot be registered to each other; they were rejected as
+    out_of_range without a word on why. One error naming the first turned file and the fix."""
+    d = tmp_path / "sim"
+    write_burst(SimConfig(width=240, height=240, n_frames=N, sprite=False, color=True, seed=5, exposure_s=0.01,
+                          interval_s=INTERVAL_S), d)
+    src = [cv2.cvtColor(cv2.imread(str(d / f"frame_{k:04d}.png")), cv2.COLOR_BGR2RGB) for k in range(N)]
+    turned = [1, 1, 1, 6, 6, 6]
+    rgb = [src[k] if turned[k] == 1 else np.ascontiguousarray(np.rot90(src[k], -1)) for k in range(N)]
+    card = write_jpegs(rgb, tmp_path / "in",
+                       fields=lambda k: {**cf.camera_fields(shot(k)), "Exif.Image.Orientation": str(turned[k])})
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    assert stack(card, out_dir / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert "DSC_0003.jpg" in err and "Orientation 6" in err and "DSC_0000.jpg" in err and "move" in err
+    assert list(out_dir.iterdir()) == []
