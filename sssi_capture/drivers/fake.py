@@ -276,7 +276,15 @@ class ReplayCamera(DriverBase):
         return times
 
     def _check_one_camera(self) -> None:
-        """One camera, one size: else one error naming the first file that differs."""
+        """One camera, one size, one way up: else one error naming the first file that differs."""
+        turned = [(f, m.orientation) for f, m in zip(self.files, self.file_meta) if m.orientation]
+        odd = next(((f, o) for f, o in turned if o != turned[0][1]), None)
+        if odd:  # the camera turned mid-burst: its frames see the scene a quarter (or half) turn round
+            (rf, ro), (f, o) = turned[0], odd
+            raise CameraError(f"{f.name} has EXIF Orientation {o} but {rf.name} Orientation {ro}: the camera was "
+                              "turned during the burst, and frames held another way up cannot be registered to "
+                              f"each other; stack each orientation on its own (move {f.name} and the other files "
+                              f"with Orientation {o} to another folder)")
         ref = None
         for f, m in zip(self.files, self.file_meta):
             if m.camera is None and m.width_px is None:
