@@ -313,3 +313,38 @@ def test_a_camera_turned_to_portrait_mid_burst_is_a_clear_error(tmp_path, capsys
     err = capsys.readouterr().err
     assert "DSC_0003.jpg" in err and "Orientation 6" in err and "DSC_0000.jpg" in err and "move" in err
     assert list(out_dir.iterdir()) == []
+
+
+@pytest.mark.parametrize("suffix", [".tif", ".png"])
+def test_a_16_bit_file_with_a_non_linear_profile_is_said_to_be_taken_as_linear(frames, tmp_path, capsys, suffix):
+    """16-bit TIFF/PNG exports from a raw converter are usually sRGB-encoded, and they say so in their
+    ICC profile; 16-bit files are taken as linear unless told, so the result came out far too bright,
+    silently. Say so, naming --encoding srgb; with it, nothing to say."""
+    import tifffile
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):
+        px = frames[k].astype(np.uint16) * 257
+        if suffix == ".tif":
+            tifffile.imwrite(d / f"f{k}.tif", px, photometric="rgb", iccprofile=SRGB)
+        else:
+            (d / f"f{k}.png").write_bytes(_png_with_icc(px, SRGB))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert f"f0{suffix}" in err and "taken as linear" in err and "--encoding srgb" in err
+    assert stack(d, tmp_path / "s.tiff", "--no-blur", "--encoding", "srgb") == 0
+    assert "taken as linear" not in capsys.readouterr().err
+
+
+def _png_with_icc(rgb16: np.ndarray, profile: bytes) -> bytes:
+    """A 16-bit RGB PNG (OpenCV's encoder) with an iCCP chunk put in after IHDR."""
+    import struct
+    import zlib
+
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb16, cv2.COLOR_RGB2BGR))
+    data = buf.tobytes()
+    body = b"sRGB\0\0" + zlib.compress(profile)
+    chunk = struct.pack(">I", len(body) - 0) + b"iCCP" + body + struct.pack(">I", zlib.crc32(b"iCCP" + body))
+    return data[:33] + chunk + data[33:]
