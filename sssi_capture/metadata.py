@@ -59,6 +59,8 @@ class FileMeta:
     row_order: str | None = None  # FITS ROWORDER, as written
     icc_profile: str | None = None  # the embedded ICC profile's description
     icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
+    icc_linear: bool | None = None  # that profile's tone curve is linear (None: none, or not told)
+    bits_per_sample: int | None = None  # TIFF BitsPerSample / PNG bit depth, where the file says
     error: str | None = None  # the metadata could not be read: why
     unreadable: bool = False  # not even opened: a damaged file (its frame will be rejected when read)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -144,7 +146,7 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
         return out
     try:
         if img.iccProfileDefined():
-            out.icc_profile, out.icc_not_srgb = icc_summary(bytes(img.iccProfile().data()))
+            out.icc_profile, out.icc_not_srgb, out.icc_linear = icc_summary(bytes(img.iccProfile().data()))
     except Exception:  # a profile we cannot read says nothing about the frames' timing
         pass
     try:  # a camera set to Adobe RGB often embeds no profile, only says so in EXIF (DCF: R03)
@@ -154,6 +156,10 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
     except Exception:
         pass
     try:
+        try:
+            out.bits_per_sample = _bits(source, ed)
+        except Exception:  # (OSError, exiv2's own): the depth is only for a hint
+            pass
         out.make = _ascii(ed, "Exif.Image.Make")
         out.model = _ascii(ed, "Exif.Image.Model")
         out.lens_model = _ascii(ed, "Exif.Photo.LensModel")
@@ -225,9 +231,22 @@ def _trc(tag: bytes):
     return None
 
 
-def icc_summary(profile: bytes) -> tuple[str | None, str | None]:
-    """An embedded ICC profile's description and, when it is not sRGB, how it differs (other
-    primaries, another tone curve, not RGB); ``(description, None)`` for sRGB or what cannot be told."""
+def _bits(source, ed) -> int | None:
+    """Bits per sample of a TIFF (its IFD0) or PNG (IHDR), else None."""
+    if _has(ed, "Exif.Image.BitsPerSample") and _has(ed, "Exif.Image.PhotometricInterpretation"):
+        return int(ed["Exif.Image.BitsPerSample"].toInt64(0))
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        head = bytes(source[:25])
+    else:
+        with open(source, "rb") as f:
+            head = f.read(25)
+    return head[24] if len(head) == 25 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" else None
+
+
+def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
+    """An embedded ICC profile's description; when it is not sRGB, how it differs (other primaries,
+    another tone curve, not RGB; None for sRGB or what cannot be told); whether its tone curve is
+    linear (None when not told)."""
     n = struct.unpack(">I", profile[128:132])[0]
     tags = {}
     for k in range(min(n, 64)):
@@ -243,7 +262,7 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None]:
     space = profile[16:20]
     curve_sig = b"kTRC" if space == b"GRAY" else b"rTRC"
     if space not in (b"RGB ", b"GRAY"):
-        return desc, f"a {space.decode('latin-1').strip()} profile, not RGB"
+        return desc, f"a {space.decode('latin-1').strip()} profile, not RGB", None
     why = []
     if space == b"RGB ":
         srgb = [c for col in _SRGB_D50 for c in col]
@@ -251,14 +270,16 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None]:
         for sig in (b"rXYZ", b"gXYZ", b"bXYZ"):
             t = tags.get(sig, b"")
             if t[:4] != b"XYZ ":
-                return desc, None  # a LUT-based profile: nothing we can tell cheaply
+                return desc, None, None  # a LUT-based profile: nothing we can tell cheaply
             got += [v / 65536.0 for v in struct.unpack(">3i", t[8:20])]
         if max(abs(a - b) for a, b in zip(got, srgb)) > 0.02:
             why.append("other primaries than sRGB's")
     trc = _trc(tags.get(curve_sig, b""))
-    if trc is not None and max(abs(trc(x) - _srgb_decode(x)) for x in (0.1, 0.3, 0.5, 0.8)) > 0.02:
+    points = (0.1, 0.3, 0.5, 0.8)
+    if trc is not None and max(abs(trc(x) - _srgb_decode(x)) for x in points) > 0.02:
         why.append("another tone curve than sRGB's")
-    return desc, " and ".join(why) or None
+    linear = None if trc is None else max(abs(trc(x) - x) for x in points) <= 0.02
+    return desc, " and ".join(why) or None, linear
 
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:

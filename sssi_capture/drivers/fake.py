@@ -183,6 +183,13 @@ class ReplayCamera(DriverBase):
             warn.append(f"{f.name} is in the colour space '{m.icc_profile or 'unnamed ICC profile'}' ({m.icc_not_srgb}): "
                         "files are decoded as sRGB and the result is labelled linear sRGB, so its colours are off; "
                         "set the camera's colour space to sRGB, or convert the files to sRGB before stacking")
+        encoded = next(((f, m) for f, m in zip(self.files, self.file_meta) if m.icc_linear is False
+                        and m.bits_per_sample == 16 and f.suffix.lower() in (".tif", ".tiff", ".png")), None)
+        if encoded and self.encoding is None:
+            f, m = encoded
+            warn.append(f"{f.name} is 16-bit with the ICC profile '{m.icc_profile or 'unnamed'}', whose tone curve is not "
+                        "linear, but 16-bit files are taken as linear: give --encoding srgb if they are sRGB-encoded "
+                        "(a raw converter's export), or export them linear")
         self._check_one_camera()
         # A file that cannot be opened at all is a damaged frame, rejected when read: its timing is
         # the other files' (its place between them), so it costs the burst no more than that frame.
