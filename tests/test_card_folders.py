@@ -348,3 +348,19 @@ def _png_with_icc(rgb16: np.ndarray, profile: bytes) -> bytes:
     body = b"sRGB\0\0" + zlib.compress(profile)
     chunk = struct.pack(">I", len(body) - 0) + b"iCCP" + body + struct.pack(">I", zlib.crc32(b"iCCP" + body))
     return data[:33] + chunk + data[33:]
+
+
+def test_a_rejected_frame_is_named_by_its_file(frames, tmp_path, capsys):
+    """Frames go in capture order, so `frame 1 rejected` is not DSC_0001.jpg: with names running
+    backwards, the blank frame (DSC_0001.jpg, shot 5th) must be named by its file on stderr and in
+    the sidecar's frame list."""
+    blank = [f if k != N - 2 else np.full_like(f, 128) for k, f in enumerate(frames)]
+    d = write_jpegs(blank, tmp_path / "in", name=lambda k: f"DSC_{N - 1 - k:04d}.jpg")
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    line = next(ln for ln in err.splitlines() if "rejected: blank" in ln)
+    assert "DSC_0001.jpg" in line, line
+    side = sidecar(out)
+    assert [f["file"] for f in side["frames"]] == [f"DSC_{N - 1 - k:04d}.jpg" for k in range(N)]
+    assert [f["file"] for f in side["frames"] if not f["accepted"]] == ["DSC_0001.jpg"]
