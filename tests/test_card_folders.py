@@ -364,3 +364,22 @@ def test_a_rejected_frame_is_named_by_its_file(frames, tmp_path, capsys):
     side = sidecar(out)
     assert [f["file"] for f in side["frames"]] == [f"DSC_{N - 1 - k:04d}.jpg" for k in range(N)]
     assert [f["file"] for f in side["frames"] if not f["accepted"]] == ["DSC_0001.jpg"]
+
+
+def test_a_float_tiff_with_nan_and_inf_pixels_stacks_without_nan(frames, tmp_path, capsys):
+    """Float TIFFs from other tools may mark dead pixels NaN or inf (as FITS ones do, which were
+    already cleaned): they took every frame's registration and the result to NaN."""
+    import tifffile
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):
+        lin = ((frames[k] / 255.0) ** 2.2).astype(np.float32)
+        lin[10:12, 20:30] = np.nan
+        lin[50, 50] = np.inf
+        tifffile.imwrite(d / f"f{k}.tif", lin)
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    img = tifffile.imread(out)
+    assert np.isfinite(img).all()
+    assert sidecar(out)["frames_accepted"] == N
