@@ -50,6 +50,8 @@ def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: 
         bits = 16
     elif img.dtype == np.float32:
         bits = 32
+        if not np.isfinite(img).all():  # dead pixels marked NaN/inf (as in FITS, read_fits): 0, else NaN everywhere
+            img = np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
     else:
         raise UnsupportedImage(f"{what}: sample type {img.dtype} unsupported (use 8/16-bit integer or float32)")
     # 8-bit files are display-encoded (sRGB); 16-bit and float are taken as linear unless told.
