@@ -377,7 +377,7 @@ def test_a_float_tiff_with_nan_and_inf_pixels_stacks_without_nan(frames, tmp_pat
         lin = ((frames[k] / 255.0) ** 2.2).astype(np.float32)
         lin[10:12, 20:30] = np.nan
         lin[50, 50] = np.inf
-        tifffile.imwrite(d / f"f{k}.tif", lin)
+        tifffile.imwrite(d / f"f{k}.tif", lin, photometric="rgb")
     out = tmp_path / "r.tiff"
     assert stack(d, out, "--no-blur") == 0
     img = tifffile.imread(out)
