@@ -383,3 +383,15 @@ def test_a_float_tiff_with_nan_and_inf_pixels_stacks_without_nan(frames, tmp_pat
     img = tifffile.imread(out)
     assert np.isfinite(img).all()
     assert sidecar(out)["frames_accepted"] == N
+
+
+def test_a_folder_of_files_we_do_not_read_says_what_they_are(tmp_path, capsys):
+    """An iPhone's HEIC burst: the error names the kind found and the fix, not only what we read."""
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(3):
+        (d / f"IMG_{k:04d}.HEIC").write_bytes(b"\0\0\0\x18ftypheic" + bytes(200))
+    (d / ".DS_Store").write_bytes(bytes(10))
+    assert stack(d, tmp_path / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert "3 .heic files" in err and "convert" in err and "DS_Store" not in err
