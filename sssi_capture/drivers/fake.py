@@ -133,7 +133,14 @@ class ReplayCamera(DriverBase):
                     hint = ("; its subfolders " + ", ".join(f"{q.name} ({n} frames)" for q, n in subs[:4])
                             + f" hold frames: give one of them (e.g. {subs[0][0]})")
                 else:
-                    hint = ""
+                    kinds: dict[str, int] = {}
+                    for q in p.iterdir():
+                        if q.is_file() and not q.name.startswith(".") and q.suffix \
+                                and q.suffix.lower() not in IMAGE_SUFFIXES:  # (truth images are skipped by name)
+                            kinds[q.suffix.lower()] = kinds.get(q.suffix.lower(), 0) + 1
+                    top = max(kinds.items(), key=lambda kv: kv[1], default=None)
+                    hint = (f"; it has {top[1]} {top[0]} file{'s' if top[1] > 1 else ''}, which sssi does not read: "
+                            "convert them to JPEG, 16-bit TIFF or PNG first" if top else "")
                 raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))}){hint}")
             if (p / "burst.json").exists():
                 try:
