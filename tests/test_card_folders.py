@@ -395,3 +395,14 @@ def test_a_folder_of_files_we_do_not_read_says_what_they_are(tmp_path, capsys):
     assert stack(d, tmp_path / "r.tiff") == 2
     err = capsys.readouterr().err
     assert "3 .heic files" in err and "convert" in err and "DS_Store" not in err
+
+
+def test_offsets_on_some_files_only_do_not_shift_those_an_hour(frames, tmp_path, capsys):
+    """One file re-saved by an editor that dropped OffsetTimeOriginal: one clock, so the local times
+    are compared as they are (putting only the others in UTC moved them an hour from it)."""
+    d = write_jpegs(frames, tmp_path / "in", fields=lambda k: cf.camera_fields(shot(k), offset=None if k == 2
+                                                                              else "+01:00"))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    assert [f["t_start_s"] for f in sidecar(out)["frames"]] == pytest.approx(
+        [k * INTERVAL_S for k in range(N)], abs=1e-6)
