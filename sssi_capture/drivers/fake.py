@@ -202,12 +202,16 @@ class ReplayCamera(DriverBase):
         # the other files' (its place between them), so it costs the burst no more than that frame.
         ok = [m for m in self.file_meta if not m.unreadable]
         have = [m for m in ok if m.time_s is not None]
+        # One clock: in UTC when every file gives its offset, else local times as written (a file whose
+        # editor dropped the offset would sit an hour from the rest).
+        utc = bool(have) and all(m.offset_original for m in have)
+        clock = [m.time_utc_s if utc else m.time_s for m in self.file_meta]
         sub = [m for m in have if m.subsec]
         times_src = "flags" if self._fps else "burst.json" if any(
             k in self.meta for k in ("t_start_s", "fps", "interval_s")) else None
         if times_src is None and sub and len(sub) == len(ok):
             times_src = "metadata"
-            times = self._capture_order(_between_known([m.time_utc_s for m in self.file_meta]))
+            times = self._capture_order(_between_known(clock))
             tie = next((k for k in range(1, len(times)) if times[k] == times[k - 1]), None)
             if tie is not None:  # a clock that does not tell the frames apart cannot time them
                 times_src = "default"
@@ -220,7 +224,7 @@ class ReplayCamera(DriverBase):
         elif times_src != "burst.json" and have and len(have) == len(ok):
             # Whole seconds are too coarse to time a burst but still say which file came first (names
             # roll over at IMG_9999).
-            self._capture_order(_between_known([m.time_utc_s for m in self.file_meta]), far_ok=times_src == "flags")
+            self._capture_order(_between_known(clock), far_ok=times_src == "flags")
         if times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
