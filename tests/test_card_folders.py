@@ -406,3 +406,17 @@ def test_offsets_on_some_files_only_do_not_shift_those_an_hour(frames, tmp_path,
     assert stack(d, out, "--no-blur") == 0
     assert [f["t_start_s"] for f in sidecar(out)["frames"]] == pytest.approx(
         [k * INTERVAL_S for k in range(N)], abs=1e-6)
+
+
+def test_a_motion_photo_s_video_after_the_jpeg_is_not_taken_for_truncation(frames, tmp_path):
+    """Phones append a video after the JPEG's end (motion photos): its bytes may hold anything,
+    0xFFDA included; the JPEG itself is whole and must be stacked."""
+    d = write_jpegs(frames, tmp_path / "in")
+    rng = np.random.default_rng(3)
+    trailer = b"\0\0\0\x18ftypmp42" + rng.integers(0, 256, 4096, dtype=np.uint8).tobytes() + b"\xff\xda\x00\x08"
+    for k in range(N):
+        p = d / f"DSC_{k:04d}.jpg"
+        p.write_bytes(p.read_bytes() + trailer)
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    assert sidecar(out)["frames_accepted"] == N
