@@ -146,6 +146,19 @@ def _jpeg_components(data: bytes) -> int | None:
     return None
 
 
+def _first_scan(data: bytes) -> int:
+    """Offset of a JPEG's first start-of-scan marker, walking the marker segments (0 if not found)."""
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        if data[i + 1] == 0xDA:
+            return i
+        if data[i + 1] == 0xFF:  # fill byte
+            i += 1
+            continue
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return 0
+
+
 def _check_jpeg(data: bytes, comps: int | None, name: str) -> None:
     """Refuse what libjpeg would decode without complaint but wrongly: a JPEG cut short (it greys
     the missing rows and only warns) and a CMYK one (its inks taken for RGB)."""
@@ -154,9 +167,9 @@ def _check_jpeg(data: bytes, comps: int | None, name: str) -> None:
     if comps == 4:
         raise UnsupportedImage(f"{Path(name).name}: a CMYK JPEG (a print separation): convert it to RGB (sRGB) "
                                "first, e.g. with GIMP, darktable or `convert IN.jpg -colorspace sRGB OUT.jpg`")
-    # The end-of-image marker after the last scan (entropy-coded data never holds 0xFFD9); trailing
-    # bytes after it (padding, a phone's appended video) are allowed.
-    if not data.rstrip(b"\0").endswith(b"\xff\xd9") and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+    # The end-of-image marker after the image's first scan (entropy-coded data never holds 0xFFD9; the
+    # EXIF thumbnail's scan is inside APP1, skipped); bytes after it (padding, a phone's video) are allowed.
+    if not data.rstrip(b"\0").endswith(b"\xff\xd9") and data.find(b"\xff\xd9", _first_scan(data)) < 0:
         raise DecodeError(f"{Path(name).name}: JPEG truncated (no end-of-image marker after its last scan: cut "
                           "short on the card or in the copy); copy it from the card again")
 
