@@ -169,7 +169,7 @@ def _check_jpeg(data: bytes, comps: int | None, name: str) -> None:
                                "first, e.g. with GIMP, darktable or `convert IN.jpg -colorspace sRGB OUT.jpg`")
     # The end-of-image marker after the image's first scan (entropy-coded data never holds 0xFFD9; the
     # EXIF thumbnail's scan is inside APP1, skipped); bytes after it (padding, a phone's video) are allowed.
-    if not data.rstrip(b"\0").endswith(b"\xff\xd9") and data.find(b"\xff\xd9", _first_scan(data)) < 0:
+    if not data.rstrip(b"\0").endswith(b"\xff\xd9") and data.rfind(b"\xff\xd9") < _first_scan(data):
         raise DecodeError(f"{Path(name).name}: JPEG truncated (no end-of-image marker after its last scan: cut "
                           "short on the card or in the copy); copy it from the card again")
 
