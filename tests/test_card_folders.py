@@ -420,3 +420,34 @@ def test_a_motion_photo_s_video_after_the_jpeg_is_not_taken_for_truncation(frame
     out = tmp_path / "r.tiff"
     assert stack(d, out, "--no-blur") == 0
     assert sidecar(out)["frames_accepted"] == N
+
+
+def test_an_earlier_result_written_into_the_folder_is_not_stacked_again(frames, tmp_path, capsys):
+    """`sssi stack DIR -o DIR/result.tiff`, then again: the first run's result.tiff and its preview
+    result.jpg were taken as frames (the preview blended in, the float TIFF crashed the warp:
+    'warp and sum failed: TypeError', a partial result, exit 1). Skip them, saying so."""
+    d = write_jpegs(frames, tmp_path / "in")
+    assert stack(d, d / "result.tiff", "--no-blur") == 0
+    capsys.readouterr()
+    out = tmp_path / "again.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    side = sidecar(out)
+    assert side["frames_seen"] == N and side["frames_accepted"] == N and side["partial"] is False
+    assert side["input"]["timing"]["times"] == "metadata"
+    assert "result.tiff" in err and "result.jpg" in err and "earlier result" in err
+
+
+def test_a_float_tiff_among_jpegs_is_a_clear_error_not_a_crash(frames, tmp_path, capsys):
+    """An exported float TIFF dropped among the camera's JPEGs: one error naming it, not 'warp and
+    sum failed: TypeError' with a partial result."""
+    import tifffile
+
+    d = write_jpegs(frames, tmp_path / "in")
+    tifffile.imwrite(d / "DSC_0099.tif", ((frames[0] / 255.0) ** 2.2).astype(np.float32), photometric="rgb")
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    assert stack(d, out_dir / "r.tiff", "--no-blur") == 2
+    err = capsys.readouterr().err
+    assert "DSC_0099.tif" in err and "float" in err and "move" in err and "TypeError" not in err
+    assert list(out_dir.iterdir()) == []
