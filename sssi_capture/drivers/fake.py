@@ -52,6 +52,18 @@ def list_burst_files(folder: Path) -> list[Path]:
                    and not p.name.startswith(("truth", "."))), key=_natural_key)
 
 
+def _is_result(f: Path) -> bool:
+    """An sssi result or its preview: a sidecar ``STEM.json`` of ours beside it."""
+    side = f.with_suffix(".json")
+    if not side.is_file():
+        return False
+    try:
+        meta = json.loads(side.read_text())
+    except (ValueError, OSError, UnicodeDecodeError):
+        return False
+    return isinstance(meta, dict) and "stack_config" in meta and "frames" in meta
+
+
 def raw_twins(files: list[Path]) -> tuple[list[Path], list[Path]]:
     """A RAW+JPEG card folder: the files to stack (a shot's RAW where it has one, so each shot is one
     frame) and the other copies of those shots (same name but for the suffix, any case)."""
@@ -151,6 +163,14 @@ class ReplayCamera(DriverBase):
             if isinstance(listed, list) and listed and all((p / str(f)).is_file() for f in listed):
                 self.files = [p / str(f) for f in listed]  # a kept burst: its own order
             else:
+                results = [f for f in self.files if _is_result(f)]
+                if results:  # `-o` into the input folder, then run again
+                    self.files = [f for f in self.files if f not in results]
+                    self.warnings.append(f"{', '.join(f.name for f in results[:4])}{' ...' if len(results) > 4 else ''} "
+                                         f"{'is an earlier result' if len(results) == 1 else 'are earlier results'} "
+                                         "of sssi (with its sidecar .json beside it), not frames: skipped")
+                    if not self.files:
+                        raise CameraError(f"input folder {p} holds only earlier sssi results, no frames")
                 self.files, twins = raw_twins(self.files)
                 if twins:
                     more = f" and {len(twins) - 1} more" if len(twins) > 1 else ""
