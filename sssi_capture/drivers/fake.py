@@ -429,7 +429,12 @@ class ReplayCamera(DriverBase):
                     yield Frame.damaged(i, t, exp, str(dec), source_index=i, file=self.files[i].name)
                     continue
                 if shape is None:
-                    shape = dec.pixels.shape
+                    shape, first = dec.pixels.shape, (self.files[i].name if self.files else f"frame {i}", dec.pixels.dtype)
+                elif (dec.pixels.dtype.kind == "f") != (first[1].kind == "f"):
+                    what = self.files[i].name if self.files else f"frame {i}"
+                    raise CameraError(f"{what} has {dec.pixels.dtype} samples but {first[0]} {first[1]}: float and "
+                                      "integer frames cannot be stacked as one burst; move "
+                                      f"{what if dec.pixels.dtype.kind == 'f' else first[0]} out of the folder")
                 elif dec.pixels.shape != shape:
                     what = self.files[i].name if self.files else f"frame {i}"
                     raise CameraError(f"{what} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
