@@ -451,3 +451,13 @@ def test_a_float_tiff_among_jpegs_is_a_clear_error_not_a_crash(frames, tmp_path,
     err = capsys.readouterr().err
     assert "DSC_0099.tif" in err and "float" in err and "move" in err and "TypeError" not in err
     assert list(out_dir.iterdir()) == []
+
+
+def test_a_grey_frame_among_colour_ones_is_said_to_be_grey(frames, tmp_path, capsys):
+    """The error said 'f8.png is 320x240 but the burst is 320x240': the sizes agree, the channels
+    do not; say that."""
+    d = write_jpegs(frames, tmp_path / "in")
+    cv2.imwrite(str(d / "DSC_0099.png"), cv2.cvtColor(frames[0], cv2.COLOR_RGB2GRAY))
+    assert stack(d, tmp_path / "r.tiff", "--no-blur") == 2
+    err = capsys.readouterr().err
+    assert "DSC_0099.png is greyscale" in err and "colour" in err and "320x240 but the burst is 320x240" not in err
