@@ -435,6 +435,13 @@ class ReplayCamera(DriverBase):
                     raise CameraError(f"{what} has {dec.pixels.dtype} samples but {first[0]} {first[1]}: float and "
                                       "integer frames cannot be stacked as one burst; move "
                                       f"{what if dec.pixels.dtype.kind == 'f' else first[0]} out of the folder")
+                elif dec.pixels.shape[:2] == shape[:2] and dec.pixels.shape != shape:
+                    what = self.files[i].name if self.files else f"frame {i}"
+
+                    def kind(sh):
+                        return "greyscale" if len(sh) == 2 else "colour (RGB)"
+                    raise CameraError(f"{what} is {kind(dec.pixels.shape)} but {first[0]} is {kind(shape)}: a burst's "
+                                      f"frames must all be colour or all greyscale; move {what} out of the folder")
                 elif dec.pixels.shape != shape:
                     what = self.files[i].name if self.files else f"frame {i}"
                     raise CameraError(f"{what} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
