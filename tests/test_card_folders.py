@@ -461,3 +461,18 @@ def test_a_grey_frame_among_colour_ones_is_said_to_be_grey(frames, tmp_path, cap
     assert stack(d, tmp_path / "r.tiff", "--no-blur") == 2
     err = capsys.readouterr().err
     assert "DSC_0099.png is greyscale" in err and "colour" in err and "320x240 but the burst is 320x240" not in err
+
+
+def test_an_unsupported_first_file_is_the_same_error_with_the_fill_off(tmp_path, capsys):
+    """The fill's exposure probe reads frames first and gave exit 2 with the file's own error; with
+    --no-blur the same folder gave exit 1, 'no frame was accepted, so there is nothing to write: ...'."""
+    import tifffile as tf
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for i in range(3):
+        tf.imwrite(d / f"f{i}.tiff", np.full((64, 64), 0.5, np.float64))
+    for args in ((), ("--no-blur",)):
+        assert stack(d, tmp_path / "r.tiff", *args) == 2
+        err = capsys.readouterr().err
+        assert "cannot read f0.tiff" in err and "no frame was accepted" not in err
