@@ -226,6 +226,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
             outcome = Exposure(cam, req, out.parent, config, emit).run()
     except ExposureFailed as e:
         interrupted = e.summary.get("stop_reason") == StopReason.INTERRUPTED.value
+        errs = e.summary.get("errors") or []
+        if not interrupted and errs and "stage" not in errs[0] and errs[0].get("code") == "camera_error":
+            _die(errs[0]["message"])  # the replay's own error (an unreadable first file), as after a first frame
         _die(("interrupted before any frame was stacked; nothing written" if interrupted else str(e)),
              130 if interrupted else 1)
     except KeyboardInterrupt:  # a second Ctrl-C while finishing
