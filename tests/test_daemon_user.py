@@ -1,0 +1,60 @@
+"""A lab user's and an astronomer's session with a real daemon over ZeroMQ: what went wrong
+when the programs were driven by hand, each pinned by a test (tests/test_daemon_user.py)."""
+import json
+import time
+
+import pytest
+
+from daemon_util import collect_until, running_daemon
+
+# The paper's fill on a fast sprite: S in-betweens per gap, capped by max_inbetweens, each a
+# full-frame splat; at 640x480 this fill takes tens of seconds, long past the shutdown grace.
+SLOW_PAPER = {"fake": {"sim": {"width": 640, "height": 480, "sprite": True, "sprite_speed_px_s": 1500.0,
+                               "exposure_s": 0.01, "interval_s": 0.02}, "realtime": True},
+              "blur": {"max_inbetweens": 512}, "shutdown_grace_s": 4.0}
+
+
+def _until_closing(c, mid, timeout_s=30.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for ev, _ in c.events(timeout_s=0.3):
+            if ev.get("id") == mid and ev["type"] == "closing":
+                return
+    raise TimeoutError("the exposure never reached its blur fill")
+
+
+def _expose(c, **args):
+    c.wait_subscribed()
+    rep, _ = c.call_raw("expose", args)
+    assert rep["ok"], rep
+    return rep["id"]
+
+
+def test_sigterm_during_the_paper_fill_saves_the_plain_sum(tmp_path):
+    """SIGTERM while the paper fill runs: the daemon saved nothing (the fill ignored the stop, the
+    shutdown grace ran out, and the 12 stacked frames were lost)."""
+    with running_daemon(tmp_path, SLOW_PAPER) as (proc, ready, c):
+        mid = _expose(c, n_frames=12, blur_fill="paper", name="term")
+        _until_closing(c, mid)
+        time.sleep(0.3)  # well inside the fill
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+        side = json.loads((tmp_path / "out" / "term.json").read_text())
+        assert (tmp_path / "out" / "term.tiff").exists()
+        assert side["frames_accepted"] == 12
+        assert side["blur_fill"]["applied"] is False and "stop" in side["blur_fill"]["why"]
+
+
+def test_abort_during_the_paper_fill_ends_it(tmp_path):
+    """``abort`` while the paper fill runs is answered "aborting" but the fill ran on to its end."""
+    with running_daemon(tmp_path, {**SLOW_PAPER, "shutdown_grace_s": 30.0}) as (proc, ready, c):
+        mid = _expose(c, n_frames=12, blur_fill="paper", name="ab")
+        _until_closing(c, mid)
+        time.sleep(0.3)
+        assert c.call("abort")["aborting"] is True
+        end = collect_until(c, mid, timeout_s=5.0)[-1][0]  # the fill alone takes tens of seconds
+        assert end["type"] == "result_ready", end
+        res, _ = c.result("ab")
+        assert res["summary"]["blur_fill"]["applied"] is False
+        assert res["summary"]["frames_accepted"] == 12
+        assert c.call("status")["state"] == "idle"
