@@ -91,7 +91,7 @@ def make_blur_fill(mode: str, config: BlurConfig | None = None,
     if mode == "off":
         return None
     if mode == "paper":
-        return PaperBlurFill(cfg)
+        return PaperBlurFill(cfg, stop)
     if mode == "auto":
         return AutoBlurFill(cfg, stop)
     raise ValueError(f"blur fill mode {mode!r} unknown; use off, paper or auto")
@@ -223,9 +223,12 @@ def splat_bilinear(img: np.ndarray, flow: np.ndarray, tau: float) -> tuple[np.nd
 class PaperBlurFill:
     """The paper's method, kept as the reference (holds all frames in float32)."""
 
-    def __init__(self, cfg: BlurConfig):
+    def __init__(self, cfg: BlurConfig, stop: threading.Event | None = None):
         self.cfg = cfg
         self.frames: list[np.ndarray] = []
+        # The fill runs at close on the exposure's thread, for up to minutes on large frames: an
+        # abort or a shutdown must end it, or the daemon's grace runs out and nothing is saved.
+        self._stop = stop or threading.Event()
 
     def observe(self, frame: AlignedFrame) -> None:
         self.frames.append(frame.image.astype(np.float32) / frame.unit)
@@ -238,9 +241,14 @@ class PaperBlurFill:
         n = len(self.frames)
         if n < 2:
             return plain.image, {"mode": "paper", "applied": False, "why": "fewer than two frames"}
+        stopped = (plain.image, {"mode": "paper", "applied": False,
+                                 "why": "stopped during the fill (abort or shutdown); the plain aligned sum was written"})
         greys = [_grey_u8(f, 1.0) for f in self.frames]
-        flows = [cv2.calcOpticalFlowFarneback(greys[k], greys[k + 1], None, 0.5, 5, 15, 3, 5, 1.2, 0)
-                 for k in range(n - 1)]
+        flows = []
+        for k in range(n - 1):
+            if self._stop.is_set():
+                return stopped
+            flows.append(cv2.calcOpticalFlowFarneback(greys[k], greys[k + 1], None, 0.5, 5, 15, 3, 5, 1.2, 0))
         mags = [np.hypot(f[..., 0], f[..., 1]) for f in flows]
         max_motion = float(max(m.max() for m in mags))
         s = int(min(self.cfg.max_inbetweens, math.ceil(max_motion)))
@@ -263,6 +271,8 @@ class PaperBlurFill:
         holes = 0
         for k in range(n - 1):
             for i in range(1, s + 1):
+                if self._stop.is_set():
+                    return stopped
                 acc, wsum = splat_bilinear(self.frames[k], flows[k], i / (s + 1))
                 hole = wsum < 1e-3
                 holes += int(hole.sum())
