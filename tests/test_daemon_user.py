@@ -58,3 +58,29 @@ def test_abort_during_the_paper_fill_ends_it(tmp_path):
         assert res["summary"]["blur_fill"]["applied"] is False
         assert res["summary"]["frames_accepted"] == 12
         assert c.call("status")["state"] == "idle"
+
+
+def test_a_16_bit_fits_result_is_16_bit(tmp_path):
+    """``format = "fits"`` with ``bits: 16`` wrote float32 (BITPIX -32) while the sidecar and the
+    ``writing`` event said 16 bits."""
+    from astropy.io import fits
+
+    with running_daemon(tmp_path, {"format": "fits"}) as (proc, ready, c):
+        mid = _expose(c, n_frames=6, bits=16, blur_fill="off", name="b16")
+        end = collect_until(c, mid)[-1][0]
+        assert end["type"] == "result_ready", end
+        with fits.open(end["data"]["paths"]["fits"]) as hd:
+            h = hd[0].header
+            assert h["BITPIX"] == 16 and h["BZERO"] == 32768 and h["BSCALE"] == 1
+            data = hd[0].data
+            assert data.dtype.kind == "u" and data.dtype.itemsize == 2
+        side = json.loads((tmp_path / "out" / "b16.json").read_text())
+        assert side["output"]["bits"] == 16
+        with fits.open(tmp_path / "out" / "b16.fits", do_not_scale_image_data=True) as hd:
+            raw = hd[0].data  # the stored int16: 1.0 of full scale is 65535 - 32768
+            assert raw.dtype.kind == "i" and raw.max() > 0
+        # the same picture as the float result, in 1/65535 steps
+        mid = _expose(c, n_frames=6, bits=32, blur_fill="off", name="b32")
+        collect_until(c, mid)
+        f32 = fits.getdata(tmp_path / "out" / "b32.fits")
+        assert abs(float(data.mean()) / 65535 - float(f32.mean())) < 0.02
