@@ -77,8 +77,8 @@ def test_a_16_bit_fits_result_is_16_bit(tmp_path):
         side = json.loads((tmp_path / "out" / "b16.json").read_text())
         assert side["output"]["bits"] == 16
         with fits.open(tmp_path / "out" / "b16.fits", do_not_scale_image_data=True) as hd:
-            raw = hd[0].data  # the stored int16: 1.0 of full scale is 65535 - 32768
-            assert raw.dtype.kind == "i" and raw.max() > 0
+            raw = hd[0].data  # the stored int16, read by tools that do not apply BZERO
+            assert raw.dtype.kind == "i" and (raw.astype(int) + 32768 == data).all()
         # the same picture as the float result, in 1/65535 steps
         mid = _expose(c, n_frames=6, bits=32, blur_fill="off", name="b32")
         collect_until(c, mid)
