@@ -173,8 +173,9 @@ def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[st
 
 
 def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
-                row_order: str | None = None) -> bytes:
-    """The result as FITS (astropy): a float32 primary HDU (colour as 3 planes, NAXIS3 = 3) with
+                row_order: str | None = None, bits: int = 32) -> bytes:
+    """The result as FITS (astropy): a float32 primary HDU (``bits`` 16: unsigned 16-bit, 1.0 → 65535,
+    stored the FITS way, BITPIX 16 with BZERO 32768; colour as 3 planes, NAXIS3 = 3) with
     EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME, and
     the per-frame table as a binary-table extension.
 
@@ -187,7 +188,12 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
 
     from astropy.io import fits
 
-    data = np.asarray(img, dtype=np.float32)
+    if bits == 32:
+        data = np.asarray(img, dtype=np.float32)
+    elif bits == 16:
+        data = np.round(np.clip(img, 0, 1) * 65535).astype(np.uint16)  # the TIFF's scale
+    else:
+        raise OutputError("FITS bit depth must be 16 or 32")
     if row_order is None:
         data = data[::-1]
     if data.ndim == 3:
@@ -212,7 +218,8 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
         h["ROWORDER"] = ("BOTTOM-UP", "first row is the bottom of the picture")
     elif row_order:
         h["ROWORDER"] = (row_order, "the input frames' row order, kept")
-    h["BUNIT"] = ("", "linear, 1.0 = one input frame's full scale")
+    h["BUNIT"] = ("", "linear, 1.0 = one input frame's full scale" if bits == 32 else
+                  "linear, 65535 = one input frame's full scale")
     h["PARTIAL"] = (bool(sidecar.get("partial")), "the burst ended early or frames are missing")
     h["CREATOR"] = "sssi-capture"
     rows = sidecar.get("frames") or []
@@ -336,7 +343,8 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
                 start_utc = t.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
             elif start is not None:
                 start_utc = start.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
-            atomic_write_bytes(Path(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order))
+            atomic_write_bytes(Path(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order,
+                                                                bits))
             written.append(Path(paths["fits"]))
         if preview:
             # The preview is the same image whatever the result's format: it keeps the camera's orientation.
