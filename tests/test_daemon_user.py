@@ -84,3 +84,28 @@ def test_a_16_bit_fits_result_is_16_bit(tmp_path):
         collect_until(c, mid)
         f32 = fits.getdata(tmp_path / "out" / "b32.fits")
         assert abs(float(data.mean()) / 65535 - float(f32.mean())) < 0.02
+
+
+def test_results_written_before_a_restart_are_still_found(tmp_path):
+    """After the daemon was restarted (killed, or a reboot) ``result NAME`` said "no result named
+    ..." for results complete on disk; one whose sidecar was never written (killed while writing)
+    must be named as unfinished, with what is there."""
+    from sssi_capture.service.client import DaemonError
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        for name in ("before", "cut"):
+            mid = _expose(c, n_frames=4, blur_fill="off", name=name)
+            assert collect_until(c, mid)[-1][0]["type"] == "result_ready"
+        first, _ = c.result("before")
+    (tmp_path / "out" / "cut.json").unlink()  # as a SIGKILL between the TIFF and the sidecar leaves it
+    (tmp_path / "out" / "cut.jpg").unlink()
+    with running_daemon(tmp_path) as (proc, ready, c):
+        res, jpeg = c.result("before", preview=True)
+        assert res["paths"] == first["paths"] and res["partial"] is False and res["stop_reason"] == "complete"
+        assert res["summary"]["frames_accepted"] == 4 and jpeg[:2] == b"\xff\xd8"
+        with pytest.raises(DaemonError) as e:
+            c.result("cut")
+        assert e.value.code == "no_result" and "cut.tiff" in str(e.value) and "not finished" in str(e.value)
+        with pytest.raises(DaemonError) as e:
+            c.result("never")
+        assert e.value.code == "no_result"
