@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -495,10 +496,9 @@ class Daemon:
 
     def _result(self, msg_id: str, args) -> tuple[dict[str, Any], bytes | None]:
         name = args.name or self.last_result
-        if name is None or name not in self.results:
-            raise ProtocolError("no_result", f"no result named {name!r}" if name else "no exposure has finished yet",
-                                msg_id)
-        o = self.results[name]
+        if name is None:
+            raise ProtocolError("no_result", "no exposure has finished yet", msg_id)
+        o = self.results.get(name) or self._result_on_disk(name, msg_id)
         res = {"name": o.name, "paths": o.paths, "partial": o.partial, "stop_reason": o.stop_reason,
                "summary": o.summary}
         extra = None
@@ -509,6 +509,40 @@ class Daemon:
                 extra = None
         res["preview_attached"] = extra is not None
         return res, extra
+
+
+    # Sidecar keys that are the exposure's record rather than its summary (the summary is what
+    # ``result`` answers for a result of this run).
+    _NOT_SUMMARY = ("frames", "request", "stack_config", "calibration_config", "output", "version", "paths",
+                    "format", "tiff_writer")
+
+    def _result_on_disk(self, name: str, msg_id: str) -> ExposureOutcome:
+        """A result of an earlier run of the daemon (results are kept in memory): read back from its
+        sidecar, written last, so its presence means the result is complete."""
+        try:
+            base = safe_output_base(self.s.output_dir, name, overwrite=True)
+        except OutputError:
+            raise ProtocolError("no_result", f"no result named {name!r}", msg_id) from None
+        side = base.with_name(name + ".json")
+        try:
+            d = json.loads(side.read_text())
+            o = ExposureOutcome(name=name, paths=dict(d["paths"]), partial=bool(d["partial"]),
+                                stop_reason=StopReason(d["stop_reason"]),
+                                summary={k: v for k, v in d.items() if k not in self._NOT_SUMMARY})
+        except FileNotFoundError:
+            there = sorted(p.name for p in self.s.output_dir.glob(f"{name}.*") if p.suffix != ".json")
+            if not there:
+                raise ProtocolError("no_result", f"no result named {name!r} in {self.s.output_dir}", msg_id) from None
+            burst = (f"; its kept burst can be stacked again: sssi stack {shlex.quote(f'{base}.burst')} -o "
+                     f"{shlex.quote(f'{base}.tiff')} --overwrite"
+                     if f"{name}.burst" in there else "")
+            raise ProtocolError("no_result", f"result {name!r} was not finished (no sidecar {side.name}: the daemon "
+                                f"stopped while writing it); in {self.s.output_dir}: {', '.join(there)}{burst}; "
+                                "expose again with overwrite to reuse the name", msg_id) from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ProtocolError("no_result", f"result {name!r}: its sidecar {side} cannot be read ({e}); the image "
+                                "files beside it are as written", msg_id) from None
+        return o
 
 
 def _release_freed_memory() -> None:
