@@ -109,3 +109,38 @@ def test_results_written_before_a_restart_are_still_found(tmp_path):
         with pytest.raises(DaemonError) as e:
             c.result("never")
         assert e.value.code == "no_result"
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder nobody may write to: a read-only tmpfs as root (root ignores modes), else mode 0500."""
+    import os
+    import subprocess
+
+    d = tmp_path / "ro"
+    d.mkdir()
+    if os.geteuid() == 0:
+        if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(d)],
+                          capture_output=True).returncode != 0:
+            pytest.skip("root, but cannot mount a read-only tmpfs here")
+        yield d
+        subprocess.run(["umount", str(d)], capture_output=True)
+    else:
+        d.chmod(0o500)
+        yield d
+        d.chmod(0o700)
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_at_once(tmp_path, read_only_dir):
+    """A read-only output folder: the exposure was accepted, captured and stacked in full, and only
+    then failed to write (the frames lost; the error said "free space")."""
+    from sssi_capture.service.client import DaemonError
+
+    with running_daemon(tmp_path, {"output_dir": str(read_only_dir)}) as (proc, ready, c):
+        c.wait_subscribed()
+        with pytest.raises(DaemonError) as e:
+            c.call("expose", n_frames=4, name="ro")
+        assert e.value.code == "output_unavailable", e.value
+        assert str(read_only_dir) in str(e.value) and "output_dir" in str(e.value)
+        st = c.call("status")
+        assert st["state"] == "idle" and st["last_result"] is None
