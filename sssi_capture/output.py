@@ -87,6 +87,16 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     return base
 
 
+def check_writable(out_dir: Path) -> None:
+    """Raise ``OSError`` unless a file can be made in ``out_dir``: asked before a burst is taken, so
+    a read-only or foreign folder is refused at once rather than after the capture."""
+    import tempfile
+
+    fd, probe = tempfile.mkstemp(prefix=".sssi-probe-", dir=out_dir)
+    os.close(fd)
+    os.unlink(probe)
+
+
 def _tiff_args(img: np.ndarray, bits: int, description: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
     from .metadata import linear_icc
 

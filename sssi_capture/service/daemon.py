@@ -27,7 +27,7 @@ from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
 from ..frames import StageFailed, StopReason
-from ..output import OutputError, safe_output_base
+from ..output import OutputError, check_writable, safe_output_base
 
 from .claim import EndpointBusy, EndpointClaim
 from .config import DaemonSettings, SettingsError, load_settings
@@ -416,11 +416,14 @@ class Daemon:
         name = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in name) if req.name is None else name
         try:
             self.s.output_dir.mkdir(parents=True, exist_ok=True)
+            check_writable(self.s.output_dir)
             safe_output_base(self.s.output_dir, name, req.overwrite)
         except OutputError as e:
             raise ProtocolError("bad_name", str(e), msg_id) from None
         except OSError as e:
-            raise ProtocolError("output_unavailable", f"output folder {self.s.output_dir}: {e}", msg_id) from None
+            raise ProtocolError("output_unavailable", f"output folder {self.s.output_dir} cannot be written "
+                                f"({e.strerror or e}): make it writable for the daemon's user, or set output_dir "
+                                "(sssi serve --output-dir) to another folder", msg_id) from None
         req = req.model_copy(update={"name": name})
         self.state = "exposing"
         self.current_id, self.current_name = msg_id, name
