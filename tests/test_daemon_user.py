@@ -144,3 +144,26 @@ def test_an_output_folder_that_cannot_be_written_is_refused_at_once(tmp_path, re
         assert str(read_only_dir) in str(e.value) and "output_dir" in str(e.value)
         st = c.call("status")
         assert st["state"] == "idle" and st["last_result"] is None
+
+
+def test_a_folder_made_read_only_during_the_exposure_is_named_so(tmp_path):
+    """The folder turned read-only while the burst ran (a remount after a disk error): the error
+    said "free space", which is not the fix."""
+    import os
+    import subprocess
+
+    if os.geteuid() != 0:
+        pytest.skip("needs root to remount a tmpfs read-only")
+    d = tmp_path / "rw"
+    d.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(d)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        with running_daemon(tmp_path, {"output_dir": str(d)}) as (proc, ready, c):
+            mid = _expose(c, n_frames=40, name="late")
+            subprocess.run(["mount", "-o", "remount,ro", str(d)], check=True)
+            end = collect_until(c, mid)[-1][0]
+            assert end["type"] == "error" and end["data"]["code"] == "write_failed", end
+            assert "make it writable" in end["data"]["message"] and "free space" not in end["data"]["message"]
+    finally:
+        subprocess.run(["umount", str(d)], capture_output=True)
