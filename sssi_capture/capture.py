@@ -604,8 +604,9 @@ class Exposure:
                                  suffix=self.cfg.output_suffix,
                                  row_order=self._first_frame_meta.get("fits_row_order"))
         except OSError as e:
-            code = "disk_full" if e.errno == errno.ENOSPC else "write_failed"
-            raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; free space or "
+            code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
+            fix = "free space" if code == "disk_full" else "make it writable"  # "free space" misled on a read-only disk
+            raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; {fix} or "
                                  "choose another output folder", code, summary, "output_write") from e
         except Exception as e:
             raise ExposureFailed(str(StageFailed("output_write", e)), "write_failed", summary, "output_write") from e
