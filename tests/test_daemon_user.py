@@ -167,3 +167,21 @@ def test_a_folder_made_read_only_during_the_exposure_is_named_so(tmp_path):
             assert "make it writable" in end["data"]["message"] and "free space" not in end["data"]["message"]
     finally:
         subprocess.run(["umount", str(d)], capture_output=True)
+
+
+def _sssi(*args):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "sssi_capture.cli", *map(str, args)], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"}, timeout=120)
+
+
+def test_stack_into_a_folder_that_cannot_be_written_is_refused_before_stacking(tmp_path, read_only_dir):
+    """``sssi stack DIR -o RO/x.tiff`` read, registered and stacked the whole burst, then failed."""
+    assert _sssi("simulate", tmp_path / "burst", "--frames", 4, "--width", 160, "--height", 120, "-q").returncode == 0
+    p = _sssi("stack", tmp_path / "burst", "-o", read_only_dir / "x.tiff")
+    assert p.returncode == 2, p.stderr
+    assert "cannot be written" in p.stderr and str(read_only_dir) in p.stderr
+    assert "timing from" not in p.stderr  # refused before the burst was read
