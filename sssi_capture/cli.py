@@ -153,7 +153,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .drivers.fake import ReplayCamera
     from . import faults
     from .frames import StageFailed, StopReason
-    from .output import OutputError, safe_output_base
+    from .output import OutputError, check_writable, safe_output_base
     from .stacker import StackConfig
     from .calibrate import Calibration, CalibrationConfig, CalibrationError
 
@@ -164,6 +164,10 @@ def cmd_stack(a: argparse.Namespace) -> int:
              "are written beside it")
     if not out.parent.exists():
         _die(f"output folder {out.parent} does not exist; create it first")
+    try:  # before the burst is read and stacked, not after
+        check_writable(out.parent)
+    except OSError as e:
+        _die(f"output folder {out.parent} cannot be written ({e.strerror or e}); make it writable or choose another -o")
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
