@@ -185,3 +185,12 @@ def test_stack_into_a_folder_that_cannot_be_written_is_refused_before_stacking(t
     assert p.returncode == 2, p.stderr
     assert "cannot be written" in p.stderr and str(read_only_dir) in p.stderr
     assert "timing from" not in p.stderr  # refused before the burst was read
+
+
+def test_a_name_with_an_accent_or_a_space_is_refused_with_the_rule_as_it_is(tmp_path):
+    """'é x' was refused with "use 1-128 letters, digits, ...": é is a letter to whoever typed it."""
+    assert _sssi("simulate", tmp_path / "burst", "--frames", 2, "--width", 160, "--height", 120, "-q").returncode == 0
+    for name in ("é.tiff", "a b.tiff"):
+        p = _sssi("stack", tmp_path / "burst", "-o", tmp_path / name)
+        assert p.returncode == 2, p.stderr
+        assert "A-Z" in p.stderr and "no spaces" in p.stderr, p.stderr
