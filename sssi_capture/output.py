@@ -74,7 +74,8 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     separators, no ``..``, not absolute. An existing result is kept unless ``overwrite``.
     """
     if not isinstance(name, str) or not _NAME_RE.match(name) or ".." in name:
-        raise OutputError(f"output name {name!r} is not allowed: use 1-128 letters, digits, '.', '_' or '-', "
+        raise OutputError(f"output name {name!r} is not allowed: use 1-128 ASCII letters (A-Z, a-z), digits, '.', "
+                          "'_' or '-' (no spaces or accents), "
                           "starting with a letter or digit (no folders, no '..')")
     out_dir = Path(out_dir).resolve()
     base = (out_dir / name).resolve()
