@@ -194,3 +194,54 @@ def test_a_name_with_an_accent_or_a_space_is_refused_with_the_rule_as_it_is(tmp_
         p = _sssi("stack", tmp_path / "burst", "-o", tmp_path / name)
         assert p.returncode == 2, p.stderr
         assert "A-Z" in p.stderr and "no spaces" in p.stderr, p.stderr
+
+
+def _raw(ready, payload: bytes):
+    import zmq
+
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(ready["command"])
+    try:
+        s.send(payload)
+        assert s.poll(5000), "no reply"
+        return json.loads(s.recv())
+    finally:
+        s.close()
+
+
+def test_a_duplicate_key_is_refused_not_read_as_its_last_value(tmp_path):
+    """``{"cmd": "status", "cmd": "shutdown"}`` shut the daemon down (json.loads keeps the last
+    key; a proxy or log that reads the first saw a status request)."""
+    with running_daemon(tmp_path) as (proc, ready, c):
+        rep = _raw(ready, b'{"v": 1, "id": "d1", "cmd": "status", "cmd": "shutdown"}')
+        assert rep["ok"] is False and rep["error"]["code"] == "bad_json" and "cmd" in rep["error"]["message"]
+        rep = _raw(ready, b'{"v": 1, "id": "d2", "cmd": "expose", "args": {"n_frames": 2, "n_frames": 3}}')
+        assert rep["ok"] is False and rep["error"]["code"] == "bad_json" and "n_frames" in rep["error"]["message"]
+        time.sleep(0.3)
+        assert proc.poll() is None and c.call("ping")["pong"] is True
+
+
+def test_numbers_that_are_not_json_are_named(tmp_path):
+    """NaN was refused as "exposure_s: Input should be less than or equal to 60" and a 5000-digit
+    number with "use sys.set_int_max_str_digits()": neither is what the client must change."""
+    with running_daemon(tmp_path) as (proc, ready, c):
+        for body, word in ((b'{"v": 1, "id": "n1", "cmd": "expose", "args": {"n_frames": 3, "exposure_s": NaN}}', "NaN"),
+                           (b'{"v": 1, "id": "n2", "cmd": "expose", "args": {"total_s": -Infinity}}', "Infinity"),
+                           (b'{"v": 1, "id": "n3", "cmd": "expose", "args": {"n_frames": 1' + b"0" * 5000 + b"}}",
+                            "digits")):
+            rep = _raw(ready, body)
+            msg = rep["error"]["message"]
+            assert rep["ok"] is False and rep["error"]["code"] == "bad_json" and word in msg, rep
+            assert "sys.set_int_max_str_digits" not in msg
+        assert c.call("status")["state"] == "idle"
+
+
+def test_a_rule_across_fields_is_explained_without_pydantic_s_wording(tmp_path):
+    """``n_frames`` and ``total_s`` together: "expose: message: Value error, give exactly one of ...";
+    the made-up field name and pydantic's prefix read as a bug."""
+    with running_daemon(tmp_path) as (proc, ready, c):
+        rep = _raw(ready, b'{"v": 1, "id": "b1", "cmd": "expose", "args": {"n_frames": 3, "total_s": 1}}')
+        msg = rep["error"]["message"]
+        assert rep["error"]["code"] == "bad_args" and msg.startswith("expose: give exactly one of"), msg
