@@ -131,6 +131,30 @@ def _scan_depth(raw: bytes, limit: int) -> bool:
     return True
 
 
+class _NotJson(ValueError):
+    """What Python's json module accepts but JSON does not, or what would be read two ways."""
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json.loads keeps the last of a repeated key, other parsers the first: one message, two readings.
+    d = dict(pairs)
+    if len(d) != len(pairs):
+        seen: set[str] = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise _NotJson(f"key {dup!r} is given twice in one object; give it once")
+    return d
+
+
+def _no_constant(name: str) -> Any:
+    raise _NotJson(f"{name} is not a JSON number; give a finite number")
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > 30:  # no setting needs more; int() of thousands of digits is slow
+        raise _NotJson(f"a number of {len(text.lstrip('-'))} digits; give at most 30 digits")
+    return int(text)
+
+
 def parse_request(frames: list[bytes]) -> tuple[Request, BaseModel]:
     """Validate one request message; raises ProtocolError with a code that names the problem."""
     if len(frames) != 1:
@@ -141,7 +165,10 @@ def parse_request(frames: list[bytes]) -> tuple[Request, BaseModel]:
     if not _scan_depth(raw, MAX_JSON_DEPTH):
         raise ProtocolError("too_deep", f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
     try:
-        obj = json.loads(raw.decode("utf-8"))
+        obj = json.loads(raw.decode("utf-8"), object_pairs_hook=_no_duplicate_keys, parse_constant=_no_constant,
+                         parse_int=_bounded_int)
+    except _NotJson as e:
+        raise ProtocolError("bad_json", f"request is not valid JSON: {e}") from None
     except (UnicodeDecodeError, ValueError, RecursionError) as e:
         raise ProtocolError("bad_json", f"request is not valid UTF-8 JSON: {str(e)[:120]}") from None
     if not isinstance(obj, dict):
