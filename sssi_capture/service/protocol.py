@@ -190,11 +190,11 @@ def parse_request(frames: list[bytes]) -> tuple[Request, BaseModel]:
 def _explain(e: ValidationError) -> str:
     parts = []
     for err in e.errors()[:5]:
-        loc = ".".join(str(x) for x in err["loc"]) or "message"
-        msg = err["msg"]
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")  # a model's own rule: its message says it all
         if err["type"] == "extra_forbidden":
             msg = "unknown field"
-        parts.append(f"{loc}: {msg}")
+        parts.append(f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 
 
