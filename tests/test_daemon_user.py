@@ -245,3 +245,14 @@ def test_a_rule_across_fields_is_explained_without_pydantic_s_wording(tmp_path):
         rep = _raw(ready, b'{"v": 1, "id": "b1", "cmd": "expose", "args": {"n_frames": 3, "total_s": 1}}')
         msg = rep["error"]["message"]
         assert rep["error"]["code"] == "bad_args" and msg.startswith("expose: give exactly one of"), msg
+
+
+def test_a_setting_with_a_unit_written_in_says_how_to_write_it(tmp_path):
+    """``frame_timeout_s = "10s"`` gave "Input should be a valid number, unable to parse string as a
+    number": true, but not what to write instead."""
+    conf = tmp_path / "sssi.toml"
+    conf.write_text('camera = "fake"\nframe_timeout_s = "10s"\n[blur]\nmin_gap_motion_px = "1px"\n')
+    p = _sssi("serve", "--config", conf)
+    assert p.returncode == 2, p.stderr
+    assert "frame_timeout_s = 10" in p.stderr and "seconds" in p.stderr, p.stderr
+    assert "blur.min_gap_motion_px" in p.stderr and "pixels" in p.stderr, p.stderr
