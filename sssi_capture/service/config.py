@@ -175,6 +175,19 @@ class SettingsError(ValueError):
     pass
 
 
+_UNITS = {"_s": "seconds", "_px": "pixels", "_db": "dB", "_deg": "degrees", "_dps": "degrees per second",
+          "_hz": "hertz"}
+
+
+def _unit_hint(loc: str, given: Any) -> str:
+    """The unit is in the key's name, never in its value: ``frame_timeout_s = 10``, not ``"10s"``."""
+    key = loc.rsplit(".", 1)[-1]
+    unit = next((u for suffix, u in _UNITS.items() if key.endswith(suffix)), None)
+    if unit is None:
+        return ""
+    return f" (its unit, {unit}, is in its name: write a plain number, e.g. {key} = 10, not {given!r})"
+
+
 def load_settings(config_file: str | Path | None = None, **flags: Any) -> DaemonSettings:
     """Settings from ``config_file`` (TOML), ``SSSI_*`` variables and ``flags``; errors name the key."""
     global _FILE_VALUES
@@ -199,6 +212,8 @@ def load_settings(config_file: str | Path | None = None, **flags: Any) -> Daemon
         for err in e.errors():
             loc = ".".join(str(x) for x in err["loc"])
             msg = err["msg"].removeprefix("Value error, ")
+            if err["type"] in ("float_parsing", "int_parsing", "float_type", "int_type") and loc:
+                msg += _unit_hint(loc, err.get("input"))
             msgs.append(f"unknown setting {loc!r}" if err["type"] == "extra_forbidden" else
                         f"{loc}: {msg}" if loc else msg)
         raise SettingsError("; ".join(msgs)) from None
