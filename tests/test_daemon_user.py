@@ -256,3 +256,37 @@ def test_a_setting_with_a_unit_written_in_says_how_to_write_it(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "frame_timeout_s = 10" in p.stderr and "seconds" in p.stderr, p.stderr
     assert "blur.min_gap_motion_px" in p.stderr and "pixels" in p.stderr, p.stderr
+
+
+def test_a_config_without_a_camera_says_it_serves_the_simulated_one(tmp_path):
+    """A TOML that leaves out ``camera =`` started the simulated camera without a word: a night of
+    "exposures" of a made-up scene for whoever forgot the line."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    rt = tempfile.mkdtemp(prefix="sssi-t-", dir="/tmp")
+    conf = tmp_path / "sssi.toml"
+    conf.write_text(f'output_dir = "{tmp_path / "out"}"\nruntime_dir = "{rt}"\n')
+    proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--config", str(conf)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        ready = json.loads(proc.stdout.readline())
+        assert ready["camera"] == "fake"
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+    assert "no camera chosen" in err and "--camera" in err and "simulated" in err, err
+    # chosen on purpose, it is not warned about
+    conf.write_text(f'camera = "fake"\noutput_dir = "{tmp_path / "out"}"\nruntime_dir = "{rt}"\n')
+    proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--config", str(conf)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        json.loads(proc.stdout.readline())
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+    assert "no camera chosen" not in err
