@@ -569,6 +569,9 @@ def main(args) -> int:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
     _setup_logging(settings.log_level)
+    if "camera" not in settings.model_fields_set:  # the default is the simulator: never silently
+        log.warning("no camera chosen (--camera, camera = in the config, or SSSI_CAMERA): serving the simulated "
+                    "camera, whose results are synthetic; give --camera gphoto, aravis or v4l2 for a real one")
     try:  # an unknown camera kind or a missing optional package fails now, not at the first expose
         driver = make_driver(settings)
     except (CameraError, ImportError) as e:
