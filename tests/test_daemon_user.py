@@ -290,3 +290,29 @@ def test_a_config_without_a_camera_says_it_serves_the_simulated_one(tmp_path):
         proc.terminate()
         _, err = proc.communicate(timeout=30)
     assert "no camera chosen" not in err
+
+
+def test_a_kept_burst_keeps_its_timing_when_the_daemon_is_killed(tmp_path):
+    """SIGKILL (power cut, OOM killer) during a ``keep_raw`` exposure: the frames were on disk but
+    burst.json, written only at the end, was not, so ``sssi stack NAME.burst`` had to assume 30 fps
+    with no gaps: the frame times were lost and the blur fill could not run."""
+    import signal
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        mid = _expose(c, total_s=20.0, keep_raw=True, name="cut")
+        deadline = time.monotonic() + 20
+        frames = 0
+        while frames < 40 and time.monotonic() < deadline:
+            for ev, _ in c.events(timeout_s=0.2):
+                if ev.get("id") == mid and ev["type"] == "progress":
+                    frames = ev["data"]["frames"]
+        time.sleep(1.2)  # past a checkpoint of the burst's record
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    burst = tmp_path / "out" / "cut.burst"
+    meta = json.loads((burst / "burst.json").read_text())
+    assert len(meta["files"]) >= 40 and len(meta["t_start_s"]) == len(meta["files"])
+    assert all((burst / f).exists() for f in meta["files"])
+    p = _sssi("stack", burst, "-o", tmp_path / "again.tiff")
+    assert p.returncode == 0, p.stderr
+    assert "timing from burst.json" in p.stderr, p.stderr
