@@ -150,11 +150,14 @@ class _RawKeeper:
     are buffers (machine vision, the simulated camera) are written losslessly as 16-bit or 8-bit TIFF.
     """
 
+    CHECKPOINT_S = 1.0  # burst.json is rewritten at most this often while frames are kept
+
     def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None, overwrite: bool = False):
         self.folder = folder
         self.emit = emit
         self.failed: str | None = None
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
+        self._saved_at = time.monotonic()
         folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
         self.originals = callable(getattr(driver, "keep_originals", None))
         if self.originals:
@@ -201,6 +204,16 @@ class _RawKeeper:
         m["t_start_s"].append(fr.t_start_s)
         m["exposures_s"].append(fr.exposure_s)
         m["files"].append(name)
+        now = time.monotonic()
+        if now - self._saved_at >= self.CHECKPOINT_S:  # a killed daemon leaves the frames' timing too
+            self._saved_at = now
+            self._save()
+
+    def _save(self) -> None:
+        try:
+            write_json(self.folder / "burst.json", self.meta)
+        except OSError:
+            pass
 
     def close(self, driver: Driver | None = None) -> None:
         if self.originals and driver is not None:
@@ -209,10 +222,7 @@ class _RawKeeper:
             if left:
                 self.meta["left_on_camera"] = left
         if self.meta["files"]:
-            try:
-                write_json(self.folder / "burst.json", self.meta)
-            except OSError:
-                pass
+            self._save()
 
 
 class _Capture:
