@@ -316,3 +316,29 @@ def test_a_kept_burst_keeps_its_timing_when_the_daemon_is_killed(tmp_path):
     p = _sssi("stack", burst, "-o", tmp_path / "again.tiff")
     assert p.returncode == 0, p.stderr
     assert "timing from burst.json" in p.stderr, p.stderr
+
+
+def test_an_overwrite_that_fails_half_way_leaves_no_sidecar_of_the_old_result(tmp_path, monkeypatch):
+    """Overwriting a result on a disk that filled after the TIFF: the new TIFF was removed, and the
+    old sidecar and preview stayed, describing a TIFF that was no longer there (a sidecar means the
+    result is complete)."""
+    import errno
+
+    import numpy as np
+
+    from sssi_capture import output
+
+    img = np.full((16, 16), 0.25, np.float32)
+    side = {"partial": False, "integrated_exposure_s": 0.1, "frames_accepted": 2}
+    base = tmp_path / "r"
+    output.write_result(base, img, side)
+    assert (tmp_path / "r.json").exists()
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(output, "write_preview", full)
+    with pytest.raises(OSError):
+        output.write_result(base, img * 2, side)
+    assert not (tmp_path / "r.json").exists()  # no sidecar: not a complete result
+    assert not list(tmp_path.glob(".*part"))
