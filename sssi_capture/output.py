@@ -331,6 +331,9 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
     if fmt not in ("tiff", "fits"):
         raise OutputError(f"output format {fmt!r}: use 'tiff' or 'fits'")
     paths = {fmt: f"{base}{suffix or '.' + fmt}"}  # keyed by format: .tif is a "tiff", .fit a "fits"
+    # An earlier result of this name (overwrite) loses its sidecar first: the sidecar says "complete",
+    # and a write that fails half-way must not leave the old one describing files that were replaced.
+    Path(f"{base}.json").unlink(missing_ok=True)
     try:
         exposure = sidecar.get("integrated_exposure_s")
         if fmt == "tiff":
