@@ -346,7 +346,9 @@ class Exposure:
         self._t0 = time.monotonic()
         self.expected, self.interval_s = self._expected_frames()
         self.threads_left: list[str] = []
-        self._started_at = datetime.datetime.now(datetime.timezone.utc)
+        # A recording's frames were not taken now: without their own capture time the result has none
+        # (a PNG burst's FITS said DATE-OBS = when it was stacked).
+        self._started_at = datetime.datetime.now(datetime.timezone.utc) if driver.live else None
         self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
         self._first_frame_meta: dict[str, Any] = {}
 

@@ -401,3 +401,18 @@ def test_camera_files_to_fits_are_written_bottom_up_so_they_show_upright(burst, 
         assert h[0].header["DATE-OBS"] == "2026-12-12T20:30:05.120"  # 21:30:05.120 at +01:00, in UTC
         img = np.moveaxis(h[0].data, 0, -1)
     assert np.abs(img[::-1] - tifffile.imread(tmp_path / "t.tiff")).max() < 1e-6
+
+
+def test_frames_without_a_capture_time_give_a_result_without_one(burst, tmp_path):
+    """A burst of PNGs (no EXIF) was shot some time before it is stacked: the FITS has no DATE-OBS and
+    the TIFF no DateTimeOriginal, rather than the time of stacking (which a live camera's result does
+    carry: ``test_the_daemon_writes_fits_when_its_format_says_so``)."""
+    from astropy.io import fits
+
+    d, _ = burst
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur", "-q"]) == 0
+    with fits.open(tmp_path / "r.fits") as h:
+        assert "DATE-OBS" not in h[0].header and h[0].header["STACKCNT"] == N
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "t.tiff"), "--no-blur", "-q"]) == 0
+    tags = exiftool(tmp_path / "t.tiff")
+    assert "IFD0:Software" in tags and not any(k.endswith("DateTimeOriginal") for k in tags)

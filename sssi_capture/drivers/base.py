@@ -83,6 +83,7 @@ class Driver(Protocol):
 
     name: str
     stats: DriverStats
+    live: bool  # frames are taken now, so the exposure's start is when they were (False: a recording)
 
     @property
     def is_open(self) -> bool: ...
@@ -128,6 +129,7 @@ class DriverBase:
     """
 
     name = "driver"
+    live = True  # a camera: its frames are taken during the exposure
     wait_slice_s = 0.2  # the longest a driver waits for its camera without looking at interrupt()
 
     def __init__(self) -> None:

@@ -102,6 +102,7 @@ class ReplayCamera(DriverBase):
     """
 
     name = "replay"
+    live = False  # its frames were taken before: their capture time is their files', or unknown
 
     def __init__(self, path: str, fps: float | None = None, exposure_s: float | None = None, step: int = 1,
                  encoding: Encoding | str | None = None, realtime: bool = False, start: int = 0,
