@@ -536,7 +536,7 @@ class Exposure:
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
             base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
             entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                          camera=self._camera_meta or {}, start=self._started_at,
+                                          camera=self._camera(), start=self._started_at,
                                           suffix=self.cfg.output_suffix)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
@@ -546,6 +546,11 @@ class Exposure:
         self.emit("stack_restarted", {"reason": "slew", "seq": seq, **entry,
                                       "message": f"the field changed completely at frame {seq} (a slew): stack "
                                                  f"{n} ({seg.accepted} frames) written, a new stack started"})
+
+    def _camera(self) -> dict[str, Any]:
+        """The result's camera metadata: the first frame's own (EXIF, FITS), over what the driver
+        knows of its camera (a machine-vision camera's frames carry no make or model)."""
+        return {**self.driver.identity(), **(self._camera_meta or {})}
 
     def _expected_frames(self) -> tuple[int | None, float | None]:
         """Frames expected and the frame period, for the progress ETA (the camera's period if it says)."""
@@ -612,7 +617,7 @@ class Exposure:
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                 camera=self._camera_meta or {}, start=self._started_at,
+                                 camera=self._camera(), start=self._started_at,
                                  suffix=self.cfg.output_suffix,
                                  row_order=self._first_frame_meta.get("fits_row_order"))
         except OSError as e:

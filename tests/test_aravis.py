@@ -83,6 +83,13 @@ def test_fake_burst_stacked_end_to_end(aravis, tmp_path):
         m = np.array(f["matrix"])
         assert m[0, 2] + m[1, 2] == pytest.approx(-f["seq"], abs=0.1), f
     assert side["frames"][5]["t_start_s"] == pytest.approx(5 / 50, rel=0.05)
+    # The frames carry no make or model: the result takes the camera's own (GenICam DeviceVendorName,
+    # DeviceModelName), as other tools read them.
+    import tifffile
+
+    with tifffile.TiffFile(out.paths["tiff"]) as t:
+        tags = t.pages[0].tags
+        assert tags["Make"].value == "Aravis" and tags["Model"].value == "Fake"
 
 
 @pytest.fixture(scope="module")

@@ -370,6 +370,8 @@ def test_the_daemon_writes_fits_when_its_format_says_so(tmp_path):
             res["summary"]["integrated_exposure_s"], rel=1e-5)
         assert h[0].header["DATE-OBS"].startswith(str(datetime.datetime.now(datetime.timezone.utc).year))
         assert len(h["FRAMES"].data) == 3
+        # the simulated camera says what it is, so that no result passes for a real camera's
+        assert h[0].header["INSTRUME"] == "sssi-capture simulated camera"
 
 
 def test_the_preview_keeps_the_cameras_orientation(burst, tmp_path):

@@ -109,6 +109,10 @@ def test_burst_through_the_pipeline(node, tmp_path):
         with V4L2Camera(str(node), width=160, height=120) as cam:
             out = run_exposure(cam, ExposureRequest(n_frames=8, name="uvc", blur_fill="off"), tmp_path)
     assert out.summary["frames_accepted"] == 8
+    import tifffile
+
+    with tifffile.TiffFile(out.paths["tiff"]) as t:  # the device's own name (VIDIOC_QUERYCAP's card)
+        assert t.pages[0].tags["Model"].value == "sssi fake V4L2 camera"
 
 
 def test_missing_node_names_the_fix(tmp_path):

@@ -129,6 +129,11 @@ class AravisCamera(DriverBase):
         super().close()
 
     # ------------------------------------------------------------------ settings
+    def identity(self) -> dict[str, str]:
+        if self.cam is None:
+            return {}
+        return {k: v for k, v in (("make", self.cam.get_vendor_name()), ("model", self.cam.get_model_name())) if v}
+
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
         c = self.cam

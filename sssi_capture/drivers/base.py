@@ -98,6 +98,8 @@ class Driver(Protocol):
 
     def settings(self) -> dict[str, SettingInfo]: ...
 
+    def identity(self) -> dict[str, str]: ...
+
     def configure(self, **values: Any) -> None: ...
 
     def frames(self, n_frames: int | None = None, total_s: float | None = None,
@@ -159,6 +161,11 @@ class DriverBase:
             raise CameraError(f"{self.name} camera is not open; use `with driver:` or call open() first")
 
     def settings(self) -> dict[str, SettingInfo]:
+        return {}
+
+    def identity(self) -> dict[str, str]:
+        """The camera's ``make`` and ``model`` as the driver knows them, for the result's EXIF and FITS
+        INSTRUME where the frames carry none of their own (a machine-vision camera's)."""
         return {}
 
     #: What the camera's own setting names are called ("gphoto2 widget", "GenICam feature"); None: no own names.

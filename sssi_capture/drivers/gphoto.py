@@ -303,6 +303,9 @@ class GPhotoCamera(DriverBase):
         except gp.GPhoto2Error:
             return []
 
+    def identity(self) -> dict[str, str]:
+        return {"model": self.model} if self.model and self.model != "?" else {}
+
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
         out: dict[str, SettingInfo] = {}

@@ -94,6 +94,7 @@ class V4L2Camera(DriverBase):
         self.fd: int | None = None
         self.fmt: raw.v4l2_format | None = None
         self.controls: dict[int, raw.v4l2_query_ext_ctrl] = {}
+        self.card = ""  # the device's own name (VIDIOC_QUERYCAP), once open
         self._maps: list = []  # the burst's mmapped buffers, by index
 
     # ------------------------------------------------------------------ open/close
@@ -162,6 +163,9 @@ class V4L2Camera(DriverBase):
             raise UnsupportedSetting(f"{self.path} gave {got!r} instead of {pixel_format!r}")
 
     # ------------------------------------------------------------------ settings
+    def identity(self) -> dict[str, str]:
+        return {"model": self.card} if self.card else {}
+
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
         pix = self.fmt.fmt.pix

@@ -88,6 +88,9 @@ class SyntheticCamera(DriverBase):
             time.sleep(self.faults.close_s)
         super().close()
 
+    def identity(self) -> dict[str, str]:
+        return {"make": "sssi-capture", "model": "simulated camera"}  # so that no result passes for a real one's
+
     def settings(self) -> dict[str, SettingInfo]:
         s = self.sim
         fmt = ("rgb" if s.color else "mono") + str(s.bit_depth)
