@@ -126,12 +126,15 @@ def test_expose_live_on_the_command_line_ends_complete_on_ctrl_c_or_sssi_stop(tm
             else:
                 stop = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "stop", *ends], capture_output=True,
                                       text=True, timeout=30)
-                assert stop.returncode == 0 and json.loads(stop.stdout)["ending"] is True
+                assert stop.returncode == 0 and stop.stdout.startswith(f"ending exposure {name}:"), stop.stdout
             out, err = p.communicate(timeout=60)
             assert p.returncode == 0, err
             assert out.strip().splitlines()[-1].endswith(f"{name}.tiff")
             res, _ = c.result(name)
             assert res["stop_reason"] == "complete" and not res["partial"] and res["summary"]["frames_accepted"] >= 5
+        idle = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "stop", "--json", *ends], capture_output=True,
+                              text=True, timeout=30)
+        assert idle.returncode == 0 and json.loads(idle.stdout) == {"ending": False, "state": "idle"}
         bad = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--live", "--frames", "3", *ends],
                              capture_output=True, text=True, timeout=30)
         assert bad.returncode == 2 and "--live runs until stopped" in bad.stderr

@@ -260,7 +260,7 @@ def add_client_parsers(sub, func) -> None:
                                     "stopped early is marked partial: fewer frames than asked)"),
                            ("shutdown", "stop the daemon (a running exposure is saved as a partial result)")):
         q = sub.add_parser(verb, help=helptext)
-        common(q)
+        common(q, json_flag=True)
         q.set_defaults(client_cmd=verb)
     q = sub.add_parser("cameras", help="the cameras the drivers find (model, port or device id, driver)")
     q.add_argument("--local", action="store_true",
@@ -293,7 +293,8 @@ def cli_main(a) -> int:
                 st = c.call("status")
                 print(json.dumps(st, indent=2) if a.json else _status_text(st))
             elif a.client_cmd in ("abort", "shutdown", "stop"):
-                print(json.dumps(c.call(a.client_cmd)))
+                res = c.call(a.client_cmd)
+                print(json.dumps(res) if a.json else _control_text(a.client_cmd, res))
             elif a.client_cmd == "cameras":
                 return _cameras(c, a)
             elif a.client_cmd == "config":
@@ -304,6 +305,17 @@ def cli_main(a) -> int:
         print(f"sssi {a.client_cmd}: error: {e.message} ({e.code})", file=sys.stderr)
         return 2 if e.code in USAGE_ERRORS else 1
     return 0
+
+
+def _control_text(cmd: str, res: dict[str, Any]) -> str:
+    """What ``abort``, ``stop`` and ``shutdown`` did, in words (``--json``: the reply as it came)."""
+    if cmd == "shutdown":
+        return "the daemon is shutting down; a running exposure is aborted and what it stacked is written (partial)"
+    if not res.get("aborting", res.get("ending")):
+        return f"nothing to {cmd}: the daemon is {res.get('state', 'idle')}"
+    if cmd == "abort":
+        return f"aborting exposure {res.get('name')}: what it stacked is written, marked partial"
+    return f"ending exposure {res.get('name')}: its capture ends now, and what it stacked is the result"
 
 
 def _status_text(st: dict[str, Any]) -> str:
