@@ -8,6 +8,7 @@ import logging
 import os
 import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
@@ -44,12 +45,46 @@ def atomic_write_path(path: Path, write: Callable[[Path], None]) -> None:
         finally:
             os.close(fd)
         os.replace(tmp, path)
+        _fsync_dir(path.parent)  # the rename itself survives a power cut only once its folder is synced
     except BaseException:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
         raise
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:  # a platform or file system without directory handles: the rename stands as it is
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+#: A temporary file of an atomic write older than this was left by a process killed while writing.
+STALE_PART_S = 3600.0
+
+
+def sweep_stale_parts(folder: Path, older_than_s: float = STALE_PART_S) -> list[Path]:
+    """Remove the temporary files (``.NAME.*.part``) that atomic writes killed mid-write (SIGKILL,
+    power) left in ``folder``, if older than ``older_than_s``: a 24 MP result's is 288 MB, and
+    nothing else ever removes it. A recent one may be another process's write in progress, and
+    is left. Returns the files removed."""
+    now, gone = time.time(), []
+    for p in Path(folder).glob(".*.part"):
+        try:
+            if p.is_file() and now - p.stat().st_mtime > older_than_s:
+                p.unlink()
+                gone.append(p)
+        except OSError:  # gone meanwhile, or not ours to remove: left as it is
+            continue
+    return gone
 
 
 def atomic_write_with(path: Path, write: Callable[[BinaryIO], None]) -> None:

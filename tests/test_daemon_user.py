@@ -342,3 +342,22 @@ def test_an_overwrite_that_fails_half_way_leaves_no_sidecar_of_the_old_result(tm
         output.write_result(base, img * 2, side)
     assert not (tmp_path / "r.json").exists()  # no sidecar: not a complete result
     assert not list(tmp_path.glob(".*part"))
+
+
+def test_a_write_killed_mid_way_leaves_no_temporary_file_past_the_next_start(tmp_path):
+    """A daemon killed while writing a result (SIGKILL, power) leaves the write's hidden ``.NAME.*.part``
+    (288 MB at 24 MP) that nothing removed: the next daemon removes those over an hour old, and says
+    so; a recent one may be another writer's and stays."""
+    import os
+
+    out = tmp_path / "out"
+    out.mkdir()
+    old, recent = out / ".night.tiff.k3j2.part", out / ".now.tiff.x9q1.part"
+    old.write_bytes(b"\0" * 1024)
+    recent.write_bytes(b"\0" * 1024)
+    hours_ago = time.time() - 2 * 3600
+    os.utime(old, (hours_ago, hours_ago))
+    with running_daemon(tmp_path) as (proc, ready, c):
+        assert c.call("status")["state"] == "idle"
+    assert not old.exists() and recent.exists()
+    assert any("killed mid-way" in ln and ".night.tiff.k3j2.part" in ln for ln in proc.log), proc.log

@@ -179,3 +179,20 @@ def test_past_4_gb_it_is_bigtiff(tmp_path, monkeypatch):
     tags = exiftool(paths["tiff"], "-n")  # exiftool 12.57 names a BigTIFF's Exif IFD "ExifOffset"
     assert tags["File:FileType"] == "BTF" and tags["ExifOffset:ExposureTime"] == pytest.approx(0.08)
     assert "8 frames stacked" in tags["XMP-dc:Description"]
+
+
+def test_an_atomic_write_syncs_the_file_and_then_its_folder(tmp_path, monkeypatch):
+    """The rename of an atomic write lasts through a power cut only once the folder holding it is
+    synced too (after the file's own data)."""
+    import stat
+
+    synced = []
+    real = os.fsync
+
+    def fsync(fd):
+        synced.append("folder" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file")
+        real(fd)
+
+    monkeypatch.setattr(output.os, "fsync", fsync)
+    output.atomic_write_bytes(tmp_path / "r.json", b"{}")
+    assert synced == ["file", "folder"] and (tmp_path / "r.json").read_bytes() == b"{}"

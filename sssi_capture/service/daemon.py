@@ -171,6 +171,7 @@ class Daemon:
         except Exception as e:
             self.last_error = {"code": "camera_unavailable", "message": str(e)}
             log.warning("camera not available at start", extra={"fields": {"error": str(e)}})
+        self._sweep_output()
         if self.s.pid_file:
             Path(self.s.pid_file).write_text(f"{os.getpid()}\n")
         ready = {"event": "ready", "pid": os.getpid(), "command": self.s.bind, "events": self.s.events,
@@ -225,6 +226,17 @@ class Daemon:
         finally:
             self._close()
         return 0
+
+    def _sweep_output(self) -> None:
+        """What a daemon killed while writing left in the output folder (``output.sweep_stale_parts``)."""
+        from ..output import STALE_PART_S, sweep_stale_parts
+
+        if not self.s.output_dir.is_dir():
+            return
+        gone = sweep_stale_parts(self.s.output_dir)
+        if gone:
+            log.warning("removed the temporary files of writes killed mid-way", extra={"fields": {
+                "files": [p.name for p in gone], "older_than_s": STALE_PART_S, "folder": str(self.s.output_dir)}})
 
     def _on_signal(self, signum, frame) -> None:  # only sets a flag: the loop does the work
         self._signalled = True
