@@ -6,7 +6,6 @@ The simulated camera (synthetic bursts with truth and injectable faults) is in
 from __future__ import annotations
 
 import json
-import re
 import time
 from contextlib import closing
 from pathlib import Path
@@ -18,6 +17,8 @@ import numpy as np
 from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
+from .cardfolder import (capture_clock, capture_order, check_like_first, check_one_camera, colour_warnings,
+                         frames_of, list_burst_files, no_frames_hint)
 
 
 def _between_known(times: list[float | None]) -> list[float]:
@@ -34,47 +35,6 @@ def _between_known(times: list[float | None]) -> list[float]:
     return out.tolist()
 
 
-# A file this far from its neighbours in capture time is not of the burst: more than 2 minutes and
-# 100 frame periods (an astro session's pauses of tens of minutes between 30 s frames pass).
-MAX_GAP_S, MAX_GAP_PERIODS = 120.0, 100.0
-
-
-def _duration(s: float) -> str:
-    return f"{s / 3600:.1f} h" if s >= 5400 else f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
-
-
-def _natural_key(p: Path) -> list:
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
-
-
-def list_burst_files(folder: Path) -> list[Path]:
-    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
-                   and not p.name.startswith(("truth", "."))), key=_natural_key)
-
-
-def _is_result(f: Path) -> bool:
-    """An sssi result or its preview: a sidecar ``STEM.json`` of ours beside it."""
-    side = f.with_suffix(".json")
-    if not side.is_file():
-        return False
-    try:
-        meta = json.loads(side.read_text())
-    except (ValueError, OSError, UnicodeDecodeError):
-        return False
-    return isinstance(meta, dict) and "stack_config" in meta and "frames" in meta
-
-
-def raw_twins(files: list[Path]) -> tuple[list[Path], list[Path]]:
-    """A RAW+JPEG card folder: the files to stack (a shot's RAW where it has one, so each shot is one
-    frame) and the other copies of those shots (same name but for the suffix, any case)."""
-    raws = {p.stem.lower() for p in files if p.suffix.lower() in RAW_SUFFIXES}
-    twins = [p for p in files if p.suffix.lower() not in RAW_SUFFIXES and p.stem.lower() in raws]
-    if not twins:
-        return files, []
-    dropped = set(twins)
-    return [p for p in files if p not in dropped], twins
-
-
 class ReplayCamera(DriverBase):
     """Replays a folder of images or a video file as a burst, in order.
 
@@ -84,6 +44,8 @@ class ReplayCamera(DriverBase):
     video container's rate, else 30 fps with no gaps. :attr:`timing` says which gave what;
     :attr:`warnings` what was odd (a file whose metadata is damaged, names that disagree with
     capture times, whole-second times). Frames with metadata times are taken in capture order.
+    What a card folder's files may be (RAW+JPEG twins, earlier results, a DCIM folder, a file from
+    another burst, a turned camera, mixed sample types) is decided in ``cardfolder.py``.
 
     Parameters
     ----------
@@ -135,25 +97,8 @@ class ReplayCamera(DriverBase):
         if p.is_dir():
             self.files = list_burst_files(p)
             if not self.files:
-                # A card's DCIM folder holds its frames one level down (100CANON, 101NIKON...): name them.
-                subs = [(q, len(list_burst_files(q))) for q in sorted(p.iterdir(), key=_natural_key)
-                        if q.is_dir() and not q.name.startswith(".")]
-                subs = [(q, n) for q, n in subs if n]
-                if len(subs) == 1:
-                    hint = f"; its subfolder {subs[0][0].name} holds {subs[0][1]} frames: give that folder ({subs[0][0]})"
-                elif subs:
-                    hint = ("; its subfolders " + ", ".join(f"{q.name} ({n} frames)" for q, n in subs[:4])
-                            + f" hold frames: give one of them (e.g. {subs[0][0]})")
-                else:
-                    kinds: dict[str, int] = {}
-                    for q in p.iterdir():
-                        if q.is_file() and not q.name.startswith(".") and q.suffix \
-                                and q.suffix.lower() not in IMAGE_SUFFIXES:  # (truth images are skipped by name)
-                            kinds[q.suffix.lower()] = kinds.get(q.suffix.lower(), 0) + 1
-                    top = max(kinds.items(), key=lambda kv: kv[1], default=None)
-                    hint = (f"; it has {top[1]} {top[0]} file{'s' if top[1] > 1 else ''}, which sssi does not read: "
-                            "convert them to JPEG, 16-bit TIFF or PNG first" if top else "")
-                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))}){hint}")
+                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))})"
+                                  f"{no_frames_hint(p)}")
             if (p / "burst.json").exists():
                 try:
                     self.meta = json.loads((p / "burst.json").read_text())
@@ -163,20 +108,7 @@ class ReplayCamera(DriverBase):
             if isinstance(listed, list) and listed and all((p / str(f)).is_file() for f in listed):
                 self.files = [p / str(f) for f in listed]  # a kept burst: its own order
             else:
-                results = [f for f in self.files if _is_result(f)]
-                if results:  # `-o` into the input folder, then run again
-                    self.files = [f for f in self.files if f not in results]
-                    self.warnings.append(f"{', '.join(f.name for f in results[:4])}{' ...' if len(results) > 4 else ''} "
-                                         f"{'is an earlier result' if len(results) == 1 else 'are earlier results'} "
-                                         "of sssi (with its sidecar .json beside it), not frames: skipped")
-                    if not self.files:
-                        raise CameraError(f"input folder {p} holds only earlier sssi results, no frames")
-                self.files, twins = raw_twins(self.files)
-                if twins:
-                    more = f" and {len(twins) - 1} more" if len(twins) > 1 else ""
-                    self.warnings.append(f"{twins[0].name}{more} are the camera's copies of RAW files beside them "
-                                         f"(RAW+JPEG): each shot is stacked once, from its RAW file; to stack the "
-                                         f"JPEGs instead, move the RAW files out of the folder")
+                self.files = frames_of(p, self.files, self.warnings)  # a card folder's
             self._file_timing()
         elif p.suffix.lower() in VIDEO_SUFFIXES:
             cap = cv2.VideoCapture(str(p))
@@ -203,35 +135,19 @@ class ReplayCamera(DriverBase):
                 warn.append(f"{m.error}; timing from the other files (the frame is rejected if it cannot be read)")
             elif m.error:
                 warn.append(f"{m.error}; its timing falls back to the frame rate")
-        odd_icc = next(((f, m) for f, m in zip(self.files, self.file_meta)
-                        if m.icc_not_srgb and f.suffix.lower() not in RAW_SUFFIXES), None)
-        if odd_icc:
-            f, m = odd_icc
-            warn.append(f"{f.name} is in the colour space '{m.icc_profile or 'unnamed ICC profile'}' ({m.icc_not_srgb}): "
-                        "files are decoded as sRGB and the result is labelled linear sRGB, so its colours are off; "
-                        "set the camera's colour space to sRGB, or convert the files to sRGB before stacking")
-        encoded = next(((f, m) for f, m in zip(self.files, self.file_meta) if m.icc_linear is False
-                        and m.bits_per_sample == 16 and f.suffix.lower() in (".tif", ".tiff", ".png")), None)
-        if encoded and self.encoding is None:
-            f, m = encoded
-            warn.append(f"{f.name} is 16-bit with the ICC profile '{m.icc_profile or 'unnamed'}', whose tone curve is not "
-                        "linear, but 16-bit files are taken as linear: give --encoding srgb if they are sRGB-encoded "
-                        "(a raw converter's export), or export them linear")
-        self._check_one_camera()
+        warn.extend(colour_warnings(self.files, self.file_meta, self.encoding))
+        check_one_camera(self.files, self.file_meta)
         # A file that cannot be opened at all is a damaged frame, rejected when read: its timing is
         # the other files' (its place between them), so it costs the burst no more than that frame.
         ok = [m for m in self.file_meta if not m.unreadable]
         have = [m for m in ok if m.time_s is not None]
-        # One clock: in UTC when every file gives its offset, else local times as written (a file whose
-        # editor dropped the offset would sit an hour from the rest).
-        utc = bool(have) and all(m.offset_original for m in have)
-        clock = [m.time_utc_s if utc else m.time_s for m in self.file_meta]
+        clock = capture_clock(self.file_meta)
         sub = [m for m in have if m.subsec]
         times_src = "flags" if self._fps else "burst.json" if any(
             k in self.meta for k in ("t_start_s", "fps", "interval_s")) else None
         if times_src is None and sub and len(sub) == len(ok):
             times_src = "metadata"
-            times = self._capture_order(_between_known(clock))
+            self.files, self.file_meta, times = capture_order(self.files, self.file_meta, _between_known(clock), warn)
             tie = next((k for k in range(1, len(times)) if times[k] == times[k - 1]), None)
             if tie is not None:  # a clock that does not tell the frames apart cannot time them
                 times_src = "default"
@@ -244,7 +160,8 @@ class ReplayCamera(DriverBase):
         elif times_src != "burst.json" and have and len(have) == len(ok):
             # Whole seconds are too coarse to time a burst but still say which file came first (names
             # roll over at IMG_9999).
-            self._capture_order(_between_known(clock), far_ok=times_src == "flags")
+            self.files, self.file_meta, _ = capture_order(self.files, self.file_meta, _between_known(clock), warn,
+                                                          far_ok=times_src == "flags")
         if times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
@@ -284,61 +201,6 @@ class ReplayCamera(DriverBase):
         self.timing = {"times": times_src, "exposure": exp_src, "fps": round(self.fps, 6)}
         if times_src == "default":
             self.timing["note"] = "timing unknown: 30 fps assumed, exposure = frame period (no gaps)"
-
-    def _capture_order(self, times: list[float], far_ok: bool = False) -> list[float]:
-        """Put the files in capture order (stable: name order on ties), saying so when the names
-        disagree; refuse a file shot far from the rest (another subject on the card) unless
-        ``far_ok`` (--fps: the user's word that the files are one burst). The times, reordered."""
-        order = sorted(range(len(self.files)), key=lambda i: times[i])
-        if order != list(range(len(self.files))):
-            first_bad = next(k for k, i in enumerate(order) if i != k)
-            a, b = self.files[order[first_bad]].name, self.files[first_bad].name
-            self.warnings.append(f"file names disagree with capture times ({a} was taken before {b}); "
-                                 "frames are stacked in capture order")
-            self.files = [self.files[i] for i in order]
-            self.file_meta = [self.file_meta[i] for i in order]
-            times = [times[i] for i in order]
-        gaps = np.diff(np.asarray(times, np.float64))
-        if gaps.size and not far_ok:
-            k = int(np.argmax(gaps))
-            limit = max(MAX_GAP_S, MAX_GAP_PERIODS * float(np.median(gaps)))
-            if gaps[k] > limit:
-                later = len(times) - 1 - k <= k + 1  # name the smaller side of the gap
-                odd, near = (self.files[k + 1], self.files[k]) if later else (self.files[k], self.files[k + 1])
-                rest = len(times) - 1 - k if later else k + 1
-                others = f" (and the {rest - 1} files {'after' if later else 'before'} it)" if rest > 1 else ""
-                raise CameraError(
-                    f"{odd.name} was taken {_duration(gaps[k])} {'after' if later else 'before'} {near.name}, but the "
-                    f"burst's frames are {float(np.median(gaps)):.3g} s apart: it is not part of this burst; move "
-                    f"{odd.name}{others} out of the folder, or give --fps to stack every file as one burst")
-        return times
-
-    def _check_one_camera(self) -> None:
-        """One camera, one size, one way up: else one error naming the first file that differs."""
-        turned = [(f, m.orientation) for f, m in zip(self.files, self.file_meta) if m.orientation]
-        odd = next(((f, o) for f, o in turned if o != turned[0][1]), None)
-        if odd:  # the camera turned mid-burst: its frames see the scene a quarter (or half) turn round
-            (rf, ro), (f, o) = turned[0], odd
-            raise CameraError(f"{f.name} has EXIF Orientation {o} but {rf.name} Orientation {ro}: the camera was "
-                              "turned during the burst, and frames held another way up cannot be registered to "
-                              f"each other; stack each orientation on its own (move {f.name} and the other files "
-                              f"with Orientation {o} to another folder)")
-        ref = None
-        for f, m in zip(self.files, self.file_meta):
-            if m.camera is None and m.width_px is None:
-                continue
-            if ref is None:
-                ref = (f, m)
-                continue
-            rf, rm = ref
-            if m.camera and rm.camera and m.camera != rm.camera:
-                raise CameraError(f"{f.name} was taken with {m.camera} but {rf.name} with {rm.camera}: a burst "
-                                  f"must come from one camera; move {f.name} out of the folder")
-            same_kind = (f.suffix.lower() in RAW_SUFFIXES) == (rf.suffix.lower() in RAW_SUFFIXES)
-            if same_kind and m.width_px and rm.width_px and (m.width_px, m.height_px) != (rm.width_px, rm.height_px):
-                raise CameraError(f"{f.name} is {m.width_px}x{m.height_px} but {rf.name} is {rm.width_px}x"
-                                  f"{rm.height_px}: all frames of a burst must have the same size; move {f.name} "
-                                  "out of the folder")
 
     def source_info(self) -> dict[str, Any]:
         """For the sidecar: where the timing came from, what was odd, how RAW was decoded."""
@@ -419,7 +281,7 @@ class ReplayCamera(DriverBase):
     def _raw_frames(self, burst: Burst) -> Iterator[Frame]:
         t_first = self._timing(self.start)[0]
         t0 = time.monotonic()
-        shape = None
+        first = None  # the first decoded frame's name, shape and sample type
         with closing(self._video_frames() if self.path.is_file() else self._file_frames()) as src:
             for i, dec in src:
                 t, exp = self._timing(i)
@@ -428,24 +290,11 @@ class ReplayCamera(DriverBase):
                 if isinstance(dec, DecodeError):
                     yield Frame.damaged(i, t, exp, str(dec), source_index=i, file=self.files[i].name)
                     continue
-                if shape is None:
-                    shape, first = dec.pixels.shape, (self.files[i].name if self.files else f"frame {i}", dec.pixels.dtype)
-                elif (dec.pixels.dtype.kind == "f") != (first[1].kind == "f"):
-                    what = self.files[i].name if self.files else f"frame {i}"
-                    raise CameraError(f"{what} has {dec.pixels.dtype} samples but {first[0]} {first[1]}: float and "
-                                      "integer frames cannot be stacked as one burst; move "
-                                      f"{what if dec.pixels.dtype.kind == 'f' else first[0]} out of the folder")
-                elif dec.pixels.shape[:2] == shape[:2] and dec.pixels.shape != shape:
-                    what = self.files[i].name if self.files else f"frame {i}"
-
-                    def kind(sh):
-                        return "greyscale" if len(sh) == 2 else "colour (RGB)"
-                    raise CameraError(f"{what} is {kind(dec.pixels.shape)} but {first[0]} is {kind(shape)}: a burst's "
-                                      f"frames must all be colour or all greyscale; move {what} out of the folder")
-                elif dec.pixels.shape != shape:
-                    what = self.files[i].name if self.files else f"frame {i}"
-                    raise CameraError(f"{what} is {dec.pixels.shape[1]}x{dec.pixels.shape[0]} but the burst is "
-                                      f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
+                what = self.files[i].name if self.files else f"frame {i}"
+                if first is None:
+                    first = (what, dec.pixels.shape, dec.pixels.dtype)
+                else:
+                    check_like_first(what, dec.pixels, first)
                 if self.realtime and not self._sleep(t0 + (t - t_first) + exp - time.monotonic()):
                     return  # interrupted while pacing
                 fmt, enc = dec.pixel_format, self.encoding or dec.encoding

@@ -1,0 +1,222 @@
+"""The rules of a folder of frames straight off a camera's card, for the replay camera (``fake.py``).
+
+Which files are the burst's frames (hidden files and sidecars left out, earlier sssi results
+skipped, a RAW+JPEG pair stacked once, from its RAW), what a folder without frames holds instead (a
+card's DCIM subfolders, files of a kind we do not read), the files' capture order and a file that
+is not of the burst (shot far from the rest), one camera, one size and one way up, colour spaces
+the files would be decoded wrongly in, and frames whose samples cannot be stacked with the first's.
+Each rule either says what it did (a warning) or is one error naming the odd file and the fix.
+"""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES
+from ..frames import Encoding
+from .base import CameraError
+
+# A file this far from its neighbours in capture time is not of the burst: more than 2 minutes and
+# 100 frame periods (an astro session's pauses of tens of minutes between 30 s frames pass).
+MAX_GAP_S, MAX_GAP_PERIODS = 120.0, 100.0
+
+
+def natural_key(p: Path) -> list:
+    """Sort key for file names with their numbers compared as numbers (IMG_2 before IMG_10)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
+
+
+def list_burst_files(folder: Path) -> list[Path]:
+    """The image files of ``folder`` in natural name order, hidden files and truth images left out."""
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+                   and not p.name.startswith(("truth", "."))), key=natural_key)
+
+
+def no_frames_hint(folder: Path) -> str:
+    """For the error of a folder without frames: what it holds instead ("" when nothing useful)."""
+    # A card's DCIM folder holds its frames one level down (100CANON, 101NIKON...): name them.
+    subs = [(q, len(list_burst_files(q))) for q in sorted(folder.iterdir(), key=natural_key)
+            if q.is_dir() and not q.name.startswith(".")]
+    subs = [(q, n) for q, n in subs if n]
+    if len(subs) == 1:
+        return f"; its subfolder {subs[0][0].name} holds {subs[0][1]} frames: give that folder ({subs[0][0]})"
+    if subs:
+        return ("; its subfolders " + ", ".join(f"{q.name} ({n} frames)" for q, n in subs[:4])
+                + f" hold frames: give one of them (e.g. {subs[0][0]})")
+    kinds: dict[str, int] = {}
+    for q in folder.iterdir():
+        if q.is_file() and not q.name.startswith(".") and q.suffix \
+                and q.suffix.lower() not in IMAGE_SUFFIXES:  # (truth images are skipped by name)
+            kinds[q.suffix.lower()] = kinds.get(q.suffix.lower(), 0) + 1
+    top = max(kinds.items(), key=lambda kv: kv[1], default=None)
+    return (f"; it has {top[1]} {top[0]} file{'s' if top[1] > 1 else ''}, which sssi does not read: "
+            "convert them to JPEG, 16-bit TIFF or PNG first" if top else "")
+
+
+def is_result(f: Path) -> bool:
+    """An sssi result or its preview: a sidecar ``STEM.json`` of ours beside it."""
+    side = f.with_suffix(".json")
+    if not side.is_file():
+        return False
+    try:
+        meta = json.loads(side.read_text())
+    except (ValueError, OSError, UnicodeDecodeError):
+        return False
+    return isinstance(meta, dict) and "stack_config" in meta and "frames" in meta
+
+
+def raw_twins(files: list[Path]) -> tuple[list[Path], list[Path]]:
+    """A RAW+JPEG card folder: the files to stack (a shot's RAW where it has one, so each shot is one
+    frame) and the other copies of those shots (same name but for the suffix, any case)."""
+    raws = {p.stem.lower() for p in files if p.suffix.lower() in RAW_SUFFIXES}
+    twins = [p for p in files if p.suffix.lower() not in RAW_SUFFIXES and p.stem.lower() in raws]
+    if not twins:
+        return files, []
+    dropped = set(twins)
+    return [p for p in files if p not in dropped], twins
+
+
+def frames_of(folder: Path, files: list[Path], warnings: list[str]) -> list[Path]:
+    """The files of a card folder that are frames: earlier sssi results skipped, and of each
+    RAW+JPEG pair the RAW only; what was skipped is said in ``warnings``.
+
+    Raises
+    ------
+    CameraError
+        When the folder holds only earlier results.
+    """
+    results = [f for f in files if is_result(f)]
+    if results:  # `-o` into the input folder, then run again
+        files = [f for f in files if f not in results]
+        warnings.append(f"{', '.join(f.name for f in results[:4])}{' ...' if len(results) > 4 else ''} "
+                        f"{'is an earlier result' if len(results) == 1 else 'are earlier results'} "
+                        "of sssi (with its sidecar .json beside it), not frames: skipped")
+        if not files:
+            raise CameraError(f"input folder {folder} holds only earlier sssi results, no frames")
+    files, twins = raw_twins(files)
+    if twins:
+        more = f" and {len(twins) - 1} more" if len(twins) > 1 else ""
+        warnings.append(f"{twins[0].name}{more} are the camera's copies of RAW files beside them "
+                        f"(RAW+JPEG): each shot is stacked once, from its RAW file; to stack the "
+                        f"JPEGs instead, move the RAW files out of the folder")
+    return files
+
+
+def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | None) -> list[str]:
+    """What the files' colour spaces make of the result: a profile other than sRGB (decoded as sRGB
+    all the same), a 16-bit file whose profile is not linear (taken as linear unless ``encoding``)."""
+    out = []
+    odd_icc = next(((f, m) for f, m in zip(files, metas)
+                    if m.icc_not_srgb and f.suffix.lower() not in RAW_SUFFIXES), None)
+    if odd_icc:
+        f, m = odd_icc
+        out.append(f"{f.name} is in the colour space '{m.icc_profile or 'unnamed ICC profile'}' ({m.icc_not_srgb}): "
+                   "files are decoded as sRGB and the result is labelled linear sRGB, so its colours are off; "
+                   "set the camera's colour space to sRGB, or convert the files to sRGB before stacking")
+    encoded = next(((f, m) for f, m in zip(files, metas) if m.icc_linear is False
+                    and m.bits_per_sample == 16 and f.suffix.lower() in (".tif", ".tiff", ".png")), None)
+    if encoded and encoding is None:
+        f, m = encoded
+        out.append(f"{f.name} is 16-bit with the ICC profile '{m.icc_profile or 'unnamed'}', whose tone curve is not "
+                   "linear, but 16-bit files are taken as linear: give --encoding srgb if they are sRGB-encoded "
+                   "(a raw converter's export), or export them linear")
+    return out
+
+
+def check_one_camera(files: list[Path], metas: list[Any]) -> None:
+    """One camera, one size, one way up: else one error (``CameraError``) naming the first file that differs."""
+    turned = [(f, m.orientation) for f, m in zip(files, metas) if m.orientation]
+    odd = next(((f, o) for f, o in turned if o != turned[0][1]), None)
+    if odd:  # the camera turned mid-burst: its frames see the scene a quarter (or half) turn round
+        (rf, ro), (f, o) = turned[0], odd
+        raise CameraError(f"{f.name} has EXIF Orientation {o} but {rf.name} Orientation {ro}: the camera was "
+                          "turned during the burst, and frames held another way up cannot be registered to "
+                          f"each other; stack each orientation on its own (move {f.name} and the other files "
+                          f"with Orientation {o} to another folder)")
+    ref = None
+    for f, m in zip(files, metas):
+        if m.camera is None and m.width_px is None:
+            continue
+        if ref is None:
+            ref = (f, m)
+            continue
+        rf, rm = ref
+        if m.camera and rm.camera and m.camera != rm.camera:
+            raise CameraError(f"{f.name} was taken with {m.camera} but {rf.name} with {rm.camera}: a burst "
+                              f"must come from one camera; move {f.name} out of the folder")
+        same_kind = (f.suffix.lower() in RAW_SUFFIXES) == (rf.suffix.lower() in RAW_SUFFIXES)
+        if same_kind and m.width_px and rm.width_px and (m.width_px, m.height_px) != (rm.width_px, rm.height_px):
+            raise CameraError(f"{f.name} is {m.width_px}x{m.height_px} but {rf.name} is {rm.width_px}x"
+                              f"{rm.height_px}: all frames of a burst must have the same size; move {f.name} "
+                              "out of the folder")
+
+
+def capture_clock(metas: list[Any]) -> list[float | None]:
+    """Each file's capture time on one clock: in UTC when every file that has a time gives its offset,
+    else local times as written (a file whose editor dropped the offset would sit an hour from the rest)."""
+    have = [m for m in metas if not m.unreadable and m.time_s is not None]
+    utc = bool(have) and all(m.offset_original for m in have)
+    return [m.time_utc_s if utc else m.time_s for m in metas]
+
+
+def _duration(s: float) -> str:
+    return f"{s / 3600:.1f} h" if s >= 5400 else f"{s / 60:.0f} min" if s >= 90 else f"{s:.0f} s"
+
+
+def capture_order(files: list[Path], metas: list[Any], times: list[float], warnings: list[str],
+                  far_ok: bool = False) -> tuple[list[Path], list[Any], list[float]]:
+    """The files, their metadata and ``times`` in capture order (stable: name order on ties), said in
+    ``warnings`` when the names disagree.
+
+    Raises
+    ------
+    CameraError
+        For a file shot far from the rest (another subject on the card), unless ``far_ok`` (--fps:
+        the user's word that the files are one burst).
+    """
+    order = sorted(range(len(files)), key=lambda i: times[i])
+    if order != list(range(len(files))):
+        first_bad = next(k for k, i in enumerate(order) if i != k)
+        a, b = files[order[first_bad]].name, files[first_bad].name
+        warnings.append(f"file names disagree with capture times ({a} was taken before {b}); "
+                        "frames are stacked in capture order")
+        files, metas, times = [files[i] for i in order], [metas[i] for i in order], [times[i] for i in order]
+    gaps = np.diff(np.asarray(times, np.float64))
+    if gaps.size and not far_ok:
+        k = int(np.argmax(gaps))
+        limit = max(MAX_GAP_S, MAX_GAP_PERIODS * float(np.median(gaps)))
+        if gaps[k] > limit:
+            later = len(times) - 1 - k <= k + 1  # name the smaller side of the gap
+            odd, near = (files[k + 1], files[k]) if later else (files[k], files[k + 1])
+            rest = len(times) - 1 - k if later else k + 1
+            others = f" (and the {rest - 1} files {'after' if later else 'before'} it)" if rest > 1 else ""
+            raise CameraError(
+                f"{odd.name} was taken {_duration(gaps[k])} {'after' if later else 'before'} {near.name}, but the "
+                f"burst's frames are {float(np.median(gaps)):.3g} s apart: it is not part of this burst; move "
+                f"{odd.name}{others} out of the folder, or give --fps to stack every file as one burst")
+    return files, metas, times
+
+
+def _channels(shape: tuple[int, ...]) -> str:
+    return "greyscale" if len(shape) == 2 else "colour (RGB)"
+
+
+def check_like_first(what: str, pixels: np.ndarray, first: tuple[str, tuple[int, ...], np.dtype]) -> None:
+    """A decoded frame's samples stack with the first frame's (``first``: its name, shape, dtype):
+    both float or both integer, both colour or both grey, one size; else one error (``CameraError``)
+    naming the file and what to move."""
+    name0, shape, dtype = first
+    if (pixels.dtype.kind == "f") != (dtype.kind == "f"):
+        raise CameraError(f"{what} has {pixels.dtype} samples but {name0} {dtype}: float and "
+                          "integer frames cannot be stacked as one burst; move "
+                          f"{what if pixels.dtype.kind == 'f' else name0} out of the folder")
+    if pixels.shape[:2] == shape[:2] and pixels.shape != shape:
+        raise CameraError(f"{what} is {_channels(pixels.shape)} but {name0} is {_channels(shape)}: a burst's "
+                          f"frames must all be colour or all greyscale; move {what} out of the folder")
+    if pixels.shape != shape:
+        raise CameraError(f"{what} is {pixels.shape[1]}x{pixels.shape[0]} but the burst is "
+                          f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
