@@ -180,14 +180,14 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
         return decode_raw(p, raw_half_size)
     if p.suffix.lower() in FITS_SUFFIXES:
         return read_fits(p)
-    if p.suffix.lower() in (".jpg", ".jpeg"):
+    if p.suffix.lower() in (".jpg", ".jpeg"):  # read whole: the truncation check needs the bytes anyway
         try:
             data = p.read_bytes()
         except OSError as e:
             raise DecodeError(f"{p}: not readable ({e.strerror})") from e
-        _check_jpeg(data, _jpeg_components(data), str(p))
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None  # empty: raises
-        return _from_cv(img, str(p), encoding)
+        if not data:  # (cv2.imdecode raises on an empty buffer)
+            return _from_cv(None, str(p), encoding)
+        return decode_bytes(data, str(p), encoding, raw_half_size)  # the downloads' decoder: libjpeg-turbo when there
     return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
 
 
