@@ -157,7 +157,7 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
         pass
     try:
         try:
-            out.bits_per_sample = _bits(source, ed)
+            out.bits_per_sample = _bits(source, ed, img.mimeType())
         except Exception:  # (OSError, exiv2's own): the depth is only for a hint
             pass
         out.make = _ascii(ed, "Exif.Image.Make")
@@ -231,10 +231,12 @@ def _trc(tag: bytes):
     return None
 
 
-def _bits(source, ed) -> int | None:
+def _bits(source, ed, mime: str) -> int | None:
     """Bits per sample of a TIFF (its IFD0) or PNG (IHDR), else None."""
     if _has(ed, "Exif.Image.BitsPerSample") and _has(ed, "Exif.Image.PhotometricInterpretation"):
         return int(ed["Exif.Image.BitsPerSample"].toInt64(0))
+    if mime != "image/png":  # exiv2 has read the file: only a PNG's depth needs its header read again
+        return None
     if isinstance(source, (bytes, bytearray, memoryview)):
         head = bytes(source[:25])
     else:

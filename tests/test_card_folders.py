@@ -476,3 +476,21 @@ def test_an_unsupported_first_file_is_the_same_error_with_the_fill_off(tmp_path,
         assert stack(d, tmp_path / "r.tiff", *args) == 2
         err = capsys.readouterr().err
         assert "cannot read f0.tiff" in err and "no frame was accepted" not in err
+
+
+def test_a_camera_file_s_metadata_is_read_without_opening_it_again(frames, tmp_path, monkeypatch):
+    """exiv2 reads the file; only a PNG's bit depth (IHDR, which exiv2 does not give) needs its header
+    read again: every JPEG and RAW of a card folder was opened a second time for it."""
+    import builtins
+
+    from sssi_capture import metadata
+
+    jpg = write_jpegs(frames, tmp_path / "in") / "DSC_0000.jpg"
+    png = tmp_path / "in" / "f.png"
+    cv2.imwrite(str(png), frames[0].astype(np.uint16) * 257)
+    opened = []
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda f, *a, **k: opened.append(str(f)) or real_open(f, *a, **k))
+    assert metadata.read_meta(jpg).time_s is not None
+    assert opened == []
+    assert metadata.read_meta(png).bits_per_sample == 16 and opened == [str(png)]
