@@ -509,7 +509,8 @@ class Exposure:
         self.emit("frame_aligned", {"seq": rep.seq, "accepted": rep.accepted, "reason": rep.reason,
                                     "detail": rep.detail, "shift_px": rep.shift_px, "shift_xy_px": rep.shift_xy_px,
                                     "rotation_deg": rep.rotation_deg,
-                                    "correlation": rep.correlation, **quality})
+                                    "correlation": rep.correlation, **quality,
+                                    **({"file": rep.file} if rep.file else {})})
         if len(st.segments) > len(self.segments_written):
             self._write_segment(st.segments[-1], rep.seq)
         done = len(st.reports)

@@ -124,9 +124,8 @@ def _undamaged_run(frames, want: int) -> list:
     return best
 
 
-def _record_timing(sidecar: str, timing: dict, files: list | None = None) -> None:
-    """Add the timing's origin to a written sidecar (atomically, like every write), and each
-    frame's file (frames go in capture order: a frame's seq is not its file's number)."""
+def _record_timing(sidecar: str, timing: dict) -> None:
+    """Add the timing's origin to a written sidecar (atomically, like every write)."""
     import json
 
     from .output import write_json
@@ -134,9 +133,6 @@ def _record_timing(sidecar: str, timing: dict, files: list | None = None) -> Non
     path = Path(sidecar)
     side = json.loads(path.read_text())
     side["timing"] = timing
-    for f in side.get("frames", []) if files else []:
-        if 0 <= f.get("seq", -1) < len(files):
-            f["file"] = files[f["seq"]].name
     write_json(path, side)
 
 
@@ -217,9 +213,6 @@ def cmd_stack(a: argparse.Namespace) -> int:
     prog = Progress(n_frames, quiet=a.quiet)
 
     def emit(kind: str, p: dict) -> None:
-        if kind == "frame_aligned" and not p["accepted"] and 0 <= p["seq"] < len(cam.files) \
-                and cam.files[p["seq"]].name not in str(p.get("detail")):
-            p = {**p, "seq": f"{p['seq']} ({cam.files[p['seq']].name})"}  # which file, in capture order
         if kind == "progress":
             prog.update(p["frames"], extra=f"{p['accepted']} accepted")
         else:
@@ -249,7 +242,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
             Path(p).unlink(missing_ok=True)
         _die(errs[0]["message"])
     if "sidecar" in outcome.paths:
-        _record_timing(outcome.paths["sidecar"], timing, cam.files)
+        _record_timing(outcome.paths["sidecar"], timing)
     fill = s["blur_fill"]
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
           + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")

@@ -95,6 +95,7 @@ class FrameReport:
     accepted: bool
     reason: str | None = None
     detail: str | None = None
+    file: str | None = None  # the frame's file (a folder's, a camera's download), where it came from one
     matrix: list[list[float]] | None = None
     shift_px: float | None = None
     shift_xy_px: list[float] | None = None  # the shift as x, y (its length is shift_px)

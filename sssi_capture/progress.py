@@ -128,7 +128,9 @@ class Progress:
         """What an exposure's events (in-process or from the daemon) show, but for ``progress``,
         whose line each command words itself: rejections, stages, and error reports."""
         if kind == "frame_aligned" and not data["accepted"]:
-            self.note(f"sssi: frame {data['seq']} rejected: {data['reason']}: {data['detail']}")
+            file = data.get("file")  # frames go in capture order: seq is not the file's number
+            which = f"{data['seq']} ({file})" if file and file not in str(data.get("detail")) else data["seq"]
+            self.note(f"sssi: frame {which} rejected: {data['reason']}: {data['detail']}")
         elif kind == "closing":
             self.stage(BLUR_FILL if data.get("blur_fill") != "off" else WRITING)
         elif kind == "writing":

@@ -307,7 +307,8 @@ class IncrementalStacker:
         registration of frame k+1 overlaps the warp and sum of frame k (see ``TwoStage``).
         """
         t0 = time.perf_counter()
-        rep = FrameReport(seq=frame.seq, t_start_s=frame.t_start_s, exposure_s=frame.exposure_s, accepted=False)
+        rep = FrameReport(seq=frame.seq, t_start_s=frame.t_start_s, exposure_s=frame.exposure_s, accepted=False,
+                          file=frame.metadata.get("file"))
         prep = Prepared(frame, rep, None, None, None, t0)
         if frame.metadata.get("corrupt"):
             return self._refuse(prep, "corrupt", f"damaged frame, not stacked ({frame.metadata['corrupt']})")
