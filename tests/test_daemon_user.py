@@ -111,6 +111,27 @@ def test_results_written_before_a_restart_are_still_found(tmp_path):
         assert e.value.code == "no_result"
 
 
+def test_result_asked_during_its_own_exposure_is_not_called_unfinished(tmp_path):
+    """``result NAME`` while NAME is still being exposed (its kept burst being written) read the
+    output folder as a result left unfinished: "the daemon stopped while writing it", with a hint
+    to stack the burst again, in the middle of the exposure."""
+    from sssi_capture.service.client import DaemonError
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        mid = _expose(c, total_s=20.0, keep_raw=True, name="now")
+        deadline = time.monotonic() + 20
+        while not (tmp_path / "out" / "now.burst").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with pytest.raises(DaemonError) as e:
+            c.result("now")
+        assert e.value.code == "no_result" and "still being exposed" in str(e.value), e.value
+        assert "stopped while writing" not in str(e.value)
+        c.call("abort")
+        assert collect_until(c, mid)[-1][0]["type"] == "result_ready"
+        res, _ = c.result("now")  # and once written, it is the result
+        assert res["name"] == "now" and res["partial"] is True
+
+
 @pytest.fixture
 def read_only_dir(tmp_path):
     """A folder nobody may write to: a read-only tmpfs as root (root ignores modes), else mode 0500."""
