@@ -527,6 +527,9 @@ class Daemon:
         except OutputError:
             raise ProtocolError("no_result", f"no result named {name!r}", msg_id) from None
         side = base.with_name(name + ".json")
+        if name == self.current_name and self.state != "idle":  # its files (a kept burst) are being written
+            raise ProtocolError("no_result", f"{name!r} is still being exposed; its result follows as result_ready",
+                                msg_id)
         try:
             d = json.loads(side.read_text())
             o = ExposureOutcome(name=name, paths=dict(d["paths"]), partial=bool(d["partial"]),
@@ -539,9 +542,10 @@ class Daemon:
             burst = (f"; its kept burst can be stacked again: sssi stack {shlex.quote(f'{base}.burst')} -o "
                      f"{shlex.quote(f'{base}.tiff')} --overwrite"
                      if f"{name}.burst" in there else "")
-            raise ProtocolError("no_result", f"result {name!r} was not finished (no sidecar {side.name}: the daemon "
-                                f"stopped while writing it); in {self.s.output_dir}: {', '.join(there)}{burst}; "
-                                "expose again with overwrite to reuse the name", msg_id) from None
+            raise ProtocolError("no_result", f"result {name!r} was not finished (no sidecar {side.name}: its exposure "
+                                f"failed, or the daemon stopped while writing it); in {self.s.output_dir}: "
+                                f"{', '.join(there)}{burst}; expose again with overwrite to reuse the name",
+                                msg_id) from None
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ProtocolError("no_result", f"result {name!r}: its sidecar {side} cannot be read ({e}); the image "
                                 "files beside it are as written", msg_id) from None
