@@ -130,6 +130,8 @@ def test_a_whole_video_is_stacked_and_complete_whatever_its_container_count(cont
     assert cli_main(["stack", str(video), "-o", str(tmp_path / "v.tiff"), "--no-blur"]) == 0
     side = json.loads((tmp_path / "v.json").read_text())
     assert side["frames_seen"] == 6 and side["partial"] is False
+    # the video's own rate, as said on stderr (the CLI's second open took it for --fps)
+    assert side["input"]["timing"] == {"times": "video", "exposure": "video", "fps": 25.0}
 
 
 def test_bad_simulate_settings_are_reported(tmp_path, capsys):

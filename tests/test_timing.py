@@ -115,6 +115,8 @@ def test_command_line_estimates_says_so_and_records_it(tmp_path, capsys):
     side = json.loads((tmp_path / "r.json").read_text())
     assert side["frames"][0]["exposure_s"] == pytest.approx(timing["duty"] * PERIOD_S, rel=1e-6)
     assert side["blur_fill"]["applied"]
+    # what the folder itself says: nothing (the CLI's second open took the estimate for --exposure-s)
+    assert side["input"]["timing"]["exposure"] == "default"
 
     # The flag always wins over the estimate ...
     assert cli_main(["stack", str(src), "-o", str(tmp_path / "f.tiff"), "--fps", "30", "--exposure-s", "0.005"]) == 0
