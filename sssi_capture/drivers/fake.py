@@ -90,8 +90,10 @@ class ReplayCamera(DriverBase):
         self._exposure_s = exposure_s
 
     def open(self) -> None:
+        if self.is_open:  # the CLI opens it to check, then runs it `with` it: read the folder once
+            return  # (again, what use_exposure set and the video's rate were taken for flags)
         p = self.path
-        self.warnings = []  # opened again to run the burst (the CLI opens it first to check): said once
+        self.warnings = []  # opened again after a close: said once
         if not p.exists():
             raise CameraError(f"input {p} does not exist; give a folder of frames or a video file")
         if p.is_dir():
