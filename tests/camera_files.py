@@ -11,8 +11,9 @@ import numpy as np
 import vcam
 
 
-def exif_jpeg(rgb: np.ndarray, fields: dict[str, str], quality: int = 95) -> bytes:
-    """A JPEG of ``rgb`` (sRGB uint8) with these EXIF fields (exiv2 keys -> text), by libexiv2."""
+def exif_jpeg(rgb: np.ndarray, fields: dict[str, str], quality: int = 95, icc: bytes | None = None) -> bytes:
+    """A JPEG of ``rgb`` (sRGB uint8) with these EXIF fields (exiv2 keys -> text), and ``icc`` as
+    its embedded ICC profile, by libexiv2."""
     import exiv2
 
     data = vcam.jpeg_bytes(rgb, quality)
@@ -21,6 +22,8 @@ def exif_jpeg(rgb: np.ndarray, fields: dict[str, str], quality: int = 95) -> byt
     ed = img.exifData()
     for k, v in fields.items():
         ed[k] = v
+    if icc is not None:
+        img.setIccProfile(exiv2.DataBuf(icc))
     img.writeMetadata()
     io = img.io()
     try:

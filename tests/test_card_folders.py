@@ -250,20 +250,6 @@ SRGB = _icc("sRGB IEC61966-2.1", ((0.4360747, 0.2225045, 0.0139322), (0.3850649,
                                   (0.1430804, 0.0606169, 0.7141733)), _SRGB_CURVE)
 
 
-def with_icc(jpeg: bytes, profile: bytes) -> bytes:
-    import exiv2
-
-    img = exiv2.ImageFactory.open(jpeg)
-    img.readMetadata()
-    img.setIccProfile(exiv2.DataBuf(profile))
-    img.writeMetadata()
-    io = img.io()
-    try:
-        return bytes(io.mmap())
-    finally:
-        io.munmap()
-
-
 @pytest.mark.parametrize("profile, name", [(ADOBE_RGB, "Adobe RGB (1998)"), (DISPLAY_P3, "Display P3"), (SRGB, None)])
 def test_a_jpeg_in_another_colour_space_than_srgb_is_said(frames, tmp_path, capsys, profile, name):
     """A camera set to Adobe RGB (or a phone's Display P3) embeds that profile: the files are decoded
@@ -271,7 +257,7 @@ def test_a_jpeg_in_another_colour_space_than_srgb_is_said(frames, tmp_path, caps
     d = tmp_path / "in"
     d.mkdir()
     for k in range(N):
-        (d / f"DSC_{k:04d}.jpg").write_bytes(with_icc(cf.exif_jpeg(frames[k], cf.camera_fields(shot(k))), profile))
+        (d / f"DSC_{k:04d}.jpg").write_bytes(cf.exif_jpeg(frames[k], cf.camera_fields(shot(k)), icc=profile))
     out = tmp_path / "r.tiff"
     assert stack(d, out, "--no-blur") == 0
     err = capsys.readouterr().err
