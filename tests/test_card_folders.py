@@ -480,3 +480,19 @@ def test_a_camera_file_s_metadata_is_read_without_opening_it_again(frames, tmp_p
     assert metadata.read_meta(jpg).time_s is not None
     assert opened == []
     assert metadata.read_meta(png).bits_per_sample == 16 and opened == [str(png)]
+
+
+def test_a_file_without_sub_seconds_among_ones_with_them_keeps_its_place(frames, tmp_path, capsys):
+    """One file re-saved without SubSecTimeOriginal, in a burst whose others have it: the times are
+    not used (that is said), so the order must not be taken from them either; its whole-second time
+    sorted it before the frames of its own second (DSC_0003 stacked first, 'names disagree')."""
+    d = write_jpegs(frames, tmp_path / "in", fields=lambda k: cf.camera_fields(shot(k), subsec=k != 3))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "DSC_0003.jpg has a capture time without sub-seconds" in err and "disagree" not in err, err
+    from sssi_capture.drivers.fake import ReplayCamera
+
+    cam = ReplayCamera(str(d))
+    cam.open()
+    assert [f.name for f in cam.files] == [f"DSC_{k:04d}.jpg" for k in range(N)]
