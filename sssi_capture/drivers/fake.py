@@ -6,6 +6,7 @@ The simulated camera (synthetic bursts with truth and injectable faults) is in
 from __future__ import annotations
 
 import json
+import math
 import time
 from contextlib import closing
 from pathlib import Path
@@ -161,7 +162,10 @@ class ReplayCamera(DriverBase):
                 self._times = [t - times[0] for t in times]
         elif times_src != "burst.json" and have and len(have) == len(ok):
             # Whole seconds are too coarse to time a burst but still say which file came first (names
-            # roll over at IMG_9999).
+            # roll over at IMG_9999); in whole seconds unless every file has its sub-seconds, so one
+            # that lacks them keeps its name's place within its second.
+            if len(sub) < len(have):
+                clock = [None if t is None else math.floor(t) for t in clock]
             self.files, self.file_meta, _ = capture_order(self.files, self.file_meta, _between_known(clock), warn,
                                                           far_ok=times_src == "flags")
         if times_src is None:
