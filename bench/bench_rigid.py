@@ -1,6 +1,6 @@
 """The blur fill of a subject-tracked pan: affine warps (rigid.py) against the general renderer.
 
-    python bench/bench_rigid.py [--quick]
+    python bench/bench_rigid.py [--quick] [--flow-scale]
 
 Panning bursts (the camera follows the sprite, plus shake) are stacked with ``align_to subject``
 and the auto fill, once with ``[blur] rigid`` (the default) and once without, and compared with
@@ -10,6 +10,11 @@ truth's (copies of the background, one per frame, raise it; a smooth streak keep
 ``worker_s`` is the fill worker's own time over the burst (all gaps), run serially in this
 process, so the two renderers' costs can be compared; the per-frame cost in the pipeline is
 ``bench_pan.py``'s.
+
+``--flow-scale``: the pan that goes on (the gaps after the first) fitted on grey copies at
+``[blur] rigid_flow_short_side`` (the default, half the usual flow resolution) against the usual
+flow scale (``rigid_flow_short_side = flow_short_side``): PSNR on the background and the whole
+frame against the tracking truth, and the fill worker's time per gap (``worker_ms_per_gap``).
 """
 from __future__ import annotations
 
@@ -80,10 +85,45 @@ def run_case(w: int, h: int, seed: int, color: bool) -> dict:
     return out
 
 
+def run_flow_scale(w: int, h: int, seed: int, color: bool) -> dict:
+    cfg = SimConfig(width=w, height=h, color=color, n_frames=8, sprite=True, pan=True,
+                    shake_px=8 * w / 1920 if w > 640 else 4, seed=seed)
+    sc = Scene(cfg)
+    frames = [sc.frame(k) for k in range(cfg.n_frames)]
+    truth = sc.tracking_truth()
+    x, y, bw, bh = sc.sprite_box()
+    yy, xx = np.mgrid[0:h, 0:w]
+    back = np.zeros((h, w), bool)
+    back[h // 12:-h // 12, w // 10:-w // 10] = True
+    back &= np.hypot(xx - (x + bw / 2), yy - (y + bh / 2)) >= sc.sprite_r + 8
+    every = np.ones((h, w), bool)
+    out = {"size": f"{w}x{h}", "format": "rgb8" if color else "mono8", "frames": cfg.n_frames}
+    usual = BlurConfig().flow_short_side
+    for name, bc in (("coarse", BlurConfig()), ("usual_scale", BlurConfig(rigid_flow_short_side=usual))):
+        img, stats = stack(frames, bc)
+        out[name] = {"background_psnr_db": round(psnr(img, truth, back), 2),
+                     "frame_psnr_db": round(psnr(img, truth, every), 2),
+                     "worker_ms_per_gap": round(1e3 * stats["worker_s"] / max(len(stats["gaps"]), 1), 1),
+                     "flow_sizes": sorted({tuple(rg["flow_size"]) for g in stats["gaps"]
+                                           for rg in g.get("regions", []) if "flow_size" in rg})}
+    out["background_db_coarse_minus_usual"] = round(out["coarse"]["background_psnr_db"]
+                                                    - out["usual_scale"]["background_psnr_db"], 2)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="640x480 and 960x540 mono only")
+    ap.add_argument("--flow-scale", action="store_true", help="the pan that goes on: coarser flow against the usual")
     a = ap.parse_args()
+    if a.flow_scale:
+        sizes = [SIZES[0]] if a.quick else SIZES[1:]
+        cases = [run_flow_scale(w, h, s, False) for w, h, s in sizes]
+        if not a.quick:
+            cases.append(run_flow_scale(1920, 1080, 5, True))
+        emit({"benchmark": "rigid_flow_scale", "cpus": os.cpu_count(), "load_1min": os.getloadavg()[0],
+              "cases": cases})
+        return
     cases = [run_case(w, h, s, False) for w, h, s in (SIZES[:2] if a.quick else SIZES)]
     if not a.quick:
         cases.append(run_case(960, 540, 2, True))
