@@ -55,21 +55,27 @@ def stack(frames, cfg: BlurConfig):
     return (keep.apply(img) if keep is not None else img), stats
 
 
-def run_case(w: int, h: int, seed: int, color: bool) -> dict:
+def pan_burst(w: int, h: int, seed: int, color: bool):
+    """A panning burst of 8 frames, its tracking truth, the background mask (away from the subject
+    and the borders) and each pixel's distance from the subject's centre."""
     cfg = SimConfig(width=w, height=h, color=color, n_frames=8, sprite=True, pan=True,
                     shake_px=8 * w / 1920 if w > 640 else 4, seed=seed)
     sc = Scene(cfg)
     frames = [sc.frame(k) for k in range(cfg.n_frames)]
-    truth = sc.tracking_truth()
     x, y, bw, bh = sc.sprite_box()
     yy, xx = np.mgrid[0:h, 0:w]
     r = np.hypot(xx - (x + bw / 2), yy - (y + bh / 2))
     back = np.zeros((h, w), bool)
     back[h // 12:-h // 12, w // 10:-w // 10] = True
     back &= r >= sc.sprite_r + 8
+    return sc, frames, sc.tracking_truth(), back, r
+
+
+def run_case(w: int, h: int, seed: int, color: bool) -> dict:
+    sc, frames, truth, back, r = pan_burst(w, h, seed, color)
     disc = r < sc.sprite_r - 2
     e_truth = along_pan(truth, back)
-    out = {"size": f"{w}x{h}", "format": "rgb8" if color else "mono8", "frames": cfg.n_frames}
+    out = {"size": f"{w}x{h}", "format": "rgb8" if color else "mono8", "frames": len(frames)}
     for name, bc in (("affine", BlurConfig()), ("general", BlurConfig(rigid=False))):
         img, stats = stack(frames, bc)
         regions = [rg for g in stats["gaps"] for rg in g.get("regions", [])]
@@ -86,18 +92,9 @@ def run_case(w: int, h: int, seed: int, color: bool) -> dict:
 
 
 def run_flow_scale(w: int, h: int, seed: int, color: bool) -> dict:
-    cfg = SimConfig(width=w, height=h, color=color, n_frames=8, sprite=True, pan=True,
-                    shake_px=8 * w / 1920 if w > 640 else 4, seed=seed)
-    sc = Scene(cfg)
-    frames = [sc.frame(k) for k in range(cfg.n_frames)]
-    truth = sc.tracking_truth()
-    x, y, bw, bh = sc.sprite_box()
-    yy, xx = np.mgrid[0:h, 0:w]
-    back = np.zeros((h, w), bool)
-    back[h // 12:-h // 12, w // 10:-w // 10] = True
-    back &= np.hypot(xx - (x + bw / 2), yy - (y + bh / 2)) >= sc.sprite_r + 8
+    _sc, frames, truth, back, _r = pan_burst(w, h, seed, color)
     every = np.ones((h, w), bool)
-    out = {"size": f"{w}x{h}", "format": "rgb8" if color else "mono8", "frames": cfg.n_frames}
+    out = {"size": f"{w}x{h}", "format": "rgb8" if color else "mono8", "frames": len(frames)}
     usual = BlurConfig().flow_short_side
     for name, bc in (("coarse", BlurConfig()), ("usual_scale", BlurConfig(rigid_flow_short_side=usual))):
         img, stats = stack(frames, bc)
