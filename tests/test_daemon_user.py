@@ -94,7 +94,7 @@ def test_results_written_before_a_restart_are_still_found(tmp_path):
 
     with running_daemon(tmp_path) as (proc, ready, c):
         for name in ("before", "cut"):
-            mid = _expose(c, n_frames=4, blur_fill="off", name=name)
+            mid = _expose(c, n_frames=4, blur_fill="off", name=name, keep_raw=name == "before")
             assert collect_until(c, mid)[-1][0]["type"] == "result_ready"
         first, _ = c.result("before")
     (tmp_path / "out" / "cut.json").unlink()  # as a SIGKILL between the TIFF and the sidecar leaves it
@@ -103,6 +103,7 @@ def test_results_written_before_a_restart_are_still_found(tmp_path):
         res, jpeg = c.result("before", preview=True)
         assert res["paths"] == first["paths"] and res["partial"] is False and res["stop_reason"] == "complete"
         assert res["summary"]["frames_accepted"] == 4 and jpeg[:2] == b"\xff\xd8"
+        assert set(res["summary"]) == set(first["summary"])  # the summary, not the sidecar's record (raw_burst)
         with pytest.raises(DaemonError) as e:
             c.result("cut")
         assert e.value.code == "no_result" and "cut.tiff" in str(e.value) and "not finished" in str(e.value)
