@@ -128,6 +128,12 @@ class ExposureOutcome:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
+#: The sidecar's keys that are the exposure's record beside its summary (``ExposureOutcome.summary``),
+#: here and as ``write_result`` adds them: a result read back from its sidecar is told apart by them.
+SIDECAR_RECORD_KEYS = ("version", "request", "stack_config", "calibration_config", "output", "frames",
+                       "segments", "segment", "input", "raw_burst", "paths", "format", "tiff_writer")
+
+
 class ExposureFailed(RuntimeError):
     """Nothing usable came out (no frame accepted, or the result could not be written)."""
 

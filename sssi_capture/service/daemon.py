@@ -22,7 +22,7 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
-from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
+from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
@@ -514,11 +514,6 @@ class Daemon:
         return res, extra
 
 
-    # Sidecar keys that are the exposure's record rather than its summary (the summary is what
-    # ``result`` answers for a result of this run).
-    _NOT_SUMMARY = ("frames", "request", "stack_config", "calibration_config", "output", "version", "paths",
-                    "format", "tiff_writer")
-
     def _result_on_disk(self, name: str, msg_id: str) -> ExposureOutcome:
         """A result of an earlier run of the daemon (results are kept in memory): read back from its
         sidecar, written last, so its presence means the result is complete."""
@@ -534,7 +529,7 @@ class Daemon:
             d = json.loads(side.read_text())
             o = ExposureOutcome(name=name, paths=dict(d["paths"]), partial=bool(d["partial"]),
                                 stop_reason=StopReason(d["stop_reason"]),
-                                summary={k: v for k, v in d.items() if k not in self._NOT_SUMMARY})
+                                summary={k: v for k, v in d.items() if k not in SIDECAR_RECORD_KEYS})
         except FileNotFoundError:
             there = sorted(p.name for p in self.s.output_dir.glob(f"{name}.*") if p.suffix != ".json")
             if not there:
