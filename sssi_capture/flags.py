@@ -44,12 +44,15 @@ FLAG_NAMES = {"n_frames": "--frames", "total_s": "--seconds", "exposure_s": "--e
               "align_to": "--align-to"}
 
 
-def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES) -> str:
-    """A pydantic error in the user's words: flag names, no "Value error," prefix."""
+def explain(e: ValidationError, flags: dict[str, str] = FLAG_NAMES, unknown: str | None = None,
+            most: int | None = None) -> str:
+    """A pydantic error in the user's words: flag names, no "Value error," prefix, a model's own
+    rule (no field) in its own words; ``unknown``: the words for a field the model does not have;
+    ``most``: at most that many of the errors."""
     parts = []
-    for err in e.errors():
+    for err in e.errors()[:most]:
         loc = ".".join(str(x) for x in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
+        msg = unknown if unknown and err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
         for field, flag in flags.items():
             msg = msg.replace(field, flag)
         parts.append(f"{flags.get(loc, loc)}: {msg}" if loc else msg)

@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..capture import ExposureRequest
+from ..flags import explain
 from . import PROTOCOL_VERSION
 MAX_JSON_DEPTH = 16
 MAX_MESSAGE_BYTES = 64 * 1024
@@ -188,14 +189,7 @@ def parse_request(frames: list[bytes]) -> tuple[Request, BaseModel]:
 
 
 def _explain(e: ValidationError) -> str:
-    parts = []
-    for err in e.errors()[:5]:
-        loc = ".".join(str(x) for x in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")  # a model's own rule: its message says it all
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field"
-        parts.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(parts)
+    return explain(e, {}, unknown="unknown field", most=5)  # the wire's own field names
 
 
 def reply_ok(msg_id: str | None, result: dict[str, Any] | None = None) -> bytes:
