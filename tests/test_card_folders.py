@@ -496,3 +496,20 @@ def test_a_file_without_sub_seconds_among_ones_with_them_keeps_its_place(frames,
     cam = ReplayCamera(str(d))
     cam.open()
     assert [f.name for f in cam.files] == [f"DSC_{k:04d}.jpg" for k in range(N)]
+
+
+def test_sssi_stack_reads_each_file_s_metadata_once(frames, tmp_path, monkeypatch):
+    """`sssi stack` opened the folder to check it, again to run it, and a third time to read frames
+    ahead for the exposure estimate: every file's metadata was read three times."""
+    from sssi_capture import metadata
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):  # PNGs: no timing anywhere, so the exposure is estimated (the frames read ahead)
+        cv2.imwrite(str(d / f"f{k}.png"), cv2.cvtColor(frames[k], cv2.COLOR_RGB2BGR))
+    read = []
+    real = metadata.read_meta
+    monkeypatch.setattr(metadata, "read_meta", lambda f, *a, **k: read.append(str(f)) or real(f, *a, **k))
+    assert stack(d, tmp_path / "r.tiff") == 0
+    assert "estimate" in json.dumps(sidecar(tmp_path / "r.tiff")["timing"])
+    assert sorted(read) == sorted(str(d / f"f{k}.png") for k in range(N))
