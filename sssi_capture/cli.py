@@ -70,7 +70,6 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
     """Each frame's exposure: from the flag, burst.json or EXIF when any says (they always win),
     else estimated from the burst's own motion blur (only worth it when there is a fill to use it).
     Tells the replay camera, and returns what the sidecar records."""
-    from .drivers.fake import ReplayCamera
     from .timing import TimingConfig, estimate_duty
 
     exposure, source = cam.known_exposure()
@@ -82,7 +81,7 @@ def _resolve_timing(cam, a: argparse.Namespace, mode: str) -> dict:
     if mode == "off":
         info["why"] = "not stated; not estimated (no blur fill to use it)"
         return info
-    probe = ReplayCamera(a.input, fps=a.fps, encoding=a.encoding, start=a.start)
+    probe = cam.reader()
     with probe:  # seven consecutive source frames, one period apart (three triples), past damaged files
         burst = probe.frames(n_frames=21)
         try:

@@ -208,6 +208,16 @@ class ReplayCamera(DriverBase):
         if times_src == "default":
             self.timing["note"] = "timing unknown: 30 fps assumed, exposure = frame period (no gaps)"
 
+    def reader(self) -> "ReplayCamera":
+        """An open replay of the same input as read by ``open`` (files, order, timing), delivering
+        every source frame from ``start`` (RAW at half size): for frames read ahead of the burst
+        (the exposure estimate) without reading the folder's metadata again."""
+        twin = ReplayCamera(str(self.path), fps=self._fps, encoding=self.encoding, start=self.start)
+        for k in ("files", "file_meta", "meta", "timing", "warnings", "_times", "_meta_fps", "_exposures"):
+            setattr(twin, k, getattr(self, k))
+        DriverBase.open(twin)  # open as read: its own open would read the folder again
+        return twin
+
     def source_info(self) -> dict[str, Any]:
         """For the sidecar: where the timing came from, what was odd, how RAW was decoded."""
         info: dict[str, Any] = {"input": str(self.path), "timing": dict(self.timing), "warnings": list(self.warnings)}
