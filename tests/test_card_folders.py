@@ -250,20 +250,6 @@ SRGB = _icc("sRGB IEC61966-2.1", ((0.4360747, 0.2225045, 0.0139322), (0.3850649,
                                   (0.1430804, 0.0606169, 0.7141733)), _SRGB_CURVE)
 
 
-def with_icc(jpeg: bytes, profile: bytes) -> bytes:
-    import exiv2
-
-    img = exiv2.ImageFactory.open(jpeg)
-    img.readMetadata()
-    img.setIccProfile(exiv2.DataBuf(profile))
-    img.writeMetadata()
-    io = img.io()
-    try:
-        return bytes(io.mmap())
-    finally:
-        io.munmap()
-
-
 @pytest.mark.parametrize("profile, name", [(ADOBE_RGB, "Adobe RGB (1998)"), (DISPLAY_P3, "Display P3"), (SRGB, None)])
 def test_a_jpeg_in_another_colour_space_than_srgb_is_said(frames, tmp_path, capsys, profile, name):
     """A camera set to Adobe RGB (or a phone's Display P3) embeds that profile: the files are decoded
@@ -271,7 +257,7 @@ def test_a_jpeg_in_another_colour_space_than_srgb_is_said(frames, tmp_path, caps
     d = tmp_path / "in"
     d.mkdir()
     for k in range(N):
-        (d / f"DSC_{k:04d}.jpg").write_bytes(with_icc(cf.exif_jpeg(frames[k], cf.camera_fields(shot(k))), profile))
+        (d / f"DSC_{k:04d}.jpg").write_bytes(cf.exif_jpeg(frames[k], cf.camera_fields(shot(k)), icc=profile))
     out = tmp_path / "r.tiff"
     assert stack(d, out, "--no-blur") == 0
     err = capsys.readouterr().err
@@ -476,3 +462,54 @@ def test_an_unsupported_first_file_is_the_same_error_with_the_fill_off(tmp_path,
         assert stack(d, tmp_path / "r.tiff", *args) == 2
         err = capsys.readouterr().err
         assert "cannot read f0.tiff" in err and "no frame was accepted" not in err
+
+
+def test_a_camera_file_s_metadata_is_read_without_opening_it_again(frames, tmp_path, monkeypatch):
+    """exiv2 reads the file; only a PNG's bit depth (IHDR, which exiv2 does not give) needs its header
+    read again: every JPEG and RAW of a card folder was opened a second time for it."""
+    import builtins
+
+    from sssi_capture import metadata
+
+    jpg = write_jpegs(frames, tmp_path / "in") / "DSC_0000.jpg"
+    png = tmp_path / "in" / "f.png"
+    cv2.imwrite(str(png), frames[0].astype(np.uint16) * 257)
+    opened = []
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda f, *a, **k: opened.append(str(f)) or real_open(f, *a, **k))
+    assert metadata.read_meta(jpg).time_s is not None
+    assert opened == []
+    assert metadata.read_meta(png).bits_per_sample == 16 and opened == [str(png)]
+
+
+def test_a_file_without_sub_seconds_among_ones_with_them_keeps_its_place(frames, tmp_path, capsys):
+    """One file re-saved without SubSecTimeOriginal, in a burst whose others have it: the times are
+    not used (that is said), so the order must not be taken from them either; its whole-second time
+    sorted it before the frames of its own second (DSC_0003 stacked first, 'names disagree')."""
+    d = write_jpegs(frames, tmp_path / "in", fields=lambda k: cf.camera_fields(shot(k), subsec=k != 3))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "DSC_0003.jpg has a capture time without sub-seconds" in err and "disagree" not in err, err
+    from sssi_capture.drivers.fake import ReplayCamera
+
+    cam = ReplayCamera(str(d))
+    cam.open()
+    assert [f.name for f in cam.files] == [f"DSC_{k:04d}.jpg" for k in range(N)]
+
+
+def test_sssi_stack_reads_each_file_s_metadata_once(frames, tmp_path, monkeypatch):
+    """`sssi stack` opened the folder to check it, again to run it, and a third time to read frames
+    ahead for the exposure estimate: every file's metadata was read three times."""
+    from sssi_capture import metadata
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):  # PNGs: no timing anywhere, so the exposure is estimated (the frames read ahead)
+        cv2.imwrite(str(d / f"f{k}.png"), cv2.cvtColor(frames[k], cv2.COLOR_RGB2BGR))
+    read = []
+    real = metadata.read_meta
+    monkeypatch.setattr(metadata, "read_meta", lambda f, *a, **k: read.append(str(f)) or real(f, *a, **k))
+    assert stack(d, tmp_path / "r.tiff") == 0
+    assert "estimate" in json.dumps(sidecar(tmp_path / "r.tiff")["timing"])
+    assert sorted(read) == sorted(str(d / f"f{k}.png") for k in range(N))

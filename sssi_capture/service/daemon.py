@@ -22,7 +22,7 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
-from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
+from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
@@ -526,11 +526,6 @@ class Daemon:
         return res, extra
 
 
-    # Sidecar keys that are the exposure's record rather than its summary (the summary is what
-    # ``result`` answers for a result of this run).
-    _NOT_SUMMARY = ("frames", "request", "stack_config", "calibration_config", "output", "version", "paths",
-                    "format", "tiff_writer")
-
     def _result_on_disk(self, name: str, msg_id: str) -> ExposureOutcome:
         """A result of an earlier run of the daemon (results are kept in memory): read back from its
         sidecar, written last, so its presence means the result is complete."""
@@ -539,11 +534,14 @@ class Daemon:
         except OutputError:
             raise ProtocolError("no_result", f"no result named {name!r}", msg_id) from None
         side = base.with_name(name + ".json")
+        if name == self.current_name and self.state != "idle":  # its files (a kept burst) are being written
+            raise ProtocolError("no_result", f"{name!r} is still being exposed; its result follows as result_ready",
+                                msg_id)
         try:
             d = json.loads(side.read_text())
             o = ExposureOutcome(name=name, paths=dict(d["paths"]), partial=bool(d["partial"]),
                                 stop_reason=StopReason(d["stop_reason"]),
-                                summary={k: v for k, v in d.items() if k not in self._NOT_SUMMARY})
+                                summary={k: v for k, v in d.items() if k not in SIDECAR_RECORD_KEYS})
         except FileNotFoundError:
             there = sorted(p.name for p in self.s.output_dir.glob(f"{name}.*") if p.suffix != ".json")
             if not there:
@@ -551,9 +549,10 @@ class Daemon:
             burst = (f"; its kept burst can be stacked again: sssi stack {shlex.quote(f'{base}.burst')} -o "
                      f"{shlex.quote(f'{base}.tiff')} --overwrite"
                      if f"{name}.burst" in there else "")
-            raise ProtocolError("no_result", f"result {name!r} was not finished (no sidecar {side.name}: the daemon "
-                                f"stopped while writing it); in {self.s.output_dir}: {', '.join(there)}{burst}; "
-                                "expose again with overwrite to reuse the name", msg_id) from None
+            raise ProtocolError("no_result", f"result {name!r} was not finished (no sidecar {side.name}: its exposure "
+                                f"failed, or the daemon stopped while writing it); in {self.s.output_dir}: "
+                                f"{', '.join(there)}{burst}; expose again with overwrite to reuse the name",
+                                msg_id) from None
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ProtocolError("no_result", f"result {name!r}: its sidecar {side} cannot be read ({e}); the image "
                                 "files beside it are as written", msg_id) from None
