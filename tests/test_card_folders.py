@@ -513,3 +513,16 @@ def test_sssi_stack_reads_each_file_s_metadata_once(frames, tmp_path, monkeypatc
     assert stack(d, tmp_path / "r.tiff") == 0
     assert "estimate" in json.dumps(sidecar(tmp_path / "r.tiff")["timing"])
     assert sorted(read) == sorted(str(d / f"f{k}.png") for k in range(N))
+
+
+def test_a_16_bit_file_among_8_bit_ones_is_a_clear_error_not_a_blend(frames, tmp_path, capsys):
+    """A 16-bit PNG (taken as linear) among the camera's 8-bit JPEGs (sRGB) was blended in, far too
+    bright; now one error naming it."""
+    d = write_jpegs(frames, tmp_path / "in")
+    cv2.imwrite(str(d / "DSC_0099.png"), cv2.cvtColor(frames[0], cv2.COLOR_RGB2BGR).astype(np.uint16) * 257)
+    out_dir = tmp_path / "o"
+    out_dir.mkdir()
+    assert stack(d, out_dir / "r.tiff", "--no-blur") == 2
+    err = capsys.readouterr().err
+    assert "DSC_0099.png" in err and "16-bit" in err and "8-bit" in err and "move" in err
+    assert list(out_dir.iterdir()) == []
