@@ -89,6 +89,14 @@ def running_daemon(tmp: Path, config: dict | None = None, camera: str = "fake", 
         proc.stderr.close()
 
 
+def start_exposure(client: Client, **args) -> str:
+    """Ask for an exposure once the event subscription is live (so no event is missed); its id."""
+    client.wait_subscribed()
+    rep, _ = client.call_raw("expose", args)
+    assert rep["ok"], rep
+    return rep["id"]
+
+
 def wait_for_log(proc, text: str, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not any(text in ln for ln in proc.log):

@@ -5,16 +5,9 @@ import time
 
 import pytest
 
-from daemon_util import SMALL_FAKE, collect_until, running_daemon
+from daemon_util import SMALL_FAKE, collect_until, running_daemon, start_exposure
 
 pytestmark = pytest.mark.slow
-
-
-def start(c, **args):
-    c.wait_subscribed()
-    rep, _ = c.call_raw("expose", args)
-    assert rep["ok"], rep
-    return rep["id"]
 
 
 def kinds(evs):
@@ -31,7 +24,7 @@ def sidecar(tmp_path, name):
 
 def test_disconnect_then_reconnect(tmp_path):
     with running_daemon(tmp_path, faulty(disconnect_at=4, reconnect_after_s=0.5)) as (proc, ready, c):
-        mid = start(c, n_frames=10, name="cut")
+        mid = start_exposure(c, n_frames=10, name="cut")
         evs = collect_until(c, mid)
         assert kinds(evs).count("frame_captured") == 4
         done = evs[-1][0]
@@ -40,7 +33,7 @@ def test_disconnect_then_reconnect(tmp_path):
         assert side["frames_accepted"] == 4 and side["partial"] and "disconnected" in side["errors"][0]["message"]
         assert c.call("status")["camera_open"] is False
         # While the camera is away, an exposure fails cleanly; once it is back, exposures work.
-        mid = start(c, n_frames=3, name="away")
+        mid = start_exposure(c, n_frames=3, name="away")
         evs = collect_until(c, mid)
         assert evs[-1][0]["type"] == "error" and evs[-1][0]["data"]["code"] == "camera_unavailable"
         time.sleep(0.6)
@@ -52,7 +45,7 @@ def test_exposure_accepted_the_moment_a_disconnect_result_arrives(tmp_path):
     # The daemon closes a vanished camera before it reports the result, so a client that starts
     # again on result_ready is not told "busy" while a slow close runs.
     with running_daemon(tmp_path, faulty(disconnect_at=2, close_s=0.5)) as (proc, ready, c):
-        mid = start(c, n_frames=6, name="cut")
+        mid = start_exposure(c, n_frames=6, name="cut")
         evs = collect_until(c, mid)
         assert evs[-1][0]["type"] == "result_ready" and evs[-1][0]["data"]["stop_reason"] == "disconnected"
         assert c.expose(n_frames=3, name="again")["summary"]["frames_accepted"] == 3
@@ -60,7 +53,7 @@ def test_exposure_accepted_the_moment_a_disconnect_result_arrives(tmp_path):
 
 def test_corrupt_frame_is_rejected_and_reported(tmp_path):
     with running_daemon(tmp_path, faulty(corrupt_at=[2, 5])) as (proc, ready, c):
-        mid = start(c, n_frames=8, name="corrupt")
+        mid = start_exposure(c, n_frames=8, name="corrupt")
         evs = collect_until(c, mid)
         aligned = [e["data"] for e, _ in evs if e["type"] == "frame_aligned"]
         assert [a["seq"] for a in aligned if not a["accepted"]] == [2, 5]
@@ -73,7 +66,7 @@ def test_corrupt_frame_is_rejected_and_reported(tmp_path):
 def test_stall_longer_than_timeout(tmp_path):
     cfg = {**faulty(stall_at=3, stall_s=3.0), "frame_timeout_s": 0.5}
     with running_daemon(tmp_path, cfg) as (proc, ready, c):
-        mid = start(c, n_frames=8, name="stall")
+        mid = start_exposure(c, n_frames=8, name="stall")
         evs = collect_until(c, mid)
         done = evs[-1][0]
         assert done["data"]["partial"] and done["data"]["stop_reason"] == "stall"
@@ -87,7 +80,7 @@ def test_ring_overflow_drops_are_counted_exactly(tmp_path):
     cfg = {"fake": {"sim": {**SMALL_FAKE["sim"], "width": 1280, "height": 960}, "realtime": False, "prerender": 8},
            "ring_capacity": 2, "ring_policy": "drop_oldest", "preview_interval_s": 0}
     with running_daemon(tmp_path, cfg) as (proc, ready, c):
-        mid = start(c, n_frames=300, name="flood", blur_fill="off")
+        mid = start_exposure(c, n_frames=300, name="flood", blur_fill="off")
         evs = collect_until(c, mid, timeout_s=60)
         dropped = [e["data"]["seq"] for e, _ in evs if e["type"] == "error" and e["data"]["code"] == "frame_dropped"]
         captured = [e["data"]["seq"] for e, _ in evs if e["type"] == "frame_captured"]
@@ -101,7 +94,7 @@ def test_ring_overflow_drops_are_counted_exactly(tmp_path):
 
 def test_alignment_fails_on_several_frames(tmp_path):
     with running_daemon(tmp_path, faulty(misalign_at=[2, 4, 6], blank_at=[7])) as (proc, ready, c):
-        mid = start(c, n_frames=9, name="shaky")
+        mid = start_exposure(c, n_frames=9, name="shaky")
         evs = collect_until(c, mid)
         aligned = {e["data"]["seq"]: e["data"] for e, _ in evs if e["type"] == "frame_aligned"}
         assert sorted(s for s, a in aligned.items() if not a["accepted"]) == [2, 4, 6, 7]

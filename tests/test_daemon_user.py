@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from daemon_util import collect_until, running_daemon
+from daemon_util import collect_until, running_daemon, start_exposure
 
 # The paper's fill on a fast sprite: S in-betweens per gap, capped by max_inbetweens, each a
 # full-frame splat; at 640x480 this fill takes tens of seconds, long past the shutdown grace.
@@ -23,18 +23,11 @@ def _until_closing(c, mid, timeout_s=30.0):
     raise TimeoutError("the exposure never reached its blur fill")
 
 
-def _expose(c, **args):
-    c.wait_subscribed()
-    rep, _ = c.call_raw("expose", args)
-    assert rep["ok"], rep
-    return rep["id"]
-
-
 def test_sigterm_during_the_paper_fill_saves_the_plain_sum(tmp_path):
     """SIGTERM while the paper fill runs: the daemon saved nothing (the fill ignored the stop, the
     shutdown grace ran out, and the 12 stacked frames were lost)."""
     with running_daemon(tmp_path, SLOW_PAPER) as (proc, ready, c):
-        mid = _expose(c, n_frames=12, blur_fill="paper", name="term")
+        mid = start_exposure(c, n_frames=12, blur_fill="paper", name="term")
         _until_closing(c, mid)
         time.sleep(0.3)  # well inside the fill
         proc.terminate()
@@ -48,7 +41,7 @@ def test_sigterm_during_the_paper_fill_saves_the_plain_sum(tmp_path):
 def test_abort_during_the_paper_fill_ends_it(tmp_path):
     """``abort`` while the paper fill runs is answered "aborting" but the fill ran on to its end."""
     with running_daemon(tmp_path, {**SLOW_PAPER, "shutdown_grace_s": 30.0}) as (proc, ready, c):
-        mid = _expose(c, n_frames=12, blur_fill="paper", name="ab")
+        mid = start_exposure(c, n_frames=12, blur_fill="paper", name="ab")
         _until_closing(c, mid)
         time.sleep(0.3)
         assert c.call("abort")["aborting"] is True
@@ -66,7 +59,7 @@ def test_a_16_bit_fits_result_is_16_bit(tmp_path):
     from astropy.io import fits
 
     with running_daemon(tmp_path, {"format": "fits"}) as (proc, ready, c):
-        mid = _expose(c, n_frames=6, bits=16, blur_fill="off", name="b16")
+        mid = start_exposure(c, n_frames=6, bits=16, blur_fill="off", name="b16")
         end = collect_until(c, mid)[-1][0]
         assert end["type"] == "result_ready", end
         with fits.open(end["data"]["paths"]["fits"]) as hd:
@@ -80,7 +73,7 @@ def test_a_16_bit_fits_result_is_16_bit(tmp_path):
             raw = hd[0].data  # the stored int16, read by tools that do not apply BZERO
             assert raw.dtype.kind == "i" and (raw.astype(int) + 32768 == data).all()
         # the same picture as the float result, in 1/65535 steps
-        mid = _expose(c, n_frames=6, bits=32, blur_fill="off", name="b32")
+        mid = start_exposure(c, n_frames=6, bits=32, blur_fill="off", name="b32")
         collect_until(c, mid)
         f32 = fits.getdata(tmp_path / "out" / "b32.fits")
         assert abs(float(data.mean()) / 65535 - float(f32.mean())) < 0.02
@@ -94,7 +87,7 @@ def test_results_written_before_a_restart_are_still_found(tmp_path):
 
     with running_daemon(tmp_path) as (proc, ready, c):
         for name in ("before", "cut"):
-            mid = _expose(c, n_frames=4, blur_fill="off", name=name, keep_raw=name == "before")
+            mid = start_exposure(c, n_frames=4, blur_fill="off", name=name, keep_raw=name == "before")
             assert collect_until(c, mid)[-1][0]["type"] == "result_ready"
         first, _ = c.result("before")
     (tmp_path / "out" / "cut.json").unlink()  # as a SIGKILL between the TIFF and the sidecar leaves it
@@ -119,7 +112,7 @@ def test_result_asked_during_its_own_exposure_is_not_called_unfinished(tmp_path)
     from sssi_capture.service.client import DaemonError
 
     with running_daemon(tmp_path) as (proc, ready, c):
-        mid = _expose(c, total_s=20.0, keep_raw=True, name="now")
+        mid = start_exposure(c, total_s=20.0, keep_raw=True, name="now")
         deadline = time.monotonic() + 20
         while not (tmp_path / "out" / "now.burst").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -182,7 +175,7 @@ def test_a_folder_made_read_only_during_the_exposure_is_named_so(tmp_path):
         pytest.skip("cannot mount a tmpfs here")
     try:
         with running_daemon(tmp_path, {"output_dir": str(d)}) as (proc, ready, c):
-            mid = _expose(c, n_frames=40, name="late")
+            mid = start_exposure(c, n_frames=40, name="late")
             subprocess.run(["mount", "-o", "remount,ro", str(d)], check=True)
             end = collect_until(c, mid)[-1][0]
             assert end["type"] == "error" and end["data"]["code"] == "write_failed", end
@@ -321,7 +314,7 @@ def test_a_kept_burst_keeps_its_timing_when_the_daemon_is_killed(tmp_path):
     import signal
 
     with running_daemon(tmp_path) as (proc, ready, c):
-        mid = _expose(c, total_s=20.0, keep_raw=True, name="cut")
+        mid = start_exposure(c, total_s=20.0, keep_raw=True, name="cut")
         deadline = time.monotonic() + 20
         frames = 0
         while frames < 40 and time.monotonic() < deadline:
