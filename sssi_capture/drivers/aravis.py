@@ -96,6 +96,7 @@ class AravisCamera(DriverBase):
         self.packet_size = packet_size
         self.stall_limit_s = stall_limit_s
         self.cam = None
+        self._identity: dict[str, str] = {}  # read at open: at write time the camera may be gone
         self.last_stream_stats: dict[str, int] = {}
 
     def open(self) -> None:
@@ -116,6 +117,11 @@ class AravisCamera(DriverBase):
                     pass
             # The packet socket needs CAP_NET_RAW and a real interface; plain sockets work everywhere.
             self.cam.gv_set_stream_options(Aravis.GvStreamOption.PACKET_SOCKET_DISABLED)
+        try:
+            self._identity = {k: v for k, v in (("make", self.cam.get_vendor_name()),
+                                                ("model", self.cam.get_model_name())) if v}
+        except Exception:  # GLib.Error: a camera without the features; the result then says nothing of it
+            self._identity = {}
         super().open()
 
     def _is_loopback(self) -> bool:
@@ -130,9 +136,7 @@ class AravisCamera(DriverBase):
 
     # ------------------------------------------------------------------ settings
     def identity(self) -> dict[str, str]:
-        if self.cam is None:
-            return {}
-        return {k: v for k, v in (("make", self.cam.get_vendor_name()), ("model", self.cam.get_model_name())) if v}
+        return dict(self._identity)
 
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()

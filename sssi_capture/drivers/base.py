@@ -165,7 +165,8 @@ class DriverBase:
 
     def identity(self) -> dict[str, str]:
         """The camera's ``make`` and ``model`` as the driver knows them, for the result's EXIF and FITS
-        INSTRUME where the frames carry none of their own (a machine-vision camera's)."""
+        INSTRUME where the frames carry none of their own (a machine-vision camera's). Known from
+        open on, without asking the camera: the result is written after it may have gone."""
         return {}
 
     #: What the camera's own setting names are called ("gphoto2 widget", "GenICam feature"); None: no own names.
