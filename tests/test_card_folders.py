@@ -526,3 +526,19 @@ def test_a_16_bit_file_among_8_bit_ones_is_a_clear_error_not_a_blend(frames, tmp
     err = capsys.readouterr().err
     assert "DSC_0099.png" in err and "16-bit" in err and "8-bit" in err and "move" in err
     assert list(out_dir.iterdir()) == []
+
+
+def test_one_file_without_exif_keeps_the_bursts_own_timing(frames, tmp_path, capsys):
+    """One frame re-saved by an editor (its EXIF gone) among the camera's: it took the whole burst's
+    timing to 30 fps, exposure = frame period, and so no blur fill. Now the burst keeps its capture
+    times and exposures; the bare file is timed between its neighbours by name, and named."""
+    d = write_jpegs(frames, tmp_path / "in")
+    cv2.imwrite(str(d / "DSC_0003.jpg"), cv2.cvtColor(frames[3], cv2.COLOR_RGB2BGR))  # re-saved: no EXIF
+    out = tmp_path / "r.tiff"
+    assert stack(d, out) == 0
+    err = capsys.readouterr().err
+    assert "DSC_0003.jpg has no EXIF" in err
+    side = sidecar(out)
+    assert side["input"]["timing"]["times"] == "metadata" and side["input"]["timing"]["exposure"] == "metadata"
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
+    assert side["frames_accepted"] == N and side["blur_fill"]["applied"]

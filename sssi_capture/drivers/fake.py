@@ -144,6 +144,15 @@ class ReplayCamera(DriverBase):
         # A file that cannot be opened at all is a damaged frame, rejected when read: its timing is
         # the other files' (its place between them), so it costs the burst no more than that frame.
         ok = [m for m in self.file_meta if not m.unreadable]
+        # So is a file with no EXIF at all (re-saved by an editor) among files with theirs, if it is one
+        # of a few: it is stacked, timed between its neighbours by name and exposed like the others
+        # (it took the whole burst's timing to 30 fps, exposure = frame period, no fill).
+        bare = [i for i, m in enumerate(self.file_meta) if not m.unreadable and m.time_s is None and m.exposure_s is None]
+        if bare and len(bare) <= max(1, len(ok) // 10) and len(ok) - len(bare) >= 2:
+            ok = [m for i, m in enumerate(self.file_meta) if not m.unreadable and i not in bare]
+            names = ", ".join(self.files[i].name for i in bare)
+            warn.append(f"{names} {'has' if len(bare) == 1 else 'have'} no EXIF (re-saved by an editor?): timed "
+                        "between the frames beside it by name, exposed like the others")
         have = [m for m in ok if m.time_s is not None]
         clock = capture_clock(self.file_meta)
         sub = [m for m in have if m.subsec]
