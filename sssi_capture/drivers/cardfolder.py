@@ -2,9 +2,10 @@
 
 Which files are the burst's frames (hidden files and sidecars left out, earlier sssi results
 skipped, a RAW+JPEG pair stacked once, from its RAW), what a folder without frames holds instead (a
-card's DCIM subfolders, files of a kind we do not read), the files' capture order and a file that
-is not of the burst (shot far from the rest), one camera, one size and one way up, colour spaces
-the files would be decoded wrongly in, and frames whose samples cannot be stacked with the first's.
+card's DCIM subfolders, files of a kind we do not read), the files' capture order, a file re-saved
+without its EXIF (timed by its neighbours), a file that is not of the burst (shot far from the
+rest), one camera, one size and one way up, colour spaces the files would be decoded wrongly in,
+and frames whose samples cannot be stacked with the first's.
 Each rule either says what it did (a warning) or is one error naming the odd file and the fix.
 """
 from __future__ import annotations
@@ -153,6 +154,22 @@ def check_one_camera(files: list[Path], metas: list[Any]) -> None:
             raise CameraError(f"{f.name} is {m.width_px}x{m.height_px} but {rf.name} is {rm.width_px}x"
                               f"{rm.height_px}: all frames of a burst must have the same size; move {f.name} "
                               "out of the folder")
+
+
+def exif_strays(files: list[Path], metas: list[Any], warnings: list[str]) -> set[int]:
+    """The indices of files with no EXIF at all (no capture time, no exposure: re-saved by an editor)
+    among files with theirs, if they are a few (at most a tenth, and two others have theirs): they
+    are stacked, timed between their neighbours by name and exposed like the others, and named in
+    ``warnings``; one such file took the whole burst's timing to 30 fps, exposure = frame period, so
+    no blur fill. More of them, and the folder's timing is what the files give (none)."""
+    readable = [i for i, m in enumerate(metas) if not m.unreadable]
+    bare = {i for i in readable if metas[i].time_s is None and metas[i].exposure_s is None}
+    if not bare or len(bare) > max(1, len(readable) // 10) or len(readable) - len(bare) < 2:
+        return set()
+    names = ", ".join(files[i].name for i in sorted(bare))
+    warnings.append(f"{names} {'has' if len(bare) == 1 else 'have'} no EXIF (re-saved by an editor?): timed "
+                    "between the frames beside it by name, exposed like the others")
+    return bare
 
 
 def capture_clock(metas: list[Any]) -> list[float | None]:

@@ -19,7 +19,7 @@ from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
 from .cardfolder import (capture_clock, capture_order, check_like_first, check_one_camera, colour_warnings,
-                         frames_of, list_burst_files, no_frames_hint)
+                         exif_strays, frames_of, list_burst_files, no_frames_hint)
 
 
 def _between_known(times: list[float | None]) -> list[float]:
@@ -143,16 +143,9 @@ class ReplayCamera(DriverBase):
         check_one_camera(self.files, self.file_meta)
         # A file that cannot be opened at all is a damaged frame, rejected when read: its timing is
         # the other files' (its place between them), so it costs the burst no more than that frame.
-        ok = [m for m in self.file_meta if not m.unreadable]
-        # So is a file with no EXIF at all (re-saved by an editor) among files with theirs, if it is one
-        # of a few: it is stacked, timed between its neighbours by name and exposed like the others
-        # (it took the whole burst's timing to 30 fps, exposure = frame period, no fill).
-        bare = [i for i, m in enumerate(self.file_meta) if not m.unreadable and m.time_s is None and m.exposure_s is None]
-        if bare and len(bare) <= max(1, len(ok) // 10) and len(ok) - len(bare) >= 2:
-            ok = [m for i, m in enumerate(self.file_meta) if not m.unreadable and i not in bare]
-            names = ", ".join(self.files[i].name for i in bare)
-            warn.append(f"{names} {'has' if len(bare) == 1 else 'have'} no EXIF (re-saved by an editor?): timed "
-                        "between the frames beside it by name, exposed like the others")
+        # So is a file re-saved without its EXIF among files with theirs (``cardfolder.exif_strays``).
+        strays = exif_strays(self.files, self.file_meta, warn)
+        ok = [m for i, m in enumerate(self.file_meta) if not m.unreadable and i not in strays]
         have = [m for m in ok if m.time_s is not None]
         clock = capture_clock(self.file_meta)
         sub = [m for m in have if m.subsec]
