@@ -24,7 +24,10 @@ weighted Hessian is taken from a subsample: it only sets the step, the answer is
 weighted gradient over every point vanishes. A burst without moving content never takes that
 path: its result is the plain least-squares one, bit for bit.
 
-Per iteration (~7 a frame) the work beside the sampling warp is a few passes over the points;
+A plain fit's steps shrink by a steady ratio (they overshoot), so once two show it the rest of the
+series is added at once (``Aligner._tail``): ~5.3 iterations a 1080p frame instead of 7, and the
+answer as close to the converged one. Per iteration the work beside the sampling warp is one
+product (J^T v with the sum of v) and a dot, the photometric normalisation folded into them;
 the small algebra around them (centre shifts, the corners test, the ridged Hessian, the update)
 uses fixed per-level matrices and Python floats instead of fresh numpy 3x3s, and the match is
 taken once per fit, not per iteration. LAPACK still inverts and solves: a closed form is equal
@@ -83,6 +86,9 @@ ROUND_TOL_PX = 0.03
 #: An axis whose squared gradients sum to less than this share of the other's has no texture across
 #: it (stripes): the coarse shift from phase correlation is not taken along it.
 APERTURE_RATIO = 1e-3
+#: A plain fit's steps are taken as a geometric series once two show a steady ratio of less than
+#: this; measured at 1080p: ratios -0.2 to -0.35 at every level, and 7.0 -> 5.3 iterations a frame.
+SECANT_MAX = 0.5
 _Q25_TO_SIGMA = 1.0 / 0.31864  # |N(0, 1)|'s lower quartile is 0.31864
 # The same, on the residual quantised to 255 steps of TUKEY_C sigmas (see Aligner._weights).
 _CLUSTER_Q = int(255 * CLUSTER_SIGMAS / TUKEY_C)
@@ -205,8 +211,15 @@ class _Level:
             sd = np.stack([gxs, gys, xx * gxs, yy * gxs, xx * gys, yy * gys,
                            -(xx * s) * radial, -(yy * s) * radial], axis=1)
         self.sd = np.ascontiguousarray(sd, dtype=np.float32)
-        self.sd_t = np.ascontiguousarray(self.sd.T)
+        # The steepest descent images transposed, with a row of ones under them: one product with
+        # a sampled frame gives J^T v and its sum (see Aligner._plain). sd_t is a view of it.
+        self.sd1_t = np.ones((self.sd.shape[1] + 1, self.sd.shape[0]), np.float32)
+        self.sd1_t[:-1] = self.sd.T
+        self.sd_t = self.sd1_t[:-1]
         self.ref = ref[ys, xs].astype(np.float32)
+        sd64 = self.sd.astype(np.float64)
+        self.jt_one = sd64.sum(axis=0)  # J^T 1 and J^T ref, exact in float64
+        self.jt_ref = sd64.T @ self.ref.astype(np.float64)
         self.ref_mean = float(self.ref.mean())
         self.ref_std = float(self.ref.std()) + 1e-12
         self.ref_sum = float(self.ref.sum(dtype=np.float64))
@@ -602,17 +615,34 @@ class Aligner:
         return m, total, corr, w
 
     def _plain(self, lvl: _Level, img: np.ndarray, m: np.ndarray, max_it: int, eps: float):
-        """Least squares with the precomputed Hessian; leaves the last residual in ``lvl.err_buf``."""
+        """Least squares with the precomputed Hessian; leaves the last residual in ``lvl.err_buf``.
+
+        Steps overshoot by a steady share (measured on noisy frames: each the last's -0.2 to
+        -0.35 times), so once two steps show the rate, the rest of the series is added at once
+        and the fit stops when what it would still add is below ``eps`` (see ``_tail``)."""
         it = 0
         self._last_bad = None
         err = lvl.err_buf
+        prev = None
         for _ in range(max_it):
             it += 1
             mp = lvl.to_pixels(m)
             v = lvl.sample(img, mp)
             hess, rmu, rsig, nv = lvl.hessian_ridged, lvl.ref_mean, lvl.ref_std, lvl.n
             bad = None if lvl.corners_inside(mp) else np.flatnonzero(np.isnan(v))
-            if bad is not None and bad.size:
+            if bad is not None and not bad.size:
+                bad = None
+            if bad is None:
+                # Photometric normalisation (gain and offset changes must not look like motion) taken
+                # into the gradient: J^T e = gain J^T v + offset J^T 1 - J^T ref, with J^T v and the sum
+                # of v from one product, and J^T 1, J^T ref made once (equal to rounding, 1e-6 px):
+                # no residual pass per iteration, only after the last.
+                jv = lvl.sd1_t @ v
+                mu = float(jv[-1]) / nv
+                sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
+                gain = rsig / sig
+                g = jv[:-1] * gain + ((rmu - mu * gain) * lvl.jt_one - lvl.jt_ref)
+            else:
                 # Points mapped outside the frame drop out. Their share is taken off the
                 # precomputed sums rather than compacting every array: cheap when few are out.
                 nv = lvl.n - bad.size
@@ -623,22 +653,28 @@ class Aligner:
                 hess = _ridged(lvl.hessian - (sdb.T @ sdb).astype(np.float64))
                 rmu = (lvl.ref_sum - refb.sum()) / nv
                 rsig = math.sqrt(max((lvl.ref_sq - float(refb @ refb)) / nv - rmu * rmu, 0.0)) + 1e-12
-            # Photometric normalisation: gain and offset changes must not look like motion.
-            # (cv2's sum accumulates in double, as sum(dtype=float64) did, at a fifth of the cost;
-            # addWeighted makes the residual in one pass instead of three.)
-            mu = cv2.sumElems(v)[0] / nv
-            sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
-            gain = rsig / sig
-            cv2.addWeighted(v.reshape(-1, 1), gain, lvl.ref.reshape(-1, 1), -1.0, rmu - mu * gain,
-                            dst=err.reshape(-1, 1))
-            if bad is not None and bad.size:
+                # (cv2's sum accumulates in double; addWeighted makes the residual in one pass.)
+                mu = cv2.sumElems(v)[0] / nv
+                sig = math.sqrt(max(float(np.dot(v, v)) / nv - mu * mu, 0.0)) + 1e-12
+                gain = rsig / sig
+                cv2.addWeighted(v.reshape(-1, 1), gain, lvl.ref.reshape(-1, 1), -1.0, rmu - mu * gain,
+                                dst=err.reshape(-1, 1))
                 err[bad] = 0.0
-            self._last_bad = bad if bad is not None and bad.size else None
-            dp = self._solve(hess, lvl.sd_t @ err)
-            m = self._update(m, dp, lvl)
-            if self._step(dp, lvl) < eps:
+                g = lvl.sd_t @ err
+            self._last_bad = bad
+            dp = self._solve(hess, g)
+            step = self._step(dp, lvl)
+            tail = self._tail(dp, prev, lvl) if prev is not None and step >= eps else None
+            if tail is not None and step * abs(tail) < eps:
+                m = self._update(m, [x * (1.0 + tail) for x in dp], lvl)
                 break
-        # Only the last residual's match is returned, so it is taken once (err is still that one).
+            m = self._update(m, dp, lvl)
+            if step < eps:
+                break
+            prev = dp
+        if it and bad is None:  # the last residual, for its match and for the gate and weights after
+            cv2.addWeighted(v.reshape(-1, 1), gain, lvl.ref.reshape(-1, 1), -1.0, rmu - mu * gain, dst=err.reshape(-1, 1))
+        # Only the last residual's match is returned, so it is taken once.
         corr = 1.0 - float(np.dot(err, err)) / nv / (2 * rsig * rsig) if it else 0.0
         return m, it, corr
 
@@ -781,6 +817,26 @@ class Aligner:
         if not math.isfinite(sum(m.ravel().tolist())):  # a NaN or inf anywhere makes the sum so
             raise AlignmentError("divergence", "the estimate did not converge (non-finite)")
         return m
+
+    @staticmethod
+    def _tail(dp: list[float], prev: list[float], lvl: _Level) -> float | None:
+        """What the steps after ``dp`` add, as a multiple of it, if the last two show a steady rate.
+
+        Gauss-Newton near its answer steps by a steady ratio ``r`` of the last step (here negative:
+        it overshoots, by what noise and Sobel's smoothing take off the reference's gradients), so
+        what is left is ``dp (r + r^2 + ...) = dp r / (1 - r)``. ``r`` is the ratio of ``dp`` to
+        ``prev`` along ``prev``, parameters weighed as in ``_step``; None when it is not a steady
+        contraction (|r| >= SECANT_MAX): then the fit goes on step by step."""
+        k = float(min(lvl.shape))
+        num = den = 0.0
+        for i, (a, b) in enumerate(zip(dp, prev)):
+            w2 = 1.0 if i < 2 else k * k
+            num += w2 * a * b
+            den += w2 * b * b
+        if den <= 0.0:
+            return None
+        r = num / den
+        return r / (1.0 - r) if abs(r) < SECANT_MAX else None
 
     def _step(self, dp: list[float], lvl: _Level) -> float:
         return abs(dp[0]) + abs(dp[1]) + (abs(dp[2]) * min(lvl.shape) if self.model == EUCLIDEAN else

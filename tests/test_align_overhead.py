@@ -188,3 +188,50 @@ def test_residual_scale_and_gate_are_the_written_out_formulas(pair):
     want = float(np.count_nonzero(share > A._GATE_SHARE_Q)) / share.size
     assert want > 0.01  # the misfit left blobs to count
     assert al._outlier_fraction(lvl) == want
+
+
+def _corner_px(lvl, a, b):
+    """How far apart two centred maps send the level's point corners (px)."""
+    return float(np.abs(A.project(lvl.to_pixels(a), lvl.bbox) - A.project(lvl.to_pixels(b), lvl.bbox)).max())
+
+
+def test_one_plain_step_is_the_written_out_gauss_newton_step(pair):
+    """The step taken from J^T v, its sum and the level's J^T 1 and J^T ref (no residual pass per
+    iteration) is the one from the residual itself, to rounding; with a gain and offset change, so
+    that both of the level's sums count."""
+    ref, img = pair
+    img = img * np.float32(0.8) + np.float32(30.0)
+    al = A.Aligner(ref, 1, ref.shape, levels=0)
+    lvl = al.levels[0]
+    m0 = np.eye(3)
+    m0[:2, 2] = (1.5, -0.8)
+    m1, it, _ = al._plain(lvl, img, m0, 1, 0.0)
+    assert it == 1 and al._last_bad is None  # the shortcut's path (no point outside)
+    v = lvl.sample(img, lvl.to_pixels(m0)).astype(np.float64)
+    r = lvl.ref.astype(np.float64)
+    err = (v - v.mean()) * (r.std() / v.std()) + r.mean() - r
+    dp = np.linalg.solve(lvl.hessian_ridged, lvl.sd.astype(np.float64).T @ err)
+    want = m0 @ np.linalg.inv(A._delta_matrix(dp.tolist(), A.EUCLIDEAN))
+    assert _corner_px(lvl, m1, want) < 1e-4
+    assert _corner_px(lvl, m1, m0) > 0.1  # it did step
+
+
+def test_plain_fit_adds_the_rest_of_a_steady_series_and_stops_sooner(pair, monkeypatch):
+    """Once two steps show their ratio, the rest of the series is added at once: fewer iterations
+    (each a sampling warp of the frame) and an answer as close to the converged one as stepping on."""
+    ref, img = pair
+    al = A.Aligner(ref, 1, ref.shape, levels=0)
+    lvl = al.levels[0]
+    starts = [(1.5, -0.8), (-2.0, 1.2), (0.6, 2.2), (-1.1, -1.7)]
+    runs = {}
+    for secant in (True, False):
+        if not secant:
+            monkeypatch.setattr(A, "SECANT_MAX", 0.0)  # never steady: step by step, as before
+        runs[secant] = [al._plain(lvl, img, np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]), 30, 1e-2)
+                        for x, y in starts]
+    converged = [al._plain(lvl, img, np.array([[1.0, 0, x], [0, 1, y], [0, 0, 1]]), 100, 1e-9)[0]
+                 for x, y in starts]
+    its_on, its_off = sum(r[1] for r in runs[True]), sum(r[1] for r in runs[False])
+    assert its_on < its_off, (its_on, its_off)
+    for on, off, best in zip(runs[True], runs[False], converged):
+        assert _corner_px(lvl, on[0], best) <= max(_corner_px(lvl, off[0], best), 2e-3)
