@@ -193,6 +193,11 @@ class StopReason(str, Enum):
         return self in (StopReason.DISCONNECTED, StopReason.CAMERA_ERROR, StopReason.STALL)
 
 
+class InputRefused(ValueError):
+    """What was asked cannot be done on these frames (a subject box outside them, say), found once
+    the first frame is seen; the message names the fix and is shown as it is, not as a crash."""
+
+
 class StageFailed(RuntimeError):
     """A pipeline stage raised; ``stage`` names it (one of ``sssi_capture.faults.POINTS``)."""
 
@@ -201,4 +206,5 @@ class StageFailed(RuntimeError):
 
         self.stage = stage
         self.cause = cause
-        super().__init__(f"{STAGE_NAMES.get(stage, stage)} failed: {type(cause).__name__}: {cause}")
+        super().__init__(str(cause) if isinstance(cause, InputRefused) else
+                         f"{STAGE_NAMES.get(stage, stage)} failed: {type(cause).__name__}: {cause}")

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from .align import Aligner, AlignmentError, AlignResult, NoRegistrationPoints, border_px, project
-from .frames import FrameReport
+from .frames import FrameReport, InputRefused
 
 #: The moving region: flow above this many working-scale px (1080p: 4 full px between frames).
 MOTION_PX = 0.75
@@ -186,10 +186,10 @@ class SubjectTracker:
         h, w = self.full_shape
         x, y, bw, bh = box
         if x + bw > w or y + bh > h:
-            raise ValueError(f"the subject box {_fmt(box)} reaches outside the first frame ({w}x{h}); give "
+            raise InputRefused(f"the subject box {_fmt(box)} reaches outside the first frame ({w}x{h}); give "
                              f"--align-to subject:X,Y,W,H with X + W <= {w} and Y + H <= {h}")
         if min(bw, bh) < MIN_BOX_SMALL_PX * self.factor:
-            raise ValueError(f"the subject box {_fmt(box)} is too small to register; give one at least "
+            raise InputRefused(f"the subject box {_fmt(box)} is too small to register; give one at least "
                              f"{MIN_BOX_SMALL_PX * self.factor} px a side")
         # Registration leaves out a band along the frame's edge (align._Level's border): what of the box
         # lies inside it must hold a registration too (measured: 4x4 points of a 10x10 px corner box
@@ -491,9 +491,9 @@ class SubjectTracker:
         return dict(self.info)
 
 
-def _at_the_edge(box, band_px: int, reach_px: int) -> ValueError:
+def _at_the_edge(box, band_px: int, reach_px: int) -> InputRefused:
     """The refusal of a subject box in the band along the frame's edge that registration leaves out."""
-    return ValueError(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
+    return InputRefused(f"the subject box {_fmt(box)} lies too close to the frame's edge to register "
                       f"(registration leaves out the outer {band_px} px of the first frame); give "
                       f"--align-to subject:X,Y,W,H reaching at least {reach_px} px inside the frame")
 

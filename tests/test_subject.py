@@ -217,6 +217,9 @@ def test_box_outside_the_frame_is_refused_naming_the_fix(pan, tmp_path, capsys):
     assert e.value.code == 1
     err = capsys.readouterr().err
     assert "reaches outside the first frame (640x480)" in err and "X + W <= 640" in err
+    # Said as the refusal it is, not as a crash of the registration; and no stage that did not run.
+    assert "ValueError" not in err and "registration failed" not in err
+    assert "blur fill" not in err and "writing" not in err, err
     assert not [p for p in tmp_path.iterdir() if p.suffix in (".tiff", ".json", ".jpg")]
 
 
