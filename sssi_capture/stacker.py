@@ -380,13 +380,15 @@ class IncrementalStacker:
         # Judged at the corners too: a turn about the centre hardly moves it (measured: 8x8 frames shaken
         # 1.5 px were fitted turned by 177 degrees, the centre within the range, the corners 10.5 px off).
         reach = max(res.shift_px, self._corner_reach(res.matrix)) if not tracked else 0.0
+        # A frame that matches nowhere (pure noise, another scene) is said so first: where its fit
+        # ended, in range or not, means nothing then.
+        if res.correlation < self.config.min_correlation:
+            return self._refuse(prep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
+                                f"{self.config.min_correlation}")
         if reach > self._aligner.max_shift_px:
             return self._refuse(prep, "out_of_range", f"shift {res.shift_px:.1f} px (corners up to {reach:.1f} px, "
                                 f"rotation {res.rotation_deg:.1f} deg) is beyond the search range "
                                 f"{self._aligner.max_shift_px:.0f} px")
-        if res.correlation < self.config.min_correlation:
-            return self._refuse(prep, "low_correlation", f"aligned match {res.correlation:.3f} is below "
-                                f"{self.config.min_correlation}")
         if self._aligners:
             self._end_trial_frame(rep)
         else:

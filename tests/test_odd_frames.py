@@ -248,3 +248,14 @@ def test_stripes_register_across_them_and_are_stacked_not_rejected(axis):
         across = rep.shift_xy_px[axis]  # the shift across the stripes is found; along them nothing moves
         assert abs(across - d[axis]) < 0.25, (k, rep.shift_xy_px, d)  # the content moved by +d
         assert abs(rep.shift_xy_px[1 - axis]) < 3.0, (k, rep.shift_xy_px)
+
+
+def test_frames_of_pure_noise_are_rejected_as_matching_nowhere_not_as_out_of_range():
+    # Independent noise: no fit means anything, so "beyond the search range" (a shift where it
+    # happened to end) would send the user after the wrong fix.
+    rng = np.random.default_rng(7)
+    st = IncrementalStacker()
+    reps = [st.add(_frame(k, (rng.random((240, 320)) * 255).astype(np.uint8))) for k in range(8)]
+    assert reps[0].accepted and not any(r.accepted for r in reps[1:])
+    reasons = [r.reason for r in reps[1:]]
+    assert "out_of_range" not in reasons and reasons.count("low_correlation") >= 5, reasons
