@@ -251,3 +251,22 @@ def test_a_subject_to_track_and_star_registration_do_not_mix():
     sc = star_scene(stars="bright", n_frames=3)
     _, reps = stack(sc, align_to="subject:100,100,200,200")  # auto: a tracked box, not star patterns
     assert all(r.stars is None for r in reps)
+
+
+def test_hot_pixels_of_an_uncalibrated_bayer_sensor_are_not_stars_and_a_cloudy_frame_is_rejected():
+    """No darks (live stacking as it comes): the bilinear demosaic spreads each hot pixel of the
+    mosaic over 3x3 pixels, which passed the single-pixel test; fixed to the sensor, they matched
+    the reference's own, so a cloudy frame (nothing but them) was stacked at the identity, 28 px
+    off the drifting field."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = Scene(SimConfig(width=W, height=H, n_frames=12, exposure_s=5.0, interval_s=6.0, bit_depth=16, color=True,
+                         stars="bright", star_drift_px_s=(0.5, 0.2), star_cloud_frames=(9,), seed=11,
+                         sensor=SensorConfig(bias=0.02, dark_e_per_s=30.0, hot_pixels=40, hot_e_per_s=2000.0,
+                                             bayer="RGGB")))
+    st, reps = stack(sc)
+    by_seq = {r.seq: r for r in reps}
+    assert by_seq[9].reason == "few_stars", (by_seq[9].reason, by_seq[9].stars, by_seq[9].fwhm_px)
+    for r in reps:
+        if r.accepted and r.seq:
+            assert error_px(sc, r) < 0.5, (r.seq, error_px(sc, r))
