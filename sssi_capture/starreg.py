@@ -26,7 +26,8 @@ import numpy as np
 from .align import Aligner, AlignmentError, AlignResult, corner_rms_error
 from .color import decode_lut, is_linear_u16
 from .frames import Frame, FrameReport
-from .stars import MIN_MATCHED, StarMatch, Stars, detect_stars, grey, is_star_field, match_stars
+from .stars import (MIN_MATCHED, StarMatch, Stars, detect_stars, drop_mosaic_hot_pixels, grey, is_star_field,
+                    match_stars)
 
 #: The gradient's refinement of a star map is kept at most this far from it (corner RMS, px).
 REFINE_AGREE_PX = 1.5
@@ -117,6 +118,8 @@ class StarRegistrar:
         """Detect the frame's stars and put its quality figures in ``rep``."""
         try:
             stars = detect_stars(linear_grey(pixels, frame), self.sigma)
+            if frame.pixel_format.layout.is_bayer and frame.pixels.shape[:2] == pixels.shape[:2]:
+                stars = drop_mosaic_hot_pixels(stars, frame.pixels)  # demosaicked hot pixels are 3x3
         except (cv2.error, ValueError, FloatingPointError):  # judged as starless (few_stars), never raised
             stars = Stars(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
         rep.stars = len(stars)

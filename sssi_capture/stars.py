@@ -189,6 +189,42 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
                  level, noise, covered)
 
 
+def drop_mosaic_hot_pixels(stars: Stars, mosaic: np.ndarray) -> Stars:
+    """``stars`` without the detections that are one pixel of the Bayer ``mosaic`` (HxW, the frame
+    before its demosaic, the same size as the image they were found in).
+
+    The bilinear demosaic spreads a hot pixel over 3x3 pixels, wide enough to pass the single-pixel
+    test of :func:`detect_stars`; fixed to the sensor, such "stars" match the reference's own at
+    the identity. In the mosaic a hot pixel stands alone: fewer than 2 of its 8 neighbours are
+    above a quarter of its height over the sky (each colour site's sky taken apart, from the
+    median of its 16 samples in an 8x8 window), where a star of FWHM 2.5 px lifts all 8 (a
+    quarter, not a half: an uncorrected camera's red and blue sites see a white star at about
+    half the green's)."""
+    h, w = mosaic.shape[:2]
+    if len(stars) == 0 or mosaic.ndim != 2 or h < 8 or w < 8:
+        return stars
+    y0 = np.clip((np.round(stars.xy[:, 1]).astype(int) // 2) * 2 - 4, 0, (h - 8) // 2 * 2)
+    x0 = np.clip((np.round(stars.xy[:, 0]).astype(int) // 2) * 2 - 4, 0, (w - 8) // 2 * 2)
+    off = np.arange(8)
+    win = mosaic[y0[:, None, None] + off[None, :, None], x0[:, None, None] + off[None, None, :]].astype(np.float32)
+    n = len(win)
+    sites = win.reshape(n, 4, 2, 4, 2)
+    sky = np.median(sites, axis=(1, 3), keepdims=True)  # (n, 1, 2, 1, 2): each colour site's sky
+    res = (sites - sky).reshape(n, 8, 8)
+    centre = res[:, 2:6, 2:6].reshape(n, -1)
+    k = centre.argmax(axis=1)
+    py, px = k // 4 + 2, k % 4 + 2
+    peak = centre[np.arange(n), k]
+    d = np.arange(-1, 2)
+    nb = res[np.arange(n)[:, None, None], py[:, None, None] + d[None, :, None], px[:, None, None] + d[None, None, :]]
+    lifted = (nb > 0.25 * peak[:, None, None]).reshape(n, -1).sum(axis=1) - 1  # the peak itself
+    keep = np.nonzero((lifted >= 2) | (peak <= 0))[0]
+    if len(keep) == n:
+        return stars
+    return Stars(stars.xy[keep], stars.flux[keep], stars.peak[keep], stars.fwhm_px[keep], stars.background,
+                 stars.noise, stars.covered)
+
+
 def quality(stars: Stars, full_scale: float) -> dict[str, float | int | None]:
     """One frame's quality figures: star count, median FWHM (px), background and noise (fractions
     of full scale)."""
