@@ -270,3 +270,21 @@ def test_hot_pixels_of_an_uncalibrated_bayer_sensor_are_not_stars_and_a_cloudy_f
     for r in reps:
         if r.accepted and r.seq:
             assert error_px(sc, r) < 0.5, (r.seq, error_px(sc, r))
+
+
+def test_a_trail_frame_the_gradient_alone_misregisters_is_refused_not_stacked():
+    """A satellite trail's pieces crowd the brightest "stars", so the triangles match nothing and
+    the gradient alone is tried; on an uncalibrated sensor the pattern fixed to it (dark current,
+    hot pixels) held it at the identity (correlation 0.92), and the frame was stacked 16 px off the
+    drifting field. Its answer must bring the reference's stars onto this frame's."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = Scene(SimConfig(width=W, height=H, n_frames=8, exposure_s=5.0, interval_s=6.0, bit_depth=16, color=True,
+                         stars="bright", star_drift_px_s=(0.5, 0.2), star_rotation_dps=0.005, seed=11,
+                         sensor=SensorConfig(bias=0.02, dark_e_per_s=30.0, hot_pixels=40, hot_e_per_s=2000.0,
+                                             vignetting=0.3, trail_frames=(5,), bayer="RGGB")))
+    st, reps = stack(sc)
+    by_seq = {r.seq: r for r in reps}
+    assert by_seq[5].accepted is False or error_px(sc, by_seq[5]) < 0.5, (by_seq[5].registered_by,
+                                                                       error_px(sc, by_seq[5]))
+    assert all(r.accepted for r in reps if r.seq != 5)
