@@ -26,8 +26,8 @@ import numpy as np
 from .align import Aligner, AlignmentError, AlignResult, corner_rms_error
 from .color import decode_lut, is_linear_u16
 from .frames import Frame, FrameReport
-from .stars import (MIN_MATCHED, StarMatch, Stars, detect_stars, drop_mosaic_hot_pixels, grey, is_star_field,
-                    match_stars)
+from .stars import (MATCH_TOL_PX, MIN_MATCHED, MIN_MATCHED_SHARE, N_FIT_STARS, StarMatch, Stars, detect_stars,
+                    drop_mosaic_hot_pixels, grey, is_star_field, match_stars)
 
 #: The gradient's refinement of a star map is kept at most this far from it (corner RMS, px).
 REFINE_AGREE_PX = 1.5
@@ -177,7 +177,8 @@ class StarRegistrar:
                 out.matrix, out.seed, out.registered_by = star_m, seed, "stars"
             return out
         res = self._gradient(aligner, small, prev_seed)
-        if res is not None and res.correlation >= self.min_correlation and res.shift_px <= max_shift_px:
+        if (res is not None and res.correlation >= self.min_correlation and res.shift_px <= max_shift_px
+                and self._stars_agree(res.matrix, stars)):
             self.unmatched_run = 0
             out.result, out.matrix, out.seed, out.registered_by = res, res.matrix, res.seed, "gradient"
             return out
@@ -185,11 +186,31 @@ class StarRegistrar:
             self.unmatched_run += 1
         out.reason = "no_star_match"
         out.detail = (f"no star pattern shared with the reference ({len(stars)} stars here, {len(self.reference)} "
-                      "in the reference) and the gradient registration failed too; a slew, or clouds")
+                      "in the reference) and the gradient registration failed too (or put the reference's stars where "
+                      "this frame has none); a slew, clouds or a trail")
         if self.slew_frames and self.unmatched_run >= self.slew_frames:
             out.slew = True
             self.unmatched_run = 0
         return out
+
+    def _stars_agree(self, matrix: np.ndarray, stars: Stars) -> bool:
+        """Does the gradient's map bring the reference's stars onto this frame's? Where both have
+        stars enough to say (SLEW_MIN_STARS), it must pair as many as a star match would; a
+        pattern fixed to the sensor (an uncalibrated dark's, hot pixels) can hold the gradient at
+        the identity with a good correlation while the field has drifted away (measured: a trail
+        frame, 0.92, 16 px off)."""
+        ref = self.reference
+        if ref is None or len(ref) < SLEW_MIN_STARS or len(stars) < SLEW_MIN_STARS:
+            return True
+        m = np.asarray(matrix, float)
+        rxy = ref.xy[:N_FIT_STARS]
+        p = np.column_stack([rxy, np.ones(len(rxy))]) @ m.T
+        if m.shape[0] == 3:
+            p = p[:, :2] / p[:, 2:3]
+        cxy = stars.xy[:N_FIT_STARS]
+        d = np.sqrt(((p[:, None, :2] - cxy[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+        need = max(MIN_MATCHED, int(math.ceil(MIN_MATCHED_SHARE * min(len(rxy), len(cxy)))))
+        return int(np.count_nonzero(d < MATCH_TOL_PX)) >= need
 
     @staticmethod
     def _gradient(aligner: Aligner, small: np.ndarray, seed: np.ndarray | None) -> AlignResult | None:
