@@ -288,3 +288,17 @@ def test_a_trail_frame_the_gradient_alone_misregisters_is_refused_not_stacked():
     assert by_seq[5].accepted is False or error_px(sc, by_seq[5]) < 0.5, (by_seq[5].registered_by,
                                                                        error_px(sc, by_seq[5]))
     assert all(r.accepted for r in reps if r.seq != 5)
+
+
+def test_a_field_too_sparse_to_register_by_stars_says_so_not_clouds():
+    """``stars = "on"`` on a tiny frame (64x64: 2 stars): every frame was refused "clouds, dew or a
+    closed cover?", which sends the user outside to look at the sky; with no reference yet, the
+    field itself is too sparse, and the fix is the setting."""
+    sc = Scene(SimConfig(width=64, height=64, n_frames=3, exposure_s=5.0, interval_s=6.0, bit_depth=16,
+                         stars="bright", seed=3))
+    st, reps = stack(sc, stars="on")
+    assert all(r.reason == "few_stars" for r in reps)
+    assert "clouds" not in reps[0].detail and 'stars = "off"' in reps[0].detail, reps[0].detail
+    sc = star_scene(stars="bright", n_frames=4, star_cloud_frames=(2,))
+    st, reps = stack(sc)
+    assert reps[2].reason == "few_stars" and "clouds" in reps[2].detail  # after a reference: clouds
