@@ -133,7 +133,13 @@ class StarRegistrar:
         n = len(stars)
         need = max(self.min_stars or 0, 3)
         if n < need:
-            hint = "clouds, dew or a closed cover?" if n < 3 else f"lower min_stars ({self.min_stars}) to keep such frames"
+            if n >= 3:
+                hint = f"lower min_stars ({self.min_stars}) to keep such frames"
+            elif self.reference is None:  # no frame has been the reference: the field, not the sky
+                hint = ('no frame yet has stars enough to be the reference: a field this sparse (or a frame this '
+                        'small) cannot be registered by its stars; set [stack] stars = "off" (or "auto")')
+            else:
+                hint = "clouds, dew or a closed cover?"
             return "few_stars", f"{n} stars above {self.sigma:g} sigma, fewer than {need}; {hint}"
         f = stars.median_fwhm_px
         if self.max_fwhm_px is not None and f is not None and f > self.max_fwhm_px:
