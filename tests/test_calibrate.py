@@ -344,3 +344,33 @@ def test_masters_from_raw_files_in_the_domain_libraw_gives(tmp_path):
     (tmp_path / "big.dng").write_bytes(dng_bytes(mosaic_rggb(np.full((80, 96, 3), 0.3))))
     with pytest.raises(ValueError, match=r"big\.dng is 48x40x3 but .*dark\.fits is 48x32x3"):
         cal.check_file(tmp_path / "big.dng")
+
+
+def _with_temp(folder: Path, temp_c: float) -> Path:
+    for f in folder.glob("*.fits"):
+        with fits.open(f, mode="update") as h:
+            h[0].header["CCD-TEMP"] = temp_c
+    return folder
+
+
+def test_a_dark_of_another_sensor_temperature_is_named_in_a_warning(tmp_path, capsys):
+    """Dark current doubles every ~6 degC: darks of a cooled camera taken warm do not fit its lights.
+    The master kept no CCD-TEMP and the dark was applied without a word (as Siril's own, which
+    carries it, too)."""
+    scene = _scene()
+    dark = _with_temp(_folder(tmp_path / "dark", [calibration_frame(scene, "dark", i) for i in range(3)]), 20.0)
+    assert cli_main(["master", "dark", str(dark), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    assert fits.getheader(tmp_path / "dark.fits")["CCD-TEMP"] == pytest.approx(20.0)
+    lights = _with_temp(_lights(tmp_path, scene, 3), -10.0)
+    capsys.readouterr()
+    assert cli_main(["stack", str(lights), "-o", str(tmp_path / "r.fits"), "--dark", str(tmp_path / "dark.fits"),
+                     "--no-blur", "-q"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "dark.fits" in err and "20" in err and "-10" in err, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["calibration"]["dark_temperature_c"] == pytest.approx(20.0)
+    # lights at the dark's temperature: no warning
+    _with_temp(lights, 19.0)
+    assert cli_main(["stack", str(lights), "-o", str(tmp_path / "r2.fits"), "--dark", str(tmp_path / "dark.fits"),
+                     "--no-blur", "-q"]) == 0
+    assert "temperature" not in capsys.readouterr().err
