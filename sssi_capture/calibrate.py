@@ -26,6 +26,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .frames import Encoding, Frame, Layout, PixelFormat
 
 KINDS = ("bias", "dark", "flat")
+#: A dark taken this much warmer or colder than the lights (CCD-TEMP, degC) is named in a warning:
+#: dark current doubles every ~6 degC, so at 3 degC it is already ~40 % off.
+DARK_TEMP_TOL_C = 3.0
 RULES = ("median", "kappa-sigma")
 
 
@@ -87,6 +90,10 @@ def _fits_extras(path: Path) -> dict[str, Any]:
     out: dict[str, Any] = {k: h[k] for k in ("IMAGETYP", "NCOMBINE", "SSSIRULE", "ROWORDER") if k in h}
     if "XBINNING" in h or "YBINNING" in h:
         out["binning"] = (int(h.get("XBINNING", 1)), int(h.get("YBINNING", 1)))
+    try:
+        out["temperature_c"] = float(h["CCD-TEMP"]) if "CCD-TEMP" in h else None
+    except (TypeError, ValueError):  # a damaged or blank card: no temperature, not an error
+        out["temperature_c"] = None
     return out
 
 
@@ -195,6 +202,7 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     first = None
     stack = None
     exposures = []
+    temps = []
     for i, f in enumerate(files):
         data, layout, exp, extras = read_frame_file(f, raw_half_size)
         if first is None:
@@ -207,6 +215,8 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
                                        "one kind of frame per master")
         stack[i] = data
         exposures.append(exp)
+        if extras.get("temperature_c") is not None:
+            temps.append(extras["temperature_c"])
     shape, layout, binning, first_file, extras = first
     known = [e for e in exposures if e is not None]
     exposure = float(np.median(known)) if known else None
@@ -216,7 +226,8 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
                                f"{exposure:g} s: a master dark needs one exposure")
     info: dict[str, Any] = {"kind": kind, "rule": rule, "kappa": kappa if rule == "kappa-sigma" else None,
                             "frames": len(files), "layout": layout.value, "exposure_s": exposure,
-                            "binning": binning, "row_order": extras.get("ROWORDER")}
+                            "binning": binning, "row_order": extras.get("ROWORDER"),
+                            "temperature_c": float(np.median(temps)) if temps else None}
     level = None
     if kind == "flat":
         sub = bias if dark is None else dark
@@ -260,6 +271,8 @@ def write_master(path: str | Path, master: np.ndarray, info: dict[str, Any], ove
         h["BAYERPAT"] = info["layout"][6:].upper()
     if info.get("binning"):
         h["XBINNING"], h["YBINNING"] = info["binning"]
+    if info.get("temperature_c") is not None:  # kept so that lights of another temperature can be told
+        h["CCD-TEMP"] = (round(info["temperature_c"], 2), "[degC] median sensor temperature of the frames")
     if info.get("row_order"):
         h["ROWORDER"] = info["row_order"]  # rows as the frames stored them: lights read the same way match
     h["BUNIT"] = ("fraction of full scale", "data units")
@@ -383,12 +396,24 @@ class Calibration:
                     "are read")
         return None
 
-    def check_file(self, path: str | Path, raw_half_size: bool = True) -> None:
-        """Raise :class:`CalibrationError` (naming both files) if this light file does not match."""
+    def check_file(self, path: str | Path, raw_half_size: bool = True) -> list[str]:
+        """Raise :class:`CalibrationError` (naming both files) if this light file does not match;
+        return the warnings (a dark of another sensor temperature) to tell the user."""
         data, layout, _exp, extras = read_frame_file(path, raw_half_size)
         why = self.mismatch(data.shape, layout, str(path), extras.get("binning"))
         if why:
             raise CalibrationError(why)
+        return self.temperature_warnings(path, extras.get("temperature_c"))
+
+    def temperature_warnings(self, path: str | Path, temperature_c: float | None) -> list[str]:
+        """A warning naming the dark and its temperature when the light ``path`` was taken at
+        another (CCD-TEMP more than DARK_TEMP_TOL_C apart); [] when they agree or either does not say."""
+        t_dark = self.dark.header.get("temperature_c") if self.dark is not None else None
+        if t_dark is None or temperature_c is None or abs(t_dark - temperature_c) <= DARK_TEMP_TOL_C:
+            return []
+        return [f"{self.dark.path} was taken at {t_dark:g} degC but {path} at {temperature_c:g} degC (CCD-TEMP): "
+                "dark current doubles every ~6 degC, so it will be over- or under-subtracted; take darks at the "
+                "lights' temperature"]
 
     # --- per frame ----------------------------------------------------------
     def _dark_for(self, exposure_s: float) -> tuple[np.ndarray | float, float | None]:
@@ -456,6 +481,7 @@ class Calibration:
         rec: dict[str, Any] = {k: (str(getattr(self, k).path) if getattr(self, k) is not None else None) for k in KINDS}
         if self.dark is not None:
             rec["dark_exposure_s"] = self.dark.exposure_s
+            rec["dark_temperature_c"] = self.dark.header.get("temperature_c")
             rec["dark_scale"] = dict(self.dark_scales)  # frame exposure -> scale applied to (dark - bias)
         if self.flat is not None:
             rec["flat_levels"] = self.flat_levels

@@ -190,7 +190,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
         if calib.any:  # the masters against each other and against the first frame, before any work
             cal = Calibration.load(calib)
             if cam.files:
-                cal.check_file(cam.files[a.start] if a.start < len(cam.files) else cam.files[0], a.raw == "half")
+                for w in cal.check_file(cam.files[a.start] if a.start < len(cam.files) else cam.files[0],
+                                        a.raw == "half"):
+                    print(f"sssi: warning: {w}", file=sys.stderr)
         for w in cam.warnings:
             print(f"sssi: warning: {w}", file=sys.stderr)
         t = cam.timing
