@@ -320,6 +320,35 @@ def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
         assert web.c.call("status")["state"] == "idle"
 
 
+def test_the_exposure_and_interval_are_taken_in_words_as_on_the_command_line(tmp_path, browsers):
+    """The page's "Exposure per frame, s" was a number field: Chrome drops the letters and the
+    slash as they are typed, so "10ms" went out as 10 s and "1/100" as 1100 s, and the camera was
+    set to them. The page takes them as `sssi config set` does (1/100, 10ms, 0.01, 2"), and a
+    word it cannot read is refused on the page, naming how to write it."""
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)
+        fill(d, "length-unit", "n_frames")
+        fill(d, "length", 5)
+        fill(d, "exposure_s", "10ms")
+        fill(d, "interval_s", "1/40")
+        fill(d, "name", "in_words")
+        click(d, "start")
+        got = wait_js(d, "sssiView.exposure && sssiView.exposure.name === 'in_words' && "
+                         "[sssiView.exposure.exposure_s, sssiView.exposure.interval_s]", what="the exposure started")
+        assert got == [pytest.approx(0.01), pytest.approx(0.025)], got
+        wait_js(d, "document.querySelector('#result[data-name=\"in_words\"]')", timeout_s=60, what="its result")
+        res, _ = web.c.result("in_words")
+        assert res["request"]["exposure_s"] == pytest.approx(0.01)
+        fill(d, "exposure_s", "fast")
+        fill(d, "name", "never")
+        click(d, "start")
+        wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal")
+        assert "exposure_s" in d.find_element("id", "message").text
+        assert web.c.call("status")["state"] == "idle"
+        assert not (web.out / "never.json").exists()
+
+
 # ---------------------------------------------------------------------- several browsers
 def test_two_browsers_see_the_same_live_state(tmp_path, browsers):
     with web_daemon(tmp_path) as web:
