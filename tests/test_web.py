@@ -338,8 +338,8 @@ def test_the_exposure_and_interval_are_taken_in_words_as_on_the_command_line(tmp
                          "[sssiView.exposure.exposure_s, sssiView.exposure.interval_s]", what="the exposure started")
         assert got == [pytest.approx(0.01), pytest.approx(0.025)], got
         wait_js(d, "document.querySelector('#result[data-name=\"in_words\"]')", timeout_s=60, what="its result")
-        res, _ = web.c.result("in_words")
-        assert res["request"]["exposure_s"] == pytest.approx(0.01)
+        side = json.loads((web.out / "in_words.json").read_text())
+        assert side["request"]["exposure_s"] == pytest.approx(0.01)
         fill(d, "exposure_s", "fast")
         fill(d, "name", "never")
         click(d, "start")
