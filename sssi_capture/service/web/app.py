@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import hmac
+import json
 import logging
 import os
 import re
@@ -31,6 +32,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket
 
 from ...capture import ExposureRequest
+from ...notation import NotationError, parse_seconds
 from ..protocol import SetConfigArgs
 from .hub import Browser, DaemonCallError, Hub
 from .models import (AbortBody, ApiError, ApiErrorBody, ApiOk, PageRequest, ResultFiles, ResultItem, ResultsList,
@@ -152,7 +154,7 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
     hub = hub or Hub(cfg)
     out_dir = Path(cfg.output_dir)
 
-    async def body(request: Request, model: type[BaseModel]) -> BaseModel:
+    async def body(request: Request, model: type[BaseModel], seconds: tuple[str, ...] = ()) -> BaseModel:
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype != "application/json":
             raise _ApiProblem(415, "json_required", "send the body as JSON with 'Content-Type: application/json'")
@@ -161,6 +163,8 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
             raw += chunk
             if len(raw) > MAX_BODY_BYTES:
                 raise _ApiProblem(413, "too_large", f"the body is over {MAX_BODY_BYTES} bytes")
+        if seconds:
+            raw = _seconds_in_words(raw, seconds)
         try:
             return model.model_validate_json(raw or b"{}")
         except ValidationError as e:
@@ -196,7 +200,7 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         return await command("set_config", args.model_dump(exclude_none=True))
 
     async def expose(request: Request) -> Response:
-        args = await body(request, ExposureRequest)
+        args = await body(request, ExposureRequest, seconds=("exposure_s", "interval_s", "total_s"))
         return await command("expose", args.model_dump(exclude_none=True))
 
     async def abort(request: Request) -> Response:
@@ -278,6 +282,24 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
                     exception_handlers={_ApiProblem: problem, HTTPException: problem})
     app.state.hub = hub
     return Guard(app, cfg)
+
+
+def _seconds_in_words(raw: bytes, fields: tuple[str, ...]) -> bytes:
+    """The body with ``fields`` given as text (the page's 1/100, 10ms, 0.01) read as seconds, as
+    `sssi config set` reads them; a word that is not seconds is refused, saying how to write it."""
+    try:
+        obj = json.loads(raw or b"{}")
+    except ValueError:
+        return raw  # the model says what is wrong with it
+    if not isinstance(obj, dict) or not any(isinstance(obj.get(k), str) for k in fields):
+        return raw
+    for k in fields:
+        if isinstance(obj.get(k), str):
+            try:
+                obj[k] = parse_seconds(obj[k], k)
+            except NotationError as e:
+                raise _ApiProblem(400, "bad_args", str(e)) from None
+    return json.dumps(obj).encode()
 
 
 class _ApiProblem(Exception):

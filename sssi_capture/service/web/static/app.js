@@ -360,7 +360,8 @@
     const body = {blur_fill: $("blur_fill").value};
     if (unit === "until_stopped") body.until_stopped = true;  // a live session: no length, Stop ends it
     else body[unit] = unit === "n_frames" ? Math.round(n) : n;
-    for (const k of ["exposure_s", "interval_s"]) if ($(k).value !== "") body[k] = Number($(k).value);
+    // As typed (1/100, 10ms, 0.01): the server reads them as `sssi config set` does
+    for (const k of ["exposure_s", "interval_s"]) if ($(k).value.trim() !== "") body[k] = $(k).value.trim();
     if ($("name").value.trim()) body.name = $("name").value.trim();
     try {
       const j = await api("/api/expose", body);
