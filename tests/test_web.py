@@ -349,6 +349,20 @@ def test_the_exposure_and_interval_are_taken_in_words_as_on_the_command_line(tmp
         assert not (web.out / "never.json").exists()
 
 
+def test_refusals_of_the_page_are_worded_as_the_daemons_settings_are(tmp_path):
+    """A rule of the whole request came back as "body: exposure_s must not exceed interval_s" and
+    an unknown name as "foo: unknown field", where the TOML settings say "unknown setting 'foo'"
+    and a rule in its own words: one way for both."""
+    with web_daemon(tmp_path) as web:
+        status, j = web.api("POST", "/api/expose", {"n_frames": 3, "exposure_s": 0.05, "interval_s": 0.02})
+        assert status == 400 and j["error"]["message"] == "exposure_s must not exceed interval_s", j
+        status, j = web.api("POST", "/api/expose", {"n_frames": 3, "foo": 1})
+        assert status == 400 and j["error"]["message"] == "unknown setting 'foo'", j
+        status, j = web.api("POST", "/api/expose", {"n_frames": -3})
+        assert status == 400 and j["error"]["message"].startswith("n_frames: "), j
+        assert web.c.call("status")["state"] == "idle"
+
+
 # ---------------------------------------------------------------------- several browsers
 def test_two_browsers_see_the_same_live_state(tmp_path, browsers):
     with web_daemon(tmp_path) as web:
