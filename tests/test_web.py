@@ -480,14 +480,14 @@ def test_the_token_is_needed_everywhere_and_commands_only_come_from_the_page(tmp
         status, err = web.api("GET", "/api/expose?n_frames=400")
         assert status == 405 and "GET never changes anything" in err["error"]["message"]
         status, err = web.api("POST", "/api/expose", {**start, "shutter": 1})
-        assert status == 400 and "shutter: unknown field" in err["error"]["message"]
+        assert status == 400 and "unknown setting 'shutter'" in err["error"]["message"]
         status, err = web.api("POST", "/api/expose", {"n_frames": 3, "total_s": 1.0})
         assert status == 400 and "exactly one of n_frames or total_s" in err["error"]["message"]
         # Stop, like Abort, is a command: the same gate, and an empty object only.
         assert web.api("POST", "/api/stop", {}, cookie=False)[0] == 401
         assert web.api("POST", "/api/stop", {}, origin="http://evil.example")[0] == 403
         status, err = web.api("POST", "/api/stop", {"now": True})
-        assert status == 400 and "now: unknown field" in err["error"]["message"]
+        assert status == 400 and "unknown setting 'now'" in err["error"]["message"]
         status, ok = web.api("POST", "/api/stop", {})
         assert status == 200 and ok["result"] == {"ending": False, "state": "idle"}
         st = web.c.call("status")

@@ -66,11 +66,13 @@ def api_error(status: int, code: str, message: str) -> JSONResponse:
 
 
 def _explain(e: ValidationError) -> str:
+    """In the words of the daemon's settings errors (``service/config.py``): ``unknown setting 'x'``,
+    ``key: what is wrong``, and a rule of the whole request in its own words."""
     parts = []
     for err in e.errors()[:5]:
-        loc = ".".join(str(x) for x in err["loc"]) or "body"
-        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}")
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
+        parts.append(f"unknown setting {loc!r}" if err["type"] == "extra_forbidden" else f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 
 
