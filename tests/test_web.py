@@ -363,6 +363,29 @@ def test_refusals_of_the_page_are_worded_as_the_daemons_settings_are(tmp_path):
         assert web.c.call("status")["state"] == "idle"
 
 
+def test_a_page_left_open_across_a_daemon_restart_says_what_happened_and_then_clears_it(tmp_path, browsers):
+    """The daemon stopped under an open page: it said "Failed to fetch" (the browser's words for a
+    server that is gone); back, on the same port and token, it reconnected and showed idle, but
+    still said "the daemon is not answering yet" from the first hello, until something else was said."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    cfg = {"http": f"127.0.0.1:{port}", "http_token": "restart-token-0123456789"}
+    d = browsers()
+    with web_daemon(tmp_path / "first", cfg) as web:
+        open_page(d, web)
+    down = wait_js(d, "!sssiView.wsOpen && document.getElementById('message').textContent",
+                   what="a word that the daemon is gone")
+    assert "Failed to fetch" not in down and "reconnect" in down, down
+    with web_daemon(tmp_path / "second", cfg) as web:
+        wait_js(d, "sssiView.wsOpen && sssiView.hello >= 2 && document.getElementById('state').textContent === 'idle'",
+                what="the page back on the restarted daemon")
+        wait_js(d, "!document.getElementById('message').textContent.includes('not answering')", timeout_s=10,
+                what="the 'not answering' message cleared once the daemon answers")
+        assert "Failed to fetch" not in d.find_element("id", "message").text
+
+
 # ---------------------------------------------------------------------- several browsers
 def test_two_browsers_see_the_same_live_state(tmp_path, browsers):
     with web_daemon(tmp_path) as web:
