@@ -12,11 +12,13 @@
   let ws = null, backoff = 500, pendingPreview = null, renderQueued = false, lastPlot = 0, lastCharts = 0;
 
   // ------------------------------------------------------------------ messages
-  function message(text, kind) {
+  // conn: a word about the link to the daemon, taken back once the daemon is heard from again
+  function message(text, kind, conn) {
     const m = $("message");
     m.textContent = text;
     m.className = kind || "";
     m.hidden = !text;
+    m.dataset.conn = conn ? "1" : "";
   }
 
   async function api(path, body) {
@@ -44,9 +46,11 @@
       $("link").textContent = "reconnecting…";
       try {
         await api("/api/state");
-      } catch (e) {  // refused (token) or the daemon is gone
-        view.refused = e.message;
-        message(e.message);
+      } catch (e) {  // refused (token) or the daemon is gone (fetch's TypeError: no server there)
+        const gone = e instanceof TypeError;
+        view.refused = gone ? null : e.message;
+        if (gone) message("the daemon's page is not answering (the daemon stopped or is restarting): reconnecting…", "info", true);
+        else message(e.message);
       }
       setTimeout(connect, backoff);
       backoff = Math.min(backoff * 2, 10000);
@@ -74,9 +78,11 @@
           view.frames = m.frames;
           view.errors = m.errors;
           if (m.result) showResult(m.result);
-          if (!m.daemon_reachable) message("the daemon is not answering yet", "info");
+          if (!m.daemon_reachable) message("the daemon is not answering yet", "info", true);
+          else if ($("message").dataset.conn) message("");
           break;
-        case "state":
+        case "state":  // sent only when the daemon answered: a word that it did not is stale
+          if ($("message").dataset.conn) message("");
           view.state = m.state;
           if (!view.statesSeen.includes(m.state)) view.statesSeen.push(m.state);
           break;
