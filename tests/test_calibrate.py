@@ -374,3 +374,24 @@ def test_a_dark_of_another_sensor_temperature_is_named_in_a_warning(tmp_path, ca
     assert cli_main(["stack", str(lights), "-o", str(tmp_path / "r2.fits"), "--dark", str(tmp_path / "dark.fits"),
                      "--no-blur", "-q"]) == 0
     assert "temperature" not in capsys.readouterr().err
+
+
+def test_a_master_from_a_kept_12_bit_burst_is_in_the_cameras_full_scale(tmp_path, capsys):
+    """Darks taken with the daemon (``keep_raw``) are kept as 16-bit TIFFs holding the camera's
+    12-bit counts, with ``bit_depth`` 12 and the Bayer layout in burst.json, which `sssi stack`
+    reads; `sssi master` did not: the master dark was 16x too faint (a fraction of 65535, where
+    the lights' full scale is 4095) and called mono, so the lights were under-subtracted silently."""
+    from sssi_capture.capture import _RawKeeper
+
+    sc = Scene(SimConfig(width=160, height=120, color=True, bit_depth=12, n_frames=4, exposure_s=0.02,
+                         interval_s=0.04, seed=4, sensor=SensorConfig(bias=0.02, dark_e_per_s=3000.0, bayer="RGGB")))
+    keeper = _RawKeeper(tmp_path / "darks.burst", lambda *a: None)
+    for i in range(5):
+        keeper.keep(calibration_frame(sc, "dark", i))
+    keeper.close()
+    assert json.loads((tmp_path / "darks.burst" / "burst.json").read_text())["bit_depth"] == 12
+    assert cli_main(["master", "dark", str(tmp_path / "darks.burst"), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    m = load_master(tmp_path / "dark.fits", "dark")
+    true = sc.sensor.true_dark(0.02)
+    assert np.median(m.data) == pytest.approx(np.median(true), rel=0.05), (np.median(m.data), np.median(true))
+    assert m.layout.value == "bayer_rggb" and fits.getheader(tmp_path / "dark.fits")["BAYERPAT"] == "RGGB"
