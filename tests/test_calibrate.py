@@ -395,3 +395,4 @@ def test_a_master_from_a_kept_12_bit_burst_is_in_the_cameras_full_scale(tmp_path
     true = sc.sensor.true_dark(0.02)
     assert np.median(m.data) == pytest.approx(np.median(true), rel=0.05), (np.median(m.data), np.median(true))
     assert m.layout.value == "bayer_rggb" and fits.getheader(tmp_path / "dark.fits")["BAYERPAT"] == "RGGB"
+    assert m.exposure_s == pytest.approx(0.02)  # from burst.json: a TIFF of a buffer says none
