@@ -13,6 +13,8 @@ NCOMBINE, BAYERPAT and XBINNING/YBINNING as the frames had them.
 """
 from __future__ import annotations
 
+import functools
+import json
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -97,6 +99,33 @@ def _fits_extras(path: Path) -> dict[str, Any]:
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _kept_burst(folder: str, mtime_ns: int) -> dict[str, Any]:
+    """A kept burst's burst.json (``keep_raw``), or {}; cached per folder and version."""
+    del mtime_ns  # the key: a rewritten burst.json is read again
+    try:
+        meta = json.loads((Path(folder) / "burst.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def _kept_format(p: Path, pixels: np.ndarray) -> PixelFormat | None:
+    """The pixel format a kept burst's burst.json gives this file, read as `sssi stack` reads it
+    (``drivers/fake.py``): a 2-D 16-bit TIFF of a Bayer camera holds its mosaic at its own bit
+    depth (12-bit counts: full scale 4095, not 65535). None: not such a file."""
+    j = p.parent / "burst.json"
+    if pixels.ndim != 2 or pixels.dtype != np.uint16 or not j.is_file():
+        return None
+    meta = _kept_burst(str(p.parent), j.stat().st_mtime_ns)
+    if "layout" not in meta or p.name not in (meta.get("files") or []):
+        return None
+    try:
+        return PixelFormat(Layout(meta["layout"]), int(meta.get("bit_depth", 16)))
+    except (ValueError, TypeError):
+        return None
+
+
 def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:
     """A calibration (or light) file as linear fractions of full scale, its layout, exposure and
     FITS extras. 8-bit display-encoded files are refused: calibration is done in linear light."""
@@ -111,9 +140,16 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     if dec.encoding != Encoding.LINEAR:
         raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); calibration frames must be linear: "
                                "16-bit TIFF/PNG, FITS or RAW")
-    data = dec.pixels.astype(np.float32) / np.float32(dec.pixel_format.full_scale)
-    meta = read_meta(p)
-    return data, dec.pixel_format.layout, meta.exposure_s, _fits_extras(p)
+    kept = _kept_format(p, dec.pixels)  # a kept burst's frames: its camera's bit depth
+    fmt = kept or dec.pixel_format
+    data = dec.pixels.astype(np.float32) / np.float32(fmt.full_scale)
+    exposure = read_meta(p).exposure_s
+    if exposure is None and kept is not None:  # a TIFF of a buffer says none: burst.json does
+        meta = _kept_burst(str(p.parent), (p.parent / "burst.json").stat().st_mtime_ns)
+        exps = meta.get("exposures_s") or []
+        i = meta["files"].index(p.name)
+        exposure = float(exps[i]) if i < len(exps) else meta.get("exposure_s")
+    return data, fmt.layout, exposure, _fits_extras(p)
 
 
 def _compatible(a_shape, a_layout: Layout, a_bin, a_name, b_shape, b_layout: Layout, b_bin, b_name) -> None:
