@@ -418,3 +418,28 @@ def test_frames_without_a_capture_time_give_a_result_without_one(burst, tmp_path
     assert cli_main(["stack", str(d), "-o", str(tmp_path / "t.tiff"), "--no-blur", "-q"]) == 0
     tags = exiftool(tmp_path / "t.tiff")
     assert "IFD0:Software" in tags and not any(k.endswith("DateTimeOriginal") for k in tags)
+
+
+def test_float_fits_in_fractions_stay_fractions_with_a_pixel_above_1(tmp_path):
+    """Float FITS frames are fractions of full scale (0..1, as Siril writes them) or counts
+    (0..65535): one pixel above 1 (a cosmic ray or a saturated core after another program's flat
+    division, which does not clip) made the whole frame counts, divided by 65535, and the black
+    frame was stacked with the others (its stars still matched): the result a frame's share darker."""
+    from astropy.io import fits as afits
+    from sssi_capture.decode import read_fits
+
+    rng = np.random.default_rng(2)
+    frac = rng.normal(0.01, 0.0008, (120, 160)).astype(np.float32)
+    frac[60, 80] = 1.3
+    afits.PrimaryHDU(frac).writeto(tmp_path / "frac.fits")
+    got = read_fits(tmp_path / "frac.fits").pixels
+    assert np.median(got) == pytest.approx(0.01, rel=0.01) and got[60, 80] == pytest.approx(1.3)
+    counts = (frac * 65535).astype(np.float32)
+    afits.PrimaryHDU(counts).writeto(tmp_path / "counts.fits")
+    assert np.median(read_fits(tmp_path / "counts.fits").pixels) == pytest.approx(0.01, rel=0.01)
+    # a bias-subtracted dark in counts: around 0 with read noise, hot pixels near full scale
+    dark = rng.normal(0.0, 5.0, (120, 160)).astype(np.float32)
+    dark[10, 10] = dark[50, 70] = 60000.0
+    afits.PrimaryHDU(dark).writeto(tmp_path / "dark.fits")
+    got = read_fits(tmp_path / "dark.fits").pixels
+    assert got[10, 10] == pytest.approx(60000 / 65535, rel=1e-4) and abs(float(np.median(got))) < 1e-3
