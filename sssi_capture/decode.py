@@ -194,11 +194,25 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
 _BAYER = {"RGGB": Layout.BAYER_RGGB, "BGGR": Layout.BAYER_BGGR, "GRBG": Layout.BAYER_GRBG, "GBRG": Layout.BAYER_GBRG}
 
 
+def _float_counts(data: np.ndarray) -> bool:
+    """Is this float frame in counts (0..65535) rather than fractions of full scale (0..1)? Judged
+    by its bulk, not its brightest pixel: one cosmic ray or saturated core above 1 (another
+    program's flat division does not clip) made a whole frame of fractions counts, and black.
+    Counts have more than 1 % of their samples above 1: the sky, a bias, or the read noise of a
+    bias-subtracted dark (a few counts); fractions have their clipped highlights at most."""
+    if data.size == 0:
+        return False
+    step = max(1, int(np.sqrt(data.size / 100_000)))  # ~100k samples: ~1 ms, not a sort of the frame
+    sample = data[::step, ::step] if data.ndim >= 2 else data[::step]
+    return float(np.percentile(sample, 99)) > 1.0
+
+
 def read_fits(path: str | Path) -> Decoded:
     """A FITS frame as INDI/Ekos, ALS and Siril write them: the primary HDU (or the first image
     extension), BZERO/BSCALE applied by astropy, a Bayer mosaic where BAYERPAT says so
     (XBAYROFF/YBAYROFF shift the pattern), rows as stored. Integer data is linear at its bit
-    depth; float data in [0, 1] is kept, float data above 1 is taken as 16-bit counts."""
+    depth; float data in [0, 1] is kept, float data whose bulk is above 1 is taken as 16-bit counts
+    (:func:`_float_counts`)."""
     from astropy.io import fits
 
     from .metadata import read_fits_meta
@@ -223,8 +237,7 @@ def read_fits(path: str | Path) -> Decoded:
         # Non-finite samples (bad pixels some pipelines mark NaN or inf) are dead pixels: 0. An inf left
         # in (as float32's largest) ruined every frame's registration and the result.
         data = np.nan_to_num(data.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-        top = float(data.max()) if data.size else 0.0
-        if top > 1.0:
+        if _float_counts(data):
             data = data / np.float32(65535.0)
         bits = 32
     elif data.dtype == np.uint8:
