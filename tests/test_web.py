@@ -349,6 +349,31 @@ def test_the_exposure_and_interval_are_taken_in_words_as_on_the_command_line(tmp
         assert not (web.out / "never.json").exists()
 
 
+def test_the_cameras_seconds_are_taken_in_words_on_the_page(tmp_path, browsers):
+    """The camera's exposure_s on the page was a number field too: "10ms" typed went out as 10 s,
+    within the simulated camera's range (up to 10 s), and the camera was set to it."""
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)
+        d.find_element("css selector", "#camera summary").click()
+        sel = '#camera-fields input[name="exposure_s"]'
+        wait_js(d, f"document.querySelector('{sel}')", what="the camera's settings")
+        el = d.find_element("css selector", sel)
+        el.clear()
+        el.send_keys("10ms")
+        click(d, "camera-apply")
+        wait_js(d, "document.getElementById('message').textContent.includes('camera set')", what="the setting confirmed")
+        assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
+        wait_js(d, f"document.querySelector('{sel}') && document.querySelector('{sel}').value === '0.01'",
+                what="the field showing the camera's value")
+        el = d.find_element("css selector", sel)
+        el.clear()
+        el.send_keys("slow")
+        click(d, "camera-apply")
+        wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal in words")
+        assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
+
+
 def test_refusals_of_the_page_are_worded_as_the_daemons_settings_are(tmp_path):
     """A rule of the whole request came back as "body: exposure_s must not exceed interval_s" and
     an unknown name as "foo: unknown field", where the TOML settings say "unknown setting 'foo'"
