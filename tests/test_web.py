@@ -304,12 +304,13 @@ def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
         wait_js(d, "document.getElementById('message').textContent.includes('exposure_s=0.005')",
                 what="the setting confirmed")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
-        # The browser keeps a value out of the camera's range; nothing is sent.
+        # A value out of the camera's range is refused on the page, naming the range; nothing changes.
+        # (Seconds are text, read in words by the server: the browser no longer checks the range.)
         d.execute_script("document.querySelector('#camera-fields input[name=\"exposure_s\"]').value = '99'")
         click(d, "camera-apply")
-        assert d.execute_script("return document.querySelector('#camera-fields input[name=\"exposure_s\"]')"
-                                ".validity.rangeOverflow") is True
-        time.sleep(0.5)
+        said = wait_js(d, "!document.getElementById('message').textContent.includes('camera set') && "
+                          "document.getElementById('message').textContent", what="the refusal of 99 s")
+        assert "exposure_s" in said and "10" in said, said
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
         # A refusal is shown as it was said, naming what to change.
         fill(d, "exposure_s", 0.05)

@@ -156,7 +156,8 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
     hub = hub or Hub(cfg)
     out_dir = Path(cfg.output_dir)
 
-    async def body(request: Request, model: type[BaseModel], seconds: tuple[str, ...] = ()) -> BaseModel:
+    async def body(request: Request, model: type[BaseModel], seconds: tuple[str, ...] = (),
+                   within: str | None = None) -> BaseModel:
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype != "application/json":
             raise _ApiProblem(415, "json_required", "send the body as JSON with 'Content-Type: application/json'")
@@ -166,7 +167,7 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
             if len(raw) > MAX_BODY_BYTES:
                 raise _ApiProblem(413, "too_large", f"the body is over {MAX_BODY_BYTES} bytes")
         if seconds:
-            raw = _seconds_in_words(raw, seconds)
+            raw = _seconds_in_words(raw, seconds, within)
         try:
             return model.model_validate_json(raw or b"{}")
         except ValidationError as e:
@@ -198,7 +199,7 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         return await command("get_config")
 
     async def set_config(request: Request) -> Response:
-        args = await body(request, SetConfigArgs)
+        args = await body(request, SetConfigArgs, seconds=("exposure_s", "interval_s"), within="values")
         return await command("set_config", args.model_dump(exclude_none=True))
 
     async def expose(request: Request) -> Response:
@@ -286,13 +287,15 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
     return Guard(app, cfg)
 
 
-def _seconds_in_words(raw: bytes, fields: tuple[str, ...]) -> bytes:
-    """The body with ``fields`` given as text (the page's 1/100, 10ms, 0.01) read as seconds, as
-    `sssi config set` reads them; a word that is not seconds is refused, saying how to write it."""
+def _seconds_in_words(raw: bytes, fields: tuple[str, ...], within: str | None = None) -> bytes:
+    """The body with ``fields`` (of its object ``within``, if given) as text (the page's 1/100,
+    10ms, 0.01) read as seconds, as `sssi config set` reads them; a word that is not seconds is
+    refused, saying how to write it."""
     try:
-        obj = json.loads(raw or b"{}")
+        top = json.loads(raw or b"{}")
     except ValueError:
         return raw  # the model says what is wrong with it
+    obj = top.get(within) if within is not None and isinstance(top, dict) else top
     if not isinstance(obj, dict) or not any(isinstance(obj.get(k), str) for k in fields):
         return raw
     for k in fields:
@@ -301,7 +304,7 @@ def _seconds_in_words(raw: bytes, fields: tuple[str, ...]) -> bytes:
                 obj[k] = parse_seconds(obj[k], k)
             except NotationError as e:
                 raise _ApiProblem(400, "bad_args", str(e)) from None
-    return json.dumps(obj).encode()
+    return json.dumps(top).encode()
 
 
 class _ApiProblem(Exception):

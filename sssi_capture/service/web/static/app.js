@@ -410,7 +410,10 @@
         for (const c of s.choices) { const o = document.createElement("option"); o.value = o.textContent = c; input.appendChild(o); }
       } else {
         input = document.createElement("input");
-        input.type = (s.kind === "float" || s.kind === "int") ? "number" : "text";
+        // seconds are text, read in words on the server (1/100, 10ms): a number field drops the letters
+        const seconds = s.kind === "float" && /_s$/.test(name);
+        input.type = !seconds && (s.kind === "float" || s.kind === "int") ? "number" : "text";
+        if (seconds) input.placeholder = "1/100, 10ms, 0.01";
         if (input.type === "number") { input.step = s.kind === "int" ? "1" : "any"; if (s.min !== null && s.min !== undefined) input.min = s.min; if (s.max !== null && s.max !== undefined) input.max = s.max; }
       }
       input.value = s.value === null || s.value === undefined ? "" : s.value;
