@@ -116,3 +116,16 @@ def test_version():
 
     out = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == f"sssi-capture {__version__}"
+
+
+def test_seconds_written_in_words_in_the_config_are_refused_with_their_number(tmp_path):
+    """`preview_interval_s = "500ms"` was refused with "write a plain number, e.g.
+    preview_interval_s = 10, not '500ms'": the example, taken as told, is 20 times too long. The
+    hint gives the number the words meant."""
+    conf = tmp_path / "sssi.toml"
+    conf.write_text('preview_interval_s = "500ms"\n[fake.sim]\nexposure_s = "1/100"\nwidth = "wide"\n')
+    out = serve("--config", str(conf))
+    assert out.returncode == 2
+    assert "preview_interval_s = 0.5" in out.stderr and "preview_interval_s = 10" not in out.stderr, out.stderr
+    assert "exposure_s = 0.01" in out.stderr, out.stderr
+    assert "width:" in out.stderr
