@@ -185,7 +185,15 @@ def _unit_hint(loc: str, given: Any) -> str:
     unit = next((u for suffix, u in _UNITS.items() if key.endswith(suffix)), None)
     if unit is None:
         return ""
-    return f" (its unit, {unit}, is in its name: write a plain number, e.g. {key} = 10, not {given!r})"
+    example = 10
+    if unit == "seconds" and isinstance(given, str):
+        from ..notation import NotationError, parse_seconds
+
+        try:  # the words the user meant, as a number: "500ms" -> 0.5, not an example 20 times as long
+            example = round(parse_seconds(given, key), 9)
+        except NotationError:
+            pass
+    return f" (its unit, {unit}, is in its name: write a plain number, e.g. {key} = {example:g}, not {given!r})"
 
 
 def load_settings(config_file: str | Path | None = None, **flags: Any) -> DaemonSettings:
