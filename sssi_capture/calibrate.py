@@ -13,6 +13,8 @@ NCOMBINE, BAYERPAT and XBINNING/YBINNING as the frames had them.
 """
 from __future__ import annotations
 
+import functools
+import json
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -26,6 +28,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .frames import Encoding, Frame, Layout, PixelFormat
 
 KINDS = ("bias", "dark", "flat")
+#: A dark taken this much warmer or colder than the lights (CCD-TEMP, degC) is named in a warning:
+#: dark current doubles every ~6 degC, so at 3 degC it is already ~40 % off.
+DARK_TEMP_TOL_C = 3.0
 RULES = ("median", "kappa-sigma")
 
 
@@ -87,7 +92,38 @@ def _fits_extras(path: Path) -> dict[str, Any]:
     out: dict[str, Any] = {k: h[k] for k in ("IMAGETYP", "NCOMBINE", "SSSIRULE", "ROWORDER") if k in h}
     if "XBINNING" in h or "YBINNING" in h:
         out["binning"] = (int(h.get("XBINNING", 1)), int(h.get("YBINNING", 1)))
+    try:
+        out["temperature_c"] = float(h["CCD-TEMP"]) if "CCD-TEMP" in h else None
+    except (TypeError, ValueError):  # a damaged or blank card: no temperature, not an error
+        out["temperature_c"] = None
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _kept_burst(folder: str, mtime_ns: int) -> dict[str, Any]:
+    """A kept burst's burst.json (``keep_raw``), or {}; cached per folder and version."""
+    del mtime_ns  # the key: a rewritten burst.json is read again
+    try:
+        meta = json.loads((Path(folder) / "burst.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def _kept_format(p: Path, pixels: np.ndarray) -> PixelFormat | None:
+    """The pixel format a kept burst's burst.json gives this file, read as `sssi stack` reads it
+    (``drivers/fake.py``): a 2-D 16-bit TIFF of a Bayer camera holds its mosaic at its own bit
+    depth (12-bit counts: full scale 4095, not 65535). None: not such a file."""
+    j = p.parent / "burst.json"
+    if pixels.ndim != 2 or pixels.dtype != np.uint16 or not j.is_file():
+        return None
+    meta = _kept_burst(str(p.parent), j.stat().st_mtime_ns)
+    if "layout" not in meta or p.name not in (meta.get("files") or []):
+        return None
+    try:
+        return PixelFormat(Layout(meta["layout"]), int(meta.get("bit_depth", 16)))
+    except (ValueError, TypeError):
+        return None
 
 
 def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:
@@ -104,9 +140,16 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     if dec.encoding != Encoding.LINEAR:
         raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); calibration frames must be linear: "
                                "16-bit TIFF/PNG, FITS or RAW")
-    data = dec.pixels.astype(np.float32) / np.float32(dec.pixel_format.full_scale)
-    meta = read_meta(p)
-    return data, dec.pixel_format.layout, meta.exposure_s, _fits_extras(p)
+    kept = _kept_format(p, dec.pixels)  # a kept burst's frames: its camera's bit depth
+    fmt = kept or dec.pixel_format
+    data = dec.pixels.astype(np.float32) / np.float32(fmt.full_scale)
+    exposure = read_meta(p).exposure_s
+    if exposure is None and kept is not None:  # a TIFF of a buffer says none: burst.json does
+        meta = _kept_burst(str(p.parent), (p.parent / "burst.json").stat().st_mtime_ns)
+        exps = meta.get("exposures_s") or []
+        i = meta["files"].index(p.name)
+        exposure = float(exps[i]) if i < len(exps) else meta.get("exposure_s")
+    return data, fmt.layout, exposure, _fits_extras(p)
 
 
 def _compatible(a_shape, a_layout: Layout, a_bin, a_name, b_shape, b_layout: Layout, b_bin, b_name) -> None:
@@ -195,6 +238,7 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     first = None
     stack = None
     exposures = []
+    temps = []
     for i, f in enumerate(files):
         data, layout, exp, extras = read_frame_file(f, raw_half_size)
         if first is None:
@@ -207,6 +251,8 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
                                        "one kind of frame per master")
         stack[i] = data
         exposures.append(exp)
+        if extras.get("temperature_c") is not None:
+            temps.append(extras["temperature_c"])
     shape, layout, binning, first_file, extras = first
     known = [e for e in exposures if e is not None]
     exposure = float(np.median(known)) if known else None
@@ -216,7 +262,8 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
                                f"{exposure:g} s: a master dark needs one exposure")
     info: dict[str, Any] = {"kind": kind, "rule": rule, "kappa": kappa if rule == "kappa-sigma" else None,
                             "frames": len(files), "layout": layout.value, "exposure_s": exposure,
-                            "binning": binning, "row_order": extras.get("ROWORDER")}
+                            "binning": binning, "row_order": extras.get("ROWORDER"),
+                            "temperature_c": float(np.median(temps)) if temps else None}
     level = None
     if kind == "flat":
         sub = bias if dark is None else dark
@@ -260,6 +307,8 @@ def write_master(path: str | Path, master: np.ndarray, info: dict[str, Any], ove
         h["BAYERPAT"] = info["layout"][6:].upper()
     if info.get("binning"):
         h["XBINNING"], h["YBINNING"] = info["binning"]
+    if info.get("temperature_c") is not None:  # kept so that lights of another temperature can be told
+        h["CCD-TEMP"] = (round(info["temperature_c"], 2), "[degC] median sensor temperature of the frames")
     if info.get("row_order"):
         h["ROWORDER"] = info["row_order"]  # rows as the frames stored them: lights read the same way match
     h["BUNIT"] = ("fraction of full scale", "data units")
@@ -383,12 +432,24 @@ class Calibration:
                     "are read")
         return None
 
-    def check_file(self, path: str | Path, raw_half_size: bool = True) -> None:
-        """Raise :class:`CalibrationError` (naming both files) if this light file does not match."""
+    def check_file(self, path: str | Path, raw_half_size: bool = True) -> list[str]:
+        """Raise :class:`CalibrationError` (naming both files) if this light file does not match;
+        return the warnings (a dark of another sensor temperature) to tell the user."""
         data, layout, _exp, extras = read_frame_file(path, raw_half_size)
         why = self.mismatch(data.shape, layout, str(path), extras.get("binning"))
         if why:
             raise CalibrationError(why)
+        return self.temperature_warnings(path, extras.get("temperature_c"))
+
+    def temperature_warnings(self, path: str | Path, temperature_c: float | None) -> list[str]:
+        """A warning naming the dark and its temperature when the light ``path`` was taken at
+        another (CCD-TEMP more than DARK_TEMP_TOL_C apart); [] when they agree or either does not say."""
+        t_dark = self.dark.header.get("temperature_c") if self.dark is not None else None
+        if t_dark is None or temperature_c is None or abs(t_dark - temperature_c) <= DARK_TEMP_TOL_C:
+            return []
+        return [f"{self.dark.path} was taken at {t_dark:g} degC but {path} at {temperature_c:g} degC (CCD-TEMP): "
+                "dark current doubles every ~6 degC, so it will be over- or under-subtracted; take darks at the "
+                "lights' temperature"]
 
     # --- per frame ----------------------------------------------------------
     def _dark_for(self, exposure_s: float) -> tuple[np.ndarray | float, float | None]:
@@ -456,6 +517,7 @@ class Calibration:
         rec: dict[str, Any] = {k: (str(getattr(self, k).path) if getattr(self, k) is not None else None) for k in KINDS}
         if self.dark is not None:
             rec["dark_exposure_s"] = self.dark.exposure_s
+            rec["dark_temperature_c"] = self.dark.header.get("temperature_c")
             rec["dark_scale"] = dict(self.dark_scales)  # frame exposure -> scale applied to (dark - bias)
         if self.flat is not None:
             rec["flat_levels"] = self.flat_levels

@@ -344,3 +344,55 @@ def test_masters_from_raw_files_in_the_domain_libraw_gives(tmp_path):
     (tmp_path / "big.dng").write_bytes(dng_bytes(mosaic_rggb(np.full((80, 96, 3), 0.3))))
     with pytest.raises(ValueError, match=r"big\.dng is 48x40x3 but .*dark\.fits is 48x32x3"):
         cal.check_file(tmp_path / "big.dng")
+
+
+def _with_temp(folder: Path, temp_c: float) -> Path:
+    for f in folder.glob("*.fits"):
+        with fits.open(f, mode="update") as h:
+            h[0].header["CCD-TEMP"] = temp_c
+    return folder
+
+
+def test_a_dark_of_another_sensor_temperature_is_named_in_a_warning(tmp_path, capsys):
+    """Dark current doubles every ~6 degC: darks of a cooled camera taken warm do not fit its lights.
+    The master kept no CCD-TEMP and the dark was applied without a word (as Siril's own, which
+    carries it, too)."""
+    scene = _scene()
+    dark = _with_temp(_folder(tmp_path / "dark", [calibration_frame(scene, "dark", i) for i in range(3)]), 20.0)
+    assert cli_main(["master", "dark", str(dark), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    assert fits.getheader(tmp_path / "dark.fits")["CCD-TEMP"] == pytest.approx(20.0)
+    lights = _with_temp(_lights(tmp_path, scene, 3), -10.0)
+    capsys.readouterr()
+    assert cli_main(["stack", str(lights), "-o", str(tmp_path / "r.fits"), "--dark", str(tmp_path / "dark.fits"),
+                     "--no-blur", "-q"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "dark.fits" in err and "20" in err and "-10" in err, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["calibration"]["dark_temperature_c"] == pytest.approx(20.0)
+    # lights at the dark's temperature: no warning
+    _with_temp(lights, 19.0)
+    assert cli_main(["stack", str(lights), "-o", str(tmp_path / "r2.fits"), "--dark", str(tmp_path / "dark.fits"),
+                     "--no-blur", "-q"]) == 0
+    assert "temperature" not in capsys.readouterr().err
+
+
+def test_a_master_from_a_kept_12_bit_burst_is_in_the_cameras_full_scale(tmp_path, capsys):
+    """Darks taken with the daemon (``keep_raw``) are kept as 16-bit TIFFs holding the camera's
+    12-bit counts, with ``bit_depth`` 12 and the Bayer layout in burst.json, which `sssi stack`
+    reads; `sssi master` did not: the master dark was 16x too faint (a fraction of 65535, where
+    the lights' full scale is 4095) and called mono, so the lights were under-subtracted silently."""
+    from sssi_capture.capture import _RawKeeper
+
+    sc = Scene(SimConfig(width=160, height=120, color=True, bit_depth=12, n_frames=4, exposure_s=0.02,
+                         interval_s=0.04, seed=4, sensor=SensorConfig(bias=0.02, dark_e_per_s=3000.0, bayer="RGGB")))
+    keeper = _RawKeeper(tmp_path / "darks.burst", lambda *a: None)
+    for i in range(5):
+        keeper.keep(calibration_frame(sc, "dark", i))
+    keeper.close()
+    assert json.loads((tmp_path / "darks.burst" / "burst.json").read_text())["bit_depth"] == 12
+    assert cli_main(["master", "dark", str(tmp_path / "darks.burst"), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    m = load_master(tmp_path / "dark.fits", "dark")
+    true = sc.sensor.true_dark(0.02)
+    assert np.median(m.data) == pytest.approx(np.median(true), rel=0.05), (np.median(m.data), np.median(true))
+    assert m.layout.value == "bayer_rggb" and fits.getheader(tmp_path / "dark.fits")["BAYERPAT"] == "RGGB"
+    assert m.exposure_s == pytest.approx(0.02)  # from burst.json: a TIFF of a buffer says none

@@ -251,3 +251,54 @@ def test_a_subject_to_track_and_star_registration_do_not_mix():
     sc = star_scene(stars="bright", n_frames=3)
     _, reps = stack(sc, align_to="subject:100,100,200,200")  # auto: a tracked box, not star patterns
     assert all(r.stars is None for r in reps)
+
+
+def test_hot_pixels_of_an_uncalibrated_bayer_sensor_are_not_stars_and_a_cloudy_frame_is_rejected():
+    """No darks (live stacking as it comes): the bilinear demosaic spreads each hot pixel of the
+    mosaic over 3x3 pixels, which passed the single-pixel test; fixed to the sensor, they matched
+    the reference's own, so a cloudy frame (nothing but them) was stacked at the identity, 28 px
+    off the drifting field."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = Scene(SimConfig(width=W, height=H, n_frames=12, exposure_s=5.0, interval_s=6.0, bit_depth=16, color=True,
+                         stars="bright", star_drift_px_s=(0.5, 0.2), star_cloud_frames=(9,), seed=11,
+                         sensor=SensorConfig(bias=0.02, dark_e_per_s=30.0, hot_pixels=40, hot_e_per_s=2000.0,
+                                             bayer="RGGB")))
+    st, reps = stack(sc)
+    by_seq = {r.seq: r for r in reps}
+    assert by_seq[9].reason == "few_stars", (by_seq[9].reason, by_seq[9].stars, by_seq[9].fwhm_px)
+    for r in reps:
+        if r.accepted and r.seq:
+            assert error_px(sc, r) < 0.5, (r.seq, error_px(sc, r))
+
+
+def test_a_trail_frame_the_gradient_alone_misregisters_is_refused_not_stacked():
+    """A satellite trail's pieces crowd the brightest "stars", so the triangles match nothing and
+    the gradient alone is tried; on an uncalibrated sensor the pattern fixed to it (dark current,
+    hot pixels) held it at the identity (correlation 0.92), and the frame was stacked 16 px off the
+    drifting field. Its answer must bring the reference's stars onto this frame's."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = Scene(SimConfig(width=W, height=H, n_frames=8, exposure_s=5.0, interval_s=6.0, bit_depth=16, color=True,
+                         stars="bright", star_drift_px_s=(0.5, 0.2), star_rotation_dps=0.005, seed=11,
+                         sensor=SensorConfig(bias=0.02, dark_e_per_s=30.0, hot_pixels=40, hot_e_per_s=2000.0,
+                                             vignetting=0.3, trail_frames=(5,), bayer="RGGB")))
+    st, reps = stack(sc)
+    by_seq = {r.seq: r for r in reps}
+    assert by_seq[5].accepted is False or error_px(sc, by_seq[5]) < 0.5, (by_seq[5].registered_by,
+                                                                       error_px(sc, by_seq[5]))
+    assert all(r.accepted for r in reps if r.seq != 5)
+
+
+def test_a_field_too_sparse_to_register_by_stars_says_so_not_clouds():
+    """``stars = "on"`` on a tiny frame (64x64: 2 stars): every frame was refused "clouds, dew or a
+    closed cover?", which sends the user outside to look at the sky; with no reference yet, the
+    field itself is too sparse, and the fix is the setting."""
+    sc = Scene(SimConfig(width=64, height=64, n_frames=3, exposure_s=5.0, interval_s=6.0, bit_depth=16,
+                         stars="bright", seed=3))
+    st, reps = stack(sc, stars="on")
+    assert all(r.reason == "few_stars" for r in reps)
+    assert "clouds" not in reps[0].detail and 'stars = "off"' in reps[0].detail, reps[0].detail
+    sc = star_scene(stars="bright", n_frames=4, star_cloud_frames=(2,))
+    st, reps = stack(sc)
+    assert reps[2].reason == "few_stars" and "clouds" in reps[2].detail  # after a reference: clouds

@@ -304,12 +304,13 @@ def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
         wait_js(d, "document.getElementById('message').textContent.includes('exposure_s=0.005')",
                 what="the setting confirmed")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
-        # The browser keeps a value out of the camera's range; nothing is sent.
+        # A value out of the camera's range is refused on the page, naming the range; nothing changes.
+        # (Seconds are text, read in words by the server: the browser no longer checks the range.)
         d.execute_script("document.querySelector('#camera-fields input[name=\"exposure_s\"]').value = '99'")
         click(d, "camera-apply")
-        assert d.execute_script("return document.querySelector('#camera-fields input[name=\"exposure_s\"]')"
-                                ".validity.rangeOverflow") is True
-        time.sleep(0.5)
+        said = wait_js(d, "!document.getElementById('message').textContent.includes('camera set') && "
+                          "document.getElementById('message').textContent", what="the refusal of 99 s")
+        assert "exposure_s" in said and "10" in said, said
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == 0.005
         # A refusal is shown as it was said, naming what to change.
         fill(d, "exposure_s", 0.05)
@@ -318,6 +319,97 @@ def test_camera_settings_and_refusals_on_the_page(tmp_path, browsers):
         wait_js(d, "document.getElementById('message').textContent.includes('exposure_s must not exceed interval_s')",
                 what="the refusal")
         assert web.c.call("status")["state"] == "idle"
+
+
+def test_the_exposure_and_interval_are_taken_in_words_as_on_the_command_line(tmp_path, browsers):
+    """The page's "Exposure per frame, s" was a number field: Chrome drops the letters and the
+    slash as they are typed, so "10ms" went out as 10 s and "1/100" as 1100 s, and the camera was
+    set to them. The page takes them as `sssi config set` does (1/100, 10ms, 0.01, 2"), and a
+    word it cannot read is refused on the page, naming how to write it."""
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)
+        fill(d, "length-unit", "n_frames")
+        fill(d, "length", 5)
+        fill(d, "exposure_s", "10ms")
+        fill(d, "interval_s", "1/40")
+        fill(d, "name", "in_words")
+        click(d, "start")
+        got = wait_js(d, "sssiView.exposure && sssiView.exposure.name === 'in_words' && "
+                         "[sssiView.exposure.exposure_s, sssiView.exposure.interval_s]", what="the exposure started")
+        assert got == [pytest.approx(0.01), pytest.approx(0.025)], got
+        wait_js(d, "document.querySelector('#result[data-name=\"in_words\"]')", timeout_s=60, what="its result")
+        side = json.loads((web.out / "in_words.json").read_text())
+        assert side["request"]["exposure_s"] == pytest.approx(0.01)
+        fill(d, "exposure_s", "fast")
+        fill(d, "name", "never")
+        click(d, "start")
+        wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal")
+        assert "exposure_s" in d.find_element("id", "message").text
+        assert web.c.call("status")["state"] == "idle"
+        assert not (web.out / "never.json").exists()
+
+
+def test_the_cameras_seconds_are_taken_in_words_on_the_page(tmp_path, browsers):
+    """The camera's exposure_s on the page was a number field too: "10ms" typed went out as 10 s,
+    within the simulated camera's range (up to 10 s), and the camera was set to it."""
+    with web_daemon(tmp_path) as web:
+        d = browsers()
+        open_page(d, web)
+        d.find_element("css selector", "#camera summary").click()
+        sel = '#camera-fields input[name="exposure_s"]'
+        wait_js(d, f"document.querySelector('{sel}')", what="the camera's settings")
+        el = d.find_element("css selector", sel)
+        el.clear()
+        el.send_keys("10ms")
+        click(d, "camera-apply")
+        wait_js(d, "document.getElementById('message').textContent.includes('camera set')", what="the setting confirmed")
+        assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
+        wait_js(d, f"document.querySelector('{sel}') && document.querySelector('{sel}').value === '0.01'",
+                what="the field showing the camera's value")
+        el = d.find_element("css selector", sel)
+        el.clear()
+        el.send_keys("slow")
+        click(d, "camera-apply")
+        wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal in words")
+        assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
+
+
+def test_refusals_of_the_page_are_worded_as_the_daemons_settings_are(tmp_path):
+    """A rule of the whole request came back as "body: exposure_s must not exceed interval_s" and
+    an unknown name as "foo: unknown field", where the TOML settings say "unknown setting 'foo'"
+    and a rule in its own words: one way for both."""
+    with web_daemon(tmp_path) as web:
+        status, j = web.api("POST", "/api/expose", {"n_frames": 3, "exposure_s": 0.05, "interval_s": 0.02})
+        assert status == 400 and j["error"]["message"] == "exposure_s must not exceed interval_s", j
+        status, j = web.api("POST", "/api/expose", {"n_frames": 3, "foo": 1})
+        assert status == 400 and j["error"]["message"] == "unknown setting 'foo'", j
+        status, j = web.api("POST", "/api/expose", {"n_frames": -3})
+        assert status == 400 and j["error"]["message"].startswith("n_frames: "), j
+        assert web.c.call("status")["state"] == "idle"
+
+
+def test_a_page_left_open_across_a_daemon_restart_says_what_happened_and_then_clears_it(tmp_path, browsers):
+    """The daemon stopped under an open page: it said "Failed to fetch" (the browser's words for a
+    server that is gone); back, on the same port and token, it reconnected and showed idle, but
+    still said "the daemon is not answering yet" from the first hello, until something else was said."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    cfg = {"http": f"127.0.0.1:{port}", "http_token": "restart-token-0123456789"}
+    d = browsers()
+    with web_daemon(tmp_path / "first", cfg) as web:
+        open_page(d, web)
+    down = wait_js(d, "!sssiView.wsOpen && document.getElementById('message').textContent",
+                   what="a word that the daemon is gone")
+    assert "Failed to fetch" not in down and "reconnect" in down, down
+    with web_daemon(tmp_path / "second", cfg) as web:
+        wait_js(d, "sssiView.wsOpen && sssiView.hello >= 2 && document.getElementById('state').textContent === 'idle'",
+                what="the page back on the restarted daemon")
+        wait_js(d, "!document.getElementById('message').textContent.includes('not answering')", timeout_s=10,
+                what="the 'not answering' message cleared once the daemon answers")
+        assert "Failed to fetch" not in d.find_element("id", "message").text
 
 
 # ---------------------------------------------------------------------- several browsers
@@ -437,14 +529,14 @@ def test_the_token_is_needed_everywhere_and_commands_only_come_from_the_page(tmp
         status, err = web.api("GET", "/api/expose?n_frames=400")
         assert status == 405 and "GET never changes anything" in err["error"]["message"]
         status, err = web.api("POST", "/api/expose", {**start, "shutter": 1})
-        assert status == 400 and "shutter: unknown field" in err["error"]["message"]
+        assert status == 400 and "unknown setting 'shutter'" in err["error"]["message"]
         status, err = web.api("POST", "/api/expose", {"n_frames": 3, "total_s": 1.0})
         assert status == 400 and "exactly one of n_frames or total_s" in err["error"]["message"]
         # Stop, like Abort, is a command: the same gate, and an empty object only.
         assert web.api("POST", "/api/stop", {}, cookie=False)[0] == 401
         assert web.api("POST", "/api/stop", {}, origin="http://evil.example")[0] == 403
         status, err = web.api("POST", "/api/stop", {"now": True})
-        assert status == 400 and "now: unknown field" in err["error"]["message"]
+        assert status == 400 and "unknown setting 'now'" in err["error"]["message"]
         status, ok = web.api("POST", "/api/stop", {})
         assert status == 200 and ok["result"] == {"ending": False, "state": "idle"}
         st = web.c.call("status")

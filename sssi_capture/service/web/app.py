@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import hmac
+import json
 import logging
 import os
 import re
@@ -31,6 +32,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket
 
 from ...capture import ExposureRequest
+from ...notation import NotationError, parse_seconds
 from ..protocol import SetConfigArgs
 from .hub import Browser, DaemonCallError, Hub
 from .models import (AbortBody, ApiError, ApiErrorBody, ApiOk, PageRequest, ResultFiles, ResultItem, ResultsList,
@@ -64,11 +66,13 @@ def api_error(status: int, code: str, message: str) -> JSONResponse:
 
 
 def _explain(e: ValidationError) -> str:
+    """In the words of the daemon's settings errors (``service/config.py``): ``unknown setting 'x'``,
+    ``key: what is wrong``, and a rule of the whole request in its own words."""
     parts = []
     for err in e.errors()[:5]:
-        loc = ".".join(str(x) for x in err["loc"]) or "body"
-        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}")
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
+        parts.append(f"unknown setting {loc!r}" if err["type"] == "extra_forbidden" else f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 
 
@@ -152,7 +156,8 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
     hub = hub or Hub(cfg)
     out_dir = Path(cfg.output_dir)
 
-    async def body(request: Request, model: type[BaseModel]) -> BaseModel:
+    async def body(request: Request, model: type[BaseModel], seconds: tuple[str, ...] = (),
+                   within: str | None = None) -> BaseModel:
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype != "application/json":
             raise _ApiProblem(415, "json_required", "send the body as JSON with 'Content-Type: application/json'")
@@ -161,6 +166,8 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
             raw += chunk
             if len(raw) > MAX_BODY_BYTES:
                 raise _ApiProblem(413, "too_large", f"the body is over {MAX_BODY_BYTES} bytes")
+        if seconds:
+            raw = _seconds_in_words(raw, seconds, within)
         try:
             return model.model_validate_json(raw or b"{}")
         except ValidationError as e:
@@ -192,11 +199,11 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         return await command("get_config")
 
     async def set_config(request: Request) -> Response:
-        args = await body(request, SetConfigArgs)
+        args = await body(request, SetConfigArgs, seconds=("exposure_s", "interval_s"), within="values")
         return await command("set_config", args.model_dump(exclude_none=True))
 
     async def expose(request: Request) -> Response:
-        args = await body(request, ExposureRequest)
+        args = await body(request, ExposureRequest, seconds=("exposure_s", "interval_s", "total_s"))
         return await command("expose", args.model_dump(exclude_none=True))
 
     async def abort(request: Request) -> Response:
@@ -278,6 +285,26 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
                     exception_handlers={_ApiProblem: problem, HTTPException: problem})
     app.state.hub = hub
     return Guard(app, cfg)
+
+
+def _seconds_in_words(raw: bytes, fields: tuple[str, ...], within: str | None = None) -> bytes:
+    """The body with ``fields`` (of its object ``within``, if given) as text (the page's 1/100,
+    10ms, 0.01) read as seconds, as `sssi config set` reads them; a word that is not seconds is
+    refused, saying how to write it."""
+    try:
+        top = json.loads(raw or b"{}")
+    except ValueError:
+        return raw  # the model says what is wrong with it
+    obj = top.get(within) if within is not None and isinstance(top, dict) else top
+    if not isinstance(obj, dict) or not any(isinstance(obj.get(k), str) for k in fields):
+        return raw
+    for k in fields:
+        if isinstance(obj.get(k), str):
+            try:
+                obj[k] = parse_seconds(obj[k], k)
+            except NotationError as e:
+                raise _ApiProblem(400, "bad_args", str(e)) from None
+    return json.dumps(top).encode()
 
 
 class _ApiProblem(Exception):

@@ -12,11 +12,13 @@
   let ws = null, backoff = 500, pendingPreview = null, renderQueued = false, lastPlot = 0, lastCharts = 0;
 
   // ------------------------------------------------------------------ messages
-  function message(text, kind) {
+  // conn: a word about the link to the daemon, taken back once the daemon is heard from again
+  function message(text, kind, conn) {
     const m = $("message");
     m.textContent = text;
     m.className = kind || "";
     m.hidden = !text;
+    m.dataset.conn = conn ? "1" : "";
   }
 
   async function api(path, body) {
@@ -44,9 +46,11 @@
       $("link").textContent = "reconnecting…";
       try {
         await api("/api/state");
-      } catch (e) {  // refused (token) or the daemon is gone
-        view.refused = e.message;
-        message(e.message);
+      } catch (e) {  // refused (token) or the daemon is gone (fetch's TypeError: no server there)
+        const gone = e instanceof TypeError;
+        view.refused = gone ? null : e.message;
+        if (gone) message("the daemon's page is not answering (the daemon stopped or is restarting): reconnecting…", "info", true);
+        else message(e.message);
       }
       setTimeout(connect, backoff);
       backoff = Math.min(backoff * 2, 10000);
@@ -74,9 +78,11 @@
           view.frames = m.frames;
           view.errors = m.errors;
           if (m.result) showResult(m.result);
-          if (!m.daemon_reachable) message("the daemon is not answering yet", "info");
+          if (!m.daemon_reachable) message("the daemon is not answering yet", "info", true);
+          else if ($("message").dataset.conn) message("");
           break;
-        case "state":
+        case "state":  // sent only when the daemon answered: a word that it did not is stale
+          if ($("message").dataset.conn) message("");
           view.state = m.state;
           if (!view.statesSeen.includes(m.state)) view.statesSeen.push(m.state);
           break;
@@ -360,7 +366,8 @@
     const body = {blur_fill: $("blur_fill").value};
     if (unit === "until_stopped") body.until_stopped = true;  // a live session: no length, Stop ends it
     else body[unit] = unit === "n_frames" ? Math.round(n) : n;
-    for (const k of ["exposure_s", "interval_s"]) if ($(k).value !== "") body[k] = Number($(k).value);
+    // As typed (1/100, 10ms, 0.01): the server reads them as `sssi config set` does
+    for (const k of ["exposure_s", "interval_s"]) if ($(k).value.trim() !== "") body[k] = $(k).value.trim();
     if ($("name").value.trim()) body.name = $("name").value.trim();
     try {
       const j = await api("/api/expose", body);
@@ -403,7 +410,10 @@
         for (const c of s.choices) { const o = document.createElement("option"); o.value = o.textContent = c; input.appendChild(o); }
       } else {
         input = document.createElement("input");
-        input.type = (s.kind === "float" || s.kind === "int") ? "number" : "text";
+        // seconds are text, read in words on the server (1/100, 10ms): a number field drops the letters
+        const seconds = s.kind === "float" && /_s$/.test(name);
+        input.type = !seconds && (s.kind === "float" || s.kind === "int") ? "number" : "text";
+        if (seconds) input.placeholder = "1/100, 10ms, 0.01";
         if (input.type === "number") { input.step = s.kind === "int" ? "1" : "any"; if (s.min !== null && s.min !== undefined) input.min = s.min; if (s.max !== null && s.max !== undefined) input.max = s.max; }
       }
       input.value = s.value === null || s.value === undefined ? "" : s.value;
