@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .drivers.fake import kept_pixel_format
 from .frames import Encoding, Frame, Layout, PixelFormat
 
 KINDS = ("bias", "dark", "flat")
@@ -112,18 +113,15 @@ def _kept_burst(folder: str, mtime_ns: int) -> dict[str, Any]:
 
 def _kept_format(p: Path, pixels: np.ndarray) -> PixelFormat | None:
     """The pixel format a kept burst's burst.json gives this file, read as `sssi stack` reads it
-    (``drivers/fake.py``): a 2-D 16-bit TIFF of a Bayer camera holds its mosaic at its own bit
-    depth (12-bit counts: full scale 4095, not 65535). None: not such a file."""
+    (``drivers/fake.kept_pixel_format``): a 2-D 16-bit TIFF of a mono or Bayer camera holds its
+    counts at its own bit depth (12-bit: full scale 4095, not 65535). None: not such a file."""
     j = p.parent / "burst.json"
     if pixels.ndim != 2 or pixels.dtype != np.uint16 or not j.is_file():
         return None
     meta = _kept_burst(str(p.parent), j.stat().st_mtime_ns)
-    if "layout" not in meta or p.name not in (meta.get("files") or []):
+    if p.name not in (meta.get("files") or []):
         return None
-    try:
-        return PixelFormat(Layout(meta["layout"]), int(meta.get("bit_depth", 16)))
-    except (ValueError, TypeError):
-        return None
+    return kept_pixel_format(meta, pixels)
 
 
 def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:

@@ -396,3 +396,18 @@ def test_a_master_from_a_kept_12_bit_burst_is_in_the_cameras_full_scale(tmp_path
     assert np.median(m.data) == pytest.approx(np.median(true), rel=0.05), (np.median(m.data), np.median(true))
     assert m.layout.value == "bayer_rggb" and fits.getheader(tmp_path / "dark.fits")["BAYERPAT"] == "RGGB"
     assert m.exposure_s == pytest.approx(0.02)  # from burst.json: a TIFF of a buffer says none
+
+
+def test_a_master_from_a_kept_mono_12_bit_burst_is_in_the_cameras_full_scale(tmp_path):
+    """The same for a Mono12 camera, whose burst.json records bit_depth 12 but no layout."""
+    from sssi_capture.capture import _RawKeeper
+    from sssi_capture.frames import Encoding, Frame, Layout, PixelFormat
+
+    keeper = _RawKeeper(tmp_path / "darks.burst", lambda *a: None)
+    for i in range(3):
+        keeper.keep(Frame(pixels=np.full((24, 32), 2000 + i, np.uint16), seq=i, t_start_s=i * 0.1, exposure_s=0.05,
+                          pixel_format=PixelFormat(Layout.MONO, 12), encoding=Encoding.LINEAR))
+    keeper.close()
+    assert cli_main(["master", "dark", str(tmp_path / "darks.burst"), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    m = load_master(tmp_path / "dark.fits", "dark")
+    assert np.median(m.data) == pytest.approx(2001 / 4095, rel=1e-3) and m.layout.value == "mono"

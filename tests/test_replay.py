@@ -52,3 +52,23 @@ def test_replay_rejects_mixed_sizes(tmp_path):
                                           "the same size; move a2.png"):
         with ReplayCamera(str(tmp_path)) as cam:
             list(cam.frames())
+
+
+def test_a_kept_mono_12_bit_burst_replays_in_the_cameras_full_scale(tmp_path):
+    """keep_raw writes a Mono12 camera's frames as 16-bit TIFFs holding 12-bit counts, with
+    bit_depth 12 in burst.json (no layout: only Bayer mosaics record one). Replayed, they must
+    be 12-bit again (full scale 4095), as the live frames were, not 16-bit and 16x too dark."""
+    from sssi_capture.capture import _RawKeeper
+    from sssi_capture.frames import Frame, Layout, PixelFormat
+
+    keeper = _RawKeeper(tmp_path / "mono12.burst", lambda *a: None)
+    px = np.full((32, 48), 2000, np.uint16)
+    for i in range(3):
+        keeper.keep(Frame(pixels=px, seq=i, t_start_s=i * 0.1, exposure_s=0.05,
+                          pixel_format=PixelFormat(Layout.MONO, 12), encoding=Encoding.LINEAR))
+    keeper.close()
+    with ReplayCamera(str(tmp_path / "mono12.burst")) as cam:
+        frames = list(cam.frames())
+    assert len(frames) == 3
+    assert all(f.pixel_format == PixelFormat(Layout.MONO, 12) for f in frames), frames[0].pixel_format
+    assert frames[0].pixels.max() == 2000

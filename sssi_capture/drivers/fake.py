@@ -36,6 +36,22 @@ def _between_known(times: list[float | None]) -> list[float]:
     return out.tolist()
 
 
+
+def kept_pixel_format(meta: dict[str, Any], pixels: np.ndarray) -> PixelFormat | None:
+    """How a kept burst's file reads back: keep_raw writes a mono or Bayer camera's decoded buffers
+    as 2-D TIFFs at the camera's own bit depth (a Mono12 camera's: 16-bit files of 0..4095) and
+    records it in burst.json, with the layout for a Bayer mosaic. None: not such a file (the
+    file's own format holds)."""
+    if pixels.ndim != 2 or ("bit_depth" not in meta and "layout" not in meta):
+        return None
+    try:
+        bits = int(meta.get("bit_depth", 16 if pixels.dtype == np.uint16 else 8))
+        fmt = PixelFormat(Layout(meta.get("layout", Layout.MONO.value)), bits)
+    except (ValueError, TypeError):
+        return None
+    # A file the record does not fit (an 8-bit file in a 12-bit record) keeps its own format.
+    return fmt if (bits > 8) == (pixels.dtype == np.uint16) else None
+
 class ReplayCamera(DriverBase):
     """Replays a folder of images or a video file as a burst, in order.
 
@@ -317,8 +333,7 @@ class ReplayCamera(DriverBase):
                 if self.realtime and not self._sleep(t0 + (t - t_first) + exp - time.monotonic()):
                     return  # interrupted while pacing
                 fmt, enc = dec.pixel_format, self.encoding or dec.encoding
-                if "layout" in self.meta and dec.pixels.ndim == 2:  # kept raw bursts record Bayer mosaics
-                    fmt = PixelFormat(Layout(self.meta["layout"]), int(self.meta.get("bit_depth", fmt.bit_depth)))
+                fmt = kept_pixel_format(self.meta, dec.pixels) or fmt
                 if self.encoding is None and "encoding" in self.meta:
                     enc = Encoding(self.meta["encoding"])
                 md = {"source_index": i, **dec.metadata}
