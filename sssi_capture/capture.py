@@ -581,8 +581,10 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
-        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
-                              "blur_fill": self.req.blur_fill})
+        closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
+        if self.blur is not None and self._fill_skipped() is not None:
+            closing["blur_fill_skipped"] = self._fill_skipped()  # so that no one says the fill runs
+        self.emit("closing", closing)
         result = self.stacker.finish()
         summary = self._summary(result, partial)
         if result.accepted == 0:
@@ -638,18 +640,23 @@ class Exposure:
         return ExposureOutcome(name=self.name, paths=paths, partial=summary["partial"], stop_reason=self.stop_reason,
                                summary=summary)
 
+    def _fill_skipped(self) -> str | None:
+        """Why the blur fill is not run on this stack (None: it is, if asked for)."""
+        if self.stacker.star_field:  # a trail would be taken for motion and stars smeared along the drift
+            return "a star field: the stars move only with the mount, registered away"
+        if self.stacker.segments:
+            return "the field changed (a slew): the fill followed the first stack only"
+        if self.stop_reason == StopReason.INTERRUPTED:
+            return "interrupted; plain sum written"
+        return None
+
     def _blur_fill(self, result: StackResult) -> tuple[np.ndarray, dict[str, Any]]:
         """The gap fill on the plain mean; on any failure (or Ctrl-C) the plain mean, said so."""
         if self.blur is None:
             return result.image, {"mode": "off"}
-        if self.stacker.star_field:  # a trail would be taken for motion and stars smeared along the drift
-            return result.image, {"mode": self.req.blur_fill, "applied": False,
-                                  "why": "a star field: the stars move only with the mount, registered away"}
-        if self.stacker.segments:
-            return result.image, {"mode": self.req.blur_fill, "applied": False,
-                                  "why": "the field changed (a slew): the fill followed the first stack only"}
-        if self.stop_reason == StopReason.INTERRUPTED:
-            return result.image, {"mode": self.req.blur_fill, "applied": False, "why": "interrupted; plain sum written"}
+        why = self._fill_skipped()
+        if why is not None:
+            return result.image, {"mode": self.req.blur_fill, "applied": False, "why": why}
         try:
             faults.check("blurfill_finish")
             region = self.stacker.subject_region()  # align_to subject: the fill leaves the subject alone

@@ -302,3 +302,19 @@ def test_a_field_too_sparse_to_register_by_stars_says_so_not_clouds():
     sc = star_scene(stars="bright", n_frames=4, star_cloud_frames=(2,))
     st, reps = stack(sc)
     assert reps[2].reason == "few_stars" and "clouds" in reps[2].detail  # after a reference: clouds
+
+
+def test_a_star_field_stack_does_not_announce_a_blur_fill_it_skips(tmp_path, capsys):
+    # The fill is not run on a star field (said in the summary); the progress must not show it
+    # as a stage that ran, nor may the daemon's closing event say it starts.
+    import json
+
+    from sssi_capture.cli import main as cli_main
+    from sssi_capture.sim.burst import write_burst
+
+    write_burst(SimConfig(width=320, height=240, n_frames=4, stars="bright", bit_depth=16, seed=1,
+                          star_drift_px_s=(2.0, 1.0)), tmp_path / "b")
+    assert cli_main(["stack", str(tmp_path / "b"), "-o", str(tmp_path / "r.fits")]) == 0
+    err = capsys.readouterr().err
+    assert "not applied: a star field" in err and "sssi: blur fill (" not in err, err
+    assert json.loads((tmp_path / "r.json").read_text())["blur_fill"]["applied"] is False
