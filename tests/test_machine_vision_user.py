@@ -1,0 +1,39 @@
+"""A machine-vision lab user's settings through a real daemon on Aravis's in-process Fake camera:
+units as a lab writes them (µs typed either way, dB), and the ROI in our names."""
+import pytest
+
+from sssi_capture.cli import main as cli_main
+
+from conftest import require_or_skip
+from daemon_util import running_daemon
+
+pytestmark = pytest.mark.aravis
+
+
+def endpoints(ready):
+    return ["--connect", ready["command"], "--events", ready["events"]]
+
+
+@pytest.fixture(scope="module")
+def aravis_daemon(tmp_path_factory):
+    try:
+        import sssi_capture.drivers.aravis  # noqa: F401
+    except ImportError as e:
+        require_or_skip(str(e))
+    with running_daemon(tmp_path_factory.mktemp("mv"), camera="aravis:Fake_1") as (proc, ready, c):
+        yield ready, c
+
+
+def test_micro_seconds_typed_with_the_greek_mu_are_micro_seconds(aravis_daemon, capsys):
+    # "μs" (U+03BC, what a Greek keyboard or many fonts' pickers give) and "µs" (U+00B5, the micro
+    # sign) look the same; both are micro-seconds. The Greek one was read as seconds (a million times
+    # too long), refused here only because 500 s is beyond the camera's range.
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    for text in ("500\u03bcs", "500\u00b5s", "500us"):
+        assert cli_main(["config", "set", f"exposure_s={text}", *ep]) == 0, capsys.readouterr().err
+        assert c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(5e-4), text
+        assert cli_main(["config", "set", "exposure_s=10ms", *ep]) == 0
+    # interval_s takes the same notation: 25000 μs is 40 fps, not a frame every 25000 s.
+    assert cli_main(["config", "set", "interval_s=25000\u03bcs", *ep]) == 0, capsys.readouterr().err
+    assert c.call("get_config")["settings"]["interval_s"]["value"] == pytest.approx(0.025, rel=1e-3)
