@@ -24,7 +24,10 @@ ALIASES: dict[str, str] = {"shutterspeed": "exposure_s", "shutter": "exposure_s"
                            "imageformat": "image_format", "interval": "interval_s", "fps": "interval_s"}
 
 _SECONDS = re.compile(r"^\s*(?:(\d+(?:\.\d*)?|\.\d+)\s*/\s*(\d+(?:\.\d*)?)|(\d+(?:\.\d*)?(?:e-?\d+)?|\.\d+))\s*"
-                      r"(s|sec|ms|us|µs|\"|'')?\s*$", re.I)
+                      r"(s|sec|ms|us|\u00b5s|\u03bcs|\"|'')?\s*$", re.I)
+# Micro as the micro sign (U+00B5) or the Greek mu (U+03BC): they look the same on screen, and
+# the regex's IGNORECASE matches one for the other.
+_UNIT_S = {"s": 1.0, "sec": 1.0, '"': 1.0, "''": 1.0, "ms": 1e-3, "us": 1e-6, "\u00b5s": 1e-6, "\u03bcs": 1e-6}
 
 
 class NotationError(ValueError):
@@ -40,7 +43,9 @@ def parse_seconds(text: str, name: str = "exposure_s") -> float:
         raise NotationError(f"{name}={text!r}: a fraction of seconds needs a denominator above 0, e.g. 1/100")
     v = float(m.group(1)) / float(m.group(2)) if m.group(1) else float(m.group(3))
     unit = (m.group(4) or "s").lower()
-    v *= {"ms": 1e-3, "us": 1e-6, "µs": 1e-6}.get(unit, 1.0)
+    if unit not in _UNIT_S:  # a look-alike IGNORECASE let through (the long s, U+017F): never guess seconds
+        raise NotationError(f"{name}={text!r}: write seconds as 1/100, 0.01, 10ms, 500us or 2\"")
+    v *= _UNIT_S[unit]
     if not v > 0:
         raise NotationError(f"{name}={text!r}: must be more than 0 s")
     return v
