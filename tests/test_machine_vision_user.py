@@ -37,3 +37,17 @@ def test_micro_seconds_typed_with_the_greek_mu_are_micro_seconds(aravis_daemon, 
     # interval_s takes the same notation: 25000 μs is 40 fps, not a frame every 25000 s.
     assert cli_main(["config", "set", "interval_s=25000\u03bcs", *ep]) == 0, capsys.readouterr().err
     assert c.call("get_config")["settings"]["interval_s"]["value"] == pytest.approx(0.025, rel=1e-3)
+
+
+def test_gain_in_decibels_as_written(aravis_daemon, capsys):
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    for text, want in (("6dB", 6.0), ("3 dB", 3.0), ("4db", 4.0), ("2", 2.0)):
+        assert cli_main(["config", "set", f"gain_db={text}", *ep]) == 0, capsys.readouterr().err
+        assert c.call("get_config")["settings"]["gain_db"]["value"] == pytest.approx(want), text
+    assert cli_main(["config", "set", "gain=1 dB", *ep]) == 0, capsys.readouterr().err  # the everyday name too
+    assert c.call("get_config")["settings"]["gain_db"]["value"] == pytest.approx(1.0)
+    capsys.readouterr()
+    assert cli_main(["config", "set", "gain_db=loud", *ep]) == 2
+    assert "write the gain in dB as 6 or 6dB" in capsys.readouterr().err
+    assert cli_main(["config", "set", "gain_db=0", *ep]) == 0
