@@ -13,7 +13,7 @@ from typing import Any
 
 #: Our settings and what their values are.
 OURS: dict[str, str] = {"exposure_s": "seconds", "interval_s": "seconds", "iso": "iso", "aperture": "fnumber",
-                        "gain_db": "float", "pixel_format": "str", "capture_target": "str", "image_format": "str",
+                        "gain_db": "db", "pixel_format": "str", "capture_target": "str", "image_format": "str",
                         "width": "int", "height": "int"}
 
 #: Everyday names for ours, used when the camera has no setting of that name itself (lower case).
@@ -70,8 +70,11 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
             if not m:
                 raise NotationError(f"{said}={t!r}: write the f-number as 8, f/8 or f8")
             return float(m.group(1))
-        if kind == "float":
-            return float(t)
+        if kind == "db":
+            m = re.fullmatch(r"([-+]?(?:\d+(?:\.\d*)?|\.\d+))\s*(?:db)?", t, re.I)
+            if not m:
+                raise NotationError(f"{said}={t!r}: write the gain in dB as 6 or 6dB")
+            return float(m.group(1))
         if kind == "int":
             return int(t)
     except ValueError as e:
