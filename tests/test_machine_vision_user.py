@@ -51,3 +51,22 @@ def test_gain_in_decibels_as_written(aravis_daemon, capsys):
     assert cli_main(["config", "set", "gain_db=loud", *ep]) == 2
     assert "write the gain in dB as 6 or 6dB" in capsys.readouterr().err
     assert cli_main(["config", "set", "gain_db=0", *ep]) == 0
+
+
+def test_roi_offsets_by_our_names(aravis_daemon, capsys):
+    # `config list` offers offset_x and offset_y; setting them said "no setting 'offset_x' ... ours
+    # are ..., offset_x, ...".
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    offered = c.call("get_config")["settings"]
+    assert {"offset_x", "offset_y"} <= set(offered)
+    assert cli_main(["config", "set", "width=320", "height=240", "offset_x=64", "offset_y=32", *ep]) == 0, \
+        capsys.readouterr().err
+    got = c.call("get_config")
+    assert (got["settings"]["offset_x"]["value"], got["settings"]["offset_y"]["value"]) == (64, 32)
+    assert (got["native"]["OffsetX"]["value"], got["native"]["OffsetY"]["value"]) == (64, 32)
+    capsys.readouterr()
+    assert cli_main(["config", "set", "offset_x=-3", *ep]) == 2
+    assert "offset_x" in capsys.readouterr().err
+    assert c.call("get_config")["settings"]["offset_x"]["value"] == 64  # nothing changed
+    assert cli_main(["config", "set", "offset_x=0", "offset_y=0", "width=512", "height=512", *ep]) == 0
