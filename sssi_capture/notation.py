@@ -14,7 +14,7 @@ from typing import Any
 #: Our settings and what their values are.
 OURS: dict[str, str] = {"exposure_s": "seconds", "interval_s": "seconds", "iso": "iso", "aperture": "fnumber",
                         "gain_db": "db", "pixel_format": "str", "capture_target": "str", "image_format": "str",
-                        "width": "int", "height": "int"}
+                        "width": "int", "height": "int", "offset_x": "int", "offset_y": "int"}
 
 #: Everyday names for ours, used when the camera has no setting of that name itself (lower case).
 ALIASES: dict[str, str] = {"shutterspeed": "exposure_s", "shutter": "exposure_s", "shutter_speed": "exposure_s",

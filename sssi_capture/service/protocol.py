@@ -58,6 +58,8 @@ class CameraSettings(Strict):
     image_format: str | None = Field(None, min_length=1, max_length=32)
     width: int | None = Field(None, ge=16, le=16384)
     height: int | None = Field(None, ge=16, le=16384)
+    offset_x: int | None = Field(None, ge=0, le=16384, description="the ROI's left edge on the sensor, px")
+    offset_y: int | None = Field(None, ge=0, le=16384, description="the ROI's top edge on the sensor, px")
 
     def given(self) -> dict[str, Any]:
         return {k: v for k, v in self.model_dump().items() if v is not None}
