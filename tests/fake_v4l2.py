@@ -6,7 +6,7 @@ answers like a driver would: capabilities, formats, controls, REQBUFS/QUERYBUF/Q
 DQBUF/STREAMON/STREAMOFF, frames written into the mmapped buffers with sequence
 numbers and timestamps. ``select`` on the node is answered like a driver's poll too: readable
 only when a frame is ready (a regular file would always be). Faults: skipped sequence
-numbers, a device that goes away, a camera that stops delivering.
+numbers, a device that goes away, a camera that stops delivering, a DQBUF that fails once (EINTR).
 This stands in for vivid/v4l2loopback, which need kernel modules these machines lack.
 """
 from __future__ import annotations
@@ -39,7 +39,7 @@ class FakeV4L2Device:
     def __init__(self, path: Path, formats=("GREY", "Y16 ", "YUYV", "MJPG", "BGR3", "RGGB"),
                  render: Callable[[int, str, int, int], bytes] | None = None, period_s: float = 1 / 60,
                  skip_sequences: set[int] | None = None, vanish_after: int | None = None,
-                 stall_after: int | None = None, exposure_range=(1, 10000)):
+                 stall_after: int | None = None, exposure_range=(1, 10000), dqbuf_errors: dict[int, int] | None = None):
         self.path = Path(path)
         self.path.write_bytes(b"")
         self.ino = os.stat(self.path).st_ino
@@ -49,6 +49,9 @@ class FakeV4L2Device:
         self.skip = skip_sequences or set()
         self.vanish_after = vanish_after
         self.stall_after = stall_after  # after this many frames no more come (the device stays)
+        # DQBUF call number (from 0) -> errno it fails with, once (EINTR: a signal came in the call)
+        self.dqbuf_errors = dict(dqbuf_errors or {})
+        self.dqbuf_calls = 0
         self.width, self.height, self.pixfmt = 640, 480, self.formats[0]
         self.controls = {raw.ControlID.EXPOSURE_AUTO: [0, 3, 3], raw.ControlID.EXPOSURE_ABSOLUTE:
                          [exposure_range[0], exposure_range[1], 100], raw.ControlID.GAIN: [0, 255, 16]}
@@ -226,6 +229,10 @@ class FakeV4L2Device:
     def _do_DQBUF(self, b):
         if not self.streaming:
             raise self._einval()
+        call, self.dqbuf_calls = self.dqbuf_calls, self.dqbuf_calls + 1
+        if call in self.dqbuf_errors:
+            e = self.dqbuf_errors.pop(call)
+            raise OSError(e, os.strerror(e))
         if self.vanish_after is not None and self.frame_no >= self.vanish_after:
             raise OSError(errno.ENODEV, os.strerror(errno.ENODEV))
         if not self.queued or self.stall_after is not None and self.frame_no >= self.stall_after:

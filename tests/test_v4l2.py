@@ -66,6 +66,18 @@ def test_sequence_gaps_count_as_dropped(node):
     assert [f.metadata["sequence"] for f in frames][:4] == [0, 1, 2, 5]
 
 
+def test_a_signal_during_dqbuf_is_not_a_failed_burst(node):
+    # fcntl.ioctl is not retried on EINTR (unlike select): a signal arriving in the DQBUF call (a
+    # SIGCHLD, the daemon's own SIGTERM handler) failed the whole burst with InterruptedError.
+    import errno
+
+    with FakeV4L2Device(node, dqbuf_errors={2: errno.EINTR, 5: errno.EINTR}) as dev:
+        with V4L2Camera(str(node), width=64, height=48, n_buffers=4) as cam:
+            frames = list(cam.frames(n_frames=6))
+    assert [f.metadata["sequence"] for f in frames] == list(range(6))  # nothing lost: the frame waited
+    assert cam.stats.dropped == 0 and dev.dequeued == 6
+
+
 def test_exposure_and_gain_through_controls(node):
     from linuxpy.video import raw
 
