@@ -251,7 +251,9 @@ class V4L2Camera(DriverBase):
         except OSError as e:
             if e.errno in (errno.ENODEV, errno.EIO):
                 raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
-            if e.errno != errno.EAGAIN:
+            # EAGAIN: select said ready but the driver had none after all; EINTR: a signal came in the
+            # call (fcntl.ioctl is not retried, unlike select). Either way: wait again.
+            if e.errno not in (errno.EAGAIN, errno.EINTR):
                 raise
             b = None
         if b is None:
