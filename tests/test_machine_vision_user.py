@@ -70,3 +70,64 @@ def test_roi_offsets_by_our_names(aravis_daemon, capsys):
     assert "offset_x" in capsys.readouterr().err
     assert c.call("get_config")["settings"]["offset_x"]["value"] == 64  # nothing changed
     assert cli_main(["config", "set", "offset_x=0", "offset_y=0", "width=512", "height=512", *ep]) == 0
+
+
+# --------------------------------------------------------------------------- a GigE camera restarted
+def _start_gv_camera():
+    """arv-fake-gv-camera-0.8 on loopback, once Aravis sees it: (process, device id)."""
+    import shutil
+    import subprocess
+    import time
+
+    from sssi_capture.drivers import aravis
+
+    exe = shutil.which("arv-fake-gv-camera-0.8")
+    if exe is None:
+        require_or_skip("arv-fake-gv-camera-0.8 not found (apt-get install aravis-tools)")
+    proc = subprocess.Popen([exe, "-i", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        ids = [c["id"] for c in aravis.list_cameras() if c["protocol"] == "GigEVision"]
+        if ids:
+            return proc, ids[0]
+        time.sleep(0.2)
+    proc.kill()
+    pytest.fail("the GigE fake camera did not show up on loopback")
+
+
+@pytest.mark.slow
+def test_a_gige_camera_restarted_while_idle_is_taken_back_with_its_settings(tmp_path, capsys):
+    # The camera's process killed and started again (a power cycle) while the daemon is idle: the
+    # next exposure failed with "Controller privilege required for streaming control" (the new
+    # camera does not know us), and the one after it was taken at the camera's defaults (512x512),
+    # not at the 320x240 the user had set, without a word.
+    import json
+    import time
+
+    try:
+        import sssi_capture.drivers.aravis  # noqa: F401
+    except ImportError as e:
+        require_or_skip(str(e))
+    cam_proc, ident = _start_gv_camera()
+    try:
+        with running_daemon(tmp_path, camera=f"aravis:{ident}") as (proc, ready, c):
+            ep = endpoints(ready)
+            assert cli_main(["config", "set", "width=320", "height=240", "fps=50", *ep]) == 0
+            cam_proc.kill()
+            cam_proc.wait(timeout=10)
+            cam_proc, _ = _start_gv_camera()
+            time.sleep(2.5)  # the daemon's Aravis heartbeat (1 s) finds that it lost control
+            capsys.readouterr()
+            assert cli_main(["expose", "--frames", "8", "--name", "after_restart", "--blur-fill", "off", "-q",
+                             *ep]) == 0, capsys.readouterr().err
+            side = json.loads((tmp_path / "out" / "after_restart.json").read_text())
+            assert side["frames_accepted"] == 8 and not side["partial"]
+            got = c.call("get_config")["settings"]
+            assert (got["width"]["value"], got["height"]["value"]) == (320, 240)
+            assert got["interval_s"]["value"] == pytest.approx(0.02, rel=1e-3)
+            import tifffile
+
+            assert tifffile.imread(tmp_path / "out" / "after_restart.tiff").shape[:2] == (240, 320)
+    finally:
+        cam_proc.kill()
+        cam_proc.wait(timeout=10)
