@@ -12,6 +12,7 @@ libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-
 """
 from __future__ import annotations
 
+import logging
 import time
 from contextlib import contextmanager
 from typing import Any, Iterator
@@ -31,6 +32,8 @@ except (ImportError, ValueError) as e:
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import names_hint, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+
+log = logging.getLogger(__name__)
 
 # GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
@@ -98,6 +101,9 @@ class AravisCamera(DriverBase):
         self.cam = None
         self._identity: dict[str, str] = {}  # read at open: at write time the camera may be gone
         self.last_stream_stats: dict[str, int] = {}
+        # What was set through this driver, in the order set (name -> (ours/native, value)): a camera
+        # re-opened after it restarted has its defaults again, so these are set again at open.
+        self._applied: dict[str, tuple[str, Any]] = {}
 
     def open(self) -> None:
         if self.ident is None or self.ident.startswith("Fake"):
@@ -123,6 +129,31 @@ class AravisCamera(DriverBase):
         except Exception:  # GLib.Error: a camera without the features; the result then says nothing of it
             self._identity = {}
         super().open()
+        self._restore_settings()
+
+    def _restore_settings(self) -> None:
+        """Set again what was set before this camera was last closed (none at the first open)."""
+        applied, self._applied = self._applied, {}
+        failed = []
+        for name, (kind, value) in applied.items():
+            try:
+                self.configure(**{name: value}) if kind == "ours" else self.configure_native({name: value})
+            except CameraError as e:
+                failed.append(f"{name}={value} ({e})")
+        if applied:
+            log.warning("camera %s re-opened with the settings set before: %s%s", self.ident or "(first)",
+                        ", ".join(f"{k}={v}" for k, (_, v) in applied.items()),
+                        f"; NOT restored, set them again (`sssi config set`): {'; '.join(failed)}" if failed else "")
+
+    def _regain_control(self) -> None:
+        """A GigE camera that restarted (power cycle, its process killed) no longer takes our commands
+        ("Controller privilege required"; Aravis's heartbeat notices within a second): open it again."""
+        if self.cam is not None and self.cam.is_gv_device() and not self.cam.get_device().is_controller():
+            log.warning("lost control of camera %s (it restarted?): opening it again", self.ident or "(first)")
+            applied = self._applied
+            self.close()
+            self._applied = applied
+            self.open()
 
     def _is_loopback(self) -> bool:
         try:
@@ -171,6 +202,7 @@ class AravisCamera(DriverBase):
 
     def configure(self, **values: Any) -> None:
         self._require_open()
+        self._regain_control()
         self.check_settings(values)
         c = self.cam
         try:
@@ -188,6 +220,9 @@ class AravisCamera(DriverBase):
                 c.set_frame_rate(1.0 / values["interval_s"])
         except Exception as e:  # GLib.Error from the GenICam node
             raise UnsupportedSetting(f"camera refused {values}: {e}") from None
+        for name, value in values.items():
+            self._applied.pop(name, None)  # to the end: the order set is the order restored
+            self._applied[name] = ("ours", value)
 
     # ------------------------------------------------------------------ the camera's own features
     native_kind = "GenICam feature"
@@ -240,6 +275,7 @@ class AravisCamera(DriverBase):
         (``ExposureTime=10000`` in microseconds; ``ExposureTime`` falls back to ``ExposureTimeAbs``
         on cameras of the older naming, as Aravis itself does)."""
         self._require_open()
+        self._regain_control()
         feats = self._features()
         for name, v in values.items():
             node = feats.get(name) or feats.get(name + "Abs")
@@ -266,6 +302,8 @@ class AravisCamera(DriverBase):
                 node.set_value_from_string(text)
             except Exception as e:  # GLib.Error
                 raise UnsupportedSetting(f"camera refused {name}={text}: {e}") from None
+            self._applied.pop(name, None)
+            self._applied[name] = ("native", text)
 
     def _count_drops(self, gap: int, failed: list[str]) -> None:
         """``gap`` frames never arrived whole; name the ones whose buffer said why."""
@@ -277,6 +315,7 @@ class AravisCamera(DriverBase):
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
     def _begin_burst(self) -> float:
+        self._regain_control()  # when no setting was written for this burst (nothing asked)
         c = self.cam
         fmt_name = c.get_pixel_format_as_string()
         if fmt_name not in PIXEL_FORMATS:
