@@ -131,3 +131,32 @@ def test_a_gige_camera_restarted_while_idle_is_taken_back_with_its_settings(tmp_
     finally:
         cam_proc.kill()
         cam_proc.wait(timeout=10)
+
+
+@pytest.mark.slow
+def test_a_second_daemon_on_a_gige_camera_another_controls_names_the_holder(tmp_path, capsys):
+    # Two daemons (their own sockets) on one GigE camera: the second could not take control, went on
+    # anyway, and said "opening the camera failed: ... [ArvGevSCPSPacketSize] ... write_register
+    # timeout"; its `config set` got no reply within the client's 5 s ("is `sssi serve` running?").
+    try:
+        import sssi_capture.drivers.aravis  # noqa: F401
+    except ImportError as e:
+        require_or_skip(str(e))
+    cam_proc, ident = _start_gv_camera()
+    try:
+        with running_daemon(tmp_path / "a", camera=f"aravis:{ident}") as (_pa, ready_a, a):
+            assert a.call("status")["camera_open"]
+            with running_daemon(tmp_path / "b", camera=f"aravis:{ident}") as (_pb, ready_b, b):
+                st = b.call("status")
+                assert not st["camera_open"] and st["last_error"]["code"] == "camera_unavailable"
+                assert "another program controls" in st["last_error"]["message"], st["last_error"]
+                capsys.readouterr()
+                assert cli_main(["config", "set", "width=320", *endpoints(ready_b)]) == 1
+                err = capsys.readouterr().err
+                assert "another program controls" in err and "no reply" not in err, err
+            # the first daemon still has it and takes an exposure
+            assert cli_main(["expose", "--frames", "4", "--name", "first", "--blur-fill", "off", "-q",
+                             *endpoints(ready_a)]) == 0, capsys.readouterr().err
+    finally:
+        cam_proc.kill()
+        cam_proc.wait(timeout=10)
