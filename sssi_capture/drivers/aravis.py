@@ -13,6 +13,7 @@ libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from contextlib import contextmanager
 from typing import Any, Iterator
@@ -113,6 +114,14 @@ class AravisCamera(DriverBase):
         except Exception as e:  # GLib.Error
             seen = ", ".join(c["id"] for c in list_cameras()) or "none"
             raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}") from None
+        if self.cam.is_gv_device() and not self.cam.get_device().is_controller():
+            # Aravis opens it read-only then, and every write times out (GigE Vision allows one controller).
+            # Letting go of it takes Aravis seconds more (it tries to leave control): not on this thread,
+            # or a daemon's reply to the command that opened it comes after the client gave up.
+            denied, self.cam = [self.cam], None
+            threading.Thread(target=denied.clear, name="sssi-aravis-release", daemon=True).start()
+            raise CameraError(f"another program controls GigE camera {self.ident or '(first)'} (another sssi daemon, "
+                              "arv-viewer-0.8, a vendor tool); stop it, or use the camera from that program")
         if self.cam.is_gv_device():
             if self.packet_size or self._is_loopback():
                 self.cam.gv_set_packet_size(self.packet_size or 1400)
