@@ -160,3 +160,28 @@ def test_a_second_daemon_on_a_gige_camera_another_controls_names_the_holder(tmp_
     finally:
         cam_proc.kill()
         cam_proc.wait(timeout=10)
+
+
+# --------------------------------------------------------------------------- a camera faster than the stacker
+@pytest.mark.slow
+def test_expose_says_frames_were_dropped_by_the_ring_not_that_fewer_came(tmp_path, capsys):
+    # ring_policy drop_oldest and a camera faster than the stacker: `sssi expose` ended with
+    # "134 of 134 frames stacked (partial: fewer frames came than were asked for)", when all 300 came
+    # and 166 were dropped because the stacker fell behind.
+    import json
+
+    cfg = {"fake": {"sim": {"width": 1280, "height": 960, "sprite": True, "exposure_s": 0.01, "interval_s": 0.02},
+                    "realtime": False, "prerender": 8},
+           "ring_capacity": 2, "ring_policy": "drop_oldest", "preview_interval_s": 0}
+    with running_daemon(tmp_path, cfg) as (proc, ready, c):
+        capsys.readouterr()
+        rc = cli_main(["expose", "--frames", "120", "--name", "flood", "--blur-fill", "off", "-q", *endpoints(ready)])
+        err = capsys.readouterr().err
+    side = json.loads((tmp_path / "out" / "flood.json").read_text())
+    ring = side["dropped"]["ring"]
+    assert ring > 0, "the camera outran the stacker, so frames must have been dropped"
+    assert rc == 0 and side["partial"]
+    last = err.strip().splitlines()[-1]
+    assert "fewer frames came" not in last, last
+    assert (f"{side['frames_accepted']} of 120 frames stacked" in last
+            and f"{ring} dropped: the stacker fell behind" in last), last
