@@ -485,11 +485,25 @@ def _expose(c: Client, a) -> int:
             return _live_stopped(c, started.get("name"), a)
         return _interrupted(c, started.get("name"))
     s = res["summary"]
-    why = res["stop_reason"] if res["stop_reason"] != "complete" else "fewer frames came than were asked for"
-    print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
-          + (f" (partial: {why})" if res["partial"] else ""), file=sys.stderr)
+    dropped = s.get("dropped") or {}
+    ring = int(dropped.get("ring") or 0)  # frames that came but that the stacker never saw
+    print(f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked"
+          + (f" (partial: {_why_partial(res['stop_reason'], dropped)})" if res["partial"] else ""), file=sys.stderr)
     print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
     return 0 if res["stop_reason"] == "complete" else 1
+
+
+def _why_partial(stop_reason: str, dropped: dict[str, Any]) -> str:
+    """Why a result is partial, in words: how it stopped, else where the missing frames went."""
+    if stop_reason != "complete":
+        return stop_reason
+    why = []
+    if dropped.get("ring"):
+        why.append(f"{dropped['ring']} dropped: the stacker fell behind (ring_policy = \"block\" waits instead)")
+    if dropped.get("camera"):
+        reasons = ", ".join(f"{k}: {v}" for k, v in (dropped.get("camera_reasons") or {}).items())
+        why.append(f"{dropped['camera']} lost by the camera or its link" + (f" ({reasons})" if reasons else ""))
+    return "; ".join(why) or "fewer frames came than were asked for"
 
 
 def _end_and_fetch(c: Client, verb: str, name: str | None, wait_s: float) -> dict | None:
