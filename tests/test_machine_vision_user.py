@@ -185,3 +185,46 @@ def test_expose_says_frames_were_dropped_by_the_ring_not_that_fewer_came(tmp_pat
     assert "fewer frames came" not in last, last
     assert (f"{side['frames_accepted']} of 120 frames stacked" in last
             and f"{ring} dropped: the stacker fell behind" in last), last
+
+
+@pytest.mark.slow
+def test_a_gige_camera_killed_mid_exposure_ends_it_as_disconnected_and_comes_back(tmp_path, capsys):
+    # arv-fake-gv-camera-0.8 killed mid-burst: what was stacked is written, marked partial, and the
+    # exposure ends as the camera lost (the driver says so after stall_limit_s = 5 s). It ended as
+    # "stall" at the daemon's frame_timeout_s (10 s) instead: the driver, having found the camera gone,
+    # still sent it AcquisitionStop (2.9 s of GVCP retries) before the ring was closed.
+    import json
+    import time
+
+    try:
+        import sssi_capture.drivers.aravis  # noqa: F401
+    except ImportError as e:
+        require_or_skip(str(e))
+    cam_proc, ident = _start_gv_camera()
+    try:
+        with running_daemon(tmp_path, camera=f"aravis:{ident}") as (proc, ready, c):
+            ep = endpoints(ready)
+            assert cli_main(["config", "set", "width=320", "height=240", "fps=30", *ep]) == 0
+            from daemon_util import collect_until, start_exposure
+
+            mid = start_exposure(c, n_frames=600, name="killed", blur_fill="off")
+            seen = 0
+            deadline = time.monotonic() + 20
+            while seen < 10 and time.monotonic() < deadline:
+                seen += sum(ev["type"] == "frame_captured" for ev, _ in c.events(timeout_s=0.3) if ev.get("id") == mid)
+            cam_proc.kill()
+            cam_proc.wait(timeout=10)
+            collect_until(c, mid, timeout_s=30)
+            side = json.loads((tmp_path / "out" / "killed.json").read_text())
+            assert side["partial"] and side["frames_accepted"] >= 10
+            assert side["stop_reason"] == "disconnected", (side["stop_reason"], side["errors"])
+            cam_proc, _ = _start_gv_camera()
+            capsys.readouterr()
+            assert cli_main(["expose", "--frames", "5", "--name", "back", "--blur-fill", "off", "-q", *ep]) == 0, \
+                capsys.readouterr().err
+            import tifffile
+
+            assert tifffile.imread(tmp_path / "out" / "back.tiff").shape[:2] == (240, 320)  # settings set again
+    finally:
+        cam_proc.kill()
+        cam_proc.wait(timeout=10)
