@@ -365,18 +365,24 @@ class AravisCamera(DriverBase):
         stream = self._create_stream()
         self._last_frame_at = time.monotonic()
         c.start_acquisition()
+        gone = False
         try:
             while not self.interrupted:
                 with self._popped(stream) as buf:
                     if buf is not None:
                         yield buf
                     elif time.monotonic() - self._last_frame_at > self.stall_limit_s:
+                        gone = True
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
                                                  f"{self.stall_limit_s:.1f} s; cable or network down?")
         finally:
             self._count_drops(len(self._failed), self._failed)  # failures after the last good frame
             try:
-                c.stop_acquisition()
+                # A camera that is gone would not answer AcquisitionStop: a GigE one costs 2.9 s of
+                # retries, before the exposure learns that its camera is lost. (A camera that comes back
+                # is taken back at the next burst: _regain_control.)
+                if not gone:
+                    c.stop_acquisition()
             except Exception:
                 pass
             try:
