@@ -228,3 +228,16 @@ def test_a_gige_camera_killed_mid_exposure_ends_it_as_disconnected_and_comes_bac
     finally:
         cam_proc.kill()
         cam_proc.wait(timeout=10)
+
+
+def test_genicam_exposure_time_with_a_unit_names_its_unit_and_ours(aravis_daemon, capsys):
+    # `ExposureTime=10ms` said "ExposureTime takes a number from 10 to 1e+07, got '10ms'": not that the
+    # number is in microseconds (SFNC), nor that exposure_s takes 10ms as written.
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    before = c.call("get_config")["settings"]["exposure_s"]["value"]
+    capsys.readouterr()
+    assert cli_main(["config", "set", "ExposureTime=10ms", *ep]) == 2
+    err = capsys.readouterr().err
+    assert "microseconds" in err and "exposure_s=10ms" in err, err
+    assert c.call("get_config")["settings"]["exposure_s"]["value"] == before  # nothing changed
