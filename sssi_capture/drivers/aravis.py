@@ -59,6 +59,12 @@ PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
 }
 
 
+# SFNC features whose number has a unit, and the one of ours that takes a unit as written.
+_FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={text}"),
+                  "Gain": (" of dB", "; or give gain_db={text}"),
+                  "AcquisitionFrameRate": (" of frames a second", "")}
+
+
 def list_cameras() -> list[dict[str, Any]]:
     Aravis.update_device_list()
     return [{"id": Aravis.get_device_id(i), "model": Aravis.get_device_model(i),
@@ -303,8 +309,10 @@ class AravisCamera(DriverBase):
                 try:
                     x = float(text)
                 except ValueError:
-                    raise UnsupportedSetting(f"{name} takes a number from {info.min:g} to {info.max:g}, "
-                                             f"got {text!r}") from None
+                    # GenICam's own units (SFNC: ExposureTime in microseconds); ours take the notation.
+                    unit, ours = _FEATURE_UNITS.get(node.get_name().removesuffix("Abs"), ("", ""))
+                    raise UnsupportedSetting(f"{name} takes a number{unit} from {info.min:g} to {info.max:g}, "
+                                             f"got {text!r}{ours.format(text=text)}") from None
                 if not info.min <= x <= info.max:
                     raise UnsupportedSetting(f"{name}={text} is out of range: {info.min:g} to {info.max:g}")
             try:
