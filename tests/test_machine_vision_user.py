@@ -241,3 +241,52 @@ def test_genicam_exposure_time_with_a_unit_names_its_unit_and_ours(aravis_daemon
     err = capsys.readouterr().err
     assert "microseconds" in err and "exposure_s=10ms" in err, err
     assert c.call("get_config")["settings"]["exposure_s"]["value"] == before  # nothing changed
+
+
+# --------------------------------------------------------------------------- a missing package
+_SHIM = '''
+import os, sys
+_blocked = set(os.environ.get("SSSI_TEST_HIDE", "").split(","))
+class _Hide:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in _blocked:
+            raise ImportError(f"No module named {name!r}")
+sys.meta_path.insert(0, _Hide())
+'''
+
+
+def _serve_hiding(tmp_path, hide: str, camera: str = "fake"):
+    """`sssi serve` with the packages in ``hide`` made unimportable (a sitecustomize on PYTHONPATH)."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    from daemon_util import write_toml
+
+    shim = tmp_path / "shim"
+    shim.mkdir(exist_ok=True)
+    (shim / "sitecustomize.py").write_text(_SHIM)
+    rt = tempfile.mkdtemp(prefix="sssi-t-", dir="/tmp")
+    conf = tmp_path / "sssi.toml"
+    write_toml(conf, {"output_dir": str(tmp_path / "out"), "runtime_dir": rt})
+    env = {**os.environ, "SSSI_TEST_HIDE": hide,
+           "PYTHONPATH": os.pathsep.join([str(shim), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    return subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", "serve", "--config", str(conf), "--camera", camera],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def test_without_exiv2_the_daemon_does_not_start_and_names_the_install(tmp_path):
+    # python-exiv2 hidden: the daemon started, took every exposure and then failed to write each
+    # result ("writing the result failed: ImportError: No module named 'exiv2'"): the frames were lost.
+    proc = _serve_hiding(tmp_path, "exiv2")
+    try:
+        first = proc.stdout.readline()  # the ready line, or nothing once it exits
+        if '"ready"' in first:
+            proc.terminate()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert '"ready"' not in first, "the daemon started without exiv2"
+    assert proc.returncode == 2 and "pip install exiv2" in err, err
