@@ -28,12 +28,23 @@ def _lib():
     global _exiv2
     if _exiv2 is None:
         with _LOCK:
-            import exiv2
+            try:
+                import exiv2
+            except ImportError as e:
+                raise ImportError(f"python-exiv2 is missing ({e}); sssi-capture needs it to write every result's "
+                                  "EXIF/XMP and to read camera files' metadata: pip install exiv2 (or reinstall "
+                                  "sssi-capture)") from e
 
             exiv2.LogMsg.setLevel(exiv2.LogMsg.Level.mute)  # CR3 (BMFF) support is built into libexiv2 0.28
             exiv2.XmpParser.initialize()  # once, before any thread (gphoto decodes on a pool) reads XMP
             _exiv2 = exiv2
     return _exiv2
+
+
+def require() -> None:
+    """Raise ImportError, naming the install, unless python-exiv2 loads (a daemon checks at start: else
+    it would take exposures whose results it could not write)."""
+    _lib()
 
 
 @dataclass

@@ -588,6 +588,13 @@ def main(args) -> int:
     except (CameraError, ImportError) as e:
         print(f"sssi serve: error: --camera {settings.camera}: {e}", file=sys.stderr)
         return 2
+    try:  # every result is written through it: without it each exposure's frames would be lost at the end
+        from .. import metadata
+
+        metadata.require()
+    except ImportError as e:
+        print(f"sssi serve: error: {e}", file=sys.stderr)
+        return 2
     try:
         claim = EndpointClaim([settings.bind, settings.events])
     except EndpointBusy as e:
