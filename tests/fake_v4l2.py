@@ -6,7 +6,8 @@ answers like a driver would: capabilities, formats, controls, REQBUFS/QUERYBUF/Q
 DQBUF/STREAMON/STREAMOFF, frames written into the mmapped buffers with sequence
 numbers and timestamps. ``select`` on the node is answered like a driver's poll too: readable
 only when a frame is ready (a regular file would always be). Faults: skipped sequence
-numbers, a device that goes away, a camera that stops delivering, a DQBUF that fails once (EINTR).
+numbers, a device that goes away, a camera that stops delivering, a DQBUF that fails once (EINTR), a device
+with only some frame sizes and rates (the nearest is picked).
 This stands in for vivid/v4l2loopback, which need kernel modules these machines lack.
 """
 from __future__ import annotations
@@ -39,7 +40,8 @@ class FakeV4L2Device:
     def __init__(self, path: Path, formats=("GREY", "Y16 ", "YUYV", "MJPG", "BGR3", "RGGB"),
                  render: Callable[[int, str, int, int], bytes] | None = None, period_s: float = 1 / 60,
                  skip_sequences: set[int] | None = None, vanish_after: int | None = None,
-                 stall_after: int | None = None, exposure_range=(1, 10000), dqbuf_errors: dict[int, int] | None = None):
+                 stall_after: int | None = None, exposure_range=(1, 10000), dqbuf_errors: dict[int, int] | None = None,
+                 sizes: list[tuple[int, int]] | None = None, rates: list[float] | None = None):
         self.path = Path(path)
         self.path.write_bytes(b"")
         self.ino = os.stat(self.path).st_ino
@@ -52,6 +54,9 @@ class FakeV4L2Device:
         # DQBUF call number (from 0) -> errno it fails with, once (EINTR: a signal came in the call)
         self.dqbuf_errors = dict(dqbuf_errors or {})
         self.dqbuf_calls = 0
+        # A real device's frame sizes and rates: S_FMT and S_PARM pick the nearest, as V4L2 drivers do
+        # (None: any size, any rate).
+        self.sizes, self.rates = sizes, rates
         self.width, self.height, self.pixfmt = 640, 480, self.formats[0]
         self.controls = {raw.ControlID.EXPOSURE_AUTO: [0, 3, 3], raw.ControlID.EXPOSURE_ABSOLUTE:
                          [exposure_range[0], exposure_range[1], 100], raw.ControlID.GAIN: [0, 255, 16]}
@@ -183,6 +188,8 @@ class FakeV4L2Device:
         pf = _fourcc_str(f.fmt.pix.pixelformat)
         self.pixfmt = pf if pf in self.formats else self.formats[0]  # drivers pick one they have
         self.width, self.height = max(16, f.fmt.pix.width), max(16, f.fmt.pix.height)
+        if self.sizes:
+            self.width, self.height = min(self.sizes, key=lambda wh: abs(wh[0] - self.width) + abs(wh[1] - self.height))
         self._do_G_FMT(f)
 
     def _do_G_FMT(self, f):
@@ -198,6 +205,9 @@ class FakeV4L2Device:
     def _do_S_PARM(self, p):
         tpf = p.parm.capture.timeperframe
         self.period_s = tpf.numerator / tpf.denominator
+        if self.rates:
+            self.period_s = 1 / min(self.rates, key=lambda r: abs(r - 1 / self.period_s))
+        tpf.numerator, tpf.denominator = 1, int(round(1 / self.period_s))  # what the driver chose
 
     def _do_REQBUFS(self, r):
         if r.count == 0:

@@ -78,6 +78,25 @@ def test_a_signal_during_dqbuf_is_not_a_failed_burst(node):
     assert cam.stats.dropped == 0 and dev.dequeued == 6
 
 
+def test_a_size_or_rate_the_device_lacks_is_refused_naming_what_it_gave(node):
+    # V4L2 drivers pick the nearest size and rate they have: width=1000 height=700 gave 1280x720, and
+    # interval_s=1/120 gave 30 fps, without a word (the burst then ran at the device's choice).
+    with FakeV4L2Device(node, sizes=[(640, 480), (1280, 720)], rates=[30, 15]):
+        with V4L2Camera(str(node), width=640, height=480) as cam:
+            cam.configure(interval_s=1 / 30)
+            with pytest.raises(UnsupportedSetting, match=r"1000x700.*gave 1280x720"):
+                cam.configure(width=1000, height=700)
+            st = cam.settings()
+            assert (st["width"].value, st["height"].value) == (640, 480)  # nothing changed
+            with pytest.raises(UnsupportedSetting, match=r"120 fps.*gave 30 fps"):
+                cam.configure(interval_s=1 / 120)
+            assert cam.settings()["interval_s"].value == pytest.approx(1 / 30)
+            cam.configure(width=1280, height=720, interval_s=1 / 15)  # what it has is taken
+            st = cam.settings()
+            assert (st["width"].value, st["height"].value) == (1280, 720)
+            assert st["interval_s"].value == pytest.approx(1 / 15)
+
+
 def test_exposure_and_gain_through_controls(node):
     from linuxpy.video import raw
 
