@@ -197,8 +197,14 @@ class V4L2Camera(DriverBase):
         self.check_settings(values)
         if {"pixel_format", "width", "height"} & set(values):
             pix = self.fmt.fmt.pix
-            self._set_format(values.get("pixel_format", fourcc_str(pix.pixelformat)),
-                             values.get("width", pix.width), values.get("height", pix.height))
+            before = (fourcc_str(pix.pixelformat), pix.width, pix.height)
+            w, h = values.get("width", pix.width), values.get("height", pix.height)
+            self._set_format(values.get("pixel_format", before[0]), w, h)
+            got = (self.fmt.fmt.pix.width, self.fmt.fmt.pix.height)
+            if got != (w, h):  # the driver picked the nearest size it has
+                self._set_format(*before)
+                raise UnsupportedSetting(f"{self.path} has no {w}x{h} frames (it gave {got[0]}x{got[1]}, the nearest it "
+                                         f"has); ask for width={got[0]} height={got[1]}")
         if "exposure_s" in values:
             if CID_EXPOSURE_AUTO in self.controls:
                 lvd.set_control(self.fd, CID_EXPOSURE_AUTO, EXPOSURE_MANUAL)
@@ -206,7 +212,17 @@ class V4L2Camera(DriverBase):
         if "gain" in values:
             lvd.set_control(self.fd, CID_GAIN, int(values["gain"]))
         if "interval_s" in values:
+            try:
+                before = lvd.get_fps(self.fd, CAPTURE)
+            except OSError:  # a device that can't say its rate: nothing to check against
+                before = None
             lvd.set_fps(self.fd, CAPTURE, 1.0 / values["interval_s"])
+            want = 1.0 / values["interval_s"]
+            got = float(lvd.get_fps(self.fd, CAPTURE)) if before is not None else want
+            if abs(got - want) > 0.01 * want:  # the driver picked the nearest rate it has
+                lvd.set_fps(self.fd, CAPTURE, before)
+                raise UnsupportedSetting(f"{self.path} does not run at {want:g} fps at this size (it gave {got:g} fps, "
+                                         f"the nearest it has); ask for fps={got:g}")
 
     # ------------------------------------------------------------------ streaming
     def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
