@@ -290,3 +290,17 @@ def test_without_exiv2_the_daemon_does_not_start_and_names_the_install(tmp_path)
             proc.kill()
     assert '"ready"' not in first, "the daemon started without exiv2"
     assert proc.returncode == 2 and "pip install exiv2" in err, err
+
+
+def test_an_expose_request_the_camera_refuses_changes_none_of_its_settings(aravis_daemon, capsys):
+    # --exposure-s 0.02 --interval-s 12 (beyond the Fake's 10 s): the exposure was refused for its
+    # interval, but the camera's exposure had already been set to 0.02 s.
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    assert cli_main(["config", "set", "exposure_s=10ms", "interval_s=0.04", *ep]) == 0
+    capsys.readouterr()
+    assert cli_main(["expose", "--frames", "3", "--exposure-s", "0.02", "--interval-s", "12", "--name", "refused",
+                     "-q", *ep]) != 0
+    assert "interval_s=12.0 out of range" in capsys.readouterr().err
+    got = c.call("get_config")["settings"]
+    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
