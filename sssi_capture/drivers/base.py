@@ -269,10 +269,9 @@ class DriverBase:
     # ------------------------------------------------------------------ the camera's parts
     def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
         """Set the burst's exposure and interval; through :meth:`configure`, so they stay set."""
-        if exposure_s is not None:
-            self.configure(exposure_s=exposure_s)
-        if interval_s is not None:
-            self.configure(interval_s=interval_s)
+        values = {k: v for k, v in (("exposure_s", exposure_s), ("interval_s", interval_s)) if v is not None}
+        if values:  # in one call: both are checked before either is set, so a refused request changes nothing
+            self.configure(**values)
 
     def _begin_burst(self) -> float:
         """Note what decoding this burst needs; return the frame period in seconds."""
