@@ -1,5 +1,7 @@
 """A machine-vision lab user's settings through a real daemon on Aravis's in-process Fake camera:
 units as a lab writes them (µs typed either way, dB), and the ROI in our names."""
+from pathlib import Path
+
 import pytest
 
 from sssi_capture.cli import main as cli_main
@@ -302,5 +304,34 @@ def test_an_expose_request_the_camera_refuses_changes_none_of_its_settings(aravi
     assert cli_main(["expose", "--frames", "3", "--exposure-s", "0.02", "--interval-s", "12", "--name", "refused",
                      "-q", *ep]) != 0
     assert "interval_s=12.0 out of range" in capsys.readouterr().err
+    got = c.call("get_config")["settings"]
+    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+
+
+def test_an_exposures_own_exposure_and_interval_are_for_it_only(aravis_daemon, capsys):
+    # `sssi expose --exposure-s 0.02 --interval-s 0.03` left the camera at 20 ms and 33 fps for every
+    # exposure after it (and for `config list`), finished or aborted; the simulated camera keeps them
+    # to the burst, as asked.
+    import time
+
+    from daemon_util import collect_until, start_exposure
+
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    assert cli_main(["config", "set", "exposure_s=10ms", "interval_s=0.04", *ep]) == 0
+    capsys.readouterr()
+    assert cli_main(["expose", "--frames", "3", "--exposure-s", "0.02", "--interval-s", "0.03", "--name", "own",
+                     "--blur-fill", "off", "-q", *ep]) == 0, capsys.readouterr().err
+    got = c.call("get_config")["settings"]
+    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+    import json
+
+    side = json.loads((Path(ready["output_dir"]) / "own.json").read_text())
+    assert side["frames"][0]["exposure_s"] == pytest.approx(0.02)  # the burst itself ran at what it asked
+    # aborted mid-burst: the same
+    mid = start_exposure(c, n_frames=500, exposure_s=0.02, interval_s=0.03, name="own_aborted", blur_fill="off")
+    time.sleep(0.5)
+    c.call("abort")
+    collect_until(c, mid, timeout_s=30)
     got = c.call("get_config")["settings"]
     assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
