@@ -1,11 +1,14 @@
 """The driver Protocol and what all drivers share: the burst loop (``DriverBase.frames``)."""
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Protocol, runtime_checkable
 
 from ..frames import Frame
+
+log = logging.getLogger(__name__)
 
 
 class CameraError(RuntimeError):
@@ -125,8 +128,9 @@ class DriverBase:
       camera's clock (its ``seq`` is replaced), or None for an unusable buffer (the driver
       counts the drop). By default the buffers are finished frames already.
 
-    Where the defaults don't fit: :meth:`_configure_burst` (the simulated camera keeps a burst's
-    exposure to that burst), :meth:`_burst_length` (a recording ends by itself), or the whole
+    Where the defaults don't fit: :meth:`_configure_burst` (by default a burst's exposure and
+    interval are set for it and the camera's own put back after it; the simulated camera keeps them
+    to the burst without touching its settings), :meth:`_burst_length` (a recording ends by itself), or the whole
     of :meth:`_frames` (gphoto, whose frames come from triggers).
     """
 
@@ -239,7 +243,23 @@ class DriverBase:
 
     def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:
         self._require_open()
-        self._configure_burst(exposure_s, interval_s)
+        before = self._configure_burst(exposure_s, interval_s)
+        gone = False
+        try:
+            yield from self._burst(n_frames, total_s)
+        except CameraDisconnected:
+            gone = True  # nothing to put back on a camera that is gone (a GigE one would cost seconds of retries)
+            if before:
+                self._put_back_later(before)
+            raise
+        finally:
+            if before and not gone:
+                try:  # the request's exposure and interval were for this burst only
+                    self.configure(**before)
+                except CameraError as e:
+                    log.warning("could not put the camera's %s back after the burst: %s", ", ".join(before), e)
+
+    def _burst(self, n_frames, total_s) -> Iterator[Frame]:
         period_s = self._begin_burst()
         n = self._burst_length(n_frames, total_s, period_s)
         if n is not None and n <= 0:
@@ -267,11 +287,20 @@ class DriverBase:
             raw.close()  # the driver's with blocks give its buffers back, its finally stops the stream
 
     # ------------------------------------------------------------------ the camera's parts
-    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
-        """Set the burst's exposure and interval; through :meth:`configure`, so they stay set."""
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> dict[str, Any] | None:
+        """Set the burst's exposure and interval through :meth:`configure`; return the values they
+        replaced, which :meth:`_frames` puts back when the burst ends (None: nothing to put back)."""
         values = {k: v for k, v in (("exposure_s", exposure_s), ("interval_s", interval_s)) if v is not None}
-        if values:  # in one call: both are checked before either is set, so a refused request changes nothing
-            self.configure(**values)
+        if not values:
+            return None
+        now = self.settings()
+        before = {k: now[k].value for k in values if k in now and now[k].value is not None}
+        self.configure(**values)  # in one call: both are checked before either is set, so a refused request changes nothing
+        return before
+
+    def _put_back_later(self, values: dict[str, Any]) -> None:
+        """The camera went away before ``values`` (ours) could be put back after a burst: a driver that
+        sets its settings again when the camera is re-opened takes these instead of the burst's."""
 
     def _begin_burst(self) -> float:
         """Note what decoding this burst needs; return the frame period in seconds."""
