@@ -335,3 +335,17 @@ def test_an_exposures_own_exposure_and_interval_are_for_it_only(aravis_daemon, c
     collect_until(c, mid, timeout_s=30)
     got = c.call("get_config")["settings"]
     assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+
+
+def test_an_expose_request_the_camera_refuses_is_bad_usage_said_plainly(aravis_daemon, capsys):
+    # `sssi expose --exposure-s 20` (the Fake goes to 10 s) exited 1 with "no frame was accepted, so
+    # there is nothing to write: exposure_s=20.0 out of range [1e-05, 10.0] (stage_failed)", after a
+    # "blur fill" stage line for a fill that never ran; a value the camera does not offer is bad usage (2).
+    ready, c = aravis_daemon
+    capsys.readouterr()
+    rc = cli_main(["expose", "--frames", "3", "--exposure-s", "20", "--name", "too_long", *endpoints(ready)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "exposure_s=20.0 out of range [1e-05, 10.0]" in err and "no frame was accepted" not in err, err
+    assert "blur fill" not in err, err
+    assert not (Path(ready["output_dir"]) / "too_long.json").exists()
