@@ -237,6 +237,7 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
+        self.refused = False  # the camera refused the request's settings: bad usage, not a failure
         self._halt = threading.Event()  # ends this thread without aborting the exposure
         self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
@@ -263,6 +264,7 @@ class _Capture:
             self.error = (StopReason.DISCONNECTED, str(e), None)
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
+            self.refused = True
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -581,10 +583,14 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
-        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
-                              "blur_fill": self.req.blur_fill})
+        if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
+            self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
+                                  "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()
         summary = self._summary(result, partial)
+        if result.accepted == 0 and self.capture.refused and self.frames_seen == 0:
+            # A setting the camera does not offer (its range or choices named): the request's fault.
+            raise ExposureFailed(self.capture.error[1], "unsupported", summary)
         if result.accepted == 0:
             # Nothing is written: a result file would make a rerun under the same name refuse.
             stage = next((e["stage"] for e in self.errors if "stage" in e), None)
