@@ -349,3 +349,20 @@ def test_an_expose_request_the_camera_refuses_is_bad_usage_said_plainly(aravis_d
     assert "exposure_s=20.0 out of range [1e-05, 10.0]" in err and "no frame was accepted" not in err, err
     assert "blur fill" not in err, err
     assert not (Path(ready["output_dir"]) / "too_long.json").exists()
+
+
+def test_output_piped_into_a_reader_that_stops_early_is_no_traceback(aravis_daemon):
+    # `sssi config list | head -1`, `sssi status | head -1`: a BrokenPipeError traceback.
+    import subprocess
+    import sys
+
+    ready, _c = aravis_daemon
+    for cmd in (["config", "list"], ["status"], ["cameras"]):
+        proc = subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", *cmd, *endpoints(ready)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc.stdout.close()  # the reader is gone before the first line: every write gets EPIPE
+        err = proc.stderr.read()
+        proc.wait(timeout=30)
+        proc.stderr.close()
+        assert "Traceback" not in err and "BrokenPipeError" not in err, (cmd, err)
+        assert proc.returncode == 141, (cmd, proc.returncode, err)  # as a tool killed by SIGPIPE
