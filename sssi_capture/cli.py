@@ -486,10 +486,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd != "serve":  # the daemon logs JSON lines of its own
         _setup_logging(args.verbose)
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at exit
+        return rc
     except KeyboardInterrupt:
         print("\nsssi: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (`sssi status | head -1`): what it wanted it has. As a tool SIGPIPE ends.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
