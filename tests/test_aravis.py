@@ -195,3 +195,15 @@ def test_frame_id_gap_wraps_like_gige_block_ids(aravis):
     assert g(10, 11) == 0 and g(10, 14) == 3
     assert g(0xFFFF, 1) == 0  # 65535 -> 1: block id 0 is never used
     assert g(0xFFFE, 2) == 2
+
+
+def test_a_slow_frame_rate_is_not_a_lost_camera(aravis):
+    # A frame every second with stall_limit_s = 0.5 (as a frame every 6 s with the default 5 s: long
+    # exposures under a microscope): "no frame from Fake_1 for 0.5 s; cable or network down?".
+    cam = fake_at(aravis, 1.0, stall_limit_s=0.5)
+    try:
+        frames = list(cam.frames(n_frames=2))
+    finally:
+        cam.close()
+    assert [f.seq for f in frames] == [0, 1]
+    assert frames[1].t_start_s == pytest.approx(1.0, abs=0.1)
