@@ -93,7 +93,8 @@ class AravisCamera(DriverBase):
     packet_size : int, optional
         GigE packet size; default: negotiate (1400 on loopback, where jumbo frames don't exist).
     stall_limit_s : float
-        This long without a good frame ends the burst as a disconnect.
+        This long without a good frame ends the burst as a disconnect (at least two frame periods
+        or exposures: a slow camera is not a lost one).
     """
 
     name = "aravis"
@@ -379,15 +380,17 @@ class AravisCamera(DriverBase):
         self._last_frame_at = time.monotonic()
         c.start_acquisition()
         gone = False
+        # A frame every 6 s is no lost camera: two frame periods (or exposures) at least.
+        limit_s = max(self.stall_limit_s, 2.0 * max(burst.period_s, self._exposure_s))
         try:
             while not self.interrupted:
                 with self._popped(stream) as buf:
                     if buf is not None:
                         yield buf
-                    elif time.monotonic() - self._last_frame_at > self.stall_limit_s:
+                    elif time.monotonic() - self._last_frame_at > limit_s:
                         gone = True
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
-                                                 f"{self.stall_limit_s:.1f} s; cable or network down?")
+                                                 f"{limit_s:.1f} s; cable or network down?")
         finally:
             self._count_drops(len(self._failed), self._failed)  # failures after the last good frame
             try:
