@@ -7,7 +7,7 @@ DQBUF/STREAMON/STREAMOFF, frames written into the mmapped buffers with sequence
 numbers and timestamps. ``select`` on the node is answered like a driver's poll too: readable
 only when a frame is ready (a regular file would always be). Faults: skipped sequence
 numbers, a device that goes away, a camera that stops delivering, a DQBUF that fails once (EINTR), a device
-with only some frame sizes and rates (the nearest is picked).
+with only some frame sizes and rates (the nearest is picked), frames paced in real time.
 This stands in for vivid/v4l2loopback, which need kernel modules these machines lack.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ class FakeV4L2Device:
                  render: Callable[[int, str, int, int], bytes] | None = None, period_s: float = 1 / 60,
                  skip_sequences: set[int] | None = None, vanish_after: int | None = None,
                  stall_after: int | None = None, exposure_range=(1, 10000), dqbuf_errors: dict[int, int] | None = None,
-                 sizes: list[tuple[int, int]] | None = None, rates: list[float] | None = None):
+                 sizes: list[tuple[int, int]] | None = None, rates: list[float] | None = None, paced: bool = False):
         self.path = Path(path)
         self.path.write_bytes(b"")
         self.ino = os.stat(self.path).st_ino
@@ -57,6 +57,8 @@ class FakeV4L2Device:
         # A real device's frame sizes and rates: S_FMT and S_PARM pick the nearest, as V4L2 drivers do
         # (None: any size, any rate).
         self.sizes, self.rates = sizes, rates
+        self.paced = paced  # frames come period_s apart in real time (else as fast as they are asked for)
+        self._next_at = 0.0
         self.width, self.height, self.pixfmt = 640, 480, self.formats[0]
         self.controls = {raw.ControlID.EXPOSURE_AUTO: [0, 3, 3], raw.ControlID.EXPOSURE_ABSOLUTE:
                          [exposure_range[0], exposure_range[1], 100], raw.ControlID.GAIN: [0, 255, 16]}
@@ -126,7 +128,8 @@ class FakeV4L2Device:
         if self.vanish_after is not None and self.frame_no >= self.vanish_after:
             return True  # a vanished device polls readable; DQBUF then says ENODEV
         stalled = self.stall_after is not None and self.frame_no >= self.stall_after
-        return self.streaming and bool(self.queued) and not stalled
+        due = not self.paced or time.monotonic() >= self._next_at
+        return self.streaming and bool(self.queued) and not stalled and due
 
     # -------------------------------------------------------------- select and the ioctl
     def select(self, rlist, wlist, xlist, timeout=None):
@@ -231,6 +234,7 @@ class FakeV4L2Device:
 
     def _do_STREAMON(self, _):
         self.streaming = True
+        self._next_at = time.monotonic() + self.period_s
 
     def _do_STREAMOFF(self, _):
         self.streaming = False
@@ -245,8 +249,10 @@ class FakeV4L2Device:
             raise OSError(e, os.strerror(e))
         if self.vanish_after is not None and self.frame_no >= self.vanish_after:
             raise OSError(errno.ENODEV, os.strerror(errno.ENODEV))
-        if not self.queued or self.stall_after is not None and self.frame_no >= self.stall_after:
+        if not self.queued or self.stall_after is not None and self.frame_no >= self.stall_after or \
+                self.paced and time.monotonic() < self._next_at:
             raise OSError(errno.EAGAIN, os.strerror(errno.EAGAIN))
+        self._next_at = time.monotonic() + self.period_s
         while self.sequence in self.skip:  # the sensor produced it, nobody got it
             self.sequence += 1
         idx = self.queued.pop(0)

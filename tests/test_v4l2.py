@@ -186,3 +186,12 @@ def test_a_buffer_goes_back_when_decoding_fails_mid_frame(node, monkeypatch):
             with pytest.raises(RuntimeError, match="decoder bug") as err:
                 list(cam.frames(n_frames=10))
             assert dev.dequeued == 3 and dev.requeued == 3, err  # before STREAMOFF, while err holds the burst
+
+
+def test_a_slow_frame_rate_is_not_a_vanished_device(node):
+    # A frame a second with timeout_s = 0.5 (as 0.5 fps, or a 3 s exposure, with the default 2 s):
+    # "no frame from ... for 0.5 s".
+    with FakeV4L2Device(node, period_s=1.0, paced=True):
+        with V4L2Camera(str(node), width=64, height=48, timeout_s=0.5) as cam:
+            frames = list(cam.frames(n_frames=2))
+    assert [f.seq for f in frames] == [0, 1]
