@@ -79,7 +79,7 @@ class V4L2Camera(DriverBase):
     pixel_format : str
         fourcc to ask for (GREY, Y16, YUYV, MJPG, BGR3, RGB3, BA81/GBRG/GRBG/RGGB).
     timeout_s : float
-        No frame for this long ends the burst as a disconnect.
+        No frame for this long (and two frame periods or exposures) ends the burst as a disconnect.
     """
 
     name = "v4l2"
@@ -293,12 +293,14 @@ class V4L2Camera(DriverBase):
                 lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
             lvd.stream_on(self.fd, CAPTURE)
             last_frame_at = time.monotonic()
+            # A slow camera is no vanished one: two frame periods (or exposures) at least.
+            limit_s = max(self.timeout_s, 2.0 * max(burst.period_s, self._exposure_s))
             while not self.interrupted:
-                # Short waits, so that interrupt() is seen; timeout_s without a frame is a disconnect.
+                # Short waits, so that interrupt() is seen; limit_s without a frame is a disconnect.
                 ready, _, _ = select.select([self.fd], [], [], self.wait_slice_s)
                 if not ready:
-                    if time.monotonic() - last_frame_at > self.timeout_s:
-                        raise CameraDisconnected(f"no frame from {self.path} for {self.timeout_s:.1f} s")
+                    if time.monotonic() - last_frame_at > limit_s:
+                        raise CameraDisconnected(f"no frame from {self.path} for {limit_s:.1f} s")
                     continue
                 with self._dequeued() as b:
                     if b is not None:
