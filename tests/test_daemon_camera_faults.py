@@ -103,3 +103,16 @@ def test_alignment_fails_on_several_frames(tmp_path):
         assert side["frames_accepted"] == 5 and side["frames_rejected"] == 4
         assert all(f.get("detail") for f in side["frames"] if not f["accepted"])
         assert c.expose(n_frames=4, name="fine")["summary"]["frames_rejected"] == 0
+
+
+def test_frames_slower_than_the_frame_timeout_are_no_stall(tmp_path):
+    # A frame every 1.5 s with frame_timeout_s = 1 (as a frame every 12 s with the default 10 s:
+    # README's `expose --live --exposure-s 10 --interval-s 12`): the exposure ended as "stall" after
+    # its first frame ("no frame for 1.0 s; the camera stopped delivering").
+    with running_daemon(tmp_path, {"frame_timeout_s": 1.0}) as (proc, ready, c):
+        mid = start_exposure(c, n_frames=3, exposure_s=0.5, interval_s=1.5, name="slow", blur_fill="off")
+        evs = collect_until(c, mid, timeout_s=30)
+        assert kinds(evs)[-1] == "result_ready"
+        side = sidecar(tmp_path, "slow")
+        assert side["stop_reason"] == "complete" and not side["partial"], (side["stop_reason"], side["errors"])
+        assert side["frames_accepted"] == 3
