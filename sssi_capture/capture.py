@@ -405,6 +405,8 @@ class Exposure:
         After an abort, what is already in the ring is stacked for at most ``drain_budget_s``."""
         last = time.monotonic()
         drain_until = None
+        # A frame every 12 s is no stall: two frame intervals (or exposures) at least.
+        stall_s = max(self.cfg.frame_timeout_s, 2.0 * max(self.interval_s or 0.0, self.req.exposure_s or 0.0))
         while True:
             if self.stop.is_set() and not self._stopped_live:
                 self._stopped_live = True
@@ -435,9 +437,8 @@ class Exposure:
                 except Closed:
                     return
                 except TimeoutError:
-                    if drain_until is None and time.monotonic() - last > self.cfg.frame_timeout_s:
-                        self._stop(StopReason.STALL, f"no frame for {self.cfg.frame_timeout_s:.1f} s; "
-                                   "the camera stopped delivering")
+                    if drain_until is None and time.monotonic() - last > stall_s:
+                        self._stop(StopReason.STALL, f"no frame for {stall_s:.1f} s; the camera stopped delivering")
                     continue
             last = time.monotonic()
             self._captured(fr)
