@@ -116,3 +116,18 @@ def test_frames_slower_than_the_frame_timeout_are_no_stall(tmp_path):
         side = sidecar(tmp_path, "slow")
         assert side["stop_reason"] == "complete" and not side["partial"], (side["stop_reason"], side["errors"])
         assert side["frames_accepted"] == 3
+
+
+def test_a_camera_lost_before_its_first_frame_is_said_as_lost(tmp_path, capsys):
+    # The camera gone at the start of the burst: "no frame was accepted, so there is nothing to write:
+    # ... (no_frames)", as if frames had come and all been rejected.
+    from sssi_capture.cli import main as cli_main
+
+    with running_daemon(tmp_path, faulty(disconnect_at=0)) as (proc, ready, c):
+        capsys.readouterr()
+        rc = cli_main(["expose", "--frames", "4", "--name", "gone", "-q", "--connect", ready["command"],
+                       "--events", ready["events"]])
+        err = capsys.readouterr().err
+        assert rc == 1, err
+        assert "no frame was accepted" not in err and "(disconnected)" in err, err
+        assert c.call("status")["last_error"]["code"] == "disconnected"
