@@ -589,9 +589,12 @@ class Exposure:
                                   "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()
         summary = self._summary(result, partial)
-        if result.accepted == 0 and self.capture.refused and self.frames_seen == 0:
-            # A setting the camera does not offer (its range or choices named): the request's fault.
-            raise ExposureFailed(self.capture.error[1], "unsupported", summary)
+        if result.accepted == 0 and self.frames_seen == 0 and self.capture.error is not None:
+            # No frame came: the camera's error is the whole story (a setting it does not offer, its
+            # range or choices named: the request's fault; a lost camera; a failing driver).
+            reason, message, stage = self.capture.error
+            code = "unsupported" if self.capture.refused else "stage_failed" if stage else reason.value
+            raise ExposureFailed(message, code, summary, stage)
         if result.accepted == 0:
             # Nothing is written: a result file would make a rerun under the same name refuse.
             stage = next((e["stage"] for e in self.errors if "stage" in e), None)
