@@ -1,5 +1,8 @@
-"""A machine-vision lab user's settings through a real daemon on Aravis's in-process Fake camera:
-units as a lab writes them (µs typed either way, dB), and the ROI in our names."""
+"""A machine-vision lab user's session, each misbehaviour found pinned by a test: settings through a
+real daemon on Aravis's in-process Fake camera (units as a lab writes them, the ROI in our names, a
+request's own exposure for that exposure only, refusals that change nothing), a GigE camera
+(arv-fake-gv-camera-0.8 on loopback) restarted, killed mid-exposure or held by a second daemon, a
+camera faster than the stacker, client output piped into `head`, and a missing package."""
 from pathlib import Path
 
 import pytest
