@@ -195,3 +195,14 @@ def test_a_slow_frame_rate_is_not_a_vanished_device(node):
         with V4L2Camera(str(node), width=64, height=48, timeout_s=0.5) as cam:
             frames = list(cam.frames(n_frames=2))
     assert [f.seq for f in frames] == [0, 1]
+
+
+def test_a_device_another_program_streams_from_names_that(node):
+    # Another program (a video call, OBS) streaming from the device: open() raised the bare
+    # OSError "[Errno 16] streaming" from VIDIOC_S_FMT.
+    from sssi_capture.drivers.base import CameraError
+
+    with FakeV4L2Device(node) as dev:
+        dev.streaming = True  # someone else's stream
+        with pytest.raises(CameraError, match=r"busy: another program .*fuser"):
+            V4L2Camera(str(node)).open()
