@@ -114,7 +114,13 @@ class V4L2Camera(DriverBase):
             self.card = caps.card.decode(errors="replace")
             self.controls = {cid: q for cid in (CID_EXPOSURE_AUTO, CID_EXPOSURE_ABSOLUTE, CID_GAIN)
                              if (q := self._query_control(cid)) is not None}
-            self._set_format(**self.want)
+            try:
+                self._set_format(**self.want)
+            except OSError as e:
+                if e.errno != errno.EBUSY:
+                    raise
+                raise CameraError(f"{self.path} is busy: another program is streaming from it (a video call, OBS; "
+                                  f"`fuser {self.path}` names it); close it first") from None
         except BaseException:
             os.close(self.fd)
             self.fd = None
