@@ -206,3 +206,21 @@ def test_a_device_another_program_streams_from_names_that(node):
         dev.streaming = True  # someone else's stream
         with pytest.raises(CameraError, match=r"busy: another program .*fuser"):
             V4L2Camera(str(node)).open()
+
+
+def test_a_control_the_driver_refuses_is_an_unsupported_setting(node):
+    # The driver refusing a control (EACCES: inactive while in an auto mode; ERANGE: off its step)
+    # came out as a bare PermissionError, which the daemon answered as an internal error.
+    import errno
+    import os
+
+    class Refusing(FakeV4L2Device):
+        def _do_S_CTRL(self, c):
+            raise OSError(errno.EACCES, os.strerror(errno.EACCES))
+
+    with Refusing(node):
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            with pytest.raises(UnsupportedSetting, match=r"refused gain=10: Permission denied"):
+                cam.configure(gain=10)
+            with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.02"):
+                cam.configure(exposure_s=0.02)
