@@ -201,6 +201,16 @@ class V4L2Camera(DriverBase):
             raise UnsupportedSetting(f"V4L2 gain has no unit, so {self.path} has no gain_db; set gain instead "
                                      f"(the driver's raw value, {q.minimum}..{q.maximum})")
         self.check_settings(values)
+        try:
+            self._apply(values)
+        except OSError as e:  # the driver's own refusal (EACCES: inactive in an auto mode; ERANGE: off its step)
+            if e.errno in (errno.ENODEV, errno.EIO):
+                raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
+            said = ", ".join(f"{k}={v}" for k, v in values.items())
+            raise UnsupportedSetting(f"{self.path} refused {said}: {e.strerror or e}") from None
+
+    def _apply(self, values: dict[str, Any]) -> None:
+        """Set checked values on the device (its ioctls may still refuse them: OSError)."""
         if {"pixel_format", "width", "height"} & set(values):
             pix = self.fmt.fmt.pix
             before = (fourcc_str(pix.pixelformat), pix.width, pix.height)
