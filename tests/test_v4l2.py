@@ -224,3 +224,17 @@ def test_a_control_the_driver_refuses_is_an_unsupported_setting(node):
                 cam.configure(gain=10)
             with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.02"):
                 cam.configure(exposure_s=0.02)
+
+
+def test_a_bursts_own_exposure_leaves_the_cameras_auto_exposure_as_it_was(node):
+    # A webcam in auto exposure (aperture priority), a burst asked at 20 ms: the camera was left in
+    # manual exposure at 20 ms for good (its auto mode off for every other program too).
+    from linuxpy.video import raw
+
+    with FakeV4L2Device(node) as dev:
+        auto, absolute = raw.ControlID.EXPOSURE_AUTO, raw.ControlID.EXPOSURE_ABSOLUTE
+        assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100  # aperture priority, 10 ms
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            frames = list(cam.frames(n_frames=3, exposure_s=0.02))
+            assert frames[0].exposure_s == pytest.approx(0.02)
+            assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100
