@@ -255,7 +255,7 @@ class DriverBase:
         finally:
             if before and not gone:
                 try:  # the request's exposure and interval were for this burst only
-                    self.configure(**before)
+                    self._put_back(before)
                 except CameraError as e:
                     log.warning("could not put the camera's %s back after the burst: %s", ", ".join(before), e)
 
@@ -297,6 +297,10 @@ class DriverBase:
         before = {k: now[k].value for k in values if k in now and now[k].value is not None}
         self.configure(**values)  # in one call: both are checked before either is set, so a refused request changes nothing
         return before
+
+    def _put_back(self, values: dict[str, Any]) -> None:
+        """Put the camera's own values (ours) back after a burst that set its own."""
+        self.configure(**values)
 
     def _put_back_later(self, values: dict[str, Any]) -> None:
         """The camera went away before ``values`` (ours) could be put back after a burst: a driver that

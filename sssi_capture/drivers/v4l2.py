@@ -96,6 +96,7 @@ class V4L2Camera(DriverBase):
         self.controls: dict[int, raw.v4l2_query_ext_ctrl] = {}
         self.card = ""  # the device's own name (VIDIOC_QUERYCAP), once open
         self._maps: list = []  # the burst's mmapped buffers, by index
+        self._auto_before: int | None = None  # the auto-exposure mode a burst's own exposure turned off
 
     # ------------------------------------------------------------------ open/close
     def open(self) -> None:
@@ -239,6 +240,22 @@ class V4L2Camera(DriverBase):
                 lvd.set_fps(self.fd, CAPTURE, before)
                 raise UnsupportedSetting(f"{self.path} does not run at {want:g} fps at this size (it gave {got:g} fps, "
                                          f"the nearest it has); ask for fps={got:g}")
+
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> dict[str, Any] | None:
+        # A burst's own exposure turns auto exposure off for it (configure does): note the mode to put back.
+        self._auto_before = None
+        if exposure_s is not None and CID_EXPOSURE_AUTO in self.controls:
+            mode = lvd.get_control(self.fd, CID_EXPOSURE_AUTO)
+            self._auto_before = mode if mode != EXPOSURE_MANUAL else None
+        return super()._configure_burst(exposure_s, interval_s)
+
+    def _put_back(self, values: dict[str, Any]) -> None:
+        super()._put_back(values)
+        if self._auto_before is not None:
+            try:
+                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, self._auto_before)
+            except OSError as e:
+                raise UnsupportedSetting(f"{self.path} refused its auto exposure back: {e.strerror or e}") from None
 
     # ------------------------------------------------------------------ streaming
     def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
