@@ -213,6 +213,8 @@ class FakeV4L2Device:
         tpf.numerator, tpf.denominator = 1, int(round(1 / self.period_s))  # what the driver chose
 
     def _do_REQBUFS(self, r):
+        if self.streaming and r.count:  # another file handle's stream owns the queue
+            raise OSError(errno.EBUSY, os.strerror(errno.EBUSY))
         if r.count == 0:
             self.n_bufs, self.queued = 0, []
             return

@@ -238,3 +238,15 @@ def test_a_bursts_own_exposure_leaves_the_cameras_auto_exposure_as_it_was(node):
             frames = list(cam.frames(n_frames=3, exposure_s=0.02))
             assert frames[0].exposure_s == pytest.approx(0.02)
             assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100
+
+
+def test_a_device_another_program_starts_streaming_from_after_open_names_that(node):
+    # Two daemons on one /dev/videoN: the second opens it while the first is idle, and its burst met
+    # VIDIOC_REQBUFS: EBUSY as a bare OSError ("driver_frames failed: OSError ...").
+    from sssi_capture.drivers.base import CameraError
+
+    with FakeV4L2Device(node) as dev:
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            dev.streaming = True  # the other program's stream, started since
+            with pytest.raises(CameraError, match=r"busy: another program .*fuser"):
+                list(cam.frames(n_frames=2))
