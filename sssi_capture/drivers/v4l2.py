@@ -120,13 +120,16 @@ class V4L2Camera(DriverBase):
             except OSError as e:
                 if e.errno != errno.EBUSY:
                     raise
-                raise CameraError(f"{self.path} is busy: another program is streaming from it (a video call, OBS; "
-                                  f"`fuser {self.path}` names it); close it first") from None
+                raise CameraError(self._busy()) from None
         except BaseException:
             os.close(self.fd)
             self.fd = None
             raise
         super().open()
+
+    def _busy(self) -> str:
+        return (f"{self.path} is busy: another program is streaming from it (a video call, OBS, another sssi "
+                f"daemon; `fuser {self.path}` names it); close it first")
 
     def close(self) -> None:
         if self.fd is not None:
@@ -319,7 +322,12 @@ class V4L2Camera(DriverBase):
                     raise
 
     def _raw_frames(self, burst: Burst) -> Iterator[raw.v4l2_buffer]:
-        bufs = lvd.request_and_query_buffers(self.fd, CAPTURE, MMAP, self.n_buffers)
+        try:
+            bufs = lvd.request_and_query_buffers(self.fd, CAPTURE, MMAP, self.n_buffers)
+        except OSError as e:
+            if e.errno != errno.EBUSY:
+                raise
+            raise CameraError(self._busy()) from None
         self._maps = [lvd.mmap_from_buffer(self.fd, b) for b in bufs]
         try:
             for b in bufs:
