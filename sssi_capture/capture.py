@@ -237,6 +237,7 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
+        self.refused = False  # the camera refused the request's settings: bad usage, not a failure
         self._halt = threading.Event()  # ends this thread without aborting the exposure
         self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
@@ -263,6 +264,7 @@ class _Capture:
             self.error = (StopReason.DISCONNECTED, str(e), None)
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
+            self.refused = True
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -403,6 +405,8 @@ class Exposure:
         After an abort, what is already in the ring is stacked for at most ``drain_budget_s``."""
         last = time.monotonic()
         drain_until = None
+        # A frame every 12 s is no stall: two frame intervals (or exposures) at least.
+        stall_s = max(self.cfg.frame_timeout_s, 2.0 * max(self.interval_s or 0.0, self.req.exposure_s or 0.0))
         while True:
             if self.stop.is_set() and not self._stopped_live:
                 self._stopped_live = True
@@ -433,9 +437,8 @@ class Exposure:
                 except Closed:
                     return
                 except TimeoutError:
-                    if drain_until is None and time.monotonic() - last > self.cfg.frame_timeout_s:
-                        self._stop(StopReason.STALL, f"no frame for {self.cfg.frame_timeout_s:.1f} s; "
-                                   "the camera stopped delivering")
+                    if drain_until is None and time.monotonic() - last > stall_s:
+                        self._stop(StopReason.STALL, f"no frame for {stall_s:.1f} s; the camera stopped delivering")
                     continue
             last = time.monotonic()
             self._captured(fr)
@@ -581,12 +584,19 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
-        closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
-        if self.blur is not None and self._fill_skipped() is not None:
-            closing["blur_fill_skipped"] = self._fill_skipped()  # so that no one says the fill runs
-        self.emit("closing", closing)
+        if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
+            closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
+            if self.blur is not None and self._fill_skipped() is not None:
+                closing["blur_fill_skipped"] = self._fill_skipped()  # so that no one says the fill runs
+            self.emit("closing", closing)
         result = self.stacker.finish()
         summary = self._summary(result, partial)
+        if result.accepted == 0 and self.frames_seen == 0 and self.capture.error is not None:
+            # No frame came: the camera's error is the whole story (a setting it does not offer, its
+            # range or choices named: the request's fault; a lost camera; a failing driver).
+            reason, message, stage = self.capture.error
+            code = "unsupported" if self.capture.refused else "stage_failed" if stage else reason.value
+            raise ExposureFailed(message, code, summary, stage)
         if result.accepted == 0:
             # Nothing is written: a result file would make a rerun under the same name refuse.
             stage = next((e["stage"] for e in self.errors if "stage" in e), None)

@@ -13,8 +13,8 @@ from typing import Any
 
 #: Our settings and what their values are.
 OURS: dict[str, str] = {"exposure_s": "seconds", "interval_s": "seconds", "iso": "iso", "aperture": "fnumber",
-                        "gain_db": "float", "pixel_format": "str", "capture_target": "str", "image_format": "str",
-                        "width": "int", "height": "int"}
+                        "gain_db": "db", "pixel_format": "str", "capture_target": "str", "image_format": "str",
+                        "width": "int", "height": "int", "offset_x": "int", "offset_y": "int"}
 
 #: Everyday names for ours, used when the camera has no setting of that name itself (lower case).
 ALIASES: dict[str, str] = {"shutterspeed": "exposure_s", "shutter": "exposure_s", "shutter_speed": "exposure_s",
@@ -24,7 +24,10 @@ ALIASES: dict[str, str] = {"shutterspeed": "exposure_s", "shutter": "exposure_s"
                            "imageformat": "image_format", "interval": "interval_s", "fps": "interval_s"}
 
 _SECONDS = re.compile(r"^\s*(?:(\d+(?:\.\d*)?|\.\d+)\s*/\s*(\d+(?:\.\d*)?)|(\d+(?:\.\d*)?(?:e-?\d+)?|\.\d+))\s*"
-                      r"(s|sec|ms|us|µs|\"|'')?\s*$", re.I)
+                      r"(s|sec|ms|us|\u00b5s|\u03bcs|\"|'')?\s*$", re.I)
+# Micro as the micro sign (U+00B5) or the Greek mu (U+03BC): they look the same on screen, and
+# the regex's IGNORECASE matches one for the other.
+_UNIT_S = {"s": 1.0, "sec": 1.0, '"': 1.0, "''": 1.0, "ms": 1e-3, "us": 1e-6, "\u00b5s": 1e-6, "\u03bcs": 1e-6}
 
 
 class NotationError(ValueError):
@@ -40,7 +43,9 @@ def parse_seconds(text: str, name: str = "exposure_s") -> float:
         raise NotationError(f"{name}={text!r}: a fraction of seconds needs a denominator above 0, e.g. 1/100")
     v = float(m.group(1)) / float(m.group(2)) if m.group(1) else float(m.group(3))
     unit = (m.group(4) or "s").lower()
-    v *= {"ms": 1e-3, "us": 1e-6, "µs": 1e-6}.get(unit, 1.0)
+    if unit not in _UNIT_S:  # a look-alike IGNORECASE let through (the long s, U+017F): never guess seconds
+        raise NotationError(f"{name}={text!r}: write seconds as 1/100, 0.01, 10ms, 500us or 2\"")
+    v *= _UNIT_S[unit]
     if not v > 0:
         raise NotationError(f"{name}={text!r}: must be more than 0 s")
     return v
@@ -65,8 +70,11 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
             if not m:
                 raise NotationError(f"{said}={t!r}: write the f-number as 8, f/8 or f8")
             return float(m.group(1))
-        if kind == "float":
-            return float(t)
+        if kind == "db":
+            m = re.fullmatch(r"([-+]?(?:\d+(?:\.\d*)?|\.\d+))\s*(?:db)?", t, re.I)
+            if not m:
+                raise NotationError(f"{said}={t!r}: write the gain in dB as 6 or 6dB")
+            return float(m.group(1))
         if kind == "int":
             return int(t)
     except ValueError as e:

@@ -6,7 +6,8 @@ answers like a driver would: capabilities, formats, controls, REQBUFS/QUERYBUF/Q
 DQBUF/STREAMON/STREAMOFF, frames written into the mmapped buffers with sequence
 numbers and timestamps. ``select`` on the node is answered like a driver's poll too: readable
 only when a frame is ready (a regular file would always be). Faults: skipped sequence
-numbers, a device that goes away, a camera that stops delivering.
+numbers, a device that goes away, a camera that stops delivering, a DQBUF that fails once (EINTR), a device
+with only some frame sizes and rates (the nearest is picked), frames paced in real time.
 This stands in for vivid/v4l2loopback, which need kernel modules these machines lack.
 """
 from __future__ import annotations
@@ -39,7 +40,8 @@ class FakeV4L2Device:
     def __init__(self, path: Path, formats=("GREY", "Y16 ", "YUYV", "MJPG", "BGR3", "RGGB"),
                  render: Callable[[int, str, int, int], bytes] | None = None, period_s: float = 1 / 60,
                  skip_sequences: set[int] | None = None, vanish_after: int | None = None,
-                 stall_after: int | None = None, exposure_range=(1, 10000)):
+                 stall_after: int | None = None, exposure_range=(1, 10000), dqbuf_errors: dict[int, int] | None = None,
+                 sizes: list[tuple[int, int]] | None = None, rates: list[float] | None = None, paced: bool = False):
         self.path = Path(path)
         self.path.write_bytes(b"")
         self.ino = os.stat(self.path).st_ino
@@ -49,6 +51,14 @@ class FakeV4L2Device:
         self.skip = skip_sequences or set()
         self.vanish_after = vanish_after
         self.stall_after = stall_after  # after this many frames no more come (the device stays)
+        # DQBUF call number (from 0) -> errno it fails with, once (EINTR: a signal came in the call)
+        self.dqbuf_errors = dict(dqbuf_errors or {})
+        self.dqbuf_calls = 0
+        # A real device's frame sizes and rates: S_FMT and S_PARM pick the nearest, as V4L2 drivers do
+        # (None: any size, any rate).
+        self.sizes, self.rates = sizes, rates
+        self.paced = paced  # frames come period_s apart in real time (else as fast as they are asked for)
+        self._next_at = 0.0
         self.width, self.height, self.pixfmt = 640, 480, self.formats[0]
         self.controls = {raw.ControlID.EXPOSURE_AUTO: [0, 3, 3], raw.ControlID.EXPOSURE_ABSOLUTE:
                          [exposure_range[0], exposure_range[1], 100], raw.ControlID.GAIN: [0, 255, 16]}
@@ -118,7 +128,8 @@ class FakeV4L2Device:
         if self.vanish_after is not None and self.frame_no >= self.vanish_after:
             return True  # a vanished device polls readable; DQBUF then says ENODEV
         stalled = self.stall_after is not None and self.frame_no >= self.stall_after
-        return self.streaming and bool(self.queued) and not stalled
+        due = not self.paced or time.monotonic() >= self._next_at
+        return self.streaming and bool(self.queued) and not stalled and due
 
     # -------------------------------------------------------------- select and the ioctl
     def select(self, rlist, wlist, xlist, timeout=None):
@@ -180,6 +191,8 @@ class FakeV4L2Device:
         pf = _fourcc_str(f.fmt.pix.pixelformat)
         self.pixfmt = pf if pf in self.formats else self.formats[0]  # drivers pick one they have
         self.width, self.height = max(16, f.fmt.pix.width), max(16, f.fmt.pix.height)
+        if self.sizes:
+            self.width, self.height = min(self.sizes, key=lambda wh: abs(wh[0] - self.width) + abs(wh[1] - self.height))
         self._do_G_FMT(f)
 
     def _do_G_FMT(self, f):
@@ -195,8 +208,13 @@ class FakeV4L2Device:
     def _do_S_PARM(self, p):
         tpf = p.parm.capture.timeperframe
         self.period_s = tpf.numerator / tpf.denominator
+        if self.rates:
+            self.period_s = 1 / min(self.rates, key=lambda r: abs(r - 1 / self.period_s))
+        tpf.numerator, tpf.denominator = 1, int(round(1 / self.period_s))  # what the driver chose
 
     def _do_REQBUFS(self, r):
+        if self.streaming and r.count:  # another file handle's stream owns the queue
+            raise OSError(errno.EBUSY, os.strerror(errno.EBUSY))
         if r.count == 0:
             self.n_bufs, self.queued = 0, []
             return
@@ -218,6 +236,7 @@ class FakeV4L2Device:
 
     def _do_STREAMON(self, _):
         self.streaming = True
+        self._next_at = time.monotonic() + self.period_s
 
     def _do_STREAMOFF(self, _):
         self.streaming = False
@@ -226,10 +245,16 @@ class FakeV4L2Device:
     def _do_DQBUF(self, b):
         if not self.streaming:
             raise self._einval()
+        call, self.dqbuf_calls = self.dqbuf_calls, self.dqbuf_calls + 1
+        if call in self.dqbuf_errors:
+            e = self.dqbuf_errors.pop(call)
+            raise OSError(e, os.strerror(e))
         if self.vanish_after is not None and self.frame_no >= self.vanish_after:
             raise OSError(errno.ENODEV, os.strerror(errno.ENODEV))
-        if not self.queued or self.stall_after is not None and self.frame_no >= self.stall_after:
+        if not self.queued or self.stall_after is not None and self.frame_no >= self.stall_after or \
+                self.paced and time.monotonic() < self._next_at:
             raise OSError(errno.EAGAIN, os.strerror(errno.EAGAIN))
+        self._next_at = time.monotonic() + self.period_s
         while self.sequence in self.skip:  # the sensor produced it, nobody got it
             self.sequence += 1
         idx = self.queued.pop(0)

@@ -66,6 +66,37 @@ def test_sequence_gaps_count_as_dropped(node):
     assert [f.metadata["sequence"] for f in frames][:4] == [0, 1, 2, 5]
 
 
+def test_a_signal_during_dqbuf_is_not_a_failed_burst(node):
+    # fcntl.ioctl is not retried on EINTR (unlike select): a signal arriving in the DQBUF call (a
+    # SIGCHLD, the daemon's own SIGTERM handler) failed the whole burst with InterruptedError.
+    import errno
+
+    with FakeV4L2Device(node, dqbuf_errors={2: errno.EINTR, 5: errno.EINTR}) as dev:
+        with V4L2Camera(str(node), width=64, height=48, n_buffers=4) as cam:
+            frames = list(cam.frames(n_frames=6))
+    assert [f.metadata["sequence"] for f in frames] == list(range(6))  # nothing lost: the frame waited
+    assert cam.stats.dropped == 0 and dev.dequeued == 6
+
+
+def test_a_size_or_rate_the_device_lacks_is_refused_naming_what_it_gave(node):
+    # V4L2 drivers pick the nearest size and rate they have: width=1000 height=700 gave 1280x720, and
+    # interval_s=1/120 gave 30 fps, without a word (the burst then ran at the device's choice).
+    with FakeV4L2Device(node, sizes=[(640, 480), (1280, 720)], rates=[30, 15]):
+        with V4L2Camera(str(node), width=640, height=480) as cam:
+            cam.configure(interval_s=1 / 30)
+            with pytest.raises(UnsupportedSetting, match=r"1000x700.*gave 1280x720"):
+                cam.configure(width=1000, height=700)
+            st = cam.settings()
+            assert (st["width"].value, st["height"].value) == (640, 480)  # nothing changed
+            with pytest.raises(UnsupportedSetting, match=r"120 fps.*gave 30 fps"):
+                cam.configure(interval_s=1 / 120)
+            assert cam.settings()["interval_s"].value == pytest.approx(1 / 30)
+            cam.configure(width=1280, height=720, interval_s=1 / 15)  # what it has is taken
+            st = cam.settings()
+            assert (st["width"].value, st["height"].value) == (1280, 720)
+            assert st["interval_s"].value == pytest.approx(1 / 15)
+
+
 def test_exposure_and_gain_through_controls(node):
     from linuxpy.video import raw
 
@@ -155,3 +186,67 @@ def test_a_buffer_goes_back_when_decoding_fails_mid_frame(node, monkeypatch):
             with pytest.raises(RuntimeError, match="decoder bug") as err:
                 list(cam.frames(n_frames=10))
             assert dev.dequeued == 3 and dev.requeued == 3, err  # before STREAMOFF, while err holds the burst
+
+
+def test_a_slow_frame_rate_is_not_a_vanished_device(node):
+    # A frame a second with timeout_s = 0.5 (as 0.5 fps, or a 3 s exposure, with the default 2 s):
+    # "no frame from ... for 0.5 s".
+    with FakeV4L2Device(node, period_s=1.0, paced=True):
+        with V4L2Camera(str(node), width=64, height=48, timeout_s=0.5) as cam:
+            frames = list(cam.frames(n_frames=2))
+    assert [f.seq for f in frames] == [0, 1]
+
+
+def test_a_device_another_program_streams_from_names_that(node):
+    # Another program (a video call, OBS) streaming from the device: open() raised the bare
+    # OSError "[Errno 16] streaming" from VIDIOC_S_FMT.
+    from sssi_capture.drivers.base import CameraError
+
+    with FakeV4L2Device(node) as dev:
+        dev.streaming = True  # someone else's stream
+        with pytest.raises(CameraError, match=r"busy: another program .*fuser"):
+            V4L2Camera(str(node)).open()
+
+
+def test_a_control_the_driver_refuses_is_an_unsupported_setting(node):
+    # The driver refusing a control (EACCES: inactive while in an auto mode; ERANGE: off its step)
+    # came out as a bare PermissionError, which the daemon answered as an internal error.
+    import errno
+    import os
+
+    class Refusing(FakeV4L2Device):
+        def _do_S_CTRL(self, c):
+            raise OSError(errno.EACCES, os.strerror(errno.EACCES))
+
+    with Refusing(node):
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            with pytest.raises(UnsupportedSetting, match=r"refused gain=10: Permission denied"):
+                cam.configure(gain=10)
+            with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.02"):
+                cam.configure(exposure_s=0.02)
+
+
+def test_a_bursts_own_exposure_leaves_the_cameras_auto_exposure_as_it_was(node):
+    # A webcam in auto exposure (aperture priority), a burst asked at 20 ms: the camera was left in
+    # manual exposure at 20 ms for good (its auto mode off for every other program too).
+    from linuxpy.video import raw
+
+    with FakeV4L2Device(node) as dev:
+        auto, absolute = raw.ControlID.EXPOSURE_AUTO, raw.ControlID.EXPOSURE_ABSOLUTE
+        assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100  # aperture priority, 10 ms
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            frames = list(cam.frames(n_frames=3, exposure_s=0.02))
+            assert frames[0].exposure_s == pytest.approx(0.02)
+            assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100
+
+
+def test_a_device_another_program_starts_streaming_from_after_open_names_that(node):
+    # Two daemons on one /dev/videoN: the second opens it while the first is idle, and its burst met
+    # VIDIOC_REQBUFS: EBUSY as a bare OSError ("driver_frames failed: OSError ...").
+    from sssi_capture.drivers.base import CameraError
+
+    with FakeV4L2Device(node) as dev:
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            dev.streaming = True  # the other program's stream, started since
+            with pytest.raises(CameraError, match=r"busy: another program .*fuser"):
+                list(cam.frames(n_frames=2))

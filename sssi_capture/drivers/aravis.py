@@ -12,6 +12,8 @@ libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-
 """
 from __future__ import annotations
 
+import logging
+import threading
 import time
 from contextlib import contextmanager
 from typing import Any, Iterator
@@ -31,6 +33,8 @@ except (ImportError, ValueError) as e:
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import names_hint, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+
+log = logging.getLogger(__name__)
 
 # GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
@@ -53,6 +57,12 @@ PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
     "BayerGR16": (Layout.BAYER_GRBG, 16, np.uint16, 1),
     "BayerGB16": (Layout.BAYER_GBRG, 16, np.uint16, 1),
 }
+
+
+# SFNC features whose number has a unit, and the one of ours that takes a unit as written.
+_FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={text}"),
+                  "Gain": (" of dB", "; or give gain_db={text}"),
+                  "AcquisitionFrameRate": (" of frames a second", "")}
 
 
 def list_cameras() -> list[dict[str, Any]]:
@@ -83,7 +93,8 @@ class AravisCamera(DriverBase):
     packet_size : int, optional
         GigE packet size; default: negotiate (1400 on loopback, where jumbo frames don't exist).
     stall_limit_s : float
-        This long without a good frame ends the burst as a disconnect.
+        This long without a good frame ends the burst as a disconnect (at least two frame periods
+        or exposures: a slow camera is not a lost one).
     """
 
     name = "aravis"
@@ -98,6 +109,9 @@ class AravisCamera(DriverBase):
         self.cam = None
         self._identity: dict[str, str] = {}  # read at open: at write time the camera may be gone
         self.last_stream_stats: dict[str, int] = {}
+        # What was set through this driver, in the order set (name -> (ours/native, value)): a camera
+        # re-opened after it restarted has its defaults again, so these are set again at open.
+        self._applied: dict[str, tuple[str, Any]] = {}
 
     def open(self) -> None:
         if self.ident is None or self.ident.startswith("Fake"):
@@ -107,6 +121,14 @@ class AravisCamera(DriverBase):
         except Exception as e:  # GLib.Error
             seen = ", ".join(c["id"] for c in list_cameras()) or "none"
             raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}") from None
+        if self.cam.is_gv_device() and not self.cam.get_device().is_controller():
+            # Aravis opens it read-only then, and every write times out (GigE Vision allows one controller).
+            # Letting go of it takes Aravis seconds more (it tries to leave control): not on this thread,
+            # or a daemon's reply to the command that opened it comes after the client gave up.
+            denied, self.cam = [self.cam], None
+            threading.Thread(target=denied.clear, name="sssi-aravis-release", daemon=True).start()
+            raise CameraError(f"another program controls GigE camera {self.ident or '(first)'} (another sssi daemon, "
+                              "arv-viewer-0.8, a vendor tool); stop it, or use the camera from that program")
         if self.cam.is_gv_device():
             if self.packet_size or self._is_loopback():
                 self.cam.gv_set_packet_size(self.packet_size or 1400)
@@ -123,6 +145,36 @@ class AravisCamera(DriverBase):
         except Exception:  # GLib.Error: a camera without the features; the result then says nothing of it
             self._identity = {}
         super().open()
+        self._restore_settings()
+
+    def _restore_settings(self) -> None:
+        """Set again what was set before this camera was last closed (none at the first open)."""
+        applied, self._applied = self._applied, {}
+        failed = []
+        for name, (kind, value) in applied.items():
+            try:
+                self.configure(**{name: value}) if kind == "ours" else self.configure_native({name: value})
+            except CameraError as e:
+                failed.append(f"{name}={value} ({e})")
+        if applied:
+            log.warning("camera %s re-opened with the settings set before: %s%s", self.ident or "(first)",
+                        ", ".join(f"{k}={v}" for k, (_, v) in applied.items()),
+                        f"; NOT restored, set them again (`sssi config set`): {'; '.join(failed)}" if failed else "")
+
+    def _put_back_later(self, values: dict[str, Any]) -> None:
+        for name, value in values.items():  # at the next open, the settings before the burst, not the burst's
+            if name in self._applied:
+                self._applied[name] = ("ours", value)
+
+    def _regain_control(self) -> None:
+        """A GigE camera that restarted (power cycle, its process killed) no longer takes our commands
+        ("Controller privilege required"; Aravis's heartbeat notices within a second): open it again."""
+        if self.cam is not None and self.cam.is_gv_device() and not self.cam.get_device().is_controller():
+            log.warning("lost control of camera %s (it restarted?): opening it again", self.ident or "(first)")
+            applied = self._applied
+            self.close()
+            self._applied = applied
+            self.open()
 
     def _is_loopback(self) -> bool:
         try:
@@ -171,6 +223,7 @@ class AravisCamera(DriverBase):
 
     def configure(self, **values: Any) -> None:
         self._require_open()
+        self._regain_control()
         self.check_settings(values)
         c = self.cam
         try:
@@ -188,6 +241,9 @@ class AravisCamera(DriverBase):
                 c.set_frame_rate(1.0 / values["interval_s"])
         except Exception as e:  # GLib.Error from the GenICam node
             raise UnsupportedSetting(f"camera refused {values}: {e}") from None
+        for name, value in values.items():
+            self._applied.pop(name, None)  # to the end: the order set is the order restored
+            self._applied[name] = ("ours", value)
 
     # ------------------------------------------------------------------ the camera's own features
     native_kind = "GenICam feature"
@@ -240,6 +296,7 @@ class AravisCamera(DriverBase):
         (``ExposureTime=10000`` in microseconds; ``ExposureTime`` falls back to ``ExposureTimeAbs``
         on cameras of the older naming, as Aravis itself does)."""
         self._require_open()
+        self._regain_control()
         feats = self._features()
         for name, v in values.items():
             node = feats.get(name) or feats.get(name + "Abs")
@@ -258,14 +315,18 @@ class AravisCamera(DriverBase):
                 try:
                     x = float(text)
                 except ValueError:
-                    raise UnsupportedSetting(f"{name} takes a number from {info.min:g} to {info.max:g}, "
-                                             f"got {text!r}") from None
+                    # GenICam's own units (SFNC: ExposureTime in microseconds); ours take the notation.
+                    unit, ours = _FEATURE_UNITS.get(node.get_name().removesuffix("Abs"), ("", ""))
+                    raise UnsupportedSetting(f"{name} takes a number{unit} from {info.min:g} to {info.max:g}, "
+                                             f"got {text!r}{ours.format(text=text)}") from None
                 if not info.min <= x <= info.max:
                     raise UnsupportedSetting(f"{name}={text} is out of range: {info.min:g} to {info.max:g}")
             try:
                 node.set_value_from_string(text)
             except Exception as e:  # GLib.Error
                 raise UnsupportedSetting(f"camera refused {name}={text}: {e}") from None
+            self._applied.pop(name, None)
+            self._applied[name] = ("native", text)
 
     def _count_drops(self, gap: int, failed: list[str]) -> None:
         """``gap`` frames never arrived whole; name the ones whose buffer said why."""
@@ -277,6 +338,7 @@ class AravisCamera(DriverBase):
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
     def _begin_burst(self) -> float:
+        self._regain_control()  # when no setting was written for this burst (nothing asked)
         c = self.cam
         fmt_name = c.get_pixel_format_as_string()
         if fmt_name not in PIXEL_FORMATS:
@@ -317,18 +379,26 @@ class AravisCamera(DriverBase):
         stream = self._create_stream()
         self._last_frame_at = time.monotonic()
         c.start_acquisition()
+        gone = False
+        # A frame every 6 s is no lost camera: two frame periods (or exposures) at least.
+        limit_s = max(self.stall_limit_s, 2.0 * max(burst.period_s, self._exposure_s))
         try:
             while not self.interrupted:
                 with self._popped(stream) as buf:
                     if buf is not None:
                         yield buf
-                    elif time.monotonic() - self._last_frame_at > self.stall_limit_s:
+                    elif time.monotonic() - self._last_frame_at > limit_s:
+                        gone = True
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
-                                                 f"{self.stall_limit_s:.1f} s; cable or network down?")
+                                                 f"{limit_s:.1f} s; cable or network down?")
         finally:
             self._count_drops(len(self._failed), self._failed)  # failures after the last good frame
             try:
-                c.stop_acquisition()
+                # A camera that is gone would not answer AcquisitionStop: a GigE one costs 2.9 s of
+                # retries, before the exposure learns that its camera is lost. (A camera that comes back
+                # is taken back at the next burst: _regain_control.)
+                if not gone:
+                    c.stop_acquisition()
             except Exception:
                 pass
             try:

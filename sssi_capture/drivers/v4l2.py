@@ -79,7 +79,7 @@ class V4L2Camera(DriverBase):
     pixel_format : str
         fourcc to ask for (GREY, Y16, YUYV, MJPG, BGR3, RGB3, BA81/GBRG/GRBG/RGGB).
     timeout_s : float
-        No frame for this long ends the burst as a disconnect.
+        No frame for this long (and two frame periods or exposures) ends the burst as a disconnect.
     """
 
     name = "v4l2"
@@ -96,6 +96,7 @@ class V4L2Camera(DriverBase):
         self.controls: dict[int, raw.v4l2_query_ext_ctrl] = {}
         self.card = ""  # the device's own name (VIDIOC_QUERYCAP), once open
         self._maps: list = []  # the burst's mmapped buffers, by index
+        self._auto_before: int | None = None  # the auto-exposure mode a burst's own exposure turned off
 
     # ------------------------------------------------------------------ open/close
     def open(self) -> None:
@@ -114,12 +115,21 @@ class V4L2Camera(DriverBase):
             self.card = caps.card.decode(errors="replace")
             self.controls = {cid: q for cid in (CID_EXPOSURE_AUTO, CID_EXPOSURE_ABSOLUTE, CID_GAIN)
                              if (q := self._query_control(cid)) is not None}
-            self._set_format(**self.want)
+            try:
+                self._set_format(**self.want)
+            except OSError as e:
+                if e.errno != errno.EBUSY:
+                    raise
+                raise CameraError(self._busy()) from None
         except BaseException:
             os.close(self.fd)
             self.fd = None
             raise
         super().open()
+
+    def _busy(self) -> str:
+        return (f"{self.path} is busy: another program is streaming from it (a video call, OBS, another sssi "
+                f"daemon; `fuser {self.path}` names it); close it first")
 
     def close(self) -> None:
         if self.fd is not None:
@@ -195,10 +205,26 @@ class V4L2Camera(DriverBase):
             raise UnsupportedSetting(f"V4L2 gain has no unit, so {self.path} has no gain_db; set gain instead "
                                      f"(the driver's raw value, {q.minimum}..{q.maximum})")
         self.check_settings(values)
+        try:
+            self._apply(values)
+        except OSError as e:  # the driver's own refusal (EACCES: inactive in an auto mode; ERANGE: off its step)
+            if e.errno in (errno.ENODEV, errno.EIO):
+                raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
+            said = ", ".join(f"{k}={v}" for k, v in values.items())
+            raise UnsupportedSetting(f"{self.path} refused {said}: {e.strerror or e}") from None
+
+    def _apply(self, values: dict[str, Any]) -> None:
+        """Set checked values on the device (its ioctls may still refuse them: OSError)."""
         if {"pixel_format", "width", "height"} & set(values):
             pix = self.fmt.fmt.pix
-            self._set_format(values.get("pixel_format", fourcc_str(pix.pixelformat)),
-                             values.get("width", pix.width), values.get("height", pix.height))
+            before = (fourcc_str(pix.pixelformat), pix.width, pix.height)
+            w, h = values.get("width", pix.width), values.get("height", pix.height)
+            self._set_format(values.get("pixel_format", before[0]), w, h)
+            got = (self.fmt.fmt.pix.width, self.fmt.fmt.pix.height)
+            if got != (w, h):  # the driver picked the nearest size it has
+                self._set_format(*before)
+                raise UnsupportedSetting(f"{self.path} has no {w}x{h} frames (it gave {got[0]}x{got[1]}, the nearest it "
+                                         f"has); ask for width={got[0]} height={got[1]}")
         if "exposure_s" in values:
             if CID_EXPOSURE_AUTO in self.controls:
                 lvd.set_control(self.fd, CID_EXPOSURE_AUTO, EXPOSURE_MANUAL)
@@ -206,7 +232,33 @@ class V4L2Camera(DriverBase):
         if "gain" in values:
             lvd.set_control(self.fd, CID_GAIN, int(values["gain"]))
         if "interval_s" in values:
+            try:
+                before = lvd.get_fps(self.fd, CAPTURE)
+            except OSError:  # a device that can't say its rate: nothing to check against
+                before = None
             lvd.set_fps(self.fd, CAPTURE, 1.0 / values["interval_s"])
+            want = 1.0 / values["interval_s"]
+            got = float(lvd.get_fps(self.fd, CAPTURE)) if before is not None else want
+            if abs(got - want) > 0.01 * want:  # the driver picked the nearest rate it has
+                lvd.set_fps(self.fd, CAPTURE, before)
+                raise UnsupportedSetting(f"{self.path} does not run at {want:g} fps at this size (it gave {got:g} fps, "
+                                         f"the nearest it has); ask for fps={got:g}")
+
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> dict[str, Any] | None:
+        # A burst's own exposure turns auto exposure off for it (configure does): note the mode to put back.
+        self._auto_before = None
+        if exposure_s is not None and CID_EXPOSURE_AUTO in self.controls:
+            mode = lvd.get_control(self.fd, CID_EXPOSURE_AUTO)
+            self._auto_before = mode if mode != EXPOSURE_MANUAL else None
+        return super()._configure_burst(exposure_s, interval_s)
+
+    def _put_back(self, values: dict[str, Any]) -> None:
+        super()._put_back(values)
+        if self._auto_before is not None:
+            try:
+                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, self._auto_before)
+            except OSError as e:
+                raise UnsupportedSetting(f"{self.path} refused its auto exposure back: {e.strerror or e}") from None
 
     # ------------------------------------------------------------------ streaming
     def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
@@ -251,7 +303,9 @@ class V4L2Camera(DriverBase):
         except OSError as e:
             if e.errno in (errno.ENODEV, errno.EIO):
                 raise CameraDisconnected(f"{self.path} went away ({os.strerror(e.errno)})") from None
-            if e.errno != errno.EAGAIN:
+            # EAGAIN: select said ready but the driver had none after all; EINTR: a signal came in the
+            # call (fcntl.ioctl is not retried, unlike select). Either way: wait again.
+            if e.errno not in (errno.EAGAIN, errno.EINTR):
                 raise
             b = None
         if b is None:
@@ -268,19 +322,26 @@ class V4L2Camera(DriverBase):
                     raise
 
     def _raw_frames(self, burst: Burst) -> Iterator[raw.v4l2_buffer]:
-        bufs = lvd.request_and_query_buffers(self.fd, CAPTURE, MMAP, self.n_buffers)
+        try:
+            bufs = lvd.request_and_query_buffers(self.fd, CAPTURE, MMAP, self.n_buffers)
+        except OSError as e:
+            if e.errno != errno.EBUSY:
+                raise
+            raise CameraError(self._busy()) from None
         self._maps = [lvd.mmap_from_buffer(self.fd, b) for b in bufs]
         try:
             for b in bufs:
                 lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
             lvd.stream_on(self.fd, CAPTURE)
             last_frame_at = time.monotonic()
+            # A slow camera is no vanished one: two frame periods (or exposures) at least.
+            limit_s = max(self.timeout_s, 2.0 * max(burst.period_s, self._exposure_s))
             while not self.interrupted:
-                # Short waits, so that interrupt() is seen; timeout_s without a frame is a disconnect.
+                # Short waits, so that interrupt() is seen; limit_s without a frame is a disconnect.
                 ready, _, _ = select.select([self.fd], [], [], self.wait_slice_s)
                 if not ready:
-                    if time.monotonic() - last_frame_at > self.timeout_s:
-                        raise CameraDisconnected(f"no frame from {self.path} for {self.timeout_s:.1f} s")
+                    if time.monotonic() - last_frame_at > limit_s:
+                        raise CameraDisconnected(f"no frame from {self.path} for {limit_s:.1f} s")
                     continue
                 with self._dequeued() as b:
                     if b is not None:
