@@ -333,10 +333,11 @@ def test_a_kept_burst_keeps_its_timing_when_the_daemon_is_killed(tmp_path):
     assert "timing from burst.json" in p.stderr, p.stderr
 
 
-def test_an_overwrite_that_fails_half_way_leaves_no_sidecar_of_the_old_result(tmp_path, monkeypatch):
-    """Overwriting a result on a disk that filled after the TIFF: the new TIFF was removed, and the
-    old sidecar and preview stayed, describing a TIFF that was no longer there (a sidecar means the
-    result is complete)."""
+def test_an_overwrite_that_fails_half_way_keeps_the_old_result_whole(tmp_path, monkeypatch):
+    """Overwriting a result on a disk that filled after the TIFF: the old TIFF had already been
+    replaced by the new one, which was then removed, so the finished old result was lost (its TIFF
+    gone, its sidecar removed first). Now the new files are written beside the old ones and put in
+    place only once all are written: a failure leaves the old result as it was, and no temporary file."""
     import errno
 
     import numpy as np
@@ -347,16 +348,32 @@ def test_an_overwrite_that_fails_half_way_leaves_no_sidecar_of_the_old_result(tm
     side = {"partial": False, "integrated_exposure_s": 0.1, "frames_accepted": 2}
     base = tmp_path / "r"
     output.write_result(base, img, side)
-    assert (tmp_path / "r.json").exists()
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert set(before) == {"r.tiff", "r.jpg", "r.json"}
+    img2 = img.copy()
+    img2[:8] = 0.9  # another image, so that each new file differs from the old
+
+    real = output.write_preview
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(output, "write_preview", full)
     with pytest.raises(OSError):
-        output.write_result(base, img * 2, side)
-    assert not (tmp_path / "r.json").exists()  # no sidecar: not a complete result
-    assert not list(tmp_path.glob(".*part"))
+        output.write_result(base, img2, {**side, "frames_accepted": 3})
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # the old result, whole; nothing else
+    # The sidecar write failing (the last file) leaves it whole too.
+    monkeypatch.setattr(output, "write_preview", real)
+    monkeypatch.setattr(output, "write_json", full)
+    with pytest.raises(OSError):
+        output.write_result(base, img2, {**side, "frames_accepted": 3})
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    # And an overwrite that succeeds replaces all three.
+    monkeypatch.undo()
+    output.write_result(base, img2, {**side, "frames_accepted": 3})
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert set(after) == set(before) and all(after[n] != before[n] for n in before)
+    assert json.loads(after["r.json"])["frames_accepted"] == 3
 
 
 def test_a_write_killed_mid_way_leaves_no_temporary_file_past_the_next_start(tmp_path):
