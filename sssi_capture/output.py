@@ -308,12 +308,15 @@ def encode_preview(img: np.ndarray, fmt: str = ".jpg", max_side: int = 1600) -> 
     return buf.tobytes()
 
 
-def write_preview(path: Path, img: np.ndarray, max_side: int = 1600, orientation: int | None = None) -> Path:
+def write_preview(path: Path, img: np.ndarray, max_side: int = 1600, orientation: int | None = None,
+                  fmt: str | None = None) -> Path:
     """The sRGB preview; ``orientation`` (EXIF 1..8, the camera's) is written into it, so viewers
-    turn it the way the camera was held, as they do the camera's own JPEGs."""
+    turn it the way the camera was held, as they do the camera's own JPEGs. ``fmt`` (``.jpg``):
+    the encoding, default ``path``'s suffix."""
     path = Path(path)
-    data = encode_preview(img, path.suffix.lower() or ".jpg", max_side)
-    if orientation and orientation != 1 and path.suffix.lower() in (".jpg", ".jpeg"):
+    fmt = (fmt or path.suffix or ".jpg").lower()
+    data = encode_preview(img, fmt, max_side)
+    if orientation and orientation != 1 and fmt in (".jpg", ".jpeg"):
         from .metadata import embed
 
         data = embed(data, {"Exif.Image.Orientation": str(int(orientation))})
@@ -362,13 +365,19 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
 
     base = Path(base)
     camera = camera or {}
-    written: list[Path] = []
     if fmt not in ("tiff", "fits"):
         raise OutputError(f"output format {fmt!r}: use 'tiff' or 'fits'")
     paths = {fmt: f"{base}{suffix or '.' + fmt}"}  # keyed by format: .tif is a "tiff", .fit a "fits"
-    # An earlier result of this name (overwrite) loses its sidecar first: the sidecar says "complete",
-    # and a write that fails half-way must not leave the old one describing files that were replaced.
-    Path(f"{base}.json").unlink(missing_ok=True)
+    # Each file is written under a hidden name beside its final one and put in place only once all
+    # are written: a write that fails (disk full, overwrite or not) leaves an earlier result of this
+    # name as it was (its files were replaced, then removed). The stale-file sweep knows the names.
+    staged: dict[Path, Path] = {}
+
+    def stage(final: str | Path) -> Path:
+        final = Path(final)
+        staged[final] = final.with_name(f".{final.name}.new.part")
+        return staged[final]
+
     try:
         exposure = sidecar.get("integrated_exposure_s")
         if fmt == "tiff":
@@ -376,8 +385,7 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
                     "frames": sidecar.get("frames_accepted")}
             exif = exif_fields(camera, exposure, start, f"sssi-capture {__version__}")
             xmp = {"Xmp.dc.description": _summary_text(sidecar), "Xmp.xmp.CreatorTool": f"sssi-capture {__version__}"}
-            write_tiff(Path(paths["tiff"]), image, bits, desc, exif, xmp)
-            written.append(Path(paths["tiff"]))  # after the (atomic) write: a failed one leaves an old result
+            write_tiff(stage(paths["tiff"]), image, bits, desc, exif, xmp)
         else:
             start_utc = None
             if camera.get("datetime_original"):
@@ -392,21 +400,25 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
                 start_utc = t.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
             elif start is not None:
                 start_utc = start.astimezone(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
-            atomic_write_bytes(Path(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order,
-                                                                bits))
-            written.append(Path(paths["fits"]))
+            atomic_write_bytes(stage(paths["fits"]), encode_fits(image, sidecar, camera, start_utc, row_order,
+                                                                 bits))
         if preview:
             # The preview is the same image whatever the result's format: it keeps the camera's orientation.
-            paths["preview"] = str(write_preview(Path(f"{base}.jpg"), image, orientation=camera.get("orientation")))
-            written.append(Path(f"{base}.jpg"))
+            paths["preview"] = f"{base}.jpg"
+            write_preview(stage(paths["preview"]), image, orientation=camera.get("orientation"), fmt=".jpg")
         paths["sidecar"] = f"{base}.json"
         writer = {"tiff_writer": tiff_writer()} if fmt == "tiff" else {}
-        write_json(Path(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt, **writer})
-        written.append(Path(paths["sidecar"]))
+        write_json(stage(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt, **writer})
+        # All written: the old sidecar goes first (a sidecar says "complete", so a crash between the
+        # renames leaves none describing a mix), the new one comes last.
+        Path(paths["sidecar"]).unlink(missing_ok=True)
+        for final, tmp in staged.items():
+            os.replace(tmp, final)
+        _fsync_dir(base.parent)
     except BaseException:
-        for p in written:
+        for tmp in staged.values():
             try:
-                p.unlink()
+                tmp.unlink()
             except OSError:
                 pass
         raise
