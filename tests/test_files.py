@@ -390,6 +390,34 @@ def test_the_preview_keeps_the_cameras_orientation(burst, tmp_path):
     assert read_meta(tmp_path / "f.jpg").orientation == 6
 
 
+def test_the_preview_carries_the_cameras_exif_and_an_srgb_profile(burst, tmp_path):
+    """The JPEG preview is what a photographer shares or browses: it had no EXIF beyond Orientation
+    and no ICC profile, so viewers and catalogues showed no camera, exposure or date for it. It
+    carries the TIFF's EXIF (camera, lens, ISO, the integrated exposure, the first frame's time with
+    its offset) and an sRGB profile (its pixels are sRGB, unlike the TIFF's linear ones)."""
+    from sssi_capture.metadata import read_meta
+
+    def fields(k, t):
+        return {**cf.camera_fields(t), "Exif.Image.Orientation": "6"}
+
+    d = jpeg_folder(burst, tmp_path / "in", fields=fields)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.tiff"), "--no-blur"]) == 0
+    jpg, tif = read_meta(tmp_path / "r.jpg"), read_meta(tmp_path / "r.tiff")
+    for k in ("make", "model", "lens_model", "iso", "f_number", "focal_length_mm", "orientation",
+              "datetime_original", "subsec_original", "offset_original", "exposure_s"):
+        a, b = getattr(jpg, k), getattr(tif, k)  # libtiff keeps rationals at float precision
+        assert a is not None and (a == pytest.approx(b, rel=1e-6) if isinstance(a, float) else a == b), k
+    assert jpg.make == "NIKON CORPORATION" and jpg.offset_original == "+01:00"
+    assert jpg.exposure_s == pytest.approx(json.loads((tmp_path / "r.json").read_text())["integrated_exposure_s"])
+    # sRGB, not the TIFF's linear profile: a colour-managed viewer shows it as it is.
+    assert jpg.icc_profile and jpg.icc_not_srgb is None and jpg.icc_linear is False
+    assert tif.icc_linear is True
+    # A FITS result's preview has them too.
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "f.fits"), "--no-blur"]) == 0
+    f = read_meta(tmp_path / "f.jpg")
+    assert f.model == "D750" and f.exposure_s == jpg.exposure_s and f.icc_not_srgb is None and f.icc_profile
+
+
 def test_camera_files_to_fits_are_written_bottom_up_so_they_show_upright(burst, tmp_path):
     """FITS readers (DS9, Siril) put the first row at the bottom: a JPEG burst's FITS result has
     its rows reversed and says ROWORDER = BOTTOM-UP; the pixels are the TIFF's."""
