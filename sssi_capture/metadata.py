@@ -348,10 +348,24 @@ def linear_icc(mono: bool = False, when: datetime.datetime | None = None) -> byt
     """An ICC v2 display profile that declares linear light: sRGB/Rec.709 primaries (or grey)
     with a tone curve of gamma 1.0, so a reader maps our values to the screen correctly."""
     desc_text = "Linear Grey (gamma 1.0)" if mono else "Linear sRGB (Rec.709 primaries, gamma 1.0)"
+    curve = b"curv\0\0\0\0" + struct.pack(">IH", 1, 0x0100) + b"\0\0"  # one entry: gamma 1.0 (u8Fixed8)
+    return _display_icc(desc_text, curve, mono, when)
+
+
+def srgb_icc(mono: bool = False, when: datetime.datetime | None = None) -> bytes:
+    """An ICC v2 sRGB display profile (sRGB primaries, or grey, and the sRGB tone curve as a
+    1024-entry table), for the 8-bit preview: its pixels are sRGB-encoded."""
+    n = 1024
+    table = [round(_srgb_decode(i / (n - 1)) * 65535) for i in range(n)]
+    curve = b"curv\0\0\0\0" + struct.pack(f">I{n}H", n, *table)
+    return _display_icc("sRGB grey (sRGB tone curve)" if mono else "sRGB IEC61966-2.1 (sssi-capture)", curve, mono,
+                        when)
+
+
+def _display_icc(desc_text: str, curve: bytes, mono: bool, when: datetime.datetime | None) -> bytes:
     a = desc_text.encode("ascii") + b"\0"
     desc = b"desc\0\0\0\0" + struct.pack(">I", len(a)) + a + struct.pack(">II", 0, 0) + struct.pack(">HB", 0, 0) + b"\0" * 67
     cprt = b"text\0\0\0\0" + b"No copyright, use freely (sssi-capture)\0"
-    curve = b"curv\0\0\0\0" + struct.pack(">IH", 1, 0x0100) + b"\0\0"  # one entry: gamma 1.0 (u8Fixed8)
     tags: list[tuple[bytes, bytes]] = [(b"desc", desc), (b"cprt", cprt), (b"wtpt", _xyz(*_D50))]
     if mono:
         tags.append((b"kTRC", curve))
@@ -432,12 +446,14 @@ def xmp_packet(xmp: dict[str, str]) -> bytes:
     return packet.encode()
 
 
-def embed_to(data, exif: dict[str, str], xmp: dict[str, str] | None, out) -> None:
-    """``data`` (a TIFF or JPEG in a writable buffer) with these EXIF and XMP fields (exiv2 keys),
-    written by exiv2, into the binary file ``out``."""
+def embed_to(data, exif: dict[str, str], xmp: dict[str, str] | None, out, icc: bytes | None = None) -> None:
+    """``data`` (a TIFF or JPEG in a writable buffer) with these EXIF and XMP fields (exiv2 keys)
+    and, if given, this ICC profile, written by exiv2, into the binary file ``out``."""
     exiv2 = _lib()
     img = exiv2.ImageFactory.open(data)
     img.readMetadata()
+    if icc is not None:
+        img.setIccProfile(exiv2.DataBuf(icc), True)
     ed = img.exifData()
     for k, v in exif.items():
         ed[k] = v
@@ -455,10 +471,10 @@ def embed_to(data, exif: dict[str, str], xmp: dict[str, str] | None, out) -> Non
         del view, io, img
 
 
-def embed(data: bytes, exif: dict[str, str], xmp: dict[str, str] | None = None) -> bytes:
-    """``data`` (a TIFF or JPEG) with these EXIF and XMP fields written by exiv2."""
+def embed(data: bytes, exif: dict[str, str], xmp: dict[str, str] | None = None, icc: bytes | None = None) -> bytes:
+    """``data`` (a TIFF or JPEG) with these EXIF and XMP fields (and ICC profile) written by exiv2."""
     import io
 
     buf = io.BytesIO()
-    embed_to(bytearray(data), exif, xmp, buf)
+    embed_to(bytearray(data), exif, xmp, buf, icc)
     return buf.getvalue()

@@ -309,17 +309,21 @@ def encode_preview(img: np.ndarray, fmt: str = ".jpg", max_side: int = 1600) -> 
 
 
 def write_preview(path: Path, img: np.ndarray, max_side: int = 1600, orientation: int | None = None,
-                  fmt: str | None = None) -> Path:
+                  fmt: str | None = None, exif: dict[str, str] | None = None) -> Path:
     """The sRGB preview; ``orientation`` (EXIF 1..8, the camera's) is written into it, so viewers
-    turn it the way the camera was held, as they do the camera's own JPEGs. ``fmt`` (``.jpg``):
-    the encoding, default ``path``'s suffix."""
+    turn it the way the camera was held, as they do the camera's own JPEGs. A JPEG also gets
+    ``exif`` (exiv2 keys: the result's camera, exposure and time, as the TIFF has them) and an sRGB
+    ICC profile. ``fmt`` (``.jpg``): the encoding, default ``path``'s suffix."""
     path = Path(path)
     fmt = (fmt or path.suffix or ".jpg").lower()
     data = encode_preview(img, fmt, max_side)
-    if orientation and orientation != 1 and fmt in (".jpg", ".jpeg"):
-        from .metadata import embed
+    if fmt in (".jpg", ".jpeg"):
+        from .metadata import embed, srgb_icc
 
-        data = embed(data, {"Exif.Image.Orientation": str(int(orientation))})
+        tags = dict(exif or {})
+        if orientation and orientation != 1:
+            tags["Exif.Image.Orientation"] = str(int(orientation))
+        data = embed(data, tags, icc=srgb_icc(mono=img.ndim == 2))
     atomic_write_bytes(path, data)
     return path
 
@@ -380,10 +384,10 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
 
     try:
         exposure = sidecar.get("integrated_exposure_s")
+        exif = exif_fields(camera, exposure, start, f"sssi-capture {__version__}")  # the TIFF's and the preview's
         if fmt == "tiff":
             desc = {"sssi": "sssi-capture", "partial": sidecar.get("partial", False),
                     "frames": sidecar.get("frames_accepted")}
-            exif = exif_fields(camera, exposure, start, f"sssi-capture {__version__}")
             xmp = {"Xmp.dc.description": _summary_text(sidecar), "Xmp.xmp.CreatorTool": f"sssi-capture {__version__}"}
             write_tiff(stage(paths["tiff"]), image, bits, desc, exif, xmp)
         else:
@@ -405,7 +409,7 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
         if preview:
             # The preview is the same image whatever the result's format: it keeps the camera's orientation.
             paths["preview"] = f"{base}.jpg"
-            write_preview(stage(paths["preview"]), image, orientation=camera.get("orientation"), fmt=".jpg")
+            write_preview(stage(paths["preview"]), image, orientation=camera.get("orientation"), fmt=".jpg", exif=exif)
         paths["sidecar"] = f"{base}.json"
         writer = {"tiff_writer": tiff_writer()} if fmt == "tiff" else {}
         write_json(stage(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt, **writer})
