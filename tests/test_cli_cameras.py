@@ -114,3 +114,33 @@ def test_cameras_and_config_on_aravis_fake(aravis_daemon, capsys):
     assert cli_main(["config", "list", "--json", *ep]) == 0
     js = json.loads(capsys.readouterr().out)
     assert "Mono16" in js["native"]["PixelFormat"]["choices"] and js["native"]["PixelFormat"]["value"] == "Mono16"
+
+
+@pytest.mark.gphoto
+def test_expose_at_a_shutter_speed_the_camera_lacks_is_refused_as_bad_usage(vcam_daemon, capsys, tmp_path):
+    """`sssi expose --exposure-s 0.5 --keep-raw` on a camera whose speeds jump from 1/10 to 1 s: it
+    ended as a failure (exit 1) "no frame was accepted", having printed the blur fill stage as run,
+    listed only five speeds, and left an empty NAME.burst that made the same name refused next time."""
+    ready, c = vcam_daemon
+    ep = endpoints(ready)
+    shutter = c.call("get_config")["native"]["shutterspeed"]["value"]
+    assert cli_main(["expose", "--frames", "2", "--exposure-s", "0.5", "--name", "slow", "--keep-raw", *ep]) == 2
+    cap = capsys.readouterr()
+    assert "exposure_s=0.5" in cap.err and "not near any shutter speed" in cap.err
+    assert "1.0000s" in cap.err and "0.0001s" in cap.err, cap.err  # every speed it offers
+    assert "no frame was accepted" not in cap.err and "blur fill" not in cap.err, cap.err
+    assert not (tmp_path / "out" / "slow.burst").exists()
+    # The name is free, and the camera's shutter is as it was.
+    assert c.call("get_config")["native"]["shutterspeed"]["value"] == shutter
+    import numpy as np
+
+    import vcam
+
+    slot = tmp_path / "vcamera" / vcam.SLOT  # a picture with detail (the fixture's is blank), same slot size
+    yy, xx = np.mgrid[0:48, 0:64]
+    pic = np.dstack([(128 + 60 * np.sin(xx / 5.0) * np.cos(yy / 7.0)).astype(np.uint8)] * 3)
+    vcam.VirtualCamFeeder(slot.parent, [vcam.jpeg_bytes(pic)], slot_bytes=slot.stat().st_size)
+    assert cli_main(["expose", "--frames", "2", "--exposure-s", "0.02", "--name", "slow", "--keep-raw", "-q",
+                     *ep]) == 0
+    assert capsys.readouterr().out.strip().endswith("slow.tiff")
+    assert len(list((tmp_path / "out" / "slow.burst").glob("*.JPG"))) == 2
