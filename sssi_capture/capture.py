@@ -229,6 +229,11 @@ class _RawKeeper:
                 self.meta["left_on_camera"] = left
         if self.meta["files"]:
             self._save()
+        else:
+            try:  # nothing kept: an empty NAME.burst would only make the name refused next time
+                self.folder.rmdir()
+            except OSError:
+                pass  # not empty (an overwritten burst's files): left as it is
 
 
 class _Capture:
@@ -237,6 +242,7 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
+        self.refused: str | None = None  # the camera refused the request's settings (bad usage, not a failure)
         self._halt = threading.Event()  # ends this thread without aborting the exposure
         self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
@@ -263,6 +269,7 @@ class _Capture:
             self.error = (StopReason.DISCONNECTED, str(e), None)
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
+            self.refused = str(e)
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -581,16 +588,19 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
-        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
-                              "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()
         summary = self._summary(result, partial)
         if result.accepted == 0:
             # Nothing is written: a result file would make a rerun under the same name refuse.
+            if self.capture.refused and not self.frames_seen:  # a setting the camera lacks: nothing was taken
+                raise ExposureFailed(f"{self.capture.refused}; nothing was taken", "unsupported", summary)
             stage = next((e["stage"] for e in self.errors if "stage" in e), None)
             raise ExposureFailed("no frame was accepted, so there is nothing to write: " + self._rejection_hint(result),
                                  "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
                                  stage)
+        # Said once something is to be closed: with nothing stacked no blur fill runs.
+        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
+                              "blur_fill": self.req.blur_fill})
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)

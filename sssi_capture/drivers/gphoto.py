@@ -356,8 +356,9 @@ class GPhotoCamera(DriverBase):
                     raise UnsupportedSetting("camera offers no numeric shutter speeds")
                 err, text = min(cands)
                 if err > 0.25:
-                    raise UnsupportedSetting(f"exposure_s={v} is not near any shutter speed offered "
-                                             f"({', '.join(c for _, c in sorted(cands)[:5])} ...)")
+                    raise UnsupportedSetting(f"exposure_s={float(v):g} is not near any shutter speed this camera "
+                                             f"({self.model}) offers; choose one of: "
+                                             f"{', '.join(c for c in choices if parse_shutter(c))}")
             elif k == "aperture":
                 text = next((c for c in choices if parse_fnumber(c) == float(v)), None)
             elif k == "iso":
