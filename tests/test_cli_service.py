@@ -167,6 +167,30 @@ def test_expose_json_status_json_exit_codes_and_a_long_burst_without_a_terminal(
         assert out.returncode == 2 and "exists" in out.stderr  # no --overwrite
 
 
+def test_expose_and_stack_take_exposure_times_in_photographers_notation(tmp_path, capsys):
+    """`sssi expose --exposure-s 1/100` (as `config set exposure_s=1/100` takes it) was refused with
+    "'1/100' is not a number", which does not say how to write it; so was `sssi stack --exposure-s 1/100`."""
+    from sssi_capture.sim.burst import write_burst
+    from sssi_capture.sim.scene import SimConfig
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        assert cli_main(["expose", "--frames", "2", "--exposure-s", "1/100", "--interval-s", "20ms", "--name", "n",
+                         "-q", *endpoints(ready)]) == 0
+        req = json.loads((tmp_path / "out" / "n.json").read_text())["request"]
+        assert req["exposure_s"] == pytest.approx(0.01) and req["interval_s"] == pytest.approx(0.02)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["expose", "--exposure-s", "1/0"])
+    assert e.value.code == 2 and "denominator" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli_main(["expose", "--exposure-s", "abc"])
+    assert e.value.code == 2 and "write seconds as 1/100, 0.01, 10ms or 2\"" in capsys.readouterr().err
+    d = tmp_path / "burst"
+    write_burst(SimConfig(width=96, height=64, n_frames=3, seed=3), d)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "s.tiff"), "--exposure-s", "1/200", "--no-blur", "-q"]) == 0
+    assert json.loads((tmp_path / "s.json").read_text())["frames"][0]["exposure_s"] == pytest.approx(0.005)
+
+
 def test_verbose_raises_the_log_level(tmp_path):
     base = [sys.executable, "-m", "sssi_capture.cli"]
     where = ["--connect", f"ipc://{tmp_path}/none", "--timeout-s", "0.05"]
