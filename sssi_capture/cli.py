@@ -6,7 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-from .flags import FLAG_NAMES, align_to_arg, explain, non_negative_int, positive_float, positive_int
+from .flags import FLAG_NAMES, align_to_arg, explain, non_negative_int, positive_float, positive_int, seconds_arg
 
 # pydantic is imported by the commands that need it: the client verbs start faster.
 
@@ -422,8 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "region, 'subject:X,Y,W,H' takes that box of the first frame (pixels)")
     s.add_argument("--fps", type=positive_float, default=None,
                    help="source frame rate (default: burst.json, the files' capture times, the video, or 30)")
-    s.add_argument("--exposure-s", type=positive_float, default=None,
-                   help="exposure of each frame (default: burst.json, the files' ExposureTime/EXPTIME; else estimated "
+    s.add_argument("--exposure-s", type=seconds_arg, default=None,
+                   help="exposure of each frame, 1/100, 0.01, 10ms or 2\" (default: burst.json, the files' ExposureTime/EXPTIME; else estimated "
                         "from the burst's motion blur; else 1/fps)")
     s.add_argument("--raw", choices=["half", "full"], default="half",
                    help="RAW decode: half-size (fast, default) or LibRaw's full demosaic")

@@ -34,6 +34,17 @@ def align_to_arg(text: str) -> str:
     return text.strip()
 
 
+def seconds_arg(text: str) -> float:
+    """A time in seconds as photographers write it (``1/100``, ``0.01``, ``10ms``, ``2"``), as
+    ``config set exposure_s=`` takes it; a bad one is a usage error saying how to write it."""
+    from .notation import NotationError, parse_seconds
+
+    try:
+        return parse_seconds(text, "")
+    except NotationError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("=")) from None
+
+
 positive_int = _number(int, 1, True)
 positive_float = _number(float, 0, False)
 non_negative_int = _number(int, 0, True)

@@ -224,7 +224,7 @@ class Client:
 
 # ---------------------------------------------------------------------- CLI verbs
 def add_client_parsers(sub, func) -> None:
-    from ..flags import positive_float, positive_int
+    from ..flags import positive_float, positive_int, seconds_arg
 
     def common(p, json_flag: bool = False):
         p.add_argument("--connect", default=None, help="command endpoint (default: the local daemon)")
@@ -239,8 +239,8 @@ def add_client_parsers(sub, func) -> None:
     p.add_argument("--frames", type=positive_int, default=None, help="number of frames (instead of --seconds)")
     p.add_argument("--live", action="store_true", help="a live session: frames until Ctrl-C or `sssi stop` "
                    "(the result is complete), a preview after every frame")
-    p.add_argument("--exposure-s", type=positive_float, default=None)
-    p.add_argument("--interval-s", type=positive_float, default=None)
+    p.add_argument("--exposure-s", type=seconds_arg, default=None, help="1/100, 0.01, 10ms or 2\"")
+    p.add_argument("--interval-s", type=seconds_arg, default=None)
     p.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
     p.add_argument("--denoise", choices=["off", "auto"], default="off",
                    help="auto: a final filter set by the noise the burst measured (low light)")
