@@ -281,6 +281,107 @@ def logged_cam(log, shutter=True, **kw):
     return cam
 
 
+class _FormatWidget:
+    """An ``imageformat`` radio widget (the virtual camera has none), as a Nikon offers it."""
+
+    CHOICES = ["RAW", "RAW + JPEG Fine", "JPEG Fine"]
+
+    def __init__(self, value):
+        self.value = value
+
+    def get_name(self):
+        return "imageformat"
+
+    def get_value(self):
+        return self.value
+
+    def set_value(self, v):
+        assert v in self.CHOICES, v
+        self.value = v
+
+    def get_readonly(self):
+        return 0
+
+    def count_choices(self):
+        return len(self.CHOICES)
+
+    def get_choice(self, i):
+        return self.CHOICES[i]
+
+
+class RawPlusJpeg:
+    """libgphoto2's virtual camera set to RAW + JPEG: each trigger makes two files, each a real PTP
+    object with its own FILE_ADDED event, download and delete, as a DSLR's NEF and JPG twins. Only
+    the image format setting is emulated."""
+
+    def __init__(self, real, widget, log):
+        self.real, self.widget, self.log = real, widget, log
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+    def get_config(self):
+        cfg, widget = self.real.get_config(), self.widget
+
+        class Cfg:
+            def get_child_by_name(self, n):
+                return widget if n == "imageformat" else cfg.get_child_by_name(n)
+        return Cfg()
+
+    def set_single_config(self, name, w):
+        if name == "imageformat":
+            self.log.append(("imageformat", w.get_value()))
+            return
+        return self.real.set_single_config(name, w)
+
+    def trigger_capture(self):
+        self.log.append(("trigger", self.widget.value))
+        self.real.trigger_capture()
+        if "+" in self.widget.value:
+            self.real.trigger_capture()  # the twin
+
+    def file_delete(self, folder, name):
+        self.log.append(("deleted", name))
+        return self.real.file_delete(folder, name)
+
+
+@pytest.mark.parametrize("n_frames", [6, 15])
+def test_raw_plus_jpeg_is_one_frame_per_trigger_and_both_files_are_kept(vcam_dir, scene, tmp_path, n_frames):
+    """A camera set to RAW + JPEG makes two files per shot: each was taken as a frame of its own, so
+    the burst was half as many exposures, each stacked twice, and the last shots' files were left on
+    the camera, neither downloaded nor kept. (15 frames: 30 files, past the virtual camera's session.)"""
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:n_frames]])
+    widget, log = _FormatWidget("RAW + JPEG Fine"), []
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return RawPlusJpeg(super()._connect(), widget, log)
+
+    cam = Cam(before_download=feeder.before_download)
+    cam.open()
+    try:
+        assert cam.settings()["image_format"].value == "RAW + JPEG Fine"
+        out = run_exposure(cam, ExposureRequest(n_frames=n_frames, name="twins", keep_raw=True, blur_fill="off"),
+                           tmp_path)
+    finally:
+        cam.close()
+    assert sum(what == "trigger" for what, _ in log) == n_frames  # a frame is a shot, not a file
+    assert out.summary["frames_accepted"] == n_frames and not out.partial
+    assert feeder.served == list(range(n_frames))
+    # Both files of every shot are kept (the twin beside its frame) and deleted from the camera after.
+    burst = tmp_path / "twins.burst"
+    kept = sorted(p.name for p in burst.glob("*.JPG"))
+    assert len(kept) == 2 * n_frames, kept
+    assert sum(what == "deleted" for what, _ in log) == 2 * n_frames
+    meta = json.loads((burst / "burst.json").read_text())
+    assert len(meta["files"]) == n_frames and set(meta["files"]) < set(kept)
+    side = json.loads(open(out.paths["sidecar"]).read())
+    assert [f["seq"] for f in side["frames"]] == list(range(n_frames))
+
+
 def test_a_stale_picture_event_does_not_answer_the_next_burst(vcam_dir, scene):
     import time
 
