@@ -55,6 +55,10 @@ WIDGETS: dict[str, tuple[str, ...]] = {
     "drive_mode": ("capturemode", "drivemode", "stillcapturemode"),
 }
 _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
+# An image format that makes two files per shot (RAW + JPEG: "RAW + JPEG Fine", "NEF+Fine", "RAW+L").
+_TWO_FILES = re.compile(r"\+|&|raw.*jpe?g|jpe?g.*raw", re.I)
+_RAW_SUFFIXES = {".nef", ".nrw", ".cr2", ".cr3", ".crw", ".arw", ".srf", ".sr2", ".raf", ".orf", ".rw2", ".pef",
+                 ".dng", ".srw", ".x3f", ".3fr", ".iiq", ".rwl"}
 _DISCONNECT = {getattr(gp, n) for n in ("GP_ERROR_IO", "GP_ERROR_IO_USB_FIND", "GP_ERROR_MODEL_NOT_FOUND",
                                         "GP_ERROR_IO_READ", "GP_ERROR_IO_WRITE", "GP_ERROR_TIMEOUT") if hasattr(gp, n)}
 _BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
@@ -189,6 +193,7 @@ class GPhotoCamera(DriverBase):
         self.event_wait_ms = 50
         self.drain_wait_ms = 10  # whatever is already waiting comes at once
         self.max_session_captures = max_session_captures
+        self.files_per_shot = 1  # 2 when the camera saves RAW + JPEG: a burst sets it from the image format
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
@@ -486,11 +491,12 @@ class GPhotoCamera(DriverBase):
         # A back-off ended by interrupt() triggered nothing (the wait for the picture then sees the
         # interrupt); a trigger that went through counts, even if interrupt() came during the call.
         if self._retry(self.camera.trigger_capture, "trigger a capture", interruptible=True) is not _INTERRUPTED:
-            self._captures_since_init += count
+            self._captures_since_init += count * self.files_per_shot  # the store holds files, not shots
         return t
 
     def _session_full(self) -> bool:
-        return self.max_session_captures is not None and self._captures_since_init >= self.max_session_captures
+        return self.max_session_captures is not None and \
+            self._captures_since_init + self.files_per_shot > self.max_session_captures
 
     def _drain_events(self, max_events: int = 200) -> int:
         """Discard the events already waiting, as python-gphoto2's examples do before capturing:
@@ -603,6 +609,7 @@ class _Burst:
             if cam._session_full():
                 cam._reinit()
             self.limit = self._continuous_limit()
+            cam.files_per_shot = self._files_per_shot()
             cam._drain_events()
             self._start(0)
             stopping = False
@@ -619,6 +626,7 @@ class _Burst:
                     stamp = self.t_trig - self.t0
                 else:
                     stamp = arrived - self.latency_s - self.t0
+                path, twin = self._twin_of(path)
                 # Past total_s no trigger follows, but frames a continuous trigger still has
                 # coming are taken: the camera exposed them, and left there they would only
                 # fill its store.
@@ -638,6 +646,11 @@ class _Burst:
                 if cam.before_download:
                     cam.before_download(k)
                 data, kept = cam._download(path, k)
+                if twin is not None:  # kept beside the frame and deleted from the camera; not stacked
+                    _, twin_kept = cam._download(twin, k)
+                    kept["twin"] = twin.name
+                    if "kept_file" in twin_kept:
+                        kept["twin_kept_file"] = twin_kept["kept_file"]
                 if later:
                     cam._reinit()  # burstnumber is the camera's setting: it outlives the session
                     if not self._wait_interval(k + 1):
@@ -678,10 +691,34 @@ class _Burst:
         self.widget = w  # burstnumber is touched only in continuous drive
         return max(1, int(hi))
 
+    def _files_per_shot(self) -> int:
+        """2 when the camera's image format makes a RAW and a JPEG of each shot, else 1."""
+        w = self.cam._widgets().get("image_format")
+        return 2 if w is not None and _TWO_FILES.search(str(w.get_value())) else 1
+
+    def _twin_of(self, path) -> tuple[Any, Any]:
+        """With RAW + JPEG, the shot's other file, which comes right after the first: (the file to
+        stack, the other), the RAW stacked (as from a card folder). Else (path, None)."""
+        cam = self.cam
+        if cam.files_per_shot < 2:
+            return path, None
+        try:
+            twin = cam._wait_file(max(2.0, 4 * self.latency_s))
+        except NoPicture:
+            cam.files_per_shot = 1  # the camera makes one file a shot after all: go on so
+            return path, None
+        if twin is None:  # interrupted: the twin stays on the camera
+            return path, None
+        if os.path.splitext(twin.name)[1].lower() in _RAW_SUFFIXES \
+                and os.path.splitext(path.name)[1].lower() not in _RAW_SUFFIXES:
+            return twin, path
+        return path, twin
+
     def _start(self, k: int) -> None:
         """Trigger for frames k onwards: one, or a continuous run of several."""
         cam = self.cam
-        room = (cam.max_session_captures - cam._captures_since_init) if cam.max_session_captures else self.n
+        room = ((cam.max_session_captures - cam._captures_since_init) // cam.files_per_shot
+                if cam.max_session_captures else self.n)
         count = max(1, min(self.limit, self.n - k, room))
         w = self.widget  # reading the whole config again for it is slow on a real camera
         if w is not None and count != self.burst_set:
