@@ -72,6 +72,30 @@ def test_raw_plus_jpeg_pairs_stack_each_shot_once(frames, tmp_path, capsys):
     assert "IMG_0001.JPG" in err and "RAW" in err
 
 
+def test_a_raw_and_its_dng_conversion_in_one_folder_stack_each_shot_once(frames, tmp_path, capsys):
+    """IMG_0001.CR2 beside IMG_0001.dng made from it (Adobe's converter writes it into the same
+    folder): both were stacked, each shot twice at the same instant; the same times made the capture
+    times unusable (30 fps assumed) and the integrated exposure was doubled."""
+    pytest.importorskip("pidng")
+    import dng
+
+    d = tmp_path / "card"
+    d.mkdir()
+    for k in range(N):
+        raw = cf.dng_with_exif(dng.mosaic_rggb((frames[k] / 255.0) ** 2.2), shot(k), 0.01)
+        (d / f"IMG_{k + 1:04d}.CR2").write_bytes(raw)  # LibRaw reads by content: the DNG's bytes stand in
+        (d / f"IMG_{k + 1:04d}.dng").write_bytes(raw)
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    side = sidecar(out)
+    assert side["frames_seen"] == N and side["frames_accepted"] == N
+    assert [f["file"] for f in side["frames"]] == [f"IMG_{k + 1:04d}.CR2" for k in range(N)]  # the camera's own
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
+    assert side["integrated_exposure_s"] == pytest.approx(N * 0.01)
+    assert "IMG_0001.dng" in err and "DNG" in err and "IMG_0001.CR2" in err
+
+
 def test_a_jpeg_cut_short_on_the_card_is_rejected_not_blended(frames, tmp_path, capsys):
     """A JPEG cut off mid-file (card pulled while writing, an interrupted copy): libjpeg decodes the
     part it has and greys the rest, so the frame must be rejected as corrupt, the others stacked."""
