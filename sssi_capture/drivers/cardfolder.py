@@ -81,6 +81,17 @@ def raw_twins(files: list[Path]) -> tuple[list[Path], list[Path]]:
     return [p for p in files if p not in dropped], twins
 
 
+def dng_conversions(files: list[Path]) -> tuple[list[Path], list[Path]]:
+    """DNGs made from the camera's RAW files beside them (IMG_0001.CR2 and IMG_0001.dng, as Adobe's
+    converter leaves them): the files to stack (the camera's own) and those conversions."""
+    own = {p.stem.lower() for p in files if p.suffix.lower() in RAW_SUFFIXES and p.suffix.lower() != ".dng"}
+    copies = [p for p in files if p.suffix.lower() == ".dng" and p.stem.lower() in own]
+    if not copies:
+        return files, []
+    dropped = set(copies)
+    return [p for p in files if p not in dropped], copies
+
+
 def frames_of(folder: Path, files: list[Path], warnings: list[str]) -> list[Path]:
     """The files of a card folder that are frames: earlier sssi results skipped, and of each
     RAW+JPEG pair the RAW only; what was skipped is said in ``warnings``.
@@ -98,6 +109,13 @@ def frames_of(folder: Path, files: list[Path], warnings: list[str]) -> list[Path
                         "of sssi (with its sidecar .json beside it), not frames: skipped")
         if not files:
             raise CameraError(f"input folder {folder} holds only earlier sssi results, no frames")
+    files, dngs = dng_conversions(files)
+    if dngs:
+        more = f" and {len(dngs) - 1} more" if len(dngs) > 1 else ""
+        own = next(f for f in files if f.stem.lower() == dngs[0].stem.lower())
+        warnings.append(f"{dngs[0].name}{more} are DNG conversions of the camera's RAW files beside them "
+                        f"({own.name}): each shot is stacked once, from the camera's file; to stack the DNGs "
+                        "instead, move them to a folder of their own")
     files, twins = raw_twins(files)
     if twins:
         more = f" and {len(twins) - 1} more" if len(twins) > 1 else ""
