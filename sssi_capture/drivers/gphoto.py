@@ -26,7 +26,7 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
 
-from ..decode import DecodeError, decode_bytes
+from ..decode import RAW_SUFFIXES, DecodeError, decode_bytes
 from ..metadata import read_meta
 
 from ..frames import Frame
@@ -57,8 +57,6 @@ WIDGETS: dict[str, tuple[str, ...]] = {
 _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
 # An image format that makes two files per shot (RAW + JPEG: "RAW + JPEG Fine", "NEF+Fine", "RAW+L").
 _TWO_FILES = re.compile(r"\+|&|raw.*jpe?g|jpe?g.*raw", re.I)
-_RAW_SUFFIXES = {".nef", ".nrw", ".cr2", ".cr3", ".crw", ".arw", ".srf", ".sr2", ".raf", ".orf", ".rw2", ".pef",
-                 ".dng", ".srw", ".x3f", ".3fr", ".iiq", ".rwl"}
 _DISCONNECT = {getattr(gp, n) for n in ("GP_ERROR_IO", "GP_ERROR_IO_USB_FIND", "GP_ERROR_MODEL_NOT_FOUND",
                                         "GP_ERROR_IO_READ", "GP_ERROR_IO_WRITE", "GP_ERROR_TIMEOUT") if hasattr(gp, n)}
 _BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
@@ -709,8 +707,8 @@ class _Burst:
             return path, None
         if twin is None:  # interrupted: the twin stays on the camera
             return path, None
-        if os.path.splitext(twin.name)[1].lower() in _RAW_SUFFIXES \
-                and os.path.splitext(path.name)[1].lower() not in _RAW_SUFFIXES:
+        if os.path.splitext(twin.name)[1].lower() in RAW_SUFFIXES \
+                and os.path.splitext(path.name)[1].lower() not in RAW_SUFFIXES:
             return twin, path
         return path, twin
 
