@@ -718,6 +718,24 @@ def test_keep_raw_keeps_the_camera_bytes_deletes_after_fsync_and_replays_exactly
     assert [f["exposure_s"] for f in again["frames"]] == pytest.approx([f["exposure_s"] for f in first])
 
 
+def test_the_kept_bursts_record_has_the_settings_it_was_shot_at(vcam_dir, scene, tmp_path):
+    """burst.json's camera_settings were read before the burst set its exposure: a burst shot at
+    1/50 was recorded as shot at the camera's earlier 1/100 (and the settings restored after it
+    say 1/100 again)."""
+    sc, frames = scene
+    cam, feeder = open_cam(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:3]])
+    try:
+        cam.configure(exposure_s=0.01, aperture=8.0)
+        run_exposure(cam, ExposureRequest(n_frames=3, exposure_s=0.02, name="rec", keep_raw=True, blur_fill="off"),
+                     tmp_path)
+        after = cam.settings()["exposure_s"].value
+    finally:
+        cam.close()
+    meta = json.loads((tmp_path / "rec.burst" / "burst.json").read_text())
+    assert meta["camera_settings"]["exposure_s"] == pytest.approx(0.02) and meta["camera_settings"]["aperture"] == 8.0
+    assert after == pytest.approx(0.01)  # put back afterwards
+
+
 def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, scene, tmp_path, monkeypatch):
     sc, frames = scene
     payloads = _exif_payloads(frames, 6)
