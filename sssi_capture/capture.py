@@ -165,6 +165,7 @@ class _RawKeeper:
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         self._saved_at = time.monotonic()
         folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
+        self.driver = driver
         self.originals = callable(getattr(driver, "keep_originals", None))
         if self.originals:
             driver.keep_originals(folder)
@@ -201,6 +202,10 @@ class _RawKeeper:
 
     def _record(self, fr: Frame, name: str) -> None:
         m = self.meta
+        if not m["files"]:  # the settings as the burst set them (a driver that says), not as they were before
+            shot_at = getattr(self.driver, "burst_settings", None)
+            if shot_at:
+                m["camera_settings"] = dict(shot_at)
         m.setdefault("exposure_s", fr.exposure_s)
         if not self.originals:  # decoded buffers: how to read them back
             m.setdefault("encoding", fr.encoding.value)

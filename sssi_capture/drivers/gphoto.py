@@ -192,6 +192,7 @@ class GPhotoCamera(DriverBase):
         self.drain_wait_ms = 10  # whatever is already waiting comes at once
         self.max_session_captures = max_session_captures
         self.files_per_shot = 1  # 2 when the camera saves RAW + JPEG: a burst sets it from the image format
+        self.burst_settings: dict[str, Any] | None = None  # our settings as the latest burst set them
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
@@ -560,7 +561,9 @@ class GPhotoCamera(DriverBase):
         with self.settings_restored():
             if exposure_s is not None:
                 self.configure(exposure_s=exposure_s)
-            info = self.settings().get("exposure_s")
+            now = self.settings()
+            self.burst_settings = {k: v.value for k, v in now.items()}  # what this burst is shot at
+            info = now.get("exposure_s")
             exp_setting = info.value if info else None
             n = self.burst_length(n_frames, total_s, interval_s or max(exp_setting or 0.0, 0.2))
             yield from _Burst(self, n, total_s, interval_s, exp_setting).frames()
