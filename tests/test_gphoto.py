@@ -612,6 +612,57 @@ def test_camera_gone_mid_burst_gives_partial_result(vcam_dir, scene, tmp_path):
     assert side["partial"] is True and side["errors"][0]["message"]
 
 
+class Unplugged:
+    """libgphoto2's virtual camera with its cable pulled once ``state["pulled"]`` is set: every
+    call fails with GP_ERROR_IO, as libgphoto2's do on a camera that went away (putting the settings
+    back too). A new session after the cable is back works again."""
+
+    def __init__(self, real, state):
+        self.real, self.state = real, state
+
+    def __getattr__(self, name):
+        attr = getattr(self.real, name)
+        if callable(attr) and self.state["pulled"] and name not in ("exit",):
+            def fail(*a, **k):
+                raise gp.GPhoto2Error(gp.GP_ERROR_IO)
+            return fail
+        return attr
+
+
+def test_settings_a_burst_could_not_put_back_are_put_back_when_the_camera_returns(vcam_dir, scene, tmp_path):
+    """The cable pulled mid-burst: the burst's shutter speed could not be put back, and the camera,
+    opened again, was left at it (a real camera keeps its settings; this virtual one forgets them
+    with the session, and is set here to a speed other than its own)."""
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:8]])
+    state = {"pulled": False}
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return Unplugged(super()._connect(), state)
+
+    def pull_the_cable(k):
+        feeder.before_download(k)
+        if k == 3:
+            state["pulled"] = True
+
+    cam = Cam(before_download=pull_the_cable, download_timeout_s=1.0)
+    cam.open()
+    try:
+        cam.configure(exposure_s=0.0012)  # the photographer's setting
+        out = run_exposure(cam, ExposureRequest(n_frames=8, exposure_s=0.02, name="pulled", blur_fill="off"),
+                           tmp_path)
+        assert out.partial and out.stop_reason in ("disconnected", "camera_error")
+        cam.close()
+        state["pulled"] = False  # plugged back in
+        cam.open()
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.0012)
+    finally:
+        cam.close()
+
+
 @pytest.mark.slow
 def test_daemon_on_the_virtual_camera(tmp_path, scene, monkeypatch):
     """`sssi serve --camera gphoto` with VCAMERADIR set: the daemon process drives libgphoto2's
