@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import logging
 import os
 import re
 import time
@@ -63,6 +64,7 @@ _BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
 _INTERRUPTED = object()  # _retry's answer when interrupt() ended its back-off (a call may return None)
 _CLAIM = getattr(gp, "GP_ERROR_IO_USB_CLAIM", -53)
 _NO_MEMORY = getattr(gp, "GP_ERROR_NO_MEMORY", -3)
+log = logging.getLogger("sssi.gphoto")
 
 
 def parse_shutter(text: str) -> float | None:
@@ -193,6 +195,8 @@ class GPhotoCamera(DriverBase):
         self.max_session_captures = max_session_captures
         self.files_per_shot = 1  # 2 when the camera saves RAW + JPEG: a burst sets it from the image format
         self.burst_settings: dict[str, Any] | None = None  # our settings as the latest burst set them
+        self._to_restore: dict[str, Any] = {}  # what a burst could not put back (the camera went away)
+        self._touched: set[str] = set()  # our settings the running burst has set
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
@@ -245,6 +249,15 @@ class GPhotoCamera(DriverBase):
         except gp.GPhoto2Error:
             self.model = "?"
         super().open()
+        if self._to_restore:  # the camera is back: as the photographer had it before the burst
+            pending, self._to_restore = self._to_restore, {}
+            try:
+                self._put_back(pending)
+                log.info("put back the settings a burst could not restore when the camera went away: %s",
+                         ", ".join(sorted(pending)))
+            except (gp.GPhoto2Error, CameraError) as e:
+                self._to_restore = pending
+                log.warning("could not put back the settings a burst changed (%s): %s", ", ".join(sorted(pending)), e)
 
     def close(self) -> None:
         if self.camera is not None:
@@ -350,6 +363,7 @@ class GPhotoCamera(DriverBase):
         """Set settings in our words; exposure_s snaps to the nearest shutter speed offered."""
         self._require_open()
         self.check_settings(values)
+        self._touched.update(values)
         ws = self._widgets()
         for k, v in values.items():
             w = ws[k]
@@ -468,18 +482,26 @@ class GPhotoCamera(DriverBase):
     def settings_restored(self):
         """Whatever a burst changes, put the camera back as it was (like python-gphoto2's examples)."""
         saved = {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
+        self._touched = set()
         try:
             yield self
         finally:
-            if self.camera is not None:
-                try:
-                    ws = self._widgets()
-                    for k, v in saved.items():
-                        if ws[k].get_value() != v:
-                            ws[k].set_value(v)
-                            self.camera.set_single_config(ws[k].get_name(), ws[k])
-                except (gp.GPhoto2Error, CameraError):
-                    pass  # the camera is gone; nothing to restore
+            try:
+                if self.camera is None:
+                    raise CameraError("the camera is closed")
+                self._put_back(saved)
+            except (gp.GPhoto2Error, CameraError):
+                # The camera is gone and keeps what the burst set: put that back when it is opened
+                # again (only what the burst set: the rest may have been changed by hand meanwhile).
+                self._to_restore = {k: saved[k] for k in self._touched if k in saved}
+
+    def _put_back(self, saved: dict[str, Any]) -> None:
+        """Set our widgets to these values where they differ."""
+        ws = self._widgets()
+        for k, v in saved.items():
+            if k in ws and ws[k].get_value() != v:
+                ws[k].set_value(v)
+                self.camera.set_single_config(ws[k].get_name(), ws[k])
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
@@ -724,6 +746,7 @@ class _Burst:
         w = self.widget  # reading the whole config again for it is slow on a real camera
         if w is not None and count != self.burst_set:
             w.set_value(type(w.get_value())(count))
+            cam._touched.add("burst_number")
             cam._retry(cam.camera.set_single_config, "set the burst length", w.get_name(), w)
             self.burst_set = count
         self.t_trig = cam._trigger(k, count)
