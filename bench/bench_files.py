@@ -13,6 +13,8 @@
   ``tifffile_exiv2``: the old path, tifffile then exiv2 adding EXIF/XMP (the fallback without libtiff).
   Target: the metadata (``libtiff`` against ``plain``) adds <= 5 % to close.
 - ``write``: ``output.write_result`` alone at 24 MP for the same three writers.
+- ``preview_ms``: the 1600 px JPEG preview of that image, encoded and written bare against with the
+  result's EXIF and its sRGB ICC profile (``output.write_preview``), median of 5 x ``--reps``.
 """
 from __future__ import annotations
 
@@ -137,6 +139,17 @@ def run(tmp: Path, reps: int) -> None:
                 remove(tmp / f"w{rep}_{mode}")
     close = {k: statistics.median(v) for k, v in closes.items()}
     write = {k: statistics.median(v) for k, v in writes.items()}
+    exif = metadata.exif_fields(cam, 0.04, None, "sssi-capture bench")
+    previews = {"bare": [], "exif_icc": []}
+    for _ in range(5 * reps):
+        for mode in ("bare", "exif_icc") if _ % 2 == 0 else ("exif_icc", "bare"):
+            t = time.perf_counter()
+            if mode == "bare":
+                output.atomic_write_bytes(tmp / "p.jpg", output.encode_preview(img))
+            else:
+                output.write_preview(tmp / "p.jpg", img, exif=exif)
+            previews[mode].append((time.perf_counter() - t) * 1000)
+    preview = {k: statistics.median(v) for k, v in previews.items()}
     emit({
         "machine": "2 cores, shared with other work while measured",
         "image": f"{W}x{H} RGB float32 ({W * H * 12 / 1e6:.0f} MB)", "reps": reps,
@@ -151,6 +164,8 @@ def run(tmp: Path, reps: int) -> None:
         "write_result_s": {**{k: [round(x, 3) for x in v] for k, v in writes.items()},
                            "median": {k: round(v, 3) for k, v in write.items()},
                            "added_s": {k: round(write[k] - write["plain"], 3) for k in ("libtiff", "tifffile_exiv2")}},
+        "preview_ms": {"median": {k: round(v, 2) for k, v in preview.items()},
+                       "added_ms": round(preview["exif_icc"] - preview["bare"], 2)},
     })
 
 
