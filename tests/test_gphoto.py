@@ -791,6 +791,7 @@ def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, sce
     sc, frames = scene
     payloads = _exif_payloads(frames, 6)
     cam, feeder = open_cam(vcam_dir, payloads)
+    cam.configure(capture_target="card")  # the camera's card keeps what is not deleted
     log, left = [], []
     _spy_keep_and_delete(monkeypatch, cam, log, full_from=3)
     try:
@@ -811,6 +812,34 @@ def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, sce
     assert "disk is full" in got[3].metadata["kept_error"] and "not deleted from the camera" in got[3].metadata["kept_error"]
     assert len(left) == 3 and still == left  # frames 3-5 are still on the camera
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"0000{k}_{got[k].metadata['file']}" for k in range(3)]
+
+
+def test_keep_raw_on_a_full_disk_capturing_to_ram_says_the_originals_are_not_kept(vcam_dir, scene, tmp_path,
+                                                                                  monkeypatch):
+    """Capturing to the camera's RAM (as the README advises), the disk filled: the driver stopped
+    deleting and said the files stay on the camera, "nothing is lost", but a file in the camera's RAM
+    is gone when the session ends, and those left there fill it. Now it says the originals from there
+    on are not kept (they are stacked) and how to keep them, and empties the RAM as before."""
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 6)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log = []
+    _spy_keep_and_delete(monkeypatch, cam, log, full_from=3)
+    try:
+        cam.configure(capture_target="ram")
+        events = []
+        out = run_exposure(cam, ExposureRequest(n_frames=6, name="ram", keep_raw=True, blur_fill="off"), tmp_path,
+                           emit=lambda kind, data: events.append((kind, data)))
+    finally:
+        cam.close()
+    assert out.summary["frames_accepted"] == 6
+    errs = [d for kind, d in events if kind == "error" and d.get("code") == "raw_not_kept"]
+    assert len(errs) == 1 and errs[0]["disk_full"] is True
+    err = errs[0]["message"]
+    assert "nothing is lost" not in err and "RAM" in err and "capture_target=card" in err and "free" in err, err
+    assert sum(e[0] == "deleted" for e in log) == 6  # the RAM is emptied as before
+    meta = json.loads((tmp_path / "ram.burst" / "burst.json").read_text())
+    assert len(meta["files"]) == 3 and "left_on_camera" not in meta
 
 
 def test_keep_raw_interrupted_mid_burst_loses_no_frame(vcam_dir, scene, tmp_path, monkeypatch):
