@@ -553,6 +553,9 @@ class GPhotoCamera(DriverBase):
         f = self._retry(self.camera.file_get, "download the picture", path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
         data = bytes(memoryview(f.get_data_and_size()))
         kept: dict[str, Any] = {}
+        # Captured to the camera's RAM, a file not downloaded is gone when the session ends: leaving
+        # it there keeps nothing, and fills the RAM.
+        in_ram = (self.burst_settings or {}).get("capture_target") == "ram"
         if self._keep_dir is not None:
             if self._keep_failed is None:
                 name = f"{k:05d}_{os.path.basename(path.name)}"
@@ -561,9 +564,14 @@ class GPhotoCamera(DriverBase):
                     kept["kept_file"] = name
                 except OSError as e:
                     self._keep_failed = "the disk is full" if e.errno == errno.ENOSPC else str(e)
-                    kept["kept_error"] = (f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; "
-                                          "from here on they are not deleted from the camera (nothing is lost)")
-            if "kept_file" not in kept:
+                    fix = "free space" if e.errno == errno.ENOSPC else "make the output folder writable"
+                    kept["kept_error"] = (
+                        f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; the camera captures "
+                        "to its RAM, so the originals from here on are not kept (they are stacked): "
+                        f"{fix}, or set capture_target=card to keep them on its card" if in_ram else
+                        f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; from here on "
+                        "they are not deleted from the camera's card (nothing is lost)")
+            if "kept_file" not in kept and not in_ram:
                 self.kept_on_camera += 1
                 kept["on_camera"] = f"{path.folder}/{path.name}"
                 return data, kept  # not on our disk: the camera's copy stays
