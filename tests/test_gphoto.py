@@ -842,6 +842,41 @@ def test_keep_raw_on_a_full_disk_capturing_to_ram_says_the_originals_are_not_kep
     assert len(meta["files"]) == 3 and "left_on_camera" not in meta
 
 
+@pytest.mark.parametrize("end", ["stop", "abort"])
+def test_frames_downloaded_when_the_burst_ends_are_listed_with_their_kept_files(vcam_dir, scene, tmp_path, end):
+    """`sssi stop` (a live session's end) or `abort` mid-burst: frames already downloaded (their
+    originals kept and deleted from the camera) but still being decoded were dropped by the driver:
+    their files were in NAME.burst/ but not in burst.json (so `sssi stack NAME.burst` left them out),
+    and the result counted them neither as seen nor as not stacked."""
+    import threading
+
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 20)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    ev = threading.Event()
+
+    def emit(kind, data):
+        if kind == "frame_captured" and data["seq"] == 4:
+            ev.set()
+
+    req = ExposureRequest(n_frames=20, name=end, keep_raw=True, blur_fill="off")
+    try:
+        if end == "stop":
+            out = run_exposure(cam, req, tmp_path, emit=emit, stop=ev)
+        else:
+            out = run_exposure(cam, req, tmp_path, emit=emit, abort=ev)
+    finally:
+        cam.close()
+    burst = tmp_path / f"{end}.burst"
+    kept = sorted(p.name for p in burst.glob("*.JPG"))
+    meta = json.loads((burst / "burst.json").read_text())
+    assert 5 <= len(kept) < 20
+    assert sorted(meta["files"]) == kept  # every kept original is in the burst's record
+    s = out.summary
+    assert s["frames_seen"] == len(kept)
+    assert s["frames_accepted"] + s["dropped"]["not_stacked"] == len(kept)
+
+
 def test_keep_raw_interrupted_mid_burst_loses_no_frame(vcam_dir, scene, tmp_path, monkeypatch):
     """Stopped mid-burst (as a killed daemon is): every frame the camera took is either synced in
     NAME.burst/ or still on the camera."""
