@@ -40,6 +40,11 @@ def seconds_arg(text: str) -> float:
     from .notation import NotationError, parse_seconds
 
     try:
+        if float(text) <= 0:  # a plain number: said as the other number flags say it
+            return positive_float(text)
+    except ValueError:
+        pass
+    try:
         return parse_seconds(text, "")
     except NotationError as e:
         raise argparse.ArgumentTypeError(str(e).removeprefix("=")) from None
