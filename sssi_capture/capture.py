@@ -248,6 +248,10 @@ class _Capture:
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
         self.refused: str | None = None  # the camera refused the request's settings (bad usage, not a failure)
+        # Frames the driver still hands over once the exposure is stopping: captured (a camera's file
+        # downloaded, its original kept), not stacked; counted and kept by the exposure.
+        self.leftover: list[Frame] = []
+        self._stopping = False
         self._halt = threading.Event()  # ends this thread without aborting the exposure
         self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
@@ -266,8 +270,15 @@ class _Capture:
             try:
                 for fr in frames:
                     faults.check("driver_frames")
-                    if not self._put(fr):
-                        break
+                    if self._stopping:
+                        self.leftover.append(fr)
+                    elif not self._put(fr):
+                        if self.error is not None:  # the ring failed: nothing more
+                            break
+                        # Stopping: the driver, interrupted now, ends after handing over what it already has.
+                        self._stopping = True
+                        self._interrupt_driver()
+                        self.leftover.append(fr)
             finally:
                 frames.close()  # the driver re-queues its buffers and restores its settings
         except CameraDisconnected as e:
@@ -473,6 +484,11 @@ class Exposure:
             self.not_stacked.append(fr.seq)
             if self.keeper:
                 self.keeper.keep(fr)  # not stacked, but not lost: the kept burst has it
+        for fr in list(self.capture.leftover):  # captured once stopping: the same
+            self.frames_seen += 1
+            self.not_stacked.append(fr.seq)
+            if self.keeper:
+                self.keeper.keep(fr)
         if self.capture.error is not None:
             reason, message, stage = self.capture.error
             if self.stop_reason in (StopReason.COMPLETE, StopReason.ABORTED):

@@ -644,10 +644,12 @@ class _Burst:
             cam._drain_events()
             self._start(0)
             stopping = False
+            # Interrupted, the loop ends and what was already downloaded is still delivered: its
+            # original is kept and gone from the camera, so it must reach the burst's record.
             for k in range(self.n):
                 path = self._file_for(k)
                 if path is None:
-                    return  # interrupted
+                    break  # interrupted
                 arrived = time.monotonic()
                 # Host time of the exposure start: the trigger time, and in continuous drive, for
                 # the later frames of one trigger, their arrival less the first one's latency.
@@ -669,7 +671,7 @@ class _Burst:
                 later = due and cam._session_full()
                 if due and not later:
                     if not self._wait_interval(k + 1):
-                        return
+                        break
                     try:
                         self._start(k + 1)
                     except StoreFull:
@@ -682,16 +684,16 @@ class _Burst:
                     kept["twin"] = twin.name
                     if "kept_file" in twin_kept:
                         kept["twin_kept_file"] = twin_kept["kept_file"]
+                waiting.append((k, stamp, path.name, kept, pool.submit(cam._decode, data, path.name)))
                 if later:
                     cam._reinit()  # burstnumber is the camera's setting: it outlives the session
                     if not self._wait_interval(k + 1):
-                        return
+                        break
                     self._start(k + 1)
-                waiting.append((k, stamp, path.name, kept, pool.submit(cam._decode, data, path.name)))
                 while waiting and (waiting[0][4].done() or len(waiting) > cam.decode_workers):
                     yield self._finish(waiting.popleft())
                 if cam.interrupted:
-                    return
+                    break
                 if stopping and k + 1 >= self.expected:
                     break
             while waiting:
