@@ -725,9 +725,10 @@ class _Burst:
         return max(1, int(hi))
 
     def _files_per_shot(self) -> int:
-        """2 when the camera's image format makes a RAW and a JPEG of each shot, else 1."""
-        w = self.cam._widgets().get("image_format")
-        return 2 if w is not None and _TWO_FILES.search(str(w.get_value())) else 1
+        """2 when the camera's image format makes a RAW and a JPEG of each shot, else 1 (from the
+        settings the burst read as it began: the camera's configuration is slow to read again)."""
+        fmt = (self.cam.burst_settings or {}).get("image_format")
+        return 2 if fmt is not None and _TWO_FILES.search(str(fmt)) else 1
 
     def _twin_of(self, path) -> tuple[Any, Any]:
         """With RAW + JPEG, the shot's other file, which comes right after the first: (the file to
