@@ -787,6 +787,30 @@ def test_the_kept_bursts_record_has_the_settings_it_was_shot_at(vcam_dir, scene,
     assert after == pytest.approx(0.01)  # put back afterwards
 
 
+def test_capturing_to_the_card_without_keep_raw_leaves_the_originals_on_the_card(vcam_dir, scene, tmp_path,
+                                                                                  monkeypatch):
+    """capture_target=card and no --keep-raw: each original was deleted from the card after it was
+    downloaded and kept nowhere, so the photographer's files were lost (only the stack was left).
+    Now they stay on the card; capturing to RAM they are deleted as before (a RAM file is gone at the
+    session's end anyway, and those left fill it)."""
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 4)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log = []
+    _spy_keep_and_delete(monkeypatch, cam, log)
+    try:
+        cam.configure(capture_target="card")
+        card = list(cam.frames(n_frames=4))
+        on_card = [f.metadata.get("on_camera") for f in card]
+        still = [p for p in on_card if p and _on_camera(cam, p)]
+        cam.configure(capture_target="ram")
+        list(cam.frames(n_frames=2))
+    finally:
+        cam.close()
+    assert all(on_card) and len(still) == 4, on_card  # on the card, and said so
+    assert [e[0] for e in log] == ["deleted"] * 2  # only the RAM's
+
+
 def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, scene, tmp_path, monkeypatch):
     sc, frames = scene
     payloads = _exif_payloads(frames, 6)
