@@ -555,7 +555,8 @@ class GPhotoCamera(DriverBase):
         kept: dict[str, Any] = {}
         # Captured to the camera's RAM, a file not downloaded is gone when the session ends: leaving
         # it there keeps nothing, and fills the RAM.
-        in_ram = (self.burst_settings or {}).get("capture_target") == "ram"
+        target = (self.burst_settings or {}).get("capture_target")
+        in_ram = target == "ram"
         if self._keep_dir is not None:
             if self._keep_failed is None:
                 name = f"{k:05d}_{os.path.basename(path.name)}"
@@ -575,6 +576,9 @@ class GPhotoCamera(DriverBase):
                 self.kept_on_camera += 1
                 kept["on_camera"] = f"{path.folder}/{path.name}"
                 return data, kept  # not on our disk: the camera's copy stays
+        elif target == "card":  # the photographer's card, and the original is kept nowhere else
+            kept["on_camera"] = f"{path.folder}/{path.name}"
+            return data, kept
         try:
             self._retry(self.camera.file_delete, "delete the picture from the camera", path.folder, path.name)
         except CameraError:
