@@ -899,6 +899,8 @@ def test_frames_downloaded_when_the_burst_ends_are_listed_with_their_kept_files(
     s = out.summary
     assert s["frames_seen"] == len(kept)
     assert s["frames_accepted"] + s["dropped"]["not_stacked"] == len(kept)
+    if end == "stop":  # what was captured when the session ended is the result: all of it stacked
+        assert s["frames_accepted"] == len(kept) and s["dropped"]["not_stacked"] == 0
 
 
 def test_keep_raw_interrupted_mid_burst_loses_no_frame(vcam_dir, scene, tmp_path, monkeypatch):
