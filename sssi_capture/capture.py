@@ -446,6 +446,7 @@ class Exposure:
             try:
                 fr = self.ring.get(timeout_s=0)
             except Closed:
+                yield from self._handed_over_at_stop()
                 return
             except TimeoutError:
                 if drain_until is not None and self.ring.closed:
@@ -454,6 +455,7 @@ class Exposure:
                 try:
                     fr = self.ring.get(timeout_s=0.1)
                 except Closed:
+                    yield from self._handed_over_at_stop()
                     return
                 except TimeoutError:
                     if drain_until is None and time.monotonic() - last > self.cfg.frame_timeout_s:
@@ -465,6 +467,16 @@ class Exposure:
             if self.abort.is_set() and self.stop_reason in (StopReason.FAILED, StopReason.STALL):
                 self.not_stacked.append(fr.seq)
                 return
+            yield fr
+
+    def _handed_over_at_stop(self) -> Iterator[Frame]:
+        """After ``stop`` (not an abort), the frames the driver handed over as it stopped were captured
+        like those in the ring (gphoto: downloaded, their originals kept): stacked too."""
+        if not self._stopped_live or self.abort.is_set():
+            return
+        while self.capture.leftover:
+            fr = self.capture.leftover.pop(0)
+            self._captured(fr)
             yield fr
 
     def _end_threads(self) -> None:
