@@ -120,6 +120,11 @@ def test_result_asked_during_its_own_exposure_is_not_called_unfinished(tmp_path)
             c.result("now")
         assert e.value.code == "no_result" and "still being exposed" in str(e.value), e.value
         assert "stopped while writing" not in str(e.value)
+        # A frame first: aborted before the camera's first frame, there is nothing to write (the
+        # folder is made before it, so this test failed now and then, on main too).
+        while time.monotonic() < deadline and not any(
+                ev.get("id") == mid and ev["type"] == "frame_captured" for ev, _ in c.events(timeout_s=0.2)):
+            pass
         c.call("abort")
         assert collect_until(c, mid)[-1][0]["type"] == "result_ready"
         res, _ = c.result("now")  # and once written, it is the result
