@@ -446,16 +446,17 @@ class Exposure:
             try:
                 fr = self.ring.get(timeout_s=0)
             except Closed:
-                yield from self._handed_over_at_stop()
+                yield from self._handed_over(drain_until)
                 return
             except TimeoutError:
                 if drain_until is not None and self.ring.closed:
+                    yield from self._handed_over(drain_until)
                     return
                 yield None  # let the frame in flight through before waiting
                 try:
                     fr = self.ring.get(timeout_s=0.1)
                 except Closed:
-                    yield from self._handed_over_at_stop()
+                    yield from self._handed_over(drain_until)
                     return
                 except TimeoutError:
                     if drain_until is None and time.monotonic() - last > self.cfg.frame_timeout_s:
@@ -469,12 +470,16 @@ class Exposure:
                 return
             yield fr
 
-    def _handed_over_at_stop(self) -> Iterator[Frame]:
-        """After ``stop`` (not an abort), the frames the driver handed over as it stopped were captured
-        like those in the ring (gphoto: downloaded, their originals kept): stacked too."""
-        if not self._stopped_live or self.abort.is_set():
+    def _handed_over(self, drain_until: float | None) -> Iterator[Frame]:
+        """The frames the driver handed over as the capture stopped were captured like those in the
+        ring (gphoto: downloaded, their originals kept): after ``stop`` they are stacked, after an
+        abort within the drain budget (the rest are counted as not stacked)."""
+        if self.abort.is_set():
+            if drain_until is None or self.stop_reason in (StopReason.FAILED, StopReason.STALL):
+                return
+        elif not self._stopped_live:
             return
-        while self.capture.leftover:
+        while self.capture.leftover and (drain_until is None or time.monotonic() <= drain_until):
             fr = self.capture.leftover.pop(0)
             self._captured(fr)
             yield fr
