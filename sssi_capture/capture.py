@@ -626,6 +626,8 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
+        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
+                              "blur_fill": self.req.blur_fill})
         result = self.stacker.finish()
         summary = self._summary(result, partial)
         if result.accepted == 0:
@@ -636,9 +638,6 @@ class Exposure:
             raise ExposureFailed("no frame was accepted, so there is nothing to write: " + self._rejection_hint(result),
                                  "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
                                  stage)
-        # Said once something is to be closed: with nothing stacked no blur fill runs.
-        self.emit("closing", {"frames": self.frames_seen, "accepted": self.stacker.accepted,
-                              "blur_fill": self.req.blur_fill})
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)

@@ -131,7 +131,7 @@ class Progress:
             file = data.get("file")  # frames go in capture order: seq is not the file's number
             which = f"{data['seq']} ({file})" if file and file not in str(data.get("detail")) else data["seq"]
             self.note(f"sssi: frame {which} rejected: {data['reason']}: {data['detail']}")
-        elif kind == "closing":
+        elif kind == "closing" and data.get("accepted", 1):  # none accepted: no fill, nothing written
             self.stage(BLUR_FILL if data.get("blur_fill") != "off" else WRITING)
         elif kind == "writing":
             self.stage(WRITING)
