@@ -132,7 +132,8 @@ class Progress:
             which = f"{data['seq']} ({file})" if file and file not in str(data.get("detail")) else data["seq"]
             self.note(f"sssi: frame {which} rejected: {data['reason']}: {data['detail']}")
         elif kind == "closing" and data.get("accepted", 1):  # none accepted: no fill, nothing written
-            self.stage(BLUR_FILL if data.get("blur_fill") != "off" else WRITING)
+            runs = data.get("blur_fill") != "off" and not data.get("blur_fill_skipped")
+            self.stage(BLUR_FILL if runs else WRITING)
         elif kind == "writing":
             self.stage(WRITING)
         elif kind == "stack_restarted":  # a slew on a star field: the stack so far is written
