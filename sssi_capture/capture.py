@@ -165,6 +165,7 @@ class _RawKeeper:
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         self._saved_at = time.monotonic()
         folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
+        self.driver = driver
         self.originals = callable(getattr(driver, "keep_originals", None))
         if self.originals:
             driver.keep_originals(folder)
@@ -201,6 +202,10 @@ class _RawKeeper:
 
     def _record(self, fr: Frame, name: str) -> None:
         m = self.meta
+        if not m["files"]:  # the settings as the burst set them (a driver that says), not as they were before
+            shot_at = getattr(self.driver, "burst_settings", None)
+            if shot_at:
+                m["camera_settings"] = dict(shot_at)
         m.setdefault("exposure_s", fr.exposure_s)
         if not self.originals:  # decoded buffers: how to read them back
             m.setdefault("encoding", fr.encoding.value)
@@ -229,6 +234,11 @@ class _RawKeeper:
                 self.meta["left_on_camera"] = left
         if self.meta["files"]:
             self._save()
+        else:
+            try:  # nothing kept: an empty NAME.burst would only make the name refused next time
+                self.folder.rmdir()
+            except OSError:
+                pass  # not empty (an overwritten burst's files): left as it is
 
 
 class _Capture:
@@ -237,7 +247,11 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
-        self.refused = False  # the camera refused the request's settings: bad usage, not a failure
+        self.refused: str | None = None  # the camera refused the request's settings (bad usage, not a failure)
+        # Frames the driver still hands over once the exposure is stopping: captured (a camera's file
+        # downloaded, its original kept), not stacked; counted and kept by the exposure.
+        self.leftover: list[Frame] = []
+        self._stopping = False
         self._halt = threading.Event()  # ends this thread without aborting the exposure
         self._thread = threading.Thread(target=self._run, name="sssi-capture", daemon=True)
 
@@ -256,15 +270,22 @@ class _Capture:
             try:
                 for fr in frames:
                     faults.check("driver_frames")
-                    if not self._put(fr):
-                        break
+                    if self._stopping:
+                        self.leftover.append(fr)
+                    elif not self._put(fr):
+                        if self.error is not None:  # the ring failed: nothing more
+                            break
+                        # Stopping: the driver, interrupted now, ends after handing over what it already has.
+                        self._stopping = True
+                        self._interrupt_driver()
+                        self.leftover.append(fr)
             finally:
                 frames.close()  # the driver re-queues its buffers and restores its settings
         except CameraDisconnected as e:
             self.error = (StopReason.DISCONNECTED, str(e), None)
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
-            self.refused = True
+            self.refused = str(e)
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -427,14 +448,17 @@ class Exposure:
             try:
                 fr = self.ring.get(timeout_s=0)
             except Closed:
+                yield from self._handed_over(drain_until)
                 return
             except TimeoutError:
                 if drain_until is not None and self.ring.closed:
+                    yield from self._handed_over(drain_until)
                     return
                 yield None  # let the frame in flight through before waiting
                 try:
                     fr = self.ring.get(timeout_s=0.1)
                 except Closed:
+                    yield from self._handed_over(drain_until)
                     return
                 except TimeoutError:
                     if drain_until is None and time.monotonic() - last > stall_s:
@@ -445,6 +469,20 @@ class Exposure:
             if self.abort.is_set() and self.stop_reason in (StopReason.FAILED, StopReason.STALL):
                 self.not_stacked.append(fr.seq)
                 return
+            yield fr
+
+    def _handed_over(self, drain_until: float | None) -> Iterator[Frame]:
+        """The frames the driver handed over as the capture stopped were captured like those in the
+        ring (gphoto: downloaded, their originals kept): after ``stop`` they are stacked, after an
+        abort within the drain budget (the rest are counted as not stacked)."""
+        if self.abort.is_set():
+            if drain_until is None or self.stop_reason in (StopReason.FAILED, StopReason.STALL):
+                return
+        elif not self._stopped_live:
+            return
+        while self.capture.leftover and (drain_until is None or time.monotonic() <= drain_until):
+            fr = self.capture.leftover.pop(0)
+            self._captured(fr)
             yield fr
 
     def _end_threads(self) -> None:
@@ -464,6 +502,11 @@ class Exposure:
             self.not_stacked.append(fr.seq)
             if self.keeper:
                 self.keeper.keep(fr)  # not stacked, but not lost: the kept burst has it
+        for fr in list(self.capture.leftover):  # captured once stopping: the same
+            self.frames_seen += 1
+            self.not_stacked.append(fr.seq)
+            if self.keeper:
+                self.keeper.keep(fr)
         if self.capture.error is not None:
             reason, message, stage = self.capture.error
             if self.stop_reason in (StopReason.COMPLETE, StopReason.ABORTED):

@@ -281,6 +281,107 @@ def logged_cam(log, shutter=True, **kw):
     return cam
 
 
+class _FormatWidget:
+    """An ``imageformat`` radio widget (the virtual camera has none), as a Nikon offers it."""
+
+    CHOICES = ["RAW", "RAW + JPEG Fine", "JPEG Fine"]
+
+    def __init__(self, value):
+        self.value = value
+
+    def get_name(self):
+        return "imageformat"
+
+    def get_value(self):
+        return self.value
+
+    def set_value(self, v):
+        assert v in self.CHOICES, v
+        self.value = v
+
+    def get_readonly(self):
+        return 0
+
+    def count_choices(self):
+        return len(self.CHOICES)
+
+    def get_choice(self, i):
+        return self.CHOICES[i]
+
+
+class RawPlusJpeg:
+    """libgphoto2's virtual camera set to RAW + JPEG: each trigger makes two files, each a real PTP
+    object with its own FILE_ADDED event, download and delete, as a DSLR's NEF and JPG twins. Only
+    the image format setting is emulated."""
+
+    def __init__(self, real, widget, log):
+        self.real, self.widget, self.log = real, widget, log
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+    def get_config(self):
+        cfg, widget = self.real.get_config(), self.widget
+
+        class Cfg:
+            def get_child_by_name(self, n):
+                return widget if n == "imageformat" else cfg.get_child_by_name(n)
+        return Cfg()
+
+    def set_single_config(self, name, w):
+        if name == "imageformat":
+            self.log.append(("imageformat", w.get_value()))
+            return
+        return self.real.set_single_config(name, w)
+
+    def trigger_capture(self):
+        self.log.append(("trigger", self.widget.value))
+        self.real.trigger_capture()
+        if "+" in self.widget.value:
+            self.real.trigger_capture()  # the twin
+
+    def file_delete(self, folder, name):
+        self.log.append(("deleted", name))
+        return self.real.file_delete(folder, name)
+
+
+@pytest.mark.parametrize("n_frames", [6, 15])
+def test_raw_plus_jpeg_is_one_frame_per_trigger_and_both_files_are_kept(vcam_dir, scene, tmp_path, n_frames):
+    """A camera set to RAW + JPEG makes two files per shot: each was taken as a frame of its own, so
+    the burst was half as many exposures, each stacked twice, and the last shots' files were left on
+    the camera, neither downloaded nor kept. (15 frames: 30 files, past the virtual camera's session.)"""
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:n_frames]])
+    widget, log = _FormatWidget("RAW + JPEG Fine"), []
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return RawPlusJpeg(super()._connect(), widget, log)
+
+    cam = Cam(before_download=feeder.before_download)
+    cam.open()
+    try:
+        assert cam.settings()["image_format"].value == "RAW + JPEG Fine"
+        out = run_exposure(cam, ExposureRequest(n_frames=n_frames, name="twins", keep_raw=True, blur_fill="off"),
+                           tmp_path)
+    finally:
+        cam.close()
+    assert sum(what == "trigger" for what, _ in log) == n_frames  # a frame is a shot, not a file
+    assert out.summary["frames_accepted"] == n_frames and not out.partial
+    assert feeder.served == list(range(n_frames))
+    # Both files of every shot are kept (the twin beside its frame) and deleted from the camera after.
+    burst = tmp_path / "twins.burst"
+    kept = sorted(p.name for p in burst.glob("*.JPG"))
+    assert len(kept) == 2 * n_frames, kept
+    assert sum(what == "deleted" for what, _ in log) == 2 * n_frames
+    meta = json.loads((burst / "burst.json").read_text())
+    assert len(meta["files"]) == n_frames and set(meta["files"]) < set(kept)
+    side = json.loads(open(out.paths["sidecar"]).read())
+    assert [f["seq"] for f in side["frames"]] == list(range(n_frames))
+
+
 def test_a_stale_picture_event_does_not_answer_the_next_burst(vcam_dir, scene):
     import time
 
@@ -511,6 +612,57 @@ def test_camera_gone_mid_burst_gives_partial_result(vcam_dir, scene, tmp_path):
     assert side["partial"] is True and side["errors"][0]["message"]
 
 
+class Unplugged:
+    """libgphoto2's virtual camera with its cable pulled once ``state["pulled"]`` is set: every
+    call fails with GP_ERROR_IO, as libgphoto2's do on a camera that went away (putting the settings
+    back too). A new session after the cable is back works again."""
+
+    def __init__(self, real, state):
+        self.real, self.state = real, state
+
+    def __getattr__(self, name):
+        attr = getattr(self.real, name)
+        if callable(attr) and self.state["pulled"] and name not in ("exit",):
+            def fail(*a, **k):
+                raise gp.GPhoto2Error(gp.GP_ERROR_IO)
+            return fail
+        return attr
+
+
+def test_settings_a_burst_could_not_put_back_are_put_back_when_the_camera_returns(vcam_dir, scene, tmp_path):
+    """The cable pulled mid-burst: the burst's shutter speed could not be put back, and the camera,
+    opened again, was left at it (a real camera keeps its settings; this virtual one forgets them
+    with the session, and is set here to a speed other than its own)."""
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:8]])
+    state = {"pulled": False}
+
+    class Cam(GPhotoCamera):
+        def _connect(self):
+            return Unplugged(super()._connect(), state)
+
+    def pull_the_cable(k):
+        feeder.before_download(k)
+        if k == 3:
+            state["pulled"] = True
+
+    cam = Cam(before_download=pull_the_cable, download_timeout_s=1.0)
+    cam.open()
+    try:
+        cam.configure(exposure_s=0.0012)  # the photographer's setting
+        out = run_exposure(cam, ExposureRequest(n_frames=8, exposure_s=0.02, name="pulled", blur_fill="off"),
+                           tmp_path)
+        assert out.partial and out.stop_reason in ("disconnected", "camera_error")
+        cam.close()
+        state["pulled"] = False  # plugged back in
+        cam.open()
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.0012)
+    finally:
+        cam.close()
+
+
 @pytest.mark.slow
 def test_daemon_on_the_virtual_camera(tmp_path, scene, monkeypatch):
     """`sssi serve --camera gphoto` with VCAMERADIR set: the daemon process drives libgphoto2's
@@ -617,10 +769,53 @@ def test_keep_raw_keeps_the_camera_bytes_deletes_after_fsync_and_replays_exactly
     assert [f["exposure_s"] for f in again["frames"]] == pytest.approx([f["exposure_s"] for f in first])
 
 
+def test_the_kept_bursts_record_has_the_settings_it_was_shot_at(vcam_dir, scene, tmp_path):
+    """burst.json's camera_settings were read before the burst set its exposure: a burst shot at
+    1/50 was recorded as shot at the camera's earlier 1/100 (and the settings restored after it
+    say 1/100 again)."""
+    sc, frames = scene
+    cam, feeder = open_cam(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:3]])
+    try:
+        cam.configure(exposure_s=0.01, aperture=8.0)
+        run_exposure(cam, ExposureRequest(n_frames=3, exposure_s=0.02, name="rec", keep_raw=True, blur_fill="off"),
+                     tmp_path)
+        after = cam.settings()["exposure_s"].value
+    finally:
+        cam.close()
+    meta = json.loads((tmp_path / "rec.burst" / "burst.json").read_text())
+    assert meta["camera_settings"]["exposure_s"] == pytest.approx(0.02) and meta["camera_settings"]["aperture"] == 8.0
+    assert after == pytest.approx(0.01)  # put back afterwards
+
+
+def test_capturing_to_the_card_without_keep_raw_leaves_the_originals_on_the_card(vcam_dir, scene, tmp_path,
+                                                                                  monkeypatch):
+    """capture_target=card and no --keep-raw: each original was deleted from the card after it was
+    downloaded and kept nowhere, so the photographer's files were lost (only the stack was left).
+    Now they stay on the card; capturing to RAM they are deleted as before (a RAM file is gone at the
+    session's end anyway, and those left fill it)."""
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 4)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log = []
+    _spy_keep_and_delete(monkeypatch, cam, log)
+    try:
+        cam.configure(capture_target="card")
+        card = list(cam.frames(n_frames=4))
+        on_card = [f.metadata.get("on_camera") for f in card]
+        still = [p for p in on_card if p and _on_camera(cam, p)]
+        cam.configure(capture_target="ram")
+        list(cam.frames(n_frames=2))
+    finally:
+        cam.close()
+    assert all(on_card) and len(still) == 4, on_card  # on the card, and said so
+    assert [e[0] for e in log] == ["deleted"] * 2  # only the RAM's
+
+
 def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, scene, tmp_path, monkeypatch):
     sc, frames = scene
     payloads = _exif_payloads(frames, 6)
     cam, feeder = open_cam(vcam_dir, payloads)
+    cam.configure(capture_target="card")  # the camera's card keeps what is not deleted
     log, left = [], []
     _spy_keep_and_delete(monkeypatch, cam, log, full_from=3)
     try:
@@ -641,6 +836,71 @@ def test_keep_raw_on_a_full_disk_stops_deleting_so_nothing_is_lost(vcam_dir, sce
     assert "disk is full" in got[3].metadata["kept_error"] and "not deleted from the camera" in got[3].metadata["kept_error"]
     assert len(left) == 3 and still == left  # frames 3-5 are still on the camera
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"0000{k}_{got[k].metadata['file']}" for k in range(3)]
+
+
+def test_keep_raw_on_a_full_disk_capturing_to_ram_says_the_originals_are_not_kept(vcam_dir, scene, tmp_path,
+                                                                                  monkeypatch):
+    """Capturing to the camera's RAM (as the README advises), the disk filled: the driver stopped
+    deleting and said the files stay on the camera, "nothing is lost", but a file in the camera's RAM
+    is gone when the session ends, and those left there fill it. Now it says the originals from there
+    on are not kept (they are stacked) and how to keep them, and empties the RAM as before."""
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 6)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    log = []
+    _spy_keep_and_delete(monkeypatch, cam, log, full_from=3)
+    try:
+        cam.configure(capture_target="ram")
+        events = []
+        out = run_exposure(cam, ExposureRequest(n_frames=6, name="ram", keep_raw=True, blur_fill="off"), tmp_path,
+                           emit=lambda kind, data: events.append((kind, data)))
+    finally:
+        cam.close()
+    assert out.summary["frames_accepted"] == 6
+    errs = [d for kind, d in events if kind == "error" and d.get("code") == "raw_not_kept"]
+    assert len(errs) == 1 and errs[0]["disk_full"] is True
+    err = errs[0]["message"]
+    assert "nothing is lost" not in err and "RAM" in err and "capture_target=card" in err and "free" in err, err
+    assert sum(e[0] == "deleted" for e in log) == 6  # the RAM is emptied as before
+    meta = json.loads((tmp_path / "ram.burst" / "burst.json").read_text())
+    assert len(meta["files"]) == 3 and "left_on_camera" not in meta
+
+
+@pytest.mark.parametrize("end", ["stop", "abort"])
+def test_frames_downloaded_when_the_burst_ends_are_listed_with_their_kept_files(vcam_dir, scene, tmp_path, end):
+    """`sssi stop` (a live session's end) or `abort` mid-burst: frames already downloaded (their
+    originals kept and deleted from the camera) but still being decoded were dropped by the driver:
+    their files were in NAME.burst/ but not in burst.json (so `sssi stack NAME.burst` left them out),
+    and the result counted them neither as seen nor as not stacked."""
+    import threading
+
+    sc, frames = scene
+    payloads = _exif_payloads(frames, 20)
+    cam, feeder = open_cam(vcam_dir, payloads)
+    ev = threading.Event()
+
+    def emit(kind, data):
+        if kind == "frame_captured" and data["seq"] == 4:
+            ev.set()
+
+    req = ExposureRequest(n_frames=20, name=end, keep_raw=True, blur_fill="off")
+    try:
+        if end == "stop":
+            out = run_exposure(cam, req, tmp_path, emit=emit, stop=ev)
+        else:
+            out = run_exposure(cam, req, tmp_path, emit=emit, abort=ev)
+    finally:
+        cam.close()
+    burst = tmp_path / f"{end}.burst"
+    kept = sorted(p.name for p in burst.glob("*.JPG"))
+    meta = json.loads((burst / "burst.json").read_text())
+    assert 5 <= len(kept) < 20
+    assert sorted(meta["files"]) == kept  # every kept original is in the burst's record
+    s = out.summary
+    assert s["frames_seen"] == len(kept)
+    assert s["frames_accepted"] + s["dropped"]["not_stacked"] == len(kept)
+    if end == "stop":  # what was captured when the session ended is the result: all of it stacked
+        assert s["frames_accepted"] == len(kept) and s["dropped"]["not_stacked"] == 0
 
 
 def test_keep_raw_interrupted_mid_burst_loses_no_frame(vcam_dir, scene, tmp_path, monkeypatch):

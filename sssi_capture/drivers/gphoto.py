@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import logging
 import os
 import re
 import time
@@ -26,7 +27,7 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
 
-from ..decode import DecodeError, decode_bytes
+from ..decode import RAW_SUFFIXES, DecodeError, decode_bytes
 from ..metadata import read_meta
 
 from ..frames import Frame
@@ -55,12 +56,15 @@ WIDGETS: dict[str, tuple[str, ...]] = {
     "drive_mode": ("capturemode", "drivemode", "stillcapturemode"),
 }
 _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
+# An image format that makes two files per shot (RAW + JPEG: "RAW + JPEG Fine", "NEF+Fine", "RAW+L").
+_TWO_FILES = re.compile(r"\+|&|raw.*jpe?g|jpe?g.*raw", re.I)
 _DISCONNECT = {getattr(gp, n) for n in ("GP_ERROR_IO", "GP_ERROR_IO_USB_FIND", "GP_ERROR_MODEL_NOT_FOUND",
                                         "GP_ERROR_IO_READ", "GP_ERROR_IO_WRITE", "GP_ERROR_TIMEOUT") if hasattr(gp, n)}
 _BUSY = getattr(gp, "GP_ERROR_CAMERA_BUSY", -110)
 _INTERRUPTED = object()  # _retry's answer when interrupt() ended its back-off (a call may return None)
 _CLAIM = getattr(gp, "GP_ERROR_IO_USB_CLAIM", -53)
 _NO_MEMORY = getattr(gp, "GP_ERROR_NO_MEMORY", -3)
+log = logging.getLogger("sssi.gphoto")
 
 
 def parse_shutter(text: str) -> float | None:
@@ -189,6 +193,10 @@ class GPhotoCamera(DriverBase):
         self.event_wait_ms = 50
         self.drain_wait_ms = 10  # whatever is already waiting comes at once
         self.max_session_captures = max_session_captures
+        self.files_per_shot = 1  # 2 when the camera saves RAW + JPEG: a burst sets it from the image format
+        self.burst_settings: dict[str, Any] | None = None  # our settings as the latest burst set them
+        self._to_restore: dict[str, Any] = {}  # what a burst could not put back (the camera went away)
+        self._touched: set[str] = set()  # our settings the running burst has set
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
@@ -241,6 +249,15 @@ class GPhotoCamera(DriverBase):
         except gp.GPhoto2Error:
             self.model = "?"
         super().open()
+        if self._to_restore:  # the camera is back: as the photographer had it before the burst
+            pending, self._to_restore = self._to_restore, {}
+            try:
+                self._put_back(pending)
+                log.info("put back the settings a burst could not restore when the camera went away: %s",
+                         ", ".join(sorted(pending)))
+            except (gp.GPhoto2Error, CameraError) as e:
+                self._to_restore = pending
+                log.warning("could not put back the settings a burst changed (%s): %s", ", ".join(sorted(pending)), e)
 
     def close(self) -> None:
         if self.camera is not None:
@@ -346,6 +363,7 @@ class GPhotoCamera(DriverBase):
         """Set settings in our words; exposure_s snaps to the nearest shutter speed offered."""
         self._require_open()
         self.check_settings(values)
+        self._touched.update(values)
         ws = self._widgets()
         for k, v in values.items():
             w = ws[k]
@@ -356,8 +374,9 @@ class GPhotoCamera(DriverBase):
                     raise UnsupportedSetting("camera offers no numeric shutter speeds")
                 err, text = min(cands)
                 if err > 0.25:
-                    raise UnsupportedSetting(f"exposure_s={v} is not near any shutter speed offered "
-                                             f"({', '.join(c for _, c in sorted(cands)[:5])} ...)")
+                    raise UnsupportedSetting(f"exposure_s={float(v):g} is not near any shutter speed this camera "
+                                             f"({self.model}) offers; choose one of: "
+                                             f"{', '.join(c for c in choices if parse_shutter(c))}")
             elif k == "aperture":
                 text = next((c for c in choices if parse_fnumber(c) == float(v)), None)
             elif k == "iso":
@@ -463,18 +482,26 @@ class GPhotoCamera(DriverBase):
     def settings_restored(self):
         """Whatever a burst changes, put the camera back as it was (like python-gphoto2's examples)."""
         saved = {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
+        self._touched = set()
         try:
             yield self
         finally:
-            if self.camera is not None:
-                try:
-                    ws = self._widgets()
-                    for k, v in saved.items():
-                        if ws[k].get_value() != v:
-                            ws[k].set_value(v)
-                            self.camera.set_single_config(ws[k].get_name(), ws[k])
-                except (gp.GPhoto2Error, CameraError):
-                    pass  # the camera is gone; nothing to restore
+            try:
+                if self.camera is None:
+                    raise CameraError("the camera is closed")
+                self._put_back(saved)
+            except (gp.GPhoto2Error, CameraError):
+                # The camera is gone and keeps what the burst set: put that back when it is opened
+                # again (only what the burst set: the rest may have been changed by hand meanwhile).
+                self._to_restore = {k: saved[k] for k in self._touched if k in saved}
+
+    def _put_back(self, saved: dict[str, Any]) -> None:
+        """Set our widgets to these values where they differ."""
+        ws = self._widgets()
+        for k, v in saved.items():
+            if k in ws and ws[k].get_value() != v:
+                ws[k].set_value(v)
+                self.camera.set_single_config(ws[k].get_name(), ws[k])
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
@@ -485,11 +512,12 @@ class GPhotoCamera(DriverBase):
         # A back-off ended by interrupt() triggered nothing (the wait for the picture then sees the
         # interrupt); a trigger that went through counts, even if interrupt() came during the call.
         if self._retry(self.camera.trigger_capture, "trigger a capture", interruptible=True) is not _INTERRUPTED:
-            self._captures_since_init += count
+            self._captures_since_init += count * self.files_per_shot  # the store holds files, not shots
         return t
 
     def _session_full(self) -> bool:
-        return self.max_session_captures is not None and self._captures_since_init >= self.max_session_captures
+        return self.max_session_captures is not None and \
+            self._captures_since_init + self.files_per_shot > self.max_session_captures
 
     def _drain_events(self, max_events: int = 200) -> int:
         """Discard the events already waiting, as python-gphoto2's examples do before capturing:
@@ -525,6 +553,10 @@ class GPhotoCamera(DriverBase):
         f = self._retry(self.camera.file_get, "download the picture", path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
         data = bytes(memoryview(f.get_data_and_size()))
         kept: dict[str, Any] = {}
+        # Captured to the camera's RAM, a file not downloaded is gone when the session ends: leaving
+        # it there keeps nothing, and fills the RAM.
+        target = (self.burst_settings or {}).get("capture_target")
+        in_ram = target == "ram"
         if self._keep_dir is not None:
             if self._keep_failed is None:
                 name = f"{k:05d}_{os.path.basename(path.name)}"
@@ -533,12 +565,20 @@ class GPhotoCamera(DriverBase):
                     kept["kept_file"] = name
                 except OSError as e:
                     self._keep_failed = "the disk is full" if e.errno == errno.ENOSPC else str(e)
-                    kept["kept_error"] = (f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; "
-                                          "from here on they are not deleted from the camera (nothing is lost)")
-            if "kept_file" not in kept:
+                    fix = "free space" if e.errno == errno.ENOSPC else "make the output folder writable"
+                    kept["kept_error"] = (
+                        f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; the camera captures "
+                        "to its RAM, so the originals from here on are not kept (they are stacked): "
+                        f"{fix}, or set capture_target=card to keep them on its card" if in_ram else
+                        f"keeping the camera's files stopped at {path.name}: {self._keep_failed}; from here on "
+                        "they are not deleted from the camera's card (nothing is lost)")
+            if "kept_file" not in kept and not in_ram:
                 self.kept_on_camera += 1
                 kept["on_camera"] = f"{path.folder}/{path.name}"
                 return data, kept  # not on our disk: the camera's copy stays
+        elif target == "card":  # the photographer's card, and the original is kept nowhere else
+            kept["on_camera"] = f"{path.folder}/{path.name}"
+            return data, kept
         try:
             self._retry(self.camera.file_delete, "delete the picture from the camera", path.folder, path.name)
         except CameraError:
@@ -555,7 +595,9 @@ class GPhotoCamera(DriverBase):
         with self.settings_restored():
             if exposure_s is not None:
                 self.configure(exposure_s=exposure_s)
-            info = self.settings().get("exposure_s")
+            now = self.settings()
+            self.burst_settings = {k: v.value for k, v in now.items()}  # what this burst is shot at
+            info = now.get("exposure_s")
             exp_setting = info.value if info else None
             n = self.burst_length(n_frames, total_s, interval_s or max(exp_setting or 0.0, 0.2))
             yield from _Burst(self, n, total_s, interval_s, exp_setting).frames()
@@ -602,13 +644,16 @@ class _Burst:
             if cam._session_full():
                 cam._reinit()
             self.limit = self._continuous_limit()
+            cam.files_per_shot = self._files_per_shot()
             cam._drain_events()
             self._start(0)
             stopping = False
+            # Interrupted, the loop ends and what was already downloaded is still delivered: its
+            # original is kept and gone from the camera, so it must reach the burst's record.
             for k in range(self.n):
                 path = self._file_for(k)
                 if path is None:
-                    return  # interrupted
+                    break  # interrupted
                 arrived = time.monotonic()
                 # Host time of the exposure start: the trigger time, and in continuous drive, for
                 # the later frames of one trigger, their arrival less the first one's latency.
@@ -618,6 +663,7 @@ class _Burst:
                     stamp = self.t_trig - self.t0
                 else:
                     stamp = arrived - self.latency_s - self.t0
+                path, twin = self._twin_of(path)
                 # Past total_s no trigger follows, but frames a continuous trigger still has
                 # coming are taken: the camera exposed them, and left there they would only
                 # fill its store.
@@ -629,7 +675,7 @@ class _Burst:
                 later = due and cam._session_full()
                 if due and not later:
                     if not self._wait_interval(k + 1):
-                        return
+                        break
                     try:
                         self._start(k + 1)
                     except StoreFull:
@@ -637,16 +683,21 @@ class _Burst:
                 if cam.before_download:
                     cam.before_download(k)
                 data, kept = cam._download(path, k)
+                if twin is not None:  # kept beside the frame and deleted from the camera; not stacked
+                    _, twin_kept = cam._download(twin, k)
+                    kept["twin"] = twin.name
+                    if "kept_file" in twin_kept:
+                        kept["twin_kept_file"] = twin_kept["kept_file"]
+                waiting.append((k, stamp, path.name, kept, pool.submit(cam._decode, data, path.name)))
                 if later:
                     cam._reinit()  # burstnumber is the camera's setting: it outlives the session
                     if not self._wait_interval(k + 1):
-                        return
+                        break
                     self._start(k + 1)
-                waiting.append((k, stamp, path.name, kept, pool.submit(cam._decode, data, path.name)))
                 while waiting and (waiting[0][4].done() or len(waiting) > cam.decode_workers):
                     yield self._finish(waiting.popleft())
                 if cam.interrupted:
-                    return
+                    break
                 if stopping and k + 1 >= self.expected:
                     break
             while waiting:
@@ -677,14 +728,40 @@ class _Burst:
         self.widget = w  # burstnumber is touched only in continuous drive
         return max(1, int(hi))
 
+    def _files_per_shot(self) -> int:
+        """2 when the camera's image format makes a RAW and a JPEG of each shot, else 1 (from the
+        settings the burst read as it began: the camera's configuration is slow to read again)."""
+        fmt = (self.cam.burst_settings or {}).get("image_format")
+        return 2 if fmt is not None and _TWO_FILES.search(str(fmt)) else 1
+
+    def _twin_of(self, path) -> tuple[Any, Any]:
+        """With RAW + JPEG, the shot's other file, which comes right after the first: (the file to
+        stack, the other), the RAW stacked (as from a card folder). Else (path, None)."""
+        cam = self.cam
+        if cam.files_per_shot < 2:
+            return path, None
+        try:
+            twin = cam._wait_file(max(2.0, 4 * self.latency_s))
+        except NoPicture:
+            cam.files_per_shot = 1  # the camera makes one file a shot after all: go on so
+            return path, None
+        if twin is None:  # interrupted: the twin stays on the camera
+            return path, None
+        if os.path.splitext(twin.name)[1].lower() in RAW_SUFFIXES \
+                and os.path.splitext(path.name)[1].lower() not in RAW_SUFFIXES:
+            return twin, path
+        return path, twin
+
     def _start(self, k: int) -> None:
         """Trigger for frames k onwards: one, or a continuous run of several."""
         cam = self.cam
-        room = (cam.max_session_captures - cam._captures_since_init) if cam.max_session_captures else self.n
+        room = ((cam.max_session_captures - cam._captures_since_init) // cam.files_per_shot
+                if cam.max_session_captures else self.n)
         count = max(1, min(self.limit, self.n - k, room))
         w = self.widget  # reading the whole config again for it is slow on a real camera
         if w is not None and count != self.burst_set:
             w.set_value(type(w.get_value())(count))
+            cam._touched.add("burst_number")
             cam._retry(cam.camera.set_single_config, "set the burst length", w.get_name(), w)
             self.burst_set = count
         self.t_trig = cam._trigger(k, count)
