@@ -398,3 +398,20 @@ def test_a_write_killed_mid_way_leaves_no_temporary_file_past_the_next_start(tmp
         assert c.call("status")["state"] == "idle"
     assert not old.exists() and recent.exists()
     assert any("killed mid-way" in ln and ".night.tiff.k3j2.part" in ln for ln in proc.log), proc.log
+
+
+def test_status_names_the_exposure_its_last_error_came_from(tmp_path, capsys):
+    # An exposure refused by the camera, then one that succeeds: status must not read as if the
+    # later one had failed (it showed the bare error, with nothing saying whose it was).
+    from sssi_capture.cli import main as cli_main
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        args = ["--connect", ready["command"], "--events", ready["events"]]
+        assert cli_main(["expose", "--frames", "3", "--name", "first", "--exposure-s", "20", "-q", *args]) == 2
+        assert cli_main(["expose", "--frames", "3", "--name", "second", "-q", *args]) == 0
+        st = c.call("status")
+        assert st["last_result"] == "second" and st["last_error"]["exposure"] == "first", st
+        capsys.readouterr()
+        assert cli_main(["status", "--connect", ready["command"]]) == 0
+        out = capsys.readouterr().out
+        assert "last result: second" in out and "last error (exposure first, " in out, out

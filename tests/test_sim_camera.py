@@ -116,3 +116,20 @@ def test_a_realtime_pool_that_falls_behind_still_fills_in_order(monkeypatch):
         cam.stats.dropped_reasons.clear()
         got = list(cam.frames(n_frames=30))  # warm: the pool cycles, on time
     assert len(got) == 30 and cam.stats.dropped_reasons == {}
+
+
+def test_a_bursts_own_exposure_beyond_the_cameras_range_is_refused_and_changes_nothing():
+    # As a real camera does (and `configure` already did): a burst at 20 s on a camera that goes
+    # to 10 s was taken, 20 s a frame, and its sidecar claimed it.
+    from sssi_capture.drivers.base import UnsupportedSetting
+    from sssi_capture.sim.camera import SyntheticCamera
+
+    cam = SyntheticCamera(SimConfig(width=64, height=64, n_frames=2))
+    with cam:
+        before = {k: v.value for k, v in cam.settings().items()}
+        with pytest.raises(UnsupportedSetting, match="exposure_s"):
+            next(iter(cam.frames(n_frames=2, exposure_s=20.0)))
+        with pytest.raises(UnsupportedSetting, match="interval_s"):
+            next(iter(cam.frames(n_frames=2, interval_s=100.0)))
+        assert {k: v.value for k, v in cam.settings().items()} == before
+        assert len(list(cam.frames(n_frames=2, exposure_s=0.02))) == 2

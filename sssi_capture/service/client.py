@@ -218,6 +218,8 @@ class Client:
                         return self.result(name)[0]
                     except DaemonError:
                         err = st.get("last_error") or {}
+                        if err.get("exposure") not in (None, name):  # an earlier exposure's, not this one's
+                            err = {}
                         raise DaemonError(err.get("code", "failed"), err.get("message", "exposure ended without a result"))
         raise DaemonTimeout("timeout", f"exposure {name} did not finish within {limit:.0f} s")
 
@@ -331,7 +333,11 @@ def _status_text(st: dict[str, Any]) -> str:
         lines.append(f"last result: {st['last_result']}")
     if st.get("last_error"):
         err = st["last_error"]
-        lines.append(f"last error: {err.get('code')}: {err.get('message')}")
+        when = [f"exposure {err['exposure']}"] if err.get("exposure") else []
+        if err.get("t_unix_s"):
+            when.append(time.strftime("%H:%M:%S", time.localtime(err["t_unix_s"])))
+        lines.append(f"last error ({', '.join(when)}): " if when else "last error: ")
+        lines[-1] += f"{err.get('code')}: {err.get('message')}"
     return "\n".join(lines)
 
 

@@ -300,8 +300,9 @@ class Daemon:
                 self.progress = data
             elif kind in ("closing", "writing"):
                 self.state = kind
-            elif kind == "error":
-                self.last_error = data
+            elif kind == "error":  # kept with its exposure and time: a later exposure's status must not look failed
+                self.last_error = {**data, "exposure": data.get("name") or self.current_name,
+                                   "t_unix_s": round(time.time(), 3)}
             self._publish(kind, body["id"], data, frames[2] if len(frames) > 2 else None, bool(body.get("final")))
 
     # ------------------------------------------------------------------ commands

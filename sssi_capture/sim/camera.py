@@ -140,7 +140,9 @@ class SyntheticCamera(DriverBase):
 
     # ------------------------------------------------------------------ the burst (DriverBase.frames runs it)
     def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
-        """A burst's exposure and interval are for that burst only; the camera's settings stay."""
+        """A burst's exposure and interval are for that burst only; the camera's settings stay. They
+        are held to the camera's ranges as ``configure`` holds them (a real camera refuses too)."""
+        self.check_settings({k: v for k, v in (("exposure_s", exposure_s), ("interval_s", interval_s)) if v is not None})
         upd: dict[str, Any] = {}
         if exposure_s is not None:
             upd["exposure_s"] = exposure_s
