@@ -281,3 +281,38 @@ def test_a_stop_before_the_burst_starts_is_not_lost():
         assert not cap._thread.is_alive() and cap.error is None
     finally:
         cam.close()
+
+
+def test_a_frame_waiting_for_room_in_the_ring_when_the_capture_stops_is_handed_over():
+    """A live session's stop closes the ring while the capture thread waits in it for room (the
+    stacker behind, ring_policy block): the frame it held, and those the driver still handed over
+    after it (gphoto: downloaded, their originals kept), were lost, in no count and not in the
+    kept burst's record (put's Closed ended the thread's loop). They are handed over, as they are
+    when the stop comes between two frames."""
+    from sssi_capture.capture import _Capture
+    from sssi_capture.frames import Frame
+    from sssi_capture.ringbuffer import RingBuffer
+
+    second = threading.Event()
+
+    class Driver:  # hands over what it already has even once interrupted, as a camera's downloads
+        def frames(self, **_):
+            for seq in range(3):
+                if seq == 1:
+                    second.set()
+                yield Frame.damaged(seq, 0.0, 0.01, "a frame")
+
+        def interrupt(self):
+            pass
+
+    ring = RingBuffer(1)
+    cap = _Capture(Driver(), ExposureRequest(n_frames=3), ring, threading.Event())
+    cap.start()
+    assert second.wait(10.0)
+    time.sleep(0.3)  # frame 1 is waiting for room: the ring holds frame 0
+    assert len(ring) == 1
+    assert cap.stop(10.0)
+    assert cap.error is None
+    assert ring.get(timeout_s=0).seq == 0
+    assert [f.seq for f in cap.leftover] == [1, 2]
+
