@@ -308,6 +308,8 @@ class _Capture:
                 return True
             except TimeoutError:
                 continue
+            except Closed:  # stop() closed the ring while this frame waited for room: handed over as stopping
+                return False
         return False
 
     def _interrupt_driver(self) -> None:
