@@ -316,3 +316,19 @@ def test_a_frame_waiting_for_room_in_the_ring_when_the_capture_stops_is_handed_o
     assert ring.get(timeout_s=0).seq == 0
     assert [f.seq for f in cap.leftover] == [1, 2]
 
+
+def test_the_cameras_own_long_exposure_is_no_stall(tmp_path):
+    """A DSLR at 15" set on the camera (or by `config set`), `sssi expose --frames 3` without
+    --exposure-s: the stall limit took two frame intervals or the request's exposure, and a DSLR
+    says no interval, so a frame every 15 s ended the exposure as 'stall' (frame_timeout_s 10).
+    Here: 0.6 s exposures, frame_timeout_s 0.25, a camera that says no interval, as gphoto's."""
+
+    class NoInterval(SyntheticCamera):
+        def settings(self):
+            return {k: v for k, v in super().settings().items() if k != "interval_s"}
+
+    with NoInterval(SimConfig(width=160, height=120, n_frames=2, exposure_s=0.6, interval_s=0.6), realtime=True) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=2, name="long", blur_fill="off"), tmp_path,
+                       PipelineConfig(frame_timeout_s=0.25)).run()
+    assert out.stop_reason == StopReason.COMPLETE and not out.partial, out.summary["errors"]
+    assert out.summary["frames_seen"] == 2
