@@ -375,7 +375,7 @@ class Exposure:
         self._last_preview = float("-inf")  # the first accepted frame gives a preview at once
         self._stack_ms: list[float] = []
         self._t0 = time.monotonic()
-        self.expected, self.interval_s = self._expected_frames()
+        self.expected, self.interval_s, self._exposure_s = self._expected_frames()
         self.threads_left: list[str] = []
         # A recording's frames were not taken now: without their own capture time the result has none
         # (a PNG burst's FITS said DATE-OBS = when it was stacked).
@@ -428,8 +428,8 @@ class Exposure:
         After an abort, what is already in the ring is stacked for at most ``drain_budget_s``."""
         last = time.monotonic()
         drain_until = None
-        # A frame every 12 s is no stall: two frame intervals (or exposures) at least.
-        stall_s = max(self.cfg.frame_timeout_s, 2.0 * max(self.interval_s or 0.0, self.req.exposure_s or 0.0))
+        # A frame every 12 s is no stall: two frame intervals (or exposures, the camera's own too) at least.
+        stall_s = max(self.cfg.frame_timeout_s, 2.0 * max(self.interval_s or 0.0, self._exposure_s or 0.0))
         while True:
             if self.stop.is_set() and not self._stopped_live:
                 self._stopped_live = True
@@ -607,20 +607,27 @@ class Exposure:
         knows of its camera (a machine-vision camera's frames carry no make or model)."""
         return {**self.driver.identity(), **(self._camera_meta or {})}
 
-    def _expected_frames(self) -> tuple[int | None, float | None]:
-        """Frames expected and the frame period, for the progress ETA (the camera's period if it says)."""
-        interval = self.req.interval_s
-        if interval is None:
+    def _expected_frames(self) -> tuple[int | None, float | None, float | None]:
+        """Frames expected, the frame period and the exposure, for the progress ETA and the stall
+        limit: the request's, else the camera's own settings where it says (read once: a DSLR's
+        whole configuration is slow to read; a DSLR says no interval, its shutter speed it does)."""
+        interval, exposure = self.req.interval_s, self.req.exposure_s
+        if interval is None or exposure is None:
             try:
-                interval = getattr(self.driver.settings().get("interval_s"), "value", None)
+                now = self.driver.settings()
             except Exception:
-                interval = None
+                now = {}
+            if interval is None:
+                interval = getattr(now.get("interval_s"), "value", None)
+            if exposure is None:
+                exposure = getattr(now.get("exposure_s"), "value", None)
+                exposure = float(exposure) if isinstance(exposure, (int, float)) else None
         expected = self.req.n_frames
         if self.req.until_stopped:
-            return None, interval
+            return None, interval, exposure
         if expected is None and interval:
             expected = max(1, int(round(self.req.total_s / interval)))
-        return expected, interval
+        return expected, interval, exposure
 
     # ------------------------------------------------------------------ shutter close
     def _finish(self) -> ExposureOutcome:
