@@ -30,7 +30,7 @@ from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
 from .denoise import DenoiseConfig, Denoiser
-from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting
+from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
@@ -428,8 +428,7 @@ class Exposure:
         After an abort, what is already in the ring is stacked for at most ``drain_budget_s``."""
         last = time.monotonic()
         drain_until = None
-        # A frame every 12 s is no stall: two frame intervals (or exposures, the camera's own too) at least.
-        stall_s = max(self.cfg.frame_timeout_s, 2.0 * max(self.interval_s or 0.0, self._exposure_s or 0.0))
+        stall_s = no_frame_limit_s(self.cfg.frame_timeout_s, self.interval_s, self._exposure_s)  # the camera's own too
         while True:
             if self.stop.is_set() and not self._stopped_live:
                 self._stopped_live = True

@@ -32,7 +32,8 @@ except (ImportError, ValueError) as e:
     ) from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import names_hint, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import (names_hint, no_frame_limit_s, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo,
+                   UnsupportedSetting)
 
 log = logging.getLogger(__name__)
 
@@ -380,8 +381,7 @@ class AravisCamera(DriverBase):
         self._last_frame_at = time.monotonic()
         c.start_acquisition()
         gone = False
-        # A frame every 6 s is no lost camera: two frame periods (or exposures) at least.
-        limit_s = max(self.stall_limit_s, 2.0 * max(burst.period_s, self._exposure_s))
+        limit_s = no_frame_limit_s(self.stall_limit_s, burst.period_s, self._exposure_s)  # a slow camera is not lost
         try:
             while not self.interrupted:
                 with self._popped(stream) as buf:

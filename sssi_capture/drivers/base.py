@@ -50,6 +50,13 @@ def names_hint(name: str, names) -> str:
     return (f"closest: {', '.join(close)}; " if close else "") + f"all {len(names)}: `sssi config list`"
 
 
+def no_frame_limit_s(floor_s: float, period_s: float | None, exposure_s: float | None) -> float:
+    """How long a burst goes without a frame before its camera counts as stalled or gone: ``floor_s``,
+    and at least two frame periods or exposures (a frame every 12 s is a slow camera, not a lost one).
+    The one rule of the drivers' own watchdogs and the exposure's stall limit."""
+    return max(floor_s, 2.0 * max(period_s or 0.0, exposure_s or 0.0))
+
+
 @dataclass
 class DriverStats:
     captured: int = 0

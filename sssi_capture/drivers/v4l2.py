@@ -27,7 +27,7 @@ except ImportError as e:  # pragma: no cover
     raise ImportError("the v4l2 driver needs linuxpy: pip install 'sssi-capture[v4l2]'") from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting, no_frame_limit_s
 
 CAPTURE = raw.BufType.VIDEO_CAPTURE
 MMAP = raw.Memory.MMAP
@@ -334,8 +334,7 @@ class V4L2Camera(DriverBase):
                 lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
             lvd.stream_on(self.fd, CAPTURE)
             last_frame_at = time.monotonic()
-            # A slow camera is no vanished one: two frame periods (or exposures) at least.
-            limit_s = max(self.timeout_s, 2.0 * max(burst.period_s, self._exposure_s))
+            limit_s = no_frame_limit_s(self.timeout_s, burst.period_s, self._exposure_s)  # slow is not vanished
             while not self.interrupted:
                 # Short waits, so that interrupt() is seen; limit_s without a frame is a disconnect.
                 ready, _, _ = select.select([self.fd], [], [], self.wait_slice_s)
