@@ -247,9 +247,10 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
-        self.refused: str | None = None  # the camera refused the request's settings (bad usage, not a failure)
+        self.refused = False  # the camera refused the request's settings (bad usage, not a failure); error says it
         # Frames the driver still hands over once the exposure is stopping: captured (a camera's file
-        # downloaded, its original kept), not stacked; counted and kept by the exposure.
+        # downloaded, its original kept); the exposure stacks them (Exposure._handed_over) or counts
+        # them as not stacked, and keeps them either way.
         self.leftover: list[Frame] = []
         self._stopping = False
         self._halt = threading.Event()  # ends this thread without aborting the exposure
@@ -285,7 +286,7 @@ class _Capture:
             self.error = (StopReason.DISCONNECTED, str(e), None)
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
-            self.refused = str(e)
+            self.refused = True
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
