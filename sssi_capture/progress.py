@@ -131,7 +131,7 @@ class Progress:
             file = data.get("file")  # frames go in capture order: seq is not the file's number
             which = f"{data['seq']} ({file})" if file and file not in str(data.get("detail")) else data["seq"]
             self.note(f"sssi: frame {which} rejected: {data['reason']}: {data['detail']}")
-        elif kind == "closing" and data.get("accepted", 1):  # none accepted: no fill, nothing written
+        elif kind == "closing":  # said only when a frame was accepted (Exposure._finish): else nothing closes
             runs = data.get("blur_fill") != "off" and not data.get("blur_fill_skipped")
             self.stage(BLUR_FILL if runs else WRITING)
         elif kind == "writing":
