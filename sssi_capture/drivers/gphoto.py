@@ -252,7 +252,7 @@ class GPhotoCamera(DriverBase):
         if self._to_restore:  # the camera is back: as the photographer had it before the burst
             pending, self._to_restore = self._to_restore, {}
             try:
-                self._put_back(pending)
+                self._set_widgets(pending)
                 log.info("put back the settings a burst could not restore when the camera went away: %s",
                          ", ".join(sorted(pending)))
             except (gp.GPhoto2Error, CameraError) as e:
@@ -489,14 +489,16 @@ class GPhotoCamera(DriverBase):
             try:
                 if self.camera is None:
                     raise CameraError("the camera is closed")
-                self._put_back(saved)
+                self._set_widgets(saved)
             except (gp.GPhoto2Error, CameraError):
                 # The camera is gone and keeps what the burst set: put that back when it is opened
                 # again (only what the burst set: the rest may have been changed by hand meanwhile).
                 self._to_restore = {k: saved[k] for k in self._touched if k in saved}
 
-    def _put_back(self, saved: dict[str, Any]) -> None:
-        """Set our widgets to these values where they differ."""
+    def _set_widgets(self, saved: dict[str, Any]) -> None:
+        """Set our widgets to these values (widget text, as ``settings_restored`` saved them) where they
+        differ. Not ``DriverBase._put_back``, which takes our values (seconds, not '1/100'): gphoto
+        runs its own burst loop, so the base one's put-back never runs here."""
         ws = self._widgets()
         for k, v in saved.items():
             if k in ws and ws[k].get_value() != v:
