@@ -250,3 +250,32 @@ def test_a_device_another_program_starts_streaming_from_after_open_names_that(no
             dev.streaming = True  # the other program's stream, started since
             with pytest.raises(CameraError, match=r"busy: another program .*fuser"):
                 list(cam.frames(n_frames=2))
+
+
+def test_an_exposure_the_driver_refuses_leaves_auto_exposure_as_it_was(node):
+    # An exposure within the control's range but off its step (the driver's ERANGE): the request was
+    # refused, but the camera had already been switched from auto to manual exposure and stayed so,
+    # for `config set` and for a burst's own exposure alike (refused before the burst's put-back).
+    import errno
+
+    from linuxpy.video import raw
+
+    auto = raw.ControlID.EXPOSURE_AUTO
+
+    class OffStep(FakeV4L2Device):
+        def _do_S_CTRL(self, c):
+            if c.id == raw.ControlID.EXPOSURE_ABSOLUTE and c.value % 50:
+                raise OSError(errno.ERANGE, "off the control's step")
+            super()._do_S_CTRL(c)
+
+    with OffStep(node) as dev:
+        assert dev.controls[auto][2] == 3  # aperture priority
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.0123"):
+                cam.configure(exposure_s=0.0123)
+            assert dev.controls[auto][2] == 3
+            with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.0123"):
+                list(cam.frames(n_frames=2, exposure_s=0.0123))
+            assert dev.controls[auto][2] == 3
+            cam.configure(exposure_s=0.02)  # on the step: taken, in manual exposure
+            assert dev.controls[auto][2] == 1 and dev.controls[raw.ControlID.EXPOSURE_ABSOLUTE][2] == 200
