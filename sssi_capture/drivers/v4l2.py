@@ -226,9 +226,15 @@ class V4L2Camera(DriverBase):
                 raise UnsupportedSetting(f"{self.path} has no {w}x{h} frames (it gave {got[0]}x{got[1]}, the nearest it "
                                          f"has); ask for width={got[0]} height={got[1]}")
         if "exposure_s" in values:
-            if CID_EXPOSURE_AUTO in self.controls:
+            auto = lvd.get_control(self.fd, CID_EXPOSURE_AUTO) if CID_EXPOSURE_AUTO in self.controls else None
+            if auto is not None and auto != EXPOSURE_MANUAL:
                 lvd.set_control(self.fd, CID_EXPOSURE_AUTO, EXPOSURE_MANUAL)
-            lvd.set_control(self.fd, CID_EXPOSURE_ABSOLUTE, int(round(values["exposure_s"] * 1e4)))
+            try:
+                lvd.set_control(self.fd, CID_EXPOSURE_ABSOLUTE, int(round(values["exposure_s"] * 1e4)))
+            except OSError:
+                if auto is not None and auto != EXPOSURE_MANUAL:  # refused: the mode as it was
+                    lvd.set_control(self.fd, CID_EXPOSURE_AUTO, auto)
+                raise
         if "gain" in values:
             lvd.set_control(self.fd, CID_GAIN, int(values["gain"]))
         if "interval_s" in values:
