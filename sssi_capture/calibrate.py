@@ -111,17 +111,21 @@ def _kept_burst(folder: str, mtime_ns: int) -> dict[str, Any]:
     return meta if isinstance(meta, dict) else {}
 
 
-def _kept_format(p: Path, pixels: np.ndarray) -> PixelFormat | None:
-    """The pixel format a kept burst's burst.json gives this file, read as `sssi stack` reads it
-    (``drivers/fake.kept_pixel_format``): a 2-D 16-bit TIFF of a mono or Bayer camera holds its
-    counts at its own bit depth (12-bit: full scale 4095, not 65535). None: not such a file."""
+def _kept_record(p: Path, pixels: np.ndarray) -> tuple[PixelFormat, float | None] | None:
+    """What a kept burst's burst.json says of this file, read as `sssi stack` reads it
+    (``drivers/fake.kept_pixel_format``): its pixel format (a 2-D 16-bit TIFF of a mono or Bayer
+    camera holds its counts at its own bit depth: 12-bit, full scale 4095, not 65535) and its
+    exposure (a TIFF of a buffer says none itself). None: not such a file."""
     j = p.parent / "burst.json"
     if pixels.ndim != 2 or pixels.dtype != np.uint16 or not j.is_file():
         return None
     meta = _kept_burst(str(p.parent), j.stat().st_mtime_ns)
-    if p.name not in (meta.get("files") or []):
+    files = meta.get("files") or []
+    fmt = kept_pixel_format(meta, pixels) if p.name in files else None
+    if fmt is None:
         return None
-    return kept_pixel_format(meta, pixels)
+    i, exps = files.index(p.name), meta.get("exposures_s") or []
+    return fmt, float(exps[i]) if i < len(exps) else meta.get("exposure_s")
 
 
 def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:
@@ -138,15 +142,12 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     if dec.encoding != Encoding.LINEAR:
         raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); calibration frames must be linear: "
                                "16-bit TIFF/PNG, FITS or RAW")
-    kept = _kept_format(p, dec.pixels)  # a kept burst's frames: its camera's bit depth
-    fmt = kept or dec.pixel_format
+    kept = _kept_record(p, dec.pixels)  # a kept burst's frames: its camera's bit depth and exposures
+    fmt = kept[0] if kept else dec.pixel_format
     data = dec.pixels.astype(np.float32) / np.float32(fmt.full_scale)
     exposure = read_meta(p).exposure_s
     if exposure is None and kept is not None:  # a TIFF of a buffer says none: burst.json does
-        meta = _kept_burst(str(p.parent), (p.parent / "burst.json").stat().st_mtime_ns)
-        exps = meta.get("exposures_s") or []
-        i = meta["files"].index(p.name)
-        exposure = float(exps[i]) if i < len(exps) else meta.get("exposure_s")
+        exposure = kept[1]
     return data, fmt.layout, exposure, _fits_extras(p)
 
 
