@@ -866,13 +866,16 @@ def test_keep_raw_on_a_full_disk_capturing_to_ram_says_the_originals_are_not_kep
     assert len(meta["files"]) == 3 and "left_on_camera" not in meta
 
 
-@pytest.mark.parametrize("end", ["stop", "abort"])
+@pytest.mark.parametrize("end", ["stop", "abort", "abort_in_budget"])
 def test_frames_downloaded_when_the_burst_ends_are_listed_with_their_kept_files(vcam_dir, scene, tmp_path, end):
     """`sssi stop` (a live session's end) or `abort` mid-burst: frames already downloaded (their
     originals kept and deleted from the camera) but still being decoded were dropped by the driver:
     their files were in NAME.burst/ but not in burst.json (so `sssi stack NAME.burst` left them out),
-    and the result counted them neither as seen nor as not stacked."""
+    and the result counted them neither as seen nor as not stacked. After an abort with time in its
+    drain budget, those the driver handed over as it stopped are stacked too, like the ring's."""
     import threading
+
+    from sssi_capture.capture import PipelineConfig
 
     sc, frames = scene
     payloads = _exif_payloads(frames, 20)
@@ -888,7 +891,8 @@ def test_frames_downloaded_when_the_burst_ends_are_listed_with_their_kept_files(
         if end == "stop":
             out = run_exposure(cam, req, tmp_path, emit=emit, stop=ev)
         else:
-            out = run_exposure(cam, req, tmp_path, emit=emit, abort=ev)
+            cfg = PipelineConfig(drain_budget_s=30.0) if end == "abort_in_budget" else None
+            out = run_exposure(cam, req, tmp_path, cfg, emit=emit, abort=ev)
     finally:
         cam.close()
     burst = tmp_path / f"{end}.burst"
@@ -899,7 +903,7 @@ def test_frames_downloaded_when_the_burst_ends_are_listed_with_their_kept_files(
     s = out.summary
     assert s["frames_seen"] == len(kept)
     assert s["frames_accepted"] + s["dropped"]["not_stacked"] == len(kept)
-    if end == "stop":  # what was captured when the session ended is the result: all of it stacked
+    if end != "abort":  # what was captured when the capture ended is the result: all of it stacked
         assert s["frames_accepted"] == len(kept) and s["dropped"]["not_stacked"] == 0
 
 
