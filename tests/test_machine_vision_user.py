@@ -100,8 +100,36 @@ def _start_gv_camera():
     pytest.fail("the GigE fake camera did not show up on loopback")
 
 
+class _GvCamera:
+    """arv-fake-gv-camera-0.8 for one test, its device id in ``ident``: ``kill()`` and ``start()``
+    it again as a power cycle does; killed when the test ends (the ``gv_camera`` fixture)."""
+
+    def __init__(self):
+        self.proc, self.ident = _start_gv_camera()
+
+    def kill(self):
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+    def start(self):
+        self.proc, _ = _start_gv_camera()
+
+
+@pytest.fixture
+def gv_camera():
+    try:
+        import sssi_capture.drivers.aravis  # noqa: F401
+    except ImportError as e:
+        require_or_skip(str(e))
+    cam = _GvCamera()
+    try:
+        yield cam
+    finally:
+        cam.kill()
+
+
 @pytest.mark.slow
-def test_a_gige_camera_restarted_while_idle_is_taken_back_with_its_settings(tmp_path, capsys):
+def test_a_gige_camera_restarted_while_idle_is_taken_back_with_its_settings(tmp_path, capsys, gv_camera):
     # The camera's process killed and started again (a power cycle) while the daemon is idle: the
     # next exposure failed with "Controller privilege required for streaming control" (the new
     # camera does not know us), and the one after it was taken at the camera's defaults (512x512),
@@ -109,62 +137,44 @@ def test_a_gige_camera_restarted_while_idle_is_taken_back_with_its_settings(tmp_
     import json
     import time
 
-    try:
-        import sssi_capture.drivers.aravis  # noqa: F401
-    except ImportError as e:
-        require_or_skip(str(e))
-    cam_proc, ident = _start_gv_camera()
-    try:
-        with running_daemon(tmp_path, camera=f"aravis:{ident}") as (proc, ready, c):
-            ep = endpoints(ready)
-            assert cli_main(["config", "set", "width=320", "height=240", "fps=50", *ep]) == 0
-            cam_proc.kill()
-            cam_proc.wait(timeout=10)
-            cam_proc, _ = _start_gv_camera()
-            time.sleep(2.5)  # the daemon's Aravis heartbeat (1 s) finds that it lost control
-            capsys.readouterr()
-            assert cli_main(["expose", "--frames", "8", "--name", "after_restart", "--blur-fill", "off", "-q",
-                             *ep]) == 0, capsys.readouterr().err
-            side = json.loads((tmp_path / "out" / "after_restart.json").read_text())
-            assert side["frames_accepted"] == 8 and not side["partial"]
-            got = c.call("get_config")["settings"]
-            assert (got["width"]["value"], got["height"]["value"]) == (320, 240)
-            assert got["interval_s"]["value"] == pytest.approx(0.02, rel=1e-3)
-            import tifffile
+    with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (proc, ready, c):
+        ep = endpoints(ready)
+        assert cli_main(["config", "set", "width=320", "height=240", "fps=50", *ep]) == 0
+        gv_camera.kill()
+        gv_camera.start()
+        time.sleep(2.5)  # the daemon's Aravis heartbeat (1 s) finds that it lost control
+        capsys.readouterr()
+        assert cli_main(["expose", "--frames", "8", "--name", "after_restart", "--blur-fill", "off", "-q",
+                         *ep]) == 0, capsys.readouterr().err
+        side = json.loads((tmp_path / "out" / "after_restart.json").read_text())
+        assert side["frames_accepted"] == 8 and not side["partial"]
+        got = c.call("get_config")["settings"]
+        assert (got["width"]["value"], got["height"]["value"]) == (320, 240)
+        assert got["interval_s"]["value"] == pytest.approx(0.02, rel=1e-3)
+        import tifffile
 
-            assert tifffile.imread(tmp_path / "out" / "after_restart.tiff").shape[:2] == (240, 320)
-    finally:
-        cam_proc.kill()
-        cam_proc.wait(timeout=10)
+        assert tifffile.imread(tmp_path / "out" / "after_restart.tiff").shape[:2] == (240, 320)
 
 
 @pytest.mark.slow
-def test_a_second_daemon_on_a_gige_camera_another_controls_names_the_holder(tmp_path, capsys):
+def test_a_second_daemon_on_a_gige_camera_another_controls_names_the_holder(tmp_path, capsys, gv_camera):
     # Two daemons (their own sockets) on one GigE camera: the second could not take control, went on
     # anyway, and said "opening the camera failed: ... [ArvGevSCPSPacketSize] ... write_register
     # timeout"; its `config set` got no reply within the client's 5 s ("is `sssi serve` running?").
-    try:
-        import sssi_capture.drivers.aravis  # noqa: F401
-    except ImportError as e:
-        require_or_skip(str(e))
-    cam_proc, ident = _start_gv_camera()
-    try:
-        with running_daemon(tmp_path / "a", camera=f"aravis:{ident}") as (_pa, ready_a, a):
-            assert a.call("status")["camera_open"]
-            with running_daemon(tmp_path / "b", camera=f"aravis:{ident}") as (_pb, ready_b, b):
-                st = b.call("status")
-                assert not st["camera_open"] and st["last_error"]["code"] == "camera_unavailable"
-                assert "another program controls" in st["last_error"]["message"], st["last_error"]
-                capsys.readouterr()
-                assert cli_main(["config", "set", "width=320", *endpoints(ready_b)]) == 1
-                err = capsys.readouterr().err
-                assert "another program controls" in err and "no reply" not in err, err
-            # the first daemon still has it and takes an exposure
-            assert cli_main(["expose", "--frames", "4", "--name", "first", "--blur-fill", "off", "-q",
-                             *endpoints(ready_a)]) == 0, capsys.readouterr().err
-    finally:
-        cam_proc.kill()
-        cam_proc.wait(timeout=10)
+    ident = gv_camera.ident
+    with running_daemon(tmp_path / "a", camera=f"aravis:{ident}") as (_pa, ready_a, a):
+        assert a.call("status")["camera_open"]
+        with running_daemon(tmp_path / "b", camera=f"aravis:{ident}") as (_pb, ready_b, b):
+            st = b.call("status")
+            assert not st["camera_open"] and st["last_error"]["code"] == "camera_unavailable"
+            assert "another program controls" in st["last_error"]["message"], st["last_error"]
+            capsys.readouterr()
+            assert cli_main(["config", "set", "width=320", *endpoints(ready_b)]) == 1
+            err = capsys.readouterr().err
+            assert "another program controls" in err and "no reply" not in err, err
+        # the first daemon still has it and takes an exposure
+        assert cli_main(["expose", "--frames", "4", "--name", "first", "--blur-fill", "off", "-q",
+                         *endpoints(ready_a)]) == 0, capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- a camera faster than the stacker
@@ -193,7 +203,7 @@ def test_expose_says_frames_were_dropped_by_the_ring_not_that_fewer_came(tmp_pat
 
 
 @pytest.mark.slow
-def test_a_gige_camera_killed_mid_exposure_ends_it_as_disconnected_and_comes_back(tmp_path, capsys):
+def test_a_gige_camera_killed_mid_exposure_ends_it_as_disconnected_and_comes_back(tmp_path, capsys, gv_camera):
     # arv-fake-gv-camera-0.8 killed mid-burst: what was stacked is written, marked partial, and the
     # exposure ends as the camera lost (the driver says so after stall_limit_s = 5 s). It ended as
     # "stall" at the daemon's frame_timeout_s (10 s) instead: the driver, having found the camera gone,
@@ -201,38 +211,28 @@ def test_a_gige_camera_killed_mid_exposure_ends_it_as_disconnected_and_comes_bac
     import json
     import time
 
-    try:
-        import sssi_capture.drivers.aravis  # noqa: F401
-    except ImportError as e:
-        require_or_skip(str(e))
-    cam_proc, ident = _start_gv_camera()
-    try:
-        with running_daemon(tmp_path, camera=f"aravis:{ident}") as (proc, ready, c):
-            ep = endpoints(ready)
-            assert cli_main(["config", "set", "width=320", "height=240", "fps=30", *ep]) == 0
-            from daemon_util import collect_until, start_exposure
+    with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (proc, ready, c):
+        ep = endpoints(ready)
+        assert cli_main(["config", "set", "width=320", "height=240", "fps=30", *ep]) == 0
+        from daemon_util import collect_until, start_exposure
 
-            mid = start_exposure(c, n_frames=600, name="killed", blur_fill="off")
-            seen = 0
-            deadline = time.monotonic() + 20
-            while seen < 10 and time.monotonic() < deadline:
-                seen += sum(ev["type"] == "frame_captured" for ev, _ in c.events(timeout_s=0.3) if ev.get("id") == mid)
-            cam_proc.kill()
-            cam_proc.wait(timeout=10)
-            collect_until(c, mid, timeout_s=30)
-            side = json.loads((tmp_path / "out" / "killed.json").read_text())
-            assert side["partial"] and side["frames_accepted"] >= 10
-            assert side["stop_reason"] == "disconnected", (side["stop_reason"], side["errors"])
-            cam_proc, _ = _start_gv_camera()
-            capsys.readouterr()
-            assert cli_main(["expose", "--frames", "5", "--name", "back", "--blur-fill", "off", "-q", *ep]) == 0, \
-                capsys.readouterr().err
-            import tifffile
+        mid = start_exposure(c, n_frames=600, name="killed", blur_fill="off")
+        seen = 0
+        deadline = time.monotonic() + 20
+        while seen < 10 and time.monotonic() < deadline:
+            seen += sum(ev["type"] == "frame_captured" for ev, _ in c.events(timeout_s=0.3) if ev.get("id") == mid)
+        gv_camera.kill()
+        collect_until(c, mid, timeout_s=30)
+        side = json.loads((tmp_path / "out" / "killed.json").read_text())
+        assert side["partial"] and side["frames_accepted"] >= 10
+        assert side["stop_reason"] == "disconnected", (side["stop_reason"], side["errors"])
+        gv_camera.start()
+        capsys.readouterr()
+        assert cli_main(["expose", "--frames", "5", "--name", "back", "--blur-fill", "off", "-q", *ep]) == 0, \
+            capsys.readouterr().err
+        import tifffile
 
-            assert tifffile.imread(tmp_path / "out" / "back.tiff").shape[:2] == (240, 320)  # settings set again
-    finally:
-        cam_proc.kill()
-        cam_proc.wait(timeout=10)
+        assert tifffile.imread(tmp_path / "out" / "back.tiff").shape[:2] == (240, 320)  # settings set again
 
 
 def test_genicam_exposure_time_with_a_unit_names_its_unit_and_ours(aravis_daemon, capsys):
