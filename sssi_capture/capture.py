@@ -638,8 +638,9 @@ class Exposure:
                                                                      and not self.driver.stats.source_ended)
         if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
             closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
-            if self.blur is not None and self._fill_skipped() is not None:
-                closing["blur_fill_skipped"] = self._fill_skipped()  # so that no one says the fill runs
+            why = self._fill_skipped() if self.blur is not None else None
+            if why is not None:
+                closing["blur_fill_skipped"] = why  # so that no one says the fill runs
             self.emit("closing", closing)
         result = self.stacker.finish()
         summary = self._summary(result, partial)
