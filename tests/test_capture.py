@@ -332,3 +332,30 @@ def test_the_cameras_own_long_exposure_is_no_stall(tmp_path):
                        PipelineConfig(frame_timeout_s=0.25)).run()
     assert out.stop_reason == StopReason.COMPLETE and not out.partial, out.summary["errors"]
     assert out.summary["frames_seen"] == 2
+
+
+def test_a_kept_burst_does_not_read_the_settings_a_driver_records_at_its_first_frame(tmp_path):
+    """keep_raw on a driver that records the settings its burst is shot at (gphoto's burst_settings,
+    taken into burst.json at the first frame kept) also read the camera's whole configuration as the
+    exposure began, only to replace it at that first frame: on a DSLR, a slow read for nothing."""
+    from sssi_capture.capture import _RawKeeper
+    from sssi_capture.frames import Encoding, Frame, Layout, PixelFormat
+
+    class Camera:
+        name = "dslr"
+        burst_settings = None  # the latest burst's; this exposure's burst sets it before its first frame
+        reads = 0
+
+        def settings(self):
+            Camera.reads += 1
+            return {}
+
+    cam = Camera()
+    keeper = _RawKeeper(tmp_path / "k.burst", lambda *a: None, cam)
+    cam.burst_settings = {"exposure_s": 0.02}
+    keeper.keep(Frame(pixels=np.full((8, 8), 100, np.uint8), seq=0, t_start_s=0.0, exposure_s=0.02,
+                      pixel_format=PixelFormat(Layout.MONO, 8), encoding=Encoding.LINEAR))
+    keeper.close(cam)
+    meta = json.loads((tmp_path / "k.burst" / "burst.json").read_text())
+    assert meta["camera"] == "dslr" and meta["camera_settings"] == {"exposure_s": 0.02}
+    assert Camera.reads == 0
