@@ -170,11 +170,14 @@ class _RawKeeper:
         if self.originals:
             driver.keep_originals(folder)
         if driver is not None:
-            try:
-                self.meta["camera"] = getattr(driver, "name", "?")
-                self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
-            except Exception:
-                pass
+            self.meta["camera"] = getattr(driver, "name", "?")
+            # A driver that records what its burst is shot at (burst_settings) has it taken at the first
+            # frame (_record): reading its whole configuration now too is a slow read, on a DSLR, for nothing.
+            if not hasattr(driver, "burst_settings"):
+                try:
+                    self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
+                except Exception:
+                    pass
 
     def keep(self, fr: Frame) -> None:
         md = fr.metadata
