@@ -30,7 +30,7 @@ from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
 from .denoise import DenoiseConfig, Denoiser
-from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting
+from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
@@ -170,11 +170,14 @@ class _RawKeeper:
         if self.originals:
             driver.keep_originals(folder)
         if driver is not None:
-            try:
-                self.meta["camera"] = getattr(driver, "name", "?")
-                self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
-            except Exception:
-                pass
+            self.meta["camera"] = getattr(driver, "name", "?")
+            # A driver that records what its burst is shot at (burst_settings) has it taken at the first
+            # frame (_record): reading its whole configuration now too is a slow read, on a DSLR, for nothing.
+            if not hasattr(driver, "burst_settings"):
+                try:
+                    self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
+                except Exception:
+                    pass
 
     def keep(self, fr: Frame) -> None:
         md = fr.metadata
@@ -247,9 +250,10 @@ class _Capture:
     def __init__(self, driver: Driver, req: ExposureRequest, ring: RingBuffer[Frame], abort: threading.Event):
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
-        self.refused: str | None = None  # the camera refused the request's settings (bad usage, not a failure)
+        self.refused = False  # the camera refused the request's settings (bad usage, not a failure); error says it
         # Frames the driver still hands over once the exposure is stopping: captured (a camera's file
-        # downloaded, its original kept), not stacked; counted and kept by the exposure.
+        # downloaded, its original kept); the exposure stacks them (Exposure._handed_over) or counts
+        # them as not stacked, and keeps them either way.
         self.leftover: list[Frame] = []
         self._stopping = False
         self._halt = threading.Event()  # ends this thread without aborting the exposure
@@ -285,7 +289,7 @@ class _Capture:
             self.error = (StopReason.DISCONNECTED, str(e), None)
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
-            self.refused = str(e)
+            self.refused = True
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -308,6 +312,8 @@ class _Capture:
                 return True
             except TimeoutError:
                 continue
+            except Closed:  # stop() closed the ring while this frame waited for room: handed over as stopping
+                return False
         return False
 
     def _interrupt_driver(self) -> None:
@@ -373,7 +379,7 @@ class Exposure:
         self._last_preview = float("-inf")  # the first accepted frame gives a preview at once
         self._stack_ms: list[float] = []
         self._t0 = time.monotonic()
-        self.expected, self.interval_s = self._expected_frames()
+        self.expected, self.interval_s, self._exposure_s = self._expected_frames()
         self.threads_left: list[str] = []
         # A recording's frames were not taken now: without their own capture time the result has none
         # (a PNG burst's FITS said DATE-OBS = when it was stacked).
@@ -426,8 +432,7 @@ class Exposure:
         After an abort, what is already in the ring is stacked for at most ``drain_budget_s``."""
         last = time.monotonic()
         drain_until = None
-        # A frame every 12 s is no stall: two frame intervals (or exposures) at least.
-        stall_s = max(self.cfg.frame_timeout_s, 2.0 * max(self.interval_s or 0.0, self.req.exposure_s or 0.0))
+        stall_s = no_frame_limit_s(self.cfg.frame_timeout_s, self.interval_s, self._exposure_s)  # the camera's own too
         while True:
             if self.stop.is_set() and not self._stopped_live:
                 self._stopped_live = True
@@ -605,20 +610,27 @@ class Exposure:
         knows of its camera (a machine-vision camera's frames carry no make or model)."""
         return {**self.driver.identity(), **(self._camera_meta or {})}
 
-    def _expected_frames(self) -> tuple[int | None, float | None]:
-        """Frames expected and the frame period, for the progress ETA (the camera's period if it says)."""
-        interval = self.req.interval_s
-        if interval is None:
+    def _expected_frames(self) -> tuple[int | None, float | None, float | None]:
+        """Frames expected, the frame period and the exposure, for the progress ETA and the stall
+        limit: the request's, else the camera's own settings where it says (read once: a DSLR's
+        whole configuration is slow to read; a DSLR says no interval, its shutter speed it does)."""
+        interval, exposure = self.req.interval_s, self.req.exposure_s
+        if interval is None or exposure is None:
             try:
-                interval = getattr(self.driver.settings().get("interval_s"), "value", None)
+                now = self.driver.settings()
             except Exception:
-                interval = None
+                now = {}
+            if interval is None:
+                interval = getattr(now.get("interval_s"), "value", None)
+            if exposure is None:
+                exposure = getattr(now.get("exposure_s"), "value", None)
+                exposure = float(exposure) if isinstance(exposure, (int, float)) else None
         expected = self.req.n_frames
         if self.req.until_stopped:
-            return None, interval
+            return None, interval, exposure
         if expected is None and interval:
             expected = max(1, int(round(self.req.total_s / interval)))
-        return expected, interval
+        return expected, interval, exposure
 
     # ------------------------------------------------------------------ shutter close
     def _finish(self) -> ExposureOutcome:
@@ -629,8 +641,9 @@ class Exposure:
                                                                      and not self.driver.stats.source_ended)
         if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
             closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
-            if self.blur is not None and self._fill_skipped() is not None:
-                closing["blur_fill_skipped"] = self._fill_skipped()  # so that no one says the fill runs
+            why = self._fill_skipped() if self.blur is not None else None
+            if why is not None:
+                closing["blur_fill_skipped"] = why  # so that no one says the fill runs
             self.emit("closing", closing)
         result = self.stacker.finish()
         summary = self._summary(result, partial)

@@ -281,3 +281,81 @@ def test_a_stop_before_the_burst_starts_is_not_lost():
         assert not cap._thread.is_alive() and cap.error is None
     finally:
         cam.close()
+
+
+def test_a_frame_waiting_for_room_in_the_ring_when_the_capture_stops_is_handed_over():
+    """A live session's stop closes the ring while the capture thread waits in it for room (the
+    stacker behind, ring_policy block): the frame it held, and those the driver still handed over
+    after it (gphoto: downloaded, their originals kept), were lost, in no count and not in the
+    kept burst's record (put's Closed ended the thread's loop). They are handed over, as they are
+    when the stop comes between two frames."""
+    from sssi_capture.capture import _Capture
+    from sssi_capture.frames import Frame
+    from sssi_capture.ringbuffer import RingBuffer
+
+    second = threading.Event()
+
+    class Driver:  # hands over what it already has even once interrupted, as a camera's downloads
+        def frames(self, **_):
+            for seq in range(3):
+                if seq == 1:
+                    second.set()
+                yield Frame.damaged(seq, 0.0, 0.01, "a frame")
+
+        def interrupt(self):
+            pass
+
+    ring = RingBuffer(1)
+    cap = _Capture(Driver(), ExposureRequest(n_frames=3), ring, threading.Event())
+    cap.start()
+    assert second.wait(10.0)
+    time.sleep(0.3)  # frame 1 is waiting for room: the ring holds frame 0
+    assert len(ring) == 1
+    assert cap.stop(10.0)
+    assert cap.error is None
+    assert ring.get(timeout_s=0).seq == 0
+    assert [f.seq for f in cap.leftover] == [1, 2]
+
+
+def test_the_cameras_own_long_exposure_is_no_stall(tmp_path):
+    """A DSLR at 15" set on the camera (or by `config set`), `sssi expose --frames 3` without
+    --exposure-s: the stall limit took two frame intervals or the request's exposure, and a DSLR
+    says no interval, so a frame every 15 s ended the exposure as 'stall' (frame_timeout_s 10).
+    Here: 0.6 s exposures, frame_timeout_s 0.25, a camera that says no interval, as gphoto's."""
+
+    class NoInterval(SyntheticCamera):
+        def settings(self):
+            return {k: v for k, v in super().settings().items() if k != "interval_s"}
+
+    with NoInterval(SimConfig(width=160, height=120, n_frames=2, exposure_s=0.6, interval_s=0.6), realtime=True) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=2, name="long", blur_fill="off"), tmp_path,
+                       PipelineConfig(frame_timeout_s=0.25)).run()
+    assert out.stop_reason == StopReason.COMPLETE and not out.partial, out.summary["errors"]
+    assert out.summary["frames_seen"] == 2
+
+
+def test_a_kept_burst_does_not_read_the_settings_a_driver_records_at_its_first_frame(tmp_path):
+    """keep_raw on a driver that records the settings its burst is shot at (gphoto's burst_settings,
+    taken into burst.json at the first frame kept) also read the camera's whole configuration as the
+    exposure began, only to replace it at that first frame: on a DSLR, a slow read for nothing."""
+    from sssi_capture.capture import _RawKeeper
+    from sssi_capture.frames import Encoding, Frame, Layout, PixelFormat
+
+    class Camera:
+        name = "dslr"
+        burst_settings = None  # the latest burst's; this exposure's burst sets it before its first frame
+        reads = 0
+
+        def settings(self):
+            Camera.reads += 1
+            return {}
+
+    cam = Camera()
+    keeper = _RawKeeper(tmp_path / "k.burst", lambda *a: None, cam)
+    cam.burst_settings = {"exposure_s": 0.02}
+    keeper.keep(Frame(pixels=np.full((8, 8), 100, np.uint8), seq=0, t_start_s=0.0, exposure_s=0.02,
+                      pixel_format=PixelFormat(Layout.MONO, 8), encoding=Encoding.LINEAR))
+    keeper.close(cam)
+    meta = json.loads((tmp_path / "k.burst" / "burst.json").read_text())
+    assert meta["camera"] == "dslr" and meta["camera_settings"] == {"exposure_s": 0.02}
+    assert Camera.reads == 0

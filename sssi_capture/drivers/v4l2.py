@@ -27,7 +27,7 @@ except ImportError as e:  # pragma: no cover
     raise ImportError("the v4l2 driver needs linuxpy: pip install 'sssi-capture[v4l2]'") from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting
+from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting, no_frame_limit_s
 
 CAPTURE = raw.BufType.VIDEO_CAPTURE
 MMAP = raw.Memory.MMAP
@@ -226,9 +226,15 @@ class V4L2Camera(DriverBase):
                 raise UnsupportedSetting(f"{self.path} has no {w}x{h} frames (it gave {got[0]}x{got[1]}, the nearest it "
                                          f"has); ask for width={got[0]} height={got[1]}")
         if "exposure_s" in values:
-            if CID_EXPOSURE_AUTO in self.controls:
+            auto = lvd.get_control(self.fd, CID_EXPOSURE_AUTO) if CID_EXPOSURE_AUTO in self.controls else None
+            if auto is not None and auto != EXPOSURE_MANUAL:
                 lvd.set_control(self.fd, CID_EXPOSURE_AUTO, EXPOSURE_MANUAL)
-            lvd.set_control(self.fd, CID_EXPOSURE_ABSOLUTE, int(round(values["exposure_s"] * 1e4)))
+            try:
+                lvd.set_control(self.fd, CID_EXPOSURE_ABSOLUTE, int(round(values["exposure_s"] * 1e4)))
+            except OSError:
+                if auto is not None and auto != EXPOSURE_MANUAL:  # refused: the mode as it was
+                    lvd.set_control(self.fd, CID_EXPOSURE_AUTO, auto)
+                raise
         if "gain" in values:
             lvd.set_control(self.fd, CID_GAIN, int(values["gain"]))
         if "interval_s" in values:
@@ -334,8 +340,7 @@ class V4L2Camera(DriverBase):
                 lvd.enqueue_buffer(self.fd, CAPTURE, MMAP, 0, b.index)
             lvd.stream_on(self.fd, CAPTURE)
             last_frame_at = time.monotonic()
-            # A slow camera is no vanished one: two frame periods (or exposures) at least.
-            limit_s = max(self.timeout_s, 2.0 * max(burst.period_s, self._exposure_s))
+            limit_s = no_frame_limit_s(self.timeout_s, burst.period_s, self._exposure_s)  # slow is not vanished
             while not self.interrupted:
                 # Short waits, so that interrupt() is seen; limit_s without a frame is a disconnect.
                 ready, _, _ = select.select([self.fd], [], [], self.wait_slice_s)
