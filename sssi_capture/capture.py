@@ -158,7 +158,8 @@ class _RawKeeper:
 
     CHECKPOINT_S = 1.0  # burst.json is rewritten at most this often while frames are kept
 
-    def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None, overwrite: bool = False):
+    def __init__(self, folder: Path, emit: Emit, driver: Driver | None = None, overwrite: bool = False,
+                 burst_values: dict[str, Any] | None = None):
         self.folder = folder
         self.emit = emit
         self.failed: str | None = None
@@ -178,6 +179,10 @@ class _RawKeeper:
                     self.meta["camera_settings"] = {k: v.value for k, v in driver.settings().items()}
                 except Exception:
                     pass
+                else:  # a burst's own exposure and interval are what it is shot at, not the camera's own
+                    self.meta["camera_settings"].update(
+                        {k: v for k, v in (burst_values or {}).items()
+                         if v is not None and k in self.meta["camera_settings"]})
 
     def keep(self, fr: Frame) -> None:
         md = fr.metadata
@@ -369,7 +374,8 @@ class Exposure:
                                           calibration=calibration_for(self.cfg.calibration))
         if hasattr(driver, "raw_half_size"):  # cameras that deliver RAW files decode them as [stack] raw says
             driver.raw_half_size = self.cfg.stack.raw == "half"
-        self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite)
+        self.keeper = (_RawKeeper(Path(f"{self.base}.burst"), self.emit, driver, request.overwrite,
+                                  {"exposure_s": request.exposure_s, "interval_s": request.interval_s})
                        if request.keep_raw else None)
         self.capture = _Capture(driver, request, self.ring, self.abort)
         self.stages = TwoStage(self.stacker, self.abort)

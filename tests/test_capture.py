@@ -359,3 +359,16 @@ def test_a_kept_burst_does_not_read_the_settings_a_driver_records_at_its_first_f
     meta = json.loads((tmp_path / "k.burst" / "burst.json").read_text())
     assert meta["camera"] == "dslr" and meta["camera_settings"] == {"exposure_s": 0.02}
     assert Camera.reads == 0
+
+
+def test_a_kept_burst_records_the_exposure_and_interval_it_was_shot_at(tmp_path):
+    # burst.json's camera_settings were the camera's own from before the burst, so a burst taken at
+    # its own 20 ms said 10 ms (its per-frame exposures were right).
+    with SyntheticCamera(SimConfig(width=160, height=120, exposure_s=0.01, interval_s=0.02), realtime=False) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=3, name="k", exposure_s=0.02, interval_s=0.04, keep_raw=True,
+                                            blur_fill="off"), tmp_path).run()
+        assert cam.settings()["exposure_s"].value == 0.01  # the camera's own stayed
+    assert out.summary["frames_accepted"] == 3
+    meta = json.loads((tmp_path / "k.burst" / "burst.json").read_text())
+    assert meta["camera_settings"]["exposure_s"] == 0.02 and meta["camera_settings"]["interval_s"] == 0.04, meta
+    assert meta["exposures_s"] == [0.02] * 3
