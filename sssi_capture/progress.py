@@ -53,6 +53,7 @@ class Progress:
         self._printed = 0  # frames the last plain line showed
         self._next_fraction = step
         self._bar = None
+        self._drops = 0  # frames the ring dropped, said once (see on_event)
         if not quiet and self.tty:
             from tqdm import tqdm
 
@@ -139,6 +140,13 @@ class Progress:
         elif kind == "stack_restarted":  # a slew on a star field: the stack so far is written
             path = (data.get("paths") or {}).get("tiff") or (data.get("paths") or {}).get("fits")
             self.note(f"sssi: {data.get('message')}" + (f": {path}" if path else ""), always=True)
+        elif kind == "error" and not final and data.get("code") == "frame_dropped":
+            # One line for the first, a count at the end: a camera faster than the stacker drops
+            # hundreds (the sidecar's dropped.ring_seqs lists them all).
+            self._drops += 1
+            if self._drops == 1:
+                self.note(f"sssi: frame {data.get('seq')} dropped: {data.get('message')}; more are counted at the end",
+                          always=True)
         elif kind == "error" and not final:  # a report; the exposure goes on or ends with a result
             self.note(f"sssi: {data.get('message', data.get('code'))}", always=True)
 
@@ -146,6 +154,11 @@ class Progress:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+        if self._drops > 1:
+            self.stream.write(f"sssi: {self._drops} frames dropped in all, the stacker behind the camera "
+                              "(their numbers: the sidecar's dropped.ring_seqs)\n")
+            self.stream.flush()
+            self._drops = 0
 
     def __enter__(self) -> "Progress":
         return self

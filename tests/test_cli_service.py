@@ -63,6 +63,23 @@ def test_quiet_shows_nothing_and_a_terminal_gets_a_bar():
     assert "\r" in text and "100/100" in text and "blur fill" in text
 
 
+@pytest.mark.parametrize("quiet", [False, True])
+def test_frames_dropped_by_a_camera_faster_than_the_stacker_are_one_line_and_a_count(quiet):
+    # A line per dropped frame (hundreds of them, with -q too) buried everything else; the first
+    # is said as it happens, the rest counted at the end, the sidecar naming them all.
+    out = io.StringIO()
+    with Progress(200, stream=out, tty=False, quiet=quiet) as p:
+        for seq in range(40, 151):
+            p.on_event("error", {"code": "frame_dropped", "seq": seq, "message": "the stacker fell behind"})
+        p.on_event("error", {"code": "raw_not_kept", "message": "keeping raw frames stopped: disk full"})
+    lines = out.getvalue().splitlines()
+    drops = [ln for ln in lines if "dropped" in ln]
+    assert len(drops) == 2, lines
+    assert drops[0].startswith("sssi: frame 40 dropped: the stacker fell behind")
+    assert drops[1].startswith("sssi: 111 frames dropped in all") and "ring_seqs" in drops[1]
+    assert any("disk full" in ln for ln in lines)  # other reports still said as they come
+
+
 def test_stack_progress_without_a_terminal_and_quiet(tmp_path, capsys):
     from sssi_capture.sim.burst import write_burst
     from sssi_capture.sim.scene import SimConfig
