@@ -359,20 +359,22 @@ def test_the_cameras_seconds_are_taken_in_words_on_the_page(tmp_path, browsers):
         d.find_element("css selector", "#camera summary").click()
         sel = '#camera-fields input[name="exposure_s"]'
         wait_js(d, f"document.querySelector('{sel}')", what="the camera's settings")
-        el = d.find_element("css selector", sel)
-        el.clear()
-        el.send_keys("10ms")
-        click(d, "camera-apply")
+        _apply_camera_field(d, sel, "10ms")
         wait_js(d, "document.getElementById('message').textContent.includes('camera set')", what="the setting confirmed")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
         wait_js(d, f"document.querySelector('{sel}') && document.querySelector('{sel}').value === '0.01'",
                 what="the field showing the camera's value")
-        el = d.find_element("css selector", sel)
-        el.clear()
-        el.send_keys("slow")
-        click(d, "camera-apply")
+        _apply_camera_field(d, sel, "slow")
         wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal in words")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
+
+
+def _apply_camera_field(d, sel: str, text: str) -> None:
+    """Type ``text`` into the camera panel's field ``sel`` and press its apply button."""
+    el = d.find_element("css selector", sel)
+    el.clear()
+    el.send_keys(text)
+    click(d, "camera-apply")
 
 
 def test_refusals_of_the_page_are_worded_as_the_daemons_settings_are(tmp_path):
