@@ -145,7 +145,7 @@ class Progress:
             # hundreds (the sidecar's dropped.ring_seqs lists them all).
             self._drops += 1
             if self._drops == 1:
-                self.note(f"sssi: frame {data.get('seq')} dropped: {data.get('message')}; more are counted at the end",
+                self.note(f"sssi: frame {data.get('seq')} dropped: {data.get('message')} (any more are counted at the end)",
                           always=True)
         elif kind == "error" and not final:  # a report; the exposure goes on or ends with a result
             self.note(f"sssi: {data.get('message', data.get('code'))}", always=True)
