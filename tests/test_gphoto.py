@@ -610,6 +610,7 @@ def test_camera_gone_mid_burst_gives_partial_result(vcam_dir, scene, tmp_path):
     assert out.summary["frames_accepted"] == 5
     side = json.loads(open(out.paths["sidecar"]).read())
     assert side["partial"] is True and side["errors"][0]["message"]
+    assert "cable" in side["errors"][0]["message"], side["errors"][0]["message"]  # names what to check
 
 
 class Unplugged:

@@ -144,6 +144,9 @@ def _explain(e: "gp.GPhoto2Error", action: str) -> CameraError:
     if code in _DISCONNECT or code == getattr(gp, "GP_ERROR_MODEL_NOT_FOUND", -105):
         return CameraDisconnected(f"camera went away while trying to {action} ({e}); check the cable and that "
                                   "the camera is on and in PTP mode")
+    if code == getattr(gp, "GP_ERROR", -1):  # libgphoto2's catch-all: seen when the camera's link is gone
+        return CameraError(f"camera failed to {action} ({e}: libgphoto2 gives no reason); check that the camera "
+                           "is on, its cable in and its screen not in a menu, then `sssi cameras` to see it again")
     return CameraError(f"camera refused to {action}: {e}")
 
 
