@@ -359,7 +359,8 @@ class Exposure:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.name = request.name or default_name()
-        self.base = safe_output_base(self.out_dir, self.name, request.overwrite)
+        # A replay of NAME.burst (its kept frames) may write NAME's result: the driver's source says so.
+        self.base = safe_output_base(self.out_dir, self.name, request.overwrite, source=getattr(driver, "path", None))
         self._emit_fn = emit or (lambda _t, _p: None)
         self._emit_broken = False
         self.stop_reason = StopReason.COMPLETE

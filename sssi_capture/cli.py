@@ -172,7 +172,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
                        start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
-        safe_output_base(out.parent, name, a.overwrite)
+        safe_output_base(out.parent, name, a.overwrite, source=a.input)
         faults.check("driver_open")
         cam.open()
         n_frames = _replay_count(cam, a)

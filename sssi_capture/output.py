@@ -102,11 +102,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     atomic_write_with(path, lambda f: f.write(data))
 
 
-def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
+def safe_output_base(out_dir: Path, name: str, overwrite: bool = False, source: Path | str | None = None) -> Path:
     """``out_dir/name`` (without suffix), refusing anything that escapes ``out_dir``.
 
     Names are plain file names: letters, digits, ``.``, ``_`` and ``-``; no
     separators, no ``..``, not absolute. An existing result is kept unless ``overwrite``.
+    ``source``: the frames being stacked; ``out_dir/name.burst`` itself is no conflict (its
+    result made again from the kept frames, after its write failed).
     """
     if not isinstance(name, str) or not _NAME_RE.match(name) or ".." in name:
         raise OutputError(f"output name {name!r} is not allowed: use 1-128 ASCII letters (A-Z, a-z), digits, '.', "
@@ -116,8 +118,15 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False) -> Path:
     base = (out_dir / name).resolve()
     if base.parent != out_dir:
         raise OutputError(f"output name {name!r} leaves the output folder {out_dir}")
-    if not overwrite and any((out_dir / f"{name}{s}").exists() for s in (".tiff", ".tif", ".fits", ".fit", ".fts",
-                                                                          ".json", ".jpg", ".burst")):
+    taken = [s for s in (".tiff", ".tif", ".fits", ".fit", ".fts", ".json", ".jpg", ".burst")
+             if (out_dir / f"{name}{s}").exists()]
+    if source is not None and Path(source).resolve() == out_dir / f"{name}.burst":
+        taken = [s for s in taken if s != ".burst"]
+    if not overwrite and taken == [".burst"]:  # kept frames and no result: its write failed (a full disk, a kill)
+        raise OutputError(f"the frames of {name!r} are kept in {out_dir / (name + '.burst')} but there is no result "
+                          f"(its write did not finish): make it with `sssi stack {out_dir / (name + '.burst')} -o "
+                          f"{out_dir / (name + '.tiff')}`, or choose another name")
+    if not overwrite and taken:
         raise OutputError(f"a result named {name!r} exists in {out_dir}; choose another name or ask to overwrite "
                           "(--overwrite, or overwrite=true)")
     return base

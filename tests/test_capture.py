@@ -372,3 +372,23 @@ def test_a_kept_burst_records_the_exposure_and_interval_it_was_shot_at(tmp_path)
     meta = json.loads((tmp_path / "k.burst" / "burst.json").read_text())
     assert meta["camera_settings"]["exposure_s"] == 0.02 and meta["camera_settings"]["interval_s"] == 0.04, meta
     assert meta["exposures_s"] == [0.02] * 3
+
+
+def test_kept_frames_whose_result_was_lost_are_named_and_can_be_stacked_under_their_name(tmp_path, capsys):
+    # A result's write that did not finish (a full disk, a kill) leaves NAME.burst, which took the
+    # name: "a result named 'k' exists" for a result that does not, and `sssi stack NAME.burst -o
+    # NAME.tiff` refused too, so the frames could not get their result back under their own name.
+    from sssi_capture.output import OutputError
+
+    with SyntheticCamera(SimConfig(width=160, height=120), realtime=False) as cam:
+        Exposure(cam, ExposureRequest(n_frames=3, name="k", keep_raw=True, blur_fill="off"), tmp_path).run()
+        for suffix in (".tiff", ".json", ".jpg"):
+            (tmp_path / f"k{suffix}").unlink()
+        with pytest.raises(OutputError, match=r"kept in .*k\.burst but there is no result.*sssi stack"):
+            Exposure(cam, ExposureRequest(n_frames=3, name="k"), tmp_path)
+    assert cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "k.tiff"), "-q"]) == 0
+    assert (tmp_path / "k.tiff").exists() and json.loads((tmp_path / "k.json").read_text())["frames_accepted"] == 3
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # now the result exists: refused as before
+        cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "k.tiff"), "-q"])
+    assert "a result named 'k' exists" in capsys.readouterr().err
