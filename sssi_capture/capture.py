@@ -172,6 +172,12 @@ class _RawKeeper:
             driver.keep_originals(folder)
         if driver is not None:
             self.meta["camera"] = getattr(driver, "name", "?")
+            try:  # buffers kept as TIFF carry no make or model: the replay's result takes them from here
+                ident = driver.identity()
+            except Exception:
+                ident = {}
+            if ident:
+                self.meta["identity"] = dict(ident)
             # A driver that records what its burst is shot at (burst_settings) has it taken at the first
             # frame (_record): reading its whole configuration now too is a slow read, on a DSLR, for nothing.
             if not hasattr(driver, "burst_settings"):

@@ -392,3 +392,17 @@ def test_kept_frames_whose_result_was_lost_are_named_and_can_be_stacked_under_th
     with pytest.raises(SystemExit):  # now the result exists: refused as before
         cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "k.tiff"), "-q"])
     assert "a result named 'k' exists" in capsys.readouterr().err
+
+
+def test_a_kept_burst_stacked_again_keeps_its_cameras_make_and_model(tmp_path):
+    # A machine-vision or simulated camera's frames are kept as TIFF buffers without EXIF: stacked
+    # again from NAME.burst, the result had no make or model, where the live result had the camera's.
+    import tifffile
+
+    with SyntheticCamera(SimConfig(width=160, height=120), realtime=False) as cam:
+        Exposure(cam, ExposureRequest(n_frames=3, name="k", keep_raw=True, blur_fill="off"), tmp_path).run()
+    assert cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "again.tiff"), "-q"]) == 0
+    for name in ("k.tiff", "again.tiff"):
+        with tifffile.TiffFile(tmp_path / name) as t:
+            tags = t.pages[0].tags
+            assert (tags["Make"].value, tags["Model"].value) == ("sssi-capture", "simulated camera"), name

@@ -107,6 +107,14 @@ class ReplayCamera(DriverBase):
         self._fps = fps
         self._exposure_s = exposure_s
 
+    def identity(self) -> dict[str, str]:
+        """A kept burst's camera (burst.json's ``identity``: its buffers, kept as TIFF, carry no make or
+        model); a card folder's frames say theirs in their own EXIF."""
+        ident = self.meta.get("identity")
+        if not isinstance(ident, dict):
+            return {}
+        return {k: v for k, v in ident.items() if k in ("make", "model") and isinstance(v, str)}
+
     def open(self) -> None:
         if self.is_open:  # the CLI opens it to check, then runs it `with` it: read the folder once
             return  # (again, what use_exposure set and the video's rate were taken for flags)
