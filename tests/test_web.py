@@ -235,6 +235,7 @@ def test_the_page_runs_an_exposure_shows_it_grow_links_the_result_and_aborts_ano
         fill(d, "length-unit", "n_frames")
         fill(d, "length", 5000)
         fill(d, "name", "aborted_from_page")
+        wait_js(d, "!document.getElementById('start').disabled", what="the start button enabled again")
         click(d, "start")
         wait_js(d, "sssiView.state === 'exposing' && sssiView.exposure.name === 'aborted_from_page' "
                    "&& sssiView.frames.length >= 3 && !document.getElementById('abort').disabled",
@@ -343,6 +344,9 @@ def test_the_exposure_and_interval_are_taken_in_words_as_on_the_command_line(tmp
         assert side["request"]["exposure_s"] == pytest.approx(0.01)
         fill(d, "exposure_s", "fast")
         fill(d, "name", "never")
+        # The result can show a moment before the page hears the daemon is idle; a user clicks once the
+        # button is enabled (a click on the disabled one did nothing, and the test waited for a refusal).
+        wait_js(d, "!document.getElementById('start').disabled", what="the start button enabled again")
         click(d, "start")
         wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal")
         assert "exposure_s" in d.find_element("id", "message").text
