@@ -90,17 +90,33 @@ def test_exif_gives_the_frame_times_and_exposure(vcam_dir, scene):
     assert got[0].metadata["exposure_source"] == "exif"
 
 
-class _BurstWidget:
-    """A ``burstnumber`` range widget, 1..max (the virtual camera has no continuous drive)."""
+class _Widget:
+    """An emulated gphoto2 widget, for settings the virtual camera lacks: its name, value, read-only flag."""
 
-    def __init__(self, hi):
-        self.hi, self.value = hi, 1.0
+    NAME = ""
+    READONLY = 0
+
+    def __init__(self, value):
+        self.value = value
 
     def get_name(self):
-        return "burstnumber"
+        return self.NAME
 
     def get_value(self):
         return self.value
+
+    def get_readonly(self):
+        return self.READONLY
+
+
+class _BurstWidget(_Widget):
+    """A ``burstnumber`` range widget, 1..max (the virtual camera has no continuous drive)."""
+
+    NAME = "burstnumber"
+
+    def __init__(self, hi):
+        super().__init__(1.0)
+        self.hi = hi
 
     def set_value(self, v):
         assert 1 <= v <= self.hi, v
@@ -109,22 +125,10 @@ class _BurstWidget:
     def get_range(self):
         return 1.0, float(self.hi), 1.0
 
-    def get_readonly(self):
-        return 0
 
-
-class _DriveWidget:
-    def __init__(self, value):
-        self.value = value
-
-    def get_name(self):
-        return "capturemode"
-
-    def get_value(self):
-        return self.value
-
-    def get_readonly(self):
-        return 1  # left alone by the driver and by settings_restored()
+class _DriveWidget(_Widget):
+    NAME = "capturemode"
+    READONLY = 1  # left alone by the driver and by settings_restored()
 
 
 class ContinuousDrive:
@@ -281,26 +285,15 @@ def logged_cam(log, shutter=True, **kw):
     return cam
 
 
-class _FormatWidget:
+class _FormatWidget(_Widget):
     """An ``imageformat`` radio widget (the virtual camera has none), as a Nikon offers it."""
 
+    NAME = "imageformat"
     CHOICES = ["RAW", "RAW + JPEG Fine", "JPEG Fine"]
-
-    def __init__(self, value):
-        self.value = value
-
-    def get_name(self):
-        return "imageformat"
-
-    def get_value(self):
-        return self.value
 
     def set_value(self, v):
         assert v in self.CHOICES, v
         self.value = v
-
-    def get_readonly(self):
-        return 0
 
     def count_choices(self):
         return len(self.CHOICES)
