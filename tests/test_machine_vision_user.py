@@ -297,18 +297,27 @@ def test_without_exiv2_the_daemon_does_not_start_and_names_the_install(tmp_path)
     assert proc.returncode == 2 and "pip install exiv2" in err, err
 
 
+def _camera_at_its_own(ep, capsys) -> None:
+    """The camera's own settings, which an exposure's own exposure and interval must leave alone."""
+    assert cli_main(["config", "set", "exposure_s=10ms", "interval_s=0.04", *ep]) == 0
+    capsys.readouterr()
+
+
+def _camera_still_at_its_own(c) -> None:
+    got = c.call("get_config")["settings"]
+    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+
+
 def test_an_expose_request_the_camera_refuses_changes_none_of_its_settings(aravis_daemon, capsys):
     # --exposure-s 0.02 --interval-s 12 (beyond the Fake's 10 s): the exposure was refused for its
     # interval, but the camera's exposure had already been set to 0.02 s.
     ready, c = aravis_daemon
     ep = endpoints(ready)
-    assert cli_main(["config", "set", "exposure_s=10ms", "interval_s=0.04", *ep]) == 0
-    capsys.readouterr()
+    _camera_at_its_own(ep, capsys)
     assert cli_main(["expose", "--frames", "3", "--exposure-s", "0.02", "--interval-s", "12", "--name", "refused",
                      "-q", *ep]) != 0
     assert "interval_s=12.0 out of range" in capsys.readouterr().err
-    got = c.call("get_config")["settings"]
-    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+    _camera_still_at_its_own(c)
 
 
 def test_an_exposures_own_exposure_and_interval_are_for_it_only(aravis_daemon, capsys):
@@ -321,12 +330,10 @@ def test_an_exposures_own_exposure_and_interval_are_for_it_only(aravis_daemon, c
 
     ready, c = aravis_daemon
     ep = endpoints(ready)
-    assert cli_main(["config", "set", "exposure_s=10ms", "interval_s=0.04", *ep]) == 0
-    capsys.readouterr()
+    _camera_at_its_own(ep, capsys)
     assert cli_main(["expose", "--frames", "3", "--exposure-s", "0.02", "--interval-s", "0.03", "--name", "own",
                      "--blur-fill", "off", "-q", *ep]) == 0, capsys.readouterr().err
-    got = c.call("get_config")["settings"]
-    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+    _camera_still_at_its_own(c)
     import json
 
     side = json.loads((Path(ready["output_dir"]) / "own.json").read_text())
@@ -336,8 +343,7 @@ def test_an_exposures_own_exposure_and_interval_are_for_it_only(aravis_daemon, c
     time.sleep(0.5)
     c.call("abort")
     collect_until(c, mid, timeout_s=30)
-    got = c.call("get_config")["settings"]
-    assert got["exposure_s"]["value"] == pytest.approx(0.01) and got["interval_s"]["value"] == pytest.approx(0.04)
+    _camera_still_at_its_own(c)
 
 
 def test_an_expose_request_the_camera_refuses_is_bad_usage_said_plainly(aravis_daemon, capsys):
