@@ -166,19 +166,12 @@ class ContinuousDrive:
 
 @pytest.mark.parametrize("interval_s", [None, 0.01])
 def test_continuous_drive_takes_several_frames_per_trigger(vcam_dir, scene, tmp_path, interval_s):
-    from sssi_capture.drivers.gphoto import GPhotoCamera
-
     sc, frames = scene
     payloads = [vcam.jpeg_bytes(f.pixels) for f in frames[:30]]
     feeder = vcam.VirtualCamFeeder(vcam_dir, payloads)
     widget, log = _BurstWidget(9), []
 
-    class Cam(GPhotoCamera):
-        def _connect(self):
-            return ContinuousDrive(super()._connect(), widget, log)
-
-    cam = Cam(before_download=feeder.before_download)
-    cam.open()
+    cam = wrapped_cam(lambda real: ContinuousDrive(real, widget, log), before_download=feeder.before_download)
     try:
         got = list(cam.frames(n_frames=30, interval_s=interval_s))
     finally:
@@ -200,18 +193,12 @@ def test_continuous_drive_takes_several_frames_per_trigger(vcam_dir, scene, tmp_
 def test_no_continuous_drive_means_one_trigger_per_frame(vcam_dir, scene, drive, honours):
     # burstnumber alone is not a burst: in single-frame drive it is not used, and a camera that
     # takes fewer frames than asked is driven one trigger per frame from then on.
-    from sssi_capture.drivers.gphoto import GPhotoCamera
-
     sc, frames = scene
     feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:6]])
     widget, log = _BurstWidget(9), []
 
-    class Cam(GPhotoCamera):
-        def _connect(self):
-            return ContinuousDrive(super()._connect(), widget, log, drive=drive, honours=honours)
-
-    cam = Cam(before_download=feeder.before_download)
-    cam.open()
+    cam = wrapped_cam(lambda real: ContinuousDrive(real, widget, log, drive=drive, honours=honours),
+                      before_download=feeder.before_download)
     try:
         got = list(cam.frames(n_frames=6))
     finally:
@@ -226,8 +213,6 @@ def test_continuous_burst_cut_by_total_s_still_takes_what_was_exposed(vcam_dir, 
     # already took are fetched, not left on it to answer the next burst's first wait.
     import time
 
-    from sssi_capture.drivers.gphoto import GPhotoCamera
-
     sc, frames = scene
     feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:8]])
     widget, log = _BurstWidget(9), []
@@ -236,12 +221,7 @@ def test_continuous_burst_cut_by_total_s_still_takes_what_was_exposed(vcam_dir, 
         feeder.before_download(k)
         time.sleep(0.35)
 
-    class Cam(GPhotoCamera):
-        def _connect(self):
-            return ContinuousDrive(super()._connect(), widget, log)
-
-    cam = Cam(before_download=slow)
-    cam.open()
+    cam = wrapped_cam(lambda real: ContinuousDrive(real, widget, log), before_download=slow)
     try:
         got = list(cam.frames(total_s=1.0))  # 1.0 s at the 0.2 s default period: one trigger of 5
         again = list(cam.frames(n_frames=2))
@@ -273,16 +253,22 @@ class EventLog:
         return kind, data
 
 
-def logged_cam(log, shutter=True, **kw):
+def wrapped_cam(wrap, **kw):
+    """The driver on libgphoto2's virtual camera seen through ``wrap(real_camera)`` (a class that
+    emulates a setting the virtual camera lacks, or logs its events), opened."""
     from sssi_capture.drivers.gphoto import GPhotoCamera
 
     class Cam(GPhotoCamera):
         def _connect(self):
-            return EventLog(super()._connect(), log, shutter)
+            return wrap(super()._connect())
 
     cam = Cam(**kw)
     cam.open()
     return cam
+
+
+def logged_cam(log, shutter=True, **kw):
+    return wrapped_cam(lambda real: EventLog(real, log, shutter), **kw)
 
 
 class _FormatWidget(_Widget):
@@ -343,18 +329,11 @@ def test_raw_plus_jpeg_is_one_frame_per_trigger_and_both_files_are_kept(vcam_dir
     """A camera set to RAW + JPEG makes two files per shot: each was taken as a frame of its own, so
     the burst was half as many exposures, each stacked twice, and the last shots' files were left on
     the camera, neither downloaded nor kept. (15 frames: 30 files, past the virtual camera's session.)"""
-    from sssi_capture.drivers.gphoto import GPhotoCamera
-
     sc, frames = scene
     feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:n_frames]])
     widget, log = _FormatWidget("RAW + JPEG Fine"), []
 
-    class Cam(GPhotoCamera):
-        def _connect(self):
-            return RawPlusJpeg(super()._connect(), widget, log)
-
-    cam = Cam(before_download=feeder.before_download)
-    cam.open()
+    cam = wrapped_cam(lambda real: RawPlusJpeg(real, widget, log), before_download=feeder.before_download)
     try:
         assert cam.settings()["image_format"].value == "RAW + JPEG Fine"
         out = run_exposure(cam, ExposureRequest(n_frames=n_frames, name="twins", keep_raw=True, blur_fill="off"),
@@ -627,23 +606,16 @@ def test_settings_a_burst_could_not_put_back_are_put_back_when_the_camera_return
     """The cable pulled mid-burst: the burst's shutter speed could not be put back, and the camera,
     opened again, was left at it (a real camera keeps its settings; this virtual one forgets them
     with the session, and is set here to a speed other than its own)."""
-    from sssi_capture.drivers.gphoto import GPhotoCamera
-
     sc, frames = scene
     feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:8]])
     state = {"pulled": False}
-
-    class Cam(GPhotoCamera):
-        def _connect(self):
-            return Unplugged(super()._connect(), state)
 
     def pull_the_cable(k):
         feeder.before_download(k)
         if k == 3:
             state["pulled"] = True
 
-    cam = Cam(before_download=pull_the_cable, download_timeout_s=1.0)
-    cam.open()
+    cam = wrapped_cam(lambda real: Unplugged(real, state), before_download=pull_the_cable, download_timeout_s=1.0)
     try:
         cam.configure(exposure_s=0.0012)  # the photographer's setting
         out = run_exposure(cam, ExposureRequest(n_frames=8, exposure_s=0.02, name="pulled", blur_fill="off"),
