@@ -1,0 +1,65 @@
+"""A camera's settings put back after an exposure that set its own: through a real daemon stopped by
+SIGTERM mid-exposure, on a GigE camera (arv-fake-gv-camera-0.8 on loopback keeps its registers across
+daemon processes, as a real camera does), read back over a fresh Aravis connection."""
+import json
+import signal
+import time
+
+import pytest
+
+from conftest import require_or_skip
+from daemon_util import running_daemon, start_exposure
+from test_machine_vision_user import _GvCamera, endpoints
+
+pytestmark = pytest.mark.aravis
+
+
+@pytest.fixture
+def gv_camera():
+    try:
+        import sssi_capture.drivers.aravis  # noqa: F401
+    except ImportError as e:
+        require_or_skip(str(e))
+    cam = _GvCamera()
+    try:
+        yield cam
+    finally:
+        cam.kill()
+
+
+def _read_camera(ident: str) -> dict[str, float]:
+    """Exposure (s), gain (dB) and frame interval (s) as the camera holds them, over a new connection
+    (a monitor's: reading needs no control of the camera)."""
+    from gi.repository import Aravis
+
+    cam = Aravis.Camera.new(ident)
+    try:
+        return {"exposure_s": cam.get_exposure_time() / 1e6, "gain_db": cam.get_gain(),
+                "interval_s": 1.0 / cam.get_frame_rate()}
+    finally:
+        del cam
+
+
+@pytest.mark.slow
+def test_sigterm_mid_exposure_puts_the_cameras_own_settings_back(tmp_path, capsys, gv_camera):
+    from sssi_capture.cli import main as cli_main
+
+    own = {"exposure_s": 0.002, "gain_db": 1.0, "interval_s": 0.04}  # none of them the fake camera's defaults
+    assert _read_camera(gv_camera.ident) != pytest.approx(own)
+    with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (proc, ready, c):
+        assert cli_main(["config", "set", "width=320", "height=240", *(f"{k}={v}" for k, v in own.items()),
+                         *endpoints(ready)]) == 0, capsys.readouterr().err
+        mid = start_exposure(c, n_frames=2000, exposure_s=0.004, interval_s=0.03, name="term", blur_fill="off")
+        seen, deadline = 0, time.monotonic() + 20
+        while seen < 5 and time.monotonic() < deadline:
+            seen += sum(ev["type"] == "frame_captured" for ev, _ in c.events(timeout_s=0.3) if ev.get("id") == mid)
+        assert seen >= 5, "no frames flowed"
+        during = _read_camera(gv_camera.ident)  # the exposure's own, while it runs
+        assert (during["exposure_s"], during["interval_s"]) == pytest.approx((0.004, 0.03), rel=1e-3)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=40) == 0, "".join(proc.log)[-3000:]
+    log = "".join(proc.log)
+    assert (tmp_path / "out" / "term.json").is_file(), log[-3000:]
+    side = json.loads((tmp_path / "out" / "term.json").read_text())  # the partial result was written
+    assert side["partial"] and side["frames"][0]["exposure_s"] == pytest.approx(0.004)
+    assert _read_camera(gv_camera.ident) == pytest.approx(own, rel=1e-3), log[-3000:]
