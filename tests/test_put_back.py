@@ -63,3 +63,52 @@ def test_sigterm_mid_exposure_puts_the_cameras_own_settings_back(tmp_path, capsy
     side = json.loads((tmp_path / "out" / "term.json").read_text())  # the partial result was written
     assert side["partial"] and side["frames"][0]["exposure_s"] == pytest.approx(0.004)
     assert _read_camera(gv_camera.ident) == pytest.approx(own, rel=1e-3), log[-3000:]
+
+
+# --------------------------------------------------------------------------- on Aravis's in-process Fake camera
+@pytest.fixture
+def fake_cam():
+    try:
+        from sssi_capture.drivers.aravis import AravisCamera
+    except ImportError as e:
+        require_or_skip(str(e))
+    cam = AravisCamera("Fake_1")
+    with cam:
+        cam.configure(exposure_s=0.01, interval_s=0.04)  # the camera's own
+        yield cam
+
+
+class _Camera:
+    """The driver's Aravis.Camera, some of its calls made to fail as a camera's can."""
+
+    def __init__(self, real, **calls):
+        self.real, self.calls = real, calls
+
+    def __getattr__(self, name):
+        return self.calls[name] if name in self.calls else getattr(self.real, name)
+
+
+def _own(cam) -> tuple[float, float]:
+    st = cam.settings()
+    return st["exposure_s"].value, st["interval_s"].value
+
+
+def test_a_bursts_settings_the_camera_refuses_halfway_are_put_back_too(fake_cam):
+    # The camera took the burst's exposure, then refused its frame rate (the GenICam node's own refusal,
+    # past our range check): the burst failed, and the camera was left at the burst's exposure, which
+    # every later exposure then took for the camera's own and put back after itself.
+    from gi.repository import GLib
+
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    def refuse(_fps):
+        raise GLib.Error("AcquisitionFrameRate is not writable now")
+
+    real = fake_cam.cam
+    fake_cam.cam = _Camera(real, set_frame_rate=refuse)
+    with pytest.raises(UnsupportedSetting, match="camera refused"):
+        list(fake_cam.frames(n_frames=2, exposure_s=0.02, interval_s=0.03))
+    fake_cam.cam = real
+    assert _own(fake_cam) == pytest.approx((0.01, 0.04), rel=1e-3)
+    assert len(list(fake_cam.frames(n_frames=2, exposure_s=0.005))) == 2
+    assert _own(fake_cam) == pytest.approx((0.01, 0.04), rel=1e-3)
