@@ -37,6 +37,8 @@ def _read_camera(ident: str) -> dict[str, float]:
         return {"exposure_s": cam.get_exposure_time() / 1e6, "gain_db": cam.get_gain(),
                 "interval_s": 1.0 / cam.get_frame_rate()}
     finally:
+        if cam.get_device().is_controller():  # with no daemon holding it, this connection took control:
+            cam.get_device().leave_control()  # let go, or a camera started next on this address is held
         del cam
 
 
