@@ -162,11 +162,6 @@ class AravisCamera(DriverBase):
                         ", ".join(f"{k}={v}" for k, (_, v) in applied.items()),
                         f"; NOT restored, set them again (`sssi config set`): {'; '.join(failed)}" if failed else "")
 
-    def _put_back_later(self, values: dict[str, Any]) -> None:
-        for name, value in values.items():  # at the next open, the settings before the burst, not the burst's
-            if name in self._applied:
-                self._applied[name] = ("ours", value)
-
     def _regain_control(self) -> None:
         """A GigE camera that restarted (power cycle, its process killed) no longer takes our commands
         ("Controller privilege required"; Aravis's heartbeat notices within a second): open it again."""
@@ -226,6 +221,7 @@ class AravisCamera(DriverBase):
         self._require_open()
         self._regain_control()
         self.check_settings(values)
+        self._touched.update(values)
         c = self.cam
         try:
             if "pixel_format" in values:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Protocol, runtime_checkable
 
@@ -136,9 +137,9 @@ class DriverBase:
       counts the drop). By default the buffers are finished frames already.
 
     Where the defaults don't fit: :meth:`_configure_burst` (by default a burst's exposure and
-    interval are set for it and the camera's own put back after it; the simulated camera keeps them
-    to the burst without touching its settings), :meth:`_burst_length` (a recording ends by itself), or the whole
-    of :meth:`_frames` (gphoto, whose frames come from triggers).
+    interval are set for it, in :meth:`settings_restored`; the simulated camera keeps them to the burst
+    without touching its settings), :meth:`_snapshot`/:meth:`_restore` (what a put-back reads and sets),
+    :meth:`_burst_length` (a recording ends by itself), or :meth:`_frames` (gphoto's come from triggers).
     """
 
     name = "driver"
@@ -149,6 +150,8 @@ class DriverBase:
         self.stats = DriverStats()
         self._is_open = False
         self._interrupt = threading.Event()
+        self._touched: set[str] = set()  # what configure set since settings_restored() began
+        self._pending: dict[str, Any] = {}  # what a put-back could not set: the camera was gone
 
     def __enter__(self):
         self.open()
@@ -159,6 +162,7 @@ class DriverBase:
 
     def open(self) -> None:
         self._is_open = True
+        self._put_back_pending()  # a driver's own open calls this last: the camera answers
 
     def close(self) -> None:
         self._is_open = False
@@ -250,21 +254,9 @@ class DriverBase:
 
     def _frames(self, n_frames, total_s, exposure_s, interval_s) -> Iterator[Frame]:
         self._require_open()
-        before = self._configure_burst(exposure_s, interval_s)
-        gone = False
-        try:
+        with self.settings_restored([k for k, v in (("exposure_s", exposure_s), ("interval_s", interval_s)) if v]):
+            self._configure_burst(exposure_s, interval_s)
             yield from self._burst(n_frames, total_s)
-        except CameraDisconnected:
-            gone = True  # nothing to put back on a camera that is gone (a GigE one would cost seconds of retries)
-            if before:
-                self._put_back_later(before)
-            raise
-        finally:
-            if before and not gone:
-                try:  # the request's exposure and interval were for this burst only
-                    self._put_back(before)
-                except CameraError as e:
-                    log.warning("could not put the camera's %s back after the burst: %s", ", ".join(before), e)
 
     def _burst(self, n_frames, total_s) -> Iterator[Frame]:
         period_s = self._begin_burst()
@@ -293,25 +285,62 @@ class DriverBase:
         finally:
             raw.close()  # the driver's with blocks give its buffers back, its finally stops the stream
 
-    # ------------------------------------------------------------------ the camera's parts
-    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> dict[str, Any] | None:
-        """Set the burst's exposure and interval through :meth:`configure`; return the values they
-        replaced, which :meth:`_frames` puts back when the burst ends (None: nothing to put back)."""
-        values = {k: v for k, v in (("exposure_s", exposure_s), ("interval_s", interval_s)) if v is not None}
-        if not values:
-            return None
-        now = self.settings()
-        before = {k: now[k].value for k in values if k in now and now[k].value is not None}
-        self.configure(**values)  # in one call: both are checked before either is set, so a refused request changes nothing
-        return before
+    # ------------------------------------------------------------------ settings put back
+    @contextmanager
+    def settings_restored(self, names: list[str] | None = None) -> Iterator[None]:
+        """Put back, however the block ends, what it set (``_touched``) of our settings ``names`` (None: all),
+        as python-gphoto2's examples restore a camera's; the rest may have been changed by hand. The one rule
+        for deferring: a camera gone (the block ended with :class:`CameraDisconnected`, or it is closed) is not
+        tried (a GigE one costs seconds of retries) and gets them when it is opened again."""
+        saved, self._touched, gone = self._snapshot(names), set(), False
+        try:
+            yield
+        except CameraDisconnected:
+            gone = True
+            raise
+        finally:
+            self._put_back({k: v for k, v in saved.items() if k in self._touched}, gone)
 
-    def _put_back(self, values: dict[str, Any]) -> None:
-        """Put the camera's own values (ours) back after a burst that set its own."""
+    def _snapshot(self, names: list[str] | None) -> dict[str, Any]:
+        """Our writable settings ``names`` (None: all) as they are now, as :meth:`_restore` sets them."""
+        now = self.settings() if names is None or names else {}
+        return {k: i.value for k, i in now.items()
+                if (names is None or k in names) and i.value is not None and not i.readonly}
+
+    def _restore(self, values: dict[str, Any]) -> None:
+        """Set values :meth:`_snapshot` read back on the camera."""
         self.configure(**values)
 
-    def _put_back_later(self, values: dict[str, Any]) -> None:
-        """The camera went away before ``values`` (ours) could be put back after a burst: a driver that
-        sets its settings again when the camera is re-opened takes these instead of the burst's."""
+    def _put_back(self, values: dict[str, Any], gone: bool = False) -> bool:
+        """Set ``values`` back (the camera gone: at its next open); False, said, if they were not."""
+        try:
+            if not values:
+                return True
+            if gone or not self.is_open:
+                raise CameraDisconnected("the camera is gone")
+            self._restore(values)
+            return True
+        except CameraError as e:
+            later = isinstance(e, CameraDisconnected)
+            for k, v in values.items() if later else ():
+                self._pending.setdefault(k, v)  # an earlier put-back's value is the camera's own
+            log.warning("could not put the %s camera's %s back (%s); %s", self.name,  # the one report of it
+                        ", ".join(f"{k}={v}" for k, v in values.items()), e,
+                        "put back when it is opened again" if later else "set them again (`sssi config set`)")
+            return False
+
+    def _put_back_pending(self) -> None:
+        """Set what a put-back could not when the camera was gone."""
+        pending, self._pending = self._pending, {}
+        if pending and self._put_back(pending):
+            log.info("put the %s camera's %s back (a burst could not: it was gone)", self.name, ", ".join(pending))
+
+    # ------------------------------------------------------------------ the camera's parts
+    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> None:
+        """Set the burst's exposure and interval, in one call: both are checked before either is set."""
+        values = {k: v for k, v in (("exposure_s", exposure_s), ("interval_s", interval_s)) if v is not None}
+        if values:
+            self.configure(**values)
 
     def _begin_burst(self) -> float:
         """Note what decoding this burst needs; return the frame period in seconds."""

@@ -19,7 +19,6 @@ import re
 import time
 from pathlib import Path
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
 try:
@@ -198,8 +197,6 @@ class GPhotoCamera(DriverBase):
         self.max_session_captures = max_session_captures
         self.files_per_shot = 1  # 2 when the camera saves RAW + JPEG: a burst sets it from the image format
         self.burst_settings: dict[str, Any] | None = None  # our settings as the latest burst set them
-        self._to_restore: dict[str, Any] = {}  # what a burst could not put back (the camera went away)
-        self._touched: set[str] = set()  # our settings the running burst has set
         self.camera: "gp.Camera | None" = None
         self.model = None
         self._captures_since_init = 0
@@ -252,15 +249,6 @@ class GPhotoCamera(DriverBase):
         except gp.GPhoto2Error:
             self.model = "?"
         super().open()
-        if self._to_restore:  # the camera is back: as the photographer had it before the burst
-            pending, self._to_restore = self._to_restore, {}
-            try:
-                self._set_widgets(pending)
-                log.info("put back the settings a burst could not restore when the camera went away: %s",
-                         ", ".join(sorted(pending)))
-            except (gp.GPhoto2Error, CameraError) as e:
-                self._to_restore = pending
-                log.warning("could not put back the settings a burst changed (%s): %s", ", ".join(sorted(pending)), e)
 
     def close(self) -> None:
         if self.camera is not None:
@@ -481,32 +469,20 @@ class GPhotoCamera(DriverBase):
                 w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {name}", name, w)
 
-    @contextmanager
-    def settings_restored(self):
-        """Whatever a burst changes, put the camera back as it was (like python-gphoto2's examples)."""
-        saved = {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
-        self._touched = set()
-        try:
-            yield self
-        finally:
-            try:
-                if self.camera is None:
-                    raise CameraError("the camera is closed")
-                self._set_widgets(saved)
-            except (gp.GPhoto2Error, CameraError):
-                # The camera is gone and keeps what the burst set: put that back when it is opened
-                # again (only what the burst set: the rest may have been changed by hand meanwhile).
-                self._to_restore = {k: saved[k] for k in self._touched if k in saved}
+    def _snapshot(self, names) -> dict[str, Any]:
+        """Our widgets' text (not our values: '1/100', not seconds), all of them, for :meth:`_restore`."""
+        return {k: w.get_value() for k, w in self._widgets().items()
+                if not w.get_readonly() and (names is None or k in names)}
 
-    def _set_widgets(self, saved: dict[str, Any]) -> None:
-        """Set our widgets to these values (widget text, as ``settings_restored`` saved them) where they
-        differ. Not ``DriverBase._put_back``, which takes our values (seconds, not '1/100'): gphoto
-        runs its own burst loop, so the base one's put-back never runs here."""
+    def _restore(self, values: dict[str, Any]) -> None:
+        """Set our widgets to this text where they differ."""
+        if self.camera is None:  # a fresh session that could not start
+            raise CameraDisconnected("the camera is closed")
         ws = self._widgets()
-        for k, v in saved.items():
+        for k, v in values.items():
             if k in ws and ws[k].get_value() != v:
                 ws[k].set_value(v)
-                self.camera.set_single_config(ws[k].get_name(), ws[k])
+                self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:

@@ -96,7 +96,6 @@ class V4L2Camera(DriverBase):
         self.controls: dict[int, raw.v4l2_query_ext_ctrl] = {}
         self.card = ""  # the device's own name (VIDIOC_QUERYCAP), once open
         self._maps: list = []  # the burst's mmapped buffers, by index
-        self._auto_before: int | None = None  # the auto-exposure mode a burst's own exposure turned off
 
     # ------------------------------------------------------------------ open/close
     def open(self) -> None:
@@ -205,6 +204,7 @@ class V4L2Camera(DriverBase):
             raise UnsupportedSetting(f"V4L2 gain has no unit, so {self.path} has no gain_db; set gain instead "
                                      f"(the driver's raw value, {q.minimum}..{q.maximum})")
         self.check_settings(values)
+        self._touched.update([*values, *(["exposure_auto"] if "exposure_s" in values else [])])  # it turns auto off
         try:
             self._apply(values)
         except OSError as e:  # the driver's own refusal (EACCES: inactive in an auto mode; ERANGE: off its step)
@@ -250,21 +250,19 @@ class V4L2Camera(DriverBase):
                 raise UnsupportedSetting(f"{self.path} does not run at {want:g} fps at this size (it gave {got:g} fps, "
                                          f"the nearest it has); ask for fps={got:g}")
 
-    def _configure_burst(self, exposure_s: float | None, interval_s: float | None) -> dict[str, Any] | None:
-        # A burst's own exposure turns auto exposure off for it (configure does): note the mode to put back.
-        self._auto_before = None
-        if exposure_s is not None and CID_EXPOSURE_AUTO in self.controls:
-            mode = lvd.get_control(self.fd, CID_EXPOSURE_AUTO)
-            self._auto_before = mode if mode != EXPOSURE_MANUAL else None
-        return super()._configure_burst(exposure_s, interval_s)
+    def _snapshot(self, names) -> dict[str, Any]:
+        saved = super()._snapshot(names)  # and the auto-exposure mode that setting the exposure turns off:
+        auto = lvd.get_control(self.fd, CID_EXPOSURE_AUTO) if "exposure_s" in saved and CID_EXPOSURE_AUTO in self.controls \
+            else EXPOSURE_MANUAL
+        return saved if auto == EXPOSURE_MANUAL else {**saved, "exposure_auto": auto}
 
-    def _put_back(self, values: dict[str, Any]) -> None:
-        super()._put_back(values)
-        if self._auto_before is not None:
-            try:
-                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, self._auto_before)
-            except OSError as e:
-                raise UnsupportedSetting(f"{self.path} refused its auto exposure back: {e.strerror or e}") from None
+    def _restore(self, values: dict[str, Any]) -> None:
+        super()._restore({k: v for k, v in values.items() if k != "exposure_auto"})
+        try:
+            if "exposure_auto" in values:
+                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, values["exposure_auto"])
+        except OSError as e:
+            raise UnsupportedSetting(f"{self.path} refused its auto exposure back: {e.strerror or e}") from None
 
     # ------------------------------------------------------------------ streaming
     def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
