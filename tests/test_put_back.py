@@ -114,3 +114,53 @@ def test_a_bursts_settings_the_camera_refuses_halfway_are_put_back_too(fake_cam)
     assert _own(fake_cam) == pytest.approx((0.01, 0.04), rel=1e-3)
     assert len(list(fake_cam.frames(n_frames=2, exposure_s=0.005))) == 2
     assert _own(fake_cam) == pytest.approx((0.01, 0.04), rel=1e-3)
+
+
+def _lost_after(cam, n: int):
+    """The burst's camera stops answering after ``n`` frames, as the driver's stall watchdog ends it,
+    and answers again afterwards (never closed: a library user's driver, not the daemon's)."""
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    real = type(cam)._raw_frames
+
+    def raw_frames(burst):
+        gen = real(cam, burst)
+        try:
+            for k, buf in enumerate(gen):
+                if k == n:
+                    raise CameraDisconnected("no frame for 5.0 s; cable or network down?")
+                yield buf
+        finally:
+            gen.close()
+    cam._raw_frames = raw_frames
+
+
+def test_a_put_back_the_camera_missed_is_made_before_the_next_burst_reads_the_cameras_own(fake_cam):
+    # A burst at its own exposure lost its camera, so the camera's own could not be put back (deferred to
+    # the next open); the camera answered again without being re-opened, and the next burst, at its own
+    # exposure too, took the first burst's 20 ms for the camera's own and put that back: 20 ms for good.
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    _lost_after(fake_cam, 2)
+    with pytest.raises(CameraDisconnected):
+        list(fake_cam.frames(n_frames=10, exposure_s=0.02))
+    del fake_cam._raw_frames  # it answers again
+    assert len(list(fake_cam.frames(n_frames=2, exposure_s=0.005))) == 2
+    assert _own(fake_cam) == pytest.approx((0.01, 0.04), rel=1e-3)
+
+
+def test_a_setting_set_after_a_missed_put_back_is_not_overwritten_by_it(fake_cam):
+    # The user sets the exposure after a put-back was missed: theirs is the camera's own from then on,
+    # at the next burst and at the next open.
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    _lost_after(fake_cam, 2)
+    with pytest.raises(CameraDisconnected):
+        list(fake_cam.frames(n_frames=10, exposure_s=0.02))
+    del fake_cam._raw_frames
+    fake_cam.configure(exposure_s=0.003)
+    assert len(list(fake_cam.frames(n_frames=2))) == 2
+    assert _own(fake_cam) == pytest.approx((0.003, 0.04), rel=1e-3)
+    fake_cam.close()
+    fake_cam.open()
+    assert _own(fake_cam) == pytest.approx((0.003, 0.04), rel=1e-3)
