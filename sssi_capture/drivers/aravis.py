@@ -221,7 +221,7 @@ class AravisCamera(DriverBase):
         self._require_open()
         self._regain_control()
         self.check_settings(values)
-        self._touched.update(values)
+        self._note_set(values)
         c = self.cam
         try:
             if "pixel_format" in values:

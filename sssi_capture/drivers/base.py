@@ -288,10 +288,12 @@ class DriverBase:
     # ------------------------------------------------------------------ settings put back
     @contextmanager
     def settings_restored(self, names: list[str] | None = None) -> Iterator[None]:
-        """Put back, however the block ends, what it set (``_touched``) of our settings ``names`` (None: all),
+        """Put back, however the block ends, what it set (``_note_set``) of our settings ``names`` (None: all),
         as python-gphoto2's examples restore a camera's; the rest may have been changed by hand. The one rule
         for deferring: a camera gone (the block ended with :class:`CameraDisconnected`, or it is closed) is not
-        tried (a GigE one costs seconds of retries) and gets them when it is opened again."""
+        tried (a GigE one costs seconds of retries) and gets them when it is opened again, or before the next
+        block reads them (a camera that answers again without a re-open)."""
+        self._put_back_pending()  # a camera that answers again, never re-opened: its own first
         saved, self._touched, gone = self._snapshot(names), set(), False
         try:
             yield
@@ -300,6 +302,13 @@ class DriverBase:
             raise
         finally:
             self._put_back({k: v for k, v in saved.items() if k in self._touched}, gone)
+
+    def _note_set(self, names) -> None:
+        """``configure`` says what it sets: put back after a settings_restored() block; no missed put-back
+        of these is made any more (the user's value is the camera's own now)."""
+        self._touched.update(names)
+        for k in names:
+            self._pending.pop(k, None)
 
     def _snapshot(self, names: list[str] | None) -> dict[str, Any]:
         """Our writable settings ``names`` (None: all) as they are now, as :meth:`_restore` sets them."""

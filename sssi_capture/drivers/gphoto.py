@@ -354,7 +354,7 @@ class GPhotoCamera(DriverBase):
         """Set settings in our words; exposure_s snaps to the nearest shutter speed offered."""
         self._require_open()
         self.check_settings(values)
-        self._touched.update(values)
+        self._note_set(values)
         ws = self._widgets()
         for k, v in values.items():
             w = ws[k]
@@ -742,7 +742,7 @@ class _Burst:
         w = self.widget  # reading the whole config again for it is slow on a real camera
         if w is not None and count != self.burst_set:
             w.set_value(type(w.get_value())(count))
-            cam._touched.add("burst_number")
+            cam._note_set(["burst_number"])
             cam._retry(cam.camera.set_single_config, "set the burst length", w.get_name(), w)
             self.burst_set = count
         self.t_trig = cam._trigger(k, count)

@@ -204,7 +204,7 @@ class V4L2Camera(DriverBase):
             raise UnsupportedSetting(f"V4L2 gain has no unit, so {self.path} has no gain_db; set gain instead "
                                      f"(the driver's raw value, {q.minimum}..{q.maximum})")
         self.check_settings(values)
-        self._touched.update([*values, *(["exposure_auto"] if "exposure_s" in values else [])])  # it turns auto off
+        self._note_set([*values, *(["exposure_auto"] if "exposure_s" in values else [])])  # it turns auto off
         try:
             self._apply(values)
         except OSError as e:  # the driver's own refusal (EACCES: inactive in an auto mode; ERANGE: off its step)
