@@ -164,3 +164,29 @@ def test_a_setting_set_after_a_missed_put_back_is_not_overwritten_by_it(fake_cam
     fake_cam.close()
     fake_cam.open()
     assert _own(fake_cam) == pytest.approx((0.003, 0.04), rel=1e-3)
+
+
+def test_a_put_back_that_fails_does_not_hide_the_bursts_own_error(fake_cam, caplog):
+    # The burst failed (no stream), and the camera stopped answering reads: the put-back's read raised
+    # GLib.Error out of the burst's cleanup, in place of the burst's own "could not create a stream",
+    # and nothing said that the camera's exposure was left at the burst's.
+    from gi.repository import GLib
+
+    from sssi_capture.drivers.base import CameraError
+
+    failing = {"now": False}
+
+    def no_stream(*_a):
+        failing["now"] = True
+        return None
+
+    def region():
+        if failing["now"]:
+            raise GLib.Error("[ArvGevDevice] read_memory timeout")
+        return real.get_region()
+
+    real = fake_cam.cam
+    fake_cam.cam = _Camera(real, create_stream=no_stream, get_region=region)
+    with pytest.raises(CameraError, match="could not create a stream"):
+        list(fake_cam.frames(n_frames=2, exposure_s=0.02))
+    assert "could not put the aravis camera's exposure_s=0.01 back" in caplog.text, caplog.text
