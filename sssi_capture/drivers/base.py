@@ -329,7 +329,7 @@ class DriverBase:
                 raise CameraDisconnected("the camera is gone")
             self._restore(values)
             return True
-        except CameraError as e:
+        except Exception as e:  # said, never raised: it would replace the block's own error (GLib.Error, OSError)
             later = isinstance(e, CameraDisconnected)
             for k, v in values.items() if later else ():
                 self._pending.setdefault(k, v)  # an earlier put-back's value is the camera's own
