@@ -629,6 +629,55 @@ def test_settings_a_burst_could_not_put_back_are_put_back_when_the_camera_return
         cam.close()
 
 
+class UnpluggedAndChanged(Unplugged):
+    """Unplugged, and plugged back in as a camera without the widgets in ``state["hidden"]`` (another
+    camera on the port; a mode dial on full auto takes some away)."""
+
+    def get_config(self):
+        cfg, hidden = self.__getattr__("get_config")(), self.state["hidden"]
+
+        class Cfg:
+            def get_child_by_name(self, n):
+                if n in hidden:
+                    raise gp.GPhoto2Error(gp.GP_ERROR_BAD_PARAMETERS)
+                return cfg.get_child_by_name(n)
+
+            def __getattr__(self, name):
+                return getattr(cfg, name)
+        return Cfg()
+
+
+def test_a_setting_the_returned_camera_lacks_is_not_said_to_be_put_back(vcam_dir, scene, tmp_path, caplog):
+    # The cable pulled mid-burst, and the camera back without a shutter speed setting: the put-back made at
+    # open skipped it and logged "put back the settings a burst could not restore ...: exposure_s".
+    sc, frames = scene
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(f.pixels) for f in frames[:8]])
+    state = {"pulled": False, "hidden": set()}
+
+    def pull_the_cable(k):
+        feeder.before_download(k)
+        if k == 3:
+            state["pulled"] = True
+
+    cam = wrapped_cam(lambda real: UnpluggedAndChanged(real, state), before_download=pull_the_cable,
+                      download_timeout_s=1.0)
+    try:
+        cam.configure(exposure_s=0.0012)
+        out = run_exposure(cam, ExposureRequest(n_frames=8, exposure_s=0.02, name="pulled", blur_fill="off"),
+                           tmp_path)
+        assert out.partial
+        cam.close()
+        state["pulled"], state["hidden"] = False, {"shutterspeed"}
+        caplog.clear()
+        caplog.set_level("INFO")
+        cam.open()
+        assert "exposure_s" not in cam.settings()
+    finally:
+        cam.close()
+    said = [r.getMessage() for r in caplog.records if "exposure_s" in r.getMessage()]
+    assert said and all("could not put" in m for m in said), said
+
+
 @pytest.mark.slow
 def test_daemon_on_the_virtual_camera(tmp_path, scene, monkeypatch):
     """`sssi serve --camera gphoto` with VCAMERADIR set: the daemon process drives libgphoto2's
