@@ -483,6 +483,8 @@ class GPhotoCamera(DriverBase):
             if k in ws and ws[k].get_value() != v:
                 ws[k].set_value(v)
                 self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
+        if set(values) - set(ws):
+            raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(sorted(set(values) - set(ws)))} now")
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
