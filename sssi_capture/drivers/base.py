@@ -151,7 +151,7 @@ class DriverBase:
         self._is_open = False
         self._interrupt = threading.Event()
         self._touched: set[str] = set()  # what configure set since settings_restored() began
-        self._pending: dict[str, Any] = {}  # what a put-back could not set: the camera was gone
+        self._pending: dict[str, Any] = {}
 
     def __enter__(self):
         self.open()
@@ -288,12 +288,11 @@ class DriverBase:
     # ------------------------------------------------------------------ settings put back
     @contextmanager
     def settings_restored(self, names: list[str] | None = None) -> Iterator[None]:
-        """Put back, however the block ends, what it set (``_note_set``) of our settings ``names`` (None: all),
-        as python-gphoto2's examples restore a camera's; the rest may have been changed by hand. The one rule
-        for deferring: a camera gone (the block ended with :class:`CameraDisconnected`, or it is closed) is not
-        tried (a GigE one costs seconds of retries) and gets them when it is opened again, or before the next
-        block reads them (a camera that answers again without a re-open)."""
-        self._put_back_pending()  # a camera that answers again, never re-opened: its own first
+        """Put back, however the block ends, what it set (``_note_set``) of our settings ``names`` (None: all), as
+        python-gphoto2's examples do; the rest may have been changed by hand. The one rule for deferring: a camera
+        gone (the block ended with :class:`CameraDisconnected`, or it is closed) is not tried (a GigE one costs
+        seconds of retries); it gets them at its next open or block, whichever comes first."""
+        self._put_back_pending()
         saved, self._touched, gone = self._snapshot(names), set(), False
         try:
             yield
@@ -301,46 +300,41 @@ class DriverBase:
             gone = True
             raise
         finally:
-            self._put_back({k: v for k, v in saved.items() if k in self._touched}, gone)
+            if saved.keys() & self._touched:
+                self._put_back({k: v for k, v in saved.items() if k in self._touched}, gone)
 
     def _note_set(self, names) -> None:
-        """``configure`` says what it sets: put back after a settings_restored() block; no missed put-back
-        of these is made any more (the user's value is the camera's own now)."""
+        """``configure`` notes what it sets: put back after the block; a missed put-back of it is void."""
         self._touched.update(names)
         for k in names:
             self._pending.pop(k, None)
 
     def _snapshot(self, names: list[str] | None) -> dict[str, Any]:
-        """Our writable settings ``names`` (None: all) as they are now, as :meth:`_restore` sets them."""
+        """Our settings ``names`` (None: all) as they are now, as :meth:`_restore` sets them."""
         now = self.settings() if names is None or names else {}
-        return {k: i.value for k, i in now.items()
-                if (names is None or k in names) and i.value is not None and not i.readonly}
+        return {k: i.value for k, i in now.items() if (names is None or k in names) and i.value is not None}
 
     def _restore(self, values: dict[str, Any]) -> None:
         """Set values :meth:`_snapshot` read back on the camera."""
         self.configure(**values)
 
     def _put_back(self, values: dict[str, Any], gone: bool = False) -> bool:
-        """Set ``values`` back (the camera gone: at its next open); False, said, if they were not."""
+        """Set ``values`` back (the camera gone: later); False, said, if they were not."""
         try:
-            if not values:
-                return True
             if gone or not self.is_open:
                 raise CameraDisconnected("the camera is gone")
             self._restore(values)
             return True
         except Exception as e:  # said, never raised: it would replace the block's own error (GLib.Error, OSError)
             later = isinstance(e, CameraDisconnected)
-            for k, v in values.items() if later else ():
-                self._pending.setdefault(k, v)  # an earlier put-back's value is the camera's own
+            self._pending = {**values, **self._pending} if later else self._pending  # an earlier one's is its own
             log.warning("could not put the %s camera's %s back (%s); %s", self.name,  # the one report of it
                         ", ".join(f"{k}={v}" for k, v in values.items()), e,
                         "put back when it is opened again" if later else "set them again (`sssi config set`)")
             return False
 
     def _put_back_pending(self) -> None:
-        """Set what a put-back could not when the camera was gone."""
-        pending, self._pending = self._pending, {}
+        pending, self._pending = self._pending, {}  # what a put-back could not set: the camera was gone
         if pending and self._put_back(pending):
             log.info("put the %s camera's %s back (a burst could not: it was gone)", self.name, ", ".join(pending))
 

@@ -470,9 +470,8 @@ class GPhotoCamera(DriverBase):
             self._retry(self.camera.set_single_config, f"set {name}", name, w)
 
     def _snapshot(self, names) -> dict[str, Any]:
-        """Our widgets' text (not our values: '1/100', not seconds), all of them, for :meth:`_restore`."""
-        return {k: w.get_value() for k, w in self._widgets().items()
-                if not w.get_readonly() and (names is None or k in names)}
+        """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
+        return {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
 
     def _restore(self, values: dict[str, Any]) -> None:
         """Set our widgets to this text where they differ."""
@@ -483,8 +482,8 @@ class GPhotoCamera(DriverBase):
             if k in ws and ws[k].get_value() != v:
                 ws[k].set_value(v)
                 self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
-        if set(values) - set(ws):
-            raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(sorted(set(values) - set(ws)))} now")
+        if missing := sorted(set(values) - set(ws)):
+            raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(missing)} now")
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
@@ -576,8 +575,7 @@ class GPhotoCamera(DriverBase):
         total_s stops the triggers, not the frames a trigger has already exposed (:class:`_Burst`)."""
         self._require_open()
         with self.settings_restored():
-            if exposure_s is not None:
-                self.configure(exposure_s=exposure_s)
+            self._configure_burst(exposure_s, None)  # the interval paces the triggers (_Burst): not a setting
             now = self.settings()
             self.burst_settings = {k: v.value for k, v in now.items()}  # what this burst is shot at
             info = now.get("exposure_s")

@@ -251,18 +251,15 @@ class V4L2Camera(DriverBase):
                                          f"the nearest it has); ask for fps={got:g}")
 
     def _snapshot(self, names) -> dict[str, Any]:
-        saved = super()._snapshot(names)  # and the auto-exposure mode that setting the exposure turns off:
-        auto = lvd.get_control(self.fd, CID_EXPOSURE_AUTO) if "exposure_s" in saved and CID_EXPOSURE_AUTO in self.controls \
-            else EXPOSURE_MANUAL
-        return saved if auto == EXPOSURE_MANUAL else {**saved, "exposure_auto": auto}
+        saved = super()._snapshot(names)
+        if "exposure_s" in saved and CID_EXPOSURE_AUTO in self.controls:  # the mode setting the exposure turns off
+            saved["exposure_auto"] = lvd.get_control(self.fd, CID_EXPOSURE_AUTO)
+        return saved
 
     def _restore(self, values: dict[str, Any]) -> None:
         super()._restore({k: v for k, v in values.items() if k != "exposure_auto"})
-        try:
-            if "exposure_auto" in values:
-                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, values["exposure_auto"])
-        except OSError as e:
-            raise UnsupportedSetting(f"{self.path} refused its auto exposure back: {e.strerror or e}") from None
+        if "exposure_auto" in values:  # after the exposure, which turns it off (a refusal is said as not put back)
+            lvd.set_control(self.fd, CID_EXPOSURE_AUTO, values["exposure_auto"])
 
     # ------------------------------------------------------------------ streaming
     def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
