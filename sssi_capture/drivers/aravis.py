@@ -146,7 +146,6 @@ class AravisCamera(DriverBase):
         except Exception:  # GLib.Error: a camera without the features; the result then says nothing of it
             self._identity = {}
         super().open()
-        self._restore_settings()
 
     def _restore_settings(self) -> None:
         """Set again what was set before this camera was last closed (none at the first open)."""

@@ -150,8 +150,7 @@ class DriverBase:
         self.stats = DriverStats()
         self._is_open = False
         self._interrupt = threading.Event()
-        self._touched: set[str] = set()  # what configure set since settings_restored() began
-        self._pending: dict[str, Any] = {}
+        self._touched, self._pending = set(), {}  # what configure set in settings_restored(); what a put-back missed
 
     def __enter__(self):
         self.open()
@@ -161,8 +160,12 @@ class DriverBase:
         self.close()
 
     def open(self) -> None:
-        self._is_open = True
-        self._put_back_pending()  # a driver's own open calls this last: the camera answers
+        self._is_open = True  # a driver's own open calls this last: the camera answers
+        self._restore_settings()
+        self._put_back_pending()
+
+    def _restore_settings(self) -> None:
+        """At open, before a missed put-back is made: set again what a restarted camera lost (Aravis)."""
 
     def close(self) -> None:
         self._is_open = False
@@ -306,8 +309,7 @@ class DriverBase:
     def _note_set(self, names) -> None:
         """``configure`` notes what it sets: put back after the block; a missed put-back of it is void."""
         self._touched.update(names)
-        for k in names:
-            self._pending.pop(k, None)
+        self._pending = {k: v for k, v in self._pending.items() if k not in names}
 
     def _snapshot(self, names: list[str] | None) -> dict[str, Any]:
         """Our settings ``names`` (None: all) as they are now, as :meth:`_restore` sets them."""

@@ -473,8 +473,7 @@ class GPhotoCamera(DriverBase):
         """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
         return {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
 
-    def _restore(self, values: dict[str, Any]) -> None:
-        """Set our widgets to this text where they differ."""
+    def _restore(self, values: dict[str, Any]) -> None:  # where they differ
         if self.camera is None:  # a fresh session that could not start
             raise CameraDisconnected("the camera is closed")
         ws = self._widgets()
