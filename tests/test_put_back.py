@@ -9,27 +9,14 @@ import pytest
 
 from conftest import require_or_skip
 from daemon_util import running_daemon, start_exposure
-from test_machine_vision_user import _GvCamera, endpoints
+from test_machine_vision_user import endpoints, gv_camera  # noqa: F401 (a fixture: the GigE camera for one test)
 
 pytestmark = pytest.mark.aravis
 
 
-@pytest.fixture
-def gv_camera():
-    try:
-        import sssi_capture.drivers.aravis  # noqa: F401
-    except ImportError as e:
-        require_or_skip(str(e))
-    cam = _GvCamera()
-    try:
-        yield cam
-    finally:
-        cam.kill()
-
-
 def _read_camera(ident: str) -> dict[str, float]:
-    """Exposure (s), gain (dB) and frame interval (s) as the camera holds them, over a new connection
-    (a monitor's: reading needs no control of the camera)."""
+    """Exposure (s), gain (dB) and frame interval (s) as the camera holds them, over a new connection (a
+    monitor's while a daemon controls the camera: reading needs no control)."""
     from gi.repository import Aravis
 
     cam = Aravis.Camera.new(ident)
@@ -65,6 +52,7 @@ def test_sigterm_mid_exposure_puts_the_cameras_own_settings_back(tmp_path, capsy
     side = json.loads((tmp_path / "out" / "term.json").read_text())  # the partial result was written
     assert side["partial"] and side["frames"][0]["exposure_s"] == pytest.approx(0.004)
     assert _read_camera(gv_camera.ident) == pytest.approx(own, rel=1e-3), log[-3000:]
+    assert "could not put" not in log, log[-3000:]
 
 
 # --------------------------------------------------------------------------- on Aravis's in-process Fake camera
