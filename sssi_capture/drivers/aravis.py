@@ -146,7 +146,6 @@ class AravisCamera(DriverBase):
         except Exception:  # GLib.Error: a camera without the features; the result then says nothing of it
             self._identity = {}
         super().open()
-        self._restore_settings()
 
     def _restore_settings(self) -> None:
         """Set again what was set before this camera was last closed (none at the first open)."""
@@ -161,11 +160,6 @@ class AravisCamera(DriverBase):
             log.warning("camera %s re-opened with the settings set before: %s%s", self.ident or "(first)",
                         ", ".join(f"{k}={v}" for k, (_, v) in applied.items()),
                         f"; NOT restored, set them again (`sssi config set`): {'; '.join(failed)}" if failed else "")
-
-    def _put_back_later(self, values: dict[str, Any]) -> None:
-        for name, value in values.items():  # at the next open, the settings before the burst, not the burst's
-            if name in self._applied:
-                self._applied[name] = ("ours", value)
 
     def _regain_control(self) -> None:
         """A GigE camera that restarted (power cycle, its process killed) no longer takes our commands
@@ -226,6 +220,7 @@ class AravisCamera(DriverBase):
         self._require_open()
         self._regain_control()
         self.check_settings(values)
+        self._note_set(values)
         c = self.cam
         try:
             if "pixel_format" in values:
