@@ -471,3 +471,31 @@ def test_float_fits_in_fractions_stay_fractions_with_a_pixel_above_1(tmp_path):
     afits.PrimaryHDU(dark).writeto(tmp_path / "dark.fits")
     got = read_fits(tmp_path / "dark.fits").pixels
     assert got[10, 10] == pytest.approx(60000 / 65535, rel=1e-4) and abs(float(np.median(got))) < 1e-3
+
+
+def test_fits_result_carries_the_frames_binning_and_mean_ccd_temp_and_never_invents_them(tmp_path):
+    """Siril, astropy and ASTAP read XBINNING/YBINNING and CCD-TEMP: the frames said them, so the
+    stack says them (the temperature as the stacked frames' mean, its range in the comment); frames
+    that say nothing give a result that says nothing."""
+    from astropy.io import fits
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=5, shake_px=3, seed=5))
+    from sssi_capture.color import frame_to_linear
+
+    temps = [-10.3, -10.1, -9.9, -9.8, -9.9]
+    for told in (True, False):
+        d = tmp_path / ("told" if told else "silent")
+        d.mkdir()
+        for k in range(5):
+            data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+            cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                         binning=2 if told else None, ccd_temp_c=temps[k] if told else None)
+        out = tmp_path / f"{d.name}.fits"
+        assert cli_main(["stack", str(d), "-o", str(out), "--no-blur", "-q"]) == 0
+        hd = fits.getheader(out)
+        if told:
+            assert hd["XBINNING"] == 2 and hd["YBINNING"] == 2
+            assert hd["CCD-TEMP"] == pytest.approx(-10.0, abs=1e-6)
+            assert "-10.3" in hd.comments["CCD-TEMP"] and "-9.8" in hd.comments["CCD-TEMP"]
+        else:
+            assert not {"XBINNING", "YBINNING", "CCD-TEMP"} & set(hd)
