@@ -399,6 +399,7 @@ class Exposure:
         self._started_at = datetime.datetime.now(datetime.timezone.utc) if driver.live else None
         self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
         self._first_frame_meta: dict[str, Any] = {}
+        self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame states (FITS CCD-TEMP)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> ExposureOutcome:
@@ -567,6 +568,11 @@ class Exposure:
         if self._camera_meta is None and not fr.metadata.get("corrupt"):
             self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
             self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
+            self._first_frame_meta["width_px"] = fr.pixels.shape[1] if fr.pixels is not None and fr.pixels.ndim >= 2 \
+                else None
+        temp = fr.metadata.get("ccd_temp_c", (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c"))
+        if temp is not None:  # a driver's reading ("ccd_temp_c"), else the file's own header
+            self._ccd_temps_c[fr.seq] = float(temp)
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
         if self.keeper:
@@ -607,8 +613,8 @@ class Exposure:
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
             base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
             entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                          camera=self._camera(), start=self._started_at,
-                                          suffix=self.cfg.output_suffix)
+                                          camera=self._result_camera(seg.reports, seg.image),
+                                          start=self._started_at, suffix=self.cfg.output_suffix)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
             self.errors.append({"code": "write_failed", "message": entry["error"]})
@@ -622,6 +628,20 @@ class Exposure:
         """The result's camera metadata: the first frame's own (EXIF, FITS), over what the driver
         knows of its camera (a machine-vision camera's frames carry no make or model)."""
         return {**self.driver.identity(), **(self._camera_meta or {})}
+
+    def _result_camera(self, reports: list[FrameReport], image: np.ndarray) -> dict[str, Any]:
+        """:meth:`_camera` for one stack's result: the stacked frames' sensor temperatures
+        (``ccd_temps_c``, where they state one), and the frames' binning times the stack's own when
+        it came out smaller than the frames (a Bayer-half stack bins each 2x2 quad)."""
+        cam = self._camera()
+        cam.pop("ccd_temp_c", None)  # the first frame's alone: the result's is the stacked frames' mean
+        temps = [self._ccd_temps_c[r.seq] for r in reports if r.accepted and r.seq in self._ccd_temps_c]
+        if temps:
+            cam["ccd_temps_c"] = temps
+        b, w = cam.get("binning"), self._first_frame_meta.get("width_px")
+        if b and w and image is not None and image.shape[1] < w and w % image.shape[1] == 0:
+            cam["binning"] = (b[0] * (w // image.shape[1]), b[1] * (w // image.shape[1]))
+        return cam
 
     def _expected_frames(self) -> tuple[int | None, float | None, float | None]:
         """Frames expected, the frame period and the exposure, for the progress ETA and the stall
@@ -705,7 +725,7 @@ class Exposure:
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                 camera=self._camera(), start=self._started_at,
+                                 camera=self._result_camera(result.reports, image), start=self._started_at,
                                  suffix=self.cfg.output_suffix,
                                  row_order=self._first_frame_meta.get("fits_row_order"))
         except OSError as e:

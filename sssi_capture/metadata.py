@@ -9,6 +9,7 @@ ICC profile (``linear_icc``) so that other programs do not take linear values as
 from __future__ import annotations
 
 import datetime
+import math
 import struct
 import threading
 from dataclasses import asdict, dataclass, field
@@ -68,6 +69,8 @@ class FileMeta:
     height_px: int | None = None
     bayer_pattern: str | None = None  # FITS BAYERPAT (with XBAYROFF/YBAYROFF applied)
     row_order: str | None = None  # FITS ROWORDER, as written
+    binning: tuple[int, int] | None = None  # FITS XBINNING, YBINNING
+    ccd_temp_c: float | None = None  # FITS CCD-TEMP (degC), the sensor's temperature for this frame
     icc_profile: str | None = None  # the embedded ICC profile's description
     icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
     icc_linear: bool | None = None  # that profile's tone curve is linear (None: none, or not told)
@@ -94,7 +97,7 @@ class FileMeta:
     def for_output(self) -> dict[str, Any]:
         """The fields a result's EXIF takes from its first frame."""
         keep = ("make", "model", "lens_model", "iso", "f_number", "focal_length_mm", "orientation",
-                "datetime_original", "subsec_original", "offset_original")
+                "datetime_original", "subsec_original", "offset_original", "binning", "ccd_temp_c")
         return {k: v for k, v in asdict(self).items() if k in keep and v is not None}
 
 
@@ -296,7 +299,8 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
 
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:
-    """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER."""
+    """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
+    XBINNING/YBINNING and CCD-TEMP."""
     out = FileMeta()
     try:
         if header is None:
@@ -315,6 +319,7 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
             out.extra["gain"] = header["GAIN"]
         out.width_px, out.height_px = int(header.get("NAXIS1", 0)) or None, int(header.get("NAXIS2", 0)) or None
         out.row_order = str(header["ROWORDER"]).strip().upper() if "ROWORDER" in header else None
+        out.binning, out.ccd_temp_c = _fits_binning_temp(header)
         pat = str(header.get("BAYERPAT", "")).strip().upper()
         if pat and pat not in ("NONE", "MONO"):
             if len(pat) != 4 or set(pat) - set("RGB"):
@@ -341,6 +346,24 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
 
 
 # --------------------------------------------------------------------------- writing
+def _fits_binning_temp(header) -> tuple[tuple[int, int] | None, float | None]:
+    """XBINNING/YBINNING (a missing one is 1) and CCD-TEMP; a blank or damaged card is not known,
+    not an error: the frame is still good."""
+    binning = temp = None
+    try:
+        if "XBINNING" in header or "YBINNING" in header:
+            b = (int(header.get("XBINNING", 1)), int(header.get("YBINNING", 1)))
+            binning = b if min(b) >= 1 else None
+    except (TypeError, ValueError):
+        pass
+    try:
+        t = float(header["CCD-TEMP"]) if "CCD-TEMP" in header else None
+        temp = t if t is not None and math.isfinite(t) else None
+    except (TypeError, ValueError):
+        pass
+    return binning, temp
+
+
 def _s15f16(v: float) -> bytes:
     return struct.pack(">i", int(round(v * 65536)))
 

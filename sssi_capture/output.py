@@ -231,8 +231,10 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
                 row_order: str | None = None, bits: int = 32) -> bytes:
     """The result as FITS (astropy): a float32 primary HDU (``bits`` 16: unsigned 16-bit, 1.0 → 65535,
     stored the FITS way, BITPIX 16 with BZERO 32768; colour as 3 planes, NAXIS3 = 3) with
-    EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME, and
-    the per-frame table as a binary-table extension.
+    EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME,
+    XBINNING/YBINNING (``camera["binning"]``) and CCD-TEMP (the mean of ``camera["ccd_temps_c"]``,
+    the stacked frames', its range in the comment) where the frames said them, and the per-frame
+    table as a binary-table extension.
 
     ``row_order`` is the input's FITS ROWORDER ("" for FITS input that does not say, None for
     camera files). FITS input keeps its rows as stored (and its ROWORDER), so Siril, KStars and
@@ -269,6 +271,13 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
         h["TELESCOP"] = str(camera["lens_model"])
     if camera.get("iso"):
         h["ISOSPEED"] = int(camera["iso"])
+    if camera.get("binning"):  # only as the frames stated it (the stacker's own 2x2 binning included)
+        h["XBINNING"] = (int(camera["binning"][0]), "binning of the stacked frames, x")
+        h["YBINNING"] = (int(camera["binning"][1]), "binning of the stacked frames, y")
+    temps = camera.get("ccd_temps_c")
+    if temps:
+        h["CCD-TEMP"] = (round(float(np.mean(temps)), 3),
+                         f"[degC] mean of {len(temps)} frames, {min(temps):g} to {max(temps):g}")
     if row_order is None:
         h["ROWORDER"] = ("BOTTOM-UP", "first row is the bottom of the picture")
     elif row_order:
