@@ -406,3 +406,33 @@ def test_a_kept_burst_stacked_again_keeps_its_cameras_make_and_model(tmp_path):
         with tifffile.TiffFile(tmp_path / name) as t:
             tags = t.pages[0].tags
             assert (tags["Make"].value, tags["Model"].value) == ("sssi-capture", "simulated camera"), name
+
+
+def test_an_overwrite_that_keeps_raw_moves_the_earlier_kept_frames_aside_and_says_where(tmp_path):
+    """``keep_raw`` with ``overwrite``: the earlier run's NAME.burst/ was reused, so its frames were
+    overwritten by this run's of the same name (lost: a DSLR's originals are deleted from its card
+    once kept) and the rest stayed beside the new ones, with burst.json naming only the new (a
+    stack of the folder whose list no longer matches took them all). The earlier burst is moved
+    aside whole, said in an event and in the sidecar, and each folder stacks as its own burst."""
+    import tifffile
+
+    events = []
+    with SyntheticCamera(SimConfig(width=160, height=120, seed=1), realtime=False) as cam:
+        Exposure(cam, ExposureRequest(n_frames=5, name="k", keep_raw=True, blur_fill="off"), tmp_path).run()
+    first = {p.name: p.read_bytes() for p in (tmp_path / "k.burst").iterdir()}
+    assert len([n for n in first if n.endswith(".tiff")]) == 5
+    with SyntheticCamera(SimConfig(width=160, height=120, seed=2), realtime=False) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=3, name="k", keep_raw=True, overwrite=True, blur_fill="off"),
+                       tmp_path, emit=lambda k, d: events.append((k, d))).run()
+    new = sorted(p.name for p in (tmp_path / "k.burst").iterdir())
+    assert new == ["burst.json", "frame_00000.tiff", "frame_00001.tiff", "frame_00002.tiff"]
+    aside = [p for p in tmp_path.iterdir() if p.is_dir() and p.name != "k.burst"]
+    assert len(aside) == 1 and {p.name: p.read_bytes() for p in aside[0].iterdir()} == first  # nothing lost
+    said = [d for k, d in events if k == "error" and d.get("code") == "raw_burst_moved"]
+    assert said and str(aside[0]) in said[0]["message"]
+    assert out.summary.get("raw_burst_replaced") == str(aside[0])
+    assert json.loads((tmp_path / "k.json").read_text())["raw_burst_replaced"] == str(aside[0])
+    assert not tifffile.imread(aside[0] / "frame_00000.tiff").tobytes() == \
+        tifffile.imread(tmp_path / "k.burst" / "frame_00000.tiff").tobytes()  # two bursts, not one
+    assert cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "again.tiff"), "-q"]) == 0
+    assert json.loads((tmp_path / "again.json").read_text())["frames_accepted"] == 3
