@@ -148,6 +148,17 @@ def default_name() -> str:
     return time.strftime("sssi_%Y%m%d_%H%M%S") + f"_{int(time.time() * 1000) % 1000:03d}"
 
 
+def _aside_name(folder: Path) -> Path:
+    """``NAME.burst.replaced-YYYYmmddTHHMMSS`` beside ``folder`` (``-2``, ``-3``... if taken): where an
+    overwrite puts the earlier run's kept frames."""
+    stem = f"{folder.name}.replaced-{time.strftime('%Y%m%dT%H%M%S')}"
+    cand, n = folder.with_name(stem), 1
+    while cand.exists():
+        n += 1
+        cand = folder.with_name(f"{stem}-{n}")
+    return cand
+
+
 class _RawKeeper:
     """Keeps a burst in ``NAME.burst/`` with ``burst.json`` so that ``sssi stack NAME.burst`` replays it.
 
@@ -165,6 +176,12 @@ class _RawKeeper:
         self.failed: str | None = None
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         self._saved_at = time.monotonic()
+        self.moved_aside: Path | None = None
+        if overwrite and folder.is_dir() and any(folder.iterdir()):
+            # An earlier run's kept frames: never overwritten (a DSLR's originals are gone from its card)
+            # nor left beside this run's (burst.json would list only these): moved aside whole, and said.
+            self.moved_aside = _aside_name(folder)
+            folder.rename(self.moved_aside)
         folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
         self.driver = driver
         self.originals = callable(getattr(driver, "keep_originals", None))
@@ -410,6 +427,11 @@ class Exposure:
             self.emit("exposure_started", {"name": self.name, "n_frames": r.n_frames, "total_s": r.total_s,
                                            "exposure_s": r.exposure_s, "interval_s": r.interval_s,
                                            "blur_fill": r.blur_fill})
+            if self.keeper and self.keeper.moved_aside:
+                self.emit("error", {"code": "raw_burst_moved", "path": str(self.keeper.moved_aside),
+                                    "message": f"the earlier kept frames of {self.name!r} were moved to "
+                                               f"{self.keeper.moved_aside} (overwrite replaces the result, not "
+                                               "the camera's frames); delete that folder if you do not need them"})
             self.capture.start()
             try:
                 for rep in self.stages.stream(self._frames()):
@@ -721,6 +743,8 @@ class Exposure:
             sidecar["input"] = source()
         if self.keeper:
             sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
+            if self.keeper.moved_aside:
+                sidecar["raw_burst_replaced"] = summary["raw_burst_replaced"] = str(self.keeper.moved_aside)
         self.emit("writing", {"name": self.name, "bits": self.req.bits})
         try:
             faults.check("output_write")

@@ -414,8 +414,6 @@ def test_an_overwrite_that_keeps_raw_moves_the_earlier_kept_frames_aside_and_say
     once kept) and the rest stayed beside the new ones, with burst.json naming only the new (a
     stack of the folder whose list no longer matches took them all). The earlier burst is moved
     aside whole, said in an event and in the sidecar, and each folder stacks as its own burst."""
-    import tifffile
-
     events = []
     with SyntheticCamera(SimConfig(width=160, height=120, seed=1), realtime=False) as cam:
         Exposure(cam, ExposureRequest(n_frames=5, name="k", keep_raw=True, blur_fill="off"), tmp_path).run()
@@ -432,7 +430,6 @@ def test_an_overwrite_that_keeps_raw_moves_the_earlier_kept_frames_aside_and_say
     assert said and str(aside[0]) in said[0]["message"]
     assert out.summary.get("raw_burst_replaced") == str(aside[0])
     assert json.loads((tmp_path / "k.json").read_text())["raw_burst_replaced"] == str(aside[0])
-    assert not tifffile.imread(aside[0] / "frame_00000.tiff").tobytes() == \
-        tifffile.imread(tmp_path / "k.burst" / "frame_00000.tiff").tobytes()  # two bursts, not one
+    assert (aside[0] / "frame_00000.tiff").read_bytes() != (tmp_path / "k.burst" / "frame_00000.tiff").read_bytes()
     assert cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "again.tiff"), "-q"]) == 0
     assert json.loads((tmp_path / "again.json").read_text())["frames_accepted"] == 3
