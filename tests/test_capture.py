@@ -433,3 +433,33 @@ def test_an_overwrite_that_keeps_raw_moves_the_earlier_kept_frames_aside_and_say
     assert (aside[0] / "frame_00000.tiff").read_bytes() != (tmp_path / "k.burst" / "frame_00000.tiff").read_bytes()
     assert cli.main(["stack", str(tmp_path / "k.burst"), "-o", str(tmp_path / "again.tiff"), "-q"]) == 0
     assert json.loads((tmp_path / "again.json").read_text())["frames_accepted"] == 3
+
+
+@pytest.mark.parametrize("fmt", ["tiff", "fits"])
+def test_a_full_disk_names_the_path_and_the_space_needed_leaves_no_file_and_keeps_the_result(small_disk, tmp_path,
+                                                                                              fmt):
+    """The result (0.9 MB of float32 RGB) cannot fit on 256 kB: the error names the file and the
+    space it needs, nothing is left under any name on the full disk, and the stacked result is not
+    lost: the failure carries it, and it can be written elsewhere whole."""
+    suffix = ".tiff" if fmt == "tiff" else ".fits"
+    with SyntheticCamera(SimConfig(width=320, height=240, color=True), realtime=False) as cam:
+        with pytest.raises(ExposureFailed) as e:
+            Exposure(cam, ExposureRequest(n_frames=3, name="big", blur_fill="off"), small_disk,
+                     PipelineConfig(output_format=fmt, output_suffix=suffix)).run()
+    said = str(e.value)
+    assert e.value.reason == "disk_full" and str(small_disk / f"big{suffix}") in said, said
+    assert "needs about 0.9 MB" in said and "free" in said, said
+    assert list(small_disk.iterdir()) == []  # no half-written file, under its name or a hidden one
+    kept = e.value.unwritten
+    assert kept is not None
+    paths = kept.write(tmp_path / "elsewhere")
+    side = json.loads((tmp_path / "elsewhere" / "big.json").read_text())
+    assert side["frames_accepted"] == 3 and set(paths) == {fmt, "preview", "sidecar"}
+    if fmt == "tiff":
+        import tifffile
+
+        assert tifffile.imread(paths["tiff"]).shape == (240, 320, 3)
+    else:
+        from astropy.io import fits
+
+        assert fits.getdata(paths["fits"]).shape == (3, 240, 320)
