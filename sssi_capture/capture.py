@@ -34,6 +34,7 @@ from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSe
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
+from .unwritten import UnwrittenResult
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 from .subject import KeepSubject
@@ -142,6 +143,7 @@ class ExposureFailed(RuntimeError):
         self.reason = reason
         self.summary = summary or {}
         self.stage = stage  # the pipeline stage that failed, when one did
+        self.unwritten: UnwrittenResult | None = None  # a finished result its write lost: write it again
 
 
 def default_name() -> str:
@@ -746,17 +748,20 @@ class Exposure:
             if self.keeper.moved_aside:
                 sidecar["raw_burst_replaced"] = summary["raw_burst_replaced"] = str(self.keeper.moved_aside)
         self.emit("writing", {"name": self.name, "bits": self.req.bits})
+        unwritten = UnwrittenResult(self.base.name, image, sidecar,
+                                    {"bits": self.req.bits, "fmt": self.cfg.output_format,
+                                     "camera": self._result_camera(result.reports, image), "start": self._started_at,
+                                     "suffix": self.cfg.output_suffix,
+                                     "row_order": self._first_frame_meta.get("fits_row_order")})
         try:
             faults.check("output_write")
-            paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                 camera=self._result_camera(result.reports, image), start=self._started_at,
-                                 suffix=self.cfg.output_suffix,
-                                 row_order=self._first_frame_meta.get("fits_row_order"))
+            paths = write_result(self.base, image, sidecar, **unwritten.options)
         except OSError as e:
+            # "free space" misled on a read-only disk: the words follow the errno
             code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
-            fix = "free space" if code == "disk_full" else "make it writable"  # "free space" misled on a read-only disk
-            raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; {fix} or "
-                                 "choose another output folder", code, summary, "output_write") from e
+            failed = ExposureFailed(unwritten.why_not_written(self.out_dir, e), code, summary, "output_write")
+            failed.unwritten = unwritten  # the stack is finished: the caller may write it again
+            raise failed from e
         except Exception as e:
             raise ExposureFailed(str(StageFailed("output_write", e)), "write_failed", summary, "output_write") from e
         summary["timings_s"]["total"] = round(time.monotonic() - self._t0, 4)

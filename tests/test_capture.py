@@ -448,7 +448,8 @@ def test_a_full_disk_names_the_path_and_the_space_needed_leaves_no_file_and_keep
                      PipelineConfig(output_format=fmt, output_suffix=suffix)).run()
     said = str(e.value)
     assert e.value.reason == "disk_full" and str(small_disk / f"big{suffix}") in said, said
-    assert "needs about 0.9 MB" in said and "free" in said, said
+    need = float(said.split("needs about ")[1].split(" MB")[0])
+    assert 0.92 <= need <= 1.1 and "MB are free" in said, said  # the TIFF/FITS alone is 0.92 MB
     assert list(small_disk.iterdir()) == []  # no half-written file, under its name or a hidden one
     kept = e.value.unwritten
     assert kept is not None
