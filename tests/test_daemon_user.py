@@ -415,3 +415,43 @@ def test_status_names_the_exposure_its_last_error_came_from(tmp_path, capsys):
         assert cli_main(["status", "--connect", ready["command"]]) == 0
         out = capsys.readouterr().out
         assert "last result: second" in out and "last error (exposure first, " in out, out
+
+
+def test_a_result_the_full_disk_refused_is_kept_by_the_daemon_and_saved_once_space_is_freed(small_disk, tmp_path,
+                                                                                             capsys):
+    """A live session's stack, finished, met a full disk and was gone: the daemon said "free space"
+    but had nothing left to write. Now it keeps the result, says so with the command that saves
+    it, refuses a new exposure (which would meet the same disk) until it is saved or discarded, and
+    `sssi save` writes it once space is freed (here: the file system grown, as a user deleting files)."""
+    import subprocess
+
+    from sssi_capture.cli import main as cli_main
+
+    with running_daemon(tmp_path / "d", {"output_dir": str(small_disk)}) as (proc, ready, c):
+        args = ["--connect", ready["command"], "--events", ready["events"]]
+        mid = start_exposure(c, n_frames=4, name="night", blur_fill="off")
+        end = collect_until(c, mid)[-1][0]
+        assert end["type"] == "error" and end["data"]["code"] == "disk_full", end
+        said = end["data"]["message"]
+        assert str(small_disk / "night.tiff") in said and "needs about" in said and "sssi save night" in said, said
+        assert end["data"]["unsaved"] is True
+        assert [p.name for p in small_disk.iterdir()] == []
+        assert c.call("status")["unsaved"] == ["night"]
+        rep, _ = c.call_raw("expose", {"n_frames": 2, "name": "next"})
+        assert not rep["ok"] and rep["error"]["code"] == "unsaved_result" and "sssi save night" in \
+            rep["error"]["message"], rep
+        capsys.readouterr()
+        assert cli_main(["save", *args]) == 1  # the disk is still full: said, and still kept
+        assert "No space left on device" in capsys.readouterr().err
+        assert c.call("status")["unsaved"] == ["night"] and [p.name for p in small_disk.iterdir()] == []
+        subprocess.run(["mount", "-o", "remount,size=8m", str(small_disk)], check=True)
+        assert cli_main(["save", "night", *args]) == 0
+        path = capsys.readouterr().out.strip().splitlines()[-1]
+        assert path == str(small_disk / "night.tiff")
+        side = json.loads((small_disk / "night.json").read_text())
+        assert side["frames_accepted"] >= 2 and side["paths"]["tiff"] == path
+        assert c.call("result", name="night")["paths"]["tiff"] == path
+        assert c.call("status")["unsaved"] == []
+        rep, _ = c.call_raw("save", {"name": "night"})
+        assert not rep["ok"] and rep["error"]["code"] == "no_result", rep
+        assert start_exposure(c, n_frames=2, name="next", blur_fill="off")  # accepted again
