@@ -23,6 +23,8 @@ import zmq
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
 from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
+from ..unwritten import UnwrittenResult
+from .unsaved import save_unwritten, unsaved_hint
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
@@ -73,6 +75,7 @@ class Daemon:
         self.current_id: str | None = None
         self.current_name: str | None = None
         self.results: dict[str, ExposureOutcome] = {}
+        self.unsaved: dict[str, UnwrittenResult] = {}  # finished results a full disk refused: `save` writes them
         self.last_result: str | None = None
         self.driver = driver  # made (and its camera kind checked) before the daemon starts
         self.camera_settings: dict[str, Any] = {}
@@ -404,6 +407,8 @@ class Daemon:
             return {"ending": True, "name": self.current_name}, None
         if cmd == "result":
             return self._result(msg_id, args)
+        if cmd == "save":
+            return save_unwritten(self, msg_id, args), None
         if cmd == "shutdown":
             self.stopping = True
             return {"stopping": True}, None
@@ -413,7 +418,7 @@ class Daemon:
         return {"state": self.state, "camera": self.s.camera, "camera_open": self.driver is not None and
                 bool(self.driver.is_open), "exposure": {"id": self.current_id, "name": self.current_name,
                 **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
-                "last_result": self.last_result, "uptime_s": round(time.time() - self.started, 3),
+                "last_result": self.last_result, "unsaved": list(self.unsaved), "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
                 "threads": sorted(t.name for t in threading.enumerate())}
 
@@ -425,6 +430,9 @@ class Daemon:
         if self.state != "idle":
             raise ProtocolError("busy", f"an exposure ({self.current_name}) is running; wait for result_ready or abort it",
                                 msg_id)
+        if self.unsaved:  # the disk that refused it would refuse this one too: its result first
+            raise ProtocolError("unsaved_result", unsaved_hint(next(reversed(self.unsaved)), "is not written yet "
+                                "(its write failed)", "any") + ", then expose again", msg_id)
         name = req.name or f"sssi_{time.strftime('%Y%m%d_%H%M%S')}_{msg_id[:8]}"
         name = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in name) if req.name is None else name
         try:
@@ -486,7 +494,11 @@ class Daemon:
             except ExposureFailed as e:
                 if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
                     self._drop_camera()
-                emit("error", {"code": e.reason, "message": str(e), "name": req.name,
+                message, kept = str(e), {}
+                if e.unwritten is not None:  # finished but not written: kept for `save`
+                    self.unsaved[req.name] = e.unwritten
+                    message, kept = f"{message}; {unsaved_hint(req.name, 'is kept by the daemon', e.reason)}", {"unsaved": True}
+                emit("error", {"code": e.reason, "message": message, "name": req.name, **kept,
                                **({"stage": e.stage} if e.stage else {})}, final=True)
             except OutputError as e:
                 emit("error", {"code": "bad_name", "message": str(e), "name": req.name}, final=True)

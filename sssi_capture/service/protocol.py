@@ -26,7 +26,7 @@ MAX_JSON_DEPTH = 16
 MAX_MESSAGE_BYTES = 64 * 1024
 
 Command = Literal["ping", "status", "list_cameras", "get_config", "set_config", "expose", "abort", "result",
-                  "shutdown", "stop"]
+                  "shutdown", "stop", "save"]
 
 
 class Strict(BaseModel):
@@ -78,10 +78,19 @@ class ResultArgs(Strict):
     preview: bool = False
 
 
+class SaveArgs(Strict):
+    """Write again a finished result whose write failed (a full disk), kept by the daemon until then."""
+
+    name: str | None = Field(None, min_length=1, max_length=128, description="which (default: the latest unsaved)")
+    as_name: str | None = Field(None, min_length=1, max_length=128, description="write it under this name instead")
+    discard: bool = Field(False, description="drop it instead of writing it")
+
+
 ARGS_MODELS: dict[str, type[BaseModel]] = {
     "ping": NoArgs, "status": NoArgs, "list_cameras": NoArgs, "get_config": NoArgs, "set_config": SetConfigArgs,
     "expose": ExposureRequest, "abort": NoArgs, "result": ResultArgs, "shutdown": NoArgs,
     "stop": NoArgs,  # end the capture; what was stacked is the complete result (a live session's end)
+    "save": SaveArgs,  # write a result the disk refused (kept in memory), once space is freed
 }
 
 

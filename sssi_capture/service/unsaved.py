@@ -1,0 +1,53 @@
+"""The daemon's ``save`` command: a finished result that a full disk refused is kept in memory
+(``Daemon.unsaved``, one :class:`~sssi_capture.unwritten.UnwrittenResult` per name) until it is
+written here (once space is freed), under another name, or discarded."""
+from __future__ import annotations
+
+import errno
+from typing import Any
+
+from ..capture import SIDECAR_RECORD_KEYS, ExposureOutcome
+from ..frames import StopReason
+from ..output import OutputError
+from .protocol import ProtocolError, SaveArgs
+
+
+def unsaved_hint(name: str, state: str, code: str = "disk_full") -> str:
+    """``the result of NAME STATE: free space, then `sssi save NAME` ...`` (what to do, in words; a
+    write that failed otherwise than for space: make the folder writable)."""
+    fix = {"disk_full": "free space", "any": "free space or make the output folder writable"}.get(
+        code, "make the output folder writable")
+    return (f"the result of {name!r} {state}: {fix}, then `sssi save {name}` writes it (`--as OTHER` under "
+            f"another name; `sssi save {name} --discard` drops it)")
+
+
+def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
+    """Write (or with ``discard`` drop) one of ``daemon.unsaved`` into the daemon's output folder; a
+    failed write says why and keeps it. The saved result is then the daemon's, as any other
+    (``result`` returns it)."""
+    name = args.name or next(reversed(daemon.unsaved), None)
+    if name is None or name not in daemon.unsaved:
+        held = ", ".join(daemon.unsaved) or "none"
+        raise ProtocolError("no_result", f"no unsaved result named {name!r} (unsaved: {held}); every other result "
+                            "was written" if name else "nothing to save: every result was written", msg_id)
+    kept = daemon.unsaved[name]
+    if args.discard:
+        del daemon.unsaved[name]
+        return {"name": name, "discarded": True}
+    out_dir = daemon.s.output_dir
+    try:
+        paths = kept.write(out_dir, args.as_name)
+    except OutputError as e:
+        raise ProtocolError("bad_name", f"{e}; the result of {name!r} is still kept", msg_id) from None
+    except OSError as e:
+        code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
+        raise ProtocolError(code, f"{kept.why_not_written(out_dir, e)}; {unsaved_hint(name, 'is still kept', code)}",
+                            msg_id) from None
+    del daemon.unsaved[name]
+    side = kept.sidecar
+    outcome = ExposureOutcome(name=kept.name, paths=paths, partial=bool(side.get("partial")),
+                              stop_reason=StopReason(side.get("stop_reason", "complete")),
+                              summary={k: v for k, v in side.items() if k not in SIDECAR_RECORD_KEYS})
+    daemon.results[outcome.name] = outcome
+    daemon.last_result = outcome.name
+    return {"name": outcome.name, "paths": paths, "partial": outcome.partial, "stop_reason": outcome.stop_reason}
