@@ -26,8 +26,8 @@ import numpy as np
 from .align import Aligner, AlignmentError, AlignResult, corner_rms_error
 from .color import decode_lut, is_linear_u16
 from .frames import Frame, FrameReport
-from .stars import (MATCH_TOL_PX, MIN_MATCHED, MIN_MATCHED_SHARE, N_FIT_STARS, StarMatch, Stars, detect_stars,
-                    drop_mosaic_hot_pixels, grey, is_star_field, match_stars)
+from .stars import (MIN_MATCHED, StarMatch, Stars, detect_stars, drop_mosaic_hot_pixels, grey, is_star_field,
+                    map_brings_stars, match_stars)
 
 #: The gradient's refinement of a star map is kept at most this far from it (corner RMS, px).
 REFINE_AGREE_PX = 1.5
@@ -208,15 +208,7 @@ class StarRegistrar:
         ref = self.reference
         if ref is None or len(ref) < SLEW_MIN_STARS or len(stars) < SLEW_MIN_STARS:
             return True
-        m = np.asarray(matrix, float)
-        rxy = ref.xy[:N_FIT_STARS]
-        p = np.column_stack([rxy, np.ones(len(rxy))]) @ m.T
-        if m.shape[0] == 3:
-            p = p[:, :2] / p[:, 2:3]
-        cxy = stars.xy[:N_FIT_STARS]
-        d = np.sqrt(((p[:, None, :2] - cxy[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
-        need = max(MIN_MATCHED, int(math.ceil(MIN_MATCHED_SHARE * min(len(rxy), len(cxy)))))
-        return int(np.count_nonzero(d < MATCH_TOL_PX)) >= need
+        return map_brings_stars(matrix, ref, stars)  # scored as the star matcher scores its own maps
 
     @staticmethod
     def _gradient(aligner: Aligner, small: np.ndarray, seed: np.ndarray | None) -> AlignResult | None:

@@ -319,6 +319,30 @@ def _pairs(ref_xy: np.ndarray, cur_xy: np.ndarray, a: complex, b: complex, tol: 
     return i[ok], j[ok]
 
 
+def _within_tol(mapped: np.ndarray, cur_xy: np.ndarray, tol: float = MATCH_TOL_PX) -> np.ndarray:
+    """How many of ``mapped`` (reference stars carried onto this frame, complex x + iy, shape
+    (..., N)) land within ``tol`` of one of this frame's stars: the score of a map, per map."""
+    cz = cur_xy[:, 0] + 1j * cur_xy[:, 1]
+    return (np.abs(mapped[..., :, None] - cz).min(axis=-1) < tol).sum(axis=-1)
+
+
+def _pairs_needed(n_ref: int, n_cur: int, min_matched: int = MIN_MATCHED) -> int:
+    """Stars a map must pair to count as a match: ``min_matched``, or a share of the fewer."""
+    return max(min_matched, int(math.ceil(MIN_MATCHED_SHARE * min(n_ref, n_cur))))
+
+
+def map_brings_stars(matrix: np.ndarray, ref: Stars, cur: Stars) -> bool:
+    """Does ``matrix`` (any 2x3 or 3x3 map from the reference to this frame, e.g. the gradient's)
+    bring as many of the reference's brightest stars onto this frame's as a star match must pair
+    (:func:`match_stars`, scored the same way)?"""
+    m = np.asarray(matrix, float)
+    rxy, cxy = ref.xy[:N_FIT_STARS], cur.xy[:N_FIT_STARS]
+    p = np.column_stack([rxy, np.ones(len(rxy))]) @ m.T
+    if m.shape[0] == 3:
+        p = p[:, :2] / p[:, 2:3]
+    return int(_within_tol(p[:, 0] + 1j * p[:, 1], cxy)) >= _pairs_needed(len(rxy), len(cxy))
+
+
 def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matched: int = MIN_MATCHED,
                 n_stars: int = N_TRIANGLE_STARS, rigid: bool = True) -> StarMatch | None:
     """The map from the reference's stars to this frame's, by triangle similarity; None when no
@@ -366,8 +390,7 @@ def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matc
     rs = ref.xy[: 2 * n_stars]
     cs = cur.xy[: 2 * n_stars]
     z = a[cand, None] * (rs[:, 0] + 1j * rs[:, 1])[None, :] + b[cand, None]  # (P, Nr)
-    dist = np.abs(z[:, :, None] - (cs[:, 0] + 1j * cs[:, 1])[None, None, :]).min(axis=2)
-    score = (dist < MATCH_TOL_PX).sum(axis=1)
+    score = _within_tol(z, cs)
     k = int(cand[int(score.argmax())])
     if score.max() < min(min_matched, 3):
         return None
@@ -376,7 +399,7 @@ def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matc
     # pair by its fainter star's flux squared (a centroid's variance on a sky goes as 1/flux^2),
     # capped so that a few bright stars do not decide alone.
     rxy, rflux, cxy, cflux = ref.xy[:N_FIT_STARS], ref.flux[:N_FIT_STARS], cur.xy[:N_FIT_STARS], cur.flux[:N_FIT_STARS]
-    need = max(min_matched, int(math.ceil(MIN_MATCHED_SHARE * min(len(rxy), len(cxy)))))
+    need = _pairs_needed(len(rxy), len(cxy), min_matched)
     for tol in (MATCH_TOL_PX, MATCH_TOL_PX * 0.6, MATCH_TOL_PX * 0.6):
         i, j = _pairs(rxy, cxy, aa, bb, tol)
         if len(i) < need:
