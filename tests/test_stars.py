@@ -245,6 +245,25 @@ def test_a_noisy_dark_frame_with_hot_pixels_first_does_not_make_a_daytime_burst_
     assert all(r.accepted and r.stars is None for r in reps), [(r.reason, r.detail) for r in reps]
 
 
+def test_star_frames_after_a_reference_that_is_no_star_field_are_judged_not_raised():
+    """A dark with saturated hot pixels first (the cap still on, or a dark frame in the lights'
+    folder): not blank, no star field, so it became the gradient's reference; the star frames
+    after it then turned the star path on with no reference stars, and registration raised
+    TypeError (the whole stack failed, "registration failed", with only the darks in it). Once
+    the reference is taken, the burst stays on its path: every frame gets a report."""
+    sc = star_scene(stars="bright", n_frames=4)
+    rng = np.random.default_rng(0)
+    darks = []
+    for k in range(2):
+        d = np.clip(rng.normal(1300, 40, (H, W)), 0, 65535).astype(np.uint16)
+        d[rng.integers(0, H, 60), rng.integers(0, W, 60)] = 65535
+        darks.append(sc.frame(0).replace(pixels=d, seq=k))
+    st = IncrementalStacker(StackConfig())
+    reps = [st.add(f) for f in darks] + [st.add(sc.frame(k).replace(seq=k + 2)) for k in range(4)]
+    assert reps[0].accepted and reps[0].stars is None  # the dark: the reference, as before
+    assert len(reps) == 6 and all(r.reason is None or r.detail for r in reps)
+
+
 def test_a_subject_to_track_and_star_registration_do_not_mix():
     with pytest.raises(ValidationError, match="give one of them"):
         StackConfig(stars="on", align_to="subject")
