@@ -420,6 +420,10 @@ class IncrementalStacker:
         cfg = self.config
         t = time.perf_counter()
         stars = None
+        if self._star_mode is None and self._aligner is not None:
+            # A reference was taken that is no star field (a dark with saturated hot pixels first): it
+            # decided the path; the star path would have no reference stars to match.
+            self._star_mode = False
         if self._star_mode is None:
             auto = cfg.stars == "auto" and cfg.align_to == BACKGROUND  # a tracked subject is no star field
             if cfg.stars == "on" or (auto and looks_like_stars(small, cfg.star_sigma)):
