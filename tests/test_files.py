@@ -499,3 +499,38 @@ def test_fits_result_carries_the_frames_binning_and_mean_ccd_temp_and_never_inve
             assert "-10.3" in hd.comments["CCD-TEMP"] and "-9.8" in hd.comments["CCD-TEMP"]
         else:
             assert not {"XBINNING", "YBINNING", "CCD-TEMP"} & set(hd)
+
+
+def test_dark_and_flat_frames_in_the_lights_folder_are_left_out_and_named_with_the_fix(tmp_path, capsys):
+    """INDI, NINA and ASIAIR say each frame's kind in IMAGETYP. Darks taken first in the lights'
+    folder became the reference: the result was a stack of darks (and the lights after them made
+    registration raise). They are not lights: left out, named, with the command that uses them;
+    a folder of darks alone is refused, naming `sssi master`."""
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=5, shake_px=3, seed=5))
+    d = tmp_path / "night"
+    d.mkdir()
+    rng = np.random.default_rng(1)
+    for k in range(3):  # the darks first, by name and by time
+        dark = np.clip(rng.normal(1300, 40, (240, 320)), 0, 65535).astype(np.uint16)
+        dark[rng.integers(0, 240, 60), rng.integers(0, 320, 60)] = 65535
+        cf.indi_fits(d / f"A_Dark_{k:03d}.fits", dark, T0 - datetime.timedelta(seconds=60 - k * 2.5), 2.0,
+                     imagetyp="Dark Frame")
+    for k in range(5):
+        data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                     imagetyp="Light Frame")
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur"]) == 0
+    err = capsys.readouterr().err
+    assert "A_Dark_000.fits" in err and "dark frames" in err and "sssi master dark" in err, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["frames_accepted"] == 5 and [f["file"] for f in side["frames"]] == [f"Light_{k:03d}.fits"
+                                                                                  for k in range(5)]
+    for f in d.glob("Light_*.fits"):
+        f.unlink()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(tmp_path / "darks.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "sssi master dark" in err and "no light frames" in err, err
+    assert not (tmp_path / "darks.fits").exists()
