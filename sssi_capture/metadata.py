@@ -71,6 +71,7 @@ class FileMeta:
     row_order: str | None = None  # FITS ROWORDER, as written
     binning: tuple[int, int] | None = None  # FITS XBINNING, YBINNING
     ccd_temp_c: float | None = None  # FITS CCD-TEMP (degC), the sensor's temperature for this frame
+    image_type: str | None = None  # FITS IMAGETYP, as written ("Light Frame", "Dark Frame", "FLAT"...)
     icc_profile: str | None = None  # the embedded ICC profile's description
     icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
     icc_linear: bool | None = None  # that profile's tone curve is linear (None: none, or not told)
@@ -300,7 +301,7 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:
     """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
-    XBINNING/YBINNING and CCD-TEMP."""
+    XBINNING/YBINNING, CCD-TEMP and IMAGETYP."""
     out = FileMeta()
     try:
         if header is None:
@@ -320,6 +321,7 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
         out.width_px, out.height_px = int(header.get("NAXIS1", 0)) or None, int(header.get("NAXIS2", 0)) or None
         out.row_order = str(header["ROWORDER"]).strip().upper() if "ROWORDER" in header else None
         out.binning, out.ccd_temp_c = _fits_binning_temp(header)
+        out.image_type = str(header["IMAGETYP"]).strip() or None if "IMAGETYP" in header else None
         pat = str(header.get("BAYERPAT", "")).strip().upper()
         if pat and pat not in ("NONE", "MONO"):
             if len(pat) != 4 or set(pat) - set("RGB"):

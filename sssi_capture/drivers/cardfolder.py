@@ -146,6 +146,52 @@ def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | No
     return out
 
 
+#: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
+_MASTER_FIX = {
+    "dark": "combine them with `sssi master dark DARKS -o dark.fits` and give `--dark dark.fits`",
+    "flat": "combine them with `sssi master flat FLATS -o flat.fits` (with --bias or --dark for their offset) and "
+            "give `--flat flat.fits`",
+    "bias": "combine them with `sssi master bias BIASES -o bias.fits` and give `--bias bias.fits`",
+    "flat-dark": "combine them with `sssi master dark FLATDARKS -o flatdark.fits`, then `sssi master flat FLATS "
+                 "--dark flatdark.fits -o flat.fits`",
+}
+
+
+def frame_kind(image_type: str | None) -> str:
+    """``light``, ``dark``, ``flat``, ``bias`` or ``flat-dark`` from FITS IMAGETYP as INDI, NINA,
+    ASIAIR, SharpCap and Siril write it ("Light Frame", "DARK", "Flat Field", "Bias Frame",
+    "Offset", "DARKFLAT"); a frame that does not say is a light."""
+    t = (image_type or "").lower()
+    if "flat" in t and "dark" in t:
+        return "flat-dark"
+    for kind, words in (("dark", ("dark",)), ("flat", ("flat",)), ("bias", ("bias", "offset", "zero"))):
+        if any(w in t for w in words):
+            return kind
+    return "light"
+
+
+def leave_out_calibration_frames(folder: Path, files: list[Path], metas: list[Any],
+                                 warnings: list[str]) -> tuple[list[Path], list[Any]]:
+    """The lights of a folder that also holds darks, flats or biases (their FITS IMAGETYP says so):
+    those are left out, named with the master that uses them (a warning); a folder with no light
+    is one error (``CameraError``) saying which command combines its frames. A dark among the
+    lights became the reference, and the stack a stack of darks."""
+    kinds = [frame_kind(getattr(m, "image_type", None)) for m in metas]
+    out: dict[str, list[str]] = {}
+    for f, k in zip(files, kinds):
+        if k != "light":
+            out.setdefault(k, []).append(f.name)
+    if not out:
+        return files, metas
+    said = "; ".join(f"{len(names)} {kind} frames ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}): "
+                     f"{_MASTER_FIX[kind]}" for kind, names in out.items())
+    if all(k != "light" for k in kinds):
+        raise CameraError(f"{folder} has no light frames, by their FITS IMAGETYP: {said}")
+    warnings.append(f"left out, not lights by their FITS IMAGETYP: {said}")
+    keep = [i for i, k in enumerate(kinds) if k == "light"]
+    return [files[i] for i in keep], [metas[i] for i in keep]
+
+
 def check_one_camera(files: list[Path], metas: list[Any]) -> None:
     """One camera, one size, one way up: else one error (``CameraError``) naming the first file that differs."""
     turned = [(f, m.orientation) for f, m in zip(files, metas) if m.orientation]

@@ -19,7 +19,7 @@ from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
 from .cardfolder import (capture_clock, capture_order, check_like_first, check_one_camera, colour_warnings,
-                         exif_strays, frames_of, list_burst_files, no_frames_hint)
+                         exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_hint)
 
 
 def _between_known(times: list[float | None]) -> list[float]:
@@ -158,6 +158,7 @@ class ReplayCamera(DriverBase):
 
         self.file_meta = [read_meta(f) for f in self.files]
         warn = self.warnings
+        self.files, self.file_meta = leave_out_calibration_frames(self.path, self.files, self.file_meta, warn)
         for f, m in zip(self.files, self.file_meta):
             if m.unreadable:
                 warn.append(f"{m.error}; timing from the other files (the frame is rejected if it cannot be read)")
