@@ -227,6 +227,12 @@ def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[st
     return path
 
 
+#: What a viewer does to a picture of each EXIF Orientation to show it upright (1: nothing).
+_TURN_TO_VIEW = {2: "mirror it left to right", 3: "turn it 180 deg", 4: "mirror it top to bottom",
+                 5: "mirror it left to right and turn it 90 deg counter-clockwise", 6: "turn it 90 deg clockwise",
+                 7: "mirror it left to right and turn it 90 deg clockwise", 8: "turn it 90 deg counter-clockwise"}
+
+
 def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
                 row_order: str | None = None, bits: int = 32) -> bytes:
     """The result as FITS (astropy): a float32 primary HDU (``bits`` 16: unsigned 16-bit, 1.0 → 65535,
@@ -278,6 +284,9 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     if temps:
         h["CCD-TEMP"] = (round(float(np.mean(temps)), 3),
                          f"[degC] mean of {len(temps)} frames, {min(temps):g} to {max(temps):g}")
+    turn = _TURN_TO_VIEW.get(int(camera.get("orientation") or 1))
+    if turn:  # FITS has no orientation of its own: the pixels are as the sensor saw them, as in Siril
+        h["COMMENT"] = f"camera held at EXIF Orientation {int(camera['orientation'])}: {turn} to see it upright"
     if row_order is None:
         h["ROWORDER"] = ("BOTTOM-UP", "first row is the bottom of the picture")
     elif row_order:
