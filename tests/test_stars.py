@@ -337,3 +337,22 @@ def test_a_star_field_stack_does_not_announce_a_blur_fill_it_skips(tmp_path, cap
     err = capsys.readouterr().err
     assert "not applied: a star field" in err and "sssi: blur fill (" not in err, err
     assert json.loads((tmp_path / "r.json").read_text())["blur_fill"]["applied"] is False
+
+
+def test_a_satellite_trail_is_no_star_and_its_frame_is_registered_by_the_stars_around_it():
+    """A trail's pieces are the brightest "stars" of its frame (16 times longer than wide): they
+    crowded out the real stars from the triangles, so the frame matched nothing and was lost
+    (no_star_match), though its stars are all there and kappa-sigma would take the trail out.
+    Detections that long are not stars; the frame registers by its real ones."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = Scene(SimConfig(width=480, height=360, n_frames=8, exposure_s=2.0, interval_s=2.5, bit_depth=16,
+                         stars="bright", star_drift_px_s=(0.4, 0.2), seed=7,
+                         sensor=SensorConfig(bias=0.02, dark_e_per_s=5.0, hot_pixels=30, trail_frames=(5,), seed=3)))
+    trail = grey(sc.frame(5).pixels.astype(np.float32) / 65535)
+    clean = grey(sc.frame(4).pixels.astype(np.float32) / 65535)
+    assert abs(len(detect_stars(trail)) - len(detect_stars(clean))) <= 8  # not ~45 pieces of trail more
+    st, reps = stack(sc)
+    by_seq = {r.seq: r for r in reps}
+    assert by_seq[5].accepted, (by_seq[5].reason, by_seq[5].detail)
+    assert error_px(sc, by_seq[5]) < 0.5 and all(r.accepted for r in reps)
