@@ -30,6 +30,10 @@ import numpy as np
 MIN_FWHM_PX = 1.8
 #: FWHM of the detection kernel (a Gaussian of sigma 1 px).
 KERNEL_FWHM_PX = 2.0 * math.sqrt(2.0 * math.log(2.0))
+#: A detection whose half-maximum area is this much longer than wide (ratio of its second moments'
+#: axes, squared) is a piece of a satellite or plane trail, not a star: stars read 1.1-1.3, even a
+#: badly trailed one below 4 (2:1), trail pieces 13-17 (measured: a 2 px trail across 480x360).
+MAX_ELONGATION = 6.0
 #: Half-width of the window that measures each star.
 WINDOW_R = 6
 #: A star field's median FWHM is under this (px of the image judged). The window (2 WINDOW_R + 1 px)
@@ -63,6 +67,13 @@ class Stars:
     background: float  # median of the background map (input units)
     noise: float  # one pixel's noise (input units)
     covered: float = 0.0  # share of the pixels above the detection threshold
+    elongated: np.ndarray | None = None  # (N,) bool: far longer than wide (a trail's piece); None: none is
+
+    @property
+    def round_xy(self) -> np.ndarray:
+        """The centroids of the detections that are not elongated, brightest first: the ones that
+        form triangles (a trail's pieces, the brightest "stars" of their frame, crowded them out)."""
+        return self.xy if self.elongated is None else self.xy[~self.elongated]
 
     def __len__(self) -> int:
         return len(self.flux)
@@ -177,7 +188,8 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
     # (dwin: the last centroid pass's window, around the same pixel.)
     dpeak = dwin.reshape(len(ix), -1).max(axis=1)
     rel = dwin / np.maximum(dpeak, 1e-12)[:, None, None]
-    area = np.clip((rel - 0.5) / 0.2 + 0.5, 0.0, 1.0).sum(axis=(1, 2))
+    above_half = np.clip((rel - 0.5) / 0.2 + 0.5, 0.0, 1.0)
+    area = above_half.sum(axis=(1, 2))
     fwhm = np.sqrt(np.clip(4.0 * area / math.pi - KERNEL_FWHM_PX ** 2, 0.0, None))
     # Hot pixels (one, or two side by side) are judged on the unsmoothed image: fewer than 3
     # pixels above half their peak.
@@ -185,8 +197,21 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
     real = (raw_fwhm >= min_fwhm_px) & (peak > 0)
     idx = np.nonzero(real)[0]
     idx = idx[np.argsort(-flux[idx])][:max_stars]
+    elongated = _elongation(above_half[idx], area[idx], dx, dy) > MAX_ELONGATION
     return Stars(np.column_stack([cx[idx], cy[idx]]), flux[idx], peak[idx], fwhm[idx],
-                 level, noise, covered)
+                 level, noise, covered, elongated)
+
+
+def _elongation(weights: np.ndarray, total: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """Per window (N, S, S) of ``weights`` (the soft half-maximum area): the ratio of its second
+    moments' major to minor axis (1 round, ~16 a trail across the window)."""
+    tot = np.maximum(total, 1e-12)[:, None, None]
+    mx = (weights * dx).sum(axis=(1, 2), keepdims=True) / tot
+    my = (weights * dy).sum(axis=(1, 2), keepdims=True) / tot
+    ex, ey = dx - mx, dy - my
+    xx, yy, xy = ((weights * v).sum(axis=(1, 2)) / tot[:, 0, 0] for v in (ex * ex, ey * ey, ex * ey))
+    half, spread = (xx + yy) / 2, np.sqrt(((xx - yy) / 2) ** 2 + xy ** 2)
+    return (half + spread) / np.maximum(half - spread, 1e-6)
 
 
 def drop_mosaic_hot_pixels(stars: Stars, mosaic: np.ndarray) -> Stars:
@@ -222,7 +247,7 @@ def drop_mosaic_hot_pixels(stars: Stars, mosaic: np.ndarray) -> Stars:
     if len(keep) == n:
         return stars
     return Stars(stars.xy[keep], stars.flux[keep], stars.peak[keep], stars.fwhm_px[keep], stars.background,
-                 stars.noise, stars.covered)
+                 stars.noise, stars.covered, None if stars.elongated is None else stars.elongated[keep])
 
 
 def quality(stars: Stars, full_scale: float) -> dict[str, float | int | None]:
@@ -368,14 +393,15 @@ def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matc
     """
     if len(ref) < 3 or len(cur) < 3:
         return None
-    rt, rinv = _triangles(ref.xy[:n_stars])
-    ct, cinv = _triangles(cur.xy[:n_stars])
+    rtri, ctri = ref.round_xy[:n_stars], cur.round_xy[:n_stars]  # a trail's pieces form no triangles
+    rt, rinv = _triangles(rtri)
+    ct, cinv = _triangles(ctri)
     if len(rt) == 0 or len(ct) == 0:
         return None
     ci, ri = _similar_triangles(cinv, rinv)
     if len(ci) == 0:
         return None
-    a, b = _similarity(ref.xy[rt[ri]], cur.xy[ct[ci]])  # one map per proposal
+    a, b = _similarity(rtri[rt[ri]], ctri[ct[ci]])  # one map per proposal
     ok = np.abs(np.abs(a) - 1.0) <= max_scale_change
     if not ok.any():
         return None
@@ -387,8 +413,8 @@ def match_stars(ref: Stars, cur: Stars, max_scale_change: float = 0.05, min_matc
     inverse = inverse.ravel()
     top = np.argsort(-counts)[:8]
     cand = np.array([np.nonzero(inverse == t)[0][0] for t in top])
-    rs = ref.xy[: 2 * n_stars]
-    cs = cur.xy[: 2 * n_stars]
+    rs = ref.round_xy[: 2 * n_stars]
+    cs = cur.round_xy[: 2 * n_stars]
     z = a[cand, None] * (rs[:, 0] + 1j * rs[:, 1])[None, :] + b[cand, None]  # (P, Nr)
     score = _within_tol(z, cs)
     k = int(cand[int(score.argmax())])

@@ -343,15 +343,16 @@ def test_a_satellite_trail_is_no_star_and_its_frame_is_registered_by_the_stars_a
     """A trail's pieces are the brightest "stars" of its frame (16 times longer than wide): they
     crowded out the real stars from the triangles, so the frame matched nothing and was lost
     (no_star_match), though its stars are all there and kappa-sigma would take the trail out.
-    Detections that long are not stars; the frame registers by its real ones."""
+    Detections that long form no triangles; the frame registers by its real stars."""
     from sssi_capture.sim.sensor import SensorConfig
 
     sc = Scene(SimConfig(width=480, height=360, n_frames=8, exposure_s=2.0, interval_s=2.5, bit_depth=16,
                          stars="bright", star_drift_px_s=(0.4, 0.2), seed=7,
                          sensor=SensorConfig(bias=0.02, dark_e_per_s=5.0, hot_pixels=30, trail_frames=(5,), seed=3)))
-    trail = grey(sc.frame(5).pixels.astype(np.float32) / 65535)
-    clean = grey(sc.frame(4).pixels.astype(np.float32) / 65535)
-    assert abs(len(detect_stars(trail)) - len(detect_stars(clean))) <= 8  # not ~45 pieces of trail more
+    trail = detect_stars(grey(sc.frame(5).pixels.astype(np.float32) / 65535))
+    clean = detect_stars(grey(sc.frame(4).pixels.astype(np.float32) / 65535))
+    assert trail.elongated[:20].sum() >= 15  # the brightest "stars" are the trail's pieces ...
+    assert abs(len(trail.round_xy) - len(clean.round_xy)) <= 8  # ... and are all that is marked so
     st, reps = stack(sc)
     by_seq = {r.seq: r for r in reps}
     assert by_seq[5].accepted, (by_seq[5].reason, by_seq[5].detail)
