@@ -534,3 +534,30 @@ def test_dark_and_flat_frames_in_the_lights_folder_are_left_out_and_named_with_t
     err = capsys.readouterr().err
     assert e.value.code == 2 and "sssi master dark" in err and "no light frames" in err, err
     assert not (tmp_path / "darks.fits").exists()
+
+
+def test_whole_second_fits_times_of_frames_seconds_apart_are_used_not_replaced_by_30_fps(tmp_path, capsys):
+    """Astro cameras' DATE-OBS often has whole seconds: right to a second for 30 s frames 35 s
+    apart. They were "too coarse for a burst", so the frames were timed at 30 fps (1/30 s apart
+    with 30 s exposures each), and the sidecar, the FITS FRAMES table and the note ("exposure =
+    frame period") said so. Times that far apart are used as they are."""
+    from astropy.io import fits
+
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=4, shake_px=3, seed=5))
+    d = tmp_path / "night"
+    d.mkdir()
+    for k in range(4):
+        data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, datetime.datetime(2026, 12, 12, 21, 30) +
+                     datetime.timedelta(seconds=35 * k), 30.0)
+        with fits.open(d / f"Light_{k:03d}.fits", mode="update") as h:
+            h[0].header["DATE-OBS"] = h[0].header["DATE-OBS"][:19]  # 2026-12-12T21:30:35, no fraction
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur"]) == 0
+    err = capsys.readouterr().err
+    assert "too coarse" not in err and "30 fps" not in err, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["times"] == "metadata" and "note" not in side["input"]["timing"]
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([0, 35, 70, 105])
+    assert list(fits.getdata(tmp_path / "r.fits", "FRAMES")["T_START"]) == pytest.approx([0, 35, 70, 105])
