@@ -22,6 +22,11 @@ from .cardfolder import (capture_clock, capture_order, check_like_first, check_o
                          exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_hint)
 
 
+#: Whole-second capture times are used as frame times when every frame is at least this far from
+#: the one before (their rounding is then under half a frame period); closer, they are too coarse.
+WHOLE_SECONDS_MIN_GAP_S = 2.0
+
+
 def _between_known(times: list[float | None]) -> list[float]:
     """Times with the unknown ones (damaged files) put between their known neighbours in file order,
     or a median period beyond the first or last known one."""
@@ -194,8 +199,12 @@ class ReplayCamera(DriverBase):
             # that lacks them keeps its name's place within its second.
             if len(sub) < len(have):
                 clock = [None if t is None else math.floor(t) for t in clock]
-            self.files, self.file_meta, _ = capture_order(self.files, self.file_meta, _between_known(clock), warn,
-                                                          far_ok=times_src == "flags")
+            self.files, self.file_meta, times = capture_order(self.files, self.file_meta, _between_known(clock),
+                                                              warn, far_ok=times_src == "flags")
+            apart = all(b - a >= WHOLE_SECONDS_MIN_GAP_S for a, b in zip(times, times[1:]))
+            if times_src is None and not sub and apart:
+                # Frames seconds apart (an astro camera's DATE-OBS, a time-lapse): right to a second, so used.
+                times_src, self._times = "metadata", [t - times[0] for t in times]
         if times_src is None:
             times_src = "default"
             if have and len(sub) < len(have) and sub:
@@ -207,8 +216,10 @@ class ReplayCamera(DriverBase):
                 warn.append(f"{odd} has no capture time while other frames have one; capture times are not used: "
                             "frame times use 30 fps (give --fps)")
             elif have and not sub:
-                warn.append("the files' capture times have whole seconds only (no SubSecTimeOriginal): too coarse "
-                            "for a burst; frame times use 30 fps (the default; give --fps)")
+                warn.append("the files' capture times have whole seconds only (no SubSecTimeOriginal, or a FITS "
+                            "DATE-OBS without a fraction) and some frames are under "
+                            f"{WHOLE_SECONDS_MIN_GAP_S:g} s apart: too coarse for a burst; frame times use 30 fps "
+                            "(the default; give --fps)")
         elif times_src == "flags" and have and not sub:
             warn.append(f"the files' capture times have whole seconds only; frame times use --fps {self._fps:g}")
         if times_src == "burst.json" and "t_start_s" in self.meta:

@@ -418,7 +418,8 @@ class Daemon:
         return {"state": self.state, "camera": self.s.camera, "camera_open": self.driver is not None and
                 bool(self.driver.is_open), "exposure": {"id": self.current_id, "name": self.current_name,
                 **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
-                "last_result": self.last_result, "unsaved": list(self.unsaved), "uptime_s": round(time.time() - self.started, 3),
+                "last_result": self.last_result, "unsaved": list(self.unsaved),
+                "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
                 "threads": sorted(t.name for t in threading.enumerate())}
 
@@ -497,7 +498,8 @@ class Daemon:
                 message, kept = str(e), {}
                 if e.unwritten is not None:  # finished but not written: kept for `save`
                     self.unsaved[req.name] = e.unwritten
-                    message, kept = f"{message}; {unsaved_hint(req.name, 'is kept by the daemon', e.reason)}", {"unsaved": True}
+                    message = f"{message}; {unsaved_hint(req.name, 'is kept by the daemon', e.reason)}"
+                    kept = {"unsaved": True}
                 emit("error", {"code": e.reason, "message": message, "name": req.name, **kept,
                                **({"stage": e.stage} if e.stage else {})}, final=True)
             except OutputError as e:
