@@ -561,3 +561,16 @@ def test_whole_second_fits_times_of_frames_seconds_apart_are_used_not_replaced_b
     assert side["input"]["timing"]["times"] == "metadata" and "note" not in side["input"]["timing"]
     assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([0, 35, 70, 105])
     assert list(fits.getdata(tmp_path / "r.fits", "FRAMES")["T_START"]) == pytest.approx([0, 35, 70, 105])
+
+
+def test_a_fits_frame_stored_as_a_cube_of_one_plane_is_read_as_the_frame(tmp_path):
+    """Some capture programs write a mono frame as NAXIS = 3 with NAXIS3 = 1: refused as "shape
+    (1, H, W) unsupported", with no way for the user to convert it; it is the 2-D frame."""
+    from astropy.io import fits
+
+    from sssi_capture.decode import read_fits
+
+    data = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
+    fits.PrimaryHDU(data[None]).writeto(tmp_path / "cube.fits")
+    dec = read_fits(tmp_path / "cube.fits")
+    assert dec.pixels.shape == (48, 64) and np.array_equal(dec.pixels, data)
