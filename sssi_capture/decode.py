@@ -229,6 +229,8 @@ def read_fits(path: str | Path) -> Decoded:
     except Exception as e:  # astropy raises OSError, ValueError, VerifyError... for a broken header
         raise DecodeError(f"{p.name}: not a readable FITS image (NAXIS/BITPIX or data unreadable: {e})") from e
     meta = read_fits_meta(p, header)
+    if data.ndim == 3 and data.shape[0] == 1:
+        data = data[0]  # a mono frame written as a cube of one plane (NAXIS3 = 1)
     if data.ndim == 3 and data.shape[0] == 3:
         data = np.moveaxis(data, 0, -1)  # FITS colour cubes are planes (NAXIS3 = 3)
     elif data.ndim != 2:
