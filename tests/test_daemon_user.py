@@ -455,3 +455,29 @@ def test_a_result_the_full_disk_refused_is_kept_by_the_daemon_and_saved_once_spa
         rep, _ = c.call_raw("save", {"name": "night"})
         assert not rep["ok"] and rep["error"]["code"] == "no_result", rep
         assert start_exposure(c, n_frames=2, name="next", blur_fill="off")  # accepted again
+
+
+def test_a_daemon_stopped_with_a_result_unsaved_writes_it_if_it_can_and_else_says_it_is_lost(small_disk, tmp_path):
+    """``shutdown`` (or SIGTERM) while the daemon holds a result its disk refused: the result went
+    with the process, silently. It is written once more on the way out (space may have been
+    freed since), and when that fails too the log names it as lost."""
+    import subprocess
+
+    for freed in (True, False):
+        name = "freed" if freed else "lost"
+        with running_daemon(tmp_path / name, {"output_dir": str(small_disk)}) as (proc, ready, c):
+            mid = start_exposure(c, n_frames=3, name=name, blur_fill="off")
+            assert collect_until(c, mid)[-1][0]["data"]["code"] == "disk_full"
+            if freed:
+                subprocess.run(["mount", "-o", "remount,size=8m", str(small_disk)], check=True)
+            c.call("shutdown")
+            proc.wait(timeout=30)
+        log = "".join(proc.log)
+        if freed:
+            assert (small_disk / "freed.tiff").exists() and (small_disk / "freed.json").exists(), log
+            assert "freed" in log and "written at shutdown" in log, log
+        else:
+            assert "lost" in log and "not saved" in log and "'lost'" in log, log
+        for f in small_disk.iterdir():
+            f.unlink()
+        subprocess.run(["mount", "-o", "remount,size=256k", str(small_disk)], check=True)
