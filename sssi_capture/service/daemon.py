@@ -24,7 +24,7 @@ from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
 from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..unwritten import UnwrittenResult
-from .unsaved import save_unwritten, unsaved_hint
+from .unsaved import save_at_exit, save_unwritten, unsaved_hint
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
@@ -255,6 +255,7 @@ class Daemon:
             log.error("exposure still running at shutdown; leaving it", extra={"fields": {"name": self.current_name}})
         else:
             self._drop_camera()
+        save_at_exit(self)  # a result its disk refused: written now if it can be, else said lost
         try:
             (self.s.runtime_dir / "endpoints.json").unlink(missing_ok=True)
             if self.s.pid_file:

@@ -4,12 +4,15 @@ written here (once space is freed), under another name, or discarded."""
 from __future__ import annotations
 
 import errno
+import logging
 from typing import Any
 
 from ..capture import SIDECAR_RECORD_KEYS, ExposureOutcome
 from ..frames import StopReason
 from ..output import OutputError
 from .protocol import ProtocolError, SaveArgs
+
+log = logging.getLogger("sssi.daemon")
 
 
 def unsaved_hint(name: str, state: str, code: str = "disk_full") -> str:
@@ -51,3 +54,19 @@ def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
     daemon.results[outcome.name] = outcome
     daemon.last_result = outcome.name
     return {"name": outcome.name, "paths": paths, "partial": outcome.partial, "stop_reason": outcome.stop_reason}
+
+
+def save_at_exit(daemon: Any) -> None:
+    """The daemon is stopping: each result still unsaved is written once more into its output
+    folder (space may have been freed since); one that still cannot be is logged as lost."""
+    for name, kept in list(daemon.unsaved.items()):
+        try:
+            paths = kept.write(daemon.s.output_dir)
+        except (OSError, OutputError) as e:
+            why = kept.why_not_written(daemon.s.output_dir, e) if isinstance(e, OSError) else str(e)
+            log.error("the result of %r was not saved and is lost with the daemon: %s", name, why,
+                      extra={"fields": {"name": name}})
+        else:
+            log.warning("the result of %r, unsaved, was written at shutdown: %s", name,
+                        paths.get("tiff") or paths.get("fits"), extra={"fields": {"name": name, "paths": paths}})
+        del daemon.unsaved[name]
