@@ -574,3 +574,24 @@ def test_a_fits_frame_stored_as_a_cube_of_one_plane_is_read_as_the_frame(tmp_pat
     fits.PrimaryHDU(data[None]).writeto(tmp_path / "cube.fits")
     dec = read_fits(tmp_path / "cube.fits")
     assert dec.pixels.shape == (48, 64) and np.array_equal(dec.pixels, data)
+
+
+def test_a_bayer_half_stack_says_its_pixels_are_binned_twice_the_frames(tmp_path):
+    """``[stack] bayer = "half"`` bins each 2x2 quad: the result's pixel covers 2x2 of the frames'
+    pixels, so its XBINNING/YBINNING are the frames' times two (a plate solver takes the scale from them)."""
+    from astropy.io import fits
+
+    from sssi_capture.capture import Exposure, ExposureRequest, PipelineConfig
+    from sssi_capture.drivers.fake import ReplayCamera
+    from sssi_capture.stacker import StackConfig
+
+    d, _ = _fits_burst(tmp_path, True)
+    for f in d.glob("*.fits"):
+        with fits.open(f, mode="update") as h:
+            h[0].header["XBINNING"] = h[0].header["YBINNING"] = 1
+    with ReplayCamera(d) as cam:
+        Exposure(cam, ExposureRequest(n_frames=5, name="half", blur_fill="off"), tmp_path,
+                 PipelineConfig(stack=StackConfig(bayer="half"), output_format="fits", output_suffix=".fits")).run()
+    h = fits.getheader(tmp_path / "half.fits")
+    assert fits.getdata(tmp_path / "half.fits").shape == (3, 120, 160)
+    assert (h["XBINNING"], h["YBINNING"]) == (2, 2)
