@@ -357,3 +357,26 @@ def test_a_satellite_trail_is_no_star_and_its_frame_is_registered_by_the_stars_a
     by_seq = {r.seq: r for r in reps}
     assert by_seq[5].accepted, (by_seq[5].reason, by_seq[5].detail)
     assert error_px(sc, by_seq[5]) < 0.5 and all(r.accepted for r in reps)
+
+
+def test_a_map_from_the_gradient_is_checked_against_the_stars_it_brings_onto_the_frames():
+    """The gradient alone (no star match) is kept only if its map brings the reference's stars onto
+    this frame's, scored as the matcher scores its own maps: a frame 16 px off, held at the
+    identity by a pattern fixed to the sensor, is refused; the true map (2x3 or 3x3) is kept."""
+    from sssi_capture.starreg import StarRegistrar
+    from sssi_capture.stars import map_brings_stars
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(20, 460, (60, 2))
+    flux = np.sort(rng.uniform(1, 10, 60))[::-1]
+    ref = Stars(xy, flux, flux, np.full(60, 3.0), 0.03, 0.002)
+    shift = np.array([16.0, 7.0])
+    cur = Stars(xy + shift + rng.normal(0, 0.2, xy.shape), flux, flux, np.full(60, 3.0), 0.03, 0.002)
+    true = np.array([[1.0, 0, shift[0]], [0, 1.0, shift[1]]])
+    assert map_brings_stars(true, ref, cur) and map_brings_stars(np.vstack([true, [0, 0, 1]]), ref, cur)
+    assert not map_brings_stars(np.eye(3)[:2], ref, cur)
+    reg = StarRegistrar()
+    reg.reference = ref
+    assert reg._stars_agree(true, cur) and not reg._stars_agree(np.eye(3)[:2], cur)
+    few = Stars(cur.xy[:5], flux[:5], flux[:5], np.full(5, 3.0), 0.03, 0.002)
+    assert reg._stars_agree(np.eye(3)[:2], few)  # too few stars to judge: the gradient's own checks decide
