@@ -595,3 +595,22 @@ def test_a_bayer_half_stack_says_its_pixels_are_binned_twice_the_frames(tmp_path
     h = fits.getheader(tmp_path / "half.fits")
     assert fits.getdata(tmp_path / "half.fits").shape == (3, 120, 160)
     assert (h["XBINNING"], h["YBINNING"]) == (2, 2)
+
+
+def test_a_session_folder_of_lights_darks_and_flats_points_to_the_lights_and_to_sssi_master(tmp_path, capsys):
+    """An imaging session as Ekos or NINA saves it: Light/, Dark/, Flat/ subfolders. The error
+    said "give one of them (e.g. session/Dark)", proposing the darks as the burst to stack."""
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=160, height=120, n_frames=3, shake_px=2, seed=5))
+    for sub in ("Dark", "Flat", "Light"):
+        (tmp_path / "session" / sub).mkdir(parents=True)
+        for k in range(3):
+            data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+            cf.indi_fits(tmp_path / "session" / sub / f"{sub}_{k:03d}.fits", data,
+                         T0 + datetime.timedelta(seconds=k * 2.5), 2.0)
+    with pytest.raises(SystemExit):
+        cli_main(["stack", str(tmp_path / "session"), "-o", str(tmp_path / "r.fits")])
+    err = capsys.readouterr().err
+    assert f"e.g. {tmp_path / 'session' / 'Light'}" in err, err
+    assert "Dark, Flat" in err and "sssi master" in err, err
