@@ -46,8 +46,13 @@ def no_frames_hint(folder: Path) -> str:
     if len(subs) == 1:
         return f"; its subfolder {subs[0][0].name} holds {subs[0][1]} frames: give that folder ({subs[0][0]})"
     if subs:
+        # An imaging session's Light/, Dark/, Flat/: the lights are the burst, the others make masters.
+        cal = [q.name for q, _ in subs if frame_kind(q.name) != "light"]
+        lights = next((q for q, _ in subs if frame_kind(q.name) == "light"), subs[0][0])
         return ("; its subfolders " + ", ".join(f"{q.name} ({n} frames)" for q, n in subs[:4])
-                + f" hold frames: give one of them (e.g. {subs[0][0]})")
+                + f" hold frames: give one of them (e.g. {lights})"
+                + (f"; {', '.join(cal)}: calibration frames by their names, each combined by `sssi master` "
+                   "and given to the stack as --dark, --flat or --bias" if cal else ""))
     kinds: dict[str, int] = {}
     for q in folder.iterdir():
         if q.is_file() and not q.name.startswith(".") and q.suffix \
