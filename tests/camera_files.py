@@ -63,10 +63,11 @@ def dng_with_exif(bayer: np.ndarray, t: datetime.datetime, exposure_s: float) ->
 
 def indi_fits(path, data: np.ndarray, t: datetime.datetime, exptime_s: float, bayer: str | None = None,
               xoff: int = 0, yoff: int = 0, instrument: str = "ZWO CCD ASI294MC Pro",
-              binning: int | None = None, ccd_temp_c: float | None = None, imagetyp: str | None = None) -> None:
+              binning: int | None = None, ccd_temp_c: float | None = None, imagetyp: str | None = None,
+              extra: dict | None = None) -> None:
     """A FITS frame as INDI/Ekos writes it: uint16 stored as BITPIX 16 with BZERO 32768 (astropy
     does that for unsigned data), EXPTIME, DATE-OBS in UTC, INSTRUME, BAYERPAT/XBAYROFF/YBAYROFF,
-    and where given XBINNING/YBINNING, CCD-TEMP and IMAGETYP."""
+    and where given XBINNING/YBINNING, CCD-TEMP, IMAGETYP and any ``extra`` cards (FILTER, OBJECT...)."""
     from astropy.io import fits
 
     hdu = fits.PrimaryHDU(data)
@@ -86,6 +87,8 @@ def indi_fits(path, data: np.ndarray, t: datetime.datetime, exptime_s: float, ba
         h["CCD-TEMP"] = (ccd_temp_c, "CCD Temperature (Celsius)")
     if imagetyp is not None:
         h["IMAGETYP"] = (imagetyp, "Frame type")
+    for k, v in (extra or {}).items():
+        h[k] = v
     hdu.writeto(str(path), overwrite=True)
 
 

@@ -614,3 +614,22 @@ def test_a_session_folder_of_lights_darks_and_flats_points_to_the_lights_and_to_
     err = capsys.readouterr().err
     assert f"e.g. {tmp_path / 'session' / 'Light'}" in err, err
     assert "Dark, Flat" in err and "sssi master" in err, err
+
+
+def test_frames_through_different_filters_are_one_error_naming_the_odd_file(tmp_path, capsys):
+    """A filter-wheel session (NINA, Ekos) saves L, R, G, B or Ha frames side by side, FILTER in
+    each header: they were stacked together into one meaningless mean. One stack is one filter."""
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=160, height=120, n_frames=4, shake_px=2, seed=5))
+    d = tmp_path / "wheel"
+    d.mkdir()
+    for k in range(4):
+        data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                     extra={"FILTER": "Ha" if k == 2 else "L"})
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Light_002.fits" in err and "'Ha'" in err and "'L'" in err, err
+    assert "each filter" in err and not (tmp_path / "r.fits").exists()
