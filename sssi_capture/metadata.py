@@ -72,6 +72,7 @@ class FileMeta:
     binning: tuple[int, int] | None = None  # FITS XBINNING, YBINNING
     ccd_temp_c: float | None = None  # FITS CCD-TEMP (degC), the sensor's temperature for this frame
     image_type: str | None = None  # FITS IMAGETYP, as written ("Light Frame", "Dark Frame", "FLAT"...)
+    filter_name: str | None = None  # FITS FILTER (a filter wheel's position name: "L", "Ha"...)
     icc_profile: str | None = None  # the embedded ICC profile's description
     icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
     icc_linear: bool | None = None  # that profile's tone curve is linear (None: none, or not told)
@@ -301,7 +302,7 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:
     """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
-    XBINNING/YBINNING, CCD-TEMP and IMAGETYP."""
+    XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
     out = FileMeta()
     try:
         if header is None:
@@ -322,6 +323,7 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
         out.row_order = str(header["ROWORDER"]).strip().upper() if "ROWORDER" in header else None
         out.binning, out.ccd_temp_c = _fits_binning_temp(header)
         out.image_type = str(header["IMAGETYP"]).strip() or None if "IMAGETYP" in header else None
+        out.filter_name = str(header["FILTER"]).strip() or None if "FILTER" in header else None
         pat = str(header.get("BAYERPAT", "")).strip().upper()
         if pat and pat not in ("NONE", "MONO"):
             if len(pat) != 4 or set(pat) - set("RGB"):

@@ -198,7 +198,8 @@ def leave_out_calibration_frames(folder: Path, files: list[Path], metas: list[An
 
 
 def check_one_camera(files: list[Path], metas: list[Any]) -> None:
-    """One camera, one size, one way up: else one error (``CameraError``) naming the first file that differs."""
+    """One camera, one size, one way up, one filter: else one error (``CameraError``) naming the first file that
+    differs."""
     turned = [(f, m.orientation) for f, m in zip(files, metas) if m.orientation]
     odd = next(((f, o) for f, o in turned if o != turned[0][1]), None)
     if odd:  # the camera turned mid-burst: its frames see the scene a quarter (or half) turn round
@@ -207,6 +208,13 @@ def check_one_camera(files: list[Path], metas: list[Any]) -> None:
                           "turned during the burst, and frames held another way up cannot be registered to "
                           f"each other; stack each orientation on its own (move {f.name} and the other files "
                           f"with Orientation {o} to another folder)")
+    filtered = [(f, m.filter_name) for f, m in zip(files, metas) if getattr(m, "filter_name", None)]
+    odd = next(((f, n) for f, n in filtered if n != filtered[0][1]), None)
+    if odd:  # a filter wheel's session: each filter's frames are a stack of their own
+        (rf, rn), (f, n) = filtered[0], odd
+        raise CameraError(f"{f.name} was taken through filter {n!r} but {rf.name} through {rn!r} (FITS FILTER): a "
+                          f"stack is of one filter; stack each filter's frames on their own (move the {n!r} frames "
+                          "to another folder)")
     ref = None
     for f, m in zip(files, metas):
         if m.camera is None and m.width_px is None:
