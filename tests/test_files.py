@@ -633,3 +633,30 @@ def test_frames_through_different_filters_are_one_error_naming_the_odd_file(tmp_
     err = capsys.readouterr().err
     assert e.value.code == 2 and "Light_002.fits" in err and "'Ha'" in err and "'L'" in err, err
     assert "each filter" in err and not (tmp_path / "r.fits").exists()
+
+
+def test_the_fits_result_keeps_the_frames_target_optics_and_site_for_plate_solvers(tmp_path):
+    """ASTAP and Siril's plate solver start from OBJECT, RA/DEC, FOCALLEN and XPIXSZ (the image
+    scale); the stack dropped every card but EXPTIME, DATE-OBS and INSTRUME, so a solve had to
+    start blind. The first frame's are kept (the result is in its viewpoint); a Bayer-half stack's
+    pixel is twice the frames'."""
+    from astropy.io import fits
+
+    from sssi_capture.capture import Exposure, ExposureRequest, PipelineConfig
+    from sssi_capture.drivers.fake import ReplayCamera
+    from sssi_capture.stacker import StackConfig
+
+    cards = {"OBJECT": "M 42", "FILTER": "L", "FOCALLEN": 400.0, "APTDIA": 80.0, "XPIXSZ": 3.76, "YPIXSZ": 3.76,
+             "RA": 83.82, "DEC": -5.39, "SITELAT": 47.5, "SITELONG": 8.2, "GAIN": 120, "OFFSET": 30}
+    d, _ = _fits_burst(tmp_path, True)
+    for f in d.glob("*.fits"):
+        with fits.open(f, mode="update") as h:
+            h[0].header.update(cards)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur", "-q"]) == 0
+    h = fits.getheader(tmp_path / "r.fits")
+    assert {k: h.get(k) for k in cards} == cards
+    with ReplayCamera(d) as cam:
+        Exposure(cam, ExposureRequest(n_frames=5, name="half", blur_fill="off"), tmp_path,
+                 PipelineConfig(stack=StackConfig(bayer="half"), output_format="fits", output_suffix=".fits")).run()
+    h = fits.getheader(tmp_path / "half.fits")
+    assert h["XPIXSZ"] == pytest.approx(7.52) and h["YPIXSZ"] == pytest.approx(7.52) and h["FOCALLEN"] == 400.0
