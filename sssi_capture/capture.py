@@ -663,8 +663,10 @@ class Exposure:
         if temps:
             cam["ccd_temps_c"] = temps
         b, w = cam.get("binning"), self._first_frame_meta.get("width_px")
-        if b and w and image is not None and image.shape[1] < w and w % image.shape[1] == 0:
-            cam["binning"] = (b[0] * (w // image.shape[1]), b[1] * (w // image.shape[1]))
+        if w and image is not None and image.shape[1] < w and w % image.shape[1] == 0:
+            cam["stack_binning"] = w // image.shape[1]  # the result's pixel is that many of the frames' a side
+            if b:
+                cam["binning"] = (b[0] * cam["stack_binning"], b[1] * cam["stack_binning"])
         return cam
 
     def _expected_frames(self) -> tuple[int | None, float | None, float | None]:

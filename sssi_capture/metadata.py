@@ -18,6 +18,10 @@ from pathlib import Path
 from typing import Any
 
 FITS_SUFFIXES = {".fits", ".fit", ".fts"}
+#: FITS cards of the first frame that hold for the stack too (it is in that frame's viewpoint) and
+#: that plate solvers and stackers read: target, filter, optics, pixel size, pointing, site, sensor gain.
+FITS_KEPT = ("OBJECT", "FILTER", "FOCALLEN", "APTDIA", "XPIXSZ", "YPIXSZ", "RA", "DEC", "OBJCTRA", "OBJCTDEC",
+             "EQUINOX", "SITELAT", "SITELONG", "SITEELEV", "OBSERVER", "GAIN", "OFFSET")
 
 _EPOCH = datetime.datetime(1970, 1, 1)
 _LOCK = threading.Lock()
@@ -73,6 +77,7 @@ class FileMeta:
     ccd_temp_c: float | None = None  # FITS CCD-TEMP (degC), the sensor's temperature for this frame
     image_type: str | None = None  # FITS IMAGETYP, as written ("Light Frame", "Dark Frame", "FLAT"...)
     filter_name: str | None = None  # FITS FILTER (a filter wheel's position name: "L", "Ha"...)
+    fits_cards: dict[str, Any] = field(default_factory=dict)  # FITS_KEPT cards, as written
     icc_profile: str | None = None  # the embedded ICC profile's description
     icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
     icc_linear: bool | None = None  # that profile's tone curve is linear (None: none, or not told)
@@ -99,8 +104,8 @@ class FileMeta:
     def for_output(self) -> dict[str, Any]:
         """The fields a result's EXIF takes from its first frame."""
         keep = ("make", "model", "lens_model", "iso", "f_number", "focal_length_mm", "orientation",
-                "datetime_original", "subsec_original", "offset_original", "binning", "ccd_temp_c")
-        return {k: v for k, v in asdict(self).items() if k in keep and v is not None}
+                "datetime_original", "subsec_original", "offset_original", "binning", "ccd_temp_c", "fits_cards")
+        return {k: v for k, v in asdict(self).items() if k in keep and v is not None and v != {}}
 
 
 def _stamp_seconds(text: str) -> float:
@@ -324,6 +329,8 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
         out.binning, out.ccd_temp_c = _fits_binning_temp(header)
         out.image_type = str(header["IMAGETYP"]).strip() or None if "IMAGETYP" in header else None
         out.filter_name = str(header["FILTER"]).strip() or None if "FILTER" in header else None
+        out.fits_cards = {k: header[k] for k in FITS_KEPT
+                          if k in header and isinstance(header[k], (str, int, float)) and header[k] != ""}
         pat = str(header.get("BAYERPAT", "")).strip().upper()
         if pat and pat not in ("NONE", "MONO"):
             if len(pat) != 4 or set(pat) - set("RGB"):

@@ -239,8 +239,9 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     stored the FITS way, BITPIX 16 with BZERO 32768; colour as 3 planes, NAXIS3 = 3) with
     EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME,
     XBINNING/YBINNING (``camera["binning"]``) and CCD-TEMP (the mean of ``camera["ccd_temps_c"]``,
-    the stacked frames', its range in the comment) where the frames said them, and the per-frame
-    table as a binary-table extension.
+    the stacked frames', its range in the comment) where the frames said them, the first frame's
+    target, optics, pointing and site (``camera["fits_cards"]``, pixel sizes times
+    ``camera["stack_binning"]``), and the per-frame table as a binary-table extension.
 
     ``row_order`` is the input's FITS ROWORDER ("" for FITS input that does not say, None for
     camera files). FITS input keeps its rows as stored (and its ROWORDER), so Siril, KStars and
@@ -284,6 +285,10 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     if temps:
         h["CCD-TEMP"] = (round(float(np.mean(temps)), 3),
                          f"[degC] mean of {len(temps)} frames, {min(temps):g} to {max(temps):g}")
+    k = int(camera.get("stack_binning") or 1)
+    for key, value in (camera.get("fits_cards") or {}).items():  # the first frame's (metadata.FITS_KEPT)
+        if key not in h:
+            h[key] = value * k if key in ("XPIXSZ", "YPIXSZ") and isinstance(value, (int, float)) else value
     turn = _TURN_TO_VIEW.get(int(camera.get("orientation") or 1))
     if turn:  # FITS has no orientation of its own: the pixels are as the sensor saw them, as in Siril
         h["COMMENT"] = f"camera held at EXIF Orientation {int(camera['orientation'])}: {turn} to see it upright"
