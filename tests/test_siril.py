@@ -5,13 +5,12 @@ import datetime
 import shutil
 import subprocess
 
+import camera_files as cf
 import cv2
 import numpy as np
 import pytest
 
 from sssi_capture.cli import main as cli_main
-
-import camera_files as cf
 
 T0 = datetime.datetime(2026, 12, 12, 21, 30, 5, 120000)
 
@@ -22,7 +21,7 @@ def siril_png(tmp_path, image, name) -> np.ndarray:
         pytest.skip("siril-cli is missing (apt-get install siril)")
     script = tmp_path / f"{name}.ssf"
     script.write_text(f"requires 1.0.0\nload {image}\nsavepng {tmp_path / name}\n")
-    p = subprocess.run(["siril-cli", "-s", str(script)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(["siril-cli", "-s", str(script)], capture_output=True, text=True, timeout=120, check=False)
     out = tmp_path / f"{name}.png"
     assert out.exists(), p.stdout[-2000:]
     return cv2.imread(str(out), cv2.IMREAD_UNCHANGED)

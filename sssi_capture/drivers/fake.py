@@ -5,6 +5,7 @@ The simulated camera (synthetic bursts with truth and injectable faults) is in
 """
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -201,7 +202,7 @@ class ReplayCamera(DriverBase):
                 clock = [None if t is None else math.floor(t) for t in clock]
             self.files, self.file_meta, times = capture_order(self.files, self.file_meta, _between_known(clock),
                                                               warn, far_ok=times_src == "flags")
-            apart = all(b - a >= WHOLE_SECONDS_MIN_GAP_S for a, b in zip(times, times[1:]))
+            apart = all(b - a >= WHOLE_SECONDS_MIN_GAP_S for a, b in itertools.pairwise(times))
             if times_src is None and not sub and apart:
                 # Frames seconds apart (an astro camera's DATE-OBS, a time-lapse): right to a second, so used.
                 times_src, self._times = "metadata", [t - times[0] for t in times]
