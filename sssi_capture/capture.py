@@ -34,6 +34,7 @@ from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSe
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
+from .unwritten import UnwrittenResult
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 from .subject import KeepSubject
@@ -142,10 +143,22 @@ class ExposureFailed(RuntimeError):
         self.reason = reason
         self.summary = summary or {}
         self.stage = stage  # the pipeline stage that failed, when one did
+        self.unwritten: UnwrittenResult | None = None  # a finished result its write lost: write it again
 
 
 def default_name() -> str:
     return time.strftime("sssi_%Y%m%d_%H%M%S") + f"_{int(time.time() * 1000) % 1000:03d}"
+
+
+def _aside_name(folder: Path) -> Path:
+    """``NAME.burst.replaced-YYYYmmddTHHMMSS`` beside ``folder`` (``-2``, ``-3``... if taken): where an
+    overwrite puts the earlier run's kept frames."""
+    stem = f"{folder.name}.replaced-{time.strftime('%Y%m%dT%H%M%S')}"
+    cand, n = folder.with_name(stem), 1
+    while cand.exists():
+        n += 1
+        cand = folder.with_name(f"{stem}-{n}")
+    return cand
 
 
 class _RawKeeper:
@@ -165,6 +178,12 @@ class _RawKeeper:
         self.failed: str | None = None
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         self._saved_at = time.monotonic()
+        self.moved_aside: Path | None = None
+        if overwrite and folder.is_dir() and any(folder.iterdir()):
+            # An earlier run's kept frames: never overwritten (a DSLR's originals are gone from its card)
+            # nor left beside this run's (burst.json would list only these): moved aside whole, and said.
+            self.moved_aside = _aside_name(folder)
+            folder.rename(self.moved_aside)
         folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
         self.driver = driver
         self.originals = callable(getattr(driver, "keep_originals", None))
@@ -399,6 +418,7 @@ class Exposure:
         self._started_at = datetime.datetime.now(datetime.timezone.utc) if driver.live else None
         self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
         self._first_frame_meta: dict[str, Any] = {}
+        self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame states (FITS CCD-TEMP)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> ExposureOutcome:
@@ -409,6 +429,11 @@ class Exposure:
             self.emit("exposure_started", {"name": self.name, "n_frames": r.n_frames, "total_s": r.total_s,
                                            "exposure_s": r.exposure_s, "interval_s": r.interval_s,
                                            "blur_fill": r.blur_fill})
+            if self.keeper and self.keeper.moved_aside:
+                self.emit("error", {"code": "raw_burst_moved", "path": str(self.keeper.moved_aside),
+                                    "message": f"the earlier kept frames of {self.name!r} were moved to "
+                                               f"{self.keeper.moved_aside} (overwrite replaces the result, not "
+                                               "the camera's frames); delete that folder if you do not need them"})
             self.capture.start()
             try:
                 for rep in self.stages.stream(self._frames()):
@@ -567,6 +592,11 @@ class Exposure:
         if self._camera_meta is None and not fr.metadata.get("corrupt"):
             self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
             self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
+            self._first_frame_meta["width_px"] = fr.pixels.shape[1] if fr.pixels is not None and fr.pixels.ndim >= 2 \
+                else None
+        temp = fr.metadata.get("ccd_temp_c", (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c"))
+        if temp is not None:  # a driver's reading ("ccd_temp_c"), else the file's own header
+            self._ccd_temps_c[fr.seq] = float(temp)
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
         if self.keeper:
@@ -607,8 +637,8 @@ class Exposure:
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
             base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
             entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                          camera=self._camera(), start=self._started_at,
-                                          suffix=self.cfg.output_suffix)
+                                          camera=self._result_camera(seg.reports, seg.image),
+                                          start=self._started_at, suffix=self.cfg.output_suffix)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
             self.errors.append({"code": "write_failed", "message": entry["error"]})
@@ -622,6 +652,22 @@ class Exposure:
         """The result's camera metadata: the first frame's own (EXIF, FITS), over what the driver
         knows of its camera (a machine-vision camera's frames carry no make or model)."""
         return {**self.driver.identity(), **(self._camera_meta or {})}
+
+    def _result_camera(self, reports: list[FrameReport], image: np.ndarray) -> dict[str, Any]:
+        """:meth:`_camera` for one stack's result: the stacked frames' sensor temperatures
+        (``ccd_temps_c``, where they state one), and the frames' binning times the stack's own when
+        it came out smaller than the frames (a Bayer-half stack bins each 2x2 quad)."""
+        cam = self._camera()
+        cam.pop("ccd_temp_c", None)  # the first frame's alone: the result's is the stacked frames' mean
+        temps = [self._ccd_temps_c[r.seq] for r in reports if r.accepted and r.seq in self._ccd_temps_c]
+        if temps:
+            cam["ccd_temps_c"] = temps
+        b, w = cam.get("binning"), self._first_frame_meta.get("width_px")
+        if w and image is not None and image.shape[1] < w and w % image.shape[1] == 0:
+            cam["stack_binning"] = w // image.shape[1]  # the result's pixel is that many of the frames' a side
+            if b:
+                cam["binning"] = (b[0] * cam["stack_binning"], b[1] * cam["stack_binning"])
+        return cam
 
     def _expected_frames(self) -> tuple[int | None, float | None, float | None]:
         """Frames expected, the frame period and the exposure, for the progress ETA and the stall
@@ -701,18 +747,23 @@ class Exposure:
             sidecar["input"] = source()
         if self.keeper:
             sidecar["raw_burst"] = str(self.keeper.folder) if self.keeper.meta["files"] else None
+            if self.keeper.moved_aside:
+                sidecar["raw_burst_replaced"] = summary["raw_burst_replaced"] = str(self.keeper.moved_aside)
         self.emit("writing", {"name": self.name, "bits": self.req.bits})
+        unwritten = UnwrittenResult(self.base.name, image, sidecar,
+                                    {"bits": self.req.bits, "fmt": self.cfg.output_format,
+                                     "camera": self._result_camera(result.reports, image), "start": self._started_at,
+                                     "suffix": self.cfg.output_suffix,
+                                     "row_order": self._first_frame_meta.get("fits_row_order")})
         try:
             faults.check("output_write")
-            paths = write_result(self.base, image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                 camera=self._camera(), start=self._started_at,
-                                 suffix=self.cfg.output_suffix,
-                                 row_order=self._first_frame_meta.get("fits_row_order"))
+            paths = write_result(self.base, image, sidecar, **unwritten.options)
         except OSError as e:
+            # "free space" misled on a read-only disk: the words follow the errno
             code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
-            fix = "free space" if code == "disk_full" else "make it writable"  # "free space" misled on a read-only disk
-            raise ExposureFailed(f"could not write the result to {self.out_dir}: {e.strerror or e}; {fix} or "
-                                 "choose another output folder", code, summary, "output_write") from e
+            failed = ExposureFailed(unwritten.why_not_written(self.out_dir, e), code, summary, "output_write")
+            failed.unwritten = unwritten  # the stack is finished: the caller may write it again
+            raise failed from e
         except Exception as e:
             raise ExposureFailed(str(StageFailed("output_write", e)), "write_failed", summary, "output_write") from e
         summary["timings_s"]["total"] = round(time.monotonic() - self._t0, 4)

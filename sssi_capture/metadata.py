@@ -9,6 +9,7 @@ ICC profile (``linear_icc``) so that other programs do not take linear values as
 from __future__ import annotations
 
 import datetime
+import math
 import struct
 import threading
 from dataclasses import asdict, dataclass, field
@@ -17,6 +18,10 @@ from pathlib import Path
 from typing import Any
 
 FITS_SUFFIXES = {".fits", ".fit", ".fts"}
+#: FITS cards of the first frame that hold for the stack too (it is in that frame's viewpoint) and
+#: that plate solvers and stackers read: target, filter, optics, pixel size, pointing, site, sensor gain.
+FITS_KEPT = ("OBJECT", "FILTER", "FOCALLEN", "APTDIA", "XPIXSZ", "YPIXSZ", "RA", "DEC", "OBJCTRA", "OBJCTDEC",
+             "EQUINOX", "SITELAT", "SITELONG", "SITEELEV", "OBSERVER", "GAIN", "OFFSET")
 
 _EPOCH = datetime.datetime(1970, 1, 1)
 _LOCK = threading.Lock()
@@ -68,6 +73,11 @@ class FileMeta:
     height_px: int | None = None
     bayer_pattern: str | None = None  # FITS BAYERPAT (with XBAYROFF/YBAYROFF applied)
     row_order: str | None = None  # FITS ROWORDER, as written
+    binning: tuple[int, int] | None = None  # FITS XBINNING, YBINNING
+    ccd_temp_c: float | None = None  # FITS CCD-TEMP (degC), the sensor's temperature for this frame
+    image_type: str | None = None  # FITS IMAGETYP, as written ("Light Frame", "Dark Frame", "FLAT"...)
+    filter_name: str | None = None  # FITS FILTER (a filter wheel's position name: "L", "Ha"...)
+    fits_cards: dict[str, Any] = field(default_factory=dict)  # FITS_KEPT cards, as written
     icc_profile: str | None = None  # the embedded ICC profile's description
     icc_not_srgb: str | None = None  # how that profile differs from sRGB (None: sRGB, or none embedded)
     icc_linear: bool | None = None  # that profile's tone curve is linear (None: none, or not told)
@@ -94,8 +104,8 @@ class FileMeta:
     def for_output(self) -> dict[str, Any]:
         """The fields a result's EXIF takes from its first frame."""
         keep = ("make", "model", "lens_model", "iso", "f_number", "focal_length_mm", "orientation",
-                "datetime_original", "subsec_original", "offset_original")
-        return {k: v for k, v in asdict(self).items() if k in keep and v is not None}
+                "datetime_original", "subsec_original", "offset_original", "binning", "ccd_temp_c", "fits_cards")
+        return {k: v for k, v in asdict(self).items() if k in keep and v is not None and v != {}}
 
 
 def _stamp_seconds(text: str) -> float:
@@ -296,7 +306,8 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
 
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:
-    """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER."""
+    """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
+    XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
     out = FileMeta()
     try:
         if header is None:
@@ -315,6 +326,11 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
             out.extra["gain"] = header["GAIN"]
         out.width_px, out.height_px = int(header.get("NAXIS1", 0)) or None, int(header.get("NAXIS2", 0)) or None
         out.row_order = str(header["ROWORDER"]).strip().upper() if "ROWORDER" in header else None
+        out.binning, out.ccd_temp_c = _fits_binning_temp(header)
+        out.image_type = str(header["IMAGETYP"]).strip() or None if "IMAGETYP" in header else None
+        out.filter_name = str(header["FILTER"]).strip() or None if "FILTER" in header else None
+        out.fits_cards = {k: header[k] for k in FITS_KEPT
+                          if k in header and isinstance(header[k], (str, int, float)) and header[k] != ""}
         pat = str(header.get("BAYERPAT", "")).strip().upper()
         if pat and pat not in ("NONE", "MONO"):
             if len(pat) != 4 or set(pat) - set("RGB"):
@@ -341,6 +357,24 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
 
 
 # --------------------------------------------------------------------------- writing
+def _fits_binning_temp(header) -> tuple[tuple[int, int] | None, float | None]:
+    """XBINNING/YBINNING (a missing one is 1) and CCD-TEMP; a blank or damaged card is not known,
+    not an error: the frame is still good."""
+    binning = temp = None
+    try:
+        if "XBINNING" in header or "YBINNING" in header:
+            b = (int(header.get("XBINNING", 1)), int(header.get("YBINNING", 1)))
+            binning = b if min(b) >= 1 else None
+    except (TypeError, ValueError):
+        pass
+    try:
+        t = float(header["CCD-TEMP"]) if "CCD-TEMP" in header else None
+        temp = t if t is not None and math.isfinite(t) else None
+    except (TypeError, ValueError):
+        pass
+    return binning, temp
+
+
 def _s15f16(v: float) -> bytes:
     return struct.pack(">i", int(round(v * 65536)))
 

@@ -227,12 +227,21 @@ def write_tiff(path: Path, img: np.ndarray, bits: int = 32, description: dict[st
     return path
 
 
+#: What a viewer does to a picture of each EXIF Orientation to show it upright (1: nothing).
+_TURN_TO_VIEW = {2: "mirror it left to right", 3: "turn it 180 deg", 4: "mirror it top to bottom",
+                 5: "mirror it left to right and turn it 90 deg counter-clockwise", 6: "turn it 90 deg clockwise",
+                 7: "mirror it left to right and turn it 90 deg clockwise", 8: "turn it 90 deg counter-clockwise"}
+
+
 def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
                 row_order: str | None = None, bits: int = 32) -> bytes:
     """The result as FITS (astropy): a float32 primary HDU (``bits`` 16: unsigned 16-bit, 1.0 → 65535,
     stored the FITS way, BITPIX 16 with BZERO 32768; colour as 3 planes, NAXIS3 = 3) with
-    EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME, and
-    the per-frame table as a binary-table extension.
+    EXPTIME/LIVETIME (integrated exposure), DATE-OBS (first frame, UTC), STACKCNT, INSTRUME,
+    XBINNING/YBINNING (``camera["binning"]``) and CCD-TEMP (the mean of ``camera["ccd_temps_c"]``,
+    the stacked frames', its range in the comment) where the frames said them, the first frame's
+    target, optics, pointing and site (``camera["fits_cards"]``, pixel sizes times
+    ``camera["stack_binning"]``), and the per-frame table as a binary-table extension.
 
     ``row_order`` is the input's FITS ROWORDER ("" for FITS input that does not say, None for
     camera files). FITS input keeps its rows as stored (and its ROWORDER), so Siril, KStars and
@@ -269,6 +278,20 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
         h["TELESCOP"] = str(camera["lens_model"])
     if camera.get("iso"):
         h["ISOSPEED"] = int(camera["iso"])
+    if camera.get("binning"):  # only as the frames stated it (the stacker's own 2x2 binning included)
+        h["XBINNING"] = (int(camera["binning"][0]), "binning of the stacked frames, x")
+        h["YBINNING"] = (int(camera["binning"][1]), "binning of the stacked frames, y")
+    temps = camera.get("ccd_temps_c")
+    if temps:
+        h["CCD-TEMP"] = (round(float(np.mean(temps)), 3),
+                         f"[degC] mean of {len(temps)} frames, {min(temps):g} to {max(temps):g}")
+    k = int(camera.get("stack_binning") or 1)
+    for key, value in (camera.get("fits_cards") or {}).items():  # the first frame's (metadata.FITS_KEPT)
+        if key not in h:
+            h[key] = value * k if key in ("XPIXSZ", "YPIXSZ") and isinstance(value, (int, float)) else value
+    turn = _TURN_TO_VIEW.get(int(camera.get("orientation") or 1))
+    if turn:  # FITS has no orientation of its own: the pixels are as the sensor saw them, as in Siril
+        h["COMMENT"] = f"camera held at EXIF Orientation {int(camera['orientation'])}: {turn} to see it upright"
     if row_order is None:
         h["ROWORDER"] = ("BOTTOM-UP", "first row is the bottom of the picture")
     elif row_order:

@@ -471,3 +471,192 @@ def test_float_fits_in_fractions_stay_fractions_with_a_pixel_above_1(tmp_path):
     afits.PrimaryHDU(dark).writeto(tmp_path / "dark.fits")
     got = read_fits(tmp_path / "dark.fits").pixels
     assert got[10, 10] == pytest.approx(60000 / 65535, rel=1e-4) and abs(float(np.median(got))) < 1e-3
+
+
+def test_fits_result_carries_the_frames_binning_and_mean_ccd_temp_and_never_invents_them(tmp_path):
+    """Siril, astropy and ASTAP read XBINNING/YBINNING and CCD-TEMP: the frames said them, so the
+    stack says them (the temperature as the stacked frames' mean, its range in the comment); frames
+    that say nothing give a result that says nothing."""
+    from astropy.io import fits
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=5, shake_px=3, seed=5))
+    from sssi_capture.color import frame_to_linear
+
+    temps = [-10.3, -10.1, -9.9, -9.8, -9.9]
+    for told in (True, False):
+        d = tmp_path / ("told" if told else "silent")
+        d.mkdir()
+        for k in range(5):
+            data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+            cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                         binning=2 if told else None, ccd_temp_c=temps[k] if told else None)
+        out = tmp_path / f"{d.name}.fits"
+        assert cli_main(["stack", str(d), "-o", str(out), "--no-blur", "-q"]) == 0
+        hd = fits.getheader(out)
+        if told:
+            assert hd["XBINNING"] == 2 and hd["YBINNING"] == 2
+            assert hd["CCD-TEMP"] == pytest.approx(-10.0, abs=1e-6)
+            assert "-10.3" in hd.comments["CCD-TEMP"] and "-9.8" in hd.comments["CCD-TEMP"]
+        else:
+            assert not {"XBINNING", "YBINNING", "CCD-TEMP"} & set(hd)
+
+
+def test_dark_and_flat_frames_in_the_lights_folder_are_left_out_and_named_with_the_fix(tmp_path, capsys):
+    """INDI, NINA and ASIAIR say each frame's kind in IMAGETYP. Darks taken first in the lights'
+    folder became the reference: the result was a stack of darks (and the lights after them made
+    registration raise). They are not lights: left out, named, with the command that uses them;
+    a folder of darks alone is refused, naming `sssi master`."""
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=5, shake_px=3, seed=5))
+    d = tmp_path / "night"
+    d.mkdir()
+    rng = np.random.default_rng(1)
+    for k in range(3):  # the darks first, by name and by time
+        dark = np.clip(rng.normal(1300, 40, (240, 320)), 0, 65535).astype(np.uint16)
+        dark[rng.integers(0, 240, 60), rng.integers(0, 320, 60)] = 65535
+        cf.indi_fits(d / f"A_Dark_{k:03d}.fits", dark, T0 - datetime.timedelta(seconds=60 - k * 2.5), 2.0,
+                     imagetyp="Dark Frame")
+    for k in range(5):
+        data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                     imagetyp="Light Frame")
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur"]) == 0
+    err = capsys.readouterr().err
+    assert "A_Dark_000.fits" in err and "dark frames" in err and "sssi master dark" in err, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["frames_accepted"] == 5 and [f["file"] for f in side["frames"]] == [f"Light_{k:03d}.fits"
+                                                                                  for k in range(5)]
+    for f in d.glob("Light_*.fits"):
+        f.unlink()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(tmp_path / "darks.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "sssi master dark" in err and "no light frames" in err, err
+    assert not (tmp_path / "darks.fits").exists()
+
+
+def test_whole_second_fits_times_of_frames_seconds_apart_are_used_not_replaced_by_30_fps(tmp_path, capsys):
+    """Astro cameras' DATE-OBS often has whole seconds: right to a second for 30 s frames 35 s
+    apart. They were "too coarse for a burst", so the frames were timed at 30 fps (1/30 s apart
+    with 30 s exposures each), and the sidecar, the FITS FRAMES table and the note ("exposure =
+    frame period") said so. Times that far apart are used as they are."""
+    from astropy.io import fits
+
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=320, height=240, n_frames=4, shake_px=3, seed=5))
+    d = tmp_path / "night"
+    d.mkdir()
+    for k in range(4):
+        data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, datetime.datetime(2026, 12, 12, 21, 30) +
+                     datetime.timedelta(seconds=35 * k), 30.0)
+        with fits.open(d / f"Light_{k:03d}.fits", mode="update") as h:
+            h[0].header["DATE-OBS"] = h[0].header["DATE-OBS"][:19]  # 2026-12-12T21:30:35, no fraction
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur"]) == 0
+    err = capsys.readouterr().err
+    assert "too coarse" not in err and "30 fps" not in err, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert side["input"]["timing"]["times"] == "metadata" and "note" not in side["input"]["timing"]
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([0, 35, 70, 105])
+    assert list(fits.getdata(tmp_path / "r.fits", "FRAMES")["T_START"]) == pytest.approx([0, 35, 70, 105])
+
+
+def test_a_fits_frame_stored_as_a_cube_of_one_plane_is_read_as_the_frame(tmp_path):
+    """Some capture programs write a mono frame as NAXIS = 3 with NAXIS3 = 1: refused as "shape
+    (1, H, W) unsupported", with no way for the user to convert it; it is the 2-D frame."""
+    from astropy.io import fits
+
+    from sssi_capture.decode import read_fits
+
+    data = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
+    fits.PrimaryHDU(data[None]).writeto(tmp_path / "cube.fits")
+    dec = read_fits(tmp_path / "cube.fits")
+    assert dec.pixels.shape == (48, 64) and np.array_equal(dec.pixels, data)
+
+
+def test_a_bayer_half_stack_says_its_pixels_are_binned_twice_the_frames(tmp_path):
+    """``[stack] bayer = "half"`` bins each 2x2 quad: the result's pixel covers 2x2 of the frames'
+    pixels, so its XBINNING/YBINNING are the frames' times two (a plate solver takes the scale from them)."""
+    from astropy.io import fits
+
+    from sssi_capture.capture import Exposure, ExposureRequest, PipelineConfig
+    from sssi_capture.drivers.fake import ReplayCamera
+    from sssi_capture.stacker import StackConfig
+
+    d, _ = _fits_burst(tmp_path, True)
+    for f in d.glob("*.fits"):
+        with fits.open(f, mode="update") as h:
+            h[0].header["XBINNING"] = h[0].header["YBINNING"] = 1
+    with ReplayCamera(d) as cam:
+        Exposure(cam, ExposureRequest(n_frames=5, name="half", blur_fill="off"), tmp_path,
+                 PipelineConfig(stack=StackConfig(bayer="half"), output_format="fits", output_suffix=".fits")).run()
+    h = fits.getheader(tmp_path / "half.fits")
+    assert fits.getdata(tmp_path / "half.fits").shape == (3, 120, 160)
+    assert (h["XBINNING"], h["YBINNING"]) == (2, 2)
+
+
+def test_a_session_folder_of_lights_darks_and_flats_points_to_the_lights_and_to_sssi_master(tmp_path, capsys):
+    """An imaging session as Ekos or NINA saves it: Light/, Dark/, Flat/ subfolders. The error
+    said "give one of them (e.g. session/Dark)", proposing the darks as the burst to stack."""
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=160, height=120, n_frames=3, shake_px=2, seed=5))
+    for sub in ("Dark", "Flat", "Light"):
+        (tmp_path / "session" / sub).mkdir(parents=True)
+        for k in range(3):
+            data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+            cf.indi_fits(tmp_path / "session" / sub / f"{sub}_{k:03d}.fits", data,
+                         T0 + datetime.timedelta(seconds=k * 2.5), 2.0)
+    with pytest.raises(SystemExit):
+        cli_main(["stack", str(tmp_path / "session"), "-o", str(tmp_path / "r.fits")])
+    err = capsys.readouterr().err
+    assert f"e.g. {tmp_path / 'session' / 'Light'}" in err, err
+    assert "Dark, Flat" in err and "sssi master" in err, err
+
+
+def test_frames_through_different_filters_are_one_error_naming_the_odd_file(tmp_path, capsys):
+    """A filter-wheel session (NINA, Ekos) saves L, R, G, B or Ha frames side by side, FILTER in
+    each header: they were stacked together into one meaningless mean. One stack is one filter."""
+    from sssi_capture.color import frame_to_linear
+
+    sc = Scene(SimConfig(width=160, height=120, n_frames=4, shake_px=2, seed=5))
+    d = tmp_path / "wheel"
+    d.mkdir()
+    for k in range(4):
+        data = np.round(frame_to_linear(sc.frame(k)).clip(0, 1) * 65535).astype(np.uint16)
+        cf.indi_fits(d / f"Light_{k:03d}.fits", data, T0 + datetime.timedelta(seconds=k * 2.5), 2.0,
+                     extra={"FILTER": "Ha" if k == 2 else "L"})
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Light_002.fits" in err and "'Ha'" in err and "'L'" in err, err
+    assert "each filter" in err and not (tmp_path / "r.fits").exists()
+
+
+def test_the_fits_result_keeps_the_frames_target_optics_and_site_for_plate_solvers(tmp_path):
+    """ASTAP and Siril's plate solver start from OBJECT, RA/DEC, FOCALLEN and XPIXSZ (the image
+    scale); the stack dropped every card but EXPTIME, DATE-OBS and INSTRUME, so a solve had to
+    start blind. The first frame's are kept (the result is in its viewpoint); a Bayer-half stack's
+    pixel is twice the frames'."""
+    from astropy.io import fits
+
+    from sssi_capture.capture import Exposure, ExposureRequest, PipelineConfig
+    from sssi_capture.drivers.fake import ReplayCamera
+    from sssi_capture.stacker import StackConfig
+
+    cards = {"OBJECT": "M 42", "FILTER": "L", "FOCALLEN": 400.0, "APTDIA": 80.0, "XPIXSZ": 3.76, "YPIXSZ": 3.76,
+             "RA": 83.82, "DEC": -5.39, "SITELAT": 47.5, "SITELONG": 8.2, "GAIN": 120, "OFFSET": 30}
+    d, _ = _fits_burst(tmp_path, True)
+    for f in d.glob("*.fits"):
+        with fits.open(f, mode="update") as h:
+            h[0].header.update(cards)
+    assert cli_main(["stack", str(d), "-o", str(tmp_path / "r.fits"), "--no-blur", "-q"]) == 0
+    h = fits.getheader(tmp_path / "r.fits")
+    assert {k: h.get(k) for k in cards} == cards
+    with ReplayCamera(d) as cam:
+        Exposure(cam, ExposureRequest(n_frames=5, name="half", blur_fill="off"), tmp_path,
+                 PipelineConfig(stack=StackConfig(bayer="half"), output_format="fits", output_suffix=".fits")).run()
+    h = fits.getheader(tmp_path / "half.fits")
+    assert h["XPIXSZ"] == pytest.approx(7.52) and h["YPIXSZ"] == pytest.approx(7.52) and h["FOCALLEN"] == 400.0

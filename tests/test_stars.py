@@ -245,6 +245,25 @@ def test_a_noisy_dark_frame_with_hot_pixels_first_does_not_make_a_daytime_burst_
     assert all(r.accepted and r.stars is None for r in reps), [(r.reason, r.detail) for r in reps]
 
 
+def test_star_frames_after_a_reference_that_is_no_star_field_are_judged_not_raised():
+    """A dark with saturated hot pixels first (the cap still on, or a dark frame in the lights'
+    folder): not blank, no star field, so it became the gradient's reference; the star frames
+    after it then turned the star path on with no reference stars, and registration raised
+    TypeError (the whole stack failed, "registration failed", with only the darks in it). Once
+    the reference is taken, the burst stays on its path: every frame gets a report."""
+    sc = star_scene(stars="bright", n_frames=4)
+    rng = np.random.default_rng(0)
+    darks = []
+    for k in range(2):
+        d = np.clip(rng.normal(1300, 40, (H, W)), 0, 65535).astype(np.uint16)
+        d[rng.integers(0, H, 60), rng.integers(0, W, 60)] = 65535
+        darks.append(sc.frame(0).replace(pixels=d, seq=k))
+    st = IncrementalStacker(StackConfig())
+    reps = [st.add(f) for f in darks] + [st.add(sc.frame(k).replace(seq=k + 2)) for k in range(4)]
+    assert reps[0].accepted and reps[0].stars is None  # the dark: the reference, as before
+    assert len(reps) == 6 and all(r.reason is None or r.detail for r in reps)
+
+
 def test_a_subject_to_track_and_star_registration_do_not_mix():
     with pytest.raises(ValidationError, match="give one of them"):
         StackConfig(stars="on", align_to="subject")
@@ -318,3 +337,46 @@ def test_a_star_field_stack_does_not_announce_a_blur_fill_it_skips(tmp_path, cap
     err = capsys.readouterr().err
     assert "not applied: a star field" in err and "sssi: blur fill (" not in err, err
     assert json.loads((tmp_path / "r.json").read_text())["blur_fill"]["applied"] is False
+
+
+def test_a_satellite_trail_is_no_star_and_its_frame_is_registered_by_the_stars_around_it():
+    """A trail's pieces are the brightest "stars" of its frame (16 times longer than wide): they
+    crowded out the real stars from the triangles, so the frame matched nothing and was lost
+    (no_star_match), though its stars are all there and kappa-sigma would take the trail out.
+    Detections that long form no triangles; the frame registers by its real stars."""
+    from sssi_capture.sim.sensor import SensorConfig
+
+    sc = Scene(SimConfig(width=480, height=360, n_frames=8, exposure_s=2.0, interval_s=2.5, bit_depth=16,
+                         stars="bright", star_drift_px_s=(0.4, 0.2), seed=7,
+                         sensor=SensorConfig(bias=0.02, dark_e_per_s=5.0, hot_pixels=30, trail_frames=(5,), seed=3)))
+    trail = detect_stars(grey(sc.frame(5).pixels.astype(np.float32) / 65535))
+    clean = detect_stars(grey(sc.frame(4).pixels.astype(np.float32) / 65535))
+    assert trail.elongated[:20].sum() >= 15  # the brightest "stars" are the trail's pieces ...
+    assert abs(len(trail.round_xy) - len(clean.round_xy)) <= 8  # ... and are all that is marked so
+    st, reps = stack(sc)
+    by_seq = {r.seq: r for r in reps}
+    assert by_seq[5].accepted, (by_seq[5].reason, by_seq[5].detail)
+    assert error_px(sc, by_seq[5]) < 0.5 and all(r.accepted for r in reps)
+
+
+def test_a_map_from_the_gradient_is_checked_against_the_stars_it_brings_onto_the_frames():
+    """The gradient alone (no star match) is kept only if its map brings the reference's stars onto
+    this frame's, scored as the matcher scores its own maps: a frame 16 px off, held at the
+    identity by a pattern fixed to the sensor, is refused; the true map (2x3 or 3x3) is kept."""
+    from sssi_capture.starreg import StarRegistrar
+    from sssi_capture.stars import map_brings_stars
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(20, 460, (60, 2))
+    flux = np.sort(rng.uniform(1, 10, 60))[::-1]
+    ref = Stars(xy, flux, flux, np.full(60, 3.0), 0.03, 0.002)
+    shift = np.array([16.0, 7.0])
+    cur = Stars(xy + shift + rng.normal(0, 0.2, xy.shape), flux, flux, np.full(60, 3.0), 0.03, 0.002)
+    true = np.array([[1.0, 0, shift[0]], [0, 1.0, shift[1]]])
+    assert map_brings_stars(true, ref, cur) and map_brings_stars(np.vstack([true, [0, 0, 1]]), ref, cur)
+    assert not map_brings_stars(np.eye(3)[:2], ref, cur)
+    reg = StarRegistrar()
+    reg.reference = ref
+    assert reg._stars_agree(true, cur) and not reg._stars_agree(np.eye(3)[:2], cur)
+    few = Stars(cur.xy[:5], flux[:5], flux[:5], np.full(5, 3.0), 0.03, 0.002)
+    assert reg._stars_agree(np.eye(3)[:2], few)  # too few stars to judge: the gradient's own checks decide
