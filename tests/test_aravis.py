@@ -207,3 +207,34 @@ def test_a_slow_frame_rate_is_not_a_lost_camera(aravis):
         cam.close()
     assert [f.seq for f in frames] == [0, 1]
     assert frames[1].t_start_s == pytest.approx(1.0, abs=0.1)
+
+
+def test_an_exposure_longer_than_the_frame_period_is_refused_with_the_numbers(aravis):
+    # The Fake took ExposureTime = 0.1 s at 50 fps and read both back as set, yet its frames still came
+    # every 0.02 s (their timestamps): no camera exposes 0.1 s in a 0.02 s frame. The sidecar then
+    # counted 0.1 s per frame (a synthetic shutter five times too long) and the blur fill was told of no
+    # gaps. Refused now, naming both ways out, and nothing is changed.
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    cam = fake_at(aravis, 0.02)
+    try:
+        cam.configure(exposure_s=0.01)
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
+            cam.configure(exposure_s=0.1)
+        st = cam.settings()
+        assert st["exposure_s"].value == pytest.approx(0.01) and st["interval_s"].value == pytest.approx(0.02)
+        with pytest.raises(UnsupportedSetting, match=r"frame rate to ≤ 20 fps"):
+            cam.configure(interval_s=0.01, exposure_s=0.05)  # both at once: judged together
+        cam.configure(exposure_s=0.1, interval_s=0.1)  # both at once, fitting: fine
+        cam.configure(interval_s=0.02, exposure_s=0.02)
+        # Set by the camera's own name (as arv-tool-0.8 control does): the burst refuses to start.
+        cam.configure_native({"ExposureTime": "100000"})
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
+            list(cam.frames(n_frames=2))
+        # A burst's own exposure too (expose --exposure-s): refused, and the camera's own left alone.
+        cam.configure_native({"ExposureTime": "10000"})
+        with pytest.raises(UnsupportedSetting, match=r"≤ 0\.02 s"):
+            list(cam.frames(n_frames=2, exposure_s=0.05))
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.01)
+    finally:
+        cam.close()
