@@ -66,6 +66,20 @@ _FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={te
                   "AcquisitionFrameRate": (" of frames a second", "")}
 
 
+def check_exposure_fits(exposure_s: float, period_s: float) -> None:
+    """Refuse an exposure longer than the frame period, naming both ways out.
+
+    No camera exposes longer than it takes to make a frame; Aravis's Fake takes both as set and still
+    sends a frame every period, so the result would count each frame's exposure whole (a synthetic
+    shutter too long, and no gaps for the blur fill to fill).
+    """
+    if exposure_s > period_s * (1 + 1e-4):  # the tolerance: GenICam registers round to whole microseconds
+        raise UnsupportedSetting(
+            f"exposure {exposure_s:g} s is longer than the frame period {period_s:g} s ({1 / period_s:g} fps): "
+            f"lower the exposure to ≤ {period_s:g} s or the frame rate to ≤ {1 / exposure_s:g} fps "
+            f"(exposure_s={period_s:g} or interval_s={exposure_s:g})")
+
+
 def list_cameras() -> list[dict[str, Any]]:
     Aravis.update_device_list()
     return [{"id": Aravis.get_device_id(i), "model": Aravis.get_device_model(i),
@@ -227,6 +241,9 @@ class AravisCamera(DriverBase):
         self._regain_control()
         self.check_settings(values)
         c = self.cam
+        if {"exposure_s", "interval_s"} & set(values):  # judged together, before either is set
+            check_exposure_fits(values.get("exposure_s", c.get_exposure_time() / 1e6),
+                                values.get("interval_s", 1.0 / c.get_frame_rate()))
         try:
             if "pixel_format" in values:
                 c.set_pixel_format_from_string(values["pixel_format"])
@@ -347,9 +364,11 @@ class AravisCamera(DriverBase):
         self._layout = PIXEL_FORMATS[fmt_name]
         self._pixel_format = PixelFormat(*self._layout[:2])
         self._exposure_s = c.get_exposure_time() / 1e6
+        period_s = 1.0 / c.get_frame_rate()
+        check_exposure_fits(self._exposure_s, period_s)  # set by the camera's own name (ExposureTime) too
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
-        return 1.0 / c.get_frame_rate()
+        return period_s
 
     def _create_stream(self):
         """A stream with the pool of buffers pushed to it."""
