@@ -256,31 +256,3 @@ def test_a_dead_gige_camera_is_found_out_by_one_short_probe(aravis):
     assert "127.0.0.9 does not answer" in msg and "power" in msg and "UDP port 3956" in msg, msg
     assert not cam.is_open
 
-
-@pytest.mark.slow
-def test_a_gige_camera_killed_while_idle_is_said_at_its_address(aravis):
-    from sssi_capture.drivers.base import CameraDisconnected
-
-    exe = shutil.which("arv-fake-gv-camera-0.8")
-    if exe is None:
-        require_or_skip("arv-fake-gv-camera-0.8 not found (apt-get install aravis-tools)")
-    proc = subprocess.Popen([exe, "-i", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 10
-        while not [c for c in aravis.list_cameras() if c["protocol"] == "GigEVision"]:
-            assert time.monotonic() < deadline, "the GigE fake camera did not show up on loopback"
-            time.sleep(0.2)
-        cam = aravis.AravisCamera("Aravis-Fake-GV01")
-        cam.open()
-        assert cam._gvcp_answers()  # the probe reads a register of a live camera
-        proc.kill()
-        proc.wait(timeout=10)
-        for call in (cam.settings, cam.native_settings, lambda: cam.configure(width=320),
-                     lambda: list(cam.frames(n_frames=2))):
-            with pytest.raises(CameraDisconnected) as e:
-                call()
-            assert "Aravis-Fake-GV01 at 127.0.0.1 does not answer" in str(e.value), e.value
-        cam.close()
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)

@@ -177,6 +177,28 @@ def test_a_second_daemon_on_a_gige_camera_another_controls_names_the_holder(tmp_
                          *endpoints(ready_a)]) == 0, capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_a_gige_camera_gone_while_idle_is_said_at_its_address(tmp_path, capsys, gv_camera):
+    # arv-fake-gv-camera-0.8 killed while the daemon is idle: `sssi expose` took 17 s (Aravis's 2.5 s of
+    # GVCP retries per register read, four reads) to say "cannot open Aravis camera Aravis-Fake-GV01:
+    # Device 'Aravis-Fake-GV01' not found; cameras seen: none", naming neither the address nor what to
+    # check. The driver's own probe (≤ 1 s: test_aravis.py) says it now, and letting go of the camera
+    # (5 s more of Aravis's retries) no longer holds up the exposure's end.
+    with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (proc, ready, c):
+        ep = endpoints(ready)
+        from sssi_capture.drivers.aravis import gvcp_answers
+
+        assert gvcp_answers("127.0.0.1", 0.3, 3)  # the probe reads a register of a live camera another controls
+        gv_camera.kill()
+        capsys.readouterr()
+        assert cli_main(["expose", "--frames", "3", "--name", "gone", "--blur-fill", "off", "-q", *ep]) == 1
+        err = capsys.readouterr().err
+        assert f"{gv_camera.ident} at 127.0.0.1 does not answer" in err and "UDP port 3956" in err, err
+        assert cli_main(["config", "list", *ep]) == 1  # opened again: not found, and what to check
+        err = capsys.readouterr().err
+        assert gv_camera.ident in err and "powered" in err and "UDP port 3956" in err, err
+
+
 # --------------------------------------------------------------------------- a camera faster than the stacker
 @pytest.mark.slow
 def test_expose_says_frames_were_dropped_by_the_ring_not_that_fewer_came(tmp_path, capsys):
