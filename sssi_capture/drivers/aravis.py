@@ -12,7 +12,10 @@ libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-
 """
 from __future__ import annotations
 
+import ipaddress
 import logging
+import socket
+import struct
 import threading
 import time
 from contextlib import contextmanager
@@ -80,6 +83,45 @@ def check_exposure_fits(exposure_s: float, period_s: float) -> None:
             f"(exposure_s={period_s:g} or interval_s={exposure_s:g})")
 
 
+GVCP_PORT = 3956
+_CHECK_CAMERA = ("check that it is powered and its cable is in, that this host has an address on its subnet "
+                 "(`ip addr`; `sssi cameras` lists the cameras that answer), and that no firewall drops UDP port 3956")
+
+
+def gvcp_answers(address: str, timeout_s: float, tries: int) -> bool:
+    """Whether a GigE Vision camera at ``address`` answers one register read (GVCP READREG of its
+    Version register), ``tries`` times at most, ``timeout_s`` each. Aravis's own reads of a camera that
+    went away take 2.5 s each (5 retries of 500 ms, fixed in libaravis 0.8); this takes at most the budget.
+    Any host may read a camera's registers (only writes need control), so the controller's session is
+    left alone."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(timeout_s)
+        for req_id in range(1, tries + 1):
+            # header: key 0x42, flags 0x01 (acknowledge), READREG_CMD 0x0080, 4 payload bytes, request id
+            try:
+                sock.sendto(struct.pack(">BBHHHI", 0x42, 0x01, 0x0080, 4, req_id, 0x0000), (address, GVCP_PORT))
+                while True:
+                    data = sock.recv(64)
+                    if len(data) >= 8 and struct.unpack(">HHHH", data[:8])[1:4:2] == (0x0081, req_id):
+                        return True  # READREG_ACK to this request
+            except socket.timeout:
+                continue
+            except OSError:  # nothing listens there (ICMP port unreachable), or no route to it
+                time.sleep(timeout_s)
+    return False
+
+
+def _release(held: list) -> None:
+    """Let go of a GigE camera that does not answer, on a thread of its own. Aravis's leave_control runs
+    with the GIL released (a PyGObject call); the camera object's finalizer, which would make the same
+    retries holding it, then finds control left already."""
+    try:
+        held[0].get_device().leave_control()
+    except Exception:
+        pass
+    held.clear()
+
+
 def list_cameras() -> list[dict[str, Any]]:
     Aravis.update_device_list()
     return [{"id": Aravis.get_device_id(i), "model": Aravis.get_device_model(i),
@@ -113,6 +155,10 @@ class AravisCamera(DriverBase):
     """
 
     name = "aravis"
+    # A GigE camera that does not answer is found out within probe_tries × probe_timeout_s (≤ 1 s): a
+    # few seconds before a user gives up, and two lost datagrams on a busy network are not a dead camera.
+    probe_timeout_s = 0.3
+    probe_tries = 3
 
     def __init__(self, ident: str | None = None, n_buffers: int = 64, packet_size: int | None = None,
                  stall_limit_s: float = 5.0):
@@ -124,6 +170,7 @@ class AravisCamera(DriverBase):
         self.cam = None
         self._identity: dict[str, str] = {}  # read at open: at write time the camera may be gone
         self.last_stream_stats: dict[str, int] = {}
+        self._silent = False  # a GigE camera that did not answer the last probe
         # What was set through this driver, in the order set (name -> (ours/native, value)): a camera
         # re-opened after it restarted has its defaults again, so these are set again at open.
         self._applied: dict[str, tuple[str, Any]] = {}
@@ -131,11 +178,15 @@ class AravisCamera(DriverBase):
     def open(self) -> None:
         if self.ident is None or self.ident.startswith("Fake"):
             Aravis.enable_interface("Fake")
+        if self._ident_is_address() and not gvcp_answers(self.ident, self.probe_timeout_s, self.probe_tries):
+            # Aravis would take 2-4 s to say "Can't connect to device at address"
+            raise CameraError(f"GigE camera at {self.ident} does not answer: {_CHECK_CAMERA}")
         try:
             self.cam = Aravis.Camera.new(self.ident)
         except Exception as e:  # GLib.Error
             seen = ", ".join(c["id"] for c in list_cameras()) or "none"
-            raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}") from None
+            raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}; "
+                              f"for a GigE camera, {_CHECK_CAMERA}") from None
         if self.cam.is_gv_device() and not self.cam.get_device().is_controller():
             # Aravis opens it read-only then, and every write times out (GigE Vision allows one controller).
             # Letting go of it takes Aravis seconds more (it tries to leave control): not on this thread,
@@ -181,9 +232,34 @@ class AravisCamera(DriverBase):
             if name in self._applied:
                 self._applied[name] = ("ours", value)
 
+    def _ident_is_address(self) -> bool:
+        try:
+            ipaddress.IPv4Address(self.ident or "")
+            return True
+        except ValueError:
+            return False
+
+    def _gvcp_answers(self) -> bool:
+        return gvcp_answers(self._address(), self.probe_timeout_s, self.probe_tries)
+
+    def _address(self) -> str:
+        try:
+            return self.cam.get_device().get_device_address().get_address().to_string()  # without its :port
+        except Exception:
+            return "?"
+
+    def _require_answering(self) -> None:
+        """A GigE camera that went away (power, cable, network) is said at once, at its address, instead of
+        after Aravis's 2.5 s of retries for each register read."""
+        if self.cam is not None and self.cam.is_gv_device() and not self._gvcp_answers():
+            self._silent = True
+            raise CameraDisconnected(f"GigE camera {self.ident or '(first)'} at {self._address()} does not answer: "
+                                     f"{_CHECK_CAMERA}")
+
     def _regain_control(self) -> None:
         """A GigE camera that restarted (power cycle, its process killed) no longer takes our commands
         ("Controller privilege required"; Aravis's heartbeat notices within a second): open it again."""
+        self._require_answering()
         if self.cam is not None and self.cam.is_gv_device() and not self.cam.get_device().is_controller():
             log.warning("lost control of camera %s (it restarted?): opening it again", self.ident or "(first)")
             applied = self._applied
@@ -192,13 +268,15 @@ class AravisCamera(DriverBase):
             self.open()
 
     def _is_loopback(self) -> bool:
-        try:
-            return self.cam.get_device().get_device_address().to_string().startswith("127.")
-        except Exception:
-            return False
+        return self._address().startswith("127.")
 
     def close(self) -> None:
+        if self._silent and self.cam is not None:
+            # Letting go of a GigE camera that does not answer costs Aravis 5 s of retries (leaving
+            # control): not on this thread, where the exposure's end would wait for it.
+            threading.Thread(target=_release, args=([self.cam],), name="sssi-aravis-release", daemon=True).start()
         self.cam = None  # GObject refcounting closes the device
+        self._silent = False
         super().close()
 
     # ------------------------------------------------------------------ settings
@@ -207,6 +285,7 @@ class AravisCamera(DriverBase):
 
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
+        self._require_answering()
         c = self.cam
         out: dict[str, SettingInfo] = {}
         try:
@@ -302,6 +381,7 @@ class AravisCamera(DriverBase):
 
     def native_settings(self) -> dict[str, SettingInfo]:
         self._require_open()
+        self._require_answering()
         out = {}
         for name, node in self._features().items():
             info = self._feature_info(name, node)
