@@ -5,6 +5,7 @@ request's own exposure for that exposure only, refusals that change nothing), a 
 camera faster than the stacker, client output piped into `head`, and a missing package."""
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sssi_capture.cli import main as cli_main
@@ -397,3 +398,24 @@ def test_output_piped_into_a_reader_that_stops_early_is_no_traceback(aravis_daem
         proc.stderr.close()
         assert "Traceback" not in err and "BrokenPipeError" not in err, (cmd, err)
         assert proc.returncode == 141, (cmd, proc.returncode, err)  # as a tool killed by SIGPIPE
+
+
+# --------------------------------------------------------------------------- a software-triggered burst
+@pytest.mark.slow
+def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
+    # TriggerMode=On, TriggerSource=Software: arv-fake-gv-camera-0.8 sends a frame only when told
+    # (TriggerSoftware), as a real camera does, and a burst waited for frames that never came until the
+    # stall limit said the camera was lost. The driver now triggers each frame, one frame period apart.
+    from sssi_capture.drivers.aravis import AravisCamera
+
+    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
+        frames = list(cam.frames(n_frames=5))
+        assert cam.stats.dropped == 0
+        assert cam.cam.get_device().get_string_feature_value("TriggerMode") == "On"  # the user's setting kept
+    assert [f.seq for f in frames] == [0, 1, 2, 3, 4]
+    gaps = np.diff([f.t_start_s for f in frames])
+    assert gaps == pytest.approx([0.05] * 4, abs=0.02)  # triggered at the frame period, not as fast as they come
+    assert all(f.metadata["trigger"] == "software" for f in frames)
