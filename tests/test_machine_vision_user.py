@@ -400,6 +400,24 @@ def test_output_piped_into_a_reader_that_stops_early_is_no_traceback(aravis_daem
         assert proc.returncode == 141, (cmd, proc.returncode, err)  # as a tool killed by SIGPIPE
 
 
+# --------------------------------------------------------------------------- a small ROI over GigE
+@pytest.mark.slow
+def test_a_small_roi_over_gige_loses_no_frames(gv_camera):
+    # A 64x48 ROI (3 packets a frame) from arv-fake-gv-camera-0.8 at 50 fps: most frames came as
+    # "missing-packets" (1 to 8 of 18 whole; then "no frame for 5 s; cable or network down?"). The
+    # stream's socket buffer was sized to one payload (Aravis's AUTO: 3 KB), and the kernel charges each
+    # datagram far more than its bytes, so the second frame's packets found the buffer full.
+    from sssi_capture.drivers.aravis import AravisCamera
+
+    cam = AravisCamera(gv_camera.ident)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.02)
+        frames = list(cam.frames(n_frames=20))
+        reasons = dict(cam.stats.dropped_reasons)
+    assert len(frames) == 20 and reasons == {}, reasons
+    assert frames[0].pixels.shape == (48, 64)
+
+
 # --------------------------------------------------------------------------- a software-triggered burst
 @pytest.mark.slow
 def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
