@@ -456,9 +456,13 @@ class AravisCamera(DriverBase):
         stream = c.create_stream(None, None)
         if stream is None:
             raise CameraError("could not create a stream; is another program streaming from this camera?")
-        if c.is_gv_device():
-            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.AUTO)
         payload = c.get_payload()
+        if c.is_gv_device():
+            # At least 1 MiB, else one payload (Aravis's AUTO): the kernel charges each datagram far more
+            # than its bytes, so a small ROI's (64x48: 3 KB) buffer overflowed and most frames came as
+            # missing-packets. (The kernel caps it at net.core.rmem_max.)
+            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.FIXED)
+            stream.set_property("socket-buffer-size", max(payload, 1 << 20))
         for _ in range(self.n_buffers):
             stream.push_buffer(Aravis.Buffer.new_allocate(payload))
         return stream
