@@ -446,9 +446,22 @@ class AravisCamera(DriverBase):
         self._exposure_s = c.get_exposure_time() / 1e6
         period_s = 1.0 / c.get_frame_rate()
         check_exposure_fits(self._exposure_s, period_s)  # set by the camera's own name (ExposureTime) too
+        self._sw_trigger = self._software_triggered()
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
         return period_s
+
+    def _software_triggered(self) -> bool:
+        """Whether frames start on TriggerSoftware (TriggerMode=On, TriggerSource=Software, as the user set
+        them): then the driver sends one per frame, or the camera sends none."""
+        dev = self.cam.get_device()
+        try:
+            if dev.is_feature_available("TriggerSelector"):
+                dev.set_string_feature_value("TriggerSelector", "FrameStart")  # the trigger read below
+            return (dev.get_string_feature_value("TriggerMode") == "On"
+                    and dev.get_string_feature_value("TriggerSource") == "Software")
+        except Exception:  # GLib.Error: a camera without triggers
+            return False
 
     def _create_stream(self):
         """A stream with the pool of buffers pushed to it."""
@@ -468,10 +481,11 @@ class AravisCamera(DriverBase):
         return stream
 
     @contextmanager
-    def _popped(self, stream) -> Iterator[Any]:
-        """The next filled buffer (None if none came within one wait slice), pushed back to the
-        stream on exit however the block ends."""
-        buf = stream.timeout_pop_buffer(int(self.wait_slice_s * 1e6))
+    def _popped(self, stream, wait_s: float | None = None) -> Iterator[Any]:
+        """The next filled buffer (None if none came within ``wait_s``, at most one wait slice), pushed
+        back to the stream on exit however the block ends."""
+        wait_s = self.wait_slice_s if wait_s is None else min(max(wait_s, 0.0), self.wait_slice_s)
+        buf = stream.timeout_pop_buffer(max(int(wait_s * 1e6), 1))
         try:
             yield buf
         finally:
@@ -485,9 +499,20 @@ class AravisCamera(DriverBase):
         c.start_acquisition()
         gone = False
         limit_s = no_frame_limit_s(self.stall_limit_s, burst.period_s, self._exposure_s)  # a slow camera is not lost
+        next_trigger_at = time.monotonic() if self._sw_trigger else None
         try:
             while not self.interrupted:
-                with self._popped(stream) as buf:
+                if next_trigger_at is not None and time.monotonic() >= next_trigger_at:
+                    # Host-timed, one frame period apart whether or not the last frame came (a lost one
+                    # is a frame-id gap, counted); the camera's timestamps still date each frame.
+                    try:
+                        c.software_trigger()
+                    except Exception as e:  # GLib.Error
+                        raise CameraError(f"camera {self.ident or ''} refused TriggerSoftware: {e}; set "
+                                          "TriggerMode=Off for free-running frames") from None
+                    next_trigger_at = max(next_trigger_at + burst.period_s, time.monotonic() - burst.period_s)
+                wait_s = None if next_trigger_at is None else next_trigger_at - time.monotonic()
+                with self._popped(stream, wait_s) as buf:
                     if buf is not None:
                         yield buf
                     elif time.monotonic() - self._last_frame_at > limit_s:
@@ -539,4 +564,5 @@ class AravisCamera(DriverBase):
         return Frame(pixels=arr.reshape((h, w, ch) if ch > 1 else (h, w)), seq=0, t_start_s=ts / 1e9,
                      exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=Encoding.LINEAR,
                      metadata={"frame_id": fid, "camera_timestamp_ns": ts,
-                               "system_timestamp_ns": buf.get_system_timestamp()})
+                               "system_timestamp_ns": buf.get_system_timestamp(),
+                               **({"trigger": "software"} if self._sw_trigger else {})})
