@@ -78,6 +78,27 @@ def test_roi_offsets_by_our_names(aravis_daemon, capsys):
     assert cli_main(["config", "set", "offset_x=0", "offset_y=0", "width=512", "height=512", *ep]) == 0
 
 
+def test_genicam_features_outside_the_category_tree_are_offered_and_set(aravis_daemon, capsys):
+    # `arv-tool-0.8 control GainRaw=5` and `AcquisitionFrameRate=40` work on the Fake, and Aravis itself
+    # sets gain_db and interval_s through them, but `sssi config set GainRaw=5` said "camera Fake_1 has
+    # no GenICam feature 'GainRaw'", and `config list` did not show them: the Fake's XML leaves its
+    # AnalogControl category (GainRaw, GainAuto) and AcquisitionFrameRate out of the Root category.
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    native = c.call("get_config")["native"]
+    assert {"GainRaw", "GainAuto", "AcquisitionFrameRate"} <= set(native), sorted(native)
+    assert "AcquisitionFramePeriod" not in native  # the Custom nodes behind them stay out of the list
+    assert cli_main(["config", "set", "GainRaw=5", "AcquisitionFrameRate=40", *ep]) == 0, capsys.readouterr().err
+    got = c.call("get_config")
+    assert got["settings"]["gain_db"]["value"] == pytest.approx(5.0)
+    assert got["settings"]["interval_s"]["value"] == pytest.approx(0.025, rel=1e-3)
+    assert got["native"]["GainRaw"]["value"] == 5
+    capsys.readouterr()
+    assert cli_main(["config", "set", "GainRaw=50", *ep]) == 2  # its range, as for any feature
+    assert "GainRaw=50 is out of range: 0 to 10" in capsys.readouterr().err
+    assert cli_main(["config", "set", "gain_db=0", "interval_s=0.04", *ep]) == 0
+
+
 # --------------------------------------------------------------------------- a GigE camera restarted
 def _start_gv_camera():
     """arv-fake-gv-camera-0.8 on loopback, once Aravis sees it: (process, device id)."""
