@@ -358,7 +358,31 @@ class AravisCamera(DriverBase):
                 stack.extend(reversed(node.get_features()))
             elif not isinstance(node, Aravis.GcCommand):
                 found.setdefault(node.get_name(), node)
+        for name in self._uncategorised_names():
+            node = g.get_node(name)
+            if node is not None and not isinstance(node, (Aravis.GcCategory, Aravis.GcCommand)):
+                found.setdefault(name, node)
         return found
+
+    def _uncategorised_names(self) -> list[str]:
+        """Standard features the XML declares but no category lists (Aravis's Fake: GainRaw, GainAuto,
+        AcquisitionFrameRate), which ``arv-tool-0.8 control`` sets by name and Aravis itself uses. Its
+        Custom nodes (registers, converters, the integers behind a feature) stay out. Read once a session."""
+        if getattr(self, "_xml_names_for", None) is not self.cam:
+            import xml.etree.ElementTree as ET
+
+            names = []
+            try:
+                root = ET.fromstring(self.cam.get_device().get_genicam_xml()[0].encode())
+                for el in root.iter():
+                    tag = el.tag.rpartition("}")[2]
+                    if (tag in ("Integer", "Float", "Enumeration", "Boolean", "String")
+                            and el.get("NameSpace") != "Custom" and el.get("Name")):
+                        names.append(el.get("Name"))
+            except Exception:  # an XML Aravis reads but ElementTree does not: the category tree alone
+                names = []
+            self._xml_names, self._xml_names_for = names, self.cam
+        return self._xml_names
 
     @staticmethod
     def _feature_info(name: str, node) -> SettingInfo | None:
