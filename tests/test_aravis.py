@@ -256,3 +256,28 @@ def test_a_dead_gige_camera_is_found_out_by_one_short_probe(aravis):
     assert "127.0.0.9 does not answer" in msg and "power" in msg and "UDP port 3956" in msg, msg
     assert not cam.is_open
 
+
+
+def test_an_roi_past_the_sensors_edge_is_refused_with_the_numbers(aravis):
+    # offset_x=100 with width=2048 on the Fake's 2048-px sensor was taken (OffsetX 100, Width 2048: a
+    # region ending at 2148), and frames came at that size as if the sensor were wider; a real camera
+    # refuses it (OffsetX ≤ SensorWidth - Width). Refused now before anything is set, with both ways out.
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    cam = fake_at(aravis, 0.02)
+    try:
+        cam.configure(width=2048, offset_x=0, height=64, offset_y=0)
+        with pytest.raises(UnsupportedSetting, match=r"lower offset_x to ≤ 0 or width to ≤ 1948"):
+            cam.configure(offset_x=100)
+        with pytest.raises(UnsupportedSetting, match=r"lower offset_y to ≤ 1048 or height to ≤ 48"):
+            cam.configure(height=1000, offset_y=2000)
+        assert tuple(cam.cam.get_region()) == (0, 0, 2048, 64)  # nothing changed
+        cam.configure(width=1000, offset_x=1048)  # up to the edge: fine
+        assert tuple(cam.cam.get_region()) == (1048, 0, 1000, 64)
+        # Binned 2x2, the sensor is 1024 binned pixels wide.
+        cam.configure(width=512, offset_x=0)
+        cam.configure_native({"BinningHorizontal": "2"})
+        with pytest.raises(UnsupportedSetting, match=r"1024 px wide"):
+            cam.configure(offset_x=600)
+    finally:
+        cam.close()
