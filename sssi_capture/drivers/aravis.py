@@ -122,6 +122,17 @@ def _release(held: list) -> None:
     held.clear()
 
 
+def check_roi_fits(offset: int, size: int, sensor_px: int, off_name: str, size_name: str, extent: str) -> None:
+    """Refuse a region that ends past the sensor's edge (Aravis's Fake takes it, and sends frames of that
+    size as if the sensor were wider), naming both ways out."""
+    if offset + size > sensor_px:
+        fix = f"lower {off_name} to ≤ {max(sensor_px - size, 0)}"
+        if sensor_px - offset >= 1:
+            fix += f" or {size_name} to ≤ {sensor_px - offset}"
+        raise UnsupportedSetting(f"the region {off_name}={offset}, {size_name}={size} ends at {offset + size}, past the "
+                                 f"sensor's edge ({sensor_px} px {extent}): {fix}")
+
+
 def list_cameras() -> list[dict[str, Any]]:
     Aravis.update_device_list()
     return [{"id": Aravis.get_device_id(i), "model": Aravis.get_device_model(i),
@@ -320,6 +331,12 @@ class AravisCamera(DriverBase):
         self._regain_control()
         self.check_settings(values)
         c = self.cam
+        if {"width", "height", "offset_x", "offset_y"} & set(values):  # the region as it would be, before any is set
+            x, y, w, h = c.get_region()
+            sensor = self._sensor_px()
+            if sensor is not None:
+                check_roi_fits(values.get("offset_x", x), values.get("width", w), sensor[0], "offset_x", "width", "wide")
+                check_roi_fits(values.get("offset_y", y), values.get("height", h), sensor[1], "offset_y", "height", "high")
         if {"exposure_s", "interval_s"} & set(values):  # judged together, before either is set
             check_exposure_fits(values.get("exposure_s", c.get_exposure_time() / 1e6),
                                 values.get("interval_s", 1.0 / c.get_frame_rate()))
@@ -341,6 +358,15 @@ class AravisCamera(DriverBase):
         for name, value in values.items():
             self._applied.pop(name, None)  # to the end: the order set is the order restored
             self._applied[name] = ("ours", value)
+
+    def _sensor_px(self) -> tuple[int, int] | None:
+        """The sensor's size in the pixels Width and OffsetX count (binned), or None if it does not say."""
+        try:
+            sw, sh = self.cam.get_sensor_size()
+            bx, by = self.cam.get_binning() if self.cam.is_binning_available() else (1, 1)
+        except Exception:  # GLib.Error: a camera without SensorWidth or binning features
+            return None
+        return (sw // max(bx, 1), sh // max(by, 1)) if sw > 0 and sh > 0 else None
 
     # ------------------------------------------------------------------ the camera's own features
     native_kind = "GenICam feature"
