@@ -258,3 +258,15 @@ def test_sssi_demo_takes_one_exposure_and_prints_its_path(tmp_path):
     assert tiff.endswith(".tiff") and (out / tiff.rsplit("/", 1)[-1]).exists()
     side = json.loads((out / tiff.rsplit("/", 1)[-1]).with_suffix(".json").read_text())
     assert side["frames_accepted"] >= 1 and side["partial"] is False
+
+
+def test_serve_with_two_cameras_named_refuses_instead_of_serving_the_last(capsys):
+    # `sssi serve --camera aravis:Fake_1 --camera fake` started on the simulated camera without a word
+    # (argparse keeps the last), so a lab user's exposures were synthetic. (Before the fix this test
+    # starts that daemon, in process: its runtime folder is the user's, so run it with the fix.)
+    with pytest.raises(SystemExit) as e:
+        cli_main(["serve", "--camera", "aravis:Fake_1", "--camera", "fake"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--camera given twice (aravis:Fake_1 and fake)" in err and "one daemon serves one camera" in err, err
+    assert "--bind" in err and "--events" in err, err  # how to serve the second one
