@@ -314,6 +314,19 @@ def cmd_master(a: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- service verbs
+class _OneCamera(argparse.Action):
+    """``serve --camera`` given once: argparse kept the last of two without a word."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        first = getattr(namespace, self.dest, None)
+        if first is not None:
+            parser.error(f"{option_string} given twice ({first} and {value}): one daemon serves one camera; "
+                         f"serve the second with its own sockets: sssi serve --camera {value} "
+                         "--bind ipc:///tmp/sssi-2.cmd --events ipc:///tmp/sssi-2.events (and --connect/--events "
+                         "on the client)")
+        setattr(namespace, self.dest, value)
+
+
 def cmd_serve(a: argparse.Namespace) -> int:
     from sssi_capture.service.daemon import main as serve_main
 
@@ -459,7 +472,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_master)
 
     s = sub.add_parser("serve", help="run the daemon beside a camera")
-    s.add_argument("--camera", default=None, help="fake | gphoto[:MODEL] | aravis[:ID] | v4l2[:/dev/videoN]")
+    s.add_argument("--camera", default=None, action=_OneCamera,
+                   help="fake | gphoto[:MODEL] | aravis[:ID] | v4l2[:/dev/videoN]")
     s.add_argument("--config", default=None, help="TOML settings file")
     s.add_argument("--bind", default=None, help="command endpoint (default ipc:// in the runtime folder)")
     s.add_argument("--events", default=None, help="event endpoint")
