@@ -279,3 +279,20 @@ def test_an_exposure_the_driver_refuses_leaves_auto_exposure_as_it_was(node):
             assert dev.controls[auto][2] == 3
             cam.configure(exposure_s=0.02)  # on the step: taken, in manual exposure
             assert dev.controls[auto][2] == 1 and dev.controls[raw.ControlID.EXPOSURE_ABSOLUTE][2] == 200
+
+
+def test_an_exposure_longer_than_the_frame_period_is_refused_with_the_numbers(node):
+    # exposure_s=0.05 at 60 fps was taken, the frames still came 1/60 s apart and each said 0.05 s: the
+    # sidecar counted 3x the light each frame could have had, and the blur fill was told of no gaps.
+    with FakeV4L2Device(node):
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            cam.configure(interval_s=1 / 50, exposure_s=0.01)
+            with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 20 fps"):
+                cam.configure(exposure_s=0.05)
+            st = cam.settings()
+            assert st["exposure_s"].value == pytest.approx(0.01) and st["interval_s"].value == pytest.approx(0.02)
+            with pytest.raises(UnsupportedSetting, match=r"≤ 0\.02 s"):
+                list(cam.frames(n_frames=2, exposure_s=0.05))  # a burst's own: refused, nothing changed
+            assert cam.settings()["exposure_s"].value == pytest.approx(0.01)
+            cam.configure(exposure_s=0.05, interval_s=0.1)  # both at once, fitting
+            assert len(list(cam.frames(n_frames=2))) == 2
