@@ -104,12 +104,12 @@ def test_exposure_and_gain_through_controls(node):
         with V4L2Camera(str(node), width=64, height=48) as cam:
             st = cam.settings()
             assert st["exposure_s"].max == pytest.approx(1.0)
-            cam.configure(exposure_s=0.02, gain=40, interval_s=1 / 120)
+            cam.configure(exposure_s=0.02, gain=40, interval_s=1 / 40)  # 20 ms fits in 25: longer is refused
             assert dev.controls[raw.ControlID.EXPOSURE_ABSOLUTE][2] == 200  # 100 us units
             assert dev.controls[raw.ControlID.EXPOSURE_AUTO][2] == 1  # manual
             st = cam.settings()
             assert st["exposure_s"].value == pytest.approx(0.02) and st["gain"].value == 40
-            assert st["interval_s"].value == pytest.approx(1 / 120)
+            assert st["interval_s"].value == pytest.approx(1 / 40)
             with pytest.raises(UnsupportedSetting):
                 cam.configure(exposure_s=5.0)
             with pytest.raises(UnsupportedSetting, match="not offered"):
@@ -222,21 +222,21 @@ def test_a_control_the_driver_refuses_is_an_unsupported_setting(node):
         with V4L2Camera(str(node), width=64, height=48) as cam:
             with pytest.raises(UnsupportedSetting, match=r"refused gain=10: Permission denied"):
                 cam.configure(gain=10)
-            with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.02"):
-                cam.configure(exposure_s=0.02)
+            with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.015"):
+                cam.configure(exposure_s=0.015)  # within the 60 fps frame period
 
 
 def test_a_bursts_own_exposure_leaves_the_cameras_auto_exposure_as_it_was(node):
-    # A webcam in auto exposure (aperture priority), a burst asked at 20 ms: the camera was left in
-    # manual exposure at 20 ms for good (its auto mode off for every other program too).
+    # A webcam in auto exposure (aperture priority), a burst asked at 15 ms: the camera was left in
+    # manual exposure at 15 ms for good (its auto mode off for every other program too).
     from linuxpy.video import raw
 
     with FakeV4L2Device(node) as dev:
         auto, absolute = raw.ControlID.EXPOSURE_AUTO, raw.ControlID.EXPOSURE_ABSOLUTE
         assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100  # aperture priority, 10 ms
         with V4L2Camera(str(node), width=64, height=48) as cam:
-            frames = list(cam.frames(n_frames=3, exposure_s=0.02))
-            assert frames[0].exposure_s == pytest.approx(0.02)
+            frames = list(cam.frames(n_frames=3, exposure_s=0.015))  # within the 60 fps frame period
+            assert frames[0].exposure_s == pytest.approx(0.015)
             assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100
 
 
@@ -277,8 +277,8 @@ def test_an_exposure_the_driver_refuses_leaves_auto_exposure_as_it_was(node):
             with pytest.raises(UnsupportedSetting, match=r"refused exposure_s=0.0123"):
                 list(cam.frames(n_frames=2, exposure_s=0.0123))
             assert dev.controls[auto][2] == 3
-            cam.configure(exposure_s=0.02)  # on the step: taken, in manual exposure
-            assert dev.controls[auto][2] == 1 and dev.controls[raw.ControlID.EXPOSURE_ABSOLUTE][2] == 200
+            cam.configure(exposure_s=0.015)  # on the step (and within the 60 fps frame period): taken, in manual
+            assert dev.controls[auto][2] == 1 and dev.controls[raw.ControlID.EXPOSURE_ABSOLUTE][2] == 150
 
 
 def test_an_exposure_longer_than_the_frame_period_is_refused_with_the_numbers(node):

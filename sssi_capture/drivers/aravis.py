@@ -35,6 +35,7 @@ except (ImportError, ValueError) as e:
     ) from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
+from .frame_period import check_exposure_fits
 from .base import (names_hint, no_frame_limit_s, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo,
                    UnsupportedSetting)
 
@@ -67,20 +68,6 @@ PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
 _FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={text}"),
                   "Gain": (" of dB", "; or give gain_db={text}"),
                   "AcquisitionFrameRate": (" of frames a second", "")}
-
-
-def check_exposure_fits(exposure_s: float, period_s: float) -> None:
-    """Refuse an exposure longer than the frame period, naming both ways out.
-
-    No camera exposes longer than it takes to make a frame; Aravis's Fake takes both as set and still
-    sends a frame every period, so the result would count each frame's exposure whole (a synthetic
-    shutter too long, and no gaps for the blur fill to fill).
-    """
-    if exposure_s > period_s * (1 + 1e-4):  # the tolerance: GenICam registers round to whole microseconds
-        raise UnsupportedSetting(
-            f"exposure {exposure_s:g} s is longer than the frame period {period_s:g} s ({1 / period_s:g} fps): "
-            f"lower the exposure to ≤ {period_s:g} s or the frame rate to ≤ {1 / exposure_s:g} fps "
-            f"(exposure_s={period_s:g} or interval_s={exposure_s:g})")
 
 
 GVCP_PORT = 3956

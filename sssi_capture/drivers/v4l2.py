@@ -27,6 +27,7 @@ except ImportError as e:  # pragma: no cover
     raise ImportError("the v4l2 driver needs linuxpy: pip install 'sssi-capture[v4l2]'") from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
+from .frame_period import check_exposure_fits
 from .base import Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo, UnsupportedSetting, no_frame_limit_s
 
 CAPTURE = raw.BufType.VIDEO_CAPTURE
@@ -205,6 +206,12 @@ class V4L2Camera(DriverBase):
             raise UnsupportedSetting(f"V4L2 gain has no unit, so {self.path} has no gain_db; set gain instead "
                                      f"(the driver's raw value, {q.minimum}..{q.maximum})")
         self.check_settings(values)
+        if {"exposure_s", "interval_s"} & set(values):  # judged together, before either is set
+            now = self.settings()
+            period = values.get("interval_s", now["interval_s"].value if "interval_s" in now else None)
+            exposure = values.get("exposure_s", now["exposure_s"].value if "exposure_s" in now else None)
+            if period and exposure and (self._manual_exposure() or "exposure_s" in values):
+                check_exposure_fits(exposure, period)
         try:
             self._apply(values)
         except OSError as e:  # the driver's own refusal (EACCES: inactive in an auto mode; ERANGE: off its step)
@@ -298,7 +305,16 @@ class V4L2Camera(DriverBase):
         self._pixel_format = PixelFormat(layout, bits)
         self._last_seq: int | None = None
         period = info.get("interval_s")
-        return period.value if period and period.value else 1 / 30
+        period_s = period.value if period and period.value else 1 / 30
+        if self._exposure_s and self._manual_exposure():  # in an auto mode the device picks one that fits
+            check_exposure_fits(self._exposure_s, period_s)
+        return period_s
+
+    def _manual_exposure(self) -> bool:
+        try:
+            return CID_EXPOSURE_AUTO not in self.controls or lvd.get_control(self.fd, CID_EXPOSURE_AUTO) == EXPOSURE_MANUAL
+        except OSError:
+            return True
 
     @contextmanager
     def _dequeued(self) -> Iterator[raw.v4l2_buffer | None]:
