@@ -227,8 +227,15 @@ def test_an_exposure_longer_than_the_frame_period_is_refused_with_the_numbers(ar
             cam.configure(interval_s=0.01, exposure_s=0.05)  # both at once: judged together
         cam.configure(exposure_s=0.1, interval_s=0.1)  # both at once, fitting: fine
         cam.configure(interval_s=0.02, exposure_s=0.02)
-        # Set by the camera's own name (as arv-tool-0.8 control does): the burst refuses to start.
-        cam.configure_native({"ExposureTime": "100000"})
+        # Set by the camera's own names (as arv-tool-0.8 control does): refused too, and nothing changed.
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
+            cam.configure_native({"ExposureTime": "100000"})
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.01 s or the frame rate to ≤ 50 fps"):
+            cam.configure_native({"AcquisitionFrameRate": "100"})
+        st = cam.settings()
+        assert st["exposure_s"].value == pytest.approx(0.02) and st["interval_s"].value == pytest.approx(0.02)
+        # ... and a camera set so behind our back (another program) is refused at the burst's start.
+        cam.cam.set_exposure_time(100000)
         with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
             list(cam.frames(n_frames=2))
         # A burst's own exposure too (expose --exposure-s): refused, and the camera's own left alone.
