@@ -456,6 +456,11 @@ class AravisCamera(DriverBase):
                                              f"got {text!r}{ours.format(text=text)}") from None
                 if not info.min <= x <= info.max:
                     raise UnsupportedSetting(f"{name}={text} is out of range: {info.min:g} to {info.max:g}")
+                base = node.get_name().removesuffix("Abs")
+                if base == "ExposureTime" and x > 0:  # SFNC: microseconds
+                    check_exposure_fits(x / 1e6, 1.0 / self.cam.get_frame_rate())
+                elif base == "AcquisitionFrameRate" and x > 0:
+                    check_exposure_fits(self.cam.get_exposure_time() / 1e6, 1.0 / x)
             try:
                 node.set_value_from_string(text)
             except Exception as e:  # GLib.Error
