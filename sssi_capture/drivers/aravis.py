@@ -75,14 +75,20 @@ _CHECK_CAMERA = ("check that it is powered and its cable is in, that this host h
                  "(`ip addr`; `sssi cameras` lists the cameras that answer), and that no firewall drops UDP port 3956")
 
 
-def gvcp_answers(address: str, timeout_s: float, tries: int) -> bool:
+def gvcp_answers(address: str, timeout_s: float, tries: int, local: str | None = None) -> bool:
     """Whether a GigE Vision camera at ``address`` answers one register read (GVCP READREG of its
     Version register), ``tries`` times at most, ``timeout_s`` each. Aravis's own reads of a camera that
     went away take 2.5 s each (5 retries of 500 ms, fixed in libaravis 0.8); this takes at most the budget.
     Any host may read a camera's registers (only writes need control), so the controller's session is
-    left alone."""
+    left alone. ``local``: the host's address on the camera's interface, as Aravis uses it (a link-local
+    camera may have no route but that interface's)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.settimeout(timeout_s)
+        if local:
+            try:
+                sock.bind((local, 0))
+            except OSError:
+                pass  # the routing table's choice, then
         for req_id in range(1, tries + 1):
             # header: key 0x42, flags 0x01 (acknowledge), READREG_CMD 0x0080, 4 payload bytes, request id
             try:
@@ -238,7 +244,11 @@ class AravisCamera(DriverBase):
             return False
 
     def _gvcp_answers(self) -> bool:
-        return gvcp_answers(self._address(), self.probe_timeout_s, self.probe_tries)
+        try:
+            local = self.cam.get_device().get_interface_address().get_address().to_string()
+        except Exception:
+            local = None
+        return gvcp_answers(self._address(), self.probe_timeout_s, self.probe_tries, local)
 
     def _address(self) -> str:
         try:
