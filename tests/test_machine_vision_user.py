@@ -460,3 +460,22 @@ def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
     gaps = np.diff([f.t_start_s for f in frames])
     assert gaps.min() > 0.02 and gaps.mean() == pytest.approx(0.05, abs=0.012), gaps
     assert all(f.metadata["trigger"] == "software" for f in frames)
+
+
+@pytest.mark.slow
+def test_a_camera_waiting_for_a_hardware_trigger_says_so_not_that_the_cable_is_down(gv_camera):
+    # TriggerMode=On, TriggerSource=Line0 and nothing on the line: the burst ended "no frame from
+    # Aravis-Fake-GV01 for 1.5 s; cable or network down?" as a lost camera, when it was waiting for its
+    # trigger as told.
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.drivers.base import CameraDisconnected, CameraError
+
+    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Line0"})
+        with pytest.raises(CameraError) as e:
+            list(cam.frames(n_frames=3))
+    assert not isinstance(e.value, CameraDisconnected)  # the camera is there: not lost, not to be re-opened
+    msg = str(e.value)
+    assert "waits for a trigger on Line0" in msg and "TriggerMode=Off" in msg and "cable" not in msg, msg
