@@ -250,6 +250,10 @@ class AravisCamera(DriverBase):
             local = None
         return gvcp_answers(self._address(), self.probe_timeout_s, self.probe_tries, local)
 
+    def _gvcp_or_local_answers(self) -> bool:
+        """The camera is still there: a GigE one answers the probe (others: no probe, taken as there)."""
+        return not self.cam.is_gv_device() or self._gvcp_answers()
+
     def _address(self) -> str:
         try:
             return self.cam.get_device().get_device_address().get_address().to_string()  # without its :port
@@ -498,22 +502,24 @@ class AravisCamera(DriverBase):
         self._exposure_s = c.get_exposure_time() / 1e6
         period_s = 1.0 / c.get_frame_rate()
         check_exposure_fits(self._exposure_s, period_s)  # set by the camera's own name (ExposureTime) too
-        self._sw_trigger = self._software_triggered()
+        self._trigger = self._trigger_source()
+        self._sw_trigger = self._trigger == "Software"
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
         return period_s
 
-    def _software_triggered(self) -> bool:
-        """Whether frames start on TriggerSoftware (TriggerMode=On, TriggerSource=Software, as the user set
-        them): then the driver sends one per frame, or the camera sends none."""
+    def _trigger_source(self) -> str | None:
+        """The source frames start on when TriggerMode=On (as the user set it), else None (free-running).
+        ``Software``: the driver sends TriggerSoftware once a frame, or the camera would send none."""
         dev = self.cam.get_device()
         try:
             if dev.is_feature_available("TriggerSelector"):
                 dev.set_string_feature_value("TriggerSelector", "FrameStart")  # the trigger read below
-            return (dev.get_string_feature_value("TriggerMode") == "On"
-                    and dev.get_string_feature_value("TriggerSource") == "Software")
+            if dev.get_string_feature_value("TriggerMode") != "On":
+                return None
+            return dev.get_string_feature_value("TriggerSource")
         except Exception:  # GLib.Error: a camera without triggers
-            return False
+            return None
 
     def _create_stream(self):
         """A stream with the pool of buffers pushed to it."""
@@ -568,6 +574,12 @@ class AravisCamera(DriverBase):
                     if buf is not None:
                         yield buf
                     elif time.monotonic() - self._last_frame_at > limit_s:
+                        if self._trigger is not None and not self._sw_trigger and self._gvcp_or_local_answers():
+                            # Waiting as told, for a line (or an action) nobody fired: not a lost camera.
+                            raise CameraError(f"no frame from {self.ident or 'the camera'} for {limit_s:.1f} s: it "
+                                              f"waits for a trigger on {self._trigger} (TriggerMode=On); fire it, or "
+                                              "set TriggerMode=Off for free-running frames (TriggerSource=Software: "
+                                              "the driver triggers each frame)")
                         gone = True
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
                                                  f"{limit_s:.1f} s; cable or network down?")
