@@ -250,7 +250,7 @@ class AravisCamera(DriverBase):
             local = None
         return gvcp_answers(self._address(), self.probe_timeout_s, self.probe_tries, local)
 
-    def _gvcp_or_local_answers(self) -> bool:
+    def _still_there(self) -> bool:
         """The camera is still there: a GigE one answers the probe (others: no probe, taken as there)."""
         return not self.cam.is_gv_device() or self._gvcp_answers()
 
@@ -512,14 +512,22 @@ class AravisCamera(DriverBase):
         """The source frames start on when TriggerMode=On (as the user set it), else None (free-running).
         ``Software``: the driver sends TriggerSoftware once a frame, or the camera would send none."""
         dev = self.cam.get_device()
+        selected = None
         try:
             if dev.is_feature_available("TriggerSelector"):
+                selected = dev.get_string_feature_value("TriggerSelector")
                 dev.set_string_feature_value("TriggerSelector", "FrameStart")  # the trigger read below
             if dev.get_string_feature_value("TriggerMode") != "On":
                 return None
             return dev.get_string_feature_value("TriggerSource")
         except Exception:  # GLib.Error: a camera without triggers
             return None
+        finally:
+            if selected not in (None, "FrameStart"):  # the selector as the user left it
+                try:
+                    dev.set_string_feature_value("TriggerSelector", selected)
+                except Exception:
+                    pass
 
     def _create_stream(self):
         """A stream with the pool of buffers pushed to it."""
@@ -574,7 +582,7 @@ class AravisCamera(DriverBase):
                     if buf is not None:
                         yield buf
                     elif time.monotonic() - self._last_frame_at > limit_s:
-                        if self._trigger is not None and not self._sw_trigger and self._gvcp_or_local_answers():
+                        if self._trigger is not None and not self._sw_trigger and self._still_there():
                             # Waiting as told, for a line (or an action) nobody fired: not a lost camera.
                             raise CameraError(f"no frame from {self.ident or 'the camera'} for {limit_s:.1f} s: it "
                                               f"waits for a trigger on {self._trigger} (TriggerMode=On); fire it, or "
