@@ -479,3 +479,25 @@ def test_a_camera_waiting_for_a_hardware_trigger_says_so_not_that_the_cable_is_d
     assert not isinstance(e.value, CameraDisconnected)  # the camera is there: not lost, not to be re-opened
     msg = str(e.value)
     assert "waits for a trigger on Line0" in msg and "TriggerMode=Off" in msg and "cable" not in msg, msg
+
+
+@pytest.mark.slow
+def test_a_software_triggered_gige_camera_killed_mid_burst_is_a_lost_camera(gv_camera):
+    # The camera gone mid-burst: the next TriggerSoftware went unanswered (2.5 s of Aravis retries) and the
+    # burst ended as "camera Aravis-Fake-GV01 refused TriggerSoftware ...; set TriggerMode=Off", a camera
+    # error telling the user to change a setting, instead of a lost camera (which the daemon re-opens).
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
+        got = []
+        with pytest.raises(CameraDisconnected) as e:
+            for fr in cam.frames(n_frames=200):
+                got.append(fr)
+                if len(got) == 3:
+                    gv_camera.kill()
+    assert len(got) >= 3
+    assert f"{gv_camera.ident} at 127.0.0.1 does not answer" in str(e.value), e.value
