@@ -574,6 +574,9 @@ class AravisCamera(DriverBase):
                     try:
                         c.software_trigger()
                     except Exception as e:  # GLib.Error
+                        gone = True  # (no AcquisitionStop for a camera gone: seconds more of retries)
+                        self._require_answering()  # a camera gone is a lost camera, not a refusal
+                        gone = False
                         raise CameraError(f"camera {self.ident or ''} refused TriggerSoftware: {e}; set "
                                           "TriggerMode=Off for free-running frames") from None
                     next_trigger_at = max(next_trigger_at + burst.period_s, time.monotonic() - burst.period_s)
