@@ -207,3 +207,84 @@ def test_a_slow_frame_rate_is_not_a_lost_camera(aravis):
         cam.close()
     assert [f.seq for f in frames] == [0, 1]
     assert frames[1].t_start_s == pytest.approx(1.0, abs=0.1)
+
+
+def test_an_exposure_longer_than_the_frame_period_is_refused_with_the_numbers(aravis):
+    # The Fake took ExposureTime = 0.1 s at 50 fps and read both back as set, yet its frames still came
+    # every 0.02 s (their timestamps): no camera exposes 0.1 s in a 0.02 s frame. The sidecar then
+    # counted 0.1 s per frame (a synthetic shutter five times too long) and the blur fill was told of no
+    # gaps. Refused now, naming both ways out, and nothing is changed.
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    cam = fake_at(aravis, 0.02)
+    try:
+        cam.configure(exposure_s=0.01)
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
+            cam.configure(exposure_s=0.1)
+        st = cam.settings()
+        assert st["exposure_s"].value == pytest.approx(0.01) and st["interval_s"].value == pytest.approx(0.02)
+        with pytest.raises(UnsupportedSetting, match=r"frame rate to ≤ 20 fps"):
+            cam.configure(interval_s=0.01, exposure_s=0.05)  # both at once: judged together
+        cam.configure(exposure_s=0.1, interval_s=0.1)  # both at once, fitting: fine
+        cam.configure(interval_s=0.02, exposure_s=0.02)
+        # Set by the camera's own names (as arv-tool-0.8 control does): refused too, and nothing changed.
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
+            cam.configure_native({"ExposureTime": "100000"})
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.01 s or the frame rate to ≤ 50 fps"):
+            cam.configure_native({"AcquisitionFrameRate": "100"})
+        st = cam.settings()
+        assert st["exposure_s"].value == pytest.approx(0.02) and st["interval_s"].value == pytest.approx(0.02)
+        # ... and a camera set so behind our back (another program) is refused at the burst's start.
+        cam.cam.set_exposure_time(100000)
+        with pytest.raises(UnsupportedSetting, match=r"lower the exposure to ≤ 0\.02 s or the frame rate to ≤ 10 fps"):
+            list(cam.frames(n_frames=2))
+        # A burst's own exposure too (expose --exposure-s): refused, and the camera's own left alone.
+        cam.configure_native({"ExposureTime": "10000"})
+        with pytest.raises(UnsupportedSetting, match=r"≤ 0\.02 s"):
+            list(cam.frames(n_frames=2, exposure_s=0.05))
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.01)
+    finally:
+        cam.close()
+
+
+def test_a_dead_gige_camera_is_found_out_by_one_short_probe(aravis):
+    # A GigE camera that stopped answering cost 2.5 s of Aravis's GVCP retries (5 × 500 ms, fixed
+    # in libaravis 0.8) per register read, and settings() read four before failing: `sssi expose` took
+    # 17 s to say "Device 'Aravis-Fake-GV01' not found". One probe of our own now answers first.
+    # (No time is asserted: the probe's budget is, and what the message names.)
+    assert aravis.AravisCamera.probe_tries * aravis.AravisCamera.probe_timeout_s <= 1.0
+    assert aravis.AravisCamera.probe_tries >= 2  # one lost datagram is not a dead camera
+    from sssi_capture.drivers.base import CameraError
+
+    cam = aravis.AravisCamera("127.0.0.9")  # an address nothing answers on
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    msg = str(e.value)
+    assert "127.0.0.9 does not answer" in msg and "power" in msg and "UDP port 3956" in msg, msg
+    assert not cam.is_open
+
+
+
+def test_an_roi_past_the_sensors_edge_is_refused_with_the_numbers(aravis):
+    # offset_x=100 with width=2048 on the Fake's 2048-px sensor was taken (OffsetX 100, Width 2048: a
+    # region ending at 2148), and frames came at that size as if the sensor were wider; a real camera
+    # refuses it (OffsetX ≤ SensorWidth - Width). Refused now before anything is set, with both ways out.
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    cam = fake_at(aravis, 0.02)
+    try:
+        cam.configure(width=2048, offset_x=0, height=64, offset_y=0)
+        with pytest.raises(UnsupportedSetting, match=r"lower offset_x to ≤ 0 or width to ≤ 1948"):
+            cam.configure(offset_x=100)
+        with pytest.raises(UnsupportedSetting, match=r"lower offset_y to ≤ 1048 or height to ≤ 48"):
+            cam.configure(height=1000, offset_y=2000)
+        assert tuple(cam.cam.get_region()) == (0, 0, 2048, 64)  # nothing changed
+        cam.configure(width=1000, offset_x=1048)  # up to the edge: fine
+        assert tuple(cam.cam.get_region()) == (1048, 0, 1000, 64)
+        # Binned 2x2, the sensor is 1024 binned pixels wide.
+        cam.configure(width=512, offset_x=0)
+        cam.configure_native({"BinningHorizontal": "2"})
+        with pytest.raises(UnsupportedSetting, match=r"1024 px wide"):
+            cam.configure(offset_x=600)
+    finally:
+        cam.close()

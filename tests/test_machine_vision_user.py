@@ -5,6 +5,7 @@ request's own exposure for that exposure only, refusals that change nothing), a 
 camera faster than the stacker, client output piped into `head`, and a missing package."""
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sssi_capture.cli import main as cli_main
@@ -75,6 +76,27 @@ def test_roi_offsets_by_our_names(aravis_daemon, capsys):
     assert "offset_x" in capsys.readouterr().err
     assert c.call("get_config")["settings"]["offset_x"]["value"] == 64  # nothing changed
     assert cli_main(["config", "set", "offset_x=0", "offset_y=0", "width=512", "height=512", *ep]) == 0
+
+
+def test_genicam_features_outside_the_category_tree_are_offered_and_set(aravis_daemon, capsys):
+    # `arv-tool-0.8 control GainRaw=5` and `AcquisitionFrameRate=40` work on the Fake, and Aravis itself
+    # sets gain_db and interval_s through them, but `sssi config set GainRaw=5` said "camera Fake_1 has
+    # no GenICam feature 'GainRaw'", and `config list` did not show them: the Fake's XML leaves its
+    # AnalogControl category (GainRaw, GainAuto) and AcquisitionFrameRate out of the Root category.
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    native = c.call("get_config")["native"]
+    assert {"GainRaw", "GainAuto", "AcquisitionFrameRate"} <= set(native), sorted(native)
+    assert "AcquisitionFramePeriod" not in native  # the Custom nodes behind them stay out of the list
+    assert cli_main(["config", "set", "GainRaw=5", "AcquisitionFrameRate=40", *ep]) == 0, capsys.readouterr().err
+    got = c.call("get_config")
+    assert got["settings"]["gain_db"]["value"] == pytest.approx(5.0)
+    assert got["settings"]["interval_s"]["value"] == pytest.approx(0.025, rel=1e-3)
+    assert got["native"]["GainRaw"]["value"] == 5
+    capsys.readouterr()
+    assert cli_main(["config", "set", "GainRaw=50", *ep]) == 2  # its range, as for any feature
+    assert "GainRaw=50 is out of range: 0 to 10" in capsys.readouterr().err
+    assert cli_main(["config", "set", "gain_db=0", "interval_s=0.04", *ep]) == 0
 
 
 # --------------------------------------------------------------------------- a GigE camera restarted
@@ -175,6 +197,28 @@ def test_a_second_daemon_on_a_gige_camera_another_controls_names_the_holder(tmp_
         # the first daemon still has it and takes an exposure
         assert cli_main(["expose", "--frames", "4", "--name", "first", "--blur-fill", "off", "-q",
                          *endpoints(ready_a)]) == 0, capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_gige_camera_gone_while_idle_is_said_at_its_address(tmp_path, capsys, gv_camera):
+    # arv-fake-gv-camera-0.8 killed while the daemon is idle: `sssi expose` took 17 s (Aravis's 2.5 s of
+    # GVCP retries per register read, four reads) to say "cannot open Aravis camera Aravis-Fake-GV01:
+    # Device 'Aravis-Fake-GV01' not found; cameras seen: none", naming neither the address nor what to
+    # check. The driver's own probe (≤ 1 s: test_aravis.py) says it now, and letting go of the camera
+    # (5 s more of Aravis's retries) no longer holds up the exposure's end.
+    with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (proc, ready, c):
+        ep = endpoints(ready)
+        from sssi_capture.drivers.aravis import gvcp_answers
+
+        assert gvcp_answers("127.0.0.1", 0.3, 3)  # the probe reads a register of a live camera another controls
+        gv_camera.kill()
+        capsys.readouterr()
+        assert cli_main(["expose", "--frames", "3", "--name", "gone", "--blur-fill", "off", "-q", *ep]) == 1
+        err = capsys.readouterr().err
+        assert f"{gv_camera.ident} at 127.0.0.1 does not answer" in err and "UDP port 3956" in err, err
+        assert cli_main(["config", "list", *ep]) == 1  # opened again: not found, and what to check
+        err = capsys.readouterr().err
+        assert gv_camera.ident in err and "powered" in err and "UDP port 3956" in err, err
 
 
 # --------------------------------------------------------------------------- a camera faster than the stacker
@@ -375,3 +419,85 @@ def test_output_piped_into_a_reader_that_stops_early_is_no_traceback(aravis_daem
         proc.stderr.close()
         assert "Traceback" not in err and "BrokenPipeError" not in err, (cmd, err)
         assert proc.returncode == 141, (cmd, proc.returncode, err)  # as a tool killed by SIGPIPE
+
+
+# --------------------------------------------------------------------------- a small ROI over GigE
+@pytest.mark.slow
+def test_a_small_roi_over_gige_loses_no_frames(gv_camera):
+    # A 64x48 ROI (3 packets a frame) from arv-fake-gv-camera-0.8 at 50 fps: most frames came as
+    # "missing-packets" (1 to 8 of 18 whole; then "no frame for 5 s; cable or network down?"). The
+    # stream's socket buffer was sized to one payload (Aravis's AUTO: 3 KB), and the kernel charges each
+    # datagram far more than its bytes, so the second frame's packets found the buffer full.
+    from sssi_capture.drivers.aravis import AravisCamera
+
+    cam = AravisCamera(gv_camera.ident)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.02)
+        frames = list(cam.frames(n_frames=20))
+        reasons = dict(cam.stats.dropped_reasons)
+    assert len(frames) == 20 and reasons == {}, reasons
+    assert frames[0].pixels.shape == (48, 64)
+
+
+# --------------------------------------------------------------------------- a software-triggered burst
+@pytest.mark.slow
+def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
+    # TriggerMode=On, TriggerSource=Software: arv-fake-gv-camera-0.8 sends a frame only when told
+    # (TriggerSoftware), as a real camera does, and a burst waited for frames that never came until the
+    # stall limit said the camera was lost. The driver now triggers each frame, one frame period apart.
+    from sssi_capture.drivers.aravis import AravisCamera
+
+    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
+        frames = list(cam.frames(n_frames=9))
+        assert cam.stats.dropped == 0
+        assert cam.cam.get_device().get_string_feature_value("TriggerMode") == "On"  # the user's setting kept
+    assert [f.seq for f in frames] == list(range(9))
+    # Triggered at the frame period, not as fast as they come; the fake answers a trigger at its next
+    # 40 ms tick, so single gaps are 40 or 80 ms and only their mean is the period.
+    gaps = np.diff([f.t_start_s for f in frames])
+    assert gaps.min() > 0.02 and gaps.mean() == pytest.approx(0.05, abs=0.012), gaps
+    assert all(f.metadata["trigger"] == "software" for f in frames)
+
+
+@pytest.mark.slow
+def test_a_camera_waiting_for_a_hardware_trigger_says_so_not_that_the_cable_is_down(gv_camera):
+    # TriggerMode=On, TriggerSource=Line0 and nothing on the line: the burst ended "no frame from
+    # Aravis-Fake-GV01 for 1.5 s; cable or network down?" as a lost camera, when it was waiting for its
+    # trigger as told.
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.drivers.base import CameraDisconnected, CameraError
+
+    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Line0"})
+        with pytest.raises(CameraError) as e:
+            list(cam.frames(n_frames=3))
+    assert not isinstance(e.value, CameraDisconnected)  # the camera is there: not lost, not to be re-opened
+    msg = str(e.value)
+    assert "waits for a trigger on Line0" in msg and "TriggerMode=Off" in msg and "cable" not in msg, msg
+
+
+@pytest.mark.slow
+def test_a_software_triggered_gige_camera_killed_mid_burst_is_a_lost_camera(gv_camera):
+    # The camera gone mid-burst: the next TriggerSoftware went unanswered (2.5 s of Aravis retries) and the
+    # burst ended as "camera Aravis-Fake-GV01 refused TriggerSoftware ...; set TriggerMode=Off", a camera
+    # error telling the user to change a setting, instead of a lost camera (which the daemon re-opens).
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
+    with cam:
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
+        got = []
+        with pytest.raises(CameraDisconnected) as e:
+            for fr in cam.frames(n_frames=200):
+                got.append(fr)
+                if len(got) == 3:
+                    gv_camera.kill()
+    assert len(got) >= 3
+    assert f"{gv_camera.ident} at 127.0.0.1 does not answer" in str(e.value), e.value

@@ -12,7 +12,10 @@ libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-
 """
 from __future__ import annotations
 
+import ipaddress
 import logging
+import socket
+import struct
 import threading
 import time
 from contextlib import contextmanager
@@ -32,6 +35,7 @@ except (ImportError, ValueError) as e:
     ) from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
+from .frame_period import check_exposure_fits
 from .base import (names_hint, no_frame_limit_s, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo,
                    UnsupportedSetting)
 
@@ -64,6 +68,62 @@ PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
 _FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={text}"),
                   "Gain": (" of dB", "; or give gain_db={text}"),
                   "AcquisitionFrameRate": (" of frames a second", "")}
+
+
+GVCP_PORT = 3956
+_CHECK_CAMERA = ("check that it is powered and its cable is in, that this host has an address on its subnet "
+                 "(`ip addr`; `sssi cameras` lists the cameras that answer), and that no firewall drops UDP port 3956")
+
+
+def gvcp_answers(address: str, timeout_s: float, tries: int, local: str | None = None) -> bool:
+    """Whether a GigE Vision camera at ``address`` answers one register read (GVCP READREG of its
+    Version register), ``tries`` times at most, ``timeout_s`` each. Aravis's own reads of a camera that
+    went away take 2.5 s each (5 retries of 500 ms, fixed in libaravis 0.8); this takes at most the budget.
+    Any host may read a camera's registers (only writes need control), so the controller's session is
+    left alone. ``local``: the host's address on the camera's interface, as Aravis uses it (a link-local
+    camera may have no route but that interface's)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(timeout_s)
+        if local:
+            try:
+                sock.bind((local, 0))
+            except OSError:
+                pass  # the routing table's choice, then
+        for req_id in range(1, tries + 1):
+            # header: key 0x42, flags 0x01 (acknowledge), READREG_CMD 0x0080, 4 payload bytes, request id
+            try:
+                sock.sendto(struct.pack(">BBHHHI", 0x42, 0x01, 0x0080, 4, req_id, 0x0000), (address, GVCP_PORT))
+                while True:
+                    data = sock.recv(64)
+                    if len(data) >= 8 and struct.unpack(">HHHH", data[:8])[1:4:2] == (0x0081, req_id):
+                        return True  # READREG_ACK to this request
+            except socket.timeout:
+                continue
+            except OSError:  # nothing listens there (ICMP port unreachable), or no route to it
+                time.sleep(timeout_s)
+    return False
+
+
+def _release(held: list) -> None:
+    """Let go of a GigE camera that does not answer, on a thread of its own. Aravis's leave_control runs
+    with the GIL released (a PyGObject call); the camera object's finalizer, which would make the same
+    retries holding it, then finds control left already."""
+    try:
+        held[0].get_device().leave_control()
+    except Exception:
+        pass
+    held.clear()
+
+
+def check_roi_fits(offset: int, size: int, sensor_px: int, off_name: str, size_name: str, extent: str) -> None:
+    """Refuse a region that ends past the sensor's edge (Aravis's Fake takes it, and sends frames of that
+    size as if the sensor were wider), naming both ways out."""
+    if offset + size > sensor_px:
+        fix = f"lower {off_name} to ≤ {max(sensor_px - size, 0)}"
+        if sensor_px - offset >= 1:
+            fix += f" or {size_name} to ≤ {sensor_px - offset}"
+        raise UnsupportedSetting(f"the region {off_name}={offset}, {size_name}={size} ends at {offset + size}, past the "
+                                 f"sensor's edge ({sensor_px} px {extent}): {fix}")
 
 
 def list_cameras() -> list[dict[str, Any]]:
@@ -99,6 +159,10 @@ class AravisCamera(DriverBase):
     """
 
     name = "aravis"
+    # A GigE camera that does not answer is found out within probe_tries × probe_timeout_s (≤ 1 s): a
+    # few seconds before a user gives up, and two lost datagrams on a busy network are not a dead camera.
+    probe_timeout_s = 0.3
+    probe_tries = 3
 
     def __init__(self, ident: str | None = None, n_buffers: int = 64, packet_size: int | None = None,
                  stall_limit_s: float = 5.0):
@@ -110,6 +174,7 @@ class AravisCamera(DriverBase):
         self.cam = None
         self._identity: dict[str, str] = {}  # read at open: at write time the camera may be gone
         self.last_stream_stats: dict[str, int] = {}
+        self._silent = False  # a GigE camera that did not answer the last probe
         # What was set through this driver, in the order set (name -> (ours/native, value)): a camera
         # re-opened after it restarted has its defaults again, so these are set again at open.
         self._applied: dict[str, tuple[str, Any]] = {}
@@ -117,11 +182,15 @@ class AravisCamera(DriverBase):
     def open(self) -> None:
         if self.ident is None or self.ident.startswith("Fake"):
             Aravis.enable_interface("Fake")
+        if self._ident_is_address() and not gvcp_answers(self.ident, self.probe_timeout_s, self.probe_tries):
+            # Aravis would take 2-4 s to say "Can't connect to device at address"
+            raise CameraError(f"GigE camera at {self.ident} does not answer: {_CHECK_CAMERA}")
         try:
             self.cam = Aravis.Camera.new(self.ident)
         except Exception as e:  # GLib.Error
             seen = ", ".join(c["id"] for c in list_cameras()) or "none"
-            raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}") from None
+            raise CameraError(f"cannot open Aravis camera {self.ident or '(first)'}: {e}; cameras seen: {seen}; "
+                              f"for a GigE camera, {_CHECK_CAMERA}") from None
         if self.cam.is_gv_device() and not self.cam.get_device().is_controller():
             # Aravis opens it read-only then, and every write times out (GigE Vision allows one controller).
             # Letting go of it takes Aravis seconds more (it tries to leave control): not on this thread,
@@ -161,9 +230,42 @@ class AravisCamera(DriverBase):
                         ", ".join(f"{k}={v}" for k, (_, v) in applied.items()),
                         f"; NOT restored, set them again (`sssi config set`): {'; '.join(failed)}" if failed else "")
 
+    def _ident_is_address(self) -> bool:
+        try:
+            ipaddress.IPv4Address(self.ident or "")
+            return True
+        except ValueError:
+            return False
+
+    def _gvcp_answers(self) -> bool:
+        try:
+            local = self.cam.get_device().get_interface_address().get_address().to_string()
+        except Exception:
+            local = None
+        return gvcp_answers(self._address(), self.probe_timeout_s, self.probe_tries, local)
+
+    def _still_there(self) -> bool:
+        """The camera is still there: a GigE one answers the probe (others: no probe, taken as there)."""
+        return not self.cam.is_gv_device() or self._gvcp_answers()
+
+    def _address(self) -> str:
+        try:
+            return self.cam.get_device().get_device_address().get_address().to_string()  # without its :port
+        except Exception:
+            return "?"
+
+    def _require_answering(self) -> None:
+        """A GigE camera that went away (power, cable, network) is said at once, at its address, instead of
+        after Aravis's 2.5 s of retries for each register read."""
+        if self.cam is not None and self.cam.is_gv_device() and not self._gvcp_answers():
+            self._silent = True
+            raise CameraDisconnected(f"GigE camera {self.ident or '(first)'} at {self._address()} does not answer: "
+                                     f"{_CHECK_CAMERA}")
+
     def _regain_control(self) -> None:
         """A GigE camera that restarted (power cycle, its process killed) no longer takes our commands
         ("Controller privilege required"; Aravis's heartbeat notices within a second): open it again."""
+        self._require_answering()
         if self.cam is not None and self.cam.is_gv_device() and not self.cam.get_device().is_controller():
             log.warning("lost control of camera %s (it restarted?): opening it again", self.ident or "(first)")
             applied = self._applied
@@ -172,13 +274,15 @@ class AravisCamera(DriverBase):
             self.open()
 
     def _is_loopback(self) -> bool:
-        try:
-            return self.cam.get_device().get_device_address().to_string().startswith("127.")
-        except Exception:
-            return False
+        return self._address().startswith("127.")
 
     def close(self) -> None:
+        if self._silent and self.cam is not None:
+            # Letting go of a GigE camera that does not answer costs Aravis 5 s of retries (leaving
+            # control): not on this thread, where the exposure's end would wait for it.
+            threading.Thread(target=_release, args=([self.cam],), name="sssi-aravis-release", daemon=True).start()
         self.cam = None  # GObject refcounting closes the device
+        self._silent = False
         super().close()
 
     # ------------------------------------------------------------------ settings
@@ -187,6 +291,7 @@ class AravisCamera(DriverBase):
 
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
+        self._require_answering()
         c = self.cam
         out: dict[str, SettingInfo] = {}
         try:
@@ -220,8 +325,17 @@ class AravisCamera(DriverBase):
         self._require_open()
         self._regain_control()
         self.check_settings(values)
-        self._note_set(values)
         c = self.cam
+        if {"width", "height", "offset_x", "offset_y"} & set(values):  # the region as it would be, before any is set
+            x, y, w, h = c.get_region()
+            sensor = self._sensor_px()
+            if sensor is not None:
+                check_roi_fits(values.get("offset_x", x), values.get("width", w), sensor[0], "offset_x", "width", "wide")
+                check_roi_fits(values.get("offset_y", y), values.get("height", h), sensor[1], "offset_y", "height", "high")
+        if {"exposure_s", "interval_s"} & set(values):  # judged together, before either is set
+            check_exposure_fits(values.get("exposure_s", c.get_exposure_time() / 1e6),
+                                values.get("interval_s", 1.0 / c.get_frame_rate()))
+        self._note_set(values)  # refused above: nothing set, nothing to note
         try:
             if "pixel_format" in values:
                 c.set_pixel_format_from_string(values["pixel_format"])
@@ -241,6 +355,15 @@ class AravisCamera(DriverBase):
             self._applied.pop(name, None)  # to the end: the order set is the order restored
             self._applied[name] = ("ours", value)
 
+    def _sensor_px(self) -> tuple[int, int] | None:
+        """The sensor's size in the pixels Width and OffsetX count (binned), or None if it does not say."""
+        try:
+            sw, sh = self.cam.get_sensor_size()
+            bx, by = self.cam.get_binning() if self.cam.is_binning_available() else (1, 1)
+        except Exception:  # GLib.Error: a camera without SensorWidth or binning features
+            return None
+        return (sw // max(bx, 1), sh // max(by, 1)) if sw > 0 and sh > 0 else None
+
     # ------------------------------------------------------------------ the camera's own features
     native_kind = "GenICam feature"
 
@@ -257,7 +380,31 @@ class AravisCamera(DriverBase):
                 stack.extend(reversed(node.get_features()))
             elif not isinstance(node, Aravis.GcCommand):
                 found.setdefault(node.get_name(), node)
+        for name in self._uncategorised_names():
+            node = g.get_node(name)
+            if node is not None and not isinstance(node, (Aravis.GcCategory, Aravis.GcCommand)):
+                found.setdefault(name, node)
         return found
+
+    def _uncategorised_names(self) -> list[str]:
+        """Standard features the XML declares but no category lists (Aravis's Fake: GainRaw, GainAuto,
+        AcquisitionFrameRate), which ``arv-tool-0.8 control`` sets by name and Aravis itself uses. Its
+        Custom nodes (registers, converters, the integers behind a feature) stay out. Read once a session."""
+        if getattr(self, "_xml_names_for", None) is not self.cam:
+            import xml.etree.ElementTree as ET
+
+            names = []
+            try:
+                root = ET.fromstring(self.cam.get_device().get_genicam_xml()[0].encode())
+                for el in root.iter():
+                    tag = el.tag.rpartition("}")[2]
+                    if (tag in ("Integer", "Float", "Enumeration", "Boolean", "String")
+                            and el.get("NameSpace") != "Custom" and el.get("Name")):
+                        names.append(el.get("Name"))
+            except Exception:  # an XML Aravis reads but ElementTree does not: the category tree alone
+                names = []
+            self._xml_names, self._xml_names_for = names, self.cam
+        return self._xml_names
 
     @staticmethod
     def _feature_info(name: str, node) -> SettingInfo | None:
@@ -280,6 +427,7 @@ class AravisCamera(DriverBase):
 
     def native_settings(self) -> dict[str, SettingInfo]:
         self._require_open()
+        self._require_answering()
         out = {}
         for name, node in self._features().items():
             info = self._feature_info(name, node)
@@ -317,6 +465,11 @@ class AravisCamera(DriverBase):
                                              f"got {text!r}{ours.format(text=text)}") from None
                 if not info.min <= x <= info.max:
                     raise UnsupportedSetting(f"{name}={text} is out of range: {info.min:g} to {info.max:g}")
+                base = node.get_name().removesuffix("Abs")
+                if base == "ExposureTime" and x > 0:  # SFNC: microseconds
+                    check_exposure_fits(x / 1e6, 1.0 / self.cam.get_frame_rate())
+                elif base == "AcquisitionFrameRate" and x > 0:
+                    check_exposure_fits(self.cam.get_exposure_time() / 1e6, 1.0 / x)
             try:
                 node.set_value_from_string(text)
             except Exception as e:  # GLib.Error
@@ -342,9 +495,34 @@ class AravisCamera(DriverBase):
         self._layout = PIXEL_FORMATS[fmt_name]
         self._pixel_format = PixelFormat(*self._layout[:2])
         self._exposure_s = c.get_exposure_time() / 1e6
+        period_s = 1.0 / c.get_frame_rate()
+        check_exposure_fits(self._exposure_s, period_s)  # set by the camera's own name (ExposureTime) too
+        self._trigger = self._trigger_source()
+        self._sw_trigger = self._trigger == "Software"
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
-        return 1.0 / c.get_frame_rate()
+        return period_s
+
+    def _trigger_source(self) -> str | None:
+        """The source frames start on when TriggerMode=On (as the user set it), else None (free-running).
+        ``Software``: the driver sends TriggerSoftware once a frame, or the camera would send none."""
+        dev = self.cam.get_device()
+        selected = None
+        try:
+            if dev.is_feature_available("TriggerSelector"):
+                selected = dev.get_string_feature_value("TriggerSelector")
+                dev.set_string_feature_value("TriggerSelector", "FrameStart")  # the trigger read below
+            if dev.get_string_feature_value("TriggerMode") != "On":
+                return None
+            return dev.get_string_feature_value("TriggerSource")
+        except Exception:  # GLib.Error: a camera without triggers
+            return None
+        finally:
+            if selected not in (None, "FrameStart"):  # the selector as the user left it
+                try:
+                    dev.set_string_feature_value("TriggerSelector", selected)
+                except Exception:
+                    pass
 
     def _create_stream(self):
         """A stream with the pool of buffers pushed to it."""
@@ -352,18 +530,23 @@ class AravisCamera(DriverBase):
         stream = c.create_stream(None, None)
         if stream is None:
             raise CameraError("could not create a stream; is another program streaming from this camera?")
-        if c.is_gv_device():
-            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.AUTO)
         payload = c.get_payload()
+        if c.is_gv_device():
+            # At least 1 MiB, else one payload (Aravis's AUTO): the kernel charges each datagram far more
+            # than its bytes, so a small ROI's (64x48: 3 KB) buffer overflowed and most frames came as
+            # missing-packets. (The kernel caps it at net.core.rmem_max.)
+            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.FIXED)
+            stream.set_property("socket-buffer-size", max(payload, 1 << 20))
         for _ in range(self.n_buffers):
             stream.push_buffer(Aravis.Buffer.new_allocate(payload))
         return stream
 
     @contextmanager
-    def _popped(self, stream) -> Iterator[Any]:
-        """The next filled buffer (None if none came within one wait slice), pushed back to the
-        stream on exit however the block ends."""
-        buf = stream.timeout_pop_buffer(int(self.wait_slice_s * 1e6))
+    def _popped(self, stream, wait_s: float | None = None) -> Iterator[Any]:
+        """The next filled buffer (None if none came within ``wait_s``, at most one wait slice), pushed
+        back to the stream on exit however the block ends."""
+        wait_s = self.wait_slice_s if wait_s is None else min(max(wait_s, 0.0), self.wait_slice_s)
+        buf = stream.timeout_pop_buffer(max(int(wait_s * 1e6), 1))
         try:
             yield buf
         finally:
@@ -377,12 +560,32 @@ class AravisCamera(DriverBase):
         c.start_acquisition()
         gone = False
         limit_s = no_frame_limit_s(self.stall_limit_s, burst.period_s, self._exposure_s)  # a slow camera is not lost
+        next_trigger_at = time.monotonic() if self._sw_trigger else None
         try:
             while not self.interrupted:
-                with self._popped(stream) as buf:
+                if next_trigger_at is not None and time.monotonic() >= next_trigger_at:
+                    # Host-timed, one frame period apart whether or not the last frame came (a lost one
+                    # is a frame-id gap, counted); the camera's timestamps still date each frame.
+                    try:
+                        c.software_trigger()
+                    except Exception as e:  # GLib.Error
+                        gone = True  # (no AcquisitionStop for a camera gone: seconds more of retries)
+                        self._require_answering()  # a camera gone is a lost camera, not a refusal
+                        gone = False
+                        raise CameraError(f"camera {self.ident or ''} refused TriggerSoftware: {e}; set "
+                                          "TriggerMode=Off for free-running frames") from None
+                    next_trigger_at = max(next_trigger_at + burst.period_s, time.monotonic() - burst.period_s)
+                wait_s = None if next_trigger_at is None else next_trigger_at - time.monotonic()
+                with self._popped(stream, wait_s) as buf:
                     if buf is not None:
                         yield buf
                     elif time.monotonic() - self._last_frame_at > limit_s:
+                        if self._trigger is not None and not self._sw_trigger and self._still_there():
+                            # Waiting as told, for a line (or an action) nobody fired: not a lost camera.
+                            raise CameraError(f"no frame from {self.ident or 'the camera'} for {limit_s:.1f} s: it "
+                                              f"waits for a trigger on {self._trigger} (TriggerMode=On); fire it, or "
+                                              "set TriggerMode=Off for free-running frames (TriggerSource=Software: "
+                                              "the driver triggers each frame)")
                         gone = True
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
                                                  f"{limit_s:.1f} s; cable or network down?")
@@ -431,4 +634,5 @@ class AravisCamera(DriverBase):
         return Frame(pixels=arr.reshape((h, w, ch) if ch > 1 else (h, w)), seq=0, t_start_s=ts / 1e9,
                      exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=Encoding.LINEAR,
                      metadata={"frame_id": fid, "camera_timestamp_ns": ts,
-                               "system_timestamp_ns": buf.get_system_timestamp()})
+                               "system_timestamp_ns": buf.get_system_timestamp(),
+                               **({"trigger": "software"} if self._sw_trigger else {})})
