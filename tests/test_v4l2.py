@@ -241,7 +241,7 @@ def test_a_bursts_own_exposure_leaves_the_cameras_auto_exposure_as_it_was(node):
 
 
 def test_a_device_gone_mid_burst_gets_its_auto_exposure_back_when_opened_again(node):
-    # Unplugged mid-burst at the burst's own 20 ms: its auto exposure was never put back, there or at
+    # Unplugged mid-burst at the burst's own 15 ms (within the fake's 60 fps): its auto exposure was never put back, there or at
     # the next open (only the GenICam driver kept a missed put-back for the camera's return).
     from linuxpy.video import raw
 
@@ -249,8 +249,8 @@ def test_a_device_gone_mid_burst_gets_its_auto_exposure_back_when_opened_again(n
         auto, absolute = raw.ControlID.EXPOSURE_AUTO, raw.ControlID.EXPOSURE_ABSOLUTE
         cam = V4L2Camera(str(node), width=64, height=48)
         with cam, pytest.raises(CameraDisconnected):
-            list(cam.frames(n_frames=10, exposure_s=0.02))
-        assert dev.controls[auto][2] == 1 and dev.controls[absolute][2] == 200  # gone: nothing could be set
+            list(cam.frames(n_frames=10, exposure_s=0.015))
+        assert dev.controls[auto][2] == 1 and dev.controls[absolute][2] == 150  # gone: nothing could be set
         dev.vanish_after = None  # plugged back in
         with cam:
             assert dev.controls[auto][2] == 3 and dev.controls[absolute][2] == 100
