@@ -754,7 +754,8 @@ class Exposure:
                                     {"bits": self.req.bits, "fmt": self.cfg.output_format,
                                      "camera": self._result_camera(result.reports, image), "start": self._started_at,
                                      "suffix": self.cfg.output_suffix,
-                                     "row_order": self._first_frame_meta.get("fits_row_order")})
+                                     "row_order": self._first_frame_meta.get("fits_row_order")},
+                                    self.req.overwrite, self.keeper.folder if self.keeper else None)
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, **unwritten.options)

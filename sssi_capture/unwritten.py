@@ -28,6 +28,8 @@ class UnwrittenResult:
     image: np.ndarray
     sidecar: dict[str, Any]
     options: dict[str, Any] = field(default_factory=dict)  # bits, fmt, camera, start, suffix, row_order
+    overwrite: bool = False  # the request's: an earlier result of its own name is replaced
+    source: Path | None = None  # its own kept frames (NAME.burst/): no conflict for its own name
 
     def file_name(self) -> str:
         """The result's main file, e.g. ``NAME.tiff``."""
@@ -42,11 +44,14 @@ class UnwrittenResult:
 
     def write(self, out_dir: str | Path, name: str | None = None, overwrite: bool = False) -> dict[str, str]:
         """Write the result's files into ``out_dir`` (made if missing) as ``name`` (default its own);
-        an existing result of that name is kept unless ``overwrite``. Returns the paths written;
-        raises ``OSError`` (nothing left behind) or ``OutputError`` (a name not allowed or taken)."""
+        an existing result of that name is kept unless ``overwrite``; under its own name, as its
+        exposure would have written it (its request's overwrite, beside its kept frames). Returns the
+        paths written; raises ``OSError`` (nothing left behind) or ``OutputError`` (a name not allowed or taken)."""
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        base = safe_output_base(out_dir, name or self.name, overwrite)
+        own = name is None or name == self.name
+        base = safe_output_base(out_dir, self.name if own else name, overwrite or (own and self.overwrite),
+                                self.source if own else None)
         paths = write_result(base, self.image, self.sidecar, **self.options)
         self.name = base.name
         return paths
