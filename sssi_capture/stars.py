@@ -205,11 +205,11 @@ def detect_stars(img: np.ndarray, sigma: float = 5.0, max_stars: int = 2000, min
 def _elongation(weights: np.ndarray, total: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
     """Per window (N, S, S) of ``weights`` (the soft half-maximum area): the ratio of its second
     moments' major to minor axis (1 round, ~16 a trail across the window)."""
-    tot = np.maximum(total, 1e-12)[:, None, None]
-    mx = (weights * dx).sum(axis=(1, 2), keepdims=True) / tot
-    my = (weights * dy).sum(axis=(1, 2), keepdims=True) / tot
-    ex, ey = dx - mx, dy - my
-    xx, yy, xy = ((weights * v).sum(axis=(1, 2)) / tot[:, 0, 0] for v in (ex * ex, ey * ey, ex * ey))
+    # The five raw moments in one (N, S*S) @ (S*S, 5) product: per frame, on every detection.
+    basis = np.stack([dx, dy, dx * dx, dy * dy, dx * dy]).reshape(5, -1).T.astype(float)
+    m = weights.reshape(len(weights), basis.shape[0]) @ basis / np.maximum(total, 1e-12)[:, None]
+    mx, my = m[:, 0], m[:, 1]
+    xx, yy, xy = m[:, 2] - mx * mx, m[:, 3] - my * my, m[:, 4] - mx * my
     half, spread = (xx + yy) / 2, np.sqrt(((xx - yy) / 2) ** 2 + xy ** 2)
     return (half + spread) / np.maximum(half - spread, 1e-6)
 
