@@ -268,6 +268,7 @@ def add_client_parsers(sub, func) -> None:
     q.add_argument("name", nargs="?", default=None, help="which (default: the latest unsaved)")
     q.add_argument("--as", dest="as_name", default=None, metavar="OTHER", help="write it under this name")
     q.add_argument("--discard", action="store_true", help="drop it instead of writing it")
+    q.add_argument("--overwrite", action="store_true", help="replace a result of that name on disk")
     common(q, json_flag=True)
     q.set_defaults(client_cmd="save")
     q = sub.add_parser("cameras", help="the cameras the drivers find (model, port or device id, driver)")
@@ -305,7 +306,7 @@ def cli_main(a) -> int:
                 print(json.dumps(res) if a.json else _control_text(a.client_cmd, res))
             elif a.client_cmd == "save":  # a 24 MP result takes a second or two to write
                 res = c.call("save", timeout_s=max(a.timeout_s, 60.0), name=a.name, as_name=a.as_name,
-                             discard=a.discard)
+                             discard=a.discard, overwrite=a.overwrite)
                 print(json.dumps(res) if a.json else f"discarded the result of {res['name']}" if res.get("discarded")
                       else res["paths"].get("tiff") or res["paths"].get("fits"))
             elif a.client_cmd == "cameras":

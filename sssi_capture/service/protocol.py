@@ -84,6 +84,7 @@ class SaveArgs(Strict):
     name: str | None = Field(None, min_length=1, max_length=128, description="which (default: the latest unsaved)")
     as_name: str | None = Field(None, min_length=1, max_length=128, description="write it under this name instead")
     discard: bool = Field(False, description="drop it instead of writing it")
+    overwrite: bool = Field(False, description="replace a result of that name on disk (one written since)")
 
 
 ARGS_MODELS: dict[str, type[BaseModel]] = {

@@ -39,9 +39,11 @@ def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
         return {"name": name, "discarded": True}
     out_dir = daemon.s.output_dir
     try:
-        paths = kept.write(out_dir, args.as_name)
+        paths = kept.write(out_dir, args.as_name, args.overwrite)
     except OutputError as e:
-        raise ProtocolError("bad_name", f"{e}; the result of {name!r} is still kept", msg_id) from None
+        raise ProtocolError("bad_name", f"{e}; the result of {name!r} is still kept: `sssi save {name} --as OTHER` "
+                            f"writes it under another name, `sssi save {name} --overwrite` over one of its name",
+                            msg_id) from None
     except OSError as e:
         code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
         raise ProtocolError(code, f"{kept.why_not_written(out_dir, e)}; {unsaved_hint(name, 'is still kept', code)}",
