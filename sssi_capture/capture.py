@@ -34,7 +34,7 @@ from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSe
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
-from .unwritten import UnwrittenResult
+from .unwritten import UnwrittenResult, write_error_code
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 from .subject import KeepSubject
@@ -760,9 +760,8 @@ class Exposure:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, **unwritten.options)
         except OSError as e:
-            # "free space" misled on a read-only disk: the words follow the errno
-            code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
-            failed = ExposureFailed(unwritten.why_not_written(self.out_dir, e), code, summary, "output_write")
+            failed = ExposureFailed(unwritten.why_not_written(self.out_dir, e), write_error_code(e), summary,
+                                    "output_write")
             failed.unwritten = unwritten  # the stack is finished: the caller may write it again
             raise failed from e
         except Exception as e:

@@ -20,6 +20,12 @@ _PREVIEW_PX = 1600 * 1600
 _SIDECAR_BYTES_PER_FRAME = 4096
 
 
+def write_error_code(e: OSError) -> str:
+    """``disk_full`` (no space, or over quota) or ``write_failed`` (read-only, gone...): a failed
+    result write's error code, whose fix words differ ("free space" misled on a read-only disk)."""
+    return "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
+
+
 @dataclass
 class UnwrittenResult:
     """The result of exposure ``name``: its image, sidecar and the ``write_result`` arguments."""
@@ -61,7 +67,7 @@ class UnwrittenResult:
         against what is free, with what to do."""
         path = Path(out_dir) / self.file_name()
         why = os.strerror(e.errno) if e.errno else str(e)
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        if write_error_code(e) == "disk_full":
             try:
                 free = f", {shutil.disk_usage(out_dir).free / 1e6:.1f} MB are free"
             except OSError:

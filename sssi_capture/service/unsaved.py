@@ -3,13 +3,13 @@
 written here (once space is freed), under another name, or discarded."""
 from __future__ import annotations
 
-import errno
 import logging
 from typing import Any
 
 from ..capture import SIDECAR_RECORD_KEYS, ExposureOutcome
 from ..frames import StopReason
 from ..output import OutputError
+from ..unwritten import write_error_code
 from .protocol import ProtocolError, SaveArgs
 
 log = logging.getLogger("sssi.daemon")
@@ -45,7 +45,7 @@ def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
                             f"writes it under another name, `sssi save {name} --overwrite` over one of its name",
                             msg_id) from None
     except OSError as e:
-        code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
+        code = write_error_code(e)
         raise ProtocolError(code, f"{kept.why_not_written(out_dir, e)}; {unsaved_hint(name, 'is still kept', code)}",
                             msg_id) from None
     del daemon.unsaved[name]
