@@ -271,7 +271,20 @@ class _RawKeeper:
             try:  # nothing kept: an empty NAME.burst would only make the name refused next time
                 self.folder.rmdir()
             except OSError:
-                pass  # not empty (an overwritten burst's files): left as it is
+                return  # not empty (an overwritten burst's files): left as it is
+            if self.moved_aside is not None:  # none of this run's: the earlier frames are NAME's kept burst still
+                try:
+                    self.moved_aside.rename(self.folder)
+                except OSError as e:
+                    self.emit("error", {"code": "raw_burst_moved", "path": str(self.moved_aside),
+                                        "message": f"this run kept no frame, and the earlier kept frames could not "
+                                                   f"be moved back from {self.moved_aside} ({e.strerror or e}): "
+                                                   f"rename it to {self.folder}"})
+                    return
+                self.emit("error", {"code": "raw_burst_moved", "path": str(self.folder),
+                                    "message": f"this run kept no frame: the earlier kept frames are back in "
+                                               f"{self.folder}"})
+                self.moved_aside = None
 
 
 class _Capture:
