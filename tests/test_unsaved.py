@@ -43,3 +43,16 @@ def test_save_as_a_path_is_refused_and_keeps_the_result(tmp_path, other):
         save_unwritten(d, "m1", SaveArgs(name="n", as_name=other))
     assert e.value.code == "bad_name" and "still kept" in e.value.message
     assert list(d.unsaved) == ["n"] and sorted(p.name for p in tmp_path.rglob("*")) == ["out"]
+
+
+def test_result_of_a_name_held_unsaved_says_so_and_how_to_save_it(tmp_path):
+    """`sssi result NAME` of the result the daemon holds unsaved answered "no result named NAME in
+    OUT", as if there were none, while `status` listed it."""
+    from sssi_capture.service.daemon import Daemon
+    from sssi_capture.service.protocol import ResultArgs
+
+    d = Daemon.__new__(Daemon)  # only what ``_result`` reads
+    vars(d).update(vars(_daemon(tmp_path)), current_name=None, state="idle")
+    with pytest.raises(ProtocolError) as e:
+        d._result("m1", ResultArgs(name="n"))
+    assert e.value.code == "no_result" and "sssi save n" in e.value.message, e.value.message
