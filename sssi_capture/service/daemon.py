@@ -529,6 +529,8 @@ class Daemon:
         name = args.name or self.last_result
         if name is None:
             raise ProtocolError("no_result", "no exposure has finished yet", msg_id)
+        if name in self.unsaved:  # finished, held in memory: not on disk yet
+            raise ProtocolError("no_result", unsaved_hint(name, "is not written yet (its write failed)", "any"), msg_id)
         o = self.results.get(name) or self._result_on_disk(name, msg_id)
         res = {"name": o.name, "paths": o.paths, "partial": o.partial, "stop_reason": o.stop_reason,
                "summary": o.summary}
