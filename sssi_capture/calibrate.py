@@ -80,7 +80,7 @@ class Master:
 
 def _fits_extras(path: Path) -> dict[str, Any]:
     """Binning and our own keys from a FITS header ({} for other files)."""
-    from .metadata import FITS_SUFFIXES
+    from .metadata import FITS_SUFFIXES, fits_binning_temp
 
     if path.suffix.lower() not in FITS_SUFFIXES:
         return {}
@@ -91,12 +91,9 @@ def _fits_extras(path: Path) -> dict[str, Any]:
     except Exception:
         return {}
     out: dict[str, Any] = {k: h[k] for k in ("IMAGETYP", "NCOMBINE", "SSSIRULE", "ROWORDER") if k in h}
-    if "XBINNING" in h or "YBINNING" in h:
-        out["binning"] = (int(h.get("XBINNING", 1)), int(h.get("YBINNING", 1)))
-    try:
-        out["temperature_c"] = float(h["CCD-TEMP"]) if "CCD-TEMP" in h else None
-    except (TypeError, ValueError):  # a damaged or blank card: no temperature, not an error
-        out["temperature_c"] = None
+    binning, out["temperature_c"] = fits_binning_temp(h)  # a damaged or blank card: not known, not an error
+    if binning is not None:
+        out["binning"] = binning
     return out
 
 

@@ -326,7 +326,7 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
             out.extra["gain"] = header["GAIN"]
         out.width_px, out.height_px = int(header.get("NAXIS1", 0)) or None, int(header.get("NAXIS2", 0)) or None
         out.row_order = str(header["ROWORDER"]).strip().upper() if "ROWORDER" in header else None
-        out.binning, out.ccd_temp_c = _fits_binning_temp(header)
+        out.binning, out.ccd_temp_c = fits_binning_temp(header)
         out.image_type = str(header["IMAGETYP"]).strip() or None if "IMAGETYP" in header else None
         out.filter_name = str(header["FILTER"]).strip() or None if "FILTER" in header else None
         out.fits_cards = {k: header[k] for k in FITS_KEPT
@@ -357,7 +357,7 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
 
 
 # --------------------------------------------------------------------------- writing
-def _fits_binning_temp(header) -> tuple[tuple[int, int] | None, float | None]:
+def fits_binning_temp(header) -> tuple[tuple[int, int] | None, float | None]:
     """XBINNING/YBINNING (a missing one is 1) and CCD-TEMP; a blank or damaged card is not known,
     not an error: the frame is still good."""
     binning = temp = None
