@@ -34,7 +34,7 @@ from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSe
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
-from .unwritten import UnwrittenResult
+from .unwritten import UnwrittenResult, write_error_code
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
 from .subject import KeepSubject
@@ -271,7 +271,20 @@ class _RawKeeper:
             try:  # nothing kept: an empty NAME.burst would only make the name refused next time
                 self.folder.rmdir()
             except OSError:
-                pass  # not empty (an overwritten burst's files): left as it is
+                return  # not empty (an overwritten burst's files): left as it is
+            if self.moved_aside is not None:  # none of this run's: the earlier frames are NAME's kept burst still
+                try:
+                    self.moved_aside.rename(self.folder)
+                except OSError as e:
+                    self.emit("error", {"code": "raw_burst_moved", "path": str(self.moved_aside),
+                                        "message": f"this run kept no frame, and the earlier kept frames could not "
+                                                   f"be moved back from {self.moved_aside} ({e.strerror or e}): "
+                                                   f"rename it to {self.folder}"})
+                    return
+                self.emit("error", {"code": "raw_burst_moved", "path": str(self.folder),
+                                    "message": f"this run kept no frame: the earlier kept frames are back in "
+                                               f"{self.folder}"})
+                self.moved_aside = None
 
 
 class _Capture:
@@ -754,14 +767,14 @@ class Exposure:
                                     {"bits": self.req.bits, "fmt": self.cfg.output_format,
                                      "camera": self._result_camera(result.reports, image), "start": self._started_at,
                                      "suffix": self.cfg.output_suffix,
-                                     "row_order": self._first_frame_meta.get("fits_row_order")})
+                                     "row_order": self._first_frame_meta.get("fits_row_order")},
+                                    self.req.overwrite, self.keeper.folder if self.keeper else None)
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, **unwritten.options)
         except OSError as e:
-            # "free space" misled on a read-only disk: the words follow the errno
-            code = "disk_full" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "write_failed"
-            failed = ExposureFailed(unwritten.why_not_written(self.out_dir, e), code, summary, "output_write")
+            failed = ExposureFailed(unwritten.why_not_written(self.out_dir, e), write_error_code(e), summary,
+                                    "output_write")
             failed.unwritten = unwritten  # the stack is finished: the caller may write it again
             raise failed from e
         except Exception as e:
