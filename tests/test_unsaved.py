@@ -56,3 +56,117 @@ def test_result_of_a_name_held_unsaved_says_so_and_how_to_save_it(tmp_path):
     with pytest.raises(ProtocolError) as e:
         d._result("m1", ResultArgs(name="n"))
     assert e.value.code == "no_result" and "sssi save n" in e.value.message, e.value.message
+
+
+# --------------------------------------------------------------------------- save on a worker (real daemon)
+def _daemon_holding_an_unsaved_result(small_disk, tmp_path, monkeypatch, grace_s=30.0):
+    """A real daemon whose result ``night`` the full disk refused, the disk then grown, and the
+    save's write made to hang (``output_write`` is passed once by the exposure's own write, @0, then
+    by the save's, @1) until the daemon begins to stop, as a slow card's write ends in its own time."""
+    import subprocess
+
+    from daemon_util import collect_until, running_daemon, start_exposure
+
+    monkeypatch.setenv("SSSI_INJECT_FAULT", "output_write:hang@1")
+    cm = running_daemon(tmp_path / "d", {"output_dir": str(small_disk), "shutdown_grace_s": grace_s})
+    proc, ready, c = cm.__enter__()
+    try:
+        mid = start_exposure(c, n_frames=3, name="night", blur_fill="off")
+        assert collect_until(c, mid)[-1][0]["data"]["code"] == "disk_full"
+        subprocess.run(["mount", "-o", "remount,size=8m", str(small_disk)], check=True)
+    except BaseException:
+        cm.__exit__(None, None, None)
+        raise
+    return cm, proc, ready, c
+
+
+def _save_in_background(ready, name="night"):
+    """``save`` from its own client (a socket per thread), as `sssi save` sends it; its reply lands in the list."""
+    import threading
+
+    from sssi_capture.service.client import Client
+
+    got: list = []
+
+    def run():
+        with Client(ready["command"], ready["events"], timeout_s=60) as s:
+            try:
+                got.append(s.call_raw("save", {"name": name}, timeout_s=60)[0])
+            except Exception as e:  # the daemon went away before answering
+                got.append(e)
+
+    t = threading.Thread(target=run, name="test-save", daemon=True)
+    t.start()
+    return t, got
+
+
+def _heartbeat_states(c, want, timeout_s=10.0):
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    seen = []
+    while time.monotonic() < deadline:
+        for ev, _ in c.events(timeout_s=0.3):
+            if ev["type"] == "heartbeat":
+                seen.append(ev["data"]["state"])
+                if ev["data"]["state"] == want:
+                    return seen
+    raise AssertionError(f"no heartbeat said {want!r} (heartbeats said {seen})")
+
+
+def test_save_writes_on_a_worker_and_the_daemon_answers_meanwhile(small_disk, tmp_path, monkeypatch):
+    """`save` wrote on the daemon's command thread: heartbeats, `status` and `ping` stopped for the
+    whole write (seconds for a 24 MP float32 TIFF, longer on an SD card). Now it writes on a worker;
+    `status` says `saving` and which result, `expose` and a second `save` are `busy` naming it, and
+    `shutdown` waits for the write, whose reply the client gets, and the result is on disk."""
+    from daemon_util import wait_for_log
+
+    cm, proc, ready, c = _daemon_holding_an_unsaved_result(small_disk, tmp_path, monkeypatch)
+    try:
+        saver, got = _save_in_background(ready)
+        wait_for_log(proc, "sssi-fault: hanging at output_write")
+        assert c.call("ping", timeout_s=5)["pong"] is True
+        st = c.call("status", timeout_s=5)
+        assert st["state"] == "saving" and st["saving"]["name"] == "night", st
+        assert st["unsaved"] == ["night"] and st["exposure"] is None, st  # kept until it is written
+        _heartbeat_states(c, "saving")
+        rep, _ = c.call_raw("expose", {"n_frames": 2, "name": "next"})
+        assert not rep["ok"] and rep["error"]["code"] == "busy" and "'night' is being saved" in \
+            rep["error"]["message"], rep
+        rep, _ = c.call_raw("save", {"name": "night"})
+        assert not rep["ok"] and rep["error"]["code"] == "busy" and "'night' is being saved" in \
+            rep["error"]["message"], rep
+        assert c.call("abort")["aborting"] is False  # a save is not aborted: it would leave the result half-written
+        assert got == [] and saver.is_alive()
+        assert c.call("shutdown")["stopping"] is True  # releases the hang: the write goes on, and is waited for
+        assert proc.wait(timeout=60) == 0
+        saver.join(timeout=60)
+    finally:
+        cm.__exit__(None, None, None)
+    log = "".join(proc.log)
+    assert (small_disk / "night.tiff").exists() and (small_disk / "night.json").exists(), log
+    side = json.loads((small_disk / "night.json").read_text())
+    assert side["paths"]["tiff"] == str(small_disk / "night.tiff")
+    assert "saved the result of 'night'" in log, log  # by the save itself, not again on the way out
+    assert "written at shutdown" not in log and "lost with the daemon" not in log, log
+
+
+def test_sigterm_during_a_save_waits_for_it_and_keeps_the_result(small_disk, tmp_path, monkeypatch):
+    """SIGTERM (systemctl stop) while `save` writes: the daemon waits for the write (bounded by
+    shutdown_grace_s) and the result is on disk, written once."""
+    from daemon_util import wait_for_log
+
+    cm, proc, ready, c = _daemon_holding_an_unsaved_result(small_disk, tmp_path, monkeypatch)
+    try:
+        saver, got = _save_in_background(ready)
+        wait_for_log(proc, "sssi-fault: hanging at output_write")
+        assert c.call("status", timeout_s=5)["state"] == "saving"
+        proc.terminate()
+        assert proc.wait(timeout=60) == 0
+        saver.join(timeout=60)
+    finally:
+        cm.__exit__(None, None, None)
+    log = "".join(proc.log)
+    assert sorted(p.name for p in small_disk.iterdir()) == ["night.jpg", "night.json", "night.tiff"], log
+    assert "saved the result of 'night'" in log, log
+    assert "written at shutdown" not in log and "lost with the daemon" not in log, log

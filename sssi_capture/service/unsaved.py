@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from .. import faults
 from ..capture import SIDECAR_RECORD_KEYS, ExposureOutcome
 from ..frames import StopReason
 from ..output import OutputError
@@ -39,6 +40,7 @@ def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
         return {"name": name, "discarded": True}
     out_dir = daemon.s.output_dir
     try:
+        faults.check("output_write")  # a test's slow write (SSSI_INJECT_FAULT=output_write:hang@1)
         paths = kept.write(out_dir, args.as_name, args.overwrite)
     except OutputError as e:
         raise ProtocolError("bad_name", f"{e}; the result of {name!r} is still kept: `sssi save {name} --as OTHER` "
