@@ -128,6 +128,20 @@ class ExposureOutcome:
     stop_reason: StopReason
     summary: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def from_sidecar(cls, name: str, sidecar: dict[str, Any], paths: dict[str, str] | None = None) -> ExposureOutcome:
+        """The outcome a result's sidecar records (one read back from disk, or a kept result's once
+        written to ``paths``); its summary is the sidecar less :data:`SIDECAR_RECORD_KEYS`.
+
+        Raises
+        ------
+        KeyError, ValueError, TypeError
+            A sidecar without ``paths`` (when not given), ``partial`` or a known ``stop_reason``.
+        """
+        return cls(name=name, paths=dict(sidecar["paths"] if paths is None else paths),
+                   partial=bool(sidecar["partial"]), stop_reason=StopReason(sidecar["stop_reason"]),
+                   summary={k: v for k, v in sidecar.items() if k not in SIDECAR_RECORD_KEYS})
+
 
 #: The sidecar's keys that are the exposure's record beside its summary (``ExposureOutcome.summary``),
 #: here and as ``write_result`` adds them: a result read back from its sidecar is told apart by them.

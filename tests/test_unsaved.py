@@ -170,3 +170,38 @@ def test_sigterm_during_a_save_waits_for_it_and_keeps_the_result(small_disk, tmp
     assert sorted(p.name for p in small_disk.iterdir()) == ["night.jpg", "night.json", "night.tiff"], log
     assert "saved the result of 'night'" in log, log
     assert "written at shutdown" not in log and "lost with the daemon" not in log, log
+
+
+def test_a_save_still_writing_at_exit_is_left_to_it_and_said(tmp_path, caplog):
+    """The daemon stops past shutdown_grace_s while `save` still writes: writing the result a second
+    time beside it (save_at_exit) would race it for the same files; it is left to the save, and the
+    log says it may be lost and how to tell."""
+    import logging
+    import threading
+
+    from sssi_capture.service.unsaved import save_at_exit
+
+    d = _daemon(tmp_path)
+    hold = threading.Event()
+    d.worker = threading.Thread(target=hold.wait, name="sssi-save", daemon=True)  # the save, still writing
+    d.worker.start()
+    d.saving, d.s.shutdown_grace_s = {"name": "n", "as_name": None}, 30.0
+    logger = logging.getLogger("sssi.daemon")
+    logger.addHandler(caplog.handler)
+    try:
+        save_at_exit(d)
+    finally:
+        logger.removeHandler(caplog.handler)
+        hold.set()
+    assert list(tmp_path.iterdir()) == []
+    assert "'n' may be lost" in caplog.text and "n.json" in caplog.text, caplog.text
+
+
+def test_status_in_words_says_what_is_being_saved_and_what_is_kept():
+    from sssi_capture.service.client import _status_text
+
+    st = {"state": "saving", "camera": "fake", "camera_open": True, "uptime_s": 3, "pid": 1, "exposure": None,
+          "saving": {"name": "night", "as_name": "night2", "elapsed_s": 2.5}, "unsaved": ["night"]}
+    text = _status_text(st)
+    assert "saving the result of night as night2: 2.5 s so far" in text, text
+    assert "unsaved (its write failed; `sssi save NAME` writes it): night" in text, text

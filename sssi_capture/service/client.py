@@ -341,6 +341,12 @@ def _status_text(st: dict[str, Any]) -> str:
         lines.append(f"exposure {ex.get('name')}: {ex.get('frames', 0)}/{exp or '?'} frames, "
                      f"{ex.get('integrated_s', 0):.3f} s integrated" +
                      (f", eta {ex['eta_s']:.1f} s" if ex.get("eta_s") is not None else ""))
+    sv = st.get("saving")
+    if sv:
+        lines.append(f"saving the result of {sv['name']}" + (f" as {sv['as_name']}" if sv.get("as_name") else "") +
+                     f": {sv.get('elapsed_s', 0):.1f} s so far")
+    if st.get("unsaved"):
+        lines.append(f"unsaved (its write failed; `sssi save NAME` writes it): {', '.join(st['unsaved'])}")
     if st.get("last_result"):
         lines.append(f"last result: {st['last_result']}")
     if st.get("last_error"):

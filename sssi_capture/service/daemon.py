@@ -1,9 +1,10 @@
 """``sssi serve``: the daemon beside the camera.
 
 One thread owns the sockets and answers every command at once; a worker thread runs
-the exposure (``sssi_capture.capture.Exposure``) and sends its events through an
-inproc PUSH socket, which this thread forwards to the PUB socket. So ``abort`` and
-``status`` are answered within a poll tick even while frames are being stacked.
+the exposure (``sssi_capture.capture.Exposure``), or writes a result ``save`` asked for, and
+sends its events (a save: its reply) through an inproc PUSH socket, which this thread
+forwards. So ``abort`` and ``status`` are answered within a poll tick even while frames are
+being stacked or a result written.
 """
 from __future__ import annotations
 
@@ -22,9 +23,9 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
-from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
+from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
 from ..unwritten import UnwrittenResult
-from .unsaved import save_at_exit, save_unwritten, unsaved_hint
+from .unsaved import save_at_exit, save_unwritten, unsaved_hint, unsaved_name
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
@@ -39,6 +40,8 @@ from .web.launch import WebUnavailable
 log = logging.getLogger("sssi.daemon")
 _EVENTS_INPROC = "inproc://sssi-events"
 _POLL_MS = 20
+_RESULTS_KEPT = 100  # finished results ``result`` answers from memory; older ones are read from their sidecars
+_REPLY_LATER = object()  # _dispatch's answer for ``save``: its worker replies once the result is written
 
 
 class JsonFormatter(logging.Formatter):
@@ -76,6 +79,8 @@ class Daemon:
         self.current_name: str | None = None
         self.results: dict[str, ExposureOutcome] = {}
         self.unsaved: dict[str, UnwrittenResult] = {}  # finished results a full disk refused: `save` writes them
+        self.saving: dict[str, Any] | None = None  # the `save` being written (state "saving"): name, as_name, start
+        self._save_reply_to: list[bytes] | None = None  # the envelope of the client that asked for it
         self.last_result: str | None = None
         self.driver = driver  # made (and its camera kind checked) before the daemon starts
         self.camera_settings: dict[str, Any] = {}
@@ -300,6 +305,9 @@ class Daemon:
                 self.state = "idle"
             if kind == "_done":  # the worker ended (its last word may have been a crash); only this thread changes the state
                 continue
+            if kind == "_saved":  # the save worker's reply (frame 2), for the client that asked
+                self._save_done(body["data"], frames[2])
+                continue
             if kind == "progress":
                 self.progress = data
             elif kind in ("closing", "writing"):
@@ -325,6 +333,9 @@ class Daemon:
             try:
                 req, args = parse_request(rest)
                 payload, extra = self._dispatch(req.cmd, req.id, args)
+                if payload is _REPLY_LATER:  # `save` writes on its worker; its reply follows (_forward_events)
+                    self._save_reply_to = envelope
+                    continue
                 out = [reply_ok(req.id, payload)] + ([extra] if extra is not None else [])
             except ProtocolError as e:
                 self.counters["errors"] += 1
@@ -358,7 +369,7 @@ class Daemon:
             return {"camera": self.s.camera, "settings": self.camera_settings, "native": self.native_settings,
                     "native_kind": getattr(self.driver, "native_kind", None)}, None
         if cmd == "set_config":
-            if self.state != "idle":
+            if self.state not in ("idle", "saving"):  # a save does not use the camera
                 raise ProtocolError("busy", "settings can't change during an exposure; abort it or wait", msg_id)
             values = args.values.given()
             if not values and not args.native:
@@ -397,19 +408,19 @@ class Daemon:
         if cmd == "expose":
             return self._start_exposure(msg_id, args), None
         if cmd == "abort":
-            if self.state == "idle":
-                return {"aborting": False, "state": "idle"}, None
+            if self.state in ("idle", "saving"):  # a save is not aborted: the result stays kept until written
+                return {"aborting": False, "state": self.state}, None
             self.abort_evt.set()
             return {"aborting": True, "name": self.current_name}, None
         if cmd == "stop":
-            if self.state == "idle":
-                return {"ending": False, "state": "idle"}, None
+            if self.state in ("idle", "saving"):
+                return {"ending": False, "state": self.state}, None
             self.stop_evt.set()
             return {"ending": True, "name": self.current_name}, None
         if cmd == "result":
             return self._result(msg_id, args)
         if cmd == "save":
-            return save_unwritten(self, msg_id, args), None
+            return self._start_save(msg_id, args), None
         if cmd == "shutdown":
             self.stopping = True
             return {"stopping": True}, None
@@ -418,8 +429,10 @@ class Daemon:
     def _status(self) -> dict[str, Any]:
         return {"state": self.state, "camera": self.s.camera, "camera_open": self.driver is not None and
                 bool(self.driver.is_open), "exposure": {"id": self.current_id, "name": self.current_name,
-                **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
+                **self.progress} if self.state not in ("idle", "saving") else None, "last_error": self.last_error,
                 "last_result": self.last_result, "unsaved": list(self.unsaved),
+                "saving": {"name": self.saving["name"], "as_name": self.saving["as_name"],
+                           "elapsed_s": round(time.time() - self.saving["t_unix_s"], 3)} if self.saving else None,
                 "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
                 "threads": sorted(t.name for t in threading.enumerate())}
@@ -430,8 +443,7 @@ class Daemon:
         # Idle is set by this thread on the worker's last event; an old worker may still be
         # returning freed memory to the OS, which does not touch the next exposure.
         if self.state != "idle":
-            raise ProtocolError("busy", f"an exposure ({self.current_name}) is running; wait for result_ready or abort it",
-                                msg_id)
+            raise ProtocolError("busy", self._busy_with("expose"), msg_id)
         if self.unsaved:  # the disk that refused it would refuse this one too: its result first
             raise ProtocolError("unsaved_result", unsaved_hint(next(reversed(self.unsaved)), "is not written yet "
                                 "(its write failed)", "any") + ", then expose again", msg_id)
@@ -485,10 +497,7 @@ class Daemon:
             try:
                 outcome = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
                                    self.stop_evt).run()
-                self.results[outcome.name] = outcome
-                while len(self.results) > 100:
-                    self.results.pop(next(iter(self.results)))
-                self.last_result = outcome.name
+                self._keep_result(outcome)
                 if outcome.stop_reason.camera_lost:
                     self._drop_camera()
                 emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
@@ -516,6 +525,85 @@ class Daemon:
             emit("_done", {}, final=True)
             push.close()
             _release_freed_memory()
+
+    def _busy_with(self, verb: str) -> str:
+        """Why ``verb`` (expose, save) must wait, naming what runs and what to do."""
+        if self.state == "saving":
+            return (f"the result of {self.current_name!r} is being saved to {self.s.output_dir}; wait until it is "
+                    f"written (`sssi status` says idle), then {verb} again")
+        return f"an exposure ({self.current_name}) is running; wait for result_ready or abort it"
+
+    def _keep_result(self, outcome: ExposureOutcome) -> None:
+        """Record a result now on disk (an exposure's, or one `save` wrote): ``result`` answers from
+        here, the newest is ``last_result``; past ``_RESULTS_KEPT`` the oldest go (read back from disk)."""
+        self.results.pop(outcome.name, None)  # a name written again is the newest, not evicted first
+        self.results[outcome.name] = outcome
+        while len(self.results) > _RESULTS_KEPT:
+            self.results.pop(next(iter(self.results)))
+        self.last_result = outcome.name
+
+    def _start_save(self, msg_id: str, args):
+        """``save``: a discard at once; a write on a worker thread (seconds for 24 MP, longer on an SD
+        card), while this thread goes on answering, as an exposure's write does."""
+        if self.state != "idle":
+            raise ProtocolError("busy", self._busy_with("save"), msg_id)
+        name = unsaved_name(self, msg_id, args)
+        if args.discard:  # nothing to write
+            return save_unwritten(self, msg_id, args)
+        if self.stopping:
+            raise ProtocolError("stopping", "the daemon is shutting down; it writes each kept result once more on the "
+                                "way out", msg_id)
+        self.state = "saving"
+        self.current_id, self.current_name = msg_id, name
+        self.saving = {"name": name, "as_name": args.as_name, "t_unix_s": time.time()}
+        # The shutdown path waits for self.worker (bounded by shutdown_grace_s) and sets abort_evt; a
+        # save is not aborted by it: the event only releases a test's injected hang (faults.watch).
+        self.abort_evt = threading.Event()
+        self.worker = threading.Thread(target=self._save_worker, args=(msg_id, args.model_copy(update={"name": name}),
+                                       self.abort_evt), name="sssi-save", daemon=True)
+        self.worker.start()
+        return _REPLY_LATER
+
+    def _save_worker(self, msg_id: str, args, release: threading.Event) -> None:
+        """Write the kept result (``save_unwritten``: on success it leaves ``unsaved`` and is the
+        daemon's result) and hand the reply to the command thread."""
+        push = self.ctx.socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 2000)
+        push.connect(_EVENTS_INPROC)
+        faults.watch(release)
+        ok = False
+        try:
+            res = save_unwritten(self, msg_id, args)
+            ok, reply = True, reply_ok(msg_id, res)
+            log.info("saved the result of %r: %s", args.name, res["paths"].get("tiff") or res["paths"].get("fits"),
+                     extra={"fields": {"name": args.name, "paths": res["paths"]}})
+        except ProtocolError as e:
+            reply = reply_error(msg_id, e.code, e.message)
+        except Exception as e:  # said; the result leaves ``unsaved`` only once written, so it is kept
+            log.exception("save failed")
+            kept = (unsaved_hint(args.name, "is still kept", "any") if args.name in self.unsaved
+                    else f"the result of {args.name!r} was written (`sssi status` names the last result)")
+            reply = reply_error(msg_id, "internal", f"{type(e).__name__}: {e}; {kept}")
+        finally:
+            faults.unwatch(release)
+            try:
+                push.send_multipart([b"_saved", json.dumps({"id": msg_id, "data": {"ok": ok}, "final": True}).encode(),
+                                     reply])
+            except zmq.ZMQError:
+                pass  # the daemon stopped without waiting (past shutdown_grace_s): save_at_exit said so
+            push.close()
+
+    def _save_done(self, data: dict[str, Any], reply: bytes) -> None:
+        """The save ended (the state is idle already: its word was final): reply to whoever asked."""
+        self.saving = None
+        if not data.get("ok"):
+            self.counters["errors"] += 1
+        if self._save_reply_to is not None:
+            try:
+                self.cmd.send_multipart(self._save_reply_to + [reply], flags=zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass  # the client went away; `status` and `result` say how it went
+            self._save_reply_to = None
 
     def _drop_camera(self) -> None:
         """After a disconnect the driver is closed; the next command re-opens it."""
@@ -556,10 +644,7 @@ class Daemon:
             raise ProtocolError("no_result", f"{name!r} is still being exposed; its result follows as result_ready",
                                 msg_id)
         try:
-            d = json.loads(side.read_text())
-            o = ExposureOutcome(name=name, paths=dict(d["paths"]), partial=bool(d["partial"]),
-                                stop_reason=StopReason(d["stop_reason"]),
-                                summary={k: v for k, v in d.items() if k not in SIDECAR_RECORD_KEYS})
+            o = ExposureOutcome.from_sidecar(name, json.loads(side.read_text()))
         except FileNotFoundError:
             there = sorted(p.name for p in self.s.output_dir.glob(f"{name}.*") if p.suffix != ".json")
             if not there:

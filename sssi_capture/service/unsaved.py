@@ -25,15 +25,22 @@ def unsaved_hint(name: str, state: str, code: str = "disk_full") -> str:
             f"another name; `sssi save {name} --discard` drops it)")
 
 
-def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
-    """Write (or with ``discard`` drop) one of ``daemon.unsaved`` into the daemon's output folder; a
-    failed write says why and keeps it. The saved result is then the daemon's, as any other
-    (``result`` returns it)."""
+def unsaved_name(daemon: Any, msg_id: str, args: SaveArgs) -> str:
+    """The kept result ``args`` names (default: the latest kept); ``no_result``, naming those kept,
+    when there is none of that name."""
     name = args.name or next(reversed(daemon.unsaved), None)
     if name is None or name not in daemon.unsaved:
         held = ", ".join(daemon.unsaved) or "none"
         raise ProtocolError("no_result", f"no unsaved result named {name!r} (unsaved: {held}); every other result "
                             "was written" if name else "nothing to save: every result was written", msg_id)
+    return name
+
+
+def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
+    """Write (or with ``discard`` drop) one of ``daemon.unsaved`` into the daemon's output folder; a
+    failed write says why and keeps it. The saved result is then the daemon's, as any other
+    (``result`` returns it). The daemon runs a write on its save worker (``Daemon._start_save``)."""
+    name = unsaved_name(daemon, msg_id, args)
     kept = daemon.unsaved[name]
     if args.discard:
         del daemon.unsaved[name]
@@ -62,8 +69,17 @@ def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
 
 def save_at_exit(daemon: Any) -> None:
     """The daemon is stopping: each result still unsaved is written once more into its output
-    folder (space may have been freed since); one that still cannot be is logged as lost."""
+    folder (space may have been freed since); one that still cannot be is logged as lost. One whose
+    ``save`` is still writing (past ``shutdown_grace_s``) is left to it: a second write would race it."""
+    saving = getattr(daemon, "saving", None)
+    worker = getattr(daemon, "worker", None)
     for name, kept in list(daemon.unsaved.items()):
+        if saving and saving["name"] == name and worker is not None and worker.is_alive():
+            log.error("the result of %r may be lost with the daemon: its save was still writing it when the daemon "
+                      "stopped (past shutdown_grace_s, %g s); it is complete only if its sidecar %s.json is in %s",
+                      name, daemon.s.shutdown_grace_s, saving["as_name"] or name, daemon.s.output_dir,
+                      extra={"fields": {"name": name}})
+            continue
         try:
             paths = kept.write(daemon.s.output_dir)
         except (OSError, OutputError) as e:
