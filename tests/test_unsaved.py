@@ -14,9 +14,16 @@ from sssi_capture.unwritten import UnwrittenResult
 
 
 def _daemon(out_dir, name="n"):
+    """A daemon holding one kept result (its sidecar as an exposure's summary has it), with only what
+    ``save`` and ``result`` read."""
+    from sssi_capture.service.daemon import Daemon
+
     img = np.full((12, 16), 0.25, np.float32)
-    kept = UnwrittenResult(name, img, {"frames_accepted": 3, "partial": False}, {"bits": 32, "fmt": "tiff"})
-    return SimpleNamespace(unsaved={name: kept}, s=SimpleNamespace(output_dir=out_dir), results={}, last_result=None)
+    kept = UnwrittenResult(name, img, {"frames_accepted": 3, "partial": False, "stop_reason": "complete"},
+                           {"bits": 32, "fmt": "tiff"})
+    d = Daemon.__new__(Daemon)
+    vars(d).update(unsaved={name: kept}, s=SimpleNamespace(output_dir=out_dir), results={}, last_result=None)
+    return d
 
 
 def test_save_over_a_result_of_its_name_made_since_is_refused_with_a_fix_save_has_and_overwrite_does_it(tmp_path):
@@ -205,3 +212,25 @@ def test_status_in_words_says_what_is_being_saved_and_what_is_kept():
     text = _status_text(st)
     assert "saving the result of night as night2: 2.5 s so far" in text, text
     assert "unsaved (its write failed; `sssi save NAME` writes it): night" in text, text
+
+
+def test_a_saved_result_is_kept_as_an_exposure_s_is_at_most_100_and_as_its_sidecar_reads_back(tmp_path):
+    """`save` kept its result with its own copy of the daemon's bookkeeping, without the 100-result
+    cap (a live session saving result after result grew the daemon's memory without bound); and
+    built its outcome as the read back from disk does, twice over. One place does each now."""
+    from sssi_capture.capture import ExposureOutcome
+    from sssi_capture.frames import StopReason
+    from sssi_capture.service.protocol import ResultArgs
+
+    d = _daemon(tmp_path)
+    vars(d).update(current_name=None, state="idle")
+    for i in range(100):
+        d.results[f"old{i}"] = ExposureOutcome(f"old{i}", {}, False, StopReason.COMPLETE)
+    res = save_unwritten(d, "m1", SaveArgs(name="n"))
+    assert len(d.results) == 100 and "old0" not in d.results and d.last_result == "n"
+    assert list(d.results)[-1] == "n" and res["paths"] == d.results["n"].paths
+    saved = d.results.pop("n")  # as a restarted daemon finds it: from its sidecar
+    again = d._result_on_disk("n", "m2")
+    assert (again.paths, again.partial, again.stop_reason, again.summary) == \
+        (saved.paths, saved.partial, saved.stop_reason, saved.summary)
+    assert d._result("m3", ResultArgs(name="n"))[0]["summary"]["frames_accepted"] == 3
