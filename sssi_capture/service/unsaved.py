@@ -7,8 +7,7 @@ import logging
 from typing import Any
 
 from .. import faults
-from ..capture import SIDECAR_RECORD_KEYS, ExposureOutcome
-from ..frames import StopReason
+from ..capture import ExposureOutcome
 from ..output import OutputError
 from ..unwritten import write_error_code
 from .protocol import ProtocolError, SaveArgs
@@ -58,12 +57,8 @@ def save_unwritten(daemon: Any, msg_id: str, args: SaveArgs) -> dict[str, Any]:
         raise ProtocolError(code, f"{kept.why_not_written(out_dir, e)}; {unsaved_hint(name, 'is still kept', code)}",
                             msg_id) from None
     del daemon.unsaved[name]
-    side = kept.sidecar
-    outcome = ExposureOutcome(name=kept.name, paths=paths, partial=bool(side.get("partial")),
-                              stop_reason=StopReason(side.get("stop_reason", "complete")),
-                              summary={k: v for k, v in side.items() if k not in SIDECAR_RECORD_KEYS})
-    daemon.results[outcome.name] = outcome
-    daemon.last_result = outcome.name
+    outcome = ExposureOutcome.from_sidecar(kept.name, kept.sidecar, paths)
+    daemon._keep_result(outcome)  # as an exposure's result: ``result`` answers from it
     return {"name": outcome.name, "paths": paths, "partial": outcome.partial, "stop_reason": outcome.stop_reason}
 
 
