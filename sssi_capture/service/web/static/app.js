@@ -158,7 +158,7 @@
     if (st.dataset.state !== view.state) st.dataset.state = view.state;
     const busy = view.state !== "idle";
     setAttr($("start"), "disabled", busy);
-    setAttr($("abort"), "disabled", !busy || view.state === "writing");
+    setAttr($("abort"), "disabled", !busy || view.state === "writing" || view.state === "saving");  // a save is not aborted
     // Stop ends a live session (no length: what is stacked is the complete result); a fixed length
     // stopped early is short of what was asked (n_frames: partial), which Abort says plainly.
     const live = !!view.exposure && view.exposure.n_frames == null && view.exposure.total_s == null;
