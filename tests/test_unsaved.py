@@ -66,16 +66,17 @@ def test_result_of_a_name_held_unsaved_says_so_and_how_to_save_it(tmp_path):
 
 
 # --------------------------------------------------------------------------- save on a worker (real daemon)
-def _daemon_holding_an_unsaved_result(small_disk, tmp_path, monkeypatch, grace_s=30.0):
+def _daemon_holding_an_unsaved_result(small_disk, tmp_path, monkeypatch, fault="hang"):
     """A real daemon whose result ``night`` the full disk refused, the disk then grown, and the
     save's write made to hang (``output_write`` is passed once by the exposure's own write, @0, then
-    by the save's, @1) until the daemon begins to stop, as a slow card's write ends in its own time."""
+    by the save's, @1) until the daemon begins to stop, as a slow card's write ends in its own time
+    (``fault="raise"``: the save's write raises instead)."""
     import subprocess
 
     from daemon_util import collect_until, running_daemon, start_exposure
 
-    monkeypatch.setenv("SSSI_INJECT_FAULT", "output_write:hang@1")
-    cm = running_daemon(tmp_path / "d", {"output_dir": str(small_disk), "shutdown_grace_s": grace_s})
+    monkeypatch.setenv("SSSI_INJECT_FAULT", f"output_write:{fault}@1")
+    cm = running_daemon(tmp_path / "d", {"output_dir": str(small_disk), "shutdown_grace_s": 30.0})
     proc, ready, c = cm.__enter__()
     try:
         mid = start_exposure(c, n_frames=3, name="night", blur_fill="off")
@@ -234,3 +235,20 @@ def test_a_saved_result_is_kept_as_an_exposure_s_is_at_most_100_and_as_its_sidec
     assert (again.paths, again.partial, again.stop_reason, again.summary) == \
         (saved.paths, saved.partial, saved.stop_reason, saved.summary)
     assert d._result("m3", ResultArgs(name="n"))[0]["summary"]["frames_accepted"] == 3
+
+
+def test_a_save_whose_write_crashes_says_so_keeps_the_result_and_the_daemon_serves_on(small_disk, tmp_path,
+                                                                                       monkeypatch):
+    """A bug in the save's write (here an injected raise) on the worker: the reply says so and that
+    the result is still kept, the daemon is idle again and answers, and the next save writes it."""
+    cm, proc, ready, c = _daemon_holding_an_unsaved_result(small_disk, tmp_path, monkeypatch, fault="raise")
+    try:
+        rep, _ = c.call_raw("save", {"name": "night"}, timeout_s=30)
+        assert not rep["ok"] and rep["error"]["code"] == "internal", rep
+        assert "InjectedFault" in rep["error"]["message"] and "still kept" in rep["error"]["message"], rep
+        st = c.call("status")
+        assert st["state"] == "idle" and st["saving"] is None and st["unsaved"] == ["night"], st
+        res = c.call("save", timeout_s=30, name="night")
+        assert res["paths"]["tiff"] == str(small_disk / "night.tiff") and c.call("status")["unsaved"] == []
+    finally:
+        cm.__exit__(None, None, None)

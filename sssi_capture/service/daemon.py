@@ -571,7 +571,7 @@ class Daemon:
         push.setsockopt(zmq.LINGER, 2000)
         push.connect(_EVENTS_INPROC)
         faults.watch(release)
-        ok = False
+        ok, reply = False, reply_error(msg_id, "internal", f"the save of {args.name!r} ended without a word")
         try:
             res = save_unwritten(self, msg_id, args)
             ok, reply = True, reply_ok(msg_id, res)
