@@ -252,3 +252,22 @@ def test_a_save_whose_write_crashes_says_so_keeps_the_result_and_the_daemon_serv
         assert res["paths"]["tiff"] == str(small_disk / "night.tiff") and c.call("status")["unsaved"] == []
     finally:
         cm.__exit__(None, None, None)
+
+
+def test_sssi_save_whose_reply_is_late_says_the_daemon_is_still_writing(capsys):
+    """`sssi save` waits for the reply, sent once the result is written; past its wait it said "no
+    reply ...; is `sssi serve` running?" while the daemon was writing (a slow card): now it says that
+    the write goes on and how to learn when it is done."""
+    from sssi_capture.service import client as cl
+
+    class Slow:
+        def call(self, cmd, timeout_s=None, **args):
+            if cmd == "save":
+                raise cl.DaemonTimeout("timeout", f"no reply to 'save' within {timeout_s} s; is `sssi serve` running?")
+            return {"state": "saving", "saving": {"name": "night", "as_name": None, "elapsed_s": 61.2}}
+
+    a = SimpleNamespace(timeout_s=5.0, name="night", as_name=None, discard=False, overwrite=False)
+    with pytest.raises(cl.DaemonTimeout) as e:
+        cl._save(Slow(), a)
+    assert "still writing the result of night (61 s so far)" in e.value.message, e.value.message
+    assert "sssi result night" in e.value.message and "is `sssi serve` running" not in e.value.message

@@ -304,9 +304,8 @@ def cli_main(a) -> int:
             elif a.client_cmd in ("abort", "shutdown", "stop"):
                 res = c.call(a.client_cmd)
                 print(json.dumps(res) if a.json else _control_text(a.client_cmd, res))
-            elif a.client_cmd == "save":  # a 24 MP result takes a second or two to write
-                res = c.call("save", timeout_s=max(a.timeout_s, 60.0), name=a.name, as_name=a.as_name,
-                             discard=a.discard, overwrite=a.overwrite)
+            elif a.client_cmd == "save":
+                res = _save(c, a)
                 print(json.dumps(res) if a.json else f"discarded the result of {res['name']}" if res.get("discarded")
                       else res["paths"].get("tiff") or res["paths"].get("fits"))
             elif a.client_cmd == "cameras":
@@ -319,6 +318,26 @@ def cli_main(a) -> int:
         print(f"sssi {a.client_cmd}: error: {e.message} ({e.code})", file=sys.stderr)
         return 2 if e.code in USAGE_ERRORS else 1
     return 0
+
+
+def _save(c: "Client", a) -> dict[str, Any]:
+    """``sssi save``: the daemon replies once the result is written (a 24 MP result takes seconds,
+    longer on an SD card). A reply late past the wait, while the daemon still writes, says so."""
+    wait_s = max(a.timeout_s, 60.0)
+    try:
+        return c.call("save", timeout_s=wait_s, name=a.name, as_name=a.as_name, discard=a.discard,
+                      overwrite=a.overwrite)
+    except DaemonTimeout:
+        try:
+            sv = c.call("status", timeout_s=2.0).get("saving")
+        except DaemonError:
+            sv = None
+        if not sv:
+            raise
+        raise DaemonTimeout("timeout", f"no reply within {wait_s:g} s: the daemon is still writing the result of "
+                            f"{sv['name']} ({sv.get('elapsed_s', 0):.0f} s so far); `sssi status` says idle once it is "
+                            f"written, and `sssi result {sv.get('as_name') or sv['name']}` then gives its path "
+                            "(--timeout-s waits longer)") from None
 
 
 def _control_text(cmd: str, res: dict[str, Any]) -> str:
