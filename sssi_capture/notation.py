@@ -64,7 +64,9 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
                 return 1.0 / float(t)
             return parse_seconds(t, said)
         if kind == "iso":
-            return int(t) if re.fullmatch(r"\d+", t) else t  # a number, or the camera's choice (Auto)
+            # A number ('800', 'ISO 800'), or the camera's choice as it shows it ('Auto', 'Hi 1')
+            m = re.fullmatch(r"(?:iso\s*)?(\d+)", t, re.I)
+            return int(m.group(1)) if m else t
         if kind == "fnumber":
             m = re.fullmatch(r"(?:f\s*/?\s*)?(\d+(?:\.\d+)?)", t, re.I)
             if not m:

@@ -112,8 +112,13 @@ def test_nikon_auto_iso_a_number_turns_it_off_and_auto_turns_it_on(vcam_dir):
     iso, auto = _Iso("400", ["100", "200", "400", "800", "Hi 1"]), _AutoIso("On")
     cam = wrapped_cam(lambda real: Emulated(real, {"iso": iso, "autoiso": auto}, log))
     try:
+        from sssi_capture.drivers.base import UnsupportedSetting
+
         st = cam.settings()["iso"]
         assert st.value == "Auto"  # the camera chooses: not the 400 its iso widget holds
+        with pytest.raises(UnsupportedSetting, match="iso=6400"):
+            cam.configure(iso=6400)
+        assert (iso.value, auto.value, log) == ("400", "On", [])  # refused: nothing changed
         assert "Auto" in st.choices and 800 in st.choices and "Hi 1" in st.choices
         cam.configure(iso=800)
         assert (iso.value, auto.value) == ("800", "Off")

@@ -52,6 +52,7 @@ WIDGETS: dict[str, tuple[str, ...]] = {
     "image_format": ("imageformat", "imagequality", "eos-imageformat"),
     "capture_target": ("capturetarget",),
     "burst_number": ("burstnumber",),
+    "auto_iso": ("autoiso",),  # Nikon: auto-ISO On/Off beside iso; part of our iso (settings, configure)
     "drive_mode": ("capturemode", "drivemode", "stillcapturemode"),
 }
 _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
@@ -83,9 +84,33 @@ def parse_fnumber(text: str) -> float | None:
     return float(m.group(1)) if m else None
 
 
+def _iso_key(text: Any) -> str:
+    """An ISO as compared: case, spaces and the word ISO ignored ('ISO 100' is '100', 'Hi 1' is 'hi1',
+    'Auto ISO' is 'auto')."""
+    return re.sub(r"^iso|iso$", "", re.sub(r"\s+", "", str(text)).lower())
+
+
 def parse_iso(text: str) -> int | str | None:
-    t = text.strip()
-    return int(t) if t.isdigit() else (t if t.lower().startswith("auto") else None)
+    """'100' and 'ISO 100' -> 100; any other choice ('Hi 1', 'Lo 1', 'H-1', '3200 (extended)', 'Auto ISO')
+    -> its text as the camera shows it, which is how users write it."""
+    t = str(text).strip()
+    key = _iso_key(t)
+    return None if not key else int(key) if key.isdigit() else t
+
+
+def pick_iso(choices: list[str], value: Any) -> str | None:
+    """The camera's choice for the ISO a user wrote (``_iso_key`` equal); else, for a number, the one
+    choice showing it with a remark ('3200' picks '3200 (extended)'); else None."""
+    want = _iso_key(value)
+    exact = [c for c in choices if _iso_key(c) == want]
+    if exact or not want.isdigit():
+        return exact[0] if exact else None
+    marked = [c for c in choices if (m := re.match(r"(\d+)\D", _iso_key(c))) and m.group(1) == want]
+    return marked[0] if len(marked) == 1 else None
+
+
+def _is_on(value: Any) -> bool:
+    return str(value).strip().lower() in ("on", "1", "true", "yes")
 
 
 _RAM = ("internal ram", "sdram", "ram")
@@ -317,8 +342,9 @@ class GPhotoCamera(DriverBase):
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
         out: dict[str, SettingInfo] = {}
-        for ours, w in self._widgets().items():
-            if ours in ("burst_number", "drive_mode"):
+        ws = self._widgets()
+        for ours, w in ws.items():
+            if ours in ("burst_number", "drive_mode", "auto_iso"):
                 continue
             value = w.get_value()
             choices = self._choices(w)
@@ -332,7 +358,13 @@ class GPhotoCamera(DriverBase):
                 out[ours] = SettingInfo(ours, "choice", parse_fnumber(value), choices=fs or None, readonly=ro)
             elif ours == "iso":
                 isos = [i for i in map(parse_iso, choices) if i is not None]
-                out[ours] = SettingInfo(ours, "choice", parse_iso(value), choices=isos or None, readonly=ro)
+                now = parse_iso(value)
+                auto = ws.get("auto_iso")
+                if auto is not None:  # Nikon: with auto-ISO on the camera chooses, whatever iso holds
+                    if not auto.get_readonly() and pick_iso(choices, "auto") is None:
+                        isos.append("Auto")
+                    now = "Auto" if _is_on(auto.get_value()) else now
+                out[ours] = SettingInfo(ours, "choice", now, choices=isos or None, readonly=ro)
             elif ours == "capture_target":
                 out[ours] = SettingInfo(ours, "choice", self._target_name(value), choices=["ram", "card"], readonly=ro)
             else:
@@ -371,7 +403,9 @@ class GPhotoCamera(DriverBase):
             elif k == "aperture":
                 text = next((c for c in choices if parse_fnumber(c) == float(v)), None)
             elif k == "iso":
-                text = next((c for c in choices if str(parse_iso(c)).lower() == str(v).lower()), None)
+                text = pick_iso(choices, v)
+                if text is None and _iso_key(v) == "auto" and self._set_auto_iso(ws.get("auto_iso"), True):
+                    continue  # iso=Auto on a Nikon: its auto-ISO on, its iso left as it was
             elif k == "capture_target":
                 want = _RAM if v == "ram" else _CARD if v == "card" else (str(v).lower(),)
                 text = next((c for c in choices if c.lower() in want or c.lower().startswith(want)), None)
@@ -381,6 +415,29 @@ class GPhotoCamera(DriverBase):
                 raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {self.settings()[k].choices}")
             w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {k}", w.get_name(), w)
+            if k == "iso" and _iso_key(text) != "auto":
+                self._set_auto_iso(ws.get("auto_iso"), False)  # else the camera overrides it
+
+    def _set_auto_iso(self, w, on: bool) -> bool:
+        """A Nikon's auto-ISO (``w``; None elsewhere) set ``on``, or off for an ISO of the user's own: with
+        it on, the camera overrides the ISO set. Noted for the put-back: a burst's iso=800 turns it off for
+        the burst only. False: the camera has no auto-ISO of its own to set."""
+        if w is None or w.get_readonly():
+            return False
+        if _is_on(w.get_value()) == on:
+            return True
+        choices = self._choices(w)
+        want = ("on", "1") if on else ("off", "0")
+        pick = next((c for c in choices if c.strip().lower() in want), None) if choices else int(on)
+        if pick is None:
+            raise UnsupportedSetting(f"this camera ({self.model}) offers no auto-ISO {want[0]}: its autoiso "
+                                     f"choices are {', '.join(choices)}")
+        self._note_set(["auto_iso"])
+        w.set_value(pick)
+        self._retry(self.camera.set_single_config, f"turn auto-ISO {want[0]}", w.get_name(), w)
+        if not on:
+            log.info("auto-ISO turned off: the camera would override the ISO set")
+        return True
 
     # ------------------------------------------------------------------ the camera's own widgets
     native_kind = "gphoto2 widget"
