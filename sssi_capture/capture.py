@@ -337,6 +337,10 @@ class _Capture:
         self._halt.set()
         self._interrupt_driver()
         self.ring.close()
+        return self.join(timeout_s)
+
+    def join(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the thread to end (its driver's settings put back); True once ended."""
         if self._thread.ident is not None:
             self._thread.join(timeout_s)
         return not self._thread.is_alive()
@@ -426,6 +430,12 @@ class Exposure:
             if self.blur is not None and self.blur.close() is False:
                 self.threads_left.append("sssi-blurfill")
             faults.unwatch(self.abort)
+
+    def wait_capture(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a capture thread that outlived the exposure (a long RAW download, a
+        read blocked in the driver) to end, the camera's settings put back: close the camera only then.
+        True once it has ended (or never started)."""
+        return self.capture.join(timeout_s)
 
     def _stop(self, reason: StopReason, message: str | None = None, stage: str | None = None) -> None:
         """The one way to stop: the first reason given wins; every thread sees the abort event."""

@@ -10,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -28,6 +29,8 @@ class BlockedRead(DriverBase):
         super().__init__()
         self.exposure_s, self.block_at, self.block_s = 0.01, block_at, block_s
         self.log, self.blocked, self.release = [], threading.Event(), threading.Event()
+        noise = np.random.default_rng(5).uniform(0, 255, (120, 160)).astype(np.float32)
+        self.texture = cv2.GaussianBlur(noise, (0, 0), 2.0).clip(0, 255).astype(np.uint8)  # something to register
 
     def open(self):
         self.log.append(("open",))
@@ -60,7 +63,7 @@ class BlockedRead(DriverBase):
                 self.release.wait(self.block_s)  # not interruptible: the read runs to its end
             else:
                 self._sleep(0.02)
-            px = np.full((48, 64), 40 + k % 7, np.uint8)
+            px = self.texture
             yield Frame(pixels=px, seq=k, t_start_s=time.monotonic() - t0, exposure_s=self.exposure_s,
                         pixel_format=MONO8)
 

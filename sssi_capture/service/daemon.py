@@ -78,6 +78,7 @@ class Daemon:
         self.camera_settings: dict[str, Any] = {}
         self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
+        self.exposure: Exposure | None = None  # the latest: its capture thread may outlive it (wait_capture)
         self.abort_evt = threading.Event()
         self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
         self.stopping = False
@@ -218,7 +219,9 @@ class Daemon:
                     if stop_deadline is None:
                         stop_deadline = now + self.s.shutdown_grace_s
                         self.abort_evt.set()
-                    if self.worker is None or not self.worker.is_alive() or now > stop_deadline:
+                    # The capture thread too: the camera is closed once it has put the settings back.
+                    if (self.worker is None or not self.worker.is_alive()) and self._capture_ended() \
+                            or now > stop_deadline:
                         if self.worker is not None:
                             self.worker.join(timeout=0.1)
                         self._forward_events()
@@ -250,6 +253,10 @@ class Daemon:
         stuck = self.worker is not None and self.worker.is_alive()
         if stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
             log.error("exposure still running at shutdown; leaving it", extra={"fields": {"name": self.current_name}})
+        elif not self._capture_ended():  # closing a camera under a running read can crash (libgphoto2)
+            log.error("the camera is still busy in its capture after shutdown_grace_s (%.0f s): left open, its "
+                      "settings not put back; set them again with `sssi config set`", self.s.shutdown_grace_s,
+                      extra={"fields": {"name": self.current_name}})
         else:
             self._drop_camera()
         try:
@@ -473,8 +480,9 @@ class Daemon:
                                "stage": "driver_open", "name": req.name}, final=True)
                 return
             try:
-                outcome = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
-                                   self.stop_evt).run()
+                self.exposure = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
+                                         self.stop_evt)
+                outcome = self.exposure.run()
                 self.results[outcome.name] = outcome
                 while len(self.results) > 100:
                     self.results.pop(next(iter(self.results)))
@@ -502,8 +510,16 @@ class Daemon:
             push.close()
             _release_freed_memory()
 
+    def _capture_ended(self, wait_s: float = 0.0) -> bool:
+        """The latest exposure's capture thread has ended (waiting up to ``wait_s``): its put-back is made."""
+        return self.exposure is None or self.exposure.wait_capture(wait_s)
+
     def _drop_camera(self) -> None:
-        """After a disconnect the driver is closed; the next command re-opens it."""
+        """After a disconnect the driver is closed; the next command re-opens it. Not under a capture still
+        reading (it puts the settings back as it ends): waited for up to shutdown_grace_s, then left open."""
+        if not self._capture_ended(self.s.shutdown_grace_s):
+            log.error("the camera's capture did not end within shutdown_grace_s; not closing the camera under it")
+            return
         if self.driver is not None:
             try:
                 self.driver.close()
