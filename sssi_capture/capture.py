@@ -828,7 +828,15 @@ class Exposure:
             "frame_latency_ms_median": round(float(np.median(self._stack_ms)), 3) if self._stack_ms else None,
             "camera": getattr(self.driver, "name", "?"),
             "threads_left": self.threads_left,
+            # The camera left at this burst's settings (its put-back failed): the values to set again.
+            **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {}),
         }
+
+
+def _not_put_back(driver: Driver) -> dict[str, Any]:
+    """The driver's settings a put-back missed (``DriverBase.not_put_back``; none for drivers without it)."""
+    missed = getattr(driver, "not_put_back", None)
+    return missed() if callable(missed) else {}
 
 
 def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, config: PipelineConfig | None = None,

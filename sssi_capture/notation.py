@@ -86,6 +86,13 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
     return t
 
 
+def config_set_command(values: dict[str, Any]) -> str:
+    """The ``sssi config set`` command that sets ``values`` (name: value) on the camera, quoted for a shell."""
+    import shlex
+
+    return "sssi config set " + " ".join(shlex.quote(f"{k}={v}") for k, v in values.items())
+
+
 def split_pairs(pairs: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
     """``KEY=VALUE`` arguments -> (ours, parsed; everything else, as text for the daemon to resolve)."""
     ours: dict[str, Any] = {}

@@ -151,6 +151,7 @@ class DriverBase:
         self._is_open = False
         self._interrupt = threading.Event()
         self._touched, self._pending = set(), {}  # what configure set in settings_restored(); what a put-back missed
+        self._not_put_back: dict[str, Any] = {}  # the camera's own values it is not at now: a put-back failed
 
     def __enter__(self):
         self.open()
@@ -310,6 +311,12 @@ class DriverBase:
         """``configure`` notes what it sets: put back after the block; a missed put-back of it is void."""
         self._touched.update(names)
         self._pending = {k: v for k, v in self._pending.items() if k not in names}
+        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in names}  # the user's own now
+
+    def not_put_back(self) -> dict[str, Any]:
+        """The camera's own settings a put-back could not set (left at a burst's), as ``sssi config set`` takes
+        them (name: value); empty once put back or set again. For the exposure's summary and ``status``."""
+        return dict(self._not_put_back)
 
     def _snapshot(self, names: list[str] | None) -> dict[str, Any]:
         """Our settings ``names`` (None: all) as they are now, as :meth:`_restore` sets them."""
@@ -326,10 +333,12 @@ class DriverBase:
             if gone or not self.is_open:
                 raise CameraDisconnected("the camera is gone")
             self._restore(values)
+            self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in values}
             return True
         except Exception as e:  # said, never raised: it would replace the block's own error (GLib.Error, OSError)
             later = isinstance(e, CameraDisconnected)
             self._pending = {**values, **self._pending} if later else self._pending  # an earlier one's is its own
+            self._not_put_back = {**values, **self._not_put_back}
             log.warning("could not put the %s camera's %s back (%s); %s", self.name,  # the one report of it
                         ", ".join(f"{k}={v}" for k, v in values.items()), e,
                         "put back when it is opened again" if later else "set them again (`sssi config set`)")

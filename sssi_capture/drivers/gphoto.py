@@ -530,6 +530,12 @@ class GPhotoCamera(DriverBase):
         """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
         return {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
 
+    def not_put_back(self) -> dict[str, Any]:
+        """As the base's, a widget that is not one of our settings under its gphoto2 name (``autoiso``)."""
+        from ..notation import OURS
+
+        return {k if k in OURS else WIDGETS[k][0]: v for k, v in super().not_put_back().items()}
+
     def _restore(self, values: dict[str, Any]) -> None:  # where they differ
         if self.camera is None:  # a fresh session that could not start
             raise CameraDisconnected("the camera is closed")

@@ -331,6 +331,8 @@ def _status_text(st: dict[str, Any]) -> str:
                      (f", eta {ex['eta_s']:.1f} s" if ex.get("eta_s") is not None else ""))
     if st.get("last_result"):
         lines.append(f"last result: {st['last_result']}")
+    if st.get("settings_not_put_back"):
+        lines.append(_not_put_back_text(st["settings_not_put_back"]))
     if st.get("last_error"):
         err = st["last_error"]
         when = [f"exposure {err['exposure']}"] if err.get("exposure") else []
@@ -339,6 +341,13 @@ def _status_text(st: dict[str, Any]) -> str:
         lines.append(f"last error ({', '.join(when)}): " if when else "last error: ")
         lines[-1] += f"{err.get('code')}: {err.get('message')}"
     return "\n".join(lines)
+
+
+def _not_put_back_text(values: dict[str, Any]) -> str:
+    from ..notation import config_set_command  # the standard library only
+
+    return (f"the camera's own {', '.join(values)} could not be put back after an exposure (it is left at the "
+            f"exposure's); to set it again: {config_set_command(values)}")
 
 
 def _cameras(c: "Client | None", a) -> int:
@@ -495,6 +504,8 @@ def _expose(c: Client, a) -> int:
     ring = int(dropped.get("ring") or 0)  # frames that came but that the stacker never saw
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked"
           + (f" (partial: {_why_partial(res['stop_reason'], dropped)})" if res["partial"] else ""), file=sys.stderr)
+    if s.get("settings_not_put_back"):  # said even with -q: the camera is not as the photographer left it
+        print(f"sssi: warning: {_not_put_back_text(s['settings_not_put_back'])}", file=sys.stderr)
     print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
     return 0 if res["stop_reason"] == "complete" else 1
 

@@ -22,7 +22,7 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
-from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
+from ..capture import SIDECAR_RECORD_KEYS, Exposure, ExposureFailed, ExposureOutcome, ExposureRequest, _not_put_back
 from ..drivers import CameraError, list_cameras, open_driver
 from ..drivers.base import UnsupportedSetting, names_hint
 from pydantic import ValidationError
@@ -422,7 +422,8 @@ class Daemon:
                 **self.progress} if self.state != "idle" else None, "last_error": self.last_error,
                 "last_result": self.last_result, "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
-                "threads": sorted(t.name for t in threading.enumerate())}
+                "threads": sorted(t.name for t in threading.enumerate()),
+                **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {})}
 
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:
