@@ -140,3 +140,97 @@ def test_nikon_auto_iso_turned_off_for_a_block_is_put_back(vcam_dir):
         assert (iso.value, auto.value) == ("400", "On")
     finally:
         cam.close()
+
+
+# --------------------------------------------------------------------------- a DSLR user's burst
+class _Shutter(_Choice):
+    NAME = "shutterspeed"
+    CHOICES = ["Bulb", '30"', '2"5', '2"', "1", "1/2", "1/100", "1/4000"]
+
+
+class LongExposures(Emulated):
+    """The emulated shutter speed, and its picture reported only once that exposure has run (the virtual
+    camera's come at once), as a camera's does."""
+
+    def __init__(self, real, shutter, log):
+        super().__init__(real, {"shutterspeed": shutter}, log)
+        self.shutter, self.due = shutter, []
+
+    def trigger_capture(self):
+        import time
+
+        from sssi_capture.drivers.gphoto import parse_shutter
+
+        self.log.append(("trigger", self.shutter.value))
+        self.real.trigger_capture()
+        self.due.append(time.monotonic() + (parse_shutter(self.shutter.value) or 0.0))
+
+    def wait_for_event(self, timeout_ms):
+        import time
+
+        import gphoto2 as gp
+
+        if self.due and time.monotonic() < self.due[0]:
+            time.sleep(min(timeout_ms / 1000, self.due[0] - time.monotonic()))
+            return gp.GP_EVENT_TIMEOUT, None
+        kind, data = self.real.wait_for_event(timeout_ms)
+        if kind == gp.GP_EVENT_FILE_ADDED:
+            self.due.pop(0)
+        return kind, data
+
+
+def _burst_cam(vcam_dir, shutter, log, n=4, **kw):
+    import vcam
+    from sssi_capture.sim.scene import Scene, SimConfig
+
+    sc = Scene(SimConfig(width=160, height=120, color=True, n_frames=n, shake_px=2, seed=4))
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(sc.frame(k).pixels) for k in range(n)])
+    return wrapped_cam(lambda real: LongExposures(real, shutter, log), before_download=feeder.before_download, **kw)
+
+
+def test_an_exposure_longer_than_the_download_timeout_is_waited_for(vcam_dir):
+    # A 2 s exposure, and the picture was waited for download_timeout_s (1 s here; 10 s by default, so a
+    # 30" exposure) from the trigger: "no picture arrived", taken for a camera gone.
+    shutter, log = _Shutter('2"'), []
+    cam = _burst_cam(vcam_dir, shutter, log, download_timeout_s=1.0)
+    try:
+        got = list(cam.frames(n_frames=1))
+    finally:
+        cam.close()
+    assert len(got) == 1 and got[0].exposure_s == pytest.approx(2.0)
+
+
+def test_the_cameras_words_for_shutter_speeds_are_read(vcam_dir):
+    from sssi_capture.notation import parse_ours
+
+    assert parse_ours("exposure_s", '2"5') == pytest.approx(2.5) and parse_ours("exposure_s", '0"3') == 0.3
+    assert parse_ours("exposure_s", '30"') == 30 and parse_ours("exposure_s", "1/4000") == 1 / 4000
+    shutter = _Shutter("1/100")
+    cam = _burst_cam(vcam_dir, shutter, [])
+    try:
+        assert cam.settings()["exposure_s"].choices == [1 / 4000, 0.01, 0.5, 1.0, 2.0, 2.5, 30.0]
+        cam.configure(exposure_s=2.5)
+        assert shutter.value == '2"5'
+    finally:
+        cam.close()
+
+
+def test_bulb_is_refused_with_what_to_do(vcam_dir):
+    # On Bulb the camera exposes for as long as it is told: the burst had no shutter speed, took its frames
+    # as 0 s exposures, and `exposure_s=bulb` was "write seconds as 1/100".
+    from sssi_capture.drivers.base import UnsupportedSetting
+    from sssi_capture.notation import NotationError, parse_ours
+
+    with pytest.raises(NotationError, match="(?i)bulb.*shutter speed"):
+        parse_ours("exposure_s", "bulb")
+    shutter, log = _Shutter("Bulb"), []
+    cam = _burst_cam(vcam_dir, shutter, log)
+    try:
+        assert cam.settings()["exposure_s"].value == "bulb"
+        with pytest.raises(UnsupportedSetting, match="(?i)bulb.*exposure_s"):
+            list(cam.frames(n_frames=2))
+        assert not [x for x in log if x[0] == "trigger"]  # no shutter fired
+        got = list(cam.frames(n_frames=2, exposure_s=0.01))  # the burst's own speed: fine, Bulb put back
+        assert len(got) == 2 and shutter.value == "Bulb"
+    finally:
+        cam.close()
