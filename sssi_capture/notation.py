@@ -35,7 +35,11 @@ class NotationError(ValueError):
 
 
 def parse_seconds(text: str, name: str = "exposure_s") -> float:
-    """``1/100``, ``1/100s``, ``0.01``, ``10ms``, ``2"`` -> seconds."""
+    """``1/100``, ``1/100s``, ``0.01``, ``10ms``, ``2"``, ``2"5`` (a camera's 2.5 s) -> seconds."""
+    if str(text).strip().lower() in ("bulb", "time"):
+        raise NotationError(f"{name}={text!r}: {str(text).strip()} exposes for as long as the shutter is held; a burst "
+                            "needs a shutter speed: give seconds as the camera shows them, e.g. 30\", 2\"5 or 1/100")
+    text = re.sub(r'^\s*(\d+)"(\d+)\s*$', r"\1.\2s", str(text))  # 2"5, 0"3: how a camera's screen writes it
     m = _SECONDS.match(str(text))
     if not m:
         raise NotationError(f"{name}={text!r}: write seconds as 1/100, 0.01, 10ms or 2\"")

@@ -55,6 +55,7 @@ WIDGETS: dict[str, tuple[str, ...]] = {
     "auto_iso": ("autoiso",),  # Nikon: auto-ISO On/Off beside iso; part of our iso (settings, configure)
     "drive_mode": ("capturemode", "drivemode", "stillcapturemode"),
 }
+_BULB = re.compile(r"bulb|time|b", re.I)  # the shutter open for as long as the camera is told
 _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
 # An image format that makes two files per shot (RAW + JPEG: "RAW + JPEG Fine", "NEF+Fine", "RAW+L").
 _TWO_FILES = re.compile(r"\+|&|raw.*jpe?g|jpe?g.*raw", re.I)
@@ -68,8 +69,8 @@ log = logging.getLogger("sssi.gphoto")
 
 
 def parse_shutter(text: str) -> float | None:
-    """'1/250', '0.0100s', '30', '2.5"' -> seconds; 'bulb' and the like -> None."""
-    t = text.strip().lower().rstrip("s").rstrip('"').strip()
+    """'1/250', '0.0100s', '30', '2.5"', '2"5' (Canon's 2.5 s) -> seconds; 'bulb' and the like -> None."""
+    t = re.sub(r'^(\d+)"(\d+)$', r"\1.\2", text.strip().lower()).rstrip("s").rstrip('"').strip()
     try:
         if "/" in t:
             num, den = t.split("/", 1)
@@ -351,7 +352,10 @@ class GPhotoCamera(DriverBase):
             ro = bool(w.get_readonly())
             if ours == "exposure_s":
                 secs = sorted({s for s in map(parse_shutter, choices) if s})
-                out[ours] = SettingInfo(ours, "float", parse_shutter(value), min(secs, default=None),
+                now = parse_shutter(value)
+                if now is None and _BULB.fullmatch(str(value).strip()):
+                    now = "bulb"  # said as it is: no speed of its own (a burst refuses it)
+                out[ours] = SettingInfo(ours, "float", now, min(secs, default=None),
                                         max(secs, default=None), choices=secs or None, readonly=ro)
             elif ours == "aperture":
                 fs = [f for f in map(parse_fnumber, choices) if f]
@@ -642,6 +646,10 @@ class GPhotoCamera(DriverBase):
             self.burst_settings = {k: v.value for k, v in now.items()}  # what this burst is shot at
             info = now.get("exposure_s")
             exp_setting = info.value if info else None
+            if exp_setting == "bulb":
+                raise UnsupportedSetting(f"the camera ({self.model}) is set to Bulb, which exposes for as long as "
+                                         "the shutter is held: a burst needs a shutter speed; set one on the camera, "
+                                         "with `sssi config set exposure_s=1/100`, or for this exposure (--exposure-s)")
             n = self.burst_length(n_frames, total_s, interval_s or max(exp_setting or 0.0, 0.2))
             yield from _Burst(self, n, total_s, interval_s, exp_setting).frames()
 
@@ -814,7 +822,7 @@ class _Burst:
         """Frame k's file, as the camera reports it; None if interrupted."""
         cam = self.cam
         if k == self.first_of_trigger:
-            return cam._wait_file()
+            return cam._wait_file(self._first_wait_s())
         try:  # the next frame of a continuous trigger comes a frame time after the last
             return cam._wait_file(max(2.0, 4 * self.latency_s))
         except NoPicture:
@@ -822,7 +830,12 @@ class _Burst:
             # per frame rather than failing the exposure.
             self.limit = 1
             self._start(k)
-            return cam._wait_file()
+            return cam._wait_file(self._first_wait_s())
+
+    def _first_wait_s(self) -> float:
+        """How long a trigger's first picture may take: the download timeout after the exposure itself (a
+        30" exposure is not a camera gone at 10 s)."""
+        return self.cam.download_timeout_s + (self.exp_setting or 0.0)
 
     def _wait_interval(self, k: int) -> bool:
         """With interval_s, wait until frame k is due; False if interrupted."""
