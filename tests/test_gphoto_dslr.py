@@ -234,3 +234,19 @@ def test_bulb_is_refused_with_what_to_do(vcam_dir):
         assert len(got) == 2 and shutter.value == "Bulb"
     finally:
         cam.close()
+
+
+def test_an_interval_shorter_than_the_camera_keeps_up_with_is_said(vcam_dir, tmp_path):
+    # Asked one frame per 10 ms, the virtual camera took one per ~100 ms: the burst spanned ten times the
+    # time asked (the synthetic shutter with it), and nothing said so.
+    from sssi_capture.capture import ExposureRequest, run_exposure
+
+    cam = _burst_cam(vcam_dir, _Shutter("1/100"), [], n=5)
+    try:
+        out = run_exposure(cam, ExposureRequest(n_frames=5, interval_s=0.01, name="fast", blur_fill="off"), tmp_path)
+        kept = out.summary["interval_not_kept"]
+        assert kept["asked_s"] == 0.01 and kept["median_s"] > 0.03, kept
+        out = run_exposure(cam, ExposureRequest(n_frames=4, interval_s=0.4, name="slow", blur_fill="off"), tmp_path)
+        assert "interval_not_kept" not in out.summary, out.summary.get("interval_not_kept")
+    finally:
+        cam.close()
