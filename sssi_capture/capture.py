@@ -830,7 +830,18 @@ class Exposure:
             "threads_left": self.threads_left,
             # The camera left at this burst's settings (its put-back failed): the values to set again.
             **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {}),
+            **({"interval_not_kept": slow} if (slow := _interval_not_kept(self.req.interval_s, result.reports)) else {}),
         }
+
+
+def _interval_not_kept(asked_s: float | None, reports) -> dict[str, float] | None:
+    """The camera slower than the interval asked (its median start-to-start period over 1.5x it): said, since the
+    burst, and its synthetic shutter with it, then spans longer than asked."""
+    ts = sorted(r.t_start_s for r in reports)
+    if not asked_s or len(ts) < 2:
+        return None
+    median_s = float(np.median(np.diff(ts)))
+    return {"asked_s": asked_s, "median_s": round(median_s, 4)} if median_s > 1.5 * asked_s else None
 
 
 def _not_put_back(driver: Driver) -> dict[str, Any]:

@@ -504,6 +504,10 @@ def _expose(c: Client, a) -> int:
     ring = int(dropped.get("ring") or 0)  # frames that came but that the stacker never saw
     print(f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked"
           + (f" (partial: {_why_partial(res['stop_reason'], dropped)})" if res["partial"] else ""), file=sys.stderr)
+    if s.get("interval_not_kept"):
+        k = s["interval_not_kept"]
+        print(f"sssi: warning: the camera took a frame every {k['median_s']:g} s, not every {k['asked_s']:g} s as "
+              "asked (--interval-s): it cannot keep up; the burst spans that much longer", file=sys.stderr)
     if s.get("settings_not_put_back"):  # said even with -q: the camera is not as the photographer left it
         print(f"sssi: warning: {_not_put_back_text(s['settings_not_put_back'])}", file=sys.stderr)
     print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
