@@ -250,3 +250,25 @@ def test_an_interval_shorter_than_the_camera_keeps_up_with_is_said(vcam_dir, tmp
         assert "interval_not_kept" not in out.summary, out.summary.get("interval_not_kept")
     finally:
         cam.close()
+
+
+class _Format(_Choice):
+    NAME = "imageformat"
+    CHOICES = ["RAW", "RAW + JPEG Fine", "JPEG Fine", "JPEG Normal"]
+
+
+def test_image_format_is_picked_in_the_users_words(vcam_dir):
+    # image_format took only the camera's exact text: "raw+jpeg fine" and "jpeg fine" were refused.
+    from sssi_capture.drivers.base import UnsupportedSetting
+
+    fmt = _Format("JPEG Fine")
+    cam = wrapped_cam(lambda real: Emulated(real, {"imageformat": fmt}, []))
+    try:
+        for said, picked in [("raw+jpeg fine", "RAW + JPEG Fine"), ("raw", "RAW"), ("Jpeg  normal", "JPEG Normal")]:
+            cam.configure(image_format=said)
+            assert fmt.value == picked
+        with pytest.raises(UnsupportedSetting, match="RAW \\+ JPEG Fine"):
+            cam.configure(image_format="raw+jpeg")  # not one of them: refused, naming them
+        assert fmt.value == "JPEG Normal"
+    finally:
+        cam.close()
