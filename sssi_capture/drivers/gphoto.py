@@ -413,8 +413,9 @@ class GPhotoCamera(DriverBase):
             elif k == "capture_target":
                 want = _RAM if v == "ram" else _CARD if v == "card" else (str(v).lower(),)
                 text = next((c for c in choices if c.lower() in want or c.lower().startswith(want)), None)
-            else:
-                text = v if v in choices else None
+            else:  # the camera's text, else ignoring case and spaces ("raw+jpeg fine" is "RAW + JPEG Fine")
+                key = re.sub(r"\s+", "", str(v)).lower()
+                text = v if v in choices else next((c for c in choices if re.sub(r"\s+", "", c).lower() == key), None)
             if text is None:
                 raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {self.settings()[k].choices}")
             w.set_value(text)
