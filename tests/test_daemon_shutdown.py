@@ -116,6 +116,7 @@ def _expose_until_blocked(driver):
         rep, _ = c.call_raw("expose", {"n_frames": 200, "exposure_s": 0.002, "name": "blocked", "blur_fill": "off"})
         assert rep["ok"], rep
         assert driver.blocked.wait(10), "the read never blocked"
+        return rep["id"]
     return until
 
 
@@ -146,3 +147,42 @@ def test_sigterm_with_a_read_blocked_past_the_shutdown_grace_ends_in_bounded_tim
         assert any("still" in m and "not put back" in m and "sssi config set" in m for m in said), said
     finally:
         drv.release.set()
+
+
+def test_no_exposure_or_setting_starts_while_the_last_capture_still_reads(tmp_path):
+    # Aborted while its read blocks: the exposure ended after capture.stop()'s 2 s and the daemon went idle,
+    # with the capture still inside the driver's burst. The next expose started a second burst on the same
+    # camera (which cleared the first one's interrupt and what it had set), and set_config wrote to it.
+    from sssi_capture.service.client import DaemonError
+
+    drv = BlockedRead(block_s=30.0)
+    said = {}
+
+    def until(c):
+        from daemon_util import collect_until
+
+        mid = _expose_until_blocked(drv)(c)
+        c.call("abort")
+        said["end"] = [ev["type"] for ev, _ in collect_until(c, mid)][-1]
+        for cmd, args in (("expose", {"n_frames": 2, "name": "next", "blur_fill": "off"}),
+                          ("set_config", {"values": {"exposure_s": 0.005}})):
+            try:
+                c.call(cmd, **args)
+            except DaemonError as e:
+                said[cmd] = (e.code, e.message)
+        drv.release.set()
+        deadline = time.monotonic() + 10
+        while (drv.log[-1] != ("exposure_s", 0.01) or c.call("status")["state"] != "idle") \
+                and time.monotonic() < deadline:  # the burst put it back
+            time.sleep(0.05)
+        said["after"] = c.call("set_config", values={"exposure_s": 0.005})
+
+    try:
+        _serve(tmp_path, drv, 10.0, until)
+    finally:
+        drv.release.set()
+    assert said["end"] in ("result_ready", "error"), said
+    for cmd in ("expose", "set_config"):
+        assert said.get(cmd, ("",))[0] == "busy" and "still" in said[cmd][1], said
+    assert drv.log.count(("exposure_s", 0.002)) == 1, drv.log  # one burst
+    assert said["after"]["settings"]["exposure_s"]["value"] == 0.005
