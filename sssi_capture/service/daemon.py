@@ -352,7 +352,7 @@ class Daemon:
         if cmd == "list_cameras":
             return {"cameras": list_cameras()}, None
         if cmd == "get_config":
-            if self.state == "idle":
+            if self.state == "idle" and self._capture_ended():  # else what was read last: a burst owns the camera
                 try:
                     self._ensure_camera()
                     self._read_settings()
@@ -363,6 +363,7 @@ class Daemon:
         if cmd == "set_config":
             if self.state != "idle":
                 raise ProtocolError("busy", "settings can't change during an exposure; abort it or wait", msg_id)
+            self._refuse_while_capture_reads(msg_id)
             values = args.values.given()
             if not values and not args.native:
                 raise ProtocolError("bad_args", "set_config: give at least one setting in values or native", msg_id)
@@ -433,6 +434,7 @@ class Daemon:
         if self.state != "idle":
             raise ProtocolError("busy", f"an exposure ({self.current_name}) is running; wait for result_ready or abort it",
                                 msg_id)
+        self._refuse_while_capture_reads(msg_id)
         name = req.name or f"sssi_{time.strftime('%Y%m%d_%H%M%S')}_{msg_id[:8]}"
         name = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in name) if req.name is None else name
         try:
@@ -514,6 +516,15 @@ class Daemon:
     def _capture_ended(self, wait_s: float = 0.0) -> bool:
         """The latest exposure's capture thread has ended (waiting up to ``wait_s``): its put-back is made."""
         return self.exposure is None or self.exposure.wait_capture(wait_s)
+
+    def _refuse_while_capture_reads(self, msg_id: str) -> None:
+        """The last exposure ended but its capture is still in the driver (a long download, a blocked read): a
+        second burst or a setting on the camera under it would undo what it is about to put back."""
+        if not self._capture_ended():
+            name = self.last_result or "the last exposure"
+            raise ProtocolError("busy", f"the camera is still busy with the capture of {name} (a long download, or a "
+                                "read that has not returned); it puts the camera's settings back when it ends: try "
+                                "again in a moment", msg_id)
 
     def _drop_camera(self) -> None:
         """After a disconnect the driver is closed; the next command re-opens it. Not under a capture still
