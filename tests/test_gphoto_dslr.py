@@ -272,3 +272,15 @@ def test_image_format_is_picked_in_the_users_words(vcam_dir):
         assert fmt.value == "JPEG Normal"
     finally:
         cam.close()
+
+
+def test_capture_target_in_the_users_words(vcam_dir):
+    # The virtual camera's own capturetarget widget ("Internal RAM", "Memory card"): "RAM" and "Card" were
+    # refused, only the lower-case "ram" and "card" that `config list` shows were taken.
+    cam = wrapped_cam(lambda real: real)
+    try:
+        for said, back in [("RAM", "ram"), ("Card", "card"), ("internal ram", "ram"), ("Memory Card", "card")]:
+            cam.configure(capture_target=said)
+            assert cam.settings()["capture_target"].value == back, said
+    finally:
+        cam.close()
