@@ -411,7 +411,8 @@ class GPhotoCamera(DriverBase):
                 if text is None and _iso_key(v) == "auto" and self._set_auto_iso(ws.get("auto_iso"), True):
                     continue  # iso=Auto on a Nikon: its auto-ISO on, its iso left as it was
             elif k == "capture_target":
-                want = _RAM if v == "ram" else _CARD if v == "card" else (str(v).lower(),)
+                said = str(v).strip().lower()
+                want = _RAM if said == "ram" else _CARD if said == "card" else (said,)
                 text = next((c for c in choices if c.lower() in want or c.lower().startswith(want)), None)
             else:  # the camera's text, else ignoring case and spaces ("raw+jpeg fine" is "RAW + JPEG Fine")
                 key = re.sub(r"\s+", "", str(v)).lower()
