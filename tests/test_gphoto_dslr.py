@@ -284,3 +284,32 @@ def test_capture_target_in_the_users_words(vcam_dir):
             assert cam.settings()["capture_target"].value == back, said
     finally:
         cam.close()
+
+
+def test_a_put_back_missed_by_a_pulled_cable_is_in_the_summary_until_the_camera_returns(vcam_dir, tmp_path):
+    import vcam
+    from sssi_capture.capture import ExposureRequest, run_exposure
+    from sssi_capture.notation import parse_ours
+    from sssi_capture.sim.scene import Scene, SimConfig
+    from test_gphoto import Unplugged
+
+    sc = Scene(SimConfig(width=160, height=120, color=True, n_frames=8, shake_px=2, seed=4))
+    feeder = vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(sc.frame(k).pixels) for k in range(8)])
+    state = {"pulled": False}
+
+    def pull_the_cable(k):
+        feeder.before_download(k)
+        state["pulled"] = state["pulled"] or k == 3
+
+    cam = wrapped_cam(lambda real: Unplugged(real, state), before_download=pull_the_cable, download_timeout_s=1.0)
+    try:
+        cam.configure(exposure_s=0.0012)
+        out = run_exposure(cam, ExposureRequest(n_frames=8, exposure_s=0.02, name="pulled", blur_fill="off"), tmp_path)
+        left = out.summary["settings_not_put_back"]
+        assert list(left) == ["exposure_s"] and parse_ours("exposure_s", left["exposure_s"]) == pytest.approx(0.0012)
+        cam.close()
+        state["pulled"] = False
+        cam.open()  # put back now
+        assert cam.not_put_back() == {}
+    finally:
+        cam.close()
