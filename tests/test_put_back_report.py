@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from sssi_capture.drivers.base import SettingInfo
 from test_daemon_shutdown import BlockedRead, _serve
 
 
@@ -61,3 +62,35 @@ def test_a_put_back_missed_is_said_by_expose_and_status_with_the_command_to_fix_
     assert "exposure_s" in err and "sssi config set exposure_s=0.01" in err, err
     assert said["status_json"]["settings_not_put_back"] == {"exposure_s": 0.01}
     assert "sssi config set exposure_s=0.01" in said["status"], said["status"]
+
+
+class SlowCamera(BlockedRead):
+    """A frame every 20 ms at best, whatever interval it is set to."""
+
+    def __init__(self):
+        super().__init__(block_at=-1)
+        self.interval_s = 0.02
+
+    def settings(self):
+        return {**super().settings(), "interval_s": SettingInfo("interval_s", "float", self.interval_s, 1e-3, 10.0)}
+
+    def configure(self, **values):
+        self.interval_s = values.pop("interval_s", self.interval_s)
+        self._note_set(["interval_s"])
+        super().configure(**values)
+
+
+def test_expose_says_the_camera_did_not_keep_the_interval(tmp_path, capsys):
+    from sssi_capture.cli import main as cli_main
+
+    said = {}
+
+    def until(c):
+        conn = ["--connect", c.endpoint, "--events", c.events_endpoint]
+        said["rc"] = cli_main(["expose", "--frames", "5", "--exposure-s", "0.001", "--interval-s", "0.002",
+                               "--name", "fast", "--blur-fill", "off", "-q", *conn])
+        said["out"] = capsys.readouterr()
+
+    _serve(tmp_path, SlowCamera(), 10.0, until)
+    assert said["rc"] == 0, said["out"]
+    assert "not every 0.002 s as asked" in said["out"].err, said["out"].err
