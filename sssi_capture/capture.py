@@ -369,6 +369,10 @@ class _Capture:
         self._halt.set()
         self._interrupt_driver()
         self.ring.close()
+        return self.join(timeout_s)
+
+    def join(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the thread to end (its driver's settings put back); True once ended."""
         if self._thread.ident is not None:
             self._thread.join(timeout_s)
         return not self._thread.is_alive()
@@ -464,6 +468,12 @@ class Exposure:
             if self.blur is not None and self.blur.close() is False:
                 self.threads_left.append("sssi-blurfill")
             faults.unwatch(self.abort)
+
+    def wait_capture(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a capture thread that outlived the exposure (a long RAW download, a
+        read blocked in the driver) to end, the camera's settings put back: close the camera only then.
+        True once it has ended (or never started)."""
+        return self.capture.join(timeout_s)
 
     def _stop(self, reason: StopReason, message: str | None = None, stage: str | None = None) -> None:
         """The one way to stop: the first reason given wins; every thread sees the abort event."""
@@ -882,7 +892,26 @@ class Exposure:
             "frame_latency_ms_median": round(float(np.median(self._stack_ms)), 3) if self._stack_ms else None,
             "camera": getattr(self.driver, "name", "?"),
             "threads_left": self.threads_left,
+            # The camera left at this burst's settings (its put-back failed): the values to set again.
+            **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {}),
+            **({"interval_not_kept": slow} if (slow := _interval_not_kept(self.req.interval_s, result.reports)) else {}),
         }
+
+
+def _interval_not_kept(asked_s: float | None, reports) -> dict[str, float] | None:
+    """The camera slower than the interval asked (its median start-to-start period over 1.5x it): said, since the
+    burst, and its synthetic shutter with it, then spans longer than asked."""
+    ts = sorted(r.t_start_s for r in reports)
+    if not asked_s or len(ts) < 2:
+        return None
+    median_s = float(np.median(np.diff(ts)))
+    return {"asked_s": asked_s, "median_s": round(median_s, 4)} if median_s > 1.5 * asked_s else None
+
+
+def _not_put_back(driver: Driver) -> dict[str, Any]:
+    """The driver's settings a put-back missed (``DriverBase.not_put_back``; none for drivers without it)."""
+    missed = getattr(driver, "not_put_back", None)
+    return missed() if callable(missed) else {}
 
 
 def run_exposure(driver: Driver, req: ExposureRequest, out_dir: Path, config: PipelineConfig | None = None,

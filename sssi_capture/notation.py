@@ -35,7 +35,11 @@ class NotationError(ValueError):
 
 
 def parse_seconds(text: str, name: str = "exposure_s") -> float:
-    """``1/100``, ``1/100s``, ``0.01``, ``10ms``, ``2"`` -> seconds."""
+    """``1/100``, ``1/100s``, ``0.01``, ``10ms``, ``2"``, ``2"5`` (a camera's 2.5 s) -> seconds."""
+    if str(text).strip().lower() in ("bulb", "time"):
+        raise NotationError(f"{name}={text!r}: {str(text).strip()} exposes for as long as the shutter is held; a burst "
+                            "needs a shutter speed: give seconds as the camera shows them, e.g. 30\", 2\"5 or 1/100")
+    text = re.sub(r'^\s*(\d+)"(\d+)\s*$', r"\1.\2s", str(text))  # 2"5, 0"3: how a camera's screen writes it
     m = _SECONDS.match(str(text))
     if not m:
         raise NotationError(f"{name}={text!r}: write seconds as 1/100, 0.01, 10ms or 2\"")
@@ -64,7 +68,9 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
                 return 1.0 / float(t)
             return parse_seconds(t, said)
         if kind == "iso":
-            return int(t) if re.fullmatch(r"\d+", t) else t  # a number, or the camera's choice (Auto)
+            # A number ('800', 'ISO 800'), or the camera's choice as it shows it ('Auto', 'Hi 1')
+            m = re.fullmatch(r"(?:iso\s*)?(\d+)", t, re.I)
+            return int(m.group(1)) if m else t
         if kind == "fnumber":
             m = re.fullmatch(r"(?:f\s*/?\s*)?(\d+(?:\.\d+)?)", t, re.I)
             if not m:
@@ -82,6 +88,13 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
             raise
         raise NotationError(f"{said}={t!r}: not a{'n integer' if kind == 'int' else ' number'}") from None
     return t
+
+
+def config_set_command(values: dict[str, Any]) -> str:
+    """The ``sssi config set`` command that sets ``values`` (name: value) on the camera, quoted for a shell."""
+    import shlex
+
+    return "sssi config set " + " ".join(shlex.quote(f"{k}={v}") for k, v in values.items())
 
 
 def split_pairs(pairs: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
