@@ -605,8 +605,7 @@ class Exposure:
         if self._camera_meta is None and not fr.metadata.get("corrupt"):
             self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
             self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
-            self._first_frame_meta["width_px"] = fr.pixels.shape[1] if fr.pixels is not None and fr.pixels.ndim >= 2 \
-                else None
+            self._first_frame_meta["bayer"] = fr.pixel_format.layout.is_bayer  # with [stack] bayer = half: binned 2x2
         temp = fr.metadata.get("ccd_temp_c", (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c"))
         if temp is not None:  # a driver's reading ("ccd_temp_c"), else the file's own header
             self._ccd_temps_c[fr.seq] = float(temp)
@@ -650,7 +649,7 @@ class Exposure:
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
             base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
             entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                          camera=self._result_camera(seg.reports, seg.image),
+                                          camera=self._result_camera(seg.reports),
                                           start=self._started_at, suffix=self.cfg.output_suffix)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
@@ -666,20 +665,21 @@ class Exposure:
         knows of its camera (a machine-vision camera's frames carry no make or model)."""
         return {**self.driver.identity(), **(self._camera_meta or {})}
 
-    def _result_camera(self, reports: list[FrameReport], image: np.ndarray) -> dict[str, Any]:
+    def _result_camera(self, reports: list[FrameReport]) -> dict[str, Any]:
         """:meth:`_camera` for one stack's result: the stacked frames' sensor temperatures
-        (``ccd_temps_c``, where they state one), and the frames' binning times the stack's own when
-        it came out smaller than the frames (a Bayer-half stack bins each 2x2 quad)."""
+        (``ccd_temps_c``, where they state one), and the frames' binning times 2 where
+        the stacker binned them (``[stack] bayer = "half"`` on Bayer frames bins each 2x2 quad)."""
         cam = self._camera()
         cam.pop("ccd_temp_c", None)  # the first frame's alone: the result's is the stacked frames' mean
         temps = [self._ccd_temps_c[r.seq] for r in reports if r.accepted and r.seq in self._ccd_temps_c]
         if temps:
             cam["ccd_temps_c"] = temps
-        b, w = cam.get("binning"), self._first_frame_meta.get("width_px")
-        if w and image is not None and image.shape[1] < w and w % image.shape[1] == 0:
-            cam["stack_binning"] = w // image.shape[1]  # the result's pixel is that many of the frames' a side
+        if self.stacker.config.bayer == "half" and self._first_frame_meta.get("bayer"):
+            # The stacker binned each 2x2 quad (color.bayer_half): the result's pixel is 2 of the frames' a side.
+            cam["stack_binning"] = 2
+            b = cam.get("binning")
             if b:
-                cam["binning"] = (b[0] * cam["stack_binning"], b[1] * cam["stack_binning"])
+                cam["binning"] = (b[0] * 2, b[1] * 2)
         return cam
 
     def _expected_frames(self) -> tuple[int | None, float | None, float | None]:
@@ -765,7 +765,7 @@ class Exposure:
         self.emit("writing", {"name": self.name, "bits": self.req.bits})
         unwritten = UnwrittenResult(self.base.name, image, sidecar,
                                     {"bits": self.req.bits, "fmt": self.cfg.output_format,
-                                     "camera": self._result_camera(result.reports, image), "start": self._started_at,
+                                     "camera": self._result_camera(result.reports), "start": self._started_at,
                                      "suffix": self.cfg.output_suffix,
                                      "row_order": self._first_frame_meta.get("fits_row_order")},
                                     self.req.overwrite, self.keeper.folder if self.keeper else None)
