@@ -431,7 +431,7 @@ class Exposure:
         self._started_at = datetime.datetime.now(datetime.timezone.utc) if driver.live else None
         self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
         self._first_frame_meta: dict[str, Any] = {}
-        self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame states (FITS CCD-TEMP)
+        self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame's file states (CCD-TEMP)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> ExposureOutcome:
@@ -606,8 +606,8 @@ class Exposure:
             self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
             self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
             self._first_frame_meta["bayer"] = fr.pixel_format.layout.is_bayer  # with [stack] bayer = half: binned 2x2
-        temp = fr.metadata.get("ccd_temp_c", (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c"))
-        if temp is not None:  # a driver's reading ("ccd_temp_c"), else the file's own header
+        temp = (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c")
+        if temp is not None:  # the frame file's own FITS CCD-TEMP (metadata.py); no driver reads a sensor's
             self._ccd_temps_c[fr.seq] = float(temp)
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
