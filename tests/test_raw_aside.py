@@ -57,7 +57,9 @@ def test_a_start_that_keeps_no_frame_never_touches_the_earlier_burst(tmp_path, c
 
     class Cam(cls):
         def frames(self, **kw):
-            seen.append(_state(tmp_path))  # what is on disk when the camera is asked for frames
+            # what is on disk when the camera is asked for frames (a camera writing its own files has an
+            # empty k.burst.new/ to write them into by then)
+            seen.append({k: v for k, v in _state(tmp_path).items() if not (k == "k.burst.new" and not v)})
             if start == "refused":
                 raise UnsupportedSetting("iso=12 not offered; choose one of [100, 200]")
             if start == "lost":
@@ -93,3 +95,37 @@ def test_an_overwrite_that_keeps_frames_moves_the_earlier_burst_aside_and_says_w
     assert len(said) == 1 and str(aside[0]) in said[0]["message"], said
     assert out.summary["raw_burst_replaced"] == str(aside[0])
     assert json.loads((tmp_path / "k.json").read_text())["raw_burst"] == str(tmp_path / "k.burst")
+
+
+def test_a_full_disk_at_the_first_frame_leaves_the_earlier_burst_as_it_was(small_disk):
+    first = _first_run(small_disk, SyntheticCamera)
+    before = _state(small_disk)
+    free = __import__("shutil").disk_usage(small_disk).free
+    (small_disk / "filler").write_bytes(b"\0" * max(0, free - 4096))
+    events = []
+    with SyntheticCamera(SimConfig(width=96, height=72, seed=2), realtime=False) as cam:
+        with pytest.raises(ExposureFailed):
+            Exposure(cam, ExposureRequest(n_frames=3, name="k", keep_raw=True, overwrite=True, blur_fill="off"),
+                     small_disk, emit=lambda k, d: events.append((k, d))).run()
+    assert _state(small_disk) == before
+    assert {p.name: p.read_bytes() for p in (small_disk / "k.burst").iterdir()} == first
+    assert [d for k, d in events if d.get("code") == "raw_not_kept"]
+    assert not [d for k, d in events if d.get("code") == "raw_burst_moved"], events
+
+
+def test_a_cameras_own_file_written_before_a_failed_hand_over_is_this_runs_kept_burst(tmp_path):
+    """A camera writing its own files (gphoto: the original is gone from the camera by then) has
+    kept that frame even when its hand-over fails: NAME.burst is then this run's, the earlier moved aside."""
+    first = _first_run(tmp_path, _Originals)
+    faults.configure("driver_frames:raise@0")
+    try:
+        with _Originals(SimConfig(width=96, height=72, seed=2), realtime=False) as cam:
+            with pytest.raises(ExposureFailed):
+                Exposure(cam, ExposureRequest(n_frames=3, name="k", keep_raw=True, overwrite=True, blur_fill="off"),
+                         tmp_path).run()
+    finally:
+        faults.configure("")
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("k.burst.replaced-")]
+    assert len(aside) == 1 and {p.name: p.read_bytes() for p in aside[0].iterdir()} == first
+    assert [p.name for p in (tmp_path / "k.burst").iterdir()] == ["00000_IMG.tiff"]
+    assert not (tmp_path / "k.burst.new").exists()
