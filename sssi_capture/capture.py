@@ -161,12 +161,22 @@ def _aside_name(folder: Path) -> Path:
     return cand
 
 
+def _unused(path: Path) -> Path:
+    """``path``, or ``path-2``, ``path-3``... if taken (a killed run's frames are never written into)."""
+    cand, n = path, 1
+    while cand.exists():
+        n += 1
+        cand = path.with_name(f"{path.name}-{n}")
+    return cand
+
+
 class _RawKeeper:
     """Keeps a burst in ``NAME.burst/`` with ``burst.json`` so that ``sssi stack NAME.burst`` replays it.
 
     A camera that makes files (gphoto) writes its own bytes there, fsynced before it deletes them
     from the camera (``Driver.keep_originals``); the keeper then only records them. Frames that
     are buffers (machine vision, the simulated camera) are written losslessly as 16-bit or 8-bit TIFF.
+    With overwrite, an earlier run's ``NAME.burst`` is moved aside only once this run keeps a frame.
     """
 
     CHECKPOINT_S = 1.0  # burst.json is rewritten at most this often while frames are kept
@@ -179,16 +189,20 @@ class _RawKeeper:
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         self._saved_at = time.monotonic()
         self.moved_aside: Path | None = None
-        if overwrite and folder.is_dir() and any(folder.iterdir()):
-            # An earlier run's kept frames: never overwritten (a DSLR's originals are gone from its card)
-            # nor left beside this run's (burst.json would list only these): moved aside whole, and said.
-            self.moved_aside = _aside_name(folder)
-            folder.rename(self.moved_aside)
-        folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
+        # An earlier run's kept frames (overwrite): never overwritten (a DSLR's originals are gone from its
+        # card) nor left beside this run's (burst.json would list only these): moved aside whole, and said,
+        # once this run keeps a frame (_take_folder), so that a refused or failed start leaves them be.
+        self._replace = overwrite and folder.is_dir() and any(folder.iterdir())
         self.driver = driver
         self.originals = callable(getattr(driver, "keep_originals", None))
+        # When NAME.burst is an earlier run's, this run's frames go into NAME.burst.new/, which takes its
+        # place once it holds one: at the first frame kept, or (a camera writing its own files, each
+        # before we see its frame) at close.
+        self.write_dir = _unused(folder.with_name(folder.name + ".new")) if self._replace else folder
+        if self.originals or not self._replace:  # (buffers: made at the first frame)
+            self.write_dir.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
         if self.originals:
-            driver.keep_originals(folder)
+            driver.keep_originals(self.write_dir)
         if driver is not None:
             self.meta["camera"] = getattr(driver, "name", "?")
             try:  # buffers kept as TIFF carry no make or model: the replay's result takes them from here
@@ -226,7 +240,10 @@ class _RawKeeper:
         try:
             if not ok:
                 raise OSError("TIFF encoding failed")
-            atomic_write_bytes(self.folder / name, buf.tobytes())
+            if self.write_dir != self.folder:
+                self.write_dir.mkdir(exist_ok=True)
+            atomic_write_bytes(self.write_dir / name, buf.tobytes())
+            self._take_folder()  # one frame of this run is kept: NAME.burst is this run's
             self._record(fr, name)
         except OSError as e:
             self.failed = "disk full" if e.errno == errno.ENOSPC else str(e)
@@ -253,9 +270,25 @@ class _RawKeeper:
             self._saved_at = now
             self._save()
 
+    def _take_folder(self) -> None:
+        """This run's ``NAME.burst.new`` takes the name ``NAME.burst``; the earlier run's is moved
+        aside first (said). Raises ``OSError`` (nothing of either run's is lost then)."""
+        if self.write_dir == self.folder:
+            return
+        if self.folder.exists():
+            aside = _aside_name(self.folder)
+            self.folder.rename(aside)
+            self.moved_aside = aside
+            self.emit("error", {"code": "raw_burst_moved", "path": str(aside),
+                                "message": f"the earlier kept frames of {self.folder.name} were moved to {aside} "
+                                           "(overwrite replaces the result, not the camera's frames); delete "
+                                           "that folder if you do not need them"})
+        self.write_dir.rename(self.folder)
+        self.write_dir = self.folder
+
     def _save(self) -> None:
         try:
-            write_json(self.folder / "burst.json", self.meta)
+            write_json(self.write_dir / "burst.json", self.meta)
         except OSError:
             pass
 
@@ -265,26 +298,27 @@ class _RawKeeper:
             left = getattr(driver, "kept_on_camera", 0)
             if left:
                 self.meta["left_on_camera"] = left
+        if self.write_dir != self.folder:  # this run's NAME.burst.new/ has not taken NAME.burst's place
+            if not self.write_dir.is_dir() or not any(self.write_dir.iterdir()):
+                if self.write_dir.is_dir():
+                    self.write_dir.rmdir()
+                return  # no frame kept: the earlier NAME.burst is as it was
+            try:
+                self._take_folder()
+            except OSError as e:  # they stay where they are, and the sidecar says so
+                self.emit("error", {"code": "raw_burst_moved", "path": str(self.write_dir),
+                                    "message": f"this run's kept frames could not be renamed {self.folder} "
+                                               f"({e.strerror or e}): they are in {self.write_dir}"
+                                               + (f" (the earlier ones in {self.moved_aside})" if self.moved_aside
+                                                  else "")})
+                self.folder = self.write_dir
         if self.meta["files"]:
             self._save()
-        else:
+        elif not self._replace:
             try:  # nothing kept: an empty NAME.burst would only make the name refused next time
                 self.folder.rmdir()
             except OSError:
-                return  # not empty (an overwritten burst's files): left as it is
-            if self.moved_aside is not None:  # none of this run's: the earlier frames are NAME's kept burst still
-                try:
-                    self.moved_aside.rename(self.folder)
-                except OSError as e:
-                    self.emit("error", {"code": "raw_burst_moved", "path": str(self.moved_aside),
-                                        "message": f"this run kept no frame, and the earlier kept frames could not "
-                                                   f"be moved back from {self.moved_aside} ({e.strerror or e}): "
-                                                   f"rename it to {self.folder}"})
-                    return
-                self.emit("error", {"code": "raw_burst_moved", "path": str(self.folder),
-                                    "message": f"this run kept no frame: the earlier kept frames are back in "
-                                               f"{self.folder}"})
-                self.moved_aside = None
+                pass  # not empty (a camera's file that no frame recorded): left as it is
 
 
 class _Capture:
@@ -442,11 +476,6 @@ class Exposure:
             self.emit("exposure_started", {"name": self.name, "n_frames": r.n_frames, "total_s": r.total_s,
                                            "exposure_s": r.exposure_s, "interval_s": r.interval_s,
                                            "blur_fill": r.blur_fill})
-            if self.keeper and self.keeper.moved_aside:
-                self.emit("error", {"code": "raw_burst_moved", "path": str(self.keeper.moved_aside),
-                                    "message": f"the earlier kept frames of {self.name!r} were moved to "
-                                               f"{self.keeper.moved_aside} (overwrite replaces the result, not "
-                                               "the camera's frames); delete that folder if you do not need them"})
             self.capture.start()
             try:
                 for rep in self.stages.stream(self._frames()):
