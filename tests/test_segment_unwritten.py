@@ -1,0 +1,67 @@
+"""A star-field slew writes the stack so far as ``NAME_partN``: a write that fails (a full disk, a
+name taken) keeps that segment as the final result is kept (``UnwrittenResult``), so that it can
+be written again (the daemon's ``sssi save NAME_partN``) instead of being lost with its pixels."""
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import pytest
+
+from sssi_capture.capture import Exposure, ExposureFailed, ExposureRequest, PipelineConfig
+from sssi_capture.sim.camera import SyntheticCamera
+from sssi_capture.stacker import StackConfig
+
+
+def _live_slew(out_dir: Path, overwrite: bool = False):
+    sim = dict(width=480, height=360, stars="bright", bit_depth=16, exposure_s=2.0, interval_s=10.0,
+               star_drift_px_s=(0.5, 0.2), star_slew_frame=6)
+    stop = threading.Event()
+    events: list[tuple[str, dict]] = []
+
+    def emit(kind, payload):
+        events.append((kind, payload))
+        if kind == "frame_aligned" and payload["seq"] >= 12:
+            stop.set()
+
+    with SyntheticCamera(sim) as cam:
+        exp = Exposure(cam, ExposureRequest(until_stopped=True, blur_fill="off", name="live", overwrite=overwrite),
+                       out_dir, PipelineConfig(stack=StackConfig(slew_frames=3)), emit=emit, stop=stop)
+        try:
+            return exp.run(), events
+        except ExposureFailed as e:
+            return e, events
+
+
+def test_a_segment_a_full_disk_refused_is_kept_with_the_final_result_and_writes_whole_elsewhere(small_disk,
+                                                                                                  tmp_path):
+    failed, events = _live_slew(small_disk)
+    assert isinstance(failed, ExposureFailed), failed
+    assert failed.reason == "disk_full" and failed.unwritten is not None
+    [seg] = failed.unwritten_segments
+    assert seg.name == "live_part1" and seg.sidecar["ended_by"] == "slew" and seg.sidecar["frames_accepted"] == 6
+    restarted = [p for k, p in events if k == "stack_restarted"]
+    assert len(restarted) == 1 and restarted[0].get("unwritten") is True and "paths" not in restarted[0]
+    assert "live_part1.tiff" in restarted[0]["error"] and "MB" in restarted[0]["error"], restarted[0]
+    assert [p.name for p in small_disk.iterdir() if p.name.startswith("live")] == []  # nothing half-written
+    final = failed.unwritten.sidecar["segments"][0]
+    assert final["unwritten"] is True and final["code"] == "disk_full"
+    paths = seg.write(tmp_path / "else")
+    side = json.loads(Path(paths["sidecar"]).read_text())
+    assert Path(paths["tiff"]).name == "live_part1.tiff" and side["segment"] == 1 and side["frames_accepted"] == 6
+    assert seg.image.shape == (360, 480)
+
+
+def test_a_segment_whose_name_is_taken_is_kept_on_a_finished_exposure(tmp_path):
+    (tmp_path / "live_part1.tiff").write_bytes(b"an earlier run's")
+    out, events = _live_slew(tmp_path)
+    assert not isinstance(out, ExposureFailed), out
+    assert (tmp_path / "live_part1.tiff").read_bytes() == b"an earlier run's"
+    [seg] = out.unwritten
+    assert seg.name == "live_part1" and seg.sidecar["ended_by"] == "slew"
+    side = json.loads(Path(out.paths["sidecar"]).read_text())
+    assert side["segments"][0]["unwritten"] is True and "live_part1" in side["segments"][0]["error"]
+    paths = seg.write(tmp_path, "live_first_field")
+    assert Path(paths["tiff"]).name == "live_first_field.tiff"
+    assert json.loads(Path(paths["sidecar"]).read_text())["frames_accepted"] == 6
