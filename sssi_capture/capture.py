@@ -33,7 +33,7 @@ from .denoise import DenoiseConfig, Denoiser
 from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
-from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
+from .output import OutputError, atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .unwritten import UnwrittenResult, write_error_code
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
@@ -127,6 +127,7 @@ class ExposureOutcome:
     partial: bool
     stop_reason: StopReason
     summary: dict[str, Any] = field(default_factory=dict)
+    unwritten: list[UnwrittenResult] = field(default_factory=list)  # NAME_partN segments not written: write again
 
 
 #: The sidecar's keys that are the exposure's record beside its summary (``ExposureOutcome.summary``),
@@ -144,6 +145,7 @@ class ExposureFailed(RuntimeError):
         self.summary = summary or {}
         self.stage = stage  # the pipeline stage that failed, when one did
         self.unwritten: UnwrittenResult | None = None  # a finished result its write lost: write it again
+        self.unwritten_segments: list[UnwrittenResult] = []  # NAME_partN segments (slews) not written: the same
 
 
 def default_name() -> str:
@@ -426,6 +428,7 @@ class Exposure:
         self.stop = stop or threading.Event()
         self._stopped_live = False
         self.segments_written: list[dict[str, Any]] = []  # stacks ended by a slew (star fields)
+        self.unwritten_segments: list[UnwrittenResult] = []  # those whose write failed, kept to be written again
         self.cfg = config or PipelineConfig()
         self.abort = abort or threading.Event()
         self.out_dir = Path(out_dir)
@@ -486,7 +489,13 @@ class Exposure:
                 self._stop(StopReason.INTERRUPTED, "interrupted (Ctrl-C)")
             finally:
                 self._end_threads()
-            return self._finish()
+            try:
+                outcome = self._finish()
+            except ExposureFailed as e:
+                e.unwritten_segments = list(self.unwritten_segments)
+                raise
+            outcome.unwritten = list(self.unwritten_segments)
+            return outcome
         finally:
             if self.keeper is not None and self.keeper.originals:
                 self.driver.keep_originals(None)  # however the exposure ended, the next one keeps nothing unasked
@@ -668,18 +677,26 @@ class Exposure:
 
     def _write_segment(self, seg: StackResult, seq: int) -> None:
         """A slew ended the stack: write it now (plain aligned mean, its own sidecar) as
-        ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised."""
+        ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised,
+        and the segment kept (``unwritten_segments``) to be written again."""
         n = len(self.segments_written) + 1
         sidecar = {**seg.summary(), "version": __version__, "segment": n, "ended_by": "slew",
                    "request": self.req.model_dump(), "stack_config": self.stacker.config.model_dump(),
                    "output": {"viewpoint": f"reference frame seq {seg.reference_seq}", "bits": self.req.bits},
                    "frames": [r.to_dict() for r in seg.reports]}
         entry: dict[str, Any] = {"segment": n, "frames_accepted": seg.accepted, "ended_at_seq": seq}
+        kept = UnwrittenResult(f"{self.base.name}_part{n}", seg.image, sidecar,
+                               {"bits": self.req.bits, "fmt": self.cfg.output_format,
+                                "camera": self._result_camera(seg.reports), "start": self._started_at,
+                                "suffix": self.cfg.output_suffix}, self.req.overwrite)
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
-            base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
-            entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                          camera=self._result_camera(seg.reports),
-                                          start=self._started_at, suffix=self.cfg.output_suffix)
+            entry["paths"] = kept.write(self.out_dir)
+        except (OSError, OutputError) as e:  # kept, as the final result is, to be written again (`sssi save`)
+            code = write_error_code(e) if isinstance(e, OSError) else "bad_name"
+            why = kept.why_not_written(self.out_dir, e) if isinstance(e, OSError) else str(e)
+            entry.update(error=f"could not write segment {n}: {why}", code=code, unwritten=True)
+            self.errors.append({"code": code, "message": entry["error"]})
+            self.unwritten_segments.append(kept)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
             self.errors.append({"code": "write_failed", "message": entry["error"]})
@@ -687,7 +704,9 @@ class Exposure:
         self.segments_written.append(entry)
         self.emit("stack_restarted", {"reason": "slew", "seq": seq, **entry,
                                       "message": f"the field changed completely at frame {seq} (a slew): stack "
-                                                 f"{n} ({seg.accepted} frames) written, a new stack started"})
+                                                 f"{n} ({seg.accepted} frames) "
+                                                 + ("written" if "paths" in entry else f"not written ({entry['error']})")
+                                                 + ", a new stack started"})
 
     def _camera(self) -> dict[str, Any]:
         """The result's camera metadata: the first frame's own (EXIF, FITS), over what the driver

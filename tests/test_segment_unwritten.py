@@ -44,6 +44,7 @@ def test_a_segment_a_full_disk_refused_is_kept_with_the_final_result_and_writes_
     restarted = [p for k, p in events if k == "stack_restarted"]
     assert len(restarted) == 1 and restarted[0].get("unwritten") is True and "paths" not in restarted[0]
     assert "live_part1.tiff" in restarted[0]["error"] and "MB" in restarted[0]["error"], restarted[0]
+    assert "not written" in restarted[0]["message"], restarted[0]
     assert [p.name for p in small_disk.iterdir() if p.name.startswith("live")] == []  # nothing half-written
     final = failed.unwritten.sidecar["segments"][0]
     assert final["unwritten"] is True and final["code"] == "disk_full"
