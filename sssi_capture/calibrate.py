@@ -91,6 +91,8 @@ def _fits_extras(path: Path) -> dict[str, Any]:
     except Exception:
         return {}
     out: dict[str, Any] = {k: h[k] for k in ("IMAGETYP", "NCOMBINE", "SSSIRULE", "ROWORDER") if k in h}
+    if str(h.get("FILTER", "")).strip():
+        out["filter"] = str(h["FILTER"]).strip()  # a flat is of one filter (each has its own dust and vignetting)
     binning, out["temperature_c"] = fits_binning_temp(h)  # a damaged or blank card: not known, not an error
     if binning is not None:
         out["binning"] = binning
@@ -235,6 +237,7 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     stack = None
     exposures = []
     temps = []
+    filters = []
     for i, f in enumerate(files):
         data, layout, exp, extras = read_frame_file(f, raw_half_size)
         if first is None:
@@ -247,9 +250,19 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
                                        "one kind of frame per master")
         stack[i] = data
         exposures.append(exp)
+        filters.append(extras.get("filter"))
         if extras.get("temperature_c") is not None:
             temps.append(extras["temperature_c"])
     shape, layout, binning, first_file, extras = first
+    if kind == "flat":
+        from .drivers.base import CameraError
+        from .drivers.cardfolder import check_one_filter
+
+        try:  # as lights are (drivers/cardfolder.py)
+            check_one_filter(files, filters, "a master flat is of one filter (each filter has its own dust and "
+                                             "vignetting): make one master flat per filter")
+        except CameraError as e:
+            raise CalibrationError(str(e)) from None
     known = [e for e in exposures if e is not None]
     exposure = float(np.median(known)) if known else None
     if kind == "dark" and known and (max(known) - min(known)) > 0.01 * max(known):
@@ -268,6 +281,14 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
             _compatible(shape, layout, binning, first_file.name, m.data.shape, m.layout, m.binning, m.path.name)
             stack -= m.data
             info["subtracted"] = str(m.path)
+        else:  # the bias then stays in the flat: it divides the lights' bias-free signal too weakly where dim
+            info["subtracted"] = None
+            info["warning"] = ("no --bias or --dark: the flats' bias stays in the master flat, so it under-corrects "
+                               "vignetting and dust by the bias's share of the flat's level; give --bias BIAS.fits "
+                               "(`sssi master bias`) or --dark FLATDARK.fits (`sssi master dark` of darks at the "
+                               "flats' exposure)")
+        if filters and filters[0]:
+            info["filter"] = filters[0]
         levels = np.array([np.median(s) for s in stack], np.float32)
         if np.any(levels <= 0):
             bad = files[int(np.argmin(levels))]
@@ -307,6 +328,12 @@ def write_master(path: str | Path, master: np.ndarray, info: dict[str, Any], ove
         h["CCD-TEMP"] = (round(info["temperature_c"], 2), "[degC] median sensor temperature of the frames")
     if info.get("row_order"):
         h["ROWORDER"] = info["row_order"]  # rows as the frames stored them: lights read the same way match
+    if info.get("filter"):
+        h["FILTER"] = info["filter"]
+    if info["kind"] == "flat":  # what was taken off the flats before they were normalised
+        sub = info.get("subtracted")
+        h["SSSISUB"] = (Path(sub).name, "subtracted from each flat") if sub else \
+            ("none", "nothing subtracted: the bias stays in")
     h["BUNIT"] = ("fraction of full scale", "data units")
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=str(p.parent))
     os.close(fd)

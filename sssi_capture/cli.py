@@ -304,6 +304,8 @@ def cmd_master(a: argparse.Namespace) -> int:
         write_master(out, master, info, overwrite=a.overwrite)
     except CalibrationError as e:
         _die(str(e))
+    if info.get("warning"):  # a flat with its bias still in it: said even with -q, as it is made
+        print(f"sssi: warning: {info['warning']}", file=sys.stderr)
     if not a.quiet:
         exp = f", {info['exposure_s']:g} s" if info.get("exposure_s") else ""
         print(f"sssi: master {a.kind} from {info['frames']} frames ({info['rule']}{exp}, {info['layout']}"

@@ -197,6 +197,19 @@ def leave_out_calibration_frames(folder: Path, files: list[Path], metas: list[An
     return [files[i] for i in keep], [metas[i] for i in keep]
 
 
+def check_one_filter(files: list[Path], filters: list[str | None],
+                     what: str = "a stack is of one filter; stack each filter's frames on their own") -> None:
+    """Frames of one FITS FILTER, where they state one: else one error (``CameraError``) naming the
+    first file through another filter and what ``what`` says to do (a filter wheel's session: each
+    filter's frames are a stack, or a master flat, of their own)."""
+    filtered = [(f, n) for f, n in zip(files, filters) if n]
+    odd = next(((f, n) for f, n in filtered if n != filtered[0][1]), None)
+    if odd:
+        (rf, rn), (f, n) = filtered[0], odd
+        raise CameraError(f"{f.name} was taken through filter {n!r} but {rf.name} through {rn!r} (FITS FILTER): "
+                          f"{what} (move the {n!r} frames to another folder)")
+
+
 def check_one_camera(files: list[Path], metas: list[Any]) -> None:
     """One camera, one size, one way up, one filter: else one error (``CameraError``) naming the first file that
     differs."""
@@ -208,13 +221,7 @@ def check_one_camera(files: list[Path], metas: list[Any]) -> None:
                           "turned during the burst, and frames held another way up cannot be registered to "
                           f"each other; stack each orientation on its own (move {f.name} and the other files "
                           f"with Orientation {o} to another folder)")
-    filtered = [(f, m.filter_name) for f, m in zip(files, metas) if getattr(m, "filter_name", None)]
-    odd = next(((f, n) for f, n in filtered if n != filtered[0][1]), None)
-    if odd:  # a filter wheel's session: each filter's frames are a stack of their own
-        (rf, rn), (f, n) = filtered[0], odd
-        raise CameraError(f"{f.name} was taken through filter {n!r} but {rf.name} through {rn!r} (FITS FILTER): a "
-                          f"stack is of one filter; stack each filter's frames on their own (move the {n!r} frames "
-                          "to another folder)")
+    check_one_filter(files, [getattr(m, "filter_name", None) for m in metas])
     ref = None
     for f, m in zip(files, metas):
         if m.camera is None and m.width_px is None:
