@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,12 @@ def no_frames_hint(folder: Path) -> str:
     subs = [(q, len(list_burst_files(q))) for q in sorted(folder.iterdir(), key=natural_key)
             if q.is_dir() and not q.name.startswith(".")]
     subs = [(q, n) for q, n in subs if n]
+    if subs and all(frame_kind(q.name) != "light" for q, _ in subs):
+        # An imaging session's calibration folders alone (Dark/, Flat/): nothing here is a burst to stack.
+        return ("; its subfolders hold no lights, only calibration frames by their names: " + "; ".join(
+            f"{q.name} ({n} frames): `sssi master {_MASTER_CMD[frame_kind(q.name)].format(shlex.quote(str(q)))}`"
+            + (" (or --dark flatdark.fits; with neither the bias stays in the flat)" if frame_kind(q.name) == "flat"
+               else "") for q, n in subs) + "; then stack the lights with the masters as --dark, --flat or --bias")
     if len(subs) == 1:
         return f"; its subfolder {subs[0][0].name} holds {subs[0][1]} frames: give that folder ({subs[0][0]})"
     if subs:
@@ -152,6 +159,10 @@ def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | No
 
 
 #: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
+#: The ``sssi master`` arguments that combine a folder ``{}`` of each kind of calibration frame.
+_MASTER_CMD = {"dark": "dark {} -o dark.fits", "bias": "bias {} -o bias.fits",
+               "flat": "flat {} -o flat.fits --bias bias.fits", "flat-dark": "dark {} -o flatdark.fits"}
+
 _MASTER_FIX = {
     "dark": "combine them with `sssi master dark DARKS -o dark.fits` and give `--dark dark.fits`",
     "flat": "combine them with `sssi master flat FLATS -o flat.fits` (with --bias or --dark for their offset) and "
