@@ -33,7 +33,7 @@ from .denoise import DenoiseConfig, Denoiser
 from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
-from .output import atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
+from .output import OutputError, atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .unwritten import UnwrittenResult, write_error_code
 from .ringbuffer import Closed, OverflowPolicy, RingBuffer
 from .stacker import IncrementalStacker, StackConfig, TwoStage
@@ -127,6 +127,7 @@ class ExposureOutcome:
     partial: bool
     stop_reason: StopReason
     summary: dict[str, Any] = field(default_factory=dict)
+    unwritten: list[UnwrittenResult] = field(default_factory=list)  # NAME_partN segments not written: write again
 
 
 #: The sidecar's keys that are the exposure's record beside its summary (``ExposureOutcome.summary``),
@@ -144,6 +145,7 @@ class ExposureFailed(RuntimeError):
         self.summary = summary or {}
         self.stage = stage  # the pipeline stage that failed, when one did
         self.unwritten: UnwrittenResult | None = None  # a finished result its write lost: write it again
+        self.unwritten_segments: list[UnwrittenResult] = []  # NAME_partN segments (slews) not written: the same
 
 
 def default_name() -> str:
@@ -161,12 +163,22 @@ def _aside_name(folder: Path) -> Path:
     return cand
 
 
+def _unused(path: Path) -> Path:
+    """``path``, or ``path-2``, ``path-3``... if taken (a killed run's frames are never written into)."""
+    cand, n = path, 1
+    while cand.exists():
+        n += 1
+        cand = path.with_name(f"{path.name}-{n}")
+    return cand
+
+
 class _RawKeeper:
     """Keeps a burst in ``NAME.burst/`` with ``burst.json`` so that ``sssi stack NAME.burst`` replays it.
 
     A camera that makes files (gphoto) writes its own bytes there, fsynced before it deletes them
     from the camera (``Driver.keep_originals``); the keeper then only records them. Frames that
     are buffers (machine vision, the simulated camera) are written losslessly as 16-bit or 8-bit TIFF.
+    With overwrite, an earlier run's ``NAME.burst`` is moved aside only once this run keeps a frame.
     """
 
     CHECKPOINT_S = 1.0  # burst.json is rewritten at most this often while frames are kept
@@ -179,16 +191,20 @@ class _RawKeeper:
         self.meta: dict[str, Any] = {"t_start_s": [], "exposures_s": [], "files": []}
         self._saved_at = time.monotonic()
         self.moved_aside: Path | None = None
-        if overwrite and folder.is_dir() and any(folder.iterdir()):
-            # An earlier run's kept frames: never overwritten (a DSLR's originals are gone from its card)
-            # nor left beside this run's (burst.json would list only these): moved aside whole, and said.
-            self.moved_aside = _aside_name(folder)
-            folder.rename(self.moved_aside)
-        folder.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
+        # An earlier run's kept frames (overwrite): never overwritten (a DSLR's originals are gone from its
+        # card) nor left beside this run's (burst.json would list only these): moved aside whole, and said,
+        # once this run keeps a frame (_take_folder), so that a refused or failed start leaves them be.
+        self._replace = overwrite and folder.is_dir() and any(folder.iterdir())
         self.driver = driver
         self.originals = callable(getattr(driver, "keep_originals", None))
+        # When NAME.burst is an earlier run's, this run's frames go into NAME.burst.new/, which takes its
+        # place once it holds one: at the first frame kept, or (a camera writing its own files, each
+        # before we see its frame) at close.
+        self.write_dir = _unused(folder.with_name(folder.name + ".new")) if self._replace else folder
+        if self.originals or not self._replace:  # (buffers: made at the first frame)
+            self.write_dir.mkdir(parents=True, exist_ok=overwrite)  # burst.json lists this burst's files only
         if self.originals:
-            driver.keep_originals(folder)
+            driver.keep_originals(self.write_dir)
         if driver is not None:
             self.meta["camera"] = getattr(driver, "name", "?")
             try:  # buffers kept as TIFF carry no make or model: the replay's result takes them from here
@@ -226,7 +242,10 @@ class _RawKeeper:
         try:
             if not ok:
                 raise OSError("TIFF encoding failed")
-            atomic_write_bytes(self.folder / name, buf.tobytes())
+            if self.write_dir != self.folder:
+                self.write_dir.mkdir(exist_ok=True)
+            atomic_write_bytes(self.write_dir / name, buf.tobytes())
+            self._take_folder()  # one frame of this run is kept: NAME.burst is this run's
             self._record(fr, name)
         except OSError as e:
             self.failed = "disk full" if e.errno == errno.ENOSPC else str(e)
@@ -253,9 +272,25 @@ class _RawKeeper:
             self._saved_at = now
             self._save()
 
+    def _take_folder(self) -> None:
+        """This run's ``NAME.burst.new`` takes the name ``NAME.burst``; the earlier run's is moved
+        aside first (said). Raises ``OSError`` (nothing of either run's is lost then)."""
+        if self.write_dir == self.folder:
+            return
+        if self.folder.exists():
+            aside = _aside_name(self.folder)
+            self.folder.rename(aside)
+            self.moved_aside = aside
+            self.emit("error", {"code": "raw_burst_moved", "path": str(aside),
+                                "message": f"the earlier kept frames of {self.folder.name} were moved to {aside} "
+                                           "(overwrite replaces the result, not the camera's frames); delete "
+                                           "that folder if you do not need them"})
+        self.write_dir.rename(self.folder)
+        self.write_dir = self.folder
+
     def _save(self) -> None:
         try:
-            write_json(self.folder / "burst.json", self.meta)
+            write_json(self.write_dir / "burst.json", self.meta)
         except OSError:
             pass
 
@@ -265,26 +300,27 @@ class _RawKeeper:
             left = getattr(driver, "kept_on_camera", 0)
             if left:
                 self.meta["left_on_camera"] = left
+        if self.write_dir != self.folder:  # this run's NAME.burst.new/ has not taken NAME.burst's place
+            if not self.write_dir.is_dir() or not any(self.write_dir.iterdir()):
+                if self.write_dir.is_dir():
+                    self.write_dir.rmdir()
+                return  # no frame kept: the earlier NAME.burst is as it was
+            try:
+                self._take_folder()
+            except OSError as e:  # they stay where they are, and the sidecar says so
+                self.emit("error", {"code": "raw_burst_moved", "path": str(self.write_dir),
+                                    "message": f"this run's kept frames could not be renamed {self.folder} "
+                                               f"({e.strerror or e}): they are in {self.write_dir}"
+                                               + (f" (the earlier ones in {self.moved_aside})" if self.moved_aside
+                                                  else "")})
+                self.folder = self.write_dir
         if self.meta["files"]:
             self._save()
-        else:
+        elif not self._replace:
             try:  # nothing kept: an empty NAME.burst would only make the name refused next time
                 self.folder.rmdir()
             except OSError:
-                return  # not empty (an overwritten burst's files): left as it is
-            if self.moved_aside is not None:  # none of this run's: the earlier frames are NAME's kept burst still
-                try:
-                    self.moved_aside.rename(self.folder)
-                except OSError as e:
-                    self.emit("error", {"code": "raw_burst_moved", "path": str(self.moved_aside),
-                                        "message": f"this run kept no frame, and the earlier kept frames could not "
-                                                   f"be moved back from {self.moved_aside} ({e.strerror or e}): "
-                                                   f"rename it to {self.folder}"})
-                    return
-                self.emit("error", {"code": "raw_burst_moved", "path": str(self.folder),
-                                    "message": f"this run kept no frame: the earlier kept frames are back in "
-                                               f"{self.folder}"})
-                self.moved_aside = None
+                pass  # not empty (a camera's file that no frame recorded): left as it is
 
 
 class _Capture:
@@ -396,6 +432,7 @@ class Exposure:
         self.stop = stop or threading.Event()
         self._stopped_live = False
         self.segments_written: list[dict[str, Any]] = []  # stacks ended by a slew (star fields)
+        self.unwritten_segments: list[UnwrittenResult] = []  # those whose write failed, kept to be written again
         self.cfg = config or PipelineConfig()
         self.abort = abort or threading.Event()
         self.out_dir = Path(out_dir)
@@ -435,7 +472,7 @@ class Exposure:
         self._started_at = datetime.datetime.now(datetime.timezone.utc) if driver.live else None
         self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
         self._first_frame_meta: dict[str, Any] = {}
-        self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame states (FITS CCD-TEMP)
+        self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame's file states (CCD-TEMP)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> ExposureOutcome:
@@ -446,11 +483,6 @@ class Exposure:
             self.emit("exposure_started", {"name": self.name, "n_frames": r.n_frames, "total_s": r.total_s,
                                            "exposure_s": r.exposure_s, "interval_s": r.interval_s,
                                            "blur_fill": r.blur_fill})
-            if self.keeper and self.keeper.moved_aside:
-                self.emit("error", {"code": "raw_burst_moved", "path": str(self.keeper.moved_aside),
-                                    "message": f"the earlier kept frames of {self.name!r} were moved to "
-                                               f"{self.keeper.moved_aside} (overwrite replaces the result, not "
-                                               "the camera's frames); delete that folder if you do not need them"})
             self.capture.start()
             try:
                 for rep in self.stages.stream(self._frames()):
@@ -461,7 +493,13 @@ class Exposure:
                 self._stop(StopReason.INTERRUPTED, "interrupted (Ctrl-C)")
             finally:
                 self._end_threads()
-            return self._finish()
+            try:
+                outcome = self._finish()
+            except ExposureFailed as e:
+                e.unwritten_segments = list(self.unwritten_segments)
+                raise
+            outcome.unwritten = list(self.unwritten_segments)
+            return outcome
         finally:
             if self.keeper is not None and self.keeper.originals:
                 self.driver.keep_originals(None)  # however the exposure ended, the next one keeps nothing unasked
@@ -615,10 +653,9 @@ class Exposure:
         if self._camera_meta is None and not fr.metadata.get("corrupt"):
             self._camera_meta = dict(fr.metadata.get("camera_meta") or {})
             self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
-            self._first_frame_meta["width_px"] = fr.pixels.shape[1] if fr.pixels is not None and fr.pixels.ndim >= 2 \
-                else None
-        temp = fr.metadata.get("ccd_temp_c", (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c"))
-        if temp is not None:  # a driver's reading ("ccd_temp_c"), else the file's own header
+            self._first_frame_meta["bayer"] = fr.pixel_format.layout.is_bayer  # with [stack] bayer = half: binned 2x2
+        temp = (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c")
+        if temp is not None:  # the frame file's own FITS CCD-TEMP (metadata.py); no driver reads a sensor's
             self._ccd_temps_c[fr.seq] = float(temp)
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})
@@ -650,18 +687,26 @@ class Exposure:
 
     def _write_segment(self, seg: StackResult, seq: int) -> None:
         """A slew ended the stack: write it now (plain aligned mean, its own sidecar) as
-        ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised."""
+        ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised,
+        and the segment kept (``unwritten_segments``) to be written again."""
         n = len(self.segments_written) + 1
         sidecar = {**seg.summary(), "version": __version__, "segment": n, "ended_by": "slew",
                    "request": self.req.model_dump(), "stack_config": self.stacker.config.model_dump(),
                    "output": {"viewpoint": f"reference frame seq {seg.reference_seq}", "bits": self.req.bits},
                    "frames": [r.to_dict() for r in seg.reports]}
         entry: dict[str, Any] = {"segment": n, "frames_accepted": seg.accepted, "ended_at_seq": seq}
+        kept = UnwrittenResult(f"{self.base.name}_part{n}", seg.image, sidecar,
+                               {"bits": self.req.bits, "fmt": self.cfg.output_format,
+                                "camera": self._result_camera(seg.reports), "start": self._started_at,
+                                "suffix": self.cfg.output_suffix}, self.req.overwrite)
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
-            base = safe_output_base(self.out_dir, f"{self.base.name}_part{n}", self.req.overwrite)
-            entry["paths"] = write_result(base, seg.image, sidecar, bits=self.req.bits, fmt=self.cfg.output_format,
-                                          camera=self._result_camera(seg.reports, seg.image),
-                                          start=self._started_at, suffix=self.cfg.output_suffix)
+            entry["paths"] = kept.write(self.out_dir)
+        except (OSError, OutputError) as e:  # kept, as the final result is, to be written again (`sssi save`)
+            code = write_error_code(e) if isinstance(e, OSError) else "bad_name"
+            why = kept.why_not_written(self.out_dir, e) if isinstance(e, OSError) else str(e)
+            entry.update(error=f"could not write segment {n}: {why}", code=code, unwritten=True)
+            self.errors.append({"code": code, "message": entry["error"]})
+            self.unwritten_segments.append(kept)
         except Exception as e:
             entry["error"] = f"could not write segment {n}: {e}"
             self.errors.append({"code": "write_failed", "message": entry["error"]})
@@ -669,27 +714,30 @@ class Exposure:
         self.segments_written.append(entry)
         self.emit("stack_restarted", {"reason": "slew", "seq": seq, **entry,
                                       "message": f"the field changed completely at frame {seq} (a slew): stack "
-                                                 f"{n} ({seg.accepted} frames) written, a new stack started"})
+                                                 f"{n} ({seg.accepted} frames) "
+                                                 + ("written" if "paths" in entry else f"not written ({entry['error']})")
+                                                 + ", a new stack started"})
 
     def _camera(self) -> dict[str, Any]:
         """The result's camera metadata: the first frame's own (EXIF, FITS), over what the driver
         knows of its camera (a machine-vision camera's frames carry no make or model)."""
         return {**self.driver.identity(), **(self._camera_meta or {})}
 
-    def _result_camera(self, reports: list[FrameReport], image: np.ndarray) -> dict[str, Any]:
+    def _result_camera(self, reports: list[FrameReport]) -> dict[str, Any]:
         """:meth:`_camera` for one stack's result: the stacked frames' sensor temperatures
-        (``ccd_temps_c``, where they state one), and the frames' binning times the stack's own when
-        it came out smaller than the frames (a Bayer-half stack bins each 2x2 quad)."""
+        (``ccd_temps_c``, where they state one), and the frames' binning times 2 where
+        the stacker binned them (``[stack] bayer = "half"`` on Bayer frames bins each 2x2 quad)."""
         cam = self._camera()
         cam.pop("ccd_temp_c", None)  # the first frame's alone: the result's is the stacked frames' mean
         temps = [self._ccd_temps_c[r.seq] for r in reports if r.accepted and r.seq in self._ccd_temps_c]
         if temps:
             cam["ccd_temps_c"] = temps
-        b, w = cam.get("binning"), self._first_frame_meta.get("width_px")
-        if w and image is not None and image.shape[1] < w and w % image.shape[1] == 0:
-            cam["stack_binning"] = w // image.shape[1]  # the result's pixel is that many of the frames' a side
+        if self.stacker.config.bayer == "half" and self._first_frame_meta.get("bayer"):
+            # The stacker binned each 2x2 quad (color.bayer_half): the result's pixel is 2 of the frames' a side.
+            cam["stack_binning"] = 2
+            b = cam.get("binning")
             if b:
-                cam["binning"] = (b[0] * cam["stack_binning"], b[1] * cam["stack_binning"])
+                cam["binning"] = (b[0] * 2, b[1] * 2)
         return cam
 
     def _expected_frames(self) -> tuple[int | None, float | None, float | None]:
@@ -775,7 +823,7 @@ class Exposure:
         self.emit("writing", {"name": self.name, "bits": self.req.bits})
         unwritten = UnwrittenResult(self.base.name, image, sidecar,
                                     {"bits": self.req.bits, "fmt": self.cfg.output_format,
-                                     "camera": self._result_camera(result.reports, image), "start": self._started_at,
+                                     "camera": self._result_camera(result.reports), "start": self._started_at,
                                      "suffix": self.cfg.output_suffix,
                                      "row_order": self._first_frame_meta.get("fits_row_order")},
                                     self.req.overwrite, self.keeper.folder if self.keeper else None)

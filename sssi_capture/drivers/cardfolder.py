@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,12 @@ def no_frames_hint(folder: Path) -> str:
     subs = [(q, len(list_burst_files(q))) for q in sorted(folder.iterdir(), key=natural_key)
             if q.is_dir() and not q.name.startswith(".")]
     subs = [(q, n) for q, n in subs if n]
+    if subs and all(frame_kind(q.name) != "light" for q, _ in subs):
+        # An imaging session's calibration folders alone (Dark/, Flat/): nothing here is a burst to stack.
+        return ("; its subfolders hold no lights, only calibration frames by their names: " + "; ".join(
+            f"{q.name} ({n} frames): `sssi master {_MASTER_CMD[frame_kind(q.name)].format(shlex.quote(str(q)))}`"
+            + (" (or --dark flatdark.fits; with neither the bias stays in the flat)" if frame_kind(q.name) == "flat"
+               else "") for q, n in subs) + "; then stack the lights with the masters as --dark, --flat or --bias")
     if len(subs) == 1:
         return f"; its subfolder {subs[0][0].name} holds {subs[0][1]} frames: give that folder ({subs[0][0]})"
     if subs:
@@ -152,6 +159,10 @@ def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | No
 
 
 #: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
+#: The ``sssi master`` arguments that combine a folder ``{}`` of each kind of calibration frame.
+_MASTER_CMD = {"dark": "dark {} -o dark.fits", "bias": "bias {} -o bias.fits",
+               "flat": "flat {} -o flat.fits --bias bias.fits", "flat-dark": "dark {} -o flatdark.fits"}
+
 _MASTER_FIX = {
     "dark": "combine them with `sssi master dark DARKS -o dark.fits` and give `--dark dark.fits`",
     "flat": "combine them with `sssi master flat FLATS -o flat.fits` (with --bias or --dark for their offset) and "
@@ -197,6 +208,19 @@ def leave_out_calibration_frames(folder: Path, files: list[Path], metas: list[An
     return [files[i] for i in keep], [metas[i] for i in keep]
 
 
+def check_one_filter(files: list[Path], filters: list[str | None],
+                     what: str = "a stack is of one filter; stack each filter's frames on their own") -> None:
+    """Frames of one FITS FILTER, where they state one: else one error (``CameraError``) naming the
+    first file through another filter and what ``what`` says to do (a filter wheel's session: each
+    filter's frames are a stack, or a master flat, of their own)."""
+    filtered = [(f, n) for f, n in zip(files, filters) if n]
+    odd = next(((f, n) for f, n in filtered if n != filtered[0][1]), None)
+    if odd:
+        (rf, rn), (f, n) = filtered[0], odd
+        raise CameraError(f"{f.name} was taken through filter {n!r} but {rf.name} through {rn!r} (FITS FILTER): "
+                          f"{what} (move the {n!r} frames to another folder)")
+
+
 def check_one_camera(files: list[Path], metas: list[Any]) -> None:
     """One camera, one size, one way up, one filter: else one error (``CameraError``) naming the first file that
     differs."""
@@ -208,13 +232,7 @@ def check_one_camera(files: list[Path], metas: list[Any]) -> None:
                           "turned during the burst, and frames held another way up cannot be registered to "
                           f"each other; stack each orientation on its own (move {f.name} and the other files "
                           f"with Orientation {o} to another folder)")
-    filtered = [(f, m.filter_name) for f, m in zip(files, metas) if getattr(m, "filter_name", None)]
-    odd = next(((f, n) for f, n in filtered if n != filtered[0][1]), None)
-    if odd:  # a filter wheel's session: each filter's frames are a stack of their own
-        (rf, rn), (f, n) = filtered[0], odd
-        raise CameraError(f"{f.name} was taken through filter {n!r} but {rf.name} through {rn!r} (FITS FILTER): a "
-                          f"stack is of one filter; stack each filter's frames on their own (move the {n!r} frames "
-                          "to another folder)")
+    check_one_filter(files, [getattr(m, "filter_name", None) for m in metas])
     ref = None
     for f, m in zip(files, metas):
         if m.camera is None and m.width_px is None:
