@@ -580,7 +580,8 @@ def test_the_token_is_needed_everywhere_and_commands_only_come_from_the_page(tmp
             while not any((m.get("result") or {}).get("name") == "allowed" or m.get("name") == "allowed" and
                           m["type"] == "result" for m in got):  # in the hello, or just after it
                 assert time.monotonic() < deadline, "the page never heard of the result"
-                got = json.loads(ws.recv(timeout=5))
+                msg = ws.recv(timeout=5)
+                got = json.loads(msg) if isinstance(msg, str) else []  # bytes: a preview's JPEG, as the page gets
             ws.send(json.dumps({"type": "expose", "n_frames": 3}))  # the socket takes no commands: closed
             with pytest.raises(ConnectionClosed):
                 for _ in range(100):
