@@ -52,8 +52,10 @@ WIDGETS: dict[str, tuple[str, ...]] = {
     "image_format": ("imageformat", "imagequality", "eos-imageformat"),
     "capture_target": ("capturetarget",),
     "burst_number": ("burstnumber",),
+    "auto_iso": ("autoiso",),  # Nikon: auto-ISO On/Off beside iso; part of our iso (settings, configure)
     "drive_mode": ("capturemode", "drivemode", "stillcapturemode"),
 }
+_BULB = re.compile(r"bulb|time|b", re.I)  # the shutter open for as long as the camera is told
 _CONTINUOUS = re.compile(r"burst|continuous|cont\b|high.?speed", re.I)
 # An image format that makes two files per shot (RAW + JPEG: "RAW + JPEG Fine", "NEF+Fine", "RAW+L").
 _TWO_FILES = re.compile(r"\+|&|raw.*jpe?g|jpe?g.*raw", re.I)
@@ -67,8 +69,8 @@ log = logging.getLogger("sssi.gphoto")
 
 
 def parse_shutter(text: str) -> float | None:
-    """'1/250', '0.0100s', '30', '2.5"' -> seconds; 'bulb' and the like -> None."""
-    t = text.strip().lower().rstrip("s").rstrip('"').strip()
+    """'1/250', '0.0100s', '30', '2.5"', '2"5' (Canon's 2.5 s) -> seconds; 'bulb' and the like -> None."""
+    t = re.sub(r'^(\d+)"(\d+)$', r"\1.\2", text.strip().lower()).rstrip("s").rstrip('"').strip()
     try:
         if "/" in t:
             num, den = t.split("/", 1)
@@ -83,9 +85,33 @@ def parse_fnumber(text: str) -> float | None:
     return float(m.group(1)) if m else None
 
 
+def _iso_key(text: Any) -> str:
+    """An ISO as compared: case, spaces and the word ISO ignored ('ISO 100' is '100', 'Hi 1' is 'hi1',
+    'Auto ISO' is 'auto')."""
+    return re.sub(r"^iso|iso$", "", re.sub(r"\s+", "", str(text)).lower())
+
+
 def parse_iso(text: str) -> int | str | None:
-    t = text.strip()
-    return int(t) if t.isdigit() else (t if t.lower().startswith("auto") else None)
+    """'100' and 'ISO 100' -> 100; any other choice ('Hi 1', 'Lo 1', 'H-1', '3200 (extended)', 'Auto ISO')
+    -> its text as the camera shows it, which is how users write it."""
+    t = str(text).strip()
+    key = _iso_key(t)
+    return None if not key else int(key) if key.isdigit() else t
+
+
+def pick_iso(choices: list[str], value: Any) -> str | None:
+    """The camera's choice for the ISO a user wrote (``_iso_key`` equal); else, for a number, the one
+    choice showing it with a remark ('3200' picks '3200 (extended)'); else None."""
+    want = _iso_key(value)
+    exact = [c for c in choices if _iso_key(c) == want]
+    if exact or not want.isdigit():
+        return exact[0] if exact else None
+    marked = [c for c in choices if (m := re.match(r"(\d+)\D", _iso_key(c))) and m.group(1) == want]
+    return marked[0] if len(marked) == 1 else None
+
+
+def _is_on(value: Any) -> bool:
+    return str(value).strip().lower() in ("on", "1", "true", "yes")
 
 
 _RAM = ("internal ram", "sdram", "ram")
@@ -317,22 +343,32 @@ class GPhotoCamera(DriverBase):
     def settings(self) -> dict[str, SettingInfo]:
         self._require_open()
         out: dict[str, SettingInfo] = {}
-        for ours, w in self._widgets().items():
-            if ours in ("burst_number", "drive_mode"):
+        ws = self._widgets()
+        for ours, w in ws.items():
+            if ours in ("burst_number", "drive_mode", "auto_iso"):
                 continue
             value = w.get_value()
             choices = self._choices(w)
             ro = bool(w.get_readonly())
             if ours == "exposure_s":
                 secs = sorted({s for s in map(parse_shutter, choices) if s})
-                out[ours] = SettingInfo(ours, "float", parse_shutter(value), min(secs, default=None),
+                now = parse_shutter(value)
+                if now is None and _BULB.fullmatch(str(value).strip()):
+                    now = "bulb"  # said as it is: no speed of its own (a burst refuses it)
+                out[ours] = SettingInfo(ours, "float", now, min(secs, default=None),
                                         max(secs, default=None), choices=secs or None, readonly=ro)
             elif ours == "aperture":
                 fs = [f for f in map(parse_fnumber, choices) if f]
                 out[ours] = SettingInfo(ours, "choice", parse_fnumber(value), choices=fs or None, readonly=ro)
             elif ours == "iso":
                 isos = [i for i in map(parse_iso, choices) if i is not None]
-                out[ours] = SettingInfo(ours, "choice", parse_iso(value), choices=isos or None, readonly=ro)
+                now = parse_iso(value)
+                auto = ws.get("auto_iso")
+                if auto is not None:  # Nikon: with auto-ISO on the camera chooses, whatever iso holds
+                    if not auto.get_readonly() and pick_iso(choices, "auto") is None:
+                        isos.append("Auto")
+                    now = "Auto" if _is_on(auto.get_value()) else now
+                out[ours] = SettingInfo(ours, "choice", now, choices=isos or None, readonly=ro)
             elif ours == "capture_target":
                 out[ours] = SettingInfo(ours, "choice", self._target_name(value), choices=["ram", "card"], readonly=ro)
             else:
@@ -371,16 +407,43 @@ class GPhotoCamera(DriverBase):
             elif k == "aperture":
                 text = next((c for c in choices if parse_fnumber(c) == float(v)), None)
             elif k == "iso":
-                text = next((c for c in choices if str(parse_iso(c)).lower() == str(v).lower()), None)
+                text = pick_iso(choices, v)
+                if text is None and _iso_key(v) == "auto" and self._set_auto_iso(ws.get("auto_iso"), True):
+                    continue  # iso=Auto on a Nikon: its auto-ISO on, its iso left as it was
             elif k == "capture_target":
-                want = _RAM if v == "ram" else _CARD if v == "card" else (str(v).lower(),)
+                said = str(v).strip().lower()
+                want = _RAM if said == "ram" else _CARD if said == "card" else (said,)
                 text = next((c for c in choices if c.lower() in want or c.lower().startswith(want)), None)
-            else:
-                text = v if v in choices else None
+            else:  # the camera's text, else ignoring case and spaces ("raw+jpeg fine" is "RAW + JPEG Fine")
+                key = re.sub(r"\s+", "", str(v)).lower()
+                text = v if v in choices else next((c for c in choices if re.sub(r"\s+", "", c).lower() == key), None)
             if text is None:
                 raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {self.settings()[k].choices}")
             w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {k}", w.get_name(), w)
+            if k == "iso" and _iso_key(text) != "auto":
+                self._set_auto_iso(ws.get("auto_iso"), False)  # else the camera overrides it
+
+    def _set_auto_iso(self, w, on: bool) -> bool:
+        """A Nikon's auto-ISO (``w``; None elsewhere) set ``on``, or off for an ISO of the user's own: with
+        it on, the camera overrides the ISO set. Noted for the put-back: a burst's iso=800 turns it off for
+        the burst only. False: the camera has no auto-ISO of its own to set."""
+        if w is None or w.get_readonly():
+            return False
+        if _is_on(w.get_value()) == on:
+            return True
+        choices = self._choices(w)
+        want = ("on", "1") if on else ("off", "0")
+        pick = next((c for c in choices if c.strip().lower() in want), None) if choices else int(on)
+        if pick is None:
+            raise UnsupportedSetting(f"this camera ({self.model}) offers no auto-ISO {want[0]}: its autoiso "
+                                     f"choices are {', '.join(choices)}")
+        self._note_set(["auto_iso"])
+        w.set_value(pick)
+        self._retry(self.camera.set_single_config, f"turn auto-ISO {want[0]}", w.get_name(), w)
+        if not on:
+            log.info("auto-ISO turned off: the camera would override the ISO set")
+        return True
 
     # ------------------------------------------------------------------ the camera's own widgets
     native_kind = "gphoto2 widget"
@@ -472,6 +535,12 @@ class GPhotoCamera(DriverBase):
     def _snapshot(self, names) -> dict[str, Any]:
         """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
         return {k: w.get_value() for k, w in self._widgets().items() if not w.get_readonly()}
+
+    def not_put_back(self) -> dict[str, Any]:
+        """As the base's, a widget that is not one of our settings under its gphoto2 name (``autoiso``)."""
+        from ..notation import OURS
+
+        return {k if k in OURS else WIDGETS[k][0]: v for k, v in super().not_put_back().items()}
 
     def _restore(self, values: dict[str, Any]) -> None:  # where they differ
         if self.camera is None:  # a fresh session that could not start
@@ -579,6 +648,10 @@ class GPhotoCamera(DriverBase):
             self.burst_settings = {k: v.value for k, v in now.items()}  # what this burst is shot at
             info = now.get("exposure_s")
             exp_setting = info.value if info else None
+            if exp_setting == "bulb":
+                raise UnsupportedSetting(f"the camera ({self.model}) is set to Bulb, which exposes for as long as "
+                                         "the shutter is held: a burst needs a shutter speed; set one on the camera, "
+                                         "with `sssi config set exposure_s=1/100`, or for this exposure (--exposure-s)")
             n = self.burst_length(n_frames, total_s, interval_s or max(exp_setting or 0.0, 0.2))
             yield from _Burst(self, n, total_s, interval_s, exp_setting).frames()
 
@@ -751,7 +824,7 @@ class _Burst:
         """Frame k's file, as the camera reports it; None if interrupted."""
         cam = self.cam
         if k == self.first_of_trigger:
-            return cam._wait_file()
+            return cam._wait_file(self._first_wait_s())
         try:  # the next frame of a continuous trigger comes a frame time after the last
             return cam._wait_file(max(2.0, 4 * self.latency_s))
         except NoPicture:
@@ -759,7 +832,12 @@ class _Burst:
             # per frame rather than failing the exposure.
             self.limit = 1
             self._start(k)
-            return cam._wait_file()
+            return cam._wait_file(self._first_wait_s())
+
+    def _first_wait_s(self) -> float:
+        """How long a trigger's first picture may take: the download timeout after the exposure itself (a
+        30" exposure is not a camera gone at 10 s)."""
+        return self.cam.download_timeout_s + (self.exp_setting or 0.0)
 
     def _wait_interval(self, k: int) -> bool:
         """With interval_s, wait until frame k is due; False if interrupted."""

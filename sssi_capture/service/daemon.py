@@ -23,7 +23,7 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
-from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest
+from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest, _not_put_back
 from ..unwritten import UnwrittenResult
 from .unsaved import save_at_exit, save_unwritten, unsaved_hint, unsaved_name
 from ..drivers import CameraError, list_cameras, open_driver
@@ -86,6 +86,7 @@ class Daemon:
         self.camera_settings: dict[str, Any] = {}
         self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
+        self.exposure: Exposure | None = None  # the latest: its capture thread may outlive it (wait_capture)
         self.abort_evt = threading.Event()
         self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
         self.stopping = False
@@ -226,7 +227,9 @@ class Daemon:
                     if stop_deadline is None:
                         stop_deadline = now + self.s.shutdown_grace_s
                         self.abort_evt.set()
-                    if self.worker is None or not self.worker.is_alive() or now > stop_deadline:
+                    # The capture thread too: the camera is closed once it has put the settings back.
+                    if (self.worker is None or not self.worker.is_alive()) and self._capture_ended() \
+                            or now > stop_deadline:
                         if self.worker is not None:
                             self.worker.join(timeout=0.1)
                         self._forward_events()
@@ -258,6 +261,10 @@ class Daemon:
         stuck = self.worker is not None and self.worker.is_alive()
         if stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
             log.error("exposure still running at shutdown; leaving it", extra={"fields": {"name": self.current_name}})
+        elif not self._capture_ended():  # closing a camera under a running read can crash (libgphoto2)
+            log.error("the camera is still busy in its capture after shutdown_grace_s (%.0f s): left open, its "
+                      "settings not put back; set them again with `sssi config set`", self.s.shutdown_grace_s,
+                      extra={"fields": {"name": self.current_name}})
         else:
             self._drop_camera()
         save_at_exit(self)  # a result its disk refused: written now if it can be, else said lost
@@ -360,7 +367,7 @@ class Daemon:
         if cmd == "list_cameras":
             return {"cameras": list_cameras()}, None
         if cmd == "get_config":
-            if self.state == "idle":
+            if self.state == "idle" and self._capture_ended():  # else what was read last: a burst owns the camera
                 try:
                     self._ensure_camera()
                     self._read_settings()
@@ -371,6 +378,7 @@ class Daemon:
         if cmd == "set_config":
             if self.state not in ("idle", "saving"):  # a save does not use the camera
                 raise ProtocolError("busy", "settings can't change during an exposure; abort it or wait", msg_id)
+            self._refuse_while_capture_reads(msg_id)
             values = args.values.given()
             if not values and not args.native:
                 raise ProtocolError("bad_args", "set_config: give at least one setting in values or native", msg_id)
@@ -435,7 +443,8 @@ class Daemon:
                            "elapsed_s": round(time.time() - self.saving["t_unix_s"], 3)} if self.saving else None,
                 "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
-                "threads": sorted(t.name for t in threading.enumerate())}
+                "threads": sorted(t.name for t in threading.enumerate()),
+                **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {})}
 
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:
@@ -444,6 +453,7 @@ class Daemon:
         # returning freed memory to the OS, which does not touch the next exposure.
         if self.state != "idle":
             raise ProtocolError("busy", self._busy_with("expose"), msg_id)
+        self._refuse_while_capture_reads(msg_id)
         if self.unsaved:  # the disk that refused it would refuse this one too: its result first
             raise ProtocolError("unsaved_result", unsaved_hint(next(reversed(self.unsaved)), "is not written yet "
                                 "(its write failed)", "any") + ", then expose again", msg_id)
@@ -495,8 +505,9 @@ class Daemon:
                                "stage": "driver_open", "name": req.name}, final=True)
                 return
             try:
-                outcome = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
-                                   self.stop_evt).run()
+                self.exposure = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
+                                         self.stop_evt)
+                outcome = self.exposure.run()
                 self._keep_result(outcome)
                 if outcome.stop_reason.camera_lost:
                     self._drop_camera()
@@ -605,8 +616,25 @@ class Daemon:
                 pass  # the client went away; `status` and `result` say how it went
             self._save_reply_to = None
 
+    def _capture_ended(self, wait_s: float = 0.0) -> bool:
+        """The latest exposure's capture thread has ended (waiting up to ``wait_s``): its put-back is made."""
+        return self.exposure is None or self.exposure.wait_capture(wait_s)
+
+    def _refuse_while_capture_reads(self, msg_id: str) -> None:
+        """The last exposure ended but its capture is still in the driver (a long download, a blocked read): a
+        second burst or a setting on the camera under it would undo what it is about to put back."""
+        if not self._capture_ended():
+            name = self.last_result or "the last exposure"
+            raise ProtocolError("busy", f"the camera is still busy with the capture of {name} (a long download, or a "
+                                "read that has not returned); it puts the camera's settings back when it ends: try "
+                                "again in a moment", msg_id)
+
     def _drop_camera(self) -> None:
-        """After a disconnect the driver is closed; the next command re-opens it."""
+        """After a disconnect the driver is closed; the next command re-opens it. Not under a capture still
+        reading (it puts the settings back as it ends): waited for up to shutdown_grace_s, then left open."""
+        if not self._capture_ended(self.s.shutdown_grace_s):
+            log.error("the camera's capture did not end within shutdown_grace_s; not closing the camera under it")
+            return
         if self.driver is not None:
             try:
                 self.driver.close()
