@@ -66,3 +66,31 @@ def test_a_segment_whose_name_is_taken_is_kept_on_a_finished_exposure(tmp_path):
     paths = seg.write(tmp_path, "live_first_field")
     assert Path(paths["tiff"]).name == "live_first_field.tiff"
     assert json.loads(Path(paths["sidecar"]).read_text())["frames_accepted"] == 6
+
+
+def test_a_real_daemon_keeps_a_segment_it_could_not_write_for_sssi_save(tmp_path):
+    """The daemon held only the final result for ``save``: a slew's ``NAME_part1`` that could not be
+    written (its name taken) was said in the sidecar and lost with the daemon's memory."""
+    from daemon_util import running_daemon
+
+    sim = dict(width=480, height=360, stars="bright", bit_depth=16, exposure_s=2.0, interval_s=10.0,
+               star_drift_px_s=[0.5, 0.2], star_slew_frame=6)
+    cfg = {"fake": {"sim": sim, "realtime": False}, "stack": {"slew_frames": 3}}
+    out = tmp_path / "d" / "out"
+    out.mkdir(parents=True)
+    (out / "night_part1.tiff").write_bytes(b"an earlier run's")
+    with running_daemon(tmp_path / "d", cfg) as (proc, ready, c):
+        events = []
+        res = c.expose(n_frames=13, name="night", blur_fill="off", on_event=events.append)
+        assert not res["partial"], res
+        done = [e for e in events if e["type"] == "result_ready"][-1]["data"]
+        assert done.get("unsaved") == ["night_part1"], done
+        st = c.call("status")
+        assert st["unsaved"] == ["night_part1"], st
+        saved = c.call("save", name="night_part1", as_name="night_first_field", timeout_s=60)
+        assert Path(saved["paths"]["tiff"]).name == "night_first_field.tiff", saved
+        assert json.loads((out / "night_first_field.json").read_text())["frames_accepted"] == 6
+        assert c.call("status")["unsaved"] == []
+        got = c.call("result", name="night_first_field")  # read back from its sidecar, as any result
+        assert got["partial"] is False and got["stop_reason"] == "complete", got
+    assert (out / "night_part1.tiff").read_bytes() == b"an earlier run's"
