@@ -139,6 +139,8 @@ class ExposureOutcome:
         KeyError, ValueError, TypeError
             A sidecar without ``paths`` (when not given), ``partial`` or a known ``stop_reason``.
         """
+        if "segment" in sidecar and "partial" not in sidecar:  # a slew's NAME_partN written before it said so: whole
+            sidecar = {**sidecar, "partial": False, "stop_reason": StopReason.COMPLETE.value}
         return cls(name=name, paths=dict(sidecar["paths"] if paths is None else paths),
                    partial=bool(sidecar["partial"]), stop_reason=StopReason(sidecar["stop_reason"]),
                    summary={k: v for k, v in sidecar.items() if k not in SIDECAR_RECORD_KEYS})
@@ -704,7 +706,9 @@ class Exposure:
         ``NAME_partN``; the exposure goes on with a new stack. A failed write is reported, not raised,
         and the segment kept (``unwritten_segments``) to be written again."""
         n = len(self.segments_written) + 1
-        sidecar = {**seg.summary(), "version": __version__, "segment": n, "ended_by": "slew",
+        # Its own stack is whole (a slew ended it, not a fault): as a result's sidecar says so, for `result`/`save`.
+        sidecar = {**seg.summary(), "partial": False, "stop_reason": StopReason.COMPLETE.value,
+                   "version": __version__, "segment": n, "ended_by": "slew",
                    "request": self.req.model_dump(), "stack_config": self.stacker.config.model_dump(),
                    "output": {"viewpoint": f"reference frame seq {seg.reference_seq}", "bits": self.req.bits},
                    "frames": [r.to_dict() for r in seg.reports]}

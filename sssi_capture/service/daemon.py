@@ -511,11 +511,13 @@ class Daemon:
                 self._keep_result(outcome)
                 if outcome.stop_reason.camera_lost:
                     self._drop_camera()
+                held = self._hold_unwritten(outcome.unwritten)
                 emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
-                                      "stop_reason": outcome.stop_reason.value}, final=True)
+                                      "stop_reason": outcome.stop_reason.value, **held}, final=True)
             except ExposureFailed as e:
                 if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
                     self._drop_camera()
+                self._hold_unwritten(e.unwritten_segments)
                 message, kept = str(e), {}
                 if e.unwritten is not None:  # finished but not written: kept for `save`
                     self.unsaved[req.name] = e.unwritten
@@ -536,6 +538,13 @@ class Daemon:
             emit("_done", {}, final=True)
             push.close()
             _release_freed_memory()
+
+    def _hold_unwritten(self, segments: list[UnwrittenResult]) -> dict[str, Any]:
+        """Keep a slew's ``NAME_partN`` segments that could not be written, as a final result is kept,
+        for ``save``; said in ``result_ready`` as ``unsaved`` (names), nothing when there are none."""
+        for seg in segments:
+            self.unsaved[seg.name] = seg
+        return {"unsaved": [seg.name for seg in segments]} if segments else {}
 
     def _busy_with(self, verb: str) -> str:
         """Why ``verb`` (expose, save) must wait, naming what runs and what to do."""
