@@ -68,7 +68,7 @@ def test_a_segment_whose_name_is_taken_is_kept_on_a_finished_exposure(tmp_path):
     assert json.loads(Path(paths["sidecar"]).read_text())["frames_accepted"] == 6
 
 
-def test_a_real_daemon_keeps_a_segment_it_could_not_write_for_sssi_save(tmp_path):
+def test_a_real_daemon_keeps_a_segment_it_could_not_write_for_sssi_save(tmp_path, capsys):
     """The daemon held only the final result for ``save``: a slew's ``NAME_part1`` that could not be
     written (its name taken) was said in the sidecar and lost with the daemon's memory."""
     from daemon_util import running_daemon
@@ -80,11 +80,12 @@ def test_a_real_daemon_keeps_a_segment_it_could_not_write_for_sssi_save(tmp_path
     out.mkdir(parents=True)
     (out / "night_part1.tiff").write_bytes(b"an earlier run's")
     with running_daemon(tmp_path / "d", cfg) as (proc, ready, c):
-        events = []
-        res = c.expose(n_frames=13, name="night", blur_fill="off", on_event=events.append)
-        assert not res["partial"], res
-        done = [e for e in events if e["type"] == "result_ready"][-1]["data"]
-        assert done.get("unsaved") == ["night_part1"], done
+        from sssi_capture.cli import main as cli_main
+
+        ep = ["--connect", ready["command"], "--events", ready["events"]]
+        assert cli_main(["expose", "--frames", "13", "--name", "night", "--blur-fill", "off", "-q", *ep]) == 0
+        err = capsys.readouterr().err
+        assert "night_part1 could not be written and is kept by the daemon: `sssi save night_part1`" in err, err
         st = c.call("status")
         assert st["unsaved"] == ["night_part1"], st
         saved = c.call("save", name="night_part1", as_name="night_first_field", timeout_s=60)

@@ -519,6 +519,8 @@ def _expose(c: Client, a) -> int:
         elif kind == "progress":
             prog.update(d["frames"], total=d.get("expected"), extra=f"{d['integrated_s']:.3f} s integrated")
         else:
+            if kind == "result_ready":
+                started["unsaved"] = d.get("unsaved") or []
             prog.on_event(kind, d, bool(ev.get("final")))
 
     try:
@@ -545,6 +547,9 @@ def _expose(c: Client, a) -> int:
         k = s["interval_not_kept"]
         print(f"sssi: warning: the camera took a frame every {k['median_s']:g} s, not every {k['asked_s']:g} s as "
               "asked (--interval-s): it cannot keep up; the burst spans that much longer", file=sys.stderr)
+    for seg in started.get("unsaved", []):  # said even with -q: a stack held only in the daemon's memory
+        print(f"sssi: warning: {seg} could not be written and is kept by the daemon: `sssi save {seg}` writes it "
+              f"(`--as OTHER` under another name); new exposures wait until then", file=sys.stderr)
     if s.get("settings_not_put_back"):  # said even with -q: the camera is not as the photographer left it
         print(f"sssi: warning: {_not_put_back_text(s['settings_not_put_back'])}", file=sys.stderr)
     print(json.dumps(res) if a.json else res["paths"].get("tiff") or res["paths"].get("fits"))  # the daemon's `format` setting says which
