@@ -449,16 +449,17 @@ def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
 
     cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
     with cam:
-        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.1)
         cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
         frames = list(cam.frames(n_frames=9))
         assert cam.stats.dropped == 0
         assert cam.cam.get_device().get_string_feature_value("TriggerMode") == "On"  # the user's setting kept
     assert [f.seq for f in frames] == list(range(9))
-    # Triggered at the frame period, not as fast as they come; the fake answers a trigger at its next
-    # 40 ms tick, so single gaps are 40 or 80 ms and only their mean is the period.
+    # Triggered at the frame period (0.1 s), not as fast as they come (the fake's 40 ms tick); it answers
+    # a trigger at its next tick, so single gaps vary by a tick (the first was 14 ms once in CI, the first
+    # trigger's frame late by one) and only their mean is the period.
     gaps = np.diff([f.t_start_s for f in frames])
-    assert gaps.min() > 0.02 and gaps.mean() == pytest.approx(0.05, abs=0.012), gaps
+    assert gaps.mean() == pytest.approx(0.1, abs=0.02), gaps
     assert all(f.metadata["trigger"] == "software" for f in frames)
 
 
