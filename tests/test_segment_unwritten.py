@@ -95,3 +95,27 @@ def test_a_real_daemon_keeps_a_segment_it_could_not_write_for_sssi_save(tmp_path
         got = c.call("result", name="night_first_field")  # read back from its sidecar, as any result
         assert got["partial"] is False and got["stop_reason"] == "complete", got
     assert (out / "night_part1.tiff").read_bytes() == b"an earlier run's"
+
+
+def test_a_segment_of_fits_frames_keeps_their_row_order_as_the_final_result_does(tmp_path):
+    """FITS input keeps its rows as stored (``row_order``): a slew's ``NAME_part1`` was written
+    flipped and marked BOTTOM-UP while ``NAME`` of the same frames was not (its options were a near-copy
+    of the final result's, without ``row_order``)."""
+    from astropy.io import fits
+
+    class FitsFramesCamera(SyntheticCamera):  # frames as a FITS folder's decode states them
+        def _raw_frames(self, burst):
+            for fr in super()._raw_frames(burst):
+                fr.metadata["fits_row_order"] = "TOP-DOWN"
+                yield fr
+
+    sim = dict(width=480, height=360, stars="bright", bit_depth=16, exposure_s=2.0, interval_s=10.0,
+               star_drift_px_s=(0.5, 0.2), star_slew_frame=6)
+    with FitsFramesCamera(sim) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=13, blur_fill="off", name="rows"), tmp_path,
+                       PipelineConfig(stack=StackConfig(slew_frames=3), output_format="fits")).run()
+    assert out.unwritten == [] and (tmp_path / "rows_part1.fits").exists(), out
+    part = fits.getheader(tmp_path / "rows_part1.fits")
+    final = fits.getheader(tmp_path / "rows.fits")
+    assert final["ROWORDER"] == "TOP-DOWN", final
+    assert part["ROWORDER"] == final["ROWORDER"], part
