@@ -713,10 +713,7 @@ class Exposure:
                    "output": {"viewpoint": f"reference frame seq {seg.reference_seq}", "bits": self.req.bits},
                    "frames": [r.to_dict() for r in seg.reports]}
         entry: dict[str, Any] = {"segment": n, "frames_accepted": seg.accepted, "ended_at_seq": seq}
-        kept = UnwrittenResult(f"{self.base.name}_part{n}", seg.image, sidecar,
-                               {"bits": self.req.bits, "fmt": self.cfg.output_format,
-                                "camera": self._result_camera(seg.reports), "start": self._started_at,
-                                "suffix": self.cfg.output_suffix}, self.req.overwrite)
+        kept = self._unwritten(f"{self.base.name}_part{n}", seg, sidecar)
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
             entry["paths"] = kept.write(self.out_dir)
         except (OSError, OutputError) as e:  # kept, as the final result is, to be written again (`sssi save`)
@@ -735,6 +732,17 @@ class Exposure:
                                                  f"{n} ({seg.accepted} frames) "
                                                  + ("written" if "paths" in entry else f"not written ({entry['error']})")
                                                  + ", a new stack started"})
+
+    def _unwritten(self, name: str, stack: StackResult, sidecar: dict[str, Any], image: np.ndarray | None = None,
+                   source: Path | None = None) -> UnwrittenResult:
+        """One stack's result (the final one, or a slew's segment) with the ``write_result`` options
+        both are written with: its files are then alike, however and whenever they are written."""
+        return UnwrittenResult(name, stack.image if image is None else image, sidecar,
+                               {"bits": self.req.bits, "fmt": self.cfg.output_format,
+                                "camera": self._result_camera(stack.reports), "start": self._started_at,
+                                "suffix": self.cfg.output_suffix,
+                                "row_order": self._first_frame_meta.get("fits_row_order")},
+                               self.req.overwrite, source)
 
     def _camera(self) -> dict[str, Any]:
         """The result's camera metadata: the first frame's own (EXIF, FITS), over what the driver
@@ -839,12 +847,7 @@ class Exposure:
             if self.keeper.moved_aside:
                 sidecar["raw_burst_replaced"] = summary["raw_burst_replaced"] = str(self.keeper.moved_aside)
         self.emit("writing", {"name": self.name, "bits": self.req.bits})
-        unwritten = UnwrittenResult(self.base.name, image, sidecar,
-                                    {"bits": self.req.bits, "fmt": self.cfg.output_format,
-                                     "camera": self._result_camera(result.reports), "start": self._started_at,
-                                     "suffix": self.cfg.output_suffix,
-                                     "row_order": self._first_frame_meta.get("fits_row_order")},
-                                    self.req.overwrite, self.keeper.folder if self.keeper else None)
+        unwritten = self._unwritten(self.base.name, result, sidecar, image, self.keeper.folder if self.keeper else None)
         try:
             faults.check("output_write")
             paths = write_result(self.base, image, sidecar, **unwritten.options)
