@@ -171,12 +171,7 @@ def default_name() -> str:
 def _aside_name(folder: Path) -> Path:
     """``NAME.burst.replaced-YYYYmmddTHHMMSS`` beside ``folder`` (``-2``, ``-3``... if taken): where an
     overwrite puts the earlier run's kept frames."""
-    stem = f"{folder.name}.replaced-{time.strftime('%Y%m%dT%H%M%S')}"
-    cand, n = folder.with_name(stem), 1
-    while cand.exists():
-        n += 1
-        cand = folder.with_name(f"{stem}-{n}")
-    return cand
+    return _unused(folder.with_name(f"{folder.name}.replaced-{time.strftime('%Y%m%dT%H%M%S')}"))
 
 
 def _unused(path: Path) -> Path:
