@@ -158,11 +158,11 @@ def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | No
     return out
 
 
-#: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
 #: The ``sssi master`` arguments that combine a folder ``{}`` of each kind of calibration frame.
 _MASTER_CMD = {"dark": "dark {} -o dark.fits", "bias": "bias {} -o bias.fits",
                "flat": "flat {} -o flat.fits --bias bias.fits", "flat-dark": "dark {} -o flatdark.fits"}
 
+#: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
 _MASTER_FIX = {
     "dark": "combine them with `sssi master dark DARKS -o dark.fits` and give `--dark dark.fits`",
     "flat": "combine them with `sssi master flat FLATS -o flat.fits` (with --bias or --dark for their offset) and "
