@@ -119,3 +119,21 @@ def test_a_segment_of_fits_frames_keeps_their_row_order_as_the_final_result_does
     final = fits.getheader(tmp_path / "rows.fits")
     assert final["ROWORDER"] == "TOP-DOWN", final
     assert part["ROWORDER"] == final["ROWORDER"], part
+
+
+def test_a_failed_exposure_s_error_names_the_segments_the_daemon_keeps_too(small_disk, tmp_path):
+    """A full disk refused both a slew's ``NAME_part1`` and the final ``NAME``: the daemon kept both
+    for ``save``, but the exposure's final error named only ``NAME`` (``_hold_unwritten``'s answer was
+    dropped on the failure path), so the segment was said nowhere but in ``status``."""
+    from daemon_util import collect_until, running_daemon, start_exposure
+
+    sim = dict(width=480, height=360, stars="bright", bit_depth=16, exposure_s=2.0, interval_s=10.0,
+               star_drift_px_s=[0.5, 0.2], star_slew_frame=6)
+    cfg = {"fake": {"sim": sim, "realtime": False}, "stack": {"slew_frames": 3}, "output_dir": str(small_disk)}
+    with running_daemon(tmp_path / "d", cfg) as (proc, ready, c):
+        mid = start_exposure(c, n_frames=13, name="night", blur_fill="off")
+        last = collect_until(c, mid)[-1][0]
+        assert last["type"] == "error" and last["data"]["code"] == "disk_full", last
+        assert sorted(c.call("status")["unsaved"]) == ["night", "night_part1"]
+        assert last["data"]["unsaved_segments"] == ["night_part1"], last
+        assert "`sssi save night_part1`" in last["data"]["message"], last
