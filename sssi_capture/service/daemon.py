@@ -517,12 +517,15 @@ class Daemon:
             except ExposureFailed as e:
                 if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
                     self._drop_camera()
-                self._hold_unwritten(e.unwritten_segments)
+                held = self._hold_unwritten(e.unwritten_segments)
                 message, kept = str(e), {}
                 if e.unwritten is not None:  # finished but not written: kept for `save`
                     self.unsaved[req.name] = e.unwritten
                     message = f"{message}; {unsaved_hint(req.name, 'is kept by the daemon', e.reason)}"
                     kept = {"unsaved": True}
+                if held:  # a slew's segments its disk refused, kept too: said here, as result_ready says them
+                    kept["unsaved_segments"] = held["unsaved"]
+                    message += "; " + "; ".join(f"{n} is kept too: `sssi save {n}` writes it" for n in held["unsaved"])
                 emit("error", {"code": e.reason, "message": message, "name": req.name, **kept,
                                **({"stage": e.stage} if e.stage else {})}, final=True)
             except OutputError as e:
