@@ -518,12 +518,6 @@ class Exposure:
                 self.threads_left.append("sssi-blurfill")
             faults.unwatch(self.abort)
 
-    def wait_capture(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` for a capture thread that outlived the exposure (a long RAW download, a
-        read blocked in the driver) to end, the camera's settings put back: close the camera only then.
-        True once it has ended (or never started)."""
-        return self.capture.join(timeout_s)
-
     def _stop(self, reason: StopReason, message: str | None = None, stage: str | None = None) -> None:
         """The one way to stop: the first reason given wins; every thread sees the abort event."""
         if self.stop_reason == StopReason.COMPLETE:

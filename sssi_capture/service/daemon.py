@@ -86,7 +86,9 @@ class Daemon:
         self.camera_settings: dict[str, Any] = {}
         self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
-        self.exposure: Exposure | None = None  # the latest: its capture thread may outlive it (wait_capture)
+        # The latest exposure's capture (not the exposure: its stacker and buffers are freed as it ends): its
+        # thread may outlive the exposure (a long RAW download, a blocked read) and puts the settings back as it ends.
+        self.capture: Any = None
         self.abort_evt = threading.Event()
         self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
         self.stopping = False
@@ -505,9 +507,9 @@ class Daemon:
                                "stage": "driver_open", "name": req.name}, final=True)
                 return
             try:
-                self.exposure = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
-                                         self.stop_evt)
-                outcome = self.exposure.run()
+                exposure = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort, self.stop_evt)
+                self.capture = exposure.capture
+                outcome = exposure.run()
                 self._keep_result(outcome)
                 if outcome.stop_reason.camera_lost:
                     self._drop_camera()
@@ -540,6 +542,7 @@ class Daemon:
             faults.unwatch(abort)
             emit("_done", {}, final=True)
             push.close()
+            exposure = None  # its stacker and buffers, however it ended: freed before the heap is handed back
             _release_freed_memory()
 
     def _hold_unwritten(self, segments: list[UnwrittenResult]) -> dict[str, Any]:
@@ -630,7 +633,7 @@ class Daemon:
 
     def _capture_ended(self, wait_s: float = 0.0) -> bool:
         """The latest exposure's capture thread has ended (waiting up to ``wait_s``): its put-back is made."""
-        return self.exposure is None or self.exposure.wait_capture(wait_s)
+        return self.capture is None or self.capture.join(wait_s)
 
     def _refuse_while_capture_reads(self, msg_id: str) -> None:
         """The last exposure ended but its capture is still in the driver (a long download, a blocked read): a
