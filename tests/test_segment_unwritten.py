@@ -137,3 +137,33 @@ def test_a_failed_exposure_s_error_names_the_segments_the_daemon_keeps_too(small
         assert sorted(c.call("status")["unsaved"]) == ["night", "night_part1"]
         assert last["data"]["unsaved_segments"] == ["night_part1"], last
         assert "`sssi save night_part1`" in last["data"]["message"], last
+
+
+def test_a_segment_saved_or_discarded_is_not_held_on_in_the_daemon_s_kept_results(tmp_path):
+    """The outcome the daemon keeps (up to 100, for ``result``) carried its slew segments' images
+    (``ExposureOutcome.unwritten``): one discarded or saved stayed in memory, 24 MP float32 RGB
+    being ~290 MB each, for the next 100 results."""
+    import gc
+    import weakref
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from sssi_capture.capture import ExposureOutcome
+    from sssi_capture.frames import StopReason
+    from sssi_capture.service.daemon import Daemon
+    from sssi_capture.service.protocol import SaveArgs
+    from sssi_capture.service.unsaved import save_unwritten
+    from sssi_capture.unwritten import UnwrittenResult
+
+    seg = UnwrittenResult("n_part1", np.zeros((12, 16), np.float32), {"partial": False, "stop_reason": "complete"})
+    d = Daemon.__new__(Daemon)
+    vars(d).update(unsaved={}, s=SimpleNamespace(output_dir=tmp_path), results={}, last_result=None)
+    outcome = ExposureOutcome("n", {}, False, StopReason.COMPLETE, unwritten=[seg])
+    d._keep_result(outcome)
+    assert d._hold_unwritten(outcome.unwritten) == {"unsaved": ["n_part1"]}
+    gone = weakref.ref(seg)
+    del seg, outcome
+    save_unwritten(d, "m1", SaveArgs(name="n_part1", discard=True))
+    gc.collect()
+    assert gone() is None and d.unsaved == {} and list(d.results) == ["n"]
