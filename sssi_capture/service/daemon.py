@@ -8,6 +8,7 @@ being stacked or a result written.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -563,7 +564,8 @@ class Daemon:
         """Record a result now on disk (an exposure's, or one `save` wrote): ``result`` answers from
         here, the newest is ``last_result``; past ``_RESULTS_KEPT`` the oldest go (read back from disk)."""
         self.results.pop(outcome.name, None)  # a name written again is the newest, not evicted first
-        self.results[outcome.name] = outcome
+        # Without its unwritten segments' images: ``unsaved`` holds those until saved or discarded, no longer.
+        self.results[outcome.name] = dataclasses.replace(outcome, unwritten=[]) if outcome.unwritten else outcome
         while len(self.results) > _RESULTS_KEPT:
             self.results.pop(next(iter(self.results)))
         self.last_result = outcome.name
