@@ -95,3 +95,75 @@ def test_a_real_daemon_keeps_a_segment_it_could_not_write_for_sssi_save(tmp_path
         got = c.call("result", name="night_first_field")  # read back from its sidecar, as any result
         assert got["partial"] is False and got["stop_reason"] == "complete", got
     assert (out / "night_part1.tiff").read_bytes() == b"an earlier run's"
+
+
+def test_a_segment_of_fits_frames_keeps_their_row_order_as_the_final_result_does(tmp_path):
+    """FITS input keeps its rows as stored (``row_order``): a slew's ``NAME_part1`` was written
+    flipped and marked BOTTOM-UP while ``NAME`` of the same frames was not (its options were a near-copy
+    of the final result's, without ``row_order``)."""
+    from astropy.io import fits
+
+    class FitsFramesCamera(SyntheticCamera):  # frames as a FITS folder's decode states them
+        def _raw_frames(self, burst):
+            for fr in super()._raw_frames(burst):
+                fr.metadata["fits_row_order"] = "TOP-DOWN"
+                yield fr
+
+    sim = dict(width=480, height=360, stars="bright", bit_depth=16, exposure_s=2.0, interval_s=10.0,
+               star_drift_px_s=(0.5, 0.2), star_slew_frame=6)
+    with FitsFramesCamera(sim) as cam:
+        out = Exposure(cam, ExposureRequest(n_frames=13, blur_fill="off", name="rows"), tmp_path,
+                       PipelineConfig(stack=StackConfig(slew_frames=3), output_format="fits")).run()
+    assert out.unwritten == [] and (tmp_path / "rows_part1.fits").exists(), out
+    part = fits.getheader(tmp_path / "rows_part1.fits")
+    final = fits.getheader(tmp_path / "rows.fits")
+    assert final["ROWORDER"] == "TOP-DOWN", final
+    assert part["ROWORDER"] == final["ROWORDER"], part
+
+
+def test_a_failed_exposure_s_error_names_the_segments_the_daemon_keeps_too(small_disk, tmp_path):
+    """A full disk refused both a slew's ``NAME_part1`` and the final ``NAME``: the daemon kept both
+    for ``save``, but the exposure's final error named only ``NAME`` (``_hold_unwritten``'s answer was
+    dropped on the failure path), so the segment was said nowhere but in ``status``."""
+    from daemon_util import collect_until, running_daemon, start_exposure
+
+    sim = dict(width=480, height=360, stars="bright", bit_depth=16, exposure_s=2.0, interval_s=10.0,
+               star_drift_px_s=[0.5, 0.2], star_slew_frame=6)
+    cfg = {"fake": {"sim": sim, "realtime": False}, "stack": {"slew_frames": 3}, "output_dir": str(small_disk)}
+    with running_daemon(tmp_path / "d", cfg) as (proc, ready, c):
+        mid = start_exposure(c, n_frames=13, name="night", blur_fill="off")
+        last = collect_until(c, mid)[-1][0]
+        assert last["type"] == "error" and last["data"]["code"] == "disk_full", last
+        assert sorted(c.call("status")["unsaved"]) == ["night", "night_part1"]
+        assert last["data"]["unsaved_segments"] == ["night_part1"], last
+        assert "`sssi save night_part1`" in last["data"]["message"], last
+
+
+def test_a_segment_saved_or_discarded_is_not_held_on_in_the_daemon_s_kept_results(tmp_path):
+    """The outcome the daemon keeps (up to 100, for ``result``) carried its slew segments' images
+    (``ExposureOutcome.unwritten``): one discarded or saved stayed in memory, 24 MP float32 RGB
+    being ~290 MB each, for the next 100 results."""
+    import gc
+    import weakref
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from sssi_capture.capture import ExposureOutcome
+    from sssi_capture.frames import StopReason
+    from sssi_capture.service.daemon import Daemon
+    from sssi_capture.service.protocol import SaveArgs
+    from sssi_capture.service.unsaved import save_unwritten
+    from sssi_capture.unwritten import UnwrittenResult
+
+    seg = UnwrittenResult("n_part1", np.zeros((12, 16), np.float32), {"partial": False, "stop_reason": "complete"})
+    d = Daemon.__new__(Daemon)
+    vars(d).update(unsaved={}, s=SimpleNamespace(output_dir=tmp_path), results={}, last_result=None)
+    outcome = ExposureOutcome("n", {}, False, StopReason.COMPLETE, unwritten=[seg])
+    d._keep_result(outcome)
+    assert d._hold_unwritten(outcome.unwritten) == {"unsaved": ["n_part1"]}
+    gone = weakref.ref(seg)
+    del seg, outcome
+    save_unwritten(d, "m1", SaveArgs(name="n_part1", discard=True))
+    gc.collect()
+    assert gone() is None and d.unsaved == {} and list(d.results) == ["n"]

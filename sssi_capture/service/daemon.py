@@ -8,6 +8,7 @@ being stacked or a result written.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -86,7 +87,9 @@ class Daemon:
         self.camera_settings: dict[str, Any] = {}
         self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
-        self.exposure: Exposure | None = None  # the latest: its capture thread may outlive it (wait_capture)
+        # The latest exposure's capture (not the exposure: its stacker and buffers are freed as it ends): its
+        # thread may outlive the exposure (a long RAW download, a blocked read) and puts the settings back as it ends.
+        self.capture: Any = None
         self.abort_evt = threading.Event()
         self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
         self.stopping = False
@@ -505,9 +508,9 @@ class Daemon:
                                "stage": "driver_open", "name": req.name}, final=True)
                 return
             try:
-                self.exposure = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort,
-                                         self.stop_evt)
-                outcome = self.exposure.run()
+                exposure = Exposure(self.driver, req, self.s.output_dir, self.s.pipeline, emit, abort, self.stop_evt)
+                self.capture = exposure.capture
+                outcome = exposure.run()
                 self._keep_result(outcome)
                 if outcome.stop_reason.camera_lost:
                     self._drop_camera()
@@ -517,12 +520,15 @@ class Daemon:
             except ExposureFailed as e:
                 if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
                     self._drop_camera()
-                self._hold_unwritten(e.unwritten_segments)
+                held = self._hold_unwritten(e.unwritten_segments)
                 message, kept = str(e), {}
                 if e.unwritten is not None:  # finished but not written: kept for `save`
                     self.unsaved[req.name] = e.unwritten
                     message = f"{message}; {unsaved_hint(req.name, 'is kept by the daemon', e.reason)}"
                     kept = {"unsaved": True}
+                if held:  # a slew's segments its disk refused, kept too: said here, as result_ready says them
+                    kept["unsaved_segments"] = held["unsaved"]
+                    message += "; " + "; ".join(f"{n} is kept too: `sssi save {n}` writes it" for n in held["unsaved"])
                 emit("error", {"code": e.reason, "message": message, "name": req.name, **kept,
                                **({"stage": e.stage} if e.stage else {})}, final=True)
             except OutputError as e:
@@ -537,6 +543,7 @@ class Daemon:
             faults.unwatch(abort)
             emit("_done", {}, final=True)
             push.close()
+            exposure = None  # its stacker and buffers, however it ended: freed before the heap is handed back
             _release_freed_memory()
 
     def _hold_unwritten(self, segments: list[UnwrittenResult]) -> dict[str, Any]:
@@ -557,7 +564,8 @@ class Daemon:
         """Record a result now on disk (an exposure's, or one `save` wrote): ``result`` answers from
         here, the newest is ``last_result``; past ``_RESULTS_KEPT`` the oldest go (read back from disk)."""
         self.results.pop(outcome.name, None)  # a name written again is the newest, not evicted first
-        self.results[outcome.name] = outcome
+        # Without its unwritten segments' images: ``unsaved`` holds those until saved or discarded, no longer.
+        self.results[outcome.name] = dataclasses.replace(outcome, unwritten=[]) if outcome.unwritten else outcome
         while len(self.results) > _RESULTS_KEPT:
             self.results.pop(next(iter(self.results)))
         self.last_result = outcome.name
@@ -627,7 +635,7 @@ class Daemon:
 
     def _capture_ended(self, wait_s: float = 0.0) -> bool:
         """The latest exposure's capture thread has ended (waiting up to ``wait_s``): its put-back is made."""
-        return self.exposure is None or self.exposure.wait_capture(wait_s)
+        return self.capture is None or self.capture.join(wait_s)
 
     def _refuse_while_capture_reads(self, msg_id: str) -> None:
         """The last exposure ended but its capture is still in the driver (a long download, a blocked read): a
