@@ -126,10 +126,12 @@ def test_sigterm_with_a_read_blocked_past_the_capture_grace_puts_the_settings_ba
     # ("put back when it is opened again": never, the daemon was gone). The camera was left at 2 ms.
     caplog.set_level(logging.INFO)
     drv = BlockedRead(block_s=4.0)
-    took = _serve(tmp_path, drv, 20.0, _expose_until_blocked(drv))
+    took = _serve(tmp_path, drv, 120.0, _expose_until_blocked(drv))
     assert drv.log[-2:] == [("exposure_s", 0.01), ("close",)], drv.log
     assert ("exposure_s", 0.002) in drv.log
-    assert took < 15, took  # waited for the read (4 s), not for the whole grace
+    # Which of two events ended the wait, the read (4 s) or the grace (120 s): told apart with a margin of
+    # 15 times the read, not a speed figure.
+    assert took < 60, took
     assert "could not put" not in caplog.text, caplog.text
     assert (tmp_path / "out" / "blocked.json").is_file()  # the partial result was written
 
@@ -141,7 +143,7 @@ def test_sigterm_with_a_read_blocked_past_the_shutdown_grace_ends_in_bounded_tim
     drv = BlockedRead(block_s=60.0)
     try:
         took = _serve(tmp_path, drv, 3.0, _expose_until_blocked(drv))
-        assert took < 8, took
+        assert took < 30, took  # ended by the grace (3 s), not by the read (60 s): a bound, not a speed figure
         assert ("close",) not in drv.log, drv.log
         said = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
         assert any("still" in m and "not put back" in m and "sssi config set" in m for m in said), said
