@@ -167,3 +167,25 @@ def test_a_segment_saved_or_discarded_is_not_held_on_in_the_daemon_s_kept_result
     save_unwritten(d, "m1", SaveArgs(name="n_part1", discard=True))
     gc.collect()
     assert gone() is None and d.unsaved == {} and list(d.results) == ["n"]
+
+
+def test_a_segment_whose_write_fails_otherwise_is_kept_too(tmp_path, monkeypatch):
+    """Only OSError and a taken name kept the segment; any other failure of its write (a writer's
+    bug, a codec's error) said "could not write" and dropped its pixels, where docs/protocol.md says a
+    segment whose write failed is kept."""
+    from sssi_capture.unwritten import UnwrittenResult
+
+    real = UnwrittenResult.write
+
+    def write(self, out_dir, *a, **k):
+        if self.name.endswith("_part1"):
+            raise RuntimeError("the encoder broke")
+        return real(self, out_dir, *a, **k)
+
+    monkeypatch.setattr(UnwrittenResult, "write", write)
+    out, events = _live_slew(tmp_path)
+    assert not isinstance(out, ExposureFailed), out
+    [seg] = out.unwritten
+    assert seg.name == "live_part1" and seg.image is not None
+    [restarted] = [p for k, p in events if k == "stack_restarted"]
+    assert restarted["unwritten"] is True and restarted["code"] == "write_failed" and "encoder broke" in restarted["error"]
