@@ -705,15 +705,13 @@ class Exposure:
         kept = self._unwritten(f"{self.base.name}_part{n}", seg, sidecar)
         try:  # an earlier run's NAME_partN is kept unless the request says overwrite, as NAME is
             entry["paths"] = kept.write(self.out_dir)
-        except (OSError, OutputError) as e:  # kept, as the final result is, to be written again (`sssi save`)
-            code = write_error_code(e) if isinstance(e, OSError) else "bad_name"
+        except Exception as e:  # kept, as the final result is, to be written again (`sssi save`)
+            code = write_error_code(e) if isinstance(e, OSError) else "bad_name" if isinstance(e, OutputError) \
+                else "write_failed"
             why = kept.why_not_written(self.out_dir, e) if isinstance(e, OSError) else str(e)
             entry.update(error=f"could not write segment {n}: {why}", code=code, unwritten=True)
             self.errors.append({"code": code, "message": entry["error"]})
             self.unwritten_segments.append(kept)
-        except Exception as e:
-            entry["error"] = f"could not write segment {n}: {e}"
-            self.errors.append({"code": "write_failed", "message": entry["error"]})
         seg.image = seg.count = None  # written: a long live session must not hold every segment's pixels
         self.segments_written.append(entry)
         self.emit("stack_restarted", {"reason": "slew", "seq": seq, **entry,
