@@ -1,0 +1,38 @@
+"""Put-backs on libgphoto2's virtual camera that only partly succeed, and a widget set by its gphoto2 name:
+only what was not put back is said and recorded, under the camera's own widget name. The ISO widgets are
+emulated (``_Widget``); the shutter speed is the virtual camera's own, through its real PTP stack."""
+import logging
+
+import pytest
+
+from test_gphoto import vcam_dir, wrapped_cam  # noqa: F401 (vcam_dir: a fixture)
+from test_gphoto_dslr import Emulated, _AutoIso, _Iso
+
+pytestmark = pytest.mark.gphoto
+
+
+class _IsoAuto(_AutoIso):
+    NAME = "isoauto"  # a camera whose auto-ISO widget is not named as the driver's table names it first
+
+
+def test_a_put_back_a_missing_widget_stops_says_only_what_was_not_put_back(vcam_dir, caplog):
+    # The mode dial turned mid-block takes the iso widget away: exposure_s and auto-ISO were put back, and
+    # still logged as "could not put back" and recorded in settings_not_put_back with iso.
+    iso, auto = _Iso("400", ["100", "200", "400", "800"]), _AutoIso("On")
+    widgets = {"iso": iso, "autoiso": auto}
+    cam = wrapped_cam(lambda real: Emulated(real, widgets, []))
+    try:
+        own_s = cam.settings()["exposure_s"].value
+        other_s = next(s for s in cam.settings()["exposure_s"].choices if abs(s - own_s) > 1e-9)
+        caplog.set_level(logging.INFO)
+        with cam.settings_restored():
+            cam.configure(iso=800, exposure_s=other_s)
+            assert auto.value == "Off"
+            del widgets["iso"]
+        assert auto.value == "On"  # put back
+        assert cam.settings()["exposure_s"].value == pytest.approx(own_s)  # put back
+        assert cam.not_put_back() == {"iso": "400"}
+    finally:
+        cam.close()
+    missed = [r.getMessage() for r in caplog.records if "could not put" in r.getMessage()]
+    assert missed and all("iso=400" in m and "exposure_s" not in m and "auto_iso" not in m for m in missed), missed
