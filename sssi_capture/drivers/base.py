@@ -337,10 +337,15 @@ class DriverBase:
             return True
         except Exception as e:  # said, never raised: it would replace the block's own error (GLib.Error, OSError)
             later = isinstance(e, CameraDisconnected)
-            self._pending = {**values, **self._pending} if later else self._pending  # an earlier one's is its own
-            self._not_put_back = {**values, **self._not_put_back}
+            # A driver's _restore that set some before it failed says which it did not (``e.not_put_back``).
+            left = {k: v for k, v in values.items() if k in getattr(e, "not_put_back", values)}
+            self._not_put_back = {k: v for k, v in self._not_put_back.items() if k in left or k not in values}
+            self._pending = {**left, **self._pending} if later else self._pending  # an earlier one's is its own
+            self._not_put_back = {**left, **self._not_put_back}
+            if done := [k for k in values if k not in left]:
+                log.info("put the %s camera's %s back", self.name, ", ".join(done))
             log.warning("could not put the %s camera's %s back (%s); %s", self.name,  # the one report of it
-                        ", ".join(f"{k}={v}" for k, v in values.items()), e,
+                        ", ".join(f"{k}={v}" for k, v in left.items()), e,
                         "put back when it is opened again" if later else "set them again (`sssi config set`)")
             return False
 

@@ -545,13 +545,18 @@ class GPhotoCamera(DriverBase):
     def _restore(self, values: dict[str, Any]) -> None:  # where they differ
         if self.camera is None:  # a fresh session that could not start
             raise CameraDisconnected("the camera is closed")
-        ws = self._widgets()
-        for k, v in values.items():
-            if k in ws and ws[k].get_value() != v:
-                ws[k].set_value(v)
-                self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
-        if missing := sorted(set(values) - set(ws)):
-            raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(missing)} now")
+        ws, done = self._widgets(), set()
+        try:
+            for k, v in values.items():
+                if k in ws and ws[k].get_value() != v:
+                    ws[k].set_value(v)
+                    self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
+                done |= {k} & ws.keys()
+            if missing := sorted(set(values) - set(ws)):
+                raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(missing)} now")
+        except Exception as e:
+            e.not_put_back = set(values) - done  # the others were set: _put_back says only these
+            raise
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:
