@@ -36,3 +36,44 @@ def test_a_put_back_a_missing_widget_stops_says_only_what_was_not_put_back(vcam_
         cam.close()
     missed = [r.getMessage() for r in caplog.records if "could not put" in r.getMessage()]
     assert missed and all("iso=400" in m and "exposure_s" not in m and "auto_iso" not in m for m in missed), missed
+
+
+def test_a_widget_set_by_its_gphoto2_name_clears_its_missed_put_back_named_as_the_camera_names_it(vcam_dir):
+    iso, auto = _Iso("400", ["100", "200", "400", "800"]), _IsoAuto("On")
+    widgets = {"iso": iso, "isoauto": auto}
+
+    class Refuses(Emulated):
+        refuse = False
+
+        def set_single_config(self, name, w):
+            if self.refuse and name == "isoauto":
+                import gphoto2 as gp
+
+                raise gp.GPhoto2Error(gp.GP_ERROR_NOT_SUPPORTED)
+            return super().set_single_config(name, w)
+
+    emu = {}
+
+    def wrap(real):
+        emu["cam"] = Refuses(real, widgets, [])
+        return emu["cam"]
+
+    import sssi_capture.drivers.gphoto as g
+    table = dict(g.WIDGETS)
+    g.WIDGETS["auto_iso"] = ("autoiso", "isoauto")  # the table knows both; this camera has the second
+    try:
+        cam = wrapped_cam(wrap)
+        try:
+            with cam.settings_restored():
+                cam.configure(iso=800)
+                assert auto.value == "Off"
+                emu["cam"].refuse = True
+            emu["cam"].refuse = False
+            assert cam.not_put_back() == {"isoauto": "On"}  # the camera's widget name, not the table's 'autoiso'
+            cam.configure_native({"isoauto": "On"})  # `sssi config set isoauto=On`: set again, by the user
+            assert cam.not_put_back() == {}
+        finally:
+            cam.close()
+    finally:
+        g.WIDGETS.clear()
+        g.WIDGETS.update(table)
