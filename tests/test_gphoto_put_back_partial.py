@@ -43,7 +43,29 @@ def test_a_widget_set_by_its_gphoto2_name_clears_its_missed_put_back_named_as_th
     widgets = {"iso": iso, "isoauto": auto}
 
     class Refuses(Emulated):
+        """Emulated, its widgets in the tree too (``gphoto2 --list-config``: configure_native walks it), and
+        the auto-ISO widget refusing to be set while ``refuse``."""
+
         refuse = False
+
+        def get_config(self):
+            import gphoto2 as gp
+
+            cfg, by_name, real = super().get_config(), self.widgets, self.real.get_config()
+            for w in by_name.values():
+                w.get_type = lambda: gp.GP_WIDGET_RADIO
+
+            class Tree:
+                def get_child_by_name(self, n):
+                    return cfg.get_child_by_name(n)
+
+                def count_children(self):
+                    return real.count_children() + len(by_name)
+
+                def get_child(self, i):
+                    n = real.count_children()
+                    return real.get_child(i) if i < n else list(by_name.values())[i - n]
+            return Tree()
 
         def set_single_config(self, name, w):
             if self.refuse and name == "isoauto":

@@ -328,6 +328,7 @@ class GPhotoCamera(DriverBase):
                     break
                 except gp.GPhoto2Error:
                     continue
+        self._widget_names = {ours: w.get_name() for ours, w in found.items()}  # this camera's own, for hints
         return found
 
     @staticmethod
@@ -531,6 +532,16 @@ class GPhotoCamera(DriverBase):
             else:
                 w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {name}", name, w)
+            self._set_by_name(name)
+
+    def _set_by_name(self, name: str) -> None:
+        """A widget set by its gphoto2 name is the user's own now, as one of ours set is (``_note_set``): a
+        missed or pending put-back of the same setting is void."""
+        if not (self._not_put_back or self._pending):
+            return
+        ours = [o for o, w in self._widgets().items() if w.get_name() == name]
+        self._pending = {k: v for k, v in self._pending.items() if k not in ours}
+        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in ours}
 
     def _snapshot(self, names) -> dict[str, Any]:
         """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
@@ -540,7 +551,8 @@ class GPhotoCamera(DriverBase):
         """As the base's, a widget that is not one of our settings under its gphoto2 name (``autoiso``)."""
         from ..notation import OURS
 
-        return {k if k in OURS else WIDGETS[k][0]: v for k, v in super().not_put_back().items()}
+        names = getattr(self, "_widget_names", {})
+        return {k if k in OURS else names.get(k, WIDGETS[k][0]): v for k, v in super().not_put_back().items()}
 
     def _restore(self, values: dict[str, Any]) -> None:  # where they differ
         if self.camera is None:  # a fresh session that could not start
