@@ -41,6 +41,7 @@ log = logging.getLogger("sssi.daemon")
 _EVENTS_INPROC = "inproc://sssi-events"
 _POLL_MS = 20
 _RESULTS_KEPT = 100  # finished results ``result`` answers from memory; older ones are read from their sidecars
+_REPLY_LINGER_MS = 500  # the command socket at exit: a reply already queued gets this long to go out
 _REPLY_LATER = object()  # _dispatch's answer for ``save``: its worker replies once the result is written
 
 
@@ -259,7 +260,10 @@ class Daemon:
         if self.web is not None:
             self.web.stop()  # while the event socket is still open: pages get the last events
         stuck = self.worker is not None and self.worker.is_alive()
-        if stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
+        if stuck and self.worker.name == "sssi-save":  # save_at_exit says the result it writes may be lost
+            log.error("the save of %r still running at shutdown; leaving it", self.current_name,
+                      extra={"fields": {"name": self.current_name}})
+        elif stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
             log.error("exposure still running at shutdown; leaving it", extra={"fields": {"name": self.current_name}})
         elif not self._capture_ended():  # closing a camera under a running read can crash (libgphoto2)
             log.error("the camera is still busy in its capture after shutdown_grace_s (%.0f s): left open, its "
@@ -276,7 +280,9 @@ class Daemon:
             pass
         if getattr(self, "auth", None) is not None:
             self.auth.stop()
-        for sock in (self.cmd, self.pub, self.pull):
+        # A reply queued just before (a save's, shutdown's own) still goes out, within a bound; the rest at once.
+        self.cmd.close(_REPLY_LINGER_MS)
+        for sock in (self.pub, self.pull):
             sock.close(0)
         if stuck:
             self.ctx.destroy(linger=0)  # term() would wait for the stuck worker's socket forever
