@@ -87,6 +87,7 @@ class Daemon:
         self.camera_settings: dict[str, Any] = {}
         self.native_settings: dict[str, Any] = {}
         self.worker: threading.Thread | None = None
+        self._closing_camera = False  # the worker closes a lost camera after its result: nothing may use it
         self.exposure: Exposure | None = None  # the latest: its capture thread may outlive it (wait_capture)
         self.abort_evt = threading.Event()
         self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
@@ -515,14 +516,15 @@ class Daemon:
                                          self.stop_evt)
                 outcome = self.exposure.run()
                 self._keep_result(outcome)
-                if outcome.stop_reason.camera_lost:
-                    self._drop_camera()
+                lost = self._drop_camera_before_the_result(outcome.stop_reason.camera_lost)
                 held = self._hold_unwritten(outcome.unwritten)
                 emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
                                       "stop_reason": outcome.stop_reason.value, **held}, final=True)
-            except ExposureFailed as e:
-                if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
+                if lost:  # said first: the wait for a stuck read may take shutdown_grace_s
                     self._drop_camera()
+            except ExposureFailed as e:
+                lost = self._drop_camera_before_the_result(
+                    StopReason(e.summary.get("stop_reason", "complete")).camera_lost)
                 self._hold_unwritten(e.unwritten_segments)
                 message, kept = str(e), {}
                 if e.unwritten is not None:  # finished but not written: kept for `save`
@@ -531,6 +533,8 @@ class Daemon:
                     kept = {"unsaved": True}
                 emit("error", {"code": e.reason, "message": message, "name": req.name, **kept,
                                **({"stage": e.stage} if e.stage else {})}, final=True)
+                if lost:
+                    self._drop_camera()
             except OutputError as e:
                 emit("error", {"code": "bad_name", "message": str(e), "name": req.name}, final=True)
             except CalibrationError as e:  # masters that do not fit each other: said, and the daemon goes on
@@ -540,6 +544,7 @@ class Daemon:
                 emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name},
                      final=True)
         finally:
+            self._closing_camera = False
             faults.unwatch(abort)
             emit("_done", {}, final=True)
             push.close()
@@ -638,11 +643,21 @@ class Daemon:
     def _refuse_while_capture_reads(self, msg_id: str) -> None:
         """The last exposure ended but its capture is still in the driver (a long download, a blocked read): a
         second burst or a setting on the camera under it would undo what it is about to put back."""
-        if not self._capture_ended():
+        if not self._capture_ended() or self._closing_camera:  # lost: closed once its capture ends
             name = self.last_result or "the last exposure"
             raise ProtocolError("busy", f"the camera is still busy with the capture of {name} (a long download, or a "
                                 "read that has not returned); it puts the camera's settings back when it ends: try "
                                 "again in a moment", msg_id)
+
+    def _drop_camera_before_the_result(self, lost: bool) -> bool:
+        """A lost camera whose capture has ended is closed now, before its result is said (a client starting
+        again on result_ready finds it closed, not busy); True: its capture still reads (a stuck read), so the
+        result goes first and the worker then waits to close it (``_drop_camera``), commands busy meanwhile."""
+        if lost and self._capture_ended():
+            self._drop_camera()
+            return False
+        self._closing_camera = lost  # before the word that makes the daemon idle
+        return lost
 
     def _drop_camera(self) -> None:
         """After a disconnect the driver is closed; the next command re-opens it. Not under a capture still
