@@ -961,6 +961,9 @@ class Exposure:
             # The camera left at this burst's settings (its put-back failed): the values to set again.
             **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {}),
             **({"interval_not_kept": slow} if (slow := _interval_not_kept(self.req.interval_s, result.reports)) else {}),
+            # A slew's earlier stacks (the sidecar's ``segments``, a record): their frames, for the words.
+            **({"frames_in_segments": {f"{self.base.name}_part{e['segment']}": e["frames_accepted"]
+                                       for e in self.segments_written}} if self.segments_written else {}),
         }
 
 

@@ -245,7 +245,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
     if "sidecar" in outcome.paths:
         _record_timing(outcome.paths["sidecar"], timing)
     fill = s["blur_fill"]
-    print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked"
+    from .slew_words import segments_note
+
+    print(f"sssi: {s['frames_accepted']} of {s['frames_seen']} frames stacked{segments_note(s)}"
           + (f", {s['frames_rejected']} rejected" if s["frames_rejected"] else "")
           + f"; blur fill {fill.get('mode')}" + (" (applied)" if fill.get("applied") else
                                                  " (not applied: " + fill["why"] + ")" if fill.get("why") else "")

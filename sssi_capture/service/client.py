@@ -541,7 +541,9 @@ def _expose(c: Client, a) -> int:
     s = res["summary"]
     dropped = s.get("dropped") or {}
     ring = int(dropped.get("ring") or 0)  # frames that came but that the stacker never saw
-    print(f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked"
+    from ..slew_words import segments_note
+
+    print(f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked{segments_note(s)}"
           + (f" (partial: {_why_partial(res['stop_reason'], dropped)})" if res["partial"] else ""), file=sys.stderr)
     if s.get("interval_not_kept"):
         k = s["interval_not_kept"]
