@@ -1,0 +1,48 @@
+"""A put-back still pending (an earlier burst lost its camera) when a GigE camera that restarted is opened
+again inside the next burst (``_regain_control`` -> ``open`` -> ``_put_back_pending``): the pending values
+were set there, under the running burst, so its frames were taken at other settings than the camera had
+when the burst began. They wait for the burst's end, then are put back. On arv-fake-gv-camera-0.8 (killed
+and started again as a power cycle); one GVCP probe is made to go unanswered, as a lost reply is, so that
+the put-back tried when the burst begins is deferred."""
+import time
+
+import pytest
+
+from test_machine_vision_user import gv_camera  # noqa: F401 (a fixture)
+from test_put_back import _lost_after
+
+pytestmark = pytest.mark.aravis
+
+
+@pytest.mark.slow
+def test_a_pending_put_back_waits_for_the_end_of_the_burst_that_reopened_the_camera(gv_camera):
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    cam = AravisCamera(gv_camera.ident)
+    cam.open()
+    try:
+        cam.configure(width=64, height=48, exposure_s=0.01, interval_s=0.04)  # the camera's own
+        _lost_after(cam, 2)
+        with pytest.raises(CameraDisconnected):
+            list(cam.frames(n_frames=10, exposure_s=0.02))  # its 0.01 s could not be put back: pending
+        del cam._raw_frames
+        gv_camera.kill()
+        gv_camera.start()
+        time.sleep(2.5)  # Aravis's heartbeat finds that control is lost
+        real, lost = cam._gvcp_answers, [True]
+
+        def probe():  # one reply lost: the put-back tried as the burst begins is deferred again
+            if lost:
+                lost.pop()
+                return False
+            return real()
+        cam._gvcp_answers = probe
+        got = list(cam.frames(n_frames=3))  # nothing asked: the camera as it is (opened again with what was set)
+        assert not lost, "the GVCP probe was not asked"
+        assert len(got) == 3
+        assert [f.exposure_s for f in got] == pytest.approx([0.02] * 3, rel=1e-3), [f.exposure_s for f in got]
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.01, rel=1e-3)  # put back at its end
+        assert cam.not_put_back() == {}
+    finally:
+        cam.close()
