@@ -220,11 +220,17 @@ class AravisCamera(DriverBase):
         """Set again what was set before this camera was last closed (none at the first open)."""
         applied, self._applied = self._applied, {}
         failed = []
-        for name, (kind, value) in applied.items():
-            try:
-                self.configure(**{name: value}) if kind == "ours" else self.configure_native({name: value})
-            except CameraError as e:
-                failed.append(f"{name}={value} ({e})")
+        # The camera as it was, not a setting of the user's or of a block: a put-back still pending (the
+        # camera's own, which a lost burst could not set) is kept, to be made after, not voided by it.
+        kept = set(self._touched), dict(self._pending), dict(self._not_put_back)
+        try:
+            for name, (kind, value) in applied.items():
+                try:
+                    self.configure(**{name: value}) if kind == "ours" else self.configure_native({name: value})
+                except CameraError as e:
+                    failed.append(f"{name}={value} ({e})")
+        finally:
+            self._touched, self._pending, self._not_put_back = kept
         if applied:
             log.warning("camera %s re-opened with the settings set before: %s%s", self.ident or "(first)",
                         ", ".join(f"{k}={v}" for k, (_, v) in applied.items()),
