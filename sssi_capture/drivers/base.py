@@ -150,7 +150,8 @@ class DriverBase:
         self.stats = DriverStats()
         self._is_open = False
         self._interrupt = threading.Event()
-        self._touched, self._pending = set(), {}  # what configure set in settings_restored(); what a put-back missed
+        # What configure set in settings_restored(); what a put-back missed; the blocks running (nested).
+        self._touched, self._pending, self._blocks = set(), {}, 0
         self._not_put_back: dict[str, Any] = {}  # the camera's own values it is not at now: a put-back failed
 
     def __enter__(self):
@@ -298,14 +299,18 @@ class DriverBase:
         seconds of retries); it gets them at its next open or block, whichever comes first."""
         self._put_back_pending()
         saved, self._touched, gone = self._snapshot(names), set(), False
+        self._blocks += 1  # a camera opened again inside (Aravis) leaves a pending put-back to the end
         try:
             yield
         except CameraDisconnected:
             gone = True
             raise
         finally:
+            self._blocks -= 1
             if saved.keys() & self._touched:
                 self._put_back({k: v for k, v in saved.items() if k in self._touched}, gone)
+            if not gone and self.is_open:
+                self._put_back_pending()  # deferred from inside the block: the burst ran as it began
 
     def _note_set(self, names) -> None:
         """``configure`` notes what it sets: put back after the block; a missed put-back of it is void."""
@@ -350,6 +355,8 @@ class DriverBase:
             return False
 
     def _put_back_pending(self) -> None:
+        if self._blocks:  # not under a running burst: its frames are taken as the camera was when it began
+            return
         pending, self._pending = self._pending, {}  # what a put-back could not set: the camera was gone
         if pending and self._put_back(pending):
             log.info("put the %s camera's %s back (a burst could not: it was gone)", self.name, ", ".join(pending))
