@@ -59,3 +59,37 @@ def test_a_worker_still_running_at_shutdown_is_named_for_what_it_is(tmp_path, ca
         assert said[0].startswith("the save of 'n' still running at shutdown") and "exposure" not in said[0], said
     else:
         assert said[0].startswith("exposure still running at shutdown"), said
+
+
+def test_a_reply_queued_just_before_the_daemon_closes_its_sockets_still_goes_out(tmp_path):
+    """The same at the socket: a reply sent on the command socket, then ``_close`` at once (as the loop does
+    when the save's word and the stop come together). With linger 0 the queued reply was thrown away."""
+    import tempfile
+
+    from sssi_capture.service.protocol import reply_ok
+
+    rt = tempfile.mkdtemp(prefix="sssi-t-", dir="/tmp")
+    d = _daemon(tmp_path)
+    ctx = zmq.Context()
+    d.ctx, d.web, d.exposure, d.worker, d.driver, d.saving, d.current_name = ctx, None, None, None, None, None, None
+    d.s = SimpleNamespace(output_dir=tmp_path, shutdown_grace_s=30.0, runtime_dir=tmp_path / "rt", pid_file=None,
+                          bind=f"ipc://{rt}/cmd", events=f"ipc://{rt}/ev", curve=None)
+    d.unsaved = {}
+    d._bind()
+    cctx = zmq.Context()
+    client = cctx.socket(zmq.DEALER)
+    client.setsockopt(zmq.LINGER, 0)
+    client.connect(d.s.bind)
+    try:
+        client.send_multipart([b"", b"hello"])
+        assert d.cmd.poll(5000)
+        ident = d.cmd.recv_multipart()[0]
+        big = b"x" * (4 << 20)  # a reply the transport cannot take in one go: still queued at close
+        d.cmd.send_multipart([ident, b"", reply_ok("m1", {"saved": True}), big])
+        d._close()
+        assert client.poll(5000), "the reply queued before the close was dropped"
+        got = client.recv_multipart()
+        assert got[-1] == big
+    finally:
+        client.close()
+        cctx.term()
