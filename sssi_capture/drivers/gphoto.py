@@ -328,6 +328,7 @@ class GPhotoCamera(DriverBase):
                     break
                 except gp.GPhoto2Error:
                     continue
+        self._widget_names = {ours: w.get_name() for ours, w in found.items()}  # this camera's own, for hints
         return found
 
     @staticmethod
@@ -531,6 +532,16 @@ class GPhotoCamera(DriverBase):
             else:
                 w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {name}", name, w)
+            self._set_by_name(name)
+
+    def _set_by_name(self, name: str) -> None:
+        """A widget set by its gphoto2 name is the user's own now, as one of ours set is (``_note_set``): a
+        missed or pending put-back of the same setting is void."""
+        if not (self._not_put_back or self._pending):
+            return
+        ours = [o for o, w in self._widgets().items() if w.get_name() == name]
+        self._pending = {k: v for k, v in self._pending.items() if k not in ours}
+        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in ours}
 
     def _snapshot(self, names) -> dict[str, Any]:
         """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
@@ -540,18 +551,24 @@ class GPhotoCamera(DriverBase):
         """As the base's, a widget that is not one of our settings under its gphoto2 name (``autoiso``)."""
         from ..notation import OURS
 
-        return {k if k in OURS else WIDGETS[k][0]: v for k, v in super().not_put_back().items()}
+        names = getattr(self, "_widget_names", {})
+        return {k if k in OURS else names.get(k, WIDGETS[k][0]): v for k, v in super().not_put_back().items()}
 
     def _restore(self, values: dict[str, Any]) -> None:  # where they differ
         if self.camera is None:  # a fresh session that could not start
             raise CameraDisconnected("the camera is closed")
-        ws = self._widgets()
-        for k, v in values.items():
-            if k in ws and ws[k].get_value() != v:
-                ws[k].set_value(v)
-                self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
-        if missing := sorted(set(values) - set(ws)):
-            raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(missing)} now")
+        ws, done = self._widgets(), set()
+        try:
+            for k, v in values.items():
+                if k in ws and ws[k].get_value() != v:
+                    ws[k].set_value(v)
+                    self._retry(self.camera.set_single_config, f"put {k} back", ws[k].get_name(), ws[k])
+                done |= {k} & ws.keys()
+            if missing := sorted(set(values) - set(ws)):
+                raise UnsupportedSetting(f"this camera ({self.model}) has no {', '.join(missing)} now")
+        except Exception as e:
+            e.not_put_back = set(values) - done  # the others were set: _put_back says only these
+            raise
 
     # ------------------------------------------------------------------ capture
     def _trigger(self, k: int, count: int = 1) -> float:

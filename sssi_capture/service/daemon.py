@@ -42,6 +42,7 @@ log = logging.getLogger("sssi.daemon")
 _EVENTS_INPROC = "inproc://sssi-events"
 _POLL_MS = 20
 _RESULTS_KEPT = 100  # finished results ``result`` answers from memory; older ones are read from their sidecars
+_REPLY_LINGER_MS = 500  # the command socket at exit: a reply already queued gets this long to go out
 _REPLY_LATER = object()  # _dispatch's answer for ``save``: its worker replies once the result is written
 
 
@@ -90,6 +91,7 @@ class Daemon:
         # The latest exposure's capture (not the exposure: its stacker and buffers are freed as it ends): its
         # thread may outlive the exposure (a long RAW download, a blocked read) and puts the settings back as it ends.
         self.capture: Any = None
+        self._closing_camera = False  # the worker closes a lost camera after its result: nothing may use it
         self.abort_evt = threading.Event()
         self.stop_evt = threading.Event()  # "stop": the capture ends, the result is complete
         self.stopping = False
@@ -262,7 +264,10 @@ class Daemon:
         if self.web is not None:
             self.web.stop()  # while the event socket is still open: pages get the last events
         stuck = self.worker is not None and self.worker.is_alive()
-        if stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
+        if stuck and self.worker.name == "sssi-save":  # save_at_exit says the result it writes may be lost
+            log.error("the save of %r still running at shutdown; leaving it", self.current_name,
+                      extra={"fields": {"name": self.current_name}})
+        elif stuck:  # past shutdown_grace_s: don't close the camera under it, and don't wait for its socket
             log.error("exposure still running at shutdown; leaving it", extra={"fields": {"name": self.current_name}})
         elif not self._capture_ended():  # closing a camera under a running read can crash (libgphoto2)
             log.error("the camera is still busy in its capture after shutdown_grace_s (%.0f s): left open, its "
@@ -279,7 +284,9 @@ class Daemon:
             pass
         if getattr(self, "auth", None) is not None:
             self.auth.stop()
-        for sock in (self.cmd, self.pub, self.pull):
+        # A reply queued just before (a save's, shutdown's own) still goes out, within a bound; the rest at once.
+        self.cmd.close(_REPLY_LINGER_MS)
+        for sock in (self.pub, self.pull):
             sock.close(0)
         if stuck:
             self.ctx.destroy(linger=0)  # term() would wait for the stuck worker's socket forever
@@ -512,14 +519,15 @@ class Daemon:
                 self.capture = exposure.capture
                 outcome = exposure.run()
                 self._keep_result(outcome)
-                if outcome.stop_reason.camera_lost:
-                    self._drop_camera()
+                lost = self._drop_camera_before_the_result(outcome.stop_reason.camera_lost)
                 held = self._hold_unwritten(outcome.unwritten)
                 emit("result_ready", {"name": outcome.name, "paths": outcome.paths, "partial": outcome.partial,
                                       "stop_reason": outcome.stop_reason.value, **held}, final=True)
-            except ExposureFailed as e:
-                if StopReason(e.summary.get("stop_reason", "complete")).camera_lost:
+                if lost:  # said first: the wait for a stuck read may take shutdown_grace_s
                     self._drop_camera()
+            except ExposureFailed as e:
+                lost = self._drop_camera_before_the_result(
+                    StopReason(e.summary.get("stop_reason", "complete")).camera_lost)
                 held = self._hold_unwritten(e.unwritten_segments)
                 message, kept = str(e), {}
                 if e.unwritten is not None:  # finished but not written: kept for `save`
@@ -531,6 +539,8 @@ class Daemon:
                     message += "; " + "; ".join(f"{n} is kept too: `sssi save {n}` writes it" for n in held["unsaved"])
                 emit("error", {"code": e.reason, "message": message, "name": req.name, **kept,
                                **({"stage": e.stage} if e.stage else {})}, final=True)
+                if lost:
+                    self._drop_camera()
             except OutputError as e:
                 emit("error", {"code": "bad_name", "message": str(e), "name": req.name}, final=True)
             except CalibrationError as e:  # masters that do not fit each other: said, and the daemon goes on
@@ -540,6 +550,7 @@ class Daemon:
                 emit("error", {"code": "internal", "message": f"{type(e).__name__}: {e}", "name": req.name},
                      final=True)
         finally:
+            self._closing_camera = False
             faults.unwatch(abort)
             emit("_done", {}, final=True)
             push.close()
@@ -640,11 +651,21 @@ class Daemon:
     def _refuse_while_capture_reads(self, msg_id: str) -> None:
         """The last exposure ended but its capture is still in the driver (a long download, a blocked read): a
         second burst or a setting on the camera under it would undo what it is about to put back."""
-        if not self._capture_ended():
+        if not self._capture_ended() or self._closing_camera:  # lost: closed once its capture ends
             name = self.last_result or "the last exposure"
             raise ProtocolError("busy", f"the camera is still busy with the capture of {name} (a long download, or a "
                                 "read that has not returned); it puts the camera's settings back when it ends: try "
                                 "again in a moment", msg_id)
+
+    def _drop_camera_before_the_result(self, lost: bool) -> bool:
+        """A lost camera whose capture has ended is closed now, before its result is said (a client starting
+        again on result_ready finds it closed, not busy); True: its capture still reads (a stuck read), so the
+        result goes first and the worker then waits to close it (``_drop_camera``), commands busy meanwhile."""
+        if lost and self._capture_ended():
+            self._drop_camera()
+            return False
+        self._closing_camera = lost  # before the word that makes the daemon idle
+        return lost
 
     def _drop_camera(self) -> None:
         """After a disconnect the driver is closed; the next command re-opens it. Not under a capture still
