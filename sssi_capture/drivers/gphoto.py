@@ -26,6 +26,7 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
 
+from .. import notation
 from ..decode import RAW_SUFFIXES, DecodeError, decode_bytes
 from ..metadata import read_meta
 
@@ -69,14 +70,11 @@ log = logging.getLogger("sssi.gphoto")
 
 
 def parse_shutter(text: str) -> float | None:
-    """'1/250', '0.0100s', '30', '2.5"', '2"5' (Canon's 2.5 s) -> seconds; 'bulb' and the like -> None."""
-    t = re.sub(r'^(\d+)"(\d+)$', r"\1.\2", text.strip().lower()).rstrip("s").rstrip('"').strip()
+    """A camera's shutter speed text ('1/250', '0.0100s', '30', '2.5"', '2"5') -> seconds, read as the
+    user's words are (:func:`notation.parse_seconds`); 'bulb' and the like -> None."""
     try:
-        if "/" in t:
-            num, den = t.split("/", 1)
-            return float(num) / float(den)
-        return float(t)
-    except ValueError:
+        return notation.parse_seconds(text)
+    except notation.NotationError:
         return None
 
 
