@@ -949,7 +949,7 @@ class Exposure:
             "camera": getattr(self.driver, "name", "?"),
             "threads_left": self.threads_left,
             # The camera left at this burst's settings (its put-back failed): the values to set again.
-            **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {}),
+            **({"settings_not_put_back": left} if (left := settings_not_put_back(self.driver)) else {}),
             **({"interval_not_kept": slow} if (slow := _interval_not_kept(self.req.interval_s, result.reports)) else {}),
             # A slew's earlier stacks (the sidecar's ``segments``, a record): their frames, for the words.
             **({"frames_in_segments": {f"{self.base.name}_part{e['segment']}": e["frames_accepted"]
@@ -967,7 +967,7 @@ def _interval_not_kept(asked_s: float | None, reports) -> dict[str, float] | Non
     return {"asked_s": asked_s, "median_s": round(median_s, 4)} if median_s > 1.5 * asked_s else None
 
 
-def _not_put_back(driver: Driver) -> dict[str, Any]:
+def settings_not_put_back(driver: Driver) -> dict[str, Any]:
     """The driver's settings a put-back missed (``DriverBase.not_put_back``; none for drivers without it)."""
     missed = getattr(driver, "not_put_back", None)
     return missed() if callable(missed) else {}

@@ -24,7 +24,7 @@ import zmq
 
 from .. import __version__, faults, notation
 from ..calibrate import CalibrationError
-from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest, _not_put_back
+from ..capture import Exposure, ExposureFailed, ExposureOutcome, ExposureRequest, settings_not_put_back
 from ..unwritten import UnwrittenResult
 from .unsaved import save_at_exit, save_unwritten, unsaved_hint, unsaved_name
 from ..drivers import CameraError, list_cameras, open_driver
@@ -454,7 +454,7 @@ class Daemon:
                 "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
                 "threads": sorted(t.name for t in threading.enumerate()),
-                **({"settings_not_put_back": left} if (left := _not_put_back(self.driver)) else {})}
+                **({"settings_not_put_back": left} if (left := settings_not_put_back(self.driver)) else {})}
 
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:
