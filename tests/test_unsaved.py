@@ -3,6 +3,7 @@ fix that `sssi save` has, the result still kept; nothing written outside the out
 from __future__ import annotations
 
 import json
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -270,4 +271,10 @@ def test_sssi_save_whose_reply_is_late_says_the_daemon_is_still_writing(capsys):
     with pytest.raises(cl.DaemonTimeout) as e:
         cl._save(Slow(), a)
     assert "still writing the result of night (61 s so far)" in e.value.message, e.value.message
-    assert "sssi result night" in e.value.message and "is `sssi serve` running" not in e.value.message
+    # It names commands that exist: there is no `sssi result` (the wire's `result` has no CLI verb);
+    # `sssi status` says idle and names the last result once it is written.
+    assert "`sssi status`" in e.value.message and "is `sssi serve` running" not in e.value.message
+    from sssi_capture.cli import build_parser
+    verbs = set(build_parser()._subparsers._group_actions[0].choices)
+    named = set(re.findall(r"`sssi ([a-z]+)", e.value.message))
+    assert named and named <= verbs, (named - verbs, e.value.message)
