@@ -336,8 +336,8 @@ def _save(c: "Client", a) -> dict[str, Any]:
             raise
         raise DaemonTimeout("timeout", f"no reply within {wait_s:g} s: the daemon is still writing the result of "
                             f"{sv['name']} ({sv.get('elapsed_s', 0):.0f} s so far); `sssi status` says idle once it is "
-                            f"written, and `sssi result {sv.get('as_name') or sv['name']}` then gives its path "
-                            "(--timeout-s waits longer)") from None
+                            f"written, with last result {sv.get('as_name') or sv['name']} (its files are in the "
+                            "daemon's output folder; --timeout-s waits longer)") from None
 
 
 def _control_text(cmd: str, res: dict[str, Any]) -> str:
