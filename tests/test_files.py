@@ -660,3 +660,24 @@ def test_the_fits_result_keeps_the_frames_target_optics_and_site_for_plate_solve
                  PipelineConfig(stack=StackConfig(bayer="half"), output_format="fits", output_suffix=".fits")).run()
     h = fits.getheader(tmp_path / "half.fits")
     assert h["XPIXSZ"] == pytest.approx(7.52) and h["YPIXSZ"] == pytest.approx(7.52) and h["FOCALLEN"] == 400.0
+
+
+@pytest.mark.parametrize("make, model, instrume", [
+    ("Canon", "Canon EOS 80D", "Canon EOS 80D"),  # Canon repeats its make in the model
+    ("NIKON CORPORATION", "NIKON D850", "NIKON D850"),  # Nikon: the make's first word
+    ("NIKON CORPORATION", "D750", "NIKON CORPORATION D750"),
+    ("ZWO", "CCD ASI294MC Pro", "ZWO CCD ASI294MC Pro"),
+    (None, "Canon EOS R5", "Canon EOS R5"),
+])
+def test_fits_instrume_does_not_repeat_a_make_the_model_already_names(make, model, instrume):
+    """A Canon's EXIF has Make "Canon" and Model "Canon EOS 80D": INSTRUME said "Canon Canon EOS 80D"."""
+    import io
+
+    from astropy.io import fits
+
+    from sssi_capture.output import encode_fits
+
+    data = encode_fits(np.zeros((4, 6), np.float32), {"integrated_exposure_s": 1.0, "frames_accepted": 2},
+                       {"make": make, "model": model}, None)
+    with fits.open(io.BytesIO(data)) as h:
+        assert h[0].header["INSTRUME"] == instrume
