@@ -270,3 +270,33 @@ def test_serve_with_two_cameras_named_refuses_instead_of_serving_the_last(capsys
     err = capsys.readouterr().err
     assert "--camera given twice (aravis:Fake_1 and fake)" in err and "one daemon serves one camera" in err, err
     assert "--bind" in err and "--events" in err, err  # how to serve the second one
+
+
+def test_config_get_names_prints_those_settings_and_refuses_an_unknown_one(capsys):
+    """`sssi config get exposure_s` said "takes no KEY=VALUE (that is `sssi config set`)", though no
+    KEY=VALUE was given: `get NAME ...` prints each as `config set` does, by our names, everyday
+    names or the camera's own; a name it does not have is bad usage naming what it has."""
+    from types import SimpleNamespace
+
+    from sssi_capture.service import client as cl
+
+    class Fake:
+        def call(self, cmd, **args):
+            assert cmd == "get_config"
+            return {"camera": "fake", "settings": {"exposure_s": {"name": "exposure_s", "value": 0.01},
+                                                   "iso": {"name": "iso", "value": 800}},
+                    "native": {"ExposureTimeAbs": {"name": "ExposureTimeAbs", "value": 10000.0}}}
+
+    a = SimpleNamespace(action="get", pairs=["exposure_s", "ISO", "shutterspeed", "ExposureTime"], json=False)
+    assert cl._config(Fake(), a) == 0
+    assert capsys.readouterr().out.splitlines() == ["exposure_s = 0.01", "iso = 800", "exposure_s = 0.01",
+                                                    "ExposureTimeAbs = 10000"]
+    a = SimpleNamespace(action="get", pairs=["shutter_angle"], json=False)
+    assert cl._config(Fake(), a) == 2
+    err = capsys.readouterr().err
+    assert "no setting 'shutter_angle'" in err and "exposure_s, iso" in err and "sssi config list" in err
+    a = SimpleNamespace(action="get", pairs=["iso=800"], json=False)
+    assert cl._config(Fake(), a) == 2 and "that is `sssi config set`" in capsys.readouterr().err
+    a = SimpleNamespace(action="get", pairs=["iso"], json=True)  # --json: those settings as they came
+    assert cl._config(Fake(), a) == 0
+    assert json.loads(capsys.readouterr().out) == {"iso": {"name": "iso", "value": 800}}
