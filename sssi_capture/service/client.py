@@ -276,14 +276,15 @@ def add_client_parsers(sub, func) -> None:
                    help="look from this process instead of asking the daemon (also when no daemon answers)")
     common(q, json_flag=True)
     q.set_defaults(client_cmd="cameras")
-    q = sub.add_parser("config", help="camera settings: list, get, or set KEY=VALUE ...",
+    q = sub.add_parser("config", help="camera settings: list, get [NAME ...], or set KEY=VALUE ...",
                        description="list: every setting with its value, type and choices, ours and the camera's "
-                                   "own; set KEY=VALUE ...: ours in photographers' notation (exposure_s=1/100, "
+                                   "own; get: all as JSON, or get NAME ...: those; set KEY=VALUE ...: ours in photographers' notation (exposure_s=1/100, "
                                    "iso=800 or iso=Auto, aperture=f/8), the camera's own names passed through "
                                    "(gphoto2: shutterspeed=1/100, f-number=f/8; GenICam: ExposureTime=10000, "
                                    "PixelFormat=Mono16)")
     q.add_argument("action", choices=["list", "get", "set"])
-    q.add_argument("pairs", nargs="*", help="KEY=VALUE, e.g. exposure_s=1/100 iso=800 shutterspeed=1/250")
+    q.add_argument("pairs", nargs="*", help="set: KEY=VALUE, e.g. exposure_s=1/100 iso=800 shutterspeed=1/250; "
+                   "get: NAME, e.g. exposure_s iso")
     common(q, json_flag=True)
     q.set_defaults(client_cmd="config")
 
@@ -435,10 +436,16 @@ def _config(c: Client, a) -> int:
     from .. import notation
 
     if a.action in ("get", "list"):
-        if a.pairs:
+        if any("=" in p for p in a.pairs):
             print(f"sssi config {a.action}: takes no KEY=VALUE (that is `sssi config set`)", file=sys.stderr)
             return 2
+        if a.pairs and a.action == "list":
+            print(f"sssi config list: takes no names (`sssi config get {' '.join(a.pairs)}` shows those)",
+                  file=sys.stderr)
+            return 2
         got = c.call("get_config")
+        if a.pairs:  # get NAME ...: those settings, found as `config set` finds them
+            return _config_get(got, a)
         if a.action == "get" or a.json:
             print(json.dumps(got, indent=2))
             return 0
@@ -470,6 +477,30 @@ def _config(c: Client, a) -> int:
         info = res["settings"].get(key) or res.get("native", {}).get(key) or res.get("native", {}).get(key + "Abs") \
             or res["settings"].get(notation.ALIASES.get(key.lower(), ""))
         print(f"{info['name'] if info else key} = {_show_value(info['value']) if info else '(set)'}")
+    return 0
+
+
+def _setting_named(got: dict[str, Any], key: str) -> dict[str, Any] | None:
+    """A setting by our name, the camera's own (GenICam's ``...Abs`` twin too) or an everyday name."""
+    from .. import notation
+
+    native = got.get("native") or {}
+    return (got["settings"].get(key) or native.get(key) or native.get(key + "Abs")
+            or got["settings"].get(notation.ALIASES.get(key.lower(), "")))
+
+
+def _config_get(got: dict[str, Any], a) -> int:
+    found = {key: _setting_named(got, key) for key in a.pairs}
+    missing = [key for key, info in found.items() if info is None]
+    if missing:
+        print(f"sssi config get: no setting {missing[0]!r}; ours are {', '.join(sorted(got['settings']))} "
+              "(`sssi config list` shows the camera's own too)", file=sys.stderr)
+        return 2
+    if a.json:
+        print(json.dumps({info["name"]: info for info in found.values()}, indent=2))
+        return 0
+    for info in found.values():
+        print(f"{info['name']} = {_show_value(info['value'])}")
     return 0
 
 
