@@ -351,7 +351,8 @@ EXIT_CODES = """exit codes:
   0    done (the result's path is the last line on stdout)
   1    failed: the camera, the daemon or a stage failed (a partial result's path is still printed)
   2    bad usage: a wrong flag, value or setting (the message names it)
-  130  interrupted (Ctrl-C); a partial result's path is printed if one was written"""
+  130  interrupted (Ctrl-C); a partial result's path is printed if one was written
+  141  the reader of stdout went away (`sssi config list | head -3`), as for a tool SIGPIPE ends"""
 
 
 def _output_flags(p: argparse.ArgumentParser, default) -> None:
@@ -423,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("stack", help="stack a folder of frames or a video into a synthetic long exposure")
-    s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW frames, or a video file")
+    s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW/FITS frames, or a video file")
     s.add_argument("-o", "--output", required=True,
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
     s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
