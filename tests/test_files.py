@@ -681,3 +681,23 @@ def test_fits_instrume_does_not_repeat_a_make_the_model_already_names(make, mode
                        {"make": make, "model": model}, None)
     with fits.open(io.BytesIO(data)) as h:
         assert h[0].header["INSTRUME"] == instrume
+
+
+def test_a_result_overwritten_in_the_other_format_leaves_no_file_of_the_old_one(tmp_path):
+    """`-o result.tiff`, then `-o result.fits --overwrite`: the new result's FITS, preview and sidecar
+    replaced the old ones, but the old run's result.tiff stayed beside them, described by a sidecar
+    of another run. Overwriting a result replaces all of it."""
+    from sssi_capture.output import safe_output_base, write_result
+
+    img = np.full((8, 10), 0.25, np.float32)
+    base = safe_output_base(tmp_path, "result")
+    write_result(base, img, {"frames_accepted": 1, "integrated_exposure_s": 0.1}, fmt="tiff")
+    assert (tmp_path / "result.tiff").exists()
+    base = safe_output_base(tmp_path, "result", overwrite=True)
+    paths = write_result(base, img * 2, {"frames_accepted": 2, "integrated_exposure_s": 0.2}, fmt="fits")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.fits", "result.jpg", "result.json"]
+    assert json.loads((tmp_path / "result.json").read_text())["paths"] == paths
+    # And back, under a .tif suffix: the FITS goes, the new TIFF stays.
+    paths = write_result(base, img, {"frames_accepted": 1, "integrated_exposure_s": 0.1}, fmt="tiff", suffix=".tif",
+                         preview=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json", "result.tif"], paths
