@@ -395,6 +395,10 @@ def _summary_text(sidecar: dict[str, Any]) -> str:
             + ("; partial" if sidecar.get("partial") else ""))
 
 
+#: The files of a result besides its sidecar (its kept ``.burst/`` folder is not one of them).
+_RESULT_SUFFIXES = (".tiff", ".tif", ".fits", ".fit", ".fts", ".jpg")
+
+
 def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: int = 32,
                  preview: bool = True, fmt: str = "tiff", camera: dict[str, Any] | None = None,
                  start: datetime.datetime | None = None, row_order: str | None = None,
@@ -457,6 +461,11 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
         # All written: the old sidecar goes first (a sidecar says "complete", so a crash between the
         # renames leaves none describing a mix), the new one comes last.
         Path(paths["sidecar"]).unlink(missing_ok=True)
+        # An overwrite in another format (or suffix, or without a preview) replaces the whole result:
+        # an old result.tiff beside a new result.fits would be described by a sidecar of another run.
+        for old in _RESULT_SUFFIXES:
+            if Path(f"{base}{old}") not in staged:
+                Path(f"{base}{old}").unlink(missing_ok=True)
         for final, tmp in staged.items():
             os.replace(tmp, final)
         _fsync_dir(base.parent)
