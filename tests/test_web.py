@@ -807,3 +807,18 @@ def test_the_page_ships_in_the_package():
     files = [p.relative_to(static.parent).as_posix() for p in static.iterdir()]
     assert {"static/index.html", "static/app.js", "static/app.css"} <= set(files)
     assert all(any(fnmatch.fnmatch(f, g) for g in globs) for f in files), (files, globs)
+
+
+def test_http_without_the_web_extra_names_the_pip_that_installs_it_for_this_sssi(monkeypatch):
+    """`./sssi serve --http` from a clone (./sssi installs the gphoto and v4l2 extras only) said
+    `pip install 'sssi-capture[web]'`: a name for PyPI, not this clone, and no word of which pip (the
+    clone's .venv). The message names this interpreter's pip and, from a clone, the clone."""
+    from sssi_capture.service.web import launch
+
+    monkeypatch.setattr(launch, "_NEEDS", ("starlette", "no_such_module_for_sssi_test"))
+    with pytest.raises(launch.WebUnavailable) as e:
+        launch.WebSide(None)
+    msg = str(e.value)
+    assert "no_such_module_for_sssi_test" in msg and f"{sys.executable} -m pip install" in msg
+    root = Path(launch.__file__).resolve().parents[3]
+    assert f"-e '{root}[web]'" in msg, msg
