@@ -427,7 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW/FITS frames, or a video file")
     s.add_argument("-o", "--output", required=True,
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
-    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
+    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto",
+                   help="fill the gaps between frames with motion blur (default auto: where things move)")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--denoise", choices=["off", "auto"], default="off",
                    help="auto: a final filter set by the noise the burst measured (low light); off by default")
@@ -450,7 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-frames", type=positive_int, default=None)
     s.add_argument("--encoding", choices=["srgb", "linear"], default=None,
                    help="override: 8-bit files and video are sRGB, 16-bit are linear by default")
-    s.add_argument("--bits", type=int, choices=[16, 32], default=32, help="TIFF sample format")
+    s.add_argument("--bits", type=int, choices=[16, 32], default=32,
+                   help="sample format of the TIFF or FITS: 32 float (default), 16 unsigned (1.0 -> 65535)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--merge", choices=["mean", "kappa-sigma", "winsorized"], default="mean",
                    help="mean (default; moving things are signal) or per-pixel outlier rejection (satellite "
