@@ -411,3 +411,19 @@ def test_a_master_from_a_kept_mono_12_bit_burst_is_in_the_cameras_full_scale(tmp
     assert cli_main(["master", "dark", str(tmp_path / "darks.burst"), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
     m = load_master(tmp_path / "dark.fits", "dark")
     assert np.median(m.data) == pytest.approx(2001 / 4095, rel=1e-3) and m.layout.value == "mono"
+
+
+def test_sssi_master_on_a_folder_that_is_not_there_says_so(tmp_path, capsys):
+    """`sssi master dark darks -o dark.fits` with no folder `darks` said "darks is not a folder of
+    dark frames", as if the files in it were the wrong kind: it says the folder is not there, or
+    that a file was given, and writes nothing."""
+    from sssi_capture.cli import main as cli_main
+
+    with pytest.raises(SystemExit) as e:
+        cli_main(["master", "dark", str(tmp_path / "darks"), "-o", str(tmp_path / "dark.fits")])
+    assert e.value.code == 2 and f"{tmp_path / 'darks'}: no such folder" in capsys.readouterr().err
+    (tmp_path / "one.fits").write_bytes(b"")
+    with pytest.raises(SystemExit) as e:
+        cli_main(["master", "dark", str(tmp_path / "one.fits"), "-o", str(tmp_path / "dark.fits")])
+    assert e.value.code == 2 and "is a file: give the folder holding the dark frames" in capsys.readouterr().err
+    assert not (tmp_path / "dark.fits").exists()
