@@ -288,8 +288,10 @@ def cmd_master(a: argparse.Namespace) -> int:
     from .drivers.fake import list_burst_files
 
     src = Path(a.input)
+    if not src.exists():
+        _die(f"{src}: no such folder (give the folder holding the {a.kind} frames)")
     if not src.is_dir():
-        _die(f"{src} is not a folder of {a.kind} frames")
+        _die(f"{src} is a file: give the folder holding the {a.kind} frames")
     files = list_burst_files(src)
     out = Path(a.output)
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
