@@ -290,8 +290,10 @@ def cmd_master(a: argparse.Namespace) -> int:
     from .drivers.fake import list_burst_files
 
     src = Path(a.input)
+    if not src.exists():
+        _die(f"{src}: no such folder (give the folder holding the {a.kind} frames)")
     if not src.is_dir():
-        _die(f"{src} is not a folder of {a.kind} frames")
+        _die(f"{src} is a file: give the folder holding the {a.kind} frames")
     files = list_burst_files(src)
     out = Path(a.output)
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
@@ -353,7 +355,8 @@ EXIT_CODES = """exit codes:
   0    done (the result's path is the last line on stdout)
   1    failed: the camera, the daemon or a stage failed (a partial result's path is still printed)
   2    bad usage: a wrong flag, value or setting (the message names it)
-  130  interrupted (Ctrl-C); a partial result's path is printed if one was written"""
+  130  interrupted (Ctrl-C); a partial result's path is printed if one was written
+  141  the reader of stdout went away (`sssi config list | head -3`), as for a tool SIGPIPE ends"""
 
 
 def _output_flags(p: argparse.ArgumentParser, default) -> None:
@@ -425,10 +428,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("stack", help="stack a folder of frames or a video into a synthetic long exposure")
-    s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW frames, or a video file")
+    s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW/FITS frames, or a video file")
     s.add_argument("-o", "--output", required=True,
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
-    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto")
+    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto",
+                   help="fill the gaps between frames with motion blur (default auto: where things move)")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--denoise", choices=["off", "auto"], default="off",
                    help="auto: a final filter set by the noise the burst measured (low light); off by default")
@@ -451,7 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-frames", type=positive_int, default=None)
     s.add_argument("--encoding", choices=["srgb", "linear"], default=None,
                    help="override: 8-bit files and video are sRGB, 16-bit are linear by default")
-    s.add_argument("--bits", type=int, choices=[16, 32], default=32, help="TIFF sample format")
+    s.add_argument("--bits", type=int, choices=[16, 32], default=32,
+                   help="sample format of the TIFF or FITS: 32 float (default), 16 unsigned (1.0 -> 65535)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--merge", choices=["mean", "kappa-sigma", "winsorized"], default="mean",
                    help="mean (default; moving things are signal) or per-pixel outlier rejection (satellite "

@@ -660,3 +660,44 @@ def test_the_fits_result_keeps_the_frames_target_optics_and_site_for_plate_solve
                  PipelineConfig(stack=StackConfig(bayer="half"), output_format="fits", output_suffix=".fits")).run()
     h = fits.getheader(tmp_path / "half.fits")
     assert h["XPIXSZ"] == pytest.approx(7.52) and h["YPIXSZ"] == pytest.approx(7.52) and h["FOCALLEN"] == 400.0
+
+
+@pytest.mark.parametrize("make, model, instrume", [
+    ("Canon", "Canon EOS 80D", "Canon EOS 80D"),  # Canon repeats its make in the model
+    ("NIKON CORPORATION", "NIKON D850", "NIKON D850"),  # Nikon: the make's first word
+    ("NIKON CORPORATION", "D750", "NIKON CORPORATION D750"),
+    ("ZWO", "CCD ASI294MC Pro", "ZWO CCD ASI294MC Pro"),
+    (None, "Canon EOS R5", "Canon EOS R5"),
+])
+def test_fits_instrume_does_not_repeat_a_make_the_model_already_names(make, model, instrume):
+    """A Canon's EXIF has Make "Canon" and Model "Canon EOS 80D": INSTRUME said "Canon Canon EOS 80D"."""
+    import io
+
+    from astropy.io import fits
+
+    from sssi_capture.output import encode_fits
+
+    data = encode_fits(np.zeros((4, 6), np.float32), {"integrated_exposure_s": 1.0, "frames_accepted": 2},
+                       {"make": make, "model": model}, None)
+    with fits.open(io.BytesIO(data)) as h:
+        assert h[0].header["INSTRUME"] == instrume
+
+
+def test_a_result_overwritten_in_the_other_format_leaves_no_file_of_the_old_one(tmp_path):
+    """`-o result.tiff`, then `-o result.fits --overwrite`: the new result's FITS, preview and sidecar
+    replaced the old ones, but the old run's result.tiff stayed beside them, described by a sidecar
+    of another run. Overwriting a result replaces all of it."""
+    from sssi_capture.output import safe_output_base, write_result
+
+    img = np.full((8, 10), 0.25, np.float32)
+    base = safe_output_base(tmp_path, "result")
+    write_result(base, img, {"frames_accepted": 1, "integrated_exposure_s": 0.1}, fmt="tiff")
+    assert (tmp_path / "result.tiff").exists()
+    base = safe_output_base(tmp_path, "result", overwrite=True)
+    paths = write_result(base, img * 2, {"frames_accepted": 2, "integrated_exposure_s": 0.2}, fmt="fits")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.fits", "result.jpg", "result.json"]
+    assert json.loads((tmp_path / "result.json").read_text())["paths"] == paths
+    # And back, under a .tif suffix: the FITS goes, the new TIFF stays.
+    paths = write_result(base, img, {"frames_accepted": 1, "integrated_exposure_s": 0.1}, fmt="tiff", suffix=".tif",
+                         preview=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json", "result.tif"], paths
