@@ -300,3 +300,18 @@ def test_config_get_names_prints_those_settings_and_refuses_an_unknown_one(capsy
     a = SimpleNamespace(action="get", pairs=["iso"], json=True)  # --json: those settings as they came
     assert cl._config(Fake(), a) == 0
     assert json.loads(capsys.readouterr().out) == {"iso": {"name": "iso", "value": 800}}
+
+
+def test_a_complete_result_says_the_frames_the_camera_lost_beside_the_count():
+    """A live session (or a timed burst) ends complete with what came: "114 of 114 frames stacked"
+    hid 36 frames the camera never delivered (host_behind), said only in the sidecar."""
+    from sssi_capture.service.client import _stacked_line
+
+    summary = {"frames_accepted": 114, "frames_seen": 114,
+               "dropped": {"ring": 0, "camera": 36, "camera_reasons": {"host_behind": 36}}}
+    line = _stacked_line({"summary": summary, "partial": False, "stop_reason": "complete"})
+    assert line == "sssi: 114 of 114 frames stacked (36 lost by the camera or its link (host_behind: 36))", line
+    quiet = _stacked_line({"summary": {**summary, "dropped": {}}, "partial": False, "stop_reason": "complete"})
+    assert quiet == "sssi: 114 of 114 frames stacked"
+    part = _stacked_line({"summary": summary, "partial": True, "stop_reason": "aborted"})
+    assert part == "sssi: 114 of 114 frames stacked (partial: aborted)"

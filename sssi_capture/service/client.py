@@ -570,12 +570,7 @@ def _expose(c: Client, a) -> int:
             return _live_stopped(c, started.get("name"), a)
         return _interrupted(c, started.get("name"))
     s = res["summary"]
-    dropped = s.get("dropped") or {}
-    ring = int(dropped.get("ring") or 0)  # frames that came but that the stacker never saw
-    from ..slew_words import segments_note
-
-    print(f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked{segments_note(s)}"
-          + (f" (partial: {_why_partial(res['stop_reason'], dropped)})" if res["partial"] else ""), file=sys.stderr)
+    print(_stacked_line(res), file=sys.stderr)
     if s.get("interval_not_kept"):
         k = s["interval_not_kept"]
         print(f"sssi: warning: the camera took a frame every {k['median_s']:g} s, not every {k['asked_s']:g} s as "
@@ -589,17 +584,37 @@ def _expose(c: Client, a) -> int:
     return 0 if res["stop_reason"] == "complete" else 1
 
 
-def _why_partial(stop_reason: str, dropped: dict[str, Any]) -> str:
-    """Why a result is partial, in words: how it stopped, else where the missing frames went."""
-    if stop_reason != "complete":
-        return stop_reason
+def _stacked_line(res: dict[str, Any]) -> str:
+    """``sssi: 114 of 114 frames stacked``, with why it is partial, or the frames lost on the way when it
+    is not (a live session or a timed burst ends complete with fewer frames: the count alone hides them)."""
+    from ..slew_words import segments_note
+
+    s = res["summary"]
+    dropped = s.get("dropped") or {}
+    ring = int(dropped.get("ring") or 0)  # frames that came but that the stacker never saw
+    line = f"sssi: {s['frames_accepted']} of {s['frames_seen'] + ring} frames stacked{segments_note(s)}"
+    if res["partial"]:
+        return f"{line} (partial: {_why_partial(res['stop_reason'], dropped)})"
+    lost = _dropped_words(dropped)
+    return f"{line} ({lost})" if lost else line
+
+
+def _dropped_words(dropped: dict[str, Any]) -> str:
+    """Where frames that never reached the stack went, in words ("" when none did)."""
     why = []
     if dropped.get("ring"):
         why.append(f"{dropped['ring']} dropped: the stacker fell behind (ring_policy = \"block\" waits instead)")
     if dropped.get("camera"):
         reasons = ", ".join(f"{k}: {v}" for k, v in (dropped.get("camera_reasons") or {}).items())
         why.append(f"{dropped['camera']} lost by the camera or its link" + (f" ({reasons})" if reasons else ""))
-    return "; ".join(why) or "fewer frames came than were asked for"
+    return "; ".join(why)
+
+
+def _why_partial(stop_reason: str, dropped: dict[str, Any]) -> str:
+    """Why a result is partial, in words: how it stopped, else where the missing frames went."""
+    if stop_reason != "complete":
+        return stop_reason
+    return _dropped_words(dropped) or "fewer frames came than were asked for"
 
 
 def _end_and_fetch(c: Client, verb: str, name: str | None, wait_s: float) -> dict | None:
