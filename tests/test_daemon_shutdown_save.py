@@ -41,7 +41,7 @@ def test_a_worker_still_running_at_shutdown_is_named_for_what_it_is(tmp_path, ca
     d.worker.start()
     ctx = zmq.Context()
     vars(d).update(ctx=ctx, cmd=ctx.socket(zmq.ROUTER), pub=ctx.socket(zmq.PUB), pull=ctx.socket(zmq.PULL),
-                   web=None, exposure=None, current_name="n", state="saving" if kind == "save" else "exposing",
+                   web=None, capture=None, current_name="n", state="saving" if kind == "save" else "exposing",
                    saving={"name": "n", "as_name": None} if kind == "save" else None)
     d.s = SimpleNamespace(output_dir=tmp_path, shutdown_grace_s=30.0, runtime_dir=tmp_path / "rt", pid_file=None)
     if kind == "exposure":
@@ -71,7 +71,7 @@ def test_a_reply_queued_just_before_the_daemon_closes_its_sockets_still_goes_out
     rt = tempfile.mkdtemp(prefix="sssi-t-", dir="/tmp")
     d = _daemon(tmp_path)
     ctx = zmq.Context()
-    d.ctx, d.web, d.exposure, d.worker, d.driver, d.saving, d.current_name = ctx, None, None, None, None, None, None
+    d.ctx, d.web, d.capture, d.worker, d.driver, d.saving, d.current_name = ctx, None, None, None, None, None, None
     d.s = SimpleNamespace(output_dir=tmp_path, shutdown_grace_s=30.0, runtime_dir=tmp_path / "rt", pid_file=None,
                           bind=f"ipc://{rt}/cmd", events=f"ipc://{rt}/ev", curve=None)
     d.unsaved = {}
@@ -93,3 +93,7 @@ def test_a_reply_queued_just_before_the_daemon_closes_its_sockets_still_goes_out
     finally:
         client.close()
         cctx.term()
+        # A close that failed halfway must not leave the daemon's context to the garbage collector: its
+        # term() would wait forever for the queued reply (it hung a whole test run once).
+        if not ctx.closed:
+            ctx.destroy(linger=0)
