@@ -271,11 +271,14 @@ def logged_cam(log, shutter=True, **kw):
     return wrapped_cam(lambda real: EventLog(real, log, shutter), **kw)
 
 
-class _FormatWidget(_Widget):
-    """An ``imageformat`` radio widget (the virtual camera has none), as a Nikon offers it."""
+class _Choice(_Widget):
+    """A radio widget with ``CHOICES``; set_value refuses anything else, as libgphoto2 does."""
 
-    NAME = "imageformat"
-    CHOICES = ["RAW", "RAW + JPEG Fine", "JPEG Fine"]
+    CHOICES: list = []
+
+    def __init__(self, value, choices=None):
+        super().__init__(value)
+        self.CHOICES = list(choices or self.CHOICES)
 
     def set_value(self, v):
         assert v in self.CHOICES, v
@@ -288,30 +291,45 @@ class _FormatWidget(_Widget):
         return self.CHOICES[i]
 
 
-class RawPlusJpeg:
-    """libgphoto2's virtual camera set to RAW + JPEG: each trigger makes two files, each a real PTP
-    object with its own FILE_ADDED event, download and delete, as a DSLR's NEF and JPG twins. Only
-    the image format setting is emulated."""
+class _FormatWidget(_Choice):
+    """An ``imageformat`` radio widget (the virtual camera has none), as a Nikon offers it."""
 
-    def __init__(self, real, widget, log):
-        self.real, self.widget, self.log = real, widget, log
+    NAME = "imageformat"
+    CHOICES = ["RAW", "RAW + JPEG Fine", "JPEG Fine"]
+
+
+class Emulated:
+    """libgphoto2's virtual camera with the widgets in ``widgets`` (by name) added; their sets logged."""
+
+    def __init__(self, real, widgets, log):
+        self.real, self.widgets, self.log = real, widgets, log
 
     def __getattr__(self, name):
         return getattr(self.real, name)
 
     def get_config(self):
-        cfg, widget = self.real.get_config(), self.widget
+        cfg, widgets = self.real.get_config(), self.widgets
 
         class Cfg:
             def get_child_by_name(self, n):
-                return widget if n == "imageformat" else cfg.get_child_by_name(n)
+                return widgets[n] if n in widgets else cfg.get_child_by_name(n)
         return Cfg()
 
     def set_single_config(self, name, w):
-        if name == "imageformat":
-            self.log.append(("imageformat", w.get_value()))
+        if name in self.widgets:
+            self.log.append((name, w.get_value()))
             return
         return self.real.set_single_config(name, w)
+
+
+class RawPlusJpeg(Emulated):
+    """libgphoto2's virtual camera set to RAW + JPEG: each trigger makes two files, each a real PTP
+    object with its own FILE_ADDED event, download and delete, as a DSLR's NEF and JPG twins. Only
+    the image format setting is emulated."""
+
+    def __init__(self, real, widget, log):
+        super().__init__(real, {"imageformat": widget}, log)
+        self.widget = widget
 
     def trigger_capture(self):
         self.log.append(("trigger", self.widget.value))

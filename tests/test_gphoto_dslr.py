@@ -3,29 +3,9 @@ auto-ISO beside it. The virtual camera has no ISO widgets; they are emulated (``
 else goes through its real PTP stack."""
 import pytest
 
-from test_gphoto import _Widget, vcam_dir, wrapped_cam  # noqa: F401 (vcam_dir: a fixture)
+from test_gphoto import Emulated, _Choice, vcam_dir, wrapped_cam  # noqa: F401 (vcam_dir: a fixture)
 
 pytestmark = pytest.mark.gphoto
-
-
-class _Choice(_Widget):
-    """A radio widget with ``CHOICES``; set_value refuses anything else, as libgphoto2 does."""
-
-    CHOICES: list = []
-
-    def __init__(self, value, choices=None):
-        super().__init__(value)
-        self.CHOICES = list(choices or self.CHOICES)
-
-    def set_value(self, v):
-        assert v in self.CHOICES, v
-        self.value = v
-
-    def count_choices(self):
-        return len(self.CHOICES)
-
-    def get_choice(self, i):
-        return self.CHOICES[i]
 
 
 class _Iso(_Choice):
@@ -35,30 +15,6 @@ class _Iso(_Choice):
 class _AutoIso(_Choice):
     NAME = "autoiso"
     CHOICES = ["On", "Off"]
-
-
-class Emulated:
-    """libgphoto2's virtual camera with the widgets in ``widgets`` (by name) added; their sets logged."""
-
-    def __init__(self, real, widgets, log):
-        self.real, self.widgets, self.log = real, widgets, log
-
-    def __getattr__(self, name):
-        return getattr(self.real, name)
-
-    def get_config(self):
-        cfg, widgets = self.real.get_config(), self.widgets
-
-        class Cfg:
-            def get_child_by_name(self, n):
-                return widgets[n] if n in widgets else cfg.get_child_by_name(n)
-        return Cfg()
-
-    def set_single_config(self, name, w):
-        if name in self.widgets:
-            self.log.append((name, w.get_value()))
-            return
-        return self.real.set_single_config(name, w)
 
 
 CAMERA_ISOS = ["Lo 1", "ISO 100", "200", "400", "800", "3200 (extended)", "Hi 1", "H-1", "Auto ISO"]

@@ -6,7 +6,8 @@ import logging
 import pytest
 
 from test_gphoto import vcam_dir, wrapped_cam  # noqa: F401 (vcam_dir: a fixture)
-from test_gphoto_dslr import Emulated, _AutoIso, _Iso
+from test_gphoto import Emulated
+from test_gphoto_dslr import _AutoIso, _Iso
 
 pytestmark = pytest.mark.gphoto
 

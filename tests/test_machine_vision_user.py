@@ -3,6 +3,7 @@ real daemon on Aravis's in-process Fake camera (units as a lab writes them, the 
 request's own exposure for that exposure only, refusals that change nothing), a GigE camera
 (arv-fake-gv-camera-0.8 on loopback) restarted, killed mid-exposure or held by a second daemon, a
 camera faster than the stacker, client output piped into `head`, and a missing package."""
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -441,16 +442,23 @@ def test_a_small_roi_over_gige_loses_no_frames(gv_camera):
 
 # --------------------------------------------------------------------------- a software-triggered burst
 @pytest.mark.slow
-def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
-    # TriggerMode=On, TriggerSource=Software: arv-fake-gv-camera-0.8 sends a frame only when told
-    # (TriggerSoftware), as a real camera does, and a burst waited for frames that never came until the
-    # stall limit said the camera was lost. The driver now triggers each frame, one frame period apart.
+@contextlib.contextmanager
+def _triggered_gige(gv_camera, source, interval_s):
+    """The fake GigE camera opened at 64x48 Mono8, its frame start triggered by ``source`` (Software, Line0)."""
     from sssi_capture.drivers.aravis import AravisCamera
 
     cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
     with cam:
-        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.1)
-        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
+        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=interval_s)
+        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": source})
+        yield cam
+
+
+def test_a_software_triggered_gige_camera_is_triggered_once_a_frame(gv_camera):
+    # TriggerMode=On, TriggerSource=Software: arv-fake-gv-camera-0.8 sends a frame only when told
+    # (TriggerSoftware), as a real camera does, and a burst waited for frames that never came until the
+    # stall limit said the camera was lost. The driver now triggers each frame, one frame period apart.
+    with _triggered_gige(gv_camera, "Software", interval_s=0.1) as cam:
         frames = list(cam.frames(n_frames=9))
         assert cam.stats.dropped == 0
         assert cam.cam.get_device().get_string_feature_value("TriggerMode") == "On"  # the user's setting kept
@@ -468,13 +476,9 @@ def test_a_camera_waiting_for_a_hardware_trigger_says_so_not_that_the_cable_is_d
     # TriggerMode=On, TriggerSource=Line0 and nothing on the line: the burst ended "no frame from
     # Aravis-Fake-GV01 for 1.5 s; cable or network down?" as a lost camera, when it was waiting for its
     # trigger as told.
-    from sssi_capture.drivers.aravis import AravisCamera
     from sssi_capture.drivers.base import CameraDisconnected, CameraError
 
-    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
-    with cam:
-        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
-        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Line0"})
+    with _triggered_gige(gv_camera, "Line0", interval_s=0.05) as cam:
         with pytest.raises(CameraError) as e:
             list(cam.frames(n_frames=3))
     assert not isinstance(e.value, CameraDisconnected)  # the camera is there: not lost, not to be re-opened
@@ -487,13 +491,9 @@ def test_a_software_triggered_gige_camera_killed_mid_burst_is_a_lost_camera(gv_c
     # The camera gone mid-burst: the next TriggerSoftware went unanswered (2.5 s of Aravis retries) and the
     # burst ended as "camera Aravis-Fake-GV01 refused TriggerSoftware ...; set TriggerMode=Off", a camera
     # error telling the user to change a setting, instead of a lost camera (which the daemon re-opens).
-    from sssi_capture.drivers.aravis import AravisCamera
     from sssi_capture.drivers.base import CameraDisconnected
 
-    cam = AravisCamera(gv_camera.ident, stall_limit_s=1.5)
-    with cam:
-        cam.configure(width=64, height=48, pixel_format="Mono8", interval_s=0.05)
-        cam.configure_native({"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Software"})
+    with _triggered_gige(gv_camera, "Software", interval_s=0.05) as cam:
         got = []
         with pytest.raises(CameraDisconnected) as e:
             for fr in cam.frames(n_frames=200):
