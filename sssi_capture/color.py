@@ -47,8 +47,13 @@ def decode_lut_u16(bit_depth: int, encoding: Encoding) -> np.ndarray:
     """Table from code value to linear light as uint16 (65535 = full scale).
 
     16 linear bits keep sRGB's darkest steps apart (code 1 -> 20) at half the
-    memory and bandwidth of float32, which matters for 24 MP frames.
+    memory and bandwidth of float32, which matters for 24 MP frames. Linear codes are scaled in
+    float64, so that each is the nearest step (float32 put 3 of 4096 12-bit codes one step off).
     """
+    if encoding == Encoding.LINEAR:
+        n = 2**bit_depth
+        codes = np.minimum(np.arange(2 ** (8 if bit_depth <= 8 else 16)), n - 1)
+        return np.round(codes * (65535.0 / (n - 1))).astype(np.uint16)
     return np.round(decode_lut(bit_depth, encoding) * 65535.0).astype(np.uint16)
 
 
@@ -63,7 +68,49 @@ def linearize_u16(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: n
         return pixels
     if pixels.dtype not in (np.uint8, np.uint16):
         raise TypeError(f"pixel dtype {pixels.dtype} has no integer linear form; use linearize()")
+    if encoding == Encoding.LINEAR and (out is None or out.flags.c_contiguous):
+        if pixels.dtype == np.uint8 and bit_depth == 8:
+            return _times_257(pixels, out)
+        if pixels.dtype == np.uint16:
+            return _widen_u16(pixels, bit_depth, out)
     return _apply_lut(pixels, decode_lut_u16(bit_depth, encoding), out)
+
+
+def _times_257(pixels: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """Linear 8-bit codes to uint16, ``v * 257`` (= round(v / 255 * 65535), what the LUT holds).
+
+    Both bytes of ``v * 257`` are ``v``, so the result is the frame interleaved with itself: one
+    ``cv2.merge`` of two byte planes into the result's bytes, whatever the byte order. Measured,
+    1080p mono8, one thread: 0.40 ms against 1.5 ms for ``cv2.LUT`` to uint16 (0.46 ms numpy's
+    multiply), a pass the 8-bit per-frame path makes on every frame."""
+    if out is None:
+        out = np.empty(pixels.shape, np.uint16)
+    rows = pixels.shape[0]
+    plane = pixels.reshape(rows, -1)  # channels side by side: merge takes one-channel planes
+    pair = out.reshape(rows, -1).view(np.uint8).reshape(rows, plane.shape[1], 2)
+    done = cv2.merge([plane, plane], dst=pair)
+    if done is not pair and not np.shares_memory(done, out):  # OpenCV chose its own buffer: keep ours right
+        pair[...] = done
+    return out
+
+
+def _widen_u16(pixels: np.ndarray, bit_depth: int, out: np.ndarray | None) -> np.ndarray:
+    """Linear ``bit_depth``-bit codes in uint16 (Mono10/12/14) to full scale, exactly as the LUT.
+
+    ``round(v * 65535 / (2^b - 1))`` is ``v * 2^(16-b) + round(v * r)`` with
+    ``r = (2^(16-b) - 1) / (2^b - 1)``, the first term an integer. ``v * r`` is never within
+    ``1 / (2 (2^b - 1))`` of a half (``2^b - 1`` is odd) and is at most ``2^(16-b)``, so
+    OpenCV's float scale rounds it right; the sum is an integer below 2^16, exact in float32.
+    Two vectorised passes instead of numpy's gather through a 4096-entry table: measured
+    1080p Mono12, one thread, about 0.8 ms against 6.8 ms."""
+    if out is None:
+        out = np.empty(pixels.shape, np.uint16)
+    k = 1 << (16 - bit_depth)
+    plane = pixels.reshape(pixels.shape[0], -1)  # one channel: OpenCV's scalars fill channel 0 only
+    dst = out.reshape(plane.shape)
+    cv2.multiply(plane, 1, dst=dst, scale=(k - 1) / (2**bit_depth - 1))
+    cv2.addWeighted(plane, float(k), dst, 1.0, 0.0, dst=dst)
+    return out
 
 
 def _apply_lut(pixels: np.ndarray, lut: np.ndarray, out: np.ndarray | None) -> np.ndarray:

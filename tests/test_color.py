@@ -26,6 +26,52 @@ def test_linearize_u16_and_float_agree():
     assert np.allclose(linearize(c12, 12, Encoding.LINEAR), [[0, 2048 / 4095, 1.0]])
 
 
+def test_linear_8bit_to_u16_is_the_lut_exactly_into_the_buffer_given(monkeypatch):
+    """Linear 8-bit codes take a faster path than the LUT (v * 257 as bytes); it must give the
+    LUT's values to the bit, for mono and RGB and a cropped (strided) frame, written into the
+    pooled buffer the stacker passes."""
+    from sssi_capture.color import decode_lut_u16
+    lut = decode_lut_u16(8, Encoding.LINEAR)
+
+    def no_lut(*a):
+        raise AssertionError("linear 8-bit went through the LUT pass")
+    monkeypatch.setattr("sssi_capture.color._apply_lut", no_lut)
+    rng = np.random.default_rng(3)
+    codes = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    assert np.array_equal(linearize_u16(codes, 8, Encoding.LINEAR), lut[codes])
+    for shape in ((37, 53), (37, 53, 3)):
+        px = rng.integers(0, 256, shape, dtype=np.uint8)
+        out = np.zeros(shape, np.uint16)
+        got = linearize_u16(px, 8, Encoding.LINEAR, out=out)
+        assert got is out and np.array_equal(out, lut[px])
+        crop = px[3:30, 5:41]  # not contiguous
+        assert np.array_equal(linearize_u16(crop, 8, Encoding.LINEAR), lut[crop])
+
+
+@pytest.mark.parametrize("bits", [10, 12, 14])
+def test_linear_10_to_14_bit_codes_widen_to_the_nearest_16_bit_step_without_the_lut(monkeypatch, bits):
+    """Mono10/12/14 in a 16-bit container: every code goes to round(v * 65535 / (2^b - 1)), the
+    LUT's value (worked out here in integers), codes above full scale to 65535 as the LUT
+    clamps them; for mono and RGB, into the buffer given, and never through the table gather
+    (6.8 ms a 1080p frame)."""
+    from sssi_capture.color import decode_lut_u16
+    full = 2**bits - 1
+    lut = decode_lut_u16(bits, Encoding.LINEAR)
+    codes = np.arange(full + 1, dtype=np.int64)
+    assert np.array_equal(lut[:full + 1], (codes * 65535 * 2 + full) // (2 * full))  # nearest, in integers
+    assert (lut[full:] == 65535).all()
+
+    def no_lut(*a):
+        raise AssertionError("linear 16-bit container went through the LUT pass")
+    monkeypatch.setattr("sssi_capture.color._apply_lut", no_lut)
+    every = np.concatenate([codes, [full + 1, 40000, 65535]]).astype(np.uint16)
+    px = np.tile(every, 3).reshape(3, -1)
+    assert np.array_equal(linearize_u16(px, bits, Encoding.LINEAR), lut[px])
+    rgb = np.random.default_rng(bits).integers(0, full + 1, (29, 41, 3), dtype=np.uint16)
+    out = np.zeros_like(rgb)
+    assert linearize_u16(rgb, bits, Encoding.LINEAR, out=out) is out and np.array_equal(out, lut[rgb])
+
+
 def test_srgb_frames_are_summed_in_linear_light():
     """Half the frames black, half white: the linear mean is 0.5 light, i.e. sRGB code ~188.
     Averaging the encoded codes would give 127.5 (only 21% light) - the wrong answer."""
