@@ -154,6 +154,25 @@ def test_a_setting_set_after_a_missed_put_back_is_not_overwritten_by_it(fake_cam
     assert _own(fake_cam) == pytest.approx((0.003, 0.04), rel=1e-3)
 
 
+def test_a_genicam_feature_set_after_a_missed_put_back_is_not_overwritten_by_it(fake_cam):
+    # As the test above, the exposure set by its GenICam name (`sssi config set ExposureTime=3000`): the
+    # pending put-back of exposure_s was kept, and the next burst set the camera back to 10 ms over it.
+    from sssi_capture.drivers.base import CameraDisconnected
+
+    _lost_after(fake_cam, 2)
+    with pytest.raises(CameraDisconnected):
+        list(fake_cam.frames(n_frames=10, exposure_s=0.02))
+    del fake_cam._raw_frames
+    assert fake_cam.not_put_back() == {"exposure_s": pytest.approx(0.01)}
+    fake_cam.configure_native({"ExposureTime": "3000", "AcquisitionFrameRate": "20"})
+    assert fake_cam.not_put_back() == {}  # the user's own now: nothing left to say
+    assert len(list(fake_cam.frames(n_frames=2))) == 2
+    assert _own(fake_cam) == pytest.approx((0.003, 0.05), rel=1e-3)
+    fake_cam.close()
+    fake_cam.open()
+    assert _own(fake_cam) == pytest.approx((0.003, 0.05), rel=1e-3)
+
+
 def test_a_put_back_that_fails_does_not_hide_the_bursts_own_error(fake_cam, caplog):
     # The burst failed (no stream), and the camera stopped answering reads: the put-back's read raised
     # GLib.Error out of the burst's cleanup, in place of the burst's own "could not create a stream",
