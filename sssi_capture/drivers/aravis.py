@@ -70,6 +70,12 @@ _FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={te
                   "AcquisitionFrameRate": (" of frames a second", "")}
 
 
+# The SFNC features behind our settings: one set by its own name voids a missed put-back of ours.
+_OURS_BY_FEATURE = {"ExposureTime": "exposure_s", "Gain": "gain_db", "GainRaw": "gain_db",
+                    "AcquisitionFrameRate": "interval_s", "PixelFormat": "pixel_format", "Width": "width",
+                    "Height": "height", "OffsetX": "offset_x", "OffsetY": "offset_y"}
+
+
 GVCP_PORT = 3956
 _CHECK_CAMERA = ("check that it is powered and its cable is in, that this host has an address on its subnet "
                  "(`ip addr`; `sssi cameras` lists the cameras that answer), and that no firewall drops UDP port 3956")
@@ -482,6 +488,8 @@ class AravisCamera(DriverBase):
                 raise UnsupportedSetting(f"camera refused {name}={text}: {e}") from None
             self._applied.pop(name, None)
             self._applied[name] = ("native", text)
+            if ours := _OURS_BY_FEATURE.get(node.get_name().removesuffix("Abs")):
+                self._void_put_back([ours])
 
     def _count_drops(self, gap: int, failed: list[str]) -> None:
         """``gap`` frames never arrived whole; name the ones whose buffer said why."""

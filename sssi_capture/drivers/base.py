@@ -315,8 +315,13 @@ class DriverBase:
     def _note_set(self, names) -> None:
         """``configure`` notes what it sets: put back after the block; a missed put-back of it is void."""
         self._touched.update(names)
+        self._void_put_back(names)
+
+    def _void_put_back(self, names) -> None:
+        """Our settings ``names`` were set (by ours or by the camera's own names): the user's own now, so a missed
+        or pending put-back of them is void."""
         self._pending = {k: v for k, v in self._pending.items() if k not in names}
-        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in names}  # the user's own now
+        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in names}
 
     def not_put_back(self) -> dict[str, Any]:
         """The camera's own settings a put-back could not set (left at a burst's), as ``sssi config set`` takes

@@ -537,9 +537,7 @@ class GPhotoCamera(DriverBase):
         missed or pending put-back of the same setting is void."""
         if not (self._not_put_back or self._pending):
             return
-        ours = [o for o, w in self._widgets().items() if w.get_name() == name]
-        self._pending = {k: v for k, v in self._pending.items() if k not in ours}
-        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in ours}
+        self._void_put_back([o for o, w in self._widgets().items() if w.get_name() == name])
 
     def _snapshot(self, names) -> dict[str, Any]:
         """Our writable widgets' text ('1/100', not seconds), all of them (gphoto's burst asks for all)."""
