@@ -312,3 +312,32 @@ def test_an_exposure_longer_than_the_frame_period_is_refused_with_the_numbers(no
             assert cam.settings()["exposure_s"].value == pytest.approx(0.01)
             cam.configure(exposure_s=0.05, interval_s=0.1)  # both at once, fitting
             assert len(list(cam.frames(n_frames=2))) == 2
+
+
+def test_a_put_back_the_device_refuses_in_part_puts_the_others_back_and_names_the_one_it_did_not(node):
+    # The device stopped taking exposures mid-burst (a mode the UVC driver locks it in): putting the
+    # camera's own back was all or nothing, so its frame rate and auto exposure stayed the burst's too,
+    # and nothing said which settings were left (gphoto and Aravis name them: not_put_back).
+    import errno
+
+    from linuxpy.video import raw
+
+    auto, absolute = raw.ControlID.EXPOSURE_AUTO, raw.ControlID.EXPOSURE_ABSOLUTE
+
+    class LocksExposure(FakeV4L2Device):
+        def _do_STREAMON(self, _):
+            super()._do_STREAMON(_)
+            self.locked = True
+
+        def _do_S_CTRL(self, c):
+            if c.id == absolute and getattr(self, "locked", False):
+                raise OSError(errno.EACCES, "Permission denied")
+            super()._do_S_CTRL(c)
+
+    with LocksExposure(node) as dev:
+        with V4L2Camera(str(node), width=64, height=48) as cam:
+            assert len(list(cam.frames(n_frames=3, exposure_s=0.015, interval_s=1 / 30))) == 3
+            assert dev.period_s == pytest.approx(1 / 60)  # its own rate, put back
+            assert dev.controls[auto][2] == 3  # its own auto exposure (aperture priority), put back
+            assert dev.controls[absolute][2] == 150  # the one it would not take
+            assert cam.not_put_back() == {"exposure_s": pytest.approx(0.01)}
