@@ -334,8 +334,34 @@ class DriverBase:
         return {k: i.value for k, i in now.items() if (names is None or k in names) and i.value is not None}
 
     def _restore(self, values: dict[str, Any]) -> None:
-        """Set values :meth:`_snapshot` read back on the camera."""
-        self.configure(**values)
+        """Set values :meth:`_snapshot` read back on the camera: in one call (checked together), else, refused,
+        each on its own, so that one the camera refuses leaves the others put back. The error then says which
+        were not (``e.not_put_back``, as :meth:`_put_back` reads it)."""
+        try:
+            self.configure(**values)
+            return
+        except CameraDisconnected:
+            raise  # none could be set
+        except CameraError as e:
+            refused = e
+        left = dict(values)
+        taken = True
+        while left and taken:  # another pass: one refused before may fit now (an exposure and its frame period)
+            taken = False
+            for name in list(left):
+                try:
+                    self.configure(**{name: left[name]})
+                except CameraDisconnected as e:
+                    e.not_put_back = set(left)
+                    raise
+                except CameraError as e:
+                    refused = e
+                    continue
+                del left[name]
+                taken = True
+        if left:
+            refused.not_put_back = set(left)
+            raise refused
 
     def _put_back(self, values: dict[str, Any], gone: bool = False) -> bool:
         """Set ``values`` back (the camera gone: later); False, said, if they were not."""

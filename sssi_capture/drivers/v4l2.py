@@ -264,9 +264,25 @@ class V4L2Camera(DriverBase):
         return saved
 
     def _restore(self, values: dict[str, Any]) -> None:
-        super()._restore({k: v for k, v in values.items() if k != "exposure_auto"})
-        if "exposure_auto" in values:  # after the exposure, which turns it off (a refusal is said as not put back)
-            lvd.set_control(self.fd, CID_EXPOSURE_AUTO, values["exposure_auto"])
+        ours = {k: v for k, v in values.items() if k != "exposure_auto"}
+        refused = None
+        try:
+            super()._restore(ours)
+        except CameraDisconnected as e:
+            e.not_put_back = getattr(e, "not_put_back", set(ours)) | {"exposure_auto"}
+            raise
+        except CameraError as e:  # some of ours: the auto exposure is put back all the same
+            refused = e
+        if "exposure_auto" in values:  # after the exposure, which turns it off
+            try:
+                lvd.set_control(self.fd, CID_EXPOSURE_AUTO, values["exposure_auto"])
+            except OSError as e:
+                left = getattr(refused, "not_put_back", set(ours)) if refused else set()
+                refused = UnsupportedSetting(f"{self.path} refused exposure_auto={values['exposure_auto']}: "
+                                             f"{e.strerror or e}")
+                refused.not_put_back = left | {"exposure_auto"}
+        if refused is not None:
+            raise refused
 
     # ------------------------------------------------------------------ streaming
     def _decode(self, data: memoryview, nbytes: int) -> np.ndarray | None:
