@@ -36,12 +36,16 @@ except (ImportError, ValueError) as e:
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .frame_period import check_exposure_fits
+from .pfnc import PACKED, packed_size, unpack
 from .base import (names_hint, no_frame_limit_s, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo,
                    UnsupportedSetting)
 
 log = logging.getLogger(__name__)
 
-# GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
+_BAYER_LAYOUTS = {"BayerRG": Layout.BAYER_RGGB, "BayerBG": Layout.BAYER_BGGR, "BayerGR": Layout.BAYER_GRBG,
+                  "BayerGB": Layout.BAYER_GBRG}
+
+# GenICam PFNC name -> (layout, significant bits, numpy dtype of a pixel as unpacked, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
     "Mono8": (Layout.MONO, 8, np.uint8, 1),
     "Mono10": (Layout.MONO, 10, np.uint16, 1),
@@ -61,6 +65,9 @@ PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
     "BayerBG16": (Layout.BAYER_BGGR, 16, np.uint16, 1),
     "BayerGR16": (Layout.BAYER_GRBG, 16, np.uint16, 1),
     "BayerGB16": (Layout.BAYER_GBRG, 16, np.uint16, 1),
+    # packed (pfnc.py unpacks them): Mono10p, Mono12Packed, BayerRG12p ...
+    **{name: (Layout.MONO if name.startswith("Mono") else _BAYER_LAYOUTS[name[:7]], bits, np.uint16, 1)
+       for name, (bits, _) in PACKED.items()},
 }
 
 
@@ -507,6 +514,7 @@ class AravisCamera(DriverBase):
         if fmt_name not in PIXEL_FORMATS:
             raise UnsupportedSetting(f"pixel format {fmt_name} is not handled; use one of {sorted(PIXEL_FORMATS)}")
         self._layout = PIXEL_FORMATS[fmt_name]
+        self._packed = fmt_name if fmt_name in PACKED else None
         self._pixel_format = PixelFormat(*self._layout[:2])
         self._exposure_s = c.get_exposure_time() / 1e6
         period_s = 1.0 / c.get_frame_rate()
@@ -639,10 +647,11 @@ class AravisCamera(DriverBase):
         _, _, dtype, ch = self._layout
         w, h = buf.get_image_width(), buf.get_image_height()
         data = buf.get_data()  # a copy: the buffer can go back to the pool
-        if len(data) < w * h * ch * np.dtype(dtype).itemsize:
+        need = packed_size(self._packed, w * h) if self._packed else w * h * ch * np.dtype(dtype).itemsize
+        if len(data) < need:
             self.stats.drop("size_mismatch")
             return None
-        arr = np.frombuffer(data, dtype, count=w * h * ch)
+        arr = unpack(data, self._packed, w * h) if self._packed else np.frombuffer(data, dtype, count=w * h * ch)
         ts = buf.get_timestamp()
         self._last_frame_at = time.monotonic()
         return Frame(pixels=arr.reshape((h, w, ch) if ch > 1 else (h, w)), seq=0, t_start_s=ts / 1e9,
