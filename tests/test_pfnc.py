@@ -4,7 +4,7 @@ Aravis driver, a camera that offers them (Aravis's Fake with them added to its G
 import numpy as np
 import pytest
 
-from conftest import require_or_skip
+from fake_genicam import fake_xml, with_pixel_formats  # noqa: F401 (a fixture)
 
 
 def _lsb_stream(pixels, bits) -> bytes:
@@ -61,32 +61,6 @@ def test_too_few_bytes_is_said_not_read_past():
 
 
 # ---------------------------------------------------------------------------- through the Aravis driver
-@pytest.fixture
-def fake_xml(tmp_path):
-    """Aravis's in-process Fake given a GenICam XML of the test's (its own, edited), put back after."""
-    try:
-        from sssi_capture.drivers import aravis  # noqa: F401
-    except ImportError as e:
-        require_or_skip(str(e))
-    from gi.repository import Aravis
-
-    Aravis.enable_interface("Fake")
-    own = Aravis.Camera.new("Fake_1").get_device().get_genicam_xml()[0]
-    (tmp_path / "own.xml").write_text(own)
-
-    def use(edit) -> None:
-        (tmp_path / "edited.xml").write_text(edit(own))
-        Aravis.set_fake_camera_genicam_filename(str(tmp_path / "edited.xml"))
-    yield use
-    Aravis.set_fake_camera_genicam_filename(str(tmp_path / "own.xml"))
-
-
-def _with_pixel_formats(xml: str, formats: dict[str, int]) -> str:
-    entries = "".join(f'<EnumEntry Name="{n}" NameSpace="Standard"><Value>{v}</Value></EnumEntry>'
-                      for n, v in formats.items())
-    return xml.replace("<pValue>PixelFormatRegister</pValue>", entries + "<pValue>PixelFormatRegister</pValue>", 1)
-
-
 class _Buffer:
     """A filled Aravis buffer: the Fake has no fill pattern for packed formats (it sends no bytes, and says
     "Unsupported pixel format"), so the camera's bytes are built here, as a camera lays them out."""
@@ -123,7 +97,7 @@ def test_a_camera_offering_mono12p_is_offered_and_its_frames_unpacked(fake_xml):
     from sssi_capture.frames import Layout
 
     # PFNC codes: Mono12p 0x010C0047, Mono12Packed 0x010C0006
-    fake_xml(lambda x: _with_pixel_formats(x, {"Mono12p": 0x010C0047, "Mono12Packed": 0x010C0006}))
+    fake_xml(lambda x: with_pixel_formats(x, {"Mono12p": 0x010C0047, "Mono12Packed": 0x010C0006}))
     with AravisCamera("Fake_1") as cam:
         assert {"Mono12p", "Mono12Packed"} <= set(cam.settings()["pixel_format"].choices)
         cam.configure(pixel_format="Mono12p", width=4, height=2)
