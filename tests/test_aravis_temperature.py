@@ -16,10 +16,11 @@ _TEMPERATURE = ('<FloatReg Name="{name}" NameSpace="Standard"><Address>0x1f8</Ad
 def _expose_fits(cam, tmp_path, name):
     from astropy.io import fits
 
-    from sssi_capture.capture import ExposureRequest, run_exposure
+    from sssi_capture.capture import ExposureRequest, PipelineConfig, run_exposure
 
     cam.configure(width=320, height=240, pixel_format="Mono8", interval_s=1 / 50)
-    out = run_exposure(cam, ExposureRequest(n_frames=6, name=name, blur_fill="off", output_format="fits"), tmp_path)
+    out = run_exposure(cam, ExposureRequest(n_frames=6, name=name, blur_fill="off"), tmp_path,
+                       PipelineConfig(output_format="fits"))
     assert out.summary["frames_accepted"] == 6
     return fits.getheader(out.paths["fits"])
 
