@@ -660,7 +660,7 @@ class Exposure:
             self._first_frame_meta = {k: fr.metadata[k] for k in ("fits_row_order",) if k in fr.metadata}
             self._first_frame_meta["bayer"] = fr.pixel_format.layout.is_bayer  # with [stack] bayer = half: binned 2x2
         temp = (fr.metadata.get("camera_meta") or {}).get("ccd_temp_c")
-        if temp is not None:  # the frame file's own FITS CCD-TEMP (metadata.py); no driver reads a sensor's
+        if temp is not None:  # the frame file's own FITS CCD-TEMP (metadata.py), or a GenICam camera's (aravis.py)
             self._ccd_temps_c[fr.seq] = float(temp)
         self.emit("frame_captured", {"seq": fr.seq, "t_start_s": fr.t_start_s, "exposure_s": fr.exposure_s,
                                      "dropped": self.ring.stats.dropped + self.driver.stats.dropped})

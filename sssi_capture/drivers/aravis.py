@@ -83,6 +83,11 @@ _OURS_BY_FEATURE = {"ExposureTime": "exposure_s", "Gain": "gain_db", "GainRaw": 
                     "Height": "height", "OffsetX": "offset_x", "OffsetY": "offset_y"}
 
 
+# SFNC features of the sensor's temperature (°C), the sensor's own first; read again at most this often:
+# one register read a frame would cost a GigE camera's frame rate, and a sensor warms over minutes.
+_TEMPERATURE_FEATURES = ("SensorTemperature", "DeviceTemperature")
+_TEMPERATURE_EVERY_S = 1.0
+
 GVCP_PORT = 3956
 _CHECK_CAMERA = ("check that it is powered and its cable is in, that this host has an address on its subnet "
                  "(`ip addr`; `sssi cameras` lists the cameras that answer), and that no firewall drops UDP port 3956")
@@ -523,7 +528,20 @@ class AravisCamera(DriverBase):
         self._sw_trigger = self._trigger == "Software"
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
+        dev = c.get_device()
+        self._temp_feature = next((n for n in _TEMPERATURE_FEATURES if dev.is_feature_available(n)), None)
+        self._temp_c, self._temp_read_at = self._read_temperature(), time.monotonic()
         return period_s
+
+    def _read_temperature(self) -> float | None:
+        """The sensor's temperature in °C as the camera says it now (FITS CCD-TEMP), or None: no such feature,
+        or it could not be read (a frame without it rather than a burst ended for it)."""
+        if self._temp_feature is None:
+            return None
+        try:
+            return float(self.cam.get_device().get_float_feature_value(self._temp_feature))
+        except Exception:  # GLib.Error
+            return None
 
     def _trigger_source(self) -> str | None:
         """The source frames start on when TriggerMode=On (as the user set it), else None (free-running).
@@ -654,8 +672,11 @@ class AravisCamera(DriverBase):
         arr = unpack(data, self._packed, w * h) if self._packed else np.frombuffer(data, dtype, count=w * h * ch)
         ts = buf.get_timestamp()
         self._last_frame_at = time.monotonic()
+        if self._temp_feature and self._last_frame_at - self._temp_read_at >= _TEMPERATURE_EVERY_S:
+            self._temp_c, self._temp_read_at = self._read_temperature(), self._last_frame_at
         return Frame(pixels=arr.reshape((h, w, ch) if ch > 1 else (h, w)), seq=0, t_start_s=ts / 1e9,
                      exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=Encoding.LINEAR,
                      metadata={"frame_id": fid, "camera_timestamp_ns": ts,
                                "system_timestamp_ns": buf.get_system_timestamp(),
-                               **({"trigger": "software"} if self._sw_trigger else {})})
+                               **({"trigger": "software"} if self._sw_trigger else {}),
+                               **({"camera_meta": {"ccd_temp_c": self._temp_c}} if self._temp_c is not None else {})})
