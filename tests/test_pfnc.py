@@ -108,3 +108,25 @@ def test_a_camera_offering_mono12p_is_offered_and_its_frames_unpacked(fake_xml):
         assert fr.pixels.dtype == np.uint16 and fr.pixels.tolist() == px.tolist()
         assert fr.pixel_format.layout == Layout.MONO and fr.pixel_format.bit_depth == 12
         assert cam._to_frame(_Buffer(bytes(11), 4, 2)) is None and cam.stats.dropped_reasons == {"size_mismatch": 1}
+
+
+@pytest.mark.parametrize("name,code,layout,bits", [("Mono14", 0x01100025, "MONO", 14),
+                                                   ("BayerRG10", 0x0110000D, "BAYER_RGGB", 10),
+                                                   ("BayerGB10", 0x0110000E, "BAYER_GBRG", 10)])
+def test_a_camera_set_to_a_16_bit_container_of_fewer_bits_is_read_as_that(fake_xml, name, code, layout, bits):
+    # Mono14 and the Bayer 10-bit formats (each pixel in a uint16, unpacked) were refused: "pixel format
+    # Mono14 is not handled", and not offered.
+    import struct
+
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.frames import Layout
+
+    fake_xml(lambda x: with_pixel_formats(x, {name: code}))
+    with AravisCamera("Fake_1") as cam:
+        assert name in cam.settings()["pixel_format"].choices
+        cam.configure(pixel_format=name, width=2, height=2)
+        cam._begin_burst()
+        px = [[0, 1], [(1 << bits) - 1, 5]]
+        fr = cam._to_frame(_Buffer(struct.pack("<4H", *px[0], *px[1]), 2, 2))
+        assert fr.pixels.tolist() == px and fr.pixel_format.layout == Layout[layout]
+        assert fr.pixel_format.bit_depth == bits
