@@ -48,23 +48,13 @@ _BAYER_LAYOUTS = {"BayerRG": Layout.BAYER_RGGB, "BayerBG": Layout.BAYER_BGGR, "B
 # GenICam PFNC name -> (layout, significant bits, numpy dtype of a pixel as unpacked, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
     "Mono8": (Layout.MONO, 8, np.uint8, 1),
-    "Mono10": (Layout.MONO, 10, np.uint16, 1),
-    "Mono12": (Layout.MONO, 12, np.uint16, 1),
-    "Mono16": (Layout.MONO, 16, np.uint16, 1),
+    # a uint16 a pixel, this many bits of it significant
+    **{f"Mono{bits}": (Layout.MONO, bits, np.uint16, 1) for bits in (10, 12, 14, 16)},
+    **{f"{bayer}{bits}": (layout, bits, np.uint16, 1) for bayer, layout in _BAYER_LAYOUTS.items()
+       for bits in (10, 12, 14, 16)},
     "RGB8": (Layout.RGB, 8, np.uint8, 3),
     "RGB8Packed": (Layout.RGB, 8, np.uint8, 3),
-    "BayerRG8": (Layout.BAYER_RGGB, 8, np.uint8, 1),
-    "BayerBG8": (Layout.BAYER_BGGR, 8, np.uint8, 1),
-    "BayerGR8": (Layout.BAYER_GRBG, 8, np.uint8, 1),
-    "BayerGB8": (Layout.BAYER_GBRG, 8, np.uint8, 1),
-    "BayerRG12": (Layout.BAYER_RGGB, 12, np.uint16, 1),
-    "BayerBG12": (Layout.BAYER_BGGR, 12, np.uint16, 1),
-    "BayerGR12": (Layout.BAYER_GRBG, 12, np.uint16, 1),
-    "BayerGB12": (Layout.BAYER_GBRG, 12, np.uint16, 1),
-    "BayerRG16": (Layout.BAYER_RGGB, 16, np.uint16, 1),
-    "BayerBG16": (Layout.BAYER_BGGR, 16, np.uint16, 1),
-    "BayerGR16": (Layout.BAYER_GRBG, 16, np.uint16, 1),
-    "BayerGB16": (Layout.BAYER_GBRG, 16, np.uint16, 1),
+    **{f"{bayer}8": (layout, 8, np.uint8, 1) for bayer, layout in _BAYER_LAYOUTS.items()},
     # packed (pfnc.py unpacks them): Mono10p, Mono12Packed, BayerRG12p ...
     **{name: (Layout.MONO if name.startswith("Mono") else _BAYER_LAYOUTS[name[:7]], bits, np.uint16, 1)
        for name, (bits, _) in PACKED.items()},
