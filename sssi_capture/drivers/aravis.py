@@ -36,31 +36,28 @@ except (ImportError, ValueError) as e:
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .frame_period import check_exposure_fits
+from .pfnc import PACKED, packed_size, unpack
 from .base import (names_hint, no_frame_limit_s, Burst, CameraDisconnected, CameraError, DriverBase, SettingInfo,
                    UnsupportedSetting)
 
 log = logging.getLogger(__name__)
 
-# GenICam PFNC name -> (layout, significant bits, numpy dtype, channels)
+_BAYER_LAYOUTS = {"BayerRG": Layout.BAYER_RGGB, "BayerBG": Layout.BAYER_BGGR, "BayerGR": Layout.BAYER_GRBG,
+                  "BayerGB": Layout.BAYER_GBRG}
+
+# GenICam PFNC name -> (layout, significant bits, numpy dtype of a pixel as unpacked, channels)
 PIXEL_FORMATS: dict[str, tuple[Layout, int, Any, int]] = {
     "Mono8": (Layout.MONO, 8, np.uint8, 1),
-    "Mono10": (Layout.MONO, 10, np.uint16, 1),
-    "Mono12": (Layout.MONO, 12, np.uint16, 1),
-    "Mono16": (Layout.MONO, 16, np.uint16, 1),
+    # a uint16 a pixel, this many bits of it significant
+    **{f"Mono{bits}": (Layout.MONO, bits, np.uint16, 1) for bits in (10, 12, 14, 16)},
+    **{f"{bayer}{bits}": (layout, bits, np.uint16, 1) for bayer, layout in _BAYER_LAYOUTS.items()
+       for bits in (10, 12, 14, 16)},
     "RGB8": (Layout.RGB, 8, np.uint8, 3),
     "RGB8Packed": (Layout.RGB, 8, np.uint8, 3),
-    "BayerRG8": (Layout.BAYER_RGGB, 8, np.uint8, 1),
-    "BayerBG8": (Layout.BAYER_BGGR, 8, np.uint8, 1),
-    "BayerGR8": (Layout.BAYER_GRBG, 8, np.uint8, 1),
-    "BayerGB8": (Layout.BAYER_GBRG, 8, np.uint8, 1),
-    "BayerRG12": (Layout.BAYER_RGGB, 12, np.uint16, 1),
-    "BayerBG12": (Layout.BAYER_BGGR, 12, np.uint16, 1),
-    "BayerGR12": (Layout.BAYER_GRBG, 12, np.uint16, 1),
-    "BayerGB12": (Layout.BAYER_GBRG, 12, np.uint16, 1),
-    "BayerRG16": (Layout.BAYER_RGGB, 16, np.uint16, 1),
-    "BayerBG16": (Layout.BAYER_BGGR, 16, np.uint16, 1),
-    "BayerGR16": (Layout.BAYER_GRBG, 16, np.uint16, 1),
-    "BayerGB16": (Layout.BAYER_GBRG, 16, np.uint16, 1),
+    **{f"{bayer}8": (layout, 8, np.uint8, 1) for bayer, layout in _BAYER_LAYOUTS.items()},
+    # packed (pfnc.py unpacks them): Mono10p, Mono12Packed, BayerRG12p ...
+    **{name: (Layout.MONO if name.startswith("Mono") else _BAYER_LAYOUTS[name[:7]], bits, np.uint16, 1)
+       for name, (bits, _) in PACKED.items()},
 }
 
 
@@ -69,6 +66,17 @@ _FEATURE_UNITS = {"ExposureTime": (" of microseconds", "; or give exposure_s={te
                   "Gain": (" of dB", "; or give gain_db={text}"),
                   "AcquisitionFrameRate": (" of frames a second", "")}
 
+
+# The SFNC features behind our settings: one set by its own name voids a missed put-back of ours.
+_OURS_BY_FEATURE = {"ExposureTime": "exposure_s", "Gain": "gain_db", "GainRaw": "gain_db",
+                    "AcquisitionFrameRate": "interval_s", "PixelFormat": "pixel_format", "Width": "width",
+                    "Height": "height", "OffsetX": "offset_x", "OffsetY": "offset_y"}
+
+
+# SFNC features of the sensor's temperature (°C), the sensor's own first; read again at most this often:
+# one register read a frame would cost a GigE camera's frame rate, and a sensor warms over minutes.
+_TEMPERATURE_FEATURES = ("SensorTemperature", "DeviceTemperature")
+_TEMPERATURE_EVERY_S = 1.0
 
 GVCP_PORT = 3956
 _CHECK_CAMERA = ("check that it is powered and its cable is in, that this host has an address on its subnet "
@@ -482,6 +490,8 @@ class AravisCamera(DriverBase):
                 raise UnsupportedSetting(f"camera refused {name}={text}: {e}") from None
             self._applied.pop(name, None)
             self._applied[name] = ("native", text)
+            if ours := _OURS_BY_FEATURE.get(node.get_name().removesuffix("Abs")):
+                self._void_put_back([ours])
 
     def _count_drops(self, gap: int, failed: list[str]) -> None:
         """``gap`` frames never arrived whole; name the ones whose buffer said why."""
@@ -499,6 +509,7 @@ class AravisCamera(DriverBase):
         if fmt_name not in PIXEL_FORMATS:
             raise UnsupportedSetting(f"pixel format {fmt_name} is not handled; use one of {sorted(PIXEL_FORMATS)}")
         self._layout = PIXEL_FORMATS[fmt_name]
+        self._packed = fmt_name if fmt_name in PACKED else None
         self._pixel_format = PixelFormat(*self._layout[:2])
         self._exposure_s = c.get_exposure_time() / 1e6
         period_s = 1.0 / c.get_frame_rate()
@@ -507,7 +518,20 @@ class AravisCamera(DriverBase):
         self._sw_trigger = self._trigger == "Software"
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
+        dev = c.get_device()
+        self._temp_feature = next((n for n in _TEMPERATURE_FEATURES if dev.is_feature_available(n)), None)
+        self._temp_c, self._temp_read_at = self._read_temperature(), time.monotonic()
         return period_s
+
+    def _read_temperature(self) -> float | None:
+        """The sensor's temperature in °C as the camera says it now (FITS CCD-TEMP), or None: no such feature,
+        or it could not be read (a frame without it rather than a burst ended for it)."""
+        if self._temp_feature is None:
+            return None
+        try:
+            return float(self.cam.get_device().get_float_feature_value(self._temp_feature))
+        except Exception:  # GLib.Error
+            return None
 
     def _trigger_source(self) -> str | None:
         """The source frames start on when TriggerMode=On (as the user set it), else None (free-running).
@@ -631,14 +655,18 @@ class AravisCamera(DriverBase):
         _, _, dtype, ch = self._layout
         w, h = buf.get_image_width(), buf.get_image_height()
         data = buf.get_data()  # a copy: the buffer can go back to the pool
-        if len(data) < w * h * ch * np.dtype(dtype).itemsize:
+        need = packed_size(self._packed, w * h) if self._packed else w * h * ch * np.dtype(dtype).itemsize
+        if len(data) < need:
             self.stats.drop("size_mismatch")
             return None
-        arr = np.frombuffer(data, dtype, count=w * h * ch)
+        arr = unpack(data, self._packed, w * h) if self._packed else np.frombuffer(data, dtype, count=w * h * ch)
         ts = buf.get_timestamp()
         self._last_frame_at = time.monotonic()
+        if self._temp_feature and self._last_frame_at - self._temp_read_at >= _TEMPERATURE_EVERY_S:
+            self._temp_c, self._temp_read_at = self._read_temperature(), self._last_frame_at
         return Frame(pixels=arr.reshape((h, w, ch) if ch > 1 else (h, w)), seq=0, t_start_s=ts / 1e9,
                      exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=Encoding.LINEAR,
                      metadata={"frame_id": fid, "camera_timestamp_ns": ts,
                                "system_timestamp_ns": buf.get_system_timestamp(),
-                               **({"trigger": "software"} if self._sw_trigger else {})})
+                               **({"trigger": "software"} if self._sw_trigger else {}),
+                               **({"camera_meta": {"ccd_temp_c": self._temp_c}} if self._temp_c is not None else {})})

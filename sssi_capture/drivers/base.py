@@ -315,8 +315,13 @@ class DriverBase:
     def _note_set(self, names) -> None:
         """``configure`` notes what it sets: put back after the block; a missed put-back of it is void."""
         self._touched.update(names)
+        self._void_put_back(names)
+
+    def _void_put_back(self, names) -> None:
+        """Our settings ``names`` were set (by ours or by the camera's own names): the user's own now, so a missed
+        or pending put-back of them is void."""
         self._pending = {k: v for k, v in self._pending.items() if k not in names}
-        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in names}  # the user's own now
+        self._not_put_back = {k: v for k, v in self._not_put_back.items() if k not in names}
 
     def not_put_back(self) -> dict[str, Any]:
         """The camera's own settings a put-back could not set (left at a burst's), as ``sssi config set`` takes
@@ -329,8 +334,34 @@ class DriverBase:
         return {k: i.value for k, i in now.items() if (names is None or k in names) and i.value is not None}
 
     def _restore(self, values: dict[str, Any]) -> None:
-        """Set values :meth:`_snapshot` read back on the camera."""
-        self.configure(**values)
+        """Set values :meth:`_snapshot` read back on the camera: in one call (checked together), else, refused,
+        each on its own, so that one the camera refuses leaves the others put back. The error then says which
+        were not (``e.not_put_back``, as :meth:`_put_back` reads it)."""
+        try:
+            self.configure(**values)
+            return
+        except CameraDisconnected:
+            raise  # none could be set
+        except CameraError as e:
+            refused = e
+        left = dict(values)
+        taken = True
+        while left and taken:  # another pass: one refused before may fit now (an exposure and its frame period)
+            taken = False
+            for name in list(left):
+                try:
+                    self.configure(**{name: left[name]})
+                except CameraDisconnected as e:
+                    e.not_put_back = set(left)
+                    raise
+                except CameraError as e:
+                    refused = e
+                    continue
+                del left[name]
+                taken = True
+        if left:
+            refused.not_put_back = set(left)
+            raise refused
 
     def _put_back(self, values: dict[str, Any], gone: bool = False) -> bool:
         """Set ``values`` back (the camera gone: later); False, said, if they were not."""
