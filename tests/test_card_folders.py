@@ -566,3 +566,16 @@ def test_one_file_without_exif_keeps_the_bursts_own_timing(frames, tmp_path, cap
     assert side["input"]["timing"]["times"] == "metadata" and side["input"]["timing"]["exposure"] == "metadata"
     assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
     assert side["frames_accepted"] == N and side["blur_fill"]["applied"]
+
+
+def test_a_folder_of_one_camera_jpeg_is_stacked_as_one_frame_not_a_failure_to_open(frames, tmp_path, capsys):
+    """A folder holding one shot off the card (EXIF time and exposure): it ended "opening the camera
+    failed: IndexError", exit 1, as if a bug. One frame is a result of one frame, with its exposure."""
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "IMG_0001.JPG").write_bytes(cf.exif_jpeg(frames[0], cf.camera_fields(shot(0))))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out) == 0
+    side = sidecar(out)
+    assert side["frames_accepted"] == 1 and side["integrated_exposure_s"] == pytest.approx(0.01)
+    assert "IndexError" not in capsys.readouterr().err
