@@ -295,7 +295,10 @@ class ReplayCamera(DriverBase):
         return None, "unknown"
 
     def period_s(self) -> float:
-        """Time between consecutive source frames (before ``step``)."""
+        """Time between consecutive source frames (before ``step``); a folder's lone frame (or
+        ``start`` at its last) has no next one, so the rate's period."""
+        if self.files and self.start + 1 >= len(self.files):
+            return 1.0 / self.fps
         return self._timing(self.start + 1)[0] - self._timing(self.start)[0]
 
     def use_exposure(self, exposure_s: float) -> None:
