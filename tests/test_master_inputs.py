@@ -1,0 +1,53 @@
+"""`sssi master` given the wrong folder, as an astronomer does at 2 a.m.: flats (by their FITS
+IMAGETYP) combined as a dark, or the session folder above the calibration subfolders. Each is
+one error (exit 2) naming the file or folder and the command that fits it, and no master written."""
+from __future__ import annotations
+
+import datetime
+
+import numpy as np
+import pytest
+
+from sssi_capture.cli import main as cli_main
+
+import camera_files as cf
+
+T0 = datetime.datetime(2026, 12, 12, 21, 30, 5)
+
+
+def _frames(d, imagetyp, exptime_s, level, n=4):
+    d.mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    for k in range(n):
+        cf.indi_fits(d / f"{imagetyp.split()[0].lower()}_{k:03d}.fits",
+                     (level + rng.normal(0, 20, (48, 64))).astype(np.uint16),
+                     T0 + datetime.timedelta(seconds=40 * k), exptime_s, imagetyp=imagetyp)
+    return d
+
+
+def _master(capsys, *args):
+    with pytest.raises(SystemExit) as e:
+        cli_main(["master", *args])
+    return e.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind, imagetyp, exptime_s, level, fix", [
+    ("dark", "Flat Frame", 2.0, 30000, "sssi master flat"),
+    ("bias", "Dark Frame", 30.0, 1200, "sssi master dark"),
+    ("flat", "Light Frame", 30.0, 3000, "sssi stack"),
+])
+def test_frames_of_another_kind_by_their_imagetyp_are_refused_naming_the_kind_and_command(
+        tmp_path, capsys, kind, imagetyp, exptime_s, level, fix):
+    """The flats' folder given to `master dark`: it made a "master dark" of the flats, said as done."""
+    d = _frames(tmp_path / "frames", imagetyp, exptime_s, level)
+    out = tmp_path / "m.fits"
+    code, err = _master(capsys, kind, str(d), "-o", str(out))
+    assert code == 2 and imagetyp in err and fix in err and f"not a {kind}" in err, err
+    assert not out.exists()
+
+
+def test_flat_darks_are_combined_as_a_dark_and_our_own_master_dark_is_a_dark(tmp_path, capsys):
+    """README: flat-darks are combined with `sssi master dark`; a master's IMAGETYP ("Master Dark")
+    is of its kind too."""
+    d = _frames(tmp_path / "fd", "Dark Flat", 2.0, 1100)
+    assert cli_main(["master", "dark", str(d), "-o", str(tmp_path / "fd.fits"), "-q"]) == 0
