@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import shlex
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -150,6 +151,23 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     return data, fmt.layout, exposure, _fits_extras(p)
 
 
+def _check_kind(path: Path, kind: str, image_type: Any) -> None:
+    """A frame whose FITS IMAGETYP names another kind than the master's (the flats' folder given to
+    ``master dark``): one error naming the command its frames are for. A flat-dark is a dark (at
+    the flats' exposure); a frame that does not say is taken as asked."""
+    from .drivers.cardfolder import frame_kind, master_command
+
+    if image_type is None or not str(image_type).strip():
+        return
+    said = frame_kind(str(image_type))
+    if said == kind or (said == "flat-dark" and kind == "dark"):
+        return
+    fix = (f"stack the lights with `sssi stack {shlex.quote(str(path.parent))} -o result.fits`" if said == "light"
+           else f"combine them with `{master_command(said, path.parent)}`")
+    raise CalibrationError(f"{path} is a {said} frame by its FITS IMAGETYP ({str(image_type).strip()!r}), not a "
+                           f"{kind}: give the folder of {kind} frames, or {fix}")
+
+
 def _compatible(a_shape, a_layout: Layout, a_bin, a_name, b_shape, b_layout: Layout, b_bin, b_name) -> None:
     """Same size, same Bayer pattern (a file that cannot say, e.g. a TIFF, is taken as matching),
     same binning (where both say); else one error naming both files."""
@@ -240,6 +258,7 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     filters = []
     for i, f in enumerate(files):
         data, layout, exp, extras = read_frame_file(f, raw_half_size)
+        _check_kind(f, kind, extras.get("IMAGETYP"))
         if first is None:
             first = (data.shape, layout, extras.get("binning"), f, extras)
             stack = np.empty((len(files),) + data.shape, np.float32)  # N frames in memory: the median needs them

@@ -47,7 +47,7 @@ def no_frames_hint(folder: Path) -> str:
     if subs and all(frame_kind(q.name) != "light" for q, _ in subs):
         # An imaging session's calibration folders alone (Dark/, Flat/): nothing here is a burst to stack.
         return ("; its subfolders hold no lights, only calibration frames by their names: " + "; ".join(
-            f"{q.name} ({n} frames): `sssi master {_MASTER_CMD[frame_kind(q.name)].format(shlex.quote(str(q)))}`"
+            f"{q.name} ({n} frames): `{master_command(frame_kind(q.name), q)}`"
             + (" (or --dark flatdark.fits; with neither the bias stays in the flat)" if frame_kind(q.name) == "flat"
                else "") for q, n in subs) + "; then stack the lights with the masters as --dark, --flat or --bias")
     if len(subs) == 1:
@@ -161,6 +161,11 @@ def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | No
 #: The ``sssi master`` arguments that combine a folder ``{}`` of each kind of calibration frame.
 _MASTER_CMD = {"dark": "dark {} -o dark.fits", "bias": "bias {} -o bias.fits",
                "flat": "flat {} -o flat.fits --bias bias.fits", "flat-dark": "dark {} -o flatdark.fits"}
+
+def master_command(kind: str, folder: Path) -> str:
+    """The ``sssi master`` command that combines ``folder``'s frames of this kind (dark, bias, flat, flat-dark)."""
+    return f"sssi master {_MASTER_CMD[kind].format(shlex.quote(str(folder)))}"
+
 
 #: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
 _MASTER_FIX = {
