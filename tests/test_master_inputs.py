@@ -51,3 +51,13 @@ def test_flat_darks_are_combined_as_a_dark_and_our_own_master_dark_is_a_dark(tmp
     is of its kind too."""
     d = _frames(tmp_path / "fd", "Dark Flat", 2.0, 1100)
     assert cli_main(["master", "dark", str(d), "-o", str(tmp_path / "fd.fits"), "-q"]) == 0
+
+
+def test_the_session_folder_above_the_darks_names_the_subfolder_not_zero_frames(tmp_path, capsys):
+    """`master dark SESSION` where the darks are in SESSION/Darks: it said "0 dark frame(s): a master
+    needs at least 3", as if the darks were missing. It names the subfolder to give, as `stack` does."""
+    _frames(tmp_path / "session" / "Darks", "Dark Frame", 30.0, 1200)
+    out = tmp_path / "m.fits"
+    code, err = _master(capsys, "dark", str(tmp_path / "session"), "-o", str(out))
+    assert code == 2 and "Darks" in err and "0 dark frame" not in err and "has no frames" in err, err
+    assert not out.exists()
