@@ -287,7 +287,7 @@ def _say_calibration_and_merge(s: dict) -> None:
 # --------------------------------------------------------------------------- master
 def cmd_master(a: argparse.Namespace) -> int:
     from .calibrate import CalibrationError, build_master, write_master
-    from .drivers.fake import list_burst_files
+    from .drivers.cardfolder import list_burst_files, no_frames_message
 
     src = Path(a.input)
     if not src.exists():
@@ -295,6 +295,8 @@ def cmd_master(a: argparse.Namespace) -> int:
     if not src.is_dir():
         _die(f"{src} is a file: give the folder holding the {a.kind} frames")
     files = list_burst_files(src)
+    if not files:  # a session folder above Darks/, Flats/: name them rather than count 0 frames
+        _die(no_frames_message(src))
     out = Path(a.output)
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
         _die(f"output {out} must end in .fits (masters are FITS float32)")

@@ -38,6 +38,11 @@ def list_burst_files(folder: Path) -> list[Path]:
                    and not p.name.startswith(("truth", "."))), key=natural_key)
 
 
+def no_frames_message(folder: Path) -> str:
+    """The error for a folder without frames (``stack`` and ``master``): the kinds read, and what it holds instead."""
+    return f"input folder {folder} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))}){no_frames_hint(folder)}"
+
+
 def no_frames_hint(folder: Path) -> str:
     """For the error of a folder without frames: what it holds instead ("" when nothing useful)."""
     # A card's DCIM folder holds its frames one level down (100CANON, 101NIKON...): name them.

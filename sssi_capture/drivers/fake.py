@@ -16,11 +16,11 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
+from ..decode import RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .base import Burst, CameraError, DriverBase, SettingInfo
 from .cardfolder import (capture_clock, capture_order, check_like_first, check_one_camera, colour_warnings,
-                         exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_hint)
+                         exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_message)
 
 
 #: Whole-second capture times are used as frame times when every frame is at least this far from
@@ -131,8 +131,7 @@ class ReplayCamera(DriverBase):
         if p.is_dir():
             self.files = list_burst_files(p)
             if not self.files:
-                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))})"
-                                  f"{no_frames_hint(p)}")
+                raise CameraError(no_frames_message(p))
             if (p / "burst.json").exists():
                 try:
                     self.meta = json.loads((p / "burst.json").read_text())
