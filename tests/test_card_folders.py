@@ -579,3 +579,28 @@ def test_a_folder_of_one_camera_jpeg_is_stacked_as_one_frame_not_a_failure_to_op
     side = sidecar(out)
     assert side["frames_accepted"] == 1 and side["integrated_exposure_s"] == pytest.approx(0.01)
     assert "IndexError" not in capsys.readouterr().err
+
+
+def test_a_portrait_burst_of_16_bit_tiffs_is_read_and_stays_portrait(frames, tmp_path, capsys):
+    """A camera set to TIFF (Nikon's TIFF-RGB), held in portrait: each file says Orientation 6.
+    OpenCV reads no TIFF whose Orientation is 5-8, so every frame was 'corrupt' and the stack failed;
+    our own portrait result could not be read back either (as a --flat, or stacked again)."""
+    import tifffile
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):
+        lin = ((frames[k] / 255.0) ** 2.2 * 65535).astype(np.uint16)
+        tifffile.imwrite(d / f"DSC_{k:04d}.TIF", lin, photometric="rgb", extratags=[(274, "H", 1, 6, True)])
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--fps", "20", "--exposure-s", "0.01") == 0
+    side = sidecar(out)
+    assert side["frames_accepted"] == N, capsys.readouterr().err
+    with tifffile.TiffFile(out) as tf:
+        assert int(tf.pages[0].tags["Orientation"].value) == 6
+        assert tf.pages[0].shape[:2] == (240, 320)  # the sensor's rows, turned by the tag as the frames were
+    again = tmp_path / "again"
+    again.mkdir()
+    out.rename(again / "r1.tiff")  # without its sidecar: a result copied elsewhere, stacked as a frame
+    assert stack(again, tmp_path / "r2.tiff", "--no-blur") == 0
+    assert sidecar(tmp_path / "r2.tiff")["frames_accepted"] == 1
