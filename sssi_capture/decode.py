@@ -5,6 +5,7 @@ Decoders return code values plus how to linearise them; ``color.linearize`` does
 from __future__ import annotations
 
 import io
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,7 +113,51 @@ def decode_bytes(data: bytes, name: str, encoding: Encoding | None = None, raw_h
         # (measured). Orientation is left alone, as with every other file.
         img = cv2.imdecode(arr, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
         return _from_cv(img, name, encoding, bgr=False)
-    return _from_cv(cv2.imdecode(arr, cv2.IMREAD_UNCHANGED), name, encoding)
+    return _from_cv(_imdecode_tiff_as_stored(data), name, encoding)
+
+
+def _quarter_turn_tag(f: io.BufferedIOBase) -> tuple[int, str] | None:
+    """Where a classic TIFF's IFD0 Orientation value is (file offset, byte order), when it is 5-8
+    (the picture stored turned a quarter: a camera held in portrait); else None."""
+    head = f.read(8)
+    order = {b"II*\x00": "<", b"MM\x00*": ">"}.get(head[:4])
+    if order is None or len(head) < 8:
+        return None
+    f.seek(struct.unpack(order + "I", head[4:8])[0])
+    count = f.read(2)
+    if len(count) < 2:  # an IFD past the end: a file cut short, for the decoder to refuse
+        return None
+    entries = f.read(12 * struct.unpack(order + "H", count)[0])
+    for at in range(0, len(entries) - 11, 12):
+        tag, kind, n = struct.unpack(order + "HHI", entries[at:at + 8])
+        if tag == 274 and kind == 3 and n == 1:
+            value = struct.unpack(order + "H", entries[at + 8:at + 10])[0]
+            return (f.tell() - len(entries) + at + 8, order) if 5 <= value <= 8 else None
+    return None
+
+
+def _imdecode_tiff_as_stored(data: bytes | bytearray) -> np.ndarray | None:
+    """OpenCV's decode of an image file, a TIFF with Orientation 5-8 too: OpenCV (5.1) reads none of
+    those, so it reads a copy whose tag says 1. The pixels are kept as stored, as a JPEG's are: the
+    orientation goes on in the metadata (read by exiv2) to the result's own tag."""
+    where = _quarter_turn_tag(io.BytesIO(data))
+    if where is not None:
+        data = bytearray(data)
+        data[where[0]:where[0] + 2] = struct.pack(where[1] + "H", 1)
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def _imread(p: Path) -> np.ndarray | None:
+    """``cv2.imread`` as stored; a TIFF turned a quarter through :func:`_imdecode_tiff_as_stored`."""
+    if p.suffix.lower() in (".tif", ".tiff"):
+        try:
+            with open(p, "rb") as f:
+                turned = _quarter_turn_tag(f) is not None
+        except OSError:
+            turned = False
+        if turned:
+            return _imdecode_tiff_as_stored(p.read_bytes())
+    return cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
 
 
 _TURBO: tuple | bool | None = None
@@ -188,7 +233,7 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
         if not data:  # (cv2.imdecode raises on an empty buffer)
             return _from_cv(None, str(p), encoding)
         return decode_bytes(data, str(p), encoding, raw_half_size)  # the downloads' decoder: libjpeg-turbo when there
-    return _from_cv(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), str(p), encoding)
+    return _from_cv(_imread(p), str(p), encoding)
 
 
 _BAYER = {"RGGB": Layout.BAYER_RGGB, "BGGR": Layout.BAYER_BGGR, "GRBG": Layout.BAYER_GRBG, "GBRG": Layout.BAYER_GBRG}
