@@ -61,3 +61,15 @@ def test_the_session_folder_above_the_darks_names_the_subfolder_not_zero_frames(
     code, err = _master(capsys, "dark", str(tmp_path / "session"), "-o", str(out))
     assert code == 2 and "Darks" in err and "0 dark frame" not in err and "has no frames" in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("flag", ["--bias", "--dark"])
+def test_a_flat_s_missing_bias_or_dark_is_said_missing_with_the_command_that_makes_it(tmp_path, capsys, flag):
+    """It said "nope.fits: nope.fits: not a readable FITS image (NAXIS/BITPIX or data unreadable:
+    [Errno 2] ...)": as `stack --dark` says it, the file does not exist, and how to make one."""
+    d = _frames(tmp_path / "flats", "Flat Frame", 2.0, 30000)
+    out = tmp_path / "flat.fits"
+    code, err = _master(capsys, "flat", str(d), "-o", str(out), flag, str(tmp_path / "nope.fits"))
+    kind = flag[2:]
+    assert code == 2 and "does not exist" in err and f"sssi master {kind}" in err and "Errno" not in err, err
+    assert not out.exists()
