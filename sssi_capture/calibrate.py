@@ -40,6 +40,11 @@ class CalibrationError(ValueError):
     """Masters that cannot be used together, or with these frames; the message names the files."""
 
 
+def _missing(kind: str, path: str | Path) -> str:
+    """The error for a master given that is not there."""
+    return f"{kind} {path} does not exist; make one with `sssi master {kind} FOLDER -o {path}`"
+
+
 class CalibrationConfig(BaseModel):
     """Master frames applied to every frame before registration (``[calibration]``, ``--dark`` ...)."""
 
@@ -58,7 +63,7 @@ class CalibrationConfig(BaseModel):
         for kind in KINDS:
             p = getattr(self, kind)
             if p is not None and not Path(p).is_file():
-                raise ValueError(f"{kind} {p} does not exist; make one with `sssi master {kind} FOLDER -o {p}`")
+                raise ValueError(_missing(kind, p))
         return self
 
     @property
@@ -251,6 +256,9 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     if kind != "flat" and (bias or dark):
         raise CalibrationError("--bias/--dark are for flats only (darks keep their bias: the light's dark is "
                                "subtracted whole)")
+    for sub_kind, sub in (("bias", bias), ("dark", dark)):
+        if sub is not None and not Path(sub).is_file():  # before the frames are read, not after
+            raise CalibrationError(_missing(sub_kind, sub))
     first = None
     stack = None
     exposures = []
