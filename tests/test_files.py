@@ -701,3 +701,22 @@ def test_a_result_overwritten_in_the_other_format_leaves_no_file_of_the_old_one(
     paths = write_result(base, img, {"frames_accepted": 1, "integrated_exposure_s": 0.1}, fmt="tiff", suffix=".tif",
                          preview=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json", "result.tif"], paths
+
+
+def test_overwriting_a_result_keeps_a_master_of_the_same_name_beside_it(burst, tmp_path, capsys):
+    """`sssi master dark -o night.fits` beside a result `night.tiff`, then `stack -o night.tiff
+    --overwrite`: the overwrite took night.fits for the old result's other format and deleted the
+    master dark. An overwrite replaces the files the old result's sidecar lists, nothing else."""
+    src = jpeg_folder(burst, tmp_path / "in")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert cli_main(["stack", str(src), "-o", str(out / "night.tiff"), "-q"]) == 0
+    darks = tmp_path / "darks"
+    darks.mkdir()
+    for k in range(3):
+        cf.indi_fits(darks / f"d{k}.fits", np.full((24, 32), 1000 + k, np.uint16), T0, 30.0, imagetyp="Dark Frame")
+    assert cli_main(["master", "dark", str(darks), "-o", str(out / "night.fits"), "-q"]) == 0
+    master = (out / "night.fits").read_bytes()
+    assert cli_main(["stack", str(src), "-o", str(out / "night.tiff"), "-q", "--overwrite"]) == 0
+    assert (out / "night.fits").read_bytes() == master
+    assert sorted(p.name for p in out.iterdir()) == ["night.fits", "night.jpg", "night.json", "night.tiff"]
