@@ -399,6 +399,15 @@ def _summary_text(sidecar: dict[str, Any]) -> str:
 _RESULT_SUFFIXES = (".tiff", ".tif", ".fits", ".fit", ".fts", ".jpg")
 
 
+def _result_files(sidecar: Path) -> set[str]:
+    """The names of the files an earlier result's sidecar lists as its own (none when there is none)."""
+    try:
+        paths = json.loads(sidecar.read_text()).get("paths") or {}
+    except (OSError, ValueError, AttributeError):
+        return set()
+    return {Path(p).name for p in paths.values() if isinstance(p, str)}
+
+
 def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: int = 32,
                  preview: bool = True, fmt: str = "tiff", camera: dict[str, Any] | None = None,
                  start: datetime.datetime | None = None, row_order: str | None = None,
@@ -460,11 +469,13 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
         write_json(stage(paths["sidecar"]), {**sidecar, "paths": paths, "format": fmt, **writer})
         # All written: the old sidecar goes first (a sidecar says "complete", so a crash between the
         # renames leaves none describing a mix), the new one comes last.
+        old_files = _result_files(Path(paths["sidecar"]))
         Path(paths["sidecar"]).unlink(missing_ok=True)
         # An overwrite in another format (or suffix, or without a preview) replaces the whole result:
         # an old result.tiff beside a new result.fits would be described by a sidecar of another run.
+        # Only the old result's own files: a master dark night.fits beside night.tiff is not one.
         for old in _RESULT_SUFFIXES:
-            if Path(f"{base}{old}") not in staged:
+            if Path(f"{base}{old}") not in staged and f"{base.name}{old}" in old_files:
                 Path(f"{base}{old}").unlink(missing_ok=True)
         for final, tmp in staged.items():
             os.replace(tmp, final)
