@@ -134,11 +134,17 @@ def test_a_whole_video_is_stacked_and_complete_whatever_its_container_count(cont
     assert side["input"]["timing"] == {"times": "video", "exposure": "video", "fps": 25.0}
 
 
-def test_bad_simulate_settings_are_reported(tmp_path, capsys):
+@pytest.mark.parametrize("args, said", [
+    (["--exposure-s", "0.5", "--interval-s", "0.1"], "--exposure-s must not exceed --interval-s"),
+    (["--frames", "0"], "--frames: Input should be greater than or equal to 1"),  # was "n_frames: ..."
+    (["--photons", "0"], "--photons: Input should be greater than 0"),  # was "photons_full: ..."
+])
+def test_bad_simulate_settings_are_reported_by_their_flags(tmp_path, capsys, args, said):
     with pytest.raises(SystemExit) as e:
-        cli_main(["simulate", str(tmp_path / "s"), "--exposure-s", "0.5", "--interval-s", "0.1"])
-    assert e.value.code == 2
-    assert "exposure_s must not exceed interval_s" in capsys.readouterr().err
+        cli_main(["simulate", str(tmp_path / "s"), *args])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and said in err, err
+    assert not (tmp_path / "s").exists()
 
 
 def test_real_footage_bedroom_stacks(tmp_path):
