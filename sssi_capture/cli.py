@@ -17,6 +17,15 @@ def _die(msg: str, code: int = 2) -> None:
 
 
 # --------------------------------------------------------------------------- simulate
+#: SimConfig's fields by the `sssi simulate` flags that set them, for its errors.
+SIMULATE_FLAGS = {"n_frames": "--frames", "exposure_s": "--exposure-s", "interval_s": "--interval-s",
+                  "width": "--width", "height": "--height", "bit_depth": "--bit-depth", "shake_px": "--shake-px",
+                  "shake_deg": "--shake-deg", "photons_full": "--photons", "read_noise_e": "--read-noise",
+                  "sprite_speed_px_s": "--sprite-speed", "rotator_dps": "--rotator-dps",
+                  "star_drift_px_s": "--star-drift", "star_rotation_dps": "--field-rotation-dps",
+                  "star_slew_frame": "--slew-frame"}
+
+
 def cmd_simulate(a: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
@@ -32,7 +41,7 @@ def cmd_simulate(a: argparse.Namespace) -> int:
                         seed=a.seed, stars=a.stars, star_drift_px_s=tuple(a.star_drift), star_rotation_dps=a.field_rotation_dps,
                         star_slew_frame=a.slew_frame)
     except ValidationError as e:
-        _die("bad simulation settings: " + explain(e, {}))
+        _die("bad simulation settings: " + explain(e, SIMULATE_FLAGS))
     from .progress import Progress
 
     try:
