@@ -604,3 +604,15 @@ def test_a_portrait_burst_of_16_bit_tiffs_is_read_and_stays_portrait(frames, tmp
     out.rename(again / "r1.tiff")  # without its sidecar: a result copied elsewhere, stacked as a frame
     assert stack(again, tmp_path / "r2.tiff", "--no-blur") == 0
     assert sidecar(tmp_path / "r2.tiff")["frames_accepted"] == 1
+
+
+def test_a_frame_from_another_canon_is_named_by_its_model_without_the_make_twice(frames, tmp_path, capsys):
+    """Canon's EXIF says Make "Canon", Model "Canon EOS R5": the error said "taken with Canon Canon
+    EOS R5"; it names the camera as the FITS INSTRUME does."""
+    def fields(k):
+        return {**cf.camera_fields(shot(k), model="Canon EOS R6" if k == 4 else "Canon EOS R5"),
+                "Exif.Image.Make": "Canon"}
+    d = write_jpegs(frames, tmp_path / "in", fields=fields, name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    assert stack(d, tmp_path / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert "IMG_0005.JPG was taken with Canon EOS R6 but IMG_0001.JPG with Canon EOS R5" in err, err
