@@ -52,6 +52,16 @@ def require() -> None:
     _lib()
 
 
+def camera_name(make: str | None, model: str | None) -> str | None:
+    """A camera named from EXIF Make and Model (FITS INSTRUME, messages): a model that already
+    starts with the make's first word (Canon's "Canon EOS 80D", Nikon's "NIKON D850" beside
+    "NIKON CORPORATION") stands alone; None when neither says."""
+    make, model = (make or "").strip(), (model or "").strip()
+    if make and model and model.lower().startswith(make.split()[0].lower()):
+        return model
+    return " ".join(p for p in (make, model) if p) or None
+
+
 @dataclass
 class FileMeta:
     """One file's own account of its capture; ``None`` where it says nothing."""
@@ -88,8 +98,7 @@ class FileMeta:
 
     @property
     def camera(self) -> str | None:
-        name = " ".join(p for p in (self.make, self.model) if p)
-        return name or None
+        return camera_name(self.make, self.model)
 
     @property
     def time_utc_s(self) -> float | None:

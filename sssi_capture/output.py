@@ -233,15 +233,6 @@ _TURN_TO_VIEW = {2: "mirror it left to right", 3: "turn it 180 deg", 4: "mirror 
                  7: "mirror it left to right and turn it 90 deg clockwise", 8: "turn it 90 deg counter-clockwise"}
 
 
-def _instrument(make: str | None, model: str | None) -> str:
-    """INSTRUME from EXIF Make and Model: a model that already starts with the make's first word
-    (Canon's "Canon EOS 80D", Nikon's "NIKON D850" beside "NIKON CORPORATION") stands alone."""
-    make, model = (make or "").strip(), (model or "").strip()
-    if make and model and model.lower().startswith(make.split()[0].lower()):
-        return model
-    return " ".join(p for p in (make, model) if p)
-
-
 def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
                 row_order: str | None = None, bits: int = 32) -> bytes:
     """The result as FITS (astropy): a float32 primary HDU (``bits`` 16: unsigned 16-bit, 1.0 → 65535,
@@ -260,6 +251,8 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     import io
 
     from astropy.io import fits
+
+    from .metadata import camera_name
 
     if bits == 32:
         data = np.asarray(img, dtype=np.float32)
@@ -280,7 +273,7 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     if start_utc:
         h["DATE-OBS"] = (start_utc, "UTC start of the first frame")
     h["STACKCNT"] = (int(sidecar.get("frames_accepted") or 0), "frames stacked")
-    instrument = _instrument(camera.get("make"), camera.get("model"))
+    instrument = camera_name(camera.get("make"), camera.get("model")) or ""
     if instrument:
         h["INSTRUME"] = (instrument, "camera of the first frame")
     if camera.get("lens_model"):
