@@ -177,3 +177,15 @@ def test_stack_a_folder_of_raw_files(tmp_path):
     assert side["frames_accepted"] == 4
     # Linear in, linear out: the stack's mean light matches the scene's.
     assert abs(float(img.mean()) - float(frame_to_linear(sc.frame(0)).mean())) < 0.02
+
+
+@pytest.mark.parametrize("frames, why", [(1, "fewer than two frames"), (4, "frames have no gaps")])
+def test_the_blur_fill_stage_is_not_said_when_there_is_nothing_to_fill(sim_dir, tmp_path, capsys, frames, why):
+    """One frame, or frames back to back (exposure = frame period): the fill has nothing to do, and
+    the summary says so, but the stage line "sssi: blur fill (0.2 s)" was printed before it, as if
+    the fill ran."""
+    assert cli_main(["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), "--max-frames", str(frames),
+                     "--exposure-s", "0.04", "--fps", "25"]) == 0
+    err = capsys.readouterr().err
+    assert f"blur fill auto (not applied: {why}" in err and "sssi: blur fill (" not in err, err
+    assert "sssi: writing (" in err
