@@ -80,6 +80,9 @@ class BlurFill(Protocol):
 
     def finish(self, plain: StackResult) -> tuple[np.ndarray, dict[str, Any]]: ...
 
+    def nothing_to_fill(self) -> str | None:
+        """Why ``finish`` will fill nothing, known before it runs (None: it may fill)."""
+
     def close(self) -> None: ...
 
 
@@ -239,6 +242,9 @@ class PaperBlurFill:
     def close(self) -> None:
         self.frames = []
 
+    def nothing_to_fill(self) -> str | None:
+        return "fewer than two frames" if len(self.frames) < 2 else None
+
     def finish(self, plain) -> tuple[np.ndarray, dict[str, Any]]:
         t0 = time.perf_counter()
         n = len(self.frames)
@@ -295,8 +301,24 @@ RIGID_PASSES = 8  # in-betweens whose weight fields the affine fill holds at onc
 NO_GAPS = "frames have no gaps (exposure = frame period); give --exposure-s if they were shorter"
 
 
+def _gap_worth_filling(dt_s: float, exposure_s: float, cfg) -> bool:
+    """A gap between two frames ``dt_s`` apart (mid to mid), each exposed ``exposure_s`` (their
+    mean): longer than timestamp jitter (``min_gap_fraction`` of the period)."""
+    return dt_s > 0 and (dt_s - exposure_s) / dt_s >= cfg.min_gap_fraction
+
+
 class AutoBlurFill:
     """Incremental, region-limited, occlusion-aware blur fill (see module docstring)."""
+
+    def nothing_to_fill(self) -> str | None:
+        """Why the close will have nothing to fill, from the frames' times alone (the worker may
+        still be behind): fewer than two frames, or no gap worth filling between any two; else None."""
+        seen = self._seen
+        if len(seen) < 2:
+            return "fewer than two frames"
+        if not any(_gap_worth_filling(b[0] - a[0], 0.5 * (a[1] + b[1]), self.cfg) for a, b in zip(seen, seen[1:])):
+            return NO_GAPS
+        return None
 
     def __init__(self, cfg: BlurConfig, stop: threading.Event | None = None):
         self.cfg = cfg
@@ -322,6 +344,7 @@ class AutoBlurFill:
         self._pan_box: tuple[int, int, int, int] | None = None  # the last gap's one affine region (whole frame)
         self.gaps: list[dict[str, Any]] = []
         self.times: list[tuple[float, float]] = []  # (t_mid, exposure) of each frame
+        self._seen: list[tuple[float, float]] = []  # the same, as handed over (the worker may be behind)
         self.work_s = 0.0
 
     # Frames arrive on the stacker's thread; the work happens on ours.
@@ -331,6 +354,7 @@ class AutoBlurFill:
             self._thread.start()
         own = AlignedFrame(frame.index, frame.t_mid_s, frame.exposure_s, frame.image.copy(), frame.unit,
                            frame.grey_small.copy(), frame.factor)
+        self._seen.append((frame.t_mid_s, frame.exposure_s))
         while True:  # back-pressure on the stacker, but never past a stop
             try:
                 self._q.put(own, timeout=0.1)
@@ -378,7 +402,7 @@ class AutoBlurFill:
         info: dict[str, Any] = {"between": [a.index, b.index], "gap_s": round(gap_time, 6) + 0.0}
         self._gap_dt = dt
         self.gaps.append(info)
-        if dt <= 0 or gap_time / dt < cfg.min_gap_fraction:
+        if not _gap_worth_filling(dt, e, cfg):
             info["skipped"] = "no gap worth filling"
             return
         if self._pan_box is not None and self._pan_goes_on(a, b, dt, e, gap_time, info):

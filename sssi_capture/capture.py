@@ -784,7 +784,7 @@ class Exposure:
                                                                      and not self.driver.stats.source_ended)
         if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
             closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
-            why = self._fill_skipped() if self.blur is not None else None
+            why = (self._fill_skipped() or self.blur.nothing_to_fill()) if self.blur is not None else None
             if why is not None:
                 closing["blur_fill_skipped"] = why  # so that no one says the fill runs
             self.emit("closing", closing)
