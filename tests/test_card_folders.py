@@ -616,3 +616,21 @@ def test_a_frame_from_another_canon_is_named_by_its_model_without_the_make_twice
     assert stack(d, tmp_path / "r.tiff") == 2
     err = capsys.readouterr().err
     assert "IMG_0005.JPG was taken with Canon EOS R6 but IMG_0001.JPG with Canon EOS R5" in err, err
+
+
+def test_an_odd_file_mid_folder_with_overwrite_keeps_the_earlier_result(frames, tmp_path, capsys):
+    """`stack DIR -o r.tiff --overwrite` where a 16-bit file sits among the JPEGs: the frames before
+    it were written over the earlier r.tiff (said as "sssi: writing"), then deleted, so the earlier
+    result was lost to a run that failed. A run refused for its input writes nothing."""
+    good = write_jpegs(frames, tmp_path / "good")
+    out = tmp_path / "o" / "r.tiff"
+    out.parent.mkdir()
+    assert stack(good, out, "--no-blur") == 0
+    before = {p.name: p.read_bytes() for p in out.parent.iterdir()}
+    d = write_jpegs(frames, tmp_path / "in")
+    cv2.imwrite(str(d / "DSC_0003b.png"), cv2.cvtColor(frames[3], cv2.COLOR_RGB2BGR).astype(np.uint16) * 257)
+    capsys.readouterr()
+    assert stack(d, out, "--no-blur", "--overwrite") == 2
+    err = capsys.readouterr().err
+    assert "DSC_0003b.png" in err and "16-bit" in err and "sssi: writing" not in err, err
+    assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before
