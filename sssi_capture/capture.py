@@ -30,7 +30,7 @@ from . import __version__, faults
 from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
 from .denoise import DenoiseConfig, Denoiser
-from .drivers.base import CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
+from .drivers.base import BadInput, CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
 from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import OutputError, atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
@@ -341,6 +341,7 @@ class _Capture:
         self.driver, self.req, self.ring, self.abort = driver, req, ring, abort
         self.error: tuple[StopReason, str, str | None] | None = None  # (reason, message, stage)
         self.refused = False  # the camera refused the request's settings (bad usage, not a failure); error says it
+        self.bad_input = False  # an offline input that is not one burst: nothing is written (error says why)
         # Frames the driver still hands over once the exposure is stopping: captured (a camera's file
         # downloaded, its original kept); the exposure stacks them (Exposure._handed_over) or counts
         # them as not stacked, and keeps them either way.
@@ -380,6 +381,9 @@ class _Capture:
         except UnsupportedSetting as e:  # the request's settings, not a lost camera: keep it open
             self.error = (StopReason.FAILED, str(e), None)
             self.refused = True
+        except BadInput as e:
+            self.error = (StopReason.FAILED, str(e), None)
+            self.refused = self.bad_input = True
         except CameraError as e:
             self.error = (StopReason.CAMERA_ERROR, str(e), None)
         except Closed:
@@ -782,6 +786,9 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
+        if self.capture.bad_input:  # before anything is closed or written: an earlier result stays as it was
+            summary = self._summary(self.stacker.finish(), True)
+            raise ExposureFailed(self.capture.error[1], "unsupported", summary)
         if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
             closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
             why = (self._fill_skipped() or self.blur.nothing_to_fill()) if self.blur is not None else None

@@ -234,8 +234,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
     except ExposureFailed as e:
         interrupted = e.summary.get("stop_reason") == StopReason.INTERRUPTED.value
         errs = e.summary.get("errors") or []
-        if not interrupted and errs and "stage" not in errs[0] and errs[0].get("code") == "camera_error":
-            _die(errs[0]["message"])  # the replay's own error (an unreadable first file), as after a first frame
+        if not interrupted and (e.reason == "unsupported" or errs and "stage" not in errs[0]
+                                and errs[0].get("code") == "camera_error"):
+            _die(str(e) if e.reason == "unsupported" else errs[0]["message"])  # the input's fault, as at its open
         _die(("interrupted before any frame was stacked; nothing written" if interrupted else str(e)),
              130 if interrupted else 1)
     except KeyboardInterrupt:  # a second Ctrl-C while finishing
@@ -245,12 +246,6 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(str(e))
     s = outcome.summary
     errs = s.get("errors") or []
-    if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0] \
-            and errs[0]["code"] == "camera_error":
-        # Replay errors (unreadable file, mixed sizes) must not leave a result behind.
-        for p in outcome.paths.values():
-            Path(p).unlink(missing_ok=True)
-        _die(errs[0]["message"])
     if "sidecar" in outcome.paths:
         _record_timing(outcome.paths["sidecar"], timing)
     fill = s["blur_fill"]

@@ -24,6 +24,11 @@ class UnsupportedSetting(CameraError):
     """The camera does not offer this setting or value."""
 
 
+class BadInput(CameraError):
+    """An offline input that cannot be stacked as one burst (a file of another kind mid-folder): the
+    user's to fix, so nothing is written, not a partial result of the frames before it."""
+
+
 @dataclass
 class SettingInfo:
     """What a camera offers for one setting, in our names and units."""

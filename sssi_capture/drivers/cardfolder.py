@@ -20,7 +20,7 @@ import numpy as np
 
 from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES
 from ..frames import Encoding
-from .base import CameraError
+from .base import BadInput, CameraError
 
 # A file this far from its neighbours in capture time is not of the burst: more than 2 minutes and
 # 100 frame periods (an astro session's pauses of tens of minutes between 30 s frames pass).
@@ -330,19 +330,19 @@ def _channels(shape: tuple[int, ...]) -> str:
 def check_like_first(what: str, pixels: np.ndarray, first: tuple[str, tuple[int, ...], np.dtype]) -> None:
     """A decoded frame's samples stack with the first frame's (``first``: its name, shape, dtype):
     both float or both integer of one width, both colour or both grey, one size; else one error
-    (``CameraError``) naming the file and what to move."""
+    (``BadInput``) naming the file and what to move."""
     name0, shape, dtype = first
     if (pixels.dtype.kind == "f") != (dtype.kind == "f"):
-        raise CameraError(f"{what} has {pixels.dtype} samples but {name0} {dtype}: float and "
-                          "integer frames cannot be stacked as one burst; move "
-                          f"{what if pixels.dtype.kind == 'f' else name0} out of the folder")
+        raise BadInput(f"{what} has {pixels.dtype} samples but {name0} {dtype}: float and "
+                       "integer frames cannot be stacked as one burst; move "
+                       f"{what if pixels.dtype.kind == 'f' else name0} out of the folder")
     if pixels.dtype != dtype:  # 8-bit files are sRGB-encoded, 16-bit ones linear: blended, one is far too bright
-        raise CameraError(f"{what} has {8 * pixels.dtype.itemsize}-bit samples but {name0} {8 * dtype.itemsize}-bit: "
-                          "a burst's files must all be 8-bit or all 16-bit (they are decoded differently); move "
-                          f"{what} out of the folder, or convert it like the others")
+        raise BadInput(f"{what} has {8 * pixels.dtype.itemsize}-bit samples but {name0} {8 * dtype.itemsize}-bit: "
+                       "a burst's files must all be 8-bit or all 16-bit (they are decoded differently); move "
+                       f"{what} out of the folder, or convert it like the others")
     if pixels.shape[:2] == shape[:2] and pixels.shape != shape:
-        raise CameraError(f"{what} is {_channels(pixels.shape)} but {name0} is {_channels(shape)}: a burst's "
-                          f"frames must all be colour or all greyscale; move {what} out of the folder")
+        raise BadInput(f"{what} is {_channels(pixels.shape)} but {name0} is {_channels(shape)}: a burst's "
+                       f"frames must all be colour or all greyscale; move {what} out of the folder")
     if pixels.shape != shape:
-        raise CameraError(f"{what} is {pixels.shape[1]}x{pixels.shape[0]} but the burst is "
-                          f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
+        raise BadInput(f"{what} is {pixels.shape[1]}x{pixels.shape[0]} but the burst is "
+                       f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..decode import RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import Burst, CameraError, DriverBase, SettingInfo
+from .base import BadInput, Burst, CameraError, DriverBase, SettingInfo
 from .cardfolder import (capture_clock, capture_order, check_like_first, check_one_camera, colour_warnings,
                          exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_message)
 
@@ -372,7 +372,7 @@ class ReplayCamera(DriverBase):
             try:
                 dec = read_image(self.files[i], self.encoding, raw_half_size=self.raw == "half")
             except UnsupportedImage as e:  # intact, but not a kind we stack: the user's to convert
-                raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
+                raise BadInput(f"cannot read {self.files[i].name}: {e}") from e
             except DecodeError as e:  # a damaged file is one rejected frame, not the end of the stack
                 dec = e
             yield i, dec
