@@ -214,8 +214,10 @@ def test_bad_align_to_is_a_clear_error(bad, tmp_path, capsys, pan):
 def test_box_outside_the_frame_is_refused_naming_the_fix(pan, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli_main(["stack", str(pan["dir"]), "-o", str(tmp_path / "r.tiff"), "--align-to", "subject:600,400,100,100"])
-    assert e.value.code == 1
     err = capsys.readouterr().err
+    # A wrong flag value (exit 2, as README's table has it), not a failed stage (exit 1); and no
+    # "frame(s) were not stacked because the exposure stopped (failed)" after it.
+    assert e.value.code == 2 and "not stacked" not in err, err
     assert "reaches outside the first frame (640x480)" in err and "X + W <= 640" in err
     # Said as the refusal it is, not as a crash of the registration; and no stage that did not run.
     assert "ValueError" not in err and "registration failed" not in err
