@@ -31,7 +31,7 @@ from .faults import STAGE_NAMES
 from .blurfill import BlurConfig, make_blur_fill
 from .denoise import DenoiseConfig, Denoiser
 from .drivers.base import BadInput, CameraDisconnected, CameraError, Driver, UnsupportedSetting, no_frame_limit_s
-from .frames import Frame, FrameReport, StackResult, StageFailed, StopReason
+from .frames import Frame, FrameReport, InputRefused, StackResult, StageFailed, StopReason
 from .notation import parse_align_to
 from .output import OutputError, atomic_write_bytes, encode_preview, safe_output_base, write_json, write_result
 from .unwritten import UnwrittenResult, write_error_code
@@ -459,6 +459,7 @@ class Exposure:
         self._emit_broken = False
         self.stop_reason = StopReason.COMPLETE
         self.errors: list[dict[str, Any]] = []
+        self.input_refused: str | None = None  # what was asked cannot be done on these frames: nothing is written
         self.ring: RingBuffer[Frame] = RingBuffer(self.cfg.ring_capacity, self.cfg.ring_policy)
         self.blur = make_blur_fill(request.blur_fill, self.cfg.blur, stop=self.abort)
         stack_cfg = self.cfg.stack if request.align_to is None else \
@@ -503,6 +504,8 @@ class Exposure:
                 for rep in self.stages.stream(self._frames()):
                     self._report(rep)
             except StageFailed as e:
+                if isinstance(e.cause, InputRefused):  # bad usage found on the first frame, not a failed stage
+                    self.input_refused = str(e)
                 self._stop(StopReason.FAILED, str(e), e.stage)
             except KeyboardInterrupt:
                 self._stop(StopReason.INTERRUPTED, "interrupted (Ctrl-C)")
@@ -630,7 +633,7 @@ class Exposure:
             self.errors.insert(0, err)
             if stage:
                 self.emit("error", dict(err))
-        if self.not_stacked:
+        if self.not_stacked and not self.input_refused:  # (refused: none was to be stacked)
             self.emit("error", {"code": "frames_not_stacked", "seqs": self.not_stacked,
                                 "message": f"{len(self.not_stacked)} captured frame(s) were not stacked because "
                                            f"the exposure stopped ({self.stop_reason.value})"})
@@ -786,9 +789,9 @@ class Exposure:
         partial = self.stop_reason != StopReason.COMPLETE or bool(self.expected and self.req.n_frames
                                                                      and self.frames_seen < self.expected
                                                                      and not self.driver.stats.source_ended)
-        if self.capture.bad_input:  # before anything is closed or written: an earlier result stays as it was
-            summary = self._summary(self.stacker.finish(), True)
-            raise ExposureFailed(self.capture.error[1], "unsupported", summary)
+        if self.capture.bad_input or self.input_refused:  # before anything is closed or written: an earlier
+            summary = self._summary(self.stacker.finish(), True)  # result of this name stays as it was
+            raise ExposureFailed(self.input_refused or self.capture.error[1], "unsupported", summary)
         if self.stacker.accepted:  # the blur fill's stage, announced only when there is something to close
             closing = {"frames": self.frames_seen, "accepted": self.stacker.accepted, "blur_fill": self.req.blur_fill}
             why = (self._fill_skipped() or self.blur.nothing_to_fill()) if self.blur is not None else None
