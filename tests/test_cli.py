@@ -189,3 +189,17 @@ def test_the_blur_fill_stage_is_not_said_when_there_is_nothing_to_fill(sim_dir, 
     err = capsys.readouterr().err
     assert f"blur fill auto (not applied: {why}" in err and "sssi: blur fill (" not in err, err
     assert "sssi: writing (" in err
+
+
+@pytest.mark.parametrize("cmd", ["stack", "master"])
+def test_kappa_without_a_rule_that_clips_is_refused_not_ignored(sim_dir, tmp_path, capsys, cmd):
+    """`--kappa 2` without `--merge kappa-sigma` (`--rule kappa-sigma` for master): the plain mean
+    (median) was made and the flag ignored without a word, so the user believed outliers were clipped."""
+    args = (["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), "--kappa", "2"] if cmd == "stack"
+            else ["master", "dark", str(sim_dir), "-o", str(tmp_path / "d.fits"), "--kappa", "2"])
+    with pytest.raises(SystemExit) as e:
+        cli_main(args)
+    err = capsys.readouterr().err
+    fix = "--merge kappa-sigma" if cmd == "stack" else "--rule kappa-sigma"
+    assert e.value.code == 2 and "--kappa" in err and fix in err, err
+    assert not list(tmp_path.iterdir())
