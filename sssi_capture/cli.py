@@ -165,6 +165,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .stacker import StackConfig
     from .calibrate import Calibration, CalibrationConfig, CalibrationError
 
+    kappa = _kappa(a, "merge", "mean", "kappa-sigma")
     out = Path(a.output)
     fmt = OUTPUT_SUFFIXES.get(out.suffix.lower())
     if fmt is None:
@@ -193,7 +194,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         req = ExposureRequest(n_frames=limit or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits, denoise=a.denoise)
         calib = CalibrationConfig(dark=a.dark, bias=a.bias, flat=a.flat, hot_pixels=not a.no_hot_pixels)
-        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=a.kappa,
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=kappa,
                                                   align_to=a.align_to),
                                 calibration=calib, output_format=fmt, output_suffix=out.suffix.lower())
         if calib.any:  # the masters against each other and against the first frame, before any work
@@ -288,11 +289,21 @@ def _say_calibration_and_merge(s: dict) -> None:
                  if m["pixels_not_judged"] else ""), file=sys.stderr)
 
 
+def _kappa(a: argparse.Namespace, flag: str, plain: str, clipping: str) -> float:
+    """``--kappa`` (3 unless given), refused beside a ``--merge``/``--rule`` that clips nothing: it
+    would be ignored, and the result taken for a clipped one."""
+    if a.kappa is not None and getattr(a, flag) == plain:
+        _die(f"--kappa {a.kappa:g} is for a rule that clips outliers: add --{flag} {clipping}, or leave --kappa out "
+             f"(--{flag} {plain} clips nothing)")
+    return 3.0 if a.kappa is None else a.kappa
+
+
 # --------------------------------------------------------------------------- master
 def cmd_master(a: argparse.Namespace) -> int:
     from .calibrate import CalibrationError, build_master, write_master
     from .drivers.cardfolder import list_burst_files, no_frames_message
 
+    kappa = _kappa(a, "rule", "median", "kappa-sigma")
     src = Path(a.input)
     if not src.exists():
         _die(f"{src}: no such folder (give the folder holding the {a.kind} frames)")
@@ -309,7 +320,7 @@ def cmd_master(a: argparse.Namespace) -> int:
     try:
         if out.exists() and not a.overwrite:
             raise CalibrationError(f"{out} exists; give --overwrite to replace it")
-        master, info = build_master(files, a.kind, a.rule, a.kappa, bias=a.bias, dark=a.dark,
+        master, info = build_master(files, a.kind, a.rule, kappa, bias=a.bias, dark=a.dark,
                                     raw_half_size=a.raw == "half")
         write_master(out, master, info, overwrite=a.overwrite)
     except CalibrationError as e:
@@ -467,7 +478,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--merge", choices=["mean", "kappa-sigma", "winsorized"], default="mean",
                    help="mean (default; moving things are signal) or per-pixel outlier rejection (satellite "
                         "trails, cosmic rays, hot pixels that wander with the shake)")
-    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma/winsorized: clip at this many sigma")
+    s.add_argument("--kappa", type=positive_float, default=None,
+                   help="kappa-sigma/winsorized: clip at this many sigma (default 3)")
     s.add_argument("--dark", default=None, help="master dark (sssi master dark), subtracted before registration")
     s.add_argument("--bias", default=None, help="master bias (needed to scale a dark of another exposure)")
     s.add_argument("--flat", default=None, help="master flat, normalised per colour and divided")
@@ -479,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of FITS, RAW or 16-bit PNG/TIFF calibration frames")
     s.add_argument("-o", "--output", required=True, help="MASTER.fits")
     s.add_argument("--rule", choices=["median", "kappa-sigma"], default="median", help="per-pixel combination")
-    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma: clip at this many sigma")
+    s.add_argument("--kappa", type=positive_float, default=None, help="kappa-sigma: clip at this many sigma (default 3)")
     s.add_argument("--bias", default=None, help="flats: master bias subtracted from each flat")
     s.add_argument("--dark", default=None, help="flats: master dark at the flats' exposure (instead of the bias)")
     s.add_argument("--raw", choices=["half", "full"], default="half", help="RAW decode, as for stack")
