@@ -73,3 +73,16 @@ def test_a_flat_s_missing_bias_or_dark_is_said_missing_with_the_command_that_mak
     kind = flag[2:]
     assert code == 2 and "does not exist" in err and f"sssi master {kind}" in err and "Errno" not in err, err
     assert not out.exists()
+
+
+def test_the_darks_folder_given_as_dark_names_the_master_to_make_from_it(tmp_path, capsys):
+    """`stack LIGHTS --dark darks/` (the folder, not a master): it said "dark darks does not exist;
+    make one with `sssi master dark FOLDER -o darks`", though the folder is there and holds them."""
+    darks = _frames(tmp_path / "darks", "Dark Frame", 30.0, 1200)
+    lights = _frames(tmp_path / "lights", "Light Frame", 30.0, 3000)
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(lights), "-o", str(tmp_path / "r.fits"), "--dark", str(darks)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "is a folder" in err and f"sssi master dark {darks} -o" in err, err
+    assert "does not exist" not in err
+    assert not (tmp_path / "r.fits").exists()
