@@ -41,7 +41,12 @@ class CalibrationError(ValueError):
 
 
 def _missing(kind: str, path: str | Path) -> str:
-    """The error for a master given that is not there."""
+    """The error for a master given that is not there (or is the folder of frames to make it from)."""
+    if Path(path).is_dir():
+        from .drivers.cardfolder import master_command
+
+        return (f"{kind} {path} is a folder: --{kind} takes a master; make one from its frames with "
+                f"`{master_command(kind, Path(path))}` and give --{kind} {kind}.fits")
     return f"{kind} {path} does not exist; make one with `sssi master {kind} FOLDER -o {path}`"
 
 
