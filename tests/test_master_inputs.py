@@ -86,3 +86,20 @@ def test_the_darks_folder_given_as_dark_names_the_master_to_make_from_it(tmp_pat
     assert e.value.code == 2 and "is a folder" in err and f"sssi master dark {darks} -o" in err, err
     assert "does not exist" not in err
     assert not (tmp_path / "r.fits").exists()
+
+
+def test_jpeg_lights_with_a_master_are_refused_as_lights_not_as_calibration_frames(tmp_path, capsys):
+    """A JPEG burst stacked with `--dark dark.fits`: it said "IMG_0001.JPG is 8-bit display-encoded
+    (sRGB); calibration frames must be linear", calling the light a calibration frame."""
+    darks = _frames(tmp_path / "darks", "Dark Frame", 0.01, 1200)
+    assert cli_main(["master", "dark", str(darks), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    lights = tmp_path / "lights"
+    lights.mkdir()
+    rgb = np.random.default_rng(1).integers(0, 255, (48, 64, 3), np.uint8)
+    for k in range(3):
+        (lights / f"IMG_{k + 1:04d}.JPG").write_bytes(cf.exif_jpeg(rgb, cf.camera_fields(T0)))
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(lights), "-o", str(tmp_path / "r.tiff"), "--dark", str(tmp_path / "dark.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "IMG_0001.JPG" in err and "calibration frames must" not in err, err
+    assert "frames to calibrate" in err and "RAW" in err
