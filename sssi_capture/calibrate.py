@@ -138,9 +138,11 @@ def _kept_record(p: Path, pixels: np.ndarray) -> tuple[PixelFormat, float | None
     return fmt, float(exps[i]) if i < len(exps) else meta.get("exposure_s")
 
 
-def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:
+def read_frame_file(path: str | Path, raw_half_size: bool = True,
+                    what: str = "calibration frames") -> tuple[np.ndarray, Layout, float | None, dict]:
     """A calibration (or light) file as linear fractions of full scale, its layout, exposure and
-    FITS extras. 8-bit display-encoded files are refused: calibration is done in linear light."""
+    FITS extras. 8-bit display-encoded files are refused: calibration is done in linear light;
+    ``what`` the file is, in that error."""
     from .decode import DecodeError, read_image
     from .metadata import read_meta
 
@@ -148,9 +150,9 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     try:
         dec = read_image(p, raw_half_size=raw_half_size)
     except DecodeError as e:
-        raise CalibrationError(f"{p}: {e}") from None
+        raise CalibrationError(str(e) if str(p) in str(e) else f"{p}: {e}") from None
     if dec.encoding != Encoding.LINEAR:
-        raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); calibration frames must be linear: "
+        raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); {what} must be linear: "
                                "16-bit TIFF/PNG, FITS or RAW")
     kept = _kept_record(p, dec.pixels)  # a kept burst's frames: its camera's bit depth and exposures
     fmt = kept[0] if kept else dec.pixel_format
@@ -490,7 +492,8 @@ class Calibration:
     def check_file(self, path: str | Path, raw_half_size: bool = True) -> list[str]:
         """Raise :class:`CalibrationError` (naming both files) if this light file does not match;
         return the warnings (a dark of another sensor temperature) to tell the user."""
-        data, layout, _exp, extras = read_frame_file(path, raw_half_size)
+        data, layout, _exp, extras = read_frame_file(path, raw_half_size, "frames to calibrate (lights given "
+                                                     "--dark, --bias or --flat)")
         why = self.mismatch(data.shape, layout, str(path), extras.get("binning"))
         if why:
             raise CalibrationError(why)
