@@ -203,3 +203,23 @@ def test_kappa_without_a_rule_that_clips_is_refused_not_ignored(sim_dir, tmp_pat
     fix = "--merge kappa-sigma" if cmd == "stack" else "--rule kappa-sigma"
     assert e.value.code == 2 and "--kappa" in err and fix in err, err
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("cmd", ["master", "simulate"])
+def test_an_output_folder_that_cannot_be_written_is_one_error_not_a_traceback(sim_dir, tmp_path, capsys, cmd):
+    """`sssi master ... -o FILE/d.fits` and `sssi simulate FILE/burst` (a folder that cannot be made
+    or written: read-only, or a file of that name) ended in a Python traceback; `stack` says it, exit 2."""
+    blocker = tmp_path / "notadir"
+    blocker.write_text("")
+    if cmd == "master":
+        darks = tmp_path / "darks"
+        darks.mkdir()
+        for k in range(3):
+            cv2.imwrite(str(darks / f"d{k}.png"), np.full((24, 32), 1000 + k, np.uint16))
+        args = ["master", "dark", str(darks), "-o", str(blocker / "d.fits")]
+    else:
+        args = ["simulate", str(blocker / "burst"), "--frames", "2", "--width", "64", "--height", "64"]
+    with pytest.raises(SystemExit) as e:
+        cli_main(args)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "notadir" in err and "cannot be written" in err and "Traceback" not in err, err
