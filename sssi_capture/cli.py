@@ -16,6 +16,18 @@ def _die(msg: str, code: int = 2) -> None:
     raise SystemExit(code)
 
 
+def _writable_folder(folder: Path, fix: str = "make it writable or choose another -o") -> None:
+    """The output folder is there and a file can be made in it; else one error (exit 2)."""
+    from .output import check_writable
+
+    if not folder.exists():
+        _die(f"output folder {folder} does not exist; create it first")
+    try:
+        check_writable(folder)
+    except OSError as e:
+        _die(f"output folder {folder} cannot be written ({e.strerror or e}); {fix}")
+
+
 # --------------------------------------------------------------------------- simulate
 #: SimConfig's fields by the `sssi simulate` flags that set them, for its errors.
 SIMULATE_FLAGS = {"n_frames": "--frames", "exposure_s": "--exposure-s", "interval_s": "--interval-s",
@@ -44,6 +56,12 @@ def cmd_simulate(a: argparse.Namespace) -> int:
         _die("bad simulation settings: " + explain(e, SIMULATE_FLAGS))
     from .progress import Progress
 
+    out = Path(a.out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _die(f"output folder {out} cannot be written ({e.strerror or e}); choose another folder")
+    _writable_folder(out, "choose another folder")
     try:
         with Progress(cfg.n_frames, quiet=a.quiet, stage="rendering") as prog:
             write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: prog.update(d, t))
@@ -161,7 +179,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .drivers.fake import ReplayCamera
     from . import faults
     from .frames import StageFailed, StopReason
-    from .output import OutputError, check_writable, safe_output_base
+    from .output import OutputError, safe_output_base
     from .stacker import StackConfig
     from .calibrate import Calibration, CalibrationConfig, CalibrationError
 
@@ -171,12 +189,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     if fmt is None:
         _die(f"output {out} must end in .tiff (linear TIFF) or .fits (FITS); a .jpg preview and a .json sidecar "
              "are written beside it")
-    if not out.parent.exists():
-        _die(f"output folder {out.parent} does not exist; create it first")
-    try:  # before the burst is read and stacked, not after
-        check_writable(out.parent)
-    except OSError as e:
-        _die(f"output folder {out.parent} cannot be written ({e.strerror or e}); make it writable or choose another -o")
+    _writable_folder(out.parent)  # before the burst is read and stacked, not after
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
@@ -315,8 +328,7 @@ def cmd_master(a: argparse.Namespace) -> int:
     out = Path(a.output)
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
         _die(f"output {out} must end in .fits (masters are FITS float32)")
-    if not out.parent.exists():
-        _die(f"output folder {out.parent} does not exist; create it first")
+    _writable_folder(out.parent)  # before the frames are read, not after
     try:
         if out.exists() and not a.overwrite:
             raise CalibrationError(f"{out} exists; give --overwrite to replace it")
