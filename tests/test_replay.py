@@ -72,3 +72,24 @@ def test_a_kept_mono_12_bit_burst_replays_in_the_cameras_full_scale(tmp_path):
     assert len(frames) == 3
     assert all(f.pixel_format == PixelFormat(Layout.MONO, 12) for f in frames), frames[0].pixel_format
     assert frames[0].pixels.max() == 2000
+
+
+def test_a_frame_deleted_from_a_kept_burst_leaves_the_others_at_their_own_times(tmp_path, capsys):
+    """A photographer deletes a blurred frame from `sssi simulate`'s folder (or a kept NAME.burst/):
+    burst.json still lists it, and its times were given out by position, so every frame after the
+    gap took the time of the one before it (frame_0004 at frame_0003's 0.12 s) and the fill filled
+    a 0.03 s gap where 0.07 s had passed. Each file keeps the time burst.json gives its name."""
+    import json
+
+    from sssi_capture.cli import main as cli_main
+
+    src = tmp_path / "burst"
+    assert cli_main(["simulate", str(src), "--frames", "6", "--width", "96", "--height", "64", "-q",
+                     "--no-truth", "--exposure-s", "0.01", "--interval-s", "0.04"]) == 0
+    listed = json.loads((src / "burst.json").read_text())
+    (src / listed["files"][3]).unlink()
+    with ReplayCamera(str(src)) as cam:
+        frames = list(cam.frames())
+    assert [f.metadata["file"] for f in frames] == [n for k, n in enumerate(listed["files"]) if k != 3]
+    assert [f.t_start_s for f in frames] == pytest.approx([t for k, t in enumerate(listed["t_start_s"]) if k != 3])
+    assert any(listed["files"][3] in w and "burst.json" in w for w in cam.warnings), cam.warnings
