@@ -138,8 +138,11 @@ class ReplayCamera(DriverBase):
                 except (ValueError, OSError) as e:
                     raise CameraError(f"{p / 'burst.json'} is not readable JSON ({e}); fix or remove it") from None
             listed = self.meta.get("files")
-            if isinstance(listed, list) and listed and all((p / str(f)).is_file() for f in listed):
-                self.files = [p / str(f) for f in listed]  # a kept burst: its own order
+            present = [k for k, f in enumerate(listed) if (p / str(f)).is_file()] if isinstance(listed, list) else []
+            if present:  # a kept burst: its own order, each file at the time recorded for it
+                if len(present) < len(listed):
+                    self._without_deleted(listed, present)
+                self.files = [p / str(listed[k]) for k in present]
             else:
                 self.files = frames_of(p, self.files, self.warnings)  # a card folder's
             self._file_timing()
@@ -155,6 +158,16 @@ class ReplayCamera(DriverBase):
         else:
             raise CameraError(f"input {p} is neither a folder nor a video ({', '.join(sorted(VIDEO_SUFFIXES))})")
         super().open()
+
+    def _without_deleted(self, listed: list, present: list[int]) -> None:
+        """burst.json's per-frame lists cut to the files still there (frames deleted by hand), said."""
+        gone = [str(f) for k, f in enumerate(listed) if k not in set(present)]
+        for key in ("t_start_s", "exposures_s"):
+            if isinstance(self.meta.get(key), list) and len(self.meta[key]) == len(listed):
+                self.meta[key] = [self.meta[key][k] for k in present]
+        self.warnings.append(f"{self.path / 'burst.json'} lists {len(gone)} file(s) no longer in the folder "
+                             f"({', '.join(gone[:3])}{', ...' if len(gone) > 3 else ''}): stacked without them, "
+                             "each frame at the time recorded for it")
 
     def _file_timing(self) -> None:
         """Decide where a folder's timing comes from (flags > burst.json > files > default), check
