@@ -634,3 +634,16 @@ def test_an_odd_file_mid_folder_with_overwrite_keeps_the_earlier_result(frames, 
     err = capsys.readouterr().err
     assert "DSC_0003b.png" in err and "16-bit" in err and "sssi: writing" not in err, err
     assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before
+
+
+def test_a_file_still_being_written_is_said_to_be_empty_in_words(frames, tmp_path, capsys):
+    """A camera (or a card reader's copy) still writing IMG_0007.JPG: 0 bytes. It was rejected as
+    "not a readable PNG/TIFF/JPEG image", after a warning "metadata unreadable ((<ErrorCode.
+    kerInputDataReadFailed: 21>, 'Failed to read input data'))": exiv2's error tuple, not words."""
+    d = write_jpegs(frames, tmp_path / "in", name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    (d / "IMG_0007.JPG").write_bytes(b"")
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "ErrorCode" not in err and "IMG_0007.JPG" in err and "empty" in err and "being written" in err, err
+    assert sidecar(out)["frames_accepted"] == N
