@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from .frames import Encoding, Layout, PixelFormat
-from .metadata import FITS_SUFFIXES  # one list of FITS suffixes, kept with the FITS header reader
+from .metadata import EMPTY_FILE, FITS_SUFFIXES, is_empty_file  # FITS suffixes: kept with the FITS header reader
 
 RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg"} | RAW_SUFFIXES | FITS_SUFFIXES
@@ -221,6 +221,8 @@ def _check_jpeg(data: bytes, comps: int | None, name: str) -> None:
 
 def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size: bool = True) -> Decoded:
     p = Path(path)
+    if is_empty_file(p):  # any kind: a file the camera is still writing
+        raise DecodeError(f"{p}: {EMPTY_FILE}")
     if p.suffix.lower() in RAW_SUFFIXES:
         return decode_raw(p, raw_half_size)
     if p.suffix.lower() in FITS_SUFFIXES:
@@ -231,7 +233,7 @@ def read_image(path: str | Path, encoding: Encoding | None = None, raw_half_size
         except OSError as e:
             raise DecodeError(f"{p}: not readable ({e.strerror})") from e
         if not data:  # (cv2.imdecode raises on an empty buffer)
-            return _from_cv(None, str(p), encoding)
+            raise DecodeError(f"{p}: {EMPTY_FILE}")
         return decode_bytes(data, str(p), encoding, raw_half_size)  # the downloads' decoder: libjpeg-turbo when there
     return _from_cv(_imread(p), str(p), encoding)
 

@@ -154,6 +154,18 @@ def _rational(ed, key: str) -> float | None:
     return num / den if den else None
 
 
+#: What an empty file is, said for its metadata and its pixels alike.
+EMPTY_FILE = "empty (0 bytes): still being written by the camera, or a copy cut short; copy it again once written"
+
+
+def is_empty_file(path: str | Path) -> bool:
+    """A file of 0 bytes (one that cannot be looked at is not said to be empty)."""
+    try:
+        return Path(path).stat().st_size == 0
+    except OSError:
+        return False
+
+
 def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
     """A camera file's metadata (path or downloaded bytes). Never raises: what cannot be read
     is absent, and a damaged block says why in ``error``."""
@@ -171,8 +183,10 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
             out.width_px, out.height_px = int(img.pixelWidth()) or None, int(img.pixelHeight()) or None
         except Exception:
             pass
-    except Exception as e:  # exiv2 raises Exiv2Error for damaged files
-        out.error, out.unreadable = f"{what}: metadata unreadable ({e})", True
+    except Exception as e:  # exiv2 raises Exiv2Error for damaged files (its args: code, message)
+        out.error, out.unreadable = f"{what}: metadata unreadable ({getattr(e, 'message', None) or e})", True
+        if not isinstance(source, (bytes, bytearray, memoryview)) and is_empty_file(source):
+            out.error = f"{what}: {EMPTY_FILE}"
         return out
     try:
         if img.iccProfileDefined():
