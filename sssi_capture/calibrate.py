@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import shlex
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,16 @@ class CalibrationError(ValueError):
     """Masters that cannot be used together, or with these frames; the message names the files."""
 
 
+def _missing(kind: str, path: str | Path) -> str:
+    """The error for a master given that is not there (or is the folder of frames to make it from)."""
+    if Path(path).is_dir():
+        from .drivers.cardfolder import master_command
+
+        return (f"{kind} {path} is a folder: --{kind} takes a master; make one from its frames with "
+                f"`{master_command(kind, Path(path))}` and give --{kind} {kind}.fits")
+    return f"{kind} {path} does not exist; make one with `sssi master {kind} FOLDER -o {path}`"
+
+
 class CalibrationConfig(BaseModel):
     """Master frames applied to every frame before registration (``[calibration]``, ``--dark`` ...)."""
 
@@ -57,7 +68,7 @@ class CalibrationConfig(BaseModel):
         for kind in KINDS:
             p = getattr(self, kind)
             if p is not None and not Path(p).is_file():
-                raise ValueError(f"{kind} {p} does not exist; make one with `sssi master {kind} FOLDER -o {p}`")
+                raise ValueError(_missing(kind, p))
         return self
 
     @property
@@ -127,9 +138,11 @@ def _kept_record(p: Path, pixels: np.ndarray) -> tuple[PixelFormat, float | None
     return fmt, float(exps[i]) if i < len(exps) else meta.get("exposure_s")
 
 
-def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.ndarray, Layout, float | None, dict]:
+def read_frame_file(path: str | Path, raw_half_size: bool = True,
+                    what: str = "calibration frames") -> tuple[np.ndarray, Layout, float | None, dict]:
     """A calibration (or light) file as linear fractions of full scale, its layout, exposure and
-    FITS extras. 8-bit display-encoded files are refused: calibration is done in linear light."""
+    FITS extras. 8-bit display-encoded files are refused: calibration is done in linear light;
+    ``what`` the file is, in that error."""
     from .decode import DecodeError, read_image
     from .metadata import read_meta
 
@@ -137,9 +150,9 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     try:
         dec = read_image(p, raw_half_size=raw_half_size)
     except DecodeError as e:
-        raise CalibrationError(f"{p}: {e}") from None
+        raise CalibrationError(str(e) if str(p) in str(e) else f"{p}: {e}") from None
     if dec.encoding != Encoding.LINEAR:
-        raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); calibration frames must be linear: "
+        raise CalibrationError(f"{p} is 8-bit display-encoded (sRGB); {what} must be linear: "
                                "16-bit TIFF/PNG, FITS or RAW")
     kept = _kept_record(p, dec.pixels)  # a kept burst's frames: its camera's bit depth and exposures
     fmt = kept[0] if kept else dec.pixel_format
@@ -148,6 +161,23 @@ def read_frame_file(path: str | Path, raw_half_size: bool = True) -> tuple[np.nd
     if exposure is None and kept is not None:  # a TIFF of a buffer says none: burst.json does
         exposure = kept[1]
     return data, fmt.layout, exposure, _fits_extras(p)
+
+
+def _check_kind(path: Path, kind: str, image_type: Any) -> None:
+    """A frame whose FITS IMAGETYP names another kind than the master's (the flats' folder given to
+    ``master dark``): one error naming the command its frames are for. A flat-dark is a dark (at
+    the flats' exposure); a frame that does not say is taken as asked."""
+    from .drivers.cardfolder import frame_kind, master_command
+
+    if image_type is None or not str(image_type).strip():
+        return
+    said = frame_kind(str(image_type))
+    if said == kind or (said == "flat-dark" and kind == "dark"):
+        return
+    fix = (f"stack the lights with `sssi stack {shlex.quote(str(path.parent))} -o result.fits`" if said == "light"
+           else f"combine them with `{master_command(said, path.parent)}`")
+    raise CalibrationError(f"{path} is a {said} frame by its FITS IMAGETYP ({str(image_type).strip()!r}), not a "
+                           f"{kind}: give the folder of {kind} frames, or {fix}")
 
 
 def _compatible(a_shape, a_layout: Layout, a_bin, a_name, b_shape, b_layout: Layout, b_bin, b_name) -> None:
@@ -233,6 +263,9 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     if kind != "flat" and (bias or dark):
         raise CalibrationError("--bias/--dark are for flats only (darks keep their bias: the light's dark is "
                                "subtracted whole)")
+    for sub_kind, sub in (("bias", bias), ("dark", dark)):
+        if sub is not None and not Path(sub).is_file():  # before the frames are read, not after
+            raise CalibrationError(_missing(sub_kind, sub))
     first = None
     stack = None
     exposures = []
@@ -240,6 +273,7 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
     filters = []
     for i, f in enumerate(files):
         data, layout, exp, extras = read_frame_file(f, raw_half_size)
+        _check_kind(f, kind, extras.get("IMAGETYP"))
         if first is None:
             first = (data.shape, layout, extras.get("binning"), f, extras)
             stack = np.empty((len(files),) + data.shape, np.float32)  # N frames in memory: the median needs them
@@ -458,7 +492,8 @@ class Calibration:
     def check_file(self, path: str | Path, raw_half_size: bool = True) -> list[str]:
         """Raise :class:`CalibrationError` (naming both files) if this light file does not match;
         return the warnings (a dark of another sensor temperature) to tell the user."""
-        data, layout, _exp, extras = read_frame_file(path, raw_half_size)
+        data, layout, _exp, extras = read_frame_file(path, raw_half_size, "frames to calibrate (lights given "
+                                                     "--dark, --bias or --flat)")
         why = self.mismatch(data.shape, layout, str(path), extras.get("binning"))
         if why:
             raise CalibrationError(why)

@@ -16,7 +16,28 @@ def _die(msg: str, code: int = 2) -> None:
     raise SystemExit(code)
 
 
+def _writable_folder(folder: Path, fix: str = "make it writable or choose another -o") -> None:
+    """The output folder is there and a file can be made in it; else one error (exit 2)."""
+    from .output import check_writable
+
+    if not folder.exists():
+        _die(f"output folder {folder} does not exist; create it first")
+    try:
+        check_writable(folder)
+    except OSError as e:
+        _die(f"output folder {folder} cannot be written ({e.strerror or e}); {fix}")
+
+
 # --------------------------------------------------------------------------- simulate
+#: SimConfig's fields by the `sssi simulate` flags that set them, for its errors.
+SIMULATE_FLAGS = {"n_frames": "--frames", "exposure_s": "--exposure-s", "interval_s": "--interval-s",
+                  "width": "--width", "height": "--height", "bit_depth": "--bit-depth", "shake_px": "--shake-px",
+                  "shake_deg": "--shake-deg", "photons_full": "--photons", "read_noise_e": "--read-noise",
+                  "sprite_speed_px_s": "--sprite-speed", "rotator_dps": "--rotator-dps",
+                  "star_drift_px_s": "--star-drift", "star_rotation_dps": "--field-rotation-dps",
+                  "star_slew_frame": "--slew-frame"}
+
+
 def cmd_simulate(a: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
@@ -32,9 +53,15 @@ def cmd_simulate(a: argparse.Namespace) -> int:
                         seed=a.seed, stars=a.stars, star_drift_px_s=tuple(a.star_drift), star_rotation_dps=a.field_rotation_dps,
                         star_slew_frame=a.slew_frame)
     except ValidationError as e:
-        _die("bad simulation settings: " + explain(e, {}))
+        _die("bad simulation settings: " + explain(e, SIMULATE_FLAGS))
     from .progress import Progress
 
+    out = Path(a.out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _die(f"output folder {out} cannot be written ({e.strerror or e}); choose another folder")
+    _writable_folder(out, "choose another folder")
     try:
         with Progress(cfg.n_frames, quiet=a.quiet, stage="rendering") as prog:
             write_burst(cfg, Path(a.out_dir), truths=not a.no_truth, progress=lambda d, t: prog.update(d, t))
@@ -152,21 +179,17 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .drivers.fake import ReplayCamera
     from . import faults
     from .frames import StageFailed, StopReason
-    from .output import OutputError, check_writable, safe_output_base
+    from .output import OutputError, safe_output_base
     from .stacker import StackConfig
     from .calibrate import Calibration, CalibrationConfig, CalibrationError
 
+    kappa = _kappa(a, "merge", "mean", "kappa-sigma")
     out = Path(a.output)
     fmt = OUTPUT_SUFFIXES.get(out.suffix.lower())
     if fmt is None:
         _die(f"output {out} must end in .tiff (linear TIFF) or .fits (FITS); a .jpg preview and a .json sidecar "
              "are written beside it")
-    if not out.parent.exists():
-        _die(f"output folder {out.parent} does not exist; create it first")
-    try:  # before the burst is read and stacked, not after
-        check_writable(out.parent)
-    except OSError as e:
-        _die(f"output folder {out.parent} cannot be written ({e.strerror or e}); make it writable or choose another -o")
+    _writable_folder(out.parent)  # before the burst is read and stacked, not after
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
@@ -184,7 +207,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         req = ExposureRequest(n_frames=limit or 100_000, blur_fill=mode, name=name, overwrite=a.overwrite,
                               bits=a.bits, denoise=a.denoise)
         calib = CalibrationConfig(dark=a.dark, bias=a.bias, flat=a.flat, hot_pixels=not a.no_hot_pixels)
-        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=a.kappa,
+        config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=kappa,
                                                   align_to=a.align_to),
                                 calibration=calib, output_format=fmt, output_suffix=out.suffix.lower())
         if calib.any:  # the masters against each other and against the first frame, before any work
@@ -225,8 +248,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
     except ExposureFailed as e:
         interrupted = e.summary.get("stop_reason") == StopReason.INTERRUPTED.value
         errs = e.summary.get("errors") or []
-        if not interrupted and errs and "stage" not in errs[0] and errs[0].get("code") == "camera_error":
-            _die(errs[0]["message"])  # the replay's own error (an unreadable first file), as after a first frame
+        if not interrupted and (e.reason == "unsupported" or errs and "stage" not in errs[0]
+                                and errs[0].get("code") == "camera_error"):
+            _die(str(e) if e.reason == "unsupported" else errs[0]["message"])  # the input's fault, as at its open
         _die(("interrupted before any frame was stacked; nothing written" if interrupted else str(e)),
              130 if interrupted else 1)
     except KeyboardInterrupt:  # a second Ctrl-C while finishing
@@ -236,12 +260,6 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(str(e))
     s = outcome.summary
     errs = s.get("errors") or []
-    if outcome.stop_reason == StopReason.CAMERA_ERROR and errs and "stage" not in errs[0] \
-            and errs[0]["code"] == "camera_error":
-        # Replay errors (unreadable file, mixed sizes) must not leave a result behind.
-        for p in outcome.paths.values():
-            Path(p).unlink(missing_ok=True)
-        _die(errs[0]["message"])
     if "sidecar" in outcome.paths:
         _record_timing(outcome.paths["sidecar"], timing)
     fill = s["blur_fill"]
@@ -284,26 +302,37 @@ def _say_calibration_and_merge(s: dict) -> None:
                  if m["pixels_not_judged"] else ""), file=sys.stderr)
 
 
+def _kappa(a: argparse.Namespace, flag: str, plain: str, clipping: str) -> float:
+    """``--kappa`` (3 unless given), refused beside a ``--merge``/``--rule`` that clips nothing: it
+    would be ignored, and the result taken for a clipped one."""
+    if a.kappa is not None and getattr(a, flag) == plain:
+        _die(f"--kappa {a.kappa:g} is for a rule that clips outliers: add --{flag} {clipping}, or leave --kappa out "
+             f"(--{flag} {plain} clips nothing)")
+    return 3.0 if a.kappa is None else a.kappa
+
+
 # --------------------------------------------------------------------------- master
 def cmd_master(a: argparse.Namespace) -> int:
     from .calibrate import CalibrationError, build_master, write_master
-    from .drivers.fake import list_burst_files
+    from .drivers.cardfolder import list_burst_files, no_frames_message
 
+    kappa = _kappa(a, "rule", "median", "kappa-sigma")
     src = Path(a.input)
     if not src.exists():
         _die(f"{src}: no such folder (give the folder holding the {a.kind} frames)")
     if not src.is_dir():
         _die(f"{src} is a file: give the folder holding the {a.kind} frames")
     files = list_burst_files(src)
+    if not files:  # a session folder above Darks/, Flats/: name them rather than count 0 frames
+        _die(no_frames_message(src))
     out = Path(a.output)
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
         _die(f"output {out} must end in .fits (masters are FITS float32)")
-    if not out.parent.exists():
-        _die(f"output folder {out.parent} does not exist; create it first")
+    _writable_folder(out.parent)  # before the frames are read, not after
     try:
         if out.exists() and not a.overwrite:
             raise CalibrationError(f"{out} exists; give --overwrite to replace it")
-        master, info = build_master(files, a.kind, a.rule, a.kappa, bias=a.bias, dark=a.dark,
+        master, info = build_master(files, a.kind, a.rule, kappa, bias=a.bias, dark=a.dark,
                                     raw_half_size=a.raw == "half")
         write_master(out, master, info, overwrite=a.overwrite)
     except CalibrationError as e:
@@ -461,7 +490,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--merge", choices=["mean", "kappa-sigma", "winsorized"], default="mean",
                    help="mean (default; moving things are signal) or per-pixel outlier rejection (satellite "
                         "trails, cosmic rays, hot pixels that wander with the shake)")
-    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma/winsorized: clip at this many sigma")
+    s.add_argument("--kappa", type=positive_float, default=None,
+                   help="kappa-sigma/winsorized: clip at this many sigma (default 3)")
     s.add_argument("--dark", default=None, help="master dark (sssi master dark), subtracted before registration")
     s.add_argument("--bias", default=None, help="master bias (needed to scale a dark of another exposure)")
     s.add_argument("--flat", default=None, help="master flat, normalised per colour and divided")
@@ -473,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of FITS, RAW or 16-bit PNG/TIFF calibration frames")
     s.add_argument("-o", "--output", required=True, help="MASTER.fits")
     s.add_argument("--rule", choices=["median", "kappa-sigma"], default="median", help="per-pixel combination")
-    s.add_argument("--kappa", type=positive_float, default=3.0, help="kappa-sigma: clip at this many sigma")
+    s.add_argument("--kappa", type=positive_float, default=None, help="kappa-sigma: clip at this many sigma (default 3)")
     s.add_argument("--bias", default=None, help="flats: master bias subtracted from each flat")
     s.add_argument("--dark", default=None, help="flats: master dark at the flats' exposure (instead of the bias)")
     s.add_argument("--raw", choices=["half", "full"], default="half", help="RAW decode, as for stack")

@@ -52,6 +52,16 @@ def require() -> None:
     _lib()
 
 
+def camera_name(make: str | None, model: str | None) -> str | None:
+    """A camera named from EXIF Make and Model (FITS INSTRUME, messages): a model that already
+    starts with the make's first word (Canon's "Canon EOS 80D", Nikon's "NIKON D850" beside
+    "NIKON CORPORATION") stands alone; None when neither says."""
+    make, model = (make or "").strip(), (model or "").strip()
+    if make and model and model.lower().startswith(make.split()[0].lower()):
+        return model
+    return " ".join(p for p in (make, model) if p) or None
+
+
 @dataclass
 class FileMeta:
     """One file's own account of its capture; ``None`` where it says nothing."""
@@ -88,8 +98,7 @@ class FileMeta:
 
     @property
     def camera(self) -> str | None:
-        name = " ".join(p for p in (self.make, self.model) if p)
-        return name or None
+        return camera_name(self.make, self.model)
 
     @property
     def time_utc_s(self) -> float | None:
@@ -145,6 +154,18 @@ def _rational(ed, key: str) -> float | None:
     return num / den if den else None
 
 
+#: What an empty file is, said for its metadata and its pixels alike.
+EMPTY_FILE = "empty (0 bytes): still being written by the camera, or a copy cut short; copy it again once written"
+
+
+def is_empty_file(path: str | Path) -> bool:
+    """A file of 0 bytes (one that cannot be looked at is not said to be empty)."""
+    try:
+        return Path(path).stat().st_size == 0
+    except OSError:
+        return False
+
+
 def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
     """A camera file's metadata (path or downloaded bytes). Never raises: what cannot be read
     is absent, and a damaged block says why in ``error``."""
@@ -162,8 +183,10 @@ def read_meta(source: str | Path | bytes, name: str | None = None) -> FileMeta:
             out.width_px, out.height_px = int(img.pixelWidth()) or None, int(img.pixelHeight()) or None
         except Exception:
             pass
-    except Exception as e:  # exiv2 raises Exiv2Error for damaged files
-        out.error, out.unreadable = f"{what}: metadata unreadable ({e})", True
+    except Exception as e:  # exiv2 raises Exiv2Error for damaged files (its args: code, message)
+        out.error, out.unreadable = f"{what}: metadata unreadable ({getattr(e, 'message', None) or e})", True
+        if not isinstance(source, (bytes, bytearray, memoryview)) and is_empty_file(source):
+            out.error = f"{what}: {EMPTY_FILE}"
         return out
     try:
         if img.iccProfileDefined():

@@ -566,3 +566,84 @@ def test_one_file_without_exif_keeps_the_bursts_own_timing(frames, tmp_path, cap
     assert side["input"]["timing"]["times"] == "metadata" and side["input"]["timing"]["exposure"] == "metadata"
     assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
     assert side["frames_accepted"] == N and side["blur_fill"]["applied"]
+
+
+def test_a_folder_of_one_camera_jpeg_is_stacked_as_one_frame_not_a_failure_to_open(frames, tmp_path, capsys):
+    """A folder holding one shot off the card (EXIF time and exposure): it ended "opening the camera
+    failed: IndexError", exit 1, as if a bug. One frame is a result of one frame, with its exposure."""
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "IMG_0001.JPG").write_bytes(cf.exif_jpeg(frames[0], cf.camera_fields(shot(0))))
+    out = tmp_path / "r.tiff"
+    assert stack(d, out) == 0
+    side = sidecar(out)
+    assert side["frames_accepted"] == 1 and side["integrated_exposure_s"] == pytest.approx(0.01)
+    assert "IndexError" not in capsys.readouterr().err
+
+
+def test_a_portrait_burst_of_16_bit_tiffs_is_read_and_stays_portrait(frames, tmp_path, capsys):
+    """A camera set to TIFF (Nikon's TIFF-RGB), held in portrait: each file says Orientation 6.
+    OpenCV reads no TIFF whose Orientation is 5-8, so every frame was 'corrupt' and the stack failed;
+    our own portrait result could not be read back either (as a --flat, or stacked again)."""
+    import tifffile
+
+    d = tmp_path / "in"
+    d.mkdir()
+    for k in range(N):
+        lin = ((frames[k] / 255.0) ** 2.2 * 65535).astype(np.uint16)
+        tifffile.imwrite(d / f"DSC_{k:04d}.TIF", lin, photometric="rgb", extratags=[(274, "H", 1, 6, True)])
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--fps", "20", "--exposure-s", "0.01") == 0
+    side = sidecar(out)
+    assert side["frames_accepted"] == N, capsys.readouterr().err
+    with tifffile.TiffFile(out) as tf:
+        assert int(tf.pages[0].tags["Orientation"].value) == 6
+        assert tf.pages[0].shape[:2] == (240, 320)  # the sensor's rows, turned by the tag as the frames were
+    again = tmp_path / "again"
+    again.mkdir()
+    out.rename(again / "r1.tiff")  # without its sidecar: a result copied elsewhere, stacked as a frame
+    assert stack(again, tmp_path / "r2.tiff", "--no-blur") == 0
+    assert sidecar(tmp_path / "r2.tiff")["frames_accepted"] == 1
+
+
+def test_a_frame_from_another_canon_is_named_by_its_model_without_the_make_twice(frames, tmp_path, capsys):
+    """Canon's EXIF says Make "Canon", Model "Canon EOS R5": the error said "taken with Canon Canon
+    EOS R5"; it names the camera as the FITS INSTRUME does."""
+    def fields(k):
+        return {**cf.camera_fields(shot(k), model="Canon EOS R6" if k == 4 else "Canon EOS R5"),
+                "Exif.Image.Make": "Canon"}
+    d = write_jpegs(frames, tmp_path / "in", fields=fields, name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    assert stack(d, tmp_path / "r.tiff") == 2
+    err = capsys.readouterr().err
+    assert "IMG_0005.JPG was taken with Canon EOS R6 but IMG_0001.JPG with Canon EOS R5" in err, err
+
+
+def test_an_odd_file_mid_folder_with_overwrite_keeps_the_earlier_result(frames, tmp_path, capsys):
+    """`stack DIR -o r.tiff --overwrite` where a 16-bit file sits among the JPEGs: the frames before
+    it were written over the earlier r.tiff (said as "sssi: writing"), then deleted, so the earlier
+    result was lost to a run that failed. A run refused for its input writes nothing."""
+    good = write_jpegs(frames, tmp_path / "good")
+    out = tmp_path / "o" / "r.tiff"
+    out.parent.mkdir()
+    assert stack(good, out, "--no-blur") == 0
+    before = {p.name: p.read_bytes() for p in out.parent.iterdir()}
+    d = write_jpegs(frames, tmp_path / "in")
+    cv2.imwrite(str(d / "DSC_0003b.png"), cv2.cvtColor(frames[3], cv2.COLOR_RGB2BGR).astype(np.uint16) * 257)
+    capsys.readouterr()
+    assert stack(d, out, "--no-blur", "--overwrite") == 2
+    err = capsys.readouterr().err
+    assert "DSC_0003b.png" in err and "16-bit" in err and "sssi: writing" not in err, err
+    assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before
+
+
+def test_a_file_still_being_written_is_said_to_be_empty_in_words(frames, tmp_path, capsys):
+    """A camera (or a card reader's copy) still writing IMG_0007.JPG: 0 bytes. It was rejected as
+    "not a readable PNG/TIFF/JPEG image", after a warning "metadata unreadable ((<ErrorCode.
+    kerInputDataReadFailed: 21>, 'Failed to read input data'))": exiv2's error tuple, not words."""
+    d = write_jpegs(frames, tmp_path / "in", name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    (d / "IMG_0007.JPG").write_bytes(b"")
+    out = tmp_path / "r.tiff"
+    assert stack(d, out, "--no-blur") == 0
+    err = capsys.readouterr().err
+    assert "ErrorCode" not in err and "IMG_0007.JPG" in err and "empty" in err and "being written" in err, err
+    assert sidecar(out)["frames_accepted"] == N

@@ -134,11 +134,17 @@ def test_a_whole_video_is_stacked_and_complete_whatever_its_container_count(cont
     assert side["input"]["timing"] == {"times": "video", "exposure": "video", "fps": 25.0}
 
 
-def test_bad_simulate_settings_are_reported(tmp_path, capsys):
+@pytest.mark.parametrize("args, said", [
+    (["--exposure-s", "0.5", "--interval-s", "0.1"], "--exposure-s must not exceed --interval-s"),
+    (["--frames", "0"], "--frames: Input should be greater than or equal to 1"),  # was "n_frames: ..."
+    (["--photons", "0"], "--photons: Input should be greater than 0"),  # was "photons_full: ..."
+])
+def test_bad_simulate_settings_are_reported_by_their_flags(tmp_path, capsys, args, said):
     with pytest.raises(SystemExit) as e:
-        cli_main(["simulate", str(tmp_path / "s"), "--exposure-s", "0.5", "--interval-s", "0.1"])
-    assert e.value.code == 2
-    assert "exposure_s must not exceed interval_s" in capsys.readouterr().err
+        cli_main(["simulate", str(tmp_path / "s"), *args])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and said in err, err
+    assert not (tmp_path / "s").exists()
 
 
 def test_real_footage_bedroom_stacks(tmp_path):
@@ -171,3 +177,49 @@ def test_stack_a_folder_of_raw_files(tmp_path):
     assert side["frames_accepted"] == 4
     # Linear in, linear out: the stack's mean light matches the scene's.
     assert abs(float(img.mean()) - float(frame_to_linear(sc.frame(0)).mean())) < 0.02
+
+
+@pytest.mark.parametrize("frames, why", [(1, "fewer than two frames"), (4, "frames have no gaps")])
+def test_the_blur_fill_stage_is_not_said_when_there_is_nothing_to_fill(sim_dir, tmp_path, capsys, frames, why):
+    """One frame, or frames back to back (exposure = frame period): the fill has nothing to do, and
+    the summary says so, but the stage line "sssi: blur fill (0.2 s)" was printed before it, as if
+    the fill ran."""
+    assert cli_main(["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), "--max-frames", str(frames),
+                     "--exposure-s", "0.04", "--fps", "25"]) == 0
+    err = capsys.readouterr().err
+    assert f"blur fill auto (not applied: {why}" in err and "sssi: blur fill (" not in err, err
+    assert "sssi: writing (" in err
+
+
+@pytest.mark.parametrize("cmd", ["stack", "master"])
+def test_kappa_without_a_rule_that_clips_is_refused_not_ignored(sim_dir, tmp_path, capsys, cmd):
+    """`--kappa 2` without `--merge kappa-sigma` (`--rule kappa-sigma` for master): the plain mean
+    (median) was made and the flag ignored without a word, so the user believed outliers were clipped."""
+    args = (["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), "--kappa", "2"] if cmd == "stack"
+            else ["master", "dark", str(sim_dir), "-o", str(tmp_path / "d.fits"), "--kappa", "2"])
+    with pytest.raises(SystemExit) as e:
+        cli_main(args)
+    err = capsys.readouterr().err
+    fix = "--merge kappa-sigma" if cmd == "stack" else "--rule kappa-sigma"
+    assert e.value.code == 2 and "--kappa" in err and fix in err, err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("cmd", ["master", "simulate"])
+def test_an_output_folder_that_cannot_be_written_is_one_error_not_a_traceback(sim_dir, tmp_path, capsys, cmd):
+    """`sssi master ... -o FILE/d.fits` and `sssi simulate FILE/burst` (a folder that cannot be made
+    or written: read-only, or a file of that name) ended in a Python traceback; `stack` says it, exit 2."""
+    blocker = tmp_path / "notadir"
+    blocker.write_text("")
+    if cmd == "master":
+        darks = tmp_path / "darks"
+        darks.mkdir()
+        for k in range(3):
+            cv2.imwrite(str(darks / f"d{k}.png"), np.full((24, 32), 1000 + k, np.uint16))
+        args = ["master", "dark", str(darks), "-o", str(blocker / "d.fits")]
+    else:
+        args = ["simulate", str(blocker / "burst"), "--frames", "2", "--width", "64", "--height", "64"]
+    with pytest.raises(SystemExit) as e:
+        cli_main(args)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "notadir" in err and "cannot be written" in err and "Traceback" not in err, err

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES
 from ..frames import Encoding
-from .base import CameraError
+from .base import BadInput, CameraError
 
 # A file this far from its neighbours in capture time is not of the burst: more than 2 minutes and
 # 100 frame periods (an astro session's pauses of tens of minutes between 30 s frames pass).
@@ -38,6 +38,11 @@ def list_burst_files(folder: Path) -> list[Path]:
                    and not p.name.startswith(("truth", "."))), key=natural_key)
 
 
+def no_frames_message(folder: Path) -> str:
+    """The error for a folder without frames (``stack`` and ``master``): the kinds read, and what it holds instead."""
+    return f"input folder {folder} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))}){no_frames_hint(folder)}"
+
+
 def no_frames_hint(folder: Path) -> str:
     """For the error of a folder without frames: what it holds instead ("" when nothing useful)."""
     # A card's DCIM folder holds its frames one level down (100CANON, 101NIKON...): name them.
@@ -47,7 +52,7 @@ def no_frames_hint(folder: Path) -> str:
     if subs and all(frame_kind(q.name) != "light" for q, _ in subs):
         # An imaging session's calibration folders alone (Dark/, Flat/): nothing here is a burst to stack.
         return ("; its subfolders hold no lights, only calibration frames by their names: " + "; ".join(
-            f"{q.name} ({n} frames): `sssi master {_MASTER_CMD[frame_kind(q.name)].format(shlex.quote(str(q)))}`"
+            f"{q.name} ({n} frames): `{master_command(frame_kind(q.name), q)}`"
             + (" (or --dark flatdark.fits; with neither the bias stays in the flat)" if frame_kind(q.name) == "flat"
                else "") for q, n in subs) + "; then stack the lights with the masters as --dark, --flat or --bias")
     if len(subs) == 1:
@@ -161,6 +166,11 @@ def colour_warnings(files: list[Path], metas: list[Any], encoding: Encoding | No
 #: The ``sssi master`` arguments that combine a folder ``{}`` of each kind of calibration frame.
 _MASTER_CMD = {"dark": "dark {} -o dark.fits", "bias": "bias {} -o bias.fits",
                "flat": "flat {} -o flat.fits --bias bias.fits", "flat-dark": "dark {} -o flatdark.fits"}
+
+def master_command(kind: str, folder: Path) -> str:
+    """The ``sssi master`` command that combines ``folder``'s frames of this kind (dark, bias, flat, flat-dark)."""
+    return f"sssi master {_MASTER_CMD[kind].format(shlex.quote(str(folder)))}"
+
 
 #: What each kind of calibration frame is for: the master that combines it, and how a stack takes it.
 _MASTER_FIX = {
@@ -320,19 +330,19 @@ def _channels(shape: tuple[int, ...]) -> str:
 def check_like_first(what: str, pixels: np.ndarray, first: tuple[str, tuple[int, ...], np.dtype]) -> None:
     """A decoded frame's samples stack with the first frame's (``first``: its name, shape, dtype):
     both float or both integer of one width, both colour or both grey, one size; else one error
-    (``CameraError``) naming the file and what to move."""
+    (``BadInput``) naming the file and what to move."""
     name0, shape, dtype = first
     if (pixels.dtype.kind == "f") != (dtype.kind == "f"):
-        raise CameraError(f"{what} has {pixels.dtype} samples but {name0} {dtype}: float and "
-                          "integer frames cannot be stacked as one burst; move "
-                          f"{what if pixels.dtype.kind == 'f' else name0} out of the folder")
+        raise BadInput(f"{what} has {pixels.dtype} samples but {name0} {dtype}: float and "
+                       "integer frames cannot be stacked as one burst; move "
+                       f"{what if pixels.dtype.kind == 'f' else name0} out of the folder")
     if pixels.dtype != dtype:  # 8-bit files are sRGB-encoded, 16-bit ones linear: blended, one is far too bright
-        raise CameraError(f"{what} has {8 * pixels.dtype.itemsize}-bit samples but {name0} {8 * dtype.itemsize}-bit: "
-                          "a burst's files must all be 8-bit or all 16-bit (they are decoded differently); move "
-                          f"{what} out of the folder, or convert it like the others")
+        raise BadInput(f"{what} has {8 * pixels.dtype.itemsize}-bit samples but {name0} {8 * dtype.itemsize}-bit: "
+                       "a burst's files must all be 8-bit or all 16-bit (they are decoded differently); move "
+                       f"{what} out of the folder, or convert it like the others")
     if pixels.shape[:2] == shape[:2] and pixels.shape != shape:
-        raise CameraError(f"{what} is {_channels(pixels.shape)} but {name0} is {_channels(shape)}: a burst's "
-                          f"frames must all be colour or all greyscale; move {what} out of the folder")
+        raise BadInput(f"{what} is {_channels(pixels.shape)} but {name0} is {_channels(shape)}: a burst's "
+                       f"frames must all be colour or all greyscale; move {what} out of the folder")
     if pixels.shape != shape:
-        raise CameraError(f"{what} is {pixels.shape[1]}x{pixels.shape[0]} but the burst is "
-                          f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")
+        raise BadInput(f"{what} is {pixels.shape[1]}x{pixels.shape[0]} but the burst is "
+                       f"{shape[1]}x{shape[0]}: all frames of a burst must have the same size")

@@ -16,11 +16,11 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from ..decode import IMAGE_SUFFIXES, RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
+from ..decode import RAW_SUFFIXES, VIDEO_SUFFIXES, DecodeError, UnsupportedImage, read_image
 from ..frames import Encoding, Frame, Layout, PixelFormat
-from .base import Burst, CameraError, DriverBase, SettingInfo
+from .base import BadInput, Burst, CameraError, DriverBase, SettingInfo
 from .cardfolder import (capture_clock, capture_order, check_like_first, check_one_camera, colour_warnings,
-                         exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_hint)
+                         exif_strays, frames_of, leave_out_calibration_frames, list_burst_files, no_frames_message)
 
 
 #: Whole-second capture times are used as frame times when every frame is at least this far from
@@ -131,16 +131,18 @@ class ReplayCamera(DriverBase):
         if p.is_dir():
             self.files = list_burst_files(p)
             if not self.files:
-                raise CameraError(f"input folder {p} has no frames ({', '.join(sorted(IMAGE_SUFFIXES))})"
-                                  f"{no_frames_hint(p)}")
+                raise CameraError(no_frames_message(p))
             if (p / "burst.json").exists():
                 try:
                     self.meta = json.loads((p / "burst.json").read_text())
                 except (ValueError, OSError) as e:
                     raise CameraError(f"{p / 'burst.json'} is not readable JSON ({e}); fix or remove it") from None
             listed = self.meta.get("files")
-            if isinstance(listed, list) and listed and all((p / str(f)).is_file() for f in listed):
-                self.files = [p / str(f) for f in listed]  # a kept burst: its own order
+            present = [k for k, f in enumerate(listed) if (p / str(f)).is_file()] if isinstance(listed, list) else []
+            if present:  # a kept burst: its own order, each file at the time recorded for it
+                if len(present) < len(listed):
+                    self._without_deleted(listed, present)
+                self.files = [p / str(listed[k]) for k in present]
             else:
                 self.files = frames_of(p, self.files, self.warnings)  # a card folder's
             self._file_timing()
@@ -156,6 +158,16 @@ class ReplayCamera(DriverBase):
         else:
             raise CameraError(f"input {p} is neither a folder nor a video ({', '.join(sorted(VIDEO_SUFFIXES))})")
         super().open()
+
+    def _without_deleted(self, listed: list, present: list[int]) -> None:
+        """burst.json's per-frame lists cut to the files still there (frames deleted by hand), said."""
+        gone = [str(f) for k, f in enumerate(listed) if k not in set(present)]
+        for key in ("t_start_s", "exposures_s"):
+            if isinstance(self.meta.get(key), list) and len(self.meta[key]) == len(listed):
+                self.meta[key] = [self.meta[key][k] for k in present]
+        self.warnings.append(f"{self.path / 'burst.json'} lists {len(gone)} file(s) no longer in the folder "
+                             f"({', '.join(gone[:3])}{', ...' if len(gone) > 3 else ''}): stacked without them, "
+                             "each frame at the time recorded for it")
 
     def _file_timing(self) -> None:
         """Decide where a folder's timing comes from (flags > burst.json > files > default), check
@@ -295,7 +307,10 @@ class ReplayCamera(DriverBase):
         return None, "unknown"
 
     def period_s(self) -> float:
-        """Time between consecutive source frames (before ``step``)."""
+        """Time between consecutive source frames (before ``step``); a folder's lone frame (or
+        ``start`` at its last) has no next one, so the rate's period."""
+        if self.files and self.start + 1 >= len(self.files):
+            return 1.0 / self.fps
         return self._timing(self.start + 1)[0] - self._timing(self.start)[0]
 
     def use_exposure(self, exposure_s: float) -> None:
@@ -370,7 +385,7 @@ class ReplayCamera(DriverBase):
             try:
                 dec = read_image(self.files[i], self.encoding, raw_half_size=self.raw == "half")
             except UnsupportedImage as e:  # intact, but not a kind we stack: the user's to convert
-                raise CameraError(f"cannot read {self.files[i].name}: {e}") from e
+                raise BadInput(f"cannot read {self.files[i].name}: {e}") from e
             except DecodeError as e:  # a damaged file is one rejected frame, not the end of the stack
                 dec = e
             yield i, dec

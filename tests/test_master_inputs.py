@@ -1,0 +1,105 @@
+"""`sssi master` given the wrong folder, as an astronomer does at 2 a.m.: flats (by their FITS
+IMAGETYP) combined as a dark, or the session folder above the calibration subfolders. Each is
+one error (exit 2) naming the file or folder and the command that fits it, and no master written."""
+from __future__ import annotations
+
+import datetime
+
+import numpy as np
+import pytest
+
+from sssi_capture.cli import main as cli_main
+
+import camera_files as cf
+
+T0 = datetime.datetime(2026, 12, 12, 21, 30, 5)
+
+
+def _frames(d, imagetyp, exptime_s, level, n=4):
+    d.mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    for k in range(n):
+        cf.indi_fits(d / f"{imagetyp.split()[0].lower()}_{k:03d}.fits",
+                     (level + rng.normal(0, 20, (48, 64))).astype(np.uint16),
+                     T0 + datetime.timedelta(seconds=40 * k), exptime_s, imagetyp=imagetyp)
+    return d
+
+
+def _master(capsys, *args):
+    with pytest.raises(SystemExit) as e:
+        cli_main(["master", *args])
+    return e.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind, imagetyp, exptime_s, level, fix", [
+    ("dark", "Flat Frame", 2.0, 30000, "sssi master flat"),
+    ("bias", "Dark Frame", 30.0, 1200, "sssi master dark"),
+    ("flat", "Light Frame", 30.0, 3000, "sssi stack"),
+])
+def test_frames_of_another_kind_by_their_imagetyp_are_refused_naming_the_kind_and_command(
+        tmp_path, capsys, kind, imagetyp, exptime_s, level, fix):
+    """The flats' folder given to `master dark`: it made a "master dark" of the flats, said as done."""
+    d = _frames(tmp_path / "frames", imagetyp, exptime_s, level)
+    out = tmp_path / "m.fits"
+    code, err = _master(capsys, kind, str(d), "-o", str(out))
+    assert code == 2 and imagetyp in err and fix in err and f"not a {kind}" in err, err
+    assert not out.exists()
+
+
+def test_flat_darks_are_combined_as_a_dark_and_our_own_master_dark_is_a_dark(tmp_path, capsys):
+    """README: flat-darks are combined with `sssi master dark`; a master's IMAGETYP ("Master Dark")
+    is of its kind too."""
+    d = _frames(tmp_path / "fd", "Dark Flat", 2.0, 1100)
+    assert cli_main(["master", "dark", str(d), "-o", str(tmp_path / "fd.fits"), "-q"]) == 0
+
+
+def test_the_session_folder_above_the_darks_names_the_subfolder_not_zero_frames(tmp_path, capsys):
+    """`master dark SESSION` where the darks are in SESSION/Darks: it said "0 dark frame(s): a master
+    needs at least 3", as if the darks were missing. It names the subfolder to give, as `stack` does."""
+    _frames(tmp_path / "session" / "Darks", "Dark Frame", 30.0, 1200)
+    out = tmp_path / "m.fits"
+    code, err = _master(capsys, "dark", str(tmp_path / "session"), "-o", str(out))
+    assert code == 2 and "Darks" in err and "0 dark frame" not in err and "has no frames" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("flag", ["--bias", "--dark"])
+def test_a_flat_s_missing_bias_or_dark_is_said_missing_with_the_command_that_makes_it(tmp_path, capsys, flag):
+    """It said "nope.fits: nope.fits: not a readable FITS image (NAXIS/BITPIX or data unreadable:
+    [Errno 2] ...)": as `stack --dark` says it, the file does not exist, and how to make one."""
+    d = _frames(tmp_path / "flats", "Flat Frame", 2.0, 30000)
+    out = tmp_path / "flat.fits"
+    code, err = _master(capsys, "flat", str(d), "-o", str(out), flag, str(tmp_path / "nope.fits"))
+    kind = flag[2:]
+    assert code == 2 and "does not exist" in err and f"sssi master {kind}" in err and "Errno" not in err, err
+    assert not out.exists()
+
+
+def test_the_darks_folder_given_as_dark_names_the_master_to_make_from_it(tmp_path, capsys):
+    """`stack LIGHTS --dark darks/` (the folder, not a master): it said "dark darks does not exist;
+    make one with `sssi master dark FOLDER -o darks`", though the folder is there and holds them."""
+    darks = _frames(tmp_path / "darks", "Dark Frame", 30.0, 1200)
+    lights = _frames(tmp_path / "lights", "Light Frame", 30.0, 3000)
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(lights), "-o", str(tmp_path / "r.fits"), "--dark", str(darks)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "is a folder" in err and f"sssi master dark {darks} -o" in err, err
+    assert "does not exist" not in err
+    assert not (tmp_path / "r.fits").exists()
+
+
+def test_jpeg_lights_with_a_master_are_refused_as_lights_not_as_calibration_frames(tmp_path, capsys):
+    """A JPEG burst stacked with `--dark dark.fits`: it said "IMG_0001.JPG is 8-bit display-encoded
+    (sRGB); calibration frames must be linear", calling the light a calibration frame."""
+    darks = _frames(tmp_path / "darks", "Dark Frame", 0.01, 1200)
+    assert cli_main(["master", "dark", str(darks), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    lights = tmp_path / "lights"
+    lights.mkdir()
+    rgb = np.random.default_rng(1).integers(0, 255, (48, 64, 3), np.uint8)
+    for k in range(3):
+        (lights / f"IMG_{k + 1:04d}.JPG").write_bytes(cf.exif_jpeg(rgb, cf.camera_fields(T0)))
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(lights), "-o", str(tmp_path / "r.tiff"), "--dark", str(tmp_path / "dark.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "IMG_0001.JPG" in err and "calibration frames must" not in err, err
+    assert "frames to calibrate" in err and "RAW" in err
