@@ -4,7 +4,6 @@ were set there, under the running burst, so its frames were taken at other setti
 when the burst began. They wait for the burst's end, then are put back. On arv-fake-gv-camera-0.8 (killed
 and started again as a power cycle); one GVCP probe is made to go unanswered, as a lost reply is, so that
 the put-back tried when the burst begins is deferred."""
-import time
 
 import pytest
 
@@ -27,9 +26,7 @@ def test_a_pending_put_back_waits_for_the_end_of_the_burst_that_reopened_the_cam
         with pytest.raises(CameraDisconnected):
             list(cam.frames(n_frames=10, exposure_s=0.02))  # its 0.01 s could not be put back: pending
         del cam._raw_frames
-        gv_camera.kill()
-        gv_camera.start()
-        time.sleep(2.5)  # Aravis's heartbeat finds that control is lost
+        gv_camera.power_cycle()
         real, lost = cam._gvcp_answers, [True]
 
         def probe():  # one reply lost: the put-back tried as the burst begins is deferred again

@@ -137,6 +137,15 @@ class _GvCamera:
     def start(self):
         self.proc, _ = _start_gv_camera()
 
+    def power_cycle(self):
+        """Killed and started again, and Aravis's heartbeat (1 s) of a driver that held it has found that
+        control is lost."""
+        import time
+
+        self.kill()
+        self.start()
+        time.sleep(2.5)
+
 
 @pytest.fixture
 def gv_camera():
@@ -158,14 +167,11 @@ def test_a_gige_camera_restarted_while_idle_is_taken_back_with_its_settings(tmp_
     # camera does not know us), and the one after it was taken at the camera's defaults (512x512),
     # not at the 320x240 the user had set, without a word.
     import json
-    import time
 
     with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (proc, ready, c):
         ep = endpoints(ready)
         assert cli_main(["config", "set", "width=320", "height=240", "fps=50", *ep]) == 0
-        gv_camera.kill()
-        gv_camera.start()
-        time.sleep(2.5)  # the daemon's Aravis heartbeat (1 s) finds that it lost control
+        gv_camera.power_cycle()
         capsys.readouterr()
         assert cli_main(["expose", "--frames", "8", "--name", "after_restart", "--blur-fill", "off", "-q",
                          *ep]) == 0, capsys.readouterr().err
