@@ -570,7 +570,7 @@ class Exposure:
                     yield from self._handed_over(drain_until)
                     return
                 except TimeoutError:
-                    if drain_until is None and time.monotonic() - last > stall_s:
+                    if drain_until is None and time.monotonic() - last > self._stall_limit_s(stall_s):
                         self._stop(StopReason.STALL, f"no frame for {stall_s:.1f} s; the camera stopped delivering")
                     continue
             last = time.monotonic()
@@ -651,6 +651,11 @@ class Exposure:
             self.emit("error", {"code": "frame_dropped", "seq": seqs[self._reported_drops],
                                 "message": "the stacker fell behind; the oldest waiting frame was dropped"})
             self._reported_drops += 1
+
+    def _stall_limit_s(self, stall_s: float) -> float:
+        """The exposure's no-frame limit ``stall_s``, or the driver's longer one while it waits for a trigger."""
+        wait = getattr(self.driver, "frame_wait_s", None)  # a Driver need not derive from DriverBase
+        return stall_s if wait is None else wait(stall_s)
 
     def _captured(self, fr: Frame) -> None:
         self._report_drops()

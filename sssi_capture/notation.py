@@ -14,7 +14,8 @@ from typing import Any
 #: Our settings and what their values are.
 OURS: dict[str, str] = {"exposure_s": "seconds", "interval_s": "seconds", "iso": "iso", "aperture": "fnumber",
                         "gain_db": "db", "pixel_format": "str", "capture_target": "str", "image_format": "str",
-                        "width": "int", "height": "int", "offset_x": "int", "offset_y": "int"}
+                        "width": "int", "height": "int", "offset_x": "int", "offset_y": "int",
+                        "trigger_wait_s": "wait"}
 
 #: Everyday names for ours, used when the camera has no setting of that name itself (lower case).
 ALIASES: dict[str, str] = {"shutterspeed": "exposure_s", "shutter": "exposure_s", "shutter_speed": "exposure_s",
@@ -67,6 +68,8 @@ def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
                     raise NotationError(f"fps={text!r}: must be more than 0")
                 return 1.0 / float(t)
             return parse_seconds(t, said)
+        if kind == "wait":  # seconds, or none: without limit
+            return 0.0 if t.lower() in ("0", "0s", "none", "off") else parse_seconds(t, said)
         if kind == "iso":
             # A number ('800', 'ISO 800'), or the camera's choice as it shows it ('Auto', 'Hi 1')
             m = re.fullmatch(r"(?:iso\s*)?(\d+)", t, re.I)

@@ -80,4 +80,4 @@ def test_status_says_an_exposure_waits_for_its_trigger_past_the_stall_limit(tmp_
         assert "without limit" in out, out
         assert cli_main(["abort", *ep]) == 0
         final = collect_until(c, mid, timeout_s=30)[-1][0]  # aborted before any frame: nothing to write
-        assert final["type"] == "error" and final["code"] == "no_frames", final
+        assert final["type"] == "error" and final["data"]["code"] == "no_frames", final

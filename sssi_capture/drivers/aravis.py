@@ -77,6 +77,7 @@ _OURS_BY_FEATURE = {"ExposureTime": "exposure_s", "Gain": "gain_db", "GainRaw": 
 # one register read a frame would cost a GigE camera's frame rate, and a sensor warms over minutes.
 _TEMPERATURE_FEATURES = ("SensorTemperature", "DeviceTemperature")
 _TEMPERATURE_EVERY_S = 1.0
+_WEEK_S = 7 * 86400.0  # the longest trigger wait that is a number
 
 GVCP_PORT = 3956
 _CHECK_CAMERA = ("check that it is powered and its cable is in, that this host has an address on its subnet "
@@ -164,6 +165,10 @@ class AravisCamera(DriverBase):
     stall_limit_s : float
         This long without a good frame ends the burst as a disconnect (at least two frame periods
         or exposures: a slow camera is not a lost one).
+    trigger_wait_s : float, optional
+        A camera triggered by a line (TriggerMode=On, TriggerSource not Software) is waited for this long
+        without a frame (0: without limit), probed every ``stall_limit_s`` meanwhile (gone: a lost camera);
+        default ``stall_limit_s``. Also our setting ``trigger_wait_s`` (``sssi config set trigger_wait_s=0``).
     """
 
     name = "aravis"
@@ -173,12 +178,14 @@ class AravisCamera(DriverBase):
     probe_tries = 3
 
     def __init__(self, ident: str | None = None, n_buffers: int = 64, packet_size: int | None = None,
-                 stall_limit_s: float = 5.0):
+                 stall_limit_s: float = 5.0, trigger_wait_s: float | None = None):
         super().__init__()
         self.ident = ident
         self.n_buffers = n_buffers
         self.packet_size = packet_size
         self.stall_limit_s = stall_limit_s
+        self.trigger_wait_s = stall_limit_s if trigger_wait_s is None else trigger_wait_s
+        self._waiting_on: str | None = None  # the line trigger a running burst waits on (status: waiting_for)
         self.cam = None
         self._identity: dict[str, str] = {}  # read at open: at write time the camera may be gone
         self.last_stream_stats: dict[str, int] = {}
@@ -326,6 +333,8 @@ class AravisCamera(DriverBase):
             pass
         fmts = [f for f in c.dup_available_pixel_formats_as_strings() if f in PIXEL_FORMATS]
         out["pixel_format"] = SettingInfo("pixel_format", "choice", c.get_pixel_format_as_string(), choices=fmts)
+        # the driver's, not the camera's: how long a line-triggered burst waits (0: without limit)
+        out["trigger_wait_s"] = SettingInfo("trigger_wait_s", "float", self.trigger_wait_s, 0.0, _WEEK_S)
         x, y, w, h = c.get_region()
         wmin, wmax = c.get_width_bounds()
         hmin, hmax = c.get_height_bounds()
@@ -363,6 +372,8 @@ class AravisCamera(DriverBase):
                 c.set_gain(values["gain_db"])
             if "interval_s" in values:
                 c.set_frame_rate(1.0 / values["interval_s"])
+            if "trigger_wait_s" in values:
+                self.trigger_wait_s = float(values["trigger_wait_s"])
         except Exception as e:  # GLib.Error from the GenICam node
             raise UnsupportedSetting(f"camera refused {values}: {e}") from None
         for name, value in values.items():
@@ -554,6 +565,21 @@ class AravisCamera(DriverBase):
                 except Exception:
                     pass
 
+    def waiting_for(self) -> dict[str, Any] | None:
+        """What a running burst waits for (status): its line trigger once no frame came for a second, with the
+        wait so far and its limit (None: without limit); else None. Read from any thread."""
+        source, waited_s = self._waiting_on, time.monotonic() - getattr(self, "_last_frame_at", 0.0)
+        if source is None or waited_s < 1.0:
+            return None
+        return {"trigger_source": source, "waited_s": round(waited_s, 1), "limit_s": self.trigger_wait_s or None}
+
+    def frame_wait_s(self, limit_s: float) -> float:
+        """The exposure's no-frame limit, ``limit_s``, during a line-triggered burst: past the driver's own trigger
+        wait (which says what it waited for), or without limit as the user asked."""
+        if self._waiting_on is None:
+            return limit_s
+        return max(limit_s, self.trigger_wait_s + 2 * self.stall_limit_s) if self.trigger_wait_s else float("inf")
+
     def _create_stream(self):
         """A stream with the pool of buffers pushed to it."""
         c = self.cam
@@ -591,6 +617,8 @@ class AravisCamera(DriverBase):
         gone = False
         limit_s = no_frame_limit_s(self.stall_limit_s, burst.period_s, self._exposure_s)  # a slow camera is not lost
         next_trigger_at = time.monotonic() if self._sw_trigger else None
+        self._waiting_on = self._trigger if self._trigger is not None and not self._sw_trigger else None
+        probed_at = time.monotonic()
         try:
             while not self.interrupted:
                 if next_trigger_at is not None and time.monotonic() >= next_trigger_at:
@@ -609,17 +637,30 @@ class AravisCamera(DriverBase):
                 with self._popped(stream, wait_s) as buf:
                     if buf is not None:
                         yield buf
+                    elif self._waiting_on is not None:
+                        # Waiting as told, for a line (or an action): as long as the user said, the camera
+                        # probed meanwhile (one that went away is a lost camera, not a trigger not fired).
+                        quiet_s, now = time.monotonic() - self._last_frame_at, time.monotonic()
+                        waited_out = self.trigger_wait_s and quiet_s > max(self.trigger_wait_s, 2 * self._exposure_s)
+                        if waited_out or (quiet_s > limit_s and now - probed_at >= limit_s):
+                            probed_at = now
+                            if not self._still_there():
+                                self._silent = gone = True  # (let go of on a thread of its own: close)
+                                raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
+                                                         f"{quiet_s:.1f} s, and it does not answer; cable or "
+                                                         "network down?")
+                        if waited_out:
+                            raise CameraError(f"no frame from {self.ident or 'the camera'} for {quiet_s:.1f} s: it "
+                                              f"waits for a trigger on {self._trigger} (TriggerMode=On); fire it, "
+                                              f"wait longer (trigger_wait_s={self.trigger_wait_s:g} now; 0: without "
+                                              "limit), or set TriggerMode=Off for free-running frames "
+                                              "(TriggerSource=Software: the driver triggers each frame)")
                     elif time.monotonic() - self._last_frame_at > limit_s:
-                        if self._trigger is not None and not self._sw_trigger and self._still_there():
-                            # Waiting as told, for a line (or an action) nobody fired: not a lost camera.
-                            raise CameraError(f"no frame from {self.ident or 'the camera'} for {limit_s:.1f} s: it "
-                                              f"waits for a trigger on {self._trigger} (TriggerMode=On); fire it, or "
-                                              "set TriggerMode=Off for free-running frames (TriggerSource=Software: "
-                                              "the driver triggers each frame)")
                         gone = True
                         raise CameraDisconnected(f"no frame from {self.ident or 'the camera'} for "
                                                  f"{limit_s:.1f} s; cable or network down?")
         finally:
+            self._waiting_on = None
             self._count_drops(len(self._failed), self._failed)  # failures after the last good frame
             try:
                 # A camera that is gone would not answer AcquisitionStop: a GigE one costs 2.9 s of

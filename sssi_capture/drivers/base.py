@@ -189,6 +189,16 @@ class DriverBase:
         open on, without asking the camera: the result is written after it may have gone."""
         return {}
 
+    def waiting_for(self) -> dict[str, Any] | None:
+        """What a running burst waits for beyond its frames, for ``status`` (a GenICam camera's line trigger);
+        None: nothing. Read from any thread."""
+        return None
+
+    def frame_wait_s(self, limit_s: float) -> float:
+        """How long the running burst may go without a frame before the exposure calls its camera stalled:
+        ``limit_s``, the exposure's own, unless the user let the driver wait longer (a trigger wait)."""
+        return limit_s
+
     #: What the camera's own setting names are called ("gphoto2 widget", "GenICam feature"); None: no own names.
     native_kind: str | None = None
 

@@ -454,7 +454,16 @@ class Daemon:
                 "uptime_s": round(time.time() - self.started, 3),
                 "version": __version__, "pid": os.getpid(), "counters": dict(self.counters),
                 "threads": sorted(t.name for t in threading.enumerate()),
-                **({"settings_not_put_back": left} if (left := settings_not_put_back(self.driver)) else {})}
+                **({"settings_not_put_back": left} if (left := settings_not_put_back(self.driver)) else {}),
+                **({"waiting_for": w} if (w := self._waiting_for()) else {})}
+
+    def _waiting_for(self) -> dict[str, Any] | None:
+        """What the running exposure's camera waits for (a line trigger), as its driver says."""
+        ask = getattr(self.driver, "waiting_for", None) if self.state not in ("idle", "saving") else None
+        try:
+            return ask() if ask else None
+        except Exception:  # status never fails for it
+            return None
 
     def _start_exposure(self, msg_id: str, req: ExposureRequest) -> dict[str, Any]:
         if self.stopping:

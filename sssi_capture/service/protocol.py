@@ -60,6 +60,8 @@ class CameraSettings(Strict):
     height: int | None = Field(None, ge=16, le=16384)
     offset_x: int | None = Field(None, ge=0, le=16384, description="the ROI's left edge on the sensor, px")
     offset_y: int | None = Field(None, ge=0, le=16384, description="the ROI's top edge on the sensor, px")
+    trigger_wait_s: float | None = Field(None, ge=0, le=7 * 86400, description="how long a burst waits for a "
+                                         "line trigger (GenICam, TriggerSource not Software); 0: without limit")
 
     def given(self) -> dict[str, Any]:
         return {k: v for k, v in self.model_dump().items() if v is not None}
