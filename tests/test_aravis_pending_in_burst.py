@@ -1,9 +1,10 @@
 """A put-back still pending (an earlier burst lost its camera) when a GigE camera that restarted is opened
-again inside the next burst (``_regain_control`` -> ``open`` -> ``_put_back_pending``): the pending values
-were set there, under the running burst, so its frames were taken at other settings than the camera had
-when the burst began. They wait for the burst's end, then are put back. On arv-fake-gv-camera-0.8 (killed
-and started again as a power cycle); one GVCP probe is made to go unanswered, as a lost reply is, so that
-the put-back tried when the burst begins is deferred."""
+again by the next burst (``_regain_control`` -> ``open`` -> ``_put_back_pending``): the pending values were
+set under the running burst, so its frames were taken at other settings than the camera had when the burst
+began. The camera is now taken back before the burst reads its own settings (its snapshot) and begins, so the
+pending values are put back then, before the burst, and its frames are taken at them. On arv-fake-gv-camera-0.8
+(killed and started again as a power cycle); one GVCP probe is made to go unanswered, as a lost reply is, so
+that the put-back tried first as the burst begins is deferred to when the camera is taken back."""
 
 import pytest
 
@@ -38,8 +39,9 @@ def test_a_pending_put_back_waits_for_the_end_of_the_burst_that_reopened_the_cam
         got = list(cam.frames(n_frames=3))  # nothing asked: the camera as it is (opened again with what was set)
         assert not lost, "the GVCP probe was not asked"
         assert len(got) == 3
-        assert [f.exposure_s for f in got] == pytest.approx([0.02] * 3, rel=1e-3), [f.exposure_s for f in got]
-        assert cam.settings()["exposure_s"].value == pytest.approx(0.01, rel=1e-3)  # put back at its end
+        # the camera's own 0.01 s, put back as it was taken back, before the burst began: not under it
+        assert [f.exposure_s for f in got] == pytest.approx([0.01] * 3, rel=1e-3), [f.exposure_s for f in got]
+        assert cam.settings()["exposure_s"].value == pytest.approx(0.01, rel=1e-3)
         assert cam.not_put_back() == {}
     finally:
         cam.close()

@@ -294,6 +294,12 @@ class AravisCamera(DriverBase):
             self._applied = applied
             self.open()
 
+    def _snapshot(self, names) -> dict[str, Any]:
+        """As the base's, of a camera taken back first if it restarted: read before, it would be the restarted
+        camera's defaults, put back after the burst over what the user had set (set again as it is taken back)."""
+        self._regain_control()
+        return super()._snapshot(names)
+
     def _is_loopback(self) -> bool:
         return self._address().startswith("127.")
 
