@@ -48,3 +48,42 @@ def test_a_camera_without_a_temperature_gives_no_ccd_temp(tmp_path):
     with AravisCamera("Fake_1") as cam:
         assert "ccd_temp_c" not in next(iter(cam.frames(n_frames=1))).metadata.get("camera_meta", {})
         assert "CCD-TEMP" not in _expose_fits(cam, tmp_path, "plain")
+
+
+@pytest.mark.slow
+def test_a_gige_cameras_temperature_over_the_network(tmp_path):
+    # The same over GigE Vision: arv-fake-gv-camera-0.8 given the edited XML (-g), read over GVCP.
+    import shutil
+    import subprocess
+    import time
+
+    from conftest import require_or_skip
+
+    try:
+        from sssi_capture.drivers import aravis
+    except ImportError as e:
+        require_or_skip(str(e))
+    from gi.repository import Aravis
+
+    exe = shutil.which("arv-fake-gv-camera-0.8")
+    if exe is None:
+        require_or_skip("arv-fake-gv-camera-0.8 not found (apt-get install aravis-tools)")
+    Aravis.enable_interface("Fake")
+    xml = with_feature(Aravis.Camera.new("Fake_1").get_device().get_genicam_xml()[0],
+                       _TEMPERATURE.format(name="DeviceTemperature"))
+    (tmp_path / "gv.xml").write_text(xml)
+    proc = subprocess.Popen([exe, "-i", "127.0.0.1", "-g", str(tmp_path / "gv.xml")], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10
+        while not (ids := [c["id"] for c in aravis.list_cameras() if c["protocol"] == "GigEVision"]):
+            assert time.monotonic() < deadline, "the GigE fake camera did not show up on loopback"
+            time.sleep(0.2)
+        with aravis.AravisCamera(ids[0]) as cam:
+            cam.configure(width=64, height=48)
+            cam.cam.get_device().set_float_feature_value("DeviceTemperature", 41.5)  # a warm uncooled sensor
+            frames = list(cam.frames(n_frames=2))
+        assert [f.metadata["camera_meta"]["ccd_temp_c"] for f in frames] == [41.5, 41.5]
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
