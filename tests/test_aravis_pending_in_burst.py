@@ -15,7 +15,7 @@ pytestmark = pytest.mark.aravis
 
 
 @pytest.mark.slow
-def test_a_pending_put_back_waits_for_the_end_of_the_burst_that_reopened_the_camera(gv_camera):
+def test_a_pending_put_back_is_made_as_the_restarted_camera_is_taken_back_before_the_burst(gv_camera):
     from sssi_capture.drivers.aravis import AravisCamera
     from sssi_capture.drivers.base import CameraDisconnected
 
