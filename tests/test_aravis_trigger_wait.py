@@ -81,3 +81,28 @@ def test_status_says_an_exposure_waits_for_its_trigger_past_the_stall_limit(tmp_
         assert cli_main(["abort", *ep]) == 0
         final = collect_until(c, mid, timeout_s=30)[-1][0]  # aborted before any frame: nothing to write
         assert final["type"] == "error" and final["data"]["code"] == "no_frames", final
+
+
+@pytest.mark.slow
+def test_expose_says_the_camera_waits_for_its_trigger(tmp_path, capsys, gv_camera):
+    # `sssi expose` on a line-triggered camera said nothing while it waited (minutes, for a lab's trigger): the
+    # user could not tell a wait from a hang. It says, once, that the camera waits for a trigger on Line0.
+    import threading
+
+    with running_daemon(tmp_path, camera=f"aravis:{gv_camera.ident}") as (p, ready, c):
+        ep = endpoints(ready)
+        assert cli_main(["config", "set", "width=64", "height=48", "TriggerSelector=FrameStart", "TriggerMode=On",
+                         "TriggerSource=Line0", "trigger_wait_s=0", *ep]) == 0
+        capsys.readouterr()
+        rc = []
+        th = threading.Thread(target=lambda: rc.append(cli_main(["expose", "--frames", "2", "--name", "waits",
+                                                                "--blur-fill", "off", *ep])), daemon=True)
+        th.start()
+        err, deadline = "", time.monotonic() + 30  # a hang guard
+        while "waits for a trigger" not in err and time.monotonic() < deadline and th.is_alive():
+            time.sleep(0.2)
+            err += capsys.readouterr().err
+        assert "the camera waits for a trigger on Line0 (TriggerMode=On), without limit (trigger_wait_s=0)" in err, err
+        assert cli_main(["abort", *ep]) == 0
+        th.join(timeout=30)
+        assert not th.is_alive() and rc == [1]
