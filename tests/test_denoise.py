@@ -218,3 +218,30 @@ def test_a_failing_denoise_writes_the_unfiltered_image_and_says_so(tmp_path, mon
     assert dn["applied"] is False and "filter exploded" in dn["error"]
     assert any(p.get("stage") == "denoise" for k, p in events if k == "error")
     assert (tmp_path / "dn.tiff").exists()
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_filter_never_reads_memory_it_did_not_write(monkeypatch, weighted):
+    """`--denoise auto` on a 584x388 frame (RubberWhale) printed "RuntimeWarning: invalid value
+    encountered in add": a grid's tiles were added onto the padding past the first grid's, left as
+    np.empty gave it (garbage, NaN when the heap held NaN). The image was right; the warning, and the
+    sum over whatever was there, were not. Here np.empty gives signalling NaNs (what the heap held
+    there: adding to one raises the invalid-operation flag), and warnings are errors."""
+    import warnings
+
+    import sssi_capture.denoise as dn
+
+    real_empty = np.empty
+    snan = np.array([0x7FA00000], np.uint32).view(np.float32)[0]
+    monkeypatch.setattr(dn.np, "empty", lambda *a, **k: np.full_like(real_empty(*a, **k), snan))
+    rng = np.random.default_rng(3)
+    img = (0.3 + rng.normal(0, 0.02, (196, 131))).astype(np.float32)  # neither side a multiple of 8
+    inv = np.full(img.shape, 0.25, np.float32)
+
+    def noise(mean, inv_t):
+        return np.full(mean.shape, 0.02 ** 2, np.float32) * inv_t
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        out = wiener_dct(img, inv, noise, gate=(1.3, 2.5) if weighted else None, weighted=weighted)
+    assert np.isfinite(out).all()
