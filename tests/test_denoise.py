@@ -232,8 +232,14 @@ def test_the_filter_never_reads_memory_it_did_not_write(monkeypatch, weighted):
     import sssi_capture.denoise as dn
 
     real_empty = np.empty
-    snan = np.array([0x7FA00000], np.uint32).view(np.float32)[0]
-    monkeypatch.setattr(dn.np, "empty", lambda *a, **k: np.full_like(real_empty(*a, **k), snan))
+
+    def garbage(*a, **k):
+        arr = real_empty(*a, **k)
+        if arr.dtype == np.float32:
+            arr.view(np.uint32)[...] = 0x7FA00000  # a signalling NaN's bits
+        return arr
+
+    monkeypatch.setattr(dn.np, "empty", garbage)
     rng = np.random.default_rng(3)
     img = (0.3 + rng.normal(0, 0.02, (196, 131))).astype(np.float32)  # neither side a multiple of 8
     inv = np.full(img.shape, 0.25, np.float32)
