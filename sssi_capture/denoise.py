@@ -229,10 +229,11 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
     hp, wp = h + 2 * pad, w + 2 * pad
     src = cv2.copyMakeBorder(channel, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     inv = cv2.copyMakeBorder(inv_count, pad, pad, pad, pad, cv2.BORDER_REFLECT)
-    # Every grid (offsets 0-8) covers the whole of the image's part, so the first one assigns.
-    acc = np.empty((hp, wp), np.float32)
-    wsum = np.empty((hp, wp), np.float32) if weighted else None
-    for k, (oy, ox) in enumerate(grids):
+    # Every grid (offsets 0-8) covers the whole of the image's part, but not all of the padding:
+    # zeros, so the later grids never add onto memory no grid wrote (its garbage may be NaN).
+    acc = np.zeros((hp, wp), np.float32)
+    wsum = np.zeros((hp, wp), np.float32) if weighted else None
+    for oy, ox in grids:
         y1, x1 = oy + (hp - oy) // 8 * 8, ox + (wp - ox) // 8 * 8
         hb, wb = (y1 - oy) // 8, (x1 - ox) // 8
         full = (x1 - ox, y1 - oy)  # cv2's (width, height) of the grid's area
@@ -266,14 +267,9 @@ def wiener_dct(channel: np.ndarray, inv_count: np.ndarray, tile_noise: Callable[
         g = cv2.max(cv2.subtract(wt if weighted else 1.0, cv2.divide(s2, c2)), 0.0)
         g[::8, ::8] = w_t if weighted else 1.0  # the tile's mean is the merge's job, not the filter's
         out = _cols_dct(_rows_dct(cv2.multiply(c, g), True), True)
-        if k == 0:
-            acc[oy:y1, ox:x1] = out
-            if weighted:
-                wsum[oy:y1, ox:x1] = wt
-        else:
-            acc[oy:y1, ox:x1] += out
-            if weighted:
-                wsum[oy:y1, ox:x1] += wt
+        acc[oy:y1, ox:x1] += out
+        if weighted:
+            wsum[oy:y1, ox:x1] += wt
     if weighted:
         return cv2.divide(acc[pad:pad + h, pad:pad + w], wsum[pad:pad + h, pad:pad + w])
     return acc[pad:pad + h, pad:pad + w] * np.float32(1.0 / len(grids))
