@@ -720,3 +720,18 @@ def test_overwriting_a_result_keeps_a_master_of_the_same_name_beside_it(burst, t
     assert cli_main(["stack", str(src), "-o", str(out / "night.tiff"), "-q", "--overwrite"]) == 0
     assert (out / "night.fits").read_bytes() == master
     assert sorted(p.name for p in out.iterdir()) == ["night.fits", "night.jpg", "night.json", "night.tiff"]
+
+
+def test_an_upper_case_suffix_is_written_as_asked_and_overwritten_whole(burst, tmp_path, capsys):
+    """`-o STACK.TIF` (a Windows or camera habit) wrote STACK.tif: a script's `ls STACK.TIF`, on a
+    case-sensitive disk, found nothing. Written as asked; overwritten as FITS, it goes as the old
+    result's file."""
+    d = jpeg_folder(burst, tmp_path / "in")
+    out = tmp_path / "o"
+    out.mkdir()
+    assert cli_main(["stack", str(d), "-o", str(out / "STACK.TIF"), "--no-blur", "-q"]) == 0
+    assert capsys.readouterr().out.strip() == str(out / "STACK.TIF")
+    assert sorted(p.name for p in out.iterdir()) == ["STACK.TIF", "STACK.jpg", "STACK.json"]
+    assert tifffile.imread(out / "STACK.TIF").ndim == 3
+    assert cli_main(["stack", str(d), "-o", str(out / "STACK.FITS"), "--no-blur", "-q", "--overwrite"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["STACK.FITS", "STACK.jpg", "STACK.json"]
