@@ -116,8 +116,9 @@ class PipelineConfig(BaseModel):
                                   "stacked for at most this long; the rest are reported as dropped")
     output_format: Literal["tiff", "fits"] = Field("tiff", description="the result's file: linear TIFF (ICC + EXIF) "
                                                    "or FITS (float32, EXPTIME, DATE-OBS, per-frame table)")
-    output_suffix: Literal[".tiff", ".tif", ".fits", ".fit", ".fts"] | None = Field(
-        None, description="the result file's suffix as asked (default .tiff / .fits)")
+    output_suffix: str | None = Field(None, pattern=r"(?i)^\.(tiff?|fits?|fts)$",
+                                      description="the result file's suffix as asked, its case too (default "
+                                                  ".tiff / .fits)")
 
 
 @dataclass

@@ -209,7 +209,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         calib = CalibrationConfig(dark=a.dark, bias=a.bias, flat=a.flat, hot_pixels=not a.no_hot_pixels)
         config = PipelineConfig(stack=StackConfig(model=a.model, raw=a.raw, merge=a.merge, merge_kappa=kappa,
                                                   align_to=a.align_to),
-                                calibration=calib, output_format=fmt, output_suffix=out.suffix.lower())
+                                calibration=calib, output_format=fmt, output_suffix=out.suffix)
         if calib.any:  # the masters against each other and against the first frame, before any work
             cal = Calibration.load(calib)
             if cam.files:

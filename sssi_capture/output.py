@@ -118,8 +118,14 @@ def safe_output_base(out_dir: Path, name: str, overwrite: bool = False, source: 
     base = (out_dir / name).resolve()
     if base.parent != out_dir:
         raise OutputError(f"output name {name!r} leaves the output folder {out_dir}")
-    taken = [s for s in (".tiff", ".tif", ".fits", ".fit", ".fts", ".json", ".jpg", ".burst")
-             if (out_dir / f"{name}{s}").exists()]
+    # Any case: `-o R.TIF` is written as asked, so R.TIF (or r.tif's R.TIF) is this name's too.
+    suffixes = (".tiff", ".tif", ".fits", ".fit", ".fts", ".json", ".jpg", ".burst")
+    try:
+        with os.scandir(out_dir) as entries:
+            found = {e.name[len(name):].lower() for e in entries if e.name[:len(name)] == name}
+    except OSError:  # (a folder that is not there: the writer says so)
+        found = set()
+    taken = [s for s in suffixes if s in found]
     if source is not None and Path(source).resolve() == out_dir / f"{name}.burst":
         taken = [s for s in taken if s != ".burst"]
     if not overwrite and taken == [".burst"]:  # kept frames and no result: its write failed (a full disk, a kill)
@@ -467,9 +473,10 @@ def write_result(base: Path, image: np.ndarray, sidecar: dict[str, Any], bits: i
         # An overwrite in another format (or suffix, or without a preview) replaces the whole result:
         # an old result.tiff beside a new result.fits would be described by a sidecar of another run.
         # Only the old result's own files: a master dark night.fits beside night.tiff is not one.
-        for old in _RESULT_SUFFIXES:
-            if Path(f"{base}{old}") not in staged and f"{base.name}{old}" in old_files:
-                Path(f"{base}{old}").unlink(missing_ok=True)
+        for old in old_files:
+            if Path(old).stem == base.name and Path(old).suffix.lower() in _RESULT_SUFFIXES \
+                    and base.parent / old not in staged:
+                (base.parent / old).unlink(missing_ok=True)
         for final, tmp in staged.items():
             os.replace(tmp, final)
         _fsync_dir(base.parent)

@@ -735,3 +735,8 @@ def test_an_upper_case_suffix_is_written_as_asked_and_overwritten_whole(burst, t
     assert tifffile.imread(out / "STACK.TIF").ndim == 3
     assert cli_main(["stack", str(d), "-o", str(out / "STACK.FITS"), "--no-blur", "-q", "--overwrite"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["STACK.FITS", "STACK.jpg", "STACK.json"]
+    # A file of that name in another case is the name's too: refused, never replaced.
+    (out / "MINE.TIF").write_bytes(b"the user's own")
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(d), "-o", str(out / "MINE.tif"), "--no-blur", "-q"])
+    assert e.value.code == 2 and (out / "MINE.TIF").read_bytes() == b"the user's own"
