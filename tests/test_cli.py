@@ -223,3 +223,17 @@ def test_an_output_folder_that_cannot_be_written_is_one_error_not_a_traceback(si
         cli_main(args)
     err = capsys.readouterr().err
     assert e.value.code == 2 and "notadir" in err and "cannot be written" in err and "Traceback" not in err, err
+
+
+def test_a_result_named_as_one_of_its_frames_is_refused_even_with_overwrite(tmp_path, capsys):
+    """`sssi stack night/ -o night/frame_0000.tiff --overwrite` (16-bit TIFF frames): the result
+    replaced the first frame of the burst it was made from. The frames are never written over."""
+    src = tmp_path / "night"
+    write_burst(SimConfig(width=96, height=64, n_frames=3, bit_depth=16, seed=2), src, truths=False)
+    frame = src / "frame_0000.tiff"
+    before = frame.read_bytes()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(src), "-o", str(frame), "--overwrite", "-q"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "frame_0000.tiff" in err and "frames" in err, err
+    assert frame.read_bytes() == before and not (src / "frame_0000.json").exists()
