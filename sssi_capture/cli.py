@@ -190,6 +190,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(f"output {out} must end in .tiff (linear TIFF) or .fits (FITS); a .jpg preview and a .json sidecar "
              "are written beside it")
     _writable_folder(out.parent)  # before the burst is read and stacked, not after
+    _not_a_frame(out, Path(a.input))
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
@@ -300,6 +301,17 @@ def _say_calibration_and_merge(s: dict) -> None:
         print(f"sssi: {m['rule']}: {m['samples_rejected']} samples rejected ({m['rejected_fraction']:.2%})"
               + (f"; {m['pixels_not_judged']} pixels seen by fewer than {m['min_frames']} frames keep the mean"
                  if m["pixels_not_judged"] else ""), file=sys.stderr)
+
+
+def _not_a_frame(out: Path, src: Path) -> None:
+    """Refuse an ``-o`` that is one of the input's own frames (16-bit TIFF frames, a result named as
+    one): ``--overwrite`` replaced the frame with the result made from it."""
+    from .drivers.cardfolder import is_result, list_burst_files
+
+    if src.is_dir() and out.exists() and not is_result(out) \
+            and out.resolve() in {f.resolve() for f in list_burst_files(src)}:
+        _die(f"-o {out} is one of the frames of {src}: a result is never written over its frames; choose "
+             "another name or folder")
 
 
 def _kappa(a: argparse.Namespace, flag: str, plain: str, clipping: str) -> float:
