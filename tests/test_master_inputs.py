@@ -103,3 +103,20 @@ def test_jpeg_lights_with_a_master_are_refused_as_lights_not_as_calibration_fram
     err = capsys.readouterr().err
     assert e.value.code == 2 and "IMG_0001.JPG" in err and "calibration frames must" not in err, err
     assert "frames to calibrate" in err and "RAW" in err
+
+
+def test_a_master_made_into_its_own_darks_folder_is_not_combined_again(tmp_path, capsys):
+    """`sssi master dark darks -o darks/master.fits`, then again (`--rule kappa-sigma -o
+    darks/master2.fits`): the first master was read as one more dark (NCOMBINE 5 of 4 darks). A
+    master in the folder is left out, said; and an -o that is one of the frames is refused."""
+    from astropy.io import fits
+
+    d = _frames(tmp_path / "darks", "Dark Frame", 30.0, 1200)
+    assert cli_main(["master", "dark", str(d), "-o", str(d / "master.fits"), "-q"]) == 0
+    capsys.readouterr()
+    assert cli_main(["master", "dark", str(d), "-o", str(d / "master2.fits"), "--rule", "kappa-sigma"]) == 0
+    assert fits.getheader(d / "master2.fits")["NCOMBINE"] == 4
+    assert "master.fits" in capsys.readouterr().err
+    before = (d / "dark_000.fits").read_bytes()
+    code, err = _master(capsys, "dark", str(d), "-o", str(d / "dark_000.fits"), "--overwrite")
+    assert code == 2 and "one of the frames" in err and (d / "dark_000.fits").read_bytes() == before, err
