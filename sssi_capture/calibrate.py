@@ -89,6 +89,15 @@ class Master:
     header: dict[str, Any] = field(default_factory=dict)
 
 
+def is_master_file(path: Path) -> bool:
+    """A FITS master (ours or another program's: IMAGETYP "Master ...", NCOMBINE above 1, our
+    SSSIRULE), not a frame to combine."""
+    x = _fits_extras(Path(path))
+    ncombine = x.get("NCOMBINE")
+    return (str(x.get("IMAGETYP", "")).strip().lower().startswith("master") or "SSSIRULE" in x
+            or isinstance(ncombine, int) and ncombine > 1)
+
+
 def _fits_extras(path: Path) -> dict[str, Any]:
     """Binning and our own keys from a FITS header ({} for other files)."""
     from .metadata import FITS_SUFFIXES, fits_binning_temp

@@ -190,7 +190,10 @@ def cmd_stack(a: argparse.Namespace) -> int:
         _die(f"output {out} must end in .tiff (linear TIFF) or .fits (FITS); a .jpg preview and a .json sidecar "
              "are written beside it")
     _writable_folder(out.parent)  # before the burst is read and stacked, not after
-    _not_a_frame(out, Path(a.input))
+    if Path(a.input).is_dir():
+        from .drivers.cardfolder import is_result, list_burst_files
+
+        _not_a_frame(out, Path(a.input), [f for f in list_burst_files(Path(a.input)) if not is_result(f)])
     name = out.stem
     mode = "off" if a.no_blur else a.blur_fill
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
@@ -303,13 +306,10 @@ def _say_calibration_and_merge(s: dict) -> None:
                  if m["pixels_not_judged"] else ""), file=sys.stderr)
 
 
-def _not_a_frame(out: Path, src: Path) -> None:
-    """Refuse an ``-o`` that is one of the input's own frames (16-bit TIFF frames, a result named as
-    one): ``--overwrite`` replaced the frame with the result made from it."""
-    from .drivers.cardfolder import is_result, list_burst_files
-
-    if src.is_dir() and out.exists() and not is_result(out) \
-            and out.resolve() in {f.resolve() for f in list_burst_files(src)}:
+def _not_a_frame(out: Path, src: Path, frames: list[Path]) -> None:
+    """Refuse an ``-o`` that is one of the input's own ``frames`` (16-bit TIFF frames, a dark named
+    as the master): ``--overwrite`` replaced the frame with the result made from it."""
+    if out.exists() and out.resolve() in {f.resolve() for f in frames}:
         _die(f"-o {out} is one of the frames of {src}: a result is never written over its frames; choose "
              "another name or folder")
 
@@ -325,7 +325,7 @@ def _kappa(a: argparse.Namespace, flag: str, plain: str, clipping: str) -> float
 
 # --------------------------------------------------------------------------- master
 def cmd_master(a: argparse.Namespace) -> int:
-    from .calibrate import CalibrationError, build_master, write_master
+    from .calibrate import CalibrationError, build_master, is_master_file, write_master
     from .drivers.cardfolder import list_burst_files, no_frames_message
 
     kappa = _kappa(a, "rule", "median", "kappa-sigma")
@@ -341,6 +341,12 @@ def cmd_master(a: argparse.Namespace) -> int:
     if out.suffix.lower() not in (".fits", ".fit", ".fts"):
         _die(f"output {out} must end in .fits (masters are FITS float32)")
     _writable_folder(out.parent)  # before the frames are read, not after
+    masters = [f for f in files if is_master_file(f)]  # made into its frames' folder: not one more frame
+    files = [f for f in files if f not in masters]
+    _not_a_frame(out, src, files)
+    said = [f.name for f in masters if not (out.exists() and f.resolve() == out.resolve())]
+    if said:
+        print(f"sssi: warning: left out, masters (by their FITS header): {', '.join(said)}", file=sys.stderr)
     try:
         if out.exists() and not a.overwrite:
             raise CalibrationError(f"{out} exists; give --overwrite to replace it")

@@ -120,3 +120,6 @@ def test_a_master_made_into_its_own_darks_folder_is_not_combined_again(tmp_path,
     before = (d / "dark_000.fits").read_bytes()
     code, err = _master(capsys, "dark", str(d), "-o", str(d / "dark_000.fits"), "--overwrite")
     assert code == 2 and "one of the frames" in err and (d / "dark_000.fits").read_bytes() == before, err
+    # Made again under its own name: the master is replaced, from the darks alone.
+    assert cli_main(["master", "dark", str(d), "-o", str(d / "master.fits"), "--overwrite", "-q"]) == 0
+    assert fits.getheader(d / "master.fits")["NCOMBINE"] == 4
