@@ -237,3 +237,15 @@ def test_a_result_named_as_one_of_its_frames_is_refused_even_with_overwrite(tmp_
     err = capsys.readouterr().err
     assert e.value.code == 2 and "frame_0000.tiff" in err and "frames" in err, err
     assert frame.read_bytes() == before and not (src / "frame_0000.json").exists()
+
+
+@pytest.mark.parametrize("args", [["--exposure-s", "1/5"], ["--fps", "100", "--exposure-s", "0.02"]])
+def test_an_exposure_longer_than_the_frame_period_is_refused(sim_dir, tmp_path, capsys, args):
+    """`--exposure-s 1/5` on frames 40 ms apart (burst.json), or 20 ms at --fps 100: no frame can be
+    exposed longer than the time to the next. It was stacked, said as "frames have no gaps ... give
+    --exposure-s if they were shorter" (the flag just given), with an integrated exposure of 8 x 0.2 s."""
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), *args])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--exposure-s" in err and "frame period" in err, err
+    assert not list(tmp_path.iterdir())
