@@ -223,3 +223,29 @@ def test_an_output_folder_that_cannot_be_written_is_one_error_not_a_traceback(si
         cli_main(args)
     err = capsys.readouterr().err
     assert e.value.code == 2 and "notadir" in err and "cannot be written" in err and "Traceback" not in err, err
+
+
+def test_a_result_named_as_one_of_its_frames_is_refused_even_with_overwrite(tmp_path, capsys):
+    """`sssi stack night/ -o night/frame_0000.tiff --overwrite` (16-bit TIFF frames): the result
+    replaced the first frame of the burst it was made from. The frames are never written over."""
+    src = tmp_path / "night"
+    write_burst(SimConfig(width=96, height=64, n_frames=3, bit_depth=16, seed=2), src, truths=False)
+    frame = src / "frame_0000.tiff"
+    before = frame.read_bytes()
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(src), "-o", str(frame), "--overwrite", "-q"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "frame_0000.tiff" in err and "frames" in err, err
+    assert frame.read_bytes() == before and not (src / "frame_0000.json").exists()
+
+
+@pytest.mark.parametrize("args", [["--exposure-s", "1/5"], ["--fps", "100", "--exposure-s", "0.02"]])
+def test_an_exposure_longer_than_the_frame_period_is_refused(sim_dir, tmp_path, capsys, args):
+    """`--exposure-s 1/5` on frames 40 ms apart (burst.json), or 20 ms at --fps 100: no frame can be
+    exposed longer than the time to the next. It was stacked, said as "frames have no gaps ... give
+    --exposure-s if they were shorter" (the flag just given), with an integrated exposure of 8 x 0.2 s."""
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), *args])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--exposure-s" in err and "frame period" in err, err
+    assert not list(tmp_path.iterdir())
