@@ -1,0 +1,51 @@
+"""A photographer with a DSLR on USB, behind a real ``sssi serve --camera gphoto``: libgphoto2's virtual
+PTP camera (its ``vusb`` iolib, VCAMERADIR) in the daemon process, spoken to over ZeroMQ."""
+import pytest
+
+from conftest import require_or_skip
+
+try:
+    import gphoto2  # noqa: F401
+except ImportError:
+    require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
+
+from sssi_capture.service.client import DaemonError
+from sssi_capture.sim.scene import Scene, SimConfig
+
+import vcam
+from daemon_util import running_daemon
+
+pytestmark = pytest.mark.gphoto
+
+
+@pytest.fixture
+def dslr(tmp_path, monkeypatch):
+    """A daemon on the virtual camera, serving one JPEG on every capture."""
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))  # the daemon process inherits it; its driver switches to vusb
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        yield c
+
+
+def _native(c, *names):
+    got = c.call("get_config")["native"]
+    return {n: got[n]["value"] for n in names}
+
+
+@pytest.mark.parametrize("values, native", [
+    ({}, {"f-number": "11", "shutterspeed": "1/3"}),            # two widgets, the second not offered
+    ({"aperture": 11}, {"shutterspeed": "1/3"}),                # ours and a widget
+    ({"aperture": 11, "exposure_s": 300.0}, {}),                # two of ours, the second not near any speed
+    ({"aperture": 11}, {"capturetarget": "the moon"}),
+])
+def test_a_refused_config_set_changes_nothing(dslr, values, native):
+    # `sssi config set f-number=11 shutterspeed=1/3`: refused, naming the choices, and f-number stays.
+    c = dslr
+    c.call("set_config", native={"f-number": "8", "shutterspeed": "1/100", "capturetarget": "Memory card"})
+    before = _native(c, "f-number", "shutterspeed", "capturetarget")
+    with pytest.raises(DaemonError) as e:
+        c.call("set_config", values=values, native=native)
+    assert e.value.code in ("unsupported", "bad_args")
+    assert _native(c, "f-number", "shutterspeed", "capturetarget") == before
