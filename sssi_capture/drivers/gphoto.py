@@ -379,18 +379,20 @@ class GPhotoCamera(DriverBase):
         return "ram" if v.lower() in _RAM else "card" if v.lower().startswith(_CARD) else v
 
     def check_settings(self, values: dict[str, Any]) -> None:
+        """Refuse, before anything is set, a setting this camera lacks or a value it does not offer."""
+        self._plan(values)
+
+    def _plan(self, values: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+        """What setting ``values`` (ours) writes, each found before any is written, so that a value the
+        camera does not offer changes nothing: (our name, widget, its text), the text None for a Nikon's
+        iso=Auto (its auto-ISO switched on, its iso left as it was)."""
         offered = self.settings()
         for k in values:
             if k not in offered:
                 raise UnsupportedSetting(f"this camera ({self.model}) does not offer {k!r}; it offers: "
                                          f"{', '.join(sorted(offered)) or 'nothing we know'}")
-
-    def configure(self, **values: Any) -> None:
-        """Set settings in our words; exposure_s snaps to the nearest shutter speed offered."""
-        self._require_open()
-        self.check_settings(values)
-        self._note_set(values)
         ws = self._widgets()
+        steps = []
         for k, v in values.items():
             w = ws[k]
             choices = self._choices(w)
@@ -407,8 +409,10 @@ class GPhotoCamera(DriverBase):
                 text = next((c for c in choices if parse_fnumber(c) == float(v)), None)
             elif k == "iso":
                 text = pick_iso(choices, v)
-                if text is None and _iso_key(v) == "auto" and self._set_auto_iso(ws.get("auto_iso"), True):
-                    continue  # iso=Auto on a Nikon: its auto-ISO on, its iso left as it was
+                auto = ws.get("auto_iso")
+                if text is None and _iso_key(v) == "auto" and auto is not None and not auto.get_readonly():
+                    steps.append((k, auto, None))
+                    continue
             elif k == "capture_target":
                 said = str(v).strip().lower()
                 want = _RAM if said == "ram" else _CARD if said == "card" else (said,)
@@ -417,7 +421,20 @@ class GPhotoCamera(DriverBase):
                 key = re.sub(r"\s+", "", str(v)).lower()
                 text = v if v in choices else next((c for c in choices if re.sub(r"\s+", "", c).lower() == key), None)
             if text is None:
-                raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {self.settings()[k].choices}")
+                raise UnsupportedSetting(f"{k}={v!r} not offered; choose one of {offered[k].choices}")
+            steps.append((k, w, text))
+        return steps
+
+    def configure(self, **values: Any) -> None:
+        """Set settings in our words; exposure_s snaps to the nearest shutter speed offered."""
+        self._require_open()
+        steps = self._plan(values)
+        self._note_set(values)
+        ws = self._widgets()
+        for k, w, text in steps:
+            if text is None:  # iso=Auto on a Nikon: its auto-ISO on
+                self._set_auto_iso(w, True)
+                continue
             w.set_value(text)
             self._retry(self.camera.set_single_config, f"set {k}", w.get_name(), w)
             if k == "iso" and _iso_key(text) != "auto":
@@ -483,12 +500,14 @@ class GPhotoCamera(DriverBase):
         t = str(text).strip().lower()
         return parse_fnumber(t) if t.startswith("f") else parse_shutter(t)
 
-    def configure_native(self, values: dict[str, Any]) -> None:
-        """Set widgets by their gphoto2 names (``shutterspeed=1/100``, ``f-number=8``,
-        ``capturetarget="Internal RAM"``). A choice matches exactly, else ignoring case, else by
-        its number (``1/100`` is ``0.0100s``; ``8`` is ``f/8``)."""
-        self._require_open()
+    def check_native(self, values: dict[str, Any]) -> None:
+        """Refuse, before anything is set, a widget this camera lacks or a value it does not take."""
+        self._plan_native(values)
+
+    def _plan_native(self, values: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+        """(widget name, widget, value to write) for each of ``values``, all found before any is written."""
         ws = self._native_widgets()
+        steps = []
         for name, v in values.items():
             w = ws.get(name)
             if w is None:
@@ -507,28 +526,36 @@ class GPhotoCamera(DriverBase):
                 if pick is None:
                     raise UnsupportedSetting(f"{name}={text!r} is not offered by this camera ({self.model}); "
                                              f"choose one of: {', '.join(choices)}")
-                w.set_value(pick)
+                value = pick
             elif t == gp.GP_WIDGET_RANGE:
                 lo, hi, _step = w.get_range()
                 try:
-                    x = float(text)
+                    value = float(text)
                 except ValueError:
                     raise UnsupportedSetting(f"{name} takes a number from {lo:g} to {hi:g}, got {text!r}") from None
-                if not lo <= x <= hi:
+                if not lo <= value <= hi:
                     raise UnsupportedSetting(f"{name}={text} is out of range: {lo:g} to {hi:g}")
-                w.set_value(x)
             elif t == gp.GP_WIDGET_TOGGLE:
-                on = {"1": 1, "on": 1, "true": 1, "yes": 1, "0": 0, "off": 0, "false": 0, "no": 0}.get(text.lower())
-                if on is None:
+                value = {"1": 1, "on": 1, "true": 1, "yes": 1, "0": 0, "off": 0, "false": 0, "no": 0}.get(text.lower())
+                if value is None:
                     raise UnsupportedSetting(f"{name} is on or off (1/0), got {text!r}")
-                w.set_value(on)
             elif t == gp.GP_WIDGET_DATE:
                 try:
-                    w.set_value(int(text))
+                    value = int(text)
                 except ValueError:
                     raise UnsupportedSetting(f"{name} takes seconds since 1970, got {text!r}") from None
             else:
-                w.set_value(text)
+                value = text
+            steps.append((name, w, value))
+        return steps
+
+    def configure_native(self, values: dict[str, Any]) -> None:
+        """Set widgets by their gphoto2 names (``shutterspeed=1/100``, ``f-number=8``,
+        ``capturetarget="Internal RAM"``). A choice matches exactly, else ignoring case, else by
+        its number (``1/100`` is ``0.0100s``; ``8`` is ``f/8``). All are checked before any is set."""
+        self._require_open()
+        for name, w, value in self._plan_native(values):
+            w.set_value(value)
             self._retry(self.camera.set_single_config, f"set {name}", name, w)
             self._set_by_name(name)
 

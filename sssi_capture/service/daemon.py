@@ -411,8 +411,14 @@ class Daemon:
                         raise ProtocolError("bad_args", f"{both[0]} is given twice (once by an everyday name such as "
                                             "shutterspeed or ISO); give it once", msg_id)
                     values = {**more, **values}
-                if values:
-                    self.driver.configure(**CameraSettings(**values).given())
+                ours = CameraSettings(**values).given()
+                # Both checked before either is set: a value refused must leave every setting as it was.
+                self.driver.check_settings(ours)
+                check_native = getattr(self.driver, "check_native", None)
+                if native and check_native is not None:
+                    check_native(native)
+                if ours:
+                    self.driver.configure(**ours)
                 if native:
                     self.driver.configure_native(native)
             except UnsupportedSetting as e:
