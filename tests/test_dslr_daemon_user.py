@@ -49,3 +49,15 @@ def test_a_refused_config_set_changes_nothing(dslr, values, native):
         c.call("set_config", values=values, native=native)
     assert e.value.code in ("unsupported", "bad_args")
     assert _native(c, "f-number", "shutterspeed", "capturetarget") == before
+
+
+def test_expose_seconds_on_a_dslr_lasts_those_seconds(dslr, tmp_path):
+    # `sssi expose --seconds 3` on a camera faster than 5 frames a second: the burst spans the 3 s asked,
+    # not the 15 frames a 0.2 s guess at its frame period makes of them (it ended after ~0.8 s, "complete").
+    import json
+
+    res = dslr.expose(total_s=3.0, exposure_s=0.01, name="timed", blur_fill="off")
+    assert res["stop_reason"] == "complete"
+    starts = [f["t_start_s"] for f in json.loads((tmp_path / "out" / "timed.json").read_text())["frames"]]
+    period = max(b - a for a, b in zip(starts, starts[1:]))
+    assert starts[-1] + 2 * period >= 3.0, (len(starts), starts[-1], period)
