@@ -16,6 +16,7 @@ import errno
 import logging
 import os
 import re
+import sys
 import time
 from pathlib import Path
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -695,7 +696,10 @@ class GPhotoCamera(DriverBase):
                                          "the shutter is held: a burst needs a shutter speed; set one on the camera, "
                                          "with `sssi config set exposure_s=1/100`, or for this exposure (--exposure-s)")
             n = self.burst_length(n_frames, total_s, interval_s or max(exp_setting or 0.0, 0.2))
-            yield from _Burst(self, n, total_s, interval_s, exp_setting).frames()
+            # Timed and unpaced, the count is only a guess at how many frames the seconds hold (a camera
+            # is 1 to 20 a second): total_s ends the burst, not the guess, or a fast camera ends early.
+            cap = n if n_frames is not None or interval_s else sys.maxsize
+            yield from _Burst(self, n, total_s, interval_s, exp_setting, cap).frames()
 
 
 class _Burst:
@@ -707,18 +711,21 @@ class _Burst:
     ----------
     cam : GPhotoCamera
     n : int
-        Frames to take.
+        Frames to take, or for a timed burst the frames expected (continuous drive sizes its triggers by it).
     total_s : float, optional
         No trigger after this long; frames a trigger has already exposed are still taken.
     interval_s : float, optional
         Pace: frame k is triggered k intervals after the burst's start (one trigger per frame).
     exp_setting : float, optional
         The camera's exposure setting, for frames whose EXIF says none.
+    cap : int, optional
+        At most this many frames (default ``n``); a timed burst that is not paced has none: total_s ends it.
     """
 
     def __init__(self, cam: GPhotoCamera, n: int, total_s: float | None, interval_s: float | None,
-                 exp_setting: float | None):
+                 exp_setting: float | None, cap: int | None = None):
         self.cam, self.n, self.total_s, self.interval_s = cam, n, total_s, interval_s
+        self.cap = n if cap is None else cap
         self.exp_setting = exp_setting
         self.t0 = time.monotonic()
         self.limit = 1  # frames one trigger may take
@@ -745,7 +752,7 @@ class _Burst:
             stopping = False
             # Interrupted, the loop ends and what was already downloaded is still delivered: its
             # original is kept and gone from the camera, so it must reach the burst's record.
-            for k in range(self.n):
+            for k in range(self.cap):
                 path = self._file_for(k)
                 if path is None:
                     break  # interrupted
@@ -763,7 +770,7 @@ class _Burst:
                 # coming are taken: the camera exposed them, and left there they would only
                 # fill its store.
                 stopping = stopping or (self.total_s is not None and time.monotonic() - self.t0 >= self.total_s)
-                more = k + 1 < self.n and not stopping
+                more = k + 1 < self.cap and not stopping
                 due = more and k + 1 == self.expected  # the camera has no more coming: trigger again
                 # Pipelined: the camera exposes k+1 while we fetch k. Only when the session's
                 # object store is full do we fetch first and start a fresh session.
@@ -851,8 +858,8 @@ class _Burst:
         """Trigger for frames k onwards: one, or a continuous run of several."""
         cam = self.cam
         room = ((cam.max_session_captures - cam._captures_since_init) // cam.files_per_shot
-                if cam.max_session_captures else self.n)
-        count = max(1, min(self.limit, self.n - k, room))
+                if cam.max_session_captures else self.cap)
+        count = max(1, min(self.limit, self.n - k, self.cap - k, room))
         w = self.widget  # reading the whole config again for it is slow on a real camera
         if w is not None and count != self.burst_set:
             w.set_value(type(w.get_value())(count))
