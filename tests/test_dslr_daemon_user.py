@@ -61,3 +61,50 @@ def test_expose_seconds_on_a_dslr_lasts_those_seconds(dslr, tmp_path):
     starts = [f["t_start_s"] for f in json.loads((tmp_path / "out" / "timed.json").read_text())["frames"]]
     period = max(b - a for a, b in zip(starts, starts[1:]))
     assert starts[-1] + 2 * period >= 3.0, (len(starts), starts[-1], period)
+
+
+def _cli(*args, **kw):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "sssi_capture.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ}, **kw)
+
+
+def _wait_frames(c, n):
+    """Until the running exposure has ``n`` frames (a hang guard, not a timing)."""
+    import time
+
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        ex = c.call("status").get("exposure") or {}
+        if ex.get("frames", 0) >= n:
+            return
+        time.sleep(0.05)
+    raise AssertionError("the exposure took no frames")
+
+
+def test_a_camera_unplugged_mid_burst_is_said_and_opened_again(tmp_path, monkeypatch):
+    # The cable pulled mid-burst: `sssi expose` prints the partial result's path and what the camera
+    # said (with what to check), not only "partial: camera_error"; the next exposure opens it again.
+    import os
+
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        monkeypatch.setenv("SSSI_BIND", ready["command"])
+        monkeypatch.setenv("SSSI_EVENTS", ready["events"])
+        p = _cli("expose", "--frames", "2000", "--name", "pulled", "--blur-fill", "off")
+        _wait_frames(c, 3)
+        os.rename(d / vcam.SLOT, d / "away")  # the virtual camera's picture gone: its reads fail
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 1, err
+        assert out.strip().splitlines()[-1].endswith("pulled.tiff")
+        assert "(partial: camera_error)" in err
+        assert "cable in" in err, err  # the camera's own account, naming what to check
+        os.rename(d / "away", d / vcam.SLOT)  # plugged in again
+        res = c.expose(n_frames=3, name="again", blur_fill="off")
+        assert res["stop_reason"] == "complete" and res["summary"]["frames_accepted"] == 3
