@@ -1,0 +1,123 @@
+"""A user whose install lacks a package: each is hidden by an import hook (``sitecustomize`` on
+PYTHONPATH) in the command's own process, as if it were not installed. The message names the pip that
+installs it, and nothing claims a step ran that did not."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from dng import dng_bytes, mosaic_rggb
+from sssi_capture.sim.scene import Scene, SimConfig
+
+HOOK = textwrap.dedent('''
+    import importlib.util, os, sys
+    _hidden = set(filter(None, os.environ.get("SSSI_TEST_HIDE", "").split(",")))
+
+    class _Hide:
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in _hidden:
+                raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+            return None
+
+    sys.meta_path.insert(0, _Hide())
+    _find_spec = importlib.util.find_spec
+    importlib.util.find_spec = lambda name, package=None: (
+        None if name.split(".")[0] in _hidden else _find_spec(name, package))
+''')
+
+
+def _env(tmp_path, hide: str) -> dict:
+    d = tmp_path / "hook"
+    d.mkdir(exist_ok=True)
+    (d / "sitecustomize.py").write_text(HOOK)
+    pp = os.pathsep.join(p for p in (str(d), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": pp, "SSSI_TEST_HIDE": hide}
+
+
+def _sssi(env, *args, tty=False, timeout=300):
+    """The CLI; with ``tty`` its stderr is a terminal (a pty), as in a shell."""
+    cmd = [sys.executable, "-m", "sssi_capture.cli", *args]
+    if not tty:
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+        return p.returncode, p.stdout, p.stderr
+    import pty
+
+    master, slave = pty.openpty()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=slave, env=env, text=True)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            b = os.read(master, 65536)
+        except OSError:  # EIO: the pty's other side closed
+            break
+        if not b:
+            break
+        chunks.append(b)
+    out = p.stdout.read()
+    p.wait(timeout=timeout)
+    os.close(master)
+    return p.returncode, out, b"".join(chunks).decode(errors="replace")
+
+
+def _dngs(d, n=4):
+    d.mkdir()
+    sc = Scene(SimConfig(width=160, height=120, color=True, n_frames=n, seed=9, shake_px=2))
+    for k in range(n):
+        lin = (sc.frame(k).pixels.astype(np.float32) / 255) ** 2.2 * 0.5
+        (d / f"IMG_{k:04d}.dng").write_bytes(dng_bytes(mosaic_rggb(lin)))
+    return d
+
+
+def _jpegs(d, n=4):
+    import cv2
+
+    d.mkdir()
+    sc = Scene(SimConfig(width=160, height=120, color=True, n_frames=n, seed=9, shake_px=2))
+    for k in range(n):
+        cv2.imwrite(str(d / f"f{k:03d}.jpg"), cv2.cvtColor(sc.frame(k).pixels, cv2.COLOR_RGB2BGR))
+    return d
+
+
+def test_stack_of_raw_files_without_rawpy_names_its_pip_and_writes_nothing(tmp_path):
+    src = _dngs(tmp_path / "raws")
+    rc, out, err = _sssi(_env(tmp_path, "rawpy"), "stack", str(src), "-o", str(tmp_path / "r.tiff"))
+    assert rc == 1, err
+    assert "pip install rawpy" in err, err
+    assert "Traceback" not in err and "stacked" not in err, err
+    assert not list(tmp_path.glob("r.*"))
+
+
+def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path):
+    # A DSLR's RAW frames are decoded by rawpy: without it, each would be downloaded (and gone from a
+    # camera shooting to its RAM) only to fail; the daemon says so before taking any.
+    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n')
+    rc, out, err = _sssi(_env(tmp_path, "rawpy"), "serve", "--config", str(tmp_path / "c.toml"),
+                         "--camera", "gphoto", timeout=60)
+    assert rc == 2, err
+    assert "pip install rawpy" in err, err
+    assert "ready" not in out
+
+
+def test_stack_on_a_terminal_without_tqdm_says_progress_as_lines(tmp_path):
+    src = _jpegs(tmp_path / "jpegs")
+    rc, out, err = _sssi(_env(tmp_path, "tqdm"), "stack", str(src), "-o", str(tmp_path / "r.tiff"), tty=True)
+    assert rc == 0, err
+    assert "Traceback" not in err, err
+    assert "pip install tqdm" in err, err  # said once: why there is no bar
+    assert "4 of 4 frames stacked" in err
+    assert out.strip().splitlines()[-1] == str(tmp_path / "r.tiff")
+
+
+def test_expose_on_a_terminal_without_tqdm_takes_the_exposure(tmp_path):
+    from daemon_util import running_daemon
+
+    with running_daemon(tmp_path) as (proc, ready, c):
+        env = {**_env(tmp_path, "tqdm"), "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        rc, out, err = _sssi(env, "expose", "--frames", "4", "--name", "bar", tty=True)
+    assert rc == 0, err
+    assert "Traceback" not in err and "pip install tqdm" in err, err
+    assert out.strip().splitlines()[-1].endswith("bar.tiff")
