@@ -60,6 +60,16 @@ def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: 
     return Decoded(np.ascontiguousarray(img), PixelFormat(layout, bits), enc, {})
 
 
+def require_rawpy():
+    """rawpy, else an ImportError naming the pip that installs it (a camera's RAW files need it)."""
+    try:
+        import rawpy
+    except ImportError as e:
+        raise ImportError(f"rawpy is missing ({e}); sssi-capture needs it to read RAW files (DNG, NEF, CR2, CR3, "
+                          "ARW, ...): pip install rawpy (or reinstall sssi-capture)") from e
+    return rawpy
+
+
 def decode_raw(data: bytes | str | Path, half_size: bool = True, name: str | None = None) -> Decoded:
     """RAW (DNG, CR2, NEF, ...) to linear 16-bit RGB with rawpy.
 
@@ -67,8 +77,7 @@ def decode_raw(data: bytes | str | Path, half_size: bool = True, name: str | Non
     the values are linear in scene light. ``half_size`` demosaics by 2x2 binning,
     which is fast and avoids interpolation.
     """
-    import rawpy
-
+    rawpy = require_rawpy()
     what = name or (Path(data).name if isinstance(data, (str, Path)) else "RAW data")
     try:
         raw = rawpy.imread(io.BytesIO(data)) if isinstance(data, (bytes, bytearray, memoryview)) else rawpy.imread(str(data))

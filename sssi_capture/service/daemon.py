@@ -767,6 +767,10 @@ def main(args) -> int:
         from .. import metadata
 
         metadata.require()
+        if str(settings.camera).startswith("gphoto"):  # a DSLR's RAW frames: else lost once downloaded
+            from ..decode import require_rawpy
+
+            require_rawpy()
     except ImportError as e:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
