@@ -55,8 +55,13 @@ class Progress:
         self._bar = None
         self._drops = 0  # frames the ring dropped, said once (see on_event)
         if not quiet and self.tty:
-            from tqdm import tqdm
-
+            try:
+                from tqdm import tqdm
+            except ImportError as e:  # a broken install: the lines a pipe gets, and why there is no bar
+                self.stream.write(f"sssi: no progress bar: tqdm is missing ({e}); pip install tqdm (or reinstall "
+                                  "sssi-capture); progress as lines meanwhile\n")
+                self.stream.flush()
+                return
             self._bar = tqdm(total=self.total, desc=stage, unit=unit.rstrip("s") or "it", file=self.stream,
                              dynamic_ncols=True, leave=True, mininterval=0.1)
 
