@@ -85,9 +85,10 @@ def _wait_frames(c, n):
     raise AssertionError("the exposure took no frames")
 
 
-def test_a_camera_unplugged_mid_burst_is_said_and_opened_again(tmp_path, monkeypatch):
-    # The cable pulled mid-burst: `sssi expose` prints the partial result's path and what the camera
-    # said (with what to check), not only "partial: camera_error"; the next exposure opens it again.
+@pytest.fixture
+def unplugged(tmp_path, monkeypatch):
+    """A daemon whose camera is unplugged mid-burst (`sssi expose --frames 2000 --name pulled`): the
+    client, the vcam folder, and the expose command's exit code, stdout and stderr."""
     import os
 
     sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
@@ -101,10 +102,30 @@ def test_a_camera_unplugged_mid_burst_is_said_and_opened_again(tmp_path, monkeyp
         _wait_frames(c, 3)
         os.rename(d / vcam.SLOT, d / "away")  # the virtual camera's picture gone: its reads fail
         out, err = p.communicate(timeout=120)
-        assert p.returncode == 1, err
-        assert out.strip().splitlines()[-1].endswith("pulled.tiff")
-        assert "(partial: camera_error)" in err
-        assert "cable in" in err, err  # the camera's own account, naming what to check
-        os.rename(d / "away", d / vcam.SLOT)  # plugged in again
-        res = c.expose(n_frames=3, name="again", blur_fill="off")
-        assert res["stop_reason"] == "complete" and res["summary"]["frames_accepted"] == 3
+        yield c, d, (p.returncode, out, err)
+
+
+def test_a_camera_unplugged_mid_burst_is_said_and_opened_again(unplugged):
+    # The cable pulled mid-burst: `sssi expose` prints the partial result's path and what the camera
+    # said (with what to check), not only "partial: camera_error"; the next exposure opens it again.
+    import os
+
+    c, d, (rc, out, err) = unplugged
+    assert rc == 1, err
+    assert out.strip().splitlines()[-1].endswith("pulled.tiff")
+    assert "(partial: camera_error)" in err
+    assert err.count("cable in") == 1, err  # the camera's own account, naming what to check; once
+    os.rename(d / "away", d / vcam.SLOT)  # plugged in again
+    res = c.expose(n_frames=3, name="again", blur_fill="off")
+    assert res["stop_reason"] == "complete" and res["summary"]["frames_accepted"] == 3
+
+
+def test_status_after_a_camera_lost_mid_burst_says_why_it_is_not_open(unplugged):
+    import subprocess
+    import sys
+
+    c, d, _ = unplugged
+    st = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "status"], capture_output=True, text=True,
+                        timeout=60)
+    assert "camera gphoto (not open)" in st.stdout, st.stdout
+    assert "last error (exposure pulled" in st.stdout and "cable in" in st.stdout, st.stdout
