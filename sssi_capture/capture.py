@@ -803,6 +803,11 @@ class Exposure:
                                  "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
                                  stage)
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
+        if self.capture.error is not None and self.capture.error[2] is None:
+            # The camera's account of a burst it ended (a pulled cable), with what to check: a report for
+            # `expose` and the daemon's last error. A failing stage's was reported as it failed.
+            reason, message, _stage = self.capture.error
+            self.emit("error", {"code": "unsupported" if self.capture.refused else reason.value, "message": message})
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
         self._explain_fill(summary["blur_fill"])

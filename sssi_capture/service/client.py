@@ -571,8 +571,6 @@ def _expose(c: Client, a) -> int:
         return _interrupted(c, started.get("name"))
     s = res["summary"]
     print(_stacked_line(res), file=sys.stderr)
-    for err in _why_it_stopped(res):  # said even with -q: why the burst ended early, and what to check
-        print(f"sssi: {err}", file=sys.stderr)
     if s.get("interval_not_kept"):
         k = s["interval_not_kept"]
         print(f"sssi: warning: the camera took a frame every {k['median_s']:g} s, not every {k['asked_s']:g} s as "
@@ -599,15 +597,6 @@ def _stacked_line(res: dict[str, Any]) -> str:
         return f"{line} (partial: {_why_partial(res['stop_reason'], dropped)})"
     lost = _dropped_words(dropped)
     return f"{line} ({lost})" if lost else line
-
-
-def _why_it_stopped(res: dict[str, Any]) -> list[str]:
-    """The camera's account of a burst it ended (a pulled cable, a camera error): the sidecar's errors of
-    the stop reason's code. A failing stage's are not among them: its event was said as it came."""
-    if not res.get("partial"):
-        return []
-    return [e["message"] for e in res["summary"].get("errors") or []
-            if e.get("code") == res["stop_reason"] and "stage" not in e and e.get("message")]
 
 
 def _dropped_words(dropped: dict[str, Any]) -> str:
