@@ -129,3 +129,26 @@ def test_status_after_a_camera_lost_mid_burst_says_why_it_is_not_open(unplugged)
                         timeout=60)
     assert "camera gphoto (not open)" in st.stdout, st.stdout
     assert "last error (exposure pulled" in st.stdout and "cable in" in st.stdout, st.stdout
+
+
+def test_status_of_a_timed_dslr_burst_says_when_it_ends(dslr):
+    # `sssi expose --seconds 4` on a DSLR (no --interval-s: no frame count to go by): status and the page
+    # say how long is left, from the seconds asked, not "10/? frames" with no end in sight.
+    import time
+
+    c = dslr
+    c.wait_subscribed()
+    rep, _ = c.call_raw("expose", {"total_s": 4.0, "name": "eta", "blur_fill": "off"})
+    assert rep["ok"], rep
+    etas = []
+    deadline = time.monotonic() + 120  # a hang guard
+    while time.monotonic() < deadline:
+        st = c.call("status")
+        if st["state"] != "exposing" and etas:
+            break
+        ex = st.get("exposure") or {}
+        if ex.get("frames"):
+            etas.append(ex.get("eta_s"))
+        time.sleep(0.1)
+    assert etas and all(e is not None and 0 <= e <= 4.0 for e in etas), etas
+    assert etas[-1] < etas[0]
