@@ -681,7 +681,10 @@ class Exposure:
         if len(st.segments) > len(self.segments_written):
             self._write_segment(st.segments[-1], rep.seq)
         done = len(st.reports)
-        eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
+        if self.req.total_s is not None:  # timed: the seconds asked end it (a DSLR says no interval to count by)
+            eta = max(0.0, self.req.total_s - (time.monotonic() - self._t0))
+        else:
+            eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
         self.emit("progress", {"frames": done, "accepted": st.accepted, "expected": self.expected,
                                "integrated_s": round(st.integrated_exposure_s, 6), "eta_s": eta})
         every = self.cfg.preview_every_s
