@@ -152,3 +152,25 @@ def test_status_of_a_timed_dslr_burst_says_when_it_ends(dslr):
         time.sleep(0.1)
     assert etas and all(e is not None and 0 <= e <= 4.0 for e in etas), etas
     assert etas[-1] < etas[0]
+
+
+def test_a_second_daemon_on_the_same_camera_is_refused_naming_the_first(tmp_path, monkeypatch):
+    # Two `sssi serve --camera gphoto` (other sockets, same camera): the second's exposure is refused,
+    # naming the daemon that has the camera, instead of both triggering it; the first goes on.
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    with running_daemon(tmp_path / "a", camera="gphoto") as (proc_a, ready_a, a):
+        assert a.call("status")["camera_open"]
+        with running_daemon(tmp_path / "b", camera="gphoto") as (proc_b, ready_b, b):
+            with pytest.raises(DaemonError) as e:
+                b.expose(n_frames=2, name="second", blur_fill="off")
+            assert e.value.code == "camera_unavailable"
+            assert f"another sssi daemon (pid {ready_a['pid']})" in e.value.message, e.value.message
+            assert not list((tmp_path / "b" / "out").glob("second*"))
+            res = a.expose(n_frames=2, name="first", blur_fill="off")
+            assert res["stop_reason"] == "complete"
+        # The first one closed (its camera with it): a new daemon opens the camera.
+    with running_daemon(tmp_path / "c", camera="gphoto") as (proc_c, ready_c, c):
+        assert c.expose(n_frames=2, name="third", blur_fill="off")["stop_reason"] == "complete"
