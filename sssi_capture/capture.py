@@ -694,7 +694,10 @@ class Exposure:
         if len(st.segments) > len(self.segments_written):
             self._write_segment(st.segments[-1], rep.seq)
         done = len(st.reports)
-        eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
+        if self.req.total_s is not None:  # timed: the seconds asked end it (a DSLR says no interval to count by)
+            eta = max(0.0, self.req.total_s - (time.monotonic() - self._t0))
+        else:
+            eta = max(0.0, (self.expected - done) * self.interval_s) if self.expected and self.interval_s else None
         self.emit("progress", {"frames": done, "accepted": st.accepted, "expected": self.expected,
                                "integrated_s": round(st.integrated_exposure_s, 6), "eta_s": eta})
         every = self.cfg.preview_every_s
@@ -819,6 +822,11 @@ class Exposure:
                                  "stage_failed" if self.stop_reason == StopReason.FAILED else "no_frames", summary,
                                  stage)
         self.stacker.release()  # 24 MP: the accumulator and scratch frames are ~600 MB we no longer need
+        if self.capture.error is not None and self.capture.error[2] is None:
+            # The camera's account of a burst it ended (a pulled cable), with what to check: a report for
+            # `expose` and the daemon's last error. A failing stage's was reported as it failed.
+            reason, message, _stage = self.capture.error
+            self.emit("error", {"code": "unsupported" if self.capture.refused else reason.value, "message": message})
         t_close = time.monotonic()
         image, summary["blur_fill"] = self._blur_fill(result)
         self._explain_fill(summary["blur_fill"])
