@@ -205,6 +205,13 @@ def cmd_stack(a: argparse.Namespace) -> int:
         n_frames = _replay_count(cam, a)
         if n_frames == 0:
             _die(f"--start {a.start} is past the last frame of {a.input}")
+        period = 1.0 / cam.fps
+        if a.exposure_s and n_frames != 1 and a.exposure_s > 1.01 * period:  # (1 %: timestamp jitter)
+            said = {"metadata": "the files' capture times", "default": "assumed: nothing gives the frames' times",
+                    "flags": "--fps", "video": "the video's rate"}.get(cam.timing.get("times"), cam.timing.get("times"))
+            _die(f"--exposure-s {a.exposure_s:g} is longer than the frame period ({period:.4g} s at {cam.fps:.4g} fps, "
+                 f"{said}): no frame is exposed longer than the time to the next; give --exposure-s of at most "
+                 f"{period:.4g}, or --fps for the frames' real rate")
         timing = _resolve_timing(cam, a, mode)
         # A video runs until it ends (or --max-frames): its container's count may be short.
         limit = n_frames if cam.files else (a.max_frames or 100_000)
