@@ -647,3 +647,20 @@ def test_a_file_still_being_written_is_said_to_be_empty_in_words(frames, tmp_pat
     err = capsys.readouterr().err
     assert "ErrorCode" not in err and "IMG_0007.JPG" in err and "empty" in err and "being written" in err, err
     assert sidecar(out)["frames_accepted"] == N
+
+
+def test_a_shot_copied_twice_is_stacked_once_and_the_burst_keeps_its_times(frames, tmp_path, capsys):
+    """The card copied twice into one folder leaves IMG_0003 (1).JPG beside IMG_0003.JPG (the same
+    bytes): that shot was stacked twice, and its twin's equal capture time threw the whole burst's
+    timing away ("the camera's clock does not tell the frames apart": 30 fps, no fill)."""
+    import shutil
+
+    d = write_jpegs(frames, tmp_path / "in", name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    shutil.copy(d / "IMG_0003.JPG", d / "IMG_0003 (1).JPG")
+    out = tmp_path / "r.tiff"
+    assert stack(d, out) == 0
+    err = capsys.readouterr().err
+    assert "IMG_0003 (1).JPG" in err and "copy of IMG_0003.JPG" in err, err
+    side = sidecar(out)
+    assert side["frames_seen"] == N and side["input"]["timing"]["times"] == "metadata"
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
