@@ -109,9 +109,65 @@ def dng_conversions(files: list[Path]) -> tuple[list[Path], list[Path]]:
     return [p for p in files if p not in dropped], copies
 
 
+def byte_copies(files: list[Path]) -> tuple[list[Path], list[tuple[Path, Path]]]:
+    """Files that are byte for byte another file of the folder (a card copied twice: IMG_0003 (1).JPG
+    beside IMG_0003.JPG): the files to stack (of each set the shortest name) and each copy
+    with its original. Only files of one size are read, by blocks, until they differ."""
+    by_size: dict[int, list[Path]] = {}
+    for p in files:
+        try:
+            by_size.setdefault(p.stat().st_size, []).append(p)
+        except OSError:
+            pass
+    # Files of one size (a camera's uncompressed RAWs, an astro camera's FITS all are) by their first
+    # 64 kB, which hold their headers and capture times: only true copies are compared whole.
+    groups: dict[tuple[int, bytes], list[Path]] = {}
+    for size, same in by_size.items():
+        if size == 0 or len(same) < 2:
+            continue  # (empty files are said as such when read)
+        for p in same:
+            groups.setdefault((size, _head_digest(p)), []).append(p)
+    copies: list[tuple[Path, Path]] = []
+    for same in groups.values():
+        if len(same) < 2:
+            continue
+        kept: list[Path] = []
+        for p in sorted(same, key=lambda q: (len(q.name), natural_key(q))):  # "IMG_1.JPG" before "IMG_1 (1).JPG"
+            original = next((q for q in kept if _same_bytes(p, q)), None)
+            if original is None:
+                kept.append(p)
+            else:
+                copies.append((p, original))
+    dropped = {c for c, _ in copies}
+    return [p for p in files if p not in dropped], copies
+
+
+def _head_digest(p: Path, head: int = 1 << 16) -> bytes:
+    import hashlib
+
+    try:
+        with open(p, "rb") as f:
+            return hashlib.blake2b(f.read(head), digest_size=16).digest()
+    except OSError:
+        return str(p).encode()  # unreadable: a group of its own (said when it is read)
+
+
+def _same_bytes(a: Path, b: Path, block: int = 1 << 20) -> bool:
+    try:
+        with open(a, "rb") as fa, open(b, "rb") as fb:
+            while True:
+                x, y = fa.read(block), fb.read(block)
+                if x != y:
+                    return False
+                if not x:
+                    return True
+    except OSError:
+        return False
+
+
 def frames_of(folder: Path, files: list[Path], warnings: list[str]) -> list[Path]:
-    """The files of a card folder that are frames: earlier sssi results skipped, and of each
-    RAW+JPEG pair the RAW only; what was skipped is said in ``warnings``.
+    """The files of a card folder that are frames: earlier sssi results skipped, a file copied twice
+    once, and of each RAW+JPEG pair the RAW only; what was skipped is said in ``warnings``.
 
     Raises
     ------
@@ -139,6 +195,11 @@ def frames_of(folder: Path, files: list[Path], warnings: list[str]) -> list[Path
         warnings.append(f"{twins[0].name}{more} are the camera's copies of RAW files beside them "
                         f"(RAW+JPEG): each shot is stacked once, from its RAW file; to stack the "
                         f"JPEGs instead, move the RAW files out of the folder")
+    files, copies = byte_copies(files)
+    if copies:
+        more = f" and {len(copies) - 1} more" if len(copies) > 1 else ""
+        warnings.append(f"{copies[0][0].name} is a copy of {copies[0][1].name} (the same bytes){more}: each shot "
+                        "is stacked once")
     return files
 
 
