@@ -664,3 +664,17 @@ def test_a_shot_copied_twice_is_stacked_once_and_the_burst_keeps_its_times(frame
     side = sidecar(out)
     assert side["frames_seen"] == N and side["input"]["timing"]["times"] == "metadata"
     assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([k * INTERVAL_S for k in range(N)], abs=1e-6)
+
+
+def test_one_shot_twice_among_distinct_times_is_named_not_taken_for_a_coarse_clock(frames, tmp_path, capsys):
+    """IMG_0003.JPG and an edited copy of it (other bytes, the same EXIF) among frames 50 ms apart:
+    the pair's equal time was taken for a clock that cannot tell frames apart, so the whole burst
+    went to 30 fps and the shot was stacked twice. It is one error naming the pair (exit 2)."""
+    d = write_jpegs(frames, tmp_path / "in", name=lambda k: f"IMG_{k + 1:04d}.JPG")
+    (d / "IMG_0003-edit.JPG").write_bytes(cf.exif_jpeg(frames[2], cf.camera_fields(shot(2)), quality=80))
+    out = tmp_path / "o" / "r.tiff"
+    out.parent.mkdir()
+    assert stack(d, out) == 2
+    err = capsys.readouterr().err
+    assert "IMG_0003.JPG" in err and "IMG_0003-edit.JPG" in err and "same shot" in err, err
+    assert not list(out.parent.iterdir())
