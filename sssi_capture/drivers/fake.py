@@ -197,7 +197,13 @@ class ReplayCamera(DriverBase):
         if times_src is None and sub and len(sub) == len(ok):
             times_src = "metadata"
             self.files, self.file_meta, times = capture_order(self.files, self.file_meta, _between_known(clock), warn)
-            tie = next((k for k in range(1, len(times)) if times[k] == times[k - 1]), None)
+            ties = [k for k in range(1, len(times)) if times[k] == times[k - 1]]
+            if ties and 4 * len(ties) < len(times) - 1:  # a few among times apart: a shot there twice
+                a, b = self.files[ties[0] - 1].name, self.files[ties[0]].name
+                raise BadInput(f"{a} and {b} have the same capture time, sub-seconds and all, while the other "
+                               "frames' times are apart: the same shot twice (a copy, an edit)? move one of them "
+                               "out of the folder")
+            tie = ties[0] if ties else None
             if tie is not None:  # a clock that does not tell the frames apart cannot time them
                 times_src = "default"
                 a, b = self.files[tie - 1].name, self.files[tie].name
