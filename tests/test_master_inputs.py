@@ -123,3 +123,24 @@ def test_a_master_made_into_its_own_darks_folder_is_not_combined_again(tmp_path,
     # Made again under its own name: the master is replaced, from the darks alone.
     assert cli_main(["master", "dark", str(d), "-o", str(d / "master.fits"), "--overwrite", "-q"]) == 0
     assert fits.getheader(d / "master.fits")["NCOMBINE"] == 4
+
+
+def test_a_half_size_raw_master_with_full_raw_lights_names_the_raw_flag(tmp_path, capsys):
+    """A DSLR's DNG darks made into a master (RAW half size, the default), then the lights stacked
+    with --raw full: "IMG_0010.DNG is 320x240x3 but dark.fits is 160x120x3: calibration frames must
+    match the frames in size (same camera, same ROI and binning)": the size was the --raw flag's."""
+    pytest.importorskip("pidng")
+    import dng
+
+    rgb = np.random.default_rng(2).uniform(0.1, 0.6, (48, 64, 3))
+    for name, level in (("darks", 0.01), ("lights", 1.0)):
+        (tmp_path / name).mkdir()
+        for k in range(3):
+            (tmp_path / name / f"IMG_{k:04d}.DNG").write_bytes(
+                cf.dng_with_exif(dng.mosaic_rggb(rgb * level), T0 + datetime.timedelta(seconds=0.05 * k), 0.01))
+    assert cli_main(["master", "dark", str(tmp_path / "darks"), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(tmp_path / "lights"), "-o", str(tmp_path / "r.tiff"), "--raw", "full",
+                  "--dark", str(tmp_path / "dark.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--raw full" in err and "sssi master" in err, err
