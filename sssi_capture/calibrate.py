@@ -505,8 +505,20 @@ class Calibration:
                                                      "--dark, --bias or --flat)")
         why = self.mismatch(data.shape, layout, str(path), extras.get("binning"))
         if why:
-            raise CalibrationError(why)
+            raise CalibrationError(why + self._raw_size_hint(path, data.shape, raw_half_size))
         return self.temperature_warnings(path, extras.get("temperature_c"))
+
+    def _raw_size_hint(self, path: str | Path, shape: tuple[int, ...], raw_half_size: bool) -> str:
+        """For a RAW light twice (or half) the master's size: it was decoded at the other --raw."""
+        from .decode import RAW_SUFFIXES
+
+        (h, w), (mh, mw) = shape[:2], self.shape[:2]
+        if Path(path).suffix.lower() not in RAW_SUFFIXES or (h, w) not in ((2 * mh, 2 * mw), (mh // 2, mw // 2)):
+            return ""
+        used, other = ("half", "full") if raw_half_size else ("full", "half")
+        return (f"; RAW frames and their masters must be decoded alike, and these frames are at --raw {used}, "
+                f"the master at {other} size: make the master from its frames with `sssi master KIND FOLDER -o "
+                f"MASTER.fits --raw {used}`, or stack with --raw {other}")
 
     def temperature_warnings(self, path: str | Path, temperature_c: float | None) -> list[str]:
         """A warning naming the dark and its temperature when the light ``path`` was taken at
