@@ -56,3 +56,17 @@ def test_pyturbojpeg_decodes_exactly_like_opencv(monkeypatch):
     assert got.shape == ref.shape and np.array_equal(got, ref)
     with pytest.raises(decode.DecodeError):
         decode.decode_bytes(data[:300], "cut.jpg")
+
+
+@pytest.mark.parametrize("kw", [{"byteorder": ">"}, {"bigtiff": True}, {"bigtiff": True, "byteorder": ">"}])
+def test_a_portrait_tiff_of_any_byte_order_or_bigtiff_reads_as_stored(tmp_path, kw):
+    """Orientation 5-8 TIFFs OpenCV cannot read are read from a copy tagged 1: big-endian ones too,
+    and BigTIFF (a result past 4 GB, a scanner's file), whose directory entries are laid out otherwise."""
+    import tifffile
+
+    from sssi_capture.decode import read_image
+
+    a = (np.random.default_rng(1).random((24, 32, 3)) * 65535).astype(np.uint16)
+    tifffile.imwrite(tmp_path / "p.tiff", a, photometric="rgb", extratags=[(274, "H", 1, 8, True)], **kw)
+    d = read_image(tmp_path / "p.tiff")
+    assert d.pixels.shape == a.shape and (d.pixels == a).all()
