@@ -117,22 +117,32 @@ def decode_bytes(data: bytes, name: str, encoding: Encoding | None = None, raw_h
 
 
 def _quarter_turn_tag(f: io.BufferedIOBase) -> tuple[int, str] | None:
-    """Where a classic TIFF's IFD0 Orientation value is (file offset, byte order), when it is 5-8
-    (the picture stored turned a quarter: a camera held in portrait); else None."""
-    head = f.read(8)
-    order = {b"II*\x00": "<", b"MM\x00*": ">"}.get(head[:4])
+    """Where a TIFF's (or BigTIFF's) IFD0 Orientation value is (file offset, byte order), when it is
+    5-8 (the picture stored turned a quarter: a camera held in portrait); else None."""
+    head = f.read(16)
+    order = {b"II": "<", b"MM": ">"}.get(head[:2])
     if order is None or len(head) < 8:
         return None
-    f.seek(struct.unpack(order + "I", head[4:8])[0])
-    count = f.read(2)
-    if len(count) < 2:  # an IFD past the end: a file cut short, for the decoder to refuse
+    magic = struct.unpack(order + "H", head[2:4])[0]
+    if magic == 42:  # classic: 4-byte offsets, 12-byte entries of tag, type, count (4), value (4)
+        ifd, count_fmt, entry, at_count = struct.unpack(order + "I", head[4:8])[0], "H", 12, "I"
+    elif magic == 43 and len(head) == 16:  # BigTIFF: 8-byte offsets, 20-byte entries
+        ifd, count_fmt, entry, at_count = struct.unpack(order + "Q", head[8:16])[0], "Q", 20, "Q"
+    else:
         return None
-    entries = f.read(12 * struct.unpack(order + "H", count)[0])
-    for at in range(0, len(entries) - 11, 12):
-        tag, kind, n = struct.unpack(order + "HHI", entries[at:at + 8])
+    f.seek(ifd)
+    size = struct.calcsize(order + count_fmt)
+    count = f.read(size)
+    if len(count) < size:  # an IFD past the end: a file cut short, for the decoder to refuse
+        return None
+    entries = f.read(entry * struct.unpack(order + count_fmt, count)[0])
+    value_at = 4 + struct.calcsize(order + at_count)
+    for at in range(0, len(entries) - entry + 1, entry):
+        tag, kind = struct.unpack(order + "HH", entries[at:at + 4])
+        n = struct.unpack(order + at_count, entries[at + 4:value_at + at])[0]
         if tag == 274 and kind == 3 and n == 1:
-            value = struct.unpack(order + "H", entries[at + 8:at + 10])[0]
-            return (f.tell() - len(entries) + at + 8, order) if 5 <= value <= 8 else None
+            value = struct.unpack(order + "H", entries[at + value_at:at + value_at + 2])[0]
+            return (ifd + size + at + value_at, order) if 5 <= value <= 8 else None
     return None
 
 
