@@ -249,3 +249,12 @@ def test_an_exposure_longer_than_the_frame_period_is_refused(sim_dir, tmp_path, 
     err = capsys.readouterr().err
     assert e.value.code == 2 and "--exposure-s" in err and "frame period" in err, err
     assert not list(tmp_path.iterdir())
+
+
+def test_no_blur_beside_a_blur_fill_mode_is_refused_not_one_of_them_chosen(sim_dir, tmp_path, capsys):
+    """`--blur-fill paper --no-blur`: the fill was off without a word, the paper mode asked for ignored."""
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(sim_dir), "-o", str(tmp_path / "r.tiff"), "--blur-fill", "paper", "--no-blur"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--no-blur" in err and "--blur-fill paper" in err, err
+    assert not list(tmp_path.iterdir())
