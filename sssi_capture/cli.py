@@ -195,7 +195,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
 
         _not_a_frame(out, Path(a.input), [f for f in list_burst_files(Path(a.input)) if not is_result(f)])
     name = out.stem
-    mode = "off" if a.no_blur else a.blur_fill
+    if a.no_blur and a.blur_fill not in (None, "off"):
+        _die(f"--no-blur and --blur-fill {a.blur_fill} ask for two things: give one of them")
+    mode = "off" if a.no_blur else a.blur_fill or "auto"
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
                        start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
@@ -485,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW/FITS frames, or a video file")
     s.add_argument("-o", "--output", required=True,
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
-    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto",
+    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default=None,
                    help="fill the gaps between frames with motion blur (default auto: where things move)")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--denoise", choices=["off", "auto"], default="off",
