@@ -740,3 +740,27 @@ def test_an_upper_case_suffix_is_written_as_asked_and_overwritten_whole(burst, t
     with pytest.raises(SystemExit) as e:
         cli_main(["stack", str(d), "-o", str(out / "MINE.tif"), "--no-blur", "-q"])
     assert e.value.code == 2 and (out / "MINE.TIF").read_bytes() == b"the user's own"
+
+
+def test_fits_frames_with_the_time_in_time_obs_keep_their_times(tmp_path, capsys):
+    """Older FITS writers (MaxIm DL, the FITS standard before 1998's Y2K rules) put the date alone in
+    DATE-OBS ('2026-12-12') and the time in TIME-OBS: every frame was read as taken at midnight, so
+    the burst's times were thrown away as a clock that cannot tell frames apart, and the result's
+    DATE-OBS said midnight."""
+    from astropy.io import fits
+
+    d = tmp_path / "lights"
+    d.mkdir()
+    rng = np.random.default_rng(4)
+    for k in range(4):
+        t = T0 + datetime.timedelta(seconds=40 * k)
+        cf.indi_fits(d / f"L_{k:03d}.fits", (1000 + rng.normal(0, 30, (48, 64))).astype(np.uint16), t, 30.0)
+        with fits.open(d / f"L_{k:03d}.fits", mode="update") as h:
+            h[0].header["DATE-OBS"] = t.strftime("%Y-%m-%d")
+            h[0].header["TIME-OBS"] = t.strftime("%H:%M:%S.%f")[:-3]
+    out = tmp_path / "r.fits"
+    assert cli_main(["stack", str(d), "-o", str(out), "--no-blur", "-q"]) == 0
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["input"]["timing"]["times"] == "metadata", capsys.readouterr().err
+    assert [f["t_start_s"] for f in side["frames"]] == pytest.approx([0, 40, 80, 120], abs=1e-3)
+    assert fits.getheader(out)["DATE-OBS"] == T0.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
