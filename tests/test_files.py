@@ -752,9 +752,10 @@ def test_fits_frames_with_the_time_in_time_obs_keep_their_times(tmp_path, capsys
     d = tmp_path / "lights"
     d.mkdir()
     rng = np.random.default_rng(4)
+    scene = cv2.GaussianBlur(rng.uniform(2000, 40000, (96, 128)), (0, 0), 2)  # texture to register
     for k in range(4):
         t = T0 + datetime.timedelta(seconds=40 * k)
-        cf.indi_fits(d / f"L_{k:03d}.fits", (1000 + rng.normal(0, 30, (48, 64))).astype(np.uint16), t, 30.0)
+        cf.indi_fits(d / f"L_{k:03d}.fits", (scene + rng.normal(0, 30, scene.shape)).astype(np.uint16), t, 30.0)
         with fits.open(d / f"L_{k:03d}.fits", mode="update") as h:
             h[0].header["DATE-OBS"] = t.strftime("%Y-%m-%d")
             h[0].header["TIME-OBS"] = t.strftime("%H:%M:%S.%f")[:-3]
