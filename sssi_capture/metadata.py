@@ -329,7 +329,7 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
 
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:
-    """DATE-OBS (UTC, ISO 8601), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
+    """DATE-OBS (UTC, ISO 8601; a date alone with the time in TIME-OBS), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
     XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
     out = FileMeta()
     try:
@@ -364,6 +364,8 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
             rows = [r[dx:] + r[:dx] for r in rows]
             out.bayer_pattern = "".join(rows)
         when = header.get("DATE-OBS")
+        if when and "T" not in str(when) and " " not in str(when).strip() and header.get("TIME-OBS"):
+            when = f"{str(when).strip()}T{str(header['TIME-OBS']).strip()}"  # the date and time in two cards
         if when:
             t = datetime.datetime.fromisoformat(str(when).strip().replace("Z", ""))
             if t.tzinfo is not None:
