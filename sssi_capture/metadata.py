@@ -329,8 +329,8 @@ def icc_summary(profile: bytes) -> tuple[str | None, str | None, bool | None]:
 
 
 def read_fits_meta(path: str | Path, header=None) -> FileMeta:
-    """DATE-OBS (UTC, ISO 8601; a date alone with the time in TIME-OBS), EXPTIME, INSTRUME, BAYERPAT (+XBAYROFF/YBAYROFF), ROWORDER,
-    XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
+    """DATE-OBS (UTC, ISO 8601; a date alone with the time in TIME-OBS), EXPTIME, INSTRUME, BAYERPAT
+    (+XBAYROFF/YBAYROFF), ROWORDER, XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
     out = FileMeta()
     try:
         if header is None:
