@@ -530,7 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of FITS, RAW or 16-bit PNG/TIFF calibration frames")
     s.add_argument("-o", "--output", required=True, help="MASTER.fits")
     s.add_argument("--rule", choices=["median", "kappa-sigma"], default="median", help="per-pixel combination")
-    s.add_argument("--kappa", type=positive_float, default=None, help="kappa-sigma: clip at this many sigma (default 3)")
+    s.add_argument("--kappa", type=positive_float, default=None,
+                   help="kappa-sigma: clip at this many sigma (default 3)")
     s.add_argument("--bias", default=None, help="flats: master bias subtracted from each flat")
     s.add_argument("--dark", default=None, help="flats: master dark at the flats' exposure (instead of the bias)")
     s.add_argument("--raw", choices=["half", "full"], default="half", help="RAW decode, as for stack")
