@@ -144,3 +144,19 @@ def test_a_half_size_raw_master_with_full_raw_lights_names_the_raw_flag(tmp_path
                   "--dark", str(tmp_path / "dark.fits")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "--raw full" in err and "sssi master" in err, err
+
+
+def test_a_master_among_the_lights_is_said_to_be_given_as_its_flag_not_combined(tmp_path, capsys):
+    """`sssi master dark darks -o lights/dark.fits`, then `stack lights`: the master was left out as
+    "1 dark frames (dark.fits): combine them with `sssi master dark DARKS -o dark.fits`", though it is
+    that master; it is named as one, with the flag that applies it."""
+    lights = _frames(tmp_path / "lights", "Light Frame", 30.0, 3000)
+    darks = _frames(tmp_path / "darks", "Dark Frame", 30.0, 1200)
+    assert cli_main(["master", "dark", str(darks), "-o", str(lights / "dark.fits"), "-q"]) == 0
+    capsys.readouterr()
+    try:
+        cli_main(["stack", str(lights), "-o", str(tmp_path / "r.fits"), "-q"])
+    except SystemExit:
+        pass  # (the lights here are flat noise: what matters is what is said of the master)
+    err = capsys.readouterr().err
+    assert "dark.fits" in err and f"--dark {lights / 'dark.fits'}" in err and "combine them" not in err, err
