@@ -265,13 +265,17 @@ def leave_out_calibration_frames(folder: Path, files: list[Path], metas: list[An
     lights became the reference, and the stack a stack of darks."""
     kinds = [frame_kind(getattr(m, "image_type", None)) for m in metas]
     out: dict[str, list[str]] = {}
-    for f, k in zip(files, kinds):
-        if k != "light":
+    masters: list[str] = []  # a master made into the lights' folder: to be given, not combined
+    for f, m, k in zip(files, metas, kinds):
+        if k != "light" and str(getattr(m, "image_type", None) or "").strip().lower().startswith("master"):
+            flag = "dark" if k == "flat-dark" else k
+            masters.append(f"{f.name} is a master {flag}: give it as --{flag} {shlex.quote(str(f))}")
+        elif k != "light":
             out.setdefault(k, []).append(f.name)
-    if not out:
+    if not out and not masters:
         return files, metas
-    said = "; ".join(f"{len(names)} {kind} frames ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}): "
-                     f"{_MASTER_FIX[kind]}" for kind, names in out.items())
+    said = "; ".join([f"{len(names)} {kind} frames ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}): "
+                      f"{_MASTER_FIX[kind]}" for kind, names in out.items()] + masters)
     if all(k != "light" for k in kinds):
         raise CameraError(f"{folder} has no light frames, by their FITS IMAGETYP: {said}")
     warnings.append(f"left out, not lights by their FITS IMAGETYP: {said}")
