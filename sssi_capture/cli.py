@@ -195,7 +195,9 @@ def cmd_stack(a: argparse.Namespace) -> int:
 
         _not_a_frame(out, Path(a.input), [f for f in list_burst_files(Path(a.input)) if not is_result(f)])
     name = out.stem
-    mode = "off" if a.no_blur else a.blur_fill
+    if a.no_blur and a.blur_fill not in (None, "off"):
+        _die(f"--no-blur and --blur-fill {a.blur_fill} ask for two things: give one of them")
+    mode = "off" if a.no_blur else a.blur_fill or "auto"
     cam = ReplayCamera(a.input, fps=a.fps, exposure_s=a.exposure_s, step=a.step, encoding=a.encoding,
                        start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
@@ -205,6 +207,13 @@ def cmd_stack(a: argparse.Namespace) -> int:
         n_frames = _replay_count(cam, a)
         if n_frames == 0:
             _die(f"--start {a.start} is past the last frame of {a.input}")
+        period = 1.0 / cam.fps
+        if a.exposure_s and n_frames != 1 and a.exposure_s > 1.01 * period:  # (1 %: timestamp jitter)
+            said = {"metadata": "the files' capture times", "default": "assumed: nothing gives the frames' times",
+                    "flags": "--fps", "video": "the video's rate"}.get(cam.timing.get("times"), cam.timing.get("times"))
+            _die(f"--exposure-s {a.exposure_s:g} is longer than the frame period ({period:.4g} s at {cam.fps:.4g} fps, "
+                 f"{said}): no frame is exposed longer than the time to the next; give --exposure-s of at most "
+                 f"{period:.4g}, or --fps for the frames' real rate")
         timing = _resolve_timing(cam, a, mode)
         # A video runs until it ends (or --max-frames): its container's count may be short.
         limit = n_frames if cam.files else (a.max_frames or 100_000)
@@ -478,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of PNG/TIFF/JPEG/RAW/FITS frames, or a video file")
     s.add_argument("-o", "--output", required=True,
                    help="OUT.tiff (linear TIFF, ICC + EXIF) or OUT.fits; also writes OUT.jpg and OUT.json")
-    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default="auto",
+    s.add_argument("--blur-fill", choices=["off", "paper", "auto"], default=None,
                    help="fill the gaps between frames with motion blur (default auto: where things move)")
     s.add_argument("--no-blur", action="store_true", help="same as --blur-fill off")
     s.add_argument("--denoise", choices=["off", "auto"], default="off",
@@ -521,7 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="folder of FITS, RAW or 16-bit PNG/TIFF calibration frames")
     s.add_argument("-o", "--output", required=True, help="MASTER.fits")
     s.add_argument("--rule", choices=["median", "kappa-sigma"], default="median", help="per-pixel combination")
-    s.add_argument("--kappa", type=positive_float, default=None, help="kappa-sigma: clip at this many sigma (default 3)")
+    s.add_argument("--kappa", type=positive_float, default=None,
+                   help="kappa-sigma: clip at this many sigma (default 3)")
     s.add_argument("--bias", default=None, help="flats: master bias subtracted from each flat")
     s.add_argument("--dark", default=None, help="flats: master dark at the flats' exposure (instead of the bias)")
     s.add_argument("--raw", choices=["half", "full"], default="half", help="RAW decode, as for stack")

@@ -123,3 +123,40 @@ def test_a_master_made_into_its_own_darks_folder_is_not_combined_again(tmp_path,
     # Made again under its own name: the master is replaced, from the darks alone.
     assert cli_main(["master", "dark", str(d), "-o", str(d / "master.fits"), "--overwrite", "-q"]) == 0
     assert fits.getheader(d / "master.fits")["NCOMBINE"] == 4
+
+
+def test_a_half_size_raw_master_with_full_raw_lights_names_the_raw_flag(tmp_path, capsys):
+    """A DSLR's DNG darks made into a master (RAW half size, the default), then the lights stacked
+    with --raw full: "IMG_0010.DNG is 320x240x3 but dark.fits is 160x120x3: calibration frames must
+    match the frames in size (same camera, same ROI and binning)": the size was the --raw flag's."""
+    pytest.importorskip("pidng")
+    import dng
+
+    rgb = np.random.default_rng(2).uniform(0.1, 0.6, (48, 64, 3))
+    for name, level in (("darks", 0.01), ("lights", 1.0)):
+        (tmp_path / name).mkdir()
+        for k in range(3):
+            (tmp_path / name / f"IMG_{k:04d}.DNG").write_bytes(
+                cf.dng_with_exif(dng.mosaic_rggb(rgb * level), T0 + datetime.timedelta(seconds=0.05 * k), 0.01))
+    assert cli_main(["master", "dark", str(tmp_path / "darks"), "-o", str(tmp_path / "dark.fits"), "-q"]) == 0
+    with pytest.raises(SystemExit) as e:
+        cli_main(["stack", str(tmp_path / "lights"), "-o", str(tmp_path / "r.tiff"), "--raw", "full",
+                  "--dark", str(tmp_path / "dark.fits")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--raw full" in err and "sssi master" in err, err
+
+
+def test_a_master_among_the_lights_is_said_to_be_given_as_its_flag_not_combined(tmp_path, capsys):
+    """`sssi master dark darks -o lights/dark.fits`, then `stack lights`: the master was left out as
+    "1 dark frames (dark.fits): combine them with `sssi master dark DARKS -o dark.fits`", though it is
+    that master; it is named as one, with the flag that applies it."""
+    lights = _frames(tmp_path / "lights", "Light Frame", 30.0, 3000)
+    darks = _frames(tmp_path / "darks", "Dark Frame", 30.0, 1200)
+    assert cli_main(["master", "dark", str(darks), "-o", str(lights / "dark.fits"), "-q"]) == 0
+    capsys.readouterr()
+    try:
+        cli_main(["stack", str(lights), "-o", str(tmp_path / "r.fits"), "-q"])
+    except SystemExit:
+        pass  # (the lights here are flat noise: what matters is what is said of the master)
+    err = capsys.readouterr().err
+    assert "dark.fits" in err and f"--dark {lights / 'dark.fits'}" in err and "combine them" not in err, err
