@@ -17,6 +17,7 @@ import logging
 import os
 import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -27,7 +28,7 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without the extra
     raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
 
-from .. import notation
+from .. import locks, notation
 from ..decode import RAW_SUFFIXES, DecodeError, decode_bytes
 from ..metadata import read_meta
 
@@ -157,6 +158,13 @@ class NoPicture(CameraDisconnected):
     """A trigger brought no picture in time."""
 
 
+def _lock_dir() -> Path:
+    """Where the cameras' locks are: one place for every daemon of this user, whatever its sockets."""
+    d = Path(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()) / f"sssi-capture-{os.getuid()}-cameras"
+    d.mkdir(mode=0o700, exist_ok=True)
+    return d
+
+
 def _explain(e: "gp.GPhoto2Error", action: str) -> CameraError:
     code = e.code
     if code == _NO_MEMORY:
@@ -228,6 +236,7 @@ class GPhotoCamera(DriverBase):
         self._keep_dir: Path | None = None  # keep-raw: the camera's own files go here before deletion
         self._keep_failed: str | None = None
         self.kept_on_camera = 0  # files left on the camera because they could not be kept
+        self._held: int | None = None  # the lock naming this process as the camera's user (_hold)
 
     def keep_originals(self, folder: Path | None) -> None:
         """With a folder, each downloaded file's bytes are written there as the camera made them
@@ -273,7 +282,30 @@ class GPhotoCamera(DriverBase):
             self.model = cam.get_abilities().model
         except gp.GPhoto2Error:
             self.model = "?"
+        self._hold(cam)
         super().open()
+
+    def _hold(self, cam: "gp.Camera") -> None:
+        """Note this process as the camera's user (a lock named after its port), or refuse, naming the sssi
+        daemon that has it: two would trigger one camera (libgphoto2's virtual one lets them; a real one's
+        USB claim fails, where the message could only guess at the desktop's auto-mounter)."""
+        try:
+            port = cam.get_port_info().get_path()
+        except gp.GPhoto2Error:
+            return
+        try:
+            self._held = locks.take(_lock_dir() / f"gphoto-{re.sub(r'[^A-Za-z0-9.-]', '_', port)}.lock")
+        except locks.Held as e:
+            if e.pid == str(os.getpid()):
+                return  # this process's other driver (a library caller's): its own business
+            self.camera = None
+            try:
+                cam.exit()
+            except gp.GPhoto2Error:
+                pass
+            raise CameraError(f"another sssi daemon (pid {e.pid}) has this camera ({self.model} on {port}); stop it "
+                              f"(`kill {e.pid}`, or `sssi shutdown` against it), or choose another camera "
+                              "(`sssi cameras`, --camera gphoto:MODEL)") from None
 
     def close(self) -> None:
         if self.camera is not None:
@@ -282,6 +314,9 @@ class GPhotoCamera(DriverBase):
             except gp.GPhoto2Error:
                 pass
         self.camera = None
+        if self._held is not None:
+            locks.release(self._held)
+            self._held = None
         super().close()
 
     def _reinit(self) -> None:

@@ -8,9 +8,10 @@ nothing stale. ``tcp://`` endpoints already refuse a second bind (EADDRINUSE).
 """
 from __future__ import annotations
 
-import fcntl
 import os
 from pathlib import Path
+
+from .. import locks
 
 
 class EndpointBusy(RuntimeError):
@@ -33,20 +34,14 @@ class EndpointClaim:
     def _claim(self, sock: Path, ep: str) -> None:
         # As the daemon makes it: group-readable for the system service, private when run by hand.
         sock.parent.mkdir(parents=True, exist_ok=True, mode=0o750 if os.environ.get("RUNTIME_DIRECTORY") else 0o700)
-        lock = sock.with_name(sock.name + ".lock")
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
-            os.close(fd)
-            raise EndpointBusy(f"another sssi daemon (pid {pid}) is serving {ep}; stop it first "
-                               f"(`sssi shutdown`, or `kill {pid}`), or give this one another --bind/--events") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+            fd = locks.take(sock.with_name(sock.name + ".lock"))
+        except locks.Held as e:
+            raise EndpointBusy(f"another sssi daemon (pid {e.pid}) is serving {ep}; stop it first "
+                               f"(`sssi shutdown`, or `kill {e.pid}`), or give this one another --bind/--events") from None
         self._fds.append(fd)
 
     def release(self) -> None:
         for fd in self._fds:
-            os.close(fd)  # closing drops the flock; the file stays (removing it would race a new daemon)
+            locks.release(fd)  # the file stays (removing it would race a new daemon)
         self._fds.clear()

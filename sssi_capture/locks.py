@@ -1,0 +1,40 @@
+"""Exclusive locks that name their holder: a ``flock`` on a file holding the owner's pid.
+
+The kernel drops a flock when its process ends, however it ends, so a crash leaves nothing stale;
+the file itself stays (removing it would race the next owner). Used for a daemon's ipc endpoints
+(``service/claim.py``) and for a camera a daemon has open (``drivers/gphoto.py``).
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+from pathlib import Path
+
+
+class Held(RuntimeError):
+    """Another process holds the lock; ``pid`` is what it wrote ("?" if nothing)."""
+
+    def __init__(self, path: Path, pid: str):
+        super().__init__(f"{path} is held by pid {pid}")
+        self.path, self.pid = path, pid
+
+
+def take(path: Path) -> int:
+    """Lock ``path`` (made if need be, private) and write our pid into it; the open descriptor, for
+    :func:`release`. Raises :class:`Held` when another open file has it (another process, or this one
+    through another descriptor)."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise Held(path, pid) from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return fd
+
+
+def release(fd: int) -> None:
+    os.close(fd)  # closing drops the flock
+
