@@ -174,3 +174,33 @@ def test_a_second_daemon_on_the_same_camera_is_refused_naming_the_first(tmp_path
         # The first one closed (its camera with it): a new daemon opens the camera.
     with running_daemon(tmp_path / "c", camera="gphoto") as (proc_c, ready_c, c):
         assert c.expose(n_frames=2, name="third", blur_fill="off")["stop_reason"] == "complete"
+
+
+def test_a_usb_claim_refused_while_a_daemon_has_a_camera_names_that_daemon(tmp_path, monkeypatch):
+    # A real camera's second user fails libgphoto2's USB claim (the virtual camera has none: that error is
+    # raised here, the one thing mocked): with an sssi daemon holding a camera, the message names it
+    # rather than only the desktop's auto-mounter.
+    import gphoto2 as gp
+
+    from sssi_capture.drivers.base import CameraError
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))
+
+    class Claimed(GPhotoCamera):
+        def _connect(self):
+            def init():
+                raise gp.GPhoto2Error(gp.GP_ERROR_IO_USB_CLAIM)
+            return self._retry(init, "open the camera")
+
+    with running_daemon(tmp_path / "a", camera="gphoto") as (proc, ready, a):
+        assert a.call("status")["camera_open"]
+        with pytest.raises(CameraError) as e:
+            Claimed().open()
+        assert f"another sssi daemon (pid {ready['pid']})" in str(e.value), str(e.value)
+    with pytest.raises(CameraError) as e:  # none: the usual suspects
+        Claimed().open()
+    assert "gvfs-gphoto2" in str(e.value)
