@@ -38,3 +38,18 @@ def take(path: Path) -> int:
 def release(fd: int) -> None:
     os.close(fd)  # closing drops the flock
 
+
+
+def holder(path: Path) -> str | None:
+    """The pid that holds ``path``'s lock now, else None (the lock is left as it was found)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return os.read(fd, 32).decode(errors="replace").strip() or "?"
+    finally:
+        os.close(fd)
+    return None

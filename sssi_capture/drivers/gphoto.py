@@ -170,6 +170,12 @@ def _explain(e: "gp.GPhoto2Error", action: str) -> CameraError:
     if code == _NO_MEMORY:
         return StoreFull(f"camera storage is full while trying to {action}; capture to RAM, or empty the card")
     if code == _CLAIM:
+        held = (locks.holder(f) for f in _lock_dir().glob("gphoto-*.lock"))
+        ours = sorted({pid for pid in held if pid not in (None, str(os.getpid()))})
+        if ours:  # an sssi daemon of this user has a camera open: most likely this one
+            return CameraError(f"could not claim the USB device while trying to {action}: another sssi daemon "
+                               f"(pid {', '.join(ours)}) has a camera open; stop it (`kill {ours[0]}`, or `sssi "
+                               "shutdown` against it), or choose another camera (`sssi cameras`, --camera gphoto:MODEL)")
         return CameraError(f"could not claim the USB device while trying to {action}: another process holds the "
                            "camera, usually the desktop's auto-mounter (gvfs-gphoto2-volume-monitor, or a photo "
                            "app). Stop it (e.g. `pkill -f gvfs-gphoto2`) and try again.")
