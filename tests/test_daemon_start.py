@@ -69,7 +69,10 @@ def test_a_missing_optional_package_fails_before_the_ready_line(tmp_path):
     out = serve("--camera", "gphoto", *endpoints(rt), "--output-dir", str(tmp_path),
                 env={"PYTHONPATH": str(shadow)})
     assert out.returncode == 2 and out.stdout == ""
-    assert "--camera gphoto: the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'" in out.stderr
+    # The pip of the interpreter serving (./sssi's .venv), and from a clone the clone, not a name PyPI lacks.
+    root = Path(__file__).resolve().parents[1]
+    assert (f"--camera gphoto: the gphoto driver needs python-gphoto2: {sys.executable} -m pip install "
+            f"-e '{root}[gphoto]'") in out.stderr, out.stderr
 
 
 def test_config_file_reads_without_tomllib(tmp_path):

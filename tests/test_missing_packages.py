@@ -86,7 +86,7 @@ def test_stack_of_raw_files_without_rawpy_names_its_pip_and_writes_nothing(tmp_p
     src = _dngs(tmp_path / "raws")
     rc, out, err = _sssi(_env(tmp_path, "rawpy"), "stack", str(src), "-o", str(tmp_path / "r.tiff"))
     assert rc == 1, err
-    assert "pip install rawpy" in err, err
+    assert f"{sys.executable} -m pip install rawpy" in err, err  # this interpreter's pip
     assert "Traceback" not in err and "stacked" not in err, err
     assert not list(tmp_path.glob("r.*"))
 
@@ -98,7 +98,7 @@ def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path)
     rc, out, err = _sssi(_env(tmp_path, "rawpy"), "serve", "--config", str(tmp_path / "c.toml"),
                          "--camera", "gphoto", timeout=60)
     assert rc == 2, err
-    assert "pip install rawpy" in err, err
+    assert f"{sys.executable} -m pip install rawpy" in err, err
     assert "ready" not in out
 
 
@@ -107,7 +107,7 @@ def test_stack_on_a_terminal_without_tqdm_says_progress_as_lines(tmp_path):
     rc, out, err = _sssi(_env(tmp_path, "tqdm"), "stack", str(src), "-o", str(tmp_path / "r.tiff"), tty=True)
     assert rc == 0, err
     assert "Traceback" not in err, err
-    assert "pip install tqdm" in err, err  # said once: why there is no bar
+    assert f"{sys.executable} -m pip install tqdm" in err, err  # said once: why there is no bar
     assert "4 of 4 frames stacked" in err
     assert out.strip().splitlines()[-1] == str(tmp_path / "r.tiff")
 
@@ -119,5 +119,5 @@ def test_expose_on_a_terminal_without_tqdm_takes_the_exposure(tmp_path):
         env = {**_env(tmp_path, "tqdm"), "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
         rc, out, err = _sssi(env, "expose", "--frames", "4", "--name", "bar", tty=True)
     assert rc == 0, err
-    assert "Traceback" not in err and "pip install tqdm" in err, err
+    assert "Traceback" not in err and f"{sys.executable} -m pip install tqdm" in err, err
     assert out.strip().splitlines()[-1].endswith("bar.tiff")
