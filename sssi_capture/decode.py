@@ -65,8 +65,10 @@ def require_rawpy():
     try:
         import rawpy
     except ImportError as e:
+        from .install import pip_install
+
         raise ImportError(f"rawpy is missing ({e}); sssi-capture needs it to read RAW files (DNG, NEF, CR2, CR3, "
-                          "ARW, ...): pip install rawpy (or reinstall sssi-capture)") from e
+                          f"ARW, ...): {pip_install('rawpy')} (or reinstall sssi-capture)") from e
     return rawpy
 
 

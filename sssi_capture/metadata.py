@@ -36,8 +36,10 @@ def _lib():
             try:
                 import exiv2
             except ImportError as e:
+                from .install import pip_install
+
                 raise ImportError(f"python-exiv2 is missing ({e}); sssi-capture needs it to write every result's "
-                                  "EXIF/XMP and to read camera files' metadata: pip install exiv2 (or reinstall "
+                                  f"EXIF/XMP and to read camera files' metadata: {pip_install('exiv2')} (or reinstall "
                                   "sssi-capture)") from e
 
             exiv2.LogMsg.setLevel(exiv2.LogMsg.Level.mute)  # CR3 (BMFF) support is built into libexiv2 0.28

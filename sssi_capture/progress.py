@@ -58,8 +58,10 @@ class Progress:
             try:
                 from tqdm import tqdm
             except ImportError as e:  # a broken install: the lines a pipe gets, and why there is no bar
-                self.stream.write(f"sssi: no progress bar: tqdm is missing ({e}); pip install tqdm (or reinstall "
-                                  "sssi-capture); progress as lines meanwhile\n")
+                from .install import pip_install
+
+                self.stream.write(f"sssi: no progress bar: tqdm is missing ({e}); {pip_install('tqdm')} (or "
+                                  "reinstall sssi-capture); progress as lines meanwhile\n")
                 self.stream.flush()
                 return
             self._bar = tqdm(total=self.total, desc=stage, unit=unit.rstrip("s") or "it", file=self.stream,

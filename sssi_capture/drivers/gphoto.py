@@ -23,10 +23,12 @@ from pathlib import Path
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable, Iterator
 
+from ..install import extra_install
+
 try:
     import gphoto2 as gp
 except ImportError as e:  # pragma: no cover - exercised only without the extra
-    raise ImportError("the gphoto driver needs python-gphoto2: pip install 'sssi-capture[gphoto]'") from e
+    raise ImportError(f"the gphoto driver needs python-gphoto2: {extra_install('gphoto')}") from e
 
 from .. import locks, notation
 from ..decode import RAW_SUFFIXES, DecodeError, decode_bytes

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from ...install import extra_install
 from .models import WebConfig
 
 log = logging.getLogger("sssi.web")
@@ -65,14 +66,6 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ip.version == 6 else host
 
 
-def _web_extra_install() -> str:
-    """The command that installs the web extra for this sssi: into the interpreter running it (from a
-    clone, ./sssi's .venv), from the clone when it runs from one."""
-    root = Path(__file__).resolve().parents[3]
-    what = f"-e '{root}[web]'" if (root / "pyproject.toml").is_file() else "'sssi-capture[web]'"
-    return f"{sys.executable} -m pip install {what}"
-
-
 class WebSide:
     """Binds ``settings.http``, then runs ``python -m sssi_capture.service.web`` on that socket.
 
@@ -85,7 +78,7 @@ class WebSide:
 
         missing = [m for m in _NEEDS if importlib.util.find_spec(m) is None]
         if missing:
-            raise WebUnavailable(f"--http needs {', '.join(missing)}: {_web_extra_install()}")
+            raise WebUnavailable(f"--http needs {', '.join(missing)}: {extra_install('web')}")
         self.s = settings
         host, port = parse_http_address(settings.http)
         self.loopback = http_is_loopback(host)
