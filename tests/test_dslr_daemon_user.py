@@ -204,3 +204,51 @@ def test_a_usb_claim_refused_while_a_daemon_has_a_camera_names_that_daemon(tmp_p
     with pytest.raises(CameraError) as e:  # none: the usual suspects
         Claimed().open()
     assert "gvfs-gphoto2" in str(e.value)
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "shutdown"])
+def test_expose_says_the_daemon_stopped_its_exposure(tmp_path, monkeypatch, how):
+    # The daemon stopped mid-burst (systemctl stop, `sssi shutdown` from another terminal): `sssi expose`
+    # says so, not only "partial: aborted" as if someone had aborted it; the partial result is named.
+    import signal
+
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        monkeypatch.setenv("SSSI_BIND", ready["command"])
+        monkeypatch.setenv("SSSI_EVENTS", ready["events"])
+        p = _cli("expose", "--frames", "2000", "--name", "stopped", "--blur-fill", "off")
+        _wait_frames(c, 3)
+        if how == "SIGTERM":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            c.call("shutdown")
+        out, err = p.communicate(timeout=120)
+        proc.wait(timeout=60)
+    assert p.returncode == 1, err
+    assert out.strip().endswith("stopped.tiff"), (out, err)
+    said = {"SIGTERM": "the daemon is stopping (SIGTERM)", "shutdown": "the daemon is stopping (`sssi shutdown`)"}
+    assert said[how] in err, err
+
+
+def test_a_result_written_as_the_daemon_goes_away_is_still_named(tmp_path, monkeypatch):
+    # A daemon stopped mid-burst (SIGTERM, `sssi shutdown`) writes the partial result, says result_ready,
+    # and closes: the client's `result` request then found no one ("no reply to 'result' ... is `sssi
+    # serve` running?"), and `expose` named no path, for a result on disk. Here the daemon is gone at
+    # result_ready, always: the result is named from what result_ready and the sidecar say.
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    d = tmp_path / "vcam"
+    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        def gone_at_result(ev):
+            if ev["type"] == "result_ready":
+                proc.kill()
+                proc.wait(timeout=30)
+
+        res = c.expose(n_frames=3, name="last", blur_fill="off", on_event=gone_at_result)
+    assert proc.returncode is not None  # it was gone before the result was asked for
+    assert res["paths"]["tiff"] == str(tmp_path / "out" / "last.tiff")
+    assert res["stop_reason"] == "complete" and res["summary"]["frames_accepted"] == 3
