@@ -184,6 +184,24 @@ class Client:
             frames = self._sub.recv_multipart()
             yield json.loads(frames[1]), (frames[2] if len(frames) > 2 else None)
 
+    def _result_after(self, name: str, ready: dict[str, Any]) -> dict[str, Any]:
+        """The result that ``ready`` (its result_ready event) announced. A daemon stopping (SIGTERM, shutdown)
+        writes it and closes, maybe before it answers: then it is what the event and the result's sidecar say
+        (when this machine can read it), for a result that is on disk."""
+        try:
+            return self.result(name)[0]
+        except DaemonError:
+            if not ready.get("paths"):
+                raise
+        summary: dict[str, Any] = {}
+        try:
+            summary = json.loads(Path(ready["paths"]["sidecar"]).read_text())
+        except (KeyError, OSError, ValueError):
+            log.warning("the daemon went away before it sent the summary of %s, and its sidecar is not readable "
+                        "here", name)
+        return {"name": name, "paths": ready["paths"], "partial": ready.get("partial", True),
+                "stop_reason": ready.get("stop_reason", "complete"), "summary": summary, "preview_attached": False}
+
     def expose(self, on_event: Callable[[dict[str, Any]], None] | None = None, wait: bool = True,
                timeout_s: float | None = None, **args: Any) -> dict[str, Any]:
         """Start an exposure and (with ``wait``) follow its events to the end; returns the result."""
@@ -207,7 +225,7 @@ class Client:
                 if on_event:
                     on_event(ev)
                 if ev["type"] == "result_ready":
-                    return self.result(name)[0]
+                    return self._result_after(name, ev["data"])
                 if ev["type"] == "error" and ev.get("final"):  # other errors are reports; the exposure goes on
                     raise DaemonError(ev["data"].get("code", "error"), ev["data"].get("message", "?"))
             if time.monotonic() - last_status > 2.0:  # missed events: status still tells the truth
@@ -570,7 +588,8 @@ def _expose(c: Client, a) -> int:
             return _live_stopped(c, started.get("name"), a)
         return _interrupted(c, started.get("name"))
     s = res["summary"]
-    print(_stacked_line(res), file=sys.stderr)
+    print(_stacked_line(res) if s else "sssi: the daemon went away before it sent the result's summary: its sidecar "
+          f"(.json) beside the result has it" + (" (partial)" if res["partial"] else ""), file=sys.stderr)
     if s.get("interval_not_kept"):
         k = s["interval_not_kept"]
         print(f"sssi: warning: the camera took a frame every {k['median_s']:g} s, not every {k['asked_s']:g} s as "
