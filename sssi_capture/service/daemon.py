@@ -98,6 +98,7 @@ class Daemon:
         self.event_seq = 0
         self.counters = {"requests": 0, "errors": 0, "events": 0}
         self._signalled = False
+        self._stopped_by = "`sssi shutdown`"  # what stops the daemon, as the exposure it ends is told
         self.web = None  # the live-view page's process (service/web), with --http
 
     # ------------------------------------------------------------------ camera
@@ -232,6 +233,11 @@ class Daemon:
                     if stop_deadline is None:
                         stop_deadline = now + self.s.shutdown_grace_s
                         self.abort_evt.set()
+                        if self.state not in ("idle", "saving"):  # its client would see "aborted" and no more
+                            self._publish("error", self.current_id, {
+                                "code": "daemon_stopping", "name": self.current_name,
+                                "message": f"the daemon is stopping ({self._stopped_by}): exposure "
+                                           f"{self.current_name} ends here; what it stacked is written, partial"})
                     # The capture thread too: the camera is closed once it has put the settings back.
                     if (self.worker is None or not self.worker.is_alive()) and self._capture_ended() \
                             or now > stop_deadline:
@@ -256,6 +262,7 @@ class Daemon:
 
     def _on_signal(self, signum, frame) -> None:  # only sets a flag: the loop does the work
         self._signalled = True
+        self._stopped_by = signal.Signals(signum).name
 
     def _close(self) -> None:
         from . import systemd
