@@ -18,13 +18,29 @@ from daemon_util import running_daemon
 pytestmark = pytest.mark.gphoto
 
 
-@pytest.fixture
-def dslr(tmp_path, monkeypatch):
-    """A daemon on the virtual camera, serving one JPEG on every capture."""
+def _virtual_dslr(tmp_path, monkeypatch):
+    """libgphoto2's virtual camera serving one JPEG on every capture, for the daemons started after (they
+    inherit VCAMERADIR, and their driver switches to vusb); its folder."""
     sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
     d = tmp_path / "vcam"
     vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))  # the daemon process inherits it; its driver switches to vusb
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    return d
+
+
+def _long_burst_from_cli(monkeypatch, ready, c, name):
+    """`sssi expose --frames 2000 --name NAME` against the daemon ``ready`` names, once it has 3 frames."""
+    monkeypatch.setenv("SSSI_BIND", ready["command"])
+    monkeypatch.setenv("SSSI_EVENTS", ready["events"])
+    p = _cli("expose", "--frames", "2000", "--name", name, "--blur-fill", "off")
+    _wait_frames(c, 3)
+    return p
+
+
+@pytest.fixture
+def dslr(tmp_path, monkeypatch):
+    """A daemon on the virtual camera, serving one JPEG on every capture."""
+    _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
         yield c
 
@@ -91,15 +107,9 @@ def unplugged(tmp_path, monkeypatch):
     client, the vcam folder, and the expose command's exit code, stdout and stderr."""
     import os
 
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    d = _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
-        monkeypatch.setenv("SSSI_BIND", ready["command"])
-        monkeypatch.setenv("SSSI_EVENTS", ready["events"])
-        p = _cli("expose", "--frames", "2000", "--name", "pulled", "--blur-fill", "off")
-        _wait_frames(c, 3)
+        p = _long_burst_from_cli(monkeypatch, ready, c, "pulled")
         os.rename(d / vcam.SLOT, d / "away")  # the virtual camera's picture gone: its reads fail
         out, err = p.communicate(timeout=120)
         yield c, d, (p.returncode, out, err)
@@ -157,10 +167,7 @@ def test_status_of_a_timed_dslr_burst_says_when_it_ends(dslr):
 def test_a_second_daemon_on_the_same_camera_is_refused_naming_the_first(tmp_path, monkeypatch):
     # Two `sssi serve --camera gphoto` (other sockets, same camera): the second's exposure is refused,
     # naming the daemon that has the camera, instead of both triggering it; the first goes on.
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path / "a", camera="gphoto") as (proc_a, ready_a, a):
         assert a.call("status")["camera_open"]
         with running_daemon(tmp_path / "b", camera="gphoto") as (proc_b, ready_b, b):
@@ -185,10 +192,7 @@ def test_a_usb_claim_refused_while_a_daemon_has_a_camera_names_that_daemon(tmp_p
     from sssi_capture.drivers.base import CameraError
     from sssi_capture.drivers.gphoto import GPhotoCamera
 
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    _virtual_dslr(tmp_path, monkeypatch)
 
     class Claimed(GPhotoCamera):
         def _connect(self):
@@ -212,15 +216,9 @@ def test_expose_says_the_daemon_stopped_its_exposure(tmp_path, monkeypatch, how)
     # says so, not only "partial: aborted" as if someone had aborted it; the partial result is named.
     import signal
 
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
-        monkeypatch.setenv("SSSI_BIND", ready["command"])
-        monkeypatch.setenv("SSSI_EVENTS", ready["events"])
-        p = _cli("expose", "--frames", "2000", "--name", "stopped", "--blur-fill", "off")
-        _wait_frames(c, 3)
+        p = _long_burst_from_cli(monkeypatch, ready, c, "stopped")
         if how == "SIGTERM":
             proc.send_signal(signal.SIGTERM)
         else:
@@ -238,10 +236,7 @@ def test_a_result_written_as_the_daemon_goes_away_is_still_named(tmp_path, monke
     # and closes: the client's `result` request then found no one ("no reply to 'result' ... is `sssi
     # serve` running?"), and `expose` named no path, for a result on disk. Here the daemon is gone at
     # result_ready, always: the result is named from what result_ready and the sidecar say.
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
         def gone_at_result(ev):
             if ev["type"] == "result_ready":
