@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import hashlib
 import logging
 import os
 import re
@@ -301,8 +302,11 @@ class GPhotoCamera(DriverBase):
             port = cam.get_port_info().get_path()
         except gp.GPhoto2Error:
             return
+        key = re.sub(r"[^A-Za-z0-9.-]", "_", port)
+        if os.environ.get("VCAMERADIR"):  # libgphoto2's virtual cameras all sit on usb:001,001: one a folder
+            key += "-" + hashlib.sha1(os.path.realpath(os.environ["VCAMERADIR"]).encode()).hexdigest()[:12]
         try:
-            self._held = locks.take(_lock_dir() / f"gphoto-{re.sub(r'[^A-Za-z0-9.-]', '_', port)}.lock")
+            self._held = locks.take(_lock_dir() / f"gphoto-{key}.lock")
         except locks.Held as e:
             if e.pid == str(os.getpid()):
                 return  # this process's other driver (a library caller's): its own business
