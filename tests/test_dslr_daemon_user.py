@@ -247,3 +247,21 @@ def test_a_result_written_as_the_daemon_goes_away_is_still_named(tmp_path, monke
     assert proc.returncode is not None  # it was gone before the result was asked for
     assert res["paths"]["tiff"] == str(tmp_path / "out" / "last.tiff")
     assert res["stop_reason"] == "complete" and res["summary"]["frames_accepted"] == 3
+
+
+def test_a_timed_burst_paced_faster_than_the_camera_says_it_took_fewer_frames(tmp_path, monkeypatch):
+    # `sssi expose --seconds 1 --interval-s 0.01` on a camera that takes a frame every ~0.05 s: the burst
+    # still ends at 1 s, so it is not "that much longer", as a counted burst (--frames) is: it holds fewer.
+    import subprocess
+    import sys
+
+    _virtual_dslr(tmp_path, monkeypatch)
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        env = {**__import__("os").environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        run = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--seconds", "1", "--interval-s",
+                              "0.01", "--exposure-s", "1/200", "--name", "paced", "--blur-fill", "off"],
+                             capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "not every 0.01 s as asked (--interval-s)" in run.stderr, run.stderr
+    assert "spans that much longer" not in run.stderr
+    assert "the 1 s held fewer frames than the 100 asked" in run.stderr, run.stderr
