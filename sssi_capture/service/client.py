@@ -592,8 +592,11 @@ def _expose(c: Client, a) -> int:
           f"(.json) beside the result has it" + (" (partial)" if res["partial"] else ""), file=sys.stderr)
     if s.get("interval_not_kept"):
         k = s["interval_not_kept"]
+        # A timed burst still ends at its seconds (no trigger after them): fewer frames, not a longer span.
+        then = (f"the {a.seconds:g} s held fewer frames than the {round(a.seconds / k['asked_s'])} asked"
+                if a.seconds else "the burst spans that much longer")
         print(f"sssi: warning: the camera took a frame every {k['median_s']:g} s, not every {k['asked_s']:g} s as "
-              "asked (--interval-s): it cannot keep up; the burst spans that much longer", file=sys.stderr)
+              f"asked (--interval-s): it cannot keep up; {then}", file=sys.stderr)
     for seg in started.get("unsaved", []):  # said even with -q: a stack held only in the daemon's memory
         print(f"sssi: warning: {seg} could not be written and is kept by the daemon: `sssi save {seg}` writes it "
               f"(`--as OTHER` under another name); new exposures wait until then", file=sys.stderr)
