@@ -265,3 +265,20 @@ def test_a_timed_burst_paced_faster_than_the_camera_says_it_took_fewer_frames(tm
     assert "not every 0.01 s as asked (--interval-s)" in run.stderr, run.stderr
     assert "spans that much longer" not in run.stderr
     assert "the 1 s held fewer frames than the 100 asked" in run.stderr, run.stderr
+
+
+def test_a_shutter_speed_the_camera_lacks_is_refused_in_the_flags_words(tmp_path, monkeypatch):
+    # `sssi expose --exposure-s 1/3` where the camera has 1/10 and 1 s: refused before anything is taken,
+    # naming the flag the user typed and the speeds offered, not our setting's name.
+    import subprocess
+    import sys
+
+    _virtual_dslr(tmp_path, monkeypatch)
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        env = {**__import__("os").environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        run = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--frames", "3", "--exposure-s",
+                              "1/3", "--name", "slow"], capture_output=True, text=True, env=env, timeout=120)
+        assert c.call("status")["last_result"] is None
+    assert run.returncode == 2, run.stderr
+    assert "--exposure-s" in run.stderr and "exposure_s" not in run.stderr, run.stderr
+    assert "0.1000s" in run.stderr and "1.0000s" in run.stderr  # the speeds it offers, in its words
