@@ -577,10 +577,10 @@ def _expose(c: Client, a) -> int:
             res = c.expose(on_event=show, **args)
     except DaemonError as e:
         msg = e.message
-        if e.code == "bad_args":  # the daemon checks the request; say it in the flags' words
+        if e.code in ("bad_args", "unsupported"):  # the request's own fault: say it in the flags' words
             msg = msg.removeprefix("expose: ").replace("message: ", "").replace("Value error, ", "")
-            for field, flag in FLAG_NAMES.items():
-                msg = re.sub(rf"\b{field}\b", flag, msg)
+            for field, flag in FLAG_NAMES.items():  # "exposure_s=0.333333 is not near": "--exposure-s 0.333333"
+                msg = re.sub(rf"\b{field}\b=?", lambda m, flag=flag: flag + (" " if m[0].endswith("=") else ""), msg)
         print(f"sssi expose: error: {msg}" + ("" if e.code == "bad_args" else f" ({e.code})"), file=sys.stderr)
         return 2 if e.code in USAGE_ERRORS else 1
     except KeyboardInterrupt:
