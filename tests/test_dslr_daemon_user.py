@@ -1,5 +1,7 @@
 """A photographer with a DSLR on USB, behind a real ``sssi serve --camera gphoto``: libgphoto2's virtual
 PTP camera (its ``vusb`` iolib, VCAMERADIR) in the daemon process, spoken to over ZeroMQ."""
+import os
+
 import pytest
 
 from conftest import require_or_skip
@@ -80,7 +82,6 @@ def test_expose_seconds_on_a_dslr_lasts_those_seconds(dslr, tmp_path):
 
 
 def _cli(*args, **kw):
-    import os
     import subprocess
     import sys
 
@@ -105,7 +106,6 @@ def _wait_frames(c, n):
 def unplugged(tmp_path, monkeypatch):
     """A daemon whose camera is unplugged mid-burst (`sssi expose --frames 2000 --name pulled`): the
     client, the vcam folder, and the expose command's exit code, stdout and stderr."""
-    import os
 
     d = _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
@@ -118,7 +118,6 @@ def unplugged(tmp_path, monkeypatch):
 def test_a_camera_unplugged_mid_burst_is_said_and_opened_again(unplugged):
     # The cable pulled mid-burst: `sssi expose` prints the partial result's path and what the camera
     # said (with what to check), not only "partial: camera_error"; the next exposure opens it again.
-    import os
 
     c, d, (rc, out, err) = unplugged
     assert rc == 1, err
@@ -257,7 +256,7 @@ def test_a_timed_burst_paced_faster_than_the_camera_says_it_took_fewer_frames(tm
 
     _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
-        env = {**__import__("os").environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        env = {**os.environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
         run = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--seconds", "1", "--interval-s",
                               "0.01", "--exposure-s", "1/200", "--name", "paced", "--blur-fill", "off"],
                              capture_output=True, text=True, env=env, timeout=120)
@@ -275,7 +274,7 @@ def test_a_shutter_speed_the_camera_lacks_is_refused_in_the_flags_words(tmp_path
 
     _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
-        env = {**__import__("os").environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        env = {**os.environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
         run = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--frames", "3", "--exposure-s",
                               "1/3", "--name", "slow"], capture_output=True, text=True, env=env, timeout=120)
         assert c.call("status")["last_result"] is None
