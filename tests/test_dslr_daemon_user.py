@@ -1,5 +1,7 @@
 """A photographer with a DSLR on USB, behind a real ``sssi serve --camera gphoto``: libgphoto2's virtual
 PTP camera (its ``vusb`` iolib, VCAMERADIR) in the daemon process, spoken to over ZeroMQ."""
+import os
+
 import pytest
 
 from conftest import require_or_skip
@@ -18,13 +20,29 @@ from daemon_util import running_daemon
 pytestmark = pytest.mark.gphoto
 
 
-@pytest.fixture
-def dslr(tmp_path, monkeypatch):
-    """A daemon on the virtual camera, serving one JPEG on every capture."""
+def _virtual_dslr(tmp_path, monkeypatch):
+    """libgphoto2's virtual camera serving one JPEG on every capture, for the daemons started after (they
+    inherit VCAMERADIR, and their driver switches to vusb); its folder."""
     sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
     d = tmp_path / "vcam"
     vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))  # the daemon process inherits it; its driver switches to vusb
+    monkeypatch.setenv("VCAMERADIR", str(d))
+    return d
+
+
+def _long_burst_from_cli(monkeypatch, ready, c, name):
+    """`sssi expose --frames 2000 --name NAME` against the daemon ``ready`` names, once it has 3 frames."""
+    monkeypatch.setenv("SSSI_BIND", ready["command"])
+    monkeypatch.setenv("SSSI_EVENTS", ready["events"])
+    p = _cli("expose", "--frames", "2000", "--name", name, "--blur-fill", "off")
+    _wait_frames(c, 3)
+    return p
+
+
+@pytest.fixture
+def dslr(tmp_path, monkeypatch):
+    """A daemon on the virtual camera, serving one JPEG on every capture."""
+    _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
         yield c
 
@@ -64,7 +82,6 @@ def test_expose_seconds_on_a_dslr_lasts_those_seconds(dslr, tmp_path):
 
 
 def _cli(*args, **kw):
-    import os
     import subprocess
     import sys
 
@@ -89,17 +106,10 @@ def _wait_frames(c, n):
 def unplugged(tmp_path, monkeypatch):
     """A daemon whose camera is unplugged mid-burst (`sssi expose --frames 2000 --name pulled`): the
     client, the vcam folder, and the expose command's exit code, stdout and stderr."""
-    import os
 
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    d = _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
-        monkeypatch.setenv("SSSI_BIND", ready["command"])
-        monkeypatch.setenv("SSSI_EVENTS", ready["events"])
-        p = _cli("expose", "--frames", "2000", "--name", "pulled", "--blur-fill", "off")
-        _wait_frames(c, 3)
+        p = _long_burst_from_cli(monkeypatch, ready, c, "pulled")
         os.rename(d / vcam.SLOT, d / "away")  # the virtual camera's picture gone: its reads fail
         out, err = p.communicate(timeout=120)
         yield c, d, (p.returncode, out, err)
@@ -108,7 +118,6 @@ def unplugged(tmp_path, monkeypatch):
 def test_a_camera_unplugged_mid_burst_is_said_and_opened_again(unplugged):
     # The cable pulled mid-burst: `sssi expose` prints the partial result's path and what the camera
     # said (with what to check), not only "partial: camera_error"; the next exposure opens it again.
-    import os
 
     c, d, (rc, out, err) = unplugged
     assert rc == 1, err
@@ -157,10 +166,7 @@ def test_status_of_a_timed_dslr_burst_says_when_it_ends(dslr):
 def test_a_second_daemon_on_the_same_camera_is_refused_naming_the_first(tmp_path, monkeypatch):
     # Two `sssi serve --camera gphoto` (other sockets, same camera): the second's exposure is refused,
     # naming the daemon that has the camera, instead of both triggering it; the first goes on.
-    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
-    d = tmp_path / "vcam"
-    vcam.VirtualCamFeeder(d, [vcam.jpeg_bytes(sc.frame(0).pixels)])
-    monkeypatch.setenv("VCAMERADIR", str(d))
+    _virtual_dslr(tmp_path, monkeypatch)
     with running_daemon(tmp_path / "a", camera="gphoto") as (proc_a, ready_a, a):
         assert a.call("status")["camera_open"]
         with running_daemon(tmp_path / "b", camera="gphoto") as (proc_b, ready_b, b):
@@ -174,3 +180,104 @@ def test_a_second_daemon_on_the_same_camera_is_refused_naming_the_first(tmp_path
         # The first one closed (its camera with it): a new daemon opens the camera.
     with running_daemon(tmp_path / "c", camera="gphoto") as (proc_c, ready_c, c):
         assert c.expose(n_frames=2, name="third", blur_fill="off")["stop_reason"] == "complete"
+
+
+def test_a_usb_claim_refused_while_a_daemon_has_a_camera_names_that_daemon(tmp_path, monkeypatch):
+    # A real camera's second user fails libgphoto2's USB claim (the virtual camera has none: that error is
+    # raised here, the one thing mocked): with an sssi daemon holding a camera, the message names it
+    # rather than only the desktop's auto-mounter.
+    import gphoto2 as gp
+
+    from sssi_capture.drivers.base import CameraError
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    _virtual_dslr(tmp_path, monkeypatch)
+
+    class Claimed(GPhotoCamera):
+        def _connect(self):
+            def init():
+                raise gp.GPhoto2Error(gp.GP_ERROR_IO_USB_CLAIM)
+            return self._retry(init, "open the camera")
+
+    with running_daemon(tmp_path / "a", camera="gphoto") as (proc, ready, a):
+        assert a.call("status")["camera_open"]
+        with pytest.raises(CameraError) as e:
+            Claimed().open()
+        assert f"another sssi daemon (pid {ready['pid']})" in str(e.value), str(e.value)
+    with pytest.raises(CameraError) as e:  # none: the usual suspects
+        Claimed().open()
+    assert "gvfs-gphoto2" in str(e.value)
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "shutdown"])
+def test_expose_says_the_daemon_stopped_its_exposure(tmp_path, monkeypatch, how):
+    # The daemon stopped mid-burst (systemctl stop, `sssi shutdown` from another terminal): `sssi expose`
+    # says so, not only "partial: aborted" as if someone had aborted it; the partial result is named.
+    import signal
+
+    _virtual_dslr(tmp_path, monkeypatch)
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        p = _long_burst_from_cli(monkeypatch, ready, c, "stopped")
+        if how == "SIGTERM":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            c.call("shutdown")
+        out, err = p.communicate(timeout=120)
+        proc.wait(timeout=60)
+    assert p.returncode == 1, err
+    assert out.strip().endswith("stopped.tiff"), (out, err)
+    said = {"SIGTERM": "the daemon is stopping (SIGTERM)", "shutdown": "the daemon is stopping (`sssi shutdown`)"}
+    assert said[how] in err, err
+
+
+def test_a_result_written_as_the_daemon_goes_away_is_still_named(tmp_path, monkeypatch):
+    # A daemon stopped mid-burst (SIGTERM, `sssi shutdown`) writes the partial result, says result_ready,
+    # and closes: the client's `result` request then found no one ("no reply to 'result' ... is `sssi
+    # serve` running?"), and `expose` named no path, for a result on disk. Here the daemon is gone at
+    # result_ready, always: the result is named from what result_ready and the sidecar say.
+    _virtual_dslr(tmp_path, monkeypatch)
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        def gone_at_result(ev):
+            if ev["type"] == "result_ready":
+                proc.kill()
+                proc.wait(timeout=30)
+
+        res = c.expose(n_frames=3, name="last", blur_fill="off", on_event=gone_at_result)
+    assert proc.returncode is not None  # it was gone before the result was asked for
+    assert res["paths"]["tiff"] == str(tmp_path / "out" / "last.tiff")
+    assert res["stop_reason"] == "complete" and res["summary"]["frames_accepted"] == 3
+
+
+def test_a_timed_burst_paced_faster_than_the_camera_says_it_took_fewer_frames(tmp_path, monkeypatch):
+    # `sssi expose --seconds 1 --interval-s 0.01` on a camera that takes a frame every ~0.05 s: the burst
+    # still ends at 1 s, so it is not "that much longer", as a counted burst (--frames) is: it holds fewer.
+    import subprocess
+    import sys
+
+    _virtual_dslr(tmp_path, monkeypatch)
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        env = {**os.environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        run = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--seconds", "1", "--interval-s",
+                              "0.01", "--exposure-s", "1/200", "--name", "paced", "--blur-fill", "off"],
+                             capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "not every 0.01 s as asked (--interval-s)" in run.stderr, run.stderr
+    assert "spans that much longer" not in run.stderr
+    assert "the 1 s held fewer frames than the 100 asked" in run.stderr, run.stderr
+
+
+def test_a_shutter_speed_the_camera_lacks_is_refused_in_the_flags_words(tmp_path, monkeypatch):
+    # `sssi expose --exposure-s 1/3` where the camera has 1/10 and 1 s: refused before anything is taken,
+    # naming the flag the user typed and the speeds offered, not our setting's name.
+    import subprocess
+    import sys
+
+    _virtual_dslr(tmp_path, monkeypatch)
+    with running_daemon(tmp_path, camera="gphoto") as (proc, ready, c):
+        env = {**os.environ, "SSSI_BIND": ready["command"], "SSSI_EVENTS": ready["events"]}
+        run = subprocess.run([sys.executable, "-m", "sssi_capture.cli", "expose", "--frames", "3", "--exposure-s",
+                              "1/3", "--name", "slow"], capture_output=True, text=True, env=env, timeout=120)
+        assert c.call("status")["last_result"] is None
+    assert run.returncode == 2, run.stderr
+    assert "--exposure-s" in run.stderr and "exposure_s" not in run.stderr, run.stderr
+    assert "0.1000s" in run.stderr and "1.0000s" in run.stderr  # the speeds it offers, in its words
