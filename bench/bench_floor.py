@@ -14,6 +14,9 @@ it as a Frame, push it back), as CPU time of the thread that runs the driver, so
 camera's generator (another thread) and the waits for it are not counted. ``stacker_plus_driver_ms``
 = pipelined stacker + driver, for "keeps up with a 200 fps camera" (5 ms per frame).
 
+``1080p mono12`` (Mono12 in 16 bits, the common machine-vision format) is ours, beside the issue's
+four cases: it is held to the mono16 target, since its floor is the same warp.
+
 ``stage_ms_median``: per-frame stage times; ``early_warp`` is the registration thread's part of the
 warp (``StageBalance``), and ``early_warp_share`` the share of frames it had one.
 
@@ -42,11 +45,12 @@ from sssi_capture.stacker import IncrementalStacker, TwoStage  # noqa: E402
 CASES = {  # name: (width, height, colour, bit depth, frames)
     "1080p mono8": (1920, 1080, False, 8, 40),
     "1080p mono16": (1920, 1080, False, 16, 40),
+    "1080p mono12": (1920, 1080, False, 12, 40),  # Mono12 in 16 bits: the common machine-vision format
     "1280x1024 mono16": (1280, 1024, False, 16, 40),
     "1080p rgb8": (1920, 1080, True, 8, 40),
     "24MP rgb8": (6000, 4000, True, 8, 6),
 }
-TARGET_RATIO = {"1080p mono8": 1.5, "1080p mono16": 1.5, "1280x1024 mono16": 1.5, "1080p rgb8": 2.0, "24MP rgb8": 2.0}
+TARGET_RATIO = {"1080p mono8": 1.5, "1080p mono16": 1.5, "1080p mono12": 1.5, "1280x1024 mono16": 1.5, "1080p rgb8": 2.0, "24MP rgb8": 2.0}
 
 
 def floor_ms(frames: list[Frame], matrices: list[np.ndarray], reps: int) -> float:
