@@ -483,6 +483,7 @@ class Exposure:
         self._started_at = datetime.datetime.now(datetime.timezone.utc) if driver.live else None
         self._camera_meta: dict[str, Any] | None = None  # the first frame's camera, lens and capture time
         self._first_frame_meta: dict[str, Any] = {}
+        self._said_waiting = False  # a waiting event sent for the camera's present wait (_say_waiting)
         self._ccd_temps_c: dict[int, float] = {}  # seq -> the sensor's temperature its frame's file states (CCD-TEMP)
 
     # ------------------------------------------------------------------ the run
@@ -570,6 +571,7 @@ class Exposure:
                     yield from self._handed_over(drain_until)
                     return
                 except TimeoutError:
+                    self._say_waiting()
                     if drain_until is None and time.monotonic() - last > self._stall_limit_s(stall_s):
                         self._stop(StopReason.STALL, f"no frame for {stall_s:.1f} s; the camera stopped delivering")
                     continue
@@ -651,6 +653,15 @@ class Exposure:
             self.emit("error", {"code": "frame_dropped", "seq": seqs[self._reported_drops],
                                 "message": "the stacker fell behind; the oldest waiting frame was dropped"})
             self._reported_drops += 1
+
+    def _say_waiting(self) -> None:
+        """A ``waiting`` event, once a wait, while the camera waits for a trigger (the driver's ``waiting_for``):
+        `sssi expose` says so, or a wait of minutes looks like a hang."""
+        ask = getattr(self.driver, "waiting_for", None)  # a Driver need not derive from DriverBase
+        w = ask() if ask else None
+        if w and not self._said_waiting:
+            self.emit("waiting", dict(w))
+        self._said_waiting = bool(w)
 
     def _stall_limit_s(self, stall_s: float) -> float:
         """The exposure's no-frame limit ``stall_s``, or the driver's longer one while it waits for a trigger."""

@@ -140,6 +140,8 @@ class Progress:
         elif kind == "stack_restarted":  # a slew on a star field: the stack so far is written
             path = (data.get("paths") or {}).get("tiff") or (data.get("paths") or {}).get("fits")
             self.note(f"sssi: {data.get('message')}" + (f": {path}" if path else ""), always=True)
+        elif kind == "waiting":  # the camera waits for its trigger: once a wait, so that it is not taken for a hang
+            self.note(f"sssi: {trigger_wait_words(data)}", always=True)
         elif kind == "error" and not final and data.get("code") == "frame_dropped":
             # One line for the first, a count at the end: a camera faster than the stacker drops
             # hundreds (the sidecar's dropped.ring_seqs lists them all).
@@ -165,3 +167,10 @@ class Progress:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def trigger_wait_words(w: dict) -> str:
+    """What a camera waits for, from its driver's ``waiting_for`` (``sssi expose``'s note, ``sssi status``):
+    ``the camera waits for a trigger on Line0 (TriggerMode=On), without limit (trigger_wait_s=0)``."""
+    limit = f"for up to {w['limit_s']:g} s (trigger_wait_s)" if w.get("limit_s") else "without limit (trigger_wait_s=0)"
+    return f"the camera waits for a trigger on {w['trigger_source']} (TriggerMode=On), {limit}"

@@ -76,8 +76,8 @@ def test_status_says_an_exposure_waits_for_its_trigger_past_the_stall_limit(tmp_
         capsys.readouterr()
         assert cli_main(["status", *ep]) == 0
         out = capsys.readouterr().out
-        assert out.startswith("exposing") and "waiting for a trigger on Line0 (TriggerMode=On)" in out, out
-        assert "without limit" in out, out
+        assert out.startswith("exposing") and "waits for a trigger on Line0 (TriggerMode=On)" in out, out
+        assert "without limit (trigger_wait_s=0): " in out and " s so far" in out, out
         assert cli_main(["abort", *ep]) == 0
         final = collect_until(c, mid, timeout_s=30)[-1][0]  # aborted before any frame: nothing to write
         assert final["type"] == "error" and final["data"]["code"] == "no_frames", final

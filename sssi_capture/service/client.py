@@ -363,9 +363,9 @@ def _status_text(st: dict[str, Any]) -> str:
                      (f", eta {ex['eta_s']:.1f} s" if ex.get("eta_s") is not None else ""))
     wf = st.get("waiting_for")
     if wf and wf.get("trigger_source"):
-        limit = (f"gives up at {wf['limit_s']:g} s" if wf.get("limit_s") else "without limit") + " (trigger_wait_s)"
-        lines.append(f"waiting for a trigger on {wf['trigger_source']} (TriggerMode=On): {wf.get('waited_s', 0):.0f} s "
-                     f"so far, {limit}")
+        from ..progress import trigger_wait_words  # the standard library only
+
+        lines.append(f"{trigger_wait_words(wf)}: {wf.get('waited_s', 0):.0f} s so far")
     sv = st.get("saving")
     if sv:
         lines.append(f"saving the result of {sv['name']}" + (f" as {sv['as_name']}" if sv.get("as_name") else "") +
