@@ -130,3 +130,27 @@ def test_a_camera_set_to_a_16_bit_container_of_fewer_bits_is_read_as_that(fake_x
         fr = cam._to_frame(_Buffer(struct.pack("<4H", *px[0], *px[1]), 2, 2))
         assert fr.pixels.tolist() == px and fr.pixel_format.layout == Layout[layout]
         assert fr.pixel_format.bit_depth == bits
+
+
+def test_a_camera_whose_frames_do_not_fit_its_pixel_format_is_not_a_lost_camera(fake_xml):
+    # Aravis's Fake offering Mono12p sends frames of no bytes for it: each was counted as dropped
+    # (size_mismatch), and the burst never ended (its no-frame limit was looked at only when no buffer
+    # came), saying nothing; the fix is another pixel format.
+    from test_drivers import BurstThread
+
+    from sssi_capture.drivers.aravis import AravisCamera
+    from sssi_capture.drivers.base import CameraDisconnected, CameraError
+
+    fake_xml(lambda x: with_pixel_formats(x, {"Mono12p": 0x010C0047}))
+    with AravisCamera("Fake_1", stall_limit_s=1.0) as cam:
+        cam.configure(pixel_format="Mono12p", width=8, height=4, interval_s=0.02)
+        th = BurstThread(cam.frames(n_frames=2))
+        th.join(timeout=30)  # a hang guard
+        if th.is_alive():
+            cam.interrupt()
+            th.join(timeout=5)
+            pytest.fail("the burst went on without a usable frame, and said nothing")
+        assert cam.stats.dropped_reasons.get("size_mismatch", 0) > 0
+    assert isinstance(th.error, CameraError) and not isinstance(th.error, CameraDisconnected), th.error
+    msg = str(th.error)
+    assert "Mono12p" in msg and "48 bytes" in msg and "pixel_format" in msg and "cable" not in msg, msg
