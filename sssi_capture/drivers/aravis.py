@@ -535,6 +535,8 @@ class AravisCamera(DriverBase):
         self._sw_trigger = self._trigger == "Software"
         self._last_id: int | None = None
         self._failed: list[str] = []  # buffers that came incomplete since the last good one
+        self._short: tuple[int, ...] | None = None  # the last too short since the last good: bytes, needed, w, h
+        self._fmt_name = fmt_name
         dev = c.get_device()
         self._temp_feature = next((n for n in _TEMPERATURE_FEATURES if dev.is_feature_available(n)), None)
         self._temp_c, self._temp_read_at = self._read_temperature(), time.monotonic()
@@ -570,6 +572,19 @@ class AravisCamera(DriverBase):
                     dev.set_string_feature_value("TriggerSelector", selected)
                 except Exception:
                     pass
+
+    def _no_usable_frame(self, limit_s: float) -> str:
+        """Why buffers came for ``limit_s`` but no frame: too short for the pixel format, or incomplete."""
+        who = self.ident or "the camera"
+        if self._short is not None:
+            got, need, w, h = self._short
+            return (f"no usable frame from {who} for {limit_s:.1f} s, though frames came: they have {got} bytes where "
+                    f"{w}x{h} {self._fmt_name} takes {need} bytes, so the camera does not send what its pixel format "
+                    "says; set another pixel_format (`sssi config list` offers them)")
+        reasons = ", ".join(sorted(set(self._failed))) or "unusable"
+        return (f"no complete frame from {who} for {limit_s:.1f} s, though frames came ({reasons}): a GigE camera's "
+                "packets lost on the way (a packet size over the network's MTU, a link too slow for the frame rate); "
+                "lower the frame rate or the region (width, height)")
 
     def waiting_for(self) -> dict[str, Any] | None:
         """What a running burst waits for (status): its line trigger once no frame came for a second, with the
@@ -643,6 +658,8 @@ class AravisCamera(DriverBase):
                 with self._popped(stream, wait_s) as buf:
                     if buf is not None:
                         yield buf
+                        if time.monotonic() - self._last_frame_at > limit_s:  # frames come, none of them usable
+                            raise CameraError(self._no_usable_frame(limit_s))
                     elif self._waiting_on is not None:
                         # Waiting as told, for a line (or an action): as long as the user said, the camera
                         # probed meanwhile (one that went away is a lost camera, not a trigger not fired).
@@ -705,7 +722,9 @@ class AravisCamera(DriverBase):
         need = packed_size(self._packed, w * h) if self._packed else w * h * ch * np.dtype(dtype).itemsize
         if len(data) < need:
             self.stats.drop("size_mismatch")
+            self._short = (len(data), need, w, h)
             return None
+        self._short = None
         arr = unpack(data, self._packed, w * h) if self._packed else np.frombuffer(data, dtype, count=w * h * ch)
         ts = buf.get_timestamp()
         self._last_frame_at = time.monotonic()
