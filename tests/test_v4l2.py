@@ -341,3 +341,23 @@ def test_a_put_back_the_device_refuses_in_part_puts_the_others_back_and_names_th
             assert dev.controls[auto][2] == 3  # its own auto exposure (aperture priority), put back
             assert dev.controls[absolute][2] == 150  # the one it would not take
             assert cam.not_put_back() == {"exposure_s": pytest.approx(0.01)}
+
+
+def test_a_device_whose_every_frame_is_unusable_ends_the_burst_saying_why(node):
+    # Every MJPG frame undecodable (a webcam's broken encoder, a format it does not really send): each was
+    # counted as dropped, and the burst went on forever (any buffer counted as a frame for the no-frame
+    # limit), saying nothing.
+    from sssi_capture.drivers.base import CameraError
+
+    with FakeV4L2Device(node, formats=("MJPG",), render=lambda k, fmt, w, h: b"\xff\xd8 not a JPEG"):
+        cam = V4L2Camera(str(node), pixel_format="MJPG", width=64, height=48, timeout_s=1.0)
+        with cam:
+            th = BurstThread(cam.frames(n_frames=2))
+            th.join(timeout=30)  # a hang guard
+            if th.is_alive():
+                interrupt_and_join(cam, th)
+                pytest.fail("the burst went on without a usable frame, and said nothing")
+            assert cam.stats.dropped_reasons.get("undecodable", 0) > 0
+    assert isinstance(th.error, CameraError) and not isinstance(th.error, CameraDisconnected), th.error
+    msg = str(th.error)
+    assert "undecodable" in msg and "MJPG" in msg and "pixel_format" in msg, msg
