@@ -315,6 +315,7 @@ class V4L2Camera(DriverBase):
         layout, bits, self._encoding = FORMATS[fourcc_str(self.fmt.fmt.pix.pixelformat)]
         self._pixel_format = PixelFormat(layout, bits)
         self._last_seq: int | None = None
+        self._usable, self._unusable = False, set()  # the last buffer made a frame; why those since the last did not
         period = info.get("interval_s")
         period_s = period.value if period and period.value else 1 / 30
         if self._exposure_s and self._manual_exposure():  # in an auto mode the device picks one that fits
@@ -377,8 +378,14 @@ class V4L2Camera(DriverBase):
                     continue
                 with self._dequeued() as b:
                     if b is not None:
-                        last_frame_at = time.monotonic()
                         yield b
+                        if self._usable:
+                            last_frame_at = time.monotonic()
+                        elif time.monotonic() - last_frame_at > limit_s:  # frames come, none of them usable
+                            raise CameraError(f"no usable frame from {self.path} for {limit_s:.1f} s, though "
+                                              f"frames came ({', '.join(sorted(self._unusable))}) in "
+                                              f"{fourcc_str(self.fmt.fmt.pix.pixelformat).strip()}: set another "
+                                              "pixel_format (`sssi config list` offers them)")
         finally:
             try:
                 lvd.stream_off(self.fd, CAPTURE)
@@ -399,13 +406,17 @@ class V4L2Camera(DriverBase):
         if self._last_seq is not None and b.sequence > self._last_seq + 1:
             self.stats.drop("sequence_gap", b.sequence - self._last_seq - 1)
         self._last_seq = b.sequence
+        self._usable = False  # until it is decoded (the no-frame limit counts usable frames only)
         if b.flags & raw.BufferFlag.ERROR:
             self.stats.drop("buffer_error")
+            self._unusable.add("buffer_error")
             return None
         pixels = self._decode(memoryview(self._maps[b.index]), b.bytesused)
         if pixels is None:
             self.stats.drop("undecodable")
+            self._unusable.add("undecodable")
             return None
+        self._usable, self._unusable = True, set()
         return Frame(pixels=pixels, seq=0, t_start_s=b.timestamp.secs + b.timestamp.usecs * 1e-6,
                      exposure_s=self._exposure_s, pixel_format=self._pixel_format, encoding=self._encoding,
                      metadata={"sequence": b.sequence, "card": self.card})
