@@ -367,7 +367,7 @@ def test_an_expose_request_the_camera_refuses_changes_none_of_its_settings(aravi
     _camera_at_its_own(ep, capsys)
     assert cli_main(["expose", "--frames", "3", "--exposure-s", "0.02", "--interval-s", "12", "--name", "refused",
                      "-q", *ep]) != 0
-    assert "interval_s=12.0 out of range" in capsys.readouterr().err
+    assert "--interval-s 12.0 out of range" in capsys.readouterr().err
     _camera_still_at_its_own(c)
 
 
@@ -406,7 +406,7 @@ def test_an_expose_request_the_camera_refuses_is_bad_usage_said_plainly(aravis_d
     rc = cli_main(["expose", "--frames", "3", "--exposure-s", "20", "--name", "too_long", *endpoints(ready)])
     err = capsys.readouterr().err
     assert rc == 2, err
-    assert "exposure_s=20.0 out of range [1e-05, 10.0]" in err and "no frame was accepted" not in err, err
+    assert "--exposure-s 20.0 out of range [1e-05, 10.0]" in err and "no frame was accepted" not in err, err
     assert "blur fill" not in err, err
     assert not (Path(ready["output_dir"]) / "too_long.json").exists()
 
