@@ -107,3 +107,26 @@ def test_bayer_half_bins_each_quad(layout):
     out = bayer_half(fr)
     assert out.shape == (2, 3, 3) and out.dtype == np.uint16
     assert (out[..., 0] == 1000).all() and (out[..., 1] == 2000).all() and (out[..., 2] == 3000).all()
+
+
+@pytest.mark.parametrize("bits", [8, 10, 12, 14])
+def test_linear_16_bit_container_of_one_pixel_is_the_lut(bits):
+    """A 1x1 frame (a one-pixel ROI): OpenCV reads a 1x1 array as a scalar, and swapped the operands
+    of the fast path's multiply, giving a wrong value (or uninitialised memory) for every code."""
+    from sssi_capture.color import decode_lut_u16
+    lut = decode_lut_u16(bits, Encoding.LINEAR)
+    for v in (0, 1, 100, 2**bits - 1, 65535):
+        px = np.array([[v]], np.uint16)
+        assert linearize_u16(px, bits, Encoding.LINEAR).tolist() == lut[px].tolist()
+        out = np.zeros((1, 1), np.uint16)
+        assert linearize_u16(px, bits, Encoding.LINEAR, out=out) is out and out.tolist() == lut[px].tolist()
+
+
+@pytest.mark.parametrize("bits", [10, 12, 14])
+def test_linear_16_bit_container_linearised_in_place_is_the_lut(bits):
+    """``out`` the frame itself (the LUT path's gather allows it): the fast path overwrote the codes
+    with its first pass, then read them back as codes for its second."""
+    from sssi_capture.color import decode_lut_u16
+    px = np.random.default_rng(bits).integers(0, 2**bits, (7, 9), dtype=np.uint16)
+    want = decode_lut_u16(bits, Encoding.LINEAR)[px]
+    assert linearize_u16(px, bits, Encoding.LINEAR, out=px) is px and np.array_equal(px, want)
