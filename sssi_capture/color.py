@@ -71,7 +71,9 @@ def linearize_u16(pixels: np.ndarray, bit_depth: int, encoding: Encoding, out: n
     if encoding == Encoding.LINEAR and (out is None or out.flags.c_contiguous):
         if pixels.dtype == np.uint8 and bit_depth == 8:
             return _times_257(pixels, out)
-        if pixels.dtype == np.uint16:
+        # Not for one pixel (OpenCV takes a 1x1 array for a scalar, and swaps the operands) nor in place
+        # (the first pass would overwrite the codes the second reads): the LUT does both right.
+        if pixels.dtype == np.uint16 and pixels.size > 1 and (out is None or not np.may_share_memory(pixels, out)):
             return _widen_u16(pixels, bit_depth, out)
     return _apply_lut(pixels, decode_lut_u16(bit_depth, encoding), out)
 
