@@ -70,3 +70,22 @@ def test_a_portrait_tiff_of_any_byte_order_or_bigtiff_reads_as_stored(tmp_path, 
     tifffile.imwrite(tmp_path / "p.tiff", a, photometric="rgb", extratags=[(274, "H", 1, 8, True)], **kw)
     d = read_image(tmp_path / "p.tiff")
     assert d.pixels.shape == a.shape and (d.pixels == a).all()
+
+
+@pytest.mark.parametrize("head", [
+    b"II+\x00\x08\x00\x00\x00" + (16).to_bytes(8, "little") + (2**63).to_bytes(8, "little"),  # entry count
+    b"II+\x00\x08\x00\x00\x00" + (2**63 + 5).to_bytes(8, "little") + bytes(16),                # IFD offset
+    b"MM\x00+\x00\x08\x00\x00" + (16).to_bytes(8, "big") + (2**64 - 1).to_bytes(8, "big"),
+])
+def test_a_damaged_bigtiff_is_said_to_be_unreadable_naming_it(tmp_path, head):
+    """A BigTIFF whose directory offset or entry count is garbage (past any file): the portrait-TIFF check
+    read that many bytes and raised OverflowError / ValueError from deep in the reader, where every other
+    damaged file is a DecodeError naming it (which `sssi stack` says, and a folder's check names)."""
+    from sssi_capture.decode import DecodeError, decode_bytes, read_image
+
+    p = tmp_path / "damaged.tif"
+    p.write_bytes(head)
+    with pytest.raises(DecodeError, match="damaged.tif"):
+        read_image(p)
+    with pytest.raises(DecodeError, match="damaged.tif"):
+        decode_bytes(head, str(p))
