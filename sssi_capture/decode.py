@@ -141,12 +141,15 @@ def _quarter_turn_tag(f: io.BufferedIOBase) -> tuple[int, str] | None:
         ifd, count_fmt, entry, at_count = struct.unpack(order + "Q", head[8:16])[0], "Q", 20, "Q"
     else:
         return None
-    f.seek(ifd)
+    end = f.seek(0, io.SEEK_END)
     size = struct.calcsize(order + count_fmt)
-    count = f.read(size)
-    if len(count) < size:  # an IFD past the end: a file cut short, for the decoder to refuse
+    if ifd + size > end:  # an IFD past the end (a file cut short, or a garbage offset): for the decoder to refuse
         return None
-    entries = f.read(entry * struct.unpack(order + count_fmt, count)[0])
+    f.seek(ifd)
+    n_entries = struct.unpack(order + count_fmt, f.read(size))[0]
+    if n_entries * entry > end - ifd - size:  # more entries than the file holds: damaged, the decoder's to refuse
+        return None
+    entries = f.read(entry * n_entries)
     value_at = 4 + struct.calcsize(order + at_count)
     for at in range(0, len(entries) - entry + 1, entry):
         tag, kind = struct.unpack(order + "HH", entries[at:at + 4])
