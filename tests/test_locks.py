@@ -1,0 +1,70 @@
+"""The camera's and the endpoints' lock (sssi_capture/locks.py) with real processes: a holder killed -9 leaves
+nothing held, a pid left in the file by a process gone is not taken for a holder, and a live holder is named."""
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from sssi_capture import locks
+
+_HOLD = ("import sys, time; from pathlib import Path; from sssi_capture import locks; "
+         "locks.take(Path(sys.argv[1])); print('held', flush=True); time.sleep(600)")
+
+
+@pytest.fixture
+def holder_process(tmp_path):
+    path = tmp_path / "cam.lock"
+    p = subprocess.Popen([sys.executable, "-c", _HOLD, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "held"
+        yield p, path
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=60)
+
+
+def test_a_live_holder_is_named_and_refuses_a_second_taker(holder_process):
+    p, path = holder_process
+    assert locks.holder(path) == str(p.pid)
+    with pytest.raises(locks.Held) as e:
+        locks.take(path)
+    assert e.value.pid == str(p.pid) and str(p.pid) in str(e.value)
+    assert locks.holder(path) == str(p.pid)  # the refused take (and the probe) left it held
+
+
+def test_a_holder_killed_minus_9_leaves_nothing_held(holder_process):
+    p, path = holder_process
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(timeout=60)
+    assert path.read_text().strip() == str(p.pid)  # the dead holder's pid is still written there
+    assert locks.holder(path) is None  # but names no holder
+    fd = locks.take(path)
+    try:
+        assert path.read_text() == f"{os.getpid()}\n"
+        assert locks.holder(path) == str(os.getpid())
+    finally:
+        locks.release(fd)
+    assert locks.holder(path) is None
+
+
+def test_a_lock_file_that_is_a_symlink_is_not_followed(tmp_path):
+    target = tmp_path / "elsewhere"
+    target.write_text("keep me\n")
+    (tmp_path / "cam.lock").symlink_to(target)
+    with pytest.raises(OSError):
+        locks.take(tmp_path / "cam.lock")
+    assert target.read_text() == "keep me\n"
+
+
+def test_a_pid_left_in_the_file_is_not_a_holder_and_is_replaced_whole(tmp_path):
+    path = tmp_path / "cam.lock"
+    path.write_text("4194304999 left by a process gone\n")  # longer than any pid: none of it may stay
+    assert locks.holder(path) is None
+    fd = locks.take(path)
+    try:
+        assert path.read_text() == f"{os.getpid()}\n"
+    finally:
+        locks.release(fd)
