@@ -678,3 +678,21 @@ def test_one_shot_twice_among_distinct_times_is_named_not_taken_for_a_coarse_clo
     err = capsys.readouterr().err
     assert "IMG_0003.JPG" in err and "IMG_0003-edit.JPG" in err and "same shot" in err, err
     assert not list(out.parent.iterdir())
+
+
+def test_frames_alike_in_their_first_64_kb_are_not_taken_for_copies(tmp_path):
+    """A planetary camera's 8-bit frames: the black sky fills their first rows (the first 64 kB alike), one
+    size, no time in a header. Only files the same to the last byte are copies; the others are all stacked."""
+    from sssi_capture.drivers.cardfolder import byte_copies
+
+    rng = np.random.default_rng(2)
+    files = []
+    for k in range(3):
+        img = np.zeros((400, 640), np.uint8)  # 256 kB of pixels, the first 120 rows (75 kB) black in each
+        img[120:] = rng.integers(0, 256, (280, 640), dtype=np.uint8)
+        files.append(tmp_path / f"f{k}.pgm")
+        files[-1].write_bytes(b"P5 640 400 255\n" + img.tobytes())
+    (tmp_path / "f1 (1).pgm").write_bytes(files[1].read_bytes())
+    files.append(tmp_path / "f1 (1).pgm")
+    kept, copies = byte_copies(files)
+    assert kept == files[:3] and copies == [(files[3], files[1])]
