@@ -121,3 +121,17 @@ def test_expose_on_a_terminal_without_tqdm_takes_the_exposure(tmp_path):
     assert rc == 0, err
     assert "Traceback" not in err and f"{sys.executable} -m pip install tqdm" in err, err
     assert out.strip().splitlines()[-1].endswith("bar.tiff")
+
+
+@pytest.mark.parametrize("exe", ["/home/ann smith/sssi/.venv/bin/python", "/opt/it's/python3"])
+def test_the_pip_named_is_one_command_to_paste_whatever_the_interpreter_path(monkeypatch, exe):
+    # An interpreter (or clone) under a folder with a space or a quote: the command printed split there,
+    # and pasted ran `/home/ann` with `smith/sssi/...` as its script.
+    import shlex
+
+    from sssi_capture import install
+
+    monkeypatch.setattr(sys, "executable", exe)
+    assert shlex.split(install.pip_install("rawpy")) == [exe, "-m", "pip", "install", "rawpy"]
+    cmd = shlex.split(install.extra_install("web"))
+    assert cmd[:4] == [exe, "-m", "pip", "install"] and cmd[-1].endswith("[web]")
