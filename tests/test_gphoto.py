@@ -1024,3 +1024,34 @@ def test_stack_raw_full_decodes_the_cameras_raw_files_at_full_size(vcam_dir, sce
     side = json.loads(open(out.paths["sidecar"]).read())
     assert side["output"]["shape"] == [320, 480, 3] and side["stack_config"]["raw"] == "full"
     assert cam.raw_half_size is False
+
+
+@pytest.mark.parametrize("how", ["open to all", "another user's"])
+def test_a_camera_lock_folder_that_is_not_ours_alone_is_refused_naming_it(vcam_dir, scene, tmp_path, monkeypatch, how):
+    # The cameras' lock folder has a name anyone can guess (/tmp/sssi-capture-UID-cameras without
+    # XDG_RUNTIME_DIR): one made first by another user, or open to all, was used as it was found, so that
+    # user could take a camera's lock (every daemon refused it, naming a pid of theirs) or swap the files.
+    import os
+
+    from sssi_capture.drivers.base import CameraError
+    from sssi_capture.drivers.gphoto import GPhotoCamera
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    d = tmp_path / f"sssi-capture-{os.getuid()}-cameras"
+    d.mkdir()
+    if how == "open to all":
+        d.chmod(0o777)
+    elif os.getuid() == 0:
+        os.chown(d, 65534, 65534)
+    else:
+        pytest.skip("needs root to give the folder to another user")
+    vcam.VirtualCamFeeder(vcam_dir, [vcam.jpeg_bytes(scene[1][0].pixels)])
+    cam = GPhotoCamera()
+    with pytest.raises(CameraError) as e:
+        cam.open()
+    assert str(d) in str(e.value) and "remove it" in str(e.value), str(e.value)
+    assert not list(d.iterdir()) and cam.camera is None  # no lock made there, the camera let go
+    d.chmod(0o700)
+    os.chown(d, os.getuid(), os.getgid())
+    cam.open()  # ours alone again: opened
+    cam.close()
