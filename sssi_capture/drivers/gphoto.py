@@ -17,6 +17,8 @@ import hashlib
 import logging
 import os
 import re
+import shlex
+import stat
 import sys
 import tempfile
 import time
@@ -165,6 +167,13 @@ def _lock_dir() -> Path:
     """Where the cameras' locks are: one place for every daemon of this user, whatever its sockets."""
     d = Path(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()) / f"sssi-capture-{os.getuid()}-cameras"
     d.mkdir(mode=0o700, exist_ok=True)
+    # Its name is easy to guess (in /tmp without XDG_RUNTIME_DIR): one made first by another user, or open to
+    # all, would let them take a camera's lock or swap its file.
+    st = d.lstat()
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise CameraError(f"the cameras' lock folder {d} is not this user's alone (owner uid {st.st_uid}, "
+                          f"{stat.filemode(st.st_mode)}): another user could take its locks; remove it (`rm -r "
+                          f"{shlex.quote(str(d))}`), or set XDG_RUNTIME_DIR to a folder of your own")
     return d
 
 
@@ -173,7 +182,10 @@ def _explain(e: "gp.GPhoto2Error", action: str) -> CameraError:
     if code == _NO_MEMORY:
         return StoreFull(f"camera storage is full while trying to {action}; capture to RAM, or empty the card")
     if code == _CLAIM:
-        held = (locks.holder(f) for f in _lock_dir().glob("gphoto-*.lock"))
+        try:
+            held = [locks.holder(f) for f in _lock_dir().glob("gphoto-*.lock")]
+        except CameraError:  # a lock folder not ours alone names no daemon (opening a camera says why)
+            held = []
         ours = sorted({pid for pid in held if pid not in (None, str(os.getpid()))})
         if ours:  # an sssi daemon of this user has a camera open: most likely this one
             return CameraError(f"could not claim the USB device while trying to {action}: another sssi daemon "
@@ -306,18 +318,27 @@ class GPhotoCamera(DriverBase):
         if os.environ.get("VCAMERADIR"):  # libgphoto2's virtual cameras all sit on usb:001,001: one a folder
             key += "-" + hashlib.sha1(os.path.realpath(os.environ["VCAMERADIR"]).encode()).hexdigest()[:12]
         try:
-            self._held = locks.take(_lock_dir() / f"gphoto-{key}.lock")
+            folder = _lock_dir()
+        except CameraError:
+            self._let_go(cam)
+            raise
+        try:
+            self._held = locks.take(folder / f"gphoto-{key}.lock")
         except locks.Held as e:
             if e.pid == str(os.getpid()):
                 return  # this process's other driver (a library caller's): its own business
-            self.camera = None
-            try:
-                cam.exit()
-            except gp.GPhoto2Error:
-                pass
+            self._let_go(cam)
             raise CameraError(f"another sssi daemon (pid {e.pid}) has this camera ({self.model} on {port}); stop it "
                               f"(`kill {e.pid}`, or `sssi shutdown` against it), or choose another camera "
                               "(`sssi cameras`, --camera gphoto:MODEL)") from None
+
+    def _let_go(self, cam: "gp.Camera") -> None:
+        """The camera just opened, closed again: it is not to be used (refused by its lock)."""
+        self.camera = None
+        try:
+            cam.exit()
+        except gp.GPhoto2Error:
+            pass
 
     def close(self) -> None:
         if self.camera is not None:
