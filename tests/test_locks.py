@@ -68,3 +68,28 @@ def test_a_pid_left_in_the_file_is_not_a_holder_and_is_replaced_whole(tmp_path):
         assert path.read_text() == f"{os.getpid()}\n"
     finally:
         locks.release(fd)
+
+
+def test_a_take_while_another_process_probes_the_lock_is_not_refused(tmp_path, monkeypatch):
+    """``holder`` probes with a shared lock for a moment (a daemon naming who has a camera, as a USB claim
+    failed): a daemon opening a free camera in that moment was refused, "held by pid" of a process long
+    gone (what the file still said). Here the probe is a real one, from another process, ending as the
+    taker waits for it (its wait, ``time.sleep``, is where the probe is let go)."""
+    path = tmp_path / "cam.lock"
+    path.write_text("4194304 gone\n")
+    probe = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDONLY); "
+                              "fcntl.flock(fd, fcntl.LOCK_SH); print('probing', flush=True); sys.stdin.readline()",
+                              str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert probe.stdout.readline().strip() == "probing"
+
+        def probe_ends(_s):
+            probe.stdin.close()
+            probe.wait(timeout=60)
+        monkeypatch.setattr(locks.time, "sleep", probe_ends)
+        fd = locks.take(path)
+        locks.release(fd)
+    finally:
+        if probe.poll() is None:
+            probe.kill()
+            probe.wait(timeout=60)
