@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import sys
+import types
 
 import pytest
 
@@ -86,7 +87,7 @@ def test_a_take_while_another_process_probes_the_lock_is_not_refused(tmp_path, m
         def probe_ends(_s):
             probe.stdin.close()
             probe.wait(timeout=60)
-        monkeypatch.setattr(locks.time, "sleep", probe_ends)
+        monkeypatch.setattr(locks, "time", types.SimpleNamespace(sleep=probe_ends), raising=False)
         fd = locks.take(path)
         locks.release(fd)
     finally:
