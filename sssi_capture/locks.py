@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import fcntl
 import os
+import time
 from pathlib import Path
+
+# A holder() probe keeps its shared lock for microseconds: a take that meets one waits this often, this long.
+_PROBE_WAITS, _PROBE_WAIT_S = 20, 0.005
 
 
 class Held(RuntimeError):
@@ -24,20 +28,34 @@ def take(path: Path) -> int:
     :func:`release`. Raises :class:`Held` when another open file has it (another process, or this one
     through another descriptor)."""
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o600)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
-        os.close(fd)
-        raise Held(path, pid) from None
+    for wait in range(_PROBE_WAITS + 1):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if wait < _PROBE_WAITS and _only_probed(fd):
+                time.sleep(_PROBE_WAIT_S)
+                continue
+            pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise Held(path, pid) from None
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
     return fd
 
 
+def _only_probed(fd: int) -> bool:
+    """The lock is free but for :func:`holder` probes (shared locks): no one holds it."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # (refused while anyone holds it exclusively)
+    except BlockingIOError:
+        return False
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    return True
+
+
 def release(fd: int) -> None:
     os.close(fd)  # closing drops the flock
-
 
 
 def holder(path: Path) -> str | None:
