@@ -696,3 +696,44 @@ def test_frames_alike_in_their_first_64_kb_are_not_taken_for_copies(tmp_path):
     files.append(tmp_path / "f1 (1).pgm")
     kept, copies = byte_copies(files)
     assert kept == files[:3] and copies == [(files[3], files[1])]
+
+
+def test_many_frames_alike_in_their_first_64_kb_are_each_read_about_once(tmp_path, monkeypatch):
+    """A lucky-imaging folder: hundreds of frames of one size whose first 64 kB are alike (black sky) and
+    that are all distinct. Each frame was compared whole with every one kept before it, reading n^2 / 2
+    pairs of files (a thousand frames: a terabyte, the stack never starting); each is read about once."""
+    import builtins
+
+    from sssi_capture.drivers import cardfolder
+    from sssi_capture.drivers.cardfolder import byte_copies
+
+    rng = np.random.default_rng(5)
+    files = []
+    for k in range(60):
+        img = np.zeros((200, 512), np.uint8)  # 100 kB, the first 70 kB black
+        img[140:] = rng.integers(0, 256, (60, 512), dtype=np.uint8)
+        files.append(tmp_path / f"f{k:03d}.pgm")
+        files[-1].write_bytes(b"P5 512 200 255\n" + img.tobytes())
+    (tmp_path / "f007 (1).pgm").write_bytes(files[7].read_bytes())
+    files.append(tmp_path / "f007 (1).pgm")
+    read = [0]
+
+    class Counted:
+        def __init__(self, f):
+            self.f = f
+
+        def read(self, *a):
+            data = self.f.read(*a)
+            read[0] += len(data)
+            return data
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    monkeypatch.setattr(cardfolder, "open", lambda *a, **k: Counted(builtins.open(*a, **k)), raising=False)
+    kept, copies = byte_copies(files)
+    assert kept == files[:60] and copies == [(files[60], files[7])]
+    assert read[0] <= 3 * sum(p.stat().st_size for p in files), read[0]
