@@ -126,30 +126,41 @@ def byte_copies(files: list[Path]) -> tuple[list[Path], list[tuple[Path, Path]]]
         if size == 0 or len(same) < 2:
             continue  # (empty files are said as such when read)
         for p in same:
-            groups.setdefault((size, _head_digest(p)), []).append(p)
+            groups.setdefault((size, _digest(p, 1 << 16)), []).append(p)
     copies: list[tuple[Path, Path]] = []
     for same in groups.values():
         if len(same) < 2:
             continue
-        kept: list[Path] = []
+        # Whole-file digests, not each file against each kept one: a lucky-imaging folder's frames (black
+        # sky in their first 64 kB) are read once each, not in n^2 / 2 pairs. A copy is then checked byte
+        # for byte against its original (a digest match alone is not taken for one).
+        by_digest: dict[bytes, list[Path]] = {}
         for p in sorted(same, key=lambda q: (len(q.name), natural_key(q))):  # "IMG_1.JPG" before "IMG_1 (1).JPG"
-            original = next((q for q in kept if _same_bytes(p, q)), None)
-            if original is None:
-                kept.append(p)
-            else:
-                copies.append((p, original))
+            by_digest.setdefault(_digest(p), []).append(p)
+        for original, *rest in by_digest.values():
+            copies.extend((p, original) for p in rest if _same_bytes(p, original))
     dropped = {c for c, _ in copies}
     return [p for p in files if p not in dropped], copies
 
 
-def _head_digest(p: Path, head: int = 1 << 16) -> bytes:
+def _digest(p: Path, limit: int | None = None, block: int = 1 << 20) -> bytes:
+    """blake2b of the file's first ``limit`` bytes (None: all of it), read by blocks."""
     import hashlib
 
+    h = hashlib.blake2b(digest_size=16)
     try:
         with open(p, "rb") as f:
-            return hashlib.blake2b(f.read(head), digest_size=16).digest()
+            left = limit
+            while left is None or left > 0:
+                data = f.read(block if left is None else min(block, left))
+                if not data:
+                    break
+                h.update(data)
+                if left is not None:
+                    left -= len(data)
     except OSError:
         return str(p).encode()  # unreadable: a group of its own (said when it is read)
+    return h.digest()
 
 
 def _same_bytes(a: Path, b: Path, block: int = 1 << 20) -> bool:
