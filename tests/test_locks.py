@@ -94,3 +94,30 @@ def test_a_take_while_another_process_probes_the_lock_is_not_refused(tmp_path, m
         if probe.poll() is None:
             probe.kill()
             probe.wait(timeout=60)
+
+
+def test_a_holder_that_has_not_written_its_pid_yet_is_not_taken_for_this_process(tmp_path):
+    """This process held the lock and let it go (a camera closed after a disconnect); another daemon took
+    it and has not yet written its pid over ours. The refusal named this process's own pid, which the gphoto
+    driver takes for "this process's other driver": both daemons then used the camera."""
+    path = tmp_path / "cam.lock"
+    locks.release(locks.take(path))
+    assert path.read_text() == f"{os.getpid()}\n"
+    p = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDWR); "
+                          "fcntl.flock(fd, fcntl.LOCK_EX); print('locked', flush=True); sys.stdin.readline()",
+                          str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "locked"
+        with pytest.raises(locks.Held) as e:
+            locks.take(path)
+        assert e.value.pid != str(os.getpid())
+    finally:
+        p.kill()
+        p.wait(timeout=60)
+    held = locks.take(path)  # held by this process itself, through another descriptor: named as itself
+    try:
+        with pytest.raises(locks.Held) as e:
+            locks.take(path)
+        assert e.value.pid == str(os.getpid())
+    finally:
+        locks.release(held)
