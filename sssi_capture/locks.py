@@ -14,6 +14,10 @@ from pathlib import Path
 # A holder() probe keeps its shared lock for microseconds: a take that meets one waits this often, this long.
 _PROBE_WAITS, _PROBE_WAIT_S = 20, 0.005
 
+# The files (device, inode) this process holds: a refusal naming our own pid is true only for these (another
+# holder may not have written its pid over ours yet).
+_HERE: set[tuple[int, int]] = set()
+
 
 class Held(RuntimeError):
     """Another process holds the lock; ``pid`` is what it wrote ("?" if nothing)."""
@@ -37,11 +41,19 @@ def take(path: Path) -> int:
                 time.sleep(_PROBE_WAIT_S)
                 continue
             pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            if pid == str(os.getpid()) and _key(fd) not in _HERE:
+                pid = "?"  # ours from before: the new holder has not written its own yet
             os.close(fd)
             raise Held(path, pid) from None
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
+    _HERE.add(_key(fd))
     return fd
+
+
+def _key(fd: int) -> tuple[int, int]:
+    st = os.fstat(fd)
+    return st.st_dev, st.st_ino
 
 
 def _only_probed(fd: int) -> bool:
@@ -55,6 +67,7 @@ def _only_probed(fd: int) -> bool:
 
 
 def release(fd: int) -> None:
+    _HERE.discard(_key(fd))
     os.close(fd)  # closing drops the flock
 
 
