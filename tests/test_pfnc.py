@@ -41,14 +41,17 @@ def test_lsb_first_formats_round_trip_every_value(name, bits, n):
 
 
 @pytest.mark.parametrize("name,bits", [("Mono12Packed", 12), ("Mono10Packed", 10), ("BayerBG12Packed", 12)])
-def test_gige_packed_formats_round_trip_every_value(name, bits):
+@pytest.mark.parametrize("odd", [False, True])  # an odd count: the last pair is one pixel, in two bytes
+def test_gige_packed_formats_round_trip_every_value(name, bits, odd):
     from sssi_capture.drivers.pfnc import packed_size, unpack
 
-    px = np.arange(1 << bits, dtype=np.int64)
+    px = np.arange(1 << bits, dtype=np.int64)[::-1][:(1 << bits) - odd]
     lo_mask, shift = (1 << (bits - 8)) - 1, bits - 8
     data = bytearray()
     for p0, p1 in zip(px[0::2], px[1::2]):
         data += bytes([p0 >> shift, (p0 & lo_mask) | (p1 & lo_mask) << 4, p1 >> shift])
+    if odd:
+        data += bytes([px[-1] >> shift, px[-1] & lo_mask])
     assert packed_size(name, px.size) == len(data)
     assert unpack(bytes(data), name, px.size).tolist() == px.tolist()
 
