@@ -188,3 +188,37 @@ def test_no_exposure_or_setting_starts_while_the_last_capture_still_reads(tmp_pa
         assert said.get(cmd, ("",))[0] == "busy" and "still" in said[cmd][1], said
     assert drv.log.count(("exposure_s", 0.002)) == 1, drv.log  # one burst
     assert said["after"]["settings"]["exposure_s"]["value"] == 0.005
+
+
+@pytest.mark.parametrize("block_at,stacked", [(0, False), (3, True)])
+def test_the_stopping_word_says_whether_anything_stacked_is_written(tmp_path, block_at, stacked):
+    # SIGTERM mid-exposure: the daemon told the exposure's client "what it stacked is written, partial" even
+    # when no frame had been stacked yet (the read of the first frame still blocked), and then no result came.
+    from daemon_util import collect_until
+
+    drv = BlockedRead(block_at=block_at, block_s=3.0)
+    said = {}
+
+    def until(c):
+        mid = _expose_until_blocked(drv)(c)
+        if stacked:  # the frames before the blocked read are in the stack (their progress reached the daemon)
+            deadline = time.monotonic() + 10
+            while (c.call("status").get("exposure") or {}).get("accepted", 0) < 1 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
+        events = collect_until(c, mid, timeout_s=30)
+        said["stopping"] = [ev["data"]["message"] for ev, _ in events
+                            if ev["type"] == "error" and ev["data"].get("code") == "daemon_stopping"]
+        said["end"] = events[-1][0]["type"]
+        drv.release.set()
+
+    try:
+        _serve(tmp_path, drv, 10.0, until)
+    finally:
+        drv.release.set()
+    assert len(said["stopping"]) == 1, said
+    if stacked:
+        assert "what it stacked is written, partial" in said["stopping"][0] and said["end"] == "result_ready", said
+    else:
+        assert "no frame was stacked yet, so nothing is written" in said["stopping"][0], said
+        assert "is written, partial" not in said["stopping"][0] and said["end"] == "error", said
