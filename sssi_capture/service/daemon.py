@@ -233,11 +233,14 @@ class Daemon:
                     if stop_deadline is None:
                         stop_deadline = now + self.s.shutdown_grace_s
                         self.abort_evt.set()
+                        self._forward_events()  # the latest progress: how many frames are stacked
                         if self.state not in ("idle", "saving"):  # its client would see "aborted" and no more
+                            kept = ("what it stacked is written, partial" if self.progress.get("accepted")
+                                    else "no frame was stacked yet, so nothing is written")
                             self._publish("error", self.current_id, {
                                 "code": "daemon_stopping", "name": self.current_name,
                                 "message": f"the daemon is stopping ({self._stopped_by}): exposure "
-                                           f"{self.current_name} ends here; what it stacked is written, partial"})
+                                           f"{self.current_name} ends here; {kept}"})
                     # The capture thread too: the camera is closed once it has put the settings back.
                     if (self.worker is None or not self.worker.is_alive()) and self._capture_ended() \
                             or now > stop_deadline:
