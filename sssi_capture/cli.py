@@ -179,6 +179,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .drivers.fake import ReplayCamera
     from . import faults
     from .frames import StageFailed, StopReason
+    from .install import MissingPackage
     from .output import OutputError, safe_output_base
     from .stacker import StackConfig
     from .calibrate import Calibration, CalibrationConfig, CalibrationError
@@ -242,6 +243,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
                          "merge_kappa": "--kappa"}))
     except CameraError as e:
         _die(str(e))
+    except MissingPackage as e:  # the install's fault, not the input's: the pip that mends it
+        _die(str(e), 1)
     except Exception as e:  # a bug while opening the input: one line naming the stage
         _die(str(StageFailed("driver_open", e)), 1)
 

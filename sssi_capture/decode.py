@@ -66,9 +66,9 @@ def require_rawpy():
     try:
         import rawpy
     except ImportError as e:
-        from .install import pip_install
+        from .install import MissingPackage, pip_install
 
-        raise ImportError(f"rawpy is missing ({e}); sssi-capture needs it to read RAW files (DNG, NEF, CR2, CR3, "
+        raise MissingPackage(f"rawpy is missing ({e}); sssi-capture needs it to read RAW files (DNG, NEF, CR2, CR3, "
                           f"ARW, ...): {pip_install('rawpy')} (or reinstall sssi-capture)") from e
     return rawpy
 

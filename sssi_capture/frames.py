@@ -203,8 +203,10 @@ class StageFailed(RuntimeError):
 
     def __init__(self, stage: str, cause: BaseException):
         from .faults import STAGE_NAMES
+        from .install import MissingPackage
 
         self.stage = stage
         self.cause = cause
-        super().__init__(str(cause) if isinstance(cause, InputRefused) else
+        # Bad usage, or a package to install: the message is the fix, not a stage's crash.
+        super().__init__(str(cause) if isinstance(cause, (InputRefused, MissingPackage)) else
                          f"{STAGE_NAMES.get(stage, stage)} failed: {type(cause).__name__}: {cause}")

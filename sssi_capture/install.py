@@ -10,6 +10,11 @@ import sys
 from pathlib import Path
 
 
+class MissingPackage(ImportError):
+    """A package sssi needs here is not installed; the message names it and the command that installs
+    it, and is shown as it is (no stage failed, no camera was opened)."""
+
+
 def pip_install(what: str) -> str:
     """``python -m pip install WHAT`` with this interpreter."""
     return f"{sys.executable} -m pip install {what}"

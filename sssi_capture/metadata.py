@@ -36,9 +36,9 @@ def _lib():
             try:
                 import exiv2
             except ImportError as e:
-                from .install import pip_install
+                from .install import MissingPackage, pip_install
 
-                raise ImportError(f"python-exiv2 is missing ({e}); sssi-capture needs it to write every result's "
+                raise MissingPackage(f"python-exiv2 is missing ({e}); sssi-capture needs it to write every result's "
                                   f"EXIF/XMP and to read camera files' metadata: {pip_install('exiv2')} (or reinstall "
                                   "sssi-capture)") from e
 

@@ -88,7 +88,7 @@ def test_stack_of_raw_files_without_rawpy_names_its_pip_and_writes_nothing(tmp_p
     assert rc == 1, err
     assert f"{sys.executable} -m pip install rawpy" in err, err  # this interpreter's pip
     assert "Traceback" not in err and "stacked" not in err, err
-    assert "camera" not in err, err  # a folder of files: no camera was opened, nor failed to be
+    assert "opening the camera" not in err, err  # a folder of files: no camera was opened, nor failed to be
     assert not list(tmp_path.glob("r.*"))
 
 
@@ -101,7 +101,7 @@ def test_stack_without_a_package_says_only_which_and_its_pip(tmp_path, hide, pip
     line = err.strip().splitlines()[-1]
     assert line.startswith("sssi: error: ") and "is missing" in line, err
     assert f"{sys.executable} -m pip install {pip}" in line, err
-    assert "camera" not in err and "failed" not in err and "ImportError" not in err, err
+    assert "opening the camera" not in err and "failed" not in err and "ImportError" not in err, err
     assert not list(tmp_path.glob("r.*"))
 
 
