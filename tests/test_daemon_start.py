@@ -19,6 +19,11 @@ def serve(*args, env=None, timeout=60):
                           env={**os.environ, **(env or {})})
 
 
+def _before(shadow: Path) -> str:
+    """PYTHONPATH with ``shadow`` first, keeping the tree under test (a worktree's) on it."""
+    return os.pathsep.join(p for p in (str(shadow), os.environ.get("PYTHONPATH", "")) if p)
+
+
 def endpoints(rt: Path) -> list[str]:
     return ["--bind", f"ipc://{rt}/cmd.sock", "--events", f"ipc://{rt}/events.sock"]
 
@@ -67,12 +72,28 @@ def test_a_missing_optional_package_fails_before_the_ready_line(tmp_path):
     (shadow / "gphoto2" / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'gphoto2'\")\n")
     rt = Path(tempfile.mkdtemp(prefix="sssi-g-", dir="/tmp"))
     out = serve("--camera", "gphoto", *endpoints(rt), "--output-dir", str(tmp_path),
-                env={"PYTHONPATH": str(shadow)})
+                env={"PYTHONPATH": _before(shadow)})
     assert out.returncode == 2 and out.stdout == ""
     # The pip of the interpreter serving (./sssi's .venv), and from a clone the clone, not a name PyPI lacks.
     root = Path(__file__).resolve().parents[1]
     assert (f"--camera gphoto: the gphoto driver needs python-gphoto2: {sys.executable} -m pip install "
             f"-e '{root}[gphoto]'") in out.stderr, out.stderr
+
+
+def test_v4l2_without_linuxpy_names_the_pip_of_this_sssi(tmp_path):
+    """linuxpy absent: the install named is this interpreter's pip and this clone's extra, not
+    ``pip install 'sssi-capture[v4l2]'`` (PyPI has no sssi-capture)."""
+    shadow = tmp_path / "shadow"
+    (shadow / "linuxpy").mkdir(parents=True)
+    (shadow / "linuxpy" / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'linuxpy'\")\n")
+    rt = Path(tempfile.mkdtemp(prefix="sssi-v-", dir="/tmp"))
+    out = serve("--camera", "v4l2:/dev/video0", *endpoints(rt), "--output-dir", str(tmp_path),
+                env={"PYTHONPATH": _before(shadow)})
+    assert out.returncode == 2 and out.stdout == ""
+    root = Path(__file__).resolve().parents[1]
+    assert (f"the v4l2 driver needs linuxpy: {sys.executable} -m pip install -e '{root}[v4l2]'") in out.stderr, \
+        out.stderr
+    assert "sssi-capture[" not in out.stderr, out.stderr
 
 
 def test_config_file_reads_without_tomllib(tmp_path):
