@@ -7,6 +7,7 @@ import pytest
 from sssi_capture.cli import main as cli_main
 
 from conftest import require_or_skip
+from sssi_capture.install import extra_install
 from daemon_util import running_daemon
 
 pytestmark = pytest.mark.slow
@@ -21,7 +22,7 @@ def vcam_daemon(tmp_path, monkeypatch):
     try:
         import gphoto2  # noqa: F401
     except ImportError:
-        require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
+        require_or_skip(f"python-gphoto2 is not installed: {extra_install('test')}")
     import numpy as np
 
     import vcam

@@ -5,11 +5,12 @@ import os
 import pytest
 
 from conftest import require_or_skip
+from sssi_capture.install import extra_install
 
 try:
     import gphoto2  # noqa: F401
 except ImportError:
-    require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
+    require_or_skip(f"python-gphoto2 is not installed: {extra_install('test')}")
 
 from sssi_capture.service.client import DaemonError
 from sssi_capture.sim.scene import Scene, SimConfig

@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 from conftest import require_or_skip  # noqa: E402
+from sssi_capture.install import extra_install  # noqa: E402
 
 try:
     import gphoto2 as gp
 except ImportError:
-    require_or_skip("python-gphoto2 is not installed (pip install 'sssi-capture[test]')")
+    require_or_skip(f"python-gphoto2 is not installed: {extra_install('test')}")
 
 from sssi_capture.capture import ExposureRequest, run_exposure  # noqa: E402
 from sssi_capture.sim.scene import Scene, SimConfig  # noqa: E402

@@ -3,11 +3,12 @@ import numpy as np
 import pytest
 
 from conftest import require_or_skip  # noqa: E402
+from sssi_capture.install import extra_install  # noqa: E402
 
 try:
     import linuxpy  # noqa: F401
 except ImportError:
-    require_or_skip("linuxpy not installed (pip install 'sssi-capture[test]')")
+    require_or_skip(f"linuxpy not installed: {extra_install('test')}")
 
 from fake_v4l2 import FakeV4L2Device  # noqa: E402
 from test_drivers import BurstThread, interrupt_and_join  # noqa: E402

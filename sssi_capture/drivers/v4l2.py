@@ -24,7 +24,9 @@ try:
     import linuxpy.video.device as lvd
     from linuxpy.video import raw
 except ImportError as e:  # pragma: no cover
-    raise ImportError("the v4l2 driver needs linuxpy: pip install 'sssi-capture[v4l2]'") from e
+    from ..install import extra_install
+
+    raise ImportError(f"the v4l2 driver needs linuxpy: {extra_install('v4l2')}") from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
 from .frame_period import check_exposure_fits
