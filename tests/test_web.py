@@ -366,11 +366,45 @@ def test_the_cameras_seconds_are_taken_in_words_on_the_page(tmp_path, browsers):
         _apply_camera_field(d, sel, "10ms")
         wait_js(d, "document.getElementById('message').textContent.includes('camera set')", what="the setting confirmed")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
-        wait_js(d, f"document.querySelector('{sel}') && document.querySelector('{sel}').value === '0.01'",
-                what="the field showing the camera's value")
+        wait_js(d, f"document.querySelector('{sel}') && document.querySelector('{sel}').value === '1/100'",
+                what="the field showing the camera's value, in words")
         _apply_camera_field(d, sel, "slow")
         wait_js(d, "document.getElementById('message').textContent.includes('1/100')", what="the refusal in words")
         assert web.c.call("get_config")["settings"]["exposure_s"]["value"] == pytest.approx(0.01)
+
+
+def test_a_dslrs_shutter_speeds_are_listed_as_a_photographer_reads_them(tmp_path, browsers, monkeypatch):
+    """The page listed a DSLR's shutter speeds as decimals (0.0012, 0.0025): its screen says 1/800,
+    1/400. A real ``serve --camera gphoto`` on libgphoto2's virtual camera (speeds 0.0001s .. 1.0000s);
+    choosing one sets it, and the field then shows it the same way."""
+    try:
+        import gphoto2  # noqa: F401
+    except ImportError:
+        require_or_skip("python-gphoto2 is not installed: pip install -e '.[test]'")
+    import vcam
+    from sssi_capture.sim.scene import Scene, SimConfig
+
+    sc = Scene(SimConfig(width=320, height=240, color=True, n_frames=1, seed=5))
+    vcam.VirtualCamFeeder(tmp_path / "vcam", [vcam.jpeg_bytes(sc.frame(0).pixels)])
+    monkeypatch.setenv("VCAMERADIR", str(tmp_path / "vcam"))
+    with web_daemon(tmp_path, camera="gphoto") as web:
+        d = browsers()
+        open_page(d, web)
+        d.find_element("css selector", "#camera summary").click()
+        sel = '#camera-fields select[name="exposure_s"]'
+        wait_js(d, f"document.querySelector('{sel}')", what="the camera's shutter speeds")
+        shown = d.execute_script(f"return Array.from(document.querySelector('{sel}').options).map(o => o.textContent)")
+        assert shown == ["1/10000", "1/800", "1/400", "1/200", "1/100", "1/50", "1/20", "1/10", '1"'], shown
+        assert d.execute_script(f"return document.querySelector('{sel}').value") == "1/100"  # the camera's 0.0100s
+        from selenium.webdriver.support.ui import Select
+
+        Select(d.find_element("css selector", sel)).select_by_visible_text("1/800")
+        click(d, "camera-apply")
+        wait_js(d, "document.getElementById('message').textContent.includes('exposure_s=1/800')",
+                what="the setting confirmed in the same words")
+        assert web.c.call("get_config")["native"]["shutterspeed"]["value"] == "0.0012s"
+        wait_js(d, f"document.querySelector('{sel}') && document.querySelector('{sel}').value === '1/800'",
+                what="the field showing the speed set")
 
 
 def _apply_camera_field(d, sel: str, text: str) -> None:
