@@ -56,6 +56,39 @@ def parse_seconds(text: str, name: str = "exposure_s") -> float:
     return v
 
 
+#: The speeds a camera marks (third and half stops), as fractions and as seconds.
+_MARKED_S = tuple(1 / n for n in (8000, 6400, 6000, 5000, 4000, 3200, 3000, 2500, 2000, 1600, 1500, 1250, 1000,
+                                  800, 750, 640, 500, 400, 350, 320, 250, 200, 180, 160, 125, 100, 90, 80, 60,
+                                  50, 45, 40, 30, 25, 20, 15, 13, 10, 8, 6, 5, 4, 3, 2)) + (
+    0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1, 1.3, 1.5, 1.6, 2, 2.5, 3, 3.2, 4, 5, 6, 8, 10, 13, 15, 20, 25, 30)
+
+
+def seconds_text(seconds: float, marked: bool = False) -> str:
+    """Seconds as a camera's screen writes them, and :func:`parse_seconds` reads them back: ``1/800``,
+    ``1/3``, else ``0"3``, ``2"5``, ``30"`` (below 0.3 s, ``1.2ms``).
+
+    Parameters
+    ----------
+    seconds : float
+        An exposure, above 0.
+    marked : bool
+        A camera's own choice: said as the marked speed within 6 % of it (libgphoto2 writes a
+        camera's 1/800 as 0.0012s); else exact (a fraction only when it is one, else ms).
+    """
+    s = float(seconds)
+    if marked:
+        near = min(_MARKED_S, key=lambda m: abs(m - s) / m)
+        if abs(near - s) / near <= 0.06:
+            s = near
+    n = round(1 / s)
+    if s < 1 and abs(n * s - 1) <= 1e-3:
+        return f"1/{n}"
+    if s < 0.3:
+        return f"{s * 1e3:.4g}ms"
+    whole, _, frac = f"{s:.4g}".partition(".")
+    return f'{whole}"{frac}'
+
+
 def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
     """The value of our setting ``name`` from what the user wrote (``alias``: the name they used)."""
     said = alias or name

@@ -32,7 +32,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket
 
 from ...capture import ExposureRequest
-from ...notation import NotationError, parse_seconds
+from ...notation import NotationError, parse_seconds, seconds_text
 from ..protocol import SetConfigArgs
 from .hub import Browser, DaemonCallError, Hub
 from .models import (AbortBody, ApiError, ApiErrorBody, ApiOk, PageRequest, ResultFiles, ResultItem, ResultsList,
@@ -173,12 +173,12 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         except ValidationError as e:
             raise _ApiProblem(400, "bad_args", _explain(e)) from None
 
-    async def command(cmd: str, args: dict[str, Any] | None = None) -> JSONResponse:
+    async def command(cmd: str, args: dict[str, Any] | None = None, then=None) -> JSONResponse:
         try:
             result, _ = await hub.link.call(cmd, args)
         except DaemonCallError as e:
             return api_error(_STATUS.get(e.code, 500), e.code, e.message)
-        return JSONResponse(ApiOk(result=result).model_dump())
+        return JSONResponse(ApiOk(result=then(result) if then else result).model_dump())
 
     async def index(request: Request) -> Response:
         if "token" in request.query_params:
@@ -196,7 +196,7 @@ def create_app(cfg: WebConfig, hub: Hub | None = None, on_ready=None) -> Starlet
         return JSONResponse(hub.hello().model_dump())
 
     async def get_config(request: Request) -> Response:
-        return await command("get_config")
+        return await command("get_config", then=_seconds_for_the_page)
 
     async def set_config(request: Request) -> Response:
         args = await body(request, SetConfigArgs, seconds=("exposure_s", "interval_s"), within="values")
@@ -305,6 +305,22 @@ def _seconds_in_words(raw: bytes, fields: tuple[str, ...], within: str | None = 
             except NotationError as e:
                 raise _ApiProblem(400, "bad_args", str(e)) from None
     return json.dumps(top).encode()
+
+
+def _seconds_for_the_page(got: dict[str, Any]) -> dict[str, Any]:
+    """``get_config``'s result with each of our seconds settings also in words (``value_text``,
+    ``choices_text``): a photographer reads 1/800, not 0.0012, and the page sends the words back.
+    A camera's choices are said as the speeds it marks (libgphoto2 gives 1/800 as 0.0012s)."""
+    for name, info in (got.get("settings") or {}).items():
+        if not name.endswith("_s"):
+            continue
+        choices = [c for c in info.get("choices") or () if isinstance(c, (int, float)) and c > 0]
+        if choices:
+            info["choices_text"] = [seconds_text(c, marked=True) for c in choices]
+        v = info.get("value")
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0:
+            info["value_text"] = seconds_text(v, marked=bool(choices))
+    return got
 
 
 class _ApiProblem(Exception):

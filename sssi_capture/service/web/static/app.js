@@ -397,6 +397,8 @@
   });
 
   let cameraSettings = {};
+  // A setting's value as the panel shows it: seconds in words (value_text) when the server gave them.
+  const shown = (s) => String(s.value_text ?? s.value ?? "");
   async function loadCamera() {
     let j;
     try { j = await api("/api/config"); } catch (e) { $("camera-fields").textContent = e.message; return; }
@@ -407,7 +409,8 @@
       let input;
       if (s.choices && s.choices.length) {
         input = document.createElement("select");
-        for (const c of s.choices) { const o = document.createElement("option"); o.value = o.textContent = c; input.appendChild(o); }
+        // seconds in words (1/800), as the camera's screen says them; sent back as such
+        for (const c of s.choices_text || s.choices) { const o = document.createElement("option"); o.value = o.textContent = c; input.appendChild(o); }
       } else {
         input = document.createElement("input");
         // seconds are text, read in words on the server (1/100, 10ms): a number field drops the letters
@@ -416,7 +419,7 @@
         if (seconds) input.placeholder = "1/100, 10ms, 0.01";
         if (input.type === "number") { input.step = s.kind === "int" ? "1" : "any"; if (s.min !== null && s.min !== undefined) input.min = s.min; if (s.max !== null && s.max !== undefined) input.max = s.max; }
       }
-      input.value = s.value === null || s.value === undefined ? "" : s.value;
+      input.value = shown(s);
       input.name = name;
       input.dataset.kind = s.kind || "";
       input.disabled = !!s.readonly;
@@ -431,8 +434,7 @@
     const values = {};
     for (const input of $("camera-fields").querySelectorAll("input, select")) {
       if (input.disabled) continue;
-      const old = cameraSettings[input.name] ? cameraSettings[input.name].value : undefined;
-      if (String(old ?? "") === input.value) continue;
+      if (cameraSettings[input.name] && shown(cameraSettings[input.name]) === input.value) continue;
       values[input.name] = input.type === "number" ? Number(input.value) : input.value;
     }
     if (!Object.keys(values).length) { message("no setting changed", "info"); return; }
