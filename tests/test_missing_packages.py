@@ -105,6 +105,16 @@ def test_stack_without_a_package_says_only_which_and_its_pip(tmp_path, hide, pip
     assert not list(tmp_path.glob("r.*"))
 
 
+def test_stack_to_fits_without_astropy_is_refused_before_any_frame_is_stacked(tmp_path):
+    # FITS is written by astropy: without it the whole stack was done, then lost at the write.
+    src = _jpegs(tmp_path / "jpegs")
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "stack", str(src), "-o", str(tmp_path / "r.fits"))
+    assert rc == 1, err
+    assert f"{sys.executable} -m pip install astropy" in err, err
+    assert "stacked" not in err and "failed" not in err and "ModuleNotFoundError" not in err, err
+    assert not list(tmp_path.glob("r.*"))
+
+
 def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path):
     # A DSLR's RAW frames are decoded by rawpy: without it, each would be downloaded (and gone from a
     # camera shooting to its RAM) only to fail; the daemon says so before taking any.
