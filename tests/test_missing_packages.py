@@ -126,6 +126,17 @@ def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path)
     assert "ready" not in out
 
 
+def test_serve_with_fits_results_without_astropy_is_refused_at_start_naming_its_pip(tmp_path):
+    # Each exposure's result would be stacked, then lost at its FITS write.
+    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n'
+                                     'format = "fits"\n')
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "serve", "--config", str(tmp_path / "c.toml"),
+                         "--camera", "fake", timeout=60)
+    assert rc == 2, err
+    assert f"{sys.executable} -m pip install astropy" in err, err
+    assert "ready" not in out
+
+
 def test_stack_on_a_terminal_without_tqdm_says_progress_as_lines(tmp_path):
     src = _jpegs(tmp_path / "jpegs")
     rc, out, err = _sssi(_env(tmp_path, "tqdm"), "stack", str(src), "-o", str(tmp_path / "r.tiff"), tty=True)
