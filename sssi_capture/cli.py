@@ -203,6 +203,10 @@ def cmd_stack(a: argparse.Namespace) -> int:
                        start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
         safe_output_base(out.parent, name, a.overwrite, source=a.input)
+        if fmt == "fits":
+            from .output import require_fits
+
+            require_fits()
         faults.check("driver_open")
         cam.open()
         n_frames = _replay_count(cam, a)

@@ -63,14 +63,9 @@ def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: 
 
 def require_rawpy():
     """rawpy, else an ImportError naming the pip that installs it (a camera's RAW files need it)."""
-    try:
-        import rawpy
-    except ImportError as e:
-        from .install import MissingPackage, pip_install
+    from .install import require
 
-        raise MissingPackage(f"rawpy is missing ({e}); sssi-capture needs it to read RAW files (DNG, NEF, CR2, CR3, "
-                          f"ARW, ...): {pip_install('rawpy')} (or reinstall sssi-capture)") from e
-    return rawpy
+    return require("rawpy", "to read RAW files (DNG, NEF, CR2, CR3, ARW, ...)")
 
 
 def decode_raw(data: bytes | str | Path, half_size: bool = True, name: str | None = None) -> Decoded:

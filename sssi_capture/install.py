@@ -6,6 +6,7 @@ The standard library only: drivers name it while their own imports fail.
 """
 from __future__ import annotations
 
+import importlib
 import sys
 from pathlib import Path
 
@@ -18,6 +19,18 @@ class MissingPackage(ImportError):
 def pip_install(what: str) -> str:
     """``python -m pip install WHAT`` with this interpreter."""
     return f"{sys.executable} -m pip install {what}"
+
+
+def require(module: str, why: str, package: str | None = None, name: str | None = None):
+    """``module`` imported, else :class:`MissingPackage` saying what needs it (``why``: "to read RAW
+    files") and the pip that installs ``package`` (pip's name, the module's top package unless given;
+    ``name``: the package as a user knows it)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        package = package or module.split(".")[0]
+        raise MissingPackage(f"{name or package} is missing ({e}); sssi-capture needs it {why}: "
+                             f"{pip_install(package)} (or reinstall sssi-capture)") from e
 
 
 def extra_install(extra: str) -> str:

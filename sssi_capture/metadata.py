@@ -33,14 +33,10 @@ def _lib():
     global _exiv2
     if _exiv2 is None:
         with _LOCK:
-            try:
-                import exiv2
-            except ImportError as e:
-                from .install import MissingPackage, pip_install
+            from .install import require
 
-                raise MissingPackage(f"python-exiv2 is missing ({e}); sssi-capture needs it to write every result's "
-                                  f"EXIF/XMP and to read camera files' metadata: {pip_install('exiv2')} (or reinstall "
-                                  "sssi-capture)") from e
+            exiv2 = require("exiv2", "to write every result's EXIF/XMP and to read camera files' metadata",
+                            name="python-exiv2")
 
             exiv2.LogMsg.setLevel(exiv2.LogMsg.Level.mute)  # CR3 (BMFF) support is built into libexiv2 0.28
             exiv2.XmpParser.initialize()  # once, before any thread (gphoto decodes on a pool) reads XMP

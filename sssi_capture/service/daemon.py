@@ -787,6 +787,10 @@ def main(args) -> int:
             from ..decode import require_rawpy
 
             require_rawpy()
+        if settings.format == "fits":  # each result is written by astropy: else lost at its write
+            from ..output import require_fits
+
+            require_fits()
     except ImportError as e:
         print(f"sssi serve: error: {e}", file=sys.stderr)
         return 2
