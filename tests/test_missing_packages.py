@@ -126,6 +126,21 @@ def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path)
     assert "ready" not in out
 
 
+def test_stack_of_fits_frames_without_astropy_says_only_which_and_its_pip(tmp_path):
+    from astropy.io import fits  # here, in the test's process; hidden only in the command's
+
+    src = tmp_path / "fits"
+    src.mkdir()
+    sc = Scene(SimConfig(width=160, height=120, color=False, n_frames=3, seed=9, shake_px=2))
+    for k in range(3):
+        fits.PrimaryHDU(sc.frame(k).pixels.astype(np.uint16) * 200).writeto(src / f"L_{k:03d}.fits")
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "stack", str(src), "-o", str(tmp_path / "r.tiff"))
+    assert rc == 1, err
+    assert f"{sys.executable} -m pip install astropy" in err.strip().splitlines()[-1], err
+    assert "opening the camera" not in err and "ModuleNotFoundError" not in err and "unreadable" not in err, err
+    assert not list(tmp_path.glob("r.*"))
+
+
 def test_serve_with_fits_results_without_astropy_is_refused_at_start_naming_its_pip(tmp_path):
     # Each exposure's result would be stacked, then lost at its FITS write.
     (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n'
