@@ -100,11 +100,11 @@ def is_master_file(path: Path) -> bool:
 
 def _fits_extras(path: Path) -> dict[str, Any]:
     """Binning and our own keys from a FITS header ({} for other files)."""
-    from .metadata import FITS_SUFFIXES, fits_binning_temp
+    from .metadata import FITS_SUFFIXES, fits_binning_temp, require_fits
 
     if path.suffix.lower() not in FITS_SUFFIXES:
         return {}
-    from astropy.io import fits
+    fits = require_fits()
 
     try:
         h = fits.getheader(str(path), 0)
@@ -348,7 +348,9 @@ def build_master(files: Sequence[str | Path], kind: str, rule: str = "median", k
 
 def write_master(path: str | Path, master: np.ndarray, info: dict[str, Any], overwrite: bool = False) -> Path:
     """The master as FITS float32 (colour as 3 planes), written atomically."""
-    from astropy.io import fits
+    from .metadata import require_fits
+
+    fits = require_fits()
 
     p = Path(path)
     if p.exists() and not overwrite:

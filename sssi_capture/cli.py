@@ -204,7 +204,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     try:
         safe_output_base(out.parent, name, a.overwrite, source=a.input)
         if fmt == "fits":
-            from .output import require_fits
+            from .metadata import require_fits
 
             require_fits()
         faults.check("driver_open")

@@ -276,9 +276,9 @@ def read_fits(path: str | Path) -> Decoded:
     (XBAYROFF/YBAYROFF shift the pattern), rows as stored. Integer data is linear at its bit
     depth; float data in [0, 1] is kept, float data whose bulk is above 1 is taken as 16-bit counts
     (:func:`_float_counts`)."""
-    from astropy.io import fits
+    from .metadata import read_fits_meta, require_fits
 
-    from .metadata import read_fits_meta
+    fits = require_fits()
 
     p = Path(path)
     try:

@@ -44,6 +44,14 @@ def _lib():
     return _exiv2
 
 
+def require_fits():
+    """astropy.io.fits, else :class:`~sssi_capture.install.MissingPackage` naming its pip (checked
+    before a FITS stack starts: else its frames are stacked only to be lost at the write)."""
+    from .install import require as require_package
+
+    return require_package("astropy.io.fits", "to read and write FITS files")
+
+
 def require() -> None:
     """Raise ImportError, naming the install, unless python-exiv2 loads (a daemon checks at start: else
     it would take exposures whose results it could not write)."""
@@ -330,10 +338,10 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
     """DATE-OBS (UTC, ISO 8601; a date alone with the time in TIME-OBS), EXPTIME, INSTRUME, BAYERPAT
     (+XBAYROFF/YBAYROFF), ROWORDER, XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
     out = FileMeta()
+    if header is None:
+        fits = require_fits()  # outside the try: a missing package is not an unreadable header
     try:
         if header is None:
-            from astropy.io import fits
-
             header = fits.getheader(str(path), 0)
     except Exception as e:
         out.error, out.unreadable = f"{Path(path).name}: FITS header unreadable ({e})", True

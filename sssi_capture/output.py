@@ -239,14 +239,6 @@ _TURN_TO_VIEW = {2: "mirror it left to right", 3: "turn it 180 deg", 4: "mirror 
                  7: "mirror it left to right and turn it 90 deg clockwise", 8: "turn it 90 deg counter-clockwise"}
 
 
-def require_fits():
-    """astropy.io.fits, else :class:`~sssi_capture.install.MissingPackage` naming its pip (checked
-    before a FITS stack starts: else its frames are stacked only to be lost at the write)."""
-    from .install import require
-
-    return require("astropy.io.fits", "to write FITS results")
-
-
 def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any], start_utc: str | None,
                 row_order: str | None = None, bits: int = 32) -> bytes:
     """The result as FITS (astropy): a float32 primary HDU (``bits`` 16: unsigned 16-bit, 1.0 → 65535,
@@ -264,7 +256,7 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     (ROWORDER = BOTTOM-UP) and the picture shows upright (checked with Siril 1.0.6)."""
     import io
 
-    from .metadata import camera_name
+    from .metadata import camera_name, require_fits
 
     fits = require_fits()
 

@@ -788,7 +788,7 @@ def main(args) -> int:
 
             require_rawpy()
         if settings.format == "fits":  # each result is written by astropy: else lost at its write
-            from ..output import require_fits
+            from ..metadata import require_fits
 
             require_fits()
     except ImportError as e:
