@@ -141,6 +141,22 @@ def test_stack_of_fits_frames_without_astropy_says_only_which_and_its_pip(tmp_pa
     assert not list(tmp_path.glob("r.*"))
 
 
+def test_master_without_astropy_is_refused_before_its_frames_are_combined(tmp_path):
+    # A master is FITS: without astropy its frames were read and combined, then a traceback at the write.
+    import cv2
+
+    src = tmp_path / "darks"
+    src.mkdir()
+    rng = np.random.default_rng(3)
+    for k in range(3):  # linear 16-bit frames, as a master's are
+        cv2.imwrite(str(src / f"d{k}.png"), rng.integers(200, 300, (60, 80), dtype=np.uint16))
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "master", "dark", str(src), "-o", str(tmp_path / "d.fits"))
+    assert rc == 1, err
+    assert f"{sys.executable} -m pip install astropy" in err, err
+    assert "Traceback" not in err and "master dark from" not in err, err
+    assert not list(tmp_path.glob("d.*"))
+
+
 def test_serve_with_fits_results_without_astropy_is_refused_at_start_naming_its_pip(tmp_path):
     # Each exposure's result would be stacked, then lost at its FITS write.
     (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n'
