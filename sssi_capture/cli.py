@@ -343,6 +343,8 @@ def _kappa(a: argparse.Namespace, flag: str, plain: str, clipping: str) -> float
 def cmd_master(a: argparse.Namespace) -> int:
     from .calibrate import CalibrationError, build_master, is_master_file, write_master
     from .drivers.cardfolder import list_burst_files, no_frames_message
+    from .install import MissingPackage
+    from .metadata import require_fits
 
     kappa = _kappa(a, "rule", "median", "kappa-sigma")
     src = Path(a.input)
@@ -366,11 +368,14 @@ def cmd_master(a: argparse.Namespace) -> int:
     try:
         if out.exists() and not a.overwrite:
             raise CalibrationError(f"{out} exists; give --overwrite to replace it")
+        require_fits()  # the master is written by astropy: said before its frames are read
         master, info = build_master(files, a.kind, a.rule, kappa, bias=a.bias, dark=a.dark,
                                     raw_half_size=a.raw == "half")
         write_master(out, master, info, overwrite=a.overwrite)
     except CalibrationError as e:
         _die(str(e))
+    except MissingPackage as e:
+        _die(str(e), 1)
     if info.get("warning"):  # a flat with its bias still in it: said even with -q, as it is made
         print(f"sssi: warning: {info['warning']}", file=sys.stderr)
     if not a.quiet:
