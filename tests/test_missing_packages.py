@@ -115,6 +115,20 @@ def test_stack_to_fits_without_astropy_is_refused_before_any_frame_is_stacked(tm
     assert not list(tmp_path.glob("r.*"))
 
 
+@pytest.mark.parametrize("hide, pip, args", [
+    ("cv2", "opencv-python-headless", ("stack", "{src}", "-o", "{out}")),
+    ("zmq", "pyzmq", ("status",)),
+])
+def test_a_missing_dependency_is_named_with_its_pip_not_a_traceback(tmp_path, hide, pip, args):
+    src = _jpegs(tmp_path / "jpegs")
+    args = [a.format(src=src, out=tmp_path / "r.tiff") for a in args]
+    rc, out, err = _sssi(_env(tmp_path, hide), *args)
+    assert rc == 1, err
+    assert "Traceback" not in err, err
+    assert f"{sys.executable} -m pip install {pip}" in err, err  # pip's name, not the module's
+    assert not list(tmp_path.glob("r.*"))
+
+
 def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path):
     # A DSLR's RAW frames are decoded by rawpy: without it, each would be downloaded (and gone from a
     # camera shooting to its RAM) only to fail; the daemon says so before taking any.
