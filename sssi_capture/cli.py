@@ -574,6 +574,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except ModuleNotFoundError as e:  # a dependency this install lacks: its pip, not a traceback
+        from .install import missing_dependency
+
+        said = missing_dependency(e)
+        if said is None:
+            raise
+        print(f"sssi: error: {said}", file=sys.stderr)
+        return 1
+
+
+def _main(argv: list[str] | None) -> int:
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     args = build_parser().parse_args(argv)
     args.quiet = bool(getattr(args, "quiet", False))

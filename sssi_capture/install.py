@@ -33,6 +33,22 @@ def require(module: str, why: str, package: str | None = None, name: str | None 
                              f"{pip_install(package)} (or reinstall sssi-capture)") from e
 
 
+#: sssi-capture's dependencies (pyproject's), by the module imported: pip's name for each.
+DEPENDENCIES = {"numpy": "numpy", "cv2": "opencv-python-headless", "tifffile": "tifffile", "pydantic": "pydantic",
+                "pydantic_settings": "pydantic-settings", "zmq": "pyzmq", "rawpy": "rawpy", "exiv2": "exiv2",
+                "astropy": "astropy", "threadpoolctl": "threadpoolctl", "tqdm": "tqdm", "tomli": "tomli"}
+
+
+def missing_dependency(e: ModuleNotFoundError) -> str | None:
+    """What to say for ``e``, when the module it lacks is one of sssi's dependencies (an install
+    missing it, or broken); None for any other (a bug, shown as one)."""
+    top = (e.name or "").split(".")[0]
+    if top not in DEPENDENCIES:
+        return None
+    return (f"{DEPENDENCIES[top]} is missing ({e}), which sssi-capture needs: {pip_install(DEPENDENCIES[top])} "
+            "(or reinstall sssi-capture)")
+
+
 def extra_install(extra: str) -> str:
     """The command that installs sssi-capture's ``extra`` (web, gphoto, v4l2) for this sssi."""
     root = Path(__file__).resolve().parents[1]
