@@ -73,7 +73,8 @@ def test_cameras_and_config_on_libgphoto2s_virtual_camera(vcam_daemon, capsys):
     text = capsys.readouterr().out
     assert "the camera's own (gphoto2 widgets):" in text
     assert any(ln.split()[:3] == ["shutterspeed", "0.0100s", "choice"] and "1.0000s" in ln for ln in text.splitlines())
-    assert any(ln.split()[:2] == ["exposure_s", "0.01"] for ln in text.splitlines())
+    # ours in a photographer's words: the virtual camera's 0.0012s is its 1/800
+    assert any(ln.split()[:2] == ["exposure_s", "1/100"] and "1/10000, 1/800, 1/400" in ln for ln in text.splitlines())
 
 
 @pytest.fixture

@@ -135,7 +135,7 @@ def test_config_on_the_simulated_camera_in_photographers_notation(tmp_path, caps
         assert cli_main(["config", "list", *ep]) == 0
         text = capsys.readouterr().out
         assert "iso           1600   choice  100, 200, 400, 800, 1600, 3200, 6400" in text
-        assert "exposure_s    0.005  float   1e-05 .. 10" in text
+        assert 'exposure_s    1/200  float   1/100000 .. 10"' in text  # seconds as a camera's screen says them
         assert cli_main(["config", "list", "--json", *ep]) == 0
         js = json.loads(capsys.readouterr().out)
         assert js["settings"]["pixel_format"]["choices"] == ["mono8", "mono12", "mono16", "rgb8", "rgb16"]
@@ -289,7 +289,7 @@ def test_config_get_names_prints_those_settings_and_refuses_an_unknown_one(capsy
 
     a = SimpleNamespace(action="get", pairs=["exposure_s", "ISO", "shutterspeed", "ExposureTime"], json=False)
     assert cl._config(Fake(), a) == 0
-    assert capsys.readouterr().out.splitlines() == ["exposure_s = 0.01", "iso = 800", "exposure_s = 0.01",
+    assert capsys.readouterr().out.splitlines() == ["exposure_s = 1/100", "iso = 800", "exposure_s = 1/100",
                                                     "ExposureTimeAbs = 10000"]
     a = SimpleNamespace(action="get", pairs=["shutter_angle"], json=False)
     assert cl._config(Fake(), a) == 2
