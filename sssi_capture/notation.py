@@ -89,6 +89,16 @@ def seconds_text(seconds: float, marked: bool = False) -> str:
     return f'{whole}"{frac}'
 
 
+def setting_text(v: Any, info: dict[str, Any]) -> str | None:
+    """``v`` (the value or a choice of the setting ``info``, as ``get_config`` gives it) in words when
+    the setting is one of our seconds (its name ends in ``_s``), a camera's choices as the speeds it
+    marks; None for any other."""
+    if not str(info.get("name", "")).endswith("_s") or isinstance(v, bool) or not isinstance(v, (int, float)) \
+            or not v > 0:
+        return None
+    return seconds_text(v, marked=bool(info.get("choices")))
+
+
 def parse_ours(name: str, text: Any, alias: str | None = None) -> Any:
     """The value of our setting ``name`` from what the user wrote (``alias``: the name they used)."""
     said = alias or name

@@ -437,7 +437,14 @@ def _cameras(c: "Client | None", a) -> int:
     return 0
 
 
-def _show_value(v: Any) -> str:
+def _show_value(v: Any, info: dict[str, Any] | None = None) -> str:
+    """A value as said to a user; one of our seconds settings (``info``'s name ends in ``_s``) as a
+    camera's screen says it (1/800, 2"5), its choices as the speeds the camera marks."""
+    from ..notation import setting_text  # the standard library only
+
+    said = setting_text(v, info) if info is not None else None
+    if said is not None:
+        return said
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
@@ -445,12 +452,12 @@ def _setting_rows(settings: dict[str, dict[str, Any]]) -> list[tuple[str, str, s
     rows = []
     for name, info in settings.items():
         if info.get("choices") is not None:
-            allowed = ", ".join(_show_value(c) for c in info["choices"])
+            allowed = ", ".join(_show_value(c, info) for c in info["choices"])
         elif info.get("min") is not None or info.get("max") is not None:
-            allowed = f"{_show_value(info.get('min', '?'))} .. {_show_value(info.get('max', '?'))}"
+            allowed = f"{_show_value(info.get('min', '?'), info)} .. {_show_value(info.get('max', '?'), info)}"
         else:
             allowed = ""
-        rows.append((name, _show_value(info.get("value", "")), info.get("kind", "") +
+        rows.append((name, _show_value(info.get("value", ""), info), info.get("kind", "") +
                      (" (read-only)" if info.get("readonly") else ""), allowed))
     return rows
 
@@ -499,7 +506,7 @@ def _config(c: Client, a) -> int:
         key = pair.partition("=")[0].strip()
         info = res["settings"].get(key) or res.get("native", {}).get(key) or res.get("native", {}).get(key + "Abs") \
             or res["settings"].get(notation.ALIASES.get(key.lower(), ""))
-        print(f"{info['name'] if info else key} = {_show_value(info['value']) if info else '(set)'}")
+        print(f"{info['name'] if info else key} = {_show_value(info['value'], info) if info else '(set)'}")
     return 0
 
 
@@ -523,7 +530,7 @@ def _config_get(got: dict[str, Any], a) -> int:
         print(json.dumps({info["name"]: info for info in found.values()}, indent=2))
         return 0
     for info in found.values():
-        print(f"{info['name']} = {_show_value(info['value'])}")
+        print(f"{info['name']} = {_show_value(info['value'], info)}")
     return 0
 
 

@@ -32,7 +32,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket
 
 from ...capture import ExposureRequest
-from ...notation import NotationError, parse_seconds, seconds_text
+from ...notation import NotationError, parse_seconds, setting_text
 from ..protocol import SetConfigArgs
 from .hub import Browser, DaemonCallError, Hub
 from .models import (AbortBody, ApiError, ApiErrorBody, ApiOk, PageRequest, ResultFiles, ResultItem, ResultsList,
@@ -311,15 +311,13 @@ def _seconds_for_the_page(got: dict[str, Any]) -> dict[str, Any]:
     """``get_config``'s result with each of our seconds settings also in words (``value_text``,
     ``choices_text``): a photographer reads 1/800, not 0.0012, and the page sends the words back.
     A camera's choices are said as the speeds it marks (libgphoto2 gives 1/800 as 0.0012s)."""
-    for name, info in (got.get("settings") or {}).items():
-        if not name.endswith("_s"):
-            continue
-        choices = [c for c in info.get("choices") or () if isinstance(c, (int, float)) and c > 0]
-        if choices:
-            info["choices_text"] = [seconds_text(c, marked=True) for c in choices]
-        v = info.get("value")
-        if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0:
-            info["value_text"] = seconds_text(v, marked=bool(choices))
+    for info in (got.get("settings") or {}).values():
+        said = [setting_text(c, info) for c in info.get("choices") or ()]
+        if said and None not in said:
+            info["choices_text"] = said
+        value = setting_text(info.get("value"), info)
+        if value is not None:
+            info["value_text"] = value
     return got
 
 
