@@ -65,34 +65,22 @@ def test_an_unknown_camera_fails_before_the_ready_line(tmp_path):
     assert "--camera bogus: unknown camera kind 'bogus'; use fake, replay:DIR, gphoto" in out.stderr
 
 
-def test_a_missing_optional_package_fails_before_the_ready_line(tmp_path):
-    """python-gphoto2 absent (an import shadowed to fail as a missing module does)."""
+@pytest.mark.parametrize("module, camera, said", [
+    ("gphoto2", "gphoto", "--camera gphoto: the gphoto driver needs python-gphoto2: {pip} -e '{root}[gphoto]'"),
+    ("linuxpy", "v4l2:/dev/video0", "the v4l2 driver needs linuxpy: {pip} -e '{root}[v4l2]'"),
+])
+def test_a_missing_optional_package_fails_before_the_ready_line(tmp_path, module, camera, said):
+    """A driver's package absent (an import shadowed to fail as a missing module does)."""
     shadow = tmp_path / "shadow"
-    (shadow / "gphoto2").mkdir(parents=True)
-    (shadow / "gphoto2" / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'gphoto2'\")\n")
+    (shadow / module).mkdir(parents=True)
+    (shadow / module / "__init__.py").write_text(f"raise ModuleNotFoundError(\"No module named '{module}'\")\n")
     rt = Path(tempfile.mkdtemp(prefix="sssi-g-", dir="/tmp"))
-    out = serve("--camera", "gphoto", *endpoints(rt), "--output-dir", str(tmp_path),
+    out = serve("--camera", camera, *endpoints(rt), "--output-dir", str(tmp_path),
                 env={"PYTHONPATH": _before(shadow)})
     assert out.returncode == 2 and out.stdout == ""
     # The pip of the interpreter serving (./sssi's .venv), and from a clone the clone, not a name PyPI lacks.
     root = Path(__file__).resolve().parents[1]
-    assert (f"--camera gphoto: the gphoto driver needs python-gphoto2: {sys.executable} -m pip install "
-            f"-e '{root}[gphoto]'") in out.stderr, out.stderr
-
-
-def test_v4l2_without_linuxpy_names_the_pip_of_this_sssi(tmp_path):
-    """linuxpy absent: the install named is this interpreter's pip and this clone's extra, not
-    ``pip install 'sssi-capture[v4l2]'`` (PyPI has no sssi-capture)."""
-    shadow = tmp_path / "shadow"
-    (shadow / "linuxpy").mkdir(parents=True)
-    (shadow / "linuxpy" / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'linuxpy'\")\n")
-    rt = Path(tempfile.mkdtemp(prefix="sssi-v-", dir="/tmp"))
-    out = serve("--camera", "v4l2:/dev/video0", *endpoints(rt), "--output-dir", str(tmp_path),
-                env={"PYTHONPATH": _before(shadow)})
-    assert out.returncode == 2 and out.stdout == ""
-    root = Path(__file__).resolve().parents[1]
-    assert (f"the v4l2 driver needs linuxpy: {sys.executable} -m pip install -e '{root}[v4l2]'") in out.stderr, \
-        out.stderr
+    assert said.format(pip=f"{sys.executable} -m pip install", root=root) in out.stderr, out.stderr
     assert "sssi-capture[" not in out.stderr, out.stderr
 
 
