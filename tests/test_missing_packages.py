@@ -182,6 +182,19 @@ def test_serve_with_fits_results_without_astropy_is_refused_at_start_naming_its_
     assert "ready" not in out
 
 
+def test_cameras_without_the_drivers_packages_name_each_whole_install(tmp_path):
+    # Each driver's whole command, this sssi's pip and extra (PyPI has no sssi-capture), uncut.
+    from sssi_capture.install import extra_install
+
+    rc, out, err = _sssi(_env(tmp_path, "gi,gphoto2,linuxpy"), "cameras", "--connect", f"ipc://{tmp_path}/none",
+                         timeout=60)
+    assert rc == 0, err
+    for kind, package in (("gphoto", "python-gphoto2"), ("aravis", "PyGObject"), ("v4l2", "linuxpy")):
+        line = next(ln for ln in err.splitlines() if ln.startswith(f"({kind}: not available"))
+        assert package in line and line.endswith(f"{extra_install(kind)})"), line
+    assert "sssi-capture[" not in err and "aravis-python" not in err, err
+
+
 def test_stack_on_a_terminal_without_tqdm_says_progress_as_lines(tmp_path):
     src = _jpegs(tmp_path / "jpegs")
     rc, out, err = _sssi(_env(tmp_path, "tqdm"), "stack", str(src), "-o", str(tmp_path / "r.tiff"), tty=True)
