@@ -55,7 +55,9 @@ def list_cameras() -> list[dict[str, Any]]:
                     extra.setdefault("port", ident)
                 found.append({"id": f"{kind}:{ident}", "driver": kind, "available": True, **extra})
         except Exception as e:  # a missing optional dependency just means none of that kind
-            found.append({"id": kind, "driver": kind, "available": False, "why": str(e)[:200]})
+            # A missing package's message (ours) is its whole install command; anything else, its start.
+            why = str(e) if isinstance(e, ImportError) else str(e)[:200]
+            found.append({"id": kind, "driver": kind, "available": False, "why": why})
     return found
 
 
