@@ -128,7 +128,7 @@ def test_expose_at_a_shutter_speed_the_camera_lacks_is_refused_as_bad_usage(vcam
     shutter = c.call("get_config")["native"]["shutterspeed"]["value"]
     assert cli_main(["expose", "--frames", "2", "--exposure-s", "0.5", "--name", "slow", "--keep-raw", *ep]) == 2
     cap = capsys.readouterr()
-    assert "exposure_s=0.5" in cap.err and "not near any shutter speed" in cap.err
+    assert "--exposure-s 0.5" in cap.err and "not near any shutter speed" in cap.err  # in the flag's words
     assert "1.0000s" in cap.err and "0.0001s" in cap.err, cap.err  # every speed it offers
     assert "no frame was accepted" not in cap.err and "blur fill" not in cap.err, cap.err
     assert not (tmp_path / "out" / "slow.burst").exists()
