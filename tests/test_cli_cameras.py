@@ -118,6 +118,40 @@ def test_cameras_and_config_on_aravis_fake(aravis_daemon, capsys):
     assert "Mono16" in js["native"]["PixelFormat"]["choices"] and js["native"]["PixelFormat"]["value"] == "Mono16"
 
 
+def _aravis_native(c, *names):
+    got = c.call("get_config")["native"]
+    return {n: got[n]["value"] for n in names}
+
+
+@pytest.mark.aravis
+@pytest.mark.parametrize("refused, said", [
+    ("PixelFormat=Mono7", "PixelFormat='Mono7' is not offered"),          # not in the enumeration
+    ("Height=99999", "Height=99999 is out of range: 1 to 2048"),          # out of range
+    ("SensorWidth=100", "SensorWidth is read-only"),                      # not writable
+    ("NoSuchFeature=1", "no setting 'NoSuchFeature'"),                    # no such feature
+    ("ExposureTime=80000", "lower the exposure"),                         # longer than the frame period
+])
+def test_a_refused_feature_sets_none_of_the_others(aravis_daemon, capsys, refused, said):
+    """One refused of several GenICam features leaves every one as it was: each is checked before
+    any is set, as on a DSLR."""
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    before = _aravis_native(c, "Width", "OffsetX", "PixelFormat", "Height", "ExposureTimeAbs")
+    assert cli_main(["config", "set", "Width=320", "OffsetX=16", refused, *ep]) == 2
+    assert said in capsys.readouterr().err
+    assert _aravis_native(c, "Width", "OffsetX", "PixelFormat", "Height", "ExposureTimeAbs") == before
+
+
+@pytest.mark.aravis
+def test_an_exposure_and_the_frame_rate_that_fits_it_are_set_together(aravis_daemon, capsys):
+    # 80 ms does not fit the Fake's 25 fps (40 ms), but does the 10 fps given with it.
+    ready, c = aravis_daemon
+    ep = endpoints(ready)
+    assert cli_main(["config", "set", "ExposureTime=80000", "AcquisitionFrameRate=10", *ep]) == 0
+    assert _aravis_native(c, "ExposureTimeAbs", "AcquisitionFrameRate") == {"ExposureTimeAbs": pytest.approx(80000),
+                                                                     "AcquisitionFrameRate": pytest.approx(10)}
+
+
 @pytest.mark.gphoto
 def test_expose_at_a_shutter_speed_the_camera_lacks_is_refused_as_bad_usage(vcam_daemon, capsys, tmp_path):
     """`sssi expose --exposure-s 0.5 --keep-raw` on a camera whose speeds jump from 1/10 to 1 s: it
