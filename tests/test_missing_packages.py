@@ -129,14 +129,19 @@ def test_a_missing_dependency_is_named_with_its_pip_not_a_traceback(tmp_path, hi
     assert not list(tmp_path.glob("r.*"))
 
 
-def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path):
+@pytest.mark.parametrize("hide, camera, conf", [
     # A DSLR's RAW frames are decoded by rawpy: without it, each would be downloaded (and gone from a
     # camera shooting to its RAM) only to fail; the daemon says so before taking any.
-    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n')
-    rc, out, err = _sssi(_env(tmp_path, "rawpy"), "serve", "--config", str(tmp_path / "c.toml"),
-                         "--camera", "gphoto", timeout=60)
+    ("rawpy", "gphoto", ""),
+    ("astropy", "fake", 'format = "fits"\n'),  # each result would be stacked, then lost at its FITS write
+])
+def test_serve_without_a_package_its_results_need_is_refused_at_start_naming_its_pip(tmp_path, hide, camera, conf):
+    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n'
+                                     + conf)
+    rc, out, err = _sssi(_env(tmp_path, hide), "serve", "--config", str(tmp_path / "c.toml"),
+                         "--camera", camera, timeout=60)
     assert rc == 2, err
-    assert f"{sys.executable} -m pip install rawpy" in err, err
+    assert f"{sys.executable} -m pip install {hide}" in err, err
     assert "ready" not in out
 
 
@@ -169,17 +174,6 @@ def test_master_without_astropy_is_refused_before_its_frames_are_combined(tmp_pa
     assert f"{sys.executable} -m pip install astropy" in err, err
     assert "Traceback" not in err and "master dark from" not in err, err
     assert not list(tmp_path.glob("d.*"))
-
-
-def test_serve_with_fits_results_without_astropy_is_refused_at_start_naming_its_pip(tmp_path):
-    # Each exposure's result would be stacked, then lost at its FITS write.
-    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n'
-                                     'format = "fits"\n')
-    rc, out, err = _sssi(_env(tmp_path, "astropy"), "serve", "--config", str(tmp_path / "c.toml"),
-                         "--camera", "fake", timeout=60)
-    assert rc == 2, err
-    assert f"{sys.executable} -m pip install astropy" in err, err
-    assert "ready" not in out
 
 
 def test_cameras_without_the_drivers_packages_name_each_whole_install(tmp_path):
