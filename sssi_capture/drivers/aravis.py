@@ -6,7 +6,7 @@ the burst ends. Anything but a complete buffer (missing packets, timeouts, size 
 is counted as dropped, with its status, and never passed on; a gap in frame ids counts too.
 
 Set-up: ``apt-get install gir1.2-aravis-0.8 aravis-tools libgirepository1.0-dev
-libcairo2-dev`` then ``pip install "pygobject<3.51"`` (3.51+ needs girepository-2.0).
+libcairo2-dev`` then the ``aravis`` extra (``pygobject<3.51``: 3.51+ needs girepository-2.0).
 ``aravis:Fake_1`` is Aravis's in-process fake camera; ``arv-fake-gv-camera-0.8 -i
 127.0.0.1`` gives a GigE Vision one on loopback.
 """
@@ -29,9 +29,12 @@ try:
     gi.require_version("Aravis", "0.8")
     from gi.repository import Aravis
 except (ImportError, ValueError) as e:
+    from ..install import extra_install
+
     raise ImportError(
         "the aravis driver needs Aravis 0.8 through PyGObject: apt-get install gir1.2-aravis-0.8 "
-        "libgirepository1.0-dev libcairo2-dev, then pip install 'pygobject<3.51' (or pip install aravis-python)"
+        "libgirepository1.0-dev libcairo2-dev, then pygobject<3.51 (3.51+ needs girepository-2.0): "
+        f"{extra_install('aravis')}"
     ) from e
 
 from ..frames import Encoding, Frame, Layout, PixelFormat
@@ -466,13 +469,18 @@ class AravisCamera(DriverBase):
                 out[name] = info
         return out
 
-    def configure_native(self, values: dict[str, Any]) -> None:
-        """Set GenICam features by name, values as ``arv-tool-0.8 control Name=Value`` takes them
-        (``ExposureTime=10000`` in microseconds; ``ExposureTime`` falls back to ``ExposureTimeAbs``
-        on cameras of the older naming, as Aravis itself does)."""
+    def check_native(self, values: dict[str, Any]) -> None:
+        """Refuse, before anything is set, a feature this camera lacks or cannot write now, or a value
+        outside its range or enumeration (the daemon checks ours and these before setting either)."""
         self._require_open()
         self._regain_control()
+        self._plan_native(values)
+
+    def _plan_native(self, values: dict[str, Any]) -> list[tuple[str, Any, str]]:
+        """(name, node, text) for each of ``values``, every one checked before any is set; an exposure
+        and a frame rate given together are judged against each other, not against the camera's."""
         feats = self._features()
+        steps, numbers = [], {}
         for name, v in values.items():
             node = feats.get(name) or feats.get(name + "Abs")
             if node is None:
@@ -496,11 +504,21 @@ class AravisCamera(DriverBase):
                                              f"got {text!r}{ours.format(text=text)}") from None
                 if not info.min <= x <= info.max:
                     raise UnsupportedSetting(f"{name}={text} is out of range: {info.min:g} to {info.max:g}")
-                base = node.get_name().removesuffix("Abs")
-                if base == "ExposureTime" and x > 0:  # SFNC: microseconds
-                    check_exposure_fits(x / 1e6, 1.0 / self.cam.get_frame_rate())
-                elif base == "AcquisitionFrameRate" and x > 0:
-                    check_exposure_fits(self.cam.get_exposure_time() / 1e6, 1.0 / x)
+                numbers[node.get_name().removesuffix("Abs")] = x
+            steps.append((name, node, text))
+        exposure_us = numbers.get("ExposureTime", self.cam.get_exposure_time())  # SFNC: microseconds
+        rate = numbers.get("AcquisitionFrameRate", self.cam.get_frame_rate())
+        if {"ExposureTime", "AcquisitionFrameRate"} & set(numbers) and exposure_us > 0 and rate > 0:
+            check_exposure_fits(exposure_us / 1e6, 1.0 / rate)
+        return steps
+
+    def configure_native(self, values: dict[str, Any]) -> None:
+        """Set GenICam features by name, values as ``arv-tool-0.8 control Name=Value`` takes them
+        (``ExposureTime=10000`` in microseconds; ``ExposureTime`` falls back to ``ExposureTimeAbs``
+        on cameras of the older naming, as Aravis itself does); none is set unless all are taken."""
+        self._require_open()
+        self._regain_control()
+        for name, node, text in self._plan_native(values):
             try:
                 node.set_value_from_string(text)
             except Exception as e:  # GLib.Error
