@@ -179,6 +179,7 @@ def cmd_stack(a: argparse.Namespace) -> int:
     from .drivers.fake import ReplayCamera
     from . import faults
     from .frames import StageFailed, StopReason
+    from .install import MissingPackage
     from .output import OutputError, safe_output_base
     from .stacker import StackConfig
     from .calibrate import Calibration, CalibrationConfig, CalibrationError
@@ -202,6 +203,10 @@ def cmd_stack(a: argparse.Namespace) -> int:
                        start=a.start, max_frames=a.max_frames, raw=a.raw)
     try:
         safe_output_base(out.parent, name, a.overwrite, source=a.input)
+        if fmt == "fits":
+            from .metadata import require_fits
+
+            require_fits()
         faults.check("driver_open")
         cam.open()
         n_frames = _replay_count(cam, a)
@@ -242,6 +247,8 @@ def cmd_stack(a: argparse.Namespace) -> int:
                          "merge_kappa": "--kappa"}))
     except CameraError as e:
         _die(str(e))
+    except MissingPackage as e:  # the install's fault, not the input's: the pip that mends it
+        _die(str(e), 1)
     except Exception as e:  # a bug while opening the input: one line naming the stage
         _die(str(StageFailed("driver_open", e)), 1)
 
@@ -336,6 +343,8 @@ def _kappa(a: argparse.Namespace, flag: str, plain: str, clipping: str) -> float
 def cmd_master(a: argparse.Namespace) -> int:
     from .calibrate import CalibrationError, build_master, is_master_file, write_master
     from .drivers.cardfolder import list_burst_files, no_frames_message
+    from .install import MissingPackage
+    from .metadata import require_fits
 
     kappa = _kappa(a, "rule", "median", "kappa-sigma")
     src = Path(a.input)
@@ -359,11 +368,14 @@ def cmd_master(a: argparse.Namespace) -> int:
     try:
         if out.exists() and not a.overwrite:
             raise CalibrationError(f"{out} exists; give --overwrite to replace it")
+        require_fits()  # the master is written by astropy: said before its frames are read
         master, info = build_master(files, a.kind, a.rule, kappa, bias=a.bias, dark=a.dark,
                                     raw_half_size=a.raw == "half")
         write_master(out, master, info, overwrite=a.overwrite)
     except CalibrationError as e:
         _die(str(e))
+    except MissingPackage as e:
+        _die(str(e), 1)
     if info.get("warning"):  # a flat with its bias still in it: said even with -q, as it is made
         print(f"sssi: warning: {info['warning']}", file=sys.stderr)
     if not a.quiet:
@@ -562,6 +574,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except ModuleNotFoundError as e:  # a dependency this install lacks: its pip, not a traceback
+        from .install import missing_dependency
+
+        said = missing_dependency(e)
+        if said is None:
+            raise
+        print(f"sssi: error: {said}", file=sys.stderr)
+        return 1
+
+
+def _main(argv: list[str] | None) -> int:
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     args = build_parser().parse_args(argv)
     args.quiet = bool(getattr(args, "quiet", False))

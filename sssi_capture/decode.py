@@ -63,14 +63,9 @@ def _from_cv(img: np.ndarray | None, what: str, encoding: Encoding | None, bgr: 
 
 def require_rawpy():
     """rawpy, else an ImportError naming the pip that installs it (a camera's RAW files need it)."""
-    try:
-        import rawpy
-    except ImportError as e:
-        from .install import pip_install
+    from .install import require
 
-        raise ImportError(f"rawpy is missing ({e}); sssi-capture needs it to read RAW files (DNG, NEF, CR2, CR3, "
-                          f"ARW, ...): {pip_install('rawpy')} (or reinstall sssi-capture)") from e
-    return rawpy
+    return require("rawpy", "to read RAW files (DNG, NEF, CR2, CR3, ARW, ...)")
 
 
 def decode_raw(data: bytes | str | Path, half_size: bool = True, name: str | None = None) -> Decoded:
@@ -284,9 +279,9 @@ def read_fits(path: str | Path) -> Decoded:
     (XBAYROFF/YBAYROFF shift the pattern), rows as stored. Integer data is linear at its bit
     depth; float data in [0, 1] is kept, float data whose bulk is above 1 is taken as 16-bit counts
     (:func:`_float_counts`)."""
-    from astropy.io import fits
+    from .metadata import read_fits_meta, require_fits
 
-    from .metadata import read_fits_meta
+    fits = require_fits()
 
     p = Path(path)
     try:

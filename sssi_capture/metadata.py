@@ -33,19 +33,23 @@ def _lib():
     global _exiv2
     if _exiv2 is None:
         with _LOCK:
-            try:
-                import exiv2
-            except ImportError as e:
-                from .install import pip_install
+            from .install import require
 
-                raise ImportError(f"python-exiv2 is missing ({e}); sssi-capture needs it to write every result's "
-                                  f"EXIF/XMP and to read camera files' metadata: {pip_install('exiv2')} (or reinstall "
-                                  "sssi-capture)") from e
+            exiv2 = require("exiv2", "to write every result's EXIF/XMP and to read camera files' metadata",
+                            name="python-exiv2")
 
             exiv2.LogMsg.setLevel(exiv2.LogMsg.Level.mute)  # CR3 (BMFF) support is built into libexiv2 0.28
             exiv2.XmpParser.initialize()  # once, before any thread (gphoto decodes on a pool) reads XMP
             _exiv2 = exiv2
     return _exiv2
+
+
+def require_fits():
+    """astropy.io.fits, else :class:`~sssi_capture.install.MissingPackage` naming its pip (checked
+    before a FITS stack starts: else its frames are stacked only to be lost at the write)."""
+    from .install import require as require_package
+
+    return require_package("astropy.io.fits", "to read and write FITS files")
 
 
 def require() -> None:
@@ -334,10 +338,10 @@ def read_fits_meta(path: str | Path, header=None) -> FileMeta:
     """DATE-OBS (UTC, ISO 8601; a date alone with the time in TIME-OBS), EXPTIME, INSTRUME, BAYERPAT
     (+XBAYROFF/YBAYROFF), ROWORDER, XBINNING/YBINNING, CCD-TEMP, IMAGETYP and FILTER."""
     out = FileMeta()
+    if header is None:
+        fits = require_fits()  # outside the try: a missing package is not an unreadable header
     try:
         if header is None:
-            from astropy.io import fits
-
             header = fits.getheader(str(path), 0)
     except Exception as e:
         out.error, out.unreadable = f"{Path(path).name}: FITS header unreadable ({e})", True

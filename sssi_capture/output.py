@@ -256,9 +256,9 @@ def encode_fits(img: np.ndarray, sidecar: dict[str, Any], camera: dict[str, Any]
     (ROWORDER = BOTTOM-UP) and the picture shows upright (checked with Siril 1.0.6)."""
     import io
 
-    from astropy.io import fits
+    from .metadata import camera_name, require_fits
 
-    from .metadata import camera_name
+    fits = require_fits()
 
     if bits == 32:
         data = np.asarray(img, dtype=np.float32)

@@ -88,18 +88,105 @@ def test_stack_of_raw_files_without_rawpy_names_its_pip_and_writes_nothing(tmp_p
     assert rc == 1, err
     assert f"{sys.executable} -m pip install rawpy" in err, err  # this interpreter's pip
     assert "Traceback" not in err and "stacked" not in err, err
+    assert "opening the camera" not in err, err  # a folder of files: no camera was opened, nor failed to be
     assert not list(tmp_path.glob("r.*"))
 
 
-def test_serve_a_dslr_without_rawpy_is_refused_at_start_naming_its_pip(tmp_path):
+@pytest.mark.parametrize("hide, pip", [("exiv2", "exiv2"), ("rawpy", "rawpy")])
+def test_stack_without_a_package_says_only_which_and_its_pip(tmp_path, hide, pip):
+    # exiv2 writes every result's metadata (a JPEG folder needs it too); rawpy reads the RAW folder.
+    src = _dngs(tmp_path / "raws") if hide == "rawpy" else _jpegs(tmp_path / "jpegs")
+    rc, out, err = _sssi(_env(tmp_path, hide), "stack", str(src), "-o", str(tmp_path / "r.tiff"))
+    assert rc == 1, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("sssi: error: ") and "is missing" in line, err
+    assert f"{sys.executable} -m pip install {pip}" in line, err
+    assert "opening the camera" not in err and "failed" not in err and "ImportError" not in err, err
+    assert not list(tmp_path.glob("r.*"))
+
+
+def test_stack_to_fits_without_astropy_is_refused_before_any_frame_is_stacked(tmp_path):
+    # FITS is written by astropy: without it the whole stack was done, then lost at the write.
+    src = _jpegs(tmp_path / "jpegs")
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "stack", str(src), "-o", str(tmp_path / "r.fits"))
+    assert rc == 1, err
+    assert f"{sys.executable} -m pip install astropy" in err, err
+    assert "stacked" not in err and "failed" not in err and "ModuleNotFoundError" not in err, err
+    assert not list(tmp_path.glob("r.*"))
+
+
+@pytest.mark.parametrize("hide, pip, args", [
+    ("cv2", "opencv-python-headless", ("stack", "{src}", "-o", "{out}")),
+    ("zmq", "pyzmq", ("status",)),
+])
+def test_a_missing_dependency_is_named_with_its_pip_not_a_traceback(tmp_path, hide, pip, args):
+    src = _jpegs(tmp_path / "jpegs")
+    args = [a.format(src=src, out=tmp_path / "r.tiff") for a in args]
+    rc, out, err = _sssi(_env(tmp_path, hide), *args)
+    assert rc == 1, err
+    assert "Traceback" not in err, err
+    assert f"{sys.executable} -m pip install {pip}" in err, err  # pip's name, not the module's
+    assert not list(tmp_path.glob("r.*"))
+
+
+@pytest.mark.parametrize("hide, camera, conf", [
     # A DSLR's RAW frames are decoded by rawpy: without it, each would be downloaded (and gone from a
     # camera shooting to its RAM) only to fail; the daemon says so before taking any.
-    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n')
-    rc, out, err = _sssi(_env(tmp_path, "rawpy"), "serve", "--config", str(tmp_path / "c.toml"),
-                         "--camera", "gphoto", timeout=60)
+    ("rawpy", "gphoto", ""),
+    ("astropy", "fake", 'format = "fits"\n'),  # each result would be stacked, then lost at its FITS write
+])
+def test_serve_without_a_package_its_results_need_is_refused_at_start_naming_its_pip(tmp_path, hide, camera, conf):
+    (tmp_path / "c.toml").write_text(f'runtime_dir = "{tmp_path / "rt"}"\noutput_dir = "{tmp_path / "out"}"\n'
+                                     + conf)
+    rc, out, err = _sssi(_env(tmp_path, hide), "serve", "--config", str(tmp_path / "c.toml"),
+                         "--camera", camera, timeout=60)
     assert rc == 2, err
-    assert f"{sys.executable} -m pip install rawpy" in err, err
+    assert f"{sys.executable} -m pip install {hide}" in err, err
     assert "ready" not in out
+
+
+def test_stack_of_fits_frames_without_astropy_says_only_which_and_its_pip(tmp_path):
+    from astropy.io import fits  # here, in the test's process; hidden only in the command's
+
+    src = tmp_path / "fits"
+    src.mkdir()
+    sc = Scene(SimConfig(width=160, height=120, color=False, n_frames=3, seed=9, shake_px=2))
+    for k in range(3):
+        fits.PrimaryHDU(sc.frame(k).pixels.astype(np.uint16) * 200).writeto(src / f"L_{k:03d}.fits")
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "stack", str(src), "-o", str(tmp_path / "r.tiff"))
+    assert rc == 1, err
+    assert f"{sys.executable} -m pip install astropy" in err.strip().splitlines()[-1], err
+    assert "opening the camera" not in err and "ModuleNotFoundError" not in err and "unreadable" not in err, err
+    assert not list(tmp_path.glob("r.*"))
+
+
+def test_master_without_astropy_is_refused_before_its_frames_are_combined(tmp_path):
+    # A master is FITS: without astropy its frames were read and combined, then a traceback at the write.
+    import cv2
+
+    src = tmp_path / "darks"
+    src.mkdir()
+    rng = np.random.default_rng(3)
+    for k in range(3):  # linear 16-bit frames, as a master's are
+        cv2.imwrite(str(src / f"d{k}.png"), rng.integers(200, 300, (60, 80), dtype=np.uint16))
+    rc, out, err = _sssi(_env(tmp_path, "astropy"), "master", "dark", str(src), "-o", str(tmp_path / "d.fits"))
+    assert rc == 1, err
+    assert f"{sys.executable} -m pip install astropy" in err, err
+    assert "Traceback" not in err and "master dark from" not in err, err
+    assert not list(tmp_path.glob("d.*"))
+
+
+def test_cameras_without_the_drivers_packages_name_each_whole_install(tmp_path):
+    # Each driver's whole command, this sssi's pip and extra (PyPI has no sssi-capture), uncut.
+    from sssi_capture.install import extra_install
+
+    rc, out, err = _sssi(_env(tmp_path, "gi,gphoto2,linuxpy"), "cameras", "--connect", f"ipc://{tmp_path}/none",
+                         timeout=60)
+    assert rc == 0, err
+    for kind, package in (("gphoto", "python-gphoto2"), ("aravis", "PyGObject"), ("v4l2", "linuxpy")):
+        line = next(ln for ln in err.splitlines() if ln.startswith(f"({kind}: not available"))
+        assert package in line and line.endswith(f"{extra_install(kind)})"), line
+    assert "sssi-capture[" not in err and "aravis-python" not in err, err
 
 
 def test_stack_on_a_terminal_without_tqdm_says_progress_as_lines(tmp_path):
