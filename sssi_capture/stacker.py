@@ -215,8 +215,8 @@ class StageBalance:
     can do. The registration thread takes the linearisation when it is the lighter stage, and
     then the bottom rows of the warp, as many as even the two out. Measured in the pipeline,
     1080p linear mono16: registration 2.9-3.1 ms, warp 3.4-3.7, sum 0.6 a frame, so the
-    registration thread warps 10-25 % of the rows; at 1080p mono8 the linearisation alone
-    evens them out (no rows move), at 1280x1024 mono16 registration is the heavier (none).
+    registration thread warps 10-25 % of the rows; at 1080p mono8, whose linearisation is one
+    byte merge (``color._times_257``), it warps some rows on about 6 frames in 10.
     Times are per frame, smoothed; each is written by one thread only, but ``lut_ms`` by
     whichever linearised (both, for a frame or two, when the choice changes: a lost update then
     only delays the smoothing)."""
