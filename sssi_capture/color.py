@@ -91,7 +91,7 @@ def _times_257(pixels: np.ndarray, out: np.ndarray | None) -> np.ndarray:
     plane = pixels.reshape(rows, -1)  # channels side by side: merge takes one-channel planes
     pair = out.reshape(rows, -1).view(np.uint8).reshape(rows, plane.shape[1], 2)
     done = cv2.merge([plane, plane], dst=pair)
-    if done is not pair and not np.shares_memory(done, out):  # OpenCV chose its own buffer: keep ours right
+    if done is not pair:  # OpenCV chose its own buffer: keep ours right
         pair[...] = done
     return out
 
@@ -104,7 +104,8 @@ def _widen_u16(pixels: np.ndarray, bit_depth: int, out: np.ndarray | None) -> np
     ``1 / (2 (2^b - 1))`` of a half (``2^b - 1`` is odd) and is at most ``2^(16-b)``, so
     OpenCV's float scale rounds it right; the sum is an integer below 2^16, exact in float32.
     Two vectorised passes instead of numpy's gather through a 4096-entry table: measured
-    1080p Mono12, one thread, about 0.8 ms against 6.8 ms."""
+    1080p Mono12, one thread, about 0.8 ms against 6.8 ms on random codes (the gather's worst
+    case; on smooth frames the stacker's pipeline gained about 5 ms a frame)."""
     if out is None:
         out = np.empty(pixels.shape, np.uint16)
     k = 1 << (16 - bit_depth)

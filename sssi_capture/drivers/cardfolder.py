@@ -10,6 +10,7 @@ Each rule either says what it did (a warning) or is one error naming the odd fil
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import shlex
@@ -145,7 +146,6 @@ def byte_copies(files: list[Path]) -> tuple[list[Path], list[tuple[Path, Path]]]
 
 def _digest(p: Path, limit: int | None = None, block: int = 1 << 20) -> bytes:
     """blake2b of the file's first ``limit`` bytes (None: all of it), read by blocks."""
-    import hashlib
 
     h = hashlib.blake2b(digest_size=16)
     try:
